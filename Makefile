@@ -1,0 +1,63 @@
+# nerflab: every stage is a directory; make chains the directories.
+#
+#   make synth              render the built-in default scene into runs/default/data
+#   make test               run the test suite (not the slow tests)
+#
+# Both create or refresh the virtual environment (.venv) first.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# torch: this pin resolves to the CPU wheel where one is provided locally and to the normal
+# PyPI build elsewhere; override, e.g. `make test TORCH_SPEC=torch`, to take another release.
+TORCH_SPEC ?= torch==2.13.0
+
+SCENE ?= default
+OUT ?= runs/$(SCENE)
+RES ?= 256
+VIEWS ?= 40
+SPP ?= 64
+SEED ?= 0
+PYTEST_ARGS ?=
+
+.PHONY: venv synth test test-slow test-all llvm clean help
+
+help:
+	@sed -n '1,8p' Makefile
+
+$(VENV)/.stamp: pyproject.toml Makefile
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	@$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	@$(MAKE) --no-print-directory llvm
+	@touch $@
+
+venv: $(VENV)/.stamp
+
+# Mitsuba's llvm_ad_rgb needs LLVM >= 16 (Debian's 14/15 crash it). Install libllvm19 when we are
+# root on a Debian-like system; otherwise synth falls back to scalar_rgb and says so.
+llvm:
+	@if ls /usr/lib/*/libLLVM.so.19* /usr/lib/*/libLLVM-19.so* >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing libllvm19 for Mitsuba's LLVM back end"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19 >/dev/null) \
+	    || echo "warning: libllvm19 could not be installed; synth will use scalar_rgb"; \
+	else echo "note: no libLLVM >= 16 found and not root; synth will use the slower scalar_rgb variant"; fi
+
+# synth itself skips a dataset whose fingerprint (scene + settings) is unchanged.
+synth: venv
+	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED)
+
+test: venv
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-slow: venv
+	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+
+test-all: venv
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,1 @@
+"""nerf: Neural Radiance Fields in PyTorch (training, rendering, checkpoints)."""

@@ -1,0 +1,1 @@
+"""pipeline: conventions shared by all stages, pose and eval stages, and orchestration."""

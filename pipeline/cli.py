@@ -1,0 +1,30 @@
+"""``nerflab``: one command, one sub-command per stage."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="nerflab", description="Multi-view capture-to-NeRF pipeline.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    from synth import cli as synth_cli
+
+    p = sub.add_parser("synth", help="render a ground-truth multi-view dataset with Mitsuba 3",
+                       description=synth_cli.__doc__)
+    synth_cli.add_arguments(p)
+    p.set_defaults(func=synth_cli.run)
+
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Camera conventions: the one place that knows how the axes of each tool are laid out.
+
+Every pose in nerflab is a 4x4 *camera-to-world* matrix ``world_from_cam`` whose columns are the
+camera's x, y and z axes and its centre, expressed in world coordinates. Tools disagree on which
+way those camera axes point:
+
+================  ==========  ==========  ==============  =======================================
+convention        camera +X   camera +Y   looks along     used by
+================  ==========  ==========  ==============  =======================================
+``mitsuba``       left        up          +Z              Mitsuba 3 ``look_at`` / sensor to_world
+``opengl``        right       up          -Z              NeRF, Blender, nerfstudio transforms.json
+``opencv``        right       down        +Z              OpenCV, COLMAP (world-to-camera stored)
+================  ==========  ==========  ==============  =======================================
+
+All three are right-handed, so converting between them is a right-multiplication by a diagonal
+sign matrix that flips two camera axes; the camera centre (last column) and the world frame are
+unchanged::
+
+    world_from_cam_opengl = world_from_cam_mitsuba @ diag(-1, 1, -1, 1)
+    world_from_cam_opencv = world_from_cam_opengl  @ diag( 1,-1, -1, 1)
+
+Functions are named ``<to>_from_<from>`` and act on camera-to-world matrices of shape ``[..., 4, 4]``
+(numpy arrays; a batch of poses works too).
+
+World frame: nerflab's synthetic scenes use a right-handed world with **+Z up** (as Blender and the
+NeRF-synthetic datasets do).
+
+Pinhole model (OpenCV pixel convention, shared by transforms.json): pixel ``(i, j)`` (column, row)
+covers ``[i, i+1) x [j, j+1)``; its centre is at ``(i + 0.5, j + 0.5)``. With focal lengths
+``fl_x, fl_y`` and principal point ``cx, cy`` in pixels, the OpenGL-camera direction through image
+point ``(u, v)`` is ``((u - cx) / fl_x, -(v - cy) / fl_y, -1)``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+# Sign matrices that flip camera axes (right-multiply a camera-to-world matrix).
+_FLIP_XZ = np.diag([-1.0, 1.0, -1.0, 1.0])  # mitsuba <-> opengl
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])  # opengl <-> opencv
+_FLIP_XY = np.diag([-1.0, -1.0, 1.0, 1.0])  # mitsuba <-> opencv
+
+
+def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
+    m = np.asarray(world_from_cam, dtype=np.float64)
+    if m.shape[-2:] != (4, 4):
+        raise ValueError(f"expected camera-to-world matrices of shape [..., 4, 4], got {m.shape}")
+    return m
+
+
+def opengl_from_mitsuba(world_from_cam: np.ndarray) -> np.ndarray:
+    """Mitsuba camera (+X left, +Y up, +Z forward) -> OpenGL camera (+X right, +Y up, -Z forward)."""
+    return _check_pose(world_from_cam) @ _FLIP_XZ
+
+
+def mitsuba_from_opengl(world_from_cam: np.ndarray) -> np.ndarray:
+    """OpenGL camera -> Mitsuba camera (the flip is its own inverse)."""
+    return _check_pose(world_from_cam) @ _FLIP_XZ
+
+
+def opencv_from_opengl(world_from_cam: np.ndarray) -> np.ndarray:
+    """OpenGL camera (+Y up, -Z forward) -> OpenCV/COLMAP camera (+Y down, +Z forward)."""
+    return _check_pose(world_from_cam) @ _FLIP_YZ
+
+
+def opengl_from_opencv(world_from_cam: np.ndarray) -> np.ndarray:
+    """OpenCV/COLMAP camera -> OpenGL camera."""
+    return _check_pose(world_from_cam) @ _FLIP_YZ
+
+
+def opencv_from_mitsuba(world_from_cam: np.ndarray) -> np.ndarray:
+    """Mitsuba camera (+X left, +Y up) -> OpenCV camera (+X right, +Y down); both look along +Z."""
+    return _check_pose(world_from_cam) @ _FLIP_XY
+
+
+def mitsuba_from_opencv(world_from_cam: np.ndarray) -> np.ndarray:
+    """OpenCV camera -> Mitsuba camera."""
+    return _check_pose(world_from_cam) @ _FLIP_XY
+
+
+def look_at_opengl(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world matrix (OpenGL axes) of a camera at ``eye`` looking at ``target``.
+
+    The camera's +Y lies in the plane of ``up`` and the viewing direction. When ``up`` is
+    (nearly) parallel to the viewing direction -- a camera straight above the target -- a
+    perpendicular fallback up vector is used instead of producing a degenerate frame.
+
+    Returns:
+        ``[4, 4]`` float64 ``world_from_cam``.
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    up = np.asarray(up, dtype=np.float64)
+    forward = target - eye
+    dist = np.linalg.norm(forward)
+    if not np.isfinite(dist) or dist <= 0.0:
+        raise ValueError(f"camera at {eye.tolist()} coincides with its look-at target")
+    forward = forward / dist
+    up = up / np.linalg.norm(up)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-6:
+        # Looking along the up axis: pick the world axis least aligned with forward.
+        alt = np.eye(3)[int(np.argmin(np.abs(forward)))]
+        right = np.cross(forward, alt)
+    right = right / np.linalg.norm(right)
+    cam_up = np.cross(right, forward)
+    m = np.eye(4)
+    m[:3, 0] = right
+    m[:3, 1] = cam_up
+    m[:3, 2] = -forward
+    m[:3, 3] = eye
+    return m
+
+
+class Pinhole(NamedTuple):
+    """Pinhole intrinsics in pixels (transforms.json names)."""
+
+    fl_x: float
+    fl_y: float
+    cx: float
+    cy: float
+    w: int
+    h: int
+
+    @staticmethod
+    def from_fov_x(w: int, h: int, fov_x_deg: float) -> "Pinhole":
+        """Square pixels, principal point at the image centre, horizontal field of view in degrees."""
+        fl = (w / 2.0) / math.tan(math.radians(fov_x_deg) / 2.0)
+        return Pinhole(fl, fl, w / 2.0, h / 2.0, int(w), int(h))
+
+    @property
+    def camera_angle_x(self) -> float:
+        """Horizontal field of view in radians (Blender/NeRF-synthetic name)."""
+        return 2.0 * math.atan(self.w / (2.0 * self.fl_x))
+
+    def matrix(self) -> np.ndarray:
+        """``[3, 3]`` OpenCV intrinsic matrix K."""
+        return np.array([[self.fl_x, 0, self.cx], [0, self.fl_y, self.cy], [0, 0, 1.0]])
+
+
+class Rays(NamedTuple):
+    origins: np.ndarray  # [h, w, 3] world
+    directions: np.ndarray  # [h, w, 3] world, unit length
+
+
+def pixel_rays_opengl(world_from_cam: np.ndarray, cam: Pinhole) -> Rays:
+    """World-space rays through every pixel centre of an OpenGL-convention camera.
+
+    Returns unit directions; ``ray_t`` along them is a Euclidean distance from the camera centre.
+    """
+    m = _check_pose(world_from_cam)
+    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+    d_cam = np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
+    d_world = d_cam @ m[:3, :3].T
+    d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
+    o = np.broadcast_to(m[:3, 3], d_world.shape).copy()
+    return Rays(o, d_world)
+
+
+def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole):
+    """Project world points into an OpenGL-convention camera.
+
+    Args:
+        points_world: ``[n, 3]``.
+    Returns:
+        ``(uv, z_depth)``: ``[n, 2]`` pixel coordinates (column, row; pixel centres at +0.5) and
+        ``[n]`` z-depth along the optical axis (positive in front of the camera).
+    """
+    m = _check_pose(world_from_cam)
+    cam_from_world = np.linalg.inv(m)
+    p = np.asarray(points_world, dtype=np.float64) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = -p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam.fl_x * p[:, 0] / z + cam.cx
+        v = -cam.fl_y * p[:, 1] / z + cam.cy
+    return np.stack([u, v], -1), z
+
+
+def unproject_z_depth_opengl(z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole) -> np.ndarray:
+    """World points ``[h, w, 3]`` at pixel centres from a z-depth map ``[h, w]`` (OpenGL camera)."""
+    m = _check_pose(world_from_cam)
+    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+    p_cam = np.stack([(i - cam.cx) / cam.fl_x * z_depth, -(j - cam.cy) / cam.fl_y * z_depth, -z_depth], -1)
+    return p_cam @ m[:3, :3].T + m[:3, 3]

@@ -1,0 +1,303 @@
+"""Render a ground-truth multi-view dataset: the synth stage's core (no printing, no argparse).
+
+Output layout (``DIR``)::
+
+    transforms.json       nerfstudio / instant-ngp convention (OpenGL camera-to-world poses)
+    meta.json             resolved scene + config, AABB, view-dependent materials, versions, timings
+    images/r_000.png      sRGB RGBA, straight alpha (transparent background unless it is visible)
+    images_white/...png   sRGB RGB composited over white in linear space (for SfM tools)
+    exr/r_000.exr         linear HDR: R G B A (premultiplied), Z (z-depth), N.X N.Y N.Z (normals)
+    depth/r_000.npy       float32 [h, w] z-depth along the optical axis, 0 = no surface
+    masks/r_000.png       8-bit 255 where the pixel-centre ray hits geometry
+    meshes/mesh_0.ply     the world-space meshes as rendered (ground-truth geometry)
+
+Depth is z-depth: the distance from the camera centre along the optical axis (not along the ray),
+in scene units, exactly at the pixel centre; background pixels hold 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pipeline.conventions import Pinhole
+from pipeline.fsutil import atomic_directory, fingerprint, package_versions, sha256_file, write_json_atomic
+
+from . import geometry, imageio
+from .rig import camera_poses, split_views
+from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
+from .textures import make_texture, sky_envmap
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1  # bump when the dataset layout changes
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    res: int = 256  # image width and height in pixels
+    views: int = 40  # number of cameras on the rig (all splits together)
+    spp: int = 64  # path-tracer samples per pixel
+    seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
+    max_depth: int = 6  # path-tracer maximum path length
+
+    def validate(self) -> None:
+        if self.res <= 0:
+            raise SceneError(f"--res must be a positive number of pixels, got {self.res}")
+        if self.views <= 0:
+            raise SceneError(f"--views must be positive, got {self.views}")
+        if self.spp <= 0:
+            raise SceneError(f"--spp must be positive, got {self.spp}")
+        if self.max_depth <= 0:
+            raise SceneError(f"max_depth must be positive, got {self.max_depth}")
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    out_dir: Path
+    skipped: bool  # True when an up-to-date dataset was already there
+    n_views: int
+    variant: str
+    seconds_total: float
+    seconds_per_view: float
+    splits: dict
+
+
+@dataclass
+class PreparedScene:
+    """Everything resolved and checked before any rendering starts."""
+
+    scene: SceneSpec
+    config: RenderConfig
+    meshes: list
+    poses: np.ndarray  # [n, 4, 4] OpenGL camera-to-world
+    cam: Pinhole
+    splits: dict
+    textures: dict
+    env_image: np.ndarray | None
+    inputs: dict  # input file -> sha256
+    fingerprint: str
+
+
+def _resolve_image(scene: SceneSpec, file: str, what: str) -> np.ndarray:
+    path = scene.resolve(file)
+    try:
+        return imageio.read_image_linear(path)
+    except (OSError, ValueError) as e:
+        raise SceneError(f"{path}: cannot read {what}: {e}") from e
+
+
+def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> PreparedScene:
+    """Load, build and validate everything; raises :class:`SceneError` before any rendering."""
+    config.validate()
+    scene = scene_name_or_file if isinstance(scene_name_or_file, SceneSpec) else get_scene(scene_name_or_file)
+    scene.validate()
+    meshes = []
+    inputs: dict[str, str] = {}
+    for spec in scene.meshes:
+        if spec.file:
+            path = scene.resolve(spec.file)
+            mesh = geometry.mesh_for_spec(spec, scene.resolve)
+            inputs[str(path)] = sha256_file(path)
+        else:
+            mesh = geometry.mesh_for_spec(spec, scene.resolve)
+        meshes.append(mesh)
+    poses = camera_poses(scene.camera, config.views, config.seed)
+    for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
+        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+        eyes = poses[:, :3, 3]
+        near_box = np.all((eyes >= lo) & (eyes <= hi), axis=1)
+        if near_box.any():
+            inside = geometry.point_inside(mesh, eyes[near_box])
+            if inside.any():
+                view = int(np.flatnonzero(near_box)[np.flatnonzero(inside)[0]])
+                raise SceneError(f"scene {scene.name!r}: camera {view} at {np.round(eyes[view], 4).tolist()} is inside "
+                                 f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius")
+    textures = {}
+    for name, mat in scene.materials.items():
+        if mat.texture is None:
+            continue
+        if mat.texture.kind == "image":
+            path = scene.resolve(mat.texture.file)
+            textures[name] = _resolve_image(scene, mat.texture.file, f"texture of material {name!r}")
+            inputs[str(path)] = sha256_file(path)
+        else:
+            textures[name] = make_texture(mat.texture)
+    env = scene.lighting.environment
+    env_image = None
+    if env.type == "sky":
+        env_image = sky_envmap(sun_elevation_deg=env.sun_elevation_deg, sun_azimuth_deg=env.sun_azimuth_deg)
+    elif env.type == "envmap":
+        env_image = _resolve_image(scene, env.file, "environment map")
+        inputs[str(scene.resolve(env.file))] = sha256_file(scene.resolve(env.file))
+    cam = Pinhole.from_fov_x(config.res, config.res, scene.camera.fov_deg)
+    splits = split_views(config.views, scene.splits, config.seed)
+    scene_dict = scene_to_dict(scene)
+    scene_dict.pop("base_dir", None)
+    fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": dataclasses.asdict(config),
+                      "inputs": sorted(inputs.values())})
+    return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp)
+
+
+def _clip_range(meshes, poses) -> tuple[float, float]:
+    """Near/far clip distances that bracket all geometry for every camera (with margin)."""
+    lo, hi = geometry.aabb(meshes)
+    eyes = poses[:, :3, 3]
+    nearest = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0), eyes - hi), axis=1)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    farthest = np.max(np.linalg.norm(corners[None] - eyes[:, None], axis=-1))
+    extent = float(np.linalg.norm(hi - lo))
+    near = 0.5 * float(nearest.min()) if nearest.min() > 0 else 1e-4 * extent
+    near = max(near, 1e-6 * max(extent, farthest))
+    return near, 2.0 * float(farthest)
+
+
+def is_up_to_date(out_dir: Path, fp: str) -> bool:
+    meta = out_dir / "meta.json"
+    if not meta.is_file():
+        return False
+    try:
+        import json
+
+        m = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return False
+    return m.get("fingerprint") == fp and m.get("complete") is True
+
+
+def frame_name(i: int) -> str:
+    return f"r_{i:03d}"
+
+
+def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
+                   progress: Callable[[int, int], None] | None = None) -> SynthResult:
+    """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout)."""
+    from . import mitsuba_render as mr
+
+    out_dir = Path(out_dir)
+    p = prepared
+    if not force and is_up_to_date(out_dir, p.fingerprint):
+        log.info("%s is up to date (fingerprint %s); use --force to render again", out_dir, p.fingerprint)
+        return SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
+    if out_dir.exists() and any(out_dir.iterdir()) and not force:
+        raise SceneError(f"{out_dir}: exists and holds something else (another scene/config or not a dataset); "
+                         "use --force to replace it or choose another --out")
+    t_start = time.perf_counter()
+    near, far = _clip_range(p.meshes, p.poses)
+    n = len(p.poses)
+    timings = {"render_s": [], "ground_truth_s": []}
+    with atomic_directory(out_dir) as tmp:
+        for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
+            (tmp / sub).mkdir()
+        plys = []
+        for i, mesh in enumerate(p.meshes):
+            ply = tmp / "meshes" / f"mesh_{i}.ply"
+            geometry.write_ply(ply, mesh)
+            plys.append(ply)
+        t0 = time.perf_counter()
+        renderer = mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.cam, p.config.spp,
+                                     p.config.max_depth, near, far)
+        load_s = time.perf_counter() - t0
+        frames = []
+        for i, pose in enumerate(p.poses):
+            name = frame_name(i)
+            t0 = time.perf_counter()
+            rgba = renderer.render(pose, seed=p.config.seed + i)
+            t1 = time.perf_counter()
+            gt = renderer.ground_truth(pose)
+            t2 = time.perf_counter()
+            if not np.isfinite(rgba).all():
+                raise RuntimeError(f"view {i}: the renderer produced non-finite pixels")
+            timings["render_s"].append(t1 - t0)
+            timings["ground_truth_s"].append(t2 - t1)
+            imageio.write_srgb_png(tmp / "images" / f"{name}.png", rgba)
+            white = imageio.composite_over(rgba, 1.0)
+            imageio.write_png(tmp / "images_white" / f"{name}.png", imageio.srgb_from_linear(white))
+            imageio.write_exr(tmp / "exr" / f"{name}.exr", {
+                "R": rgba[..., 0], "G": rgba[..., 1], "B": rgba[..., 2], "A": rgba[..., 3], "Z": gt.z_depth,
+                "N.X": gt.normal[..., 0], "N.Y": gt.normal[..., 1], "N.Z": gt.normal[..., 2]})
+            np.save(tmp / "depth" / f"{name}.npy", gt.z_depth)
+            imageio.write_png(tmp / "masks" / f"{name}.png", gt.mask.astype(np.float32))
+            frames.append(_frame_entry(name, pose, i, p.splits))
+            if progress:
+                progress(i + 1, n)
+        lo, hi = geometry.aabb(p.meshes)
+        names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
+        transforms = {
+            "camera_model": "PINHOLE",
+            "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
+            "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
+            "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+            "aabb": [lo.tolist(), hi.tolist()],
+            "background": "visible" if p.scene.background.visible else "transparent",
+            "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
+            "frames": frames,
+            "train_filenames": names["train"],
+            "val_filenames": names["val"],
+            "test_filenames": names["test"],
+        }
+        write_json_atomic(tmp / "transforms.json", transforms)
+        total = time.perf_counter() - t_start
+        scene_dict = scene_to_dict(p.scene)
+        meta = {
+            "stage": "synth",
+            "format_version": FORMAT_VERSION,
+            "complete": True,
+            "fingerprint": p.fingerprint,
+            "scene": scene_dict,
+            "config": dataclasses.asdict(p.config),
+            "aabb": [lo.tolist(), hi.tolist()],
+            "scene_radius": float(np.max(np.linalg.norm(np.concatenate([m.vertices for m in p.meshes]) -
+                                                        0.5 * (lo + hi), axis=1))),
+            "near_far_clip": [near, far],
+            "view_dependent_materials": p.scene.view_dependent_materials,
+            "view_dependent": bool(p.scene.view_dependent_materials),
+            "background": {"visible": p.scene.background.visible,
+                           "png_alpha": "straight", "exr_alpha": "premultiplied",
+                           "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded"},
+            "depth": "z_depth: camera centre to surface along the optical axis at the pixel centre, scene units; "
+                     "0 where the pixel-centre ray hits nothing",
+            "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
+            "splits": p.splits,
+            "renderer": {"variant": renderer.variant, "reason": mr._choice.reason if mr._choice else "",
+                         "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
+                         "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},
+            "inputs": p.inputs,
+            "versions": package_versions(),
+            "timings": {
+                "total_s": total,
+                "scene_load_s": load_s,
+                "render_s_per_view_median": float(np.median(timings["render_s"])),
+                "ground_truth_s_per_view_median": float(np.median(timings["ground_truth_s"])),
+                "render_s": timings["render_s"],
+                "ground_truth_s": timings["ground_truth_s"],
+            },
+        }
+        write_json_atomic(tmp / "meta.json", meta)
+    return SynthResult(out_dir, False, n, renderer.variant, total, total / n, p.splits)
+
+
+def _frame_entry(name: str, pose: np.ndarray, index: int, splits: dict) -> dict:
+    split = next((k for k, v in splits.items() if index in v), "train")
+    return {
+        "file_path": f"images/{name}.png",
+        "transform_matrix": np.asarray(pose).tolist(),
+        "depth_file_path": f"depth/{name}.npy",
+        "mask_path": f"masks/{name}.png",
+        "exr_file_path": f"exr/{name}.exr",
+        "white_file_path": f"images_white/{name}.png",
+        "split": split,
+    }
+
+
+def synthesize(scene: str | SceneSpec, out_dir: str | Path, config: RenderConfig = RenderConfig(),
+               force: bool = False, progress=None) -> SynthResult:
+    """Prepare (validate) and render in one call."""
+    return render_dataset(prepare(scene, config), out_dir, force=force, progress=progress)
+

@@ -1,0 +1,402 @@
+"""Declarative scene descriptions: frozen dataclasses, parsed from TOML/YAML files or built in code.
+
+A scene file mirrors :class:`SceneSpec` field for field; unknown keys are errors (a misspelt key
+silently ignored would render the wrong scene). Example (TOML)::
+
+    name = "bunny"
+    [[meshes]]
+    file = "bunny.obj"          # any format trimesh reads; relative to the scene file
+    material = "fur"
+    rotate_deg = [90, 0, 0]     # XYZ Euler angles, applied before translate
+    scale = 2.0
+    [materials.fur]
+    type = "diffuse"
+    texture = { kind = "dead_leaves", seed = 1 }
+    [lighting]
+    environment = { type = "constant", radiance = 0.8 }
+    lights = [{ type = "directional", direction = [-1, -1, -2], irradiance = 2.5 }]
+    [camera]
+    rig = "hemisphere"
+    radius = 3.5
+    fov_deg = 40.0
+
+World frame: right-handed, +Z up (see :mod:`pipeline.conventions`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+Vec3 = tuple[float, float, float]
+
+
+class SceneError(ValueError):
+    """A scene description is invalid; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class TextureSpec:
+    kind: Literal["dead_leaves", "checker", "image"] = "dead_leaves"
+    seed: int = 0  # procedural textures: random seed
+    width: int = 2048  # procedural textures: texels along u
+    height: int = 1024  # procedural textures: texels along v
+    min_radius: float = 4.0  # dead leaves: smallest disc radius in texels
+    max_radius: float = 80.0  # dead leaves: largest disc radius in texels
+    tiles: int = 16  # checker: squares along u
+    colors: tuple[Vec3, ...] = ()  # checker: two linear RGB colours; dead leaves: palette (empty: random)
+    file: str = ""  # image: path (relative to the scene file); 8-bit images are decoded as sRGB
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    type: Literal["diffuse", "plastic", "conductor", "emitter"] = "diffuse"
+    color: Vec3 = (0.5, 0.5, 0.5)  # linear RGB reflectance (diffuse/plastic base) when no texture
+    texture: TextureSpec | None = None  # diffuse/plastic base colour texture
+    roughness: float = 0.1  # plastic/conductor: GGX alpha (0 < alpha <= 1)
+    ior: float = 1.49  # plastic: interior index of refraction
+    conductor: str = "Al"  # conductor: Mitsuba material preset name (Al, Au, Cu, Ag, ...)
+    radiance: float | Vec3 = 5.0  # emitter: emitted radiance
+
+    @property
+    def view_dependent(self) -> bool:
+        """True when the material's appearance changes with the viewing direction."""
+        return self.type in ("plastic", "conductor")
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    material: str  # key into SceneSpec.materials
+    file: str = ""  # mesh file (OBJ, PLY, GLB/GLTF, STL, ...), relative to the scene file
+    shape: Literal["", "sphere", "blob", "torus", "box", "plane"] = ""  # built-in procedural shape
+    shape_seed: int = 0  # blob: seed of the low-frequency displacement
+    name: str = ""  # label (defaults to the file stem or shape)
+    translate: Vec3 = (0.0, 0.0, 0.0)
+    rotate_deg: Vec3 = (0.0, 0.0, 0.0)  # XYZ Euler angles in degrees, applied before translate
+    scale: float | Vec3 = 1.0
+
+
+@dataclass(frozen=True)
+class EnvironmentSpec:
+    type: Literal["constant", "sky", "envmap"] = "constant"
+    radiance: float | Vec3 = 1.0  # constant: radiance; sky/envmap: scale factor
+    file: str = ""  # envmap: lat-long HDR/EXR image, relative to the scene file
+    sun_elevation_deg: float = 45.0  # sky: elevation of the bright region
+    sun_azimuth_deg: float = 30.0  # sky: azimuth of the bright region
+
+
+@dataclass(frozen=True)
+class LightSpec:
+    type: Literal["directional", "point"] = "directional"
+    direction: Vec3 = (-1.0, -1.0, -2.0)  # directional: direction the light travels
+    irradiance: float | Vec3 = 2.0  # directional: irradiance
+    position: Vec3 = (0.0, 0.0, 3.0)  # point: position
+    intensity: float | Vec3 = 10.0  # point: radiant intensity
+
+
+@dataclass(frozen=True)
+class LightingSpec:
+    environment: EnvironmentSpec = EnvironmentSpec()
+    lights: tuple[LightSpec, ...] = ()
+
+
+@dataclass(frozen=True)
+class BackgroundSpec:
+    visible: bool = False  # False: transparent background (alpha = 0); True: environment visible
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    rig: Literal["sphere", "hemisphere", "orbit", "spiral"] = "hemisphere"
+    sampling: Literal["fibonacci", "stratified"] = "fibonacci"  # sphere/hemisphere rigs
+    radius: float = 3.5  # distance from the target
+    fov_deg: float = 40.0  # horizontal field of view
+    target: Vec3 = (0.0, 0.0, 0.0)
+    up: Vec3 = (0.0, 0.0, 1.0)
+    min_elevation_deg: float = 5.0  # hemisphere: lowest camera elevation above the target
+    elevation_deg: float = 30.0  # orbit: elevation; spiral: mean elevation
+    spiral_turns: float = 2.0  # spiral: turns over the sequence
+    spiral_amplitude_deg: float = 20.0  # spiral: elevation swing
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    val: float = 0.1  # fraction of views for validation
+    test: float = 0.2  # fraction of views held out for testing; the rest train
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    name: str
+    meshes: tuple[MeshSpec, ...]
+    materials: dict[str, MaterialSpec]
+    lighting: LightingSpec = LightingSpec()
+    background: BackgroundSpec = BackgroundSpec()
+    camera: CameraSpec = CameraSpec()
+    splits: SplitSpec = SplitSpec()
+    base_dir: str = ""  # directory relative paths are resolved against (set by the loader)
+
+    @property
+    def view_dependent_materials(self) -> list[str]:
+        used = {m.material for m in self.meshes}
+        return sorted(k for k, m in self.materials.items() if k in used and m.view_dependent)
+
+    def resolve(self, path: str) -> Path:
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else Path(self.base_dir or ".") / p
+
+    def validate(self, where: str = "") -> None:
+        """Check cross-references and values; raise :class:`SceneError` naming ``where``."""
+        w = where or f"scene {self.name!r}"
+        if not self.meshes:
+            raise SceneError(f"{w}: the scene has no meshes")
+        for i, m in enumerate(self.meshes):
+            if m.material not in self.materials:
+                raise SceneError(f"{w}: meshes[{i}] uses unknown material {m.material!r} "
+                                 f"(defined: {sorted(self.materials)})")
+            if bool(m.file) == bool(m.shape):
+                raise SceneError(f"{w}: meshes[{i}] needs exactly one of 'file' or 'shape'")
+        for k, mat in self.materials.items():
+            if mat.type in ("plastic", "conductor") and not (0.0 < mat.roughness <= 1.0):
+                raise SceneError(f"{w}: material {k!r}: roughness must be in (0, 1], got {mat.roughness}")
+            if mat.texture is not None and mat.texture.kind == "image" and not mat.texture.file:
+                raise SceneError(f"{w}: material {k!r}: image texture needs 'file'")
+        c = self.camera
+        if not (0.0 < c.fov_deg < 180.0):
+            raise SceneError(f"{w}: camera.fov_deg must be in (0, 180), got {c.fov_deg}")
+        if not (c.radius > 0.0):
+            raise SceneError(f"{w}: camera.radius must be positive, got {c.radius}")
+        s = self.splits
+        if s.val < 0 or s.test < 0 or s.val + s.test >= 1.0:
+            raise SceneError(f"{w}: splits need val >= 0, test >= 0 and val + test < 1, got {s.val}, {s.test}")
+        if self.lighting.environment.type == "envmap" and not self.lighting.environment.file:
+            raise SceneError(f"{w}: lighting.environment of type 'envmap' needs 'file'")
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing: dict -> dataclass with strict key checking
+
+
+def _strip_optional(tp):
+    if typing.get_origin(tp) in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return args
+    return [tp]
+
+
+def _convert(tp, value: Any, path: str, where: str):
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise SceneError(f"{where}: {path} must be one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    options = _strip_optional(tp)
+    if len(options) > 1 or (options and options[0] is not tp):
+        if value is None:
+            return None
+        last: Exception | None = None
+        for opt in options:
+            try:
+                return _convert(opt, value, path, where)
+            except SceneError as e:
+                last = e
+        raise last  # type: ignore[misc]
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise SceneError(f"{where}: {path} must be a table/mapping, got {type(value).__name__}")
+        return dataclass_from_dict(tp, value, where, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise SceneError(f"{where}: {path} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]", where) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise SceneError(f"{where}: {path} must have {len(args)} entries, got {len(value)}")
+        return tuple(_convert(a, v, f"{path}[{i}]", where) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        kt, vt = typing.get_args(tp)
+        if not isinstance(value, dict):
+            raise SceneError(f"{where}: {path} must be a table/mapping")
+        return {str(k): _convert(vt, v, f"{path}.{k}", where) for k, v in value.items()}
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"{where}: {path} must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"{where}: {path} must be an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise SceneError(f"{where}: {path} must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise SceneError(f"{where}: {path} must be a string, got {value!r}")
+        return value
+    raise SceneError(f"{where}: {path}: unsupported type {tp}")
+
+
+def dataclass_from_dict(cls, data: dict, where: str = "<dict>", path: str = ""):
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        prefix = f"{path}." if path else ""
+        raise SceneError(f"{where}: unknown key(s) {[prefix + u for u in unknown]} "
+                         f"(allowed in {path or 'the top level'}: {sorted(names)})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, where)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
+            raise SceneError(f"{where}: missing required key {path + '.' if path else ''}{f.name!r}")
+    return cls(**kwargs)
+
+
+def scene_to_dict(scene: SceneSpec) -> dict:
+    """Plain JSON-ready dict of a scene (the resolved scene written to meta.json)."""
+    return dataclasses.asdict(scene)
+
+
+def load_scene_file(path: str | Path) -> SceneSpec:
+    """Parse a ``.toml``/``.yaml``/``.yml``/``.json`` scene file; errors name the file."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise SceneError(f"{where}: scene file not found")
+    text_suffix = path.suffix.lower()
+    try:
+        raw = path.read_bytes()
+        if text_suffix == ".toml":
+            data = tomllib.loads(raw.decode())
+        elif text_suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(raw.decode())
+        elif text_suffix == ".json":
+            import json
+
+            data = json.loads(raw.decode())
+        else:
+            raise SceneError(f"{where}: unknown scene file type {text_suffix!r} (use .toml, .yaml or .json)")
+    except SceneError:
+        raise
+    except Exception as e:  # parse errors of any of the three formats
+        raise SceneError(f"{where}: cannot parse: {e}") from e
+    if not isinstance(data, dict):
+        raise SceneError(f"{where}: the top level must be a table/mapping")
+    data = dict(data)
+    data.setdefault("name", path.stem)
+    data["base_dir"] = str(path.resolve().parent)
+    scene = dataclass_from_dict(SceneSpec, data, where)
+    scene.validate(where)
+    return scene
+
+
+# --------------------------------------------------------------------------------------------
+# Built-in scenes, made by code (no downloads)
+
+_KEY_LIGHT = LightSpec(type="directional", direction=(-0.6, -0.4, -1.0), irradiance=1.6)
+_SOFT_ENV = EnvironmentSpec(type="constant", radiance=0.35)
+
+
+def _default() -> SceneSpec:
+    """Textured diffuse blob: fast to render, rich SfM features."""
+    return SceneSpec(
+        name="default",
+        # Poles of the spherical UV map on the sides, where fewer hemisphere cameras see them.
+        meshes=(MeshSpec(shape="blob", material="leaves", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),),
+        materials={"leaves": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=1))},
+        lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
+    )
+
+
+def _glossy() -> SceneSpec:
+    """Textured glossy plastic torus plus a rough metal sphere under a sky: view-dependent."""
+    return SceneSpec(
+        name="glossy",
+        meshes=(
+            MeshSpec(shape="torus", material="lacquer", rotate_deg=(60.0, 0.0, 20.0)),
+            MeshSpec(shape="sphere", material="metal", scale=0.35),
+        ),
+        materials={
+            "lacquer": MaterialSpec(type="plastic", roughness=0.08, texture=TextureSpec(kind="dead_leaves", seed=2)),
+            "metal": MaterialSpec(type="conductor", conductor="Al", roughness=0.15),
+        },
+        lighting=LightingSpec(environment=EnvironmentSpec(type="sky", radiance=0.5), lights=(_KEY_LIGHT,)),
+    )
+
+
+def _multi() -> SceneSpec:
+    """Three textured objects close together so that they occlude one another."""
+    return SceneSpec(
+        name="multi",
+        meshes=(
+            MeshSpec(shape="sphere", material="a", scale=0.45, translate=(-0.45, 0.0, 0.0)),
+            MeshSpec(shape="box", material="b", scale=0.4, translate=(0.45, 0.25, -0.1), rotate_deg=(0, 0, 30)),
+            MeshSpec(shape="torus", material="c", scale=0.45, translate=(0.1, -0.45, 0.2), rotate_deg=(70, 0, 0)),
+        ),
+        materials={
+            "a": MaterialSpec(texture=TextureSpec(kind="dead_leaves", seed=3)),
+            "b": MaterialSpec(texture=TextureSpec(kind="dead_leaves", seed=4)),
+            "c": MaterialSpec(type="plastic", roughness=0.2, texture=TextureSpec(kind="dead_leaves", seed=5)),
+        },
+        lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
+    )
+
+
+def _untextured() -> SceneSpec:
+    """Plain grey diffuse blob: no texture, so SfM finds almost no features (a known failure case)."""
+    return SceneSpec(
+        name="untextured",
+        meshes=(MeshSpec(shape="blob", material="grey", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),),
+        materials={"grey": MaterialSpec(type="diffuse", color=(0.6, 0.6, 0.6))},
+        lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
+    )
+
+
+def _sphere() -> SceneSpec:
+    """Unit-radius textured sphere at the origin: an analytic shape for cross-renderer checks."""
+    return SceneSpec(
+        name="sphere",
+        meshes=(MeshSpec(shape="sphere", material="leaves"),),
+        materials={"leaves": MaterialSpec(texture=TextureSpec(kind="dead_leaves", seed=6))},
+        lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
+    )
+
+
+def _env_visible() -> SceneSpec:
+    """The default blob with the sky visible behind it (no transparent background)."""
+    base = _default()
+    return dataclasses.replace(base, name="env_visible", background=BackgroundSpec(visible=True),
+                               lighting=LightingSpec(environment=EnvironmentSpec(type="sky"), lights=(_KEY_LIGHT,)))
+
+
+BUILTIN_SCENES = {
+    "default": _default,
+    "glossy": _glossy,
+    "multi": _multi,
+    "untextured": _untextured,
+    "sphere": _sphere,
+    "env_visible": _env_visible,
+}
+
+
+def get_scene(name_or_file: str) -> SceneSpec:
+    """A built-in scene by name, or a scene file by path."""
+    if name_or_file in BUILTIN_SCENES:
+        scene = BUILTIN_SCENES[name_or_file]()
+        scene.validate()
+        return scene
+    p = Path(name_or_file)
+    if p.suffix.lower() in (".toml", ".yaml", ".yml", ".json") or p.exists():
+        return load_scene_file(p)
+    raise SceneError(f"unknown scene {name_or_file!r}: not a built-in ({', '.join(BUILTIN_SCENES)}) "
+                     "and not a scene file")
