@@ -175,6 +175,21 @@ def frame_name(i: int) -> str:
     return f"r_{i:03d}"
 
 
+def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
+    """Write the world-space meshes as PLY into ``mesh_dir`` and load the Mitsuba scene."""
+    from . import mitsuba_render as mr
+
+    p = prepared
+    plys = []
+    for i, mesh in enumerate(p.meshes):
+        ply = Path(mesh_dir) / f"mesh_{i}.ply"
+        geometry.write_ply(ply, mesh)
+        plys.append(ply)
+    near, far = _clip_range(p.meshes, p.poses)
+    return mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.cam, p.config.spp,
+                             p.config.max_depth, near, far, choice=choice)
+
+
 def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
                    progress: Callable[[int, int], None] | None = None) -> SynthResult:
     """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout)."""
@@ -189,20 +204,13 @@ def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = F
         raise SceneError(f"{out_dir}: exists and holds something else (another scene/config or not a dataset); "
                          "use --force to replace it or choose another --out")
     t_start = time.perf_counter()
-    near, far = _clip_range(p.meshes, p.poses)
     n = len(p.poses)
     timings = {"render_s": [], "ground_truth_s": []}
     with atomic_directory(out_dir) as tmp:
         for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
             (tmp / sub).mkdir()
-        plys = []
-        for i, mesh in enumerate(p.meshes):
-            ply = tmp / "meshes" / f"mesh_{i}.ply"
-            geometry.write_ply(ply, mesh)
-            plys.append(ply)
         t0 = time.perf_counter()
-        renderer = mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.cam, p.config.spp,
-                                     p.config.max_depth, near, far)
+        renderer = make_renderer(p, tmp / "meshes")
         load_s = time.perf_counter() - t0
         frames = []
         for i, pose in enumerate(p.poses):
@@ -255,7 +263,7 @@ def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = F
             "aabb": [lo.tolist(), hi.tolist()],
             "scene_radius": float(np.max(np.linalg.norm(np.concatenate([m.vertices for m in p.meshes]) -
                                                         0.5 * (lo + hi), axis=1))),
-            "near_far_clip": [near, far],
+            "near_far_clip": list(_clip_range(p.meshes, p.poses)),
             "view_dependent_materials": p.scene.view_dependent_materials,
             "view_dependent": bool(p.scene.view_dependent_materials),
             "background": {"visible": p.scene.background.visible,
@@ -265,7 +273,7 @@ def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = F
                      "0 where the pixel-centre ray hits nothing",
             "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
             "splits": p.splits,
-            "renderer": {"variant": renderer.variant, "reason": mr._choice.reason if mr._choice else "",
+            "renderer": {"variant": renderer.variant, "reason": getattr(mr.current_choice(), "reason", ""),
                          "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
                          "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},
             "inputs": p.inputs,

@@ -249,7 +249,7 @@ def aabb(meshes: list[TriMesh]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def point_inside(mesh: TriMesh, points: np.ndarray) -> np.ndarray:
-    """Which points lie inside a closed mesh (generalised winding number > 0.5).
+    """Which points lie inside a closed mesh (|generalised winding number| > 0.5).
 
     The winding number (sum of signed solid angles of the triangles, / 4 pi) is robust and needs no
     spatial index; for open meshes it degrades gracefully (values between 0 and 1).
@@ -264,5 +264,5 @@ def point_inside(mesh: TriMesh, points: np.ndarray) -> np.ndarray:
         den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la \
             + np.einsum("ij,ij->i", c, a) * lb
         w = np.sum(2.0 * np.arctan2(num, den)) / (4 * math.pi)
-        out[k] = w > 0.5
+        out[k] = abs(w) > 0.5  # either face orientation
     return out

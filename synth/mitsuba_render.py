@@ -238,5 +238,6 @@ def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, 
     return Renderer(loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant)
 
 
-def current_variant() -> str | None:
-    return _choice.variant if _choice else None
+def current_choice() -> VariantChoice | None:
+    """The variant in use (None before :func:`init_mitsuba`)."""
+    return _choice
