@@ -20,6 +20,15 @@ def main(argv: list[str] | None = None) -> int:
     synth_cli.add_arguments(p)
     p.set_defaults(func=synth_cli.run)
 
+    from nerf import cli as nerf_cli
+
+    p = sub.add_parser("train", help="train a NeRF on a dataset directory", description=nerf_cli.__doc__)
+    nerf_cli.add_train_arguments(p)
+    p.set_defaults(func=nerf_cli.run_train)
+    p = sub.add_parser("render", help="render test views or a spiral from a trained run")
+    nerf_cli.add_render_arguments(p)
+    p.set_defaults(func=nerf_cli.run_render)
+
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -1,0 +1,125 @@
+"""``nerflab train`` and ``nerflab render``: thin wrappers over nerf.trainer and nerf.render."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import config as C
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data_dir", help="dataset directory (nerflab synth, Blender NeRF-synthetic or nerfstudio layout)")
+    p.add_argument("--out", required=True, help="run directory (config, checkpoints, metrics)")
+    p.add_argument("--preset", default="paper", choices=sorted(C.PRESETS), help="model preset (default: paper)")
+    p.add_argument("--iters", type=int, help="optimisation steps (default: the preset's)")
+    p.add_argument("--minutes", type=float, help="stop after this many minutes of training")
+    p.add_argument("--downscale", type=int, help="downscale images by 2, 4 or 8")
+    p.add_argument("--seed", type=int, help="seed of initialisation, ray batches and jitter")
+    p.add_argument("--batch-rays", type=int, help="rays per step")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)")
+    p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--val-every", type=int, help="steps between validation renders (0: never)")
+    p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    abl = p.add_argument_group("ablation switches (paper Table 2)")
+    abl.add_argument("--no-pe", action="store_true", help="no positional encoding")
+    abl.add_argument("--no-view-dependence", action="store_true", help="colour does not depend on direction")
+    abl.add_argument("--no-hierarchical", action="store_true", help="one network, n-coarse samples")
+    abl.add_argument("--pos-freqs", type=int, help="L for positions (paper: 10)")
+    abl.add_argument("--n-coarse", type=int, help="N_c (paper: 64)")
+    abl.add_argument("--n-fine", type=int, help="N_f (paper: 128)")
+    abl.add_argument("--n-train-images", type=int, help="use only the first K training images")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def config_from_args(a: argparse.Namespace) -> C.RunConfig:
+    cfg = C.get_preset(a.preset)
+    tr = {k: v for k, v in {"iters": a.iters, "minutes": a.minutes, "seed": a.seed, "batch_rays": a.batch_rays,
+                            "precision": a.precision, "threads": a.threads, "val_every": a.val_every,
+                            "ckpt_every": a.ckpt_every}.items() if v is not None}
+    fi = {}
+    if a.no_pe:
+        fi["positional_encoding"] = False
+    if a.no_view_dependence:
+        fi["view_dependence"] = False
+    if a.pos_freqs is not None:
+        fi["pos_freqs"] = a.pos_freqs
+    sa = {k: v for k, v in {"n_coarse": a.n_coarse, "n_fine": a.n_fine}.items() if v is not None}
+    if a.no_hierarchical:
+        sa["hierarchical"] = False
+    da = {k: v for k, v in {"downscale": a.downscale, "n_train_images": a.n_train_images}.items() if v is not None}
+    return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
+
+
+def run_train(a: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .data import DatasetError
+    from .trainer import NonFiniteError, RunDirError, train
+
+    try:
+        cfg = config_from_args(a)
+    except ValueError as e:
+        print(f"nerflab train: error: {e}", file=sys.stderr)
+        return 2
+    bar = None if a.quiet else tqdm(total=cfg.train.iters, desc=f"train {cfg.preset}", unit="step")
+
+    def progress(step, total, res, elapsed):
+        if bar is not None:
+            bar.n = step
+            rps = step * cfg.train.batch_rays / max(elapsed, 1e-9)
+            bar.set_postfix(loss=f"{res.loss:.4f}", psnr=f"{res.psnr:.2f}", rays_s=f"{rps:.0f}", refresh=False)
+            bar.refresh()
+
+    try:
+        r = train(cfg, a.data_dir, a.out, resume=a.resume, progress=progress)
+    except (DatasetError, RunDirError, NonFiniteError, ValueError) as e:
+        if bar is not None:
+            bar.close()
+        print(f"nerflab train: error: {e}", file=sys.stderr)
+        return 2
+    if bar is not None:
+        bar.close()
+    val = f", val PSNR {r.val_psnr:.2f} dB (linear)" if r.val_psnr is not None else ""
+    print(f"{r.run_dir}: {r.steps} steps in {r.seconds:.1f} s; train PSNR {r.final_psnr:.2f} dB{val}")
+    return 0
+
+
+def add_render_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", help="a run directory written by nerflab train")
+    p.add_argument("--out", required=True, help="output directory for the images")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--split", default="test", choices=["train", "val", "test"], help="dataset views to render")
+    g.add_argument("--path", choices=["spiral"], help="render a camera path instead of dataset views")
+    p.add_argument("--frames", type=int, default=40, help="frames on the path (default 40)")
+    p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
+    p.add_argument("--limit", type=int, help="render only the first N views")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def run_render(a: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .data import DatasetError
+    from .render import render_run
+    from .trainer import RunDirError
+
+    bar = None if a.quiet else tqdm(desc="render", unit="view")
+
+    def progress(k, n):
+        if bar is not None:
+            bar.total = n
+            bar.update(1)
+
+    try:
+        info = render_run(a.run_dir, a.out, split=a.split, path=a.path, n_frames=a.frames, data_dir=a.data,
+                          limit=a.limit, progress=progress)
+    except (DatasetError, RunDirError, ValueError, FileNotFoundError) as e:
+        print(f"nerflab render: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+    print(f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)")
+    return 0

@@ -1,0 +1,130 @@
+"""Frozen configuration of a NeRF run, with named presets.
+
+Every switch of the paper's ablation (Table 2) is a field here, never a code edit:
+no positional encoding (``field.positional_encoding``), no view dependence
+(``field.view_dependence``), no hierarchical sampling (``sampling.hierarchical``), the number of
+frequencies L (``field.pos_freqs``), N_c / N_f (``sampling.n_coarse`` / ``n_fine``) and the number of
+training images (``data.n_train_images``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    kind: Literal["mlp"] = "mlp"  # the paper's MLP (fast fields plug in beside it)
+    depth: int = 8  # layers in the trunk
+    width: int = 256  # units per trunk layer
+    skips: tuple[int, ...] = (4,)  # the encoded input is concatenated to the output of these layers
+    pos_freqs: int = 10  # L for positions: frequencies 2^0 .. 2^(L-1)
+    dir_freqs: int = 4  # L for view directions
+    positional_encoding: bool = True  # False: raw coordinates into the MLP (ablation row 2)
+    include_input: bool = True  # gamma(p) also carries p itself, as the reference code does
+    view_dependence: bool = True  # False: colour from position features only (ablation row 3)
+    color_width: int = 128  # hidden units of the colour head
+    density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    n_coarse: int = 64  # N_c stratified samples per ray
+    n_fine: int = 128  # N_f extra samples from the coarse weights (hierarchical only)
+    hierarchical: bool = True  # False: a single network with n_coarse samples (ablation row 4)
+    perturb: bool = True  # stratified jitter during training (rendering is always deterministic)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    downscale: int = 1  # image downscale factor (1, 2, 4, 8)
+    n_train_images: int | None = None  # use only the first K training images (ablation rows 5-6)
+    background: Literal["auto", "white", "black"] = "auto"  # auto: white for RGBA images, else black
+    box_padding: float = 0.05  # the scene box is the dataset AABB grown by this fraction per side
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    iters: int = 200_000  # optimisation steps (the run also stops after ``minutes`` if set)
+    minutes: float | None = None  # wall-clock budget
+    batch_rays: int = 1024  # rays per step, drawn across all training images
+    lr: float = 5e-4  # Adam learning rate at step 0
+    lr_final: float = 5e-5  # ... decaying exponentially to this at ``lr_decay_steps``
+    lr_decay_steps: int = 500_000
+    adam_eps: float = 1e-7
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
+    chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)
+    log_every: int = 25  # steps between metrics-log lines
+    val_every: int = 500  # steps between validation renders (0: never)
+    val_max_side: int = 64  # validation view is downscaled to at most this many pixels per side
+    ckpt_every: int = 1000  # steps between checkpoints
+    keep_checkpoints: int = 2  # older periodic checkpoints are deleted
+    seed: int = 0
+    threads: int | None = None  # torch CPU threads (None: torch's default)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    preset: str = "paper"
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+
+PRESETS: dict[str, RunConfig] = {
+    # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
+    # 64 coarse + 128 fine samples, 4096 rays per batch in the paper (1024 here by default).
+    "paper": RunConfig(preset="paper"),
+    # The same model, sized for CPU runs: 4x128 trunk, 32 + 64 samples, a short schedule.
+    "paper-small": RunConfig(
+        preset="paper-small",
+        field=FieldConfig(depth=4, width=128, skips=(2,), color_width=64),
+        sampling=SamplingConfig(n_coarse=32, n_fine=64),
+        train=TrainConfig(iters=3000, lr_decay_steps=6000, val_every=250, ckpt_every=500),
+    ),
+}
+
+
+def get_preset(name: str) -> RunConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def to_dict(cfg: RunConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> RunConfig:
+    """Inverse of :func:`to_dict` (tuples restored); unknown keys are an error."""
+    def build(cls, data):
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        extra = set(data) - set(names)
+        if extra:
+            raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(extra)}")
+        kw = {}
+        for k, v in data.items():
+            sub = {"field": FieldConfig, "sampling": SamplingConfig, "data": DataConfig, "train": TrainConfig}
+            if cls is RunConfig and k in sub:
+                kw[k] = build(sub[k], v)
+            elif isinstance(v, list):
+                kw[k] = tuple(v)
+            else:
+                kw[k] = v
+        return cls(**kw)
+
+    return build(RunConfig, d)
+
+
+def replace(cfg: RunConfig, **sections) -> RunConfig:
+    """``replace(cfg, train={"iters": 10}, field={"width": 64})``: a copy with fields overridden."""
+    out = cfg
+    for name, changes in sections.items():
+        if name == "preset":
+            out = dataclasses.replace(out, preset=changes)
+            continue
+        out = dataclasses.replace(out, **{name: dataclasses.replace(getattr(out, name), **changes)})
+    return out

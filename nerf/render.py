@@ -1,0 +1,103 @@
+"""Render a trained run: held-out test views or a spiral path, written as PNG, EXR and depth.
+
+Output (``OUT``)::
+
+    r_000.png        sRGB of the linear RGB composited over the run's background
+    r_000.exr        linear R G B (composited), A (opacity), Z (z-depth, 0 where opacity < 0.5)
+    r_000_depth.npy  float32 [h, w] z-depth along the optical axis (world units)
+    r_000_opacity.png accumulated opacity
+    render.json      cameras, timings, what was rendered
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pipeline.conventions import Pinhole, look_at_opengl
+from pipeline.fsutil import atomic_directory, write_json_atomic
+from synth import imageio
+
+from .data import load_dataset
+from .trainer import autocast_factory, load_run, render_view, resolve_precision
+
+OPACITY_FOR_DEPTH = 0.5
+
+
+def z_from_ray_t(ray_t: np.ndarray, pose: np.ndarray, cam: Pinhole) -> np.ndarray:
+    """Convert ``[h, w]`` ray distances (unit directions) to z-depth along the optical axis."""
+    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+    d = np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
+    cos = 1.0 / np.linalg.norm(d, axis=-1)  # cos of the angle to the optical axis
+    return ray_t * cos
+
+
+def spiral_poses(poses: np.ndarray, centre: np.ndarray, n: int, turns: float = 1.0, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``n`` cameras circling ``centre`` at the training cameras' median radius and elevation."""
+    rel = poses[:, :3, 3] - centre
+    radius = float(np.median(np.linalg.norm(rel, axis=1)))
+    up = np.asarray(up, np.float64)
+    elev = float(np.median(np.arcsin(np.clip(rel @ up / np.linalg.norm(rel, axis=1), -1, 1))))
+    out = []
+    for k in range(n):
+        phi = 2 * np.pi * turns * k / n
+        el = elev + 0.15 * np.sin(2 * np.pi * k / n)
+        eye = centre + radius * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)])
+        out.append(look_at_opengl(eye, centre, up))
+    return np.stack(out)
+
+
+def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", path: str | None = None,
+               n_frames: int = 40, data_dir: str | Path | None = None, limit: int | None = None,
+               progress: Callable[[int, int], None] | None = None) -> dict:
+    """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically."""
+    cfg, model, ckpt, meta = load_run(run_dir)
+    device = model.background.device
+    precision, _ = resolve_precision(cfg.train.precision, device)
+    autocast = autocast_factory(precision, device)
+    data = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train", split) if path is None else ("train",))
+    if path == "spiral":
+        train = data.splits["train"]
+        centre = ((np.array(data.box.lo) + np.array(data.box.hi)) / 2)
+        poses = spiral_poses(train.poses, centre, n_frames)
+        cams = [train.cams[0]] * len(poses)
+        names = [f"spiral_{k:03d}" for k in range(len(poses))]
+    elif path is not None:
+        raise ValueError(f"unknown path {path!r} (supported: spiral)")
+    else:
+        views = data.splits[split]
+        if not len(views):
+            raise ValueError(f"{data.root}: the dataset has no {split!r} views to render")
+        poses, cams = views.poses, views.cams
+        names = [Path(n).stem for n in views.names]
+    if limit is not None:
+        poses, cams, names = poses[:limit], cams[:limit], names[:limit]
+    times = []
+    with atomic_directory(out_dir) as tmp:
+        for k, (pose, cam, name) in enumerate(zip(poses, cams, names)):
+            t0 = time.perf_counter()
+            out = render_view(model, pose, cam, cfg.train.chunk_rays, autocast)
+            times.append(time.perf_counter() - t0)
+            rgb = out["rgb"].numpy()
+            acc = out["opacity"].numpy()
+            z = z_from_ray_t(out["depth"].numpy(), pose, cam)
+            z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+            imageio.write_png(tmp / f"{name}.png", imageio.srgb_from_linear(rgb))
+            imageio.write_png(tmp / f"{name}_opacity.png", np.clip(acc, 0, 1))
+            np.save(tmp / f"{name}_depth.npy", z)
+            imageio.write_exr(tmp / f"{name}.exr", {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2],
+                                                    "A": acc, "Z": z})
+            if progress:
+                progress(k + 1, len(poses))
+        info = {"run_dir": str(run_dir), "split": split if path is None else None, "path": path,
+                "frames": [{"name": n, "transform_matrix": p.tolist(), "fl_x": c.fl_x, "fl_y": c.fl_y,
+                            "cx": c.cx, "cy": c.cy, "w": c.w, "h": c.h} for n, p, c in zip(names, poses, cams)],
+                "render_s_per_view": times, "render_s_median": float(np.median(times)) if times else None,
+                "checkpoint_step": ckpt["step"], "precision": precision,
+                "depth": f"z_depth along the optical axis, world units; 0 where opacity < {OPACITY_FOR_DEPTH}",
+                "background": list(data.background)}
+        write_json_atomic(tmp / "render.json", info)
+    return info

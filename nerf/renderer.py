@@ -1,0 +1,143 @@
+"""Render rays through radiance fields: sampling (nerf.sampling) + quadrature (nerf.volume).
+
+Frames: world rays ``o + t d`` (unit ``d``) are mapped into the *normalised scene box*
+``x_n = (x - centre) / scale`` in which the padded AABB fits ``[-1, 1]^3``; ``t_n = t / scale``.
+Fields and densities live in that normalised frame, so the same network and the same optical
+depths describe a scene of size 1e-3 or 1e4. Depths are returned in world units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from .config import SamplingConfig
+from .fields import FieldOutput
+from .sampling import ray_aabb, sample_pdf, stratified_samples
+from .volume import Composite, composite, intervals_from_samples, weights_from_density
+
+Field = Callable[[Tensor, Tensor], FieldOutput]
+
+
+@dataclass(frozen=True)
+class SceneBox:
+    """Axis-aligned scene box in world units and its map to ``[-1, 1]^3``."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @property
+    def centre(self) -> Tensor:
+        return (torch.tensor(self.lo, dtype=torch.float64) + torch.tensor(self.hi, dtype=torch.float64)) / 2
+
+    @property
+    def scale(self) -> float:
+        """Half of the largest side: dividing by it maps the box into [-1, 1]^3 (isotropically)."""
+        return float(max(h - l for l, h in zip(self.lo, self.hi)) / 2)
+
+    def padded(self, frac: float) -> "SceneBox":
+        pad = [frac * (h - l) for l, h in zip(self.lo, self.hi)]
+        return SceneBox(tuple(l - p for l, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad)))
+
+
+class RayBatch(NamedTuple):
+    origins: Tensor  # [n, 3] world
+    dirs: Tensor  # [n, 3] world, unit
+
+
+class RenderResult(NamedTuple):
+    fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
+    coarse: Composite | None  # the coarse network's estimate (hierarchical only)
+    n_samples: int  # samples evaluated per ray (all networks)
+
+
+def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Normalised origins, dirs and the box's ``near, far`` (``[n, 1]``, normalised units)."""
+    c = box.centre
+    o = ((rays.origins.double() - c.to(rays.origins.device)) / box.scale).float()
+    lo = ((torch.tensor(box.lo, dtype=torch.float64) - c) / box.scale).float().to(o.device)
+    hi = ((torch.tensor(box.hi, dtype=torch.float64) - c) / box.scale).float().to(o.device)
+    b = ray_aabb(o, rays.dirs, lo, hi)
+    return o, rays.dirs, b.near, b.far
+
+
+def _evaluate(field: Field, o: Tensor, d: Tensor, t: Tensor) -> FieldOutput:
+    x = o[:, None, :] + t[..., None] * d[:, None, :]  # [n, N, 3]
+    dd = d[:, None, :].expand_as(x)
+    out = field(x.reshape(-1, 3), dd.reshape(-1, 3))
+    n, m = t.shape
+    return FieldOutput(out.rgb.reshape(n, m, 3), out.sigma.reshape(n, m))
+
+
+def _composite(field_out: FieldOutput, t: Tensor, near: Tensor, far: Tensor, bg: Tensor | None):
+    starts, ends = intervals_from_samples(t, near, far)
+    w = weights_from_density(field_out.sigma, starts, ends)
+    return composite(w.weights, field_out.rgb, t, bg), w.weights, starts, ends
+
+
+def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox, cfg: SamplingConfig,
+                background: Tensor | None, generator: torch.Generator | None, train: bool) -> RenderResult:
+    """Coarse stratified samples, then (hierarchical) ``n_fine`` more from the coarse weights.
+
+    The fine network is evaluated at all ``n_coarse + n_fine`` samples, sorted (paper Sec. 5.2).
+    ``train`` enables stratified jitter and random inverse-CDF samples; rendering is deterministic.
+    """
+    o, d, near, far = normalise_rays(rays, box)
+    perturb = train and cfg.perturb
+    t_c = stratified_samples(near, far, cfg.n_coarse, generator, perturb)
+    out_c = _evaluate(coarse, o, d, t_c)
+    comp_c, w_c, starts, ends = _composite(out_c, t_c, near, far, background)
+    if not cfg.hierarchical or fine is None:
+        return RenderResult(_to_world(comp_c, box), None, cfg.n_coarse)
+    edges = torch.cat([starts, ends[:, -1:]], -1)
+    t_f = sample_pdf(edges, w_c, cfg.n_fine, generator, perturb)
+    t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
+    out_f = _evaluate(fine, o, d, t_all)
+    comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
+    return RenderResult(_to_world(comp_f, box), _to_world(comp_c, box), cfg.n_coarse * 2 + cfg.n_fine)
+
+
+def _to_world(c: Composite, box: SceneBox) -> Composite:
+    return Composite(c.rgb, c.opacity, c.depth * box.scale, c.depth_unnormalised * box.scale)
+
+
+class NerfModel(nn.Module):
+    """Coarse (+ fine) fields, the scene box and the background: everything needed to render."""
+
+    def __init__(self, coarse: nn.Module, fine: nn.Module | None, box: SceneBox, sampling: SamplingConfig,
+                 background: tuple[float, float, float] | None):
+        super().__init__()
+        self.coarse = coarse
+        self.fine = fine
+        self.box = box
+        self.sampling = sampling
+        self.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
+        self.has_background = background is not None
+
+    def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
+        bg = self.background if self.has_background else None
+        return render_rays(self.coarse, self.fine, rays, self.box, self.sampling, bg, generator, train)
+
+
+@torch.no_grad()
+def render_image_rays(model: NerfModel, origins: Tensor, dirs: Tensor, chunk: int,
+                      autocast: Callable | None = None) -> dict[str, Tensor]:
+    """Render ``[h, w, 3]`` ray grids in chunks; returns rgb ``[h, w, 3]``, opacity and ray_t depth ``[h, w]``."""
+    h, w, _ = origins.shape
+    o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    rgb, acc, depth = [], [], []
+    for i in range(0, o.shape[0], chunk):
+        batch = RayBatch(o[i:i + chunk], d[i:i + chunk])
+        if autocast is not None:
+            with autocast():
+                r = model(batch, train=False)
+        else:
+            r = model(batch, train=False)
+        rgb.append(r.fine.rgb.float())
+        acc.append(r.fine.opacity.float())
+        depth.append(r.fine.depth.float())
+    return {"rgb": torch.cat(rgb).reshape(h, w, 3), "opacity": torch.cat(acc).reshape(h, w),
+            "depth": torch.cat(depth).reshape(h, w)}

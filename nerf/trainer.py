@@ -1,0 +1,351 @@
+"""Training: a short loop over ``train_step``, ``evaluate`` and ``save_checkpoint``.
+
+Run directory (``RUN_DIR``)::
+
+    config.json          the resolved RunConfig
+    meta.json            data path + fingerprint, device/precision decisions, versions, timings
+    metrics.jsonl        one JSON object per logged step (loss, psnr, lr, rays/s) and per validation
+    checkpoints/         step_0001000.pt ... and final.pt, each written atomically
+
+Resuming restores the weights, the Adam state, the step (hence the learning-rate schedule) and the
+state of the random generator that draws ray batches and stratified jitter, so a run that is
+killed and resumed ends bit for bit where an uninterrupted run ends (CPU, same thread count).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from pipeline.conventions import Pinhole
+from pipeline.fsutil import machine_info, package_versions, write_json_atomic
+
+from . import config as C
+from .data import SceneData, Views, _downscale, load_dataset, ray_pool, view_rays
+from .fields import make_field
+from .renderer import NerfModel, RayBatch, render_image_rays
+
+log = logging.getLogger(__name__)
+
+RUN_FORMAT = 1
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or gradient became NaN/inf; the step was not applied."""
+
+
+class RunDirError(ValueError):
+    """A run directory is missing, incomplete or from an incompatible version."""
+
+
+# --------------------------------------------------------------------------------------------
+# Device and precision
+
+
+def pick_device() -> torch.device:
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def cpu_has_bf16() -> bool:
+    """AMX-bf16 or AVX512-bf16 on this CPU (read at run time; portable fallback is fp32)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
+    """(``"fp32"`` or ``"bf16"``, reason)."""
+    if precision in ("fp32", "bf16"):
+        return precision, f"{precision} requested"
+    if device.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ("bf16", "auto: GPU supports bf16") if ok else ("fp32", "auto: GPU lacks bf16")
+    if cpu_has_bf16():
+        return "bf16", "auto: CPU has AMX/AVX512-bf16 units (bf16 autocast measured ~2x faster there)"
+    return "fp32", "auto: CPU has no bf16 units"
+
+
+def autocast_factory(precision: str, device: torch.device) -> Callable | None:
+    if precision != "bf16":
+        return None
+    return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+# --------------------------------------------------------------------------------------------
+# Model, checkpoints
+
+
+def build_model(cfg: C.RunConfig, data: SceneData) -> NerfModel:
+    coarse = make_field(cfg.field)
+    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
+    return NerfModel(coarse, fine, data.box, cfg.sampling, data.background)
+
+
+def lr_at(step: int, t: C.TrainConfig) -> float:
+    """Exponential decay from ``lr`` to ``lr_final`` at ``lr_decay_steps`` (the paper's schedule)."""
+    return t.lr * (t.lr_final / t.lr) ** (step / t.lr_decay_steps)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """``torch.save`` to a temporary file, then rename: a checkpoint is never half-written."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    d = run_dir / "checkpoints"
+    final = d / "final.pt"
+    steps = sorted(d.glob("step_*.pt"))
+    cands = ([final] if final.exists() else []) + steps
+    if not cands:
+        return None
+    return max(cands, key=lambda p: torch.load(p, map_location="cpu", weights_only=False)["step"])
+
+
+def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None):
+    """(cfg, model, checkpoint dict, run meta) of a trained run, with clear errors."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise RunDirError(f"{run_dir}: not a nerflab run directory (no config.json)")
+    meta = json.loads((run_dir / "meta.json").read_text()) if (run_dir / "meta.json").is_file() else {}
+    if meta.get("run_format", RUN_FORMAT) != RUN_FORMAT:
+        raise RunDirError(f"{run_dir}: run format {meta.get('run_format')} is not supported by this version "
+                          f"(expects {RUN_FORMAT}); retrain")
+    cfg = C.from_dict(json.loads((run_dir / "config.json").read_text()))
+    ckpt_path = checkpoint or latest_checkpoint(run_dir)
+    if ckpt_path is None:
+        raise RunDirError(f"{run_dir}: no checkpoint in {run_dir / 'checkpoints'}; train first")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    data_stub = ckpt["scene"]
+    from .renderer import SceneBox
+
+    box = SceneBox(tuple(data_stub["box_lo"]), tuple(data_stub["box_hi"]))
+    coarse = make_field(cfg.field)
+    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
+    model = NerfModel(coarse, fine, box, cfg.sampling, tuple(data_stub["background"]))
+    model.load_state_dict(ckpt["model"])
+    model.to(device or pick_device()).eval()
+    return cfg, model, ckpt, meta
+
+
+# --------------------------------------------------------------------------------------------
+# Steps
+
+
+@dataclass
+class StepResult:
+    loss: float
+    psnr: float  # of the final (fine) estimate, linear RGB
+    lr: float
+
+
+def psnr_from_mse(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
+def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
+               generator: torch.Generator, lr: float, autocast: Callable | None) -> StepResult:
+    """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf."""
+    for g in opt.param_groups:
+        g["lr"] = lr
+    opt.zero_grad(set_to_none=True)
+    ctx = autocast() if autocast is not None else contextlib.nullcontext()
+    with ctx:
+        r = model(rays, generator=generator, train=True)
+    mse_f = torch.mean((r.fine.rgb.float() - target) ** 2)
+    loss = mse_f
+    if r.coarse is not None:
+        loss = loss + torch.mean((r.coarse.rgb.float() - target) ** 2)
+    if not torch.isfinite(loss):
+        raise NonFiniteError(f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "
+                             "NaN pixels or poses, or lower the learning rate")
+    loss.backward()
+    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+    if bad:
+        opt.zero_grad(set_to_none=True)
+        raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
+    opt.step()
+    return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
+
+
+def _small_view(views: Views, i: int, max_side: int) -> tuple[np.ndarray, Pinhole, np.ndarray]:
+    cam = views.cams[i]
+    k = max(1, math.ceil(max(cam.w, cam.h) / max_side))
+    img = _downscale(views.images[i], k)
+    small = Pinhole(cam.fl_x / k, cam.fl_y / k, cam.cx / k, cam.cy / k, img.shape[1], img.shape[0])
+    return img, small, views.poses[i]
+
+
+def render_view(model: NerfModel, pose: np.ndarray, cam: Pinhole, chunk: int, autocast=None) -> dict:
+    o, d = view_rays(pose, cam)
+    dev = model.background.device
+    out = render_image_rays(model, o.to(dev), d.to(dev), chunk, autocast)
+    return {k: v.cpu() for k, v in out.items()}
+
+
+def evaluate(model: NerfModel, views: Views, index: int, max_side: int, chunk: int, autocast=None) -> float:
+    """PSNR (linear RGB) of one held-out view rendered at most ``max_side`` pixels per side."""
+    img, cam, pose = _small_view(views, index, max_side)
+    out = render_view(model, pose, cam, chunk, autocast)
+    mse = float(torch.mean((out["rgb"] - torch.from_numpy(img)) ** 2))
+    return psnr_from_mse(mse)
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    seconds: float
+    final_loss: float
+    final_psnr: float
+    val_psnr: float | None
+
+
+def _append_jsonl(path: Path, obj: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(obj) + "\n")
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop metric lines after ``step`` (they belong to the part of the run being redone)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(ln + "\n" for ln in keep))
+    os.replace(tmp, path)
+
+
+def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,
+          progress: Callable[[int, int, StepResult, float], None] | None = None,
+          device: torch.device | None = None) -> TrainResult:
+    """Train ``cfg`` on ``data_dir`` into ``run_dir``; see the module docstring."""
+    run_dir = Path(run_dir)
+    t = cfg.train
+    if t.threads:
+        torch.set_num_threads(t.threads)
+    device = device or pick_device()
+    data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    precision, why = resolve_precision(t.precision, device)
+    autocast = autocast_factory(precision, device)
+    torch.manual_seed(t.seed)
+    model = build_model(cfg, data).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(t.seed)
+    step = 0
+    elapsed_before = 0.0
+    ckpt_dir = run_dir / "checkpoints"
+    metrics = run_dir / "metrics.jsonl"
+    if resume:
+        ck = latest_checkpoint(run_dir)
+        if ck is None:
+            raise RunDirError(f"{run_dir}: --resume but no checkpoint to resume from")
+        state = torch.load(ck, map_location=device, weights_only=False)
+        if state["data_fingerprint"] != data.fingerprint:
+            raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
+                              f"({state['data_fingerprint']} != {data.fingerprint})")
+        saved_cfg = json.loads((run_dir / "config.json").read_text())
+        if {k: v for k, v in saved_cfg.items() if k != "train"} != {k: v for k, v in C.to_dict(cfg).items() if k != "train"}:
+            raise RunDirError(f"{run_dir}: --resume with a different model/sampling/data config than the run's config.json")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        step = state["step"]
+        elapsed_before = state.get("elapsed_s", 0.0)
+        _truncate_metrics(metrics, step)
+        log.info("resumed %s at step %d", ck, step)
+    else:
+        if (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
+            raise RunDirError(f"{run_dir}: already holds a trained run; use --resume to continue it "
+                              "or choose another --out")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        metrics.unlink(missing_ok=True)
+    write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
+    meta = {
+        "stage": "train", "run_format": RUN_FORMAT, "complete": False,
+        "data_dir": str(Path(data_dir).resolve()), "data_fingerprint": data.fingerprint, "layout": data.layout,
+        "image_size": [data.splits["train"].cams[0].w, data.splits["train"].cams[0].h],
+        "n_train_images": len(data.splits["train"]), "downscale": cfg.data.downscale,
+        "device": str(device), "precision": precision, "precision_reason": why,
+        "torch_threads": torch.get_num_threads(), "background": data.background,
+        "box": {"lo": data.box.lo, "hi": data.box.hi},
+        "n_params": sum(p.numel() for p in model.parameters()),
+        "versions": package_versions(), "machine": machine_info(),
+    }
+    write_json_atomic(run_dir / "meta.json", meta)
+    log.info("precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads())
+
+    origins, dirs, rgb = (x.to(device) for x in ray_pool(data.splits["train"]))
+    n_pool = origins.shape[0]
+    val_views = data.splits.get("val")
+    if val_views is None or not len(val_views):
+        val_views = data.splits["train"]
+    scene_stub = {"box_lo": list(data.box.lo), "box_hi": list(data.box.hi), "background": list(data.background)}
+
+    def snapshot(final: bool) -> None:
+        state = {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                 "data_fingerprint": data.fingerprint, "config": C.to_dict(cfg), "scene": scene_stub,
+                 "elapsed_s": elapsed_before + (time.perf_counter() - t0)}
+        save_checkpoint(ckpt_dir / ("final.pt" if final else f"step_{step:07d}.pt"), state)
+        if not final:
+            old = sorted(ckpt_dir.glob("step_*.pt"))[: -t.keep_checkpoints]
+            for p in old:
+                p.unlink(missing_ok=True)
+
+    t0 = time.perf_counter()
+    deadline = t0 + t.minutes * 60 if t.minutes else None
+    last = StepResult(float("nan"), float("nan"), lr_at(step, t))
+    val_psnr = None
+    window_t, window_rays = time.perf_counter(), 0
+    model.train()
+    while step < t.iters and (deadline is None or time.perf_counter() < deadline):
+        idx = torch.randint(0, n_pool, (t.batch_rays,), generator=gen, device=device)
+        last = train_step(model, opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], gen, lr_at(step, t), autocast)
+        step += 1
+        window_rays += t.batch_rays
+        if step % t.log_every == 0 or step == t.iters:
+            now = time.perf_counter()
+            rps = window_rays / max(now - window_t, 1e-9)
+            window_t, window_rays = now, 0
+            _append_jsonl(metrics, {"step": step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
+                                    "rays_per_s": rps, "elapsed_s": elapsed_before + now - t0})
+        if progress:
+            progress(step, t.iters, last, time.perf_counter() - t0)
+        if t.val_every and step % t.val_every == 0:
+            model.eval()
+            val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)
+            model.train()
+            _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": elapsed_before + time.perf_counter() - t0})
+        if t.ckpt_every and step % t.ckpt_every == 0:
+            snapshot(final=False)
+    seconds = elapsed_before + time.perf_counter() - t0
+    model.eval()
+    if t.val_every and (val_psnr is None or step % t.val_every):
+        val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)
+        _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": seconds})
+    snapshot(final=True)
+    meta.update({"complete": True, "steps": step, "train_seconds": seconds, "final_loss": last.loss,
+                 "final_psnr_linear": last.psnr, "val_psnr_linear": val_psnr})
+    write_json_atomic(run_dir / "meta.json", meta)
+    return TrainResult(run_dir, step, seconds, last.loss, last.psnr, val_psnr)
