@@ -34,7 +34,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(a: argparse.Namespace) -> C.RunConfig:
-    cfg = C.get_preset(a.preset)
+    """The preset with the flags applied; with ``--resume``, the run's own config.json instead."""
+    import json
+    from pathlib import Path
+
+    saved = Path(a.out) / "config.json"
+    cfg = C.from_dict(json.loads(saved.read_text())) if a.resume and saved.is_file() else C.get_preset(a.preset)
     tr = {k: v for k, v in {"iters": a.iters, "minutes": a.minutes, "seed": a.seed, "batch_rays": a.batch_rays,
                             "precision": a.precision, "threads": a.threads, "val_every": a.val_every,
                             "ckpt_every": a.ckpt_every}.items() if v is not None}

@@ -263,8 +263,8 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         if state["data_fingerprint"] != data.fingerprint:
             raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
                               f"({state['data_fingerprint']} != {data.fingerprint})")
-        saved_cfg = json.loads((run_dir / "config.json").read_text())
-        if {k: v for k, v in saved_cfg.items() if k != "train"} != {k: v for k, v in C.to_dict(cfg).items() if k != "train"}:
+        saved = C.from_dict(json.loads((run_dir / "config.json").read_text()))
+        if (saved.field, saved.sampling, saved.data) != (cfg.field, cfg.sampling, cfg.data):
             raise RunDirError(f"{run_dir}: --resume with a different model/sampling/data config than the run's config.json")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])

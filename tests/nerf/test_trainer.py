@@ -1,0 +1,153 @@
+"""Training: loss decreases, bit-for-bit resume, NaN guard, checkpoints, CLIs on two layouts."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from nerf import config as C
+from nerf.trainer import NonFiniteError, RunDirError, load_run, train, train_step
+from tests.nerf.test_data import to_blender_layout
+
+TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
+                 field={"depth": 3, "width": 48, "skips": (1,), "color_width": 32, "pos_freqs": 6, "dir_freqs": 2},
+                 sampling={"n_coarse": 16, "n_fine": 16},
+                 train={"iters": 6, "batch_rays": 128, "val_every": 0, "ckpt_every": 3, "log_every": 1,
+                        "lr": 2e-3, "lr_final": 2e-4, "lr_decay_steps": 2000, "precision": "fp32"})
+
+
+@pytest.fixture(scope="module")
+def default_tiny(tmp_path_factory):
+    from synth.dataset import RenderConfig, synthesize
+
+    out = tmp_path_factory.mktemp("ds") / "default"
+    synthesize("default", out, RenderConfig(res=32, views=16, spp=16, seed=2))
+    return out
+
+
+def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, tmp_path):
+    from nerf.data import load_dataset
+    from nerf.trainer import render_view
+
+    cfg = C.replace(TINY, train={"iters": 300, "ckpt_every": 0, "log_every": 10, "val_every": 150, "precision": "auto"})
+    res = train(cfg, default_tiny, tmp_path / "run")
+    logs = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in logs if "loss" in r]
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3])
+    # On a held-out view the model beats the best constant image and the background-only image.
+    _, model, _, _ = load_run(tmp_path / "run")
+    test = load_dataset(default_tiny, cfg.data).splits["test"]
+    out = render_view(model, test.poses[0], test.cams[0], 1024)
+    gt = test.images[0]
+    mse = float(((out["rgb"].numpy() - gt) ** 2).mean())
+    mse_bg = float(((1.0 - gt) ** 2).mean())
+    mse_mean = float(((gt.mean((0, 1)) - gt) ** 2).mean())
+    assert mse < 0.5 * min(mse_bg, mse_mean), (mse, mse_bg, mse_mean)
+    # Where the object is, the model is opaque; where the background is, transparent.
+    alpha = test.alphas[0]
+    acc = out["opacity"].numpy()
+    assert acc[alpha > 0.99].mean() > 0.7 and acc[alpha < 0.01].mean() < 0.3
+    assert res.val_psnr is not None and res.val_psnr > 12
+
+
+def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
+    torch.set_num_threads(torch.get_num_threads())
+    full = train(TINY, default_tiny, tmp_path / "full")
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_5(step, total, res, elapsed):
+        if step == 5:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(TINY, default_tiny, tmp_path / "resumed", progress=kill_at_5)
+    assert (tmp_path / "resumed" / "checkpoints" / "step_0000003.pt").exists()
+    resumed = train(TINY, default_tiny, tmp_path / "resumed", resume=True)
+    assert resumed.steps == full.steps == 6
+    a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert resumed.final_loss == full.final_loss
+    steps = [json.loads(ln)["step"] for ln in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(steps) and steps[-1] == 6 and len(steps) == len(set(steps))
+
+
+def test_nan_step_is_caught_and_weights_untouched(default_tiny, tmp_path):
+    from nerf.data import load_dataset, ray_pool
+    from nerf.renderer import RayBatch
+    from nerf.trainer import build_model
+
+    data = load_dataset(default_tiny, TINY.data, splits=("train",))
+    model = build_model(TINY, data)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    o, d, rgb = ray_pool(data.splits["train"])
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    target = rgb[:64].clone()
+    target[3, 1] = float("nan")  # a corrupt pixel
+    g = torch.Generator()
+    g.manual_seed(0)
+    with pytest.raises(NonFiniteError, match="not applied"):
+        train_step(model, opt, RayBatch(o[:64], d[:64]), target, g, 1e-3, None)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k])
+
+
+def test_run_dir_errors(default_tiny, tmp_path):
+    with pytest.raises(RunDirError, match="no checkpoint"):
+        train(TINY, default_tiny, tmp_path / "none", resume=True)
+    train(TINY, default_tiny, tmp_path / "run")
+    with pytest.raises(RunDirError, match="--resume"):
+        train(TINY, default_tiny, tmp_path / "run")
+    with pytest.raises(RunDirError, match="not a nerflab run"):
+        load_run(tmp_path)
+
+
+def test_train_and_render_clis_on_synth_and_blender_layouts(default_tiny, tmp_path):
+    from pipeline.cli import main
+
+    bl = to_blender_layout(default_tiny, tmp_path / "blender")
+    for name, data in (("synth", default_tiny), ("blender", bl)):
+        run = tmp_path / f"run_{name}"
+        rc = main(["train", str(data), "--out", str(run), "--preset", "paper-small", "--iters", "4",
+                   "--batch-rays", "64", "--val-every", "0", "--n-coarse", "8", "--n-fine", "8", "-q"])
+        assert rc == 0
+        assert json.loads((run / "meta.json").read_text())["layout"] == ("nerflab" if name == "synth" else "blender")
+        out = tmp_path / f"render_{name}"
+        assert main(["render", str(run), "--out", str(out), "--limit", "2", "-q"]) == 0
+        assert len(list(out.glob("*.png"))) == 4 and len(list(out.glob("*.exr"))) == 2
+        info = json.loads((out / "render.json").read_text())
+        assert info["split"] == "test" and len(info["frames"]) == 2
+    spiral = tmp_path / "spiral"
+    assert main(["render", str(tmp_path / "run_synth"), "--path", "spiral", "--frames", "3", "--out", str(spiral), "-q"]) == 0
+    assert sorted(p.name for p in spiral.glob("spiral_*.png") if "opacity" not in p.name) == \
+        ["spiral_000.png", "spiral_001.png", "spiral_002.png"]
+
+
+def test_ablation_switches_change_the_model(default_tiny):
+    from nerf.data import load_dataset
+    from nerf.trainer import build_model
+
+    data = load_dataset(default_tiny, TINY.data, splits=("train",))
+    full = build_model(TINY, data)
+    assert full.fine is not None
+    no_h = build_model(C.replace(TINY, sampling={"hierarchical": False}), data)
+    assert no_h.fine is None
+    no_pe = build_model(C.replace(TINY, field={"positional_encoding": False}), data)
+    assert no_pe.coarse.trunk[0].in_features == 3
+    no_vd = build_model(C.replace(TINY, field={"view_dependence": False}), data)
+    assert no_vd.coarse.d_dim == 0
+    l5 = build_model(C.replace(TINY, field={"pos_freqs": 5}), data)
+    assert l5.coarse.trunk[0].in_features == 3 + 3 * 2 * 5
+
+
+def test_config_round_trip():
+    for name, cfg in C.PRESETS.items():
+        assert C.from_dict(C.to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match="unknown preset"):
+        C.get_preset("nope")
