@@ -25,6 +25,7 @@ import math
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import FieldConfig
@@ -50,6 +51,13 @@ def positional_encoding(p: Tensor, n_freqs: int, include_input: bool = True) -> 
     ang = p[..., None, :] * freqs[:, None]  # [..., L, D]
     enc = torch.stack([torch.sin(ang), torch.cos(ang)], -2).flatten(-3)  # [..., L * 2 * D]
     return torch.cat([p, enc], -1) if include_input else enc
+
+
+def _to_compute_dtype(x: Tensor) -> Tensor:
+    """Cast an input once to the autocast dtype (instead of once per layer that reads it)."""
+    if torch.is_autocast_enabled(x.device.type):
+        return x.to(torch.get_autocast_dtype(x.device.type))
+    return x
 
 
 def encoded_size(dim: int, n_freqs: int, include_input: bool) -> int:
@@ -89,12 +97,21 @@ class NerfMLP(nn.Module):
 
     def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
         """x: ``[..., 3]`` normalised positions; d: ``[..., 3]`` unit directions."""
-        ex = self.encode_x(x)
+        ex = _to_compute_dtype(self.encode_x(x))
         h = ex
+        skip = False
         for i, layer in enumerate(self.trunk):
-            h = torch.relu(layer(h))
-            if i in self.cfg.skips:
-                h = torch.cat([h, ex], -1)
+            if skip:
+                # The layer sees [h, gamma(x)]; multiplying the two halves of its weight separately
+                # computes the same thing without materialising the concatenation.
+                w = layer.weight
+                h = F.linear(h, w[:, : self.cfg.width]) + F.linear(ex, w[:, self.cfg.width:], layer.bias)
+            else:
+                h = layer(h)
+            h = torch.relu_(h)
+            skip = i in self.cfg.skips
+        if skip:  # a skip after the last trunk layer feeds the heads
+            h = torch.cat([h, ex], -1)
         raw_sigma = self.sigma_head(h)
         if self.cfg.density_activation == "relu":
             sigma = torch.relu(raw_sigma)
@@ -102,8 +119,8 @@ class NerfMLP(nn.Module):
             sigma = nn.functional.softplus(raw_sigma - 1.0)  # shifted so an untrained field is thin
         feat = self.feature(h)
         if self.cfg.view_dependence:
-            feat = torch.cat([feat, self.encode_d(d).to(feat.dtype)], -1)
-        rgb = torch.sigmoid(self.color_out(torch.relu(self.color_hidden(feat))))
+            feat = torch.cat([feat, _to_compute_dtype(self.encode_d(d)).to(feat.dtype)], -1)
+        rgb = torch.sigmoid(self.color_out(torch.relu_(self.color_hidden(feat))))
         return FieldOutput(rgb.float(), sigma.float())
 
 

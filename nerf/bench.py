@@ -1,0 +1,174 @@
+"""``make bench-nerf``: seconds per training step, rays/s, peak memory and render time, side by side.
+
+Compares, in one invocation on the same machine:
+  * ``straightforward``: a direct transcription of the paper's MLP in fp32 (the skip connection
+    materialised with ``torch.cat``, out-of-place ReLUs) -- what a first implementation does;
+  * ``nerflab fp32`` and ``nerflab bf16``: our field (split skip matmul, one cast of the encoded
+    inputs, in-place activations) in fp32 and under bf16 autocast (AMX/AVX512-bf16 on CPUs that
+    have it, read at run time).
+Each configuration runs in a fresh subprocess so its peak RSS is its own.
+
+    python -m nerf.bench [--quick] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+from torch import nn
+
+from .config import get_preset
+from .fields import FieldOutput, NerfMLP
+
+
+class StraightforwardMLP(NerfMLP):
+    """The paper's MLP written the obvious way (the benchmark baseline and a test oracle)."""
+
+    def forward(self, x, d):
+        c = self.cfg
+        ex = self.encode_x(x)
+        h = ex
+        for i, layer in enumerate(self.trunk):
+            h = torch.relu(layer(h))
+            if i in c.skips:
+                h = torch.cat([h, ex], -1)
+        raw = self.sigma_head(h)
+        sigma = torch.relu(raw) if c.density_activation == "relu" else nn.functional.softplus(raw - 1.0)
+        feat = self.feature(h)
+        if c.view_dependence:
+            feat = torch.cat([feat, self.encode_d(d)], -1)
+        rgb = torch.sigmoid(self.color_out(torch.relu(self.color_hidden(feat))))
+        return FieldOutput(rgb.float(), sigma.float())
+
+
+VARIANTS = {"paper": get_preset("paper"),
+            "small": get_preset("paper-small")}  # 4x128, 32 + 64 samples
+
+
+def _model(variant: str, impl: str):
+    from .renderer import NerfModel, SceneBox
+
+    cfg = VARIANTS[variant]
+    cls = StraightforwardMLP if impl == "straightforward" else NerfMLP
+    torch.manual_seed(0)
+    return NerfModel(cls(cfg.field), cls(cfg.field), SceneBox((-1.0,) * 3, (1.0,) * 3), cfg.sampling, (1.0, 1.0, 1.0))
+
+
+def _rays(n: int, seed: int = 0):
+    from .renderer import RayBatch
+
+    g = torch.Generator()
+    g.manual_seed(seed)
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(n, 3).contiguous()
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    return RayBatch(o, d), torch.rand(n, 3, generator=g)
+
+
+def one(variant: str, impl: str, precision: str, n_rays: int, steps: int, render_sides: list[int]) -> dict:
+    """Time ``steps`` training steps (after one warm-up) and renders; runs in its own process."""
+    from .renderer import render_image_rays
+    from .trainer import autocast_factory, train_step
+
+    dev = torch.device("cpu")
+    model = _model(variant, impl)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-4)
+    ac = autocast_factory(precision, dev)
+    g = torch.Generator()
+    g.manual_seed(0)
+    rays, tgt = _rays(n_rays)
+    train_step(model, opt, rays, tgt, g, 5e-4, ac)  # warm-up (allocator, oneDNN kernels)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        train_step(model, opt, rays, tgt, g, 5e-4, ac)
+        times.append(time.perf_counter() - t0)
+    renders = {}
+    model.eval()
+    for side in render_sides:
+        r, _ = _rays(side * side, seed=1)
+        t0 = time.perf_counter()
+        render_image_rays(model, r.origins.reshape(side, side, 3), r.dirs.reshape(side, side, 3), 4096, ac)
+        renders[f"render_{side}_s"] = time.perf_counter() - t0
+    med = statistics.median(times)
+    return {"variant": variant, "impl": impl, "precision": precision, "rays": n_rays, "steps": steps,
+            "s_per_step": med, "rays_per_s": n_rays / med, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            **renders}
+
+
+def run_all(quick: bool) -> list[dict]:
+    plan = []
+    for variant in ("small", "paper"):
+        for n_rays in ((1024,) if quick else (1024, 4096)):
+            steps = 1 if (variant == "paper" and (n_rays == 4096 or quick)) else 3
+            for impl, prec in (("straightforward", "fp32"), ("nerflab", "fp32"), ("nerflab", "bf16")):
+                sides = []
+                if n_rays == 1024 and impl == "nerflab":
+                    sides = [100] if (variant == "paper" and (quick or prec == "fp32")) else [100, 256]
+                plan.append((variant, impl, prec, n_rays, steps, sides))
+    rows = []
+    for variant, impl, prec, n_rays, steps, sides in plan:
+        args = [sys.executable, "-m", "nerf.bench", "--one", variant, impl, prec, str(n_rays), str(steps),
+                ",".join(map(str, sides))]
+        out = subprocess.run(args, capture_output=True, text=True, check=True)
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        extra = " ".join(f"{k}={v:.2f}" for k, v in row.items() if k.startswith("render_"))
+        print(f"{variant:6s} {impl:16s} {prec:5s} {n_rays:5d} rays: {row['s_per_step']:7.3f} s/step "
+              f"{row['rays_per_s']:8.0f} rays/s  peak {row['peak_rss_mb']:6.0f} MB  {extra}", flush=True)
+    return rows
+
+
+def summarise(rows: list[dict]) -> list[str]:
+    lines = []
+    for variant in ("small", "paper"):
+        for n in (1024, 4096):
+            base = next((r for r in rows if r["variant"] == variant and r["rays"] == n and r["impl"] == "straightforward"), None)
+            if base is None:
+                continue
+            for r in rows:
+                if r["variant"] == variant and r["rays"] == n and r["impl"] == "nerflab":
+                    lines.append(f"{variant} @ {n} rays: nerflab {r['precision']} is {base['s_per_step'] / r['s_per_step']:.2f}x "
+                                 f"the straightforward fp32 step")
+    return lines
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m nerf.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="1024 rays only, fewer steps, small renders")
+    p.add_argument("--json", help="write the rows here")
+    p.add_argument("--one", nargs=6, metavar=("VARIANT", "IMPL", "PREC", "RAYS", "STEPS", "SIDES"), help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.one:
+        v, impl, prec, n, steps, sides = a.one
+        print(json.dumps(one(v, impl, prec, int(n), int(steps), [int(s) for s in sides.split(",") if s])))
+        return 0
+    from pipeline.fsutil import machine_info
+
+    m = machine_info()
+    print(f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}")
+    print(f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
+          f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
+          f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
+          f"{VARIANTS['small'].sampling.n_coarse}+{VARIANTS['small'].sampling.n_fine} samples")
+    rows = run_all(a.quick)
+    for line in summarise(rows):
+        print(line)
+    if a.json:
+        from pipeline.fsutil import write_json_atomic
+
+        write_json_atomic(a.json, {"machine": m, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
