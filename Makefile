@@ -19,9 +19,13 @@ RES ?= 256
 VIEWS ?= 40
 SPP ?= 64
 SEED ?= 0
+PRESET ?= paper-small
+ITERS ?=
+MINUTES ?=
+DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth test test-slow test-all llvm clean help
+.PHONY: venv synth train render bench-nerf test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -49,6 +53,17 @@ llvm:
 # synth itself skips a dataset whose fingerprint (scene + settings) is unchanged.
 synth: venv
 	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED)
+
+train: synth
+	$(BIN)/nerflab train $(OUT)/data --out $(OUT)/nerf-$(PRESET) --preset $(PRESET) --downscale $(DOWNSCALE) \
+	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES))
+
+render: venv
+	$(BIN)/nerflab render $(OUT)/nerf-$(PRESET) --out $(OUT)/render-$(PRESET)
+
+# Seconds per step, rays/s, peak memory and render time, against a straightforward implementation.
+bench-nerf: venv
+	$(BIN)/python -m nerf.bench $(BENCH_ARGS)
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -29,6 +29,13 @@ def main(argv: list[str] | None = None) -> int:
     nerf_cli.add_render_arguments(p)
     p.set_defaults(func=nerf_cli.run_render)
 
+    from pipeline import pose_cli
+
+    p = sub.add_parser("pose", help="recover camera poses with COLMAP and score them against the truth",
+                       description=pose_cli.__doc__)
+    pose_cli.add_arguments(p)
+    p.set_defaults(func=pose_cli.run)
+
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -60,3 +60,25 @@ def test_no_positional_encoding_takes_raw_coordinates():
 def test_relu_density_option():
     m = NerfMLP(FieldConfig(density_activation="relu", depth=2, width=16))
     assert (m(torch.rand(50, 3), torch.rand(50, 3)).sigma >= 0).all()
+
+
+@pytest.mark.parametrize("skips", [(4,), (1, 3), (7,)])
+def test_fast_field_equals_straightforward_transcription(skips):
+    """The optimised forward (split skip matmul, in-place ReLU) computes the paper's MLP exactly."""
+    from nerf.bench import StraightforwardMLP
+
+    cfg = FieldConfig(depth=8, width=32, skips=skips, color_width=16)
+    torch.manual_seed(0)
+    fast = NerfMLP(cfg).double()
+    ref = StraightforwardMLP(cfg).double()
+    ref.load_state_dict(fast.state_dict())
+    x = torch.rand(20, 3, dtype=torch.float64, requires_grad=True)
+    d = torch.nn.functional.normalize(torch.randn(20, 3, dtype=torch.float64), dim=-1)
+    a, b = fast(x, d), ref(x, d)
+    torch.testing.assert_close(a.rgb, b.rgb)
+    torch.testing.assert_close(a.sigma, b.sigma)
+    cot = torch.randn(20, 3, dtype=torch.float32)
+    ga = torch.autograd.grad((a.rgb * cot).sum() + a.sigma.sum(), [x] + list(fast.parameters()))
+    gb = torch.autograd.grad((b.rgb * cot).sum() + b.sigma.sum(), [x] + list(ref.parameters()))
+    for u, v in zip(ga, gb):
+        torch.testing.assert_close(u, v)
