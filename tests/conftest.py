@@ -40,3 +40,13 @@ def pose_and_cam(ds: Path, frame: int):
     f = t["frames"][frame]
     cam = Pinhole(t["fl_x"], t["fl_y"], t["cx"], t["cy"], t["w"], t["h"])
     return np.array(f["transform_matrix"]), cam, f
+
+
+@pytest.fixture(scope="session")
+def sfm_default(tmp_path_factory) -> Path:
+    """24 views at 256x256 of the textured default scene: enough for SfM to register every view."""
+    from synth.dataset import RenderConfig, synthesize
+
+    out = tmp_path_factory.mktemp("ds") / "sfm_default"
+    synthesize("default", out, RenderConfig(res=256, views=24, spp=16, seed=0))
+    return out
