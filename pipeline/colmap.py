@@ -28,7 +28,7 @@ class SfmOptions:
     intrinsics: Pinhole | None = None  # known PINHOLE intrinsics (fixed), or None to estimate
     seed: int = 0
     max_image_size: int = 3200
-    num_threads: int = -1  # -1: all cores
+    num_threads: int = 1  # 1: deterministic (COLMAP with several threads varies run to run)
     sequential_overlap: int = 10  # sequential matcher: neighbours matched per image
 
 

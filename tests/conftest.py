@@ -44,9 +44,11 @@ def pose_and_cam(ds: Path, frame: int):
 
 @pytest.fixture(scope="session")
 def sfm_default(tmp_path_factory) -> Path:
-    """24 views at 256x256 of the textured default scene: enough for SfM to register every view."""
+    """32 views at 256x256 of the textured default scene: enough for SfM to register every view
+
+    (at 24 views and 16 spp one view came out 44 degrees off with the global mapper)."""
     from synth.dataset import RenderConfig, synthesize
 
     out = tmp_path_factory.mktemp("ds") / "sfm_default"
-    synthesize("default", out, RenderConfig(res=256, views=24, spp=16, seed=0))
+    synthesize("default", out, RenderConfig(res=256, views=32, spp=16, seed=0))
     return out

@@ -15,12 +15,12 @@ from synth import imageio
 def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
     out = tmp_path / "pose"
     report = run_pose(sfm_default, out, PoseConfig(mapper="global"))
-    assert report["n_registered"] == report["n_views"] == 24
+    assert report["n_registered"] == report["n_views"] == 32
     s = report["truth"]["summary"]
     assert s["rotation_error_deg"]["mean"] < 1.0
     assert s["correct_rate"] > 0.9
     t = json.loads((out / "transforms.json").read_text())
-    assert len(t["frames"]) == 24 and t["applied_scale"] > 0 and len(t["applied_transform"]) == 3
+    assert len(t["frames"]) == 32 and t["applied_scale"] > 0 and len(t["applied_transform"]) == 3
     for sub in ("colmap/sparse/0/cameras.bin", "colmap/sparse/0/text/images.txt", "colmap/sparse/0/points3D.ply",
                 "pose_report.json", "meta.json"):
         assert (out / sub).exists(), sub
