@@ -25,7 +25,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth train render bench-nerf test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -53,6 +53,10 @@ llvm:
 # synth itself skips a dataset whose fingerprint (scene + settings) is unchanged.
 synth: venv
 	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED)
+
+MAPPER ?= global
+pose: synth
+	$(BIN)/nerflab pose $(OUT)/data --out $(OUT)/pose-$(MAPPER) --mapper $(MAPPER)
 
 train: synth
 	$(BIN)/nerflab train $(OUT)/data --out $(OUT)/nerf-$(PRESET) --preset $(PRESET) --downscale $(DOWNSCALE) \

@@ -108,3 +108,12 @@ def test_normalisation_puts_up_on_z_and_cameras_in_unit_ball():
     d_in = np.linalg.norm(moved[:, None, :3, 3] - moved[None, :, :3, 3], axis=-1)
     d_out = np.linalg.norm(out[:, None, :3, 3] - out[None, :, :3, 3], axis=-1)
     np.testing.assert_allclose(d_out, d_in * scale, atol=1e-12)
+
+
+def test_same_seed_same_poses(sfm_default, tmp_path):
+    a = run_pose(sfm_default, tmp_path / "a", PoseConfig(mapper="incremental", seed=3))
+    b = run_pose(sfm_default, tmp_path / "b", PoseConfig(mapper="incremental", seed=3))
+    ta = json.loads((tmp_path / "a" / "transforms.json").read_text())
+    tb = json.loads((tmp_path / "b" / "transforms.json").read_text())
+    assert [f["transform_matrix"] for f in ta["frames"]] == [f["transform_matrix"] for f in tb["frames"]]
+    assert a["n_points3D"] == b["n_points3D"]
