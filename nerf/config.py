@@ -16,7 +16,7 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class FieldConfig:
-    kind: Literal["mlp"] = "mlp"  # the paper's MLP (fast fields plug in beside it)
+    kind: Literal["mlp", "hashgrid"] = "mlp"  # the paper's MLP, or the fast hash-grid field
     depth: int = 8  # layers in the trunk
     width: int = 256  # units per trunk layer
     skips: tuple[int, ...] = (4,)  # the encoded input is concatenated to the output of these layers
@@ -27,6 +27,14 @@ class FieldConfig:
     view_dependence: bool = True  # False: colour from position features only (ablation row 3)
     color_width: int = 128  # hidden units of the colour head
     density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields
+    # hashgrid only (nerf.encodings / nerf.fast):
+    levels: int = 16  # L resolution levels
+    features_per_level: int = 2  # F features per level
+    log2_table_size: int = 19  # T = 2^log2_table_size entries per level
+    base_resolution: int = 16  # N_min, coarsest level
+    finest_resolution: int = 1024  # N_max, finest level (the adaptive rule derives it from the pixel footprint)
+    hidden_width: int = 64  # width of the tiny density and colour MLPs
+    sh_degree: int = 4  # spherical-harmonics degree of the view direction (colour MLP input)
 
 
 @dataclass(frozen=True)
@@ -35,13 +43,22 @@ class SamplingConfig:
     n_fine: int = 128  # N_f extra samples from the coarse weights (hierarchical only)
     hierarchical: bool = True  # False: a single network with n_coarse samples (ablation row 4)
     perturb: bool = True  # stratified jitter during training (rendering is always deterministic)
+    # hashgrid only (nerf.fast): occupancy-grid ray marching
+    march_steps: int = 512  # marching steps along the box diagonal (step = 2 sqrt(3) / march_steps)
+    occupancy_resolution: int = 64  # occupancy grid cells per side
+    occupancy_update_every: int = 16  # steps between occupancy updates
+    occupancy_warmup: int = 32  # first update at this step (all cells occupied before)
+    occupancy_decay: float = 0.95  # running-max decay per update
+    alpha_threshold: float = 0.01  # a cell is empty when a step through it has less opacity
+    early_stop_eps: float = 1e-4  # drop samples behind transmittance below this
 
 
 @dataclass(frozen=True)
 class DataConfig:
     downscale: int = 1  # image downscale factor (1, 2, 4, 8)
     n_train_images: int | None = None  # use only the first K training images (ablation rows 5-6)
-    background: Literal["auto", "white", "black"] = "auto"  # auto: white for RGBA images, else black
+    background: Literal["auto", "white", "black", "learned"] = "auto"  # auto: white for RGBA images, else
+    # black; learned: a direction -> colour model behind the volume (visible environments, fast model)
     box_padding: float = 0.05  # the scene box is the dataset AABB grown by this fraction per side
 
 
@@ -54,6 +71,7 @@ class TrainConfig:
     lr_final: float = 5e-5  # ... decaying exponentially to this at ``lr_decay_steps``
     lr_decay_steps: int = 500_000
     adam_eps: float = 1e-7
+    adam_beta2: float = 0.999
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)
     log_every: int = 25  # steps between metrics-log lines
@@ -68,6 +86,7 @@ class TrainConfig:
 @dataclass(frozen=True)
 class RunConfig:
     preset: str = "paper"
+    adaptive: bool = False  # derive capacity, sampling, view dependence and background from the data
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
@@ -84,6 +103,26 @@ PRESETS: dict[str, RunConfig] = {
         field=FieldConfig(depth=4, width=128, skips=(2,), color_width=64),
         sampling=SamplingConfig(n_coarse=32, n_fine=64),
         train=TrainConfig(iters=3000, lr_decay_steps=6000, val_every=250, ckpt_every=500),
+    ),
+    # Hash grid + occupancy grid, sized for 2 CPU cores: a couple of minutes on the default scene.
+    "fast": RunConfig(
+        preset="fast",
+        adaptive=True,
+        field=FieldConfig(kind="hashgrid", levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
+                          finest_resolution=512, hidden_width=32, sh_degree=3),
+        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64),
+        train=TrainConfig(iters=1500, batch_rays=2048, lr=1e-2, lr_final=1e-3, lr_decay_steps=1500, adam_eps=1e-15,
+                          adam_beta2=0.99, precision="fp32", val_every=500, ckpt_every=500, chunk_rays=8192),
+    ),
+    # More levels, a larger table and finer marching: slower, more accurate.
+    "balanced": RunConfig(
+        preset="balanced",
+        adaptive=True,
+        field=FieldConfig(kind="hashgrid", levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
+                          finest_resolution=1024, hidden_width=64, sh_degree=4),
+        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128),
+        train=TrainConfig(iters=5000, batch_rays=4096, lr=1e-2, lr_final=1e-3, lr_decay_steps=5000, adam_eps=1e-15,
+                          adam_beta2=0.99, precision="fp32", val_every=1000, ckpt_every=1000, chunk_rays=8192),
     ),
 }
 

@@ -252,7 +252,7 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
             raise DatasetError(f"{root}: split {s!r} mixes image sizes {sorted({im.shape[:2] for im in imgs})}")
         premult = np.stack(imgs)
         loaded[s] = Views(names, premult[..., :3], premult[..., 3] if has_alpha else None, np.stack(poses), cams, depths)
-    if cfg.background == "auto":
+    if cfg.background in ("auto", "learned"):  # learned: targets as auto; the model adds its background
         bg = (1.0, 1.0, 1.0) if has_alpha else (0.0, 0.0, 0.0)
     else:
         bg = (1.0, 1.0, 1.0) if cfg.background == "white" else (0.0, 0.0, 0.0)

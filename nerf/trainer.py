@@ -87,10 +87,19 @@ def autocast_factory(precision: str, device: torch.device) -> Callable | None:
 # Model, checkpoints
 
 
-def build_model(cfg: C.RunConfig, data: SceneData) -> NerfModel:
+def make_model(cfg: C.RunConfig, box, background) -> torch.nn.Module:
+    """The model a config describes (paper MLP with coarse/fine networks, or the fast hash grid)."""
+    if cfg.field.kind == "hashgrid":
+        from .fast import FastModel
+
+        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned")
     coarse = make_field(cfg.field)
     fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
-    return NerfModel(coarse, fine, data.box, cfg.sampling, data.background)
+    return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))
+
+
+def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
+    return make_model(cfg, data.box, data.background)
 
 
 def lr_at(step: int, t: C.TrainConfig) -> float:
@@ -134,9 +143,7 @@ def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.
     from .renderer import SceneBox
 
     box = SceneBox(tuple(data_stub["box_lo"]), tuple(data_stub["box_hi"]))
-    coarse = make_field(cfg.field)
-    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
-    model = NerfModel(coarse, fine, box, cfg.sampling, tuple(data_stub["background"]))
+    model = make_model(cfg, box, data_stub["background"])
     model.load_state_dict(ckpt["model"])
     model.to(device or pick_device()).eval()
     return cfg, model, ckpt, meta
@@ -244,11 +251,19 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         torch.set_num_threads(t.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    decisions = []
+    if cfg.adaptive:
+        from .adaptive import decide, decisions_to_json
+
+        cfg, dec = decide(cfg, data)
+        decisions = decisions_to_json(dec)
+        for d in dec:
+            log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
     precision, why = resolve_precision(t.precision, device)
     autocast = autocast_factory(precision, device)
     torch.manual_seed(t.seed)
     model = build_model(cfg, data).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps)
+    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
     gen = torch.Generator(device=device)
     gen.manual_seed(t.seed)
     step = 0
@@ -290,6 +305,7 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         "torch_threads": torch.get_num_threads(), "background": data.background,
         "box": {"lo": data.box.lo, "hi": data.box.hi},
         "n_params": sum(p.numel() for p in model.parameters()),
+        "preset": cfg.preset, "decisions": decisions,
         "versions": package_versions(), "machine": machine_info(),
     }
     write_json_atomic(run_dir / "meta.json", meta)
@@ -320,6 +336,8 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
     window_t, window_rays = time.perf_counter(), 0
     model.train()
     while step < t.iters and (deadline is None or time.perf_counter() < deadline):
+        if hasattr(model, "before_step"):
+            model.before_step(step, gen)
         idx = torch.randint(0, n_pool, (t.batch_rays,), generator=gen, device=device)
         last = train_step(model, opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], gen, lr_at(step, t), autocast)
         step += 1

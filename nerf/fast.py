@@ -1,0 +1,244 @@
+"""Fast radiance fields: a hash-grid field, an occupancy grid, packed ray marching.
+
+Same seams as the paper model: the field is a callable ``(x, d) -> FieldOutput`` (plus a cheaper
+``density(x)``), the sampler (:class:`OccupancyGrid` + :func:`march`) is separate from the
+quadrature, and :class:`FastModel` returns the same :class:`~nerf.renderer.RenderResult`.
+
+Packed samples: the samples of a batch are one flat list sorted by ray, then by ``t``; ``ray_ids``
+``[m]`` says which ray each belongs to. Per-ray exclusive sums of optical depth are a flat float64
+cumulative sum minus its value at the ray's first sample, so no padding is needed.
+
+Marching (in the normalised box, units of ``[-1, 1]^3``): uniform steps of ``dt`` between the
+ray's box entry and exit, jittered by one random offset per ray during training; samples in
+cells the occupancy grid marks empty are skipped. Early ray termination: a density-only pass
+without gradients finds where transmittance drops below ``early_stop_eps``; samples behind that
+are dropped before the full pass.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from .config import FieldConfig, SamplingConfig
+from .encodings import HashGrid, sh_encode
+from .fields import FieldOutput
+from .renderer import RayBatch, RenderResult, SceneBox, normalise_rays
+from .volume import Composite, SIGMA_MAX
+
+TAU_MAX = 1e4  # per-sample optical depth cap before the float64 cumulative sum (alpha is 1 anyway)
+
+
+def trunc_exp(x: Tensor) -> Tensor:
+    """``exp`` with the argument clamped to 15 (Instant NGP's density activation, overflow-safe)."""
+    return torch.exp(x.clamp(max=15.0))
+
+
+class FastField(nn.Module):
+    """Hash grid -> tiny density MLP (+ geometry features) -> colour MLP with SH directions."""
+
+    def __init__(self, cfg: FieldConfig, use_kernel: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = HashGrid(cfg.levels, cfg.features_per_level, cfg.log2_table_size, cfg.base_resolution,
+                             cfg.finest_resolution, use_kernel=use_kernel)
+        h = cfg.hidden_width
+        self.geo_dim = 15
+        self.density_net = nn.Sequential(nn.Linear(self.grid.n_out, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim))
+        d_in = self.geo_dim + (cfg.sh_degree**2 if cfg.view_dependence else 0)
+        self.color_net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3))
+
+    def _trunk(self, x: Tensor) -> Tensor:
+        return self.density_net(self.grid(x))
+
+    def density(self, x: Tensor) -> Tensor:
+        """``[n, 3] -> [n]`` density (per normalised unit length)."""
+        return trunc_exp(self._trunk(x)[:, 0].float())
+
+    def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
+        h = self._trunk(x)
+        sigma = trunc_exp(h[:, :1].float())
+        geo = h[:, 1:]
+        if self.cfg.view_dependence:
+            geo = torch.cat([geo, sh_encode(d, self.cfg.sh_degree).to(geo.dtype)], -1)
+        rgb = torch.sigmoid(self.color_net(geo).float())
+        return FieldOutput(rgb, sigma)
+
+
+class BackgroundModel(nn.Module):
+    """Colour of the environment seen along a direction (for scenes whose background is visible)."""
+
+    def __init__(self, width: int = 32, sh_degree: int = 4):
+        super().__init__()
+        self.sh_degree = sh_degree
+        self.net = nn.Sequential(nn.Linear(sh_degree**2, width), nn.ReLU(), nn.Linear(width, 3))
+
+    def forward(self, d: Tensor) -> Tensor:
+        return torch.sigmoid(self.net(sh_encode(d, self.sh_degree)).float())
+
+
+class OccupancyGrid(nn.Module):
+    """Which cells of the normalised box may hold density (``res^3`` cells over ``[-1, 1]^3``).
+
+    ``density`` is a running max with decay: at each update ``density = max(decay * density, sigma)``
+    with ``sigma`` the field's density at a random point of each cell; a cell is occupied when its
+    value exceeds ``min(mean, threshold)``, where ``threshold`` is the density that gives opacity
+    ``alpha_threshold`` over one marching step. Before the first update every cell is occupied.
+    """
+
+    def __init__(self, res: int, step: float, alpha_threshold: float = 0.01, decay: float = 0.95):
+        super().__init__()
+        self.res = res
+        self.decay = decay
+        self.threshold = -math.log(1.0 - alpha_threshold) / step
+        self.register_buffer("density", torch.zeros(res**3))
+        self.register_buffer("occupied", torch.ones(res**3, dtype=torch.bool))
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+
+    def cell_index(self, x: Tensor) -> Tensor:
+        i = ((x + 1.0) * 0.5 * self.res).long().clamp(0, self.res - 1)
+        return i[..., 0] + self.res * (i[..., 1] + self.res * i[..., 2])
+
+    def query(self, x: Tensor) -> Tensor:
+        return self.occupied[self.cell_index(x)]
+
+    def cell_centres(self) -> Tensor:
+        r = self.res
+        idx = torch.arange(r**3, device=self.density.device)
+        ijk = torch.stack([idx % r, (idx // r) % r, idx // (r * r)], -1).float()
+        return (ijk + 0.5) / r * 2.0 - 1.0
+
+    @torch.no_grad()
+    def update(self, density_fn, generator: torch.Generator | None, chunk: int = 1 << 18) -> None:
+        """Refresh from the field: density at each cell's centre and at a random point in it (max),
+        then the occupied set is dilated by one cell so that a cell whose dense part both probes
+        missed is still kept when a neighbour saw density (conservative: never culls geometry
+        adjacent to detected density)."""
+        centres = self.cell_centres()
+        jitter = (torch.rand(centres.shape, generator=generator, device=centres.device) - 0.5) * (2.0 / self.res)
+        sig = torch.zeros(len(centres), device=centres.device)
+        for pts in (centres, centres + jitter):
+            s = torch.cat([density_fn(pts[i:i + chunk]) for i in range(0, len(pts), chunk)])
+            sig = torch.maximum(sig, torch.nan_to_num(s, nan=0.0, posinf=SIGMA_MAX))
+        first = int(self.updates) == 0
+        self.density.copy_(sig if first else torch.maximum(self.density * self.decay, sig))
+        thr = min(float(self.density.mean()), self.threshold)
+        occ = (self.density > thr).float().reshape(1, 1, self.res, self.res, self.res)
+        occ = torch.nn.functional.max_pool3d(occ, 3, stride=1, padding=1)
+        self.occupied.copy_(occ.reshape(-1) > 0)
+        self.updates += 1
+
+    def occupied_fraction(self) -> float:
+        return float(self.occupied.float().mean())
+
+
+class Packed(NamedTuple):
+    ray_ids: Tensor  # [m] long, non-decreasing
+    t: Tensor  # [m] sample positions (normalised units)
+    dt: Tensor  # [m] interval lengths
+
+
+def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
+          generator: torch.Generator | None, jitter: bool) -> Packed:
+    """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``."""
+    n = o.shape[0]
+    span = (far - near).squeeze(-1)
+    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
+    if k_max == 0:
+        e = torch.zeros(0, device=o.device)
+        return Packed(e.long(), e, e)
+    u = torch.rand((n, 1), generator=generator, device=o.device) if jitter else torch.full((n, 1), 0.5, device=o.device)
+    k = torch.arange(k_max, device=o.device, dtype=o.dtype)
+    t = near + (k[None] + u) * step  # [n, K]
+    valid = t < far
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    valid &= grid.query(x)
+    ray_ids, kk = valid.nonzero(as_tuple=True)
+    t_s = t[ray_ids, kk]
+    # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
+    lo = torch.maximum(t_s - 0.5 * step, near[ray_ids, 0])
+    hi = torch.minimum(t_s + 0.5 * step, far[ray_ids, 0])
+    return Packed(ray_ids, t_s, (hi - lo).clamp_min(0.0))
+
+
+def packed_transmittance(tau: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
+    """Per-sample ``T_i = exp(-sum_{j<i, same ray} tau_j)`` for packed samples sorted by ray."""
+    tau64 = tau.double().clamp(0.0, TAU_MAX)
+    excl = torch.cumsum(tau64, 0) - tau64
+    if len(tau) == 0:
+        return tau
+    first = torch.ones_like(ray_ids, dtype=torch.bool)
+    first[1:] = ray_ids[1:] != ray_ids[:-1]
+    base = torch.zeros(n_rays, dtype=torch.float64, device=tau.device)
+    base[ray_ids[first]] = excl[first]
+    return torch.exp(-(excl - base[ray_ids])).to(tau.dtype)
+
+
+def packed_composite(sigma: Tensor, rgb: Tensor, p: Packed, n_rays: int, bg: Tensor | None) -> Composite:
+    tau = torch.nan_to_num(sigma, nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX) * p.dt
+    trans = packed_transmittance(tau, p.ray_ids, n_rays)
+    w = trans * -torch.expm1(-tau.clamp(max=TAU_MAX))
+    acc = torch.zeros(n_rays, 1, device=sigma.device).index_add(0, p.ray_ids, w[:, None])
+    color = torch.zeros(n_rays, 3, device=sigma.device).index_add(0, p.ray_ids, w[:, None] * rgb)
+    depth_un = torch.zeros(n_rays, 1, device=sigma.device).index_add(0, p.ray_ids, (w * p.t)[:, None])
+    if bg is not None:
+        color = color + (1.0 - acc) * bg
+    depth = torch.where(acc > 1e-6, depth_un / acc.clamp_min(1e-6), torch.zeros_like(acc))
+    return Composite(color, acc, depth, depth_un)
+
+
+class FastModel(nn.Module):
+    """Hash-grid field + occupancy grid + (optional) background model."""
+
+    def __init__(self, field_cfg: FieldConfig, sampling: SamplingConfig, box: SceneBox,
+                 background: tuple[float, float, float] | None, learned_background: bool = False):
+        super().__init__()
+        self.field = FastField(field_cfg)
+        self.box = box
+        self.sampling = sampling
+        self.step = 2.0 * math.sqrt(3.0) / sampling.march_steps
+        self.grid = OccupancyGrid(sampling.occupancy_resolution, self.step, sampling.alpha_threshold,
+                                  sampling.occupancy_decay)
+        self.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
+        self.has_background = background is not None
+        self.bg_model = BackgroundModel() if learned_background else None
+        self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
+
+    def before_step(self, step: int, generator: torch.Generator | None) -> None:
+        """Occupancy-grid maintenance, called by the trainer before each step."""
+        s = self.sampling
+        if s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
+            self.grid.update(self.field.density, generator)
+
+    def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
+        o, d, near, far = normalise_rays(rays, self.box)
+        n = o.shape[0]
+        p = march(o, d, near, far, self.grid, self.step, generator, jitter=train and self.sampling.perturb)
+        if len(p.t) and self.sampling.early_stop_eps > 0:
+            with torch.no_grad():
+                x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
+                tau = self.field.density(x) * p.dt
+                trans = packed_transmittance(tau, p.ray_ids, n)
+                keep = trans > self.sampling.early_stop_eps
+            p = Packed(p.ray_ids[keep], p.t[keep], p.dt[keep])
+        if self.bg_model is not None:
+            bg = self.bg_model(d)
+        else:
+            bg = self.background if self.has_background else None
+        if len(p.t) == 0:
+            zeros = torch.zeros(n, 1, device=o.device)
+            rgb = (bg.expand(n, 3) if bg is not None else torch.zeros(n, 3, device=o.device)) + 0.0 * sum(
+                q.sum() for q in self.field.parameters())
+            comp = Composite(rgb, zeros, zeros, zeros)
+            return RenderResult(_world(comp, self.box), None, 0)
+        x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
+        out = self.field(x, d[p.ray_ids])
+        comp = packed_composite(out.sigma[:, 0], out.rgb, p, n, bg)
+        return RenderResult(_world(comp, self.box), None, len(p.t) / max(n, 1))
+
+
+def _world(c: Composite, box: SceneBox) -> Composite:
+    return Composite(c.rgb, c.opacity, c.depth * box.scale, c.depth_unnormalised * box.scale)

@@ -1,0 +1,46 @@
+"""The adaptive rules on code-made inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nerf import adaptive
+from nerf import config as C
+from nerf.data import load_dataset
+
+
+def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_path):
+    d = load_dataset(tiny_sphere)
+    cfg, dec = adaptive.decide(C.get_preset("fast"), d)
+    assert cfg.field.view_dependence is False
+    assert "diffuse" in next(x.reason for x in dec if x.name == "view_dependence")
+    d.meta = dict(d.meta, view_dependent=True, view_dependent_materials=["lacquer"])
+    cfg, _ = adaptive.decide(C.get_preset("fast"), d)
+    assert cfg.field.view_dependence is True
+    d.meta = {}
+    assert adaptive.view_dependence(d)[0] is True  # unknown (a capture): keep it on
+
+
+def test_small_object_gives_a_tight_box_and_low_resolution(tiny_sphere):
+    d = load_dataset(tiny_sphere)
+    lo, hi = np.array(d.box.lo), np.array(d.box.hi)
+    assert np.all(lo > -1.2) and np.all(hi < 1.2) and np.all(lo < -1.0) and np.all(hi > 1.0)  # the unit sphere, padded
+    cfg, dec = adaptive.decide(C.get_preset("balanced"), d)
+    # 32x32 images resolve little: the finest level stays far below the preset's 1024.
+    assert cfg.field.finest_resolution < 100
+    assert cfg.field.log2_table_size <= 16
+    assert cfg.sampling.occupancy_resolution <= 32
+
+
+def test_rules_follow_the_pixel_footprint():
+    assert adaptive.finest_resolution(2.0, 0.01) == 200
+    assert adaptive.finest_resolution(2.0, 0.001) == 2000
+    assert adaptive.table_size_log2(2000) == 19 and adaptive.table_size_log2(40) == 14
+    assert adaptive.pe_frequencies(1024) == 9 and adaptive.pe_frequencies(16) == 4
+
+
+def test_background_rule(tiny_sphere):
+    d = load_dataset(tiny_sphere)
+    assert adaptive.background(d)[0] == "auto"
+    d.splits["train"].alphas[:] = 1.0  # an opaque, environment-visible capture
+    assert adaptive.background(d)[0] == "learned"

@@ -1,0 +1,143 @@
+"""Fast fields: fused kernel vs reference, hash indexing bounds, occupancy safety, packed rendering."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nerf import config as C
+from nerf import kernels
+from nerf.encodings import hash_encode_reference, hash_indices, level_resolutions, sh_encode
+from nerf.fast import FastModel, OccupancyGrid, packed_transmittance
+from nerf.fields import FieldOutput
+from nerf.renderer import RayBatch, SceneBox
+
+needs_kernel = pytest.mark.skipif(not kernels.available(torch.device("cpu")), reason=f"no fused kernel: {kernels.status()}")
+
+
+@needs_kernel
+@pytest.mark.parametrize("features,log2t", [(2, 12), (4, 14), (1, 19)])
+def test_fused_hash_encoding_equals_reference(features, log2t):
+    torch.manual_seed(0)
+    res = level_resolutions(8, 4, 300)
+    table = (torch.rand(8, 2**log2t, features) * 2 - 1).requires_grad_()
+    x = torch.rand(3000, 3) * 2.4 - 1.2  # some points outside the box
+    x[:10] = torch.tensor([1.0, -1.0, 1.0])  # exactly on the boundary
+    fused = kernels.hash_encode(x, table, res)
+    # Same float32 arithmetic as the reference: equal to rounding; float64 reference: to float32 precision.
+    torch.testing.assert_close(fused, hash_encode_reference(x, table, res), atol=2e-6, rtol=1e-5)
+    ref = hash_encode_reference(x.double(), table.double(), res)
+    torch.testing.assert_close(fused.double(), ref, atol=1e-4, rtol=1e-4)
+    cot = torch.randn_like(fused)
+    g_ref, = torch.autograd.grad((hash_encode_reference(x, table, res) * cot).sum(), table)
+    g_fused, = torch.autograd.grad((fused * cot).sum(), table)
+    torch.testing.assert_close(g_fused, g_ref, atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("res,log2t", [(16, 19), (64, 12), (2048, 19)])
+def test_hash_indices_stay_inside_the_table(res, log2t):
+    t = 2**log2t
+    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [5.0, -7.0, 0.3], [0.999999, -0.999999, 0.0]])
+    u = (pts.clamp(-1, 1) + 1) / 2 * res
+    p0 = torch.floor(u).clamp(0, res - 1).long()
+    corners = p0[:, None, :] + torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])[None]
+    idx = hash_indices(corners, res, t)
+    assert idx.min() >= 0 and idx.max() < t
+    if (res + 1) ** 3 <= t:  # dense levels are injective
+        all_c = torch.stack(torch.meshgrid(*[torch.arange(res + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        assert len(torch.unique(hash_indices(all_c, res, t))) == len(all_c)
+
+
+def test_sh_encoding_is_orthonormal():
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(200_000, 3, generator=g), dim=-1)
+    y = sh_encode(d, 4)
+    gram = 4 * math.pi * (y.T @ y) / len(d)  # Monte-Carlo integral over the sphere
+    torch.testing.assert_close(gram, torch.eye(16), atol=0.03, rtol=0)
+
+
+class SphereField(torch.nn.Module):
+    """Analytic field: density ``rho`` inside a sphere, position-coloured."""
+
+    def __init__(self, radius=0.5, rho=100.0, centre=(0.1, -0.2, 0.0)):
+        super().__init__()
+        self.r, self.rho = radius, rho
+        self.register_buffer("c", torch.tensor(centre))
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def density(self, x):
+        return torch.where(torch.linalg.norm(x - self.c, dim=-1) < self.r, self.rho, 0.0) + 0 * self.dummy
+
+    def forward(self, x, d):
+        return FieldOutput(0.5 + 0.5 * torch.tanh(2 * x), self.density(x)[:, None])
+
+
+def test_occupancy_grid_never_culls_dense_cells():
+    field = SphereField()
+    grid = OccupancyGrid(32, step=0.01)
+    g = torch.Generator().manual_seed(1)
+    grid.update(field.density, g)
+    # Sample every cell densely (4^3 points); any cell holding density above the threshold is occupied.
+    r = grid.res
+    sub = (torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / 4
+    centres = grid.cell_centres()
+    pts = centres[:, None, :] + (sub[None] - 0.5) * (2.0 / r)
+    dense = (field.density(pts.reshape(-1, 3)).reshape(len(centres), -1) > grid.threshold).any(1)
+    assert dense.sum() > 100
+    assert grid.occupied[dense].all()
+    assert grid.occupied_fraction() < 0.3  # and it does cull empty space
+
+
+def _fast_model(field, occupancy_res=32, early_stop=1e-4):
+    cfg = C.get_preset("fast")
+    sampling = C.replace(cfg, sampling={"occupancy_resolution": occupancy_res, "march_steps": 512,
+                                        "early_stop_eps": early_stop}).sampling
+    m = FastModel(cfg.field, sampling, SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
+    m.field = field
+    return m
+
+
+def test_empty_space_skipping_does_not_change_the_image():
+    field = SphereField()
+    g = torch.Generator().manual_seed(0)
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(400, 3)
+    d = torch.nn.functional.normalize(torch.randn(400, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    full = _fast_model(field, early_stop=0.0)  # all cells occupied, no early termination
+    a = full(RayBatch(o, d))
+    skip = _fast_model(field)
+    skip.grid.update(field.density, g)
+    b = skip(RayBatch(o, d))
+    torch.testing.assert_close(b.fine.rgb, a.fine.rgb, atol=2e-3, rtol=0)
+    torch.testing.assert_close(b.fine.opacity, a.fine.opacity, atol=2e-3, rtol=0)
+    assert b.n_samples < 0.5 * a.n_samples  # and it evaluates far fewer samples
+    hit = a.fine.opacity[:, 0] > 0.99
+    assert hit.any() and (~hit).any()
+
+
+def test_packed_transmittance_matches_dense():
+    g = torch.Generator().manual_seed(0)
+    counts = [3, 0, 7, 1, 5]
+    ray_ids = torch.cat([torch.full((c,), i) for i, c in enumerate(counts)])
+    tau = torch.rand(len(ray_ids), generator=g) * 2
+    t = packed_transmittance(tau, ray_ids, len(counts))
+    k = 0
+    for c in counts:
+        seg = tau[k:k + c]
+        expect = torch.exp(-(torch.cumsum(seg, 0) - seg))
+        torch.testing.assert_close(t[k:k + c], expect)
+        k += c
+
+
+def test_fast_model_gradients_reach_the_table():
+    cfg = C.get_preset("fast")
+    m = FastModel(C.replace(cfg, field={"log2_table_size": 12, "finest_resolution": 64}).field, cfg.sampling,
+                  SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(64, 3)
+    d = torch.nn.functional.normalize(torch.randn(64, 3) * 0.2 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    r = m(RayBatch(o, d), train=True)
+    r.fine.rgb.sum().backward()
+    assert m.field.grid.table.grad is not None and m.field.grid.table.grad.abs().sum() > 0
+    assert torch.isfinite(m.field.grid.table.grad).all()
