@@ -25,7 +25,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf tradeoff test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -68,6 +68,10 @@ render: venv
 # Seconds per step, rays/s, peak memory and render time, against a straightforward implementation.
 bench-nerf: venv
 	$(BIN)/python -m nerf.bench $(BENCH_ARGS)
+
+# Test PSNR/SSIM against training and render time for the presets and a sweep (~25 min; QUICK=1: a few).
+tradeoff: venv
+	$(BIN)/nerflab tradeoff --out runs/tradeoff $(if $(QUICK),--quick) $(TRADEOFF_ARGS)
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -47,7 +47,7 @@ class SamplingConfig:
     march_steps: int = 512  # marching steps along the box diagonal (step = 2 sqrt(3) / march_steps)
     occupancy_resolution: int = 64  # occupancy grid cells per side
     occupancy_update_every: int = 16  # steps between occupancy updates
-    occupancy_warmup: int = 32  # first update at this step (all cells occupied before)
+    occupancy_warmup: int = 16  # first update at this step (all cells occupied before)
     occupancy_decay: float = 0.95  # running-max decay per update
     alpha_threshold: float = 0.01  # a cell is empty when a step through it has less opacity
     early_stop_eps: float = 1e-4  # drop samples behind transmittance below this
@@ -79,6 +79,7 @@ class TrainConfig:
     val_max_side: int = 64  # validation view is downscaled to at most this many pixels per side
     ckpt_every: int = 1000  # steps between checkpoints
     keep_checkpoints: int = 2  # older periodic checkpoints are deleted
+    ckpt_at_seconds: tuple[float, ...] = ()  # also checkpoint when training time passes these (trade-off curves)
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
 
@@ -112,7 +113,8 @@ PRESETS: dict[str, RunConfig] = {
                           finest_resolution=512, hidden_width=32, sh_degree=3),
         sampling=SamplingConfig(march_steps=384, occupancy_resolution=64),
         train=TrainConfig(iters=1500, batch_rays=2048, lr=1e-2, lr_final=1e-3, lr_decay_steps=1500, adam_eps=1e-15,
-                          adam_beta2=0.99, precision="fp32", val_every=500, ckpt_every=500, chunk_rays=8192),
+                          adam_beta2=0.99, precision="fp32", val_every=500, ckpt_every=500, chunk_rays=8192,
+                          val_max_side=256),
     ),
     # More levels, a larger table and finer marching: slower, more accurate.
     "balanced": RunConfig(
@@ -122,7 +124,8 @@ PRESETS: dict[str, RunConfig] = {
                           finest_resolution=1024, hidden_width=64, sh_degree=4),
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128),
         train=TrainConfig(iters=5000, batch_rays=4096, lr=1e-2, lr_final=1e-3, lr_decay_steps=5000, adam_eps=1e-15,
-                          adam_beta2=0.99, precision="fp32", val_every=1000, ckpt_every=1000, chunk_rays=8192),
+                          adam_beta2=0.99, precision="fp32", val_every=1000, ckpt_every=1000, chunk_rays=8192,
+                          val_max_side=256),
     ),
 }
 

@@ -318,24 +318,31 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         val_views = data.splits["train"]
     scene_stub = {"box_lo": list(data.box.lo), "box_hi": list(data.box.hi), "background": list(data.background)}
 
-    def snapshot(final: bool) -> None:
+    def snapshot(final: bool, name: str | None = None) -> None:
         state = {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
                  "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
                  "data_fingerprint": data.fingerprint, "config": C.to_dict(cfg), "scene": scene_stub,
-                 "elapsed_s": elapsed_before + (time.perf_counter() - t0)}
-        save_checkpoint(ckpt_dir / ("final.pt" if final else f"step_{step:07d}.pt"), state)
-        if not final:
+                 "elapsed_s": clock()}
+        save_checkpoint(ckpt_dir / (name or ("final.pt" if final else f"step_{step:07d}.pt")), state)
+        if not final and name is None:
             old = sorted(ckpt_dir.glob("step_*.pt"))[: -t.keep_checkpoints]
             for p in old:
                 p.unlink(missing_ok=True)
 
     t0 = time.perf_counter()
-    deadline = t0 + t.minutes * 60 if t.minutes else None
+    overhead = [0.0]  # seconds spent validating and checkpointing: not training time
+
+    def clock() -> float:
+        """Training seconds so far (this and earlier sessions), validation and checkpoints excluded."""
+        return elapsed_before + time.perf_counter() - t0 - overhead[0]
+
+    deadline = t.minutes * 60 if t.minutes else None
     last = StepResult(float("nan"), float("nan"), lr_at(step, t))
     val_psnr = None
+    pending_times = sorted(x for x in t.ckpt_at_seconds if x > elapsed_before)
     window_t, window_rays = time.perf_counter(), 0
     model.train()
-    while step < t.iters and (deadline is None or time.perf_counter() < deadline):
+    while step < t.iters and (deadline is None or clock() < deadline):
         if hasattr(model, "before_step"):
             model.before_step(step, gen)
         idx = torch.randint(0, n_pool, (t.batch_rays,), generator=gen, device=device)
@@ -347,17 +354,23 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
             rps = window_rays / max(now - window_t, 1e-9)
             window_t, window_rays = now, 0
             _append_jsonl(metrics, {"step": step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
-                                    "rays_per_s": rps, "elapsed_s": elapsed_before + now - t0})
+                                    "rays_per_s": rps, "elapsed_s": clock()})
         if progress:
-            progress(step, t.iters, last, time.perf_counter() - t0)
+            progress(step, t.iters, last, clock() - elapsed_before)
         if t.val_every and step % t.val_every == 0:
+            o0 = time.perf_counter()
             model.eval()
             val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)
             model.train()
-            _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": elapsed_before + time.perf_counter() - t0})
+            overhead[0] += time.perf_counter() - o0
+            _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": clock()})
+        o0 = time.perf_counter()
         if t.ckpt_every and step % t.ckpt_every == 0:
             snapshot(final=False)
-    seconds = elapsed_before + time.perf_counter() - t0
+        while pending_times and clock() >= pending_times[0]:
+            snapshot(final=False, name=f"time_{pending_times.pop(0):07.1f}s.pt")
+        overhead[0] += time.perf_counter() - o0
+    seconds = clock()
     model.eval()
     if t.val_every and (val_psnr is None or step % t.val_every):
         val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)

@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     nerf_cli.add_render_arguments(p)
     p.set_defaults(func=nerf_cli.run_render)
 
+    p = sub.add_parser("tradeoff", help="measure test PSNR/SSIM against training and render time",
+                       add_help=False)
+    p.set_defaults(func=None)
+
     from pipeline import pose_cli
 
     p = sub.add_parser("pose", help="recover camera poses with COLMAP and score them against the truth",
@@ -36,6 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     pose_cli.add_arguments(p)
     p.set_defaults(func=pose_cli.run)
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "tradeoff":  # its own parser (it re-invokes itself per configuration)
+        from nerf.tradeoff import main as tradeoff_main
+
+        return tradeoff_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

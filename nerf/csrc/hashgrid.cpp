@@ -17,7 +17,8 @@ inline int64_t corner_index(int64_t cx, int64_t cy, int64_t cz, int64_t res, int
     return cx + r1 * (cy + r1 * cz);
   }
   const uint64_t h = (uint64_t)cx * 1ull ^ (uint64_t)cy * 2654435761ull ^ (uint64_t)cz * 805459861ull;
-  return (int64_t)(h % (uint64_t)table_size);
+  // Table sizes are powers of two (checked by the caller): the modulo is a mask.
+  return (int64_t)(h & (uint64_t)(table_size - 1));
 }
 
 struct Cell {
@@ -57,18 +58,20 @@ torch::Tensor hash_encode_forward(torch::Tensor x, torch::Tensor table, std::vec
   table = table.contiguous();
   const int64_t n = x.size(0), L = table.size(0), T = table.size(1), F = table.size(2);
   TORCH_CHECK((int64_t)resolutions.size() == L, "one resolution per level expected");
+  TORCH_CHECK(T > 0 && (T & (T - 1)) == 0, "table size must be a power of two, got ", T);
   auto out = torch::empty({n, L * F}, x.options());
   const float* xp = x.data_ptr<float>();
   const float* tp = table.data_ptr<float>();
   float* op = out.data_ptr<float>();
+  // Level-outer loops: each level's table (T * F floats) stays in cache while all points visit it.
+  for (int64_t l = 0; l < L; ++l) {
+    const int64_t res = resolutions[l];
+    const bool dense = (res + 1) * (res + 1) * (res + 1) <= T;
+    const float* tl = tp + l * T * F;
 #pragma omp parallel for schedule(static)
-  for (int64_t i = 0; i < n; ++i) {
-    Cell c;
-    for (int64_t l = 0; l < L; ++l) {
-      const int64_t res = resolutions[l];
-      const bool dense = (res + 1) * (res + 1) * (res + 1) <= T;
+    for (int64_t i = 0; i < n; ++i) {
+      Cell c;
       cell_at(xp + 3 * i, res, T, dense, c);
-      const float* tl = tp + l * T * F;
       float* o = op + i * L * F + l * F;
       for (int64_t f = 0; f < F; ++f) o[f] = 0.0f;
       for (int corner = 0; corner < 8; ++corner) {
@@ -89,25 +92,19 @@ torch::Tensor hash_encode_backward(torch::Tensor grad_out, torch::Tensor x, int6
   const float* xp = x.data_ptr<float>();
   const float* gp = grad_out.data_ptr<float>();
   float* gt = grad_table.data_ptr<float>();
-  // Levels are independent: parallelise over levels x point blocks with atomic adds into the table.
-#pragma omp parallel for schedule(dynamic, 1) collapse(2)
+  // Levels write disjoint parts of the table: one thread per level needs no atomics.
+#pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < L; ++l) {
-    for (int64_t blk = 0; blk < 64; ++blk) {
-      const int64_t lo = n * blk / 64, hi = n * (blk + 1) / 64;
-      const int64_t res = resolutions[l];
-      const bool dense = (res + 1) * (res + 1) * (res + 1) <= T;
-      float* tl = gt + l * T * F;
-      Cell c;
-      for (int64_t i = lo; i < hi; ++i) {
-        cell_at(xp + 3 * i, res, T, dense, c);
-        const float* g = gp + i * L * F + l * F;
-        for (int corner = 0; corner < 8; ++corner) {
-          float* e = tl + c.idx[corner] * F;
-          for (int64_t f = 0; f < F; ++f) {
-#pragma omp atomic
-            e[f] += c.w[corner] * g[f];
-          }
-        }
+    const int64_t res = resolutions[l];
+    const bool dense = (res + 1) * (res + 1) * (res + 1) <= T;
+    float* tl = gt + l * T * F;
+    Cell c;
+    for (int64_t i = 0; i < n; ++i) {
+      cell_at(xp + 3 * i, res, T, dense, c);
+      const float* g = gp + i * L * F + l * F;
+      for (int corner = 0; corner < 8; ++corner) {
+        float* e = tl + c.idx[corner] * F;
+        for (int64_t f = 0; f < F; ++f) e[f] += c.w[corner] * g[f];
       }
     }
   }

@@ -1,0 +1,84 @@
+"""Score a trained run on held-out views (in memory): the shared core of ``nerflab eval`` and the
+trade-off and benchmark scripts.
+
+Protocol: each test camera is rendered at the dataset's (downscaled) resolution; prediction and
+truth are composited over the run's background with the training rule and sRGB-encoded; PSNR and
+SSIM follow :mod:`pipeline.metrics`. Depth (z along the optical axis, where the rendered opacity is
+>= 0.5) is compared with synth's exact depth inside the true mask; opacity with the true mask (IoU).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from synth.imageio import srgb_from_linear
+
+from . import metrics
+
+PROTOCOL = {
+    "colour_space": "sRGB (IEC 61966-2-1) of linear RGB clipped to [0, 1]",
+    "background": "prediction C + (1 - A) bg and truth c a + (1 - a) bg in linear space, bg = the run's background",
+    "psnr": f"-10 log10(MSE), peak 1, capped at {metrics.PSNR_CAP} dB",
+    "ssim": "skimage structural_similarity, gaussian window sigma 1.5, channel_axis=-1, data_range 1",
+    "depth": "z-depth where predicted opacity >= 0.5, vs synth's exact z-depth inside its mask",
+}
+
+
+def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: str | Path | None = None,
+                 split: str = "test", limit: int | None = None, keep_images: bool = False) -> dict:
+    """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``."""
+    from nerf.data import load_dataset
+    from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
+    from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
+
+    cfg, model, ckpt, meta = load_run(run_dir, checkpoint)
+    data_root = Path(data_dir or meta["data_dir"])
+    data = load_dataset(data_root, cfg.data, splits=(split,))
+    views = data.splits[split]
+    if not len(views):
+        raise ValueError(f"{data_root}: the dataset has no {split!r} views to evaluate")
+    device = model.background.device
+    precision, _ = resolve_precision(cfg.train.precision, device)
+    ac = autocast_factory(precision, device)
+    n = len(views) if limit is None else min(limit, len(views))
+    rows, images = [], []
+    for i in range(n):
+        pose, cam = views.poses[i], views.cams[i]
+        t0 = time.perf_counter()
+        out = render_view(model, pose, cam, cfg.train.chunk_rays, ac)
+        dt = time.perf_counter() - t0
+        pred = srgb_from_linear(out["rgb"].numpy())
+        truth = srgb_from_linear(views.images[i])
+        row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "ssim": metrics.ssim(pred, truth),
+               "render_s": dt}
+        acc = out["opacity"].numpy()
+        z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), pose, cam), 0.0)
+        depth_file = views.depth_files[i] if views.depth_files else None
+        if depth_file and (data_root / depth_file).is_file() and data.downscale == 1:
+            z_true = np.load(data_root / depth_file)
+            if z_true.shape == z.shape:
+                row.update({f"depth_{k}": v for k, v in metrics.depth_errors(z, z_true, valid=acc >= OPACITY_FOR_DEPTH).items()})
+                row["mask_iou"] = metrics.mask_iou(acc, (z_true > 0).astype(np.float32))
+        elif views.alphas is not None:
+            row["mask_iou"] = metrics.mask_iou(acc, views.alphas[i])
+        rows.append(row)
+        if keep_images:
+            images.append({"pred": pred, "truth": truth, "opacity": acc, "z": z})
+    summary = {"n_views": n, "psnr": float(np.mean([r["psnr"] for r in rows])),
+               "ssim": float(np.mean([r["ssim"] for r in rows])),
+               "render_s_median": float(np.median([r["render_s"] for r in rows])),
+               "image_size": [views.cams[0].w, views.cams[0].h], "checkpoint_step": ckpt["step"],
+               "train_seconds": ckpt.get("elapsed_s")}
+    for key in ("depth_abs_rel", "depth_rmse", "mask_iou"):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        summary[key] = float(np.mean(vals)) if vals else None
+    result = {"views": rows, "summary": summary, "protocol": PROTOCOL, "split": split,
+              "frames": [views.names[i] for i in range(n)], "config": cfg, "meta": meta}
+    if keep_images:
+        result["images"] = images
+    return result
+
+

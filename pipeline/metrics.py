@@ -1,0 +1,76 @@
+"""Image and depth metrics with explicit conventions.
+
+* Images are ``[h, w, 3]`` float in ``[0, 1]``. nerflab reports PSNR and SSIM on **sRGB-encoded**
+  images (as the NeRF literature does with 8-bit PNGs), composited over the run's background.
+* PSNR = ``-10 log10(MSE)`` for peak value 1; identical images have MSE 0 and PSNR is capped at
+  :data:`PSNR_CAP` = 100 dB (reported, never infinite, so tables and means stay finite).
+* SSIM: scikit-image's ``structural_similarity`` with ``channel_axis=-1``, ``data_range=1`` and
+  the Gaussian-weighted window of Wang et al. 2004 (sigma 1.5), as used by NeRF evaluations.
+* Depth: abs-rel = mean(|d - d*| / d*) and RMSE over pixels where the truth has a surface (d* > 0)
+  and the prediction is defined; mask IoU of predicted opacity > 0.5 against the true mask.
+Inputs of mismatched shapes or with non-finite values are rejected with a clear error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+PSNR_CAP = 100.0
+
+
+class MetricError(ValueError):
+    pass
+
+
+def _check_pair(a: np.ndarray, b: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise MetricError(f"{what}: shapes differ: prediction {a.shape} vs truth {b.shape}")
+    if a.size == 0:
+        raise MetricError(f"{what}: empty images")
+    for name, x in (("prediction", a), ("truth", b)):
+        if not np.isfinite(x).all():
+            raise MetricError(f"{what}: {name} has {int((~np.isfinite(x)).sum())} non-finite values")
+    return a, b
+
+
+def psnr_from_mse(mse: float) -> float:
+    return PSNR_CAP if mse <= 10 ** (-PSNR_CAP / 10) else min(PSNR_CAP, -10.0 * math.log10(mse))
+
+
+def psnr(pred: np.ndarray, truth: np.ndarray) -> float:
+    a, b = _check_pair(pred, truth, "psnr")
+    return psnr_from_mse(float(np.mean((a - b) ** 2)))
+
+
+def ssim(pred: np.ndarray, truth: np.ndarray) -> float:
+    from skimage.metrics import structural_similarity
+
+    a, b = _check_pair(pred, truth, "ssim")
+    if a.ndim != 3:
+        raise MetricError(f"ssim: expected [h, w, c] images, got {a.shape}")
+    if min(a.shape[:2]) < 7:
+        raise MetricError(f"ssim: images of {a.shape[:2]} are smaller than the 7x7 window")
+    return float(structural_similarity(a, b, channel_axis=-1, data_range=1.0, gaussian_weights=True, sigma=1.5,
+                                       use_sample_covariance=False))
+
+
+def depth_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict:
+    """abs-rel and RMSE over pixels with a true surface (and ``valid``, if given)."""
+    a, b = _check_pair(pred, truth, "depth")
+    m = b > 0
+    if valid is not None:
+        m &= np.asarray(valid, bool)
+    if not m.any():
+        return {"abs_rel": None, "rmse": None, "n_pixels": 0}
+    d = a[m] - b[m]
+    return {"abs_rel": float(np.mean(np.abs(d) / b[m])), "rmse": float(np.sqrt(np.mean(d**2))), "n_pixels": int(m.sum())}
+
+
+def mask_iou(pred_opacity: np.ndarray, true_mask: np.ndarray, threshold: float = 0.5) -> float | None:
+    a, b = _check_pair(pred_opacity, true_mask, "mask_iou")
+    p, t = a > threshold, b > 0.5
+    union = (p | t).sum()
+    return float((p & t).sum() / union) if union else None
