@@ -51,6 +51,8 @@ class SamplingConfig:
     occupancy_decay: float = 0.95  # running-max decay per update
     alpha_threshold: float = 0.01  # a cell is empty when a step through it has less opacity
     early_stop_eps: float = 1e-4  # drop samples behind transmittance below this
+    early_stop_in_training: bool = False  # the density pre-pass costs more than it saves while training
+    # (measured: fast preset, 0.11 s/step without vs 0.13 s/step with); rendering always uses it
 
 
 @dataclass(frozen=True)

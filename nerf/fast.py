@@ -217,12 +217,13 @@ class FastModel(nn.Module):
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
         p = march(o, d, near, far, self.grid, self.step, generator, jitter=train and self.sampling.perturb)
-        if len(p.t) and self.sampling.early_stop_eps > 0:
+        s = self.sampling
+        if len(p.t) and s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
             with torch.no_grad():
                 x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
                 tau = self.field.density(x) * p.dt
                 trans = packed_transmittance(tau, p.ray_ids, n)
-                keep = trans > self.sampling.early_stop_eps
+                keep = trans > s.early_stop_eps
             p = Packed(p.ray_ids[keep], p.t[keep], p.dt[keep])
         if self.bg_model is not None:
             bg = self.bg_model(d)
