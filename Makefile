@@ -1,6 +1,6 @@
 # nerflab: every stage is a directory; make chains the directories.
 #
-#   make synth              render the built-in default scene into runs/default/data
+#   make pipeline           synth -> pose -> train -> eval on the default scene (report in runs/default)
 #   make test               run the test suite (not the slow tests)
 #
 # Both create or refresh the virtual environment (.venv) first.
@@ -19,13 +19,14 @@ RES ?= 256
 VIEWS ?= 40
 SPP ?= 64
 SEED ?= 0
-PRESET ?= paper-small
+PRESET ?= fast
+POSES ?= colmap
 ITERS ?=
 MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf tradeoff test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -72,6 +73,37 @@ bench-nerf: venv
 # Test PSNR/SSIM against training and render time for the presets and a sweep (~25 min; QUICK=1: a few).
 tradeoff: venv
 	$(BIN)/nerflab tradeoff --out runs/tradeoff $(if $(QUICK),--quick) $(TRADEOFF_ARGS)
+
+# ---- the pipeline as file targets: a step whose output exists is skipped; re-running resumes ----
+TAG := $(PRESET)-$(POSES)
+TRAIN_DATA := $(if $(filter colmap,$(POSES)),$(OUT)/pose,$(OUT)/data)
+
+$(OUT)/data/meta.json: | $(VENV)/.stamp
+	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED) -q
+
+$(OUT)/pose/meta.json: $(OUT)/data/meta.json
+	$(BIN)/nerflab pose $(OUT)/data --out $(OUT)/pose
+
+$(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
+	@if [ -d $(OUT)/nerf-$(TAG)/checkpoints ]; then resume=--resume; fi; \
+	  $(BIN)/nerflab train $(TRAIN_DATA) --out $(OUT)/nerf-$(TAG) --preset $(PRESET) -q $$resume
+
+$(OUT)/eval-$(TAG)/metrics.json: $(OUT)/nerf-$(TAG)/checkpoints/final.pt
+	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG)
+
+pipeline: venv $(OUT)/eval-$(TAG)/metrics.json
+	@echo "report: $(OUT)/eval-$(TAG)/index.html"
+
+# Scene x preset combinations (make -j2 batch runs two at a time), then one summary table.
+SCENES ?= default glossy
+PRESETS ?= fast
+BATCH_OUT ?= runs/batch
+BATCH_TARGETS := $(foreach s,$(SCENES),$(foreach p,$(PRESETS),batch-$(s)-$(p)))
+batch-%: venv
+	$(MAKE) --no-print-directory pipeline SCENE=$(word 1,$(subst -, ,$*)) PRESET=$(subst $(word 1,$(subst -, ,$*))-,,$*) \
+	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES)
+batch: $(BATCH_TARGETS)
+	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -40,6 +40,20 @@ def main(argv: list[str] | None = None) -> int:
     pose_cli.add_arguments(p)
     p.set_defaults(func=pose_cli.run)
 
+    from pipeline import eval_cli
+
+    p = sub.add_parser("eval", help="score novel views against held-out ground truth; write a report",
+                       description=eval_cli.__doc__)
+    eval_cli.add_arguments(p)
+    p.set_defaults(func=eval_cli.run)
+
+    from pipeline import run as run_mod
+
+    p = sub.add_parser("run", help="synth -> pose -> train -> eval, skipping steps that are up to date",
+                       description=run_mod.__doc__)
+    run_mod.add_arguments(p)
+    p.set_defaults(func=run_mod.run)
+
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "tradeoff":  # its own parser (it re-invokes itself per configuration)
         from nerf.tradeoff import main as tradeoff_main

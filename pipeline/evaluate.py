@@ -28,8 +28,12 @@ PROTOCOL = {
 
 
 def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: str | Path | None = None,
-                 split: str = "test", limit: int | None = None, keep_images: bool = False) -> dict:
-    """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``."""
+                 split: str = "test", limit: int | None = None, keep_images: bool = False, pose_map=None) -> dict:
+    """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``.
+
+    ``pose_map``: a :class:`pipeline.sim3.Sim3` taking the truth's cameras into the model's frame
+    (a model trained on recovered poses); predicted depths are mapped back to the truth's units.
+    """
     from nerf.data import load_dataset
     from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
     from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
@@ -47,6 +51,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
     rows, images = [], []
     for i in range(n):
         pose, cam = views.poses[i], views.cams[i]
+        if pose_map is not None:
+            pose = pose_map.apply_pose(pose[None])[0]
         t0 = time.perf_counter()
         out = render_view(model, pose, cam, cfg.train.chunk_rays, ac)
         dt = time.perf_counter() - t0
@@ -56,6 +62,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
                "render_s": dt}
         acc = out["opacity"].numpy()
         z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), pose, cam), 0.0)
+        if pose_map is not None:
+            z = z / pose_map.scale
         depth_file = views.depth_files[i] if views.depth_files else None
         if depth_file and (data_root / depth_file).is_file() and data.downscale == 1:
             z_true = np.load(data_root / depth_file)

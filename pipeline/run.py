@@ -1,0 +1,113 @@
+"""``nerflab run``: synth -> pose -> train -> eval from Python, the same steps as ``make pipeline``.
+
+Each step is skipped when its output marker exists (``data/meta.json``, ``pose/meta.json``,
+``nerf-PRESET-POSES/checkpoints/final.pt``, ``eval-PRESET-POSES/metrics.json``); a failed step stops
+the chain with its message; running again resumes (an interrupted training run is resumed from
+its last checkpoint). ``summarize`` gathers many runs into one table (``make batch``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+
+def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
+    data = out / "data"
+    train_data = out / "pose" if poses == "colmap" else data
+    tag = f"{preset}-{poses}"
+    return {"data": data, "pose": out / "pose", "train_data": train_data, "run": out / f"nerf-{tag}",
+            "eval": out / f"eval-{tag}"}
+
+
+def plan(scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int) -> list[tuple[str, Path, list[str]]]:
+    """(name, marker file, nerflab arguments) for each step, in order."""
+    d = step_dirs(out, preset, poses)
+    steps = [("synth", d["data"] / "meta.json",
+              ["synth", "--scene", scene, "--out", str(d["data"]), "--res", str(res), "--views", str(views), "--spp", str(spp), "-q"])]
+    if poses == "colmap":
+        steps.append(("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])]))
+    train = ["train", str(d["train_data"]), "--out", str(d["run"]), "--preset", preset, "-q"]
+    if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
+        train.append("--resume")
+    steps.append(("train", d["run"] / "checkpoints" / "final.pt", train))
+    steps.append(("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]))
+    return steps
+
+
+def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "colmap", out: str | Path | None = None,
+                 res: int = 256, views: int = 40, spp: int = 64) -> int:
+    if poses not in ("colmap", "true"):
+        print(f"nerflab run: POSES must be colmap or true, got {poses!r}", file=sys.stderr)
+        return 2
+    out = Path(out or f"runs/{scene}")
+    for name, marker, args in plan(scene, preset, poses, out, res, views, spp):
+        if marker.exists():
+            print(f"[{name}] up to date ({marker})")
+            continue
+        print(f"[{name}] nerflab {' '.join(args)}", flush=True)
+        rc = subprocess.call([sys.executable, "-m", "pipeline.cli", *args])
+        if rc != 0:
+            print(f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to resume", file=sys.stderr)
+            return rc
+    d = step_dirs(out, preset, poses)
+    print(f"report: {d['eval'] / 'index.html'}")
+    return 0
+
+
+def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
+    """One row per ``eval-*/metrics.json`` below ``root``: CSV, JSON and Markdown side by side."""
+    root = Path(root)
+    rows = []
+    for m in sorted(root.glob("**/eval-*/metrics.json")):
+        j = json.loads(m.read_text())
+        s = j["summary"]
+        st = j.get("stages", {})
+        pose = (st.get("pose") or {}).get("truth") or {}
+        rows.append({"run": str(m.parent.parent.relative_to(root)), "scene": (st.get("synth") or {}).get("scene"),
+                     "preset": j.get("preset"), "poses": m.parent.name.split("-")[-1],
+                     "psnr": round(s["psnr"], 3), "ssim": round(s["ssim"], 4),
+                     "depth_abs_rel": None if s.get("depth_abs_rel") is None else round(s["depth_abs_rel"], 4),
+                     "pose_rot_err_deg": (pose.get("rotation_error_deg") or {}).get("mean"),
+                     "train_s": round(j.get("train_seconds") or 0.0, 1), "render_s": round(s["render_s_median"], 3)})
+    out = Path(out or root)
+    out.mkdir(parents=True, exist_ok=True)
+    if rows:
+        with open(out / "summary.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+    keys = list(rows[0]) if rows else ["run"]
+    md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    md += ["| " + " | ".join("" if r[k] is None else str(r[k]) for k in keys) + " |" for r in rows]
+    (out / "summary.md").write_text("\n".join(md) + "\n")
+    return rows
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default="default")
+    p.add_argument("--preset", default="fast")
+    p.add_argument("--poses", default="colmap", choices=["colmap", "true"], help="train on COLMAP or on the true poses")
+    p.add_argument("--out", help="output root (default runs/SCENE)")
+    p.add_argument("--res", type=int, default=256)
+    p.add_argument("--views", type=int, default=40)
+    p.add_argument("--spp", type=int, default=64)
+
+
+def run(a: argparse.Namespace) -> int:
+    return run_pipeline(a.scene, a.preset, a.poses, a.out, a.res, a.views, a.spp)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "summarize":
+        rows = summarize(sys.argv[2], sys.argv[3] if len(sys.argv) > 3 else None)
+        print((Path(sys.argv[3] if len(sys.argv) > 3 else sys.argv[2]) / "summary.md").read_text())
+        sys.exit(0 if rows else 1)
+    ap = argparse.ArgumentParser(prog="python -m pipeline.run")
+    add_arguments(ap)
+    sys.exit(run(ap.parse_args()))
