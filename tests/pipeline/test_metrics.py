@@ -24,7 +24,7 @@ def test_identical_images_give_ssim_one_and_capped_psnr():
 def test_ssim_drops_with_noise():
     rng = np.random.default_rng(2)
     u = np.linspace(0, 1, 32)
-    x = np.stack(np.meshgrid(u, u) + [np.outer(u, u)], -1) * 0.8 + 0.1  # smooth structure
+    x = np.stack([*np.meshgrid(u, u), np.outer(u, u)], -1) * 0.8 + 0.1  # smooth structure
     light = metrics.ssim(np.clip(x + rng.normal(0, 0.02, x.shape), 0, 1), x)
     heavy = metrics.ssim(np.clip(x + rng.normal(0, 0.2, x.shape), 0, 1), x)
     assert 1.0 > light > heavy and heavy < 0.5
