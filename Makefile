@@ -26,7 +26,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -104,6 +104,13 @@ batch-%: venv
 	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES)
 batch: $(BATCH_TARGETS)
 	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
+
+# Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
+bench: venv
+	$(BIN)/python -m pipeline.bench
+
+bench-update: venv
+	$(BIN)/python -m pipeline.bench --update --repeats 3
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

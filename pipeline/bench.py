@@ -1,0 +1,177 @@
+"""``make bench`` / ``make bench-update``: regression benchmarks on small synthetic scenes.
+
+A fixed suite (scenes, seeds, budgets sized for 2 CPU cores) runs synth -> pose -> train (``fast``,
+fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error) and speed with the
+committed baselines in ``pipeline/bench_baseline.json``. Times are compared as ratios to a fixed
+reference workload run in the same invocation (the machine's speed drifts; ratios much less).
+Tolerances come from the run-to-run spread measured by ``bench-update`` (``--repeats``) with floors:
+a difference inside them is noise, not a regression. Exit status 1 on any regression.
+
+    python -m pipeline.bench [--update [--repeats 3]] [--out runs/bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+BASELINE = Path(__file__).with_name("bench_baseline.json")
+SUITE = [
+    # SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
+    {"scene": "default", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
+    {"scene": "glossy", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
+]
+# metric: (direction, floor of the tolerance). direction +1: higher is better.
+METRICS = {"psnr": (+1, 0.3), "ssim": (+1, 0.01), "pose_rot_deg": (-1, 0.15),
+           "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35)}
+RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio"}
+
+
+def reference_workload() -> float:
+    """Seconds for a fixed mix of the suite's kinds of work (matmuls, gathers, elementwise)."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(2048, 256, generator=g)
+    w = torch.randn(256, 256, generator=g)
+    table = torch.randn(1 << 18, 2, generator=g)
+    idx = torch.randint(0, 1 << 18, (1 << 20,), generator=g)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(40):
+            h = torch.relu(a @ w)
+            h = torch.relu(h @ w)
+        for _ in range(10):
+            table[idx].sum()
+            torch.exp(-torch.cumsum(torch.rand(1 << 20, generator=g), 0) * 1e-6).sum()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run_case(case: dict, out: Path) -> dict:
+    import dataclasses
+
+    from nerf import config as C
+    from nerf.trainer import train
+    from synth.dataset import RenderConfig, synthesize
+
+    from .eval import run_eval
+    from .pose import PoseConfig, run_pose
+
+    root = out / case["scene"]
+    t0 = time.perf_counter()
+    synthesize(case["scene"], root / "data", RenderConfig(res=case["res"], views=case["views"], spp=case["spp"],
+                                                          seed=case["seed"]), force=True)
+    synth_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
+    pose_s = time.perf_counter() - t0
+    cfg = C.get_preset("fast")
+    cfg = C.replace(cfg, train={"iters": case["steps"], "minutes": None, "seed": case["seed"], "val_every": 0,
+                                "ckpt_every": 0, "lr_decay_steps": case["steps"]}, data={"downscale": case["downscale"]})
+    cfg = dataclasses.replace(cfg, preset="fast")
+    import shutil
+
+    shutil.rmtree(root / "run", ignore_errors=True)
+    res = train(cfg, root / "data", root / "run")
+    m = run_eval(root / "run", root / "eval")
+    truth = (rep.get("truth") or {}).get("summary") or {}
+    return {"psnr": m["summary"]["psnr"], "ssim": m["summary"]["ssim"],
+            "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
+            "synth_s": synth_s, "pose_s": pose_s, "train_s": res.seconds, "render_s": m["summary"]["render_s_median"]}
+
+
+def run_suite(out: Path) -> dict:
+    ref = reference_workload()
+    cases = {}
+    for case in SUITE:
+        r = run_case(case, out)
+        for k in ("synth", "pose", "train", "render"):
+            r[f"{k}_ratio"] = r[f"{k}_s"] / ref
+        cases[case["scene"]] = r
+        print(f"  {case['scene']:8s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} pose {r['pose_rot_deg']:.3f} deg | "
+              f"synth {r['synth_s']:.1f} s pose {r['pose_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s",
+              flush=True)
+    ref_after = reference_workload()
+    return {"reference_s": ref, "reference_s_after": ref_after, "cases": cases}
+
+
+def tolerances(runs: list[dict]) -> dict:
+    """Per case and metric: max(3 x run-to-run standard deviation, floor)."""
+    tol = {}
+    for scene in runs[0]["cases"]:
+        tol[scene] = {}
+        for k, (_, floor) in METRICS.items():
+            vals = [r["cases"][scene][k] for r in runs if r["cases"][scene].get(k) is not None]
+            sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
+            spread = sd / statistics.mean(vals) if k in RATIO_KEYS and vals else sd
+            tol[scene][k] = max(3 * spread, floor)
+    return tol
+
+
+def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
+    lines = [f"{'case':8s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"]
+    failed = False
+    for scene, base in baseline["cases"].items():
+        now = current["cases"].get(scene)
+        if now is None:
+            lines.append(f"{scene:8s} missing from this run")
+            failed = True
+            continue
+        for k, (direction, _) in METRICS.items():
+            b, n = base.get(k), now.get(k)
+            if b is None or n is None:
+                continue
+            tol = baseline["tolerance"][scene][k]
+            delta = n - b
+            rel = delta / b if k in RATIO_KEYS else delta
+            worse = -direction * rel > tol
+            failed |= worse
+            shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
+            tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
+            lines.append(f"{scene:8s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
+    return lines, failed
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--update", action="store_true", help="rewrite the committed baselines")
+    p.add_argument("--repeats", type=int, default=3, help="suite runs for --update (noise measurement)")
+    p.add_argument("--out", default="runs/bench")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    from .fsutil import machine_info, write_json_atomic
+
+    if a.update:
+        runs = []
+        for i in range(a.repeats):
+            print(f"suite run {i + 1}/{a.repeats}", flush=True)
+            runs.append(run_suite(out))
+        cases = {s: {k: statistics.median([r["cases"][s][k] for r in runs if r["cases"][s].get(k) is not None])
+                     for k in runs[0]["cases"][s]} for s in runs[0]["cases"]}
+        base = {"suite": SUITE, "cases": cases, "tolerance": tolerances(runs), "repeats": a.repeats,
+                "spread": {s: {k: [r["cases"][s][k] for r in runs] for k in METRICS} for s in cases},
+                "machine": machine_info(), "reference_s": [r["reference_s"] for r in runs]}
+        write_json_atomic(BASELINE, base)
+        print(f"baselines written to {BASELINE}")
+        return 0
+    if not BASELINE.is_file():
+        print(f"no baselines at {BASELINE}; run `make bench-update` first", file=sys.stderr)
+        return 2
+    baseline = json.loads(BASELINE.read_text())
+    current = run_suite(out)
+    lines, failed = compare(current, baseline)
+    print("\n".join(lines))
+    write_json_atomic(out / "bench_result.json", {"current": current, "baseline": baseline, "failed": failed})
+    print("REGRESSION: see the rows above" if failed else "no regression")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
