@@ -10,9 +10,9 @@ cumulative sum minus its value at the ray's first sample, so no padding is neede
 
 Marching (in the normalised box, units of ``[-1, 1]^3``): uniform steps of ``dt`` between the
 ray's box entry and exit, jittered by one random offset per ray during training; samples in
-cells the occupancy grid marks empty are skipped. Early ray termination: a density-only pass
-without gradients finds where transmittance drops below ``early_stop_eps``; samples behind that
-are dropped before the full pass.
+cells the occupancy grid marks empty are skipped. Early ray termination (:func:`march_terminated`):
+rays advance a segment of steps at a time with a density-only pass without gradients; samples
+behind transmittance ``early_stop_eps`` are dropped and finished rays stop, before the full pass.
 """
 
 from __future__ import annotations
@@ -141,6 +141,31 @@ class Packed(NamedTuple):
     dt: Tensor  # [m] interval lengths
 
 
+def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
+                 k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t)`` of those in occupied cells."""
+    k = torch.arange(k0, k1, device=o.device, dtype=o.dtype)
+    t = near + (k[None] + u) * step  # [n, K]
+    valid = t < far
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    valid &= grid.query(x)
+    ray, kk = valid.nonzero(as_tuple=True)
+    return ray, kk + k0, t[ray, kk]
+
+
+def _packed(ray_ids: Tensor, t: Tensor, near: Tensor, far: Tensor, step: float) -> Packed:
+    # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
+    lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
+    hi = torch.minimum(t + 0.5 * step, far[ray_ids, 0])
+    return Packed(ray_ids, t, (hi - lo).clamp_min(0.0))
+
+
+def _jitter(n: int, device, generator, jitter: bool) -> Tensor:
+    if jitter:
+        return torch.rand((n, 1), generator=generator, device=device)
+    return torch.full((n, 1), 0.5, device=device)
+
+
 def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
           generator: torch.Generator | None, jitter: bool) -> Packed:
     """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``."""
@@ -150,18 +175,47 @@ def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, 
     if k_max == 0:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
-    u = torch.rand((n, 1), generator=generator, device=o.device) if jitter else torch.full((n, 1), 0.5, device=o.device)
-    k = torch.arange(k_max, device=o.device, dtype=o.dtype)
-    t = near + (k[None] + u) * step  # [n, K]
-    valid = t < far
-    x = o[:, None, :] + t[..., None] * d[:, None, :]
-    valid &= grid.query(x)
-    ray_ids, kk = valid.nonzero(as_tuple=True)
-    t_s = t[ray_ids, kk]
-    # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
-    lo = torch.maximum(t_s - 0.5 * step, near[ray_ids, 0])
-    hi = torch.minimum(t_s + 0.5 * step, far[ray_ids, 0])
-    return Packed(ray_ids, t_s, (hi - lo).clamp_min(0.0))
+    ray, _, t = _march_range(o, d, near, far, grid, step, _jitter(n, o.device, generator, jitter), 0, k_max)
+    return _packed(ray, t, near, far, step)
+
+
+@torch.no_grad()
+def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
+                     generator: torch.Generator | None, jitter: bool, density_fn, eps: float,
+                     segment: int = 32) -> Packed:
+    """Like :func:`march`, with early ray termination: rays advance ``segment`` steps at a time; a
+    density-only pass per segment carries each ray's optical depth forward, samples behind
+    transmittance ``eps`` are dropped and finished rays stop marching."""
+    n = o.shape[0]
+    span = (far - near).squeeze(-1)
+    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
+    u = _jitter(n, o.device, generator, jitter)
+    tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
+    active = torch.arange(n, device=o.device)
+    keep_ray, keep_k, keep_t = [], [], []
+    for k0 in range(0, k_max, segment):
+        if len(active) == 0:
+            break
+        ray, k, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
+        if len(t):
+            p = _packed(ray, t, near[active], far[active], step)
+            x = o[active][ray] + t[:, None] * d[active][ray]
+            tau = (density_fn(x) * p.dt).double().clamp(0.0, TAU_MAX)
+            seg_trans = packed_transmittance(tau, ray, len(active)).double()
+            trans = seg_trans * torch.exp(-tau_sum[active][ray])
+            ok = trans > eps
+            keep_ray.append(active[ray[ok]])
+            keep_k.append(k[ok])
+            keep_t.append(t[ok])
+            tau_sum.index_add_(0, active[ray], tau)
+        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
+        active = active[still]
+    if not keep_t:
+        e = torch.zeros(0, device=o.device)
+        return Packed(e.long(), e, e)
+    ray_ids, ks, ts = torch.cat(keep_ray), torch.cat(keep_k), torch.cat(keep_t)
+    order = torch.argsort(ray_ids * (k_max + 1) + ks)
+    return _packed(ray_ids[order], ts[order], near, far, step)
 
 
 def packed_transmittance(tau: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
@@ -216,15 +270,13 @@ class FastModel(nn.Module):
     def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
-        p = march(o, d, near, far, self.grid, self.step, generator, jitter=train and self.sampling.perturb)
         s = self.sampling
-        if len(p.t) and s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
-            with torch.no_grad():
-                x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
-                tau = self.field.density(x) * p.dt
-                trans = packed_transmittance(tau, p.ray_ids, n)
-                keep = trans > s.early_stop_eps
-            p = Packed(p.ray_ids[keep], p.t[keep], p.dt[keep])
+        jitter = train and s.perturb
+        if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
+            p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, self.field.density,
+                                 s.early_stop_eps)
+        else:
+            p = march(o, d, near, far, self.grid, self.step, generator, jitter)
         if self.bg_model is not None:
             bg = self.bg_model(d)
         else:
