@@ -225,12 +225,12 @@ def report_html(m: dict, has_plot: bool) -> str:
 <html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m['preset']))}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}td:first-child{{text-align:left}}
-figure{{display:inline-block;margin:6px}}img{{image-rendering:pixelated;max-width:100%}}.big{{font-size:1.3em}}</style></head>
+.stages td{{text-align:left}}figure{{display:inline-block;margin:6px}}img{{image-rendering:pixelated;max-width:100%}}.big{{font-size:1.3em}}</style></head>
 <body><h1>nerflab report</h1>
 <p class="big" id="summary">Test PSNR <b>{s['psnr']:.2f} dB</b>, SSIM <b>{s['ssim']:.3f}</b>, LPIPS {_fmt(s.get('lpips'))},
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
 trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
-<h2>Stages</h2><table><tr><th>stage</th><th>what</th><th>time</th></tr>{''.join(stage_rows)}</table>
+<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{''.join(stage_rows)}</table>
 <h2>Protocol</h2><ul>{proto}</ul>
 {'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
 <h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>

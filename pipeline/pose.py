@@ -58,8 +58,9 @@ class PoseConfig:
     min_registered: float = 0.9  # fail when fewer than this fraction of views register
     max_rotation_deg: float = 2.0  # a view is correct when its rotation error is below this ...
     max_centre_error: float = 0.05  # ... and its centre error below this fraction of the scene radius
-    aabb_percentile: float = 2.0  # sparse points outside these percentiles per axis are ignored
-    aabb_margin: float = 0.1  # the box grows by this fraction of its size per side
+    aabb_percentile: float = 1.0  # sparse points outside these percentiles per axis are ignored
+    aabb_margin: float = 0.25  # the box grows by this fraction of its size per side (sides that few
+    # cameras see carry few points: a tight box cut the bottom of the default blob, 19 dB on a low view)
 
 
 @dataclass
