@@ -26,7 +26,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update ablation test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -104,6 +104,12 @@ batch-%: venv
 	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES)
 batch: $(BATCH_TARGETS)
 	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
+
+# The paper's Table 2 ablation (PROTOCOL=cpu: < 2 h on 2 cores; QUICK=1: minutes; PROTOCOL=paper: a GPU's work).
+PROTOCOL ?= cpu
+ablation: venv
+	$(BIN)/nerflab ablation --out runs/ablation-$(if $(QUICK),quick,$(PROTOCOL)) --protocol $(PROTOCOL) $(if $(QUICK),--quick) \
+	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES))
 
 # Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
 bench: venv

@@ -22,7 +22,7 @@ class FieldConfig:
     skips: tuple[int, ...] = (4,)  # the encoded input is concatenated to the output of these layers
     pos_freqs: int = 10  # L for positions: frequencies 2^0 .. 2^(L-1)
     dir_freqs: int = 4  # L for view directions
-    positional_encoding: bool = True  # False: raw coordinates into the MLP (ablation row 2)
+    positional_encoding: bool = True  # False: raw coordinates into the MLP (ablation row 2; hashgrid: no grid)
     include_input: bool = True  # gamma(p) also carries p itself, as the reference code does
     view_dependence: bool = True  # False: colour from position features only (ablation row 3)
     color_width: int = 128  # hidden units of the colour head
@@ -41,7 +41,8 @@ class FieldConfig:
 class SamplingConfig:
     n_coarse: int = 64  # N_c stratified samples per ray
     n_fine: int = 128  # N_f extra samples from the coarse weights (hierarchical only)
-    hierarchical: bool = True  # False: a single network with n_coarse samples (ablation row 4)
+    hierarchical: bool = True  # False: a single network with n_coarse samples (ablation row 4);
+    # hashgrid: False keeps the occupancy grid all-occupied (no empty-space skipping)
     perturb: bool = True  # stratified jitter during training (rendering is always deterministic)
     # hashgrid only (nerf.fast): occupancy-grid ray marching
     march_steps: int = 512  # marching steps along the box diagonal (step = 2 sqrt(3) / march_steps)

@@ -43,16 +43,18 @@ class FastField(nn.Module):
     def __init__(self, cfg: FieldConfig, use_kernel: bool = True):
         super().__init__()
         self.cfg = cfg
+        # positional_encoding = False (the ablation's "no encoding"): raw coordinates into the MLP.
         self.grid = HashGrid(cfg.levels, cfg.features_per_level, cfg.log2_table_size, cfg.base_resolution,
-                             cfg.finest_resolution, use_kernel=use_kernel)
+                             cfg.finest_resolution, use_kernel=use_kernel) if cfg.positional_encoding else None
         h = cfg.hidden_width
         self.geo_dim = 15
-        self.density_net = nn.Sequential(nn.Linear(self.grid.n_out, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim))
+        n_in = self.grid.n_out if self.grid is not None else 3
+        self.density_net = nn.Sequential(nn.Linear(n_in, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim))
         d_in = self.geo_dim + (cfg.sh_degree**2 if cfg.view_dependence else 0)
         self.color_net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3))
 
     def _trunk(self, x: Tensor) -> Tensor:
-        return self.density_net(self.grid(x))
+        return self.density_net(self.grid(x) if self.grid is not None else x)
 
     def density(self, x: Tensor) -> Tensor:
         """``[n, 3] -> [n]`` density (per normalised unit length)."""
@@ -264,7 +266,8 @@ class FastModel(nn.Module):
     def before_step(self, step: int, generator: torch.Generator | None) -> None:
         """Occupancy-grid maintenance, called by the trainer before each step."""
         s = self.sampling
-        if s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
+        # hierarchical = False (the ablation's "no proposal sampling"): the grid stays all-occupied.
+        if s.hierarchical and s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
             self.grid.update(self.field.density, generator)
 
     def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:

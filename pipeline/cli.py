@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("tradeoff", help="measure test PSNR/SSIM against training and render time",
                        add_help=False)
     p.set_defaults(func=None)
+    p = sub.add_parser("ablation", help="the NeRF paper's ablation study (Table 2) on synth scenes",
+                       add_help=False)
+    p.set_defaults(func=None)
 
     from pipeline import pose_cli
 
@@ -59,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         from nerf.tradeoff import main as tradeoff_main
 
         return tradeoff_main(argv[1:])
+    if argv and argv[0] == "ablation":
+        from nerf.ablation import main as ablation_main
+
+        return ablation_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -141,3 +141,14 @@ def test_fast_model_gradients_reach_the_table():
     r.fine.rgb.sum().backward()
     assert m.field.grid.table.grad is not None and m.field.grid.table.grad.abs().sum() > 0
     assert torch.isfinite(m.field.grid.table.grad).all()
+
+
+def test_ablation_switches_on_the_fast_field():
+    cfg = C.get_preset("fast")
+    box = SceneBox((-1.0,) * 3, (1.0,) * 3)
+    no_enc = FastModel(C.replace(cfg, field={"positional_encoding": False}).field, cfg.sampling, box, (1.0, 1.0, 1.0))
+    assert no_enc.field.grid is None and no_enc.field.density_net[0].in_features == 3
+    no_occ = FastModel(cfg.field, C.replace(cfg, sampling={"hierarchical": False}).sampling, box, (1.0, 1.0, 1.0))
+    for step in range(0, 200, 16):
+        no_occ.before_step(step, None)
+    assert int(no_occ.grid.updates) == 0 and bool(no_occ.grid.occupied.all())

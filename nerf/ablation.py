@@ -1,0 +1,288 @@
+"""``nerflab ablation``: the NeRF paper's ablation study (Table 2) on built-in synth scenes.
+
+Rows (named as in the paper) switch the paper model's components through its config fields; the
+same nine rows run on the fast hash-grid field where a switch has an analogue:
+
+==========================  =============================  ======================================
+row                         paper model                    fast field analogue
+==========================  =============================  ======================================
+No PE, VD, H                no PE, no VD, no hierarchical   raw xyz input, no VD, no occupancy grid
+No Pos. Encoding            positional_encoding = False     raw xyz into the density MLP
+No View Dependence          view_dependence = False         colour MLP without directions
+No Hierarchical             one network, N_c + N_f samples  no occupancy grid (march every cell)
+Far Fewer Images            1/4 of the training images      same
+Fewer Images                1/2 of the training images      same
+Fewer Frequencies           L = 5                           finest resolution 2^5 = 32
+More Frequencies            L = 15                          finest resolution 4096
+Complete Model              L = 10, N_c = 64, N_f = 128     the fast preset (finest 512)
+==========================  =============================  ======================================
+
+Protocols: ``paper`` uses the paper's settings (8 x 256 MLP, 64 + 128 samples, 4096 rays, full-size
+images, 200k steps: a GPU's work). ``cpu`` scales image size, steps, batch and MLP width the same
+way for every row (4 x 128 MLP, N_c/N_f halved, 64 x 64 images, a fixed number of steps per row),
+so that the study finishes on 2 cores in under 2 hours (``--quick``: 32 x 32 images and fewer steps,
+minutes). The 100 / 50 / 25 training images of the paper become all / half / a quarter of the
+scene's training views. Noise: the complete model is trained with several seeds; a difference
+smaller than twice their standard deviation is reported as a tie.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from . import config as C
+
+PAPER_TABLE = [  # (row, PSNR, SSIM, LPIPS) from Mildenhall et al. 2020, Table 2 (Blender scenes)
+    ("No PE, VD, H", 26.67, 0.906, 0.136),
+    ("No Pos. Encoding", 28.77, 0.924, 0.108),
+    ("No View Dependence", 27.66, 0.925, 0.117),
+    ("No Hierarchical", 30.06, 0.938, 0.109),
+    ("Far Fewer Images", 27.78, 0.925, 0.107),
+    ("Fewer Images", 29.79, 0.940, 0.096),
+    ("Fewer Frequencies", 30.59, 0.944, 0.088),
+    ("More Frequencies", 30.81, 0.946, 0.096),
+    ("Complete Model", 31.01, 0.947, 0.081),
+]
+ROWS = [r[0] for r in PAPER_TABLE]
+
+PROTOCOLS = {
+    # res: synth resolution; downscale: training images = res / downscale; steps per row.
+    "cpu": {"res": 256, "downscale": 4, "views": 40, "steps": 800, "batch": 1024, "seeds": 3, "test_views": 4,
+            "scenes": ["default", "glossy"], "width": 128, "depth": 4, "n_coarse": 32, "n_fine": 64},
+    "quick": {"res": 128, "downscale": 4, "views": 40, "steps": 150, "batch": 512, "seeds": 2, "test_views": 2,
+              "scenes": ["default", "glossy"], "width": 64, "depth": 3, "n_coarse": 16, "n_fine": 32},
+    "paper": {"res": 800, "downscale": 1, "views": 200, "steps": 200_000, "batch": 4096, "seeds": 2, "test_views": 25,
+              "scenes": ["default", "glossy", "multi"], "width": 256, "depth": 8, "n_coarse": 64, "n_fine": 128},
+}
+
+
+def paper_row_config(row: str, p: dict, n_train: int) -> C.RunConfig:
+    base = C.get_preset("paper")
+    skips = (4,) if p["depth"] == 8 else (p["depth"] // 2,)
+    cfg = C.replace(base, field={"width": p["width"], "depth": p["depth"], "skips": skips,
+                                 "color_width": max(p["width"] // 2, 16)},
+                    sampling={"n_coarse": p["n_coarse"], "n_fine": p["n_fine"]},
+                    data={"downscale": p["downscale"]},
+                    train={"iters": p["steps"], "batch_rays": p["batch"], "lr_decay_steps": max(p["steps"], 1) * 2
+                           if p["steps"] < 200_000 else 500_000, "val_every": 0, "ckpt_every": 0, "precision": "auto"})
+    return _apply_row(cfg, row, n_train, fast=False)
+
+
+def fast_row_config(row: str, p: dict, n_train: int) -> C.RunConfig:
+    cfg = C.get_preset("fast")
+    cfg = dataclasses.replace(cfg, adaptive=False)
+    cfg = C.replace(cfg, data={"downscale": p["downscale"]},
+                    train={"iters": p["steps"], "batch_rays": max(p["batch"], 1024), "lr_decay_steps": p["steps"],
+                           "val_every": 0, "ckpt_every": 0})
+    return _apply_row(cfg, row, n_train, fast=True)
+
+
+def _apply_row(cfg: C.RunConfig, row: str, n_train: int, fast: bool) -> C.RunConfig:
+    f, s, d = {}, {}, {}
+    if row in ("No PE, VD, H", "No Pos. Encoding"):
+        f["positional_encoding"] = False
+    if row in ("No PE, VD, H", "No View Dependence"):
+        f["view_dependence"] = False
+    if row in ("No PE, VD, H", "No Hierarchical"):
+        s["hierarchical"] = False
+        if not fast:
+            s["n_coarse"] = cfg.sampling.n_coarse + cfg.sampling.n_fine
+    if row == "Far Fewer Images":
+        d["n_train_images"] = max(1, n_train // 4)
+    if row == "Fewer Images":
+        d["n_train_images"] = max(1, n_train // 2)
+    if row in ("Fewer Frequencies", "More Frequencies"):
+        L = 5 if row == "Fewer Frequencies" else 15
+        if fast:
+            f["finest_resolution"] = 2**L if L < 12 else 4096
+        else:
+            f["pos_freqs"] = L
+    return dataclasses.replace(C.replace(cfg, field=f, sampling=s, data=d), preset=f"ablation/{row}")
+
+
+def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
+    import shutil
+
+    from pipeline.evaluate import evaluate_run
+
+    from .trainer import train
+
+    shutil.rmtree(run_dir, ignore_errors=True)
+    cfg = C.replace(cfg, train={"seed": seed})
+    t0 = time.perf_counter()
+    res = train(cfg, data, run_dir)
+    ev = evaluate_run(run_dir, limit=n_test)
+    s = ev["summary"]
+    return {"psnr": s["psnr"], "ssim": s["ssim"], "train_s": res.seconds, "render_s": s["render_s_median"],
+            "steps": res.steps, "wall_s": time.perf_counter() - t0}
+
+
+def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),
+              log=print) -> dict:
+    from synth.dataset import RenderConfig, synthesize
+
+    p = dict(PROTOCOLS[protocol])
+    scenes = scenes or p["scenes"]
+    results = {"protocol": protocol, "settings": p, "scenes": scenes, "rows": ROWS, "models": {}, "noise": {}}
+    out.mkdir(parents=True, exist_ok=True)
+    datasets = {}
+    for scene in scenes:
+        ds = out / "data" / f"{scene}_{p['res']}"
+        synthesize(scene, ds, RenderConfig(res=p["res"], views=p["views"], spp=32, seed=0))
+        datasets[scene] = ds
+    for model in models:
+        make = paper_row_config if model == "paper" else fast_row_config
+        per = {row: {} for row in ROWS}
+        seeds_psnr = {}
+        for scene, ds in datasets.items():
+            n_train = len(json.loads((ds / "transforms.json").read_text())["train_filenames"])
+            for row in ROWS:
+                seeds = range(p["seeds"]) if row == "Complete Model" else range(1)
+                rs = []
+                for seed in seeds:
+                    r = _train_eval(make(row, p, n_train), ds, out / "runs" / model / scene / row.replace(" ", "_").replace(",", "")
+                                    / f"seed{seed}", p["test_views"], seed)
+                    rs.append(r)
+                    log(f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
+                        f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s")
+                per[row][scene] = {"psnr": rs[0]["psnr"], "ssim": rs[0]["ssim"], "train_s": rs[0]["train_s"],
+                                   "render_s": rs[0]["render_s"], "seeds": rs}
+                if row == "Complete Model":
+                    seeds_psnr[scene] = [x["psnr"] for x in rs]
+                results["models"][model] = per
+                _save(out, results)
+        noise = statistics.mean(statistics.stdev(v) for v in seeds_psnr.values()) if all(len(v) > 1 for v in seeds_psnr.values()) else 0.0
+        results["noise"][model] = {"psnr_std_over_seeds": noise, "per_scene": seeds_psnr}
+        for row in ROWS:
+            vals = per[row]
+            per[row]["mean"] = {k: statistics.mean(v[k] for sc, v in vals.items() if sc in datasets)
+                                for k in ("psnr", "ssim", "train_s", "render_s")}
+        results["orderings"] = results.get("orderings", {})
+        results["orderings"][model] = orderings({row: per[row]["mean"]["psnr"] for row in ROWS}, noise)
+        _save(out, results)
+    (out / "table.md").write_text(markdown(results))
+    _plot(results, out / "ablation.png")
+    _save(out, results)
+    return results
+
+
+def _save(out: Path, results: dict) -> None:
+    from pipeline.fsutil import write_json_atomic
+
+    write_json_atomic(out / "results.json", results)
+
+
+def _cmp(a: float, b: float, noise: float) -> str:
+    tie = max(2 * noise, 0.1)
+    return "tie" if abs(a - b) < tie else ("holds" if a > b else "does not hold")
+
+
+def orderings(psnr: dict, noise: float) -> list[dict]:
+    """The paper's orderings checked on our numbers (``holds`` / ``does not hold`` / ``tie``)."""
+    full = psnr["Complete Model"]
+    others = {r: v for r, v in psnr.items() if r != "Complete Model"}
+    best_other = max(others, key=others.get)
+    single = {r: psnr[r] for r in ("No Pos. Encoding", "No View Dependence", "No Hierarchical")}
+    worst_single = min(single, key=single.get)
+    out = [
+        {"claim": "the complete model is best", "verdict": _cmp(full, others[best_other], noise),
+         "detail": f"complete {full:.2f} vs best other ({best_other}) {others[best_other]:.2f}"},
+        {"claim": "removing positional encoding costs most of the single removals",
+         "verdict": "holds" if worst_single == "No Pos. Encoding" and _cmp(min(v for r, v in single.items() if r != worst_single),
+                                                                          single[worst_single], noise) == "holds"
+         else ("tie" if _cmp(single["No Pos. Encoding"], min(single.values()), noise) == "tie" else "does not hold"),
+         "detail": ", ".join(f"{r} {v:.2f}" for r, v in single.items())},
+        {"claim": "removing PE, VD and H together is worst", "verdict": _cmp(min(v for r, v in psnr.items() if r != "No PE, VD, H"),
+                                                                              psnr["No PE, VD, H"], noise),
+         "detail": f"No PE, VD, H {psnr['No PE, VD, H']:.2f}"},
+        {"claim": "fewer images cost more than fewer frequencies (25 images < L = 5)",
+         "verdict": _cmp(psnr["Fewer Frequencies"], psnr["Far Fewer Images"], noise),
+         "detail": f"Far Fewer Images {psnr['Far Fewer Images']:.2f} vs Fewer Frequencies {psnr['Fewer Frequencies']:.2f}"},
+        {"claim": "50 images beat 25 images", "verdict": _cmp(psnr["Fewer Images"], psnr["Far Fewer Images"], noise),
+         "detail": f"{psnr['Fewer Images']:.2f} vs {psnr['Far Fewer Images']:.2f}"},
+        {"claim": "view dependence helps (glossy materials in the set)",
+         "verdict": _cmp(full, psnr["No View Dependence"], noise),
+         "detail": f"complete {full:.2f} vs no VD {psnr['No View Dependence']:.2f}"},
+    ]
+    return out
+
+
+def markdown(results: dict) -> str:
+    p = results["settings"]
+    lines = [f"Protocol `{results['protocol']}`: scenes {', '.join(results['scenes'])}; {p['res'] // p['downscale']}^2 images, "
+             f"{p['steps']} steps of {p['batch']} rays per row, paper MLP {p['depth']}x{p['width']}, "
+             f"N_c={p['n_coarse']}, N_f={p['n_fine']}; metrics sRGB over the white background, "
+             f"{p['test_views']} test views per scene; LPIPS: absent (no weights shipped).", ""]
+    models = results["models"]
+    head = "| row | paper PSNR | paper SSIM | paper LPIPS |"
+    sep = "|---|---|---|---|"
+    for m in models:
+        head += f" {m} PSNR | {m} SSIM | {m} train s | {m} render s |"
+        sep += "---|---|---|---|"
+    lines += [head, sep]
+    for i, (row, ps, ss, lp) in enumerate(PAPER_TABLE, 1):
+        line = f"| {i}) {row} | {ps:.2f} | {ss:.3f} | {lp:.3f} |"
+        for m, per in models.items():
+            mean = per[row].get("mean")
+            line += (f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | {mean['render_s']:.2f} |"
+                     if mean else " | | | |")
+        lines.append(line)
+    for m, noise in results.get("noise", {}).items():
+        lines.append(f"\nNoise ({m}): PSNR standard deviation over seeds of the complete model "
+                     f"{noise['psnr_std_over_seeds']:.3f} dB; differences below max(2 std, 0.1 dB) are ties.")
+    for m, ords in results.get("orderings", {}).items():
+        lines.append(f"\nOrderings of the paper on our protocol ({m}):")
+        for o in ords:
+            lines.append(f"- {o['claim']}: **{o['verdict']}** ({o['detail']})")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    x = np.arange(len(ROWS))
+    fig, ax = plt.subplots(figsize=(12, 4.5))
+    ax.plot(x, [r[1] for r in PAPER_TABLE], "k*-", label="paper (Blender, GPU)")
+    for m, per in results["models"].items():
+        if all(per[r].get("mean") for r in ROWS):
+            ax.plot(x, [per[r]["mean"]["psnr"] for r in ROWS], "o-", label=f"nerflab {m} ({results['protocol']})")
+    ax.set_xticks(x, ROWS, rotation=25, ha="right")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="nerflab ablation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--protocol", choices=["cpu", "paper"], default="cpu")
+    ap.add_argument("--quick", action="store_true", help="a small CPU protocol (minutes)")
+    ap.add_argument("--scenes", help="comma-separated built-in scenes (default: default,glossy)")
+    ap.add_argument("--models", default="paper,fast", help="paper, fast or both (default)")
+    a = ap.parse_args(argv)
+    protocol = "quick" if a.quick else a.protocol
+    import logging
+
+    logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
+    res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(",")),
+                    log=lambda s: print(s, flush=True))
+    print((Path(a.out) / "table.md").read_text())
+    return 0 if res["models"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+from nerf import ablation
+from nerf import config as C
+
+
+def test_rows_map_to_the_paper_switches():
+    p = ablation.PROTOCOLS["quick"]
+    cfg = {r: ablation.paper_row_config(r, p, 28) for r in ablation.ROWS}
+    full = cfg["Complete Model"]
+    assert full.field.positional_encoding and full.field.view_dependence and full.sampling.hierarchical
+    assert not cfg["No Pos. Encoding"].field.positional_encoding
+    assert not cfg["No View Dependence"].field.view_dependence
+    nh = cfg["No Hierarchical"].sampling
+    assert not nh.hierarchical and nh.n_coarse == full.sampling.n_coarse + full.sampling.n_fine
+    a = cfg["No PE, VD, H"]
+    assert not (a.field.positional_encoding or a.field.view_dependence or a.sampling.hierarchical)
+    assert cfg["Far Fewer Images"].data.n_train_images == 7 and cfg["Fewer Images"].data.n_train_images == 14
+    assert cfg["Fewer Frequencies"].field.pos_freqs == 5 and cfg["More Frequencies"].field.pos_freqs == 15
+    # The same budget for every row.
+    assert len({(c.train.iters, c.train.batch_rays, c.data.downscale) for c in cfg.values()}) == 1
+    fast = {r: ablation.fast_row_config(r, p, 28) for r in ablation.ROWS}
+    assert fast["Fewer Frequencies"].field.finest_resolution == 32
+    assert not fast["No Hierarchical"].sampling.hierarchical
+
+
+def test_orderings_call_ties_within_noise():
+    psnr = {r: 25.0 for r in ablation.ROWS}
+    psnr["Complete Model"] = 25.05
+    o = {x["claim"]: x["verdict"] for x in ablation.orderings(psnr, noise=0.2)}
+    assert o["the complete model is best"] == "tie"
+    psnr["Complete Model"] = 27.0
+    psnr["Far Fewer Images"] = 22.0
+    o = {x["claim"]: x["verdict"] for x in ablation.orderings(psnr, noise=0.2)}
+    assert o["the complete model is best"] == "holds"
+    assert o["fewer images cost more than fewer frequencies (25 images < L = 5)"] == "holds"
+    assert C.get_preset("paper").field.pos_freqs == 10
