@@ -97,6 +97,11 @@ class RunConfig:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
 
+# Optimiser and rendering settings shared by the hash-grid presets (Instant NGP's Adam: lr 1e-2,
+# beta2 0.99, eps 1e-15); fp32 because their tiny MLPs gain nothing from bf16 here.
+_HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, precision="fp32", chunk_rays=8192,
+                       val_max_side=256)
+
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
     # 64 coarse + 128 fine samples, 4096 rays per batch in the paper (1024 here by default).
@@ -115,9 +120,8 @@ PRESETS: dict[str, RunConfig] = {
         field=FieldConfig(kind="hashgrid", levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
                           finest_resolution=512, hidden_width=32, sh_degree=3),
         sampling=SamplingConfig(march_steps=384, occupancy_resolution=64),
-        train=TrainConfig(iters=1500, batch_rays=2048, lr=1e-2, lr_final=1e-3, lr_decay_steps=1500, adam_eps=1e-15,
-                          adam_beta2=0.99, precision="fp32", val_every=500, ckpt_every=500, chunk_rays=8192,
-                          val_max_side=256),
+        train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
+                          **_HASHGRID_TRAIN),
     ),
     # More levels, a larger table and finer marching: slower, more accurate.
     "balanced": RunConfig(
@@ -126,9 +130,8 @@ PRESETS: dict[str, RunConfig] = {
         field=FieldConfig(kind="hashgrid", levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
                           finest_resolution=1024, hidden_width=64, sh_degree=4),
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128),
-        train=TrainConfig(iters=5000, batch_rays=4096, lr=1e-2, lr_final=1e-3, lr_decay_steps=5000, adam_eps=1e-15,
-                          adam_beta2=0.99, precision="fp32", val_every=1000, ckpt_every=1000, chunk_rays=8192,
-                          val_max_side=256),
+        train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
+                          **_HASHGRID_TRAIN),
     ),
 }
 
