@@ -86,7 +86,8 @@ $(OUT)/pose/meta.json: $(OUT)/data/meta.json
 
 $(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
 	@if [ -d $(OUT)/nerf-$(TAG)/checkpoints ]; then resume=--resume; fi; \
-	  $(BIN)/nerflab train $(TRAIN_DATA) --out $(OUT)/nerf-$(TAG) --preset $(PRESET) -q $$resume
+	  $(BIN)/nerflab train $(TRAIN_DATA) --out $(OUT)/nerf-$(TAG) --preset $(PRESET) -q $$resume \
+	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES))
 
 $(OUT)/eval-$(TAG)/metrics.json: $(OUT)/nerf-$(TAG)/checkpoints/final.pt
 	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG)
@@ -101,7 +102,7 @@ BATCH_OUT ?= runs/batch
 BATCH_TARGETS := $(foreach s,$(SCENES),$(foreach p,$(PRESETS),batch-$(s)-$(p)))
 batch-%: venv
 	$(MAKE) --no-print-directory pipeline SCENE=$(word 1,$(subst -, ,$*)) PRESET=$(subst $(word 1,$(subst -, ,$*))-,,$*) \
-	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES)
+	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES) ITERS=$(ITERS) MINUTES=$(MINUTES)
 batch: $(BATCH_TARGETS)
 	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
 
