@@ -151,3 +151,28 @@ def test_config_round_trip():
         assert C.from_dict(C.to_dict(cfg)) == cfg
     with pytest.raises(ValueError, match="unknown preset"):
         C.get_preset("nope")
+
+
+def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
+    fast = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+                     sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
+                               "occupancy_warmup": 2},
+                     train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
+    full = train(fast, default_tiny, tmp_path / "full")
+
+    class Killed(Exception):
+        pass
+
+    def kill(step, total, res, elapsed):
+        if step == 6:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(fast, default_tiny, tmp_path / "resumed", progress=kill)
+    resumed = train(fast, default_tiny, tmp_path / "resumed", resume=True)
+    a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys() and "grid.occupied" in a
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert resumed.final_loss == full.final_loss
