@@ -73,6 +73,8 @@ class TrainConfig:
     lr: float = 5e-4  # Adam learning rate at step 0
     lr_final: float = 5e-5  # ... decaying exponentially to this at ``lr_decay_steps``
     lr_decay_steps: int = 500_000
+    lr_schedule: Literal["steps", "time"] = "steps"  # time: decay over the ``minutes`` budget instead of
+    # ``lr_decay_steps`` (a wall-clock-budgeted run ends at lr_final; not bit-for-bit reproducible)
     adam_eps: float = 1e-7
     adam_beta2: float = 0.999
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units

@@ -48,7 +48,7 @@ PLANS = {
 }
 
 
-def make_config(name: str, budgets: list[float]) -> C.RunConfig:
+def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> C.RunConfig:
     base, adaptive, over = SWEEP[name]
     cfg = C.get_preset(base)
     cfg = C.replace(cfg, preset=name, **{k: v for k, v in over.items()})
@@ -56,16 +56,16 @@ def make_config(name: str, budgets: list[float]) -> C.RunConfig:
 
     cfg = dataclasses.replace(cfg, adaptive=adaptive)
     return C.replace(cfg, train={"minutes": max(budgets) / 60.0, "iters": 10**9, "ckpt_at_seconds": tuple(budgets),
-                                 "val_every": 0, "ckpt_every": 0, "lr_decay_steps": max(cfg.train.lr_decay_steps, 1)})
+                                 "val_every": 0, "ckpt_every": 0, "lr_schedule": lr_schedule})
 
 
-def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: int) -> dict:
+def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: int, lr_schedule: str = "steps") -> dict:
     """Train one configuration and score its checkpoints (runs in its own process)."""
     from pipeline.evaluate import evaluate_run
 
     from .trainer import train
 
-    cfg = make_config(name, budgets)
+    cfg = make_config(name, budgets, lr_schedule)
     t0 = time.perf_counter()
     res = train(cfg, data_dir, run_dir)
     wall = time.perf_counter() - t0
@@ -129,7 +129,7 @@ def _table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int) -> dict:
+def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps") -> dict:
     import torch
 
     from pipeline.fsutil import machine_info, write_json_atomic
@@ -151,7 +151,7 @@ def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int) -> dict
 
                 shutil.rmtree(run_dir)
             args = [sys.executable, "-m", "nerf.tradeoff", "--one", name, str(data), str(run_dir),
-                    ",".join(map(str, budgets)), str(n_test)]
+                    ",".join(map(str, budgets)), str(n_test), lr_schedule]
             p = subprocess.run(args, capture_output=True, text=True)
             if p.returncode != 0:
                 print(f"{scene}/{name}: failed\n{p.stderr[-2000:]}", file=sys.stderr)
@@ -178,11 +178,14 @@ def main(argv=None) -> int:
     p.add_argument("--res", type=int, default=200, help="image size (default 200)")
     p.add_argument("--configs", help="comma-separated subset of configurations")
     p.add_argument("--test-views", type=int, default=4, help="test views scored per checkpoint")
-    p.add_argument("--one", nargs=5, help=argparse.SUPPRESS)
+    p.add_argument("--lr-schedule", choices=["steps", "time"], default="steps",
+                   help="time: each configuration's learning rate decays over its largest budget")
+    p.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.one:
-        name, data, run_dir, budgets, n_test = a.one
-        print(json.dumps(one(name, data, run_dir, [float(b) for b in budgets.split(",")], int(n_test))))
+        name, data, run_dir, budgets, n_test, *rest = a.one
+        sched = rest[0] if rest else "steps"
+        print(json.dumps(one(name, data, run_dir, [float(b) for b in budgets.split(",")], int(n_test), sched)))
         return 0
     plan = dict(PLANS["quick" if a.quick else "default"])
     if a.configs:
@@ -192,7 +195,7 @@ def main(argv=None) -> int:
             print(f"unknown configurations {unknown}; choose from {sorted(SWEEP)}", file=sys.stderr)
             return 2
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
-    results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views)
+    results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
     print((Path(a.out) / "table.md").read_text())
     return 0 if any(c["rows"] for s in results["scenes"].values() for c in s) else 1
 

@@ -102,9 +102,14 @@ def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
     return make_model(cfg, data.box, data.background)
 
 
-def lr_at(step: int, t: C.TrainConfig) -> float:
-    """Exponential decay from ``lr`` to ``lr_final`` at ``lr_decay_steps`` (the paper's schedule)."""
-    return t.lr * (t.lr_final / t.lr) ** (step / t.lr_decay_steps)
+def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
+    """Exponential decay from ``lr`` to ``lr_final`` at ``lr_decay_steps`` (the paper's schedule), or at the
+    end of the ``minutes`` budget with ``lr_schedule = "time"`` (``seconds``: training time so far)."""
+    if t.lr_schedule == "time" and t.minutes and seconds is not None:
+        frac = min(seconds / (t.minutes * 60.0), 1.0)
+    else:
+        frac = step / t.lr_decay_steps
+    return t.lr * (t.lr_final / t.lr) ** frac
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -346,7 +351,7 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         if hasattr(model, "before_step"):
             model.before_step(step, gen)
         idx = torch.randint(0, n_pool, (t.batch_rays,), generator=gen, device=device)
-        last = train_step(model, opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], gen, lr_at(step, t), autocast)
+        last = train_step(model, opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], gen, lr_at(step, t, clock()), autocast)
         step += 1
         window_rays += t.batch_rays
         if step % t.log_every == 0 or step == t.iters:
