@@ -220,6 +220,45 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     return _packed(ray_ids[order], ts[order], near, far, step)
 
 
+@torch.no_grad()
+def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, field,
+                      eps: float, segment: int = 32) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the full field is
+    evaluated once per sample, colour/opacity/depth accumulate per ray and a ray stops when its
+    transmittance falls below ``eps``. Returns ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1],
+    samples evaluated)``; the result equals compositing the same samples with :func:`packed_composite`."""
+    n = o.shape[0]
+    span = (far - near).squeeze(-1)
+    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
+    u = torch.full((n, 1), 0.5, device=o.device)
+    tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
+    rgb = torch.zeros(n, 3, device=o.device)
+    acc = torch.zeros(n, 1, device=o.device)
+    dep = torch.zeros(n, 1, device=o.device)
+    active = torch.arange(n, device=o.device)
+    count = 0
+    for k0 in range(0, k_max, segment):
+        if len(active) == 0:
+            break
+        ray, _, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
+        if len(t):
+            p = _packed(ray, t, near[active], far[active], step)
+            gid = active[ray]
+            out = field(o[gid] + t[:, None] * d[gid], d[gid])
+            sigma = torch.nan_to_num(out.sigma[:, 0], nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
+            tau = (sigma * p.dt).double().clamp(0.0, TAU_MAX)
+            trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
+            w = (trans * -torch.expm1(-tau)).float()
+            acc.index_add_(0, gid, w[:, None])
+            rgb.index_add_(0, gid, w[:, None] * out.rgb.float())
+            dep.index_add_(0, gid, (w * t)[:, None])
+            tau_sum.index_add_(0, gid, tau)
+            count += len(t)
+        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
+        active = active[still]
+    return rgb, acc, dep, count
+
+
 def packed_transmittance(tau: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
     """Per-sample ``T_i = exp(-sum_{j<i, same ray} tau_j)`` for packed samples sorted by ray."""
     tau64 = tau.double().clamp(0.0, TAU_MAX)
@@ -275,6 +314,13 @@ class FastModel(nn.Module):
         n = o.shape[0]
         s = self.sampling
         jitter = train and s.perturb
+        if not train and not torch.is_grad_enabled():
+            bg = self.bg_model(d) if self.bg_model is not None else (self.background if self.has_background else None)
+            rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, self.field, s.early_stop_eps)
+            if bg is not None:
+                rgb = rgb + (1.0 - acc) * bg
+            depth = torch.where(acc > 1e-6, dep / acc.clamp_min(1e-6), torch.zeros_like(acc))
+            return RenderResult(_world(Composite(rgb, acc, depth, dep), self.box), None, count / max(n, 1))
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
             p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, self.field.density,
                                  s.early_stop_eps)

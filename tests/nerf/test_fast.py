@@ -152,3 +152,22 @@ def test_ablation_switches_on_the_fast_field():
     for step in range(0, 200, 16):
         no_occ.before_step(step, None)
     assert int(no_occ.grid.updates) == 0 and bool(no_occ.grid.occupied.all())
+
+
+def test_one_pass_rendering_equals_packed_compositing():
+    """The gradient-free renderer (one field evaluation per sample) equals the training-path compositing."""
+    field = SphereField()
+    g = torch.Generator().manual_seed(3)
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(300, 3)
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    m = _fast_model(field, early_stop=1e-4)
+    m.grid.update(field.density, g)
+    with torch.no_grad():
+        fast = m(RayBatch(o, d), train=False)
+    with torch.enable_grad():
+        ref = m(RayBatch(o, d), train=False)  # grad mode: march, terminate, composite packed samples
+    # The one-pass renderer also keeps the samples of a ray's last segment behind termination, whose
+    # transmittance is below early_stop_eps = 1e-4: the two agree to about that.
+    torch.testing.assert_close(fast.fine.rgb, ref.fine.rgb.detach(), atol=3e-4, rtol=0)
+    torch.testing.assert_close(fast.fine.opacity, ref.fine.opacity.detach(), atol=3e-4, rtol=0)
+    torch.testing.assert_close(fast.fine.depth, ref.fine.depth.detach(), atol=1e-3, rtol=0)
