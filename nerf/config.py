@@ -107,15 +107,18 @@ _HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, 
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
     # 64 coarse + 128 fine samples, 4096 rays per batch in the paper (1024 here by default).
+    # Measured as above: 4.3 s/step (bf16), 15.3 dB after 60 s; the paper trains 1e5-3e5 steps (GPU).
     "paper": RunConfig(preset="paper"),
     # The same model, sized for CPU runs: 4x128 trunk, 32 + 64 samples, a short schedule.
+    # Measured as above: 0.37 s/step (bf16), 19.9 / 21.3 dB after 60 / 240 s, ~7 s per view.
     "paper-small": RunConfig(
         preset="paper-small",
         field=FieldConfig(depth=4, width=128, skips=(2,), color_width=64),
         sampling=SamplingConfig(n_coarse=32, n_fine=64),
         train=TrainConfig(iters=3000, lr_decay_steps=6000, val_every=250, ckpt_every=500),
     ),
-    # Hash grid + occupancy grid, sized for 2 CPU cores: a couple of minutes on the default scene.
+    # Hash grid + occupancy grid, sized for 2 CPU cores. Measured (make tradeoff, default scene, 200x200,
+    # 2 cores): 0.15 s/step, test PSNR 25.7 / 27.8 / 29.4 dB after 30 / 60 / 120 s, ~1 s per rendered view.
     "fast": RunConfig(
         preset="fast",
         adaptive=True,
@@ -125,7 +128,8 @@ PRESETS: dict[str, RunConfig] = {
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
     ),
-    # More levels, a larger table and finer marching: slower, more accurate.
+    # More levels, a larger table and finer marching: slower per step; overtakes fast only after minutes.
+    # Measured as above: 0.74 s/step, 21.9 / 23.0 / 28.1 dB after 60 / 120 / 240 s, ~3 s per view.
     "balanced": RunConfig(
         preset="balanced",
         adaptive=True,
