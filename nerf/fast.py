@@ -181,6 +181,24 @@ def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, 
     return _packed(ray, t, near, far, step)
 
 
+def _segments(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
+              tau_sum: Tensor, eps: float, segment: int):
+    """Yield ``(active rays, ray, k, t, packed)`` per segment of ``segment`` steps. The caller adds each
+    segment's optical depth into ``tau_sum``; rays whose transmittance fell below ``eps`` (or that left
+    the box) are dropped before the next segment."""
+    span = (far - near).squeeze(-1)
+    k_max = int(math.ceil(float(span.max()) / step)) if len(o) else 0
+    active = torch.arange(len(o), device=o.device)
+    for k0 in range(0, k_max, segment):
+        if len(active) == 0:
+            return
+        ray, k, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
+        if len(t):
+            yield active, ray, k, t, _packed(ray, t, near[active], far[active], step)
+        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
+        active = active[still]
+
+
 @torch.no_grad()
 def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
                      generator: torch.Generator | None, jitter: bool, density_fn, eps: float,
@@ -189,34 +207,23 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     density-only pass per segment carries each ray's optical depth forward, samples behind
     transmittance ``eps`` are dropped and finished rays stop marching."""
     n = o.shape[0]
-    span = (far - near).squeeze(-1)
-    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
     u = _jitter(n, o.device, generator, jitter)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
-    active = torch.arange(n, device=o.device)
     keep_ray, keep_k, keep_t = [], [], []
-    for k0 in range(0, k_max, segment):
-        if len(active) == 0:
-            break
-        ray, k, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
-        if len(t):
-            p = _packed(ray, t, near[active], far[active], step)
-            x = o[active][ray] + t[:, None] * d[active][ray]
-            tau = (density_fn(x) * p.dt).double().clamp(0.0, TAU_MAX)
-            seg_trans = packed_transmittance(tau, ray, len(active)).double()
-            trans = seg_trans * torch.exp(-tau_sum[active][ray])
-            ok = trans > eps
-            keep_ray.append(active[ray[ok]])
-            keep_k.append(k[ok])
-            keep_t.append(t[ok])
-            tau_sum.index_add_(0, active[ray], tau)
-        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
-        active = active[still]
+    for active, ray, k, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
+        gid = active[ray]
+        tau = (density_fn(o[gid] + t[:, None] * d[gid]) * p.dt).double().clamp(0.0, TAU_MAX)
+        trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
+        ok = trans > eps
+        keep_ray.append(gid[ok])
+        keep_k.append(k[ok])
+        keep_t.append(t[ok])
+        tau_sum.index_add_(0, gid, tau)
     if not keep_t:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
     ray_ids, ks, ts = torch.cat(keep_ray), torch.cat(keep_k), torch.cat(keep_t)
-    order = torch.argsort(ray_ids * (k_max + 1) + ks)
+    order = torch.argsort(ray_ids * (int(ks.max()) + 1) + ks)
     return _packed(ray_ids[order], ts[order], near, far, step)
 
 
@@ -228,34 +235,24 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
     transmittance falls below ``eps``. Returns ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1],
     samples evaluated)``; the result equals compositing the same samples with :func:`packed_composite`."""
     n = o.shape[0]
-    span = (far - near).squeeze(-1)
-    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
     u = torch.full((n, 1), 0.5, device=o.device)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
     rgb = torch.zeros(n, 3, device=o.device)
     acc = torch.zeros(n, 1, device=o.device)
     dep = torch.zeros(n, 1, device=o.device)
-    active = torch.arange(n, device=o.device)
     count = 0
-    for k0 in range(0, k_max, segment):
-        if len(active) == 0:
-            break
-        ray, _, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
-        if len(t):
-            p = _packed(ray, t, near[active], far[active], step)
-            gid = active[ray]
-            out = field(o[gid] + t[:, None] * d[gid], d[gid])
-            sigma = torch.nan_to_num(out.sigma[:, 0], nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
-            tau = (sigma * p.dt).double().clamp(0.0, TAU_MAX)
-            trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
-            w = (trans * -torch.expm1(-tau)).float()
-            acc.index_add_(0, gid, w[:, None])
-            rgb.index_add_(0, gid, w[:, None] * out.rgb.float())
-            dep.index_add_(0, gid, (w * t)[:, None])
-            tau_sum.index_add_(0, gid, tau)
-            count += len(t)
-        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
-        active = active[still]
+    for active, ray, _, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
+        gid = active[ray]
+        out = field(o[gid] + t[:, None] * d[gid], d[gid])
+        sigma = torch.nan_to_num(out.sigma[:, 0], nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
+        tau = (sigma * p.dt).double().clamp(0.0, TAU_MAX)
+        trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
+        w = (trans * -torch.expm1(-tau)).float()
+        acc.index_add_(0, gid, w[:, None])
+        rgb.index_add_(0, gid, w[:, None] * out.rgb.float())
+        dep.index_add_(0, gid, (w * t)[:, None])
+        tau_sum.index_add_(0, gid, tau)
+        count += len(t)
     return rgb, acc, dep, count
 
 
