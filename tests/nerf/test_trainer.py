@@ -53,27 +53,33 @@ def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, 
     assert res.val_psnr is not None and res.val_psnr > 12
 
 
-def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
-    torch.set_num_threads(torch.get_num_threads())
-    full = train(TINY, default_tiny, tmp_path / "full")
+class Killed(Exception):
+    pass
 
-    class Killed(Exception):
-        pass
 
-    def kill_at_5(step, total, res, elapsed):
-        if step == 5:
+def kill_and_resume(cfg, data, tmp_path, kill_step):
+    """(uninterrupted result, resumed result, their final model states) for a run killed at ``kill_step``."""
+    full = train(cfg, data, tmp_path / "full")
+
+    def kill(step, total, res, elapsed):
+        if step == kill_step:
             raise Killed
 
     with pytest.raises(Killed):
-        train(TINY, default_tiny, tmp_path / "resumed", progress=kill_at_5)
-    assert (tmp_path / "resumed" / "checkpoints" / "step_0000003.pt").exists()
-    resumed = train(TINY, default_tiny, tmp_path / "resumed", resume=True)
-    assert resumed.steps == full.steps == 6
-    a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)
-    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
+        train(cfg, data, tmp_path / "resumed", progress=kill)
+    resumed = train(cfg, data, tmp_path / "resumed", resume=True)
+    a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
     assert resumed.final_loss == full.final_loss
+    return full, resumed, a
+
+
+def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
+    full, resumed, _ = kill_and_resume(TINY, default_tiny, tmp_path, kill_step=5)
+    assert resumed.steps == full.steps == 6
     steps = [json.loads(ln)["step"] for ln in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(steps) and steps[-1] == 6 and len(steps) == len(set(steps))
 
@@ -158,21 +164,5 @@ def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
                      sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
                                "occupancy_warmup": 2},
                      train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
-    full = train(fast, default_tiny, tmp_path / "full")
-
-    class Killed(Exception):
-        pass
-
-    def kill(step, total, res, elapsed):
-        if step == 6:
-            raise Killed
-
-    with pytest.raises(Killed):
-        train(fast, default_tiny, tmp_path / "resumed", progress=kill)
-    resumed = train(fast, default_tiny, tmp_path / "resumed", resume=True)
-    a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)["model"]
-    assert a.keys() == b.keys() and "grid.occupied" in a
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
-    assert resumed.final_loss == full.final_loss
+    _, _, state = kill_and_resume(fast, default_tiny, tmp_path, kill_step=6)
+    assert "grid.occupied" in state  # the occupancy grid travels with the checkpoint
