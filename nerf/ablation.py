@@ -220,10 +220,10 @@ def markdown(results: dict) -> str:
              f"N_c={p['n_coarse']}, N_f={p['n_fine']}; metrics sRGB over the white background, "
              f"{p['test_views']} test views per scene; LPIPS: absent (no weights shipped).", ""]
     models = results["models"]
-    head = "| row | paper PSNR | paper SSIM | paper LPIPS |"
+    head = "| row | published PSNR | published SSIM | published LPIPS |"
     sep = "|---|---|---|---|"
     for m in models:
-        head += f" {m} PSNR | {m} SSIM | {m} train s | {m} render s |"
+        head += f" nerflab {m} PSNR | SSIM | train s | render s |"
         sep += "---|---|---|---|"
     lines += [head, sep]
     for i, (row, ps, ss, lp) in enumerate(PAPER_TABLE, 1):
