@@ -123,11 +123,11 @@ def save_checkpoint(path: Path, state: dict) -> None:
 def latest_checkpoint(run_dir: Path) -> Path | None:
     d = run_dir / "checkpoints"
     final = d / "final.pt"
-    steps = sorted(d.glob("step_*.pt"))
-    cands = ([final] if final.exists() else []) + steps
-    if not cands:
-        return None
-    return max(cands, key=lambda p: torch.load(p, map_location="cpu", weights_only=False)["step"])
+    # Periodic checkpoints carry their step in the name; only final.pt has to be opened to read its step.
+    steps = {p: int(p.stem.split("_")[1]) for p in d.glob("step_*.pt")}
+    if final.exists():
+        steps[final] = torch.load(final, map_location="cpu", weights_only=False)["step"]
+    return max(steps, key=steps.get) if steps else None
 
 
 def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None):
