@@ -108,9 +108,11 @@ batch: $(BATCH_TARGETS)
 
 # The paper's Table 2 ablation (PROTOCOL=cpu: < 2 h on 2 cores; QUICK=1: minutes; PROTOCOL=paper: a GPU's work).
 PROTOCOL ?= cpu
+comma := ,
+space := $(subst ,, )
 ablation: venv
 	$(BIN)/nerflab ablation --out runs/ablation-$(if $(QUICK),quick,$(PROTOCOL)) --protocol $(PROTOCOL) $(if $(QUICK),--quick) \
-	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES))
+	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES),$(if $(filter command line environment,$(origin SCENES)),--scenes $(subst $(space),$(comma),$(strip $(SCENES)))))
 
 # Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
 bench: venv

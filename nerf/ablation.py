@@ -113,14 +113,29 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
 
     from .trainer import train
 
-    shutil.rmtree(run_dir, ignore_errors=True)
+    from pipeline.fsutil import fingerprint, write_json_atomic
+
     cfg = C.replace(cfg, train={"seed": seed})
+    # A finished row is kept (with the fingerprint of its config, data and test count), so an
+    # interrupted study resumes where it stopped instead of retraining every row.
+    done = run_dir / "ablation_row.json"
+    key = fingerprint({"config": dataclasses.asdict(cfg), "data": str(data), "n_test": n_test})
+    if done.exists():
+        try:
+            prev = json.loads(done.read_text())
+            if prev.get("key") == key:
+                return prev["result"]
+        except (json.JSONDecodeError, KeyError):
+            pass
+    shutil.rmtree(run_dir, ignore_errors=True)
     t0 = time.perf_counter()
     res = train(cfg, data, run_dir)
     ev = evaluate_run(run_dir, limit=n_test)
     s = ev["summary"]
-    return {"psnr": s["psnr"], "ssim": s["ssim"], "train_s": res.seconds, "render_s": s["render_s_median"],
-            "steps": res.steps, "wall_s": time.perf_counter() - t0}
+    result = {"psnr": s["psnr"], "ssim": s["ssim"], "train_s": res.seconds, "render_s": s["render_s_median"],
+              "steps": res.steps, "wall_s": time.perf_counter() - t0}
+    write_json_atomic(done, {"key": key, "result": result})
+    return result
 
 
 def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),

@@ -33,3 +33,28 @@ def test_orderings_call_ties_within_noise():
     assert o["the complete model is best"] == "holds"
     assert o["fewer images cost more than fewer frequencies (25 images < L = 5)"] == "holds"
     assert C.get_preset("paper").field.pos_freqs == 10
+
+
+def test_tiny_study_writes_table_and_resumes(tmp_path, monkeypatch):
+    """A two-row-budget study end to end: Markdown + JSON written; a rerun reuses finished rows."""
+    import json
+
+    tiny = {"res": 32, "downscale": 2, "views": 12, "steps": 3, "batch": 64, "seeds": 2, "test_views": 1,
+            "scenes": ["sphere"], "width": 16, "depth": 2, "n_coarse": 4, "n_fine": 4}
+    monkeypatch.setitem(ablation.PROTOCOLS, "tiny", tiny)
+    res = ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
+    table = (tmp_path / "table.md").read_text()
+    for row in ablation.ROWS:
+        assert row in table
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert set(saved["models"]["paper"]) == set(ablation.ROWS)
+    assert len(saved["models"]["paper"]["Complete Model"]["sphere"]["seeds"]) == 2
+
+    import nerf.trainer
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished row was retrained")
+
+    monkeypatch.setattr(nerf.trainer, "train", no_training)
+    again = ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
+    assert again["models"]["paper"]["Complete Model"]["mean"] == res["models"]["paper"]["Complete Model"]["mean"]
