@@ -248,6 +248,15 @@ def markdown(results: dict) -> str:
             line += (f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | {mean['render_s']:.2f} |"
                      if mean else " | | | |")
         lines.append(line)
+    for m, per in models.items():
+        scenes = [sc for sc in results["scenes"] if all(sc in per[r] for r in ROWS)]
+        if len(scenes) < 2:
+            continue
+        lines += ["", f"Per scene ({m}, PSNR / SSIM):", "",
+                  "| row | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        for row in ROWS:
+            lines.append(f"| {row} | " + " | ".join(f"{per[row][sc]['psnr']:.2f} / {per[row][sc]['ssim']:.3f}"
+                                                     for sc in scenes) + " |")
     for m, noise in results.get("noise", {}).items():
         lines.append(f"\nNoise ({m}): PSNR standard deviation over seeds of the complete model "
                      f"{noise['psnr_std_over_seeds']:.3f} dB; differences below max(2 std, 0.1 dB) are ties.")
