@@ -62,6 +62,10 @@ PROTOCOLS = {
 }
 
 
+class AblationError(ValueError):
+    """A bad argument to the study (reported before any training)."""
+
+
 def paper_row_config(row: str, p: dict, n_train: int) -> C.RunConfig:
     base = C.get_preset("paper")
     skips = (4,) if p["depth"] == 8 else (p["depth"] // 2,)
@@ -142,8 +146,16 @@ def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=
               log=print) -> dict:
     from synth.dataset import RenderConfig, synthesize
 
+    from synth.scene import get_scene
+
     p = dict(PROTOCOLS[protocol])
     scenes = scenes or p["scenes"]
+    # Check every argument before the first hour of training, not when the study reaches it.
+    bad = [m for m in models if m not in ("paper", "fast")]
+    if bad:
+        raise AblationError(f"unknown model(s) {', '.join(bad)}: choose paper and/or fast")
+    for scene in scenes:
+        get_scene(scene)
     results = {"protocol": protocol, "settings": p, "scenes": scenes, "rows": ROWS, "models": {}, "noise": {}}
     out.mkdir(parents=True, exist_ok=True)
     datasets = {}
@@ -302,8 +314,14 @@ def main(argv=None) -> int:
     import logging
 
     logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
-    res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(",")),
-                    log=lambda s: print(s, flush=True))
+    from synth.scene import SceneError
+
+    try:
+        res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None,
+                        tuple(a.models.split(",")), log=lambda s: print(s, flush=True))
+    except (SceneError, AblationError) as e:
+        print(f"nerflab ablation: {e}", file=sys.stderr)
+        return 2
     print((Path(a.out) / "table.md").read_text())
     return 0 if res["models"] else 1
 

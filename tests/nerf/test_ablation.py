@@ -58,3 +58,11 @@ def test_tiny_study_writes_table_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(nerf.trainer, "train", no_training)
     again = ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
     assert again["models"]["paper"]["Complete Model"]["mean"] == res["models"]["paper"]["Complete Model"]["mean"]
+
+
+def test_bad_arguments_fail_before_any_work(tmp_path, capsys):
+    assert ablation.main(["--quick", "--out", str(tmp_path / "a"), "--scenes", "default,nope"]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert ablation.main(["--quick", "--out", str(tmp_path / "b"), "--models", "paper,instant"]) == 2
+    assert "instant" in capsys.readouterr().err
+    assert not (tmp_path / "a" / "data").exists() and not (tmp_path / "b" / "data").exists()
