@@ -192,6 +192,11 @@ def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=
                                 for k in ("psnr", "ssim", "train_s", "render_s")}
         results["orderings"] = results.get("orderings", {})
         results["orderings"][model] = orderings({row: per[row]["mean"]["psnr"] for row in ROWS}, noise)
+        # Per scene too: view dependence can only pay on the glossy scene, and a mean hides that.
+        results.setdefault("orderings_per_scene", {})[model] = {
+            sc: orderings({row: per[row][sc]["psnr"] for row in ROWS},
+                          statistics.stdev(seeds_psnr[sc]) if len(seeds_psnr[sc]) > 1 else 0.0)
+            for sc in datasets}
         _save(out, results)
     (out / "table.md").write_text(markdown(results))
     _plot(results, out / "ablation.png")
@@ -276,6 +281,14 @@ def markdown(results: dict) -> str:
         lines.append(f"\nOrderings of the paper on our protocol ({m}):")
         for o in ords:
             lines.append(f"- {o['claim']}: **{o['verdict']}** ({o['detail']})")
+    for m, by_scene in results.get("orderings_per_scene", {}).items():
+        scenes = list(by_scene)
+        if len(scenes) < 2:
+            continue
+        lines += ["", f"The same orderings per scene ({m}; ties from that scene's seed noise):", "",
+                  "| claim | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        for i, o in enumerate(by_scene[scenes[0]]):
+            lines.append(f"| {o['claim']} | " + " | ".join(by_scene[sc][i]["verdict"] for sc in scenes) + " |")
     return "\n".join(lines) + "\n"
 
 
