@@ -106,7 +106,7 @@ batch-%: venv
 batch: $(BATCH_TARGETS)
 	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
 
-# The paper's Table 2 ablation (PROTOCOL=cpu: < 2 h on 2 cores; QUICK=1: minutes; PROTOCOL=paper: a GPU's work).
+# The paper's Table 2 ablation (PROTOCOL=cpu: about 2 h on 2 cores; QUICK=1: minutes; PROTOCOL=paper: a GPU's work).
 PROTOCOL ?= cpu
 comma := ,
 space := $(subst ,, )
