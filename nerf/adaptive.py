@@ -119,6 +119,10 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
         out.append(Decision("pos_freqs", L, f"highest frequency 2^(L-1) cycles per box half-side at most the "
                                             f"Nyquist limit of {n_max} footprints per side"))
     vd, why = view_dependence(data)
+    if not cfg.field.view_dependence:
+        # The rule only removes what a scene does not need; it never overrides a config (or a
+        # --no-view-dependence flag) that switched view dependence off.
+        vd, why = False, "off in the configuration (the rule does not switch it back on)"
     field["view_dependence"] = vd
     out.append(Decision("view_dependence", vd, why))
     bg, why = background(data)

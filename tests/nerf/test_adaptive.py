@@ -17,6 +17,11 @@ def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_
     d.meta = dict(d.meta, view_dependent=True, view_dependent_materials=["lacquer"])
     cfg, _ = adaptive.decide(C.get_preset("fast"), d)
     assert cfg.field.view_dependence is True
+    # A config (or --no-view-dependence) that switched it off stays off on a glossy scene.
+    off = C.replace(C.get_preset("fast"), field={"view_dependence": False})
+    cfg, dec = adaptive.decide(off, d)
+    assert cfg.field.view_dependence is False
+    assert "configuration" in next(x.reason for x in dec if x.name == "view_dependence")
     d.meta = {}
     assert adaptive.view_dependence(d)[0] is True  # unknown (a capture): keep it on
 
