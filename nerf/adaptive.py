@@ -16,7 +16,8 @@ meta.json.
 * sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4 finest
   cells, between 32 and 128 per side.
 * view dependence: on when the synth meta says a material is view-dependent; for captures without
-  that knowledge, on (the safe default) unless measured otherwise.
+  that knowledge, on (the safe default) unless measured otherwise. A configuration (or the
+  ``--no-view-dependence`` flag) that turned it off is never turned back on.
 * background: transparent renders composite over a fixed colour; a visible environment (no
   transparent pixels in the training images) gets a learned background model.
 """
