@@ -36,6 +36,8 @@ import sys
 import time
 from pathlib import Path
 
+from pipeline.fsutil import fingerprint, write_json_atomic, write_text_atomic
+
 from . import config as C
 
 PAPER_TABLE = [  # (row, PSNR, SSIM, LPIPS) from Mildenhall et al. 2020, Table 2 (Blender scenes)
@@ -117,13 +119,13 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
 
     from .trainer import train
 
-    from pipeline.fsutil import fingerprint, write_json_atomic
-
     cfg = C.replace(cfg, train={"seed": seed})
-    # A finished row is kept (with the fingerprint of its config, data and test count), so an
-    # interrupted study resumes where it stopped instead of retraining every row.
+    # A finished row is kept (with the fingerprint of its config, dataset and test count), so an
+    # interrupted study resumes where it stopped instead of retraining every row; a re-rendered
+    # dataset (new synth fingerprint) retrains it.
     done = run_dir / "ablation_row.json"
-    key = fingerprint({"config": dataclasses.asdict(cfg), "data": str(data), "n_test": n_test})
+    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
+    key = fingerprint({"config": dataclasses.asdict(cfg), "data": data_fp, "n_test": n_test})
     if done.exists():
         try:
             prev = json.loads(done.read_text())
@@ -198,15 +200,13 @@ def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=
                           statistics.stdev(seeds_psnr[sc]) if len(seeds_psnr[sc]) > 1 else 0.0)
             for sc in datasets}
         _save(out, results)
-    (out / "table.md").write_text(markdown(results))
+    write_text_atomic(out / "table.md", markdown(results))
     _plot(results, out / "ablation.png")
     _save(out, results)
     return results
 
 
 def _save(out: Path, results: dict) -> None:
-    from pipeline.fsutil import write_json_atomic
-
     write_json_atomic(out / "results.json", results)
 
 

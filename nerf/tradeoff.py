@@ -132,7 +132,7 @@ def _table(results: dict) -> str:
 def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps") -> dict:
     import torch
 
-    from pipeline.fsutil import machine_info, write_json_atomic
+    from pipeline.fsutil import machine_info, write_json_atomic, write_text_atomic
     from synth.dataset import RenderConfig, synthesize
 
     from . import kernels
@@ -163,7 +163,7 @@ def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sche
                   f"PSNR {best.get('psnr', float('nan')):.2f} dB after {best.get('train_s', 0):.0f} s, "
                   f"render {best.get('render_s', float('nan')):.2f} s/img, peak {r['peak_rss_mb']:.0f} MB", flush=True)
             write_json_atomic(out / "results.json", results)
-    (out / "table.md").write_text(_table(results))
+    write_text_atomic(out / "table.md", _table(results))
     _plot(results, out / "tradeoff.png")
     write_json_atomic(out / "results.json", results)
     return results

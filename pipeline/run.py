@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+from .fsutil import write_json_atomic, write_text_atomic
 
 
 def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
@@ -77,15 +80,16 @@ def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
     out = Path(out or root)
     out.mkdir(parents=True, exist_ok=True)
     if rows:
-        with open(out / "summary.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-    (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+        write_text_atomic(out / "summary.csv", buf.getvalue())
+    write_json_atomic(out / "summary.json", rows)
     keys = list(rows[0]) if rows else ["run"]
     md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     md += ["| " + " | ".join("" if r[k] is None else str(r[k]) for k in keys) + " |" for r in rows]
-    (out / "summary.md").write_text("\n".join(md) + "\n")
+    write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
     return rows
 
 

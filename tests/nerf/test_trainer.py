@@ -57,8 +57,9 @@ class Killed(Exception):
     pass
 
 
-def kill_and_resume(cfg, data, tmp_path, kill_step):
-    """(uninterrupted result, resumed result, their final model states) for a run killed at ``kill_step``."""
+def kill_and_resume(cfg, data, tmp_path, kill_step, expect_checkpoint):
+    """(uninterrupted result, resumed result, their final model states) for a run killed at ``kill_step``;
+    ``expect_checkpoint`` must exist when the run is killed (the one the resume starts from)."""
     full = train(cfg, data, tmp_path / "full")
 
     def kill(step, total, res, elapsed):
@@ -67,6 +68,7 @@ def kill_and_resume(cfg, data, tmp_path, kill_step):
 
     with pytest.raises(Killed):
         train(cfg, data, tmp_path / "resumed", progress=kill)
+    assert (tmp_path / "resumed" / "checkpoints" / expect_checkpoint).exists()
     resumed = train(cfg, data, tmp_path / "resumed", resume=True)
     a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)["model"]
@@ -78,7 +80,8 @@ def kill_and_resume(cfg, data, tmp_path, kill_step):
 
 
 def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
-    full, resumed, _ = kill_and_resume(TINY, default_tiny, tmp_path, kill_step=5)
+    full, resumed, _ = kill_and_resume(TINY, default_tiny, tmp_path, kill_step=5,
+                                      expect_checkpoint="step_0000003.pt")
     assert resumed.steps == full.steps == 6
     steps = [json.loads(ln)["step"] for ln in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(steps) and steps[-1] == 6 and len(steps) == len(set(steps))
@@ -164,5 +167,5 @@ def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
                      sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
                                "occupancy_warmup": 2},
                      train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
-    _, _, state = kill_and_resume(fast, default_tiny, tmp_path, kill_step=6)
+    _, _, state = kill_and_resume(fast, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt")
     assert "grid.occupied" in state  # the occupancy grid travels with the checkpoint
