@@ -24,8 +24,12 @@ import time
 import torch
 from torch import nn
 
+from pipeline.core.fsutil import machine_info, write_json_atomic
+
 from .config import get_preset
 from .fields import FieldOutput, NerfMLP
+from .renderer import NerfModel, RayBatch, SceneBox, render_image_rays
+from .trainer import autocast_factory, train_step
 
 
 class StraightforwardMLP(NerfMLP):
@@ -53,8 +57,6 @@ VARIANTS = {"paper": get_preset("paper"),
 
 
 def _model(variant: str, impl: str):
-    from .renderer import NerfModel, SceneBox
-
     cfg = VARIANTS[variant]
     cls = StraightforwardMLP if impl == "straightforward" else NerfMLP
     torch.manual_seed(0)
@@ -62,8 +64,6 @@ def _model(variant: str, impl: str):
 
 
 def _rays(n: int, seed: int = 0):
-    from .renderer import RayBatch
-
     g = torch.Generator()
     g.manual_seed(seed)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(n, 3).contiguous()
@@ -73,8 +73,6 @@ def _rays(n: int, seed: int = 0):
 
 def one(variant: str, impl: str, precision: str, n_rays: int, steps: int, render_sides: list[int]) -> dict:
     """Time ``steps`` training steps (after one warm-up) and renders; runs in its own process."""
-    from .renderer import render_image_rays
-    from .trainer import autocast_factory, train_step
 
     dev = torch.device("cpu")
     model = _model(variant, impl)
@@ -150,7 +148,6 @@ def main(argv=None) -> int:
         v, impl, prec, n, steps, sides = a.one
         print(json.dumps(one(v, impl, prec, int(n), int(steps), [int(s) for s in sides.split(",") if s])))
         return 0
-    from pipeline.fsutil import machine_info
 
     m = machine_info()
     print(f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
@@ -163,8 +160,6 @@ def main(argv=None) -> int:
     for line in summarise(rows):
         print(line)
     if a.json:
-        from pipeline.fsutil import write_json_atomic
-
         write_json_atomic(a.json, {"machine": m, "rows": rows})
     return 0
 

@@ -6,6 +6,9 @@ import argparse
 import sys
 
 from . import config as C
+from .data import DatasetError
+from .render import render_run
+from .trainer import NonFiniteError, RunDirError, train
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,9 +63,6 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
 def run_train(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .data import DatasetError
-    from .trainer import NonFiniteError, RunDirError, train
-
     try:
         cfg = config_from_args(a)
     except ValueError as e:
@@ -105,10 +105,6 @@ def add_render_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_render(a: argparse.Namespace) -> int:
     from tqdm import tqdm
-
-    from .data import DatasetError
-    from .render import render_run
-    from .trainer import RunDirError
 
     bar = None if a.quiet else tqdm(desc="render", unit="view")
 

@@ -16,7 +16,7 @@ linear colour, and the image is composited over the background colour *in linear
 renders, as NeRF-synthetic is used) and black otherwise, unless ``DataConfig.background`` says
 otherwise; the model composites its prediction with the same rule (``nerf.volume.composite``).
 
-Poses are OpenGL camera-to-world matrices (``pipeline.conventions``).
+Poses are OpenGL camera-to-world matrices (``pipeline.core.conventions``).
 
 Scene box: the dataset's AABB (nerflab datasets) grown by ``box_padding``. Datasets without one
 (Blender) give ``near``/``far`` instead (keys in the JSON, else Blender's documented 2 and 6); the
@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.conventions import Pinhole, pixel_rays_opengl
-from synth.imageio import linear_from_srgb, read_png
+from pipeline.core.conventions import Pinhole, pixel_rays_opengl
+from pipeline.core.imageio import linear_from_srgb, read_png
 
 from .config import DataConfig
 from .renderer import SceneBox

@@ -19,6 +19,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from . import kernels
+
 PRIMES = (1, 2654435761, 805459861)
 
 
@@ -84,8 +86,6 @@ class HashGrid(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         if self.use_kernel:
-            from . import kernels
-
             if kernels.available(x.device):
                 return kernels.hash_encode(x, self.table, self.resolutions)
         return hash_encode_reference(x, self.table, self.resolutions)

@@ -27,7 +27,7 @@ from .config import FieldConfig, SamplingConfig
 from .encodings import HashGrid, sh_encode
 from .fields import FieldOutput
 from .renderer import RayBatch, RenderResult, SceneBox, normalise_rays
-from .volume import Composite, SIGMA_MAX
+from .volume import SIGMA_MAX, Composite
 
 TAU_MAX = 1e4  # per-sample optical depth cap before the float64 cumulative sum (alpha is 1 anyway)
 

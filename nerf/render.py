@@ -17,9 +17,9 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.conventions import Pinhole, look_at_opengl
-from pipeline.fsutil import atomic_directory, write_json_atomic
-from synth import imageio
+from pipeline.core import imageio
+from pipeline.core.conventions import Pinhole, look_at_opengl
+from pipeline.core.fsutil import atomic_directory, write_json_atomic
 
 from .data import load_dataset
 from .trainer import autocast_factory, load_run, render_view, resolve_precision

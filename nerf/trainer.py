@@ -27,13 +27,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from pipeline.conventions import Pinhole
-from pipeline.fsutil import machine_info, package_versions, write_json_atomic
+from pipeline.core.conventions import Pinhole
+from pipeline.core.fsutil import machine_info, package_versions, write_json_atomic
 
 from . import config as C
+from .adaptive import decide, decisions_to_json
 from .data import SceneData, Views, _downscale, load_dataset, ray_pool, view_rays
+from .fast import FastModel
 from .fields import make_field
-from .renderer import NerfModel, RayBatch, render_image_rays
+from .renderer import NerfModel, RayBatch, SceneBox, render_image_rays
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +92,6 @@ def autocast_factory(precision: str, device: torch.device) -> Callable | None:
 def make_model(cfg: C.RunConfig, box, background) -> torch.nn.Module:
     """The model a config describes (paper MLP with coarse/fine networks, or the fast hash grid)."""
     if cfg.field.kind == "hashgrid":
-        from .fast import FastModel
-
         return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned")
     coarse = make_field(cfg.field)
     fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
@@ -145,7 +145,6 @@ def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.
         raise RunDirError(f"{run_dir}: no checkpoint in {run_dir / 'checkpoints'}; train first")
     ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     data_stub = ckpt["scene"]
-    from .renderer import SceneBox
 
     box = SceneBox(tuple(data_stub["box_lo"]), tuple(data_stub["box_hi"]))
     model = make_model(cfg, box, data_stub["background"])
@@ -258,8 +257,6 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
     decisions = []
     if cfg.adaptive:
-        from .adaptive import decide, decisions_to_json
-
         cfg, dec = decide(cfg, data)
         decisions = decisions_to_json(dec)
         for d in dec:

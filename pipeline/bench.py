@@ -19,6 +19,14 @@ import sys
 import time
 from pathlib import Path
 
+from nerf import config as C
+from nerf.trainer import train
+from synth.dataset import RenderConfig, synthesize
+
+from .core.fsutil import machine_info, write_json_atomic
+from .eval import run_eval
+from .pose import PoseConfig, run_pose
+
 BASELINE = Path(__file__).with_name("bench_baseline.json")
 SUITE = [
     # SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
@@ -55,13 +63,6 @@ def reference_workload() -> float:
 
 def run_case(case: dict, out: Path) -> dict:
     import dataclasses
-
-    from nerf import config as C
-    from nerf.trainer import train
-    from synth.dataset import RenderConfig, synthesize
-
-    from .eval import run_eval
-    from .pose import PoseConfig, run_pose
 
     root = out / case["scene"]
     t0 = time.perf_counter()
@@ -146,7 +147,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/bench")
     a = p.parse_args(argv)
     out = Path(a.out)
-    from .fsutil import machine_info, write_json_atomic
 
     if a.update:
         runs = []

@@ -6,6 +6,14 @@ import argparse
 import logging
 import sys
 
+from nerf import cli as nerf_cli
+from pipeline import eval_cli
+from pipeline import run as run_mod
+from pipeline.pose import cli as pose_cli
+from pipeline.studies.ablation import main as ablation_main
+from pipeline.studies.tradeoff import main as tradeoff_main
+from synth import cli as synth_cli
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="nerflab", description="Multi-view capture-to-NeRF pipeline.")
@@ -13,14 +21,10 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    from synth import cli as synth_cli
-
     p = sub.add_parser("synth", help="render a ground-truth multi-view dataset with Mitsuba 3",
                        description=synth_cli.__doc__)
     synth_cli.add_arguments(p)
     p.set_defaults(func=synth_cli.run)
-
-    from nerf import cli as nerf_cli
 
     p = sub.add_parser("train", help="train a NeRF on a dataset directory", description=nerf_cli.__doc__)
     nerf_cli.add_train_arguments(p)
@@ -36,21 +40,15 @@ def main(argv: list[str] | None = None) -> int:
                        add_help=False)
     p.set_defaults(func=None)
 
-    from pipeline import pose_cli
-
     p = sub.add_parser("pose", help="recover camera poses with COLMAP and score them against the truth",
                        description=pose_cli.__doc__)
     pose_cli.add_arguments(p)
     p.set_defaults(func=pose_cli.run)
 
-    from pipeline import eval_cli
-
     p = sub.add_parser("eval", help="score novel views against held-out ground truth; write a report",
                        description=eval_cli.__doc__)
     eval_cli.add_arguments(p)
     p.set_defaults(func=eval_cli.run)
-
-    from pipeline import run as run_mod
 
     p = sub.add_parser("run", help="synth -> pose -> train -> eval, skipping steps that are up to date",
                        description=run_mod.__doc__)
@@ -59,12 +57,9 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "tradeoff":  # its own parser (it re-invokes itself per configuration)
-        from nerf.tradeoff import main as tradeoff_main
 
         return tradeoff_main(argv[1:])
     if argv and argv[0] == "ablation":
-        from nerf.ablation import main as ablation_main
-
         return ablation_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

@@ -26,8 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .fsutil import atomic_directory, machine_info, package_versions, write_json_atomic
-from .sim3 import Sim3
+from nerf.trainer import RunDirError
+from pipeline.core import imageio
+
+from .core.fsutil import atomic_directory, machine_info, package_versions, write_json_atomic
+from .core.sim3 import Sim3
+from .evaluate import PROTOCOL, evaluate_run
 
 EVAL_FORMAT = 1
 
@@ -104,9 +108,6 @@ def side_by_side(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
              limit: int | None = None, tradeoff_png: str | Path | None = None) -> dict:
     """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring)."""
-    from nerf.trainer import RunDirError
-
-    from .evaluate import PROTOCOL, evaluate_run
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     meta = _read(run_dir / "meta.json")
@@ -131,7 +132,6 @@ def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | No
     except RunDirError as e:
         raise EvalError(str(e)) from e
     eval_s = time.perf_counter() - t0
-    from synth import imageio
 
     with atomic_directory(out_dir) as tmp:
         (tmp / "views").mkdir()

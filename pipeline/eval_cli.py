@@ -5,6 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from nerf.data import DatasetError
+
+from .core.metrics import MetricError
+from .eval import EvalError, run_eval
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
@@ -16,11 +21,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
-    from nerf.data import DatasetError
-
-    from .eval import EvalError, run_eval
-    from .metrics import MetricError
-
     try:
         m = run_eval(a.run_dir, a.out, data_dir=a.data, lpips=a.lpips, limit=a.limit, tradeoff_png=a.tradeoff_png)
     except (EvalError, DatasetError, MetricError, ValueError, FileNotFoundError) as e:

@@ -3,7 +3,7 @@ trade-off and benchmark scripts.
 
 Protocol: each test camera is rendered at the dataset's (downscaled) resolution; prediction and
 truth are composited over the run's background with the training rule and sRGB-encoded; PSNR and
-SSIM follow :mod:`pipeline.metrics`. Depth (z along the optical axis, where the rendered opacity is
+SSIM follow :mod:`pipeline.core.metrics`. Depth (z along the optical axis, where the rendered opacity is
 >= 0.5) is compared with synth's exact depth inside the true mask; opacity with the true mask (IoU).
 """
 
@@ -14,9 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from synth.imageio import srgb_from_linear
+from nerf.data import load_dataset
+from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
+from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
+from pipeline.core.imageio import srgb_from_linear
 
-from . import metrics
+from .core import metrics
 
 PROTOCOL = {
     "colour_space": "sRGB (IEC 61966-2-1) of linear RGB clipped to [0, 1]",
@@ -31,12 +34,9 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
                  split: str = "test", limit: int | None = None, keep_images: bool = False, pose_map=None) -> dict:
     """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``.
 
-    ``pose_map``: a :class:`pipeline.sim3.Sim3` taking the truth's cameras into the model's frame
+    ``pose_map``: a :class:`pipeline.core.sim3.Sim3` taking the truth's cameras into the model's frame
     (a model trained on recovered poses); predicted depths are mapped back to the truth's units.
     """
-    from nerf.data import load_dataset
-    from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
-    from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
 
     cfg, model, ckpt, meta = load_run(run_dir, checkpoint)
     data_root = Path(data_dir or meta["data_dir"])

@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .fsutil import write_json_atomic, write_text_atomic
+from .core.fsutil import write_json_atomic, write_text_atomic
 
 
 def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:

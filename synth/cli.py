@@ -6,12 +6,13 @@ import argparse
 import logging
 import sys
 
+from tqdm import tqdm
+
+from .dataset import RenderConfig, prepare, render_dataset
 from .scene import BUILTIN_SCENES, SceneError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .dataset import RenderConfig
-
     d = RenderConfig()
     p.add_argument("--scene", default="default",
                    help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: default)")
@@ -27,10 +28,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from .dataset import RenderConfig, prepare, render_dataset
-
     if args.list_scenes:
         for name, fn in BUILTIN_SCENES.items():
             print(f"{name:12s} {(fn.__doc__ or '').strip()}")

@@ -26,10 +26,12 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.conventions import Pinhole
-from pipeline.fsutil import atomic_directory, fingerprint, package_versions, sha256_file, write_json_atomic
+from pipeline.core import imageio
+from pipeline.core.conventions import Pinhole
+from pipeline.core.fsutil import atomic_directory, fingerprint, package_versions, sha256_file, write_json_atomic
 
-from . import geometry, imageio
+from . import geometry
+from . import mitsuba_render as mr
 from .rig import camera_poses, split_views
 from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
 from .textures import make_texture, sky_envmap
@@ -177,8 +179,6 @@ def frame_name(i: int) -> str:
 
 def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
     """Write the world-space meshes as PLY into ``mesh_dir`` and load the Mitsuba scene."""
-    from . import mitsuba_render as mr
-
     p = prepared
     plys = []
     for i, mesh in enumerate(p.meshes):
@@ -193,8 +193,6 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
 def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
                    progress: Callable[[int, int], None] | None = None) -> SynthResult:
     """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout)."""
-    from . import mitsuba_render as mr
-
     out_dir = Path(out_dir)
     p = prepared
     if not force and is_up_to_date(out_dir, p.fingerprint):

@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.conventions import Pinhole, mitsuba_from_opengl
+from pipeline.core.conventions import Pinhole, mitsuba_from_opengl
 
 from .scene import EnvironmentSpec, LightSpec, MaterialSpec, SceneSpec
 from .variant import VariantChoice, choose_variant

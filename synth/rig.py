@@ -1,6 +1,6 @@
 """Camera rigs (where the cameras are) and train/val/test splits.
 
-All poses are camera-to-world matrices in the OpenGL convention (:mod:`pipeline.conventions`);
+All poses are camera-to-world matrices in the OpenGL convention (:mod:`pipeline.core.conventions`);
 the world is +Z up unless the rig's ``up`` says otherwise.
 """
 
@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from pipeline.conventions import look_at_opengl
+from pipeline.core.conventions import look_at_opengl
 
 from .scene import CameraSpec, SceneError, SplitSpec
 

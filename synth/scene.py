@@ -20,17 +20,22 @@ silently ignored would render the wrong scene). Example (TOML)::
     radius = 3.5
     fov_deg = 40.0
 
-World frame: right-handed, +Z up (see :mod:`pipeline.conventions`).
+World frame: right-handed, +Z up (see :mod:`pipeline.core.conventions`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
+import sys
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser from PyPI
+    import tomli as tomllib
 
 Vec3 = tuple[float, float, float]
 

@@ -11,23 +11,8 @@ import pytest
 
 from nerf.config import DataConfig
 from nerf.data import DatasetError, load_dataset
-from synth import imageio
-from tests.conftest import load_transforms
-
-
-def to_blender_layout(src, dst):
-    t = load_transforms(src)
-    dst.mkdir()
-    for split in ("train", "val", "test"):
-        (dst / split).mkdir()
-        frames = []
-        for name in t[f"{split}_filenames"]:
-            f = next(fr for fr in t["frames"] if fr["file_path"] == name)
-            stem = name.split("/")[-1][:-4]
-            shutil.copy(src / name, dst / split / f"{stem}.png")
-            frames.append({"file_path": f"./{split}/{stem}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
-        (dst / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": t["camera_angle_x"], "frames": frames}))
-    return dst
+from pipeline.core import imageio
+from tests.helpers import load_transforms, to_blender_layout
 
 
 def test_nerflab_layout(tiny_sphere):

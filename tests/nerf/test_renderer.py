@@ -11,8 +11,8 @@ from nerf.data import view_rays
 from nerf.fields import FieldOutput
 from nerf.render import z_from_ray_t
 from nerf.renderer import RayBatch, SceneBox, render_rays
-from synth import imageio
-from tests.conftest import load_transforms, pose_and_cam
+from pipeline.core import imageio
+from tests.helpers import load_transforms, pose_and_cam
 
 
 def sphere_field(radius=0.5, density=200.0, centre=(0.0, 0.0, 0.0)):

@@ -10,7 +10,7 @@ import torch
 
 from nerf import config as C
 from nerf.trainer import NonFiniteError, RunDirError, load_run, train, train_step
-from tests.nerf.test_data import to_blender_layout
+from tests.helpers import to_blender_layout
 
 TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
                  field={"depth": 3, "width": 48, "skips": (1,), "color_width": 32, "pos_freqs": 6, "dir_freqs": 2},

@@ -7,8 +7,15 @@ import math
 import pytest
 import torch
 
-from nerf.volume import (SIGMA_MAX, composite, intervals_from_samples, optical_depth, safe_div,
-                         weights_from_alpha, weights_from_density)
+from nerf.volume import (
+    SIGMA_MAX,
+    composite,
+    intervals_from_samples,
+    optical_depth,
+    safe_div,
+    weights_from_alpha,
+    weights_from_density,
+)
 
 torch.manual_seed(0)
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from scipy.spatial import cKDTree
 
-from pipeline import conventions as cv
-from synth import imageio
+from pipeline.core import conventions as cv
+from pipeline.core import imageio
 from synth.dataset import RenderConfig, make_renderer, prepare
-from tests.conftest import load_transforms, pose_and_cam
+from tests.helpers import load_transforms, pose_and_cam
 
 
 def read_ply_mesh(path):

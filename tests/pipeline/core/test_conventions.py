@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline import conventions as cv
+from pipeline.core import conventions as cv
 
 
 def random_pose(rng):

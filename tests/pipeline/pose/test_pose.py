@@ -8,8 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.pose import PoseConfig, PoseError, normalisation, apply_normalisation, run_pose
-from synth import imageio
+from pipeline.core import imageio
+from pipeline.pose import PoseConfig, PoseError, apply_normalisation, normalisation, run_pose
 
 
 def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
@@ -31,7 +31,7 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
     d = load_dataset(out)
     assert [len(d.splits[s]) for s in ("train", "val", "test")] == [len(src[f"{s}_filenames"]) for s in ("train", "val", "test")]
     # The stored Sim(3) maps the recovered cameras onto the true ones.
-    from pipeline.sim3 import Sim3
+    from pipeline.core.sim3 import Sim3
 
     sim = Sim3.from_dict(report["truth"]["sim3_true_from_recon"])
     true = {f["file_path"]: np.array(f["transform_matrix"]) for f in src["frames"]}
@@ -86,8 +86,8 @@ def test_bad_inputs(tmp_path, tiny_sphere):
 
 
 def test_normalisation_puts_up_on_z_and_cameras_in_unit_ball():
-    from pipeline.conventions import look_at_opengl
-    from tests.pipeline.test_sim3 import random_rotation
+    from pipeline.core.conventions import look_at_opengl
+    from tests.helpers import random_rotation
 
     rng = np.random.default_rng(0)
     r = random_rotation(rng)

@@ -31,10 +31,11 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.core.conventions import Pinhole, opengl_from_opencv
+from pipeline.core.fsutil import atomic_directory, package_versions, write_json_atomic
+from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
+
 from .colmap import SfmOptions, pycolmap_version, run_sfm
-from .conventions import Pinhole, opengl_from_opencv
-from .fsutil import atomic_directory, package_versions, write_json_atomic
-from .sim3 import Sim3, pose_errors, ransac_sim3, rotation_to_align
 
 log = logging.getLogger(__name__)
 

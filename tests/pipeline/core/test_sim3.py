@@ -1,18 +1,10 @@
 import numpy as np
 import pytest
 
-from pipeline.colmap import world_from_cam_opencv
-from pipeline.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv, pixel_rays_opengl
-from pipeline.sim3 import Sim3, pose_errors, ransac_sim3, rotation_angle_deg, rotation_to_align, umeyama
-
-
-def random_rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+from pipeline.core.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv, pixel_rays_opengl
+from pipeline.core.sim3 import Sim3, pose_errors, ransac_sim3, rotation_angle_deg, rotation_to_align, umeyama
+from pipeline.pose.colmap import world_from_cam_opencv
+from tests.helpers import random_rotation
 
 
 def axis_angle(axis, deg):

@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .conventions import Pinhole
+from pipeline.core.conventions import Pinhole
 
 log = logging.getLogger(__name__)
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from .stage import PoseConfig, PoseError, report_table, run_pose
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .pose import PoseConfig
-
     d = PoseConfig()
     p.add_argument("data_dir", help="a synth dataset or a folder of PNG/JPG images")
     p.add_argument("--out", required=True, help="output dataset directory (recovered poses)")
@@ -26,10 +27,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from .pose import PoseConfig, PoseError, report_table, run_pose
-
     intr = a.intrinsics
     if intr is None:
         intr = "known" if (Path(a.data_dir) / "transforms.json").is_file() else "estimate"

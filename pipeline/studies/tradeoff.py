@@ -11,7 +11,7 @@ same presets with the adaptive rules off, i.e. their fixed defaults), ``paper-sm
 and a sweep of the fast preset's main knobs (finest resolution, table size, samples per ray,
 batch size).
 
-    python -m nerf.tradeoff --out runs/tradeoff [--quick] [--scenes default,glossy] [--res 200]
+    python -m pipeline.studies.tradeoff --out runs/tradeoff [--quick] [--scenes default,glossy] [--res 200]
 """
 
 from __future__ import annotations
@@ -24,7 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-from . import config as C
+from nerf import config as C
+from nerf import kernels
+from nerf.trainer import train
+from pipeline.core.fsutil import machine_info, write_json_atomic, write_text_atomic
+from pipeline.evaluate import evaluate_run
+from synth.dataset import RenderConfig, synthesize
 
 SWEEP = {
     # name: (base preset, adaptive, overrides)
@@ -61,9 +66,6 @@ def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> 
 
 def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: int, lr_schedule: str = "steps") -> dict:
     """Train one configuration and score its checkpoints (runs in its own process)."""
-    from pipeline.evaluate import evaluate_run
-
-    from .trainer import train
 
     cfg = make_config(name, budgets, lr_schedule)
     t0 = time.perf_counter()
@@ -132,11 +134,6 @@ def _table(results: dict) -> str:
 def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps") -> dict:
     import torch
 
-    from pipeline.fsutil import machine_info, write_json_atomic, write_text_atomic
-    from synth.dataset import RenderConfig, synthesize
-
-    from . import kernels
-
     out.mkdir(parents=True, exist_ok=True)
     results = {"machine": machine_info(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
                "kernels": kernels.status(), "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
@@ -150,7 +147,7 @@ def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sche
                 import shutil
 
                 shutil.rmtree(run_dir)
-            args = [sys.executable, "-m", "nerf.tradeoff", "--one", name, str(data), str(run_dir),
+            args = [sys.executable, "-m", "pipeline.studies.tradeoff", "--one", name, str(data), str(run_dir),
                     ",".join(map(str, budgets)), str(n_test), lr_schedule]
             p = subprocess.run(args, capture_output=True, text=True)
             if p.returncode != 0:

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline import metrics
+from pipeline.core import metrics
 
 
 def test_psnr_of_known_mse():

@@ -36,9 +36,12 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.fsutil import fingerprint, write_json_atomic, write_text_atomic
-
-from . import config as C
+from nerf import config as C
+from nerf.trainer import train
+from pipeline.core.fsutil import fingerprint, write_json_atomic, write_text_atomic
+from pipeline.evaluate import evaluate_run
+from synth.dataset import RenderConfig, synthesize
+from synth.scene import SceneError, get_scene
 
 PAPER_TABLE = [  # (row, PSNR, SSIM, LPIPS) from Mildenhall et al. 2020, Table 2 (Blender scenes)
     ("No PE, VD, H", 26.67, 0.906, 0.136),
@@ -115,10 +118,6 @@ def _apply_row(cfg: C.RunConfig, row: str, n_train: int, fast: bool) -> C.RunCon
 def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
     import shutil
 
-    from pipeline.evaluate import evaluate_run
-
-    from .trainer import train
-
     cfg = C.replace(cfg, train={"seed": seed})
     # A finished row is kept (with the fingerprint of its config, dataset and test count), so an
     # interrupted study resumes where it stopped instead of retraining every row; a re-rendered
@@ -146,10 +145,6 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
 
 def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),
               log=print) -> dict:
-    from synth.dataset import RenderConfig, synthesize
-
-    from synth.scene import get_scene
-
     p = dict(PROTOCOLS[protocol])
     scenes = scenes or p["scenes"]
     # Check every argument before the first hour of training, not when the study reaches it.
@@ -327,7 +322,6 @@ def main(argv=None) -> int:
     import logging
 
     logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
-    from synth.scene import SceneError
 
     try:
         res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None,

@@ -1,5 +1,5 @@
-from nerf import ablation
 from nerf import config as C
+from pipeline.studies import ablation
 
 
 def test_rows_map_to_the_paper_switches():

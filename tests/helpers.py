@@ -1,0 +1,46 @@
+"""Helpers shared by the tests (plain functions; fixtures live in conftest.py)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core.conventions import Pinhole
+
+
+def load_transforms(ds: Path) -> dict:
+    return json.loads((ds / "transforms.json").read_text())
+
+
+def pose_and_cam(ds: Path, frame: int):
+    t = load_transforms(ds)
+    f = t["frames"][frame]
+    cam = Pinhole(t["fl_x"], t["fl_y"], t["cx"], t["cy"], t["w"], t["h"])
+    return np.array(f["transform_matrix"]), cam, f
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def to_blender_layout(src, dst):
+    t = load_transforms(src)
+    dst.mkdir()
+    for split in ("train", "val", "test"):
+        (dst / split).mkdir()
+        frames = []
+        for name in t[f"{split}_filenames"]:
+            f = next(fr for fr in t["frames"] if fr["file_path"] == name)
+            stem = name.split("/")[-1][:-4]
+            shutil.copy(src / name, dst / split / f"{stem}.png")
+            frames.append({"file_path": f"./{split}/{stem}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
+        (dst / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": t["camera_angle_x"], "frames": frames}))
+    return dst
