@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+
 from . import config as C
-from .data import DatasetError
 from .render import render_run
-from .trainer import NonFiniteError, RunDirError, train
+from .trainer import train
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,9 +66,9 @@ def run_train(a: argparse.Namespace) -> int:
 
     try:
         cfg = config_from_args(a)
-    except ValueError as e:
+    except NerflabError as e:
         print(f"nerflab train: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     bar = None if a.quiet else tqdm(total=cfg.train.iters, desc=f"train {cfg.preset}", unit="step")
 
     def progress(step, total, res, elapsed):
@@ -79,11 +80,11 @@ def run_train(a: argparse.Namespace) -> int:
 
     try:
         r = train(cfg, a.data_dir, a.out, resume=a.resume, progress=progress)
-    except (DatasetError, RunDirError, NonFiniteError, ValueError) as e:
+    except NerflabError as e:
         if bar is not None:
             bar.close()
         print(f"nerflab train: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     if bar is not None:
         bar.close()
     val = f", val PSNR {r.val_psnr:.2f} dB (linear)" if r.val_psnr is not None else ""
@@ -116,9 +117,9 @@ def run_render(a: argparse.Namespace) -> int:
     try:
         info = render_run(a.run_dir, a.out, split=a.split, path=a.path, n_frames=a.frames, data_dir=a.data,
                           limit=a.limit, progress=progress)
-    except (DatasetError, RunDirError, ValueError, FileNotFoundError) as e:
+    except NerflabError as e:
         print(f"nerflab render: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     finally:
         if bar is not None:
             bar.close()

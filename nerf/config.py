@@ -13,6 +13,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
+from pipeline.core.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class FieldConfig:
@@ -144,7 +146,7 @@ PRESETS: dict[str, RunConfig] = {
 
 def get_preset(name: str) -> RunConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]
 
 
@@ -158,7 +160,7 @@ def from_dict(d: dict) -> RunConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         extra = set(data) - set(names)
         if extra:
-            raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(extra)}")
+            raise ConfigError(f"unknown config keys for {cls.__name__}: {sorted(extra)}")
         kw = {}
         for k, v in data.items():
             sub = {"field": FieldConfig, "sampling": SamplingConfig, "data": DataConfig, "train": TrainConfig}

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from pipeline.core.conventions import Pinhole, pixel_rays_opengl
+from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import linear_from_srgb, read_png
 
 from .config import DataConfig
@@ -44,7 +45,7 @@ from .renderer import SceneBox
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
 
 
-class DatasetError(ValueError):
+class DatasetError(NerflabError, ValueError):
     """A dataset cannot be read; the message names the file and the problem."""
 
 

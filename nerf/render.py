@@ -21,8 +21,8 @@ from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, look_at_opengl
 from pipeline.core.fsutil import atomic_directory, write_json_atomic
 
-from .data import load_dataset
-from .trainer import autocast_factory, load_run, render_view, resolve_precision
+from .data import DatasetError, load_dataset
+from .trainer import RunDirError, autocast_factory, load_run, render_view, resolve_precision
 
 OPACITY_FOR_DEPTH = 0.5
 
@@ -66,11 +66,11 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
         cams = [train.cams[0]] * len(poses)
         names = [f"spiral_{k:03d}" for k in range(len(poses))]
     elif path is not None:
-        raise ValueError(f"unknown path {path!r} (supported: spiral)")
+        raise RunDirError(f"unknown camera path {path!r} (supported: spiral)")
     else:
         views = data.splits[split]
         if not len(views):
-            raise ValueError(f"{data.root}: the dataset has no {split!r} views to render")
+            raise DatasetError(f"{data.root}: the dataset has no {split!r} views to render")
         poses, cams = views.poses, views.cams
         names = [Path(n).stem for n in views.names]
     if limit is not None:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from pipeline.core.conventions import Pinhole
+from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import machine_info, package_versions, write_json_atomic
 
 from . import config as C
@@ -42,11 +43,11 @@ log = logging.getLogger(__name__)
 RUN_FORMAT = 1
 
 
-class NonFiniteError(RuntimeError):
+class NonFiniteError(NerflabError, RuntimeError):
     """A loss or gradient became NaN/inf; the step was not applied."""
 
 
-class RunDirError(ValueError):
+class RunDirError(NerflabError, ValueError):
     """A run directory is missing, incomplete or from an incompatible version."""
 
 

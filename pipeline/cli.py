@@ -1,4 +1,10 @@
-"""``nerflab``: one command, one sub-command per stage."""
+"""``nerflab``: one command, one sub-command per stage.
+
+Every sub-command is a module with ``add_arguments(parser)`` and a function taking the parsed
+arguments and returning the exit status. A :class:`~pipeline.core.errors.NerflabError` that a
+sub-command lets through is printed as ``nerflab COMMAND: error: ...`` with exit status 2; any
+other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
@@ -9,62 +15,54 @@ import sys
 from nerf import cli as nerf_cli
 from pipeline import eval_cli
 from pipeline import run as run_mod
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.pose import cli as pose_cli
-from pipeline.studies.ablation import main as ablation_main
-from pipeline.studies.tradeoff import main as tradeoff_main
+from pipeline.studies import ablation, tradeoff
 from synth import cli as synth_cli
 
+# (name, help, add_arguments, run, description)
+COMMANDS = (
+    ("synth", "render a ground-truth multi-view dataset with Mitsuba 3", synth_cli.add_arguments, synth_cli.run,
+     synth_cli.__doc__),
+    ("train", "train a NeRF on a dataset directory", nerf_cli.add_train_arguments, nerf_cli.run_train,
+     nerf_cli.__doc__),
+    ("render", "render test views or a spiral from a trained run", nerf_cli.add_render_arguments,
+     nerf_cli.run_render, None),
+    ("tradeoff", "measure test PSNR/SSIM against training and render time", tradeoff.add_arguments,
+     tradeoff.run_args, tradeoff.__doc__),
+    ("ablation", "the NeRF paper's ablation study (Table 2) on synth scenes", ablation.add_arguments,
+     ablation.run_args, ablation.__doc__),
+    ("pose", "recover camera poses with COLMAP and score them against the truth", pose_cli.add_arguments,
+     pose_cli.run, pose_cli.__doc__),
+    ("eval", "score novel views against held-out ground truth; write a report", eval_cli.add_arguments,
+     eval_cli.run, eval_cli.__doc__),
+    ("run", "synth -> pose -> train -> eval, skipping steps that are up to date", run_mod.add_arguments,
+     run_mod.run, run_mod.__doc__),
+)
 
-def main(argv: list[str] | None = None) -> int:
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nerflab", description="Multi-view capture-to-NeRF pipeline.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    for name, help_text, add_arguments, run, description in COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=description,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        add_arguments(p)
+        p.set_defaults(func=run)
+    return parser
 
-    p = sub.add_parser("synth", help="render a ground-truth multi-view dataset with Mitsuba 3",
-                       description=synth_cli.__doc__)
-    synth_cli.add_arguments(p)
-    p.set_defaults(func=synth_cli.run)
 
-    p = sub.add_parser("train", help="train a NeRF on a dataset directory", description=nerf_cli.__doc__)
-    nerf_cli.add_train_arguments(p)
-    p.set_defaults(func=nerf_cli.run_train)
-    p = sub.add_parser("render", help="render test views or a spiral from a trained run")
-    nerf_cli.add_render_arguments(p)
-    p.set_defaults(func=nerf_cli.run_render)
-
-    p = sub.add_parser("tradeoff", help="measure test PSNR/SSIM against training and render time",
-                       add_help=False)
-    p.set_defaults(func=None)
-    p = sub.add_parser("ablation", help="the NeRF paper's ablation study (Table 2) on synth scenes",
-                       add_help=False)
-    p.set_defaults(func=None)
-
-    p = sub.add_parser("pose", help="recover camera poses with COLMAP and score them against the truth",
-                       description=pose_cli.__doc__)
-    pose_cli.add_arguments(p)
-    p.set_defaults(func=pose_cli.run)
-
-    p = sub.add_parser("eval", help="score novel views against held-out ground truth; write a report",
-                       description=eval_cli.__doc__)
-    eval_cli.add_arguments(p)
-    p.set_defaults(func=eval_cli.run)
-
-    p = sub.add_parser("run", help="synth -> pose -> train -> eval, skipping steps that are up to date",
-                       description=run_mod.__doc__)
-    run_mod.add_arguments(p)
-    p.set_defaults(func=run_mod.run)
-
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] == "tradeoff":  # its own parser (it re-invokes itself per configuration)
-
-        return tradeoff_main(argv[1:])
-    if argv and argv[0] == "ablation":
-        return ablation_main(argv[1:])
-    args = parser.parse_args(argv)
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    return args.func(args)
+    try:
+        return args.func(args)
+    except NerflabError as e:
+        print(f"nerflab {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import numpy as np
 
 from nerf.trainer import RunDirError
 from pipeline.core import imageio
+from pipeline.core.errors import NerflabError
 
 from .core.fsutil import atomic_directory, machine_info, package_versions, write_json_atomic
 from .core.sim3 import Sim3
@@ -36,7 +37,7 @@ from .evaluate import PROTOCOL, evaluate_run
 EVAL_FORMAT = 1
 
 
-class EvalError(ValueError):
+class EvalError(NerflabError, ValueError):
     pass
 
 

@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from nerf.data import DatasetError
-
-from .core.metrics import MetricError
-from .eval import EvalError, run_eval
+from .core.errors import EXIT_USER_ERROR, NerflabError
+from .eval import run_eval
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,10 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(a: argparse.Namespace) -> int:
     try:
         m = run_eval(a.run_dir, a.out, data_dir=a.data, lpips=a.lpips, limit=a.limit, tradeoff_png=a.tradeoff_png)
-    except (EvalError, DatasetError, MetricError, ValueError, FileNotFoundError) as e:
+    except NerflabError as e:
         print(f"nerflab eval: error: {e}", file=sys.stderr)
         print(f"nerflab eval: no report was written to {a.out}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     s = m["summary"]
     extra = f", depth abs-rel {s['depth_abs_rel']:.4f}" if s.get("depth_abs_rel") is not None else ""
     print(f"{a.out}: PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "

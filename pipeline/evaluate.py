@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nerf.data import load_dataset
+from nerf.data import DatasetError, load_dataset
 from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
 from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
 from pipeline.core.imageio import srgb_from_linear
@@ -43,7 +43,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
     data = load_dataset(data_root, cfg.data, splits=(split,))
     views = data.splits[split]
     if not len(views):
-        raise ValueError(f"{data_root}: the dataset has no {split!r} views to evaluate")
+        raise DatasetError(f"{data_root}: the dataset has no {split!r} views to evaluate")
     device = model.background.device
     precision, _ = resolve_precision(cfg.train.precision, device)
     ac = autocast_factory(precision, device)

@@ -8,8 +8,10 @@ import sys
 
 from tqdm import tqdm
 
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+
 from .dataset import RenderConfig, prepare, render_dataset
-from .scene import BUILTIN_SCENES, SceneError
+from .scene import BUILTIN_SCENES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,9 +37,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth)
     try:
         prepared = prepare(args.scene, cfg)
-    except SceneError as e:
+    except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     bar = None if args.quiet else tqdm(total=cfg.views, desc=f"synth {prepared.scene.name}", unit="view")
 
     def progress(i: int, n: int) -> None:
@@ -46,9 +48,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = render_dataset(prepared, args.out, force=args.force, progress=progress)
-    except SceneError as e:
+    except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     finally:
         if bar is not None:
             bar.close()

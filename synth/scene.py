@@ -27,20 +27,22 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # Python 3.10: the same parser from PyPI
     import tomli as tomllib
 
+from pipeline.core.errors import NerflabError
+from pipeline.core.parse import dataclass_from_dict
+
 Vec3 = tuple[float, float, float]
 
 
-class SceneError(ValueError):
+class SceneError(NerflabError, ValueError):
     """A scene description is invalid; the message names the file and the problem."""
 
 
@@ -182,89 +184,6 @@ class SceneSpec:
             raise SceneError(f"{w}: lighting.environment of type 'envmap' needs 'file'")
 
 
-# --------------------------------------------------------------------------------------------
-# Parsing: dict -> dataclass with strict key checking
-
-
-def _strip_optional(tp):
-    if typing.get_origin(tp) in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return args
-    return [tp]
-
-
-def _convert(tp, value: Any, path: str, where: str):
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        if value not in typing.get_args(tp):
-            raise SceneError(f"{where}: {path} must be one of {list(typing.get_args(tp))}, got {value!r}")
-        return value
-    options = _strip_optional(tp)
-    if len(options) > 1 or (options and options[0] is not tp):
-        if value is None:
-            return None
-        last: Exception | None = None
-        for opt in options:
-            try:
-                return _convert(opt, value, path, where)
-            except SceneError as e:
-                last = e
-        raise last  # type: ignore[misc]
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise SceneError(f"{where}: {path} must be a table/mapping, got {type(value).__name__}")
-        return dataclass_from_dict(tp, value, where, path)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise SceneError(f"{where}: {path} must be a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{path}[{i}]", where) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise SceneError(f"{where}: {path} must have {len(args)} entries, got {len(value)}")
-        return tuple(_convert(a, v, f"{path}[{i}]", where) for i, (a, v) in enumerate(zip(args, value)))
-    if origin is dict:
-        kt, vt = typing.get_args(tp)
-        if not isinstance(value, dict):
-            raise SceneError(f"{where}: {path} must be a table/mapping")
-        return {str(k): _convert(vt, v, f"{path}.{k}", where) for k, v in value.items()}
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SceneError(f"{where}: {path} must be a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SceneError(f"{where}: {path} must be an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise SceneError(f"{where}: {path} must be true or false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise SceneError(f"{where}: {path} must be a string, got {value!r}")
-        return value
-    raise SceneError(f"{where}: {path}: unsupported type {tp}")
-
-
-def dataclass_from_dict(cls, data: dict, where: str = "<dict>", path: str = ""):
-    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        prefix = f"{path}." if path else ""
-        raise SceneError(f"{where}: unknown key(s) {[prefix + u for u in unknown]} "
-                         f"(allowed in {path or 'the top level'}: {sorted(names)})")
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, where)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
-            raise SceneError(f"{where}: missing required key {path + '.' if path else ''}{f.name!r}")
-    return cls(**kwargs)
-
-
 def scene_to_dict(scene: SceneSpec) -> dict:
     """Plain JSON-ready dict of a scene (the resolved scene written to meta.json)."""
     return dataclasses.asdict(scene)
@@ -300,7 +219,7 @@ def load_scene_file(path: str | Path) -> SceneSpec:
     data = dict(data)
     data.setdefault("name", path.stem)
     data["base_dir"] = str(path.resolve().parent)
-    scene = dataclass_from_dict(SceneSpec, data, where)
+    scene = dataclass_from_dict(SceneSpec, data, where, error=SceneError)
     scene.validate(where)
     return scene
 

@@ -12,6 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import NerflabError
+
+
+class ImageError(NerflabError, ValueError):
+    """An image file is missing or cannot be decoded as the data it should hold."""
+
 
 def srgb_from_linear(x: np.ndarray) -> np.ndarray:
     """IEC 61966-2-1 sRGB encoding of linear values (clipped to [0, 1])."""
@@ -115,13 +121,13 @@ def read_image_linear(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: image not found")
+        raise ImageError(f"{path}: image not found")
     if path.suffix.lower() == ".exr":
         ch = read_exr(path)
         try:
             return np.stack([ch["R"], ch["G"], ch["B"]], -1)
         except KeyError:
-            raise ValueError(f"{path}: EXR has no R, G, B channels (has {sorted(ch)})") from None
+            raise ImageError(f"{path}: EXR has no R, G, B channels (has {sorted(ch)})") from None
     img = read_png(path)
     rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, -1)
     return linear_from_srgb(rgb).astype(np.float32)

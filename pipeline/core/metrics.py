@@ -17,10 +17,12 @@ import math
 
 import numpy as np
 
+from .errors import NerflabError
+
 PSNR_CAP = 100.0
 
 
-class MetricError(ValueError):
+class MetricError(NerflabError, ValueError):
     pass
 
 

@@ -6,7 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from .stage import PoseConfig, PoseError, report_table, run_pose
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+
+from .stage import PoseConfig, report_table, run_pose
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,10 +36,10 @@ def run(a: argparse.Namespace) -> int:
                      max_rotation_deg=a.max_rotation_deg, max_centre_error=a.max_centre_error)
     try:
         report = run_pose(a.data_dir, a.out, cfg)
-    except PoseError as e:
+    except NerflabError as e:
         print(f"nerflab pose: error: {e}", file=sys.stderr)
         print(f"nerflab pose: no dataset was written to {a.out}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     print(report_table(report))
     print(f"{a.out}: recovered dataset written ({cfg.mapper} mapper, {cfg.matcher} matching, {intr} intrinsics)")
     return 0

@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.core.conventions import Pinhole, opengl_from_opencv
+from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import atomic_directory, package_versions, write_json_atomic
 from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
@@ -42,7 +43,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-class PoseError(RuntimeError):
+class PoseError(NerflabError, RuntimeError):
     """The pose stage cannot produce a trustworthy dataset; the message says why and what helps."""
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import statistics
 import sys
 import time
@@ -38,10 +39,11 @@ from pathlib import Path
 
 from nerf import config as C
 from nerf.trainer import train
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.fsutil import fingerprint, write_json_atomic, write_text_atomic
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
-from synth.scene import SceneError, get_scene
+from synth.scene import get_scene
 
 PAPER_TABLE = [  # (row, PSNR, SSIM, LPIPS) from Mildenhall et al. 2020, Table 2 (Blender scenes)
     ("No PE, VD, H", 26.67, 0.906, 0.136),
@@ -67,7 +69,7 @@ PROTOCOLS = {
 }
 
 
-class AblationError(ValueError):
+class AblationError(NerflabError, ValueError):
     """A bad argument to the study (reported before any training)."""
 
 
@@ -309,28 +311,35 @@ def _plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="nerflab ablation", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--protocol", choices=["cpu", "paper"], default="cpu")
     ap.add_argument("--quick", action="store_true", help="a small CPU protocol (minutes)")
     ap.add_argument("--scenes", help="comma-separated built-in scenes (default: default,glossy)")
     ap.add_argument("--models", default="paper,fast", help="paper, fast or both (default)")
-    a = ap.parse_args(argv)
+
+
+def run_args(a: argparse.Namespace) -> int:
     protocol = "quick" if a.quick else a.protocol
-    import logging
+
 
     logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
 
     try:
         res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None,
                         tuple(a.models.split(",")), log=lambda s: print(s, flush=True))
-    except (SceneError, AblationError) as e:
-        print(f"nerflab ablation: {e}", file=sys.stderr)
-        return 2
+    except NerflabError as e:
+        print(f"nerflab ablation: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
     print((Path(a.out) / "table.md").read_text())
     return 0 if res["models"] else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="nerflab ablation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    return run_args(ap.parse_args(argv))
 
 
 if __name__ == "__main__":

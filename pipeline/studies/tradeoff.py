@@ -27,6 +27,7 @@ from pathlib import Path
 from nerf import config as C
 from nerf import kernels
 from nerf.trainer import train
+from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import machine_info, write_json_atomic, write_text_atomic
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
@@ -166,9 +167,7 @@ def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sche
     return results
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="nerflab tradeoff", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/tradeoff")
     p.add_argument("--quick", action="store_true", help="a few minutes: fast, fast-fixed and paper-small only")
     p.add_argument("--scenes", default="default", help="comma-separated built-in scenes (default: default)")
@@ -178,7 +177,9 @@ def main(argv=None) -> int:
     p.add_argument("--lr-schedule", choices=["steps", "time"], default="steps",
                    help="time: each configuration's learning rate decays over its largest budget")
     p.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
-    a = p.parse_args(argv)
+
+
+def run_args(a: argparse.Namespace) -> int:
     if a.one:
         name, data, run_dir, budgets, n_test, *rest = a.one
         sched = rest[0] if rest else "steps"
@@ -189,12 +190,20 @@ def main(argv=None) -> int:
         names = a.configs.split(",")
         unknown = [n for n in names if n not in SWEEP]
         if unknown:
-            print(f"unknown configurations {unknown}; choose from {sorted(SWEEP)}", file=sys.stderr)
-            return 2
+            print(f"nerflab tradeoff: error: unknown configurations {unknown}; choose from {sorted(SWEEP)}",
+                  file=sys.stderr)
+            return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
     results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
     print((Path(a.out) / "table.md").read_text())
     return 0 if any(c["rows"] for s in results["scenes"].values() for c in s) else 1
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="nerflab tradeoff", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run_args(p.parse_args(argv))
 
 
 if __name__ == "__main__":

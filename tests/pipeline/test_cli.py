@@ -1,0 +1,73 @@
+"""The nerflab CLI: sub-commands, the global -v flag, and one way of reporting user errors."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from nerf.config import get_preset
+from nerf.data import DatasetError
+from nerf.trainer import NonFiniteError, RunDirError
+from pipeline import cli
+from pipeline.core.errors import ConfigError, NerflabError
+from pipeline.core.imageio import ImageError, read_image_linear
+from pipeline.core.metrics import MetricError
+from pipeline.eval import EvalError
+from pipeline.pose import PoseError
+from pipeline.studies.ablation import AblationError
+from synth.scene import SceneError
+
+
+@pytest.mark.parametrize("command", [c[0] for c in cli.COMMANDS])
+def test_verbose_flag_works_before_every_subcommand(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["-v", command, "--help"])
+    assert e.value.code == 0
+    assert f"nerflab {command}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("cls", [SceneError, DatasetError, RunDirError, NonFiniteError, PoseError, EvalError,
+                                 MetricError, AblationError, ConfigError, ImageError])
+def test_every_user_error_derives_from_the_one_base(cls):
+    assert issubclass(cls, NerflabError)
+
+
+def _parser_with(func) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nerflab")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command")
+    sub.add_parser("boom").set_defaults(func=func)
+    return p
+
+
+def test_a_user_error_is_one_line_and_exit_2(monkeypatch, capsys):
+    def fails(_):
+        raise DatasetError("/data/x/transforms.json: frame 3 has no file_path")
+
+    monkeypatch.setattr(cli, "build_parser", lambda: _parser_with(fails))
+    assert cli.main(["boom"]) == 2
+    err = capsys.readouterr().err
+    assert err == "nerflab boom: error: /data/x/transforms.json: frame 3 has no file_path\n"
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch):
+    def buggy(_):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(cli, "build_parser", lambda: _parser_with(buggy))
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["boom"])
+
+
+def test_library_errors_name_the_problem_not_a_flag(tmp_path):
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        get_preset("nope")
+    with pytest.raises(ImageError, match="missing.png: image not found"):
+        read_image_linear(tmp_path / "missing.png")
+
+
+def test_train_on_a_missing_dataset_exits_2_and_names_it(tmp_path, capsys):
+    assert cli.main(["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run"), "--iters", "1", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nerflab train: error: ") and "nowhere" in err
