@@ -24,7 +24,8 @@ import time
 import torch
 from torch import nn
 
-from pipeline.core.fsutil import machine_info, write_json_atomic
+from pipeline.core.fsutil import write_json_atomic
+from pipeline.core.machine import machine_info
 
 from .config import get_preset
 from .fields import FieldOutput, NerfMLP

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import torch
 
+from pipeline.core.machine import cpu_flags
+
 log = logging.getLogger(__name__)
 
 _ext = None
@@ -28,11 +30,7 @@ _error: str | None = None
 
 
 def _cpu_tag() -> str:
-    try:
-        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return hashlib.sha256(flags.encode()).hexdigest()[:10]
+    return hashlib.sha256(" ".join(sorted(cpu_flags())).encode()).hexdigest()[:10]
 
 
 def _load():

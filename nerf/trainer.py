@@ -18,7 +18,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +28,8 @@ import torch
 
 from pipeline.core.conventions import Pinhole
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import machine_info, package_versions, write_json_atomic
+from pipeline.core.fsutil import atomic_path, package_versions, write_json_atomic, write_text_atomic
+from pipeline.core.machine import cpu_has_bf16, machine_info
 
 from . import config as C
 from .adaptive import decide, decisions_to_json
@@ -57,15 +57,6 @@ class RunDirError(NerflabError, ValueError):
 
 def pick_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
-
-
-def cpu_has_bf16() -> bool:
-    """AMX-bf16 or AVX512-bf16 on this CPU (read at run time; portable fallback is fp32)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
@@ -115,10 +106,8 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """``torch.save`` to a temporary file, then rename: a checkpoint is never half-written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -241,9 +230,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(ln + "\n" for ln in keep))
 
 
 def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,

@@ -23,7 +23,8 @@ from nerf import config as C
 from nerf.trainer import train
 from synth.dataset import RenderConfig, synthesize
 
-from .core.fsutil import machine_info, write_json_atomic
+from .core.fsutil import write_json_atomic
+from .core.machine import machine_info
 from .eval import run_eval
 from .pose import PoseConfig, run_pose
 

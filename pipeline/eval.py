@@ -30,7 +30,8 @@ from nerf.trainer import RunDirError
 from pipeline.core import imageio
 from pipeline.core.errors import NerflabError
 
-from .core.fsutil import atomic_directory, machine_info, package_versions, write_json_atomic
+from .core.fsutil import atomic_directory, package_versions, write_json_atomic
+from .core.machine import machine_info
 from .core.sim3 import Sim3
 from .evaluate import PROTOCOL, evaluate_run
 

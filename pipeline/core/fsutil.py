@@ -19,19 +19,33 @@ from pathlib import Path
 from typing import Any, Iterator
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto ``path``.
+
+    The temporary name is unique per call (``.NAME.XXXXXXXX.tmp``), so two writers never share
+    one; on an exception it is removed and ``path`` keeps its old content. Write the file with
+    any library (``torch.save(state, tmp)``, ``image.save(tmp)``)::
+
+        with atomic_path(run_dir / "final.pt") as tmp:
+            torch.save(state, tmp)
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        yield Path(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        raise
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
@@ -99,19 +113,3 @@ def package_versions(names: tuple[str, ...] = ("nerflab", "numpy", "mitsuba", "d
         except metadata.PackageNotFoundError:
             out[n] = None
     return out
-
-
-def machine_info() -> dict:
-    """Cores, CPU model and the SIMD features relevant to our fast paths."""
-    info = {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count()}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        for line in text.splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-        flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
-        info["cpu_flags"] = sorted(f for f in flags if f.startswith(("avx", "amx", "fma", "sse4")))
-    except OSError:
-        pass
-    return info

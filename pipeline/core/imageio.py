@@ -6,13 +6,12 @@ premultiplied by alpha (the OpenEXR convention); PNGs are sRGB-encoded with *str
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import NerflabError
+from .fsutil import atomic_path
 
 
 class ImageError(NerflabError, ValueError):
@@ -49,26 +48,14 @@ def _quantize8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.round(np.asarray(x) * 255.0), 0, 255).astype(np.uint8)
 
 
-def _atomic_target(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_png(path: str | Path, img: np.ndarray) -> None:
     """Write ``[h, w]``, ``[h, w, 3]`` or ``[h, w, 4]`` values in [0, 1] (already encoded) as 8-bit PNG."""
     from PIL import Image
 
     path = Path(path)
     a = _quantize8(img)
-    tmp = _atomic_target(path)
-    try:
+    with atomic_path(path) as tmp:
         Image.fromarray(a).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def write_srgb_png(path: str | Path, rgba_linear_premult: np.ndarray) -> None:
@@ -97,13 +84,8 @@ def write_exr(path: str | Path, channels: dict[str, np.ndarray]) -> None:
     path = Path(path)
     data = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    tmp = _atomic_target(path)
-    try:
+    with atomic_path(path) as tmp:
         OpenEXR.File(header, data).write(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_exr(path: str | Path) -> dict[str, np.ndarray]:

@@ -28,7 +28,8 @@ from nerf import config as C
 from nerf import kernels
 from nerf.trainer import train
 from pipeline.core.errors import EXIT_USER_ERROR
-from pipeline.core.fsutil import machine_info, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import write_json_atomic, write_text_atomic
+from pipeline.core.machine import machine_info
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
 
