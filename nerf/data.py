@@ -28,14 +28,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from pipeline.core.conventions import Pinhole, pixel_rays_opengl
+from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json, pixel_rays_opengl
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import linear_from_srgb, read_png
 
@@ -86,23 +86,6 @@ def _read_json(path: Path) -> dict:
         raise DatasetError(f"{path}: not valid JSON: {e}") from e
 
 
-def _intrinsics(meta: dict, frame: dict, w: int, h: int, where: str) -> Pinhole:
-    src = {**meta, **{k: v for k, v in frame.items() if k in ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x")}}
-    if "fl_x" in src:
-        fl_x = float(src["fl_x"])
-        fl_y = float(src.get("fl_y", fl_x))
-    elif "camera_angle_x" in src:
-        fl_x = fl_y = 0.5 * w / math.tan(0.5 * float(src["camera_angle_x"]))
-    else:
-        raise DatasetError(f"{where}: no intrinsics (need fl_x/fl_y or camera_angle_x)")
-    cx = float(src.get("cx", w / 2.0))
-    cy = float(src.get("cy", h / 2.0))
-    if "w" in src and "h" in src and (int(src["w"]), int(src["h"])) != (w, h):
-        sx, sy = w / float(src["w"]), h / float(src["h"])
-        fl_x, fl_y, cx, cy = fl_x * sx, fl_y * sy, cx * sx, cy * sy
-    return Pinhole(fl_x, fl_y, cx, cy, w, h)
-
-
 def _image_path(root: Path, file_path: str) -> Path:
     p = root / file_path
     if p.suffix == "" or not p.exists():
@@ -127,7 +110,7 @@ def _load_rgba(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return rgb, alpha
 
 
-def _downscale(x: np.ndarray, k: int) -> np.ndarray:
+def downscale_image(x: np.ndarray, k: int) -> np.ndarray:
     """Box-filter downscale of ``[h, w, ...]`` by ``k`` (cropping to a multiple of k)."""
     if k == 1:
         return x
@@ -157,10 +140,8 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
             return layout, meta, out
         if all("split" in f for f in frames):
             return "nerfstudio", meta, {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")}
-        test = [f for i, f in enumerate(frames) if i % 8 == 0]
-        val = [f for i, f in enumerate(frames) if i % 8 == 1]
-        train = [f for i, f in enumerate(frames) if i % 8 not in (0, 1)]
-        return "nerfstudio", meta, {"train": train, "val": val, "test": test}
+        split_of = [holdout_split(i) for i in range(len(frames))]
+        return "nerfstudio", meta, {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
     if (root / "transforms_train.json").is_file():
         out, meta = {}, {}
         for s in ("train", "val", "test"):
@@ -180,17 +161,89 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
 def _box_from_cameras(poses: np.ndarray, near: float, far: float) -> SceneBox:
     """Cube around the least-squares point nearest all optical axes (see module docstring)."""
     o = poses[:, :3, 3]
-    d = -poses[:, :3, 2]
-    a = np.zeros((3, 3))
-    b = np.zeros(3)
-    for oi, di in zip(o, d):
-        p = np.eye(3) - np.outer(di, di)
-        a += p
-        b += p @ oi
-    centre = np.linalg.lstsq(a, b, rcond=None)[0]
+    centre = focus_point(poses)
     dist = float(np.median(np.linalg.norm(o - centre, axis=1)))
     half = max(far - dist, 0.5 * (far - near), 1e-6)
     return SceneBox(tuple((centre - half).tolist()), tuple((centre + half).tolist()))
+
+
+def _dataset_files_hash(root: Path) -> "hashlib._Hash":
+    """A running hash, seeded with the layout's JSON files (images are added as they are read)."""
+    h = hashlib.sha256()
+    for name in ("transforms.json", "transforms_train.json", "transforms_val.json", "transforms_test.json"):
+        if (root / name).is_file():
+            h.update((root / name).read_bytes())
+    return h
+
+
+class _Frame(NamedTuple):
+    premult: np.ndarray  # [h, w, 4] linear rgb * alpha, alpha (alpha 1 for opaque images)
+    has_alpha: bool
+    pose: np.ndarray  # [4, 4] OpenGL camera-to-world
+    cam: Pinhole
+
+
+def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h) -> _Frame:
+    """One frame: image (+ alpha or mask), premultiplied, downscaled; its pose and intrinsics."""
+    if "file_path" not in f or "transform_matrix" not in f:
+        raise DatasetError(f"{root}: a frame lacks file_path or transform_matrix")
+    where = f"{root}: frame {f['file_path']}"
+    path = _image_path(root, f["file_path"])
+    rgb, alpha = _load_rgba(path)
+    h.update(path.read_bytes())
+    if alpha is None and f.get("mask_path"):
+        mask_path = root / f["mask_path"]
+        if not mask_path.is_file():
+            raise DatasetError(f"{mask_path}: mask not found")
+        alpha = read_png(mask_path)[..., 0]  # masks are coverage values, not sRGB-encoded
+    pose = np.asarray(f["transform_matrix"], np.float64)
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise DatasetError(f"{where}: transform_matrix must be a finite 4x4 matrix")
+    cam = intrinsics_from_json(meta, f, rgb.shape[1], rgb.shape[0], where)
+    a = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
+    premult = downscale_image(np.concatenate([rgb * a[..., None], a[..., None]], -1), downscale)
+    return _Frame(premult, alpha is not None, pose, cam.downscaled(downscale) if downscale > 1 else cam)
+
+
+def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscale: int, h) -> tuple[Views, bool]:
+    """A split's views, premultiplied (composited later), and whether its images carry alpha."""
+    loaded = [_load_frame(root, meta, f, downscale, h) for f in frames]
+    if not loaded:
+        return Views([], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []), False
+    if len({fr.premult.shape for fr in loaded}) != 1:
+        raise DatasetError(f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}")
+    premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
+    views = Views([f["file_path"] for f in frames], premult, None, np.stack([fr.pose for fr in loaded]),
+                  [fr.cam for fr in loaded], [f.get("depth_file_path") for f in frames])
+    return views, loaded[0].has_alpha
+
+
+def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:
+    """The fixed colour the images are composited over (white behind transparent renders)."""
+    if choice in ("auto", "learned"):  # learned: targets as auto; the model adds its background
+        return (1.0, 1.0, 1.0) if has_alpha else (0.0, 0.0, 0.0)
+    return (1.0, 1.0, 1.0) if choice == "white" else (0.0, 0.0, 0.0)
+
+
+def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) -> Views:
+    """Premultiplied ``[n, h, w, 4]`` -> rgb over ``bg`` in linear space, alpha kept when the data has it."""
+    premult = views.images
+    alphas = premult[..., 3] if has_alpha and len(views) else None
+    rgb = premult[..., :3]
+    if alphas is not None:
+        rgb = (rgb + (1.0 - alphas[..., None]) * np.asarray(bg, np.float32)).astype(np.float32)
+    return Views(views.names, np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
+                 alphas, views.poses, views.cams, views.depth_files)
+
+
+def scene_box(meta: dict, ds_meta: dict, train_poses: np.ndarray, padding: float) -> SceneBox:
+    """The dataset's AABB grown by ``padding``; without one, the box from the cameras and near/far."""
+    aabb = meta.get("aabb") or ds_meta.get("aabb")
+    if aabb is not None:
+        return SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+    near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
+    far = float(meta.get("far", BLENDER_NEAR_FAR[1]))
+    return _box_from_cameras(train_poses, near, far)
 
 
 def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")) -> SceneData:
@@ -201,73 +254,20 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     layout, meta, frames = _frames_by_split(root)
     if not frames.get("train"):
         raise DatasetError(f"{root}: the dataset has no training views")
-    h = hashlib.sha256()
-    for name in ("transforms.json", "transforms_train.json", "transforms_val.json", "transforms_test.json"):
-        if (root / name).is_file():
-            h.update((root / name).read_bytes())
-    loaded: dict[str, Views] = {}
-    has_alpha = None
-    shape = None
+    if cfg.n_train_images is not None:
+        if not 0 < cfg.n_train_images <= len(frames["train"]):
+            raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
+                               f"{len(frames['train'])} training views")
+        frames = {**frames, "train": frames["train"][: cfg.n_train_images]}
+    h = _dataset_files_hash(root)
+    premult, alpha_of = {}, {}
     for s in splits:
-        fs = frames.get(s, [])
-        if s == "train" and cfg.n_train_images is not None:
-            if not 0 < cfg.n_train_images <= len(fs):
-                raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has {len(fs)} "
-                                   "training views")
-            fs = fs[: cfg.n_train_images]
-        imgs, alphas, poses, cams, names, depths = [], [], [], [], [], []
-        for f in fs:
-            if "file_path" not in f or "transform_matrix" not in f:
-                raise DatasetError(f"{root}: a frame lacks file_path or transform_matrix")
-            path = _image_path(root, f["file_path"])
-            rgb, alpha = _load_rgba(path)
-            h.update(path.read_bytes())
-            if alpha is None and f.get("mask_path"):
-                mask_path = root / f["mask_path"]
-                if not mask_path.is_file():
-                    raise DatasetError(f"{mask_path}: mask not found")
-                alpha = read_png(mask_path)[..., 0]  # masks are coverage values, not sRGB-encoded
-            if shape is None:
-                shape = rgb.shape
-            if has_alpha is None:
-                has_alpha = alpha is not None
-            pose = np.asarray(f["transform_matrix"], np.float64)
-            if pose.shape != (4, 4) or not np.isfinite(pose).all():
-                raise DatasetError(f"{root}: frame {f['file_path']}: transform_matrix must be a finite 4x4 matrix")
-            cam = _intrinsics(meta, f, rgb.shape[1], rgb.shape[0], f"{root}: frame {f['file_path']}")
-            a = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
-            premult = np.concatenate([rgb * a[..., None], a[..., None]], -1)
-            premult = _downscale(premult, cfg.downscale)
-            k = cfg.downscale
-            if k > 1:
-                cam = Pinhole(cam.fl_x / k, cam.fl_y / k, cam.cx / k, cam.cy / k, premult.shape[1], premult.shape[0])
-            imgs.append(premult)
-            poses.append(pose)
-            cams.append(cam)
-            names.append(f["file_path"])
-            depths.append(f.get("depth_file_path"))
-        if not imgs:
-            loaded[s] = Views([], np.zeros((0, 1, 1, 3), np.float32), None, np.zeros((0, 4, 4)), [], [])
-            continue
-        if len({im.shape for im in imgs}) != 1:
-            raise DatasetError(f"{root}: split {s!r} mixes image sizes {sorted({im.shape[:2] for im in imgs})}")
-        premult = np.stack(imgs)
-        loaded[s] = Views(names, premult[..., :3], premult[..., 3] if has_alpha else None, np.stack(poses), cams, depths)
-    if cfg.background in ("auto", "learned"):  # learned: targets as auto; the model adds its background
-        bg = (1.0, 1.0, 1.0) if has_alpha else (0.0, 0.0, 0.0)
-    else:
-        bg = (1.0, 1.0, 1.0) if cfg.background == "white" else (0.0, 0.0, 0.0)
-    for v in loaded.values():
-        if v.alphas is not None and len(v):
-            v.images = (v.images + (1.0 - v.alphas[..., None]) * np.asarray(bg, np.float32)).astype(np.float32)
+        premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
+    has_alpha = alpha_of[splits[0]] if splits else False  # the first split's images decide, as before
+    bg = background_colour(cfg.background, has_alpha)
+    loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    aabb = meta.get("aabb") or ds_meta.get("aabb")
-    if aabb is not None:
-        box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(cfg.box_padding)
-    else:
-        near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
-        far = float(meta.get("far", BLENDER_NEAR_FAR[1]))
-        box = _box_from_cameras(loaded["train"].poses, near, far)
+    box = scene_box(meta, ds_meta, loaded["train"].poses, cfg.box_padding)
     return SceneData(root, layout, loaded, box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta, cfg.downscale)
 
 
@@ -286,3 +286,6 @@ def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ds_.append(d.reshape(-1, 3))
     rgb = torch.from_numpy(views.images.reshape(-1, 3).astype(np.float32))
     return torch.cat(os_), torch.cat(ds_), rgb
+
+
+_downscale = downscale_image  # the name nerf.trainer imported before the loader was split

@@ -29,19 +29,33 @@ Pinhole model (OpenCV pixel convention, shared by transforms.json): pixel ``(i, 
 covers ``[i, i+1) x [j, j+1)``; its centre is at ``(i + 0.5, j + 0.5)``. With focal lengths
 ``fl_x, fl_y`` and principal point ``cx, cy`` in pixels, the OpenGL-camera direction through image
 point ``(u, v)`` is ``((u - cx) / fl_x, -(v - cy) / fl_y, -1)``.
+
+Depth: ``z_depth`` is the distance along the optical axis; ``ray_t`` the distance along a *unit*
+ray from the camera centre. For the pixel with OpenGL-camera direction ``d`` (z component -1),
+``z_depth = ray_t / |d|``.
+
+Hold-out rule (LLFF, nerfstudio): where a dataset names no splits, view ``i`` is a test view when
+``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a training view otherwise.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Literal, NamedTuple
 
 import numpy as np
+
+from .errors import NerflabError
 
 # Sign matrices that flip camera axes (right-multiply a camera-to-world matrix).
 _FLIP_XZ = np.diag([-1.0, 1.0, -1.0, 1.0])  # mitsuba <-> opengl
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])  # opengl <-> opencv
 _FLIP_XY = np.diag([-1.0, -1.0, 1.0, 1.0])  # mitsuba <-> opencv
+
+
+class CameraError(NerflabError, ValueError):
+    """Camera parameters that cannot describe a real camera (the message names where they came from)."""
 
 
 def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
@@ -140,10 +154,80 @@ class Pinhole(NamedTuple):
         """``[3, 3]`` OpenCV intrinsic matrix K."""
         return np.array([[self.fl_x, 0, self.cx], [0, self.fl_y, self.cy], [0, 0, 1.0]])
 
+    def resized(self, w: int, h: int) -> "Pinhole":
+        """The same camera for the image resampled to ``w x h`` (the image plane is stretched)."""
+        sx, sy = w / self.w, h / self.h
+        return Pinhole(self.fl_x * sx, self.fl_y * sy, self.cx * sx, self.cy * sy, int(w), int(h))
+
+    def downscaled(self, k: int) -> "Pinhole":
+        """The camera of a ``k x k`` box-filtered image cropped to a multiple of ``k`` (top-left kept)."""
+        return Pinhole(self.fl_x / k, self.fl_y / k, self.cx / k, self.cy / k, self.w // k, self.h // k)
+
+
+_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x")
+
+
+def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, where: str) -> Pinhole:
+    """Pinhole intrinsics of an image of ``w x h`` pixels from transforms.json keys.
+
+    Per-frame keys override the top-level ones (nerfstudio). ``fl_x`` (``fl_y`` defaults to it) or
+    ``camera_angle_x`` (Blender) give the focal length; ``cx, cy`` default to the image centre; when
+    the JSON's ``w, h`` differ from the image's size the camera is :meth:`Pinhole.resized`.
+
+    Raises:
+        CameraError: no focal length, or values no camera has (non-finite, focal <= 0, a field of
+            view outside (0, pi)); the message starts with ``where``.
+    """
+    src = {**meta, **{k: v for k, v in (frame or {}).items() if k in _INTRINSIC_KEYS}}
+    try:
+        values = {k: float(src[k]) for k in _INTRINSIC_KEYS if k in src}
+    except (TypeError, ValueError):
+        raise CameraError(f"{where}: intrinsics must be numbers, got "
+                          f"{ {k: src[k] for k in _INTRINSIC_KEYS if k in src} }") from None
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if bad:
+        raise CameraError(f"{where}: intrinsics {bad} are not finite")
+    sw, sh = int(values.get("w", w)), int(values.get("h", h))  # the size the intrinsics refer to
+    if sw <= 0 or sh <= 0:
+        raise CameraError(f"{where}: image size must be positive, got w = {sw}, h = {sh}")
+    if "fl_x" in values:
+        fl_x = values["fl_x"]
+        fl_y = values.get("fl_y", fl_x)
+    elif "camera_angle_x" in values:
+        angle = values["camera_angle_x"]
+        if not 0.0 < angle < math.pi:
+            raise CameraError(f"{where}: camera_angle_x = {angle} rad is not a field of view in (0, pi)")
+        fl_x = fl_y = 0.5 * sw / math.tan(0.5 * angle)
+    else:
+        raise CameraError(f"{where}: no intrinsics (need fl_x/fl_y or camera_angle_x)")
+    if fl_x <= 0 or fl_y <= 0:
+        raise CameraError(f"{where}: focal lengths must be positive, got fl_x = {fl_x}, fl_y = {fl_y}")
+    cam = Pinhole(fl_x, fl_y, values.get("cx", sw / 2.0), values.get("cy", sh / 2.0), sw, sh)
+    return cam if (sw, sh) == (w, h) else cam.resized(w, h)
+
+
+Split = Literal["train", "val", "test"]
+
+
+def holdout_split(i: int) -> Split:
+    """The split of view ``i`` where a dataset names none (the LLFF every-8th rule, see above)."""
+    return "test" if i % 8 == 0 else ("val" if i % 8 == 1 else "train")
+
 
 class Rays(NamedTuple):
     origins: np.ndarray  # [h, w, 3] world
     directions: np.ndarray  # [h, w, 3] world, unit length
+
+
+def pixel_directions_opengl(cam: Pinhole) -> np.ndarray:
+    """``[h, w, 3]`` OpenGL-camera directions through the pixel centres, z component -1 (not unit)."""
+    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+    return np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
+
+
+def z_from_ray_t(ray_t: np.ndarray, cam: Pinhole) -> np.ndarray:
+    """``[h, w]`` distances along the unit pixel rays -> z-depth along the optical axis."""
+    return ray_t / np.linalg.norm(pixel_directions_opengl(cam), axis=-1)
 
 
 def pixel_rays_opengl(world_from_cam: np.ndarray, cam: Pinhole) -> Rays:
@@ -152,9 +236,7 @@ def pixel_rays_opengl(world_from_cam: np.ndarray, cam: Pinhole) -> Rays:
     Returns unit directions; ``ray_t`` along them is a Euclidean distance from the camera centre.
     """
     m = _check_pose(world_from_cam)
-    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
-    d_cam = np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
-    d_world = d_cam @ m[:3, :3].T
+    d_world = pixel_directions_opengl(cam) @ m[:3, :3].T
     d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
     o = np.broadcast_to(m[:3, 3], d_world.shape).copy()
     return Rays(o, d_world)
@@ -182,6 +264,27 @@ def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pi
 def unproject_z_depth_opengl(z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole) -> np.ndarray:
     """World points ``[h, w, 3]`` at pixel centres from a z-depth map ``[h, w]`` (OpenGL camera)."""
     m = _check_pose(world_from_cam)
-    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
-    p_cam = np.stack([(i - cam.cx) / cam.fl_x * z_depth, -(j - cam.cy) / cam.fl_y * z_depth, -z_depth], -1)
+    p_cam = pixel_directions_opengl(cam) * np.asarray(z_depth)[..., None]
     return p_cam @ m[:3, :3].T + m[:3, 3]
+
+
+def world_from_cam_opencv(cam_from_world_3x4: np.ndarray) -> np.ndarray:
+    """Invert COLMAP's ``cam_from_world`` ``[3, 4]`` into a ``[4, 4]`` ``world_from_cam`` (OpenCV axes)."""
+    r = np.asarray(cam_from_world_3x4, np.float64)[:3, :3]
+    t = np.asarray(cam_from_world_3x4, np.float64)[:3, 3]
+    m = np.eye(4)
+    m[:3, :3] = r.T
+    m[:3, 3] = -r.T @ t
+    return m
+
+
+def focus_point(world_from_cam_gl: np.ndarray) -> np.ndarray:
+    """``[3]`` least-squares point nearest to all optical axes (the point the cameras look at).
+
+    Args:
+        world_from_cam_gl: ``[n, 4, 4]`` OpenGL camera-to-world matrices (cameras look along -Z).
+    """
+    m = _check_pose(world_from_cam_gl)
+    d = -m[:, :3, 2] / np.linalg.norm(m[:, :3, 2], axis=-1, keepdims=True)  # [n, 3] viewing directions
+    proj = np.eye(3) - d[:, :, None] * d[:, None, :]  # [n, 3, 3] projections orthogonal to each axis
+    return np.linalg.lstsq(proj.sum(0), np.einsum("nij,nj->i", proj, m[:, :3, 3]), rcond=None)[0]
