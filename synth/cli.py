@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
-from .dataset import RenderConfig, prepare, render_dataset
+from .dataset import OutputDirError, RenderConfig, prepare, render_dataset
 from .scene import BUILTIN_SCENES
 
 
@@ -50,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
         result = render_dataset(prepared, args.out, force=args.force, progress=progress)
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
+        if isinstance(e, OutputDirError):
+            print("nerflab synth: --force replaces it", file=sys.stderr)
         return EXIT_USER_ERROR
     finally:
         if bar is not None:

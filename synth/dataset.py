@@ -190,102 +190,132 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
                              p.config.max_depth, near, far, choice=choice)
 
 
+class OutputDirError(SceneError):
+    """The output directory holds something that is not this dataset."""
+
+
+def check_output_dir(out_dir: Path, fingerprint_: str, force: bool) -> bool:
+    """True when ``out_dir`` already holds this dataset; refuse to overwrite anything else."""
+    if not force and is_up_to_date(out_dir, fingerprint_):
+        return True
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputDirError(f"{out_dir}: exists and is not a directory; choose another output directory")
+    if out_dir.exists() and any(out_dir.iterdir()) and not force:
+        raise OutputDirError(f"{out_dir}: exists and holds something else (another scene/config or not a "
+                             "dataset); replace it (force) or choose another output directory")
+    return False
+
+
+def write_view(tmp: Path, name: str, rgba: np.ndarray, gt) -> None:
+    """The files of one view: sRGB PNG, PNG over white, EXR (HDR, depth, normals), depth, mask."""
+    if not np.isfinite(rgba).all():
+        raise RuntimeError(f"view {name}: the renderer produced non-finite pixels")
+    imageio.write_srgb_png(tmp / "images" / f"{name}.png", rgba)
+    white = imageio.composite_over(rgba, 1.0)
+    imageio.write_png(tmp / "images_white" / f"{name}.png", imageio.srgb_from_linear(white))
+    imageio.write_exr(tmp / "exr" / f"{name}.exr", {
+        "R": rgba[..., 0], "G": rgba[..., 1], "B": rgba[..., 2], "A": rgba[..., 3], "Z": gt.z_depth,
+        "N.X": gt.normal[..., 0], "N.Y": gt.normal[..., 1], "N.Z": gt.normal[..., 2]})
+    np.save(tmp / "depth" / f"{name}.npy", gt.z_depth)
+    imageio.write_png(tmp / "masks" / f"{name}.png", gt.mask.astype(np.float32))
+
+
+def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[list[dict], dict]:
+    """Render and ray-cast every view into ``tmp``; the transforms.json frames and per-view timings."""
+    timings = {"render_s": [], "ground_truth_s": []}
+    frames = []
+    for i, pose in enumerate(p.poses):
+        name = frame_name(i)
+        t0 = time.perf_counter()
+        rgba = renderer.render(pose, seed=p.config.seed + i)
+        t1 = time.perf_counter()
+        gt = renderer.ground_truth(pose)
+        timings["render_s"].append(t1 - t0)
+        timings["ground_truth_s"].append(time.perf_counter() - t1)
+        write_view(tmp, name, rgba, gt)
+        frames.append(_frame_entry(name, pose, i, p.splits))
+        if progress:
+            progress(i + 1, len(p.poses))
+    return frames, timings
+
+
+def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
+    """transforms.json: nerfstudio / instant-ngp keys, the AABB and the split lists."""
+    lo, hi = geometry.aabb(p.meshes)
+    names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
+    return {
+        "camera_model": "PINHOLE",
+        "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
+        "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
+        "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "aabb": [lo.tolist(), hi.tolist()],
+        "background": "visible" if p.scene.background.visible else "transparent",
+        "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
+        "frames": frames,
+        "train_filenames": names["train"],
+        "val_filenames": names["val"],
+        "test_filenames": names["test"],
+    }
+
+
+def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
+    """meta.json: the resolved scene and config, the truth's semantics, versions and timings."""
+    lo, hi = geometry.aabb(p.meshes)
+    vertices = np.concatenate([m.vertices for m in p.meshes])
+    return {
+        "stage": "synth",
+        "format_version": FORMAT_VERSION,
+        "complete": True,
+        "fingerprint": p.fingerprint,
+        "scene": scene_to_dict(p.scene),
+        "config": dataclasses.asdict(p.config),
+        "aabb": [lo.tolist(), hi.tolist()],
+        "scene_radius": float(np.max(np.linalg.norm(vertices - 0.5 * (lo + hi), axis=1))),
+        "near_far_clip": list(_clip_range(p.meshes, p.poses)),
+        "view_dependent_materials": p.scene.view_dependent_materials,
+        "view_dependent": bool(p.scene.view_dependent_materials),
+        "background": {"visible": p.scene.background.visible,
+                       "png_alpha": "straight", "exr_alpha": "premultiplied",
+                       "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded"},
+        "depth": "z_depth: camera centre to surface along the optical axis at the pixel centre, scene units; "
+                 "0 where the pixel-centre ray hits nothing",
+        "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
+        "splits": p.splits,
+        "renderer": {"variant": variant, "reason": getattr(mr.current_choice(), "reason", ""),
+                     "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
+                     "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},
+        "inputs": p.inputs,
+        "versions": package_versions(),
+        "timings": {
+            "total_s": timings["total_s"],
+            "scene_load_s": timings["scene_load_s"],
+            "render_s_per_view_median": float(np.median(timings["render_s"])),
+            "ground_truth_s_per_view_median": float(np.median(timings["ground_truth_s"])),
+            "render_s": timings["render_s"],
+            "ground_truth_s": timings["ground_truth_s"],
+        },
+    }
+
+
 def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
                    progress: Callable[[int, int], None] | None = None) -> SynthResult:
     """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout)."""
-    out_dir = Path(out_dir)
-    p = prepared
-    if not force and is_up_to_date(out_dir, p.fingerprint):
-        log.info("%s is up to date (fingerprint %s); use --force to render again", out_dir, p.fingerprint)
+    out_dir, p = Path(out_dir), prepared
+    if check_output_dir(out_dir, p.fingerprint, force):
+        log.info("%s is up to date (fingerprint %s)", out_dir, p.fingerprint)
         return SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
-    if out_dir.exists() and any(out_dir.iterdir()) and not force:
-        raise SceneError(f"{out_dir}: exists and holds something else (another scene/config or not a dataset); "
-                         "use --force to replace it or choose another --out")
     t_start = time.perf_counter()
-    n = len(p.poses)
-    timings = {"render_s": [], "ground_truth_s": []}
     with atomic_directory(out_dir) as tmp:
         for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
             (tmp / sub).mkdir()
-        t0 = time.perf_counter()
         renderer = make_renderer(p, tmp / "meshes")
-        load_s = time.perf_counter() - t0
-        frames = []
-        for i, pose in enumerate(p.poses):
-            name = frame_name(i)
-            t0 = time.perf_counter()
-            rgba = renderer.render(pose, seed=p.config.seed + i)
-            t1 = time.perf_counter()
-            gt = renderer.ground_truth(pose)
-            t2 = time.perf_counter()
-            if not np.isfinite(rgba).all():
-                raise RuntimeError(f"view {i}: the renderer produced non-finite pixels")
-            timings["render_s"].append(t1 - t0)
-            timings["ground_truth_s"].append(t2 - t1)
-            imageio.write_srgb_png(tmp / "images" / f"{name}.png", rgba)
-            white = imageio.composite_over(rgba, 1.0)
-            imageio.write_png(tmp / "images_white" / f"{name}.png", imageio.srgb_from_linear(white))
-            imageio.write_exr(tmp / "exr" / f"{name}.exr", {
-                "R": rgba[..., 0], "G": rgba[..., 1], "B": rgba[..., 2], "A": rgba[..., 3], "Z": gt.z_depth,
-                "N.X": gt.normal[..., 0], "N.Y": gt.normal[..., 1], "N.Z": gt.normal[..., 2]})
-            np.save(tmp / "depth" / f"{name}.npy", gt.z_depth)
-            imageio.write_png(tmp / "masks" / f"{name}.png", gt.mask.astype(np.float32))
-            frames.append(_frame_entry(name, pose, i, p.splits))
-            if progress:
-                progress(i + 1, n)
-        lo, hi = geometry.aabb(p.meshes)
-        names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
-        transforms = {
-            "camera_model": "PINHOLE",
-            "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
-            "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
-            "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-            "aabb": [lo.tolist(), hi.tolist()],
-            "background": "visible" if p.scene.background.visible else "transparent",
-            "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
-            "frames": frames,
-            "train_filenames": names["train"],
-            "val_filenames": names["val"],
-            "test_filenames": names["test"],
-        }
-        write_json_atomic(tmp / "transforms.json", transforms)
+        load_s = time.perf_counter() - t_start
+        frames, timings = render_views(p, renderer, tmp, progress)
+        write_json_atomic(tmp / "transforms.json", transforms_json(p, frames))
         total = time.perf_counter() - t_start
-        scene_dict = scene_to_dict(p.scene)
-        meta = {
-            "stage": "synth",
-            "format_version": FORMAT_VERSION,
-            "complete": True,
-            "fingerprint": p.fingerprint,
-            "scene": scene_dict,
-            "config": dataclasses.asdict(p.config),
-            "aabb": [lo.tolist(), hi.tolist()],
-            "scene_radius": float(np.max(np.linalg.norm(np.concatenate([m.vertices for m in p.meshes]) -
-                                                        0.5 * (lo + hi), axis=1))),
-            "near_far_clip": list(_clip_range(p.meshes, p.poses)),
-            "view_dependent_materials": p.scene.view_dependent_materials,
-            "view_dependent": bool(p.scene.view_dependent_materials),
-            "background": {"visible": p.scene.background.visible,
-                           "png_alpha": "straight", "exr_alpha": "premultiplied",
-                           "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded"},
-            "depth": "z_depth: camera centre to surface along the optical axis at the pixel centre, scene units; "
-                     "0 where the pixel-centre ray hits nothing",
-            "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
-            "splits": p.splits,
-            "renderer": {"variant": renderer.variant, "reason": getattr(mr.current_choice(), "reason", ""),
-                         "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
-                         "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},
-            "inputs": p.inputs,
-            "versions": package_versions(),
-            "timings": {
-                "total_s": total,
-                "scene_load_s": load_s,
-                "render_s_per_view_median": float(np.median(timings["render_s"])),
-                "ground_truth_s_per_view_median": float(np.median(timings["ground_truth_s"])),
-                "render_s": timings["render_s"],
-                "ground_truth_s": timings["ground_truth_s"],
-            },
-        }
-        write_json_atomic(tmp / "meta.json", meta)
+        write_json_atomic(tmp / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
+                                                                             "scene_load_s": load_s}))
+    n = len(p.poses)
     return SynthResult(out_dir, False, n, renderer.variant, total, total / n, p.splits)
 
 

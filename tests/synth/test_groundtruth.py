@@ -208,7 +208,8 @@ def test_transforms_json_contract(tiny_sphere):
     assert not (tr & te) and not (tr & va) and not (va & te)
     assert tr | va | te == {f["file_path"] for f in t["frames"]}
     for f in t["frames"]:
-        for key in ("file_path", "transform_matrix", "depth_file_path", "mask_path"):
-            assert (tiny_sphere / f[key]).exists() if key != "transform_matrix" else True
+        for key in ("file_path", "depth_file_path", "mask_path", "exr_file_path", "white_file_path"):
+            assert (tiny_sphere / f[key]).is_file(), (key, f[key])
         m = np.array(f["transform_matrix"])
+        assert m.shape == (4, 4) and np.array_equal(m[3], [0, 0, 0, 1])
         np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-9)

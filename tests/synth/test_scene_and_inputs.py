@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from pipeline.cli import main
+from synth.cli import main as synth_main
 from synth.dataset import RenderConfig, prepare, render_dataset, synthesize
 from synth.scene import BUILTIN_SCENES, SceneError, get_scene, load_scene_file
 
@@ -123,8 +125,6 @@ def test_bad_input_errors_and_writes_nothing(tmp_path, case):
 
 
 def test_cli_reports_error_and_exit_code(tmp_path, capsys):
-    from pipeline.cli import main
-
     rc = main(["synth", "--scene", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")])
     assert rc == 2
     err = capsys.readouterr().err
@@ -148,7 +148,7 @@ def test_rerender_is_skipped_unless_forced(tmp_path):
     third = synthesize("default", out, cfg, force=True)
     assert not third.skipped and (out / "meta.json").stat().st_mtime_ns != stamp
     # A different config does not silently overwrite an existing dataset.
-    with pytest.raises(SceneError, match="--force"):
+    with pytest.raises(SceneError, match="exists and holds something else"):
         synthesize("default", out, RenderConfig(res=16, views=4, spp=2))
 
 
@@ -177,3 +177,16 @@ def test_interrupted_rerender_keeps_the_old_dataset(tmp_path):
     with pytest.raises(RuntimeError):
         render_dataset(prepare("default", RenderConfig(res=16, views=3, spp=2)), out, force=True, progress=boom)
     assert (out / "meta.json").read_text() == before
+
+
+def test_cli_names_the_flag_that_replaces_an_occupied_output(tmp_path, capsys):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert synth_main(["--scene", "default", "--out", str(out), "--res", "16", "--views", "3", "--spp", "2", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "exists and holds something else" in err and "--force" in err
+    assert (out / "notes.txt").read_text() == "mine"  # nothing of the user's is touched
+    (tmp_path / "file").write_text("x")
+    assert synth_main(["--scene", "default", "--out", str(tmp_path / "file"), "--res", "16", "--views", "3", "-q"]) == 2
+    assert "is not a directory" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -56,10 +57,34 @@ def test_synth_cli_runs_on_the_scalar_fallback(tmp_path):
     assert meta["renderer"]["variant"] == "scalar_rgb"
 
 
-@pytest.mark.skipif(not Path("/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1").exists(), reason="no LLVM 15 here")
+def _crashing_library(tmp_path: Path) -> Path:
+    """A shared library named like LLVM that aborts the process as soon as it is loaded."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler to build a crashing library")
+    src = tmp_path / "crash.c"
+    src.write_text("#include <stdlib.h>\n__attribute__((constructor)) static void crash(void) { abort(); }\n")
+    lib = tmp_path / "libLLVM.so.99"
+    subprocess.run([cc, "-shared", "-fPIC", str(src), "-o", str(lib)], check=True, capture_output=True)
+    return lib
+
+
 def test_probe_rejects_a_crashing_llvm(tmp_path, monkeypatch):
     monkeypatch.setattr(variant, "CACHE_PATH", tmp_path / "probe.json")
-    assert variant.probe_llvm(os.path.realpath("/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1")) is False
+    assert variant.probe_llvm(str(_crashing_library(tmp_path))) is False
+    not_a_library = tmp_path / "libLLVM.so.98"
+    not_a_library.write_bytes(b"not an ELF file")
+    assert variant.probe_llvm(str(not_a_library)) is False
+
+
+def test_choose_variant_skips_a_crashing_llvm_for_scalar(tmp_path):
+    lib = _crashing_library(tmp_path)
+    assert [Path(c).name for c in variant.find_llvm_candidates((str(lib.parent),))] == [lib.name]  # it is tried
+    code = "from synth.variant import choose_variant; c = choose_variant(); print(c.variant)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                       env=_env(NERFLAB_LLVM_SEARCH=str(lib.parent), XDG_CACHE_HOME=str(tmp_path / "cache")))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["scalar_rgb"]
 
 
 def _llvm_choice():
