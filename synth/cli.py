@@ -11,6 +11,7 @@ from tqdm import tqdm
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
 from .dataset import OutputDirError, RenderConfig, prepare, render_dataset
+from .layouts import LAYOUTS
 from .scene import BUILTIN_SCENES
 
 
@@ -24,6 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spp", type=int, default=d.spp, help=f"path-tracer samples per pixel (default {d.spp})")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the renders, rig and splits (default 0)")
     p.add_argument("--max-depth", type=int, default=d.max_depth, help=f"maximum path length (default {d.max_depth})")
+    p.add_argument("--layout", choices=LAYOUTS, default=d.layout,
+                   help="nerflab: the full dataset with truth (default); blender: the NeRF-synthetic layout "
+                        "(transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); images: a bare "
+                        "folder of RGB images -- data as it arrives from elsewhere")
     p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -34,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
         for name, fn in BUILTIN_SCENES.items():
             print(f"{name:12s} {(fn.__doc__ or '').strip()}")
         return 0
-    cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth)
+    cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
+                       layout=args.layout)
     try:
         prepared = prepare(args.scene, cfg)
     except NerflabError as e:

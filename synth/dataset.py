@@ -18,7 +18,9 @@ in scene units, exactly at the pixel centre; background pixels hold 0.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +34,7 @@ from pipeline.core.fsutil import atomic_directory, fingerprint, package_versions
 
 from . import geometry
 from . import mitsuba_render as mr
+from .layouts import LAYOUTS, MARKER, write_layout
 from .rig import camera_poses, split_views
 from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
 from .textures import make_texture, sky_envmap
@@ -48,16 +51,19 @@ class RenderConfig:
     spp: int = 64  # path-tracer samples per pixel
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
+    layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), images (bare folder)
 
     def validate(self) -> None:
         if self.res <= 0:
-            raise SceneError(f"--res must be a positive number of pixels, got {self.res}")
+            raise SceneError(f"res (image width = height) must be a positive number of pixels, got {self.res}")
         if self.views <= 0:
-            raise SceneError(f"--views must be positive, got {self.views}")
+            raise SceneError(f"views must be a positive number of cameras, got {self.views}")
         if self.spp <= 0:
-            raise SceneError(f"--spp must be positive, got {self.spp}")
+            raise SceneError(f"spp (samples per pixel) must be positive, got {self.spp}")
         if self.max_depth <= 0:
             raise SceneError(f"max_depth must be positive, got {self.max_depth}")
+        if self.layout not in LAYOUTS:
+            raise SceneError(f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}")
 
 
 @dataclass(frozen=True)
@@ -142,7 +148,10 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     splits = split_views(config.views, scene.splits, config.seed)
     scene_dict = scene_to_dict(scene)
     scene_dict.pop("base_dir", None)
-    fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": dataclasses.asdict(config),
+    config_dict = dataclasses.asdict(config)
+    if config.layout == "nerflab":  # the default layout keeps the fingerprints datasets had before layouts
+        del config_dict["layout"]
+    fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": config_dict,
                       "inputs": sorted(inputs.values())})
     return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp)
 
@@ -161,12 +170,10 @@ def _clip_range(meshes, poses) -> tuple[float, float]:
 
 
 def is_up_to_date(out_dir: Path, fp: str) -> bool:
-    meta = out_dir / "meta.json"
+    meta = out_dir / "meta.json" if (out_dir / "meta.json").is_file() else out_dir / MARKER
     if not meta.is_file():
         return False
     try:
-        import json
-
         m = json.loads(meta.read_text())
     except (OSError, ValueError):
         return False
@@ -306,15 +313,19 @@ def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = F
         return SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
     t_start = time.perf_counter()
     with atomic_directory(out_dir) as tmp:
+        work = tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"  # foreign: convert, then drop
         for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
-            (tmp / sub).mkdir()
-        renderer = make_renderer(p, tmp / "meshes")
+            (work / sub).mkdir(parents=True)
+        renderer = make_renderer(p, work / "meshes")
         load_s = time.perf_counter() - t_start
-        frames, timings = render_views(p, renderer, tmp, progress)
-        write_json_atomic(tmp / "transforms.json", transforms_json(p, frames))
+        frames, timings = render_views(p, renderer, work, progress)
+        write_json_atomic(work / "transforms.json", transforms_json(p, frames))
         total = time.perf_counter() - t_start
-        write_json_atomic(tmp / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
-                                                                             "scene_load_s": load_s}))
+        write_json_atomic(work / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
+                                                                              "scene_load_s": load_s}))
+        if work != tmp:
+            write_layout(p.config.layout, work, tmp, p.fingerprint)
+            shutil.rmtree(work)
     n = len(p.poses)
     return SynthResult(out_dir, False, n, renderer.variant, total, total / n, p.splits)
 

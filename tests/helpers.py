@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core.conventions import Pinhole
+from synth.layouts import write_blender_layout
 
 
 def load_transforms(ds: Path) -> dict:
@@ -31,16 +32,7 @@ def random_rotation(rng):
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
-def to_blender_layout(src, dst):
-    t = load_transforms(src)
-    dst.mkdir()
-    for split in ("train", "val", "test"):
-        (dst / split).mkdir()
-        frames = []
-        for name in t[f"{split}_filenames"]:
-            f = next(fr for fr in t["frames"] if fr["file_path"] == name)
-            stem = name.split("/")[-1][:-4]
-            shutil.copy(src / name, dst / split / f"{stem}.png")
-            frames.append({"file_path": f"./{split}/{stem}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
-        (dst / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": t["camera_angle_x"], "frames": frames}))
-    return dst
+def to_blender_layout(src: Path, dst: Path) -> Path:
+    """The NeRF-synthetic layout of the nerflab dataset ``src`` (no aabb, no meta.json), in ``dst``."""
+    write_blender_layout(Path(src), Path(dst))
+    return Path(dst)

@@ -1,0 +1,66 @@
+"""Write a rendered dataset the way data from elsewhere arrives: no AABB, no meta.json, no truth.
+
+``layout="nerflab"`` is the full dataset (see :mod:`synth.dataset`). The foreign layouts carry
+only what other tools write, so that the nerf and pose stages take the same code path as on a
+user's data:
+
+``blender``   the original NeRF-synthetic layout, exactly::
+
+                  transforms_train.json  transforms_val.json  transforms_test.json
+                      {"camera_angle_x": ..., "frames": [{"file_path": "./train/r_0",
+                       "rotation": 0.0, "transform_matrix": OpenGL camera-to-world}]}
+                  train/r_0.png ...      RGBA PNG (sRGB, straight alpha), extension-less file_path
+
+``images``    a bare folder of opaque RGB images (``images/r_000.png``; transparent renders are
+              composited over white), with nothing that says where the cameras were.
+
+Both keep one hidden file, ``.nerflab-synth.json`` (the fingerprint, so that an unchanged dataset
+is not rendered again); no stage reads it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Literal
+
+from pipeline.core.fsutil import write_json_atomic
+
+Layout = Literal["nerflab", "blender", "images"]
+LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "images")
+MARKER = ".nerflab-synth.json"  # fingerprint of a foreign-layout dataset; read by synth only
+
+
+def _frames_by_split(transforms: dict) -> dict[str, list[dict]]:
+    by_path = {f["file_path"]: f for f in transforms["frames"]}
+    return {s: [by_path[n] for n in transforms[f"{s}_filenames"]] for s in ("train", "val", "test")}
+
+
+def write_blender_layout(src: Path, dst: Path) -> None:
+    """Copy the nerflab dataset ``src`` into ``dst`` in the NeRF-synthetic layout (see module docstring)."""
+    t = json.loads((src / "transforms.json").read_text())
+    for split, frames in _frames_by_split(t).items():
+        (dst / split).mkdir(parents=True, exist_ok=True)
+        out = []
+        for k, f in enumerate(frames):
+            shutil.copyfile(src / f["file_path"], dst / split / f"r_{k}.png")
+            out.append({"file_path": f"./{split}/r_{k}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
+        write_json_atomic(dst / f"transforms_{split}.json", {"camera_angle_x": t["camera_angle_x"], "frames": out})
+
+
+def write_image_folder(src: Path, dst: Path) -> None:
+    """Copy the views of ``src`` as opaque RGB PNGs into ``dst/images`` (in view order, all splits)."""
+    t = json.loads((src / "transforms.json").read_text())
+    (dst / "images").mkdir(parents=True, exist_ok=True)
+    for f in t["frames"]:
+        name = Path(f["file_path"]).name
+        shutil.copyfile(src / f.get("white_file_path", f["file_path"]), dst / "images" / name)
+
+
+def write_layout(layout: str, src: Path, dst: Path, fingerprint: str) -> None:
+    """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory)."""
+    writers = {"blender": write_blender_layout, "images": write_image_folder}
+    writers[layout](src, dst)
+    write_json_atomic(dst / MARKER, {"stage": "synth", "layout": layout, "fingerprint": fingerprint,
+                                     "complete": True})
