@@ -190,3 +190,22 @@ def test_cli_names_the_flag_that_replaces_an_occupied_output(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert synth_main(["--scene", "default", "--out", str(tmp_path / "file"), "--res", "16", "--views", "3", "-q"]) == 2
     assert "is not a directory" in capsys.readouterr().err
+
+
+def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
+    """pyproject promises Python 3.10, which has no tomllib: the module must take tomli there."""
+    import importlib.util
+    import sys
+
+    import synth.scene
+
+    monkeypatch.setattr(sys, "version_info", (3, 10, 13, "final", 0))
+    monkeypatch.setitem(sys.modules, "tomllib", None)  # `import tomllib` raises, as on 3.10
+    spec = importlib.util.spec_from_file_location("scene_as_on_py310", synth.scene.__file__)
+    scene_310 = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, scene_310)  # dataclasses look their module up there
+    spec.loader.exec_module(scene_310)
+    assert scene_310.tomllib.__name__ == "tomli"
+    path = tmp_path / "s.toml"
+    path.write_text('name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n')
+    assert scene_310.load_scene_file(path).name == "t"
