@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -39,6 +40,7 @@ from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intri
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import linear_from_srgb, read_png
 
+from . import bounds
 from .config import DataConfig
 from .renderer import SceneBox
 
@@ -75,6 +77,8 @@ class SceneData:
     fingerprint: str
     meta: dict  # the dataset's meta.json when present (synth truth: view dependence, AABB, ...)
     downscale: int = 1
+    box_source: str = "aabb"  # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
+    box_reason: str = ""  # what was measured, for the run's decisions
 
 
 def _read_json(path: Path) -> dict:
@@ -236,14 +240,71 @@ def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) ->
                  alphas, views.poses, views.cams, views.depth_files)
 
 
-def scene_box(meta: dict, ds_meta: dict, train_poses: np.ndarray, padding: float) -> SceneBox:
-    """The dataset's AABB grown by ``padding``; without one, the box from the cameras and near/far."""
+class BoxChoice(NamedTuple):
+    box: SceneBox
+    source: str  # aabb | visual_hull | sfm_points | frustum | cameras
+    reason: str
+
+
+def _side(lo, hi) -> float:
+    return float(np.max(np.asarray(hi, float) - np.asarray(lo, float)))
+
+
+def has_silhouettes(alphas: np.ndarray | None) -> bool:
+    """True when most views show an object against transparency (else a visible background)."""
+    if alphas is None or not len(alphas):
+        return False
+    clear = (alphas < 0.5).mean(axis=(1, 2))  # [n] transparent fraction per view
+    return bool(np.mean((clear > 0.01) & (clear < 0.99)) >= 0.5)
+
+
+def _search_far(meta: dict, layout: str, poses: np.ndarray) -> float:
+    """How far the cameras see: the JSON's ``far``, Blender's 6, else twice the camera distance to the focus."""
+    if "far" in meta:
+        return float(meta["far"])
+    if layout == "blender":
+        return BLENDER_NEAR_FAR[1]
+    return 2.0 * float(np.median(np.linalg.norm(poses[:, :3, 3] - focus_point(poses), axis=1)))
+
+
+def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: float) -> BoxChoice:
+    """The scene box, in order of preference (each choice says why):
+
+    1. an explicit ``aabb`` in transforms.json or meta.json (not one the pose stage took from SfM points);
+    2. the visual hull of the training silhouettes (images with alpha or masks), see :mod:`nerf.bounds`;
+    3. the pose stage's box around the sparse SfM points;
+    4. the cameras' common frustum (the cells two thirds of the cameras see);
+    5. the cube around the cameras' focus point that near/far allow (the last resort).
+    Every box but the last is grown by ``padding`` per side.
+    """
     aabb = meta.get("aabb") or ds_meta.get("aabb")
+    from_sfm = meta.get("aabb_source") == "sfm_points"
+    if aabb is not None and not from_sfm:
+        box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+        return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
+    far = _search_far(meta, layout, train.poses)
+    search = bounds.search_box(train.poses, far)
+    if has_silhouettes(train.alphas):
+        t0 = time.perf_counter()
+        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams)
+        if carved.box is not None:
+            box = carved.box.padded(padding)
+            return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "visual_hull",
+                             f"carved with {carved.n_views} training silhouettes: side {carved.box.side:.3g} "
+                             f"({time.perf_counter() - t0:.1f} s)")
     if aabb is not None:
-        return SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+        box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+        return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
+    frustum = bounds.common_frustum(search, train.poses, train.cams)
+    if frustum is not None:
+        box = frustum.padded(padding)
+        return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "frustum",
+                         f"no aabb, no silhouettes: the region two thirds of the {len(train)} cameras see "
+                         f"within {far:.3g} (side {frustum.side:.3g})")
     near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
-    far = float(meta.get("far", BLENDER_NEAR_FAR[1]))
-    return _box_from_cameras(train_poses, near, far)
+    box = _box_from_cameras(train.poses, near, far)
+    return BoxChoice(box, "cameras", f"no aabb, no silhouettes, no common view: the cube near/far allow "
+                                     f"around the cameras' focus point (side {_side(box.lo, box.hi):.3g})")
 
 
 def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")) -> SceneData:
@@ -267,8 +328,9 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     bg = background_colour(cfg.background, has_alpha)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    box = scene_box(meta, ds_meta, loaded["train"].poses, cfg.box_padding)
-    return SceneData(root, layout, loaded, box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta, cfg.downscale)
+    choice = scene_box(meta, ds_meta, layout, loaded["train"], cfg.box_padding)
+    return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
+                     cfg.downscale, choice.source, choice.reason)
 
 
 def view_rays(pose: np.ndarray, cam: Pinhole) -> tuple[torch.Tensor, torch.Tensor]:

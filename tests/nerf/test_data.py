@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nerf.config import DataConfig
-from nerf.data import DatasetError, load_dataset
+from nerf.data import BLENDER_NEAR_FAR, DatasetError, _box_from_cameras, load_dataset
 from pipeline.core import imageio
 from tests.helpers import load_transforms, to_blender_layout
 
@@ -38,9 +38,11 @@ def test_blender_layout_matches_nerflab(tiny_sphere, tmp_path):
         np.testing.assert_allclose(bl.splits[s].images, nl.splits[s].images, atol=1e-7)
         np.testing.assert_allclose(bl.splits[s].poses, nl.splits[s].poses)
         assert bl.splits[s].cams[0].fl_x == pytest.approx(nl.splits[s].cams[0].fl_x)
-    # No AABB in this layout: the box comes from the cameras and Blender's near/far (2, 6).
-    centre = (np.array(bl.box.lo) + np.array(bl.box.hi)) / 2
-    assert np.linalg.norm(centre) < 0.1
+    # No AABB in this layout: the box is the visual hull of the silhouettes; it holds the unit sphere.
+    assert bl.box_source == "visual_hull" and nl.box_source == "aabb"
+    assert np.all(np.array(bl.box.lo) <= -1.0) and np.all(np.array(bl.box.hi) >= 1.0)
+    cube = _box_from_cameras(bl.splits["train"].poses, *BLENDER_NEAR_FAR)  # what near/far alone allow
+    assert np.max(np.array(bl.box.hi) - np.array(bl.box.lo)) < 0.8 * np.max(np.array(cube.hi) - np.array(cube.lo))
 
 
 def test_nerfstudio_layout_with_masks_and_per_frame_intrinsics(tiny_sphere, tmp_path):
