@@ -73,14 +73,18 @@ def view_dependence(data: SceneData) -> tuple[bool, str]:
     return True, "no material information (a capture): keep view dependence on"
 
 
+TRANSPARENT_FRACTION = 0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
+
+
 def background(data: SceneData) -> tuple[str, str]:
+    """``"auto"`` (the fixed colour) when more than ``TRANSPARENT_FRACTION`` of the training pixels are
+    transparent, else ``"learned"``: images without alpha, or opaque ones, show the environment."""
     v = data.splits["train"]
-    if v.alphas is not None and float((v.alphas < 0.5).mean()) > 0.01:
-        return "auto", (f"{float((v.alphas < 0.5).mean()):.0%} of training pixels are transparent: composite over the "
+    transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
+    if transparent > TRANSPARENT_FRACTION:
+        return "auto", (f"{transparent:.0%} of training pixels are transparent: composite over the "
                         f"fixed colour {data.background}")
-    if data.meta.get("background", {}).get("visible") or v.alphas is None or float((v.alphas < 0.5).mean()) <= 0.01:
-        return "learned", "no transparent pixels (the environment is visible): learn a background model"
-    return "auto", "fixed background colour"
+    return "learned", "no transparent pixels (the environment is visible): learn a background model"
 
 
 def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:

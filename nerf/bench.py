@@ -29,8 +29,9 @@ from pipeline.core.machine import machine_info
 
 from .config import get_preset
 from .fields import FieldOutput, NerfMLP
+from .precision import autocast_factory
 from .renderer import NerfModel, RayBatch, SceneBox, render_image_rays
-from .trainer import autocast_factory, train_step
+from .trainer import train_step
 
 
 class StraightforwardMLP(NerfMLP):

@@ -8,6 +8,7 @@ import sys
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
 from . import config as C
+from . import rundir
 from .render import render_run
 from .trainer import train
 
@@ -38,12 +39,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(a: argparse.Namespace) -> C.RunConfig:
-    """The preset with the flags applied; with ``--resume``, the run's own config.json instead."""
-    import json
-    from pathlib import Path
+    """The preset with the flags applied; with ``--resume``, the run's own config.json instead.
 
-    saved = Path(a.out) / "config.json"
-    cfg = C.from_dict(json.loads(saved.read_text())) if a.resume and saved.is_file() else C.get_preset(a.preset)
+    A flag for a setting the field's kind does not have (``--pos-freqs`` on a hash-grid preset) is a
+    :class:`~pipeline.core.errors.ConfigError`.
+    """
+    cfg = rundir.read_config(a.out) if a.resume and rundir.has_config(a.out) else C.get_preset(a.preset)
     tr = {k: v for k, v in {"iters": a.iters, "minutes": a.minutes, "seed": a.seed, "batch_rays": a.batch_rays,
                             "precision": a.precision, "threads": a.threads, "val_every": a.val_every,
                             "ckpt_every": a.ckpt_every}.items() if v is not None}

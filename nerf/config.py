@@ -5,6 +5,23 @@ no positional encoding (``field.positional_encoding``), no view dependence
 (``field.view_dependence``), no hierarchical sampling (``sampling.hierarchical``), the number of
 frequencies L (``field.pos_freqs``), N_c / N_f (``sampling.n_coarse`` / ``n_fine``) and the number of
 training images (``data.n_train_images``).
+
+The field is one of two config types, told apart by ``kind`` (``FieldConfig = MlpFieldConfig |
+HashGridFieldConfig``): each holds only the settings its field reads, so a setting of the other
+kind is an error (:func:`replace`, :func:`from_dict`) instead of being silently ignored.
+
+Sampling stays one type on purpose. Which sampler runs is decided by the field's kind (the MLP
+model samples stratified + hierarchical, the hash-grid model marches an occupancy grid), and its
+switches ``hierarchical`` and ``perturb`` are read by both samplers (they are the ablation rows of
+both models). A union of sampling types would need a second discriminator that has to agree with
+``field.kind``, and would let a config pair the MLP with a marcher that no model implements; so each
+sampler's own settings carry a comment naming the model that reads them.
+
+config.json files written before the field was split (one flat ``field`` table holding the keys of
+both kinds) still load: :func:`from_dict` recognises that layout, picks the class by its ``kind``
+and drops the other kind's keys whatever their values. The old models never read those keys, so
+dropping them cannot change what a run trained; comparing them with defaults would instead refuse
+old runs such as a hash-grid run started with ``--pos-freqs``.
 """
 
 from __future__ import annotations
@@ -14,22 +31,33 @@ from dataclasses import dataclass
 from typing import Literal
 
 from pipeline.core.errors import ConfigError
+from pipeline.core.parse import dataclass_from_dict
 
 
 @dataclass(frozen=True)
-class FieldConfig:
-    kind: Literal["mlp", "hashgrid"] = "mlp"  # the paper's MLP, or the fast hash-grid field
+class MlpFieldConfig:
+    """The paper's MLP field (nerf.fields.NerfMLP), with positional encoding."""
+
+    kind: Literal["mlp"] = "mlp"  # discriminator of the field config union
     depth: int = 8  # layers in the trunk
     width: int = 256  # units per trunk layer
     skips: tuple[int, ...] = (4,)  # the encoded input is concatenated to the output of these layers
     pos_freqs: int = 10  # L for positions: frequencies 2^0 .. 2^(L-1)
     dir_freqs: int = 4  # L for view directions
-    positional_encoding: bool = True  # False: raw coordinates into the MLP (ablation row 2; hashgrid: no grid)
+    positional_encoding: bool = True  # False: raw coordinates into the MLP (ablation row 2)
     include_input: bool = True  # gamma(p) also carries p itself, as the reference code does
     view_dependence: bool = True  # False: colour from position features only (ablation row 3)
     color_width: int = 128  # hidden units of the colour head
     density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields
-    # hashgrid only (nerf.encodings / nerf.fast):
+
+
+@dataclass(frozen=True)
+class HashGridFieldConfig:
+    """The fast field (nerf.fast.FastField): multi-resolution hash grid, tiny MLPs, SH directions."""
+
+    kind: Literal["hashgrid"] = "hashgrid"  # discriminator of the field config union
+    positional_encoding: bool = True  # False: no grid, raw coordinates into the density MLP (ablation row 2)
+    view_dependence: bool = True  # False: the colour MLP gets no view direction (ablation row 3)
     levels: int = 16  # L resolution levels
     features_per_level: int = 2  # F features per level
     log2_table_size: int = 19  # T = 2^log2_table_size entries per level
@@ -39,23 +67,28 @@ class FieldConfig:
     sh_degree: int = 4  # spherical-harmonics degree of the view direction (colour MLP input)
 
 
+FieldConfig = MlpFieldConfig | HashGridFieldConfig
+FIELD_CONFIGS: dict[str, type] = {"mlp": MlpFieldConfig, "hashgrid": HashGridFieldConfig}  # by ``kind``
+
+
 @dataclass(frozen=True)
 class SamplingConfig:
-    n_coarse: int = 64  # N_c stratified samples per ray
-    n_fine: int = 128  # N_f extra samples from the coarse weights (hierarchical only)
-    hierarchical: bool = True  # False: a single network with n_coarse samples (ablation row 4);
-    # hashgrid: False keeps the occupancy grid all-occupied (no empty-space skipping)
+    """Where along each ray the field is evaluated (one type for both models: see the module docstring)."""
+
+    n_coarse: int = 64  # MLP model: N_c stratified samples per ray
+    n_fine: int = 128  # MLP model: N_f extra samples from the coarse weights (hierarchical only)
+    hierarchical: bool = True  # MLP model: False is a single network with n_coarse samples (ablation row 4);
+    # hash-grid model: False keeps the occupancy grid all-occupied (no empty-space skipping)
     perturb: bool = True  # stratified jitter during training (rendering is always deterministic)
-    # hashgrid only (nerf.fast): occupancy-grid ray marching
-    march_steps: int = 512  # marching steps along the box diagonal (step = 2 sqrt(3) / march_steps)
-    occupancy_resolution: int = 64  # occupancy grid cells per side
-    occupancy_update_every: int = 16  # steps between occupancy updates
-    occupancy_warmup: int = 16  # first update at this step (all cells occupied before)
-    occupancy_decay: float = 0.95  # running-max decay per update
-    alpha_threshold: float = 0.01  # a cell is empty when a step through it has less opacity
-    early_stop_eps: float = 1e-4  # drop samples behind transmittance below this
-    early_stop_in_training: bool = False  # the density pre-pass costs more than it saves while training
-    # (measured: fast preset, 0.11 s/step without vs 0.13 s/step with); rendering always uses it
+    march_steps: int = 512  # hash-grid model: marching steps along the box diagonal (step = 2 sqrt(3) / march_steps)
+    occupancy_resolution: int = 64  # hash-grid model: occupancy grid cells per side
+    occupancy_update_every: int = 16  # hash-grid model: steps between occupancy updates
+    occupancy_warmup: int = 16  # hash-grid model: first update at this step (all cells occupied before)
+    occupancy_decay: float = 0.95  # hash-grid model: running-max decay per update
+    alpha_threshold: float = 0.01  # hash-grid model: a cell is empty when a step through it has less opacity
+    early_stop_eps: float = 1e-4  # hash-grid model: drop samples behind transmittance below this
+    early_stop_in_training: bool = False  # hash-grid model: True also runs the density-only pre-pass of early
+    # termination while training (it adds a pass over the samples); rendering always terminates early
 
 
 @dataclass(frozen=True)
@@ -74,11 +107,11 @@ class TrainConfig:
     batch_rays: int = 1024  # rays per step, drawn across all training images
     lr: float = 5e-4  # Adam learning rate at step 0
     lr_final: float = 5e-5  # ... decaying exponentially to this at ``lr_decay_steps``
-    lr_decay_steps: int = 500_000
+    lr_decay_steps: int = 500_000  # step at which the decay reaches lr_final (it goes on beyond)
     lr_schedule: Literal["steps", "time"] = "steps"  # time: decay over the ``minutes`` budget instead of
     # ``lr_decay_steps`` (a wall-clock-budgeted run ends at lr_final; not bit-for-bit reproducible)
-    adam_eps: float = 1e-7
-    adam_beta2: float = 0.999
+    adam_eps: float = 1e-7  # Adam's epsilon
+    adam_beta2: float = 0.999  # Adam's second-moment decay (beta1 is 0.9)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)
     log_every: int = 25  # steps between metrics-log lines
@@ -87,18 +120,18 @@ class TrainConfig:
     ckpt_every: int = 1000  # steps between checkpoints
     keep_checkpoints: int = 2  # older periodic checkpoints are deleted
     ckpt_at_seconds: tuple[float, ...] = ()  # also checkpoint when training time passes these (trade-off curves)
-    seed: int = 0
+    seed: int = 0  # seeds initialisation, ray batches and jitter
     threads: int | None = None  # torch CPU threads (None: torch's default)
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    preset: str = "paper"
+    preset: str = "paper"  # name of the preset this config started from (recorded, not read)
     adaptive: bool = False  # derive capacity, sampling, view dependence and background from the data
-    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
-    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
-    data: DataConfig = dataclasses.field(default_factory=DataConfig)
-    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    field: FieldConfig = dataclasses.field(default_factory=MlpFieldConfig)  # which field, and its settings
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)  # where rays are sampled
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)  # which images, how they are read
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)  # optimisation, logging, checkpoints
 
 
 # Optimiser and rendering settings shared by the hash-grid presets (Instant NGP's Adam: lr 1e-2,
@@ -106,37 +139,37 @@ class RunConfig:
 _HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, precision="fp32", chunk_rays=8192,
                        val_max_side=256)
 
+# Seconds per step and PSNR after a time budget belong to the README and to the output of
+# ``make tradeoff`` / ``make bench-nerf``, not here: they depend on the machine.
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
     # 64 coarse + 128 fine samples, 4096 rays per batch in the paper (1024 here by default).
-    # Measured as above: 4.3 s/step (bf16), 15.3 dB after 60 s; the paper trains 1e5-3e5 steps (GPU).
+    # A GPU's schedule: the paper trains 1e5-3e5 steps.
     "paper": RunConfig(preset="paper"),
     # The same model, sized for CPU runs: 4x128 trunk, 32 + 64 samples, a short schedule.
-    # Measured as above: 0.37 s/step (bf16), 19.9 / 21.3 dB after 60 / 240 s, ~7 s per view.
     "paper-small": RunConfig(
         preset="paper-small",
-        field=FieldConfig(depth=4, width=128, skips=(2,), color_width=64),
+        field=MlpFieldConfig(depth=4, width=128, skips=(2,), color_width=64),
         sampling=SamplingConfig(n_coarse=32, n_fine=64),
         train=TrainConfig(iters=3000, lr_decay_steps=6000, val_every=250, ckpt_every=500),
     ),
-    # Hash grid + occupancy grid, sized for 2 CPU cores. Measured (make tradeoff, default scene, 200x200,
-    # 2 cores): 0.15 s/step, test PSNR 25.7 / 27.8 / 29.4 dB after 30 / 60 / 120 s, ~1 s per rendered view.
+    # Hash grid + occupancy grid, sized for 2 CPU cores: 12 levels, a 2^17 table, 384 marching steps.
     "fast": RunConfig(
         preset="fast",
         adaptive=True,
-        field=FieldConfig(kind="hashgrid", levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
-                          finest_resolution=512, hidden_width=32, sh_degree=3),
+        field=HashGridFieldConfig(levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
+                                  finest_resolution=512, hidden_width=32, sh_degree=3),
         sampling=SamplingConfig(march_steps=384, occupancy_resolution=64),
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
     ),
-    # More levels, a larger table and finer marching: slower per step; overtakes fast only after minutes.
-    # Measured as above: 0.74 s/step, 21.9 / 23.0 / 28.1 dB after 60 / 120 / 240 s, ~3 s per view.
+    # More levels, a larger table, wider MLPs and finer marching than fast: more capacity and detail,
+    # at a higher cost per step (it needs a longer budget before it pays).
     "balanced": RunConfig(
         preset="balanced",
         adaptive=True,
-        field=FieldConfig(kind="hashgrid", levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
-                          finest_resolution=1024, hidden_width=64, sh_degree=4),
+        field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
+                                  finest_resolution=1024, hidden_width=64, sh_degree=4),
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128),
         train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),
@@ -154,33 +187,69 @@ def to_dict(cfg: RunConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(d: dict) -> RunConfig:
-    """Inverse of :func:`to_dict` (tuples restored); unknown keys are an error."""
-    def build(cls, data):
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        extra = set(data) - set(names)
-        if extra:
-            raise ConfigError(f"unknown config keys for {cls.__name__}: {sorted(extra)}")
-        kw = {}
-        for k, v in data.items():
-            sub = {"field": FieldConfig, "sampling": SamplingConfig, "data": DataConfig, "train": TrainConfig}
-            if cls is RunConfig and k in sub:
-                kw[k] = build(sub[k], v)
-            elif isinstance(v, list):
-                kw[k] = tuple(v)
-            else:
-                kw[k] = v
-        return cls(**kw)
+def _names(cls) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
 
-    return build(RunConfig, d)
+
+# The keys of the flat ``field`` table that config.json held before the field was split by kind.
+_LEGACY_FIELD_KEYS = _names(MlpFieldConfig) | _names(HashGridFieldConfig)
+
+
+def _field_class(field: dict, where: str) -> type:
+    kind = field.get("kind", "mlp")
+    if kind not in FIELD_CONFIGS:
+        raise ConfigError(f"{where}: field.kind must be one of {list(FIELD_CONFIGS)}, got {kind!r}")
+    return FIELD_CONFIGS[kind]
+
+
+def _drop_legacy_field_keys(field: dict, cls: type) -> dict:
+    """A legacy flat ``field`` table (every key of both kinds) keeps only ``cls``'s keys; any other
+    table is returned as it is (and parsed strictly)."""
+    if not _LEGACY_FIELD_KEYS <= set(field):
+        return field
+    return {k: v for k, v in field.items() if k in _names(cls)}
+
+
+def from_dict(d: dict, where: str = "<config>") -> RunConfig:
+    """Inverse of :func:`to_dict`, strict (:func:`pipeline.core.parse.dataclass_from_dict`): unknown
+    keys and values of the wrong type raise :class:`ConfigError` naming ``where`` and the key. The
+    field's class is chosen by ``field.kind`` (default ``"mlp"``); a legacy flat field table is read
+    as described in the module docstring."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: a run config must be a mapping, got {type(d).__name__}")
+    field = d.get("field", {})
+    if not isinstance(field, dict):
+        raise ConfigError(f"{where}: field must be a table/mapping, got {type(field).__name__}")
+    cls = _field_class(field, where)
+    cfg = dataclass_from_dict(RunConfig, {k: v for k, v in d.items() if k != "field"}, where)
+    return dataclasses.replace(cfg, field=dataclass_from_dict(cls, _drop_legacy_field_keys(field, cls), where, "field"))
+
+
+def _replaced(section: object, name: str, changes: dict) -> object:
+    """``section`` with ``changes``; a ``field`` whose ``kind`` changes becomes the new kind's defaults
+    plus ``changes``. A key the section's class does not have is a :class:`ConfigError`."""
+    cls = type(section)
+    if name == "field" and changes.get("kind", section.kind) != section.kind:
+        cls = _field_class(changes, f"replace(field={changes!r})")
+        section = cls()
+    unknown = sorted(set(changes) - _names(cls))
+    if unknown:
+        raise ConfigError(f"{name}: {unknown} {'is not a setting' if len(unknown) == 1 else 'are not settings'} of "
+                          f"{cls.__name__} (its settings: {sorted(_names(cls))})")
+    return dataclasses.replace(section, **changes)
 
 
 def replace(cfg: RunConfig, **sections) -> RunConfig:
-    """``replace(cfg, train={"iters": 10}, field={"width": 64})``: a copy with fields overridden."""
+    """``replace(cfg, train={"iters": 10}, field={"width": 64})``: a copy with fields overridden.
+
+    ``preset=`` and ``adaptive=`` take a value; the other sections a dict of overrides.
+    """
     out = cfg
     for name, changes in sections.items():
-        if name == "preset":
-            out = dataclasses.replace(out, preset=changes)
+        if name in ("preset", "adaptive"):
+            out = dataclasses.replace(out, **{name: changes})
             continue
-        out = dataclasses.replace(out, **{name: dataclasses.replace(getattr(out, name), **changes)})
+        if name not in _names(RunConfig):
+            raise ConfigError(f"replace: {name!r} is not a section of RunConfig (sections: {sorted(_names(RunConfig))})")
+        out = dataclasses.replace(out, **{name: _replaced(getattr(out, name), name, changes)})
     return out

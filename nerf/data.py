@@ -328,7 +328,9 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     bg = background_colour(cfg.background, has_alpha)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    choice = scene_box(meta, ds_meta, layout, loaded["train"], cfg.box_padding)
+    # the training views decide the box; a loader asked for other splits only (eval) uses those
+    box_views = loaded["train"] if "train" in loaded else next(v for v in loaded.values())
+    choice = scene_box(meta, ds_meta, layout, box_views, cfg.box_padding)
     return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
                      cfg.downscale, choice.source, choice.reason)
 

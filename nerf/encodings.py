@@ -9,7 +9,9 @@ positions in ``[-1, 1]^3`` (the normalised scene box); points outside are clampe
 surface, so every index stays inside the table.
 
 This module is the plain-PyTorch reference of the encoding (forward and backward through
-autograd); :mod:`nerf.kernels` holds the fused CPU/CUDA version, tested against it.
+autograd). The only fused version is the C++/OpenMP CPU kernel in ``nerf/csrc/hashgrid.cpp``,
+built and called by :mod:`nerf.kernels` and tested against this reference; on any other device
+(a GPU included), or where the kernel cannot be built, :class:`HashGrid` runs the reference.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ def hash_encode_reference(x: Tensor, table: Tensor, resolutions: list[int]) -> T
 
 
 class HashGrid(nn.Module):
-    """``[n, 3] -> [n, L * F]``; uses the fused kernel when available, else the reference."""
+    """``[n, 3] -> [n, L * F]``; the fused CPU kernel for CPU inputs where it is built, else the reference."""
 
     def __init__(self, levels: int = 16, features: int = 2, log2_table_size: int = 19, base_resolution: int = 16,
                  finest_resolution: int = 2048, init_scale: float = 1e-4, use_kernel: bool = True):

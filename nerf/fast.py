@@ -5,8 +5,8 @@ Same seams as the paper model: the field is a callable ``(x, d) -> FieldOutput``
 quadrature, and :class:`FastModel` returns the same :class:`~nerf.renderer.RenderResult`.
 
 Packed samples: the samples of a batch are one flat list sorted by ray, then by ``t``; ``ray_ids``
-``[m]`` says which ray each belongs to. Per-ray exclusive sums of optical depth are a flat float64
-cumulative sum minus its value at the ray's first sample, so no padding is needed.
+``[m]`` says which ray each belongs to. This module only marches; the quadrature of packed samples
+(weights, per-ray accumulation, compositing) is :mod:`nerf.volume`'s.
 
 Marching (in the normalised box, units of ``[-1, 1]^3``): uniform steps of ``dt`` between the
 ray's box entry and exit, jittered by one random offset per ray during training; samples in
@@ -23,13 +23,18 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from .config import FieldConfig, SamplingConfig
+from .config import HashGridFieldConfig, SamplingConfig
 from .encodings import HashGrid, sh_encode
 from .fields import FieldOutput
 from .renderer import RayBatch, RenderResult, SceneBox, normalise_rays
-from .volume import SIGMA_MAX, Composite
-
-TAU_MAX = 1e4  # per-sample optical depth cap before the float64 cumulative sum (alpha is 1 anyway)
+from .volume import (
+    SIGMA_MAX,
+    Composite,
+    accumulate_along_rays,
+    composite_from_sums,
+    composite_packed,
+    weights_from_density_packed,
+)
 
 
 def trunc_exp(x: Tensor) -> Tensor:
@@ -40,7 +45,7 @@ def trunc_exp(x: Tensor) -> Tensor:
 class FastField(nn.Module):
     """Hash grid -> tiny density MLP (+ geometry features) -> colour MLP with SH directions."""
 
-    def __init__(self, cfg: FieldConfig, use_kernel: bool = True):
+    def __init__(self, cfg: HashGridFieldConfig, use_kernel: bool = True):
         super().__init__()
         self.cfg = cfg
         # positional_encoding = False (the ablation's "no encoding"): raw coordinates into the MLP.
@@ -212,13 +217,13 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     keep_ray, keep_k, keep_t = [], [], []
     for active, ray, k, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
         gid = active[ray]
-        tau = (density_fn(o[gid] + t[:, None] * d[gid]) * p.dt).double().clamp(0.0, TAU_MAX)
-        trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
-        ok = trans > eps
+        sigma = density_fn(o[gid] + t[:, None] * d[gid])
+        w = weights_from_density_packed(sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active])
+        ok = w.transmittance > eps
         keep_ray.append(gid[ok])
         keep_k.append(k[ok])
         keep_t.append(t[ok])
-        tau_sum.index_add_(0, gid, tau)
+        tau_sum.index_add_(0, gid, w.optical_depth)
     if not keep_t:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
@@ -232,8 +237,9 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
                       eps: float, segment: int = 32) -> tuple[Tensor, Tensor, Tensor, int]:
     """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the full field is
     evaluated once per sample, colour/opacity/depth accumulate per ray and a ray stops when its
-    transmittance falls below ``eps``. Returns ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1],
-    samples evaluated)``; the result equals compositing the same samples with :func:`packed_composite`."""
+    transmittance falls below ``eps``. Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1],
+    depth_unnormalised [n, 1])`` (finish them with :func:`nerf.volume.composite_from_sums`) and the
+    number of samples evaluated; they equal :func:`nerf.volume.composite_packed` of the same samples."""
     n = o.shape[0]
     u = torch.full((n, 1), 0.5, device=o.device)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
@@ -244,48 +250,20 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
     for active, ray, _, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
         gid = active[ray]
         out = field(o[gid] + t[:, None] * d[gid], d[gid])
-        sigma = torch.nan_to_num(out.sigma[:, 0], nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
-        tau = (sigma * p.dt).double().clamp(0.0, TAU_MAX)
-        trans = packed_transmittance(tau, ray, len(active)).double() * torch.exp(-tau_sum[gid])
-        w = (trans * -torch.expm1(-tau)).float()
-        acc.index_add_(0, gid, w[:, None])
-        rgb.index_add_(0, gid, w[:, None] * out.rgb.float())
-        dep.index_add_(0, gid, (w * t)[:, None])
-        tau_sum.index_add_(0, gid, tau)
+        pw = weights_from_density_packed(out.sigma[:, 0].double(), p.dt.double(), ray, tau_before=tau_sum[active])
+        w = pw.weights.float()
+        acc[active] += accumulate_along_rays(w, ray, len(active))
+        rgb[active] += accumulate_along_rays(w, ray, len(active), out.rgb.float())
+        dep[active] += accumulate_along_rays(w, ray, len(active), t[:, None])
+        tau_sum.index_add_(0, gid, pw.optical_depth)
         count += len(t)
     return rgb, acc, dep, count
-
-
-def packed_transmittance(tau: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
-    """Per-sample ``T_i = exp(-sum_{j<i, same ray} tau_j)`` for packed samples sorted by ray."""
-    tau64 = tau.double().clamp(0.0, TAU_MAX)
-    excl = torch.cumsum(tau64, 0) - tau64
-    if len(tau) == 0:
-        return tau
-    first = torch.ones_like(ray_ids, dtype=torch.bool)
-    first[1:] = ray_ids[1:] != ray_ids[:-1]
-    base = torch.zeros(n_rays, dtype=torch.float64, device=tau.device)
-    base[ray_ids[first]] = excl[first]
-    return torch.exp(-(excl - base[ray_ids])).to(tau.dtype)
-
-
-def packed_composite(sigma: Tensor, rgb: Tensor, p: Packed, n_rays: int, bg: Tensor | None) -> Composite:
-    tau = torch.nan_to_num(sigma, nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX) * p.dt
-    trans = packed_transmittance(tau, p.ray_ids, n_rays)
-    w = trans * -torch.expm1(-tau.clamp(max=TAU_MAX))
-    acc = torch.zeros(n_rays, 1, device=sigma.device).index_add(0, p.ray_ids, w[:, None])
-    color = torch.zeros(n_rays, 3, device=sigma.device).index_add(0, p.ray_ids, w[:, None] * rgb)
-    depth_un = torch.zeros(n_rays, 1, device=sigma.device).index_add(0, p.ray_ids, (w * p.t)[:, None])
-    if bg is not None:
-        color = color + (1.0 - acc) * bg
-    depth = torch.where(acc > 1e-6, depth_un / acc.clamp_min(1e-6), torch.zeros_like(acc))
-    return Composite(color, acc, depth, depth_un)
 
 
 class FastModel(nn.Module):
     """Hash-grid field + occupancy grid + (optional) background model."""
 
-    def __init__(self, field_cfg: FieldConfig, sampling: SamplingConfig, box: SceneBox,
+    def __init__(self, field_cfg: HashGridFieldConfig, sampling: SamplingConfig, box: SceneBox,
                  background: tuple[float, float, float] | None, learned_background: bool = False):
         super().__init__()
         self.field = FastField(field_cfg)
@@ -314,10 +292,7 @@ class FastModel(nn.Module):
         if not train and not torch.is_grad_enabled():
             bg = self.bg_model(d) if self.bg_model is not None else (self.background if self.has_background else None)
             rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, self.field, s.early_stop_eps)
-            if bg is not None:
-                rgb = rgb + (1.0 - acc) * bg
-            depth = torch.where(acc > 1e-6, dep / acc.clamp_min(1e-6), torch.zeros_like(acc))
-            return RenderResult(_world(Composite(rgb, acc, depth, dep), self.box), None, count / max(n, 1))
+            return RenderResult(_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
             p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, self.field.density,
                                  s.early_stop_eps)
@@ -332,10 +307,11 @@ class FastModel(nn.Module):
             rgb = (bg.expand(n, 3) if bg is not None else torch.zeros(n, 3, device=o.device)) + 0.0 * sum(
                 q.sum() for q in self.field.parameters())
             comp = Composite(rgb, zeros, zeros, zeros)
-            return RenderResult(_world(comp, self.box), None, 0)
+            return RenderResult(_world(comp, self.box), None, 0.0)
         x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
         out = self.field(x, d[p.ray_ids])
-        comp = packed_composite(out.sigma[:, 0], out.rgb, p, n, bg)
+        w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
+        comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         return RenderResult(_world(comp, self.box), None, len(p.t) / max(n, 1))
 
 

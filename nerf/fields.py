@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .config import FieldConfig
+from .config import MlpFieldConfig
 
 
 class FieldOutput(NamedTuple):
@@ -67,7 +67,7 @@ def encoded_size(dim: int, n_freqs: int, include_input: bool) -> int:
 class NerfMLP(nn.Module):
     """The paper's MLP field. ``forward(x, d) -> FieldOutput``."""
 
-    def __init__(self, cfg: FieldConfig):
+    def __init__(self, cfg: MlpFieldConfig):
         super().__init__()
         self.cfg = cfg
         if cfg.positional_encoding:
@@ -124,7 +124,8 @@ class NerfMLP(nn.Module):
         return FieldOutput(rgb.float(), sigma.float())
 
 
-def make_field(cfg: FieldConfig) -> nn.Module:
-    if cfg.kind == "mlp":
-        return NerfMLP(cfg)
-    raise ValueError(f"unknown field kind {cfg.kind!r}")
+def make_field(cfg: MlpFieldConfig) -> nn.Module:
+    """The paper's MLP field of ``cfg`` (the hash-grid field is built by :class:`nerf.fast.FastModel`)."""
+    if not isinstance(cfg, MlpFieldConfig):
+        raise TypeError(f"make_field builds the MLP field; got a {type(cfg).__name__}")
+    return NerfMLP(cfg)

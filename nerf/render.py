@@ -22,7 +22,9 @@ from pipeline.core.conventions import Pinhole, look_at_opengl
 from pipeline.core.fsutil import atomic_directory, write_json_atomic
 
 from .data import DatasetError, load_dataset
-from .trainer import RunDirError, autocast_factory, load_run, render_view, resolve_precision
+from .precision import autocast_factory, resolve_precision
+from .renderer import render_view
+from .rundir import RunDirError, load_run
 
 OPACITY_FOR_DEPTH = 0.5
 

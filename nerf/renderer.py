@@ -11,8 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+
+from pipeline.core.conventions import Pinhole, pixel_rays_opengl
 
 from .config import SamplingConfig
 from .fields import FieldOutput
@@ -51,7 +54,7 @@ class RayBatch(NamedTuple):
 class RenderResult(NamedTuple):
     fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
     coarse: Composite | None  # the coarse network's estimate (hierarchical only)
-    n_samples: int  # samples evaluated per ray (all networks)
+    n_samples: float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
 
 
 def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -91,13 +94,13 @@ def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox
     out_c = _evaluate(coarse, o, d, t_c)
     comp_c, w_c, starts, ends = _composite(out_c, t_c, near, far, background)
     if not cfg.hierarchical or fine is None:
-        return RenderResult(_to_world(comp_c, box), None, cfg.n_coarse)
+        return RenderResult(_to_world(comp_c, box), None, float(cfg.n_coarse))
     edges = torch.cat([starts, ends[:, -1:]], -1)
     t_f = sample_pdf(edges, w_c, cfg.n_fine, generator, perturb)
     t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
     out_f = _evaluate(fine, o, d, t_all)
     comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
-    return RenderResult(_to_world(comp_f, box), _to_world(comp_c, box), cfg.n_coarse * 2 + cfg.n_fine)
+    return RenderResult(_to_world(comp_f, box), _to_world(comp_c, box), float(cfg.n_coarse * 2 + cfg.n_fine))
 
 
 def _to_world(c: Composite, box: SceneBox) -> Composite:
@@ -141,3 +144,18 @@ def render_image_rays(model: NerfModel, origins: Tensor, dirs: Tensor, chunk: in
         depth.append(r.fine.depth.float())
     return {"rgb": torch.cat(rgb).reshape(h, w, 3), "opacity": torch.cat(acc).reshape(h, w),
             "depth": torch.cat(depth).reshape(h, w)}
+
+
+def render_view(model: nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
+                autocast: Callable | None = None) -> dict[str, Tensor]:
+    """Render one camera: ``pose`` ``[4, 4]`` OpenGL ``world_from_cam``, ``cam`` its intrinsics.
+
+    Returns (on the CPU) rgb ``[h, w, 3]`` linear, composited over the model's background, opacity
+    ``[h, w]`` and ``ray_t`` depth ``[h, w]`` (along unit rays, world units).
+    """
+    rays = pixel_rays_opengl(pose, cam)
+    dev = model.background.device
+    o = torch.from_numpy(rays.origins.astype(np.float32)).to(dev)  # [h, w, 3]
+    d = torch.from_numpy(rays.directions.astype(np.float32)).to(dev)  # [h, w, 3] unit
+    out = render_image_rays(model, o, d, chunk, autocast)
+    return {k: v.cpu() for k, v in out.items()}

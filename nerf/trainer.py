@@ -1,11 +1,8 @@
 """Training: a short loop over ``train_step``, ``evaluate`` and ``save_checkpoint``.
 
-Run directory (``RUN_DIR``)::
-
-    config.json          the resolved RunConfig
-    meta.json            data path + fingerprint, device/precision decisions, versions, timings
-    metrics.jsonl        one JSON object per logged step (loss, psnr, lr, rays/s) and per validation
-    checkpoints/         step_0001000.pt ... and final.pt, each written atomically
+:func:`train` is the whole loop; setting up (data, adaptive decisions, model, optimiser, resume) is
+:func:`start_run`, the files it writes are :mod:`nerf.rundir`'s, and the device and precision
+decisions are :mod:`nerf.precision`'s.
 
 Resuming restores the weights, the Adam state, the step (hence the learning-rate schedule) and the
 state of the random generator that draws ray batches and stratified jitter, so a run that is
@@ -15,83 +12,47 @@ killed and resumed ends bit for bit where an uninterrupted run ends (CPU, same t
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
 
 from pipeline.core.conventions import Pinhole
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import atomic_path, package_versions, write_json_atomic, write_text_atomic
-from pipeline.core.machine import cpu_has_bf16, machine_info
+from pipeline.core.fsutil import package_versions
+from pipeline.core.machine import machine_info
+from pipeline.core.metrics import psnr_from_mse
 
 from . import config as C
+from . import rundir
 from .adaptive import decide, decisions_to_json
-from .data import SceneData, Views, _downscale, load_dataset, ray_pool, view_rays
-from .fast import FastModel
-from .fields import make_field
-from .renderer import NerfModel, RayBatch, SceneBox, render_image_rays
+from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
+from .model import make_model
+from .precision import autocast_factory, pick_device, resolve_precision
+from .renderer import NerfModel, RayBatch, render_view
+from .rundir import RunDirError
 
 log = logging.getLogger(__name__)
-
-RUN_FORMAT = 1
 
 
 class NonFiniteError(NerflabError, RuntimeError):
     """A loss or gradient became NaN/inf; the step was not applied."""
 
 
-class RunDirError(NerflabError, ValueError):
-    """A run directory is missing, incomplete or from an incompatible version."""
-
-
 # --------------------------------------------------------------------------------------------
-# Device and precision
+# Steps
 
 
-def pick_device() -> torch.device:
-    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
-
-
-def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
-    """(``"fp32"`` or ``"bf16"``, reason)."""
-    if precision in ("fp32", "bf16"):
-        return precision, f"{precision} requested"
-    if device.type == "cuda":
-        ok = torch.cuda.is_bf16_supported()
-        return ("bf16", "auto: GPU supports bf16") if ok else ("fp32", "auto: GPU lacks bf16")
-    if cpu_has_bf16():
-        return "bf16", "auto: CPU has AMX/AVX512-bf16 units (bf16 autocast measured ~2x faster there)"
-    return "fp32", "auto: CPU has no bf16 units"
-
-
-def autocast_factory(precision: str, device: torch.device) -> Callable | None:
-    if precision != "bf16":
-        return None
-    return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-
-
-# --------------------------------------------------------------------------------------------
-# Model, checkpoints
-
-
-def make_model(cfg: C.RunConfig, box, background) -> torch.nn.Module:
-    """The model a config describes (paper MLP with coarse/fine networks, or the fast hash grid)."""
-    if cfg.field.kind == "hashgrid":
-        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned")
-    coarse = make_field(cfg.field)
-    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
-    return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))
-
-
-def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
-    return make_model(cfg, data.box, data.background)
+@dataclass
+class StepResult:
+    loss: float  # coarse + fine MSE of the step
+    psnr: float  # of the final (fine) estimate, linear RGB
+    lr: float  # learning rate the step used
 
 
 def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
@@ -104,63 +65,12 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
     return t.lr * (t.lr_final / t.lr) ** frac
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """``torch.save`` to a temporary file, then rename: a checkpoint is never half-written."""
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    d = run_dir / "checkpoints"
-    final = d / "final.pt"
-    # Periodic checkpoints carry their step in the name; only final.pt has to be opened to read its step.
-    steps = {p: int(p.stem.split("_")[1]) for p in d.glob("step_*.pt")}
-    if final.exists():
-        steps[final] = torch.load(final, map_location="cpu", weights_only=False)["step"]
-    return max(steps, key=steps.get) if steps else None
-
-
-def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None):
-    """(cfg, model, checkpoint dict, run meta) of a trained run, with clear errors."""
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise RunDirError(f"{run_dir}: not a nerflab run directory (no config.json)")
-    meta = json.loads((run_dir / "meta.json").read_text()) if (run_dir / "meta.json").is_file() else {}
-    if meta.get("run_format", RUN_FORMAT) != RUN_FORMAT:
-        raise RunDirError(f"{run_dir}: run format {meta.get('run_format')} is not supported by this version "
-                          f"(expects {RUN_FORMAT}); retrain")
-    cfg = C.from_dict(json.loads((run_dir / "config.json").read_text()))
-    ckpt_path = checkpoint or latest_checkpoint(run_dir)
-    if ckpt_path is None:
-        raise RunDirError(f"{run_dir}: no checkpoint in {run_dir / 'checkpoints'}; train first")
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    data_stub = ckpt["scene"]
-
-    box = SceneBox(tuple(data_stub["box_lo"]), tuple(data_stub["box_hi"]))
-    model = make_model(cfg, box, data_stub["background"])
-    model.load_state_dict(ckpt["model"])
-    model.to(device or pick_device()).eval()
-    return cfg, model, ckpt, meta
-
-
-# --------------------------------------------------------------------------------------------
-# Steps
-
-
-@dataclass
-class StepResult:
-    loss: float
-    psnr: float  # of the final (fine) estimate, linear RGB
-    lr: float
-
-
-def psnr_from_mse(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-12))
-
-
 def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
                generator: torch.Generator, lr: float, autocast: Callable | None) -> StepResult:
-    """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf."""
+    """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
+
+    ``target``: ``[n, 3]`` linear RGB of the ``n`` rays.
+    """
     for g in opt.param_groups:
         g["lr"] = lr
     opt.zero_grad(set_to_none=True)
@@ -184,18 +94,10 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
 
 
 def _small_view(views: Views, i: int, max_side: int) -> tuple[np.ndarray, Pinhole, np.ndarray]:
+    """View ``i`` box-downscaled to at most ``max_side`` pixels per side: (image, camera, pose)."""
     cam = views.cams[i]
     k = max(1, math.ceil(max(cam.w, cam.h) / max_side))
-    img = _downscale(views.images[i], k)
-    small = Pinhole(cam.fl_x / k, cam.fl_y / k, cam.cx / k, cam.cy / k, img.shape[1], img.shape[0])
-    return img, small, views.poses[i]
-
-
-def render_view(model: NerfModel, pose: np.ndarray, cam: Pinhole, chunk: int, autocast=None) -> dict:
-    o, d = view_rays(pose, cam)
-    dev = model.background.device
-    out = render_image_rays(model, o.to(dev), d.to(dev), chunk, autocast)
-    return {k: v.cpu() for k, v in out.items()}
+    return downscale_image(views.images[i], k), cam.downscaled(k), views.poses[i]
 
 
 def evaluate(model: NerfModel, views: Views, index: int, max_side: int, chunk: int, autocast=None) -> float:
@@ -207,90 +109,120 @@ def evaluate(model: NerfModel, views: Views, index: int, max_side: int, chunk: i
 
 
 # --------------------------------------------------------------------------------------------
-# The loop
+# Setting up
+
+
+class TrainClock:
+    """Training seconds so far (this and earlier sessions), validation and checkpoint I/O excluded."""
+
+    def __init__(self, before: float = 0.0):
+        self.before = before  # seconds trained by earlier sessions of this run
+        self._t0 = time.perf_counter()
+        self._paused = 0.0  # seconds of this session spent validating and checkpointing
+
+    def __call__(self) -> float:
+        return self.before + time.perf_counter() - self._t0 - self._paused
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        """Time spent inside does not count as training."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused += time.perf_counter() - t0
+
+
+class RayRate:
+    """Rays per second over the steps since the last :meth:`take`."""
+
+    def __init__(self):
+        self._t0, self._rays = time.perf_counter(), 0
+
+    def add(self, n_rays: int) -> None:
+        self._rays += n_rays
+
+    def take(self) -> float:
+        now = time.perf_counter()
+        rate = self._rays / max(now - self._t0, 1e-9)
+        self._t0, self._rays = now, 0
+        return rate
 
 
 @dataclass
-class TrainResult:
+class Run:
+    """Everything a training session holds (mutable: ``step`` advances)."""
+
+    cfg: C.RunConfig  # resolved (adaptive decisions applied)
     run_dir: Path
-    steps: int
-    seconds: float
-    final_loss: float
-    final_psnr: float
-    val_psnr: float | None
+    data: SceneData
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    gen: torch.Generator  # draws ray batches and jitter; saved with every checkpoint
+    device: torch.device
+    autocast: Callable | None
+    step: int  # steps done
+    clock: TrainClock
+    rays: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # training pool: origins, dirs, rgb [n_pool, 3] each
+    val_views: Views  # the validation split (the training split when there is none)
+    meta: dict  # meta.json as written
+    pending_times: list[float] = field(default_factory=list)  # training times still to checkpoint at
 
 
-def _append_jsonl(path: Path, obj: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(obj) + "\n")
+def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
+    return make_model(cfg, data.box, data.background)
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop metric lines after ``step`` (they belong to the part of the run being redone)."""
-    if not path.exists():
-        return
-    keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step]
-    write_text_atomic(path, "".join(ln + "\n" for ln in keep))
+def _adapt(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[dict]]:
+    """The adaptive rules applied to ``cfg`` (when it asks for them) and the decisions as JSON."""
+    if not cfg.adaptive:
+        return cfg, []
+    cfg, dec = decide(cfg, data)
+    for d in dec:
+        log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
+    return cfg, decisions_to_json(dec)
 
 
-def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,
-          progress: Callable[[int, int, StepResult, float], None] | None = None,
-          device: torch.device | None = None) -> TrainResult:
-    """Train ``cfg`` on ``data_dir`` into ``run_dir``; see the module docstring."""
-    run_dir = Path(run_dir)
-    t = cfg.train
-    if t.threads:
-        torch.set_num_threads(t.threads)
-    device = device or pick_device()
-    data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
-    decisions = []
-    if cfg.adaptive:
-        cfg, dec = decide(cfg, data)
-        decisions = decisions_to_json(dec)
-        for d in dec:
-            log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
-    precision, why = resolve_precision(t.precision, device)
-    autocast = autocast_factory(precision, device)
-    torch.manual_seed(t.seed)
-    model = build_model(cfg, data).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
-    gen = torch.Generator(device=device)
-    gen.manual_seed(t.seed)
-    step = 0
-    elapsed_before = 0.0
-    ckpt_dir = run_dir / "checkpoints"
-    metrics = run_dir / "metrics.jsonl"
-    if resume:
-        ck = latest_checkpoint(run_dir)
-        if ck is None:
-            raise RunDirError(f"{run_dir}: --resume but no checkpoint to resume from")
-        state = torch.load(ck, map_location=device, weights_only=False)
-        if state["data_fingerprint"] != data.fingerprint:
-            raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
-                              f"({state['data_fingerprint']} != {data.fingerprint})")
-        saved = C.from_dict(json.loads((run_dir / "config.json").read_text()))
-        if (saved.field, saved.sampling, saved.data) != (cfg.field, cfg.sampling, cfg.data):
-            raise RunDirError(f"{run_dir}: --resume with a different model/sampling/data config than the run's config.json")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        step = state["step"]
-        elapsed_before = state.get("elapsed_s", 0.0)
-        _truncate_metrics(metrics, step)
-        log.info("resumed %s at step %d", ck, step)
-    else:
-        if (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
-            raise RunDirError(f"{run_dir}: already holds a trained run; use --resume to continue it "
-                              "or choose another --out")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        metrics.unlink(missing_ok=True)
-    write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
-    meta = {
-        "stage": "train", "run_format": RUN_FORMAT, "complete": False,
+def _prepare_new_run_dir(run_dir: Path) -> None:
+    if rundir.has_config(run_dir) and rundir.latest_checkpoint(run_dir) is not None:
+        raise RunDirError(f"{run_dir}: already holds a trained run; use --resume to continue it "
+                          "or choose another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rundir.clear_metrics(run_dir)
+
+
+def _resume(run_dir: Path, cfg: C.RunConfig, data: SceneData, model: torch.nn.Module, opt: torch.optim.Optimizer,
+            gen: torch.Generator, device: torch.device) -> tuple[int, float]:
+    """Restore the latest checkpoint into ``model``, ``opt``, ``gen`` and torch's RNG;
+    returns ``(step, training seconds before)``."""
+    ck = rundir.latest_checkpoint(run_dir)
+    if ck is None:
+        raise RunDirError(f"{run_dir}: --resume but no checkpoint to resume from")
+    state = rundir.load_checkpoint(ck, device)
+    if state["data_fingerprint"] != data.fingerprint:
+        raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
+                          f"({state['data_fingerprint']} != {data.fingerprint})")
+    saved = rundir.read_config(run_dir)
+    if (saved.field, saved.sampling, saved.data) != (cfg.field, cfg.sampling, cfg.data):
+        raise RunDirError(f"{run_dir}: --resume with a different model/sampling/data config than the run's config.json")
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])
+    torch.set_rng_state(state["torch_rng"])
+    rundir.truncate_metrics(run_dir, state["step"])
+    log.info("resumed %s at step %d", ck, state["step"])
+    return state["step"], state.get("elapsed_s", 0.0)
+
+
+def _run_meta(cfg: C.RunConfig, data_dir: str | Path, data: SceneData, device: torch.device, precision: str,
+              why: str, model: torch.nn.Module, decisions: list[dict]) -> dict:
+    """meta.json of a run that has not finished yet (``complete: False``)."""
+    train = data.splits["train"]
+    return {
+        "stage": "train", "run_format": rundir.RUN_FORMAT, "complete": False,
         "data_dir": str(Path(data_dir).resolve()), "data_fingerprint": data.fingerprint, "layout": data.layout,
-        "image_size": [data.splits["train"].cams[0].w, data.splits["train"].cams[0].h],
-        "n_train_images": len(data.splits["train"]), "downscale": cfg.data.downscale,
+        "image_size": [train.cams[0].w, train.cams[0].h],
+        "n_train_images": len(train), "downscale": cfg.data.downscale,
         "device": str(device), "precision": precision, "precision_reason": why,
         "torch_threads": torch.get_num_threads(), "background": data.background,
         "box": {"lo": data.box.lo, "hi": data.box.hi},
@@ -298,75 +230,135 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         "preset": cfg.preset, "decisions": decisions,
         "versions": package_versions(), "machine": machine_info(),
     }
-    write_json_atomic(run_dir / "meta.json", meta)
+
+
+def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: bool,
+              device: torch.device | None = None) -> Run:
+    """Load the data, decide, build (or restore) the model and optimiser; write config.json and meta.json."""
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    device = device or pick_device()
+    data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    cfg, decisions = _adapt(cfg, data)
+    t = cfg.train
+    precision, why = resolve_precision(t.precision, device)
+    torch.manual_seed(t.seed)
+    model = build_model(cfg, data).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    gen = torch.Generator(device=device)
+    gen.manual_seed(t.seed)
+    if resume:
+        step, before = _resume(run_dir, cfg, data, model, opt, gen, device)
+    else:
+        _prepare_new_run_dir(run_dir)
+        step, before = 0, 0.0
+    rundir.write_config(run_dir, cfg)
+    meta = _run_meta(cfg, data_dir, data, device, precision, why, model, decisions)
+    rundir.write_meta(run_dir, meta)
     log.info("precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads())
+    rays = tuple(x.to(device) for x in ray_pool(data.splits["train"]))
+    val = data.splits.get("val")
+    return Run(cfg=cfg, run_dir=run_dir, data=data, model=model, opt=opt, gen=gen, device=device,
+               autocast=autocast_factory(precision, device), step=step, rays=rays,
+               val_views=val if val is not None and len(val) else data.splits["train"], meta=meta,
+               pending_times=sorted(x for x in t.ckpt_at_seconds if x > before),
+               clock=TrainClock(before))  # last: setting up is not training time
 
-    origins, dirs, rgb = (x.to(device) for x in ray_pool(data.splits["train"]))
-    n_pool = origins.shape[0]
-    val_views = data.splits.get("val")
-    if val_views is None or not len(val_views):
-        val_views = data.splits["train"]
-    scene_stub = {"box_lo": list(data.box.lo), "box_hi": list(data.box.hi), "background": list(data.background)}
 
-    def snapshot(final: bool, name: str | None = None) -> None:
-        state = {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                 "data_fingerprint": data.fingerprint, "config": C.to_dict(cfg), "scene": scene_stub,
-                 "elapsed_s": clock()}
-        save_checkpoint(ckpt_dir / (name or ("final.pt" if final else f"step_{step:07d}.pt")), state)
-        if not final and name is None:
-            old = sorted(ckpt_dir.glob("step_*.pt"))[: -t.keep_checkpoints]
-            for p in old:
-                p.unlink(missing_ok=True)
+# --------------------------------------------------------------------------------------------
+# What the loop calls
 
-    t0 = time.perf_counter()
-    overhead = [0.0]  # seconds spent validating and checkpointing: not training time
 
-    def clock() -> float:
-        """Training seconds so far (this and earlier sessions), validation and checkpoints excluded."""
-        return elapsed_before + time.perf_counter() - t0 - overhead[0]
+def advance(run: Run) -> StepResult:
+    """One step on a random batch of the training pool (after the model's per-step maintenance)."""
+    t = run.cfg.train
+    if hasattr(run.model, "before_step"):
+        run.model.before_step(run.step, run.gen)
+    origins, dirs, rgb = run.rays
+    idx = torch.randint(0, origins.shape[0], (t.batch_rays,), generator=run.gen, device=run.device)
+    res = train_step(run.model, run.opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], run.gen,
+                     lr_at(run.step, t, run.clock()), run.autocast)
+    run.step += 1
+    return res
 
+
+def validate(run: Run) -> float:
+    """PSNR of the first validation view (not training time); logged to metrics.jsonl."""
+    t = run.cfg.train
+    with run.clock.paused():
+        run.model.eval()
+        psnr = evaluate(run.model, run.val_views, 0, t.val_max_side, t.chunk_rays, run.autocast)
+        run.model.train()
+    rundir.append_metrics(run.run_dir, {"step": run.step, "val_psnr": psnr, "elapsed_s": run.clock()})
+    return psnr
+
+
+def save_checkpoint(run: Run, name: str) -> None:
+    """Everything a resume needs, as ``checkpoints/NAME`` (see :mod:`nerf.rundir`)."""
+    box = run.data.box
+    state = {"step": run.step, "model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
+             "generator": run.gen.get_state(), "torch_rng": torch.get_rng_state(),
+             "data_fingerprint": run.data.fingerprint, "config": C.to_dict(run.cfg),
+             "scene": {"box_lo": list(box.lo), "box_hi": list(box.hi), "background": list(run.data.background)},
+             "elapsed_s": run.clock()}
+    rundir.write_checkpoint(rundir.checkpoint_dir(run.run_dir) / name, state)
+
+
+def save_due_checkpoints(run: Run) -> None:
+    """The periodic checkpoint (older ones pruned) and those at training times passed (not training time)."""
+    t = run.cfg.train
+    with run.clock.paused():
+        if t.ckpt_every and run.step % t.ckpt_every == 0:
+            save_checkpoint(run, rundir.periodic_checkpoint_name(run.step))
+            rundir.prune_checkpoints(run.run_dir, t.keep_checkpoints)
+        while run.pending_times and run.clock() >= run.pending_times[0]:
+            save_checkpoint(run, rundir.timed_checkpoint_name(run.pending_times.pop(0)))
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int  # steps done (this and earlier sessions)
+    seconds: float  # training seconds (validation and checkpoints excluded)
+    final_loss: float
+    final_psnr: float  # of the last step's batch, linear RGB
+    val_psnr: float | None  # of the first validation view at the end (None without validation)
+
+
+def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,
+          progress: Callable[[int, int, StepResult, float], None] | None = None,
+          device: torch.device | None = None) -> TrainResult:
+    """Train ``cfg`` on ``data_dir`` into ``run_dir`` (see :mod:`nerf.rundir` for what it writes);
+    ``progress(step, iters, last step, seconds this session)`` is called after every step."""
+    run = start_run(cfg, data_dir, Path(run_dir), resume, device)
+    t = run.cfg.train
     deadline = t.minutes * 60 if t.minutes else None
-    last = StepResult(float("nan"), float("nan"), lr_at(step, t))
+    last = StepResult(float("nan"), float("nan"), lr_at(run.step, t))
     val_psnr = None
-    pending_times = sorted(x for x in t.ckpt_at_seconds if x > elapsed_before)
-    window_t, window_rays = time.perf_counter(), 0
-    model.train()
-    while step < t.iters and (deadline is None or clock() < deadline):
-        if hasattr(model, "before_step"):
-            model.before_step(step, gen)
-        idx = torch.randint(0, n_pool, (t.batch_rays,), generator=gen, device=device)
-        last = train_step(model, opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], gen, lr_at(step, t, clock()), autocast)
-        step += 1
-        window_rays += t.batch_rays
-        if step % t.log_every == 0 or step == t.iters:
-            now = time.perf_counter()
-            rps = window_rays / max(now - window_t, 1e-9)
-            window_t, window_rays = now, 0
-            _append_jsonl(metrics, {"step": step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
-                                    "rays_per_s": rps, "elapsed_s": clock()})
+    rate = RayRate()
+    run.model.train()
+    while run.step < t.iters and (deadline is None or run.clock() < deadline):
+        last = advance(run)
+        rate.add(t.batch_rays)
+        if run.step % t.log_every == 0 or run.step == t.iters:
+            rundir.append_metrics(run.run_dir, {"step": run.step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
+                                                "rays_per_s": rate.take(), "elapsed_s": run.clock()})
         if progress:
-            progress(step, t.iters, last, clock() - elapsed_before)
-        if t.val_every and step % t.val_every == 0:
-            o0 = time.perf_counter()
-            model.eval()
-            val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)
-            model.train()
-            overhead[0] += time.perf_counter() - o0
-            _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": clock()})
-        o0 = time.perf_counter()
-        if t.ckpt_every and step % t.ckpt_every == 0:
-            snapshot(final=False)
-        while pending_times and clock() >= pending_times[0]:
-            snapshot(final=False, name=f"time_{pending_times.pop(0):07.1f}s.pt")
-        overhead[0] += time.perf_counter() - o0
-    seconds = clock()
-    model.eval()
-    if t.val_every and (val_psnr is None or step % t.val_every):
-        val_psnr = evaluate(model, val_views, 0, t.val_max_side, t.chunk_rays, autocast)
-        _append_jsonl(metrics, {"step": step, "val_psnr": val_psnr, "elapsed_s": seconds})
-    snapshot(final=True)
-    meta.update({"complete": True, "steps": step, "train_seconds": seconds, "final_loss": last.loss,
-                 "final_psnr_linear": last.psnr, "val_psnr_linear": val_psnr})
-    write_json_atomic(run_dir / "meta.json", meta)
-    return TrainResult(run_dir, step, seconds, last.loss, last.psnr, val_psnr)
+            progress(run.step, t.iters, last, run.clock() - run.clock.before)
+        if t.val_every and run.step % t.val_every == 0:
+            val_psnr = validate(run)
+        save_due_checkpoints(run)
+    seconds = run.clock()
+    run.model.eval()
+    if t.val_every and (val_psnr is None or run.step % t.val_every):
+        val_psnr = evaluate(run.model, run.val_views, 0, t.val_max_side, t.chunk_rays, run.autocast)
+        rundir.append_metrics(run.run_dir, {"step": run.step, "val_psnr": val_psnr, "elapsed_s": seconds})
+    save_checkpoint(run, rundir.FINAL)
+    rundir.write_meta(run.run_dir, {**run.meta, "complete": True, "steps": run.step, "train_seconds": seconds,
+                                    "final_loss": last.loss, "final_psnr_linear": last.psnr,
+                                    "val_psnr_linear": val_psnr})
+    return TrainResult(run.run_dir, run.step, seconds, last.loss, last.psnr, val_psnr)

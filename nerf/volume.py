@@ -16,8 +16,19 @@ remaining transmittance and makes compositing over a background impossible; endi
 interval at ``t_f`` keeps ``A < 1`` for rays that see nothing, and a homogeneous medium transmits
 exactly ``exp(-sigma (t_f - t_n))`` for any number of samples.
 
-Guards: densities are clamped to ``[0, SIGMA_MAX]`` and interval lengths to ``>= 0`` before they
-multiply (``inf * 0`` would be NaN); ``alpha`` uses ``-expm1(-tau)`` (accurate for tiny ``tau``).
+Packed samples (nerfacc's layout, for samplers that give rays different numbers of samples): the
+samples of many rays are one flat list ``i = 0..m-1``, sorted by ray and, within a ray, along it;
+``ray_ids [m]`` (int64, non-decreasing) says which of the ``n_rays`` rays each sample belongs to,
+and a ray may have no samples at all. Per-ray sums are ``index_add`` over ``ray_ids``; the per-ray
+exclusive sum ``sum_{j<i, same ray} tau_j`` is one flat float64 cumulative sum minus its value at
+the ray's first sample, so no ray is padded. A ray marched in segments carries the optical depth
+of its earlier segments in as ``tau_before``.
+
+Guards (each in one named helper): :func:`optical_depth` clamps densities to ``[0, SIGMA_MAX]`` and
+interval lengths to ``>= 0`` before they multiply (``inf * 0`` would be NaN);
+:func:`bounded_optical_depth` also caps one interval's optical depth at ``TAU_MAX`` for the packed
+path's flat float64 sum; :func:`alpha_from_optical_depth` uses ``-expm1(-tau)`` (accurate for tiny
+``tau``); :func:`safe_div` gives the depth of a ray without opacity (0, with a finite gradient).
 """
 
 from __future__ import annotations
@@ -28,7 +39,10 @@ import torch
 from torch import Tensor
 
 SIGMA_MAX = 1e10  # densities above this are treated as this (opaque at any interval > 1e-9)
-EPS = 1e-10
+TAU_MAX = 1e4  # packed path: one interval's optical depth is capped here (alpha is 1.0 in any float above it),
+# which bounds the flat float64 sum over all rays whose differences give each ray's transmittance
+EPS = 1e-10  # safe_div: denominators of smaller magnitude give 0
+OPACITY_EPS = 1e-6  # a ray of less opacity shows no surface: its expected depth is reported as 0
 
 
 def safe_div(num: Tensor, den: Tensor, eps: float = EPS) -> Tensor:
@@ -42,6 +56,16 @@ def optical_depth(sigma: Tensor, delta: Tensor) -> Tensor:
     sigma = torch.nan_to_num(sigma, nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
     delta = delta.clamp_min(0.0)
     return sigma * delta
+
+
+def bounded_optical_depth(sigma: Tensor, delta: Tensor) -> Tensor:
+    """:func:`optical_depth` capped at ``TAU_MAX`` (the packed path sums it over all rays at once)."""
+    return optical_depth(sigma, delta).clamp(max=TAU_MAX)
+
+
+def alpha_from_optical_depth(tau: Tensor) -> Tensor:
+    """``alpha = 1 - exp(-tau)``, as ``-expm1(-tau)``: accurate for tiny ``tau``, exactly 1 for huge."""
+    return -torch.expm1(-tau)
 
 
 def intervals_from_samples(t: Tensor, near: Tensor, far: Tensor) -> tuple[Tensor, Tensor]:
@@ -92,7 +116,7 @@ def weights_from_density(sigma: Tensor, starts: Tensor, ends: Tensor) -> Weights
     tau = optical_depth(sigma, ends - starts)
     excl = torch.cumsum(tau, -1) - tau  # sum_{j<i} tau_j
     trans = torch.exp(-excl)
-    alpha = -torch.expm1(-tau)
+    alpha = alpha_from_optical_depth(tau)
     return Weights(trans * alpha, trans, alpha)
 
 
@@ -103,17 +127,115 @@ class Composite(NamedTuple):
     depth_unnormalised: Tensor  # [..., 1] sum(w t) (the paper's depth map)
 
 
+def composite_from_sums(color: Tensor, opacity: Tensor, depth_unnormalised: Tensor,
+                        background: Tensor | None) -> Composite:
+    """Finish per-ray sums into a :class:`Composite`: ``C + (1 - A) bg`` and ``depth = sum(w t) / A``.
+
+    Args:
+        color: ``[..., 3]`` ``sum_i w_i c_i``; opacity: ``[..., 1]`` ``A = sum_i w_i``;
+        depth_unnormalised: ``[..., 1]`` ``sum_i w_i t_i``;
+        background: ``[3]`` or ``[..., 3]`` linear colour behind the volume, or None (black).
+    The background rule is the one used in training, rendering and evaluation; a ray with opacity
+    below ``OPACITY_EPS`` has depth 0.
+    """
+    if background is not None:
+        color = color + (1.0 - opacity) * background
+    return Composite(color, opacity, safe_div(depth_unnormalised, opacity, OPACITY_EPS), depth_unnormalised)
+
+
 def composite(weights: Tensor, rgb: Tensor, t: Tensor, background: Tensor | None) -> Composite:
-    """Composite per-sample colours and depths.
+    """Composite per-sample colours and depths of dense (equal-length) rays.
 
     Args:
         weights: ``[..., N]``; rgb: ``[..., N, 3]``; t: ``[..., N]``;
         background: ``[3]`` or ``[..., 3]`` linear colour behind the volume, or None (black).
-    The background rule ``C + (1 - A) * bg`` is the one used in training, rendering and evaluation.
     """
     acc = weights.sum(-1, keepdim=True)
     color = (weights[..., None] * rgb).sum(-2)
-    if background is not None:
-        color = color + (1.0 - acc) * background
     d_un = (weights * t).sum(-1, keepdim=True)
-    return Composite(color, acc, safe_div(d_un, acc, 1e-6), d_un)
+    return composite_from_sums(color, acc, d_un, background)
+
+
+# --------------------------------------------------------------------------------------------
+# Packed samples (see the module docstring)
+
+
+def first_sample_of_ray(ray_ids: Tensor) -> Tensor:
+    """``[m]`` bool: True where sample ``i`` is the first of its ray (``ray_ids`` sorted)."""
+    first = torch.ones_like(ray_ids, dtype=torch.bool)
+    first[1:] = ray_ids[1:] != ray_ids[:-1]
+    return first
+
+
+def packed_exclusive_sum(x: Tensor, ray_ids: Tensor) -> Tensor:
+    """``[m]`` float64 ``sum_{j<i, ray_j = ray_i} x_j`` for packed samples sorted by ray.
+
+    A flat float64 cumulative sum minus its value at each ray's first sample.
+    Example:
+        >>> packed_exclusive_sum(torch.tensor([1.0, 2.0, 4.0, 8.0]), torch.tensor([0, 0, 2, 2]))
+        tensor([0., 1., 0., 4.], dtype=torch.float64)
+    """
+    x64 = x.double()
+    excl = torch.cumsum(x64, 0) - x64
+    first = first_sample_of_ray(ray_ids)
+    segment = torch.cumsum(first.long(), 0) - 1  # [m] index of each sample's ray among the non-empty ones
+    return excl - excl[first][segment]
+
+
+def packed_transmittance(tau: Tensor, ray_ids: Tensor, tau_before: Tensor | None = None) -> Tensor:
+    """``T_i = exp(-(tau_before[ray_i] + sum_{j<i, same ray} tau_j))`` for packed samples.
+
+    Args:
+        tau: ``[m]`` optical depths in ``[0, TAU_MAX]`` (:func:`bounded_optical_depth`).
+        ray_ids: ``[m]`` int64, sorted.
+        tau_before: ``[n_rays]`` optical depth in front of each ray's first sample here (None: 0).
+    Returns:
+        ``[m]`` in the dtype of ``tau`` (summed in float64).
+    """
+    excl = packed_exclusive_sum(tau, ray_ids)
+    if tau_before is not None:
+        excl = excl + tau_before.double()[ray_ids]
+    return torch.exp(-excl).to(tau.dtype)
+
+
+class PackedWeights(NamedTuple):
+    weights: Tensor  # [m] w_i = T_i alpha_i
+    transmittance: Tensor  # [m] T_i (before sample i, tau_before included)
+    alpha: Tensor  # [m]
+    optical_depth: Tensor  # [m] tau_i as guarded; a ray's sum is what it carries into its next segment
+
+
+def weights_from_density_packed(sigma: Tensor, delta: Tensor, ray_ids: Tensor,
+                                tau_before: Tensor | None = None) -> PackedWeights:
+    """Quadrature weights (Eq. 3) of packed samples: :func:`weights_from_density` without padding.
+
+    Args:
+        sigma: ``[m]`` densities (any real; guarded).
+        delta: ``[m]`` interval lengths ``e_i - s_i`` (negative ones count as 0).
+        ray_ids: ``[m]`` int64, non-decreasing.
+        tau_before: ``[n_rays]`` optical depth in front of each ray's first sample (None: 0).
+    Example:
+        >>> w = weights_from_density_packed(torch.tensor([0.0, 1.0, 1.0, 2.0]), torch.ones(4), torch.tensor([0, 0, 0, 1]))
+        >>> w.transmittance  # ray 0: [1.0, 1.0, 0.368]; ray 1 starts again at 1
+        tensor([1.0000, 1.0000, 0.3679, 1.0000])
+    """
+    tau = bounded_optical_depth(sigma, delta)
+    trans = packed_transmittance(tau, ray_ids, tau_before)
+    alpha = alpha_from_optical_depth(tau)
+    return PackedWeights(trans * alpha, trans, alpha, tau)
+
+
+def accumulate_along_rays(weights: Tensor, ray_ids: Tensor, n_rays: int, values: Tensor | None = None) -> Tensor:
+    """Per-ray ``sum_i w_i v_i``: ``[n_rays, C]`` (``values [m, C]``), or ``[n_rays, 1]`` opacity
+    ``sum_i w_i`` when ``values`` is None; rays without samples get 0."""
+    src = weights[:, None] if values is None else weights[:, None] * values
+    out = torch.zeros(n_rays, src.shape[-1], dtype=src.dtype, device=src.device)
+    return out.index_add(0, ray_ids, src)
+
+
+def composite_packed(weights: Tensor, rgb: Tensor, t: Tensor, ray_ids: Tensor, n_rays: int,
+                     background: Tensor | None) -> Composite:
+    """:func:`composite` for packed samples: ``weights, t [m]``, ``rgb [m, 3]`` -> per-ray ``[n_rays, ...]``."""
+    return composite_from_sums(accumulate_along_rays(weights, ray_ids, n_rays, rgb),
+                               accumulate_along_rays(weights, ray_ids, n_rays),
+                               accumulate_along_rays(weights, ray_ids, n_rays, t[:, None]), background)

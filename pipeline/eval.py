@@ -7,6 +7,7 @@ Output (``EVAL_DIR``)::
                       and the figures of every earlier stage found in the run's lineage
     views/NAME.png    prediction | truth | error map (|difference| x 4, per pixel mean over RGB)
     index.html        one static page: protocol, stage figures, table, images, trade-off plot if any
+                      (written by :mod:`pipeline.report`)
 
 When the run was trained on poses recovered by the pose stage, the true test cameras are mapped
 into the reconstruction's frame with the pose stage's Sim(3) before rendering, the truth comes from
@@ -19,14 +20,16 @@ tensors in ``[-1, 1]``), and reported as absent otherwise -- never approximated.
 
 from __future__ import annotations
 
-import html
 import json
+import resource
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from nerf.trainer import RunDirError
+from nerf.rundir import RunDirError
 from pipeline.core import imageio
 from pipeline.core.errors import NerflabError
 
@@ -34,6 +37,7 @@ from .core.fsutil import atomic_directory, package_versions, write_json_atomic
 from .core.machine import machine_info
 from .core.sim3 import Sim3
 from .evaluate import PROTOCOL, evaluate_run
+from .report import report_html
 
 EVAL_FORMAT = 1
 
@@ -107,138 +111,110 @@ def side_by_side(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.concatenate([pred, truth, ramp], 1)
 
 
-def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
-             limit: int | None = None, tradeoff_png: str | Path | None = None) -> dict:
-    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring)."""
-
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
+def run_meta(run_dir: Path) -> dict:
+    """The meta.json of a complete training run; refuses anything else."""
     meta = _read(run_dir / "meta.json")
     if meta is None or not (run_dir / "config.json").is_file():
         raise EvalError(f"{run_dir}: not a nerflab run directory (no meta.json/config.json)")
     if not meta.get("complete"):
         raise EvalError(f"{run_dir}: the training run is incomplete (killed or still running); "
                         "resume it with `nerflab train ... --resume` before evaluating")
-    lpips_model, lpips_note = _lpips_model(lpips)
-    lin = lineage(run_dir)
-    pose_ds = lin.pop("_pose_dataset")
-    synth_dir = lin.pop("_synth_dir")
-    sim = None
+    return meta
+
+
+@dataclass(frozen=True)
+class TruthSource:
+    """Where the held-out truth comes from and how its cameras map into the model's frame."""
+
+    data_dir: Path | None  # ground-truth dataset (None: the dataset the run was trained on)
+    pose_map: Sim3 | None  # truth frame -> reconstruction frame (a run trained on recovered poses)
+
+
+def truth_source(stages: dict, data_dir: str | Path | None) -> TruthSource:
+    """Pop the lineage's private entries from ``stages`` and decide where the truth comes from.
+
+    Trained on recovered poses: render the *true* test cameras mapped into the reconstruction, with
+    the truth from the synth dataset the poses were recovered from (unless ``data_dir`` names one).
+    """
+    pose_ds = stages.pop("_pose_dataset")
+    synth_dir = stages.pop("_synth_dir")
     truth_dir = Path(data_dir) if data_dir else None
     if pose_ds is not None and pose_ds.get("sim3_recon_from_true"):
-        # Trained on recovered poses: render the *true* test cameras mapped into the reconstruction.
-        sim = Sim3.from_dict(pose_ds["sim3_recon_from_true"])
-        truth_dir = truth_dir or (Path(synth_dir) if synth_dir else None)
+        return TruthSource(truth_dir or (Path(synth_dir) if synth_dir else None),
+                           Sim3.from_dict(pose_ds["sim3_recon_from_true"]))
+    return TruthSource(truth_dir, None)
+
+
+def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[dict, float]:
+    """:func:`~pipeline.evaluate.evaluate_run` with the images kept, and its duration in seconds."""
     t0 = time.perf_counter()
     try:
-        ev = evaluate_run(run_dir, data_dir=truth_dir, limit=limit, keep_images=True, pose_map=sim)
+        ev = evaluate_run(run_dir, data_dir=source.data_dir, limit=limit, keep_images=True, pose_map=source.pose_map)
     except RunDirError as e:
         raise EvalError(str(e)) from e
-    eval_s = time.perf_counter() - t0
+    return ev, time.perf_counter() - t0
 
+
+def write_views(views_dir: Path, ev: dict, lpips_model) -> None:
+    """``views/NAME.png`` per view (``side_by_side``); adds ``lpips`` (with a model) and ``image`` to each row."""
+    views_dir.mkdir()
+    for row, im in zip(ev["views"], ev["images"]):
+        if lpips_model is not None:
+            row["lpips"] = _lpips(lpips_model, im["pred"], im["truth"])
+        stem = Path(row["name"]).stem
+        imageio.write_png(views_dir / f"{stem}.png", side_by_side(im["pred"], im["truth"]))
+        row["image"] = f"{views_dir.name}/{stem}.png"
+
+
+def checkpoint_mb(run_dir: Path) -> float | None:
+    final = run_dir / "checkpoints" / "final.pt"
+    return final.stat().st_size / 2**20 if final.exists() else None
+
+
+def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, stages: dict, lpips_note: str,
+                   has_lpips: bool, eval_s: float) -> dict:
+    """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) to the summary."""
+    s = ev["summary"]
+    s["lpips"] = float(np.mean([r["lpips"] for r in ev["views"]])) if has_lpips else None
+    cameras = ("true test cameras mapped into the reconstruction frame by the pose stage's Sim(3)"
+               if source.pose_map is not None else "the dataset's test cameras")
+    return {
+        "stage": "eval", "eval_format": EVAL_FORMAT, "run_dir": str(run_dir.resolve()),
+        "truth_dir": str(source.data_dir.resolve()) if source.data_dir else meta.get("data_dir"),
+        "preset": ev["config"].preset, "summary": s, "views": ev["views"],
+        "protocol": {**PROTOCOL, "image_size": s["image_size"], "frames": ev["frames"], "split": ev["split"],
+                     "lpips": lpips_note, "cameras": cameras},
+        "train_seconds": meta.get("train_seconds"), "steps": meta.get("steps"),
+        "model_size": {"n_params": meta.get("n_params"), "checkpoint_mb": checkpoint_mb(run_dir)},
+        "peak_memory_mb": _peak_rss_mb(), "eval_seconds": eval_s,
+        "machine": machine_info(), "versions": package_versions(), "stages": stages,
+    }
+
+
+def copy_plot(tradeoff_png: str | Path | None, out_dir: Path) -> bool:
+    """Copy a trade-off plot to ``out_dir/tradeoff.png`` when one is given and exists."""
+    if tradeoff_png and Path(tradeoff_png).is_file():
+        shutil.copy(tradeoff_png, out_dir / "tradeoff.png")
+    return (out_dir / "tradeoff.png").exists()
+
+
+def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
+             limit: int | None = None, tradeoff_png: str | Path | None = None) -> dict:
+    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring)."""
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    meta = run_meta(run_dir)
+    lpips_model, lpips_note = _lpips_model(lpips)
+    stages = lineage(run_dir)
+    source = truth_source(stages, data_dir)
+    ev, eval_s = score_views(run_dir, source, limit)
     with atomic_directory(out_dir) as tmp:
-        (tmp / "views").mkdir()
-        for row, im in zip(ev["views"], ev["images"]):
-            if lpips_model is not None:
-                row["lpips"] = _lpips(lpips_model, im["pred"], im["truth"])
-            stem = Path(row["name"]).stem
-            imageio.write_png(tmp / "views" / f"{stem}.png", side_by_side(im["pred"], im["truth"]))
-            row["image"] = f"views/{stem}.png"
-        s = ev["summary"]
-        s["lpips"] = float(np.mean([r["lpips"] for r in ev["views"]])) if lpips_model is not None else None
-        cfg = ev["config"]
-        metrics = {
-            "stage": "eval", "eval_format": EVAL_FORMAT, "run_dir": str(run_dir.resolve()),
-            "truth_dir": str(truth_dir.resolve()) if truth_dir else meta.get("data_dir"),
-            "preset": cfg.preset, "summary": s, "views": ev["views"],
-            "protocol": {**PROTOCOL, "image_size": s["image_size"], "frames": ev["frames"], "split": ev["split"],
-                         "lpips": lpips_note,
-                         "cameras": "true test cameras mapped into the reconstruction frame by the pose stage's Sim(3)"
-                         if sim is not None else "the dataset's test cameras"},
-            "train_seconds": meta.get("train_seconds"), "steps": meta.get("steps"),
-            "model_size": {"n_params": meta.get("n_params"),
-                           "checkpoint_mb": (run_dir / "checkpoints" / "final.pt").stat().st_size / 2**20
-                           if (run_dir / "checkpoints" / "final.pt").exists() else None},
-            "peak_memory_mb": _peak_rss_mb(), "eval_seconds": eval_s,
-            "machine": machine_info(), "versions": package_versions(), "stages": lin,
-        }
+        write_views(tmp / "views", ev, lpips_model)
+        metrics = metrics_record(run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s)
         write_json_atomic(tmp / "metrics.json", metrics)
-        if tradeoff_png and Path(tradeoff_png).is_file():
-            import shutil
-
-            shutil.copy(tradeoff_png, tmp / "tradeoff.png")
-        (tmp / "index.html").write_text(report_html(metrics, (tmp / "tradeoff.png").exists()))
+        has_plot = copy_plot(tradeoff_png, tmp)
+        (tmp / "index.html").write_text(report_html(metrics, has_plot))
     return metrics
 
 
 def _peak_rss_mb() -> float:
-    import resource
-
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _fmt(v, nd=3) -> str:
-    if v is None:
-        return "&mdash;"
-    if isinstance(v, float):
-        return f"{v:.{nd}f}"
-    return html.escape(str(v))
-
-
-def report_html(m: dict, has_plot: bool) -> str:
-    """A single static page (no scripts, no external resources)."""
-    s = m["summary"]
-    st = m["stages"]
-    rows = "".join(
-        f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v['ssim'])}</td>"
-        f"<td>{_fmt(v.get('lpips'))}</td><td>{_fmt(v.get('depth_abs_rel'), 4)}</td><td>{_fmt(v.get('depth_rmse'), 4)}</td>"
-        f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>" for v in m["views"])
-    imgs = "".join(f"<figure><img src='{html.escape(v['image'])}' alt='{html.escape(v['name'])}'>"
-                   f"<figcaption>{html.escape(v['name'])}: {v['psnr']:.2f} dB (prediction | truth | error x4)</figcaption></figure>"
-                   for v in m["views"])
-    stage_rows = []
-    if "synth" in st:
-        sy = st["synth"]
-        t = sy.get("timings") or {}
-        stage_rows.append(f"<tr><td>synth</td><td>scene {html.escape(str(sy.get('scene')))}, {html.escape(str(sy.get('variant')))}, "
-                          f"{html.escape(json.dumps(sy.get('config')))}</td><td>{_fmt(t.get('total_s'), 1)} s total, "
-                          f"{_fmt(t.get('render_s_per_view_median'), 2)} s/view</td></tr>")
-    if "pose" in st:
-        p = st["pose"]
-        tr = p.get("truth") or {}
-        rot = (tr.get("rotation_error_deg") or {})
-        cen = (tr.get("centre_error") or {})
-        stage_rows.append(f"<tr><td>pose</td><td>{p.get('n_registered')}/{p.get('n_views')} registered, "
-                          f"{tr.get('n_correct', '?')} correct; rotation error mean {_fmt(rot.get('mean'))} / max "
-                          f"{_fmt(rot.get('max'))} deg; centre error mean {_fmt(cen.get('mean'), 4)} of the radius; "
-                          f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper</td>"
-                          f"<td>{_fmt((p.get('timings') or {}).get('total_s'), 1)} s</td></tr>")
-    tr = st.get("train", {})
-    stage_rows.append(f"<tr><td>train</td><td>preset {html.escape(str(tr.get('preset')))}, {tr.get('steps')} steps, "
-                      f"{_fmt(tr.get('n_params'))} parameters, {html.escape(str(tr.get('precision')))}</td>"
-                      f"<td>{_fmt(tr.get('train_seconds'), 1)} s</td></tr>")
-    stage_rows.append(f"<tr><td>eval</td><td>{s['n_views']} test views at {s['image_size'][0]}x{s['image_size'][1]}</td>"
-                      f"<td>{_fmt(s['render_s_median'], 2)} s/view render</td></tr>")
-    proto = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(str(v) if not isinstance(v, list) else ', '.join(map(str, v)))}</li>"
-                    for k, v in m["protocol"].items())
-    decisions = "".join(f"<li><b>{html.escape(d['name'])}</b> = {html.escape(str(d['value']))}: {html.escape(d['reason'])}</li>"
-                        for d in (tr.get("decisions") or []))
-    plot = "<h2>Speed / accuracy trade-off</h2><img src='tradeoff.png' alt='trade-off plot'>" if has_plot else ""
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m['preset']))}</title>
-<style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}td:first-child{{text-align:left}}
-.stages td{{text-align:left}}figure{{display:inline-block;margin:6px}}img{{image-rendering:pixelated;max-width:100%}}.big{{font-size:1.3em}}</style></head>
-<body><h1>nerflab report</h1>
-<p class="big" id="summary">Test PSNR <b>{s['psnr']:.2f} dB</b>, SSIM <b>{s['ssim']:.3f}</b>, LPIPS {_fmt(s.get('lpips'))},
-depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
-trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
-<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{''.join(stage_rows)}</table>
-<h2>Protocol</h2><ul>{proto}</ul>
-{'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
-<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
-<th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{rows}</table>
-<h2>Images</h2>{imgs}
-{plot}
-<p>run: {html.escape(m['run_dir'])}; machine: {html.escape(str(m['machine'].get('cpu')))}, {m['machine'].get('cpu_count')} cores</p>
-</body></html>
-"""

@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from nerf.data import DatasetError, load_dataset
+from nerf.precision import autocast_factory, resolve_precision
 from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
-from nerf.trainer import autocast_factory, load_run, render_view, resolve_precision
+from nerf.renderer import render_view
+from nerf.rundir import load_run
 from pipeline.core.imageio import srgb_from_linear
 
 from .core import metrics

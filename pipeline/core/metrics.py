@@ -39,6 +39,15 @@ def _check_pair(a: np.ndarray, b: np.ndarray, what: str) -> tuple[np.ndarray, np
 
 
 def psnr_from_mse(mse: float) -> float:
+    """``-10 log10(mse)`` for images in [0, 1], capped at ``PSNR_CAP`` for (near-)identical images.
+
+    A NaN or infinite MSE gives NaN (never a capped "perfect" score); a negative one is an error.
+    """
+    mse = float(mse)
+    if not math.isfinite(mse):
+        return math.nan
+    if mse < 0:
+        raise MetricError(f"psnr: a mean squared error cannot be negative, got {mse}")
     return PSNR_CAP if mse <= 10 ** (-PSNR_CAP / 10) else min(PSNR_CAP, -10.0 * math.log10(mse))
 
 

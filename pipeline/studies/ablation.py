@@ -32,9 +32,11 @@ import argparse
 import dataclasses
 import json
 import logging
+import shutil
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from nerf import config as C
@@ -58,14 +60,32 @@ PAPER_TABLE = [  # (row, PSNR, SSIM, LPIPS) from Mildenhall et al. 2020, Table 2
 ]
 ROWS = [r[0] for r in PAPER_TABLE]
 
-PROTOCOLS = {
-    # res: synth resolution; downscale: training images = res / downscale; steps per row.
-    "cpu": {"res": 256, "downscale": 4, "views": 40, "steps": 800, "batch": 1024, "seeds": 3, "test_views": 4,
-            "scenes": ["default", "glossy"], "width": 128, "depth": 4, "n_coarse": 32, "n_fine": 64},
-    "quick": {"res": 128, "downscale": 4, "views": 40, "steps": 150, "batch": 512, "seeds": 2, "test_views": 2,
-              "scenes": ["default", "glossy"], "width": 64, "depth": 3, "n_coarse": 16, "n_fine": 32},
-    "paper": {"res": 800, "downscale": 1, "views": 200, "steps": 200_000, "batch": 4096, "seeds": 2, "test_views": 25,
-              "scenes": ["default", "glossy", "multi"], "width": 256, "depth": 8, "n_coarse": 64, "n_fine": 128},
+
+@dataclass(frozen=True)
+class Protocol:
+    """One study's budget, the same for every row (so rows differ only by their switch)."""
+
+    res: int  # synth resolution (pixels per side)
+    downscale: int  # training (and test) images are res / downscale pixels per side
+    views: int  # views synth renders per scene (its own train / val / test split)
+    steps: int  # training steps per row
+    batch: int  # rays per step (the fast model takes at least 1024)
+    seeds: int  # seeds of the complete model; their PSNR spread is the noise that makes ties
+    test_views: int  # test views scored per scene and row
+    scenes: tuple[str, ...]  # built-in scenes studied when none are named
+    width: int  # paper model: units per trunk layer (its colour head gets half, at least 16)
+    depth: int  # paper model: trunk layers (the input skip goes to the middle one, layer 4 at depth 8)
+    n_coarse: int  # paper model: N_c stratified samples per ray
+    n_fine: int  # paper model: N_f hierarchical samples per ray
+
+
+PROTOCOLS: dict[str, Protocol] = {
+    "cpu": Protocol(res=256, downscale=4, views=40, steps=800, batch=1024, seeds=3, test_views=4,
+                    scenes=("default", "glossy"), width=128, depth=4, n_coarse=32, n_fine=64),
+    "quick": Protocol(res=128, downscale=4, views=40, steps=150, batch=512, seeds=2, test_views=2,
+                      scenes=("default", "glossy"), width=64, depth=3, n_coarse=16, n_fine=32),
+    "paper": Protocol(res=800, downscale=1, views=200, steps=200_000, batch=4096, seeds=2, test_views=25,
+                      scenes=("default", "glossy", "multi"), width=256, depth=8, n_coarse=64, n_fine=128),
 }
 
 
@@ -73,28 +93,30 @@ class AblationError(NerflabError, ValueError):
     """A bad argument to the study (reported before any training)."""
 
 
-def paper_row_config(row: str, p: dict, n_train: int) -> C.RunConfig:
+def paper_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
     base = C.get_preset("paper")
-    skips = (4,) if p["depth"] == 8 else (p["depth"] // 2,)
-    cfg = C.replace(base, field={"width": p["width"], "depth": p["depth"], "skips": skips,
-                                 "color_width": max(p["width"] // 2, 16)},
-                    sampling={"n_coarse": p["n_coarse"], "n_fine": p["n_fine"]},
-                    data={"downscale": p["downscale"]},
-                    train={"iters": p["steps"], "batch_rays": p["batch"], "lr_decay_steps": max(p["steps"], 1) * 2
-                           if p["steps"] < 200_000 else 500_000, "val_every": 0, "ckpt_every": 0, "precision": "auto"})
-    return _apply_row(cfg, row, n_train, fast=False)
+    skips = (4,) if p.depth == 8 else (p.depth // 2,)
+    cfg = C.replace(base, field={"width": p.width, "depth": p.depth, "skips": skips,
+                                 "color_width": max(p.width // 2, 16)},
+                    sampling={"n_coarse": p.n_coarse, "n_fine": p.n_fine},
+                    data={"downscale": p.downscale},
+                    train={"iters": p.steps, "batch_rays": p.batch, "lr_decay_steps": max(p.steps, 1) * 2
+                           if p.steps < 200_000 else 500_000, "val_every": 0, "ckpt_every": 0, "precision": "auto"})
+    return _apply_row(cfg, row, n_train)
 
 
-def fast_row_config(row: str, p: dict, n_train: int) -> C.RunConfig:
+def fast_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
     cfg = C.get_preset("fast")
     cfg = dataclasses.replace(cfg, adaptive=False)
-    cfg = C.replace(cfg, data={"downscale": p["downscale"]},
-                    train={"iters": p["steps"], "batch_rays": max(p["batch"], 1024), "lr_decay_steps": p["steps"],
+    cfg = C.replace(cfg, data={"downscale": p.downscale},
+                    train={"iters": p.steps, "batch_rays": max(p.batch, 1024), "lr_decay_steps": p.steps,
                            "val_every": 0, "ckpt_every": 0})
-    return _apply_row(cfg, row, n_train, fast=True)
+    return _apply_row(cfg, row, n_train)
 
 
-def _apply_row(cfg: C.RunConfig, row: str, n_train: int, fast: bool) -> C.RunConfig:
+def _apply_row(cfg: C.RunConfig, row: str, n_train: int) -> C.RunConfig:
+    """``row``'s switches on ``cfg``, through the settings of its field's kind (table above)."""
+    fast = isinstance(cfg.field, C.HashGridFieldConfig)
     f, s, d = {}, {}, {}
     if row in ("No PE, VD, H", "No Pos. Encoding"):
         f["positional_encoding"] = False
@@ -117,16 +139,24 @@ def _apply_row(cfg: C.RunConfig, row: str, n_train: int, fast: bool) -> C.RunCon
     return dataclasses.replace(C.replace(cfg, field=f, sampling=s, data=d), preset=f"ablation/{row}")
 
 
-def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
-    import shutil
+def row_key(cfg: C.RunConfig, data_fp: str, n_test: int) -> str:
+    """The fingerprint of a finished row: its resolved config, its dataset and its test count.
 
+    Every protocol setting reaches a row through one of them (steps, batch, MLP size, samples and
+    downscale through the config; resolution and views through the synth fingerprint; test views
+    as ``n_test``), so a changed protocol retrains exactly the rows whose result it changes.
+    """
+    return fingerprint({"config": dataclasses.asdict(cfg), "data": data_fp, "n_test": n_test})
+
+
+def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
     cfg = C.replace(cfg, train={"seed": seed})
     # A finished row is kept (with the fingerprint of its config, dataset and test count), so an
     # interrupted study resumes where it stopped instead of retraining every row; a re-rendered
     # dataset (new synth fingerprint) retrains it.
     done = run_dir / "ablation_row.json"
     data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
-    key = fingerprint({"config": dataclasses.asdict(cfg), "data": data_fp, "n_test": n_test})
+    key = row_key(cfg, data_fp, n_test)
     if done.exists():
         try:
             prev = json.loads(done.read_text())
@@ -147,20 +177,21 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
 
 def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),
               log=print) -> dict:
-    p = dict(PROTOCOLS[protocol])
-    scenes = scenes or p["scenes"]
+    p = PROTOCOLS[protocol]
+    scenes = list(scenes or p.scenes)
     # Check every argument before the first hour of training, not when the study reaches it.
     bad = [m for m in models if m not in ("paper", "fast")]
     if bad:
         raise AblationError(f"unknown model(s) {', '.join(bad)}: choose paper and/or fast")
     for scene in scenes:
         get_scene(scene)
-    results = {"protocol": protocol, "settings": p, "scenes": scenes, "rows": ROWS, "models": {}, "noise": {}}
+    results = {"protocol": protocol, "settings": dataclasses.asdict(p), "scenes": scenes, "rows": ROWS, "models": {},
+               "noise": {}}
     out.mkdir(parents=True, exist_ok=True)
     datasets = {}
     for scene in scenes:
-        ds = out / "data" / f"{scene}_{p['res']}"
-        synthesize(scene, ds, RenderConfig(res=p["res"], views=p["views"], spp=32, seed=0))
+        ds = out / "data" / f"{scene}_{p.res}"
+        synthesize(scene, ds, RenderConfig(res=p.res, views=p.views, spp=32, seed=0))
         datasets[scene] = ds
     for model in models:
         make = paper_row_config if model == "paper" else fast_row_config
@@ -169,11 +200,11 @@ def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=
         for scene, ds in datasets.items():
             n_train = len(json.loads((ds / "transforms.json").read_text())["train_filenames"])
             for row in ROWS:
-                seeds = range(p["seeds"]) if row == "Complete Model" else range(1)
+                seeds = range(p.seeds) if row == "Complete Model" else range(1)
                 rs = []
                 for seed in seeds:
                     r = _train_eval(make(row, p, n_train), ds, out / "runs" / model / scene / row.replace(" ", "_").replace(",", "")
-                                    / f"seed{seed}", p["test_views"], seed)
+                                    / f"seed{seed}", p.test_views, seed)
                     rs.append(r)
                     log(f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
                         f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s")

@@ -47,7 +47,9 @@ SWEEP = {
     "fast-batch1024": ("fast", False, {"train": {"batch_rays": 1024}}),
 }
 
-PLANS = {
+# A plan maps configuration names (keys of SWEEP) to their checkpoint budgets in seconds of training:
+# open-ended data, not a record of fixed fields (``--configs`` builds one, results.json stores it).
+PLANS: dict[str, dict[str, list[float]]] = {
     "default": {"fast": [30, 60, 120], "fast-fixed": [30, 60, 120], "balanced": [60, 120, 240],
                 "balanced-fixed": [60, 120, 240], "paper-small": [60, 240], "paper": [60],
                 "fast-res128": [60, 120], "fast-T15": [60, 120], "fast-march192": [60, 120], "fast-batch1024": [60, 120]},

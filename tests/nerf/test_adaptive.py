@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import sys
+
 import numpy as np
 
 from nerf import adaptive
 from nerf import config as C
-from nerf.data import load_dataset
+from nerf.data import SceneData, load_dataset
 
 
 def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_path):
@@ -44,8 +47,51 @@ def test_rules_follow_the_pixel_footprint():
     assert adaptive.pe_frequencies(1024) == 9 and adaptive.pe_frequencies(16) == 4
 
 
+def _background_cases(tiny_sphere) -> dict[str, SceneData]:
+    """The rule's inputs: transparent renders, opaque ones, 1% transparent (the threshold), no alpha."""
+    transparent = load_dataset(tiny_sphere)
+    opaque = load_dataset(tiny_sphere)
+    opaque.splits["train"].alphas[:] = 1.0  # an opaque, environment-visible capture
+    at_threshold = load_dataset(tiny_sphere)
+    a = at_threshold.splits["train"].alphas
+    a[:] = 1.0
+    a.reshape(-1)[: int(a.size * adaptive.TRANSPARENT_FRACTION)] = 0.0
+    no_alpha = load_dataset(tiny_sphere)
+    no_alpha.splits["train"] = dataclasses.replace(no_alpha.splits["train"], alphas=None)  # RGB images
+    return {"transparent": transparent, "opaque": opaque, "at_threshold": at_threshold, "no_alpha": no_alpha}
+
+
 def test_background_rule(tiny_sphere):
-    d = load_dataset(tiny_sphere)
-    assert adaptive.background(d)[0] == "auto"
-    d.splits["train"].alphas[:] = 1.0  # an opaque, environment-visible capture
-    assert adaptive.background(d)[0] == "learned"
+    cases = _background_cases(tiny_sphere)
+    assert adaptive.background(cases["transparent"])[0] == "auto"
+    assert "transparent" in adaptive.background(cases["transparent"])[1]
+    for name in ("opaque", "at_threshold", "no_alpha"):
+        assert adaptive.background(cases[name])[0] == "learned", name
+
+
+def _lines_executed(fn, inputs) -> set[int]:
+    """Source lines of ``fn`` that run over ``inputs`` (a line tracer on ``fn``'s frames only)."""
+    seen: set[int] = set()
+
+    def trace(frame, event, arg):
+        if frame.f_code is not fn.__code__:
+            return None
+        if event == "line":
+            seen.add(frame.f_lineno)
+        return trace
+
+    old = sys.gettrace()
+    sys.settrace(trace)
+    try:
+        for x in inputs:
+            fn(x)
+    finally:
+        sys.settrace(old)
+    return seen
+
+
+def test_every_line_of_the_background_rule_is_reachable(tiny_sphere):
+    """The rule has no dead branch: its cases (above) run every line of it."""
+    code = adaptive.background.__code__
+    body = {ln for _, _, ln in code.co_lines() if ln is not None and ln != code.co_firstlineno}
+    assert body - _lines_executed(adaptive.background, _background_cases(tiny_sphere).values()) == set()

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
 from nerf import config as C
-from nerf import kernels
+from nerf import encodings, kernels
 from nerf.encodings import hash_encode_reference, hash_indices, level_resolutions, sh_encode
-from nerf.fast import FastModel, OccupancyGrid, packed_transmittance
+from nerf.fast import FastModel, OccupancyGrid
 from nerf.fields import FieldOutput
 from nerf.renderer import RayBatch, SceneBox
 
@@ -116,20 +117,6 @@ def test_empty_space_skipping_does_not_change_the_image():
     assert hit.any() and (~hit).any()
 
 
-def test_packed_transmittance_matches_dense():
-    g = torch.Generator().manual_seed(0)
-    counts = [3, 0, 7, 1, 5]
-    ray_ids = torch.cat([torch.full((c,), i) for i, c in enumerate(counts)])
-    tau = torch.rand(len(ray_ids), generator=g) * 2
-    t = packed_transmittance(tau, ray_ids, len(counts))
-    k = 0
-    for c in counts:
-        seg = tau[k:k + c]
-        expect = torch.exp(-(torch.cumsum(seg, 0) - seg))
-        torch.testing.assert_close(t[k:k + c], expect)
-        k += c
-
-
 def test_fast_model_gradients_reach_the_table():
     cfg = C.get_preset("fast")
     m = FastModel(C.replace(cfg, field={"log2_table_size": 12, "finest_resolution": 64}).field, cfg.sampling,
@@ -170,3 +157,27 @@ def test_one_pass_rendering_equals_packed_compositing():
     torch.testing.assert_close(fast.fine.rgb, ref.fine.rgb.detach(), atol=3e-4, rtol=0)
     torch.testing.assert_close(fast.fine.opacity, ref.fine.opacity.detach(), atol=3e-4, rtol=0)
     torch.testing.assert_close(fast.fine.depth, ref.fine.depth.detach(), atol=1e-3, rtol=0)
+
+
+def test_samples_per_ray_is_a_float_mean_even_without_samples():
+    """``RenderResult.n_samples`` is a mean over rays (a float), also when no ray has a sample."""
+    m = _fast_model(SphereField(), early_stop=0.0)  # all cells occupied: every step inside the box is a sample
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(8, 3)
+    d = torch.tensor([[0.0, 0.0, -1.0]]).expand(8, 3)
+    hit = m(RayBatch(o, d), train=True)
+    assert type(hit.n_samples) is float and hit.n_samples == pytest.approx(2.0 / m.step, abs=1.0)
+    miss = m(RayBatch(o, -d), train=True)  # rays leaving the box: nothing to sample
+    assert type(miss.n_samples) is float and miss.n_samples == 0.0
+    with torch.no_grad():
+        rendered = m(RayBatch(o, d))
+    assert type(rendered.n_samples) is float and rendered.n_samples > 0
+
+
+def test_the_docs_name_only_the_kernel_that_exists():
+    """The one fused kernel is the C++/OpenMP CPU source in nerf/csrc; no docstring promises a CUDA one."""
+    csrc = Path(kernels.__file__).parent / "csrc"
+    assert sorted(p.name for p in csrc.iterdir() if p.suffix in (".cpp", ".cu", ".cuh")) == ["hashgrid.cpp"]
+    for doc in (encodings.__doc__, kernels.__doc__, encodings.HashGrid.__doc__):
+        assert "cuda" not in doc.lower()
+    assert "csrc/hashgrid.cpp" in encodings.__doc__ and "OpenMP" in encodings.__doc__
+    assert not kernels.available(torch.device("meta"))  # any device but the CPU runs the reference

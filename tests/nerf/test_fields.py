@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from nerf.config import FieldConfig
+from nerf.config import MlpFieldConfig
 from nerf.fields import NerfMLP, encoded_size, positional_encoding
 
 
@@ -29,7 +29,7 @@ def test_high_frequencies_stay_finite_in_float32(L):
 
 
 def test_paper_architecture():
-    m = NerfMLP(FieldConfig())
+    m = NerfMLP(MlpFieldConfig())
     assert len(m.trunk) == 8 and all(l.out_features == 256 for l in m.trunk)
     assert m.trunk[0].in_features == 63
     assert m.trunk[5].in_features == 256 + 63  # gamma(x) re-enters after the 5th layer's input
@@ -40,25 +40,25 @@ def test_paper_architecture():
 
 
 def test_no_view_dependence_ignores_direction():
-    m = NerfMLP(FieldConfig(view_dependence=False, depth=2, width=32))
+    m = NerfMLP(MlpFieldConfig(view_dependence=False, depth=2, width=32))
     x = torch.rand(5, 3)
     a = m(x, torch.tensor([[1.0, 0, 0]]).expand(5, 3))
     b = m(x, torch.tensor([[0.0, 0, 1]]).expand(5, 3))
     torch.testing.assert_close(a.rgb, b.rgb)
-    v = NerfMLP(FieldConfig(depth=2, width=32))
+    v = NerfMLP(MlpFieldConfig(depth=2, width=32))
     a, b = v(x, torch.tensor([[1.0, 0, 0]]).expand(5, 3)), v(x, torch.tensor([[0.0, 0, 1]]).expand(5, 3))
     assert not torch.allclose(a.rgb, b.rgb)
     torch.testing.assert_close(a.sigma, b.sigma)  # density never depends on direction
 
 
 def test_no_positional_encoding_takes_raw_coordinates():
-    m = NerfMLP(FieldConfig(positional_encoding=False, depth=3, width=16, skips=(1,)))
+    m = NerfMLP(MlpFieldConfig(positional_encoding=False, depth=3, width=16, skips=(1,)))
     assert m.trunk[0].in_features == 3 and m.color_hidden.in_features == 16 + 3
     assert m(torch.rand(4, 3), torch.rand(4, 3)).rgb.shape == (4, 3)
 
 
 def test_relu_density_option():
-    m = NerfMLP(FieldConfig(density_activation="relu", depth=2, width=16))
+    m = NerfMLP(MlpFieldConfig(density_activation="relu", depth=2, width=16))
     assert (m(torch.rand(50, 3), torch.rand(50, 3)).sigma >= 0).all()
 
 
@@ -67,7 +67,7 @@ def test_fast_field_equals_straightforward_transcription(skips):
     """The optimised forward (split skip matmul, in-place ReLU) computes the paper's MLP exactly."""
     from nerf.bench import StraightforwardMLP
 
-    cfg = FieldConfig(depth=8, width=32, skips=skips, color_width=16)
+    cfg = MlpFieldConfig(depth=8, width=32, skips=skips, color_width=16)
     torch.manual_seed(0)
     fast = NerfMLP(cfg).double()
     ref = StraightforwardMLP(cfg).double()

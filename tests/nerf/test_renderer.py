@@ -10,7 +10,7 @@ from nerf.config import SamplingConfig
 from nerf.data import view_rays
 from nerf.fields import FieldOutput
 from nerf.render import z_from_ray_t
-from nerf.renderer import RayBatch, SceneBox, render_rays
+from nerf.renderer import NerfModel, RayBatch, SceneBox, render_rays, render_view
 from pipeline.core import imageio
 from tests.helpers import load_transforms, pose_and_cam
 
@@ -63,11 +63,36 @@ def test_rays_missing_the_box_render_background():
     assert (r.fine.opacity == 0).all()
 
 
+@pytest.mark.parametrize("hierarchical,expected", [(True, 8 * 2 + 4), (False, 8)])
+def test_samples_per_ray_is_a_float(hierarchical, expected):
+    """``RenderResult.n_samples`` has one type for both models: a float (the fast model's is a mean)."""
+    f = sphere_field()
+    o, d = grid_rays((0.0, 0.0, 3.0), n=2)
+    r = render_rays(f, f, RayBatch(o, d), SceneBox((-1.0,) * 3, (1.0,) * 3),
+                    SamplingConfig(n_coarse=8, n_fine=4, hierarchical=hierarchical), torch.ones(3), None, train=False)
+    assert type(r.n_samples) is float and r.n_samples == expected
+
+
+def test_render_view_renders_a_camera(tiny_sphere):
+    """render_view: every pixel's ray of a camera, [h, w] maps back on the CPU."""
+    pose, cam, _ = pose_and_cam(tiny_sphere, 0)
+    field = sphere_field(radius=0.5, density=1e4)
+    model = NerfModel(field, None, SceneBox((-1.0,) * 3, (1.0,) * 3), SamplingConfig(n_coarse=64, hierarchical=False),
+                      (1.0, 1.0, 1.0))
+    out = render_view(model, pose, cam, chunk=100)
+    assert out["rgb"].shape == (cam.h, cam.w, 3) and out["opacity"].shape == out["depth"].shape == (cam.h, cam.w)
+    o, d = view_rays(pose, cam)  # the loader's rays of the same camera
+    ref = render_rays(field, None, RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)), model.box, model.sampling,
+                      model.background, None, train=False)
+    torch.testing.assert_close(out["rgb"], ref.fine.rgb.reshape(cam.h, cam.w, 3))
+    torch.testing.assert_close(out["depth"], ref.fine.depth.reshape(cam.h, cam.w))
+
+
 def test_gradients_flow_through_hierarchical_rendering():
-    from nerf.config import FieldConfig
+    from nerf.config import MlpFieldConfig
     from nerf.fields import NerfMLP
 
-    m = NerfMLP(FieldConfig(depth=2, width=16))
+    m = NerfMLP(MlpFieldConfig(depth=2, width=16))
     o, d = grid_rays((0.0, 0.0, 3.0), n=4)
     g = torch.Generator()
     g.manual_seed(0)

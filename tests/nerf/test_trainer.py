@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from nerf import config as C
-from nerf.trainer import NonFiniteError, RunDirError, load_run, train, train_step
+from nerf.rundir import RunDirError, load_run
+from nerf.trainer import NonFiniteError, train, train_step
 from tests.helpers import to_blender_layout
 
 TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
@@ -30,7 +31,7 @@ def default_tiny(tmp_path_factory):
 
 def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, tmp_path):
     from nerf.data import load_dataset
-    from nerf.trainer import render_view
+    from nerf.renderer import render_view
 
     cfg = C.replace(TINY, train={"iters": 300, "ckpt_every": 0, "log_every": 10, "val_every": 150, "precision": "auto"})
     res = train(cfg, default_tiny, tmp_path / "run")

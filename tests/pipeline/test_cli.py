@@ -8,7 +8,8 @@ import pytest
 
 from nerf.config import get_preset
 from nerf.data import DatasetError
-from nerf.trainer import NonFiniteError, RunDirError
+from nerf.rundir import RunDirError
+from nerf.trainer import NonFiniteError
 from pipeline import cli
 from pipeline.core.errors import ConfigError, NerflabError
 from pipeline.core.imageio import ImageError, read_image_linear

@@ -5,11 +5,19 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from skimage.metrics import structural_similarity
 
+import pipeline.evaluate
 from nerf import config as C
 from nerf.trainer import train
+from pipeline import run as R
+from pipeline.core.imageio import linear_from_srgb, read_png, srgb_from_linear
 from pipeline.eval import EvalError, run_eval
 
 TINY = C.replace(C.get_preset("fast"), preset="tiny-fast",
@@ -25,21 +33,85 @@ def tiny_run(tiny_sphere, tmp_path_factory):
     return run
 
 
-def test_eval_writes_metrics_views_and_report(tiny_run, tmp_path):
+HALF_STEP = 0.5 / 255  # the largest rounding error of an 8-bit PNG
+
+
+def truth_srgb(ds: Path, name: str) -> np.ndarray:
+    """``[h, w, 3]`` the protocol's truth straight from the dataset's PNG: c a + (1 - a) bg in linear
+    space, bg white (``background: auto`` behind RGBA images), then sRGB-encoded."""
+    rgba = read_png(ds / name)
+    a = rgba[..., 3:4]
+    return srgb_from_linear(linear_from_srgb(rgba[..., :3]) * a + (1.0 - a))
+
+
+def panels(png: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``views/NAME.png`` cut into its prediction, truth and error-map panels."""
+    img = read_png(png)[..., :3].astype(np.float64)
+    w = img.shape[1] // 3
+    return img[:, :w], img[:, w:2 * w], img[:, 2 * w:]
+
+
+def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
     out = tmp_path / "eval"
     m = run_eval(tiny_run, out)
     j = json.loads((out / "metrics.json").read_text())
-    assert j["summary"]["n_views"] == len(j["views"]) >= 1
+    test_names = json.loads((tiny_sphere / "transforms.json").read_text())["test_filenames"]
+    assert [v["name"] for v in j["views"]] == test_names == j["protocol"]["frames"]
+    assert j["summary"]["n_views"] == len(test_names)
     for v in j["views"]:
-        assert (out / v["image"]).is_file()
-        assert 0 < v["psnr"] <= 100 and -1 <= v["ssim"] <= 1
-        assert v["depth_abs_rel"] is None or v["depth_abs_rel"] >= 0
-    assert j["summary"]["lpips"] is None and "absent" in j["protocol"]["lpips"]
+        assert v["image"] == f"views/{Path(v['name']).stem}.png"
+        pred, truth, error = panels(out / v["image"])
+        # The truth panel is the dataset's image composited and encoded as the protocol says.
+        np.testing.assert_allclose(truth, truth_srgb(tiny_sphere, v["name"]), atol=HALF_STEP + 1e-6)
+        # The reported PSNR and SSIM are those of the written prediction against that truth (up to
+        # the PNG's 8-bit rounding, which moves them by far less than the tolerances).
+        assert v["psnr"] == pytest.approx(-10 * np.log10(np.mean((pred - truth) ** 2)), abs=0.02)
+        assert v["ssim"] == pytest.approx(structural_similarity(pred, truth, channel_axis=-1, data_range=1.0,
+                                                                gaussian_weights=True, sigma=1.5,
+                                                                use_sample_covariance=False), abs=2e-3)
+        # The third panel maps e = 4 x the mean absolute difference to red = min(1.5 e, 1). From the
+        # rounded panels e is off by at most 4 x 2 half steps, red by 1.5 x that plus its own rounding.
+        e = np.clip(4 * np.abs(pred - truth).mean(-1), 0, 1)
+        np.testing.assert_allclose(error[..., 0], np.clip(1.5 * e, 0, 1), atol=1.5 * 4 * 2 * HALF_STEP + HALF_STEP)
+    s = j["summary"]
+    for key in ("psnr", "ssim", "depth_abs_rel", "depth_rmse", "mask_iou"):
+        assert s[key] == pytest.approx(np.mean([v[key] for v in j["views"]]), rel=1e-12), key
+    assert s["lpips"] is None and "absent" in j["protocol"]["lpips"]
+    assert s["image_size"] == [32, 32] and s["checkpoint_step"] == TINY.train.iters
     assert j["protocol"]["colour_space"].startswith("sRGB")
     assert "synth" in j["stages"] and j["stages"]["train"]["preset"] == "tiny-fast"
     page = (out / "index.html").read_text()
     assert "Test PSNR" in page and "views/" in page and "<script" not in page
     assert m["model_size"]["n_params"] > 0
+
+
+def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_sphere, tmp_path, monkeypatch):
+    """A "model" that renders the exact truth, the true silhouette and 1.25 x the true depth."""
+    t = json.loads((tiny_sphere / "transforms.json").read_text())
+    frames = [f for f in t["frames"] if f["file_path"] in t["test_filenames"]]
+
+    def known_render(model, pose, cam, chunk, autocast=None):
+        f = next(f for f in frames if np.allclose(f["transform_matrix"], pose))
+        z_true = np.load(tiny_sphere / f["depth_file_path"])
+        i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+        ray_length_per_z = np.sqrt(((i - cam.cx) / cam.fl_x) ** 2 + ((j - cam.cy) / cam.fl_y) ** 2 + 1)
+        return {"rgb": torch.from_numpy(linear_from_srgb(truth_srgb(tiny_sphere, f["file_path"]))),
+                "opacity": torch.from_numpy((z_true > 0).astype(np.float32)),
+                "depth": torch.from_numpy(1.25 * z_true * ray_length_per_z)}
+
+    monkeypatch.setattr(pipeline.evaluate, "render_view", known_render)
+    m = run_eval(tiny_run, tmp_path / "eval")
+    assert len(m["views"]) == len(frames)
+    for v, f in zip(m["views"], frames):
+        z_true = np.load(tiny_sphere / f["depth_file_path"])
+        surface = z_true[z_true > 0]
+        assert v["psnr"] == 100.0  # MSE 0: the cap
+        assert v["ssim"] == pytest.approx(1.0, abs=1e-12)
+        assert v["mask_iou"] == 1.0
+        assert v["depth_abs_rel"] == pytest.approx(0.25, rel=1e-5)  # |1.25 z - z| / z
+        assert v["depth_rmse"] == pytest.approx(0.25 * np.sqrt(np.mean(surface**2)), rel=1e-5)
+        assert v["depth_n_pixels"] == surface.size
+    assert m["summary"]["psnr"] == 100.0 and m["summary"]["depth_abs_rel"] == pytest.approx(0.25, rel=1e-5)
 
 
 def test_eval_refuses_incomplete_or_missing_runs(tiny_run, tmp_path):
@@ -88,8 +160,6 @@ def test_report_renders_in_headless_chromium(tiny_run, tmp_path):
 
 
 def test_pipeline_runner_skips_up_to_date_steps(tmp_path, monkeypatch):
-    from pipeline import run as R
-
     calls = []
 
     def fake_call(cmd):
@@ -118,3 +188,42 @@ def test_pipeline_runner_skips_up_to_date_steps(tmp_path, monkeypatch):
     (tmp_path / "eval-fast-true" / "metrics.json").unlink()
     monkeypatch.setattr(R.subprocess, "call", failing)
     assert R.run_pipeline("default", "fast", "true", tmp_path) == 3
+
+
+def _metrics(root: Path, run: str, psnr: float) -> None:
+    pose = {"truth": {"rotation_error_deg": {"mean": 0.2}}}
+    m = {"summary": {"psnr": psnr, "ssim": 0.9, "depth_abs_rel": None, "render_s_median": 0.5}, "preset": "fast",
+         "train_seconds": 12.34, "stages": {"synth": {"scene": run}, "pose": pose}}
+    (root / run / "eval-fast-colmap").mkdir(parents=True)
+    (root / run / "eval-fast-colmap" / "metrics.json").write_text(json.dumps(m))
+
+
+def test_summarize_subcommand_writes_one_table(tmp_path, capsys):
+    _metrics(tmp_path, "default", 28.123456)
+    _metrics(tmp_path, "glossy", 24.5)
+    assert R.main(["summarize", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    assert [(r["run"], r["scene"], r["poses"], r["psnr"], r["pose_rot_err_deg"]) for r in rows] == [
+        ("default", "default", "colmap", 28.123, 0.2), ("glossy", "glossy", "colmap", 24.5, 0.2)]
+    assert capsys.readouterr().out.startswith("| run | scene | preset | poses | psnr |")
+    assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("run,scene,preset,poses,psnr")
+    out = tmp_path / "elsewhere"
+    assert R.main(["summarize", str(tmp_path), str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text()) == rows
+    (tmp_path / "empty").mkdir()
+    assert R.main(["summarize", str(tmp_path / "empty")]) == 1  # no run found
+
+
+def test_summarize_as_the_makefile_calls_it(tmp_path):
+    _metrics(tmp_path, "default", 28.0)
+    r = subprocess.run([sys.executable, "-m", "pipeline.run", "summarize", str(tmp_path)], check=False,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "| default | default | fast | colmap | 28.0 |" in r.stdout
+
+
+def test_run_without_a_subcommand_runs_the_pipeline(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(R, "run_pipeline", lambda *a: calls.append(a) or 0)
+    assert R.main(["--scene", "glossy", "--poses", "true", "--out", str(tmp_path), "--res", "64"]) == 0
+    assert calls == [("glossy", "fast", "true", str(tmp_path), 64, 40, 64)]

@@ -48,3 +48,12 @@ def test_depth_errors_and_iou():
     assert e["abs_rel"] == pytest.approx((0.1 + 0.1) / 2)
     assert e["rmse"] == pytest.approx(math.sqrt((0.04 + 0.16) / 2))
     assert metrics.mask_iou(np.array([[1.0, 1.0], [0.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 0.0]])) == pytest.approx(0.5)
+
+
+def test_psnr_of_a_broken_mse_is_nan_not_a_perfect_score():
+    assert math.isnan(metrics.psnr_from_mse(float("nan")))
+    assert math.isnan(metrics.psnr_from_mse(float("inf")))
+    assert metrics.psnr_from_mse(0.0) == metrics.PSNR_CAP
+    assert metrics.psnr_from_mse(0.01) == pytest.approx(20.0)
+    with pytest.raises(metrics.MetricError, match="cannot be negative"):
+        metrics.psnr_from_mse(-1e-3)

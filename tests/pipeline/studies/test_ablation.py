@@ -1,5 +1,14 @@
+import dataclasses
+import json
+
+import pytest
+
 from nerf import config as C
 from pipeline.studies import ablation
+
+# Two-row budget of the end-to-end test: 32x32 renders, 16x16 training images, 3 steps per row.
+TINY = ablation.Protocol(res=32, downscale=2, views=12, steps=3, batch=64, seeds=2, test_views=1, scenes=("sphere",),
+                         width=16, depth=2, n_coarse=4, n_fine=4)
 
 
 def test_rows_map_to_the_paper_switches():
@@ -35,13 +44,31 @@ def test_orderings_call_ties_within_noise():
     assert C.get_preset("paper").field.pos_freqs == 10
 
 
+@pytest.mark.parametrize("setting, value", [("steps", 4), ("batch", 128), ("width", 32), ("depth", 3),
+                                            ("n_coarse", 8), ("n_fine", 8), ("downscale", 4)])
+@pytest.mark.parametrize("model", ["paper", "fast"])
+def test_a_finished_row_is_retrained_when_its_protocol_changes_it(setting, value, model):
+    make = ablation.paper_row_config if model == "paper" else ablation.fast_row_config
+    changed = dataclasses.replace(TINY, **{setting: value})
+    for row in ("Complete Model", "No Hierarchical"):
+        key = ablation.row_key(make(row, TINY, 8), "synth-fp", TINY.test_views)
+        assert ablation.row_key(make(row, TINY, 8), "synth-fp", TINY.test_views) == key  # stable
+        moved = ablation.row_key(make(row, changed, 8), "synth-fp", changed.test_views)
+        # The fast model has no MLP size or N_c / N_f to change, and takes at least 1024 rays per step.
+        unused = model == "fast" and setting in ("batch", "width", "depth", "n_coarse", "n_fine")
+        assert (moved == key) == unused, (row, setting)
+
+
+def test_row_key_follows_the_dataset_and_the_test_count():
+    cfg = ablation.paper_row_config("Complete Model", TINY, 8)
+    key = ablation.row_key(cfg, "synth-fp", 1)
+    assert ablation.row_key(cfg, "another-synth-fp", 1) != key  # res, views: a re-rendered dataset
+    assert ablation.row_key(cfg, "synth-fp", 2) != key  # test_views
+
+
 def test_tiny_study_writes_table_and_resumes(tmp_path, monkeypatch):
     """A two-row-budget study end to end: Markdown + JSON written; a rerun reuses finished rows."""
-    import json
-
-    tiny = {"res": 32, "downscale": 2, "views": 12, "steps": 3, "batch": 64, "seeds": 2, "test_views": 1,
-            "scenes": ["sphere"], "width": 16, "depth": 2, "n_coarse": 4, "n_fine": 4}
-    monkeypatch.setitem(ablation.PROTOCOLS, "tiny", tiny)
+    monkeypatch.setitem(ablation.PROTOCOLS, "tiny", TINY)
     res = ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
     table = (tmp_path / "table.md").read_text()
     for row in ablation.ROWS:
@@ -49,15 +76,21 @@ def test_tiny_study_writes_table_and_resumes(tmp_path, monkeypatch):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert set(saved["models"]["paper"]) == set(ablation.ROWS)
     assert len(saved["models"]["paper"]["Complete Model"]["sphere"]["seeds"]) == 2
+    assert saved["settings"] == {**dataclasses.asdict(TINY), "scenes": ["sphere"]}  # the protocol, as before
 
-    import nerf.trainer
+    class Retrained(Exception):
+        pass
 
     def no_training(*a, **k):
-        raise AssertionError("a finished row was retrained")
+        raise Retrained
 
-    monkeypatch.setattr(nerf.trainer, "train", no_training)
+    monkeypatch.setattr(ablation, "train", no_training)  # the name the study calls
     again = ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
     assert again["models"]["paper"]["Complete Model"]["mean"] == res["models"]["paper"]["Complete Model"]["mean"]
+    # A changed protocol changes the rows' fingerprints: the first row trains again.
+    monkeypatch.setitem(ablation.PROTOCOLS, "tiny", dataclasses.replace(TINY, steps=TINY.steps + 1))
+    with pytest.raises(Retrained):
+        ablation.run_study(tmp_path, "tiny", models=("paper",), log=lambda *_: None)
 
 
 def test_bad_arguments_fail_before_any_work(tmp_path, capsys):

@@ -1,0 +1,26 @@
+"""The model a run config describes: the paper's MLP model or the fast hash-grid model.
+
+The one place that maps a field config's type to a model class (the trainer builds with it, and
+:func:`nerf.rundir.load_run` rebuilds a trained run with it before loading its weights).
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from . import config as C
+from .fast import FastModel
+from .fields import make_field
+from .renderer import NerfModel, SceneBox
+
+
+def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
+    """Paper MLP with coarse (+ fine, when hierarchical) networks, or the fast hash grid.
+
+    ``background``: the fixed RGB behind the volume (a sequence of 3 floats).
+    """
+    if isinstance(cfg.field, C.HashGridFieldConfig):
+        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned")
+    coarse = make_field(cfg.field)
+    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
+    return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))

@@ -1,0 +1,117 @@
+"""The eval stage's ``index.html``: one static page (no scripts, no external resources) of a
+``metrics.json`` record (see :mod:`pipeline.eval`): the headline metrics, the figures of every stage
+in the run's lineage, the protocol, the decisions the training run took from the data, the per-view
+table, the ``views/`` images and the trade-off plot when there is one.
+
+Every value from the record is HTML-escaped; an absent value shows as a dash.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+
+_STYLE = """<style>body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child{text-align:left}
+.stages td{text-align:left}figure{display:inline-block;margin:6px}img{image-rendering:pixelated;max-width:100%}.big{font-size:1.3em}</style>"""
+
+
+def _fmt(v, nd=3) -> str:
+    """A table cell: floats with ``nd`` decimals, None as a dash, anything else escaped."""
+    if v is None:
+        return "&mdash;"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return html.escape(str(v))
+
+
+def view_rows(views: list[dict]) -> str:
+    """One ``<tr>`` per test view: PSNR, SSIM, LPIPS, depth abs-rel and RMSE, mask IoU, render time."""
+    return "".join(
+        f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v['ssim'])}</td>"
+        f"<td>{_fmt(v.get('lpips'))}</td><td>{_fmt(v.get('depth_abs_rel'), 4)}</td><td>{_fmt(v.get('depth_rmse'), 4)}</td>"
+        f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>" for v in views)
+
+
+def view_figures(views: list[dict]) -> str:
+    """One ``<figure>`` per test view: its ``views/NAME.png`` (prediction | truth | error x4)."""
+    return "".join(f"<figure><img src='{html.escape(v['image'])}' alt='{html.escape(v['name'])}'>"
+                   f"<figcaption>{html.escape(v['name'])}: {v['psnr']:.2f} dB (prediction | truth | error x4)</figcaption></figure>"
+                   for v in views)
+
+
+def _synth_row(sy: dict) -> str:
+    t = sy.get("timings") or {}
+    return (f"<tr><td>synth</td><td>scene {html.escape(str(sy.get('scene')))}, {html.escape(str(sy.get('variant')))}, "
+            f"{html.escape(json.dumps(sy.get('config')))}</td><td>{_fmt(t.get('total_s'), 1)} s total, "
+            f"{_fmt(t.get('render_s_per_view_median'), 2)} s/view</td></tr>")
+
+
+def _pose_row(p: dict) -> str:
+    tr = p.get("truth") or {}
+    rot = (tr.get("rotation_error_deg") or {})
+    cen = (tr.get("centre_error") or {})
+    return (f"<tr><td>pose</td><td>{p.get('n_registered')}/{p.get('n_views')} registered, "
+            f"{tr.get('n_correct', '?')} correct; rotation error mean {_fmt(rot.get('mean'))} / max "
+            f"{_fmt(rot.get('max'))} deg; centre error mean {_fmt(cen.get('mean'), 4)} of the radius; "
+            f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper</td>"
+            f"<td>{_fmt((p.get('timings') or {}).get('total_s'), 1)} s</td></tr>")
+
+
+def _train_row(tr: dict) -> str:
+    return (f"<tr><td>train</td><td>preset {html.escape(str(tr.get('preset')))}, {tr.get('steps')} steps, "
+            f"{_fmt(tr.get('n_params'))} parameters, {html.escape(str(tr.get('precision')))}</td>"
+            f"<td>{_fmt(tr.get('train_seconds'), 1)} s</td></tr>")
+
+
+def _eval_row(s: dict) -> str:
+    return (f"<tr><td>eval</td><td>{s['n_views']} test views at {s['image_size'][0]}x{s['image_size'][1]}</td>"
+            f"<td>{_fmt(s['render_s_median'], 2)} s/view render</td></tr>")
+
+
+def stage_rows(stages: dict, summary: dict) -> str:
+    """One ``<tr>`` per stage of the lineage (synth and pose where present, train, eval)."""
+    rows = []
+    if "synth" in stages:
+        rows.append(_synth_row(stages["synth"]))
+    if "pose" in stages:
+        rows.append(_pose_row(stages["pose"]))
+    rows.append(_train_row(stages.get("train", {})))
+    rows.append(_eval_row(summary))
+    return "".join(rows)
+
+
+def protocol_items(protocol: dict) -> str:
+    """One ``<li>`` per protocol entry (lists joined with commas)."""
+    return "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(str(v) if not isinstance(v, list) else ', '.join(map(str, v)))}</li>"
+                   for k, v in protocol.items())
+
+
+def decision_items(decisions: list[dict] | None) -> str:
+    """One ``<li>`` per decision the training run took from the data (name = value: reason)."""
+    return "".join(f"<li><b>{html.escape(d['name'])}</b> = {html.escape(str(d['value']))}: {html.escape(d['reason'])}</li>"
+                   for d in (decisions or []))
+
+
+def report_html(m: dict, has_plot: bool) -> str:
+    """The page of the ``metrics.json`` record ``m``; ``has_plot``: a ``tradeoff.png`` lies beside it."""
+    s = m["summary"]
+    decisions = decision_items(m["stages"].get("train", {}).get("decisions"))
+    plot = "<h2>Speed / accuracy trade-off</h2><img src='tradeoff.png' alt='trade-off plot'>" if has_plot else ""
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m['preset']))}</title>
+{_STYLE}</head>
+<body><h1>nerflab report</h1>
+<p class="big" id="summary">Test PSNR <b>{s['psnr']:.2f} dB</b>, SSIM <b>{s['ssim']:.3f}</b>, LPIPS {_fmt(s.get('lpips'))},
+depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
+trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
+<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
+<h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
+{'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
+<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
+<th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m['views'])}</table>
+<h2>Images</h2>{view_figures(m['views'])}
+{plot}
+<p>run: {html.escape(m['run_dir'])}; machine: {html.escape(str(m['machine'].get('cpu')))}, {m['machine'].get('cpu_count')} cores</p>
+</body></html>
+"""
