@@ -3,9 +3,12 @@
 A fixed suite (scenes, seeds, budgets sized for 2 CPU cores) runs synth -> pose -> train (``fast``,
 fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error) and speed with the
 committed baselines in ``pipeline/bench_baseline.json``. Times are compared as ratios to a fixed
-reference workload run in the same invocation (the machine's speed drifts; ratios much less).
+reference workload run in the same invocation (the machine's speed drifts; ratios much less). The
+reference is timed before and after the suite: when the two differ by more than the reference's own
+run-to-run spread in the baselines (or :data:`REFERENCE_DRIFT_FLOOR`), the machine's speed changed
+during the run, its time ratios cannot be trusted, and the comparison says so and fails.
 Tolerances come from the run-to-run spread measured by ``bench-update`` (``--repeats``) with floors:
-a difference inside them is noise, not a regression. Exit status 1 on any regression.
+a difference inside them is noise, not a regression. Exit status 1 on any regression or drift.
 
     python -m pipeline.bench [--update [--repeats 3]] [--out runs/bench]
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 import time
@@ -38,6 +42,7 @@ SUITE = [
 METRICS = {"psnr": (+1, 0.3), "ssim": (+1, 0.01), "pose_rot_deg": (-1, 0.15),
            "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35)}
 RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio"}
+REFERENCE_DRIFT_FLOOR = 0.1  # smallest tolerated relative change of the reference time during one suite
 
 
 def reference_workload() -> float:
@@ -62,9 +67,14 @@ def reference_workload() -> float:
     return best
 
 
-def run_case(case: dict, out: Path) -> dict:
-    import dataclasses
+def case_config(case: dict) -> C.RunConfig:
+    """The ``fast`` preset with the case's fixed step count, seed and downscale (no validation, no checkpoints)."""
+    return C.replace(C.get_preset("fast"), train={"iters": case["steps"], "minutes": None, "seed": case["seed"],
+                                                  "val_every": 0, "ckpt_every": 0, "lr_decay_steps": case["steps"]},
+                     data={"downscale": case["downscale"]})
 
+
+def run_case(case: dict, out: Path) -> dict:
     root = out / case["scene"]
     t0 = time.perf_counter()
     synthesize(case["scene"], root / "data", RenderConfig(res=case["res"], views=case["views"], spp=case["spp"],
@@ -73,14 +83,8 @@ def run_case(case: dict, out: Path) -> dict:
     t0 = time.perf_counter()
     rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
     pose_s = time.perf_counter() - t0
-    cfg = C.get_preset("fast")
-    cfg = C.replace(cfg, train={"iters": case["steps"], "minutes": None, "seed": case["seed"], "val_every": 0,
-                                "ckpt_every": 0, "lr_decay_steps": case["steps"]}, data={"downscale": case["downscale"]})
-    cfg = dataclasses.replace(cfg, preset="fast")
-    import shutil
-
     shutil.rmtree(root / "run", ignore_errors=True)
-    res = train(cfg, root / "data", root / "run")
+    res = train(case_config(case), root / "data", root / "run")
     m = run_eval(root / "run", root / "eval")
     truth = (rep.get("truth") or {}).get("summary") or {}
     return {"psnr": m["summary"]["psnr"], "ssim": m["summary"]["ssim"],
@@ -116,7 +120,38 @@ def tolerances(runs: list[dict]) -> dict:
     return tol
 
 
+def reference_drift(run: dict) -> float | None:
+    """Relative change of the reference workload's time from before to after the suite (None: not timed after)."""
+    after = run.get("reference_s_after")
+    return None if after is None else after / run["reference_s"] - 1.0
+
+
+def drift_tolerance(reference_s: list[float] | float | None) -> float:
+    """max(3 x the relative spread of the baseline runs' reference times, :data:`REFERENCE_DRIFT_FLOOR`)."""
+    refs = reference_s if isinstance(reference_s, list) else [reference_s] if reference_s else []
+    spread = statistics.stdev(refs) / statistics.mean(refs) if len(refs) > 1 else 0.0
+    return max(3 * spread, REFERENCE_DRIFT_FLOOR)
+
+
+def drift_lines(current: dict, baseline: dict) -> tuple[list[str], bool]:
+    """The reference workload's row (before / after the suite) and, when it drifted, what that means."""
+    drift = reference_drift(current)
+    if drift is None:
+        return [], False
+    tol = drift_tolerance(baseline.get("reference_s"))
+    drifted = abs(drift) > tol
+    row = (f"{'machine':8s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
+           f"{drift:>+10.1%} {tol:>10.0%}  {'DRIFT' if drifted else 'ok'}")
+    lines = [row]
+    if drifted:
+        lines.append(f"the machine's speed changed by {drift:+.0%} during the suite (reference workload "
+                     f"{current['reference_s']:.3f} s before, {current['reference_s_after']:.3f} s after): the time "
+                     "ratios above are not comparable with the baselines; rerun on a quiet machine")
+    return lines, drifted
+
+
 def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
+    """Table rows of every metric against the baselines, and whether anything regressed or drifted."""
     lines = [f"{'case':8s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"]
     failed = False
     for scene, base in baseline["cases"].items():
@@ -137,7 +172,8 @@ def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
             shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
             tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
             lines.append(f"{scene:8s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
-    return lines, failed
+    drift, drifted = drift_lines(current, baseline)
+    return lines + drift, failed or drifted
 
 
 def main(argv=None) -> int:
@@ -170,7 +206,7 @@ def main(argv=None) -> int:
     lines, failed = compare(current, baseline)
     print("\n".join(lines))
     write_json_atomic(out / "bench_result.json", {"current": current, "baseline": baseline, "failed": failed})
-    print("REGRESSION: see the rows above" if failed else "no regression")
+    print("REGRESSION or DRIFT: see the rows above" if failed else "no regression")
     return 1 if failed else 0
 
 

@@ -107,11 +107,33 @@ def run(a: argparse.Namespace) -> int:
     return run_pipeline(a.scene, a.preset, a.poses, a.out, a.res, a.views, a.spp)
 
 
-if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "summarize":
-        rows = summarize(sys.argv[2], sys.argv[3] if len(sys.argv) > 3 else None)
-        print((Path(sys.argv[3] if len(sys.argv) > 3 else sys.argv[2]) / "summary.md").read_text())
-        sys.exit(0 if rows else 1)
-    ap = argparse.ArgumentParser(prog="python -m pipeline.run")
+def add_summarize_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("root", help="directory searched for eval-*/metrics.json (e.g. make batch's runs/batch)")
+    p.add_argument("out", nargs="?", help="where summary.csv, summary.json and summary.md go (default ROOT)")
+
+
+def run_summarize(a: argparse.Namespace) -> int:
+    """Write the summary files, print the Markdown table; exit status 1 when no run was found."""
+    rows = summarize(a.root, a.out)
+    print((Path(a.out or a.root) / "summary.md").read_text())
+    return 0 if rows else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m pipeline.run [--scene ...]`` runs the pipeline; ``... summarize ROOT [OUT]`` the table."""
+    ap = argparse.ArgumentParser(prog="python -m pipeline.run", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap)
-    sys.exit(run(ap.parse_args()))
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    add_summarize_arguments(sub.add_parser("summarize", help="one table of every eval-*/metrics.json below ROOT",
+                                           description=summarize.__doc__))
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    return run_summarize(a) if a.command == "summarize" else run(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.core.conventions import Pinhole
+from pipeline.core.conventions import Pinhole, world_from_cam_opencv
 
 log = logging.getLogger(__name__)
 
@@ -70,16 +70,6 @@ def _quiet():
                 logging_mod.minloglevel = old
 
 
-def world_from_cam_opencv(cam_from_world_3x4: np.ndarray) -> np.ndarray:
-    """Invert COLMAP's ``cam_from_world`` ``[3, 4]`` into a ``[4, 4]`` ``world_from_cam`` (OpenCV axes)."""
-    r = cam_from_world_3x4[:3, :3]
-    t = cam_from_world_3x4[:3, 3]
-    m = np.eye(4)
-    m[:3, :3] = r.T
-    m[:3, 3] = -r.T @ t
-    return m
-
-
 def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOptions) -> SfmResult:
     """Extract SIFT, match, map. Writes ``database.db`` and the models under ``work_dir``."""
     import pycolmap
@@ -91,12 +81,10 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     pycolmap.set_random_seed(opts.seed)
     device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
     reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"  # known intrinsics start from (and keep) their values; else estimated
     if opts.intrinsics is not None:
         k = opts.intrinsics
-        reader.camera_model = "PINHOLE"
         reader.camera_params = f"{k.fl_x},{k.fl_y},{k.cx},{k.cy}"
-    else:
-        reader.camera_model = "PINHOLE"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
     extraction.num_threads = opts.num_threads

@@ -27,16 +27,16 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
-from pipeline.core.conventions import Pinhole, opengl_from_opencv
+from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json, opengl_from_opencv
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import atomic_directory, package_versions, write_json_atomic
 from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
-from .colmap import SfmOptions, pycolmap_version, run_sfm
+from .colmap import Component, SfmOptions, SfmResult, pycolmap_version, run_sfm
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ class PoseError(NerflabError, RuntimeError):
 
 
 HELP = ("what usually helps: more texture on the object, more views (or higher resolution), "
-        "exhaustive matching, or the other mapper (--mapper global|incremental)")
+        "exhaustive matching, or the other mapper (global or incremental)")
 
 
 @dataclass(frozen=True)
@@ -116,22 +116,9 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
         return frames, t, meta
     folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, "train") for p in paths]
-    n = len(frames)
-    for i, fr in enumerate(frames):  # LLFF-style hold-out when nothing says otherwise
-        fr.split = "test" if i % 8 == 0 and n >= 8 else ("val" if i % 8 == 1 and n >= 8 else "train")
+    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i))  # nothing names splits
+              for i, p in enumerate(paths)]
     return frames, None, meta
-
-
-def focus_point(world_from_cam_gl: np.ndarray) -> np.ndarray:
-    """Least-squares point nearest to all optical axes (the point the cameras look at)."""
-    a, b = np.zeros((3, 3)), np.zeros(3)
-    for m in world_from_cam_gl:
-        d = -m[:3, 2]
-        p = np.eye(3) - np.outer(d, d)
-        a += p
-        b += p @ m[:3, 3]
-    return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
@@ -197,129 +184,241 @@ def score(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], all_names: l
     }
 
 
-def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig()) -> dict:
-    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically)."""
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
-    t_start = time.perf_counter()
-    frames, transforms, in_meta = discover(data_dir)
+@dataclass(frozen=True)
+class PoseInput:
+    """The input directory as read and checked before SfM starts (nothing is written yet)."""
+
+    data_dir: Path  # the input directory
+    frames: list[Frame]  # every view, in input order
+    transforms: dict | None  # the input transforms.json (None: a plain folder of images)
+    meta: dict  # the input meta.json ({} if absent)
+    intrinsics: Pinhole | None  # known PINHOLE intrinsics to keep fixed, or None to estimate them
+
+    @property
+    def names(self) -> list[str]:
+        """The file names given to COLMAP, in input order."""
+        return [fr.name for fr in self.frames]
+
+    @property
+    def sfm_dir(self) -> Path:
+        """The one folder COLMAP reads the images from."""
+        return self.frames[0].sfm_path.parent
+
+
+class Normalised(NamedTuple):
+    """The main component in the output frame (see the module docstring)."""
+
+    poses: np.ndarray  # [n_registered, 4, 4] OpenGL world_from_cam of the registered views, input order
+    transform: np.ndarray  # [3, 4] applied_transform
+    scale: float  # applied_scale
+    aabb_lo: np.ndarray  # [3] lower corner of the robust box around the sparse points
+    aabb_hi: np.ndarray  # [3] upper corner
+
+
+def check_view_count(data_dir: Path, frames: list[Frame]) -> None:
+    """Refuse inputs SfM cannot pose: no images, or a single one."""
     if not frames:
         raise PoseError(f"{data_dir}: no images (PNG or JPG) found")
     if len(frames) < 2:
         raise PoseError(f"{data_dir}: a single image cannot be posed; SfM needs at least 2 views "
                         "(in practice 20 or more around an object)")
-    sizes = {}
-    for fr in frames:
-        sizes[fr.name] = _check_image(fr.sfm_path)
-    intr = None
-    if cfg.intrinsics == "known":
-        if transforms is None or "fl_x" not in transforms and "camera_angle_x" not in transforms:
-            raise PoseError(f"{data_dir}: --intrinsics known needs a transforms.json with fl_x/fl_y/cx/cy; "
-                            "use --intrinsics estimate")
-        distinct = set(sizes.values())
-        if len(distinct) > 1:
-            raise PoseError(f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size")
-        w, h = next(iter(distinct))
-        t = transforms
-        fl_x = float(t.get("fl_x", 0.5 * w / np.tan(0.5 * float(t.get("camera_angle_x", 1.0)))))
-        intr = Pinhole(fl_x, float(t.get("fl_y", fl_x)), float(t.get("cx", w / 2)), float(t.get("cy", h / 2)), w, h)
-        if (int(t.get("w", w)), int(t.get("h", h))) != (w, h):
-            raise PoseError(f"{data_dir}: transforms.json says {t.get('w')}x{t.get('h')} but the images are {w}x{h}")
+
+
+def known_intrinsics(data_dir: Path, transforms: dict | None, sizes: dict[str, tuple[int, int]]) -> Pinhole:
+    """The PINHOLE camera of transforms.json for images of one size ``sizes`` (name -> (w, h))."""
+    if transforms is None or "fl_x" not in transforms and "camera_angle_x" not in transforms:
+        raise PoseError(f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy or "
+                        "camera_angle_x; estimate them instead")
+    distinct = set(sizes.values())
+    if len(distinct) > 1:
+        raise PoseError(f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size")
+    w, h = next(iter(distinct))
+    t = transforms
+    if (int(t.get("w", w)), int(t.get("h", h))) != (w, h):  # refused, not resized: the images may be crops
+        raise PoseError(f"{data_dir}: transforms.json says {t.get('w')}x{t.get('h')} but the images are {w}x{h}")
+    return intrinsics_from_json(t, None, w, h, str(data_dir / "transforms.json"))
+
+
+def prepare_input(data_dir: Path, cfg: PoseConfig) -> PoseInput:
+    """Discover the views of ``data_dir`` and check everything SfM needs before it runs."""
+    frames, transforms, meta = discover(data_dir)
+    check_view_count(data_dir, frames)
+    sizes = {fr.name: _check_image(fr.sfm_path) for fr in frames}
+    intr = known_intrinsics(data_dir, transforms, sizes) if cfg.intrinsics == "known" else None
     names = [fr.name for fr in frames]
     if len(set(names)) != len(names):
         raise PoseError(f"{data_dir}: image file names are not unique")
-    sfm_dir = frames[0].sfm_path.parent
-    opts = SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher, intrinsics=intr, seed=cfg.seed)
-    with atomic_directory(out_dir) as tmp:
-        result = run_sfm(sfm_dir, names, tmp / "colmap", opts)
-        comps = [c for c in result.components if c.poses]
-        if not comps:
-            raise PoseError(f"{data_dir}: COLMAP registered no views ({cfg.mapper} mapper, {result.n_verified_pairs} "
-                            f"verified image pairs); {HELP}")
-        main = comps[0]
-        others = [len(c.poses) for c in comps[1:] if len(c.poses) >= 3]
-        if others:
-            raise PoseError(f"{data_dir}: the reconstruction split into {1 + len(others)} components "
-                            f"(sizes {[len(main.poses)] + others}); {HELP}")
-        unregistered = [n for n in names if n not in main.poses]
-        rate = len(main.poses) / len(names)
-        if rate < cfg.min_registered:
-            raise PoseError(f"{data_dir}: only {len(main.poses)} of {len(names)} views registered "
-                            f"({rate:.0%} < {cfg.min_registered:.0%}); unregistered: {unregistered[:10]}"
-                            f"{' ...' if len(unregistered) > 10 else ''}; {HELP}")
-        reg = [fr for fr in frames if fr.name in main.poses]
-        gl = np.stack([opengl_from_opencv(main.poses[fr.name]) for fr in reg])
-        transform, scale = normalisation(gl)
-        poses_out = apply_normalisation(gl, transform, scale)
-        pts = main.points[(main.track_lengths >= 2)] if len(main.points) else main.points
-        pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
-        if len(pts_out) < 10:
-            raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
-        lo, hi = robust_aabb(pts_out, cfg.aabb_percentile, cfg.aabb_margin)
-        if intr is None:
-            cam = main.camera
-            p = cam["params"]
-            fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if len(p) == 3 else (p[0], p[1], p[2], p[3])
-            out_cam = Pinhole(fx, fy, cx, cy, cam["width"], cam["height"])
-        else:
-            out_cam = intr
-        # Copy images (and masks) so the dataset stands on its own.
-        out_frames = []
-        for fr, pose in zip(reg, poses_out):
-            dst = tmp / fr.image_rel
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(fr.src_image, dst)
-            entry = {"file_path": fr.image_rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name,
-                     "split": fr.split}
-            if fr.mask_src is not None and fr.mask_src.is_file():
-                rel = f"masks/{fr.mask_src.name}"
-                (tmp / "masks").mkdir(exist_ok=True)
-                shutil.copy2(fr.mask_src, tmp / rel)
-                entry["mask_path"] = rel
-            out_frames.append(entry)
-        split_lists = {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
-        if not split_lists["train"]:
-            raise PoseError(f"{data_dir}: no training view registered; {HELP}")
-        out_t = {
-            "camera_model": "PINHOLE", "fl_x": out_cam.fl_x, "fl_y": out_cam.fl_y, "cx": out_cam.cx, "cy": out_cam.cy,
-            "w": out_cam.w, "h": out_cam.h, "camera_angle_x": out_cam.camera_angle_x,
-            "aabb": [lo.tolist(), hi.tolist()],
-            "applied_transform": transform.tolist(), "applied_scale": scale,
-            "background": (transforms or {}).get("background", "transparent" if frames[0].src_image.suffix == ".png" else "visible"),
-            "frames": out_frames,
-            **{f"{s}_filenames": v for s, v in split_lists.items()},
-        }
-        write_json_atomic(tmp / "transforms.json", out_t)
-        report = {"stage": "pose", "data_dir": str(data_dir.resolve()), "config": asdict(cfg),
-                  "n_views": len(names), "n_registered": len(reg), "registration_rate": rate,
-                  "unregistered": unregistered, "n_points3D": int(len(main.points)),
-                  "mean_reprojection_error_px": main.mean_reprojection_error,
-                  "mean_track_length": float(main.track_lengths.mean()) if len(main.track_lengths) else 0.0,
-                  "n_verified_pairs": result.n_verified_pairs,
-                  "keypoints_per_image_median": float(np.median(list(result.n_keypoints.values()))) if result.n_keypoints else None,
-                  "camera": main.camera, "timings": result.timings}
-        truth = {fr.name: fr.true_pose for fr in frames if fr.true_pose is not None}
-        if len(truth) == len(frames):
-            # Scoring compares the recovered poses (output frame) with the truth (synth frame).
-            radius = float(in_meta.get("scene_radius") or np.median(np.linalg.norm(
-                np.stack(list(truth.values()))[:, :3, 3] - focus_point(np.stack(list(truth.values()))), axis=1)))
-            est = {fr.name: p for fr, p in zip(reg, poses_out)}
-            report["truth"] = score(est, truth, names, radius, cfg, cfg.seed)
-            report["truth"]["scene_radius_source"] = "synth meta.json scene_radius" if in_meta.get("scene_radius") else \
-                "median camera distance to the focus point"
+    return PoseInput(data_dir, frames, transforms, meta, intr)
+
+
+def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
+    return SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher, intrinsics=intrinsics, seed=cfg.seed)
+
+
+def main_component(result: SfmResult, inp: PoseInput, cfg: PoseConfig) -> Component:
+    """The largest reconstruction, refused when it split or registered too few of the views."""
+    comps = [c for c in result.components if c.poses]
+    if not comps:
+        raise PoseError(f"{inp.data_dir}: COLMAP registered no views ({cfg.mapper} mapper, {result.n_verified_pairs} "
+                        f"verified image pairs); {HELP}")
+    main = comps[0]
+    others = [len(c.poses) for c in comps[1:] if len(c.poses) >= 3]
+    if others:
+        raise PoseError(f"{inp.data_dir}: the reconstruction split into {1 + len(others)} components "
+                        f"(sizes {[len(main.poses)] + others}); {HELP}")
+    names = inp.names
+    unregistered = unregistered_names(main, names)
+    rate = registration_rate(main, names)
+    if rate < cfg.min_registered:
+        raise PoseError(f"{inp.data_dir}: only {len(main.poses)} of {len(names)} views registered "
+                        f"({rate:.0%} < {cfg.min_registered:.0%}); unregistered: {unregistered[:10]}"
+                        f"{' ...' if len(unregistered) > 10 else ''}; {HELP}")
+    return main
+
+
+def unregistered_names(main: Component, names: list[str]) -> list[str]:
+    return [n for n in names if n not in main.poses]
+
+
+def registration_rate(main: Component, names: list[str]) -> float:
+    return len(main.poses) / len(names)
+
+
+def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_dir: Path) -> Normalised:
+    """Poses and the sparse points' box in the output frame (mean up on +Z, unit camera radius)."""
+    gl = np.stack([opengl_from_opencv(main.poses[fr.name]) for fr in registered])
+    transform, scale = normalisation(gl)
+    poses_out = apply_normalisation(gl, transform, scale)
+    pts = main.points[(main.track_lengths >= 2)] if len(main.points) else main.points
+    pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
+    if len(pts_out) < 10:
+        raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
+    lo, hi = robust_aabb(pts_out, cfg.aabb_percentile, cfg.aabb_margin)
+    return Normalised(poses_out, transform, scale, lo, hi)
+
+
+def pinhole_from_colmap_camera(camera: dict) -> Pinhole:
+    """A COLMAP PINHOLE (fx, fy, cx, cy) or SIMPLE_PINHOLE (f, cx, cy) camera as a :class:`Pinhole`."""
+    p = camera["params"]
+    fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if len(p) == 3 else (p[0], p[1], p[2], p[3])
+    return Pinhole(fx, fy, cx, cy, camera["width"], camera["height"])
+
+
+def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
+    """``{"train": [file_path, ...], "val": [...], "test": [...]}`` of the output frames."""
+    return {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
+
+
+def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray) -> list[dict]:
+    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames."""
+    out_frames = []
+    for fr, pose in zip(registered, poses):
+        dst = tmp / fr.image_rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(fr.src_image, dst)
+        entry = {"file_path": fr.image_rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name,
+                 "split": fr.split}
+        if fr.mask_src is not None and fr.mask_src.is_file():
+            rel = f"masks/{fr.mask_src.name}"
+            (tmp / "masks").mkdir(exist_ok=True)
+            shutil.copy2(fr.mask_src, tmp / rel)
+            entry["mask_path"] = rel
+        out_frames.append(entry)
+    return out_frames
+
+
+def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict]) -> dict:
+    """The output transforms.json (the layout is documented in the module docstring)."""
+    png = inp.frames[0].src_image.suffix == ".png"
+    return {
+        "camera_model": "PINHOLE", "fl_x": cam.fl_x, "fl_y": cam.fl_y, "cx": cam.cx, "cy": cam.cy,
+        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x,
+        "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
+        "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
+        "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
+        "background": (inp.transforms or {}).get("background", "transparent" if png else "visible"),
+        "frames": out_frames,
+        **{f"{s}_filenames": v for s, v in split_lists(out_frames).items()},
+    }
+
+
+def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole) -> None:
+    """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
+    out_frames = copy_views(tmp, registered, norm.poses)
+    if not split_lists(out_frames)["train"]:
+        raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
+    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames))
+
+
+def sfm_report(inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]) -> dict:
+    """pose_report.json without the scores against the truth: what SfM found and how long it took."""
+    names = inp.names
+    keypoints = list(result.n_keypoints.values())
+    return {"stage": "pose", "data_dir": str(inp.data_dir.resolve()), "config": asdict(cfg),
+            "n_views": len(names), "n_registered": len(registered), "registration_rate": registration_rate(main, names),
+            "unregistered": unregistered_names(main, names), "n_points3D": len(main.points),
+            "mean_reprojection_error_px": main.mean_reprojection_error,
+            "mean_track_length": float(main.track_lengths.mean()) if len(main.track_lengths) else 0.0,
+            "n_verified_pairs": result.n_verified_pairs,
+            "keypoints_per_image_median": float(np.median(keypoints)) if keypoints else None,
+            "camera": main.camera, "timings": dict(result.timings)}
+
+
+def truth_scene_radius(truth_poses: np.ndarray, meta: dict) -> tuple[float, str]:
+    """The scene radius errors are measured in, and where it came from."""
+    if meta.get("scene_radius"):
+        return float(meta["scene_radius"]), "synth meta.json scene_radius"
+    radius = np.median(np.linalg.norm(truth_poses[:, :3, 3] - focus_point(truth_poses), axis=1))
+    return float(radius), "median camera distance to the focus point"
+
+
+def score_against_truth(inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig) -> dict | None:
+    """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when every
+    view has a true pose; None otherwise."""
+    truth = {fr.name: fr.true_pose for fr in inp.frames if fr.true_pose is not None}
+    if len(truth) != len(inp.frames):
+        return None
+    radius, source = truth_scene_radius(np.stack(list(truth.values())), inp.meta)
+    est = {fr.name: p for fr, p in zip(registered, poses)}
+    scored = score(est, truth, inp.names, radius, cfg, cfg.seed)
+    scored["scene_radius_source"] = source
+    return scored
+
+
+def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult, norm: Normalised) -> dict:
+    """meta.json: config, lineage, the box, timings, versions and the Sim(3) to the truth."""
+    lo, hi = norm.aabb_lo, norm.aabb_hi
+    truth = report.get("truth", {})
+    return {"stage": "pose", "complete": True, "config": asdict(cfg), "input": str(inp.data_dir.resolve()),
+            "input_fingerprint": (inp.meta.get("fingerprint") if inp.meta else None),
+            "aabb": [lo.tolist(), hi.tolist()], "scene_radius": float(np.linalg.norm(hi - lo) / 2),
+            "view_dependent": inp.meta.get("view_dependent"),
+            "view_dependent_materials": inp.meta.get("view_dependent_materials"),
+            "unregistered": report["unregistered"], "timings": report["timings"],
+            "versions": {**package_versions(), "pycolmap": pycolmap_version()},
+            "has_cuda": result.has_cuda,
+            "sim3_true_from_recon": truth.get("sim3_true_from_recon"),
+            "sim3_recon_from_true": truth.get("sim3_recon_from_true"),
+            "colmap_model": "colmap/sparse/0 (COLMAP frame; apply applied_transform and applied_scale)"}
+
+
+def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig()) -> dict:
+    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically)."""
+    t_start = time.perf_counter()
+    inp = prepare_input(Path(data_dir), cfg)
+    with atomic_directory(Path(out_dir)) as tmp:
+        result = run_sfm(inp.sfm_dir, inp.names, tmp / "colmap", sfm_options(cfg, inp.intrinsics))
+        main = main_component(result, inp, cfg)
+        registered = [fr for fr in inp.frames if fr.name in main.poses]
+        norm = normalise(main, registered, cfg, inp.data_dir)
+        write_dataset(tmp, inp, registered, norm, inp.intrinsics or pinhole_from_colmap_camera(main.camera))
+        report = sfm_report(inp, cfg, result, main, registered)
+        truth = score_against_truth(inp, registered, norm.poses, cfg)
+        if truth is not None:
+            report["truth"] = truth
         report["timings"]["total_s"] = time.perf_counter() - t_start
         write_json_atomic(tmp / "pose_report.json", report)
-        meta = {"stage": "pose", "complete": True, "config": asdict(cfg), "input": str(data_dir.resolve()),
-                "input_fingerprint": (in_meta.get("fingerprint") if in_meta else None),
-                "aabb": [lo.tolist(), hi.tolist()], "scene_radius": float(np.linalg.norm(hi - lo) / 2),
-                "view_dependent": in_meta.get("view_dependent"),
-                "view_dependent_materials": in_meta.get("view_dependent_materials"),
-                "unregistered": unregistered, "timings": report["timings"],
-                "versions": {**package_versions(), "pycolmap": pycolmap_version()},
-                "has_cuda": result.has_cuda,
-                "sim3_true_from_recon": report.get("truth", {}).get("sim3_true_from_recon"),
-                "sim3_recon_from_true": report.get("truth", {}).get("sim3_recon_from_true"),
-                "colmap_model": "colmap/sparse/0 (COLMAP frame; apply applied_transform and applied_scale)"}
-        write_json_atomic(tmp / "meta.json", meta)
+        write_json_atomic(tmp / "meta.json", output_meta(inp, cfg, report, result, norm))
     return report
 
 

@@ -1,9 +1,14 @@
 import numpy as np
 import pytest
 
-from pipeline.core.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv, pixel_rays_opengl
+from pipeline.core.conventions import (
+    Pinhole,
+    opencv_from_opengl,
+    opengl_from_opencv,
+    pixel_rays_opengl,
+    world_from_cam_opencv,
+)
 from pipeline.core.sim3 import Sim3, pose_errors, ransac_sim3, rotation_angle_deg, rotation_to_align, umeyama
-from pipeline.pose.colmap import world_from_cam_opencv
 from tests.helpers import random_rotation
 
 

@@ -4,12 +4,22 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
+from nerf.data import load_dataset
 from pipeline.core import imageio
+from pipeline.core.conventions import Pinhole, look_at_opengl
+from pipeline.core.errors import NerflabError
+from pipeline.core.sim3 import Sim3
 from pipeline.pose import PoseConfig, PoseError, apply_normalisation, normalisation, run_pose
+from pipeline.pose.colmap import Component, SfmResult
+from pipeline.pose.stage import Frame, PoseInput, discover, main_component, pinhole_from_colmap_camera
+from synth.dataset import RenderConfig, synthesize
+from tests.helpers import random_rotation
 
 
 def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
@@ -25,14 +35,10 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
                 "pose_report.json", "meta.json"):
         assert (out / sub).exists(), sub
     # The nerf stage reads it unchanged: same split lists (registered views), a box around the object.
-    from nerf.data import load_dataset
-
     src = json.loads((sfm_default / "transforms.json").read_text())
     d = load_dataset(out)
     assert [len(d.splits[s]) for s in ("train", "val", "test")] == [len(src[f"{s}_filenames"]) for s in ("train", "val", "test")]
     # The stored Sim(3) maps the recovered cameras onto the true ones.
-    from pipeline.core.sim3 import Sim3
-
     sim = Sim3.from_dict(report["truth"]["sim3_true_from_recon"])
     true = {f["file_path"]: np.array(f["transform_matrix"]) for f in src["frames"]}
     for f in t["frames"]:
@@ -41,14 +47,14 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
 
 
 def test_untextured_scene_fails_clearly_and_writes_nothing(tmp_path):
-    from synth.dataset import RenderConfig, synthesize
-
     ds = tmp_path / "untextured"
     synthesize("untextured", ds, RenderConfig(res=128, views=16, spp=8))
     out = tmp_path / "pose"
-    with pytest.raises(PoseError, match="help") as info:
+    # No texture, no features: not one image pair verifies, so nothing registers (not a split or a
+    # sparse model); the message says so, names the mapper and says what helps.
+    with pytest.raises(PoseError, match=r"COLMAP registered no views \(incremental mapper, 0 verified image pairs\); "
+                                        r"what usually helps: more texture"):
         run_pose(ds, out, PoseConfig(mapper="incremental"))
-    assert "registered" in str(info.value) or "components" in str(info.value) or "points" in str(info.value)
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pose")]
 
@@ -79,16 +85,13 @@ def test_bad_inputs(tmp_path, tiny_sphere):
     two.mkdir()
     for n in ("a.png", "b.png"):
         shutil.copy(tiny_sphere / "images" / "r_000.png", two / n)
-    with pytest.raises(PoseError, match="known needs a transforms.json"):
+    with pytest.raises(PoseError, match="known intrinsics need a transforms.json"):
         run_pose(two, tmp_path / "o5", PoseConfig(intrinsics="known"))
     for o in ("o1", "o2", "o3", "o4", "o5"):
         assert not (tmp_path / o).exists()
 
 
 def test_normalisation_puts_up_on_z_and_cameras_in_unit_ball():
-    from pipeline.core.conventions import look_at_opengl
-    from tests.helpers import random_rotation
-
     rng = np.random.default_rng(0)
     r = random_rotation(rng)
     centre = np.array([3.0, -2.0, 5.0])
@@ -117,3 +120,65 @@ def test_same_seed_same_poses(sfm_default, tmp_path):
     tb = json.loads((tmp_path / "b" / "transforms.json").read_text())
     assert [f["transform_matrix"] for f in ta["frames"]] == [f["transform_matrix"] for f in tb["frames"]]
     assert a["n_points3D"] == b["n_points3D"]
+
+
+def _input(n: int) -> PoseInput:
+    paths = [Path(f"/data/v{i}.png") for i in range(n)]
+    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, "train") for p in paths]
+    return PoseInput(Path("/data"), frames, None, {}, None)
+
+
+def _component(names) -> Component:
+    return Component({n: np.eye(4) for n in names}, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), 0.5,
+                     {"model": "PINHOLE", "params": [1.0, 1.0, 0.5, 0.5], "width": 1, "height": 1})
+
+
+@pytest.mark.parametrize("sizes, message", [
+    ([], r"/data: COLMAP registered no views \(global mapper, 7 verified image pairs\)"),
+    ([0, 0], r"COLMAP registered no views"),  # empty components count as none
+    ([6, 4], r"split into 2 components \(sizes \[6, 4\]\)"),
+    ([8, 3], r"split into 2 components \(sizes \[8, 3\]\)"),
+    ([8], r"only 8 of 10 views registered \(80% < 90%\); unregistered: \['v8.png', 'v9.png'\]; what usually helps"),
+])
+def test_main_component_refuses_no_split_or_partial_reconstructions(sizes, message):
+    inp = _input(10)
+    result = SfmResult([_component(inp.names[:k]) for k in sizes], n_verified_pairs=7)
+    with pytest.raises(PoseError, match=message):
+        main_component(result, inp, PoseConfig())
+
+
+def test_main_component_is_the_largest_and_ignores_specks():
+    inp = _input(10)
+    main, speck = _component(inp.names[:9]), _component(inp.names[9:])  # 2-view specks never count as a split
+    assert main_component(SfmResult([main, speck]), inp, PoseConfig()) is main
+    assert main_component(SfmResult([_component(inp.names[:8])]), inp, PoseConfig(min_registered=0.8)).poses
+
+
+@pytest.mark.parametrize("model, params, expected", [
+    ("PINHOLE", [300.0, 310.0, 64.5, 60.5], Pinhole(300.0, 310.0, 64.5, 60.5, 128, 120)),
+    ("SIMPLE_PINHOLE", [300.0, 64.5, 60.5], Pinhole(300.0, 300.0, 64.5, 60.5, 128, 120)),
+])
+def test_pinhole_from_colmap_camera(model, params, expected):
+    assert pinhole_from_colmap_camera({"model": model, "params": params, "width": 128, "height": 120}) == expected
+
+
+def test_impossible_known_intrinsics_are_refused_before_colmap(tmp_path):
+    data = tmp_path / "zero_focal"
+    (data / "images").mkdir(parents=True)
+    frames = []
+    for i in range(3):
+        Image.new("RGB", (16, 16)).save(data / "images" / f"{i}.png")
+        frames.append({"file_path": f"images/{i}.png", "transform_matrix": np.eye(4).tolist()})
+    (data / "transforms.json").write_text(json.dumps({"fl_x": 0.0, "w": 16, "h": 16, "frames": frames}))
+    with pytest.raises(NerflabError, match="transforms.json: focal lengths must be positive"):
+        run_pose(data, tmp_path / "out", PoseConfig(intrinsics="known"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_bare_image_folder_takes_every_eighth_view_as_test(tmp_path):
+    (tmp_path / "images").mkdir()
+    for i in range(10):
+        (tmp_path / "images" / f"{i:02d}.png").write_bytes(b"")
+    frames, transforms, _ = discover(tmp_path)
+    assert transforms is None
+    assert [f.split for f in frames] == ["test", "val"] + ["train"] * 6 + ["test", "val"]
