@@ -10,6 +10,7 @@ from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from . import config as C
 from . import rundir
 from .render import render_run
+from .rundir import RunExistsError
 from .trainer import train
 
 
@@ -85,6 +86,8 @@ def run_train(a: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
         print(f"nerflab train: error: {e}", file=sys.stderr)
+        if isinstance(e, RunExistsError):
+            print("nerflab train: --resume continues it; --out chooses another directory", file=sys.stderr)
         return EXIT_USER_ERROR
     if bar is not None:
         bar.close()

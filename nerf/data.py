@@ -351,5 +351,3 @@ def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     rgb = torch.from_numpy(views.images.reshape(-1, 3).astype(np.float32))
     return torch.cat(os_), torch.cat(ds_), rgb
 
-
-_downscale = downscale_image  # the name nerf.trainer imported before the loader was split

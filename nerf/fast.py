@@ -26,7 +26,15 @@ from torch import Tensor, nn
 from .config import HashGridFieldConfig, SamplingConfig
 from .encodings import HashGrid, sh_encode
 from .fields import FieldOutput
-from .renderer import RayBatch, RenderResult, SceneBox, normalise_rays
+from .renderer import (
+    RayBatch,
+    RenderResult,
+    SceneBox,
+    composite_to_world,
+    fixed_background,
+    normalise_rays,
+    register_background,
+)
 from .volume import (
     SIGMA_MAX,
     Composite,
@@ -272,8 +280,7 @@ class FastModel(nn.Module):
         self.step = 2.0 * math.sqrt(3.0) / sampling.march_steps
         self.grid = OccupancyGrid(sampling.occupancy_resolution, self.step, sampling.alpha_threshold,
                                   sampling.occupancy_decay)
-        self.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
-        self.has_background = background is not None
+        register_background(self, background)
         self.bg_model = BackgroundModel() if learned_background else None
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
 
@@ -290,30 +297,23 @@ class FastModel(nn.Module):
         s = self.sampling
         jitter = train and s.perturb
         if not train and not torch.is_grad_enabled():
-            bg = self.bg_model(d) if self.bg_model is not None else (self.background if self.has_background else None)
+            bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
             rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, self.field, s.early_stop_eps)
-            return RenderResult(_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
+            return RenderResult(composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
             p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, self.field.density,
                                  s.early_stop_eps)
         else:
             p = march(o, d, near, far, self.grid, self.step, generator, jitter)
-        if self.bg_model is not None:
-            bg = self.bg_model(d)
-        else:
-            bg = self.background if self.has_background else None
+        bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
         if len(p.t) == 0:
             zeros = torch.zeros(n, 1, device=o.device)
             rgb = (bg.expand(n, 3) if bg is not None else torch.zeros(n, 3, device=o.device)) + 0.0 * sum(
                 q.sum() for q in self.field.parameters())
             comp = Composite(rgb, zeros, zeros, zeros)
-            return RenderResult(_world(comp, self.box), None, 0.0)
+            return RenderResult(composite_to_world(comp, self.box), None, 0.0)
         x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
         out = self.field(x, d[p.ray_ids])
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
-        return RenderResult(_world(comp, self.box), None, len(p.t) / max(n, 1))
-
-
-def _world(c: Composite, box: SceneBox) -> Composite:
-    return Composite(c.rgb, c.opacity, c.depth * box.scale, c.depth_unnormalised * box.scale)
+        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1))

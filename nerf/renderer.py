@@ -94,17 +94,30 @@ def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox
     out_c = _evaluate(coarse, o, d, t_c)
     comp_c, w_c, starts, ends = _composite(out_c, t_c, near, far, background)
     if not cfg.hierarchical or fine is None:
-        return RenderResult(_to_world(comp_c, box), None, float(cfg.n_coarse))
+        return RenderResult(composite_to_world(comp_c, box), None, float(cfg.n_coarse))
     edges = torch.cat([starts, ends[:, -1:]], -1)
     t_f = sample_pdf(edges, w_c, cfg.n_fine, generator, perturb)
     t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
     out_f = _evaluate(fine, o, d, t_all)
     comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
-    return RenderResult(_to_world(comp_f, box), _to_world(comp_c, box), float(cfg.n_coarse * 2 + cfg.n_fine))
+    return RenderResult(composite_to_world(comp_f, box), composite_to_world(comp_c, box), float(cfg.n_coarse * 2 + cfg.n_fine))
 
 
-def _to_world(c: Composite, box: SceneBox) -> Composite:
+def composite_to_world(c: Composite, box: SceneBox) -> Composite:
+    """Depths of a composite rendered in the box's normalised frame, in world units."""
     return Composite(c.rgb, c.opacity, c.depth * box.scale, c.depth_unnormalised * box.scale)
+
+
+def register_background(module: nn.Module, background: tuple[float, float, float] | None) -> None:
+    """Give a model its constant background: buffer ``background`` (black when ``None``, kept in the
+    checkpoint under that name) and ``has_background`` (whether anything lies behind the volume)."""
+    module.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
+    module.has_background = background is not None
+
+
+def fixed_background(module: nn.Module) -> Tensor | None:
+    """``[3]`` the colour registered by :func:`register_background`, or ``None``."""
+    return module.background if module.has_background else None
 
 
 class NerfModel(nn.Module):
@@ -117,12 +130,11 @@ class NerfModel(nn.Module):
         self.fine = fine
         self.box = box
         self.sampling = sampling
-        self.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
-        self.has_background = background is not None
+        register_background(self, background)
 
     def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
-        bg = self.background if self.has_background else None
-        return render_rays(self.coarse, self.fine, rays, self.box, self.sampling, bg, generator, train)
+        return render_rays(self.coarse, self.fine, rays, self.box, self.sampling, fixed_background(self), generator,
+                           train)
 
 
 @torch.no_grad()

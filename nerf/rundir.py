@@ -41,6 +41,10 @@ class RunDirError(NerflabError, ValueError):
     """A run directory is missing, incomplete or from an incompatible version."""
 
 
+class RunExistsError(RunDirError):
+    """The run directory already holds a trained run (resuming continues it)."""
+
+
 # --------------------------------------------------------------------------------------------
 # config.json and meta.json
 

@@ -35,7 +35,7 @@ from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
 from .renderer import NerfModel, RayBatch, render_view
-from .rundir import RunDirError
+from .rundir import RunDirError, RunExistsError
 
 log = logging.getLogger(__name__)
 
@@ -185,8 +185,7 @@ def _adapt(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[dict]]:
 
 def _prepare_new_run_dir(run_dir: Path) -> None:
     if rundir.has_config(run_dir) and rundir.latest_checkpoint(run_dir) is not None:
-        raise RunDirError(f"{run_dir}: already holds a trained run; use --resume to continue it "
-                          "or choose another --out")
+        raise RunExistsError(f"{run_dir}: already holds a trained run; resume it or choose another run directory")
     run_dir.mkdir(parents=True, exist_ok=True)
     rundir.clear_metrics(run_dir)
 
@@ -197,14 +196,15 @@ def _resume(run_dir: Path, cfg: C.RunConfig, data: SceneData, model: torch.nn.Mo
     returns ``(step, training seconds before)``."""
     ck = rundir.latest_checkpoint(run_dir)
     if ck is None:
-        raise RunDirError(f"{run_dir}: --resume but no checkpoint to resume from")
+        raise RunDirError(f"{run_dir}: cannot resume: no checkpoint to resume from")
     state = rundir.load_checkpoint(ck, device)
     if state["data_fingerprint"] != data.fingerprint:
         raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
                           f"({state['data_fingerprint']} != {data.fingerprint})")
     saved = rundir.read_config(run_dir)
     if (saved.field, saved.sampling, saved.data) != (cfg.field, cfg.sampling, cfg.data):
-        raise RunDirError(f"{run_dir}: --resume with a different model/sampling/data config than the run's config.json")
+        raise RunDirError(f"{run_dir}: cannot resume with a different model/sampling/data config than the run's "
+                          "config.json")
     model.load_state_dict(state["model"])
     opt.load_state_dict(state["optimizer"])
     gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])

@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 
+from nerf.bench import StraightforwardMLP
 from nerf.config import MlpFieldConfig
 from nerf.fields import NerfMLP, encoded_size, positional_encoding
 
@@ -57,15 +58,29 @@ def test_no_positional_encoding_takes_raw_coordinates():
     assert m(torch.rand(4, 3), torch.rand(4, 3)).rgb.shape == (4, 3)
 
 
-def test_relu_density_option():
-    m = NerfMLP(MlpFieldConfig(density_activation="relu", depth=2, width=16))
-    assert (m(torch.rand(50, 3), torch.rand(50, 3)).sigma >= 0).all()
+@pytest.mark.parametrize("activation", ["relu", "softplus"])
+def test_density_activation_is_the_one_configured(activation):
+    """sigma = relu(raw) exactly (zero, with zero gradient, where raw < 0), or softplus(raw - 1) > 0."""
+    torch.manual_seed(0)
+    m = NerfMLP(MlpFieldConfig(density_activation=activation, depth=2, width=16))
+    raw = []
+    m.sigma_head.register_forward_hook(lambda mod, inp, out: raw.append(out.detach()))
+    x = torch.rand(200, 3) * 2 - 1
+    sigma = m(x, torch.rand(200, 3)).sigma
+    expect = torch.relu(raw[0]) if activation == "relu" else torch.nn.functional.softplus(raw[0] - 1.0)
+    torch.testing.assert_close(sigma, expect)
+    with torch.no_grad():
+        m.sigma_head.bias.fill_(-50.0)  # every raw density far below zero
+    sigma = m(x, torch.rand(200, 3)).sigma
+    if activation == "relu":
+        assert (sigma == 0).all()  # softplus would still be positive here
+    else:
+        assert (sigma > 0).all() and (sigma < 1e-20).all()
 
 
 @pytest.mark.parametrize("skips", [(4,), (1, 3), (7,)])
 def test_fast_field_equals_straightforward_transcription(skips):
     """The optimised forward (split skip matmul, in-place ReLU) computes the paper's MLP exactly."""
-    from nerf.bench import StraightforwardMLP
 
     cfg = MlpFieldConfig(depth=8, width=32, skips=skips, color_width=16)
     torch.manual_seed(0)

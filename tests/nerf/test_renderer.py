@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.config import SamplingConfig
+from nerf.config import MlpFieldConfig, SamplingConfig
 from nerf.data import view_rays
-from nerf.fields import FieldOutput
+from nerf.fields import FieldOutput, NerfMLP
 from nerf.render import z_from_ray_t
 from nerf.renderer import NerfModel, RayBatch, SceneBox, render_rays, render_view
 from pipeline.core import imageio
@@ -89,9 +89,6 @@ def test_render_view_renders_a_camera(tiny_sphere):
 
 
 def test_gradients_flow_through_hierarchical_rendering():
-    from nerf.config import MlpFieldConfig
-    from nerf.fields import NerfMLP
-
     m = NerfMLP(MlpFieldConfig(depth=2, width=16))
     o, d = grid_rays((0.0, 0.0, 3.0), n=4)
     g = torch.Generator()

@@ -9,8 +9,12 @@ import pytest
 import torch
 
 from nerf import config as C
-from nerf.rundir import RunDirError, load_run
-from nerf.trainer import NonFiniteError, train, train_step
+from nerf.data import load_dataset, ray_pool
+from nerf.renderer import RayBatch, render_view
+from nerf.rundir import RunDirError, RunExistsError, load_run
+from nerf.trainer import NonFiniteError, build_model, train, train_step
+from pipeline.cli import main
+from synth.dataset import RenderConfig, synthesize
 from tests.helpers import to_blender_layout
 
 TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
@@ -22,17 +26,13 @@ TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
 
 @pytest.fixture(scope="module")
 def default_tiny(tmp_path_factory):
-    from synth.dataset import RenderConfig, synthesize
-
     out = tmp_path_factory.mktemp("ds") / "default"
     synthesize("default", out, RenderConfig(res=32, views=16, spp=16, seed=2))
     return out
 
 
+@pytest.mark.slow  # a real training run: make test-slow
 def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, tmp_path):
-    from nerf.data import load_dataset
-    from nerf.renderer import render_view
-
     cfg = C.replace(TINY, train={"iters": 300, "ckpt_every": 0, "log_every": 10, "val_every": 150, "precision": "auto"})
     res = train(cfg, default_tiny, tmp_path / "run")
     logs = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -89,10 +89,6 @@ def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
 
 
 def test_nan_step_is_caught_and_weights_untouched(default_tiny, tmp_path):
-    from nerf.data import load_dataset, ray_pool
-    from nerf.renderer import RayBatch
-    from nerf.trainer import build_model
-
     data = load_dataset(default_tiny, TINY.data, splits=("train",))
     model = build_model(TINY, data)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -112,15 +108,22 @@ def test_run_dir_errors(default_tiny, tmp_path):
     with pytest.raises(RunDirError, match="no checkpoint"):
         train(TINY, default_tiny, tmp_path / "none", resume=True)
     train(TINY, default_tiny, tmp_path / "run")
-    with pytest.raises(RunDirError, match="--resume"):
+    with pytest.raises(RunExistsError, match="already holds a trained run; resume it"):
         train(TINY, default_tiny, tmp_path / "run")
     with pytest.raises(RunDirError, match="not a nerflab run"):
         load_run(tmp_path)
 
 
-def test_train_and_render_clis_on_synth_and_blender_layouts(default_tiny, tmp_path):
-    from pipeline.cli import main
+def test_train_cli_names_the_flags_for_an_occupied_run(default_tiny, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", str(default_tiny), "--out", str(run), "--preset", "paper-small", "--iters", "2", "-q"]
+    assert main(args) == 0
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "already holds a trained run" in err and "--resume continues it" in err
 
+
+def test_train_and_render_clis_on_synth_and_blender_layouts(default_tiny, tmp_path):
     bl = to_blender_layout(default_tiny, tmp_path / "blender")
     for name, data in (("synth", default_tiny), ("blender", bl)):
         run = tmp_path / f"run_{name}"
@@ -140,9 +143,6 @@ def test_train_and_render_clis_on_synth_and_blender_layouts(default_tiny, tmp_pa
 
 
 def test_ablation_switches_change_the_model(default_tiny):
-    from nerf.data import load_dataset
-    from nerf.trainer import build_model
-
     data = load_dataset(default_tiny, TINY.data, splits=("train",))
     full = build_model(TINY, data)
     assert full.fine is not None

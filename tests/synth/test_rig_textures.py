@@ -3,7 +3,7 @@ import pytest
 
 from synth import geometry
 from synth.rig import camera_poses, split_views
-from synth.scene import CameraSpec, SplitSpec
+from synth.scene import CameraSpec, MeshSpec, SplitSpec
 from synth.textures import dead_leaves, sky_envmap
 
 
@@ -86,8 +86,6 @@ def test_sphere_volume_closed_form():
 
 
 def test_transform_mesh_order_scale_rotate_translate():
-    from synth.scene import MeshSpec
-
     spec = MeshSpec(material="m", shape="box", scale=(2.0, 1.0, 1.0), rotate_deg=(0, 0, 90), translate=(0, 0, 5))
     m = geometry.mesh_for_spec(spec, resolve=None)
     lo, hi = m.vertices.min(0), m.vertices.max(0)

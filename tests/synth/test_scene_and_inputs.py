@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+import synth.scene
 from pipeline.cli import main
 from synth.cli import main as synth_main
 from synth.dataset import RenderConfig, prepare, render_dataset, synthesize
@@ -196,8 +197,6 @@ def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
     """pyproject promises Python 3.10, which has no tomllib: the module must take tomli there."""
     import importlib.util
     import sys
-
-    import synth.scene
 
     monkeypatch.setattr(sys, "version_info", (3, 10, 13, "final", 0))
     monkeypatch.setitem(sys.modules, "tomllib", None)  # `import tomllib` raises, as on 3.10

@@ -22,6 +22,7 @@ from synth.dataset import RenderConfig, synthesize
 from tests.helpers import random_rotation
 
 
+@pytest.mark.slow  # a real COLMAP run: make test-slow
 def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
     out = tmp_path / "pose"
     report = run_pose(sfm_default, out, PoseConfig(mapper="global"))
@@ -46,6 +47,7 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
         assert np.linalg.norm(mapped[:3, 3] - true[f["file_path"]][:3, 3]) < 0.1
 
 
+@pytest.mark.slow  # a real COLMAP run: make test-slow
 def test_untextured_scene_fails_clearly_and_writes_nothing(tmp_path):
     ds = tmp_path / "untextured"
     synthesize("untextured", ds, RenderConfig(res=128, views=16, spp=8))
@@ -113,6 +115,7 @@ def test_normalisation_puts_up_on_z_and_cameras_in_unit_ball():
     np.testing.assert_allclose(d_out, d_in * scale, atol=1e-12)
 
 
+@pytest.mark.slow  # a real COLMAP run: make test-slow
 def test_same_seed_same_poses(sfm_default, tmp_path):
     a = run_pose(sfm_default, tmp_path / "a", PoseConfig(mapper="incremental", seed=3))
     b = run_pose(sfm_default, tmp_path / "b", PoseConfig(mapper="incremental", seed=3))

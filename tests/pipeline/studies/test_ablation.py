@@ -66,6 +66,7 @@ def test_row_key_follows_the_dataset_and_the_test_count():
     assert ablation.row_key(cfg, "synth-fp", 2) != key  # test_views
 
 
+@pytest.mark.slow  # a real training run: make test-slow
 def test_tiny_study_writes_table_and_resumes(tmp_path, monkeypatch):
     """A two-row-budget study end to end: Markdown + JSON written; a rerun reuses finished rows."""
     monkeypatch.setitem(ablation.PROTOCOLS, "tiny", TINY)
