@@ -36,13 +36,13 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json, pixel_rays_opengl
+from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import linear_from_srgb, read_png
 
 from . import bounds
 from .config import DataConfig
-from .renderer import SceneBox
+from .renderer import SceneBox, view_rays
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
 
@@ -333,12 +333,6 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     choice = scene_box(meta, ds_meta, layout, box_views, cfg.box_padding)
     return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
                      cfg.downscale, choice.source, choice.reason)
-
-
-def view_rays(pose: np.ndarray, cam: Pinhole) -> tuple[torch.Tensor, torch.Tensor]:
-    """World rays ``(origins, dirs)`` ``[h, w, 3]`` float32 through the pixel centres."""
-    r = pixel_rays_opengl(pose, cam)
-    return torch.from_numpy(r.origins.astype(np.float32)), torch.from_numpy(r.directions.astype(np.float32))
 
 
 def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

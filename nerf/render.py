@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from pipeline.core import imageio
-from pipeline.core.conventions import Pinhole, look_at_opengl
+from pipeline.core.conventions import look_at_opengl, z_from_ray_t
 from pipeline.core.fsutil import atomic_directory, write_json_atomic
 
 from .data import DatasetError, load_dataset
@@ -27,14 +27,6 @@ from .renderer import render_view
 from .rundir import RunDirError, load_run
 
 OPACITY_FOR_DEPTH = 0.5
-
-
-def z_from_ray_t(ray_t: np.ndarray, pose: np.ndarray, cam: Pinhole) -> np.ndarray:
-    """Convert ``[h, w]`` ray distances (unit directions) to z-depth along the optical axis."""
-    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
-    d = np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
-    cos = 1.0 / np.linalg.norm(d, axis=-1)  # cos of the angle to the optical axis
-    return ray_t * cos
 
 
 def spiral_poses(poses: np.ndarray, centre: np.ndarray, n: int, turns: float = 1.0, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -85,7 +77,7 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
             times.append(time.perf_counter() - t0)
             rgb = out["rgb"].numpy()
             acc = out["opacity"].numpy()
-            z = z_from_ray_t(out["depth"].numpy(), pose, cam)
+            z = z_from_ray_t(out["depth"].numpy(), cam)
             z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
             imageio.write_png(tmp / f"{name}.png", imageio.srgb_from_linear(rgb))
             imageio.write_png(tmp / f"{name}_opacity.png", np.clip(acc, 0, 1))

@@ -158,6 +158,12 @@ def render_image_rays(model: NerfModel, origins: Tensor, dirs: Tensor, chunk: in
             "depth": torch.cat(depth).reshape(h, w)}
 
 
+def view_rays(pose: np.ndarray, cam: Pinhole) -> tuple[Tensor, Tensor]:
+    """World rays ``(origins, dirs)`` ``[h, w, 3]`` float32 (unit directions) through the pixel centres."""
+    r = pixel_rays_opengl(pose, cam)
+    return torch.from_numpy(r.origins.astype(np.float32)), torch.from_numpy(r.directions.astype(np.float32))
+
+
 def render_view(model: nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
                 autocast: Callable | None = None) -> dict[str, Tensor]:
     """Render one camera: ``pose`` ``[4, 4]`` OpenGL ``world_from_cam``, ``cam`` its intrinsics.
@@ -165,9 +171,7 @@ def render_view(model: nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
     Returns (on the CPU) rgb ``[h, w, 3]`` linear, composited over the model's background, opacity
     ``[h, w]`` and ``ray_t`` depth ``[h, w]`` (along unit rays, world units).
     """
-    rays = pixel_rays_opengl(pose, cam)
+    o, d = view_rays(pose, cam)
     dev = model.background.device
-    o = torch.from_numpy(rays.origins.astype(np.float32)).to(dev)  # [h, w, 3]
-    d = torch.from_numpy(rays.directions.astype(np.float32)).to(dev)  # [h, w, 3] unit
-    out = render_image_rays(model, o, d, chunk, autocast)
+    out = render_image_rays(model, o.to(dev), d.to(dev), chunk, autocast)
     return {k: v.cpu() for k, v in out.items()}

@@ -16,9 +16,10 @@ import numpy as np
 
 from nerf.data import DatasetError, load_dataset
 from nerf.precision import autocast_factory, resolve_precision
-from nerf.render import OPACITY_FOR_DEPTH, z_from_ray_t
+from nerf.render import OPACITY_FOR_DEPTH
 from nerf.renderer import render_view
 from nerf.rundir import load_run
+from pipeline.core.conventions import z_from_ray_t
 from pipeline.core.imageio import srgb_from_linear
 
 from .core import metrics
@@ -63,7 +64,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "ssim": metrics.ssim(pred, truth),
                "render_s": dt}
         acc = out["opacity"].numpy()
-        z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), pose, cam), 0.0)
+        z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), cam), 0.0)
         if pose_map is not None:
             z = z / pose_map.scale
         depth_file = views.depth_files[i] if views.depth_files else None

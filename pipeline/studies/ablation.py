@@ -20,8 +20,8 @@ Complete Model              L = 10, N_c = 64, N_f = 128     the fast preset (fin
 Protocols: ``paper`` uses the paper's settings (8 x 256 MLP, 64 + 128 samples, 4096 rays, full-size
 images, 200k steps: a GPU's work). ``cpu`` scales image size, steps, batch and MLP width the same
 way for every row (4 x 128 MLP, N_c/N_f halved, 64 x 64 images, a fixed number of steps per row),
-so that the study finishes on 2 cores in about 2 hours (measured: 2 h 03 min; ``--quick``: 32 x 32
-images and fewer steps, minutes). The 100 / 50 / 25 training images of the paper become all / half / a quarter of the
+so that the study fits a couple of hours on 2 cores (the README gives the measured duration;
+``--quick``: 32 x 32 images and fewer steps, minutes). The 100 / 50 / 25 training images of the paper become all / half / a quarter of the
 scene's training views. Noise: the complete model is trained with several seeds; a difference
 smaller than twice their standard deviation is reported as a tie.
 """

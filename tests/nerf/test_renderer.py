@@ -7,11 +7,10 @@ import pytest
 import torch
 
 from nerf.config import MlpFieldConfig, SamplingConfig
-from nerf.data import view_rays
 from nerf.fields import FieldOutput, NerfMLP
-from nerf.render import z_from_ray_t
-from nerf.renderer import NerfModel, RayBatch, SceneBox, render_rays, render_view
+from nerf.renderer import NerfModel, RayBatch, SceneBox, render_rays, render_view, view_rays
 from pipeline.core import imageio
+from pipeline.core.conventions import z_from_ray_t
 from tests.helpers import load_transforms, pose_and_cam
 
 
@@ -113,7 +112,7 @@ def test_analytic_sphere_matches_mitsuba_silhouette_and_depth(tiny_sphere):
         r = render_rays(field, field, RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)), box, cfg, torch.ones(3), None,
                         train=False)
         acc = r.fine.opacity.reshape(cam.h, cam.w).numpy()
-        z = z_from_ray_t(r.fine.depth.reshape(cam.h, cam.w).numpy(), pose, cam)
+        z = z_from_ray_t(r.fine.depth.reshape(cam.h, cam.w).numpy(), cam)
         mask = imageio.read_png(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
         z_true = np.load(tiny_sphere / fr["depth_file_path"])
         assert ((acc > 0.5) == mask).mean() > 0.98
