@@ -5,7 +5,8 @@ Each rule is a small pure function of measured quantities, returning a :class:`D
 trainer applies them when ``RunConfig.adaptive`` is set, prints them and records them in the run's
 meta.json.
 
-* bounds: the dataset's AABB (synth meta or SfM points), padded; near/far per ray from it.
+* bounds: chosen by the loader (:func:`nerf.data.scene_box`: an explicit aabb, else the visual hull of
+  the silhouettes, the SfM points, the cameras' common frustum), padded; near/far per ray from it.
 * pixel footprint: ``f = d / fl`` world units per pixel, with ``d`` the distance from a training
   camera to the nearest point of the box (the finest detail any training image resolves).
 * capacity: the finest hash-grid level needs no cell smaller than the footprint (Nyquist: the images
@@ -87,15 +88,23 @@ def background(data: SceneData) -> tuple[str, str]:
     return "learned", "no transparent pixels (the environment is visible): learn a background model"
 
 
+def bounds_reason(data: SceneData, padding: float) -> str:
+    """Where the box came from (the loader's choice, see :func:`nerf.data.scene_box`) and what it measured."""
+    where = {"aabb": "the dataset's aabb" + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
+             "visual_hull": "visual hull of the training silhouettes",
+             "sfm_points": "box around the SfM sparse points (pose stage)",
+             "frustum": "the cameras' common frustum",
+             "cameras": "the cube near/far allow around the cameras"}.get(data.box_source, data.box_source)
+    detail = f": {data.box_reason}" if data.box_reason else ""
+    return f"{where}{detail}; padded by {padding:.0%}; near/far per ray from it"
+
+
 def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
     """Apply the rules to ``cfg`` (see module docstring); returns the new config and the decisions."""
     out: list[Decision] = []
     box_side = 2.0 * data.box.scale
-    out.append(Decision("bounds", {"lo": data.box.lo, "hi": data.box.hi},
-                        "dataset AABB" + (" (synth meta)" if data.meta.get("stage") == "synth" else
-                                          " (SfM sparse points)" if data.meta.get("stage") == "pose" else
-                                          " (from cameras and near/far)") +
-                        f", padded by {cfg.data.box_padding:.0%}; near/far per ray from it"))
+    out.append(Decision("bounds", {"lo": data.box.lo, "hi": data.box.hi, "source": data.box_source},
+                        bounds_reason(data, cfg.data.box_padding)))
     fp = pixel_footprint(data)
     n_max = finest_resolution(box_side, fp)
     field, sampling = {}, {}

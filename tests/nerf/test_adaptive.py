@@ -9,7 +9,9 @@ import numpy as np
 
 from nerf import adaptive
 from nerf import config as C
+from nerf.adaptive import decide
 from nerf.data import SceneData, load_dataset
+from tests.helpers import to_blender_layout
 
 
 def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_path):
@@ -95,3 +97,13 @@ def test_every_line_of_the_background_rule_is_reachable(tiny_sphere):
     code = adaptive.background.__code__
     body = {ln for _, _, ln in code.co_lines() if ln is not None and ln != code.co_firstlineno}
     assert body - _lines_executed(adaptive.background, _background_cases(tiny_sphere).values()) == set()
+
+
+def test_the_bounds_decision_says_where_the_box_came_from(tiny_sphere, tmp_path):
+    cfg = C.get_preset("fast")
+    _, with_meta = decide(cfg, load_dataset(tiny_sphere))
+    _, foreign = decide(cfg, load_dataset(to_blender_layout(tiny_sphere, tmp_path / "bl")))
+    by_name = {d.name: d for d in with_meta}, {d.name: d for d in foreign}
+    assert by_name[0]["bounds"].value["source"] == "aabb" and "synth meta" in by_name[0]["bounds"].reason
+    assert by_name[1]["bounds"].value["source"] == "visual_hull"
+    assert "carved with 5 training silhouettes" in by_name[1]["bounds"].reason
