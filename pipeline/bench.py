@@ -37,11 +37,18 @@ SUITE = [
     # SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
     {"scene": "default", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
     {"scene": "glossy", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
+    # The same scenes as data from elsewhere (Blender layout: no aabb, no meta.json, no pose stage):
+    # every data-driven decision (bounds, view dependence, background) is made from the images.
+    {"scene": "default", "layout": "blender", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400,
+     "downscale": 2},
+    {"scene": "glossy", "layout": "blender", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400,
+     "downscale": 2},
 ]
 # metric: (direction, floor of the tolerance). direction +1: higher is better.
 METRICS = {"psnr": (+1, 0.3), "ssim": (+1, 0.01), "pose_rot_deg": (-1, 0.15),
-           "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35)}
-RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio"}
+           "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35),
+           "box_side": (-1, 0.05)}
+RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio", "box_side"}  # compared relatively
 REFERENCE_DRIFT_FLOOR = 0.1  # smallest tolerated relative change of the reference time during one suite
 
 
@@ -74,21 +81,33 @@ def case_config(case: dict) -> C.RunConfig:
                      data={"downscale": case["downscale"]})
 
 
+def case_name(case: dict) -> str:
+    """``default`` for a nerflab dataset, ``default-blender`` for the same scene in a foreign layout."""
+    layout = case.get("layout", "nerflab")
+    return case["scene"] if layout == "nerflab" else f"{case['scene']}-{layout}"
+
+
 def run_case(case: dict, out: Path) -> dict:
-    root = out / case["scene"]
+    """synth -> (pose, for nerflab datasets) -> train -> eval of one case; its figures."""
+    root = out / case_name(case)
+    layout = case.get("layout", "nerflab")
     t0 = time.perf_counter()
     synthesize(case["scene"], root / "data", RenderConfig(res=case["res"], views=case["views"], spp=case["spp"],
-                                                          seed=case["seed"]), force=True)
+                                                          seed=case["seed"], layout=layout), force=True)
     synth_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
-    pose_s = time.perf_counter() - t0
+    rep, pose_s = {}, None
+    if layout == "nerflab":  # the foreign layouts are trained as a user would, on the cameras they come with
+        t0 = time.perf_counter()
+        rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
+        pose_s = time.perf_counter() - t0
     shutil.rmtree(root / "run", ignore_errors=True)
     res = train(case_config(case), root / "data", root / "run")
     m = run_eval(root / "run", root / "eval")
     truth = (rep.get("truth") or {}).get("summary") or {}
+    box = json.loads((root / "run" / "meta.json").read_text())["box"]
     return {"psnr": m["summary"]["psnr"], "ssim": m["summary"]["ssim"],
             "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
+            "box_side": max(h - lo for lo, h in zip(box["lo"], box["hi"])),
             "synth_s": synth_s, "pose_s": pose_s, "train_s": res.seconds, "render_s": m["summary"]["render_s_median"]}
 
 
@@ -98,13 +117,19 @@ def run_suite(out: Path) -> dict:
     for case in SUITE:
         r = run_case(case, out)
         for k in ("synth", "pose", "train", "render"):
-            r[f"{k}_ratio"] = r[f"{k}_s"] / ref
-        cases[case["scene"]] = r
-        print(f"  {case['scene']:8s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} pose {r['pose_rot_deg']:.3f} deg | "
-              f"synth {r['synth_s']:.1f} s pose {r['pose_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s",
-              flush=True)
+            r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
+        cases[case_name(case)] = r
+        pose = f"pose {r['pose_rot_deg']:.3f} deg ({r['pose_s']:.1f} s)" if r["pose_s"] is not None else "no pose stage"
+        print(f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box {r['box_side']:.2f} | {pose} | "
+              f"synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s", flush=True)
     ref_after = reference_workload()
     return {"reference_s": ref, "reference_s_after": ref_after, "cases": cases}
+
+
+def median_or_none(values: list) -> float | None:
+    """The median of the values that exist (a foreign-layout case has no pose time), else None."""
+    present = [v for v in values if v is not None]
+    return statistics.median(present) if present else None
 
 
 def tolerances(runs: list[dict]) -> dict:
@@ -114,6 +139,8 @@ def tolerances(runs: list[dict]) -> dict:
         tol[scene] = {}
         for k, (_, floor) in METRICS.items():
             vals = [r["cases"][scene][k] for r in runs if r["cases"][scene].get(k) is not None]
+            if not vals:
+                continue
             sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
             spread = sd / statistics.mean(vals) if k in RATIO_KEYS and vals else sd
             tol[scene][k] = max(3 * spread, floor)
@@ -140,7 +167,7 @@ def drift_lines(current: dict, baseline: dict) -> tuple[list[str], bool]:
         return [], False
     tol = drift_tolerance(baseline.get("reference_s"))
     drifted = abs(drift) > tol
-    row = (f"{'machine':8s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
+    row = (f"{'machine':15s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
            f"{drift:>+10.1%} {tol:>10.0%}  {'DRIFT' if drifted else 'ok'}")
     lines = [row]
     if drifted:
@@ -152,26 +179,26 @@ def drift_lines(current: dict, baseline: dict) -> tuple[list[str], bool]:
 
 def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
     """Table rows of every metric against the baselines, and whether anything regressed or drifted."""
-    lines = [f"{'case':8s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"]
+    lines = [f"{'case':15s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"]
     failed = False
     for scene, base in baseline["cases"].items():
         now = current["cases"].get(scene)
         if now is None:
-            lines.append(f"{scene:8s} missing from this run")
+            lines.append(f"{scene:15s} missing from this run")
             failed = True
             continue
         for k, (direction, _) in METRICS.items():
             b, n = base.get(k), now.get(k)
             if b is None or n is None:
                 continue
-            tol = baseline["tolerance"][scene][k]
+            tol = baseline["tolerance"][scene].get(k, METRICS[k][1])
             delta = n - b
             rel = delta / b if k in RATIO_KEYS else delta
             worse = -direction * rel > tol
             failed |= worse
             shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
             tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
-            lines.append(f"{scene:8s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
+            lines.append(f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
     drift, drifted = drift_lines(current, baseline)
     return lines + drift, failed or drifted
 
@@ -190,8 +217,8 @@ def main(argv=None) -> int:
         for i in range(a.repeats):
             print(f"suite run {i + 1}/{a.repeats}", flush=True)
             runs.append(run_suite(out))
-        cases = {s: {k: statistics.median([r["cases"][s][k] for r in runs if r["cases"][s].get(k) is not None])
-                     for k in runs[0]["cases"][s]} for s in runs[0]["cases"]}
+        cases = {s: {k: median_or_none([r["cases"][s][k] for r in runs]) for k in runs[0]["cases"][s]}
+                 for s in runs[0]["cases"]}
         base = {"suite": SUITE, "cases": cases, "tolerance": tolerances(runs), "repeats": a.repeats,
                 "spread": {s: {k: [r["cases"][s][k] for r in runs] for k in METRICS} for s in cases},
                 "machine": machine_info(), "reference_s": [r["reference_s"] for r in runs]}

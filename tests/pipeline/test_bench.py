@@ -82,3 +82,9 @@ def test_case_config_is_the_fast_preset_with_the_case_budget():
     assert cfg.preset == "fast"
     assert (cfg.train.iters, cfg.train.lr_decay_steps, cfg.train.seed, cfg.data.downscale) == (400, 400, 0, 2)
     assert cfg.train.minutes is None and cfg.train.val_every == 0 and cfg.train.ckpt_every == 0
+
+
+def test_foreign_layout_cases_have_their_own_names_and_no_pose_figures():
+    names = [bench.case_name(c) for c in bench.SUITE]
+    assert len(set(names)) == len(names) and "default-blender" in names and "default" in names
+    assert bench.median_or_none([None, None]) is None and bench.median_or_none([3.0, None, 1.0]) == 2.0
