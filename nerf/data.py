@@ -144,7 +144,7 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
             return layout, meta, out
         if all("split" in f for f in frames):
             return "nerfstudio", meta, {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")}
-        split_of = [holdout_split(i) for i in range(len(frames))]
+        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
         return "nerfstudio", meta, {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
     if (root / "transforms_train.json").is_file():
         out, meta = {}, {}

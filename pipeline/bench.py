@@ -199,6 +199,9 @@ def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
             shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
             tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
             lines.append(f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
+    for scene in current["cases"]:
+        if scene not in baseline["cases"]:  # a case added to the suite since the baselines were written
+            lines.append(f"{scene:15s} no baseline yet (make bench-update records one); not compared")
     drift, drifted = drift_lines(current, baseline)
     return lines + drift, failed or drifted
 

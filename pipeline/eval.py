@@ -83,7 +83,7 @@ def lineage(run_dir: Path) -> dict:
 
 def _lpips_model(path: str | None):
     if not path:
-        return None, "absent: no LPIPS weights supplied (pass --lpips PATH to a TorchScript LPIPS model)"
+        return None, "absent: no LPIPS weights supplied (a TorchScript LPIPS model)"
     import torch
 
     p = Path(path)
@@ -118,7 +118,7 @@ def run_meta(run_dir: Path) -> dict:
         raise EvalError(f"{run_dir}: not a nerflab run directory (no meta.json/config.json)")
     if not meta.get("complete"):
         raise EvalError(f"{run_dir}: the training run is incomplete (killed or still running); "
-                        "resume it with `nerflab train ... --resume` before evaluating")
+                        "resume it before evaluating")
     return meta
 
 

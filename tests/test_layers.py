@@ -12,6 +12,7 @@ The checker parses the source (no imports are executed), so it also sees imports
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 from typing import NamedTuple
 
@@ -127,3 +128,34 @@ def test_checker_catches_a_deliberate_violation(module, source, why):
 ])
 def test_checker_allows_downward_and_same_group_imports(module, source):
     assert check_source(source, module) == []
+
+
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]*")
+CLI_MODULES = {"pipeline.cli", "pipeline.run", "pipeline.bench", "nerf.bench", "nerf.cli", "synth.cli", "synth.__main__",
+               "pipeline.eval_cli", "pipeline.pose.cli", "pipeline.studies.ablation", "pipeline.studies.tradeoff"}
+
+
+def flags_in_raises(source: str) -> list[tuple[int, str]]:
+    """``(line, text)`` of every raised message that quotes a command-line flag."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Raise) and node.exc is not None:
+            for sub in ast.walk(node.exc):
+                if isinstance(sub, ast.Constant) and isinstance(sub.value, str) and FLAG.search(sub.value):
+                    out.append((node.lineno, sub.value))
+    return out
+
+
+def test_library_errors_quote_no_command_line_flags():
+    """The library does not know which CLI called it: only the CLIs name flags."""
+    found = []
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            if module_name(path, ROOT) not in CLI_MODULES:
+                found += [f"{path.relative_to(ROOT)}:{ln}: {text!r}" for ln, text in flags_in_raises(path.read_text())]
+    assert not found, "\n".join(found)
+
+
+def test_flag_scan_finds_a_quoted_flag():
+    assert flags_in_raises('raise ValueError(f"{x}: use --resume to continue")\n')
+    assert not flags_in_raises('raise ValueError("a well-known bad value -- see the docs")\n')

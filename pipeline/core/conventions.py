@@ -35,7 +35,8 @@ ray from the camera centre. For the pixel with OpenGL-camera direction ``d`` (z 
 ``z_depth = ray_t / |d|``.
 
 Hold-out rule (LLFF, nerfstudio): where a dataset names no splits, view ``i`` is a test view when
-``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a training view otherwise.
+``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a training view otherwise; with fewer than
+8 views every view trains.
 """
 
 from __future__ import annotations
@@ -172,7 +173,8 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
 
     Per-frame keys override the top-level ones (nerfstudio). ``fl_x`` (``fl_y`` defaults to it) or
     ``camera_angle_x`` (Blender) give the focal length; ``cx, cy`` default to the image centre; when
-    the JSON's ``w, h`` differ from the image's size the camera is :meth:`Pinhole.resized`.
+    the JSON gives both ``w`` and ``h`` and they differ from the image's size, the camera is
+    :meth:`Pinhole.resized` (one of them alone says nothing about the other axis and is ignored).
 
     Raises:
         CameraError: no focal length, or values no camera has (non-finite, focal <= 0, a field of
@@ -187,7 +189,8 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
         raise CameraError(f"{where}: intrinsics {bad} are not finite")
-    sw, sh = int(values.get("w", w)), int(values.get("h", h))  # the size the intrinsics refer to
+    # the size the intrinsics refer to: the JSON's w and h when it gives both, else the image's
+    sw, sh = (int(values["w"]), int(values["h"])) if "w" in values and "h" in values else (w, h)
     if sw <= 0 or sh <= 0:
         raise CameraError(f"{where}: image size must be positive, got w = {sw}, h = {sh}")
     if "fl_x" in values:
@@ -209,8 +212,13 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
 Split = Literal["train", "val", "test"]
 
 
-def holdout_split(i: int) -> Split:
-    """The split of view ``i`` where a dataset names none (the LLFF every-8th rule, see above)."""
+HOLDOUT_MIN_VIEWS = 8  # fewer views than this are all kept for training (nothing is held out)
+
+
+def holdout_split(i: int, n: int) -> Split:
+    """The split of view ``i`` of ``n`` where a dataset names none (the LLFF every-8th rule, see above)."""
+    if n < HOLDOUT_MIN_VIEWS:
+        return "train"
     return "test" if i % 8 == 0 else ("val" if i % 8 == 1 else "train")
 
 

@@ -24,8 +24,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto ``path``.
 
     The temporary name is unique per call (``.NAME.XXXXXXXX.tmp``), so two writers never share
-    one; on an exception it is removed and ``path`` keeps its old content. Write the file with
-    any library (``torch.save(state, tmp)``, ``image.save(tmp)``)::
+    one; on an exception it is removed and ``path`` keeps its old content; the file gets the
+    permissions a plain ``open`` would give (the umask's). Write it with any library that writes
+    to exactly the path it is given (``torch.save(state, tmp)``; PIL with an explicit ``format=``,
+    since the suffix is ``.tmp``; not ``np.save``, which appends ``.npy``)::
 
         with atomic_path(run_dir / "final.pt") as tmp:
             torch.save(state, tmp)
@@ -36,10 +38,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
-from .stage import PoseConfig, report_table, run_pose
+from .stage import NoKnownIntrinsicsError, PoseConfig, report_table, run_pose
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,6 +38,8 @@ def run(a: argparse.Namespace) -> int:
         report = run_pose(a.data_dir, a.out, cfg)
     except NerflabError as e:
         print(f"nerflab pose: error: {e}", file=sys.stderr)
+        if isinstance(e, NoKnownIntrinsicsError):
+            print("nerflab pose: --intrinsics estimate estimates them", file=sys.stderr)
         print(f"nerflab pose: no dataset was written to {a.out}", file=sys.stderr)
         return EXIT_USER_ERROR
     print(report_table(report))

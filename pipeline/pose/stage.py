@@ -47,6 +47,10 @@ class PoseError(NerflabError, RuntimeError):
     """The pose stage cannot produce a trustworthy dataset; the message says why and what helps."""
 
 
+class NoKnownIntrinsicsError(PoseError):
+    """Known intrinsics were asked for, and the input has none."""
+
+
 HELP = ("what usually helps: more texture on the object, more views (or higher resolution), "
         "exhaustive matching, or the other mapper (global or incremental)")
 
@@ -116,7 +120,7 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
         return frames, t, meta
     folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i))  # nothing names splits
+    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths)))  # nothing names splits
               for i, p in enumerate(paths)]
     return frames, None, meta
 
@@ -227,8 +231,8 @@ def check_view_count(data_dir: Path, frames: list[Frame]) -> None:
 def known_intrinsics(data_dir: Path, transforms: dict | None, sizes: dict[str, tuple[int, int]]) -> Pinhole:
     """The PINHOLE camera of transforms.json for images of one size ``sizes`` (name -> (w, h))."""
     if transforms is None or "fl_x" not in transforms and "camera_angle_x" not in transforms:
-        raise PoseError(f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy or "
-                        "camera_angle_x; estimate them instead")
+        raise NoKnownIntrinsicsError(f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy "
+                                     "or camera_angle_x; estimate them instead")
     distinct = set(sizes.values())
     if len(distinct) > 1:
         raise PoseError(f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size")

@@ -88,3 +88,10 @@ def test_foreign_layout_cases_have_their_own_names_and_no_pose_figures():
     names = [bench.case_name(c) for c in bench.SUITE]
     assert len(set(names)) == len(names) and "default-blender" in names and "default" in names
     assert bench.median_or_none([None, None]) is None and bench.median_or_none([3.0, None, 1.0]) == 2.0
+
+
+def test_a_case_without_a_baseline_is_reported_not_silently_skipped():
+    base = {"cases": {"default": {"psnr": 28.0}}, "tolerance": {"default": {"psnr": 0.3}}}
+    now = {"reference_s": 1.0, "cases": {"default": {"psnr": 28.1}, "default-blender": {"psnr": 27.9}}}
+    lines, failed = bench.compare(now, base)
+    assert not failed and any("default-blender" in ln and "no baseline yet" in ln for ln in lines)

@@ -106,6 +106,8 @@ def test_per_frame_intrinsics_override_and_a_resized_image_rescales():
     # camera_angle_x is resolution-free: the focal length follows the image, not the JSON's w
     cam = cv.intrinsics_from_json({"camera_angle_x": 2 * math.atan(0.5), "w": 400, "h": 400}, None, 200, 200, "t")
     assert cam.fl_x == pytest.approx(200.0) and cam.cx == pytest.approx(100.0)
+    # w alone (no h) does not stretch one axis
+    assert cv.intrinsics_from_json({"fl_x": 50.0, "w": 64}, None, 32, 32, "t") == cv.Pinhole(50.0, 50.0, 16.0, 16.0, 32, 32)
 
 
 @pytest.mark.parametrize("meta, match", [
@@ -147,7 +149,8 @@ def test_z_from_ray_t_round_trips_through_unprojection():
 
 
 def test_holdout_split_is_every_eighth():
-    splits = [cv.holdout_split(i) for i in range(17)]
+    assert [cv.holdout_split(i, 7) for i in range(7)] == ["train"] * 7  # too few to hold any out
+    splits = [cv.holdout_split(i, 17) for i in range(17)]
     assert [i for i, s in enumerate(splits) if s == "test"] == [0, 8, 16]
     assert [i for i, s in enumerate(splits) if s == "val"] == [1, 9]
     assert splits.count("train") == 12

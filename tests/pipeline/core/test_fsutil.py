@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -66,3 +67,12 @@ def test_machine_info_without_cpuinfo(monkeypatch):
     info = machine.machine_info()
     assert "cpu_flags" not in info and machine.cpu_has_bf16() is False and info["cpu_count"] >= 1
     machine._cpuinfo.cache_clear()
+
+
+def test_atomic_files_get_the_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "a.txt", "x")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)
