@@ -8,16 +8,22 @@ depth along the optical axis.
 Visual hull (Laurentini 1994): a point of the object projects inside the object's silhouette in
 every view that sees it. A cell survives view ``k`` when
 
-* its centre is behind the camera or its footprint leaves the image (the view cannot rule it
-  out -- geometry outside the frame is never cut), or
-* its footprint -- the square of half-width ``rho = fl * |h| / z + 1`` pixels around the projected
-  centre, ``|h|`` the cell's half-diagonal -- holds at least one silhouette pixel
-  (``alpha > alpha_min``). The footprint covers the whole projected cell, so carving is conservative:
-  it keeps every cell that any part of the object could occupy.
+* it reaches behind the camera, or its footprint leaves the image (the view cannot rule it
+  out here), or
+* its footprint -- a pixel rectangle that holds the whole projected cell (:func:`cell_footprints`)
+  -- contains at least one silhouette pixel (``alpha > alpha_min``).
 
-The count of silhouette pixels in a footprint is read from a summed-area table in four lookups.
-Carving runs coarse to fine: a ``coarse^3`` grid over the search box, then a ``fine^3`` grid over
-the bounding box of the coarse survivors.
+and it must be *seen* (its centre in front of the camera and inside the image) by at least
+``min_seen`` of the views, since a silhouette's cone reaches to infinity. The count of silhouette pixels in a
+footprint is read from a summed-area table in four lookups. Carving runs coarse to fine: a
+``coarse^3`` grid over the search box, then a ``fine^3`` grid over the bounding box of the coarse
+survivors grown by one coarse cell.
+
+Limits: a part of the object that leaves the frame in more than ``1 - min_seen`` of the views is
+seen too rarely and would be cut; the loader therefore does not carve when silhouettes touch the
+image border in more than that fraction of the views (:func:`leaves_frame`). Geometry no view
+shows (behind the object in every view that frames it) stays inside: the hull is the largest
+shape the silhouettes allow.
 
 Common frustum: without silhouettes, a cell is kept when at least ``min_fraction`` of the cameras
 see its centre inside the image and in front of the camera; the box of those cells is the region
@@ -78,31 +84,54 @@ def summed_area(mask: np.ndarray) -> np.ndarray:
     return s
 
 
-def survives_view(centres: np.ndarray, half_diag: float, world_from_cam: np.ndarray, cam: Pinhole,
+def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray,
+                    cam: Pinhole) -> tuple[np.ndarray, ...]:
+    """Per cell, a pixel rectangle that holds its whole projection, and whether it reaches behind the camera.
+
+    A cell lies in the ball of radius ``rho = |half|`` around its centre, and the ball in the cube
+    ``[x +- rho] x [y +- rho] x [z +- rho]`` aligned with the camera axes (``x, y, z`` the centre in
+    camera coordinates, ``z`` the depth). Over that cube ``u = fl_x x' / z' + cx`` is monotone in
+    each coordinate, so its extremes are at ``(x +- rho) / (z +- rho)``; the same for ``v``. The
+    rectangle is grown by one pixel for the rounding. Returns ``(u0, u1, v0, v1, behind)``, each
+    ``[n]``: the rectangle ``[u0, u1) x [v0, v1)`` and ``behind`` (``z - rho <= 0``).
+    """
+    p = (centres - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]  # [n, 3] camera coordinates (OpenGL)
+    rho = float(np.linalg.norm(half))
+    z = -p[:, 2]
+    behind = z - rho <= 1e-9
+    zs = np.stack([z - rho, z + rho])  # [2, n]
+    zs = np.where(zs > 1e-9, zs, 1e-9)
+    xs = np.stack([p[:, 0] - rho, p[:, 0] + rho])
+    ys = np.stack([-p[:, 1] - rho, -p[:, 1] + rho])  # image rows grow downwards
+    u = cam.fl_x * (xs[:, None] / zs[None]).reshape(4, -1) + cam.cx  # [4, n]
+    v = cam.fl_y * (ys[:, None] / zs[None]).reshape(4, -1) + cam.cy
+    return (np.floor(u.min(0)) - 1, np.ceil(u.max(0)) + 1, np.floor(v.min(0)) - 1, np.ceil(v.max(0)) + 1, behind)
+
+
+def survives_view(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole,
                   sat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``([n] bool, [n] bool)``: the cells that view cannot carve away, and those it sees in the image."""
-    u, v, z = project(centres, world_from_cam, cam)
-    in_front = z > 1e-9
-    rho = np.where(in_front, cam.fl_x * half_diag / np.where(in_front, z, 1.0) + 1.0, 0.0)
-    u0, u1 = np.floor(u - rho), np.ceil(u + rho)
-    v0, v1 = np.floor(v - rho), np.ceil(v + rho)
+    """``([n] bool, [n] bool)``: the cells that view cannot carve away, and those it sees
+    (centre in front of the camera and inside the image)."""
+    u0, u1, v0, v1, behind = cell_footprints(centres, half, world_from_cam, cam)
     leaves = (u0 < 0) | (v0 < 0) | (u1 > cam.w) | (v1 > cam.h)
-    inside = in_front & ~leaves
-    keep = ~inside  # behind the camera or partly outside the image: this view says nothing
-    if inside.any():
-        a0, a1 = u0[inside].astype(np.int64), u1[inside].astype(np.int64)
-        b0, b1 = v0[inside].astype(np.int64), v1[inside].astype(np.int64)
+    judged = ~behind & ~leaves
+    keep = ~judged  # behind the camera or partly outside the image: this view says nothing
+    if judged.any():
+        a0, a1 = u0[judged].astype(np.int64), u1[judged].astype(np.int64)
+        b0, b1 = v0[judged].astype(np.int64), v1[judged].astype(np.int64)
         count = sat[b1, a1] - sat[b0, a1] - sat[b1, a0] + sat[b0, a0]
-        keep[inside] = count > 0
-    return keep, inside
+        keep[judged] = count > 0
+    uc, vc, zc = project(centres, world_from_cam, cam)
+    seen = (zc > 1e-9) & (uc >= 0) & (uc <= cam.w) & (vc >= 0) & (vc <= cam.h)
+    return keep, seen
 
 
 def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], res: int,
-          alpha_min: float = 0.05, min_seen: float = 2 / 3) -> np.ndarray:
+          alpha_min: float = 0.05, min_seen: float = 0.75) -> np.ndarray:
     """``[res^3]`` bool survivors of a ``res^3`` grid over ``box`` carved by every silhouette.
 
-    A survivor must also lie wholly inside the image of at least a fraction ``min_seen`` of the
-    views: a silhouette's cone reaches to infinity, and a cell that few views see is constrained by
+    A survivor must also be seen (centre inside the image) by at least a fraction ``min_seen`` of
+    the views: a silhouette's cone reaches to infinity, and a cell that few views see is constrained by
     too few of them to be told apart from the object.
 
     Args:
@@ -110,17 +139,21 @@ def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], 
         poses: ``[n, 4, 4]`` OpenGL camera-to-world.
     """
     centres, half = cell_centres(box, res)
-    half_diag = float(np.linalg.norm(half))
     keep = np.ones(len(centres), bool)
     seen = np.zeros(len(centres), np.int64)
     for alpha, pose, cam in zip(alphas, poses, cams):
-        sat = summed_area(alpha > alpha_min)
-        idx = np.flatnonzero(keep)
+        idx = np.flatnonzero(keep)  # carved cells stay carved: only the survivors are projected
         if idx.size == 0:
             break
-        keep[idx], inside = survives_view(centres[idx], half_diag, pose, cam, sat)
-        seen[idx] += inside
+        keep[idx], in_view = survives_view(centres[idx], half, pose, cam, summed_area(alpha > alpha_min))
+        seen[idx] += in_view
     return keep & (seen >= max(1, int(np.ceil(min_seen * len(poses) - 1e-9))))
+
+
+def leaves_frame(alphas: np.ndarray, alpha_min: float = 0.05) -> np.ndarray:
+    """``[n]`` bool: the views whose silhouette touches the image border (the object leaves the frame)."""
+    a = alphas > alpha_min
+    return a[:, 0, :].any(1) | a[:, -1, :].any(1) | a[:, :, 0].any(1) | a[:, :, -1].any(1)
 
 
 def occupied_box(occupied: np.ndarray, box: Box, res: int) -> Box | None:
@@ -135,7 +168,7 @@ def occupied_box(occupied: np.ndarray, box: Box, res: int) -> Box | None:
 
 
 def visual_hull(search: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], coarse: int = 48,
-                fine: int = 96, alpha_min: float = 0.05, min_seen: float = 2 / 3) -> Carving:
+                fine: int = 96, alpha_min: float = 0.05, min_seen: float = 0.75) -> Carving:
     """Carve ``search`` coarse to fine with every silhouette; the survivors' bounding box.
 
     The fine pass runs over the coarse survivors' box grown by one coarse cell, so nothing the

@@ -18,10 +18,11 @@ otherwise; the model composites its prediction with the same rule (``nerf.volume
 
 Poses are OpenGL camera-to-world matrices (``pipeline.core.conventions``).
 
-Scene box: the dataset's AABB (nerflab datasets) grown by ``box_padding``. Datasets without one
-(Blender) give ``near``/``far`` instead (keys in the JSON, else Blender's documented 2 and 6); the
-box is then the cube around the point the cameras look at whose half-size keeps every ray's
-``[near, far]`` segment near it: ``far - median camera distance``.
+Scene box (:func:`scene_box`): an explicit AABB, else the visual hull of the training silhouettes
+(:mod:`nerf.bounds`), else the pose stage's box around the SfM points, else the cameras' common
+frustum, each grown by ``box_padding``; the last resort is the cube around the point the cameras
+look at whose half-size keeps every ray's ``[near, far]`` segment near it (``near``/``far`` from the
+JSON, else Blender's documented 2 and 6).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from .config import DataConfig
 from .renderer import SceneBox, view_rays
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
+HULL_MIN_SEEN = 0.75  # a carved cell must be seen by this fraction of the training views (nerf.bounds)
 
 
 class DatasetError(NerflabError, ValueError):
@@ -284,9 +286,13 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
     far = _search_far(meta, layout, train.poses)
     search = bounds.search_box(train.poses, far)
+    framed = True  # the object stays inside most frames (else the hull and the frustum would cut it)
     if has_silhouettes(train.alphas):
+        cut = bounds.leaves_frame(train.alphas)
+        framed = float(cut.mean()) <= 1 - HULL_MIN_SEEN
+    if has_silhouettes(train.alphas) and framed:
         t0 = time.perf_counter()
-        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams)
+        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN)
         if carved.box is not None:
             box = carved.box.padded(padding)
             return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "visual_hull",
@@ -295,7 +301,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     if aabb is not None:
         box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
         return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
-    frustum = bounds.common_frustum(search, train.poses, train.cams)
+    frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
         box = frustum.padded(padding)
         return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "frustum",
@@ -303,8 +309,10 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
                          f"within {far:.3g} (side {frustum.side:.3g})")
     near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
     box = _box_from_cameras(train.poses, near, far)
-    return BoxChoice(box, "cameras", f"no aabb, no silhouettes, no common view: the cube near/far allow "
-                                     f"around the cameras' focus point (side {_side(box.lo, box.hi):.3g})")
+    why = ("the silhouettes touch the image border in most views (the object leaves the frame, so a hull "
+           "would cut it)" if not framed else "no aabb, no silhouettes, no common view")
+    return BoxChoice(box, "cameras", f"{why}: the cube near/far allow around the cameras' focus point "
+                                     f"(side {_side(box.lo, box.hi):.3g})")
 
 
 def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")) -> SceneData:
@@ -324,7 +332,7 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     premult, alpha_of = {}, {}
     for s in splits:
         premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
-    has_alpha = alpha_of[splits[0]] if splits else False  # the first split's images decide, as before
+    has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)  # the first non-empty split decides
     bg = background_colour(cfg.background, has_alpha)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nerf import bounds as B
-from nerf.data import has_silhouettes, load_dataset
+from nerf.data import Views, has_silhouettes, load_dataset, scene_box
 from pipeline.core.conventions import Pinhole, look_at_opengl, pixel_rays_opengl
 from synth.dataset import RenderConfig, synthesize
 from synth.scene import BUILTIN_SCENES
@@ -35,7 +35,7 @@ def sphere_silhouettes(poses, cam, centre, r) -> np.ndarray:
     return np.stack(out)
 
 
-@pytest.mark.parametrize("radius, fov", [(4.0, 40.0), (2.2, 60.0)])  # 2.2: the sphere leaves every frame
+@pytest.mark.parametrize("radius, fov", [(4.0, 40.0), (2.2, 60.0)])
 def test_visual_hull_of_a_sphere_contains_it_and_is_tight(radius, fov):
     centre, r = np.array([0.3, -0.2, 0.1]), 0.8
     poses = fibonacci_cameras(24, radius, centre)
@@ -96,3 +96,16 @@ def test_carved_box_of_every_builtin_scene_contains_the_truth(scene, tmp_path):
     assert np.all(box_lo <= lo) and np.all(box_hi >= hi), (data.box_source, data.box, lo, hi)
     assert data.box_source == ("frustum" if meta["background"]["visible"] else "visual_hull")
     assert np.max(box_hi - box_lo) < 0.75 * np.max(np.ptp(data.splits["train"].poses[:, :3, 3], axis=0))
+
+
+def test_an_object_that_leaves_most_frames_is_not_carved(tmp_path):
+    """Close cameras crop the sphere in every view: the loader keeps the conservative cube."""
+    centre, r = np.zeros(3), 1.0
+    poses = fibonacci_cameras(16, 2.6)  # angular radius 22.6 deg > 20 deg half field of view
+    cam = Pinhole.from_fov_x(48, 48, 40.0)
+    alphas = sphere_silhouettes(poses, cam, centre, r)
+    assert B.leaves_frame(alphas).all()
+    views = Views([f"v{i}" for i in range(16)], np.zeros((16, 48, 48, 3), np.float32), alphas, poses, [cam] * 16)
+    choice = scene_box({}, {}, "blender", views, 0.05)
+    assert choice.source == "cameras" and "leaves the frame" in choice.reason
+    assert np.all(np.array(choice.box.lo) <= -r) and np.all(np.array(choice.box.hi) >= r)
