@@ -12,6 +12,7 @@ killed and resumed ends bit for bit where an uninterrupted run ends (CPU, same t
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import time
@@ -34,7 +35,7 @@ from .adaptive import decide, decisions_to_json
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
-from .renderer import NerfModel, RayBatch, render_view
+from .renderer import NerfModel, RayBatch, SceneBox, render_view
 from .rundir import RunDirError, RunExistsError
 
 log = logging.getLogger(__name__)
@@ -214,6 +215,16 @@ def _resume(run_dir: Path, cfg: C.RunConfig, data: SceneData, model: torch.nn.Mo
     return state["step"], state.get("elapsed_s", 0.0)
 
 
+def with_checkpoint_box(data: SceneData, scene: dict) -> SceneData:
+    """``data`` with the box the run was trained in (a checkpoint's ``scene``): the loader's choice may
+    have changed since (a newer rule, a dataset from elsewhere), the weights' frame has not."""
+    box = SceneBox(tuple(scene["box_lo"]), tuple(scene["box_hi"]))
+    if box == data.box:
+        return data
+    return dataclasses.replace(data, box=box, box_source="checkpoint",
+                               box_reason=f"the box the run was trained in (the data now gives {data.box_source})")
+
+
 def _run_meta(cfg: C.RunConfig, data_dir: str | Path, data: SceneData, device: torch.device, precision: str,
               why: str, model: torch.nn.Module, decisions: list[dict]) -> dict:
     """meta.json of a run that has not finished yet (``complete: False``)."""
@@ -239,6 +250,8 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    if resume and (ck := rundir.latest_checkpoint(run_dir)) is not None:
+        data = with_checkpoint_box(data, rundir.load_checkpoint(ck)["scene"])
     cfg, decisions = _adapt(cfg, data)
     t = cfg.train
     precision, why = resolve_precision(t.precision, device)

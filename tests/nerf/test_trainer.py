@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch
 
 from nerf import config as C
+from nerf import trainer as trainer_mod
 from nerf.data import load_dataset, ray_pool
 from nerf.renderer import RayBatch, render_view
 from nerf.rundir import RunDirError, RunExistsError, load_run
@@ -170,3 +172,28 @@ def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
                      train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
     _, _, state = kill_and_resume(fast, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt")
     assert "grid.occupied" in state  # the occupancy grid travels with the checkpoint
+
+
+def test_resume_keeps_the_box_the_run_was_trained_in(default_tiny, tmp_path, monkeypatch):
+    """A newer bounds rule (or another loader) must not move a resumed run's frame under its weights."""
+    full = train(TINY, default_tiny, tmp_path / "full")
+
+    def kill(step, total, res, elapsed):
+        if step == 4:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(TINY, default_tiny, tmp_path / "resumed", progress=kill)
+    real = trainer_mod.load_dataset
+
+    def other_box(*a, **k):
+        d = real(*a, **k)
+        return dataclasses.replace(d, box=d.box.padded(0.5), box_source="frustum")
+
+    monkeypatch.setattr(trainer_mod, "load_dataset", other_box)
+    resumed = train(TINY, default_tiny, tmp_path / "resumed", resume=True)
+    assert resumed.final_loss == full.final_loss
+    meta = json.loads((tmp_path / "resumed" / "meta.json").read_text())
+    assert meta["box"] == json.loads((tmp_path / "full" / "meta.json").read_text())["box"]
+    bounds = next(d for d in meta["decisions"] if d["name"] == "bounds") if meta["decisions"] else None
+    assert bounds is None or bounds["value"]["source"] == "checkpoint"
