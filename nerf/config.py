@@ -65,6 +65,9 @@ class HashGridFieldConfig:
     finest_resolution: int = 1024  # N_max, finest level (the adaptive rule derives it from the pixel footprint)
     hidden_width: int = 64  # width of the tiny density and colour MLPs
     sh_degree: int = 4  # spherical-harmonics degree of the view direction (colour MLP input)
+    color_model: Literal["joint", "residual"] = "joint"  # joint: one colour MLP of [features, SH(d)];
+    # residual: a view-independent colour plus a view-dependent residual whose last layer starts at zero,
+    # so the field starts Lambertian and uses the direction only where it lowers the loss (nerf.fast)
 
 
 FieldConfig = MlpFieldConfig | HashGridFieldConfig
@@ -97,7 +100,7 @@ class DataConfig:
     n_train_images: int | None = None  # use only the first K training images (ablation rows 5-6)
     background: Literal["auto", "white", "black", "learned"] = "auto"  # auto: white for RGBA images, else
     # black; learned: a direction -> colour model behind the volume (visible environments, fast model)
-    box_padding: float = 0.05  # the scene box is the dataset AABB grown by this fraction per side
+    box_padding: float = 0.05  # the scene box (aabb, visual hull, SfM box or frustum) grows by this fraction per side
 
 
 @dataclass(frozen=True)
@@ -192,7 +195,10 @@ def _names(cls) -> set[str]:
 
 
 # The keys of the flat ``field`` table that config.json held before the field was split by kind.
-_LEGACY_FIELD_KEYS = _names(MlpFieldConfig) | _names(HashGridFieldConfig)
+_LEGACY_FIELD_KEYS = frozenset({  # frozen: fields added to the classes later are not legacy keys
+    "kind", "depth", "width", "skips", "pos_freqs", "dir_freqs", "positional_encoding", "include_input",
+    "view_dependence", "color_width", "density_activation", "levels", "features_per_level", "log2_table_size",
+    "base_resolution", "finest_resolution", "hidden_width", "sh_degree"})
 
 
 def _field_class(field: dict, where: str) -> type:

@@ -63,8 +63,15 @@ class FastField(nn.Module):
         self.geo_dim = 15
         n_in = self.grid.n_out if self.grid is not None else 3
         self.density_net = nn.Sequential(nn.Linear(n_in, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim))
-        d_in = self.geo_dim + (cfg.sh_degree**2 if cfg.view_dependence else 0)
+        residual = cfg.view_dependence and cfg.color_model == "residual"
+        d_in = self.geo_dim + (cfg.sh_degree**2 if cfg.view_dependence and not residual else 0)
         self.color_net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3))
+        self.residual_net = None
+        if residual:  # [features, SH(d)] -> a correction of the colour logits, zero at the start
+            self.residual_net = nn.Sequential(nn.Linear(self.geo_dim + cfg.sh_degree**2, h), nn.ReLU(),
+                                              nn.Linear(h, 3))
+            nn.init.zeros_(self.residual_net[-1].weight)
+            nn.init.zeros_(self.residual_net[-1].bias)
 
     def _trunk(self, x: Tensor) -> Tensor:
         return self.density_net(self.grid(x) if self.grid is not None else x)
@@ -77,10 +84,14 @@ class FastField(nn.Module):
         h = self._trunk(x)
         sigma = trunc_exp(h[:, :1].float())
         geo = h[:, 1:]
-        if self.cfg.view_dependence:
-            geo = torch.cat([geo, sh_encode(d, self.cfg.sh_degree).to(geo.dtype)], -1)
-        rgb = torch.sigmoid(self.color_net(geo).float())
-        return FieldOutput(rgb, sigma)
+        if self.residual_net is not None:
+            sh = sh_encode(d, self.cfg.sh_degree).to(geo.dtype)
+            logits = self.color_net(geo) + self.residual_net(torch.cat([geo, sh], -1))
+        elif self.cfg.view_dependence:
+            logits = self.color_net(torch.cat([geo, sh_encode(d, self.cfg.sh_degree).to(geo.dtype)], -1))
+        else:
+            logits = self.color_net(geo)
+        return FieldOutput(torch.sigmoid(logits.float()), sigma)
 
 
 class BackgroundModel(nn.Module):

@@ -181,3 +181,21 @@ def test_the_docs_name_only_the_kernel_that_exists():
         assert "cuda" not in doc.lower()
     assert "csrc/hashgrid.cpp" in encodings.__doc__ and "OpenMP" in encodings.__doc__
     assert not kernels.available(torch.device("meta"))  # any device but the CPU runs the reference
+
+
+def test_residual_colour_starts_lambertian_and_learns_the_direction():
+    from nerf.config import HashGridFieldConfig
+    from nerf.fast import FastField
+
+    torch.manual_seed(0)
+    f = FastField(HashGridFieldConfig(levels=4, log2_table_size=10, hidden_width=16, sh_degree=3,
+                                      color_model="residual"), use_kernel=False)
+    x = torch.rand(64, 3) * 2 - 1
+    d1 = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    d2 = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    torch.testing.assert_close(f(x, d1).rgb, f(x, d2).rgb)  # zero residual: colour ignores the direction
+    f(x, d1).rgb.sum().backward()
+    assert f.residual_net[-1].weight.grad.abs().sum() > 0  # ... but the direction can be learned
+    off = FastField(HashGridFieldConfig(levels=4, log2_table_size=10, hidden_width=16, view_dependence=False,
+                                        color_model="residual"), use_kernel=False)
+    assert off.residual_net is None
