@@ -85,14 +85,15 @@ def summed_area(mask: np.ndarray) -> np.ndarray:
 
 
 def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray,
-                    cam: Pinhole) -> tuple[np.ndarray, ...]:
+                    cam: Pinhole, dilate_px: int = 0) -> tuple[np.ndarray, ...]:
     """Per cell, a pixel rectangle that holds its whole projection, and whether it reaches behind the camera.
 
     A cell lies in the ball of radius ``rho = |half|`` around its centre, and the ball in the cube
     ``[x +- rho] x [y +- rho] x [z +- rho]`` aligned with the camera axes (``x, y, z`` the centre in
     camera coordinates, ``z`` the depth). Over that cube ``u = fl_x x' / z' + cx`` is monotone in
     each coordinate, so its extremes are at ``(x +- rho) / (z +- rho)``; the same for ``v``. The
-    rectangle is grown by one pixel for the rounding. Returns ``(u0, u1, v0, v1, behind)``, each
+    rectangle is grown by one pixel for the rounding, and by ``dilate_px`` more where the cameras
+    themselves are uncertain (recovered poses). Returns ``(u0, u1, v0, v1, behind)``, each
     ``[n]``: the rectangle ``[u0, u1) x [v0, v1)`` and ``behind`` (``z - rho <= 0``).
     """
     p = (centres - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]  # [n, 3] camera coordinates (OpenGL)
@@ -105,14 +106,15 @@ def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.nd
     ys = np.stack([-p[:, 1] - rho, -p[:, 1] + rho])  # image rows grow downwards
     u = cam.fl_x * (xs[:, None] / zs[None]).reshape(4, -1) + cam.cx  # [4, n]
     v = cam.fl_y * (ys[:, None] / zs[None]).reshape(4, -1) + cam.cy
-    return (np.floor(u.min(0)) - 1, np.ceil(u.max(0)) + 1, np.floor(v.min(0)) - 1, np.ceil(v.max(0)) + 1, behind)
+    g = 1 + dilate_px
+    return (np.floor(u.min(0)) - g, np.ceil(u.max(0)) + g, np.floor(v.min(0)) - g, np.ceil(v.max(0)) + g, behind)
 
 
 def survives_view(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole,
-                  sat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                  sat: np.ndarray, dilate_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``([n] bool, [n] bool)``: the cells that view cannot carve away, and those it sees
     (centre in front of the camera and inside the image)."""
-    u0, u1, v0, v1, behind = cell_footprints(centres, half, world_from_cam, cam)
+    u0, u1, v0, v1, behind = cell_footprints(centres, half, world_from_cam, cam, dilate_px)
     leaves = (u0 < 0) | (v0 < 0) | (u1 > cam.w) | (v1 > cam.h)
     judged = ~behind & ~leaves
     keep = ~judged  # behind the camera or partly outside the image: this view says nothing
@@ -127,7 +129,7 @@ def survives_view(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndar
 
 
 def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], res: int,
-          alpha_min: float = 0.05, min_seen: float = 0.75) -> np.ndarray:
+          alpha_min: float = 0.05, min_seen: float = 0.75, dilate_px: int = 0) -> np.ndarray:
     """``[res^3]`` bool survivors of a ``res^3`` grid over ``box`` carved by every silhouette.
 
     A survivor must also be seen (centre inside the image) by at least a fraction ``min_seen`` of
@@ -145,7 +147,7 @@ def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], 
         idx = np.flatnonzero(keep)  # carved cells stay carved: only the survivors are projected
         if idx.size == 0:
             break
-        keep[idx], in_view = survives_view(centres[idx], half, pose, cam, summed_area(alpha > alpha_min))
+        keep[idx], in_view = survives_view(centres[idx], half, pose, cam, summed_area(alpha > alpha_min), dilate_px)
         seen[idx] += in_view
     return keep & (seen >= max(1, int(np.ceil(min_seen * len(poses) - 1e-9))))
 
@@ -168,19 +170,19 @@ def occupied_box(occupied: np.ndarray, box: Box, res: int) -> Box | None:
 
 
 def visual_hull(search: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], coarse: int = 48,
-                fine: int = 96, alpha_min: float = 0.05, min_seen: float = 0.75) -> Carving:
+                fine: int = 96, alpha_min: float = 0.05, min_seen: float = 0.75, dilate_px: int = 0) -> Carving:
     """Carve ``search`` coarse to fine with every silhouette; the survivors' bounding box.
 
     The fine pass runs over the coarse survivors' box grown by one coarse cell, so nothing the
     coarse pass kept can be cut by the change of grid.
     """
-    keep = carve(search, alphas, poses, cams, coarse, alpha_min, min_seen)
+    keep = carve(search, alphas, poses, cams, coarse, alpha_min, min_seen, dilate_px)
     first = occupied_box(keep, search, coarse)
     if first is None:
         return Carving(None, np.zeros((fine,) * 3, bool), search, len(poses))
     cell = (search.hi - search.lo) / coarse
     grid_box = Box(first.lo - cell, first.hi + cell)
-    keep = carve(grid_box, alphas, poses, cams, fine, alpha_min, min_seen)
+    keep = carve(grid_box, alphas, poses, cams, fine, alpha_min, min_seen, dilate_px)
     return Carving(occupied_box(keep, grid_box, fine), keep.reshape((fine,) * 3), grid_box, len(poses))
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +47,7 @@ from .config import DataConfig
 from .renderer import SceneBox, view_rays
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
+RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM-recovered poses
 HULL_MIN_SEEN = 0.75  # a carved cell must be seen by this fraction of the training views (nerf.bounds)
 
 
@@ -292,11 +294,17 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         framed = float(cut.mean()) <= 1 - HULL_MIN_SEEN
     if has_silhouettes(train.alphas) and framed:
         t0 = time.perf_counter()
-        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN)
+        # recovered poses are off by up to a few pixels (the pose stage calls 2 degrees correct):
+        # grow every footprint by that much so that their silhouettes' disagreement cuts nothing
+        dilate = math.ceil(RECOVERED_POSE_SLACK * max(train.cams[0].w, train.cams[0].h)) if from_sfm else 0
+        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN,
+                                    dilate_px=dilate)
         if carved.box is not None:
             box = carved.box.padded(padding)
             return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "visual_hull",
-                             f"carved with {carved.n_views} training silhouettes: side {carved.box.side:.3g} "
+                             f"carved with {carved.n_views} training silhouettes"
+                             f"{f' (footprints grown by {dilate} px: recovered poses)' if dilate else ''}: "
+                             f"side {carved.box.side:.3g} "
                              f"({time.perf_counter() - t0:.1f} s)")
     if aabb is not None:
         box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)

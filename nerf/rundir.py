@@ -49,6 +49,19 @@ class RunExistsError(RunDirError):
 # config.json and meta.json
 
 
+def _read_json(path: Path) -> dict:
+    """A run file's JSON object; unreadable or damaged files are a :class:`RunDirError` naming them."""
+    try:
+        obj = json.loads(path.read_text())
+    except OSError as e:
+        raise RunDirError(f"{path}: cannot read: {e}") from e
+    except ValueError as e:
+        raise RunDirError(f"{path}: damaged (not valid JSON: {e}); retrain, or restore the file") from e
+    if not isinstance(obj, dict):
+        raise RunDirError(f"{path}: damaged (a JSON object was expected, got {type(obj).__name__})")
+    return obj
+
+
 def has_config(run_dir: Path) -> bool:
     return (Path(run_dir) / CONFIG).is_file()
 
@@ -58,7 +71,7 @@ def read_config(run_dir: Path) -> C.RunConfig:
     path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise RunDirError(f"{run_dir}: not a nerflab run directory (no {CONFIG})")
-    return C.from_dict(json.loads(path.read_text()), where=str(path))
+    return C.from_dict(_read_json(path), where=str(path))
 
 
 def write_config(run_dir: Path, cfg: C.RunConfig) -> None:
@@ -68,7 +81,7 @@ def write_config(run_dir: Path, cfg: C.RunConfig) -> None:
 def read_meta(run_dir: Path) -> dict:
     """meta.json, or ``{}`` where the run has none; a run format other than ours is an error."""
     path = Path(run_dir) / META
-    meta = json.loads(path.read_text()) if path.is_file() else {}
+    meta = _read_json(path) if path.is_file() else {}
     if meta.get("run_format", RUN_FORMAT) != RUN_FORMAT:
         raise RunDirError(f"{run_dir}: run format {meta.get('run_format')} is not supported by this version "
                           f"(expects {RUN_FORMAT}); retrain")
@@ -140,8 +153,17 @@ def truncate_metrics(run_dir: Path, step: int) -> None:
     path = metrics_path(run_dir)
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step]
+    keep = [ln for ln in path.read_text().splitlines() if (rec := _metric_record(ln)) and rec.get("step", 0) <= step]
     write_text_atomic(path, "".join(ln + "\n" for ln in keep))
+
+
+def _metric_record(line: str) -> dict | None:
+    """One metrics.jsonl line, or None for a blank or half-written one (a run killed mid-write)."""
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    return rec if isinstance(rec, dict) else None
 
 
 def clear_metrics(run_dir: Path) -> None:

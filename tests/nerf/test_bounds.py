@@ -109,3 +109,28 @@ def test_an_object_that_leaves_most_frames_is_not_carved(tmp_path):
     choice = scene_box({}, {}, "blender", views, 0.05)
     assert choice.source == "cameras" and "leaves the frame" in choice.reason
     assert np.all(np.array(choice.box.lo) <= -r) and np.all(np.array(choice.box.hi) >= r)
+
+
+def _rotated(pose: np.ndarray, deg: float, axis) -> np.ndarray:
+    a = np.radians(deg)
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    r = np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+    out = pose.copy()
+    out[:3, :3] = r @ pose[:3, :3]
+    return out
+
+
+def test_recovered_poses_carve_with_slack_and_keep_the_object():
+    """Silhouettes rendered with the true cameras, carved with cameras 2 degrees off (the pose stage
+    still calls that correct): without the slack this carves the sphere's bottom away."""
+    centre, r = np.zeros(3), 0.9
+    true = fibonacci_cameras(24, 4.0)
+    cam = Pinhole.from_fov_x(128, 128, 40.0)
+    alphas = sphere_silhouettes(true, cam, centre, r)
+    rng = np.random.default_rng(0)
+    off = np.stack([_rotated(p, 2.0, rng.normal(size=3)) for p in true])
+    views = Views([f"v{i}" for i in range(24)], np.zeros((24, 128, 128, 3), np.float32), alphas, off, [cam] * 24)
+    choice = scene_box({"aabb": [[-3.0] * 3, [3.0] * 3], "aabb_source": "sfm_points"}, {}, "nerfstudio", views, 0.0)
+    assert choice.source == "visual_hull" and "recovered poses" in choice.reason
+    assert np.all(np.array(choice.box.lo) <= centre - r) and np.all(np.array(choice.box.hi) >= centre + r)

@@ -14,23 +14,11 @@ import nerf
 from nerf import cli
 from nerf import config as C
 from pipeline.core.errors import ConfigError
+from tests.helpers import LEGACY_FAST_FIELD, LEGACY_PAPER_SMALL_FIELD
+
 
 # config.json's field table of the "fast" preset as the flat FieldConfig wrote it (every key of both
 # kinds), verbatim from a run directory written before the split.
-LEGACY_FAST_FIELD = {
-    "kind": "hashgrid", "depth": 8, "width": 256, "skips": [4], "pos_freqs": 10, "dir_freqs": 4,
-    "positional_encoding": True, "include_input": True, "view_dependence": True, "color_width": 128,
-    "density_activation": "softplus", "levels": 12, "features_per_level": 2, "log2_table_size": 17,
-    "base_resolution": 16, "finest_resolution": 512, "hidden_width": 32, "sh_degree": 3,
-}
-LEGACY_PAPER_SMALL_FIELD = {
-    "kind": "mlp", "depth": 4, "width": 128, "skips": [2], "pos_freqs": 10, "dir_freqs": 4,
-    "positional_encoding": True, "include_input": True, "view_dependence": True, "color_width": 64,
-    "density_activation": "softplus", "levels": 16, "features_per_level": 2, "log2_table_size": 19,
-    "base_resolution": 16, "finest_resolution": 1024, "hidden_width": 64, "sh_degree": 4,
-}
-
-
 def test_each_field_kind_has_only_its_own_settings():
     assert isinstance(C.get_preset("paper").field, C.MlpFieldConfig)
     assert isinstance(C.get_preset("paper-small").field, C.MlpFieldConfig)

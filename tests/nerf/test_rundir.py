@@ -11,7 +11,7 @@ from nerf import config as C
 from nerf import rundir
 from nerf.model import make_model
 from nerf.renderer import SceneBox
-from tests.nerf.test_config import LEGACY_FAST_FIELD, LEGACY_PAPER_SMALL_FIELD
+from tests.helpers import LEGACY_FAST_FIELD, LEGACY_PAPER_SMALL_FIELD
 
 BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
@@ -80,3 +80,17 @@ def test_metrics_append_and_truncate(tmp_path):
     assert [r["step"] for r in lines] == [1, 2]
     rundir.clear_metrics(tmp_path)
     assert not rundir.metrics_path(tmp_path).exists()
+
+
+def test_a_half_written_metrics_line_is_dropped_on_resume(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "loss": 0.5}\n{"step": 2, "loss": 0.4}\n{"step": 3, "lo')
+    rundir.truncate_metrics(tmp_path, 2)
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"step": 1, "loss": 0.5}\n{"step": 2, "loss": 0.4}\n'
+
+
+@pytest.mark.parametrize("name, text", [("config.json", "{not json"), ("meta.json", "[1, 2]")])
+def test_damaged_run_files_are_run_dir_errors_that_name_them(tmp_path, name, text):
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / name).write_text(text)
+    with pytest.raises(rundir.RunDirError, match=f"{name}: damaged"):
+        rundir.read_config(tmp_path) if name == "config.json" else rundir.read_meta(tmp_path)
