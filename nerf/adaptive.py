@@ -16,9 +16,11 @@ meta.json.
   rounded up to a power of two and capped.
 * sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4 finest
   cells, between 32 and 128 per side.
-* view dependence: on when the synth meta says a material is view-dependent; for captures without
-  that knowledge, on (the safe default) unless measured otherwise. A configuration (or the
-  ``--no-view-dependence`` flag) that turned it off is never turned back on.
+* view dependence: on when the synth meta says a material is view-dependent, off when every material
+  is diffuse; without that knowledge the value is ``None`` and the trainer measures it
+  (:func:`nerf.trainer.probe_view_dependence`: two short fits, with and without the direction,
+  scored on held-out training pixels). A configuration (or the ``--no-view-dependence`` flag) that
+  turned it off is never turned back on.
 * background: transparent renders composite over a fixed colour; a visible environment (no
   transparent pixels in the training images) gets a learned background model.
 """
@@ -64,14 +66,15 @@ def pe_frequencies(n_max: int, lo: int = 4, hi: int = 12) -> int:
     return int(np.clip(math.ceil(math.log2(max(n_max, 2) / 2)), lo, hi))
 
 
-def view_dependence(data: SceneData) -> tuple[bool, str]:
+def view_dependence(data: SceneData) -> tuple[bool | None, str]:
+    """From synth's materials where known; ``None`` where nothing says (the trainer's probe decides)."""
     m = data.meta
     if "view_dependent" in m and m["view_dependent"] is not None:
         mats = m.get("view_dependent_materials") or []
         if m["view_dependent"]:
             return True, f"synth meta: view-dependent materials {mats}"
         return False, "synth meta: every material is diffuse (Lambertian), colour cannot depend on direction"
-    return True, "no material information (a capture): keep view dependence on"
+    return None, "no material information (data from elsewhere): to be measured by the probe"
 
 
 TRANSPARENT_FRACTION = 0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
@@ -138,7 +141,7 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
         # The rule only removes what a scene does not need; it never overrides a config (or a
         # --no-view-dependence flag) that switched view dependence off.
         vd, why = False, "off in the configuration (the rule does not switch it back on)"
-    field["view_dependence"] = vd
+    field["view_dependence"] = True if vd is None else vd  # undecided: on until the probe says otherwise
     out.append(Decision("view_dependence", vd, why))
     bg, why = background(data)
     data_changes = {}

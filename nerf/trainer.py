@@ -31,11 +31,11 @@ from pipeline.core.metrics import psnr_from_mse
 
 from . import config as C
 from . import rundir
-from .adaptive import decide, decisions_to_json
+from .adaptive import Decision, decide, decisions_to_json
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
-from .renderer import NerfModel, RayBatch, SceneBox, render_view
+from .renderer import NerfModel, RayBatch, SceneBox, render_view, view_rays
 from .rundir import RunDirError, RunExistsError
 
 log = logging.getLogger(__name__)
@@ -179,9 +179,72 @@ def _adapt(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[dict]]:
     if not cfg.adaptive:
         return cfg, []
     cfg, dec = decide(cfg, data)
+    dec = [_settle_view_dependence(cfg, data, d) if d.name == "view_dependence" and d.value is None else d
+           for d in dec]
+    vd = next(d.value for d in dec if d.name == "view_dependence")
+    cfg = C.replace(cfg, field={"view_dependence": bool(vd)})
     for d in dec:
         log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
     return cfg, decisions_to_json(dec)
+
+
+PROBE_STEPS = 100  # steps of each probe fit
+PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when smaller)
+PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
+PROBE_MARGIN_DB = 0.1  # view dependence must beat its absence on held-out pixels by this much
+
+
+def _settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision) -> Decision:
+    """The view-dependence decision nothing in the data's metadata could make (see nerf.adaptive)."""
+    if not isinstance(cfg.field, C.HashGridFieldConfig):
+        return Decision("view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on")
+    t0 = time.perf_counter()
+    with_vd, without = probe_view_dependence(cfg, data)
+    on = with_vd > without + PROBE_MARGIN_DB
+    return Decision("view_dependence", on,
+                    f"probe on held-out training pixels ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
+                    f"{with_vd:.2f} dB with the view direction, {without:.2f} dB without -> "
+                    f"{'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more)")
+
+
+def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> tuple[float, float]:
+    """PSNR (linear) on held-out training pixels of two short fits of ``cfg``'s field at
+    :data:`PROBE_SIDE`, with and without the view direction: ``(with, without)``.
+
+    Every 8th pixel (a fixed random choice) of the small training views is held out; both fits see
+    the same batches from the rest, from the same initial weights but the colour head's input.
+    """
+    views = data.splits["train"]
+    small = [_small_view(views, i, PROBE_SIDE) for i in range(len(views))]
+    rays = [view_rays(pose, cam) for _, cam, pose in small]
+    o = torch.cat([r[0].reshape(-1, 3) for r in rays])
+    d = torch.cat([r[1].reshape(-1, 3) for r in rays])
+    rgb = torch.cat([torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32)) for img, _, _ in small])
+    g = torch.Generator().manual_seed(seed)
+    held = torch.randperm(len(o), generator=g)[: len(o) // 8]
+    mask = torch.ones(len(o), dtype=torch.bool)
+    mask[held] = False
+    fit = torch.nonzero(mask)[:, 0]
+    t = cfg.train
+    scores = []
+    for vd in (True, False):
+        probe_cfg = C.replace(cfg, field={"view_dependence": vd})
+        torch.manual_seed(seed)
+        model = make_model(probe_cfg, data.box, data.background)
+        opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+        gen = torch.Generator().manual_seed(seed)
+        model.train()
+        for step in range(PROBE_STEPS):
+            if hasattr(model, "before_step"):
+                model.before_step(step, gen)
+            idx = fit[torch.randint(0, len(fit), (min(t.batch_rays, PROBE_BATCH),), generator=gen)]
+            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None)
+        model.eval()
+        with torch.no_grad():
+            pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
+                              for i in range(0, len(held), t.chunk_rays)])
+        scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
+    return scores[0], scores[1]
 
 
 def _prepare_new_run_dir(run_dir: Path) -> None:

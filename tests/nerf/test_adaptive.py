@@ -28,7 +28,7 @@ def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_
     assert cfg.field.view_dependence is False
     assert "configuration" in next(x.reason for x in dec if x.name == "view_dependence")
     d.meta = {}
-    assert adaptive.view_dependence(d)[0] is True  # unknown (a capture): keep it on
+    assert adaptive.view_dependence(d)[0] is None  # unknown (data from elsewhere): the trainer's probe decides
 
 
 def test_small_object_gives_a_tight_box_and_low_resolution(tiny_sphere):

@@ -197,3 +197,30 @@ def test_resume_keeps_the_box_the_run_was_trained_in(default_tiny, tmp_path, mon
     assert meta["box"] == json.loads((tmp_path / "full" / "meta.json").read_text())["box"]
     bounds = next(d for d in meta["decisions"] if d["name"] == "bounds") if meta["decisions"] else None
     assert bounds is None or bounds["value"]["source"] == "checkpoint"
+
+
+PROBE_FAST = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+                       sampling={"march_steps": 64, "occupancy_resolution": 16},
+                       train={"iters": 2, "batch_rays": 256, "val_every": 0, "ckpt_every": 0})
+
+
+def test_view_dependence_of_foreign_data_is_measured_by_the_probe(default_tiny, tmp_path, monkeypatch):
+    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 20)
+    bl = to_blender_layout(default_tiny, tmp_path / "bl")  # no meta: no material information
+    train(PROBE_FAST, bl, tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    vd = next(d for d in meta["decisions"] if d["name"] == "view_dependence")
+    assert isinstance(vd["value"], bool) and "probe on held-out training pixels" in vd["reason"]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["field"]["view_dependence"] is vd["value"]
+    # with synth's materials known (diffuse), there is no probe
+    train(PROBE_FAST, default_tiny, tmp_path / "meta_run")
+    meta = json.loads((tmp_path / "meta_run" / "meta.json").read_text())
+    assert "diffuse" in next(d for d in meta["decisions"] if d["name"] == "view_dependence")["reason"]
+
+
+def test_probe_scores_both_fits_on_the_same_held_out_pixels(default_tiny, monkeypatch):
+    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 10)
+    data = load_dataset(default_tiny, PROBE_FAST.data, splits=("train",))
+    a = trainer_mod.probe_view_dependence(PROBE_FAST, data)
+    b = trainer_mod.probe_view_dependence(PROBE_FAST, data)
+    assert a == b and all(np.isfinite(a))  # deterministic, finite
