@@ -55,7 +55,7 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
     data = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train", split) if path is None else ("train",))
     if path == "spiral":
         train = data.splits["train"]
-        centre = ((np.array(data.box.lo) + np.array(data.box.hi)) / 2)
+        centre = (np.array(model.box.lo) + np.array(model.box.hi)) / 2  # the box the run was trained in
         poses = spiral_poses(train.poses, centre, n_frames)
         cams = [train.cams[0]] * len(poses)
         names = [f"spiral_{k:03d}" for k in range(len(poses))]
