@@ -250,6 +250,11 @@ class BoxChoice(NamedTuple):
     reason: str
 
 
+def _as_scene_box(lo, hi) -> SceneBox:
+    """A :class:`SceneBox` from any pair of 3-sequences (JSON lists, numpy arrays)."""
+    return SceneBox(tuple(float(x) for x in lo), tuple(float(x) for x in hi))
+
+
 def _side(lo, hi) -> float:
     return float(np.max(np.asarray(hi, float) - np.asarray(lo, float)))
 
@@ -284,7 +289,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     aabb = meta.get("aabb") or ds_meta.get("aabb")
     from_sfm = meta.get("aabb_source") == "sfm_points"
     if aabb is not None and not from_sfm:
-        box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+        box = _as_scene_box(*aabb).padded(padding)
         return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
     far = _search_far(meta, layout, train.poses)
     search = bounds.search_box(train.poses, far)
@@ -301,18 +306,18 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
                                     dilate_px=dilate)
         if carved.box is not None:
             box = carved.box.padded(padding)
-            return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "visual_hull",
+            return BoxChoice(_as_scene_box(box.lo, box.hi), "visual_hull",
                              f"carved with {carved.n_views} training silhouettes"
                              f"{f' (footprints grown by {dilate} px: recovered poses)' if dilate else ''}: "
                              f"side {carved.box.side:.3g} "
                              f"({time.perf_counter() - t0:.1f} s)")
     if aabb is not None:
-        box = SceneBox(tuple(map(float, aabb[0])), tuple(map(float, aabb[1]))).padded(padding)
+        box = _as_scene_box(*aabb).padded(padding)
         return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
     frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
         box = frustum.padded(padding)
-        return BoxChoice(SceneBox(tuple(box.lo.tolist()), tuple(box.hi.tolist())), "frustum",
+        return BoxChoice(_as_scene_box(box.lo, box.hi), "frustum",
                          f"no aabb, no silhouettes: the region two thirds of the {len(train)} cameras see "
                          f"within {far:.3g} (side {frustum.side:.3g})")
     near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
