@@ -9,8 +9,10 @@ Layouts (detected from the files, no per-scene constants):
      frame) or ``camera_angle_x``, optional ``mask_path``; without split lists every 8th frame is a
      test view (the LLFF convention) and the frame after it a validation view.
 
-Colour handling, exactly: 8-bit PNG/JPEG values are sRGB-encoded; they are decoded to linear with
-the IEC 61966-2-1 curve. Straight alpha (from the image, or from ``mask_path``) premultiplies the
+Colour handling, exactly: images of every mode (palette, grey, grey + alpha, CMYK, 16-bit, ...) are
+read by :func:`pipeline.core.imageio.read_image`, one rule per mode; their values are sRGB-encoded and
+decoded to linear with the IEC 61966-2-1 curve. Poses and intrinsics are checked on reading
+(:func:`pipeline.core.conventions.checked_world_from_cam`, ``intrinsics_from_json``). Straight alpha (from the image, or from ``mask_path``) premultiplies the
 linear colour, and the image is composited over the background colour *in linear space*:
 ``rgb = c * a + (1 - a) * bg``. The background is white for images with alpha (transparent
 renders, as NeRF-synthetic is used) and black otherwise, unless ``DataConfig.background`` says
@@ -38,9 +40,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json
+from pipeline.core.conventions import Pinhole, checked_world_from_cam, focus_point, holdout_split, intrinsics_from_json
 from pipeline.core.errors import NerflabError
-from pipeline.core.imageio import linear_from_srgb, read_png
+from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
 
 from . import bounds
 from .config import DataConfig
@@ -104,15 +106,18 @@ def _image_path(root: Path, file_path: str) -> Path:
     return p
 
 
-def _load_rgba(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    if not path.is_file():
-        raise DatasetError(f"{path}: image not found")
+def _read_image(path: Path) -> np.ndarray:
+    """``[h, w, 3 or 4]`` of any image mode (palette, grey + alpha, CMYK, 16-bit, ...: the rules of
+    :func:`pipeline.core.imageio.read_image`), its errors raised as DatasetError (same message)."""
     try:
-        img = read_png(path)
-    except Exception as e:
-        raise DatasetError(f"{path}: cannot read image: {e}") from e
-    if img.shape[-1] == 1:
-        img = np.repeat(img, 3, -1)
+        return read_image(path)
+    except ImageError as e:
+        raise DatasetError(str(e)) from e
+
+
+def _load_rgba(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Linear rgb ``[h, w, 3]`` and straight alpha ``[h, w]`` (None when the image has none)."""
+    img = _read_image(path)
     rgb = linear_from_srgb(img[..., :3]).astype(np.float32)
     alpha = img[..., 3].astype(np.float32) if img.shape[-1] == 4 else None
     return rgb, alpha
@@ -191,11 +196,19 @@ class _Frame(NamedTuple):
     cam: Pinhole
 
 
-def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h) -> _Frame:
+def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> list[str]:
+    """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for messages."""
+    tj = root / "transforms.json"
+    if tj.is_file():  # the split's frames are a selection of this file's frames
+        index = {id(g): k for k, g in enumerate(meta.get("frames") or [])}
+        return [f"{tj}: frame {index.get(id(f), i)} ({f.get('file_path')})" for i, f in enumerate(frames)]
+    return [f"{root / f'transforms_{split}.json'}: frame {i} ({f.get('file_path')})" for i, f in enumerate(frames)]
+
+
+def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) -> _Frame:
     """One frame: image (+ alpha or mask), premultiplied, downscaled; its pose and intrinsics."""
     if "file_path" not in f or "transform_matrix" not in f:
-        raise DatasetError(f"{root}: a frame lacks file_path or transform_matrix")
-    where = f"{root}: frame {f['file_path']}"
+        raise DatasetError(f"{where}: the frame lacks file_path or transform_matrix")
     path = _image_path(root, f["file_path"])
     rgb, alpha = _load_rgba(path)
     h.update(path.read_bytes())
@@ -203,10 +216,8 @@ def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h) -> _Frame:
         mask_path = root / f["mask_path"]
         if not mask_path.is_file():
             raise DatasetError(f"{mask_path}: mask not found")
-        alpha = read_png(mask_path)[..., 0]  # masks are coverage values, not sRGB-encoded
-    pose = np.asarray(f["transform_matrix"], np.float64)
-    if pose.shape != (4, 4) or not np.isfinite(pose).all():
-        raise DatasetError(f"{where}: transform_matrix must be a finite 4x4 matrix")
+        alpha = _read_image(mask_path)[..., 0]  # masks are coverage values, not sRGB-encoded
+    pose = checked_world_from_cam(f["transform_matrix"], where)
     cam = intrinsics_from_json(meta, f, rgb.shape[1], rgb.shape[0], where)
     a = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
     premult = downscale_image(np.concatenate([rgb * a[..., None], a[..., None]], -1), downscale)
@@ -215,7 +226,8 @@ def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h) -> _Frame:
 
 def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscale: int, h) -> tuple[Views, bool]:
     """A split's views, premultiplied (composited later), and whether its images carry alpha."""
-    loaded = [_load_frame(root, meta, f, downscale, h) for f in frames]
+    loaded = [_load_frame(root, meta, f, downscale, h, where)
+              for f, where in zip(frames, _frame_labels(root, meta, split, frames))]
     if not loaded:
         return Views([], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []), False
     if len({fr.premult.shape for fr in loaded}) != 1:

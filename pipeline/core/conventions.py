@@ -34,6 +34,17 @@ Depth: ``z_depth`` is the distance along the optical axis; ``ray_t`` the distanc
 ray from the camera centre. For the pixel with OpenGL-camera direction ``d`` (z component -1),
 ``z_depth = ray_t / |d|``.
 
+Validation (:func:`intrinsics_from_json`, :func:`checked_world_from_cam`): every camera read from a
+file is checked once, here, and refused with a :class:`CameraError` that names the file, the frame
+and the problem. Intrinsics: focal lengths finite and > 0, the principal point inside the image
+``[0, w] x [0, h]``, ``w, h`` positive whole numbers, distortion coefficients (``k1..k4, p1, p2``)
+finite. Poses: a finite ``4 x 4`` matrix with bottom row ``[0, 0, 0, 1]`` (to ``POSE_ROW_TOL``) and a
+rotation block ``R`` with ``max |R^T R - I| <= ROTATION_TOL`` and ``det R > 0``. The tolerance
+accepts the ~1e-6 rounding of poses written with 6 decimals (Blender, nerfstudio) and refuses
+anything a camera cannot be: a scaled or sheared rotation (a uniform scale is refused too, with the
+scale named, rather than silently divided out: it usually means a scene scale was applied to the
+whole matrix instead of to the translation), or a reflection.
+
 Hold-out rule (LLFF, nerfstudio): where a dataset names no splits, view ``i`` is a test view when
 ``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a training view otherwise; with fewer than
 8 views every view trains.
@@ -165,7 +176,26 @@ class Pinhole(NamedTuple):
         return Pinhole(self.fl_x / k, self.fl_y / k, self.cx / k, self.cy / k, self.w // k, self.h // k)
 
 
-_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x")
+_DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio / COLMAP OPENCV names
+_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", *_DISTORTION_KEYS)
+
+
+def _image_size(values: Mapping[str, float], w: int, h: int, where: str) -> tuple[int, int]:
+    """The size the intrinsics refer to: the JSON's ``w`` and ``h`` when it gives both, else the image's."""
+    if not ("w" in values and "h" in values):
+        return w, h
+    sw, sh = values["w"], values["h"]
+    if sw <= 0 or sh <= 0:
+        raise CameraError(f"{where}: image size must be positive, got w = {sw:g}, h = {sh:g}")
+    if not (float(sw).is_integer() and float(sh).is_integer()):
+        raise CameraError(f"{where}: image size must be whole pixels, got w = {sw:g}, h = {sh:g}")
+    return int(sw), int(sh)
+
+
+def _check_principal_point(cx: float, cy: float, w: int, h: int, where: str) -> None:
+    if not (0.0 <= cx <= w and 0.0 <= cy <= h):
+        raise CameraError(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
+                          f"{w} x {h} image [0, {w}] x [0, {h}]")
 
 
 def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, where: str) -> Pinhole:
@@ -175,11 +205,15 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     ``camera_angle_x`` (Blender) give the focal length; ``cx, cy`` default to the image centre; when
     the JSON gives both ``w`` and ``h`` and they differ from the image's size, the camera is
     :meth:`Pinhole.resized` (one of them alone says nothing about the other axis and is ignored).
+    Distortion coefficients are checked (finite) but not applied: the model is a pinhole.
 
     Raises:
         CameraError: no focal length, or values no camera has (non-finite, focal <= 0, a field of
-            view outside (0, pi)); the message starts with ``where``.
+            view outside (0, pi), a principal point outside the image, a size that is not a positive
+            whole number); the message starts with ``where``.
     """
+    if w <= 0 or h <= 0:
+        raise CameraError(f"{where}: the image is empty ({w} x {h} pixels)")
     src = {**meta, **{k: v for k, v in (frame or {}).items() if k in _INTRINSIC_KEYS}}
     try:
         values = {k: float(src[k]) for k in _INTRINSIC_KEYS if k in src}
@@ -189,10 +223,7 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
         raise CameraError(f"{where}: intrinsics {bad} are not finite")
-    # the size the intrinsics refer to: the JSON's w and h when it gives both, else the image's
-    sw, sh = (int(values["w"]), int(values["h"])) if "w" in values and "h" in values else (w, h)
-    if sw <= 0 or sh <= 0:
-        raise CameraError(f"{where}: image size must be positive, got w = {sw}, h = {sh}")
+    sw, sh = _image_size(values, w, h, where)
     if "fl_x" in values:
         fl_x = values["fl_x"]
         fl_y = values.get("fl_y", fl_x)
@@ -205,8 +236,69 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
         raise CameraError(f"{where}: no intrinsics (need fl_x/fl_y or camera_angle_x)")
     if fl_x <= 0 or fl_y <= 0:
         raise CameraError(f"{where}: focal lengths must be positive, got fl_x = {fl_x}, fl_y = {fl_y}")
-    cam = Pinhole(fl_x, fl_y, values.get("cx", sw / 2.0), values.get("cy", sh / 2.0), sw, sh)
+    cx, cy = values.get("cx", sw / 2.0), values.get("cy", sh / 2.0)
+    _check_principal_point(cx, cy, sw, sh, where)
+    cam = Pinhole(fl_x, fl_y, cx, cy, sw, sh)
     return cam if (sw, sh) == (w, h) else cam.resized(w, h)
+
+
+POSE_ROW_TOL = 1e-5  # largest |bottom row - [0, 0, 0, 1]| of an accepted camera-to-world matrix
+ROTATION_TOL = 1e-3  # largest |R^T R - I| entry of an accepted rotation block (6-decimal JSON: ~1e-6)
+
+
+def rotation_error(r: np.ndarray) -> float:
+    """``max |R^T R - I|`` of a ``[3, 3]`` block: 0 for a rotation (or a reflection)."""
+    r = np.asarray(r, np.float64)
+    return float(np.abs(r.T @ r - np.eye(3)).max())
+
+
+def _rotation_problem(r: np.ndarray) -> str | None:
+    """What keeps the ``[3, 3]`` block ``r`` from being a rotation, or None when it is one."""
+    err = rotation_error(r)
+    if err > ROTATION_TOL:
+        lengths = np.linalg.norm(r, axis=0)  # [3] column lengths: all equal for a uniform scale
+        scaled = rotation_error(r / lengths.mean()) <= ROTATION_TOL
+        why = (f"it carries a uniform scale of {lengths.mean():.6g}; the camera's scale belongs in the "
+               "translation, not in the rotation" if scaled
+               else f"column lengths {np.round(lengths, 4).tolist()}: scaled or sheared")
+        return f"rotation is not orthonormal (|R^T R - I| = {err:.3g}, {why})"
+    det = float(np.linalg.det(r))
+    if det <= 0:
+        return f"rotation is a reflection (det R = {det:.3g}); a camera-to-world rotation has det R = +1"
+    return None
+
+
+def checked_world_from_cam(matrix, where: str) -> np.ndarray:
+    """A camera-to-world matrix read from a file, checked to describe a rigid camera pose.
+
+    Args:
+        matrix: anything ``np.asarray`` turns into ``[4, 4]`` numbers (a transforms.json
+            ``transform_matrix`` list of lists).
+        where: the file and frame it came from (``"data/transforms.json: frame 3 (./train/r_3)"``).
+    Returns:
+        ``[4, 4]`` float64, unchanged (poses within the tolerances are not re-orthonormalised).
+    Raises:
+        CameraError: not a finite ``4 x 4`` matrix, a bottom row other than ``[0, 0, 0, 1]``, or a
+            rotation block that is not a rotation (see the module docstring); the message starts with
+            ``where``.
+    """
+    try:
+        m = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CameraError(f"{where}: transform_matrix must be a 4x4 matrix of numbers") from None
+    if m.shape != (4, 4):
+        raise CameraError(f"{where}: transform_matrix must be a 4x4 matrix, got shape {m.shape}")
+    if not np.isfinite(m).all():
+        rows, cols = np.nonzero(~np.isfinite(m))
+        raise CameraError(f"{where}: transform_matrix is not finite "
+                          f"(entries {list(zip(rows.tolist(), cols.tolist()))} are NaN or inf)")
+    row_err = float(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max())
+    if row_err > POSE_ROW_TOL:
+        raise CameraError(f"{where}: transform_matrix bottom row is {m[3].tolist()}, not [0, 0, 0, 1]")
+    problem = _rotation_problem(m[:3, :3])
+    if problem is not None:
+        raise CameraError(f"{where}: {problem}")
+    return m
 
 
 Split = Literal["train", "val", "test"]

@@ -2,16 +2,60 @@
 
 Arrays are ``[h, w, c]`` float32, linear unless the name says ``_srgb``. EXR colour is linear and
 premultiplied by alpha (the OpenEXR convention); PNGs are sRGB-encoded with *straight* alpha.
+
+Reading: every PNG/JPEG (any file PIL decodes) goes through :func:`read_image`, which maps each PIL
+mode to float32 ``[h, w, 3]`` (no alpha) or ``[h, w, 4]`` (straight alpha) by one rule per mode.
+Values are the stored code values scaled to [0, 1]; no transfer function is applied (8/16-bit images
+are conventionally sRGB-encoded, the caller decodes them), and no colour management (an embedded
+ICC profile is ignored):
+
+==============================  =================================================================
+PIL mode                        rule
+==============================  =================================================================
+``RGB``                         ``v / 255``; a 16-bit PNG is decoded by PIL with 8 bits per channel
+                                (its high byte, error < 1/255) and a warning is logged (below)
+``RGBA``                        ``v / 255``, alpha straight (16-bit PNG: as ``RGB``)
+``RGBX``, ``YCbCr``             PIL's ``convert("RGB")`` (padding dropped; JPEG's BT.601 matrix)
+``CMYK``                        PIL's ``convert("RGB")``: ``R = (1 - C)(1 - K)``, ... (Adobe
+                                inverted JPEGs handled by PIL); no alpha, K is never alpha
+``L``                           grey ``v / 255`` copied to 3 equal channels
+``LA``                          grey as ``L`` plus straight alpha ``a / 255`` (16-bit PNG: PIL
+                                opens it as ``RGBA``, see above)
+``1`` (bilevel)                 black 0.0 / white 1.0, 3 equal channels
+``P`` (palette)                 the palette colours, never the indices: ``convert("RGBA")`` when
+                                the palette carries transparency (tRNS), else ``convert("RGB")``
+``PA`` (palette + alpha)        ``convert("RGBA")``
+``La``, ``RGBa`` (premultiplied)  divided by alpha (:func:`straight_from_premultiplied`), alpha kept
+``I;16``, ``I;16L/B/N``         16-bit grey ``v / 65535``, 3 equal channels
+``I`` (32-bit integer grey)     scaled by the file's true bit depth (PIL's raw mode): 16-bit
+                                ``v / 65535`` (signed: ``/ 32767``), 32-bit ``v / (2**32 - 1)``
+                                (signed: ``/ (2**31 - 1)``); negative values are refused
+``F`` (float grey)              values as stored (no scaling), 3 equal channels; must be finite
+anything else (``HSV``,         refused (:class:`ImageError` naming the file and the mode): it has
+``LAB``, ...)                   no defined sRGB value without colour management
+==============================  =================================================================
+
+Only the first frame of a multi-frame file (MPO, APNG, GIF, TIFF pages) is read. A file that is
+missing, not an image, truncated or corrupt raises :class:`ImageError` naming the file.
+
+EXIF orientation is **not** applied: pixels are used in stored order, as COLMAP (which the pose
+stage runs on the same files) and NeRF datasets do, so that one camera's intrinsics fit every view
+however the camera was held. An image whose orientation tag is not 1 (upright) logs one warning per
+folder; rotate the pixels themselves when a view should be turned.
 """
 
 from __future__ import annotations
 
+import logging
+import struct
 from pathlib import Path
 
 import numpy as np
 
 from .errors import NerflabError
 from .fsutil import atomic_path
+
+log = logging.getLogger(__name__)
 
 
 class ImageError(NerflabError, ValueError):
@@ -64,17 +108,188 @@ def write_srgb_png(path: str | Path, rgba_linear_premult: np.ndarray) -> None:
     write_png(path, np.concatenate([srgb_from_linear(s[..., :3]), s[..., 3:4]], -1))
 
 
-def read_png(path: str | Path) -> np.ndarray:
-    """8/16-bit PNG (or JPEG) -> float32 in [0, 1], ``[h, w, c]`` (grey images get c = 1)."""
-    from PIL import Image
+_EXIF_ORIENTATION = 0x0112  # EXIF tag: 1 upright, 2-8 mirrored and/or rotated
+_warned: set[tuple[str, str]] = set()  # (reason, folder) pairs already logged (one warning per folder)
 
-    with Image.open(path) as im:
-        a = np.asarray(im)
-    if a.dtype == np.uint16 or (a.dtype == np.int32 and a.max() > 255):
-        f = a.astype(np.float32) / 65535.0
-    else:
-        f = a.astype(np.float32) / 255.0
-    return f[..., None] if f.ndim == 2 else f
+
+def _warn_once_per_folder(reason: str, path: Path, message: str) -> None:
+    key = (reason, str(path.parent))
+    if key not in _warned:
+        _warned.add(key)
+        log.warning("%s (further files in %s are not reported)", message, path.parent)
+
+
+def _raw_mode(im) -> str | None:
+    """The decoder's raw mode of an unloaded PIL image (``"RGB;16B"`` for a 16-bit PNG), else None."""
+    tile = getattr(im, "tile", None) or []
+    if not tile:
+        return None
+    args = tile[0].args
+    return args if isinstance(args, str) else (args[0] if args and isinstance(args[0], str) else None)
+
+
+def _grey(g: np.ndarray, alpha: np.ndarray | None = None) -> np.ndarray:
+    """``[h, w]`` grey (and alpha) -> ``[h, w, 3]`` (or ``[h, w, 4]``) with 3 equal colour channels."""
+    grey = np.repeat(np.asarray(g, np.float32)[..., None], 3, -1)
+    return grey if alpha is None else np.concatenate([grey, np.asarray(alpha, np.float32)[..., None]], -1)
+
+
+def _unit8(a) -> np.ndarray:
+    return np.asarray(a, np.float32) / 255.0
+
+
+def _from_8bit(im, where: str, raw: str | None) -> np.ndarray:
+    if raw is not None and ";16" in raw:  # PIL keeps the high byte of each 16-bit sample
+        _warn_once_per_folder("16-bit", Path(where), f"{where}: 16-bit-per-channel colour PNG decoded with "
+                              "8 bits per channel (PIL keeps only the high byte; error < 1/255)")
+    return _unit8(im)
+
+
+def _from_convert(target: str):
+    def convert(im, where: str, raw: str | None) -> np.ndarray:
+        return _unit8(im.convert(target))
+    return convert
+
+
+def _from_palette(im, where: str, raw: str | None) -> np.ndarray:
+    return _unit8(im.convert("RGBA" if im.mode == "PA" or im.has_transparency_data else "RGB"))
+
+
+def _from_l(im, where: str, raw: str | None) -> np.ndarray:
+    return _grey(_unit8(im))
+
+
+def _from_la(im, where: str, raw: str | None) -> np.ndarray:
+    la = _unit8(im)
+    return _grey(la[..., 0], la[..., 1])
+
+
+def _from_bilevel(im, where: str, raw: str | None) -> np.ndarray:
+    return _grey(np.asarray(im, bool))
+
+
+def _from_premultiplied(im, where: str, raw: str | None) -> np.ndarray:
+    a = _unit8(im)
+    rgba = a if im.mode == "RGBa" else _grey(a[..., 0], a[..., 1])
+    return straight_from_premultiplied(rgba)
+
+
+def _from_16bit(im, where: str, raw: str | None) -> np.ndarray:
+    return _grey(np.asarray(im, np.float32) / 65535.0)
+
+
+def _integer_grey_max(raw: str | None) -> float:
+    """The largest code value of an ``I`` image whose decoder raw mode is ``raw`` (its true bit depth)."""
+    signed = raw is None or raw == "I" or raw.endswith("S")  # PIL's own "I" is signed 32-bit
+    bits = 16 if raw is not None and ";16" in raw else (8 if raw is not None and ";8" in raw else 32)
+    return float(2 ** (bits - 1) - 1 if signed else 2 ** bits - 1)
+
+
+def _from_int32(im, where: str, raw: str | None) -> np.ndarray:
+    v = np.asarray(im, np.int64)
+    if v.size and v.min() < 0:
+        raise ImageError(f"{where}: integer grey image (PIL mode 'I') has negative values "
+                         f"(min {int(v.min())}); grey levels must be >= 0")
+    return _grey((v / _integer_grey_max(raw)).astype(np.float32))
+
+
+def _from_float(im, where: str, raw: str | None) -> np.ndarray:
+    v = np.asarray(im, np.float32)
+    if not np.isfinite(v).all():
+        raise ImageError(f"{where}: float grey image (PIL mode 'F') has {int((~np.isfinite(v)).sum())} "
+                         "non-finite values (NaN or inf)")
+    return _grey(v)
+
+
+# PIL mode -> decoder (the table in the module docstring)
+_DECODERS = {
+    "RGB": _from_8bit, "RGBA": _from_8bit, "RGBX": _from_convert("RGB"), "YCbCr": _from_convert("RGB"),
+    "CMYK": _from_convert("RGB"), "L": _from_l, "LA": _from_la, "1": _from_bilevel,
+    "P": _from_palette, "PA": _from_palette, "La": _from_premultiplied, "RGBa": _from_premultiplied,
+    "I;16": _from_16bit, "I;16L": _from_16bit, "I;16B": _from_16bit, "I;16N": _from_16bit,
+    "I": _from_int32, "F": _from_float,
+}
+
+
+def image_from_pil(im, where: str, raw_mode: str | None = None) -> np.ndarray:
+    """A PIL image of any supported mode -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (straight alpha).
+
+    The rule per mode is the table in the module docstring.
+
+    Args:
+        im: a ``PIL.Image.Image``.
+        where: the file it came from, for messages.
+        raw_mode: the decoder's raw mode (``"RGB;16B"``, ``"I;32S"``), read from ``im.tile`` before
+            the image is loaded; it gives the true bit depth of ``I`` images (None: PIL's own signed
+            32-bit) and tells 16-bit colour PNGs apart.
+    Raises:
+        ImageError: a mode without a defined RGB value (HSV, LAB, ...), or values that no image has.
+    """
+    decode = _DECODERS.get(im.mode)
+    if decode is None:
+        raise ImageError(f"{where}: image mode {im.mode!r} is not supported (supported: "
+                         f"{', '.join(sorted(_DECODERS))}); save the image as RGB, RGBA or grey PNG")
+    out = decode(im, where, raw_mode)
+    assert out.ndim == 3 and out.shape[-1] in (3, 4), (im.mode, out.shape)
+    return out.astype(np.float32, copy=False)
+
+
+def _orientation(im) -> int:
+    """The EXIF orientation tag (1 = upright, also when absent or unreadable)."""
+    try:
+        return int(im.getexif().get(_EXIF_ORIENTATION, 1))
+    except (OSError, SyntaxError, ValueError, TypeError, KeyError, struct.error):
+        return 1  # a broken EXIF block does not make the pixels unreadable
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Any PNG/JPEG (any file PIL decodes) -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (straight alpha).
+
+    Values are the stored code values scaled to [0, 1] by one rule per PIL mode (the table in the
+    module docstring; ``F`` images as stored); no transfer function, no EXIF rotation. This is the one
+    place nerflab decodes such images.
+
+    Example: a palette PNG whose indices are 0 and 1 and whose palette is ``[(255, 0, 0), (0, 0, 255)]``
+    reads as red and blue, never as the near-black ``0/255`` and ``1/255``.
+
+    Raises:
+        ImageError: the file is missing, not an image, truncated or corrupt, or of an unsupported
+            mode; the message names the file.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: image not found")
+    unreadable = (OSError, SyntaxError, EOFError, ValueError, Image.DecompressionBombError)
+    try:
+        im = Image.open(path)
+    except UnidentifiedImageError:
+        raise ImageError(f"{path}: unreadable image: cannot read image data "
+                         "(not a PNG, JPEG or any other format PIL knows)") from None
+    except unreadable as e:
+        raise _corrupt(path, e) from None
+    with im:
+        raw = _raw_mode(im)  # before load(), which clears the tile
+        orientation = _orientation(im)
+        try:
+            im.load()
+        except unreadable as e:
+            raise _corrupt(path, e) from None
+        if orientation != 1:
+            _warn_once_per_folder("exif", path, f"{path}: EXIF orientation {orientation} is ignored; "
+                                  "the pixels are used as stored")
+        return image_from_pil(im, str(path), raw)
+
+
+def _corrupt(path: Path, e: Exception) -> ImageError:
+    return ImageError(f"{path}: unreadable image: cannot read image data, the file is truncated or "
+                      f"corrupt ({e})")
+
+
+def read_png(path: str | Path) -> np.ndarray:
+    """The former name of :func:`read_image` (grey images now have 3 equal channels, not 1)."""
+    return read_image(path)
 
 
 def write_exr(path: str | Path, channels: dict[str, np.ndarray]) -> None:
@@ -110,6 +325,4 @@ def read_image_linear(path: str | Path) -> np.ndarray:
             return np.stack([ch["R"], ch["G"], ch["B"]], -1)
         except KeyError:
             raise ImageError(f"{path}: EXR has no R, G, B channels (has {sorted(ch)})") from None
-    img = read_png(path)
-    rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, -1)
-    return linear_from_srgb(rgb).astype(np.float32)
+    return linear_from_srgb(read_image(path)[..., :3]).astype(np.float32)

@@ -31,9 +31,17 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from pipeline.core.conventions import Pinhole, focus_point, holdout_split, intrinsics_from_json, opengl_from_opencv
+from pipeline.core.conventions import (
+    Pinhole,
+    checked_world_from_cam,
+    focus_point,
+    holdout_split,
+    intrinsics_from_json,
+    opengl_from_opencv,
+)
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import atomic_directory, package_versions, write_json_atomic
+from pipeline.core.imageio import ImageError, read_image
 from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
 from .colmap import Component, SfmOptions, SfmResult, pycolmap_version, run_sfm
@@ -81,15 +89,13 @@ class Frame:
 
 
 def _check_image(path: Path) -> tuple[int, int]:
-    from PIL import Image
-
+    """``(w, h)`` of an input image, decoded in full by the one reader the nerf stage uses too (so an
+    image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
     try:
-        with Image.open(path) as im:
-            im.verify()
-        with Image.open(path) as im:
-            return im.size
-    except Exception as e:
-        raise PoseError(f"{path}: unreadable image ({e})") from e
+        img = read_image(path)
+    except ImageError as e:
+        raise PoseError(str(e)) from e
+    return img.shape[1], img.shape[0]
 
 
 def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
@@ -108,10 +114,11 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
             for n in t.get(f"{s}_filenames", []) or []:
                 split_of[n] = s
         frames = []
-        for f in t.get("frames", []):
+        for k, f in enumerate(t.get("frames", [])):
             img = data_dir / f["file_path"]
             sfm = data_dir / f.get("white_file_path", f["file_path"])
-            pose = np.asarray(f["transform_matrix"], np.float64) if "transform_matrix" in f else None
+            where = f"{tj}: frame {k} ({f['file_path']})"
+            pose = checked_world_from_cam(f["transform_matrix"], where) if "transform_matrix" in f else None
             mask = data_dir / f["mask_path"] if f.get("mask_path") else None
             frames.append(Frame(sfm.name, sfm, f["file_path"], img, mask, pose, split_of.get(f["file_path"], f.get("split", "train"))))
         sfm_dirs = {fr.sfm_path.parent for fr in frames}
