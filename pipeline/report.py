@@ -3,7 +3,8 @@
 in the run's lineage, the protocol, the decisions the training run took from the data, the per-view
 table, the ``views/`` images and the trade-off plot when there is one.
 
-Every value from the record is HTML-escaped; an absent value shows as a dash.
+Every value from the record is HTML-escaped; an absent value shows as a dash (also ``null``, which
+``metrics.json`` holds where a metric was NaN or infinite; see ``non_finite`` in the record).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def view_rows(views: list[dict]) -> str:
 def view_figures(views: list[dict]) -> str:
     """One ``<figure>`` per test view: its ``views/NAME.png`` (prediction | truth | error x4)."""
     return "".join(f"<figure><img src='{html.escape(v['image'])}' alt='{html.escape(v['name'])}'>"
-                   f"<figcaption>{html.escape(v['name'])}: {v['psnr']:.2f} dB (prediction | truth | error x4)</figcaption></figure>"
+                   f"<figcaption>{html.escape(v['name'])}: {_fmt(v.get('psnr'), 2)} dB (prediction | truth | error x4)</figcaption></figure>"
                    for v in views)
 
 
@@ -102,7 +103,7 @@ def report_html(m: dict, has_plot: bool) -> str:
 <html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m['preset']))}</title>
 {_STYLE}</head>
 <body><h1>nerflab report</h1>
-<p class="big" id="summary">Test PSNR <b>{s['psnr']:.2f} dB</b>, SSIM <b>{s['ssim']:.3f}</b>, LPIPS {_fmt(s.get('lpips'))},
+<p class="big" id="summary">Test PSNR <b>{_fmt(s.get('psnr'), 2)} dB</b>, SSIM <b>{_fmt(s.get('ssim'))}</b>, LPIPS {_fmt(s.get('lpips'))},
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
 trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>

@@ -62,6 +62,11 @@ def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "col
     return 0
 
 
+def _round(v: float | None, nd: int) -> float | None:
+    """``round(v, nd)``; None stays None (metrics.json holds null where a metric was NaN or infinite)."""
+    return None if v is None else round(v, nd)
+
+
 def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
     """One row per ``eval-*/metrics.json`` below ``root``: CSV, JSON and Markdown side by side."""
     root = Path(root)
@@ -73,10 +78,10 @@ def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
         pose = (st.get("pose") or {}).get("truth") or {}
         rows.append({"run": str(m.parent.parent.relative_to(root)), "scene": (st.get("synth") or {}).get("scene"),
                      "preset": j.get("preset"), "poses": m.parent.name.split("-")[-1],
-                     "psnr": round(s["psnr"], 3), "ssim": round(s["ssim"], 4),
-                     "depth_abs_rel": None if s.get("depth_abs_rel") is None else round(s["depth_abs_rel"], 4),
+                     "psnr": _round(s.get("psnr"), 3), "ssim": _round(s.get("ssim"), 4),
+                     "depth_abs_rel": _round(s.get("depth_abs_rel"), 4),
                      "pose_rot_err_deg": (pose.get("rotation_error_deg") or {}).get("mean"),
-                     "train_s": round(j.get("train_seconds") or 0.0, 1), "render_s": round(s["render_s_median"], 3)})
+                     "train_s": round(j.get("train_seconds") or 0.0, 1), "render_s": _round(s.get("render_s_median"), 3)})
     out = Path(out or root)
     out.mkdir(parents=True, exist_ok=True)
     if rows:

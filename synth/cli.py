@@ -9,22 +9,42 @@ import sys
 from tqdm import tqdm
 
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.machine import SAFETY_FRACTION, ResourceError
 
-from .dataset import OutputDirError, RenderConfig, prepare, render_dataset
+from .dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render_dataset
 from .layouts import LAYOUTS
 from .scene import BUILTIN_SCENES
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (argparse names the flag in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (1 or more), got {value}")
+    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = RenderConfig()
     p.add_argument("--scene", default="default",
                    help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: default)")
-    p.add_argument("--out", required=True, help="output dataset directory")
-    p.add_argument("--res", type=int, default=d.res, help=f"image width = height in pixels (default {d.res})")
-    p.add_argument("--views", type=int, default=d.views, help=f"number of views, all splits (default {d.views})")
-    p.add_argument("--spp", type=int, default=d.spp, help=f"path-tracer samples per pixel (default {d.spp})")
+    p.add_argument("--out",
+                   help="output dataset directory (required unless --list-scenes); while it is written, PARENT/.NAME.lock names the writer "
+                        "and a second synth on it is refused")
+    p.add_argument("--res", type=positive_int, default=d.res,
+                   help=f"image width = height in pixels, 1 to {MAX_RES} (default {d.res})")
+    p.add_argument("--views", type=positive_int, default=d.views,
+                   help=f"number of views, all splits (default {d.views})")
+    p.add_argument("--spp", type=positive_int, default=d.spp, help=f"path-tracer samples per pixel (default {d.spp})")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the renders, rig and splits (default 0)")
-    p.add_argument("--max-depth", type=int, default=d.max_depth, help=f"maximum path length (default {d.max_depth})")
+    p.add_argument("--max-depth", type=positive_int, default=d.max_depth,
+                   help=f"maximum path length (default {d.max_depth})")
+    p.add_argument("--allow-large", action="store_true",
+                   help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}%% "
+                        "of the available memory (refused by default, before anything is rendered)")
     p.add_argument("--layout", choices=LAYOUTS, default=d.layout,
                    help="nerflab: the full dataset with truth (default); blender: the NeRF-synthetic layout "
                         "(transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); images: a bare "
@@ -39,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
         for name, fn in BUILTIN_SCENES.items():
             print(f"{name:12s} {(fn.__doc__ or '').strip()}")
         return 0
+    if not args.out:
+        print("nerflab synth: error: the following arguments are required: --out", file=sys.stderr)
+        return EXIT_USER_ERROR
     cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
                        layout=args.layout)
     try:
@@ -46,21 +69,24 @@ def run(args: argparse.Namespace) -> int:
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
-    bar = None if args.quiet else tqdm(total=cfg.views, desc=f"synth {prepared.scene.name}", unit="view")
+    bars: list = []  # the bar starts with the first view: a refusal before rendering prints none
 
     def progress(i: int, n: int) -> None:
-        if bar is not None:
-            bar.update(1)
+        if not args.quiet and not bars:
+            bars.append(tqdm(total=n, desc=f"synth {prepared.scene.name}", unit="view"))
+        if bars:
+            bars[0].update(1)
 
     try:
-        result = render_dataset(prepared, args.out, force=args.force, progress=progress)
+        result = render_dataset(prepared, args.out, force=args.force, progress=progress, allow_large=args.allow_large)
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
-        if isinstance(e, OutputDirError):
-            print("nerflab synth: --force replaces it", file=sys.stderr)
+        hint = _hint(e)
+        if hint:
+            print(f"nerflab synth: {hint}", file=sys.stderr)
         return EXIT_USER_ERROR
     finally:
-        if bar is not None:
+        for bar in bars:
             bar.close()
     s = result.splits
     if result.skipped:
@@ -70,6 +96,15 @@ def run(args: argparse.Namespace) -> int:
               f"{cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s ({result.seconds_per_view:.2f} s/view); "
               f"train/val/test = {len(s['train'])}/{len(s['val'])}/{len(s['test'])}")
     return 0
+
+
+def _hint(e: NerflabError) -> str | None:
+    """The flag that changes the outcome of a refusal, when there is one."""
+    if isinstance(e, OutputDirError):
+        return "--force replaces it"
+    if isinstance(e, ResourceError):
+        return "lower --res, or --allow-large renders anyway"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:

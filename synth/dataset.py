@@ -13,6 +13,10 @@ Output layout (``DIR``)::
 
 Depth is z-depth: the distance from the camera centre along the optical axis (not along the ray),
 in scene units, exactly at the pixel centre; background pixels hold 0.
+
+Before anything is written, :func:`render_dataset` checks the estimated memory of one view
+(:func:`render_memory_bytes`) against the machine's, and takes the directory lock of ``DIR``
+(``PARENT/.DIR.lock``): a second writer of the same directory is refused at once.
 """
 
 from __future__ import annotations
@@ -30,7 +34,15 @@ import numpy as np
 
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole
-from pipeline.core.fsutil import atomic_directory, fingerprint, package_versions, sha256_file, write_json_atomic
+from pipeline.core.fsutil import (
+    atomic_directory,
+    directory_lock,
+    fingerprint,
+    package_versions,
+    sha256_file,
+    write_json_atomic,
+)
+from pipeline.core.machine import check_memory
 
 from . import geometry
 from . import mitsuba_render as mr
@@ -42,6 +54,16 @@ from .textures import make_texture, sky_envmap
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1  # bump when the dataset layout changes
+# Dr.Jit indexes its arrays with 32-bit integers and the film holds an image as one array of
+# pixels x channels (RGBA + weight: 5); 8 channels of margin put the largest image at 23170^2.
+MAX_RES = int((2**32 // 8) ** 0.5)
+# Peak memory of one view beyond what the process holds before rendering, measured with
+# llvm_ad_rgb (Mitsuba 3.9, Dr.Jit 1.5) on the default scene, 1 view, res 64..4096 and 1..64 spp:
+# about 200 B per pixel (float64 ground-truth ray casts, the film, PNG/EXR encoding) plus about
+# 150 MiB (LLVM JIT, the scene), independent of spp (Mitsuba keeps per-sample state in registers
+# and splits more than 2^32 samples into passes). Rounded up to stay conservative:
+RENDER_BYTES_PER_PIXEL = 256
+RENDER_BYTES_FIXED = 512 * 2**20
 
 
 @dataclass(frozen=True)
@@ -56,6 +78,9 @@ class RenderConfig:
     def validate(self) -> None:
         if self.res <= 0:
             raise SceneError(f"res (image width = height) must be a positive number of pixels, got {self.res}")
+        if self.res > MAX_RES:
+            raise SceneError(f"res {self.res} makes images of {self.res ** 2} pixels; the renderer holds an image "
+                             f"in arrays indexed by 32-bit integers, which limits res to {MAX_RES}")
         if self.views <= 0:
             raise SceneError(f"views must be a positive number of cameras, got {self.views}")
         if self.spp <= 0:
@@ -198,15 +223,29 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
 
 
 class OutputDirError(SceneError):
-    """The output directory holds something that is not this dataset."""
+    """The output directory holds something that is not this dataset (replacing it is allowed with force)."""
+
+
+class OutputPathError(SceneError):
+    """The output path cannot become a dataset directory (it is a file); force does not change that."""
+
+
+def render_memory_bytes(config: RenderConfig) -> int:
+    """Estimated peak memory of rendering one view of ``config`` (see :data:`RENDER_BYTES_PER_PIXEL`)."""
+    return RENDER_BYTES_PER_PIXEL * config.res * config.res + RENDER_BYTES_FIXED
+
+
+def check_render_memory(config: RenderConfig, allow: bool = False) -> None:
+    """Refuse a resolution whose render would not fit in memory (:func:`~pipeline.core.machine.check_memory`)."""
+    check_memory(render_memory_bytes(config), f"rendering {config.res}x{config.res}", allow=allow)
 
 
 def check_output_dir(out_dir: Path, fingerprint_: str, force: bool) -> bool:
     """True when ``out_dir`` already holds this dataset; refuse to overwrite anything else."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputPathError(f"{out_dir}: exists and is not a directory; choose another output directory")
     if not force and is_up_to_date(out_dir, fingerprint_):
         return True
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputDirError(f"{out_dir}: exists and is not a directory; choose another output directory")
     if out_dir.exists() and any(out_dir.iterdir()) and not force:
         raise OutputDirError(f"{out_dir}: exists and holds something else (another scene/config or not a "
                              "dataset); replace it (force) or choose another output directory")
@@ -305,12 +344,28 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
 
 
 def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
-                   progress: Callable[[int, int], None] | None = None) -> SynthResult:
-    """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout)."""
+                   progress: Callable[[int, int], None] | None = None, allow_large: bool = False) -> SynthResult:
+    """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout).
+
+    Refuses, before writing anything, a render estimated not to fit in memory (unless
+    ``allow_large``; :class:`~pipeline.core.machine.ResourceError`), an ``out_dir`` another process
+    is writing (:class:`~pipeline.core.fsutil.LockedError`) and one that holds something else
+    (:class:`OutputDirError`, unless ``force``) or is a file (:class:`OutputPathError`).
+    """
     out_dir, p = Path(out_dir), prepared
-    if check_output_dir(out_dir, p.fingerprint, force):
+    skipped = SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
+    if check_output_dir(out_dir, p.fingerprint, force):  # nothing to render: no memory check, no lock
         log.info("%s is up to date (fingerprint %s)", out_dir, p.fingerprint)
-        return SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
+        return skipped
+    check_render_memory(p.config, allow=allow_large)
+    with directory_lock(out_dir, "synth dataset"):
+        if check_output_dir(out_dir, p.fingerprint, force):  # again: another writer may have finished meanwhile
+            return skipped
+        return _render_into(p, out_dir, progress)
+
+
+def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
+    """Render every view into a staging directory renamed onto ``out_dir`` (the caller holds its lock)."""
     t_start = time.perf_counter()
     with atomic_directory(out_dir) as tmp:
         work = tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"  # foreign: convert, then drop
@@ -344,7 +399,7 @@ def _frame_entry(name: str, pose: np.ndarray, index: int, splits: dict) -> dict:
 
 
 def synthesize(scene: str | SceneSpec, out_dir: str | Path, config: RenderConfig = RenderConfig(),
-               force: bool = False, progress=None) -> SynthResult:
+               force: bool = False, progress=None, allow_large: bool = False) -> SynthResult:
     """Prepare (validate) and render in one call."""
-    return render_dataset(prepare(scene, config), out_dir, force=force, progress=progress)
+    return render_dataset(prepare(scene, config), out_dir, force=force, progress=progress, allow_large=allow_large)
 

@@ -1,30 +1,168 @@
-"""Small file-system helpers shared by every stage: atomic writes, fingerprints, versions.
+"""Small file-system helpers shared by every stage: atomic writes, locks, fingerprints, versions.
 
 A stage writes its outputs into a temporary sibling directory and renames it into place at the
 end, so an interrupted run never leaves a directory that looks complete.
+
+Temporary names carry the writer's pid and a tag of its host, so the leftovers of a process that
+died (``kill -9``, out of memory, power loss) can be told from those of a live writer and are
+removed at the next write of the same target:
+
+    ``.NAME.tmp-PID-HOST-RAND/``   staging directory of :func:`atomic_directory`
+    ``.NAME.old-PID-HOST-RAND/``   the previous ``NAME`` while it is being swapped out
+    ``.NAME.PID-HOST.RAND.tmp``    temporary file of :func:`atomic_path`
+    ``.NAME.lock``                 lock file of :func:`directory_lock` (removed on release)
+
+``HOST`` is 8 hex digits of a hash of the host name: leftovers of another host (a shared file
+system) are never touched, since whether their pid lives cannot be told from here. Names without
+a pid (written before pids were added) are removed once nothing in them changed for
+:data:`STALE_UNOWNED_S` seconds (a day: far longer than any write we make takes).
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime
+import fcntl
 import hashlib
 import json
+import logging
+import math
 import os
 import platform
+import re
 import shutil
+import socket
+import sys
 import tempfile
+import time
 import uuid
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterator
+
+from .errors import NerflabError
+
+log = logging.getLogger(__name__)
+
+STALE_UNOWNED_S = 24 * 3600  # age after which a temporary name without a pid is taken for dead
+LOCK_SUFFIX = ".lock"
+
+
+class LockedError(NerflabError):
+    """Another process holds the lock of a directory (it is writing there now)."""
+
+
+class NotWritableError(NerflabError):
+    """A directory (or the place it would be made in) cannot be written by this process."""
+
+
+# --- who writes: pids, hosts and leftovers of dead processes -----------------------------------------------------
+
+
+def host_tag(host: str | None = None) -> str:
+    """8 hex digits naming a host in temporary names (``host`` default: this one)."""
+    return hashlib.sha256((host or socket.gethostname()).encode()).hexdigest()[:8]
+
+
+def pid_alive(pid: int) -> bool:
+    """True when a process ``pid`` exists on this host (also when it belongs to another user)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _owner_tag() -> str:
+    return f"{os.getpid()}-{host_tag()}"
+
+
+def _newest_mtime(path: Path) -> float:
+    """The latest modification time of ``path`` and everything below it."""
+    newest = path.lstat().st_mtime
+    if path.is_dir() and not path.is_symlink():
+        for root, dirs, files in os.walk(path):
+            for n in dirs + files:
+                with contextlib.suppress(OSError):
+                    newest = max(newest, os.lstat(os.path.join(root, n)).st_mtime)
+    return newest
+
+
+def is_dead_leftover(pid: int | None, tag: str | None, path: Path, now: float | None = None) -> bool:
+    """Whether a temporary ``path`` named with ``pid`` and host ``tag`` (None: an old name) is garbage.
+
+    Ours (this host) and its pid gone: yes. Another host's: no (its pid cannot be checked here).
+    No pid in the name: when nothing in it changed for :data:`STALE_UNOWNED_S` seconds.
+    """
+    if pid is not None:
+        return tag == host_tag() and not pid_alive(pid)
+    try:
+        return (now if now is not None else time.time()) - _newest_mtime(path) > STALE_UNOWNED_S
+    except OSError:
+        return False
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries of ``target`` left by dead writers (see the module docstring); the paths removed.
+
+    One is put back instead: a writer killed between its two renames in :func:`atomic_directory`
+    leaves no ``target`` but its previous version as ``.NAME.old-*``, which becomes ``target`` again.
+    """
+    target = Path(target)
+    n = re.escape(target.name)
+    patterns = (
+        re.compile(rf"^\.{n}\.(?P<kind>tmp|old)-(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})-)?[0-9a-f]{{8}}$"),  # dirs
+        re.compile(rf"^\.{n}\.(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})\.)?[a-z0-9_]{{8}}\.tmp$"),  # files
+    )
+    removed = []
+    try:
+        entries = list(os.scandir(target.parent))
+    except OSError:
+        return removed
+    now = time.time()
+    for e in entries:
+        m = next((m for p in patterns if (m := p.match(e.name))), None)
+        if m is None:
+            continue
+        pid = int(m["pid"]) if m["pid"] else None
+        path = Path(e.path)
+        if not is_dead_leftover(pid, m["tag"], path, now):
+            continue
+        if m.groupdict().get("kind") == "old" and not os.path.lexists(target):
+            os.replace(path, target)
+            log.warning("%s: its writer died while swapping it for a new version; the previous version "
+                        "(%s) is put back", target, path.name)
+            continue
+        _remove(path)
+        removed.append(path)
+    if removed:
+        log.info("%s: removed %d leftover(s) of writers that died: %s", target, len(removed),
+                 ", ".join(p.name for p in removed))
+    return removed
+
+
+# --- atomic writes -----------------------------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto ``path``.
 
-    The temporary name is unique per call (``.NAME.XXXXXXXX.tmp``), so two writers never share
-    one; on an exception it is removed and ``path`` keeps its old content; the file gets the
+    The temporary name is unique per call (``.NAME.PID-HOST.XXXXXXXX.tmp``), so two writers never
+    share one, and the leftovers of dead writers are removed first (:func:`remove_dead_leftovers`);
+    on an exception it is removed and ``path`` keeps its old content; the file gets the
     permissions a plain ``open`` would give (the umask's). Write it with any library that writes
     to exactly the path it is given (``torch.save(state, tmp)``; PIL with an explicit ``format=``,
     since the suffix is ``.tmp``; not ``np.save``, which appends ``.npy``)::
@@ -34,7 +172,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_dead_leftovers(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_owner_tag()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -58,8 +197,52 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename (never half-written)."""
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    """Write strict JSON to ``path`` through a temporary file and a rename (never half-written).
+
+    Non-finite floats become ``null`` (see :func:`finite_json`); when ``obj`` is a dict, the key
+    ``"non_finite"`` lists what they were (``["metrics.psnr: nan"]``), added to any list it holds.
+    """
+    clean, notes = finite_json(obj)
+    if notes and isinstance(clean, dict):
+        before = clean.get("non_finite")
+        clean["non_finite"] = (before if isinstance(before, list) else []) + notes
+    text = json.dumps(clean, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
+    write_text_atomic(path, text + "\n")
+
+
+def finite_json(obj: Any, where: str = "") -> tuple[Any, list[str]]:
+    """A copy of ``obj`` fit for strict JSON, and a note per non-finite float it replaced with None.
+
+    Dicts, lists, tuples and numpy arrays are walked (arrays and tuples become lists); numpy
+    scalars become Python ones; a NaN or infinite float becomes None with a note ``"PATH: VALUE"``,
+    PATH in dots and brackets (``views[3].psnr``; ``$`` for ``obj`` itself). Anything else is kept
+    as it is (``json.dumps`` decides about it).
+
+        >>> finite_json({"a": [1.0, float("nan")], "b": {"c": float("-inf")}})
+        ({'a': [1.0, None], 'b': {'c': None}}, ['a[1]: nan', 'b.c: -inf'])
+    """
+    import numpy as np
+
+    if isinstance(obj, dict):
+        out, notes = {}, []
+        for k, v in obj.items():
+            out[k], sub = finite_json(v, f"{where}.{k}" if where else str(k))
+            notes += sub
+        return out, notes
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    if isinstance(obj, (list, tuple)):
+        out, notes = [], []
+        for i, v in enumerate(obj):
+            item, sub = finite_json(v, f"{where}[{i}]")
+            out.append(item)
+            notes += sub
+        return out, notes
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None, [f"{where or '$'}: {obj}"]
+    return obj, []
 
 
 def _json_default(o: Any):
@@ -79,11 +262,15 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh temporary directory next to ``final``; on success it replaces ``final``.
 
     On an exception the temporary directory is removed and ``final`` is left untouched. An existing
-    ``final`` is swapped out only after the new one is complete.
+    ``final`` is swapped out only after the new one is complete. Staging directories of writers that
+    died are removed first (:func:`remove_dead_leftovers`). Two live writers of one ``final`` do not
+    see each other here (the last rename wins): hold :func:`directory_lock` around it to refuse the
+    second one.
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+    remove_dead_leftovers(final)
+    tmp = final.parent / f".{final.name}.tmp-{_owner_tag()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
         yield tmp
@@ -92,11 +279,145 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
         raise
     old = None
     if final.exists():
-        old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
+        old = final.parent / f".{final.name}.old-{_owner_tag()}-{uuid.uuid4().hex[:8]}"
         os.replace(final, old)
     os.replace(tmp, final)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+# --- directory locks ---------------------------------------------------------------------------------------------
+
+
+def lock_path(dir_path: str | os.PathLike) -> Path:
+    """The lock file of a directory: the sibling ``PARENT/.NAME.lock``.
+
+    A sibling rather than a file inside: the directory may not exist yet, and
+    :func:`atomic_directory` replaces it by a rename, which would carry a lock file inside away.
+    """
+    d = Path(dir_path)
+    return d.parent / f".{d.name}{LOCK_SUFFIX}"
+
+
+def lock_owner_record(what: str) -> dict:
+    """What a lock file holds: this process's pid, host, start time and command line."""
+    now = time.time()
+    return {"pid": os.getpid(), "host": socket.gethostname(),
+            "since": datetime.datetime.fromtimestamp(now).astimezone().isoformat(timespec="seconds"),
+            "since_unix": now, "command": list(sys.argv), "what": what}
+
+
+def describe_owner(record: dict | None) -> str:
+    """``pid 123 on host h since 2025-01-02T03:04:05+00:00 (python -m synth ...)`` of a lock record."""
+    if not record:
+        return "a process that has not written its name yet (it is starting)"
+    cmd = " ".join(map(str, record.get("command") or [])) or "?"
+    return f"pid {record.get('pid')} on host {record.get('host')} since {record.get('since')} ({cmd})"
+
+
+def _read_record(fd: int) -> dict | None:
+    try:
+        raw = os.pread(fd, 1 << 16, 0)
+        rec = json.loads(raw.decode()) if raw.strip() else None
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def _open_locked(path: Path, dir_path: Path, what: str) -> int:
+    """An fd of ``path`` holding its exclusive flock; the file at ``path`` is the one locked."""
+    for _ in range(100):
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:
+            raise NotWritableError(f"{dir_path}: cannot create its lock file {path} ({e.strerror}); "
+                                   "choose a directory this user can write to") from e
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_record(fd)
+            os.close(fd)
+            raise LockedError(f"{dir_path}: another process is writing this {what}: "
+                              f"{describe_owner(holder)}; wait for it to finish or stop it, "
+                              "or choose another directory") from None
+        try:
+            here, ours = os.stat(path), os.fstat(fd)
+            same = (here.st_dev, here.st_ino) == (ours.st_dev, ours.st_ino)
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)  # the holder released and removed the file between our open and our flock: again
+    raise LockedError(f"{dir_path}: its lock file {path} keeps being replaced; another process is "
+                      f"taking this {what} over and over")
+
+
+def _note_takeover(previous: dict | None, dir_path: Path) -> None:
+    if not previous or previous.get("pid") == os.getpid():
+        return
+    same_host = previous.get("host") == socket.gethostname()
+    if same_host and isinstance(previous.get("pid"), int) and not pid_alive(previous["pid"]):
+        log.warning("%s: lock of %s was left by a process that is gone; taken over", dir_path,
+                    describe_owner(previous))
+    else:  # another host's, or its pid now names another process: the flock says it is free
+        log.warning("%s: lock file of %s was left behind (its flock is free); taken over", dir_path,
+                    describe_owner(previous))
+
+
+def make_parent_dir(dir_path: str | os.PathLike) -> Path:
+    """Make the parent directory of ``dir_path`` (and its parents); it, or a :class:`NotWritableError`.
+
+    The message names what is in the way: a file where a directory should be, or a directory this
+    user cannot write to.
+    """
+    parent = Path(dir_path).parent
+    existing = next((a for a in (parent, *parent.parents) if a.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise NotWritableError(f"{dir_path}: cannot be made, {existing} is a file, not a directory; "
+                               "choose another place")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise NotWritableError(f"{dir_path}: cannot create {parent} ({e.strerror}); "
+                               "choose a directory this user can write to") from e
+    return parent
+
+
+@contextlib.contextmanager
+def directory_lock(dir_path: str | os.PathLike, what: str = "directory") -> Iterator[Path]:
+    """Hold an exclusive lock on ``dir_path`` for the block; a second holder is refused at once.
+
+    The lock is ``fcntl.flock(LOCK_EX | LOCK_NB)`` on :func:`lock_path` (``PARENT/.NAME.lock``,
+    parents made as needed), which holds JSON of the owner (:func:`lock_owner_record`) and is
+    removed on release. The kernel drops a flock when its process dies, however it dies, so the
+    file of a killed owner is simply taken over (and a line logged). It is an advisory lock: it
+    binds only writers that take it; within one process a second ``directory_lock`` of the same
+    directory is refused too. (On NFS, Linux maps flock onto POSIX byte-range locks.)
+
+    Args:
+        dir_path: the directory to be written (it need not exist).
+        what: what is written there, for the message (``"synth dataset"``).
+
+    Yields:
+        The lock file's path.
+
+    Raises:
+        LockedError: another process holds it; the message names the directory and the holder.
+        NotWritableError: the lock file cannot be made (parent not writable, a file in the way).
+    """
+    dir_path = Path(dir_path)
+    path = lock_path(dir_path)
+    make_parent_dir(dir_path)
+    fd = _open_locked(path, dir_path, what)
+    try:
+        _note_takeover(_read_record(fd), dir_path)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(lock_owner_record(what)) + "\n").encode(), 0)
+        yield path
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()  # while still holding the flock: a waiter that opened it retries (see _open_locked)
+        os.close(fd)
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
