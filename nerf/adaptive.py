@@ -98,6 +98,7 @@ def bounds_reason(data: SceneData, padding: float) -> str:
              "sfm_points": "box around the SfM sparse points (pose stage)",
              "frustum": "the cameras' common frustum",
              "checkpoint": "the resumed checkpoint's box",
+             "refit": "refitted to the object the fast field found (nerf.refit)",
              "cameras": "the cube near/far allow around the cameras"}.get(data.box_source, data.box_source)
     detail = f": {data.box_reason}" if data.box_reason else ""
     return f"{where}{detail}; padded by {padding:.0%}; near/far per ray from it"

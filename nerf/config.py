@@ -65,6 +65,9 @@ class HashGridFieldConfig:
     finest_resolution: int = 1024  # N_max, finest level (the adaptive rule derives it from the pixel footprint)
     hidden_width: int = 64  # width of the tiny density and colour MLPs
     sh_degree: int = 4  # spherical-harmonics degree of the view direction (colour MLP input)
+    dir_warmup_steps: int = 0  # the direction's SH bands fade in over this many steps (coarse to fine, band 0
+    # first): the colour starts view-independent, so the geometry settles before the direction can explain
+    # its errors (0: every band from the start)
     color_model: Literal["joint", "residual"] = "joint"  # joint: one colour MLP of [features, SH(d)];
     # residual: a view-independent colour plus a view-dependent residual whose last layer starts at zero,
     # so the field starts Lambertian and uses the direction only where it lowers the loss (nerf.fast)
@@ -92,6 +95,8 @@ class SamplingConfig:
     early_stop_eps: float = 1e-4  # hash-grid model: drop samples behind transmittance below this
     early_stop_in_training: bool = False  # hash-grid model: True also runs the density-only pre-pass of early
     # termination while training (it adds a pass over the samples); rendering always terminates early
+    box_refit: bool = False  # hash-grid model: once the occupancy grid settles, shrink a box that did not come
+    # from an aabb to the object the field found and restart the model there, once (nerf.refit)
 
 
 @dataclass(frozen=True)
@@ -144,6 +149,8 @@ _HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, 
 
 # Seconds per step and PSNR after a time budget belong to the README and to the output of
 # ``make tradeoff`` / ``make bench-nerf``, not here: they depend on the machine.
+DIR_WARMUP = 1000  # steps over which the hash-grid presets fade the view direction in (nerf.encodings.sh_band_window)
+
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
     # 64 coarse + 128 fine samples, 4096 rays per batch in the paper (1024 here by default).
@@ -161,8 +168,8 @@ PRESETS: dict[str, RunConfig] = {
         preset="fast",
         adaptive=True,
         field=HashGridFieldConfig(levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
-                                  finest_resolution=512, hidden_width=32, sh_degree=3),
-        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64),
+                                  finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP),
+        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True),
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
     ),
@@ -172,8 +179,8 @@ PRESETS: dict[str, RunConfig] = {
         preset="balanced",
         adaptive=True,
         field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
-                                  finest_resolution=1024, hidden_width=64, sh_degree=4),
-        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128),
+                                  finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP),
+        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True),
         train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),
     ),

@@ -109,3 +109,16 @@ def sh_encode(d: Tensor, degree: int) -> Tensor:
                 0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
                 0.59004358992664352 * x * (-xx + 3.0 * yy)]
     return torch.stack(out, -1)
+
+
+def sh_band_window(degree: int, progress: float) -> Tensor:
+    """``[degree^2]`` weights of the SH coefficients for a coarse-to-fine warm-up of the direction.
+
+    Band 0 (the constant) always has weight 1; band ``l >= 1`` has ``clip(a - (l - 1), 0, 1)`` with
+    ``a = (degree - 1) * progress``: at ``progress = 0`` the colour cannot depend on the direction,
+    the bands then fade in one after the other, and at ``progress = 1`` every band is whole (the
+    windowed encoding of Park et al., Nerfies 2021, applied to SH bands).
+    """
+    a = (degree - 1) * min(max(progress, 0.0), 1.0)
+    w = [1.0] + [min(max(a - (l - 1), 0.0), 1.0) for l in range(1, degree) for _ in range(2 * l + 1)]
+    return torch.tensor(w)

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import HashGridFieldConfig, SamplingConfig
-from .encodings import HashGrid, sh_encode
+from .encodings import HashGrid, sh_band_window, sh_encode
 from .fields import FieldOutput
 from .renderer import (
     RayBatch,
@@ -73,6 +73,22 @@ class FastField(nn.Module):
             nn.init.zeros_(self.residual_net[-1].weight)
             nn.init.zeros_(self.residual_net[-1].bias)
 
+        if cfg.dir_warmup_steps > 0:  # the SH bands' weights, saved with the weights (rendering uses the last)
+            self.register_buffer("sh_window", sh_band_window(cfg.sh_degree, 0.0))
+        else:
+            self.sh_window = None
+
+    def set_warmup_step(self, step: int) -> None:
+        """Fade the direction's SH bands in (``HashGridFieldConfig.dir_warmup_steps``)."""
+        if self.sh_window is not None:
+            self.sh_window.copy_(sh_band_window(self.cfg.sh_degree, step / self.cfg.dir_warmup_steps))
+
+    def _sh(self, d: Tensor, dtype: torch.dtype) -> Tensor:
+        sh = sh_encode(d, self.cfg.sh_degree)
+        if self.sh_window is not None:
+            sh = sh * self.sh_window
+        return sh.to(dtype)
+
     def _trunk(self, x: Tensor) -> Tensor:
         return self.density_net(self.grid(x) if self.grid is not None else x)
 
@@ -85,10 +101,9 @@ class FastField(nn.Module):
         sigma = trunc_exp(h[:, :1].float())
         geo = h[:, 1:]
         if self.residual_net is not None:
-            sh = sh_encode(d, self.cfg.sh_degree).to(geo.dtype)
-            logits = self.color_net(geo) + self.residual_net(torch.cat([geo, sh], -1))
+            logits = self.color_net(geo) + self.residual_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
         elif self.cfg.view_dependence:
-            logits = self.color_net(torch.cat([geo, sh_encode(d, self.cfg.sh_degree).to(geo.dtype)], -1))
+            logits = self.color_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
         else:
             logits = self.color_net(geo)
         return FieldOutput(torch.sigmoid(logits.float()), sigma)
@@ -298,6 +313,7 @@ class FastModel(nn.Module):
     def before_step(self, step: int, generator: torch.Generator | None) -> None:
         """Occupancy-grid maintenance, called by the trainer before each step."""
         s = self.sampling
+        self.field.set_warmup_step(step)
         # hierarchical = False (the ablation's "no proposal sampling"): the grid stays all-occupied.
         if s.hierarchical and s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
             self.grid.update(self.field.density, generator)

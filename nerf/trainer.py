@@ -30,6 +30,7 @@ from pipeline.core.machine import machine_info
 from pipeline.core.metrics import psnr_from_mse
 
 from . import config as C
+from . import refit as R
 from . import rundir
 from .adaptive import Decision, decide, decisions_to_json
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
@@ -168,24 +169,41 @@ class Run:
     val_views: Views  # the validation split (the training split when there is none)
     meta: dict  # meta.json as written
     pending_times: list[float] = field(default_factory=list)  # training times still to checkpoint at
+    base_cfg: C.RunConfig | None = None  # the config before the adaptive rules (re-decided after a box refit)
+    refit: R.RefitState = R.RefitState()  # the occupancy history that decides the one box refit
 
 
 def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
     return make_model(cfg, data.box, data.background)
 
 
-def _adapt(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[dict]]:
-    """The adaptive rules applied to ``cfg`` (when it asks for them) and the decisions as JSON."""
+def _adapt(cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()) -> tuple[C.RunConfig, list[dict]]:
+    """The adaptive rules applied to ``cfg`` (when it asks for them) and the decisions as JSON.
+
+    ``earlier``: the decisions this run took before (meta.json of a resumed run, the decisions before
+    a box refit); a view dependence the probe measured then is kept, not measured again.
+    """
     if not cfg.adaptive:
         return cfg, []
     cfg, dec = decide(cfg, data)
-    dec = [_settle_view_dependence(cfg, data, d) if d.name == "view_dependence" and d.value is None else d
-           for d in dec]
+    measured = next((d for d in earlier if d.get("name") == "view_dependence" and isinstance(d.get("value"), bool)),
+                    None)
+    dec = [_undecided_view_dependence(cfg, data, d, measured) if d.name == "view_dependence" and d.value is None
+           else d for d in dec]
     vd = next(d.value for d in dec if d.name == "view_dependence")
     cfg = C.replace(cfg, field={"view_dependence": bool(vd)})
     for d in dec:
         log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
     return cfg, decisions_to_json(dec)
+
+
+def _undecided_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision,
+                               measured: dict | None) -> Decision:
+    if measured is not None:
+        reason = measured["reason"]
+        return Decision("view_dependence", measured["value"],
+                        reason if reason.startswith("measured earlier") else f"measured earlier in this run: {reason}")
+    return _settle_view_dependence(cfg, data, undecided)
 
 
 PROBE_STEPS = 100  # steps of each probe fit
@@ -228,7 +246,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     t = cfg.train
     scores = []
     for vd in (True, False):
-        probe_cfg = C.replace(cfg, field={"view_dependence": vd})
+        probe_cfg = C.replace(cfg, field={"view_dependence": vd, "dir_warmup_steps": 0})  # the whole direction
         torch.manual_seed(seed)
         model = make_model(probe_cfg, data.box, data.background)
         opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
@@ -313,9 +331,15 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    base_cfg, refit, earlier = cfg, R.RefitState(), []
     if resume and (ck := rundir.latest_checkpoint(run_dir)) is not None:
-        data = with_checkpoint_box(data, rundir.load_checkpoint(ck)["scene"])
-    cfg, decisions = _adapt(cfg, data)
+        state = rundir.load_checkpoint(ck)
+        data = with_checkpoint_box(data, state["scene"])
+        refit = R.RefitState.from_json(state.get("refit"))
+        with contextlib.suppress(RunDirError):
+            earlier = rundir.read_meta(run_dir).get("decisions", [])
+    cfg, decisions = _adapt(cfg, data, earlier)
+    decisions += [d for d in earlier if d.get("name") == "box_refit"]
     t = cfg.train
     precision, why = resolve_precision(t.precision, device)
     torch.manual_seed(t.seed)
@@ -337,7 +361,7 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
     return Run(cfg=cfg, run_dir=run_dir, data=data, model=model, opt=opt, gen=gen, device=device,
                autocast=autocast_factory(precision, device), step=step, rays=rays,
                val_views=val if val is not None and len(val) else data.splits["train"], meta=meta,
-               pending_times=sorted(x for x in t.ckpt_at_seconds if x > before),
+               pending_times=sorted(x for x in t.ckpt_at_seconds if x > before), base_cfg=base_cfg, refit=refit,
                clock=TrainClock(before))  # last: setting up is not training time
 
 
@@ -358,6 +382,94 @@ def advance(run: Run) -> StepResult:
     return res
 
 
+REFIT_VIEW_SIDE = 48  # training views are rendered at most this many pixels per side to find the surfaces
+NO_REFIT = {"aabb": "the dataset's aabb is trusted", "checkpoint": "the run keeps the box it was trained in",
+            "refit": "the box was refitted already"}
+
+
+def maybe_refit(run: Run) -> None:
+    """After an occupancy update: once the occupied fraction settles, shrink the box to the object and
+    restart the model there with capacity re-decided for the new box -- once per run (nerf.refit)."""
+    grid = getattr(run.model, "grid", None)
+    if run.refit.done or not run.cfg.sampling.box_refit or grid is None or int(grid.updates) <= len(run.refit.history):
+        return
+    history = run.refit.history + (grid.occupied_fraction(),)
+    why_not = NO_REFIT.get(run.data.box_source)
+    if run.cfg.data.background == "learned":
+        why_not = "the environment is visible (learned background): the box also holds what the field paints of it"
+    if why_not:
+        run.refit = R.RefitState(history, True)
+        _record_refit(run, None, f"no refit: {why_not}", 0.0)
+        return
+    if not R.settled(history):
+        run.refit = R.RefitState(history, False)
+        return
+    t0 = time.perf_counter()
+    new, why = refit_box(run)
+    run.refit = R.RefitState(history, True)
+    seconds = time.perf_counter() - t0
+    old = run.data.box
+    reason = (f"at step {run.step} (occupied fraction {history[-1]:.1%} after {len(history)} updates): {why}; "
+              f"box side {R.side(old.lo, old.hi):.3g}" + (f" -> {R.side(new.lo, new.hi):.3g}" if new else " kept")
+              + f" ({seconds:.1f} s)")
+    if new is None:
+        _record_refit(run, None, reason, seconds)
+        return
+    run.data = dataclasses.replace(run.data, box=new, box_source="refit", box_reason=reason)
+    run.cfg, decisions = _adapt(run.base_cfg, run.data, run.meta.get("decisions", []))
+    torch.manual_seed(run.cfg.train.seed + 1)
+    run.model = build_model(run.cfg, run.data).to(run.device)
+    run.model.train()
+    t = run.cfg.train
+    run.opt = torch.optim.Adam(run.model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    rundir.write_config(run.run_dir, run.cfg)
+    earlier_refits = [d for d in run.meta.get("decisions", []) if d.get("name") == "box_refit"]
+    run.meta = {**run.meta, "decisions": decisions + earlier_refits, "box": {"lo": new.lo, "hi": new.hi},
+                "n_params": sum(p.numel() for p in run.model.parameters())}
+    _record_refit(run, new, reason, seconds, before=old)
+
+
+def refit_box(run: Run) -> tuple[SceneBox | None, str]:
+    """The refitted box of ``run`` (or ``None``) and what was measured (see :mod:`nerf.refit`)."""
+    grid, box, padding = run.model.grid, run.data.box, run.cfg.data.box_padding
+    centres, rho = R.grid_cell_centres(grid.res, box.centre.numpy(), box.scale)
+    half = box.scale / grid.res
+    in_box = R.cells_in_box(centres, half, box.lo, box.hi)
+    occupied = grid.occupied.cpu().numpy()
+    views = training_surfaces(run)
+    kept = R.kept_cells(occupied, centres, rho, in_box, views)
+    found = R.refitted_box(kept, centres, half, box.lo, box.hi, padding)
+    what = (f"{int(kept.sum())} of {int((occupied & in_box).sum())} occupied cells are not seen empty by "
+            f"{len(views)} training views")
+    return (None if found is None else SceneBox(*found)), what
+
+
+def training_surfaces(run: Run, max_side: int = REFIT_VIEW_SIDE) -> list[tuple[np.ndarray, Pinhole, np.ndarray]]:
+    """Per training view ``(pose, small camera, [h, w] surface depth)`` rendered at most ``max_side`` px."""
+    views, t = run.data.splits["train"], run.cfg.train
+    out = []
+    run.model.eval()
+    with torch.no_grad():
+        for i in range(len(views)):
+            _, cam, pose = _small_view(views, i, max_side)
+            r = render_view(run.model, pose, cam, t.chunk_rays, run.autocast)
+            out.append((pose, cam, R.surface_depth(r["depth"].numpy(), r["opacity"].numpy())))
+    run.model.train()
+    return out
+
+
+def _record_refit(run: Run, new: SceneBox | None, reason: str, seconds: float, before: SceneBox | None = None) -> None:
+    """The refit (or why there was none) as a decision in meta.json and the log."""
+    old = before or run.data.box
+    entry = {"name": "box_refit", "value": new is not None, "reason": reason, "step": run.step,
+             "seconds": round(seconds, 3), "before": {"lo": list(old.lo), "hi": list(old.hi)}}
+    if new is not None:
+        entry["after"] = {"lo": list(new.lo), "hi": list(new.hi)}
+    run.meta = {**run.meta, "decisions": [*run.meta.get("decisions", []), entry]}
+    rundir.write_meta(run.run_dir, run.meta)
+    log.info("decision: box_refit = %s (%s)", new is not None, reason)
+
+
 def validate(run: Run) -> float:
     """PSNR of the first validation view (not training time); logged to metrics.jsonl."""
     t = run.cfg.train
@@ -376,6 +488,7 @@ def save_checkpoint(run: Run, name: str) -> None:
              "generator": run.gen.get_state(), "torch_rng": torch.get_rng_state(),
              "data_fingerprint": run.data.fingerprint, "config": C.to_dict(run.cfg),
              "scene": {"box_lo": list(box.lo), "box_hi": list(box.hi), "background": list(run.data.background)},
+             "refit": run.refit.to_json(),
              "elapsed_s": run.clock()}
     rundir.write_checkpoint(rundir.checkpoint_dir(run.run_dir) / name, state)
 
@@ -419,6 +532,7 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
     run.model.train()
     while run.step < t.iters and (deadline is None or run.clock() < deadline):
         last = advance(run)
+        maybe_refit(run)
         rate.add(t.batch_rays)
         if run.step % t.log_every == 0 or run.step == t.iters:
             rundir.append_metrics(run.run_dir, {"step": run.step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,

@@ -40,14 +40,17 @@ def test_round_trip_writes_only_the_kinds_keys():
 def test_old_flat_field_tables_still_load(legacy, preset):
     d = C.to_dict(C.get_preset(preset))
     d["field"] = dict(legacy)
-    assert C.from_dict(json.loads(json.dumps(d))) == C.get_preset(preset)
+    expected = C.get_preset(preset)
+    if preset == "fast":  # runs written before the direction warm-up trained without one, and load so
+        expected = C.replace(expected, field={"dir_warmup_steps": 0})
+    assert C.from_dict(json.loads(json.dumps(d))) == expected
 
 
 def test_old_flat_field_table_drops_the_other_kinds_keys_whatever_their_values():
     # An old hash-grid run started with --pos-freqs 5 (which the hash grid never read).
     d = C.to_dict(C.get_preset("fast"))
     d["field"] = dict(LEGACY_FAST_FIELD, pos_freqs=5, width=64)
-    assert C.from_dict(d).field == C.get_preset("fast").field
+    assert C.from_dict(d).field == C.replace(C.get_preset("fast"), field={"dir_warmup_steps": 0}).field
 
 
 @pytest.mark.parametrize("field,match", [

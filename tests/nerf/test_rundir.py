@@ -20,7 +20,7 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
     """A run directory as the trainer wrote it before the split: flat field table, meta, final.pt."""
     cfg = C.replace(C.get_preset(preset), field=field_changes)
     d = C.to_dict(cfg)
-    d["field"] = {**legacy_field, **field_changes}
+    d["field"] = {**legacy_field, **{k: v for k, v in field_changes.items() if k in legacy_field}}
     path.mkdir()
     (path / "config.json").write_text(json.dumps(d))
     (path / "meta.json").write_text(json.dumps({"stage": "train", "run_format": 1, "complete": True}))
@@ -34,7 +34,8 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
 
 
 @pytest.mark.parametrize("preset,legacy,changes", [
-    ("fast", LEGACY_FAST_FIELD, {"levels": 2, "log2_table_size": 10, "hidden_width": 8}),
+    # old runs had no direction warm-up (a key they lack reads as its default, 0)
+    ("fast", LEGACY_FAST_FIELD, {"levels": 2, "log2_table_size": 10, "hidden_width": 8, "dir_warmup_steps": 0}),
     ("paper-small", LEGACY_PAPER_SMALL_FIELD, {"depth": 2, "width": 16, "skips": (1,), "color_width": 8}),
 ])
 def test_old_run_directories_still_load(tmp_path, preset, legacy, changes):

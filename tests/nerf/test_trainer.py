@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from nerf import adaptive as adaptive_mod
 from nerf import config as C
 from nerf import trainer as trainer_mod
 from nerf.data import load_dataset, ray_pool
@@ -224,3 +225,57 @@ def test_probe_scores_both_fits_on_the_same_held_out_pixels(default_tiny, monkey
     a = trainer_mod.probe_view_dependence(PROBE_FAST, data)
     b = trainer_mod.probe_view_dependence(PROBE_FAST, data)
     assert a == b and all(np.isfinite(a))  # deterministic, finite
+
+
+REFIT_FAST = C.replace(C.get_preset("fast"), field={"levels": 6, "log2_table_size": 14, "hidden_width": 16,
+                                                    "dir_warmup_steps": 0},
+                       sampling={"march_steps": 128, "occupancy_resolution": 32, "occupancy_update_every": 4,
+                                 "occupancy_warmup": 4},
+                       data={"background": "white"},
+                       train={"iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
+
+
+def _loose_box(monkeypatch, pad: float):
+    """The loader gives the true box padded by ``pad`` on each side, as if from the cameras' frustum."""
+    real = trainer_mod.load_dataset
+
+    def loose(*a, **k):
+        d = real(*a, **k)
+        return dataclasses.replace(d, box=d.box.padded(pad), box_source="frustum", box_reason="test: loose")
+
+    monkeypatch.setattr(trainer_mod, "load_dataset", loose)
+
+
+@pytest.mark.slow  # two short fast-field trainings and a resume: make test-slow
+def test_loose_box_is_refitted_once_around_the_object_and_resumes_there(default_tiny, tmp_path, monkeypatch):
+    _loose_box(monkeypatch, 1.0)  # 3x the true side
+    truth = json.loads((default_tiny / "transforms.json").read_text())["aabb"]
+    full, resumed, _ = kill_and_resume(REFIT_FAST, default_tiny, tmp_path, kill_step=130,
+                                       expect_checkpoint="step_0000120.pt")
+    for name in ("full", "resumed"):
+        meta = json.loads((tmp_path / name / "meta.json").read_text())
+        refits = [d for d in meta["decisions"] if d["name"] == "box_refit"]
+        assert len(refits) == 1 and refits[0]["value"], refits  # once, and kept across the resume
+        before, after = refits[0]["before"], refits[0]["after"]
+        assert np.all(np.array(after["lo"]) <= truth[0]) and np.all(np.array(after["hi"]) >= truth[1])
+        assert np.ptp(np.array([after["lo"], after["hi"]]), 0).max() < 0.7 * np.ptp(
+            np.array([before["lo"], before["hi"]]), 0).max()
+        assert meta["box"] == after
+        bounds = next(d for d in meta["decisions"] if d["name"] == "bounds")
+        assert bounds["value"]["source"] in ("refit", "checkpoint")
+    ck = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)
+    assert [ck["scene"]["box_lo"], ck["scene"]["box_hi"]] == [after["lo"], after["hi"]]
+
+
+def test_no_refit_of_an_aabb_or_a_visible_environment(default_tiny, tmp_path, monkeypatch):
+    cfg = C.replace(REFIT_FAST, train={"iters": 8})
+    train(cfg, default_tiny, tmp_path / "aabb")
+    meta = json.loads((tmp_path / "aabb" / "meta.json").read_text())
+    refit = next(d for d in meta["decisions"] if d["name"] == "box_refit")
+    assert not refit["value"] and "aabb is trusted" in refit["reason"]
+    _loose_box(monkeypatch, 1.0)
+    monkeypatch.setattr(adaptive_mod, "background", lambda data: ("learned", "test: the environment is visible"))
+    train(cfg, default_tiny, tmp_path / "env")
+    meta = json.loads((tmp_path / "env" / "meta.json").read_text())
+    refit = next(d for d in meta["decisions"] if d["name"] == "box_refit")
+    assert not refit["value"] and "environment is visible" in refit["reason"]
