@@ -13,16 +13,40 @@ from .render import render_run
 from .rundir import RunExistsError
 from .trainer import train
 
+DOWNSCALES = (1, 2, 4, 8)  # the factors nerf.config.DataConfig documents
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (argparse names the flag in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (1 or more), got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number (more than 0), got {text}")
+    return value
+
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data_dir", help="dataset directory (nerflab synth, Blender NeRF-synthetic or nerfstudio layout)")
     p.add_argument("--out", required=True, help="run directory (config, checkpoints, metrics)")
     p.add_argument("--preset", default="paper", choices=sorted(C.PRESETS), help="model preset (default: paper)")
-    p.add_argument("--iters", type=int, help="optimisation steps (default: the preset's)")
-    p.add_argument("--minutes", type=float, help="stop after this many minutes of training")
-    p.add_argument("--downscale", type=int, help="downscale images by 2, 4 or 8")
+    p.add_argument("--iters", type=positive_int, help="optimisation steps, 1 or more (default: the preset's)")
+    p.add_argument("--minutes", type=positive_float, help="stop after this many minutes of training (more than 0)")
+    p.add_argument("--downscale", type=int, choices=DOWNSCALES, help="downscale images by 1 (none), 2, 4 or 8")
     p.add_argument("--seed", type=int, help="seed of initialisation, ray batches and jitter")
-    p.add_argument("--batch-rays", type=int, help="rays per step")
+    p.add_argument("--batch-rays", type=positive_int, help="rays per step (1 or more)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     p.add_argument("--threads", type=int, help="torch CPU threads")
@@ -102,9 +126,9 @@ def add_render_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--split", default="test", choices=["train", "val", "test"], help="dataset views to render")
     g.add_argument("--path", choices=["spiral"], help="render a camera path instead of dataset views")
-    p.add_argument("--frames", type=int, default=40, help="frames on the path (default 40)")
+    p.add_argument("--frames", type=positive_int, default=40, help="frames on the path (default 40)")
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
-    p.add_argument("--limit", type=int, help="render only the first N views")
+    p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
     p.add_argument("-q", "--quiet", action="store_true")
 
 

@@ -348,11 +348,10 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     layout, meta, frames = _frames_by_split(root)
     if not frames.get("train"):
         raise DatasetError(f"{root}: the dataset has no training views")
-    if cfg.n_train_images is not None:
-        if not 0 < cfg.n_train_images <= len(frames["train"]):
-            raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
-                               f"{len(frames['train'])} training views")
-        frames = {**frames, "train": frames["train"][: cfg.n_train_images]}
+    if cfg.n_train_images is not None and not 0 < cfg.n_train_images <= len(frames["train"]):
+        raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
+                           f"{len(frames['train'])} training views")
+    frames = {**frames, "train": _used_training_frames(frames, cfg)}
     h = _dataset_files_hash(root)
     premult, alpha_of = {}, {}
     for s in splits:
@@ -366,6 +365,51 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     choice = scene_box(meta, ds_meta, layout, box_views, cfg.box_padding)
     return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
                      cfg.downscale, choice.source, choice.reason)
+
+
+def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> list[dict]:
+    """The training frames a run of ``cfg`` uses: the first ``n_train_images`` (all of them without it)."""
+    train = frames.get("train", [])
+    return train if cfg.n_train_images is None else train[: cfg.n_train_images]
+
+
+class DatasetIdentity(NamedTuple):
+    """What tells datasets apart, read without decoding the images (eval's lineage check)."""
+
+    fingerprint: str  # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
+    train_names: list[str]  # file_path of the training frames a run of cfg uses
+    image_size: tuple[int, int]  # (w, h) of the first training image at cfg.downscale
+    meta: dict  # the dataset's meta.json ({} when it has none)
+
+
+def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
+    """The :class:`DatasetIdentity` of a dataset directory as a run of ``cfg`` would read it.
+
+    The fingerprint is the one a training run records (meta.json ``data_fingerprint``): the layout's
+    JSON files and the bytes of the training (after ``n_train_images``) and validation images, hashed
+    exactly as :func:`load_dataset` does, from the files alone. Only the first training image is
+    decoded (for its size).
+    """
+    root = Path(root)
+    _, meta, frames = _frames_by_split(root)
+    train = _used_training_frames(frames, cfg)
+    if not train:
+        raise DatasetError(f"{root}: the dataset has no training views")
+    h = _dataset_files_hash(root)
+    labels = _frame_labels(root, meta, "train", train) + _frame_labels(root, meta, "val", frames.get("val", []))
+    for f, where in zip(train + frames.get("val", []), labels):
+        if "file_path" not in f:
+            raise DatasetError(f"{where}: the frame lacks file_path")
+        path = _image_path(root, f["file_path"])
+        try:
+            h.update(path.read_bytes())
+        except OSError as e:
+            raise DatasetError(f"{path}: cannot read: {e.strerror}") from e
+    first = _read_image(_image_path(root, train[0]["file_path"]))
+    k = cfg.downscale
+    ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
+    size = (first.shape[1] // k, first.shape[0] // k)
+    return DatasetIdentity(h.hexdigest()[:16], [f["file_path"] for f in train], size, ds_meta)
 
 
 def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -7,6 +7,10 @@ Output (``OUT``)::
     r_000_depth.npy  float32 [h, w] z-depth along the optical axis (world units)
     r_000_opacity.png accumulated opacity
     render.json      cameras, timings, what was rendered
+
+``OUT`` is written through a staging directory renamed into place, under
+:func:`~pipeline.core.fsutil.directory_lock` (a second render into the same ``OUT`` is refused at once,
+naming the holder); an ``OUT`` that is a file is refused before anything is read.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 
 from pipeline.core import imageio
 from pipeline.core.conventions import look_at_opengl, z_from_ray_t
-from pipeline.core.fsutil import atomic_directory, write_json_atomic
+from pipeline.core.fsutil import atomic_directory, directory_lock, refuse_non_directory, write_json_atomic
 
 from .data import DatasetError, load_dataset
 from .precision import autocast_factory, resolve_precision
@@ -47,7 +51,16 @@ def spiral_poses(poses: np.ndarray, centre: np.ndarray, n: int, turns: float = 1
 def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", path: str | None = None,
                n_frames: int = 40, data_dir: str | Path | None = None, limit: int | None = None,
                progress: Callable[[int, int], None] | None = None) -> dict:
-    """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically."""
+    """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically, holding
+    its lock (see the module docstring)."""
+    out_dir = refuse_non_directory(out_dir)
+    with directory_lock(out_dir, "render output"):
+        return _render_locked(run_dir, out_dir, split, path, n_frames, data_dir, limit, progress)
+
+
+def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | None, n_frames: int,
+                   data_dir: str | Path | None, limit: int | None, progress: Callable[[int, int], None] | None) -> dict:
+    """:func:`render_run` once the lock of ``out_dir`` is held."""
     cfg, model, ckpt, meta = load_run(run_dir)
     device = model.background.device
     precision, _ = resolve_precision(cfg.train.precision, device)

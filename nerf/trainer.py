@@ -7,6 +7,18 @@ decisions are :mod:`nerf.precision`'s.
 Resuming restores the weights, the Adam state, the step (hence the learning-rate schedule) and the
 state of the random generator that draws ray batches and stratified jitter, so a run that is
 killed and resumed ends bit for bit where an uninterrupted run ends (CPU, same thread count).
+
+One writer per run directory: :func:`train` holds :func:`~pipeline.core.fsutil.directory_lock` on it
+from before it reads anything until the final checkpoint and meta.json are written, so a second
+``train`` of the same directory is refused at once, naming the holder.
+
+What a run that cannot train leaves behind: a config whose settings make an empty run (``iters < 1``,
+``minutes <= 0``, ``batch_rays < 1``) is refused before anything is written (:func:`check_train_config`),
+and a run that ends after 0 steps (a time budget shorter than one step) is an :class:`EmptyRunError`,
+never ``complete: true``. A new run that fails before its first checkpoint removes the run files it
+created (:func:`nerf.rundir.remove_unfinished`): without a checkpoint there is nothing to render,
+evaluate or resume, so its config.json and meta.json must not make the directory look like a run. A
+failed ``resume`` removes nothing.
 """
 
 from __future__ import annotations
@@ -24,8 +36,8 @@ import numpy as np
 import torch
 
 from pipeline.core.conventions import Pinhole
-from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import package_versions
+from pipeline.core.errors import ConfigError, NerflabError
+from pipeline.core.fsutil import directory_lock, package_versions, refuse_non_directory
 from pipeline.core.machine import machine_info
 from pipeline.core.metrics import psnr_from_mse
 
@@ -44,6 +56,21 @@ log = logging.getLogger(__name__)
 
 class NonFiniteError(NerflabError, RuntimeError):
     """A loss or gradient became NaN/inf; the step was not applied."""
+
+
+class EmptyRunError(NerflabError, RuntimeError):
+    """A run ended without a single training step (it is not marked complete)."""
+
+
+def check_train_config(t: C.TrainConfig) -> None:
+    """Refuse settings that make a run of no steps or of empty batches (:class:`ConfigError`)."""
+    if t.iters < 1:
+        raise ConfigError(f"train.iters must be 1 or more (a run of {t.iters} steps trains nothing), got {t.iters}")
+    if t.minutes is not None and not t.minutes > 0:
+        raise ConfigError(f"train.minutes must be more than 0 (None: no time limit), got {t.minutes}")
+    if t.batch_rays < 1:
+        raise ConfigError(f"train.batch_rays must be 1 or more: the batch size is {t.batch_rays} rays per step, "
+                          "and the loss of an empty batch is not a number")
 
 
 # --------------------------------------------------------------------------------------------
@@ -73,6 +100,9 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
 
     ``target``: ``[n, 3]`` linear RGB of the ``n`` rays.
     """
+    if target.shape[0] == 0:
+        raise ConfigError("the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
+                          "use 1 or more rays per step")
     for g in opt.param_groups:
         g["lr"] = lr
     opt.zero_grad(set_to_none=True)
@@ -276,10 +306,10 @@ def _resume(run_dir: Path, cfg: C.RunConfig, data: SceneData, model: torch.nn.Mo
             gen: torch.Generator, device: torch.device) -> tuple[int, float]:
     """Restore the latest checkpoint into ``model``, ``opt``, ``gen`` and torch's RNG;
     returns ``(step, training seconds before)``."""
-    ck = rundir.latest_checkpoint(run_dir)
-    if ck is None:
+    found = rundir.load_latest_checkpoint(run_dir, device)
+    if found is None:
         raise RunDirError(f"{run_dir}: cannot resume: no checkpoint to resume from")
-    state = rundir.load_checkpoint(ck, device)
+    ck, state = found
     if state["data_fingerprint"] != data.fingerprint:
         raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
                           f"({state['data_fingerprint']} != {data.fingerprint})")
@@ -331,9 +361,13 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    if len(data.splits["train"]) == 1:
+        log.warning("%s: a single training view (%s): one view cannot constrain the geometry (any depth explains "
+                    "it); novel views will be wrong. Train on many views around the object", data.root,
+                    data.splits["train"].names[0])
     base_cfg, refit, earlier = cfg, R.RefitState(), []
-    if resume and (ck := rundir.latest_checkpoint(run_dir)) is not None:
-        state = rundir.load_checkpoint(ck)
+    if resume and (found := rundir.load_latest_checkpoint(run_dir)) is not None:
+        state = found[1]
         data = with_checkpoint_box(data, state["scene"])
         refit = R.RefitState.from_json(state.get("refit"))
         with contextlib.suppress(RunDirError):
@@ -522,8 +556,32 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
           progress: Callable[[int, int, StepResult, float], None] | None = None,
           device: torch.device | None = None) -> TrainResult:
     """Train ``cfg`` on ``data_dir`` into ``run_dir`` (see :mod:`nerf.rundir` for what it writes);
-    ``progress(step, iters, last step, seconds this session)`` is called after every step."""
-    run = start_run(cfg, data_dir, Path(run_dir), resume, device)
+    ``progress(step, iters, last step, seconds this session)`` is called after every step.
+
+    Holds the run directory's lock throughout (a second writer gets a
+    :class:`~pipeline.core.fsutil.LockedError` at once); refuses a config of no steps
+    (:func:`check_train_config`) and a ``run_dir`` that is a file before writing anything; a new run
+    that fails before its first checkpoint removes the files it created (see the module docstring).
+    """
+    check_train_config(cfg.train)
+    run_dir = refuse_non_directory(run_dir)
+    with directory_lock(run_dir, "training run"):
+        made_dir = not run_dir.exists()
+        created = {n for n in (rundir.CONFIG, rundir.META, rundir.METRICS, rundir.CHECKPOINTS)
+                   if not (run_dir / n).exists()}
+        try:
+            return _train_locked(cfg, data_dir, run_dir, resume, progress, device)
+        except BaseException:
+            if not resume:
+                rundir.remove_unfinished(run_dir, created, made_dir)
+            raise
+
+
+def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: bool,
+                  progress: Callable[[int, int, StepResult, float], None] | None,
+                  device: torch.device | None) -> TrainResult:
+    """:func:`train` once its lock is held."""
+    run = start_run(cfg, data_dir, run_dir, resume, device)
     t = run.cfg.train
     deadline = t.minutes * 60 if t.minutes else None
     last = StepResult(float("nan"), float("nan"), lr_at(run.step, t))
@@ -542,6 +600,9 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         if t.val_every and run.step % t.val_every == 0:
             val_psnr = validate(run)
         save_due_checkpoints(run)
+    if run.step == 0:
+        raise EmptyRunError(f"{run.run_dir}: the run ended after 0 training steps (the time budget of {t.minutes} "
+                            "minutes ran out before the first step); nothing was trained, so it is not a run")
     seconds = run.clock()
     run.model.eval()
     if t.val_every and (val_psnr is None or run.step % t.val_every):

@@ -16,11 +16,19 @@ the synth dataset the poses were recovered from, and depths are converted back t
 LPIPS needs pretrained backbone weights that no package ships and nothing may download: it is
 computed only when ``--lpips PATH`` names a TorchScript LPIPS model (``model(a, b)`` on ``[1, 3, h, w]``
 tensors in ``[-1, 1]``), and reported as absent otherwise -- never approximated.
+
+A truth dataset named explicitly (``data_dir``) must be the one the run was trained on (or a copy of
+it): :func:`lineage_differences` says what differs (scene, render settings, image size, training
+cameras) and :func:`run_eval` refuses it unless forced (then the differences are logged and kept in
+metrics.json as ``data_mismatch``). ``EVAL_DIR`` is written under its
+:func:`~pipeline.core.fsutil.directory_lock` (a second eval into it is refused at once).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import resource
 import shutil
 import time
@@ -29,21 +37,30 @@ from pathlib import Path
 
 import numpy as np
 
-from nerf.rundir import RunDirError
+from nerf.config import DataConfig
+from nerf.data import dataset_identity
+from nerf.rundir import RunDirError, read_config
 from pipeline.core import imageio
 from pipeline.core.errors import NerflabError
 
-from .core.fsutil import atomic_directory, package_versions, write_json_atomic
+from .core.fsutil import atomic_directory, directory_lock, package_versions, refuse_non_directory, write_json_atomic
 from .core.machine import machine_info
 from .core.sim3 import Sim3
 from .evaluate import PROTOCOL, evaluate_run
 from .report import report_html
 
 EVAL_FORMAT = 1
+SYNTH_SETTINGS = ("res", "views", "seed", "spp", "layout")  # render settings named when two synth datasets differ
+
+log = logging.getLogger(__name__)
 
 
 class EvalError(NerflabError, ValueError):
     pass
+
+
+class LineageError(EvalError):
+    """The truth dataset is not the one the run was trained on (another scene, resolution or camera set)."""
 
 
 def _read(path: Path) -> dict | None:
@@ -145,6 +162,96 @@ def truth_source(stages: dict, data_dir: str | Path | None) -> TruthSource:
     return TruthSource(truth_dir, None)
 
 
+def _synth_fingerprint(meta: dict | None) -> str | None:
+    return meta.get("fingerprint") if meta and meta.get("stage") == "synth" else None
+
+
+def _synth_differences(ref: dict, other: dict) -> list[str]:
+    """The scene and render settings in which two synth meta.json differ, as ``"what X (the run's: Y)"``."""
+    out = []
+    ref_name, other_name = ((m.get("scene") or {}).get("name") for m in (ref, other))
+    if ref_name != other_name:
+        out.append(f"scene {other_name!r} (the run's: {ref_name!r})")
+    rc, oc = ref.get("config") or {}, other.get("config") or {}
+    out += [f"synth {k} {oc.get(k)} (the run's: {rc.get(k)})" for k in SYNTH_SETTINGS if rc.get(k) != oc.get(k)]
+    return out
+
+
+def reference_synth_meta(meta: dict) -> tuple[str | None, dict]:
+    """The synth fingerprint of the scene a run was trained on and that dataset's meta.json ({} if gone).
+
+    Trained on a synth dataset: its meta.json. Trained on poses the pose stage recovered: the
+    fingerprint the pose stage recorded of its input (``input_fingerprint``), and the input's meta.json.
+    """
+    dmeta = _read(Path(meta.get("data_dir", "")) / "meta.json") or {}
+    if dmeta.get("stage") == "pose":
+        smeta = _read(Path(dmeta.get("input", "")) / "meta.json") or {}
+        return dmeta.get("input_fingerprint") or _synth_fingerprint(smeta), smeta
+    return _synth_fingerprint(dmeta), dmeta
+
+
+def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) -> list[str]:
+    """What tells ``data_dir`` apart from the dataset the run of ``meta`` (its meta.json) was trained on;
+    ``[]`` when it is that dataset or a copy of it.
+
+    The rule, strongest evidence first (eval scores the *test* views, which the training fingerprint
+    does not cover, so what is compared is the identity of the dataset the views belong to):
+
+    1. Both are synth datasets of known fingerprint (the run's through its data directory's meta.json,
+       or, trained on recovered poses, the fingerprint the pose stage recorded of its input): the synth
+       fingerprint covers the scene, the cameras, the resolution and the render settings. Equal: the
+       same dataset, whatever was edited around it (split lists). Different: another scene or render,
+       named by the scene and the settings (:data:`SYNTH_SETTINGS`) that differ.
+    2. Otherwise the run's ``data_fingerprint`` (JSON and training/validation image bytes, see
+       :func:`nerf.data.dataset_identity`) recomputed for ``data_dir`` with the run's data config:
+       equal, the same dataset; different, named by image size (at the run's downscale), number of
+       training cameras or their names, else "other training images or cameras".
+    """
+    other_dir = Path(data_dir)
+    ref_fp, ref_meta = reference_synth_meta(meta)
+    other_meta = _read(other_dir / "meta.json") or {}
+    other_fp = _synth_fingerprint(other_meta)
+    if ref_fp and other_fp:
+        if ref_fp == other_fp:
+            return []
+        fallback = f"another synth render (fingerprint {other_fp}, the run's: {ref_fp})"
+        return _synth_differences(ref_meta, other_meta) or [fallback]
+    ident = dataset_identity(other_dir, data_cfg)
+    if ident.fingerprint == meta.get("data_fingerprint"):
+        return []
+    diffs = []
+    size = list(ident.image_size)
+    if meta.get("image_size") and size != list(meta["image_size"]):
+        diffs.append("image size {}x{} (the run's: {}x{})".format(*size, *meta["image_size"]))
+    n_run = meta.get("n_train_images")
+    if n_run is not None and len(ident.train_names) != n_run:
+        diffs.append(f"{len(ident.train_names)} training cameras (the run's: {n_run})")
+    elif Path(meta.get("data_dir", "")).is_dir():
+        with contextlib.suppress(NerflabError):
+            ref_names = dataset_identity(meta["data_dir"], data_cfg).train_names
+            other = [n for n in ident.train_names if n not in set(ref_names)]
+            if other:
+                diffs.append(f"training cameras named {other[:3]}{' ...' if len(other) > 3 else ''} that the "
+                             "run's dataset does not have")
+    fallback = (f"other training images or cameras (fingerprint {ident.fingerprint}, the run's: "
+                f"{meta.get('data_fingerprint')})")
+    return diffs or [fallback]
+
+
+def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) -> list[str]:
+    """:func:`lineage_differences`, refused (:class:`LineageError`) unless ``force`` (then logged)."""
+    cfg = read_config(run_dir)
+    diffs = lineage_differences(meta, cfg.data, data_dir)
+    if diffs and not force:
+        raise LineageError(f"{data_dir}: not the dataset {run_dir} was trained on ({meta.get('data_dir')}): "
+                           f"{'; '.join(diffs)}; evaluate on that dataset (or a copy of it), or force the "
+                           "evaluation to score it anyway")
+    if diffs:
+        log.warning("%s: evaluated although it is not the dataset %s was trained on: %s", data_dir, run_dir,
+                    "; ".join(diffs))
+    return diffs
+
+
 def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[dict, float]:
     """:func:`~pipeline.evaluate.evaluate_run` with the images kept, and its duration in seconds."""
     t0 = time.perf_counter()
@@ -199,10 +306,23 @@ def copy_plot(tradeoff_png: str | Path | None, out_dir: Path) -> bool:
 
 
 def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
-             limit: int | None = None, tradeoff_png: str | Path | None = None) -> dict:
-    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring)."""
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
+             limit: int | None = None, tradeoff_png: str | Path | None = None, force: bool = False) -> dict:
+    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring).
+
+    ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see :func:`lineage_differences`).
+    """
+    run_dir, out_dir = Path(run_dir), refuse_non_directory(out_dir)
+    if limit is not None and limit < 1:
+        raise EvalError(f"limit must be 1 or more test views, got {limit}")
+    with directory_lock(out_dir, "eval report"):
+        return _eval_locked(run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force)
+
+
+def _eval_locked(run_dir: Path, out_dir: Path, data_dir: str | Path | None, lpips: str | None, limit: int | None,
+                 tradeoff_png: str | Path | None, force: bool) -> dict:
+    """:func:`run_eval` once the lock of ``out_dir`` is held."""
     meta = run_meta(run_dir)
+    mismatch = check_lineage(run_dir, meta, data_dir, force) if data_dir is not None else []
     lpips_model, lpips_note = _lpips_model(lpips)
     stages = lineage(run_dir)
     source = truth_source(stages, data_dir)
@@ -210,6 +330,8 @@ def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | No
     with atomic_directory(out_dir) as tmp:
         write_views(tmp / "views", ev, lpips_model)
         metrics = metrics_record(run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s)
+        if mismatch:
+            metrics["data_mismatch"] = mismatch
         write_json_atomic(tmp / "metrics.json", metrics)
         has_plot = copy_plot(tradeoff_png, tmp)
         (tmp / "index.html").write_text(report_html(metrics, has_plot))

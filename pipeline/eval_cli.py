@@ -5,24 +5,33 @@ from __future__ import annotations
 import argparse
 import sys
 
+from nerf.cli import positive_int
+
 from .core.errors import EXIT_USER_ERROR, NerflabError
-from .eval import run_eval
+from .eval import LineageError, run_eval
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--data", help="ground-truth dataset (default: the run's lineage: the synth dataset)")
+    p.add_argument("--data", help="ground-truth dataset (default: the run's lineage: the synth dataset); "
+                                  "it must be the dataset the run was trained on, or a copy of it")
     p.add_argument("--out", required=True, help="output directory (metrics.json, views/, index.html)")
     p.add_argument("--lpips", help="TorchScript LPIPS model; without it LPIPS is reported as absent")
-    p.add_argument("--limit", type=int, help="evaluate only the first N test views")
+    p.add_argument("--limit", type=positive_int, help="evaluate only the first N test views (1 or more)")
     p.add_argument("--tradeoff-png", help="a trade-off plot to include in the report")
+    p.add_argument("--force", action="store_true",
+                   help="evaluate on --data even when it is not the dataset the run was trained on "
+                        "(another scene, resolution or camera set); the differences are kept in metrics.json")
 
 
 def run(a: argparse.Namespace) -> int:
     try:
-        m = run_eval(a.run_dir, a.out, data_dir=a.data, lpips=a.lpips, limit=a.limit, tradeoff_png=a.tradeoff_png)
+        m = run_eval(a.run_dir, a.out, data_dir=a.data, lpips=a.lpips, limit=a.limit, tradeoff_png=a.tradeoff_png,
+                     force=a.force)
     except NerflabError as e:
         print(f"nerflab eval: error: {e}", file=sys.stderr)
+        if isinstance(e, LineageError):
+            print("nerflab eval: --force evaluates on it anyway", file=sys.stderr)
         print(f"nerflab eval: no report was written to {a.out}", file=sys.stderr)
         return EXIT_USER_ERROR
     s = m["summary"]

@@ -383,6 +383,18 @@ def make_parent_dir(dir_path: str | os.PathLike) -> Path:
     return parent
 
 
+def refuse_non_directory(dir_path: str | os.PathLike) -> Path:
+    """``dir_path``, or a :class:`NotWritableError` when it exists and is not a directory.
+
+    A stage calls it before it writes anything: :func:`atomic_directory` would otherwise rename the
+    file out of the way, and a run directory would fail with a traceback at its first write.
+    """
+    p = Path(dir_path)
+    if p.exists() and not p.is_dir():
+        raise NotWritableError(f"{p}: exists and is not a directory; choose another place (or remove the file)")
+    return p
+
+
 @contextlib.contextmanager
 def directory_lock(dir_path: str | os.PathLike, what: str = "directory") -> Iterator[Path]:
     """Hold an exclusive lock on ``dir_path`` for the block; a second holder is refused at once.

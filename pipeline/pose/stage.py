@@ -17,6 +17,11 @@ Normalisation: with ``p_colmap`` a point in COLMAP's frame, the output frame is
 ``p = applied_scale * (applied_transform @ [p_colmap, 1])``: ``applied_transform = [R | -R c]``
 rotates the mean camera up vector onto +Z (our world up) about ``c``, the point nearest to all
 optical axes, and ``applied_scale`` puts the farthest camera at distance 1.
+
+``OUT`` is written under its :func:`~pipeline.core.fsutil.directory_lock` (a second pose run into it
+is refused at once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
+Inputs SfM cannot pose are refused before COLMAP runs, with what is wrong: no image, a single one,
+or views that are all the same picture (the camera did not move: there is no baseline).
 """
 
 from __future__ import annotations
@@ -40,7 +45,13 @@ from pipeline.core.conventions import (
     opengl_from_opencv,
 )
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import atomic_directory, package_versions, write_json_atomic
+from pipeline.core.fsutil import (
+    atomic_directory,
+    directory_lock,
+    package_versions,
+    refuse_non_directory,
+    write_json_atomic,
+)
 from pipeline.core.imageio import ImageError, read_image
 from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
@@ -49,6 +60,7 @@ from .colmap import Component, SfmOptions, SfmResult, pycolmap_version, run_sfm
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+SAME_PICTURE_MAX_DIFF = 1.5 / 255  # two views are the same picture when no pixel differs by more than one 8-bit step
 
 
 class PoseError(NerflabError, RuntimeError):
@@ -88,14 +100,19 @@ class Frame:
     split: str
 
 
-def _check_image(path: Path) -> tuple[int, int]:
-    """``(w, h)`` of an input image, decoded in full by the one reader the nerf stage uses too (so an
+def _check_image(path: Path) -> np.ndarray:
+    """An input image ``[h, w, c]``, decoded in full by the one reader the nerf stage uses too (so an
     image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
     try:
-        img = read_image(path)
+        return read_image(path)
     except ImageError as e:
         raise PoseError(str(e)) from e
-    return img.shape[1], img.shape[0]
+
+
+def same_picture(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two decoded views are the same picture: same shape, no pixel apart by more than
+    :data:`SAME_PICTURE_MAX_DIFF`."""
+    return a.shape == b.shape and float(np.max(np.abs(a - b), initial=0.0)) <= SAME_PICTURE_MAX_DIFF
 
 
 def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
@@ -254,11 +271,22 @@ def prepare_input(data_dir: Path, cfg: PoseConfig) -> PoseInput:
     """Discover the views of ``data_dir`` and check everything SfM needs before it runs."""
     frames, transforms, meta = discover(data_dir)
     check_view_count(data_dir, frames)
-    sizes = {fr.name: _check_image(fr.sfm_path) for fr in frames}
+    sizes, first, n_same = {}, None, 0  # n_same: views that are the same picture as the first
+    for fr in frames:
+        img = _check_image(fr.sfm_path)
+        sizes[fr.name] = (img.shape[1], img.shape[0])
+        if first is None:
+            first = img  # only the first is kept: every other is compared with it and dropped
+        else:
+            n_same += same_picture(first, img)
     intr = known_intrinsics(data_dir, transforms, sizes) if cfg.intrinsics == "known" else None
     names = [fr.name for fr in frames]
     if len(set(names)) != len(names):
         raise PoseError(f"{data_dir}: image file names are not unique")
+    if n_same == len(frames) - 1:
+        raise PoseError(f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
+                        f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
+                        "no baseline to triangulate from; capture the object from different positions")
     return PoseInput(data_dir, frames, transforms, meta, intr)
 
 
@@ -414,10 +442,17 @@ def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult
 
 
 def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig()) -> dict:
-    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically)."""
+    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically, holding its lock)."""
     t_start = time.perf_counter()
-    inp = prepare_input(Path(data_dir), cfg)
-    with atomic_directory(Path(out_dir)) as tmp:
+    out_dir = refuse_non_directory(out_dir)
+    with directory_lock(out_dir, "pose dataset"):
+        return _pose_locked(Path(data_dir), out_dir, cfg, t_start)
+
+
+def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float) -> dict:
+    """:func:`run_pose` once the lock of ``out_dir`` is held."""
+    inp = prepare_input(data_dir, cfg)
+    with atomic_directory(out_dir) as tmp:
         result = run_sfm(inp.sfm_dir, inp.names, tmp / "colmap", sfm_options(cfg, inp.intrinsics))
         main = main_component(result, inp, cfg)
         registered = [fr for fr in inp.frames if fr.name in main.poses]

@@ -61,11 +61,12 @@ def test_run_dir_errors(tmp_path):
 def test_latest_checkpoint_and_pruning(tmp_path):
     assert rundir.latest_checkpoint(tmp_path) is None
     d = rundir.checkpoint_dir(tmp_path)
+    state = {"model": {}, "scene": {}}  # what every checkpoint must hold besides its step (rundir.CHECKPOINT_KEYS)
     for step in (3, 6, 9):
-        rundir.write_checkpoint(d / rundir.periodic_checkpoint_name(step), {"step": step})
-    rundir.write_checkpoint(d / rundir.timed_checkpoint_name(60.0), {"step": 10})  # not a resume point
+        rundir.write_checkpoint(d / rundir.periodic_checkpoint_name(step), {**state, "step": step})
+    rundir.write_checkpoint(d / rundir.timed_checkpoint_name(60.0), {**state, "step": 10})  # not a resume point
     assert rundir.latest_checkpoint(tmp_path).name == "step_0000009.pt"
-    rundir.write_checkpoint(d / rundir.FINAL, {"step": 12})
+    rundir.write_checkpoint(d / rundir.FINAL, {**state, "step": 12})
     assert rundir.latest_checkpoint(tmp_path).name == "final.pt"
     rundir.prune_checkpoints(tmp_path, keep=2)
     assert sorted(p.name for p in d.glob("*.pt")) == ["final.pt", "step_0000006.pt", "step_0000009.pt",

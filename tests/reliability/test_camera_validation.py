@@ -182,7 +182,8 @@ def test_pose_stage_checks_images_with_the_one_reader(tmp_path):
     im = Image.new("P", (W, H))
     im.putpalette([255, 0, 0])
     im.save(tmp_path / "p.png")
-    assert _check_image(tmp_path / "p.png") == (W, H)
+    img = _check_image(tmp_path / "p.png")
+    assert img.shape[:2] == (H, W) and np.allclose(img[0, 0, :3], [1.0, 0.0, 0.0])  # the palette's red
     (tmp_path / "bad.png").write_bytes(b"nope")
     with pytest.raises(PoseError, match=r"bad\.png: unreadable image"):
         _check_image(tmp_path / "bad.png")
