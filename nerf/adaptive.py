@@ -19,7 +19,7 @@ meta.json.
 * view dependence: on when the synth meta says a material is view-dependent, off when every material
   is diffuse; without that knowledge the value is ``None`` and the trainer measures it
   (:func:`nerf.trainer.probe_view_dependence`: two short fits, with and without the direction,
-  scored on held-out training pixels). A configuration (or the ``--no-view-dependence`` flag) that
+  scored on held-out training views). A configuration (or the ``--no-view-dependence`` flag) that
   turned it off is never turned back on.
 * background: transparent renders composite over a fixed colour; a visible environment (no
   transparent pixels in the training images) gets a learned background model.

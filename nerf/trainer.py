@@ -239,7 +239,8 @@ def _undecided_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Dec
 PROBE_STEPS = 100  # steps of each probe fit
 PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when smaller)
 PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
-PROBE_MARGIN_DB = 0.1  # view dependence must beat its absence on held-out pixels by this much
+PROBE_HOLDOUT = 4  # every 4th training view (from the 3rd) is held out of the probe fits and scores them
+PROBE_MARGIN_DB = 0.2  # view dependence must beat its absence on the held-out views by this much
 
 
 def _settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision) -> Decision:
@@ -247,20 +248,30 @@ def _settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decisi
     if not isinstance(cfg.field, C.HashGridFieldConfig):
         return Decision("view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on")
     t0 = time.perf_counter()
-    with_vd, without = probe_view_dependence(cfg, data)
+    with_vd, without, what = probe_view_dependence(cfg, data)
     on = with_vd > without + PROBE_MARGIN_DB
     return Decision("view_dependence", on,
-                    f"probe on held-out training pixels ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
+                    f"probe on {what} ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
                     f"{with_vd:.2f} dB with the view direction, {without:.2f} dB without -> "
                     f"{'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more)")
 
 
-def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> tuple[float, float]:
-    """PSNR (linear) on held-out training pixels of two short fits of ``cfg``'s field at
-    :data:`PROBE_SIDE`, with and without the view direction: ``(with, without)``.
+def probe_split(n_views: int) -> tuple[list[int], str]:
+    """Which training views the probe holds out (every :data:`PROBE_HOLDOUT`-th), and how to say so.
+    With fewer than 3 views none can be spared: ``[]`` (the probe then holds out pixels)."""
+    held = [i for i in range(n_views) if i % PROBE_HOLDOUT == PROBE_HOLDOUT // 2] if n_views >= 3 else []
+    return held, (f"{len(held)} held-out training views" if held else "held-out training pixels")
 
-    Every 8th pixel (a fixed random choice) of the small training views is held out; both fits see
-    the same batches from the rest, from the same initial weights but the colour head's input.
+
+def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> tuple[float, float, str]:
+    """PSNR (linear) on held-out training views of two short fits of ``cfg``'s field at
+    :data:`PROBE_SIDE`, with and without the view direction: ``(with, without, what was held out)``.
+
+    Whole views are held out (:func:`probe_split`), not pixels of the views the fits see: a colour
+    head given the direction fits the views it sees faster even on a Lambertian object (the direction
+    is one more input that varies across each image), which held-out pixels of the same views reward
+    and a new viewpoint does not (the README gives the figures). Both fits see the same batches from the same
+    initial weights but the colour head's input, with the whole direction (no warm-up).
     """
     views = data.splits["train"]
     small = [_small_view(views, i, PROBE_SIDE) for i in range(len(views))]
@@ -268,11 +279,14 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     o = torch.cat([r[0].reshape(-1, 3) for r in rays])
     d = torch.cat([r[1].reshape(-1, 3) for r in rays])
     rgb = torch.cat([torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32)) for img, _, _ in small])
-    g = torch.Generator().manual_seed(seed)
-    held = torch.randperm(len(o), generator=g)[: len(o) // 8]
-    mask = torch.ones(len(o), dtype=torch.bool)
-    mask[held] = False
-    fit = torch.nonzero(mask)[:, 0]
+    held_views, what = probe_split(len(views))
+    if held_views:
+        view_of = torch.cat([torch.full((r[0].shape[0] * r[0].shape[1],), i) for i, r in enumerate(rays)])
+        mask = ~torch.isin(view_of, torch.tensor(held_views))
+    else:
+        mask = torch.ones(len(o), dtype=torch.bool)
+        mask[torch.randperm(len(o), generator=torch.Generator().manual_seed(seed))[: len(o) // 8]] = False
+    fit, held = torch.nonzero(mask)[:, 0], torch.nonzero(~mask)[:, 0]
     t = cfg.train
     scores = []
     for vd in (True, False):
@@ -292,7 +306,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
             pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
                               for i in range(0, len(held), t.chunk_rays)])
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
-    return scores[0], scores[1]
+    return scores[0], scores[1], what
 
 
 def _prepare_new_run_dir(run_dir: Path) -> None:

@@ -211,7 +211,7 @@ def test_view_dependence_of_foreign_data_is_measured_by_the_probe(default_tiny, 
     train(PROBE_FAST, bl, tmp_path / "run")
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     vd = next(d for d in meta["decisions"] if d["name"] == "view_dependence")
-    assert isinstance(vd["value"], bool) and "probe on held-out training pixels" in vd["reason"]
+    assert isinstance(vd["value"], bool) and "held-out training views" in vd["reason"]
     assert json.loads((tmp_path / "run" / "config.json").read_text())["field"]["view_dependence"] is vd["value"]
     # with synth's materials known (diffuse), there is no probe
     train(PROBE_FAST, default_tiny, tmp_path / "meta_run")
@@ -219,12 +219,18 @@ def test_view_dependence_of_foreign_data_is_measured_by_the_probe(default_tiny, 
     assert "diffuse" in next(d for d in meta["decisions"] if d["name"] == "view_dependence")["reason"]
 
 
-def test_probe_scores_both_fits_on_the_same_held_out_pixels(default_tiny, monkeypatch):
+def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeypatch):
     monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 10)
     data = load_dataset(default_tiny, PROBE_FAST.data, splits=("train",))
     a = trainer_mod.probe_view_dependence(PROBE_FAST, data)
     b = trainer_mod.probe_view_dependence(PROBE_FAST, data)
-    assert a == b and all(np.isfinite(a))  # deterministic, finite
+    assert a == b and all(np.isfinite(a[:2])) and "held-out training views" in a[2]  # deterministic, finite
+
+
+def test_probe_holds_out_whole_views_when_it_can():
+    held, what = trainer_mod.probe_split(12)
+    assert held == [2, 6, 10] and what == "3 held-out training views"
+    assert trainer_mod.probe_split(2) == ([], "held-out training pixels")  # none to spare
 
 
 REFIT_FAST = C.replace(C.get_preset("fast"), field={"levels": 6, "log2_table_size": 14, "hidden_width": 16,
