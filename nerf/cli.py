@@ -27,6 +27,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (0: never)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (never) or more, got {value}")
+    return value
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
     try:
@@ -49,9 +60,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-rays", type=positive_int, help="rays per step (1 or more)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--val-every", type=int, help="steps between validation renders (0: never)")
-    p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    p.add_argument("--threads", type=positive_int, help="torch CPU threads (1 or more)")
+    p.add_argument("--allow-large", action="store_true",
+                   help="train even when one step is estimated to need more memory than is available "
+                        "(refused by default, before anything is written)")
+    p.add_argument("--val-every", type=non_negative_int, help="steps between validation renders (0: never)")
+    p.add_argument("--ckpt-every", type=non_negative_int, help="steps between checkpoints")
     abl = p.add_argument_group("ablation switches (paper Table 2)")
     abl.add_argument("--no-pe", action="store_true", help="no positional encoding")
     abl.add_argument("--no-view-dependence", action="store_true", help="colour does not depend on direction")
@@ -73,6 +87,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
     tr = {k: v for k, v in {"iters": a.iters, "minutes": a.minutes, "seed": a.seed, "batch_rays": a.batch_rays,
                             "precision": a.precision, "threads": a.threads, "val_every": a.val_every,
                             "ckpt_every": a.ckpt_every}.items() if v is not None}
+    if a.allow_large:
+        tr["allow_large_memory"] = True
     fi = {}
     if a.no_pe:
         fi["positional_encoding"] = False

@@ -130,6 +130,8 @@ class TrainConfig:
     ckpt_at_seconds: tuple[float, ...] = ()  # also checkpoint when training time passes these (trade-off curves)
     seed: int = 0  # seeds initialisation, ray batches and jitter
     threads: int | None = None  # torch CPU threads (None: torch's default)
+    allow_large_memory: bool = False  # train even when a step is estimated to need more than the machine's
+    # available memory allows (nerf.trainer.check_step_memory; refused by default, before anything is written)
 
 
 @dataclass(frozen=True)

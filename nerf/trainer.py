@@ -38,7 +38,7 @@ import torch
 from pipeline.core.conventions import Pinhole
 from pipeline.core.errors import ConfigError, NerflabError
 from pipeline.core.fsutil import directory_lock, package_versions, refuse_non_directory
-from pipeline.core.machine import machine_info
+from pipeline.core.machine import check_memory, machine_info
 from pipeline.core.metrics import psnr_from_mse
 
 from . import config as C
@@ -71,6 +71,32 @@ def check_train_config(t: C.TrainConfig) -> None:
     if t.batch_rays < 1:
         raise ConfigError(f"train.batch_rays must be 1 or more: the batch size is {t.batch_rays} rays per step, "
                           "and the loss of an empty batch is not a number")
+
+
+# Bytes per sample of one training step (forward activations, their gradients, the packed-sample
+# bookkeeping), from the peak memory of real steps (the README gives the figures), rounded up: the
+# check refuses only what cannot fit.
+HASHGRID_SAMPLE_BYTES = 320
+MLP_SAMPLE_BYTES_PER_UNIT = 6  # per sample and hidden unit (trunk layers and colour head)
+STEP_BASE_BYTES = 256 << 20  # the process, the model and the ray pool's share
+
+
+def step_memory_bytes(cfg: C.RunConfig) -> int:
+    """Estimated peak memory of one training step of ``cfg`` (before the adaptive rules, which only
+    lower the marching steps): rays x samples per ray x bytes per sample, plus a base."""
+    t, s, f = cfg.train, cfg.sampling, cfg.field
+    if isinstance(f, C.HashGridFieldConfig):
+        per_ray = s.march_steps * HASHGRID_SAMPLE_BYTES
+    else:
+        samples = s.n_coarse + (s.n_fine + s.n_coarse if s.hierarchical else 0)
+        per_ray = samples * (f.width * f.depth + f.color_width) * MLP_SAMPLE_BYTES_PER_UNIT
+    return STEP_BASE_BYTES + t.batch_rays * per_ray
+
+
+def check_step_memory(cfg: C.RunConfig) -> None:
+    """Refuse (:class:`~pipeline.core.machine.ResourceError`) a step that cannot fit in the available memory."""
+    check_memory(step_memory_bytes(cfg), f"a training step of {cfg.train.batch_rays} rays ({cfg.preset} preset)",
+                 allow=cfg.train.allow_large_memory)
 
 
 # --------------------------------------------------------------------------------------------
@@ -578,6 +604,7 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
     that fails before its first checkpoint removes the files it created (see the module docstring).
     """
     check_train_config(cfg.train)
+    check_step_memory(cfg)
     run_dir = refuse_non_directory(run_dir)
     with directory_lock(run_dir, "training run"):
         made_dir = not run_dir.exists()

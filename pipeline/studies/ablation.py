@@ -42,7 +42,13 @@ from pathlib import Path
 from nerf import config as C
 from nerf.trainer import train
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.core.fsutil import fingerprint, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    directory_lock,
+    fingerprint,
+    refuse_non_directory,
+    write_json_atomic,
+    write_text_atomic,
+)
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
 from synth.scene import get_scene
@@ -177,6 +183,13 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
 
 def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),
               log=print) -> dict:
+    """Run (or continue) the study into ``out``; one writer at a time holds ``out``'s lock."""
+    out = refuse_non_directory(out)
+    with directory_lock(out, "ablation study"):
+        return _run_study(out, protocol, scenes, models, log)
+
+
+def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) -> dict:
     p = PROTOCOLS[protocol]
     scenes = list(scenes or p.scenes)
     # Check every argument before the first hour of training, not when the study reaches it.

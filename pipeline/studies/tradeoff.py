@@ -27,8 +27,8 @@ from pathlib import Path
 from nerf import config as C
 from nerf import kernels
 from nerf.trainer import train
-from pipeline.core.errors import EXIT_USER_ERROR
-from pipeline.core.fsutil import write_json_atomic, write_text_atomic
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.fsutil import directory_lock, refuse_non_directory, write_json_atomic, write_text_atomic
 from pipeline.core.machine import machine_info
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
@@ -136,6 +136,13 @@ def _table(results: dict) -> str:
 
 
 def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps") -> dict:
+    """Run (or continue) the study into ``out``; one writer at a time holds ``out``'s lock."""
+    out = refuse_non_directory(out)
+    with directory_lock(out, "trade-off study"):
+        return _run(out, scenes, res, plan, n_test, lr_schedule)
+
+
+def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str) -> dict:
     import torch
 
     out.mkdir(parents=True, exist_ok=True)
@@ -197,7 +204,11 @@ def run_args(a: argparse.Namespace) -> int:
                   file=sys.stderr)
             return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
-    results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
+    try:
+        results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
+    except NerflabError as e:
+        print(f"nerflab tradeoff: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
     print((Path(a.out) / "table.md").read_text())
     return 0 if any(c["rows"] for s in results["scenes"].values() for c in s) else 1
 

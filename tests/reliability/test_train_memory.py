@@ -1,0 +1,38 @@
+"""A training step that cannot fit in memory is refused before anything is written (with an override)."""
+
+from __future__ import annotations
+
+import pytest
+
+from nerf import config as C
+from nerf.trainer import check_step_memory, step_memory_bytes
+from pipeline.cli import main as cli_main
+from pipeline.core import machine
+from pipeline.core.machine import ResourceError
+
+
+def test_step_memory_grows_with_rays_and_samples():
+    fast = C.get_preset("fast")
+    base = step_memory_bytes(fast)
+    assert step_memory_bytes(C.replace(fast, train={"batch_rays": 4 * fast.train.batch_rays})) > 3 * (base - (256 << 20))
+    assert step_memory_bytes(C.replace(fast, sampling={"march_steps": 768})) > base
+    paper = C.get_preset("paper")
+    assert 2 << 30 < step_memory_bytes(paper) < 8 << 30  # 1024 rays x 256 samples of an 8x256 MLP
+
+
+def test_a_step_too_large_for_the_machine_is_refused_unless_allowed(monkeypatch):
+    monkeypatch.setattr(machine, "available_memory_bytes", lambda: 4 << 30)
+    huge = C.replace(C.get_preset("fast"), train={"batch_rays": 1 << 20})
+    with pytest.raises(ResourceError, match=r"training step of 1048576 rays .* GiB available"):
+        check_step_memory(huge)
+    check_step_memory(C.replace(huge, train={"allow_large_memory": True}))  # logged, not refused
+    check_step_memory(C.get_preset("fast"))
+
+
+def test_the_cli_refuses_before_writing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(machine, "available_memory_bytes", lambda: 4 << 30)
+    out = tmp_path / "run"
+    rc = cli_main(["train", str(tmp_path / "no-data-needed"), "--out", str(out), "--preset", "fast",
+                     "--batch-rays", str(1 << 20)])
+    assert rc == 2 and "GiB available" in capsys.readouterr().err
+    assert not out.exists()
