@@ -61,9 +61,10 @@ MAX_RES = int((2**32 // 8) ** 0.5)
 # llvm_ad_rgb (Mitsuba 3.9, Dr.Jit 1.5) on the default scene, 1 view, res 64..4096 and 1..64 spp:
 # about 200 B per pixel (float64 ground-truth ray casts, the film, PNG/EXR encoding) plus about
 # 150 MiB (LLVM JIT, the scene), independent of spp (Mitsuba keeps per-sample state in registers
-# and splits more than 2^32 samples into passes). Rounded up to stay conservative:
+# and splits more than 2^32 samples into passes); compiling the kernels afresh (a cold Dr.Jit
+# cache) added up to ~750 MiB more once. Rounded up to stay conservative:
 RENDER_BYTES_PER_PIXEL = 256
-RENDER_BYTES_FIXED = 512 * 2**20
+RENDER_BYTES_FIXED = 1024 * 2**20
 
 
 @dataclass(frozen=True)

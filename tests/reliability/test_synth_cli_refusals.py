@@ -60,7 +60,7 @@ def test_non_positive_counts_are_refused_naming_the_flag(tmp_path, capsys, no_re
 def test_a_render_too_large_for_memory_is_refused(tmp_path, capsys, no_render, small_machine):
     assert cli.main(["--out", str(tmp_path / "out"), *TINY, "--res", "16000"]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
-    assert "error: rendering 16000x16000 needs about 61.5 GiB, 18.2 GiB available" in err
+    assert "error: rendering 16000x16000 needs about 62.0 GiB, 18.2 GiB available" in err
     assert "--allow-large" in err  # the CLI, not the library, names the flag
     assert "Traceback" not in err and nothing_at(tmp_path)
 
@@ -73,7 +73,7 @@ def test_allow_large_goes_past_the_memory_check(tmp_path, capsys, caplog, monkey
     args = ["--out", str(tmp_path / "out"), *TINY, "--res", "16000", "--allow-large"]
     assert cli.main(args) == EXIT_USER_ERROR
     assert "stopped where rendering would start" in capsys.readouterr().err
-    assert "rendering 16000x16000 needs about 61.5 GiB" in caplog.text  # a warning, not a refusal
+    assert "rendering 16000x16000 needs about 62.0 GiB" in caplog.text  # a warning, not a refusal
     assert nothing_at(tmp_path)
 
 

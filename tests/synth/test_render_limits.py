@@ -28,7 +28,7 @@ GiB = 2**30
 
 
 def test_memory_estimate_grows_with_pixels_not_samples():
-    assert render_memory_bytes(RenderConfig(res=16000, spp=1)) == 256 * 16000**2 + 512 * 2**20  # about 61.5 GiB
+    assert render_memory_bytes(RenderConfig(res=16000, spp=1)) == 256 * 16000**2 + 1024 * 2**20  # about 62.0 GiB
     assert render_memory_bytes(RenderConfig(res=512, spp=1)) == render_memory_bytes(RenderConfig(res=512, spp=1024))
 
 
@@ -42,7 +42,7 @@ def test_the_largest_resolution_fits_32_bit_array_indices():
 def test_a_render_too_large_is_refused_before_anything_is_written(tmp_path, monkeypatch):
     monkeypatch.setattr(machine, "available_memory_bytes", lambda: 4 * GiB)
     monkeypatch.setattr(D, "make_texture", lambda spec: np.full((4, 4, 3), 0.5, np.float32))  # not 1 s of work
-    with pytest.raises(ResourceError, match=r"^rendering 8192x8192 needs about 16\.5 GiB, 4\.0 GiB available"):
+    with pytest.raises(ResourceError, match=r"^rendering 8192x8192 needs about 17\.0 GiB, 4\.0 GiB available"):
         check_render_memory(RenderConfig(res=8192))
     check_render_memory(RenderConfig(res=8192), allow=True)  # allowed: a warning only
     with pytest.raises(ResourceError):
