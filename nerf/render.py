@@ -24,11 +24,14 @@ import numpy as np
 from pipeline.core import imageio
 from pipeline.core.conventions import look_at_opengl, z_from_ray_t
 from pipeline.core.fsutil import atomic_directory, directory_lock, refuse_non_directory, write_json_atomic
+from pipeline.core.machine import check_memory
 
+from . import rundir
 from .data import DatasetError, load_dataset
 from .precision import autocast_factory, resolve_precision
 from .renderer import render_view
 from .rundir import RunDirError, load_run
+from .trainer import chunk_memory_bytes
 
 OPACITY_FOR_DEPTH = 0.5
 
@@ -61,6 +64,10 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
 def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | None, n_frames: int,
                    data_dir: str | Path | None, limit: int | None, progress: Callable[[int, int], None] | None) -> dict:
     """:func:`render_run` once the lock of ``out_dir`` is held."""
+    if rundir.has_config(Path(run_dir)):  # refused before the weights are read (load_run names a bad run dir)
+        saved = rundir.read_config(Path(run_dir))
+        check_memory(chunk_memory_bytes(saved), f"rendering chunks of {saved.train.chunk_rays} rays",
+                     allow=saved.train.allow_large_memory)
     cfg, model, ckpt, meta = load_run(run_dir)
     device = model.background.device
     precision, _ = resolve_precision(cfg.train.precision, device)

@@ -93,6 +93,13 @@ def step_memory_bytes(cfg: C.RunConfig) -> int:
     return STEP_BASE_BYTES + t.batch_rays * per_ray
 
 
+def chunk_memory_bytes(cfg: C.RunConfig) -> int:
+    """Estimated peak memory of rendering one chunk of ``cfg.train.chunk_rays`` rays (no gradients:
+    half a training sample's bytes)."""
+    per_ray = (step_memory_bytes(C.replace(cfg, train={"batch_rays": 1})) - STEP_BASE_BYTES) // 2
+    return STEP_BASE_BYTES + cfg.train.chunk_rays * per_ray
+
+
 def check_step_memory(cfg: C.RunConfig) -> None:
     """Refuse (:class:`~pipeline.core.machine.ResourceError`) a step that cannot fit in the available memory."""
     check_memory(step_memory_bytes(cfg), f"a training step of {cfg.train.batch_rays} rays ({cfg.preset} preset)",

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 
 from nerf import config as C
-from nerf.trainer import check_step_memory, step_memory_bytes
+from nerf import rundir
+from nerf.render import render_run
+from nerf.trainer import check_step_memory, chunk_memory_bytes, step_memory_bytes
 from pipeline.cli import main as cli_main
 from pipeline.core import machine
 from pipeline.core.machine import ResourceError
@@ -36,3 +38,14 @@ def test_the_cli_refuses_before_writing(tmp_path, monkeypatch, capsys):
                      "--batch-rays", str(1 << 20)])
     assert rc == 2 and "GiB available" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_render_chunk_too_large_is_refused_before_the_weights_are_read(tmp_path, monkeypatch):
+    fast = C.get_preset("fast")
+    assert chunk_memory_bytes(C.replace(fast, train={"chunk_rays": 2 * fast.train.chunk_rays})) > chunk_memory_bytes(fast)
+    monkeypatch.setattr(machine, "available_memory_bytes", lambda: 1 << 30)
+    run = tmp_path / "run"
+    rundir.write_config(run, C.replace(fast, train={"chunk_rays": 1 << 18}))  # no checkpoint: never read
+    with pytest.raises(ResourceError, match=r"rendering chunks of 262144 rays"):
+        render_run(run, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
