@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from nerf.cli import positive_int
+from pipeline.core.cliargs import positive_int
 
 from .core.errors import EXIT_USER_ERROR, NerflabError
 from .eval import LineageError, run_eval

@@ -8,23 +8,13 @@ import sys
 
 from tqdm import tqdm
 
+from pipeline.core.cliargs import positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.machine import SAFETY_FRACTION, ResourceError
 
 from .dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render_dataset
 from .layouts import LAYOUTS
 from .scene import BUILTIN_SCENES
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (argparse names the flag in its error)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer (1 or more), got {value}")
-    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

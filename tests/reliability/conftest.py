@@ -80,3 +80,16 @@ def read_only_dir(tmp_path):
         pytest.skip("this user writes into a 0o555 directory anyway (root): permissions cannot be tested")
     finally:
         ro.chmod(0o755)
+
+
+@pytest.fixture
+def lock_files_denied(monkeypatch):
+    """Creating any ``*.lock`` file fails with EACCES (an unwritable place, even for root)."""
+    real_open = os.open
+
+    def denied(path, *a, **k):
+        if str(path).endswith(".lock"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *a, **k)
+
+    monkeypatch.setattr(os, "open", denied)

@@ -83,15 +83,7 @@ def test_a_file_in_the_way_is_named(tmp_path):
     assert (tmp_path / "f").read_text() == "x"
 
 
-def test_an_unwritable_parent_is_named(tmp_path, monkeypatch):
-    real_open = os.open
-
-    def denied(path, *a, **k):
-        if str(path).endswith(".lock"):
-            raise PermissionError(13, "Permission denied", str(path))
-        return real_open(path, *a, **k)
-
-    monkeypatch.setattr(os, "open", denied)
+def test_an_unwritable_parent_is_named(tmp_path, monkeypatch, lock_files_denied):
     with pytest.raises(NotWritableError) as e, directory_lock(tmp_path / "out"):
         pass
     assert str(e.value).startswith(f"{tmp_path / 'out'}: cannot create its lock file")

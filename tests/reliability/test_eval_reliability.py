@@ -71,15 +71,7 @@ def test_out_naming_a_file_is_refused(run, tmp_path, capsys):
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
 
 
-def test_out_where_nothing_can_be_written_is_refused(run, tmp_path, capsys, monkeypatch):
-    real_open = os.open
-
-    def denied(path, *a, **k):
-        if str(path).endswith(".lock"):
-            raise PermissionError(13, "Permission denied", str(path))
-        return real_open(path, *a, **k)
-
-    monkeypatch.setattr(os, "open", denied)
+def test_out_where_nothing_can_be_written_is_refused(run, tmp_path, capsys, monkeypatch, lock_files_denied):
     assert main(eval_args(run, tmp_path / "eval")) == EXIT_USER_ERROR
     assert f"{tmp_path / 'eval'}: cannot create its lock file" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []

@@ -81,17 +81,9 @@ def test_out_naming_a_file_is_refused(tiny_sphere, tmp_path, capsys, no_sfm):
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["pose"]
 
 
-def test_out_where_nothing_can_be_written_is_refused(tiny_sphere, tmp_path, capsys, monkeypatch, no_sfm):
+def test_out_where_nothing_can_be_written_is_refused(tiny_sphere, tmp_path, capsys, no_sfm, lock_files_denied):
     data = tmp_path / "data"
     shutil.copytree(tiny_sphere, data)
-    real_open = os.open
-
-    def denied(path, *a, **k):
-        if str(path).endswith(".lock"):
-            raise PermissionError(13, "Permission denied", str(path))
-        return real_open(path, *a, **k)
-
-    monkeypatch.setattr(os, "open", denied)
     assert main(["pose", str(data), "--out", str(tmp_path / "pose")]) == EXIT_USER_ERROR
     assert f"{tmp_path / 'pose'}: cannot create its lock file" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]

@@ -16,7 +16,8 @@ from pipeline.core.machine import ResourceError
 def test_step_memory_grows_with_rays_and_samples():
     fast = C.get_preset("fast")
     base = step_memory_bytes(fast)
-    assert step_memory_bytes(C.replace(fast, train={"batch_rays": 4 * fast.train.batch_rays})) > 3 * (base - (256 << 20))
+    four = C.replace(fast, train={"batch_rays": 4 * fast.train.batch_rays})
+    assert step_memory_bytes(four) > 3 * (base - (256 << 20))
     assert step_memory_bytes(C.replace(fast, sampling={"march_steps": 768})) > base
     paper = C.get_preset("paper")
     assert 2 << 30 < step_memory_bytes(paper) < 8 << 30  # 1024 rays x 256 samples of an 8x256 MLP
@@ -42,7 +43,8 @@ def test_the_cli_refuses_before_writing(tmp_path, monkeypatch, capsys):
 
 def test_a_render_chunk_too_large_is_refused_before_the_weights_are_read(tmp_path, monkeypatch):
     fast = C.get_preset("fast")
-    assert chunk_memory_bytes(C.replace(fast, train={"chunk_rays": 2 * fast.train.chunk_rays})) > chunk_memory_bytes(fast)
+    double = C.replace(fast, train={"chunk_rays": 2 * fast.train.chunk_rays})
+    assert chunk_memory_bytes(double) > chunk_memory_bytes(fast)
     monkeypatch.setattr(machine, "available_memory_bytes", lambda: 1 << 30)
     run = tmp_path / "run"
     rundir.write_config(run, C.replace(fast, train={"chunk_rays": 1 << 18}))  # no checkpoint: never read
