@@ -134,8 +134,12 @@ def run_meta(run_dir: Path) -> dict:
     if meta is None or not (run_dir / "config.json").is_file():
         raise EvalError(f"{run_dir}: not a nerflab run directory (no meta.json/config.json)")
     if not meta.get("complete"):
+        ckpts = run_dir / "checkpoints"
+        has_ckpt = ckpts.is_dir() and any(ckpts.glob("*.pt"))
         raise EvalError(f"{run_dir}: the training run is incomplete (killed or still running); "
-                        "resume it before evaluating")
+                        + ("resume it before evaluating" if has_ckpt else
+                           "it stopped before its first checkpoint, so there is nothing to resume: train it again "
+                           "into this directory"))
     return meta
 
 

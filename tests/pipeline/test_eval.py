@@ -122,9 +122,12 @@ def test_eval_refuses_incomplete_or_missing_runs(tiny_run, tmp_path):
     meta = json.loads((broken / "meta.json").read_text())
     meta["complete"] = False
     (broken / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(EvalError, match="incomplete"):
+    with pytest.raises(EvalError, match="incomplete .*resume it"):
         run_eval(broken, tmp_path / "e2")
-    assert not (tmp_path / "e1").exists() and not (tmp_path / "e2").exists()
+    shutil.rmtree(broken / "checkpoints")  # killed -9 before its first checkpoint
+    with pytest.raises(EvalError, match="before its first checkpoint, so there is nothing to resume"):
+        run_eval(broken, tmp_path / "e3")
+    assert not any((tmp_path / e).exists() for e in ("e1", "e2", "e3"))
 
 
 def test_eval_keeps_an_earlier_report_when_it_fails(tiny_run, tmp_path, tiny_sphere):
