@@ -1,0 +1,59 @@
+"""Capture artefacts (synth.capture): drift within its bounds and reproducible, noise with the
+Poisson-Gaussian variance it claims, nothing changed when every artefact is off."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from synth.capture import CaptureError, CaptureSpec, apply_capture, captures_json, view_captures
+
+
+def test_no_artefact_leaves_the_image_as_it_is():
+    spec = CaptureSpec()
+    assert not spec.active
+    img = np.random.default_rng(0).uniform(0, 1, (8, 8, 3)).astype(np.float32)
+    (v,) = view_captures(spec, 1, seed=3)
+    assert v.exposure_gain == 1.0 and v.white_balance == (1.0, 1.0, 1.0)
+    np.testing.assert_array_equal(apply_capture(img, v), img)
+
+
+def test_drift_stays_in_its_bounds_is_reproducible_and_varies_between_views():
+    spec = CaptureSpec(exposure_stops=0.4, white_balance=0.04)
+    views = view_captures(spec, 200, seed=7)
+    assert views == view_captures(spec, 200, seed=7)  # the same seed, the same drift
+    assert views != view_captures(spec, 200, seed=8)
+    stops = np.log2([v.exposure_gain for v in views])
+    assert np.all(np.abs(stops) <= 0.4) and stops.max() - stops.min() > 0.6  # spread over the range
+    wb = np.array([v.white_balance for v in views])
+    assert np.all(np.abs(wb - 1) <= 0.04) and np.all(wb[:, 1] == 1.0)  # green is the reference
+    img = np.full((4, 4, 3), 0.25, np.float32)
+    out = apply_capture(img, views[0])
+    np.testing.assert_allclose(out[0, 0], 0.25 * views[0].colour_gain, rtol=1e-6)  # exactly the recorded gain
+
+
+def test_noise_has_the_poisson_gaussian_variance():
+    spec = CaptureSpec(noise_shot=1e-3, noise_read=5e-3)
+    (v,) = view_captures(spec, 1, seed=1)
+    for level in (0.1, 0.5):
+        img = np.full((256, 256, 3), level, np.float32)
+        out = apply_capture(img, v).astype(np.float64)
+        want = 1e-3 * level + 5e-3**2
+        assert abs(out.var() / want - 1) < 0.05  # 196k samples: the variance to within 5 %
+        assert abs(out.mean() - level) < 1e-3
+    dark = apply_capture(np.zeros((64, 64, 3), np.float32), v)
+    assert dark.min() >= 0.0  # no negative light
+
+
+@pytest.mark.parametrize("bad", [dict(exposure_stops=-1), dict(white_balance=1.0), dict(noise_read=float("nan")),
+                                 dict(exposure_stops=5)])
+def test_impossible_settings_are_refused_by_name(bad):
+    with pytest.raises(CaptureError, match=f"capture.{next(iter(bad))}"):
+        view_captures(CaptureSpec(**bad), 2, seed=0)
+
+
+def test_the_truth_is_json_ready():
+    views = view_captures(CaptureSpec(exposure_stops=0.3), 3, seed=0)
+    d = captures_json(views)
+    assert len(d) == 3 and set(d[0]) == {"exposure_gain", "white_balance", "noise_shot", "noise_read", "seed"}
+    assert all(isinstance(x["exposure_gain"], float) for x in d)
