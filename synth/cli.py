@@ -12,6 +12,7 @@ from pipeline.core.cliargs import positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.machine import SAFETY_FRACTION, ResourceError
 
+from .capture import CaptureSpec
 from .dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render_dataset
 from .layouts import LAYOUTS
 from .scene import BUILTIN_SCENES
@@ -39,6 +40,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="nerflab: the full dataset with truth (default); blender: the NeRF-synthetic layout "
                         "(transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); images: a bare "
                         "folder of RGB images -- data as it arrives from elsewhere")
+    cap = p.add_argument_group("capture artefacts (off by default; their true values go to meta.json)")
+    cap.add_argument("--exposure-drift", type=float, default=0.0, metavar="STOPS",
+                     help="per-view exposure drift: a gain of 2^U(-STOPS, STOPS)")
+    cap.add_argument("--wb-drift", type=float, default=0.0, metavar="W",
+                     help="per-view white-balance drift: red and blue multipliers 1 + U(-W, W)")
+    cap.add_argument("--noise-shot", type=float, default=0.0, metavar="V",
+                     help="sensor shot noise: variance V per unit of linear signal")
+    cap.add_argument("--noise-read", type=float, default=0.0, metavar="S",
+                     help="sensor read noise: standard deviation S (linear units)")
     p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -52,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.out:
         print("nerflab synth: error: the following arguments are required: --out", file=sys.stderr)
         return EXIT_USER_ERROR
+    capture = CaptureSpec(exposure_stops=args.exposure_drift, white_balance=args.wb_drift, noise_shot=args.noise_shot,
+                          noise_read=args.noise_read)
     cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
+                       capture=capture,
                        layout=args.layout)
     try:
         prepared = prepare(args.scene, cfg)

@@ -46,6 +46,7 @@ from pipeline.core.machine import check_memory
 
 from . import geometry
 from . import mitsuba_render as mr
+from .capture import CaptureSpec, ViewCapture, apply_capture, captures_json, view_captures
 from .layouts import LAYOUTS, MARKER, write_layout
 from .rig import camera_poses, split_views
 from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
@@ -75,6 +76,7 @@ class RenderConfig:
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
     layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), images (bare folder)
+    capture: CaptureSpec = dataclasses.field(default_factory=CaptureSpec)  # camera artefacts (synth.capture)
 
     def validate(self) -> None:
         if self.res <= 0:
@@ -88,6 +90,7 @@ class RenderConfig:
             raise SceneError(f"spp (samples per pixel) must be positive, got {self.spp}")
         if self.max_depth <= 0:
             raise SceneError(f"max_depth must be positive, got {self.max_depth}")
+        self.capture.validate()
         if self.layout not in LAYOUTS:
             raise SceneError(f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}")
 
@@ -177,6 +180,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     config_dict = dataclasses.asdict(config)
     if config.layout == "nerflab":  # the default layout keeps the fingerprints datasets had before layouts
         del config_dict["layout"]
+    if not config.capture.active:  # ... and so does a clean capture
+        del config_dict["capture"]
     fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": config_dict,
                       "inputs": sorted(inputs.values())})
     return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp)
@@ -253,12 +258,24 @@ def check_output_dir(out_dir: Path, fingerprint_: str, force: bool) -> bool:
     return False
 
 
-def write_view(tmp: Path, name: str, rgba: np.ndarray, gt) -> None:
-    """The files of one view: sRGB PNG, PNG over white, EXR (HDR, depth, normals), depth, mask."""
+def captured(rgba: np.ndarray, view: ViewCapture | None) -> np.ndarray:
+    """``[h, w, 4]`` premultiplied RGBA as the view's camera records it: the artefacts act on the
+    straight colour of covered pixels (alpha > 0), alpha is kept."""
+    if view is None:
+        return rgba
+    a = rgba[..., 3:4]
+    straight = np.where(a > 0, rgba[..., :3] / np.maximum(a, 1e-12), 0.0)
+    return np.concatenate([apply_capture(straight, view) * a, a], -1).astype(np.float32)
+
+
+def write_view(tmp: Path, name: str, rgba: np.ndarray, gt, view: ViewCapture | None = None) -> None:
+    """The files of one view: sRGB PNG and PNG over white (as the camera records them, with the
+    capture artefacts), EXR (the clean HDR radiance, depth, normals: the truth), depth, mask."""
     if not np.isfinite(rgba).all():
         raise RuntimeError(f"view {name}: the renderer produced non-finite pixels")
-    imageio.write_srgb_png(tmp / "images" / f"{name}.png", rgba)
-    white = imageio.composite_over(rgba, 1.0)
+    recorded = captured(rgba, view)
+    imageio.write_srgb_png(tmp / "images" / f"{name}.png", recorded)
+    white = imageio.composite_over(recorded, 1.0)
     imageio.write_png(tmp / "images_white" / f"{name}.png", imageio.srgb_from_linear(white))
     imageio.write_exr(tmp / "exr" / f"{name}.exr", {
         "R": rgba[..., 0], "G": rgba[..., 1], "B": rgba[..., 2], "A": rgba[..., 3], "Z": gt.z_depth,
@@ -271,6 +288,7 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     """Render and ray-cast every view into ``tmp``; the transforms.json frames and per-view timings."""
     timings = {"render_s": [], "ground_truth_s": []}
     frames = []
+    views = view_captures(p.config.capture, len(p.poses), p.config.seed) if p.config.capture.active else None
     for i, pose in enumerate(p.poses):
         name = frame_name(i)
         t0 = time.perf_counter()
@@ -279,7 +297,7 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
         gt = renderer.ground_truth(pose)
         timings["render_s"].append(t1 - t0)
         timings["ground_truth_s"].append(time.perf_counter() - t1)
-        write_view(tmp, name, rgba, gt)
+        write_view(tmp, name, rgba, gt, views[i] if views else None)
         frames.append(_frame_entry(name, pose, i, p.splits))
         if progress:
             progress(i + 1, len(p.poses))
@@ -328,6 +346,10 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
                  "0 where the pixel-centre ray hits nothing",
         "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
         "splits": p.splits,
+        "capture": {"spec": dataclasses.asdict(p.config.capture),
+                    "views": captures_json(view_captures(p.config.capture, len(p.poses), p.config.seed)),
+                    "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the clean radiance"}
+        if p.config.capture.active else None,
         "renderer": {"variant": variant, "reason": getattr(mr.current_choice(), "reason", ""),
                      "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
                      "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},

@@ -3,10 +3,14 @@ Poisson-Gaussian variance it claims, nothing changed when every artefact is off.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
+from pipeline.core import imageio
 from synth.capture import CaptureError, CaptureSpec, apply_capture, captures_json, view_captures
+from synth.dataset import RenderConfig, prepare, synthesize
 
 
 def test_no_artefact_leaves_the_image_as_it_is():
@@ -57,3 +61,27 @@ def test_the_truth_is_json_ready():
     d = captures_json(views)
     assert len(d) == 3 and set(d[0]) == {"exposure_gain", "white_balance", "noise_shot", "noise_read", "seed"}
     assert all(isinstance(x["exposure_gain"], float) for x in d)
+
+
+def test_a_drifting_capture_records_its_truth_and_keeps_the_clean_radiance(tmp_path):
+    clean_cfg = RenderConfig(res=24, views=3, spp=4, seed=2)
+    drift_cfg = RenderConfig(res=24, views=3, spp=4, seed=2, capture=CaptureSpec(exposure_stops=0.5, white_balance=0.05))
+    assert prepare("default", clean_cfg).fingerprint != prepare("default", drift_cfg).fingerprint
+    synthesize("default", tmp_path / "clean", clean_cfg)
+    synthesize("default", tmp_path / "drift", drift_cfg)
+    meta = json.loads((tmp_path / "drift" / "meta.json").read_text())
+    assert json.loads((tmp_path / "clean" / "meta.json").read_text())["capture"] is None
+    truth = meta["capture"]["views"]
+    assert len(truth) == 3
+    for k, v in enumerate(truth):
+        name = f"r_{k:03d}"
+        exr_c = imageio.read_exr(tmp_path / "clean" / "exr" / f"{name}.exr")
+        exr_d = imageio.read_exr(tmp_path / "drift" / "exr" / f"{name}.exr")
+        np.testing.assert_array_equal(exr_c["R"], exr_d["R"])  # the truth stays the clean radiance
+        a = imageio.read_image(tmp_path / "clean" / "images" / f"{name}.png")
+        b = imageio.read_image(tmp_path / "drift" / "images" / f"{name}.png")
+        lin_a, lin_b = imageio.linear_from_srgb(a[..., :3]), imageio.linear_from_srgb(b[..., :3])
+        covered = (a[..., 3] > 0.99) & (lin_a.max(-1) < 0.5) & (lin_a.min(-1) > 0.02)  # opaque, unclipped
+        gain = np.asarray(v["exposure_gain"]) * np.asarray(v["white_balance"])
+        ratio = np.median(lin_b[covered] / lin_a[covered], axis=0)
+        np.testing.assert_allclose(ratio, gain, rtol=0.03)  # the recorded colour gain, through 8-bit sRGB
