@@ -49,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="sensor shot noise: variance V per unit of linear signal")
     cap.add_argument("--noise-read", type=float, default=0.0, metavar="S",
                      help="sensor read noise: standard deviation S (linear units)")
+    cap.add_argument("--jpeg", type=int, metavar="QUALITY",
+                     help="with --layout images: JPEG files at this quality (1..100) instead of PNG")
     p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -65,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     capture = CaptureSpec(exposure_stops=args.exposure_drift, white_balance=args.wb_drift, noise_shot=args.noise_shot,
                           noise_read=args.noise_read)
     cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
-                       capture=capture,
+                       capture=capture, jpeg_quality=args.jpeg,
                        layout=args.layout)
     try:
         prepared = prepare(args.scene, cfg)

@@ -77,6 +77,7 @@ class RenderConfig:
     max_depth: int = 6  # path-tracer maximum path length
     layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), images (bare folder)
     capture: CaptureSpec = dataclasses.field(default_factory=CaptureSpec)  # camera artefacts (synth.capture)
+    jpeg_quality: int | None = None  # images layout: JPEG files at this quality (1..100) instead of PNG
 
     def validate(self) -> None:
         if self.res <= 0:
@@ -91,6 +92,12 @@ class RenderConfig:
         if self.max_depth <= 0:
             raise SceneError(f"max_depth must be positive, got {self.max_depth}")
         self.capture.validate()
+        if self.jpeg_quality is not None:
+            if not 1 <= self.jpeg_quality <= 100:
+                raise SceneError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+            if self.layout != "images":
+                raise SceneError(f"jpeg_quality applies to the images layout (a bare folder of JPEGs), "
+                                 f"not to {self.layout!r}, whose PNGs carry alpha")
         if self.layout not in LAYOUTS:
             raise SceneError(f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}")
 
@@ -182,6 +189,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         del config_dict["layout"]
     if not config.capture.active:  # ... and so does a clean capture
         del config_dict["capture"]
+    if config.jpeg_quality is None:
+        del config_dict["jpeg_quality"]
     fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": config_dict,
                       "inputs": sorted(inputs.values())})
     return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp)
@@ -402,7 +411,7 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
         write_json_atomic(work / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
                                                                               "scene_load_s": load_s}))
         if work != tmp:
-            write_layout(p.config.layout, work, tmp, p.fingerprint)
+            write_layout(p.config.layout, work, tmp, p.fingerprint, p.config.jpeg_quality)
             shutil.rmtree(work)
     n = len(p.poses)
     return SynthResult(out_dir, False, n, renderer.variant, total, total / n, p.splits)

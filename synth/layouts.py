@@ -12,7 +12,8 @@ user's data:
                   train/r_0.png ...      RGBA PNG (sRGB, straight alpha), extension-less file_path
 
 ``images``    a bare folder of opaque RGB images (``images/r_000.png``; transparent renders are
-              composited over white), with nothing that says where the cameras were.
+              composited over white), with nothing that says where the cameras were; with a JPEG
+              quality, ``images/r_000.jpg`` encoded at it (4:2:0 chroma, as a phone writes them).
 
 Both keep one hidden file, ``.nerflab-synth.json`` (the fingerprint, so that an unchanged dataset
 is not rendered again); no stage reads it.
@@ -24,6 +25,8 @@ import json
 import shutil
 from pathlib import Path
 from typing import Literal
+
+from PIL import Image
 
 from pipeline.core.fsutil import write_json_atomic
 
@@ -49,18 +52,27 @@ def write_blender_layout(src: Path, dst: Path) -> None:
         write_json_atomic(dst / f"transforms_{split}.json", {"camera_angle_x": t["camera_angle_x"], "frames": out})
 
 
-def write_image_folder(src: Path, dst: Path) -> None:
-    """Copy the views of ``src`` as opaque RGB PNGs into ``dst/images`` (in view order, all splits)."""
+def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) -> None:
+    """Copy the views of ``src`` as opaque RGB PNGs (or JPEGs at ``jpeg_quality``) into ``dst/images``
+    (in view order, all splits)."""
     t = json.loads((src / "transforms.json").read_text())
     (dst / "images").mkdir(parents=True, exist_ok=True)
     for f in t["frames"]:
         name = Path(f["file_path"]).name
-        shutil.copyfile(src / f.get("white_file_path", f["file_path"]), dst / "images" / name)
+        white = src / f.get("white_file_path", f["file_path"])
+        if jpeg_quality is None:
+            shutil.copyfile(white, dst / "images" / name)
+        else:
+            with Image.open(white) as im:
+                im.convert("RGB").save(dst / "images" / f"{Path(name).stem}.jpg", format="JPEG",
+                                       quality=jpeg_quality, subsampling="4:2:0")
 
 
-def write_layout(layout: str, src: Path, dst: Path, fingerprint: str) -> None:
+def write_layout(layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quality: int | None = None) -> None:
     """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory)."""
-    writers = {"blender": write_blender_layout, "images": write_image_folder}
-    writers[layout](src, dst)
+    if layout == "images":
+        write_image_folder(src, dst, jpeg_quality)
+    else:
+        write_blender_layout(src, dst)
     write_json_atomic(dst / MARKER, {"stage": "synth", "layout": layout, "fingerprint": fingerprint,
                                      "complete": True})

@@ -85,3 +85,21 @@ def test_a_drifting_capture_records_its_truth_and_keeps_the_clean_radiance(tmp_p
         gain = np.asarray(v["exposure_gain"]) * np.asarray(v["white_balance"])
         ratio = np.median(lin_b[covered] / lin_a[covered], axis=0)
         np.testing.assert_allclose(ratio, gain, rtol=0.03)  # the recorded colour gain, through 8-bit sRGB
+
+
+def test_a_phone_like_folder_of_jpegs(tmp_path):
+    cfg = RenderConfig(res=32, views=3, spp=4, seed=1, layout="images", jpeg_quality=85,
+                       capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4))
+    synthesize("default", tmp_path / "jpg", cfg)
+    synthesize("default", tmp_path / "png", RenderConfig(res=32, views=3, spp=4, seed=1, layout="images",
+                                                         capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4)))
+    jpgs = sorted((tmp_path / "jpg" / "images").iterdir())
+    assert [p.suffix for p in jpgs] == [".jpg"] * 3
+    for j in jpgs:
+        a = imageio.read_image(j)
+        b = imageio.read_image(tmp_path / "png" / "images" / f"{j.stem}.png")
+        assert a.shape == b.shape and 0 < np.abs(a - b).mean() < 0.03  # lossy, but the same picture
+    with pytest.raises(Exception, match="jpeg_quality applies to the images layout"):
+        prepare("default", RenderConfig(res=16, views=2, layout="blender", jpeg_quality=90))
+    with pytest.raises(Exception, match="jpeg_quality must be 1..100"):
+        prepare("default", RenderConfig(res=16, views=2, layout="images", jpeg_quality=0))
