@@ -349,11 +349,11 @@ def _prepare_new_run_dir(run_dir: Path) -> None:
     rundir.clear_metrics(run_dir)
 
 
-def _resume(run_dir: Path, cfg: C.RunConfig, data: SceneData, model: torch.nn.Module, opt: torch.optim.Optimizer,
-            gen: torch.Generator, device: torch.device) -> tuple[int, float]:
-    """Restore the latest checkpoint into ``model``, ``opt``, ``gen`` and torch's RNG;
-    returns ``(step, training seconds before)``."""
-    found = rundir.load_latest_checkpoint(run_dir, device)
+def _resume(run_dir: Path, found: tuple[Path, dict] | None, cfg: C.RunConfig, data: SceneData,
+            model: torch.nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator,
+            device: torch.device) -> tuple[int, float]:
+    """Restore the latest valid checkpoint (``found``: :func:`nerf.rundir.load_latest_checkpoint`'s
+    answer) into ``model``, ``opt``, ``gen`` and torch's RNG; returns ``(step, training seconds before)``."""
     if found is None:
         raise RunDirError(f"{run_dir}: cannot resume: no checkpoint to resume from")
     ck, state = found
@@ -413,7 +413,8 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
                     "it); novel views will be wrong. Train on many views around the object", data.root,
                     data.splits["train"].names[0])
     base_cfg, refit, earlier = cfg, R.RefitState(), []
-    if resume and (found := rundir.load_latest_checkpoint(run_dir)) is not None:
+    found = rundir.load_latest_checkpoint(run_dir, device) if resume else None  # read once, used twice
+    if found is not None:
         state = found[1]
         data = with_checkpoint_box(data, state["scene"])
         refit = R.RefitState.from_json(state.get("refit"))
@@ -429,7 +430,7 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
     gen = torch.Generator(device=device)
     gen.manual_seed(t.seed)
     if resume:
-        step, before = _resume(run_dir, cfg, data, model, opt, gen, device)
+        step, before = _resume(run_dir, found, cfg, data, model, opt, gen, device)
     else:
         _prepare_new_run_dir(run_dir)
         step, before = 0, 0.0
