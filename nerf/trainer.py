@@ -158,11 +158,15 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
 
 
+def _small_factor(cam: Pinhole, max_side: int) -> int:
+    """The box-downscale factor that brings ``cam`` to at most ``max_side`` pixels per side."""
+    return max(1, math.ceil(max(cam.w, cam.h) / max_side))
+
+
 def _small_view(views: Views, i: int, max_side: int) -> tuple[np.ndarray, Pinhole, np.ndarray]:
     """View ``i`` box-downscaled to at most ``max_side`` pixels per side: (image, camera, pose)."""
-    cam = views.cams[i]
-    k = max(1, math.ceil(max(cam.w, cam.h) / max_side))
-    return downscale_image(views.images[i], k), cam.downscaled(k), views.poses[i]
+    k = _small_factor(views.cams[i], max_side)
+    return downscale_image(views.images[i], k), views.cams[i].downscaled(k), views.poses[i]
 
 
 def evaluate(model: NerfModel, views: Views, index: int, max_side: int, chunk: int, autocast=None) -> float:
@@ -532,10 +536,10 @@ def training_surfaces(run: Run, max_side: int = REFIT_VIEW_SIDE) -> list[tuple[n
     out = []
     run.model.eval()
     with torch.no_grad():
-        for i in range(len(views)):
-            _, cam, pose = _small_view(views, i, max_side)
-            r = render_view(run.model, pose, cam, t.chunk_rays, run.autocast)
-            out.append((pose, cam, R.surface_depth(r["depth"].numpy(), r["opacity"].numpy())))
+        for cam, pose in zip(views.cams, views.poses):  # cameras only: the images are not needed
+            small = cam.downscaled(_small_factor(cam, max_side))
+            r = render_view(run.model, pose, small, t.chunk_rays, run.autocast)
+            out.append((pose, small, R.surface_depth(r["depth"].numpy(), r["opacity"].numpy())))
     run.model.train()
     return out
 
