@@ -1,0 +1,273 @@
+"""Lens distortion: the OpenCV radial-tangential model, shared by synth, pose and nerf.
+
+A camera with distortion maps a point ``(x, y)`` on the *ideal* normalised image plane (``x = X/Z``,
+``y = Y/Z`` in OpenCV camera axes: +X right, +Y down, +Z forward) to the distorted point::
+
+    r2 = x^2 + y^2
+    radial = 1 + k1 r2 + k2 r2^2 + k3 r2^3 + k4 r2^4
+    x_d = x radial + 2 p1 x y + p2 (r2 + 2 x^2)
+    y_d = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
+
+and the pixel is ``(fl_x x_d + cx, fl_y y_d + cy)``. These are COLMAP's ``OPENCV`` (k1, k2, p1, p2),
+``SIMPLE_RADIAL`` (k1) and ``RADIAL`` (k1, k2) models and nerfstudio's transforms.json keys
+``k1 k2 k3 k4 p1 p2`` (k4 is the r^8 radial term, as nerfstudio applies it; fisheye models are a
+different projection and are refused).
+
+The *undistorted pinhole* of a distorted camera is the same ``fl_x, fl_y, cx, cy`` with no
+distortion: the ideal camera whose image plane the distortion warps. Undistortion inverts the map
+by Newton's method on the 2x2 Jacobian; a model that folds over (the map stops being one to one
+inside the image, as a strong barrel term does at large radii) is refused by
+:func:`check_invertible` rather than inverted into garbage.
+
+Shapes: points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) with pixel
+centres at ``+0.5`` (the convention of :mod:`pipeline.core.conventions`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import numpy as np
+
+from .conventions import CameraError, Pinhole
+
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+NEWTON_STEPS = 30
+NEWTON_TOL = 1e-10  # |residual| on the normalised plane at which Newton stops (~1e-7 px at f = 1000)
+ROUND_TRIP_TOL_PX = 1e-3  # largest accepted |distort(undistort(p)) - p| over the image, in pixels
+SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+class Distortion(NamedTuple):
+    """OpenCV radial-tangential coefficients (all 0: a pinhole)."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+
+    @property
+    def is_identity(self) -> bool:
+        return all(v == 0.0 for v in self)
+
+    def as_json(self) -> dict[str, float]:
+        """The transforms.json keys (all six, so that a reader never guesses a missing one)."""
+        return {k: float(v) for k, v in zip(DISTORTION_KEYS, self)}
+
+    @staticmethod
+    def from_colmap(model: str, params) -> "Distortion":
+        """The coefficients of a COLMAP camera (``model`` name, its ``params`` list)."""
+        p = [float(x) for x in params]
+        if model in ("PINHOLE", "SIMPLE_PINHOLE"):
+            return Distortion()
+        if model == "SIMPLE_RADIAL":  # f, cx, cy, k
+            return Distortion(k1=p[3])
+        if model == "RADIAL":  # f, cx, cy, k1, k2
+            return Distortion(k1=p[3], k2=p[4])
+        if model == "OPENCV":  # fx, fy, cx, cy, k1, k2, p1, p2
+            return Distortion(k1=p[4], k2=p[5], p1=p[6], p2=p[7])
+        raise CameraError(f"COLMAP camera model {model!r} is not supported (supported: {', '.join(SUPPORTED_MODELS[:-1])})")
+
+
+def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Distortion:
+    """The distortion of a transforms.json camera (per-frame keys override top-level ones).
+
+    Raises:
+        CameraError: a coefficient that is not a finite number, or a ``camera_model`` whose
+            projection is not the pinhole + radial-tangential one (fisheye, equirectangular).
+    """
+    src = {**meta, **{k: v for k, v in (frame or {}).items() if k in (*DISTORTION_KEYS, "camera_model")}}
+    model = str(src.get("camera_model", "OPENCV")).upper()
+    if model not in SUPPORTED_MODELS:
+        raise CameraError(f"{where}: camera_model {src.get('camera_model')!r} is not supported; nerflab reads "
+                          f"pinhole cameras with OpenCV radial-tangential distortion ({', '.join(SUPPORTED_MODELS)})")
+    values = {}
+    for k in DISTORTION_KEYS:
+        if k not in src or src[k] is None:
+            continue
+        try:
+            v = float(src[k])
+        except (TypeError, ValueError):
+            raise CameraError(f"{where}: distortion coefficient {k} must be a number, got {src[k]!r}") from None
+        if not math.isfinite(v):
+            raise CameraError(f"{where}: distortion coefficient {k} = {v} is not finite")
+        values[k] = v
+    return Distortion(**values)
+
+
+def _radial(r2: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
+    """``(radial factor, its derivative by r2)``."""
+    radial = 1.0 + r2 * (d.k1 + r2 * (d.k2 + r2 * (d.k3 + r2 * d.k4)))
+    d_radial = d.k1 + r2 * (2.0 * d.k2 + r2 * (3.0 * d.k3 + r2 * 4.0 * d.k4))
+    return radial, d_radial
+
+
+def distort(xy: np.ndarray, d: Distortion) -> np.ndarray:
+    """``[..., 2]`` ideal normalised points -> distorted normalised points."""
+    xy = np.asarray(xy, np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial, _ = _radial(r2, d)
+    xd = x * radial + 2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + d.p1 * (r2 + 2.0 * y * y) + 2.0 * d.p2 * x * y
+    return np.stack([xd, yd], -1)
+
+
+def distortion_jacobian(xy: np.ndarray, d: Distortion) -> np.ndarray:
+    """``[..., 2, 2]`` Jacobian of :func:`distort` at ideal normalised points ``[..., 2]``."""
+    xy = np.asarray(xy, np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial, dr = _radial(r2, d)
+    a = radial + 2.0 * x * x * dr + 2.0 * d.p1 * y + 6.0 * d.p2 * x  # dx_d/dx
+    b = 2.0 * x * y * dr + 2.0 * d.p1 * x + 2.0 * d.p2 * y  # dx_d/dy = dy_d/dx
+    c = radial + 2.0 * y * y * dr + 6.0 * d.p1 * y + 2.0 * d.p2 * x  # dy_d/dy
+    return np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
+
+
+def undistort(xy_d: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`distort` by Newton's method.
+
+    Returns:
+        ``(xy, converged)``: ``[..., 2]`` ideal normalised points and ``[...]`` bool, False where
+        the iteration did not reach :data:`NEWTON_TOL` (outside the model's one-to-one range).
+    """
+    target = np.asarray(xy_d, np.float64)
+    if d.is_identity:
+        return target.copy(), np.ones(target.shape[:-1], bool)
+    xy = target.copy()
+    for _ in range(NEWTON_STEPS):
+        res = distort(xy, d) - target  # [..., 2]
+        if np.all(np.abs(res) < NEWTON_TOL):
+            break
+        j = distortion_jacobian(xy, d)
+        det = j[..., 0, 0] * j[..., 1, 1] - j[..., 0, 1] * j[..., 1, 0]
+        safe = np.where(np.abs(det) > 1e-12, det, 1e-12)
+        dx = (j[..., 1, 1] * res[..., 0] - j[..., 0, 1] * res[..., 1]) / safe
+        dy = (-j[..., 1, 0] * res[..., 0] + j[..., 0, 0] * res[..., 1]) / safe
+        xy = xy - np.stack([dx, dy], -1)
+        xy = np.where(np.isfinite(xy), xy, target)
+    res = distort(xy, d) - target
+    converged = np.all(np.abs(res) < 1e3 * NEWTON_TOL, axis=-1)
+    return xy, converged
+
+
+def normalised_from_pixels(uv: np.ndarray, cam: Pinhole) -> np.ndarray:
+    """``[..., 2]`` pixel coordinates -> normalised (OpenCV) image-plane points."""
+    uv = np.asarray(uv, np.float64)
+    return np.stack([(uv[..., 0] - cam.cx) / cam.fl_x, (uv[..., 1] - cam.cy) / cam.fl_y], -1)
+
+
+def pixels_from_normalised(xy: np.ndarray, cam: Pinhole) -> np.ndarray:
+    xy = np.asarray(xy, np.float64)
+    return np.stack([xy[..., 0] * cam.fl_x + cam.cx, xy[..., 1] * cam.fl_y + cam.cy], -1)
+
+
+def pixel_centres(cam: Pinhole) -> np.ndarray:
+    """``[h, w, 2]`` the (column, row) centres of every pixel."""
+    i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
+    return np.stack([i, j], -1)
+
+
+def _border_pixels(cam: Pinhole, n: int = 64) -> np.ndarray:
+    """``[4n, 2]`` points along the image border (corners included), where distortion is largest."""
+    t = np.linspace(0.0, 1.0, n)
+    w, h = float(cam.w), float(cam.h)
+    return np.concatenate([np.stack([t * w, 0 * t], -1), np.stack([t * w, h + 0 * t], -1),
+                           np.stack([0 * t, t * h], -1), np.stack([w + 0 * t, t * h], -1)])
+
+
+def check_invertible(cam: Pinhole, d: Distortion, where: str) -> None:
+    """Refuse a distortion that is not one to one over the image.
+
+    The map must invert at every border pixel (Newton converges and the round trip lands within
+    :data:`ROUND_TRIP_TOL_PX`), and its Jacobian must stay positive on every ray from the centre out
+    to the undistorted border: a fold (a barrel term so strong that the image turns back on itself)
+    would send two directions to one pixel.
+
+    Raises:
+        CameraError: naming ``where``, the coefficients and the pixel where the model fails.
+    """
+    if d.is_identity:
+        return
+    border = _border_pixels(cam)
+    xy, ok = undistort(normalised_from_pixels(border, cam), d)
+    back = pixels_from_normalised(distort(xy, d), cam)
+    err = np.linalg.norm(back - border, axis=-1)
+    bad = ~ok | ~(err <= ROUND_TRIP_TOL_PX)
+    if not bad.any():
+        s = np.linspace(0.0, 1.0, 65)[:, None, None]  # [65, 1, 1] fractions along each ray
+        j = distortion_jacobian(s * xy[None], d)  # [65, 4n, 2, 2]
+        det = j[..., 0, 0] * j[..., 1, 1] - j[..., 0, 1] * j[..., 1, 0]
+        bad = ~(det > 0).all(0)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise CameraError(f"{where}: the lens distortion {d.as_json()} is not one to one over the "
+                          f"{cam.w} x {cam.h} image (it folds or cannot be inverted near pixel "
+                          f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); no real lens maps two directions to one pixel")
+
+
+def ideal_coverage(cam: Pinhole, d: Distortion) -> tuple[float, float, float, float]:
+    """``(x_min, x_max, y_min, y_max)`` of the ideal normalised plane that the distorted image sees
+    (its undistorted border): what a wider pinhole must cover to render the distorted image."""
+    xy, _ = undistort(normalised_from_pixels(_border_pixels(cam), cam), d)
+    return float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())
+
+
+def directions_opencv(cam: Pinhole, d: Distortion) -> np.ndarray:
+    """``[h, w, 3]`` OpenCV-camera ray directions (z = 1) through the pixel centres of the distorted
+    camera: each pixel undistorted onto the ideal plane."""
+    xy, _ = undistort(normalised_from_pixels(pixel_centres(cam), cam), d)
+    return np.concatenate([xy, np.ones_like(xy[..., :1])], -1)
+
+
+def directions_opengl(cam: Pinhole, d: Distortion) -> np.ndarray:
+    """``[h, w, 3]`` OpenGL-camera directions (z = -1) through the distorted camera's pixel centres;
+    equal to :func:`pipeline.core.conventions.pixel_directions_opengl` without distortion."""
+    v = directions_opencv(cam, d)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
+
+
+def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of ``img`` ``[h, w, c]`` at pixel coordinates ``uv`` ``[..., 2]`` (pixel centres
+    at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``."""
+    h, w = img.shape[:2]
+    x = np.clip(np.asarray(uv[..., 0], np.float64) - 0.5, 0.0, w - 1.0)
+    y = np.clip(np.asarray(uv[..., 1], np.float64) - 0.5, 0.0, h - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(np.floor(y).astype(np.int64), max(h - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    im = np.asarray(img, np.float64)
+    top = im[y0, x0] * (1 - fx) + im[y0, x1] * fx
+    bottom = im[y1, x0] * (1 - fx) + im[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def undistort_image(img: np.ndarray, cam: Pinhole, d: Distortion, out: Pinhole | None = None) -> np.ndarray:
+    """The image ``[h, w, c]`` of the distorted camera ``(cam, d)`` resampled into the pinhole ``out``
+    (default: the undistorted pinhole, same size): each output pixel centre is distorted into the
+    input and looked up bilinearly. Pixels outside the input take the nearest edge value; the
+    default ``out`` keeps the centre field of view, and its corners may show that clamping."""
+    out = out or cam
+    xy = normalised_from_pixels(pixel_centres(out), out)  # [h', w', 2] ideal plane
+    uv = pixels_from_normalised(distort(xy, d), cam)
+    return sample_bilinear(img, uv).astype(img.dtype)
+
+
+def distorted_from_pinhole(img: np.ndarray, src: Pinhole, cam: Pinhole, d: Distortion, sub: int = 1) -> np.ndarray:
+    """Render the distorted camera ``(cam, d)`` from an ideal pinhole image ``img`` of camera ``src``
+    that covers it (see :func:`ideal_coverage`): each output pixel averages ``sub x sub`` points of
+    its footprint, each undistorted onto the ideal plane and looked up bilinearly in ``img``."""
+    offsets = (np.arange(sub) + 0.5) / sub - 0.5
+    acc = np.zeros((cam.h, cam.w, img.shape[2]))
+    centres = pixel_centres(cam)
+    for oy in offsets:
+        for ox in offsets:
+            xy, _ = undistort(normalised_from_pixels(centres + np.array([ox, oy]), cam), d)
+            acc += sample_bilinear(img, pixels_from_normalised(xy, src))
+    return (acc / (sub * sub)).astype(np.float32)
