@@ -58,16 +58,12 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from .errors import NerflabError
+from .distortion import CameraError, Distortion, check_invertible, directions_opencv, distort, distortion_from_json
 
 # Sign matrices that flip camera axes (right-multiply a camera-to-world matrix).
 _FLIP_XZ = np.diag([-1.0, 1.0, -1.0, 1.0])  # mitsuba <-> opengl
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])  # opengl <-> opencv
 _FLIP_XY = np.diag([-1.0, -1.0, 1.0, 1.0])  # mitsuba <-> opencv
-
-
-class CameraError(NerflabError, ValueError):
-    """Camera parameters that cannot describe a real camera (the message names where they came from)."""
 
 
 def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
@@ -142,7 +138,9 @@ def look_at_opengl(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 class Pinhole(NamedTuple):
-    """Pinhole intrinsics in pixels (transforms.json names)."""
+    """Pinhole intrinsics in pixels (transforms.json names), with the lens's OpenCV distortion
+    (:mod:`pipeline.core.distortion`; none by default). Every ray and projection function here
+    applies it, so a camera with distortion is never silently treated as its ideal pinhole."""
 
     fl_x: float
     fl_y: float
@@ -150,6 +148,12 @@ class Pinhole(NamedTuple):
     cy: float
     w: int
     h: int
+    distortion: Distortion = Distortion()
+
+    @property
+    def undistorted(self) -> "Pinhole":
+        """The ideal pinhole whose image plane the distortion warps (same focal lengths and centre)."""
+        return self._replace(distortion=Distortion())
 
     @staticmethod
     def from_fov_x(w: int, h: int, fov_x_deg: float) -> "Pinhole":
@@ -169,11 +173,11 @@ class Pinhole(NamedTuple):
     def resized(self, w: int, h: int) -> "Pinhole":
         """The same camera for the image resampled to ``w x h`` (the image plane is stretched)."""
         sx, sy = w / self.w, h / self.h
-        return Pinhole(self.fl_x * sx, self.fl_y * sy, self.cx * sx, self.cy * sy, int(w), int(h))
+        return Pinhole(self.fl_x * sx, self.fl_y * sy, self.cx * sx, self.cy * sy, int(w), int(h), self.distortion)
 
     def downscaled(self, k: int) -> "Pinhole":
         """The camera of a ``k x k`` box-filtered image cropped to a multiple of ``k`` (top-left kept)."""
-        return Pinhole(self.fl_x / k, self.fl_y / k, self.cx / k, self.cy / k, self.w // k, self.h // k)
+        return Pinhole(self.fl_x / k, self.fl_y / k, self.cx / k, self.cy / k, self.w // k, self.h // k, self.distortion)
 
 
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio / COLMAP OPENCV names
@@ -205,12 +209,13 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     ``camera_angle_x`` (Blender) give the focal length; ``cx, cy`` default to the image centre; when
     the JSON gives both ``w`` and ``h`` and they differ from the image's size, the camera is
     :meth:`Pinhole.resized` (one of them alone says nothing about the other axis and is ignored).
-    Distortion coefficients are checked (finite) but not applied: the model is a pinhole.
+    Distortion coefficients (``k1 k2 k3 k4 p1 p2``, nerfstudio's OPENCV keys) go into the camera's
+    :class:`Distortion`, checked finite and one to one over the image (:func:`check_invertible`).
 
     Raises:
         CameraError: no focal length, or values no camera has (non-finite, focal <= 0, a field of
             view outside (0, pi), a principal point outside the image, a size that is not a positive
-            whole number); the message starts with ``where``.
+            whole number, a distortion that folds); the message starts with ``where``.
     """
     if w <= 0 or h <= 0:
         raise CameraError(f"{where}: the image is empty ({w} x {h} pixels)")
@@ -238,7 +243,8 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
         raise CameraError(f"{where}: focal lengths must be positive, got fl_x = {fl_x}, fl_y = {fl_y}")
     cx, cy = values.get("cx", sw / 2.0), values.get("cy", sh / 2.0)
     _check_principal_point(cx, cy, sw, sh, where)
-    cam = Pinhole(fl_x, fl_y, cx, cy, sw, sh)
+    cam = Pinhole(fl_x, fl_y, cx, cy, sw, sh, distortion_from_json(meta, frame, where))
+    check_invertible(cam, cam.distortion, where)
     return cam if (sw, sh) == (w, h) else cam.resized(w, h)
 
 
@@ -320,7 +326,11 @@ class Rays(NamedTuple):
 
 
 def pixel_directions_opengl(cam: Pinhole) -> np.ndarray:
-    """``[h, w, 3]`` OpenGL-camera directions through the pixel centres, z component -1 (not unit)."""
+    """``[h, w, 3]`` OpenGL-camera directions through the pixel centres, z component -1 (not unit);
+    with distortion, each pixel centre undistorted onto the ideal image plane."""
+    if not cam.distortion.is_identity:
+        v = directions_opencv(cam, cam.distortion)
+        return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
     i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
     return np.stack([(i - cam.cx) / cam.fl_x, -(j - cam.cy) / cam.fl_y, -np.ones_like(i)], -1)
 
@@ -356,8 +366,11 @@ def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pi
     p = np.asarray(points_world, dtype=np.float64) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     z = -p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = cam.fl_x * p[:, 0] / z + cam.cx
-        v = -cam.fl_y * p[:, 1] / z + cam.cy
+        xy = np.stack([p[:, 0] / z, -p[:, 1] / z], -1)  # OpenCV ideal image plane
+        if not cam.distortion.is_identity:
+            xy = distort(xy, cam.distortion)
+        u = cam.fl_x * xy[:, 0] + cam.cx
+        v = cam.fl_y * xy[:, 1] + cam.cy
     return np.stack([u, v], -1), z
 
 

@@ -19,7 +19,9 @@ by Newton's method on the 2x2 Jacobian; a model that folds over (the map stops b
 inside the image, as a strong barrel term does at large radii) is refused by
 :func:`check_invertible` rather than inverted into garbage.
 
-Shapes: points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) with pixel
+Cameras are duck-typed (``fl_x, fl_y, cx, cy, w, h``: a :class:`~pipeline.core.conventions.Pinhole`);
+this module sits below :mod:`pipeline.core.conventions`, which carries a :class:`Distortion` in every
+camera. Shapes: points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) with pixel
 centres at ``+0.5`` (the convention of :mod:`pipeline.core.conventions`).
 """
 
@@ -31,13 +33,17 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .conventions import CameraError, Pinhole
+from .errors import NerflabError
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 NEWTON_STEPS = 30
 NEWTON_TOL = 1e-10  # |residual| on the normalised plane at which Newton stops (~1e-7 px at f = 1000)
 ROUND_TRIP_TOL_PX = 1e-3  # largest accepted |distort(undistort(p)) - p| over the image, in pixels
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+class CameraError(NerflabError, ValueError):
+    """Camera parameters no camera can have; the message names the file, the frame and the problem."""
 
 
 class Distortion(NamedTuple):
@@ -156,24 +162,24 @@ def undistort(xy_d: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
     return xy, converged
 
 
-def normalised_from_pixels(uv: np.ndarray, cam: Pinhole) -> np.ndarray:
+def normalised_from_pixels(uv: np.ndarray, cam) -> np.ndarray:
     """``[..., 2]`` pixel coordinates -> normalised (OpenCV) image-plane points."""
     uv = np.asarray(uv, np.float64)
     return np.stack([(uv[..., 0] - cam.cx) / cam.fl_x, (uv[..., 1] - cam.cy) / cam.fl_y], -1)
 
 
-def pixels_from_normalised(xy: np.ndarray, cam: Pinhole) -> np.ndarray:
+def pixels_from_normalised(xy: np.ndarray, cam) -> np.ndarray:
     xy = np.asarray(xy, np.float64)
     return np.stack([xy[..., 0] * cam.fl_x + cam.cx, xy[..., 1] * cam.fl_y + cam.cy], -1)
 
 
-def pixel_centres(cam: Pinhole) -> np.ndarray:
+def pixel_centres(cam) -> np.ndarray:
     """``[h, w, 2]`` the (column, row) centres of every pixel."""
     i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
     return np.stack([i, j], -1)
 
 
-def _border_pixels(cam: Pinhole, n: int = 64) -> np.ndarray:
+def _border_pixels(cam, n: int = 64) -> np.ndarray:
     """``[4n, 2]`` points along the image border (corners included), where distortion is largest."""
     t = np.linspace(0.0, 1.0, n)
     w, h = float(cam.w), float(cam.h)
@@ -181,7 +187,7 @@ def _border_pixels(cam: Pinhole, n: int = 64) -> np.ndarray:
                            np.stack([0 * t, t * h], -1), np.stack([w + 0 * t, t * h], -1)])
 
 
-def check_invertible(cam: Pinhole, d: Distortion, where: str) -> None:
+def check_invertible(cam, d: Distortion, where: str) -> None:
     """Refuse a distortion that is not one to one over the image.
 
     The map must invert at every border pixel (Newton converges and the round trip lands within
@@ -211,23 +217,23 @@ def check_invertible(cam: Pinhole, d: Distortion, where: str) -> None:
                           f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); no real lens maps two directions to one pixel")
 
 
-def ideal_coverage(cam: Pinhole, d: Distortion) -> tuple[float, float, float, float]:
+def ideal_coverage(cam, d: Distortion) -> tuple[float, float, float, float]:
     """``(x_min, x_max, y_min, y_max)`` of the ideal normalised plane that the distorted image sees
     (its undistorted border): what a wider pinhole must cover to render the distorted image."""
     xy, _ = undistort(normalised_from_pixels(_border_pixels(cam), cam), d)
     return float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())
 
 
-def directions_opencv(cam: Pinhole, d: Distortion) -> np.ndarray:
+def directions_opencv(cam, d: Distortion) -> np.ndarray:
     """``[h, w, 3]`` OpenCV-camera ray directions (z = 1) through the pixel centres of the distorted
     camera: each pixel undistorted onto the ideal plane."""
     xy, _ = undistort(normalised_from_pixels(pixel_centres(cam), cam), d)
     return np.concatenate([xy, np.ones_like(xy[..., :1])], -1)
 
 
-def directions_opengl(cam: Pinhole, d: Distortion) -> np.ndarray:
-    """``[h, w, 3]`` OpenGL-camera directions (z = -1) through the distorted camera's pixel centres;
-    equal to :func:`pipeline.core.conventions.pixel_directions_opengl` without distortion."""
+def directions_opengl(cam, d: Distortion) -> np.ndarray:
+    """``[h, w, 3]`` OpenGL-camera directions (z = -1) through the distorted camera's pixel centres
+    (what :func:`pipeline.core.conventions.pixel_directions_opengl` gives for a camera carrying ``d``)."""
     v = directions_opencv(cam, d)
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
 
@@ -248,7 +254,7 @@ def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def undistort_image(img: np.ndarray, cam: Pinhole, d: Distortion, out: Pinhole | None = None) -> np.ndarray:
+def undistort_image(img: np.ndarray, cam, d: Distortion, out=None) -> np.ndarray:
     """The image ``[h, w, c]`` of the distorted camera ``(cam, d)`` resampled into the pinhole ``out``
     (default: the undistorted pinhole, same size): each output pixel centre is distorted into the
     input and looked up bilinearly. Pixels outside the input take the nearest edge value; the
@@ -259,7 +265,7 @@ def undistort_image(img: np.ndarray, cam: Pinhole, d: Distortion, out: Pinhole |
     return sample_bilinear(img, uv).astype(img.dtype)
 
 
-def distorted_from_pinhole(img: np.ndarray, src: Pinhole, cam: Pinhole, d: Distortion, sub: int = 1) -> np.ndarray:
+def distorted_from_pinhole(img: np.ndarray, src, cam, d: Distortion, sub: int = 1) -> np.ndarray:
     """Render the distorted camera ``(cam, d)`` from an ideal pinhole image ``img`` of camera ``src``
     that covers it (see :func:`ideal_coverage`): each output pixel averages ``sub x sub`` points of
     its footprint, each undistorted onto the ideal plane and looked up bilinearly in ``img``."""

@@ -55,6 +55,7 @@ def test_undistort_inverts_distort_over_the_image():
 
 def test_identity_is_the_pinhole():
     np.testing.assert_allclose(directions_opengl(CAM, Distortion()), pixel_directions_opengl(CAM))
+    np.testing.assert_allclose(directions_opengl(CAM, PHONE), pixel_directions_opengl(CAM._replace(distortion=PHONE)))
 
 
 def test_directions_reproject_to_their_pixels():
@@ -103,3 +104,19 @@ def test_resampling_round_trip_of_a_smooth_image():
     inner = (slice(32, -32), slice(32, -32))
     truth = scene(normalised_from_pixels(pixel_centres(CAM), CAM))
     np.testing.assert_allclose(back[inner], truth[inner], atol=5e-3)
+
+
+def test_cameras_read_from_json_carry_their_distortion_into_projection():
+    from pipeline.core.conventions import intrinsics_from_json, look_at_opengl, project_opengl, unproject_z_depth_opengl
+
+    meta = {"fl_x": 220.0, "fl_y": 230.0, "cx": 129.0, "cy": 126.0, "w": 256, "h": 256, **PHONE.as_json()}
+    cam = intrinsics_from_json(meta, None, 256, 256, "t")
+    assert cam.distortion == PHONE and cam.undistorted.distortion.is_identity
+    assert cam.downscaled(2).distortion == PHONE  # distortion acts on the normalised plane: scale-free
+    pose = look_at_opengl((0, -3, 1), (0, 0, 0))
+    pts = unproject_z_depth_opengl(np.full((256, 256), 2.0), pose, cam)
+    uv, z = project_opengl(pts.reshape(-1, 3), pose, cam)
+    np.testing.assert_allclose(uv.reshape(256, 256, 2), pixel_centres(cam), atol=1e-6)
+    np.testing.assert_allclose(z, 2.0)
+    with pytest.raises(CameraError, match="t: the lens distortion"):
+        intrinsics_from_json({**meta, "k1": -0.9}, None, 256, 256, "t")
