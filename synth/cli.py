@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 
@@ -12,10 +13,10 @@ from pipeline.core.cliargs import positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.machine import SAFETY_FRACTION, ResourceError
 
-from .capture import CaptureSpec
+from .capture import SHAKE_FACTOR, CaptureSpec
 from .dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render_dataset
 from .layouts import LAYOUTS
-from .scene import BUILTIN_SCENES
+from .scene import BUILTIN_SCENES, get_scene
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,21 +37,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-large", action="store_true",
                    help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}%% "
                         "of the available memory (refused by default, before anything is rendered)")
-    p.add_argument("--layout", choices=LAYOUTS, default=d.layout,
-                   help="nerflab: the full dataset with truth (default); blender: the NeRF-synthetic layout "
-                        "(transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); images: a bare "
-                        "folder of RGB images -- data as it arrives from elsewhere")
-    cap = p.add_argument_group("capture artefacts (off by default; their true values go to meta.json)")
-    cap.add_argument("--exposure-drift", type=float, default=0.0, metavar="STOPS",
+    p.add_argument("--layout", choices=LAYOUTS, default=None,
+                   help="nerflab: the full dataset with truth (default, unless the scene names another); blender: "
+                        "the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); "
+                        "images: a bare folder of RGB images -- data as it arrives from elsewhere; capture: the bare "
+                        "folder plus, apart in truth/, the full dataset (the capture scene's default)")
+    cap = p.add_argument_group("capture artefacts (off by default, except in scenes that name theirs, e.g. capture; "
+                               "each flag overrides the scene's value; their true values go to meta.json)")
+    cap.add_argument("--exposure-drift", type=float, metavar="STOPS",
                      help="per-view exposure drift: a gain of 2^U(-STOPS, STOPS)")
-    cap.add_argument("--wb-drift", type=float, default=0.0, metavar="W",
+    cap.add_argument("--wb-drift", type=float, metavar="W",
                      help="per-view white-balance drift: red and blue multipliers 1 + U(-W, W)")
-    cap.add_argument("--noise-shot", type=float, default=0.0, metavar="V",
+    cap.add_argument("--noise-shot", type=float, metavar="V",
                      help="sensor shot noise: variance V per unit of linear signal")
-    cap.add_argument("--noise-read", type=float, default=0.0, metavar="S",
+    cap.add_argument("--noise-read", type=float, metavar="S",
                      help="sensor read noise: standard deviation S (linear units)")
+    cap.add_argument("--distortion", type=_four_floats, metavar="K1,K2,P1,P2",
+                     help="OpenCV lens distortion (e.g. -0.08,0.012,0,0: mild barrel); the truth keeps the "
+                          "distorted camera and its undistorted pinhole")
+    cap.add_argument("--motion-blur", type=float, metavar="PX",
+                     help="camera motion during the shutter: the target moves PX pixels, random direction per view")
+    cap.add_argument("--blurry-views", type=float, metavar="FRACTION",
+                     help=f"this fraction of the views is shaken {SHAKE_FACTOR:g}x harder (frames to reject)")
+    cap.add_argument("--aperture", type=float, metavar="RADIUS",
+                     help="thin-lens aperture radius in scene units (defocus; 0: pinhole)")
+    cap.add_argument("--focus-distance", type=float, metavar="D",
+                     help="thin-lens focus distance (default: the rig's distance to its target)")
+    cap.add_argument("--clean", action="store_true",
+                     help="no capture artefacts at all, even where the scene names some (the flags above still apply)")
     cap.add_argument("--jpeg", type=int, metavar="QUALITY",
-                     help="with --layout images: JPEG files at this quality (1..100) instead of PNG")
+                     help="with --layout images or capture: JPEG files at this quality (1..100) instead of PNG")
     p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -64,13 +80,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.out:
         print("nerflab synth: error: the following arguments are required: --out", file=sys.stderr)
         return EXIT_USER_ERROR
-    capture = CaptureSpec(exposure_stops=args.exposure_drift, white_balance=args.wb_drift, noise_shot=args.noise_shot,
-                          noise_read=args.noise_read)
-    cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
-                       capture=capture, jpeg_quality=args.jpeg,
-                       layout=args.layout)
     try:
-        prepared = prepare(args.scene, cfg)
+        scene = get_scene(args.scene)
+        cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
+                           capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
+                           **layout_from_args(args, scene))
+        prepared = prepare(scene, cfg)
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
@@ -101,6 +116,35 @@ def run(args: argparse.Namespace) -> int:
               f"{cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s ({result.seconds_per_view:.2f} s/view); "
               f"train/val/test = {len(s['train'])}/{len(s['val'])}/{len(s['test'])}")
     return 0
+
+
+CAPTURE_FLAGS = {"exposure_drift": "exposure_stops", "wb_drift": "white_balance", "noise_shot": "noise_shot",
+                 "noise_read": "noise_read", "distortion": "distortion", "motion_blur": "motion_blur_px",
+                 "blurry_views": "blurry_views", "aperture": "aperture_radius", "focus_distance": "focus_distance"}
+
+
+def capture_from_args(args: argparse.Namespace, base: CaptureSpec) -> CaptureSpec:
+    """``base`` (the scene's capture, or a clean one) with every capture flag given on the command line."""
+    given = {field: getattr(args, flag) for flag, field in CAPTURE_FLAGS.items() if getattr(args, flag) is not None}
+    return dataclasses.replace(base, **given)
+
+
+def layout_from_args(args: argparse.Namespace, scene) -> dict:
+    """``layout`` and ``jpeg_quality``: the flags, else the scene's (the JPEG quality only where the
+    layout is a bare folder)."""
+    layout = args.layout or scene.layout or "nerflab"
+    jpeg = args.jpeg if args.jpeg is not None else (scene.jpeg_quality if layout in ("images", "capture") else None)
+    return {"layout": layout, "jpeg_quality": jpeg}
+
+
+def _four_floats(text: str) -> tuple[float, float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"expected four numbers K1,K2,P1,P2, got {text!r}")
+    return values
 
 
 def _hint(e: NerflabError) -> str | None:

@@ -8,8 +8,17 @@ Output layout (``DIR``)::
     images_white/...png   sRGB RGB composited over white in linear space (for SfM tools)
     exr/r_000.exr         linear HDR: R G B A (premultiplied), Z (z-depth), N.X N.Y N.Z (normals)
     depth/r_000.npy       float32 [h, w] z-depth along the optical axis, 0 = no surface
-    masks/r_000.png       8-bit 255 where the pixel-centre ray hits geometry
+    masks/r_000.png       8-bit 255 where the pixel-centre ray first hits an object mesh (not the
+                          ground or walls of role "background")
     meshes/mesh_0.ply     the world-space meshes as rendered (ground-truth geometry)
+
+The ``aabb`` (transforms.json, meta.json) bounds the object meshes; background geometry (a ground
+plane, a room) lies outside it. With capture artefacts (:mod:`synth.capture`) the PNGs are what
+the camera records; the EXR keeps the radiance that reached the sensor (lens and shutter included,
+before exposure, white balance and noise); depth, normals and masks are exact at the pixel centres
+of the recorded (distorted) camera, whose pose is the one at mid-shutter. A distorted dataset's
+transforms.json says ``camera_model: OPENCV`` with its ``k1 k2 p1 p2``; meta.json ``camera`` keeps
+that camera and its undistorted pinhole.
 
 Depth is z-depth: the distance from the camera centre along the optical axis (not along the ray),
 in scene units, exactly at the pixel centre; background pixels hold 0.
@@ -33,7 +42,8 @@ from typing import Callable
 import numpy as np
 
 from pipeline.core import imageio
-from pipeline.core.conventions import Pinhole
+from pipeline.core.conventions import Pinhole, pixel_rays_opengl
+from pipeline.core.distortion import check_invertible, distorted_from_pinhole, ideal_coverage
 from pipeline.core.fsutil import (
     atomic_directory,
     directory_lock,
@@ -46,7 +56,7 @@ from pipeline.core.machine import check_memory
 
 from . import geometry
 from . import mitsuba_render as mr
-from .capture import CaptureSpec, ViewCapture, apply_capture, captures_json, view_captures
+from .capture import SHUTTER_STEPS, CaptureSpec, ViewCapture, apply_capture, captures_json, shutter_poses, view_captures
 from .layouts import LAYOUTS, MARKER, write_layout
 from .rig import camera_poses, split_views
 from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
@@ -76,7 +86,7 @@ class RenderConfig:
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
     layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), images (bare folder)
-    capture: CaptureSpec = dataclasses.field(default_factory=CaptureSpec)  # camera artefacts (synth.capture)
+    capture: CaptureSpec | None = None  # camera artefacts (synth.capture); None: the scene's own (clean for most)
     jpeg_quality: int | None = None  # images layout: JPEG files at this quality (1..100) instead of PNG
 
     def validate(self) -> None:
@@ -91,11 +101,12 @@ class RenderConfig:
             raise SceneError(f"spp (samples per pixel) must be positive, got {self.spp}")
         if self.max_depth <= 0:
             raise SceneError(f"max_depth must be positive, got {self.max_depth}")
-        self.capture.validate()
+        if self.capture is not None:
+            self.capture.validate()
         if self.jpeg_quality is not None:
             if not 1 <= self.jpeg_quality <= 100:
                 raise SceneError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
-            if self.layout != "images":
+            if self.layout not in ("images", "capture"):
                 raise SceneError(f"jpeg_quality applies to the images layout (a bare folder of JPEGs), "
                                  f"not to {self.layout!r}, whose PNGs carry alpha")
         if self.layout not in LAYOUTS:
@@ -121,12 +132,21 @@ class PreparedScene:
     config: RenderConfig
     meshes: list
     poses: np.ndarray  # [n, 4, 4] OpenGL camera-to-world
-    cam: Pinhole
+    cam: Pinhole  # the recorded camera (with the lens's distortion)
     splits: dict
     textures: dict
     env_image: np.ndarray | None
     inputs: dict  # input file -> sha256
     fingerprint: str
+    film: Pinhole | None = None  # the wider ideal pinhole rendered and resampled when the lens distorts
+
+    @property
+    def capture(self) -> CaptureSpec:
+        return self.config.capture
+
+    @property
+    def object_meshes(self) -> list:
+        return [self.meshes[i] for i in self.scene.object_meshes]
 
 
 def _resolve_image(scene: SceneSpec, file: str, what: str) -> np.ndarray:
@@ -142,6 +162,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     config.validate()
     scene = scene_name_or_file if isinstance(scene_name_or_file, SceneSpec) else get_scene(scene_name_or_file)
     scene.validate()
+    if config.capture is None:  # the scene's camera unless the caller names one
+        config = dataclasses.replace(config, capture=scene.capture)
     meshes = []
     inputs: dict[str, str] = {}
     for spec in scene.meshes:
@@ -154,6 +176,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         meshes.append(mesh)
     poses = camera_poses(scene.camera, config.views, config.seed)
     for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
+        if spec.role != "object":  # a ground plane or a room: open surfaces the cameras stand on or in
+            continue
         lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
         eyes = poses[:, :3, 3]
         near_box = np.all((eyes >= lo) & (eyes <= hi), axis=1)
@@ -177,13 +201,14 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     env_image = None
     if env.type == "sky":
         env_image = sky_envmap(sun_elevation_deg=env.sun_elevation_deg, sun_azimuth_deg=env.sun_azimuth_deg)
+    elif env.type == "envmap" and env.texture is not None:
+        env_image = make_texture(env.texture)
     elif env.type == "envmap":
         env_image = _resolve_image(scene, env.file, "environment map")
         inputs[str(scene.resolve(env.file))] = sha256_file(scene.resolve(env.file))
-    cam = Pinhole.from_fov_x(config.res, config.res, scene.camera.fov_deg)
+    cam, film = cameras(config.res, scene.camera.fov_deg, config.capture, f"scene {scene.name!r} capture")
     splits = split_views(config.views, scene.splits, config.seed)
-    scene_dict = scene_to_dict(scene)
-    scene_dict.pop("base_dir", None)
+    scene_dict = _fingerprinted_scene(scene)
     config_dict = dataclasses.asdict(config)
     if config.layout == "nerflab":  # the default layout keeps the fingerprints datasets had before layouts
         del config_dict["layout"]
@@ -193,12 +218,59 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         del config_dict["jpeg_quality"]
     fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": config_dict,
                       "inputs": sorted(inputs.values())})
-    return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp)
+    return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp, film)
+
+
+def _fingerprinted_scene(scene: SceneSpec) -> dict:
+    """The scene's dict without the fields added since format 1 where they hold their defaults, so
+    that a dataset rendered before them keeps its fingerprint (and is not rendered again)."""
+    d = scene_to_dict(scene)
+    d.pop("base_dir", None)
+    if not scene.capture.active:
+        d.pop("capture")
+    for key in ("layout", "jpeg_quality"):
+        if not d[key]:
+            d.pop(key)
+    for m in d["meshes"]:
+        if m["role"] == "object":
+            m.pop("role")
+    textures = [m.get("texture") for m in d["materials"].values()] + [d["lighting"]["environment"].get("texture")]
+    for t in textures:
+        if t is not None and t["repeat"] == 1.0:
+            t.pop("repeat")
+    if d["lighting"]["environment"]["texture"] is None:
+        d["lighting"]["environment"].pop("texture")
+    return d
+
+
+FILM_DENSITY = 2  # film pixels per recorded pixel (each axis) when the lens distorts
+
+
+def cameras(res: int, fov_deg: float, capture: CaptureSpec, where: str) -> tuple[Pinhole, Pinhole | None]:
+    """The recorded camera (square ``res``, horizontal ``fov_deg``, the lens's distortion) and, when
+    the lens distorts, the film: an ideal pinhole at :data:`FILM_DENSITY` times the pixel density,
+    centred on the same axis and wide enough to cover every distorted pixel (plus a 2-pixel margin
+    for the bilinear lookup)."""
+    ideal = Pinhole.from_fov_x(res, res, fov_deg)
+    lens = capture.lens
+    if lens.is_identity:
+        return ideal, None
+    cam = ideal._replace(distortion=lens)
+    try:
+        check_invertible(cam, lens, where)
+    except ValueError as e:
+        raise SceneError(str(e)) from e
+    x0, x1, y0, y1 = ideal_coverage(cam, lens)
+    k = FILM_DENSITY
+    half_w = int(np.ceil(max(-x0, x1) * cam.fl_x * k)) + 2
+    half_h = int(np.ceil(max(-y0, y1) * cam.fl_y * k)) + 2
+    film = Pinhole(cam.fl_x * k, cam.fl_y * k, float(half_w), float(half_h), 2 * half_w, 2 * half_h)
+    return cam, film
 
 
 def _clip_range(meshes, poses) -> tuple[float, float]:
     """Near/far clip distances that bracket all geometry for every camera (with margin)."""
-    lo, hi = geometry.aabb(meshes)
+    lo, hi = geometry.aabb(meshes)  # all meshes: the background's too
     eyes = poses[:, :3, 3]
     nearest = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0), eyes - hi), axis=1)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -233,8 +305,10 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
         geometry.write_ply(ply, mesh)
         plys.append(ply)
     near, far = _clip_range(p.meshes, p.poses)
-    return mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.cam, p.config.spp,
-                             p.config.max_depth, near, far, choice=choice)
+    c = p.capture
+    return mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.film or p.cam, p.config.spp,
+                             p.config.max_depth, near, far, choice=choice, aperture_radius=c.aperture_radius,
+                             focus_distance=c.focus_distance or p.scene.camera.radius)
 
 
 class OutputDirError(SceneError):
@@ -247,7 +321,10 @@ class OutputPathError(SceneError):
 
 def render_memory_bytes(config: RenderConfig) -> int:
     """Estimated peak memory of rendering one view of ``config`` (see :data:`RENDER_BYTES_PER_PIXEL`)."""
-    return RENDER_BYTES_PER_PIXEL * config.res * config.res + RENDER_BYTES_FIXED
+    pixels = config.res * config.res
+    if config.capture is not None and not config.capture.lens.is_identity:  # the wider, denser film the distorted image is resampled from
+        pixels += int((FILM_DENSITY * 1.5 * config.res) ** 2)
+    return RENDER_BYTES_PER_PIXEL * pixels + RENDER_BYTES_FIXED
 
 
 def check_render_memory(config: RenderConfig, allow: bool = False) -> None:
@@ -277,6 +354,28 @@ def captured(rgba: np.ndarray, view: ViewCapture | None) -> np.ndarray:
     return np.concatenate([apply_capture(straight, view) * a, a], -1).astype(np.float32)
 
 
+def render_view(p: PreparedScene, renderer, i: int, view: ViewCapture | None) -> tuple[np.ndarray, object, float]:
+    """``(rgba [h, w, 4] premultiplied, truth, seconds of the truth)`` of view ``i`` as the recorded camera sees it: the
+    shutter's sub-frames averaged (their samples sum to the view's spp), the film resampled through
+    the lens's distortion, the truth ray-cast at the recorded camera's pixel centres."""
+    pose = p.poses[i]
+    seed = p.config.seed + i
+    shutter = shutter_poses(pose, view, p.scene.camera.radius, p.cam.fl_x) if view is not None else pose[None]
+    if len(shutter) == 1:
+        rgba = renderer.render(pose, seed=seed)
+    else:
+        spp = max(1, p.config.spp // len(shutter))
+        rgba = np.mean([renderer.render(q, seed=seed + 100003 * k, spp=spp) for k, q in enumerate(shutter)], axis=0)
+    if p.film is not None:
+        rgba = distorted_from_pinhole(rgba, p.film, p.cam, p.cam.distortion, sub=FILM_DENSITY)
+    t0 = time.perf_counter()
+    if p.film is None and renderer.objects is None and p.capture.aperture_radius == 0:  # the sensor's own rays (clean datasets)
+        gt = renderer.ground_truth(pose)
+    else:
+        gt = renderer.cast(pose, pixel_rays_opengl(pose, p.cam).directions)
+    return rgba.astype(np.float32), gt, time.perf_counter() - t0
+
+
 def write_view(tmp: Path, name: str, rgba: np.ndarray, gt, view: ViewCapture | None = None) -> None:
     """The files of one view: sRGB PNG and PNG over white (as the camera records them, with the
     capture artefacts), EXR (the clean HDR radiance, depth, normals: the truth), depth, mask."""
@@ -301,12 +400,10 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     for i, pose in enumerate(p.poses):
         name = frame_name(i)
         t0 = time.perf_counter()
-        rgba = renderer.render(pose, seed=p.config.seed + i)
-        t1 = time.perf_counter()
-        gt = renderer.ground_truth(pose)
-        timings["render_s"].append(t1 - t0)
-        timings["ground_truth_s"].append(time.perf_counter() - t1)
-        write_view(tmp, name, rgba, gt, views[i] if views else None)
+        rgba, gt, gt_s = render_view(p, renderer, i, views[i] if views else None)
+        timings["render_s"].append(time.perf_counter() - t0 - gt_s)
+        timings["ground_truth_s"].append(gt_s)
+        write_view(tmp, name, rgba, gt, views[i] if views and p.capture.sensor_active else None)
         frames.append(_frame_entry(name, pose, i, p.splits))
         if progress:
             progress(i + 1, len(p.poses))
@@ -315,13 +412,14 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
 
 def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
     """transforms.json: nerfstudio / instant-ngp keys, the AABB and the split lists."""
-    lo, hi = geometry.aabb(p.meshes)
+    lo, hi = geometry.aabb(p.object_meshes)
     names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
+    d = p.cam.distortion
     return {
-        "camera_model": "PINHOLE",
+        "camera_model": "PINHOLE" if d.is_identity else "OPENCV",
         "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
         "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
-        "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "k1": d.k1, "k2": d.k2, "p1": d.p1, "p2": d.p2,
         "aabb": [lo.tolist(), hi.tolist()],
         "background": "visible" if p.scene.background.visible else "transparent",
         "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
@@ -334,8 +432,8 @@ def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
 
 def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
     """meta.json: the resolved scene and config, the truth's semantics, versions and timings."""
-    lo, hi = geometry.aabb(p.meshes)
-    vertices = np.concatenate([m.vertices for m in p.meshes])
+    lo, hi = geometry.aabb(p.object_meshes)
+    vertices = np.concatenate([m.vertices for m in p.object_meshes])
     return {
         "stage": "synth",
         "format_version": FORMAT_VERSION,
@@ -355,9 +453,14 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
                  "0 where the pixel-centre ray hits nothing",
         "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
         "splits": p.splits,
+        "camera": camera_json(p),
         "capture": {"spec": dataclasses.asdict(p.config.capture),
                     "views": captures_json(view_captures(p.config.capture, len(p.poses), p.config.seed)),
-                    "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the clean radiance"}
+                    "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the radiance "
+                                  "reaching the sensor (lens and shutter included, no drift or noise)",
+                    "shutter_steps": SHUTTER_STEPS if p.capture.motion_blur_px > 0 else 1,
+                    "focus_distance": (p.capture.focus_distance or p.scene.camera.radius)
+                    if p.capture.aperture_radius > 0 else None}
         if p.config.capture.active else None,
         "renderer": {"variant": variant, "reason": getattr(mr.current_choice(), "reason", ""),
                      "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
@@ -373,6 +476,17 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
             "ground_truth_s": timings["ground_truth_s"],
         },
     }
+
+
+def camera_json(p: PreparedScene) -> dict:
+    """The true camera: the recorded one (with its distortion) and its undistorted pinhole."""
+    def intrinsics(c: Pinhole) -> dict:
+        return {"fl_x": c.fl_x, "fl_y": c.fl_y, "cx": c.cx, "cy": c.cy, "w": c.w, "h": c.h}
+
+    d = p.cam.distortion
+    return {"model": "PINHOLE" if d.is_identity else "OPENCV", **intrinsics(p.cam), **d.as_json(),
+            "undistorted_pinhole": intrinsics(p.cam.undistorted),
+            "film": {**intrinsics(p.film), "resampled": "2 x 2 bilinear lookups per pixel"} if p.film else None}
 
 
 def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
@@ -412,7 +526,8 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
                                                                               "scene_load_s": load_s}))
         if work != tmp:
             write_layout(p.config.layout, work, tmp, p.fingerprint, p.config.jpeg_quality)
-            shutil.rmtree(work)
+            if work.exists():
+                shutil.rmtree(work)
     n = len(p.poses)
     return SynthResult(out_dir, False, n, renderer.variant, total, total / n, p.splits)
 

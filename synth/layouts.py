@@ -15,7 +15,12 @@ user's data:
               composited over white), with nothing that says where the cameras were; with a JPEG
               quality, ``images/r_000.jpg`` encoded at it (4:2:0 chroma, as a phone writes them).
 
-Both keep one hidden file, ``.nerflab-synth.json`` (the fingerprint, so that an unchanged dataset
+``capture``   what a phone gives, and the truth apart: ``images/r_000.jpg`` (or PNG) as in ``images``,
+              and ``truth/``, the full nerflab dataset of the same views (transforms.json with the
+              true cameras, meta.json with every artefact's true parameters, depth, masks, EXR)
+              for scoring; the stages read ``truth/`` only when told to (``nerflab pose --truth``).
+
+All keep one hidden file, ``.nerflab-synth.json`` (the fingerprint, so that an unchanged dataset
 is not rendered again); no stage reads it.
 """
 
@@ -30,8 +35,9 @@ from PIL import Image
 
 from pipeline.core.fsutil import write_json_atomic
 
-Layout = Literal["nerflab", "blender", "images"]
-LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "images")
+Layout = Literal["nerflab", "blender", "images", "capture"]
+LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "images", "capture")
+TRUTH_DIR = "truth"  # the capture layout's full dataset
 MARKER = ".nerflab-synth.json"  # fingerprint of a foreign-layout dataset; read by synth only
 
 
@@ -69,8 +75,12 @@ def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) ->
 
 
 def write_layout(layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quality: int | None = None) -> None:
-    """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory)."""
-    if layout == "images":
+    """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory);
+    the capture layout moves ``src`` itself to ``dst/truth``."""
+    if layout == "capture":
+        write_image_folder(src, dst, jpeg_quality)
+        shutil.move(str(src), str(dst / TRUTH_DIR))
+    elif layout == "images":
         write_image_folder(src, dst, jpeg_quality)
     else:
         write_blender_layout(src, dst)

@@ -70,14 +70,18 @@ def _rgb(value) -> dict:
     return {"type": "rgb", "value": v.tolist()}
 
 
-def _bitmap(arr: np.ndarray, wrap: str = "repeat") -> dict:
+def _bitmap(arr: np.ndarray, wrap: str = "repeat", repeat: float = 1.0) -> dict:
     mi = _mi
-    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(arr, dtype=np.float32)),
-            "wrap_mode": wrap, "filter_type": "bilinear", "raw": True}
+    d = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(arr, dtype=np.float32)),
+         "wrap_mode": wrap, "filter_type": "bilinear", "raw": True}
+    if repeat != 1.0:
+        d["to_uv"] = mi.ScalarTransform4f().scale([float(repeat), float(repeat), 1.0])
+    return d
 
 
 def _material_dict(mat: MaterialSpec, texture: np.ndarray | None) -> dict:
-    base = _bitmap(texture) if texture is not None else _rgb(mat.color)
+    repeat = mat.texture.repeat if mat.texture is not None else 1.0
+    base = _bitmap(texture, repeat=repeat) if texture is not None else _rgb(mat.color)
     if mat.type == "diffuse":
         return {"type": "diffuse", "reflectance": base}
     if mat.type == "plastic":
@@ -117,7 +121,12 @@ class GroundTruth(NamedTuple):
 
 @dataclass
 class Renderer:
-    """A loaded Mitsuba scene whose camera pose can be changed per view."""
+    """A loaded Mitsuba scene whose camera pose can be changed per view.
+
+    ``cam`` is the film's pinhole (a wider one than the dataset's camera when the lens distorts);
+    ``objects`` a second scene of the object meshes alone (None when every mesh is an object), which
+    tells the object's pixels from the background geometry's in :meth:`cast`.
+    """
 
     scene: object
     params: object
@@ -125,6 +134,7 @@ class Renderer:
     cam: Pinhole
     spp: int
     variant: str
+    objects: object = None
 
     def set_pose(self, world_from_cam_opengl: np.ndarray) -> None:
         mi = _mi
@@ -132,11 +142,11 @@ class Renderer:
         self.params["sensor.to_world"] = mi.Transform4f(m.astype(np.float64).tolist())
         self.params.update()
 
-    def render(self, world_from_cam_opengl: np.ndarray, seed: int) -> np.ndarray:
-        """Path-traced ``[h, w, 4]`` float32 linear RGBA (alpha premultiplied)."""
+    def render(self, world_from_cam_opengl: np.ndarray, seed: int, spp: int | None = None) -> np.ndarray:
+        """Path-traced ``[h, w, 4]`` float32 linear RGBA (alpha premultiplied) of the film ``cam``."""
         mi = _mi
         self.set_pose(world_from_cam_opengl)
-        img = mi.render(self.scene, seed=int(seed), spp=self.spp)
+        img = mi.render(self.scene, seed=int(seed), spp=int(spp or self.spp))
         return np.array(img, dtype=np.float32).reshape(self.cam.h, self.cam.w, -1)[..., :4]
 
     def sensor_rays(self, world_from_cam_opengl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -201,24 +211,68 @@ class Renderer:
                            n.reshape(h, w, 3).astype(np.float32), valid.reshape(h, w))
 
 
+    def cast(self, world_from_cam_opengl: np.ndarray, directions_world: np.ndarray) -> GroundTruth:
+        """Exact truth along given rays from the camera centre (``[h, w, 3]`` world directions, any
+        length): depth, normals and the object mask (pixels whose first hit is an object mesh)."""
+        mi = _mi
+        m = np.asarray(world_from_cam_opengl, np.float64)
+        eye, forward = m[:3, 3], -m[:3, 2]
+        h, w = directions_world.shape[:2]
+        d = directions_world.reshape(-1, 3) / np.linalg.norm(directions_world.reshape(-1, 3), axis=1, keepdims=True)
+        p, n, valid = self._intersect(self.scene, eye, d)
+        mask = valid
+        if self.objects is not None:
+            p_obj, _, hit_obj = self._intersect(self.objects, eye, d)
+            same = np.linalg.norm(p_obj - p, axis=1) <= 1e-5 * np.maximum(np.linalg.norm(p - eye, axis=1), 1.0)
+            mask = valid & hit_obj & same
+        rel = p - eye
+        z = np.where(valid, rel @ forward, 0.0)
+        t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
+        n = np.where(valid[:, None], n, 0.0)
+        return GroundTruth(z.reshape(h, w).astype(np.float32), t.reshape(h, w).astype(np.float32),
+                           n.reshape(h, w, 3).astype(np.float32), mask.reshape(h, w))
+
+    def _intersect(self, scene, eye: np.ndarray, d: np.ndarray):
+        """``(points [n, 3], shading normals [n, 3], hit [n])`` of unit rays ``d`` from ``eye``."""
+        mi = _mi
+        if self.variant.startswith("scalar"):
+            p, n, valid = np.zeros_like(d), np.zeros_like(d), np.zeros(len(d), bool)
+            for k in range(len(d)):
+                si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*eye), mi.Vector3f(*d[k])))
+                if si.is_valid():
+                    valid[k], p[k], n[k] = True, si.p, si.sh_frame.n
+            return p, n, valid
+        o = np.broadcast_to(eye, d.shape).astype(np.float32)
+        ray = mi.Ray3f(mi.Point3f(*[o[:, i].copy() for i in range(3)]),
+                       mi.Vector3f(*[d[:, i].astype(np.float32).copy() for i in range(3)]))
+        si = scene.ray_intersect(ray)
+        return (np.array(si.p, np.float64).T, np.array(si.sh_frame.n, np.float64).T, np.array(si.is_valid(), bool))
+
+
 def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, np.ndarray],
                    env_image: np.ndarray | None, cam: Pinhole, spp: int, max_depth: int,
-                   near_clip: float, far_clip: float, choice: VariantChoice | None = None) -> Renderer:
-    """Load the Mitsuba scene. ``textures`` maps material name -> ``[h, w, 3]`` linear texture."""
+                   near_clip: float, far_clip: float, choice: VariantChoice | None = None,
+                   aperture_radius: float = 0.0, focus_distance: float = 0.0) -> Renderer:
+    """Load the Mitsuba scene. ``textures`` maps material name -> ``[h, w, 3]`` linear texture;
+    ``cam`` is the film's pinhole; a positive ``aperture_radius`` makes the sensor a thin lens
+    focused at ``focus_distance``."""
     choice = init_mitsuba(choice)
     mi = _mi
     t0 = time.perf_counter()
+    sensor = {
+        "type": "perspective", "fov": float(np.degrees(cam.camera_angle_x)), "fov_axis": "x",
+        "near_clip": float(near_clip), "far_clip": float(far_clip),
+        "to_world": mi.ScalarTransform4f(),
+        "film": {"type": "hdrfilm", "width": cam.w, "height": cam.h, "pixel_format": "rgba",
+                 "component_format": "float32", "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent", "sample_count": int(spp)},
+    }
+    if aperture_radius > 0:
+        sensor.update(type="thinlens", aperture_radius=float(aperture_radius), focus_distance=float(focus_distance))
     d: dict = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": int(max_depth), "hide_emitters": not scene.background.visible},
-        "sensor": {
-            "type": "perspective", "fov": float(np.degrees(cam.camera_angle_x)), "fov_axis": "x",
-            "near_clip": float(near_clip), "far_clip": float(far_clip),
-            "to_world": mi.ScalarTransform4f(),
-            "film": {"type": "hdrfilm", "width": cam.w, "height": cam.h, "pixel_format": "rgba",
-                     "component_format": "float32", "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": int(spp)},
-        },
+        "sensor": sensor,
         "environment": _env_dict(scene.lighting.environment, env_image),
     }
     for name, mat in scene.materials.items():
@@ -234,8 +288,12 @@ def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, 
         d[f"light_{i}"] = _light_dict(light)
     loaded = mi.load_dict(d)
     params = mi.traverse(loaded)
+    objects = None
+    if len(scene.object_meshes) < len(scene.meshes):
+        objects = mi.load_dict({"type": "scene", **{f"mesh_{i}": {"type": "ply", "filename": str(ply_paths[i])}
+                                                    for i in scene.object_meshes}})
     log.debug("Mitsuba scene loaded in %.2f s", time.perf_counter() - t0)
-    return Renderer(loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant)
+    return Renderer(loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant, objects)
 
 
 def current_choice() -> VariantChoice | None:

@@ -36,8 +36,11 @@ if sys.version_info >= (3, 11):
 else:  # Python 3.10: the same parser from PyPI
     import tomli as tomllib
 
+import numpy as np
+
 from pipeline.core.errors import NerflabError
 from pipeline.core.parse import dataclass_from_dict
+from synth.capture import CaptureSpec  # absolute: the module is also loaded on its own (a test)
 
 Vec3 = tuple[float, float, float]
 
@@ -57,6 +60,7 @@ class TextureSpec:
     tiles: int = 16  # checker: squares along u
     colors: tuple[Vec3, ...] = ()  # checker: two linear RGB colours; dead leaves: palette (empty: random)
     file: str = ""  # image: path (relative to the scene file); 8-bit images are decoded as sRGB
+    repeat: float = 1.0  # the texture tiles this many times across the UV square (a large ground plane)
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,7 @@ class MeshSpec:
     translate: Vec3 = (0.0, 0.0, 0.0)
     rotate_deg: Vec3 = (0.0, 0.0, 0.0)  # XYZ Euler angles in degrees, applied before translate
     scale: float | Vec3 = 1.0
+    role: Literal["object", "background"] = "object"  # background: ground, walls (outside the aabb and masks)
 
 
 @dataclass(frozen=True)
@@ -92,6 +97,7 @@ class EnvironmentSpec:
     type: Literal["constant", "sky", "envmap"] = "constant"
     radiance: float | Vec3 = 1.0  # constant: radiance; sky/envmap: scale factor
     file: str = ""  # envmap: lat-long HDR/EXR image, relative to the scene file
+    texture: TextureSpec | None = None  # envmap without a file: a procedural lat-long map (row 0 = zenith)
     sun_elevation_deg: float = 45.0  # sky: elevation of the bright region
     sun_azimuth_deg: float = 30.0  # sky: azimuth of the bright region
 
@@ -145,7 +151,15 @@ class SceneSpec:
     background: BackgroundSpec = BackgroundSpec()
     camera: CameraSpec = CameraSpec()
     splits: SplitSpec = SplitSpec()
+    capture: CaptureSpec = CaptureSpec()  # the camera's artefacts this scene is captured with (CLI flags override)
+    layout: str = ""  # the dataset layout this scene is written in unless the CLI names one ("" = nerflab)
+    jpeg_quality: int | None = None  # ... and its JPEG quality (images/capture layouts)
     base_dir: str = ""  # directory relative paths are resolved against (set by the loader)
+
+    @property
+    def object_meshes(self) -> list[int]:
+        """Indices of the meshes that are the scene's subject (the aabb, masks and depth scores)."""
+        return [i for i, m in enumerate(self.meshes) if m.role == "object"]
 
     @property
     def view_dependent_materials(self) -> list[str]:
@@ -180,8 +194,18 @@ class SceneSpec:
         s = self.splits
         if s.val < 0 or s.test < 0 or s.val + s.test >= 1.0:
             raise SceneError(f"{w}: splits need val >= 0, test >= 0 and val + test < 1, got {s.val}, {s.test}")
-        if self.lighting.environment.type == "envmap" and not self.lighting.environment.file:
-            raise SceneError(f"{w}: lighting.environment of type 'envmap' needs 'file'")
+        env = self.lighting.environment
+        if env.type == "envmap" and bool(env.file) == (env.texture is not None):
+            raise SceneError(f"{w}: lighting.environment of type 'envmap' needs exactly one of 'file' or 'texture'")
+        if not self.object_meshes:
+            raise SceneError(f"{w}: every mesh has role 'background'; at least one must be the 'object'")
+        for k, mat in self.materials.items():
+            if mat.texture is not None and not (np.isfinite(mat.texture.repeat) and mat.texture.repeat > 0):
+                raise SceneError(f"{w}: material {k!r}: texture.repeat must be positive, got {mat.texture.repeat}")
+        try:
+            self.capture.validate()
+        except NerflabError as e:
+            raise SceneError(f"{w}: {e}") from e
 
 
 def scene_to_dict(scene: SceneSpec) -> dict:
@@ -303,6 +327,41 @@ def _env_visible() -> SceneSpec:
                                lighting=LightingSpec(environment=EnvironmentSpec(type="sky"), lights=(_KEY_LIGHT,)))
 
 
+def _capture() -> SceneSpec:
+    """A phone-like capture: the textured blob on a textured ground under a visible textured sky,
+    48 views walked around it, lens distortion, exposure and white-balance drift, sensor noise, a
+    little motion blur and defocus, JPEG 90; written as a bare folder of JPGs with the truth apart."""
+    return SceneSpec(
+        name="capture",
+        meshes=(
+            MeshSpec(shape="blob", material="leaves", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)),
+            MeshSpec(shape="plane", material="ground", scale=(12.0, 12.0, 1.0), translate=(0.0, 0.0, -0.85),
+                     name="ground", role="background"),
+        ),
+        materials={
+            "leaves": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=1)),
+            "ground": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=7, repeat=6.0,
+                                                                       colors=((0.35, 0.3, 0.22), (0.12, 0.1, 0.08),
+                                                                               (0.55, 0.5, 0.42), (0.25, 0.3, 0.15)))),
+        },
+        lighting=LightingSpec(
+            environment=EnvironmentSpec(type="envmap", radiance=0.8,
+                                        texture=TextureSpec(kind="dead_leaves", seed=8, min_radius=3.0, max_radius=40.0,
+                                                            colors=((0.55, 0.65, 0.85), (0.8, 0.82, 0.9),
+                                                                    (0.3, 0.4, 0.6), (0.9, 0.85, 0.7)))),
+            lights=(_KEY_LIGHT,)),
+        background=BackgroundSpec(visible=True),
+        camera=CameraSpec(rig="spiral", radius=3.2, fov_deg=55.0, elevation_deg=22.0, spiral_turns=1.0,
+                          spiral_amplitude_deg=8.0, target=(0.0, 0.0, -0.2)),
+        splits=SplitSpec(val=0.0, test=0.125),
+        capture=CaptureSpec(exposure_stops=0.4, white_balance=0.04, noise_shot=2e-4, noise_read=2e-3,
+                            distortion=(-0.08, 0.012, 0.0005, -0.0004), motion_blur_px=0.6, blurry_views=0.0,
+                            aperture_radius=0.01),
+        layout="capture",
+        jpeg_quality=90,
+    )
+
+
 BUILTIN_SCENES = {
     "default": _default,
     "glossy": _glossy,
@@ -310,6 +369,7 @@ BUILTIN_SCENES = {
     "untextured": _untextured,
     "sphere": _sphere,
     "env_visible": _env_visible,
+    "capture": _capture,
 }
 
 

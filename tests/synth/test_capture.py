@@ -59,7 +59,8 @@ def test_impossible_settings_are_refused_by_name(bad):
 def test_the_truth_is_json_ready():
     views = view_captures(CaptureSpec(exposure_stops=0.3), 3, seed=0)
     d = captures_json(views)
-    assert len(d) == 3 and set(d[0]) == {"exposure_gain", "white_balance", "noise_shot", "noise_read", "seed"}
+    assert len(d) == 3 and set(d[0]) == {"exposure_gain", "white_balance", "noise_shot", "noise_read", "seed",
+                                         "motion_px", "motion_dir"}
     assert all(isinstance(x["exposure_gain"], float) for x in d)
 
 
