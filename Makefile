@@ -1,6 +1,7 @@
 # nerflab: every stage is a directory; make chains the directories.
 #
 #   make pipeline           synth -> pose -> train -> eval on the default scene (report in runs/default)
+#   make pipeline IMAGES=DIR  pose -> train -> eval on a folder of photos (VIDEO=FILE: frames first)
 #   make test               run the test suite (not the slow tests)
 #
 # Both create or refresh the virtual environment (.venv) first.
@@ -14,9 +15,17 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 
 SCENE ?= default
+IMAGES ?=
+VIDEO ?=
+FRAMES ?= 48
+ifneq ($(VIDEO),)
+OUT ?= runs/$(basename $(notdir $(VIDEO)))
+else ifneq ($(IMAGES),)
+OUT ?= runs/$(notdir $(patsubst %/,%,$(patsubst %/images,%,$(patsubst %/,%,$(IMAGES)))))
+endif
 OUT ?= runs/$(SCENE)
 RES ?= 256
-VIEWS ?= 40
+VIEWS ?= $(if $(filter capture,$(SCENE)),48,40)
 SPP ?= 64
 SEED ?= 0
 PRESET ?= fast
@@ -77,12 +86,16 @@ tradeoff: venv
 # ---- the pipeline as file targets: a step whose output exists is skipped; re-running resumes ----
 TAG := $(PRESET)-$(POSES)
 TRAIN_DATA := $(if $(filter colmap,$(POSES)),$(OUT)/pose,$(OUT)/data)
+# The capture scene is written as a phone gives it: data/images/*.jpg, and the truth apart in data/truth.
+CAPTURE := $(filter capture,$(SCENE))
+SYNTH_MARKER := $(if $(CAPTURE),$(OUT)/data/truth/meta.json,$(OUT)/data/meta.json)
+POSE_INPUT := $(if $(CAPTURE),$(OUT)/data/images --intrinsics estimate --truth $(OUT)/data/truth,$(OUT)/data)
 
-$(OUT)/data/meta.json: | $(VENV)/.stamp
+$(SYNTH_MARKER): | $(VENV)/.stamp
 	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED) -q
 
-$(OUT)/pose/meta.json: $(OUT)/data/meta.json
-	$(BIN)/nerflab pose $(OUT)/data --out $(OUT)/pose
+$(OUT)/pose/meta.json: $(SYNTH_MARKER)
+	$(BIN)/nerflab pose $(POSE_INPUT) --out $(OUT)/pose
 
 $(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
 	@if [ -d $(OUT)/nerf-$(TAG)/checkpoints ]; then resume=--resume; fi; \
@@ -92,8 +105,15 @@ $(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
 $(OUT)/eval-$(TAG)/metrics.json: $(OUT)/nerf-$(TAG)/checkpoints/final.pt
 	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG)
 
+ifneq ($(IMAGES)$(VIDEO),)
+# a user's capture: nerflab run skips the steps whose outputs exist, as the file targets do
+pipeline: venv
+	$(BIN)/nerflab run $(if $(IMAGES),--images $(IMAGES),--video $(VIDEO) --frames $(FRAMES)) --out $(OUT) \
+	  --preset $(PRESET) $(if $(TRUTH),--truth $(TRUTH))
+else
 pipeline: venv $(OUT)/eval-$(TAG)/metrics.json
 	@echo "report: $(OUT)/eval-$(TAG)/index.html"
+endif
 
 # Scene x preset combinations (make -j2 batch runs two at a time), then one summary table.
 SCENES ?= default glossy

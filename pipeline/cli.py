@@ -15,6 +15,7 @@ import sys
 from nerf import cli as nerf_cli
 from pipeline import eval_cli
 from pipeline import run as run_mod
+from pipeline import video
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.pose import cli as pose_cli
 from pipeline.studies import ablation, tradeoff
@@ -36,8 +37,10 @@ COMMANDS = (
      pose_cli.run, pose_cli.__doc__),
     ("eval", "score novel views against held-out ground truth; write a report", eval_cli.add_arguments,
      eval_cli.run, eval_cli.__doc__),
-    ("run", "synth -> pose -> train -> eval, skipping steps that are up to date", run_mod.add_arguments,
-     run_mod.run, run_mod.__doc__),
+    ("frames", "extract the sharpest frame of each window of a video for the pose stage", video.add_arguments,
+     video.run, video.__doc__),
+    ("run", "synth -> pose -> train -> eval (or a user's images or video: pose -> train -> eval), skipping "
+            "steps that are up to date", run_mod.add_arguments, run_mod.run, run_mod.__doc__),
 )
 
 

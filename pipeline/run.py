@@ -4,6 +4,14 @@ Each step is skipped when its output marker exists (``data/meta.json``, ``pose/m
 ``nerf-PRESET-POSES/checkpoints/final.pt``, ``eval-PRESET-POSES/metrics.json``); a failed step stops
 the chain with its message; running again resumes (an interrupted training run is resumed from
 its last checkpoint). ``summarize`` gathers many runs into one table (``make batch``).
+
+A user's capture: ``--images DIR`` (a folder of PNG/JPG photos) runs pose -> train -> eval on it,
+``--video FILE`` first extracts the sharpest frame of each of ``--frames`` windows into
+``OUT/frames`` (``nerflab frames``). Without truth the pose stage estimates the camera (model
+chosen from the data) and checks its poses without truth; the held-out views are every 8th image
+(the mip-NeRF 360 protocol) and are scored as recorded. ``--truth DIR`` names a dataset with the
+true cameras (synth's ``truth/``), for scoring the poses too; the capture layout's own ``truth/``
+next to ``images/`` is found without it.
 """
 
 from __future__ import annotations
@@ -16,7 +24,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+from synth.layouts import TRUTH_DIR
+from synth.scene import get_scene
+
+from .core.errors import NerflabError
 from .core.fsutil import write_json_atomic, write_text_atomic
+
+
+def scene_layout(scene: str) -> str:
+    """The layout a scene is written in by default ("" when it names none, or cannot be read here)."""
+    try:
+        return get_scene(scene).layout
+    except NerflabError:
+        return ""  # synth reports the problem when it runs
 
 
 def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
@@ -30,8 +50,13 @@ def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
 def plan(scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int) -> list[tuple[str, Path, list[str]]]:
     """(name, marker file, nerflab arguments) for each step, in order."""
     d = step_dirs(out, preset, poses)
-    steps = [("synth", d["data"] / "meta.json",
-              ["synth", "--scene", scene, "--out", str(d["data"]), "--res", str(res), "--views", str(views), "--spp", str(spp), "-q"])]
+    synth = ["synth", "--scene", scene, "--out", str(d["data"]), "--res", str(res), "--views", str(views), "--spp", str(spp), "-q"]
+    if scene_layout(scene) == "capture":  # images/*.jpg as a phone gives them, the truth apart in truth/
+        if poses != "colmap":
+            raise ValueError(f"scene {scene!r} is a capture: its cameras are recovered (POSES colmap), not given")
+        return [("synth", d["data"] / TRUTH_DIR / "meta.json", synth),
+                *capture_plan(d["data"] / "images", "images", preset, out, 0, d["data"] / TRUTH_DIR)]
+    steps = [("synth", d["data"] / "meta.json", synth)]
     if poses == "colmap":
         steps.append(("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])]))
     train = ["train", str(d["train_data"]), "--out", str(d["run"]), "--preset", preset, "-q"]
@@ -42,13 +67,41 @@ def plan(scene: str, preset: str, poses: str, out: Path, res: int, views: int, s
     return steps
 
 
-def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "colmap", out: str | Path | None = None,
-                 res: int = 256, views: int = 40, spp: int = 64) -> int:
-    if poses not in ("colmap", "true"):
-        print(f"nerflab run: POSES must be colmap or true, got {poses!r}", file=sys.stderr)
-        return 2
-    out = Path(out or f"runs/{scene}")
-    for name, marker, args in plan(scene, preset, poses, out, res, views, spp):
+def capture_plan(source: Path, kind: str, preset: str, out: Path, frames: int,
+                 truth: Path | None) -> list[tuple[str, Path, list[str]]]:
+    """The steps for a user's capture: ``kind`` "images" (a folder) or "video" (a file)."""
+    d = step_dirs(out, preset, "colmap")
+    steps = []
+    images = source
+    if kind == "video":
+        images = out / "frames"
+        steps.append(("frames", images / "frames.json",
+                      ["frames", str(source), "--out", str(images), "--frames", str(frames), "-q"]))
+    pose = ["pose", str(images), "--out", str(d["pose"]), "--intrinsics", "estimate"]
+    if truth is not None:
+        pose += ["--truth", str(truth)]
+    steps.append(("pose", d["pose"] / "meta.json", pose))
+    train = ["train", str(d["pose"]), "--out", str(d["run"]), "--preset", preset, "-q"]
+    if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
+        train.append("--resume")
+    steps.append(("train", d["run"] / "checkpoints" / "final.pt", train))
+    steps.append(("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]))
+    return steps
+
+
+def capture_truth(images: Path, truth: str | Path | None) -> Path | None:
+    """``truth`` when given, else the capture layout's ``truth/`` beside ``images`` (DIR/images next to
+    DIR/truth, or DIR itself holding images/ and truth/), else None."""
+    if truth:
+        return Path(truth)
+    for cand in (images.parent / "truth", images / "truth"):
+        if (cand / "transforms.json").is_file():
+            return cand
+    return None
+
+
+def _execute(steps, out: Path, preset: str) -> int:
+    for name, marker, args in steps:
         if marker.exists():
             print(f"[{name}] up to date ({marker})")
             continue
@@ -57,9 +110,43 @@ def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "col
         if rc != 0:
             print(f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to resume", file=sys.stderr)
             return rc
-    d = step_dirs(out, preset, poses)
-    print(f"report: {d['eval'] / 'index.html'}")
+    print(f"report: {step_dirs(out, preset, 'colmap')['eval'] / 'index.html'}")
     return 0
+
+
+def run_capture(images: str | Path | None = None, video: str | Path | None = None, preset: str = "fast",
+                out: str | Path | None = None, frames: int = 48, truth: str | Path | None = None) -> int:
+    """pose -> train -> eval on a folder of images, or frames -> pose -> train -> eval on a video."""
+    if (images is None) == (video is None):
+        print("nerflab run: give one of --images DIR or --video FILE", file=sys.stderr)
+        return 2
+    source = Path(images or video)
+    if video is not None and not source.is_file():
+        print(f"nerflab run: {source}: video not found", file=sys.stderr)
+        return 2
+    if images is not None and not source.is_dir():
+        print(f"nerflab run: {source}: image folder not found", file=sys.stderr)
+        return 2
+    name = source.stem if video is not None else (source.parent.name if source.name == "images" else source.name)
+    out = Path(out or f"runs/{name}")
+    truth_dir = capture_truth(source, truth) if images is not None else (Path(truth) if truth else None)
+    return _execute(capture_plan(source, "video" if video is not None else "images", preset, out, frames, truth_dir),
+                    out, preset)
+
+
+def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "colmap", out: str | Path | None = None,
+                 res: int = 256, views: int | None = None, spp: int = 64) -> int:
+    if poses not in ("colmap", "true"):
+        print(f"nerflab run: POSES must be colmap or true, got {poses!r}", file=sys.stderr)
+        return 2
+    out = Path(out or f"runs/{scene}")
+    views = views or (48 if scene_layout(scene) == "capture" else 40)
+    try:
+        steps = plan(scene, preset, poses, out, res, views, spp)
+    except ValueError as e:
+        print(f"nerflab run: {e}", file=sys.stderr)
+        return 2
+    return _execute(steps, out, preset)
 
 
 def _round(v: float | None, nd: int) -> float | None:
@@ -104,11 +191,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--poses", default="colmap", choices=["colmap", "true"], help="train on COLMAP or on the true poses")
     p.add_argument("--out", help="output root (default runs/SCENE)")
     p.add_argument("--res", type=int, default=256)
-    p.add_argument("--views", type=int, default=40)
+    p.add_argument("--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)")
     p.add_argument("--spp", type=int, default=64)
+    cap = p.add_argument_group("a user's capture instead of a synth scene")
+    cap.add_argument("--images", metavar="DIR", help="a folder of PNG/JPG photos: pose -> train -> eval (no synth)")
+    cap.add_argument("--video", metavar="FILE", help="a video: frames -> pose -> train -> eval")
+    cap.add_argument("--frames", type=int, default=48, help="with --video: frames kept (the sharpest per window)")
+    cap.add_argument("--truth", metavar="DIR", help="a dataset with the true cameras, to score the poses "
+                                                    "(default: a capture layout's truth/ beside DIR)")
 
 
 def run(a: argparse.Namespace) -> int:
+    if a.images or a.video:
+        return run_capture(a.images, a.video, a.preset, a.out, a.frames, a.truth)
     return run_pipeline(a.scene, a.preset, a.poses, a.out, a.res, a.views, a.spp)
 
 

@@ -72,3 +72,29 @@ def test_train_on_a_missing_dataset_exits_2_and_names_it(tmp_path, capsys):
     assert cli.main(["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run"), "--iters", "1", "-q"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("nerflab train: error: ") and "nowhere" in err
+
+
+def test_run_plans_a_users_capture(tmp_path):
+    """``nerflab run --images`` / ``--video`` / the capture scene: the steps, their inputs and the truth."""
+    from pipeline import run as r
+
+    images = tmp_path / "phone" / "images"
+    images.mkdir(parents=True)
+    (tmp_path / "phone" / "truth").mkdir()
+    (tmp_path / "phone" / "truth" / "transforms.json").write_text("{}")
+    assert r.capture_truth(images, None) == tmp_path / "phone" / "truth"  # found beside images/
+    assert r.capture_truth(tmp_path / "phone", None) == tmp_path / "phone" / "truth"
+    assert r.capture_truth(tmp_path / "elsewhere", None) is None
+    steps = r.capture_plan(images, "images", "fast", tmp_path / "out", 0, None)
+    assert [s[0] for s in steps] == ["pose", "train", "eval"]
+    assert steps[0][2][:2] == ["pose", str(images)] and "--truth" not in steps[0][2]
+    video = r.capture_plan(tmp_path / "walk.mp4", "video", "fast", tmp_path / "out", 30, tmp_path / "t")
+    assert [s[0] for s in video] == ["frames", "pose", "train", "eval"]
+    assert video[0][2][-3:] == ["--frames", "30", "-q"] and video[1][2][1] == str(tmp_path / "out" / "frames")
+    assert video[1][2][-2:] == ["--truth", str(tmp_path / "t")]
+    cap = r.plan("capture", "fast", "colmap", tmp_path / "c", 64, 8, 4)
+    assert [s[0] for s in cap] == ["synth", "pose", "train", "eval"]
+    assert cap[0][1] == tmp_path / "c" / "data" / "truth" / "meta.json"
+    assert cap[1][2][1] == str(tmp_path / "c" / "data" / "images")
+    assert r.run_capture(images=None, video=None) == 2
+    assert r.run_capture(video=tmp_path / "missing.mp4", out=tmp_path / "o") == 2

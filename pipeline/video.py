@@ -1,0 +1,156 @@
+"""Frames for the pose stage from a video: the sharpest frame of each window, a target count.
+
+The only module that imports ``imageio_ffmpeg`` (a bundled ffmpeg binary, decoding every format it
+knows). The video is cut into ``target`` windows of equal length in frame order; from each the frame
+with the highest sharpness (the variance of the Laplacian of its grey image,
+:func:`pipeline.pose.sharpness.laplacian_variance`, on a copy at most ``SCORE_SIDE`` pixels wide) is
+kept, so a shaken frame loses to its sharper neighbours. Frames are decoded once, streamed: only the
+best frame of the current window is held in memory.
+
+Output: ``OUT/frame_00000.png ...`` (8-bit sRGB RGB, named by the frame index in the video, so name
+order is time order) and ``OUT/frames.json`` (the video, its frame count and rate, each window's
+chosen frame with its time and sharpness), written into a staging directory renamed onto ``OUT``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from pipeline.core.cliargs import positive_int
+from pipeline.core.errors import NerflabError
+from pipeline.core.fsutil import atomic_directory, write_json_atomic
+from pipeline.pose.sharpness import laplacian_variance
+
+log = logging.getLogger(__name__)
+
+SCORE_SIDE = 480  # frames are scored on a copy at most this wide (the score compares neighbours only)
+DEFAULT_TARGET = 48
+
+
+class VideoError(NerflabError, ValueError):
+    """A video that cannot be read, or an extraction that cannot give frames; names the file."""
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    n_frames: int
+    fps: float
+    width: int
+    height: int
+
+
+def probe(path: Path) -> VideoInfo:
+    """Frame count, rate and size of ``path`` (decoding it once to count the frames exactly)."""
+    import imageio_ffmpeg
+
+    if not path.is_file():
+        raise VideoError(f"{path}: video not found")
+    try:
+        reader = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
+        meta = next(reader)
+        reader.close()
+        n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
+    except (OSError, RuntimeError, StopIteration) as e:
+        raise VideoError(f"{path}: cannot decode as a video: {str(e).strip().splitlines()[-1] if str(e) else e}") from e
+    w, h = meta["size"]
+    return VideoInfo(int(n_frames), float(meta.get("fps") or 0.0), int(w), int(h))
+
+
+def windows(n_frames: int, target: int) -> np.ndarray:
+    """``[n_frames]`` window index of every frame: ``min(target, n_frames)`` runs of (near) equal length."""
+    k = max(1, min(target, n_frames))
+    return (np.arange(n_frames) * k) // max(n_frames, 1)
+
+
+def frame_score(rgb: np.ndarray) -> float:
+    """Sharpness of an ``[h, w, 3]`` uint8 frame, on a copy at most :data:`SCORE_SIDE` wide."""
+    step = max(1, int(np.ceil(rgb.shape[1] / SCORE_SIDE)))
+    return laplacian_variance(rgb[::step, ::step].astype(np.float64) / 255.0)
+
+
+def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT_TARGET, progress=None) -> dict:
+    """Write the sharpest frame of each of ``target`` windows of ``video`` into ``out_dir`` (see
+    module docstring); returns what frames.json holds. ``progress(done, total)`` is called per frame."""
+    import imageio_ffmpeg
+
+    video, out_dir = Path(video), Path(out_dir)
+    if target < 2:
+        raise VideoError(f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in practice)")
+    info = probe(video)
+    if info.n_frames < 2:
+        raise VideoError(f"{video}: the video has {info.n_frames} frame(s); the pose stage needs at least 2")
+    window_of = windows(info.n_frames, target)
+    chosen: list[dict] = []
+    best: tuple[float, int, np.ndarray] | None = None
+    w, h = info.width, info.height
+    with atomic_directory(out_dir) as tmp:
+
+        def flush(entry: tuple[float, int, np.ndarray]) -> None:
+            score, index, rgb = entry
+            name = f"frame_{index:05d}.png"
+            Image.fromarray(rgb).save(tmp / name)
+            chosen.append({"file": name, "frame": index, "time_s": index / info.fps if info.fps else None,
+                           "window": int(window_of[index]), "sharpness": score})
+
+        reader = imageio_ffmpeg.read_frames(str(video), pix_fmt="rgb24")
+        next(reader)  # the metadata
+        index = -1
+        for index, raw in enumerate(reader):
+            if index >= info.n_frames:
+                break
+            rgb = np.frombuffer(raw, np.uint8).reshape(h, w, 3)
+            score = frame_score(rgb)
+            if best is not None and window_of[best[1]] != window_of[index]:
+                flush(best)
+                best = None
+            if best is None or score > best[0]:
+                best = (score, index, rgb.copy())
+            if progress:
+                progress(index + 1, info.n_frames)
+        reader.close()
+        if best is not None:
+            flush(best)
+        if len(chosen) < 2:
+            raise VideoError(f"{video}: only {index + 1} frame(s) could be decoded")
+        summary = {"video": str(video), "n_frames": info.n_frames, "fps": info.fps, "size": [w, h],
+                   "target": target, "rule": "the sharpest frame (variance of the Laplacian) of each of "
+                                             f"{len(chosen)} equal windows", "frames": chosen}
+        write_json_atomic(tmp / "frames.json", summary)
+    log.info("%s: %d of %d frames kept", video, len(chosen), info.n_frames)
+    return summary
+
+
+def add_arguments(p) -> None:
+    p.add_argument("video", help="a video file (any format ffmpeg decodes: mp4, mov, webm, ...)")
+    p.add_argument("--out", required=True, help="output folder of frames (PNG) and frames.json")
+    p.add_argument("--frames", type=positive_int, default=DEFAULT_TARGET,
+                   help=f"how many frames to keep: the sharpest of each of this many equal windows (default {DEFAULT_TARGET})")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def run(a) -> int:
+    """``nerflab frames VIDEO --out DIR``: the frames the pose stage reads."""
+    bar = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if a.quiet:
+            return
+        if bar is None:
+            bar = tqdm(total=total, desc="frames", unit="frame")
+        bar.update(1)
+
+    try:
+        summary = extract_frames(a.video, a.out, a.frames, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(f"{a.out}: {len(summary['frames'])} of {summary['n_frames']} frames of {a.video} "
+          f"(the sharpest of each window)")
+    return 0
