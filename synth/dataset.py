@@ -231,6 +231,8 @@ def _fingerprinted_scene(scene: SceneSpec) -> dict:
     for key in ("layout", "jpeg_quality"):
         if not d[key]:
             d.pop(key)
+    if d["splits"]["rule"] == "spread":
+        d["splits"].pop("rule")
     for m in d["meshes"]:
         if m["role"] == "object":
             m.pop("role")
@@ -361,10 +363,11 @@ def render_view(p: PreparedScene, renderer, i: int, view: ViewCapture | None) ->
     pose = p.poses[i]
     seed = p.config.seed + i
     shutter = shutter_poses(pose, view, p.scene.camera.radius, p.cam.fl_x) if view is not None else pose[None]
+    # the view's spp samples per recorded pixel, shared among the film's denser pixels and the sub-frames
+    spp = max(1, p.config.spp // (len(shutter) * (FILM_DENSITY**2 if p.film is not None else 1)))
     if len(shutter) == 1:
-        rgba = renderer.render(pose, seed=seed)
+        rgba = renderer.render(pose, seed=seed, spp=spp)
     else:
-        spp = max(1, p.config.spp // len(shutter))
         rgba = np.mean([renderer.render(q, seed=seed + 100003 * k, spp=spp) for k, q in enumerate(shutter)], axis=0)
     if p.film is not None:
         rgba = distorted_from_pinhole(rgba, p.film, p.cam, p.cam.distortion, sub=FILM_DENSITY)

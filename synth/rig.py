@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from pipeline.core.conventions import look_at_opengl
+from pipeline.core.conventions import holdout_split, look_at_opengl
 
 from .scene import CameraSpec, SceneError, SplitSpec
 
@@ -69,8 +69,14 @@ def split_views(n: int, spec: SplitSpec, seed: int = 0) -> dict[str, list[int]]:
 
     Held-out views are spread over the rig (every k-th view after a seeded offset) rather than
     drawn at random, so test views are not clustered on one side. With ``n >= 3`` each split gets
-    at least one view when its fraction is non-zero.
+    at least one view when its fraction is non-zero. ``rule="every_8th"``: the hold-out rule of
+    :func:`pipeline.core.conventions.holdout_split` instead (the fractions are not used).
     """
+    if spec.rule == "every_8th":
+        by = {"train": [], "val": [], "test": []}
+        for i in range(n):
+            by[holdout_split(i, n)].append(i)
+        return by
     n_test = int(round(n * spec.test))
     n_val = int(round(n * spec.val))
     if n >= 3:

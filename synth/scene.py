@@ -140,6 +140,9 @@ class CameraSpec:
 class SplitSpec:
     val: float = 0.1  # fraction of views for validation
     test: float = 0.2  # fraction of views held out for testing; the rest train
+    # spread: the fractions above, spread over the rig; every_8th: the rule the stages apply to a bare
+    # folder (view i tests when i % 8 == 0, validates when i % 8 == 1), so truth and recovery agree
+    rule: Literal["spread", "every_8th"] = "spread"
 
 
 @dataclass(frozen=True)
@@ -353,7 +356,7 @@ def _capture() -> SceneSpec:
         background=BackgroundSpec(visible=True),
         camera=CameraSpec(rig="spiral", radius=3.2, fov_deg=55.0, elevation_deg=22.0, spiral_turns=1.0,
                           spiral_amplitude_deg=8.0, target=(0.0, 0.0, -0.2)),
-        splits=SplitSpec(val=0.0, test=0.125),
+        splits=SplitSpec(rule="every_8th"),
         capture=CaptureSpec(exposure_stops=0.4, white_balance=0.04, noise_shot=2e-4, noise_read=2e-3,
                             distortion=(-0.08, 0.012, 0.0005, -0.0004), motion_blur_px=0.6, blurry_views=0.0,
                             aperture_radius=0.01),
