@@ -35,7 +35,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update ablation test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -133,6 +133,10 @@ space := $(subst ,, )
 ablation: venv
 	$(BIN)/nerflab ablation --out runs/ablation-$(if $(QUICK),quick,$(PROTOCOL)) --protocol $(PROTOCOL) $(if $(QUICK),--quick) \
 	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES),$(if $(filter command line environment,$(origin SCENES)),--scenes $(subst $(space),$(comma),$(strip $(SCENES)))))
+
+# What each capture artefact costs (make capture-study QUICK=1: minutes; the full study about an hour and a half).
+capture-study: venv
+	$(BIN)/nerflab capture-study --out runs/capture-study $(if $(QUICK),--quick) $(if $(MINUTES),--minutes $(MINUTES))
 
 # Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
 bench: venv

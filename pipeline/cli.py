@@ -13,12 +13,11 @@ import logging
 import sys
 
 from nerf import cli as nerf_cli
-from pipeline import eval_cli
+from pipeline import eval_cli, video
 from pipeline import run as run_mod
-from pipeline import video
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.pose import cli as pose_cli
-from pipeline.studies import ablation, tradeoff
+from pipeline.studies import ablation, capture, tradeoff
 from synth import cli as synth_cli
 
 # (name, help, add_arguments, run, description)
@@ -33,6 +32,8 @@ COMMANDS = (
      tradeoff.run_args, tradeoff.__doc__),
     ("ablation", "the NeRF paper's ablation study (Table 2) on synth scenes", ablation.add_arguments,
      ablation.run_args, ablation.__doc__),
+    ("capture-study", "what each capture artefact costs and each handling feature buys", capture.add_arguments,
+     capture.run_args, capture.__doc__),
     ("pose", "recover camera poses with COLMAP and score them against the truth", pose_cli.add_arguments,
      pose_cli.run, pose_cli.__doc__),
     ("eval", "score novel views against held-out ground truth; write a report", eval_cli.add_arguments,

@@ -53,7 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cap.add_argument("--noise-read", type=float, metavar="S",
                      help="sensor read noise: standard deviation S (linear units)")
     cap.add_argument("--distortion", type=_four_floats, metavar="K1,K2,P1,P2",
-                     help="OpenCV lens distortion (e.g. -0.08,0.012,0,0: mild barrel); the truth keeps the "
+                     help="OpenCV lens distortion (e.g. --distortion=-0.08,0.012,0,0: mild barrel; the = keeps a "
+                          "leading minus from reading as a flag); the truth keeps the "
                           "distorted camera and its undistorted pinhole")
     cap.add_argument("--motion-blur", type=float, metavar="PX",
                      help="camera motion during the shutter: the target moves PX pixels, random direction per view")

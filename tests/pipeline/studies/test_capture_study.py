@@ -1,0 +1,50 @@
+"""The capture study's plan: every artefact alone, all together, and each handling feature switched off
+where it handles an artefact; the synth arguments render exactly the capture each case names."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pipeline.studies import capture as S
+from synth import cli as synth_cli
+from synth.capture import CaptureSpec
+from synth.scene import get_scene
+
+
+def _parsed_capture(args: list[str]) -> CaptureSpec:
+    p = argparse.ArgumentParser()
+    synth_cli.add_arguments(p)
+    a = p.parse_args(args[1:])
+    return synth_cli.capture_from_args(a, CaptureSpec() if a.clean else get_scene(a.scene).capture)
+
+
+def test_each_artefact_alone_and_all_together():
+    cs = {c.name: c for c in S.cases()}
+    assert list(cs) == ["clean", "distortion", "drift", "noise", "jpeg", "motion_blur", "defocus", "all"]
+    assert not cs["clean"].capture.active and cs["all"].capture == get_scene("capture").capture
+    for name in ("distortion", "drift", "noise", "motion_blur", "defocus"):
+        active = [k for k, v in vars(cs[name].capture).items() if v not in (0, 0.0, (0.0, 0.0, 0.0, 0.0))]
+        assert active, name
+        assert len(active) <= 2  # one artefact (drift and noise have two parameters each)
+    assert cs["jpeg"].jpeg == 90 and cs["clean"].jpeg is None and not cs["jpeg"].capture.active
+    assert {a[0] for a in cs["all"].ablations} == {"pinhole-model", "no-appearance", "no-contraction"}
+
+
+def test_synth_arguments_render_the_cases_capture(tmp_path):
+    for case in S.cases():
+        args = S.synth_args(case, tmp_path / case.name, 64, 8, 4)
+        assert _parsed_capture(args) == case.capture, case.name
+        assert ("--jpeg" in args) == (case.jpeg is not None)
+
+
+def test_feature_switches_go_to_their_stage(tmp_path):
+    case = next(c for c in S.cases() if c.name == "all")
+    for variant, stage, extra in case.ablations:
+        steps = S.plan_case(case, variant, (stage, extra), tmp_path, tmp_path / "data", 1.0, "fast")
+        args = dict((s[0], s[2]) for s in steps)
+        assert all(x in args[stage] for x in extra)
+        other = "train" if stage == "pose" else "pose"
+        assert not any(x in args[other] for x in extra)
+        i = args["pose"].index("--truth")
+        assert args["pose"][i + 1] == str(Path(tmp_path / "data" / "truth"))
