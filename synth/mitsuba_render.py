@@ -119,6 +119,17 @@ class GroundTruth(NamedTuple):
     mask: np.ndarray  # [h, w] bool
 
 
+def _truth(p: np.ndarray, n: np.ndarray, valid: np.ndarray, mask: np.ndarray, eye: np.ndarray,
+           forward: np.ndarray, h: int, w: int) -> GroundTruth:
+    """Hits ``p``, normals ``n`` ``[h*w, 3]`` (valid where ``valid``) -> z-depth, ray distance, normals, mask."""
+    rel = p - eye
+    z = np.where(valid, rel @ forward, 0.0)
+    t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
+    n = np.where(valid[:, None], n, 0.0)
+    return GroundTruth(z.reshape(h, w).astype(np.float32), t.reshape(h, w).astype(np.float32),
+                       n.reshape(h, w, 3).astype(np.float32), mask.reshape(h, w))
+
+
 @dataclass
 class Renderer:
     """A loaded Mitsuba scene whose camera pose can be changed per view.
@@ -203,13 +214,7 @@ class Renderer:
             valid = np.array(si.is_valid(), bool)
             p = np.array(si.p, np.float64).T
             n = np.array(si.sh_frame.n, np.float64).T
-        rel = p - eye
-        z = np.where(valid, rel @ forward, 0.0)
-        t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
-        n = np.where(valid[:, None], n, 0.0)
-        return GroundTruth(z.reshape(h, w).astype(np.float32), t.reshape(h, w).astype(np.float32),
-                           n.reshape(h, w, 3).astype(np.float32), valid.reshape(h, w))
-
+        return _truth(p, n, valid, valid, eye, forward, h, w)
 
     def cast(self, world_from_cam_opengl: np.ndarray, directions_world: np.ndarray) -> GroundTruth:
         """Exact truth along given rays from the camera centre (``[h, w, 3]`` world directions, any
@@ -225,12 +230,7 @@ class Renderer:
             p_obj, _, hit_obj = self._intersect(self.objects, eye, d)
             same = np.linalg.norm(p_obj - p, axis=1) <= 1e-5 * np.maximum(np.linalg.norm(p - eye, axis=1), 1.0)
             mask = valid & hit_obj & same
-        rel = p - eye
-        z = np.where(valid, rel @ forward, 0.0)
-        t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
-        n = np.where(valid[:, None], n, 0.0)
-        return GroundTruth(z.reshape(h, w).astype(np.float32), t.reshape(h, w).astype(np.float32),
-                           n.reshape(h, w, 3).astype(np.float32), mask.reshape(h, w))
+        return _truth(p, n, valid, mask, eye, forward, h, w)
 
     def _intersect(self, scene, eye: np.ndarray, d: np.ndarray):
         """``(points [n, 3], shading normals [n, 3], hit [n])`` of unit rays ``d`` from ``eye``."""
