@@ -3,16 +3,24 @@
 Everything leaves this module as numpy: camera poses as ``world_from_cam`` matrices in the
 OpenCV/COLMAP camera convention (+X right, +Y down, +Z forward; COLMAP itself stores the inverse,
 ``cam_from_world``, as a scalar-first quaternion and a translation), points as ``[n, 3]`` arrays.
+
+One database, several maps: :func:`run_sfm` extracts SIFT features, matches them and maps once;
+:func:`remap` maps the same database again with another mapper or another camera model (the
+shared camera's model is rewritten in the database first), so that reconstructions can be compared
+on identical matches. The verified matches of the database leave as :class:`PairMatches` on each
+component's normalised image plane (the component's own camera model, distortion included,
+undoes the lens), for truth-free checks of the poses (:mod:`pipeline.pose.confidence`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -20,16 +28,84 @@ from pipeline.core.conventions import Pinhole, world_from_cam_opencv
 
 log = logging.getLogger(__name__)
 
+CameraModel = Literal["PINHOLE", "SIMPLE_RADIAL", "OPENCV"]
+MIN_PAIR_INLIERS = 15  # a verified pair counts (and is checked) with at least this many inlier matches
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """The one camera all images share (COLMAP ``CameraMode.SINGLE``)."""
+
+    model: CameraModel = "PINHOLE"
+    params: tuple[float, ...] | None = None  # start values in COLMAP's order for the model; None: COLMAP guesses
+    refine_focal: bool = True  # bundle adjustment refines the focal length(s)
+    refine_extra: bool = True  # bundle adjustment refines the distortion coefficients
+
+    @property
+    def label(self) -> str:
+        return self.model.lower()
+
+
+def camera_spec_from_pinhole(cam: Pinhole, model: CameraModel | None = None, refine_extra: bool = False) -> CameraSpec:
+    """Known intrinsics as a fixed camera: PINHOLE (fx, fy, cx, cy) or OPENCV (+ k1, k2, p1, p2).
+
+    Raises:
+        ValueError: a distortion with k3 or k4 (COLMAP's OPENCV model has k1, k2, p1, p2 only), or
+            one that SIMPLE_RADIAL (k1 alone, one focal length) cannot hold.
+    """
+    d = cam.distortion
+    model = model or ("PINHOLE" if d.is_identity else "OPENCV")
+    if d.k3 or d.k4:
+        raise ValueError(f"k3 = {d.k3}, k4 = {d.k4}: COLMAP's OPENCV model has k1, k2, p1, p2 only")
+    if model == "PINHOLE":
+        if not d.is_identity:
+            raise ValueError(f"a PINHOLE camera cannot keep the known distortion {d.as_json()}")
+        params = (cam.fl_x, cam.fl_y, cam.cx, cam.cy)
+    elif model == "SIMPLE_RADIAL":
+        if d.k2 or d.p1 or d.p2 or cam.fl_x != cam.fl_y:
+            raise ValueError(f"SIMPLE_RADIAL (one focal length, k1 only) cannot hold fl_x = {cam.fl_x}, "
+                             f"fl_y = {cam.fl_y} and {d.as_json()}")
+        params = (cam.fl_x, cam.cx, cam.cy, d.k1)
+    else:
+        params = (cam.fl_x, cam.fl_y, cam.cx, cam.cy, d.k1, d.k2, d.p1, d.p2)
+    return CameraSpec(model, tuple(float(p) for p in params), refine_focal=False, refine_extra=refine_extra)
+
 
 @dataclass(frozen=True)
 class SfmOptions:
     mapper: Literal["global", "incremental"] = "global"
     matcher: Literal["exhaustive", "sequential"] = "exhaustive"
-    intrinsics: Pinhole | None = None  # known PINHOLE intrinsics (fixed), or None to estimate
+    intrinsics: Pinhole | None = None  # known PINHOLE intrinsics (fixed), or None to estimate (used when camera is None)
     seed: int = 0
     max_image_size: int = 3200
     num_threads: int = 1  # 1: deterministic (COLMAP with several threads varies run to run)
     sequential_overlap: int = 10  # sequential matcher: neighbours matched per image
+    camera: CameraSpec | None = None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
+
+    @property
+    def camera_spec(self) -> CameraSpec:
+        if self.camera is not None:
+            return self.camera
+        if self.intrinsics is not None:
+            return camera_spec_from_pinhole(self.intrinsics.undistorted)
+        return CameraSpec()
+
+
+class ViewStats(NamedTuple):
+    """What a reconstruction says about one of its registered views."""
+
+    n_points3D: int  # observations of the view that have a triangulated point
+    mean_track_length: float  # mean number of views observing those points
+    mean_reprojection_error_px: float  # mean of those points' reprojection errors (COLMAP's per-point mean)
+
+
+class PairMatches(NamedTuple):
+    """The inlier matches of one verified image pair, on a camera's normalised image plane."""
+
+    name1: str
+    name2: str
+    xy1: np.ndarray  # [n, 2] normalised (x/z, y/z, OpenCV axes) points in view 1, lens distortion undone
+    xy2: np.ndarray  # [n, 2] the matching points in view 2
 
 
 @dataclass
@@ -42,6 +118,16 @@ class Component:
     track_lengths: np.ndarray  # [n] images observing each point
     mean_reprojection_error: float
     camera: dict  # model name and params of the (first) camera
+    views: dict[str, ViewStats] = field(default_factory=dict)  # image name -> per-view statistics
+    pairs: list[PairMatches] = field(default_factory=list)  # verified pairs of registered views, normalised
+    mapper: str = ""  # the mapper that built it
+    rec: object = field(default=None, repr=False, compare=False)  # the pycolmap.Reconstruction (to write it)
+
+    @property
+    def mean_focal_px(self) -> float:
+        """Mean focal length in pixels (to express normalised-plane distances in pixels)."""
+        p, model = self.camera["params"], self.camera["model"]
+        return float(p[0]) if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else float(p[0] + p[1]) / 2
 
 
 @dataclass
@@ -51,6 +137,10 @@ class SfmResult:
     n_keypoints: dict = field(default_factory=dict)  # image name -> keypoints
     n_verified_pairs: int = 0  # pairs with >= 15 inlier matches
     has_cuda: bool = False
+    db_path: Path | None = None  # the database (features and matches) the maps were built from
+    image_dir: Path | None = None  # the folder COLMAP read the images from
+    work_dir: Path | None = None  # where the database and the mapper outputs lie
+    options: SfmOptions | None = None  # the options of the first map
 
 
 @contextlib.contextmanager
@@ -80,11 +170,11 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
         db_path.unlink()
     pycolmap.set_random_seed(opts.seed)
     device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
+    spec = opts.camera_spec
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"  # known intrinsics start from (and keep) their values; else estimated
-    if opts.intrinsics is not None:
-        k = opts.intrinsics
-        reader.camera_params = f"{k.fl_x},{k.fl_y},{k.cx},{k.cy}"
+    reader.camera_model = spec.model  # known intrinsics start from (and keep) their values; else estimated
+    if spec.params is not None:
+        reader.camera_params = ",".join(repr(float(p)) for p in spec.params)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
     extraction.num_threads = opts.num_threads
@@ -108,34 +198,98 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
         out_dir = work_dir / "mapper"
         out_dir.mkdir(exist_ok=True)
         t0 = time.perf_counter()
-        recs = _map(db_path, image_dir, out_dir, opts)
+        recs = _map(db_path, image_dir, out_dir, opts.mapper, spec, opts)
         timings["map_s"] = time.perf_counter() - t0
-    comps = sorted((_component(r) for r in recs.values()), key=lambda c: -len(c.poses))
-    ordered = sorted(recs.values(), key=lambda r: -r.num_reg_images())
-    for i, rec in enumerate(ordered):
-        _write_model(rec, work_dir / "sparse" / str(i))
-    return SfmResult(comps, timings, n_kp, n_pairs, bool(pycolmap.has_cuda))
+    matches = _verified_matches(db_path)
+    comps = _components(recs, matches, opts.mapper)
+    write_models(comps, work_dir / "sparse")
+    return SfmResult(comps, timings, n_kp, n_pairs, bool(pycolmap.has_cuda), db_path, image_dir, work_dir, opts)
 
 
-def _map(db_path: Path, image_dir: Path, out_dir: Path, opts: SfmOptions) -> dict:
+def remap(result: SfmResult, mapper: Literal["global", "incremental"], camera: CameraSpec) -> tuple[list[Component], float]:
+    """Map ``result``'s database again with ``mapper`` and the shared ``camera`` (its model and start
+    values are written into the database first). Returns the components, largest first, and the
+    seconds the mapping took. Nothing is written under ``sparse/`` (see :func:`write_models`)."""
     import pycolmap
 
-    fixed = opts.intrinsics is not None
-    if opts.mapper == "incremental":
+    opts = result.options or SfmOptions()
+    _set_database_camera(result.db_path, camera)
+    out_dir = result.work_dir / "mapper" / f"{mapper}-{camera.label}"
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    pycolmap.set_random_seed(opts.seed)
+    with _quiet():
+        t0 = time.perf_counter()
+        recs = _map(result.db_path, result.image_dir, out_dir, mapper, camera, opts)
+        seconds = time.perf_counter() - t0
+    return _components(recs, _verified_matches(result.db_path), mapper), seconds
+
+
+def refine_camera(result: SfmResult, comp: Component, model: CameraModel) -> tuple[Component, float]:
+    """A copy of ``comp`` whose shared camera becomes ``model`` (starting from its focal length and
+    principal point, no distortion) and is refined, focal and distortion, with the poses and points
+    by one global bundle adjustment over the same observations. Refining distortion from the pinhole
+    solution is stable where mapping with it from scratch is not (at 256 x 256 the global mapper
+    registered nothing and the incremental one diverged to k2 = 48). Returns it and the seconds."""
+    import pycolmap
+
+    t0 = time.perf_counter()
+    rec = pycolmap.Reconstruction(comp.rec)
+    for cid, cam in list(rec.cameras.items()):
+        new = pycolmap.Camera.create_from_model_name(cid, model, float(cam.mean_focal_length()), cam.width, cam.height)
+        new.principal_point_x, new.principal_point_y = cam.principal_point_x, cam.principal_point_y
+        if model == "OPENCV" and len(cam.params) == 4:  # keep PINHOLE's two focal lengths
+            new.params = np.r_[np.asarray(cam.params, np.float64), np.zeros(4)]
+        rec.cameras[cid] = new
+    o = pycolmap.BundleAdjustmentOptions()
+    o.refine_focal_length = True
+    o.refine_principal_point = False
+    o.refine_extra_params = True
+    o.print_summary = False
+    with _quiet():
+        pycolmap.bundle_adjustment(rec, o)
+    return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
+
+
+def _set_database_camera(db_path: Path, camera: CameraSpec) -> None:
+    """Give every camera of the database ``camera``'s model (and its start values, or the focal
+    length and principal point it has now, with no distortion)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for old in db.read_all_cameras():
+            new = pycolmap.Camera.create_from_model_name(old.camera_id, camera.model, float(old.mean_focal_length()),
+                                                         old.width, old.height)
+            if camera.params is not None:
+                new.params = np.asarray(camera.params, np.float64)
+            else:
+                new.principal_point_x, new.principal_point_y = old.principal_point_x, old.principal_point_y
+            new.has_prior_focal_length = old.has_prior_focal_length
+            db.update_camera(new)
+    finally:
+        db.close()
+
+
+def _map(db_path: Path, image_dir: Path, out_dir: Path, mapper: str, camera: CameraSpec, opts: SfmOptions) -> dict:
+    import pycolmap
+
+    if mapper == "incremental":
         o = pycolmap.IncrementalPipelineOptions()
         o.random_seed = opts.seed
         o.num_threads = opts.num_threads
-        o.ba_refine_focal_length = not fixed
+        o.ba_refine_focal_length = camera.refine_focal
         o.ba_refine_principal_point = False
-        o.ba_refine_extra_params = not fixed
+        o.ba_refine_extra_params = camera.refine_extra
         return pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=o)
     o = pycolmap.GlobalPipelineOptions()
     o.random_seed = opts.seed
     o.num_threads = opts.num_threads
     ba = o.mapper.bundle_adjustment
-    ba.refine_focal_length = not fixed
+    ba.refine_focal_length = camera.refine_focal
     ba.refine_principal_point = False
-    ba.refine_extra_params = not fixed
+    ba.refine_extra_params = camera.refine_extra
     return pycolmap.global_mapping(db_path, image_dir, out_dir, options=o)
 
 
@@ -149,7 +303,7 @@ def _database_stats(db_path: Path) -> tuple[dict, int]:
         geoms = db.read_two_view_geometries()
         for item in (geoms[1] if isinstance(geoms, tuple) else geoms):
             inl = getattr(item, "inlier_matches", None)
-            if inl is not None and len(inl) >= 15:
+            if inl is not None and len(inl) >= MIN_PAIR_INLIERS:
                 pairs += 1
     except Exception as e:  # statistics only; never fail the run for them
         log.debug("database statistics unavailable: %s", e)
@@ -159,21 +313,78 @@ def _database_stats(db_path: Path) -> tuple[dict, int]:
     return n_kp, pairs
 
 
-def _component(rec) -> Component:
-    poses = {}
+def _verified_matches(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(name1, name2, uv1 [n, 2], uv2 [n, 2])`` pixel coordinates of the inlier matches of every
+    verified pair with at least :data:`MIN_PAIR_INLIERS` of them."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    out = []
+    try:
+        images = {img.image_id: img.name for img in db.read_all_images()}
+        keypoints = {i: np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in images}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pair_id, g in zip(pair_ids, geoms):
+            inl = np.asarray(g.inlier_matches)
+            if len(inl) < MIN_PAIR_INLIERS:
+                continue
+            i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
+            out.append((images[i1], images[i2], keypoints[i1][inl[:, 0]], keypoints[i2][inl[:, 1]]))
+    except (RuntimeError, ValueError, KeyError, IndexError) as e:  # no evidence: no pairs (so nothing is trusted)
+        log.warning("verified matches unavailable from %s: %s", db_path, e)
+        out = []
+    finally:
+        db.close()
+    return out
+
+
+def _components(recs: dict, matches, mapper: str) -> list[Component]:
+    return sorted((_component(r, matches, mapper) for r in recs.values()), key=lambda c: -len(c.poses))
+
+
+def _view_stats(rec, img) -> ViewStats:
+    errors, tracks = [], []
+    for p2 in img.points2D:
+        if p2.has_point3D():
+            pt = rec.points3D[p2.point3D_id]
+            errors.append(pt.error)
+            tracks.append(pt.track.length())
+    n = len(errors)
+    return ViewStats(n, float(np.mean(tracks)) if n else 0.0, float(np.mean(errors)) if n else float("nan"))
+
+
+def _component(rec, matches=(), mapper: str = "") -> Component:
+    poses, views = {}, {}
     for image_id in rec.reg_image_ids():
         img = rec.image(image_id)
         if not img.has_pose:
             continue
         poses[img.name] = world_from_cam_opencv(np.asarray(img.cam_from_world().matrix(), np.float64))
+        views[img.name] = _view_stats(rec, img)
     pts = [(p.xyz, p.error, p.track.length()) for p in rec.points3D.values()]
     xyz = np.array([p[0] for p in pts], np.float64).reshape(-1, 3)
     err = np.array([p[1] for p in pts], np.float64)
     tl = np.array([p[2] for p in pts], np.int64)
     cam = next(iter(rec.cameras.values()))
+    pairs = []
+    for n1, n2, uv1, uv2 in matches:
+        if n1 in poses and n2 in poses:
+            xy1 = np.asarray(cam.cam_from_img(uv1), np.float64).reshape(-1, 2)
+            xy2 = np.asarray(cam.cam_from_img(uv2), np.float64).reshape(-1, 2)
+            pairs.append(PairMatches(n1, n2, xy1, xy2))
     return Component(poses, xyz, err, tl, float(rec.compute_mean_reprojection_error()),
                      {"model": str(cam.model.name) if hasattr(cam.model, "name") else str(cam.model),
-                      "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)})
+                      "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)},
+                     views, pairs, mapper, rec)
+
+
+def write_models(components: list[Component], sparse_dir: Path) -> None:
+    """Write each component (largest first) to ``sparse_dir/<i>``, replacing what was there."""
+    if sparse_dir.exists():
+        shutil.rmtree(sparse_dir)
+    for i, comp in enumerate(components):
+        if comp.rec is not None:
+            _write_model(comp.rec, sparse_dir / str(i))
 
 
 def _write_model(rec, out: Path) -> None:
@@ -190,5 +401,3 @@ def pycolmap_version() -> str:
     import pycolmap
 
     return getattr(pycolmap, "__version__", "?")
-
-

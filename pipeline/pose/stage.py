@@ -22,15 +22,59 @@ optical axes, and ``applied_scale`` puts the farthest camera at distance 1.
 is refused at once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
 Inputs SfM cannot pose are refused before COLMAP runs, with what is wrong: no image, a single one,
 or views that are all the same picture (the camera did not move: there is no baseline).
+
+Camera model (``camera_model``; one camera shared by all images, COLMAP ``CameraMode.SINGLE``):
+``pinhole``, ``simple_radial`` (f, cx, cy, k1, mapped with it) or ``opencv`` (fx, fy, cx, cy, k1, k2,
+p1, p2: the PINHOLE reconstruction's camera turned OPENCV and refined, with the poses and points, by
+one bundle adjustment over the same observations; mapping with OPENCV from scratch is unstable);
+``auto`` does the same refinement and keeps the distortion only when it lowers the mean reprojection
+error by at least ``distortion_gain`` (a fraction); the errors and the choice are recorded
+(``camera_model`` in pose_report.json and meta.json). A lens the images do not constrain (an object
+in the middle of the frame: focal length and distance trade off against the radial term) leaves the
+error unchanged, so ``auto`` keeps the pinhole there. Known intrinsics
+(``intrinsics="known"``) are kept fixed, their distortion too: a transforms.json with k1..p2 gives a
+fixed OPENCV camera (``auto``), and ``simple_radial`` / ``opencv`` with a distortion-free file refine
+only the distortion.
+
+Undistortion (``undistort``), when the recovered (or known) camera has distortion:
+
+* ``images`` (default): every image (and mask) is resampled into the *undistorted pinhole* (same
+  fl_x, fl_y, cx, cy, no distortion; :func:`~pipeline.core.distortion.undistort_image`, bilinear, the
+  corners clamp to the edge), written as PNG, and transforms.json says ``"camera_model": "PINHOLE"``
+  (the lens is kept under ``undistorted_from``): downstream sees a pinhole.
+* ``rays``: the original images are copied unchanged and transforms.json carries
+  ``"camera_model": "OPENCV"`` and all six keys ``k1 k2 k3 k4 p1 p2``: the nerf stage bends each ray
+  through the lens (:class:`~pipeline.core.conventions.Pinhole` ``.distortion``). No resampling, so
+  no blur, but every consumer must apply the distortion.
+
+Blurry frames (``reject_blurry``; on by default for a bare folder of images, where a phone's motion
+blur is likely, off for a dataset with transforms.json): a view whose sharpness (variance of the
+Laplacian, :mod:`pipeline.pose.sharpness`) is below ``blur_min_ratio`` of its neighbours' median in
+name order is not given to COLMAP; every view's score and verdict is in pose_report.json (``blur``).
+
+Truth kept apart (``truth_dir``, ``nerflab pose --truth DIR``; synth's capture layout writes it as
+``truth/``): the true cameras of the same views, matched by file stem, used only to score the poses
+and the intrinsics (focal error in %, principal point error in px, k1 error), never to pose.
+
+Pose confidence (``confidence``, on by default; :mod:`pipeline.pose.confidence`): a registered pose
+is trusted only when the raw verified matches of the database fit it (epipolar agreement); the
+other mapper maps the same database and is compared view by view (Sim(3)-aligned rotation and
+centre differences). When the chosen mapper's reconstruction fails the check, the other one is kept
+if it is better (more trusted views). Distrusted views are dropped from the dataset
+(``distrusted="drop"``, the default: a wrong pose does more harm to a NeRF than a missing view) or
+kept and marked ``"pose_trusted": false`` in transforms.json (``"flag"``). The per-view table is
+``confidence`` in pose_report.json; the run fails, as for too few registered views, when fewer than
+``min_registered`` of the views remain trusted with ``drop``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -44,6 +88,7 @@ from pipeline.core.conventions import (
     intrinsics_from_json,
     opengl_from_opencv,
 )
+from pipeline.core.distortion import CameraError, Distortion, check_invertible, undistort_image
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import (
     atomic_directory,
@@ -52,10 +97,23 @@ from pipeline.core.fsutil import (
     refuse_non_directory,
     write_json_atomic,
 )
-from pipeline.core.imageio import ImageError, read_image
+from pipeline.core.imageio import ImageError, read_image, write_png
 from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
-from .colmap import Component, SfmOptions, SfmResult, pycolmap_version, run_sfm
+from . import confidence as conf
+from .colmap import (
+    CameraSpec,
+    Component,
+    SfmOptions,
+    SfmResult,
+    camera_spec_from_pinhole,
+    pycolmap_version,
+    refine_camera,
+    remap,
+    run_sfm,
+    write_models,
+)
+from .sharpness import blurry_views, laplacian_variance
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +135,17 @@ HELP = ("what usually helps: more texture on the object, more views (or higher r
 
 @dataclass(frozen=True)
 class PoseConfig:
-    mapper: Literal["global", "incremental"] = "global"
+    mapper: Literal["global", "incremental"] = "global"  # the mapper asked for (the check may fall back to the other)
     matcher: Literal["exhaustive", "sequential"] = "exhaustive"
-    intrinsics: Literal["known", "estimate"] = "known"  # known: fixed PINHOLE from transforms.json
+    intrinsics: Literal["known", "estimate"] = "known"  # known: the fixed camera of transforms.json (its distortion too)
+    camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = "auto"  # the shared camera (module docstring)
+    distortion_gain: float = 0.15  # auto keeps distortion when it lowers the mean reprojection error by this fraction
+    undistort: Literal["images", "rays"] = "images"  # how a lens with distortion reaches the nerf stage (docstring)
+    reject_blurry: bool | None = None  # drop blurry views before matching; None: on for a bare folder of images
+    blur_min_ratio: float = 0.55  # blurry: sharpness below this fraction of the neighbours' median
+    confidence: bool = True  # the truth-free pose check (and the second mapper it needs)
+    distrusted: Literal["drop", "flag"] = "drop"  # what happens to a view the check does not trust
+    check: conf.ConfidenceConfig = field(default_factory=conf.ConfidenceConfig)  # thresholds of the check
     seed: int = 0
     min_registered: float = 0.9  # fail when fewer than this fraction of views register
     max_rotation_deg: float = 2.0  # a view is correct when its rotation error is below this ...
@@ -147,6 +213,30 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
     frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths)))  # nothing names splits
               for i, p in enumerate(paths)]
     return frames, None, meta
+
+
+def truth_apart(truth_dir: Path, frames: list[Frame]) -> tuple[dict, dict]:
+    """The truth kept apart from the images (``truth_dir/transforms.json``, as synth's capture layout
+    writes it in ``truth/``): each frame whose file stem matches a truth frame gets its true pose,
+    for scoring only (views it lacks leave the run unscored). Returns the truth's transforms.json
+    and meta.json ({} when absent).
+
+    Raises:
+        PoseError: no transforms.json in ``truth_dir``, or one that is not valid JSON.
+    """
+    tj = truth_dir / "transforms.json"
+    if not tj.is_file():
+        raise PoseError(f"{truth_dir}: no transforms.json with the true cameras (the truth to score against)")
+    try:
+        t = json.loads(tj.read_text())
+        meta = json.loads((tj.parent / "meta.json").read_text()) if (tj.parent / "meta.json").is_file() else {}
+    except ValueError as e:
+        raise PoseError(f"{tj}: not valid JSON: {e}") from e
+    poses = {Path(f["file_path"]).stem: checked_world_from_cam(f["transform_matrix"], f"{tj}: frame {k} ({f['file_path']})")
+             for k, f in enumerate(t.get("frames", [])) if "transform_matrix" in f}
+    for fr in frames:
+        fr.true_pose = poses.get(Path(fr.name).stem)
+    return t, meta
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
@@ -220,7 +310,11 @@ class PoseInput:
     frames: list[Frame]  # every view, in input order
     transforms: dict | None  # the input transforms.json (None: a plain folder of images)
     meta: dict  # the input meta.json ({} if absent)
-    intrinsics: Pinhole | None  # known PINHOLE intrinsics to keep fixed, or None to estimate them
+    intrinsics: Pinhole | None  # known intrinsics (and distortion) to keep fixed, or None to estimate them
+    blur: list[dict] = field(default_factory=list)  # every input view's sharpness and verdict ([] when not checked)
+    rejected: list[dict] = field(default_factory=list)  # views not given to COLMAP: {"name", "reason"}
+    truth: dict | None = None  # the truth's transforms.json kept apart (a bare folder's truth/), for scoring only
+    truth_meta: dict = field(default_factory=dict)  # its meta.json
 
     @property
     def names(self) -> list[str]:
@@ -267,14 +361,20 @@ def known_intrinsics(data_dir: Path, transforms: dict | None, sizes: dict[str, t
     return intrinsics_from_json(t, None, w, h, str(data_dir / "transforms.json"))
 
 
-def prepare_input(data_dir: Path, cfg: PoseConfig) -> PoseInput:
-    """Discover the views of ``data_dir`` and check everything SfM needs before it runs."""
+def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None) -> PoseInput:
+    """Discover the views of ``data_dir`` and check everything SfM needs before it runs; with
+    ``truth_dir``, the true cameras kept apart (:func:`truth_apart`)."""
     frames, transforms, meta = discover(data_dir)
     check_view_count(data_dir, frames)
+    truth, truth_meta = truth_apart(Path(truth_dir), frames) if truth_dir is not None else (None, {})
     sizes, first, n_same = {}, None, 0  # n_same: views that are the same picture as the first
+    check_blur = cfg.reject_blurry if cfg.reject_blurry is not None else transforms is None
+    sharpness = []
     for fr in frames:
         img = _check_image(fr.sfm_path)
         sizes[fr.name] = (img.shape[1], img.shape[0])
+        if check_blur:
+            sharpness.append(laplacian_variance(img))
         if first is None:
             first = img  # only the first is kept: every other is compared with it and dropped
         else:
@@ -287,7 +387,16 @@ def prepare_input(data_dir: Path, cfg: PoseConfig) -> PoseInput:
         raise PoseError(f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
                         f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
                         "no baseline to triangulate from; capture the object from different positions")
-    return PoseInput(data_dir, frames, transforms, meta, intr)
+    blur = blurry_views(names, sharpness, cfg.blur_min_ratio) if check_blur else []
+    rejected = [{"name": b["name"], "reason": b["reason"]} for b in blur if not b["kept"]]
+    if rejected:
+        out = {r["name"] for r in rejected}
+        log.info("%s: %d blurry views not given to COLMAP: %s", data_dir, len(out), sorted(out))
+        frames = [fr for fr in frames if fr.name not in out]
+        if len(frames) < 2:
+            raise PoseError(f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
+                            "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)")
+    return PoseInput(data_dir, frames, transforms, meta, intr, blur, rejected, truth, truth_meta)
 
 
 def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
@@ -336,11 +445,187 @@ def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_di
     return Normalised(poses_out, transform, scale, lo, hi)
 
 
+
 def pinhole_from_colmap_camera(camera: dict) -> Pinhole:
-    """A COLMAP PINHOLE (fx, fy, cx, cy) or SIMPLE_PINHOLE (f, cx, cy) camera as a :class:`Pinhole`."""
-    p = camera["params"]
-    fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if len(p) == 3 else (p[0], p[1], p[2], p[3])
-    return Pinhole(fx, fy, cx, cy, camera["width"], camera["height"])
+    """A COLMAP camera (PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV) as a :class:`Pinhole`
+    carrying its distortion."""
+    p, model = camera["params"], camera["model"]
+    single = model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+    fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if single else (p[0], p[1], p[2], p[3])
+    return Pinhole(fx, fy, cx, cy, camera["width"], camera["height"], Distortion.from_colmap(model, p))
+
+
+_MODEL_OF = {"auto": None, "pinhole": "PINHOLE", "simple_radial": "SIMPLE_RADIAL", "opencv": "OPENCV"}
+
+
+def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
+    """The shared camera of the first map: known intrinsics fixed (their distortion too), else the
+    asked-for model estimated (PINHOLE first for ``auto``).
+
+    Raises:
+        PoseError: known intrinsics that the asked-for model cannot hold, naming transforms.json.
+    """
+    model = _MODEL_OF[cfg.camera_model]
+    k = inp.intrinsics
+    if k is None:
+        return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "PINHOLE")  # OPENCV: refined after (see choose_camera_model)
+    try:
+        if model is None or (model == "OPENCV" and not k.distortion.is_identity):
+            return camera_spec_from_pinhole(k)
+        if not k.distortion.is_identity:
+            raise ValueError(f"camera_model={cfg.camera_model!r} would drop the known distortion "
+                             f"{k.distortion.as_json()}; use 'auto' or 'opencv'")
+        return camera_spec_from_pinhole(k, model, refine_extra=model != "PINHOLE")
+    except ValueError as e:
+        raise PoseError(f"{inp.data_dir / 'transforms.json'}: {e}") from e
+
+
+def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
+                        spec: CameraSpec) -> tuple[list[Component], CameraSpec, dict]:
+    """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine OPENCV
+    (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction over
+    the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only when
+    the mean reprojection error drops by at least ``distortion_gain``. Returns the components kept
+    (the refined one replaces the main component), the camera the second mapper uses (the refined
+    lens, fixed) and the record of the choice."""
+    choice = {"requested": cfg.camera_model, "model": spec.model,
+              "fixed": not (spec.refine_focal or spec.refine_extra)}
+    if inp.intrinsics is not None:
+        choice["reason"] = ("known intrinsics from transforms.json, kept fixed" if cfg.camera_model == "auto"
+                            else f"asked for {cfg.camera_model}, starting from the known intrinsics (focal fixed)")
+        return result.components, spec, choice
+    if cfg.camera_model not in ("auto", "opencv"):
+        choice["reason"] = f"asked for {cfg.camera_model}"
+        return result.components, spec, choice
+    base = next((c for c in result.components if c.poses), None)
+    if base is None or base.rec is None:
+        choice["reason"] = "nothing registered with PINHOLE: no distortion to refine"
+        return result.components, spec, choice
+    refined, seconds = refine_camera(result, base, "OPENCV")
+    result.timings["refine_opencv_s"] = seconds
+    ea, eb = base.mean_reprojection_error, refined.mean_reprojection_error
+    keep = cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea
+    d = Distortion.from_colmap("OPENCV", refined.camera["params"])
+    choice.update(model="OPENCV" if keep else "PINHOLE", distortion_refined=d.as_json(),
+                  mean_reprojection_error_px={"PINHOLE": ea, "OPENCV": eb},
+                  reason=(f"OPENCV refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
+                          f"{_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})" + (
+                              "; asked for opencv" if cfg.camera_model == "opencv" else
+                              f"; distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
+                              f"{'kept' if keep else 'not kept'}")))
+    if not keep:
+        return result.components, spec, choice
+    comps = [refined] + [c for c in result.components if c is not base]
+    return comps, CameraSpec("OPENCV", tuple(refined.camera["params"]), refine_focal=False, refine_extra=False), choice
+
+
+def _px(e: float | None) -> str:
+    return "n/a" if e is None else f"{e:.3f} px"
+
+
+class Reconstruction(NamedTuple):
+    """What SfM and the checks decided, before anything is written to the dataset."""
+
+    result: SfmResult  # the first map, its database and timings
+    main: Component  # the kept reconstruction's main component
+    mapper: str  # the mapper that built it
+    camera_choice: dict  # the camera model and why (pose_report.json "camera_model")
+    confidence: dict | None  # the per-view check (pose_report.json "confidence"); None when off
+    mains: dict[str, Component]  # main component per mapper that produced an acceptable one
+
+
+def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
+    """Extract, match and map (:func:`run_sfm`), choose the camera model, then check the poses against
+    the database's matches and fall back to the other mapper when the chosen one fails the check."""
+    spec = initial_camera(inp, cfg)
+    result = run_sfm(inp.sfm_dir, inp.names, work, SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher,
+                                                              intrinsics=inp.intrinsics, seed=cfg.seed, camera=spec))
+    comps, spec, choice = choose_camera_model(result, inp, cfg, spec)
+    choice["chosen"] = choice["model"]  # the name the capture study reads
+    if not cfg.confidence:
+        main = main_component(SfmResult(comps, n_verified_pairs=result.n_verified_pairs), inp, cfg)
+        if comps is not result.components:
+            write_models(comps, work / "sparse")
+        return Reconstruction(result, main, cfg.mapper, choice, None, {cfg.mapper: main})
+    other = "incremental" if cfg.mapper == "global" else "global"
+    mains, errors = {}, {}
+    try:
+        other_comps, seconds = remap(result, other, spec)
+        result.timings[f"map_{other}_s"] = seconds
+    except RuntimeError as e:  # the check goes on with the one reconstruction it has
+        other_comps, errors[other] = [], PoseError(f"the {other} mapper failed: {e}")
+    by_mapper = {cfg.mapper: comps, other: other_comps}
+    for m, cs in by_mapper.items():
+        try:
+            mains[m] = main_component(SfmResult(cs, n_verified_pairs=result.n_verified_pairs), inp,
+                                      dataclasses.replace(cfg, mapper=m))
+        except PoseError as e:
+            errors.setdefault(m, e)
+    if not mains:
+        raise errors[cfg.mapper]
+    n = len(inp.names)
+    t0 = time.perf_counter()
+    assessed = {m: conf.assess(m, c.poses, c.pairs, c.mean_focal_px, n, cfg.check) for m, c in mains.items()}
+    kept, why = _keep(cfg.mapper, other, assessed, errors)
+    alt = other if kept == cfg.mapper else cfg.mapper
+    agreement = conf.mapper_agreement(mains[kept].poses, mains[alt].poses, cfg.seed) if alt in mains else {}
+    verdicts = conf.verdicts(assessed[kept], assessed.get(alt), agreement, cfg.check)
+    result.timings["confidence_check_s"] = time.perf_counter() - t0
+    if kept != cfg.mapper:
+        log.warning("%s: %s", inp.data_dir, why)
+    write_models(by_mapper[kept], work / "sparse")
+    table = confidence_record(cfg, kept, alt, why, assessed, errors, mains, agreement, verdicts)
+    return Reconstruction(result, mains[kept], kept, choice, table, mains)
+
+
+def _keep(asked: str, other: str, assessed: dict[str, conf.Assessment], errors: dict[str, PoseError]) -> tuple[str, str]:
+    """The mapper whose reconstruction is kept, and why (truth-free)."""
+    if asked not in assessed:
+        return other, f"the {asked} mapper's reconstruction was refused ({errors[asked]}); the {other} mapper's is kept"
+    a = assessed[asked]
+    if a.passed:
+        return asked, (f"the {asked} mapper passes the check ({a.n_trusted} of {a.n_views} views trusted)")
+    if other not in assessed:
+        return asked, (f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted) and the "
+                       f"{other} mapper's reconstruction was refused ({errors[other]}); the {asked} mapper's is kept")
+    b = assessed[other]
+    best = conf.better(a, b)
+    return best.mapper, (f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted, median "
+                         f"epipolar agreement {a.median_agreement:.0%}); the {other} mapper has {b.n_trusted} trusted "
+                         f"(median {b.median_agreement:.0%}): the {best.mapper} mapper's reconstruction is kept")
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def confidence_record(cfg: PoseConfig, kept: str, alt: str, why: str, assessed: dict[str, conf.Assessment],
+                      errors: dict[str, PoseError], mains: dict[str, Component], agreement: dict[str, dict],
+                      verdicts: dict[str, dict]) -> dict:
+    """pose_report.json ``confidence``: the decision, each mapper's summary and one row per registered view."""
+    a = assessed[kept]
+    rows = []
+    for name, v in a.views.items():
+        st = mains[kept].views.get(name)
+        ag = agreement.get(name, {})
+        other_view = assessed[alt].views.get(name, {}) if alt in assessed else {}
+        rows.append({"name": name, "verdict": verdicts[name]["verdict"], "reason": verdicts[name]["reason"],
+                     "epipolar_agreement": v["agreement"], "n_pairs": v["n_pairs"], "n_matches": v["n_matches"],
+                     "n_points3D": st.n_points3D if st else None,
+                     "mean_track_length": _num(st.mean_track_length) if st else None,
+                     "mean_reprojection_error_px": _num(st.mean_reprojection_error_px) if st else None,
+                     f"{alt}_epipolar_agreement": other_view.get("agreement"),
+                     f"{alt}_rotation_diff_deg": ag.get("rotation_diff_deg"), f"{alt}_centre_diff": ag.get("centre_diff")})
+    flagged = [r["name"] for r in rows if r["verdict"] == "flagged"]
+    return {"enabled": True, "method": "epipolar agreement of the database's verified matches with the recovered "
+                                       "poses, and the other mapper on the same database (pipeline/pose/confidence.py)",
+            "thresholds": asdict(cfg.check), "requested_mapper": cfg.mapper, "kept_mapper": kept,
+            "fallback": kept != cfg.mapper, "decision": why,
+            "verdict": "trusted" if a.passed else "flagged",
+            "mappers": {m: s.summary() for m, s in assessed.items()} | {m: {"mapper": m, "refused": str(e)}
+                                                                         for m, e in errors.items()},
+            "n_trusted": len(rows) - len(flagged), "n_flagged": len(flagged), "flagged": flagged,
+            "distrusted": cfg.distrusted, "views": rows}
 
 
 def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
@@ -348,30 +633,54 @@ def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
     return {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
 
 
-def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray) -> list[dict]:
-    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames."""
+def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
+    """``src`` resampled into ``cam``'s undistorted pinhole, written to ``dst`` (PNG)."""
+    img = _check_image(src)
+    out = undistort_image(img, cam, cam.distortion)
+    if img.ndim == 3 and img.shape[2] == 3 and np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]):
+        out = out[..., 0]  # a grey mask stays grey
+    write_png(dst, np.clip(out, 0.0, 1.0))
+
+
+def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinhole | None = None,
+               untrusted: set[str] = frozenset()) -> list[dict]:
+    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With ``cam``
+    (a camera with distortion, ``undistort="images"``), each image and mask is undistorted into PNG."""
     out_frames = []
     for fr, pose in zip(registered, poses):
-        dst = tmp / fr.image_rel
+        rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
+        dst = tmp / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(fr.src_image, dst)
-        entry = {"file_path": fr.image_rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name,
-                 "split": fr.split}
+        if cam is None:
+            shutil.copy2(fr.src_image, dst)
+        else:
+            _undistorted_copy(fr.src_image, dst, cam)
+        entry = {"file_path": rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name, "split": fr.split}
+        if fr.name in untrusted:
+            entry["pose_trusted"] = False
         if fr.mask_src is not None and fr.mask_src.is_file():
-            rel = f"masks/{fr.mask_src.name}"
+            mrel = f"masks/{fr.mask_src.name}" if cam is None else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
             (tmp / "masks").mkdir(exist_ok=True)
-            shutil.copy2(fr.mask_src, tmp / rel)
-            entry["mask_path"] = rel
+            if cam is None:
+                shutil.copy2(fr.mask_src, tmp / mrel)
+            else:
+                _undistorted_copy(fr.mask_src, tmp / mrel, cam)
+            entry["mask_path"] = mrel
         out_frames.append(entry)
     return out_frames
 
 
-def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict]) -> dict:
+def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict],
+                      undistort: str = "images") -> dict:
     """The output transforms.json (the layout is documented in the module docstring)."""
     png = inp.frames[0].src_image.suffix == ".png"
+    lens = {}
+    if not cam.distortion.is_identity:
+        lens = ({"camera_model": "OPENCV", **cam.distortion.as_json()} if undistort == "rays" else
+                {"undistorted_from": {"camera_model": "OPENCV", **cam.distortion.as_json()}})
     return {
         "camera_model": "PINHOLE", "fl_x": cam.fl_x, "fl_y": cam.fl_y, "cx": cam.cx, "cy": cam.cy,
-        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x,
+        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x, **lens,
         "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
         "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
         "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
@@ -381,12 +690,14 @@ def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames
     }
 
 
-def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole) -> None:
+def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole,
+                  undistort: str = "images", untrusted: set[str] = frozenset()) -> None:
     """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
-    out_frames = copy_views(tmp, registered, norm.poses)
+    resample = cam if (undistort == "images" and not cam.distortion.is_identity) else None
+    out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
     if not split_lists(out_frames)["train"]:
         raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
-    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames))
+    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames, undistort))
 
 
 def sfm_report(inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]) -> dict:
@@ -411,29 +722,105 @@ def truth_scene_radius(truth_poses: np.ndarray, meta: dict) -> tuple[float, str]
     return float(radius), "median camera distance to the focus point"
 
 
+
+def truth_camera(inp: PoseInput) -> Pinhole | None:
+    """The true camera of a dataset whose transforms.json carries one (fl_x.. or camera_angle_x, and
+    k1..p2 for a distorted one), at the size of its images; None otherwise."""
+    t = inp.transforms or inp.truth
+    if not t or ("fl_x" not in t and "camera_angle_x" not in t) or "w" not in t or "h" not in t:
+        return None
+    try:
+        return intrinsics_from_json(t, None, int(t["w"]), int(t["h"]), "the truth's transforms.json")
+    except CameraError:
+        return None
+
+
+def intrinsics_errors(est: Pinhole, true: Pinhole) -> dict:
+    """Focal errors in % of the true focal, principal point error in pixels, and the distortion's k1
+    error (relative to the true k1 where it is not 0) of ``est`` against ``true``."""
+    k1e, k1t = est.distortion.k1, true.distortion.k1
+    fx, fy = 100.0 * (est.fl_x / true.fl_x - 1.0), 100.0 * (est.fl_y / true.fl_y - 1.0)
+    rel = abs(k1e - k1t) / abs(k1t) if k1t else None
+    return {"focal_error_pct": (fx + fy) / 2, "focal_error_pct_xy": {"x": fx, "y": fy},
+            "principal_point_error_px": float(np.hypot(est.cx - true.cx, est.cy - true.cy)),
+            "k1_error_pct": None if rel is None else 100.0 * rel,
+            "k1": {"estimated": k1e, "true": k1t, "abs_error": abs(k1e - k1t), "rel_error": rel},
+            "distortion": {"estimated": est.distortion.as_json(), "true": true.distortion.as_json()}}
+
+
+def _truth_of(inp: PoseInput) -> dict[str, np.ndarray] | None:
+    truth = {fr.name: fr.true_pose for fr in inp.frames if fr.true_pose is not None}
+    return truth if len(truth) == len(inp.frames) else None
+
+
 def score_against_truth(inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig) -> dict | None:
     """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when every
     view has a true pose; None otherwise."""
-    truth = {fr.name: fr.true_pose for fr in inp.frames if fr.true_pose is not None}
-    if len(truth) != len(inp.frames):
+    truth = _truth_of(inp)
+    if truth is None:
         return None
-    radius, source = truth_scene_radius(np.stack(list(truth.values())), inp.meta)
+    radius, source = truth_scene_radius(np.stack(list(truth.values())), inp.meta or inp.truth_meta)
     est = {fr.name: p for fr, p in zip(registered, poses)}
     scored = score(est, truth, inp.names, radius, cfg, cfg.seed)
     scored["scene_radius_source"] = source
     return scored
 
 
+def confidence_against_truth(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> dict | None:
+    """How the truth-free check did: every mapper's registered views scored against the truth, with the
+    check's verdict beside each view (the kept mapper: the final verdicts; the other: its epipolar
+    trust), and the fraction of wrong views it caught and of right views it flagged."""
+    truth = _truth_of(inp)
+    if truth is None or rec.confidence is None:
+        return None
+    radius, _ = truth_scene_radius(np.stack(list(truth.values())), inp.meta or inp.truth_meta)
+    verdict = {v["name"]: v["verdict"] for v in rec.confidence["views"]}
+    out = {}
+    for m, comp in rec.mains.items():
+        est = {n: opengl_from_opencv(p) for n, p in comp.poses.items()}
+        s = score(est, truth, inp.names, radius, cfg, cfg.seed)
+        if not s.get("aligned"):
+            out[m] = {"aligned": False}
+            continue
+        reg = [v for v in s["views"] if v["registered"]]
+        entry = {"n_registered": len(reg), "n_correct": sum(v["correct"] for v in reg),
+                 "rotation_error_deg": s["summary"]["rotation_error_deg"]}
+        if m == rec.mapper:
+            verdict_m = verdict
+        else:  # the other mapper's views as the check judged them (epipolar agreement alone)
+            untrusted = set(rec.confidence["mappers"].get(m, {}).get("untrusted", []))
+            verdict_m = {v["name"]: "flagged" if v["name"] in untrusted else "trusted" for v in reg}
+        wrong = [v["name"] for v in reg if not v["correct"]]
+        right = [v["name"] for v in reg if v["correct"]]
+        caught = [n for n in wrong if verdict_m.get(n) == "flagged"]
+        lost = [n for n in right if verdict_m.get(n) == "flagged"]
+        entry.update({"n_wrong": len(wrong), "n_wrong_flagged": len(caught), "n_right": len(right),
+                      "n_right_flagged": len(lost), "caught_fraction": len(caught) / len(wrong) if wrong else None,
+                      "right_flagged_fraction": len(lost) / len(right) if right else None,
+                      "wrong_not_flagged": [n for n in wrong if n not in caught], "right_flagged": lost,
+                      "views": [{"name": v["name"], "rotation_error_deg": v["rotation_error_deg"],
+                                 "centre_error": v["centre_error"], "correct": v["correct"],
+                                 "verdict": verdict_m.get(v["name"])} for v in reg]})
+        out[m] = entry
+    return {"kept_mapper": rec.mapper, "thresholds": {"rotation_deg": cfg.max_rotation_deg,
+                                                     "centre_error_fraction": cfg.max_centre_error}, "mappers": out}
+
+
 def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult, norm: Normalised) -> dict:
     """meta.json: config, lineage, the box, timings, versions and the Sim(3) to the truth."""
     lo, hi = norm.aabb_lo, norm.aabb_hi
     truth = report.get("truth", {})
+    c = report.get("confidence") or {}
     return {"stage": "pose", "complete": True, "config": asdict(cfg), "input": str(inp.data_dir.resolve()),
             "input_fingerprint": (inp.meta.get("fingerprint") if inp.meta else None),
             "aabb": [lo.tolist(), hi.tolist()], "scene_radius": float(np.linalg.norm(hi - lo) / 2),
             "view_dependent": inp.meta.get("view_dependent"),
             "view_dependent_materials": inp.meta.get("view_dependent_materials"),
             "unregistered": report["unregistered"], "timings": report["timings"],
+            "mapper": report.get("mapper"), "camera_model": report.get("camera_model"),
+            "undistort": report.get("undistort"), "rejected_blurry": report.get("rejected_blurry"),
+            "confidence": {k: c.get(k) for k in ("verdict", "kept_mapper", "fallback", "decision", "n_trusted",
+                                                 "n_flagged", "flagged", "distrusted")} if c else {"enabled": False},
             "versions": {**package_versions(), "pycolmap": pycolmap_version()},
             "has_cuda": result.has_cuda,
             "sim3_true_from_recon": truth.get("sim3_true_from_recon"),
@@ -441,30 +828,77 @@ def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult
             "colmap_model": "colmap/sparse/0 (COLMAP frame; apply applied_transform and applied_scale)"}
 
 
-def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig()) -> dict:
-    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically, holding its lock)."""
+def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig(),
+             truth_dir: str | Path | None = None) -> dict:
+    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically, holding its lock);
+    ``truth_dir``: a dataset with the true cameras of the same views (by file stem), to score against."""
     t_start = time.perf_counter()
     out_dir = refuse_non_directory(out_dir)
     with directory_lock(out_dir, "pose dataset"):
-        return _pose_locked(Path(data_dir), out_dir, cfg, t_start)
+        return _pose_locked(Path(data_dir), out_dir, cfg, t_start, truth_dir)
 
 
-def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float) -> dict:
+def output_camera(inp: PoseInput, main: Component) -> Pinhole:
+    """The camera of the dataset: the known one, else the reconstruction's (refused if its lens folds)."""
+    cam = inp.intrinsics or pinhole_from_colmap_camera(main.camera)
+    try:
+        check_invertible(cam, cam.distortion, "the recovered camera")
+    except CameraError as e:
+        raise PoseError(f"{inp.data_dir}: {e}; a pinhole or simple_radial camera model avoids it") from e
+    return cam
+
+
+def delivered_views(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> tuple[list[Frame], set[str]]:
+    """The registered views the dataset gets, and the names among them marked untrusted (``flag``).
+
+    Raises:
+        PoseError: with ``drop``, fewer than ``min_registered`` of the views remain trusted.
+    """
+    registered = [fr for fr in inp.frames if fr.name in rec.main.poses]
+    flagged = set(rec.confidence["flagged"]) if rec.confidence else set()
+    if cfg.distrusted == "flag" or not flagged:
+        return registered, flagged
+    kept = [fr for fr in registered if fr.name not in flagged]
+    n = len(inp.frames)
+    if len(kept) < cfg.min_registered * n:
+        names = sorted(flagged)
+        raise PoseError(f"{inp.data_dir}: only {len(kept)} of {n} views have poses the matches support "
+                        f"({len(kept) / n:.0%} < {cfg.min_registered:.0%}; {rec.confidence['decision']}); distrusted: "
+                        f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked (distrusted='flag')")
+    return kept, set()
+
+
+def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float, truth_dir=None) -> dict:
     """:func:`run_pose` once the lock of ``out_dir`` is held."""
-    inp = prepare_input(data_dir, cfg)
+    inp = prepare_input(data_dir, cfg, truth_dir)
     with atomic_directory(out_dir) as tmp:
-        result = run_sfm(inp.sfm_dir, inp.names, tmp / "colmap", sfm_options(cfg, inp.intrinsics))
-        main = main_component(result, inp, cfg)
+        rec = reconstruct(inp, cfg, tmp / "colmap")
+        main = rec.main
         registered = [fr for fr in inp.frames if fr.name in main.poses]
-        norm = normalise(main, registered, cfg, inp.data_dir)
-        write_dataset(tmp, inp, registered, norm, inp.intrinsics or pinhole_from_colmap_camera(main.camera))
-        report = sfm_report(inp, cfg, result, main, registered)
-        truth = score_against_truth(inp, registered, norm.poses, cfg)
+        delivered, untrusted = delivered_views(inp, rec, cfg)
+        norm = normalise(main, delivered, cfg, inp.data_dir)
+        cam = output_camera(inp, main)
+        write_dataset(tmp, inp, delivered, norm, cam, cfg.undistort, untrusted)
+        report = sfm_report(inp, cfg, rec.result, main, registered)
+        report.update({"mapper": rec.mapper, "n_delivered": len(delivered),
+                       "dropped_distrusted": sorted({fr.name for fr in registered} - {fr.name for fr in delivered}),
+                       "camera_model": rec.camera_choice,
+                       "undistort": {"mode": cfg.undistort, "applied": not cam.distortion.is_identity,
+                                     "distortion": cam.distortion.as_json()},
+                       "blur": inp.blur, "rejected_blurry": inp.rejected,
+                       "confidence": rec.confidence or {"enabled": False}})
+        truth = score_against_truth(inp, delivered, norm.poses, cfg)
         if truth is not None:
+            true_cam = truth_camera(inp)
+            if true_cam is not None:
+                truth["intrinsics"] = intrinsics_errors(cam, true_cam)
+            check = confidence_against_truth(inp, rec, cfg)
+            if check is not None:
+                truth["confidence_check"] = check
             report["truth"] = truth
         report["timings"]["total_s"] = time.perf_counter() - t_start
         write_json_atomic(tmp / "pose_report.json", report)
-        write_json_atomic(tmp / "meta.json", output_meta(inp, cfg, report, result, norm))
+        write_json_atomic(tmp / "meta.json", output_meta(inp, cfg, report, rec.result, norm))
     return report
 
 
@@ -473,6 +907,17 @@ def report_table(report: dict) -> str:
     lines = [f"registered {report['n_registered']}/{report['n_views']} views, {report['n_points3D']} points, "
              f"reprojection error {report['mean_reprojection_error_px']:.3f} px",
              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in report["timings"].items())]
+    cm = report.get("camera_model")
+    if cm:
+        lines.append(f"camera: {cm.get('model')} ({cm.get('reason')})")
+    if report.get("rejected_blurry"):
+        lines.append(f"blurry, not posed: {[r['name'] for r in report['rejected_blurry']]}")
+    c = report.get("confidence") or {}
+    if c.get("enabled"):
+        lines.append(f"confidence: {c['verdict']} ({c['n_trusted']} trusted, {c['n_flagged']} flagged, "
+                     f"{'dropped' if c['distrusted'] == 'drop' else 'kept, marked'}): {c['decision']}")
+        if c["flagged"]:
+            lines.append(f"distrusted views: {c['flagged'][:12]}{' ...' if len(c['flagged']) > 12 else ''}")
     t = report.get("truth")
     if t and t.get("aligned"):
         s = t["summary"]
@@ -485,4 +930,13 @@ def report_table(report: dict) -> str:
         bad = [v["name"] for v in t["views"] if not v["correct"]]
         if bad:
             lines.append(f"failed views: {bad[:12]}{' ...' if len(bad) > 12 else ''}")
+        ti = t.get("intrinsics")
+        if ti:
+            lines.append(f"intrinsics vs truth: focal {ti['focal_error_pct_xy']['x']:+.2f} % / {ti['focal_error_pct_xy']['y']:+.2f} %, "
+                         f"principal point {ti['principal_point_error_px']:.2f} px, k1 {ti['k1']['estimated']:.4f} "
+                         f"(true {ti['k1']['true']:.4f})")
+        cc = (t.get("confidence_check") or {}).get("mappers", {}).get(t.get("confidence_check", {}).get("kept_mapper"))
+        if cc and "n_wrong" in cc:
+            lines.append(f"check vs truth: flagged {cc['n_wrong_flagged']}/{cc['n_wrong']} wrong views and "
+                         f"{cc['n_right_flagged']}/{cc['n_right']} right ones")
     return "\n".join(lines)

@@ -1,0 +1,170 @@
+"""Truth-free pose confidence: does a reconstruction agree with the evidence it was built from?
+
+A mapper can register every view with a sub-pixel reprojection error and still put half of them in
+the wrong place: its error is measured on the tracks it kept, and a wrong view keeps few tracks. The
+check here asks instead whether the *raw* evidence, the inlier matches of every verified image pair
+in the database (matches the mapper may have thrown away), agrees with the recovered poses.
+
+Notation. A view ``i`` has ``cam_i_from_world = [R_i | t_i]`` (OpenCV axes). For a pair ``(1, 2)``,
+``cam2_from_cam1 = [R | t]`` with ``R = R_2 R_1^T``, ``t = t_2 - R t_1``, and the essential matrix is
+``E = [t/|t|]_x R``. A match ``x_1 <-> x_2`` (homogeneous points on the normalised image plane, lens
+distortion undone by the reconstruction's own camera) has the Sampson distance (Hartley & Zisserman
+eq. 11.9, on the normalised plane)::
+
+    d = (x_2^T E x_1) / sqrt((E x_1)_1^2 + (E x_1)_2^2 + (E^T x_2)_1^2 + (E^T x_2)_2^2)
+
+and ``d * f`` (``f`` the mean focal length) is its size in pixels. A match is *consistent* when
+``d f < epipolar_px``. The per-view **epipolar agreement** is the fraction of consistent matches over
+all verified pairs of the view whose other view is registered too; a right pose keeps nearly all of
+them (0.96-1.0 measured), a wrong one loses most of them.
+
+A view is *trusted* when its agreement is at least ``min_view_agreement``; a reconstruction
+*passes* when at least ``min_trusted_fraction`` of its views are trusted. Between two
+reconstructions of one database (the two mappers), the better is the one with more trusted views
+(ties: the higher median agreement); their per-view **mapper agreement** (the rotation difference in
+degrees and the centre distance as a fraction of the camera spread, after a RANSAC Sim(3) of one onto
+the other's camera centres) is reported beside it, and a view that both reconstructions trust but
+place differently is flagged: the evidence cannot say which of the two is right.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core.sim3 import pose_errors, ransac_sim3
+
+
+@dataclass(frozen=True)
+class ConfidenceConfig:
+    epipolar_px: float = 2.0  # a match is consistent with the poses when its Sampson distance is below this (pixels)
+    min_view_agreement: float = 0.6  # a view is trusted when at least this fraction of its matches is consistent
+    min_trusted_fraction: float = 0.9  # a reconstruction passes when at least this fraction of its views is trusted
+    max_mapper_rotation_deg: float = 2.0  # two mappers agree on a view within this rotation ...
+    max_mapper_centre: float = 0.05  # ... and this centre distance (fraction of the camera spread)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` cross-product matrix ``[v]_x`` of ``v`` ``[3]``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def essential_from_poses(world_from_cam1: np.ndarray, world_from_cam2: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` essential matrix ``E = [t/|t|]_x R`` of ``cam2_from_cam1 = [R | t]`` (OpenCV axes).
+
+    ``x_2^T E x_1 = 0`` for normalised points ``x_1, x_2`` of one scene point in views 1 and 2.
+    """
+    cam2_from_cam1 = np.linalg.inv(world_from_cam2) @ world_from_cam1
+    r, t = cam2_from_cam1[:3, :3], cam2_from_cam1[:3, 3]
+    return skew(t / max(float(np.linalg.norm(t)), 1e-12)) @ r
+
+
+def sampson_distance(xy1: np.ndarray, xy2: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """``[n]`` Sampson distances (normalised-plane units) of matches ``xy1, xy2`` ``[n, 2]`` under ``E``;
+    infinite where a point is not finite (a camera model that cannot undistort it)."""
+    h1 = np.concatenate([xy1, np.ones_like(xy1[:, :1])], 1)  # [n, 3]
+    h2 = np.concatenate([xy2, np.ones_like(xy2[:, :1])], 1)
+    ex1 = h1 @ e.T  # [n, 3] E x1
+    etx2 = h2 @ e  # [n, 3] E^T x2
+    num = np.abs(np.sum(h2 * ex1, 1))
+    den = np.sqrt(ex1[:, 0] ** 2 + ex1[:, 1] ** 2 + etx2[:, 0] ** 2 + etx2[:, 1] ** 2)
+    d = num / np.maximum(den, 1e-15)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def epipolar_agreement(poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float) -> dict[str, dict]:
+    """Per registered view: ``{"n_pairs", "n_matches", "n_consistent", "agreement"}`` over the verified
+    pairs (:class:`~pipeline.pose.colmap.PairMatches`) whose two views both have a pose in ``poses``
+    (``[4, 4]`` OpenCV world_from_cam). A view with no such pair has agreement 0: nothing vouches for it."""
+    acc = {n: [0, 0, 0] for n in poses}
+    for p in pairs:
+        if p.name1 not in poses or p.name2 not in poses:
+            continue
+        d = sampson_distance(p.xy1, p.xy2, essential_from_poses(poses[p.name1], poses[p.name2])) * focal_px
+        ok = int(np.sum(d < epipolar_px))
+        for n in (p.name1, p.name2):
+            acc[n][0] += 1
+            acc[n][1] += len(d)
+            acc[n][2] += ok
+    return {n: {"n_pairs": a[0], "n_matches": a[1], "n_consistent": a[2],
+                "agreement": a[2] / a[1] if a[1] else 0.0} for n, a in acc.items()}
+
+
+def mapper_agreement(poses_a: dict[str, np.ndarray], poses_b: dict[str, np.ndarray], seed: int = 0) -> dict[str, dict]:
+    """Per view registered by both: ``{"rotation_diff_deg", "centre_diff"}`` of reconstruction ``b``
+    mapped onto ``a`` by a RANSAC Sim(3) of the camera centres; ``centre_diff`` is a fraction of ``a``'s
+    camera spread (the median distance of its centres from their mean). Empty with fewer than 3 shared views."""
+    names = [n for n in poses_a if n in poses_b]
+    if len(names) < 3:
+        return {}
+    ca = np.stack([poses_a[n][:3, 3] for n in names])
+    cb = np.stack([poses_b[n][:3, 3] for n in names])
+    spread = max(float(np.median(np.linalg.norm(ca - ca.mean(0), axis=1))), 1e-12)
+    sim, _ = ransac_sim3(cb, ca, threshold=0.1 * spread, seed=seed)
+    rot, dist = pose_errors(sim.apply_pose(np.stack([poses_b[n] for n in names])), np.stack([poses_a[n] for n in names]))
+    return {n: {"rotation_diff_deg": float(r), "centre_diff": float(d / spread)} for n, r, d in zip(names, rot, dist)}
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """The check of one reconstruction on its own."""
+
+    mapper: str
+    views: dict[str, dict]  # name -> epipolar agreement (see :func:`epipolar_agreement`) and "trusted"
+    n_views: int  # views given to COLMAP
+    passed: bool
+
+    @property
+    def n_trusted(self) -> int:
+        return sum(v["trusted"] for v in self.views.values())
+
+    @property
+    def median_agreement(self) -> float:
+        return float(np.median([v["agreement"] for v in self.views.values()])) if self.views else 0.0
+
+    def summary(self) -> dict:
+        return {"mapper": self.mapper, "n_registered": len(self.views), "n_trusted": self.n_trusted,
+                "trusted_fraction": self.n_trusted / max(self.n_views, 1),
+                "median_epipolar_agreement": self.median_agreement, "passed": self.passed,
+                "untrusted": [n for n, v in self.views.items() if not v["trusted"]]}
+
+
+def assess(mapper: str, poses: dict[str, np.ndarray], pairs, focal_px: float, n_views: int,
+           cfg: ConfidenceConfig) -> Assessment:
+    """Epipolar agreement of every registered view, its trust, and whether the reconstruction passes
+    (trusted views at least ``min_trusted_fraction`` of the ``n_views`` given to COLMAP)."""
+    views = epipolar_agreement(poses, pairs, focal_px, cfg.epipolar_px)
+    for v in views.values():
+        v["trusted"] = bool(v["agreement"] >= cfg.min_view_agreement)
+    n_trusted = sum(v["trusted"] for v in views.values())
+    return Assessment(mapper, views, n_views, bool(n_trusted >= cfg.min_trusted_fraction * n_views))
+
+
+def better(a: Assessment, b: Assessment) -> Assessment:
+    """The more trustworthy of two reconstructions of one database: more trusted views, then the higher
+    median agreement; ``a`` on a tie."""
+    return b if (b.n_trusted, b.median_agreement) > (a.n_trusted, a.median_agreement) else a
+
+
+def verdicts(kept: Assessment, other: Assessment | None, agreement: dict[str, dict], cfg: ConfidenceConfig) -> dict[str, dict]:
+    """Per view of ``kept``: ``{"verdict": "trusted" | "flagged", "reason": ...}``.
+
+    Flagged: the view's epipolar agreement is below ``min_view_agreement``, or ``other`` passed too,
+    trusts the view as well, and places it elsewhere (beyond the mapper-agreement thresholds).
+    """
+    out = {}
+    for n, v in kept.views.items():
+        if not v["trusted"]:
+            out[n] = {"verdict": "flagged", "reason": f"only {v['agreement']:.0%} of its {v['n_matches']} verified "
+                      f"matches ({v['n_pairs']} pairs) fit the recovered poses (need {cfg.min_view_agreement:.0%})"}
+            continue
+        a = agreement.get(n)
+        disagree = (a is not None and other is not None and other.passed and other.views.get(n, {}).get("trusted")
+                    and (a["rotation_diff_deg"] > cfg.max_mapper_rotation_deg or a["centre_diff"] > cfg.max_mapper_centre))
+        if disagree:
+            out[n] = {"verdict": "flagged", "reason": f"the {other.mapper} mapper places it {a['rotation_diff_deg']:.1f} deg "
+                      f"and {a['centre_diff']:.1%} of the camera spread away, and the matches support both"}
+        else:
+            out[n] = {"verdict": "trusted", "reason": f"{v['agreement']:.0%} of {v['n_matches']} verified matches fit"}
+    return out
