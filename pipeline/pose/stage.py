@@ -27,8 +27,9 @@ Camera model (``camera_model``; one camera shared by all images, COLMAP ``Camera
 ``pinhole``, ``simple_radial`` (f, cx, cy, k1, mapped with it) or ``opencv`` (fx, fy, cx, cy, k1, k2,
 p1, p2: the PINHOLE reconstruction's camera turned OPENCV and refined, with the poses and points, by
 one bundle adjustment over the same observations; mapping with OPENCV from scratch is unstable);
-``auto`` does the same refinement and keeps the distortion only when it lowers the mean reprojection
-error by at least ``distortion_gain`` (a fraction); the errors and the choice are recorded
+``auto`` refines both RADIAL (one focal length, k1, k2: square pixels) and OPENCV the same way, takes
+RADIAL unless OPENCV lowers its error by ``opencv_gain`` more, and keeps the distortion only when it
+lowers the mean reprojection error by at least ``distortion_gain`` (a fraction); the errors and the choice are recorded
 (``camera_model`` in pose_report.json and meta.json). A lens the images do not constrain (an object
 in the middle of the frame: focal length and distance trade off against the radial term) leaves the
 error unchanged, so ``auto`` keeps the pinhole there. Known intrinsics
@@ -140,6 +141,7 @@ class PoseConfig:
     intrinsics: Literal["known", "estimate"] = "known"  # known: the fixed camera of transforms.json (its distortion too)
     camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = "auto"  # the shared camera (module docstring)
     distortion_gain: float = 0.15  # auto keeps distortion when it lowers the mean reprojection error by this fraction
+    opencv_gain: float = 0.03  # auto takes OPENCV over RADIAL when its error is lower by this fraction
     undistort: Literal["images", "rays"] = "images"  # how a lens with distortion reaches the nerf stage (docstring)
     reject_blurry: bool | None = None  # drop blurry views before matching; None: on for a bare folder of images
     blur_min_ratio: float = 0.55  # blurry: sharpness below this fraction of the neighbours' median
@@ -501,22 +503,30 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
     if base is None or base.rec is None:
         choice["reason"] = "nothing registered with PINHOLE: no distortion to refine"
         return result.components, spec, choice
-    refined, seconds = refine_camera(result, base, "OPENCV")
-    result.timings["refine_opencv_s"] = seconds
-    ea, eb = base.mean_reprojection_error, refined.mean_reprojection_error
+    ea = base.mean_reprojection_error
+    refined, errors = {}, {"PINHOLE": ea}
+    for model in ("RADIAL", "OPENCV") if cfg.camera_model == "auto" else ("OPENCV",):
+        refined[model], seconds = refine_camera(result, base, model)
+        result.timings[f"refine_{model.lower()}_s"] = seconds
+        errors[model] = refined[model].mean_reprojection_error
+    # RADIAL (one focal length, k1, k2) unless OPENCV's two focal lengths and tangential terms fit
+    # materially better: more parameters than the data pins down trade focal length against distortion
+    best = "OPENCV" if "RADIAL" not in errors or errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"] else "RADIAL"
+    eb = errors[best]
     keep = cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea
-    d = Distortion.from_colmap("OPENCV", refined.camera["params"])
-    choice.update(model="OPENCV" if keep else "PINHOLE", distortion_refined=d.as_json(),
-                  mean_reprojection_error_px={"PINHOLE": ea, "OPENCV": eb},
-                  reason=(f"OPENCV refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
+    d = Distortion.from_colmap(best, refined[best].camera["params"])
+    choice.update(model=best if keep else "PINHOLE", distortion_refined=d.as_json(),
+                  mean_reprojection_error_px=errors,
+                  reason=(f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
                           f"{_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})" + (
                               "; asked for opencv" if cfg.camera_model == "opencv" else
-                              f"; distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
+                              f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only {cfg.opencv_gain:.0%} lower); "
+                              f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
                               f"{'kept' if keep else 'not kept'}")))
     if not keep:
         return result.components, spec, choice
-    comps = [refined] + [c for c in result.components if c is not base]
-    return comps, CameraSpec("OPENCV", tuple(refined.camera["params"]), refine_focal=False, refine_extra=False), choice
+    comps = [refined[best]] + [c for c in result.components if c is not base]
+    return comps, CameraSpec(best, tuple(refined[best].camera["params"]), refine_focal=False, refine_extra=False), choice
 
 
 def _px(e: float | None) -> str:
