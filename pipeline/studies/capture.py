@@ -133,18 +133,18 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
     pose = _read(run_dir / "pose" / "pose_report.json")
     truth = pose.get("truth") or {}
     summ = truth.get("summary") or {}
-    intr = truth.get("intrinsics") or summ.get("intrinsics") or {}
+    intr = truth.get("intrinsics") or {}
     metrics = _read(run_dir / "eval" / "metrics.json")
     s = metrics.get("summary") or {}
     train_meta = _read(run_dir / "nerf" / "meta.json")
     return {
         "case": case, "variant": variant,
-        "registered": _get(pose, "summary", "registered") or summ.get("registered"),
-        "views": _get(pose, "summary", "views") or summ.get("views"),
+        "registered": pose.get("n_delivered", pose.get("n_registered")),
+        "views": pose.get("n_views"),
         "rot_err_deg": _get(summ, "rotation_error_deg", "mean"),
         "focal_err_pct": intr.get("focal_error_pct"),
         "k1_err_pct": intr.get("k1_error_pct"),
-        "camera_model": _get(pose, "camera_model", "chosen") or _get(pose, "camera", "model"),
+        "camera_model": _get(pose, "camera_model", "chosen"),
         "psnr": s.get("psnr"), "psnr_lr": s.get("psnr_lr"), "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
