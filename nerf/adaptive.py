@@ -23,6 +23,19 @@ meta.json.
   turned it off is never turned back on.
 * background: transparent renders composite over a fixed colour; a visible environment (no
   transparent pixels in the training images) gets a learned background model.
+* contraction (hash-grid model, ``SamplingConfig.contraction = "auto"``): on when the background is
+  real -- opaque images without silhouettes (no alpha channel, no masks, or alpha that is opaque
+  everywhere): what lies outside the box is then scene, which the contraction of
+  :mod:`nerf.contraction` models out to infinity; off for an object against transparency (the space
+  around it is empty). With it on the grids span twice the box per axis, so the finest resolution is
+  doubled to keep the box's detail (and the occupancy resolution follows it, within the preset's cap).
+* appearance (``DataConfig.appearance = "auto"``): per-image colour transforms (:mod:`nerf.appearance`)
+  are on when the images' colour is inconsistent between views: from synth's meta where it records
+  the capture (an exposure or white-balance drift), off for an object against transparency rendered
+  without that record, else measured: the colour statistics of neighbouring views
+  (:func:`nerf.appearance.neighbour_colour_disagreement`) disagree by more than
+  :data:`APPEARANCE_LUMINANCE` in log luminance or :data:`APPEARANCE_CHROMA` in log chromaticity.
+  A configuration that says on or off is kept.
 """
 
 from __future__ import annotations
@@ -32,8 +45,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from pipeline.core.errors import ConfigError
+
 from . import config as C
-from .data import SceneData
+from .appearance import neighbour_colour_disagreement
+from .data import SceneData, has_silhouettes
 
 
 @dataclass(frozen=True)
@@ -91,6 +107,60 @@ def background(data: SceneData) -> tuple[str, str]:
     return "learned", "no transparent pixels (the environment is visible): learn a background model"
 
 
+def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
+    """Whether the space outside the box is contracted (module docstring), and why."""
+    asked = cfg.sampling.contraction
+    if cfg.field.kind != "hashgrid":
+        if asked == "on":
+            raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only "
+                              "(presets fast, balanced); the paper model samples the box")
+        return False, "the paper model samples the box (contraction is the hash-grid field's)"
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    v = data.splits["train"]
+    transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
+    if has_silhouettes(v.alphas) or transparent > TRANSPARENT_FRACTION:
+        return False, (f"an object against transparency ({transparent:.0%} of training pixels transparent): "
+                       "the space around it is empty")
+    what = "no alpha channel or masks" if v.alphas is None else "opaque alpha"
+    return True, (f"opaque images without silhouettes ({what}): the background is real scene, contracted "
+                  "outside the box and marched to infinity")
+
+
+APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views above which appearance is on
+APPEARANCE_CHROMA = 0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
+
+
+def synth_capture_drift(meta: dict) -> tuple[float, float] | None:
+    """``(exposure stops, white-balance drift)`` synth recorded for its capture, or None (not a synth dataset)."""
+    if meta.get("stage") != "synth":
+        return None
+    cap = (meta.get("config") or {}).get("capture")
+    if not isinstance(cap, dict):
+        return (0.0, 0.0)  # synth before capture artefacts: none were rendered
+    return float(cap.get("exposure_stops") or 0.0), float(cap.get("white_balance") or 0.0)
+
+
+def appearance(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
+    """Whether per-image colour transforms are learned (module docstring), and why."""
+    asked = cfg.data.appearance
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    drift = synth_capture_drift(data.meta)
+    if drift is not None:
+        on = drift[0] > 0 or drift[1] > 0
+        return on, (f"synth meta: exposure drift {drift[0]:g} stops, white-balance drift {drift[1]:g}: "
+                    + ("the views' colour is inconsistent" if on else "every view has the same colour response"))
+    v = data.splits["train"]
+    if has_silhouettes(v.alphas):
+        return False, "an object against transparency without a capture record: one colour response assumed"
+    dis = neighbour_colour_disagreement(v.images, v.poses, v.alphas)
+    on = dis.luminance > APPEARANCE_LUMINANCE or dis.chroma > APPEARANCE_CHROMA
+    return on, (f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by {dis.luminance:.3f} "
+                f"in log luminance (on above {APPEARANCE_LUMINANCE}) and {dis.chroma:.4f} in log chromaticity "
+                f"(on above {APPEARANCE_CHROMA})")
+
+
 def bounds_reason(data: SceneData, padding: float) -> str:
     """Where the box came from (the loader's choice, see :func:`nerf.data.scene_box`) and what it measured."""
     where = {"aabb": "the dataset's aabb" + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
@@ -113,11 +183,18 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     fp = pixel_footprint(data)
     n_max = finest_resolution(box_side, fp)
     field, sampling = {}, {}
+    contracted, why = contraction(cfg, data)
     if cfg.field.kind == "hashgrid":
+        sampling["contraction"] = "on" if contracted else "off"
+        out.append(Decision("contraction", contracted, why))
+        n_box = n_max
+        if contracted:  # the grids span [-2, 2] in contracted units: the box holds half of each axis
+            n_max = finest_resolution(2 * box_side, fp)
         field["finest_resolution"] = max(n_max, cfg.field.base_resolution + 1)
         out.append(Decision("finest_resolution", field["finest_resolution"],
                             f"pixel footprint {fp:.4g} world units at the nearest training distance; box side "
-                            f"{box_side:.4g} -> {n_max} cells (no finer than the images resolve)"))
+                            f"{box_side:.4g} -> {n_box} cells (no finer than the images resolve)"
+                            + ("; doubled: the contracted grid spans twice the box" if contracted else "")))
         t = min(table_size_log2(n_max), cfg.field.log2_table_size)
         field["log2_table_size"] = t
         out.append(Decision("log2_table_size", t, f"~6 N_max^2 = {6 * n_max**2} surface cells, capped at "
@@ -149,8 +226,26 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     if cfg.field.kind == "hashgrid":
         data_changes["background"] = bg
     out.append(Decision("background", bg if cfg.field.kind == "hashgrid" else "auto", why))
+    app, why = appearance(cfg, data)
+    data_changes["appearance"] = "on" if app else "off"
+    out.append(Decision("appearance", app, why))
     new = C.replace(cfg, field=field, sampling=sampling, data=data_changes)
     return new, out
+
+
+def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
+    """Only the contraction and appearance rules, for a config without the adaptive rules whose
+    settings say ``auto`` (the others are kept as they are)."""
+    out, sampling, data_changes = [], {}, {}
+    if cfg.sampling.contraction == "auto":
+        on, why = contraction(cfg, data)
+        sampling["contraction"] = "on" if on else "off"
+        out.append(Decision("contraction", on, why))
+    if cfg.data.appearance == "auto":
+        on, why = appearance(cfg, data)
+        data_changes["appearance"] = "on" if on else "off"
+        out.append(Decision("appearance", on, why))
+    return C.replace(cfg, sampling=sampling, data=data_changes), out
 
 
 def decisions_to_json(decisions: list[Decision]) -> list[dict]:

@@ -34,6 +34,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                         "(refused by default, before anything is written)")
     p.add_argument("--val-every", type=non_negative_int, help="steps between validation renders (0: never)")
     p.add_argument("--ckpt-every", type=non_negative_int, help="steps between checkpoints")
+    p.add_argument("--contraction", choices=["auto", "on", "off"],
+                   help="contract the space outside the box and march rays to infinity (hash-grid presets; "
+                        "auto: on for opaque images without silhouettes, whose background is real)")
+    p.add_argument("--appearance", choices=["auto", "on", "off"],
+                   help="learn a per-training-image colour transform (exposure, white balance); novel views "
+                        "render with identity (auto: decided from the data)")
     abl = p.add_argument_group("ablation switches (paper Table 2)")
     abl.add_argument("--no-pe", action="store_true", help="no positional encoding")
     abl.add_argument("--no-view-dependence", action="store_true", help="colour does not depend on direction")
@@ -64,10 +70,12 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["view_dependence"] = False
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
-    sa = {k: v for k, v in {"n_coarse": a.n_coarse, "n_fine": a.n_fine}.items() if v is not None}
+    sa = {k: v for k, v in {"n_coarse": a.n_coarse, "n_fine": a.n_fine,
+                            "contraction": getattr(a, "contraction", None)}.items() if v is not None}
     if a.no_hierarchical:
         sa["hierarchical"] = False
-    da = {k: v for k, v in {"downscale": a.downscale, "n_train_images": a.n_train_images}.items() if v is not None}
+    da = {k: v for k, v in {"downscale": a.downscale, "n_train_images": a.n_train_images,
+                            "appearance": getattr(a, "appearance", None)}.items() if v is not None}
     return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
 
 

@@ -97,6 +97,11 @@ class SamplingConfig:
     # termination while training (it adds a pass over the samples); rendering always terminates early
     box_refit: bool = False  # hash-grid model: once the occupancy grid settles, shrink a box that did not come
     # from an aabb to the object the field found and restart the model there, once (nerf.refit)
+    contraction: Literal["auto", "on", "off"] = "off"  # hash-grid model: on contracts the space outside the box
+    # into a bounded shell (nerf.contraction) and marches every ray to effectively infinity, for captures whose
+    # background is real; auto decides from the data (nerf.adaptive.contraction); a run's config.json holds on/off
+    contraction_steps: int = 16  # hash-grid model, contracted: at most this many steps from the box to infinity
+    # along a ray (and as many from a camera outside the box to it), uniform in disparity (nerf.contraction)
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,10 @@ class DataConfig:
     background: Literal["auto", "white", "black", "learned"] = "auto"  # auto: white for RGBA images, else
     # black; learned: a direction -> colour model behind the volume (visible environments, fast model)
     box_padding: float = 0.05  # the scene box (aabb, visual hull, SfM box or frustum) grows by this fraction per side
+    appearance: Literal["auto", "on", "off"] = "off"  # on: a per-training-image affine colour transform (3x3 +
+    # bias, from identity, regularised towards it) applied to the rendered colour in training, identity for novel
+    # views (nerf.appearance); auto decides from the data (nerf.adaptive.appearance); config.json holds on/off
+    appearance_reg: float = 1e-3  # weight of the transforms' squared distance from identity in the loss
 
 
 @dataclass(frozen=True)
@@ -171,7 +180,8 @@ PRESETS: dict[str, RunConfig] = {
         adaptive=True,
         field=HashGridFieldConfig(levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
                                   finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP),
-        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True),
+        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True, contraction="auto"),
+        data=DataConfig(appearance="auto"),
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
     ),
@@ -182,7 +192,8 @@ PRESETS: dict[str, RunConfig] = {
         adaptive=True,
         field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
                                   finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP),
-        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True),
+        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto"),
+        data=DataConfig(appearance="auto"),
         train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),
     ),

@@ -13,6 +13,12 @@ ray's box entry and exit, jittered by one random offset per ray during training;
 cells the occupancy grid marks empty are skipped. Early ray termination (:func:`march_terminated`):
 rays advance a segment of steps at a time with a density-only pass without gradients; samples
 behind transmittance ``early_stop_eps`` are dropped and finished rays stop, before the full pass.
+
+Contracted models (``SamplingConfig.contraction``, for captures whose background is real): the field
+and the occupancy grid live in the grid coordinates ``contract(x) / 2`` of :mod:`nerf.contraction`,
+every ray is marched from its origin to effectively infinity, at uniform steps of ``dt`` inside the
+box and uniform in disparity outside it (:class:`~nerf.contraction.Spacing`); the box is no longer a
+bound, only where space stops being linear.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import HashGridFieldConfig, SamplingConfig
+from .contraction import Spacing, grid_coords, ray_spacing
 from .encodings import HashGrid, sh_band_window, sh_encode
 from .fields import FieldOutput
 from .renderer import (
@@ -179,26 +186,52 @@ class OccupancyGrid(nn.Module):
 class Packed(NamedTuple):
     ray_ids: Tensor  # [m] long, non-decreasing
     t: Tensor  # [m] sample positions (normalised units)
-    dt: Tensor  # [m] interval lengths
+    dt: Tensor  # [m] interval lengths (normalised units; a contracted model's: of its stepping coordinate u)
 
 
 def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
-                 k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t)`` of those in occupied cells."""
+                 k0: int, k1: int, spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t, u)`` of those in occupied cells.
+
+    Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it, uniform steps
+    in the spacing's stepping coordinate (:mod:`nerf.contraction`), the grid queried in contracted space."""
     k = torch.arange(k0, k1, device=o.device, dtype=o.dtype)
-    t = near + (k[None] + u) * step  # [n, K]
-    valid = t < far
+    if spacing is None:
+        t = near + (k[None] + u) * step  # [n, K]
+        valid = t < far
+        x = o[:, None, :] + t[..., None] * d[:, None, :]
+        valid &= grid.query(x)
+        ray, kk = valid.nonzero(as_tuple=True)
+        return ray, kk + k0, t[ray, kk], None
+    uu = spacing.u_lo + (k[None] + u) * step  # [n, K]
+    valid = uu < spacing.u_hi
+    t = spacing.t_of(uu)
     x = o[:, None, :] + t[..., None] * d[:, None, :]
-    valid &= grid.query(x)
+    valid &= grid.query(grid_coords(x))
     ray, kk = valid.nonzero(as_tuple=True)
-    return ray, kk + k0, t[ray, kk]
+    return ray, kk + k0, t[ray, kk], uu[ray, kk]
 
 
-def _packed(ray_ids: Tensor, t: Tensor, near: Tensor, far: Tensor, step: float) -> Packed:
-    # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
-    lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
-    hi = torch.minimum(t + 0.5 * step, far[ray_ids, 0])
+def _packed(ray_ids: Tensor, t: Tensor, near: Tensor, far: Tensor, step: float, uu: Tensor | None = None,
+            spacing: Spacing | None = None) -> Packed:
+    if spacing is None:
+        # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
+        lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
+        hi = torch.minimum(t + 0.5 * step, far[ray_ids, 0])
+        return Packed(ray_ids, t, (hi - lo).clamp_min(0.0))
+    # Interval of each sample in the stepping coordinate: [u - step/2, u + step/2] clipped to the ray's range
+    # (a contracted model's densities are per unit of u: nerf.contraction).
+    lo = torch.maximum(uu - 0.5 * step, spacing.u_lo[ray_ids, 0])
+    hi = torch.minimum(uu + 0.5 * step, spacing.u_hi[ray_ids, 0])
     return Packed(ray_ids, t, (hi - lo).clamp_min(0.0))
+
+
+def _n_steps(near: Tensor, far: Tensor, step: float, spacing: Spacing | None) -> int:
+    """Steps of the longest ray (in ``t`` without ``spacing``, in its stepping coordinate with it)."""
+    if not len(near):
+        return 0
+    span = (far - near) if spacing is None else (spacing.u_hi - spacing.u_lo)
+    return math.ceil(float(span.max()) / step)
 
 
 def _jitter(n: int, device, generator, jitter: bool) -> Tensor:
@@ -208,48 +241,55 @@ def _jitter(n: int, device, generator, jitter: bool) -> Tensor:
 
 
 def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
-          generator: torch.Generator | None, jitter: bool) -> Packed:
-    """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``."""
+          generator: torch.Generator | None, jitter: bool, spacing: Spacing | None = None) -> Packed:
+    """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``; ``spacing``:
+    a contracted model's (:mod:`nerf.contraction`, which then replaces ``near, far``)."""
     n = o.shape[0]
-    span = (far - near).squeeze(-1)
-    k_max = int(math.ceil(float(span.max()) / step)) if n else 0
+    k_max = _n_steps(near, far, step, spacing)
     if k_max == 0:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
-    ray, _, t = _march_range(o, d, near, far, grid, step, _jitter(n, o.device, generator, jitter), 0, k_max)
-    return _packed(ray, t, near, far, step)
+    ray, _, t, uu = _march_range(o, d, near, far, grid, step, _jitter(n, o.device, generator, jitter), 0, k_max,
+                                 spacing)
+    return _packed(ray, t, near, far, step, uu, spacing)
 
 
 def _segments(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
-              tau_sum: Tensor, eps: float, segment: int):
-    """Yield ``(active rays, ray, k, t, packed)`` per segment of ``segment`` steps. The caller adds each
+              tau_sum: Tensor, eps: float, segment: int, spacing: Spacing | None = None):
+    """Yield ``(active rays, ray, k, t, u, packed)`` per segment of ``segment`` steps. The caller adds each
     segment's optical depth into ``tau_sum``; rays whose transmittance fell below ``eps`` (or that left
     the box) are dropped before the next segment."""
-    span = (far - near).squeeze(-1)
-    k_max = int(math.ceil(float(span.max()) / step)) if len(o) else 0
+    k_max = _n_steps(near, far, step, spacing)
     active = torch.arange(len(o), device=o.device)
     for k0 in range(0, k_max, segment):
         if len(active) == 0:
             return
-        ray, k, t = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0, k0 + segment)
+        sp = spacing.select(active) if spacing is not None else None
+        ray, k, t, uu = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0,
+                                     k0 + segment, sp)
         if len(t):
-            yield active, ray, k, t, _packed(ray, t, near[active], far[active], step)
-        still = (torch.exp(-tau_sum[active]) > eps) & (near[active, 0] + (k0 + segment) * step < far[active, 0])
+            yield active, ray, k, t, uu, _packed(ray, t, near[active], far[active], step, uu, sp)
+        if spacing is None:
+            left = near[active, 0] + (k0 + segment) * step < far[active, 0]
+        else:
+            left = sp.u_lo[:, 0] + (k0 + segment) * step < sp.u_hi[:, 0]
+        still = (torch.exp(-tau_sum[active]) > eps) & left
         active = active[still]
 
 
 @torch.no_grad()
 def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
                      generator: torch.Generator | None, jitter: bool, density_fn, eps: float,
-                     segment: int = 32) -> Packed:
+                     segment: int = 32, spacing: Spacing | None = None) -> Packed:
     """Like :func:`march`, with early ray termination: rays advance ``segment`` steps at a time; a
     density-only pass per segment carries each ray's optical depth forward, samples behind
-    transmittance ``eps`` are dropped and finished rays stop marching."""
+    transmittance ``eps`` are dropped and finished rays stop marching. ``density_fn`` takes normalised
+    points (a contracted model's contracts them itself)."""
     n = o.shape[0]
     u = _jitter(n, o.device, generator, jitter)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
-    keep_ray, keep_k, keep_t = [], [], []
-    for active, ray, k, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
+    keep_ray, keep_k, keep_t, keep_u = [], [], [], []
+    for active, ray, k, t, uu, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing):
         gid = active[ray]
         sigma = density_fn(o[gid] + t[:, None] * d[gid])
         w = weights_from_density_packed(sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active])
@@ -257,18 +297,21 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
         keep_ray.append(gid[ok])
         keep_k.append(k[ok])
         keep_t.append(t[ok])
+        if uu is not None:
+            keep_u.append(uu[ok])
         tau_sum.index_add_(0, gid, w.optical_depth)
     if not keep_t:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
     ray_ids, ks, ts = torch.cat(keep_ray), torch.cat(keep_k), torch.cat(keep_t)
     order = torch.argsort(ray_ids * (int(ks.max()) + 1) + ks)
-    return _packed(ray_ids[order], ts[order], near, far, step)
+    us = torch.cat(keep_u)[order] if keep_u else None
+    return _packed(ray_ids[order], ts[order], near, far, step, us, spacing)
 
 
 @torch.no_grad()
 def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, field,
-                      eps: float, segment: int = 32) -> tuple[Tensor, Tensor, Tensor, int]:
+                      eps: float, segment: int = 32, spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
     """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the full field is
     evaluated once per sample, colour/opacity/depth accumulate per ray and a ray stops when its
     transmittance falls below ``eps``. Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1],
@@ -281,7 +324,7 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
     acc = torch.zeros(n, 1, device=o.device)
     dep = torch.zeros(n, 1, device=o.device)
     count = 0
-    for active, ray, _, t, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment):
+    for active, ray, _, t, _, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing):
         gid = active[ray]
         out = field(o[gid] + t[:, None] * d[gid], d[gid])
         pw = weights_from_density_packed(out.sigma[:, 0].double(), p.dt.double(), ray, tau_before=tau_sum[active])
@@ -298,9 +341,11 @@ class FastModel(nn.Module):
     """Hash-grid field + occupancy grid + (optional) background model."""
 
     def __init__(self, field_cfg: HashGridFieldConfig, sampling: SamplingConfig, box: SceneBox,
-                 background: tuple[float, float, float] | None, learned_background: bool = False):
+                 background: tuple[float, float, float] | None, learned_background: bool = False,
+                 contracted: bool = False):
         super().__init__()
         self.field = FastField(field_cfg)
+        self.contracted = contracted  # the field and the grid live in contracted space (nerf.contraction)
         self.box = box
         self.sampling = sampling
         self.step = 2.0 * math.sqrt(3.0) / sampling.march_steps
@@ -318,20 +363,31 @@ class FastModel(nn.Module):
         if s.hierarchical and s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
             self.grid.update(self.field.density, generator)
 
+    def _contracted_field(self, x: Tensor, d: Tensor) -> FieldOutput:
+        return self.field(grid_coords(x), d)
+
+    def _contracted_density(self, x: Tensor) -> Tensor:
+        return self.field.density(grid_coords(x))
+
     def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
         s = self.sampling
         jitter = train and s.perturb
+        # contracted: every ray runs from its origin to FAR (nerf.contraction), not only through the box
+        sp = ray_spacing(o, d, q=self.step * s.contraction_steps) if self.contracted else None
+        field = self._contracted_field if self.contracted else self.field
+        density = self._contracted_density if self.contracted else self.field.density
         if not train and not torch.is_grad_enabled():
             bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
-            rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, self.field, s.early_stop_eps)
+            rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, field, s.early_stop_eps,
+                                                     spacing=sp)
             return RenderResult(composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
-            p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, self.field.density,
-                                 s.early_stop_eps)
+            p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, density,
+                                 s.early_stop_eps, spacing=sp)
         else:
-            p = march(o, d, near, far, self.grid, self.step, generator, jitter)
+            p = march(o, d, near, far, self.grid, self.step, generator, jitter, sp)
         bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
         if len(p.t) == 0:
             zeros = torch.zeros(n, 1, device=o.device)
@@ -340,7 +396,7 @@ class FastModel(nn.Module):
             comp = Composite(rgb, zeros, zeros, zeros)
             return RenderResult(composite_to_world(comp, self.box), None, 0.0)
         x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
-        out = self.field(x, d[p.ray_ids])
+        out = field(x, d[p.ray_ids])
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1))

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from torch import nn
 
+from pipeline.core.errors import ConfigError
+
 from . import config as C
 from .fast import FastModel
 from .fields import make_field
@@ -17,10 +19,15 @@ from .renderer import NerfModel, SceneBox
 def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
     """Paper MLP with coarse (+ fine, when hierarchical) networks, or the fast hash grid.
 
-    ``background``: the fixed RGB behind the volume (a sequence of 3 floats).
+    ``background``: the fixed RGB behind the volume (a sequence of 3 floats). ``sampling.contraction``
+    builds a contracted fast model only when it says ``"on"`` (the trainer resolves ``"auto"`` from the
+    data first; an undecided ``"auto"`` builds the uncontracted model, as before the setting existed).
     """
     if isinstance(cfg.field, C.HashGridFieldConfig):
-        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned")
+        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned",
+                         contracted=cfg.sampling.contraction == "on")
+    if cfg.sampling.contraction == "on":
+        raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only")
     coarse = make_field(cfg.field)
     fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
     return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))

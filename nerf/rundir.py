@@ -10,7 +10,9 @@ Layout (``RUN_DIR``)::
 
 A checkpoint is a dict: ``step``, ``model`` and ``optimizer`` state, the ``generator`` and
 ``torch_rng`` states, ``data_fingerprint``, ``config``, ``scene`` (box and background, enough to
-rebuild the model without the dataset) and ``elapsed_s`` (training seconds so far).
+rebuild the model without the dataset) and ``elapsed_s`` (training seconds so far); a run that learns
+per-image appearance also holds ``appearance`` (the transforms' state, :mod:`nerf.appearance`), which
+``--resume`` restores and render and eval do not read (novel views use identity).
 ``meta.json``'s ``run_format`` says which layout wrote the directory; only :data:`RUN_FORMAT` is read.
 
 Every checkpoint is checked when it is loaded (:func:`load_checkpoint`: it unpickles, and holds

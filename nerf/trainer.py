@@ -44,7 +44,8 @@ from pipeline.core.metrics import psnr_from_mse
 from . import config as C
 from . import refit as R
 from . import rundir
-from .adaptive import Decision, decide, decisions_to_json
+from .adaptive import Decision, decide, decide_capture, decisions_to_json
+from .appearance import AppearanceTransforms
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
@@ -86,7 +87,10 @@ def step_memory_bytes(cfg: C.RunConfig) -> int:
     lower the marching steps): rays x samples per ray x bytes per sample, plus a base."""
     t, s, f = cfg.train, cfg.sampling, cfg.field
     if isinstance(f, C.HashGridFieldConfig):
-        per_ray = s.march_steps * HASHGRID_SAMPLE_BYTES
+        steps = s.march_steps
+        if s.contraction == "on":  # the steps outside the box (nerf.contraction)
+            steps += 2 * s.contraction_steps
+        per_ray = steps * HASHGRID_SAMPLE_BYTES
     else:
         samples = s.n_coarse + (s.n_fine + s.n_coarse if s.hierarchical else 0)
         per_ray = samples * (f.width * f.depth + f.color_width) * MLP_SAMPLE_BYTES_PER_UNIT
@@ -128,10 +132,14 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
 
 
 def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
-               generator: torch.Generator, lr: float, autocast: Callable | None) -> StepResult:
+               generator: torch.Generator, lr: float, autocast: Callable | None,
+               appearance: AppearanceTransforms | None = None, image_ids: torch.Tensor | None = None,
+               appearance_reg: float = 0.0) -> StepResult:
     """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
 
-    ``target``: ``[n, 3]`` linear RGB of the ``n`` rays.
+    ``target``: ``[n, 3]`` linear RGB of the ``n`` rays. ``appearance``: per-image colour transforms
+    applied to the rendered colour of rays from training images ``image_ids`` ``[n]``, their distance
+    from identity weighted by ``appearance_reg`` in the loss (:mod:`nerf.appearance`).
     """
     if target.shape[0] == 0:
         raise ConfigError("the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
@@ -142,15 +150,22 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     ctx = autocast() if autocast is not None else contextlib.nullcontext()
     with ctx:
         r = model(rays, generator=generator, train=True)
-    mse_f = torch.mean((r.fine.rgb.float() - target) ** 2)
+    def seen(rgb: torch.Tensor) -> torch.Tensor:  # the colour the training image's camera recorded
+        return rgb.float() if appearance is None else appearance(rgb.float(), image_ids)
+
+    mse_f = torch.mean((seen(r.fine.rgb) - target) ** 2)
     loss = mse_f
     if r.coarse is not None:
-        loss = loss + torch.mean((r.coarse.rgb.float() - target) ** 2)
+        loss = loss + torch.mean((seen(r.coarse.rgb) - target) ** 2)
+    if appearance is not None:
+        loss = loss + appearance_reg * appearance.regulariser()
     if not torch.isfinite(loss):
         raise NonFiniteError(f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "
                              "NaN pixels or poses, or lower the learning rate")
     loss.backward()
-    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+    params = list(model.named_parameters()) + ([] if appearance is None else
+                                               [(f"appearance.{n}", p) for n, p in appearance.named_parameters()])
+    bad = [n for n, p in params if p.grad is not None and not torch.isfinite(p.grad).all()]
     if bad:
         opt.zero_grad(set_to_none=True)
         raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
@@ -238,6 +253,23 @@ class Run:
     pending_times: list[float] = field(default_factory=list)  # training times still to checkpoint at
     base_cfg: C.RunConfig | None = None  # the config before the adaptive rules (re-decided after a box refit)
     refit: R.RefitState = R.RefitState()  # the occupancy history that decides the one box refit
+    appearance: AppearanceTransforms | None = None  # per-training-image colour transforms (data.appearance on)
+    pixels_per_image: int = 1  # training images all have this many pixels: a pool index // it is the image
+
+
+def build_appearance(cfg: C.RunConfig, data: SceneData) -> AppearanceTransforms | None:
+    """The per-image colour transforms of ``cfg`` (``data.appearance`` on), one per training image."""
+    return AppearanceTransforms(len(data.splits["train"])) if cfg.data.appearance == "on" else None
+
+
+def build_optimiser(cfg: C.RunConfig, model: torch.nn.Module,
+                    appearance: AppearanceTransforms | None) -> torch.optim.Optimizer:
+    """Adam over the model's parameters (and, as a second group, the appearance transforms')."""
+    t = cfg.train
+    groups = [{"params": list(model.parameters())}]
+    if appearance is not None:
+        groups.append({"params": list(appearance.parameters())})
+    return torch.optim.Adam(groups, lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
 
 
 def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
@@ -251,7 +283,10 @@ def _adapt(cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()) -> tuple
     a box refit); a view dependence the probe measured then is kept, not measured again.
     """
     if not cfg.adaptive:
-        return cfg, []
+        cfg, dec = decide_capture(cfg, data)
+        for d in dec:
+            log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
+        return cfg, decisions_to_json(dec)
     cfg, dec = decide(cfg, data)
     measured = next((d for d in earlier if d.get("name") == "view_dependence" and isinstance(d.get("value"), bool)),
                     None)
@@ -355,7 +390,7 @@ def _prepare_new_run_dir(run_dir: Path) -> None:
 
 def _resume(run_dir: Path, found: tuple[Path, dict] | None, cfg: C.RunConfig, data: SceneData,
             model: torch.nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator,
-            device: torch.device) -> tuple[int, float]:
+            device: torch.device, appearance: AppearanceTransforms | None = None) -> tuple[int, float]:
     """Restore the latest valid checkpoint (``found``: :func:`nerf.rundir.load_latest_checkpoint`'s
     answer) into ``model``, ``opt``, ``gen`` and torch's RNG; returns ``(step, training seconds before)``."""
     if found is None:
@@ -369,6 +404,10 @@ def _resume(run_dir: Path, found: tuple[Path, dict] | None, cfg: C.RunConfig, da
         raise RunDirError(f"{run_dir}: cannot resume with a different model/sampling/data config than the run's "
                           "config.json")
     model.load_state_dict(state["model"])
+    if appearance is not None:
+        if "appearance" not in state:
+            raise RunDirError(f"{ck}: the run learns per-image appearance but the checkpoint holds none")
+        appearance.load_state_dict(state["appearance"])
     opt.load_state_dict(state["optimizer"])
     gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])
     torch.set_rng_state(state["torch_rng"])
@@ -430,11 +469,14 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
     precision, why = resolve_precision(t.precision, device)
     torch.manual_seed(t.seed)
     model = build_model(cfg, data).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    appearance = build_appearance(cfg, data)
+    if appearance is not None:
+        appearance.to(device)
+    opt = build_optimiser(cfg, model, appearance)
     gen = torch.Generator(device=device)
     gen.manual_seed(t.seed)
     if resume:
-        step, before = _resume(run_dir, found, cfg, data, model, opt, gen, device)
+        step, before = _resume(run_dir, found, cfg, data, model, opt, gen, device, appearance)
     else:
         _prepare_new_run_dir(run_dir)
         step, before = 0, 0.0
@@ -448,7 +490,13 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
                autocast=autocast_factory(precision, device), step=step, rays=rays,
                val_views=val if val is not None and len(val) else data.splits["train"], meta=meta,
                pending_times=sorted(x for x in t.ckpt_at_seconds if x > before), base_cfg=base_cfg, refit=refit,
+               appearance=appearance, pixels_per_image=_pixels_per_image(data.splits["train"]),
                clock=TrainClock(before))  # last: setting up is not training time
+
+
+def _pixels_per_image(views: Views) -> int:
+    """Pixels of each training image (the loader refuses a split of mixed sizes)."""
+    return int(views.images.shape[1] * views.images.shape[2]) if len(views) else 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -462,8 +510,9 @@ def advance(run: Run) -> StepResult:
         run.model.before_step(run.step, run.gen)
     origins, dirs, rgb = run.rays
     idx = torch.randint(0, origins.shape[0], (t.batch_rays,), generator=run.gen, device=run.device)
+    ids = idx // run.pixels_per_image if run.appearance is not None else None  # the pool is image-major
     res = train_step(run.model, run.opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], run.gen,
-                     lr_at(run.step, t, run.clock()), run.autocast)
+                     lr_at(run.step, t, run.clock()), run.autocast, run.appearance, ids, run.cfg.data.appearance_reg)
     run.step += 1
     return res
 
@@ -483,6 +532,9 @@ def maybe_refit(run: Run) -> None:
     why_not = NO_REFIT.get(run.data.box_source)
     if run.cfg.data.background == "learned":
         why_not = "the environment is visible (learned background): the box also holds what the field paints of it"
+    if run.cfg.sampling.contraction == "on":
+        why_not = ("the space outside the box is contracted: the grid holds the scene out to infinity, and the box "
+                   "only says where space stops being linear")
     if why_not:
         run.refit = R.RefitState(history, True)
         _record_refit(run, None, f"no refit: {why_not}", 0.0)
@@ -506,8 +558,7 @@ def maybe_refit(run: Run) -> None:
     torch.manual_seed(run.cfg.train.seed + 1)
     run.model = build_model(run.cfg, run.data).to(run.device)
     run.model.train()
-    t = run.cfg.train
-    run.opt = torch.optim.Adam(run.model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    run.opt = build_optimiser(run.cfg, run.model, run.appearance)  # the images' transforms carry over
     rundir.write_config(run.run_dir, run.cfg)
     earlier_refits = [d for d in run.meta.get("decisions", []) if d.get("name") == "box_refit"]
     run.meta = {**run.meta, "decisions": decisions + earlier_refits, "box": {"lo": new.lo, "hi": new.hi},
@@ -576,6 +627,8 @@ def save_checkpoint(run: Run, name: str) -> None:
              "scene": {"box_lo": list(box.lo), "box_hi": list(box.hi), "background": list(run.data.background)},
              "refit": run.refit.to_json(),
              "elapsed_s": run.clock()}
+    if run.appearance is not None:
+        state["appearance"] = run.appearance.state_dict()
     rundir.write_checkpoint(rundir.checkpoint_dir(run.run_dir) / name, state)
 
 

@@ -36,6 +36,8 @@ def run(a: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     s = m["summary"]
     extra = f", depth abs-rel {s['depth_abs_rel']:.4f}" if s.get("depth_abs_rel") is not None else ""
-    print(f"{a.out}: PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
+    app = (f" (after an affine colour fit: {s['psnr_affine']:.2f} dB whole image, {s['psnr_lr']:.2f} dB fitted on "
+           "the left half, scored on the right)" if s.get("psnr_lr") is not None else "")
+    print(f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
           f"report {a.out}/index.html")
     return 0

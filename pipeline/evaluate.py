@@ -5,6 +5,16 @@ Protocol: each test camera is rendered at the dataset's (downscaled) resolution;
 truth are composited over the run's background with the training rule and sRGB-encoded; PSNR and
 SSIM follow :mod:`pipeline.core.metrics`. Depth (z along the optical axis, where the rendered opacity is
 >= 0.5) is compared with synth's exact depth inside the true mask; opacity with the true mask (IoU).
+
+Appearance (captures whose exposure or white balance differ between views, which a model cannot know
+for a held-out view): beside the raw PSNR each view reports
+
+* ``psnr_affine``: the PSNR after the least-squares affine colour map (3x4: ``truth ~ A pred + b``) of
+  the prediction to the truth over the whole image (an upper bound: the map sees the pixels it scores);
+* ``psnr_lr``: the map fitted on the left half of the image (columns ``< w // 2``) and the PSNR scored on
+  the right half, the protocol of NeRF-W-style evaluations (the map cannot fit what it does not see).
+
+Both fit and score in the sRGB values the raw PSNR compares, the mapped prediction clipped to [0, 1].
 """
 
 from __future__ import annotations
@@ -30,7 +40,37 @@ PROTOCOL = {
     "psnr": f"-10 log10(MSE), peak 1, capped at {metrics.PSNR_CAP} dB",
     "ssim": "skimage structural_similarity, gaussian window sigma 1.5, channel_axis=-1, data_range 1",
     "depth": "z-depth where predicted opacity >= 0.5, vs synth's exact z-depth inside its mask",
+    "psnr_affine": "PSNR after a least-squares affine colour map (3x4) of the prediction to the truth, fitted on "
+                   "the whole image (sRGB, clipped to [0, 1])",
+    "psnr_lr": "PSNR of the right half (columns >= w // 2) after an affine colour map (3x4) fitted on the left "
+               "half (NeRF-W-style appearance protocol)",
 }
+
+
+def fit_affine_colour(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``[4, 3]`` least-squares ``X`` with ``[pred, 1] @ X ~ truth`` over the pixels of ``[..., 3]`` images."""
+    p = np.asarray(pred, np.float64).reshape(-1, 3)
+    a = np.concatenate([p, np.ones((len(p), 1))], 1)  # [n, 4]
+    x, *_ = np.linalg.lstsq(a, np.asarray(truth, np.float64).reshape(-1, 3), rcond=None)
+    return x
+
+
+def apply_affine_colour(pred: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` ``[pred, 1] @ x`` clipped to [0, 1]."""
+    p = np.asarray(pred, np.float64)
+    return np.clip(p @ x[:3] + x[3], 0.0, 1.0)
+
+
+def psnr_affine(pred: np.ndarray, truth: np.ndarray) -> float:
+    """PSNR of ``truth`` ``[h, w, 3]`` against ``pred`` mapped by the affine colour fit to it (whole image)."""
+    return metrics.psnr(apply_affine_colour(pred, fit_affine_colour(pred, truth)), truth)
+
+
+def psnr_left_right(pred: np.ndarray, truth: np.ndarray) -> float:
+    """PSNR of the right half (columns ``>= w // 2``) after the affine colour fit on the left half."""
+    half = pred.shape[1] // 2
+    x = fit_affine_colour(pred[:, :half], truth[:, :half])
+    return metrics.psnr(apply_affine_colour(pred[:, half:], x), truth[:, half:])
 
 
 def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: str | Path | None = None,
@@ -61,8 +101,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         dt = time.perf_counter() - t0
         pred = srgb_from_linear(out["rgb"].numpy())
         truth = srgb_from_linear(views.images[i])
-        row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "ssim": metrics.ssim(pred, truth),
-               "render_s": dt}
+        row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "psnr_affine": psnr_affine(pred, truth),
+               "psnr_lr": psnr_left_right(pred, truth), "ssim": metrics.ssim(pred, truth), "render_s": dt}
         acc = out["opacity"].numpy()
         z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), cam), 0.0)
         if pose_map is not None:
@@ -79,6 +119,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         if keep_images:
             images.append({"pred": pred, "truth": truth, "opacity": acc, "z": z})
     summary = {"n_views": n, "psnr": float(np.mean([r["psnr"] for r in rows])),
+               "psnr_affine": float(np.mean([r["psnr_affine"] for r in rows])),
+               "psnr_lr": float(np.mean([r["psnr_lr"] for r in rows])),
                "ssim": float(np.mean([r["ssim"] for r in rows])),
                "render_s_median": float(np.median([r["render_s"] for r in rows])),
                "image_size": [views.cams[0].w, views.cams[0].h], "checkpoint_step": ckpt["step"],

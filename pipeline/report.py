@@ -27,9 +27,11 @@ def _fmt(v, nd=3) -> str:
 
 
 def view_rows(views: list[dict]) -> str:
-    """One ``<tr>`` per test view: PSNR, SSIM, LPIPS, depth abs-rel and RMSE, mask IoU, render time."""
+    """One ``<tr>`` per test view: PSNR (raw, after an affine colour fit, fitted left / scored right), SSIM,
+    LPIPS, depth abs-rel and RMSE, mask IoU, render time."""
     return "".join(
-        f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v['ssim'])}</td>"
+        f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v.get('psnr_affine'), 2)}</td>"
+        f"<td>{_fmt(v.get('psnr_lr'), 2)}</td><td>{_fmt(v['ssim'])}</td>"
         f"<td>{_fmt(v.get('lpips'))}</td><td>{_fmt(v.get('depth_abs_rel'), 4)}</td><td>{_fmt(v.get('depth_rmse'), 4)}</td>"
         f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>" for v in views)
 
@@ -55,8 +57,37 @@ def _pose_row(p: dict) -> str:
     return (f"<tr><td>pose</td><td>{p.get('n_registered')}/{p.get('n_views')} registered, "
             f"{tr.get('n_correct', '?')} correct; rotation error mean {_fmt(rot.get('mean'))} / max "
             f"{_fmt(rot.get('max'))} deg; centre error mean {_fmt(cen.get('mean'), 4)} of the radius; "
-            f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper</td>"
+            f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper{pose_confidence_table(p)}</td>"
             f"<td>{_fmt((p.get('timings') or {}).get('total_s'), 1)} s</td></tr>")
+
+
+def pose_confidence_table(p: dict) -> str:
+    """The pose stage's truth-free check (``confidence`` of its pose_report.json): the decision and one
+    row per registered view (verdict, epipolar agreement, verified pairs, points, track length,
+    reprojection error, the other mapper's rotation difference). ``p`` is the lineage's pose entry;
+    when it does not carry ``confidence``, the pose_report.json in its ``data_dir`` is read. Empty
+    when the check did not run."""
+    c = p.get("confidence")
+    if c is None and p.get("data_dir"):
+        try:
+            with open(f"{p['data_dir']}/pose_report.json", encoding="utf-8") as f:
+                c = json.load(f).get("confidence")
+        except (OSError, ValueError):
+            c = None
+    if not c or not c.get("enabled"):
+        return ""
+    alt = next((m for m in ("global", "incremental") if m != c.get("kept_mapper")), "other")
+    rows = "".join(
+        f"<tr><td>{html.escape(str(v['name']))}</td><td>{html.escape(str(v['verdict']))}</td>"
+        f"<td>{_fmt(v.get('epipolar_agreement'))}</td><td>{_fmt(v.get('n_pairs'))}</td><td>{_fmt(v.get('n_points3D'))}</td>"
+        f"<td>{_fmt(v.get('mean_track_length'), 2)}</td><td>{_fmt(v.get('mean_reprojection_error_px'))}</td>"
+        f"<td>{_fmt(v.get(f'{alt}_rotation_diff_deg'), 2)}</td><td>{html.escape(str(v.get('reason') or ''))}</td></tr>"
+        for v in c.get("views", []))
+    return (f"<p id='pose-confidence'>pose check: <b>{html.escape(str(c.get('verdict')))}</b>, {_fmt(c.get('n_trusted'))} "
+            f"trusted, {_fmt(c.get('n_flagged'))} flagged ({html.escape(str(c.get('distrusted')))}); "
+            f"{html.escape(str(c.get('decision')))}</p><table class='pose-confidence'><tr><th>view</th><th>verdict</th>"
+            f"<th>epipolar agreement</th><th>pairs</th><th>points</th><th>track length</th><th>reprojection px</th>"
+            f"<th>{html.escape(alt)} rotation diff deg</th><th>reason</th></tr>{rows}</table>")
 
 
 def _train_row(tr: dict) -> str:
@@ -94,6 +125,16 @@ def decision_items(decisions: list[dict] | None) -> str:
                    for d in (decisions or []))
 
 
+def appearance_line(s: dict) -> str:
+    """The appearance protocols beside the raw PSNR (``psnr_affine``, ``psnr_lr``; nothing for records
+    written before them)."""
+    if s.get("psnr_affine") is None and s.get("psnr_lr") is None:
+        return ""
+    return (f"<p id='appearance'>Test PSNR after an affine colour fit of each render to its image (3x4, least "
+            f"squares): <b>{_fmt(s.get('psnr_affine'), 2)} dB</b>; fitted on the left half, scored on the right "
+            f"half: <b>{_fmt(s.get('psnr_lr'), 2)} dB</b> (raw: {_fmt(s.get('psnr'), 2)} dB).</p>")
+
+
 def report_html(m: dict, has_plot: bool) -> str:
     """The page of the ``metrics.json`` record ``m``; ``has_plot``: a ``tradeoff.png`` lies beside it."""
     s = m["summary"]
@@ -106,10 +147,11 @@ def report_html(m: dict, has_plot: bool) -> str:
 <p class="big" id="summary">Test PSNR <b>{_fmt(s.get('psnr'), 2)} dB</b>, SSIM <b>{_fmt(s.get('ssim'))}</b>, LPIPS {_fmt(s.get('lpips'))},
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
 trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
+{appearance_line(s)}
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
 <h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
 {'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
-<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
+<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>PSNR affine</th><th>PSNR left/right</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
 <th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m['views'])}</table>
 <h2>Images</h2>{view_figures(m['views'])}
 {plot}

@@ -229,4 +229,47 @@ def test_run_without_a_subcommand_runs_the_pipeline(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(R, "run_pipeline", lambda *a: calls.append(a) or 0)
     assert R.main(["--scene", "glossy", "--poses", "true", "--out", str(tmp_path), "--res", "64"]) == 0
-    assert calls == [("glossy", "fast", "true", str(tmp_path), 64, 40, 64)]
+    assert calls == [("glossy", "fast", "true", str(tmp_path), 64, None, 64)]  # run_pipeline picks the views
+
+
+def test_affine_colour_protocols_of_an_exact_affine_transform_are_the_closed_forms():
+    """An image that is an exact affine colour map of the render: both appearance PSNRs are the cap."""
+    g = np.random.default_rng(0)
+    pred = g.uniform(0.0, 1.0, (16, 20, 3))
+    m = np.array([[0.7, 0.1, 0.0], [0.0, 0.8, 0.1], [0.1, 0.0, 0.7]])
+    truth = pred @ m + np.array([0.05, 0.05, 0.1])  # in [0, 1]: the clip changes nothing
+    x = pipeline.evaluate.fit_affine_colour(pred, truth)
+    np.testing.assert_allclose(x, np.vstack([m, [0.05, 0.05, 0.1]]), atol=1e-10)
+    assert pipeline.evaluate.psnr_affine(pred, truth) == 100.0
+    assert pipeline.evaluate.psnr_left_right(pred, truth) == 100.0
+    raw = -10 * np.log10(np.mean((pred - truth) ** 2))
+    assert raw < 30
+    # The left/right protocol only sees the left half: a map that differs on the right is not fitted.
+    other = truth.copy()
+    other[:, 10:] = pred[:, 10:] * 0.5
+    assert pipeline.evaluate.psnr_left_right(pred, other) < 30
+
+
+def test_eval_reports_the_appearance_protocols_beside_the_raw_psnr(tiny_run, tiny_sphere, tmp_path, monkeypatch):
+    t = json.loads((tiny_sphere / "transforms.json").read_text())
+    frames = [f for f in t["frames"] if f["file_path"] in t["test_filenames"]]
+    m = np.array([[0.7, 0.1, 0.0], [0.0, 0.8, 0.1], [0.1, 0.0, 0.7]])
+
+    def affine_render(model, pose, cam, chunk, autocast=None):  # a render whose colour is an affine map of the truth
+        f = next(f for f in frames if np.allclose(f["transform_matrix"], pose))
+        srgb = truth_srgb(tiny_sphere, f["file_path"]) @ m + np.array([0.05, 0.05, 0.1])
+        return {"rgb": torch.from_numpy(linear_from_srgb(srgb).astype(np.float32)),
+                "opacity": torch.ones(cam.h, cam.w), "depth": torch.ones(cam.h, cam.w)}
+
+    monkeypatch.setattr(pipeline.evaluate, "render_view", affine_render)
+    out = tmp_path / "eval"
+    res = run_eval(tiny_run, out)
+    for v in res["views"]:
+        assert v["psnr_affine"] > 60 and v["psnr_lr"] > 60 and v["psnr"] < 35
+    j = json.loads((out / "metrics.json").read_text())
+    s = j["summary"]
+    for key in ("psnr_affine", "psnr_lr"):
+        assert s[key] == pytest.approx(np.mean([v[key] for v in j["views"]]), rel=1e-12)
+        assert key in j["protocol"]
+    page = (out / "index.html").read_text()
+    assert "PSNR affine" in page and "PSNR left/right" in page and f"{s['psnr_lr']:.2f}" in page
