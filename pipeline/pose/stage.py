@@ -6,7 +6,7 @@ intrinsics with ``intrinsics="known"``) or any folder of PNG/JPG images.
 Output (``OUT``), a dataset the nerf stage reads unchanged::
 
     transforms.json   recovered OpenGL camera-to-world poses of the registered views, intrinsics,
-                      split lists (registered views only), aabb from the sparse points,
+                      split lists (registered views only), aabb from the sparse points the cameras surround,
                       applied_transform / applied_scale (the normalisation, see below)
     meta.json         config, timings, versions, unregistered views, the Sim(3) to the truth
     pose_report.json  per-view errors against the truth and the summary (when the truth exists)
@@ -259,6 +259,17 @@ def apply_normalisation(world_from_cam_gl: np.ndarray, transform: np.ndarray, sc
     return m
 
 
+def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int = 10) -> np.ndarray:
+    """``[m, 3]`` the sparse points (output frame: the cameras' focus at the origin) no farther from
+    the origin than the cameras' median distance: the region the cameras surround. An object in
+    empty space keeps all its points; a capture of an object on a ground under a sky drops the ground
+    and the sky far away (SIFT finds them too), which would otherwise stretch the box to hundreds of
+    times the cameras' spread. All points when fewer than ``min_points`` are that near."""
+    radius = float(np.median(np.linalg.norm(poses[:, :3, 3], axis=1)))
+    near = np.linalg.norm(points, axis=1) <= radius
+    return points[near] if near.sum() >= min_points else points
+
+
 def robust_aabb(points: np.ndarray, percentile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
     lo = np.percentile(points, percentile, axis=0)
     hi = np.percentile(points, 100 - percentile, axis=0)
@@ -443,7 +454,7 @@ def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_di
     pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
     if len(pts_out) < 10:
         raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
-    lo, hi = robust_aabb(pts_out, cfg.aabb_percentile, cfg.aabb_margin)
+    lo, hi = robust_aabb(points_near_cameras(pts_out, poses_out), cfg.aabb_percentile, cfg.aabb_margin)
     return Normalised(poses_out, transform, scale, lo, hi)
 
 

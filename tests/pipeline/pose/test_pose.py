@@ -188,3 +188,17 @@ def test_bare_image_folder_takes_every_eighth_view_as_test(tmp_path):
     for p in sorted((tmp_path / "images").iterdir())[3:]:
         p.unlink()
     assert [f.split for f in discover(tmp_path)[0]] == ["train"] * 3  # a few images all train
+
+
+def test_box_holds_the_points_the_cameras_surround_not_the_far_ground():
+    from pipeline.core.conventions import look_at_opengl
+    from pipeline.pose.stage import points_near_cameras, robust_aabb
+
+    rng = np.random.default_rng(0)
+    poses = np.stack([look_at_opengl((np.cos(a), np.sin(a), 0.3), (0, 0, 0)) for a in np.linspace(0, 6.2, 24)])
+    obj = rng.uniform(-0.3, 0.3, (500, 3))  # an object at the focus
+    ground = np.c_[rng.uniform(-300, 300, (2000, 2)), np.full(2000, -0.3)]  # a ground out to the horizon
+    lo, hi = robust_aabb(points_near_cameras(np.r_[obj, ground], poses), 1.0, 0.0)
+    assert np.all(hi - lo < 2.1)  # no wider than the cameras' circle (it was ~600 wide)
+    assert np.all(lo <= obj.min(0) + 0.05) and np.all(hi >= obj.max(0) - 0.05)
+    np.testing.assert_array_equal(points_near_cameras(obj, poses), obj)  # an object alone keeps every point
