@@ -81,7 +81,7 @@ bench-nerf: venv
 
 # Test PSNR/SSIM against training and render time for the presets and a sweep (~25 min; QUICK=1: a few).
 tradeoff: venv
-	$(BIN)/nerflab tradeoff --out runs/tradeoff $(if $(QUICK),--quick) $(TRADEOFF_ARGS)
+	$(BIN)/nerflab tradeoff --out runs/tradeoff $(if $(QUICK),--quick) $(if $(WORKERS),--workers $(WORKERS)) $(TRADEOFF_ARGS)
 
 # ---- the pipeline as file targets: a step whose output exists is skipped; re-running resumes ----
 TAG := $(PRESET)-$(POSES)
@@ -115,16 +115,22 @@ pipeline: venv $(OUT)/eval-$(TAG)/metrics.json
 	@echo "report: $(OUT)/eval-$(TAG)/index.html"
 endif
 
-# Scene x preset combinations (make -j2 batch runs two at a time), then one summary table.
+# Scene x preset combinations as one batch of jobs (pipeline/batch.py): an embedded local Ray on this
+# machine's cores, or the cluster at RAY_ADDRESS; WORKERS=1: no Ray. Then one summary table.
+# make batch-SCENE-PRESET runs one combination through make pipeline (the same layout).
+# WORKERS (batch, ablation, tradeoff, bench): most jobs at once; 1: no Ray, one after the other.
 SCENES ?= default glossy
 PRESETS ?= fast
 BATCH_OUT ?= runs/batch
-BATCH_TARGETS := $(foreach s,$(SCENES),$(foreach p,$(PRESETS),batch-$(s)-$(p)))
+WORKERS ?=
+BATCH_ARGS ?=
 batch-%: venv
 	$(MAKE) --no-print-directory pipeline SCENE=$(word 1,$(subst -, ,$*)) PRESET=$(subst $(word 1,$(subst -, ,$*))-,,$*) \
 	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES) ITERS=$(ITERS) MINUTES=$(MINUTES)
-batch: $(BATCH_TARGETS)
-	$(BIN)/python -m pipeline.run summarize $(BATCH_OUT)
+batch: venv
+	$(BIN)/python -m pipeline.batch --scenes $(subst $(space),$(comma),$(strip $(SCENES))) \
+	  --presets $(subst $(space),$(comma),$(strip $(PRESETS))) --poses $(POSES) --out $(BATCH_OUT) \
+	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(WORKERS),--workers $(WORKERS)) $(BATCH_ARGS)
 
 # The paper's Table 2 ablation (PROTOCOL=cpu: about 2 h on 2 cores; QUICK=1: minutes; PROTOCOL=paper: a GPU's work).
 PROTOCOL ?= cpu
@@ -132,6 +138,7 @@ comma := ,
 space := $(subst ,, )
 ablation: venv
 	$(BIN)/nerflab ablation --out runs/ablation-$(if $(QUICK),quick,$(PROTOCOL)) --protocol $(PROTOCOL) $(if $(QUICK),--quick) \
+	  $(if $(WORKERS),--workers $(WORKERS)) $(if $(DRY_RUN),--dry-run) \
 	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES),$(if $(filter command line environment,$(origin SCENES)),--scenes $(subst $(space),$(comma),$(strip $(SCENES)))))
 
 # What each capture artefact costs (make capture-study QUICK=1: minutes; the full study about an hour and a half).
@@ -140,10 +147,10 @@ capture-study: venv
 
 # Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
 bench: venv
-	$(BIN)/python -m pipeline.bench
+	$(BIN)/python -m pipeline.bench $(if $(WORKERS),--workers $(WORKERS))
 
 bench-update: venv
-	$(BIN)/python -m pipeline.bench --update --repeats 3
+	$(BIN)/python -m pipeline.bench --update --repeats 3 $(if $(WORKERS),--workers $(WORKERS))
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

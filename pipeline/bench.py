@@ -10,13 +10,17 @@ during the run, its time ratios cannot be trusted, and the comparison says so an
 Tolerances come from the run-to-run spread measured by ``bench-update`` (``--repeats``) with floors:
 a difference inside them is noise, not a regression. Exit status 1 on any regression or drift.
 
-    python -m pipeline.bench [--update [--repeats 3]] [--out runs/bench]
+The cases run as a batch of jobs (:mod:`pipeline.distributed`), each with every core of this
+machine, so still one at a time here; ``--workers 1`` runs them in this process as before.
+
+    python -m pipeline.bench [--update [--repeats 3]] [--out runs/bench] [--workers 1]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import sys
@@ -27,8 +31,10 @@ from nerf import config as C
 from nerf.trainer import train
 from synth.dataset import RenderConfig, synthesize
 
+from . import batch as B
 from .core.fsutil import write_json_atomic
 from .core.machine import machine_info
+from .distributed import BatchConfig, BatchError, Job, run_jobs
 from .eval import run_eval
 from .pose import PoseConfig, run_pose
 
@@ -126,6 +132,52 @@ def run_suite(out: Path) -> dict:
     return {"reference_s": ref, "reference_s_after": ref_after, "cases": cases}
 
 
+# --- the suite as a batch of jobs (pipeline.distributed) ---------------------------------------------------------
+#
+# One job per case (``--case I``), each asking for every core of this machine by default, so that
+# on one machine the cases still run one at a time and their times mean what they meant; a cluster
+# runs one per node. The reference workload is timed here, before and after, as in run_suite. A
+# benchmark measures afresh every time: its jobs are never skipped as up to date.
+
+
+def case_result_path(out: Path, case: dict) -> Path:
+    return out / case_name(case) / "case.json"
+
+
+def case_jobs(out: Path, cpus: float | None = None) -> list[Job]:
+    out = Path(out).absolute()
+    cpus = cpus or float(os.cpu_count() or 1)
+    return [Job(f"case/{case_name(c)}", (*B.PYTHON_M, "pipeline.bench", "--case", str(i), "--out", str(out)),
+                cwd=str(out), num_cpus=cpus) for i, c in enumerate(SUITE)]
+
+
+def run_case_job(i: int, out: Path) -> dict:
+    """Case ``i`` of the suite in this process; its figures kept in ``case.json`` for the batch's driver."""
+    r = run_case(SUITE[i], out)
+    write_json_atomic(case_result_path(out, SUITE[i]), {**r, "host_reference_s": reference_workload()})
+    return r
+
+
+def run_suite_batch(out: Path, cfg: BatchConfig, cpus: float | None = None, progress=None) -> dict:
+    """:func:`run_suite` with its cases as a batch of jobs; a case whose job failed is missing from the result."""
+    out.mkdir(parents=True, exist_ok=True)
+    for case in SUITE:  # never read a figure of an earlier run
+        case_result_path(out, case).unlink(missing_ok=True)
+    ref = reference_workload()
+    result = run_jobs(case_jobs(out, cpus), cfg, progress)
+    B.report(result, "make bench")
+    cases = {}
+    for case in SUITE:
+        path = case_result_path(out, case)
+        if not path.exists():
+            continue
+        r = json.loads(path.read_text())
+        for k in ("synth", "pose", "train", "render"):
+            r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
+        cases[case_name(case)] = r
+    return {"reference_s": ref, "reference_s_after": reference_workload(), "cases": cases}
+
+
 def median_or_none(values: list) -> float | None:
     """The median of the values that exist (a foreign-layout case has no pose time), else None."""
     present = [v for v in values if v is not None]
@@ -212,14 +264,39 @@ def main(argv=None) -> int:
     p.add_argument("--update", action="store_true", help="rewrite the committed baselines")
     p.add_argument("--repeats", type=int, default=3, help="suite runs for --update (noise measurement)")
     p.add_argument("--out", default="runs/bench")
+    B.add_ray_arguments(p, cpus_default=None)
+    p.add_argument("--case", type=int, help=argparse.SUPPRESS)  # one case of the suite: a batch's job
     a = p.parse_args(argv)
     out = Path(a.out)
+    if a.case is not None:
+        run_case_job(a.case, out)
+        return 0
+    if a.dry_run:
+        print("\n".join(f"{j.name}: {' '.join(j.argv[1:])} ({j.num_cpus:g} cpus)" for j in case_jobs(out, a.cpus_per_job)))
+        return 0
+
+    def suite() -> dict:
+        if not B.uses_ray(a):
+            return run_suite(out)
+        on_event, close = B.progress_bar(None, "bench")
+        try:
+            return run_suite_batch(out, B.batch_config(a, out / "logs"), a.cpus_per_job, on_event)
+        except BatchError as e:
+            close()
+            print(f"make bench: error: {e}{B.ray_hint(e)}", file=sys.stderr)
+            raise SystemExit(2) from None
+        finally:
+            close()
 
     if a.update:
         runs = []
         for i in range(a.repeats):
             print(f"suite run {i + 1}/{a.repeats}", flush=True)
-            runs.append(run_suite(out))
+            runs.append(suite())
+            missing = [case_name(c) for c in SUITE if case_name(c) not in runs[-1]["cases"]]
+            if missing:
+                print(f"make bench-update: case(s) {', '.join(missing)} failed; baselines not written", file=sys.stderr)
+                return 1
         cases = {s: {k: median_or_none([r["cases"][s][k] for r in runs]) for k in runs[0]["cases"][s]}
                  for s in runs[0]["cases"]}
         base = {"suite": SUITE, "cases": cases, "tolerance": tolerances(runs), "repeats": a.repeats,
@@ -232,7 +309,7 @@ def main(argv=None) -> int:
         print(f"no baselines at {BASELINE}; run `make bench-update` first", file=sys.stderr)
         return 2
     baseline = json.loads(BASELINE.read_text())
-    current = run_suite(out)
+    current = suite()
     lines, failed = compare(current, baseline)
     print("\n".join(lines))
     write_json_atomic(out / "bench_result.json", {"current": current, "baseline": baseline, "failed": failed})

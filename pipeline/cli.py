@@ -13,7 +13,7 @@ import logging
 import sys
 
 from nerf import cli as nerf_cli
-from pipeline import eval_cli, video
+from pipeline import batch, eval_cli, video
 from pipeline import run as run_mod
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.pose import cli as pose_cli
@@ -38,6 +38,8 @@ COMMANDS = (
      pose_cli.run, pose_cli.__doc__),
     ("eval", "score novel views against held-out ground truth; write a report", eval_cli.add_arguments,
      eval_cli.run, eval_cli.__doc__),
+    ("batch", "scenes x presets through the pipeline as parallel jobs (Ray), then one summary table",
+     batch.add_arguments, batch.run, batch.__doc__),
     ("frames", "extract the sharpest frame of each window of a video for the pose stage", video.add_arguments,
      video.run, video.__doc__),
     ("run", "synth -> pose -> train -> eval (or a user's images or video: pose -> train -> eval), skipping "

@@ -24,12 +24,17 @@ so that the study fits a couple of hours on 2 cores (the README gives the measur
 ``--quick``: 32 x 32 images and fewer steps, minutes). The 100 / 50 / 25 training images of the paper become all / half / a quarter of the
 scene's training views. Noise: the complete model is trained with several seeds; a difference
 smaller than twice their standard deviation is reported as a tie.
+
+The rows run as a batch of jobs (:mod:`pipeline.distributed`: an embedded local Ray, or a cluster,
+one row per CPU or GPU); ``--workers 1`` runs them one after the other in this process as before,
+and ``--dry-run`` prints the jobs with their resources and estimated times.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import shutil
@@ -41,6 +46,8 @@ from pathlib import Path
 
 from nerf import config as C
 from nerf.trainer import train
+from pipeline import batch as B
+from pipeline.bench import BASELINE, case_name
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.fsutil import (
     directory_lock,
@@ -49,6 +56,7 @@ from pipeline.core.fsutil import (
     write_json_atomic,
     write_text_atomic,
 )
+from pipeline.distributed import BatchConfig, BatchResult, Job, plan_lines, run_jobs
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
 from synth.scene import get_scene
@@ -155,21 +163,42 @@ def row_key(cfg: C.RunConfig, data_fp: str, n_test: int) -> str:
     return fingerprint({"config": dataclasses.asdict(cfg), "data": data_fp, "n_test": n_test})
 
 
-def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
+def row_dir(out: Path, model: str, scene: str, row: str, seed: int) -> Path:
+    """Where one row of one model, scene and seed is trained and its result kept."""
+    return out / "runs" / model / scene / row.replace(" ", "_").replace(",", "") / f"seed{seed}"
+
+
+def dataset_dir(out: Path, scene: str, p: Protocol) -> Path:
+    return out / "data" / f"{scene}_{p.res}"
+
+
+def _row_key_of(cfg: C.RunConfig, data: Path, n_test: int, seed: int) -> tuple[C.RunConfig, str]:
     cfg = C.replace(cfg, train={"seed": seed})
+    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
+    return cfg, row_key(cfg, data_fp, n_test)
+
+
+def cached_row(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict | None:
+    """The kept result of a finished row whose fingerprint matches (None: it must be trained)."""
+    done = run_dir / "ablation_row.json"
+    if not done.exists() or not (data / "meta.json").exists():
+        return None
+    _, key = _row_key_of(cfg, data, n_test, seed)
+    try:
+        prev = json.loads(done.read_text())
+        return prev["result"] if prev.get("key") == key else None
+    except (json.JSONDecodeError, KeyError):
+        return None
+
+
+def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
     # A finished row is kept (with the fingerprint of its config, dataset and test count), so an
     # interrupted study resumes where it stopped instead of retraining every row; a re-rendered
     # dataset (new synth fingerprint) retrains it.
-    done = run_dir / "ablation_row.json"
-    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
-    key = row_key(cfg, data_fp, n_test)
-    if done.exists():
-        try:
-            prev = json.loads(done.read_text())
-            if prev.get("key") == key:
-                return prev["result"]
-        except (json.JSONDecodeError, KeyError):
-            pass
+    prev = cached_row(cfg, data, run_dir, n_test, seed)
+    if prev is not None:
+        return prev
+    cfg, key = _row_key_of(cfg, data, n_test, seed)
     shutil.rmtree(run_dir, ignore_errors=True)
     t0 = time.perf_counter()
     res = train(cfg, data, run_dir)
@@ -177,7 +206,7 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
     s = ev["summary"]
     result = {"psnr": s["psnr"], "ssim": s["ssim"], "train_s": res.seconds, "render_s": s["render_s_median"],
               "steps": res.steps, "wall_s": time.perf_counter() - t0}
-    write_json_atomic(done, {"key": key, "result": result})
+    write_json_atomic(run_dir / "ablation_row.json", {"key": key, "result": result})
     return result
 
 
@@ -189,21 +218,28 @@ def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=
         return _run_study(out, protocol, scenes, models, log)
 
 
-def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) -> dict:
-    p = PROTOCOLS[protocol]
-    scenes = list(scenes or p.scenes)
-    # Check every argument before the first hour of training, not when the study reaches it.
+def check_study(protocol: str, scenes: list[str] | None, models) -> list[str]:
+    """The scenes studied; every argument checked before the first hour of training, not when the study reaches it."""
+    if protocol not in PROTOCOLS:
+        raise AblationError(f"unknown protocol {protocol!r}: choose from {', '.join(PROTOCOLS)}")
     bad = [m for m in models if m not in ("paper", "fast")]
     if bad:
         raise AblationError(f"unknown model(s) {', '.join(bad)}: choose paper and/or fast")
+    scenes = list(scenes or PROTOCOLS[protocol].scenes)
     for scene in scenes:
         get_scene(scene)
+    return scenes
+
+
+def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) -> dict:
+    p = PROTOCOLS[protocol]
+    scenes = check_study(protocol, scenes, models)
     results = {"protocol": protocol, "settings": dataclasses.asdict(p), "scenes": scenes, "rows": ROWS, "models": {},
                "noise": {}}
     out.mkdir(parents=True, exist_ok=True)
     datasets = {}
     for scene in scenes:
-        ds = out / "data" / f"{scene}_{p.res}"
+        ds = dataset_dir(out, scene, p)
         synthesize(scene, ds, RenderConfig(res=p.res, views=p.views, spp=32, seed=0))
         datasets[scene] = ds
     for model in models:
@@ -216,8 +252,7 @@ def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) 
                 seeds = range(p.seeds) if row == "Complete Model" else range(1)
                 rs = []
                 for seed in seeds:
-                    r = _train_eval(make(row, p, n_train), ds, out / "runs" / model / scene / row.replace(" ", "_").replace(",", "")
-                                    / f"seed{seed}", p.test_views, seed)
+                    r = _train_eval(make(row, p, n_train), ds, row_dir(out, model, scene, row, seed), p.test_views, seed)
                     rs.append(r)
                     log(f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
                         f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s")
@@ -355,25 +390,180 @@ def _plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+# --- the study as a batch of jobs (pipeline.distributed) ---------------------------------------------------------
+#
+# One job renders each scene's dataset; one job per (model, scene, row, seed) trains and scores that
+# row (``--job``, below) after its scene's dataset. Rows are independent, so they run side by side on
+# a machine's cores or a cluster's GPUs. Once every row is finished the study itself runs as before
+# in this process, finds each row kept and writes the table in seconds.
+
+ROW_RATES = {
+    # (model, device, large MLP) -> (seconds per step, rays per step of that figure, source). The fast
+    # model's CPU rate is read from the regression benchmark's baselines instead (see step_rate).
+    ("paper", "cpu", False): (0.37, 1024, "README presets table, paper-small (4x128, 32 + 64 samples, bf16)"),
+    ("paper", "cpu", True): (4.3, 1024, "README presets table, paper (8x256, 64 + 128 samples, bf16)"),
+    ("paper", "gpu", True): (0.65, 4096, "the paper: 100k-300k steps in 1-2 days on one V100"),
+    ("paper", "gpu", False): (0.65, 4096, "the paper's V100 rate (an upper bound for a smaller MLP)"),
+    ("fast", "gpu", False): (0.65, 4096, "no GPU figure of ours: the paper model's V100 rate, an upper bound"),
+}
+
+
+def step_rate(model: str, device: str, p: Protocol, baseline: Path = BASELINE) -> tuple[float, str]:
+    """Estimated seconds per training step of a row of ``model`` under ``p`` on ``device``, and its source."""
+    rays = p.batch if model == "paper" else max(p.batch, 1024)
+    if model == "fast" and device == "cpu":
+        cases = json.loads(Path(baseline).read_text())["cases"]
+        steps = json.loads(Path(baseline).read_text())["suite"][0]["steps"]
+        per = statistics.mean(c["train_s"] for c in cases.values()) / steps
+        ref_rays = C.get_preset("fast").train.batch_rays
+        return per * rays / ref_rays, f"{baseline.name}: the suite's mean fast-preset training time per step"
+    s, ref_rays, source = ROW_RATES[(model, device, model == "paper" and p.width > 128)]
+    return s * rays / ref_rays, source
+
+
+def synth_estimate(p: Protocol, baseline: Path = BASELINE) -> float:
+    """Estimated seconds to render a protocol's dataset: the benchmark's synth time per view and pixel (32 spp)."""
+    b = json.loads(Path(baseline).read_text())
+    case = b["suite"][0]
+    per_pixel_view = b["cases"][case_name(case)]["synth_s"] / (case["views"] * case["res"] ** 2)
+    return per_pixel_view * p.views * p.res**2
+
+
+def protocol_args(protocol: str) -> list[str]:
+    return ["--quick"] if protocol == "quick" else ["--protocol", protocol]
+
+
+def study_jobs(out: Path, protocol: str, scenes: list[str], models, cpus: float = 1.0,
+               gpus: float | None = None) -> list[Job]:
+    """The study's jobs: a dataset per scene, then every (model, scene, row, seed).
+
+    Args:
+        cpus: CPUs of each row (its thread count).
+        gpus: GPUs of each row (None: 1 under the paper protocol, else 0).
+    """
+    out = Path(out).absolute()
+    p = PROTOCOLS[protocol]
+    gpus = (1.0 if protocol == "paper" else 0.0) if gpus is None else gpus
+    device = "gpu" if gpus else "cpu"
+    cli = (*B.PYTHON_M, "pipeline.studies.ablation", "--out", str(out), *protocol_args(protocol), "--job")
+    synth_s = synth_estimate(p)
+    jobs = [Job(f"data/{scene}", (*cli, "synth", scene), cwd=str(out), num_cpus=cpus, estimate_s=synth_s)
+            for scene in scenes]
+    for model in models:
+        rate, _ = step_rate(model, device, p)
+        for scene in scenes:
+            for row in ROWS:
+                for seed in range(p.seeds if row == "Complete Model" else 1):
+                    jobs.append(Job(f"{model}/{scene}/{row}/seed{seed}", (*cli, "row", model, scene, row, str(seed)),
+                                    cwd=str(out), deps=(f"data/{scene}",), num_cpus=cpus, num_gpus=gpus,
+                                    done=functools.partial(row_done, out, protocol, model, scene, row, seed),
+                                    estimate_s=p.steps * rate))
+    return jobs
+
+
+def _row_config(protocol: str, model: str, ds: Path, row: str) -> C.RunConfig:
+    p = PROTOCOLS[protocol]
+    n_train = len(json.loads((ds / "transforms.json").read_text())["train_filenames"])
+    return (paper_row_config if model == "paper" else fast_row_config)(row, p, n_train)
+
+
+def row_done(out: Path, protocol: str, model: str, scene: str, row: str, seed: int) -> bool:
+    """Whether a row is finished with the fingerprint it would have now (the study would keep it)."""
+    p = PROTOCOLS[protocol]
+    ds = dataset_dir(out, scene, p)
+    if not (ds / "transforms.json").exists():
+        return False
+    return cached_row(_row_config(protocol, model, ds, row), ds, row_dir(out, model, scene, row, seed), p.test_views,
+                      seed) is not None
+
+
+def run_job(out: Path, protocol: str, kind: str, args: list[str]) -> dict:
+    """One job of the study in this process: ``synth SCENE`` or ``row MODEL SCENE ROW SEED``."""
+    p = PROTOCOLS[protocol]
+    if kind == "synth":
+        (scene,) = args
+        synthesize(scene, dataset_dir(out, scene, p), RenderConfig(res=p.res, views=p.views, spp=32, seed=0))
+        return {"scene": scene}
+    model, scene, row, seed = args
+    ds = dataset_dir(out, scene, p)
+    rd = row_dir(out, model, scene, row, int(seed))  # the training takes the lock of its run directory itself
+    return _train_eval(_row_config(protocol, model, ds, row), ds, rd, p.test_views, int(seed))
+
+
+def run_study_batch(out: Path, protocol: str, scenes: list[str] | None, models, cfg: BatchConfig,
+                    cpus: float = 1.0, gpus: float | None = None, log=print, progress=None) -> tuple[BatchResult, dict | None]:
+    """The study's rows as a batch of jobs, then the study in this process (every row kept by then).
+
+    Returns the batch's result and the study's results (None when a job failed: the table waits
+    for every row; running the study again resumes).
+    """
+    out = refuse_non_directory(out)
+    scenes = check_study(protocol, scenes, models)
+    with directory_lock(out, "ablation study"):
+        jobs = study_jobs(out, protocol, scenes, models, cpus, gpus)
+        result = run_jobs(jobs, cfg, progress)
+        if result.failed:
+            return result, None
+        return result, _run_study(out, protocol, scenes, models, log)
+
+
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--protocol", choices=["cpu", "paper"], default="cpu")
     ap.add_argument("--quick", action="store_true", help="a small CPU protocol (minutes)")
     ap.add_argument("--scenes", help="comma-separated built-in scenes (default: default,glossy)")
     ap.add_argument("--models", default="paper,fast", help="paper, fast or both (default)")
+    B.add_ray_arguments(ap)
+    ap.add_argument("--job", nargs="+", help=argparse.SUPPRESS)  # one job of the batch: synth SCENE | row M S R K
+
+
+def print_plan(a: argparse.Namespace, protocol: str) -> int:
+    """The study's jobs, resources and estimates (``--dry-run``), and the rates the estimates use."""
+    scenes = check_study(protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(",")))
+    jobs = study_jobs(Path(a.out), protocol, scenes, tuple(a.models.split(",")), a.cpus_per_job, a.gpus_per_job)
+    p = PROTOCOLS[protocol]
+    device = "gpu" if any(j.num_gpus for j in jobs) else "cpu"
+    print(f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, {p.res // p.downscale}^2 "
+          f"images, scenes {', '.join(scenes)}; rows on {device}")
+    for m in a.models.split(","):
+        rate, source = step_rate(m, device, p)
+        print(f"  estimate for {m}: {rate:.3f} s/step ({source}); training only, scoring adds little")
+    print("\n".join(plan_lines(jobs)))
+    return 0
+
+
+def _say(s: str) -> None:
+    print(s, flush=True)
 
 
 def run_args(a: argparse.Namespace) -> int:
     protocol = "quick" if a.quick else a.protocol
-
-
     logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
-
     try:
-        res = run_study(Path(a.out), protocol, a.scenes.split(",") if a.scenes else None,
-                        tuple(a.models.split(",")), log=lambda s: print(s, flush=True))
+        if a.job:
+            print(json.dumps(run_job(Path(a.out), protocol, a.job[0], a.job[1:])))
+            return 0
+        if a.dry_run:
+            return print_plan(a, protocol)
+        scenes = a.scenes.split(",") if a.scenes else None
+        models = tuple(a.models.split(","))
+        if B.uses_ray(a):
+            on_event, close = B.progress_bar(None, "ablation")
+            try:
+                batch, res = run_study_batch(Path(a.out), protocol, scenes, models,
+                                             B.batch_config(a, Path(a.out) / "logs"), a.cpus_per_job,
+                                             a.gpus_per_job, log=_say, progress=on_event)
+            finally:
+                close()
+            B.report(batch, "nerflab ablation")
+            if res is None:
+                print("nerflab ablation: the table waits for every row; run the same command again to resume",
+                      file=sys.stderr)
+                return 1
+        else:
+            res = run_study(Path(a.out), protocol, scenes, models, log=_say)
     except NerflabError as e:
-        print(f"nerflab ablation: error: {e}", file=sys.stderr)
+        print(f"nerflab ablation: error: {e}{B.ray_hint(e)}", file=sys.stderr)
         return EXIT_USER_ERROR
     print((Path(a.out) / "table.md").read_text())
     return 0 if res["models"] else 1

@@ -11,14 +11,22 @@ same presets with the adaptive rules off, i.e. their fixed defaults), ``paper-sm
 and a sweep of the fast preset's main knobs (finest resolution, table size, samples per ray,
 batch size).
 
+The configurations run as a batch of jobs (:mod:`pipeline.distributed`), each with every core of a
+machine to itself (one at a time here, one per node on a cluster); ``--workers 1`` runs them from
+this process as before.
+
     python -m pipeline.studies.tradeoff --out runs/tradeoff [--quick] [--scenes default,glossy] [--res 200]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
+import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -27,9 +35,17 @@ from pathlib import Path
 from nerf import config as C
 from nerf import kernels
 from nerf.trainer import train
+from pipeline import batch as B
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.core.fsutil import directory_lock, refuse_non_directory, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    directory_lock,
+    fingerprint,
+    refuse_non_directory,
+    write_json_atomic,
+    write_text_atomic,
+)
 from pipeline.core.machine import machine_info
+from pipeline.distributed import BatchConfig, BatchResult, Job, plan_lines, run_jobs
 from pipeline.evaluate import evaluate_run
 from synth.dataset import RenderConfig, synthesize
 
@@ -61,8 +77,6 @@ def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> 
     base, adaptive, over = SWEEP[name]
     cfg = C.get_preset(base)
     cfg = C.replace(cfg, preset=name, **{k: v for k, v in over.items()})
-    import dataclasses
-
     cfg = dataclasses.replace(cfg, adaptive=adaptive)
     return C.replace(cfg, train={"minutes": max(budgets) / 60.0, "iters": 10**9, "ckpt_at_seconds": tuple(budgets),
                                  "val_every": 0, "ckpt_every": 0, "lr_schedule": lr_schedule})
@@ -142,21 +156,45 @@ def run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sche
         return _run(out, scenes, res, plan, n_test, lr_schedule)
 
 
-def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str) -> dict:
+def _results_header(res: int, plan: dict, n_test: int) -> dict:
     import torch
 
+    return {"machine": machine_info(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "kernels": kernels.status(), "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
+
+
+def data_dir(out: Path, scene: str, res: int) -> Path:
+    return out / "data" / f"{scene}_{res}"
+
+
+def synth_data(scene: str, data: Path, res: int) -> None:
+    synthesize(scene, data, RenderConfig(res=res, views=40, spp=64, seed=0))
+
+
+def _print_row(scene: str, name: str, r: dict) -> None:
+    best = r["rows"][-1] if r["rows"] else {}
+    print(f"{scene:8s} {name:15s} {r['steps']:6d} steps {r['s_per_step']:.3f} s/step  "
+          f"PSNR {best.get('psnr', float('nan')):.2f} dB after {best.get('train_s', 0):.0f} s, "
+          f"render {best.get('render_s', float('nan')):.2f} s/img, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+
+
+def _finish(out: Path, results: dict) -> dict:
+    write_text_atomic(out / "table.md", _table(results))
+    _plot(results, out / "tradeoff.png")
+    write_json_atomic(out / "results.json", results)
+    return results
+
+
+def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    results = {"machine": machine_info(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-               "kernels": kernels.status(), "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
+    results = _results_header(res, plan, n_test)
     for scene in scenes:
-        data = out / "data" / f"{scene}_{res}"
-        synthesize(scene, data, RenderConfig(res=res, views=40, spp=64, seed=0))
+        data = data_dir(out, scene, res)
+        synth_data(scene, data, res)
         results["scenes"][scene] = []
         for name, budgets in plan.items():
             run_dir = out / "runs" / scene / name
             if run_dir.exists():
-                import shutil
-
                 shutil.rmtree(run_dir)
             args = [sys.executable, "-m", "pipeline.studies.tradeoff", "--one", name, str(data), str(run_dir),
                     ",".join(map(str, budgets)), str(n_test), lr_schedule]
@@ -166,15 +204,92 @@ def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sch
                 continue
             r = json.loads(p.stdout.strip().splitlines()[-1])
             results["scenes"][scene].append(r)
-            best = r["rows"][-1] if r["rows"] else {}
-            print(f"{scene:8s} {name:15s} {r['steps']:6d} steps {r['s_per_step']:.3f} s/step  "
-                  f"PSNR {best.get('psnr', float('nan')):.2f} dB after {best.get('train_s', 0):.0f} s, "
-                  f"render {best.get('render_s', float('nan')):.2f} s/img, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+            _print_row(scene, name, r)
             write_json_atomic(out / "results.json", results)
-    write_text_atomic(out / "table.md", _table(results))
-    _plot(results, out / "tradeoff.png")
-    write_json_atomic(out / "results.json", results)
-    return results
+    return _finish(out, results)
+
+
+# --- the study as a batch of jobs (pipeline.distributed) ---------------------------------------------------------
+#
+# A job renders each scene's dataset; a job per (scene, configuration) trains and scores it (the
+# same --one process as above) and keeps its result beside its run directory with the fingerprint
+# of its configuration, budgets, dataset and test count, so a finished one is not trained again.
+# Each asks for every core of a machine by default: its budgets are seconds of training, which
+# only mean the same thing when it has the machine to itself (a cluster runs one per node).
+
+
+def result_path(out: Path, scene: str, name: str) -> Path:
+    return out / "runs" / scene / f"{name}.result.json"
+
+
+def result_key(name: str, budgets: list[float], data: Path, n_test: int, lr_schedule: str) -> str:
+    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
+    return fingerprint({"config": dataclasses.asdict(make_config(name, budgets, lr_schedule)), "data": data_fp,
+                        "n_test": n_test})
+
+
+def kept_result(out: Path, scene: str, name: str, budgets: list[float], res: int, n_test: int,
+                lr_schedule: str) -> dict | None:
+    """The kept result of a finished (scene, configuration) whose fingerprint matches, else None."""
+    path, data = result_path(out, scene, name), data_dir(out, scene, res)
+    if not path.exists() or not (data / "meta.json").exists():
+        return None
+    try:
+        kept = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    return kept.get("result") if kept.get("key") == result_key(name, budgets, data, n_test, lr_schedule) else None
+
+
+def has_kept_result(*args) -> bool:
+    return kept_result(*args) is not None
+
+
+def study_jobs(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str,
+               cpus: float | None = None, gpus: float = 0.0) -> list[Job]:
+    """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default: every core)."""
+    out = Path(out).absolute()
+    cpus = cpus or float(os.cpu_count() or 1)
+    cli = (*B.PYTHON_M, "pipeline.studies.tradeoff", "--out", str(out))
+    jobs = []
+    for scene in scenes:
+        data = data_dir(out, scene, res)
+        jobs.append(Job(f"data/{scene}", (*cli, "--synth", scene, str(data), str(res)), cwd=str(out), num_cpus=cpus))
+        for name, budgets in plan.items():
+            b = ",".join(map(str, budgets))
+            jobs.append(Job(f"{scene}/{name}", (*cli, "--one", name, str(data), str(out / "runs" / scene / name), b,
+                                                str(n_test), lr_schedule, "--result", str(result_path(out, scene, name))),
+                            cwd=str(out), deps=(f"data/{scene}",), num_cpus=cpus, num_gpus=gpus,
+                            done=functools.partial(has_kept_result, out, scene, name, budgets, res, n_test, lr_schedule),
+                            estimate_s=max(budgets) * 1.5))
+    return jobs
+
+
+def run_batch(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str, cfg: BatchConfig,
+              cpus: float | None = None, gpus: float = 0.0, progress=None) -> tuple[BatchResult, dict]:
+    """The study as a batch of jobs, then its table from the kept results (a failed configuration is left out)."""
+    out = refuse_non_directory(out)
+    with directory_lock(out, "trade-off study"):
+        out.mkdir(parents=True, exist_ok=True)
+        batch = run_jobs(study_jobs(out, scenes, res, plan, n_test, lr_schedule, cpus, gpus), cfg, progress)
+        results = _results_header(res, plan, n_test)
+        for scene in scenes:
+            results["scenes"][scene] = []
+            for name, budgets in plan.items():
+                r = kept_result(out, scene, name, budgets, res, n_test, lr_schedule)
+                if r is not None:
+                    results["scenes"][scene].append(r)
+                    _print_row(scene, name, r)
+        return batch, _finish(out, results)
+
+
+def one_job(name: str, data: str, run_dir: str, budgets: list[float], n_test: int, lr_schedule: str,
+            result: Path) -> dict:
+    """One configuration as a batch job: trained afresh, its result kept with its fingerprint."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+    r = one(name, data, run_dir, budgets, n_test, lr_schedule)
+    write_json_atomic(result, {"key": result_key(name, budgets, Path(data), n_test, lr_schedule), "result": r})
+    return r
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -186,14 +301,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-views", type=int, default=4, help="test views scored per checkpoint")
     p.add_argument("--lr-schedule", choices=["steps", "time"], default="steps",
                    help="time: each configuration's learning rate decays over its largest budget")
+    B.add_ray_arguments(p, cpus_default=None)
     p.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
+    p.add_argument("--result", help=argparse.SUPPRESS)  # with --one: keep its result there (a batch job)
+    p.add_argument("--synth", nargs=3, help=argparse.SUPPRESS)  # SCENE DATA_DIR RES: a batch's dataset job
 
 
 def run_args(a: argparse.Namespace) -> int:
     if a.one:
         name, data, run_dir, budgets, n_test, *rest = a.one
         sched = rest[0] if rest else "steps"
-        print(json.dumps(one(name, data, run_dir, [float(b) for b in budgets.split(",")], int(n_test), sched)))
+        b = [float(x) for x in budgets.split(",")]
+        r = one_job(name, data, run_dir, b, int(n_test), sched, Path(a.result)) if a.result else \
+            one(name, data, run_dir, b, int(n_test), sched)
+        print(json.dumps(r))
+        return 0
+    if a.synth:
+        synth_data(a.synth[0], Path(a.synth[1]), int(a.synth[2]))
         return 0
     plan = dict(PLANS["quick" if a.quick else "default"])
     if a.configs:
@@ -204,10 +328,25 @@ def run_args(a: argparse.Namespace) -> int:
                   file=sys.stderr)
             return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
+    scenes = a.scenes.split(",")
     try:
-        results = run(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
+        if a.dry_run:
+            print("\n".join(plan_lines(study_jobs(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule,
+                                                   a.cpus_per_job, a.gpus_per_job or 0.0))))
+            return 0
+        if B.uses_ray(a):
+            on_event, close = B.progress_bar(None, "tradeoff")
+            try:
+                batch, results = run_batch(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule,
+                                           B.batch_config(a, Path(a.out) / "logs"), a.cpus_per_job,
+                                           a.gpus_per_job or 0.0, on_event)
+            finally:
+                close()
+            B.report(batch, "nerflab tradeoff")
+        else:
+            results = run(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule)
     except NerflabError as e:
-        print(f"nerflab tradeoff: error: {e}", file=sys.stderr)
+        print(f"nerflab tradeoff: error: {e}{B.ray_hint(e)}", file=sys.stderr)
         return EXIT_USER_ERROR
     print((Path(a.out) / "table.md").read_text())
     return 0 if any(c["rows"] for s in results["scenes"].values() for c in s) else 1
