@@ -85,7 +85,8 @@ def lineage(run_dir: Path) -> dict:
                        "n_points3D": rep.get("n_points3D"),
                        "mean_reprojection_error_px": rep.get("mean_reprojection_error_px"),
                        "truth": (rep.get("truth") or {}).get("summary")}
-        synth_dir = Path(dmeta.get("input", ""))
+        # the synth dataset the poses were recovered from, or the truth kept apart from a bare folder
+        synth_dir = Path(dmeta.get("truth") or dmeta.get("input", ""))
         smeta = _read(synth_dir / "meta.json") or {}
     else:
         synth_dir, smeta = data_dir, dmeta
@@ -161,8 +162,12 @@ def truth_source(stages: dict, data_dir: str | Path | None) -> TruthSource:
     synth_dir = stages.pop("_synth_dir")
     truth_dir = Path(data_dir) if data_dir else None
     if pose_ds is not None and pose_ds.get("sim3_recon_from_true"):
-        return TruthSource(truth_dir or (Path(synth_dir) if synth_dir else None),
-                           Sim3.from_dict(pose_ds["sim3_recon_from_true"]))
+        truth = truth_dir or (Path(synth_dir) if synth_dir else None)
+        recon = Path((stages.get("pose") or {}).get("data_dir") or "")
+        # the true cameras are mapped into the reconstruction; the reconstruction's own cameras are not
+        # (without a truth dataset, or told to score on the pose dataset, its recovered test views are scored)
+        if truth is not None and truth.resolve() != recon.resolve():
+            return TruthSource(truth, Sim3.from_dict(pose_ds["sim3_recon_from_true"]))
     return TruthSource(truth_dir, None)
 
 

@@ -328,6 +328,7 @@ class PoseInput:
     rejected: list[dict] = field(default_factory=list)  # views not given to COLMAP: {"name", "reason"}
     truth: dict | None = None  # the truth's transforms.json kept apart (a bare folder's truth/), for scoring only
     truth_meta: dict = field(default_factory=dict)  # its meta.json
+    truth_dir: Path | None = None  # where that truth lives (meta.json "truth": the eval stage scores against it)
 
     @property
     def names(self) -> list[str]:
@@ -409,7 +410,8 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         if len(frames) < 2:
             raise PoseError(f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
                             "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)")
-    return PoseInput(data_dir, frames, transforms, meta, intr, blur, rejected, truth, truth_meta)
+    return PoseInput(data_dir, frames, transforms, meta, intr, blur, rejected, truth, truth_meta,
+                     Path(truth_dir) if truth_dir is not None else None)
 
 
 def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
@@ -833,7 +835,8 @@ def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult
     truth = report.get("truth", {})
     c = report.get("confidence") or {}
     return {"stage": "pose", "complete": True, "config": asdict(cfg), "input": str(inp.data_dir.resolve()),
-            "input_fingerprint": (inp.meta.get("fingerprint") if inp.meta else None),
+            "input_fingerprint": (inp.meta or inp.truth_meta).get("fingerprint"),
+            "truth": str(inp.truth_dir.resolve()) if inp.truth_dir is not None else None,
             "aabb": [lo.tolist(), hi.tolist()], "scene_radius": float(np.linalg.norm(hi - lo) / 2),
             "view_dependent": inp.meta.get("view_dependent"),
             "view_dependent_materials": inp.meta.get("view_dependent_materials"),

@@ -273,3 +273,22 @@ def test_eval_reports_the_appearance_protocols_beside_the_raw_psnr(tiny_run, tin
         assert key in j["protocol"]
     page = (out / "index.html").read_text()
     assert "PSNR affine" in page and "PSNR left/right" in page and f"{s['psnr_lr']:.2f}" in page
+
+
+def test_recovered_cameras_are_never_mapped_twice(tmp_path):
+    """A pose dataset scored against itself (no truth beside it, or named with --data) renders its own
+    recovered cameras; only a truth dataset's cameras go through the pose stage's Sim(3)."""
+    from pipeline.core.sim3 import Sim3
+    from pipeline.eval import TruthSource, truth_source
+
+    sim = Sim3(2.0, np.eye(3), np.zeros(3)).to_dict()
+    pose_dir, synth_dir = tmp_path / "pose", tmp_path / "truth"
+
+    def stages(synth):
+        return {"_pose_dataset": {"sim3_recon_from_true": sim}, "_synth_dir": synth,
+                "pose": {"data_dir": str(pose_dir)}}
+
+    assert truth_source(stages(None), None) == TruthSource(None, None)  # a bare folder without truth: its own views
+    assert truth_source(stages(None), pose_dir).pose_map is None  # told to score on the pose dataset
+    mapped = truth_source(stages(str(synth_dir)), None)
+    assert mapped.data_dir == synth_dir and mapped.pose_map.scale == 2.0  # the truth's cameras, mapped

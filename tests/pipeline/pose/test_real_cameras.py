@@ -184,6 +184,8 @@ def test_a_phone_capture_gets_its_lens_from_the_data(phone_capture, tmp_path):
     t = json.loads((tmp_path / "pose" / "transforms.json").read_text())
     assert t["camera_model"] == "PINHOLE" and t["undistorted_from"]["k1"] == pytest.approx(ti["k1"]["estimated"])
     assert t["frames"][0]["file_path"].endswith(".png")  # undistorted images are written as PNG
+    meta = json.loads((tmp_path / "pose" / "meta.json").read_text())
+    assert meta["truth"] == str((phone_capture / "truth").resolve())  # the eval stage scores against it
 
 
 def test_truth_kept_apart_is_matched_by_file_stem(tiny_sphere, tmp_path):
