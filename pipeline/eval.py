@@ -287,6 +287,23 @@ def checkpoint_mb(run_dir: Path) -> float | None:
     return final.stat().st_size / 2**20 if final.exists() else None
 
 
+def unscored(summary: dict, stages: dict, lpips_note: str) -> list[dict]:
+    """What the eval could not score and why (``{"what", "why"}``): a user's capture has no truth for
+    its depth or its cameras, and that must be said, not left as empty cells."""
+    out = []
+    if summary.get("depth_abs_rel") is None:
+        out.append({"what": "depth error", "why": "the test views come without true depth maps (no synth truth)"})
+    if summary.get("mask_iou") is None:
+        out.append({"what": "mask IoU", "why": "the test views come without masks or alpha"})
+    pose = stages.get("pose")
+    if pose is not None and not pose.get("truth"):
+        out.append({"what": "pose error", "why": "no true cameras (the pose stage's truth-free confidence "
+                                                 "check stands in: pose_report.json 'confidence')"})
+    if summary.get("lpips") is None:
+        out.append({"what": "LPIPS", "why": lpips_note})
+    return out
+
+
 def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, stages: dict, lpips_note: str,
                    has_lpips: bool, eval_s: float) -> dict:
     """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) to the summary."""
@@ -304,6 +321,7 @@ def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, sta
         "model_size": {"n_params": meta.get("n_params"), "checkpoint_mb": checkpoint_mb(run_dir)},
         "peak_memory_mb": _peak_rss_mb(), "eval_seconds": eval_s,
         "machine": machine_info(), "versions": package_versions(), "stages": stages,
+        "not_scored": unscored(s, stages, lpips_note),
     }
 
 

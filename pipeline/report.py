@@ -135,6 +135,13 @@ def appearance_line(s: dict) -> str:
             f"half: <b>{_fmt(s.get('psnr_lr'), 2)} dB</b> (raw: {_fmt(s.get('psnr'), 2)} dB).</p>")
 
 
+def unscored_items(m: dict) -> str:
+    """The list of what the eval could not score and why (nothing for records written before it)."""
+    items = "".join(f"<li><b>{html.escape(u['what'])}</b>: {html.escape(str(u['why']))}</li>"
+                    for u in m.get("not_scored") or [])
+    return f"<h2>Not scored</h2><ul id='not-scored'>{items}</ul>" if items else ""
+
+
 def report_html(m: dict, has_plot: bool) -> str:
     """The page of the ``metrics.json`` record ``m``; ``has_plot``: a ``tradeoff.png`` lies beside it."""
     s = m["summary"]
@@ -148,6 +155,7 @@ def report_html(m: dict, has_plot: bool) -> str:
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
 trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
 {appearance_line(s)}
+{unscored_items(m)}
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
 <h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
 {'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}

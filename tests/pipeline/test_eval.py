@@ -292,3 +292,18 @@ def test_recovered_cameras_are_never_mapped_twice(tmp_path):
     assert truth_source(stages(None), pose_dir).pose_map is None  # told to score on the pose dataset
     mapped = truth_source(stages(str(synth_dir)), None)
     assert mapped.data_dir == synth_dir and mapped.pose_map.scale == 2.0  # the truth's cameras, mapped
+
+
+def test_what_could_not_be_scored_is_said():
+    from pipeline.eval import unscored
+    from pipeline.report import unscored_items
+
+    capture = unscored({"depth_abs_rel": None, "mask_iou": None, "lpips": None},
+                       {"pose": {"truth": None}}, "absent: no LPIPS weights supplied")
+    assert [u["what"] for u in capture] == ["depth error", "mask IoU", "pose error", "LPIPS"]
+    assert "confidence" in capture[2]["why"]
+    synth = unscored({"depth_abs_rel": 0.01, "mask_iou": 0.9, "lpips": 0.1}, {"pose": {"truth": {"n_correct": 40}}}, "")
+    assert synth == []
+    page = unscored_items({"not_scored": capture})
+    assert "id='not-scored'" in page and "pose error" in page
+    assert unscored_items({}) == ""  # records written before the list
