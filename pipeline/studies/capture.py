@@ -167,8 +167,7 @@ def plan_case(case: Case, variant: str, extra: tuple[str, list[str]] | None, roo
 
 def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, minutes: float = 5.0,
               preset: str = "fast", only: list[str] | None = None, log=print) -> list[dict]:
-    out = Path(out)
-    refuse_non_directory(out, "capture study")
+    out = refuse_non_directory(Path(out))
     out.mkdir(parents=True, exist_ok=True)
     with directory_lock(out, "capture study"):
         rows = []

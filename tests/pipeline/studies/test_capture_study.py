@@ -66,3 +66,13 @@ def test_row_reads_the_reports_the_stages_write(tmp_path):
     r = S.row("all", "auto", d)
     assert (r["registered"], r["views"], r["rot_err_deg"], r["focal_err_pct"], r["k1_err_pct"]) == (47, 48, 0.13, 0.57, 2.5)
     assert (r["camera_model"], r["psnr"], r["psnr_lr"], r["depth_abs_rel"], r["train_s"]) == ("RADIAL", 24.0, 25.5, 0.01, 300.0)
+
+
+def test_study_runs_every_case_and_variant_then_tables_them(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(S, "run_steps", lambda steps, log: ran.extend(s[0] for s in steps) or {})
+    rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
+    assert [(r["case"], r["variant"]) for r in rows][:2] == [("clean", "auto"), ("clean", "no-contraction")]
+    assert len(rows) == 8 + 6  # every case with auto; clean, distortion, drift one feature off each, all three
+    assert ran.count("synth") == 8 and ran.count("train") == 14
+    assert (tmp_path / "study" / "table.md").read_text().count("\n") == 14 + 2
