@@ -28,7 +28,7 @@ from pipeline.core.conventions import Pinhole, world_from_cam_opencv
 
 log = logging.getLogger(__name__)
 
-CameraModel = Literal["PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
+CameraModel = Literal["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
 MIN_PAIR_INLIERS = 15  # a verified pair counts (and is checked) with at least this many inlier matches
 
 

@@ -483,7 +483,9 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
     model = _MODEL_OF[cfg.camera_model]
     k = inp.intrinsics
     if k is None:
-        return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "PINHOLE")  # OPENCV: refined after (see choose_camera_model)
+        # one focal length (square pixels, as every phone and camera has): a free aspect ratio drifted to
+        # fx/fy 8 % apart on a 128 px capture; OPENCV and RADIAL are refined after (see choose_camera_model)
+        return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "SIMPLE_PINHOLE")
     try:
         if model is None or (model == "OPENCV" and not k.distortion.is_identity):
             return camera_spec_from_pinhole(k)
