@@ -141,6 +141,7 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "case": case, "variant": variant,
         "registered": pose.get("n_delivered", pose.get("n_registered")),
         "views": pose.get("n_views"),
+        "correct": summ.get("n_correct"),
         "rot_err_deg": _get(summ, "rotation_error_deg", "mean"),
         "focal_err_pct": intr.get("focal_error_pct"),
         "k1_err_pct": intr.get("k1_error_pct"),
@@ -190,7 +191,7 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
     return rows
 
 
-COLUMNS = ("case", "variant", "registered", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",
+COLUMNS = ("case", "variant", "registered", "correct", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",
            "psnr_lr", "psnr_affine", "depth_abs_rel", "train_s")
 
 

@@ -58,12 +58,13 @@ def test_row_reads_the_reports_the_stages_write(tmp_path):
         (d / sub).mkdir(parents=True)
     (d / "pose" / "pose_report.json").write_text(json.dumps({
         "n_views": 48, "n_registered": 48, "n_delivered": 47, "camera_model": {"chosen": "RADIAL"},
-        "truth": {"summary": {"rotation_error_deg": {"mean": 0.13}},
+        "truth": {"summary": {"rotation_error_deg": {"mean": 0.13}, "n_correct": 46},
                   "intrinsics": {"focal_error_pct": 0.57, "k1_error_pct": 2.5}}}))
     (d / "eval" / "metrics.json").write_text(json.dumps({"summary": {"psnr": 24.0, "psnr_lr": 25.5,
                                                                      "depth_abs_rel": 0.01}}))
     (d / "nerf" / "meta.json").write_text(json.dumps({"train_seconds": 300.0}))
     r = S.row("all", "auto", d)
+    assert r["correct"] == 46
     assert (r["registered"], r["views"], r["rot_err_deg"], r["focal_err_pct"], r["k1_err_pct"]) == (47, 48, 0.13, 0.57, 2.5)
     assert (r["camera_model"], r["psnr"], r["psnr_lr"], r["depth_abs_rel"], r["train_s"]) == ("RADIAL", 24.0, 25.5, 0.01, 300.0)
 
