@@ -180,10 +180,13 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
             synth_s = run_steps([("synth", data / TRUTH_DIR / "meta.json", synth_args(case, data, res, views, spp))], log)
             variants = [("auto", None), *((n, (stage, args)) for n, stage, args in case.ablations)]
             for variant, extra in variants:
-                secs = run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log)
+                try:  # a step that fails (pose refusing a capture it cannot trust) is a result, not the end
+                    secs, error = run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log), None
+                except StudyStepError as e:
+                    secs, error = {}, str(e)
+                    log(f"  {case.name}-{variant}: {e}")
                 r = row(case.name, variant, out / f"{case.name}-{variant}")
-                r["synth_s"] = synth_s.get("synth")
-                r["pose_s"] = secs.get("pose")
+                r.update(synth_s=synth_s.get("synth"), pose_s=secs.get("pose"), error=error)
                 rows.append(r)
                 write_json_atomic(out / "results.json", {"res": res, "views": views, "spp": spp, "minutes": minutes,
                                                          "preset": preset, "rows": rows})
@@ -206,7 +209,8 @@ def _fmt(v) -> str:
 def table(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(_fmt(r.get(k)) for k in COLUMNS) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+    failed = [f"- {r['case']}-{r['variant']}: {r['error']}" for r in rows if r.get("error")]
+    return "\n".join(lines + (["", "Failed steps:", *failed] if failed else [])) + "\n"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

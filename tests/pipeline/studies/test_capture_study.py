@@ -77,3 +77,17 @@ def test_study_runs_every_case_and_variant_then_tables_them(tmp_path, monkeypatc
     assert len(rows) == 8 + 6  # every case with auto; clean, distortion, drift one feature off each, all three
     assert ran.count("synth") == 8 and ran.count("train") == 14
     assert (tmp_path / "study" / "table.md").read_text().count("\n") == 14 + 2
+
+
+def test_a_failed_step_is_a_row_with_its_error_and_the_study_goes_on(tmp_path, monkeypatch):
+    def steps(plan, log):
+        if any("distortion-auto" in str(s[1]) and s[0] == "pose" for s in plan):
+            raise S.StudyStepError("step 'pose' failed (exit 2)")
+        return {}
+
+    monkeypatch.setattr(S, "run_steps", steps)
+    rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
+    assert len(rows) == 14
+    failed = [r for r in rows if r["error"]]
+    assert [(r["case"], r["variant"]) for r in failed] == [("distortion", "auto")]
+    assert "Failed steps:" in (tmp_path / "study" / "table.md").read_text()
