@@ -888,8 +888,12 @@ def delivered_views(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> tup
     n = len(inp.frames)
     if len(kept) < cfg.min_registered * n:
         names = sorted(flagged)
-        raise PoseError(f"{inp.data_dir}: only {len(kept)} of {n} views have poses the matches support "
-                        f"({len(kept) / n:.0%} < {cfg.min_registered:.0%}; {rec.confidence['decision']}); distrusted: "
+        rows = [r for r in rec.confidence["views"] if r["verdict"] == "flagged"]
+        elsewhere = sum("mapper places it" in r["reason"] for r in rows)
+        raise PoseError(f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose ({len(kept) / n:.0%} < "
+                        f"{cfg.min_registered:.0%}): {len(rows) - elsewhere} have matches that do not fit their pose "
+                        f"and {elsewhere} are placed elsewhere by the other mapper while the matches support both "
+                        f"({rec.confidence['decision']}); distrusted: "
                         f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked (distrusted='flag')")
     return kept, set()
 
