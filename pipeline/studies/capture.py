@@ -221,11 +221,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=positive_float, default=5.0, help="training minutes per run (default 5)")
     p.add_argument("--preset", default="fast", help="training preset (default fast)")
     p.add_argument("--cases", help=f"comma-separated subset of {', '.join(c.name for c in cases())}")
-    p.add_argument("--quick", action="store_true", help="128 px, 16 spp, 1 minute per run: minutes, not an hour")
+    p.add_argument("--quick", action="store_true", help="8 spp and 1 minute per run at 256 px (at 128 px COLMAP "
+                                                        "poses a third of the capture wrongly): under an hour")
 
 
 def run_args(a: argparse.Namespace) -> int:
-    res, spp, minutes = (128, 16, 1.0) if a.quick else (a.res, a.spp, a.minutes)
+    res, spp, minutes = (a.res, 8, 1.0) if a.quick else (a.res, a.spp, a.minutes)
     only = a.cases.split(",") if a.cases else None
     known = {c.name for c in cases()}
     if only and set(only) - known:
