@@ -141,7 +141,7 @@ ablation: venv
 	  $(if $(WORKERS),--workers $(WORKERS)) $(if $(DRY_RUN),--dry-run) \
 	  $(if $(ABLATION_SCENES),--scenes $(ABLATION_SCENES),$(if $(filter command line environment,$(origin SCENES)),--scenes $(subst $(space),$(comma),$(strip $(SCENES)))))
 
-# What each capture artefact costs (make capture-study QUICK=1: minutes; the full study about an hour and a half).
+# What each capture artefact costs (make capture-study QUICK=1: under an hour; the full study about two).
 capture-study: venv
 	$(BIN)/nerflab capture-study --out runs/capture-study $(if $(QUICK),--quick) $(if $(MINUTES),--minutes $(MINUTES))
 
