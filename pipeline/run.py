@@ -59,12 +59,7 @@ def plan(scene: str, preset: str, poses: str, out: Path, res: int, views: int, s
     steps = [("synth", d["data"] / "meta.json", synth)]
     if poses == "colmap":
         steps.append(("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])]))
-    train = ["train", str(d["train_data"]), "--out", str(d["run"]), "--preset", preset, "-q"]
-    if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
-        train.append("--resume")
-    steps.append(("train", d["run"] / "checkpoints" / "final.pt", train))
-    steps.append(("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]))
-    return steps
+    return steps + train_and_eval(d, d["train_data"], preset)
 
 
 def capture_plan(source: Path, kind: str, preset: str, out: Path, frames: int,
@@ -81,12 +76,16 @@ def capture_plan(source: Path, kind: str, preset: str, out: Path, frames: int,
     if truth is not None:
         pose += ["--truth", str(truth)]
     steps.append(("pose", d["pose"] / "meta.json", pose))
-    train = ["train", str(d["pose"]), "--out", str(d["run"]), "--preset", preset, "-q"]
+    return steps + train_and_eval(d, d["pose"], preset)
+
+
+def train_and_eval(d: dict[str, Path], train_data: Path, preset: str) -> list[tuple[str, Path, list[str]]]:
+    """The train step (resuming a run that has checkpoints but no final one) and the eval step."""
+    train = ["train", str(train_data), "--out", str(d["run"]), "--preset", preset, "-q"]
     if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
         train.append("--resume")
-    steps.append(("train", d["run"] / "checkpoints" / "final.pt", train))
-    steps.append(("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]))
-    return steps
+    return [("train", d["run"] / "checkpoints" / "final.pt", train),
+            ("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])])]
 
 
 def capture_truth(images: Path, truth: str | Path | None) -> Path | None:

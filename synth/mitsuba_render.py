@@ -219,7 +219,6 @@ class Renderer:
     def cast(self, world_from_cam_opengl: np.ndarray, directions_world: np.ndarray) -> GroundTruth:
         """Exact truth along given rays from the camera centre (``[h, w, 3]`` world directions, any
         length): depth, normals and the object mask (pixels whose first hit is an object mesh)."""
-        mi = _mi
         m = np.asarray(world_from_cam_opengl, np.float64)
         eye, forward = m[:3, 3], -m[:3, 2]
         h, w = directions_world.shape[:2]
