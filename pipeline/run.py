@@ -24,6 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from synth.dataset import RenderConfig
 from synth.layouts import TRUTH_DIR
 from synth.scene import get_scene
 
@@ -37,6 +38,14 @@ def scene_layout(scene: str) -> str:
         return get_scene(scene).layout
     except NerflabError:
         return ""  # synth reports the problem when it runs
+
+
+def scene_views(scene: str) -> int:
+    """How many views a scene is rendered with by default (its own count, else synth's default)."""
+    try:
+        return get_scene(scene).camera.views or RenderConfig.views
+    except NerflabError:
+        return RenderConfig.views  # synth reports the problem when it runs
 
 
 def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
@@ -139,7 +148,7 @@ def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "col
         print(f"nerflab run: POSES must be colmap or true, got {poses!r}", file=sys.stderr)
         return 2
     out = Path(out or f"runs/{scene}")
-    views = views or (48 if scene_layout(scene) == "capture" else 40)
+    views = views or scene_views(scene)
     try:
         steps = plan(scene, preset, poses, out, res, views, spp)
     except ValueError as e:

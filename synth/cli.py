@@ -28,8 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "and a second synth on it is refused")
     p.add_argument("--res", type=positive_int, default=d.res,
                    help=f"image width = height in pixels, 1 to {MAX_RES} (default {d.res})")
-    p.add_argument("--views", type=positive_int, default=d.views,
-                   help=f"number of views, all splits (default {d.views})")
+    p.add_argument("--views", type=positive_int, default=None,
+                   help=f"number of views, all splits (default: the scene's own, else {d.views}; capture: 48)")
     p.add_argument("--spp", type=positive_int, default=d.spp, help=f"path-tracer samples per pixel (default {d.spp})")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the renders, rig and splits (default 0)")
     p.add_argument("--max-depth", type=positive_int, default=d.max_depth,
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     try:
         scene = get_scene(args.scene)
-        cfg = RenderConfig(res=args.res, views=args.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
+        cfg = RenderConfig(res=args.res, views=args.views or scene.camera.views or RenderConfig.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
                            capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
                            **layout_from_args(args, scene))
         prepared = prepare(scene, cfg)

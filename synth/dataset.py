@@ -226,6 +226,7 @@ def _fingerprinted_scene(scene: SceneSpec) -> dict:
     that a dataset rendered before them keeps its fingerprint (and is not rendered again)."""
     d = scene_to_dict(scene)
     d.pop("base_dir", None)
+    d["camera"].pop("views")  # a default only: the views rendered are the render config's
     if not scene.capture.active:
         d.pop("capture")
     for key in ("layout", "jpeg_quality"):

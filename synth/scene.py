@@ -134,6 +134,8 @@ class CameraSpec:
     elevation_deg: float = 30.0  # orbit: elevation; spiral: mean elevation
     spiral_turns: float = 2.0  # spiral: turns over the sequence
     spiral_amplitude_deg: float = 20.0  # spiral: elevation swing
+    views: int | None = None  # how many views the scene is rendered with unless asked otherwise (None: the
+    # renderer's default, synth.dataset.RenderConfig.views); the resolved count is the render config's
 
 
 @dataclass(frozen=True)
@@ -355,7 +357,7 @@ def _capture() -> SceneSpec:
             lights=(_KEY_LIGHT,)),
         background=BackgroundSpec(visible=True),
         camera=CameraSpec(rig="spiral", radius=3.2, fov_deg=55.0, elevation_deg=22.0, spiral_turns=1.0,
-                          spiral_amplitude_deg=8.0, target=(0.0, 0.0, -0.2)),
+                          spiral_amplitude_deg=8.0, target=(0.0, 0.0, -0.2), views=48),
         splits=SplitSpec(rule="every_8th"),
         capture=CaptureSpec(exposure_stops=0.4, white_balance=0.04, noise_shot=2e-4, noise_read=2e-3,
                             distortion=(-0.08, 0.012, 0.0005, -0.0004), motion_blur_px=0.6, blurry_views=0.0,

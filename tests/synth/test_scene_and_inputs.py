@@ -208,3 +208,19 @@ def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
     path = tmp_path / "s.toml"
     path.write_text('name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n')
     assert scene_310.load_scene_file(path).name == "t"
+
+
+def test_a_scenes_own_view_count_is_a_default_and_not_part_of_its_fingerprint():
+    import dataclasses
+
+    import argparse
+
+    from synth.cli import add_arguments
+    from synth.dataset import _fingerprinted_scene
+    capture = get_scene("capture")
+    assert capture.camera.views == 48 and get_scene("default").camera.views is None
+    other = dataclasses.replace(capture, camera=dataclasses.replace(capture.camera, views=12))
+    assert _fingerprinted_scene(other) == _fingerprinted_scene(capture)
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert p.parse_args(["--scene", "capture", "--out", "x"]).views is None  # resolved from the scene
