@@ -8,7 +8,8 @@ from pathlib import Path
 
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
-from .stage import NoKnownIntrinsicsError, PoseConfig, report_table, run_pose
+from .config import NoKnownIntrinsicsError, PoseConfig
+from .stage import report_table, run_pose
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

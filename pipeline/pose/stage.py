@@ -71,26 +71,16 @@ kept and marked ``"pose_trusted": false`` in transforms.json (``"flag"``). The p
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.core.conventions import (
-    Pinhole,
-    checked_world_from_cam,
-    focus_point,
-    holdout_split,
-    intrinsics_from_json,
-    opengl_from_opencv,
-)
-from pipeline.core.distortion import CameraError, Distortion, check_invertible, undistort_image
-from pipeline.core.errors import NerflabError
+from pipeline.core.conventions import Pinhole
+from pipeline.core.distortion import CameraError, Distortion, check_invertible
 from pipeline.core.fsutil import (
     atomic_directory,
     directory_lock,
@@ -98,8 +88,6 @@ from pipeline.core.fsutil import (
     refuse_non_directory,
     write_json_atomic,
 )
-from pipeline.core.imageio import ImageError, read_image, write_png
-from pipeline.core.sim3 import pose_errors, ransac_sim3, rotation_to_align
 
 from . import confidence as conf
 from .colmap import (
@@ -114,304 +102,28 @@ from .colmap import (
     run_sfm,
     write_models,
 )
-from .sharpness import blurry_views, laplacian_variance
+from .config import HELP, PoseConfig, PoseError
+from .inputs import (
+    Frame,
+    PoseInput,
+    prepare_input,
+)
+from .output import (
+    Normalised,
+    normalise,
+    write_dataset,
+)
+from .truth import (
+    confidence_against_truth,
+    intrinsics_errors,
+    score_against_truth,
+    truth_camera,
+)
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-SAME_PICTURE_MAX_DIFF = 1.5 / 255  # two views are the same picture when no pixel differs by more than one 8-bit step
 
-
-class PoseError(NerflabError, RuntimeError):
-    """The pose stage cannot produce a trustworthy dataset; the message says why and what helps."""
-
-
-class NoKnownIntrinsicsError(PoseError):
-    """Known intrinsics were asked for, and the input has none."""
-
-
-HELP = ("what usually helps: more texture on the object, more views (or higher resolution), "
-        "exhaustive matching, or the other mapper (global or incremental)")
-
-
-@dataclass(frozen=True)
-class PoseConfig:
-    mapper: Literal["global", "incremental"] = "global"  # the mapper asked for (the check may fall back to the other)
-    matcher: Literal["exhaustive", "sequential"] = "exhaustive"
-    intrinsics: Literal["known", "estimate"] = "known"  # known: the fixed camera of transforms.json (its distortion too)
-    camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = "auto"  # the shared camera (module docstring)
-    distortion_gain: float = 0.15  # auto keeps distortion when it lowers the mean reprojection error by this fraction
-    opencv_gain: float = 0.03  # auto takes OPENCV over RADIAL when its error is lower by this fraction
-    undistort: Literal["images", "rays"] = "images"  # how a lens with distortion reaches the nerf stage (docstring)
-    reject_blurry: bool | None = None  # drop blurry views before matching; None: on for a bare folder of images
-    blur_min_ratio: float = 0.55  # blurry: sharpness below this fraction of the neighbours' median
-    confidence: bool = True  # the truth-free pose check (and the second mapper it needs)
-    distrusted: Literal["drop", "flag"] = "drop"  # what happens to a view the check does not trust
-    check: conf.ConfidenceConfig = field(default_factory=conf.ConfidenceConfig)  # thresholds of the check
-    seed: int = 0
-    min_registered: float = 0.9  # fail when fewer than this fraction of views register
-    max_rotation_deg: float = 2.0  # a view is correct when its rotation error is below this ...
-    max_centre_error: float = 0.05  # ... and its centre error below this fraction of the scene radius
-    aabb_percentile: float = 1.0  # sparse points outside these percentiles per axis are ignored
-    aabb_margin: float = 0.25  # the box grows by this fraction of its size per side (sides that few
     # cameras see carry few points: a tight box cut the bottom of the default blob, 19 dB on a low view)
-
-
-@dataclass
-class Frame:
-    name: str  # file name given to COLMAP
-    sfm_path: Path  # image COLMAP reads
-    image_rel: str  # path of the image in the output dataset
-    src_image: Path  # image copied into the output dataset
-    mask_src: Path | None
-    true_pose: np.ndarray | None  # OpenGL camera-to-world, when known
-    split: str
-
-
-def _check_image(path: Path) -> np.ndarray:
-    """An input image ``[h, w, c]``, decoded in full by the one reader the nerf stage uses too (so an
-    image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
-    try:
-        return read_image(path)
-    except ImageError as e:
-        raise PoseError(str(e)) from e
-
-
-def same_picture(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether two decoded views are the same picture: same shape, no pixel apart by more than
-    :data:`SAME_PICTURE_MAX_DIFF`."""
-    return a.shape == b.shape and float(np.max(np.abs(a - b), initial=0.0)) <= SAME_PICTURE_MAX_DIFF
-
-
-def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
-    """Frames, the input transforms.json (or None), and the input meta.json ({} if absent)."""
-    if not data_dir.is_dir():
-        raise PoseError(f"{data_dir}: input directory not found")
-    tj = data_dir / "transforms.json"
-    meta = json.loads((data_dir / "meta.json").read_text()) if (data_dir / "meta.json").is_file() else {}
-    if tj.is_file():
-        try:
-            t = json.loads(tj.read_text())
-        except ValueError as e:
-            raise PoseError(f"{tj}: not valid JSON: {e}") from e
-        split_of = {}
-        for s in ("train", "val", "test"):
-            for n in t.get(f"{s}_filenames", []) or []:
-                split_of[n] = s
-        frames = []
-        for k, f in enumerate(t.get("frames", [])):
-            img = data_dir / f["file_path"]
-            sfm = data_dir / f.get("white_file_path", f["file_path"])
-            where = f"{tj}: frame {k} ({f['file_path']})"
-            pose = checked_world_from_cam(f["transform_matrix"], where) if "transform_matrix" in f else None
-            mask = data_dir / f["mask_path"] if f.get("mask_path") else None
-            frames.append(Frame(sfm.name, sfm, f["file_path"], img, mask, pose, split_of.get(f["file_path"], f.get("split", "train"))))
-        sfm_dirs = {fr.sfm_path.parent for fr in frames}
-        if len(sfm_dirs) > 1:
-            raise PoseError(f"{tj}: images live in several folders {sorted(map(str, sfm_dirs))}; COLMAP needs one")
-        return frames, t, meta
-    folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
-    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths)))  # nothing names splits
-              for i, p in enumerate(paths)]
-    return frames, None, meta
-
-
-def truth_apart(truth_dir: Path, frames: list[Frame]) -> tuple[dict, dict]:
-    """The truth kept apart from the images (``truth_dir/transforms.json``, as synth's capture layout
-    writes it in ``truth/``): each frame whose file stem matches a truth frame gets its true pose,
-    for scoring only (views it lacks leave the run unscored). Returns the truth's transforms.json
-    and meta.json ({} when absent).
-
-    Raises:
-        PoseError: no transforms.json in ``truth_dir``, or one that is not valid JSON.
-    """
-    tj = truth_dir / "transforms.json"
-    if not tj.is_file():
-        raise PoseError(f"{truth_dir}: no transforms.json with the true cameras (the truth to score against)")
-    try:
-        t = json.loads(tj.read_text())
-        meta = json.loads((tj.parent / "meta.json").read_text()) if (tj.parent / "meta.json").is_file() else {}
-    except ValueError as e:
-        raise PoseError(f"{tj}: not valid JSON: {e}") from e
-    poses = {Path(f["file_path"]).stem: checked_world_from_cam(f["transform_matrix"], f"{tj}: frame {k} ({f['file_path']})")
-             for k, f in enumerate(t.get("frames", [])) if "transform_matrix" in f}
-    for fr in frames:
-        fr.true_pose = poses.get(Path(fr.name).stem)
-    return t, meta
-
-
-def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
-    """``(applied_transform [3, 4], applied_scale)``: mean up -> +Z about the focus point; unit radius."""
-    up = world_from_cam_gl[:, :3, 1].mean(0)
-    r = rotation_to_align(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
-    c = focus_point(world_from_cam_gl)
-    transform = np.concatenate([r, (-r @ c)[:, None]], 1)
-    centres = world_from_cam_gl[:, :3, 3] @ r.T + transform[:, 3]
-    scale = 1.0 / max(float(np.linalg.norm(centres, axis=1).max()), 1e-12)
-    return transform, scale
-
-
-def apply_normalisation(world_from_cam_gl: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
-    m = np.array(world_from_cam_gl, copy=True)
-    m[:, :3, :3] = transform[:, :3] @ m[:, :3, :3]
-    m[:, :3, 3] = scale * (m[:, :3, 3] @ transform[:, :3].T + transform[:, 3])
-    return m
-
-
-def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int = 10) -> np.ndarray:
-    """``[m, 3]`` the sparse points (output frame: the cameras' focus at the origin) no farther from
-    the origin than the cameras' median distance: the region the cameras surround. An object in
-    empty space keeps all its points; a capture of an object on a ground under a sky drops the ground
-    and the sky far away (SIFT finds them too), which would otherwise stretch the box to hundreds of
-    times the cameras' spread. All points when fewer than ``min_points`` are that near."""
-    radius = float(np.median(np.linalg.norm(poses[:, :3, 3], axis=1)))
-    near = np.linalg.norm(points, axis=1) <= radius
-    return points[near] if near.sum() >= min_points else points
-
-
-def robust_aabb(points: np.ndarray, percentile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    lo = np.percentile(points, percentile, axis=0)
-    hi = np.percentile(points, 100 - percentile, axis=0)
-    pad = margin * (hi - lo)
-    return lo - pad, hi + pad
-
-
-def score(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], all_names: list[str], scene_radius: float,
-          cfg: PoseConfig, seed: int = 0) -> dict:
-    """Align estimated to true camera centres with a robust Sim(3) and score every view."""
-    names = [n for n in all_names if n in est]
-    src = np.stack([est[n][:3, 3] for n in names])
-    dst = np.stack([truth[n][:3, 3] for n in names])
-    if len(names) < 3:
-        return {"aligned": False, "reason": f"only {len(names)} registered views; need 3 to align"}
-    sim, inliers = ransac_sim3(src, dst, threshold=2 * cfg.max_centre_error * scene_radius, seed=seed)
-    aligned = sim.apply_pose(np.stack([est[n] for n in names]))
-    rot, dist = pose_errors(aligned, np.stack([truth[n] for n in names]))
-    rel = dist / scene_radius
-    views = []
-    for i, n in enumerate(names):
-        views.append({"name": n, "registered": True, "rotation_error_deg": float(rot[i]), "centre_error": float(rel[i]),
-                      "correct": bool(rot[i] < cfg.max_rotation_deg and rel[i] < cfg.max_centre_error),
-                      "alignment_inlier": bool(inliers[i])})
-    for n in all_names:
-        if n not in est:
-            views.append({"name": n, "registered": False, "correct": False})
-    n_all = len(all_names)
-    correct = sum(v["correct"] for v in views)
-    return {
-        "aligned": True,
-        "scene_radius": scene_radius,
-        "sim3_true_from_recon": sim.to_dict(),
-        "sim3_recon_from_true": sim.inverse().to_dict(),
-        "thresholds": {"rotation_deg": cfg.max_rotation_deg, "centre_error_fraction": cfg.max_centre_error},
-        "views": views,
-        "summary": {
-            "n_views": n_all, "n_registered": len(names), "registration_rate": len(names) / n_all,
-            "n_correct": correct, "correct_rate": correct / n_all,
-            "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot)), "max": float(rot.max())},
-            "centre_error": {"mean": float(rel.mean()), "median": float(np.median(rel)), "max": float(rel.max())},
-        },
-    }
-
-
-@dataclass(frozen=True)
-class PoseInput:
-    """The input directory as read and checked before SfM starts (nothing is written yet)."""
-
-    data_dir: Path  # the input directory
-    frames: list[Frame]  # every view, in input order
-    transforms: dict | None  # the input transforms.json (None: a plain folder of images)
-    meta: dict  # the input meta.json ({} if absent)
-    intrinsics: Pinhole | None  # known intrinsics (and distortion) to keep fixed, or None to estimate them
-    blur: list[dict] = field(default_factory=list)  # every input view's sharpness and verdict ([] when not checked)
-    rejected: list[dict] = field(default_factory=list)  # views not given to COLMAP: {"name", "reason"}
-    truth: dict | None = None  # the truth's transforms.json kept apart (a bare folder's truth/), for scoring only
-    truth_meta: dict = field(default_factory=dict)  # its meta.json
-    truth_dir: Path | None = None  # where that truth lives (meta.json "truth": the eval stage scores against it)
-
-    @property
-    def names(self) -> list[str]:
-        """The file names given to COLMAP, in input order."""
-        return [fr.name for fr in self.frames]
-
-    @property
-    def sfm_dir(self) -> Path:
-        """The one folder COLMAP reads the images from."""
-        return self.frames[0].sfm_path.parent
-
-
-class Normalised(NamedTuple):
-    """The main component in the output frame (see the module docstring)."""
-
-    poses: np.ndarray  # [n_registered, 4, 4] OpenGL world_from_cam of the registered views, input order
-    transform: np.ndarray  # [3, 4] applied_transform
-    scale: float  # applied_scale
-    aabb_lo: np.ndarray  # [3] lower corner of the robust box around the sparse points
-    aabb_hi: np.ndarray  # [3] upper corner
-
-
-def check_view_count(data_dir: Path, frames: list[Frame]) -> None:
-    """Refuse inputs SfM cannot pose: no images, or a single one."""
-    if not frames:
-        raise PoseError(f"{data_dir}: no images (PNG or JPG) found")
-    if len(frames) < 2:
-        raise PoseError(f"{data_dir}: a single image cannot be posed; SfM needs at least 2 views "
-                        "(in practice 20 or more around an object)")
-
-
-def known_intrinsics(data_dir: Path, transforms: dict | None, sizes: dict[str, tuple[int, int]]) -> Pinhole:
-    """The PINHOLE camera of transforms.json for images of one size ``sizes`` (name -> (w, h))."""
-    if transforms is None or "fl_x" not in transforms and "camera_angle_x" not in transforms:
-        raise NoKnownIntrinsicsError(f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy "
-                                     "or camera_angle_x; estimate them instead")
-    distinct = set(sizes.values())
-    if len(distinct) > 1:
-        raise PoseError(f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size")
-    w, h = next(iter(distinct))
-    t = transforms
-    if (int(t.get("w", w)), int(t.get("h", h))) != (w, h):  # refused, not resized: the images may be crops
-        raise PoseError(f"{data_dir}: transforms.json says {t.get('w')}x{t.get('h')} but the images are {w}x{h}")
-    return intrinsics_from_json(t, None, w, h, str(data_dir / "transforms.json"))
-
-
-def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None) -> PoseInput:
-    """Discover the views of ``data_dir`` and check everything SfM needs before it runs; with
-    ``truth_dir``, the true cameras kept apart (:func:`truth_apart`)."""
-    frames, transforms, meta = discover(data_dir)
-    check_view_count(data_dir, frames)
-    truth, truth_meta = truth_apart(Path(truth_dir), frames) if truth_dir is not None else (None, {})
-    sizes, first, n_same = {}, None, 0  # n_same: views that are the same picture as the first
-    check_blur = cfg.reject_blurry if cfg.reject_blurry is not None else transforms is None
-    sharpness = []
-    for fr in frames:
-        img = _check_image(fr.sfm_path)
-        sizes[fr.name] = (img.shape[1], img.shape[0])
-        if check_blur:
-            sharpness.append(laplacian_variance(img))
-        if first is None:
-            first = img  # only the first is kept: every other is compared with it and dropped
-        else:
-            n_same += same_picture(first, img)
-    intr = known_intrinsics(data_dir, transforms, sizes) if cfg.intrinsics == "known" else None
-    names = [fr.name for fr in frames]
-    if len(set(names)) != len(names):
-        raise PoseError(f"{data_dir}: image file names are not unique")
-    if n_same == len(frames) - 1:
-        raise PoseError(f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
-                        f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
-                        "no baseline to triangulate from; capture the object from different positions")
-    blur = blurry_views(names, sharpness, cfg.blur_min_ratio) if check_blur else []
-    rejected = [{"name": b["name"], "reason": b["reason"]} for b in blur if not b["kept"]]
-    if rejected:
-        out = {r["name"] for r in rejected}
-        log.info("%s: %d blurry views not given to COLMAP: %s", data_dir, len(out), sorted(out))
-        frames = [fr for fr in frames if fr.name not in out]
-        if len(frames) < 2:
-            raise PoseError(f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
-                            "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)")
-    return PoseInput(data_dir, frames, transforms, meta, intr, blur, rejected, truth, truth_meta,
-                     Path(truth_dir) if truth_dir is not None else None)
 
 
 def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
@@ -445,20 +157,6 @@ def unregistered_names(main: Component, names: list[str]) -> list[str]:
 
 def registration_rate(main: Component, names: list[str]) -> float:
     return len(main.poses) / len(names)
-
-
-def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_dir: Path) -> Normalised:
-    """Poses and the sparse points' box in the output frame (mean up on +Z, unit camera radius)."""
-    gl = np.stack([opengl_from_opencv(main.poses[fr.name]) for fr in registered])
-    transform, scale = normalisation(gl)
-    poses_out = apply_normalisation(gl, transform, scale)
-    pts = main.points[(main.track_lengths >= 2)] if len(main.points) else main.points
-    pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
-    if len(pts_out) < 10:
-        raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
-    lo, hi = robust_aabb(points_near_cameras(pts_out, poses_out), cfg.aabb_percentile, cfg.aabb_margin)
-    return Normalised(poses_out, transform, scale, lo, hi)
-
 
 
 def pinhole_from_colmap_camera(camera: dict) -> Pinhole:
@@ -653,78 +351,6 @@ def confidence_record(cfg: PoseConfig, kept: str, alt: str, why: str, assessed: 
             "distrusted": cfg.distrusted, "views": rows}
 
 
-def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
-    """``{"train": [file_path, ...], "val": [...], "test": [...]}`` of the output frames."""
-    return {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
-
-
-def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
-    """``src`` resampled into ``cam``'s undistorted pinhole, written to ``dst`` (PNG)."""
-    img = _check_image(src)
-    out = undistort_image(img, cam, cam.distortion)
-    if img.ndim == 3 and img.shape[2] == 3 and np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]):
-        out = out[..., 0]  # a grey mask stays grey
-    write_png(dst, np.clip(out, 0.0, 1.0))
-
-
-def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinhole | None = None,
-               untrusted: set[str] = frozenset()) -> list[dict]:
-    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With ``cam``
-    (a camera with distortion, ``undistort="images"``), each image and mask is undistorted into PNG."""
-    out_frames = []
-    for fr, pose in zip(registered, poses):
-        rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
-        dst = tmp / rel
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if cam is None:
-            shutil.copy2(fr.src_image, dst)
-        else:
-            _undistorted_copy(fr.src_image, dst, cam)
-        entry = {"file_path": rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name, "split": fr.split}
-        if fr.name in untrusted:
-            entry["pose_trusted"] = False
-        if fr.mask_src is not None and fr.mask_src.is_file():
-            mrel = f"masks/{fr.mask_src.name}" if cam is None else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
-            (tmp / "masks").mkdir(exist_ok=True)
-            if cam is None:
-                shutil.copy2(fr.mask_src, tmp / mrel)
-            else:
-                _undistorted_copy(fr.mask_src, tmp / mrel, cam)
-            entry["mask_path"] = mrel
-        out_frames.append(entry)
-    return out_frames
-
-
-def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict],
-                      undistort: str = "images") -> dict:
-    """The output transforms.json (the layout is documented in the module docstring)."""
-    png = inp.frames[0].src_image.suffix == ".png"
-    lens = {}
-    if not cam.distortion.is_identity:
-        lens = ({"camera_model": "OPENCV", **cam.distortion.as_json()} if undistort == "rays" else
-                {"undistorted_from": {"camera_model": "OPENCV", **cam.distortion.as_json()}})
-    return {
-        "camera_model": "PINHOLE", "fl_x": cam.fl_x, "fl_y": cam.fl_y, "cx": cam.cx, "cy": cam.cy,
-        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x, **lens,
-        "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
-        "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
-        "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
-        "background": (inp.transforms or {}).get("background", "transparent" if png else "visible"),
-        "frames": out_frames,
-        **{f"{s}_filenames": v for s, v in split_lists(out_frames).items()},
-    }
-
-
-def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole,
-                  undistort: str = "images", untrusted: set[str] = frozenset()) -> None:
-    """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
-    resample = cam if (undistort == "images" and not cam.distortion.is_identity) else None
-    out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
-    if not split_lists(out_frames)["train"]:
-        raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
-    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames, undistort))
-
-
 def sfm_report(inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]) -> dict:
     """pose_report.json without the scores against the truth: what SfM found and how long it took."""
     names = inp.names
@@ -737,98 +363,6 @@ def sfm_report(inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Compone
             "n_verified_pairs": result.n_verified_pairs,
             "keypoints_per_image_median": float(np.median(keypoints)) if keypoints else None,
             "camera": main.camera, "timings": dict(result.timings)}
-
-
-def truth_scene_radius(truth_poses: np.ndarray, meta: dict) -> tuple[float, str]:
-    """The scene radius errors are measured in, and where it came from."""
-    if meta.get("scene_radius"):
-        return float(meta["scene_radius"]), "synth meta.json scene_radius"
-    radius = np.median(np.linalg.norm(truth_poses[:, :3, 3] - focus_point(truth_poses), axis=1))
-    return float(radius), "median camera distance to the focus point"
-
-
-
-def truth_camera(inp: PoseInput) -> Pinhole | None:
-    """The true camera of a dataset whose transforms.json carries one (fl_x.. or camera_angle_x, and
-    k1..p2 for a distorted one), at the size of its images; None otherwise."""
-    t = inp.transforms or inp.truth
-    if not t or ("fl_x" not in t and "camera_angle_x" not in t) or "w" not in t or "h" not in t:
-        return None
-    try:
-        return intrinsics_from_json(t, None, int(t["w"]), int(t["h"]), "the truth's transforms.json")
-    except CameraError:
-        return None
-
-
-def intrinsics_errors(est: Pinhole, true: Pinhole) -> dict:
-    """Focal errors in % of the true focal, principal point error in pixels, and the distortion's k1
-    error (relative to the true k1 where it is not 0) of ``est`` against ``true``."""
-    k1e, k1t = est.distortion.k1, true.distortion.k1
-    fx, fy = 100.0 * (est.fl_x / true.fl_x - 1.0), 100.0 * (est.fl_y / true.fl_y - 1.0)
-    rel = abs(k1e - k1t) / abs(k1t) if k1t else None
-    return {"focal_error_pct": (fx + fy) / 2, "focal_error_pct_xy": {"x": fx, "y": fy},
-            "principal_point_error_px": float(np.hypot(est.cx - true.cx, est.cy - true.cy)),
-            "k1_error_pct": None if rel is None else 100.0 * rel,
-            "k1": {"estimated": k1e, "true": k1t, "abs_error": abs(k1e - k1t), "rel_error": rel},
-            "distortion": {"estimated": est.distortion.as_json(), "true": true.distortion.as_json()}}
-
-
-def _truth_of(inp: PoseInput) -> dict[str, np.ndarray] | None:
-    truth = {fr.name: fr.true_pose for fr in inp.frames if fr.true_pose is not None}
-    return truth if len(truth) == len(inp.frames) else None
-
-
-def score_against_truth(inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig) -> dict | None:
-    """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when every
-    view has a true pose; None otherwise."""
-    truth = _truth_of(inp)
-    if truth is None:
-        return None
-    radius, source = truth_scene_radius(np.stack(list(truth.values())), inp.meta or inp.truth_meta)
-    est = {fr.name: p for fr, p in zip(registered, poses)}
-    scored = score(est, truth, inp.names, radius, cfg, cfg.seed)
-    scored["scene_radius_source"] = source
-    return scored
-
-
-def confidence_against_truth(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> dict | None:
-    """How the truth-free check did: every mapper's registered views scored against the truth, with the
-    check's verdict beside each view (the kept mapper: the final verdicts; the other: its epipolar
-    trust), and the fraction of wrong views it caught and of right views it flagged."""
-    truth = _truth_of(inp)
-    if truth is None or rec.confidence is None:
-        return None
-    radius, _ = truth_scene_radius(np.stack(list(truth.values())), inp.meta or inp.truth_meta)
-    verdict = {v["name"]: v["verdict"] for v in rec.confidence["views"]}
-    out = {}
-    for m, comp in rec.mains.items():
-        est = {n: opengl_from_opencv(p) for n, p in comp.poses.items()}
-        s = score(est, truth, inp.names, radius, cfg, cfg.seed)
-        if not s.get("aligned"):
-            out[m] = {"aligned": False}
-            continue
-        reg = [v for v in s["views"] if v["registered"]]
-        entry = {"n_registered": len(reg), "n_correct": sum(v["correct"] for v in reg),
-                 "rotation_error_deg": s["summary"]["rotation_error_deg"]}
-        if m == rec.mapper:
-            verdict_m = verdict
-        else:  # the other mapper's views as the check judged them (epipolar agreement alone)
-            untrusted = set(rec.confidence["mappers"].get(m, {}).get("untrusted", []))
-            verdict_m = {v["name"]: "flagged" if v["name"] in untrusted else "trusted" for v in reg}
-        wrong = [v["name"] for v in reg if not v["correct"]]
-        right = [v["name"] for v in reg if v["correct"]]
-        caught = [n for n in wrong if verdict_m.get(n) == "flagged"]
-        lost = [n for n in right if verdict_m.get(n) == "flagged"]
-        entry.update({"n_wrong": len(wrong), "n_wrong_flagged": len(caught), "n_right": len(right),
-                      "n_right_flagged": len(lost), "caught_fraction": len(caught) / len(wrong) if wrong else None,
-                      "right_flagged_fraction": len(lost) / len(right) if right else None,
-                      "wrong_not_flagged": [n for n in wrong if n not in caught], "right_flagged": lost,
-                      "views": [{"name": v["name"], "rotation_error_deg": v["rotation_error_deg"],
-                                 "centre_error": v["centre_error"], "correct": v["correct"],
-                                 "verdict": verdict_m.get(v["name"])} for v in reg]})
-        out[m] = entry
-    return {"kept_mapper": rec.mapper, "thresholds": {"rotation_deg": cfg.max_rotation_deg,
-                                                     "centre_error_fraction": cfg.max_centre_error}, "mappers": out}
 
 
 def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult, norm: Normalised) -> dict:

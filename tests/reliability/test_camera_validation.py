@@ -15,7 +15,8 @@ from nerf.config import DataConfig
 from nerf.data import load_dataset
 from pipeline.core import conventions as cv
 from pipeline.core.conventions import CameraError, checked_world_from_cam, look_at_opengl, rotation_error
-from pipeline.pose.stage import PoseError, _check_image, discover
+from pipeline.pose import PoseError
+from pipeline.pose.inputs import checked_image, discover
 
 N_FRAMES, BAD = 4, 3  # the dataset's frames; the one a case spoils
 W, H = 8, 6
@@ -182,8 +183,8 @@ def test_pose_stage_checks_images_with_the_one_reader(tmp_path):
     im = Image.new("P", (W, H))
     im.putpalette([255, 0, 0])
     im.save(tmp_path / "p.png")
-    img = _check_image(tmp_path / "p.png")
+    img = checked_image(tmp_path / "p.png")
     assert img.shape[:2] == (H, W) and np.allclose(img[0, 0, :3], [1.0, 0.0, 0.0])  # the palette's red
     (tmp_path / "bad.png").write_bytes(b"nope")
     with pytest.raises(PoseError, match=r"bad\.png: unreadable image"):
-        _check_image(tmp_path / "bad.png")
+        checked_image(tmp_path / "bad.png")

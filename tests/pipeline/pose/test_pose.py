@@ -17,7 +17,8 @@ from pipeline.core.errors import NerflabError
 from pipeline.core.sim3 import Sim3
 from pipeline.pose import PoseConfig, PoseError, apply_normalisation, normalisation, run_pose
 from pipeline.pose.colmap import Component, SfmResult
-from pipeline.pose.stage import Frame, PoseInput, discover, main_component, pinhole_from_colmap_camera
+from pipeline.pose.inputs import Frame, PoseInput, discover
+from pipeline.pose.stage import main_component, pinhole_from_colmap_camera
 from synth.dataset import RenderConfig, synthesize
 from tests.helpers import random_rotation
 
@@ -192,7 +193,7 @@ def test_bare_image_folder_takes_every_eighth_view_as_test(tmp_path):
 
 def test_box_holds_the_points_the_cameras_surround_not_the_far_ground():
     from pipeline.core.conventions import look_at_opengl
-    from pipeline.pose.stage import points_near_cameras, robust_aabb
+    from pipeline.pose.output import points_near_cameras, robust_aabb
 
     rng = np.random.default_rng(0)
     poses = np.stack([look_at_opengl((np.cos(a), np.sin(a), 0.3), (0, 0, 0)) for a in np.linspace(0, 6.2, 24)])

@@ -16,7 +16,8 @@ from pipeline.core.distortion import Distortion
 from pipeline.pose import PoseConfig, PoseError, run_pose
 from pipeline.pose import cli as pose_cli
 from pipeline.pose.colmap import camera_spec_from_pinhole
-from pipeline.pose.stage import pinhole_from_colmap_camera, prepare_input
+from pipeline.pose.inputs import prepare_input
+from pipeline.pose.stage import pinhole_from_colmap_camera
 from synth.dataset import RenderConfig, synthesize
 from tests.pipeline.pose.lens import distorted_copy
 

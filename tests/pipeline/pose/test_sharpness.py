@@ -9,8 +9,8 @@ import pytest
 
 from pipeline.core import imageio
 from pipeline.pose import PoseConfig, PoseError
+from pipeline.pose.inputs import prepare_input
 from pipeline.pose.sharpness import blurry_views, laplacian_variance, neighbour_ratios
-from pipeline.pose.stage import prepare_input
 
 
 def box_blur(img: np.ndarray, n: int) -> np.ndarray:

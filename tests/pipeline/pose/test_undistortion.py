@@ -17,7 +17,8 @@ from nerf.data import load_dataset
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, pixel_rays_opengl, project_opengl
 from pipeline.core.distortion import Distortion, normalised_from_pixels, pixel_centres, undistort
-from pipeline.pose.stage import Frame, Normalised, PoseInput, write_dataset
+from pipeline.pose.inputs import Frame, PoseInput
+from pipeline.pose.output import Normalised, write_dataset
 
 LENS = Distortion(k1=-0.3, k2=0.04, p1=0.002, p2=-0.0015)
 CAM = Pinhole(70.0, 72.0, 40.5, 38.0, 80, 76, LENS)

@@ -1,0 +1,156 @@
+"""What the pose stage writes: the normalised frame, the scene box from the sparse points, the dataset the
+nerf stage reads (images undistorted or the lens kept for the rays; see :mod:`pipeline.pose.stage`)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from pipeline.core.conventions import (
+    Pinhole,
+    focus_point,
+    opengl_from_opencv,
+)
+from pipeline.core.distortion import undistort_image
+from pipeline.core.fsutil import write_json_atomic
+from pipeline.core.imageio import write_png
+from pipeline.core.sim3 import rotation_to_align
+
+from .colmap import Component
+from .config import HELP, PoseConfig, PoseError
+from .inputs import Frame, PoseInput, checked_image
+
+
+def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(applied_transform [3, 4], applied_scale)``: mean up -> +Z about the focus point; unit radius."""
+    up = world_from_cam_gl[:, :3, 1].mean(0)
+    r = rotation_to_align(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
+    c = focus_point(world_from_cam_gl)
+    transform = np.concatenate([r, (-r @ c)[:, None]], 1)
+    centres = world_from_cam_gl[:, :3, 3] @ r.T + transform[:, 3]
+    scale = 1.0 / max(float(np.linalg.norm(centres, axis=1).max()), 1e-12)
+    return transform, scale
+
+
+def apply_normalisation(world_from_cam_gl: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
+    m = np.array(world_from_cam_gl, copy=True)
+    m[:, :3, :3] = transform[:, :3] @ m[:, :3, :3]
+    m[:, :3, 3] = scale * (m[:, :3, 3] @ transform[:, :3].T + transform[:, 3])
+    return m
+
+
+def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int = 10) -> np.ndarray:
+    """``[m, 3]`` the sparse points (output frame: the cameras' focus at the origin) no farther from
+    the origin than the cameras' median distance: the region the cameras surround. An object in
+    empty space keeps all its points; a capture of an object on a ground under a sky drops the ground
+    and the sky far away (SIFT finds them too), which would otherwise stretch the box to hundreds of
+    times the cameras' spread. All points when fewer than ``min_points`` are that near."""
+    radius = float(np.median(np.linalg.norm(poses[:, :3, 3], axis=1)))
+    near = np.linalg.norm(points, axis=1) <= radius
+    return points[near] if near.sum() >= min_points else points
+
+
+def robust_aabb(points: np.ndarray, percentile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.percentile(points, percentile, axis=0)
+    hi = np.percentile(points, 100 - percentile, axis=0)
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad
+
+
+class Normalised(NamedTuple):
+    """The main component in the output frame (see the module docstring)."""
+
+    poses: np.ndarray  # [n_registered, 4, 4] OpenGL world_from_cam of the registered views, input order
+    transform: np.ndarray  # [3, 4] applied_transform
+    scale: float  # applied_scale
+    aabb_lo: np.ndarray  # [3] lower corner of the robust box around the sparse points
+    aabb_hi: np.ndarray  # [3] upper corner
+
+
+def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_dir: Path) -> Normalised:
+    """Poses and the sparse points' box in the output frame (mean up on +Z, unit camera radius)."""
+    gl = np.stack([opengl_from_opencv(main.poses[fr.name]) for fr in registered])
+    transform, scale = normalisation(gl)
+    poses_out = apply_normalisation(gl, transform, scale)
+    pts = main.points[(main.track_lengths >= 2)] if len(main.points) else main.points
+    pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
+    if len(pts_out) < 10:
+        raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
+    lo, hi = robust_aabb(points_near_cameras(pts_out, poses_out), cfg.aabb_percentile, cfg.aabb_margin)
+    return Normalised(poses_out, transform, scale, lo, hi)
+
+
+def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
+    """``{"train": [file_path, ...], "val": [...], "test": [...]}`` of the output frames."""
+    return {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
+
+
+def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
+    """``src`` resampled into ``cam``'s undistorted pinhole, written to ``dst`` (PNG)."""
+    img = checked_image(src)
+    out = undistort_image(img, cam, cam.distortion)
+    if img.ndim == 3 and img.shape[2] == 3 and np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]):
+        out = out[..., 0]  # a grey mask stays grey
+    write_png(dst, np.clip(out, 0.0, 1.0))
+
+
+def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinhole | None = None,
+               untrusted: set[str] = frozenset()) -> list[dict]:
+    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With ``cam``
+    (a camera with distortion, ``undistort="images"``), each image and mask is undistorted into PNG."""
+    out_frames = []
+    for fr, pose in zip(registered, poses):
+        rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
+        dst = tmp / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if cam is None:
+            shutil.copy2(fr.src_image, dst)
+        else:
+            _undistorted_copy(fr.src_image, dst, cam)
+        entry = {"file_path": rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name, "split": fr.split}
+        if fr.name in untrusted:
+            entry["pose_trusted"] = False
+        if fr.mask_src is not None and fr.mask_src.is_file():
+            mrel = f"masks/{fr.mask_src.name}" if cam is None else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
+            (tmp / "masks").mkdir(exist_ok=True)
+            if cam is None:
+                shutil.copy2(fr.mask_src, tmp / mrel)
+            else:
+                _undistorted_copy(fr.mask_src, tmp / mrel, cam)
+            entry["mask_path"] = mrel
+        out_frames.append(entry)
+    return out_frames
+
+
+def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict],
+                      undistort: str = "images") -> dict:
+    """The output transforms.json (the layout is documented in the module docstring)."""
+    png = inp.frames[0].src_image.suffix == ".png"
+    lens = {}
+    if not cam.distortion.is_identity:
+        lens = ({"camera_model": "OPENCV", **cam.distortion.as_json()} if undistort == "rays" else
+                {"undistorted_from": {"camera_model": "OPENCV", **cam.distortion.as_json()}})
+    return {
+        "camera_model": "PINHOLE", "fl_x": cam.fl_x, "fl_y": cam.fl_y, "cx": cam.cx, "cy": cam.cy,
+        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x, **lens,
+        "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
+        "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
+        "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
+        "background": (inp.transforms or {}).get("background", "transparent" if png else "visible"),
+        "frames": out_frames,
+        **{f"{s}_filenames": v for s, v in split_lists(out_frames).items()},
+    }
+
+
+def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole,
+                  undistort: str = "images", untrusted: set[str] = frozenset()) -> None:
+    """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
+    resample = cam if (undistort == "images" and not cam.distortion.is_identity) else None
+    out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
+    if not split_lists(out_frames)["train"]:
+        raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
+    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames, undistort))
+
