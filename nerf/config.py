@@ -102,6 +102,13 @@ class SamplingConfig:
     # background is real; auto decides from the data (nerf.adaptive.contraction); a run's config.json holds on/off
     contraction_steps: int = 16  # hash-grid model, contracted: at most this many steps from the box to infinity
     # along a ray (and as many from a camera outside the box to it), uniform in disparity (nerf.contraction)
+    distortion_weight: float = 0.0  # hash-grid model: weight of mip-NeRF 360's distortion loss (Eq. 15, in the
+    # stepping coordinate), which gathers each ray's weights into one compact interval: fog and floaters cost
+    # loss (nerf.volume.distortion_loss_packed); 0: off
+    sparsity_weight: float = 0.0  # hash-grid model: weight of the mean opacity of one marching step at random
+    # points of the grid's space (as many as rays), a pull towards empty space that every point feels, also
+    # those no ray's loss reaches (behind surfaces, inside objects), so the occupancy grid can cull them
+    # (nerf.fast.FastModel.sparsity); 0: off
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,9 @@ class DataConfig:
     n_train_images: int | None = None  # use only the first K training images (ablation rows 5-6)
     background: Literal["auto", "white", "black", "learned"] = "auto"  # auto: white for RGBA images, else
     # black; learned: a direction -> colour model behind the volume (visible environments, fast model)
+    background_model: Literal["sh", "texture"] = "sh"  # the learned background's form (fast model): sh, an MLP of
+    # the direction's spherical harmonics (a smooth sky); texture, a lat-long texture pyramid of the direction (a
+    # detailed environment at infinity, nerf.background)
     box_padding: float = 0.05  # the scene box (aabb, visual hull, SfM box or frustum) grows by this fraction per side
     appearance: Literal["auto", "on", "off"] = "off"  # on: a per-training-image affine colour transform (3x3 +
     # bias, from identity, regularised towards it) applied to the rendered colour in training, identity for novel
@@ -128,6 +138,9 @@ class TrainConfig:
     lr_schedule: Literal["steps", "time"] = "steps"  # time: decay over the ``minutes`` budget instead of
     # ``lr_decay_steps`` (a wall-clock-budgeted run ends at lr_final; not bit-for-bit reproducible)
     adam_eps: float = 1e-7  # Adam's epsilon
+    loss_space: Literal["linear", "srgb"] = "linear"  # where the photometric squared error is taken: linear RGB,
+    # or sRGB, the encoding the images are stored and scored in (dark and saturated regions count as the
+    # eval's PSNR counts them; nerf.colour)
     adam_beta2: float = 0.999  # Adam's second-moment decay (beta1 is 0.9)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)

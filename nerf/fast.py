@@ -29,6 +29,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from .background import EnvironmentTexture
 from .config import HashGridFieldConfig, SamplingConfig
 from .contraction import Spacing, grid_coords, ray_spacing
 from .encodings import HashGrid, sh_band_window, sh_encode
@@ -46,8 +47,10 @@ from .volume import (
     SIGMA_MAX,
     Composite,
     accumulate_along_rays,
+    alpha_from_optical_depth,
     composite_from_sums,
     composite_packed,
+    distortion_loss_packed,
     weights_from_density_packed,
 )
 
@@ -187,6 +190,8 @@ class Packed(NamedTuple):
     ray_ids: Tensor  # [m] long, non-decreasing
     t: Tensor  # [m] sample positions (normalised units)
     dt: Tensor  # [m] interval lengths (normalised units; a contracted model's: of its stepping coordinate u)
+    s: Tensor | None = None  # [m] positions in the stepping coordinate (t, or a contracted model's u): the
+    # coordinate the intervals dt are measured in (the distortion loss's, nerf.volume.distortion_loss_packed)
 
 
 def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
@@ -218,12 +223,12 @@ def _packed(ray_ids: Tensor, t: Tensor, near: Tensor, far: Tensor, step: float, 
         # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
         lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
         hi = torch.minimum(t + 0.5 * step, far[ray_ids, 0])
-        return Packed(ray_ids, t, (hi - lo).clamp_min(0.0))
+        return Packed(ray_ids, t, (hi - lo).clamp_min(0.0), t)
     # Interval of each sample in the stepping coordinate: [u - step/2, u + step/2] clipped to the ray's range
     # (a contracted model's densities are per unit of u: nerf.contraction).
     lo = torch.maximum(uu - 0.5 * step, spacing.u_lo[ray_ids, 0])
     hi = torch.minimum(uu + 0.5 * step, spacing.u_hi[ray_ids, 0])
-    return Packed(ray_ids, t, (hi - lo).clamp_min(0.0))
+    return Packed(ray_ids, t, (hi - lo).clamp_min(0.0), uu)
 
 
 def _n_steps(near: Tensor, far: Tensor, step: float, spacing: Spacing | None) -> int:
@@ -342,7 +347,7 @@ class FastModel(nn.Module):
 
     def __init__(self, field_cfg: HashGridFieldConfig, sampling: SamplingConfig, box: SceneBox,
                  background: tuple[float, float, float] | None, learned_background: bool = False,
-                 contracted: bool = False):
+                 contracted: bool = False, background_model: str = "sh"):
         super().__init__()
         self.field = FastField(field_cfg)
         self.contracted = contracted  # the field and the grid live in contracted space (nerf.contraction)
@@ -352,7 +357,8 @@ class FastModel(nn.Module):
         self.grid = OccupancyGrid(sampling.occupancy_resolution, self.step, sampling.alpha_threshold,
                                   sampling.occupancy_decay)
         register_background(self, background)
-        self.bg_model = BackgroundModel() if learned_background else None
+        self.bg_model = None if not learned_background else (
+            EnvironmentTexture() if background_model == "texture" else BackgroundModel())
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
 
     def before_step(self, step: int, generator: torch.Generator | None) -> None:
@@ -399,4 +405,16 @@ class FastModel(nn.Module):
         out = field(x, d[p.ray_ids])
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
-        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1))
+        reg = []
+        if train and s.distortion_weight > 0:  # mip-NeRF 360's distortion loss: weights pulled into compact surfaces
+            reg.append(s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean())
+        if train and s.sparsity_weight > 0:
+            reg.append(s.sparsity_weight * self.sparsity(n, generator))
+        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), sum(reg) if reg else None)
+
+    def sparsity(self, n_points: int, generator: torch.Generator | None) -> Tensor:
+        """Mean opacity of one marching step, ``1 - exp(-sigma step)``, at ``n_points`` uniform random points
+        of the field's space (``[-1, 1]^3`` of grid coordinates; a contracted model's shell too): the
+        sparsity term of ``SamplingConfig.sparsity_weight`` (scalar, differentiable)."""
+        x = torch.rand((n_points, 3), generator=generator, device=self.grid.density.device) * 2.0 - 1.0
+        return alpha_from_optical_depth(self.field.density(x) * self.step).mean()

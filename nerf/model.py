@@ -25,7 +25,7 @@ def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
     """
     if isinstance(cfg.field, C.HashGridFieldConfig):
         return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned",
-                         contracted=cfg.sampling.contraction == "on")
+                         contracted=cfg.sampling.contraction == "on", background_model=cfg.data.background_model)
     if cfg.sampling.contraction == "on":
         raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only")
     coarse = make_field(cfg.field)

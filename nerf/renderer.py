@@ -55,6 +55,8 @@ class RenderResult(NamedTuple):
     fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
     coarse: Composite | None  # the coarse network's estimate (hierarchical only)
     n_samples: float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
+    regulariser: Tensor | None = None  # training only: a loss term the model adds to the photometric loss
+    # (already weighted; the fast model's distortion loss), None when it has none
 
 
 def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:

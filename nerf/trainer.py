@@ -46,6 +46,7 @@ from . import refit as R
 from . import rundir
 from .adaptive import Decision, decide, decide_capture, decisions_to_json
 from .appearance import AppearanceTransforms
+from .colour import srgb_from_linear
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
@@ -134,12 +135,14 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
 def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
                generator: torch.Generator, lr: float, autocast: Callable | None,
                appearance: AppearanceTransforms | None = None, image_ids: torch.Tensor | None = None,
-               appearance_reg: float = 0.0) -> StepResult:
+               appearance_reg: float = 0.0, loss_space: str = "linear") -> StepResult:
     """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
 
     ``target``: ``[n, 3]`` linear RGB of the ``n`` rays. ``appearance``: per-image colour transforms
     applied to the rendered colour of rays from training images ``image_ids`` ``[n]``, their distance
-    from identity weighted by ``appearance_reg`` in the loss (:mod:`nerf.appearance`).
+    from identity weighted by ``appearance_reg`` in the loss (:mod:`nerf.appearance`). ``loss_space``: the
+    squared error is taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`); the PSNR returned is
+    linear either way.
     """
     if target.shape[0] == 0:
         raise ConfigError("the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
@@ -153,10 +156,16 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     def seen(rgb: torch.Tensor) -> torch.Tensor:  # the colour the training image's camera recorded
         return rgb.float() if appearance is None else appearance(rgb.float(), image_ids)
 
-    mse_f = torch.mean((seen(r.fine.rgb) - target) ** 2)
-    loss = mse_f
+    pred_f = seen(r.fine.rgb)
+    mse_f = torch.mean((pred_f - target) ** 2)  # linear: what the step reports as its PSNR
+    encode = srgb_from_linear if loss_space == "srgb" else None
+    loss = mse_f if encode is None else torch.mean((encode(pred_f) - encode(target)) ** 2)
     if r.coarse is not None:
-        loss = loss + torch.mean((seen(r.coarse.rgb) - target) ** 2)
+        pred_c = seen(r.coarse.rgb)
+        loss = loss + (torch.mean((pred_c - target) ** 2) if encode is None else
+                       torch.mean((encode(pred_c) - encode(target)) ** 2))
+    if r.regulariser is not None:
+        loss = loss + r.regulariser.float()
     if appearance is not None:
         loss = loss + appearance_reg * appearance.regulariser()
     if not torch.isfinite(loss):
@@ -372,7 +381,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
             if hasattr(model, "before_step"):
                 model.before_step(step, gen)
             idx = fit[torch.randint(0, len(fit), (min(t.batch_rays, PROBE_BATCH),), generator=gen)]
-            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None)
+            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None, loss_space=t.loss_space)
         model.eval()
         with torch.no_grad():
             pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
@@ -512,7 +521,8 @@ def advance(run: Run) -> StepResult:
     idx = torch.randint(0, origins.shape[0], (t.batch_rays,), generator=run.gen, device=run.device)
     ids = idx // run.pixels_per_image if run.appearance is not None else None  # the pool is image-major
     res = train_step(run.model, run.opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], run.gen,
-                     lr_at(run.step, t, run.clock()), run.autocast, run.appearance, ids, run.cfg.data.appearance_reg)
+                     lr_at(run.step, t, run.clock()), run.autocast, run.appearance, ids, run.cfg.data.appearance_reg,
+                     t.loss_space)
     run.step += 1
     return res
 

@@ -239,3 +239,32 @@ def composite_packed(weights: Tensor, rgb: Tensor, t: Tensor, ray_ids: Tensor, n
     return composite_from_sums(accumulate_along_rays(weights, ray_ids, n_rays, rgb),
                                accumulate_along_rays(weights, ray_ids, n_rays),
                                accumulate_along_rays(weights, ray_ids, n_rays, t[:, None]), background)
+
+
+def distortion_loss_packed(weights: Tensor, s: Tensor, ds: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
+    """mip-NeRF 360's distortion loss (Barron et al. 2022, Eq. 15) of each ray's packed samples: ``[n_rays]``.
+
+    ``L = sum_{i,j} w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 ds_i``: small when a ray's weight sits in one short
+    interval (a surface), large when it is spread along the ray (fog, floaters in front of the surface).
+    The double sum in O(m) for samples sorted along each ray:
+    ``sum_{i,j} w_i w_j |s_i - s_j| = 2 sum_i w_i (s_i W_i - S_i)``, with ``W_i = sum_{j<i} w_j`` and
+    ``S_i = sum_{j<i} w_j s_j`` (:func:`packed_exclusive_sum`).
+
+    Args:
+        weights: ``[m]`` ``w_i``.
+        s: ``[m]`` interval midpoints, increasing within a ray (the stepping coordinate: ``t``, or a
+            contracted model's ``u``).
+        ds: ``[m]`` interval lengths in the same coordinate.
+        ray_ids: ``[m]`` int64, non-decreasing.
+        n_rays: rays in the batch (rays without samples get 0).
+    Example:
+        >>> # half the weight at s = 0, half at s = 1: 2 x 0.5 x 0.5 x 1 = 0.5
+        >>> distortion_loss_packed(torch.tensor([0.5, 0.5]), torch.tensor([0.0, 1.0]), torch.zeros(2),
+        ...                        torch.tensor([0, 0]), 1)
+        tensor([0.5000])
+    """
+    w_before = packed_exclusive_sum(weights, ray_ids).to(weights.dtype)
+    ws_before = packed_exclusive_sum(weights * s, ray_ids).to(weights.dtype)
+    per_sample = 2.0 * weights * (s * w_before - ws_before) + weights.square() * ds / 3.0
+    out = torch.zeros(n_rays, dtype=weights.dtype, device=weights.device)
+    return out.index_add(0, ray_ids, per_sample)

@@ -285,3 +285,31 @@ def test_no_refit_of_an_aabb_or_a_visible_environment(default_tiny, tmp_path, mo
     meta = json.loads((tmp_path / "env" / "meta.json").read_text())
     refit = next(d for d in meta["decisions"] if d["name"] == "box_refit")
     assert not refit["value"] and "environment is visible" in refit["reason"]
+
+
+def test_the_srgb_loss_is_the_squared_error_of_the_encoded_colours_and_the_psnr_stays_linear():
+    from nerf.colour import srgb_from_linear
+    from nerf.renderer import RenderResult
+    from nerf.volume import Composite
+
+    class Constant(torch.nn.Module):  # renders one colour; its loss is known in closed form
+        def __init__(self):
+            super().__init__()
+            self.c = torch.nn.Parameter(torch.tensor([0.02, 0.2, 0.8]))
+
+        def forward(self, rays, generator=None, train=False):
+            rgb = self.c.expand(rays.origins.shape[0], 3)
+            z = torch.zeros(rgb.shape[0], 1)
+            return RenderResult(Composite(rgb, z, z, z), None, 1.0)
+
+    target = torch.tensor([[0.01, 0.25, 0.7]]).expand(8, 3)
+    rays = RayBatch(torch.zeros(8, 3), torch.ones(8, 3))
+    for space in ("linear", "srgb"):
+        m = Constant()
+        opt = torch.optim.SGD(m.parameters(), lr=0.0)
+        res = train_step(m, opt, rays, target, torch.Generator(), 0.0, None, loss_space=space)
+        c = m.c.detach()
+        want = ((srgb_from_linear(c) - srgb_from_linear(target[0])) ** 2).mean() if space == "srgb" \
+            else ((c - target[0]) ** 2).mean()
+        assert res.loss == pytest.approx(want.item(), rel=1e-6)
+        assert res.psnr == pytest.approx(-10 * np.log10(((c - target[0]) ** 2).mean().item()), rel=1e-6)

@@ -379,3 +379,39 @@ def test_packed_densities_from_1e_minus_6_to_1e6_are_finite(scale, dtype):
     assert all(torch.isfinite(x).all() for x in c)
     (c.rgb.sum() + c.depth.sum()).backward()
     assert torch.isfinite(sigma.grad).all() and torch.isfinite(rgb.grad).all()
+
+
+def _distortion_brute_force(w, s, ds, ray_ids, n_rays):
+    out = torch.zeros(n_rays, dtype=w.dtype)
+    for r in range(n_rays):
+        m = ray_ids == r
+        wr, sr = w[m], s[m]
+        out[r] = (wr[:, None] * wr[None, :] * (sr[:, None] - sr[None, :]).abs()).sum() + (wr.square() * ds[m]).sum() / 3
+    return out
+
+
+def test_distortion_loss_matches_the_double_sum_and_its_gradient():
+    from nerf.volume import distortion_loss_packed
+    g = torch.Generator().manual_seed(0)
+    ray_ids = torch.tensor([0, 0, 0, 0, 2, 2, 3])  # ray 1 has no samples
+    s = torch.tensor([0.1, 0.3, 0.35, 0.9, 0.0, 2.0, 1.0], dtype=torch.float64)
+    ds = torch.rand(7, generator=g, dtype=torch.float64) * 0.1
+    w = torch.rand(7, generator=g, dtype=torch.float64).requires_grad_()
+    got = distortion_loss_packed(w, s, ds, ray_ids, 4)
+    want = _distortion_brute_force(w, s, ds, ray_ids, 4)
+    assert torch.allclose(got, want, atol=1e-12)
+    assert got[1] == 0
+    assert torch.autograd.gradcheck(lambda w: distortion_loss_packed(w, s, ds, ray_ids, 4), (w,))
+
+
+def test_distortion_loss_prefers_one_surface_to_fog():
+    from nerf.volume import distortion_loss_packed
+    s = torch.linspace(0.0, 1.0, 64)
+    ds = torch.full((64,), 1.0 / 64)
+    ids = torch.zeros(64, dtype=torch.long)
+    fog = torch.full((64,), 0.9 / 64)  # the same opacity spread along the ray
+    surface = torch.zeros(64)
+    surface[32] = 0.9
+    # a surface: only its own interval's term, 0.81 / 3 / 64; fog: ~ 0.81 / 3 (mean |s_i - s_j| of a uniform)
+    assert distortion_loss_packed(surface, s, ds, ids, 1).item() == pytest.approx(0.81 / 3 / 64, rel=1e-5)
+    assert distortion_loss_packed(fog, s, ds, ids, 1).item() > 50 * distortion_loss_packed(surface, s, ds, ids, 1).item()

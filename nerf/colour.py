@@ -1,0 +1,31 @@
+"""Colour encodings on tensors (differentiable), for losses measured the way images are looked at.
+
+Notation: ``x`` linear RGB (what the volume rendering composites), ``y`` its IEC 61966-2-1 sRGB encoding
+(what an 8-bit image stores and what the eval stage's PSNR compares, :mod:`pipeline.core.imageio`)::
+
+    y = 12.92 x                      x <= 0.0031308
+        1.055 x^(1/2.4) - 0.055      otherwise
+
+The curve's slope at 0 is 12.92 against 1.055 / 2.4 ~ 0.44 near 1: an error in a dark region costs ~30x
+more in sRGB than in linear, so a loss in linear space spends the model's effort on the bright regions and
+leaves shadows and saturated colours washed out, where the sRGB metric counts them in full.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+SRGB_KNEE = 0.0031308  # linear value where the sRGB curve changes from its linear segment to the power law
+
+
+def srgb_from_linear(x: Tensor) -> Tensor:
+    """``[..., 3]`` linear -> sRGB, the curve of the module docstring, differentiable with finite gradients
+    everywhere: the linear segment continues below 0 (no clamp that would cut the gradient of a value the
+    appearance transform pushed negative) and the power law beyond 1.
+
+    >>> srgb_from_linear(torch.tensor([0.0, 0.0031308, 0.18, 1.0]))
+    tensor([0.0000, 0.0404, 0.4614, 1.0000])
+    """
+    power = 1.055 * x.clamp_min(SRGB_KNEE).pow(1.0 / 2.4) - 0.055
+    return torch.where(x <= SRGB_KNEE, 12.92 * x, power)
