@@ -29,6 +29,12 @@ meta.json.
   :mod:`nerf.contraction` models out to infinity; off for an object against transparency (the space
   around it is empty). With it on the grids span twice the box per axis, so the finest resolution is
   doubled to keep the box's detail (and the occupancy resolution follows it, within the preset's cap).
+* distortion loss (hash-grid model, ``SamplingConfig.distortion = "auto"``): on with the contraction.
+  An unbounded scene fills every pixel, so nothing pushes the density down in front of or behind the
+  surfaces: the field stays a fog (density above the occupancy threshold in ~96 % of the grid on the
+  capture scene, ~210 samples per ray) that renders grey and costs every step. mip-NeRF 360's
+  distortion loss gathers each ray's weight into one interval (~47 samples per ray after 300 steps
+  there). An object against transparency is carved by its empty background pixels: off.
 * appearance (``DataConfig.appearance = "auto"``): per-image colour transforms (:mod:`nerf.appearance`)
   are on when the images' colour is inconsistent between views: from synth's meta where it records
   the capture (an exposure or white-balance drift), off for an object against transparency rendered
@@ -127,6 +133,17 @@ def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
                   "outside the box and marched to infinity")
 
 
+def distortion(cfg: C.RunConfig, contracted: bool) -> tuple[bool, str]:
+    """Whether the distortion loss is on (module docstring), and why."""
+    asked = cfg.sampling.distortion
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    if contracted:
+        return True, ("contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
+                      "the distortion loss gathers each ray's weight into one surface")
+    return False, "an object in a box against empty space: the background pixels carve the fog already"
+
+
 APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views above which appearance is on
 APPEARANCE_CHROMA = 0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
 
@@ -187,6 +204,9 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     if cfg.field.kind == "hashgrid":
         sampling["contraction"] = "on" if contracted else "off"
         out.append(Decision("contraction", contracted, why))
+        dist, dwhy = distortion(cfg, contracted)
+        sampling["distortion"] = "on" if dist else "off"
+        out.append(Decision("distortion_loss", dist, dwhy))
         n_box = n_max
         if contracted:  # the grids span [-2, 2] in contracted units: the box holds half of each axis
             n_max = finest_resolution(2 * box_side, fp)
@@ -241,6 +261,10 @@ def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list
         on, why = contraction(cfg, data)
         sampling["contraction"] = "on" if on else "off"
         out.append(Decision("contraction", on, why))
+    if cfg.sampling.distortion == "auto" and cfg.field.kind == "hashgrid":
+        on, why = distortion(cfg, sampling.get("contraction", cfg.sampling.contraction) == "on")
+        sampling["distortion"] = "on" if on else "off"
+        out.append(Decision("distortion_loss", on, why))
     if cfg.data.appearance == "auto":
         on, why = appearance(cfg, data)
         data_changes["appearance"] = "on" if on else "off"

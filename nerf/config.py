@@ -102,9 +102,11 @@ class SamplingConfig:
     # background is real; auto decides from the data (nerf.adaptive.contraction); a run's config.json holds on/off
     contraction_steps: int = 16  # hash-grid model, contracted: at most this many steps from the box to infinity
     # along a ray (and as many from a camera outside the box to it), uniform in disparity (nerf.contraction)
-    distortion_weight: float = 0.0  # hash-grid model: weight of mip-NeRF 360's distortion loss (Eq. 15, in the
-    # stepping coordinate), which gathers each ray's weights into one compact interval: fog and floaters cost
-    # loss (nerf.volume.distortion_loss_packed); 0: off
+    distortion: Literal["auto", "on", "off"] = "off"  # hash-grid model: mip-NeRF 360's distortion loss (Eq. 15,
+    # in the stepping coordinate), which gathers each ray's weights into one compact interval, so fog and floaters
+    # cost loss (nerf.volume.distortion_loss_packed); auto: on for a contracted (unbounded) scene
+    # (nerf.adaptive.distortion); a run's config.json holds on/off
+    distortion_weight: float = 0.01  # its weight in the loss, when on
     sparsity_weight: float = 0.0  # hash-grid model: weight of the mean opacity of one marching step at random
     # points of the grid's space (as many as rays), a pull towards empty space that every point feels, also
     # those no ray's loss reaches (behind surfaces, inside objects), so the occupancy grid can cull them
@@ -193,7 +195,8 @@ PRESETS: dict[str, RunConfig] = {
         adaptive=True,
         field=HashGridFieldConfig(levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
                                   finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP),
-        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True, contraction="auto"),
+        sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True, contraction="auto",
+                                distortion="auto"),
         data=DataConfig(appearance="auto"),
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
@@ -205,7 +208,8 @@ PRESETS: dict[str, RunConfig] = {
         adaptive=True,
         field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
                                   finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP),
-        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto"),
+        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto",
+                                distortion="auto"),
         data=DataConfig(appearance="auto"),
         train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),

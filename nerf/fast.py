@@ -406,7 +406,7 @@ class FastModel(nn.Module):
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         reg = []
-        if train and s.distortion_weight > 0:  # mip-NeRF 360's distortion loss: weights pulled into compact surfaces
+        if train and s.distortion == "on" and s.distortion_weight > 0:  # an undecided "auto" counts as off  # mip-NeRF 360's distortion loss: weights pulled into compact surfaces
             reg.append(s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean())
         if train and s.sparsity_weight > 0:
             reg.append(s.sparsity_weight * self.sparsity(n, generator))

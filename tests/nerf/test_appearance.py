@@ -86,6 +86,14 @@ def test_contraction_is_on_for_a_real_background_and_off_for_an_object_against_t
     assert adaptive.contraction(C.get_preset("paper-small"), _scene(None, {}))[0] is False
 
 
+def test_the_distortion_loss_follows_the_contraction_unless_the_configuration_says():
+    on, why = adaptive.distortion(FAST, contracted=True)
+    assert on and "unbounded" in why
+    assert adaptive.distortion(FAST, contracted=False)[0] is False
+    assert adaptive.distortion(C.replace(FAST, sampling={"distortion": "off"}), contracted=True)[0] is False
+    assert adaptive.distortion(C.replace(FAST, sampling={"distortion": "on"}), contracted=False)[0] is True
+
+
 def test_appearance_decisions():
     synth = {"stage": "synth", "config": {"capture": {"exposure_stops": 0.0, "white_balance": 0.0}}}
     assert adaptive.appearance(FAST, _scene(_silhouettes(), synth))[0] is False
@@ -118,8 +126,10 @@ def test_a_transparent_object_scene_decides_both_off(default_tiny, tmp_path):
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     dec = {d["name"]: d for d in meta["decisions"]}
     assert dec["contraction"]["value"] is False and dec["appearance"]["value"] is False
+    assert dec["distortion_loss"]["value"] is False
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["sampling"]["contraction"] == "off" and saved["data"]["appearance"] == "off"
+    assert saved["sampling"]["distortion"] == "off"
     assert "appearance" not in torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=False)
 
 

@@ -211,7 +211,7 @@ def test_the_regularisers_are_returned_only_when_asked_and_only_while_training(c
                                       + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
     plain = FastModel(field, cfg.sampling, box, (1.0, 1.0, 1.0), contracted=contracted)
     assert plain(RayBatch(o, d), train=True).regulariser is None
-    for asked in ({"distortion_weight": 0.01}, {"sparsity_weight": 0.01}):
+    for asked in ({"distortion": "on"}, {"sparsity_weight": 0.01}):
         m = FastModel(field, C.replace(cfg, sampling=asked).sampling, box, (1.0, 1.0, 1.0), contracted=contracted)
         assert m(RayBatch(o, d), train=False).regulariser is None  # a render has no loss
         reg = m(RayBatch(o, d), generator=torch.Generator().manual_seed(0), train=True).regulariser
