@@ -37,6 +37,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--contraction", choices=["auto", "on", "off"],
                    help="contract the space outside the box and march rays to infinity (hash-grid presets; "
                         "auto: on for opaque images without silhouettes, whose background is real)")
+    p.add_argument("--distortion-loss", choices=["auto", "on", "off"],
+                   help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface (hash-grid "
+                        "presets; auto: on with the contraction, where no empty background carves the fog)")
     p.add_argument("--appearance", choices=["auto", "on", "off"],
                    help="learn a per-training-image colour transform (exposure, white balance); novel views "
                         "render with identity (auto: decided from the data)")
@@ -71,7 +74,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
     sa = {k: v for k, v in {"n_coarse": a.n_coarse, "n_fine": a.n_fine,
-                            "contraction": getattr(a, "contraction", None)}.items() if v is not None}
+                            "contraction": getattr(a, "contraction", None),
+                            "distortion": getattr(a, "distortion_loss", None)}.items() if v is not None}
     if a.no_hierarchical:
         sa["hierarchical"] = False
     da = {k: v for k, v in {"downscale": a.downscale, "n_train_images": a.n_train_images,

@@ -12,15 +12,17 @@ feature off, so the table shows what it buys:
 =============  =====================================  =======================================
 case           artefact                               feature switched off beside it
 =============  =====================================  =======================================
-clean          none (ground and sky are real)         scene contraction (``--contraction off``)
+clean          none (ground and sky are real)         contraction, distortion loss (below)
 distortion     lens k1 k2 p1 p2                       distortion model (``--camera-model pinhole``)
 drift          exposure and white-balance drift       per-image appearance (``--appearance off``)
 noise          shot + read noise                      --
 jpeg           JPEG quality 90                        --
 motion_blur    camera moving during the shutter       --
 defocus        thin lens                              --
-all            every artefact above                   each of the three
+all            every artefact above                   each of the four
 =============  =====================================  =======================================
+
+(contraction: ``--contraction off``; distortion loss: ``--distortion-loss off``.)
 
 Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out PSNR
 raw and with the appearance protocols, depth error on the object against the truth (abs rel), and
@@ -58,6 +60,7 @@ class Case:
 CONTRACTION_OFF = ("no-contraction", "train", ["--contraction", "off"])
 PINHOLE = ("pinhole-model", "pose", ["--camera-model", "pinhole"])
 APPEARANCE_OFF = ("no-appearance", "train", ["--appearance", "off"])
+DISTORTION_LOSS_OFF = ("no-distortion-loss", "train", ["--distortion-loss", "off"])
 
 
 def cases() -> list[Case]:
@@ -73,11 +76,11 @@ def cases() -> list[Case]:
         "defocus": dataclasses.replace(clean, aperture_radius=full.aperture_radius),
     }
     jpeg = get_scene("capture").jpeg_quality
-    out = [Case("clean", clean, None, (CONTRACTION_OFF,))]
+    out = [Case("clean", clean, None, (CONTRACTION_OFF, DISTORTION_LOSS_OFF))]
     for name, spec in alone.items():
         abl = {"distortion": (PINHOLE,), "drift": (APPEARANCE_OFF,)}.get(name, ())
         out.append(Case(name, spec, jpeg if name == "jpeg" else None, abl))
-    out.append(Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF)))
+    out.append(Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF, DISTORTION_LOSS_OFF)))
     return out
 
 

@@ -28,7 +28,8 @@ def test_each_artefact_alone_and_all_together():
         assert active, name
         assert len(active) <= 2  # one artefact (drift and noise have two parameters each)
     assert cs["jpeg"].jpeg == 90 and cs["clean"].jpeg is None and not cs["jpeg"].capture.active
-    assert {a[0] for a in cs["all"].ablations} == {"pinhole-model", "no-appearance", "no-contraction"}
+    assert {a[0] for a in cs["all"].ablations} == {"pinhole-model", "no-appearance", "no-contraction",
+                                                   "no-distortion-loss"}
 
 
 def test_synth_arguments_render_the_cases_capture(tmp_path):
@@ -74,9 +75,9 @@ def test_study_runs_every_case_and_variant_then_tables_them(tmp_path, monkeypatc
     monkeypatch.setattr(S, "run_steps", lambda steps, log: ran.extend(s[0] for s in steps) or {})
     rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
     assert [(r["case"], r["variant"]) for r in rows][:2] == [("clean", "auto"), ("clean", "no-contraction")]
-    assert len(rows) == 8 + 6  # every case with auto; clean, distortion, drift one feature off each, all three
-    assert ran.count("synth") == 8 and ran.count("train") == 14
-    assert (tmp_path / "study" / "table.md").read_text().count("\n") == 14 + 2
+    assert len(rows) == 8 + 8  # every case with auto; clean two features off, distortion and drift one, all four
+    assert ran.count("synth") == 8 and ran.count("train") == 16
+    assert (tmp_path / "study" / "table.md").read_text().count("\n") == 16 + 2
 
 
 def test_a_failed_step_is_a_row_with_its_error_and_the_study_goes_on(tmp_path, monkeypatch):
@@ -87,7 +88,7 @@ def test_a_failed_step_is_a_row_with_its_error_and_the_study_goes_on(tmp_path, m
 
     monkeypatch.setattr(S, "run_steps", steps)
     rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
-    assert len(rows) == 14
+    assert len(rows) == 16
     failed = [r for r in rows if r["error"]]
     assert [(r["case"], r["variant"]) for r in failed] == [("distortion", "auto")]
     assert "Failed steps:" in (tmp_path / "study" / "table.md").read_text()
