@@ -35,7 +35,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render bench-nerf tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render export geometry-table bench-nerf tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -44,7 +44,7 @@ $(VENV)/.stamp: pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	@$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,view]"
 	@$(MAKE) --no-print-directory llvm
 	@touch $@
 
@@ -75,6 +75,15 @@ train: synth
 render: venv
 	$(BIN)/nerflab render $(OUT)/nerf-$(PRESET) --out $(OUT)/render-$(PRESET)
 
+# The pipeline's run along an orbit of its training cameras, colour | depth (runs/SCENE/orbit-PRESET-POSES.mp4),
+# and the live web viewer of it (http://127.0.0.1:PORT; Ctrl-C stops it).
+.PHONY: video view
+PORT ?= 8080
+video: venv
+	$(BIN)/nerflab render $(OUT)/nerf-$(TAG) --path orbit --video $(OUT)/orbit-$(TAG).mp4 --with-depth --max-side 256
+view: venv
+	$(BIN)/nerflab view $(OUT)/nerf-$(TAG) --port $(PORT)
+
 # Seconds per step, rays/s, peak memory and render time, against a straightforward implementation.
 bench-nerf: venv
 	$(BIN)/python -m nerf.bench $(BENCH_ARGS)
@@ -102,8 +111,10 @@ $(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
 	  $(BIN)/nerflab train $(TRAIN_DATA) --out $(OUT)/nerf-$(TAG) --preset $(PRESET) -q $$resume \
 	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES))
 
+# VIDEOS=0: no orbit and depth videos in the report (they add about 10 s)
+VIDEOS ?= 1
 $(OUT)/eval-$(TAG)/metrics.json: $(OUT)/nerf-$(TAG)/checkpoints/final.pt
-	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG)
+	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG) $(if $(filter 0,$(VIDEOS)),--no-videos)
 
 ifneq ($(IMAGES)$(VIDEO),)
 # a user's capture: nerflab run skips the steps whose outputs exist, as the file targets do
@@ -114,6 +125,20 @@ else
 pipeline: venv $(OUT)/eval-$(TAG)/metrics.json
 	@echo "report: $(OUT)/eval-$(TAG)/index.html"
 endif
+
+# The trained run's surface as a mesh (RESOLUTION samples per side, marching cubes at ln 2 / cell) and its
+# training views' depths as a point cloud: runs/SCENE/export-PRESET-POSES/{mesh,points}.ply (nerflab export).
+RESOLUTION ?= 256
+export: venv
+	$(BIN)/nerflab export $(OUT)/nerf-$(TAG) --mesh $(OUT)/export-$(TAG)/mesh.ply --points $(OUT)/export-$(TAG)/points.ply \
+	  --resolution $(RESOLUTION)
+
+# Every built-in scene x (fast, balanced, paper-small): PSNR beside Chamfer-L1 and F-score against the true meshes
+# (runs/geometry-table/geometry.md; hours on 2 cores: one make batch of 21 runs).
+GEOMETRY_SCENES ?= default glossy multi untextured sphere env_visible capture
+geometry-table: venv
+	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_SCENES)" PRESETS="fast balanced paper-small" \
+	  BATCH_OUT=runs/geometry-table
 
 # Scene x preset combinations as one batch of jobs (pipeline/batch.py): an embedded local Ray on this
 # machine's cores, or the cluster at RAY_ADDRESS; WORKERS=1: no Ray. Then one summary table.

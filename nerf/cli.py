@@ -10,6 +10,7 @@ from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
 from . import config as C
 from . import rundir
+from .paths import PATH_KINDS
 from .render import render_run
 from .rundir import RunExistsError
 from .trainer import train
@@ -83,7 +84,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
     return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
 
 
-def run_train(a: argparse.Namespace) -> int:
+def run_train(a: argparse.Namespace, on_step=None) -> int:
+    """``nerflab train``; ``on_step(step, model)``: called after every step (:func:`nerf.trainer.train`)."""
     from tqdm import tqdm
 
     try:
@@ -101,7 +103,7 @@ def run_train(a: argparse.Namespace) -> int:
             bar.refresh()
 
     try:
-        r = train(cfg, a.data_dir, a.out, resume=a.resume, progress=progress)
+        r = train(cfg, a.data_dir, a.out, resume=a.resume, progress=progress, on_step=on_step)
     except NerflabError as e:
         if bar is not None:
             bar.close()
@@ -118,10 +120,12 @@ def run_train(a: argparse.Namespace) -> int:
 
 def add_render_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--out", required=True, help="output directory for the images")
+    p.add_argument("--out", help="output directory for the images (required unless a video is asked for)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--split", default="test", choices=["train", "val", "test"], help="dataset views to render")
-    g.add_argument("--path", choices=["spiral"], help="render a camera path instead of dataset views")
+    g.add_argument("--path", choices=PATH_KINDS,
+                   help="render a camera path instead of dataset views (orbit: a circle at the training cameras' "
+                        "mean distance and height; spiral: rising and sinking between their elevations)")
     p.add_argument("--frames", type=positive_int, default=40, help="frames on the path (default 40)")
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
     p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
@@ -131,6 +135,9 @@ def add_render_arguments(p: argparse.ArgumentParser) -> None:
 def run_render(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    if a.out is None:
+        print("nerflab render: error: --out (a directory of images) is required", file=sys.stderr)
+        return EXIT_USER_ERROR
     bar = None if a.quiet else tqdm(desc="render", unit="view")
 
     def progress(k, n):

@@ -1,4 +1,5 @@
-"""Render a trained run: held-out test views or a spiral path, written as PNG, EXR and depth.
+"""Render a trained run: held-out test views or a camera path (:mod:`nerf.paths`: orbit, spiral),
+written as PNG, EXR and depth; or a path frame by frame (:func:`open_path`, for videos and the viewer).
 
 Output (``OUT``)::
 
@@ -16,39 +17,120 @@ naming the holder); an ``OUT`` that is a file is refused before anything is read
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
+import torch
 
 from pipeline.core import imageio
-from pipeline.core.conventions import look_at_opengl, z_from_ray_t
+from pipeline.core.conventions import Pinhole, z_from_ray_t
 from pipeline.core.fsutil import atomic_directory, directory_lock, refuse_non_directory, write_json_atomic
 from pipeline.core.machine import check_memory
 
 from . import rundir
 from .data import DatasetError, load_dataset
+from .paths import PATH_KINDS, PathKind, path_poses
 from .precision import autocast_factory, resolve_precision
-from .renderer import render_view
+from .renderer import SceneBox, render_view
 from .rundir import RunDirError, load_run
 from .trainer import chunk_memory_bytes
 
 OPACITY_FOR_DEPTH = 0.5
 
 
-def spiral_poses(poses: np.ndarray, centre: np.ndarray, n: int, turns: float = 1.0, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """``n`` cameras circling ``centre`` at the training cameras' median radius and elevation."""
-    rel = poses[:, :3, 3] - centre
-    radius = float(np.median(np.linalg.norm(rel, axis=1)))
-    up = np.asarray(up, np.float64)
-    elev = float(np.median(np.arcsin(np.clip(rel @ up / np.linalg.norm(rel, axis=1), -1, 1))))
-    out = []
-    for k in range(n):
-        phi = 2 * np.pi * turns * k / n
-        el = elev + 0.15 * np.sin(2 * np.pi * k / n)
-        eye = centre + radius * np.array([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.sin(el)])
-        out.append(look_at_opengl(eye, centre, up))
-    return np.stack(out)
+class PathFrame(NamedTuple):
+    """One rendered camera of a path."""
+
+    rgb: np.ndarray  # [h, w, 3] float32 linear, composited over the run's background
+    opacity: np.ndarray  # [h, w] float32 accumulated opacity
+    z_depth: np.ndarray  # [h, w] float32 along the optical axis, world units; 0 where opacity < OPACITY_FOR_DEPTH
+    seconds: float  # render time
+
+
+@dataclass(frozen=True)
+class PathRender:
+    """A trained run ready to render a camera path frame by frame (:func:`open_path`)."""
+
+    model: torch.nn.Module
+    autocast: Callable | None
+    chunk: int  # rays per chunk (the run's chunk_rays)
+    poses: np.ndarray  # [n, 4, 4] OpenGL world_from_cam of the path
+    cam: Pinhole  # the intrinsics of every frame (undistorted)
+    z_range: tuple[float, float]  # (near, far): the z-depths the run's box can hold seen from the path
+    checkpoint_step: int
+    precision: str
+
+    def frame(self, k: int) -> PathFrame:
+        """Frame ``k`` of the path."""
+        return render_frame(self.model, self.poses[k], self.cam, self.chunk, self.autocast)
+
+    def frames(self) -> Iterator[PathFrame]:
+        return (self.frame(k) for k in range(len(self.poses)))
+
+
+def render_frame(model: torch.nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
+                 autocast: Callable | None = None) -> PathFrame:
+    """One camera (``pose`` ``[4, 4]`` OpenGL ``world_from_cam``) as a :class:`PathFrame`."""
+    t0 = time.perf_counter()
+    out = render_view(model, pose, cam, chunk, autocast)
+    acc = out["opacity"].numpy()
+    z = z_from_ray_t(out["depth"].numpy(), cam)
+    z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+    return PathFrame(out["rgb"].numpy(), acc, z, time.perf_counter() - t0)
+
+
+def path_camera(cam: Pinhole, max_side: int | None = None, multiple: int = 1) -> Pinhole:
+    """``cam`` without distortion, resized to at most ``max_side`` pixels per side (None: its own size)
+    with both sides rounded to a ``multiple`` (video codecs want multiples of 16) and at least one."""
+    cam = cam.undistorted
+    s = 1.0 if max_side is None else min(1.0, max_side / max(cam.w, cam.h))
+    w, h = (max(multiple, int(round(x * s / multiple)) * multiple) for x in (cam.w, cam.h))
+    return cam if (w, h) == (cam.w, cam.h) else cam.resized(w, h)
+
+
+def box_z_range(poses: np.ndarray, box: SceneBox) -> tuple[float, float]:
+    """``(near, far)`` bounds of the z-depths of points in ``box`` seen from ``poses`` ``[n, 4, 4]``
+    (cameras looking at the box centre): the centre's z minus / plus the box's half-diagonal."""
+    centre = box.centre.numpy()
+    half_diagonal = float(np.linalg.norm(np.subtract(box.hi, box.lo)) / 2)
+    z_centre = np.einsum("ni,ni->n", centre - poses[:, :3, 3], -poses[:, :3, 2])
+    return max(float(z_centre.min()) - half_diagonal, 1e-3 * half_diagonal), float(z_centre.max()) + half_diagonal
+
+
+def _load_for_rendering(run_dir: str | Path):
+    """``(cfg, model, checkpoint, meta, autocast, precision)`` of a run, its chunk memory checked first."""
+    if rundir.has_config(Path(run_dir)):  # refused before the weights are read (load_run names a bad run dir)
+        saved = rundir.read_config(Path(run_dir))
+        check_memory(chunk_memory_bytes(saved), f"rendering chunks of {saved.train.chunk_rays} rays",
+                     allow=saved.train.allow_large_memory)
+    cfg, model, ckpt, meta = load_run(run_dir)
+    device = model.background.device
+    precision, _ = resolve_precision(cfg.train.precision, device)
+    return cfg, model, ckpt, meta, autocast_factory(precision, device), precision
+
+
+def training_poses(run_dir: str | Path, data_dir: str | Path | None = None) -> tuple[np.ndarray, Pinhole]:
+    """``([n, 4, 4] OpenGL world_from_cam, first camera)`` of the views a run was trained on."""
+    cfg, meta = rundir.read_config(Path(run_dir)), rundir.read_meta(Path(run_dir))
+    train = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train",)).splits["train"]
+    if not len(train):
+        raise DatasetError(f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path from")
+    return train.poses, train.cams[0]
+
+
+def open_path(run_dir: str | Path, kind: PathKind, n_frames: int, data_dir: str | Path | None = None,
+              max_side: int | None = None, multiple: int = 1) -> PathRender:
+    """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.paths`) of its training
+    cameras about its box centre: ``n_frames`` frames with the first training camera's intrinsics
+    (:func:`path_camera` of ``max_side`` and ``multiple``)."""
+    cfg, model, ckpt, meta, autocast, precision = _load_for_rendering(run_dir)
+    train_poses, cam = training_poses(run_dir, data_dir)
+    centre = model.box.centre.numpy()  # the box the run was trained in
+    poses = path_poses(kind, train_poses, centre, n_frames)
+    return PathRender(model, autocast, cfg.train.chunk_rays, poses, path_camera(cam, max_side, multiple),
+                      box_z_range(poses, model.box), ckpt["step"], precision)
 
 
 def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", path: str | None = None,
@@ -64,23 +146,15 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
 def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | None, n_frames: int,
                    data_dir: str | Path | None, limit: int | None, progress: Callable[[int, int], None] | None) -> dict:
     """:func:`render_run` once the lock of ``out_dir`` is held."""
-    if rundir.has_config(Path(run_dir)):  # refused before the weights are read (load_run names a bad run dir)
-        saved = rundir.read_config(Path(run_dir))
-        check_memory(chunk_memory_bytes(saved), f"rendering chunks of {saved.train.chunk_rays} rays",
-                     allow=saved.train.allow_large_memory)
-    cfg, model, ckpt, meta = load_run(run_dir)
-    device = model.background.device
-    precision, _ = resolve_precision(cfg.train.precision, device)
-    autocast = autocast_factory(precision, device)
+    if path is not None and path not in PATH_KINDS:
+        raise RunDirError(f"unknown camera path {path!r} (supported: {', '.join(PATH_KINDS)})")
+    cfg, model, ckpt, meta, autocast, precision = _load_for_rendering(run_dir)
     data = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train", split) if path is None else ("train",))
-    if path == "spiral":
+    if path is not None:
         train = data.splits["train"]
-        centre = (np.array(model.box.lo) + np.array(model.box.hi)) / 2  # the box the run was trained in
-        poses = spiral_poses(train.poses, centre, n_frames)
+        poses = path_poses(path, train.poses, model.box.centre.numpy(), n_frames)  # about the run's box
         cams = [train.cams[0]] * len(poses)
-        names = [f"spiral_{k:03d}" for k in range(len(poses))]
-    elif path is not None:
-        raise RunDirError(f"unknown camera path {path!r} (supported: spiral)")
+        names = [f"{path}_{k:03d}" for k in range(len(poses))]
     else:
         views = data.splits[split]
         if not len(views):
@@ -92,13 +166,8 @@ def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | N
     times = []
     with atomic_directory(out_dir) as tmp:
         for k, (pose, cam, name) in enumerate(zip(poses, cams, names)):
-            t0 = time.perf_counter()
-            out = render_view(model, pose, cam, cfg.train.chunk_rays, autocast)
-            times.append(time.perf_counter() - t0)
-            rgb = out["rgb"].numpy()
-            acc = out["opacity"].numpy()
-            z = z_from_ray_t(out["depth"].numpy(), cam)
-            z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+            rgb, acc, z, seconds = render_frame(model, pose, cam, cfg.train.chunk_rays, autocast)
+            times.append(seconds)
             imageio.write_png(tmp / f"{name}.png", imageio.srgb_from_linear(rgb))
             imageio.write_png(tmp / f"{name}_opacity.png", np.clip(acc, 0, 1))
             np.save(tmp / f"{name}_depth.npy", z)

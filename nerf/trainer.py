@@ -669,9 +669,11 @@ class TrainResult:
 
 def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,
           progress: Callable[[int, int, StepResult, float], None] | None = None,
-          device: torch.device | None = None) -> TrainResult:
+          device: torch.device | None = None,
+          on_step: Callable[[int, torch.nn.Module], None] | None = None) -> TrainResult:
     """Train ``cfg`` on ``data_dir`` into ``run_dir`` (see :mod:`nerf.rundir` for what it writes);
-    ``progress(step, iters, last step, seconds this session)`` is called after every step.
+    ``progress(step, iters, last step, seconds this session)`` is called after every step, and so is
+    ``on_step(step, model)`` (the live model: copy it to keep it; its time is not training time).
 
     Holds the run directory's lock throughout (a second writer gets a
     :class:`~pipeline.core.fsutil.LockedError` at once); refuses a config of no steps
@@ -686,7 +688,7 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
         created = {n for n in (rundir.CONFIG, rundir.META, rundir.METRICS, rundir.CHECKPOINTS)
                    if not (run_dir / n).exists()}
         try:
-            return _train_locked(cfg, data_dir, run_dir, resume, progress, device)
+            return _train_locked(cfg, data_dir, run_dir, resume, progress, device, on_step)
         except BaseException:
             if not resume:
                 rundir.remove_unfinished(run_dir, created, made_dir)
@@ -695,7 +697,8 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
 
 def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: bool,
                   progress: Callable[[int, int, StepResult, float], None] | None,
-                  device: torch.device | None) -> TrainResult:
+                  device: torch.device | None, on_step: Callable[[int, torch.nn.Module], None] | None = None
+                  ) -> TrainResult:
     """:func:`train` once its lock is held."""
     run = start_run(cfg, data_dir, run_dir, resume, device)
     t = run.cfg.train
@@ -713,6 +716,9 @@ def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume:
                                                 "rays_per_s": rate.take(), "elapsed_s": run.clock()})
         if progress:
             progress(run.step, t.iters, last, run.clock() - run.clock.before)
+        if on_step:
+            with run.clock.paused():
+                on_step(run.step, run.model)
         if t.val_every and run.step % t.val_every == 0:
             val_psnr = validate(run)
         save_due_checkpoints(run)

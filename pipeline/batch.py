@@ -5,7 +5,8 @@ Every step of every run is a job of :mod:`pipeline.distributed` (``SCENE/synth``
 the synth and pose steps of a scene are shared by its presets. The output layout is that of
 ``make pipeline`` per scene (``OUT/SCENE/data``, ``OUT/SCENE/pose``, ``OUT/SCENE/nerf-PRESET-POSES``,
 ``OUT/SCENE/eval-PRESET-POSES``), then ``summary.{csv,json,md}`` over every run
-(:func:`pipeline.run.summarize`); per-job logs and ``batch.json`` go to ``OUT/logs``.
+(:func:`pipeline.run.summarize`) and ``geometry.{csv,json,md}``, PSNR beside the geometry scores
+(:func:`pipeline.geometry.write_geometry_table`); per-job logs and ``batch.json`` go to ``OUT/logs``.
 
 Without ``--ray-address`` (or ``RAY_ADDRESS``) an embedded local Ray runs the jobs on this
 machine's cores; ``--workers 1`` (or ``--no-ray``) runs them one after the other without Ray.
@@ -36,6 +37,7 @@ from .distributed import (
     run_jobs,
     summary_lines,
 )
+from .geometry import write_geometry_table
 from .run import plan, scene_layout, summarize
 
 GPU_PRESETS = ("paper",)  # presets whose training asks for a GPU where the cluster has one
@@ -190,6 +192,8 @@ def run(a: argparse.Namespace) -> int:
     report(result, "nerflab batch")
     rows = summarize(out)
     print((out / "summary.md").read_text())
+    write_geometry_table(out)  # PSNR beside Chamfer-L1 and F-score (pipeline.geometry)
+    print((out / "geometry.md").read_text())
     print(f"jobs: {out / 'logs' / 'batch.json'} (per-job logs beside it)")
     return result.exit_code or (0 if rows else 1)
 

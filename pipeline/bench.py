@@ -1,8 +1,8 @@
 """``make bench`` / ``make bench-update``: regression benchmarks on small synthetic scenes.
 
 A fixed suite (scenes, seeds, budgets sized for 2 CPU cores) runs synth -> pose -> train (``fast``,
-fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error) and speed with the
-committed baselines in ``pipeline/bench_baseline.json``. Times are compared as ratios to a fixed
+fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error, Chamfer-L1 and F-score@1%
+against the true meshes) and speed with the committed baselines in ``pipeline/bench_baseline.json``. Times are compared as ratios to a fixed
 reference workload run in the same invocation (the machine's speed drifts; ratios much less). The
 reference is timed before and after the suite: when the two differ by more than the reference's own
 run-to-run spread in the baselines (or :data:`REFERENCE_DRIFT_FLOOR`), the machine's speed changed
@@ -53,8 +53,10 @@ SUITE = [
 # metric: (direction, floor of the tolerance). direction +1: higher is better.
 METRICS = {"psnr": (+1, 0.3), "ssim": (+1, 0.01), "pose_rot_deg": (-1, 0.15),
            "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35),
-           "box_side": (-1, 0.05)}
-RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio", "box_side"}  # compared relatively
+           "box_side": (-1, 0.05),
+           # geometry against the true meshes (pipeline.geometry; None for the foreign layouts, which carry none)
+           "chamfer_l1": (-1, 0.15), "fscore_1pct": (+1, 0.03)}
+RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio", "box_side", "chamfer_l1"}  # compared relatively
 REFERENCE_DRIFT_FLOOR = 0.1  # smallest tolerated relative change of the reference time during one suite
 
 
@@ -114,6 +116,7 @@ def run_case(case: dict, out: Path) -> dict:
     return {"psnr": m["summary"]["psnr"], "ssim": m["summary"]["ssim"],
             "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
             "box_side": max(h - lo for lo, h in zip(box["lo"], box["hi"])),
+            "chamfer_l1": m["summary"].get("chamfer_l1"), "fscore_1pct": m["summary"].get("fscore_1pct"),
             "synth_s": synth_s, "pose_s": pose_s, "train_s": res.seconds, "render_s": m["summary"]["render_s_median"]}
 
 
@@ -126,6 +129,8 @@ def run_suite(out: Path) -> dict:
             r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
         cases[case_name(case)] = r
         pose = f"pose {r['pose_rot_deg']:.3f} deg ({r['pose_s']:.1f} s)" if r["pose_s"] is not None else "no pose stage"
+        if r.get("chamfer_l1") is not None:
+            pose += f" | Chamfer {r['chamfer_l1']:.4f} F@1% {r['fscore_1pct']:.3f}"
         print(f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box {r['box_side']:.2f} | {pose} | "
               f"synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s", flush=True)
     ref_after = reference_workload()

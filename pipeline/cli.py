@@ -13,7 +13,7 @@ import logging
 import sys
 
 from nerf import cli as nerf_cli
-from pipeline import batch, eval_cli, video
+from pipeline import batch, eval_cli, export_cli, video, video_out, viewer
 from pipeline import run as run_mod
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.pose import cli as pose_cli
@@ -24,10 +24,10 @@ from synth import cli as synth_cli
 COMMANDS = (
     ("synth", "render a ground-truth multi-view dataset with Mitsuba 3", synth_cli.add_arguments, synth_cli.run,
      synth_cli.__doc__),
-    ("train", "train a NeRF on a dataset directory", nerf_cli.add_train_arguments, nerf_cli.run_train,
-     nerf_cli.__doc__),
-    ("render", "render test views or a spiral from a trained run", nerf_cli.add_render_arguments,
-     nerf_cli.run_render, None),
+    ("train", "train a NeRF on a dataset directory (--view: watch it live)", viewer.add_train_arguments,
+     viewer.run_train, nerf_cli.__doc__),
+    ("render", "render test views or a camera path (images, or a video) from a trained run",
+     video_out.add_render_arguments, video_out.run_render, video_out.__doc__),
     ("tradeoff", "measure test PSNR/SSIM against training and render time", tradeoff.add_arguments,
      tradeoff.run_args, tradeoff.__doc__),
     ("ablation", "the NeRF paper's ablation study (Table 2) on synth scenes", ablation.add_arguments,
@@ -38,8 +38,12 @@ COMMANDS = (
      pose_cli.run, pose_cli.__doc__),
     ("eval", "score novel views against held-out ground truth; write a report", eval_cli.add_arguments,
      eval_cli.run, eval_cli.__doc__),
+    ("export", "a trained run's surface as a mesh (marching cubes) or its depths as a point cloud",
+     export_cli.add_arguments, export_cli.run, export_cli.__doc__),
     ("batch", "scenes x presets through the pipeline as parallel jobs (Ray), then one summary table",
      batch.add_arguments, batch.run, batch.__doc__),
+    ("view", "a live web viewer of a trained run: cameras, sparse points, box and the field (viser)",
+     viewer.add_arguments, viewer.run, viewer.__doc__),
     ("frames", "extract the sharpest frame of each window of a video for the pose stage", video.add_arguments,
      video.run, video.__doc__),
     ("run", "synth -> pose -> train -> eval (or a user's images or video: pose -> train -> eval), skipping "

@@ -8,6 +8,11 @@ Output (``EVAL_DIR``)::
     views/NAME.png    prediction | truth | error map (|difference| x 4, per pixel mean over RGB)
     index.html        one static page: protocol, stage figures, table, images, trade-off plot if any
                       (written by :mod:`pipeline.report`)
+    geometry.png      the run's surface coloured by its distance to the truth | the truth coloured by its
+                      distance to the surface (:mod:`pipeline.geometry`; only where true meshes exist)
+    mesh.ply          that surface, in the truth's frame
+    orbit.mp4         the field along an orbit of the training cameras, and depth.mp4 its z-depth coloured
+                      (:func:`pipeline.video_out.write_report_videos`; small and short, skipped with ``videos=None``)
 
 When the run was trained on poses recovered by the pose stage, the true test cameras are mapped
 into the reconstruction's frame with the pose stage's Sim(3) before rendering, the truth comes from
@@ -47,7 +52,9 @@ from .core.fsutil import atomic_directory, directory_lock, package_versions, ref
 from .core.machine import machine_info
 from .core.sim3 import Sim3
 from .evaluate import PROTOCOL, evaluate_run
+from .geometry import GeometryConfig, NotScored, score_geometry, summary_fields
 from .report import report_html
+from .video_out import REPORT_VIDEO, VideoSettings, write_report_videos
 
 EVAL_FORMAT = 1
 SYNTH_SETTINGS = ("res", "views", "seed", "spp", "layout")  # render settings named when two synth datasets differ
@@ -287,7 +294,7 @@ def checkpoint_mb(run_dir: Path) -> float | None:
     return final.stat().st_size / 2**20 if final.exists() else None
 
 
-def unscored(summary: dict, stages: dict, lpips_note: str) -> list[dict]:
+def unscored(summary: dict, stages: dict, lpips_note: str, geometry: dict | None = None) -> list[dict]:
     """What the eval could not score and why (``{"what", "why"}``): a user's capture has no truth for
     its depth or its cameras, and that must be said, not left as empty cells."""
     out = []
@@ -301,14 +308,31 @@ def unscored(summary: dict, stages: dict, lpips_note: str) -> list[dict]:
                                                  "check stands in: pose_report.json 'confidence')"})
     if summary.get("lpips") is None:
         out.append({"what": "LPIPS", "why": lpips_note})
+    if geometry is not None and geometry.get("not_scored"):
+        out.append({"what": "geometry", "why": geometry["not_scored"]})
+    elif geometry is not None and pose is not None and geometry.get("sparse_points") is None:
+        out.append({"what": "sparse-point accuracy", "why": "the pose dataset keeps no sparse points or no Sim(3) "
+                                                            "to the truth"})
     return out
 
 
+def geometry_record(run_dir: Path, meta: dict, stages: dict, out_dir: Path, cfg: GeometryConfig,
+                    truth_dir: str | Path | None) -> dict:
+    """:func:`pipeline.geometry.score_geometry`, or ``{"not_scored": why}`` (no true meshes, no surface)."""
+    try:
+        return score_geometry(run_dir, meta, stages, out_dir, cfg, Path(truth_dir) if truth_dir else None)
+    except NotScored as e:
+        log.info("geometry not scored: %s", e)
+        return {"not_scored": str(e)}
+
+
 def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, stages: dict, lpips_note: str,
-                   has_lpips: bool, eval_s: float) -> dict:
-    """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) to the summary."""
+                   has_lpips: bool, eval_s: float, geometry: dict | None = None) -> dict:
+    """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) and the geometry's headline
+    figures (:func:`pipeline.geometry.summary_fields`, None where not scored) to the summary."""
     s = ev["summary"]
     s["lpips"] = float(np.mean([r["lpips"] for r in ev["views"]])) if has_lpips else None
+    s.update(summary_fields(geometry))
     cameras = ("true test cameras mapped into the reconstruction frame by the pose stage's Sim(3)"
                if source.pose_map is not None else "the dataset's test cameras")
     return {
@@ -321,7 +345,7 @@ def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, sta
         "model_size": {"n_params": meta.get("n_params"), "checkpoint_mb": checkpoint_mb(run_dir)},
         "peak_memory_mb": _peak_rss_mb(), "eval_seconds": eval_s,
         "machine": machine_info(), "versions": package_versions(), "stages": stages,
-        "not_scored": unscored(s, stages, lpips_note),
+        "geometry": geometry, "not_scored": unscored(s, stages, lpips_note, geometry),
     }
 
 
@@ -333,20 +357,25 @@ def copy_plot(tradeoff_png: str | Path | None, out_dir: Path) -> bool:
 
 
 def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
-             limit: int | None = None, tradeoff_png: str | Path | None = None, force: bool = False) -> dict:
+             limit: int | None = None, tradeoff_png: str | Path | None = None, force: bool = False,
+             geometry: GeometryConfig | None = None, videos: VideoSettings | None = REPORT_VIDEO) -> dict:
     """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring).
 
     ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see :func:`lineage_differences`).
+    ``geometry``: how the surface is scored against the true meshes (None: :class:`~pipeline.geometry.GeometryConfig`'s
+    defaults; ``resolution = 0``: not at all).
+    ``videos``: the report's orbit and depth videos (None: none).
     """
     run_dir, out_dir = Path(run_dir), refuse_non_directory(out_dir)
     if limit is not None and limit < 1:
         raise EvalError(f"limit must be 1 or more test views, got {limit}")
     with directory_lock(out_dir, "eval report"):
-        return _eval_locked(run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force)
+        return _eval_locked(run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force, geometry, videos)
 
 
 def _eval_locked(run_dir: Path, out_dir: Path, data_dir: str | Path | None, lpips: str | None, limit: int | None,
-                 tradeoff_png: str | Path | None, force: bool) -> dict:
+                 tradeoff_png: str | Path | None, force: bool, geometry: GeometryConfig | None = None,
+                 videos: VideoSettings | None = REPORT_VIDEO) -> dict:
     """:func:`run_eval` once the lock of ``out_dir`` is held."""
     meta = run_meta(run_dir)
     mismatch = check_lineage(run_dir, meta, data_dir, force) if data_dir is not None else []
@@ -356,9 +385,11 @@ def _eval_locked(run_dir: Path, out_dir: Path, data_dir: str | Path | None, lpip
     ev, eval_s = score_views(run_dir, source, limit)
     with atomic_directory(out_dir) as tmp:
         write_views(tmp / "views", ev, lpips_model)
-        metrics = metrics_record(run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s)
+        geo = geometry_record(run_dir, meta, stages, tmp, geometry or GeometryConfig(), data_dir)
+        metrics = metrics_record(run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s, geo)
         if mismatch:
             metrics["data_mismatch"] = mismatch
+        metrics["videos"] = write_report_videos(run_dir, tmp, videos) if videos else {"skipped": "not asked for"}
         write_json_atomic(tmp / "metrics.json", metrics)
         has_plot = copy_plot(tradeoff_png, tmp)
         (tmp / "index.html").write_text(report_html(metrics, has_plot))

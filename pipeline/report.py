@@ -1,7 +1,7 @@
 """The eval stage's ``index.html``: one static page (no scripts, no external resources) of a
 ``metrics.json`` record (see :mod:`pipeline.eval`): the headline metrics, the figures of every stage
 in the run's lineage, the protocol, the decisions the training run took from the data, the per-view
-table, the ``views/`` images and the trade-off plot when there is one.
+table, the ``views/`` images, the orbit and depth videos and the trade-off plot when there are.
 
 Every value from the record is HTML-escaped; an absent value shows as a dash (also ``null``, which
 ``metrics.json`` holds where a metric was NaN or infinite; see ``non_finite`` in the record).
@@ -142,6 +142,66 @@ def unscored_items(m: dict) -> str:
     return f"<h2>Not scored</h2><ul id='not-scored'>{items}</ul>" if items else ""
 
 
+def video_section(videos: dict | None) -> str:
+    """The report's orbit and depth videos (``videos`` of metrics.json, :mod:`pipeline.video_out`): two
+    looping ``<video>`` elements, or nothing when there are none."""
+    if not videos or not videos.get("videos"):
+        return ""
+    files = videos["videos"]
+    w, h = videos.get("size") or (None, None)
+    caption = (f"{_fmt(videos.get('frames'))} frames of the {html.escape(str(videos.get('path')))} path at {_fmt(w)}x{_fmt(h)}, "
+               f"{_fmt(videos.get('render_s_median'), 2)} s per frame")
+    return ("<h2>Videos</h2>" + "".join(
+        f"<figure><video id='video-{html.escape(k)}' src='{html.escape(f)}' width='{4 * w if w else 256}' autoplay loop muted "
+        f"playsinline controls></video><figcaption>{html.escape(k)}: {caption}</figcaption></figure>"
+        for k, f in files.items()))
+
+
+def geometry_line(s: dict) -> str:
+    """The summary's geometry sentence (nothing where geometry was not scored)."""
+    if s.get("chamfer_l1") is None:
+        return ""
+    return (f" Geometry: Chamfer-L1 <b>{_fmt(s.get('chamfer_l1'), 4)}</b>, F-score@1% <b>{_fmt(s.get('fscore_1pct'))}</b>, "
+            f"normal consistency {_fmt(s.get('normal_consistency'))}.")
+
+
+def geometry_section(m: dict) -> str:
+    """The geometry scores against the true meshes (``m["geometry"]``, :mod:`pipeline.geometry`), the pose
+    stage's sparse points beside them and the error picture; nothing where geometry was not scored (the
+    'Not scored' list says why) or for records written before it."""
+    g = m.get("geometry") or {}
+    s = g.get("scores")
+    if not s:
+        return ""
+    tau = g.get("thresholds") or {}
+    rows = [("accuracy (prediction to truth)", f"{_fmt(s.get('accuracy_mean'), 4)} mean, {_fmt(s.get('accuracy_p90'), 4)} p90"),
+            ("completeness (truth to prediction)",
+             f"{_fmt(s.get('completeness_mean'), 4)} mean, {_fmt(s.get('completeness_p90'), 4)} p90"),
+            ("Chamfer-L1", _fmt(s.get("chamfer_l1"), 4)),
+            (f"F-score at 1% of the diagonal ({_fmt(tau.get('1pct'), 4)})",
+             f"{_fmt(s.get('fscore_1pct'))} (precision {_fmt(s.get('precision_1pct'))}, recall {_fmt(s.get('recall_1pct'))})"),
+            (f"F-score at 0.5% ({_fmt(tau.get('05pct'), 4)})",
+             f"{_fmt(s.get('fscore_05pct'))} (precision {_fmt(s.get('precision_05pct'))}, recall {_fmt(s.get('recall_05pct'))})"),
+            ("normal consistency", _fmt(s.get("normal_consistency")))]
+    sp = g.get("sparse_points")
+    if sp:
+        rows.append(("pose stage's sparse points: accuracy",
+                     (f"{_fmt(sp.get('accuracy_mean'), 4)} mean, {_fmt(sp.get('accuracy_p90'), 4)} p90 over "
+                      f"{_fmt(sp.get('n_in_crop'))} of {_fmt(sp.get('n_points'))} points; "
+                      f"{_fmt(sp.get('within_1pct'))} within 1%")))
+    ex = g.get("export") or {}
+    table = "".join(f"<tr><td>{html.escape(k)}</td><td>{v}</td></tr>" for k, v in rows)
+    pic = (f"<figure><img src='{html.escape(g['picture'])}' alt='geometry error'><figcaption>the run's surface coloured "
+           "by its distance to the truth | the truth coloured by its distance to the surface (viridis, 0 to 2% of "
+           "the diagonal, clipped; white: nothing)</figcaption></figure>" if g.get("picture") else "")
+    return (f"<h2>Geometry</h2><p id='geometry'>Against the true meshes (truth units; diagonal "
+            f"{_fmt(g.get('diagonal'), 3)}; {_fmt(g.get('truth_seen_fraction'))} of the true surface seen by a "
+            f"training camera; {_fmt(g.get('prediction_hidden_fraction'))} of the run's surface hidden inside the "
+            f"objects, left out of the accuracy); surface at {_fmt(ex.get('resolution'))} samples per side, level "
+            f"{_fmt(ex.get('level'), 1)}, {_fmt(ex.get('n_faces'))} faces; {_fmt(g.get('seconds'), 1)} s.</p>"
+            f"<table class='stages'>{table}</table>{pic}")
+
+
 def report_html(m: dict, has_plot: bool) -> str:
     """The page of the ``metrics.json`` record ``m``; ``has_plot``: a ``tradeoff.png`` lies beside it."""
     s = m["summary"]
@@ -153,15 +213,17 @@ def report_html(m: dict, has_plot: bool) -> str:
 <body><h1>nerflab report</h1>
 <p class="big" id="summary">Test PSNR <b>{_fmt(s.get('psnr'), 2)} dB</b>, SSIM <b>{_fmt(s.get('ssim'))}</b>, LPIPS {_fmt(s.get('lpips'))},
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
-trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.</p>
+trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.{geometry_line(s)}</p>
 {appearance_line(s)}
 {unscored_items(m)}
+{geometry_section(m)}
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
 <h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
 {'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
 <h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>PSNR affine</th><th>PSNR left/right</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
 <th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m['views'])}</table>
 <h2>Images</h2>{view_figures(m['views'])}
+{video_section(m.get('videos'))}
 {plot}
 <p>run: {html.escape(m['run_dir'])}; machine: {html.escape(str(m['machine'].get('cpu')))}, {m['machine'].get('cpu_count')} cores</p>
 </body></html>

@@ -1,4 +1,5 @@
-"""Frames for the pose stage from a video: the sharpest frame of each window, a target count.
+"""Frames for the pose stage from a video: the sharpest frame of each window, a target count; and
+:class:`VideoWriter`, which encodes frames into a video (``nerflab render --video``, the report's videos).
 
 The only module that imports ``imageio_ffmpeg`` (a bundled ffmpeg binary, decoding every format it
 knows). The video is cut into ``target`` windows of equal length in frame order; from each the frame
@@ -24,7 +25,7 @@ from tqdm import tqdm
 
 from pipeline.core.cliargs import positive_int
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import atomic_directory, write_json_atomic
+from pipeline.core.fsutil import atomic_directory, atomic_path, write_json_atomic
 from pipeline.pose.sharpness import laplacian_variance
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,74 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
         write_json_atomic(tmp / "frames.json", summary)
     log.info("%s: %d of %d frames kept", video, len(chosen), info.n_frames)
     return summary
+
+
+VIDEO_CODECS = {".mp4": "libx264", ".webm": "libvpx-vp9"}  # container (by suffix) -> the codec browsers play
+VIDEO_FORMATS = {".mp4": "mp4", ".webm": "webm"}
+
+
+class VideoWriter:
+    """Encode ``[h, w, 3]`` uint8 sRGB frames into ``path`` (``.mp4``: H.264, ``.webm``: VP9; yuv420p),
+    written to a temporary beside it and renamed into place when the writer is closed without error.
+
+    Frames of odd width or height are padded by one edge row or column (yuv420p needs even sizes);
+    every frame must have the size of the first. Use as a context manager::
+
+        with VideoWriter(out / "orbit.mp4", fps=12) as video:
+            for frame in frames:
+                video.add(frame)
+    """
+
+    def __init__(self, path: str | Path, fps: float, quality: float = 7.0):
+        self.path = Path(path)
+        if self.path.suffix.lower() not in VIDEO_CODECS:
+            raise VideoError(f"{self.path}: cannot write a {self.path.suffix or 'suffix-less'} video "
+                             f"(known: {', '.join(VIDEO_CODECS)})")
+        if not fps > 0:
+            raise VideoError(f"{self.path}: frames per second must be more than 0, got {fps}")
+        self.fps, self.quality = float(fps), quality
+        self.n_frames = 0
+        self.size: tuple[int, int] | None = None  # (w, h) as encoded
+        self._atomic = None
+        self._gen = None
+
+    def __enter__(self) -> "VideoWriter":
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
+        return self
+
+    def add(self, frame: np.ndarray) -> None:
+        """Append one ``[h, w, 3]`` uint8 frame."""
+        import imageio_ffmpeg
+
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise VideoError(f"{self.path}: a frame must be [h, w, 3] uint8; got {frame.shape} {frame.dtype}")
+        frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge")
+        size = (frame.shape[1], frame.shape[0])
+        if self._gen is None:
+            suffix = self.path.suffix.lower()
+            self.size = size
+            self._gen = imageio_ffmpeg.write_frames(
+                str(self._tmp), size, fps=self.fps, codec=VIDEO_CODECS[suffix], quality=self.quality,
+                macro_block_size=1, output_params=["-f", VIDEO_FORMATS[suffix]]
+                + (["-movflags", "+faststart"] if suffix == ".mp4" else []))
+            self._gen.send(None)
+        elif size != self.size:
+            raise VideoError(f"{self.path}: frame {self.n_frames} is {size[0]}x{size[1]}, the video "
+                             f"{self.size[0]}x{self.size[1]}")
+        self._gen.send(np.ascontiguousarray(frame))
+        self.n_frames += 1
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if self._gen is not None:
+                self._gen.close()
+            if exc_type is None and self.n_frames == 0:
+                raise VideoError(f"{self.path}: no frames to write")
+        except BaseException as e:
+            self._atomic.__exit__(type(e), e, e.__traceback__)
+            raise
+        return bool(self._atomic.__exit__(exc_type, exc, tb))
 
 
 def add_arguments(p) -> None:
