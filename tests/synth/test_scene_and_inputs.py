@@ -211,9 +211,8 @@ def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
 
 
 def test_a_scenes_own_view_count_is_a_default_and_not_part_of_its_fingerprint():
-    import dataclasses
-
     import argparse
+    import dataclasses
 
     from synth.cli import add_arguments
     from synth.dataset import _fingerprinted_scene
