@@ -208,6 +208,7 @@ def test_summarize_subcommand_writes_one_table(tmp_path, capsys):
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert [(r["run"], r["scene"], r["poses"], r["psnr"], r["pose_rot_err_deg"]) for r in rows] == [
         ("default", "default", "colmap", 28.123, 0.2), ("glossy", "glossy", "colmap", 24.5, 0.2)]
+    assert [r["chamfer_l1"] for r in rows] == [None, None]  # no geometry scored: the columns are there, empty
     assert capsys.readouterr().out.startswith("| run | scene | preset | poses | psnr |")
     assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("run,scene,preset,poses,psnr")
     out = tmp_path / "elsewhere"
