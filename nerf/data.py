@@ -7,7 +7,25 @@ Layouts (detected from the files, no per-scene constants):
      ``camera_angle_x`` and extension-less ``file_path`` (``./train/r_0`` -> ``train/r_0.png``);
   3. nerfstudio-style ``transforms.json`` from other tools: ``fl_x/fl_y/cx/cy`` (global or per
      frame) or ``camera_angle_x``, optional ``mask_path``; without split lists every 8th frame is a
-     test view (the LLFF convention) and the frame after it a validation view.
+     test view (the LLFF convention) and the frame after it a validation view. This covers
+     ns-process-data's output (``OPENCV`` intrinsics with ``k1 k2 p1 p2``; ``applied_transform``
+     only records how its poses were made, they are read as they are; ``depth_file_path`` PNGs in
+     ``depth_unit_scale_factor`` units, :mod:`pipeline.core.depthio`) and instant-ngp's (its
+     ``aabb_scale`` cube, at its ``scale`` / ``offset``, bounds the scene where nothing tighter is
+     known: :func:`pipeline.core.interop.box_from_ngp`; per-frame ``sharpness`` is accepted and not
+     used; ``OPENCV_FISHEYE`` and instant-ngp's ``is_fisheye`` are the OpenCV fisheye model of
+     :mod:`pipeline.core.distortion`);
+  4. a COLMAP sparse model (``nerflab train COLMAP_DIR``): ``cameras`` + ``images`` (``.bin`` or
+     ``.txt``, :mod:`pipeline.core.colmap_io`) in ``DIR``, ``DIR/sparse/0``, ``DIR/colmap/sparse/0``
+     or ``DIR/sparse``; the images in the first of ``DIR/images``, ``DIR/../images``,
+     ``DIR/../../images`` (``../../..`` too) that holds them; the COLMAP world frame as it is (OpenCV
+     cameras turned OpenGL); splits from nerfstudio's ``train_list.txt`` / ``val_list.txt`` (or
+     ``validation_list.txt``) / ``test_list.txt`` beside the model or the images, else the
+     every-8th rule in name order.
+
+Depth: ``Views.depth_files`` names float ``.npy`` z-depths in scene units only (``depth_npy_path``,
+else a ``depth_file_path`` ending in ``.npy``); a PNG depth (nerfstudio's) is read with
+:func:`pipeline.core.depthio.read_depth` and the dataset's ``depth_unit_scale_factor``.
 
 Colour handling, exactly: images of every mode (palette, grey, grey + alpha, CMYK, 16-bit, ...) are
 read by :func:`pipeline.core.imageio.read_image`, one rule per mode; their values are sRGB-encoded and
@@ -32,6 +50,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,9 +59,19 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from pipeline.core.conventions import Pinhole, checked_world_from_cam, focus_point, holdout_split, intrinsics_from_json
+from pipeline.core.colmap_io import ColmapFormatError, model_files, read_model
+from pipeline.core.conventions import (
+    Pinhole,
+    checked_world_from_cam,
+    focus_point,
+    holdout_split,
+    intrinsics_from_json,
+    opengl_from_opencv,
+)
+from pipeline.core.distortion import CameraError, Distortion
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
+from pipeline.core.interop import box_from_ngp
 
 from . import bounds
 from .config import DataConfig
@@ -75,7 +104,7 @@ class Views:
 @dataclass
 class SceneData:
     root: Path
-    layout: str  # "nerflab", "blender" or "nerfstudio"
+    layout: str  # "nerflab", "blender", "nerfstudio" or "colmap"
     splits: dict[str, Views]
     box: SceneBox
     background: tuple[float, float, float]
@@ -168,7 +197,77 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
         return "blender", meta, out
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset directory not found")
-    raise DatasetError(f"{root}: no transforms.json or transforms_train.json; not a dataset directory")
+    colmap = colmap_dirs(root)
+    if colmap is not None:
+        return ("colmap", *_colmap_frames(root, *colmap))
+    raise DatasetError(f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
+                       f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory")
+
+
+COLMAP_MODEL_DIRS = (".", "sparse/0", "colmap/sparse/0", "sparse")
+COLMAP_IMAGE_DIRS = ("images", "../images", "../../images", "../../../images")
+SPLIT_FILES = {"train": ("train_list.txt",), "val": ("val_list.txt", "validation_list.txt"), "test": ("test_list.txt",)}
+
+
+def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
+    """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (module docstring, layout 4), or None."""
+    model_dir = next((root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None)
+    if model_dir is None:
+        return None
+    for d in COLMAP_IMAGE_DIRS:
+        if (model_dir / d).is_dir():
+            return model_dir, (model_dir / d).resolve()
+    for d in COLMAP_IMAGE_DIRS:
+        if (root / d).is_dir():
+            return model_dir, (root / d).resolve()
+    raise DatasetError(f"{model_dir}: a COLMAP model but no images folder ({', '.join(COLMAP_IMAGE_DIRS)} of it)")
+
+
+def _colmap_split_lists(places: list[Path]) -> dict[str, set[str]] | None:
+    for d in places:
+        found = {s: next((d / n for n in names if (d / n).is_file()), None) for s, names in SPLIT_FILES.items()}
+        if any(found.values()):
+            return {s: set(p.read_text().split()) if p else set() for s, p in found.items()}
+    return None
+
+
+def _colmap_frames(root: Path, model_dir: Path, image_dir: Path) -> tuple[dict, dict[str, list[dict]]]:
+    """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL poses)."""
+    ext = model_files(model_dir)
+    try:
+        model = read_model(model_dir, points=False)
+    except ColmapFormatError as e:
+        raise DatasetError(str(e)) from e
+    images = sorted(model.images.values(), key=lambda im: im.name)
+    if not images:
+        raise DatasetError(f"{model_dir / f'images.{ext}'}: the model has no registered image")
+    frames = []
+    for im in images:
+        c = model.cameras[im.camera_id]
+        try:
+            dist = Distortion.from_colmap(c.model, c.params)
+        except CameraError as e:
+            raise DatasetError(f"{model_dir / f'cameras.{ext}'}: camera {c.id}: {e}") from e
+        p = c.params
+        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if c.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") \
+            else (p[0], p[1], p[2], p[3])
+        frames.append({"file_path": _relative(image_dir / im.name, root), "colmap_name": im.name,
+                       "transform_matrix": opengl_from_opencv(im.world_from_cam).tolist(),
+                       "camera_model": c.model, "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": c.width,
+                       "h": c.height, **dist.as_json()})
+    meta = {"colmap_model": str(model_dir), "colmap_images": str(image_dir), "frames": frames}
+    lists = _colmap_split_lists([model_dir, image_dir.parent, root])
+    if lists is not None:
+        out = {s: [f for f in frames if f["colmap_name"] in names] for s, names in lists.items()}
+    else:
+        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
+        out = {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
+    return meta, out
+
+
+def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` (with ``..`` where it lies outside it)."""
+    return os.path.relpath(path.resolve(), root.resolve())
 
 
 def _box_from_cameras(poses: np.ndarray, near: float, far: float) -> SceneBox:
@@ -186,6 +285,12 @@ def _dataset_files_hash(root: Path) -> "hashlib._Hash":
     for name in ("transforms.json", "transforms_train.json", "transforms_val.json", "transforms_test.json"):
         if (root / name).is_file():
             h.update((root / name).read_bytes())
+    if not (root / "transforms.json").is_file() and not (root / "transforms_train.json").is_file():
+        colmap = colmap_dirs(root) if root.is_dir() else None
+        if colmap is not None:  # a COLMAP model: its cameras and poses
+            ext = model_files(colmap[0])
+            for name in (f"cameras.{ext}", f"images.{ext}"):
+                h.update((colmap[0] / name).read_bytes())
     return h
 
 
@@ -198,6 +303,9 @@ class _Frame(NamedTuple):
 
 def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> list[str]:
     """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for messages."""
+    if "colmap_model" in meta:
+        ext = model_files(Path(meta["colmap_model"]))
+        return [f"{Path(meta['colmap_model']) / f'images.{ext}'}: image {f['colmap_name']}" for f in frames]
     tj = root / "transforms.json"
     if tj.is_file():  # the split's frames are a selection of this file's frames
         index = {id(g): k for k, g in enumerate(meta.get("frames") or [])}
@@ -234,8 +342,18 @@ def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscal
         raise DatasetError(f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}")
     premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
     views = Views([f["file_path"] for f in frames], premult, None, np.stack([fr.pose for fr in loaded]),
-                  [fr.cam for fr in loaded], [f.get("depth_file_path") for f in frames])
+                  [fr.cam for fr in loaded], [npy_depth_file(f) for f in frames])
     return views, loaded[0].has_alpha
+
+
+def npy_depth_file(frame: dict) -> str | None:
+    """The frame's float ``.npy`` z-depth (scene units): ``depth_npy_path``, else a ``.npy``
+    ``depth_file_path``; None for none or a PNG depth (read those with :func:`pipeline.core.depthio.read_depth`)."""
+    for key in ("depth_npy_path", "depth_file_path"):
+        p = frame.get(key)
+        if isinstance(p, str) and p.lower().endswith(".npy"):
+            return p
+    return None
 
 
 def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:
@@ -294,9 +412,10 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     1. an explicit ``aabb`` in transforms.json or meta.json (not one the pose stage took from SfM points);
     2. the visual hull of the training silhouettes (images with alpha or masks), see :mod:`nerf.bounds`;
     3. the pose stage's box around the sparse SfM points;
-    4. the cameras' common frustum (the cells two thirds of the cameras see);
-    5. the cube around the cameras' focus point that near/far allow (the last resort).
-    Every box but the last is grown by ``padding`` per side.
+    4. instant-ngp's ``aabb_scale`` cube (``pipeline.core.interop.box_from_ngp``; not padded: it is loose already);
+    5. the cameras' common frustum (the cells two thirds of the cameras see);
+    6. the cube around the cameras' focus point that near/far allow (the last resort).
+    Every other box is grown by ``padding`` per side.
     """
     aabb = meta.get("aabb") or ds_meta.get("aabb")
     from_sfm = meta.get("aabb_source") == "sfm_points"
@@ -326,6 +445,14 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     if aabb is not None:
         box = _as_scene_box(*aabb).padded(padding)
         return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
+    try:
+        ngp = box_from_ngp(meta)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"transforms.json: {e}") from e
+    if ngp is not None:  # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
+        return BoxChoice(_as_scene_box(*ngp), "ngp_aabb_scale",
+                         f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
+                         f"(side {_side(*ngp):.3g})")
     frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
         box = frustum.padded(padding)

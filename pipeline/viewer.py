@@ -173,8 +173,9 @@ def _read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def sparse_points(data_dir: str | Path) -> Points | None:
     """The dataset's sparse points in its own frame, or None where it has none.
 
-    ``ply_file_path`` in transforms.json (nerfstudio's key: points already in the frame of the poses)
-    wins; else the pose stage's ``colmap/sparse/0/text/points3D.txt``, in COLMAP's frame, mapped by
+    ``ply_file_path`` in transforms.json (nerfstudio's key) wins, in nerfstudio's frame for it: the poses'
+    frame before ``applied_scale`` (as ns-process-data writes it and nerfstudio's parser reads it), so
+    ``x = applied_scale * p``; else the pose stage's ``colmap/sparse/0/text/points3D.txt``, in COLMAP's frame, mapped by
     ``x = applied_scale * (applied_transform @ [p, 1])`` (the normalisation the poses had).
     """
     import json
@@ -186,7 +187,7 @@ def sparse_points(data_dir: str | Path) -> Points | None:
         return None
     if t.get("ply_file_path") and (root / t["ply_file_path"]).is_file():
         xyz, rgb = _read_ply_points(root / t["ply_file_path"])
-        return Points(xyz, rgb, str(root / t["ply_file_path"]))
+        return Points(float(t.get("applied_scale", 1.0)) * xyz, rgb, str(root / t["ply_file_path"]))
     txt = root / "colmap" / "sparse" / "0" / "text" / "points3D.txt"
     if not txt.is_file() or "applied_transform" not in t:
         return None

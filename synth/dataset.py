@@ -52,6 +52,7 @@ from pipeline.core.fsutil import (
     sha256_file,
     write_json_atomic,
 )
+from pipeline.core.interop import ngp_aabb_scale
 from pipeline.core.machine import check_memory
 
 from . import geometry
@@ -85,7 +86,8 @@ class RenderConfig:
     spp: int = 64  # path-tracer samples per pixel
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
-    layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), images (bare folder)
+    layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as
+    # ns-process-data writes it: depth PNGs in mm), images (bare folder), capture (see synth.layouts)
     capture: CaptureSpec | None = None  # camera artefacts (synth.capture); None: the scene's own (clean for most)
     jpeg_quality: int | None = None  # images layout: JPEG files at this quality (1..100) instead of PNG
 
@@ -423,8 +425,9 @@ def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
         "camera_model": "PINHOLE" if d.is_identity else "OPENCV",
         "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
         "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
-        "k1": d.k1, "k2": d.k2, "p1": d.p1, "p2": d.p2,
+        **d.as_json(), "is_fisheye": False,  # k1 k2 k3 k4 p1 p2: nerfstudio's and instant-ngp's OpenCV keys
         "aabb": [lo.tolist(), hi.tolist()],
+        "aabb_scale": ngp_aabb_scale(lo, hi),  # instant-ngp (at its default scale 0.33 and offset 0.5)
         "background": "visible" if p.scene.background.visible else "transparent",
         "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
         "frames": frames,

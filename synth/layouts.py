@@ -11,6 +11,18 @@ user's data:
                        "rotation": 0.0, "transform_matrix": OpenGL camera-to-world}]}
                   train/r_0.png ...      RGBA PNG (sRGB, straight alpha), extension-less file_path
 
+``nerfstudio`` what nerfstudio's ``ns-process-data`` writes, read by its parser without a flag::
+
+                  transforms.json   fl_x fl_y cx cy w h, camera_model (+ k1..k4 p1 p2), applied_transform
+                                    (identity: synth's world is the original frame), aabb_scale,
+                                    depth_unit_scale_factor (the PNGs' unit), the split lists; frames with
+                                    file_path, transform_matrix, mask_path, depth_file_path
+                  images/r_000.png  RGBA PNG (sRGB, straight alpha)
+                  masks/r_000.png   8-bit object mask
+                  depth/r_000.png   16-bit z-depth in millimetres (nerfstudio's default unit), 0 = no
+                                    surface (:mod:`pipeline.core.depthio`; a deeper scene gets a coarser
+                                    recorded unit)
+
 ``images``    a bare folder of opaque RGB images (``images/r_000.png``; transparent renders are
               composited over white), with nothing that says where the cameras were; with a JPEG
               quality, ``images/r_000.jpg`` encoded at it (4:2:0 chroma, as a phone writes them).
@@ -31,12 +43,16 @@ import shutil
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from PIL import Image
 
+from pipeline.core.depthio import depth_png_unit, write_depth_png
 from pipeline.core.fsutil import write_json_atomic
 
-Layout = Literal["nerflab", "blender", "images", "capture"]
-LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "images", "capture")
+Layout = Literal["nerflab", "blender", "nerfstudio", "images", "capture"]
+LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "nerfstudio", "images", "capture")
+NERFSTUDIO_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "k4", "p1", "p2",
+                   "aabb_scale", "is_fisheye")
 TRUTH_DIR = "truth"  # the capture layout's full dataset
 MARKER = ".nerflab-synth.json"  # fingerprint of a foreign-layout dataset; read by synth only
 
@@ -56,6 +72,28 @@ def write_blender_layout(src: Path, dst: Path) -> None:
             shutil.copyfile(src / f["file_path"], dst / split / f"r_{k}.png")
             out.append({"file_path": f"./{split}/r_{k}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
         write_json_atomic(dst / f"transforms_{split}.json", {"camera_angle_x": t["camera_angle_x"], "frames": out})
+
+
+def write_nerfstudio_layout(src: Path, dst: Path) -> None:
+    """Copy the nerflab dataset ``src`` into ``dst`` as ns-process-data writes it (module docstring)."""
+    t = json.loads((src / "transforms.json").read_text())
+    for sub in ("images", "masks", "depth"):
+        (dst / sub).mkdir(parents=True, exist_ok=True)
+    depths = {f["file_path"]: np.load(src / f["depth_file_path"]) for f in t["frames"]}
+    unit = depth_png_unit(max(float(z.max(initial=0.0)) for z in depths.values()))
+    frames = []
+    for f in t["frames"]:
+        name = Path(f["file_path"]).stem
+        shutil.copyfile(src / f["file_path"], dst / "images" / f"{name}.png")
+        shutil.copyfile(src / f["mask_path"], dst / "masks" / f"{name}.png")
+        write_depth_png(dst / "depth" / f"{name}.png", depths[f["file_path"]], unit)
+        frames.append({"file_path": f"images/{name}.png", "transform_matrix": f["transform_matrix"],
+                       "mask_path": f"masks/{name}.png", "depth_file_path": f"depth/{name}.png"})
+    out = {k: t[k] for k in NERFSTUDIO_KEYS if k in t}
+    out.update({"applied_transform": np.eye(4)[:3].tolist(), "depth_unit_scale_factor": unit, "frames": frames})
+    for s in ("train", "val", "test"):
+        out[f"{s}_filenames"] = [f"images/{Path(n).stem}.png" for n in t[f"{s}_filenames"]]
+    write_json_atomic(dst / "transforms.json", out)
 
 
 def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) -> None:
@@ -82,6 +120,8 @@ def write_layout(layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quali
         shutil.move(str(src), str(dst / TRUTH_DIR))
     elif layout == "images":
         write_image_folder(src, dst, jpeg_quality)
+    elif layout == "nerfstudio":
+        write_nerfstudio_layout(src, dst)
     else:
         write_blender_layout(src, dst)
     write_json_atomic(dst / MARKER, {"stage": "synth", "layout": layout, "fingerprint": fingerprint,

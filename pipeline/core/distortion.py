@@ -10,8 +10,19 @@ A camera with distortion maps a point ``(x, y)`` on the *ideal* normalised image
 
 and the pixel is ``(fl_x x_d + cx, fl_y y_d + cy)``. These are COLMAP's ``OPENCV`` (k1, k2, p1, p2),
 ``SIMPLE_RADIAL`` (k1) and ``RADIAL`` (k1, k2) models and nerfstudio's transforms.json keys
-``k1 k2 k3 k4 p1 p2`` (k4 is the r^8 radial term, as nerfstudio applies it; fisheye models are a
-different projection and are refused).
+``k1 k2 k3 k4 p1 p2`` (k4 is the r^8 radial term, as nerfstudio applies it).
+
+The OpenCV *fisheye* (equidistant) model, :class:`FisheyeDistortion` (COLMAP's and nerfstudio's
+``OPENCV_FISHEYE``, instant-ngp's ``is_fisheye``), maps the same ideal point through its angle off
+the axis instead::
+
+    r = sqrt(x^2 + y^2),  theta = atan(r)
+    theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
+    (x_d, y_d) = (theta_d / r) (x, y)
+
+(with all k = 0 it is the equidistant projection, not a pinhole). Its inverse solves for ``theta``
+by Newton's method in one dimension; fields of view of 180 degrees or more have no ideal-plane point
+(``theta >= pi / 2``) and are refused by :func:`check_invertible`.
 
 The *undistorted pinhole* of a distorted camera is the same ``fl_x, fl_y, cx, cy`` with no
 distortion: the ideal camera whose image plane the distortion warps. Undistortion inverts the map
@@ -39,7 +50,9 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 NEWTON_STEPS = 30
 NEWTON_TOL = 1e-10  # |residual| on the normalised plane at which Newton stops (~1e-7 px at f = 1000)
 ROUND_TRIP_TOL_PX = 1e-3  # largest accepted |distort(undistort(p)) - p| over the image, in pixels
-SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+FISHEYE_KEYS = ("k1", "k2", "k3", "k4")
+FISHEYE_SMALL_R = 1e-4  # below this |xy| the fisheye map uses its series (theta_d / r -> 1)
 
 
 class CameraError(NerflabError, ValueError):
@@ -76,18 +89,40 @@ class Distortion(NamedTuple):
             return Distortion(k1=p[3], k2=p[4])
         if model == "OPENCV":  # fx, fy, cx, cy, k1, k2, p1, p2
             return Distortion(k1=p[4], k2=p[5], p1=p[6], p2=p[7])
+        if model == "OPENCV_FISHEYE":  # fx, fy, cx, cy, k1, k2, k3, k4
+            return FisheyeDistortion(*p[4:8])
         raise CameraError(f"COLMAP camera model {model!r} is not supported (supported: {', '.join(SUPPORTED_MODELS[:-1])})")
 
 
-def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Distortion:
+class FisheyeDistortion(NamedTuple):
+    """The OpenCV fisheye (equidistant) model's coefficients (module docstring)."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+
+    fisheye = True  # a class attribute, not a field: the projection differs from the pinhole's
+    is_identity = False  # equidistant even with every k = 0
+
+    def as_json(self) -> dict:
+        """The transforms.json keys (camera_model included: p1, p2 do not exist in this model)."""
+        return {"camera_model": "OPENCV_FISHEYE", **{k: float(v) for k, v in zip(FISHEYE_KEYS, self)}}
+
+
+def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Distortion | FisheyeDistortion:
     """The distortion of a transforms.json camera (per-frame keys override top-level ones).
 
     Raises:
         CameraError: a coefficient that is not a finite number, or a ``camera_model`` whose
             projection is not the pinhole + radial-tangential one (fisheye, equirectangular).
     """
-    src = {**meta, **{k: v for k, v in (frame or {}).items() if k in (*DISTORTION_KEYS, "camera_model")}}
+    src = {**meta, **{k: v for k, v in (frame or {}).items() if k in (*DISTORTION_KEYS, "camera_model", "is_fisheye")}}
     model = str(src.get("camera_model", "OPENCV")).upper()
+    fisheye = model == "OPENCV_FISHEYE" or src.get("is_fisheye") is True
+    if "FISHEYE" in model and not fisheye:
+        raise CameraError(f"{where}: camera_model {src.get('camera_model')!r} is not supported; of the fisheye models "
+                          f"pipeline/core/distortion.py implements OPENCV_FISHEYE (equidistant, k1..k4) only")
     if model not in SUPPORTED_MODELS:
         raise CameraError(f"{where}: camera_model {src.get('camera_model')!r} is not supported; nerflab reads "
                           f"pinhole cameras with OpenCV radial-tangential distortion ({', '.join(SUPPORTED_MODELS)})")
@@ -102,7 +137,53 @@ def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Di
         if not math.isfinite(v):
             raise CameraError(f"{where}: distortion coefficient {k} = {v} is not finite")
         values[k] = v
+    if fisheye:
+        tangential = {k: values[k] for k in ("p1", "p2") if values.get(k)}
+        if tangential:
+            raise CameraError(f"{where}: a fisheye camera (OPENCV_FISHEYE / is_fisheye) with tangential terms "
+                              f"{tangential}: the OpenCV fisheye model has k1..k4 only")
+        return FisheyeDistortion(**{k: v for k, v in values.items() if k in FISHEYE_KEYS})
     return Distortion(**values)
+
+
+def _fisheye_theta_d(theta: np.ndarray, d: FisheyeDistortion) -> tuple[np.ndarray, np.ndarray]:
+    """``(theta_d, d theta_d / d theta)``."""
+    t2 = theta * theta
+    poly = 1.0 + t2 * (d.k1 + t2 * (d.k2 + t2 * (d.k3 + t2 * d.k4)))
+    dpoly = 1.0 + t2 * (3.0 * d.k1 + t2 * (5.0 * d.k2 + t2 * (7.0 * d.k3 + t2 * 9.0 * d.k4)))
+    return theta * poly, dpoly
+
+
+def _fisheye_scale(r: np.ndarray, d: FisheyeDistortion) -> tuple[np.ndarray, np.ndarray]:
+    """``(s, s' / r)`` of ``s(r) = theta_d(atan r) / r``, the factor on ``(x, y)``; the series
+    ``s = 1 + (k1 - 1/3) r^2``, ``s' / r = 2 (k1 - 1/3)`` below :data:`FISHEYE_SMALL_R`."""
+    small = r < FISHEYE_SMALL_R
+    rs = np.where(small, 1.0, r)
+    theta = np.arctan(rs)
+    td, dtd = _fisheye_theta_d(theta, d)
+    s = td / rs
+    ds_over_r = (dtd * rs / (1.0 + rs * rs) - td) / rs ** 3
+    return (np.where(small, 1.0 + (d.k1 - 1.0 / 3.0) * r * r, s),
+            np.where(small, 2.0 * (d.k1 - 1.0 / 3.0), ds_over_r))
+
+
+def _undistort_fisheye(target: np.ndarray, d: FisheyeDistortion) -> tuple[np.ndarray, np.ndarray]:
+    """Invert the fisheye map: Newton on ``theta_d(theta) = |xy_d|`` from ``theta = |xy_d|``, then
+    ``r = tan(theta)``; not converged where no ``theta < pi / 2`` solves it."""
+    rd = np.linalg.norm(target, axis=-1)
+    theta = rd.copy()
+    for _ in range(NEWTON_STEPS):
+        td, dtd = _fisheye_theta_d(theta, d)
+        res = td - rd
+        if np.all(np.abs(res) < NEWTON_TOL):
+            break
+        theta = theta - res / np.where(np.abs(dtd) > 1e-12, dtd, 1e-12)
+        theta = np.where(np.isfinite(theta), theta, rd)
+    td, _ = _fisheye_theta_d(theta, d)
+    converged = (np.abs(td - rd) < 1e3 * NEWTON_TOL) & (theta >= 0) & (theta < 0.5 * np.pi - 1e-6)
+    r = np.tan(np.clip(theta, 0.0, 0.5 * np.pi - 1e-6))
+    scale = np.where(rd < FISHEYE_SMALL_R, 1.0 / _fisheye_scale(rd, d)[0], r / np.where(rd > 0, rd, 1.0))
+    return target * scale[..., None], converged
 
 
 def _radial(r2: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
@@ -115,6 +196,8 @@ def _radial(r2: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
 def distort(xy: np.ndarray, d: Distortion) -> np.ndarray:
     """``[..., 2]`` ideal normalised points -> distorted normalised points."""
     xy = np.asarray(xy, np.float64)
+    if getattr(d, "fisheye", False):
+        return xy * _fisheye_scale(np.linalg.norm(xy, axis=-1), d)[0][..., None]
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
     radial, _ = _radial(r2, d)
@@ -127,6 +210,10 @@ def distortion_jacobian(xy: np.ndarray, d: Distortion) -> np.ndarray:
     """``[..., 2, 2]`` Jacobian of :func:`distort` at ideal normalised points ``[..., 2]``."""
     xy = np.asarray(xy, np.float64)
     x, y = xy[..., 0], xy[..., 1]
+    if getattr(d, "fisheye", False):  # d(s x)/dx = s + (s'/r) x^2, d(s x)/dy = (s'/r) x y
+        s, g = _fisheye_scale(np.sqrt(x * x + y * y), d)
+        a, b, c = s + g * x * x, g * x * y, s + g * y * y
+        return np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
     r2 = x * x + y * y
     radial, dr = _radial(r2, d)
     a = radial + 2.0 * x * x * dr + 2.0 * d.p1 * y + 6.0 * d.p2 * x  # dx_d/dx
@@ -145,6 +232,8 @@ def undistort(xy_d: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
     target = np.asarray(xy_d, np.float64)
     if d.is_identity:
         return target.copy(), np.ones(target.shape[:-1], bool)
+    if getattr(d, "fisheye", False):
+        return _undistort_fisheye(target, d)
     xy = target.copy()
     for _ in range(NEWTON_STEPS):
         res = distort(xy, d) - target  # [..., 2]

@@ -1,5 +1,23 @@
 """What the pose stage writes: the normalised frame, the scene box from the sparse points, the dataset the
-nerf stage reads (images undistorted or the lens kept for the rays; see :mod:`pipeline.pose.stage`)."""
+nerf stage reads (images undistorted or the lens kept for the rays; see :mod:`pipeline.pose.stage`).
+
+Beside our own keys, the dataset carries what other tools read as their own (each checked with that
+tool's parser where it is installed: ``tests/pipeline/test_interop_nerfstudio.py``):
+
+- nerfstudio: ``applied_transform`` / ``applied_scale`` in a frame whose centring nerfstudio repeats
+  as the identity (:func:`normalisation`), so its ``transform_poses_to_original_space`` gives back
+  COLMAP's frame exactly; ``ply_file_path`` -> ``sparse_pc.ply``, COLMAP's points (with colours)
+  as ``applied_transform @ [p_colmap, 1]``, *before* ``applied_scale``: the frame ns-process-data
+  writes them in, which nerfstudio's parser multiplies by ``applied_scale`` (a cloud already scaled
+  would land ``applied_scale`` times too far out); with the file there, ``load_3D_points`` neither
+  prompts on stdin nor rewrites transforms.json;
+- nerfstudio's COLMAP parser: ``train_list.txt``, ``val_list.txt`` (and ``validation_list.txt``,
+  the same names) and ``test_list.txt`` beside ``colmap/``: the image names of each split, as
+  COLMAP's model names them (relative to ``images/``);
+- instant-ngp: ``aabb_scale`` (the smallest power of two whose cube, at instant-ngp's default
+  ``scale`` 0.33 and ``offset`` 0.5 written beside it, holds the aabb), ``is_fisheye`` and, when
+  the rays keep the lens, ``k1 k2 k3 k4 p1 p2``.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.core.colmap_io import model_files, read_model
 from pipeline.core.conventions import (
     Pinhole,
     focus_point,
@@ -17,6 +36,7 @@ from pipeline.core.conventions import (
 from pipeline.core.distortion import undistort_image
 from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.imageio import write_png
+from pipeline.core.interop import ngp_keys
 from pipeline.core.sim3 import rotation_to_align
 
 from .colmap import Component
@@ -25,10 +45,18 @@ from .inputs import Frame, PoseInput, checked_image
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
-    """``(applied_transform [3, 4], applied_scale)``: mean up -> +Z about the focus point; unit radius."""
+    """``(applied_transform [3, 4], applied_scale)``: mean up -> +Z, the cameras' mean centre at the
+    origin, the farthest camera at distance 1.
+
+    The origin is the mean camera centre, not the point the cameras look at, because that is the
+    centre nerfstudio's parser takes (``center_method="poses"``) and it applies ``applied_scale``
+    *after* its own centring: with the centres' mean already at 0 (and the mean up already on +Z)
+    its centring is the identity and ``transform_poses_to_original_space`` returns COLMAP's frame
+    exactly; with any other origin it is off by ``|mean centre| * |1 / applied_scale - 1|``.
+    """
     up = world_from_cam_gl[:, :3, 1].mean(0)
     r = rotation_to_align(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
-    c = focus_point(world_from_cam_gl)
+    c = world_from_cam_gl[:, :3, 3].mean(0)
     transform = np.concatenate([r, (-r @ c)[:, None]], 1)
     centres = world_from_cam_gl[:, :3, 3] @ r.T + transform[:, 3]
     scale = 1.0 / max(float(np.linalg.norm(centres, axis=1).max()), 1e-12)
@@ -43,13 +71,14 @@ def apply_normalisation(world_from_cam_gl: np.ndarray, transform: np.ndarray, sc
 
 
 def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int = 10) -> np.ndarray:
-    """``[m, 3]`` the sparse points (output frame: the cameras' focus at the origin) no farther from
-    the origin than the cameras' median distance: the region the cameras surround. An object in
+    """``[m, 3]`` the sparse points no farther from the cameras' focus point (the point nearest all
+    optical axes) than the cameras' median distance to it: the region the cameras surround. An object in
     empty space keeps all its points; a capture of an object on a ground under a sky drops the ground
     and the sky far away (SIFT finds them too), which would otherwise stretch the box to hundreds of
     times the cameras' spread. All points when fewer than ``min_points`` are that near."""
-    radius = float(np.median(np.linalg.norm(poses[:, :3, 3], axis=1)))
-    near = np.linalg.norm(points, axis=1) <= radius
+    focus = focus_point(poses)
+    radius = float(np.median(np.linalg.norm(poses[:, :3, 3] - focus, axis=1)))
+    near = np.linalg.norm(points - focus, axis=1) <= radius
     return points[near] if near.sum() >= min_points else points
 
 
@@ -125,6 +154,42 @@ def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinho
     return out_frames
 
 
+SPLIT_LISTS = {"train": ("train_list.txt",), "val": ("val_list.txt", "validation_list.txt"), "test": ("test_list.txt",)}
+
+
+def write_split_lists(tmp: Path, out_frames: list[dict]) -> None:
+    """nerfstudio's COLMAP split files: each split's COLMAP image names, one per line."""
+    for split, files in SPLIT_LISTS.items():
+        names = "".join(f"{f['colmap_name']}\n" for f in out_frames if f["split"] == split)
+        for name in files:
+            (tmp / name).write_text(names)
+
+
+PLY_NAME = "sparse_pc.ply"  # nerfstudio's name for it
+
+
+def write_point_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY of ``xyz [n, 3]`` (float32) with ``rgb [n, 3]`` uint8 colours."""
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    rec = np.zeros(len(xyz), dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    rec["p"], rec["c"] = xyz, rgb
+    path.write_bytes(header.encode() + rec.tobytes())
+
+
+def write_nerfstudio_points(tmp: Path, transform: np.ndarray) -> str | None:
+    """``sparse_pc.ply`` from the main COLMAP model (``colmap/sparse/0``) in nerfstudio's frame for it
+    (module docstring); its name, or None when there is no model to take it from."""
+    model_dir = tmp / "colmap" / "sparse" / "0"
+    if model_files(model_dir) is None:
+        return None
+    model = read_model(model_dir)
+    xyz = model.points @ transform[:, :3].T + transform[:, 3]
+    write_point_ply(tmp / PLY_NAME, xyz, model.colours)
+    return PLY_NAME
+
+
 def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict],
                       undistort: str = "images") -> dict:
     """The output transforms.json (the layout is documented in the module docstring)."""
@@ -139,6 +204,7 @@ def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames
         "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
         "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
         "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
+        **ngp_keys(norm.aabb_lo, norm.aabb_hi),
         "background": (inp.transforms or {}).get("background", "transparent" if png else "visible"),
         "frames": out_frames,
         **{f"{s}_filenames": v for s, v in split_lists(out_frames).items()},
@@ -152,5 +218,10 @@ def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Norm
     out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
     if not split_lists(out_frames)["train"]:
         raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
-    write_json_atomic(tmp / "transforms.json", output_transforms(inp, cam, norm, out_frames, undistort))
+    transforms = output_transforms(inp, cam, norm, out_frames, undistort)
+    ply = write_nerfstudio_points(tmp, norm.transform)
+    if ply is not None:
+        transforms["ply_file_path"] = ply
+    write_split_lists(tmp, out_frames)
+    write_json_atomic(tmp / "transforms.json", transforms)
 

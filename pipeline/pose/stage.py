@@ -12,11 +12,15 @@ Output (``OUT``), a dataset the nerf stage reads unchanged::
     pose_report.json  per-view errors against the truth and the summary (when the truth exists)
     images/, masks/   copies of the input images (and masks) the poses belong to
     colmap/database.db, colmap/sparse/0/{cameras,images,points3D}.bin, text/, points3D.ply
+    sparse_pc.ply, train_list.txt, val_list.txt, validation_list.txt, test_list.txt
+                      for nerfstudio's parsers (:mod:`pipeline.pose.output`)
 
 Normalisation: with ``p_colmap`` a point in COLMAP's frame, the output frame is
 ``p = applied_scale * (applied_transform @ [p_colmap, 1])``: ``applied_transform = [R | -R c]``
-rotates the mean camera up vector onto +Z (our world up) about ``c``, the point nearest to all
-optical axes, and ``applied_scale`` puts the farthest camera at distance 1.
+rotates the mean camera up vector onto +Z (our world up) about ``c``, the cameras' mean centre (the
+centre nerfstudio's parser takes, so that its round trip to COLMAP's frame is exact; see
+:func:`pipeline.pose.output.normalisation`), and ``applied_scale`` puts the farthest camera at distance 1.
+The files other tools read as their own are listed in :mod:`pipeline.pose.output`.
 
 ``OUT`` is written under its :func:`~pipeline.core.fsutil.directory_lock` (a second pose run into it
 is refused at once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
@@ -184,6 +188,9 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
         # one focal length (square pixels, as every phone and camera has): a free aspect ratio drifted to
         # fx/fy 8 % apart on a 128 px capture; OPENCV and RADIAL are refined after (see choose_camera_model)
         return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "SIMPLE_PINHOLE")
+    if getattr(k.distortion, "fisheye", False):
+        raise PoseError(f"{inp.data_dir / 'transforms.json'}: a fisheye camera (OPENCV_FISHEYE): the pose stage maps "
+                        f"pinhole cameras with OpenCV radial-tangential distortion only; undistort the images first")
     try:
         if model is None or (model == "OPENCV" and not k.distortion.is_identity):
             return camera_spec_from_pinhole(k)

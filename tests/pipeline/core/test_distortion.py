@@ -77,8 +77,8 @@ def test_json_reading_checks_values_and_models():
     assert distortion_from_json({"k1": -0.1}, {"k1": 0.05}, "t").k1 == 0.05
     with pytest.raises(CameraError, match="not finite"):
         distortion_from_json({"k1": float("nan")}, None, "t")
-    with pytest.raises(CameraError, match="OPENCV_FISHEYE"):
-        distortion_from_json({"camera_model": "OPENCV_FISHEYE"}, None, "t")
+    with pytest.raises(CameraError, match="OPENCV_FISHEYE"):  # the one fisheye model implemented (issue 18)
+        distortion_from_json({"camera_model": "FISHEYE624"}, None, "t")
 
 
 def test_colmap_parameters():
