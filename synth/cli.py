@@ -40,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", choices=LAYOUTS, default=None,
                    help="nerflab: the full dataset with truth (default, unless the scene names another); blender: "
                         "the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); "
+                        "nerfstudio: as ns-process-data writes it (depth as 16-bit PNG in mm, masks, split lists); "
                         "images: a bare folder of RGB images -- data as it arrives from elsewhere; capture: the bare "
                         "folder plus, apart in truth/, the full dataset (the capture scene's default)")
     cap = p.add_argument_group("capture artefacts (off by default, except in scenes that name theirs, e.g. capture; "
