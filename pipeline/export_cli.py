@@ -25,7 +25,7 @@ import time
 
 from nerf.export import ExportConfig, export_mesh, export_points, open_run
 
-from .core.cliargs import non_negative_int, positive_int
+from .core.cliargs import non_negative_int, positive_float, positive_int
 from .core.errors import EXIT_USER_ERROR, NerflabError
 from .core.meshio import MESH_SUFFIXES, write_mesh, write_points
 
@@ -34,12 +34,9 @@ def _level(text: str) -> float | None:
     if text == "auto":
         return None
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a density (a positive number), got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a positive density, got {value}")
-    return value
+        return positive_float(text)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a density ({e})") from None
 
 
 def _bounds(text: str):
