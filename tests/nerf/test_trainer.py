@@ -238,7 +238,9 @@ REFIT_FAST = C.replace(C.get_preset("fast"), field={"levels": 6, "log2_table_siz
                        sampling={"march_steps": 128, "occupancy_resolution": 32, "occupancy_update_every": 4,
                                  "occupancy_warmup": 4},
                        data={"background": "white"},
-                       train={"iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
+                       # linear loss: in sRGB a faint fog over the white background costs ~2x less and this 160-step
+                       # refit came out 0.72x the loose box instead of < 0.7x (the mechanism is what is tested here)
+                       train={"loss_space": "linear", "iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
 
 
 def _loose_box(monkeypatch, pad: float):
