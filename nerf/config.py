@@ -107,10 +107,6 @@ class SamplingConfig:
     # cost loss (nerf.volume.distortion_loss_packed); auto: on for a contracted (unbounded) scene
     # (nerf.adaptive.distortion); a run's config.json holds on/off
     distortion_weight: float = 0.01  # its weight in the loss, when on
-    sparsity_weight: float = 0.0  # hash-grid model: weight of the mean opacity of one marching step at random
-    # points of the grid's space (as many as rays), a pull towards empty space that every point feels, also
-    # those no ray's loss reaches (behind surfaces, inside objects), so the occupancy grid can cull them
-    # (nerf.fast.FastModel.sparsity); 0: off
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,6 @@ from .volume import (
     SIGMA_MAX,
     Composite,
     accumulate_along_rays,
-    alpha_from_optical_depth,
     composite_from_sums,
     composite_packed,
     distortion_loss_packed,
@@ -405,16 +404,8 @@ class FastModel(nn.Module):
         out = field(x, d[p.ray_ids])
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
-        reg = []
-        if train and s.distortion == "on" and s.distortion_weight > 0:  # an undecided "auto" counts as off  # mip-NeRF 360's distortion loss: weights pulled into compact surfaces
-            reg.append(s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean())
-        if train and s.sparsity_weight > 0:
-            reg.append(s.sparsity_weight * self.sparsity(n, generator))
-        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), sum(reg) if reg else None)
+        reg = None  # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided auto: off)
+        if train and s.distortion == "on" and s.distortion_weight > 0:
+            reg = s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
+        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg)
 
-    def sparsity(self, n_points: int, generator: torch.Generator | None) -> Tensor:
-        """Mean opacity of one marching step, ``1 - exp(-sigma step)``, at ``n_points`` uniform random points
-        of the field's space (``[-1, 1]^3`` of grid coordinates; a contracted model's shell too): the
-        sparsity term of ``SamplingConfig.sparsity_weight`` (scalar, differentiable)."""
-        x = torch.rand((n_points, 3), generator=generator, device=self.grid.density.device) * 2.0 - 1.0
-        return alpha_from_optical_depth(self.field.density(x) * self.step).mean()

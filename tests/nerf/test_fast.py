@@ -211,18 +211,10 @@ def test_the_regularisers_are_returned_only_when_asked_and_only_while_training(c
                                       + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
     plain = FastModel(field, cfg.sampling, box, (1.0, 1.0, 1.0), contracted=contracted)
     assert plain(RayBatch(o, d), train=True).regulariser is None
-    for asked in ({"distortion": "on"}, {"sparsity_weight": 0.01}):
+    for asked in ({"distortion": "on"},):
         m = FastModel(field, C.replace(cfg, sampling=asked).sampling, box, (1.0, 1.0, 1.0), contracted=contracted)
         assert m(RayBatch(o, d), train=False).regulariser is None  # a render has no loss
         reg = m(RayBatch(o, d), generator=torch.Generator().manual_seed(0), train=True).regulariser
         assert reg is not None and reg.ndim == 0 and torch.isfinite(reg) and reg > 0
         reg.backward()
         assert m.field.grid.table.grad.abs().sum() > 0  # the term moves the field
-
-
-def test_sparsity_is_the_mean_step_opacity_of_a_constant_density():
-    cfg = C.get_preset("fast")
-    m = FastModel(cfg.field, cfg.sampling, SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
-    m.field = SphereField(radius=10.0, rho=3.0)  # covers all of [-1, 1]^3: density 3 everywhere
-    want = 1.0 - math.exp(-3.0 * m.step)
-    assert m.sparsity(256, torch.Generator().manual_seed(0)).item() == pytest.approx(want, rel=1e-5)
