@@ -51,18 +51,22 @@ def test_a_render_too_large_is_refused_before_anything_is_written(tmp_path, monk
 
 
 PEAK = """
-import json, resource, sys, tempfile
+import json, sys, tempfile
 from pathlib import Path
 from synth.dataset import RenderConfig, prepare, render_dataset
 from synth import mitsuba_render as mr
 cfg = RenderConfig(res=int(sys.argv[1]), views=1, spp=4)
 p = prepare("default", cfg)
 mr.init_mitsuba()
-base = int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) * 1024
+def status_bytes(key):
+    return int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
+base = status_bytes("VmRSS:")
 with tempfile.TemporaryDirectory() as d:
     render_dataset(p, Path(d) / "out")
-print(json.dumps({"base": base, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+print(json.dumps({"base": base, "peak": status_bytes("VmHWM:")}))
 """
+# VmHWM is this process's own high-water mark; getrusage's ru_maxrss also keeps the parent's resident size at
+# fork/exec (Linux carries it over), so under a large pytest process it measured pytest, not the render.
 
 
 @pytest.mark.slow
