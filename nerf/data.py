@@ -68,6 +68,7 @@ from pipeline.core.conventions import (
     intrinsics_from_json,
     opengl_from_opencv,
 )
+from pipeline.core.depthio import exact_depth_path
 from pipeline.core.distortion import CameraError, Distortion
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
@@ -342,18 +343,8 @@ def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscal
         raise DatasetError(f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}")
     premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
     views = Views([f["file_path"] for f in frames], premult, None, np.stack([fr.pose for fr in loaded]),
-                  [fr.cam for fr in loaded], [npy_depth_file(f) for f in frames])
+                  [fr.cam for fr in loaded], [exact_depth_path(f) for f in frames])
     return views, loaded[0].has_alpha
-
-
-def npy_depth_file(frame: dict) -> str | None:
-    """The frame's float ``.npy`` z-depth (scene units): ``depth_npy_path``, else a ``.npy``
-    ``depth_file_path``; None for none or a PNG depth (read those with :func:`pipeline.core.depthio.read_depth`)."""
-    for key in ("depth_npy_path", "depth_file_path"):
-        p = frame.get(key)
-        if isinstance(p, str) and p.lower().endswith(".npy"):
-            return p
-    return None
 
 
 def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:

@@ -47,6 +47,7 @@ from nerf.export import ExportConfig, ExportError, export_mesh, open_run
 from pipeline.core import geometry_metrics as gm
 from pipeline.core import imageio
 from pipeline.core.conventions import intrinsics_from_json, project_opengl
+from pipeline.core.depthio import read_frame_depth
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import write_json_atomic, write_text_atomic
 from pipeline.core.meshio import Mesh, MeshIOError, read_mesh, read_points, write_mesh
@@ -154,10 +155,9 @@ def _training_depths(synth_dir: Path):
     t = _read(synth_dir / "transforms.json")
     names = set(t.get("train_filenames") or [f["file_path"] for f in t.get("frames", [])])
     for f in t.get("frames", []):
-        depth_file = f.get("depth_file_path")
-        if f["file_path"] not in names or not depth_file or not (synth_dir / depth_file).is_file():
+        depth = read_frame_depth(synth_dir, f, t) if f["file_path"] in names else None
+        if depth is None:
             continue
-        depth = np.load(synth_dir / depth_file)
         h, w = depth.shape
         yield np.asarray(f["transform_matrix"], np.float64), intrinsics_from_json(t, f, w, h, str(synth_dir)), depth
 

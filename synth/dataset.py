@@ -7,7 +7,11 @@ Output layout (``DIR``)::
     images/r_000.png      sRGB RGBA, straight alpha (transparent background unless it is visible)
     images_white/...png   sRGB RGB composited over white in linear space (for SfM tools)
     exr/r_000.exr         linear HDR: R G B A (premultiplied), Z (z-depth), N.X N.Y N.Z (normals)
-    depth/r_000.npy       float32 [h, w] z-depth along the optical axis, 0 = no surface
+    depth/r_000.npy       float32 [h, w] z-depth along the optical axis, 0 = no surface (exact;
+                          ``depth_npy_path``)
+    depth/r_000.png       the same as a 16-bit PNG in ``depth_unit_scale_factor`` units (millimetres
+                          where the deepest view fits, nerfstudio's default: its DepthDataset reads
+                          true depths without a flag; ``depth_file_path``, :mod:`pipeline.core.depthio`)
     masks/r_000.png       8-bit 255 where the pixel-centre ray first hits an object mesh (not the
                           ground or walls of role "background")
     meshes/mesh_0.ply     the world-space meshes as rendered (ground-truth geometry)
@@ -43,6 +47,7 @@ import numpy as np
 
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, pixel_rays_opengl
+from pipeline.core.depthio import NERFSTUDIO_DEPTH_UNIT, write_depth_pngs
 from pipeline.core.distortion import check_invertible, distorted_from_pinhole, ideal_coverage
 from pipeline.core.fsutil import (
     atomic_directory,
@@ -65,7 +70,7 @@ from .textures import make_texture, sky_envmap
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1  # bump when the dataset layout changes
+FORMAT_VERSION = 2  # bump when the dataset layout changes (2: depth PNGs beside the .npy)
 # Dr.Jit indexes its arrays with 32-bit integers and the film holds an image as one array of
 # pixels x channels (RGBA + weight: 5); 8 channels of margin put the largest image at 23170^2.
 MAX_RES = int((2**32 // 8) ** 0.5)
@@ -416,7 +421,7 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     return frames, timings
 
 
-def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
+def transforms_json(p: PreparedScene, frames: list[dict], depth_unit: float = NERFSTUDIO_DEPTH_UNIT) -> dict:
     """transforms.json: nerfstudio / instant-ngp keys, the AABB and the split lists."""
     lo, hi = geometry.aabb(p.object_meshes)
     names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
@@ -430,6 +435,7 @@ def transforms_json(p: PreparedScene, frames: list[dict]) -> dict:
         "aabb_scale": ngp_aabb_scale(lo, hi),  # instant-ngp (at its default scale 0.33 and offset 0.5)
         "background": "visible" if p.scene.background.visible else "transparent",
         "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
+        "depth_unit_scale_factor": depth_unit,  # the depth PNGs' unit (nerfstudio's key)
         "frames": frames,
         "train_filenames": names["train"],
         "val_filenames": names["val"],
@@ -527,7 +533,8 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
         renderer = make_renderer(p, work / "meshes")
         load_s = time.perf_counter() - t_start
         frames, timings = render_views(p, renderer, work, progress)
-        write_json_atomic(work / "transforms.json", transforms_json(p, frames))
+        depth_unit = write_depth_pngs(work, frames)
+        write_json_atomic(work / "transforms.json", transforms_json(p, frames, depth_unit))
         total = time.perf_counter() - t_start
         write_json_atomic(work / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
                                                                               "scene_load_s": load_s}))
@@ -544,7 +551,8 @@ def _frame_entry(name: str, pose: np.ndarray, index: int, splits: dict) -> dict:
     return {
         "file_path": f"images/{name}.png",
         "transform_matrix": np.asarray(pose).tolist(),
-        "depth_file_path": f"depth/{name}.npy",
+        "depth_file_path": f"depth/{name}.png",
+        "depth_npy_path": f"depth/{name}.npy",
         "mask_path": f"masks/{name}.png",
         "exr_file_path": f"exr/{name}.exr",
         "white_file_path": f"images_white/{name}.png",

@@ -46,7 +46,7 @@ from typing import Literal
 import numpy as np
 from PIL import Image
 
-from pipeline.core.depthio import depth_png_unit, write_depth_png
+from pipeline.core.depthio import depth_png_unit, read_frame_depth, write_depth_png
 from pipeline.core.fsutil import write_json_atomic
 
 Layout = Literal["nerflab", "blender", "nerfstudio", "images", "capture"]
@@ -79,7 +79,7 @@ def write_nerfstudio_layout(src: Path, dst: Path) -> None:
     t = json.loads((src / "transforms.json").read_text())
     for sub in ("images", "masks", "depth"):
         (dst / sub).mkdir(parents=True, exist_ok=True)
-    depths = {f["file_path"]: np.load(src / f["depth_file_path"]) for f in t["frames"]}
+    depths = {f["file_path"]: read_frame_depth(src, f, t) for f in t["frames"]}
     unit = depth_png_unit(max(float(z.max(initial=0.0)) for z in depths.values()))
     frames = []
     for f in t["frames"]:

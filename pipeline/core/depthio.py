@@ -10,6 +10,10 @@ needs ``--depth-unit-scale-factor`` set to the recorded value. The quantisation 
 
 A ``.npy`` is read as scene units whatever the factor says (ours always are; nerfstudio would scale
 ``.npy`` too, which is why the PNG, not the ``.npy``, is what ``depth_file_path`` names).
+
+A frame of transforms.json names its depth with ``depth_file_path`` (the PNG nerfstudio reads, or a
+``.npy`` in datasets written before format 2) and, in ours, ``depth_npy_path`` (the exact float
+values): :func:`exact_depth_path` picks the exact one, :func:`read_frame_depth` reads the best there is.
 """
 
 from __future__ import annotations
@@ -69,3 +73,35 @@ def read_depth(path: str | Path, unit: float = NERFSTUDIO_DEPTH_UNIT) -> np.ndar
     if a.ndim != 2:
         raise DepthFileError(f"{path}: a depth PNG must be single-channel, got shape {a.shape}")
     return (a.astype(np.float64) * unit).astype(np.float32)
+
+
+def exact_depth_path(frame: dict) -> str | None:
+    """The frame's float ``.npy`` z-depth (scene units, exact): ``depth_npy_path``, else a ``.npy``
+    ``depth_file_path``; None for none or a PNG depth only."""
+    for key in ("depth_npy_path", "depth_file_path"):
+        p = frame.get(key)
+        if isinstance(p, str) and p.lower().endswith(".npy"):
+            return p
+    return None
+
+
+def read_frame_depth(root: str | Path, frame: dict, transforms: dict) -> np.ndarray | None:
+    """``[h, w]`` z-depth of one transforms.json ``frame`` of the dataset at ``root`` in scene units:
+    the exact ``.npy`` where the frame names one, else its depth PNG in the dataset's
+    ``depth_unit_scale_factor``; None when the frame has no depth file on disk."""
+    root = Path(root)
+    name = exact_depth_path(frame) or frame.get("depth_file_path")
+    if not isinstance(name, str) or not (root / name).is_file():
+        return None
+    return read_depth(root / name, float(transforms.get("depth_unit_scale_factor", NERFSTUDIO_DEPTH_UNIT)))
+
+
+def write_depth_pngs(root: str | Path, frames: list[dict]) -> float:
+    """Write every frame's ``depth_file_path`` PNG from its exact ``depth_npy_path`` in one unit that
+    fits the deepest view (:func:`depth_png_unit`); returns that unit (``depth_unit_scale_factor``)."""
+    root = Path(root)
+    depths = [np.load(root / f["depth_npy_path"]) for f in frames]
+    unit = depth_png_unit(max((float(z.max(initial=0.0)) for z in depths), default=0.0))
+    for f, z in zip(frames, depths):
+        write_depth_png(root / f["depth_file_path"], z, unit)
+    return unit

@@ -92,7 +92,7 @@ def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_
 
     def known_render(model, pose, cam, chunk, autocast=None):
         f = next(f for f in frames if np.allclose(f["transform_matrix"], pose))
-        z_true = np.load(tiny_sphere / f["depth_file_path"])
+        z_true = np.load(tiny_sphere / f["depth_npy_path"])
         i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
         ray_length_per_z = np.sqrt(((i - cam.cx) / cam.fl_x) ** 2 + ((j - cam.cy) / cam.fl_y) ** 2 + 1)
         return {"rgb": torch.from_numpy(linear_from_srgb(truth_srgb(tiny_sphere, f["file_path"]))),
@@ -103,7 +103,7 @@ def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_
     m = run_eval(tiny_run, tmp_path / "eval")
     assert len(m["views"]) == len(frames)
     for v, f in zip(m["views"], frames):
-        z_true = np.load(tiny_sphere / f["depth_file_path"])
+        z_true = np.load(tiny_sphere / f["depth_npy_path"])
         surface = z_true[z_true > 0]
         assert v["psnr"] == 100.0  # MSE 0: the cap
         assert v["ssim"] == pytest.approx(1.0, abs=1e-12)

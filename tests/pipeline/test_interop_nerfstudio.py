@@ -42,6 +42,7 @@ def _read_ply(path: str):
 @pytest.fixture(scope="module")
 def ns():
     """nerfstudio's parser modules, with stubs for the imports they do not need here."""
+    importlib.import_module("cv2")  # imported before the patch, so that leaving it does not drop cv2 (a re-import breaks it)
     missing = {}
     if importlib.util.find_spec("tensorboard") is None:
         missing["torch.utils.tensorboard"] = mock.MagicMock()
@@ -84,13 +85,16 @@ def test_nerfstudio_layout_gives_true_depths_without_flags(ns, tiny_sphere, tmp_
     assert max(errors) <= 0.5e-3 + 1e-5  # half a millimetre: the PNG's rounding
 
 
-def test_nerflab_layout_reads_with_nerfstudio(ns, tiny_sphere):
-    """Our own layout: splits, masks, poses; its .npy depth is in scene units (depth_unit_scale_factor=1)."""
-    cfg = ns.nerfstudio.NerfstudioDataParserConfig(data=tiny_sphere, depth_unit_scale_factor=1.0)
-    outputs = cfg.setup().get_dataparser_outputs("test")
-    z_ns = ns.depth.DepthDataset(outputs).get_metadata({"image_idx": 0})["depth_image"][..., 0].numpy()
-    z_true = np.load(tiny_sphere / "depth" / _names(outputs)[0].replace(".png", ".npy"))
-    np.testing.assert_allclose(z_ns / outputs.dataparser_scale, z_true, atol=1e-5)
+def test_nerflab_layout_gives_true_depths_without_flags(ns, tiny_sphere):
+    """Our own layout: splits, masks, poses, and its depth PNGs read as true depths at nerfstudio's defaults."""
+    outputs = ns.nerfstudio.NerfstudioDataParserConfig(data=tiny_sphere).setup().get_dataparser_outputs("test")
+    truth = json.loads((tiny_sphere / "transforms.json").read_text())
+    assert _names(outputs) == sorted(Path(n).name for n in truth["test_filenames"])
+    depth = ns.depth.DepthDataset(outputs)
+    for i, name in enumerate(_names(outputs)):
+        z_ns = depth.get_metadata({"image_idx": i})["depth_image"][..., 0].numpy() / outputs.dataparser_scale
+        z_true = np.load(tiny_sphere / "depth" / name.replace(".png", ".npy"))
+        np.testing.assert_allclose(z_ns, z_true, atol=0.5e-3 + 1e-5)
 
 
 def test_blender_layout_reads_with_nerfstudio(ns, tiny_sphere, tmp_path):

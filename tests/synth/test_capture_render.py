@@ -33,7 +33,7 @@ def test_distorted_truth_lies_on_the_sphere(distorted_sphere):
     for f in t["frames"]:
         cam = intrinsics_from_json(t, f, 64, 64, "t")
         assert cam.distortion.k1 == BARREL[0]
-        z = np.load(distorted_sphere / f["depth_file_path"])
+        z = np.load(distorted_sphere / f["depth_npy_path"])
         pts = unproject_z_depth_opengl(z, np.array(f["transform_matrix"]), cam)[z > 0]
         np.testing.assert_allclose(np.linalg.norm(pts, axis=-1), 1.0, atol=3e-3)  # the unit sphere's radius
         # ... and read as a pinhole, the same depth misses the sphere: the distortion matters
@@ -76,7 +76,7 @@ def test_background_geometry_is_outside_the_aabb_and_the_masks(tmp_path):
     lo, hi = np.array(t["aabb"])
     np.testing.assert_allclose(lo, -1.0, atol=2e-3) and np.testing.assert_allclose(hi, 1.0, atol=2e-3)
     for f in t["frames"]:
-        z = np.load(out / f["depth_file_path"])
+        z = np.load(out / f["depth_npy_path"])
         mask = imageio.read_image(out / f["mask_path"])[..., 0] > 0.5
         cam = intrinsics_from_json(t, f, 48, 48, "t")
         pts = unproject_z_depth_opengl(z, np.array(f["transform_matrix"]), cam)
@@ -113,7 +113,7 @@ def test_motion_blur_and_defocus_soften_the_image_not_the_truth(tmp_path):
         grey = imageio.read_image(out / f["white_file_path"])[..., :3].mean(-1)
         lap = 4 * grey[1:-1, 1:-1] - grey[:-2, 1:-1] - grey[2:, 1:-1] - grey[1:-1, :-2] - grey[1:-1, 2:]
         sharpness[name] = float(lap.var())
-        depth[name] = np.load(out / f["depth_file_path"])
+        depth[name] = np.load(out / f["depth_npy_path"])
     assert sharpness["moving"] < 0.7 * sharpness["sharp"] and sharpness["defocus"] < 0.7 * sharpness["sharp"]
     np.testing.assert_array_equal(depth["moving"], depth["sharp"])  # the truth is at mid-shutter, lens centre
     np.testing.assert_allclose(depth["defocus"], depth["sharp"], rtol=1e-5)  # pinhole rays cast, not the lens sensor

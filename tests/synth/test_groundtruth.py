@@ -90,7 +90,7 @@ def test_depth_backprojects_onto_mesh(tiny_multi):
     extent = np.linalg.norm(verts.max(0) - verts.min(0))
     for k in range(len(load_transforms(tiny_multi)["frames"])):
         pose, cam, fr = pose_and_cam(tiny_multi, k)
-        z = np.load(tiny_multi / fr["depth_file_path"])
+        z = np.load(tiny_multi / fr["depth_npy_path"])
         mask = imageio.read_png(tiny_multi / fr["mask_path"])[..., 0] > 0.5
         assert mask.any()
         assert np.all(z[~mask] == 0) and np.all(z[mask] > 0)
@@ -134,13 +134,13 @@ def test_multiview_consistency(tiny_multi):
     n_agree = n_total = 0
     for a in range(len(t["frames"])):
         pose_a, cam, fa = pose_and_cam(tiny_multi, a)
-        za = np.load(tiny_multi / fa["depth_file_path"])
+        za = np.load(tiny_multi / fa["depth_npy_path"])
         pts = cv.unproject_z_depth_opengl(za, pose_a, cam)[za > 0]
         for b in range(len(t["frames"])):
             if a == b:
                 continue
             pose_b, _, fb = pose_and_cam(tiny_multi, b)
-            zb = np.load(tiny_multi / fb["depth_file_path"])
+            zb = np.load(tiny_multi / fb["depth_npy_path"])
             uv, z = cv.project_opengl(pts, pose_b, cam)
             base = np.floor(uv - 0.5).astype(int)  # top-left of the 4 surrounding pixel centres
             ok = (base[:, 0] >= 0) & (base[:, 0] < cam.w - 1) & (base[:, 1] >= 0) & (base[:, 1] < cam.h - 1) & (z > 0)
@@ -168,13 +168,13 @@ def test_png_equals_srgb_of_exr(tiny_sphere):
         white = imageio.read_png(tiny_sphere / fr["white_file_path"])
         expect_w = imageio.srgb_from_linear(imageio.composite_over(rgba, 1.0))
         assert np.abs(white[..., :3] - expect_w).max() <= 0.5 / 255 + 1e-6
-        np.testing.assert_array_equal(exr["Z"], np.load(tiny_sphere / fr["depth_file_path"]))
+        np.testing.assert_array_equal(exr["Z"], np.load(tiny_sphere / fr["depth_npy_path"]))
 
 
 def test_sphere_depth_matches_closed_form(tiny_sphere):
     """The unit sphere seen from distance r: depth at the centre pixel ray is r - 1 (to tessellation)."""
     pose, cam, fr = pose_and_cam(tiny_sphere, 0)
-    z = np.load(tiny_sphere / fr["depth_file_path"])
+    z = np.load(tiny_sphere / fr["depth_npy_path"])
     rays = cv.pixel_rays_opengl(pose, cam)
     o, d = rays.origins, rays.directions
     b = np.sum(o * d, -1)
@@ -208,8 +208,23 @@ def test_transforms_json_contract(tiny_sphere):
     assert not (tr & te) and not (tr & va) and not (va & te)
     assert tr | va | te == {f["file_path"] for f in t["frames"]}
     for f in t["frames"]:
-        for key in ("file_path", "depth_file_path", "mask_path", "exr_file_path", "white_file_path"):
+        for key in ("file_path", "depth_file_path", "depth_npy_path", "mask_path", "exr_file_path", "white_file_path"):
             assert (tiny_sphere / f[key]).is_file(), (key, f[key])
         m = np.array(f["transform_matrix"])
         assert m.shape == (4, 4) and np.array_equal(m[3], [0, 0, 0, 1])
         np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-9)
+
+
+def test_depth_png_holds_the_exact_depth_to_half_a_unit(tiny_sphere):
+    """depth_file_path is a 16-bit PNG in depth_unit_scale_factor units (mm here), what nerfstudio reads."""
+    from pipeline.core.depthio import read_depth
+
+    t = load_transforms(tiny_sphere)
+    unit = t["depth_unit_scale_factor"]
+    assert unit == 1e-3
+    for f in t["frames"]:
+        assert f["depth_file_path"].endswith(".png") and f["depth_npy_path"].endswith(".npy")
+        exact = np.load(tiny_sphere / f["depth_npy_path"])
+        png = read_depth(tiny_sphere / f["depth_file_path"], unit)
+        assert np.array_equal(png > 0, exact > 0)
+        assert np.abs(png - exact).max() <= unit / 2 + 1e-6
