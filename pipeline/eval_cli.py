@@ -48,6 +48,8 @@ def run(a: argparse.Namespace) -> int:
            "the left half, scored on the right)" if s.get("psnr_lr") is not None else "")
     if s.get("chamfer_l1") is not None:
         extra += f", Chamfer-L1 {s['chamfer_l1']:.4f}, F-score@1% {s['fscore_1pct']:.3f}"
+    if s.get("delta_e") is not None:
+        extra += f", colour delta E {s['delta_e']:.2f} (chroma bias {s['chroma_bias']:+.2f})"
     print(f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
           f"report {a.out}/index.html")
     return 0

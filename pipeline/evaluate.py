@@ -44,6 +44,8 @@ PROTOCOL = {
                    "the whole image (sRGB, clipped to [0, 1])",
     "psnr_lr": "PSNR of the right half (columns >= w // 2) after an affine colour map (3x4) fitted on the left "
                "half (NeRF-W-style appearance protocol)",
+    "delta_e": "mean CIE76 colour difference in CIELAB (D65) of the sRGB images; ~2.3 is just noticeable",
+    "chroma_bias": "mean CIELAB chroma of the prediction minus the truth's (negative: desaturated)",
 }
 
 
@@ -102,7 +104,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         pred = srgb_from_linear(out["rgb"].numpy())
         truth = srgb_from_linear(views.images[i])
         row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "psnr_affine": psnr_affine(pred, truth),
-               "psnr_lr": psnr_left_right(pred, truth), "ssim": metrics.ssim(pred, truth), "render_s": dt}
+               "psnr_lr": psnr_left_right(pred, truth), "ssim": metrics.ssim(pred, truth),
+               **metrics.colour_errors(pred, truth), "render_s": dt}
         acc = out["opacity"].numpy()
         z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), cam), 0.0)
         if pose_map is not None:
@@ -122,6 +125,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
                "psnr_affine": float(np.mean([r["psnr_affine"] for r in rows])),
                "psnr_lr": float(np.mean([r["psnr_lr"] for r in rows])),
                "ssim": float(np.mean([r["ssim"] for r in rows])),
+               "delta_e": float(np.mean([r["delta_e"] for r in rows])),
+               "chroma_bias": float(np.mean([r["chroma_bias"] for r in rows])),
                "render_s_median": float(np.median([r["render_s"] for r in rows])),
                "image_size": [views.cams[0].w, views.cams[0].h], "checkpoint_step": ckpt["step"],
                "train_seconds": ckpt.get("elapsed_s")}

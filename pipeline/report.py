@@ -28,10 +28,10 @@ def _fmt(v, nd=3) -> str:
 
 def view_rows(views: list[dict]) -> str:
     """One ``<tr>`` per test view: PSNR (raw, after an affine colour fit, fitted left / scored right), SSIM,
-    LPIPS, depth abs-rel and RMSE, mask IoU, render time."""
+    CIELAB delta E, LPIPS, depth abs-rel and RMSE, mask IoU, render time."""
     return "".join(
         f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v.get('psnr_affine'), 2)}</td>"
-        f"<td>{_fmt(v.get('psnr_lr'), 2)}</td><td>{_fmt(v['ssim'])}</td>"
+        f"<td>{_fmt(v.get('psnr_lr'), 2)}</td><td>{_fmt(v['ssim'])}</td><td>{_fmt(v.get('delta_e'), 2)}</td>"
         f"<td>{_fmt(v.get('lpips'))}</td><td>{_fmt(v.get('depth_abs_rel'), 4)}</td><td>{_fmt(v.get('depth_rmse'), 4)}</td>"
         f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>" for v in views)
 
@@ -212,6 +212,7 @@ def report_html(m: dict, has_plot: bool) -> str:
 {_STYLE}</head>
 <body><h1>nerflab report</h1>
 <p class="big" id="summary">Test PSNR <b>{_fmt(s.get('psnr'), 2)} dB</b>, SSIM <b>{_fmt(s.get('ssim'))}</b>, LPIPS {_fmt(s.get('lpips'))},
+colour delta E {_fmt(s.get('delta_e'), 2)} (chroma bias {_fmt(s.get('chroma_bias'), 2)}),
 depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
 trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.{geometry_line(s)}</p>
 {appearance_line(s)}
@@ -220,7 +221,7 @@ trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering 
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
 <h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
 {'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
-<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>PSNR affine</th><th>PSNR left/right</th><th>SSIM</th><th>LPIPS</th><th>depth abs-rel</th>
+<h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>PSNR affine</th><th>PSNR left/right</th><th>SSIM</th><th>delta E</th><th>LPIPS</th><th>depth abs-rel</th>
 <th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m['views'])}</table>
 <h2>Images</h2>{view_figures(m['views'])}
 {video_section(m.get('videos'))}

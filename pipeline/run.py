@@ -174,7 +174,7 @@ def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
         rows.append({"run": str(m.parent.parent.relative_to(root)), "scene": (st.get("synth") or {}).get("scene"),
                      "preset": j.get("preset"), "poses": m.parent.name.split("-")[-1],
                      "psnr": _round(s.get("psnr"), 3), "ssim": _round(s.get("ssim"), 4),
-                     "depth_abs_rel": _round(s.get("depth_abs_rel"), 4),
+                     "delta_e": _round(s.get("delta_e"), 3), "depth_abs_rel": _round(s.get("depth_abs_rel"), 4),
                      "chamfer_l1": _round(s.get("chamfer_l1"), 5), "fscore_1pct": _round(s.get("fscore_1pct"), 4),
                      "pose_rot_err_deg": (pose.get("rotation_error_deg") or {}).get("mean"),
                      "train_s": round(j.get("train_seconds") or 0.0, 1), "render_s": _round(s.get("render_s_median"), 3)})

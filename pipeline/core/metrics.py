@@ -8,6 +8,11 @@
   the Gaussian-weighted window of Wang et al. 2004 (sigma 1.5), as used by NeRF evaluations.
 * Depth: abs-rel = mean(|d - d*| / d*) and RMSE over pixels where the truth has a surface (d* > 0)
   and the prediction is defined; mask IoU of predicted opacity > 0.5 against the true mask.
+* Colour: CIELAB (CIE 1976, D65 white, 2-degree observer) from the sRGB-encoded images through the
+  IEC 61966-2-1 decoding and the sRGB primaries' XYZ matrix. ``delta_e``: the mean CIE76 colour
+  difference ``|Lab_pred - Lab_truth|`` over pixels (about 2.3 is a just-noticeable difference);
+  ``chroma_bias``: the mean of ``C*_pred - C*_truth`` (``C* = sqrt(a*^2 + b*^2)``), negative when the
+  prediction is desaturated (greyer than the truth), the defect PSNR hardly sees.
 Inputs of mismatched shapes or with non-finite values are rejected with a clear error.
 """
 
@@ -85,3 +90,31 @@ def mask_iou(pred_opacity: np.ndarray, true_mask: np.ndarray, threshold: float =
     p, t = a > threshold, b > 0.5
     union = (p | t).sum()
     return float((p & t).sum() / union) if union else None
+
+
+# sRGB (linear, D65) -> CIE XYZ, IEC 61966-2-1; rows X, Y, Z
+_XYZ_FROM_LINEAR_SRGB = np.array([[0.4124564, 0.3575761, 0.1804375],
+                                  [0.2126729, 0.7151522, 0.0721750],
+                                  [0.0193339, 0.1191920, 0.9503041]])
+_D65_WHITE = _XYZ_FROM_LINEAR_SRGB.sum(1)  # XYZ of sRGB (1, 1, 1): the reference white
+_LAB_EPS = (6 / 29) ** 3  # below it the CIELAB curve is the linear segment
+
+
+def lab_from_srgb(img: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` CIELAB (L* in [0, 100]) of sRGB-encoded ``[..., 3]`` values in [0, 1]."""
+    v = np.clip(np.asarray(img, np.float64), 0.0, 1.0)
+    linear = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    t = (linear @ _XYZ_FROM_LINEAR_SRGB.T) / _D65_WHITE
+    f = np.where(t > _LAB_EPS, np.cbrt(t), t / (3 * (6 / 29) ** 2) + 4 / 29)
+    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+
+
+def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """``{"delta_e": mean CIE76 difference, "chroma_bias": mean C*_pred - C*_truth}`` of two sRGB images."""
+    a, b = _check_pair(pred, truth, "colour")
+    if a.shape[-1] != 3:
+        raise MetricError(f"colour: expected [..., 3] images, got {a.shape}")
+    la, lb = lab_from_srgb(a), lab_from_srgb(b)
+    chroma = lambda lab: np.hypot(lab[..., 1], lab[..., 2])  # noqa: E731
+    return {"delta_e": float(np.mean(np.linalg.norm(la - lb, axis=-1))),
+            "chroma_bias": float(np.mean(chroma(la) - chroma(lb)))}

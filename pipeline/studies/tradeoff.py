@@ -97,7 +97,7 @@ def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: in
         s = ev["summary"]
         rows.append({"config": name, "budget_s": float(ck.stem[5:-1]), "train_s": s["train_seconds"],
                      "steps": s["checkpoint_step"], "psnr": s["psnr"], "ssim": s["ssim"],
-                     "render_s": s["render_s_median"], "image_size": s["image_size"]})
+                     "delta_e": s.get("delta_e"), "render_s": s["render_s_median"], "image_size": s["image_size"]})
     meta = json.loads(Path(run_dir, "meta.json").read_text())
     return {"config": name, "rows": rows, "steps": res.steps, "train_s": res.seconds, "wall_s": wall,
             "peak_rss_mb": peak, "s_per_step": res.seconds / max(res.steps, 1), "decisions": meta.get("decisions", []),

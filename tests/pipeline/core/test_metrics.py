@@ -57,3 +57,26 @@ def test_psnr_of_a_broken_mse_is_nan_not_a_perfect_score():
     assert metrics.psnr_from_mse(0.01) == pytest.approx(20.0)
     with pytest.raises(metrics.MetricError, match="cannot be negative"):
         metrics.psnr_from_mse(-1e-3)
+
+
+def test_lab_of_reference_colours():
+    """Published CIELAB (D65) values of the sRGB primaries and white; grey has no chroma."""
+    lab = metrics.lab_from_srgb(np.array([[1.0, 1, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]))
+    np.testing.assert_allclose(lab, [[100, 0, 0], [53.24, 80.09, 67.20], [87.73, -86.18, 83.18],
+                                     [32.30, 79.19, -107.86], [0, 0, 0]], atol=0.02)
+    grey = metrics.lab_from_srgb(np.full((4, 3), 0.37))
+    np.testing.assert_allclose(grey[:, 1:], 0, atol=1e-9)
+
+
+def test_colour_errors_closed_forms():
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0, 1, (8, 8, 3))
+    assert metrics.colour_errors(img, img) == {"delta_e": 0.0, "chroma_bias": 0.0}
+    # two greys differ in L* only: delta E is that L* difference, chroma bias 0
+    e = metrics.colour_errors(np.full((2, 2, 3), 0.5), np.full((2, 2, 3), 0.2))
+    dl = metrics.lab_from_srgb(np.full(3, 0.5))[0] - metrics.lab_from_srgb(np.full(3, 0.2))[0]
+    assert e["delta_e"] == pytest.approx(dl) and e["chroma_bias"] == pytest.approx(0.0, abs=1e-9)
+    # pulling colours towards their grey (desaturation) gives a negative chroma bias, growing with the pull
+    lum = img @ [0.2126, 0.7152, 0.0722]
+    biases = [metrics.colour_errors(img * (1 - k) + k * lum[..., None], img)["chroma_bias"] for k in (0.2, 0.5, 0.8)]
+    assert biases[0] < 0 and biases[2] < biases[1] < biases[0]
