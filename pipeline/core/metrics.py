@@ -115,6 +115,6 @@ def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
     if a.shape[-1] != 3:
         raise MetricError(f"colour: expected [..., 3] images, got {a.shape}")
     la, lb = lab_from_srgb(a), lab_from_srgb(b)
-    chroma = lambda lab: np.hypot(lab[..., 1], lab[..., 2])  # noqa: E731
+    chroma_a, chroma_b = np.hypot(la[..., 1], la[..., 2]), np.hypot(lb[..., 1], lb[..., 2])
     return {"delta_e": float(np.mean(np.linalg.norm(la - lb, axis=-1))),
-            "chroma_bias": float(np.mean(chroma(la) - chroma(lb)))}
+            "chroma_bias": float(np.mean(chroma_a - chroma_b))}
