@@ -35,7 +35,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render export geometry-table bench-nerf tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
+.PHONY: venv synth pose train render export geometry-table bench-nerf bench-roofline tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -87,6 +87,11 @@ view: venv
 # Seconds per step, rays/s, peak memory and render time, against a straightforward implementation.
 bench-nerf: venv
 	$(BIN)/python -m nerf.bench $(BENCH_ARGS)
+
+# How far the fast field's training step is from this machine's GEMM, bandwidth and gather limits, per phase
+# (~1-2 min; QUICK=1: seconds; JSON=FILE writes the report).
+bench-roofline: venv
+	$(BIN)/python -m nerf.roofline $(if $(QUICK),--quick) $(if $(JSON),--json $(JSON))
 
 # Test PSNR/SSIM against training and render time for the presets and a sweep (~25 min; QUICK=1: a few).
 tradeoff: venv
