@@ -29,6 +29,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from . import kernels
 from .background import EnvironmentTexture
 from .config import HashGridFieldConfig, SamplingConfig
 from .contraction import Spacing, grid_coords, ray_spacing
@@ -198,7 +199,32 @@ def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occupanc
     """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t, u)`` of those in occupied cells.
 
     Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it, uniform steps
-    in the spacing's stepping coordinate (:mod:`nerf.contraction`), the grid queried in contracted space."""
+    in the spacing's stepping coordinate (:mod:`nerf.contraction`), the grid queried in contracted space.
+    The uncontracted case runs the fused marcher (:func:`nerf.kernels.march_range`, equal bit for bit) where
+    it is built and no gradient is asked of ``t``; everything else :func:`_march_range_reference`."""
+    if spacing is None and _fused_marcher_applies(o, d, near, far, u, grid.res, k0, k1):
+        ray, k, t = kernels.march_range(o, d, near, far, u, grid.occupied, grid.res, step, k0, k1)
+        return ray, k, t, None
+    return _march_range_reference(o, d, near, far, grid, step, u, k0, k1, spacing)
+
+
+def _fused_marcher_applies(o: Tensor, d: Tensor, near: Tensor, far: Tensor, u: Tensor, res: int, k0: int,
+                           k1: int) -> bool:
+    """float32 CPU inputs within the kernel's index range, the kernel built, and no autograd graph wanted
+    through ``t = near + (k + u) step``."""
+    if any(a.dtype != torch.float32 for a in (o, d, near, far, u)):
+        return False
+    if res > kernels.MARCH_MAX_RES or (k0 < k1 and (k0 < -kernels.MARCH_MAX_STEPS or k1 > kernels.MARCH_MAX_STEPS)):
+        return False
+    if torch.is_grad_enabled() and (near.requires_grad or u.requires_grad):
+        return False
+    return kernels.march_available(o.device)
+
+
+def _march_range_reference(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
+                           u: Tensor, k0: int, k1: int,
+                           spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Plain-PyTorch :func:`_march_range` over ``[n, K]`` candidate tensors (the fused marcher's oracle)."""
     k = torch.arange(k0, k1, device=o.device, dtype=o.dtype)
     if spacing is None:
         t = near + (k[None] + u) * step  # [n, K]

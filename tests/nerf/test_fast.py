@@ -173,10 +173,10 @@ def test_samples_per_ray_is_a_float_mean_even_without_samples():
     assert type(rendered.n_samples) is float and rendered.n_samples > 0
 
 
-def test_the_docs_name_only_the_kernel_that_exists():
-    """The one fused kernel is the C++/OpenMP CPU source in nerf/csrc; no docstring promises a CUDA one."""
+def test_the_docs_name_only_the_kernels_that_exist():
+    """The fused kernels are the C++/OpenMP CPU sources in nerf/csrc; no docstring promises a CUDA one."""
     csrc = Path(kernels.__file__).parent / "csrc"
-    assert sorted(p.name for p in csrc.iterdir() if p.suffix in (".cpp", ".cu", ".cuh")) == ["hashgrid.cpp"]
+    assert sorted(p.name for p in csrc.iterdir() if p.suffix in (".cpp", ".cu", ".cuh")) == ["hashgrid.cpp", "march.cpp"]
     for doc in (encodings.__doc__, kernels.__doc__, encodings.HashGrid.__doc__):
         assert "cuda" not in doc.lower()
     assert "csrc/hashgrid.cpp" in encodings.__doc__ and "OpenMP" in encodings.__doc__
