@@ -410,7 +410,7 @@ class StepTiming:
     candidates: float  # mean marcher candidates per step
     occupied_fraction: float
     n_params: int
-    kernel: str  # which hash grid ran (nerf.kernels.status)
+    kernel: str  # which hash grid and marcher ran (nerf.kernels.status, march_status)
 
 
 def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
@@ -439,7 +439,7 @@ def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
     phase_s = {k: statistics.median(s.get(k, 0.0) for s in per_step) for k in PHASES}
     timing = StepTiming(phase_s, statistics.median(sum(s.values()) for s in per_step), statistics.median(plain),
                         cfg.n_rays, statistics.fmean(samples), statistics.fmean(cands), occ,
-                        sum(p.numel() for p in model.parameters()), kernels.status())
+                        sum(p.numel() for p in model.parameters()), f"{kernels.status()}, {kernels.march_status()}")
     return timing, model
 
 

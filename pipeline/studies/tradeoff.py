@@ -160,7 +160,7 @@ def _results_header(res: int, plan: dict, n_test: int) -> dict:
     import torch
 
     return {"machine": machine_info(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "kernels": kernels.status(), "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
+            "kernels": f"{kernels.status()}; {kernels.march_status()}", "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
 
 
 def data_dir(out: Path, scene: str, res: int) -> Path:
