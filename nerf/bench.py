@@ -139,6 +139,12 @@ def summarise(rows: list[dict]) -> list[str]:
     return lines
 
 
+def machine_line(m: dict) -> str:
+    """One line naming the machine a benchmark ran on (:func:`pipeline.core.machine.machine_info`'s ``m``)."""
+    return (f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
+            f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m nerf.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -152,8 +158,7 @@ def main(argv=None) -> int:
         return 0
 
     m = machine_info()
-    print(f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}")
+    print(machine_line(m))
     print(f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
           f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
           f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "

@@ -48,6 +48,7 @@ from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.machine import machine_info
 
 from . import kernels
+from .bench import machine_line
 from .colour import srgb_from_linear
 from .config import HashGridFieldConfig, get_preset
 from .fast import FastField, FastModel, march, march_terminated, trunc_exp
@@ -565,8 +566,7 @@ def main(argv=None) -> int:
     cfg = PRESETS["quick" if a.quick else "default"]
     m = machine_info()
     load = load_average()
-    print(f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}", flush=True)
+    print(machine_line(m), flush=True)
     if load is not None and load > BUSY_LOAD:
         print(f"warning: load average {load:.2f} before the run: other work shares the CPU, so the limits and "
               "timings below are low and noisy (small multi-threaded GEMMs suffer most)", flush=True)
