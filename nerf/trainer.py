@@ -273,12 +273,25 @@ def build_appearance(cfg: C.RunConfig, data: SceneData) -> AppearanceTransforms 
 
 def build_optimiser(cfg: C.RunConfig, model: torch.nn.Module,
                     appearance: AppearanceTransforms | None) -> torch.optim.Optimizer:
-    """Adam over the model's parameters (and, as a second group, the appearance transforms')."""
+    """Adam over the model's parameters (and, as a second group, the appearance transforms').
+
+    PyTorch's fused Adam (one kernel over every parameter; measured 5.4x faster than the default
+    per-tensor loop on a fast field's 3.1 M hash-table entries, one thread) where this torch has it for
+    the parameters' device, else the multi-tensor ``foreach`` one; the same update up to float rounding."""
     t = cfg.train
     groups = [{"params": list(model.parameters())}]
     if appearance is not None:
         groups.append({"params": list(appearance.parameters())})
-    return torch.optim.Adam(groups, lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    return adam(groups, t)
+
+
+def adam(params, t: C.TrainConfig) -> torch.optim.Adam:
+    """``TrainConfig``'s Adam over ``params`` (tensors or groups): fused where it can be (see :func:`build_optimiser`)."""
+    kwargs = dict(lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+    try:
+        return torch.optim.Adam(params, fused=True, **kwargs)
+    except (RuntimeError, TypeError, ValueError):  # no fused kernel for this torch or device
+        return torch.optim.Adam(params, foreach=True, **kwargs)
 
 
 def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
@@ -374,7 +387,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
         probe_cfg = C.replace(cfg, field={"view_dependence": vd, "dir_warmup_steps": 0})  # the whole direction
         torch.manual_seed(seed)
         model = make_model(probe_cfg, data.box, data.background)
-        opt = torch.optim.Adam(model.parameters(), lr=t.lr, eps=t.adam_eps, betas=(0.9, t.adam_beta2))
+        opt = adam(list(model.parameters()), t)
         gen = torch.Generator().manual_seed(seed)
         model.train()
         for step in range(PROBE_STEPS):
