@@ -200,25 +200,30 @@ def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occupanc
 
     Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it, uniform steps
     in the spacing's stepping coordinate (:mod:`nerf.contraction`), the grid queried in contracted space.
-    The uncontracted case runs the fused marcher (:func:`nerf.kernels.march_range`, equal bit for bit) where
-    it is built and no gradient is asked of ``t``; everything else :func:`_march_range_reference`."""
-    if spacing is None and _fused_marcher_applies(o, d, near, far, u, grid.res, k0, k1):
-        ray, k, t = kernels.march_range(o, d, near, far, u, grid.occupied, grid.res, step, k0, k1)
-        return ray, k, t, None
+    Both run the fused marcher (:func:`nerf.kernels.march_range`, :func:`~nerf.kernels.march_range_contracted`,
+    equal bit for bit) where it is built and no gradient is asked of ``t`` or ``u``; otherwise
+    :func:`_march_range_reference`."""
+    if spacing is None:
+        if _fused_marcher_applies((o, d, near, far, u), (near, u), grid.res, k0, k1):
+            ray, k, t = kernels.march_range(o, d, near, far, u, grid.occupied, grid.res, step, k0, k1)
+            return ray, k, t, None
+    elif _fused_marcher_applies((o, d, u, *spacing), (u, *spacing), grid.res, k0, k1):
+        return kernels.march_range_contracted(o, d, u, spacing, grid.occupied, grid.res, step, k0, k1)
     return _march_range_reference(o, d, near, far, grid, step, u, k0, k1, spacing)
 
 
-def _fused_marcher_applies(o: Tensor, d: Tensor, near: Tensor, far: Tensor, u: Tensor, res: int, k0: int,
+def _fused_marcher_applies(inputs: tuple[Tensor, ...], differentiable: tuple[Tensor, ...], res: int, k0: int,
                            k1: int) -> bool:
-    """float32 CPU inputs within the kernel's index range, the kernel built, and no autograd graph wanted
-    through ``t = near + (k + u) step``."""
-    if any(a.dtype != torch.float32 for a in (o, d, near, far, u)):
+    """float32 CPU ``inputs`` within the kernel's index range, the kernel built, and no autograd graph wanted
+    through the returned ``t`` (and ``u``), which are differentiable in ``differentiable`` (the uncontracted
+    ``t = near + (k + u) step`` in ``near`` and the jitter ``u``; a contracted ray's in ``u`` and its spacing)."""
+    if any(a.dtype != torch.float32 for a in inputs):
         return False
     if res > kernels.MARCH_MAX_RES or (k0 < k1 and (k0 < -kernels.MARCH_MAX_STEPS or k1 > kernels.MARCH_MAX_STEPS)):
         return False
-    if torch.is_grad_enabled() and (near.requires_grad or u.requires_grad):
+    if torch.is_grad_enabled() and any(a.requires_grad for a in differentiable):
         return False
-    return kernels.march_available(o.device)
+    return kernels.march_available(inputs[0].device)
 
 
 def _march_range_reference(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,

@@ -4,16 +4,18 @@ The hash-grid encoding is overhead-bound in plain PyTorch (dozens of large tempo
 level). ``csrc/hashgrid.cpp`` does one pass over the points with OpenMP. Ray marching through the
 occupancy grid materialises ``[n_rays, K]`` tensors for every candidate step in plain PyTorch;
 ``csrc/march.cpp`` counts each ray's samples, then fills them, in two OpenMP passes over the rays
-(the uncontracted case; contracted models march in :mod:`nerf.fast`'s PyTorch). Each source is a
-separate extension, compiled by ``torch.utils.cpp_extension`` with ``-O3 -march=native`` *on the
-machine that runs it* (so it uses that CPU's vector units, AVX-512 where present), cached per
-CPU-feature set. When no compiler or ninja is available, or a build fails, :func:`available` (hash
-grid) or :func:`march_available` is False and callers use the reference in :mod:`nerf.encodings` or
-:mod:`nerf.fast` (one log line says so). ``NERFLAB_NO_KERNELS=1`` disables the kernels.
+(uniform steps in ``t``, or a contracted model's steps in its stepping coordinate through the grid
+in contracted space, :mod:`nerf.contraction`). Each source is a separate extension, compiled by
+``torch.utils.cpp_extension`` with ``-O3 -march=native`` *on the machine that runs it* (so it uses
+that CPU's vector units, AVX-512 where present), cached per CPU-feature set. When no compiler or
+ninja is available, or a build fails, :func:`available` (hash grid) or :func:`march_available` is
+False and callers use the reference in :mod:`nerf.encodings` or :mod:`nerf.fast` (one log line says
+so). ``NERFLAB_NO_KERNELS=1`` disables the kernels.
 
 Positions receive no gradient through the fused encoding (NeRF training does not optimise them);
-the table gradient is exact. The marcher returns integers and sample positions equal bit for bit to
-the reference's (it has no gradient; callers use the reference where one is needed).
+the table gradient is exact. The marcher returns integers and sample positions (and a contracted
+ray's stepping coordinates) equal bit for bit to the reference's (it has no gradient; callers use the
+reference where one is needed).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import torch
 from torch import Tensor
 
 from pipeline.core.machine import cpu_flags
+
+from .contraction import Spacing
 
 log = logging.getLogger(__name__)
 
@@ -132,9 +136,30 @@ def march_range(o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
     """Fused equivalent of :func:`nerf.fast._march_range_reference` without ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``t = near + (k + u) * step`` kept where ``t < far`` and the cell of
-    ``o + t * d`` is occupied; ``res <= MARCH_MAX_RES``, ``-MARCH_MAX_STEPS <= k0``, ``k1 <= MARCH_MAX_STEPS``. Returns ``(ray [m] int64, k [m] int64, t [m] float32)``, ray-major then
+    ``o + t * d`` is occupied; ``res <= MARCH_MAX_RES``, ``-MARCH_MAX_STEPS <= k0``,
+    ``k1 <= MARCH_MAX_STEPS``. Returns ``(ray [m] int64, k [m] int64, t [m] float32)``, ray-major then
     ``k``, equal bit for bit to the reference's."""
     ext = _march.load()
     if ext is None:
         raise RuntimeError(f"the fused marcher is unavailable ({_march.error}); callers check march_available first")
     return ext.march_range(o, d, near, far, u, occupied, int(res), float(step), int(k0), int(k1))
+
+
+def march_range_contracted(o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
+                           d: Tensor,  # [n, 3] float32 unit ray directions
+                           u: Tensor,  # [n, 1] float32 jitter, in units of a step
+                           spacing: Spacing,  # float32, every field [n, 1] (nerf.contraction.ray_spacing)
+                           occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied (over grid coordinates)
+                           res: int, step: float, k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Fused equivalent of :func:`nerf.fast._march_range_reference` with ``spacing``.
+
+    Steps ``k0 <= k < k1`` at ``s = u_lo + (k + u) * step`` in the stepping coordinate, kept where
+    ``s < u_hi`` and the cell of ``grid_coords(o + t * d)``, ``t = spacing.t_of(s)``, is occupied; the same
+    limits as :func:`march_range`. Returns ``(ray [m] int64, k [m] int64, t [m] float32, s [m] float32)``,
+    ray-major then ``k``, equal bit for bit to the reference's."""
+    ext = _march.load()
+    if ext is None:
+        raise RuntimeError(f"the fused marcher is unavailable ({_march.error}); callers check march_available first")
+    return ext.march_range_contracted(o, d, u, spacing.p0, spacing.p1, spacing.r, spacing.q, spacing.t_lo,
+                                      spacing.t_hi, spacing.u_lo, spacing.u_hi, occupied, int(res), float(step),
+                                      int(k0), int(k1))
