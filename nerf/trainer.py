@@ -174,12 +174,22 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     loss.backward()
     params = list(model.named_parameters()) + ([] if appearance is None else
                                                [(f"appearance.{n}", p) for n, p in appearance.named_parameters()])
-    bad = [n for n, p in params if p.grad is not None and not torch.isfinite(p.grad).all()]
+    bad = non_finite_gradients(params)
     if bad:
         opt.zero_grad(set_to_none=True)
         raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
     opt.step()
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
+
+
+def non_finite_gradients(params: list[tuple[str, torch.nn.Parameter]]) -> list[str]:
+    """Names of the parameters whose gradient holds a NaN or inf. One sum per gradient first (a NaN or
+    inf anywhere makes its sum non-finite; one read, no mask): only when a sum is not finite are the
+    elements inspected (a sum can overflow where every element is finite, which is then no error)."""
+    with_grad = [(n, p.grad) for n, p in params if p.grad is not None]
+    if not with_grad or bool(torch.isfinite(torch.stack([g.sum() for _, g in with_grad]).float()).all()):
+        return []
+    return [n for n, g in with_grad if not torch.isfinite(g).all()]
 
 
 def _small_factor(cam: Pinhole, max_side: int) -> int:

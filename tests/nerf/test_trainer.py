@@ -315,3 +315,16 @@ def test_the_srgb_loss_is_the_squared_error_of_the_encoded_colours_and_the_psnr_
             else ((c - target[0]) ** 2).mean()
         assert res.loss == pytest.approx(want.item(), rel=1e-6)
         assert res.psnr == pytest.approx(-10 * np.log10(((c - target[0]) ** 2).mean().item()), rel=1e-6)
+
+
+def test_non_finite_gradients_names_the_bad_parameters_only():
+    from nerf.trainer import non_finite_gradients
+
+    ok, nan, inf, big = (torch.nn.Parameter(torch.zeros(4)) for _ in range(4))
+    ok.grad = torch.ones(4)
+    nan.grad = torch.tensor([0.0, float("nan"), 1.0, 2.0])
+    inf.grad = torch.tensor([float("-inf"), 0.0, 0.0, 0.0])
+    big.grad = torch.full((4,), 3e38)  # every element finite, the sum overflows: not an error
+    assert non_finite_gradients([("ok", ok), ("big", big)]) == []
+    assert non_finite_gradients([("ok", ok), ("nan", nan), ("big", big), ("inf", inf)]) == ["nan", "inf"]
+    assert non_finite_gradients([("none", torch.nn.Parameter(torch.zeros(1)))]) == []
