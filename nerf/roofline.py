@@ -56,7 +56,7 @@ from .fields import FieldOutput
 from .model import make_model
 from .precision import resolve_precision
 from .renderer import RayBatch, RenderResult, SceneBox, composite_to_world, fixed_background, normalise_rays
-from .trainer import build_optimiser, train_step
+from .trainer import build_optimiser, non_finite_gradients, train_step
 from .volume import composite_packed, distortion_loss_packed, weights_from_density_packed
 
 BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -375,7 +375,7 @@ def phased_step(model: FastModel, opt: torch.optim.Optimizer, rays: RayBatch, ta
     clock.lap("guards")
     loss.backward()
     clock.lap("backward")
-    if any(p.grad is not None and not torch.isfinite(p.grad).all() for p in model.parameters()):
+    if non_finite_gradients(list(model.named_parameters())):
         raise RooflineError("non-finite gradients")
     clock.lap("guards")
     opt.step()
