@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline.core.cliargs import non_negative_int, positive_float, positive_int
+from pipeline.core.cliargs import non_negative_int, positive_float, positive_int, progress_bar
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
 from . import config as C
@@ -133,26 +133,15 @@ def add_render_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_render(a: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     if a.out is None:
         print("nerflab render: error: --out (a directory of images) is required", file=sys.stderr)
         return EXIT_USER_ERROR
-    bar = None if a.quiet else tqdm(desc="render", unit="view")
-
-    def progress(k, n):
-        if bar is not None:
-            bar.total = n
-            bar.update(1)
-
     try:
-        info = render_run(a.run_dir, a.out, split=a.split, path=a.path, n_frames=a.frames, data_dir=a.data,
-                          limit=a.limit, progress=progress)
+        with progress_bar(a.quiet, "render", "view") as progress:
+            info = render_run(a.run_dir, a.out, split=a.split, path=a.path, n_frames=a.frames, data_dir=a.data,
+                              limit=a.limit, progress=progress)
     except NerflabError as e:
         print(f"nerflab render: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
-    finally:
-        if bar is not None:
-            bar.close()
     print(f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)")
     return 0

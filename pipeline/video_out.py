@@ -34,7 +34,7 @@ from nerf import cli as nerf_cli
 from nerf.data import DatasetError
 from nerf.render import PathFrame, PathRender, open_path, path_camera
 from pipeline.core import imageio
-from pipeline.core.cliargs import positive_float, positive_int
+from pipeline.core.cliargs import positive_float, positive_int, progress_bar
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 
 from .video import VideoWriter
@@ -230,23 +230,13 @@ def run_render(a: argparse.Namespace) -> int:
     if a.out is not None:
         print("nerflab render: error: --out writes images, --video a video: give one of them", file=sys.stderr)
         return EXIT_USER_ERROR
-    from tqdm import tqdm
-
     settings = VideoSettings(path=a.path or "orbit", fps=a.fps, seconds=a.seconds, max_side=a.max_side)
-    bar = None if a.quiet else tqdm(total=settings.n_frames, desc=f"video {settings.path}", unit="frame")
-
-    def progress(k: int, n: int) -> None:
-        if bar is not None:
-            bar.update(1)
-
     try:
-        info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
+        with progress_bar(a.quiet, f"video {settings.path}", "frame", settings.n_frames) as progress:
+            info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
     except NerflabError as e:
         print(f"nerflab render: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
-    finally:
-        if bar is not None:
-            bar.close()
     w, h = info["size"]
     print(f"{a.video}: {info['frames']} frames of the {settings.path} path at {w}x{h}"
           f"{' (colour | depth)' if a.with_depth else ''}, {settings.fps:g} fps; "

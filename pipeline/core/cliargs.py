@@ -1,4 +1,5 @@
-"""argparse types shared by every stage's CLI: counts and amounts that refuse impossible values.
+"""argparse types shared by every stage's CLI: counts and amounts that refuse impossible values;
+and the progress bar of a long CLI call.
 
 argparse names the flag in its error (``argument --iters: must be a positive integer (1 or more), got 0``).
 """
@@ -6,6 +7,28 @@ argparse names the flag in its error (``argument --iters: must be a positive int
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Callable, Iterator
+
+
+@contextlib.contextmanager
+def progress_bar(quiet: bool, desc: str, unit: str, total: int | None = None) -> Iterator[Callable[[int, int], None]]:
+    """A tqdm bar (none when ``quiet``) for the ``with`` block, closed on leaving it however it ends; yields
+    the ``progress(done, total)`` callback the stages' long calls take (one call per finished item)."""
+    from tqdm import tqdm
+
+    bar = None if quiet else tqdm(total=total, desc=desc, unit=unit)
+
+    def progress(done: int, n: int) -> None:
+        if bar is not None:
+            bar.total = n
+            bar.update(1)
+
+    try:
+        yield progress
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _whole(text: str, what: str) -> int:
