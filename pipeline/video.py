@@ -6,7 +6,9 @@ knows). The video is cut into ``target`` windows of equal length in frame order;
 with the highest sharpness (the variance of the Laplacian of its grey image,
 :func:`pipeline.pose.sharpness.laplacian_variance`, on a copy at most ``SCORE_SIDE`` pixels wide) is
 kept, so a shaken frame loses to its sharper neighbours. Frames are decoded once, streamed: only the
-best frame of the current window is held in memory.
+best frame of the current window is held in memory. The windows are cut by the frame count the
+header gives (duration x rate); frames past it join the last window, and frames.json records the
+count decoded.
 
 Output: ``OUT/frame_00000.png ...`` (8-bit sRGB RGB, named by the frame index in the video, so name
 order is time order) and ``OUT/frames.json`` (the video, its frame count and rate, each window's
@@ -46,8 +48,9 @@ class VideoInfo:
     height: int
 
 
-def probe(path: Path) -> VideoInfo:
-    """Frame count, rate and size of ``path`` (decoding it once to count the frames exactly)."""
+def probe(path: Path, exact: bool = True) -> VideoInfo:
+    """Frame count, rate and size of ``path``. ``exact``: the count from decoding the video once; else from
+    its header (duration x rate, :func:`estimated_frames`), without decoding, exact only when it says nothing."""
     import imageio_ffmpeg
 
     if not path.is_file():
@@ -56,17 +59,33 @@ def probe(path: Path) -> VideoInfo:
         reader = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
         meta = next(reader)
         reader.close()
-        n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
+        n_frames = estimated_frames(meta) if not exact else None
+        if n_frames is None:
+            n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
     except (OSError, RuntimeError, StopIteration) as e:
         raise VideoError(f"{path}: cannot decode as a video: {str(e).strip().splitlines()[-1] if str(e) else e}") from e
     w, h = meta["size"]
     return VideoInfo(int(n_frames), float(meta.get("fps") or 0.0), int(w), int(h))
 
 
+def estimated_frames(meta: dict) -> int | None:
+    """Frames of a video from its header's ``duration`` and ``fps`` (imageio-ffmpeg's metadata); None when
+    either is missing or not positive."""
+    duration, fps = meta.get("duration"), meta.get("fps")
+    if not duration or not fps or duration <= 0 or fps <= 0:
+        return None
+    return max(1, round(float(duration) * float(fps)))
+
+
 def windows(n_frames: int, target: int) -> np.ndarray:
     """``[n_frames]`` window index of every frame: ``min(target, n_frames)`` runs of (near) equal length."""
     k = max(1, min(target, n_frames))
     return (np.arange(n_frames) * k) // max(n_frames, 1)
+
+
+def window_of_frame(index: int, window_of: np.ndarray) -> int:
+    """The window of frame ``index``; frames past the estimated count belong to the last window."""
+    return int(window_of[min(index, len(window_of) - 1)])
 
 
 def frame_score(rgb: np.ndarray) -> float:
@@ -83,7 +102,7 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
     video, out_dir = Path(video), Path(out_dir)
     if target < 2:
         raise VideoError(f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in practice)")
-    info = probe(video)
+    info = probe(video, exact=False)  # the header's count: the frames are decoded once, here
     if info.n_frames < 2:
         raise VideoError(f"{video}: the video has {info.n_frames} frame(s); the pose stage needs at least 2")
     window_of = windows(info.n_frames, target)
@@ -97,33 +116,34 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
             name = f"frame_{index:05d}.png"
             Image.fromarray(rgb).save(tmp / name)
             chosen.append({"file": name, "frame": index, "time_s": index / info.fps if info.fps else None,
-                           "window": int(window_of[index]), "sharpness": score})
+                           "window": window_of_frame(index, window_of), "sharpness": score})
 
         reader = imageio_ffmpeg.read_frames(str(video), pix_fmt="rgb24")
         next(reader)  # the metadata
         index = -1
         for index, raw in enumerate(reader):
-            if index >= info.n_frames:
-                break
             rgb = np.frombuffer(raw, np.uint8).reshape(h, w, 3)
             score = frame_score(rgb)
-            if best is not None and window_of[best[1]] != window_of[index]:
+            if best is not None and window_of_frame(best[1], window_of) != window_of_frame(index, window_of):
                 flush(best)
                 best = None
             if best is None or score > best[0]:
                 best = (score, index, rgb.copy())
             if progress:
-                progress(index + 1, info.n_frames)
+                progress(index + 1, max(info.n_frames, index + 1))
         reader.close()
+        n_decoded = index + 1
+        if n_decoded != info.n_frames:
+            log.info("%s: %d frames decoded, %d estimated from its duration", video, n_decoded, info.n_frames)
         if best is not None:
             flush(best)
         if len(chosen) < 2:
             raise VideoError(f"{video}: only {index + 1} frame(s) could be decoded")
-        summary = {"video": str(video), "n_frames": info.n_frames, "fps": info.fps, "size": [w, h],
+        summary = {"video": str(video), "n_frames": n_decoded, "fps": info.fps, "size": [w, h],
                    "target": target, "rule": "the sharpest frame (variance of the Laplacian) of each of "
                                              f"{len(chosen)} equal windows", "frames": chosen}
         write_json_atomic(tmp / "frames.json", summary)
-    log.info("%s: %d of %d frames kept", video, len(chosen), info.n_frames)
+    log.info("%s: %d of %d frames kept", video, len(chosen), n_decoded)
     return summary
 
 

@@ -57,3 +57,20 @@ def test_unreadable_video_is_named(tmp_path):
     assert not (tmp_path / "frames").exists()  # nothing half-written
     with pytest.raises(VideoError, match="not found"):
         extract_frames(tmp_path / "missing.mp4", tmp_path / "frames")
+
+
+def test_frames_are_decoded_once_and_a_wrong_header_count_is_survived(tmp_path, monkeypatch):
+    from pipeline import video as V
+
+    path = tmp_path / "walk.mp4"
+    _write_video(path, n=24)
+    monkeypatch.setattr(imageio_ffmpeg, "count_frames_and_secs",
+                        lambda *a, **k: pytest.fail("the extraction decoded the video a second time to count it"))
+    assert V.probe(path, exact=False).n_frames == 24  # 2 s at 12 fps
+    for est in (20, 30):  # a header that says fewer or more frames than there are
+        monkeypatch.setattr(V, "estimated_frames", lambda meta, est=est: est)
+        summary = extract_frames(path, tmp_path / f"frames{est}", target=6)
+        assert summary["n_frames"] == 24
+        kept = [f["frame"] for f in summary["frames"]]
+        assert kept == sorted(kept) and len(set(f["window"] for f in summary["frames"])) == len(kept)
+        assert 5 <= len(kept) <= 6 and kept[-1] >= 20  # the frames past the estimate still count
