@@ -139,11 +139,15 @@ export: venv
 	  --resolution $(RESOLUTION)
 
 # Every built-in scene x (fast, balanced, paper-small): PSNR beside Chamfer-L1 and F-score against the true meshes
-# (runs/geometry-table/geometry.md; hours on 2 cores: one make batch of 21 runs).
-GEOMETRY_SCENES ?= default glossy multi untextured sphere env_visible capture
+# (runs/geometry-table/geometry.md; hours on 2 cores: 21 runs; MINUTES=2 bounds each training: ~2 h).
+# untextured gives COLMAP no features to match (it registers no views), so it trains on its true poses.
+GEOMETRY_SCENES ?= default glossy multi sphere env_visible capture
+GEOMETRY_TRUE_POSE_SCENES ?= untextured
 geometry-table: venv
 	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_SCENES)" PRESETS="fast balanced paper-small" \
 	  BATCH_OUT=runs/geometry-table
+	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_TRUE_POSE_SCENES)" PRESETS="fast balanced paper-small" \
+	  POSES=true BATCH_OUT=runs/geometry-table
 
 # Scene x preset combinations as one batch of jobs (pipeline/batch.py): an embedded local Ray on this
 # machine's cores, or the cluster at RAY_ADDRESS; WORKERS=1: no Ray. Then one summary table.
