@@ -93,9 +93,14 @@ def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, 
 # --- what every batch-driven command shares ----------------------------------------------------------------------
 
 
-def add_ray_arguments(p: argparse.ArgumentParser, cpus_default: float | None = 1.0) -> None:
-    """The options of every command whose work runs as a batch of jobs (``cpus_default`` None: every core)."""
-    every = "this machine's core count" if cpus_default is None else f"{cpus_default:g}"
+def add_ray_arguments(p: argparse.ArgumentParser, cpus_default: float | None | str = "auto") -> None:
+    """The options of every command whose work runs as a batch of jobs (``cpus_default`` None: every core;
+    ``"auto"``: :func:`cpus_per_job`'s rule, read the value with it)."""
+    if cpus_default == "auto":
+        every = "1 with Ray (jobs side by side), every core with --workers 1 (one job at a time)"
+        cpus_default = None
+    else:
+        every = "this machine's core count" if cpus_default is None else f"{cpus_default:g}"
     g = p.add_argument_group("running the jobs (Ray)")
     g.add_argument("--ray-address", default=None,
                    help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: RAY_ADDRESS, else an "
@@ -114,6 +119,15 @@ def add_ray_arguments(p: argparse.ArgumentParser, cpus_default: float | None = 1
 def batch_config(a: argparse.Namespace, log_dir: Path) -> BatchConfig:
     return BatchConfig(log_dir=Path(log_dir), address=a.ray_address, workers=1 if a.no_ray else a.workers,
                        max_retries=a.max_retries)
+
+
+def cpus_per_job(a: argparse.Namespace) -> float:
+    """The CPUs each job reserves (its thread count follows): ``--cpus-per-job``, else 1 where Ray runs jobs
+    side by side and every core where they run one at a time (``--workers 1`` / ``--no-ray``), which a
+    single thread would leave half idle."""
+    if a.cpus_per_job is not None:
+        return float(a.cpus_per_job)
+    return 1.0 if uses_ray(a) else float(os.cpu_count() or 1)
 
 
 def uses_ray(a: argparse.Namespace) -> bool:
@@ -181,7 +195,7 @@ def run(a: argparse.Namespace) -> int:
     out = Path(a.out)
     try:
         jobs = pipeline_jobs(_split(a.scenes), _split(a.presets), a.poses, out, a.res, a.views, a.spp, a.iters,
-                             a.minutes, a.cpus_per_job, a.gpus_per_job)
+                             a.minutes, cpus_per_job(a), a.gpus_per_job)
         if a.dry_run:
             print("\n".join(plan_lines(jobs)))
             return 0

@@ -520,7 +520,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def print_plan(a: argparse.Namespace, protocol: str) -> int:
     """The study's jobs, resources and estimates (``--dry-run``), and the rates the estimates use."""
     scenes = check_study(protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(",")))
-    jobs = study_jobs(Path(a.out), protocol, scenes, tuple(a.models.split(",")), a.cpus_per_job, a.gpus_per_job)
+    jobs = study_jobs(Path(a.out), protocol, scenes, tuple(a.models.split(",")), B.cpus_per_job(a), a.gpus_per_job)
     p = PROTOCOLS[protocol]
     device = "gpu" if any(j.num_gpus for j in jobs) else "cpu"
     print(f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, {p.res // p.downscale}^2 "
@@ -551,7 +551,7 @@ def run_args(a: argparse.Namespace) -> int:
             on_event, close = B.progress_bar(None, "ablation")
             try:
                 batch, res = run_study_batch(Path(a.out), protocol, scenes, models,
-                                             B.batch_config(a, Path(a.out) / "logs"), a.cpus_per_job,
+                                             B.batch_config(a, Path(a.out) / "logs"), B.cpus_per_job(a),
                                              a.gpus_per_job, log=_say, progress=on_event)
             finally:
                 close()

@@ -442,3 +442,17 @@ if __name__ == "__main__":
     scenario, root = sys.argv[1], Path(sys.argv[2])
     run = {"fault": scenario_fault, "cluster": scenario_cluster, "overhead": scenario_overhead}[scenario]
     print(json.dumps(run(root), default=str), flush=True)
+
+
+def test_jobs_one_at_a_time_take_every_core_unless_told():
+    import argparse
+    import os
+
+    from pipeline import batch as B
+
+    p = argparse.ArgumentParser()
+    B.add_ray_arguments(p)
+    assert B.cpus_per_job(p.parse_args([])) == 1.0  # Ray runs jobs side by side
+    assert B.cpus_per_job(p.parse_args(["--workers", "1"])) == float(os.cpu_count())  # one at a time: every core
+    assert B.cpus_per_job(p.parse_args(["--no-ray"])) == float(os.cpu_count())
+    assert B.cpus_per_job(p.parse_args(["--workers", "1", "--cpus-per-job", "1"])) == 1.0  # as told
