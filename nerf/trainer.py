@@ -285,9 +285,9 @@ def build_optimiser(cfg: C.RunConfig, model: torch.nn.Module,
                     appearance: AppearanceTransforms | None) -> torch.optim.Optimizer:
     """Adam over the model's parameters (and, as a second group, the appearance transforms').
 
-    PyTorch's fused Adam (one kernel over every parameter; measured 5.4x faster than the default
-    per-tensor loop on a fast field's 3.1 M hash-table entries, one thread) where this torch has it for
-    the parameters' device, else the multi-tensor ``foreach`` one; the same update up to float rounding."""
+    PyTorch's fused Adam (one kernel over every parameter, much cheaper than the default per-tensor loop
+    over a hash table's millions of entries; README, "Presets") where this torch has it for the
+    parameters' device, else the multi-tensor ``foreach`` one; the same update up to float rounding."""
     t = cfg.train
     groups = [{"params": list(model.parameters())}]
     if appearance is not None:
