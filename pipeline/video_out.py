@@ -108,7 +108,7 @@ class VideoSettings:
         return max(1, int(round(self.fps * self.seconds)))
 
 
-REPORT_VIDEO = VideoSettings(path="orbit", fps=10.0, seconds=2.0, max_side=64)  # the eval report's (small, fast)
+REPORT_VIDEO = VideoSettings(path="orbit", fps=10.0, seconds=3.0, max_side=128)  # the eval report's (small, fast)
 VIDEO_MULTIPLE = 16  # frame sides are multiples of this (H.264 macroblocks: no rescaling by ffmpeg)
 
 

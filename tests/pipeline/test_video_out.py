@@ -195,14 +195,17 @@ def test_render_video_refuses_out_and_video_together(tiny_run, tmp_path, capsys)
 
 
 def test_report_embeds_the_orbit_and_depth_videos(tiny_run, tmp_path):
+    from pipeline.video_out import REPORT_VIDEO
+
     m = run_eval(tiny_run, tmp_path / "eval", limit=1)
     v = m["videos"]
-    assert v["videos"] == {"orbit": "orbit.mp4", "depth": "depth.mp4"} and v["frames"] == 20
+    n = REPORT_VIDEO.n_frames
+    assert v["videos"] == {"orbit": "orbit.mp4", "depth": "depth.mp4"} and v["frames"] == n == 30
     for name in ("orbit.mp4", "depth.mp4"):
-        assert probe(tmp_path / "eval" / name).n_frames == 20
+        assert probe(tmp_path / "eval" / name).n_frames == n
     page = (tmp_path / "eval" / "index.html").read_text()
     assert "src='orbit.mp4'" in page and "src='depth.mp4'" in page
-    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["videos"]["frames"] == 20
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["videos"]["frames"] == n
 
 
 def test_report_without_videos_has_no_video_section():
