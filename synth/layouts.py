@@ -46,7 +46,6 @@ from typing import Literal
 import numpy as np
 from PIL import Image
 
-from pipeline.core.depthio import depth_png_unit, read_frame_depth, write_depth_png
 from pipeline.core.fsutil import write_json_atomic
 
 Layout = Literal["nerflab", "blender", "nerfstudio", "images", "capture"]
@@ -75,22 +74,22 @@ def write_blender_layout(src: Path, dst: Path) -> None:
 
 
 def write_nerfstudio_layout(src: Path, dst: Path) -> None:
-    """Copy the nerflab dataset ``src`` into ``dst`` as ns-process-data writes it (module docstring)."""
+    """Copy the nerflab dataset ``src`` (synth's output, format 2: its depth PNGs are already in
+    nerfstudio's unit) into ``dst`` as ns-process-data writes it (module docstring)."""
     t = json.loads((src / "transforms.json").read_text())
     for sub in ("images", "masks", "depth"):
         (dst / sub).mkdir(parents=True, exist_ok=True)
-    depths = {f["file_path"]: read_frame_depth(src, f, t) for f in t["frames"]}
-    unit = depth_png_unit(max(float(z.max(initial=0.0)) for z in depths.values()))
     frames = []
     for f in t["frames"]:
         name = Path(f["file_path"]).stem
         shutil.copyfile(src / f["file_path"], dst / "images" / f"{name}.png")
         shutil.copyfile(src / f["mask_path"], dst / "masks" / f"{name}.png")
-        write_depth_png(dst / "depth" / f"{name}.png", depths[f["file_path"]], unit)
+        shutil.copyfile(src / f["depth_file_path"], dst / "depth" / f"{name}.png")
         frames.append({"file_path": f"images/{name}.png", "transform_matrix": f["transform_matrix"],
                        "mask_path": f"masks/{name}.png", "depth_file_path": f"depth/{name}.png"})
     out = {k: t[k] for k in NERFSTUDIO_KEYS if k in t}
-    out.update({"applied_transform": np.eye(4)[:3].tolist(), "depth_unit_scale_factor": unit, "frames": frames})
+    out.update({"applied_transform": np.eye(4)[:3].tolist(), "depth_unit_scale_factor": t["depth_unit_scale_factor"],
+                "frames": frames})
     for s in ("train", "val", "test"):
         out[f"{s}_filenames"] = [f"images/{Path(n).stem}.png" for n in t[f"{s}_filenames"]]
     write_json_atomic(dst / "transforms.json", out)
