@@ -49,14 +49,13 @@ from pipeline.core.machine import machine_info
 
 from . import kernels
 from .bench import machine_line
-from .colour import srgb_from_linear
 from .config import HashGridFieldConfig, get_preset
 from .fast import FastField, FastModel, march, march_terminated, trunc_exp
 from .fields import FieldOutput
 from .model import make_model
 from .precision import resolve_precision
 from .renderer import RayBatch, RenderResult, SceneBox, composite_to_world, fixed_background, normalise_rays
-from .trainer import build_optimiser, non_finite_gradients, train_step
+from .trainer import build_optimiser, colour_loss, non_finite_gradients, train_step
 from .volume import composite_packed, distortion_loss_packed, weights_from_density_packed
 
 BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -351,11 +350,7 @@ def phased_forward(model: FastModel, rays: RayBatch, generator: torch.Generator 
 
 def photometric_loss(result: RenderResult, target: Tensor, loss_space: str) -> Tensor:
     """:func:`nerf.trainer.train_step`'s loss without appearance transforms (``target [n, 3]`` linear)."""
-    pred = result.fine.rgb.float()
-    if loss_space == "srgb":
-        loss = torch.mean((srgb_from_linear(pred) - srgb_from_linear(target)) ** 2)
-    else:
-        loss = torch.mean((pred - target) ** 2)
+    loss = colour_loss(result.fine.rgb.float(), target, loss_space)
     return loss if result.regulariser is None else loss + result.regulariser.float()
 
 

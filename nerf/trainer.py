@@ -158,12 +158,9 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
 
     pred_f = seen(r.fine.rgb)
     mse_f = torch.mean((pred_f - target) ** 2)  # linear: what the step reports as its PSNR
-    encode = srgb_from_linear if loss_space == "srgb" else None
-    loss = mse_f if encode is None else torch.mean((encode(pred_f) - encode(target)) ** 2)
+    loss = mse_f if loss_space == "linear" else colour_loss(pred_f, target, loss_space)
     if r.coarse is not None:
-        pred_c = seen(r.coarse.rgb)
-        loss = loss + (torch.mean((pred_c - target) ** 2) if encode is None else
-                       torch.mean((encode(pred_c) - encode(target)) ** 2))
+        loss = loss + colour_loss(seen(r.coarse.rgb), target, loss_space)
     if r.regulariser is not None:
         loss = loss + r.regulariser.float()
     if appearance is not None:
@@ -180,6 +177,13 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
         raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
     opt.step()
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
+
+
+def colour_loss(pred: torch.Tensor, target: torch.Tensor, loss_space: str) -> torch.Tensor:
+    """Mean squared error of ``[n, 3]`` linear colours, taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`)."""
+    if loss_space == "srgb":
+        return torch.mean((srgb_from_linear(pred) - srgb_from_linear(target)) ** 2)
+    return torch.mean((pred - target) ** 2)
 
 
 def non_finite_gradients(params: list[tuple[str, torch.nn.Parameter]]) -> list[str]:
