@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import time
 from pathlib import Path
 
 import torch
@@ -103,6 +104,22 @@ def march_available(device: torch.device) -> bool:
 def march_status() -> str:
     """Which marcher runs (for logs and results files)."""
     return _march.status()
+
+
+def prepare(device: torch.device) -> float:
+    """Build (or load from the cache) every kernel for ``device`` now; the seconds it took.
+
+    A first use on a new CPU compiles them (tens of seconds): callers with a time budget call this
+    before their clock starts, so the build is not charged to training."""
+    if device.type != "cpu":
+        return 0.0
+    t0 = time.perf_counter()
+    for ext in (_hashgrid, _march):
+        ext.load()
+    seconds = time.perf_counter() - t0
+    if seconds > 1.0:
+        log.info("fused kernels ready in %.0f s (built for this CPU; cached for the next runs)", seconds)
+    return seconds
 
 
 class _HashEncode(torch.autograd.Function):

@@ -42,8 +42,8 @@ from pipeline.core.machine import check_memory, machine_info
 from pipeline.core.metrics import psnr_from_mse
 
 from . import config as C
+from . import kernels, rundir
 from . import refit as R
-from . import rundir
 from .adaptive import Decision, decide, decide_capture, decisions_to_json
 from .appearance import AppearanceTransforms
 from .colour import srgb_from_linear
@@ -522,6 +522,8 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
     log.info("precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads())
     rays = tuple(x.to(device) for x in ray_pool(data.splits["train"]))
     val = data.splits.get("val")
+    if isinstance(cfg.field, C.HashGridFieldConfig):
+        kernels.prepare(device)  # a first build on this CPU takes tens of seconds: not the budget's
     return Run(cfg=cfg, run_dir=run_dir, data=data, model=model, opt=opt, gen=gen, device=device,
                autocast=autocast_factory(precision, device), step=step, rays=rays,
                val_views=val if val is not None and len(val) else data.splits["train"], meta=meta,

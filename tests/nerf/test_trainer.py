@@ -328,3 +328,19 @@ def test_non_finite_gradients_names_the_bad_parameters_only():
     assert non_finite_gradients([("ok", ok), ("big", big)]) == []
     assert non_finite_gradients([("ok", ok), ("nan", nan), ("big", big), ("inf", inf)]) == ["nan", "inf"]
     assert non_finite_gradients([("none", torch.nn.Parameter(torch.zeros(1)))]) == []
+
+
+def test_a_first_kernel_build_is_not_charged_to_the_time_budget(default_tiny, tmp_path, monkeypatch):
+    # A new CPU compiles the fused kernels on first use (tens of seconds): a 2-minute budget must not
+    # lose them. The build runs before the clock starts, so training seconds exclude it.
+    import time
+
+    calls = []
+    monkeypatch.setattr(trainer_mod.kernels, "prepare", lambda device: (calls.append(device), time.sleep(1.5))[0])
+    fast = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+                     sampling={"march_steps": 32, "occupancy_resolution": 16},
+                     train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "log_every": 1})
+    res = train(fast, default_tiny, tmp_path / "run")
+    assert len(calls) == 1
+    assert res.seconds < 1.5
+    assert json.loads((tmp_path / "run" / "meta.json").read_text())["train_seconds"] < 1.5
