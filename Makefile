@@ -139,15 +139,17 @@ export: venv
 	  --resolution $(RESOLUTION)
 
 # Every built-in scene x (fast, balanced, paper-small): PSNR beside Chamfer-L1 and F-score against the true meshes
-# (runs/geometry-table/geometry.md; hours on 2 cores: 21 runs; MINUTES=2 bounds each training: ~2 h).
+# (runs/geometry-table/geometry.md). GEOMETRY_MINUTES bounds each preset's training (each a budget it can use: the
+# slower presets need more steps before they form surfaces); MINUTES=2 gives every preset the same 2 minutes.
 # untextured gives COLMAP no features to match (it registers no views), so it trains on its true poses.
 GEOMETRY_SCENES ?= default glossy multi sphere env_visible capture
 GEOMETRY_TRUE_POSE_SCENES ?= untextured
+GEOMETRY_MINUTES ?= fast=2,balanced=3,paper-small=4
 geometry-table: venv
 	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_SCENES)" PRESETS="fast balanced paper-small" \
-	  BATCH_OUT=runs/geometry-table
+	  BATCH_OUT=runs/geometry-table MINUTES=$(or $(MINUTES),$(GEOMETRY_MINUTES))
 	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_TRUE_POSE_SCENES)" PRESETS="fast balanced paper-small" \
-	  POSES=true BATCH_OUT=runs/geometry-table
+	  MINUTES=$(or $(MINUTES),$(GEOMETRY_MINUTES)) POSES=true BATCH_OUT=runs/geometry-table
 
 # Scene x preset combinations as one batch of jobs (pipeline/batch.py): an embedded local Ray on this
 # machine's cores, or the cluster at RAY_ADDRESS; WORKERS=1: no Ray. Then one summary table.

@@ -25,7 +25,7 @@ import os
 import sys
 from pathlib import Path
 
-from .core.cliargs import non_negative_int, positive_int
+from .core.cliargs import non_negative_int, per_name, positive_float, positive_int, value_for
 from .core.errors import EXIT_USER_ERROR, NerflabError
 from .distributed import (
     BatchConfig,
@@ -53,18 +53,27 @@ def step_job_name(scene: str, step: str, preset: str, poses: str) -> str:
 
 
 def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, res: int = 256,
-                  views: int | None = None, spp: int = 64, iters: int | None = None, minutes: float | None = None,
+                  views: int | None = None, spp: int = 64, iters: int | dict[str, int] | None = None,
+                  minutes: float | dict[str, float] | None = None,
                   cpus: float = 1.0, gpus: float | None = None) -> list[Job]:
     """The steps of every scene x preset run as jobs, each after the step it reads.
 
     Args:
+        iters, minutes: training steps / minutes of every run, or per preset (``{"fast": 2, "balanced": 4}``;
+            a preset not named trains with its own schedule).
         cpus: CPUs of every job (its thread count).
         gpus: GPUs of every training and eval job (None: 1 for :data:`GPU_PRESETS`, else 0).
 
     Raises:
-        NerflabError: a combination that cannot be planned (a capture scene with the true poses).
+        NerflabError: a combination that cannot be planned (a capture scene with the true poses), or a
+            per-preset budget naming a preset the batch does not run.
     """
     out = Path(out).absolute()
+    for flag, value in (("--iters", iters), ("--minutes", minutes)):
+        unknown = sorted(set(value) - set(presets)) if isinstance(value, dict) else []
+        if unknown:
+            raise NerflabError(f"{flag} names {', '.join(unknown)}, which --presets does not run "
+                               f"({', '.join(presets)})")
     jobs: dict[str, Job] = {}
     for scene in scenes:
         for preset in presets:
@@ -78,7 +87,8 @@ def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, 
                 args = [a for a in args if a != "--resume"]  # added per attempt, when a checkpoint exists
                 resume_dir = None
                 if step == "train":
-                    args += (["--iters", str(iters)] if iters else []) + (["--minutes", str(minutes)] if minutes else [])
+                    it, mins = value_for(iters, preset), value_for(minutes, preset)
+                    args += (["--iters", str(it)] if it else []) + (["--minutes", str(mins)] if mins else [])
                     resume_dir = str(Path(args[args.index("--out") + 1]) / "checkpoints")
                 want_gpu = gpus if gpus is not None else (1.0 if preset in GPU_PRESETS else 0.0)
                 jobs.setdefault(name, Job(
@@ -182,8 +192,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--res", type=int, default=256)
     p.add_argument("--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)")
     p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--iters", type=int, help="training steps (default: the preset's)")
-    p.add_argument("--minutes", type=float, help="stop each training after this many minutes")
+    p.add_argument("--iters", type=per_name(positive_int),
+                   help="training steps (default: the preset's), or per preset: fast=1500,balanced=3000")
+    p.add_argument("--minutes", type=per_name(positive_float),
+                   help="stop each training after this many minutes, or per preset: fast=2,balanced=4")
     add_ray_arguments(p)
 
 

@@ -63,3 +63,29 @@ def positive_float(text: str) -> float:
     if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive number (more than 0), got {text}")
     return value
+
+
+def per_name(value_type: Callable[[str], float | int]) -> Callable[[str], float | int | dict[str, float | int]]:
+    """An argparse type: one value for every item (``2``) or one per named item (``fast=2,balanced=3``), each
+    checked by ``value_type``; read it with :func:`value_for`."""
+
+    def parse(text: str) -> float | int | dict[str, float | int]:
+        if "=" not in text:
+            return value_type(text)
+        out: dict[str, float | int] = {}
+        for part in (p.strip() for p in text.split(",") if p.strip()):
+            name, sep, v = part.partition("=")
+            if not sep or not name.strip():
+                raise argparse.ArgumentTypeError(f"expected NAME=VALUE pairs separated by commas, got {part!r}")
+            try:
+                out[name.strip()] = value_type(v.strip())
+            except argparse.ArgumentTypeError as e:
+                raise argparse.ArgumentTypeError(f"{name.strip()}: {e}") from None
+        return out
+
+    return parse
+
+
+def value_for(value: float | int | dict[str, float | int] | None, name: str) -> float | int | None:
+    """``value`` for ``name``: the single value, the named one, or None (unnamed: the default)."""
+    return value.get(name) if isinstance(value, dict) else value

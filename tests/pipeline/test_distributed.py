@@ -456,3 +456,24 @@ def test_jobs_one_at_a_time_take_every_core_unless_told():
     assert B.cpus_per_job(p.parse_args(["--workers", "1"])) == float(os.cpu_count())  # one at a time: every core
     assert B.cpus_per_job(p.parse_args(["--no-ray"])) == float(os.cpu_count())
     assert B.cpus_per_job(p.parse_args(["--workers", "1", "--cpus-per-job", "1"])) == 1.0  # as told
+
+
+def test_batch_budgets_per_preset_reach_each_presets_training_and_typos_are_refused(tmp_path):
+    import argparse
+
+    from pipeline import batch
+    from pipeline.core.cliargs import per_name, positive_float
+    from pipeline.core.errors import NerflabError
+
+    minutes = per_name(positive_float)("fast=2, balanced=3.5")
+    assert minutes == {"fast": 2.0, "balanced": 3.5} and per_name(positive_float)("2") == 2.0
+    jobs = {j.name: j for j in batch.pipeline_jobs(["default"], ["fast", "balanced", "paper-small"], "colmap",
+                                                   tmp_path, minutes=minutes)}
+    assert jobs["default/train-fast-colmap"].argv[-2:] == ("--minutes", "2.0")
+    assert jobs["default/train-balanced-colmap"].argv[-2:] == ("--minutes", "3.5")
+    assert "--minutes" not in jobs["default/train-paper-small-colmap"].argv  # unnamed: its own schedule
+    with pytest.raises(NerflabError, match="balnced"):
+        batch.pipeline_jobs(["default"], ["fast", "balanced"], "colmap", tmp_path, minutes={"balnced": 3.0})
+    for bad in ("fast=0", "fast=", "=2", "fast=two"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            per_name(positive_float)(bad)
