@@ -13,6 +13,8 @@ leaves shadows and saturated colours washed out, where the sRGB metric counts th
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -29,3 +31,20 @@ def srgb_from_linear(x: Tensor) -> Tensor:
     """
     power = 1.055 * x.clamp_min(SRGB_KNEE).pow(1.0 / 2.4) - 0.055
     return torch.where(x <= SRGB_KNEE, 12.92 * x, power)
+
+
+# Orthonormal opponent basis of RGB: rows luminance (1, 1, 1) / sqrt 3 and two chroma axes orthogonal to
+# it (red-green, yellow-blue). ``rgb @ OPPONENT.T`` is (Y, C1, C2); being orthonormal, squared errors
+# summed over the three channels are the same in both bases, so only a reweighting changes a loss.
+OPPONENT = ((1 / math.sqrt(3), 1 / math.sqrt(3), 1 / math.sqrt(3)),
+            (1 / math.sqrt(2), -1 / math.sqrt(2), 0.0),
+            (1 / math.sqrt(6), 1 / math.sqrt(6), -2 / math.sqrt(6)))
+
+
+def opponent_from_rgb(x: Tensor) -> Tensor:
+    """``[..., 3]`` RGB -> ``[..., 3]`` (Y, C1, C2) in the orthonormal :data:`OPPONENT` basis.
+
+    >>> opponent_from_rgb(torch.tensor([1.0, 1.0, 1.0]))  # grey: luminance only
+    tensor([1.7321, 0.0000, 0.0000])
+    """
+    return x @ torch.tensor(OPPONENT, dtype=x.dtype, device=x.device).T

@@ -71,6 +71,8 @@ class HashGridFieldConfig:
     color_model: Literal["joint", "residual"] = "joint"  # joint: one colour MLP of [features, SH(d)];
     # residual: a view-independent colour plus a view-dependent residual whose last layer starts at zero,
     # so the field starts Lambertian and uses the direction only where it lowers the loss (nerf.fast)
+    color_basis: Literal["rgb", "opponent"] = "rgb"  # the colour MLP's last layer: rgb: one output per channel;
+    # opponent: luminance and two chroma outputs, rotated to RGB logits (nerf.fast.OPPONENT_TO_RGB)
 
 
 FieldConfig = MlpFieldConfig | HashGridFieldConfig
@@ -139,6 +141,8 @@ class TrainConfig:
     loss_space: Literal["linear", "srgb"] = "linear"  # where the photometric squared error is taken: linear RGB,
     # or sRGB, the encoding the images are stored and scored in (dark and saturated regions count as the
     # eval's PSNR counts them; nerf.colour)
+    chroma_weight: float = 1.0  # weight of the residual's two chroma components against its luminance
+    # (orthonormal opponent basis, nerf.colour.opponent_from_rgb; 1: the plain RGB squared error)
     adam_beta2: float = 0.999  # Adam's second-moment decay (beta1 is 0.9)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from . import kernels
 from .background import EnvironmentTexture
+from .colour import OPPONENT
 from .config import HashGridFieldConfig, SamplingConfig
 from .contraction import Spacing, grid_coords, ray_spacing
 from .encodings import HashGrid, sh_band_window, sh_encode
@@ -83,6 +84,14 @@ class FastField(nn.Module):
             nn.init.zeros_(self.residual_net[-1].weight)
             nn.init.zeros_(self.residual_net[-1].bias)
 
+        # opponent: the last layer has one row per opponent channel (nerf.colour.OPPONENT), rotated to RGB
+        # logits, so Adam scales the chroma rows' updates by their own gradients' statistics instead of
+        # the luminance residual that dominates each RGB row
+        if cfg.color_basis == "opponent":
+            self.register_buffer("opponent_to_rgb", torch.tensor(OPPONENT), persistent=False)
+        else:
+            self.opponent_to_rgb = None
+
         if cfg.dir_warmup_steps > 0:  # the SH bands' weights, saved with the weights (rendering uses the last)
             self.register_buffer("sh_window", sh_band_window(cfg.sh_degree, 0.0))
         else:
@@ -116,7 +125,10 @@ class FastField(nn.Module):
             logits = self.color_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
         else:
             logits = self.color_net(geo)
-        return FieldOutput(torch.sigmoid(logits.float()), sigma)
+        logits = logits.float()
+        if self.opponent_to_rgb is not None:
+            logits = logits @ self.opponent_to_rgb  # [n, 3] (Y, C1, C2) -> [n, 3] RGB logits
+        return FieldOutput(torch.sigmoid(logits), sigma)
 
 
 class BackgroundModel(nn.Module):

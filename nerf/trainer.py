@@ -46,7 +46,7 @@ from . import kernels, rundir
 from . import refit as R
 from .adaptive import Decision, decide, decide_capture, decisions_to_json
 from .appearance import AppearanceTransforms
-from .colour import srgb_from_linear
+from .colour import opponent_from_rgb, srgb_from_linear
 from .data import SceneData, Views, downscale_image, load_dataset, ray_pool
 from .model import make_model
 from .precision import autocast_factory, pick_device, resolve_precision
@@ -135,14 +135,14 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
 def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
                generator: torch.Generator, lr: float, autocast: Callable | None,
                appearance: AppearanceTransforms | None = None, image_ids: torch.Tensor | None = None,
-               appearance_reg: float = 0.0, loss_space: str = "linear") -> StepResult:
+               appearance_reg: float = 0.0, loss_space: str = "linear", chroma_weight: float = 1.0) -> StepResult:
     """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
 
     ``target``: ``[n, 3]`` linear RGB of the ``n`` rays. ``appearance``: per-image colour transforms
     applied to the rendered colour of rays from training images ``image_ids`` ``[n]``, their distance
     from identity weighted by ``appearance_reg`` in the loss (:mod:`nerf.appearance`). ``loss_space``: the
-    squared error is taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`); the PSNR returned is
-    linear either way.
+    squared error is taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`), its chroma weighted by
+    ``chroma_weight`` (:func:`colour_loss`); the PSNR returned is linear either way.
     """
     if target.shape[0] == 0:
         raise ConfigError("the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
@@ -158,9 +158,10 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
 
     pred_f = seen(r.fine.rgb)
     mse_f = torch.mean((pred_f - target) ** 2)  # linear: what the step reports as its PSNR
-    loss = mse_f if loss_space == "linear" else colour_loss(pred_f, target, loss_space)
+    plain = loss_space == "linear" and chroma_weight == 1.0
+    loss = mse_f if plain else colour_loss(pred_f, target, loss_space, chroma_weight)
     if r.coarse is not None:
-        loss = loss + colour_loss(seen(r.coarse.rgb), target, loss_space)
+        loss = loss + colour_loss(seen(r.coarse.rgb), target, loss_space, chroma_weight)
     if r.regulariser is not None:
         loss = loss + r.regulariser.float()
     if appearance is not None:
@@ -179,11 +180,17 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
 
 
-def colour_loss(pred: torch.Tensor, target: torch.Tensor, loss_space: str) -> torch.Tensor:
-    """Mean squared error of ``[n, 3]`` linear colours, taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`)."""
+def colour_loss(pred: torch.Tensor, target: torch.Tensor, loss_space: str, chroma_weight: float = 1.0) -> torch.Tensor:
+    """Mean squared error of ``[n, 3]`` linear colours, taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.colour`).
+
+    ``chroma_weight`` != 1 weights the two chroma components of the residual (in the orthonormal opponent
+    basis, :func:`nerf.colour.opponent_from_rgb`) against its luminance; 1 is the plain RGB error."""
     if loss_space == "srgb":
-        return torch.mean((srgb_from_linear(pred) - srgb_from_linear(target)) ** 2)
-    return torch.mean((pred - target) ** 2)
+        pred, target = srgb_from_linear(pred), srgb_from_linear(target)
+    if chroma_weight == 1.0:
+        return torch.mean((pred - target) ** 2)
+    r2 = opponent_from_rgb(pred - target) ** 2  # [n, 3] (Y, C1, C2)
+    return torch.mean(r2[:, 0] + chroma_weight * (r2[:, 1] + r2[:, 2])) / 3.0
 
 
 def non_finite_gradients(params: list[tuple[str, torch.nn.Parameter]]) -> list[str]:
@@ -408,7 +415,8 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
             if hasattr(model, "before_step"):
                 model.before_step(step, gen)
             idx = fit[torch.randint(0, len(fit), (min(t.batch_rays, PROBE_BATCH),), generator=gen)]
-            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None, loss_space=t.loss_space)
+            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None, loss_space=t.loss_space,
+                       chroma_weight=t.chroma_weight)
         model.eval()
         with torch.no_grad():
             pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
@@ -551,7 +559,7 @@ def advance(run: Run) -> StepResult:
     ids = idx // run.pixels_per_image if run.appearance is not None else None  # the pool is image-major
     res = train_step(run.model, run.opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], run.gen,
                      lr_at(run.step, t, run.clock()), run.autocast, run.appearance, ids, run.cfg.data.appearance_reg,
-                     t.loss_space)
+                     t.loss_space, t.chroma_weight)
     run.step += 1
     return res
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -11,7 +12,8 @@ import torch
 from nerf import config as C
 from nerf import encodings, kernels
 from nerf.encodings import hash_encode_reference, hash_indices, level_resolutions, sh_encode
-from nerf.fast import FastModel, OccupancyGrid
+from nerf.config import HashGridFieldConfig
+from nerf.fast import FastField, FastModel, OccupancyGrid
 from nerf.fields import FieldOutput
 from nerf.renderer import RayBatch, SceneBox
 
@@ -218,3 +220,24 @@ def test_the_regularisers_are_returned_only_when_asked_and_only_while_training(c
         assert reg is not None and reg.ndim == 0 and torch.isfinite(reg) and reg > 0
         reg.backward()
         assert m.field.grid.table.grad.abs().sum() > 0  # the term moves the field
+
+
+def test_the_opponent_colour_basis_is_a_rotation_of_the_rgb_head():
+    # The same field in either basis: the RGB head whose last layer is the opponent head's rotated into
+    # RGB gives the same colours (only the optimiser sees a different parameterisation).
+    from nerf.colour import OPPONENT
+
+    cfg = HashGridFieldConfig(levels=4, log2_table_size=10, finest_resolution=64, hidden_width=16,
+                              view_dependence=False)
+    torch.manual_seed(0)
+    opp = FastField(dataclasses.replace(cfg, color_basis="opponent"), use_kernel=False)
+    rgb = FastField(cfg, use_kernel=False)
+    rgb.load_state_dict(opp.state_dict())
+    x, d = torch.rand(256, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(256, 3), dim=-1)
+    assert not torch.allclose(opp(x, d).rgb, rgb(x, d).rgb, atol=1e-3)  # the same weights differ: a real rotation
+    m = torch.tensor(OPPONENT)
+    with torch.no_grad():
+        rgb.color_net[-1].weight.copy_(m.T @ opp.color_net[-1].weight)
+        rgb.color_net[-1].bias.copy_(opp.color_net[-1].bias @ m)
+    a, b = opp(x, d), rgb(x, d)
+    assert torch.allclose(a.rgb, b.rgb, atol=1e-6) and torch.equal(a.sigma, b.sigma)
