@@ -34,7 +34,11 @@ meta.json.
   surfaces: the field stays a fog (density above the occupancy threshold in ~96 % of the grid on the
   capture scene, ~210 samples per ray) that renders grey and costs every step. mip-NeRF 360's
   distortion loss gathers each ray's weight into one interval (~47 samples per ray after 300 steps
-  there). An object against transparency is carved by its empty background pixels: off.
+  there). An object against transparency: the empty background pixels carve the space around it,
+  but not the surface itself, which stays a thick soft shell early in training (blurring the texture
+  as seen from different views together, and costing samples); the loss thins it: on, unless a large
+  fraction of the silhouettes is partly transparent (:func:`soft_alpha_fraction` above
+  :data:`SOFT_ALPHA_FRACTION`: smoke, hair, glass), where it would flatten real volume.
 * appearance (``DataConfig.appearance = "auto"``): per-image colour transforms (:mod:`nerf.appearance`)
   are on when the images' colour is inconsistent between views: from synth's meta where it records
   the capture (an exposure or white-balance drift), off for an object against transparency rendered
@@ -133,7 +137,20 @@ def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
                   "outside the box and marched to infinity")
 
 
-def distortion(cfg: C.RunConfig, contracted: bool) -> tuple[bool, str]:
+SOFT_ALPHA_FRACTION = 0.25  # fraction of the foreground with partial alpha above which content is volumetric
+
+
+def soft_alpha_fraction(alphas: np.ndarray | None) -> float:
+    """Of the pixels a silhouette covers at all (alpha > 0.05), the fraction that is partly transparent
+    (alpha < 0.95): the anti-aliased rim of an opaque object (a few %), most of smoke, hair or glass."""
+    if alphas is None:
+        return 0.0
+    a = np.asarray(alphas, np.float32)
+    covered = a > 0.05
+    return float(((a < 0.95) & covered).sum() / max(int(covered.sum()), 1))
+
+
+def distortion(cfg: C.RunConfig, contracted: bool, alphas: np.ndarray | None = None) -> tuple[bool, str]:
     """Whether the distortion loss is on (module docstring), and why."""
     asked = cfg.sampling.distortion
     if asked != "auto":
@@ -141,7 +158,13 @@ def distortion(cfg: C.RunConfig, contracted: bool) -> tuple[bool, str]:
     if contracted:
         return True, ("contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
                       "the distortion loss gathers each ray's weight into one surface")
-    return False, "an object in a box against empty space: the background pixels carve the fog already"
+    soft = soft_alpha_fraction(alphas)
+    if soft > SOFT_ALPHA_FRACTION:
+        return False, (f"{soft:.0%} of the silhouettes' pixels are partly transparent: volumetric content, "
+                       "which a loss gathering each ray's weight into one surface would flatten")
+    return True, (f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): the "
+                  "background carves the space around the object, the distortion loss thins each surface "
+                  "(sharper texture and geometry, fewer samples per ray)")
 
 
 APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views above which appearance is on
@@ -204,7 +227,7 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     if cfg.field.kind == "hashgrid":
         sampling["contraction"] = "on" if contracted else "off"
         out.append(Decision("contraction", contracted, why))
-        dist, dwhy = distortion(cfg, contracted)
+        dist, dwhy = distortion(cfg, contracted, data.splits["train"].alphas)
         sampling["distortion"] = "on" if dist else "off"
         out.append(Decision("distortion_loss", dist, dwhy))
         n_box = n_max

@@ -170,8 +170,10 @@ class RunConfig:
 
 # Optimiser and rendering settings shared by the hash-grid presets (Instant NGP's Adam: lr 1e-2,
 # beta2 0.99, eps 1e-15); fp32 because their tiny MLPs gain nothing from bf16 here.
+# The chroma of the residual weighs more than its luminance (train.chroma_weight): the squared RGB error is
+# dominated by luminance, so chroma is learned last and early renders are grey (README, nerf stage).
 _HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, precision="fp32", chunk_rays=8192,
-                       val_max_side=256, loss_space="srgb")  # sRGB loss: default 28.73 -> 29.42 dB, SSIM 0.924 -> 0.940
+                       val_max_side=256, loss_space="srgb", chroma_weight=10.0)
 
 # Seconds per step and PSNR after a time budget belong to the README and to the output of
 # ``make tradeoff`` / ``make bench-nerf``, not here: they depend on the machine.
@@ -194,7 +196,8 @@ PRESETS: dict[str, RunConfig] = {
         preset="fast",
         adaptive=True,
         field=HashGridFieldConfig(levels=12, features_per_level=2, log2_table_size=17, base_resolution=16,
-                                  finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP),
+                                  finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP,
+                                  color_basis="opponent"),
         sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True, contraction="auto",
                                 distortion="auto"),
         data=DataConfig(appearance="auto", background_model="texture"),
@@ -207,7 +210,8 @@ PRESETS: dict[str, RunConfig] = {
         preset="balanced",
         adaptive=True,
         field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
-                                  finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP),
+                                  finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP,
+                                  color_basis="opponent"),
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto",
                                 distortion="auto"),
         data=DataConfig(appearance="auto", background_model="texture"),

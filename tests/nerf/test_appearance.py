@@ -89,7 +89,15 @@ def test_contraction_is_on_for_a_real_background_and_off_for_an_object_against_t
 def test_the_distortion_loss_follows_the_contraction_unless_the_configuration_says():
     on, why = adaptive.distortion(FAST, contracted=True)
     assert on and "unbounded" in why
-    assert adaptive.distortion(FAST, contracted=False)[0] is False
+    solid = np.zeros((4, 16, 16, 1), np.float32)
+    solid[:, 4:12, 4:12] = 1.0
+    solid[:, 4, 4:12] = 0.5  # an anti-aliased rim
+    on, why = adaptive.distortion(FAST, contracted=False, alphas=solid)
+    assert on and "opaque surfaces" in why
+    smoke = np.where(solid > 0, 0.3, 0.0).astype(np.float32)  # partly transparent everywhere it covers
+    on, why = adaptive.distortion(FAST, contracted=False, alphas=smoke)
+    assert not on and "volumetric" in why
+    assert adaptive.soft_alpha_fraction(solid) == 8 / 64 and adaptive.soft_alpha_fraction(None) == 0.0
     assert adaptive.distortion(C.replace(FAST, sampling={"distortion": "off"}), contracted=True)[0] is False
     assert adaptive.distortion(C.replace(FAST, sampling={"distortion": "on"}), contracted=False)[0] is True
 
@@ -121,15 +129,15 @@ SMALL_FAST = C.replace(FAST, field={"levels": 4, "log2_table_size": 12, "hidden_
                        train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
 
 
-def test_a_transparent_object_scene_decides_both_off(default_tiny, tmp_path):
+def test_a_transparent_object_scene_decides_contraction_and_appearance_off(default_tiny, tmp_path):
     train(C.replace(SMALL_FAST, train={"iters": 2}), default_tiny, tmp_path / "run")
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     dec = {d["name"]: d for d in meta["decisions"]}
     assert dec["contraction"]["value"] is False and dec["appearance"]["value"] is False
-    assert dec["distortion_loss"]["value"] is False
+    assert dec["distortion_loss"]["value"] is True  # opaque surfaces: thinned
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["sampling"]["contraction"] == "off" and saved["data"]["appearance"] == "off"
-    assert saved["sampling"]["distortion"] == "off"
+    assert saved["sampling"]["distortion"] == "on"
     assert "appearance" not in torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=False)
 
 

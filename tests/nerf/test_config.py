@@ -41,8 +41,9 @@ def test_old_flat_field_tables_still_load(legacy, preset):
     d = C.to_dict(C.get_preset(preset))
     d["field"] = dict(legacy)
     expected = C.get_preset(preset)
-    if preset == "fast":  # runs written before the direction warm-up trained without one, and load so
-        expected = C.replace(expected, field={"dir_warmup_steps": 0})
+    if preset == "fast":  # runs written before the direction warm-up and the opponent colour basis trained
+        # without them, and load so
+        expected = C.replace(expected, field={"dir_warmup_steps": 0, "color_basis": "rgb"})
     assert C.from_dict(json.loads(json.dumps(d))) == expected
 
 
@@ -50,7 +51,8 @@ def test_old_flat_field_table_drops_the_other_kinds_keys_whatever_their_values()
     # An old hash-grid run started with --pos-freqs 5 (which the hash grid never read).
     d = C.to_dict(C.get_preset("fast"))
     d["field"] = dict(LEGACY_FAST_FIELD, pos_freqs=5, width=64)
-    assert C.from_dict(d).field == C.replace(C.get_preset("fast"), field={"dir_warmup_steps": 0}).field
+    assert C.from_dict(d).field == C.replace(C.get_preset("fast"), field={"dir_warmup_steps": 0,
+                                                                          "color_basis": "rgb"}).field
 
 
 @pytest.mark.parametrize("field,match", [
