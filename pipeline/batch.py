@@ -69,11 +69,11 @@ def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, 
             per-preset budget naming a preset the batch does not run.
     """
     out = Path(out).absolute()
-    for flag, value in (("--iters", iters), ("--minutes", minutes)):
+    for what, value in (("steps", iters), ("minutes", minutes)):
         unknown = sorted(set(value) - set(presets)) if isinstance(value, dict) else []
         if unknown:
-            raise NerflabError(f"{flag} names {', '.join(unknown)}, which --presets does not run "
-                               f"({', '.join(presets)})")
+            raise NerflabError(f"training {what} per preset name {', '.join(unknown)}, which the batch does not run "
+                               f"(its presets: {', '.join(presets)})")
     jobs: dict[str, Job] = {}
     for scene in scenes:
         for preset in presets:

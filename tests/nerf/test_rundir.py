@@ -34,8 +34,9 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
 
 
 @pytest.mark.parametrize("preset,legacy,changes", [
-    # old runs had no direction warm-up (a key they lack reads as its default, 0)
-    ("fast", LEGACY_FAST_FIELD, {"levels": 2, "log2_table_size": 10, "hidden_width": 8, "dir_warmup_steps": 0}),
+    # old runs had no direction warm-up and an RGB colour head (keys they lack read as their defaults)
+    ("fast", LEGACY_FAST_FIELD, {"levels": 2, "log2_table_size": 10, "hidden_width": 8, "dir_warmup_steps": 0,
+                                 "color_basis": "rgb"}),
     ("paper-small", LEGACY_PAPER_SMALL_FIELD, {"depth": 2, "width": 16, "skips": (1,), "color_width": 8}),
 ])
 def test_old_run_directories_still_load(tmp_path, preset, legacy, changes):
