@@ -215,7 +215,7 @@ PRESETS: dict[str, RunConfig] = {
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto",
                                 distortion="auto"),
         data=DataConfig(appearance="auto", background_model="texture"),
-        train=TrainConfig(iters=5000, batch_rays=4096, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
+        train=TrainConfig(iters=5000, batch_rays=2048, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),
     ),
 }

@@ -24,6 +24,7 @@ bound, only where space stops being linear.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -115,9 +116,16 @@ class FastField(nn.Module):
         """``[n, 3] -> [n]`` density (per normalised unit length)."""
         return trunc_exp(self._trunk(x)[:, 0].float())
 
+    def trunk(self, x: Tensor) -> Tensor:
+        """``[n, 3] -> [n, 1 + geo_dim]``: the density logit and the geometry features (see :meth:`colour`)."""
+        return self._trunk(x)
+
     def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
         h = self._trunk(x)
-        sigma = trunc_exp(h[:, :1].float())
+        return FieldOutput(self.colour(h, d), trunc_exp(h[:, :1].float()))
+
+    def colour(self, h: Tensor, d: Tensor) -> Tensor:
+        """``[n, 3]`` colour in [0, 1] from :meth:`trunk`'s ``h [n, 1 + geo_dim]`` and directions ``d [n, 3]``."""
         geo = h[:, 1:]
         if self.residual_net is not None:
             logits = self.color_net(geo) + self.residual_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
@@ -128,7 +136,7 @@ class FastField(nn.Module):
         logits = logits.float()
         if self.opponent_to_rgb is not None:
             logits = logits @ self.opponent_to_rgb  # [n, 3] (Y, C1, C2) -> [n, 3] RGB logits
-        return FieldOutput(torch.sigmoid(logits), sigma)
+        return torch.sigmoid(logits)
 
 
 class BackgroundModel(nn.Module):
@@ -356,14 +364,32 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     return _packed(ray_ids[order], ts[order], near, far, step, us, spacing)
 
 
+# Steps per segment of the gradient-free renderer: a ray's density is evaluated a segment at a time, so the
+# samples of its last segment behind the surface are evaluated for nothing; shorter segments waste fewer of
+# them and cost more passes (README, "render time").
+RENDER_SEGMENT = 16
+
+
+class SplitField(NamedTuple):
+    """A field in two parts, so rendering can skip the colour of samples that cannot be seen:
+    ``trunk(x [m, 3]) -> h [m, 1 + F]`` (density logit first) and ``colour(h [k, 1 + F], d [k, 3]) -> [k, 3]``."""
+
+    trunk: Callable[[Tensor], Tensor]
+    colour: Callable[[Tensor, Tensor], Tensor]
+
+
 @torch.no_grad()
 def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, field,
                       eps: float, segment: int = 32, spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
-    """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the full field is
+    """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the field is
     evaluated once per sample, colour/opacity/depth accumulate per ray and a ray stops when its
     transmittance falls below ``eps``. Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1],
     depth_unnormalised [n, 1])`` (finish them with :func:`nerf.volume.composite_from_sums`) and the
-    number of samples evaluated; they equal :func:`nerf.volume.composite_packed` of the same samples."""
+    number of samples evaluated; they equal :func:`nerf.volume.composite_packed` of the same samples.
+
+    ``field``: ``(x, d) -> FieldOutput``, or a :class:`SplitField`, whose colour is then evaluated only
+    for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a segment behind
+    a ray's surface add at most ``eps`` of its colour; opacity and depth still count them)."""
     n = o.shape[0]
     u = torch.full((n, 1), 0.5, device=o.device)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
@@ -371,14 +397,26 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
     acc = torch.zeros(n, 1, device=o.device)
     dep = torch.zeros(n, 1, device=o.device)
     count = 0
+    split = isinstance(field, SplitField)
     for active, ray, _, t, _, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing):
         gid = active[ray]
-        out = field(o[gid] + t[:, None] * d[gid], d[gid])
-        pw = weights_from_density_packed(out.sigma[:, 0].double(), p.dt.double(), ray, tau_before=tau_sum[active])
+        x = o[gid] + t[:, None] * d[gid]
+        if split:
+            h = field.trunk(x)
+            sigma = trunc_exp(h[:, 0].float())
+        else:
+            out = field(x, d[gid])
+            sigma = out.sigma[:, 0]
+        pw = weights_from_density_packed(sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active])
         w = pw.weights.float()
         acc[active] += accumulate_along_rays(w, ray, len(active))
-        rgb[active] += accumulate_along_rays(w, ray, len(active), out.rgb.float())
         dep[active] += accumulate_along_rays(w, ray, len(active), t[:, None])
+        if split:
+            seen = torch.nonzero((pw.transmittance > eps) & (w > 0)).squeeze(1)
+            colour = field.colour(h[seen], d[gid[seen]]).float()
+            rgb[active] += accumulate_along_rays(w[seen], ray[seen], len(active), colour)
+        else:
+            rgb[active] += accumulate_along_rays(w, ray, len(active), out.rgb.float())
         tau_sum.index_add_(0, gid, pw.optical_depth)
         count += len(t)
     return rgb, acc, dep, count
@@ -417,6 +455,9 @@ class FastModel(nn.Module):
     def _contracted_density(self, x: Tensor) -> Tensor:
         return self.field.density(grid_coords(x))
 
+    def _contracted_trunk(self, x: Tensor) -> Tensor:
+        return self.field.trunk(grid_coords(x))
+
     def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
@@ -428,8 +469,10 @@ class FastModel(nn.Module):
         density = self._contracted_density if self.contracted else self.field.density
         if not train and not torch.is_grad_enabled():
             bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
+            if isinstance(self.field, FastField):  # colour only where it is seen
+                field = SplitField(self._contracted_trunk if self.contracted else self.field.trunk, self.field.colour)
             rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, field, s.early_stop_eps,
-                                                     spacing=sp)
+                                                     segment=RENDER_SEGMENT, spacing=sp)
             return RenderResult(composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
             p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, density,

@@ -241,3 +241,46 @@ def test_the_opponent_colour_basis_is_a_rotation_of_the_rgb_head():
         rgb.color_net[-1].bias.copy_(opp.color_net[-1].bias @ m)
     a, b = opp(x, d), rgb(x, d)
     assert torch.allclose(a.rgb, b.rgb, atol=1e-6) and torch.equal(a.sigma, b.sigma)
+
+
+def test_rendering_skips_the_colour_of_unseen_samples_and_changes_the_image_by_at_most_eps():
+    from nerf.fast import SplitField, render_terminated
+    from nerf.renderer import normalise_rays
+
+    cfg = C.get_preset("fast")
+    field_cfg = dataclasses.replace(cfg.field, levels=4, log2_table_size=12, finest_resolution=64, hidden_width=16)
+    torch.manual_seed(0)
+    m = FastModel(field_cfg, C.replace(cfg, sampling={"march_steps": 256, "occupancy_resolution": 16}).sampling,
+                  SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
+    with torch.no_grad():
+        m.field.density_net[-1].bias[0] = 6.0  # opaque within a few steps: most samples of a segment lie behind
+    g = torch.Generator().manual_seed(5)
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(200, 3)
+    d = torch.nn.functional.normalize(torch.randn(200, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    on, dn, near, far = normalise_rays(RayBatch(o, d), m.box)
+    seen = []
+
+    def colour(h, dd):
+        seen.append(len(h))
+        return m.field.colour(h, dd)
+
+    eps = 1e-4
+    with torch.no_grad():
+        full = render_terminated(on, dn, near, far, m.grid, m.step, m.field, eps)
+        split = render_terminated(on, dn, near, far, m.grid, m.step, SplitField(m.field.trunk, colour), eps)
+    assert full[3] == split[3] > 0  # the same samples marched and their density evaluated
+    assert sum(seen) < full[3] / 2  # but most of them get no colour
+    torch.testing.assert_close(split[0], full[0], atol=eps, rtol=0)  # colour sums: what lies behind is < eps
+    torch.testing.assert_close(split[1], full[1], atol=0, rtol=0)  # opacity and depth count every sample
+    torch.testing.assert_close(split[2], full[2], atol=0, rtol=0)
+    import nerf.fast as fast_mod
+
+    passed = []
+    orig = fast_mod.render_terminated
+    fast_mod.render_terminated = lambda *a, **k: (passed.append(a[6]), orig(*a, **k))[1]
+    try:
+        with torch.no_grad():  # and the model's own render path takes the split
+            m(RayBatch(o, d))
+    finally:
+        fast_mod.render_terminated = orig
+    assert len(passed) == 1 and isinstance(passed[0], SplitField)
