@@ -364,10 +364,10 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     return _packed(ray_ids[order], ts[order], near, far, step, us, spacing)
 
 
-# Steps per segment of the gradient-free renderer: a ray's density is evaluated a segment at a time, so the
-# samples of its last segment behind the surface are evaluated for nothing; shorter segments waste fewer of
-# them and cost more passes (README, "render time").
-RENDER_SEGMENT = 16
+# Samples per round of the gradient-free renderer: each ray's occupied samples are evaluated this many at a
+# time, so the samples of its last round behind the surface are evaluated for nothing; fewer per round waste
+# fewer of them and cost more passes (README, "render time").
+RENDER_SEGMENT = 8
 
 
 class SplitField(NamedTuple):
@@ -380,26 +380,37 @@ class SplitField(NamedTuple):
 
 @torch.no_grad()
 def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, field,
-                      eps: float, segment: int = 32, spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
-    """Gradient-free rendering in one pass: rays advance ``segment`` steps at a time, the field is
-    evaluated once per sample, colour/opacity/depth accumulate per ray and a ray stops when its
-    transmittance falls below ``eps``. Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1],
-    depth_unnormalised [n, 1])`` (finish them with :func:`nerf.volume.composite_from_sums`) and the
-    number of samples evaluated; they equal :func:`nerf.volume.composite_packed` of the same samples.
+                      eps: float, segment: int = RENDER_SEGMENT,
+                      spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Gradient-free rendering with early termination: every ray's occupied samples are marched once
+    (:func:`march`, unjittered), then evaluated ``segment`` samples of each ray at a time; colour, opacity
+    and depth accumulate per ray, and a ray stops when its transmittance falls below ``eps`` (or its samples
+    run out). Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1])`` (finish
+    them with :func:`nerf.volume.composite_from_sums`) and the number of samples evaluated; they equal
+    :func:`nerf.volume.composite_packed` of the same samples.
 
     ``field``: ``(x, d) -> FieldOutput``, or a :class:`SplitField`, whose colour is then evaluated only
-    for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a segment behind
-    a ray's surface add at most ``eps`` of its colour; opacity and depth still count them)."""
+    for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a round behind a
+    ray's surface add at most ``eps`` of its colour; opacity and depth still count them)."""
     n = o.shape[0]
-    u = torch.full((n, 1), 0.5, device=o.device)
-    tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
     rgb = torch.zeros(n, 3, device=o.device)
     acc = torch.zeros(n, 1, device=o.device)
     dep = torch.zeros(n, 1, device=o.device)
-    count = 0
+    p = march(o, d, near, far, grid, step, None, False, spacing)  # ray-major, then along each ray
+    counts = torch.bincount(p.ray_ids, minlength=n)  # [n] occupied samples of each ray
+    starts = torch.cumsum(counts, 0) - counts  # [n] each ray's first sample in p
+    tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
+    lane = torch.arange(segment, device=o.device)
+    active = torch.nonzero(counts > 0).squeeze(1)
     split = isinstance(field, SplitField)
-    for active, ray, _, t, _, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing):
+    count, first = 0, 0
+    while len(active):
+        rank = first + lane  # [S] the round's sample ranks along a ray
+        take = rank[None, :] < counts[active, None]  # [a, S]
+        idx = (starts[active, None] + rank[None, :])[take]  # [m] ray-major
+        ray = torch.repeat_interleave(torch.arange(len(active), device=o.device), take.sum(1))  # [m] into active
         gid = active[ray]
+        t = p.t[idx]
         x = o[gid] + t[:, None] * d[gid]
         if split:
             h = field.trunk(x)
@@ -407,7 +418,7 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
         else:
             out = field(x, d[gid])
             sigma = out.sigma[:, 0]
-        pw = weights_from_density_packed(sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active])
+        pw = weights_from_density_packed(sigma.double(), p.dt[idx].double(), ray, tau_before=tau_sum[active])
         w = pw.weights.float()
         acc[active] += accumulate_along_rays(w, ray, len(active))
         dep[active] += accumulate_along_rays(w, ray, len(active), t[:, None])
@@ -418,7 +429,9 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
         else:
             rgb[active] += accumulate_along_rays(w, ray, len(active), out.rgb.float())
         tau_sum.index_add_(0, gid, pw.optical_depth)
-        count += len(t)
+        count += len(idx)
+        first += segment
+        active = active[(torch.exp(-tau_sum[active]) > eps) & (counts[active] > first)]
     return rgb, acc, dep, count
 
 
