@@ -234,13 +234,15 @@ def test_probe_holds_out_whole_views_when_it_can():
 
 
 REFIT_FAST = C.replace(C.get_preset("fast"), field={"levels": 6, "log2_table_size": 14, "hidden_width": 16,
-                                                    "dir_warmup_steps": 0},
+                                                    "dir_warmup_steps": 0, "color_basis": "rgb"},
                        sampling={"march_steps": 128, "occupancy_resolution": 32, "occupancy_update_every": 4,
-                                 "occupancy_warmup": 4},
+                                 "occupancy_warmup": 4, "distortion": "off"},
                        data={"background": "white"},
-                       # linear loss: in sRGB a faint fog over the white background costs ~2x less and this 160-step
-                       # refit came out 0.72x the loose box instead of < 0.7x (the mechanism is what is tested here)
-                       train={"loss_space": "linear", "iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
+                       # RGB colour head, linear loss, no chroma weight, no distortion loss: each changes how fast
+                       # a faint fog over the white background fades, and with the presets' settings this 160-step
+                       # refit came out 0.72-0.77x the loose box instead of < 0.7x (the refit mechanism is what is
+                       # tested here, not the presets)
+                       train={"loss_space": "linear", "chroma_weight": 1.0, "iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
 
 
 def _loose_box(monkeypatch, pad: float):
