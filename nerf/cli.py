@@ -40,7 +40,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                         "auto: on for opaque images without silhouettes, whose background is real)")
     p.add_argument("--distortion-loss", choices=["auto", "on", "off"],
                    help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface (hash-grid "
-                        "presets; auto: on with the contraction, where no empty background carves the fog)")
+                        "presets; auto: on, unless the silhouettes are mostly partly transparent: smoke, hair, glass)")
     p.add_argument("--appearance", choices=["auto", "on", "off"],
                    help="learn a per-training-image colour transform (exposure, white balance); novel views "
                         "render with identity (auto: decided from the data)")
