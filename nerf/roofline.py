@@ -348,14 +348,15 @@ def phased_forward(model: FastModel, rays: RayBatch, generator: torch.Generator 
     return PhasedForward(result, len(p.t), candidates)
 
 
-def photometric_loss(result: RenderResult, target: Tensor, loss_space: str) -> Tensor:
+def photometric_loss(result: RenderResult, target: Tensor, loss_space: str, chroma_weight: float = 1.0) -> Tensor:
     """:func:`nerf.trainer.train_step`'s loss without appearance transforms (``target [n, 3]`` linear)."""
-    loss = colour_loss(result.fine.rgb.float(), target, loss_space)
+    loss = colour_loss(result.fine.rgb.float(), target, loss_space, chroma_weight)
     return loss if result.regulariser is None else loss + result.regulariser.float()
 
 
 def phased_step(model: FastModel, opt: torch.optim.Optimizer, rays: RayBatch, target: Tensor,
-                generator: torch.Generator, lr: float, loss_space: str) -> tuple[dict[str, float], PhasedForward]:
+                generator: torch.Generator, lr: float, loss_space: str,
+                chroma_weight: float = 1.0) -> tuple[dict[str, float], PhasedForward]:
     """One :func:`nerf.trainer.train_step` (fp32, no appearance) with seconds per phase of :data:`PHASES`."""
     clock = PhaseClock()
     for g in opt.param_groups:
@@ -363,7 +364,7 @@ def phased_step(model: FastModel, opt: torch.optim.Optimizer, rays: RayBatch, ta
     opt.zero_grad(set_to_none=True)
     clock.lap("optimizer")
     f = phased_forward(model, rays, generator, clock)
-    loss = photometric_loss(f.result, target, loss_space)
+    loss = photometric_loss(f.result, target, loss_space, chroma_weight)
     clock.lap("composite")
     if not torch.isfinite(loss):
         raise RooflineError(f"loss is {loss.item()} (non-finite)")
@@ -418,19 +419,19 @@ def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
     opt = build_optimiser(run, model, None)
     rays, target = synthetic_rays(cfg.n_rays, cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
-    lr, space = run.train.lr, run.train.loss_space
-    phased_step(model, opt, rays, target, g, lr, space)  # warm-up (allocator, oneDNN, the kernel's first load)
+    lr, space, cw = run.train.lr, run.train.loss_space, run.train.chroma_weight
+    phased_step(model, opt, rays, target, g, lr, space, cw)  # warm-up (allocator, oneDNN, the kernel's first load)
     per_step, samples, cands = [], [], []
     for _ in range(cfg.steps):
-        sec, f = phased_step(model, opt, rays, target, g, lr, space)
+        sec, f = phased_step(model, opt, rays, target, g, lr, space, cw)
         per_step.append(sec)
         samples.append(f.n_samples)
         cands.append(f.candidates)
-    train_step(model, opt, rays, target, g, lr, None, loss_space=space)
+    train_step(model, opt, rays, target, g, lr, None, loss_space=space, chroma_weight=cw)
     plain = []
     for _ in range(cfg.steps):
         t0 = time.perf_counter()
-        train_step(model, opt, rays, target, g, lr, None, loss_space=space)
+        train_step(model, opt, rays, target, g, lr, None, loss_space=space, chroma_weight=cw)
         plain.append(time.perf_counter() - t0)
     phase_s = {k: statistics.median(s.get(k, 0.0) for s in per_step) for k in PHASES}
     timing = StepTiming(phase_s, statistics.median(sum(s.values()) for s in per_step), statistics.median(plain),
