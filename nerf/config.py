@@ -27,11 +27,14 @@ old runs such as a hash-grid run started with ``--pos-freqs``.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass
 from typing import Literal
 
 from pipeline.core.errors import ConfigError
 from pipeline.core.parse import dataclass_from_dict
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,8 @@ class DataConfig:
     background_model: Literal["sh", "texture"] = "sh"  # the learned background's form (fast model): sh, an MLP of
     # the direction's spherical harmonics (a smooth sky); texture, a lat-long texture pyramid of the direction (a
     # detailed environment at infinity, nerf.background)
+    background_levels: int = 5  # texture background: levels of its direction pyramid, from 8 x 16 texels up, each
+    # doubling both sides (the adaptive rule sizes the finest level to the images' pixel angle, nerf.adaptive)
     box_padding: float = 0.05  # the scene box (aabb, visual hull, SfM box or frustum) grows by this fraction per side
     appearance: Literal["auto", "on", "off"] = "off"  # on: a per-training-image affine colour transform (3x3 +
     # bias, from identity, regularised towards it) applied to the rendered colour in training, identity for novel
@@ -257,6 +262,26 @@ def _drop_legacy_field_keys(field: dict, cls: type) -> dict:
     return {k: v for k, v in field.items() if k in _names(cls)}
 
 
+# Settings a run's config.json may hold that later versions removed, with the value that meant "off". They
+# are dropped on load: each was a training-only loss term, so the weights render the same without it (a
+# run resumed from such a config trains without the term; a warning says so when it was on).
+_REMOVED_KEYS: dict[tuple[str, str], object] = {
+    ("sampling", "sparsity_weight"): 0.0,  # the random-point sparsity pull (the distortion loss replaced it)
+}
+
+
+def _drop_removed_keys(d: dict, where: str) -> dict:
+    out = dict(d)
+    for (section, key), off in _REMOVED_KEYS.items():
+        table = out.get(section)
+        if isinstance(table, dict) and key in table:
+            if table[key] != off:
+                log.warning("%s: %s.%s = %r is a setting this version no longer has; the run loads without it",
+                            where, section, key, table[key])
+            out[section] = {k: v for k, v in table.items() if k != key}
+    return out
+
+
 def from_dict(d: dict, where: str = "<config>") -> RunConfig:
     """Inverse of :func:`to_dict`, strict (:func:`pipeline.core.parse.dataclass_from_dict`): unknown
     keys and values of the wrong type raise :class:`ConfigError` naming ``where`` and the key. The
@@ -268,6 +293,7 @@ def from_dict(d: dict, where: str = "<config>") -> RunConfig:
     if not isinstance(field, dict):
         raise ConfigError(f"{where}: field must be a table/mapping, got {type(field).__name__}")
     cls = _field_class(field, where)
+    d = _drop_removed_keys(d, where)
     cfg = dataclass_from_dict(RunConfig, {k: v for k, v in d.items() if k != "field"}, where)
     return dataclasses.replace(cfg, field=dataclass_from_dict(cls, _drop_legacy_field_keys(field, cls), where, "field"))
 

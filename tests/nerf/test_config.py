@@ -55,6 +55,21 @@ def test_old_flat_field_table_drops_the_other_kinds_keys_whatever_their_values()
                                                                           "color_basis": "rgb"}).field
 
 
+def test_a_removed_training_term_is_dropped_on_load_and_said_when_it_was_on(caplog):
+    d = C.to_dict(C.get_preset("fast"))
+    d["sampling"]["sparsity_weight"] = 0.0  # written by a version that had the term, off
+    with caplog.at_level("WARNING"):
+        assert C.from_dict(json.loads(json.dumps(d)), where="run/config.json") == C.get_preset("fast")
+    assert not caplog.records
+    d["sampling"]["sparsity_weight"] = 0.01
+    with caplog.at_level("WARNING"):
+        assert C.from_dict(d, where="run/config.json") == C.get_preset("fast")
+    assert "run/config.json" in caplog.text and "sparsity_weight" in caplog.text
+    d["sampling"]["sparsity_wieght"] = 0.0  # any other unknown key is still refused
+    with pytest.raises(ConfigError, match="sparsity_wieght"):
+        C.from_dict(d)
+
+
 @pytest.mark.parametrize("field,match", [
     ({"kind": "mlp", "widht": 64}, r"field\.widht"),  # a typo
     ({"kind": "hashgrid", "pos_freqs": 5}, r"field\.pos_freqs"),  # the other kind's key, new layout
