@@ -23,6 +23,10 @@ meta.json.
   turned it off is never turned back on.
 * background: transparent renders composite over a fixed colour; a visible environment (no
   transparent pixels in the training images) gets a learned background model.
+* background texture (a learned ``texture`` background, :mod:`nerf.background`): its finest level
+  resolves a training pixel's angle, ``2 pi fl`` columns around the horizon (``fl`` the median focal
+  length), at most :data:`MAX_BACKGROUND_LEVELS` levels: a sky seen at 256 px with a 55 degree field of
+  view needs 1024 x 2048 texels, where a fixed 5 levels (128 x 256) blurred it 6x.
 * contraction (hash-grid model, ``SamplingConfig.contraction = "auto"``): on when the background is
   real -- opaque images without silhouettes (no alpha channel, no masks, or alpha that is opaque
   everywhere): what lies outside the box is then scene, which the contraction of
@@ -59,6 +63,7 @@ from pipeline.core.errors import ConfigError
 
 from . import config as C
 from .appearance import neighbour_colour_disagreement
+from .background import BASE_ROWS
 from .data import SceneData, has_silhouettes
 
 
@@ -115,6 +120,22 @@ def background(data: SceneData) -> tuple[str, str]:
         return "auto", (f"{transparent:.0%} of training pixels are transparent: composite over the "
                         f"fixed colour {data.background}")
     return "learned", "no transparent pixels (the environment is visible): learn a background model"
+
+
+MAX_BACKGROUND_LEVELS = 8  # the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
+
+
+def background_levels(data: SceneData, cap: int = MAX_BACKGROUND_LEVELS) -> tuple[int, str]:
+    """Levels of the texture background (:class:`nerf.background.EnvironmentTexture`): the finest level's
+    texel no larger than a training pixel's angle ``1 / fl`` (the median focal length), i.e. at least
+    ``2 pi fl`` columns around the horizon; each level doubles the coarsest ``2 BASE_ROWS`` columns."""
+    fl = float(np.median([c.fl_x for c in data.splits["train"].cams]))
+    need = 2 * math.pi * fl
+    levels = int(np.clip(math.ceil(math.log2(max(need / (2 * BASE_ROWS), 1.0))) + 1, 1, cap))
+    cols = 2 * BASE_ROWS << (levels - 1)
+    return levels, (f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): {need:.0f} columns "
+                    f"around the horizon resolve it; {levels} levels give {cols // 2} x {cols} texels"
+                    + (f" (capped at {cap} levels)" if cols < need else ""))
 
 
 def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
@@ -269,6 +290,10 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     if cfg.field.kind == "hashgrid":
         data_changes["background"] = bg
     out.append(Decision("background", bg if cfg.field.kind == "hashgrid" else "auto", why))
+    if cfg.field.kind == "hashgrid" and bg == "learned" and cfg.data.background_model == "texture":
+        levels, why = background_levels(data)
+        data_changes["background_levels"] = levels
+        out.append(Decision("background_levels", levels, why))
     app, why = appearance(cfg, data)
     data_changes["appearance"] = "on" if app else "off"
     out.append(Decision("appearance", app, why))

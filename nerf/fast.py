@@ -440,7 +440,8 @@ class FastModel(nn.Module):
 
     def __init__(self, field_cfg: HashGridFieldConfig, sampling: SamplingConfig, box: SceneBox,
                  background: tuple[float, float, float] | None, learned_background: bool = False,
-                 contracted: bool = False, background_model: str = "sh"):
+                 contracted: bool = False, background_model: str = "sh",
+                 background_levels: int = 5):
         super().__init__()
         self.field = FastField(field_cfg)
         self.contracted = contracted  # the field and the grid live in contracted space (nerf.contraction)
@@ -451,7 +452,7 @@ class FastModel(nn.Module):
                                   sampling.occupancy_decay)
         register_background(self, background)
         self.bg_model = None if not learned_background else (
-            EnvironmentTexture() if background_model == "texture" else BackgroundModel())
+            EnvironmentTexture(background_levels) if background_model == "texture" else BackgroundModel())
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
 
     def before_step(self, step: int, generator: torch.Generator | None) -> None:

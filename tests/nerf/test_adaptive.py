@@ -107,3 +107,26 @@ def test_the_bounds_decision_says_where_the_box_came_from(tiny_sphere, tmp_path)
     assert by_name[0]["bounds"].value["source"] == "aabb" and "synth meta" in by_name[0]["bounds"].reason
     assert by_name[1]["bounds"].value["source"] == "visual_hull"
     assert "carved with 5 training silhouettes" in by_name[1]["bounds"].reason
+
+
+def test_background_texture_resolves_a_training_pixel(tiny_sphere):
+    """The finest level has at least 2 pi fl columns (a texel per pixel angle), one level fewer would not."""
+    from nerf.background import BASE_ROWS, EnvironmentTexture
+
+    d = load_dataset(tiny_sphere)
+    v = d.splits["train"]
+    for fl in (20.0, 246.0, 700.0, 1e5):
+        v.cams[:] = [c._replace(fl_x=fl, fl_y=fl) for c in v.cams]
+        levels, why = adaptive.background_levels(d)
+        cols = 2 * BASE_ROWS << (levels - 1)
+        if levels < adaptive.MAX_BACKGROUND_LEVELS:
+            assert cols >= 2 * np.pi * fl > cols / 2, fl
+        else:
+            assert cols / 2 < 2 * np.pi * fl and ("capped" in why) == (cols < 2 * np.pi * fl), fl
+        assert EnvironmentTexture(levels).levels[-1].shape[-1] == cols
+    assert adaptive.background_levels(d)[0] == adaptive.MAX_BACKGROUND_LEVELS  # fl 1e5: the cap
+    # Decided only for a learned texture background; a transparent-background object needs none.
+    opaque = _background_cases(tiny_sphere)["opaque"]
+    cfg, dec = decide(C.get_preset("fast"), opaque)
+    assert cfg.data.background_levels == adaptive.background_levels(opaque)[0]
+    assert "background_levels" not in {x.name for x in decide(C.get_preset("fast"), load_dataset(tiny_sphere))[1]}
