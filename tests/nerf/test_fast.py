@@ -284,3 +284,41 @@ def test_rendering_skips_the_colour_of_unseen_samples_and_changes_the_image_by_a
     finally:
         fast_mod.render_terminated = orig
     assert len(passed) == 1 and isinstance(passed[0], SplitField)
+
+
+def test_a_settled_grid_drops_what_the_field_emptied_and_renders_the_same():
+    field = SphereField()
+    g = torch.Generator().manual_seed(0)
+    o = torch.tensor([[0.0, 0.0, 3.0]]).expand(400, 3)
+    d = torch.nn.functional.normalize(torch.randn(400, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    m = _fast_model(field)
+    m.grid.update(lambda x: torch.full((x.shape[0],), 1e3), g)  # early in training: fog everywhere
+    m.grid.update(field.density, g)  # the field emptied it since; the decaying running max still holds it
+    assert m.grid.occupied_fraction() > 0.9
+    with torch.no_grad():
+        before = m(RayBatch(o, d))
+        m.settle_occupancy()
+        after = m(RayBatch(o, d))
+    assert m.grid.occupied_fraction() < 0.3
+    torch.testing.assert_close(after.fine.rgb, before.fine.rgb, atol=2e-3, rtol=0)
+    torch.testing.assert_close(after.fine.opacity, before.fine.opacity, atol=2e-3, rtol=0)
+    assert after.n_samples < 0.5 * before.n_samples
+    # A grid never updated (the ablation without empty-space skipping) stays all occupied.
+    untouched = _fast_model(field)
+    untouched.settle_occupancy()
+    assert untouched.grid.occupied.all() and int(untouched.grid.updates) == 0
+
+
+def test_loading_a_run_settles_its_grid(tmp_path, monkeypatch):
+    from nerf import rundir
+    calls = []
+    monkeypatch.setattr(FastModel, "settle_occupancy", lambda self, seed=0: calls.append(seed))
+    cfg = C.get_preset("fast")
+    m = FastModel(cfg.field, cfg.sampling, SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
+    run = tmp_path / "run"
+    rundir.write_config(run, cfg)
+    scene = {"box_lo": [-1.0] * 3, "box_hi": [1.0] * 3, "background": [1.0] * 3}
+    rundir.write_checkpoint(rundir.checkpoint_dir(run) / rundir.periodic_checkpoint_name(1),
+                            {"step": 1, "model": m.state_dict(), "scene": scene})
+    rundir.load_run(run, device=torch.device("cpu"))
+    assert calls == [0]
