@@ -66,7 +66,8 @@ SWEEP = {
 # A plan maps configuration names (keys of SWEEP) to their checkpoint budgets in seconds of training:
 # open-ended data, not a record of fixed fields (``--configs`` builds one, results.json stores it).
 PLANS: dict[str, dict[str, list[float]]] = {
-    "default": {"fast": [30, 60, 120], "fast-fixed": [30, 60, 120], "balanced": [60, 120, 240],
+    # fast and balanced share budgets up to 240 s, so the table says which is ahead at each
+    "default": {"fast": [30, 60, 120, 180, 240], "fast-fixed": [30, 60, 120], "balanced": [60, 120, 180, 240],
                 "balanced-fixed": [60, 120, 240], "paper-small": [60, 240], "paper": [60],
                 "fast-res128": [60, 120], "fast-T15": [60, 120], "fast-march192": [60, 120], "fast-batch1024": [60, 120]},
     "quick": {"fast": [20, 45], "fast-fixed": [45], "paper-small": [45]},
