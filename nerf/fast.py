@@ -46,6 +46,7 @@ from .renderer import (
     normalise_rays,
     register_background,
 )
+from .tinymlp import mlp
 from .volume import (
     SIGMA_MAX,
     Composite,
@@ -110,7 +111,7 @@ class FastField(nn.Module):
         return sh.to(dtype)
 
     def _trunk(self, x: Tensor) -> Tensor:
-        return self.density_net(self.grid(x) if self.grid is not None else x)
+        return mlp(self.density_net, self.grid(x) if self.grid is not None else x)
 
     def density(self, x: Tensor) -> Tensor:
         """``[n, 3] -> [n]`` density (per normalised unit length)."""
@@ -128,11 +129,11 @@ class FastField(nn.Module):
         """``[n, 3]`` colour in [0, 1] from :meth:`trunk`'s ``h [n, 1 + geo_dim]`` and directions ``d [n, 3]``."""
         geo = h[:, 1:]
         if self.residual_net is not None:
-            logits = self.color_net(geo) + self.residual_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
+            logits = mlp(self.color_net, geo) + mlp(self.residual_net, torch.cat([geo, self._sh(d, geo.dtype)], -1))
         elif self.cfg.view_dependence:
-            logits = self.color_net(torch.cat([geo, self._sh(d, geo.dtype)], -1))
+            logits = mlp(self.color_net, torch.cat([geo, self._sh(d, geo.dtype)], -1))
         else:
-            logits = self.color_net(geo)
+            logits = mlp(self.color_net, geo)
         logits = logits.float()
         if self.opponent_to_rgb is not None:
             logits = logits @ self.opponent_to_rgb  # [n, 3] (Y, C1, C2) -> [n, 3] RGB logits
