@@ -184,19 +184,18 @@ class OccupancyGrid(nn.Module):
         return (ijk + 0.5) / r * 2.0 - 1.0
 
     @torch.no_grad()
-    def update(self, density_fn, generator: torch.Generator | None, chunk: int = 1 << 18, fresh: bool = False) -> None:
+    def update(self, density_fn, generator: torch.Generator | None, chunk: int = 1 << 18) -> None:
         """Refresh from the field: density at each cell's centre and at a random point in it (max),
         then the occupied set is dilated by one cell so that a cell whose dense part both probes
         missed is still kept when a neighbour saw density (conservative: never culls geometry
-        adjacent to detected density). ``fresh``: the probes replace the running max instead of
-        joining it (a field that no longer changes: what it held earlier in training is gone)."""
+        adjacent to detected density)."""
         centres = self.cell_centres()
         jitter = (torch.rand(centres.shape, generator=generator, device=centres.device) - 0.5) * (2.0 / self.res)
         sig = torch.zeros(len(centres), device=centres.device)
         for pts in (centres, centres + jitter):
             s = torch.cat([density_fn(pts[i:i + chunk]) for i in range(0, len(pts), chunk)])
             sig = torch.maximum(sig, torch.nan_to_num(s, nan=0.0, posinf=SIGMA_MAX))
-        first = int(self.updates) == 0 or fresh
+        first = int(self.updates) == 0
         self.density.copy_(sig if first else torch.maximum(self.density * self.decay, sig))
         thr = min(float(self.density.mean()), self.threshold)
         occ = (self.density > thr).float().reshape(1, 1, self.res, self.res, self.res)
@@ -464,18 +463,6 @@ class FastModel(nn.Module):
         # hierarchical = False (the ablation's "no proposal sampling"): the grid stays all-occupied.
         if s.hierarchical and s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
             self.grid.update(self.field.density, generator)
-
-    @torch.no_grad()
-    def settle_occupancy(self, seed: int = 0) -> None:
-        """Rebuild the occupancy grid from the trained field's own density (:meth:`OccupancyGrid.update`
-        with ``fresh``, seeded): during training the grid is a running max that decays slowly, so it still
-        holds cells the field has since emptied (early fog), each of which costs the renderer samples. A
-        grid that was never updated (all occupied: the ablation without empty-space skipping) stays so."""
-        if not (self.sampling.hierarchical and int(self.grid.updates) > 0):
-            return
-        density = self._contracted_density if self.contracted else self.field.density
-        gen = torch.Generator(device=self.grid.density.device).manual_seed(seed)
-        self.grid.update(density, gen, fresh=True)
 
     def _contracted_field(self, x: Tensor, d: Tensor) -> FieldOutput:
         return self.field(grid_coords(x), d)

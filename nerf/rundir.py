@@ -295,8 +295,7 @@ def clear_metrics(run_dir: Path) -> None:
 
 
 def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None):
-    """``(cfg, model, checkpoint dict, run meta)`` of a trained run (model in eval mode on ``device``; a
-    fast model's occupancy grid rebuilt from its final density, :meth:`nerf.fast.FastModel.settle_occupancy`),
+    """``(cfg, model, checkpoint dict, run meta)`` of a trained run (model in eval mode on ``device``),
     with clear errors."""
     run_dir = Path(run_dir)
     if not has_config(run_dir):
@@ -312,6 +311,4 @@ def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.
     model = make_model(cfg, box, scene["background"])
     model.load_state_dict(ckpt["model"])
     model.to(device or pick_device()).eval()
-    if hasattr(model, "settle_occupancy"):  # a trained field renders through its own final occupancy
-        model.settle_occupancy()
     return cfg, model, ckpt, meta
