@@ -95,7 +95,9 @@ class SamplingConfig:
     occupancy_resolution: int = 64  # hash-grid model: occupancy grid cells per side
     occupancy_update_every: int = 16  # hash-grid model: steps between occupancy updates
     occupancy_warmup: int = 16  # hash-grid model: first update at this step (all cells occupied before)
-    occupancy_decay: float = 0.95  # hash-grid model: running-max decay per update
+    occupancy_decay: float = 0.95  # hash-grid model: running-max decay per update (instant-ngp's; the hash-grid
+    # presets forget faster, 0.7: their budgets are 10^3 steps, and at 0.95 a cell the field emptied stayed
+    # occupied for ~200 steps, costing samples and keeping early fog in the picture)
     alpha_threshold: float = 0.01  # hash-grid model: a cell is empty when a step through it has less opacity
     early_stop_eps: float = 1e-4  # hash-grid model: drop samples behind transmittance below this
     early_stop_in_training: bool = False  # hash-grid model: True also runs the density-only pre-pass of early
@@ -204,7 +206,7 @@ PRESETS: dict[str, RunConfig] = {
                                   finest_resolution=512, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP,
                                   color_basis="opponent"),
         sampling=SamplingConfig(march_steps=384, occupancy_resolution=64, box_refit=True, contraction="auto",
-                                distortion="auto"),
+                                distortion="auto", occupancy_decay=0.7),
         data=DataConfig(appearance="auto", background_model="texture"),
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
@@ -218,7 +220,7 @@ PRESETS: dict[str, RunConfig] = {
                                   finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP,
                                   color_basis="opponent"),
         sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto",
-                                distortion="auto"),
+                                distortion="auto", occupancy_decay=0.7),
         data=DataConfig(appearance="auto", background_model="texture"),
         train=TrainConfig(iters=5000, batch_rays=2048, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),

@@ -11,8 +11,8 @@ import torch
 
 from nerf import config as C
 from nerf import encodings, kernels
-from nerf.encodings import hash_encode_reference, hash_indices, level_resolutions, sh_encode
 from nerf.config import HashGridFieldConfig
+from nerf.encodings import hash_encode_reference, hash_indices, level_resolutions, sh_encode
 from nerf.fast import FastField, FastModel, OccupancyGrid
 from nerf.fields import FieldOutput
 from nerf.renderer import RayBatch, SceneBox
