@@ -356,6 +356,15 @@ PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when sma
 PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
 PROBE_HOLDOUT = 4  # every 4th training view (from the 3rd) is held out of the probe fits and scores them
 PROBE_MARGIN_DB = 0.2  # view dependence must beat its absence on the held-out views by this much
+PROBE_MIN_MARCH = 64  # the probe's marching steps along the box diagonal, at least
+
+
+def probe_march_steps(march_steps: int, factor: int) -> int:
+    """Marching steps of the probe's fits: the run's, made coarser by the probe images' downscale ``factor``
+    (their pixels are that much wider, so one step per footprint needs that many fewer steps), at least
+    :data:`PROBE_MIN_MARCH` and never more than the run's. Samples dominate a probe step's cost, and the
+    probe runs before the training budget starts (README, view dependence)."""
+    return min(march_steps, max(PROBE_MIN_MARCH, math.ceil(march_steps / factor)))
 
 
 def _settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision) -> Decision:
@@ -395,6 +404,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     d = torch.cat([r[1].reshape(-1, 3) for r in rays])
     rgb = torch.cat([torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32)) for img, _, _ in small])
     held_views, what = probe_split(len(views))
+    march = probe_march_steps(cfg.sampling.march_steps, _small_factor(views.cams[0], PROBE_SIDE))
     if held_views:
         view_of = torch.cat([torch.full((r[0].shape[0] * r[0].shape[1],), i) for i, r in enumerate(rays)])
         mask = ~torch.isin(view_of, torch.tensor(held_views))
@@ -405,7 +415,8 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     t = cfg.train
     scores = []
     for vd in (True, False):
-        probe_cfg = C.replace(cfg, field={"view_dependence": vd, "dir_warmup_steps": 0})  # the whole direction
+        probe_cfg = C.replace(cfg, field={"view_dependence": vd, "dir_warmup_steps": 0},  # the whole direction
+                              sampling={"march_steps": march})
         torch.manual_seed(seed)
         model = make_model(probe_cfg, data.box, data.background)
         opt = adam(list(model.parameters()), t)
@@ -422,7 +433,7 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
             pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
                               for i in range(0, len(held), t.chunk_rays)])
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
-    return scores[0], scores[1], what
+    return scores[0], scores[1], f"{what}, {march} marching steps"
 
 
 def _prepare_new_run_dir(run_dir: Path) -> None:

@@ -227,6 +227,23 @@ def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeyp
     assert a == b and all(np.isfinite(a[:2])) and "held-out training views" in a[2]  # deterministic, finite
 
 
+@pytest.mark.parametrize("march, factor, expected", [(384, 4, 96), (384, 13, 64), (384, 1, 384), (48, 4, 48),
+                                                     (385, 4, 97)])
+def test_probe_marches_as_coarsely_as_its_downscaled_pixels_allow(march, factor, expected):
+    assert trainer_mod.probe_march_steps(march, factor) == expected
+
+
+def test_the_probe_fits_use_the_coarser_march(default_tiny, monkeypatch):
+    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 2)
+    monkeypatch.setattr(trainer_mod, "PROBE_SIDE", 16)  # the 32 px views are halved
+    seen, make = [], trainer_mod.make_model
+    monkeypatch.setattr(trainer_mod, "make_model", lambda cfg, *a: seen.append(cfg.sampling.march_steps) or make(cfg, *a))
+    cfg = C.replace(PROBE_FAST, sampling={"march_steps": 200})
+    data = load_dataset(default_tiny, cfg.data, splits=("train",))
+    *_, what = trainer_mod.probe_view_dependence(cfg, data)
+    assert seen == [100, 100] and "100 marching steps" in what
+
+
 def test_probe_holds_out_whole_views_when_it_can():
     held, what = trainer_mod.probe_split(12)
     assert held == [2, 6, 10] and what == "3 held-out training views"
