@@ -25,8 +25,8 @@ all            every artefact above                   each of the four
 (contraction: ``--contraction off``; distortion loss: ``--distortion-loss off``.)
 
 Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out PSNR
-raw and with the appearance protocols, depth error on the object against the truth (abs rel), and
-seconds (pose, train). Each step is skipped when its output exists, so an interrupted study
+raw and with the appearance protocols, depth error on the object against the truth (abs rel), whether
+the run learned per-image appearance, its steps and training seconds (pose seconds are in results.json). Each step is skipped when its output exists, so an interrupted study
 resumes; ``OUT`` has one writer (its lock). Output: ``OUT/results.json``, ``OUT/table.md``.
 """
 
@@ -151,8 +151,15 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "camera_model": _get(pose, "camera_model", "chosen"),
         "psnr": s.get("psnr"), "psnr_lr": s.get("psnr_lr"), "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
+        "appearance": _decision(train_meta, "appearance"),  # what the run decided (auto) or was told
+        "steps": train_meta.get("steps"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
     }
+
+
+def _decision(meta: dict, name: str):
+    return next((d.get("value") for d in meta.get("decisions") or [] if isinstance(d, dict) and d.get("name") == name),
+                None)
 
 
 def plan_case(case: Case, variant: str, extra: tuple[str, list[str]] | None, root: Path, data: Path,
@@ -198,7 +205,7 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
 
 
 COLUMNS = ("case", "variant", "registered", "correct", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",
-           "psnr_lr", "psnr_affine", "depth_abs_rel", "train_s")
+           "psnr_lr", "psnr_affine", "depth_abs_rel", "appearance", "steps", "train_s")
 
 
 def _fmt(v) -> str:
