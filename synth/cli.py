@@ -66,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cap.add_argument("--focus-distance", type=float, metavar="D",
                      help="thin-lens focus distance (default: the rig's distance to its target)")
     cap.add_argument("--clean", action="store_true",
-                     help="no capture artefacts at all, even where the scene names some (the flags above still apply)")
+                     help="no capture artefacts at all, JPEG included, even where the scene names some "
+                          "(the flags above and --jpeg still apply)")
     cap.add_argument("--jpeg", type=int, metavar="QUALITY",
                      help="with --layout images or capture: JPEG files at this quality (1..100) instead of PNG")
     p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
@@ -133,9 +134,10 @@ def capture_from_args(args: argparse.Namespace, base: CaptureSpec) -> CaptureSpe
 
 def layout_from_args(args: argparse.Namespace, scene) -> dict:
     """``layout`` and ``jpeg_quality``: the flags, else the scene's (the JPEG quality only where the
-    layout is a bare folder)."""
+    layout is a bare folder, and not with ``--clean``: JPEG is a capture artefact like the others)."""
     layout = args.layout or scene.layout or "nerflab"
-    jpeg = args.jpeg if args.jpeg is not None else (scene.jpeg_quality if layout in ("images", "capture") else None)
+    scene_jpeg = None if args.clean or layout not in ("images", "capture") else scene.jpeg_quality
+    jpeg = args.jpeg if args.jpeg is not None else scene_jpeg
     return {"layout": layout, "jpeg_quality": jpeg}
 
 

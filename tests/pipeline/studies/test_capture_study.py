@@ -12,11 +12,14 @@ from synth.capture import CaptureSpec
 from synth.scene import get_scene
 
 
-def _parsed_capture(args: list[str]) -> CaptureSpec:
+def _parsed(args: list[str]) -> tuple[CaptureSpec, int | None]:
+    """The capture and the JPEG quality synth renders for ``nerflab synth`` arguments."""
     p = argparse.ArgumentParser()
     synth_cli.add_arguments(p)
     a = p.parse_args(args[1:])
-    return synth_cli.capture_from_args(a, CaptureSpec() if a.clean else get_scene(a.scene).capture)
+    scene = get_scene(a.scene)
+    capture = synth_cli.capture_from_args(a, CaptureSpec() if a.clean else scene.capture)
+    return capture, synth_cli.layout_from_args(a, scene)["jpeg_quality"]
 
 
 def test_each_artefact_alone_and_all_together():
@@ -35,8 +38,19 @@ def test_each_artefact_alone_and_all_together():
 def test_synth_arguments_render_the_cases_capture(tmp_path):
     for case in S.cases():
         args = S.synth_args(case, tmp_path / case.name, 64, 8, 4)
-        assert _parsed_capture(args) == case.capture, case.name
-        assert ("--jpeg" in args) == (case.jpeg is not None)
+        assert _parsed(args) == (case.capture, case.jpeg), case.name  # clean means PNG, not the scene's JPEG
+
+
+def test_clean_drops_the_scenes_jpeg_unless_asked():
+    p = argparse.ArgumentParser()
+    synth_cli.add_arguments(p)
+    scene = get_scene("capture")
+    assert scene.jpeg_quality == 90
+
+    def jpeg(*flags):
+        return synth_cli.layout_from_args(p.parse_args(["--scene", "capture", "--out", "x", *flags]), scene)["jpeg_quality"]
+
+    assert (jpeg(), jpeg("--clean"), jpeg("--clean", "--jpeg", "75"), jpeg("--layout", "nerflab")) == (90, None, 75, None)
 
 
 def test_feature_switches_go_to_their_stage(tmp_path):
