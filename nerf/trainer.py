@@ -404,7 +404,8 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     d = torch.cat([r[1].reshape(-1, 3) for r in rays])
     rgb = torch.cat([torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32)) for img, _, _ in small])
     held_views, what = probe_split(len(views))
-    march = probe_march_steps(cfg.sampling.march_steps, _small_factor(views.cams[0], PROBE_SIDE))
+    # the finest probe pixels set the march (views of different sizes are downscaled by different factors)
+    march = probe_march_steps(cfg.sampling.march_steps, min(_small_factor(c, PROBE_SIDE) for c in views.cams))
     if held_views:
         view_of = torch.cat([torch.full((r[0].shape[0] * r[0].shape[1],), i) for i, r in enumerate(rays)])
         mask = ~torch.isin(view_of, torch.tensor(held_views))

@@ -26,8 +26,9 @@ all            every artefact above                   each of the four
 
 Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out PSNR
 raw and with the appearance protocols, depth error on the object against the truth (abs rel), whether
-the run learned per-image appearance, its steps and training seconds (pose seconds are in results.json). Each step is skipped when its output exists, so an interrupted study
-resumes; ``OUT`` has one writer (its lock). Output: ``OUT/results.json``, ``OUT/table.md``.
+the run learned per-image appearance, its steps and training seconds (pose seconds are in results.json).
+Each step is skipped when its output exists, so an interrupted study resumes; ``OUT`` has one writer
+(its lock). Output: ``OUT/results.json``, ``OUT/table.md``.
 """
 
 from __future__ import annotations
