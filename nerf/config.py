@@ -211,18 +211,22 @@ PRESETS: dict[str, RunConfig] = {
         train=TrainConfig(iters=1500, batch_rays=2048, lr_decay_steps=1500, val_every=500, ckpt_every=500,
                           **_HASHGRID_TRAIN),
     ),
-    # More levels, a larger table, wider MLPs and finer marching than fast: more capacity and detail,
-    # at a higher cost per step (it needs a longer budget before it pays).
+    # The fast preset's MLPs with 16 hash-grid levels instead of 12 and higher caps on the finest resolution,
+    # table size, marching steps and occupancy cells (the adaptive rules size each from the data, within these
+    # caps: small images give both presets the same resolution and steps, and balanced a larger table). More
+    # detail at a somewhat higher cost per step: it pulls ahead of fast once the budget is a few minutes
+    # (README, make tradeoff; its earlier wider MLPs cost several times fast's step and paid only beyond the
+    # budgets these presets are for). Its schedule decays over the 2000 steps a default run takes.
     "balanced": RunConfig(
         preset="balanced",
         adaptive=True,
         field=HashGridFieldConfig(levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
-                                  finest_resolution=1024, hidden_width=64, sh_degree=4, dir_warmup_steps=DIR_WARMUP,
+                                  finest_resolution=1024, hidden_width=32, sh_degree=3, dir_warmup_steps=DIR_WARMUP,
                                   color_basis="opponent"),
-        sampling=SamplingConfig(march_steps=768, occupancy_resolution=128, box_refit=True, contraction="auto",
+        sampling=SamplingConfig(march_steps=512, occupancy_resolution=128, box_refit=True, contraction="auto",
                                 distortion="auto", occupancy_decay=0.7),
         data=DataConfig(appearance="auto", background_model="texture"),
-        train=TrainConfig(iters=5000, batch_rays=2048, lr_decay_steps=5000, val_every=1000, ckpt_every=1000,
+        train=TrainConfig(iters=2000, batch_rays=2048, lr_decay_steps=2000, val_every=1000, ckpt_every=1000,
                           **_HASHGRID_TRAIN),
     ),
 }

@@ -120,6 +120,7 @@ class StepResult:
     loss: float  # coarse + fine MSE of the step
     psnr: float  # of the final (fine) estimate, linear RGB
     lr: float  # learning rate the step used
+    samples_per_ray: float = float("nan")  # field evaluations per ray, all networks (what a step's cost follows)
 
 
 def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
@@ -177,7 +178,7 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
         opt.zero_grad(set_to_none=True)
         raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
     opt.step()
-    return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr)
+    return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr, float(r.n_samples))
 
 
 def colour_loss(pred: torch.Tensor, target: torch.Tensor, loss_space: str, chroma_weight: float = 1.0) -> torch.Tensor:
@@ -762,7 +763,8 @@ def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume:
         rate.add(t.batch_rays)
         if run.step % t.log_every == 0 or run.step == t.iters:
             rundir.append_metrics(run.run_dir, {"step": run.step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
-                                                "rays_per_s": rate.take(), "elapsed_s": run.clock()})
+                                                "samples_per_ray": last.samples_per_ray, "rays_per_s": rate.take(),
+                                                "elapsed_s": run.clock()})
         if progress:
             progress(run.step, t.iters, last, run.clock() - run.clock.before)
         if on_step:

@@ -166,6 +166,24 @@ def test_config_round_trip():
         C.get_preset("nope")
 
 
+def test_the_metrics_log_counts_the_samples_each_step_evaluated(default_tiny, tmp_path):
+    """The MLP model evaluates a fixed count (coarse, then coarse + fine again); the fast field only what
+    its occupancy grid keeps: more than none, and no more than its march takes along the box's diagonal."""
+    train(TINY, default_tiny, tmp_path / "mlp")
+    mlp = [json.loads(ln) for ln in (tmp_path / "mlp" / "metrics.jsonl").read_text().splitlines()]
+    s = TINY.sampling
+    assert [r["samples_per_ray"] for r in mlp if "loss" in r] == [2 * s.n_coarse + s.n_fine] * TINY.train.iters
+    fast = C.replace(C.get_preset("fast"), adaptive=False, field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+                     sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
+                               "occupancy_warmup": 2, "contraction": "off"},
+                     data={"appearance": "off"}, train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 0,
+                                                        "log_every": 1})
+    train(fast, default_tiny, tmp_path / "fast")
+    spr = [json.loads(ln)["samples_per_ray"] for ln in (tmp_path / "fast" / "metrics.jsonl").read_text().splitlines()
+           if "loss" in ln]
+    assert len(spr) == 8 and all(0 < v <= 64 + 1 for v in spr)
+
+
 def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
     fast = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
                      sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
