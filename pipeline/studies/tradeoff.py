@@ -75,6 +75,10 @@ PLANS: dict[str, dict[str, list[float]]] = {
 
 
 def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> C.RunConfig:
+    """The configuration ``name`` trained under its largest budget, checkpointed at each. Budgets are seconds
+    as floats whatever they were given as: a plan's ``60`` and a job's ``60.0`` are one configuration (and
+    one fingerprint, :func:`result_key`)."""
+    budgets = [float(b) for b in budgets]
     base, adaptive, over = SWEEP[name]
     cfg = C.get_preset(base)
     cfg = C.replace(cfg, preset=name, **{k: v for k, v in over.items()})

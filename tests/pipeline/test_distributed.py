@@ -224,6 +224,8 @@ def test_a_tradeoff_configuration_is_kept_only_with_its_fingerprint(tmp_path):
     assert tradeoff.kept_result(*args) == {"rows": []} and tradeoff.has_kept_result(*args)
     assert not tradeoff.has_kept_result(tmp_path, "default", "fast", [20.0, 60.0], 64, 2, "steps")  # budgets
     assert not tradeoff.has_kept_result(tmp_path, "default", "fast", [20.0, 45.0], 64, 3, "steps")  # test views
+    # A plan's budgets are ints where the job that trained them parsed floats from its command line.
+    assert tradeoff.kept_result(tmp_path, "default", "fast", [20, 45], 64, 2, "steps") == {"rows": []}
     (data / "meta.json").write_text(json.dumps({"fingerprint": "re-rendered"}))
     assert not tradeoff.has_kept_result(*args)
 
