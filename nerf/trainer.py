@@ -356,7 +356,8 @@ PROBE_STEPS = 100  # steps of each probe fit
 PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when smaller)
 PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
 PROBE_HOLDOUT = 4  # every 4th training view (from the 3rd) is held out of the probe fits and scores them
-PROBE_MARGIN_DB = 0.2  # view dependence must beat its absence on the held-out views by this much
+PROBE_MARGIN_DB = 0.5  # view dependence must beat its absence on the held-out views by this much: more than
+# a diffuse scene's own gain from the direction in the probe's short fits (README, view dependence)
 PROBE_MIN_MARCH = 64  # the probe's marching steps along the box diagonal, at least
 
 
