@@ -26,7 +26,8 @@ all            every artefact above                   each of the four
 
 Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out PSNR
 raw and with the appearance protocols, depth error on the object against the truth (abs rel), whether
-the run learned per-image appearance, its steps and training seconds (pose seconds are in results.json).
+the run learned per-image appearance and view-dependent colour, its steps and training seconds (pose
+seconds are in results.json).
 Each step is skipped when its output exists, so an interrupted study resumes; ``OUT`` has one writer
 (its lock). Output: ``OUT/results.json``, ``OUT/table.md``.
 """
@@ -153,6 +154,7 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "psnr": s.get("psnr"), "psnr_lr": s.get("psnr_lr"), "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
         "appearance": _decision(train_meta, "appearance"),  # what the run decided (auto) or was told
+        "view_dependence": _decision(train_meta, "view_dependence"),  # the probe's answer (the capture has no meta)
         "steps": train_meta.get("steps"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
     }
@@ -206,7 +208,7 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
 
 
 COLUMNS = ("case", "variant", "registered", "correct", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",
-           "psnr_lr", "psnr_affine", "depth_abs_rel", "appearance", "steps", "train_s")
+           "psnr_lr", "psnr_affine", "depth_abs_rel", "appearance", "view_dependence", "steps", "train_s")
 
 
 def _fmt(v) -> str:

@@ -78,13 +78,14 @@ def test_row_reads_the_reports_the_stages_write(tmp_path):
     (d / "eval" / "metrics.json").write_text(json.dumps({"summary": {"psnr": 24.0, "psnr_lr": 25.5,
                                                                      "depth_abs_rel": 0.01}}))
     (d / "nerf" / "meta.json").write_text(json.dumps({"train_seconds": 300.0, "steps": 781, "decisions": [
-        {"name": "contraction", "value": True}, {"name": "appearance", "value": False, "reason": "..."}]}))
+        {"name": "contraction", "value": True}, {"name": "appearance", "value": False, "reason": "..."},
+        {"name": "view_dependence", "value": True, "reason": "probe ..."}]}))
     r = S.row("all", "auto", d)
     assert r["correct"] == 46
     assert (r["registered"], r["views"], r["rot_err_deg"], r["focal_err_pct"], r["k1_err_pct"]) == (47, 48, 0.13, 0.57, 2.5)
     assert (r["camera_model"], r["psnr"], r["psnr_lr"], r["depth_abs_rel"], r["train_s"]) == ("RADIAL", 24.0, 25.5, 0.01, 300.0)
-    assert (r["appearance"], r["steps"]) == (False, 781)
-    assert "| False | 781 |" in S.table([r])
+    assert (r["appearance"], r["view_dependence"], r["steps"]) == (False, True, 781)
+    assert "| False | True | 781 |" in S.table([r])
 
 
 def test_study_runs_every_case_and_variant_then_tables_them(tmp_path, monkeypatch):
