@@ -252,6 +252,39 @@ def refine_camera(result: SfmResult, comp: Component, model: CameraModel) -> tup
     return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
 
 
+def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]:
+    """A copy of ``comp`` whose points are triangulated again from the database's matches with its
+    (refined) camera and poses, then refined once more by a global bundle adjustment (focal length and
+    distortion with the poses and points). The points of a map built with a pinhole camera were
+    triangulated, and the observations near the border that the lens bent away from it rejected, with
+    the wrong camera; a bundle adjustment over those alone still pulls the focal length along with the
+    radial terms (on the capture scene: focal +0.57 % refined in place, +0.12 % retriangulated; README,
+    the pose stage). Returns it and the seconds."""
+    import pycolmap
+
+    t0 = time.perf_counter()
+    out_dir = result.work_dir / "mapper" / f"retriangulated-{comp.camera['model'].lower()}"
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = (result.options or SfmOptions()).num_threads
+    opts.ba_refine_principal_point = False
+    pycolmap.set_random_seed((result.options or SfmOptions()).seed)
+    _set_database_camera(result.db_path, CameraSpec(comp.camera["model"], tuple(comp.camera["params"])))
+    with _quiet():
+        rec = pycolmap.triangulate_points(pycolmap.Reconstruction(comp.rec), str(result.db_path),
+                                          str(result.image_dir), str(out_dir), clear_points=True, options=opts,
+                                          refine_intrinsics=True)
+        o = pycolmap.BundleAdjustmentOptions()
+        o.refine_focal_length = True
+        o.refine_principal_point = False
+        o.refine_extra_params = True
+        o.print_summary = False
+        pycolmap.bundle_adjustment(rec, o)
+    return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
+
+
 def _set_database_camera(db_path: Path, camera: CameraSpec) -> None:
     """Give every camera of the database ``camera``'s model (and its start values, or the focal
     length and principal point it has now, with no distortion)."""

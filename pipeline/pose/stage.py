@@ -103,6 +103,7 @@ from .colmap import (
     pycolmap_version,
     refine_camera,
     remap,
+    retriangulate,
     run_sfm,
     write_models,
 )
@@ -245,6 +246,17 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
                               f"{'kept' if keep else 'not kept'}")))
     if not keep:
         return result.components, spec, choice
+    # the points again with the chosen lens, and one more bundle adjustment (colmap.retriangulate)
+    polished, result.timings["retriangulate_s"] = retriangulate(result, refined[best])
+    if polished.poses.keys() == refined[best].poses.keys():
+        choice["refined_in_place"] = {"focal_px": refined[best].mean_focal_px, "distortion": d.as_json(),
+                                      "mean_reprojection_error_px": eb}
+        choice["distortion_refined"] = Distortion.from_colmap(best, polished.camera["params"]).as_json()
+        choice["retriangulated"] = "points triangulated again with the refined lens, then bundle-adjusted"
+        refined[best] = polished
+    else:
+        choice["retriangulated"] = (f"not kept: it registered {len(polished.poses)} of the "
+                                    f"{len(refined[best].poses)} views")
     comps = [refined[best]] + [c for c in result.components if c is not base]
     return comps, CameraSpec(best, tuple(refined[best].camera["params"]), refine_focal=False, refine_extra=False), choice
 

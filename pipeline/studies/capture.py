@@ -20,6 +20,7 @@ jpeg           JPEG quality 90                        --
 motion_blur    camera moving during the shutter       --
 defocus        thin lens                              --
 all            every artefact above                   each of the four
+no_drift       every artefact but the drift           -- (the issue's raw-PSNR target)
 =============  =====================================  =======================================
 
 (contraction: ``--contraction off``; distortion loss: ``--distortion-loss off``.)
@@ -83,7 +84,14 @@ def cases() -> list[Case]:
         abl = {"distortion": (PINHOLE,), "drift": (APPEARANCE_OFF,)}.get(name, ())
         out.append(Case(name, spec, jpeg if name == "jpeg" else None, abl))
     out.append(Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF, DISTORTION_LOSS_OFF)))
+    # the capture as a phone with locked exposure and white balance gives it: raw PSNR needs no appearance fit
+    out.append(Case("no_drift", dataclasses.replace(full, exposure_stops=0.0, white_balance=0.0), jpeg))
     return out
+
+
+def variant_names() -> list[str]:
+    """``auto`` and every feature-off variant of the study's cases."""
+    return ["auto", *dict.fromkeys(n for c in cases() for n, _, _ in c.ablations)]
 
 
 def synth_args(case: Case, out: Path, res: int, views: int, spp: int) -> list[str]:
@@ -180,7 +188,8 @@ def plan_case(case: Case, variant: str, extra: tuple[str, list[str]] | None, roo
 
 
 def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, minutes: float = 5.0,
-              preset: str = "fast", only: list[str] | None = None, log=print) -> list[dict]:
+              preset: str = "fast", only: list[str] | None = None, log=print,
+              variants_only: list[str] | None = None) -> list[dict]:
     out = refuse_non_directory(Path(out))
     out.mkdir(parents=True, exist_ok=True)
     with directory_lock(out, "capture study"):
@@ -192,6 +201,7 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
             log(f"[{case.name}]")
             synth_s = run_steps([("synth", data / TRUTH_DIR / "meta.json", synth_args(case, data, res, views, spp))], log)
             variants = [("auto", None), *((n, (stage, args)) for n, stage, args in case.ablations)]
+            variants = [v for v in variants if not variants_only or v[0] in variants_only]
             for variant, extra in variants:
                 try:  # a step that fails (pose refusing a capture it cannot trust) is a result, not the end
                     secs, error = run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log), None
@@ -234,6 +244,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=positive_float, default=5.0, help="training minutes per run (default 5)")
     p.add_argument("--preset", default="fast", help="training preset (default fast)")
     p.add_argument("--cases", help=f"comma-separated subset of {', '.join(c.name for c in cases())}")
+    p.add_argument("--variants", help=f"comma-separated subset of {', '.join(variant_names())} (default: all)")
     p.add_argument("--quick", action="store_true", help="8 spp and 1 minute per run at 256 px (at 128 px COLMAP "
                                                         "poses a third of the capture wrongly): under an hour")
 
@@ -245,8 +256,13 @@ def run_args(a: argparse.Namespace) -> int:
     if only and set(only) - known:
         print(f"nerflab capture-study: unknown cases {sorted(set(only) - known)} (known: {sorted(known)})", file=sys.stderr)
         return EXIT_USER_ERROR
+    variants = a.variants.split(",") if a.variants else None
+    if variants and set(variants) - set(variant_names()):
+        print(f"nerflab capture-study: unknown variants {sorted(set(variants) - set(variant_names()))} "
+              f"(known: {sorted(variant_names())})", file=sys.stderr)
+        return EXIT_USER_ERROR
     try:
-        rows = run_study(a.out, res, a.views, spp, minutes, a.preset, only)
+        rows = run_study(a.out, res, a.views, spp, minutes, a.preset, only, variants_only=variants)
     except NerflabError as e:
         print(f"nerflab capture-study: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -179,7 +179,8 @@ def test_a_phone_capture_gets_its_lens_from_the_data(phone_capture, tmp_path):
     assert cm["mean_reprojection_error_px"]["OPENCV"] > 0.97 * cm["mean_reprojection_error_px"]["RADIAL"]
     ti = r["truth"]["intrinsics"]  # scored against truth/transforms.json
     assert ti["k1"]["true"] == -0.08 and ti["k1_error_pct"] < 20
-    assert abs(ti["focal_error_pct"]) < 1.0
+    # the points triangulated again with the refined lens (colmap.retriangulate): the issue's <= 0.5 %
+    assert cm["retriangulated"].startswith("points triangulated again") and abs(ti["focal_error_pct"]) < 0.5
     assert r["truth"]["summary"]["n_correct"] == 40 and r["confidence"]["verdict"] == "trusted"
     assert r["rejected_blurry"] == [] and len(r["blur"]) == 40  # on for a bare folder; 0.6 px blur is not rejected
     t = json.loads((tmp_path / "pose" / "transforms.json").read_text())

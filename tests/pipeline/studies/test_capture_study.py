@@ -4,6 +4,7 @@ where it handles an artefact; the synth arguments render exactly the capture eac
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from pipeline.studies import capture as S
@@ -24,8 +25,13 @@ def _parsed(args: list[str]) -> tuple[CaptureSpec, int | None]:
 
 def test_each_artefact_alone_and_all_together():
     cs = {c.name: c for c in S.cases()}
-    assert list(cs) == ["clean", "distortion", "drift", "noise", "jpeg", "motion_blur", "defocus", "all"]
+    assert list(cs) == ["clean", "distortion", "drift", "noise", "jpeg", "motion_blur", "defocus", "all", "no_drift"]
     assert not cs["clean"].capture.active and cs["all"].capture == get_scene("capture").capture
+    # the capture with exposure and white balance locked: every other artefact of the scene as it is
+    no_drift = cs["no_drift"].capture
+    assert (no_drift.exposure_stops, no_drift.white_balance) == (0.0, 0.0) and cs["no_drift"].jpeg == cs["all"].jpeg
+    assert dataclasses.replace(no_drift, exposure_stops=cs["all"].capture.exposure_stops,
+                               white_balance=cs["all"].capture.white_balance) == cs["all"].capture
     for name in ("distortion", "drift", "noise", "motion_blur", "defocus"):
         active = [k for k, v in vars(cs[name].capture).items() if v not in (0, 0.0, (0.0, 0.0, 0.0, 0.0))]
         assert active, name
@@ -93,9 +99,9 @@ def test_study_runs_every_case_and_variant_then_tables_them(tmp_path, monkeypatc
     monkeypatch.setattr(S, "run_steps", lambda steps, log: ran.extend(s[0] for s in steps) or {})
     rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
     assert [(r["case"], r["variant"]) for r in rows][:2] == [("clean", "auto"), ("clean", "no-contraction")]
-    assert len(rows) == 8 + 8  # every case with auto; clean two features off, distortion and drift one, all four
-    assert ran.count("synth") == 8 and ran.count("train") == 16
-    assert (tmp_path / "study" / "table.md").read_text().count("\n") == 16 + 2
+    assert len(rows) == 9 + 8  # every case with auto; clean two features off, distortion and drift one, all four
+    assert ran.count("synth") == 9 and ran.count("train") == 17
+    assert (tmp_path / "study" / "table.md").read_text().count("\n") == 17 + 2
 
 
 def test_a_failed_step_is_a_row_with_its_error_and_the_study_goes_on(tmp_path, monkeypatch):
@@ -106,7 +112,21 @@ def test_a_failed_step_is_a_row_with_its_error_and_the_study_goes_on(tmp_path, m
 
     monkeypatch.setattr(S, "run_steps", steps)
     rows = S.run_study(tmp_path / "study", res=32, views=8, spp=2, minutes=0.1, log=lambda *_: None)
-    assert len(rows) == 16
+    assert len(rows) == 17
     failed = [r for r in rows if r["error"]]
     assert [(r["case"], r["variant"]) for r in failed] == [("distortion", "auto")]
     assert "Failed steps:" in (tmp_path / "study" / "table.md").read_text()
+
+
+def test_variants_pick_the_runs_of_each_case(tmp_path, monkeypatch):
+    """``--variants auto`` runs each case's decided run alone; an unknown variant is refused."""
+    planned = []
+    monkeypatch.setattr(S, "run_steps", lambda steps, log: planned.extend(s[0] + ":" + str(s[1]) for s in steps) or {})
+    S.run_study(tmp_path / "study", only=["all", "clean"], log=lambda *_: None, variants_only=["auto", "no-contraction"])
+    runs = sorted({Path(p.split(":", 1)[1]).relative_to(tmp_path / "study").parts[0] for p in planned
+                   if not p.startswith("synth")})
+    assert runs == ["all-auto", "all-no-contraction", "clean-auto", "clean-no-contraction"]
+    assert set(S.variant_names()) == {"auto", "pinhole-model", "no-appearance", "no-contraction", "no-distortion-loss"}
+    p = argparse.ArgumentParser()
+    S.add_arguments(p)
+    assert S.run_args(p.parse_args(["--out", str(tmp_path / "x"), "--variants", "auto,nope"])) != 0
