@@ -31,8 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a dataset with the true cameras of the same views (matched by file stem; e.g. synth's "
                         "capture layout truth/), to score the poses and intrinsics against; never used to pose")
     p.add_argument("--camera-model", choices=["auto", "pinhole", "simple_radial", "opencv"], default=d.camera_model,
-                   help="the one camera all images share; auto: keep lens distortion (OPENCV) only when it lowers the "
-                        "reprojection error materially (default auto; known intrinsics stay fixed)")
+                   help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a lens only when it "
+                        "lowers the reprojection error materially (OPENCV only when it beats RADIAL), then triangulate "
+                        "the points again with it (default auto; known intrinsics stay fixed)")
     p.add_argument("--undistort", choices=["images", "rays"], default=d.undistort,
                    help="a lens with distortion: images: write undistorted images and a pinhole (default); rays: keep "
                         "the images and write k1..p2 with camera_model OPENCV for the nerf stage to apply per ray")

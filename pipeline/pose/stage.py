@@ -208,7 +208,9 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
     """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine OPENCV
     (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction over
     the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only when
-    the mean reprojection error drops by at least ``distortion_gain``. Returns the components kept
+    the mean reprojection error drops by at least ``distortion_gain``. The kept lens's points are then
+    triangulated again and bundle-adjusted once more (:func:`~pipeline.pose.colmap.retriangulate`; kept
+    when it registers every view the refinement had). Returns the components kept
     (the refined one replaces the main component), the camera the second mapper uses (the refined
     lens, fixed) and the record of the choice."""
     choice = {"requested": cfg.camera_model, "model": spec.model,
