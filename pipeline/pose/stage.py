@@ -249,18 +249,26 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
     if not keep:
         return result.components, spec, choice
     # the points again with the chosen lens, and one more bundle adjustment (colmap.retriangulate)
-    polished, result.timings["retriangulate_s"] = retriangulate(result, refined[best])
-    if polished.poses.keys() == refined[best].poses.keys():
+    polished, choice["retriangulated"] = _retriangulated(result, refined[best])
+    if polished is not refined[best]:
         choice["refined_in_place"] = {"focal_px": refined[best].mean_focal_px, "distortion": d.as_json(),
                                       "mean_reprojection_error_px": eb}
         choice["distortion_refined"] = Distortion.from_colmap(best, polished.camera["params"]).as_json()
-        choice["retriangulated"] = "points triangulated again with the refined lens, then bundle-adjusted"
         refined[best] = polished
-    else:
-        choice["retriangulated"] = (f"not kept: it registered {len(polished.poses)} of the "
-                                    f"{len(refined[best].poses)} views")
     comps = [refined[best]] + [c for c in result.components if c is not base]
     return comps, CameraSpec(best, tuple(refined[best].camera["params"]), refine_focal=False, refine_extra=False), choice
+
+
+def _retriangulated(result: SfmResult, comp: Component) -> tuple[Component, str]:
+    """``comp`` retriangulated and bundle-adjusted with its own lens, and what was done; ``comp`` itself
+    when COLMAP fails or the result loses a view (the refinement in place then stands)."""
+    try:
+        polished, result.timings["retriangulate_s"] = retriangulate(result, comp)
+    except (ValueError, RuntimeError) as e:
+        return comp, f"not kept: COLMAP failed ({e})"
+    if polished.poses.keys() != comp.poses.keys():
+        return comp, f"not kept: it registered {len(polished.poses)} of the {len(comp.poses)} views"
+    return polished, "points triangulated again with the refined lens, then bundle-adjusted"
 
 
 def _px(e: float | None) -> str:

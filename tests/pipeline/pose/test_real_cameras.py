@@ -8,14 +8,15 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.cli import main
 from pipeline.core.conventions import Pinhole
 from pipeline.core.distortion import Distortion
-from pipeline.pose import PoseConfig, PoseError, run_pose
+from pipeline.pose import PoseConfig, PoseError, run_pose, stage
 from pipeline.pose import cli as pose_cli
-from pipeline.pose.colmap import camera_spec_from_pinhole
+from pipeline.pose.colmap import Component, SfmResult, camera_spec_from_pinhole
 from pipeline.pose.inputs import prepare_input
 from pipeline.pose.stage import pinhole_from_colmap_camera
 from synth.dataset import RenderConfig, synthesize
@@ -225,3 +226,26 @@ def test_known_intrinsics_become_a_fixed_colmap_camera():
     assert (sr.params, sr.refine_focal, sr.refine_extra) == ((300.0, 64.0, 60.0, 0.0), False, True)
     with pytest.raises(ValueError, match="SIMPLE_RADIAL .* cannot hold"):
         camera_spec_from_pinhole(lens, "SIMPLE_RADIAL")
+
+
+def test_the_second_pass_over_the_lens_stands_down_when_colmap_fails_or_a_view_is_lost(monkeypatch):
+    """A lens whose second pass COLMAP refuses, or which loses a view, keeps its refinement in place."""
+
+    def comp(names):
+        return Component({n: np.eye(4) for n in names}, np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0.3,
+                         {"model": "RADIAL", "params": [250.0, 128.0, 128.0, -0.08, 0.01]})
+
+    refined, result = comp(["a", "b", "c"]), SfmResult([])
+    outcomes = {"fails": ValueError("Check failed"), "loses": comp(["a", "b"]), "keeps": comp(["a", "b", "c"])}
+
+    def fake(res, c):
+        out = outcomes[case]
+        if isinstance(out, Exception):
+            raise out
+        return out, 1.0
+
+    monkeypatch.setattr(stage, "retriangulate", fake)
+    for case, (same, why) in {"fails": (True, "COLMAP failed (Check failed)"), "loses": (True, "registered 2 of the 3"),
+                              "keeps": (False, "triangulated again")}.items():
+        kept, note = stage._retriangulated(result, refined)
+        assert (kept is refined) == same and why in note, case
