@@ -242,14 +242,22 @@ def refine_camera(result: SfmResult, comp: Component, model: CameraModel) -> tup
         if model == "OPENCV" and len(cam.params) == 4:  # keep PINHOLE's two focal lengths
             new.params = np.r_[np.asarray(cam.params, np.float64), np.zeros(4)]
         rec.cameras[cid] = new
+    with _quiet():
+        pycolmap.bundle_adjustment(rec, _lens_ba_options())
+    return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
+
+
+def _lens_ba_options():
+    """A global bundle adjustment that refines the shared camera's focal length and distortion (not its
+    principal point) with the poses and points."""
+    import pycolmap
+
     o = pycolmap.BundleAdjustmentOptions()
     o.refine_focal_length = True
     o.refine_principal_point = False
     o.refine_extra_params = True
     o.print_summary = False
-    with _quiet():
-        pycolmap.bundle_adjustment(rec, o)
-    return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
+    return o
 
 
 def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]:
@@ -258,30 +266,27 @@ def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]
     distortion with the poses and points). The points of a map built with a pinhole camera were
     triangulated, and the observations near the border that the lens bent away from it rejected, with
     the wrong camera; a bundle adjustment over those alone still pulls the focal length along with the
-    radial terms (on the capture scene: focal +0.57 % refined in place, +0.12 % retriangulated; README,
-    the pose stage). Returns it and the seconds."""
+    radial terms (on the capture scene: focal +0.57 % refined in place, +0.13 % retriangulated; README,
+    the pose stage). The database's camera becomes ``comp``'s (COLMAP's triangulator requires the two to
+    agree). Returns it and the seconds."""
     import pycolmap
 
     t0 = time.perf_counter()
+    sfm = result.options or SfmOptions()
     out_dir = result.work_dir / "mapper" / f"retriangulated-{comp.camera['model'].lower()}"
     if out_dir.exists():
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True)
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = (result.options or SfmOptions()).num_threads
+    opts.num_threads = sfm.num_threads
     opts.ba_refine_principal_point = False
-    pycolmap.set_random_seed((result.options or SfmOptions()).seed)
+    pycolmap.set_random_seed(sfm.seed)
     _set_database_camera(result.db_path, CameraSpec(comp.camera["model"], tuple(comp.camera["params"])))
     with _quiet():
         rec = pycolmap.triangulate_points(pycolmap.Reconstruction(comp.rec), str(result.db_path),
                                           str(result.image_dir), str(out_dir), clear_points=True, options=opts,
                                           refine_intrinsics=True)
-        o = pycolmap.BundleAdjustmentOptions()
-        o.refine_focal_length = True
-        o.refine_principal_point = False
-        o.refine_extra_params = True
-        o.print_summary = False
-        pycolmap.bundle_adjustment(rec, o)
+        pycolmap.bundle_adjustment(rec, _lens_ba_options())
     return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
 
 

@@ -30,7 +30,8 @@ raw and with the appearance protocols, depth error on the object against the tru
 the run learned per-image appearance and view-dependent colour, its steps and training seconds (pose
 seconds are in results.json).
 Each step is skipped when its output exists, so an interrupted study resumes; ``OUT`` has one writer
-(its lock). Output: ``OUT/results.json``, ``OUT/table.md``.
+(its lock). Output: ``OUT/results.json``, ``OUT/table.md`` (a rerun of some cases or variants with the
+same settings adds its rows to those already there).
 """
 
 from __future__ import annotations
@@ -190,9 +191,15 @@ def plan_case(case: Case, variant: str, extra: tuple[str, list[str]] | None, roo
 def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, minutes: float = 5.0,
               preset: str = "fast", only: list[str] | None = None, log=print,
               variants_only: list[str] | None = None) -> list[dict]:
+    """Run the study's cases (``only`` of them, ``variants_only`` of their runs) into ``out``; the rows of
+    ``results.json`` and ``table.md``: this call's, after the rows an earlier call with the same settings
+    wrote for runs this one left out (a partial rerun adds to the table, it does not shrink it)."""
     out = refuse_non_directory(Path(out))
     out.mkdir(parents=True, exist_ok=True)
+    settings = {"res": res, "views": views, "spp": spp, "minutes": minutes, "preset": preset}
     with directory_lock(out, "capture study"):
+        earlier = _read(out / "results.json")
+        kept = earlier.get("rows", []) if {k: earlier.get(k) for k in settings} == settings else []
         rows = []
         for case in cases():
             if only and case.name not in only:
@@ -211,10 +218,18 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
                 r = row(case.name, variant, out / f"{case.name}-{variant}")
                 r.update(synth_s=synth_s.get("synth"), pose_s=secs.get("pose"), error=error)
                 rows.append(r)
-                write_json_atomic(out / "results.json", {"res": res, "views": views, "spp": spp, "minutes": minutes,
-                                                         "preset": preset, "rows": rows})
+                write_json_atomic(out / "results.json", {**settings, "rows": _merged(kept, rows)})
+        rows = _merged(kept, rows)
         write_text_atomic(out / "table.md", table(rows))
     return rows
+
+
+def _merged(earlier: list[dict], new: list[dict]) -> list[dict]:
+    """``new`` over ``earlier`` by (case, variant), in the order of :func:`cases` and their variants."""
+    by = {(r.get("case"), r.get("variant")): r for r in [*earlier, *new]}
+    order = [(c.name, v) for c in cases() for v in ("auto", *(n for n, _, _ in c.ablations))]
+    return sorted(by.values(), key=lambda r: order.index((r.get("case"), r.get("variant")))
+                  if (r.get("case"), r.get("variant")) in order else len(order))
 
 
 COLUMNS = ("case", "variant", "registered", "correct", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",

@@ -130,3 +130,18 @@ def test_variants_pick_the_runs_of_each_case(tmp_path, monkeypatch):
     p = argparse.ArgumentParser()
     S.add_arguments(p)
     assert S.run_args(p.parse_args(["--out", str(tmp_path / "x"), "--variants", "auto,nope"])) != 0
+
+
+def test_a_partial_rerun_adds_to_the_table_and_new_settings_start_it_afresh(tmp_path, monkeypatch):
+    monkeypatch.setattr(S, "run_steps", lambda steps, log: {})
+    out = tmp_path / "study"
+    S.run_study(out, only=["clean"], log=lambda *_: None)
+    rows = S.run_study(out, only=["all"], variants_only=["auto"], log=lambda *_: None)
+    assert [(r["case"], r["variant"]) for r in rows] == [("clean", "auto"), ("clean", "no-contraction"),
+                                                          ("clean", "no-distortion-loss"), ("all", "auto")]
+    import json
+
+    assert len(json.loads((out / "results.json").read_text())["rows"]) == 4
+    assert (out / "table.md").read_text().count("| clean |") == 3
+    rows = S.run_study(out, only=["clean"], variants_only=["auto"], minutes=1.0, log=lambda *_: None)
+    assert [(r["case"], r["variant"]) for r in rows] == [("clean", "auto")]  # other minutes: not the same table
