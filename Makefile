@@ -86,12 +86,12 @@ view: venv
 
 # Seconds per step, rays/s, peak memory and render time, against a straightforward implementation.
 bench-nerf: venv
-	$(BIN)/python -m nerf.bench $(BENCH_ARGS)
+	$(BIN)/nerflab bench-speed $(BENCH_ARGS)
 
 # How far the fast field's training step is from this machine's GEMM, bandwidth and gather limits, per phase
 # (~1-2 min; QUICK=1: seconds; JSON=FILE writes the report).
 bench-roofline: venv
-	$(BIN)/python -m nerf.roofline $(if $(QUICK),--quick) $(if $(JSON),--json $(JSON))
+	$(BIN)/nerflab roofline $(if $(QUICK),--quick) $(if $(JSON),--json $(JSON))
 
 # Test PSNR/SSIM against training and render time for the presets and a sweep (~25 min; QUICK=1: a few).
 tradeoff: venv
@@ -151,7 +151,7 @@ geometry-table: venv
 	$(MAKE) --no-print-directory batch SCENES="$(GEOMETRY_TRUE_POSE_SCENES)" PRESETS="fast balanced paper-small" \
 	  MINUTES=$(or $(MINUTES),$(GEOMETRY_MINUTES)) POSES=true BATCH_OUT=runs/geometry-table
 
-# Scene x preset combinations as one batch of jobs (pipeline/batch.py): an embedded local Ray on this
+# Scene x preset combinations as one batch of jobs (pipeline/orchestrate/scene_batch.py): an embedded local Ray on this
 # machine's cores, or the cluster at RAY_ADDRESS; WORKERS=1: no Ray. Then one summary table.
 # make batch-SCENE-PRESET runs one combination through make pipeline (the same layout).
 # WORKERS (batch, ablation, tradeoff, bench): most jobs at once; 1: no Ray, one after the other.
@@ -164,7 +164,7 @@ batch-%: venv
 	$(MAKE) --no-print-directory pipeline SCENE=$(word 1,$(subst -, ,$*)) PRESET=$(subst $(word 1,$(subst -, ,$*))-,,$*) \
 	  OUT=$(BATCH_OUT)/$(word 1,$(subst -, ,$*)) POSES=$(POSES) ITERS=$(ITERS) MINUTES=$(MINUTES)
 batch: venv
-	$(BIN)/python -m pipeline.batch --scenes $(subst $(space),$(comma),$(strip $(SCENES))) \
+	$(BIN)/nerflab batch --scenes $(subst $(space),$(comma),$(strip $(SCENES))) \
 	  --presets $(subst $(space),$(comma),$(strip $(PRESETS))) --poses $(POSES) --out $(BATCH_OUT) \
 	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(WORKERS),--workers $(WORKERS)) $(BATCH_ARGS)
 
@@ -181,12 +181,12 @@ ablation: venv
 capture-study: venv
 	$(BIN)/nerflab capture-study --out runs/capture-study $(if $(QUICK),--quick) $(if $(MINUTES),--minutes $(MINUTES))
 
-# Regression benchmarks against pipeline/bench_baseline.json (exit 1 on a regression).
+# Regression benchmarks against pipeline/benchmarks/baselines.json (exit 1 on a regression).
 bench: venv
-	$(BIN)/python -m pipeline.bench $(if $(WORKERS),--workers $(WORKERS))
+	$(BIN)/nerflab bench $(if $(WORKERS),--workers $(WORKERS))
 
 bench-update: venv
-	$(BIN)/python -m pipeline.bench --update --repeats 3 $(if $(WORKERS),--workers $(WORKERS))
+	$(BIN)/nerflab bench --update --repeats 3 $(if $(WORKERS),--workers $(WORKERS))
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class MlpFieldConfig:
-    """The paper's MLP field (nerf.fields.NerfMLP), with positional encoding."""
+    """The paper's MLP field (nerf.fields.mlp.NerfMLP), with positional encoding."""
 
     kind: Literal["mlp"] = "mlp"  # discriminator of the field config union
     depth: int = 8  # layers in the trunk
@@ -51,12 +51,12 @@ class MlpFieldConfig:
     include_input: bool = True  # gamma(p) also carries p itself, as the reference code does
     view_dependence: bool = True  # False: colour from position features only (ablation row 3)
     color_width: int = 128  # hidden units of the colour head
-    density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields
+    density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields.mlp
 
 
 @dataclass(frozen=True)
 class HashGridFieldConfig:
-    """The fast field (nerf.fast.FastField): multi-resolution hash grid, tiny MLPs, SH directions."""
+    """The fast field (nerf.models.fast.FastField): multi-resolution hash grid, tiny MLPs, SH directions."""
 
     kind: Literal["hashgrid"] = "hashgrid"  # discriminator of the field config union
     positional_encoding: bool = True  # False: no grid, raw coordinates into the density MLP (ablation row 2)
@@ -73,9 +73,9 @@ class HashGridFieldConfig:
     # its errors (0: every band from the start)
     color_model: Literal["joint", "residual"] = "joint"  # joint: one colour MLP of [features, SH(d)];
     # residual: a view-independent colour plus a view-dependent residual whose last layer starts at zero,
-    # so the field starts Lambertian and uses the direction only where it lowers the loss (nerf.fast)
+    # so the field starts Lambertian and uses the direction only where it lowers the loss (nerf.models.fast)
     color_basis: Literal["rgb", "opponent"] = "rgb"  # the colour MLP's last layer: rgb: one output per channel;
-    # opponent: luminance and two chroma outputs, rotated to RGB logits (nerf.fast.OPPONENT_TO_RGB)
+    # opponent: luminance and two chroma outputs, rotated to RGB logits (nerf.models.fast.OPPONENT_TO_RGB)
 
 
 FieldConfig = MlpFieldConfig | HashGridFieldConfig
@@ -103,16 +103,16 @@ class SamplingConfig:
     early_stop_in_training: bool = False  # hash-grid model: True also runs the density-only pre-pass of early
     # termination while training (it adds a pass over the samples); rendering always terminates early
     box_refit: bool = False  # hash-grid model: once the occupancy grid settles, shrink a box that did not come
-    # from an aabb to the object the field found and restart the model there, once (nerf.refit)
+    # from an aabb to the object the field found and restart the model there, once (nerf.adaptive.refit)
     contraction: Literal["auto", "on", "off"] = "off"  # hash-grid model: on contracts the space outside the box
-    # into a bounded shell (nerf.contraction) and marches every ray to effectively infinity, for captures whose
-    # background is real; auto decides from the data (nerf.adaptive.contraction); a run's config.json holds on/off
+    # into a bounded shell (nerf.components.contraction) and marches every ray to effectively infinity, for captures whose
+    # background is real; auto decides from the data (nerf.adaptive.rules.contraction); a run's config.json holds on/off
     contraction_steps: int = 16  # hash-grid model, contracted: at most this many steps from the box to infinity
-    # along a ray (and as many from a camera outside the box to it), uniform in disparity (nerf.contraction)
+    # along a ray (and as many from a camera outside the box to it), uniform in disparity (nerf.components.contraction)
     distortion: Literal["auto", "on", "off"] = "off"  # hash-grid model: mip-NeRF 360's distortion loss (Eq. 15,
     # in the stepping coordinate), which gathers each ray's weights into one compact interval, so fog and floaters
-    # cost loss (nerf.volume.distortion_loss_packed); auto: on for a contracted (unbounded) scene
-    # (nerf.adaptive.distortion); a run's config.json holds on/off
+    # cost loss (nerf.components.volume.distortion_loss_packed); auto: on for a contracted (unbounded) scene
+    # (nerf.adaptive.rules.distortion); a run's config.json holds on/off
     distortion_weight: float = 0.01  # its weight in the loss, when on
 
 
@@ -124,13 +124,13 @@ class DataConfig:
     # black; learned: a direction -> colour model behind the volume (visible environments, fast model)
     background_model: Literal["sh", "texture"] = "sh"  # the learned background's form (fast model): sh, an MLP of
     # the direction's spherical harmonics (a smooth sky); texture, a lat-long texture pyramid of the direction (a
-    # detailed environment at infinity, nerf.background)
+    # detailed environment at infinity, nerf.components.background)
     background_levels: int = 5  # texture background: levels of its direction pyramid, from 8 x 16 texels up, each
-    # doubling both sides (the adaptive rule sizes the finest level to the images' pixel angle, nerf.adaptive)
+    # doubling both sides (the adaptive rule sizes the finest level to the images' pixel angle, nerf.adaptive.rules)
     box_padding: float = 0.05  # the scene box (aabb, visual hull, SfM box or frustum) grows by this fraction per side
     appearance: Literal["auto", "on", "off"] = "off"  # on: a per-training-image affine colour transform (3x3 +
     # bias, from identity, regularised towards it) applied to the rendered colour in training, identity for novel
-    # views (nerf.appearance); auto decides from the data (nerf.adaptive.appearance); config.json holds on/off
+    # views (nerf.components.appearance); auto decides from the data (nerf.adaptive.rules.appearance); config.json holds on/off
     appearance_reg: float = 1e-3  # weight of the transforms' squared distance from identity in the loss
 
 
@@ -147,9 +147,9 @@ class TrainConfig:
     adam_eps: float = 1e-7  # Adam's epsilon
     loss_space: Literal["linear", "srgb"] = "linear"  # where the photometric squared error is taken: linear RGB,
     # or sRGB, the encoding the images are stored and scored in (dark and saturated regions count as the
-    # eval's PSNR counts them; nerf.colour)
+    # eval's PSNR counts them; nerf.components.colour)
     chroma_weight: float = 1.0  # weight of the residual's two chroma components against its luminance
-    # (orthonormal opponent basis, nerf.colour.opponent_from_rgb; 1: the plain RGB squared error)
+    # (orthonormal opponent basis, nerf.components.colour.opponent_from_rgb; 1: the plain RGB squared error)
     adam_beta2: float = 0.999  # Adam's second-moment decay (beta1 is 0.9)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast where the CPU/GPU has bf16 units
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)
@@ -162,7 +162,7 @@ class TrainConfig:
     seed: int = 0  # seeds initialisation, ray batches and jitter
     threads: int | None = None  # torch CPU threads (None: torch's default)
     allow_large_memory: bool = False  # train even when a step is estimated to need more than the machine's
-    # available memory allows (nerf.trainer.check_step_memory; refused by default, before anything is written)
+    # available memory allows (nerf.engine.trainer.check_step_memory; refused by default, before anything is written)
 
 
 @dataclass(frozen=True)
@@ -184,7 +184,7 @@ _HASHGRID_TRAIN = dict(lr=1e-2, lr_final=1e-3, adam_eps=1e-15, adam_beta2=0.99, 
 
 # Seconds per step and PSNR after a time budget belong to the README and to the output of
 # ``make tradeoff`` / ``make bench-nerf``, not here: they depend on the machine.
-DIR_WARMUP = 1000  # steps over which the hash-grid presets fade the view direction in (nerf.encodings.sh_band_window)
+DIR_WARMUP = 1000  # steps over which the hash-grid presets fade the view direction in (nerf.components.encodings.sh_band_window)
 
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,

@@ -1,3 +1,7 @@
-from .cli import main
+"""``python -m synth ...`` is ``nerflab synth ...``."""
 
-raise SystemExit(main())
+import sys
+
+from pipeline.commands.main import main
+
+sys.exit(main(["synth", *sys.argv[1:]]))

@@ -17,7 +17,7 @@ Output layout (``DIR``)::
     meshes/mesh_0.ply     the world-space meshes as rendered (ground-truth geometry)
 
 The ``aabb`` (transforms.json, meta.json) bounds the object meshes; background geometry (a ground
-plane, a room) lies outside it. With capture artefacts (:mod:`synth.capture`) the PNGs are what
+plane, a room) lies outside it. With capture artefacts (:mod:`synth.artefacts`) the PNGs are what
 the camera records; the EXR keeps the radiance that reached the sensor (lens and shutter included,
 before exposure, white balance and noise); depth, normals and masks are exact at the pixel centres
 of the recorded (distorted) camera, whose pose is the one at mid-shutter. A distorted dataset's
@@ -59,14 +59,21 @@ from pipeline.core.fsutil import (
 )
 from pipeline.core.interop import ngp_aabb_scale
 from pipeline.core.machine import check_memory
-
-from . import geometry
-from . import mitsuba_render as mr
-from .capture import SHUTTER_STEPS, CaptureSpec, ViewCapture, apply_capture, captures_json, shutter_poses, view_captures
-from .layouts import LAYOUTS, MARKER, write_layout
-from .rig import camera_poses, split_views
-from .scene import SceneError, SceneSpec, get_scene, scene_to_dict
-from .textures import make_texture, sky_envmap
+from synth import meshes as geometry
+from synth import mitsuba_render as mr
+from synth.artefacts import (
+    SHUTTER_STEPS,
+    CaptureSpec,
+    ViewCapture,
+    apply_capture,
+    captures_json,
+    shutter_poses,
+    view_captures,
+)
+from synth.layouts import LAYOUTS, MARKER, write_layout
+from synth.rig import camera_poses, split_views
+from synth.scene import SceneError, SceneSpec, get_scene, scene_to_dict
+from synth.textures import make_texture, sky_envmap
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +100,7 @@ class RenderConfig:
     max_depth: int = 6  # path-tracer maximum path length
     layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as
     # ns-process-data writes it: depth PNGs in mm), images (bare folder), capture (see synth.layouts)
-    capture: CaptureSpec | None = None  # camera artefacts (synth.capture); None: the scene's own (clean for most)
+    capture: CaptureSpec | None = None  # camera artefacts (synth.artefacts); None: the scene's own (clean for most)
     jpeg_quality: int | None = None  # images layout: JPEG files at this quality (1..100) instead of PNG
 
     def validate(self) -> None:

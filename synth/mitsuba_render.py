@@ -28,9 +28,8 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.core.conventions import Pinhole, mitsuba_from_opengl
-
-from .scene import EnvironmentSpec, LightSpec, MaterialSpec, SceneSpec
-from .variant import VariantChoice, choose_variant
+from synth.scene import EnvironmentSpec, LightSpec, MaterialSpec, SceneSpec
+from synth.variant import VariantChoice, choose_variant
 
 log = logging.getLogger(__name__)
 

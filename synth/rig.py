@@ -11,8 +11,7 @@ import math
 import numpy as np
 
 from pipeline.core.conventions import holdout_split, look_at_opengl
-
-from .scene import CameraSpec, SceneError, SplitSpec
+from synth.scene import CameraSpec, SceneError, SplitSpec
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from pipeline.core.errors import NerflabError
 from pipeline.core.parse import dataclass_from_dict
-from synth.capture import CaptureSpec  # absolute: the module is also loaded on its own (a test)
+from synth.artefacts import CaptureSpec  # absolute: the module is also loaded on its own (a test)
 
 Vec3 = tuple[float, float, float]
 

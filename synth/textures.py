@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scene import SceneError, TextureSpec
+from synth.scene import SceneError, TextureSpec
 
 # Reflectances stay inside [REFL_MIN, REFL_MAX]: physically plausible and never pitch black.
 REFL_MIN, REFL_MAX = 0.03, 0.9

@@ -1,18 +1,28 @@
-"""The import rule: first-party imports go down the layers only, and sit at the top of modules.
+"""The import rule: first-party imports go down the layers only, sit at the top of modules, and
+form no cycle.
 
-Layers, lowest first (a module may import its own group and any lower layer, nothing else)::
+Layers, lowest first (a module may import its own group and any lower level, except a sibling stage)::
 
-    core           pipeline.core                      conventions, cameras, Sim(3), image I/O, files, metrics, errors
-    stages         synth | nerf | pipeline.pose       stage libraries and their thin CLIs; never import each other
-    orchestration  pipeline (everything else)         eval, reports, run, studies, benchmarks, the nerflab CLI
+    0  core           pipeline.core        conventions, cameras, Sim(3), image I/O, files, metrics, errors
+    1  stages         synth | pose | nerf  stage libraries; never import each other. Inside nerf:
+                        nerf (config, types) < kernels < components < fields < models < data
+                        < adaptive < engine < export < inference
+    10 eval, viewer   pipeline.eval | pipeline.viewer     scoring, reports, videos; the live viewer
+    11 orchestrate    pipeline.orchestrate                the pipeline's steps, batches, jobs (Ray)
+    12 benchmarks     pipeline.benchmarks                 regression suite, step speed, roofline
+    13 studies        pipeline.studies                    ablation, tradeoff, capture artefacts
+    14 commands       pipeline.commands                   all argument parsing: one module per subcommand
+    15 entry points   any ``__main__`` module             ``python -m synth``, ``python -m pipeline.commands``
 
-The checker parses the source (no imports are executed), so it also sees imports inside functions.
+The checker parses the source (no imports are executed), so it also sees imports inside functions
+and imports under ``if TYPE_CHECKING:``.
 """
 
 from __future__ import annotations
 
 import ast
 import re
+from collections import defaultdict
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,16 +30,31 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("synth", "nerf", "pipeline")
-# (module prefix, layer rank, group): the longest matching prefix wins.
+# (module prefix, level, group, stage): the longest matching prefix wins; modules of different stages
+# never import each other, whatever their levels.
 GROUPS = (
-    ("pipeline.core", 0, "core"),
-    ("synth", 1, "synth"),
-    ("nerf", 1, "nerf"),
-    ("pipeline.pose", 1, "pose"),
-    ("pipeline", 2, "orchestration"),
+    ("pipeline.core", 0, "core", None),
+    ("synth", 1, "synth", "synth"),
+    ("pipeline.pose", 1, "pose", "pose"),
+    ("nerf", 1, "nerf", "nerf"),
+    ("nerf.kernels", 2, "nerf.kernels", "nerf"),
+    ("nerf.components", 3, "nerf.components", "nerf"),
+    ("nerf.fields", 4, "nerf.fields", "nerf"),
+    ("nerf.models", 5, "nerf.models", "nerf"),
+    ("nerf.data", 6, "nerf.data", "nerf"),
+    ("nerf.adaptive", 7, "nerf.adaptive", "nerf"),
+    ("nerf.engine", 8, "nerf.engine", "nerf"),
+    ("nerf.export", 9, "nerf.export", "nerf"),
+    ("nerf.inference", 9.5, "nerf.inference", "nerf"),
+    ("pipeline", 10, "orchestration", None),
+    ("pipeline.eval", 10, "eval", None),
+    ("pipeline.viewer", 10, "viewer", None),
+    ("pipeline.orchestrate", 11, "orchestrate", None),
+    ("pipeline.benchmarks", 12, "benchmarks", None),
+    ("pipeline.studies", 13, "studies", None),
+    ("pipeline.commands", 14, "commands", None),
 )
-
-
+ENTRY_POINT = (15, "entry point", None)
 class Violation(NamedTuple):
     module: str
     line: int
@@ -40,9 +65,12 @@ class Violation(NamedTuple):
         return f"{self.module}:{self.line} imports {self.imported}: {self.why}"
 
 
-def classify(module: str) -> tuple[int, str]:
+def classify(module: str) -> tuple[float, str, str | None]:
+    """``(level, group, stage)`` of a module."""
+    if module.split(".")[-1] == "__main__":
+        return ENTRY_POINT
     best = max((g for g in GROUPS if module == g[0] or module.startswith(g[0] + ".")), key=lambda g: len(g[0]))
-    return best[1], best[2]
+    return best[1], best[2], best[3]
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -77,19 +105,21 @@ def check_source(source: str, module: str, is_package: bool = False) -> list[Vio
     for n in tree.body:
         if isinstance(n, (ast.If, ast.Try)):
             top_level |= {id(m) for m in ast.walk(n)}
-    rank, group = classify(module)
+    rank, group, stage = classify(module)
     out = []
     for node in ast.walk(tree):
         if not isinstance(node, (ast.Import, ast.ImportFrom)):
             continue
         for target in imported_modules(node, module, is_package):
-            t_rank, t_group = classify(target)
+            t_rank, t_group, t_stage = classify(target)
             if id(node) not in top_level:
                 out.append(Violation(module, node.lineno, target, "first-party import inside a function"))
             if t_group == group:
                 continue
-            if t_rank >= rank:
-                kind = "a sibling stage" if t_rank == rank else "a higher layer"
+            if stage and t_stage and stage != t_stage:
+                out.append(Violation(module, node.lineno, target, f"{group} may not import a sibling stage ({t_group})"))
+            elif t_rank >= rank:
+                kind = "a sibling group" if t_rank == rank else "a higher layer"
                 out.append(Violation(module, node.lineno, target, f"{group} may not import {kind} ({t_group})"))
     return out
 
@@ -107,13 +137,82 @@ def test_project_imports_go_down_the_layers():
     assert not violations, "\n".join(map(str, violations))
 
 
+def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """Module -> the first-party modules it imports (``from pkg import mod`` resolved to the module)."""
+    modules = {module_name(p, root): p for pkg in PACKAGES for p in (root / pkg).rglob("*.py")}
+    graph: dict[str, set[str]] = defaultdict(set)
+    for mod, path in modules.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, (ast.Import, ast.ImportFrom)):
+                continue
+            for target in imported_modules(node, mod, path.name == "__init__.py"):
+                subs = [f"{target}.{a.name}" for a in node.names] if isinstance(node, ast.ImportFrom) else []
+                found = [t for t in subs if t in modules] or [target]
+                for t in found:
+                    while t not in modules and "." in t:
+                        t = t.rsplit(".", 1)[0]  # `from pkg.mod import name` -> pkg.mod
+                    if t in modules and t != mod:
+                        graph[mod].add(t)
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_cycles():
+    cycles = import_cycles(import_graph())
+    assert not cycles, "import cycles (type-only imports count):\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_cycle_finder_finds_a_cycle_and_passes_a_chain():
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert import_cycles({"a": {"b"}, "b": {"c"}}) == []
+
+
 @pytest.mark.parametrize("module, source, why", [
-    ("pipeline.core.conventions", "from nerf.data import load_dataset\n", "higher layer"),
-    ("pipeline.core.fsutil", "from pipeline import run\n", "higher layer"),
+    ("pipeline.core.conventions", "from nerf.data.loader import load_dataset\n", "higher layer"),
+    ("pipeline.core.fsutil", "from pipeline.orchestrate import runner\n", "higher layer"),
     ("synth.dataset", "import nerf.config\n", "sibling stage"),
-    ("nerf.data", "from synth import scene\n", "sibling stage"),
+    ("nerf.data.loader", "from synth import scene\n", "sibling stage"),
+    ("nerf.components.volume", "from pipeline.pose.stage import run_pose\n", "sibling stage"),
     ("pipeline.pose.stage", "from ..eval import run_eval\n", "higher layer"),
-    ("nerf.trainer", "def f():\n    from . import fast\n", "inside a function"),
+    ("nerf.engine.trainer", "def f():\n    from . import rundir\n", "inside a function"),
+    ("nerf.components.volume", "from nerf.models.fast import FastModel\n", "higher layer"),
+    ("nerf.engine.trainer", "from nerf.export.images import render_run\n", "higher layer"),
+    ("pipeline.eval.score", "from pipeline.viewer.server import FieldViewer\n", "sibling group"),
+    ("pipeline.studies.ablation_study", "from pipeline.commands.args import positive_int\n", "higher layer"),
 ])
 def test_checker_catches_a_deliberate_violation(module, source, why):
     found = check_source(source, module)
@@ -121,9 +220,11 @@ def test_checker_catches_a_deliberate_violation(module, source, why):
 
 
 @pytest.mark.parametrize("module, source", [
-    ("nerf.trainer", "from . import fast\nfrom pipeline.core.fsutil import fingerprint\nimport torch\n"),
-    ("pipeline.eval", "from nerf.trainer import load_run\nfrom synth import scene\nfrom .pose import run_pose\n"),
-    ("pipeline.pose.cli", "from .stage import run_pose\n"),
+    ("nerf.engine.trainer", "from . import rundir\nfrom nerf.models import fast\nfrom pipeline.core.fsutil import x\n"),
+    ("pipeline.eval.evaluation", "from nerf.engine.trainer import train\nfrom synth import scene\n"
+                                 "from pipeline.pose.stage import run_pose\n"),
+    ("pipeline.commands.pose", "from pipeline.pose.stage import run_pose\n"),
+    ("synth.__main__", "from pipeline.commands.main import main\n"),
     ("synth.scene", "import sys\nif sys.version_info < (3, 11):\n    import tomli as tomllib\n"),
 ])
 def test_checker_allows_downward_and_same_group_imports(module, source):
@@ -131,8 +232,11 @@ def test_checker_allows_downward_and_same_group_imports(module, source):
 
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]*")
-CLI_MODULES = {"pipeline.cli", "pipeline.run", "pipeline.bench", "nerf.bench", "nerf.cli", "synth.cli", "synth.__main__",
-               "pipeline.eval_cli", "pipeline.pose.cli", "pipeline.studies.ablation", "pipeline.studies.tradeoff"}
+
+
+def is_cli_module(module: str) -> bool:
+    """Only the commands package (and entry points) know the command line."""
+    return module.startswith("pipeline.commands") or module.endswith("__main__")
 
 
 def flags_in_raises(source: str) -> list[tuple[int, str]]:
@@ -151,7 +255,7 @@ def test_library_errors_quote_no_command_line_flags():
     found = []
     for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
-            if module_name(path, ROOT) not in CLI_MODULES:
+            if not is_cli_module(module_name(path, ROOT)):
                 found += [f"{path.relative_to(ROOT)}:{ln}: {text!r}" for ln, text in flags_in_raises(path.read_text())]
     assert not found, "\n".join(found)
 

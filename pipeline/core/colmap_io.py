@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 # COLMAP's camera models: id -> (name, number of params)
 CAMERA_MODELS: dict[int, tuple[str, int]] = {

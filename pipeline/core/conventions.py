@@ -58,7 +58,14 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from .distortion import CameraError, Distortion, check_invertible, directions_opencv, distort, distortion_from_json
+from pipeline.core.distortion import (
+    CameraError,
+    Distortion,
+    check_invertible,
+    directions_opencv,
+    distort,
+    distortion_from_json,
+)
 
 # Sign matrices that flip camera axes (right-multiply a camera-to-world matrix).
 _FLIP_XZ = np.diag([-1.0, 1.0, -1.0, 1.0])  # mitsuba <-> opengl

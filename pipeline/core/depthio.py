@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 DEPTH_PNG_MAX = 65535  # largest 16-bit value; 0 means no surface
 NERFSTUDIO_DEPTH_UNIT = 1e-3  # nerfstudio's default depth_unit_scale_factor (millimetres)

@@ -44,7 +44,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 NEWTON_STEPS = 30

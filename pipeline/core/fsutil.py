@@ -40,7 +40,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 log = logging.getLogger(__name__)
 

@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .meshio import Mesh
-from .sim3 import Sim3
+from pipeline.core.meshio import Mesh
+from pipeline.core.sim3 import Sim3
 
 QUERY_CHUNK = 1 << 15  # points per batch of exact point-triangle tests
 

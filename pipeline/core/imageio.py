@@ -52,8 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import NerflabError
-from .fsutil import atomic_path
+from pipeline.core.errors import NerflabError
+from pipeline.core.fsutil import atomic_path
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import os
 import platform
 from pathlib import Path
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 log = logging.getLogger(__name__)
 

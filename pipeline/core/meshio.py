@@ -5,7 +5,7 @@ outside (their normals point out); colours are ``[n, 3]`` linear RGB in [0, 1], 
 sRGB (what viewers show). The file format follows the extension: ``.ply``, ``.obj``, ``.glb`` (and
 whatever else trimesh exports, e.g. ``.stl`` without colours). Point clouds are written as PLY.
 
-(synth reads its input meshes through trimesh in :mod:`synth.geometry`, its own copy: synth's
+(synth reads its input meshes through trimesh in :mod:`synth.meshes`, its own copy: synth's
 loader centres, scales and UV-maps what it reads, which this module must not do.)
 """
 
@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import NerflabError
-from .imageio import srgb_from_linear
+from pipeline.core.errors import NerflabError
+from pipeline.core.imageio import srgb_from_linear
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 

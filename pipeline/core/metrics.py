@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .errors import NerflabError
+from pipeline.core.errors import NerflabError
 
 PSNR_CAP = 100.0
 

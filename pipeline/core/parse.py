@@ -15,7 +15,7 @@ import types
 import typing
 from typing import Any, Literal
 
-from .errors import ConfigError
+from pipeline.core.errors import ConfigError
 
 
 def _strip_optional(tp):

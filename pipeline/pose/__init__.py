@@ -4,8 +4,8 @@ inputs (``inputs``), the normalised output dataset (``output``), the scores agai
 the stage that runs them (``stage``, configured by ``config``), and its thin CLI (``cli``).
 A stage library: it imports only ``pipeline.core``, never ``synth`` or ``nerf``."""
 
-from .config import PoseConfig, PoseError
-from .output import apply_normalisation, normalisation
-from .stage import report_table, run_pose
+from pipeline.pose.config import PoseConfig, PoseError
+from pipeline.pose.output import apply_normalisation, normalisation
+from pipeline.pose.stage import report_table, run_pose
 
 __all__ = ["PoseConfig", "PoseError", "apply_normalisation", "normalisation", "report_table", "run_pose"]

@@ -439,3 +439,14 @@ def pycolmap_version() -> str:
     import pycolmap
 
     return getattr(pycolmap, "__version__", "?")
+
+
+class Reconstruction(NamedTuple):
+    """What SfM and the checks decided, before anything is written to the dataset."""
+
+    result: SfmResult  # the first map, its database and timings
+    main: Component  # the kept reconstruction's main component
+    mapper: str  # the mapper that built it
+    camera_choice: dict  # the camera model and why (pose_report.json "camera_model")
+    confidence: dict | None  # the per-view check (pose_report.json "confidence"); None when off
+    mains: dict[str, Component]  # main component per mapper that produced an acceptable one

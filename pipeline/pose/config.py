@@ -6,8 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from pipeline.core.errors import NerflabError
-
-from . import confidence as conf
+from pipeline.pose import confidence as conf
 
 
 class PoseError(NerflabError, RuntimeError):

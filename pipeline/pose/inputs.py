@@ -10,16 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.conventions import (
-    Pinhole,
-    checked_world_from_cam,
-    holdout_split,
-    intrinsics_from_json,
-)
+from pipeline.core.conventions import Pinhole, checked_world_from_cam, holdout_split, intrinsics_from_json
 from pipeline.core.imageio import ImageError, read_image
-
-from .config import NoKnownIntrinsicsError, PoseConfig, PoseError
-from .sharpness import blurry_views, laplacian_variance
+from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig, PoseError
+from pipeline.pose.sharpness import blurry_views, laplacian_variance
 
 log = logging.getLogger(__name__)
 

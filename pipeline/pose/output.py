@@ -28,20 +28,15 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.core.colmap_io import model_files, read_model
-from pipeline.core.conventions import (
-    Pinhole,
-    focus_point,
-    opengl_from_opencv,
-)
+from pipeline.core.conventions import Pinhole, focus_point, opengl_from_opencv
 from pipeline.core.distortion import undistort_image
 from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.imageio import write_png
 from pipeline.core.interop import ngp_keys
 from pipeline.core.sim3 import rotation_to_align
-
-from .colmap import Component
-from .config import HELP, PoseConfig, PoseError
-from .inputs import Frame, PoseInput, checked_image
+from pipeline.pose.colmap import Component
+from pipeline.pose.config import HELP, PoseConfig, PoseError
+from pipeline.pose.inputs import Frame, PoseInput, checked_image
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:

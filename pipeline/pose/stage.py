@@ -79,7 +79,6 @@ import logging
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
@@ -92,11 +91,11 @@ from pipeline.core.fsutil import (
     refuse_non_directory,
     write_json_atomic,
 )
-
-from . import confidence as conf
-from .colmap import (
+from pipeline.pose import confidence as conf
+from pipeline.pose.colmap import (
     CameraSpec,
     Component,
+    Reconstruction,
     SfmOptions,
     SfmResult,
     camera_spec_from_pinhole,
@@ -107,23 +106,10 @@ from .colmap import (
     run_sfm,
     write_models,
 )
-from .config import HELP, PoseConfig, PoseError
-from .inputs import (
-    Frame,
-    PoseInput,
-    prepare_input,
-)
-from .output import (
-    Normalised,
-    normalise,
-    write_dataset,
-)
-from .truth import (
-    confidence_against_truth,
-    intrinsics_errors,
-    score_against_truth,
-    truth_camera,
-)
+from pipeline.pose.config import HELP, PoseConfig, PoseError
+from pipeline.pose.inputs import Frame, PoseInput, prepare_input
+from pipeline.pose.output import Normalised, normalise, write_dataset
+from pipeline.pose.truth import confidence_against_truth, intrinsics_errors, score_against_truth, truth_camera
 
 log = logging.getLogger(__name__)
 
@@ -273,17 +259,6 @@ def _retriangulated(result: SfmResult, comp: Component) -> tuple[Component, str]
 
 def _px(e: float | None) -> str:
     return "n/a" if e is None else f"{e:.3f} px"
-
-
-class Reconstruction(NamedTuple):
-    """What SfM and the checks decided, before anything is written to the dataset."""
-
-    result: SfmResult  # the first map, its database and timings
-    main: Component  # the kept reconstruction's main component
-    mapper: str  # the mapper that built it
-    camera_choice: dict  # the camera model and why (pose_report.json "camera_model")
-    confidence: dict | None  # the per-view check (pose_report.json "confidence"); None when off
-    mains: dict[str, Component]  # main component per mapper that produced an acceptable one
 
 
 def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:

@@ -3,25 +3,14 @@ score only, never to pose; see :mod:`pipeline.pose.stage`)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from pipeline.core.conventions import (
-    Pinhole,
-    focus_point,
-    intrinsics_from_json,
-    opengl_from_opencv,
-)
+from pipeline.core.conventions import Pinhole, focus_point, intrinsics_from_json, opengl_from_opencv
 from pipeline.core.distortion import CameraError
 from pipeline.core.sim3 import pose_errors, ransac_sim3
-
-from .config import PoseConfig
-from .inputs import Frame, PoseInput
-
-if TYPE_CHECKING:
-    from .stage import Reconstruction
-
+from pipeline.pose.colmap import Reconstruction
+from pipeline.pose.config import PoseConfig
+from pipeline.pose.inputs import Frame, PoseInput
 
 
 def score(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], all_names: list[str], scene_radius: float,

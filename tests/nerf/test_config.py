@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 import nerf
-from nerf import cli
 from nerf import config as C
+from pipeline.commands import train as cli
 from pipeline.core.errors import ConfigError
 from tests.helpers import LEGACY_FAST_FIELD, LEGACY_PAPER_SMALL_FIELD
 
@@ -110,7 +110,7 @@ def test_replace():
 
 def _train_args(*argv: str) -> argparse.Namespace:
     p = argparse.ArgumentParser()
-    cli.add_train_arguments(p)
+    cli.add_arguments(p)
     return p.parse_args(["data", "--out", "/nonexistent/run", *argv])
 
 

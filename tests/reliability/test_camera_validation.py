@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from nerf.config import DataConfig
-from nerf.data import load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core import conventions as cv
 from pipeline.core.conventions import CameraError, checked_world_from_cam, look_at_opengl, rotation_error
 from pipeline.pose import PoseError

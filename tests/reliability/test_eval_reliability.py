@@ -11,8 +11,8 @@ import shutil
 import pytest
 
 from nerf import config as C
-from nerf.trainer import train
-from pipeline.cli import main
+from nerf.engine.trainer import train
+from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import directory_lock
 from synth.dataset import RenderConfig, synthesize

@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from nerf.config import DataConfig
-from nerf.data import DatasetError, load_dataset
+from nerf.data.loader import DatasetError, load_dataset
 from pipeline.core.conventions import look_at_opengl
 from pipeline.core.imageio import ImageError, image_from_pil, linear_from_srgb, read_image
 

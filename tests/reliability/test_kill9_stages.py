@@ -14,14 +14,14 @@ from pathlib import Path
 import pytest
 
 from nerf import config as C
-from nerf.trainer import train
+from nerf.engine.trainer import train
 from synth.dataset import RenderConfig, synthesize
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+    return subprocess.Popen([sys.executable, "-m", "pipeline.commands", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 

@@ -22,7 +22,7 @@ ARGS = ["--preset", "fast", "--iters", "150", "--ckpt-every", "10", "--val-every
 
 
 def _train(data: Path, out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "train", str(data), "--out", str(out), *ARGS,
+    return subprocess.Popen([sys.executable, "-m", "pipeline.commands", "train", str(data), "--out", str(out), *ARGS,
                              *extra], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
 

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from pipeline.commands.main import main
 from pipeline.core import imageio
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import directory_lock

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline import report, run
 from pipeline.core.fsutil import finite_json, write_json_atomic
+from pipeline.eval import report
+from pipeline.orchestrate import runner as run
 
 
 def strict_load(path):

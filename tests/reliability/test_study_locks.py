@@ -7,7 +7,8 @@ import os
 import pytest
 
 from pipeline.core.fsutil import LockedError, directory_lock
-from pipeline.studies import ablation, tradeoff
+from pipeline.studies import ablation_study as ablation
+from pipeline.studies import tradeoff_study as tradeoff
 
 
 def test_a_second_ablation_on_one_directory_is_refused(tmp_path):
@@ -22,7 +23,7 @@ def test_a_second_tradeoff_on_one_directory_is_refused(tmp_path):
     out = tmp_path / "study"
     with directory_lock(out, "trade-off study"):
         with pytest.raises(LockedError, match=rf"pid {os.getpid()}"):
-            tradeoff.run(out, ["default"], 32, {}, 1)
+            tradeoff.run_study(out, ["default"], 32, {}, 1)
     assert not (out / "data").exists()
 
 

@@ -9,9 +9,13 @@ import numpy as np
 import pytest
 
 import synth.dataset as D
+from pipeline.commands.main import main as nerflab_main
 from pipeline.core import machine
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from synth import cli
+
+
+def _nerflab_synth(argv):
+    return nerflab_main(["synth", *argv])
 
 GiB = 2**30
 TINY = ["--scene", "sphere", "--res", "16", "--views", "2", "--spp", "1", "-q"]  # sphere: no texture to make
@@ -50,7 +54,7 @@ def nothing_at(parent, name="out") -> bool:
                                          ("--spp", "0"), ("--spp", "-1"), ("--max-depth", "0")])
 def test_non_positive_counts_are_refused_naming_the_flag(tmp_path, capsys, no_render, flag, value):
     with pytest.raises(SystemExit) as e:
-        cli.main(["--out", str(tmp_path / "out"), *TINY, flag, value])
+        _nerflab_synth(["--out", str(tmp_path / "out"), *TINY, flag, value])
     assert e.value.code == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"argument {flag}: must be a positive integer" in err and f"got {value}" in err.replace("'", "")
@@ -58,7 +62,7 @@ def test_non_positive_counts_are_refused_naming_the_flag(tmp_path, capsys, no_re
 
 
 def test_a_render_too_large_for_memory_is_refused(tmp_path, capsys, no_render, small_machine):
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY, "--res", "16000"]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY, "--res", "16000"]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert "error: rendering 16000x16000 needs about 62.0 GiB, 18.2 GiB available" in err
     assert "--allow-large" in err  # the CLI, not the library, names the flag
@@ -71,7 +75,7 @@ def test_allow_large_goes_past_the_memory_check(tmp_path, capsys, caplog, monkey
 
     monkeypatch.setattr(D, "_render_into", stop)
     args = ["--out", str(tmp_path / "out"), *TINY, "--res", "16000", "--allow-large"]
-    assert cli.main(args) == EXIT_USER_ERROR
+    assert _nerflab_synth(args) == EXIT_USER_ERROR
     assert "stopped where rendering would start" in capsys.readouterr().err
     assert "rendering 16000x16000 needs about 62.0 GiB" in caplog.text  # a warning, not a refusal
     assert nothing_at(tmp_path)
@@ -79,7 +83,7 @@ def test_allow_large_goes_past_the_memory_check(tmp_path, capsys, caplog, monkey
 
 @pytest.mark.parametrize("extra", [[], ["--allow-large"]])
 def test_a_resolution_beyond_the_renderers_arrays_is_refused(tmp_path, capsys, no_render, extra):
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY, "--res", "100000", *extra]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY, "--res", "100000", *extra]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert "error: res 100000 makes images of 10000000000 pixels" in err and f"limits res to {D.MAX_RES}" in err
     assert "Traceback" not in err and nothing_at(tmp_path)
@@ -89,7 +93,7 @@ def test_a_resolution_beyond_the_renderers_arrays_is_refused(tmp_path, capsys, n
 def test_out_naming_a_file_is_refused(tmp_path, capsys, no_render, force):
     f = tmp_path / "out"
     f.write_text("keep me")
-    assert cli.main(["--out", str(f), *TINY, *force]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(f), *TINY, *force]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"error: {f}: exists and is not a directory" in err
     assert "--force" not in err  # it would not help
@@ -98,7 +102,7 @@ def test_out_naming_a_file_is_refused(tmp_path, capsys, no_render, force):
 
 def test_out_below_a_file_is_refused(tmp_path, capsys, no_render):
     (tmp_path / "f").write_text("keep me")
-    assert cli.main(["--out", str(tmp_path / "f" / "out"), *TINY]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(tmp_path / "f" / "out"), *TINY]) == EXIT_USER_ERROR
     assert f"{tmp_path / 'f'} is a file, not a directory" in capsys.readouterr().err
     assert (tmp_path / "f").read_text() == "keep me"
 
@@ -112,14 +116,14 @@ def test_out_in_a_place_without_write_permission_is_refused(tmp_path, capsys, no
         return real_open(path, *a, **k)
 
     monkeypatch.setattr(os, "open", denied)
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"error: {tmp_path / 'out'}: cannot create its lock file" in err and "Permission denied" in err
     assert nothing_at(tmp_path)
 
 
 def test_out_in_a_read_only_directory_is_refused_for_real(read_only_dir, capsys, no_render):
-    assert cli.main(["--out", str(read_only_dir / "out"), *TINY]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(read_only_dir / "out"), *TINY]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"error: {read_only_dir / 'out'}: cannot create its lock file" in err and "Permission denied" in err
     assert list(read_only_dir.iterdir()) == []
@@ -128,7 +132,7 @@ def test_out_in_a_read_only_directory_is_refused_for_real(read_only_dir, capsys,
 def test_a_second_synth_on_one_out_is_refused_at_once(tmp_path, capsys, no_render, child):
     holder = child(HOLD, tmp_path / "out")  # what a first synth holds while it renders
     holder.ready()
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY]) == EXIT_USER_ERROR
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"error: {tmp_path / 'out'}: another process is writing this synth dataset: pid {holder.pid}" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == [".out.lock"]  # the holder's, untouched
@@ -136,8 +140,8 @@ def test_a_second_synth_on_one_out_is_refused_at_once(tmp_path, capsys, no_rende
 
 def test_a_tiny_render_takes_and_releases_the_lock(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(D, "make_texture", lambda spec: np.full((4, 4, 3), 0.5, np.float32))
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY]) == 0
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no lock file, no staging left
     assert (tmp_path / "out" / "meta.json").is_file()
-    assert cli.main(["--out", str(tmp_path / "out"), *TINY]) == 0  # up to date: nothing rendered, no lock needed
+    assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY]) == 0  # up to date: nothing rendered, no lock needed
     assert "up to date" in capsys.readouterr().out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.cli import main as cli_main
+from pipeline.commands.main import main as cli_main
 
 
 @pytest.mark.parametrize("flag,value,says", [("--ckpt-every", "-1", "must be 0 (never) or more"),

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 
 from nerf import config as C
-from nerf import rundir
-from nerf.render import render_run
-from nerf.trainer import check_step_memory, chunk_memory_bytes, step_memory_bytes
-from pipeline.cli import main as cli_main
+from nerf.engine import rundir
+from nerf.engine.trainer import check_step_memory, chunk_memory_bytes, step_memory_bytes
+from nerf.export.images import render_run
+from pipeline.commands.main import main as cli_main
 from pipeline.core import machine
 from pipeline.core.machine import ResourceError
 

@@ -16,10 +16,10 @@ import pytest
 import torch
 
 from nerf import config as C
-from nerf import rundir
-from nerf import trainer as trainer_mod
-from nerf.trainer import EmptyRunError, NonFiniteError, train
-from pipeline.cli import main
+from nerf.engine import rundir
+from nerf.engine import trainer as trainer_mod
+from nerf.engine.trainer import EmptyRunError, NonFiniteError, train
+from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR, ConfigError
 from pipeline.core.fsutil import directory_lock, host_tag
 from tests.reliability.conftest import ROOT
@@ -69,7 +69,7 @@ def test_a_second_train_of_the_same_run_dir_is_refused_naming_the_holder(tiny_sp
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     with directory_lock(run, "training run"):  # held by this process: the CLI below is a second one
-        p = subprocess.run([sys.executable, "-m", "pipeline.cli", "train", str(tiny_sphere), "--out", str(run),
+        p = subprocess.run([sys.executable, "-m", "pipeline.commands", "train", str(tiny_sphere), "--out", str(run),
                             *TRAIN_ARGS], check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == EXIT_USER_ERROR, p.stderr
     assert f"error: {run}: another process is writing this training run: pid {os.getpid()} on host" in p.stderr
@@ -92,7 +92,7 @@ def test_a_render_into_a_locked_output_is_refused(trained, tmp_path, capsys):
 def test_a_damaged_final_checkpoint_falls_back_to_the_last_valid_one(run_copy, tmp_path, caplog, how):
     final = run_copy / "checkpoints" / "final.pt"
     damage(final, how)
-    with caplog.at_level(logging.WARNING, logger="nerf.rundir"):
+    with caplog.at_level(logging.WARNING, logger="nerf.engine.rundir"):
         _, _, ckpt, _ = rundir.load_run(run_copy, device=torch.device("cpu"))
     assert ckpt["step"] == 6  # step_0000006.pt
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
@@ -108,7 +108,7 @@ def test_damaged_newer_checkpoints_are_skipped_down_to_a_valid_one(run_copy, cap
     ck = run_copy / "checkpoints"
     damage(ck / "final.pt", "truncated")
     damage(ck / "step_0000006.pt", "empty")
-    with caplog.at_level(logging.WARNING, logger="nerf.rundir"):
+    with caplog.at_level(logging.WARNING, logger="nerf.engine.rundir"):
         assert rundir.latest_checkpoint(run_copy) == ck / "step_0000003.pt"
     text = caplog.text
     assert "final.pt: damaged checkpoint" in text and "step_0000006.pt: damaged checkpoint (0 bytes" in text
@@ -279,8 +279,8 @@ def test_a_failed_resume_removes_nothing(run_copy, tiny_sphere, monkeypatch):
 
 
 def test_a_single_training_view_is_a_warning_not_an_error(tiny_sphere, tmp_path, caplog):
-    with caplog.at_level(logging.WARNING, logger="nerf.trainer"):
+    with caplog.at_level(logging.WARNING, logger="nerf.engine.trainer"):
         res = train(C.replace(TINY, train={"iters": 1}, data={"n_train_images": 1}), tiny_sphere, tmp_path / "run")
     assert res.steps == 1
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and r.name == "nerf.trainer"]
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and r.name == "nerf.engine.trainer"]
     assert len(warned) == 1 and "a single training view" in warned[0] and "cannot constrain the geometry" in warned[0]

@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.core import imageio
 from pipeline.core.conventions import intrinsics_from_json, project_opengl, unproject_z_depth_opengl
-from synth.capture import CaptureSpec, shutter_poses, view_captures
+from synth.artefacts import CaptureSpec, shutter_poses, view_captures
 from synth.dataset import RenderConfig, prepare, synthesize
 from synth.scene import MaterialSpec, MeshSpec, get_scene
 from tests.helpers import load_transforms
@@ -120,10 +120,10 @@ def test_motion_blur_and_defocus_soften_the_image_not_the_truth(tmp_path):
 
 
 def test_capture_scene_is_a_bare_jpg_folder_with_the_truth_apart(tmp_path):
-    from synth.cli import main
+    from pipeline.commands.main import main
 
     out = tmp_path / "phone"
-    assert main(["--scene", "capture", "--res", "48", "--views", "8", "--spp", "4", "--out", str(out), "-q"]) == 0
+    assert main(["synth", "--scene", "capture", "--res", "48", "--views", "8", "--spp", "4", "--out", str(out), "-q"]) == 0
     jpgs = sorted(p.name for p in (out / "images").iterdir())
     assert jpgs == [f"r_{i:03d}.jpg" for i in range(8)]
     assert not (out / "transforms.json").exists() and not (out / "meta.json").exists()
@@ -132,7 +132,7 @@ def test_capture_scene_is_a_bare_jpg_folder_with_the_truth_apart(tmp_path):
     assert spec["exposure_stops"] > 0 and spec["distortion"][0] < 0 and spec["motion_blur_px"] > 0
     assert load_transforms(out / "truth")["camera_model"] == "OPENCV"
     clean = tmp_path / "clean"
-    assert main(["--scene", "capture", "--res", "48", "--views", "8", "--spp", "4", "--out", str(clean), "-q",
+    assert main(["synth", "--scene", "capture", "--res", "48", "--views", "8", "--spp", "4", "--out", str(clean), "-q",
                  "--clean", "--noise-read", "0.01", "--layout", "nerflab"]) == 0
     spec = json.loads((clean / "meta.json").read_text())["capture"]["spec"]
     assert spec["exposure_stops"] == 0 and spec["distortion"] == [0, 0, 0, 0] and spec["noise_read"] == 0.01

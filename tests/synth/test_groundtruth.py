@@ -12,7 +12,7 @@ from tests.helpers import load_transforms, pose_and_cam
 
 
 def read_ply_mesh(path):
-    """Vertices and faces of a PLY written by synth.geometry.write_ply."""
+    """Vertices and faces of a PLY written by synth.meshes.write_ply."""
     raw = path.read_bytes()
     head, body = raw.split(b"end_header\n", 1)
     lines = head.decode().splitlines()

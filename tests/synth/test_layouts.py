@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from nerf.data import load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core import imageio
 from synth.dataset import RenderConfig, synthesize
 from synth.layouts import MARKER

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from synth import geometry
+from synth import meshes as geometry
 from synth.rig import camera_poses, split_views
 from synth.scene import CameraSpec, MeshSpec, SplitSpec
 from synth.textures import dead_leaves, sky_envmap

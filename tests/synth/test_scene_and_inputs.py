@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 import synth.scene
-from pipeline.cli import main
-from synth.cli import main as synth_main
+from pipeline.commands.main import main
 from synth.dataset import RenderConfig, prepare, render_dataset, synthesize
 from synth.scene import BUILTIN_SCENES, SceneError, get_scene, load_scene_file
 
@@ -184,12 +183,12 @@ def test_cli_names_the_flag_that_replaces_an_occupied_output(tmp_path, capsys):
     out = tmp_path / "ds"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert synth_main(["--scene", "default", "--out", str(out), "--res", "16", "--views", "3", "--spp", "2", "-q"]) == 2
+    assert main(["synth", "--scene", "default", "--out", str(out), "--res", "16", "--views", "3", "--spp", "2", "-q"]) == 2
     err = capsys.readouterr().err
     assert "exists and holds something else" in err and "--force" in err
     assert (out / "notes.txt").read_text() == "mine"  # nothing of the user's is touched
     (tmp_path / "file").write_text("x")
-    assert synth_main(["--scene", "default", "--out", str(tmp_path / "file"), "--res", "16", "--views", "3", "-q"]) == 2
+    assert main(["synth", "--scene", "default", "--out", str(tmp_path / "file"), "--res", "16", "--views", "3", "-q"]) == 2
     assert "is not a directory" in capsys.readouterr().err
 
 
@@ -214,7 +213,7 @@ def test_a_scenes_own_view_count_is_a_default_and_not_part_of_its_fingerprint():
     import argparse
     import dataclasses
 
-    from synth.cli import add_arguments
+    from pipeline.commands.synth import add_arguments
     from synth.dataset import _fingerprinted_scene
     capture = get_scene("capture")
     assert capture.camera.views == 48 and get_scene("default").camera.views is None

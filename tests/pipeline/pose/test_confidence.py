@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline.core.sim3 import Sim3
+from pipeline.eval.report import pose_confidence_table, stage_rows
 from pipeline.pose import confidence as conf
 from pipeline.pose.colmap import PairMatches
-from pipeline.report import pose_confidence_table, stage_rows
 from tests.helpers import random_rotation
 
 FOCAL = 300.0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from nerf.data import load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, look_at_opengl
 from pipeline.core.errors import NerflabError

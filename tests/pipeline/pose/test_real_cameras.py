@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from pipeline.commands import pose as pose_cli
+from pipeline.commands.main import main
 from pipeline.core.conventions import Pinhole
 from pipeline.core.distortion import Distortion
 from pipeline.pose import PoseConfig, PoseError, run_pose, stage
-from pipeline.pose import cli as pose_cli
 from pipeline.pose.colmap import Component, SfmResult, camera_spec_from_pinhole
 from pipeline.pose.inputs import prepare_input
 from pipeline.pose.stage import pinhole_from_colmap_camera

@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from nerf.data import load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, pixel_rays_opengl, project_opengl
 from pipeline.core.distortion import Distortion, normalised_from_pixels, pixel_centres, undistort

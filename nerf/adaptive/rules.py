@@ -1,0 +1,323 @@
+"""Model only what the scene requires: derive bounds, sampling, capacity, view dependence and
+background from the data, and say why.
+
+Each rule is a small pure function of measured quantities, returning a :class:`Decision`; the
+trainer applies them when ``RunConfig.adaptive`` is set, prints them and records them in the run's
+meta.json.
+
+* bounds: chosen by the loader (:func:`nerf.data.loader.scene_box`: an explicit aabb, else the visual hull of
+  the silhouettes, the SfM points, the cameras' common frustum), padded; near/far per ray from it.
+* pixel footprint: ``f = d / fl`` world units per pixel, with ``d`` the distance from a training
+  camera to the nearest point of the box (the finest detail any training image resolves).
+* capacity: the finest hash-grid level needs no cell smaller than the footprint (Nyquist: the images
+  carry no frequency above 1 / (2 f)), so ``N_max = box side / f``; the paper model's number of
+  frequencies follows the same limit, ``L = ceil(log2(N_max / 2))``. The hash table holds the
+  cells of a surface-like occupied volume: ``T ~ 6 N_max^2`` (the cells a closed surface crosses),
+  rounded up to a power of two and capped.
+* sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4 finest
+  cells, between 32 and 128 per side.
+* view dependence: on when the synth meta says a material is view-dependent, off when every material
+  is diffuse; without that knowledge the value is ``None`` and the trainer measures it
+  (:func:`nerf.engine.trainer.probe_view_dependence`: two short fits, with and without the direction,
+  scored on held-out training views). A configuration (or the ``--no-view-dependence`` flag) that
+  turned it off is never turned back on.
+* background: transparent renders composite over a fixed colour; a visible environment (no
+  transparent pixels in the training images) gets a learned background model.
+* background texture (a learned ``texture`` background, :mod:`nerf.components.background`): its finest level
+  resolves a training pixel's angle, ``2 pi fl`` columns around the horizon (``fl`` the median focal
+  length), at most :data:`MAX_BACKGROUND_LEVELS` levels: a sky seen at 256 px with a 55 degree field of
+  view needs 1024 x 2048 texels, where a fixed 5 levels (128 x 256) blurred it 6x.
+* contraction (hash-grid model, ``SamplingConfig.contraction = "auto"``): on when the background is
+  real -- opaque images without silhouettes (no alpha channel, no masks, or alpha that is opaque
+  everywhere): what lies outside the box is then scene, which the contraction of
+  :mod:`nerf.components.contraction` models out to infinity; off for an object against transparency (the space
+  around it is empty). With it on the grids span twice the box per axis, so the finest resolution is
+  doubled to keep the box's detail (and the occupancy resolution follows it, within the preset's cap).
+* distortion loss (hash-grid model, ``SamplingConfig.distortion = "auto"``): on with the contraction.
+  An unbounded scene fills every pixel, so nothing pushes the density down in front of or behind the
+  surfaces: the field stays a fog (density above the occupancy threshold in ~96 % of the grid on the
+  capture scene, ~210 samples per ray) that renders grey and costs every step. mip-NeRF 360's
+  distortion loss gathers each ray's weight into one interval (~47 samples per ray after 300 steps
+  there). An object against transparency: the empty background pixels carve the space around it,
+  but not the surface itself, which stays a thick soft shell early in training (blurring the texture
+  as seen from different views together, and costing samples); the loss thins it: on, unless a large
+  fraction of the silhouettes is partly transparent (:func:`soft_alpha_fraction` above
+  :data:`SOFT_ALPHA_FRACTION`: smoke, hair, glass), where it would flatten real volume.
+* appearance (``DataConfig.appearance = "auto"``): per-image colour transforms (:mod:`nerf.components.appearance`)
+  are on when the images' colour is inconsistent between views: from synth's meta where it records
+  the capture (an exposure or white-balance drift), off for an object against transparency rendered
+  without that record, else measured: the colour statistics of neighbouring views
+  (:func:`nerf.components.appearance.neighbour_colour_disagreement`) disagree by more than
+  :data:`APPEARANCE_LUMINANCE` in log luminance or :data:`APPEARANCE_CHROMA` in log chromaticity.
+  A configuration that says on or off is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from nerf import config as C
+from nerf.components.appearance import neighbour_colour_disagreement
+from nerf.components.background import BASE_ROWS
+from nerf.data.loader import SceneData, has_silhouettes
+from pipeline.core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Decision:
+    name: str
+    value: object
+    reason: str
+
+
+def pixel_footprint(data: SceneData) -> float:
+    """Median over training cameras of (distance to the box) / focal length, in world units."""
+    v = data.splits["train"]
+    lo, hi = np.array(data.box.lo), np.array(data.box.hi)
+    eyes = v.poses[:, :3, 3]
+    dist = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0.0), eyes - hi), axis=1)
+    dist = np.where(dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1))  # camera inside the box
+    fl = np.array([c.fl_x for c in v.cams])
+    return float(np.median(dist / fl))
+
+
+def finest_resolution(box_side: float, footprint: float, lo: int = 32, hi: int = 4096) -> int:
+    return int(np.clip(math.ceil(box_side / footprint), lo, hi))
+
+
+def table_size_log2(n_max: int, cap: int = 19, floor: int = 14) -> int:
+    return int(np.clip(math.ceil(math.log2(6 * n_max**2)), floor, cap))
+
+
+def pe_frequencies(n_max: int, lo: int = 4, hi: int = 12) -> int:
+    return int(np.clip(math.ceil(math.log2(max(n_max, 2) / 2)), lo, hi))
+
+
+def view_dependence(data: SceneData) -> tuple[bool | None, str]:
+    """From synth's materials where known; ``None`` where nothing says (the trainer's probe decides)."""
+    m = data.meta
+    if "view_dependent" in m and m["view_dependent"] is not None:
+        mats = m.get("view_dependent_materials") or []
+        if m["view_dependent"]:
+            return True, f"synth meta: view-dependent materials {mats}"
+        return False, "synth meta: every material is diffuse (Lambertian), colour cannot depend on direction"
+    return None, "no material information (data from elsewhere): to be measured by the probe"
+
+
+TRANSPARENT_FRACTION = 0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
+
+
+def background(data: SceneData) -> tuple[str, str]:
+    """``"auto"`` (the fixed colour) when more than ``TRANSPARENT_FRACTION`` of the training pixels are
+    transparent, else ``"learned"``: images without alpha, or opaque ones, show the environment."""
+    v = data.splits["train"]
+    transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
+    if transparent > TRANSPARENT_FRACTION:
+        return "auto", (f"{transparent:.0%} of training pixels are transparent: composite over the "
+                        f"fixed colour {data.background}")
+    return "learned", "no transparent pixels (the environment is visible): learn a background model"
+
+
+MAX_BACKGROUND_LEVELS = 8  # the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
+
+
+def background_levels(data: SceneData, cap: int = MAX_BACKGROUND_LEVELS) -> tuple[int, str]:
+    """Levels of the texture background (:class:`nerf.components.background.EnvironmentTexture`): the finest level's
+    texel no larger than a training pixel's angle ``1 / fl`` (the median focal length), i.e. at least
+    ``2 pi fl`` columns around the horizon; each level doubles the coarsest ``2 BASE_ROWS`` columns."""
+    fl = float(np.median([c.fl_x for c in data.splits["train"].cams]))
+    need = 2 * math.pi * fl
+    levels = int(np.clip(math.ceil(math.log2(max(need / (2 * BASE_ROWS), 1.0))) + 1, 1, cap))
+    cols = 2 * BASE_ROWS << (levels - 1)
+    return levels, (f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): {need:.0f} columns "
+                    f"around the horizon resolve it; {levels} levels give {cols // 2} x {cols} texels"
+                    + (f" (capped at {cap} levels)" if cols < need else ""))
+
+
+def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
+    """Whether the space outside the box is contracted (module docstring), and why."""
+    asked = cfg.sampling.contraction
+    if cfg.field.kind != "hashgrid":
+        if asked == "on":
+            raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only "
+                              "(presets fast, balanced); the paper model samples the box")
+        return False, "the paper model samples the box (contraction is the hash-grid field's)"
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    v = data.splits["train"]
+    transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
+    if has_silhouettes(v.alphas) or transparent > TRANSPARENT_FRACTION:
+        return False, (f"an object against transparency ({transparent:.0%} of training pixels transparent): "
+                       "the space around it is empty")
+    what = "no alpha channel or masks" if v.alphas is None else "opaque alpha"
+    return True, (f"opaque images without silhouettes ({what}): the background is real scene, contracted "
+                  "outside the box and marched to infinity")
+
+
+SOFT_ALPHA_FRACTION = 0.25  # fraction of the foreground with partial alpha above which content is volumetric
+
+
+def soft_alpha_fraction(alphas: np.ndarray | None) -> float:
+    """Of the pixels a silhouette covers at all (alpha > 0.05), the fraction that is partly transparent
+    (alpha < 0.95): the anti-aliased rim of an opaque object (a few %), most of smoke, hair or glass."""
+    if alphas is None:
+        return 0.0
+    a = np.asarray(alphas, np.float32)
+    covered = a > 0.05
+    return float(((a < 0.95) & covered).sum() / max(int(covered.sum()), 1))
+
+
+def distortion(cfg: C.RunConfig, contracted: bool, alphas: np.ndarray | None = None) -> tuple[bool, str]:
+    """Whether the distortion loss is on (module docstring), and why."""
+    asked = cfg.sampling.distortion
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    if contracted:
+        return True, ("contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
+                      "the distortion loss gathers each ray's weight into one surface")
+    soft = soft_alpha_fraction(alphas)
+    if soft > SOFT_ALPHA_FRACTION:
+        return False, (f"{soft:.0%} of the silhouettes' pixels are partly transparent: volumetric content, "
+                       "which a loss gathering each ray's weight into one surface would flatten")
+    return True, (f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): the "
+                  "background carves the space around the object, the distortion loss thins each surface "
+                  "(sharper texture and geometry, fewer samples per ray)")
+
+
+APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views above which appearance is on
+APPEARANCE_CHROMA = 0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
+
+
+def synth_capture_drift(meta: dict) -> tuple[float, float] | None:
+    """``(exposure stops, white-balance drift)`` synth recorded for its capture, or None (not a synth dataset)."""
+    if meta.get("stage") != "synth":
+        return None
+    cap = (meta.get("config") or {}).get("capture")
+    if not isinstance(cap, dict):
+        return (0.0, 0.0)  # synth before capture artefacts: none were rendered
+    return float(cap.get("exposure_stops") or 0.0), float(cap.get("white_balance") or 0.0)
+
+
+def appearance(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
+    """Whether per-image colour transforms are learned (module docstring), and why."""
+    asked = cfg.data.appearance
+    if asked != "auto":
+        return asked == "on", f"{asked} in the configuration"
+    drift = synth_capture_drift(data.meta)
+    if drift is not None:
+        on = drift[0] > 0 or drift[1] > 0
+        return on, (f"synth meta: exposure drift {drift[0]:g} stops, white-balance drift {drift[1]:g}: "
+                    + ("the views' colour is inconsistent" if on else "every view has the same colour response"))
+    v = data.splits["train"]
+    if has_silhouettes(v.alphas):
+        return False, "an object against transparency without a capture record: one colour response assumed"
+    dis = neighbour_colour_disagreement(v.images, v.poses, v.alphas)
+    on = dis.luminance > APPEARANCE_LUMINANCE or dis.chroma > APPEARANCE_CHROMA
+    return on, (f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by {dis.luminance:.3f} "
+                f"in log luminance (on above {APPEARANCE_LUMINANCE}) and {dis.chroma:.4f} in log chromaticity "
+                f"(on above {APPEARANCE_CHROMA})")
+
+
+def bounds_reason(data: SceneData, padding: float) -> str:
+    """Where the box came from (the loader's choice, see :func:`nerf.data.loader.scene_box`) and what it measured."""
+    where = {"aabb": "the dataset's aabb" + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
+             "visual_hull": "visual hull of the training silhouettes",
+             "sfm_points": "box around the SfM sparse points (pose stage)",
+             "frustum": "the cameras' common frustum",
+             "checkpoint": "the resumed checkpoint's box",
+             "refit": "refitted to the object the fast field found (nerf.adaptive.refit)",
+             "cameras": "the cube near/far allow around the cameras"}.get(data.box_source, data.box_source)
+    detail = f": {data.box_reason}" if data.box_reason else ""
+    return f"{where}{detail}; padded by {padding:.0%}; near/far per ray from it"
+
+
+def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
+    """Apply the rules to ``cfg`` (see module docstring); returns the new config and the decisions."""
+    out: list[Decision] = []
+    box_side = 2.0 * data.box.scale
+    out.append(Decision("bounds", {"lo": data.box.lo, "hi": data.box.hi, "source": data.box_source},
+                        bounds_reason(data, cfg.data.box_padding)))
+    fp = pixel_footprint(data)
+    n_max = finest_resolution(box_side, fp)
+    field, sampling = {}, {}
+    contracted, why = contraction(cfg, data)
+    if cfg.field.kind == "hashgrid":
+        sampling["contraction"] = "on" if contracted else "off"
+        out.append(Decision("contraction", contracted, why))
+        dist, dwhy = distortion(cfg, contracted, data.splits["train"].alphas)
+        sampling["distortion"] = "on" if dist else "off"
+        out.append(Decision("distortion_loss", dist, dwhy))
+        n_box = n_max
+        if contracted:  # the grids span [-2, 2] in contracted units: the box holds half of each axis
+            n_max = finest_resolution(2 * box_side, fp)
+        field["finest_resolution"] = max(n_max, cfg.field.base_resolution + 1)
+        out.append(Decision("finest_resolution", field["finest_resolution"],
+                            f"pixel footprint {fp:.4g} world units at the nearest training distance; box side "
+                            f"{box_side:.4g} -> {n_box} cells (no finer than the images resolve)"
+                            + ("; doubled: the contracted grid spans twice the box" if contracted else "")))
+        t = min(table_size_log2(n_max), cfg.field.log2_table_size)
+        field["log2_table_size"] = t
+        out.append(Decision("log2_table_size", t, f"~6 N_max^2 = {6 * n_max**2} surface cells, capped at "
+                                                  f"2^{cfg.field.log2_table_size} by the preset"))
+        steps = int(np.clip(math.ceil(2 * math.sqrt(3) * box_side / fp / 2), 64, cfg.sampling.march_steps))
+        sampling["march_steps"] = steps
+        out.append(Decision("march_steps", steps, f"about one step per footprint along the diagonal (2 sqrt(3) "
+                                                  f"x side / footprint / 2 = {2 * math.sqrt(3) * box_side / fp / 2:.0f}), "
+                                                  f"capped at the preset's {cfg.sampling.march_steps}"))
+        occ = int(2 ** np.clip(round(math.log2(max(n_max / 4, 1))), 5, 7))
+        occ = min(occ, cfg.sampling.occupancy_resolution)
+        sampling["occupancy_resolution"] = occ
+        out.append(Decision("occupancy_resolution", occ, "about 4 finest cells per occupancy cell (32..128, "
+                                                         "capped by the preset)"))
+    else:
+        L = pe_frequencies(n_max)
+        field["pos_freqs"] = L
+        out.append(Decision("pos_freqs", L, f"highest frequency 2^(L-1) cycles per box half-side at most the "
+                                            f"Nyquist limit of {n_max} footprints per side"))
+    vd, why = view_dependence(data)
+    if not cfg.field.view_dependence:
+        # The rule only removes what a scene does not need; it never overrides a config (or a
+        # --no-view-dependence flag) that switched view dependence off.
+        vd, why = False, "off in the configuration (the rule does not switch it back on)"
+    field["view_dependence"] = True if vd is None else vd  # undecided: on until the probe says otherwise
+    out.append(Decision("view_dependence", vd, why))
+    bg, why = background(data)
+    data_changes = {}
+    if cfg.field.kind == "hashgrid":
+        data_changes["background"] = bg
+    out.append(Decision("background", bg if cfg.field.kind == "hashgrid" else "auto", why))
+    if cfg.field.kind == "hashgrid" and bg == "learned" and cfg.data.background_model == "texture":
+        levels, why = background_levels(data)
+        data_changes["background_levels"] = levels
+        out.append(Decision("background_levels", levels, why))
+    app, why = appearance(cfg, data)
+    data_changes["appearance"] = "on" if app else "off"
+    out.append(Decision("appearance", app, why))
+    new = C.replace(cfg, field=field, sampling=sampling, data=data_changes)
+    return new, out
+
+
+def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
+    """Only the contraction and appearance rules, for a config without the adaptive rules whose
+    settings say ``auto`` (the others are kept as they are)."""
+    out, sampling, data_changes = [], {}, {}
+    if cfg.sampling.contraction == "auto":
+        on, why = contraction(cfg, data)
+        sampling["contraction"] = "on" if on else "off"
+        out.append(Decision("contraction", on, why))
+    if cfg.sampling.distortion == "auto" and cfg.field.kind == "hashgrid":
+        on, why = distortion(cfg, sampling.get("contraction", cfg.sampling.contraction) == "on")
+        sampling["distortion"] = "on" if on else "off"
+        out.append(Decision("distortion_loss", on, why))
+    if cfg.data.appearance == "auto":
+        on, why = appearance(cfg, data)
+        data_changes["appearance"] = "on" if on else "off"
+        out.append(Decision("appearance", on, why))
+    return C.replace(cfg, sampling=sampling, data=data_changes), out
+
+
+def decisions_to_json(decisions: list[Decision]) -> list[dict]:
+    return [asdict(d) for d in decisions]

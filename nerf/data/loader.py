@@ -1,0 +1,542 @@
+"""Load multi-view datasets into one structure, whatever layout they come in.
+
+Layouts (detected from the files, no per-scene constants):
+  1. nerflab synth output: ``transforms.json`` with ``train_filenames`` / ``val_filenames`` /
+     ``test_filenames`` and an ``aabb`` (also in ``meta.json``);
+  2. the Blender "NeRF-synthetic" layout: ``transforms_{train,val,test}.json`` with
+     ``camera_angle_x`` and extension-less ``file_path`` (``./train/r_0`` -> ``train/r_0.png``);
+  3. nerfstudio-style ``transforms.json`` from other tools: ``fl_x/fl_y/cx/cy`` (global or per
+     frame) or ``camera_angle_x``, optional ``mask_path``; without split lists every 8th frame is a
+     test view (the LLFF convention) and the frame after it a validation view. This covers
+     ns-process-data's output (``OPENCV`` intrinsics with ``k1 k2 p1 p2``; ``applied_transform``
+     only records how its poses were made, they are read as they are; ``depth_file_path`` PNGs in
+     ``depth_unit_scale_factor`` units, :mod:`pipeline.core.depthio`) and instant-ngp's (its
+     ``aabb_scale`` cube, at its ``scale`` / ``offset``, bounds the scene where nothing tighter is
+     known: :func:`pipeline.core.interop.box_from_ngp`; per-frame ``sharpness`` is accepted and not
+     used; ``OPENCV_FISHEYE`` and instant-ngp's ``is_fisheye`` are the OpenCV fisheye model of
+     :mod:`pipeline.core.distortion`);
+  4. a COLMAP sparse model (``nerflab train COLMAP_DIR``): ``cameras`` + ``images`` (``.bin`` or
+     ``.txt``, :mod:`pipeline.core.colmap_io`) in ``DIR``, ``DIR/sparse/0``, ``DIR/colmap/sparse/0``
+     or ``DIR/sparse``; the images in the first of ``DIR/images``, ``DIR/../images``,
+     ``DIR/../../images`` (``../../..`` too) that holds them; the COLMAP world frame as it is (OpenCV
+     cameras turned OpenGL); splits from nerfstudio's ``train_list.txt`` / ``val_list.txt`` (or
+     ``validation_list.txt``) / ``test_list.txt`` beside the model or the images, else the
+     every-8th rule in name order.
+
+Depth: ``Views.depth_files`` names float ``.npy`` z-depths in scene units only (``depth_npy_path``,
+else a ``depth_file_path`` ending in ``.npy``); a PNG depth (nerfstudio's) is read with
+:func:`pipeline.core.depthio.read_depth` and the dataset's ``depth_unit_scale_factor``.
+
+Colour handling, exactly: images of every mode (palette, grey, grey + alpha, CMYK, 16-bit, ...) are
+read by :func:`pipeline.core.imageio.read_image`, one rule per mode; their values are sRGB-encoded and
+decoded to linear with the IEC 61966-2-1 curve. Poses and intrinsics are checked on reading
+(:func:`pipeline.core.conventions.checked_world_from_cam`, ``intrinsics_from_json``). Straight alpha (from the image, or from ``mask_path``) premultiplies the
+linear colour, and the image is composited over the background colour *in linear space*:
+``rgb = c * a + (1 - a) * bg``. The background is white for images with alpha (transparent
+renders, as NeRF-synthetic is used) and black otherwise, unless ``DataConfig.background`` says
+otherwise; the model composites its prediction with the same rule (``nerf.components.volume.composite``).
+
+Poses are OpenGL camera-to-world matrices (``pipeline.core.conventions``).
+
+Scene box (:func:`scene_box`): an explicit AABB, else the visual hull of the training silhouettes
+(:mod:`nerf.data.bounds`), else the pose stage's box around the SfM points, else the cameras' common
+frustum, each grown by ``box_padding``; the last resort is the cube around the point the cameras
+look at whose half-size keeps every ray's ``[near, far]`` segment near it (``near``/``far`` from the
+JSON, else Blender's documented 2 and 6).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from nerf.components.rays import view_rays
+from nerf.config import DataConfig
+from nerf.data import bounds
+from nerf.types import SceneBox
+from pipeline.core.colmap_io import ColmapFormatError, model_files, read_model
+from pipeline.core.conventions import (
+    Pinhole,
+    checked_world_from_cam,
+    focus_point,
+    holdout_split,
+    intrinsics_from_json,
+    opengl_from_opencv,
+)
+from pipeline.core.depthio import exact_depth_path
+from pipeline.core.distortion import CameraError, Distortion
+from pipeline.core.errors import NerflabError
+from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
+from pipeline.core.interop import box_from_ngp
+
+BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
+RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM-recovered poses
+HULL_MIN_SEEN = 0.75  # a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
+
+
+class DatasetError(NerflabError, ValueError):
+    """A dataset cannot be read; the message names the file and the problem."""
+
+
+@dataclass
+class Views:
+    """One split: images composited over the background, poses, intrinsics."""
+
+    names: list[str]
+    images: np.ndarray  # [n, h, w, 3] float32 linear, composited over the background
+    alphas: np.ndarray | None  # [n, h, w] float32 or None
+    poses: np.ndarray  # [n, 4, 4] OpenGL camera-to-world
+    cams: list[Pinhole]
+    depth_files: list[str | None] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+@dataclass
+class SceneData:
+    root: Path
+    layout: str  # "nerflab", "blender", "nerfstudio" or "colmap"
+    splits: dict[str, Views]
+    box: SceneBox
+    background: tuple[float, float, float]
+    has_alpha: bool
+    fingerprint: str
+    meta: dict  # the dataset's meta.json when present (synth truth: view dependence, AABB, ...)
+    downscale: int = 1
+    box_source: str = "aabb"  # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
+    box_reason: str = ""  # what was measured, for the run's decisions
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read: {e}") from e
+    except ValueError as e:
+        raise DatasetError(f"{path}: not valid JSON: {e}") from e
+
+
+def _image_path(root: Path, file_path: str) -> Path:
+    p = root / file_path
+    if p.suffix == "" or not p.exists():
+        for ext in (".png", ".jpg", ".jpeg", ".PNG", ".JPG"):
+            q = p.with_name(p.name + ext) if p.suffix == "" else p.with_suffix(ext)
+            if q.exists():
+                return q
+    return p
+
+
+def _read_image(path: Path) -> np.ndarray:
+    """``[h, w, 3 or 4]`` of any image mode (palette, grey + alpha, CMYK, 16-bit, ...: the rules of
+    :func:`pipeline.core.imageio.read_image`), its errors raised as DatasetError (same message)."""
+    try:
+        return read_image(path)
+    except ImageError as e:
+        raise DatasetError(str(e)) from e
+
+
+def _load_rgba(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Linear rgb ``[h, w, 3]`` and straight alpha ``[h, w]`` (None when the image has none)."""
+    img = _read_image(path)
+    rgb = linear_from_srgb(img[..., :3]).astype(np.float32)
+    alpha = img[..., 3].astype(np.float32) if img.shape[-1] == 4 else None
+    return rgb, alpha
+
+
+def downscale_image(x: np.ndarray, k: int) -> np.ndarray:
+    """Box-filter downscale of ``[h, w, ...]`` by ``k`` (cropping to a multiple of k)."""
+    if k == 1:
+        return x
+    h, w = (x.shape[0] // k) * k, (x.shape[1] // k) * k
+    x = x[:h, :w]
+    return x.reshape(h // k, k, w // k, k, *x.shape[2:]).mean(axis=(1, 3))
+
+
+def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
+    """(layout, top-level meta, {split: frames})."""
+    tj = root / "transforms.json"
+    if tj.is_file():
+        meta = _read_json(tj)
+        frames = meta.get("frames")
+        if not isinstance(frames, list) or not frames:
+            raise DatasetError(f"{tj}: no frames")
+        by_path = {f.get("file_path"): f for f in frames}
+        lists = {s: meta.get(f"{s}_filenames") for s in ("train", "val", "test")}
+        if lists["train"] is not None:
+            layout = "nerflab" if "aabb" in meta else "nerfstudio"
+            out = {}
+            for s, names in lists.items():
+                missing = [n for n in (names or []) if n not in by_path]
+                if missing:
+                    raise DatasetError(f"{tj}: {s}_filenames lists frames that are not in frames: {missing[:3]}")
+                out[s] = [by_path[n] for n in (names or [])]
+            return layout, meta, out
+        if all("split" in f for f in frames):
+            return "nerfstudio", meta, {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")}
+        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
+        return "nerfstudio", meta, {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
+    if (root / "transforms_train.json").is_file():
+        out, meta = {}, {}
+        for s in ("train", "val", "test"):
+            p = root / f"transforms_{s}.json"
+            if p.is_file():
+                m = _read_json(p)
+                meta = meta or {k: v for k, v in m.items() if k != "frames"}
+                out[s] = m.get("frames", [])
+            else:
+                out[s] = []
+        return "blender", meta, out
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset directory not found")
+    colmap = colmap_dirs(root)
+    if colmap is not None:
+        return ("colmap", *_colmap_frames(root, *colmap))
+    raise DatasetError(f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
+                       f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory")
+
+
+COLMAP_MODEL_DIRS = (".", "sparse/0", "colmap/sparse/0", "sparse")
+COLMAP_IMAGE_DIRS = ("images", "../images", "../../images", "../../../images")
+SPLIT_FILES = {"train": ("train_list.txt",), "val": ("val_list.txt", "validation_list.txt"), "test": ("test_list.txt",)}
+
+
+def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
+    """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (module docstring, layout 4), or None."""
+    model_dir = next((root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None)
+    if model_dir is None:
+        return None
+    for d in COLMAP_IMAGE_DIRS:
+        if (model_dir / d).is_dir():
+            return model_dir, (model_dir / d).resolve()
+    for d in COLMAP_IMAGE_DIRS:
+        if (root / d).is_dir():
+            return model_dir, (root / d).resolve()
+    raise DatasetError(f"{model_dir}: a COLMAP model but no images folder ({', '.join(COLMAP_IMAGE_DIRS)} of it)")
+
+
+def _colmap_split_lists(places: list[Path]) -> dict[str, set[str]] | None:
+    for d in places:
+        found = {s: next((d / n for n in names if (d / n).is_file()), None) for s, names in SPLIT_FILES.items()}
+        if any(found.values()):
+            return {s: set(p.read_text().split()) if p else set() for s, p in found.items()}
+    return None
+
+
+def _colmap_frames(root: Path, model_dir: Path, image_dir: Path) -> tuple[dict, dict[str, list[dict]]]:
+    """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL poses)."""
+    ext = model_files(model_dir)
+    try:
+        model = read_model(model_dir, points=False)
+    except ColmapFormatError as e:
+        raise DatasetError(str(e)) from e
+    images = sorted(model.images.values(), key=lambda im: im.name)
+    if not images:
+        raise DatasetError(f"{model_dir / f'images.{ext}'}: the model has no registered image")
+    frames = []
+    for im in images:
+        c = model.cameras[im.camera_id]
+        try:
+            dist = Distortion.from_colmap(c.model, c.params)
+        except CameraError as e:
+            raise DatasetError(f"{model_dir / f'cameras.{ext}'}: camera {c.id}: {e}") from e
+        p = c.params
+        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if c.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") \
+            else (p[0], p[1], p[2], p[3])
+        frames.append({"file_path": _relative(image_dir / im.name, root), "colmap_name": im.name,
+                       "transform_matrix": opengl_from_opencv(im.world_from_cam).tolist(),
+                       "camera_model": c.model, "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": c.width,
+                       "h": c.height, **dist.as_json()})
+    meta = {"colmap_model": str(model_dir), "colmap_images": str(image_dir), "frames": frames}
+    lists = _colmap_split_lists([model_dir, image_dir.parent, root])
+    if lists is not None:
+        out = {s: [f for f in frames if f["colmap_name"] in names] for s, names in lists.items()}
+    else:
+        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
+        out = {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
+    return meta, out
+
+
+def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` (with ``..`` where it lies outside it)."""
+    return os.path.relpath(path.resolve(), root.resolve())
+
+
+def _box_from_cameras(poses: np.ndarray, near: float, far: float) -> SceneBox:
+    """Cube around the least-squares point nearest all optical axes (see module docstring)."""
+    o = poses[:, :3, 3]
+    centre = focus_point(poses)
+    dist = float(np.median(np.linalg.norm(o - centre, axis=1)))
+    half = max(far - dist, 0.5 * (far - near), 1e-6)
+    return SceneBox(tuple((centre - half).tolist()), tuple((centre + half).tolist()))
+
+
+def _dataset_files_hash(root: Path) -> "hashlib._Hash":
+    """A running hash, seeded with the layout's JSON files (images are added as they are read)."""
+    h = hashlib.sha256()
+    for name in ("transforms.json", "transforms_train.json", "transforms_val.json", "transforms_test.json"):
+        if (root / name).is_file():
+            h.update((root / name).read_bytes())
+    if not (root / "transforms.json").is_file() and not (root / "transforms_train.json").is_file():
+        colmap = colmap_dirs(root) if root.is_dir() else None
+        if colmap is not None:  # a COLMAP model: its cameras and poses
+            ext = model_files(colmap[0])
+            for name in (f"cameras.{ext}", f"images.{ext}"):
+                h.update((colmap[0] / name).read_bytes())
+    return h
+
+
+class _Frame(NamedTuple):
+    premult: np.ndarray  # [h, w, 4] linear rgb * alpha, alpha (alpha 1 for opaque images)
+    has_alpha: bool
+    pose: np.ndarray  # [4, 4] OpenGL camera-to-world
+    cam: Pinhole
+
+
+def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> list[str]:
+    """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for messages."""
+    if "colmap_model" in meta:
+        ext = model_files(Path(meta["colmap_model"]))
+        return [f"{Path(meta['colmap_model']) / f'images.{ext}'}: image {f['colmap_name']}" for f in frames]
+    tj = root / "transforms.json"
+    if tj.is_file():  # the split's frames are a selection of this file's frames
+        index = {id(g): k for k, g in enumerate(meta.get("frames") or [])}
+        return [f"{tj}: frame {index.get(id(f), i)} ({f.get('file_path')})" for i, f in enumerate(frames)]
+    return [f"{root / f'transforms_{split}.json'}: frame {i} ({f.get('file_path')})" for i, f in enumerate(frames)]
+
+
+def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) -> _Frame:
+    """One frame: image (+ alpha or mask), premultiplied, downscaled; its pose and intrinsics."""
+    if "file_path" not in f or "transform_matrix" not in f:
+        raise DatasetError(f"{where}: the frame lacks file_path or transform_matrix")
+    path = _image_path(root, f["file_path"])
+    rgb, alpha = _load_rgba(path)
+    h.update(path.read_bytes())
+    if alpha is None and f.get("mask_path"):
+        mask_path = root / f["mask_path"]
+        if not mask_path.is_file():
+            raise DatasetError(f"{mask_path}: mask not found")
+        alpha = _read_image(mask_path)[..., 0]  # masks are coverage values, not sRGB-encoded
+    pose = checked_world_from_cam(f["transform_matrix"], where)
+    cam = intrinsics_from_json(meta, f, rgb.shape[1], rgb.shape[0], where)
+    a = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
+    premult = downscale_image(np.concatenate([rgb * a[..., None], a[..., None]], -1), downscale)
+    return _Frame(premult, alpha is not None, pose, cam.downscaled(downscale) if downscale > 1 else cam)
+
+
+def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscale: int, h) -> tuple[Views, bool]:
+    """A split's views, premultiplied (composited later), and whether its images carry alpha."""
+    loaded = [_load_frame(root, meta, f, downscale, h, where)
+              for f, where in zip(frames, _frame_labels(root, meta, split, frames))]
+    if not loaded:
+        return Views([], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []), False
+    if len({fr.premult.shape for fr in loaded}) != 1:
+        raise DatasetError(f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}")
+    premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
+    views = Views([f["file_path"] for f in frames], premult, None, np.stack([fr.pose for fr in loaded]),
+                  [fr.cam for fr in loaded], [exact_depth_path(f) for f in frames])
+    return views, loaded[0].has_alpha
+
+
+def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:
+    """The fixed colour the images are composited over (white behind transparent renders)."""
+    if choice in ("auto", "learned"):  # learned: targets as auto; the model adds its background
+        return (1.0, 1.0, 1.0) if has_alpha else (0.0, 0.0, 0.0)
+    return (1.0, 1.0, 1.0) if choice == "white" else (0.0, 0.0, 0.0)
+
+
+def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) -> Views:
+    """Premultiplied ``[n, h, w, 4]`` -> rgb over ``bg`` in linear space, alpha kept when the data has it."""
+    premult = views.images
+    alphas = premult[..., 3] if has_alpha and len(views) else None
+    rgb = premult[..., :3]
+    if alphas is not None:
+        rgb = (rgb + (1.0 - alphas[..., None]) * np.asarray(bg, np.float32)).astype(np.float32)
+    return Views(views.names, np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
+                 alphas, views.poses, views.cams, views.depth_files)
+
+
+class BoxChoice(NamedTuple):
+    box: SceneBox
+    source: str  # aabb | visual_hull | sfm_points | frustum | cameras
+    reason: str
+
+
+def _as_scene_box(lo, hi) -> SceneBox:
+    """A :class:`SceneBox` from any pair of 3-sequences (JSON lists, numpy arrays)."""
+    return SceneBox(tuple(float(x) for x in lo), tuple(float(x) for x in hi))
+
+
+def _side(lo, hi) -> float:
+    return float(np.max(np.asarray(hi, float) - np.asarray(lo, float)))
+
+
+def has_silhouettes(alphas: np.ndarray | None) -> bool:
+    """True when most views show an object against transparency (else a visible background)."""
+    if alphas is None or not len(alphas):
+        return False
+    clear = (alphas < 0.5).mean(axis=(1, 2))  # [n] transparent fraction per view
+    return bool(np.mean((clear > 0.01) & (clear < 0.99)) >= 0.5)
+
+
+def _search_far(meta: dict, layout: str, poses: np.ndarray) -> float:
+    """How far the cameras see: the JSON's ``far``, Blender's 6, else twice the camera distance to the focus."""
+    if "far" in meta:
+        return float(meta["far"])
+    if layout == "blender":
+        return BLENDER_NEAR_FAR[1]
+    return 2.0 * float(np.median(np.linalg.norm(poses[:, :3, 3] - focus_point(poses), axis=1)))
+
+
+def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: float) -> BoxChoice:
+    """The scene box, in order of preference (each choice says why):
+
+    1. an explicit ``aabb`` in transforms.json or meta.json (not one the pose stage took from SfM points);
+    2. the visual hull of the training silhouettes (images with alpha or masks), see :mod:`nerf.data.bounds`;
+    3. the pose stage's box around the sparse SfM points;
+    4. instant-ngp's ``aabb_scale`` cube (``pipeline.core.interop.box_from_ngp``; not padded: it is loose already);
+    5. the cameras' common frustum (the cells two thirds of the cameras see);
+    6. the cube around the cameras' focus point that near/far allow (the last resort).
+    Every other box is grown by ``padding`` per side.
+    """
+    aabb = meta.get("aabb") or ds_meta.get("aabb")
+    from_sfm = meta.get("aabb_source") == "sfm_points"
+    if aabb is not None and not from_sfm:
+        box = _as_scene_box(*aabb).padded(padding)
+        return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
+    far = _search_far(meta, layout, train.poses)
+    search = bounds.search_box(train.poses, far)
+    framed = True  # the object stays inside most frames (else the hull and the frustum would cut it)
+    if has_silhouettes(train.alphas):
+        cut = bounds.leaves_frame(train.alphas)
+        framed = float(cut.mean()) <= 1 - HULL_MIN_SEEN
+    if has_silhouettes(train.alphas) and framed:
+        t0 = time.perf_counter()
+        # recovered poses are off by up to a few pixels (the pose stage calls 2 degrees correct):
+        # grow every footprint by that much so that their silhouettes' disagreement cuts nothing
+        dilate = math.ceil(RECOVERED_POSE_SLACK * max(train.cams[0].w, train.cams[0].h)) if from_sfm else 0
+        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN,
+                                    dilate_px=dilate)
+        if carved.box is not None:
+            box = carved.box.padded(padding)
+            return BoxChoice(_as_scene_box(box.lo, box.hi), "visual_hull",
+                             f"carved with {carved.n_views} training silhouettes"
+                             f"{f' (footprints grown by {dilate} px: recovered poses)' if dilate else ''}: "
+                             f"side {carved.box.side:.3g} "
+                             f"({time.perf_counter() - t0:.1f} s)")
+    if aabb is not None:
+        box = _as_scene_box(*aabb).padded(padding)
+        return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
+    try:
+        ngp = box_from_ngp(meta)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"transforms.json: {e}") from e
+    if ngp is not None:  # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
+        return BoxChoice(_as_scene_box(*ngp), "ngp_aabb_scale",
+                         f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
+                         f"(side {_side(*ngp):.3g})")
+    frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
+    if frustum is not None:
+        box = frustum.padded(padding)
+        return BoxChoice(_as_scene_box(box.lo, box.hi), "frustum",
+                         f"no aabb, no silhouettes: the region two thirds of the {len(train)} cameras see "
+                         f"within {far:.3g} (side {frustum.side:.3g})")
+    near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
+    box = _box_from_cameras(train.poses, near, far)
+    why = ("the silhouettes touch the image border in most views (the object leaves the frame, so a hull "
+           "would cut it)" if not framed else "no aabb, no silhouettes, no common view")
+    return BoxChoice(box, "cameras", f"{why}: the cube near/far allow around the cameras' focus point "
+                                     f"(side {_side(box.lo, box.hi):.3g})")
+
+
+def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")) -> SceneData:
+    """Read a dataset directory (any supported layout) into :class:`SceneData`."""
+    root = Path(root)
+    if cfg.downscale not in (1, 2, 4, 8, 16):
+        raise DatasetError(f"downscale must be 1, 2, 4, 8 or 16, got {cfg.downscale}")
+    layout, meta, frames = _frames_by_split(root)
+    if not frames.get("train"):
+        raise DatasetError(f"{root}: the dataset has no training views")
+    if cfg.n_train_images is not None and not 0 < cfg.n_train_images <= len(frames["train"]):
+        raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
+                           f"{len(frames['train'])} training views")
+    frames = {**frames, "train": _used_training_frames(frames, cfg)}
+    h = _dataset_files_hash(root)
+    premult, alpha_of = {}, {}
+    for s in splits:
+        premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
+    has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)  # the first non-empty split decides
+    bg = background_colour(cfg.background, has_alpha)
+    loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
+    ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
+    # the training views decide the box; a loader asked for other splits only (eval) uses those
+    box_views = loaded["train"] if "train" in loaded else next(v for v in loaded.values())
+    choice = scene_box(meta, ds_meta, layout, box_views, cfg.box_padding)
+    return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
+                     cfg.downscale, choice.source, choice.reason)
+
+
+def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> list[dict]:
+    """The training frames a run of ``cfg`` uses: the first ``n_train_images`` (all of them without it)."""
+    train = frames.get("train", [])
+    return train if cfg.n_train_images is None else train[: cfg.n_train_images]
+
+
+class DatasetIdentity(NamedTuple):
+    """What tells datasets apart, read without decoding the images (eval's lineage check)."""
+
+    fingerprint: str  # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
+    train_names: list[str]  # file_path of the training frames a run of cfg uses
+    image_size: tuple[int, int]  # (w, h) of the first training image at cfg.downscale
+    meta: dict  # the dataset's meta.json ({} when it has none)
+
+
+def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
+    """The :class:`DatasetIdentity` of a dataset directory as a run of ``cfg`` would read it.
+
+    The fingerprint is the one a training run records (meta.json ``data_fingerprint``): the layout's
+    JSON files and the bytes of the training (after ``n_train_images``) and validation images, hashed
+    exactly as :func:`load_dataset` does, from the files alone. Only the first training image is
+    decoded (for its size).
+    """
+    root = Path(root)
+    _, meta, frames = _frames_by_split(root)
+    train = _used_training_frames(frames, cfg)
+    if not train:
+        raise DatasetError(f"{root}: the dataset has no training views")
+    h = _dataset_files_hash(root)
+    labels = _frame_labels(root, meta, "train", train) + _frame_labels(root, meta, "val", frames.get("val", []))
+    for f, where in zip(train + frames.get("val", []), labels):
+        if "file_path" not in f:
+            raise DatasetError(f"{where}: the frame lacks file_path")
+        path = _image_path(root, f["file_path"])
+        try:
+            h.update(path.read_bytes())
+        except OSError as e:
+            raise DatasetError(f"{path}: cannot read: {e.strerror}") from e
+    first = _read_image(_image_path(root, train[0]["file_path"]))
+    k = cfg.downscale
+    ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
+    size = (first.shape[1] // k, first.shape[0] // k)
+    return DatasetIdentity(h.hexdigest()[:16], [f["file_path"] for f in train], size, ds_meta)
+
+
+def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All pixels of a split as flat tensors: origins, dirs ``[n, 3]`` and target rgb ``[n, 3]``."""
+    os_, ds_ = [], []
+    for pose, cam in zip(views.poses, views.cams):
+        o, d = view_rays(pose, cam)
+        os_.append(o.reshape(-1, 3))
+        ds_.append(d.reshape(-1, 3))
+    rgb = torch.from_numpy(views.images.reshape(-1, 3).astype(np.float32))
+    return torch.cat(os_), torch.cat(ds_), rgb
+

@@ -1,0 +1,422 @@
+"""Geometry out of a trained radiance field: a density grid, its iso-surface, vertex colours, a point cloud.
+
+Notation. ``x`` is a world position in the run's frame (the frame of the cameras it was trained on:
+the dataset's, or the pose stage's reconstruction). The fields live in the normalised box
+``x_n = (x - c) / s`` (:class:`nerf.types.SceneBox`) with a density ``sigma_n`` per normalised unit
+length; this module reports *world* densities ``sigma = sigma_n / s`` (per world unit), so that the
+optical depth ``sigma * length`` of a segment is the same in either frame.
+
+Grid. Samples at ``x_ijk = lo + h (i, j, k)`` with one spacing ``h = (longest side) / (res - 1)`` on
+every axis (cubic cells; the shorter sides of the box get fewer samples). The density is evaluated in
+chunks of points, one slab of the grid at a time, so that memory is the grid itself (``4 res^3``
+bytes: 0.5 GiB at 512) plus one chunk of activations. The hash-grid model's density is multiplied
+by its occupancy grid (0 in the cells the renderer skips: what never renders is not geometry).
+
+Iso-level ``"auto"``: a ray crossing one cell of the grid along an axis has opacity
+``alpha = 1 - exp(-sigma h)`` (:mod:`nerf.components.volume`); the level is the density that makes it one half::
+
+    sigma_iso = ln 2 / h                                                         (1)
+
+so the surface is where one finest cell of the export stops half of the light. A surface the field
+holds sharply (density rising over much less than a cell) is found within a fraction of a cell of
+where it renders, whatever the grid; a diffuse one moves outward as the grid is refined.
+
+Surface: marching cubes (Lewiner et al. 2003, :func:`skimage.measure.marching_cubes`) of ``sigma`` at
+the level, normals pointing out of the dense side (down the density gradient). Colours:
+
+* ``"normal"``: the colour the field renders looking down the vertex normal: the segment from
+  ``v + 2 h n`` to ``v - 2 h n`` composited (Eq. 3 of the paper) and divided by its opacity;
+* ``"views"``: the mean of the training images at the vertex's projection over the training views
+  that see it (the vertex lies within ``2 h`` of the depth the field renders at that pixel).
+
+Point cloud: every training view rendered; where the opacity is at least
+:data:`nerf.export.images.OPACITY_FOR_DEPTH`, the point at the expected termination depth ``o + t d``
+(``t = sum w t / sum w``, :class:`nerf.components.volume.Composite`), coloured by the training image there.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nerf.components.contraction import grid_coords
+from nerf.components.rays import render_view
+from nerf.components.volume import weights_from_density
+from nerf.data.loader import load_dataset
+from nerf.engine.precision import autocast_factory, resolve_precision
+from nerf.engine.rundir import load_run, read_meta
+from nerf.export.images import OPACITY_FOR_DEPTH
+from nerf.fields.mlp import FieldOutput
+from nerf.models.fast import FastModel
+from nerf.types import SceneBox
+from pipeline.core.conventions import pixel_rays_opengl, project_opengl, z_from_ray_t
+from pipeline.core.errors import NerflabError
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[int], None]  # called with the number of units just done (points, vertices or views)
+ColourMode = Literal["normal", "views", "none"]
+
+
+class ExportError(NerflabError, ValueError):
+    pass
+
+
+class DensityGrid(NamedTuple):
+    sigma: np.ndarray  # [nx, ny, nz] float32 world density (1 / world length) at the samples
+    lo: np.ndarray  # [3] world position of sample (0, 0, 0)
+    spacing: float  # h, world distance between neighbouring samples (every axis)
+
+
+class SurfaceMesh(NamedTuple):
+    vertices: np.ndarray  # [n, 3] float64 world
+    faces: np.ndarray  # [m, 3] int64, counter-clockwise seen from outside
+    normals: np.ndarray  # [n, 3] float64 unit, pointing out of the dense side
+    colours: np.ndarray | None  # [n, 3] linear RGB in [0, 1], or None
+
+
+class PointCloud(NamedTuple):
+    points: np.ndarray  # [n, 3] float64 world
+    colours: np.ndarray  # [n, 3] linear RGB in [0, 1]
+
+
+# --------------------------------------------------------------------------------------------
+# Density on a grid
+
+
+def auto_level(spacing: float) -> float:
+    """Eq. (1): the world density at which one cell of side ``spacing`` has opacity 1/2, ``ln 2 / h``."""
+    if not spacing > 0:
+        raise ExportError(f"the grid spacing must be positive, got {spacing}")
+    return math.log(2.0) / spacing
+
+
+def grid_shape(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[tuple[int, int, int], float]:
+    """``((nx, ny, nz), h)``: ``resolution`` samples along the longest side of ``[lo, hi]``, the same
+    spacing ``h`` on the others (at least 2 samples per axis)."""
+    if resolution < 2:
+        raise ExportError(f"the grid needs at least 2 samples per side, got {resolution}")
+    ext = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    if not np.all(ext > 0):
+        raise ExportError(f"the export box must have positive extent on every axis, got lo {list(lo)} hi {list(hi)}")
+    h = float(ext.max()) / (resolution - 1)
+    shape = tuple(int(max(2, math.floor(e / h + 1e-6) + 1)) for e in ext)
+    return shape, h
+
+
+def model_density(model: torch.nn.Module, occupancy: bool = True) -> Callable[[Tensor], Tensor]:
+    """``[n, 3] normalised points -> [n]`` the density ``sigma_n`` the model renders with.
+
+    Paper model: the fine network's (the coarse one's without hierarchy); its density does not depend on
+    the view direction, which is fixed. Hash-grid model: the field's density (a contracted model's at the
+    contracted coordinates), times the occupancy grid when ``occupancy``.
+    """
+    if isinstance(model, FastModel):
+        def fast(x: Tensor) -> Tensor:
+            g = grid_coords(x) if model.contracted else x
+            if not occupancy:
+                return model.field.density(g)
+            keep = model.grid.query(g)  # the field is evaluated only where the renderer would sample it
+            s = torch.zeros(len(g), device=g.device)
+            if keep.any():
+                s[keep] = model.field.density(g[keep]).float()
+            return s
+        return fast
+    field = model.fine if model.fine is not None else model.coarse
+
+    def mlp(x: Tensor) -> Tensor:
+        d = torch.zeros_like(x)
+        d[:, 2] = 1.0
+        return field(x, d).sigma.reshape(-1).float()
+    return mlp
+
+
+@torch.no_grad()
+def sample_density(density: Callable[[Tensor], Tensor], box: SceneBox, lo: np.ndarray, hi: np.ndarray,
+                   resolution: int, chunk: int = 1 << 18, device: torch.device | str = "cpu",
+                   autocast: Callable | None = None, progress: Progress | None = None) -> DensityGrid:
+    """The world density (see module docstring) on the grid of :func:`grid_shape` over ``[lo, hi]``.
+
+    Args:
+        density: ``[n, 3] -> [n]`` normalised points to ``sigma_n`` (:func:`model_density`).
+        box: the model's box (its map to the normalised frame).
+        lo, hi: ``[3]`` world corners of the exported region.
+        progress: called with the number of points evaluated after each chunk.
+    """
+    (nx, ny, nz), h = grid_shape(lo, hi, resolution)
+    lo = np.asarray(lo, np.float64)
+    centre, scale = box.centre.numpy(), box.scale
+    out = np.empty((nx, ny, nz), np.float32)
+    ys = lo[1] + h * np.arange(ny)
+    zs = lo[2] + h * np.arange(nz)
+    yz = np.stack(np.meshgrid(ys, zs, indexing="ij"), -1).reshape(-1, 2)  # [ny nz, 2]
+    planes = max(1, chunk // len(yz))  # x-planes per slab
+    for i0 in range(0, nx, planes):
+        xs = lo[0] + h * np.arange(i0, min(nx, i0 + planes))
+        pts = np.concatenate([np.repeat(xs, len(yz))[:, None], np.tile(yz, (len(xs), 1))], 1)
+        pts_n = torch.from_numpy(((pts - centre) / scale).astype(np.float32)).to(device)
+        vals = []
+        for j in range(0, len(pts_n), chunk):
+            if autocast is not None:
+                with autocast():
+                    s = density(pts_n[j:j + chunk])
+            else:
+                s = density(pts_n[j:j + chunk])
+            vals.append(torch.nan_to_num(s.float(), nan=0.0, posinf=3.0e38).cpu())
+            if progress is not None:
+                progress(len(vals[-1]))
+        out[i0:i0 + len(xs)] = (torch.cat(vals).numpy() / scale).reshape(len(xs), ny, nz)
+    return DensityGrid(out, lo, h)
+
+
+# --------------------------------------------------------------------------------------------
+# The surface
+
+
+def extract_surface(grid: DensityGrid, level: float) -> SurfaceMesh:
+    """Marching cubes of ``grid.sigma`` at ``level`` (world density); normals point out of the dense side."""
+    from skimage.measure import marching_cubes
+
+    s = grid.sigma
+    lo_v, hi_v = float(np.min(s)), float(np.max(s))
+    if not lo_v < level < hi_v:
+        raise ExportError(f"the density never crosses the iso-level {level:.4g} inside the box (it ranges over "
+                          f"[{lo_v:.4g}, {hi_v:.4g}] per unit length): no surface; choose another level")
+    v, f, n, _ = marching_cubes(s, level=level, spacing=(grid.spacing,) * 3, gradient_direction="descent",
+                                allow_degenerate=False)
+    v = v.astype(np.float64) + grid.lo
+    # skimage orders the faces clockwise seen down the normal it returns; make them counter-clockwise
+    f = f[:, ::-1].astype(np.int64)
+    n = n.astype(np.float64)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return SurfaceMesh(v, np.ascontiguousarray(f), n, None)
+
+
+def component_labels(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """``[n_faces]`` the connected component (shared vertices) of every face, numbered from 0."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    adj = coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n_vertices, n_vertices))
+    _, vertex_label = connected_components(adj, directed=False)
+    return vertex_label[faces[:, 0]]
+
+
+def keep_largest(mesh: SurfaceMesh, n: int) -> SurfaceMesh:
+    """The ``n`` connected components with most faces (``n <= 0``: all), unused vertices dropped."""
+    if n <= 0 or len(mesh.faces) == 0:
+        return mesh
+    label = component_labels(len(mesh.vertices), mesh.faces)
+    counts = np.bincount(label)
+    keep = np.argsort(-counts, kind="stable")[:n]
+    faces = mesh.faces[np.isin(label, keep)]
+    used = np.unique(faces)
+    remap = np.full(len(mesh.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    cols = mesh.colours[used] if mesh.colours is not None else None
+    return SurfaceMesh(mesh.vertices[used], remap[faces], mesh.normals[used], cols)
+
+
+# --------------------------------------------------------------------------------------------
+# Colours and points
+
+
+def model_field(model: torch.nn.Module) -> Callable[[Tensor, Tensor], FieldOutput]:
+    """``(x [n, 3] normalised, d [n, 3] unit) -> FieldOutput``: the field the model renders its colours with."""
+    if isinstance(model, FastModel):
+        return (lambda x, d: model.field(grid_coords(x), d)) if model.contracted else model.field
+    return model.fine if model.fine is not None else model.coarse
+
+
+@torch.no_grad()
+def colours_along_normals(model: torch.nn.Module, vertices: np.ndarray, normals: np.ndarray, offset: float,
+                          chunk: int = 1 << 16, n_samples: int = 8, autocast: Callable | None = None,
+                          progress: Progress | None = None) -> np.ndarray:
+    """``[n, 3]`` the colour seen looking down ``-normal`` at each vertex: the segment from ``v + offset n`` to
+    ``v - offset n`` (world units) in ``n_samples`` equal intervals, composited with Eq. 3 of the paper
+    (:func:`nerf.components.volume.weights_from_density`) and divided by its opacity -- the rendering of that ray
+    without what lies beyond the segment; the field's colour at ``v`` where the segment is transparent."""
+    field = model_field(model)
+    dev = model.background.device
+    box = model.box
+    centre = box.centre.numpy()
+    edges = torch.linspace(0.0, 2 * offset / box.scale, n_samples + 1, device=dev)  # normalised units
+    starts, ends = edges[:-1], edges[1:]
+    mid = 0.5 * (starts + ends)
+    out = []
+    per = max(1, chunk // n_samples)
+    for i in range(0, len(vertices), per):
+        o = torch.from_numpy(((vertices[i:i + per] + offset * normals[i:i + per] - centre) / box.scale)
+                             .astype(np.float32)).to(dev)
+        d = torch.from_numpy((-normals[i:i + per]).astype(np.float32)).to(dev)
+        x = o[:, None] + mid[None, :, None] * d[:, None]  # [q, S, 3]
+        dd = d[:, None].expand_as(x)
+        if autocast is not None:
+            with autocast():
+                f = field(x.reshape(-1, 3), dd.reshape(-1, 3))
+        else:
+            f = field(x.reshape(-1, 3), dd.reshape(-1, 3))
+        rgb, sigma = f.rgb.float().reshape(len(o), n_samples, 3), f.sigma.float().reshape(len(o), n_samples)
+        w = weights_from_density(sigma, starts.expand_as(sigma), ends.expand_as(sigma)).weights  # [q, S]
+        acc = w.sum(-1, keepdim=True)
+        col = torch.where(acc > 1e-3, (w[..., None] * rgb).sum(1) / acc.clamp_min(1e-3), rgb[:, n_samples // 2])
+        out.append(col.clamp(0.0, 1.0).cpu())
+        if progress is not None:
+            progress(len(o))
+    return torch.cat(out).numpy().astype(np.float64) if out else np.zeros((0, 3))
+
+
+class RenderedView(NamedTuple):
+    image: np.ndarray  # [h, w, 3] the training image (linear, over the run's background)
+    pose: np.ndarray  # [4, 4] OpenGL world_from_cam
+    cam: object  # Pinhole
+    opacity: np.ndarray  # [h, w]
+    ray_t: np.ndarray  # [h, w] expected termination distance along the unit ray (world units)
+
+
+def rendered_training_views(model: torch.nn.Module, run_dir: Path, cfg, chunk: int, autocast: Callable | None,
+                            progress: Progress | None = None):
+    """Yield a :class:`RenderedView` per training view of the run's dataset."""
+    data_dir = read_meta(Path(run_dir)).get("data_dir")
+    if not data_dir or not Path(data_dir).is_dir():
+        raise ExportError(f"{run_dir}: the dataset it was trained on ({data_dir}) is gone; the point cloud is "
+                          "rendered from its training cameras")
+    views = load_dataset(data_dir, cfg.data, splits=("train",)).splits["train"]
+    for i in range(len(views.names)):
+        out = render_view(model, views.poses[i], views.cams[i], chunk, autocast)
+        yield RenderedView(views.images[i], views.poses[i], views.cams[i], out["opacity"].numpy(),
+                           out["depth"].numpy())
+        if progress is not None:
+            progress(1)
+
+
+def points_of_view(v: RenderedView, min_opacity: float = OPACITY_FOR_DEPTH) -> PointCloud:
+    """The expected-depth points of one rendered view where its opacity is at least ``min_opacity``."""
+    rays = pixel_rays_opengl(v.pose, v.cam)
+    keep = v.opacity >= min_opacity
+    pts = rays.origins[keep] + v.ray_t[keep][:, None] * rays.directions[keep]
+    return PointCloud(pts.astype(np.float64), np.clip(v.image[keep], 0.0, 1.0).astype(np.float64))
+
+
+def colours_from_views(vertices: np.ndarray, views: list[RenderedView], tolerance: float) -> np.ndarray:
+    """``[n, 3]`` the mean training-image colour at each vertex's projection over the views that see it
+    (its z-depth within ``tolerance`` of the rendered one, opacity >= 1/2); grey where none does."""
+    total = np.zeros((len(vertices), 3))
+    count = np.zeros(len(vertices))
+    for v in views:
+        uv, z = project_opengl(vertices, v.pose, v.cam)
+        col, row = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        inside = (z > 0) & (col >= 0) & (row >= 0) & (col < v.cam.w) & (row < v.cam.h)
+        idx = np.flatnonzero(inside)
+        z_view = z_from_ray_t(v.ray_t, v.cam)[row[idx], col[idx]]
+        seen = (v.opacity[row[idx], col[idx]] >= OPACITY_FOR_DEPTH) & (np.abs(z_view - z[idx]) <= tolerance)
+        idx = idx[seen]
+        total[idx] += v.image[row[idx], col[idx]]
+        count[idx] += 1
+    out = np.full((len(vertices), 3), 0.5)
+    some = count > 0
+    out[some] = total[some] / count[some, None]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# A trained run
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """What :func:`export_mesh` and :func:`export_points` compute."""
+
+    resolution: int = 256  # grid samples along the longest side of the box
+    level: float | None = None  # iso-level in world density (1 / world length); None: Eq. (1), ln 2 / h
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None  # world (lo, hi);
+    # None: the run's box (for a contracted model: the box inside which space is not contracted)
+    largest: int = 0  # keep the n connected components with most faces (0: all)
+    colour: ColourMode = "normal"  # see the module docstring
+    occupancy: bool = True  # hash-grid model: density times its occupancy grid
+    chunk: int = 1 << 18  # points per forward pass
+    max_points: int = 1_000_000  # point cloud: at most this many points (a uniform random subset beyond)
+    seed: int = 0  # the point cloud's subset
+
+
+class LoadedRun(NamedTuple):
+    cfg: object  # nerf.config.RunConfig
+    model: torch.nn.Module
+    autocast: Callable | None
+    run_dir: Path
+
+
+def open_run(run_dir: str | Path) -> LoadedRun:
+    """The run's config, model (eval mode) and the autocast its evaluation uses."""
+    cfg, model, _, _ = load_run(run_dir)
+    device = model.background.device
+    precision, _ = resolve_precision(cfg.train.precision, device)
+    return LoadedRun(cfg, model, autocast_factory(precision, device), Path(run_dir))
+
+
+def export_box(run: LoadedRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` world: ``bounds`` or the run's box."""
+    if bounds is not None:
+        lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
+    else:
+        lo, hi = np.asarray(run.model.box.lo, np.float64), np.asarray(run.model.box.hi, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise ExportError(f"bounds must be two corners lo < hi of 3 values each, got {lo.tolist()} and {hi.tolist()}")
+    return lo, hi
+
+
+def density_grid(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None) -> DensityGrid:
+    lo, hi = export_box(run, cfg.bounds)
+    return sample_density(model_density(run.model, cfg.occupancy), run.model.box, lo, hi, cfg.resolution, cfg.chunk,
+                          run.model.background.device, run.autocast, progress)
+
+
+def export_mesh(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None,
+                grid: DensityGrid | None = None) -> tuple[SurfaceMesh, dict]:
+    """The run's surface (see module docstring) and what was done (``info``: level, spacing, counts, seconds)."""
+    import time
+
+    t0 = time.perf_counter()
+    grid = grid if grid is not None else density_grid(run, cfg, progress)
+    t_grid = time.perf_counter() - t0
+    level = cfg.level if cfg.level is not None else auto_level(grid.spacing)
+    mesh = keep_largest(extract_surface(grid, level), cfg.largest)
+    t_mc = time.perf_counter() - t0 - t_grid
+    if cfg.colour == "normal":
+        cols = colours_along_normals(run.model, mesh.vertices, mesh.normals, 2 * grid.spacing, cfg.chunk,
+                                     autocast=run.autocast)
+        mesh = mesh._replace(colours=cols)
+    elif cfg.colour == "views":
+        views = list(rendered_training_views(run.model, run.run_dir, run.cfg, run.cfg.train.chunk_rays, run.autocast))
+        mesh = mesh._replace(colours=colours_from_views(mesh.vertices, views, 2 * grid.spacing))
+    info = {"grid_shape": list(grid.sigma.shape), "spacing": grid.spacing, "level": level,
+            "level_rule": "ln 2 / spacing" if cfg.level is None else "given",
+            "box": [grid.lo.tolist(), (grid.lo + grid.spacing * (np.array(grid.sigma.shape) - 1)).tolist()],
+            "n_vertices": len(mesh.vertices), "n_faces": len(mesh.faces), "grid_s": t_grid, "surface_s": t_mc,
+            "colour_s": time.perf_counter() - t0 - t_grid - t_mc, "colour": cfg.colour}
+    return mesh, info
+
+
+def export_points(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None) -> PointCloud:
+    """The expected-depth point cloud of the training views (see module docstring)."""
+    clouds = [points_of_view(v) for v in rendered_training_views(run.model, run.run_dir, run.cfg,
+                                                                 run.cfg.train.chunk_rays, run.autocast, progress)]
+    pts = np.concatenate([c.points for c in clouds]) if clouds else np.zeros((0, 3))
+    cols = np.concatenate([c.colours for c in clouds]) if clouds else np.zeros((0, 3))
+    if len(pts) == 0:
+        raise ExportError(f"{run.run_dir}: no training pixel is opaque (rendered opacity >= {OPACITY_FOR_DEPTH}): "
+                          "no point to export")
+    if len(pts) > cfg.max_points:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(pts), cfg.max_points, replace=False))
+        pts, cols = pts[keep], cols[keep]
+    return PointCloud(pts, cols)

@@ -1,0 +1,131 @@
+"""Radiance fields: callables ``(x, d) -> (rgb, sigma)``.
+
+Coordinates: ``x`` is a position in the *normalised scene box* (the padded AABB mapped to
+``[-1, 1]^3``, see :mod:`nerf.models.vanilla`), ``d`` a unit view direction in world axes. ``sigma`` is a
+density per normalised unit length.
+
+The paper's field (Sec. 5.1, Fig. 7):
+    gamma(p) = (p, sin(2^0 pi p), cos(2^0 pi p), ..., sin(2^(L-1) pi p), cos(2^(L-1) pi p))   (Eq. 4)
+applied per coordinate, with L = 10 for x and L = 4 for d. The raw ``p`` is included as in the
+reference implementation (the paper's Eq. 4 omits it), giving 3 + 3*2*10 = 63 inputs for x and
+27 for d. An 8-layer, 256-wide ReLU MLP with gamma(x) concatenated again to the output of the
+4th layer (the "skip" into the 5th) outputs sigma and a 256-d feature; the feature and gamma(d)
+go through one 128-unit ReLU layer to a sigmoid RGB.
+
+Density activation: the paper uses ReLU. We default to softplus (as mip-NeRF does): a ReLU has zero
+gradient wherever its input is negative, so a region that starts with negative pre-activations
+never receives a density gradient (the reference code hides this by adding noise to raw sigma);
+softplus is positive, smooth, has a gradient everywhere and equals ReLU for large inputs. ReLU is
+available as ``density_activation = "relu"``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from nerf.config import MlpFieldConfig
+
+
+class FieldOutput(NamedTuple):
+    rgb: Tensor  # [..., 3] in [0, 1], linear
+    sigma: Tensor  # [..., 1] >= 0
+
+
+def positional_encoding(p: Tensor, n_freqs: int, include_input: bool = True) -> Tensor:
+    """gamma(p) of Eq. 4 with frequencies ``2^k pi``, ``k = 0..n_freqs-1``.
+
+    Args:
+        p: ``[..., D]``.
+    Returns:
+        ``[..., D * (include_input + 2 n_freqs)]`` ordered ``(p, sin(f_0 p), cos(f_0 p), sin(f_1 p), ...)``
+        with all D coordinates per sin/cos block.
+    """
+    if n_freqs == 0:
+        return p if include_input else p[..., :0]
+    freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi  # [L]
+    ang = p[..., None, :] * freqs[:, None]  # [..., L, D]
+    enc = torch.stack([torch.sin(ang), torch.cos(ang)], -2).flatten(-3)  # [..., L * 2 * D]
+    return torch.cat([p, enc], -1) if include_input else enc
+
+
+def _to_compute_dtype(x: Tensor) -> Tensor:
+    """Cast an input once to the autocast dtype (instead of once per layer that reads it)."""
+    if torch.is_autocast_enabled(x.device.type):
+        return x.to(torch.get_autocast_dtype(x.device.type))
+    return x
+
+
+def encoded_size(dim: int, n_freqs: int, include_input: bool) -> int:
+    return dim * (int(include_input) + 2 * n_freqs)
+
+
+class NerfMLP(nn.Module):
+    """The paper's MLP field. ``forward(x, d) -> FieldOutput``."""
+
+    def __init__(self, cfg: MlpFieldConfig):
+        super().__init__()
+        self.cfg = cfg
+        if cfg.positional_encoding:
+            self.x_dim = encoded_size(3, cfg.pos_freqs, cfg.include_input)
+            self.d_dim = encoded_size(3, cfg.dir_freqs, cfg.include_input) if cfg.view_dependence else 0
+        else:
+            self.x_dim = 3
+            self.d_dim = 3 if cfg.view_dependence else 0
+        layers = []
+        in_dim = self.x_dim
+        for i in range(cfg.depth):
+            layers.append(nn.Linear(in_dim, cfg.width))
+            in_dim = cfg.width + (self.x_dim if i in cfg.skips else 0)
+        self.trunk = nn.ModuleList(layers)
+        self.sigma_head = nn.Linear(in_dim, 1)
+        self.feature = nn.Linear(in_dim, cfg.width)
+        self.color_hidden = nn.Linear(cfg.width + self.d_dim, cfg.color_width)
+        self.color_out = nn.Linear(cfg.color_width, 3)
+
+    def encode_x(self, x: Tensor) -> Tensor:
+        c = self.cfg
+        return positional_encoding(x, c.pos_freqs, c.include_input) if c.positional_encoding else x
+
+    def encode_d(self, d: Tensor) -> Tensor:
+        c = self.cfg
+        return positional_encoding(d, c.dir_freqs, c.include_input) if c.positional_encoding else d
+
+    def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
+        """x: ``[..., 3]`` normalised positions; d: ``[..., 3]`` unit directions."""
+        ex = _to_compute_dtype(self.encode_x(x))
+        h = ex
+        skip = False
+        for i, layer in enumerate(self.trunk):
+            if skip:
+                # The layer sees [h, gamma(x)]; multiplying the two halves of its weight separately
+                # computes the same thing without materialising the concatenation.
+                w = layer.weight
+                h = F.linear(h, w[:, : self.cfg.width]) + F.linear(ex, w[:, self.cfg.width:], layer.bias)
+            else:
+                h = layer(h)
+            h = torch.relu_(h)
+            skip = i in self.cfg.skips
+        if skip:  # a skip after the last trunk layer feeds the heads
+            h = torch.cat([h, ex], -1)
+        raw_sigma = self.sigma_head(h)
+        if self.cfg.density_activation == "relu":
+            sigma = torch.relu(raw_sigma)
+        else:
+            sigma = nn.functional.softplus(raw_sigma - 1.0)  # shifted so an untrained field is thin
+        feat = self.feature(h)
+        if self.cfg.view_dependence:
+            feat = torch.cat([feat, _to_compute_dtype(self.encode_d(d)).to(feat.dtype)], -1)
+        rgb = torch.sigmoid(self.color_out(torch.relu_(self.color_hidden(feat))))
+        return FieldOutput(rgb.float(), sigma.float())
+
+
+def make_field(cfg: MlpFieldConfig) -> nn.Module:
+    """The paper's MLP field of ``cfg`` (the hash-grid field is built by :class:`nerf.models.fast.FastModel`)."""
+    if not isinstance(cfg, MlpFieldConfig):
+        raise TypeError(f"make_field builds the MLP field; got a {type(cfg).__name__}")
+    return NerfMLP(cfg)

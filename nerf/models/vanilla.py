@@ -1,0 +1,110 @@
+"""Render rays through radiance fields: sampling (nerf.components.samplers) + quadrature (nerf.components.volume).
+
+Frames: world rays ``o + t d`` (unit ``d``) are mapped into the *normalised scene box*
+``x_n = (x - centre) / scale`` in which the padded AABB fits ``[-1, 1]^3``; ``t_n = t / scale``.
+Fields and densities live in that normalised frame, so the same network and the same optical
+depths describe a scene of size 1e-3 or 1e4. Depths are returned in world units.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from nerf.components.samplers import ray_aabb, sample_pdf, stratified_samples
+from nerf.components.volume import Composite, composite, intervals_from_samples, weights_from_density
+from nerf.config import SamplingConfig
+from nerf.fields.mlp import FieldOutput
+from nerf.types import RayBatch, SceneBox
+
+Field = Callable[[Tensor, Tensor], FieldOutput]
+
+
+class RenderResult(NamedTuple):
+    fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
+    coarse: Composite | None  # the coarse network's estimate (hierarchical only)
+    n_samples: float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
+    regulariser: Tensor | None = None  # training only: a loss term the model adds to the photometric loss
+    # (already weighted; the fast model's distortion loss), None when it has none
+
+
+def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Normalised origins, dirs and the box's ``near, far`` (``[n, 1]``, normalised units)."""
+    c = box.centre
+    o = ((rays.origins.double() - c.to(rays.origins.device)) / box.scale).float()
+    lo = ((torch.tensor(box.lo, dtype=torch.float64) - c) / box.scale).float().to(o.device)
+    hi = ((torch.tensor(box.hi, dtype=torch.float64) - c) / box.scale).float().to(o.device)
+    b = ray_aabb(o, rays.dirs, lo, hi)
+    return o, rays.dirs, b.near, b.far
+
+
+def _evaluate(field: Field, o: Tensor, d: Tensor, t: Tensor) -> FieldOutput:
+    x = o[:, None, :] + t[..., None] * d[:, None, :]  # [n, N, 3]
+    dd = d[:, None, :].expand_as(x)
+    out = field(x.reshape(-1, 3), dd.reshape(-1, 3))
+    n, m = t.shape
+    return FieldOutput(out.rgb.reshape(n, m, 3), out.sigma.reshape(n, m))
+
+
+def _composite(field_out: FieldOutput, t: Tensor, near: Tensor, far: Tensor, bg: Tensor | None):
+    starts, ends = intervals_from_samples(t, near, far)
+    w = weights_from_density(field_out.sigma, starts, ends)
+    return composite(w.weights, field_out.rgb, t, bg), w.weights, starts, ends
+
+
+def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox, cfg: SamplingConfig,
+                background: Tensor | None, generator: torch.Generator | None, train: bool) -> RenderResult:
+    """Coarse stratified samples, then (hierarchical) ``n_fine`` more from the coarse weights.
+
+    The fine network is evaluated at all ``n_coarse + n_fine`` samples, sorted (paper Sec. 5.2).
+    ``train`` enables stratified jitter and random inverse-CDF samples; rendering is deterministic.
+    """
+    o, d, near, far = normalise_rays(rays, box)
+    perturb = train and cfg.perturb
+    t_c = stratified_samples(near, far, cfg.n_coarse, generator, perturb)
+    out_c = _evaluate(coarse, o, d, t_c)
+    comp_c, w_c, starts, ends = _composite(out_c, t_c, near, far, background)
+    if not cfg.hierarchical or fine is None:
+        return RenderResult(composite_to_world(comp_c, box), None, float(cfg.n_coarse))
+    edges = torch.cat([starts, ends[:, -1:]], -1)
+    t_f = sample_pdf(edges, w_c, cfg.n_fine, generator, perturb)
+    t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
+    out_f = _evaluate(fine, o, d, t_all)
+    comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
+    return RenderResult(composite_to_world(comp_f, box), composite_to_world(comp_c, box), float(cfg.n_coarse * 2 + cfg.n_fine))
+
+
+def composite_to_world(c: Composite, box: SceneBox) -> Composite:
+    """Depths of a composite rendered in the box's normalised frame, in world units."""
+    return Composite(c.rgb, c.opacity, c.depth * box.scale, c.depth_unnormalised * box.scale)
+
+
+def register_background(module: nn.Module, background: tuple[float, float, float] | None) -> None:
+    """Give a model its constant background: buffer ``background`` (black when ``None``, kept in the
+    checkpoint under that name) and ``has_background`` (whether anything lies behind the volume)."""
+    module.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
+    module.has_background = background is not None
+
+
+def fixed_background(module: nn.Module) -> Tensor | None:
+    """``[3]`` the colour registered by :func:`register_background`, or ``None``."""
+    return module.background if module.has_background else None
+
+
+class NerfModel(nn.Module):
+    """Coarse (+ fine) fields, the scene box and the background: everything needed to render."""
+
+    def __init__(self, coarse: nn.Module, fine: nn.Module | None, box: SceneBox, sampling: SamplingConfig,
+                 background: tuple[float, float, float] | None):
+        super().__init__()
+        self.coarse = coarse
+        self.fine = fine
+        self.box = box
+        self.sampling = sampling
+        register_background(self, background)
+
+    def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
+        return render_rays(self.coarse, self.fine, rays, self.box, self.sampling, fixed_background(self), generator,
+                           train)

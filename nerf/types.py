@@ -1,0 +1,39 @@
+"""The types every part of the nerf package shares: the scene box, ray batches, sample spacing.
+
+Frames: a :class:`SceneBox` is in world units; :meth:`SceneBox.scale` maps it isotropically into
+``[-1, 1]^3`` (the *normalised* frame fields live in). Rays are world rays ``o + t d`` with unit ``d``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class SceneBox:
+    """Axis-aligned scene box in world units and its map to ``[-1, 1]^3``."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @property
+    def centre(self) -> Tensor:
+        return (torch.tensor(self.lo, dtype=torch.float64) + torch.tensor(self.hi, dtype=torch.float64)) / 2
+
+    @property
+    def scale(self) -> float:
+        """Half of the largest side: dividing by it maps the box into [-1, 1]^3 (isotropically)."""
+        return float(max(h - l for l, h in zip(self.lo, self.hi)) / 2)
+
+    def padded(self, frac: float) -> "SceneBox":
+        pad = [frac * (h - l) for l, h in zip(self.lo, self.hi)]
+        return SceneBox(tuple(l - p for l, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad)))
+
+
+class RayBatch(NamedTuple):
+    origins: Tensor  # [n, 3] world
+    dirs: Tensor  # [n, 3] world, unit

@@ -1,0 +1,60 @@
+"""The command-line front of ``pipeline.orchestrate.scene_batch``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pipeline.commands.args import (
+    _split,
+    add_ray_arguments,
+    batch_config,
+    cpus_per_job,
+    per_name,
+    positive_float,
+    positive_int,
+    ray_hint,
+    run_with_bar,
+)
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.eval.geometry import write_geometry_table
+from pipeline.orchestrate.jobs import plan_lines
+from pipeline.orchestrate.runner import summarize
+from pipeline.orchestrate.scene_batch import pipeline_jobs, report
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenes", default="default,glossy", help="comma-separated scenes (default: default,glossy)")
+    p.add_argument("--presets", default="fast", help="comma-separated presets (default: fast)")
+    p.add_argument("--poses", default="colmap", choices=["colmap", "true"], help="train on COLMAP or on the true poses")
+    p.add_argument("--out", default="runs/batch", help="output root (default runs/batch)")
+    p.add_argument("--res", type=int, default=256)
+    p.add_argument("--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)")
+    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--iters", type=per_name(positive_int),
+                   help="training steps (default: the preset's), or per preset: fast=1500,balanced=3000")
+    p.add_argument("--minutes", type=per_name(positive_float),
+                   help="stop each training after this many minutes, or per preset: fast=2,balanced=4")
+    add_ray_arguments(p)
+
+
+def run(a: argparse.Namespace) -> int:
+    out = Path(a.out)
+    try:
+        jobs = pipeline_jobs(_split(a.scenes), _split(a.presets), a.poses, out, a.res, a.views, a.spp, a.iters,
+                             a.minutes, cpus_per_job(a), a.gpus_per_job)
+        if a.dry_run:
+            print("\n".join(plan_lines(jobs)))
+            return 0
+        result = run_with_bar(jobs, batch_config(a, out / "logs"), "batch")
+    except NerflabError as e:
+        print(f"nerflab batch: error: {e}{ray_hint(e)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    report(result, "nerflab batch")
+    rows = summarize(out)
+    print((out / "summary.md").read_text())
+    write_geometry_table(out)  # PSNR beside Chamfer-L1 and F-score (pipeline.eval.geometry)
+    print((out / "geometry.md").read_text())
+    print(f"jobs: {out / 'logs' / 'batch.json'} (per-job logs beside it)")
+    return result.exit_code or (0 if rows else 1)

@@ -1,0 +1,36 @@
+"""The command-line front of ``pipeline.benchmarks.step_speed``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from pipeline.benchmarks.step_speed import VARIANTS, machine_line, one, run_all, summarise
+from pipeline.core.fsutil import write_json_atomic
+from pipeline.core.machine import machine_info
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="1024 rays only, fewer steps, small renders")
+    p.add_argument("--json", help="write the rows here")
+    p.add_argument("--one", nargs=6, metavar=("VARIANT", "IMPL", "PREC", "RAYS", "STEPS", "SIDES"), help=argparse.SUPPRESS)
+
+
+def run(a: argparse.Namespace) -> int:
+    if a.one:
+        v, impl, prec, n, steps, sides = a.one
+        print(json.dumps(one(v, impl, prec, int(n), int(steps), [int(s) for s in sides.split(",") if s])))
+        return 0
+
+    m = machine_info()
+    print(machine_line(m))
+    print(f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
+          f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
+          f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
+          f"{VARIANTS['small'].sampling.n_coarse}+{VARIANTS['small'].sampling.n_fine} samples")
+    rows = run_all(a.quick)
+    for line in summarise(rows):
+        print(line)
+    if a.json:
+        write_json_atomic(a.json, {"machine": m, "rows": rows})
+    return 0

@@ -1,0 +1,38 @@
+"""The command-line front of ``pipeline.pose.video_frames``."""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+from pipeline.commands.args import positive_int
+from pipeline.pose.video_frames import DEFAULT_TARGET, extract_frames
+
+
+def add_arguments(p) -> None:
+    p.add_argument("video", help="a video file (any format ffmpeg decodes: mp4, mov, webm, ...)")
+    p.add_argument("--out", required=True, help="output folder of frames (PNG) and frames.json")
+    p.add_argument("--frames", type=positive_int, default=DEFAULT_TARGET,
+                   help=f"how many frames to keep: the sharpest of each of this many equal windows (default {DEFAULT_TARGET})")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def run(a) -> int:
+    """``nerflab frames VIDEO --out DIR``: the frames the pose stage reads."""
+    bar = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if a.quiet:
+            return
+        if bar is None:
+            bar = tqdm(total=total, desc="frames", unit="frame")
+        bar.update(1)
+
+    try:
+        summary = extract_frames(a.video, a.out, a.frames, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(f"{a.out}: {len(summary['frames'])} of {summary['n_frames']} frames of {a.video} "
+          f"(the sharpest of each window)")
+    return 0

@@ -1,0 +1,42 @@
+"""The command-line front of ``pipeline.viewer.server``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.viewer.server import FieldViewer, ViewerConfig, open_run_viewer
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", help="a run directory written by nerflab train")
+    p.add_argument("--port", type=int, default=ViewerConfig.port, help="port on localhost (default 8080; the next "
+                                                                       "free one when busy)")
+    p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
+    p.add_argument("--moving-side", type=int, default=ViewerConfig.moving_side,
+                   help=f"pixels (longest side) while the camera moves (default {ViewerConfig.moving_side})")
+
+
+def serve_forever(v: FieldViewer, what: str) -> int:
+    print(f"{what}: viewer at {v.url} (Ctrl-C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        v.stop()
+    return 0
+
+
+def run(a: argparse.Namespace) -> int:
+    """``nerflab view RUN``: serve the viewer of a trained run until Ctrl-C."""
+    cfg = ViewerConfig(port=a.port, moving_side=a.moving_side)
+    try:
+        v = open_run_viewer(a.run_dir, a.data, cfg)
+    except NerflabError as e:
+        print(f"nerflab view: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    return serve_forever(v, a.run_dir)
