@@ -22,7 +22,9 @@ class SceneBox:
 
     @property
     def centre(self) -> Tensor:
-        return (torch.tensor(self.lo, dtype=torch.float64) + torch.tensor(self.hi, dtype=torch.float64)) / 2
+        return (
+            torch.tensor(self.lo, dtype=torch.float64) + torch.tensor(self.hi, dtype=torch.float64)
+        ) / 2
 
     @property
     def scale(self) -> float:
@@ -31,7 +33,9 @@ class SceneBox:
 
     def padded(self, frac: float) -> "SceneBox":
         pad = [frac * (h - l) for l, h in zip(self.lo, self.hi)]
-        return SceneBox(tuple(l - p for l, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad)))
+        return SceneBox(
+            tuple(l - p for l, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad))
+        )
 
 
 class RayBatch(NamedTuple):

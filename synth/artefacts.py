@@ -64,25 +64,38 @@ class CaptureSpec:
         for name, value in asdict(self).items():
             if name == "distortion":
                 if len(value) != 4 or not all(math.isfinite(v) for v in value):
-                    raise CaptureError(f"capture.distortion must be four finite numbers k1, k2, p1, p2, got {value}")
+                    raise CaptureError(
+                        f"capture.distortion must be four finite numbers k1, k2, p1, p2, got {value}"
+                    )
                 continue
             if not np.isfinite(value) or value < 0:
                 raise CaptureError(f"capture.{name} must be a finite number >= 0, got {value}")
         if self.blurry_views > 1:
-            raise CaptureError(f"capture.blurry_views is a fraction of the views (0..1), got {self.blurry_views}")
+            raise CaptureError(
+                f"capture.blurry_views is a fraction of the views (0..1), got {self.blurry_views}"
+            )
         if self.exposure_stops > 4:
-            raise CaptureError(f"capture.exposure_stops must be at most 4 stops (a 16x gain), got {self.exposure_stops}")
+            raise CaptureError(
+                f"capture.exposure_stops must be at most 4 stops (a 16x gain), got {self.exposure_stops}"
+            )
         if self.white_balance >= 1:
-            raise CaptureError(f"capture.white_balance must be below 1 (a multiplier 1 - w > 0), got {self.white_balance}")
+            raise CaptureError(
+                f"capture.white_balance must be below 1 (a multiplier 1 - w > 0), got {self.white_balance}"
+            )
 
     @property
     def active(self) -> bool:
-        return any(v != 0 for v in (*asdict(self).values(), *self.distortion) if not isinstance(v, tuple))
+        return any(
+            v != 0 for v in (*asdict(self).values(), *self.distortion) if not isinstance(v, tuple)
+        )
 
     @property
     def sensor_active(self) -> bool:
         """Whether anything acts on the rendered radiance (drift, noise)."""
-        return any(v > 0 for v in (self.exposure_stops, self.white_balance, self.noise_shot, self.noise_read))
+        return any(
+            v > 0
+            for v in (self.exposure_stops, self.white_balance, self.noise_shot, self.noise_read)
+        )
 
     @property
     def lens(self):
@@ -120,15 +133,29 @@ def view_captures(spec: CaptureSpec, n_views: int, seed: int) -> list[ViewCaptur
     blur_rng = np.random.default_rng([seed, 0xB1A])
     angle = blur_rng.uniform(0.0, 2.0 * np.pi, n_views)
     shaken = np.zeros(n_views, bool)
-    shaken[blur_rng.permutation(n_views)[:int(round(spec.blurry_views * n_views))]] = True
+    shaken[blur_rng.permutation(n_views)[: int(round(spec.blurry_views * n_views))]] = True
     length = spec.motion_blur_px * np.where(shaken, SHAKE_FACTOR, 1.0)
-    return [ViewCapture(float(2.0 ** e[k]), (float(1 + w[k, 0]), 1.0, float(1 + w[k, 1])), spec.noise_shot,
-                        spec.noise_read, int(noise_seeds[k]), float(length[k]),
-                        (float(np.cos(angle[k])), float(np.sin(angle[k])))) for k in range(n_views)]
+    return [
+        ViewCapture(
+            float(2.0 ** e[k]),
+            (float(1 + w[k, 0]), 1.0, float(1 + w[k, 1])),
+            spec.noise_shot,
+            spec.noise_read,
+            int(noise_seeds[k]),
+            float(length[k]),
+            (float(np.cos(angle[k])), float(np.sin(angle[k]))),
+        )
+        for k in range(n_views)
+    ]
 
 
-def shutter_poses(world_from_cam: np.ndarray, view: ViewCapture, target_distance: float, focal_px: float,
-                  steps: int = SHUTTER_STEPS) -> np.ndarray:
+def shutter_poses(
+    world_from_cam: np.ndarray,
+    view: ViewCapture,
+    target_distance: float,
+    focal_px: float,
+    steps: int = SHUTTER_STEPS,
+) -> np.ndarray:
     """``[steps, 4, 4]`` OpenGL camera-to-world poses over the shutter of a moving camera: translated
     in its image plane so that a point at ``target_distance`` moves ``view.motion_px`` pixels, centred
     on ``world_from_cam`` (one pose, the recorded one, when the camera does not move)."""

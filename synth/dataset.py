@@ -98,17 +98,27 @@ class RenderConfig:
     spp: int = 64  # path-tracer samples per pixel
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
-    layout: str = "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as
+    layout: str = (
+        "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as
+    )
     # ns-process-data writes it: depth PNGs in mm), images (bare folder), capture (see synth.layouts)
-    capture: CaptureSpec | None = None  # camera artefacts (synth.artefacts); None: the scene's own (clean for most)
-    jpeg_quality: int | None = None  # images layout: JPEG files at this quality (1..100) instead of PNG
+    capture: CaptureSpec | None = (
+        None  # camera artefacts (synth.artefacts); None: the scene's own (clean for most)
+    )
+    jpeg_quality: int | None = (
+        None  # images layout: JPEG files at this quality (1..100) instead of PNG
+    )
 
     def validate(self) -> None:
         if self.res <= 0:
-            raise SceneError(f"res (image width = height) must be a positive number of pixels, got {self.res}")
+            raise SceneError(
+                f"res (image width = height) must be a positive number of pixels, got {self.res}"
+            )
         if self.res > MAX_RES:
-            raise SceneError(f"res {self.res} makes images of {self.res ** 2} pixels; the renderer holds an image "
-                             f"in arrays indexed by 32-bit integers, which limits res to {MAX_RES}")
+            raise SceneError(
+                f"res {self.res} makes images of {self.res**2} pixels; the renderer holds an image "
+                f"in arrays indexed by 32-bit integers, which limits res to {MAX_RES}"
+            )
         if self.views <= 0:
             raise SceneError(f"views must be a positive number of cameras, got {self.views}")
         if self.spp <= 0:
@@ -121,10 +131,14 @@ class RenderConfig:
             if not 1 <= self.jpeg_quality <= 100:
                 raise SceneError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
             if self.layout not in ("images", "capture"):
-                raise SceneError(f"jpeg_quality applies to the images layout (a bare folder of JPEGs), "
-                                 f"not to {self.layout!r}, whose PNGs carry alpha")
+                raise SceneError(
+                    f"jpeg_quality applies to the images layout (a bare folder of JPEGs), "
+                    f"not to {self.layout!r}, whose PNGs carry alpha"
+                )
         if self.layout not in LAYOUTS:
-            raise SceneError(f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}")
+            raise SceneError(
+                f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -152,7 +166,9 @@ class PreparedScene:
     env_image: np.ndarray | None
     inputs: dict  # input file -> sha256
     fingerprint: str
-    film: Pinhole | None = None  # the wider ideal pinhole rendered and resampled when the lens distorts
+    film: Pinhole | None = (
+        None  # the wider ideal pinhole rendered and resampled when the lens distorts
+    )
 
     @property
     def capture(self) -> CaptureSpec:
@@ -174,7 +190,11 @@ def _resolve_image(scene: SceneSpec, file: str, what: str) -> np.ndarray:
 def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> PreparedScene:
     """Load, build and validate everything; raises :class:`SceneError` before any rendering."""
     config.validate()
-    scene = scene_name_or_file if isinstance(scene_name_or_file, SceneSpec) else get_scene(scene_name_or_file)
+    scene = (
+        scene_name_or_file
+        if isinstance(scene_name_or_file, SceneSpec)
+        else get_scene(scene_name_or_file)
+    )
     scene.validate()
     if config.capture is None:  # the scene's camera unless the caller names one
         config = dataclasses.replace(config, capture=scene.capture)
@@ -190,7 +210,9 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         meshes.append(mesh)
     poses = camera_poses(scene.camera, config.views, config.seed)
     for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
-        if spec.role != "object":  # a ground plane or a room: open surfaces the cameras stand on or in
+        if (
+            spec.role != "object"
+        ):  # a ground plane or a room: open surfaces the cameras stand on or in
             continue
         lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
         eyes = poses[:, :3, 3]
@@ -199,40 +221,58 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
             inside = geometry.point_inside(mesh, eyes[near_box])
             if inside.any():
                 view = int(np.flatnonzero(near_box)[np.flatnonzero(inside)[0]])
-                raise SceneError(f"scene {scene.name!r}: camera {view} at {np.round(eyes[view], 4).tolist()} is inside "
-                                 f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius")
+                raise SceneError(
+                    f"scene {scene.name!r}: camera {view} at {np.round(eyes[view], 4).tolist()} is inside "
+                    f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius"
+                )
     textures = {}
     for name, mat in scene.materials.items():
         if mat.texture is None:
             continue
         if mat.texture.kind == "image":
             path = scene.resolve(mat.texture.file)
-            textures[name] = _resolve_image(scene, mat.texture.file, f"texture of material {name!r}")
+            textures[name] = _resolve_image(
+                scene, mat.texture.file, f"texture of material {name!r}"
+            )
             inputs[str(path)] = sha256_file(path)
         else:
             textures[name] = make_texture(mat.texture)
     env = scene.lighting.environment
     env_image = None
     if env.type == "sky":
-        env_image = sky_envmap(sun_elevation_deg=env.sun_elevation_deg, sun_azimuth_deg=env.sun_azimuth_deg)
+        env_image = sky_envmap(
+            sun_elevation_deg=env.sun_elevation_deg, sun_azimuth_deg=env.sun_azimuth_deg
+        )
     elif env.type == "envmap" and env.texture is not None:
         env_image = make_texture(env.texture)
     elif env.type == "envmap":
         env_image = _resolve_image(scene, env.file, "environment map")
         inputs[str(scene.resolve(env.file))] = sha256_file(scene.resolve(env.file))
-    cam, film = cameras(config.res, scene.camera.fov_deg, config.capture, f"scene {scene.name!r} capture")
+    cam, film = cameras(
+        config.res, scene.camera.fov_deg, config.capture, f"scene {scene.name!r} capture"
+    )
     splits = split_views(config.views, scene.splits, config.seed)
     scene_dict = _fingerprinted_scene(scene)
     config_dict = dataclasses.asdict(config)
-    if config.layout == "nerflab":  # the default layout keeps the fingerprints datasets had before layouts
+    if (
+        config.layout == "nerflab"
+    ):  # the default layout keeps the fingerprints datasets had before layouts
         del config_dict["layout"]
     if not config.capture.active:  # ... and so does a clean capture
         del config_dict["capture"]
     if config.jpeg_quality is None:
         del config_dict["jpeg_quality"]
-    fp = fingerprint({"format": FORMAT_VERSION, "scene": scene_dict, "config": config_dict,
-                      "inputs": sorted(inputs.values())})
-    return PreparedScene(scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp, film)
+    fp = fingerprint(
+        {
+            "format": FORMAT_VERSION,
+            "scene": scene_dict,
+            "config": config_dict,
+            "inputs": sorted(inputs.values()),
+        }
+    )
+    return PreparedScene(
+        scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp, film
+    )
 
 
 def _fingerprinted_scene(scene: SceneSpec) -> dict:
@@ -251,7 +291,9 @@ def _fingerprinted_scene(scene: SceneSpec) -> dict:
     for m in d["meshes"]:
         if m["role"] == "object":
             m.pop("role")
-    textures = [m.get("texture") for m in d["materials"].values()] + [d["lighting"]["environment"].get("texture")]
+    textures = [m.get("texture") for m in d["materials"].values()] + [
+        d["lighting"]["environment"].get("texture")
+    ]
     for t in textures:
         if t is not None and t["repeat"] == 1.0:
             t.pop("repeat")
@@ -263,7 +305,9 @@ def _fingerprinted_scene(scene: SceneSpec) -> dict:
 FILM_DENSITY = 2  # film pixels per recorded pixel (each axis) when the lens distorts
 
 
-def cameras(res: int, fov_deg: float, capture: CaptureSpec, where: str) -> tuple[Pinhole, Pinhole | None]:
+def cameras(
+    res: int, fov_deg: float, capture: CaptureSpec, where: str
+) -> tuple[Pinhole, Pinhole | None]:
     """The recorded camera (square ``res``, horizontal ``fov_deg``, the lens's distortion) and, when
     the lens distorts, the film: an ideal pinhole at :data:`FILM_DENSITY` times the pixel density,
     centred on the same axis and wide enough to cover every distorted pixel (plus a 2-pixel margin
@@ -290,7 +334,9 @@ def _clip_range(meshes, poses) -> tuple[float, float]:
     lo, hi = geometry.aabb(meshes)  # all meshes: the background's too
     eyes = poses[:, :3, 3]
     nearest = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0), eyes - hi), axis=1)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
     farthest = np.max(np.linalg.norm(corners[None] - eyes[:, None], axis=-1))
     extent = float(np.linalg.norm(hi - lo))
     near = 0.5 * float(nearest.min()) if nearest.min() > 0 else 1e-4 * extent
@@ -323,9 +369,20 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
         plys.append(ply)
     near, far = _clip_range(p.meshes, p.poses)
     c = p.capture
-    return mr.build_renderer(p.scene, plys, p.textures, p.env_image, p.film or p.cam, p.config.spp,
-                             p.config.max_depth, near, far, choice=choice, aperture_radius=c.aperture_radius,
-                             focus_distance=c.focus_distance or p.scene.camera.radius)
+    return mr.build_renderer(
+        p.scene,
+        plys,
+        p.textures,
+        p.env_image,
+        p.film or p.cam,
+        p.config.spp,
+        p.config.max_depth,
+        near,
+        far,
+        choice=choice,
+        aperture_radius=c.aperture_radius,
+        focus_distance=c.focus_distance or p.scene.camera.radius,
+    )
 
 
 class OutputDirError(SceneError):
@@ -339,7 +396,9 @@ class OutputPathError(SceneError):
 def render_memory_bytes(config: RenderConfig) -> int:
     """Estimated peak memory of rendering one view of ``config`` (see :data:`RENDER_BYTES_PER_PIXEL`)."""
     pixels = config.res * config.res
-    if config.capture is not None and not config.capture.lens.is_identity:  # the wider, denser film the distorted image is resampled from
+    if (
+        config.capture is not None and not config.capture.lens.is_identity
+    ):  # the wider, denser film the distorted image is resampled from
         pixels += int((FILM_DENSITY * 1.5 * config.res) ** 2)
     return RENDER_BYTES_PER_PIXEL * pixels + RENDER_BYTES_FIXED
 
@@ -352,12 +411,16 @@ def check_render_memory(config: RenderConfig, allow: bool = False) -> None:
 def check_output_dir(out_dir: Path, fingerprint_: str, force: bool) -> bool:
     """True when ``out_dir`` already holds this dataset; refuse to overwrite anything else."""
     if out_dir.exists() and not out_dir.is_dir():
-        raise OutputPathError(f"{out_dir}: exists and is not a directory; choose another output directory")
+        raise OutputPathError(
+            f"{out_dir}: exists and is not a directory; choose another output directory"
+        )
     if not force and is_up_to_date(out_dir, fingerprint_):
         return True
     if out_dir.exists() and any(out_dir.iterdir()) and not force:
-        raise OutputDirError(f"{out_dir}: exists and holds something else (another scene/config or not a "
-                             "dataset); replace it (force) or choose another output directory")
+        raise OutputDirError(
+            f"{out_dir}: exists and holds something else (another scene/config or not a "
+            "dataset); replace it (force) or choose another output directory"
+        )
     return False
 
 
@@ -371,23 +434,34 @@ def captured(rgba: np.ndarray, view: ViewCapture | None) -> np.ndarray:
     return np.concatenate([apply_capture(straight, view) * a, a], -1).astype(np.float32)
 
 
-def render_view(p: PreparedScene, renderer, i: int, view: ViewCapture | None) -> tuple[np.ndarray, object, float]:
+def render_view(
+    p: PreparedScene, renderer, i: int, view: ViewCapture | None
+) -> tuple[np.ndarray, object, float]:
     """``(rgba [h, w, 4] premultiplied, truth, seconds of the truth)`` of view ``i`` as the recorded camera sees it: the
     shutter's sub-frames averaged (their samples sum to the view's spp), the film resampled through
     the lens's distortion, the truth ray-cast at the recorded camera's pixel centres."""
     pose = p.poses[i]
     seed = p.config.seed + i
-    shutter = shutter_poses(pose, view, p.scene.camera.radius, p.cam.fl_x) if view is not None else pose[None]
+    shutter = (
+        shutter_poses(pose, view, p.scene.camera.radius, p.cam.fl_x)
+        if view is not None
+        else pose[None]
+    )
     # the view's spp samples per recorded pixel, shared among the film's denser pixels and the sub-frames
     spp = max(1, p.config.spp // (len(shutter) * (FILM_DENSITY**2 if p.film is not None else 1)))
     if len(shutter) == 1:
         rgba = renderer.render(pose, seed=seed, spp=spp)
     else:
-        rgba = np.mean([renderer.render(q, seed=seed + 100003 * k, spp=spp) for k, q in enumerate(shutter)], axis=0)
+        rgba = np.mean(
+            [renderer.render(q, seed=seed + 100003 * k, spp=spp) for k, q in enumerate(shutter)],
+            axis=0,
+        )
     if p.film is not None:
         rgba = distorted_from_pinhole(rgba, p.film, p.cam, p.cam.distortion, sub=FILM_DENSITY)
     t0 = time.perf_counter()
-    if p.film is None and renderer.objects is None and p.capture.aperture_radius == 0:  # the sensor's own rays (clean datasets)
+    if (
+        p.film is None and renderer.objects is None and p.capture.aperture_radius == 0
+    ):  # the sensor's own rays (clean datasets)
         gt = renderer.ground_truth(pose)
     else:
         gt = renderer.cast(pose, pixel_rays_opengl(pose, p.cam).directions)
@@ -403,9 +477,19 @@ def write_view(tmp: Path, name: str, rgba: np.ndarray, gt, view: ViewCapture | N
     imageio.write_srgb_png(tmp / "images" / f"{name}.png", recorded)
     white = imageio.composite_over(recorded, 1.0)
     imageio.write_png(tmp / "images_white" / f"{name}.png", imageio.srgb_from_linear(white))
-    imageio.write_exr(tmp / "exr" / f"{name}.exr", {
-        "R": rgba[..., 0], "G": rgba[..., 1], "B": rgba[..., 2], "A": rgba[..., 3], "Z": gt.z_depth,
-        "N.X": gt.normal[..., 0], "N.Y": gt.normal[..., 1], "N.Z": gt.normal[..., 2]})
+    imageio.write_exr(
+        tmp / "exr" / f"{name}.exr",
+        {
+            "R": rgba[..., 0],
+            "G": rgba[..., 1],
+            "B": rgba[..., 2],
+            "A": rgba[..., 3],
+            "Z": gt.z_depth,
+            "N.X": gt.normal[..., 0],
+            "N.Y": gt.normal[..., 1],
+            "N.Z": gt.normal[..., 2],
+        },
+    )
     np.save(tmp / "depth" / f"{name}.npy", gt.z_depth)
     imageio.write_png(tmp / "masks" / f"{name}.png", gt.mask.astype(np.float32))
 
@@ -414,7 +498,11 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     """Render and ray-cast every view into ``tmp``; the transforms.json frames and per-view timings."""
     timings = {"render_s": [], "ground_truth_s": []}
     frames = []
-    views = view_captures(p.config.capture, len(p.poses), p.config.seed) if p.config.capture.active else None
+    views = (
+        view_captures(p.config.capture, len(p.poses), p.config.seed)
+        if p.config.capture.active
+        else None
+    )
     for i, pose in enumerate(p.poses):
         name = frame_name(i)
         t0 = time.perf_counter()
@@ -428,18 +516,28 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     return frames, timings
 
 
-def transforms_json(p: PreparedScene, frames: list[dict], depth_unit: float = NERFSTUDIO_DEPTH_UNIT) -> dict:
+def transforms_json(
+    p: PreparedScene, frames: list[dict], depth_unit: float = NERFSTUDIO_DEPTH_UNIT
+) -> dict:
     """transforms.json: nerfstudio / instant-ngp keys, the AABB and the split lists."""
     lo, hi = geometry.aabb(p.object_meshes)
     names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
     d = p.cam.distortion
     return {
         "camera_model": "PINHOLE" if d.is_identity else "OPENCV",
-        "fl_x": p.cam.fl_x, "fl_y": p.cam.fl_y, "cx": p.cam.cx, "cy": p.cam.cy,
-        "w": p.cam.w, "h": p.cam.h, "camera_angle_x": p.cam.camera_angle_x,
-        **d.as_json(), "is_fisheye": False,  # k1 k2 k3 k4 p1 p2: nerfstudio's and instant-ngp's OpenCV keys
+        "fl_x": p.cam.fl_x,
+        "fl_y": p.cam.fl_y,
+        "cx": p.cam.cx,
+        "cy": p.cam.cy,
+        "w": p.cam.w,
+        "h": p.cam.h,
+        "camera_angle_x": p.cam.camera_angle_x,
+        **d.as_json(),
+        "is_fisheye": False,  # k1 k2 k3 k4 p1 p2: nerfstudio's and instant-ngp's OpenCV keys
         "aabb": [lo.tolist(), hi.tolist()],
-        "aabb_scale": ngp_aabb_scale(lo, hi),  # instant-ngp (at its default scale 0.33 and offset 0.5)
+        "aabb_scale": ngp_aabb_scale(
+            lo, hi
+        ),  # instant-ngp (at its default scale 0.33 and offset 0.5)
         "background": "visible" if p.scene.background.visible else "transparent",
         "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
         "depth_unit_scale_factor": depth_unit,  # the depth PNGs' unit (nerfstudio's key)
@@ -466,25 +564,38 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
         "near_far_clip": list(_clip_range(p.meshes, p.poses)),
         "view_dependent_materials": p.scene.view_dependent_materials,
         "view_dependent": bool(p.scene.view_dependent_materials),
-        "background": {"visible": p.scene.background.visible,
-                       "png_alpha": "straight", "exr_alpha": "premultiplied",
-                       "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded"},
+        "background": {
+            "visible": p.scene.background.visible,
+            "png_alpha": "straight",
+            "exr_alpha": "premultiplied",
+            "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded",
+        },
         "depth": "z_depth: camera centre to surface along the optical axis at the pixel centre, scene units; "
-                 "0 where the pixel-centre ray hits nothing",
+        "0 where the pixel-centre ray hits nothing",
         "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
         "splits": p.splits,
         "camera": camera_json(p),
-        "capture": {"spec": dataclasses.asdict(p.config.capture),
-                    "views": captures_json(view_captures(p.config.capture, len(p.poses), p.config.seed)),
-                    "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the radiance "
-                                  "reaching the sensor (lens and shutter included, no drift or noise)",
-                    "shutter_steps": SHUTTER_STEPS if p.capture.motion_blur_px > 0 else 1,
-                    "focus_distance": (p.capture.focus_distance or p.scene.camera.radius)
-                    if p.capture.aperture_radius > 0 else None}
-        if p.config.capture.active else None,
-        "renderer": {"variant": variant, "reason": getattr(mr.current_choice(), "reason", ""),
-                     "integrator": "path", "max_depth": p.config.max_depth, "spp": p.config.spp,
-                     "reconstruction_filter": "box", "seeds": f"seed + view index (base {p.config.seed})"},
+        "capture": {
+            "spec": dataclasses.asdict(p.config.capture),
+            "views": captures_json(view_captures(p.config.capture, len(p.poses), p.config.seed)),
+            "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the radiance "
+            "reaching the sensor (lens and shutter included, no drift or noise)",
+            "shutter_steps": SHUTTER_STEPS if p.capture.motion_blur_px > 0 else 1,
+            "focus_distance": (p.capture.focus_distance or p.scene.camera.radius)
+            if p.capture.aperture_radius > 0
+            else None,
+        }
+        if p.config.capture.active
+        else None,
+        "renderer": {
+            "variant": variant,
+            "reason": getattr(mr.current_choice(), "reason", ""),
+            "integrator": "path",
+            "max_depth": p.config.max_depth,
+            "spp": p.config.spp,
+            "reconstruction_filter": "box",
+            "seeds": f"seed + view index (base {p.config.seed})",
+        },
         "inputs": p.inputs,
         "versions": package_versions(),
         "timings": {
@@ -500,17 +611,29 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
 
 def camera_json(p: PreparedScene) -> dict:
     """The true camera: the recorded one (with its distortion) and its undistorted pinhole."""
+
     def intrinsics(c: Pinhole) -> dict:
         return {"fl_x": c.fl_x, "fl_y": c.fl_y, "cx": c.cx, "cy": c.cy, "w": c.w, "h": c.h}
 
     d = p.cam.distortion
-    return {"model": "PINHOLE" if d.is_identity else "OPENCV", **intrinsics(p.cam), **d.as_json(),
-            "undistorted_pinhole": intrinsics(p.cam.undistorted),
-            "film": {**intrinsics(p.film), "resampled": "2 x 2 bilinear lookups per pixel"} if p.film else None}
+    return {
+        "model": "PINHOLE" if d.is_identity else "OPENCV",
+        **intrinsics(p.cam),
+        **d.as_json(),
+        "undistorted_pinhole": intrinsics(p.cam.undistorted),
+        "film": {**intrinsics(p.film), "resampled": "2 x 2 bilinear lookups per pixel"}
+        if p.film
+        else None,
+    }
 
 
-def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = False,
-                   progress: Callable[[int, int], None] | None = None, allow_large: bool = False) -> SynthResult:
+def render_dataset(
+    prepared: PreparedScene,
+    out_dir: str | Path,
+    force: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    allow_large: bool = False,
+) -> SynthResult:
     """Render ``prepared`` into ``out_dir`` atomically (see module docstring for the layout).
 
     Refuses, before writing anything, a render estimated not to fit in memory (unless
@@ -520,12 +643,16 @@ def render_dataset(prepared: PreparedScene, out_dir: str | Path, force: bool = F
     """
     out_dir, p = Path(out_dir), prepared
     skipped = SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
-    if check_output_dir(out_dir, p.fingerprint, force):  # nothing to render: no memory check, no lock
+    if check_output_dir(
+        out_dir, p.fingerprint, force
+    ):  # nothing to render: no memory check, no lock
         log.info("%s is up to date (fingerprint %s)", out_dir, p.fingerprint)
         return skipped
     check_render_memory(p.config, allow=allow_large)
     with directory_lock(out_dir, "synth dataset"):
-        if check_output_dir(out_dir, p.fingerprint, force):  # again: another writer may have finished meanwhile
+        if check_output_dir(
+            out_dir, p.fingerprint, force
+        ):  # again: another writer may have finished meanwhile
             return skipped
         return _render_into(p, out_dir, progress)
 
@@ -534,7 +661,9 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
     """Render every view into a staging directory renamed onto ``out_dir`` (the caller holds its lock)."""
     t_start = time.perf_counter()
     with atomic_directory(out_dir) as tmp:
-        work = tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"  # foreign: convert, then drop
+        work = (
+            tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"
+        )  # foreign: convert, then drop
         for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
             (work / sub).mkdir(parents=True)
         renderer = make_renderer(p, work / "meshes")
@@ -543,8 +672,10 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
         depth_unit = write_depth_pngs(work, frames)
         write_json_atomic(work / "transforms.json", transforms_json(p, frames, depth_unit))
         total = time.perf_counter() - t_start
-        write_json_atomic(work / "meta.json", meta_json(p, renderer.variant, {**timings, "total_s": total,
-                                                                              "scene_load_s": load_s}))
+        write_json_atomic(
+            work / "meta.json",
+            meta_json(p, renderer.variant, {**timings, "total_s": total, "scene_load_s": load_s}),
+        )
         if work != tmp:
             write_layout(p.config.layout, work, tmp, p.fingerprint, p.config.jpeg_quality)
             if work.exists():
@@ -567,8 +698,15 @@ def _frame_entry(name: str, pose: np.ndarray, index: int, splits: dict) -> dict:
     }
 
 
-def synthesize(scene: str | SceneSpec, out_dir: str | Path, config: RenderConfig = RenderConfig(),
-               force: bool = False, progress=None, allow_large: bool = False) -> SynthResult:
+def synthesize(
+    scene: str | SceneSpec,
+    out_dir: str | Path,
+    config: RenderConfig = RenderConfig(),
+    force: bool = False,
+    progress=None,
+    allow_large: bool = False,
+) -> SynthResult:
     """Prepare (validate) and render in one call."""
-    return render_dataset(prepare(scene, config), out_dir, force=force, progress=progress, allow_large=allow_large)
-
+    return render_dataset(
+        prepare(scene, config), out_dir, force=force, progress=progress, allow_large=allow_large
+    )

@@ -50,8 +50,23 @@ from pipeline.core.fsutil import write_json_atomic
 
 Layout = Literal["nerflab", "blender", "nerfstudio", "images", "capture"]
 LAYOUTS: tuple[str, ...] = ("nerflab", "blender", "nerfstudio", "images", "capture")
-NERFSTUDIO_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "k4", "p1", "p2",
-                   "aabb_scale", "is_fisheye")
+NERFSTUDIO_KEYS = (
+    "camera_model",
+    "fl_x",
+    "fl_y",
+    "cx",
+    "cy",
+    "w",
+    "h",
+    "k1",
+    "k2",
+    "k3",
+    "k4",
+    "p1",
+    "p2",
+    "aabb_scale",
+    "is_fisheye",
+)
 TRUTH_DIR = "truth"  # the capture layout's full dataset
 MARKER = ".nerflab-synth.json"  # fingerprint of a foreign-layout dataset; read by synth only
 
@@ -69,8 +84,16 @@ def write_blender_layout(src: Path, dst: Path) -> None:
         out = []
         for k, f in enumerate(frames):
             shutil.copyfile(src / f["file_path"], dst / split / f"r_{k}.png")
-            out.append({"file_path": f"./{split}/r_{k}", "rotation": 0.0, "transform_matrix": f["transform_matrix"]})
-        write_json_atomic(dst / f"transforms_{split}.json", {"camera_angle_x": t["camera_angle_x"], "frames": out})
+            out.append(
+                {
+                    "file_path": f"./{split}/r_{k}",
+                    "rotation": 0.0,
+                    "transform_matrix": f["transform_matrix"],
+                }
+            )
+        write_json_atomic(
+            dst / f"transforms_{split}.json", {"camera_angle_x": t["camera_angle_x"], "frames": out}
+        )
 
 
 def write_nerfstudio_layout(src: Path, dst: Path) -> None:
@@ -85,11 +108,22 @@ def write_nerfstudio_layout(src: Path, dst: Path) -> None:
         shutil.copyfile(src / f["file_path"], dst / "images" / f"{name}.png")
         shutil.copyfile(src / f["mask_path"], dst / "masks" / f"{name}.png")
         shutil.copyfile(src / f["depth_file_path"], dst / "depth" / f"{name}.png")
-        frames.append({"file_path": f"images/{name}.png", "transform_matrix": f["transform_matrix"],
-                       "mask_path": f"masks/{name}.png", "depth_file_path": f"depth/{name}.png"})
+        frames.append(
+            {
+                "file_path": f"images/{name}.png",
+                "transform_matrix": f["transform_matrix"],
+                "mask_path": f"masks/{name}.png",
+                "depth_file_path": f"depth/{name}.png",
+            }
+        )
     out = {k: t[k] for k in NERFSTUDIO_KEYS if k in t}
-    out.update({"applied_transform": np.eye(4)[:3].tolist(), "depth_unit_scale_factor": t["depth_unit_scale_factor"],
-                "frames": frames})
+    out.update(
+        {
+            "applied_transform": np.eye(4)[:3].tolist(),
+            "depth_unit_scale_factor": t["depth_unit_scale_factor"],
+            "frames": frames,
+        }
+    )
     for s in ("train", "val", "test"):
         out[f"{s}_filenames"] = [f"images/{Path(n).stem}.png" for n in t[f"{s}_filenames"]]
     write_json_atomic(dst / "transforms.json", out)
@@ -107,11 +141,17 @@ def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) ->
             shutil.copyfile(white, dst / "images" / name)
         else:
             with Image.open(white) as im:
-                im.convert("RGB").save(dst / "images" / f"{Path(name).stem}.jpg", format="JPEG",
-                                       quality=jpeg_quality, subsampling="4:2:0")
+                im.convert("RGB").save(
+                    dst / "images" / f"{Path(name).stem}.jpg",
+                    format="JPEG",
+                    quality=jpeg_quality,
+                    subsampling="4:2:0",
+                )
 
 
-def write_layout(layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quality: int | None = None) -> None:
+def write_layout(
+    layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quality: int | None = None
+) -> None:
     """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory);
     the capture layout moves ``src`` itself to ``dst/truth``."""
     if layout == "capture":
@@ -123,5 +163,7 @@ def write_layout(layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quali
         write_nerfstudio_layout(src, dst)
     else:
         write_blender_layout(src, dst)
-    write_json_atomic(dst / MARKER, {"stage": "synth", "layout": layout, "fingerprint": fingerprint,
-                                     "complete": True})
+    write_json_atomic(
+        dst / MARKER,
+        {"stage": "synth", "layout": layout, "fingerprint": fingerprint, "complete": True},
+    )

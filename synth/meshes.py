@@ -44,11 +44,15 @@ def _grid_faces(n_rows: int, n_cols: int) -> np.ndarray:
     a = r * (n_cols + 1) + c
     b, d = a + 1, a + (n_cols + 1)
     e = d + 1
-    return np.concatenate([np.stack([a, d, e], -1).reshape(-1, 3), np.stack([a, e, b], -1).reshape(-1, 3)])
+    return np.concatenate(
+        [np.stack([a, d, e], -1).reshape(-1, 3), np.stack([a, e, b], -1).reshape(-1, 3)]
+    )
 
 
 def _drop_degenerate(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    fn = np.cross(
+        vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    )
     return faces[np.linalg.norm(fn, axis=1) > 1e-14]
 
 
@@ -59,7 +63,9 @@ def _blob_radius(dirs: np.ndarray, seed: int) -> np.ndarray:
     for _ in range(5):
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
-        r += rng.uniform(0.06, 0.14) * np.cos(rng.integers(1, 4) * np.arccos(np.clip(dirs @ axis, -1, 1)))
+        r += rng.uniform(0.06, 0.14) * np.cos(
+            rng.integers(1, 4) * np.arccos(np.clip(dirs @ axis, -1, 1))
+        )
     return r / r.max()
 
 
@@ -68,7 +74,9 @@ def uv_sphere(n_lat: int = 96, n_lon: int = 192, radius_fn=None) -> TriMesh:
     theta = np.linspace(0.0, math.pi, n_lat + 1)  # from +Z (v = 0) to -Z (v = 1)
     phi = np.linspace(0.0, 2 * math.pi, n_lon + 1)
     th, ph = np.meshgrid(theta, phi, indexing="ij")
-    dirs = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    dirs = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(
+        -1, 3
+    )
     r = radius_fn(dirs) if radius_fn is not None else np.ones(len(dirs))
     v = dirs * r[:, None]
     uv = np.stack([ph / (2 * math.pi), 1.0 - th / math.pi], -1).reshape(-1, 2)
@@ -76,7 +84,9 @@ def uv_sphere(n_lat: int = 96, n_lon: int = 192, radius_fn=None) -> TriMesh:
     return TriMesh(v, faces, vertex_normals(v, faces), uv)
 
 
-def torus(major: float = 0.75, minor: float = 0.3, n_major: int = 192, n_minor: int = 64) -> TriMesh:
+def torus(
+    major: float = 0.75, minor: float = 0.3, n_major: int = 192, n_minor: int = 64
+) -> TriMesh:
     """Torus around +Z with UVs (u along the major circle, v around the tube)."""
     a = np.linspace(0.0, 2 * math.pi, n_major + 1)
     b = np.linspace(0.0, 2 * math.pi, n_minor + 1)
@@ -85,9 +95,18 @@ def torus(major: float = 0.75, minor: float = 0.3, n_major: int = 192, n_minor: 
     v = np.stack([ring * np.cos(A), ring * np.sin(A), minor * np.sin(B)], -1).reshape(-1, 3)
     uv = np.stack([A / (2 * math.pi), B / (2 * math.pi)], -1).reshape(-1, 2)
     faces = _grid_faces(n_major, n_minor)
-    faces = _orient_outward(v, faces, center_fn=lambda p: np.stack(
-        [major * p[:, 0] / np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-12),
-         major * p[:, 1] / np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-12), np.zeros(len(p))], -1))
+    faces = _orient_outward(
+        v,
+        faces,
+        center_fn=lambda p: np.stack(
+            [
+                major * p[:, 0] / np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-12),
+                major * p[:, 1] / np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-12),
+                np.zeros(len(p)),
+            ],
+            -1,
+        ),
+    )
     return TriMesh(v, faces, vertex_normals(v, faces), uv)
 
 
@@ -120,7 +139,13 @@ def box(subdiv: int = 8) -> TriMesh:
             if np.mean(fn @ normal) < 0:
                 f = f[:, ::-1]
             face_id = axis * 2 + (sign > 0)
-            uv = np.stack([(U.ravel() + 1) / 2 / 3 + (face_id % 3) / 3, (V.ravel() + 1) / 2 / 2 + (face_id // 3) / 2], -1)
+            uv = np.stack(
+                [
+                    (U.ravel() + 1) / 2 / 3 + (face_id % 3) / 3,
+                    (V.ravel() + 1) / 2 / 2 + (face_id // 3) / 2,
+                ],
+                -1,
+            )
             verts.append(p)
             faces.append(f + offset)
             uvs.append(uv)
@@ -218,10 +243,16 @@ def transform_mesh(mesh: TriMesh, world_from_obj: np.ndarray) -> TriMesh:
 
 def mesh_for_spec(spec: MeshSpec, resolve) -> TriMesh:
     """World-space mesh for a :class:`MeshSpec`; ``resolve`` maps a relative path to a Path."""
-    base = builtin_shape(spec.shape, spec.shape_seed) if spec.shape else load_mesh_file(resolve(spec.file))
+    base = (
+        builtin_shape(spec.shape, spec.shape_seed)
+        if spec.shape
+        else load_mesh_file(resolve(spec.file))
+    )
     s = np.asarray(spec.scale, np.float64)
     if not np.isfinite(s).all() or np.any(s == 0):
-        raise SceneError(f"mesh {spec.name or spec.file or spec.shape!r}: scale must be finite and non-zero, got {spec.scale}")
+        raise SceneError(
+            f"mesh {spec.name or spec.file or spec.shape!r}: scale must be finite and non-zero, got {spec.scale}"
+        )
     return transform_mesh(base, world_from_object(spec))
 
 
@@ -233,7 +264,11 @@ def write_ply(path: Path, mesh: TriMesh) -> None:
     props = ["x", "y", "z", "nx", "ny", "nz"] + (["u", "v"] if mesh.uvs is not None else [])
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n_v}"]
     header += [f"property float {p}" for p in props]
-    header += [f"element face {len(mesh.faces)}", "property list uchar int vertex_indices", "end_header"]
+    header += [
+        f"element face {len(mesh.faces)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     face = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     face["n"] = 3
     face["idx"] = mesh.faces
@@ -261,8 +296,12 @@ def point_inside(mesh: TriMesh, points: np.ndarray) -> np.ndarray:
         a, b, c = (tri[:, i] - q for i in range(3))
         la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
         num = np.einsum("ij,ij->i", a, np.cross(b, c))
-        den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la \
+        den = (
+            la * lb * lc
+            + np.einsum("ij,ij->i", a, b) * lc
+            + np.einsum("ij,ij->i", b, c) * la
             + np.einsum("ij,ij->i", c, a) * lb
+        )
         w = np.sum(2.0 * np.arctan2(num, den)) / (4 * math.pi)
         out[k] = abs(w) > 0.5  # either face orientation
     return out

@@ -47,13 +47,17 @@ def init_mitsuba(choice: VariantChoice | None = None) -> VariantChoice:
         mi.set_variant(choice.variant)
     except Exception as e:  # e.g. cuda variant without a usable driver
         if choice.variant.startswith("cuda"):
-            log.warning("%s failed to initialise (%s); choosing again without the GPU", choice.variant, e)
+            log.warning(
+                "%s failed to initialise (%s); choosing again without the GPU", choice.variant, e
+            )
             import os
 
             os.environ["NERFLAB_MITSUBA_VARIANT"] = ""
             fallback = choose_variant()
             if fallback.variant.startswith("cuda"):
-                fallback = VariantChoice("scalar_rgb", None, "scalar_rgb fallback: cuda variant failed")
+                fallback = VariantChoice(
+                    "scalar_rgb", None, "scalar_rgb fallback: cuda variant failed"
+                )
             mi.set_variant(fallback.variant)
             choice = fallback
         else:
@@ -71,8 +75,13 @@ def _rgb(value) -> dict:
 
 def _bitmap(arr: np.ndarray, wrap: str = "repeat", repeat: float = 1.0) -> dict:
     mi = _mi
-    d = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(arr, dtype=np.float32)),
-         "wrap_mode": wrap, "filter_type": "bilinear", "raw": True}
+    d = {
+        "type": "bitmap",
+        "bitmap": mi.Bitmap(np.ascontiguousarray(arr, dtype=np.float32)),
+        "wrap_mode": wrap,
+        "filter_type": "bilinear",
+        "raw": True,
+    }
     if repeat != 1.0:
         d["to_uv"] = mi.ScalarTransform4f().scale([float(repeat), float(repeat), 1.0])
     return d
@@ -84,11 +93,20 @@ def _material_dict(mat: MaterialSpec, texture: np.ndarray | None) -> dict:
     if mat.type == "diffuse":
         return {"type": "diffuse", "reflectance": base}
     if mat.type == "plastic":
-        return {"type": "roughplastic", "distribution": "ggx", "alpha": float(mat.roughness),
-                "int_ior": float(mat.ior), "diffuse_reflectance": base}
+        return {
+            "type": "roughplastic",
+            "distribution": "ggx",
+            "alpha": float(mat.roughness),
+            "int_ior": float(mat.ior),
+            "diffuse_reflectance": base,
+        }
     if mat.type == "conductor":
-        return {"type": "roughconductor", "distribution": "ggx", "alpha": float(mat.roughness),
-                "material": mat.conductor}
+        return {
+            "type": "roughconductor",
+            "distribution": "ggx",
+            "alpha": float(mat.roughness),
+            "material": mat.conductor,
+        }
     if mat.type == "emitter":
         return {"type": "diffuse", "reflectance": _rgb(0.0)}
     raise ValueError(f"unknown material type {mat.type!r}")
@@ -100,15 +118,26 @@ def _env_dict(env: EnvironmentSpec, env_image: np.ndarray | None) -> dict:
         return {"type": "constant", "radiance": _rgb(env.radiance)}
     # Lat-long maps: Mitsuba's envmap has +Y up in its local frame; our world is +Z up.
     scale = float(np.mean(np.asarray(env.radiance, np.float64)))
-    return {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env_image, dtype=np.float32)),
-            "scale": scale, "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90.0)}
+    return {
+        "type": "envmap",
+        "bitmap": mi.Bitmap(np.ascontiguousarray(env_image, dtype=np.float32)),
+        "scale": scale,
+        "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90.0),
+    }
 
 
 def _light_dict(light: LightSpec) -> dict:
     if light.type == "directional":
-        return {"type": "directional", "direction": list(map(float, light.direction)),
-                "irradiance": _rgb(light.irradiance)}
-    return {"type": "point", "position": list(map(float, light.position)), "intensity": _rgb(light.intensity)}
+        return {
+            "type": "directional",
+            "direction": list(map(float, light.direction)),
+            "irradiance": _rgb(light.irradiance),
+        }
+    return {
+        "type": "point",
+        "position": list(map(float, light.position)),
+        "intensity": _rgb(light.intensity),
+    }
 
 
 class GroundTruth(NamedTuple):
@@ -118,15 +147,27 @@ class GroundTruth(NamedTuple):
     mask: np.ndarray  # [h, w] bool
 
 
-def _truth(p: np.ndarray, n: np.ndarray, valid: np.ndarray, mask: np.ndarray, eye: np.ndarray,
-           forward: np.ndarray, h: int, w: int) -> GroundTruth:
+def _truth(
+    p: np.ndarray,
+    n: np.ndarray,
+    valid: np.ndarray,
+    mask: np.ndarray,
+    eye: np.ndarray,
+    forward: np.ndarray,
+    h: int,
+    w: int,
+) -> GroundTruth:
     """Hits ``p``, normals ``n`` ``[h*w, 3]`` (valid where ``valid``) -> z-depth, ray distance, normals, mask."""
     rel = p - eye
     z = np.where(valid, rel @ forward, 0.0)
     t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
     n = np.where(valid[:, None], n, 0.0)
-    return GroundTruth(z.reshape(h, w).astype(np.float32), t.reshape(h, w).astype(np.float32),
-                       n.reshape(h, w, 3).astype(np.float32), mask.reshape(h, w))
+    return GroundTruth(
+        z.reshape(h, w).astype(np.float32),
+        t.reshape(h, w).astype(np.float32),
+        n.reshape(h, w, 3).astype(np.float32),
+        mask.reshape(h, w),
+    )
 
 
 @dataclass
@@ -152,7 +193,9 @@ class Renderer:
         self.params["sensor.to_world"] = mi.Transform4f(m.astype(np.float64).tolist())
         self.params.update()
 
-    def render(self, world_from_cam_opengl: np.ndarray, seed: int, spp: int | None = None) -> np.ndarray:
+    def render(
+        self, world_from_cam_opengl: np.ndarray, seed: int, spp: int | None = None
+    ) -> np.ndarray:
         """Path-traced ``[h, w, 4]`` float32 linear RGBA (alpha premultiplied) of the film ``cam``."""
         mi = _mi
         self.set_pose(world_from_cam_opengl)
@@ -172,12 +215,15 @@ class Renderer:
             d = np.empty((h, w, 3))
             for j in range(h):
                 for i in range(w):
-                    ray, _ = self.sensor.sample_ray(0.0, 0.5, mi.Point2f((i + 0.5) / w, (j + 0.5) / h),
-                                                    mi.Point2f(0.5, 0.5))
+                    ray, _ = self.sensor.sample_ray(
+                        0.0, 0.5, mi.Point2f((i + 0.5) / w, (j + 0.5) / h), mi.Point2f(0.5, 0.5)
+                    )
                     o[j, i], d[j, i] = ray.o, ray.d
             return o, d
         jj, ii = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-        pos = mi.Point2f(((ii + 0.5) / w).ravel().astype(np.float32), ((jj + 0.5) / h).ravel().astype(np.float32))
+        pos = mi.Point2f(
+            ((ii + 0.5) / w).ravel().astype(np.float32), ((jj + 0.5) / h).ravel().astype(np.float32)
+        )
         ray, _ = self.sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
         o = np.array(ray.o, np.float64).T.reshape(h, w, 3)
         d = np.array(ray.d, np.float64).T.reshape(h, w, 3)
@@ -197,8 +243,9 @@ class Renderer:
             k = 0
             for j in range(h):
                 for i in range(w):
-                    ray, _ = self.sensor.sample_ray(0.0, 0.5, mi.Point2f((i + 0.5) / w, (j + 0.5) / h),
-                                                    mi.Point2f(0.5, 0.5))
+                    ray, _ = self.sensor.sample_ray(
+                        0.0, 0.5, mi.Point2f((i + 0.5) / w, (j + 0.5) / h), mi.Point2f(0.5, 0.5)
+                    )
                     si = self.scene.ray_intersect(ray)
                     if si.is_valid():
                         valid[k] = True
@@ -207,7 +254,10 @@ class Renderer:
                     k += 1
         else:
             jj, ii = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-            pos = mi.Point2f(((ii + 0.5) / w).ravel().astype(np.float32), ((jj + 0.5) / h).ravel().astype(np.float32))
+            pos = mi.Point2f(
+                ((ii + 0.5) / w).ravel().astype(np.float32),
+                ((jj + 0.5) / h).ravel().astype(np.float32),
+            )
             ray, _ = self.sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
             si = self.scene.ray_intersect(ray)
             valid = np.array(si.is_valid(), bool)
@@ -221,12 +271,16 @@ class Renderer:
         m = np.asarray(world_from_cam_opengl, np.float64)
         eye, forward = m[:3, 3], -m[:3, 2]
         h, w = directions_world.shape[:2]
-        d = directions_world.reshape(-1, 3) / np.linalg.norm(directions_world.reshape(-1, 3), axis=1, keepdims=True)
+        d = directions_world.reshape(-1, 3) / np.linalg.norm(
+            directions_world.reshape(-1, 3), axis=1, keepdims=True
+        )
         p, n, valid = self._intersect(self.scene, eye, d)
         mask = valid
         if self.objects is not None:
             p_obj, _, hit_obj = self._intersect(self.objects, eye, d)
-            same = np.linalg.norm(p_obj - p, axis=1) <= 1e-5 * np.maximum(np.linalg.norm(p - eye, axis=1), 1.0)
+            same = np.linalg.norm(p_obj - p, axis=1) <= 1e-5 * np.maximum(
+                np.linalg.norm(p - eye, axis=1), 1.0
+            )
             mask = valid & hit_obj & same
         return _truth(p, n, valid, mask, eye, forward, h, w)
 
@@ -241,16 +295,32 @@ class Renderer:
                     valid[k], p[k], n[k] = True, si.p, si.sh_frame.n
             return p, n, valid
         o = np.broadcast_to(eye, d.shape).astype(np.float32)
-        ray = mi.Ray3f(mi.Point3f(*[o[:, i].copy() for i in range(3)]),
-                       mi.Vector3f(*[d[:, i].astype(np.float32).copy() for i in range(3)]))
+        ray = mi.Ray3f(
+            mi.Point3f(*[o[:, i].copy() for i in range(3)]),
+            mi.Vector3f(*[d[:, i].astype(np.float32).copy() for i in range(3)]),
+        )
         si = scene.ray_intersect(ray)
-        return (np.array(si.p, np.float64).T, np.array(si.sh_frame.n, np.float64).T, np.array(si.is_valid(), bool))
+        return (
+            np.array(si.p, np.float64).T,
+            np.array(si.sh_frame.n, np.float64).T,
+            np.array(si.is_valid(), bool),
+        )
 
 
-def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, np.ndarray],
-                   env_image: np.ndarray | None, cam: Pinhole, spp: int, max_depth: int,
-                   near_clip: float, far_clip: float, choice: VariantChoice | None = None,
-                   aperture_radius: float = 0.0, focus_distance: float = 0.0) -> Renderer:
+def build_renderer(
+    scene: SceneSpec,
+    ply_paths: list[Path],
+    textures: dict[str, np.ndarray],
+    env_image: np.ndarray | None,
+    cam: Pinhole,
+    spp: int,
+    max_depth: int,
+    near_clip: float,
+    far_clip: float,
+    choice: VariantChoice | None = None,
+    aperture_radius: float = 0.0,
+    focus_distance: float = 0.0,
+) -> Renderer:
     """Load the Mitsuba scene. ``textures`` maps material name -> ``[h, w, 3]`` linear texture;
     ``cam`` is the film's pinhole; a positive ``aperture_radius`` makes the sensor a thin lens
     focused at ``focus_distance``."""
@@ -258,26 +328,47 @@ def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, 
     mi = _mi
     t0 = time.perf_counter()
     sensor = {
-        "type": "perspective", "fov": float(np.degrees(cam.camera_angle_x)), "fov_axis": "x",
-        "near_clip": float(near_clip), "far_clip": float(far_clip),
+        "type": "perspective",
+        "fov": float(np.degrees(cam.camera_angle_x)),
+        "fov_axis": "x",
+        "near_clip": float(near_clip),
+        "far_clip": float(far_clip),
         "to_world": mi.ScalarTransform4f(),
-        "film": {"type": "hdrfilm", "width": cam.w, "height": cam.h, "pixel_format": "rgba",
-                 "component_format": "float32", "rfilter": {"type": "box"}},
+        "film": {
+            "type": "hdrfilm",
+            "width": cam.w,
+            "height": cam.h,
+            "pixel_format": "rgba",
+            "component_format": "float32",
+            "rfilter": {"type": "box"},
+        },
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
     if aperture_radius > 0:
-        sensor.update(type="thinlens", aperture_radius=float(aperture_radius), focus_distance=float(focus_distance))
+        sensor.update(
+            type="thinlens",
+            aperture_radius=float(aperture_radius),
+            focus_distance=float(focus_distance),
+        )
     d: dict = {
         "type": "scene",
-        "integrator": {"type": "path", "max_depth": int(max_depth), "hide_emitters": not scene.background.visible},
+        "integrator": {
+            "type": "path",
+            "max_depth": int(max_depth),
+            "hide_emitters": not scene.background.visible,
+        },
         "sensor": sensor,
         "environment": _env_dict(scene.lighting.environment, env_image),
     }
     for name, mat in scene.materials.items():
         d[f"bsdf_{name}"] = _material_dict(mat, textures.get(name))
     for i, (mesh, ply) in enumerate(zip(scene.meshes, ply_paths)):
-        shape = {"type": "ply", "filename": str(ply), "face_normals": False,
-                 "bsdf": {"type": "ref", "id": f"bsdf_{mesh.material}"}}
+        shape = {
+            "type": "ply",
+            "filename": str(ply),
+            "face_normals": False,
+            "bsdf": {"type": "ref", "id": f"bsdf_{mesh.material}"},
+        }
         mat = scene.materials[mesh.material]
         if mat.type == "emitter":
             shape["emitter"] = {"type": "area", "radiance": _rgb(mat.radiance)}
@@ -288,8 +379,15 @@ def build_renderer(scene: SceneSpec, ply_paths: list[Path], textures: dict[str, 
     params = mi.traverse(loaded)
     objects = None
     if len(scene.object_meshes) < len(scene.meshes):
-        objects = mi.load_dict({"type": "scene", **{f"mesh_{i}": {"type": "ply", "filename": str(ply_paths[i])}
-                                                    for i in scene.object_meshes}})
+        objects = mi.load_dict(
+            {
+                "type": "scene",
+                **{
+                    f"mesh_{i}": {"type": "ply", "filename": str(ply_paths[i])}
+                    for i in scene.object_meshes
+                },
+            }
+        )
     log.debug("Mitsuba scene loaded in %.2f s", time.perf_counter() - t0)
     return Renderer(loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant, objects)
 

@@ -58,9 +58,13 @@ class TextureSpec:
     min_radius: float = 4.0  # dead leaves: smallest disc radius in texels
     max_radius: float = 80.0  # dead leaves: largest disc radius in texels
     tiles: int = 16  # checker: squares along u
-    colors: tuple[Vec3, ...] = ()  # checker: two linear RGB colours; dead leaves: palette (empty: random)
+    colors: tuple[
+        Vec3, ...
+    ] = ()  # checker: two linear RGB colours; dead leaves: palette (empty: random)
     file: str = ""  # image: path (relative to the scene file); 8-bit images are decoded as sRGB
-    repeat: float = 1.0  # the texture tiles this many times across the UV square (a large ground plane)
+    repeat: float = (
+        1.0  # the texture tiles this many times across the UV square (a large ground plane)
+    )
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,9 @@ class MeshSpec:
     translate: Vec3 = (0.0, 0.0, 0.0)
     rotate_deg: Vec3 = (0.0, 0.0, 0.0)  # XYZ Euler angles in degrees, applied before translate
     scale: float | Vec3 = 1.0
-    role: Literal["object", "background"] = "object"  # background: ground, walls (outside the aabb and masks)
+    role: Literal["object", "background"] = (
+        "object"  # background: ground, walls (outside the aabb and masks)
+    )
 
 
 @dataclass(frozen=True)
@@ -97,7 +103,9 @@ class EnvironmentSpec:
     type: Literal["constant", "sky", "envmap"] = "constant"
     radiance: float | Vec3 = 1.0  # constant: radiance; sky/envmap: scale factor
     file: str = ""  # envmap: lat-long HDR/EXR image, relative to the scene file
-    texture: TextureSpec | None = None  # envmap without a file: a procedural lat-long map (row 0 = zenith)
+    texture: TextureSpec | None = (
+        None  # envmap without a file: a procedural lat-long map (row 0 = zenith)
+    )
     sun_elevation_deg: float = 45.0  # sky: elevation of the bright region
     sun_azimuth_deg: float = 30.0  # sky: azimuth of the bright region
 
@@ -134,7 +142,9 @@ class CameraSpec:
     elevation_deg: float = 30.0  # orbit: elevation; spiral: mean elevation
     spiral_turns: float = 2.0  # spiral: turns over the sequence
     spiral_amplitude_deg: float = 20.0  # spiral: elevation swing
-    views: int | None = None  # how many views the scene is rendered with unless asked otherwise (None: the
+    views: int | None = (
+        None  # how many views the scene is rendered with unless asked otherwise (None: the
+    )
     # renderer's default, synth.dataset.RenderConfig.views); the resolved count is the render config's
 
 
@@ -156,8 +166,12 @@ class SceneSpec:
     background: BackgroundSpec = BackgroundSpec()
     camera: CameraSpec = CameraSpec()
     splits: SplitSpec = SplitSpec()
-    capture: CaptureSpec = CaptureSpec()  # the camera's artefacts this scene is captured with (CLI flags override)
-    layout: str = ""  # the dataset layout this scene is written in unless the CLI names one ("" = nerflab)
+    capture: CaptureSpec = (
+        CaptureSpec()
+    )  # the camera's artefacts this scene is captured with (CLI flags override)
+    layout: str = (
+        ""  # the dataset layout this scene is written in unless the CLI names one ("" = nerflab)
+    )
     jpeg_quality: int | None = None  # ... and its JPEG quality (images/capture layouts)
     base_dir: str = ""  # directory relative paths are resolved against (set by the loader)
 
@@ -182,13 +196,17 @@ class SceneSpec:
             raise SceneError(f"{w}: the scene has no meshes")
         for i, m in enumerate(self.meshes):
             if m.material not in self.materials:
-                raise SceneError(f"{w}: meshes[{i}] uses unknown material {m.material!r} "
-                                 f"(defined: {sorted(self.materials)})")
+                raise SceneError(
+                    f"{w}: meshes[{i}] uses unknown material {m.material!r} "
+                    f"(defined: {sorted(self.materials)})"
+                )
             if bool(m.file) == bool(m.shape):
                 raise SceneError(f"{w}: meshes[{i}] needs exactly one of 'file' or 'shape'")
         for k, mat in self.materials.items():
             if mat.type in ("plastic", "conductor") and not (0.0 < mat.roughness <= 1.0):
-                raise SceneError(f"{w}: material {k!r}: roughness must be in (0, 1], got {mat.roughness}")
+                raise SceneError(
+                    f"{w}: material {k!r}: roughness must be in (0, 1], got {mat.roughness}"
+                )
             if mat.texture is not None and mat.texture.kind == "image" and not mat.texture.file:
                 raise SceneError(f"{w}: material {k!r}: image texture needs 'file'")
         c = self.camera
@@ -198,15 +216,25 @@ class SceneSpec:
             raise SceneError(f"{w}: camera.radius must be positive, got {c.radius}")
         s = self.splits
         if s.val < 0 or s.test < 0 or s.val + s.test >= 1.0:
-            raise SceneError(f"{w}: splits need val >= 0, test >= 0 and val + test < 1, got {s.val}, {s.test}")
+            raise SceneError(
+                f"{w}: splits need val >= 0, test >= 0 and val + test < 1, got {s.val}, {s.test}"
+            )
         env = self.lighting.environment
         if env.type == "envmap" and bool(env.file) == (env.texture is not None):
-            raise SceneError(f"{w}: lighting.environment of type 'envmap' needs exactly one of 'file' or 'texture'")
+            raise SceneError(
+                f"{w}: lighting.environment of type 'envmap' needs exactly one of 'file' or 'texture'"
+            )
         if not self.object_meshes:
-            raise SceneError(f"{w}: every mesh has role 'background'; at least one must be the 'object'")
+            raise SceneError(
+                f"{w}: every mesh has role 'background'; at least one must be the 'object'"
+            )
         for k, mat in self.materials.items():
-            if mat.texture is not None and not (np.isfinite(mat.texture.repeat) and mat.texture.repeat > 0):
-                raise SceneError(f"{w}: material {k!r}: texture.repeat must be positive, got {mat.texture.repeat}")
+            if mat.texture is not None and not (
+                np.isfinite(mat.texture.repeat) and mat.texture.repeat > 0
+            ):
+                raise SceneError(
+                    f"{w}: material {k!r}: texture.repeat must be positive, got {mat.texture.repeat}"
+                )
         try:
             self.capture.validate()
         except NerflabError as e:
@@ -238,7 +266,9 @@ def load_scene_file(path: str | Path) -> SceneSpec:
 
             data = json.loads(raw.decode())
         else:
-            raise SceneError(f"{where}: unknown scene file type {text_suffix!r} (use .toml, .yaml or .json)")
+            raise SceneError(
+                f"{where}: unknown scene file type {text_suffix!r} (use .toml, .yaml or .json)"
+            )
     except SceneError:
         raise
     except Exception as e:  # parse errors of any of the three formats
@@ -265,8 +295,12 @@ def _default() -> SceneSpec:
     return SceneSpec(
         name="default",
         # Poles of the spherical UV map on the sides, where fewer hemisphere cameras see them.
-        meshes=(MeshSpec(shape="blob", material="leaves", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),),
-        materials={"leaves": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=1))},
+        meshes=(
+            MeshSpec(shape="blob", material="leaves", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),
+        ),
+        materials={
+            "leaves": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=1))
+        },
         lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
     )
 
@@ -280,10 +314,14 @@ def _glossy() -> SceneSpec:
             MeshSpec(shape="sphere", material="metal", scale=0.35),
         ),
         materials={
-            "lacquer": MaterialSpec(type="plastic", roughness=0.08, texture=TextureSpec(kind="dead_leaves", seed=2)),
+            "lacquer": MaterialSpec(
+                type="plastic", roughness=0.08, texture=TextureSpec(kind="dead_leaves", seed=2)
+            ),
             "metal": MaterialSpec(type="conductor", conductor="Al", roughness=0.15),
         },
-        lighting=LightingSpec(environment=EnvironmentSpec(type="sky", radiance=0.5), lights=(_KEY_LIGHT,)),
+        lighting=LightingSpec(
+            environment=EnvironmentSpec(type="sky", radiance=0.5), lights=(_KEY_LIGHT,)
+        ),
     )
 
 
@@ -293,13 +331,27 @@ def _multi() -> SceneSpec:
         name="multi",
         meshes=(
             MeshSpec(shape="sphere", material="a", scale=0.45, translate=(-0.45, 0.0, 0.0)),
-            MeshSpec(shape="box", material="b", scale=0.4, translate=(0.45, 0.25, -0.1), rotate_deg=(0, 0, 30)),
-            MeshSpec(shape="torus", material="c", scale=0.45, translate=(0.1, -0.45, 0.2), rotate_deg=(70, 0, 0)),
+            MeshSpec(
+                shape="box",
+                material="b",
+                scale=0.4,
+                translate=(0.45, 0.25, -0.1),
+                rotate_deg=(0, 0, 30),
+            ),
+            MeshSpec(
+                shape="torus",
+                material="c",
+                scale=0.45,
+                translate=(0.1, -0.45, 0.2),
+                rotate_deg=(70, 0, 0),
+            ),
         ),
         materials={
             "a": MaterialSpec(texture=TextureSpec(kind="dead_leaves", seed=3)),
             "b": MaterialSpec(texture=TextureSpec(kind="dead_leaves", seed=4)),
-            "c": MaterialSpec(type="plastic", roughness=0.2, texture=TextureSpec(kind="dead_leaves", seed=5)),
+            "c": MaterialSpec(
+                type="plastic", roughness=0.2, texture=TextureSpec(kind="dead_leaves", seed=5)
+            ),
         },
         lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
     )
@@ -309,7 +361,9 @@ def _untextured() -> SceneSpec:
     """Plain grey diffuse blob: no texture, so SfM finds almost no features (a known failure case)."""
     return SceneSpec(
         name="untextured",
-        meshes=(MeshSpec(shape="blob", material="grey", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),),
+        meshes=(
+            MeshSpec(shape="blob", material="grey", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0)),
+        ),
         materials={"grey": MaterialSpec(type="diffuse", color=(0.6, 0.6, 0.6))},
         lighting=LightingSpec(environment=_SOFT_ENV, lights=(_KEY_LIGHT,)),
     )
@@ -328,8 +382,12 @@ def _sphere() -> SceneSpec:
 def _env_visible() -> SceneSpec:
     """The default blob with the sky visible behind it (no transparent background)."""
     base = _default()
-    return dataclasses.replace(base, name="env_visible", background=BackgroundSpec(visible=True),
-                               lighting=LightingSpec(environment=EnvironmentSpec(type="sky"), lights=(_KEY_LIGHT,)))
+    return dataclasses.replace(
+        base,
+        name="env_visible",
+        background=BackgroundSpec(visible=True),
+        lighting=LightingSpec(environment=EnvironmentSpec(type="sky"), lights=(_KEY_LIGHT,)),
+    )
 
 
 def _capture() -> SceneSpec:
@@ -339,29 +397,80 @@ def _capture() -> SceneSpec:
     return SceneSpec(
         name="capture",
         meshes=(
-            MeshSpec(shape="blob", material="leaves", shape_seed=1, rotate_deg=(90.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)),
-            MeshSpec(shape="plane", material="ground", scale=(12.0, 12.0, 1.0), translate=(0.0, 0.0, -0.85),
-                     name="ground", role="background"),
+            MeshSpec(
+                shape="blob",
+                material="leaves",
+                shape_seed=1,
+                rotate_deg=(90.0, 0.0, 0.0),
+                translate=(0.0, 0.0, 0.0),
+            ),
+            MeshSpec(
+                shape="plane",
+                material="ground",
+                scale=(12.0, 12.0, 1.0),
+                translate=(0.0, 0.0, -0.85),
+                name="ground",
+                role="background",
+            ),
         ),
         materials={
             "leaves": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=1)),
-            "ground": MaterialSpec(type="diffuse", texture=TextureSpec(kind="dead_leaves", seed=7, repeat=6.0,
-                                                                       colors=((0.35, 0.3, 0.22), (0.12, 0.1, 0.08),
-                                                                               (0.55, 0.5, 0.42), (0.25, 0.3, 0.15)))),
+            "ground": MaterialSpec(
+                type="diffuse",
+                texture=TextureSpec(
+                    kind="dead_leaves",
+                    seed=7,
+                    repeat=6.0,
+                    colors=(
+                        (0.35, 0.3, 0.22),
+                        (0.12, 0.1, 0.08),
+                        (0.55, 0.5, 0.42),
+                        (0.25, 0.3, 0.15),
+                    ),
+                ),
+            ),
         },
         lighting=LightingSpec(
-            environment=EnvironmentSpec(type="envmap", radiance=0.8,
-                                        texture=TextureSpec(kind="dead_leaves", seed=8, min_radius=3.0, max_radius=40.0,
-                                                            colors=((0.55, 0.65, 0.85), (0.8, 0.82, 0.9),
-                                                                    (0.3, 0.4, 0.6), (0.9, 0.85, 0.7)))),
-            lights=(_KEY_LIGHT,)),
+            environment=EnvironmentSpec(
+                type="envmap",
+                radiance=0.8,
+                texture=TextureSpec(
+                    kind="dead_leaves",
+                    seed=8,
+                    min_radius=3.0,
+                    max_radius=40.0,
+                    colors=(
+                        (0.55, 0.65, 0.85),
+                        (0.8, 0.82, 0.9),
+                        (0.3, 0.4, 0.6),
+                        (0.9, 0.85, 0.7),
+                    ),
+                ),
+            ),
+            lights=(_KEY_LIGHT,),
+        ),
         background=BackgroundSpec(visible=True),
-        camera=CameraSpec(rig="spiral", radius=3.2, fov_deg=55.0, elevation_deg=22.0, spiral_turns=1.0,
-                          spiral_amplitude_deg=8.0, target=(0.0, 0.0, -0.2), views=48),
+        camera=CameraSpec(
+            rig="spiral",
+            radius=3.2,
+            fov_deg=55.0,
+            elevation_deg=22.0,
+            spiral_turns=1.0,
+            spiral_amplitude_deg=8.0,
+            target=(0.0, 0.0, -0.2),
+            views=48,
+        ),
         splits=SplitSpec(rule="every_8th"),
-        capture=CaptureSpec(exposure_stops=0.4, white_balance=0.04, noise_shot=2e-4, noise_read=2e-3,
-                            distortion=(-0.08, 0.012, 0.0005, -0.0004), motion_blur_px=0.6, blurry_views=0.0,
-                            aperture_radius=0.01),
+        capture=CaptureSpec(
+            exposure_stops=0.4,
+            white_balance=0.04,
+            noise_shot=2e-4,
+            noise_read=2e-3,
+            distortion=(-0.08, 0.012, 0.0005, -0.0004),
+            motion_blur_px=0.6,
+            blurry_views=0.0,
+            aperture_radius=0.01,
+        ),
         layout="capture",
         jpeg_quality=90,
     )
@@ -387,5 +496,7 @@ def get_scene(name_or_file: str) -> SceneSpec:
     p = Path(name_or_file)
     if p.suffix.lower() in (".toml", ".yaml", ".yml", ".json") or p.exists():
         return load_scene_file(p)
-    raise SceneError(f"unknown scene {name_or_file!r}: not a built-in ({', '.join(BUILTIN_SCENES)}) "
-                     "and not a scene file")
+    raise SceneError(
+        f"unknown scene {name_or_file!r}: not a built-in ({', '.join(BUILTIN_SCENES)}) "
+        "and not a scene file"
+    )

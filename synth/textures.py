@@ -16,7 +16,9 @@ from synth.scene import SceneError, TextureSpec
 REFL_MIN, REFL_MAX = 0.03, 0.9
 
 
-def _power_law_radii(rng: np.random.Generator, n: int, r_min: float, r_max: float, exponent: float = 3.0):
+def _power_law_radii(
+    rng: np.random.Generator, n: int, r_min: float, r_max: float, exponent: float = 3.0
+):
     """Radii with density p(r) ~ r^-exponent on [r_min, r_max] (inverse-CDF sampling)."""
     u = rng.random(n)
     a = 1.0 - exponent
@@ -32,8 +34,15 @@ def _random_colors(rng: np.random.Generator, n: int) -> np.ndarray:
     return REFL_MIN + (REFL_MAX - REFL_MIN) * np.clip(c, 0.0, 1.0)
 
 
-def dead_leaves(width: int, height: int, seed: int = 0, min_radius: float = 4.0, max_radius: float = 80.0,
-                palette: np.ndarray | None = None, coverage: float = 0.995) -> np.ndarray:
+def dead_leaves(
+    width: int,
+    height: int,
+    seed: int = 0,
+    min_radius: float = 4.0,
+    max_radius: float = 80.0,
+    palette: np.ndarray | None = None,
+    coverage: float = 0.995,
+) -> np.ndarray:
     """Dead-leaves texture, horizontally periodic.
 
     Discs are painted back to front; painting stops when the expected uncovered fraction of the
@@ -45,7 +54,9 @@ def dead_leaves(width: int, height: int, seed: int = 0, min_radius: float = 4.0,
     if width <= 0 or height <= 0:
         raise SceneError(f"dead_leaves texture size must be positive, got {width}x{height}")
     if not (0 < min_radius <= max_radius):
-        raise SceneError(f"dead_leaves radii must satisfy 0 < min_radius <= max_radius, got {min_radius}, {max_radius}")
+        raise SceneError(
+            f"dead_leaves radii must satisfy 0 < min_radius <= max_radius, got {min_radius}, {max_radius}"
+        )
     rng = np.random.default_rng(seed)
     # Expected disc area for the power law; discs needed so that exp(-n a / A) < 1 - coverage.
     r = _power_law_radii(rng, 200_000, min_radius, max_radius)
@@ -75,7 +86,9 @@ def dead_leaves(width: int, height: int, seed: int = 0, min_radius: float = 4.0,
     return img
 
 
-def checker(width: int, height: int, tiles: int = 16, colors=((0.05, 0.05, 0.05), (0.85, 0.85, 0.85))) -> np.ndarray:
+def checker(
+    width: int, height: int, tiles: int = 16, colors=((0.05, 0.05, 0.05), (0.85, 0.85, 0.85))
+) -> np.ndarray:
     """Checkerboard with ``tiles`` squares along u. Returns ``[height, width, 3]`` float32."""
     if tiles <= 0:
         raise SceneError(f"checker texture needs tiles > 0, got {tiles}")
@@ -93,7 +106,9 @@ def make_texture(spec: TextureSpec, load_image=None) -> np.ndarray:
     """
     if spec.kind == "dead_leaves":
         palette = np.asarray(spec.colors, np.float32) if spec.colors else None
-        return dead_leaves(spec.width, spec.height, spec.seed, spec.min_radius, spec.max_radius, palette)
+        return dead_leaves(
+            spec.width, spec.height, spec.seed, spec.min_radius, spec.max_radius, palette
+        )
     if spec.kind == "checker":
         colors = spec.colors if len(spec.colors) == 2 else ((0.05, 0.05, 0.05), (0.85, 0.85, 0.85))
         return checker(spec.width, spec.height, spec.tiles, colors)
@@ -104,8 +119,12 @@ def make_texture(spec: TextureSpec, load_image=None) -> np.ndarray:
     raise SceneError(f"unknown texture kind {spec.kind!r}")
 
 
-def sky_envmap(width: int = 256, height: int = 128, sun_elevation_deg: float = 45.0,
-               sun_azimuth_deg: float = 30.0) -> np.ndarray:
+def sky_envmap(
+    width: int = 256,
+    height: int = 128,
+    sun_elevation_deg: float = 45.0,
+    sun_azimuth_deg: float = 30.0,
+) -> np.ndarray:
     """Lat-long sky: blue-white gradient, darker ground and a bright soft sun, linear RGB.
 
     Row 0 is the zenith (+Z up in world); columns run over azimuth. Returns ``[h, w, 3]`` float32.
@@ -117,7 +136,11 @@ def sky_envmap(width: int = 256, height: int = 128, sun_elevation_deg: float = 4
     el, az = np.radians(sun_elevation_deg), np.radians(sun_azimuth_deg)
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     up = np.clip(d[..., 2], -1, 1)
-    sky = np.where(up[..., None] > 0, (1 - up[..., None]) * np.array([0.9, 0.95, 1.0]) + up[..., None] * np.array([0.35, 0.5, 0.9]),
-                   np.array([0.25, 0.22, 0.2]))
+    sky = np.where(
+        up[..., None] > 0,
+        (1 - up[..., None]) * np.array([0.9, 0.95, 1.0])
+        + up[..., None] * np.array([0.35, 0.5, 0.9]),
+        np.array([0.25, 0.22, 0.2]),
+    )
     glow = np.exp((d @ sun - 1.0) / 0.02)[..., None] * np.array([30.0, 28.0, 24.0])
     return (sky + glow).astype(np.float32)

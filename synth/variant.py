@@ -33,11 +33,20 @@ from pipeline.core.fsutil import write_text_atomic
 
 log = logging.getLogger(__name__)
 
-DEFAULT_LLVM_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib",
-                     "/usr/local/lib", "/opt/homebrew/opt/llvm/lib", "/usr/local/opt/llvm/lib")
+DEFAULT_LLVM_DIRS = (
+    "/usr/lib/x86_64-linux-gnu",
+    "/usr/lib/aarch64-linux-gnu",
+    "/usr/lib64",
+    "/usr/lib",
+    "/usr/local/lib",
+    "/opt/homebrew/opt/llvm/lib",
+    "/usr/local/opt/llvm/lib",
+)
 # Majors measured to fail with Mitsuba 3.9 / Dr.Jit 1.5 (see module docstring).
 KNOWN_BAD_MAJORS = frozenset({14, 15})
-CACHE_PATH = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nerflab" / "llvm_probe.json"
+CACHE_PATH = (
+    Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nerflab" / "llvm_probe.json"
+)
 
 _PROBE = r"""
 import mitsuba as mi
@@ -72,7 +81,9 @@ def find_llvm_candidates(dirs: tuple[str, ...] | None = None) -> list[str]:
         dirs = tuple(d for d in env.split(":") if d) if env is not None else DEFAULT_LLVM_DIRS
     found: dict[str, int] = {}
     for d in dirs:
-        for p in glob.glob(os.path.join(d, "libLLVM*.so*")) + glob.glob(os.path.join(d, "libLLVM*.dylib")):
+        for p in glob.glob(os.path.join(d, "libLLVM*.so*")) + glob.glob(
+            os.path.join(d, "libLLVM*.dylib")
+        ):
             real = os.path.realpath(p)
             major = _llvm_major(p) or _llvm_major(real)
             if major is None or major in KNOWN_BAD_MAJORS or not os.path.isfile(real):
@@ -103,7 +114,9 @@ def probe_llvm(path: str, timeout: float = 120.0) -> bool:
         return bool(cache[key])
     env = dict(os.environ, DRJIT_LIBLLVM_PATH=path)
     try:
-        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=timeout)
+        r = subprocess.run(
+            [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=timeout
+        )
         ok = r.returncode == 0 and "ok" in r.stdout
     except (subprocess.TimeoutExpired, OSError):
         ok = False
@@ -123,10 +136,14 @@ def choose_variant() -> VariantChoice:
         if forced.startswith("llvm"):
             path = _first_working_llvm()
             if path is None:
-                raise RuntimeError(f"NERFLAB_MITSUBA_VARIANT={forced} but no working libLLVM was found "
-                                   "(install libllvm19 or set DRJIT_LIBLLVM_PATH)")
+                raise RuntimeError(
+                    f"NERFLAB_MITSUBA_VARIANT={forced} but no working libLLVM was found "
+                    "(install libllvm19 or set DRJIT_LIBLLVM_PATH)"
+                )
             os.environ["DRJIT_LIBLLVM_PATH"] = path
-            return VariantChoice(forced, path, f"{forced} forced by NERFLAB_MITSUBA_VARIANT (libLLVM {path})")
+            return VariantChoice(
+                forced, path, f"{forced} forced by NERFLAB_MITSUBA_VARIANT (libLLVM {path})"
+            )
         return VariantChoice(forced, None, f"{forced} forced by NERFLAB_MITSUBA_VARIANT")
     if _gpu_present():
         return VariantChoice("cuda_ad_rgb", None, "cuda_ad_rgb: NVIDIA GPU present")
@@ -134,9 +151,12 @@ def choose_variant() -> VariantChoice:
     if path is not None:
         os.environ["DRJIT_LIBLLVM_PATH"] = path
         return VariantChoice("llvm_ad_rgb", path, f"llvm_ad_rgb with {path}")
-    return VariantChoice("scalar_rgb", None,
-                         "scalar_rgb fallback: no working libLLVM found (Debian: apt-get install libllvm19, "
-                         "or point DRJIT_LIBLLVM_PATH at LLVM >= 16); rendering is ~2x slower")
+    return VariantChoice(
+        "scalar_rgb",
+        None,
+        "scalar_rgb fallback: no working libLLVM found (Debian: apt-get install libllvm19, "
+        "or point DRJIT_LIBLLVM_PATH at LLVM >= 16); rendering is ~2x slower",
+    )
 
 
 def _first_working_llvm() -> str | None:

@@ -26,9 +26,13 @@ def random_rotation(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def to_blender_layout(src: Path, dst: Path) -> Path:
@@ -39,14 +43,42 @@ def to_blender_layout(src: Path, dst: Path) -> Path:
 
 # The flat ``field`` tables that config.json held before the field config was split by kind.
 LEGACY_FAST_FIELD = {
-    "kind": "hashgrid", "depth": 8, "width": 256, "skips": [4], "pos_freqs": 10, "dir_freqs": 4,
-    "positional_encoding": True, "include_input": True, "view_dependence": True, "color_width": 128,
-    "density_activation": "softplus", "levels": 12, "features_per_level": 2, "log2_table_size": 17,
-    "base_resolution": 16, "finest_resolution": 512, "hidden_width": 32, "sh_degree": 3,
+    "kind": "hashgrid",
+    "depth": 8,
+    "width": 256,
+    "skips": [4],
+    "pos_freqs": 10,
+    "dir_freqs": 4,
+    "positional_encoding": True,
+    "include_input": True,
+    "view_dependence": True,
+    "color_width": 128,
+    "density_activation": "softplus",
+    "levels": 12,
+    "features_per_level": 2,
+    "log2_table_size": 17,
+    "base_resolution": 16,
+    "finest_resolution": 512,
+    "hidden_width": 32,
+    "sh_degree": 3,
 }
 LEGACY_PAPER_SMALL_FIELD = {
-    "kind": "mlp", "depth": 4, "width": 128, "skips": [2], "pos_freqs": 10, "dir_freqs": 4,
-    "positional_encoding": True, "include_input": True, "view_dependence": True, "color_width": 64,
-    "density_activation": "softplus", "levels": 16, "features_per_level": 2, "log2_table_size": 19,
-    "base_resolution": 16, "finest_resolution": 1024, "hidden_width": 64, "sh_degree": 4,
+    "kind": "mlp",
+    "depth": 4,
+    "width": 128,
+    "skips": [2],
+    "pos_freqs": 10,
+    "dir_freqs": 4,
+    "positional_encoding": True,
+    "include_input": True,
+    "view_dependence": True,
+    "color_width": 64,
+    "density_activation": "softplus",
+    "levels": 16,
+    "features_per_level": 2,
+    "log2_table_size": 19,
+    "base_resolution": 16,
+    "finest_resolution": 1024,
+    "hidden_width": 64,
+    "sh_degree": 4,
 }

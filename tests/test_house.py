@@ -19,7 +19,11 @@ def modules() -> list[Path]:
 
 def test_no_two_modules_share_a_stem():
     stems = Counter(p.stem for p in modules() if p.stem not in SHARED_STEMS)
-    shared = {s: [str(p.relative_to(ROOT)) for p in modules() if p.stem == s] for s, n in stems.items() if n > 1}
+    shared = {
+        s: [str(p.relative_to(ROOT)) for p in modules() if p.stem == s]
+        for s, n in stems.items()
+        if n > 1
+    }
     assert not shared, shared
 
 
@@ -45,8 +49,13 @@ def test_only_the_commands_package_parses_arguments():
         if mod.startswith("pipeline.commands"):
             continue
         for node in ast.walk(ast.parse(p.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             if "argparse" in names:
                 found.append(f"{p.relative_to(ROOT)}:{node.lineno}")
     assert not found, "argparse outside pipeline/commands: " + ", ".join(found)

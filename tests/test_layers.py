@@ -55,6 +55,8 @@ GROUPS = (
     ("pipeline.commands", 14, "commands", None),
 )
 ENTRY_POINT = (15, "entry point", None)
+
+
 class Violation(NamedTuple):
     module: str
     line: int
@@ -69,7 +71,10 @@ def classify(module: str) -> tuple[float, str, str | None]:
     """``(level, group, stage)`` of a module."""
     if module.split(".")[-1] == "__main__":
         return ENTRY_POINT
-    best = max((g for g in GROUPS if module == g[0] or module.startswith(g[0] + ".")), key=lambda g: len(g[0]))
+    best = max(
+        (g for g in GROUPS if module == g[0] or module.startswith(g[0] + ".")),
+        key=lambda g: len(g[0]),
+    )
     return best[1], best[2], best[3]
 
 
@@ -113,14 +118,27 @@ def check_source(source: str, module: str, is_package: bool = False) -> list[Vio
         for target in imported_modules(node, module, is_package):
             t_rank, t_group, t_stage = classify(target)
             if id(node) not in top_level:
-                out.append(Violation(module, node.lineno, target, "first-party import inside a function"))
+                out.append(
+                    Violation(module, node.lineno, target, "first-party import inside a function")
+                )
             if t_group == group:
                 continue
             if stage and t_stage and stage != t_stage:
-                out.append(Violation(module, node.lineno, target, f"{group} may not import a sibling stage ({t_group})"))
+                out.append(
+                    Violation(
+                        module,
+                        node.lineno,
+                        target,
+                        f"{group} may not import a sibling stage ({t_group})",
+                    )
+                )
             elif t_rank >= rank:
                 kind = "a sibling group" if t_rank == rank else "a higher layer"
-                out.append(Violation(module, node.lineno, target, f"{group} may not import {kind} ({t_group})"))
+                out.append(
+                    Violation(
+                        module, node.lineno, target, f"{group} may not import {kind} ({t_group})"
+                    )
+                )
     return out
 
 
@@ -128,7 +146,9 @@ def project_violations(root: Path = ROOT) -> list[Violation]:
     out = []
     for pkg in PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
-            out += check_source(path.read_text(), module_name(path, root), path.name == "__init__.py")
+            out += check_source(
+                path.read_text(), module_name(path, root), path.name == "__init__.py"
+            )
     return out
 
 
@@ -146,7 +166,11 @@ def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
             if not isinstance(node, (ast.Import, ast.ImportFrom)):
                 continue
             for target in imported_modules(node, mod, path.name == "__init__.py"):
-                subs = [f"{target}.{a.name}" for a in node.names] if isinstance(node, ast.ImportFrom) else []
+                subs = (
+                    [f"{target}.{a.name}" for a in node.names]
+                    if isinstance(node, ast.ImportFrom)
+                    else []
+                )
                 found = [t for t in subs if t in modules] or [target]
                 for t in found:
                     while t not in modules and "." in t:
@@ -193,7 +217,9 @@ def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_import_cycles():
     cycles = import_cycles(import_graph())
-    assert not cycles, "import cycles (type-only imports count):\n" + "\n".join(" <-> ".join(c) for c in cycles)
+    assert not cycles, "import cycles (type-only imports count):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles
+    )
 
 
 def test_cycle_finder_finds_a_cycle_and_passes_a_chain():
@@ -201,32 +227,59 @@ def test_cycle_finder_finds_a_cycle_and_passes_a_chain():
     assert import_cycles({"a": {"b"}, "b": {"c"}}) == []
 
 
-@pytest.mark.parametrize("module, source, why", [
-    ("pipeline.core.conventions", "from nerf.data.loader import load_dataset\n", "higher layer"),
-    ("pipeline.core.fsutil", "from pipeline.orchestrate import runner\n", "higher layer"),
-    ("synth.dataset", "import nerf.config\n", "sibling stage"),
-    ("nerf.data.loader", "from synth import scene\n", "sibling stage"),
-    ("nerf.components.volume", "from pipeline.pose.stage import run_pose\n", "sibling stage"),
-    ("pipeline.pose.stage", "from ..eval import run_eval\n", "higher layer"),
-    ("nerf.engine.trainer", "def f():\n    from . import rundir\n", "inside a function"),
-    ("nerf.components.volume", "from nerf.models.fast import FastModel\n", "higher layer"),
-    ("nerf.engine.trainer", "from nerf.export.images import render_run\n", "higher layer"),
-    ("pipeline.eval.score", "from pipeline.viewer.server import FieldViewer\n", "sibling group"),
-    ("pipeline.studies.ablation_study", "from pipeline.commands.args import positive_int\n", "higher layer"),
-])
+@pytest.mark.parametrize(
+    "module, source, why",
+    [
+        (
+            "pipeline.core.conventions",
+            "from nerf.data.loader import load_dataset\n",
+            "higher layer",
+        ),
+        ("pipeline.core.fsutil", "from pipeline.orchestrate import runner\n", "higher layer"),
+        ("synth.dataset", "import nerf.config\n", "sibling stage"),
+        ("nerf.data.loader", "from synth import scene\n", "sibling stage"),
+        ("nerf.components.volume", "from pipeline.pose.stage import run_pose\n", "sibling stage"),
+        ("pipeline.pose.stage", "from ..eval import run_eval\n", "higher layer"),
+        ("nerf.engine.trainer", "def f():\n    from . import rundir\n", "inside a function"),
+        ("nerf.components.volume", "from nerf.models.fast import FastModel\n", "higher layer"),
+        ("nerf.engine.trainer", "from nerf.export.images import render_run\n", "higher layer"),
+        (
+            "pipeline.eval.score",
+            "from pipeline.viewer.server import FieldViewer\n",
+            "sibling group",
+        ),
+        (
+            "pipeline.studies.ablation_study",
+            "from pipeline.commands.args import positive_int\n",
+            "higher layer",
+        ),
+    ],
+)
 def test_checker_catches_a_deliberate_violation(module, source, why):
     found = check_source(source, module)
     assert found and any(why in v.why for v in found), found
 
 
-@pytest.mark.parametrize("module, source", [
-    ("nerf.engine.trainer", "from . import rundir\nfrom nerf.models import fast\nfrom pipeline.core.fsutil import x\n"),
-    ("pipeline.eval.evaluation", "from nerf.engine.trainer import train\nfrom synth import scene\n"
-                                 "from pipeline.pose.stage import run_pose\n"),
-    ("pipeline.commands.pose", "from pipeline.pose.stage import run_pose\n"),
-    ("synth.__main__", "from pipeline.commands.main import main\n"),
-    ("synth.scene", "import sys\nif sys.version_info < (3, 11):\n    import tomli as tomllib\n"),
-])
+@pytest.mark.parametrize(
+    "module, source",
+    [
+        (
+            "nerf.engine.trainer",
+            "from . import rundir\nfrom nerf.models import fast\nfrom pipeline.core.fsutil import x\n",
+        ),
+        (
+            "pipeline.eval.evaluation",
+            "from nerf.engine.trainer import train\nfrom synth import scene\n"
+            "from pipeline.pose.stage import run_pose\n",
+        ),
+        ("pipeline.commands.pose", "from pipeline.pose.stage import run_pose\n"),
+        ("synth.__main__", "from pipeline.commands.main import main\n"),
+        (
+            "synth.scene",
+            "import sys\nif sys.version_info < (3, 11):\n    import tomli as tomllib\n",
+        ),
+    ],
+)
 def test_checker_allows_downward_and_same_group_imports(module, source):
     assert check_source(source, module) == []
 
@@ -245,7 +298,11 @@ def flags_in_raises(source: str) -> list[tuple[int, str]]:
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Raise) and node.exc is not None:
             for sub in ast.walk(node.exc):
-                if isinstance(sub, ast.Constant) and isinstance(sub.value, str) and FLAG.search(sub.value):
+                if (
+                    isinstance(sub, ast.Constant)
+                    and isinstance(sub.value, str)
+                    and FLAG.search(sub.value)
+                ):
                     out.append((node.lineno, sub.value))
     return out
 
@@ -256,7 +313,10 @@ def test_library_errors_quote_no_command_line_flags():
     for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
             if not is_cli_module(module_name(path, ROOT)):
-                found += [f"{path.relative_to(ROOT)}:{ln}: {text!r}" for ln, text in flags_in_raises(path.read_text())]
+                found += [
+                    f"{path.relative_to(ROOT)}:{ln}: {text!r}"
+                    for ln, text in flags_in_raises(path.read_text())
+                ]
     assert not found, "\n".join(found)
 
 

@@ -44,7 +44,9 @@ import numpy as np
 from nerf.data.bounds import project
 from pipeline.core.conventions import Pinhole
 
-OPACITY_THROUGH = 0.2  # a rendered pixel below this opacity shows no surface: its ray leaves the box
+OPACITY_THROUGH = (
+    0.2  # a rendered pixel below this opacity shows no surface: its ray leaves the box
+)
 
 
 @dataclass(frozen=True)
@@ -59,11 +61,20 @@ class RefitState:
 
     @staticmethod
     def from_json(d: dict | None) -> "RefitState":
-        return RefitState() if not d else RefitState(tuple(float(x) for x in d["history"]), bool(d["done"]))
+        return (
+            RefitState()
+            if not d
+            else RefitState(tuple(float(x) for x in d["history"]), bool(d["done"]))
+        )
 
 
-def settled(history: tuple[float, ...], tol: float = 0.05, min_updates: int = 6, max_updates: int = 16,
-            max_fraction: float = 0.5) -> bool:
+def settled(
+    history: tuple[float, ...],
+    tol: float = 0.05,
+    min_updates: int = 6,
+    max_updates: int = 16,
+    max_fraction: float = 0.5,
+) -> bool:
     """The occupied fraction, below ``max_fraction`` (a grid still mostly occupied has not started to
     find the object), changed by less than ``tol`` (relative) over the last update, after
     ``min_updates`` updates; or ``max_updates`` updates have passed."""
@@ -91,7 +102,9 @@ def grid_cell_centres(res: int, centre: np.ndarray, scale: float) -> tuple[np.nd
 
 def cells_in_box(centres: np.ndarray, half_cell: float, lo, hi) -> np.ndarray:
     """``[n]`` bool: the cells (centre +- ``half_cell`` per axis) that overlap the box ``[lo, hi]``."""
-    return np.all((centres + half_cell > np.asarray(lo)) & (centres - half_cell < np.asarray(hi)), axis=1)
+    return np.all(
+        (centres + half_cell > np.asarray(lo)) & (centres - half_cell < np.asarray(hi)), axis=1
+    )
 
 
 def surface_depth(depth: np.ndarray, opacity: np.ndarray) -> np.ndarray:
@@ -100,11 +113,17 @@ def surface_depth(depth: np.ndarray, opacity: np.ndarray) -> np.ndarray:
     d = np.where((opacity >= OPACITY_THROUGH) & np.isfinite(depth), depth, np.inf)
     p = np.pad(d, 1, mode="edge")
     h, w = d.shape
-    return np.min([p[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
+    return np.min([p[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
 
 
-def seen_empty(centres: np.ndarray, rho: float, pose: np.ndarray, cam: Pinhole, surface: np.ndarray,
-               tol: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+def seen_empty(
+    centres: np.ndarray,
+    rho: float,
+    pose: np.ndarray,
+    cam: Pinhole,
+    surface: np.ndarray,
+    tol: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray]:
     """``([n] bool, [n] bool)``: the cells one view sees in front of its rendered surface (module
     docstring), and those it sees at all (centre in front of the camera, inside the image).
 
@@ -122,9 +141,15 @@ def seen_empty(centres: np.ndarray, rho: float, pose: np.ndarray, cam: Pinhole, 
     return out, inside
 
 
-def kept_cells(occupied: np.ndarray, centres: np.ndarray, rho: float, in_box: np.ndarray,
-               views: list[tuple[np.ndarray, Pinhole, np.ndarray]], max_empty: float = 0.3,
-               min_seen: float = 0.5) -> np.ndarray:
+def kept_cells(
+    occupied: np.ndarray,
+    centres: np.ndarray,
+    rho: float,
+    in_box: np.ndarray,
+    views: list[tuple[np.ndarray, Pinhole, np.ndarray]],
+    max_empty: float = 0.3,
+    min_seen: float = 0.5,
+) -> np.ndarray:
     """``[n]`` bool: occupied cells inside the box, seen by ``min_seen`` of the views, fewer than
     ``max_empty`` of which see them empty (module docstring).
 
@@ -143,8 +168,16 @@ def kept_cells(occupied: np.ndarray, centres: np.ndarray, rho: float, in_box: np
     return keep & (seen >= min_seen * len(views)) & (empty < max_empty * np.maximum(seen, 1))
 
 
-def refitted_box(kept: np.ndarray, centres: np.ndarray, half_cell: float, lo, hi, padding: float,
-                 margin_cells: int = 1, min_gain: float = 0.85) -> tuple[tuple, tuple] | None:
+def refitted_box(
+    kept: np.ndarray,
+    centres: np.ndarray,
+    half_cell: float,
+    lo,
+    hi,
+    padding: float,
+    margin_cells: int = 1,
+    min_gain: float = 0.85,
+) -> tuple[tuple, tuple] | None:
     """``(lo, hi)`` of the kept cells grown by ``margin_cells`` cells and ``padding`` of their extent,
     clipped to the old box; ``None`` when nothing is kept or the longest side would not fall below
     ``min_gain`` of the old one."""

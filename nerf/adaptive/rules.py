@@ -79,7 +79,9 @@ def pixel_footprint(data: SceneData) -> float:
     lo, hi = np.array(data.box.lo), np.array(data.box.hi)
     eyes = v.poses[:, :3, 3]
     dist = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0.0), eyes - hi), axis=1)
-    dist = np.where(dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1))  # camera inside the box
+    dist = np.where(
+        dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1)
+    )  # camera inside the box
     fl = np.array([c.fl_x for c in v.cams])
     return float(np.median(dist / fl))
 
@@ -103,11 +105,16 @@ def view_dependence(data: SceneData) -> tuple[bool | None, str]:
         mats = m.get("view_dependent_materials") or []
         if m["view_dependent"]:
             return True, f"synth meta: view-dependent materials {mats}"
-        return False, "synth meta: every material is diffuse (Lambertian), colour cannot depend on direction"
+        return (
+            False,
+            "synth meta: every material is diffuse (Lambertian), colour cannot depend on direction",
+        )
     return None, "no material information (data from elsewhere): to be measured by the probe"
 
 
-TRANSPARENT_FRACTION = 0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
+TRANSPARENT_FRACTION = (
+    0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
+)
 
 
 def background(data: SceneData) -> tuple[str, str]:
@@ -116,12 +123,16 @@ def background(data: SceneData) -> tuple[str, str]:
     v = data.splits["train"]
     transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
     if transparent > TRANSPARENT_FRACTION:
-        return "auto", (f"{transparent:.0%} of training pixels are transparent: composite over the "
-                        f"fixed colour {data.background}")
+        return "auto", (
+            f"{transparent:.0%} of training pixels are transparent: composite over the "
+            f"fixed colour {data.background}"
+        )
     return "learned", "no transparent pixels (the environment is visible): learn a background model"
 
 
-MAX_BACKGROUND_LEVELS = 8  # the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
+MAX_BACKGROUND_LEVELS = (
+    8  # the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
+)
 
 
 def background_levels(data: SceneData, cap: int = MAX_BACKGROUND_LEVELS) -> tuple[int, str]:
@@ -132,9 +143,11 @@ def background_levels(data: SceneData, cap: int = MAX_BACKGROUND_LEVELS) -> tupl
     need = 2 * math.pi * fl
     levels = int(np.clip(math.ceil(math.log2(max(need / (2 * BASE_ROWS), 1.0))) + 1, 1, cap))
     cols = 2 * BASE_ROWS << (levels - 1)
-    return levels, (f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): {need:.0f} columns "
-                    f"around the horizon resolve it; {levels} levels give {cols // 2} x {cols} texels"
-                    + (f" (capped at {cap} levels)" if cols < need else ""))
+    return levels, (
+        f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): {need:.0f} columns "
+        f"around the horizon resolve it; {levels} levels give {cols // 2} x {cols} texels"
+        + (f" (capped at {cap} levels)" if cols < need else "")
+    )
 
 
 def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
@@ -142,22 +155,30 @@ def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
     asked = cfg.sampling.contraction
     if cfg.field.kind != "hashgrid":
         if asked == "on":
-            raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only "
-                              "(presets fast, balanced); the paper model samples the box")
+            raise ConfigError(
+                "sampling.contraction = 'on' is implemented for the hash-grid field only "
+                "(presets fast, balanced); the paper model samples the box"
+            )
         return False, "the paper model samples the box (contraction is the hash-grid field's)"
     if asked != "auto":
         return asked == "on", f"{asked} in the configuration"
     v = data.splits["train"]
     transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
     if has_silhouettes(v.alphas) or transparent > TRANSPARENT_FRACTION:
-        return False, (f"an object against transparency ({transparent:.0%} of training pixels transparent): "
-                       "the space around it is empty")
+        return False, (
+            f"an object against transparency ({transparent:.0%} of training pixels transparent): "
+            "the space around it is empty"
+        )
     what = "no alpha channel or masks" if v.alphas is None else "opaque alpha"
-    return True, (f"opaque images without silhouettes ({what}): the background is real scene, contracted "
-                  "outside the box and marched to infinity")
+    return True, (
+        f"opaque images without silhouettes ({what}): the background is real scene, contracted "
+        "outside the box and marched to infinity"
+    )
 
 
-SOFT_ALPHA_FRACTION = 0.25  # fraction of the foreground with partial alpha above which content is volumetric
+SOFT_ALPHA_FRACTION = (
+    0.25  # fraction of the foreground with partial alpha above which content is volumetric
+)
 
 
 def soft_alpha_fraction(alphas: np.ndarray | None) -> float:
@@ -170,25 +191,37 @@ def soft_alpha_fraction(alphas: np.ndarray | None) -> float:
     return float(((a < 0.95) & covered).sum() / max(int(covered.sum()), 1))
 
 
-def distortion(cfg: C.RunConfig, contracted: bool, alphas: np.ndarray | None = None) -> tuple[bool, str]:
+def distortion(
+    cfg: C.RunConfig, contracted: bool, alphas: np.ndarray | None = None
+) -> tuple[bool, str]:
     """Whether the distortion loss is on (module docstring), and why."""
     asked = cfg.sampling.distortion
     if asked != "auto":
         return asked == "on", f"{asked} in the configuration"
     if contracted:
-        return True, ("contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
-                      "the distortion loss gathers each ray's weight into one surface")
+        return True, (
+            "contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
+            "the distortion loss gathers each ray's weight into one surface"
+        )
     soft = soft_alpha_fraction(alphas)
     if soft > SOFT_ALPHA_FRACTION:
-        return False, (f"{soft:.0%} of the silhouettes' pixels are partly transparent: volumetric content, "
-                       "which a loss gathering each ray's weight into one surface would flatten")
-    return True, (f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): the "
-                  "background carves the space around the object, the distortion loss thins each surface "
-                  "(sharper texture and geometry, fewer samples per ray)")
+        return False, (
+            f"{soft:.0%} of the silhouettes' pixels are partly transparent: volumetric content, "
+            "which a loss gathering each ray's weight into one surface would flatten"
+        )
+    return True, (
+        f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): the "
+        "background carves the space around the object, the distortion loss thins each surface "
+        "(sharper texture and geometry, fewer samples per ray)"
+    )
 
 
-APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views above which appearance is on
-APPEARANCE_CHROMA = 0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
+APPEARANCE_LUMINANCE = (
+    0.14  # log-luminance disagreement of neighbouring views above which appearance is on
+)
+APPEARANCE_CHROMA = (
+    0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
+)
 
 
 def synth_capture_drift(meta: dict) -> tuple[float, float] | None:
@@ -209,27 +242,41 @@ def appearance(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
     drift = synth_capture_drift(data.meta)
     if drift is not None:
         on = drift[0] > 0 or drift[1] > 0
-        return on, (f"synth meta: exposure drift {drift[0]:g} stops, white-balance drift {drift[1]:g}: "
-                    + ("the views' colour is inconsistent" if on else "every view has the same colour response"))
+        return on, (
+            f"synth meta: exposure drift {drift[0]:g} stops, white-balance drift {drift[1]:g}: "
+            + (
+                "the views' colour is inconsistent"
+                if on
+                else "every view has the same colour response"
+            )
+        )
     v = data.splits["train"]
     if has_silhouettes(v.alphas):
-        return False, "an object against transparency without a capture record: one colour response assumed"
+        return (
+            False,
+            "an object against transparency without a capture record: one colour response assumed",
+        )
     dis = neighbour_colour_disagreement(v.images, v.poses, v.alphas)
     on = dis.luminance > APPEARANCE_LUMINANCE or dis.chroma > APPEARANCE_CHROMA
-    return on, (f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by {dis.luminance:.3f} "
-                f"in log luminance (on above {APPEARANCE_LUMINANCE}) and {dis.chroma:.4f} in log chromaticity "
-                f"(on above {APPEARANCE_CHROMA})")
+    return on, (
+        f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by {dis.luminance:.3f} "
+        f"in log luminance (on above {APPEARANCE_LUMINANCE}) and {dis.chroma:.4f} in log chromaticity "
+        f"(on above {APPEARANCE_CHROMA})"
+    )
 
 
 def bounds_reason(data: SceneData, padding: float) -> str:
     """Where the box came from (the loader's choice, see :func:`nerf.data.loader.scene_box`) and what it measured."""
-    where = {"aabb": "the dataset's aabb" + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
-             "visual_hull": "visual hull of the training silhouettes",
-             "sfm_points": "box around the SfM sparse points (pose stage)",
-             "frustum": "the cameras' common frustum",
-             "checkpoint": "the resumed checkpoint's box",
-             "refit": "refitted to the object the fast field found (nerf.adaptive.refit)",
-             "cameras": "the cube near/far allow around the cameras"}.get(data.box_source, data.box_source)
+    where = {
+        "aabb": "the dataset's aabb"
+        + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
+        "visual_hull": "visual hull of the training silhouettes",
+        "sfm_points": "box around the SfM sparse points (pose stage)",
+        "frustum": "the cameras' common frustum",
+        "checkpoint": "the resumed checkpoint's box",
+        "refit": "refitted to the object the fast field found (nerf.adaptive.refit)",
+        "cameras": "the cube near/far allow around the cameras",
+    }.get(data.box_source, data.box_source)
     detail = f": {data.box_reason}" if data.box_reason else ""
     return f"{where}{detail}; padded by {padding:.0%}; near/far per ray from it"
 
@@ -238,8 +285,13 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     """Apply the rules to ``cfg`` (see module docstring); returns the new config and the decisions."""
     out: list[Decision] = []
     box_side = 2.0 * data.box.scale
-    out.append(Decision("bounds", {"lo": data.box.lo, "hi": data.box.hi, "source": data.box_source},
-                        bounds_reason(data, cfg.data.box_padding)))
+    out.append(
+        Decision(
+            "bounds",
+            {"lo": data.box.lo, "hi": data.box.hi, "source": data.box_source},
+            bounds_reason(data, cfg.data.box_padding),
+        )
+    )
     fp = pixel_footprint(data)
     n_max = finest_resolution(box_side, fp)
     field, sampling = {}, {}
@@ -251,38 +303,72 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
         sampling["distortion"] = "on" if dist else "off"
         out.append(Decision("distortion_loss", dist, dwhy))
         n_box = n_max
-        if contracted:  # the grids span [-2, 2] in contracted units: the box holds half of each axis
+        if (
+            contracted
+        ):  # the grids span [-2, 2] in contracted units: the box holds half of each axis
             n_max = finest_resolution(2 * box_side, fp)
         field["finest_resolution"] = max(n_max, cfg.field.base_resolution + 1)
-        out.append(Decision("finest_resolution", field["finest_resolution"],
-                            f"pixel footprint {fp:.4g} world units at the nearest training distance; box side "
-                            f"{box_side:.4g} -> {n_box} cells (no finer than the images resolve)"
-                            + ("; doubled: the contracted grid spans twice the box" if contracted else "")))
+        out.append(
+            Decision(
+                "finest_resolution",
+                field["finest_resolution"],
+                f"pixel footprint {fp:.4g} world units at the nearest training distance; box side "
+                f"{box_side:.4g} -> {n_box} cells (no finer than the images resolve)"
+                + ("; doubled: the contracted grid spans twice the box" if contracted else ""),
+            )
+        )
         t = min(table_size_log2(n_max), cfg.field.log2_table_size)
         field["log2_table_size"] = t
-        out.append(Decision("log2_table_size", t, f"~6 N_max^2 = {6 * n_max**2} surface cells, capped at "
-                                                  f"2^{cfg.field.log2_table_size} by the preset"))
-        steps = int(np.clip(math.ceil(2 * math.sqrt(3) * box_side / fp / 2), 64, cfg.sampling.march_steps))
+        out.append(
+            Decision(
+                "log2_table_size",
+                t,
+                f"~6 N_max^2 = {6 * n_max**2} surface cells, capped at "
+                f"2^{cfg.field.log2_table_size} by the preset",
+            )
+        )
+        steps = int(
+            np.clip(math.ceil(2 * math.sqrt(3) * box_side / fp / 2), 64, cfg.sampling.march_steps)
+        )
         sampling["march_steps"] = steps
-        out.append(Decision("march_steps", steps, f"about one step per footprint along the diagonal (2 sqrt(3) "
-                                                  f"x side / footprint / 2 = {2 * math.sqrt(3) * box_side / fp / 2:.0f}), "
-                                                  f"capped at the preset's {cfg.sampling.march_steps}"))
+        out.append(
+            Decision(
+                "march_steps",
+                steps,
+                f"about one step per footprint along the diagonal (2 sqrt(3) "
+                f"x side / footprint / 2 = {2 * math.sqrt(3) * box_side / fp / 2:.0f}), "
+                f"capped at the preset's {cfg.sampling.march_steps}",
+            )
+        )
         occ = int(2 ** np.clip(round(math.log2(max(n_max / 4, 1))), 5, 7))
         occ = min(occ, cfg.sampling.occupancy_resolution)
         sampling["occupancy_resolution"] = occ
-        out.append(Decision("occupancy_resolution", occ, "about 4 finest cells per occupancy cell (32..128, "
-                                                         "capped by the preset)"))
+        out.append(
+            Decision(
+                "occupancy_resolution",
+                occ,
+                "about 4 finest cells per occupancy cell (32..128, capped by the preset)",
+            )
+        )
     else:
         L = pe_frequencies(n_max)
         field["pos_freqs"] = L
-        out.append(Decision("pos_freqs", L, f"highest frequency 2^(L-1) cycles per box half-side at most the "
-                                            f"Nyquist limit of {n_max} footprints per side"))
+        out.append(
+            Decision(
+                "pos_freqs",
+                L,
+                f"highest frequency 2^(L-1) cycles per box half-side at most the "
+                f"Nyquist limit of {n_max} footprints per side",
+            )
+        )
     vd, why = view_dependence(data)
     if not cfg.field.view_dependence:
         # The rule only removes what a scene does not need; it never overrides a config (or a
         # --no-view-dependence flag) that switched view dependence off.
         vd, why = False, "off in the configuration (the rule does not switch it back on)"
-    field["view_dependence"] = True if vd is None else vd  # undecided: on until the probe says otherwise
+    field["view_dependence"] = (
+        True if vd is None else vd
+    )  # undecided: on until the probe says otherwise
     out.append(Decision("view_dependence", vd, why))
     bg, why = background(data)
     data_changes = {}

@@ -46,7 +46,9 @@ class AppearanceTransforms(nn.Module):
 
     def centred(self) -> tuple[Tensor, Tensor]:
         """``(M [n_images, 3, 3], b [n_images, 3])``: the parameters minus their mean over the images."""
-        return self.delta - self.delta.mean(0, keepdim=True), self.bias - self.bias.mean(0, keepdim=True)
+        return self.delta - self.delta.mean(0, keepdim=True), self.bias - self.bias.mean(
+            0, keepdim=True
+        )
 
     def regulariser(self) -> Tensor:
         """``mean_i (||M_i||_F^2 + ||b_i||^2)``: zero at identity."""
@@ -60,8 +62,9 @@ class ColourDisagreement(NamedTuple):
     nearest_deg: float  # median angle between a view's optical axis and its nearest neighbour's
 
 
-def neighbour_colour_disagreement(images: np.ndarray, poses: np.ndarray,
-                                  alphas: np.ndarray | None = None) -> ColourDisagreement:
+def neighbour_colour_disagreement(
+    images: np.ndarray, poses: np.ndarray, alphas: np.ndarray | None = None
+) -> ColourDisagreement:
     """How much the colour statistics of neighbouring views disagree (module docstring).
 
     Args:
@@ -72,7 +75,11 @@ def neighbour_colour_disagreement(images: np.ndarray, poses: np.ndarray,
     n = len(images)
     if n < 2:
         return ColourDisagreement(0.0, 0.0, 0.0)
-    w = (alphas > 0.5)[..., None].astype(np.float64) if alphas is not None else np.ones(images.shape[:3] + (1,))
+    w = (
+        (alphas > 0.5)[..., None].astype(np.float64)
+        if alphas is not None
+        else np.ones(images.shape[:3] + (1,))
+    )
     mean = (images.astype(np.float64) * w).sum((1, 2)) / np.maximum(w.sum((1, 2)), 1.0)  # [n, 3]
     log_c = np.log(np.maximum(mean, 1e-6))
     lum = np.log(np.maximum(mean.mean(1), 1e-6))  # [n]
@@ -83,5 +90,8 @@ def neighbour_colour_disagreement(images: np.ndarray, poses: np.ndarray,
     np.fill_diagonal(cos, -np.inf)
     j = cos.argmax(1)
     ang = np.degrees(np.arccos(np.clip(cos[np.arange(n), j], -1.0, 1.0)))
-    return ColourDisagreement(float(np.median(np.abs(lum - lum[j]))),
-                              float(np.median(np.abs(chroma - chroma[j]).max(1))), float(np.median(ang)))
+    return ColourDisagreement(
+        float(np.median(np.abs(lum - lum[j]))),
+        float(np.median(np.abs(chroma - chroma[j]).max(1))),
+        float(np.median(ang)),
+    )

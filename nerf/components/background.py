@@ -34,7 +34,9 @@ class EnvironmentTexture(nn.Module):
     def __init__(self, levels: int = 5):
         super().__init__()
         self.levels = nn.ParameterList(
-            nn.Parameter(torch.zeros(1, 3, BASE_ROWS << k, 2 * BASE_ROWS << k)) for k in range(levels))
+            nn.Parameter(torch.zeros(1, 3, BASE_ROWS << k, 2 * BASE_ROWS << k))
+            for k in range(levels)
+        )
 
     def forward(self, d: Tensor) -> Tensor:
         """``d [n, 3]`` (unit) -> ``[n, 3]`` linear RGB."""
@@ -44,12 +46,18 @@ class EnvironmentTexture(nn.Module):
         logit = torch.zeros(d.shape[0], 3, device=d.device)
         for tex in self.levels:
             h, w = tex.shape[-2:]
-            c = (phi + math.pi) / (2 * math.pi) * w - 0.5  # column in texel units, texel centres at integers
+            c = (phi + math.pi) / (
+                2 * math.pi
+            ) * w - 0.5  # column in texel units, texel centres at integers
             r = (0.5 * math.pi - theta) / math.pi * h - 0.5
             padded = F.pad(tex, (1, 1, 0, 0), mode="circular")  # [1, 3, h, w + 2]: longitude wraps
-            gx = (2.0 * (c + 1.0) + 1.0) / (w + 2) - 1.0  # grid_sample's [-1, 1] (align_corners=False)
+            gx = (2.0 * (c + 1.0) + 1.0) / (
+                w + 2
+            ) - 1.0  # grid_sample's [-1, 1] (align_corners=False)
             gy = (2.0 * r + 1.0) / h - 1.0
             grid = torch.stack([gx, gy], -1)[None, :, None, :]  # [1, n, 1, 2]
-            s = F.grid_sample(padded, grid, mode="bilinear", padding_mode="border", align_corners=False)
+            s = F.grid_sample(
+                padded, grid, mode="bilinear", padding_mode="border", align_corners=False
+            )
             logit = logit + s[0, :, :, 0].t()  # [n, 3]
         return torch.sigmoid(logit)

@@ -18,7 +18,9 @@ import math
 import torch
 from torch import Tensor
 
-SRGB_KNEE = 0.0031308  # linear value where the sRGB curve changes from its linear segment to the power law
+SRGB_KNEE = (
+    0.0031308  # linear value where the sRGB curve changes from its linear segment to the power law
+)
 
 
 def srgb_from_linear(x: Tensor) -> Tensor:
@@ -36,9 +38,11 @@ def srgb_from_linear(x: Tensor) -> Tensor:
 # Orthonormal opponent basis of RGB: rows luminance (1, 1, 1) / sqrt 3 and two chroma axes orthogonal to
 # it (red-green, yellow-blue). ``rgb @ OPPONENT.T`` is (Y, C1, C2); being orthonormal, squared errors
 # summed over the three channels are the same in both bases, so only a reweighting changes a loss.
-OPPONENT = ((1 / math.sqrt(3), 1 / math.sqrt(3), 1 / math.sqrt(3)),
-            (1 / math.sqrt(2), -1 / math.sqrt(2), 0.0),
-            (1 / math.sqrt(6), 1 / math.sqrt(6), -2 / math.sqrt(6)))
+OPPONENT = (
+    (1 / math.sqrt(3), 1 / math.sqrt(3), 1 / math.sqrt(3)),
+    (1 / math.sqrt(2), -1 / math.sqrt(2), 0.0),
+    (1 / math.sqrt(6), 1 / math.sqrt(6), -2 / math.sqrt(6)),
+)
 
 
 def opponent_from_rgb(x: Tensor) -> Tensor:

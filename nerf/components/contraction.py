@@ -119,7 +119,9 @@ def u_of(sp: Spacing, t: Tensor) -> Tensor:
     return torch.where(t < sp.p0, front, torch.where(t > sp.p1, beyond, t - sp.p0))
 
 
-def ray_spacing(o: Tensor, d: Tensor, near: float = 0.0, far: float = FAR, q: float = 1.0) -> Spacing:
+def ray_spacing(
+    o: Tensor, d: Tensor, near: float = 0.0, far: float = FAR, q: float = 1.0
+) -> Spacing:
     """The :class:`Spacing` of normalised rays ``o + t d`` (``[n, 3]`` each, unit ``d``) over ``[near, far]``,
     with the outside scaled by ``q`` (module docstring)."""
     one = torch.ones(3, device=o.device, dtype=o.dtype)

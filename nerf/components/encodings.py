@@ -69,7 +69,9 @@ def hash_encode_reference(x: Tensor, table: Tensor, resolutions: list[int]) -> T
         frac = p - p0  # [n, 3] in [0, 1]
         corners = p0.long()[:, None, :] + offs[None]  # [n, 8, 3]
         idx = hash_indices(corners, res, t_size)  # [n, 8]
-        w = torch.where(offs[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)  # [n, 8]
+        w = torch.where(offs[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(
+            -1
+        )  # [n, 8]
         feats.append((table[lvl][idx] * w[..., None]).sum(1))  # [n, F]
     return torch.cat(feats, -1)
 
@@ -77,13 +79,23 @@ def hash_encode_reference(x: Tensor, table: Tensor, resolutions: list[int]) -> T
 class HashGrid(nn.Module):
     """``[n, 3] -> [n, L * F]``; the fused CPU kernel for CPU inputs where it is built, else the reference."""
 
-    def __init__(self, levels: int = 16, features: int = 2, log2_table_size: int = 19, base_resolution: int = 16,
-                 finest_resolution: int = 2048, init_scale: float = 1e-4, use_kernel: bool = True):
+    def __init__(
+        self,
+        levels: int = 16,
+        features: int = 2,
+        log2_table_size: int = 19,
+        base_resolution: int = 16,
+        finest_resolution: int = 2048,
+        init_scale: float = 1e-4,
+        use_kernel: bool = True,
+    ):
         super().__init__()
         self.resolutions = level_resolutions(levels, base_resolution, finest_resolution)
         self.table_size = 2**log2_table_size
         self.n_out = levels * features
-        self.table = nn.Parameter((torch.rand(levels, self.table_size, features) * 2 - 1) * init_scale)
+        self.table = nn.Parameter(
+            (torch.rand(levels, self.table_size, features) * 2 - 1) * init_scale
+        )
         self.use_kernel = use_kernel
 
     def forward(self, x: Tensor) -> Tensor:
@@ -101,13 +113,23 @@ def sh_encode(d: Tensor, degree: int) -> Tensor:
         out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
     if degree > 2:
         xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-        out += [1.0925484305920792 * xy, -1.0925484305920792 * yz, 0.94617469575755997 * zz - 0.31539156525251999,
-                -1.0925484305920792 * xz, 0.54627421529603959 * (xx - yy)]
+        out += [
+            1.0925484305920792 * xy,
+            -1.0925484305920792 * yz,
+            0.94617469575755997 * zz - 0.31539156525251999,
+            -1.0925484305920792 * xz,
+            0.54627421529603959 * (xx - yy),
+        ]
     if degree > 3:
-        out += [0.59004358992664352 * y * (-3.0 * xx + yy), 2.8906114426405538 * xy * z,
-                0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
-                0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
-                0.59004358992664352 * x * (-xx + 3.0 * yy)]
+        out += [
+            0.59004358992664352 * y * (-3.0 * xx + yy),
+            2.8906114426405538 * xy * z,
+            0.45704579946446572 * y * (1.0 - 5.0 * zz),
+            0.3731763325901154 * z * (5.0 * zz - 3.0),
+            0.45704579946446572 * x * (1.0 - 5.0 * zz),
+            1.4453057213202769 * z * (xx - yy),
+            0.59004358992664352 * x * (-xx + 3.0 * yy),
+        ]
     return torch.stack(out, -1)
 
 
@@ -120,5 +142,7 @@ def sh_band_window(degree: int, progress: float) -> Tensor:
     windowed encoding of Park et al., Nerfies 2021, applied to SH bands).
     """
     a = (degree - 1) * min(max(progress, 0.0), 1.0)
-    w = [1.0] + [min(max(a - (l - 1), 0.0), 1.0) for l in range(1, degree) for _ in range(2 * l + 1)]
+    w = [1.0] + [
+        min(max(a - (l - 1), 0.0), 1.0) for l in range(1, degree) for _ in range(2 * l + 1)
+    ]
     return torch.tensor(w)

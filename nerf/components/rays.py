@@ -17,14 +17,15 @@ from pipeline.core.conventions import Pinhole, pixel_rays_opengl
 
 
 @torch.no_grad()
-def render_image_rays(model: nn.Module, origins: Tensor, dirs: Tensor, chunk: int,
-                      autocast: Callable | None = None) -> dict[str, Tensor]:
+def render_image_rays(
+    model: nn.Module, origins: Tensor, dirs: Tensor, chunk: int, autocast: Callable | None = None
+) -> dict[str, Tensor]:
     """Render ``[h, w, 3]`` ray grids in chunks; returns rgb ``[h, w, 3]``, opacity and ray_t depth ``[h, w]``."""
     h, w, _ = origins.shape
     o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
     rgb, acc, depth = [], [], []
     for i in range(0, o.shape[0], chunk):
-        batch = RayBatch(o[i:i + chunk], d[i:i + chunk])
+        batch = RayBatch(o[i : i + chunk], d[i : i + chunk])
         if autocast is not None:
             with autocast():
                 r = model(batch, train=False)
@@ -33,18 +34,24 @@ def render_image_rays(model: nn.Module, origins: Tensor, dirs: Tensor, chunk: in
         rgb.append(r.fine.rgb.float())
         acc.append(r.fine.opacity.float())
         depth.append(r.fine.depth.float())
-    return {"rgb": torch.cat(rgb).reshape(h, w, 3), "opacity": torch.cat(acc).reshape(h, w),
-            "depth": torch.cat(depth).reshape(h, w)}
+    return {
+        "rgb": torch.cat(rgb).reshape(h, w, 3),
+        "opacity": torch.cat(acc).reshape(h, w),
+        "depth": torch.cat(depth).reshape(h, w),
+    }
 
 
 def view_rays(pose: np.ndarray, cam: Pinhole) -> tuple[Tensor, Tensor]:
     """World rays ``(origins, dirs)`` ``[h, w, 3]`` float32 (unit directions) through the pixel centres."""
     r = pixel_rays_opengl(pose, cam)
-    return torch.from_numpy(r.origins.astype(np.float32)), torch.from_numpy(r.directions.astype(np.float32))
+    return torch.from_numpy(r.origins.astype(np.float32)), torch.from_numpy(
+        r.directions.astype(np.float32)
+    )
 
 
-def render_view(model: nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
-                autocast: Callable | None = None) -> dict[str, Tensor]:
+def render_view(
+    model: nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int, autocast: Callable | None = None
+) -> dict[str, Tensor]:
     """Render one camera: ``pose`` ``[4, 4]`` OpenGL ``world_from_cam``, ``cam`` its intrinsics.
 
     Returns (on the CPU) rgb ``[h, w, 3]`` linear, composited over the model's background, opacity

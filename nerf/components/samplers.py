@@ -18,7 +18,9 @@ class Bounds(NamedTuple):
     hit: Tensor  # [n] bool
 
 
-def ray_aabb(origins: Tensor, dirs: Tensor, lo: Tensor, hi: Tensor, min_near: float = 0.0) -> Bounds:
+def ray_aabb(
+    origins: Tensor, dirs: Tensor, lo: Tensor, hi: Tensor, min_near: float = 0.0
+) -> Bounds:
     """Slab intersection of rays with the box ``[lo, hi]``.
 
     Args:
@@ -29,7 +31,11 @@ def ray_aabb(origins: Tensor, dirs: Tensor, lo: Tensor, hi: Tensor, min_near: fl
         samples' worth of length and render as pure background.
     """
     with torch.no_grad():
-        safe_d = torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12) * torch.where(dirs < 0, -1.0, 1.0), dirs)
+        safe_d = torch.where(
+            dirs.abs() < 1e-12,
+            torch.full_like(dirs, 1e-12) * torch.where(dirs < 0, -1.0, 1.0),
+            dirs,
+        )
         inv = 1.0 / safe_d
         t0 = (lo - origins) * inv
         t1 = (hi - origins) * inv
@@ -41,8 +47,9 @@ def ray_aabb(origins: Tensor, dirs: Tensor, lo: Tensor, hi: Tensor, min_near: fl
     return Bounds(near, far, hit)
 
 
-def stratified_samples(near: Tensor, far: Tensor, n: int, generator: torch.Generator | None,
-                       perturb: bool = True) -> Tensor:
+def stratified_samples(
+    near: Tensor, far: Tensor, n: int, generator: torch.Generator | None, perturb: bool = True
+) -> Tensor:
     """``t_i ~ U[t_n + (i-1)/N (t_f - t_n), t_n + i/N (t_f - t_n)]`` (NeRF Eq. 2).
 
     Args:
@@ -52,15 +59,23 @@ def stratified_samples(near: Tensor, far: Tensor, n: int, generator: torch.Gener
     """
     i = torch.arange(n, device=near.device, dtype=near.dtype)
     if perturb:
-        u = torch.rand((near.shape[0], n), generator=generator, device=near.device, dtype=near.dtype)
+        u = torch.rand(
+            (near.shape[0], n), generator=generator, device=near.device, dtype=near.dtype
+        )
     else:
         u = torch.full((near.shape[0], n), 0.5, device=near.device, dtype=near.dtype)
     frac = (i + u) / n
     return near + (far - near) * frac
 
 
-def sample_pdf(edges: Tensor, weights: Tensor, n: int, generator: torch.Generator | None,
-               perturb: bool = True, padding: float = 1e-5) -> Tensor:
+def sample_pdf(
+    edges: Tensor,
+    weights: Tensor,
+    n: int,
+    generator: torch.Generator | None,
+    perturb: bool = True,
+    padding: float = 1e-5,
+) -> Tensor:
     """Inverse-CDF sampling of the piecewise-constant PDF given by ``weights`` on bins ``edges``.
 
     Args:
@@ -78,7 +93,9 @@ def sample_pdf(edges: Tensor, weights: Tensor, n: int, generator: torch.Generato
     cdf = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], -1)  # [n_rays, B + 1]
     cdf[:, -1] = 1.0
     if perturb:
-        u = torch.rand((edges.shape[0], n), generator=generator, device=edges.device, dtype=edges.dtype)
+        u = torch.rand(
+            (edges.shape[0], n), generator=generator, device=edges.device, dtype=edges.dtype
+        )
         u, _ = torch.sort(u, -1)
     else:
         u = (torch.arange(n, device=edges.device, dtype=edges.dtype) + 0.5) / n
@@ -87,7 +104,9 @@ def sample_pdf(edges: Tensor, weights: Tensor, n: int, generator: torch.Generato
     c0, c1 = torch.gather(cdf, -1, idx - 1), torch.gather(cdf, -1, idx)
     e0, e1 = torch.gather(edges, -1, idx - 1), torch.gather(edges, -1, idx)
     span = c1 - c0
-    frac = torch.where(span > 0, (u - c0) / torch.where(span > 0, span, torch.ones_like(span)), torch.zeros_like(u))
+    frac = torch.where(
+        span > 0, (u - c0) / torch.where(span > 0, span, torch.ones_like(span)), torch.zeros_like(u)
+    )
     t = e0 + frac.clamp(0.0, 1.0) * (e1 - e0)
     t = torch.minimum(torch.maximum(t, edges[:, :1]), edges[:, -1:])
     return torch.sort(t, -1).values

@@ -44,7 +44,9 @@ def _forward_block(x: Tensor, params: tuple[Tensor, ...]) -> Tensor:
 
 def blocked_applies(x: Tensor) -> bool:
     """Whether :func:`mlp` evaluates ``x`` block by block (CPU float32 without autocast)."""
-    return x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+    return (
+        x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+    )
 
 
 def mlp(module: nn.Module, x: Tensor, block: int = BLOCK_ROWS) -> Tensor:
@@ -54,8 +56,10 @@ def mlp(module: nn.Module, x: Tensor, block: int = BLOCK_ROWS) -> Tensor:
         return module(x)
     params = tuple(p for lin in layers for p in (lin.weight, lin.bias))
     if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params)):
-        return module(x)  # autograd's own backward: a blocked one (recomputing each block) measured slower
+        return module(
+            x
+        )  # autograd's own backward: a blocked one (recomputing each block) measured slower
     out = x.new_empty(x.shape[0], params[-2].shape[0])
     for i in range(0, x.shape[0], block):
-        out[i:i + block] = _forward_block(x[i:i + block], params)
+        out[i : i + block] = _forward_block(x[i : i + block], params)
     return out

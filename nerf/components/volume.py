@@ -127,8 +127,9 @@ class Composite(NamedTuple):
     depth_unnormalised: Tensor  # [..., 1] sum(w t) (the paper's depth map)
 
 
-def composite_from_sums(color: Tensor, opacity: Tensor, depth_unnormalised: Tensor,
-                        background: Tensor | None) -> Composite:
+def composite_from_sums(
+    color: Tensor, opacity: Tensor, depth_unnormalised: Tensor, background: Tensor | None
+) -> Composite:
     """Finish per-ray sums into a :class:`Composite`: ``C + (1 - A) bg`` and ``depth = sum(w t) / A``.
 
     Args:
@@ -140,7 +141,9 @@ def composite_from_sums(color: Tensor, opacity: Tensor, depth_unnormalised: Tens
     """
     if background is not None:
         color = color + (1.0 - opacity) * background
-    return Composite(color, opacity, safe_div(depth_unnormalised, opacity, OPACITY_EPS), depth_unnormalised)
+    return Composite(
+        color, opacity, safe_div(depth_unnormalised, opacity, OPACITY_EPS), depth_unnormalised
+    )
 
 
 def composite(weights: Tensor, rgb: Tensor, t: Tensor, background: Tensor | None) -> Composite:
@@ -178,7 +181,9 @@ def packed_exclusive_sum(x: Tensor, ray_ids: Tensor) -> Tensor:
     x64 = x.double()
     excl = torch.cumsum(x64, 0) - x64
     first = first_sample_of_ray(ray_ids)
-    segment = torch.cumsum(first.long(), 0) - 1  # [m] index of each sample's ray among the non-empty ones
+    segment = (
+        torch.cumsum(first.long(), 0) - 1
+    )  # [m] index of each sample's ray among the non-empty ones
     return excl - excl[first][segment]
 
 
@@ -202,11 +207,14 @@ class PackedWeights(NamedTuple):
     weights: Tensor  # [m] w_i = T_i alpha_i
     transmittance: Tensor  # [m] T_i (before sample i, tau_before included)
     alpha: Tensor  # [m]
-    optical_depth: Tensor  # [m] tau_i as guarded; a ray's sum is what it carries into its next segment
+    optical_depth: (
+        Tensor  # [m] tau_i as guarded; a ray's sum is what it carries into its next segment
+    )
 
 
-def weights_from_density_packed(sigma: Tensor, delta: Tensor, ray_ids: Tensor,
-                                tau_before: Tensor | None = None) -> PackedWeights:
+def weights_from_density_packed(
+    sigma: Tensor, delta: Tensor, ray_ids: Tensor, tau_before: Tensor | None = None
+) -> PackedWeights:
     """Quadrature weights (Eq. 3) of packed samples: :func:`weights_from_density` without padding.
 
     Args:
@@ -225,7 +233,9 @@ def weights_from_density_packed(sigma: Tensor, delta: Tensor, ray_ids: Tensor,
     return PackedWeights(trans * alpha, trans, alpha, tau)
 
 
-def accumulate_along_rays(weights: Tensor, ray_ids: Tensor, n_rays: int, values: Tensor | None = None) -> Tensor:
+def accumulate_along_rays(
+    weights: Tensor, ray_ids: Tensor, n_rays: int, values: Tensor | None = None
+) -> Tensor:
     """Per-ray ``sum_i w_i v_i``: ``[n_rays, C]`` (``values [m, C]``), or ``[n_rays, 1]`` opacity
     ``sum_i w_i`` when ``values`` is None; rays without samples get 0."""
     src = weights[:, None] if values is None else weights[:, None] * values
@@ -233,15 +243,21 @@ def accumulate_along_rays(weights: Tensor, ray_ids: Tensor, n_rays: int, values:
     return out.index_add(0, ray_ids, src)
 
 
-def composite_packed(weights: Tensor, rgb: Tensor, t: Tensor, ray_ids: Tensor, n_rays: int,
-                     background: Tensor | None) -> Composite:
+def composite_packed(
+    weights: Tensor, rgb: Tensor, t: Tensor, ray_ids: Tensor, n_rays: int, background: Tensor | None
+) -> Composite:
     """:func:`composite` for packed samples: ``weights, t [m]``, ``rgb [m, 3]`` -> per-ray ``[n_rays, ...]``."""
-    return composite_from_sums(accumulate_along_rays(weights, ray_ids, n_rays, rgb),
-                               accumulate_along_rays(weights, ray_ids, n_rays),
-                               accumulate_along_rays(weights, ray_ids, n_rays, t[:, None]), background)
+    return composite_from_sums(
+        accumulate_along_rays(weights, ray_ids, n_rays, rgb),
+        accumulate_along_rays(weights, ray_ids, n_rays),
+        accumulate_along_rays(weights, ray_ids, n_rays, t[:, None]),
+        background,
+    )
 
 
-def distortion_loss_packed(weights: Tensor, s: Tensor, ds: Tensor, ray_ids: Tensor, n_rays: int) -> Tensor:
+def distortion_loss_packed(
+    weights: Tensor, s: Tensor, ds: Tensor, ray_ids: Tensor, n_rays: int
+) -> Tensor:
     """mip-NeRF 360's distortion loss (Barron et al. 2022, Eq. 15) of each ray's packed samples: ``[n_rays]``.
 
     ``L = sum_{i,j} w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 ds_i``: small when a ray's weight sits in one short

@@ -54,7 +54,9 @@ class Box(NamedTuple):
 
 
 class Carving(NamedTuple):
-    box: Box | None  # bounding box of the surviving cells (cell extents included); None: nothing survived
+    box: (
+        Box | None
+    )  # bounding box of the surviving cells (cell extents included); None: nothing survived
     occupied: np.ndarray  # [fine, fine, fine] bool, the fine grid's survivors (x, y, z index order)
     grid_box: Box  # the box the fine grid spans
     n_views: int
@@ -68,7 +70,9 @@ def cell_centres(box: Box, res: int) -> tuple[np.ndarray, np.ndarray]:
     return g, half
 
 
-def project(points: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project(
+    points: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(u, v, z)`` each ``[n]``: pixel coordinates and z-depth of world points in an OpenGL camera."""
     r = world_from_cam[:3, :3]
     p = (points - world_from_cam[:3, 3]) @ r  # camera coordinates, [n, 3]
@@ -84,8 +88,13 @@ def summed_area(mask: np.ndarray) -> np.ndarray:
     return s
 
 
-def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray,
-                    cam: Pinhole, dilate_px: int = 0) -> tuple[np.ndarray, ...]:
+def cell_footprints(
+    centres: np.ndarray,
+    half: np.ndarray,
+    world_from_cam: np.ndarray,
+    cam: Pinhole,
+    dilate_px: int = 0,
+) -> tuple[np.ndarray, ...]:
     """Per cell, a pixel rectangle that holds its whole projection, and whether it reaches behind the camera.
 
     A cell lies in the ball of radius ``rho = |half|`` around its centre, and the ball in the cube
@@ -96,7 +105,9 @@ def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.nd
     themselves are uncertain (recovered poses). Returns ``(u0, u1, v0, v1, behind)``, each
     ``[n]``: the rectangle ``[u0, u1) x [v0, v1)`` and ``behind`` (``z - rho <= 0``).
     """
-    p = (centres - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]  # [n, 3] camera coordinates (OpenGL)
+    p = (centres - world_from_cam[:3, 3]) @ world_from_cam[
+        :3, :3
+    ]  # [n, 3] camera coordinates (OpenGL)
     rho = float(np.linalg.norm(half))
     z = -p[:, 2]
     behind = z - rho <= 1e-9
@@ -107,11 +118,23 @@ def cell_footprints(centres: np.ndarray, half: np.ndarray, world_from_cam: np.nd
     u = cam.fl_x * (xs[:, None] / zs[None]).reshape(4, -1) + cam.cx  # [4, n]
     v = cam.fl_y * (ys[:, None] / zs[None]).reshape(4, -1) + cam.cy
     g = 1 + dilate_px
-    return (np.floor(u.min(0)) - g, np.ceil(u.max(0)) + g, np.floor(v.min(0)) - g, np.ceil(v.max(0)) + g, behind)
+    return (
+        np.floor(u.min(0)) - g,
+        np.ceil(u.max(0)) + g,
+        np.floor(v.min(0)) - g,
+        np.ceil(v.max(0)) + g,
+        behind,
+    )
 
 
-def survives_view(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole,
-                  sat: np.ndarray, dilate_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def survives_view(
+    centres: np.ndarray,
+    half: np.ndarray,
+    world_from_cam: np.ndarray,
+    cam: Pinhole,
+    sat: np.ndarray,
+    dilate_px: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     """``([n] bool, [n] bool)``: the cells that view cannot carve away, and those it sees
     (centre in front of the camera and inside the image)."""
     u0, u1, v0, v1, behind = cell_footprints(centres, half, world_from_cam, cam, dilate_px)
@@ -128,8 +151,16 @@ def survives_view(centres: np.ndarray, half: np.ndarray, world_from_cam: np.ndar
     return keep, seen
 
 
-def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], res: int,
-          alpha_min: float = 0.05, min_seen: float = 0.75, dilate_px: int = 0) -> np.ndarray:
+def carve(
+    box: Box,
+    alphas: np.ndarray,
+    poses: np.ndarray,
+    cams: list[Pinhole],
+    res: int,
+    alpha_min: float = 0.05,
+    min_seen: float = 0.75,
+    dilate_px: int = 0,
+) -> np.ndarray:
     """``[res^3]`` bool survivors of a ``res^3`` grid over ``box`` carved by every silhouette.
 
     A survivor must also be seen (centre inside the image) by at least a fraction ``min_seen`` of
@@ -147,7 +178,9 @@ def carve(box: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], 
         idx = np.flatnonzero(keep)  # carved cells stay carved: only the survivors are projected
         if idx.size == 0:
             break
-        keep[idx], in_view = survives_view(centres[idx], half, pose, cam, summed_area(alpha > alpha_min), dilate_px)
+        keep[idx], in_view = survives_view(
+            centres[idx], half, pose, cam, summed_area(alpha > alpha_min), dilate_px
+        )
         seen[idx] += in_view
     return keep & (seen >= max(1, int(np.ceil(min_seen * len(poses) - 1e-9))))
 
@@ -164,13 +197,26 @@ def occupied_box(occupied: np.ndarray, box: Box, res: int) -> Box | None:
     if not occ.any():
         return None
     cell = (box.hi - box.lo) / res
-    lo_idx = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0] for a in range(3)])
-    hi_idx = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1] for a in range(3)])
+    lo_idx = np.array(
+        [np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0] for a in range(3)]
+    )
+    hi_idx = np.array(
+        [np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1] for a in range(3)]
+    )
     return Box(box.lo + lo_idx * cell, box.lo + (hi_idx + 1) * cell)
 
 
-def visual_hull(search: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[Pinhole], coarse: int = 48,
-                fine: int = 96, alpha_min: float = 0.05, min_seen: float = 0.75, dilate_px: int = 0) -> Carving:
+def visual_hull(
+    search: Box,
+    alphas: np.ndarray,
+    poses: np.ndarray,
+    cams: list[Pinhole],
+    coarse: int = 48,
+    fine: int = 96,
+    alpha_min: float = 0.05,
+    min_seen: float = 0.75,
+    dilate_px: int = 0,
+) -> Carving:
     """Carve ``search`` coarse to fine with every silhouette; the survivors' bounding box.
 
     The fine pass runs over the coarse survivors' box grown by one coarse cell, so nothing the
@@ -183,11 +229,14 @@ def visual_hull(search: Box, alphas: np.ndarray, poses: np.ndarray, cams: list[P
     cell = (search.hi - search.lo) / coarse
     grid_box = Box(first.lo - cell, first.hi + cell)
     keep = carve(grid_box, alphas, poses, cams, fine, alpha_min, min_seen, dilate_px)
-    return Carving(occupied_box(keep, grid_box, fine), keep.reshape((fine,) * 3), grid_box, len(poses))
+    return Carving(
+        occupied_box(keep, grid_box, fine), keep.reshape((fine,) * 3), grid_box, len(poses)
+    )
 
 
-def common_frustum(search: Box, poses: np.ndarray, cams: list[Pinhole], res: int = 64,
-                   min_fraction: float = 2 / 3) -> Box | None:
+def common_frustum(
+    search: Box, poses: np.ndarray, cams: list[Pinhole], res: int = 64, min_fraction: float = 2 / 3
+) -> Box | None:
     """The box of the cells that at least ``min_fraction`` of the cameras see in front of them, in the image."""
     centres, _ = cell_centres(search, res)
     seen = np.zeros(len(centres), np.int64)

@@ -79,8 +79,12 @@ from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
 from pipeline.core.interop import box_from_ngp
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
-RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM-recovered poses
-HULL_MIN_SEEN = 0.75  # a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
+RECOVERED_POSE_SLACK = (
+    0.03  # footprints grow by this fraction of the image side for SfM-recovered poses
+)
+HULL_MIN_SEEN = (
+    0.75  # a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
+)
 
 
 class DatasetError(NerflabError, ValueError):
@@ -113,7 +117,9 @@ class SceneData:
     fingerprint: str
     meta: dict  # the dataset's meta.json when present (synth truth: view dependence, AABB, ...)
     downscale: int = 1
-    box_source: str = "aabb"  # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
+    box_source: str = (
+        "aabb"  # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
+    )
     box_reason: str = ""  # what was measured, for the run's decisions
 
 
@@ -178,13 +184,26 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
             for s, names in lists.items():
                 missing = [n for n in (names or []) if n not in by_path]
                 if missing:
-                    raise DatasetError(f"{tj}: {s}_filenames lists frames that are not in frames: {missing[:3]}")
+                    raise DatasetError(
+                        f"{tj}: {s}_filenames lists frames that are not in frames: {missing[:3]}"
+                    )
                 out[s] = [by_path[n] for n in (names or [])]
             return layout, meta, out
         if all("split" in f for f in frames):
-            return "nerfstudio", meta, {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")}
+            return (
+                "nerfstudio",
+                meta,
+                {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")},
+            )
         split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
-        return "nerfstudio", meta, {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
+        return (
+            "nerfstudio",
+            meta,
+            {
+                s: [f for f, si in zip(frames, split_of) if si == s]
+                for s in ("train", "val", "test")
+            },
+        )
     if (root / "transforms_train.json").is_file():
         out, meta = {}, {}
         for s in ("train", "val", "test"):
@@ -201,18 +220,26 @@ def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
     colmap = colmap_dirs(root)
     if colmap is not None:
         return ("colmap", *_colmap_frames(root, *colmap))
-    raise DatasetError(f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
-                       f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory")
+    raise DatasetError(
+        f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
+        f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory"
+    )
 
 
 COLMAP_MODEL_DIRS = (".", "sparse/0", "colmap/sparse/0", "sparse")
 COLMAP_IMAGE_DIRS = ("images", "../images", "../../images", "../../../images")
-SPLIT_FILES = {"train": ("train_list.txt",), "val": ("val_list.txt", "validation_list.txt"), "test": ("test_list.txt",)}
+SPLIT_FILES = {
+    "train": ("train_list.txt",),
+    "val": ("val_list.txt", "validation_list.txt"),
+    "test": ("test_list.txt",),
+}
 
 
 def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
     """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (module docstring, layout 4), or None."""
-    model_dir = next((root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None)
+    model_dir = next(
+        (root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None
+    )
     if model_dir is None:
         return None
     for d in COLMAP_IMAGE_DIRS:
@@ -221,18 +248,25 @@ def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
     for d in COLMAP_IMAGE_DIRS:
         if (root / d).is_dir():
             return model_dir, (root / d).resolve()
-    raise DatasetError(f"{model_dir}: a COLMAP model but no images folder ({', '.join(COLMAP_IMAGE_DIRS)} of it)")
+    raise DatasetError(
+        f"{model_dir}: a COLMAP model but no images folder ({', '.join(COLMAP_IMAGE_DIRS)} of it)"
+    )
 
 
 def _colmap_split_lists(places: list[Path]) -> dict[str, set[str]] | None:
     for d in places:
-        found = {s: next((d / n for n in names if (d / n).is_file()), None) for s, names in SPLIT_FILES.items()}
+        found = {
+            s: next((d / n for n in names if (d / n).is_file()), None)
+            for s, names in SPLIT_FILES.items()
+        }
         if any(found.values()):
             return {s: set(p.read_text().split()) if p else set() for s, p in found.items()}
     return None
 
 
-def _colmap_frames(root: Path, model_dir: Path, image_dir: Path) -> tuple[dict, dict[str, list[dict]]]:
+def _colmap_frames(
+    root: Path, model_dir: Path, image_dir: Path
+) -> tuple[dict, dict[str, list[dict]]]:
     """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL poses)."""
     ext = model_files(model_dir)
     try:
@@ -250,19 +284,35 @@ def _colmap_frames(root: Path, model_dir: Path, image_dir: Path) -> tuple[dict, 
         except CameraError as e:
             raise DatasetError(f"{model_dir / f'cameras.{ext}'}: camera {c.id}: {e}") from e
         p = c.params
-        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if c.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") \
+        fx, fy, cx, cy = (
+            (p[0], p[0], p[1], p[2])
+            if c.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
             else (p[0], p[1], p[2], p[3])
-        frames.append({"file_path": _relative(image_dir / im.name, root), "colmap_name": im.name,
-                       "transform_matrix": opengl_from_opencv(im.world_from_cam).tolist(),
-                       "camera_model": c.model, "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": c.width,
-                       "h": c.height, **dist.as_json()})
+        )
+        frames.append(
+            {
+                "file_path": _relative(image_dir / im.name, root),
+                "colmap_name": im.name,
+                "transform_matrix": opengl_from_opencv(im.world_from_cam).tolist(),
+                "camera_model": c.model,
+                "fl_x": fx,
+                "fl_y": fy,
+                "cx": cx,
+                "cy": cy,
+                "w": c.width,
+                "h": c.height,
+                **dist.as_json(),
+            }
+        )
     meta = {"colmap_model": str(model_dir), "colmap_images": str(image_dir), "frames": frames}
     lists = _colmap_split_lists([model_dir, image_dir.parent, root])
     if lists is not None:
         out = {s: [f for f in frames if f["colmap_name"] in names] for s, names in lists.items()}
     else:
         split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
-        out = {s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")}
+        out = {
+            s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")
+        }
     return meta, out
 
 
@@ -283,7 +333,12 @@ def _box_from_cameras(poses: np.ndarray, near: float, far: float) -> SceneBox:
 def _dataset_files_hash(root: Path) -> "hashlib._Hash":
     """A running hash, seeded with the layout's JSON files (images are added as they are read)."""
     h = hashlib.sha256()
-    for name in ("transforms.json", "transforms_train.json", "transforms_val.json", "transforms_test.json"):
+    for name in (
+        "transforms.json",
+        "transforms_train.json",
+        "transforms_val.json",
+        "transforms_test.json",
+    ):
         if (root / name).is_file():
             h.update((root / name).read_bytes())
     if not (root / "transforms.json").is_file() and not (root / "transforms_train.json").is_file():
@@ -306,12 +361,21 @@ def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> lis
     """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for messages."""
     if "colmap_model" in meta:
         ext = model_files(Path(meta["colmap_model"]))
-        return [f"{Path(meta['colmap_model']) / f'images.{ext}'}: image {f['colmap_name']}" for f in frames]
+        return [
+            f"{Path(meta['colmap_model']) / f'images.{ext}'}: image {f['colmap_name']}"
+            for f in frames
+        ]
     tj = root / "transforms.json"
     if tj.is_file():  # the split's frames are a selection of this file's frames
         index = {id(g): k for k, g in enumerate(meta.get("frames") or [])}
-        return [f"{tj}: frame {index.get(id(f), i)} ({f.get('file_path')})" for i, f in enumerate(frames)]
-    return [f"{root / f'transforms_{split}.json'}: frame {i} ({f.get('file_path')})" for i, f in enumerate(frames)]
+        return [
+            f"{tj}: frame {index.get(id(f), i)} ({f.get('file_path')})"
+            for i, f in enumerate(frames)
+        ]
+    return [
+        f"{root / f'transforms_{split}.json'}: frame {i} ({f.get('file_path')})"
+        for i, f in enumerate(frames)
+    ]
 
 
 def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) -> _Frame:
@@ -330,20 +394,36 @@ def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) 
     cam = intrinsics_from_json(meta, f, rgb.shape[1], rgb.shape[0], where)
     a = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
     premult = downscale_image(np.concatenate([rgb * a[..., None], a[..., None]], -1), downscale)
-    return _Frame(premult, alpha is not None, pose, cam.downscaled(downscale) if downscale > 1 else cam)
+    return _Frame(
+        premult, alpha is not None, pose, cam.downscaled(downscale) if downscale > 1 else cam
+    )
 
 
-def _load_split(root: Path, meta: dict, split: str, frames: list[dict], downscale: int, h) -> tuple[Views, bool]:
+def _load_split(
+    root: Path, meta: dict, split: str, frames: list[dict], downscale: int, h
+) -> tuple[Views, bool]:
     """A split's views, premultiplied (composited later), and whether its images carry alpha."""
-    loaded = [_load_frame(root, meta, f, downscale, h, where)
-              for f, where in zip(frames, _frame_labels(root, meta, split, frames))]
+    loaded = [
+        _load_frame(root, meta, f, downscale, h, where)
+        for f, where in zip(frames, _frame_labels(root, meta, split, frames))
+    ]
     if not loaded:
-        return Views([], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []), False
+        return Views(
+            [], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []
+        ), False
     if len({fr.premult.shape for fr in loaded}) != 1:
-        raise DatasetError(f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}")
+        raise DatasetError(
+            f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}"
+        )
     premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
-    views = Views([f["file_path"] for f in frames], premult, None, np.stack([fr.pose for fr in loaded]),
-                  [fr.cam for fr in loaded], [exact_depth_path(f) for f in frames])
+    views = Views(
+        [f["file_path"] for f in frames],
+        premult,
+        None,
+        np.stack([fr.pose for fr in loaded]),
+        [fr.cam for fr in loaded],
+        [exact_depth_path(f) for f in frames],
+    )
     return views, loaded[0].has_alpha
 
 
@@ -361,8 +441,14 @@ def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) ->
     rgb = premult[..., :3]
     if alphas is not None:
         rgb = (rgb + (1.0 - alphas[..., None]) * np.asarray(bg, np.float32)).astype(np.float32)
-    return Views(views.names, np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
-                 alphas, views.poses, views.cams, views.depth_files)
+    return Views(
+        views.names,
+        np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
+        alphas,
+        views.poses,
+        views.cams,
+        views.depth_files,
+    )
 
 
 class BoxChoice(NamedTuple):
@@ -415,7 +501,9 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
     far = _search_far(meta, layout, train.poses)
     search = bounds.search_box(train.poses, far)
-    framed = True  # the object stays inside most frames (else the hull and the frustum would cut it)
+    framed = (
+        True  # the object stays inside most frames (else the hull and the frustum would cut it)
+    )
     if has_silhouettes(train.alphas):
         cut = bounds.leaves_frame(train.alphas)
         framed = float(cut.mean()) <= 1 - HULL_MIN_SEEN
@@ -423,42 +511,72 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         t0 = time.perf_counter()
         # recovered poses are off by up to a few pixels (the pose stage calls 2 degrees correct):
         # grow every footprint by that much so that their silhouettes' disagreement cuts nothing
-        dilate = math.ceil(RECOVERED_POSE_SLACK * max(train.cams[0].w, train.cams[0].h)) if from_sfm else 0
-        carved = bounds.visual_hull(search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN,
-                                    dilate_px=dilate)
+        dilate = (
+            math.ceil(RECOVERED_POSE_SLACK * max(train.cams[0].w, train.cams[0].h))
+            if from_sfm
+            else 0
+        )
+        carved = bounds.visual_hull(
+            search, train.alphas, train.poses, train.cams, min_seen=HULL_MIN_SEEN, dilate_px=dilate
+        )
         if carved.box is not None:
             box = carved.box.padded(padding)
-            return BoxChoice(_as_scene_box(box.lo, box.hi), "visual_hull",
-                             f"carved with {carved.n_views} training silhouettes"
-                             f"{f' (footprints grown by {dilate} px: recovered poses)' if dilate else ''}: "
-                             f"side {carved.box.side:.3g} "
-                             f"({time.perf_counter() - t0:.1f} s)")
+            return BoxChoice(
+                _as_scene_box(box.lo, box.hi),
+                "visual_hull",
+                f"carved with {carved.n_views} training silhouettes"
+                f"{f' (footprints grown by {dilate} px: recovered poses)' if dilate else ''}: "
+                f"side {carved.box.side:.3g} "
+                f"({time.perf_counter() - t0:.1f} s)",
+            )
     if aabb is not None:
         box = _as_scene_box(*aabb).padded(padding)
-        return BoxChoice(box, "sfm_points", f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})")
+        return BoxChoice(
+            box,
+            "sfm_points",
+            f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})",
+        )
     try:
         ngp = box_from_ngp(meta)
     except (TypeError, ValueError) as e:
         raise DatasetError(f"transforms.json: {e}") from e
-    if ngp is not None:  # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
-        return BoxChoice(_as_scene_box(*ngp), "ngp_aabb_scale",
-                         f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
-                         f"(side {_side(*ngp):.3g})")
+    if (
+        ngp is not None
+    ):  # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
+        return BoxChoice(
+            _as_scene_box(*ngp),
+            "ngp_aabb_scale",
+            f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
+            f"(side {_side(*ngp):.3g})",
+        )
     frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
         box = frustum.padded(padding)
-        return BoxChoice(_as_scene_box(box.lo, box.hi), "frustum",
-                         f"no aabb, no silhouettes: the region two thirds of the {len(train)} cameras see "
-                         f"within {far:.3g} (side {frustum.side:.3g})")
+        return BoxChoice(
+            _as_scene_box(box.lo, box.hi),
+            "frustum",
+            f"no aabb, no silhouettes: the region two thirds of the {len(train)} cameras see "
+            f"within {far:.3g} (side {frustum.side:.3g})",
+        )
     near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
     box = _box_from_cameras(train.poses, near, far)
-    why = ("the silhouettes touch the image border in most views (the object leaves the frame, so a hull "
-           "would cut it)" if not framed else "no aabb, no silhouettes, no common view")
-    return BoxChoice(box, "cameras", f"{why}: the cube near/far allow around the cameras' focus point "
-                                     f"(side {_side(box.lo, box.hi):.3g})")
+    why = (
+        "the silhouettes touch the image border in most views (the object leaves the frame, so a hull "
+        "would cut it)"
+        if not framed
+        else "no aabb, no silhouettes, no common view"
+    )
+    return BoxChoice(
+        box,
+        "cameras",
+        f"{why}: the cube near/far allow around the cameras' focus point "
+        f"(side {_side(box.lo, box.hi):.3g})",
+    )
 
 
-def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")) -> SceneData:
+def load_dataset(
+    root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")
+) -> SceneData:
     """Read a dataset directory (any supported layout) into :class:`SceneData`."""
     root = Path(root)
     if cfg.downscale not in (1, 2, 4, 8, 16):
@@ -467,22 +585,37 @@ def load_dataset(root: str | Path, cfg: DataConfig = DataConfig(), splits=("trai
     if not frames.get("train"):
         raise DatasetError(f"{root}: the dataset has no training views")
     if cfg.n_train_images is not None and not 0 < cfg.n_train_images <= len(frames["train"]):
-        raise DatasetError(f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
-                           f"{len(frames['train'])} training views")
+        raise DatasetError(
+            f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
+            f"{len(frames['train'])} training views"
+        )
     frames = {**frames, "train": _used_training_frames(frames, cfg)}
     h = _dataset_files_hash(root)
     premult, alpha_of = {}, {}
     for s in splits:
         premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
-    has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)  # the first non-empty split decides
+    has_alpha = next(
+        (alpha_of[s] for s in splits if len(premult[s])), False
+    )  # the first non-empty split decides
     bg = background_colour(cfg.background, has_alpha)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
     # the training views decide the box; a loader asked for other splits only (eval) uses those
     box_views = loaded["train"] if "train" in loaded else next(v for v in loaded.values())
     choice = scene_box(meta, ds_meta, layout, box_views, cfg.box_padding)
-    return SceneData(root, layout, loaded, choice.box, bg, bool(has_alpha), h.hexdigest()[:16], ds_meta,
-                     cfg.downscale, choice.source, choice.reason)
+    return SceneData(
+        root,
+        layout,
+        loaded,
+        choice.box,
+        bg,
+        bool(has_alpha),
+        h.hexdigest()[:16],
+        ds_meta,
+        cfg.downscale,
+        choice.source,
+        choice.reason,
+    )
 
 
 def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> list[dict]:
@@ -494,7 +627,9 @@ def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> lis
 class DatasetIdentity(NamedTuple):
     """What tells datasets apart, read without decoding the images (eval's lineage check)."""
 
-    fingerprint: str  # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
+    fingerprint: (
+        str  # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
+    )
     train_names: list[str]  # file_path of the training frames a run of cfg uses
     image_size: tuple[int, int]  # (w, h) of the first training image at cfg.downscale
     meta: dict  # the dataset's meta.json ({} when it has none)
@@ -514,7 +649,9 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
     if not train:
         raise DatasetError(f"{root}: the dataset has no training views")
     h = _dataset_files_hash(root)
-    labels = _frame_labels(root, meta, "train", train) + _frame_labels(root, meta, "val", frames.get("val", []))
+    labels = _frame_labels(root, meta, "train", train) + _frame_labels(
+        root, meta, "val", frames.get("val", [])
+    )
     for f, where in zip(train + frames.get("val", []), labels):
         if "file_path" not in f:
             raise DatasetError(f"{where}: the frame lacks file_path")
@@ -539,4 +676,3 @@ def ray_pool(views: Views) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ds_.append(d.reshape(-1, 3))
     rgb = torch.from_numpy(views.images.reshape(-1, 3).astype(np.float32))
     return torch.cat(os_), torch.cat(ds_), rgb
-

@@ -31,7 +31,10 @@ def resolve_precision(precision: str, device: torch.device) -> tuple[Precision, 
         ok = torch.cuda.is_bf16_supported()
         return ("bf16", "auto: GPU supports bf16") if ok else ("fp32", "auto: GPU lacks bf16")
     if cpu_has_bf16():
-        return "bf16", "auto: CPU has AMX/AVX512-bf16 units (bf16 autocast runs the matmuls on them)"
+        return (
+            "bf16",
+            "auto: CPU has AMX/AVX512-bf16 units (bf16 autocast runs the matmuls on them)",
+        )
     return "fp32", "auto: CPU has no bf16 units"
 
 

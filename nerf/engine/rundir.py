@@ -35,7 +35,12 @@ from nerf.engine.precision import pick_device
 from nerf.models.registry import make_model
 from nerf.types import SceneBox
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import atomic_path, remove_dead_leftovers, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    atomic_path,
+    remove_dead_leftovers,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 RUN_FORMAT = 1
 CONFIG = "config.json"
@@ -43,7 +48,11 @@ META = "meta.json"
 METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
 FINAL = "final.pt"
-CHECKPOINT_KEYS = ("step", "model", "scene")  # what render, eval and resume read from every checkpoint
+CHECKPOINT_KEYS = (
+    "step",
+    "model",
+    "scene",
+)  # what render, eval and resume read from every checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +80,9 @@ def _read_json(path: Path) -> dict:
     except OSError as e:
         raise RunDirError(f"{path}: cannot read: {e}") from e
     except ValueError as e:
-        raise RunDirError(f"{path}: damaged (not valid JSON: {e}); retrain, or restore the file") from e
+        raise RunDirError(
+            f"{path}: damaged (not valid JSON: {e}); retrain, or restore the file"
+        ) from e
     if not isinstance(obj, dict):
         raise RunDirError(f"{path}: damaged (a JSON object was expected, got {type(obj).__name__})")
     return obj
@@ -98,8 +109,10 @@ def read_meta(run_dir: Path) -> dict:
     path = Path(run_dir) / META
     meta = _read_json(path) if path.is_file() else {}
     if meta.get("run_format", RUN_FORMAT) != RUN_FORMAT:
-        raise RunDirError(f"{run_dir}: run format {meta.get('run_format')} is not supported by this version "
-                          f"(expects {RUN_FORMAT}); retrain")
+        raise RunDirError(
+            f"{run_dir}: run format {meta.get('run_format')} is not supported by this version "
+            f"(expects {RUN_FORMAT}); retrain"
+        )
     return meta
 
 
@@ -146,7 +159,9 @@ def remove_checkpoint_leftovers(ckpt_dir: Path) -> list[Path]:
     hosts') are kept (:func:`pipeline.core.fsutil.remove_dead_leftovers`).
     """
     try:
-        names = {m["name"] for p in Path(ckpt_dir).iterdir() if (m := _CHECKPOINT_TEMP.match(p.name))}
+        names = {
+            m["name"] for p in Path(ckpt_dir).iterdir() if (m := _CHECKPOINT_TEMP.match(p.name))
+        }
     except OSError:
         return []
     return [p for n in sorted(names) for p in remove_dead_leftovers(Path(ckpt_dir) / n)]
@@ -154,7 +169,7 @@ def remove_checkpoint_leftovers(ckpt_dir: Path) -> list[Path]:
 
 def prune_checkpoints(run_dir: Path, keep: int) -> None:
     """Delete all but the newest ``keep`` periodic checkpoints (``keep = 0`` deletes none)."""
-    for p in sorted(checkpoint_dir(run_dir).glob("step_*.pt"))[: -keep]:
+    for p in sorted(checkpoint_dir(run_dir).glob("step_*.pt"))[:-keep]:
         p.unlink(missing_ok=True)
 
 
@@ -166,21 +181,34 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
         state = torch.load(path, map_location=device, weights_only=False)
     except FileNotFoundError as e:
         raise CheckpointError(f"{path}: checkpoint not found") from e
-    except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ... for damaged files
+    except (
+        Exception
+    ) as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ... for damaged files
         size = path.stat().st_size if path.exists() else 0
-        detail = (str(e).splitlines() or ["no detail"])[0].split(". ")[0]  # torch appends a paragraph of advice
-        raise CheckpointError(f"{path}: damaged checkpoint ({size} bytes; cannot be read: "
-                              f"{type(e).__name__}: {detail})") from e
+        detail = (str(e).splitlines() or ["no detail"])[0].split(". ")[
+            0
+        ]  # torch appends a paragraph of advice
+        raise CheckpointError(
+            f"{path}: damaged checkpoint ({size} bytes; cannot be read: "
+            f"{type(e).__name__}: {detail})"
+        ) from e
     if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: damaged checkpoint (a dict was expected, got {type(state).__name__})")
+        raise CheckpointError(
+            f"{path}: damaged checkpoint (a dict was expected, got {type(state).__name__})"
+        )
     missing = [k for k in CHECKPOINT_KEYS if k not in state]
     if missing or not isinstance(state["step"], int):
-        raise CheckpointError(f"{path}: damaged checkpoint (missing {missing})" if missing else
-                              f"{path}: damaged checkpoint (step is {state['step']!r}, not an integer)")
+        raise CheckpointError(
+            f"{path}: damaged checkpoint (missing {missing})"
+            if missing
+            else f"{path}: damaged checkpoint (step is {state['step']!r}, not an integer)"
+        )
     return state
 
 
-def load_latest_checkpoint(run_dir: Path, device: torch.device | str = "cpu") -> tuple[Path, dict] | None:
+def load_latest_checkpoint(
+    run_dir: Path, device: torch.device | str = "cpu"
+) -> tuple[Path, dict] | None:
     """``(path, state)`` of the valid periodic or final checkpoint with the highest step (final.pt on a
     tie); None when the run has no checkpoint at all.
 
@@ -208,8 +236,11 @@ def load_latest_checkpoint(run_dir: Path, device: torch.device | str = "cpu") ->
         if p != final:
             break  # the newest valid periodic checkpoint: older ones cannot beat it
     if best is None and damaged:
-        raise RunDirError(f"{run_dir}: no valid checkpoint; damaged: " + "; ".join(map(str, damaged))
-                          + "; retrain, or restore the files")
+        raise RunDirError(
+            f"{run_dir}: no valid checkpoint; damaged: "
+            + "; ".join(map(str, damaged))
+            + "; retrain, or restore the files"
+        )
     return best
 
 
@@ -242,15 +273,20 @@ def remove_unfinished(run_dir: Path, created: set[str], made_dir: bool) -> list[
         if name in created and (run_dir / name).is_file():
             (run_dir / name).unlink()
             removed.append(run_dir / name)
-    for d in ([checkpoint_dir(run_dir)] if CHECKPOINTS in created else []) + ([run_dir] if made_dir else []):
+    for d in ([checkpoint_dir(run_dir)] if CHECKPOINTS in created else []) + (
+        [run_dir] if made_dir else []
+    ):
         try:
             d.rmdir()  # only when empty
             removed.append(d)
         except OSError:
             pass
     if removed:
-        log.info("%s: the run failed before its first checkpoint; removed what it had written: %s", run_dir,
-                 ", ".join(p.name for p in removed))
+        log.info(
+            "%s: the run failed before its first checkpoint; removed what it had written: %s",
+            run_dir,
+            ", ".join(p.name for p in removed),
+        )
     return removed
 
 
@@ -272,7 +308,11 @@ def truncate_metrics(run_dir: Path, step: int) -> None:
     path = metrics_path(run_dir)
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if (rec := _metric_record(ln)) and rec.get("step", 0) <= step]
+    keep = [
+        ln
+        for ln in path.read_text().splitlines()
+        if (rec := _metric_record(ln)) and rec.get("step", 0) <= step
+    ]
     write_text_atomic(path, "".join(ln + "\n" for ln in keep))
 
 
@@ -293,7 +333,9 @@ def clear_metrics(run_dir: Path) -> None:
 # A trained run
 
 
-def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None):
+def load_run(
+    run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None
+):
     """``(cfg, model, checkpoint dict, run meta)`` of a trained run (model in eval mode on ``device``),
     with clear errors."""
     run_dir = Path(run_dir)
@@ -301,7 +343,11 @@ def load_run(run_dir: str | Path, checkpoint: Path | None = None, device: torch.
         raise RunDirError(f"{run_dir}: not a nerflab run directory (no {CONFIG})")
     meta = read_meta(run_dir)
     cfg = read_config(run_dir)
-    found = (checkpoint, load_checkpoint(checkpoint)) if checkpoint is not None else load_latest_checkpoint(run_dir)
+    found = (
+        (checkpoint, load_checkpoint(checkpoint))
+        if checkpoint is not None
+        else load_latest_checkpoint(run_dir)
+    )
     if found is None:
         raise RunDirError(f"{run_dir}: no checkpoint in {checkpoint_dir(run_dir)}; train first")
     ckpt = found[1]

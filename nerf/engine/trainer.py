@@ -69,12 +69,18 @@ class EmptyRunError(NerflabError, RuntimeError):
 def check_train_config(t: C.TrainConfig) -> None:
     """Refuse settings that make a run of no steps or of empty batches (:class:`ConfigError`)."""
     if t.iters < 1:
-        raise ConfigError(f"train.iters must be 1 or more (a run of {t.iters} steps trains nothing), got {t.iters}")
+        raise ConfigError(
+            f"train.iters must be 1 or more (a run of {t.iters} steps trains nothing), got {t.iters}"
+        )
     if t.minutes is not None and not t.minutes > 0:
-        raise ConfigError(f"train.minutes must be more than 0 (None: no time limit), got {t.minutes}")
+        raise ConfigError(
+            f"train.minutes must be more than 0 (None: no time limit), got {t.minutes}"
+        )
     if t.batch_rays < 1:
-        raise ConfigError(f"train.batch_rays must be 1 or more: the batch size is {t.batch_rays} rays per step, "
-                          "and the loss of an empty batch is not a number")
+        raise ConfigError(
+            f"train.batch_rays must be 1 or more: the batch size is {t.batch_rays} rays per step, "
+            "and the loss of an empty batch is not a number"
+        )
 
 
 # Bytes per sample of one training step (forward activations, their gradients, the packed-sample
@@ -109,8 +115,11 @@ def chunk_memory_bytes(cfg: C.RunConfig) -> int:
 
 def check_step_memory(cfg: C.RunConfig) -> None:
     """Refuse (:class:`~pipeline.core.machine.ResourceError`) a step that cannot fit in the available memory."""
-    check_memory(step_memory_bytes(cfg), f"a training step of {cfg.train.batch_rays} rays ({cfg.preset} preset)",
-                 allow=cfg.train.allow_large_memory)
+    check_memory(
+        step_memory_bytes(cfg),
+        f"a training step of {cfg.train.batch_rays} rays ({cfg.preset} preset)",
+        allow=cfg.train.allow_large_memory,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -122,7 +131,9 @@ class StepResult:
     loss: float  # coarse + fine MSE of the step
     psnr: float  # of the final (fine) estimate, linear RGB
     lr: float  # learning rate the step used
-    samples_per_ray: float = float("nan")  # field evaluations per ray, all networks (what a step's cost follows)
+    samples_per_ray: float = float(
+        "nan"
+    )  # field evaluations per ray, all networks (what a step's cost follows)
 
 
 def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
@@ -135,10 +146,20 @@ def lr_at(step: int, t: C.TrainConfig, seconds: float | None = None) -> float:
     return t.lr * (t.lr_final / t.lr) ** frac
 
 
-def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, target: torch.Tensor,
-               generator: torch.Generator, lr: float, autocast: Callable | None,
-               appearance: AppearanceTransforms | None = None, image_ids: torch.Tensor | None = None,
-               appearance_reg: float = 0.0, loss_space: str = "linear", chroma_weight: float = 1.0) -> StepResult:
+def train_step(
+    model: NerfModel,
+    opt: torch.optim.Optimizer,
+    rays: RayBatch,
+    target: torch.Tensor,
+    generator: torch.Generator,
+    lr: float,
+    autocast: Callable | None,
+    appearance: AppearanceTransforms | None = None,
+    image_ids: torch.Tensor | None = None,
+    appearance_reg: float = 0.0,
+    loss_space: str = "linear",
+    chroma_weight: float = 1.0,
+) -> StepResult:
     """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
 
     ``target``: ``[n, 3]`` linear RGB of the ``n`` rays. ``appearance``: per-image colour transforms
@@ -148,14 +169,17 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     ``chroma_weight`` (:func:`colour_loss`); the PSNR returned is linear either way.
     """
     if target.shape[0] == 0:
-        raise ConfigError("the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
-                          "use 1 or more rays per step")
+        raise ConfigError(
+            "the batch holds 0 rays (batch size 0): the loss of an empty batch is not a number; "
+            "use 1 or more rays per step"
+        )
     for g in opt.param_groups:
         g["lr"] = lr
     opt.zero_grad(set_to_none=True)
     ctx = autocast() if autocast is not None else contextlib.nullcontext()
     with ctx:
         r = model(rays, generator=generator, train=True)
+
     def seen(rgb: torch.Tensor) -> torch.Tensor:  # the colour the training image's camera recorded
         return rgb.float() if appearance is None else appearance(rgb.float(), image_ids)
 
@@ -170,11 +194,16 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     if appearance is not None:
         loss = loss + appearance_reg * appearance.regulariser()
     if not torch.isfinite(loss):
-        raise NonFiniteError(f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "
-                             "NaN pixels or poses, or lower the learning rate")
+        raise NonFiniteError(
+            f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "
+            "NaN pixels or poses, or lower the learning rate"
+        )
     loss.backward()
-    params = list(model.named_parameters()) + ([] if appearance is None else
-                                               [(f"appearance.{n}", p) for n, p in appearance.named_parameters()])
+    params = list(model.named_parameters()) + (
+        []
+        if appearance is None
+        else [(f"appearance.{n}", p) for n, p in appearance.named_parameters()]
+    )
     bad = non_finite_gradients(params)
     if bad:
         opt.zero_grad(set_to_none=True)
@@ -183,7 +212,9 @@ def train_step(model: NerfModel, opt: torch.optim.Optimizer, rays: RayBatch, tar
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr, float(r.n_samples))
 
 
-def colour_loss(pred: torch.Tensor, target: torch.Tensor, loss_space: str, chroma_weight: float = 1.0) -> torch.Tensor:
+def colour_loss(
+    pred: torch.Tensor, target: torch.Tensor, loss_space: str, chroma_weight: float = 1.0
+) -> torch.Tensor:
     """Mean squared error of ``[n, 3]`` linear colours, taken in ``"linear"`` RGB or in ``"srgb"`` (:mod:`nerf.components.colour`).
 
     ``chroma_weight`` != 1 weights the two chroma components of the residual (in the orthonormal opponent
@@ -201,7 +232,9 @@ def non_finite_gradients(params: list[tuple[str, torch.nn.Parameter]]) -> list[s
     inf anywhere makes its sum non-finite; one read, no mask): only when a sum is not finite are the
     elements inspected (a sum can overflow where every element is finite, which is then no error)."""
     with_grad = [(n, p.grad) for n, p in params if p.grad is not None]
-    if not with_grad or bool(torch.isfinite(torch.stack([g.sum() for _, g in with_grad]).float()).all()):
+    if not with_grad or bool(
+        torch.isfinite(torch.stack([g.sum() for _, g in with_grad]).float()).all()
+    ):
         return []
     return [n for n, g in with_grad if not torch.isfinite(g).all()]
 
@@ -217,7 +250,9 @@ def _small_view(views: Views, i: int, max_side: int) -> tuple[np.ndarray, Pinhol
     return downscale_image(views.images[i], k), views.cams[i].downscaled(k), views.poses[i]
 
 
-def evaluate(model: NerfModel, views: Views, index: int, max_side: int, chunk: int, autocast=None) -> float:
+def evaluate(
+    model: NerfModel, views: Views, index: int, max_side: int, chunk: int, autocast=None
+) -> float:
     """PSNR (linear RGB) of one held-out view rendered at most ``max_side`` pixels per side."""
     img, cam, pose = _small_view(views, index, max_side)
     out = render_view(model, pose, cam, chunk, autocast)
@@ -280,14 +315,24 @@ class Run:
     autocast: Callable | None
     step: int  # steps done
     clock: TrainClock
-    rays: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # training pool: origins, dirs, rgb [n_pool, 3] each
+    rays: tuple[
+        torch.Tensor, torch.Tensor, torch.Tensor
+    ]  # training pool: origins, dirs, rgb [n_pool, 3] each
     val_views: Views  # the validation split (the training split when there is none)
     meta: dict  # meta.json as written
-    pending_times: list[float] = field(default_factory=list)  # training times still to checkpoint at
-    base_cfg: C.RunConfig | None = None  # the config before the adaptive rules (re-decided after a box refit)
+    pending_times: list[float] = field(
+        default_factory=list
+    )  # training times still to checkpoint at
+    base_cfg: C.RunConfig | None = (
+        None  # the config before the adaptive rules (re-decided after a box refit)
+    )
     refit: R.RefitState = R.RefitState()  # the occupancy history that decides the one box refit
-    appearance: AppearanceTransforms | None = None  # per-training-image colour transforms (data.appearance on)
-    pixels_per_image: int = 1  # training images all have this many pixels: a pool index // it is the image
+    appearance: AppearanceTransforms | None = (
+        None  # per-training-image colour transforms (data.appearance on)
+    )
+    pixels_per_image: int = (
+        1  # training images all have this many pixels: a pool index // it is the image
+    )
 
 
 def build_appearance(cfg: C.RunConfig, data: SceneData) -> AppearanceTransforms | None:
@@ -295,8 +340,9 @@ def build_appearance(cfg: C.RunConfig, data: SceneData) -> AppearanceTransforms 
     return AppearanceTransforms(len(data.splits["train"])) if cfg.data.appearance == "on" else None
 
 
-def build_optimiser(cfg: C.RunConfig, model: torch.nn.Module,
-                    appearance: AppearanceTransforms | None) -> torch.optim.Optimizer:
+def build_optimiser(
+    cfg: C.RunConfig, model: torch.nn.Module, appearance: AppearanceTransforms | None
+) -> torch.optim.Optimizer:
     """Adam over the model's parameters (and, as a second group, the appearance transforms').
 
     PyTorch's fused Adam (one kernel over every parameter, much cheaper than the default per-tensor loop
@@ -322,7 +368,9 @@ def build_model(cfg: C.RunConfig, data: SceneData) -> torch.nn.Module:
     return make_model(cfg, data.box, data.background)
 
 
-def _adapt(cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()) -> tuple[C.RunConfig, list[dict]]:
+def _adapt(
+    cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()
+) -> tuple[C.RunConfig, list[dict]]:
     """The adaptive rules applied to ``cfg`` (when it asks for them) and the decisions as JSON.
 
     ``earlier``: the decisions this run took before (meta.json of a resumed run, the decisions before
@@ -334,10 +382,20 @@ def _adapt(cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()) -> tuple
             log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
         return cfg, decisions_to_json(dec)
     cfg, dec = decide(cfg, data)
-    measured = next((d for d in earlier if d.get("name") == "view_dependence" and isinstance(d.get("value"), bool)),
-                    None)
-    dec = [_undecided_view_dependence(cfg, data, d, measured) if d.name == "view_dependence" and d.value is None
-           else d for d in dec]
+    measured = next(
+        (
+            d
+            for d in earlier
+            if d.get("name") == "view_dependence" and isinstance(d.get("value"), bool)
+        ),
+        None,
+    )
+    dec = [
+        _undecided_view_dependence(cfg, data, d, measured)
+        if d.name == "view_dependence" and d.value is None
+        else d
+        for d in dec
+    ]
     vd = next(d.value for d in dec if d.name == "view_dependence")
     cfg = C.replace(cfg, field={"view_dependence": bool(vd)})
     for d in dec:
@@ -345,20 +403,30 @@ def _adapt(cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()) -> tuple
     return cfg, decisions_to_json(dec)
 
 
-def _undecided_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision,
-                               measured: dict | None) -> Decision:
+def _undecided_view_dependence(
+    cfg: C.RunConfig, data: SceneData, undecided: Decision, measured: dict | None
+) -> Decision:
     if measured is not None:
         reason = measured["reason"]
-        return Decision("view_dependence", measured["value"],
-                        reason if reason.startswith("measured earlier") else f"measured earlier in this run: {reason}")
+        return Decision(
+            "view_dependence",
+            measured["value"],
+            reason
+            if reason.startswith("measured earlier")
+            else f"measured earlier in this run: {reason}",
+        )
     return _settle_view_dependence(cfg, data, undecided)
 
 
 PROBE_STEPS = 100  # steps of each probe fit
 PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when smaller)
 PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
-PROBE_HOLDOUT = 4  # every 4th training view (from the 3rd) is held out of the probe fits and scores them
-PROBE_MARGIN_DB = 0.5  # view dependence must beat its absence on the held-out views by this much: more than
+PROBE_HOLDOUT = (
+    4  # every 4th training view (from the 3rd) is held out of the probe fits and scores them
+)
+PROBE_MARGIN_DB = (
+    0.5  # view dependence must beat its absence on the held-out views by this much: more than
+)
 # a diffuse scene's own gain from the direction in the probe's short fits (README, view dependence)
 PROBE_MIN_MARCH = 64  # the probe's marching steps along the box diagonal, at least
 
@@ -374,24 +442,35 @@ def probe_march_steps(march_steps: int, factor: int) -> int:
 def _settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision) -> Decision:
     """The view-dependence decision nothing in the data's metadata could make (see nerf.adaptive.rules)."""
     if not isinstance(cfg.field, C.HashGridFieldConfig):
-        return Decision("view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on")
+        return Decision(
+            "view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on"
+        )
     t0 = time.perf_counter()
     with_vd, without, what = probe_view_dependence(cfg, data)
     on = with_vd > without + PROBE_MARGIN_DB
-    return Decision("view_dependence", on,
-                    f"probe on {what} ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
-                    f"{with_vd:.2f} dB with the view direction, {without:.2f} dB without -> "
-                    f"{'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more)")
+    return Decision(
+        "view_dependence",
+        on,
+        f"probe on {what} ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
+        f"{with_vd:.2f} dB with the view direction, {without:.2f} dB without -> "
+        f"{'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more)",
+    )
 
 
 def probe_split(n_views: int) -> tuple[list[int], str]:
     """Which training views the probe holds out (every :data:`PROBE_HOLDOUT`-th), and how to say so.
     With fewer than 3 views none can be spared: ``[]`` (the probe then holds out pixels)."""
-    held = [i for i in range(n_views) if i % PROBE_HOLDOUT == PROBE_HOLDOUT // 2] if n_views >= 3 else []
+    held = (
+        [i for i in range(n_views) if i % PROBE_HOLDOUT == PROBE_HOLDOUT // 2]
+        if n_views >= 3
+        else []
+    )
     return held, (f"{len(held)} held-out training views" if held else "held-out training pixels")
 
 
-def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> tuple[float, float, str]:
+def probe_view_dependence(
+    cfg: C.RunConfig, data: SceneData, seed: int = 0
+) -> tuple[float, float, str]:
     """PSNR (linear) on held-out training views of two short fits of ``cfg``'s field at
     :data:`PROBE_SIDE`, with and without the view direction: ``(with, without, what was held out)``.
 
@@ -406,22 +485,36 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
     rays = [view_rays(pose, cam) for _, cam, pose in small]
     o = torch.cat([r[0].reshape(-1, 3) for r in rays])
     d = torch.cat([r[1].reshape(-1, 3) for r in rays])
-    rgb = torch.cat([torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32)) for img, _, _ in small])
+    rgb = torch.cat(
+        [
+            torch.from_numpy(np.ascontiguousarray(img.reshape(-1, 3), np.float32))
+            for img, _, _ in small
+        ]
+    )
     held_views, what = probe_split(len(views))
     # the finest probe pixels set the march (views of different sizes are downscaled by different factors)
-    march = probe_march_steps(cfg.sampling.march_steps, min(_small_factor(c, PROBE_SIDE) for c in views.cams))
+    march = probe_march_steps(
+        cfg.sampling.march_steps, min(_small_factor(c, PROBE_SIDE) for c in views.cams)
+    )
     if held_views:
-        view_of = torch.cat([torch.full((r[0].shape[0] * r[0].shape[1],), i) for i, r in enumerate(rays)])
+        view_of = torch.cat(
+            [torch.full((r[0].shape[0] * r[0].shape[1],), i) for i, r in enumerate(rays)]
+        )
         mask = ~torch.isin(view_of, torch.tensor(held_views))
     else:
         mask = torch.ones(len(o), dtype=torch.bool)
-        mask[torch.randperm(len(o), generator=torch.Generator().manual_seed(seed))[: len(o) // 8]] = False
+        mask[
+            torch.randperm(len(o), generator=torch.Generator().manual_seed(seed))[: len(o) // 8]
+        ] = False
     fit, held = torch.nonzero(mask)[:, 0], torch.nonzero(~mask)[:, 0]
     t = cfg.train
     scores = []
     for vd in (True, False):
-        probe_cfg = C.replace(cfg, field={"view_dependence": vd, "dir_warmup_steps": 0},  # the whole direction
-                              sampling={"march_steps": march})
+        probe_cfg = C.replace(
+            cfg,
+            field={"view_dependence": vd, "dir_warmup_steps": 0},  # the whole direction
+            sampling={"march_steps": march},
+        )
         torch.manual_seed(seed)
         model = make_model(probe_cfg, data.box, data.background)
         opt = adam(list(model.parameters()), t)
@@ -431,42 +524,73 @@ def probe_view_dependence(cfg: C.RunConfig, data: SceneData, seed: int = 0) -> t
             if hasattr(model, "before_step"):
                 model.before_step(step, gen)
             idx = fit[torch.randint(0, len(fit), (min(t.batch_rays, PROBE_BATCH),), generator=gen)]
-            train_step(model, opt, RayBatch(o[idx], d[idx]), rgb[idx], gen, t.lr, None, loss_space=t.loss_space,
-                       chroma_weight=t.chroma_weight)
+            train_step(
+                model,
+                opt,
+                RayBatch(o[idx], d[idx]),
+                rgb[idx],
+                gen,
+                t.lr,
+                None,
+                loss_space=t.loss_space,
+                chroma_weight=t.chroma_weight,
+            )
         model.eval()
         with torch.no_grad():
-            pred = torch.cat([model(RayBatch(o[held[i:i + t.chunk_rays]], d[held[i:i + t.chunk_rays]])).fine.rgb
-                              for i in range(0, len(held), t.chunk_rays)])
+            pred = torch.cat(
+                [
+                    model(
+                        RayBatch(o[held[i : i + t.chunk_rays]], d[held[i : i + t.chunk_rays]])
+                    ).fine.rgb
+                    for i in range(0, len(held), t.chunk_rays)
+                ]
+            )
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
     return scores[0], scores[1], f"{what}, {march} marching steps"
 
 
 def _prepare_new_run_dir(run_dir: Path) -> None:
     if rundir.has_config(run_dir) and rundir.latest_checkpoint(run_dir) is not None:
-        raise RunExistsError(f"{run_dir}: already holds a trained run; resume it or choose another run directory")
+        raise RunExistsError(
+            f"{run_dir}: already holds a trained run; resume it or choose another run directory"
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     rundir.clear_metrics(run_dir)
 
 
-def _resume(run_dir: Path, found: tuple[Path, dict] | None, cfg: C.RunConfig, data: SceneData,
-            model: torch.nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator,
-            device: torch.device, appearance: AppearanceTransforms | None = None) -> tuple[int, float]:
+def _resume(
+    run_dir: Path,
+    found: tuple[Path, dict] | None,
+    cfg: C.RunConfig,
+    data: SceneData,
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    gen: torch.Generator,
+    device: torch.device,
+    appearance: AppearanceTransforms | None = None,
+) -> tuple[int, float]:
     """Restore the latest valid checkpoint (``found``: :func:`nerf.engine.rundir.load_latest_checkpoint`'s
     answer) into ``model``, ``opt``, ``gen`` and torch's RNG; returns ``(step, training seconds before)``."""
     if found is None:
         raise RunDirError(f"{run_dir}: cannot resume: no checkpoint to resume from")
     ck, state = found
     if state["data_fingerprint"] != data.fingerprint:
-        raise RunDirError(f"{run_dir}: checkpoint was trained on different data "
-                          f"({state['data_fingerprint']} != {data.fingerprint})")
+        raise RunDirError(
+            f"{run_dir}: checkpoint was trained on different data "
+            f"({state['data_fingerprint']} != {data.fingerprint})"
+        )
     saved = rundir.read_config(run_dir)
     if (saved.field, saved.sampling, saved.data) != (cfg.field, cfg.sampling, cfg.data):
-        raise RunDirError(f"{run_dir}: cannot resume with a different model/sampling/data config than the run's "
-                          "config.json")
+        raise RunDirError(
+            f"{run_dir}: cannot resume with a different model/sampling/data config than the run's "
+            "config.json"
+        )
     model.load_state_dict(state["model"])
     if appearance is not None:
         if "appearance" not in state:
-            raise RunDirError(f"{ck}: the run learns per-image appearance but the checkpoint holds none")
+            raise RunDirError(
+                f"{ck}: the run learns per-image appearance but the checkpoint holds none"
+            )
         appearance.load_state_dict(state["appearance"])
     opt.load_state_dict(state["optimizer"])
     gen.set_state(state["generator"].cpu() if device.type == "cpu" else state["generator"])
@@ -482,41 +606,73 @@ def with_checkpoint_box(data: SceneData, scene: dict) -> SceneData:
     box = SceneBox(tuple(scene["box_lo"]), tuple(scene["box_hi"]))
     if box == data.box:
         return data
-    return dataclasses.replace(data, box=box, box_source="checkpoint",
-                               box_reason=f"the box the run was trained in (the data now gives {data.box_source})")
+    return dataclasses.replace(
+        data,
+        box=box,
+        box_source="checkpoint",
+        box_reason=f"the box the run was trained in (the data now gives {data.box_source})",
+    )
 
 
-def _run_meta(cfg: C.RunConfig, data_dir: str | Path, data: SceneData, device: torch.device, precision: str,
-              why: str, model: torch.nn.Module, decisions: list[dict]) -> dict:
+def _run_meta(
+    cfg: C.RunConfig,
+    data_dir: str | Path,
+    data: SceneData,
+    device: torch.device,
+    precision: str,
+    why: str,
+    model: torch.nn.Module,
+    decisions: list[dict],
+) -> dict:
     """meta.json of a run that has not finished yet (``complete: False``)."""
     train = data.splits["train"]
     return {
-        "stage": "train", "run_format": rundir.RUN_FORMAT, "complete": False,
-        "data_dir": str(Path(data_dir).resolve()), "data_fingerprint": data.fingerprint, "layout": data.layout,
+        "stage": "train",
+        "run_format": rundir.RUN_FORMAT,
+        "complete": False,
+        "data_dir": str(Path(data_dir).resolve()),
+        "data_fingerprint": data.fingerprint,
+        "layout": data.layout,
         "image_size": [train.cams[0].w, train.cams[0].h],
-        "n_train_images": len(train), "downscale": cfg.data.downscale,
-        "device": str(device), "precision": precision, "precision_reason": why,
-        "torch_threads": torch.get_num_threads(), "background": data.background,
+        "n_train_images": len(train),
+        "downscale": cfg.data.downscale,
+        "device": str(device),
+        "precision": precision,
+        "precision_reason": why,
+        "torch_threads": torch.get_num_threads(),
+        "background": data.background,
         "box": {"lo": data.box.lo, "hi": data.box.hi},
         "n_params": sum(p.numel() for p in model.parameters()),
-        "preset": cfg.preset, "decisions": decisions,
-        "versions": package_versions(), "machine": machine_info(),
+        "preset": cfg.preset,
+        "decisions": decisions,
+        "versions": package_versions(),
+        "machine": machine_info(),
     }
 
 
-def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: bool,
-              device: torch.device | None = None) -> Run:
+def start_run(
+    cfg: C.RunConfig,
+    data_dir: str | Path,
+    run_dir: Path,
+    resume: bool,
+    device: torch.device | None = None,
+) -> Run:
     """Load the data, decide, build (or restore) the model and optimiser; write config.json and meta.json."""
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
     if len(data.splits["train"]) == 1:
-        log.warning("%s: a single training view (%s): one view cannot constrain the geometry (any depth explains "
-                    "it); novel views will be wrong. Train on many views around the object", data.root,
-                    data.splits["train"].names[0])
+        log.warning(
+            "%s: a single training view (%s): one view cannot constrain the geometry (any depth explains "
+            "it); novel views will be wrong. Train on many views around the object",
+            data.root,
+            data.splits["train"].names[0],
+        )
     base_cfg, refit, earlier = cfg, R.RefitState(), []
-    found = rundir.load_latest_checkpoint(run_dir, device) if resume else None  # read once, used twice
+    found = (
+        rundir.load_latest_checkpoint(run_dir, device) if resume else None
+    )  # read once, used twice
     if found is not None:
         state = found[1]
         data = with_checkpoint_box(data, state["scene"])
@@ -543,17 +699,33 @@ def start_run(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: boo
     rundir.write_config(run_dir, cfg)
     meta = _run_meta(cfg, data_dir, data, device, precision, why, model, decisions)
     rundir.write_meta(run_dir, meta)
-    log.info("precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads())
+    log.info(
+        "precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads()
+    )
     rays = tuple(x.to(device) for x in ray_pool(data.splits["train"]))
     val = data.splits.get("val")
     if isinstance(cfg.field, C.HashGridFieldConfig):
         kernels.prepare(device)  # a first build on this CPU takes tens of seconds: not the budget's
-    return Run(cfg=cfg, run_dir=run_dir, data=data, model=model, opt=opt, gen=gen, device=device,
-               autocast=autocast_factory(precision, device), step=step, rays=rays,
-               val_views=val if val is not None and len(val) else data.splits["train"], meta=meta,
-               pending_times=sorted(x for x in t.ckpt_at_seconds if x > before), base_cfg=base_cfg, refit=refit,
-               appearance=appearance, pixels_per_image=_pixels_per_image(data.splits["train"]),
-               clock=TrainClock(before))  # last: setting up is not training time
+    return Run(
+        cfg=cfg,
+        run_dir=run_dir,
+        data=data,
+        model=model,
+        opt=opt,
+        gen=gen,
+        device=device,
+        autocast=autocast_factory(precision, device),
+        step=step,
+        rays=rays,
+        val_views=val if val is not None and len(val) else data.splits["train"],
+        meta=meta,
+        pending_times=sorted(x for x in t.ckpt_at_seconds if x > before),
+        base_cfg=base_cfg,
+        refit=refit,
+        appearance=appearance,
+        pixels_per_image=_pixels_per_image(data.splits["train"]),
+        clock=TrainClock(before),
+    )  # last: setting up is not training time
 
 
 def _pixels_per_image(views: Views) -> int:
@@ -572,32 +744,57 @@ def advance(run: Run) -> StepResult:
         run.model.before_step(run.step, run.gen)
     origins, dirs, rgb = run.rays
     idx = torch.randint(0, origins.shape[0], (t.batch_rays,), generator=run.gen, device=run.device)
-    ids = idx // run.pixels_per_image if run.appearance is not None else None  # the pool is image-major
-    res = train_step(run.model, run.opt, RayBatch(origins[idx], dirs[idx]), rgb[idx], run.gen,
-                     lr_at(run.step, t, run.clock()), run.autocast, run.appearance, ids, run.cfg.data.appearance_reg,
-                     t.loss_space, t.chroma_weight)
+    ids = (
+        idx // run.pixels_per_image if run.appearance is not None else None
+    )  # the pool is image-major
+    res = train_step(
+        run.model,
+        run.opt,
+        RayBatch(origins[idx], dirs[idx]),
+        rgb[idx],
+        run.gen,
+        lr_at(run.step, t, run.clock()),
+        run.autocast,
+        run.appearance,
+        ids,
+        run.cfg.data.appearance_reg,
+        t.loss_space,
+        t.chroma_weight,
+    )
     run.step += 1
     return res
 
 
-REFIT_VIEW_SIDE = 48  # training views are rendered at most this many pixels per side to find the surfaces
-NO_REFIT = {"aabb": "the dataset's aabb is trusted", "checkpoint": "the run keeps the box it was trained in",
-            "refit": "the box was refitted already"}
+REFIT_VIEW_SIDE = (
+    48  # training views are rendered at most this many pixels per side to find the surfaces
+)
+NO_REFIT = {
+    "aabb": "the dataset's aabb is trusted",
+    "checkpoint": "the run keeps the box it was trained in",
+    "refit": "the box was refitted already",
+}
 
 
 def maybe_refit(run: Run) -> None:
     """After an occupancy update: once the occupied fraction settles, shrink the box to the object and
     restart the model there with capacity re-decided for the new box -- once per run (nerf.adaptive.refit)."""
     grid = getattr(run.model, "grid", None)
-    if run.refit.done or not run.cfg.sampling.box_refit or grid is None or int(grid.updates) <= len(run.refit.history):
+    if (
+        run.refit.done
+        or not run.cfg.sampling.box_refit
+        or grid is None
+        or int(grid.updates) <= len(run.refit.history)
+    ):
         return
     history = run.refit.history + (grid.occupied_fraction(),)
     why_not = NO_REFIT.get(run.data.box_source)
     if run.cfg.data.background == "learned":
         why_not = "the environment is visible (learned background): the box also holds what the field paints of it"
     if run.cfg.sampling.contraction == "on":
-        why_not = ("the space outside the box is contracted: the grid holds the scene out to infinity, and the box "
-                   "only says where space stops being linear")
+        why_not = (
+            "the space outside the box is contracted: the grid holds the scene out to infinity, and the box "
+            "only says where space stops being linear"
+        )
     if why_not:
         run.refit = R.RefitState(history, True)
         _record_refit(run, None, f"no refit: {why_not}", 0.0)
@@ -610,9 +807,12 @@ def maybe_refit(run: Run) -> None:
     run.refit = R.RefitState(history, True)
     seconds = time.perf_counter() - t0
     old = run.data.box
-    reason = (f"at step {run.step} (occupied fraction {history[-1]:.1%} after {len(history)} updates): {why}; "
-              f"box side {R.side(old.lo, old.hi):.3g}" + (f" -> {R.side(new.lo, new.hi):.3g}" if new else " kept")
-              + f" ({seconds:.1f} s)")
+    reason = (
+        f"at step {run.step} (occupied fraction {history[-1]:.1%} after {len(history)} updates): {why}; "
+        f"box side {R.side(old.lo, old.hi):.3g}"
+        + (f" -> {R.side(new.lo, new.hi):.3g}" if new else " kept")
+        + f" ({seconds:.1f} s)"
+    )
     if new is None:
         _record_refit(run, None, reason, seconds)
         return
@@ -621,11 +821,17 @@ def maybe_refit(run: Run) -> None:
     torch.manual_seed(run.cfg.train.seed + 1)
     run.model = build_model(run.cfg, run.data).to(run.device)
     run.model.train()
-    run.opt = build_optimiser(run.cfg, run.model, run.appearance)  # the images' transforms carry over
+    run.opt = build_optimiser(
+        run.cfg, run.model, run.appearance
+    )  # the images' transforms carry over
     rundir.write_config(run.run_dir, run.cfg)
     earlier_refits = [d for d in run.meta.get("decisions", []) if d.get("name") == "box_refit"]
-    run.meta = {**run.meta, "decisions": decisions + earlier_refits, "box": {"lo": new.lo, "hi": new.hi},
-                "n_params": sum(p.numel() for p in run.model.parameters())}
+    run.meta = {
+        **run.meta,
+        "decisions": decisions + earlier_refits,
+        "box": {"lo": new.lo, "hi": new.hi},
+        "n_params": sum(p.numel() for p in run.model.parameters()),
+    }
     _record_refit(run, new, reason, seconds, before=old)
 
 
@@ -639,12 +845,16 @@ def refit_box(run: Run) -> tuple[SceneBox | None, str]:
     views = training_surfaces(run)
     kept = R.kept_cells(occupied, centres, rho, in_box, views)
     found = R.refitted_box(kept, centres, half, box.lo, box.hi, padding)
-    what = (f"{int(kept.sum())} of {int((occupied & in_box).sum())} occupied cells are not seen empty by "
-            f"{len(views)} training views")
+    what = (
+        f"{int(kept.sum())} of {int((occupied & in_box).sum())} occupied cells are not seen empty by "
+        f"{len(views)} training views"
+    )
     return (None if found is None else SceneBox(*found)), what
 
 
-def training_surfaces(run: Run, max_side: int = REFIT_VIEW_SIDE) -> list[tuple[np.ndarray, Pinhole, np.ndarray]]:
+def training_surfaces(
+    run: Run, max_side: int = REFIT_VIEW_SIDE
+) -> list[tuple[np.ndarray, Pinhole, np.ndarray]]:
     """Per training view ``(pose, small camera, [h, w] surface depth)`` rendered at most ``max_side`` px."""
     views, t = run.data.splits["train"], run.cfg.train
     out = []
@@ -658,11 +868,19 @@ def training_surfaces(run: Run, max_side: int = REFIT_VIEW_SIDE) -> list[tuple[n
     return out
 
 
-def _record_refit(run: Run, new: SceneBox | None, reason: str, seconds: float, before: SceneBox | None = None) -> None:
+def _record_refit(
+    run: Run, new: SceneBox | None, reason: str, seconds: float, before: SceneBox | None = None
+) -> None:
     """The refit (or why there was none) as a decision in meta.json and the log."""
     old = before or run.data.box
-    entry = {"name": "box_refit", "value": new is not None, "reason": reason, "step": run.step,
-             "seconds": round(seconds, 3), "before": {"lo": list(old.lo), "hi": list(old.hi)}}
+    entry = {
+        "name": "box_refit",
+        "value": new is not None,
+        "reason": reason,
+        "step": run.step,
+        "seconds": round(seconds, 3),
+        "before": {"lo": list(old.lo), "hi": list(old.hi)},
+    }
     if new is not None:
         entry["after"] = {"lo": list(new.lo), "hi": list(new.hi)}
     run.meta = {**run.meta, "decisions": [*run.meta.get("decisions", []), entry]}
@@ -677,19 +895,31 @@ def validate(run: Run) -> float:
         run.model.eval()
         psnr = evaluate(run.model, run.val_views, 0, t.val_max_side, t.chunk_rays, run.autocast)
         run.model.train()
-    rundir.append_metrics(run.run_dir, {"step": run.step, "val_psnr": psnr, "elapsed_s": run.clock()})
+    rundir.append_metrics(
+        run.run_dir, {"step": run.step, "val_psnr": psnr, "elapsed_s": run.clock()}
+    )
     return psnr
 
 
 def save_checkpoint(run: Run, name: str) -> None:
     """Everything a resume needs, as ``checkpoints/NAME`` (see :mod:`nerf.engine.rundir`)."""
     box = run.data.box
-    state = {"step": run.step, "model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
-             "generator": run.gen.get_state(), "torch_rng": torch.get_rng_state(),
-             "data_fingerprint": run.data.fingerprint, "config": C.to_dict(run.cfg),
-             "scene": {"box_lo": list(box.lo), "box_hi": list(box.hi), "background": list(run.data.background)},
-             "refit": run.refit.to_json(),
-             "elapsed_s": run.clock()}
+    state = {
+        "step": run.step,
+        "model": run.model.state_dict(),
+        "optimizer": run.opt.state_dict(),
+        "generator": run.gen.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "data_fingerprint": run.data.fingerprint,
+        "config": C.to_dict(run.cfg),
+        "scene": {
+            "box_lo": list(box.lo),
+            "box_hi": list(box.hi),
+            "background": list(run.data.background),
+        },
+        "refit": run.refit.to_json(),
+        "elapsed_s": run.clock(),
+    }
     if run.appearance is not None:
         state["appearance"] = run.appearance.state_dict()
     rundir.write_checkpoint(rundir.checkpoint_dir(run.run_dir) / name, state)
@@ -720,10 +950,15 @@ class TrainResult:
     val_psnr: float | None  # of the first validation view at the end (None without validation)
 
 
-def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: bool = False,
-          progress: Callable[[int, int, StepResult, float], None] | None = None,
-          device: torch.device | None = None,
-          on_step: Callable[[int, torch.nn.Module], None] | None = None) -> TrainResult:
+def train(
+    cfg: C.RunConfig,
+    data_dir: str | Path,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: Callable[[int, int, StepResult, float], None] | None = None,
+    device: torch.device | None = None,
+    on_step: Callable[[int, torch.nn.Module], None] | None = None,
+) -> TrainResult:
     """Train ``cfg`` on ``data_dir`` into ``run_dir`` (see :mod:`nerf.engine.rundir` for what it writes);
     ``progress(step, iters, last step, seconds this session)`` is called after every step, and so is
     ``on_step(step, model)`` (the live model: copy it to keep it; its time is not training time).
@@ -738,8 +973,11 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
     run_dir = refuse_non_directory(run_dir)
     with directory_lock(run_dir, "training run"):
         made_dir = not run_dir.exists()
-        created = {n for n in (rundir.CONFIG, rundir.META, rundir.METRICS, rundir.CHECKPOINTS)
-                   if not (run_dir / n).exists()}
+        created = {
+            n
+            for n in (rundir.CONFIG, rundir.META, rundir.METRICS, rundir.CHECKPOINTS)
+            if not (run_dir / n).exists()
+        }
         try:
             return _train_locked(cfg, data_dir, run_dir, resume, progress, device, on_step)
         except BaseException:
@@ -748,10 +986,15 @@ def train(cfg: C.RunConfig, data_dir: str | Path, run_dir: str | Path, resume: b
             raise
 
 
-def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume: bool,
-                  progress: Callable[[int, int, StepResult, float], None] | None,
-                  device: torch.device | None, on_step: Callable[[int, torch.nn.Module], None] | None = None
-                  ) -> TrainResult:
+def _train_locked(
+    cfg: C.RunConfig,
+    data_dir: str | Path,
+    run_dir: Path,
+    resume: bool,
+    progress: Callable[[int, int, StepResult, float], None] | None,
+    device: torch.device | None,
+    on_step: Callable[[int, torch.nn.Module], None] | None = None,
+) -> TrainResult:
     """:func:`train` once its lock is held."""
     run = start_run(cfg, data_dir, run_dir, resume, device)
     t = run.cfg.train
@@ -765,9 +1008,18 @@ def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume:
         maybe_refit(run)
         rate.add(t.batch_rays)
         if run.step % t.log_every == 0 or run.step == t.iters:
-            rundir.append_metrics(run.run_dir, {"step": run.step, "loss": last.loss, "psnr": last.psnr, "lr": last.lr,
-                                                "samples_per_ray": last.samples_per_ray, "rays_per_s": rate.take(),
-                                                "elapsed_s": run.clock()})
+            rundir.append_metrics(
+                run.run_dir,
+                {
+                    "step": run.step,
+                    "loss": last.loss,
+                    "psnr": last.psnr,
+                    "lr": last.lr,
+                    "samples_per_ray": last.samples_per_ray,
+                    "rays_per_s": rate.take(),
+                    "elapsed_s": run.clock(),
+                },
+            )
         if progress:
             progress(run.step, t.iters, last, run.clock() - run.clock.before)
         if on_step:
@@ -777,15 +1029,28 @@ def _train_locked(cfg: C.RunConfig, data_dir: str | Path, run_dir: Path, resume:
             val_psnr = validate(run)
         save_due_checkpoints(run)
     if run.step == 0:
-        raise EmptyRunError(f"{run.run_dir}: the run ended after 0 training steps (the time budget of {t.minutes} "
-                            "minutes ran out before the first step); nothing was trained, so it is not a run")
+        raise EmptyRunError(
+            f"{run.run_dir}: the run ended after 0 training steps (the time budget of {t.minutes} "
+            "minutes ran out before the first step); nothing was trained, so it is not a run"
+        )
     seconds = run.clock()
     run.model.eval()
     if t.val_every and (val_psnr is None or run.step % t.val_every):
         val_psnr = evaluate(run.model, run.val_views, 0, t.val_max_side, t.chunk_rays, run.autocast)
-        rundir.append_metrics(run.run_dir, {"step": run.step, "val_psnr": val_psnr, "elapsed_s": seconds})
+        rundir.append_metrics(
+            run.run_dir, {"step": run.step, "val_psnr": val_psnr, "elapsed_s": seconds}
+        )
     save_checkpoint(run, rundir.FINAL)
-    rundir.write_meta(run.run_dir, {**run.meta, "complete": True, "steps": run.step, "train_seconds": seconds,
-                                    "final_loss": last.loss, "final_psnr_linear": last.psnr,
-                                    "val_psnr_linear": val_psnr})
+    rundir.write_meta(
+        run.run_dir,
+        {
+            **run.meta,
+            "complete": True,
+            "steps": run.step,
+            "train_seconds": seconds,
+            "final_loss": last.loss,
+            "final_psnr_linear": last.psnr,
+            "val_psnr_linear": val_psnr,
+        },
+    )
     return TrainResult(run.run_dir, run.step, seconds, last.loss, last.psnr, val_psnr)

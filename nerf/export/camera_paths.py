@@ -60,7 +60,9 @@ def mean_up(poses: np.ndarray) -> np.ndarray:
     """``[3]`` the normalised mean of the cameras' up axes (column 1 of ``world_from_cam``)."""
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not len(poses):
-        raise ValueError(f"poses must be [n, 4, 4] world_from_cam with n >= 1; got shape {poses.shape}")
+        raise ValueError(
+            f"poses must be [n, 4, 4] world_from_cam with n >= 1; got shape {poses.shape}"
+        )
     return _unit(poses[:, :3, 1].mean(0), "the mean of the cameras' up axes")
 
 
@@ -82,7 +84,9 @@ def camera_ring(poses: np.ndarray, centre) -> CameraRing:
     # azimuth 0: the first camera with a horizontal offset (one straight above the centre has none)
     k = int(np.argmax(np.linalg.norm(horizontal, axis=1) > MIN_HORIZONTAL * dist))
     h0 = horizontal[k]
-    if np.linalg.norm(h0) <= MIN_HORIZONTAL * dist[k]:  # every camera on the axis: any perpendicular
+    if (
+        np.linalg.norm(h0) <= MIN_HORIZONTAL * dist[k]
+    ):  # every camera on the axis: any perpendicular
         h0 = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
     axis0 = _unit(h0, "the azimuth-0 direction")
     axis1 = np.cross(up, axis0)
@@ -90,12 +94,16 @@ def camera_ring(poses: np.ndarray, centre) -> CameraRing:
     return CameraRing(p, up, axis0, axis1, dist, elev)
 
 
-def _ring_poses(ring: CameraRing, distance: float, elevations: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
+def _ring_poses(
+    ring: CameraRing, distance: float, elevations: np.ndarray, azimuths: np.ndarray
+) -> np.ndarray:
     """``[n, 4, 4]`` cameras at ``distance`` from the centre, at the given elevations and azimuths
     (radians, ``[n]`` each), looking at the centre with the ring's up."""
     out = []
     for e, a in zip(elevations, azimuths):
-        direction = np.cos(e) * (np.cos(a) * ring.axis0 + np.sin(a) * ring.axis1) + np.sin(e) * ring.up
+        direction = (
+            np.cos(e) * (np.cos(a) * ring.axis0 + np.sin(a) * ring.axis1) + np.sin(e) * ring.up
+        )
         out.append(look_at_opengl(ring.centre + distance * direction, ring.centre, ring.up))
     return np.stack(out) if out else np.zeros((0, 4, 4))
 
@@ -121,7 +129,9 @@ def orbit_poses(poses: np.ndarray, centre, n: int) -> np.ndarray:
     return _ring_poses(ring, d, elevation, 2 * np.pi * np.arange(n) / n)
 
 
-def spiral_poses(poses: np.ndarray, centre, n: int, low: float = 10.0, high: float = 90.0) -> np.ndarray:
+def spiral_poses(
+    poses: np.ndarray, centre, n: int, low: float = 10.0, high: float = 90.0
+) -> np.ndarray:
     """``[n, 4, 4]`` one revolution about ``centre`` whose elevation rises from the cameras' ``low``
     to their ``high`` percentile elevation and back (mip-NeRF 360's ellipse path; module docstring).
 
@@ -137,7 +147,9 @@ def spiral_poses(poses: np.ndarray, centre, n: int, low: float = 10.0, high: flo
     ring = camera_ring(poses, centre)
     e_lo, e_hi = np.percentile(ring.elevations, [low, high])
     theta = 2 * np.pi * np.arange(n) / n
-    return _ring_poses(ring, float(ring.distances.mean()), e_lo + (e_hi - e_lo) * (1 - np.cos(theta)) / 2, theta)
+    return _ring_poses(
+        ring, float(ring.distances.mean()), e_lo + (e_hi - e_lo) * (1 - np.cos(theta)) / 2, theta
+    )
 
 
 PathKind = Literal["orbit", "spiral"]

@@ -34,7 +34,12 @@ from nerf.export.camera_paths import PATH_KINDS, PathKind, path_poses
 from nerf.types import SceneBox
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole, z_from_ray_t
-from pipeline.core.fsutil import atomic_directory, directory_lock, refuse_non_directory, write_json_atomic
+from pipeline.core.fsutil import (
+    atomic_directory,
+    directory_lock,
+    refuse_non_directory,
+    write_json_atomic,
+)
 from pipeline.core.machine import check_memory
 
 OPACITY_FOR_DEPTH = 0.5
@@ -45,7 +50,9 @@ class PathFrame(NamedTuple):
 
     rgb: np.ndarray  # [h, w, 3] float32 linear, composited over the run's background
     opacity: np.ndarray  # [h, w] float32 accumulated opacity
-    z_depth: np.ndarray  # [h, w] float32 along the optical axis, world units; 0 where opacity < OPACITY_FOR_DEPTH
+    z_depth: (
+        np.ndarray
+    )  # [h, w] float32 along the optical axis, world units; 0 where opacity < OPACITY_FOR_DEPTH
     seconds: float  # render time
 
 
@@ -58,7 +65,9 @@ class PathRender:
     chunk: int  # rays per chunk (the run's chunk_rays)
     poses: np.ndarray  # [n, 4, 4] OpenGL world_from_cam of the path
     cam: Pinhole  # the intrinsics of every frame (undistorted)
-    z_range: tuple[float, float]  # (near, far): the z-depths the run's box can hold seen from the path
+    z_range: tuple[
+        float, float
+    ]  # (near, far): the z-depths the run's box can hold seen from the path
     checkpoint_step: int
     precision: str
 
@@ -70,8 +79,13 @@ class PathRender:
         return (self.frame(k) for k in range(len(self.poses)))
 
 
-def render_frame(model: torch.nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
-                 autocast: Callable | None = None) -> PathFrame:
+def render_frame(
+    model: torch.nn.Module,
+    pose: np.ndarray,
+    cam: Pinhole,
+    chunk: int,
+    autocast: Callable | None = None,
+) -> PathFrame:
     """One camera (``pose`` ``[4, 4]`` OpenGL ``world_from_cam``) as a :class:`PathFrame`."""
     t0 = time.perf_counter()
     out = render_view(model, pose, cam, chunk, autocast)
@@ -96,32 +110,49 @@ def box_z_range(poses: np.ndarray, box: SceneBox) -> tuple[float, float]:
     centre = box.centre.numpy()
     half_diagonal = float(np.linalg.norm(np.subtract(box.hi, box.lo)) / 2)
     z_centre = np.einsum("ni,ni->n", centre - poses[:, :3, 3], -poses[:, :3, 2])
-    return max(float(z_centre.min()) - half_diagonal, 1e-3 * half_diagonal), float(z_centre.max()) + half_diagonal
+    return max(float(z_centre.min()) - half_diagonal, 1e-3 * half_diagonal), float(
+        z_centre.max()
+    ) + half_diagonal
 
 
 def _load_for_rendering(run_dir: str | Path):
     """``(cfg, model, checkpoint, meta, autocast, precision)`` of a run, its chunk memory checked first."""
-    if rundir.has_config(Path(run_dir)):  # refused before the weights are read (load_run names a bad run dir)
+    if rundir.has_config(
+        Path(run_dir)
+    ):  # refused before the weights are read (load_run names a bad run dir)
         saved = rundir.read_config(Path(run_dir))
-        check_memory(chunk_memory_bytes(saved), f"rendering chunks of {saved.train.chunk_rays} rays",
-                     allow=saved.train.allow_large_memory)
+        check_memory(
+            chunk_memory_bytes(saved),
+            f"rendering chunks of {saved.train.chunk_rays} rays",
+            allow=saved.train.allow_large_memory,
+        )
     cfg, model, ckpt, meta = load_run(run_dir)
     device = model.background.device
     precision, _ = resolve_precision(cfg.train.precision, device)
     return cfg, model, ckpt, meta, autocast_factory(precision, device), precision
 
 
-def training_poses(run_dir: str | Path, data_dir: str | Path | None = None) -> tuple[np.ndarray, Pinhole]:
+def training_poses(
+    run_dir: str | Path, data_dir: str | Path | None = None
+) -> tuple[np.ndarray, Pinhole]:
     """``([n, 4, 4] OpenGL world_from_cam, first camera)`` of the views a run was trained on."""
     cfg, meta = rundir.read_config(Path(run_dir)), rundir.read_meta(Path(run_dir))
     train = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train",)).splits["train"]
     if not len(train):
-        raise DatasetError(f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path from")
+        raise DatasetError(
+            f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path from"
+        )
     return train.poses, train.cams[0]
 
 
-def open_path(run_dir: str | Path, kind: PathKind, n_frames: int, data_dir: str | Path | None = None,
-              max_side: int | None = None, multiple: int = 1) -> PathRender:
+def open_path(
+    run_dir: str | Path,
+    kind: PathKind,
+    n_frames: int,
+    data_dir: str | Path | None = None,
+    max_side: int | None = None,
+    multiple: int = 1,
+) -> PathRender:
     """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.export.camera_paths`) of its training
     cameras about its box centre: ``n_frames`` frames with the first training camera's intrinsics
     (:func:`path_camera` of ``max_side`` and ``multiple``)."""
@@ -129,13 +160,28 @@ def open_path(run_dir: str | Path, kind: PathKind, n_frames: int, data_dir: str 
     train_poses, cam = training_poses(run_dir, data_dir)
     centre = model.box.centre.numpy()  # the box the run was trained in
     poses = path_poses(kind, train_poses, centre, n_frames)
-    return PathRender(model, autocast, cfg.train.chunk_rays, poses, path_camera(cam, max_side, multiple),
-                      box_z_range(poses, model.box), ckpt["step"], precision)
+    return PathRender(
+        model,
+        autocast,
+        cfg.train.chunk_rays,
+        poses,
+        path_camera(cam, max_side, multiple),
+        box_z_range(poses, model.box),
+        ckpt["step"],
+        precision,
+    )
 
 
-def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", path: str | None = None,
-               n_frames: int = 40, data_dir: str | Path | None = None, limit: int | None = None,
-               progress: Callable[[int, int], None] | None = None) -> dict:
+def render_run(
+    run_dir: str | Path,
+    out_dir: str | Path,
+    split: str = "test",
+    path: str | None = None,
+    n_frames: int = 40,
+    data_dir: str | Path | None = None,
+    limit: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
     """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically, holding
     its lock (see the module docstring)."""
     out_dir = refuse_non_directory(out_dir)
@@ -143,16 +189,30 @@ def render_run(run_dir: str | Path, out_dir: str | Path, split: str = "test", pa
         return _render_locked(run_dir, out_dir, split, path, n_frames, data_dir, limit, progress)
 
 
-def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | None, n_frames: int,
-                   data_dir: str | Path | None, limit: int | None, progress: Callable[[int, int], None] | None) -> dict:
+def _render_locked(
+    run_dir: str | Path,
+    out_dir: Path,
+    split: str,
+    path: str | None,
+    n_frames: int,
+    data_dir: str | Path | None,
+    limit: int | None,
+    progress: Callable[[int, int], None] | None,
+) -> dict:
     """:func:`render_run` once the lock of ``out_dir`` is held."""
     if path is not None and path not in PATH_KINDS:
         raise RunDirError(f"unknown camera path {path!r} (supported: {', '.join(PATH_KINDS)})")
     cfg, model, ckpt, meta, autocast, precision = _load_for_rendering(run_dir)
-    data = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train", split) if path is None else ("train",))
+    data = load_dataset(
+        data_dir or meta["data_dir"],
+        cfg.data,
+        splits=("train", split) if path is None else ("train",),
+    )
     if path is not None:
         train = data.splits["train"]
-        poses = path_poses(path, train.poses, model.box.centre.numpy(), n_frames)  # about the run's box
+        poses = path_poses(
+            path, train.poses, model.box.centre.numpy(), n_frames
+        )  # about the run's box
         cams = [train.cams[0]] * len(poses)
         names = [f"{path}_{k:03d}" for k in range(len(poses))]
     else:
@@ -171,16 +231,35 @@ def _render_locked(run_dir: str | Path, out_dir: Path, split: str, path: str | N
             imageio.write_png(tmp / f"{name}.png", imageio.srgb_from_linear(rgb))
             imageio.write_png(tmp / f"{name}_opacity.png", np.clip(acc, 0, 1))
             np.save(tmp / f"{name}_depth.npy", z)
-            imageio.write_exr(tmp / f"{name}.exr", {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2],
-                                                    "A": acc, "Z": z})
+            imageio.write_exr(
+                tmp / f"{name}.exr",
+                {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": acc, "Z": z},
+            )
             if progress:
                 progress(k + 1, len(poses))
-        info = {"run_dir": str(run_dir), "split": split if path is None else None, "path": path,
-                "frames": [{"name": n, "transform_matrix": p.tolist(), "fl_x": c.fl_x, "fl_y": c.fl_y,
-                            "cx": c.cx, "cy": c.cy, "w": c.w, "h": c.h} for n, p, c in zip(names, poses, cams)],
-                "render_s_per_view": times, "render_s_median": float(np.median(times)) if times else None,
-                "checkpoint_step": ckpt["step"], "precision": precision,
-                "depth": f"z_depth along the optical axis, world units; 0 where opacity < {OPACITY_FOR_DEPTH}",
-                "background": list(data.background)}
+        info = {
+            "run_dir": str(run_dir),
+            "split": split if path is None else None,
+            "path": path,
+            "frames": [
+                {
+                    "name": n,
+                    "transform_matrix": p.tolist(),
+                    "fl_x": c.fl_x,
+                    "fl_y": c.fl_y,
+                    "cx": c.cx,
+                    "cy": c.cy,
+                    "w": c.w,
+                    "h": c.h,
+                }
+                for n, p, c in zip(names, poses, cams)
+            ],
+            "render_s_per_view": times,
+            "render_s_median": float(np.median(times)) if times else None,
+            "checkpoint_step": ckpt["step"],
+            "precision": precision,
+            "depth": f"z_depth along the optical axis, world units; 0 where opacity < {OPACITY_FOR_DEPTH}",
+            "background": list(data.background),
+        }
         write_json_atomic(tmp / "render.json", info)
     return info

@@ -62,7 +62,9 @@ from pipeline.core.errors import NerflabError
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[int], None]  # called with the number of units just done (points, vertices or views)
+Progress = Callable[
+    [int], None
+]  # called with the number of units just done (points, vertices or views)
 ColourMode = Literal["normal", "views", "none"]
 
 
@@ -99,14 +101,18 @@ def auto_level(spacing: float) -> float:
     return math.log(2.0) / spacing
 
 
-def grid_shape(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[tuple[int, int, int], float]:
+def grid_shape(
+    lo: np.ndarray, hi: np.ndarray, resolution: int
+) -> tuple[tuple[int, int, int], float]:
     """``((nx, ny, nz), h)``: ``resolution`` samples along the longest side of ``[lo, hi]``, the same
     spacing ``h`` on the others (at least 2 samples per axis)."""
     if resolution < 2:
         raise ExportError(f"the grid needs at least 2 samples per side, got {resolution}")
     ext = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
     if not np.all(ext > 0):
-        raise ExportError(f"the export box must have positive extent on every axis, got lo {list(lo)} hi {list(hi)}")
+        raise ExportError(
+            f"the export box must have positive extent on every axis, got lo {list(lo)} hi {list(hi)}"
+        )
     h = float(ext.max()) / (resolution - 1)
     shape = tuple(int(max(2, math.floor(e / h + 1e-6) + 1)) for e in ext)
     return shape, h
@@ -120,15 +126,19 @@ def model_density(model: torch.nn.Module, occupancy: bool = True) -> Callable[[T
     contracted coordinates), times the occupancy grid when ``occupancy``.
     """
     if isinstance(model, FastModel):
+
         def fast(x: Tensor) -> Tensor:
             g = grid_coords(x) if model.contracted else x
             if not occupancy:
                 return model.field.density(g)
-            keep = model.grid.query(g)  # the field is evaluated only where the renderer would sample it
+            keep = model.grid.query(
+                g
+            )  # the field is evaluated only where the renderer would sample it
             s = torch.zeros(len(g), device=g.device)
             if keep.any():
                 s[keep] = model.field.density(g[keep]).float()
             return s
+
         return fast
     field = model.fine if model.fine is not None else model.coarse
 
@@ -136,13 +146,22 @@ def model_density(model: torch.nn.Module, occupancy: bool = True) -> Callable[[T
         d = torch.zeros_like(x)
         d[:, 2] = 1.0
         return field(x, d).sigma.reshape(-1).float()
+
     return mlp
 
 
 @torch.no_grad()
-def sample_density(density: Callable[[Tensor], Tensor], box: SceneBox, lo: np.ndarray, hi: np.ndarray,
-                   resolution: int, chunk: int = 1 << 18, device: torch.device | str = "cpu",
-                   autocast: Callable | None = None, progress: Progress | None = None) -> DensityGrid:
+def sample_density(
+    density: Callable[[Tensor], Tensor],
+    box: SceneBox,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    resolution: int,
+    chunk: int = 1 << 18,
+    device: torch.device | str = "cpu",
+    autocast: Callable | None = None,
+    progress: Progress | None = None,
+) -> DensityGrid:
     """The world density (see module docstring) on the grid of :func:`grid_shape` over ``[lo, hi]``.
 
     Args:
@@ -167,13 +186,13 @@ def sample_density(density: Callable[[Tensor], Tensor], box: SceneBox, lo: np.nd
         for j in range(0, len(pts_n), chunk):
             if autocast is not None:
                 with autocast():
-                    s = density(pts_n[j:j + chunk])
+                    s = density(pts_n[j : j + chunk])
             else:
-                s = density(pts_n[j:j + chunk])
+                s = density(pts_n[j : j + chunk])
             vals.append(torch.nan_to_num(s.float(), nan=0.0, posinf=3.0e38).cpu())
             if progress is not None:
                 progress(len(vals[-1]))
-        out[i0:i0 + len(xs)] = (torch.cat(vals).numpy() / scale).reshape(len(xs), ny, nz)
+        out[i0 : i0 + len(xs)] = (torch.cat(vals).numpy() / scale).reshape(len(xs), ny, nz)
     return DensityGrid(out, lo, h)
 
 
@@ -188,10 +207,17 @@ def extract_surface(grid: DensityGrid, level: float) -> SurfaceMesh:
     s = grid.sigma
     lo_v, hi_v = float(np.min(s)), float(np.max(s))
     if not lo_v < level < hi_v:
-        raise ExportError(f"the density never crosses the iso-level {level:.4g} inside the box (it ranges over "
-                          f"[{lo_v:.4g}, {hi_v:.4g}] per unit length): no surface; choose another level")
-    v, f, n, _ = marching_cubes(s, level=level, spacing=(grid.spacing,) * 3, gradient_direction="descent",
-                                allow_degenerate=False)
+        raise ExportError(
+            f"the density never crosses the iso-level {level:.4g} inside the box (it ranges over "
+            f"[{lo_v:.4g}, {hi_v:.4g}] per unit length): no surface; choose another level"
+        )
+    v, f, n, _ = marching_cubes(
+        s,
+        level=level,
+        spacing=(grid.spacing,) * 3,
+        gradient_direction="descent",
+        allow_degenerate=False,
+    )
     v = v.astype(np.float64) + grid.lo
     # skimage orders the faces clockwise seen down the normal it returns; make them counter-clockwise
     f = f[:, ::-1].astype(np.int64)
@@ -239,9 +265,16 @@ def model_field(model: torch.nn.Module) -> Callable[[Tensor, Tensor], FieldOutpu
 
 
 @torch.no_grad()
-def colours_along_normals(model: torch.nn.Module, vertices: np.ndarray, normals: np.ndarray, offset: float,
-                          chunk: int = 1 << 16, n_samples: int = 8, autocast: Callable | None = None,
-                          progress: Progress | None = None) -> np.ndarray:
+def colours_along_normals(
+    model: torch.nn.Module,
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    offset: float,
+    chunk: int = 1 << 16,
+    n_samples: int = 8,
+    autocast: Callable | None = None,
+    progress: Progress | None = None,
+) -> np.ndarray:
     """``[n, 3]`` the colour seen looking down ``-normal`` at each vertex: the segment from ``v + offset n`` to
     ``v - offset n`` (world units) in ``n_samples`` equal intervals, composited with Eq. 3 of the paper
     (:func:`nerf.components.volume.weights_from_density`) and divided by its opacity -- the rendering of that ray
@@ -250,15 +283,20 @@ def colours_along_normals(model: torch.nn.Module, vertices: np.ndarray, normals:
     dev = model.background.device
     box = model.box
     centre = box.centre.numpy()
-    edges = torch.linspace(0.0, 2 * offset / box.scale, n_samples + 1, device=dev)  # normalised units
+    edges = torch.linspace(
+        0.0, 2 * offset / box.scale, n_samples + 1, device=dev
+    )  # normalised units
     starts, ends = edges[:-1], edges[1:]
     mid = 0.5 * (starts + ends)
     out = []
     per = max(1, chunk // n_samples)
     for i in range(0, len(vertices), per):
-        o = torch.from_numpy(((vertices[i:i + per] + offset * normals[i:i + per] - centre) / box.scale)
-                             .astype(np.float32)).to(dev)
-        d = torch.from_numpy((-normals[i:i + per]).astype(np.float32)).to(dev)
+        o = torch.from_numpy(
+            ((vertices[i : i + per] + offset * normals[i : i + per] - centre) / box.scale).astype(
+                np.float32
+            )
+        ).to(dev)
+        d = torch.from_numpy((-normals[i : i + per]).astype(np.float32)).to(dev)
         x = o[:, None] + mid[None, :, None] * d[:, None]  # [q, S, 3]
         dd = d[:, None].expand_as(x)
         if autocast is not None:
@@ -266,10 +304,17 @@ def colours_along_normals(model: torch.nn.Module, vertices: np.ndarray, normals:
                 f = field(x.reshape(-1, 3), dd.reshape(-1, 3))
         else:
             f = field(x.reshape(-1, 3), dd.reshape(-1, 3))
-        rgb, sigma = f.rgb.float().reshape(len(o), n_samples, 3), f.sigma.float().reshape(len(o), n_samples)
-        w = weights_from_density(sigma, starts.expand_as(sigma), ends.expand_as(sigma)).weights  # [q, S]
+        rgb, sigma = (
+            f.rgb.float().reshape(len(o), n_samples, 3),
+            f.sigma.float().reshape(len(o), n_samples),
+        )
+        w = weights_from_density(
+            sigma, starts.expand_as(sigma), ends.expand_as(sigma)
+        ).weights  # [q, S]
         acc = w.sum(-1, keepdim=True)
-        col = torch.where(acc > 1e-3, (w[..., None] * rgb).sum(1) / acc.clamp_min(1e-3), rgb[:, n_samples // 2])
+        col = torch.where(
+            acc > 1e-3, (w[..., None] * rgb).sum(1) / acc.clamp_min(1e-3), rgb[:, n_samples // 2]
+        )
         out.append(col.clamp(0.0, 1.0).cpu())
         if progress is not None:
             progress(len(o))
@@ -284,18 +329,31 @@ class RenderedView(NamedTuple):
     ray_t: np.ndarray  # [h, w] expected termination distance along the unit ray (world units)
 
 
-def rendered_training_views(model: torch.nn.Module, run_dir: Path, cfg, chunk: int, autocast: Callable | None,
-                            progress: Progress | None = None):
+def rendered_training_views(
+    model: torch.nn.Module,
+    run_dir: Path,
+    cfg,
+    chunk: int,
+    autocast: Callable | None,
+    progress: Progress | None = None,
+):
     """Yield a :class:`RenderedView` per training view of the run's dataset."""
     data_dir = read_meta(Path(run_dir)).get("data_dir")
     if not data_dir or not Path(data_dir).is_dir():
-        raise ExportError(f"{run_dir}: the dataset it was trained on ({data_dir}) is gone; the point cloud is "
-                          "rendered from its training cameras")
+        raise ExportError(
+            f"{run_dir}: the dataset it was trained on ({data_dir}) is gone; the point cloud is "
+            "rendered from its training cameras"
+        )
     views = load_dataset(data_dir, cfg.data, splits=("train",)).splits["train"]
     for i in range(len(views.names)):
         out = render_view(model, views.poses[i], views.cams[i], chunk, autocast)
-        yield RenderedView(views.images[i], views.poses[i], views.cams[i], out["opacity"].numpy(),
-                           out["depth"].numpy())
+        yield RenderedView(
+            views.images[i],
+            views.poses[i],
+            views.cams[i],
+            out["opacity"].numpy(),
+            out["depth"].numpy(),
+        )
         if progress is not None:
             progress(1)
 
@@ -308,7 +366,9 @@ def points_of_view(v: RenderedView, min_opacity: float = OPACITY_FOR_DEPTH) -> P
     return PointCloud(pts.astype(np.float64), np.clip(v.image[keep], 0.0, 1.0).astype(np.float64))
 
 
-def colours_from_views(vertices: np.ndarray, views: list[RenderedView], tolerance: float) -> np.ndarray:
+def colours_from_views(
+    vertices: np.ndarray, views: list[RenderedView], tolerance: float
+) -> np.ndarray:
     """``[n, 3]`` the mean training-image colour at each vertex's projection over the views that see it
     (its z-depth within ``tolerance`` of the rendered one, opacity >= 1/2); grey where none does."""
     total = np.zeros((len(vertices), 3))
@@ -319,7 +379,9 @@ def colours_from_views(vertices: np.ndarray, views: list[RenderedView], toleranc
         inside = (z > 0) & (col >= 0) & (row >= 0) & (col < v.cam.w) & (row < v.cam.h)
         idx = np.flatnonzero(inside)
         z_view = z_from_ray_t(v.ray_t, v.cam)[row[idx], col[idx]]
-        seen = (v.opacity[row[idx], col[idx]] >= OPACITY_FOR_DEPTH) & (np.abs(z_view - z[idx]) <= tolerance)
+        seen = (v.opacity[row[idx], col[idx]] >= OPACITY_FOR_DEPTH) & (
+            np.abs(z_view - z[idx]) <= tolerance
+        )
         idx = idx[seen]
         total[idx] += v.image[row[idx], col[idx]]
         count[idx] += 1
@@ -338,14 +400,20 @@ class ExportConfig:
     """What :func:`export_mesh` and :func:`export_points` compute."""
 
     resolution: int = 256  # grid samples along the longest side of the box
-    level: float | None = None  # iso-level in world density (1 / world length); None: Eq. (1), ln 2 / h
-    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None  # world (lo, hi);
+    level: float | None = (
+        None  # iso-level in world density (1 / world length); None: Eq. (1), ln 2 / h
+    )
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = (
+        None  # world (lo, hi);
+    )
     # None: the run's box (for a contracted model: the box inside which space is not contracted)
     largest: int = 0  # keep the n connected components with most faces (0: all)
     colour: ColourMode = "normal"  # see the module docstring
     occupancy: bool = True  # hash-grid model: density times its occupancy grid
     chunk: int = 1 << 18  # points per forward pass
-    max_points: int = 1_000_000  # point cloud: at most this many points (a uniform random subset beyond)
+    max_points: int = (
+        1_000_000  # point cloud: at most this many points (a uniform random subset beyond)
+    )
     seed: int = 0  # the point cloud's subset
 
 
@@ -371,18 +439,35 @@ def export_box(run: LoadedRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
     else:
         lo, hi = np.asarray(run.model.box.lo, np.float64), np.asarray(run.model.box.hi, np.float64)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-        raise ExportError(f"bounds must be two corners lo < hi of 3 values each, got {lo.tolist()} and {hi.tolist()}")
+        raise ExportError(
+            f"bounds must be two corners lo < hi of 3 values each, got {lo.tolist()} and {hi.tolist()}"
+        )
     return lo, hi
 
 
-def density_grid(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None) -> DensityGrid:
+def density_grid(
+    run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
+) -> DensityGrid:
     lo, hi = export_box(run, cfg.bounds)
-    return sample_density(model_density(run.model, cfg.occupancy), run.model.box, lo, hi, cfg.resolution, cfg.chunk,
-                          run.model.background.device, run.autocast, progress)
+    return sample_density(
+        model_density(run.model, cfg.occupancy),
+        run.model.box,
+        lo,
+        hi,
+        cfg.resolution,
+        cfg.chunk,
+        run.model.background.device,
+        run.autocast,
+        progress,
+    )
 
 
-def export_mesh(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None,
-                grid: DensityGrid | None = None) -> tuple[SurfaceMesh, dict]:
+def export_mesh(
+    run: LoadedRun,
+    cfg: ExportConfig = ExportConfig(),
+    progress: Progress | None = None,
+    grid: DensityGrid | None = None,
+) -> tuple[SurfaceMesh, dict]:
     """The run's surface (see module docstring) and what was done (``info``: level, spacing, counts, seconds)."""
     import time
 
@@ -393,30 +478,61 @@ def export_mesh(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Pr
     mesh = keep_largest(extract_surface(grid, level), cfg.largest)
     t_mc = time.perf_counter() - t0 - t_grid
     if cfg.colour == "normal":
-        cols = colours_along_normals(run.model, mesh.vertices, mesh.normals, 2 * grid.spacing, cfg.chunk,
-                                     autocast=run.autocast)
+        cols = colours_along_normals(
+            run.model,
+            mesh.vertices,
+            mesh.normals,
+            2 * grid.spacing,
+            cfg.chunk,
+            autocast=run.autocast,
+        )
         mesh = mesh._replace(colours=cols)
     elif cfg.colour == "views":
-        views = list(rendered_training_views(run.model, run.run_dir, run.cfg, run.cfg.train.chunk_rays, run.autocast))
+        views = list(
+            rendered_training_views(
+                run.model, run.run_dir, run.cfg, run.cfg.train.chunk_rays, run.autocast
+            )
+        )
         mesh = mesh._replace(colours=colours_from_views(mesh.vertices, views, 2 * grid.spacing))
-    info = {"grid_shape": list(grid.sigma.shape), "spacing": grid.spacing, "level": level,
-            "level_rule": "ln 2 / spacing" if cfg.level is None else "given",
-            "box": [grid.lo.tolist(), (grid.lo + grid.spacing * (np.array(grid.sigma.shape) - 1)).tolist()],
-            "n_vertices": len(mesh.vertices), "n_faces": len(mesh.faces), "grid_s": t_grid, "surface_s": t_mc,
-            "colour_s": time.perf_counter() - t0 - t_grid - t_mc, "colour": cfg.colour}
+    info = {
+        "grid_shape": list(grid.sigma.shape),
+        "spacing": grid.spacing,
+        "level": level,
+        "level_rule": "ln 2 / spacing" if cfg.level is None else "given",
+        "box": [
+            grid.lo.tolist(),
+            (grid.lo + grid.spacing * (np.array(grid.sigma.shape) - 1)).tolist(),
+        ],
+        "n_vertices": len(mesh.vertices),
+        "n_faces": len(mesh.faces),
+        "grid_s": t_grid,
+        "surface_s": t_mc,
+        "colour_s": time.perf_counter() - t0 - t_grid - t_mc,
+        "colour": cfg.colour,
+    }
     return mesh, info
 
 
-def export_points(run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None) -> PointCloud:
+def export_points(
+    run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
+) -> PointCloud:
     """The expected-depth point cloud of the training views (see module docstring)."""
-    clouds = [points_of_view(v) for v in rendered_training_views(run.model, run.run_dir, run.cfg,
-                                                                 run.cfg.train.chunk_rays, run.autocast, progress)]
+    clouds = [
+        points_of_view(v)
+        for v in rendered_training_views(
+            run.model, run.run_dir, run.cfg, run.cfg.train.chunk_rays, run.autocast, progress
+        )
+    ]
     pts = np.concatenate([c.points for c in clouds]) if clouds else np.zeros((0, 3))
     cols = np.concatenate([c.colours for c in clouds]) if clouds else np.zeros((0, 3))
     if len(pts) == 0:
-        raise ExportError(f"{run.run_dir}: no training pixel is opaque (rendered opacity >= {OPACITY_FOR_DEPTH}): "
-                          "no point to export")
+        raise ExportError(
+            f"{run.run_dir}: no training pixel is opaque (rendered opacity >= {OPACITY_FOR_DEPTH}): "
+            "no point to export"
+        )
     if len(pts) > cfg.max_points:
-        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(pts), cfg.max_points, replace=False))
+        keep = np.sort(
+            np.random.default_rng(cfg.seed).choice(len(pts), cfg.max_points, replace=False)
+        )
         pts, cols = pts[keep], cols[keep]
     return PointCloud(pts, cols)

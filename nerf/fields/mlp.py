@@ -72,7 +72,9 @@ class NerfMLP(nn.Module):
         self.cfg = cfg
         if cfg.positional_encoding:
             self.x_dim = encoded_size(3, cfg.pos_freqs, cfg.include_input)
-            self.d_dim = encoded_size(3, cfg.dir_freqs, cfg.include_input) if cfg.view_dependence else 0
+            self.d_dim = (
+                encoded_size(3, cfg.dir_freqs, cfg.include_input) if cfg.view_dependence else 0
+            )
         else:
             self.x_dim = 3
             self.d_dim = 3 if cfg.view_dependence else 0
@@ -105,7 +107,9 @@ class NerfMLP(nn.Module):
                 # The layer sees [h, gamma(x)]; multiplying the two halves of its weight separately
                 # computes the same thing without materialising the concatenation.
                 w = layer.weight
-                h = F.linear(h, w[:, : self.cfg.width]) + F.linear(ex, w[:, self.cfg.width:], layer.bias)
+                h = F.linear(h, w[:, : self.cfg.width]) + F.linear(
+                    ex, w[:, self.cfg.width :], layer.bias
+                )
             else:
                 h = layer(h)
             h = torch.relu_(h)

@@ -62,20 +62,37 @@ class _Extension:
             from torch.utils.cpp_extension import load
 
             src = Path(__file__).parent / "csrc" / self.source
-            build = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nerflab" / "kernels" / \
-                f"torch{torch.__version__.replace('+', '_')}-{_cpu_tag()}"
+            build = (
+                Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+                / "nerflab"
+                / "kernels"
+                / f"torch{torch.__version__.replace('+', '_')}-{_cpu_tag()}"
+            )
             build.mkdir(parents=True, exist_ok=True)
-            self.module = load(name=self.name, sources=[str(src)], build_directory=str(build),
-                               extra_cflags=["-O3", "-march=native", "-fopenmp", *self.extra_cflags],
-                               extra_ldflags=["-fopenmp"], verbose=False)
+            self.module = load(
+                name=self.name,
+                sources=[str(src)],
+                build_directory=str(build),
+                extra_cflags=["-O3", "-march=native", "-fopenmp", *self.extra_cflags],
+                extra_ldflags=["-fopenmp"],
+                verbose=False,
+            )
         except Exception as e:  # no compiler, no ninja, build error: fall back to the reference
             self.error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-            log.warning("fused CPU kernels unavailable (%s); using the plain-PyTorch %s", self.error, self.what)
+            log.warning(
+                "fused CPU kernels unavailable (%s); using the plain-PyTorch %s",
+                self.error,
+                self.what,
+            )
             self.module = None
         return self.module
 
     def status(self) -> str:
-        return f"fused C++/OpenMP {self.what}" if self.load() is not None else f"plain PyTorch {self.what} ({self.error})"
+        return (
+            f"fused C++/OpenMP {self.what}"
+            if self.load() is not None
+            else f"plain PyTorch {self.what} ({self.error})"
+        )
 
 
 _hashgrid = _Extension("nerflab_hashgrid", "hashgrid.cpp", "hash grid")
@@ -117,7 +134,9 @@ def prepare(device: torch.device) -> float:
         ext.load()
     seconds = time.perf_counter() - t0
     if seconds > 1.0:
-        log.info("fused kernels ready in %.0f s (built for this CPU; cached for the next runs)", seconds)
+        log.info(
+            "fused kernels ready in %.0f s (built for this CPU; cached for the next runs)", seconds
+        )
     return seconds
 
 
@@ -133,7 +152,9 @@ class _HashEncode(torch.autograd.Function):
     def backward(ctx, grad_out):
         (x,) = ctx.saved_tensors
         _, t_size, feats = ctx.shape
-        grad_table = _hashgrid.module.hash_encode_backward(grad_out, x, t_size, feats, ctx.resolutions)
+        grad_table = _hashgrid.module.hash_encode_backward(
+            grad_out, x, t_size, feats, ctx.resolutions
+        )
         return None, grad_table, None
 
 
@@ -142,13 +163,18 @@ def hash_encode(x: Tensor, table: Tensor, resolutions: list[int]) -> Tensor:
     return _HashEncode.apply(x.detach().float().contiguous(), table, list(resolutions))
 
 
-def march_range(o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
-                d: Tensor,  # [n, 3] float32 ray directions
-                near: Tensor,  # [n, 1] float32 first step's t (before jitter)
-                far: Tensor,  # [n, 1] float32 samples need t < far
-                u: Tensor,  # [n, 1] float32 jitter, in units of a step
-                occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied
-                res: int, step: float, k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor]:
+def march_range(
+    o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
+    d: Tensor,  # [n, 3] float32 ray directions
+    near: Tensor,  # [n, 1] float32 first step's t (before jitter)
+    far: Tensor,  # [n, 1] float32 samples need t < far
+    u: Tensor,  # [n, 1] float32 jitter, in units of a step
+    occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied
+    res: int,
+    step: float,
+    k0: int,
+    k1: int,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Fused equivalent of :func:`nerf.models.fast._march_range_reference` without ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``t = near + (k + u) * step`` kept where ``t < far`` and the cell of
@@ -157,16 +183,23 @@ def march_range(o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
     ``k``, equal bit for bit to the reference's."""
     ext = _march.load()
     if ext is None:
-        raise RuntimeError(f"the fused marcher is unavailable ({_march.error}); callers check march_available first")
+        raise RuntimeError(
+            f"the fused marcher is unavailable ({_march.error}); callers check march_available first"
+        )
     return ext.march_range(o, d, near, far, u, occupied, int(res), float(step), int(k0), int(k1))
 
 
-def march_range_contracted(o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
-                           d: Tensor,  # [n, 3] float32 unit ray directions
-                           u: Tensor,  # [n, 1] float32 jitter, in units of a step
-                           spacing: NamedTuple,  # nerf.components.contraction.Spacing, float32, every field [n, 1] (nerf.components.contraction.ray_spacing)
-                           occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied (over grid coordinates)
-                           res: int, step: float, k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def march_range_contracted(
+    o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
+    d: Tensor,  # [n, 3] float32 unit ray directions
+    u: Tensor,  # [n, 1] float32 jitter, in units of a step
+    spacing: NamedTuple,  # nerf.components.contraction.Spacing, float32, every field [n, 1] (nerf.components.contraction.ray_spacing)
+    occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied (over grid coordinates)
+    res: int,
+    step: float,
+    k0: int,
+    k1: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Fused equivalent of :func:`nerf.models.fast._march_range_reference` with ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``s = u_lo + (k + u) * step`` in the stepping coordinate, kept where
@@ -175,7 +208,24 @@ def march_range_contracted(o: Tensor,  # [n, 3] float32 ray origins (normalised 
     ray-major then ``k``, equal bit for bit to the reference's."""
     ext = _march.load()
     if ext is None:
-        raise RuntimeError(f"the fused marcher is unavailable ({_march.error}); callers check march_available first")
-    return ext.march_range_contracted(o, d, u, spacing.p0, spacing.p1, spacing.r, spacing.q, spacing.t_lo,
-                                      spacing.t_hi, spacing.u_lo, spacing.u_hi, occupied, int(res), float(step),
-                                      int(k0), int(k1))
+        raise RuntimeError(
+            f"the fused marcher is unavailable ({_march.error}); callers check march_available first"
+        )
+    return ext.march_range_contracted(
+        o,
+        d,
+        u,
+        spacing.p0,
+        spacing.p1,
+        spacing.r,
+        spacing.q,
+        spacing.t_lo,
+        spacing.t_hi,
+        spacing.u_lo,
+        spacing.u_hi,
+        occupied,
+        int(res),
+        float(step),
+        int(k0),
+        int(k1),
+    )

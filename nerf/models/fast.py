@@ -47,7 +47,13 @@ from nerf.components.volume import (
 from nerf.config import HashGridFieldConfig, SamplingConfig
 from nerf.fields.mlp import FieldOutput
 from nerf.kernels import extensions as kernels
-from nerf.models.vanilla import RenderResult, composite_to_world, fixed_background, normalise_rays, register_background
+from nerf.models.vanilla import (
+    RenderResult,
+    composite_to_world,
+    fixed_background,
+    normalise_rays,
+    register_background,
+)
 from nerf.types import RayBatch, SceneBox
 
 
@@ -63,19 +69,34 @@ class FastField(nn.Module):
         super().__init__()
         self.cfg = cfg
         # positional_encoding = False (the ablation's "no encoding"): raw coordinates into the MLP.
-        self.grid = HashGrid(cfg.levels, cfg.features_per_level, cfg.log2_table_size, cfg.base_resolution,
-                             cfg.finest_resolution, use_kernel=use_kernel) if cfg.positional_encoding else None
+        self.grid = (
+            HashGrid(
+                cfg.levels,
+                cfg.features_per_level,
+                cfg.log2_table_size,
+                cfg.base_resolution,
+                cfg.finest_resolution,
+                use_kernel=use_kernel,
+            )
+            if cfg.positional_encoding
+            else None
+        )
         h = cfg.hidden_width
         self.geo_dim = 15
         n_in = self.grid.n_out if self.grid is not None else 3
-        self.density_net = nn.Sequential(nn.Linear(n_in, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim))
+        self.density_net = nn.Sequential(
+            nn.Linear(n_in, h), nn.ReLU(), nn.Linear(h, 1 + self.geo_dim)
+        )
         residual = cfg.view_dependence and cfg.color_model == "residual"
         d_in = self.geo_dim + (cfg.sh_degree**2 if cfg.view_dependence and not residual else 0)
-        self.color_net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3))
+        self.color_net = nn.Sequential(
+            nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3)
+        )
         self.residual_net = None
         if residual:  # [features, SH(d)] -> a correction of the colour logits, zero at the start
-            self.residual_net = nn.Sequential(nn.Linear(self.geo_dim + cfg.sh_degree**2, h), nn.ReLU(),
-                                              nn.Linear(h, 3))
+            self.residual_net = nn.Sequential(
+                nn.Linear(self.geo_dim + cfg.sh_degree**2, h), nn.ReLU(), nn.Linear(h, 3)
+            )
             nn.init.zeros_(self.residual_net[-1].weight)
             nn.init.zeros_(self.residual_net[-1].bias)
 
@@ -87,7 +108,9 @@ class FastField(nn.Module):
         else:
             self.opponent_to_rgb = None
 
-        if cfg.dir_warmup_steps > 0:  # the SH bands' weights, saved with the weights (rendering uses the last)
+        if (
+            cfg.dir_warmup_steps > 0
+        ):  # the SH bands' weights, saved with the weights (rendering uses the last)
             self.register_buffer("sh_window", sh_band_window(cfg.sh_degree, 0.0))
         else:
             self.sh_window = None
@@ -95,7 +118,9 @@ class FastField(nn.Module):
     def set_warmup_step(self, step: int) -> None:
         """Fade the direction's SH bands in (``HashGridFieldConfig.dir_warmup_steps``)."""
         if self.sh_window is not None:
-            self.sh_window.copy_(sh_band_window(self.cfg.sh_degree, step / self.cfg.dir_warmup_steps))
+            self.sh_window.copy_(
+                sh_band_window(self.cfg.sh_degree, step / self.cfg.dir_warmup_steps)
+            )
 
     def _sh(self, d: Tensor, dtype: torch.dtype) -> Tensor:
         sh = sh_encode(d, self.cfg.sh_degree)
@@ -122,7 +147,9 @@ class FastField(nn.Module):
         """``[n, 3]`` colour in [0, 1] from :meth:`trunk`'s ``h [n, 1 + geo_dim]`` and directions ``d [n, 3]``."""
         geo = h[:, 1:]
         if self.residual_net is not None:
-            logits = mlp(self.color_net, geo) + mlp(self.residual_net, torch.cat([geo, self._sh(d, geo.dtype)], -1))
+            logits = mlp(self.color_net, geo) + mlp(
+                self.residual_net, torch.cat([geo, self._sh(d, geo.dtype)], -1)
+            )
         elif self.cfg.view_dependence:
             logits = mlp(self.color_net, torch.cat([geo, self._sh(d, geo.dtype)], -1))
         else:
@@ -183,10 +210,12 @@ class OccupancyGrid(nn.Module):
         missed is still kept when a neighbour saw density (conservative: never culls geometry
         adjacent to detected density)."""
         centres = self.cell_centres()
-        jitter = (torch.rand(centres.shape, generator=generator, device=centres.device) - 0.5) * (2.0 / self.res)
+        jitter = (torch.rand(centres.shape, generator=generator, device=centres.device) - 0.5) * (
+            2.0 / self.res
+        )
         sig = torch.zeros(len(centres), device=centres.device)
         for pts in (centres, centres + jitter):
-            s = torch.cat([density_fn(pts[i:i + chunk]) for i in range(0, len(pts), chunk)])
+            s = torch.cat([density_fn(pts[i : i + chunk]) for i in range(0, len(pts), chunk)])
             sig = torch.maximum(sig, torch.nan_to_num(s, nan=0.0, posinf=SIGMA_MAX))
         first = int(self.updates) == 0
         self.density.copy_(sig if first else torch.maximum(self.density * self.decay, sig))
@@ -204,12 +233,24 @@ class Packed(NamedTuple):
     ray_ids: Tensor  # [m] long, non-decreasing
     t: Tensor  # [m] sample positions (normalised units)
     dt: Tensor  # [m] interval lengths (normalised units; a contracted model's: of its stepping coordinate u)
-    s: Tensor | None = None  # [m] positions in the stepping coordinate (t, or a contracted model's u): the
+    s: Tensor | None = (
+        None  # [m] positions in the stepping coordinate (t, or a contracted model's u): the
+    )
     # coordinate the intervals dt are measured in (the distortion loss's, nerf.components.volume.distortion_loss_packed)
 
 
-def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
-                 k0: int, k1: int, spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+def _march_range(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    u: Tensor,
+    k0: int,
+    k1: int,
+    spacing: Spacing | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t, u)`` of those in occupied cells.
 
     Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it, uniform steps
@@ -219,30 +260,46 @@ def _march_range(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occupanc
     :func:`_march_range_reference`."""
     if spacing is None:
         if _fused_marcher_applies((o, d, near, far, u), (near, u), grid.res, k0, k1):
-            ray, k, t = kernels.march_range(o, d, near, far, u, grid.occupied, grid.res, step, k0, k1)
+            ray, k, t = kernels.march_range(
+                o, d, near, far, u, grid.occupied, grid.res, step, k0, k1
+            )
             return ray, k, t, None
     elif _fused_marcher_applies((o, d, u, *spacing), (u, *spacing), grid.res, k0, k1):
-        return kernels.march_range_contracted(o, d, u, spacing, grid.occupied, grid.res, step, k0, k1)
+        return kernels.march_range_contracted(
+            o, d, u, spacing, grid.occupied, grid.res, step, k0, k1
+        )
     return _march_range_reference(o, d, near, far, grid, step, u, k0, k1, spacing)
 
 
-def _fused_marcher_applies(inputs: tuple[Tensor, ...], differentiable: tuple[Tensor, ...], res: int, k0: int,
-                           k1: int) -> bool:
+def _fused_marcher_applies(
+    inputs: tuple[Tensor, ...], differentiable: tuple[Tensor, ...], res: int, k0: int, k1: int
+) -> bool:
     """float32 CPU ``inputs`` within the kernel's index range, the kernel built, and no autograd graph wanted
     through the returned ``t`` (and ``u``), which are differentiable in ``differentiable`` (the uncontracted
     ``t = near + (k + u) step`` in ``near`` and the jitter ``u``; a contracted ray's in ``u`` and its spacing)."""
     if any(a.dtype != torch.float32 for a in inputs):
         return False
-    if res > kernels.MARCH_MAX_RES or (k0 < k1 and (k0 < -kernels.MARCH_MAX_STEPS or k1 > kernels.MARCH_MAX_STEPS)):
+    if res > kernels.MARCH_MAX_RES or (
+        k0 < k1 and (k0 < -kernels.MARCH_MAX_STEPS or k1 > kernels.MARCH_MAX_STEPS)
+    ):
         return False
     if torch.is_grad_enabled() and any(a.requires_grad for a in differentiable):
         return False
     return kernels.march_available(inputs[0].device)
 
 
-def _march_range_reference(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
-                           u: Tensor, k0: int, k1: int,
-                           spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+def _march_range_reference(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    u: Tensor,
+    k0: int,
+    k1: int,
+    spacing: Spacing | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """Plain-PyTorch :func:`_march_range` over ``[n, K]`` candidate tensors (the fused marcher's oracle)."""
     k = torch.arange(k0, k1, device=o.device, dtype=o.dtype)
     if spacing is None:
@@ -261,8 +318,15 @@ def _march_range_reference(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid
     return ray, kk + k0, t[ray, kk], uu[ray, kk]
 
 
-def _packed(ray_ids: Tensor, t: Tensor, near: Tensor, far: Tensor, step: float, uu: Tensor | None = None,
-            spacing: Spacing | None = None) -> Packed:
+def _packed(
+    ray_ids: Tensor,
+    t: Tensor,
+    near: Tensor,
+    far: Tensor,
+    step: float,
+    uu: Tensor | None = None,
+    spacing: Spacing | None = None,
+) -> Packed:
     if spacing is None:
         # Interval of each sample: [t - step/2, t + step/2] clipped to [near, far].
         lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
@@ -289,8 +353,17 @@ def _jitter(n: int, device, generator, jitter: bool) -> Tensor:
     return torch.full((n, 1), 0.5, device=device)
 
 
-def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
-          generator: torch.Generator | None, jitter: bool, spacing: Spacing | None = None) -> Packed:
+def march(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    generator: torch.Generator | None,
+    jitter: bool,
+    spacing: Spacing | None = None,
+) -> Packed:
     """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``; ``spacing``:
     a contracted model's (:mod:`nerf.components.contraction`, which then replaces ``near, far``)."""
     n = o.shape[0]
@@ -298,13 +371,25 @@ def march(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, 
     if k_max == 0:
         e = torch.zeros(0, device=o.device)
         return Packed(e.long(), e, e)
-    ray, _, t, uu = _march_range(o, d, near, far, grid, step, _jitter(n, o.device, generator, jitter), 0, k_max,
-                                 spacing)
+    ray, _, t, uu = _march_range(
+        o, d, near, far, grid, step, _jitter(n, o.device, generator, jitter), 0, k_max, spacing
+    )
     return _packed(ray, t, near, far, step, uu, spacing)
 
 
-def _segments(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, u: Tensor,
-              tau_sum: Tensor, eps: float, segment: int, spacing: Spacing | None = None):
+def _segments(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    u: Tensor,
+    tau_sum: Tensor,
+    eps: float,
+    segment: int,
+    spacing: Spacing | None = None,
+):
     """Yield ``(active rays, ray, k, t, u, packed)`` per segment of ``segment`` steps. The caller adds each
     segment's optical depth into ``tau_sum``; rays whose transmittance fell below ``eps`` (or that left
     the box) are dropped before the next segment."""
@@ -314,8 +399,18 @@ def _segments(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGr
         if len(active) == 0:
             return
         sp = spacing.select(active) if spacing is not None else None
-        ray, k, t, uu = _march_range(o[active], d[active], near[active], far[active], grid, step, u[active], k0,
-                                     k0 + segment, sp)
+        ray, k, t, uu = _march_range(
+            o[active],
+            d[active],
+            near[active],
+            far[active],
+            grid,
+            step,
+            u[active],
+            k0,
+            k0 + segment,
+            sp,
+        )
         if len(t):
             yield active, ray, k, t, uu, _packed(ray, t, near[active], far[active], step, uu, sp)
         if spacing is None:
@@ -327,9 +422,20 @@ def _segments(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGr
 
 
 @torch.no_grad()
-def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float,
-                     generator: torch.Generator | None, jitter: bool, density_fn, eps: float,
-                     segment: int = 32, spacing: Spacing | None = None) -> Packed:
+def march_terminated(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    generator: torch.Generator | None,
+    jitter: bool,
+    density_fn,
+    eps: float,
+    segment: int = 32,
+    spacing: Spacing | None = None,
+) -> Packed:
     """Like :func:`march`, with early ray termination: rays advance ``segment`` steps at a time; a
     density-only pass per segment carries each ray's optical depth forward, samples behind
     transmittance ``eps`` are dropped and finished rays stop marching. ``density_fn`` takes normalised
@@ -338,10 +444,14 @@ def march_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occu
     u = _jitter(n, o.device, generator, jitter)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
     keep_ray, keep_k, keep_t, keep_u = [], [], [], []
-    for active, ray, k, t, uu, p in _segments(o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing):
+    for active, ray, k, t, uu, p in _segments(
+        o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing
+    ):
         gid = active[ray]
         sigma = density_fn(o[gid] + t[:, None] * d[gid])
-        w = weights_from_density_packed(sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active])
+        w = weights_from_density_packed(
+            sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active]
+        )
         ok = w.transmittance > eps
         keep_ray.append(gid[ok])
         keep_k.append(k[ok])
@@ -373,9 +483,18 @@ class SplitField(NamedTuple):
 
 
 @torch.no_grad()
-def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: OccupancyGrid, step: float, field,
-                      eps: float, segment: int = RENDER_SEGMENT,
-                      spacing: Spacing | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
+def render_terminated(
+    o: Tensor,
+    d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    grid: OccupancyGrid,
+    step: float,
+    field,
+    eps: float,
+    segment: int = RENDER_SEGMENT,
+    spacing: Spacing | None = None,
+) -> tuple[Tensor, Tensor, Tensor, int]:
     """Gradient-free rendering with early termination: every ray's occupied samples are marched once
     (:func:`march`, unjittered), then evaluated ``segment`` samples of each ray at a time; colour, opacity
     and depth accumulate per ray, and a ray stops when its transmittance falls below ``eps`` (or its samples
@@ -402,7 +521,9 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
         rank = first + lane  # [S] the round's sample ranks along a ray
         take = rank[None, :] < counts[active, None]  # [a, S]
         idx = (starts[active, None] + rank[None, :])[take]  # [m] ray-major
-        ray = torch.repeat_interleave(torch.arange(len(active), device=o.device), take.sum(1))  # [m] into active
+        ray = torch.repeat_interleave(
+            torch.arange(len(active), device=o.device), take.sum(1)
+        )  # [m] into active
         gid = active[ray]
         t = p.t[idx]
         x = o[gid] + t[:, None] * d[gid]
@@ -412,7 +533,9 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
         else:
             out = field(x, d[gid])
             sigma = out.sigma[:, 0]
-        pw = weights_from_density_packed(sigma.double(), p.dt[idx].double(), ray, tau_before=tau_sum[active])
+        pw = weights_from_density_packed(
+            sigma.double(), p.dt[idx].double(), ray, tau_before=tau_sum[active]
+        )
         w = pw.weights.float()
         acc[active] += accumulate_along_rays(w, ray, len(active))
         dep[active] += accumulate_along_rays(w, ray, len(active), t[:, None])
@@ -432,21 +555,39 @@ def render_terminated(o: Tensor, d: Tensor, near: Tensor, far: Tensor, grid: Occ
 class FastModel(nn.Module):
     """Hash-grid field + occupancy grid + (optional) background model."""
 
-    def __init__(self, field_cfg: HashGridFieldConfig, sampling: SamplingConfig, box: SceneBox,
-                 background: tuple[float, float, float] | None, learned_background: bool = False,
-                 contracted: bool = False, background_model: str = "sh",
-                 background_levels: int = 5):
+    def __init__(
+        self,
+        field_cfg: HashGridFieldConfig,
+        sampling: SamplingConfig,
+        box: SceneBox,
+        background: tuple[float, float, float] | None,
+        learned_background: bool = False,
+        contracted: bool = False,
+        background_model: str = "sh",
+        background_levels: int = 5,
+    ):
         super().__init__()
         self.field = FastField(field_cfg)
         self.contracted = contracted  # the field and the grid live in contracted space (nerf.components.contraction)
         self.box = box
         self.sampling = sampling
         self.step = 2.0 * math.sqrt(3.0) / sampling.march_steps
-        self.grid = OccupancyGrid(sampling.occupancy_resolution, self.step, sampling.alpha_threshold,
-                                  sampling.occupancy_decay)
+        self.grid = OccupancyGrid(
+            sampling.occupancy_resolution,
+            self.step,
+            sampling.alpha_threshold,
+            sampling.occupancy_decay,
+        )
         register_background(self, background)
-        self.bg_model = None if not learned_background else (
-            EnvironmentTexture(background_levels) if background_model == "texture" else BackgroundModel())
+        self.bg_model = (
+            None
+            if not learned_background
+            else (
+                EnvironmentTexture(background_levels)
+                if background_model == "texture"
+                else BackgroundModel()
+            )
+        )
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
 
     def before_step(self, step: int, generator: torch.Generator | None) -> None:
@@ -454,7 +595,12 @@ class FastModel(nn.Module):
         s = self.sampling
         self.field.set_warmup_step(step)
         # hierarchical = False (the ablation's "no proposal sampling"): the grid stays all-occupied.
-        if s.hierarchical and s.occupancy_update_every and step >= s.occupancy_warmup and step % s.occupancy_update_every == 0:
+        if (
+            s.hierarchical
+            and s.occupancy_update_every
+            and step >= s.occupancy_warmup
+            and step % s.occupancy_update_every == 0
+        ):
             self.grid.update(self.field.density, generator)
 
     def _contracted_field(self, x: Tensor, d: Tensor) -> FieldOutput:
@@ -466,7 +612,9 @@ class FastModel(nn.Module):
     def _contracted_trunk(self, x: Tensor) -> Tensor:
         return self.field.trunk(grid_coords(x))
 
-    def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
+    def forward(
+        self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False
+    ) -> RenderResult:
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
         s = self.sampling
@@ -478,20 +626,49 @@ class FastModel(nn.Module):
         if not train and not torch.is_grad_enabled():
             bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
             if isinstance(self.field, FastField):  # colour only where it is seen
-                field = SplitField(self._contracted_trunk if self.contracted else self.field.trunk, self.field.colour)
-            rgb, acc, dep, count = render_terminated(o, d, near, far, self.grid, self.step, field, s.early_stop_eps,
-                                                     segment=RENDER_SEGMENT, spacing=sp)
-            return RenderResult(composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box), None, count / max(n, 1))
+                field = SplitField(
+                    self._contracted_trunk if self.contracted else self.field.trunk,
+                    self.field.colour,
+                )
+            rgb, acc, dep, count = render_terminated(
+                o,
+                d,
+                near,
+                far,
+                self.grid,
+                self.step,
+                field,
+                s.early_stop_eps,
+                segment=RENDER_SEGMENT,
+                spacing=sp,
+            )
+            return RenderResult(
+                composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box),
+                None,
+                count / max(n, 1),
+            )
         if s.early_stop_eps > 0 and (not train or s.early_stop_in_training):
-            p = march_terminated(o, d, near, far, self.grid, self.step, generator, jitter, density,
-                                 s.early_stop_eps, spacing=sp)
+            p = march_terminated(
+                o,
+                d,
+                near,
+                far,
+                self.grid,
+                self.step,
+                generator,
+                jitter,
+                density,
+                s.early_stop_eps,
+                spacing=sp,
+            )
         else:
             p = march(o, d, near, far, self.grid, self.step, generator, jitter, sp)
         bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
         if len(p.t) == 0:
             zeros = torch.zeros(n, 1, device=o.device)
-            rgb = (bg.expand(n, 3) if bg is not None else torch.zeros(n, 3, device=o.device)) + 0.0 * sum(
-                q.sum() for q in self.field.parameters())
+            rgb = (
+                bg.expand(n, 3) if bg is not None else torch.zeros(n, 3, device=o.device)
+            ) + 0.0 * sum(q.sum() for q in self.field.parameters())
             comp = Composite(rgb, zeros, zeros, zeros)
             return RenderResult(composite_to_world(comp, self.box), None, 0.0)
         x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
@@ -500,6 +677,8 @@ class FastModel(nn.Module):
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         reg = None  # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided auto: off)
         if train and s.distortion == "on" and s.distortion_weight > 0:
-            reg = s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
+            reg = (
+                s.distortion_weight
+                * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
+            )
         return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg)
-

@@ -24,9 +24,16 @@ def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
     data first; an undecided ``"auto"`` builds the uncontracted model, as before the setting existed).
     """
     if isinstance(cfg.field, C.HashGridFieldConfig):
-        return FastModel(cfg.field, cfg.sampling, box, tuple(background), cfg.data.background == "learned",
-                         contracted=cfg.sampling.contraction == "on", background_model=cfg.data.background_model,
-                         background_levels=cfg.data.background_levels)
+        return FastModel(
+            cfg.field,
+            cfg.sampling,
+            box,
+            tuple(background),
+            cfg.data.background == "learned",
+            contracted=cfg.sampling.contraction == "on",
+            background_model=cfg.data.background_model,
+            background_levels=cfg.data.background_levels,
+        )
     if cfg.sampling.contraction == "on":
         raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only")
     coarse = make_field(cfg.field)

@@ -14,7 +14,12 @@ import torch
 from torch import Tensor, nn
 
 from nerf.components.samplers import ray_aabb, sample_pdf, stratified_samples
-from nerf.components.volume import Composite, composite, intervals_from_samples, weights_from_density
+from nerf.components.volume import (
+    Composite,
+    composite,
+    intervals_from_samples,
+    weights_from_density,
+)
 from nerf.config import SamplingConfig
 from nerf.fields.mlp import FieldOutput
 from nerf.types import RayBatch, SceneBox
@@ -25,8 +30,12 @@ Field = Callable[[Tensor, Tensor], FieldOutput]
 class RenderResult(NamedTuple):
     fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
     coarse: Composite | None  # the coarse network's estimate (hierarchical only)
-    n_samples: float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
-    regulariser: Tensor | None = None  # training only: a loss term the model adds to the photometric loss
+    n_samples: (
+        float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
+    )
+    regulariser: Tensor | None = (
+        None  # training only: a loss term the model adds to the photometric loss
+    )
     # (already weighted; the fast model's distortion loss), None when it has none
 
 
@@ -54,8 +63,16 @@ def _composite(field_out: FieldOutput, t: Tensor, near: Tensor, far: Tensor, bg:
     return composite(w.weights, field_out.rgb, t, bg), w.weights, starts, ends
 
 
-def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox, cfg: SamplingConfig,
-                background: Tensor | None, generator: torch.Generator | None, train: bool) -> RenderResult:
+def render_rays(
+    coarse: Field,
+    fine: Field | None,
+    rays: RayBatch,
+    box: SceneBox,
+    cfg: SamplingConfig,
+    background: Tensor | None,
+    generator: torch.Generator | None,
+    train: bool,
+) -> RenderResult:
     """Coarse stratified samples, then (hierarchical) ``n_fine`` more from the coarse weights.
 
     The fine network is evaluated at all ``n_coarse + n_fine`` samples, sorted (paper Sec. 5.2).
@@ -73,7 +90,11 @@ def render_rays(coarse: Field, fine: Field | None, rays: RayBatch, box: SceneBox
     t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
     out_f = _evaluate(fine, o, d, t_all)
     comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
-    return RenderResult(composite_to_world(comp_f, box), composite_to_world(comp_c, box), float(cfg.n_coarse * 2 + cfg.n_fine))
+    return RenderResult(
+        composite_to_world(comp_f, box),
+        composite_to_world(comp_c, box),
+        float(cfg.n_coarse * 2 + cfg.n_fine),
+    )
 
 
 def composite_to_world(c: Composite, box: SceneBox) -> Composite:
@@ -84,7 +105,9 @@ def composite_to_world(c: Composite, box: SceneBox) -> Composite:
 def register_background(module: nn.Module, background: tuple[float, float, float] | None) -> None:
     """Give a model its constant background: buffer ``background`` (black when ``None``, kept in the
     checkpoint under that name) and ``has_background`` (whether anything lies behind the volume)."""
-    module.register_buffer("background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0)))
+    module.register_buffer(
+        "background", torch.tensor(background if background is not None else (0.0, 0.0, 0.0))
+    )
     module.has_background = background is not None
 
 
@@ -96,8 +119,14 @@ def fixed_background(module: nn.Module) -> Tensor | None:
 class NerfModel(nn.Module):
     """Coarse (+ fine) fields, the scene box and the background: everything needed to render."""
 
-    def __init__(self, coarse: nn.Module, fine: nn.Module | None, box: SceneBox, sampling: SamplingConfig,
-                 background: tuple[float, float, float] | None):
+    def __init__(
+        self,
+        coarse: nn.Module,
+        fine: nn.Module | None,
+        box: SceneBox,
+        sampling: SamplingConfig,
+        background: tuple[float, float, float] | None,
+    ):
         super().__init__()
         self.coarse = coarse
         self.fine = fine
@@ -105,6 +134,16 @@ class NerfModel(nn.Module):
         self.sampling = sampling
         register_background(self, background)
 
-    def forward(self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False) -> RenderResult:
-        return render_rays(self.coarse, self.fine, rays, self.box, self.sampling, fixed_background(self), generator,
-                           train)
+    def forward(
+        self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False
+    ) -> RenderResult:
+        return render_rays(
+            self.coarse,
+            self.fine,
+            rays,
+            self.box,
+            self.sampling,
+            fixed_background(self),
+            generator,
+            train,
+        )

@@ -42,7 +42,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from nerf.components.volume import composite_packed, distortion_loss_packed, weights_from_density_packed
+from nerf.components.volume import (
+    composite_packed,
+    distortion_loss_packed,
+    weights_from_density_packed,
+)
 from nerf.config import HashGridFieldConfig, get_preset
 from nerf.engine.precision import resolve_precision
 from nerf.engine.trainer import build_optimiser, colour_loss, non_finite_gradients, train_step
@@ -55,20 +59,31 @@ from nerf.types import RayBatch, SceneBox
 from pipeline.core.errors import NerflabError
 
 BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
-TINY_SHAPES = ((32, 32), (32, 16))  # (in, out) of the tiny-MLP GEMMs timed at [tiny_rows, in] @ [in, out]
+TINY_SHAPES = (
+    (32, 32),
+    (32, 16),
+)  # (in, out) of the tiny-MLP GEMMs timed at [tiny_rows, in] @ [in, out]
 PHASES = ("march", "encode", "mlp", "composite", "backward", "optimizer", "guards")
 # march: the packed sampler + sample positions; encode: the hash grid; mlp: density net, SH of the directions,
 # colour net, activations; composite: weights, per-ray sums, the loss; backward: loss.backward(); optimizer:
 # zero_grad + Adam's step; guards: train_step's finiteness checks of the loss and the gradients
 
-INTERP_FLOPS_PER_LEVEL = 28  # + 16 F: per axis scale, floor, frac, 1 - frac (12); 8 corner weights of 2 products
+INTERP_FLOPS_PER_LEVEL = (
+    28  # + 16 F: per axis scale, floor, frac, 1 - frac (12); 8 corner weights of 2 products
+)
 # each (16); then the weighted sum, a multiply-add per corner and feature (16 F); integer hashing not counted
-MARCH_BYTES_PER_CANDIDATE = 96  # rough: each candidate step writes t (4), x (12), long cell coords (24), cell
+MARCH_BYTES_PER_CANDIDATE = (
+    96  # rough: each candidate step writes t (4), x (12), long cell coords (24), cell
+)
 # index (8) and masks (2), ~48 B, each read back once
-COMPOSITE_BYTES_PER_SAMPLE = 128  # rough: inputs sigma, dt, t (12) + ray_ids (8, read by 4 ops) + rgb (12), and
+COMPOSITE_BYTES_PER_SAMPLE = (
+    128  # rough: inputs sigma, dt, t (12) + ray_ids (8, read by 4 ops) + rgb (12), and
+)
 # ~10 [m] float32/float64 temporaries (tau, float64 cumsum, transmittance, alpha, weights, weighted rgb/t)
 ADAM_BYTES_PER_PARAM = 7 * 4  # read p, g, m, v; write p, m, v (float32)
-BF16_SLOW = 0.1  # a bf16 square GEMM below this fraction of fp32's is reported as "supported but slow"
+BF16_SLOW = (
+    0.1  # a bf16 square GEMM below this fraction of fp32's is reported as "supported but slow"
+)
 BUSY_LOAD = 0.5  # a 1-minute load average above this before the run: the report warns that others share the CPU
 
 
@@ -93,8 +108,9 @@ class RooflineConfig:
 
 PRESETS: dict[str, RooflineConfig] = {
     "default": RooflineConfig(),
-    "quick": RooflineConfig(gemm_side=512, tiny_rows=16384, copy_mb=64, gathers=1 << 20, repeats=3, n_rays=512,
-                            steps=2),
+    "quick": RooflineConfig(
+        gemm_side=512, tiny_rows=16384, copy_mb=64, gathers=1 << 20, repeats=3, n_rays=512, steps=2
+    ),
 }
 
 
@@ -180,20 +196,39 @@ def _shape_key(m: int, k: int, n: int) -> str:
     return f"{m}x{k}@{k}x{n}"
 
 
-def measure_limits(cfg: RooflineConfig, table_rows: int = 2**17, features: int = 2) -> MachineLimits:
+def measure_limits(
+    cfg: RooflineConfig, table_rows: int = 2**17, features: int = 2
+) -> MachineLimits:
     """Measure :class:`MachineLimits` at ``cfg``'s sizes; the gather table is one hash level's."""
     r, side, m = cfg.repeats, cfg.gemm_side, cfg.tiny_rows
-    tiny32 = {_shape_key(m, k, n): gemm_flops_per_s(m, k, n, torch.float32, r) for k, n in TINY_SHAPES}
+    tiny32 = {
+        _shape_key(m, k, n): gemm_flops_per_s(m, k, n, torch.float32, r) for k, n in TINY_SHAPES
+    }
     ok, reason = bf16_support()
     sq16 = gemm_flops_per_s(side, side, side, torch.bfloat16, r) if ok else None
-    tiny16 = {_shape_key(m, k, n): gemm_flops_per_s(m, k, n, torch.bfloat16, r) for k, n in TINY_SHAPES} if ok else None
+    tiny16 = (
+        {_shape_key(m, k, n): gemm_flops_per_s(m, k, n, torch.bfloat16, r) for k, n in TINY_SHAPES}
+        if ok
+        else None
+    )
     gps, gbps = gather_rate(table_rows, features, cfg.gathers, r)
     sq32 = gemm_flops_per_s(side, side, side, torch.float32, r)
     status = f"{'supported' if ok else 'unsupported'} ({reason})"
     if sq16 is not None and sq16 < BF16_SLOW * sq32:  # runs, but emulated or on a slow path
         status = f"supported but slow: square GEMM at {sq16 / sq32:.2f}x fp32 ({reason})"
-    return MachineLimits(torch.get_num_threads(), side, sq32, tiny32, status, sq16, tiny16,
-                         copy_bytes_per_s(cfg.copy_mb, r), gps, gbps, f"[{table_rows}, {features}] fp32")
+    return MachineLimits(
+        torch.get_num_threads(),
+        side,
+        sq32,
+        tiny32,
+        status,
+        sq16,
+        tiny16,
+        copy_bytes_per_s(cfg.copy_mb, r),
+        gps,
+        gbps,
+        f"[{table_rows}, {features}] fp32",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,13 +281,21 @@ def sample_cost(field: FastField) -> SampleCost:
     fwd = mlp_flops_per_sample(field)
     table = field.grid.table.numel() * 4 if field.grid is not None else 0
     f = cfg.features_per_level
-    return SampleCost(fwd, 2 * fwd, encode_gathers_per_sample(levels), encode_bytes_per_sample(levels, f),
-                      encode_flops_per_sample(levels, f), 2 * encode_bytes_per_sample(levels, f), table,
-                      sum(p.numel() for p in field.parameters()))
+    return SampleCost(
+        fwd,
+        2 * fwd,
+        encode_gathers_per_sample(levels),
+        encode_bytes_per_sample(levels, f),
+        encode_flops_per_sample(levels, f),
+        2 * encode_bytes_per_sample(levels, f),
+        table,
+        sum(p.numel() for p in field.parameters()),
+    )
 
 
-def phase_limit_seconds(cost: SampleCost, n_samples: float, candidates: float, n_params: int,
-                        limits: MachineLimits) -> dict[str, float]:
+def phase_limit_seconds(
+    cost: SampleCost, n_samples: float, candidates: float, n_params: int, limits: MachineLimits
+) -> dict[str, float]:
     """Seconds each phase of one step would take at its limit (module docstring), by phase name."""
     bw, gather, flops = limits.copy_bytes_per_s, limits.gathers_per_s, limits.mlp_flops_per_s
     composite = n_samples * COMPOSITE_BYTES_PER_SAMPLE / bw
@@ -261,8 +304,12 @@ def phase_limit_seconds(cost: SampleCost, n_samples: float, candidates: float, n
         "encode": n_samples * cost.encode_gathers / gather,
         "mlp": n_samples * cost.mlp_flops_fwd / flops,
         "composite": composite,
-        "backward": (n_samples * cost.mlp_flops_bwd / flops + n_samples * cost.encode_gathers / gather
-                     + cost.table_grad_bytes / bw + composite),
+        "backward": (
+            n_samples * cost.mlp_flops_bwd / flops
+            + n_samples * cost.encode_gathers / gather
+            + cost.table_grad_bytes / bw
+            + composite
+        ),
         "optimizer": n_params * ADAM_BYTES_PER_PARAM / bw,
         "guards": n_params * 4 / bw,
     }
@@ -306,8 +353,9 @@ def field_from_encoding(field: FastField, enc: Tensor, d: Tensor) -> FieldOutput
     return FieldOutput(torch.sigmoid(logits.float()), sigma)
 
 
-def phased_forward(model: FastModel, rays: RayBatch, generator: torch.Generator | None,
-                   clock: PhaseClock) -> PhasedForward:
+def phased_forward(
+    model: FastModel, rays: RayBatch, generator: torch.Generator | None, clock: PhaseClock
+) -> PhasedForward:
     """``model(rays, generator, train=True)`` piece by piece, each piece charged to a phase of ``clock``.
 
     Mirrors :meth:`FastModel.forward`'s training path (uncontracted models): march (+ sample
@@ -316,12 +364,24 @@ def phased_forward(model: FastModel, rays: RayBatch, generator: torch.Generator 
     contracted model or a batch without samples (the model's zero-sample branch is not timed).
     """
     if model.contracted:
-        raise RooflineError("the roofline mirrors the uncontracted fast model's forward; got a contracted model")
+        raise RooflineError(
+            "the roofline mirrors the uncontracted fast model's forward; got a contracted model"
+        )
     o, d, near, far = normalise_rays(rays, model.box)
     n, s = o.shape[0], model.sampling
     if s.early_stop_eps > 0 and s.early_stop_in_training:
-        p = march_terminated(o, d, near, far, model.grid, model.step, generator, s.perturb, model.field.density,
-                             s.early_stop_eps)
+        p = march_terminated(
+            o,
+            d,
+            near,
+            far,
+            model.grid,
+            model.step,
+            generator,
+            s.perturb,
+            model.field.density,
+            s.early_stop_eps,
+        )
     else:
         p = march(o, d, near, far, model.grid, model.step, generator, s.perturb)
     if len(p.t) == 0:
@@ -339,20 +399,31 @@ def phased_forward(model: FastModel, rays: RayBatch, generator: torch.Generator 
     comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
     reg = None
     if s.distortion == "on" and s.distortion_weight > 0:
-        reg = s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
+        reg = (
+            s.distortion_weight * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
+        )
     result = RenderResult(composite_to_world(comp, model.box), None, len(p.t) / max(n, 1), reg)
     return PhasedForward(result, len(p.t), candidates)
 
 
-def photometric_loss(result: RenderResult, target: Tensor, loss_space: str, chroma_weight: float = 1.0) -> Tensor:
+def photometric_loss(
+    result: RenderResult, target: Tensor, loss_space: str, chroma_weight: float = 1.0
+) -> Tensor:
     """:func:`nerf.engine.trainer.train_step`'s loss without appearance transforms (``target [n, 3]`` linear)."""
     loss = colour_loss(result.fine.rgb.float(), target, loss_space, chroma_weight)
     return loss if result.regulariser is None else loss + result.regulariser.float()
 
 
-def phased_step(model: FastModel, opt: torch.optim.Optimizer, rays: RayBatch, target: Tensor,
-                generator: torch.Generator, lr: float, loss_space: str,
-                chroma_weight: float = 1.0) -> tuple[dict[str, float], PhasedForward]:
+def phased_step(
+    model: FastModel,
+    opt: torch.optim.Optimizer,
+    rays: RayBatch,
+    target: Tensor,
+    generator: torch.Generator,
+    lr: float,
+    loss_space: str,
+    chroma_weight: float = 1.0,
+) -> tuple[dict[str, float], PhasedForward]:
     """One :func:`nerf.engine.trainer.train_step` (fp32, no appearance) with seconds per phase of :data:`PHASES`."""
     clock = PhaseClock()
     for g in opt.param_groups:
@@ -379,7 +450,9 @@ def synthetic_rays(n: int, seed: int = 0) -> tuple[RayBatch, Tensor]:
     """``n`` rays from ``(0, 0, 3)`` fanning towards the box centre, and random target colours ``[n, 3]``."""
     g = torch.Generator().manual_seed(seed)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(n, 3).contiguous()
-    d = nn.functional.normalize(torch.randn(n, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    d = nn.functional.normalize(
+        torch.randn(n, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1
+    )
     return RayBatch(o, d), torch.rand(n, 3, generator=g)
 
 
@@ -416,7 +489,9 @@ def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
     rays, target = synthetic_rays(cfg.n_rays, cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
     lr, space, cw = run.train.lr, run.train.loss_space, run.train.chroma_weight
-    phased_step(model, opt, rays, target, g, lr, space, cw)  # warm-up (allocator, oneDNN, the kernel's first load)
+    phased_step(
+        model, opt, rays, target, g, lr, space, cw
+    )  # warm-up (allocator, oneDNN, the kernel's first load)
     per_step, samples, cands = [], [], []
     for _ in range(cfg.steps):
         sec, f = phased_step(model, opt, rays, target, g, lr, space, cw)
@@ -430,9 +505,17 @@ def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
         train_step(model, opt, rays, target, g, lr, None, loss_space=space, chroma_weight=cw)
         plain.append(time.perf_counter() - t0)
     phase_s = {k: statistics.median(s.get(k, 0.0) for s in per_step) for k in PHASES}
-    timing = StepTiming(phase_s, statistics.median(sum(s.values()) for s in per_step), statistics.median(plain),
-                        cfg.n_rays, statistics.fmean(samples), statistics.fmean(cands), occ,
-                        sum(p.numel() for p in model.parameters()), f"{kernels.status()}, {kernels.march_status()}")
+    timing = StepTiming(
+        phase_s,
+        statistics.median(sum(s.values()) for s in per_step),
+        statistics.median(plain),
+        cfg.n_rays,
+        statistics.fmean(samples),
+        statistics.fmean(cands),
+        occ,
+        sum(p.numel() for p in model.parameters()),
+        f"{kernels.status()}, {kernels.march_status()}",
+    )
     return timing, model
 
 
@@ -456,19 +539,32 @@ def phase_rows(timing: StepTiming, cost: SampleCost, limits: MachineLimits) -> l
     for k in PHASES:
         s = timing.phase_s[k]
         work, unit = achieved.get(k, (None, "mixed"))
-        rows.append({"phase": k, "s_per_step": s, "samples_per_s": m / s if s > 0 else None,
-                     "achieved": work / s if work is not None and s > 0 else None, "unit": unit,
-                     "limit_s": lim[k], "fraction_of_limit": lim[k] / s if s > 0 else None})
+        rows.append(
+            {
+                "phase": k,
+                "s_per_step": s,
+                "samples_per_s": m / s if s > 0 else None,
+                "achieved": work / s if work is not None and s > 0 else None,
+                "unit": unit,
+                "limit_s": lim[k],
+                "fraction_of_limit": lim[k] / s if s > 0 else None,
+            }
+        )
     return rows
 
 
 def headline(timing: StepTiming, rows: list[dict]) -> dict:
     """Samples/s of the whole step (forward + backward + Adam) against the all-phases-at-their-limit time."""
     limit_s = sum(r["limit_s"] for r in rows)
-    return {"samples_per_step": timing.samples, "train_step_s": timing.train_step_s,
-            "phased_total_s": timing.phased_total_s, "samples_per_s": timing.samples / timing.train_step_s,
-            "limit_s": limit_s, "limit_samples_per_s": timing.samples / limit_s,
-            "fraction_of_limit": limit_s / timing.train_step_s}
+    return {
+        "samples_per_step": timing.samples,
+        "train_step_s": timing.train_step_s,
+        "phased_total_s": timing.phased_total_s,
+        "samples_per_s": timing.samples / timing.train_step_s,
+        "limit_s": limit_s,
+        "limit_samples_per_s": timing.samples / limit_s,
+        "fraction_of_limit": limit_s / timing.train_step_s,
+    }
 
 
 def _si(x: float | None, unit: str = "") -> str:
@@ -492,36 +588,52 @@ def format_report(rep: Report) -> list[str]:
     """The report as printed lines."""
     limits, cost, timing, rows, head = rep
     sq = f"{limits.gemm_side}x{limits.gemm_side}@{limits.gemm_side}x{limits.gemm_side}"
-    lines = [f"limits ({limits.threads} threads; median of repeats after a warm-up):",
-             f"  fp32 GEMM {sq}: {_si(limits.gemm_square_fp32, 'FLOP/s')}"]
+    lines = [
+        f"limits ({limits.threads} threads; median of repeats after a warm-up):",
+        f"  fp32 GEMM {sq}: {_si(limits.gemm_square_fp32, 'FLOP/s')}",
+    ]
     lines += [f"  fp32 GEMM {k}: {_si(v, 'FLOP/s')}" for k, v in limits.gemm_tiny_fp32.items()]
     lines.append(f"  bf16: {limits.bf16}")
     if limits.gemm_tiny_bf16 is not None:
         lines.append(f"  bf16 GEMM {sq}: {_si(limits.gemm_square_bf16, 'FLOP/s')}")
         lines += [f"  bf16 GEMM {k}: {_si(v, 'FLOP/s')}" for k, v in limits.gemm_tiny_bf16.items()]
     lines.append(f"  copy bandwidth (read + write): {_si(limits.copy_bytes_per_s, 'B/s')}")
-    lines.append(f"  random gathers {limits.gather_table}: {_si(limits.gathers_per_s, 'gathers/s')} "
-                 f"({_si(limits.gather_bytes_per_s, 'B/s')} gathered)")
+    lines.append(
+        f"  random gathers {limits.gather_table}: {_si(limits.gathers_per_s, 'gathers/s')} "
+        f"({_si(limits.gather_bytes_per_s, 'B/s')} gathered)"
+    )
     lines.append("cost per sample (fast field):")
-    lines.append(f"  MLP forward {cost.mlp_flops_fwd} FLOP, backward {cost.mlp_flops_bwd} FLOP (2x forward)")
-    lines.append(f"  encoding: {cost.encode_gathers} gathers, {cost.encode_bytes} B gathered, ~{cost.encode_flops} "
-                 f"interpolation FLOP (estimate); backward {cost.encode_scatter_bytes} B scatter-add "
-                 f"+ {_si(cost.table_grad_bytes, 'B')} per step to zero the table gradient")
-    lines.append(f"step: {timing.n_rays} rays, {timing.samples:.0f} samples "
-                 f"({timing.samples / timing.n_rays:.1f}/ray), {timing.occupied_fraction:.3f} of the grid occupied, "
-                 f"{timing.n_params} params, {timing.kernel}")
+    lines.append(
+        f"  MLP forward {cost.mlp_flops_fwd} FLOP, backward {cost.mlp_flops_bwd} FLOP (2x forward)"
+    )
+    lines.append(
+        f"  encoding: {cost.encode_gathers} gathers, {cost.encode_bytes} B gathered, ~{cost.encode_flops} "
+        f"interpolation FLOP (estimate); backward {cost.encode_scatter_bytes} B scatter-add "
+        f"+ {_si(cost.table_grad_bytes, 'B')} per step to zero the table gradient"
+    )
+    lines.append(
+        f"step: {timing.n_rays} rays, {timing.samples:.0f} samples "
+        f"({timing.samples / timing.n_rays:.1f}/ray), {timing.occupied_fraction:.3f} of the grid occupied, "
+        f"{timing.n_params} params, {timing.kernel}"
+    )
     cols = ("s/step", 9), ("samples/s", 10), ("achieved", 24), ("limit s", 9), ("of limit", 8)
     lines.append(f"  {'phase':10s} " + " ".join(f"{c:>{w}s}" for c, w in cols))
     for r in rows:
         frac = f"{r['fraction_of_limit']:.1%}" if r["fraction_of_limit"] is not None else "-"
         ach = _si(r["achieved"], r["unit"]) if r["achieved"] is not None else "mixed"
-        lines.append(f"  {r['phase']:10s} {r['s_per_step']:9.4f} {_si(r['samples_per_s']):>10s} {ach:>24s} "
-                     f"{r['limit_s']:9.5f} {frac:>8s}")
-    lines.append(f"  sum of phases {head['phased_total_s']:.4f} s/step; plain train_step "
-                 f"{head['train_step_s']:.4f} s/step (ratio {head['phased_total_s'] / head['train_step_s']:.2f})")
-    lines.append(f"headline: {_si(head['samples_per_s'])} samples/s (forward + backward + Adam); with every phase at "
-                 f"its limit {_si(head['limit_samples_per_s'])} samples/s ({head['limit_s']:.4f} s/step): the step "
-                 f"runs at {head['fraction_of_limit']:.1%} of this machine's roofline")
+        lines.append(
+            f"  {r['phase']:10s} {r['s_per_step']:9.4f} {_si(r['samples_per_s']):>10s} {ach:>24s} "
+            f"{r['limit_s']:9.5f} {frac:>8s}"
+        )
+    lines.append(
+        f"  sum of phases {head['phased_total_s']:.4f} s/step; plain train_step "
+        f"{head['train_step_s']:.4f} s/step (ratio {head['phased_total_s'] / head['train_step_s']:.2f})"
+    )
+    lines.append(
+        f"headline: {_si(head['samples_per_s'])} samples/s (forward + backward + Adam); with every phase at "
+        f"its limit {_si(head['limit_samples_per_s'])} samples/s ({head['limit_s']:.4f} s/step): the step "
+        f"runs at {head['fraction_of_limit']:.1%} of this machine's roofline"
+    )
     return lines
 
 
@@ -536,9 +648,16 @@ def measure(cfg: RooflineConfig) -> Report:
 
 
 def report_json(rep: Report, cfg: RooflineConfig, machine: dict) -> dict:
-    return {"machine": machine, "torch": torch.__version__, "config": dataclasses.asdict(cfg),
-            "limits": dataclasses.asdict(rep.limits), "cost_per_sample": dataclasses.asdict(rep.cost),
-            "step": dataclasses.asdict(rep.timing), "phases": rep.rows, "headline": rep.headline}
+    return {
+        "machine": machine,
+        "torch": torch.__version__,
+        "config": dataclasses.asdict(cfg),
+        "limits": dataclasses.asdict(rep.limits),
+        "cost_per_sample": dataclasses.asdict(rep.cost),
+        "step": dataclasses.asdict(rep.timing),
+        "phases": rep.rows,
+        "headline": rep.headline,
+    }
 
 
 def load_average() -> float | None:

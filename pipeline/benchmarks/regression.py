@@ -37,23 +37,72 @@ from synth.dataset import RenderConfig, synthesize
 BASELINE = Path(__file__).with_name("baselines.json")
 SUITE = [
     # SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
-    {"scene": "default", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
-    {"scene": "glossy", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2},
+    {
+        "scene": "default",
+        "res": 256,
+        "views": 40,
+        "spp": 32,
+        "seed": 0,
+        "steps": 400,
+        "downscale": 2,
+    },
+    {
+        "scene": "glossy",
+        "res": 256,
+        "views": 40,
+        "spp": 32,
+        "seed": 0,
+        "steps": 400,
+        "downscale": 2,
+    },
     # The same scenes as data from elsewhere (Blender layout: no aabb, no meta.json, no pose stage):
     # every data-driven decision (bounds, view dependence, background) is made from the images.
-    {"scene": "default", "layout": "blender", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400,
-     "downscale": 2},
-    {"scene": "glossy", "layout": "blender", "res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400,
-     "downscale": 2},
+    {
+        "scene": "default",
+        "layout": "blender",
+        "res": 256,
+        "views": 40,
+        "spp": 32,
+        "seed": 0,
+        "steps": 400,
+        "downscale": 2,
+    },
+    {
+        "scene": "glossy",
+        "layout": "blender",
+        "res": 256,
+        "views": 40,
+        "spp": 32,
+        "seed": 0,
+        "steps": 400,
+        "downscale": 2,
+    },
 ]
 # metric: (direction, floor of the tolerance). direction +1: higher is better.
-METRICS = {"psnr": (+1, 0.3), "ssim": (+1, 0.01), "pose_rot_deg": (-1, 0.15),
-           "synth_ratio": (-1, 0.35), "pose_ratio": (-1, 0.35), "train_ratio": (-1, 0.35), "render_ratio": (-1, 0.35),
-           "box_side": (-1, 0.05),
-           # geometry against the true meshes (pipeline.eval.geometry; None for the foreign layouts, which carry none)
-           "chamfer_l1": (-1, 0.15), "fscore_1pct": (+1, 0.03)}
-RATIO_KEYS = {"synth_ratio", "pose_ratio", "train_ratio", "render_ratio", "box_side", "chamfer_l1"}  # compared relatively
-REFERENCE_DRIFT_FLOOR = 0.1  # smallest tolerated relative change of the reference time during one suite
+METRICS = {
+    "psnr": (+1, 0.3),
+    "ssim": (+1, 0.01),
+    "pose_rot_deg": (-1, 0.15),
+    "synth_ratio": (-1, 0.35),
+    "pose_ratio": (-1, 0.35),
+    "train_ratio": (-1, 0.35),
+    "render_ratio": (-1, 0.35),
+    "box_side": (-1, 0.05),
+    # geometry against the true meshes (pipeline.eval.geometry; None for the foreign layouts, which carry none)
+    "chamfer_l1": (-1, 0.15),
+    "fscore_1pct": (+1, 0.03),
+}
+RATIO_KEYS = {
+    "synth_ratio",
+    "pose_ratio",
+    "train_ratio",
+    "render_ratio",
+    "box_side",
+    "chamfer_l1",
+}  # compared relatively
+REFERENCE_DRIFT_FLOOR = (
+    0.1  # smallest tolerated relative change of the reference time during one suite
+)
 
 
 def reference_workload() -> float:
@@ -80,9 +129,18 @@ def reference_workload() -> float:
 
 def case_config(case: dict) -> C.RunConfig:
     """The ``fast`` preset with the case's fixed step count, seed and downscale (no validation, no checkpoints)."""
-    return C.replace(C.get_preset("fast"), train={"iters": case["steps"], "minutes": None, "seed": case["seed"],
-                                                  "val_every": 0, "ckpt_every": 0, "lr_decay_steps": case["steps"]},
-                     data={"downscale": case["downscale"]})
+    return C.replace(
+        C.get_preset("fast"),
+        train={
+            "iters": case["steps"],
+            "minutes": None,
+            "seed": case["seed"],
+            "val_every": 0,
+            "ckpt_every": 0,
+            "lr_decay_steps": case["steps"],
+        },
+        data={"downscale": case["downscale"]},
+    )
 
 
 def case_name(case: dict) -> str:
@@ -96,11 +154,19 @@ def run_case(case: dict, out: Path) -> dict:
     root = out / case_name(case)
     layout = case.get("layout", "nerflab")
     t0 = time.perf_counter()
-    synthesize(case["scene"], root / "data", RenderConfig(res=case["res"], views=case["views"], spp=case["spp"],
-                                                          seed=case["seed"], layout=layout), force=True)
+    synthesize(
+        case["scene"],
+        root / "data",
+        RenderConfig(
+            res=case["res"], views=case["views"], spp=case["spp"], seed=case["seed"], layout=layout
+        ),
+        force=True,
+    )
     synth_s = time.perf_counter() - t0
     rep, pose_s = {}, None
-    if layout == "nerflab":  # the foreign layouts are trained as a user would, on the cameras they come with
+    if (
+        layout == "nerflab"
+    ):  # the foreign layouts are trained as a user would, on the cameras they come with
         t0 = time.perf_counter()
         rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
         pose_s = time.perf_counter() - t0
@@ -109,11 +175,18 @@ def run_case(case: dict, out: Path) -> dict:
     m = run_eval(root / "run", root / "eval")
     truth = (rep.get("truth") or {}).get("summary") or {}
     box = json.loads((root / "run" / "meta.json").read_text())["box"]
-    return {"psnr": m["summary"]["psnr"], "ssim": m["summary"]["ssim"],
-            "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
-            "box_side": max(h - lo for lo, h in zip(box["lo"], box["hi"])),
-            "chamfer_l1": m["summary"].get("chamfer_l1"), "fscore_1pct": m["summary"].get("fscore_1pct"),
-            "synth_s": synth_s, "pose_s": pose_s, "train_s": res.seconds, "render_s": m["summary"]["render_s_median"]}
+    return {
+        "psnr": m["summary"]["psnr"],
+        "ssim": m["summary"]["ssim"],
+        "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
+        "box_side": max(h - lo for lo, h in zip(box["lo"], box["hi"])),
+        "chamfer_l1": m["summary"].get("chamfer_l1"),
+        "fscore_1pct": m["summary"].get("fscore_1pct"),
+        "synth_s": synth_s,
+        "pose_s": pose_s,
+        "train_s": res.seconds,
+        "render_s": m["summary"]["render_s_median"],
+    }
 
 
 def run_suite(out: Path) -> dict:
@@ -124,11 +197,18 @@ def run_suite(out: Path) -> dict:
         for k in ("synth", "pose", "train", "render"):
             r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
         cases[case_name(case)] = r
-        pose = f"pose {r['pose_rot_deg']:.3f} deg ({r['pose_s']:.1f} s)" if r["pose_s"] is not None else "no pose stage"
+        pose = (
+            f"pose {r['pose_rot_deg']:.3f} deg ({r['pose_s']:.1f} s)"
+            if r["pose_s"] is not None
+            else "no pose stage"
+        )
         if r.get("chamfer_l1") is not None:
             pose += f" | Chamfer {r['chamfer_l1']:.4f} F@1% {r['fscore_1pct']:.3f}"
-        print(f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box {r['box_side']:.2f} | {pose} | "
-              f"synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s", flush=True)
+        print(
+            f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box {r['box_side']:.2f} | {pose} | "
+            f"synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s",
+            flush=True,
+        )
     ref_after = reference_workload()
     return {"reference_s": ref, "reference_s_after": ref_after, "cases": cases}
 
@@ -148,14 +228,23 @@ def case_result_path(out: Path, case: dict) -> Path:
 def case_jobs(out: Path, cpus: float | None = None) -> list[Job]:
     out = Path(out).absolute()
     cpus = cpus or float(os.cpu_count() or 1)
-    return [Job(f"case/{case_name(c)}", (*B.PYTHON_M, "pipeline.commands", "bench", "--case", str(i), "--out", str(out)),
-                cwd=str(out), num_cpus=cpus) for i, c in enumerate(SUITE)]
+    return [
+        Job(
+            f"case/{case_name(c)}",
+            (*B.PYTHON_M, "pipeline.commands", "bench", "--case", str(i), "--out", str(out)),
+            cwd=str(out),
+            num_cpus=cpus,
+        )
+        for i, c in enumerate(SUITE)
+    ]
 
 
 def run_case_job(i: int, out: Path) -> dict:
     """Case ``i`` of the suite in this process; its figures kept in ``case.json`` for the batch's driver."""
     r = run_case(SUITE[i], out)
-    write_json_atomic(case_result_path(out, SUITE[i]), {**r, "host_reference_s": reference_workload()})
+    write_json_atomic(
+        case_result_path(out, SUITE[i]), {**r, "host_reference_s": reference_workload()}
+    )
     return r
 
 
@@ -220,19 +309,25 @@ def drift_lines(current: dict, baseline: dict) -> tuple[list[str], bool]:
         return [], False
     tol = drift_tolerance(baseline.get("reference_s"))
     drifted = abs(drift) > tol
-    row = (f"{'machine':15s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
-           f"{drift:>+10.1%} {tol:>10.0%}  {'DRIFT' if drifted else 'ok'}")
+    row = (
+        f"{'machine':15s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
+        f"{drift:>+10.1%} {tol:>10.0%}  {'DRIFT' if drifted else 'ok'}"
+    )
     lines = [row]
     if drifted:
-        lines.append(f"the machine's speed changed by {drift:+.0%} during the suite (reference workload "
-                     f"{current['reference_s']:.3f} s before, {current['reference_s_after']:.3f} s after): the time "
-                     "ratios above are not comparable with the baselines; rerun on a quiet machine")
+        lines.append(
+            f"the machine's speed changed by {drift:+.0%} during the suite (reference workload "
+            f"{current['reference_s']:.3f} s before, {current['reference_s_after']:.3f} s after): the time "
+            "ratios above are not comparable with the baselines; rerun on a quiet machine"
+        )
     return lines, drifted
 
 
 def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
     """Table rows of every metric against the baselines, and whether anything regressed or drifted."""
-    lines = [f"{'case':15s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"]
+    lines = [
+        f"{'case':15s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"
+    ]
     failed = False
     for scene, base in baseline["cases"].items():
         now = current["cases"].get(scene)
@@ -251,9 +346,15 @@ def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
             failed |= worse
             shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
             tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
-            lines.append(f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}")
+            lines.append(
+                f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}"
+            )
     for scene in current["cases"]:
-        if scene not in baseline["cases"]:  # a case added to the suite since the baselines were written
-            lines.append(f"{scene:15s} no baseline yet (make bench-update records one); not compared")
+        if (
+            scene not in baseline["cases"]
+        ):  # a case added to the suite since the baselines were written
+            lines.append(
+                f"{scene:15s} no baseline yet (make bench-update records one); not compared"
+            )
     drift, drifted = drift_lines(current, baseline)
     return lines + drift, failed or drifted

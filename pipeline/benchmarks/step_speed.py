@@ -44,7 +44,9 @@ class StraightforwardMLP(NerfMLP):
             if i in c.skips:
                 h = torch.cat([h, ex], -1)
         raw = self.sigma_head(h)
-        sigma = torch.relu(raw) if c.density_activation == "relu" else nn.functional.softplus(raw - 1.0)
+        sigma = (
+            torch.relu(raw) if c.density_activation == "relu" else nn.functional.softplus(raw - 1.0)
+        )
         feat = self.feature(h)
         if c.view_dependence:
             feat = torch.cat([feat, self.encode_d(d)], -1)
@@ -52,26 +54,38 @@ class StraightforwardMLP(NerfMLP):
         return FieldOutput(rgb.float(), sigma.float())
 
 
-VARIANTS = {"paper": get_preset("paper"),
-            "small": get_preset("paper-small")}  # 4x128, 32 + 64 samples
+VARIANTS = {
+    "paper": get_preset("paper"),
+    "small": get_preset("paper-small"),
+}  # 4x128, 32 + 64 samples
 
 
 def _model(variant: str, impl: str):
     cfg = VARIANTS[variant]
     cls = StraightforwardMLP if impl == "straightforward" else NerfMLP
     torch.manual_seed(0)
-    return NerfModel(cls(cfg.field), cls(cfg.field), SceneBox((-1.0,) * 3, (1.0,) * 3), cfg.sampling, (1.0, 1.0, 1.0))
+    return NerfModel(
+        cls(cfg.field),
+        cls(cfg.field),
+        SceneBox((-1.0,) * 3, (1.0,) * 3),
+        cfg.sampling,
+        (1.0, 1.0, 1.0),
+    )
 
 
 def _rays(n: int, seed: int = 0):
     g = torch.Generator()
     g.manual_seed(seed)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(n, 3).contiguous()
-    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    d = torch.nn.functional.normalize(
+        torch.randn(n, 3, generator=g) * 0.15 + torch.tensor([0.0, 0.0, -1.0]), dim=-1
+    )
     return RayBatch(o, d), torch.rand(n, 3, generator=g)
 
 
-def one(variant: str, impl: str, precision: str, n_rays: int, steps: int, render_sides: list[int]) -> dict:
+def one(
+    variant: str, impl: str, precision: str, n_rays: int, steps: int, render_sides: list[int]
+) -> dict:
     """Time ``steps`` training steps (after one warm-up) and renders; runs in its own process."""
 
     dev = torch.device("cpu")
@@ -92,34 +106,64 @@ def one(variant: str, impl: str, precision: str, n_rays: int, steps: int, render
     for side in render_sides:
         r, _ = _rays(side * side, seed=1)
         t0 = time.perf_counter()
-        render_image_rays(model, r.origins.reshape(side, side, 3), r.dirs.reshape(side, side, 3), 4096, ac)
+        render_image_rays(
+            model, r.origins.reshape(side, side, 3), r.dirs.reshape(side, side, 3), 4096, ac
+        )
         renders[f"render_{side}_s"] = time.perf_counter() - t0
     med = statistics.median(times)
-    return {"variant": variant, "impl": impl, "precision": precision, "rays": n_rays, "steps": steps,
-            "s_per_step": med, "rays_per_s": n_rays / med, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            **renders}
+    return {
+        "variant": variant,
+        "impl": impl,
+        "precision": precision,
+        "rays": n_rays,
+        "steps": steps,
+        "s_per_step": med,
+        "rays_per_s": n_rays / med,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **renders,
+    }
 
 
 def run_all(quick: bool) -> list[dict]:
     plan = []
     for variant in ("small", "paper"):
-        for n_rays in ((1024,) if quick else (1024, 4096)):
+        for n_rays in (1024,) if quick else (1024, 4096):
             steps = 1 if (variant == "paper" and (n_rays == 4096 or quick)) else 3
-            for impl, prec in (("straightforward", "fp32"), ("nerflab", "fp32"), ("nerflab", "bf16")):
+            for impl, prec in (
+                ("straightforward", "fp32"),
+                ("nerflab", "fp32"),
+                ("nerflab", "bf16"),
+            ):
                 sides = []
                 if n_rays == 1024 and impl == "nerflab":
-                    sides = [100] if (variant == "paper" and (quick or prec == "fp32")) else [100, 256]
+                    sides = (
+                        [100] if (variant == "paper" and (quick or prec == "fp32")) else [100, 256]
+                    )
                 plan.append((variant, impl, prec, n_rays, steps, sides))
     rows = []
     for variant, impl, prec, n_rays, steps, sides in plan:
-        args = [sys.executable, "-m", "pipeline.commands", "bench-speed", "--one", variant, impl, prec, str(n_rays), str(steps),
-                ",".join(map(str, sides))]
+        args = [
+            sys.executable,
+            "-m",
+            "pipeline.commands",
+            "bench-speed",
+            "--one",
+            variant,
+            impl,
+            prec,
+            str(n_rays),
+            str(steps),
+            ",".join(map(str, sides)),
+        ]
         out = subprocess.run(args, capture_output=True, text=True, check=True)
         row = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append(row)
         extra = " ".join(f"{k}={v:.2f}" for k, v in row.items() if k.startswith("render_"))
-        print(f"{variant:6s} {impl:16s} {prec:5s} {n_rays:5d} rays: {row['s_per_step']:7.3f} s/step "
-              f"{row['rays_per_s']:8.0f} rays/s  peak {row['peak_rss_mb']:6.0f} MB  {extra}", flush=True)
+        print(
+            f"{variant:6s} {impl:16s} {prec:5s} {n_rays:5d} rays: {row['s_per_step']:7.3f} s/step "
+            f"{row['rays_per_s']:8.0f} rays/s  peak {row['peak_rss_mb']:6.0f} MB  {extra}",
+            flush=True,
+        )
     return rows
 
 
@@ -127,17 +171,28 @@ def summarise(rows: list[dict]) -> list[str]:
     lines = []
     for variant in ("small", "paper"):
         for n in (1024, 4096):
-            base = next((r for r in rows if r["variant"] == variant and r["rays"] == n and r["impl"] == "straightforward"), None)
+            base = next(
+                (
+                    r
+                    for r in rows
+                    if r["variant"] == variant and r["rays"] == n and r["impl"] == "straightforward"
+                ),
+                None,
+            )
             if base is None:
                 continue
             for r in rows:
                 if r["variant"] == variant and r["rays"] == n and r["impl"] == "nerflab":
-                    lines.append(f"{variant} @ {n} rays: nerflab {r['precision']} is {base['s_per_step'] / r['s_per_step']:.2f}x "
-                                 f"the straightforward fp32 step")
+                    lines.append(
+                        f"{variant} @ {n} rays: nerflab {r['precision']} is {base['s_per_step'] / r['s_per_step']:.2f}x "
+                        f"the straightforward fp32 step"
+                    )
     return lines
 
 
 def machine_line(m: dict) -> str:
     """One line naming the machine a benchmark ran on (:func:`pipeline.core.machine.machine_info`'s ``m``)."""
-    return (f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
-            f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}")
+    return (
+        f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}"
+    )

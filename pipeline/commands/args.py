@@ -17,7 +17,9 @@ from pipeline.orchestrate.jobs import BatchConfig, BatchError, BatchResult, Job,
 
 
 @contextlib.contextmanager
-def progress_bar(quiet: bool, desc: str, unit: str, total: int | None = None) -> Iterator[Callable[[int, int], None]]:
+def progress_bar(
+    quiet: bool, desc: str, unit: str, total: int | None = None
+) -> Iterator[Callable[[int, int], None]]:
     """A tqdm bar (none when ``quiet``) for the ``with`` block, closed on leaving it however it ends; yields
     the ``progress(done, total)`` callback the stages' long calls take (one call per finished item)."""
     from tqdm import tqdm
@@ -70,7 +72,9 @@ def positive_float(text: str) -> float:
     return value
 
 
-def per_name(value_type: Callable[[str], float | int]) -> Callable[[str], float | int | dict[str, float | int]]:
+def per_name(
+    value_type: Callable[[str], float | int],
+) -> Callable[[str], float | int | dict[str, float | int]]:
     """An argparse type: one value for every item (``2``) or one per named item (``fast=2,balanced=3``), each
     checked by ``value_type``; read it with :func:`value_for`."""
 
@@ -81,7 +85,9 @@ def per_name(value_type: Callable[[str], float | int]) -> Callable[[str], float 
         for part in (p.strip() for p in text.split(",") if p.strip()):
             name, sep, v = part.partition("=")
             if not sep or not name.strip():
-                raise argparse.ArgumentTypeError(f"expected NAME=VALUE pairs separated by commas, got {part!r}")
+                raise argparse.ArgumentTypeError(
+                    f"expected NAME=VALUE pairs separated by commas, got {part!r}"
+                )
             try:
                 out[name.strip()] = value_type(v.strip())
             except argparse.ArgumentTypeError as e:
@@ -94,7 +100,9 @@ def per_name(value_type: Callable[[str], float | int]) -> Callable[[str], float 
 # --- the options of every command whose work runs as a batch of jobs (Ray) -------------------------
 
 
-def add_ray_arguments(p: argparse.ArgumentParser, cpus_default: float | None | str = "auto") -> None:
+def add_ray_arguments(
+    p: argparse.ArgumentParser, cpus_default: float | None | str = "auto"
+) -> None:
     """The options of every command whose work runs as a batch of jobs (``cpus_default`` None: every core;
     ``"auto"``: :func:`cpus_per_job`'s rule, read the value with it)."""
     if cpus_default == "auto":
@@ -103,23 +111,51 @@ def add_ray_arguments(p: argparse.ArgumentParser, cpus_default: float | None | s
     else:
         every = "this machine's core count" if cpus_default is None else f"{cpus_default:g}"
     g = p.add_argument_group("running the jobs (Ray)")
-    g.add_argument("--ray-address", default=None,
-                   help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: RAY_ADDRESS, else an "
-                        "embedded local Ray on this machine's cores)")
-    g.add_argument("--workers", type=positive_int, default=None,
-                   help="most jobs at once (default: as many as the CPUs allow); 1: no Ray, one after the other here")
+    g.add_argument(
+        "--ray-address",
+        default=None,
+        help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: RAY_ADDRESS, else an "
+        "embedded local Ray on this machine's cores)",
+    )
+    g.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="most jobs at once (default: as many as the CPUs allow); 1: no Ray, one after the other here",
+    )
     g.add_argument("--no-ray", action="store_true", help="the same as --workers 1")
-    g.add_argument("--cpus-per-job", type=float, default=cpus_default,
-                   help=f"CPUs each job reserves; its thread count follows (default {every})")
-    g.add_argument("--gpus-per-job", type=float, default=None,
-                   help="GPUs each training job reserves where the cluster has any (default: 1 for GPU work, else 0)")
-    g.add_argument("--max-retries", type=non_negative_int, default=2, help="further attempts of a failed job (default 2)")
-    g.add_argument("--dry-run", action="store_true", help="print the jobs, their resources and estimates; run nothing")
+    g.add_argument(
+        "--cpus-per-job",
+        type=float,
+        default=cpus_default,
+        help=f"CPUs each job reserves; its thread count follows (default {every})",
+    )
+    g.add_argument(
+        "--gpus-per-job",
+        type=float,
+        default=None,
+        help="GPUs each training job reserves where the cluster has any (default: 1 for GPU work, else 0)",
+    )
+    g.add_argument(
+        "--max-retries",
+        type=non_negative_int,
+        default=2,
+        help="further attempts of a failed job (default 2)",
+    )
+    g.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the jobs, their resources and estimates; run nothing",
+    )
 
 
 def batch_config(a: argparse.Namespace, log_dir: Path) -> BatchConfig:
-    return BatchConfig(log_dir=Path(log_dir), address=a.ray_address, workers=1 if a.no_ray else a.workers,
-                       max_retries=a.max_retries)
+    return BatchConfig(
+        log_dir=Path(log_dir),
+        address=a.ray_address,
+        workers=1 if a.no_ray else a.workers,
+        max_retries=a.max_retries,
+    )
 
 
 def cpus_per_job(a: argparse.Namespace) -> float:
@@ -146,8 +182,11 @@ def jobs_progress(total: int | None = None, desc: str = "jobs"):
         bar.total = c["total"]  # known to the caller only once the jobs are made
         if event != "submitted":
             bar.update(1)
-        bar.set_postfix_str(f"done {c['done'] + c['up to date']} running {c['running']} failed "
-                            f"{c['failed'] + c['skipped']} | {event} {name}", refresh=True)
+        bar.set_postfix_str(
+            f"done {c['done'] + c['up to date']} running {c['running']} failed "
+            f"{c['failed'] + c['skipped']} | {event} {name}",
+            refresh=True,
+        )
 
     return on_event, bar.close
 
@@ -162,7 +201,11 @@ def run_with_bar(jobs: list[Job], cfg: BatchConfig, desc: str) -> BatchResult:
 
 def ray_hint(e: Exception) -> str:
     """What to add to a CLI's error message when Ray could not be started or joined."""
-    return " (--workers 1 or --no-ray runs without Ray)" if isinstance(e, BatchError) and "Ray" in str(e) else ""
+    return (
+        " (--workers 1 or --no-ray runs without Ray)"
+        if isinstance(e, BatchError) and "Ray" in str(e)
+        else ""
+    )
 
 
 def _split(s: str) -> list[str]:

@@ -25,25 +25,53 @@ from pipeline.orchestrate.scene_batch import pipeline_jobs, report
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenes", default="default,glossy", help="comma-separated scenes (default: default,glossy)")
+    p.add_argument(
+        "--scenes",
+        default="default,glossy",
+        help="comma-separated scenes (default: default,glossy)",
+    )
     p.add_argument("--presets", default="fast", help="comma-separated presets (default: fast)")
-    p.add_argument("--poses", default="colmap", choices=["colmap", "true"], help="train on COLMAP or on the true poses")
+    p.add_argument(
+        "--poses",
+        default="colmap",
+        choices=["colmap", "true"],
+        help="train on COLMAP or on the true poses",
+    )
     p.add_argument("--out", default="runs/batch", help="output root (default runs/batch)")
     p.add_argument("--res", type=int, default=256)
-    p.add_argument("--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)")
+    p.add_argument(
+        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
+    )
     p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--iters", type=per_name(positive_int),
-                   help="training steps (default: the preset's), or per preset: fast=1500,balanced=3000")
-    p.add_argument("--minutes", type=per_name(positive_float),
-                   help="stop each training after this many minutes, or per preset: fast=2,balanced=4")
+    p.add_argument(
+        "--iters",
+        type=per_name(positive_int),
+        help="training steps (default: the preset's), or per preset: fast=1500,balanced=3000",
+    )
+    p.add_argument(
+        "--minutes",
+        type=per_name(positive_float),
+        help="stop each training after this many minutes, or per preset: fast=2,balanced=4",
+    )
     add_ray_arguments(p)
 
 
 def run(a: argparse.Namespace) -> int:
     out = Path(a.out)
     try:
-        jobs = pipeline_jobs(_split(a.scenes), _split(a.presets), a.poses, out, a.res, a.views, a.spp, a.iters,
-                             a.minutes, cpus_per_job(a), a.gpus_per_job)
+        jobs = pipeline_jobs(
+            _split(a.scenes),
+            _split(a.presets),
+            a.poses,
+            out,
+            a.res,
+            a.views,
+            a.spp,
+            a.iters,
+            a.minutes,
+            cpus_per_job(a),
+            a.gpus_per_job,
+        )
         if a.dry_run:
             print("\n".join(plan_lines(jobs)))
             return 0

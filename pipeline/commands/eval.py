@@ -14,27 +14,54 @@ from pipeline.eval.videos import REPORT_VIDEO
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--data", help="ground-truth dataset (default: the run's lineage: the synth dataset); "
-                                  "it must be the dataset the run was trained on, or a copy of it")
-    p.add_argument("--out", required=True, help="output directory (metrics.json, views/, index.html)")
-    p.add_argument("--lpips", help="TorchScript LPIPS model; without it LPIPS is reported as absent")
-    p.add_argument("--limit", type=positive_int, help="evaluate only the first N test views (1 or more)")
+    p.add_argument(
+        "--data",
+        help="ground-truth dataset (default: the run's lineage: the synth dataset); "
+        "it must be the dataset the run was trained on, or a copy of it",
+    )
+    p.add_argument(
+        "--out", required=True, help="output directory (metrics.json, views/, index.html)"
+    )
+    p.add_argument(
+        "--lpips", help="TorchScript LPIPS model; without it LPIPS is reported as absent"
+    )
+    p.add_argument(
+        "--limit", type=positive_int, help="evaluate only the first N test views (1 or more)"
+    )
     p.add_argument("--tradeoff-png", help="a trade-off plot to include in the report")
-    p.add_argument("--no-videos", action="store_true",
-                   help="leave out the report's short orbit and depth videos (orbit.mp4, depth.mp4)")
-    p.add_argument("--geometry-resolution", type=non_negative_int, default=GeometryConfig.resolution,
-                   help="grid samples per side of the surface scored against the true meshes (default "
-                        f"{GeometryConfig.resolution}; 0: geometry not scored)")
-    p.add_argument("--force", action="store_true",
-                   help="evaluate on --data even when it is not the dataset the run was trained on "
-                        "(another scene, resolution or camera set); the differences are kept in metrics.json")
+    p.add_argument(
+        "--no-videos",
+        action="store_true",
+        help="leave out the report's short orbit and depth videos (orbit.mp4, depth.mp4)",
+    )
+    p.add_argument(
+        "--geometry-resolution",
+        type=non_negative_int,
+        default=GeometryConfig.resolution,
+        help="grid samples per side of the surface scored against the true meshes (default "
+        f"{GeometryConfig.resolution}; 0: geometry not scored)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="evaluate on --data even when it is not the dataset the run was trained on "
+        "(another scene, resolution or camera set); the differences are kept in metrics.json",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
     try:
-        m = run_eval(a.run_dir, a.out, data_dir=a.data, lpips=a.lpips, limit=a.limit, tradeoff_png=a.tradeoff_png,
-                     force=a.force, geometry=GeometryConfig(resolution=a.geometry_resolution),
-                     videos=None if a.no_videos else REPORT_VIDEO)
+        m = run_eval(
+            a.run_dir,
+            a.out,
+            data_dir=a.data,
+            lpips=a.lpips,
+            limit=a.limit,
+            tradeoff_png=a.tradeoff_png,
+            force=a.force,
+            geometry=GeometryConfig(resolution=a.geometry_resolution),
+            videos=None if a.no_videos else REPORT_VIDEO,
+        )
     except NerflabError as e:
         print(f"nerflab eval: error: {e}", file=sys.stderr)
         if isinstance(e, LineageError):
@@ -42,13 +69,21 @@ def run(a: argparse.Namespace) -> int:
         print(f"nerflab eval: no report was written to {a.out}", file=sys.stderr)
         return EXIT_USER_ERROR
     s = m["summary"]
-    extra = f", depth abs-rel {s['depth_abs_rel']:.4f}" if s.get("depth_abs_rel") is not None else ""
-    app = (f" (after an affine colour fit: {s['psnr_affine']:.2f} dB whole image, {s['psnr_lr']:.2f} dB fitted on "
-           "the left half, scored on the right)" if s.get("psnr_lr") is not None else "")
+    extra = (
+        f", depth abs-rel {s['depth_abs_rel']:.4f}" if s.get("depth_abs_rel") is not None else ""
+    )
+    app = (
+        f" (after an affine colour fit: {s['psnr_affine']:.2f} dB whole image, {s['psnr_lr']:.2f} dB fitted on "
+        "the left half, scored on the right)"
+        if s.get("psnr_lr") is not None
+        else ""
+    )
     if s.get("chamfer_l1") is not None:
         extra += f", Chamfer-L1 {s['chamfer_l1']:.4f}, F-score@1% {s['fscore_1pct']:.3f}"
     if s.get("delta_e") is not None:
         extra += f", colour delta E {s['delta_e']:.2f} (chroma bias {s['chroma_bias']:+.2f})"
-    print(f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
-          f"report {a.out}/index.html")
+    print(
+        f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
+        f"report {a.out}/index.html"
+    )
     return 0

@@ -42,29 +42,60 @@ def _bounds(text: str):
     try:
         v = [float(x) for x in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be six numbers X0,Y0,Z0,X1,Y1,Z1, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"must be six numbers X0,Y0,Z0,X1,Y1,Z1, got {text!r}"
+        ) from None
     if len(v) != 6 or not all(h > lo for lo, h in zip(v[:3], v[3:])):
-        raise argparse.ArgumentTypeError(f"must be six numbers X0,Y0,Z0,X1,Y1,Z1 with X0 < X1 etc., got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"must be six numbers X0,Y0,Z0,X1,Y1,Z1 with X0 < X1 etc., got {text!r}"
+        )
     return tuple(v[:3]), tuple(v[3:])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--mesh", metavar="OUT", help=f"write the surface here ({', '.join(MESH_SUFFIXES)})")
-    p.add_argument("--points", metavar="OUT.ply", help="write the training views' depth points here")
-    p.add_argument("--resolution", type=positive_int, default=256,
-                   help="grid samples along the longest side of the box (default 256; 512 needs ~2 GB)")
-    p.add_argument("--level", type=_level, default=None,
-                   help="iso-level: auto (ln 2 / grid spacing, default) or a density per world unit")
-    p.add_argument("--bounds", type=_bounds, help="the region X0,Y0,Z0,X1,Y1,Z1 (default: the run's box)")
-    p.add_argument("--largest", type=non_negative_int, default=0,
-                   help="keep only the N connected components with most faces (default 0: all)")
-    p.add_argument("--colour", choices=["normal", "views", "none"], default="normal",
-                   help="vertex colours: rendered along the normal (default), the mean of the training views "
-                        "that see the vertex, or none")
-    p.add_argument("--no-occupancy", action="store_true",
-                   help="hash-grid model: also keep density in cells its occupancy grid marks empty")
-    p.add_argument("--max-points", type=positive_int, default=1_000_000, help="point cloud size (default 1e6)")
+    p.add_argument(
+        "--mesh", metavar="OUT", help=f"write the surface here ({', '.join(MESH_SUFFIXES)})"
+    )
+    p.add_argument(
+        "--points", metavar="OUT.ply", help="write the training views' depth points here"
+    )
+    p.add_argument(
+        "--resolution",
+        type=positive_int,
+        default=256,
+        help="grid samples along the longest side of the box (default 256; 512 needs ~2 GB)",
+    )
+    p.add_argument(
+        "--level",
+        type=_level,
+        default=None,
+        help="iso-level: auto (ln 2 / grid spacing, default) or a density per world unit",
+    )
+    p.add_argument(
+        "--bounds", type=_bounds, help="the region X0,Y0,Z0,X1,Y1,Z1 (default: the run's box)"
+    )
+    p.add_argument(
+        "--largest",
+        type=non_negative_int,
+        default=0,
+        help="keep only the N connected components with most faces (default 0: all)",
+    )
+    p.add_argument(
+        "--colour",
+        choices=["normal", "views", "none"],
+        default="normal",
+        help="vertex colours: rendered along the normal (default), the mean of the training views "
+        "that see the vertex, or none",
+    )
+    p.add_argument(
+        "--no-occupancy",
+        action="store_true",
+        help="hash-grid model: also keep density in cells its occupancy grid marks empty",
+    )
+    p.add_argument(
+        "--max-points", type=positive_int, default=1_000_000, help="point cloud size (default 1e6)"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -72,22 +103,36 @@ def run(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     if not a.mesh and not a.points:
-        print("nerflab export: error: nothing to write: give --mesh OUT and/or --points OUT.ply", file=sys.stderr)
+        print(
+            "nerflab export: error: nothing to write: give --mesh OUT and/or --points OUT.ply",
+            file=sys.stderr,
+        )
         return EXIT_USER_ERROR
-    cfg = ExportConfig(resolution=a.resolution, level=a.level, bounds=a.bounds, largest=a.largest, colour=a.colour,
-                       occupancy=not a.no_occupancy, max_points=a.max_points)
+    cfg = ExportConfig(
+        resolution=a.resolution,
+        level=a.level,
+        bounds=a.bounds,
+        largest=a.largest,
+        colour=a.colour,
+        occupancy=not a.no_occupancy,
+        max_points=a.max_points,
+    )
     try:
         run_ = open_run(a.run_dir)
         if a.mesh:
-            bar = tqdm(desc="density grid", unit="pt", unit_scale=True, disable=a.quiet, file=sys.stderr)
+            bar = tqdm(
+                desc="density grid", unit="pt", unit_scale=True, disable=a.quiet, file=sys.stderr
+            )
             t0 = time.perf_counter()
             mesh, info = export_mesh(run_, cfg, progress=bar.update)
             bar.close()
             write_mesh(a.mesh, mesh.vertices, mesh.faces, mesh.colours, mesh.normals)
-            print(f"{a.mesh}: {info['n_vertices']} vertices, {info['n_faces']} faces; grid "
-                  f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level {info['level']:.4g} "
-                  f"({info['level_rule']}); {time.perf_counter() - t0:.1f} s (grid {info['grid_s']:.1f} s, "
-                  f"surface {info['surface_s']:.1f} s, colours {info['colour_s']:.1f} s)")
+            print(
+                f"{a.mesh}: {info['n_vertices']} vertices, {info['n_faces']} faces; grid "
+                f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level {info['level']:.4g} "
+                f"({info['level_rule']}); {time.perf_counter() - t0:.1f} s (grid {info['grid_s']:.1f} s, "
+                f"surface {info['surface_s']:.1f} s, colours {info['colour_s']:.1f} s)"
+            )
             if not a.quiet:
                 print(json.dumps({k: info[k] for k in ("box", "level", "spacing")}))
         if a.points:

@@ -11,8 +11,12 @@ from pipeline.pose.video_frames import DEFAULT_TARGET, extract_frames
 def add_arguments(p) -> None:
     p.add_argument("video", help="a video file (any format ffmpeg decodes: mp4, mov, webm, ...)")
     p.add_argument("--out", required=True, help="output folder of frames (PNG) and frames.json")
-    p.add_argument("--frames", type=positive_int, default=DEFAULT_TARGET,
-                   help=f"how many frames to keep: the sharpest of each of this many equal windows (default {DEFAULT_TARGET})")
+    p.add_argument(
+        "--frames",
+        type=positive_int,
+        default=DEFAULT_TARGET,
+        help=f"how many frames to keep: the sharpest of each of this many equal windows (default {DEFAULT_TARGET})",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -33,6 +37,8 @@ def run(a) -> int:
     finally:
         if bar is not None:
             bar.close()
-    print(f"{a.out}: {len(summary['frames'])} of {summary['n_frames']} frames of {a.video} "
-          f"(the sharpest of each window)")
+    print(
+        f"{a.out}: {len(summary['frames'])} of {summary['n_frames']} frames of {a.video} "
+        f"(the sharpest of each window)"
+    )
     return 0

@@ -37,20 +37,60 @@ COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
     ("frames", frames, "extract the sharpest frame of each window of a video for the pose stage"),
     ("pose", pose, "recover camera poses with COLMAP and score them against the truth"),
     ("train", train, "train a NeRF on a dataset directory (--view: watch it live)"),
-    ("render", render, "render test views or a camera path (images, or a video) from a trained run"),
+    (
+        "render",
+        render,
+        "render test views or a camera path (images, or a video) from a trained run",
+    ),
     ("eval", eval, "score novel views against held-out ground truth; write a report"),
-    ("export", export, "a trained run's surface as a mesh (marching cubes) or its depths as a point cloud"),
-    ("view", view, "a live web viewer of a trained run: cameras, sparse points, box and the field (viser)"),
-    ("run", run, "synth -> pose -> train -> eval (or a user's images or video: pose -> train -> eval)"),
-    ("batch", batch, "scenes x presets through the pipeline as parallel jobs (Ray), then one summary table"),
+    (
+        "export",
+        export,
+        "a trained run's surface as a mesh (marching cubes) or its depths as a point cloud",
+    ),
+    (
+        "view",
+        view,
+        "a live web viewer of a trained run: cameras, sparse points, box and the field (viser)",
+    ),
+    (
+        "run",
+        run,
+        "synth -> pose -> train -> eval (or a user's images or video: pose -> train -> eval)",
+    ),
+    (
+        "batch",
+        batch,
+        "scenes x presets through the pipeline as parallel jobs (Ray), then one summary table",
+    ),
     ("summarize", summarize, "one table of every eval below a directory"),
-    ("geometry-table", geometry_table, "one table of the geometry scores of every eval below a directory"),
+    (
+        "geometry-table",
+        geometry_table,
+        "one table of the geometry scores of every eval below a directory",
+    ),
     ("tradeoff", tradeoff, "measure test PSNR/SSIM against training and render time"),
     ("ablation", ablation, "the NeRF paper's ablation study (Table 2) on synth scenes"),
-    ("capture-study", capture_study, "what each capture artefact costs and each handling feature buys"),
-    ("bench", bench, "regression benchmarks against the committed baselines (exit 1 on a regression)"),
-    ("bench-speed", bench_speed, "training-step and render speed of the fields, straightforward vs fused"),
-    ("roofline", roofline, "this machine's compute and memory limits beside the fields' step costs"),
+    (
+        "capture-study",
+        capture_study,
+        "what each capture artefact costs and each handling feature buys",
+    ),
+    (
+        "bench",
+        bench,
+        "regression benchmarks against the committed baselines (exit 1 on a regression)",
+    ),
+    (
+        "bench-speed",
+        bench_speed,
+        "training-step and render speed of the fields, straightforward vs fused",
+    ),
+    (
+        "roofline",
+        roofline,
+        "this machine's compute and memory limits beside the fields' step costs",
+    ),
 )
 
 
@@ -62,14 +102,20 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nerflab", description="Multi-view capture-to-NeRF pipeline.")
+    parser = argparse.ArgumentParser(
+        prog="nerflab", description="Multi-view capture-to-NeRF pipeline."
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--version", action="version", version=f"nerflab {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, module, help_text in COMMANDS:
-        p = sub.add_parser(name, help=help_text, description=module.__doc__,
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=module.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         module.add_arguments(p)
         p.set_defaults(func=module.run)
     return parser
@@ -77,8 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return args.func(args)
     except NerflabError as e:

@@ -15,59 +15,121 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = PoseConfig()
     p.add_argument("data_dir", help="a synth dataset or a folder of PNG/JPG images")
     p.add_argument("--out", required=True, help="output dataset directory (recovered poses)")
-    p.add_argument("--mapper", choices=["global", "incremental"], default=d.mapper, help="COLMAP mapper (default global)")
-    p.add_argument("--matcher", choices=["exhaustive", "sequential"], default=d.matcher, help="feature matcher")
-    p.add_argument("--intrinsics", choices=["known", "estimate"], default=None,
-                   help="fix the known PINHOLE intrinsics from transforms.json, or estimate them "
-                        "(default: known when transforms.json has them)")
+    p.add_argument(
+        "--mapper",
+        choices=["global", "incremental"],
+        default=d.mapper,
+        help="COLMAP mapper (default global)",
+    )
+    p.add_argument(
+        "--matcher", choices=["exhaustive", "sequential"], default=d.matcher, help="feature matcher"
+    )
+    p.add_argument(
+        "--intrinsics",
+        choices=["known", "estimate"],
+        default=None,
+        help="fix the known PINHOLE intrinsics from transforms.json, or estimate them "
+        "(default: known when transforms.json has them)",
+    )
     p.add_argument("--seed", type=int, default=d.seed, help="COLMAP random seed")
-    p.add_argument("--min-registered", type=float, default=d.min_registered,
-                   help=f"fail below this fraction of registered views (default {d.min_registered})")
-    p.add_argument("--max-rotation-deg", type=float, default=d.max_rotation_deg, help="correct-view rotation threshold")
-    p.add_argument("--max-centre-error", type=float, default=d.max_centre_error,
-                   help="correct-view centre threshold, fraction of the scene radius")
-    p.add_argument("--truth", metavar="DIR", default=None,
-                   help="a dataset with the true cameras of the same views (matched by file stem; e.g. synth's "
-                        "capture layout truth/), to score the poses and intrinsics against; never used to pose")
-    p.add_argument("--camera-model", choices=["auto", "pinhole", "simple_radial", "opencv"], default=d.camera_model,
-                   help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a lens only when it "
-                        "lowers the reprojection error materially (OPENCV only when it beats RADIAL), then triangulate "
-                        "the points again with it (default auto; known intrinsics stay fixed)")
-    p.add_argument("--undistort", choices=["images", "rays"], default=d.undistort,
-                   help="a lens with distortion: images: write undistorted images and a pinhole (default); rays: keep "
-                        "the images and write k1..p2 with camera_model OPENCV for the nerf stage to apply per ray")
-    p.add_argument("--reject-blurry", action=argparse.BooleanOptionalAction, default=None,
-                   help="leave out views much blurrier than their neighbours before matching "
-                        "(default: on for a bare folder of images, off for a dataset with transforms.json)")
-    p.add_argument("--confidence", choices=["on", "off"], default="on" if d.confidence else "off",
-                   help="truth-free pose check: the verified matches must fit the poses; the other mapper is run on "
-                        "the same matches and kept when the chosen one fails the check (default on)")
-    p.add_argument("--distrusted", choices=["drop", "flag"], default=d.distrusted,
-                   help="a view the check distrusts: drop it from the dataset (default) or keep it marked "
-                        "pose_trusted: false")
+    p.add_argument(
+        "--min-registered",
+        type=float,
+        default=d.min_registered,
+        help=f"fail below this fraction of registered views (default {d.min_registered})",
+    )
+    p.add_argument(
+        "--max-rotation-deg",
+        type=float,
+        default=d.max_rotation_deg,
+        help="correct-view rotation threshold",
+    )
+    p.add_argument(
+        "--max-centre-error",
+        type=float,
+        default=d.max_centre_error,
+        help="correct-view centre threshold, fraction of the scene radius",
+    )
+    p.add_argument(
+        "--truth",
+        metavar="DIR",
+        default=None,
+        help="a dataset with the true cameras of the same views (matched by file stem; e.g. synth's "
+        "capture layout truth/), to score the poses and intrinsics against; never used to pose",
+    )
+    p.add_argument(
+        "--camera-model",
+        choices=["auto", "pinhole", "simple_radial", "opencv"],
+        default=d.camera_model,
+        help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a lens only when it "
+        "lowers the reprojection error materially (OPENCV only when it beats RADIAL), then triangulate "
+        "the points again with it (default auto; known intrinsics stay fixed)",
+    )
+    p.add_argument(
+        "--undistort",
+        choices=["images", "rays"],
+        default=d.undistort,
+        help="a lens with distortion: images: write undistorted images and a pinhole (default); rays: keep "
+        "the images and write k1..p2 with camera_model OPENCV for the nerf stage to apply per ray",
+    )
+    p.add_argument(
+        "--reject-blurry",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="leave out views much blurrier than their neighbours before matching "
+        "(default: on for a bare folder of images, off for a dataset with transforms.json)",
+    )
+    p.add_argument(
+        "--confidence",
+        choices=["on", "off"],
+        default="on" if d.confidence else "off",
+        help="truth-free pose check: the verified matches must fit the poses; the other mapper is run on "
+        "the same matches and kept when the chosen one fails the check (default on)",
+    )
+    p.add_argument(
+        "--distrusted",
+        choices=["drop", "flag"],
+        default=d.distrusted,
+        help="a view the check distrusts: drop it from the dataset (default) or keep it marked "
+        "pose_trusted: false",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
     intr = a.intrinsics
     if intr is None:
         intr = "known" if (Path(a.data_dir) / "transforms.json").is_file() else "estimate"
-    cfg = PoseConfig(mapper=a.mapper, matcher=a.matcher, intrinsics=intr, seed=a.seed, min_registered=a.min_registered,
-                     max_rotation_deg=a.max_rotation_deg, max_centre_error=a.max_centre_error,
-                     camera_model=a.camera_model, undistort=a.undistort, reject_blurry=a.reject_blurry,
-                     confidence=a.confidence == "on", distrusted=a.distrusted)
+    cfg = PoseConfig(
+        mapper=a.mapper,
+        matcher=a.matcher,
+        intrinsics=intr,
+        seed=a.seed,
+        min_registered=a.min_registered,
+        max_rotation_deg=a.max_rotation_deg,
+        max_centre_error=a.max_centre_error,
+        camera_model=a.camera_model,
+        undistort=a.undistort,
+        reject_blurry=a.reject_blurry,
+        confidence=a.confidence == "on",
+        distrusted=a.distrusted,
+    )
     try:
         report = run_pose(a.data_dir, a.out, cfg, truth_dir=a.truth)
     except NerflabError as e:
         print(f"nerflab pose: error: {e}", file=sys.stderr)
         if isinstance(e, NoKnownIntrinsicsError):
             print("nerflab pose: --intrinsics estimate estimates them", file=sys.stderr)
-        for setting, flag in (("distrusted='flag'", "--distrusted flag keeps them, marked"),
-                              ("reject_blurry=False", "--no-reject-blurry turns the blur check off")):
+        for setting, flag in (
+            ("distrusted='flag'", "--distrusted flag keeps them, marked"),
+            ("reject_blurry=False", "--no-reject-blurry turns the blur check off"),
+        ):
             if setting in str(e):
                 print(f"nerflab pose: {flag}", file=sys.stderr)
         print(f"nerflab pose: no dataset was written to {a.out}", file=sys.stderr)
         return EXIT_USER_ERROR
     print(report_table(report))
-    print(f"{a.out}: recovered dataset written ({report.get('mapper', cfg.mapper)} mapper, {cfg.matcher} matching, "
-          f"{intr} intrinsics)")
+    print(
+        f"{a.out}: recovered dataset written ({report.get('mapper', cfg.mapper)} mapper, {cfg.matcher} matching, "
+        f"{intr} intrinsics)"
+    )
     return 0

@@ -14,13 +14,22 @@ from pipeline.eval.videos import VideoSettings, render_video
 
 def _image_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--out", help="output directory for the images (required unless a video is asked for)")
+    p.add_argument(
+        "--out", help="output directory for the images (required unless a video is asked for)"
+    )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--split", default="test", choices=["train", "val", "test"], help="dataset views to render")
-    g.add_argument("--path", choices=PATH_KINDS,
-                   help="render a camera path instead of dataset views (orbit: a circle at the training cameras' "
-                        "mean distance and height; spiral: rising and sinking between their elevations)")
-    p.add_argument("--frames", type=positive_int, default=40, help="frames on the path (default 40)")
+    g.add_argument(
+        "--split", default="test", choices=["train", "val", "test"], help="dataset views to render"
+    )
+    g.add_argument(
+        "--path",
+        choices=PATH_KINDS,
+        help="render a camera path instead of dataset views (orbit: a circle at the training cameras' "
+        "mean distance and height; spiral: rising and sinking between their elevations)",
+    )
+    p.add_argument(
+        "--frames", type=positive_int, default=40, help="frames on the path (default 40)"
+    )
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
     p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
     p.add_argument("-q", "--quiet", action="store_true")
@@ -32,12 +41,22 @@ def render_images(a: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     try:
         with progress_bar(a.quiet, "render", "view") as progress:
-            info = render_run(a.run_dir, a.out, split=a.split, path=a.path, n_frames=a.frames, data_dir=a.data,
-                              limit=a.limit, progress=progress)
+            info = render_run(
+                a.run_dir,
+                a.out,
+                split=a.split,
+                path=a.path,
+                n_frames=a.frames,
+                data_dir=a.data,
+                limit=a.limit,
+                progress=progress,
+            )
     except NerflabError as e:
         print(f"nerflab render: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
-    print(f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)")
+    print(
+        f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)"
+    )
     return 0
 
 
@@ -45,13 +64,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """``nerflab render``'s flags  and the video ones."""
     _image_arguments(p)
     v = p.add_argument_group("video (instead of images: --video FILE, no --out needed)")
-    v.add_argument("--video", help="write the camera path (--path, default orbit) as a video: .mp4 (H.264) or .webm")
-    v.add_argument("--fps", type=positive_float, default=30.0, help="video frames per second (default 30)")
-    v.add_argument("--seconds", type=positive_float, default=4.0,
-                   help="video length in seconds (default 4); frames = fps x seconds")
-    v.add_argument("--with-depth", action="store_true", help="colour and z-depth side by side (colour | depth)")
-    v.add_argument("--max-side", type=positive_int,
-                   help="video frames at most this many pixels per side (default: the training camera's size)")
+    v.add_argument(
+        "--video",
+        help="write the camera path (--path, default orbit) as a video: .mp4 (H.264) or .webm",
+    )
+    v.add_argument(
+        "--fps", type=positive_float, default=30.0, help="video frames per second (default 30)"
+    )
+    v.add_argument(
+        "--seconds",
+        type=positive_float,
+        default=4.0,
+        help="video length in seconds (default 4); frames = fps x seconds",
+    )
+    v.add_argument(
+        "--with-depth", action="store_true", help="colour and z-depth side by side (colour | depth)"
+    )
+    v.add_argument(
+        "--max-side",
+        type=positive_int,
+        help="video frames at most this many pixels per side (default: the training camera's size)",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
@@ -59,17 +92,26 @@ def run(a: argparse.Namespace) -> int:
     if a.video is None:
         return render_images(a)
     if a.out is not None:
-        print("nerflab render: error: --out writes images, --video a video: give one of them", file=sys.stderr)
+        print(
+            "nerflab render: error: --out writes images, --video a video: give one of them",
+            file=sys.stderr,
+        )
         return EXIT_USER_ERROR
-    settings = VideoSettings(path=a.path or "orbit", fps=a.fps, seconds=a.seconds, max_side=a.max_side)
+    settings = VideoSettings(
+        path=a.path or "orbit", fps=a.fps, seconds=a.seconds, max_side=a.max_side
+    )
     try:
-        with progress_bar(a.quiet, f"video {settings.path}", "frame", settings.n_frames) as progress:
+        with progress_bar(
+            a.quiet, f"video {settings.path}", "frame", settings.n_frames
+        ) as progress:
             info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
     except NerflabError as e:
         print(f"nerflab render: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
     w, h = info["size"]
-    print(f"{a.video}: {info['frames']} frames of the {settings.path} path at {w}x{h}"
-          f"{' (colour | depth)' if a.with_depth else ''}, {settings.fps:g} fps; "
-          f"{info['render_s_median']:.2f} s per frame (median)")
+    print(
+        f"{a.video}: {info['frames']} frames of the {settings.path} path at {w}x{h}"
+        f"{' (colour | depth)' if a.with_depth else ''}, {settings.fps:g} fps; "
+        f"{info['render_s_median']:.2f} s per frame (median)"
+    )
     return 0

@@ -10,17 +10,34 @@ from pipeline.orchestrate.runner import run_capture, run_pipeline
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="default")
     p.add_argument("--preset", default="fast")
-    p.add_argument("--poses", default="colmap", choices=["colmap", "true"], help="train on COLMAP or on the true poses")
+    p.add_argument(
+        "--poses",
+        default="colmap",
+        choices=["colmap", "true"],
+        help="train on COLMAP or on the true poses",
+    )
     p.add_argument("--out", help="output root (default runs/SCENE)")
     p.add_argument("--res", type=int, default=256)
-    p.add_argument("--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)")
+    p.add_argument(
+        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
+    )
     p.add_argument("--spp", type=int, default=64)
     cap = p.add_argument_group("a user's capture instead of a synth scene")
-    cap.add_argument("--images", metavar="DIR", help="a folder of PNG/JPG photos: pose -> train -> eval (no synth)")
+    cap.add_argument(
+        "--images",
+        metavar="DIR",
+        help="a folder of PNG/JPG photos: pose -> train -> eval (no synth)",
+    )
     cap.add_argument("--video", metavar="FILE", help="a video: frames -> pose -> train -> eval")
-    cap.add_argument("--frames", type=int, default=48, help="with --video: frames kept (the sharpest per window)")
-    cap.add_argument("--truth", metavar="DIR", help="a dataset with the true cameras, to score the poses "
-                                                    "(default: a capture layout's truth/ beside DIR)")
+    cap.add_argument(
+        "--frames", type=int, default=48, help="with --video: frames kept (the sharpest per window)"
+    )
+    cap.add_argument(
+        "--truth",
+        metavar="DIR",
+        help="a dataset with the true cameras, to score the poses "
+        "(default: a capture layout's truth/ beside DIR)",
+    )
 
 
 def run(a: argparse.Namespace) -> int:

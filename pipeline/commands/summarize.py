@@ -9,8 +9,12 @@ from pipeline.orchestrate.runner import summarize
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("root", help="directory searched for eval-*/metrics.json (e.g. make batch's runs/batch)")
-    p.add_argument("out", nargs="?", help="where summary.csv, summary.json and summary.md go (default ROOT)")
+    p.add_argument(
+        "root", help="directory searched for eval-*/metrics.json (e.g. make batch's runs/batch)"
+    )
+    p.add_argument(
+        "out", nargs="?", help="where summary.csv, summary.json and summary.md go (default ROOT)"
+    )
 
 
 def run(a: argparse.Namespace) -> int:

@@ -19,56 +19,134 @@ from synth.scene import BUILTIN_SCENES, get_scene
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = RenderConfig()
-    p.add_argument("--scene", default="default",
-                   help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: default)")
-    p.add_argument("--out",
-                   help="output dataset directory (required unless --list-scenes); while it is written, PARENT/.NAME.lock names the writer "
-                        "and a second synth on it is refused")
-    p.add_argument("--res", type=positive_int, default=d.res,
-                   help=f"image width = height in pixels, 1 to {MAX_RES} (default {d.res})")
-    p.add_argument("--views", type=positive_int, default=None,
-                   help=f"number of views, all splits (default: the scene's own, else {d.views}; capture: 48)")
-    p.add_argument("--spp", type=positive_int, default=d.spp, help=f"path-tracer samples per pixel (default {d.spp})")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the renders, rig and splits (default 0)")
-    p.add_argument("--max-depth", type=positive_int, default=d.max_depth,
-                   help=f"maximum path length (default {d.max_depth})")
-    p.add_argument("--allow-large", action="store_true",
-                   help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}%% "
-                        "of the available memory (refused by default, before anything is rendered)")
-    p.add_argument("--layout", choices=LAYOUTS, default=None,
-                   help="nerflab: the full dataset with truth (default, unless the scene names another); blender: "
-                        "the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); "
-                        "nerfstudio: as ns-process-data writes it (depth as 16-bit PNG in mm, masks, split lists); "
-                        "images: a bare folder of RGB images -- data as it arrives from elsewhere; capture: the bare "
-                        "folder plus, apart in truth/, the full dataset (the capture scene's default)")
-    cap = p.add_argument_group("capture artefacts (off by default, except in scenes that name theirs, e.g. capture; "
-                               "each flag overrides the scene's value; their true values go to meta.json)")
-    cap.add_argument("--exposure-drift", type=float, metavar="STOPS",
-                     help="per-view exposure drift: a gain of 2^U(-STOPS, STOPS)")
-    cap.add_argument("--wb-drift", type=float, metavar="W",
-                     help="per-view white-balance drift: red and blue multipliers 1 + U(-W, W)")
-    cap.add_argument("--noise-shot", type=float, metavar="V",
-                     help="sensor shot noise: variance V per unit of linear signal")
-    cap.add_argument("--noise-read", type=float, metavar="S",
-                     help="sensor read noise: standard deviation S (linear units)")
-    cap.add_argument("--distortion", type=_four_floats, metavar="K1,K2,P1,P2",
-                     help="OpenCV lens distortion (e.g. --distortion=-0.08,0.012,0,0: mild barrel; the = keeps a "
-                          "leading minus from reading as a flag); the truth keeps the "
-                          "distorted camera and its undistorted pinhole")
-    cap.add_argument("--motion-blur", type=float, metavar="PX",
-                     help="camera motion during the shutter: the target moves PX pixels, random direction per view")
-    cap.add_argument("--blurry-views", type=float, metavar="FRACTION",
-                     help=f"this fraction of the views is shaken {SHAKE_FACTOR:g}x harder (frames to reject)")
-    cap.add_argument("--aperture", type=float, metavar="RADIUS",
-                     help="thin-lens aperture radius in scene units (defocus; 0: pinhole)")
-    cap.add_argument("--focus-distance", type=float, metavar="D",
-                     help="thin-lens focus distance (default: the rig's distance to its target)")
-    cap.add_argument("--clean", action="store_true",
-                     help="no capture artefacts at all, JPEG included, even where the scene names some "
-                          "(the flags above and --jpeg still apply)")
-    cap.add_argument("--jpeg", type=int, metavar="QUALITY",
-                     help="with --layout images or capture: JPEG files at this quality (1..100) instead of PNG")
-    p.add_argument("--force", action="store_true", help="render again even if an up-to-date dataset exists")
+    p.add_argument(
+        "--scene",
+        default="default",
+        help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: default)",
+    )
+    p.add_argument(
+        "--out",
+        help="output dataset directory (required unless --list-scenes); while it is written, PARENT/.NAME.lock names the writer "
+        "and a second synth on it is refused",
+    )
+    p.add_argument(
+        "--res",
+        type=positive_int,
+        default=d.res,
+        help=f"image width = height in pixels, 1 to {MAX_RES} (default {d.res})",
+    )
+    p.add_argument(
+        "--views",
+        type=positive_int,
+        default=None,
+        help=f"number of views, all splits (default: the scene's own, else {d.views}; capture: 48)",
+    )
+    p.add_argument(
+        "--spp",
+        type=positive_int,
+        default=d.spp,
+        help=f"path-tracer samples per pixel (default {d.spp})",
+    )
+    p.add_argument(
+        "--seed", type=int, default=d.seed, help="seed of the renders, rig and splits (default 0)"
+    )
+    p.add_argument(
+        "--max-depth",
+        type=positive_int,
+        default=d.max_depth,
+        help=f"maximum path length (default {d.max_depth})",
+    )
+    p.add_argument(
+        "--allow-large",
+        action="store_true",
+        help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}%% "
+        "of the available memory (refused by default, before anything is rendered)",
+    )
+    p.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default=None,
+        help="nerflab: the full dataset with truth (default, unless the scene names another); blender: "
+        "the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); "
+        "nerfstudio: as ns-process-data writes it (depth as 16-bit PNG in mm, masks, split lists); "
+        "images: a bare folder of RGB images -- data as it arrives from elsewhere; capture: the bare "
+        "folder plus, apart in truth/, the full dataset (the capture scene's default)",
+    )
+    cap = p.add_argument_group(
+        "capture artefacts (off by default, except in scenes that name theirs, e.g. capture; "
+        "each flag overrides the scene's value; their true values go to meta.json)"
+    )
+    cap.add_argument(
+        "--exposure-drift",
+        type=float,
+        metavar="STOPS",
+        help="per-view exposure drift: a gain of 2^U(-STOPS, STOPS)",
+    )
+    cap.add_argument(
+        "--wb-drift",
+        type=float,
+        metavar="W",
+        help="per-view white-balance drift: red and blue multipliers 1 + U(-W, W)",
+    )
+    cap.add_argument(
+        "--noise-shot",
+        type=float,
+        metavar="V",
+        help="sensor shot noise: variance V per unit of linear signal",
+    )
+    cap.add_argument(
+        "--noise-read",
+        type=float,
+        metavar="S",
+        help="sensor read noise: standard deviation S (linear units)",
+    )
+    cap.add_argument(
+        "--distortion",
+        type=_four_floats,
+        metavar="K1,K2,P1,P2",
+        help="OpenCV lens distortion (e.g. --distortion=-0.08,0.012,0,0: mild barrel; the = keeps a "
+        "leading minus from reading as a flag); the truth keeps the "
+        "distorted camera and its undistorted pinhole",
+    )
+    cap.add_argument(
+        "--motion-blur",
+        type=float,
+        metavar="PX",
+        help="camera motion during the shutter: the target moves PX pixels, random direction per view",
+    )
+    cap.add_argument(
+        "--blurry-views",
+        type=float,
+        metavar="FRACTION",
+        help=f"this fraction of the views is shaken {SHAKE_FACTOR:g}x harder (frames to reject)",
+    )
+    cap.add_argument(
+        "--aperture",
+        type=float,
+        metavar="RADIUS",
+        help="thin-lens aperture radius in scene units (defocus; 0: pinhole)",
+    )
+    cap.add_argument(
+        "--focus-distance",
+        type=float,
+        metavar="D",
+        help="thin-lens focus distance (default: the rig's distance to its target)",
+    )
+    cap.add_argument(
+        "--clean",
+        action="store_true",
+        help="no capture artefacts at all, JPEG included, even where the scene names some "
+        "(the flags above and --jpeg still apply)",
+    )
+    cap.add_argument(
+        "--jpeg",
+        type=int,
+        metavar="QUALITY",
+        help="with --layout images or capture: JPEG files at this quality (1..100) instead of PNG",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="render again even if an up-to-date dataset exists"
+    )
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -83,9 +161,15 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     try:
         scene = get_scene(args.scene)
-        cfg = RenderConfig(res=args.res, views=args.views or scene.camera.views or RenderConfig.views, spp=args.spp, seed=args.seed, max_depth=args.max_depth,
-                           capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
-                           **layout_from_args(args, scene))
+        cfg = RenderConfig(
+            res=args.res,
+            views=args.views or scene.camera.views or RenderConfig.views,
+            spp=args.spp,
+            seed=args.seed,
+            max_depth=args.max_depth,
+            capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
+            **layout_from_args(args, scene),
+        )
         prepared = prepare(scene, cfg)
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
@@ -99,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
             bars[0].update(1)
 
     try:
-        result = render_dataset(prepared, args.out, force=args.force, progress=progress, allow_large=args.allow_large)
+        result = render_dataset(
+            prepared, args.out, force=args.force, progress=progress, allow_large=args.allow_large
+        )
     except NerflabError as e:
         print(f"nerflab synth: error: {e}", file=sys.stderr)
         hint = _hint(e)
@@ -113,20 +199,34 @@ def run(args: argparse.Namespace) -> int:
     if result.skipped:
         print(f"{result.out_dir}: up to date, nothing rendered (use --force to render again)")
     else:
-        print(f"{result.out_dir}: {result.n_views} views of {prepared.scene.name!r} at {cfg.res}x{cfg.res}, "
-              f"{cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s ({result.seconds_per_view:.2f} s/view); "
-              f"train/val/test = {len(s['train'])}/{len(s['val'])}/{len(s['test'])}")
+        print(
+            f"{result.out_dir}: {result.n_views} views of {prepared.scene.name!r} at {cfg.res}x{cfg.res}, "
+            f"{cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s ({result.seconds_per_view:.2f} s/view); "
+            f"train/val/test = {len(s['train'])}/{len(s['val'])}/{len(s['test'])}"
+        )
     return 0
 
 
-CAPTURE_FLAGS = {"exposure_drift": "exposure_stops", "wb_drift": "white_balance", "noise_shot": "noise_shot",
-                 "noise_read": "noise_read", "distortion": "distortion", "motion_blur": "motion_blur_px",
-                 "blurry_views": "blurry_views", "aperture": "aperture_radius", "focus_distance": "focus_distance"}
+CAPTURE_FLAGS = {
+    "exposure_drift": "exposure_stops",
+    "wb_drift": "white_balance",
+    "noise_shot": "noise_shot",
+    "noise_read": "noise_read",
+    "distortion": "distortion",
+    "motion_blur": "motion_blur_px",
+    "blurry_views": "blurry_views",
+    "aperture": "aperture_radius",
+    "focus_distance": "focus_distance",
+}
 
 
 def capture_from_args(args: argparse.Namespace, base: CaptureSpec) -> CaptureSpec:
     """``base`` (the scene's capture, or a clean one) with every capture flag given on the command line."""
-    given = {field: getattr(args, flag) for flag, field in CAPTURE_FLAGS.items() if getattr(args, flag) is not None}
+    given = {
+        field: getattr(args, flag)
+        for flag, field in CAPTURE_FLAGS.items()
+        if getattr(args, flag) is not None
+    }
     return dataclasses.replace(base, **given)
 
 

@@ -22,34 +22,65 @@ DOWNSCALES = (1, 2, 4, 8)  # the factors nerf.config.DataConfig documents
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data_dir", help="dataset directory (nerflab synth, Blender NeRF-synthetic or nerfstudio layout)")
+    p.add_argument(
+        "data_dir",
+        help="dataset directory (nerflab synth, Blender NeRF-synthetic or nerfstudio layout)",
+    )
     p.add_argument("--out", required=True, help="run directory (config, checkpoints, metrics)")
-    p.add_argument("--preset", default="paper", choices=sorted(C.PRESETS), help="model preset (default: paper)")
-    p.add_argument("--iters", type=positive_int, help="optimisation steps, 1 or more (default: the preset's)")
-    p.add_argument("--minutes", type=positive_float, help="stop after this many minutes of training (more than 0)")
-    p.add_argument("--downscale", type=int, choices=DOWNSCALES, help="downscale images by 1 (none), 2, 4 or 8")
+    p.add_argument(
+        "--preset", default="paper", choices=sorted(C.PRESETS), help="model preset (default: paper)"
+    )
+    p.add_argument(
+        "--iters", type=positive_int, help="optimisation steps, 1 or more (default: the preset's)"
+    )
+    p.add_argument(
+        "--minutes",
+        type=positive_float,
+        help="stop after this many minutes of training (more than 0)",
+    )
+    p.add_argument(
+        "--downscale", type=int, choices=DOWNSCALES, help="downscale images by 1 (none), 2, 4 or 8"
+    )
     p.add_argument("--seed", type=int, help="seed of initialisation, ray batches and jitter")
     p.add_argument("--batch-rays", type=positive_int, help="rays per step (1 or more)")
-    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)")
+    p.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     p.add_argument("--threads", type=positive_int, help="torch CPU threads (1 or more)")
-    p.add_argument("--allow-large", action="store_true",
-                   help="train even when one step is estimated to need more memory than is available "
-                        "(refused by default, before anything is written)")
-    p.add_argument("--val-every", type=non_negative_int, help="steps between validation renders (0: never)")
+    p.add_argument(
+        "--allow-large",
+        action="store_true",
+        help="train even when one step is estimated to need more memory than is available "
+        "(refused by default, before anything is written)",
+    )
+    p.add_argument(
+        "--val-every", type=non_negative_int, help="steps between validation renders (0: never)"
+    )
     p.add_argument("--ckpt-every", type=non_negative_int, help="steps between checkpoints")
-    p.add_argument("--contraction", choices=["auto", "on", "off"],
-                   help="contract the space outside the box and march rays to infinity (hash-grid presets; "
-                        "auto: on for opaque images without silhouettes, whose background is real)")
-    p.add_argument("--distortion-loss", choices=["auto", "on", "off"],
-                   help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface (hash-grid "
-                        "presets; auto: on, unless the silhouettes are mostly partly transparent: smoke, hair, glass)")
-    p.add_argument("--appearance", choices=["auto", "on", "off"],
-                   help="learn a per-training-image colour transform (exposure, white balance); novel views "
-                        "render with identity (auto: decided from the data)")
+    p.add_argument(
+        "--contraction",
+        choices=["auto", "on", "off"],
+        help="contract the space outside the box and march rays to infinity (hash-grid presets; "
+        "auto: on for opaque images without silhouettes, whose background is real)",
+    )
+    p.add_argument(
+        "--distortion-loss",
+        choices=["auto", "on", "off"],
+        help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface (hash-grid "
+        "presets; auto: on, unless the silhouettes are mostly partly transparent: smoke, hair, glass)",
+    )
+    p.add_argument(
+        "--appearance",
+        choices=["auto", "on", "off"],
+        help="learn a per-training-image colour transform (exposure, white balance); novel views "
+        "render with identity (auto: decided from the data)",
+    )
     abl = p.add_argument_group("ablation switches (paper Table 2)")
     abl.add_argument("--no-pe", action="store_true", help="no positional encoding")
-    abl.add_argument("--no-view-dependence", action="store_true", help="colour does not depend on direction")
+    abl.add_argument(
+        "--no-view-dependence", action="store_true", help="colour does not depend on direction"
+    )
     abl.add_argument("--no-hierarchical", action="store_true", help="one network, n-coarse samples")
     abl.add_argument("--pos-freqs", type=int, help="L for positions (paper: 10)")
     abl.add_argument("--n-coarse", type=int, help="N_c (paper: 64)")
@@ -64,10 +95,25 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
     A flag for a setting the field's kind does not have (``--pos-freqs`` on a hash-grid preset) is a
     :class:`~pipeline.core.errors.ConfigError`.
     """
-    cfg = rundir.read_config(a.out) if a.resume and rundir.has_config(a.out) else C.get_preset(a.preset)
-    tr = {k: v for k, v in {"iters": a.iters, "minutes": a.minutes, "seed": a.seed, "batch_rays": a.batch_rays,
-                            "precision": a.precision, "threads": a.threads, "val_every": a.val_every,
-                            "ckpt_every": a.ckpt_every}.items() if v is not None}
+    cfg = (
+        rundir.read_config(a.out)
+        if a.resume and rundir.has_config(a.out)
+        else C.get_preset(a.preset)
+    )
+    tr = {
+        k: v
+        for k, v in {
+            "iters": a.iters,
+            "minutes": a.minutes,
+            "seed": a.seed,
+            "batch_rays": a.batch_rays,
+            "precision": a.precision,
+            "threads": a.threads,
+            "val_every": a.val_every,
+            "ckpt_every": a.ckpt_every,
+        }.items()
+        if v is not None
+    }
     if a.allow_large:
         tr["allow_large_memory"] = True
     fi = {}
@@ -77,13 +123,27 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["view_dependence"] = False
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
-    sa = {k: v for k, v in {"n_coarse": a.n_coarse, "n_fine": a.n_fine,
-                            "contraction": getattr(a, "contraction", None),
-                            "distortion": getattr(a, "distortion_loss", None)}.items() if v is not None}
+    sa = {
+        k: v
+        for k, v in {
+            "n_coarse": a.n_coarse,
+            "n_fine": a.n_fine,
+            "contraction": getattr(a, "contraction", None),
+            "distortion": getattr(a, "distortion_loss", None),
+        }.items()
+        if v is not None
+    }
     if a.no_hierarchical:
         sa["hierarchical"] = False
-    da = {k: v for k, v in {"downscale": a.downscale, "n_train_images": a.n_train_images,
-                            "appearance": getattr(a, "appearance", None)}.items() if v is not None}
+    da = {
+        k: v
+        for k, v in {
+            "downscale": a.downscale,
+            "n_train_images": a.n_train_images,
+            "appearance": getattr(a, "appearance", None),
+        }.items()
+        if v is not None
+    }
     return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
 
 
@@ -102,7 +162,9 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
         if bar is not None:
             bar.n = step
             rps = step * cfg.train.batch_rays / max(elapsed, 1e-9)
-            bar.set_postfix(loss=f"{res.loss:.4f}", psnr=f"{res.psnr:.2f}", rays_s=f"{rps:.0f}", refresh=False)
+            bar.set_postfix(
+                loss=f"{res.loss:.4f}", psnr=f"{res.psnr:.2f}", rays_s=f"{rps:.0f}", refresh=False
+            )
             bar.refresh()
 
     try:
@@ -112,12 +174,17 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
             bar.close()
         print(f"nerflab train: error: {e}", file=sys.stderr)
         if isinstance(e, RunExistsError):
-            print("nerflab train: --resume continues it; --out chooses another directory", file=sys.stderr)
+            print(
+                "nerflab train: --resume continues it; --out chooses another directory",
+                file=sys.stderr,
+            )
         return EXIT_USER_ERROR
     if bar is not None:
         bar.close()
     val = f", val PSNR {r.val_psnr:.2f} dB (linear)" if r.val_psnr is not None else ""
-    print(f"{r.run_dir}: {r.steps} steps in {r.seconds:.1f} s; train PSNR {r.final_psnr:.2f} dB{val}")
+    print(
+        f"{r.run_dir}: {r.steps} steps in {r.seconds:.1f} s; train PSNR {r.final_psnr:.2f} dB{val}"
+    )
     return 0
 
 
@@ -125,10 +192,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """``nerflab train``'s flags  and ``--view``."""
     _train_arguments(p)
     g = p.add_argument_group("live viewer")
-    g.add_argument("--view", action="store_true",
-                   help="show training live in a web viewer on localhost (the weights every 2 s); after training "
-                        "the viewer stays up with the final weights until Ctrl-C")
-    g.add_argument("--port", type=int, default=ViewerConfig.port, help="the viewer's port (default 8080)")
+    g.add_argument(
+        "--view",
+        action="store_true",
+        help="show training live in a web viewer on localhost (the weights every 2 s); after training "
+        "the viewer stays up with the final weights until Ctrl-C",
+    )
+    g.add_argument(
+        "--port", type=int, default=ViewerConfig.port, help="the viewer's port (default 8080)"
+    )
 
 
 def run(a: argparse.Namespace) -> int:
@@ -142,8 +214,14 @@ def run(a: argparse.Namespace) -> int:
             b = read_meta(Path(a.out)).get("box")
             box = SceneBox(tuple(b["lo"]), tuple(b["hi"])) if b else None
         scene = scene_from_dataset(a.data_dir, cfg.data, box)
-        v = FieldViewer(scene, None, cfg.train.chunk_rays, None, ViewerConfig(port=a.port),
-                        title=f"nerflab train: {Path(a.out).name}")
+        v = FieldViewer(
+            scene,
+            None,
+            cfg.train.chunk_rays,
+            None,
+            ViewerConfig(port=a.port),
+            title=f"nerflab train: {Path(a.out).name}",
+        )
     except NerflabError as e:
         print(f"nerflab train: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -12,11 +12,19 @@ from pipeline.viewer.server import FieldViewer, ViewerConfig, open_run_viewer
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run directory written by nerflab train")
-    p.add_argument("--port", type=int, default=ViewerConfig.port, help="port on localhost (default 8080; the next "
-                                                                       "free one when busy)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=ViewerConfig.port,
+        help="port on localhost (default 8080; the next free one when busy)",
+    )
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
-    p.add_argument("--moving-side", type=int, default=ViewerConfig.moving_side,
-                   help=f"pixels (longest side) while the camera moves (default {ViewerConfig.moving_side})")
+    p.add_argument(
+        "--moving-side",
+        type=int,
+        default=ViewerConfig.moving_side,
+        help=f"pixels (longest side) while the camera moves (default {ViewerConfig.moving_side})",
+    )
 
 
 def serve_forever(v: FieldViewer, what: str) -> int:

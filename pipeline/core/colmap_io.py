@@ -30,9 +30,18 @@ from pipeline.core.errors import NerflabError
 
 # COLMAP's camera models: id -> (name, number of params)
 CAMERA_MODELS: dict[int, tuple[str, int]] = {
-    0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5), 4: ("OPENCV", 8),
-    5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
-    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12), 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16),
+    0: ("SIMPLE_PINHOLE", 3),
+    1: ("PINHOLE", 4),
+    2: ("SIMPLE_RADIAL", 4),
+    3: ("RADIAL", 5),
+    4: ("OPENCV", 8),
+    5: ("OPENCV_FISHEYE", 8),
+    6: ("FULL_OPENCV", 12),
+    7: ("FOV", 5),
+    8: ("SIMPLE_RADIAL_FISHEYE", 4),
+    9: ("RADIAL_FISHEYE", 5),
+    10: ("THIN_PRISM_FISHEYE", 12),
+    11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16),
 }
 MODEL_IDS = {name: (i, n) for i, (name, n) in CAMERA_MODELS.items()}
 
@@ -76,10 +85,13 @@ class ColmapModel(NamedTuple):
 def rotation_from_qvec(q: np.ndarray) -> np.ndarray:
     """``[3, 3]`` rotation of the quaternion ``(w, x, y, z)`` (normalised first)."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def qvec_from_rotation(r: np.ndarray) -> np.ndarray:
@@ -88,7 +100,9 @@ def qvec_from_rotation(r: np.ndarray) -> np.ndarray:
     tr = np.trace(r)
     if tr > 0:
         s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+        q = np.array(
+            [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+        )
     else:
         i = int(np.argmax(np.diag(r)))
         j, k = (i + 1) % 3, (i + 2) % 3
@@ -121,15 +135,23 @@ def read_model(model_dir: str | Path, points: bool = True) -> ColmapModel:
     d = Path(model_dir)
     ext = model_files(d)
     if ext is None:
-        raise ColmapFormatError(f"{d}: no COLMAP model (need cameras.bin + images.bin or cameras.txt + images.txt)")
+        raise ColmapFormatError(
+            f"{d}: no COLMAP model (need cameras.bin + images.bin or cameras.txt + images.txt)"
+        )
     reader = _BIN if ext == "bin" else _TXT
     cams = _guarded(d / f"cameras.{ext}", reader["cameras"])
     imgs = _guarded(d / f"images.{ext}", reader["images"])
     p = d / f"points3D.{ext}"
-    pts, rgb = _guarded(p, reader["points"]) if points and p.is_file() else (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    pts, rgb = (
+        _guarded(p, reader["points"])
+        if points and p.is_file()
+        else (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    )
     missing = sorted({im.camera_id for im in imgs.values()} - set(cams))
     if missing:
-        raise ColmapFormatError(f"{d / f'images.{ext}'}: images refer to cameras {missing[:3]} not in cameras.{ext}")
+        raise ColmapFormatError(
+            f"{d / f'images.{ext}'}: images refer to cameras {missing[:3]} not in cameras.{ext}"
+        )
     return ColmapModel(cams, imgs, pts, rgb)
 
 
@@ -141,14 +163,20 @@ def _guarded(path: Path, fn):
 
 
 def _data_lines(path: Path) -> list[str]:
-    return [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    return [
+        ln.strip()
+        for ln in path.read_text().splitlines()
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
 
 
 def _camera(cid: int, model: str, w: int, h: int, params) -> ColmapCamera:
     if model not in MODEL_IDS:
         raise ValueError(f"camera {cid}: unknown camera model {model!r}")
     if len(params) != MODEL_IDS[model][1]:
-        raise ValueError(f"camera {cid}: {model} has {MODEL_IDS[model][1]} parameters, got {len(params)}")
+        raise ValueError(
+            f"camera {cid}: {model} has {MODEL_IDS[model][1]} parameters, got {len(params)}"
+        )
     return ColmapCamera(cid, model, int(w), int(h), tuple(float(x) for x in params))
 
 
@@ -171,7 +199,9 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
         if not f:
             continue
         iid = int(f[0])
-        out[iid] = ColmapImage(iid, np.array(f[1:5], np.float64), np.array(f[5:8], np.float64), int(f[8]), f[9])
+        out[iid] = ColmapImage(
+            iid, np.array(f[1:5], np.float64), np.array(f[5:8], np.float64), int(f[8]), f[9]
+        )
     return out
 
 
@@ -193,7 +223,7 @@ class _Bytes:
 
     def name(self) -> str:
         end = self.b.index(b"\x00", self.i)
-        s = self.b[self.i:end].decode("utf-8")
+        s = self.b[self.i : end].decode("utf-8")
         self.i = end + 1
         return s
 
@@ -244,14 +274,24 @@ def write_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> 
     d.mkdir(parents=True, exist_ok=True)
     cams, imgs = sorted(model.cameras.values()), sorted(model.images.values(), key=lambda im: im.id)
     if ext == "txt":
-        (d / "cameras.txt").write_text("".join(
-            f"{c.id} {c.model} {c.width} {c.height} {' '.join(repr(float(p)) for p in c.params)}\n" for c in cams))
-        (d / "images.txt").write_text("".join(
-            f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} {im.name}\n\n"
-            for im in imgs))
-        (d / "points3D.txt").write_text("".join(
-            f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} 0.0\n"
-            for k, (p, c) in enumerate(zip(model.points, model.colours))))
+        (d / "cameras.txt").write_text(
+            "".join(
+                f"{c.id} {c.model} {c.width} {c.height} {' '.join(repr(float(p)) for p in c.params)}\n"
+                for c in cams
+            )
+        )
+        (d / "images.txt").write_text(
+            "".join(
+                f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} {im.name}\n\n"
+                for im in imgs
+            )
+        )
+        (d / "points3D.txt").write_text(
+            "".join(
+                f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} 0.0\n"
+                for k, (p, c) in enumerate(zip(model.points, model.colours))
+            )
+        )
         return
     if ext != "bin":
         raise ValueError(f"ext must be 'bin' or 'txt', got {ext!r}")
@@ -262,7 +302,11 @@ def write_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> 
     (d / "cameras.bin").write_bytes(b"".join(b))
     b = [struct.pack("<Q", len(imgs))]
     for im in imgs:
-        b.append(struct.pack("<i7di", im.id, *im.qvec, *im.tvec, im.camera_id) + im.name.encode() + b"\x00")
+        b.append(
+            struct.pack("<i7di", im.id, *im.qvec, *im.tvec, im.camera_id)
+            + im.name.encode()
+            + b"\x00"
+        )
         b.append(struct.pack("<Q", 0))
     (d / "images.bin").write_bytes(b"".join(b))
     b = [struct.pack("<Q", len(model.points))]

@@ -180,11 +180,27 @@ class Pinhole(NamedTuple):
     def resized(self, w: int, h: int) -> "Pinhole":
         """The same camera for the image resampled to ``w x h`` (the image plane is stretched)."""
         sx, sy = w / self.w, h / self.h
-        return Pinhole(self.fl_x * sx, self.fl_y * sy, self.cx * sx, self.cy * sy, int(w), int(h), self.distortion)
+        return Pinhole(
+            self.fl_x * sx,
+            self.fl_y * sy,
+            self.cx * sx,
+            self.cy * sy,
+            int(w),
+            int(h),
+            self.distortion,
+        )
 
     def downscaled(self, k: int) -> "Pinhole":
         """The camera of a ``k x k`` box-filtered image cropped to a multiple of ``k`` (top-left kept)."""
-        return Pinhole(self.fl_x / k, self.fl_y / k, self.cx / k, self.cy / k, self.w // k, self.h // k, self.distortion)
+        return Pinhole(
+            self.fl_x / k,
+            self.fl_y / k,
+            self.cx / k,
+            self.cy / k,
+            self.w // k,
+            self.h // k,
+            self.distortion,
+        )
 
 
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio / COLMAP OPENCV names
@@ -205,11 +221,15 @@ def _image_size(values: Mapping[str, float], w: int, h: int, where: str) -> tupl
 
 def _check_principal_point(cx: float, cy: float, w: int, h: int, where: str) -> None:
     if not (0.0 <= cx <= w and 0.0 <= cy <= h):
-        raise CameraError(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
-                          f"{w} x {h} image [0, {w}] x [0, {h}]")
+        raise CameraError(
+            f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
+            f"{w} x {h} image [0, {w}] x [0, {h}]"
+        )
 
 
-def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, where: str) -> Pinhole:
+def intrinsics_from_json(
+    meta: Mapping, frame: Mapping | None, w: int, h: int, where: str
+) -> Pinhole:
     """Pinhole intrinsics of an image of ``w x h`` pixels from transforms.json keys.
 
     Per-frame keys override the top-level ones (nerfstudio). ``fl_x`` (``fl_y`` defaults to it) or
@@ -230,8 +250,10 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     try:
         values = {k: float(src[k]) for k in _INTRINSIC_KEYS if k in src}
     except (TypeError, ValueError):
-        raise CameraError(f"{where}: intrinsics must be numbers, got "
-                          f"{ {k: src[k] for k in _INTRINSIC_KEYS if k in src} }") from None
+        raise CameraError(
+            f"{where}: intrinsics must be numbers, got "
+            f"{ {k: src[k] for k in _INTRINSIC_KEYS if k in src} }"
+        ) from None
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
         raise CameraError(f"{where}: intrinsics {bad} are not finite")
@@ -242,12 +264,16 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
     elif "camera_angle_x" in values:
         angle = values["camera_angle_x"]
         if not 0.0 < angle < math.pi:
-            raise CameraError(f"{where}: camera_angle_x = {angle} rad is not a field of view in (0, pi)")
+            raise CameraError(
+                f"{where}: camera_angle_x = {angle} rad is not a field of view in (0, pi)"
+            )
         fl_x = fl_y = 0.5 * sw / math.tan(0.5 * angle)
     else:
         raise CameraError(f"{where}: no intrinsics (need fl_x/fl_y or camera_angle_x)")
     if fl_x <= 0 or fl_y <= 0:
-        raise CameraError(f"{where}: focal lengths must be positive, got fl_x = {fl_x}, fl_y = {fl_y}")
+        raise CameraError(
+            f"{where}: focal lengths must be positive, got fl_x = {fl_x}, fl_y = {fl_y}"
+        )
     cx, cy = values.get("cx", sw / 2.0), values.get("cy", sh / 2.0)
     _check_principal_point(cx, cy, sw, sh, where)
     cam = Pinhole(fl_x, fl_y, cx, cy, sw, sh, distortion_from_json(meta, frame, where))
@@ -256,7 +282,9 @@ def intrinsics_from_json(meta: Mapping, frame: Mapping | None, w: int, h: int, w
 
 
 POSE_ROW_TOL = 1e-5  # largest |bottom row - [0, 0, 0, 1]| of an accepted camera-to-world matrix
-ROTATION_TOL = 1e-3  # largest |R^T R - I| entry of an accepted rotation block (6-decimal JSON: ~1e-6)
+ROTATION_TOL = (
+    1e-3  # largest |R^T R - I| entry of an accepted rotation block (6-decimal JSON: ~1e-6)
+)
 
 
 def rotation_error(r: np.ndarray) -> float:
@@ -271,9 +299,12 @@ def _rotation_problem(r: np.ndarray) -> str | None:
     if err > ROTATION_TOL:
         lengths = np.linalg.norm(r, axis=0)  # [3] column lengths: all equal for a uniform scale
         scaled = rotation_error(r / lengths.mean()) <= ROTATION_TOL
-        why = (f"it carries a uniform scale of {lengths.mean():.6g}; the camera's scale belongs in the "
-               "translation, not in the rotation" if scaled
-               else f"column lengths {np.round(lengths, 4).tolist()}: scaled or sheared")
+        why = (
+            f"it carries a uniform scale of {lengths.mean():.6g}; the camera's scale belongs in the "
+            "translation, not in the rotation"
+            if scaled
+            else f"column lengths {np.round(lengths, 4).tolist()}: scaled or sheared"
+        )
         return f"rotation is not orthonormal (|R^T R - I| = {err:.3g}, {why})"
     det = float(np.linalg.det(r))
     if det <= 0:
@@ -303,11 +334,15 @@ def checked_world_from_cam(matrix, where: str) -> np.ndarray:
         raise CameraError(f"{where}: transform_matrix must be a 4x4 matrix, got shape {m.shape}")
     if not np.isfinite(m).all():
         rows, cols = np.nonzero(~np.isfinite(m))
-        raise CameraError(f"{where}: transform_matrix is not finite "
-                          f"(entries {list(zip(rows.tolist(), cols.tolist()))} are NaN or inf)")
+        raise CameraError(
+            f"{where}: transform_matrix is not finite "
+            f"(entries {list(zip(rows.tolist(), cols.tolist()))} are NaN or inf)"
+        )
     row_err = float(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max())
     if row_err > POSE_ROW_TOL:
-        raise CameraError(f"{where}: transform_matrix bottom row is {m[3].tolist()}, not [0, 0, 0, 1]")
+        raise CameraError(
+            f"{where}: transform_matrix bottom row is {m[3].tolist()}, not [0, 0, 0, 1]"
+        )
     problem = _rotation_problem(m[:3, :3])
     if problem is not None:
         raise CameraError(f"{where}: {problem}")
@@ -370,7 +405,10 @@ def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pi
     """
     m = _check_pose(world_from_cam)
     cam_from_world = np.linalg.inv(m)
-    p = np.asarray(points_world, dtype=np.float64) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    p = (
+        np.asarray(points_world, dtype=np.float64) @ cam_from_world[:3, :3].T
+        + cam_from_world[:3, 3]
+    )
     z = -p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         xy = np.stack([p[:, 0] / z, -p[:, 1] / z], -1)  # OpenCV ideal image plane
@@ -381,7 +419,9 @@ def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pi
     return np.stack([u, v], -1), z
 
 
-def unproject_z_depth_opengl(z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole) -> np.ndarray:
+def unproject_z_depth_opengl(
+    z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole
+) -> np.ndarray:
     """World points ``[h, w, 3]`` at pixel centres from a z-depth map ``[h, w]`` (OpenGL camera)."""
     m = _check_pose(world_from_cam)
     p_cam = pixel_directions_opengl(cam) * np.asarray(z_depth)[..., None]
@@ -405,6 +445,10 @@ def focus_point(world_from_cam_gl: np.ndarray) -> np.ndarray:
         world_from_cam_gl: ``[n, 4, 4]`` OpenGL camera-to-world matrices (cameras look along -Z).
     """
     m = _check_pose(world_from_cam_gl)
-    d = -m[:, :3, 2] / np.linalg.norm(m[:, :3, 2], axis=-1, keepdims=True)  # [n, 3] viewing directions
-    proj = np.eye(3) - d[:, :, None] * d[:, None, :]  # [n, 3, 3] projections orthogonal to each axis
+    d = -m[:, :3, 2] / np.linalg.norm(
+        m[:, :3, 2], axis=-1, keepdims=True
+    )  # [n, 3] viewing directions
+    proj = (
+        np.eye(3) - d[:, :, None] * d[:, None, :]
+    )  # [n, 3, 3] projections orthogonal to each axis
     return np.linalg.lstsq(proj.sum(0), np.einsum("nij,nj->i", proj, m[:, :3, 3]), rcond=None)[0]

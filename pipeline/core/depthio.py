@@ -54,8 +54,14 @@ def write_depth_png(path: str | Path, z_depth: np.ndarray, unit: float) -> None:
     z = np.asarray(z_depth, np.float64)
     if z.ndim != 2:
         raise DepthFileError(f"{path}: depth must be [h, w], got shape {z.shape}")
-    if not np.isfinite(z).all() or z.min(initial=0) < 0 or z.max(initial=0) / unit > DEPTH_PNG_MAX + 0.5:
-        raise DepthFileError(f"{path}: depths in [{z.min():.4g}, {z.max():.4g}] do not fit a 16-bit PNG in units of {unit}")
+    if (
+        not np.isfinite(z).all()
+        or z.min(initial=0) < 0
+        or z.max(initial=0) / unit > DEPTH_PNG_MAX + 0.5
+    ):
+        raise DepthFileError(
+            f"{path}: depths in [{z.min():.4g}, {z.max():.4g}] do not fit a 16-bit PNG in units of {unit}"
+        )
     q = np.round(z / unit).astype(np.uint16)
     Image.fromarray(q).save(Path(path), format="PNG")
 
@@ -93,7 +99,9 @@ def read_frame_depth(root: str | Path, frame: dict, transforms: dict) -> np.ndar
     name = exact_depth_path(frame) or frame.get("depth_file_path")
     if not isinstance(name, str) or not (root / name).is_file():
         return None
-    return read_depth(root / name, float(transforms.get("depth_unit_scale_factor", NERFSTUDIO_DEPTH_UNIT)))
+    return read_depth(
+        root / name, float(transforms.get("depth_unit_scale_factor", NERFSTUDIO_DEPTH_UNIT))
+    )
 
 
 def write_depth_pngs(root: str | Path, frames: list[dict]) -> float:

@@ -48,9 +48,19 @@ from pipeline.core.errors import NerflabError
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 NEWTON_STEPS = 30
-NEWTON_TOL = 1e-10  # |residual| on the normalised plane at which Newton stops (~1e-7 px at f = 1000)
+NEWTON_TOL = (
+    1e-10  # |residual| on the normalised plane at which Newton stops (~1e-7 px at f = 1000)
+)
 ROUND_TRIP_TOL_PX = 1e-3  # largest accepted |distort(undistort(p)) - p| over the image, in pixels
-SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+SUPPORTED_MODELS = (
+    "PINHOLE",
+    "SIMPLE_PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "FULL_OPENCV",
+    "OPENCV_FISHEYE",
+)
 FISHEYE_KEYS = ("k1", "k2", "k3", "k4")
 FISHEYE_SMALL_R = 1e-4  # below this |xy| the fisheye map uses its series (theta_d / r -> 1)
 
@@ -91,7 +101,9 @@ class Distortion(NamedTuple):
             return Distortion(k1=p[4], k2=p[5], p1=p[6], p2=p[7])
         if model == "OPENCV_FISHEYE":  # fx, fy, cx, cy, k1, k2, k3, k4
             return FisheyeDistortion(*p[4:8])
-        raise CameraError(f"COLMAP camera model {model!r} is not supported (supported: {', '.join(SUPPORTED_MODELS[:-1])})")
+        raise CameraError(
+            f"COLMAP camera model {model!r} is not supported (supported: {', '.join(SUPPORTED_MODELS[:-1])})"
+        )
 
 
 class FisheyeDistortion(NamedTuple):
@@ -107,25 +119,41 @@ class FisheyeDistortion(NamedTuple):
 
     def as_json(self) -> dict:
         """The transforms.json keys (camera_model included: p1, p2 do not exist in this model)."""
-        return {"camera_model": "OPENCV_FISHEYE", **{k: float(v) for k, v in zip(FISHEYE_KEYS, self)}}
+        return {
+            "camera_model": "OPENCV_FISHEYE",
+            **{k: float(v) for k, v in zip(FISHEYE_KEYS, self)},
+        }
 
 
-def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Distortion | FisheyeDistortion:
+def distortion_from_json(
+    meta: Mapping, frame: Mapping | None, where: str
+) -> Distortion | FisheyeDistortion:
     """The distortion of a transforms.json camera (per-frame keys override top-level ones).
 
     Raises:
         CameraError: a coefficient that is not a finite number, or a ``camera_model`` whose
             projection is not the pinhole + radial-tangential one (fisheye, equirectangular).
     """
-    src = {**meta, **{k: v for k, v in (frame or {}).items() if k in (*DISTORTION_KEYS, "camera_model", "is_fisheye")}}
+    src = {
+        **meta,
+        **{
+            k: v
+            for k, v in (frame or {}).items()
+            if k in (*DISTORTION_KEYS, "camera_model", "is_fisheye")
+        },
+    }
     model = str(src.get("camera_model", "OPENCV")).upper()
     fisheye = model == "OPENCV_FISHEYE" or src.get("is_fisheye") is True
     if "FISHEYE" in model and not fisheye:
-        raise CameraError(f"{where}: camera_model {src.get('camera_model')!r} is not supported; of the fisheye models "
-                          f"pipeline/core/distortion.py implements OPENCV_FISHEYE (equidistant, k1..k4) only")
+        raise CameraError(
+            f"{where}: camera_model {src.get('camera_model')!r} is not supported; of the fisheye models "
+            f"pipeline/core/distortion.py implements OPENCV_FISHEYE (equidistant, k1..k4) only"
+        )
     if model not in SUPPORTED_MODELS:
-        raise CameraError(f"{where}: camera_model {src.get('camera_model')!r} is not supported; nerflab reads "
-                          f"pinhole cameras with OpenCV radial-tangential distortion ({', '.join(SUPPORTED_MODELS)})")
+        raise CameraError(
+            f"{where}: camera_model {src.get('camera_model')!r} is not supported; nerflab reads "
+            f"pinhole cameras with OpenCV radial-tangential distortion ({', '.join(SUPPORTED_MODELS)})"
+        )
     values = {}
     for k in DISTORTION_KEYS:
         if k not in src or src[k] is None:
@@ -133,15 +161,19 @@ def distortion_from_json(meta: Mapping, frame: Mapping | None, where: str) -> Di
         try:
             v = float(src[k])
         except (TypeError, ValueError):
-            raise CameraError(f"{where}: distortion coefficient {k} must be a number, got {src[k]!r}") from None
+            raise CameraError(
+                f"{where}: distortion coefficient {k} must be a number, got {src[k]!r}"
+            ) from None
         if not math.isfinite(v):
             raise CameraError(f"{where}: distortion coefficient {k} = {v} is not finite")
         values[k] = v
     if fisheye:
         tangential = {k: values[k] for k in ("p1", "p2") if values.get(k)}
         if tangential:
-            raise CameraError(f"{where}: a fisheye camera (OPENCV_FISHEYE / is_fisheye) with tangential terms "
-                              f"{tangential}: the OpenCV fisheye model has k1..k4 only")
+            raise CameraError(
+                f"{where}: a fisheye camera (OPENCV_FISHEYE / is_fisheye) with tangential terms "
+                f"{tangential}: the OpenCV fisheye model has k1..k4 only"
+            )
         return FisheyeDistortion(**{k: v for k, v in values.items() if k in FISHEYE_KEYS})
     return Distortion(**values)
 
@@ -162,9 +194,11 @@ def _fisheye_scale(r: np.ndarray, d: FisheyeDistortion) -> tuple[np.ndarray, np.
     theta = np.arctan(rs)
     td, dtd = _fisheye_theta_d(theta, d)
     s = td / rs
-    ds_over_r = (dtd * rs / (1.0 + rs * rs) - td) / rs ** 3
-    return (np.where(small, 1.0 + (d.k1 - 1.0 / 3.0) * r * r, s),
-            np.where(small, 2.0 * (d.k1 - 1.0 / 3.0), ds_over_r))
+    ds_over_r = (dtd * rs / (1.0 + rs * rs) - td) / rs**3
+    return (
+        np.where(small, 1.0 + (d.k1 - 1.0 / 3.0) * r * r, s),
+        np.where(small, 2.0 * (d.k1 - 1.0 / 3.0), ds_over_r),
+    )
 
 
 def _undistort_fisheye(target: np.ndarray, d: FisheyeDistortion) -> tuple[np.ndarray, np.ndarray]:
@@ -182,7 +216,9 @@ def _undistort_fisheye(target: np.ndarray, d: FisheyeDistortion) -> tuple[np.nda
     td, _ = _fisheye_theta_d(theta, d)
     converged = (np.abs(td - rd) < 1e3 * NEWTON_TOL) & (theta >= 0) & (theta < 0.5 * np.pi - 1e-6)
     r = np.tan(np.clip(theta, 0.0, 0.5 * np.pi - 1e-6))
-    scale = np.where(rd < FISHEYE_SMALL_R, 1.0 / _fisheye_scale(rd, d)[0], r / np.where(rd > 0, rd, 1.0))
+    scale = np.where(
+        rd < FISHEYE_SMALL_R, 1.0 / _fisheye_scale(rd, d)[0], r / np.where(rd > 0, rd, 1.0)
+    )
     return target * scale[..., None], converged
 
 
@@ -272,8 +308,14 @@ def _border_pixels(cam, n: int = 64) -> np.ndarray:
     """``[4n, 2]`` points along the image border (corners included), where distortion is largest."""
     t = np.linspace(0.0, 1.0, n)
     w, h = float(cam.w), float(cam.h)
-    return np.concatenate([np.stack([t * w, 0 * t], -1), np.stack([t * w, h + 0 * t], -1),
-                           np.stack([0 * t, t * h], -1), np.stack([w + 0 * t, t * h], -1)])
+    return np.concatenate(
+        [
+            np.stack([t * w, 0 * t], -1),
+            np.stack([t * w, h + 0 * t], -1),
+            np.stack([0 * t, t * h], -1),
+            np.stack([w + 0 * t, t * h], -1),
+        ]
+    )
 
 
 def check_invertible(cam, d: Distortion, where: str) -> None:
@@ -301,16 +343,23 @@ def check_invertible(cam, d: Distortion, where: str) -> None:
         bad = ~(det > 0).all(0)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise CameraError(f"{where}: the lens distortion {d.as_json()} is not one to one over the "
-                          f"{cam.w} x {cam.h} image (it folds or cannot be inverted near pixel "
-                          f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); no real lens maps two directions to one pixel")
+        raise CameraError(
+            f"{where}: the lens distortion {d.as_json()} is not one to one over the "
+            f"{cam.w} x {cam.h} image (it folds or cannot be inverted near pixel "
+            f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); no real lens maps two directions to one pixel"
+        )
 
 
 def ideal_coverage(cam, d: Distortion) -> tuple[float, float, float, float]:
     """``(x_min, x_max, y_min, y_max)`` of the ideal normalised plane that the distorted image sees
     (its undistorted border): what a wider pinhole must cover to render the distorted image."""
     xy, _ = undistort(normalised_from_pixels(_border_pixels(cam), cam), d)
-    return float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())
+    return (
+        float(xy[:, 0].min()),
+        float(xy[:, 0].max()),
+        float(xy[:, 1].min()),
+        float(xy[:, 1].max()),
+    )
 
 
 def directions_opencv(cam, d: Distortion) -> np.ndarray:

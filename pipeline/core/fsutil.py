@@ -92,7 +92,9 @@ def _newest_mtime(path: Path) -> float:
     return newest
 
 
-def is_dead_leftover(pid: int | None, tag: str | None, path: Path, now: float | None = None) -> bool:
+def is_dead_leftover(
+    pid: int | None, tag: str | None, path: Path, now: float | None = None
+) -> bool:
     """Whether a temporary ``path`` named with ``pid`` and host ``tag`` (None: an old name) is garbage.
 
     Ours (this host) and its pid gone: yes. Another host's: no (its pid cannot be checked here).
@@ -123,8 +125,12 @@ def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
     target = Path(target)
     n = re.escape(target.name)
     patterns = (
-        re.compile(rf"^\.{n}\.(?P<kind>tmp|old)-(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})-)?[0-9a-f]{{8}}$"),  # dirs
-        re.compile(rf"^\.{n}\.(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})\.)?[a-z0-9_]{{8}}\.tmp$"),  # files
+        re.compile(
+            rf"^\.{n}\.(?P<kind>tmp|old)-(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})-)?[0-9a-f]{{8}}$"
+        ),  # dirs
+        re.compile(
+            rf"^\.{n}\.(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})\.)?[a-z0-9_]{{8}}\.tmp$"
+        ),  # files
     )
     removed = []
     try:
@@ -142,14 +148,22 @@ def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
             continue
         if m.groupdict().get("kind") == "old" and not os.path.lexists(target):
             os.replace(path, target)
-            log.warning("%s: its writer died while swapping it for a new version; the previous version "
-                        "(%s) is put back", target, path.name)
+            log.warning(
+                "%s: its writer died while swapping it for a new version; the previous version "
+                "(%s) is put back",
+                target,
+                path.name,
+            )
             continue
         _remove(path)
         removed.append(path)
     if removed:
-        log.info("%s: removed %d leftover(s) of writers that died: %s", target, len(removed),
-                 ", ".join(p.name for p in removed))
+        log.info(
+            "%s: removed %d leftover(s) of writers that died: %s",
+            target,
+            len(removed),
+            ", ".join(p.name for p in removed),
+        )
     return removed
 
 
@@ -173,7 +187,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_leftovers(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_owner_tag()}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.{_owner_tag()}.", suffix=".tmp", dir=path.parent
+    )
     os.close(fd)
     try:
         yield Path(tmp)
@@ -302,9 +318,14 @@ def lock_path(dir_path: str | os.PathLike) -> Path:
 def lock_owner_record(what: str) -> dict:
     """What a lock file holds: this process's pid, host, start time and command line."""
     now = time.time()
-    return {"pid": os.getpid(), "host": socket.gethostname(),
-            "since": datetime.datetime.fromtimestamp(now).astimezone().isoformat(timespec="seconds"),
-            "since_unix": now, "command": list(sys.argv), "what": what}
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "since": datetime.datetime.fromtimestamp(now).astimezone().isoformat(timespec="seconds"),
+        "since_unix": now,
+        "command": list(sys.argv),
+        "what": what,
+    }
 
 
 def describe_owner(record: dict | None) -> str:
@@ -312,7 +333,9 @@ def describe_owner(record: dict | None) -> str:
     if not record:
         return "a process that has not written its name yet (it is starting)"
     cmd = " ".join(map(str, record.get("command") or [])) or "?"
-    return f"pid {record.get('pid')} on host {record.get('host')} since {record.get('since')} ({cmd})"
+    return (
+        f"pid {record.get('pid')} on host {record.get('host')} since {record.get('since')} ({cmd})"
+    )
 
 
 def _read_record(fd: int) -> dict | None:
@@ -330,16 +353,20 @@ def _open_locked(path: Path, dir_path: Path, what: str) -> int:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError as e:
-            raise NotWritableError(f"{dir_path}: cannot create its lock file {path} ({e.strerror}); "
-                                   "choose a directory this user can write to") from e
+            raise NotWritableError(
+                f"{dir_path}: cannot create its lock file {path} ({e.strerror}); "
+                "choose a directory this user can write to"
+            ) from e
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _read_record(fd)
             os.close(fd)
-            raise LockedError(f"{dir_path}: another process is writing this {what}: "
-                              f"{describe_owner(holder)}; wait for it to finish or stop it, "
-                              "or choose another directory") from None
+            raise LockedError(
+                f"{dir_path}: another process is writing this {what}: "
+                f"{describe_owner(holder)}; wait for it to finish or stop it, "
+                "or choose another directory"
+            ) from None
         try:
             here, ours = os.stat(path), os.fstat(fd)
             same = (here.st_dev, here.st_ino) == (ours.st_dev, ours.st_ino)
@@ -347,9 +374,13 @@ def _open_locked(path: Path, dir_path: Path, what: str) -> int:
             same = False
         if same:
             return fd
-        os.close(fd)  # the holder released and removed the file between our open and our flock: again
-    raise LockedError(f"{dir_path}: its lock file {path} keeps being replaced; another process is "
-                      f"taking this {what} over and over")
+        os.close(
+            fd
+        )  # the holder released and removed the file between our open and our flock: again
+    raise LockedError(
+        f"{dir_path}: its lock file {path} keeps being replaced; another process is "
+        f"taking this {what} over and over"
+    )
 
 
 def _note_takeover(previous: dict | None, dir_path: Path) -> None:
@@ -357,11 +388,17 @@ def _note_takeover(previous: dict | None, dir_path: Path) -> None:
         return
     same_host = previous.get("host") == socket.gethostname()
     if same_host and isinstance(previous.get("pid"), int) and not pid_alive(previous["pid"]):
-        log.warning("%s: lock of %s was left by a process that is gone; taken over", dir_path,
-                    describe_owner(previous))
+        log.warning(
+            "%s: lock of %s was left by a process that is gone; taken over",
+            dir_path,
+            describe_owner(previous),
+        )
     else:  # another host's, or its pid now names another process: the flock says it is free
-        log.warning("%s: lock file of %s was left behind (its flock is free); taken over", dir_path,
-                    describe_owner(previous))
+        log.warning(
+            "%s: lock file of %s was left behind (its flock is free); taken over",
+            dir_path,
+            describe_owner(previous),
+        )
 
 
 def make_parent_dir(dir_path: str | os.PathLike) -> Path:
@@ -373,13 +410,17 @@ def make_parent_dir(dir_path: str | os.PathLike) -> Path:
     parent = Path(dir_path).parent
     existing = next((a for a in (parent, *parent.parents) if a.exists()), None)
     if existing is not None and not existing.is_dir():
-        raise NotWritableError(f"{dir_path}: cannot be made, {existing} is a file, not a directory; "
-                               "choose another place")
+        raise NotWritableError(
+            f"{dir_path}: cannot be made, {existing} is a file, not a directory; "
+            "choose another place"
+        )
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise NotWritableError(f"{dir_path}: cannot create {parent} ({e.strerror}); "
-                               "choose a directory this user can write to") from e
+        raise NotWritableError(
+            f"{dir_path}: cannot create {parent} ({e.strerror}); "
+            "choose a directory this user can write to"
+        ) from e
     return parent
 
 
@@ -391,7 +432,9 @@ def refuse_non_directory(dir_path: str | os.PathLike) -> Path:
     """
     p = Path(dir_path)
     if p.exists() and not p.is_dir():
-        raise NotWritableError(f"{p}: exists and is not a directory; choose another place (or remove the file)")
+        raise NotWritableError(
+            f"{p}: exists and is not a directory; choose another place (or remove the file)"
+        )
     return p
 
 
@@ -446,8 +489,19 @@ def fingerprint(obj: Any) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def package_versions(names: tuple[str, ...] = ("nerflab", "numpy", "mitsuba", "drjit", "torch",
-                                               "pycolmap", "OpenEXR", "trimesh", "scikit-image")) -> dict:
+def package_versions(
+    names: tuple[str, ...] = (
+        "nerflab",
+        "numpy",
+        "mitsuba",
+        "drjit",
+        "torch",
+        "pycolmap",
+        "OpenEXR",
+        "trimesh",
+        "scikit-image",
+    ),
+) -> dict:
     out = {"python": platform.python_version()}
     for n in names:
         try:

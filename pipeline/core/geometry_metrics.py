@@ -61,7 +61,11 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> SurfaceSamples:
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
     tri = mesh.vertices[mesh.faces[face]]
-    pts = tri[:, 0] * (1 - s)[:, None] + tri[:, 1] * (s * (1 - r2))[:, None] + tri[:, 2] * (s * r2)[:, None]
+    pts = (
+        tri[:, 0] * (1 - s)[:, None]
+        + tri[:, 1] * (s * (1 - r2))[:, None]
+        + tri[:, 2] * (s * r2)[:, None]
+    )
     return SurfaceSamples(pts, normals[face])
 
 
@@ -70,7 +74,9 @@ def _safe_div(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.divide(a, b, out=np.zeros_like(a), where=b != 0)
 
 
-def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+def closest_point_on_triangles(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
     """``[..., 3]`` the point of triangle ``(a, b, c)`` nearest to ``p`` (all ``[..., 3]``).
 
     Ericson, Real-Time Collision Detection (2005), Sec. 5.1.5: the Voronoi region of ``p`` (a vertex,
@@ -89,7 +95,10 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     out = a + ab * v[..., None] + ac * w[..., None]  # inside the face
     e = (d4 - d3) + (d5 - d6)
     sel = [  # Ericson's order, last assignment first so that the earlier regions win
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + (c - b) * _safe_div(d4 - d3, e)[..., None]),
+        (
+            (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+            b + (c - b) * _safe_div(d4 - d3, e)[..., None],
+        ),
         ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * _safe_div(d2, d2 - d6)[..., None]),
         ((d6 >= 0) & (d5 <= d6), c),
         ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * _safe_div(d1, d1 - d3)[..., None]),
@@ -112,11 +121,25 @@ def face_anchors(tri: np.ndarray, r_target: float) -> tuple[np.ndarray, np.ndarr
     for k in np.unique(s[s > 1]):
         faces = np.flatnonzero(s == k)
         i, j = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
-        up = i + j <= k - 1  # sub-triangles pointing like the face, and the flipped ones between them
+        up = (
+            i + j <= k - 1
+        )  # sub-triangles pointing like the face, and the flipped ones between them
         down = i + j <= k - 2
-        bary = np.concatenate([np.stack([i[up] + 1 / 3, j[up] + 1 / 3], 1), np.stack([i[down] + 2 / 3, j[down] + 2 / 3], 1)]) / k
+        bary = (
+            np.concatenate(
+                [
+                    np.stack([i[up] + 1 / 3, j[up] + 1 / 3], 1),
+                    np.stack([i[down] + 2 / 3, j[down] + 2 / 3], 1),
+                ]
+            )
+            / k
+        )
         t = tri[faces]  # [f, 3, 3]
-        p = t[:, None, 0] + bary[None, :, :1] * (t[:, None, 1] - t[:, None, 0]) + bary[None, :, 1:] * (t[:, None, 2] - t[:, None, 0])
+        p = (
+            t[:, None, 0]
+            + bary[None, :, :1] * (t[:, None, 1] - t[:, None, 0])
+            + bary[None, :, 1:] * (t[:, None, 2] - t[:, None, 0])
+        )
         pts.append(p.reshape(-1, 3))
         owner.append(np.repeat(faces, len(bary)))
     return np.concatenate(pts), np.concatenate(owner)
@@ -166,35 +189,52 @@ def distance_stats(d: np.ndarray) -> dict:
     return {"mean": float(np.mean(d)), "p90": float(np.percentile(d, 90))}
 
 
-def fscore(accuracy: np.ndarray, completeness: np.ndarray, tau: float) -> tuple[float, float, float]:
+def fscore(
+    accuracy: np.ndarray, completeness: np.ndarray, tau: float
+) -> tuple[float, float, float]:
     """``(precision, recall, F)`` at distance ``tau`` (see the module docstring)."""
     p = float(np.mean(accuracy < tau)) if len(accuracy) else 0.0
     r = float(np.mean(completeness < tau)) if len(completeness) else 0.0
     return p, r, (2 * p * r / (p + r) if p + r > 0 else 0.0)
 
 
-def compare_surfaces(pred: SurfaceSamples, truth: SurfaceSamples, pred_mesh: Mesh, truth_mesh: Mesh,
-                     thresholds: dict[str, float]) -> tuple[dict, np.ndarray, np.ndarray]:
+def compare_surfaces(
+    pred: SurfaceSamples,
+    truth: SurfaceSamples,
+    pred_mesh: Mesh,
+    truth_mesh: Mesh,
+    thresholds: dict[str, float],
+) -> tuple[dict, np.ndarray, np.ndarray]:
     """The scores of the module docstring from samples of each surface and the meshes they are measured
     against; ``thresholds`` names each ``tau`` (``{"1pct": 0.02}`` gives ``fscore_1pct``, ``precision_1pct``,
     ``recall_1pct``). Returns ``(scores, accuracy [n_P], completeness [n_T])``."""
     acc = distance_to_mesh(pred.points, truth_mesh)
     comp = distance_to_mesh(truth.points, pred_mesh)
     a, c = distance_stats(acc.distance), distance_stats(comp.distance)
-    out = {"accuracy_mean": a["mean"], "accuracy_p90": a["p90"], "completeness_mean": c["mean"],
-           "completeness_p90": c["p90"],
-           "chamfer_l1": None if a["mean"] is None or c["mean"] is None else 0.5 * (a["mean"] + c["mean"])}
+    out = {
+        "accuracy_mean": a["mean"],
+        "accuracy_p90": a["p90"],
+        "completeness_mean": c["mean"],
+        "completeness_p90": c["p90"],
+        "chamfer_l1": None
+        if a["mean"] is None or c["mean"] is None
+        else 0.5 * (a["mean"] + c["mean"]),
+    }
     for name, tau in thresholds.items():
         p, r, f = fscore(acc.distance, comp.distance, tau)
         out.update({f"precision_{name}": p, f"recall_{name}": r, f"fscore_{name}": f})
-    dots = np.concatenate([np.abs((pred.normals * acc.normal).sum(-1)), np.abs((truth.normals * comp.normal).sum(-1))])
+    dots = np.concatenate(
+        [np.abs((pred.normals * acc.normal).sum(-1)), np.abs((truth.normals * comp.normal).sum(-1))]
+    )
     out["normal_consistency"] = float(dots.mean()) if len(dots) else None
     return out, acc.distance, comp.distance
 
 
 def chamfer_l1(a: Mesh, b: Mesh, n: int = 100_000, seed: int = 0) -> float:
     """Chamfer-L1 of two meshes (``n`` samples of each; see the module docstring)."""
-    scores, _, _ = compare_surfaces(sample_surface(a, n, seed), sample_surface(b, n, seed + 1), a, b, {})
+    scores, _, _ = compare_surfaces(
+        sample_surface(a, n, seed), sample_surface(b, n, seed + 1), a, b, {}
+    )
     return scores["chamfer_l1"]
 
 
@@ -203,7 +243,10 @@ def concatenate(meshes: list[Mesh]) -> Mesh:
     if not meshes:
         raise ValueError("no meshes to concatenate")
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
-    return Mesh(np.concatenate([m.vertices for m in meshes]), np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]))
+    return Mesh(
+        np.concatenate([m.vertices for m in meshes]),
+        np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]),
+    )
 
 
 def transform(mesh: Mesh, sim: Sim3) -> Mesh:

@@ -109,7 +109,9 @@ def write_srgb_png(path: str | Path, rgba_linear_premult: np.ndarray) -> None:
 
 
 _EXIF_ORIENTATION = 0x0112  # EXIF tag: 1 upright, 2-8 mirrored and/or rotated
-_warned: set[tuple[str, str]] = set()  # (reason, folder) pairs already logged (one warning per folder)
+_warned: set[tuple[str, str]] = (
+    set()
+)  # (reason, folder) pairs already logged (one warning per folder)
 
 
 def _warn_once_per_folder(reason: str, path: Path, message: str) -> None:
@@ -125,13 +127,19 @@ def _raw_mode(im) -> str | None:
     if not tile:
         return None
     args = tile[0].args
-    return args if isinstance(args, str) else (args[0] if args and isinstance(args[0], str) else None)
+    return (
+        args if isinstance(args, str) else (args[0] if args and isinstance(args[0], str) else None)
+    )
 
 
 def _grey(g: np.ndarray, alpha: np.ndarray | None = None) -> np.ndarray:
     """``[h, w]`` grey (and alpha) -> ``[h, w, 3]`` (or ``[h, w, 4]``) with 3 equal colour channels."""
     grey = np.repeat(np.asarray(g, np.float32)[..., None], 3, -1)
-    return grey if alpha is None else np.concatenate([grey, np.asarray(alpha, np.float32)[..., None]], -1)
+    return (
+        grey
+        if alpha is None
+        else np.concatenate([grey, np.asarray(alpha, np.float32)[..., None]], -1)
+    )
 
 
 def _unit8(a) -> np.ndarray:
@@ -140,14 +148,19 @@ def _unit8(a) -> np.ndarray:
 
 def _from_8bit(im, where: str, raw: str | None) -> np.ndarray:
     if raw is not None and ";16" in raw:  # PIL keeps the high byte of each 16-bit sample
-        _warn_once_per_folder("16-bit", Path(where), f"{where}: 16-bit-per-channel colour PNG decoded with "
-                              "8 bits per channel (PIL keeps only the high byte; error < 1/255)")
+        _warn_once_per_folder(
+            "16-bit",
+            Path(where),
+            f"{where}: 16-bit-per-channel colour PNG decoded with "
+            "8 bits per channel (PIL keeps only the high byte; error < 1/255)",
+        )
     return _unit8(im)
 
 
 def _from_convert(target: str):
     def convert(im, where: str, raw: str | None) -> np.ndarray:
         return _unit8(im.convert(target))
+
     return convert
 
 
@@ -181,33 +194,52 @@ def _from_16bit(im, where: str, raw: str | None) -> np.ndarray:
 def _integer_grey_max(raw: str | None) -> float:
     """The largest code value of an ``I`` image whose decoder raw mode is ``raw`` (its true bit depth)."""
     signed = raw is None or raw == "I" or raw.endswith("S")  # PIL's own "I" is signed 32-bit
-    bits = 16 if raw is not None and ";16" in raw else (8 if raw is not None and ";8" in raw else 32)
-    return float(2 ** (bits - 1) - 1 if signed else 2 ** bits - 1)
+    bits = (
+        16 if raw is not None and ";16" in raw else (8 if raw is not None and ";8" in raw else 32)
+    )
+    return float(2 ** (bits - 1) - 1 if signed else 2**bits - 1)
 
 
 def _from_int32(im, where: str, raw: str | None) -> np.ndarray:
     v = np.asarray(im, np.int64)
     if v.size and v.min() < 0:
-        raise ImageError(f"{where}: integer grey image (PIL mode 'I') has negative values "
-                         f"(min {int(v.min())}); grey levels must be >= 0")
+        raise ImageError(
+            f"{where}: integer grey image (PIL mode 'I') has negative values "
+            f"(min {int(v.min())}); grey levels must be >= 0"
+        )
     return _grey((v / _integer_grey_max(raw)).astype(np.float32))
 
 
 def _from_float(im, where: str, raw: str | None) -> np.ndarray:
     v = np.asarray(im, np.float32)
     if not np.isfinite(v).all():
-        raise ImageError(f"{where}: float grey image (PIL mode 'F') has {int((~np.isfinite(v)).sum())} "
-                         "non-finite values (NaN or inf)")
+        raise ImageError(
+            f"{where}: float grey image (PIL mode 'F') has {int((~np.isfinite(v)).sum())} "
+            "non-finite values (NaN or inf)"
+        )
     return _grey(v)
 
 
 # PIL mode -> decoder (the table in the module docstring)
 _DECODERS = {
-    "RGB": _from_8bit, "RGBA": _from_8bit, "RGBX": _from_convert("RGB"), "YCbCr": _from_convert("RGB"),
-    "CMYK": _from_convert("RGB"), "L": _from_l, "LA": _from_la, "1": _from_bilevel,
-    "P": _from_palette, "PA": _from_palette, "La": _from_premultiplied, "RGBa": _from_premultiplied,
-    "I;16": _from_16bit, "I;16L": _from_16bit, "I;16B": _from_16bit, "I;16N": _from_16bit,
-    "I": _from_int32, "F": _from_float,
+    "RGB": _from_8bit,
+    "RGBA": _from_8bit,
+    "RGBX": _from_convert("RGB"),
+    "YCbCr": _from_convert("RGB"),
+    "CMYK": _from_convert("RGB"),
+    "L": _from_l,
+    "LA": _from_la,
+    "1": _from_bilevel,
+    "P": _from_palette,
+    "PA": _from_palette,
+    "La": _from_premultiplied,
+    "RGBa": _from_premultiplied,
+    "I;16": _from_16bit,
+    "I;16L": _from_16bit,
+    "I;16B": _from_16bit,
+    "I;16N": _from_16bit,
+    "I": _from_int32,
+    "F": _from_float,
 }
 
 
@@ -227,8 +259,10 @@ def image_from_pil(im, where: str, raw_mode: str | None = None) -> np.ndarray:
     """
     decode = _DECODERS.get(im.mode)
     if decode is None:
-        raise ImageError(f"{where}: image mode {im.mode!r} is not supported (supported: "
-                         f"{', '.join(sorted(_DECODERS))}); save the image as RGB, RGBA or grey PNG")
+        raise ImageError(
+            f"{where}: image mode {im.mode!r} is not supported (supported: "
+            f"{', '.join(sorted(_DECODERS))}); save the image as RGB, RGBA or grey PNG"
+        )
     out = decode(im, where, raw_mode)
     assert out.ndim == 3 and out.shape[-1] in (3, 4), (im.mode, out.shape)
     return out.astype(np.float32, copy=False)
@@ -265,8 +299,10 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         im = Image.open(path)
     except UnidentifiedImageError:
-        raise ImageError(f"{path}: unreadable image: cannot read image data "
-                         "(not a PNG, JPEG or any other format PIL knows)") from None
+        raise ImageError(
+            f"{path}: unreadable image: cannot read image data "
+            "(not a PNG, JPEG or any other format PIL knows)"
+        ) from None
     except unreadable as e:
         raise _corrupt(path, e) from None
     with im:
@@ -277,14 +313,18 @@ def read_image(path: str | Path) -> np.ndarray:
         except unreadable as e:
             raise _corrupt(path, e) from None
         if orientation != 1:
-            _warn_once_per_folder("exif", path, f"{path}: EXIF orientation {orientation} is ignored; "
-                                  "the pixels are used as stored")
+            _warn_once_per_folder(
+                "exif",
+                path,
+                f"{path}: EXIF orientation {orientation} is ignored; the pixels are used as stored",
+            )
         return image_from_pil(im, str(path), raw)
 
 
 def _corrupt(path: Path, e: Exception) -> ImageError:
-    return ImageError(f"{path}: unreadable image: cannot read image data, the file is truncated or "
-                      f"corrupt ({e})")
+    return ImageError(
+        f"{path}: unreadable image: cannot read image data, the file is truncated or corrupt ({e})"
+    )
 
 
 def read_png(path: str | Path) -> np.ndarray:

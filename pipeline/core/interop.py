@@ -31,7 +31,12 @@ def ngp_aabb_scale(lo, hi, scale: float = NGP_SCALE) -> int:
 
 def ngp_keys(lo, hi) -> dict:
     """``aabb_scale`` of the box ``[lo, hi]`` with the ``scale`` and ``offset`` it assumes, and ``is_fisheye``."""
-    return {"aabb_scale": ngp_aabb_scale(lo, hi), "scale": NGP_SCALE, "offset": list(NGP_OFFSET), "is_fisheye": False}
+    return {
+        "aabb_scale": ngp_aabb_scale(lo, hi),
+        "scale": NGP_SCALE,
+        "offset": list(NGP_OFFSET),
+        "is_fisheye": False,
+    }
 
 
 def box_from_ngp(meta: Mapping) -> tuple[np.ndarray, np.ndarray] | None:
@@ -46,5 +51,7 @@ def box_from_ngp(meta: Mapping) -> tuple[np.ndarray, np.ndarray] | None:
     scale = float(meta.get("scale", NGP_SCALE))
     offset = np.asarray(meta.get("offset", NGP_OFFSET), np.float64).reshape(3)
     if not (k > 0 and scale > 0 and np.isfinite(offset).all()):
-        raise ValueError(f"aabb_scale = {k}, scale = {scale}, offset = {offset.tolist()}: not an instant-ngp box")
+        raise ValueError(
+            f"aabb_scale = {k}, scale = {scale}, offset = {offset.tolist()}: not an instant-ngp box"
+        )
     return (0.5 - 0.5 * k - offset) / scale, (0.5 + 0.5 * k - offset) / scale

@@ -50,7 +50,11 @@ def cpu_has_bf16() -> bool:
 
 def machine_info() -> dict:
     """Platform, cores, CPU model and the SIMD features relevant to our fast paths."""
-    info = {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count()}
+    info = {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+    }
     model, flags = _cpuinfo()
     if model is not None:
         info["cpu"] = model
@@ -113,9 +117,14 @@ def cgroup_headroom(root: Path = Path("/sys/fs/cgroup")) -> int | None:
     ``memory/memory.usage_in_bytes``) under ``root``; None when there is no cgroup or no limit.
     """
     for limit_f, usage_f, stat_f, inactive in (
-            (root / "memory.max", root / "memory.current", root / "memory.stat", "inactive_file"),
-            (root / "memory" / "memory.limit_in_bytes", root / "memory" / "memory.usage_in_bytes",
-             root / "memory" / "memory.stat", "total_inactive_file")):
+        (root / "memory.max", root / "memory.current", root / "memory.stat", "inactive_file"),
+        (
+            root / "memory" / "memory.limit_in_bytes",
+            root / "memory" / "memory.usage_in_bytes",
+            root / "memory" / "memory.stat",
+            "total_inactive_file",
+        ),
+    ):
         limit, usage = _read_int(limit_f), _read_int(usage_f)
         if limit is not None and usage is not None and limit < _UNLIMITED:
             return max(0, limit - usage + _stat_value(stat_f, inactive))
@@ -144,7 +153,9 @@ def available_memory_bytes() -> int | None:
     return avail
 
 
-def check_memory(estimate_bytes: int, what: str, allow: bool = False, available: int | None = None) -> None:
+def check_memory(
+    estimate_bytes: int, what: str, allow: bool = False, available: int | None = None
+) -> None:
     """Refuse work estimated to need more than :data:`SAFETY_FRACTION` of the available memory.
 
     The margin covers what the estimate leaves out (the interpreter, libraries, other processes
@@ -161,13 +172,18 @@ def check_memory(estimate_bytes: int, what: str, allow: bool = False, available:
     """
     available = available_memory_bytes() if available is None else available
     if available is None:
-        log.info("%s needs about %s; the available memory is unknown here, not checked", what,
-                 format_bytes(estimate_bytes))
+        log.info(
+            "%s needs about %s; the available memory is unknown here, not checked",
+            what,
+            format_bytes(estimate_bytes),
+        )
         return
     if estimate_bytes <= SAFETY_FRACTION * available:
         return
-    msg = (f"{what} needs about {format_bytes(estimate_bytes)}, {format_bytes(available)} available "
-           f"(work above {SAFETY_FRACTION:.0%} of the available memory is refused)")
+    msg = (
+        f"{what} needs about {format_bytes(estimate_bytes)}, {format_bytes(available)} available "
+        f"(work above {SAFETY_FRACTION:.0%} of the available memory is refused)"
+    )
     if allow:
         log.warning("%s; going ahead as asked", msg)
         return

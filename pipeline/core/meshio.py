@@ -41,17 +41,29 @@ def _rgba8(colours: np.ndarray | None, n: int) -> np.ndarray | None:
     return np.concatenate([rgb, np.full((n, 1), 255, np.uint8)], 1)
 
 
-def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None = None,
-               normals: np.ndarray | None = None) -> Path:
+def write_mesh(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colours: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+) -> Path:
     """Write a triangle mesh; the format follows the suffix (:data:`MESH_SUFFIXES`)."""
     import trimesh
 
     path = Path(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
-        raise MeshIOError(f"{path}: unknown mesh format {path.suffix!r} (use one of {', '.join(MESH_SUFFIXES)})")
+        raise MeshIOError(
+            f"{path}: unknown mesh format {path.suffix!r} (use one of {', '.join(MESH_SUFFIXES)})"
+        )
     v = np.asarray(vertices, np.float64)
-    mesh = trimesh.Trimesh(v, np.asarray(faces, np.int64), vertex_normals=normals,
-                           vertex_colors=_rgba8(colours, len(v)), process=False)
+    mesh = trimesh.Trimesh(
+        v,
+        np.asarray(faces, np.int64),
+        vertex_normals=normals,
+        vertex_colors=_rgba8(colours, len(v)),
+        process=False,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     mesh.export(str(path))
     return path

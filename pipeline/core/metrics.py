@@ -39,7 +39,9 @@ def _check_pair(a: np.ndarray, b: np.ndarray, what: str) -> tuple[np.ndarray, np
         raise MetricError(f"{what}: empty images")
     for name, x in (("prediction", a), ("truth", b)):
         if not np.isfinite(x).all():
-            raise MetricError(f"{what}: {name} has {int((~np.isfinite(x)).sum())} non-finite values")
+            raise MetricError(
+                f"{what}: {name} has {int((~np.isfinite(x)).sum())} non-finite values"
+            )
     return a, b
 
 
@@ -69,8 +71,17 @@ def ssim(pred: np.ndarray, truth: np.ndarray) -> float:
         raise MetricError(f"ssim: expected [h, w, c] images, got {a.shape}")
     if min(a.shape[:2]) < 7:
         raise MetricError(f"ssim: images of {a.shape[:2]} are smaller than the 7x7 window")
-    return float(structural_similarity(a, b, channel_axis=-1, data_range=1.0, gaussian_weights=True, sigma=1.5,
-                                       use_sample_covariance=False))
+    return float(
+        structural_similarity(
+            a,
+            b,
+            channel_axis=-1,
+            data_range=1.0,
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+        )
+    )
 
 
 def depth_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict:
@@ -82,10 +93,16 @@ def depth_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray | None =
     if not m.any():
         return {"abs_rel": None, "rmse": None, "n_pixels": 0}
     d = a[m] - b[m]
-    return {"abs_rel": float(np.mean(np.abs(d) / b[m])), "rmse": float(np.sqrt(np.mean(d**2))), "n_pixels": int(m.sum())}
+    return {
+        "abs_rel": float(np.mean(np.abs(d) / b[m])),
+        "rmse": float(np.sqrt(np.mean(d**2))),
+        "n_pixels": int(m.sum()),
+    }
 
 
-def mask_iou(pred_opacity: np.ndarray, true_mask: np.ndarray, threshold: float = 0.5) -> float | None:
+def mask_iou(
+    pred_opacity: np.ndarray, true_mask: np.ndarray, threshold: float = 0.5
+) -> float | None:
     a, b = _check_pair(pred_opacity, true_mask, "mask_iou")
     p, t = a > threshold, b > 0.5
     union = (p | t).sum()
@@ -93,9 +110,13 @@ def mask_iou(pred_opacity: np.ndarray, true_mask: np.ndarray, threshold: float =
 
 
 # sRGB (linear, D65) -> CIE XYZ, IEC 61966-2-1; rows X, Y, Z
-_XYZ_FROM_LINEAR_SRGB = np.array([[0.4124564, 0.3575761, 0.1804375],
-                                  [0.2126729, 0.7151522, 0.0721750],
-                                  [0.0193339, 0.1191920, 0.9503041]])
+_XYZ_FROM_LINEAR_SRGB = np.array(
+    [
+        [0.4124564, 0.3575761, 0.1804375],
+        [0.2126729, 0.7151522, 0.0721750],
+        [0.0193339, 0.1191920, 0.9503041],
+    ]
+)
 _D65_WHITE = _XYZ_FROM_LINEAR_SRGB.sum(1)  # XYZ of sRGB (1, 1, 1): the reference white
 _LAB_EPS = (6 / 29) ** 3  # below it the CIELAB curve is the linear segment
 
@@ -106,7 +127,9 @@ def lab_from_srgb(img: np.ndarray) -> np.ndarray:
     linear = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
     t = (linear @ _XYZ_FROM_LINEAR_SRGB.T) / _D65_WHITE
     f = np.where(t > _LAB_EPS, np.cbrt(t), t / (3 * (6 / 29) ** 2) + 4 / 29)
-    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+    return np.stack(
+        [116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1
+    )
 
 
 def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -116,5 +139,7 @@ def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
         raise MetricError(f"colour: expected [..., 3] images, got {a.shape}")
     la, lb = lab_from_srgb(a), lab_from_srgb(b)
     chroma_a, chroma_b = np.hypot(la[..., 1], la[..., 2]), np.hypot(lb[..., 1], lb[..., 2])
-    return {"delta_e": float(np.mean(np.linalg.norm(la - lb, axis=-1))),
-            "chroma_bias": float(np.mean(chroma_a - chroma_b))}
+    return {
+        "delta_e": float(np.mean(np.linalg.norm(la - lb, axis=-1))),
+        "chroma_bias": float(np.mean(chroma_a - chroma_b)),
+    }

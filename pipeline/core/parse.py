@@ -29,7 +29,9 @@ def _convert(tp, value: Any, path: str, where: str, error: type[Exception]):
     origin = typing.get_origin(tp)
     if origin is Literal:
         if value not in typing.get_args(tp):
-            raise error(f"{where}: {path} must be one of {list(typing.get_args(tp))}, got {value!r}")
+            raise error(
+                f"{where}: {path} must be one of {list(typing.get_args(tp))}, got {value!r}"
+            )
         return value
     options = _strip_optional(tp)
     if len(options) > 1 or (options and options[0] is not tp):
@@ -51,10 +53,15 @@ def _convert(tp, value: Any, path: str, where: str, error: type[Exception]):
         if not isinstance(value, (list, tuple)):
             raise error(f"{where}: {path} must be a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{path}[{i}]", where, error) for i, v in enumerate(value))
+            return tuple(
+                _convert(args[0], v, f"{path}[{i}]", where, error) for i, v in enumerate(value)
+            )
         if len(value) != len(args):
             raise error(f"{where}: {path} must have {len(args)} entries, got {len(value)}")
-        return tuple(_convert(a, v, f"{path}[{i}]", where, error) for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(
+            _convert(a, v, f"{path}[{i}]", where, error)
+            for i, (a, v) in enumerate(zip(args, value))
+        )
     if origin is list:
         (et,) = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
@@ -84,19 +91,25 @@ def _convert(tp, value: Any, path: str, where: str, error: type[Exception]):
     raise error(f"{where}: {path}: unsupported type {tp}")
 
 
-def dataclass_from_dict(cls, data: dict, where: str = "<dict>", path: str = "", error: type[Exception] = ConfigError):
+def dataclass_from_dict(
+    cls, data: dict, where: str = "<dict>", path: str = "", error: type[Exception] = ConfigError
+):
     """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         prefix = f"{path}." if path else ""
-        raise error(f"{where}: unknown key(s) {[prefix + u for u in unknown]} "
-                         f"(allowed in {path or 'the top level'}: {sorted(names)})")
+        raise error(
+            f"{where}: unknown key(s) {[prefix + u for u in unknown]} "
+            f"(allowed in {path or 'the top level'}: {sorted(names)})"
+        )
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, where, error)
+            kwargs[f.name] = _convert(
+                hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, where, error
+            )
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
             raise error(f"{where}: missing required key {path + '.' if path else ''}{f.name!r}")
     return cls(**kwargs)

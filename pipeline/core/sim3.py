@@ -42,20 +42,30 @@ class Sim3:
         return m
 
     def to_dict(self) -> dict:
-        return {"scale": float(self.scale), "rotation": self.rotation.tolist(),
-                "translation": self.translation.tolist(), "matrix": self.matrix().tolist(),
-                "maps": "x_to = scale * rotation @ x_from + translation"}
+        return {
+            "scale": float(self.scale),
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+            "matrix": self.matrix().tolist(),
+            "maps": "x_to = scale * rotation @ x_from + translation",
+        }
 
     @staticmethod
     def from_dict(d: dict) -> "Sim3":
-        return Sim3(float(d["scale"]), np.asarray(d["rotation"], np.float64), np.asarray(d["translation"], np.float64))
+        return Sim3(
+            float(d["scale"]),
+            np.asarray(d["rotation"], np.float64),
+            np.asarray(d["translation"], np.float64),
+        )
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> Sim3:
     """Least-squares similarity with ``dst ~ s R src + t``. Needs >= 3 non-collinear points."""
     src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
-        raise ValueError(f"umeyama needs two [n, 3] arrays of the same shape, got {src.shape} and {dst.shape}")
+        raise ValueError(
+            f"umeyama needs two [n, 3] arrays of the same shape, got {src.shape} and {dst.shape}"
+        )
     if len(src) < 3:
         raise ValueError(f"umeyama needs at least 3 correspondences, got {len(src)}")
     mu_s, mu_d = src.mean(0), dst.mean(0)
@@ -74,8 +84,14 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> Sim3:
     return Sim3(scale, r, t)
 
 
-def ransac_sim3(src: np.ndarray, dst: np.ndarray, threshold: float, iters: int = 500, seed: int = 0,
-                min_inliers: int = 3) -> tuple[Sim3, np.ndarray]:
+def ransac_sim3(
+    src: np.ndarray,
+    dst: np.ndarray,
+    threshold: float,
+    iters: int = 500,
+    seed: int = 0,
+    min_inliers: int = 3,
+) -> tuple[Sim3, np.ndarray]:
     """Robust Sim(3): RANSAC on minimal 3-point samples, refit on the inliers.
 
     Args:
@@ -122,9 +138,16 @@ def rotation_angle_deg(r: np.ndarray) -> float:
     return math.degrees(math.atan2(s, c))
 
 
-def pose_errors(est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pose_errors(
+    est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-pose rotation error (degrees) and camera-centre distance; poses ``[n, 4, 4]`` in one frame."""
-    rot = np.array([rotation_angle_deg(t[:3, :3].T @ e[:3, :3]) for e, t in zip(est_world_from_cam, true_world_from_cam)])
+    rot = np.array(
+        [
+            rotation_angle_deg(t[:3, :3].T @ e[:3, :3])
+            for e, t in zip(est_world_from_cam, true_world_from_cam)
+        ]
+    )
     dist = np.linalg.norm(est_world_from_cam[:, :3, 3] - true_world_from_cam[:, :3, 3], axis=1)
     return rot, dist
 

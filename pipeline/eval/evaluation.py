@@ -62,7 +62,13 @@ from pipeline.eval.score import PROTOCOL, evaluate_run
 from pipeline.eval.videos import REPORT_VIDEO, VideoSettings, write_report_videos
 
 EVAL_FORMAT = 1
-SYNTH_SETTINGS = ("res", "views", "seed", "spp", "layout")  # render settings named when two synth datasets differ
+SYNTH_SETTINGS = (
+    "res",
+    "views",
+    "seed",
+    "spp",
+    "layout",
+)  # render settings named when two synth datasets differ
 
 log = logging.getLogger(__name__)
 
@@ -86,26 +92,50 @@ def lineage(run_dir: Path) -> dict:
     """Figures of the stages that produced a run: train meta, pose report, synth meta."""
     out: dict = {}
     meta = _read(run_dir / "meta.json") or {}
-    out["train"] = {k: meta.get(k) for k in ("preset", "steps", "train_seconds", "n_params", "precision", "device",
-                                             "image_size", "n_train_images", "val_psnr_linear", "decisions")}
+    out["train"] = {
+        k: meta.get(k)
+        for k in (
+            "preset",
+            "steps",
+            "train_seconds",
+            "n_params",
+            "precision",
+            "device",
+            "image_size",
+            "n_train_images",
+            "val_psnr_linear",
+            "decisions",
+        )
+    }
     data_dir = Path(meta.get("data_dir", ""))
     dmeta = _read(data_dir / "meta.json") or {}
     if dmeta.get("stage") == "pose":
         rep = _read(data_dir / "pose_report.json") or {}
-        out["pose"] = {"data_dir": str(data_dir), "config": rep.get("config"), "timings": rep.get("timings"),
-                       "n_registered": rep.get("n_registered"), "n_views": rep.get("n_views"),
-                       "n_points3D": rep.get("n_points3D"),
-                       "mean_reprojection_error_px": rep.get("mean_reprojection_error_px"),
-                       "truth": (rep.get("truth") or {}).get("summary")}
+        out["pose"] = {
+            "data_dir": str(data_dir),
+            "config": rep.get("config"),
+            "timings": rep.get("timings"),
+            "n_registered": rep.get("n_registered"),
+            "n_views": rep.get("n_views"),
+            "n_points3D": rep.get("n_points3D"),
+            "mean_reprojection_error_px": rep.get("mean_reprojection_error_px"),
+            "truth": (rep.get("truth") or {}).get("summary"),
+        }
         # the synth dataset the poses were recovered from, or the truth kept apart from a bare folder
         synth_dir = Path(dmeta.get("truth") or dmeta.get("input", ""))
         smeta = _read(synth_dir / "meta.json") or {}
     else:
         synth_dir, smeta = data_dir, dmeta
     if smeta.get("stage") == "synth":
-        out["synth"] = {"data_dir": str(synth_dir), "scene": smeta.get("scene", {}).get("name"),
-                        "config": smeta.get("config"), "variant": smeta.get("renderer", {}).get("variant"),
-                        "timings": {k: v for k, v in smeta.get("timings", {}).items() if not isinstance(v, list)}}
+        out["synth"] = {
+            "data_dir": str(synth_dir),
+            "scene": smeta.get("scene", {}).get("name"),
+            "config": smeta.get("config"),
+            "variant": smeta.get("renderer", {}).get("variant"),
+            "timings": {
+                k: v for k, v in smeta.get("timings", {}).items() if not isinstance(v, list)
+            },
+        }
     out["_pose_dataset"] = dmeta if dmeta.get("stage") == "pose" else None
     out["_synth_dir"] = str(synth_dir) if smeta.get("stage") == "synth" else None
     return out
@@ -137,7 +167,14 @@ def _lpips(model, a: np.ndarray, b: np.ndarray) -> float:
 def side_by_side(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``[h, 3w, 3]``: prediction | truth | error map (mean |difference| x 4, inferno-like ramp)."""
     err = np.clip(np.abs(pred - truth).mean(-1) * 4.0, 0.0, 1.0)
-    ramp = np.stack([np.clip(1.5 * err, 0, 1), np.clip(1.5 * err - 0.5, 0, 1), np.clip(3 * err - 2, 0, 1) * 0.8 + 0.2 * err], -1)
+    ramp = np.stack(
+        [
+            np.clip(1.5 * err, 0, 1),
+            np.clip(1.5 * err - 0.5, 0, 1),
+            np.clip(3 * err - 2, 0, 1) * 0.8 + 0.2 * err,
+        ],
+        -1,
+    )
     return np.concatenate([pred, truth, ramp], 1)
 
 
@@ -149,10 +186,15 @@ def run_meta(run_dir: Path) -> dict:
     if not meta.get("complete"):
         ckpts = run_dir / "checkpoints"
         has_ckpt = ckpts.is_dir() and any(ckpts.glob("*.pt"))
-        raise EvalError(f"{run_dir}: the training run is incomplete (killed or still running); "
-                        + ("resume it before evaluating" if has_ckpt else
-                           "it stopped before its first checkpoint, so there is nothing to resume: train it again "
-                           "into this directory"))
+        raise EvalError(
+            f"{run_dir}: the training run is incomplete (killed or still running); "
+            + (
+                "resume it before evaluating"
+                if has_ckpt
+                else "it stopped before its first checkpoint, so there is nothing to resume: train it again "
+                "into this directory"
+            )
+        )
     return meta
 
 
@@ -194,7 +236,11 @@ def _synth_differences(ref: dict, other: dict) -> list[str]:
     if ref_name != other_name:
         out.append(f"scene {other_name!r} (the run's: {ref_name!r})")
     rc, oc = ref.get("config") or {}, other.get("config") or {}
-    out += [f"synth {k} {oc.get(k)} (the run's: {rc.get(k)})" for k in SYNTH_SETTINGS if rc.get(k) != oc.get(k)]
+    out += [
+        f"synth {k} {oc.get(k)} (the run's: {rc.get(k)})"
+        for k in SYNTH_SETTINGS
+        if rc.get(k) != oc.get(k)
+    ]
     return out
 
 
@@ -252,10 +298,14 @@ def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) 
             ref_names = dataset_identity(meta["data_dir"], data_cfg).train_names
             other = [n for n in ident.train_names if n not in set(ref_names)]
             if other:
-                diffs.append(f"training cameras named {other[:3]}{' ...' if len(other) > 3 else ''} that the "
-                             "run's dataset does not have")
-    fallback = (f"other training images or cameras (fingerprint {ident.fingerprint}, the run's: "
-                f"{meta.get('data_fingerprint')})")
+                diffs.append(
+                    f"training cameras named {other[:3]}{' ...' if len(other) > 3 else ''} that the "
+                    "run's dataset does not have"
+                )
+    fallback = (
+        f"other training images or cameras (fingerprint {ident.fingerprint}, the run's: "
+        f"{meta.get('data_fingerprint')})"
+    )
     return diffs or [fallback]
 
 
@@ -264,12 +314,18 @@ def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) 
     cfg = read_config(run_dir)
     diffs = lineage_differences(meta, cfg.data, data_dir)
     if diffs and not force:
-        raise LineageError(f"{data_dir}: not the dataset {run_dir} was trained on ({meta.get('data_dir')}): "
-                           f"{'; '.join(diffs)}; evaluate on that dataset (or a copy of it), or force the "
-                           "evaluation to score it anyway")
+        raise LineageError(
+            f"{data_dir}: not the dataset {run_dir} was trained on ({meta.get('data_dir')}): "
+            f"{'; '.join(diffs)}; evaluate on that dataset (or a copy of it), or force the "
+            "evaluation to score it anyway"
+        )
     if diffs:
-        log.warning("%s: evaluated although it is not the dataset %s was trained on: %s", data_dir, run_dir,
-                    "; ".join(diffs))
+        log.warning(
+            "%s: evaluated although it is not the dataset %s was trained on: %s",
+            data_dir,
+            run_dir,
+            "; ".join(diffs),
+        )
     return diffs
 
 
@@ -277,7 +333,13 @@ def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[
     """:func:`~pipeline.eval.score.evaluate_run` with the images kept, and its duration in seconds."""
     t0 = time.perf_counter()
     try:
-        ev = evaluate_run(run_dir, data_dir=source.data_dir, limit=limit, keep_images=True, pose_map=source.pose_map)
+        ev = evaluate_run(
+            run_dir,
+            data_dir=source.data_dir,
+            limit=limit,
+            keep_images=True,
+            pose_map=source.pose_map,
+        )
     except RunDirError as e:
         raise EvalError(str(e)) from e
     return ev, time.perf_counter() - t0
@@ -299,58 +361,109 @@ def checkpoint_mb(run_dir: Path) -> float | None:
     return final.stat().st_size / 2**20 if final.exists() else None
 
 
-def unscored(summary: dict, stages: dict, lpips_note: str, geometry: dict | None = None) -> list[dict]:
+def unscored(
+    summary: dict, stages: dict, lpips_note: str, geometry: dict | None = None
+) -> list[dict]:
     """What the eval could not score and why (``{"what", "why"}``): a user's capture has no truth for
     its depth or its cameras, and that must be said, not left as empty cells."""
     out = []
     if summary.get("depth_abs_rel") is None:
-        out.append({"what": "depth error", "why": "the test views come without true depth maps (no synth truth)"})
+        out.append(
+            {
+                "what": "depth error",
+                "why": "the test views come without true depth maps (no synth truth)",
+            }
+        )
     if summary.get("mask_iou") is None:
         out.append({"what": "mask IoU", "why": "the test views come without masks or alpha"})
     pose = stages.get("pose")
     if pose is not None and not pose.get("truth"):
-        out.append({"what": "pose error", "why": "no true cameras (the pose stage's truth-free confidence "
-                                                 "check stands in: pose_report.json 'confidence')"})
+        out.append(
+            {
+                "what": "pose error",
+                "why": "no true cameras (the pose stage's truth-free confidence "
+                "check stands in: pose_report.json 'confidence')",
+            }
+        )
     if summary.get("lpips") is None:
         out.append({"what": "LPIPS", "why": lpips_note})
     if geometry is not None and geometry.get("not_scored"):
         out.append({"what": "geometry", "why": geometry["not_scored"]})
     elif geometry is not None and pose is not None and geometry.get("sparse_points") is None:
-        out.append({"what": "sparse-point accuracy", "why": "the pose dataset keeps no sparse points or no Sim(3) "
-                                                            "to the truth"})
+        out.append(
+            {
+                "what": "sparse-point accuracy",
+                "why": "the pose dataset keeps no sparse points or no Sim(3) to the truth",
+            }
+        )
     return out
 
 
-def geometry_record(run_dir: Path, meta: dict, stages: dict, out_dir: Path, cfg: GeometryConfig,
-                    truth_dir: str | Path | None) -> dict:
+def geometry_record(
+    run_dir: Path,
+    meta: dict,
+    stages: dict,
+    out_dir: Path,
+    cfg: GeometryConfig,
+    truth_dir: str | Path | None,
+) -> dict:
     """:func:`pipeline.eval.geometry.score_geometry`, or ``{"not_scored": why}`` (no true meshes, no surface)."""
     try:
-        return score_geometry(run_dir, meta, stages, out_dir, cfg, Path(truth_dir) if truth_dir else None)
+        return score_geometry(
+            run_dir, meta, stages, out_dir, cfg, Path(truth_dir) if truth_dir else None
+        )
     except NotScored as e:
         log.info("geometry not scored: %s", e)
         return {"not_scored": str(e)}
 
 
-def metrics_record(run_dir: Path, meta: dict, ev: dict, source: TruthSource, stages: dict, lpips_note: str,
-                   has_lpips: bool, eval_s: float, geometry: dict | None = None) -> dict:
+def metrics_record(
+    run_dir: Path,
+    meta: dict,
+    ev: dict,
+    source: TruthSource,
+    stages: dict,
+    lpips_note: str,
+    has_lpips: bool,
+    eval_s: float,
+    geometry: dict | None = None,
+) -> dict:
     """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) and the geometry's headline
     figures (:func:`pipeline.eval.geometry.summary_fields`, None where not scored) to the summary."""
     s = ev["summary"]
     s["lpips"] = float(np.mean([r["lpips"] for r in ev["views"]])) if has_lpips else None
     s.update(summary_fields(geometry))
-    cameras = ("true test cameras mapped into the reconstruction frame by the pose stage's Sim(3)"
-               if source.pose_map is not None else "the dataset's test cameras")
+    cameras = (
+        "true test cameras mapped into the reconstruction frame by the pose stage's Sim(3)"
+        if source.pose_map is not None
+        else "the dataset's test cameras"
+    )
     return {
-        "stage": "eval", "eval_format": EVAL_FORMAT, "run_dir": str(run_dir.resolve()),
+        "stage": "eval",
+        "eval_format": EVAL_FORMAT,
+        "run_dir": str(run_dir.resolve()),
         "truth_dir": str(source.data_dir.resolve()) if source.data_dir else meta.get("data_dir"),
-        "preset": ev["config"].preset, "summary": s, "views": ev["views"],
-        "protocol": {**PROTOCOL, "image_size": s["image_size"], "frames": ev["frames"], "split": ev["split"],
-                     "lpips": lpips_note, "cameras": cameras},
-        "train_seconds": meta.get("train_seconds"), "steps": meta.get("steps"),
+        "preset": ev["config"].preset,
+        "summary": s,
+        "views": ev["views"],
+        "protocol": {
+            **PROTOCOL,
+            "image_size": s["image_size"],
+            "frames": ev["frames"],
+            "split": ev["split"],
+            "lpips": lpips_note,
+            "cameras": cameras,
+        },
+        "train_seconds": meta.get("train_seconds"),
+        "steps": meta.get("steps"),
         "model_size": {"n_params": meta.get("n_params"), "checkpoint_mb": checkpoint_mb(run_dir)},
-        "peak_memory_mb": _peak_rss_mb(), "eval_seconds": eval_s,
-        "machine": machine_info(), "versions": package_versions(), "stages": stages,
-        "geometry": geometry, "not_scored": unscored(s, stages, lpips_note, geometry),
+        "peak_memory_mb": _peak_rss_mb(),
+        "eval_seconds": eval_s,
+        "machine": machine_info(),
+        "versions": package_versions(),
+        "stages": stages,
+        "geometry": geometry,
+        "not_scored": unscored(s, stages, lpips_note, geometry),
     }
 
 
@@ -361,9 +474,17 @@ def copy_plot(tradeoff_png: str | Path | None, out_dir: Path) -> bool:
     return (out_dir / "tradeoff.png").exists()
 
 
-def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | None = None, lpips: str | None = None,
-             limit: int | None = None, tradeoff_png: str | Path | None = None, force: bool = False,
-             geometry: GeometryConfig | None = None, videos: VideoSettings | None = REPORT_VIDEO) -> dict:
+def run_eval(
+    run_dir: str | Path,
+    out_dir: str | Path,
+    data_dir: str | Path | None = None,
+    lpips: str | None = None,
+    limit: int | None = None,
+    tradeoff_png: str | Path | None = None,
+    force: bool = False,
+    geometry: GeometryConfig | None = None,
+    videos: VideoSettings | None = REPORT_VIDEO,
+) -> dict:
     """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring).
 
     ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see :func:`lineage_differences`).
@@ -375,12 +496,22 @@ def run_eval(run_dir: str | Path, out_dir: str | Path, data_dir: str | Path | No
     if limit is not None and limit < 1:
         raise EvalError(f"limit must be 1 or more test views, got {limit}")
     with directory_lock(out_dir, "eval report"):
-        return _eval_locked(run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force, geometry, videos)
+        return _eval_locked(
+            run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force, geometry, videos
+        )
 
 
-def _eval_locked(run_dir: Path, out_dir: Path, data_dir: str | Path | None, lpips: str | None, limit: int | None,
-                 tradeoff_png: str | Path | None, force: bool, geometry: GeometryConfig | None = None,
-                 videos: VideoSettings | None = REPORT_VIDEO) -> dict:
+def _eval_locked(
+    run_dir: Path,
+    out_dir: Path,
+    data_dir: str | Path | None,
+    lpips: str | None,
+    limit: int | None,
+    tradeoff_png: str | Path | None,
+    force: bool,
+    geometry: GeometryConfig | None = None,
+    videos: VideoSettings | None = REPORT_VIDEO,
+) -> dict:
     """:func:`run_eval` once the lock of ``out_dir`` is held."""
     meta = run_meta(run_dir)
     mismatch = check_lineage(run_dir, meta, data_dir, force) if data_dir is not None else []
@@ -391,10 +522,14 @@ def _eval_locked(run_dir: Path, out_dir: Path, data_dir: str | Path | None, lpip
     with atomic_directory(out_dir) as tmp:
         write_views(tmp / "views", ev, lpips_model)
         geo = geometry_record(run_dir, meta, stages, tmp, geometry or GeometryConfig(), data_dir)
-        metrics = metrics_record(run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s, geo)
+        metrics = metrics_record(
+            run_dir, meta, ev, source, stages, lpips_note, lpips_model is not None, eval_s, geo
+        )
         if mismatch:
             metrics["data_mismatch"] = mismatch
-        metrics["videos"] = write_report_videos(run_dir, tmp, videos) if videos else {"skipped": "not asked for"}
+        metrics["videos"] = (
+            write_report_videos(run_dir, tmp, videos) if videos else {"skipped": "not asked for"}
+        )
         write_json_atomic(tmp / "metrics.json", metrics)
         has_plot = copy_plot(tradeoff_png, tmp)
         (tmp / "index.html").write_text(report_html(metrics, has_plot))

@@ -54,22 +54,31 @@ from pipeline.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-CROP_MARGIN = 0.05  # the prediction is cropped to the objects' box grown by this fraction of its diagonal
-HIDDEN_MARGIN = 0.02  # prediction hidden deeper than this fraction of the diagonal behind the truth in every
+CROP_MARGIN = (
+    0.05  # the prediction is cropped to the objects' box grown by this fraction of its diagonal
+)
+HIDDEN_MARGIN = (
+    0.02  # prediction hidden deeper than this fraction of the diagonal behind the truth in every
+)
 # training view (the unseen inside of an object) is left out of the accuracy
-SEEN_TOLERANCE = 0.005  # a true sample is seen when its depth is within this fraction of the diagonal
-THRESHOLDS = {"1pct": 0.01, "05pct": 0.005}  # F-score distances, fractions of the objects' box diagonal
+SEEN_TOLERANCE = (
+    0.005  # a true sample is seen when its depth is within this fraction of the diagonal
+)
+THRESHOLDS = {
+    "1pct": 0.01,
+    "05pct": 0.005,
+}  # F-score distances, fractions of the objects' box diagonal
 PICTURE = "geometry.png"
 MESH = "mesh.ply"
 
 PROTOCOL = {
     "surface": "iso-surface of the run's density at ln 2 / h (opacity 1/2 across one grid cell), marching cubes, "
-               "every component kept",
+    "every component kept",
     "crop": f"prediction faces whose centroid lies in the true objects' box grown by {CROP_MARGIN:.0%} of its diagonal",
     "accuracy": "distance from prediction samples to the nearest true triangle (objects and background), over "
-                "the samples not hidden more than 2% of the diagonal behind the true surface in every training view",
+    "the samples not hidden more than 2% of the diagonal behind the true surface in every training view",
     "completeness": "distance from samples of the true objects' surface seen by a training camera (synth depth "
-                    f"within {SEEN_TOLERANCE:.1%} of the diagonal) to the nearest predicted triangle",
+    f"within {SEEN_TOLERANCE:.1%} of the diagonal) to the nearest predicted triangle",
     "chamfer_l1": "(mean accuracy + mean completeness) / 2, truth units",
     "fscore": "2PR/(P+R) at 1% and 0.5% of the true objects' box diagonal",
     "normal_consistency": "mean |n . n_nearest| over both sample sets (face normals)",
@@ -81,7 +90,9 @@ PROTOCOL = {
 class GeometryConfig:
     """How the eval stage scores geometry (``resolution = 0``: not at all)."""
 
-    resolution: int = 160  # grid samples along the longest side of the run's box (256 doubles the time)
+    resolution: int = (
+        160  # grid samples along the longest side of the run's box (256 doubles the time)
+    )
     n_samples: int = 100_000  # points drawn by area on each surface
     seed: int = 0  # the samples' random draw
     picture_px: int = 320  # side of each panel of the error picture
@@ -133,18 +144,26 @@ def find_truth(meta: dict, stages: dict, truth_dir: Path | None = None) -> Truth
     data_dir = Path(meta.get("data_dir", ""))
     dmeta = _read(data_dir / "meta.json")
     pose_dir = data_dir if dmeta.get("stage") == "pose" else None
-    synth_dir = truth_dir if truth_dir is not None and _read(truth_dir / "meta.json").get("stage") == "synth" else None
+    synth_dir = (
+        truth_dir
+        if truth_dir is not None and _read(truth_dir / "meta.json").get("stage") == "synth"
+        else None
+    )
     if synth_dir is None:
         sy = stages.get("synth") or {}
         if not sy.get("data_dir"):
-            raise NotScored("no true meshes: the run's data has no synth lineage (a user's capture, or data "
-                            "from elsewhere)")
+            raise NotScored(
+                "no true meshes: the run's data has no synth lineage (a user's capture, or data "
+                "from elsewhere)"
+            )
         synth_dir = Path(sy["data_dir"])
     objects, every = true_meshes(synth_dir)
     sim = None
     if pose_dir is not None and synth_dir.resolve() != pose_dir.resolve():
         if not dmeta.get("sim3_true_from_recon"):
-            raise NotScored("the run was trained on recovered poses and the pose stage found no Sim(3) to the truth")
+            raise NotScored(
+                "the run was trained on recovered poses and the pose stage found no Sim(3) to the truth"
+            )
         sim = Sim3.from_dict(dmeta["sim3_true_from_recon"])
     return Truth(synth_dir, objects, every, sim, pose_dir)
 
@@ -158,14 +177,20 @@ def _training_depths(synth_dir: Path):
         if depth is None:
             continue
         h, w = depth.shape
-        yield np.asarray(f["transform_matrix"], np.float64), intrinsics_from_json(t, f, w, h, str(synth_dir)), depth
+        yield (
+            np.asarray(f["transform_matrix"], np.float64),
+            intrinsics_from_json(t, f, w, h, str(synth_dir)),
+            depth,
+        )
 
 
 def _project(points: np.ndarray, pose: np.ndarray, cam, depth: np.ndarray):
     """``(idx, z, d)``: the points that land in the image, their z-depth and the true z-depth at their pixel."""
     uv, z = project_opengl(points, pose, cam)
     col, row = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-    idx = np.flatnonzero((z > 0) & (col >= 0) & (row >= 0) & (col < depth.shape[1]) & (row < depth.shape[0]))
+    idx = np.flatnonzero(
+        (z > 0) & (col >= 0) & (row >= 0) & (col < depth.shape[1]) & (row < depth.shape[0])
+    )
     return idx, z[idx], depth[row[idx].astype(np.int64), col[idx].astype(np.int64)]
 
 
@@ -216,7 +241,9 @@ def sparse_points(pose_dir: Path) -> np.ndarray | None:
     return float(t["applied_scale"]) * (p @ m[:3, :3].T + m[:3, 3])
 
 
-def sparse_accuracy(truth: Truth, lo: np.ndarray, hi: np.ndarray, tau: dict[str, float]) -> dict | None:
+def sparse_accuracy(
+    truth: Truth, lo: np.ndarray, hi: np.ndarray, tau: dict[str, float]
+) -> dict | None:
     """Accuracy (mean, p90, fraction within each ``tau``) of the sparse points inside ``[lo, hi]`` (truth frame)."""
     if truth.pose_dir is None:
         return None
@@ -227,8 +254,12 @@ def sparse_accuracy(truth: Truth, lo: np.ndarray, hi: np.ndarray, tau: dict[str,
     inside = np.all((p >= lo) & (p <= hi), 1)
     d = gm.distance_to_mesh(p[inside], truth.every).distance if inside.any() else np.zeros(0)
     s = gm.distance_stats(d)
-    out = {"n_points": len(p), "n_in_crop": int(inside.sum()), "accuracy_mean": s["mean"],
-           "accuracy_p90": s["p90"]}
+    out = {
+        "n_points": len(p),
+        "n_in_crop": int(inside.sum()),
+        "accuracy_mean": s["mean"],
+        "accuracy_p90": s["p90"],
+    }
     out.update({f"within_{k}": float(np.mean(d < v)) if len(d) else None for k, v in tau.items()})
     return out
 
@@ -246,14 +277,23 @@ def _view_basis(direction=(1.0, -1.2, 0.9), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return np.stack([right, np.cross(back, right), back])
 
 
-def splat(points: np.ndarray, normals: np.ndarray, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, px: int,
-          vmax: float) -> np.ndarray:
+def splat(
+    points: np.ndarray,
+    normals: np.ndarray,
+    values: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    px: int,
+    vmax: float,
+) -> np.ndarray:
     """``[px, px, 3]`` an orthographic z-buffered splat (3x3 pixels per point) of ``points`` coloured by
     ``values / vmax`` (viridis, clipped) and shaded by ``|n . view|``; white background."""
     from matplotlib import colormaps
 
     basis = _view_basis()
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
     q_corners = corners @ basis.T
     q = points @ basis.T
     c0, span = q_corners.min(0), float((q_corners.max(0) - q_corners.min(0))[:2].max())
@@ -273,19 +313,38 @@ def splat(points: np.ndarray, normals: np.ndarray, values: np.ndarray, lo: np.nd
     return img.reshape(px, px, 3)
 
 
-def error_picture(pred: gm.SurfaceSamples, accuracy: np.ndarray, truth: gm.SurfaceSamples, completeness: np.ndarray,
-                  lo: np.ndarray, hi: np.ndarray, tau: float, px: int) -> np.ndarray:
+def error_picture(
+    pred: gm.SurfaceSamples,
+    accuracy: np.ndarray,
+    truth: gm.SurfaceSamples,
+    completeness: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    tau: float,
+    px: int,
+) -> np.ndarray:
     """``[px, 2 px, 3]`` the prediction coloured by accuracy | the truth coloured by completeness (0 .. 2 tau)."""
-    return np.concatenate([splat(pred.points, pred.normals, accuracy, lo, hi, px, 2 * tau),
-                           splat(truth.points, truth.normals, completeness, lo, hi, px, 2 * tau)], 1)
+    return np.concatenate(
+        [
+            splat(pred.points, pred.normals, accuracy, lo, hi, px, 2 * tau),
+            splat(truth.points, truth.normals, completeness, lo, hi, px, 2 * tau),
+        ],
+        1,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Scoring a run
 
 
-def score_geometry(run_dir: Path, meta: dict, stages: dict, out_dir: Path | None, cfg: GeometryConfig = GeometryConfig(),
-                   truth_dir: Path | None = None) -> dict:
+def score_geometry(
+    run_dir: Path,
+    meta: dict,
+    stages: dict,
+    out_dir: Path | None,
+    cfg: GeometryConfig = GeometryConfig(),
+    truth_dir: Path | None = None,
+) -> dict:
     """The geometry record of a run: ``{"scores", "sparse_points", "protocol", "export", "seconds", "picture"}``,
     with the picture and the cropped mesh (truth frame) written into ``out_dir``. Raises :class:`NotScored`."""
     if cfg.resolution <= 0:
@@ -293,7 +352,9 @@ def score_geometry(run_dir: Path, meta: dict, stages: dict, out_dir: Path | None
     t0 = time.perf_counter()
     truth = find_truth(meta, stages, truth_dir)
     try:
-        surface, info = export_mesh(open_run(run_dir), ExportConfig(resolution=cfg.resolution, colour="none"))
+        surface, info = export_mesh(
+            open_run(run_dir), ExportConfig(resolution=cfg.resolution, colour="none")
+        )
     except ExportError as e:
         raise NotScored(f"the run has no surface to score: {e}") from e
     pred = Mesh(surface.vertices, surface.faces)
@@ -310,26 +371,45 @@ def score_geometry(run_dir: Path, meta: dict, stages: dict, out_dir: Path | None
     observed = observed_mask(pred_s.points, truth.synth_dir, HIDDEN_MARGIN * diag)
     pred_s = gm.SurfaceSamples(pred_s.points[observed], pred_s.normals[observed])
     if len(pred_s.points) == 0:
-        raise NotScored("the run's surface lies entirely inside the true objects, where no camera sees")
+        raise NotScored(
+            "the run's surface lies entirely inside the true objects, where no camera sees"
+        )
     truth_s = gm.sample_surface(truth.objects, cfg.n_samples, cfg.seed + 1)
     seen = seen_mask(truth_s.points, truth.synth_dir, SEEN_TOLERANCE * diag)
     truth_s = gm.SurfaceSamples(truth_s.points[seen], truth_s.normals[seen])
     scores, acc, comp = gm.compare_surfaces(pred_s, truth_s, pred, truth.every, tau)
-    record = {"scores": scores, "sparse_points": sparse_accuracy(truth, lo, hi, tau),
-              "thresholds": tau, "diagonal": diag, "truth_dir": str(truth.synth_dir),
-              "truth_seen_fraction": float(seen.mean()), "prediction_hidden_fraction": float(1 - observed.mean()),
-              "mapped_by_sim3": truth.true_from_model is not None,
-              "export": {**info, "resolution": cfg.resolution}, "n_samples": cfg.n_samples, "protocol": PROTOCOL}
+    record = {
+        "scores": scores,
+        "sparse_points": sparse_accuracy(truth, lo, hi, tau),
+        "thresholds": tau,
+        "diagonal": diag,
+        "truth_dir": str(truth.synth_dir),
+        "truth_seen_fraction": float(seen.mean()),
+        "prediction_hidden_fraction": float(1 - observed.mean()),
+        "mapped_by_sim3": truth.true_from_model is not None,
+        "export": {**info, "resolution": cfg.resolution},
+        "n_samples": cfg.n_samples,
+        "protocol": PROTOCOL,
+    }
     if out_dir is not None:
-        imageio.write_png(out_dir / PICTURE, error_picture(pred_s, acc, truth_s, comp, obj_lo, obj_hi, tau["1pct"],
-                                                           cfg.picture_px))
+        imageio.write_png(
+            out_dir / PICTURE,
+            error_picture(pred_s, acc, truth_s, comp, obj_lo, obj_hi, tau["1pct"], cfg.picture_px),
+        )
         write_mesh(out_dir / MESH, pred.vertices, pred.faces)
         record.update({"picture": PICTURE, "mesh": MESH})
     record["seconds"] = time.perf_counter() - t0
     return record
 
 
-SUMMARY_KEYS = ("chamfer_l1", "fscore_1pct", "fscore_05pct", "accuracy_mean", "completeness_mean", "normal_consistency")
+SUMMARY_KEYS = (
+    "chamfer_l1",
+    "fscore_1pct",
+    "fscore_05pct",
+    "accuracy_mean",
+    "completeness_mean",
+    "normal_consistency",
+)
 
 
 def summary_fields(record: dict | None) -> dict:
@@ -342,8 +422,21 @@ def summary_fields(record: dict | None) -> dict:
 # --------------------------------------------------------------------------------------------
 # The table over many runs (make batch, make geometry-table)
 
-TABLE_KEYS = ("run", "scene", "preset", "poses", "psnr", "chamfer_l1", "fscore_1pct", "fscore_05pct",
-              "normal_consistency", "accuracy_mean", "completeness_mean", "sparse_accuracy_mean", "geometry_note")
+TABLE_KEYS = (
+    "run",
+    "scene",
+    "preset",
+    "poses",
+    "psnr",
+    "chamfer_l1",
+    "fscore_1pct",
+    "fscore_05pct",
+    "normal_consistency",
+    "accuracy_mean",
+    "completeness_mean",
+    "sparse_accuracy_mean",
+    "geometry_note",
+)
 
 
 def _round(v, nd: int):
@@ -358,10 +451,17 @@ def geometry_rows(root: str | Path) -> list[dict]:
         j = _read(m)
         s, g = j.get("summary") or {}, j.get("geometry") or {}
         f = summary_fields(g)
-        rows.append({"run": str(m.parent.parent.relative_to(root)),
-                     "scene": ((j.get("stages") or {}).get("synth") or {}).get("scene"), "preset": j.get("preset"),
-                     "poses": m.parent.name.split("-")[-1], "psnr": _round(s.get("psnr"), 2),
-                     **{k: _round(f[k], 4) for k in f}, "geometry_note": g.get("not_scored") or ""})
+        rows.append(
+            {
+                "run": str(m.parent.parent.relative_to(root)),
+                "scene": ((j.get("stages") or {}).get("synth") or {}).get("scene"),
+                "preset": j.get("preset"),
+                "poses": m.parent.name.split("-")[-1],
+                "psnr": _round(s.get("psnr"), 2),
+                **{k: _round(f[k], 4) for k in f},
+                "geometry_note": g.get("not_scored") or "",
+            }
+        )
     return rows
 
 
@@ -377,6 +477,9 @@ def write_geometry_table(root: str | Path, out: str | Path | None = None) -> lis
     write_text_atomic(out / "geometry.csv", buf.getvalue())
     write_json_atomic(out / "geometry.json", rows)
     md = ["| " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * len(TABLE_KEYS)]
-    md += ["| " + " | ".join("" if r[k] is None else str(r[k]) for k in TABLE_KEYS) + " |" for r in rows]
+    md += [
+        "| " + " | ".join("" if r[k] is None else str(r[k]) for k in TABLE_KEYS) + " |"
+        for r in rows
+    ]
     write_text_atomic(out / "geometry.md", "\n".join(md) + "\n")
     return rows

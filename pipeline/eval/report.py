@@ -33,32 +33,40 @@ def view_rows(views: list[dict]) -> str:
         f"<tr><td>{html.escape(v['name'])}</td><td>{_fmt(v['psnr'], 2)}</td><td>{_fmt(v.get('psnr_affine'), 2)}</td>"
         f"<td>{_fmt(v.get('psnr_lr'), 2)}</td><td>{_fmt(v['ssim'])}</td><td>{_fmt(v.get('delta_e'), 2)}</td>"
         f"<td>{_fmt(v.get('lpips'))}</td><td>{_fmt(v.get('depth_abs_rel'), 4)}</td><td>{_fmt(v.get('depth_rmse'), 4)}</td>"
-        f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>" for v in views)
+        f"<td>{_fmt(v.get('mask_iou'))}</td><td>{_fmt(v['render_s'], 2)}</td></tr>"
+        for v in views
+    )
 
 
 def view_figures(views: list[dict]) -> str:
     """One ``<figure>`` per test view: its ``views/NAME.png`` (prediction | truth | error x4)."""
-    return "".join(f"<figure><img src='{html.escape(v['image'])}' alt='{html.escape(v['name'])}'>"
-                   f"<figcaption>{html.escape(v['name'])}: {_fmt(v.get('psnr'), 2)} dB (prediction | truth | error x4)</figcaption></figure>"
-                   for v in views)
+    return "".join(
+        f"<figure><img src='{html.escape(v['image'])}' alt='{html.escape(v['name'])}'>"
+        f"<figcaption>{html.escape(v['name'])}: {_fmt(v.get('psnr'), 2)} dB (prediction | truth | error x4)</figcaption></figure>"
+        for v in views
+    )
 
 
 def _synth_row(sy: dict) -> str:
     t = sy.get("timings") or {}
-    return (f"<tr><td>synth</td><td>scene {html.escape(str(sy.get('scene')))}, {html.escape(str(sy.get('variant')))}, "
-            f"{html.escape(json.dumps(sy.get('config')))}</td><td>{_fmt(t.get('total_s'), 1)} s total, "
-            f"{_fmt(t.get('render_s_per_view_median'), 2)} s/view</td></tr>")
+    return (
+        f"<tr><td>synth</td><td>scene {html.escape(str(sy.get('scene')))}, {html.escape(str(sy.get('variant')))}, "
+        f"{html.escape(json.dumps(sy.get('config')))}</td><td>{_fmt(t.get('total_s'), 1)} s total, "
+        f"{_fmt(t.get('render_s_per_view_median'), 2)} s/view</td></tr>"
+    )
 
 
 def _pose_row(p: dict) -> str:
     tr = p.get("truth") or {}
-    rot = (tr.get("rotation_error_deg") or {})
-    cen = (tr.get("centre_error") or {})
-    return (f"<tr><td>pose</td><td>{p.get('n_registered')}/{p.get('n_views')} registered, "
-            f"{tr.get('n_correct', '?')} correct; rotation error mean {_fmt(rot.get('mean'))} / max "
-            f"{_fmt(rot.get('max'))} deg; centre error mean {_fmt(cen.get('mean'), 4)} of the radius; "
-            f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper{pose_confidence_table(p)}</td>"
-            f"<td>{_fmt((p.get('timings') or {}).get('total_s'), 1)} s</td></tr>")
+    rot = tr.get("rotation_error_deg") or {}
+    cen = tr.get("centre_error") or {}
+    return (
+        f"<tr><td>pose</td><td>{p.get('n_registered')}/{p.get('n_views')} registered, "
+        f"{tr.get('n_correct', '?')} correct; rotation error mean {_fmt(rot.get('mean'))} / max "
+        f"{_fmt(rot.get('max'))} deg; centre error mean {_fmt(cen.get('mean'), 4)} of the radius; "
+        f"{html.escape(json.dumps((p.get('config') or {}).get('mapper')))} mapper{pose_confidence_table(p)}</td>"
+        f"<td>{_fmt((p.get('timings') or {}).get('total_s'), 1)} s</td></tr>"
+    )
 
 
 def pose_confidence_table(p: dict) -> str:
@@ -82,23 +90,30 @@ def pose_confidence_table(p: dict) -> str:
         f"<td>{_fmt(v.get('epipolar_agreement'))}</td><td>{_fmt(v.get('n_pairs'))}</td><td>{_fmt(v.get('n_points3D'))}</td>"
         f"<td>{_fmt(v.get('mean_track_length'), 2)}</td><td>{_fmt(v.get('mean_reprojection_error_px'))}</td>"
         f"<td>{_fmt(v.get(f'{alt}_rotation_diff_deg'), 2)}</td><td>{html.escape(str(v.get('reason') or ''))}</td></tr>"
-        for v in c.get("views", []))
-    return (f"<p id='pose-confidence'>pose check: <b>{html.escape(str(c.get('verdict')))}</b>, {_fmt(c.get('n_trusted'))} "
-            f"trusted, {_fmt(c.get('n_flagged'))} flagged ({html.escape(str(c.get('distrusted')))}); "
-            f"{html.escape(str(c.get('decision')))}</p><table class='pose-confidence'><tr><th>view</th><th>verdict</th>"
-            f"<th>epipolar agreement</th><th>pairs</th><th>points</th><th>track length</th><th>reprojection px</th>"
-            f"<th>{html.escape(alt)} rotation diff deg</th><th>reason</th></tr>{rows}</table>")
+        for v in c.get("views", [])
+    )
+    return (
+        f"<p id='pose-confidence'>pose check: <b>{html.escape(str(c.get('verdict')))}</b>, {_fmt(c.get('n_trusted'))} "
+        f"trusted, {_fmt(c.get('n_flagged'))} flagged ({html.escape(str(c.get('distrusted')))}); "
+        f"{html.escape(str(c.get('decision')))}</p><table class='pose-confidence'><tr><th>view</th><th>verdict</th>"
+        f"<th>epipolar agreement</th><th>pairs</th><th>points</th><th>track length</th><th>reprojection px</th>"
+        f"<th>{html.escape(alt)} rotation diff deg</th><th>reason</th></tr>{rows}</table>"
+    )
 
 
 def _train_row(tr: dict) -> str:
-    return (f"<tr><td>train</td><td>preset {html.escape(str(tr.get('preset')))}, {tr.get('steps')} steps, "
-            f"{_fmt(tr.get('n_params'))} parameters, {html.escape(str(tr.get('precision')))}</td>"
-            f"<td>{_fmt(tr.get('train_seconds'), 1)} s</td></tr>")
+    return (
+        f"<tr><td>train</td><td>preset {html.escape(str(tr.get('preset')))}, {tr.get('steps')} steps, "
+        f"{_fmt(tr.get('n_params'))} parameters, {html.escape(str(tr.get('precision')))}</td>"
+        f"<td>{_fmt(tr.get('train_seconds'), 1)} s</td></tr>"
+    )
 
 
 def _eval_row(s: dict) -> str:
-    return (f"<tr><td>eval</td><td>{s['n_views']} test views at {s['image_size'][0]}x{s['image_size'][1]}</td>"
-            f"<td>{_fmt(s['render_s_median'], 2)} s/view render</td></tr>")
+    return (
+        f"<tr><td>eval</td><td>{s['n_views']} test views at {s['image_size'][0]}x{s['image_size'][1]}</td>"
+        f"<td>{_fmt(s['render_s_median'], 2)} s/view render</td></tr>"
+    )
 
 
 def stage_rows(stages: dict, summary: dict) -> str:
@@ -115,14 +130,18 @@ def stage_rows(stages: dict, summary: dict) -> str:
 
 def protocol_items(protocol: dict) -> str:
     """One ``<li>`` per protocol entry (lists joined with commas)."""
-    return "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(str(v) if not isinstance(v, list) else ', '.join(map(str, v)))}</li>"
-                   for k, v in protocol.items())
+    return "".join(
+        f"<li><b>{html.escape(k)}</b>: {html.escape(str(v) if not isinstance(v, list) else ', '.join(map(str, v)))}</li>"
+        for k, v in protocol.items()
+    )
 
 
 def decision_items(decisions: list[dict] | None) -> str:
     """One ``<li>`` per decision the training run took from the data (name = value: reason)."""
-    return "".join(f"<li><b>{html.escape(d['name'])}</b> = {html.escape(str(d['value']))}: {html.escape(d['reason'])}</li>"
-                   for d in (decisions or []))
+    return "".join(
+        f"<li><b>{html.escape(d['name'])}</b> = {html.escape(str(d['value']))}: {html.escape(d['reason'])}</li>"
+        for d in (decisions or [])
+    )
 
 
 def appearance_line(s: dict) -> str:
@@ -130,15 +149,19 @@ def appearance_line(s: dict) -> str:
     written before them)."""
     if s.get("psnr_affine") is None and s.get("psnr_lr") is None:
         return ""
-    return (f"<p id='appearance'>Test PSNR after an affine colour fit of each render to its image (3x4, least "
-            f"squares): <b>{_fmt(s.get('psnr_affine'), 2)} dB</b>; fitted on the left half, scored on the right "
-            f"half: <b>{_fmt(s.get('psnr_lr'), 2)} dB</b> (raw: {_fmt(s.get('psnr'), 2)} dB).</p>")
+    return (
+        f"<p id='appearance'>Test PSNR after an affine colour fit of each render to its image (3x4, least "
+        f"squares): <b>{_fmt(s.get('psnr_affine'), 2)} dB</b>; fitted on the left half, scored on the right "
+        f"half: <b>{_fmt(s.get('psnr_lr'), 2)} dB</b> (raw: {_fmt(s.get('psnr'), 2)} dB).</p>"
+    )
 
 
 def unscored_items(m: dict) -> str:
     """The list of what the eval could not score and why (nothing for records written before it)."""
-    items = "".join(f"<li><b>{html.escape(u['what'])}</b>: {html.escape(str(u['why']))}</li>"
-                    for u in m.get("not_scored") or [])
+    items = "".join(
+        f"<li><b>{html.escape(u['what'])}</b>: {html.escape(str(u['why']))}</li>"
+        for u in m.get("not_scored") or []
+    )
     return f"<h2>Not scored</h2><ul id='not-scored'>{items}</ul>" if items else ""
 
 
@@ -149,20 +172,25 @@ def video_section(videos: dict | None) -> str:
         return ""
     files = videos["videos"]
     w, h = videos.get("size") or (None, None)
-    caption = (f"{_fmt(videos.get('frames'))} frames of the {html.escape(str(videos.get('path')))} path at {_fmt(w)}x{_fmt(h)}, "
-               f"{_fmt(videos.get('render_s_median'), 2)} s per frame")
-    return ("<h2>Videos</h2>" + "".join(
+    caption = (
+        f"{_fmt(videos.get('frames'))} frames of the {html.escape(str(videos.get('path')))} path at {_fmt(w)}x{_fmt(h)}, "
+        f"{_fmt(videos.get('render_s_median'), 2)} s per frame"
+    )
+    return "<h2>Videos</h2>" + "".join(
         f"<figure><video id='video-{html.escape(k)}' src='{html.escape(f)}' width='{4 * w if w else 256}' autoplay loop muted "
         f"playsinline controls></video><figcaption>{html.escape(k)}: {caption}</figcaption></figure>"
-        for k, f in files.items()))
+        for k, f in files.items()
+    )
 
 
 def geometry_line(s: dict) -> str:
     """The summary's geometry sentence (nothing where geometry was not scored)."""
     if s.get("chamfer_l1") is None:
         return ""
-    return (f" Geometry: Chamfer-L1 <b>{_fmt(s.get('chamfer_l1'), 4)}</b>, F-score@1% <b>{_fmt(s.get('fscore_1pct'))}</b>, "
-            f"normal consistency {_fmt(s.get('normal_consistency'))}.")
+    return (
+        f" Geometry: Chamfer-L1 <b>{_fmt(s.get('chamfer_l1'), 4)}</b>, F-score@1% <b>{_fmt(s.get('fscore_1pct'))}</b>, "
+        f"normal consistency {_fmt(s.get('normal_consistency'))}."
+    )
 
 
 def geometry_section(m: dict) -> str:
@@ -174,58 +202,85 @@ def geometry_section(m: dict) -> str:
     if not s:
         return ""
     tau = g.get("thresholds") or {}
-    rows = [("accuracy (prediction to truth)", f"{_fmt(s.get('accuracy_mean'), 4)} mean, {_fmt(s.get('accuracy_p90'), 4)} p90"),
-            ("completeness (truth to prediction)",
-             f"{_fmt(s.get('completeness_mean'), 4)} mean, {_fmt(s.get('completeness_p90'), 4)} p90"),
-            ("Chamfer-L1", _fmt(s.get("chamfer_l1"), 4)),
-            (f"F-score at 1% of the diagonal ({_fmt(tau.get('1pct'), 4)})",
-             f"{_fmt(s.get('fscore_1pct'))} (precision {_fmt(s.get('precision_1pct'))}, recall {_fmt(s.get('recall_1pct'))})"),
-            (f"F-score at 0.5% ({_fmt(tau.get('05pct'), 4)})",
-             f"{_fmt(s.get('fscore_05pct'))} (precision {_fmt(s.get('precision_05pct'))}, recall {_fmt(s.get('recall_05pct'))})"),
-            ("normal consistency", _fmt(s.get("normal_consistency")))]
+    rows = [
+        (
+            "accuracy (prediction to truth)",
+            f"{_fmt(s.get('accuracy_mean'), 4)} mean, {_fmt(s.get('accuracy_p90'), 4)} p90",
+        ),
+        (
+            "completeness (truth to prediction)",
+            f"{_fmt(s.get('completeness_mean'), 4)} mean, {_fmt(s.get('completeness_p90'), 4)} p90",
+        ),
+        ("Chamfer-L1", _fmt(s.get("chamfer_l1"), 4)),
+        (
+            f"F-score at 1% of the diagonal ({_fmt(tau.get('1pct'), 4)})",
+            f"{_fmt(s.get('fscore_1pct'))} (precision {_fmt(s.get('precision_1pct'))}, recall {_fmt(s.get('recall_1pct'))})",
+        ),
+        (
+            f"F-score at 0.5% ({_fmt(tau.get('05pct'), 4)})",
+            f"{_fmt(s.get('fscore_05pct'))} (precision {_fmt(s.get('precision_05pct'))}, recall {_fmt(s.get('recall_05pct'))})",
+        ),
+        ("normal consistency", _fmt(s.get("normal_consistency"))),
+    ]
     sp = g.get("sparse_points")
     if sp:
-        rows.append(("pose stage's sparse points: accuracy",
-                     (f"{_fmt(sp.get('accuracy_mean'), 4)} mean, {_fmt(sp.get('accuracy_p90'), 4)} p90 over "
-                      f"{_fmt(sp.get('n_in_crop'))} of {_fmt(sp.get('n_points'))} points; "
-                      f"{_fmt(sp.get('within_1pct'))} within 1%")))
+        rows.append(
+            (
+                "pose stage's sparse points: accuracy",
+                (
+                    f"{_fmt(sp.get('accuracy_mean'), 4)} mean, {_fmt(sp.get('accuracy_p90'), 4)} p90 over "
+                    f"{_fmt(sp.get('n_in_crop'))} of {_fmt(sp.get('n_points'))} points; "
+                    f"{_fmt(sp.get('within_1pct'))} within 1%"
+                ),
+            )
+        )
     ex = g.get("export") or {}
     table = "".join(f"<tr><td>{html.escape(k)}</td><td>{v}</td></tr>" for k, v in rows)
-    pic = (f"<figure><img src='{html.escape(g['picture'])}' alt='geometry error'><figcaption>the run's surface coloured "
-           "by its distance to the truth | the truth coloured by its distance to the surface (viridis, 0 to 2% of "
-           "the diagonal, clipped; white: nothing)</figcaption></figure>" if g.get("picture") else "")
-    return (f"<h2>Geometry</h2><p id='geometry'>Against the true meshes (truth units; diagonal "
-            f"{_fmt(g.get('diagonal'), 3)}; {_fmt(g.get('truth_seen_fraction'))} of the true surface seen by a "
-            f"training camera; {_fmt(g.get('prediction_hidden_fraction'))} of the run's surface hidden inside the "
-            f"objects, left out of the accuracy); surface at {_fmt(ex.get('resolution'))} samples per side, level "
-            f"{_fmt(ex.get('level'), 1)}, {_fmt(ex.get('n_faces'))} faces; {_fmt(g.get('seconds'), 1)} s.</p>"
-            f"<table class='stages'>{table}</table>{pic}")
+    pic = (
+        f"<figure><img src='{html.escape(g['picture'])}' alt='geometry error'><figcaption>the run's surface coloured "
+        "by its distance to the truth | the truth coloured by its distance to the surface (viridis, 0 to 2% of "
+        "the diagonal, clipped; white: nothing)</figcaption></figure>"
+        if g.get("picture")
+        else ""
+    )
+    return (
+        f"<h2>Geometry</h2><p id='geometry'>Against the true meshes (truth units; diagonal "
+        f"{_fmt(g.get('diagonal'), 3)}; {_fmt(g.get('truth_seen_fraction'))} of the true surface seen by a "
+        f"training camera; {_fmt(g.get('prediction_hidden_fraction'))} of the run's surface hidden inside the "
+        f"objects, left out of the accuracy); surface at {_fmt(ex.get('resolution'))} samples per side, level "
+        f"{_fmt(ex.get('level'), 1)}, {_fmt(ex.get('n_faces'))} faces; {_fmt(g.get('seconds'), 1)} s.</p>"
+        f"<table class='stages'>{table}</table>{pic}"
+    )
 
 
 def report_html(m: dict, has_plot: bool) -> str:
     """The page of the ``metrics.json`` record ``m``; ``has_plot``: a ``tradeoff.png`` lies beside it."""
     s = m["summary"]
     decisions = decision_items(m["stages"].get("train", {}).get("decisions"))
-    plot = "<h2>Speed / accuracy trade-off</h2><img src='tradeoff.png' alt='trade-off plot'>" if has_plot else ""
+    plot = (
+        "<h2>Speed / accuracy trade-off</h2><img src='tradeoff.png' alt='trade-off plot'>"
+        if has_plot
+        else ""
+    )
     return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m['preset']))}</title>
+<html lang="en"><head><meta charset="utf-8"><title>nerflab report: {html.escape(str(m["preset"]))}</title>
 {_STYLE}</head>
 <body><h1>nerflab report</h1>
-<p class="big" id="summary">Test PSNR <b>{_fmt(s.get('psnr'), 2)} dB</b>, SSIM <b>{_fmt(s.get('ssim'))}</b>, LPIPS {_fmt(s.get('lpips'))},
-colour delta E {_fmt(s.get('delta_e'), 2)} (chroma bias {_fmt(s.get('chroma_bias'), 2)}),
-depth abs-rel {_fmt(s.get('depth_abs_rel'), 4)}, mask IoU {_fmt(s.get('mask_iou'))} over {s['n_views']} views;
-trained {_fmt(m.get('train_seconds'), 1)} s ({m.get('steps')} steps), rendering {_fmt(s['render_s_median'], 2)} s per view.{geometry_line(s)}</p>
+<p class="big" id="summary">Test PSNR <b>{_fmt(s.get("psnr"), 2)} dB</b>, SSIM <b>{_fmt(s.get("ssim"))}</b>, LPIPS {_fmt(s.get("lpips"))},
+colour delta E {_fmt(s.get("delta_e"), 2)} (chroma bias {_fmt(s.get("chroma_bias"), 2)}),
+depth abs-rel {_fmt(s.get("depth_abs_rel"), 4)}, mask IoU {_fmt(s.get("mask_iou"))} over {s["n_views"]} views;
+trained {_fmt(m.get("train_seconds"), 1)} s ({m.get("steps")} steps), rendering {_fmt(s["render_s_median"], 2)} s per view.{geometry_line(s)}</p>
 {appearance_line(s)}
 {unscored_items(m)}
 {geometry_section(m)}
-<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m['stages'], s)}</table>
-<h2>Protocol</h2><ul>{protocol_items(m['protocol'])}</ul>
-{'<h2>Decisions from the data</h2><ul>' + decisions + '</ul>' if decisions else ''}
+<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>{stage_rows(m["stages"], s)}</table>
+<h2>Protocol</h2><ul>{protocol_items(m["protocol"])}</ul>
+{"<h2>Decisions from the data</h2><ul>" + decisions + "</ul>" if decisions else ""}
 <h2>Per view</h2><table><tr><th>view</th><th>PSNR</th><th>PSNR affine</th><th>PSNR left/right</th><th>SSIM</th><th>delta E</th><th>LPIPS</th><th>depth abs-rel</th>
-<th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m['views'])}</table>
-<h2>Images</h2>{view_figures(m['views'])}
-{video_section(m.get('videos'))}
+<th>depth RMSE</th><th>mask IoU</th><th>render s</th></tr>{view_rows(m["views"])}</table>
+<h2>Images</h2>{view_figures(m["views"])}
+{video_section(m.get("videos"))}
 {plot}
-<p>run: {html.escape(m['run_dir'])}; machine: {html.escape(str(m['machine'].get('cpu')))}, {m['machine'].get('cpu_count')} cores</p>
+<p>run: {html.escape(m["run_dir"])}; machine: {html.escape(str(m["machine"].get("cpu")))}, {m["machine"].get("cpu_count")} cores</p>
 </body></html>
 """

@@ -40,9 +40,9 @@ PROTOCOL = {
     "ssim": "skimage structural_similarity, gaussian window sigma 1.5, channel_axis=-1, data_range 1",
     "depth": "z-depth where predicted opacity >= 0.5, vs synth's exact z-depth inside its mask",
     "psnr_affine": "PSNR after a least-squares affine colour map (3x4) of the prediction to the truth, fitted on "
-                   "the whole image (sRGB, clipped to [0, 1])",
+    "the whole image (sRGB, clipped to [0, 1])",
     "psnr_lr": "PSNR of the right half (columns >= w // 2) after an affine colour map (3x4) fitted on the left "
-               "half (NeRF-W-style appearance protocol)",
+    "half (NeRF-W-style appearance protocol)",
     "delta_e": "mean CIE76 colour difference in CIELAB (D65) of the sRGB images; ~2.3 is just noticeable",
     "chroma_bias": "mean CIELAB chroma of the prediction minus the truth's (negative: desaturated)",
 }
@@ -74,8 +74,15 @@ def psnr_left_right(pred: np.ndarray, truth: np.ndarray) -> float:
     return metrics.psnr(apply_affine_colour(pred[:, half:], x), truth[:, half:])
 
 
-def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: str | Path | None = None,
-                 split: str = "test", limit: int | None = None, keep_images: bool = False, pose_map=None) -> dict:
+def evaluate_run(
+    run_dir: str | Path,
+    checkpoint: Path | None = None,
+    data_dir: str | Path | None = None,
+    split: str = "test",
+    limit: int | None = None,
+    keep_images: bool = False,
+    pose_map=None,
+) -> dict:
     """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``.
 
     ``pose_map``: a :class:`pipeline.core.sim3.Sim3` taking the truth's cameras into the model's frame
@@ -102,9 +109,15 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         dt = time.perf_counter() - t0
         pred = srgb_from_linear(out["rgb"].numpy())
         truth = srgb_from_linear(views.images[i])
-        row = {"name": views.names[i], "psnr": metrics.psnr(pred, truth), "psnr_affine": psnr_affine(pred, truth),
-               "psnr_lr": psnr_left_right(pred, truth), "ssim": metrics.ssim(pred, truth),
-               **metrics.colour_errors(pred, truth), "render_s": dt}
+        row = {
+            "name": views.names[i],
+            "psnr": metrics.psnr(pred, truth),
+            "psnr_affine": psnr_affine(pred, truth),
+            "psnr_lr": psnr_left_right(pred, truth),
+            "ssim": metrics.ssim(pred, truth),
+            **metrics.colour_errors(pred, truth),
+            "render_s": dt,
+        }
         acc = out["opacity"].numpy()
         z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), cam), 0.0)
         if pose_map is not None:
@@ -113,29 +126,45 @@ def evaluate_run(run_dir: str | Path, checkpoint: Path | None = None, data_dir: 
         if depth_file and (data_root / depth_file).is_file() and data.downscale == 1:
             z_true = np.load(data_root / depth_file)
             if z_true.shape == z.shape:
-                row.update({f"depth_{k}": v for k, v in metrics.depth_errors(z, z_true, valid=acc >= OPACITY_FOR_DEPTH).items()})
+                row.update(
+                    {
+                        f"depth_{k}": v
+                        for k, v in metrics.depth_errors(
+                            z, z_true, valid=acc >= OPACITY_FOR_DEPTH
+                        ).items()
+                    }
+                )
                 row["mask_iou"] = metrics.mask_iou(acc, (z_true > 0).astype(np.float32))
         elif views.alphas is not None:
             row["mask_iou"] = metrics.mask_iou(acc, views.alphas[i])
         rows.append(row)
         if keep_images:
             images.append({"pred": pred, "truth": truth, "opacity": acc, "z": z})
-    summary = {"n_views": n, "psnr": float(np.mean([r["psnr"] for r in rows])),
-               "psnr_affine": float(np.mean([r["psnr_affine"] for r in rows])),
-               "psnr_lr": float(np.mean([r["psnr_lr"] for r in rows])),
-               "ssim": float(np.mean([r["ssim"] for r in rows])),
-               "delta_e": float(np.mean([r["delta_e"] for r in rows])),
-               "chroma_bias": float(np.mean([r["chroma_bias"] for r in rows])),
-               "render_s_median": float(np.median([r["render_s"] for r in rows])),
-               "image_size": [views.cams[0].w, views.cams[0].h], "checkpoint_step": ckpt["step"],
-               "train_seconds": ckpt.get("elapsed_s")}
+    summary = {
+        "n_views": n,
+        "psnr": float(np.mean([r["psnr"] for r in rows])),
+        "psnr_affine": float(np.mean([r["psnr_affine"] for r in rows])),
+        "psnr_lr": float(np.mean([r["psnr_lr"] for r in rows])),
+        "ssim": float(np.mean([r["ssim"] for r in rows])),
+        "delta_e": float(np.mean([r["delta_e"] for r in rows])),
+        "chroma_bias": float(np.mean([r["chroma_bias"] for r in rows])),
+        "render_s_median": float(np.median([r["render_s"] for r in rows])),
+        "image_size": [views.cams[0].w, views.cams[0].h],
+        "checkpoint_step": ckpt["step"],
+        "train_seconds": ckpt.get("elapsed_s"),
+    }
     for key in ("depth_abs_rel", "depth_rmse", "mask_iou"):
         vals = [r[key] for r in rows if r.get(key) is not None]
         summary[key] = float(np.mean(vals)) if vals else None
-    result = {"views": rows, "summary": summary, "protocol": PROTOCOL, "split": split,
-              "frames": [views.names[i] for i in range(n)], "config": cfg, "meta": meta}
+    result = {
+        "views": rows,
+        "summary": summary,
+        "protocol": PROTOCOL,
+        "split": split,
+        "frames": [views.names[i] for i in range(n)],
+        "config": cfg,
+        "meta": meta,
+    }
     if keep_images:
         result["images"] = images
     return result
-
-

@@ -38,9 +38,13 @@ log = logging.getLogger(__name__)
 Panel = Literal["colour", "depth", "both"]  # what a video frame shows
 
 # Turbo, polynomial fit (A. Mikhailov, Google AI blog 2019): channel = c0 + c1 s + ... + c5 s^5
-_TURBO = np.array([[0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943],
-                   [0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604],
-                   [0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]])
+_TURBO = np.array(
+    [
+        [0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943],
+        [0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604],
+        [0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973],
+    ]
+)
 
 
 def turbo(s: np.ndarray) -> np.ndarray:
@@ -95,19 +99,27 @@ class VideoSettings:
     path: Literal["orbit", "spiral"] = "orbit"  # the camera path (nerf.export.camera_paths)
     fps: float = 30.0  # frames per second
     seconds: float = 4.0  # length; frames = round(fps * seconds), at least 1
-    max_side: int | None = None  # frames at most this many pixels per side (None: the training camera's size)
+    max_side: int | None = (
+        None  # frames at most this many pixels per side (None: the training camera's size)
+    )
 
     @property
     def n_frames(self) -> int:
         return max(1, int(round(self.fps * self.seconds)))
 
 
-REPORT_VIDEO = VideoSettings(path="orbit", fps=10.0, seconds=3.0, max_side=128)  # the eval report's (small, fast)
+REPORT_VIDEO = VideoSettings(
+    path="orbit", fps=10.0, seconds=3.0, max_side=128
+)  # the eval report's (small, fast)
 VIDEO_MULTIPLE = 16  # frame sides are multiples of this (H.264 macroblocks: no rescaling by ffmpeg)
 
 
-def write_path_videos(render: PathRender, outputs: dict[Path, Panel], fps: float,
-                      progress: Callable[[int, int], None] | None = None) -> dict:
+def write_path_videos(
+    render: PathRender,
+    outputs: dict[Path, Panel],
+    fps: float,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
     """Render every frame of ``render`` once and encode it into each video of ``outputs`` (path -> panel).
 
     Returns what was written: frames, fps, the frame size, render seconds per frame (each and
@@ -115,8 +127,12 @@ def write_path_videos(render: PathRender, outputs: dict[Path, Panel], fps: float
     """
     n = len(render.poses)
     times = []
-    with contextlib.ExitStack() as stack:  # every video is renamed into place only when all frames went well
-        writers = [(stack.enter_context(VideoWriter(path, fps)), panel) for path, panel in outputs.items()]
+    with (
+        contextlib.ExitStack() as stack
+    ):  # every video is renamed into place only when all frames went well
+        writers = [
+            (stack.enter_context(VideoWriter(path, fps)), panel) for path, panel in outputs.items()
+        ]
         z_range = render.z_range
         for k in range(n):
             frame = render.frame(k)
@@ -127,21 +143,38 @@ def write_path_videos(render: PathRender, outputs: dict[Path, Panel], fps: float
                 w.add(video_frame(frame, panel, z_range))
             if progress:
                 progress(k + 1, n)
-    return {"videos": {str(p): panel for p, panel in outputs.items()}, "frames": n, "fps": fps,
-            "size": [render.cam.w, render.cam.h], "render_s_per_frame": times,
-            "render_s_median": float(np.median(times)), "z_range": list(z_range),
-            "checkpoint_step": render.checkpoint_step}
+    return {
+        "videos": {str(p): panel for p, panel in outputs.items()},
+        "frames": n,
+        "fps": fps,
+        "size": [render.cam.w, render.cam.h],
+        "render_s_per_frame": times,
+        "render_s_median": float(np.median(times)),
+        "z_range": list(z_range),
+        "checkpoint_step": render.checkpoint_step,
+    }
 
 
-def render_video(run_dir: str | Path, out: str | Path, settings: VideoSettings = VideoSettings(),
-                 with_depth: bool = False, data_dir: str | Path | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> dict:
+def render_video(
+    run_dir: str | Path,
+    out: str | Path,
+    settings: VideoSettings = VideoSettings(),
+    with_depth: bool = False,
+    data_dir: str | Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
     """One video of ``run_dir`` along ``settings.path``: colour, or colour | depth with ``with_depth``."""
-    render = open_path(run_dir, settings.path, settings.n_frames, data_dir, settings.max_side, VIDEO_MULTIPLE)
-    return write_path_videos(render, {Path(out): "both" if with_depth else "colour"}, settings.fps, progress)
+    render = open_path(
+        run_dir, settings.path, settings.n_frames, data_dir, settings.max_side, VIDEO_MULTIPLE
+    )
+    return write_path_videos(
+        render, {Path(out): "both" if with_depth else "colour"}, settings.fps, progress
+    )
 
 
-REPORT_BUDGET_S = 12.0  # the report's videos are made smaller (fewer pixels, then fewer frames) to render in this
+REPORT_BUDGET_S = (
+    12.0  # the report's videos are made smaller (fewer pixels, then fewer frames) to render in this
+)
 MIN_REPORT_FRAMES = 6
 
 
@@ -160,7 +193,10 @@ def fit_to_budget(render: PathRender, budget_s: float) -> tuple[PathRender, str 
     side0 = max(render.cam.w, render.cam.h)
     dataclasses.replace(render, cam=path_camera(render.cam, VIDEO_MULTIPLE)).frame(0)  # warm-up
     probe = dataclasses.replace(render, cam=path_camera(render.cam, max(side0 // 2, 1)))
-    t = min(probe.frame(0).seconds, probe.frame(n // 2).seconds) * (side0 / max(probe.cam.w, probe.cam.h)) ** 2
+    t = (
+        min(probe.frame(0).seconds, probe.frame(n // 2).seconds)
+        * (side0 / max(probe.cam.w, probe.cam.h)) ** 2
+    )
     if t * n <= budget_s:
         return render, None
     full = (render.cam.w, render.cam.h, t)
@@ -172,13 +208,19 @@ def fit_to_budget(render: PathRender, budget_s: float) -> tuple[PathRender, str 
         keep = max(MIN_REPORT_FRAMES, int(budget_s // max(t, 1e-9)))
         idx = np.round(np.arange(keep) * n / keep).astype(int)
         render = dataclasses.replace(render, poses=render.poses[idx])
-    note = (f"a {full[0]}x{full[1]} frame takes about {full[2]:.2f} s ({full[2] * n:.0f} s for {n} frames, over the "
-            f"{budget_s:g} s budget): {render.cam.w}x{render.cam.h}, {len(render.poses)} frames")
+    note = (
+        f"a {full[0]}x{full[1]} frame takes about {full[2]:.2f} s ({full[2] * n:.0f} s for {n} frames, over the "
+        f"{budget_s:g} s budget): {render.cam.w}x{render.cam.h}, {len(render.poses)} frames"
+    )
     return render, note
 
 
-def write_report_videos(run_dir: str | Path, out_dir: Path, settings: VideoSettings = REPORT_VIDEO,
-                        budget_s: float = REPORT_BUDGET_S) -> dict:
+def write_report_videos(
+    run_dir: str | Path,
+    out_dir: Path,
+    settings: VideoSettings = REPORT_VIDEO,
+    budget_s: float = REPORT_BUDGET_S,
+) -> dict:
     """``orbit.mp4`` (colour) and ``depth.mp4`` (depth colours) in ``out_dir`` from one render of the
     path, made smaller where they would take longer than ``budget_s`` (:func:`fit_to_budget`; the
     videos keep their length in seconds); what :func:`write_path_videos` returns with the file names
@@ -187,7 +229,9 @@ def write_report_videos(run_dir: str | Path, out_dir: Path, settings: VideoSetti
     read (the dataset moved)."""
     t0 = time.perf_counter()
     try:
-        render = open_path(run_dir, settings.path, settings.n_frames, None, settings.max_side, VIDEO_MULTIPLE)
+        render = open_path(
+            run_dir, settings.path, settings.n_frames, None, settings.max_side, VIDEO_MULTIPLE
+        )
     except DatasetError as e:
         log.warning("no videos in the report: %s", e)
         return {"skipped": f"the training cameras cannot be read: {e}"}
@@ -195,9 +239,17 @@ def write_report_videos(run_dir: str | Path, out_dir: Path, settings: VideoSetti
     if reduced:
         log.info("report videos: %s", reduced)
     fps = len(render.poses) / settings.seconds
-    info = write_path_videos(render, {out_dir / "orbit.mp4": "colour", out_dir / "depth.mp4": "depth"}, fps)
-    return {**info, "videos": {"orbit": "orbit.mp4", "depth": "depth.mp4"}, "path": settings.path,
-            "seconds": settings.seconds, "reduced": reduced, "wall_s": time.perf_counter() - t0}
+    info = write_path_videos(
+        render, {out_dir / "orbit.mp4": "colour", out_dir / "depth.mp4": "depth"}, fps
+    )
+    return {
+        **info,
+        "videos": {"orbit": "orbit.mp4", "depth": "depth.mp4"},
+        "path": settings.path,
+        "seconds": settings.seconds,
+        "reduced": reduced,
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 # --------------------------------------------------------------------------------------------

@@ -88,10 +88,16 @@ class Job:
     deps: tuple[str, ...] = ()  # names of jobs that must succeed (or be up to date) first
     num_cpus: float = 1.0  # CPUs the task reserves; the step's thread count follows
     num_gpus: float = 0.0  # GPUs the task reserves where the cluster has any (else 0, logged)
-    done: Callable[[], bool] | None = None  # True when the job's output is up to date (None: always run it)
-    resume_dir: str | None = None  # a partial output an interrupted attempt leaves (a checkpoints folder) ...
+    done: Callable[[], bool] | None = (
+        None  # True when the job's output is up to date (None: always run it)
+    )
+    resume_dir: str | None = (
+        None  # a partial output an interrupted attempt leaves (a checkpoints folder) ...
+    )
     resume_args: tuple[str, ...] = ()  # ... and the arguments added to argv when it exists
-    estimate_s: float | None = None  # estimated seconds of work (plans only; never used to schedule)
+    estimate_s: float | None = (
+        None  # estimated seconds of work (plans only; never used to schedule)
+    )
 
 
 @dataclass(frozen=True)
@@ -100,7 +106,9 @@ class BatchConfig:
 
     log_dir: Path  # per-job logs and batch.json
     address: str | None = None  # Ray cluster address; None: RAY_ADDRESS, else an embedded local Ray
-    workers: int | None = None  # most jobs at once (None: as many as the resources allow); 1: no Ray
+    workers: int | None = (
+        None  # most jobs at once (None: as many as the resources allow); 1: no Ray
+    )
     max_retries: int = 2  # further attempts of a failed job
     num_cpus: int | None = None  # CPUs of the embedded Ray (None: os.cpu_count())
     num_gpus: int | None = None  # GPUs of the embedded Ray (None: Ray's detection)
@@ -178,14 +186,18 @@ def ordered(jobs: Iterable[Job]) -> list[Job]:
     for j in jobs:
         missing = [d for d in j.deps if d not in by_name]
         if missing:
-            raise BatchError(f"job {j.name!r} depends on {', '.join(map(repr, missing))}, which is not in the batch")
+            raise BatchError(
+                f"job {j.name!r} depends on {', '.join(map(repr, missing))}, which is not in the batch"
+            )
     out, state = [], {}
 
     def visit(j: Job, path: tuple[str, ...]) -> None:
         if state.get(j.name) == "done":
             return
         if state.get(j.name) == "visiting":
-            raise BatchError(f"jobs depend on each other in a cycle: {' -> '.join(path + (j.name,))}")
+            raise BatchError(
+                f"jobs depend on each other in a cycle: {' -> '.join(path + (j.name,))}"
+            )
         state[j.name] = "visiting"
         for d in j.deps:
             visit(by_name[d], path + (j.name,))
@@ -227,8 +239,9 @@ def die_with_parent(argv: list[str]) -> list[str]:
     return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), *argv]
 
 
-def run_attempt(argv: list[str], cwd: str, log_path: str, num_cpus: float, batch_id: str,
-                node: str = "local") -> dict:
+def run_attempt(
+    argv: list[str], cwd: str, log_path: str, num_cpus: float, batch_id: str, node: str = "local"
+) -> dict:
     """Run one attempt of a job's command, its output appended to ``log_path``; what ran where.
 
     Raises:
@@ -237,30 +250,50 @@ def run_attempt(argv: list[str], cwd: str, log_path: str, num_cpus: float, batch
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     host, t0 = socket.gethostname(), time.perf_counter()
     with open(log_path, "a") as f:
-        f.write(f"=== batch {batch_id} attempt on {host} (node {node}) pid {os.getpid()} at "
-                f"{time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(argv)}\n")
+        f.write(
+            f"=== batch {batch_id} attempt on {host} (node {node}) pid {os.getpid()} at "
+            f"{time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(argv)}\n"
+        )
         f.flush()
-        proc = subprocess.Popen(die_with_parent(argv), cwd=cwd, stdout=f, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=thread_env(num_cpus))
+        proc = subprocess.Popen(
+            die_with_parent(argv),
+            cwd=cwd,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=thread_env(num_cpus),
+        )
         rc = proc.wait()
         seconds = time.perf_counter() - t0
         f.write(f"=== exit status {rc} after {seconds:.1f} s\n")
     if rc != 0:
-        raise JobFailed(f"exit status {rc} ({'killed by signal ' + str(-rc) if rc < 0 else 'an error'})")
-    return {"seconds": seconds, "host": host, "node": node, "pid": os.getpid(), "step_pid": proc.pid}
+        raise JobFailed(
+            f"exit status {rc} ({'killed by signal ' + str(-rc) if rc < 0 else 'an error'})"
+        )
+    return {
+        "seconds": seconds,
+        "host": host,
+        "node": node,
+        "pid": os.getpid(),
+        "step_pid": proc.pid,
+    }
 
 
 def _ray_task(argv: list[str], cwd: str, log_path: str, num_cpus: float, batch_id: str) -> dict:
     """The body of a Ray task: one attempt, on whichever node Ray chose."""
     import ray
 
-    return run_attempt(argv, cwd, log_path, num_cpus, batch_id, ray.get_runtime_context().get_node_id())
+    return run_attempt(
+        argv, cwd, log_path, num_cpus, batch_id, ray.get_runtime_context().get_node_id()
+    )
 
 
 # --- the driver --------------------------------------------------------------------------------------------------
 
 
-Progress = Callable[[str, str, dict], None]  # (event: submitted | done | up to date | failed | skipped, job, counts)
+Progress = Callable[
+    [str, str, dict], None
+]  # (event: submitted | done | up to date | failed | skipped, job, counts)
 
 
 class _Tracker:
@@ -286,20 +319,35 @@ class _Tracker:
 
     def blocked_by(self, job: Job) -> str | None:
         """The first upstream job that failed or was skipped, else None."""
-        return next((d for d in job.deps if self.results.get(d) and self.results[d].status in ("failed", "skipped")),
-                    None)
+        return next(
+            (
+                d
+                for d in job.deps
+                if self.results.get(d) and self.results[d].status in ("failed", "skipped")
+            ),
+            None,
+        )
 
     def ready(self, job: Job) -> bool:
         return all(d in self.results for d in job.deps)
 
-    def finish(self, job: Job, status: str, info: dict | None = None, error: str | None = None) -> None:
+    def finish(
+        self, job: Job, status: str, info: dict | None = None, error: str | None = None
+    ) -> None:
         info = info or {}
         self.running.discard(job.name)
         lp = self.log_path(job)
         self.results[job.name] = JobResult(
-            job.name, status, attempts=count_attempts(lp, self.batch_id), seconds=info.get("seconds"),
-            node=info.get("node"), host=info.get("host"), pid=info.get("pid"), error=error,
-            log=str(lp) if lp.exists() else None)
+            job.name,
+            status,
+            attempts=count_attempts(lp, self.batch_id),
+            seconds=info.get("seconds"),
+            node=info.get("node"),
+            host=info.get("host"),
+            pid=info.get("pid"),
+            error=error,
+            log=str(lp) if lp.exists() else None,
+        )
         self.emit(status, job.name)
 
     def triage(self, job: Job) -> bool:
@@ -316,7 +364,11 @@ class _Tracker:
     def failure(self, job: Job, err: BaseException) -> None:
         tail = log_tail(self.log_path(job))
         msg = f"{type(err).__name__}: {_first_line(err)}"
-        self.finish(job, "failed", error=msg + (f"\n--- last lines of {self.log_path(job)} ---\n{tail}" if tail else ""))
+        self.finish(
+            job,
+            "failed",
+            error=msg + (f"\n--- last lines of {self.log_path(job)} ---\n{tail}" if tail else ""),
+        )
 
 
 def _first_line(err: BaseException) -> str:
@@ -328,7 +380,9 @@ def _first_line(err: BaseException) -> str:
     return lines[-1] if lines else repr(err)
 
 
-def run_jobs(jobs: Iterable[Job], cfg: BatchConfig, progress: Progress | None = None) -> BatchResult:
+def run_jobs(
+    jobs: Iterable[Job], cfg: BatchConfig, progress: Progress | None = None
+) -> BatchResult:
     """Run ``jobs`` (see the module docstring); every job's result, and ``batch.json`` in ``cfg.log_dir``.
 
     Raises:
@@ -339,14 +393,28 @@ def run_jobs(jobs: Iterable[Job], cfg: BatchConfig, progress: Progress | None = 
     batch_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     tracker = _Tracker(jobs, cfg, batch_id, progress)
     t0 = time.perf_counter()
-    if cfg.workers == 1 or all(j.done is not None and j.done() for j in jobs):  # nothing to run: no Ray either
+    if cfg.workers == 1 or all(
+        j.done is not None and j.done() for j in jobs
+    ):  # nothing to run: no Ray either
         _run_here(tracker)
-        result = BatchResult([tracker.results[j.name] for j in jobs], "no ray", time.perf_counter() - t0, 0.0,
-                             batch_id, {"local": {"host": socket.gethostname(), "cpus": os.cpu_count(), "gpus": 0}})
+        result = BatchResult(
+            [tracker.results[j.name] for j in jobs],
+            "no ray",
+            time.perf_counter() - t0,
+            0.0,
+            batch_id,
+            {"local": {"host": socket.gethostname(), "cpus": os.cpu_count(), "gpus": 0}},
+        )
     else:
         mode, startup, nodes = _run_ray(tracker)
-        result = BatchResult([tracker.results[j.name] for j in jobs], mode, time.perf_counter() - t0, startup,
-                             batch_id, nodes)
+        result = BatchResult(
+            [tracker.results[j.name] for j in jobs],
+            mode,
+            time.perf_counter() - t0,
+            startup,
+            batch_id,
+            nodes,
+        )
     write_summary(result, cfg.log_dir / "batch.json")
     return result
 
@@ -360,7 +428,9 @@ def _run_here(t: _Tracker) -> None:
         t.emit("submitted", job.name)
         for attempt in range(t.cfg.max_retries + 1):
             try:
-                info = run_attempt(attempt_argv(job), job.cwd, str(t.log_path(job)), job.num_cpus, t.batch_id)
+                info = run_attempt(
+                    attempt_argv(job), job.cwd, str(t.log_path(job)), job.num_cpus, t.batch_id
+                )
             except (JobFailed, OSError) as e:
                 if attempt == t.cfg.max_retries:
                     t.failure(job, e)
@@ -384,8 +454,10 @@ def check_reachable(address: str, timeout_s: float = 10.0) -> None:
     try:
         socket.create_connection(hp, timeout=timeout_s).close()
     except OSError as e:
-        raise BatchError(f"no Ray cluster answers at {address} ({e.strerror or e}); start its head node "
-                         "first, or give the address the head printed") from e
+        raise BatchError(
+            f"no Ray cluster answers at {address} ({e.strerror or e}); start its head node "
+            "first, or give the address the head printed"
+        ) from e
 
 
 def connect(cfg: BatchConfig):
@@ -405,14 +477,24 @@ def connect(cfg: BatchConfig):
             check_reachable(address)
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
-            ray.init(num_cpus=cfg.num_cpus or os.cpu_count(), num_gpus=cfg.num_gpus, include_dashboard=False,
-                     log_to_driver=False, logging_level=logging.WARNING, _temp_dir=cfg.temp_dir)
+            ray.init(
+                num_cpus=cfg.num_cpus or os.cpu_count(),
+                num_gpus=cfg.num_gpus,
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.WARNING,
+                _temp_dir=cfg.temp_dir,
+            )
     except BatchError:
         raise
-    except Exception as e:  # Ray raises ConnectionError, RuntimeError, ValueError... for the same "cannot start"
+    except (
+        Exception
+    ) as e:  # Ray raises ConnectionError, RuntimeError, ValueError... for the same "cannot start"
         where = f"the Ray cluster at {address}" if address else "an embedded local Ray"
-        raise BatchError(f"{where} could not be {'joined' if address else 'started'} ({type(e).__name__}: "
-                         f"{_first_line(e)}); run the jobs without Ray, one after the other, instead") from e
+        raise BatchError(
+            f"{where} could not be {'joined' if address else 'started'} ({type(e).__name__}: "
+            f"{_first_line(e)}); run the jobs without Ray, one after the other, instead"
+        ) from e
     return (f"ray {address}" if address else "ray embedded"), not address, time.perf_counter() - t0
 
 
@@ -420,9 +502,16 @@ def cluster_nodes() -> dict:
     """node id -> {host, address, cpus, gpus} of the live nodes of the connected cluster."""
     import ray
 
-    return {n["NodeID"]: {"host": n.get("NodeManagerHostname"), "address": n.get("NodeManagerAddress"),
-                          "cpus": n.get("Resources", {}).get("CPU", 0), "gpus": n.get("Resources", {}).get("GPU", 0)}
-            for n in ray.nodes() if n.get("Alive")}
+    return {
+        n["NodeID"]: {
+            "host": n.get("NodeManagerHostname"),
+            "address": n.get("NodeManagerAddress"),
+            "cpus": n.get("Resources", {}).get("CPU", 0),
+            "gpus": n.get("Resources", {}).get("GPU", 0),
+        }
+        for n in ray.nodes()
+        if n.get("Alive")
+    }
 
 
 def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
@@ -453,9 +542,13 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
                 gpus = job.num_gpus if have_gpu else 0.0
                 if job.num_gpus and not have_gpu:
                     log.warning("%s: the cluster has no GPU; it runs on CPU", job.name)
-                ref = task.options(num_cpus=job.num_cpus, num_gpus=gpus, max_retries=t.cfg.max_retries,
-                                   retry_exceptions=True, name=job.name).remote(
-                    attempt_argv(job), job.cwd, str(t.log_path(job)), job.num_cpus, t.batch_id)
+                ref = task.options(
+                    num_cpus=job.num_cpus,
+                    num_gpus=gpus,
+                    max_retries=t.cfg.max_retries,
+                    retry_exceptions=True,
+                    name=job.name,
+                ).remote(attempt_argv(job), job.cwd, str(t.log_path(job)), job.num_cpus, t.batch_id)
                 pending[ref] = job
                 t.running.add(job.name)
                 t.emit("submitted", job.name)
@@ -478,11 +571,18 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
 
 
 def summary_dict(result: BatchResult) -> dict:
-    return {"batch_id": result.batch_id, "mode": result.mode, "wall_s": round(result.wall_s, 3),
-            "startup_s": round(result.startup_s, 3), "nodes": result.nodes,
-            "counts": {s: sum(1 for j in result.jobs if j.status == s)
-                       for s in ("done", "up to date", "failed", "skipped")},
-            "jobs": [dataclasses.asdict(j) for j in result.jobs]}
+    return {
+        "batch_id": result.batch_id,
+        "mode": result.mode,
+        "wall_s": round(result.wall_s, 3),
+        "startup_s": round(result.startup_s, 3),
+        "nodes": result.nodes,
+        "counts": {
+            s: sum(1 for j in result.jobs if j.status == s)
+            for s in ("done", "up to date", "failed", "skipped")
+        },
+        "jobs": [dataclasses.asdict(j) for j in result.jobs],
+    }
 
 
 def write_summary(result: BatchResult, path: Path) -> None:
@@ -499,8 +599,10 @@ def summary_lines(result: BatchResult) -> list[str]:
         why = f": {j.error.splitlines()[0]}" if j.error else ""
         lines.append(f"  {j.status:10s} {j.name}{took}{where}{tries}{why}")
     c = summary_dict(result)["counts"]
-    lines.append(f"{len(result.jobs)} jobs ({result.mode}, start-up {result.startup_s:.1f} s, wall {result.wall_s:.1f} s): "
-                 + ", ".join(f"{v} {k}" for k, v in c.items() if v))
+    lines.append(
+        f"{len(result.jobs)} jobs ({result.mode}, start-up {result.startup_s:.1f} s, wall {result.wall_s:.1f} s): "
+        + ", ".join(f"{v} {k}" for k, v in c.items() if v)
+    )
     return lines
 
 
@@ -519,19 +621,29 @@ def plan_lines(jobs: Iterable[Job], gpus_available: int | None = None) -> list[s
     lines = [f"{'job':58s} {'cpus':>4s} {'gpus':>4s} {'estimate':>12s}  after"]
     for j in jobs:
         est = _duration(j.estimate_s) if j.estimate_s is not None else "?"
-        lines.append(f"{j.name:58s} {j.num_cpus:4g} {j.num_gpus:4g} {est:>12s}  {', '.join(j.deps) or '-'}")
+        lines.append(
+            f"{j.name:58s} {j.num_cpus:4g} {j.num_gpus:4g} {est:>12s}  {', '.join(j.deps) or '-'}"
+        )
     gpu_s = sum(j.estimate_s or 0 for j in jobs if j.num_gpus)
     cpu_s = sum(j.estimate_s or 0 for j in jobs if not j.num_gpus)
     longest = max((j.estimate_s or 0 for j in jobs), default=0)
-    lines.append(f"{len(jobs)} jobs: {_duration(gpu_s)} of GPU jobs, {_duration(cpu_s)} of CPU jobs; "
-                 f"the longest job {_duration(longest)}")
+    lines.append(
+        f"{len(jobs)} jobs: {_duration(gpu_s)} of GPU jobs, {_duration(cpu_s)} of CPU jobs; "
+        f"the longest job {_duration(longest)}"
+    )
     if gpu_s:
         per_gpu_day = 86400.0
         need = max(1, -(-int(gpu_s) // int(per_gpu_day)))
-        note = "" if longest <= per_gpu_day else f" (but one job alone takes {_duration(longest)}: not within a day on any number)"
+        note = (
+            ""
+            if longest <= per_gpu_day
+            else f" (but one job alone takes {_duration(longest)}: not within a day on any number)"
+        )
         lines.append(f"GPUs to finish within a day: {need}{note}")
         n_gpu_jobs = sum(1 for j in jobs if j.num_gpus)
-        lines.append(f"with {n_gpu_jobs} GPUs (one per GPU job) it takes about the longest job: {_duration(longest)}")
+        lines.append(
+            f"with {n_gpu_jobs} GPUs (one per GPU job) it takes about the longest job: {_duration(longest)}"
+        )
     if gpus_available is not None:
         lines.append(f"GPUs in the cluster now: {gpus_available}")
     return lines

@@ -50,35 +50,69 @@ def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
     data = out / "data"
     train_data = out / "pose" if poses == "colmap" else data
     tag = f"{preset}-{poses}"
-    return {"data": data, "pose": out / "pose", "train_data": train_data, "run": out / f"nerf-{tag}",
-            "eval": out / f"eval-{tag}"}
+    return {
+        "data": data,
+        "pose": out / "pose",
+        "train_data": train_data,
+        "run": out / f"nerf-{tag}",
+        "eval": out / f"eval-{tag}",
+    }
 
 
-def plan(scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int) -> list[tuple[str, Path, list[str]]]:
+def plan(
+    scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int
+) -> list[tuple[str, Path, list[str]]]:
     """(name, marker file, nerflab arguments) for each step, in order."""
     d = step_dirs(out, preset, poses)
-    synth = ["synth", "--scene", scene, "--out", str(d["data"]), "--res", str(res), "--views", str(views), "--spp", str(spp), "-q"]
-    if scene_layout(scene) == "capture":  # images/*.jpg as a phone gives them, the truth apart in truth/
+    synth = [
+        "synth",
+        "--scene",
+        scene,
+        "--out",
+        str(d["data"]),
+        "--res",
+        str(res),
+        "--views",
+        str(views),
+        "--spp",
+        str(spp),
+        "-q",
+    ]
+    if (
+        scene_layout(scene) == "capture"
+    ):  # images/*.jpg as a phone gives them, the truth apart in truth/
         if poses != "colmap":
-            raise ValueError(f"scene {scene!r} is a capture: its cameras are recovered (POSES colmap), not given")
-        return [("synth", d["data"] / TRUTH_DIR / "meta.json", synth),
-                *capture_plan(d["data"] / "images", "images", preset, out, 0, d["data"] / TRUTH_DIR)]
+            raise ValueError(
+                f"scene {scene!r} is a capture: its cameras are recovered (POSES colmap), not given"
+            )
+        return [
+            ("synth", d["data"] / TRUTH_DIR / "meta.json", synth),
+            *capture_plan(d["data"] / "images", "images", preset, out, 0, d["data"] / TRUTH_DIR),
+        ]
     steps = [("synth", d["data"] / "meta.json", synth)]
     if poses == "colmap":
-        steps.append(("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])]))
+        steps.append(
+            ("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])])
+        )
     return steps + train_and_eval(d, d["train_data"], preset)
 
 
-def capture_plan(source: Path, kind: str, preset: str, out: Path, frames: int,
-                 truth: Path | None) -> list[tuple[str, Path, list[str]]]:
+def capture_plan(
+    source: Path, kind: str, preset: str, out: Path, frames: int, truth: Path | None
+) -> list[tuple[str, Path, list[str]]]:
     """The steps for a user's capture: ``kind`` "images" (a folder) or "video" (a file)."""
     d = step_dirs(out, preset, "colmap")
     steps = []
     images = source
     if kind == "video":
         images = out / "frames"
-        steps.append(("frames", images / "frames.json",
-                      ["frames", str(source), "--out", str(images), "--frames", str(frames), "-q"]))
+        steps.append(
+            (
+                "frames",
+                images / "frames.json",
+                ["frames", str(source), "--out", str(images), "--frames", str(frames), "-q"],
+            )
+        )
     pose = ["pose", str(images), "--out", str(d["pose"]), "--intrinsics", "estimate"]
     if truth is not None:
         pose += ["--truth", str(truth)]
@@ -86,13 +120,17 @@ def capture_plan(source: Path, kind: str, preset: str, out: Path, frames: int,
     return steps + train_and_eval(d, d["pose"], preset)
 
 
-def train_and_eval(d: dict[str, Path], train_data: Path, preset: str) -> list[tuple[str, Path, list[str]]]:
+def train_and_eval(
+    d: dict[str, Path], train_data: Path, preset: str
+) -> list[tuple[str, Path, list[str]]]:
     """The train step (resuming a run that has checkpoints but no final one) and the eval step."""
     train = ["train", str(train_data), "--out", str(d["run"]), "--preset", preset, "-q"]
     if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
         train.append("--resume")
-    return [("train", d["run"] / "checkpoints" / "final.pt", train),
-            ("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])])]
+    return [
+        ("train", d["run"] / "checkpoints" / "final.pt", train),
+        ("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]),
+    ]
 
 
 def capture_truth(images: Path, truth: str | Path | None) -> Path | None:
@@ -114,14 +152,23 @@ def _execute(steps, out: Path, preset: str) -> int:
         print(f"[{name}] nerflab {' '.join(args)}", flush=True)
         rc = subprocess.call([sys.executable, "-m", "pipeline.commands", *args])
         if rc != 0:
-            print(f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to resume", file=sys.stderr)
+            print(
+                f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to resume",
+                file=sys.stderr,
+            )
             return rc
     print(f"report: {step_dirs(out, preset, 'colmap')['eval'] / 'index.html'}")
     return 0
 
 
-def run_capture(images: str | Path | None = None, video: str | Path | None = None, preset: str = "fast",
-                out: str | Path | None = None, frames: int = 48, truth: str | Path | None = None) -> int:
+def run_capture(
+    images: str | Path | None = None,
+    video: str | Path | None = None,
+    preset: str = "fast",
+    out: str | Path | None = None,
+    frames: int = 48,
+    truth: str | Path | None = None,
+) -> int:
     """pose -> train -> eval on a folder of images, or frames -> pose -> train -> eval on a video."""
     if (images is None) == (video is None):
         print("nerflab run: give one of --images DIR or --video FILE", file=sys.stderr)
@@ -133,15 +180,33 @@ def run_capture(images: str | Path | None = None, video: str | Path | None = Non
     if images is not None and not source.is_dir():
         print(f"nerflab run: {source}: image folder not found", file=sys.stderr)
         return 2
-    name = source.stem if video is not None else (source.parent.name if source.name == "images" else source.name)
+    name = (
+        source.stem
+        if video is not None
+        else (source.parent.name if source.name == "images" else source.name)
+    )
     out = Path(out or f"runs/{name}")
-    truth_dir = capture_truth(source, truth) if images is not None else (Path(truth) if truth else None)
-    return _execute(capture_plan(source, "video" if video is not None else "images", preset, out, frames, truth_dir),
-                    out, preset)
+    truth_dir = (
+        capture_truth(source, truth) if images is not None else (Path(truth) if truth else None)
+    )
+    return _execute(
+        capture_plan(
+            source, "video" if video is not None else "images", preset, out, frames, truth_dir
+        ),
+        out,
+        preset,
+    )
 
 
-def run_pipeline(scene: str = "default", preset: str = "fast", poses: str = "colmap", out: str | Path | None = None,
-                 res: int = 256, views: int | None = None, spp: int = 64) -> int:
+def run_pipeline(
+    scene: str = "default",
+    preset: str = "fast",
+    poses: str = "colmap",
+    out: str | Path | None = None,
+    res: int = 256,
+    views: int | None = None,
+    spp: int = 64,
+) -> int:
     if poses not in ("colmap", "true"):
         print(f"nerflab run: POSES must be colmap or true, got {poses!r}", file=sys.stderr)
         return 2
@@ -169,13 +234,23 @@ def summarize(root: str | Path, out: str | Path | None = None) -> list[dict]:
         s = j["summary"]
         st = j.get("stages", {})
         pose = (st.get("pose") or {}).get("truth") or {}
-        rows.append({"run": str(m.parent.parent.relative_to(root)), "scene": (st.get("synth") or {}).get("scene"),
-                     "preset": j.get("preset"), "poses": m.parent.name.split("-")[-1],
-                     "psnr": _round(s.get("psnr"), 3), "ssim": _round(s.get("ssim"), 4),
-                     "delta_e": _round(s.get("delta_e"), 3), "depth_abs_rel": _round(s.get("depth_abs_rel"), 4),
-                     "chamfer_l1": _round(s.get("chamfer_l1"), 5), "fscore_1pct": _round(s.get("fscore_1pct"), 4),
-                     "pose_rot_err_deg": (pose.get("rotation_error_deg") or {}).get("mean"),
-                     "train_s": round(j.get("train_seconds") or 0.0, 1), "render_s": _round(s.get("render_s_median"), 3)})
+        rows.append(
+            {
+                "run": str(m.parent.parent.relative_to(root)),
+                "scene": (st.get("synth") or {}).get("scene"),
+                "preset": j.get("preset"),
+                "poses": m.parent.name.split("-")[-1],
+                "psnr": _round(s.get("psnr"), 3),
+                "ssim": _round(s.get("ssim"), 4),
+                "delta_e": _round(s.get("delta_e"), 3),
+                "depth_abs_rel": _round(s.get("depth_abs_rel"), 4),
+                "chamfer_l1": _round(s.get("chamfer_l1"), 5),
+                "fscore_1pct": _round(s.get("fscore_1pct"), 4),
+                "pose_rot_err_deg": (pose.get("rotation_error_deg") or {}).get("mean"),
+                "train_s": round(j.get("train_seconds") or 0.0, 1),
+                "render_s": _round(s.get("render_s_median"), 3),
+            }
+        )
     out = Path(out or root)
     out.mkdir(parents=True, exist_ok=True)
     if rows:

@@ -32,23 +32,36 @@ GPU_PRESETS = ("paper",)  # presets whose training asks for a GPU where the clus
 PYTHON_M = (sys.executable, "-m")
 
 
-
 def value_for(value: float | int | dict[str, float | int] | None, name: str) -> float | int | None:
     """``value`` for ``name``: the single value, the named one, or None (unnamed: the default)."""
     return value.get(name) if isinstance(value, dict) else value
+
 
 # --- the jobs of a batch of pipeline runs ------------------------------------------------------------------------
 
 
 def step_job_name(scene: str, step: str, preset: str, poses: str) -> str:
     """``default/synth`` for a scene's shared steps, ``default/train-fast-colmap`` for a run's own."""
-    return f"{scene}/{step}" if step in ("synth", "pose", "frames") else f"{scene}/{step}-{preset}-{poses}"
+    return (
+        f"{scene}/{step}"
+        if step in ("synth", "pose", "frames")
+        else f"{scene}/{step}-{preset}-{poses}"
+    )
 
 
-def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, res: int = 256,
-                  views: int | None = None, spp: int = 64, iters: int | dict[str, int] | None = None,
-                  minutes: float | dict[str, float] | None = None,
-                  cpus: float = 1.0, gpus: float | None = None) -> list[Job]:
+def pipeline_jobs(
+    scenes: list[str],
+    presets: list[str],
+    poses: str,
+    out: Path,
+    res: int = 256,
+    views: int | None = None,
+    spp: int = 64,
+    iters: int | dict[str, int] | None = None,
+    minutes: float | dict[str, float] | None = None,
+    cpus: float = 1.0,
+    gpus: float | None = None,
+) -> list[Job]:
     """The steps of every scene x preset run as jobs, each after the step it reads.
 
     Args:
@@ -65,30 +78,53 @@ def pipeline_jobs(scenes: list[str], presets: list[str], poses: str, out: Path, 
     for what, value in (("steps", iters), ("minutes", minutes)):
         unknown = sorted(set(value) - set(presets)) if isinstance(value, dict) else []
         if unknown:
-            raise NerflabError(f"training {what} per preset name {', '.join(unknown)}, which the batch does not run "
-                               f"(its presets: {', '.join(presets)})")
+            raise NerflabError(
+                f"training {what} per preset name {', '.join(unknown)}, which the batch does not run "
+                f"(its presets: {', '.join(presets)})"
+            )
     jobs: dict[str, Job] = {}
     for scene in scenes:
         for preset in presets:
             try:
-                steps = plan(scene, preset, poses, out / scene, res, views or (48 if scene_layout(scene) == "capture" else 40), spp)
+                steps = plan(
+                    scene,
+                    preset,
+                    poses,
+                    out / scene,
+                    res,
+                    views or (48 if scene_layout(scene) == "capture" else 40),
+                    spp,
+                )
             except ValueError as e:
                 raise NerflabError(str(e)) from e
             prev = None
             for step, marker, args in steps:
                 name = step_job_name(scene, step, preset, poses)
-                args = [a for a in args if a != "--resume"]  # added per attempt, when a checkpoint exists
+                args = [
+                    a for a in args if a != "--resume"
+                ]  # added per attempt, when a checkpoint exists
                 resume_dir = None
                 if step == "train":
                     it, mins = value_for(iters, preset), value_for(minutes, preset)
-                    args += (["--iters", str(it)] if it else []) + (["--minutes", str(mins)] if mins else [])
+                    args += (["--iters", str(it)] if it else []) + (
+                        ["--minutes", str(mins)] if mins else []
+                    )
                     resume_dir = str(Path(args[args.index("--out") + 1]) / "checkpoints")
                 want_gpu = gpus if gpus is not None else (1.0 if preset in GPU_PRESETS else 0.0)
-                jobs.setdefault(name, Job(
-                    name, (*PYTHON_M, "pipeline.commands", *args), cwd=os.getcwd(), deps=(prev,) if prev else (),
-                    num_cpus=cpus, num_gpus=want_gpu if step in ("train", "eval") else 0.0,
-                    done=marker_exists(marker), resume_dir=resume_dir,
-                    resume_args=("--resume",) if resume_dir else ()))
+                jobs.setdefault(
+                    name,
+                    Job(
+                        name,
+                        (*PYTHON_M, "pipeline.commands", *args),
+                        cwd=os.getcwd(),
+                        deps=(prev,) if prev else (),
+                        num_cpus=cpus,
+                        num_gpus=want_gpu if step in ("train", "eval") else 0.0,
+                        done=marker_exists(marker),
+                        resume_dir=resume_dir,
+                        resume_args=("--resume",) if resume_dir else (),
+                    ),
+                )
                 prev = name
     return list(jobs.values())
 

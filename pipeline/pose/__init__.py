@@ -8,4 +8,11 @@ from pipeline.pose.config import PoseConfig, PoseError
 from pipeline.pose.output import apply_normalisation, normalisation
 from pipeline.pose.stage import report_table, run_pose
 
-__all__ = ["PoseConfig", "PoseError", "apply_normalisation", "normalisation", "report_table", "run_pose"]
+__all__ = [
+    "PoseConfig",
+    "PoseError",
+    "apply_normalisation",
+    "normalisation",
+    "report_table",
+    "run_pose",
+]

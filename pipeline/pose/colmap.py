@@ -29,7 +29,9 @@ from pipeline.core.conventions import Pinhole, world_from_cam_opencv
 log = logging.getLogger(__name__)
 
 CameraModel = Literal["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
-MIN_PAIR_INLIERS = 15  # a verified pair counts (and is checked) with at least this many inlier matches
+MIN_PAIR_INLIERS = (
+    15  # a verified pair counts (and is checked) with at least this many inlier matches
+)
 
 
 @dataclass(frozen=True)
@@ -37,7 +39,9 @@ class CameraSpec:
     """The one camera all images share (COLMAP ``CameraMode.SINGLE``)."""
 
     model: CameraModel = "PINHOLE"
-    params: tuple[float, ...] | None = None  # start values in COLMAP's order for the model; None: COLMAP guesses
+    params: tuple[float, ...] | None = (
+        None  # start values in COLMAP's order for the model; None: COLMAP guesses
+    )
     refine_focal: bool = True  # bundle adjustment refines the focal length(s)
     refine_extra: bool = True  # bundle adjustment refines the distortion coefficients
 
@@ -46,7 +50,9 @@ class CameraSpec:
         return self.model.lower()
 
 
-def camera_spec_from_pinhole(cam: Pinhole, model: CameraModel | None = None, refine_extra: bool = False) -> CameraSpec:
+def camera_spec_from_pinhole(
+    cam: Pinhole, model: CameraModel | None = None, refine_extra: bool = False
+) -> CameraSpec:
     """Known intrinsics as a fixed camera: PINHOLE (fx, fy, cx, cy) or OPENCV (+ k1, k2, p1, p2).
 
     Raises:
@@ -63,24 +69,32 @@ def camera_spec_from_pinhole(cam: Pinhole, model: CameraModel | None = None, ref
         params = (cam.fl_x, cam.fl_y, cam.cx, cam.cy)
     elif model == "SIMPLE_RADIAL":
         if d.k2 or d.p1 or d.p2 or cam.fl_x != cam.fl_y:
-            raise ValueError(f"SIMPLE_RADIAL (one focal length, k1 only) cannot hold fl_x = {cam.fl_x}, "
-                             f"fl_y = {cam.fl_y} and {d.as_json()}")
+            raise ValueError(
+                f"SIMPLE_RADIAL (one focal length, k1 only) cannot hold fl_x = {cam.fl_x}, "
+                f"fl_y = {cam.fl_y} and {d.as_json()}"
+            )
         params = (cam.fl_x, cam.cx, cam.cy, d.k1)
     else:
         params = (cam.fl_x, cam.fl_y, cam.cx, cam.cy, d.k1, d.k2, d.p1, d.p2)
-    return CameraSpec(model, tuple(float(p) for p in params), refine_focal=False, refine_extra=refine_extra)
+    return CameraSpec(
+        model, tuple(float(p) for p in params), refine_focal=False, refine_extra=refine_extra
+    )
 
 
 @dataclass(frozen=True)
 class SfmOptions:
     mapper: Literal["global", "incremental"] = "global"
     matcher: Literal["exhaustive", "sequential"] = "exhaustive"
-    intrinsics: Pinhole | None = None  # known PINHOLE intrinsics (fixed), or None to estimate (used when camera is None)
+    intrinsics: Pinhole | None = (
+        None  # known PINHOLE intrinsics (fixed), or None to estimate (used when camera is None)
+    )
     seed: int = 0
     max_image_size: int = 3200
     num_threads: int = 1  # 1: deterministic (COLMAP with several threads varies run to run)
     sequential_overlap: int = 10  # sequential matcher: neighbours matched per image
-    camera: CameraSpec | None = None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
+    camera: CameraSpec | None = (
+        None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
+    )
 
     @property
     def camera_spec(self) -> CameraSpec:
@@ -96,7 +110,9 @@ class ViewStats(NamedTuple):
 
     n_points3D: int  # observations of the view that have a triangulated point
     mean_track_length: float  # mean number of views observing those points
-    mean_reprojection_error_px: float  # mean of those points' reprojection errors (COLMAP's per-point mean)
+    mean_reprojection_error_px: (
+        float  # mean of those points' reprojection errors (COLMAP's per-point mean)
+    )
 
 
 class PairMatches(NamedTuple):
@@ -104,7 +120,9 @@ class PairMatches(NamedTuple):
 
     name1: str
     name2: str
-    xy1: np.ndarray  # [n, 2] normalised (x/z, y/z, OpenCV axes) points in view 1, lens distortion undone
+    xy1: (
+        np.ndarray
+    )  # [n, 2] normalised (x/z, y/z, OpenCV axes) points in view 1, lens distortion undone
     xy2: np.ndarray  # [n, 2] the matching points in view 2
 
 
@@ -119,15 +137,23 @@ class Component:
     mean_reprojection_error: float
     camera: dict  # model name and params of the (first) camera
     views: dict[str, ViewStats] = field(default_factory=dict)  # image name -> per-view statistics
-    pairs: list[PairMatches] = field(default_factory=list)  # verified pairs of registered views, normalised
+    pairs: list[PairMatches] = field(
+        default_factory=list
+    )  # verified pairs of registered views, normalised
     mapper: str = ""  # the mapper that built it
-    rec: object = field(default=None, repr=False, compare=False)  # the pycolmap.Reconstruction (to write it)
+    rec: object = field(
+        default=None, repr=False, compare=False
+    )  # the pycolmap.Reconstruction (to write it)
 
     @property
     def mean_focal_px(self) -> float:
         """Mean focal length in pixels (to express normalised-plane distances in pixels)."""
         p, model = self.camera["params"], self.camera["model"]
-        return float(p[0]) if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else float(p[0] + p[1]) / 2
+        return (
+            float(p[0])
+            if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+            else float(p[0] + p[1]) / 2
+        )
 
 
 @dataclass
@@ -172,7 +198,9 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
     spec = opts.camera_spec
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = spec.model  # known intrinsics start from (and keep) their values; else estimated
+    reader.camera_model = (
+        spec.model
+    )  # known intrinsics start from (and keep) their values; else estimated
     if spec.params is not None:
         reader.camera_params = ",".join(repr(float(p)) for p in spec.params)
     extraction = pycolmap.FeatureExtractionOptions()
@@ -181,8 +209,15 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     timings = {}
     with _quiet():
         t0 = time.perf_counter()
-        pycolmap.extract_features(db_path, image_dir, image_names=image_names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=device)
+        pycolmap.extract_features(
+            db_path,
+            image_dir,
+            image_names=image_names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=device,
+        )
         timings["extract_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
@@ -192,7 +227,9 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = opts.sequential_overlap
-            pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing, device=device)
+            pycolmap.match_sequential(
+                db_path, matching_options=matching, pairing_options=pairing, device=device
+            )
         timings["match_s"] = time.perf_counter() - t0
         n_kp, n_pairs = _database_stats(db_path)
         out_dir = work_dir / "mapper"
@@ -203,10 +240,14 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     matches = _verified_matches(db_path)
     comps = _components(recs, matches, opts.mapper)
     write_models(comps, work_dir / "sparse")
-    return SfmResult(comps, timings, n_kp, n_pairs, bool(pycolmap.has_cuda), db_path, image_dir, work_dir, opts)
+    return SfmResult(
+        comps, timings, n_kp, n_pairs, bool(pycolmap.has_cuda), db_path, image_dir, work_dir, opts
+    )
 
 
-def remap(result: SfmResult, mapper: Literal["global", "incremental"], camera: CameraSpec) -> tuple[list[Component], float]:
+def remap(
+    result: SfmResult, mapper: Literal["global", "incremental"], camera: CameraSpec
+) -> tuple[list[Component], float]:
     """Map ``result``'s database again with ``mapper`` and the shared ``camera`` (its model and start
     values are written into the database first). Returns the components, largest first, and the
     seconds the mapping took. Nothing is written under ``sparse/`` (see :func:`write_models`)."""
@@ -226,7 +267,9 @@ def remap(result: SfmResult, mapper: Literal["global", "incremental"], camera: C
     return _components(recs, _verified_matches(result.db_path), mapper), seconds
 
 
-def refine_camera(result: SfmResult, comp: Component, model: CameraModel) -> tuple[Component, float]:
+def refine_camera(
+    result: SfmResult, comp: Component, model: CameraModel
+) -> tuple[Component, float]:
     """A copy of ``comp`` whose shared camera becomes ``model`` (starting from its focal length and
     principal point, no distortion) and is refined, focal and distortion, with the poses and points
     by one global bundle adjustment over the same observations. Refining distortion from the pinhole
@@ -237,7 +280,9 @@ def refine_camera(result: SfmResult, comp: Component, model: CameraModel) -> tup
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(comp.rec)
     for cid, cam in list(rec.cameras.items()):
-        new = pycolmap.Camera.create_from_model_name(cid, model, float(cam.mean_focal_length()), cam.width, cam.height)
+        new = pycolmap.Camera.create_from_model_name(
+            cid, model, float(cam.mean_focal_length()), cam.width, cam.height
+        )
         new.principal_point_x, new.principal_point_y = cam.principal_point_x, cam.principal_point_y
         if model == "OPENCV" and len(cam.params) == 4:  # keep PINHOLE's two focal lengths
             new.params = np.r_[np.asarray(cam.params, np.float64), np.zeros(4)]
@@ -281,11 +326,19 @@ def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]
     opts.num_threads = sfm.num_threads
     opts.ba_refine_principal_point = False
     pycolmap.set_random_seed(sfm.seed)
-    _set_database_camera(result.db_path, CameraSpec(comp.camera["model"], tuple(comp.camera["params"])))
+    _set_database_camera(
+        result.db_path, CameraSpec(comp.camera["model"], tuple(comp.camera["params"]))
+    )
     with _quiet():
-        rec = pycolmap.triangulate_points(pycolmap.Reconstruction(comp.rec), str(result.db_path),
-                                          str(result.image_dir), str(out_dir), clear_points=True, options=opts,
-                                          refine_intrinsics=True)
+        rec = pycolmap.triangulate_points(
+            pycolmap.Reconstruction(comp.rec),
+            str(result.db_path),
+            str(result.image_dir),
+            str(out_dir),
+            clear_points=True,
+            options=opts,
+            refine_intrinsics=True,
+        )
         pycolmap.bundle_adjustment(rec, _lens_ba_options())
     return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
 
@@ -298,19 +351,25 @@ def _set_database_camera(db_path: Path, camera: CameraSpec) -> None:
     db = pycolmap.Database.open(str(db_path))
     try:
         for old in db.read_all_cameras():
-            new = pycolmap.Camera.create_from_model_name(old.camera_id, camera.model, float(old.mean_focal_length()),
-                                                         old.width, old.height)
+            new = pycolmap.Camera.create_from_model_name(
+                old.camera_id, camera.model, float(old.mean_focal_length()), old.width, old.height
+            )
             if camera.params is not None:
                 new.params = np.asarray(camera.params, np.float64)
             else:
-                new.principal_point_x, new.principal_point_y = old.principal_point_x, old.principal_point_y
+                new.principal_point_x, new.principal_point_y = (
+                    old.principal_point_x,
+                    old.principal_point_y,
+                )
             new.has_prior_focal_length = old.has_prior_focal_length
             db.update_camera(new)
     finally:
         db.close()
 
 
-def _map(db_path: Path, image_dir: Path, out_dir: Path, mapper: str, camera: CameraSpec, opts: SfmOptions) -> dict:
+def _map(
+    db_path: Path, image_dir: Path, out_dir: Path, mapper: str, camera: CameraSpec, opts: SfmOptions
+) -> dict:
     import pycolmap
 
     if mapper == "incremental":
@@ -339,7 +398,7 @@ def _database_stats(db_path: Path) -> tuple[dict, int]:
         n_kp = {img.name: db.num_keypoints_for_image(img.image_id) for img in db.read_all_images()}
         pairs = 0
         geoms = db.read_two_view_geometries()
-        for item in (geoms[1] if isinstance(geoms, tuple) else geoms):
+        for item in geoms[1] if isinstance(geoms, tuple) else geoms:
             inl = getattr(item, "inlier_matches", None)
             if inl is not None and len(inl) >= MIN_PAIR_INLIERS:
                 pairs += 1
@@ -368,7 +427,12 @@ def _verified_matches(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndar
                 continue
             i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
             out.append((images[i1], images[i2], keypoints[i1][inl[:, 0]], keypoints[i2][inl[:, 1]]))
-    except (RuntimeError, ValueError, KeyError, IndexError) as e:  # no evidence: no pairs (so nothing is trusted)
+    except (
+        RuntimeError,
+        ValueError,
+        KeyError,
+        IndexError,
+    ) as e:  # no evidence: no pairs (so nothing is trusted)
         log.warning("verified matches unavailable from %s: %s", db_path, e)
         out = []
     finally:
@@ -377,7 +441,9 @@ def _verified_matches(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndar
 
 
 def _components(recs: dict, matches, mapper: str) -> list[Component]:
-    return sorted((_component(r, matches, mapper) for r in recs.values()), key=lambda c: -len(c.poses))
+    return sorted(
+        (_component(r, matches, mapper) for r in recs.values()), key=lambda c: -len(c.poses)
+    )
 
 
 def _view_stats(rec, img) -> ViewStats:
@@ -388,7 +454,9 @@ def _view_stats(rec, img) -> ViewStats:
             errors.append(pt.error)
             tracks.append(pt.track.length())
     n = len(errors)
-    return ViewStats(n, float(np.mean(tracks)) if n else 0.0, float(np.mean(errors)) if n else float("nan"))
+    return ViewStats(
+        n, float(np.mean(tracks)) if n else 0.0, float(np.mean(errors)) if n else float("nan")
+    )
 
 
 def _component(rec, matches=(), mapper: str = "") -> Component:
@@ -397,7 +465,9 @@ def _component(rec, matches=(), mapper: str = "") -> Component:
         img = rec.image(image_id)
         if not img.has_pose:
             continue
-        poses[img.name] = world_from_cam_opencv(np.asarray(img.cam_from_world().matrix(), np.float64))
+        poses[img.name] = world_from_cam_opencv(
+            np.asarray(img.cam_from_world().matrix(), np.float64)
+        )
         views[img.name] = _view_stats(rec, img)
     pts = [(p.xyz, p.error, p.track.length()) for p in rec.points3D.values()]
     xyz = np.array([p[0] for p in pts], np.float64).reshape(-1, 3)
@@ -410,10 +480,23 @@ def _component(rec, matches=(), mapper: str = "") -> Component:
             xy1 = np.asarray(cam.cam_from_img(uv1), np.float64).reshape(-1, 2)
             xy2 = np.asarray(cam.cam_from_img(uv2), np.float64).reshape(-1, 2)
             pairs.append(PairMatches(n1, n2, xy1, xy2))
-    return Component(poses, xyz, err, tl, float(rec.compute_mean_reprojection_error()),
-                     {"model": str(cam.model.name) if hasattr(cam.model, "name") else str(cam.model),
-                      "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)},
-                     views, pairs, mapper, rec)
+    return Component(
+        poses,
+        xyz,
+        err,
+        tl,
+        float(rec.compute_mean_reprojection_error()),
+        {
+            "model": str(cam.model.name) if hasattr(cam.model, "name") else str(cam.model),
+            "params": [float(x) for x in cam.params],
+            "width": int(cam.width),
+            "height": int(cam.height),
+        },
+        views,
+        pairs,
+        mapper,
+        rec,
+    )
 
 
 def write_models(components: list[Component], sparse_dir: Path) -> None:

@@ -38,9 +38,15 @@ from pipeline.core.sim3 import pose_errors, ransac_sim3
 
 @dataclass(frozen=True)
 class ConfidenceConfig:
-    epipolar_px: float = 2.0  # a match is consistent with the poses when its Sampson distance is below this (pixels)
-    min_view_agreement: float = 0.6  # a view is trusted when at least this fraction of its matches is consistent
-    min_trusted_fraction: float = 0.9  # a reconstruction passes when at least this fraction of its views is trusted
+    epipolar_px: float = (
+        2.0  # a match is consistent with the poses when its Sampson distance is below this (pixels)
+    )
+    min_view_agreement: float = (
+        0.6  # a view is trusted when at least this fraction of its matches is consistent
+    )
+    min_trusted_fraction: float = (
+        0.9  # a reconstruction passes when at least this fraction of its views is trusted
+    )
     max_mapper_rotation_deg: float = 2.0  # two mappers agree on a view within this rotation ...
     max_mapper_centre: float = 0.05  # ... and this centre distance (fraction of the camera spread)
 
@@ -73,7 +79,9 @@ def sampson_distance(xy1: np.ndarray, xy2: np.ndarray, e: np.ndarray) -> np.ndar
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def epipolar_agreement(poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float) -> dict[str, dict]:
+def epipolar_agreement(
+    poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float
+) -> dict[str, dict]:
     """Per registered view: ``{"n_pairs", "n_matches", "n_consistent", "agreement"}`` over the verified
     pairs (:class:`~pipeline.pose.colmap.PairMatches`) whose two views both have a pose in ``poses``
     (``[4, 4]`` OpenCV world_from_cam). A view with no such pair has agreement 0: nothing vouches for it."""
@@ -81,17 +89,29 @@ def epipolar_agreement(poses: dict[str, np.ndarray], pairs, focal_px: float, epi
     for p in pairs:
         if p.name1 not in poses or p.name2 not in poses:
             continue
-        d = sampson_distance(p.xy1, p.xy2, essential_from_poses(poses[p.name1], poses[p.name2])) * focal_px
+        d = (
+            sampson_distance(p.xy1, p.xy2, essential_from_poses(poses[p.name1], poses[p.name2]))
+            * focal_px
+        )
         ok = int(np.sum(d < epipolar_px))
         for n in (p.name1, p.name2):
             acc[n][0] += 1
             acc[n][1] += len(d)
             acc[n][2] += ok
-    return {n: {"n_pairs": a[0], "n_matches": a[1], "n_consistent": a[2],
-                "agreement": a[2] / a[1] if a[1] else 0.0} for n, a in acc.items()}
+    return {
+        n: {
+            "n_pairs": a[0],
+            "n_matches": a[1],
+            "n_consistent": a[2],
+            "agreement": a[2] / a[1] if a[1] else 0.0,
+        }
+        for n, a in acc.items()
+    }
 
 
-def mapper_agreement(poses_a: dict[str, np.ndarray], poses_b: dict[str, np.ndarray], seed: int = 0) -> dict[str, dict]:
+def mapper_agreement(
+    poses_a: dict[str, np.ndarray], poses_b: dict[str, np.ndarray], seed: int = 0
+) -> dict[str, dict]:
     """Per view registered by both: ``{"rotation_diff_deg", "centre_diff"}`` of reconstruction ``b``
     mapped onto ``a`` by a RANSAC Sim(3) of the camera centres; ``centre_diff`` is a fraction of ``a``'s
     camera spread (the median distance of its centres from their mean). Empty with fewer than 3 shared views."""
@@ -102,8 +122,13 @@ def mapper_agreement(poses_a: dict[str, np.ndarray], poses_b: dict[str, np.ndarr
     cb = np.stack([poses_b[n][:3, 3] for n in names])
     spread = max(float(np.median(np.linalg.norm(ca - ca.mean(0), axis=1))), 1e-12)
     sim, _ = ransac_sim3(cb, ca, threshold=0.1 * spread, seed=seed)
-    rot, dist = pose_errors(sim.apply_pose(np.stack([poses_b[n] for n in names])), np.stack([poses_a[n] for n in names]))
-    return {n: {"rotation_diff_deg": float(r), "centre_diff": float(d / spread)} for n, r, d in zip(names, rot, dist)}
+    rot, dist = pose_errors(
+        sim.apply_pose(np.stack([poses_b[n] for n in names])), np.stack([poses_a[n] for n in names])
+    )
+    return {
+        n: {"rotation_diff_deg": float(r), "centre_diff": float(d / spread)}
+        for n, r, d in zip(names, rot, dist)
+    }
 
 
 @dataclass(frozen=True)
@@ -111,7 +136,9 @@ class Assessment:
     """The check of one reconstruction on its own."""
 
     mapper: str
-    views: dict[str, dict]  # name -> epipolar agreement (see :func:`epipolar_agreement`) and "trusted"
+    views: dict[
+        str, dict
+    ]  # name -> epipolar agreement (see :func:`epipolar_agreement`) and "trusted"
     n_views: int  # views given to COLMAP
     passed: bool
 
@@ -121,17 +148,30 @@ class Assessment:
 
     @property
     def median_agreement(self) -> float:
-        return float(np.median([v["agreement"] for v in self.views.values()])) if self.views else 0.0
+        return (
+            float(np.median([v["agreement"] for v in self.views.values()])) if self.views else 0.0
+        )
 
     def summary(self) -> dict:
-        return {"mapper": self.mapper, "n_registered": len(self.views), "n_trusted": self.n_trusted,
-                "trusted_fraction": self.n_trusted / max(self.n_views, 1),
-                "median_epipolar_agreement": self.median_agreement, "passed": self.passed,
-                "untrusted": [n for n, v in self.views.items() if not v["trusted"]]}
+        return {
+            "mapper": self.mapper,
+            "n_registered": len(self.views),
+            "n_trusted": self.n_trusted,
+            "trusted_fraction": self.n_trusted / max(self.n_views, 1),
+            "median_epipolar_agreement": self.median_agreement,
+            "passed": self.passed,
+            "untrusted": [n for n, v in self.views.items() if not v["trusted"]],
+        }
 
 
-def assess(mapper: str, poses: dict[str, np.ndarray], pairs, focal_px: float, n_views: int,
-           cfg: ConfidenceConfig) -> Assessment:
+def assess(
+    mapper: str,
+    poses: dict[str, np.ndarray],
+    pairs,
+    focal_px: float,
+    n_views: int,
+    cfg: ConfidenceConfig,
+) -> Assessment:
     """Epipolar agreement of every registered view, its trust, and whether the reconstruction passes
     (trusted views at least ``min_trusted_fraction`` of the ``n_views`` given to COLMAP)."""
     views = epipolar_agreement(poses, pairs, focal_px, cfg.epipolar_px)
@@ -147,7 +187,9 @@ def better(a: Assessment, b: Assessment) -> Assessment:
     return b if (b.n_trusted, b.median_agreement) > (a.n_trusted, a.median_agreement) else a
 
 
-def verdicts(kept: Assessment, other: Assessment | None, agreement: dict[str, dict], cfg: ConfidenceConfig) -> dict[str, dict]:
+def verdicts(
+    kept: Assessment, other: Assessment | None, agreement: dict[str, dict], cfg: ConfidenceConfig
+) -> dict[str, dict]:
     """Per view of ``kept``: ``{"verdict": "trusted" | "flagged", "reason": ...}``.
 
     Flagged: the view's epipolar agreement is below ``min_view_agreement``, or ``other`` passed too,
@@ -156,15 +198,32 @@ def verdicts(kept: Assessment, other: Assessment | None, agreement: dict[str, di
     out = {}
     for n, v in kept.views.items():
         if not v["trusted"]:
-            out[n] = {"verdict": "flagged", "reason": f"only {v['agreement']:.0%} of its {v['n_matches']} verified "
-                      f"matches ({v['n_pairs']} pairs) fit the recovered poses (need {cfg.min_view_agreement:.0%})"}
+            out[n] = {
+                "verdict": "flagged",
+                "reason": f"only {v['agreement']:.0%} of its {v['n_matches']} verified "
+                f"matches ({v['n_pairs']} pairs) fit the recovered poses (need {cfg.min_view_agreement:.0%})",
+            }
             continue
         a = agreement.get(n)
-        disagree = (a is not None and other is not None and other.passed and other.views.get(n, {}).get("trusted")
-                    and (a["rotation_diff_deg"] > cfg.max_mapper_rotation_deg or a["centre_diff"] > cfg.max_mapper_centre))
+        disagree = (
+            a is not None
+            and other is not None
+            and other.passed
+            and other.views.get(n, {}).get("trusted")
+            and (
+                a["rotation_diff_deg"] > cfg.max_mapper_rotation_deg
+                or a["centre_diff"] > cfg.max_mapper_centre
+            )
+        )
         if disagree:
-            out[n] = {"verdict": "flagged", "reason": f"the {other.mapper} mapper places it {a['rotation_diff_deg']:.1f} deg "
-                      f"and {a['centre_diff']:.1%} of the camera spread away, and the matches support both"}
+            out[n] = {
+                "verdict": "flagged",
+                "reason": f"the {other.mapper} mapper places it {a['rotation_diff_deg']:.1f} deg "
+                f"and {a['centre_diff']:.1%} of the camera spread away, and the matches support both",
+            }
         else:
-            out[n] = {"verdict": "trusted", "reason": f"{v['agreement']:.0%} of {v['n_matches']} verified matches fit"}
+            out[n] = {
+                "verdict": "trusted",
+                "reason": f"{v['agreement']:.0%} of {v['n_matches']} verified matches fit",
+            }
     return out

@@ -10,7 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.conventions import Pinhole, checked_world_from_cam, holdout_split, intrinsics_from_json
+from pipeline.core.conventions import (
+    Pinhole,
+    checked_world_from_cam,
+    holdout_split,
+    intrinsics_from_json,
+)
 from pipeline.core.imageio import ImageError, read_image
 from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig, PoseError
 from pipeline.pose.sharpness import blurry_views, laplacian_variance
@@ -21,7 +26,9 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-SAME_PICTURE_MAX_DIFF = 1.5 / 255  # two views are the same picture when no pixel differs by more than one 8-bit step
+SAME_PICTURE_MAX_DIFF = (
+    1.5 / 255
+)  # two views are the same picture when no pixel differs by more than one 8-bit step
 
 
 @dataclass
@@ -55,7 +62,11 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
     if not data_dir.is_dir():
         raise PoseError(f"{data_dir}: input directory not found")
     tj = data_dir / "transforms.json"
-    meta = json.loads((data_dir / "meta.json").read_text()) if (data_dir / "meta.json").is_file() else {}
+    meta = (
+        json.loads((data_dir / "meta.json").read_text())
+        if (data_dir / "meta.json").is_file()
+        else {}
+    )
     if tj.is_file():
         try:
             t = json.loads(tj.read_text())
@@ -70,17 +81,37 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
             img = data_dir / f["file_path"]
             sfm = data_dir / f.get("white_file_path", f["file_path"])
             where = f"{tj}: frame {k} ({f['file_path']})"
-            pose = checked_world_from_cam(f["transform_matrix"], where) if "transform_matrix" in f else None
+            pose = (
+                checked_world_from_cam(f["transform_matrix"], where)
+                if "transform_matrix" in f
+                else None
+            )
             mask = data_dir / f["mask_path"] if f.get("mask_path") else None
-            frames.append(Frame(sfm.name, sfm, f["file_path"], img, mask, pose, split_of.get(f["file_path"], f.get("split", "train"))))
+            frames.append(
+                Frame(
+                    sfm.name,
+                    sfm,
+                    f["file_path"],
+                    img,
+                    mask,
+                    pose,
+                    split_of.get(f["file_path"], f.get("split", "train")),
+                )
+            )
         sfm_dirs = {fr.sfm_path.parent for fr in frames}
         if len(sfm_dirs) > 1:
-            raise PoseError(f"{tj}: images live in several folders {sorted(map(str, sfm_dirs))}; COLMAP needs one")
+            raise PoseError(
+                f"{tj}: images live in several folders {sorted(map(str, sfm_dirs))}; COLMAP needs one"
+            )
         return frames, t, meta
     folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    frames = [Frame(p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths)))  # nothing names splits
-              for i, p in enumerate(paths)]
+    frames = [
+        Frame(
+            p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths))
+        )  # nothing names splits
+        for i, p in enumerate(paths)
+    ]
     return frames, None, meta
 
 
@@ -95,14 +126,25 @@ def truth_apart(truth_dir: Path, frames: list[Frame]) -> tuple[dict, dict]:
     """
     tj = truth_dir / "transforms.json"
     if not tj.is_file():
-        raise PoseError(f"{truth_dir}: no transforms.json with the true cameras (the truth to score against)")
+        raise PoseError(
+            f"{truth_dir}: no transforms.json with the true cameras (the truth to score against)"
+        )
     try:
         t = json.loads(tj.read_text())
-        meta = json.loads((tj.parent / "meta.json").read_text()) if (tj.parent / "meta.json").is_file() else {}
+        meta = (
+            json.loads((tj.parent / "meta.json").read_text())
+            if (tj.parent / "meta.json").is_file()
+            else {}
+        )
     except ValueError as e:
         raise PoseError(f"{tj}: not valid JSON: {e}") from e
-    poses = {Path(f["file_path"]).stem: checked_world_from_cam(f["transform_matrix"], f"{tj}: frame {k} ({f['file_path']})")
-             for k, f in enumerate(t.get("frames", [])) if "transform_matrix" in f}
+    poses = {
+        Path(f["file_path"]).stem: checked_world_from_cam(
+            f["transform_matrix"], f"{tj}: frame {k} ({f['file_path']})"
+        )
+        for k, f in enumerate(t.get("frames", []))
+        if "transform_matrix" in f
+    }
     for fr in frames:
         fr.true_pose = poses.get(Path(fr.name).stem)
     return t, meta
@@ -116,12 +158,22 @@ class PoseInput:
     frames: list[Frame]  # every view, in input order
     transforms: dict | None  # the input transforms.json (None: a plain folder of images)
     meta: dict  # the input meta.json ({} if absent)
-    intrinsics: Pinhole | None  # known intrinsics (and distortion) to keep fixed, or None to estimate them
-    blur: list[dict] = field(default_factory=list)  # every input view's sharpness and verdict ([] when not checked)
-    rejected: list[dict] = field(default_factory=list)  # views not given to COLMAP: {"name", "reason"}
-    truth: dict | None = None  # the truth's transforms.json kept apart (a bare folder's truth/), for scoring only
+    intrinsics: (
+        Pinhole | None
+    )  # known intrinsics (and distortion) to keep fixed, or None to estimate them
+    blur: list[dict] = field(
+        default_factory=list
+    )  # every input view's sharpness and verdict ([] when not checked)
+    rejected: list[dict] = field(
+        default_factory=list
+    )  # views not given to COLMAP: {"name", "reason"}
+    truth: dict | None = (
+        None  # the truth's transforms.json kept apart (a bare folder's truth/), for scoring only
+    )
     truth_meta: dict = field(default_factory=dict)  # its meta.json
-    truth_dir: Path | None = None  # where that truth lives (meta.json "truth": the eval stage scores against it)
+    truth_dir: Path | None = (
+        None  # where that truth lives (meta.json "truth": the eval stage scores against it)
+    )
 
     @property
     def names(self) -> list[str]:
@@ -139,22 +191,35 @@ def check_view_count(data_dir: Path, frames: list[Frame]) -> None:
     if not frames:
         raise PoseError(f"{data_dir}: no images (PNG or JPG) found")
     if len(frames) < 2:
-        raise PoseError(f"{data_dir}: a single image cannot be posed; SfM needs at least 2 views "
-                        "(in practice 20 or more around an object)")
+        raise PoseError(
+            f"{data_dir}: a single image cannot be posed; SfM needs at least 2 views "
+            "(in practice 20 or more around an object)"
+        )
 
 
-def known_intrinsics(data_dir: Path, transforms: dict | None, sizes: dict[str, tuple[int, int]]) -> Pinhole:
+def known_intrinsics(
+    data_dir: Path, transforms: dict | None, sizes: dict[str, tuple[int, int]]
+) -> Pinhole:
     """The PINHOLE camera of transforms.json for images of one size ``sizes`` (name -> (w, h))."""
     if transforms is None or "fl_x" not in transforms and "camera_angle_x" not in transforms:
-        raise NoKnownIntrinsicsError(f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy "
-                                     "or camera_angle_x; estimate them instead")
+        raise NoKnownIntrinsicsError(
+            f"{data_dir}: known intrinsics need a transforms.json with fl_x/fl_y/cx/cy "
+            "or camera_angle_x; estimate them instead"
+        )
     distinct = set(sizes.values())
     if len(distinct) > 1:
-        raise PoseError(f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size")
+        raise PoseError(
+            f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size"
+        )
     w, h = next(iter(distinct))
     t = transforms
-    if (int(t.get("w", w)), int(t.get("h", h))) != (w, h):  # refused, not resized: the images may be crops
-        raise PoseError(f"{data_dir}: transforms.json says {t.get('w')}x{t.get('h')} but the images are {w}x{h}")
+    if (int(t.get("w", w)), int(t.get("h", h))) != (
+        w,
+        h,
+    ):  # refused, not resized: the images may be crops
+        raise PoseError(
+            f"{data_dir}: transforms.json says {t.get('w')}x{t.get('h')} but the images are {w}x{h}"
+        )
     return intrinsics_from_json(t, None, w, h, str(data_dir / "transforms.json"))
 
 
@@ -163,7 +228,9 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
     ``truth_dir``, the true cameras kept apart (:func:`truth_apart`)."""
     frames, transforms, meta = discover(data_dir)
     check_view_count(data_dir, frames)
-    truth, truth_meta = truth_apart(Path(truth_dir), frames) if truth_dir is not None else (None, {})
+    truth, truth_meta = (
+        truth_apart(Path(truth_dir), frames) if truth_dir is not None else (None, {})
+    )
     sizes, first, n_same = {}, None, 0  # n_same: views that are the same picture as the first
     check_blur = cfg.reject_blurry if cfg.reject_blurry is not None else transforms is None
     sharpness = []
@@ -181,9 +248,11 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
     if len(set(names)) != len(names):
         raise PoseError(f"{data_dir}: image file names are not unique")
     if n_same == len(frames) - 1:
-        raise PoseError(f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
-                        f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
-                        "no baseline to triangulate from; capture the object from different positions")
+        raise PoseError(
+            f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
+            f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
+            "no baseline to triangulate from; capture the object from different positions"
+        )
     blur = blurry_views(names, sharpness, cfg.blur_min_ratio) if check_blur else []
     rejected = [{"name": b["name"], "reason": b["reason"]} for b in blur if not b["kept"]]
     if rejected:
@@ -191,8 +260,19 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         log.info("%s: %d blurry views not given to COLMAP: %s", data_dir, len(out), sorted(out))
         frames = [fr for fr in frames if fr.name not in out]
         if len(frames) < 2:
-            raise PoseError(f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
-                            "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)")
-    return PoseInput(data_dir, frames, transforms, meta, intr, blur, rejected, truth, truth_meta,
-                     Path(truth_dir) if truth_dir is not None else None)
-
+            raise PoseError(
+                f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
+                "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)"
+            )
+    return PoseInput(
+        data_dir,
+        frames,
+        transforms,
+        meta,
+        intr,
+        blur,
+        rejected,
+        truth,
+        truth_meta,
+        Path(truth_dir) if truth_dir is not None else None,
+    )

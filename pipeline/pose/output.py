@@ -58,7 +58,9 @@ def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
     return transform, scale
 
 
-def apply_normalisation(world_from_cam_gl: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
+def apply_normalisation(
+    world_from_cam_gl: np.ndarray, transform: np.ndarray, scale: float
+) -> np.ndarray:
     m = np.array(world_from_cam_gl, copy=True)
     m[:, :3, :3] = transform[:, :3] @ m[:, :3, :3]
     m[:, :3, 3] = scale * (m[:, :3, 3] @ transform[:, :3].T + transform[:, 3])
@@ -77,7 +79,9 @@ def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int =
     return points[near] if near.sum() >= min_points else points
 
 
-def robust_aabb(points: np.ndarray, percentile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+def robust_aabb(
+    points: np.ndarray, percentile: float, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
     lo = np.percentile(points, percentile, axis=0)
     hi = np.percentile(points, 100 - percentile, axis=0)
     pad = margin * (hi - lo)
@@ -87,14 +91,18 @@ def robust_aabb(points: np.ndarray, percentile: float, margin: float) -> tuple[n
 class Normalised(NamedTuple):
     """The main component in the output frame (see the module docstring)."""
 
-    poses: np.ndarray  # [n_registered, 4, 4] OpenGL world_from_cam of the registered views, input order
+    poses: (
+        np.ndarray
+    )  # [n_registered, 4, 4] OpenGL world_from_cam of the registered views, input order
     transform: np.ndarray  # [3, 4] applied_transform
     scale: float  # applied_scale
     aabb_lo: np.ndarray  # [3] lower corner of the robust box around the sparse points
     aabb_hi: np.ndarray  # [3] upper corner
 
 
-def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_dir: Path) -> Normalised:
+def normalise(
+    main: Component, registered: list[Frame], cfg: PoseConfig, data_dir: Path
+) -> Normalised:
     """Poses and the sparse points' box in the output frame (mean up on +Z, unit camera radius)."""
     gl = np.stack([opengl_from_opencv(main.poses[fr.name]) for fr in registered])
     transform, scale = normalisation(gl)
@@ -102,27 +110,43 @@ def normalise(main: Component, registered: list[Frame], cfg: PoseConfig, data_di
     pts = main.points[(main.track_lengths >= 2)] if len(main.points) else main.points
     pts_out = scale * (pts @ transform[:, :3].T + transform[:, 3])
     if len(pts_out) < 10:
-        raise PoseError(f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}")
-    lo, hi = robust_aabb(points_near_cameras(pts_out, poses_out), cfg.aabb_percentile, cfg.aabb_margin)
+        raise PoseError(
+            f"{data_dir}: only {len(pts_out)} sparse points; cannot bound the scene; {HELP}"
+        )
+    lo, hi = robust_aabb(
+        points_near_cameras(pts_out, poses_out), cfg.aabb_percentile, cfg.aabb_margin
+    )
     return Normalised(poses_out, transform, scale, lo, hi)
 
 
 def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
     """``{"train": [file_path, ...], "val": [...], "test": [...]}`` of the output frames."""
-    return {s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")}
+    return {
+        s: [f["file_path"] for f in out_frames if f["split"] == s] for s in ("train", "val", "test")
+    }
 
 
 def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
     """``src`` resampled into ``cam``'s undistorted pinhole, written to ``dst`` (PNG)."""
     img = checked_image(src)
     out = undistort_image(img, cam, cam.distortion)
-    if img.ndim == 3 and img.shape[2] == 3 and np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]):
+    if (
+        img.ndim == 3
+        and img.shape[2] == 3
+        and np.array_equal(img[..., 0], img[..., 1])
+        and np.array_equal(img[..., 0], img[..., 2])
+    ):
         out = out[..., 0]  # a grey mask stays grey
     write_png(dst, np.clip(out, 0.0, 1.0))
 
 
-def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinhole | None = None,
-               untrusted: set[str] = frozenset()) -> list[dict]:
+def copy_views(
+    tmp: Path,
+    registered: list[Frame],
+    poses: np.ndarray,
+    cam: Pinhole | None = None,
+    untrusted: set[str] = frozenset(),
+) -> list[dict]:
     """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With ``cam``
     (a camera with distortion, ``undistort="images"``), each image and mask is undistorted into PNG."""
     out_frames = []
@@ -134,11 +158,20 @@ def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinho
             shutil.copy2(fr.src_image, dst)
         else:
             _undistorted_copy(fr.src_image, dst, cam)
-        entry = {"file_path": rel, "transform_matrix": pose.tolist(), "colmap_name": fr.name, "split": fr.split}
+        entry = {
+            "file_path": rel,
+            "transform_matrix": pose.tolist(),
+            "colmap_name": fr.name,
+            "split": fr.split,
+        }
         if fr.name in untrusted:
             entry["pose_trusted"] = False
         if fr.mask_src is not None and fr.mask_src.is_file():
-            mrel = f"masks/{fr.mask_src.name}" if cam is None else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
+            mrel = (
+                f"masks/{fr.mask_src.name}"
+                if cam is None
+                else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
+            )
             (tmp / "masks").mkdir(exist_ok=True)
             if cam is None:
                 shutil.copy2(fr.mask_src, tmp / mrel)
@@ -149,7 +182,11 @@ def copy_views(tmp: Path, registered: list[Frame], poses: np.ndarray, cam: Pinho
     return out_frames
 
 
-SPLIT_LISTS = {"train": ("train_list.txt",), "val": ("val_list.txt", "validation_list.txt"), "test": ("test_list.txt",)}
+SPLIT_LISTS = {
+    "train": ("train_list.txt",),
+    "val": ("val_list.txt", "validation_list.txt"),
+    "test": ("test_list.txt",),
+}
 
 
 def write_split_lists(tmp: Path, out_frames: list[dict]) -> None:
@@ -165,9 +202,11 @@ PLY_NAME = "sparse_pc.ply"  # nerfstudio's name for it
 
 def write_point_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     """Binary little-endian PLY of ``xyz [n, 3]`` (float32) with ``rgb [n, 3]`` uint8 colours."""
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     rec = np.zeros(len(xyz), dtype=[("p", "<f4", 3), ("c", "u1", 3)])
     rec["p"], rec["c"] = xyz, rgb
     path.write_bytes(header.encode() + rec.tobytes())
@@ -185,20 +224,36 @@ def write_nerfstudio_points(tmp: Path, transform: np.ndarray) -> str | None:
     return PLY_NAME
 
 
-def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames: list[dict],
-                      undistort: str = "images") -> dict:
+def output_transforms(
+    inp: PoseInput,
+    cam: Pinhole,
+    norm: Normalised,
+    out_frames: list[dict],
+    undistort: str = "images",
+) -> dict:
     """The output transforms.json (the layout is documented in the module docstring)."""
     png = inp.frames[0].src_image.suffix == ".png"
     lens = {}
     if not cam.distortion.is_identity:
-        lens = ({"camera_model": "OPENCV", **cam.distortion.as_json()} if undistort == "rays" else
-                {"undistorted_from": {"camera_model": "OPENCV", **cam.distortion.as_json()}})
+        lens = (
+            {"camera_model": "OPENCV", **cam.distortion.as_json()}
+            if undistort == "rays"
+            else {"undistorted_from": {"camera_model": "OPENCV", **cam.distortion.as_json()}}
+        )
     return {
-        "camera_model": "PINHOLE", "fl_x": cam.fl_x, "fl_y": cam.fl_y, "cx": cam.cx, "cy": cam.cy,
-        "w": cam.w, "h": cam.h, "camera_angle_x": cam.camera_angle_x, **lens,
+        "camera_model": "PINHOLE",
+        "fl_x": cam.fl_x,
+        "fl_y": cam.fl_y,
+        "cx": cam.cx,
+        "cy": cam.cy,
+        "w": cam.w,
+        "h": cam.h,
+        "camera_angle_x": cam.camera_angle_x,
+        **lens,
         "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
         "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
-        "applied_transform": norm.transform.tolist(), "applied_scale": norm.scale,
+        "applied_transform": norm.transform.tolist(),
+        "applied_scale": norm.scale,
         **ngp_keys(norm.aabb_lo, norm.aabb_hi),
         "background": (inp.transforms or {}).get("background", "transparent" if png else "visible"),
         "frames": out_frames,
@@ -206,8 +261,15 @@ def output_transforms(inp: PoseInput, cam: Pinhole, norm: Normalised, out_frames
     }
 
 
-def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Normalised, cam: Pinhole,
-                  undistort: str = "images", untrusted: set[str] = frozenset()) -> None:
+def write_dataset(
+    tmp: Path,
+    inp: PoseInput,
+    registered: list[Frame],
+    norm: Normalised,
+    cam: Pinhole,
+    undistort: str = "images",
+    untrusted: set[str] = frozenset(),
+) -> None:
     """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
     resample = cam if (undistort == "images" and not cam.distortion.is_identity) else None
     out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
@@ -219,4 +281,3 @@ def write_dataset(tmp: Path, inp: PoseInput, registered: list[Frame], norm: Norm
         transforms["ply_file_path"] = ply
     write_split_lists(tmp, out_frames)
     write_json_atomic(tmp / "transforms.json", transforms)
-

@@ -54,8 +54,16 @@ def blurry_views(names: list[str], scores: list[float], min_ratio: float, k: int
     for i, (n, s) in enumerate(zip(names, scores)):
         r = ratios[i]
         kept = bool(r >= min_ratio)
-        out.append({"name": n, "sharpness": float(s), "neighbour_ratio": float(r) if np.isfinite(r) else None,
-                    "kept": kept, "reason": None if kept else
-                    f"blurry: sharpness (variance of the Laplacian) {s:.3g} is {r:.0%} of its neighbours' median "
-                    f"(rejected below {min_ratio:.0%})"})
+        out.append(
+            {
+                "name": n,
+                "sharpness": float(s),
+                "neighbour_ratio": float(r) if np.isfinite(r) else None,
+                "kept": kept,
+                "reason": None
+                if kept
+                else f"blurry: sharpness (variance of the Laplacian) {s:.3g} is {r:.0%} of its neighbours' median "
+                f"(rejected below {min_ratio:.0%})",
+            }
+        )
     return out

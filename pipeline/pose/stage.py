@@ -109,12 +109,17 @@ from pipeline.pose.colmap import (
 from pipeline.pose.config import HELP, PoseConfig, PoseError
 from pipeline.pose.inputs import Frame, PoseInput, prepare_input
 from pipeline.pose.output import Normalised, normalise, write_dataset
-from pipeline.pose.truth import confidence_against_truth, intrinsics_errors, score_against_truth, truth_camera
+from pipeline.pose.truth import (
+    confidence_against_truth,
+    intrinsics_errors,
+    score_against_truth,
+    truth_camera,
+)
 
 log = logging.getLogger(__name__)
 
 
-    # cameras see carry few points: a tight box cut the bottom of the default blob, 19 dB on a low view)
+# cameras see carry few points: a tight box cut the bottom of the default blob, 19 dB on a low view)
 
 
 def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
@@ -125,20 +130,26 @@ def main_component(result: SfmResult, inp: PoseInput, cfg: PoseConfig) -> Compon
     """The largest reconstruction, refused when it split or registered too few of the views."""
     comps = [c for c in result.components if c.poses]
     if not comps:
-        raise PoseError(f"{inp.data_dir}: COLMAP registered no views ({cfg.mapper} mapper, {result.n_verified_pairs} "
-                        f"verified image pairs); {HELP}")
+        raise PoseError(
+            f"{inp.data_dir}: COLMAP registered no views ({cfg.mapper} mapper, {result.n_verified_pairs} "
+            f"verified image pairs); {HELP}"
+        )
     main = comps[0]
     others = [len(c.poses) for c in comps[1:] if len(c.poses) >= 3]
     if others:
-        raise PoseError(f"{inp.data_dir}: the reconstruction split into {1 + len(others)} components "
-                        f"(sizes {[len(main.poses)] + others}); {HELP}")
+        raise PoseError(
+            f"{inp.data_dir}: the reconstruction split into {1 + len(others)} components "
+            f"(sizes {[len(main.poses)] + others}); {HELP}"
+        )
     names = inp.names
     unregistered = unregistered_names(main, names)
     rate = registration_rate(main, names)
     if rate < cfg.min_registered:
-        raise PoseError(f"{inp.data_dir}: only {len(main.poses)} of {len(names)} views registered "
-                        f"({rate:.0%} < {cfg.min_registered:.0%}); unregistered: {unregistered[:10]}"
-                        f"{' ...' if len(unregistered) > 10 else ''}; {HELP}")
+        raise PoseError(
+            f"{inp.data_dir}: only {len(main.poses)} of {len(names)} views registered "
+            f"({rate:.0%} < {cfg.min_registered:.0%}); unregistered: {unregistered[:10]}"
+            f"{' ...' if len(unregistered) > 10 else ''}; {HELP}"
+        )
     return main
 
 
@@ -156,10 +167,17 @@ def pinhole_from_colmap_camera(camera: dict) -> Pinhole:
     p, model = camera["params"], camera["model"]
     single = model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
     fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if single else (p[0], p[1], p[2], p[3])
-    return Pinhole(fx, fy, cx, cy, camera["width"], camera["height"], Distortion.from_colmap(model, p))
+    return Pinhole(
+        fx, fy, cx, cy, camera["width"], camera["height"], Distortion.from_colmap(model, p)
+    )
 
 
-_MODEL_OF = {"auto": None, "pinhole": "PINHOLE", "simple_radial": "SIMPLE_RADIAL", "opencv": "OPENCV"}
+_MODEL_OF = {
+    "auto": None,
+    "pinhole": "PINHOLE",
+    "simple_radial": "SIMPLE_RADIAL",
+    "opencv": "OPENCV",
+}
 
 
 def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
@@ -176,21 +194,26 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
         # fx/fy 8 % apart on a 128 px capture; OPENCV and RADIAL are refined after (see choose_camera_model)
         return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "SIMPLE_PINHOLE")
     if getattr(k.distortion, "fisheye", False):
-        raise PoseError(f"{inp.data_dir / 'transforms.json'}: a fisheye camera (OPENCV_FISHEYE): the pose stage maps "
-                        f"pinhole cameras with OpenCV radial-tangential distortion only; undistort the images first")
+        raise PoseError(
+            f"{inp.data_dir / 'transforms.json'}: a fisheye camera (OPENCV_FISHEYE): the pose stage maps "
+            f"pinhole cameras with OpenCV radial-tangential distortion only; undistort the images first"
+        )
     try:
         if model is None or (model == "OPENCV" and not k.distortion.is_identity):
             return camera_spec_from_pinhole(k)
         if not k.distortion.is_identity:
-            raise ValueError(f"camera_model={cfg.camera_model!r} would drop the known distortion "
-                             f"{k.distortion.as_json()}; use 'auto' or 'opencv'")
+            raise ValueError(
+                f"camera_model={cfg.camera_model!r} would drop the known distortion "
+                f"{k.distortion.as_json()}; use 'auto' or 'opencv'"
+            )
         return camera_spec_from_pinhole(k, model, refine_extra=model != "PINHOLE")
     except ValueError as e:
         raise PoseError(f"{inp.data_dir / 'transforms.json'}: {e}") from e
 
 
-def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
-                        spec: CameraSpec) -> tuple[list[Component], CameraSpec, dict]:
+def choose_camera_model(
+    result: SfmResult, inp: PoseInput, cfg: PoseConfig, spec: CameraSpec
+) -> tuple[list[Component], CameraSpec, dict]:
     """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine OPENCV
     (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction over
     the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only when
@@ -199,11 +222,17 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
     when it registers every view the refinement had). Returns the components kept
     (the refined one replaces the main component), the camera the second mapper uses (the refined
     lens, fixed) and the record of the choice."""
-    choice = {"requested": cfg.camera_model, "model": spec.model,
-              "fixed": not (spec.refine_focal or spec.refine_extra)}
+    choice = {
+        "requested": cfg.camera_model,
+        "model": spec.model,
+        "fixed": not (spec.refine_focal or spec.refine_extra),
+    }
     if inp.intrinsics is not None:
-        choice["reason"] = ("known intrinsics from transforms.json, kept fixed" if cfg.camera_model == "auto"
-                            else f"asked for {cfg.camera_model}, starting from the known intrinsics (focal fixed)")
+        choice["reason"] = (
+            "known intrinsics from transforms.json, kept fixed"
+            if cfg.camera_model == "auto"
+            else f"asked for {cfg.camera_model}, starting from the known intrinsics (focal fixed)"
+        )
         return result.components, spec, choice
     if cfg.camera_model not in ("auto", "opencv"):
         choice["reason"] = f"asked for {cfg.camera_model}"
@@ -220,29 +249,52 @@ def choose_camera_model(result: SfmResult, inp: PoseInput, cfg: PoseConfig,
         errors[model] = refined[model].mean_reprojection_error
     # RADIAL (one focal length, k1, k2) unless OPENCV's two focal lengths and tangential terms fit
     # materially better: more parameters than the data pins down trade focal length against distortion
-    best = "OPENCV" if "RADIAL" not in errors or errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"] else "RADIAL"
+    best = (
+        "OPENCV"
+        if "RADIAL" not in errors or errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"]
+        else "RADIAL"
+    )
     eb = errors[best]
     keep = cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea
     d = Distortion.from_colmap(best, refined[best].camera["params"])
-    choice.update(model=best if keep else "PINHOLE", distortion_refined=d.as_json(),
-                  mean_reprojection_error_px=errors,
-                  reason=(f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
-                          f"{_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})" + (
-                              "; asked for opencv" if cfg.camera_model == "opencv" else
-                              f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only {cfg.opencv_gain:.0%} lower); "
-                              f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
-                              f"{'kept' if keep else 'not kept'}")))
+    choice.update(
+        model=best if keep else "PINHOLE",
+        distortion_refined=d.as_json(),
+        mean_reprojection_error_px=errors,
+        reason=(
+            f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
+            f"{_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})"
+            + (
+                "; asked for opencv"
+                if cfg.camera_model == "opencv"
+                else f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only {cfg.opencv_gain:.0%} lower); "
+                f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
+                f"{'kept' if keep else 'not kept'}"
+            )
+        ),
+    )
     if not keep:
         return result.components, spec, choice
     # the points again with the chosen lens, and one more bundle adjustment (colmap.retriangulate)
     polished, choice["retriangulated"] = _retriangulated(result, refined[best])
     if polished is not refined[best]:
-        choice["refined_in_place"] = {"focal_px": refined[best].mean_focal_px, "distortion": d.as_json(),
-                                      "mean_reprojection_error_px": eb}
-        choice["distortion_refined"] = Distortion.from_colmap(best, polished.camera["params"]).as_json()
+        choice["refined_in_place"] = {
+            "focal_px": refined[best].mean_focal_px,
+            "distortion": d.as_json(),
+            "mean_reprojection_error_px": eb,
+        }
+        choice["distortion_refined"] = Distortion.from_colmap(
+            best, polished.camera["params"]
+        ).as_json()
         refined[best] = polished
     comps = [refined[best]] + [c for c in result.components if c is not base]
-    return comps, CameraSpec(best, tuple(refined[best].camera["params"]), refine_focal=False, refine_extra=False), choice
+    return (
+        comps,
+        CameraSpec(
+            best, tuple(refined[best].camera["params"]), refine_focal=False, refine_extra=False
+        ),
+        choice,
+    )
 
 
 def _retriangulated(result: SfmResult, comp: Component) -> tuple[Component, str]:
@@ -265,8 +317,18 @@ def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
     """Extract, match and map (:func:`run_sfm`), choose the camera model, then check the poses against
     the database's matches and fall back to the other mapper when the chosen one fails the check."""
     spec = initial_camera(inp, cfg)
-    result = run_sfm(inp.sfm_dir, inp.names, work, SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher,
-                                                              intrinsics=inp.intrinsics, seed=cfg.seed, camera=spec))
+    result = run_sfm(
+        inp.sfm_dir,
+        inp.names,
+        work,
+        SfmOptions(
+            mapper=cfg.mapper,
+            matcher=cfg.matcher,
+            intrinsics=inp.intrinsics,
+            seed=cfg.seed,
+            camera=spec,
+        ),
+    )
     comps, spec, choice = choose_camera_model(result, inp, cfg, spec)
     choice["chosen"] = choice["model"]  # the name the capture study reads
     if not cfg.confidence:
@@ -284,18 +346,25 @@ def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
     by_mapper = {cfg.mapper: comps, other: other_comps}
     for m, cs in by_mapper.items():
         try:
-            mains[m] = main_component(SfmResult(cs, n_verified_pairs=result.n_verified_pairs), inp,
-                                      dataclasses.replace(cfg, mapper=m))
+            mains[m] = main_component(
+                SfmResult(cs, n_verified_pairs=result.n_verified_pairs),
+                inp,
+                dataclasses.replace(cfg, mapper=m),
+            )
         except PoseError as e:
             errors.setdefault(m, e)
     if not mains:
         raise errors[cfg.mapper]
     n = len(inp.names)
     t0 = time.perf_counter()
-    assessed = {m: conf.assess(m, c.poses, c.pairs, c.mean_focal_px, n, cfg.check) for m, c in mains.items()}
+    assessed = {
+        m: conf.assess(m, c.poses, c.pairs, c.mean_focal_px, n, cfg.check) for m, c in mains.items()
+    }
     kept, why = _keep(cfg.mapper, other, assessed, errors)
     alt = other if kept == cfg.mapper else cfg.mapper
-    agreement = conf.mapper_agreement(mains[kept].poses, mains[alt].poses, cfg.seed) if alt in mains else {}
+    agreement = (
+        conf.mapper_agreement(mains[kept].poses, mains[alt].poses, cfg.seed) if alt in mains else {}
+    )
     verdicts = conf.verdicts(assessed[kept], assessed.get(alt), agreement, cfg.check)
     result.timings["confidence_check_s"] = time.perf_counter() - t0
     if kept != cfg.mapper:
@@ -305,30 +374,49 @@ def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
     return Reconstruction(result, mains[kept], kept, choice, table, mains)
 
 
-def _keep(asked: str, other: str, assessed: dict[str, conf.Assessment], errors: dict[str, PoseError]) -> tuple[str, str]:
+def _keep(
+    asked: str, other: str, assessed: dict[str, conf.Assessment], errors: dict[str, PoseError]
+) -> tuple[str, str]:
     """The mapper whose reconstruction is kept, and why (truth-free)."""
     if asked not in assessed:
-        return other, f"the {asked} mapper's reconstruction was refused ({errors[asked]}); the {other} mapper's is kept"
+        return (
+            other,
+            f"the {asked} mapper's reconstruction was refused ({errors[asked]}); the {other} mapper's is kept",
+        )
     a = assessed[asked]
     if a.passed:
-        return asked, (f"the {asked} mapper passes the check ({a.n_trusted} of {a.n_views} views trusted)")
+        return asked, (
+            f"the {asked} mapper passes the check ({a.n_trusted} of {a.n_views} views trusted)"
+        )
     if other not in assessed:
-        return asked, (f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted) and the "
-                       f"{other} mapper's reconstruction was refused ({errors[other]}); the {asked} mapper's is kept")
+        return asked, (
+            f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted) and the "
+            f"{other} mapper's reconstruction was refused ({errors[other]}); the {asked} mapper's is kept"
+        )
     b = assessed[other]
     best = conf.better(a, b)
-    return best.mapper, (f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted, median "
-                         f"epipolar agreement {a.median_agreement:.0%}); the {other} mapper has {b.n_trusted} trusted "
-                         f"(median {b.median_agreement:.0%}): the {best.mapper} mapper's reconstruction is kept")
+    return best.mapper, (
+        f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted, median "
+        f"epipolar agreement {a.median_agreement:.0%}); the {other} mapper has {b.n_trusted} trusted "
+        f"(median {b.median_agreement:.0%}): the {best.mapper} mapper's reconstruction is kept"
+    )
 
 
 def _num(x: float | None) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def confidence_record(cfg: PoseConfig, kept: str, alt: str, why: str, assessed: dict[str, conf.Assessment],
-                      errors: dict[str, PoseError], mains: dict[str, Component], agreement: dict[str, dict],
-                      verdicts: dict[str, dict]) -> dict:
+def confidence_record(
+    cfg: PoseConfig,
+    kept: str,
+    alt: str,
+    why: str,
+    assessed: dict[str, conf.Assessment],
+    errors: dict[str, PoseError],
+    mains: dict[str, Component],
+    agreement: dict[str, dict],
+    verdicts: dict[str, dict],
+) -> dict:
     """pose_report.json ``confidence``: the decision, each mapper's summary and one row per registered view."""
     a = assessed[kept]
     rows = []
@@ -336,64 +424,120 @@ def confidence_record(cfg: PoseConfig, kept: str, alt: str, why: str, assessed: 
         st = mains[kept].views.get(name)
         ag = agreement.get(name, {})
         other_view = assessed[alt].views.get(name, {}) if alt in assessed else {}
-        rows.append({"name": name, "verdict": verdicts[name]["verdict"], "reason": verdicts[name]["reason"],
-                     "epipolar_agreement": v["agreement"], "n_pairs": v["n_pairs"], "n_matches": v["n_matches"],
-                     "n_points3D": st.n_points3D if st else None,
-                     "mean_track_length": _num(st.mean_track_length) if st else None,
-                     "mean_reprojection_error_px": _num(st.mean_reprojection_error_px) if st else None,
-                     f"{alt}_epipolar_agreement": other_view.get("agreement"),
-                     f"{alt}_rotation_diff_deg": ag.get("rotation_diff_deg"), f"{alt}_centre_diff": ag.get("centre_diff")})
+        rows.append(
+            {
+                "name": name,
+                "verdict": verdicts[name]["verdict"],
+                "reason": verdicts[name]["reason"],
+                "epipolar_agreement": v["agreement"],
+                "n_pairs": v["n_pairs"],
+                "n_matches": v["n_matches"],
+                "n_points3D": st.n_points3D if st else None,
+                "mean_track_length": _num(st.mean_track_length) if st else None,
+                "mean_reprojection_error_px": _num(st.mean_reprojection_error_px) if st else None,
+                f"{alt}_epipolar_agreement": other_view.get("agreement"),
+                f"{alt}_rotation_diff_deg": ag.get("rotation_diff_deg"),
+                f"{alt}_centre_diff": ag.get("centre_diff"),
+            }
+        )
     flagged = [r["name"] for r in rows if r["verdict"] == "flagged"]
-    return {"enabled": True, "method": "epipolar agreement of the database's verified matches with the recovered "
-                                       "poses, and the other mapper on the same database (pipeline/pose/confidence.py)",
-            "thresholds": asdict(cfg.check), "requested_mapper": cfg.mapper, "kept_mapper": kept,
-            "fallback": kept != cfg.mapper, "decision": why,
-            "verdict": "trusted" if a.passed else "flagged",
-            "mappers": {m: s.summary() for m, s in assessed.items()} | {m: {"mapper": m, "refused": str(e)}
-                                                                         for m, e in errors.items()},
-            "n_trusted": len(rows) - len(flagged), "n_flagged": len(flagged), "flagged": flagged,
-            "distrusted": cfg.distrusted, "views": rows}
+    return {
+        "enabled": True,
+        "method": "epipolar agreement of the database's verified matches with the recovered "
+        "poses, and the other mapper on the same database (pipeline/pose/confidence.py)",
+        "thresholds": asdict(cfg.check),
+        "requested_mapper": cfg.mapper,
+        "kept_mapper": kept,
+        "fallback": kept != cfg.mapper,
+        "decision": why,
+        "verdict": "trusted" if a.passed else "flagged",
+        "mappers": {m: s.summary() for m, s in assessed.items()}
+        | {m: {"mapper": m, "refused": str(e)} for m, e in errors.items()},
+        "n_trusted": len(rows) - len(flagged),
+        "n_flagged": len(flagged),
+        "flagged": flagged,
+        "distrusted": cfg.distrusted,
+        "views": rows,
+    }
 
 
-def sfm_report(inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]) -> dict:
+def sfm_report(
+    inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]
+) -> dict:
     """pose_report.json without the scores against the truth: what SfM found and how long it took."""
     names = inp.names
     keypoints = list(result.n_keypoints.values())
-    return {"stage": "pose", "data_dir": str(inp.data_dir.resolve()), "config": asdict(cfg),
-            "n_views": len(names), "n_registered": len(registered), "registration_rate": registration_rate(main, names),
-            "unregistered": unregistered_names(main, names), "n_points3D": len(main.points),
-            "mean_reprojection_error_px": main.mean_reprojection_error,
-            "mean_track_length": float(main.track_lengths.mean()) if len(main.track_lengths) else 0.0,
-            "n_verified_pairs": result.n_verified_pairs,
-            "keypoints_per_image_median": float(np.median(keypoints)) if keypoints else None,
-            "camera": main.camera, "timings": dict(result.timings)}
+    return {
+        "stage": "pose",
+        "data_dir": str(inp.data_dir.resolve()),
+        "config": asdict(cfg),
+        "n_views": len(names),
+        "n_registered": len(registered),
+        "registration_rate": registration_rate(main, names),
+        "unregistered": unregistered_names(main, names),
+        "n_points3D": len(main.points),
+        "mean_reprojection_error_px": main.mean_reprojection_error,
+        "mean_track_length": float(main.track_lengths.mean()) if len(main.track_lengths) else 0.0,
+        "n_verified_pairs": result.n_verified_pairs,
+        "keypoints_per_image_median": float(np.median(keypoints)) if keypoints else None,
+        "camera": main.camera,
+        "timings": dict(result.timings),
+    }
 
 
-def output_meta(inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult, norm: Normalised) -> dict:
+def output_meta(
+    inp: PoseInput, cfg: PoseConfig, report: dict, result: SfmResult, norm: Normalised
+) -> dict:
     """meta.json: config, lineage, the box, timings, versions and the Sim(3) to the truth."""
     lo, hi = norm.aabb_lo, norm.aabb_hi
     truth = report.get("truth", {})
     c = report.get("confidence") or {}
-    return {"stage": "pose", "complete": True, "config": asdict(cfg), "input": str(inp.data_dir.resolve()),
-            "input_fingerprint": (inp.meta or inp.truth_meta).get("fingerprint"),
-            "truth": str(inp.truth_dir.resolve()) if inp.truth_dir is not None else None,
-            "aabb": [lo.tolist(), hi.tolist()], "scene_radius": float(np.linalg.norm(hi - lo) / 2),
-            "view_dependent": inp.meta.get("view_dependent"),
-            "view_dependent_materials": inp.meta.get("view_dependent_materials"),
-            "unregistered": report["unregistered"], "timings": report["timings"],
-            "mapper": report.get("mapper"), "camera_model": report.get("camera_model"),
-            "undistort": report.get("undistort"), "rejected_blurry": report.get("rejected_blurry"),
-            "confidence": {k: c.get(k) for k in ("verdict", "kept_mapper", "fallback", "decision", "n_trusted",
-                                                 "n_flagged", "flagged", "distrusted")} if c else {"enabled": False},
-            "versions": {**package_versions(), "pycolmap": pycolmap_version()},
-            "has_cuda": result.has_cuda,
-            "sim3_true_from_recon": truth.get("sim3_true_from_recon"),
-            "sim3_recon_from_true": truth.get("sim3_recon_from_true"),
-            "colmap_model": "colmap/sparse/0 (COLMAP frame; apply applied_transform and applied_scale)"}
+    return {
+        "stage": "pose",
+        "complete": True,
+        "config": asdict(cfg),
+        "input": str(inp.data_dir.resolve()),
+        "input_fingerprint": (inp.meta or inp.truth_meta).get("fingerprint"),
+        "truth": str(inp.truth_dir.resolve()) if inp.truth_dir is not None else None,
+        "aabb": [lo.tolist(), hi.tolist()],
+        "scene_radius": float(np.linalg.norm(hi - lo) / 2),
+        "view_dependent": inp.meta.get("view_dependent"),
+        "view_dependent_materials": inp.meta.get("view_dependent_materials"),
+        "unregistered": report["unregistered"],
+        "timings": report["timings"],
+        "mapper": report.get("mapper"),
+        "camera_model": report.get("camera_model"),
+        "undistort": report.get("undistort"),
+        "rejected_blurry": report.get("rejected_blurry"),
+        "confidence": {
+            k: c.get(k)
+            for k in (
+                "verdict",
+                "kept_mapper",
+                "fallback",
+                "decision",
+                "n_trusted",
+                "n_flagged",
+                "flagged",
+                "distrusted",
+            )
+        }
+        if c
+        else {"enabled": False},
+        "versions": {**package_versions(), "pycolmap": pycolmap_version()},
+        "has_cuda": result.has_cuda,
+        "sim3_true_from_recon": truth.get("sim3_true_from_recon"),
+        "sim3_recon_from_true": truth.get("sim3_recon_from_true"),
+        "colmap_model": "colmap/sparse/0 (COLMAP frame; apply applied_transform and applied_scale)",
+    }
 
 
-def run_pose(data_dir: str | Path, out_dir: str | Path, cfg: PoseConfig = PoseConfig(),
-             truth_dir: str | Path | None = None) -> dict:
+def run_pose(
+    data_dir: str | Path,
+    out_dir: str | Path,
+    cfg: PoseConfig = PoseConfig(),
+    truth_dir: str | Path | None = None,
+) -> dict:
     """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically, holding its lock);
     ``truth_dir``: a dataset with the true cameras of the same views (by file stem), to score against."""
     t_start = time.perf_counter()
@@ -408,11 +552,15 @@ def output_camera(inp: PoseInput, main: Component) -> Pinhole:
     try:
         check_invertible(cam, cam.distortion, "the recovered camera")
     except CameraError as e:
-        raise PoseError(f"{inp.data_dir}: {e}; a pinhole or simple_radial camera model avoids it") from e
+        raise PoseError(
+            f"{inp.data_dir}: {e}; a pinhole or simple_radial camera model avoids it"
+        ) from e
     return cam
 
 
-def delivered_views(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> tuple[list[Frame], set[str]]:
+def delivered_views(
+    inp: PoseInput, rec: Reconstruction, cfg: PoseConfig
+) -> tuple[list[Frame], set[str]]:
     """The registered views the dataset gets, and the names among them marked untrusted (``flag``).
 
     Raises:
@@ -428,15 +576,19 @@ def delivered_views(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> tup
         names = sorted(flagged)
         rows = [r for r in rec.confidence["views"] if r["verdict"] == "flagged"]
         elsewhere = sum("mapper places it" in r["reason"] for r in rows)
-        raise PoseError(f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose ({len(kept) / n:.0%} < "
-                        f"{cfg.min_registered:.0%}): {len(rows) - elsewhere} have matches that do not fit their pose "
-                        f"and {elsewhere} are placed elsewhere by the other mapper while the matches support both "
-                        f"({rec.confidence['decision']}); distrusted: "
-                        f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked (distrusted='flag')")
+        raise PoseError(
+            f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose ({len(kept) / n:.0%} < "
+            f"{cfg.min_registered:.0%}): {len(rows) - elsewhere} have matches that do not fit their pose "
+            f"and {elsewhere} are placed elsewhere by the other mapper while the matches support both "
+            f"({rec.confidence['decision']}); distrusted: "
+            f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked (distrusted='flag')"
+        )
     return kept, set()
 
 
-def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float, truth_dir=None) -> dict:
+def _pose_locked(
+    data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float, truth_dir=None
+) -> dict:
     """:func:`run_pose` once the lock of ``out_dir`` is held."""
     inp = prepare_input(data_dir, cfg, truth_dir)
     with atomic_directory(out_dir) as tmp:
@@ -448,13 +600,24 @@ def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float,
         cam = output_camera(inp, main)
         write_dataset(tmp, inp, delivered, norm, cam, cfg.undistort, untrusted)
         report = sfm_report(inp, cfg, rec.result, main, registered)
-        report.update({"mapper": rec.mapper, "n_delivered": len(delivered),
-                       "dropped_distrusted": sorted({fr.name for fr in registered} - {fr.name for fr in delivered}),
-                       "camera_model": rec.camera_choice,
-                       "undistort": {"mode": cfg.undistort, "applied": not cam.distortion.is_identity,
-                                     "distortion": cam.distortion.as_json()},
-                       "blur": inp.blur, "rejected_blurry": inp.rejected,
-                       "confidence": rec.confidence or {"enabled": False}})
+        report.update(
+            {
+                "mapper": rec.mapper,
+                "n_delivered": len(delivered),
+                "dropped_distrusted": sorted(
+                    {fr.name for fr in registered} - {fr.name for fr in delivered}
+                ),
+                "camera_model": rec.camera_choice,
+                "undistort": {
+                    "mode": cfg.undistort,
+                    "applied": not cam.distortion.is_identity,
+                    "distortion": cam.distortion.as_json(),
+                },
+                "blur": inp.blur,
+                "rejected_blurry": inp.rejected,
+                "confidence": rec.confidence or {"enabled": False},
+            }
+        )
         truth = score_against_truth(inp, delivered, norm.poses, cfg)
         if truth is not None:
             true_cam = truth_camera(inp)
@@ -472,9 +635,11 @@ def _pose_locked(data_dir: Path, out_dir: Path, cfg: PoseConfig, t_start: float,
 
 def report_table(report: dict) -> str:
     """A short terminal table of the report."""
-    lines = [f"registered {report['n_registered']}/{report['n_views']} views, {report['n_points3D']} points, "
-             f"reprojection error {report['mean_reprojection_error_px']:.3f} px",
-             "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in report["timings"].items())]
+    lines = [
+        f"registered {report['n_registered']}/{report['n_views']} views, {report['n_points3D']} points, "
+        f"reprojection error {report['mean_reprojection_error_px']:.3f} px",
+        "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in report["timings"].items()),
+    ]
     cm = report.get("camera_model")
     if cm:
         lines.append(f"camera: {cm.get('model')} ({cm.get('reason')})")
@@ -482,16 +647,22 @@ def report_table(report: dict) -> str:
         lines.append(f"blurry, not posed: {[r['name'] for r in report['rejected_blurry']]}")
     c = report.get("confidence") or {}
     if c.get("enabled"):
-        lines.append(f"confidence: {c['verdict']} ({c['n_trusted']} trusted, {c['n_flagged']} flagged, "
-                     f"{'dropped' if c['distrusted'] == 'drop' else 'kept, marked'}): {c['decision']}")
+        lines.append(
+            f"confidence: {c['verdict']} ({c['n_trusted']} trusted, {c['n_flagged']} flagged, "
+            f"{'dropped' if c['distrusted'] == 'drop' else 'kept, marked'}): {c['decision']}"
+        )
         if c["flagged"]:
-            lines.append(f"distrusted views: {c['flagged'][:12]}{' ...' if len(c['flagged']) > 12 else ''}")
+            lines.append(
+                f"distrusted views: {c['flagged'][:12]}{' ...' if len(c['flagged']) > 12 else ''}"
+            )
     t = report.get("truth")
     if t and t.get("aligned"):
         s = t["summary"]
         r, c = s["rotation_error_deg"], s["centre_error"]
-        lines.append(f"vs truth: {s['n_correct']}/{s['n_views']} correct (rotation < {t['thresholds']['rotation_deg']} deg, "
-                     f"centre < {t['thresholds']['centre_error_fraction']:.0%} of radius {t['scene_radius']:.3g})")
+        lines.append(
+            f"vs truth: {s['n_correct']}/{s['n_views']} correct (rotation < {t['thresholds']['rotation_deg']} deg, "
+            f"centre < {t['thresholds']['centre_error_fraction']:.0%} of radius {t['scene_radius']:.3g})"
+        )
         lines.append(f"{'':14s}{'mean':>10s}{'median':>10s}{'max':>10s}")
         lines.append(f"{'rotation deg':14s}{r['mean']:10.3f}{r['median']:10.3f}{r['max']:10.3f}")
         lines.append(f"{'centre / rad':14s}{c['mean']:10.4f}{c['median']:10.4f}{c['max']:10.4f}")
@@ -500,11 +671,19 @@ def report_table(report: dict) -> str:
             lines.append(f"failed views: {bad[:12]}{' ...' if len(bad) > 12 else ''}")
         ti = t.get("intrinsics")
         if ti:
-            lines.append(f"intrinsics vs truth: focal {ti['focal_error_pct_xy']['x']:+.2f} % / {ti['focal_error_pct_xy']['y']:+.2f} %, "
-                         f"principal point {ti['principal_point_error_px']:.2f} px, k1 {ti['k1']['estimated']:.4f} "
-                         f"(true {ti['k1']['true']:.4f})")
-        cc = (t.get("confidence_check") or {}).get("mappers", {}).get(t.get("confidence_check", {}).get("kept_mapper"))
+            lines.append(
+                f"intrinsics vs truth: focal {ti['focal_error_pct_xy']['x']:+.2f} % / {ti['focal_error_pct_xy']['y']:+.2f} %, "
+                f"principal point {ti['principal_point_error_px']:.2f} px, k1 {ti['k1']['estimated']:.4f} "
+                f"(true {ti['k1']['true']:.4f})"
+            )
+        cc = (
+            (t.get("confidence_check") or {})
+            .get("mappers", {})
+            .get(t.get("confidence_check", {}).get("kept_mapper"))
+        )
         if cc and "n_wrong" in cc:
-            lines.append(f"check vs truth: flagged {cc['n_wrong_flagged']}/{cc['n_wrong']} wrong views and "
-                         f"{cc['n_right_flagged']}/{cc['n_right']} right ones")
+            lines.append(
+                f"check vs truth: flagged {cc['n_wrong_flagged']}/{cc['n_wrong']} wrong views and "
+                f"{cc['n_right_flagged']}/{cc['n_right']} right ones"
+            )
     return "\n".join(lines)

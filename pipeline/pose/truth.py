@@ -13,23 +13,38 @@ from pipeline.pose.config import PoseConfig
 from pipeline.pose.inputs import Frame, PoseInput
 
 
-def score(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], all_names: list[str], scene_radius: float,
-          cfg: PoseConfig, seed: int = 0) -> dict:
+def score(
+    est: dict[str, np.ndarray],
+    truth: dict[str, np.ndarray],
+    all_names: list[str],
+    scene_radius: float,
+    cfg: PoseConfig,
+    seed: int = 0,
+) -> dict:
     """Align estimated to true camera centres with a robust Sim(3) and score every view."""
     names = [n for n in all_names if n in est]
     src = np.stack([est[n][:3, 3] for n in names])
     dst = np.stack([truth[n][:3, 3] for n in names])
     if len(names) < 3:
         return {"aligned": False, "reason": f"only {len(names)} registered views; need 3 to align"}
-    sim, inliers = ransac_sim3(src, dst, threshold=2 * cfg.max_centre_error * scene_radius, seed=seed)
+    sim, inliers = ransac_sim3(
+        src, dst, threshold=2 * cfg.max_centre_error * scene_radius, seed=seed
+    )
     aligned = sim.apply_pose(np.stack([est[n] for n in names]))
     rot, dist = pose_errors(aligned, np.stack([truth[n] for n in names]))
     rel = dist / scene_radius
     views = []
     for i, n in enumerate(names):
-        views.append({"name": n, "registered": True, "rotation_error_deg": float(rot[i]), "centre_error": float(rel[i]),
-                      "correct": bool(rot[i] < cfg.max_rotation_deg and rel[i] < cfg.max_centre_error),
-                      "alignment_inlier": bool(inliers[i])})
+        views.append(
+            {
+                "name": n,
+                "registered": True,
+                "rotation_error_deg": float(rot[i]),
+                "centre_error": float(rel[i]),
+                "correct": bool(rot[i] < cfg.max_rotation_deg and rel[i] < cfg.max_centre_error),
+                "alignment_inlier": bool(inliers[i]),
+            }
+        )
     for n in all_names:
         if n not in est:
             views.append({"name": n, "registered": False, "correct": False})
@@ -40,13 +55,27 @@ def score(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], all_names: l
         "scene_radius": scene_radius,
         "sim3_true_from_recon": sim.to_dict(),
         "sim3_recon_from_true": sim.inverse().to_dict(),
-        "thresholds": {"rotation_deg": cfg.max_rotation_deg, "centre_error_fraction": cfg.max_centre_error},
+        "thresholds": {
+            "rotation_deg": cfg.max_rotation_deg,
+            "centre_error_fraction": cfg.max_centre_error,
+        },
         "views": views,
         "summary": {
-            "n_views": n_all, "n_registered": len(names), "registration_rate": len(names) / n_all,
-            "n_correct": correct, "correct_rate": correct / n_all,
-            "rotation_error_deg": {"mean": float(rot.mean()), "median": float(np.median(rot)), "max": float(rot.max())},
-            "centre_error": {"mean": float(rel.mean()), "median": float(np.median(rel)), "max": float(rel.max())},
+            "n_views": n_all,
+            "n_registered": len(names),
+            "registration_rate": len(names) / n_all,
+            "n_correct": correct,
+            "correct_rate": correct / n_all,
+            "rotation_error_deg": {
+                "mean": float(rot.mean()),
+                "median": float(np.median(rot)),
+                "max": float(rot.max()),
+            },
+            "centre_error": {
+                "mean": float(rel.mean()),
+                "median": float(np.median(rel)),
+                "max": float(rel.max()),
+            },
         },
     }
 
@@ -66,7 +95,9 @@ def truth_camera(inp: PoseInput) -> Pinhole | None:
     if not t or ("fl_x" not in t and "camera_angle_x" not in t) or "w" not in t or "h" not in t:
         return None
     try:
-        return intrinsics_from_json(t, None, int(t["w"]), int(t["h"]), "the truth's transforms.json")
+        return intrinsics_from_json(
+            t, None, int(t["w"]), int(t["h"]), "the truth's transforms.json"
+        )
     except CameraError:
         return None
 
@@ -77,11 +108,14 @@ def intrinsics_errors(est: Pinhole, true: Pinhole) -> dict:
     k1e, k1t = est.distortion.k1, true.distortion.k1
     fx, fy = 100.0 * (est.fl_x / true.fl_x - 1.0), 100.0 * (est.fl_y / true.fl_y - 1.0)
     rel = abs(k1e - k1t) / abs(k1t) if k1t else None
-    return {"focal_error_pct": (fx + fy) / 2, "focal_error_pct_xy": {"x": fx, "y": fy},
-            "principal_point_error_px": float(np.hypot(est.cx - true.cx, est.cy - true.cy)),
-            "k1_error_pct": None if rel is None else 100.0 * rel,
-            "k1": {"estimated": k1e, "true": k1t, "abs_error": abs(k1e - k1t), "rel_error": rel},
-            "distortion": {"estimated": est.distortion.as_json(), "true": true.distortion.as_json()}}
+    return {
+        "focal_error_pct": (fx + fy) / 2,
+        "focal_error_pct_xy": {"x": fx, "y": fy},
+        "principal_point_error_px": float(np.hypot(est.cx - true.cx, est.cy - true.cy)),
+        "k1_error_pct": None if rel is None else 100.0 * rel,
+        "k1": {"estimated": k1e, "true": k1t, "abs_error": abs(k1e - k1t), "rel_error": rel},
+        "distortion": {"estimated": est.distortion.as_json(), "true": true.distortion.as_json()},
+    }
 
 
 def _truth_of(inp: PoseInput) -> dict[str, np.ndarray] | None:
@@ -89,7 +123,9 @@ def _truth_of(inp: PoseInput) -> dict[str, np.ndarray] | None:
     return truth if len(truth) == len(inp.frames) else None
 
 
-def score_against_truth(inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig) -> dict | None:
+def score_against_truth(
+    inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig
+) -> dict | None:
     """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when every
     view has a true pose; None otherwise."""
     truth = _truth_of(inp)
@@ -119,8 +155,11 @@ def confidence_against_truth(inp: PoseInput, rec: Reconstruction, cfg: PoseConfi
             out[m] = {"aligned": False}
             continue
         reg = [v for v in s["views"] if v["registered"]]
-        entry = {"n_registered": len(reg), "n_correct": sum(v["correct"] for v in reg),
-                 "rotation_error_deg": s["summary"]["rotation_error_deg"]}
+        entry = {
+            "n_registered": len(reg),
+            "n_correct": sum(v["correct"] for v in reg),
+            "rotation_error_deg": s["summary"]["rotation_error_deg"],
+        }
         if m == rec.mapper:
             verdict_m = verdict
         else:  # the other mapper's views as the check judged them (epipolar agreement alone)
@@ -130,14 +169,34 @@ def confidence_against_truth(inp: PoseInput, rec: Reconstruction, cfg: PoseConfi
         right = [v["name"] for v in reg if v["correct"]]
         caught = [n for n in wrong if verdict_m.get(n) == "flagged"]
         lost = [n for n in right if verdict_m.get(n) == "flagged"]
-        entry.update({"n_wrong": len(wrong), "n_wrong_flagged": len(caught), "n_right": len(right),
-                      "n_right_flagged": len(lost), "caught_fraction": len(caught) / len(wrong) if wrong else None,
-                      "right_flagged_fraction": len(lost) / len(right) if right else None,
-                      "wrong_not_flagged": [n for n in wrong if n not in caught], "right_flagged": lost,
-                      "views": [{"name": v["name"], "rotation_error_deg": v["rotation_error_deg"],
-                                 "centre_error": v["centre_error"], "correct": v["correct"],
-                                 "verdict": verdict_m.get(v["name"])} for v in reg]})
+        entry.update(
+            {
+                "n_wrong": len(wrong),
+                "n_wrong_flagged": len(caught),
+                "n_right": len(right),
+                "n_right_flagged": len(lost),
+                "caught_fraction": len(caught) / len(wrong) if wrong else None,
+                "right_flagged_fraction": len(lost) / len(right) if right else None,
+                "wrong_not_flagged": [n for n in wrong if n not in caught],
+                "right_flagged": lost,
+                "views": [
+                    {
+                        "name": v["name"],
+                        "rotation_error_deg": v["rotation_error_deg"],
+                        "centre_error": v["centre_error"],
+                        "correct": v["correct"],
+                        "verdict": verdict_m.get(v["name"]),
+                    }
+                    for v in reg
+                ],
+            }
+        )
         out[m] = entry
-    return {"kept_mapper": rec.mapper, "thresholds": {"rotation_deg": cfg.max_rotation_deg,
-                                                     "centre_error_fraction": cfg.max_centre_error}, "mappers": out}
-
+    return {
+        "kept_mapper": rec.mapper,
+        "thresholds": {
+            "rotation_deg": cfg.max_rotation_deg,
+            "centre_error_fraction": cfg.max_centre_error,
+        },
+        "mappers": out,
+    }

@@ -30,7 +30,9 @@ from pipeline.pose.sharpness import laplacian_variance
 
 log = logging.getLogger(__name__)
 
-SCORE_SIDE = 480  # frames are scored on a copy at most this wide (the score compares neighbours only)
+SCORE_SIDE = (
+    480  # frames are scored on a copy at most this wide (the score compares neighbours only)
+)
 DEFAULT_TARGET = 48
 
 
@@ -61,7 +63,9 @@ def probe(path: Path, exact: bool = True) -> VideoInfo:
         if n_frames is None:
             n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
     except (OSError, RuntimeError, StopIteration) as e:
-        raise VideoError(f"{path}: cannot decode as a video: {str(e).strip().splitlines()[-1] if str(e) else e}") from e
+        raise VideoError(
+            f"{path}: cannot decode as a video: {str(e).strip().splitlines()[-1] if str(e) else e}"
+        ) from e
     w, h = meta["size"]
     return VideoInfo(int(n_frames), float(meta.get("fps") or 0.0), int(w), int(h))
 
@@ -92,17 +96,23 @@ def frame_score(rgb: np.ndarray) -> float:
     return laplacian_variance(rgb[::step, ::step].astype(np.float64) / 255.0)
 
 
-def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT_TARGET, progress=None) -> dict:
+def extract_frames(
+    video: str | Path, out_dir: str | Path, target: int = DEFAULT_TARGET, progress=None
+) -> dict:
     """Write the sharpest frame of each of ``target`` windows of ``video`` into ``out_dir`` (see
     module docstring); returns what frames.json holds. ``progress(done, total)`` is called per frame."""
     import imageio_ffmpeg
 
     video, out_dir = Path(video), Path(out_dir)
     if target < 2:
-        raise VideoError(f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in practice)")
+        raise VideoError(
+            f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in practice)"
+        )
     info = probe(video, exact=False)  # the header's count: the frames are decoded once, here
     if info.n_frames < 2:
-        raise VideoError(f"{video}: the video has {info.n_frames} frame(s); the pose stage needs at least 2")
+        raise VideoError(
+            f"{video}: the video has {info.n_frames} frame(s); the pose stage needs at least 2"
+        )
     window_of = windows(info.n_frames, target)
     chosen: list[dict] = []
     best: tuple[float, int, np.ndarray] | None = None
@@ -113,8 +123,15 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
             score, index, rgb = entry
             name = f"frame_{index:05d}.png"
             Image.fromarray(rgb).save(tmp / name)
-            chosen.append({"file": name, "frame": index, "time_s": index / info.fps if info.fps else None,
-                           "window": window_of_frame(index, window_of), "sharpness": score})
+            chosen.append(
+                {
+                    "file": name,
+                    "frame": index,
+                    "time_s": index / info.fps if info.fps else None,
+                    "window": window_of_frame(index, window_of),
+                    "sharpness": score,
+                }
+            )
 
         reader = imageio_ffmpeg.read_frames(str(video), pix_fmt="rgb24")
         next(reader)  # the metadata
@@ -122,7 +139,9 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
         for index, raw in enumerate(reader):
             rgb = np.frombuffer(raw, np.uint8).reshape(h, w, 3)
             score = frame_score(rgb)
-            if best is not None and window_of_frame(best[1], window_of) != window_of_frame(index, window_of):
+            if best is not None and window_of_frame(best[1], window_of) != window_of_frame(
+                index, window_of
+            ):
                 flush(best)
                 best = None
             if best is None or score > best[0]:
@@ -132,20 +151,35 @@ def extract_frames(video: str | Path, out_dir: str | Path, target: int = DEFAULT
         reader.close()
         n_decoded = index + 1
         if n_decoded != info.n_frames:
-            log.info("%s: %d frames decoded, %d estimated from its duration", video, n_decoded, info.n_frames)
+            log.info(
+                "%s: %d frames decoded, %d estimated from its duration",
+                video,
+                n_decoded,
+                info.n_frames,
+            )
         if best is not None:
             flush(best)
         if len(chosen) < 2:
             raise VideoError(f"{video}: only {index + 1} frame(s) could be decoded")
-        summary = {"video": str(video), "n_frames": n_decoded, "fps": info.fps, "size": [w, h],
-                   "target": target, "rule": "the sharpest frame (variance of the Laplacian) of each of "
-                                             f"{len(chosen)} equal windows", "frames": chosen}
+        summary = {
+            "video": str(video),
+            "n_frames": n_decoded,
+            "fps": info.fps,
+            "size": [w, h],
+            "target": target,
+            "rule": "the sharpest frame (variance of the Laplacian) of each of "
+            f"{len(chosen)} equal windows",
+            "frames": chosen,
+        }
         write_json_atomic(tmp / "frames.json", summary)
     log.info("%s: %d of %d frames kept", video, len(chosen), n_decoded)
     return summary
 
 
-VIDEO_CODECS = {".mp4": "libx264", ".webm": "libvpx-vp9"}  # container (by suffix) -> the codec browsers play
+VIDEO_CODECS = {
+    ".mp4": "libx264",
+    ".webm": "libvpx-vp9",
+}  # container (by suffix) -> the codec browsers play
 VIDEO_FORMATS = {".mp4": "mp4", ".webm": "webm"}
 
 
@@ -164,8 +198,10 @@ class VideoWriter:
     def __init__(self, path: str | Path, fps: float, quality: float = 7.0):
         self.path = Path(path)
         if self.path.suffix.lower() not in VIDEO_CODECS:
-            raise VideoError(f"{self.path}: cannot write a {self.path.suffix or 'suffix-less'} video "
-                             f"(known: {', '.join(VIDEO_CODECS)})")
+            raise VideoError(
+                f"{self.path}: cannot write a {self.path.suffix or 'suffix-less'} video "
+                f"(known: {', '.join(VIDEO_CODECS)})"
+            )
         if not fps > 0:
             raise VideoError(f"{self.path}: frames per second must be more than 0, got {fps}")
         self.fps, self.quality = float(fps), quality
@@ -184,20 +220,32 @@ class VideoWriter:
         import imageio_ffmpeg
 
         if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-            raise VideoError(f"{self.path}: a frame must be [h, w, 3] uint8; got {frame.shape} {frame.dtype}")
-        frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge")
+            raise VideoError(
+                f"{self.path}: a frame must be [h, w, 3] uint8; got {frame.shape} {frame.dtype}"
+            )
+        frame = np.pad(
+            frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge"
+        )
         size = (frame.shape[1], frame.shape[0])
         if self._gen is None:
             suffix = self.path.suffix.lower()
             self.size = size
             self._gen = imageio_ffmpeg.write_frames(
-                str(self._tmp), size, fps=self.fps, codec=VIDEO_CODECS[suffix], quality=self.quality,
-                macro_block_size=1, output_params=["-f", VIDEO_FORMATS[suffix]]
-                + (["-movflags", "+faststart"] if suffix == ".mp4" else []))
+                str(self._tmp),
+                size,
+                fps=self.fps,
+                codec=VIDEO_CODECS[suffix],
+                quality=self.quality,
+                macro_block_size=1,
+                output_params=["-f", VIDEO_FORMATS[suffix]]
+                + (["-movflags", "+faststart"] if suffix == ".mp4" else []),
+            )
             self._gen.send(None)
         elif size != self.size:
-            raise VideoError(f"{self.path}: frame {self.n_frames} is {size[0]}x{size[1]}, the video "
-                             f"{self.size[0]}x{self.size[1]}")
+            raise VideoError(
+                f"{self.path}: frame {self.n_frames} is {size[0]}x{size[1]}, the video "
+                f"{self.size[0]}x{self.size[1]}"
+            )
         self._gen.send(np.ascontiguousarray(frame))
         self.n_frames += 1
 

@@ -45,7 +45,13 @@ from nerf import config as C
 from nerf.engine.trainer import train
 from pipeline.benchmarks.regression import BASELINE, case_name
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import directory_lock, fingerprint, refuse_non_directory, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    directory_lock,
+    fingerprint,
+    refuse_non_directory,
+    write_json_atomic,
+    write_text_atomic,
+)
 from pipeline.eval.score import evaluate_run
 from pipeline.orchestrate import scene_batch as B
 from pipeline.orchestrate.jobs import BatchConfig, BatchResult, Job, run_jobs
@@ -79,18 +85,56 @@ class Protocol:
     test_views: int  # test views scored per scene and row
     scenes: tuple[str, ...]  # built-in scenes studied when none are named
     width: int  # paper model: units per trunk layer (its colour head gets half, at least 16)
-    depth: int  # paper model: trunk layers (the input skip goes to the middle one, layer 4 at depth 8)
+    depth: (
+        int  # paper model: trunk layers (the input skip goes to the middle one, layer 4 at depth 8)
+    )
     n_coarse: int  # paper model: N_c stratified samples per ray
     n_fine: int  # paper model: N_f hierarchical samples per ray
 
 
 PROTOCOLS: dict[str, Protocol] = {
-    "cpu": Protocol(res=256, downscale=4, views=40, steps=800, batch=1024, seeds=3, test_views=4,
-                    scenes=("default", "glossy"), width=128, depth=4, n_coarse=32, n_fine=64),
-    "quick": Protocol(res=128, downscale=4, views=40, steps=150, batch=512, seeds=2, test_views=2,
-                      scenes=("default", "glossy"), width=64, depth=3, n_coarse=16, n_fine=32),
-    "paper": Protocol(res=800, downscale=1, views=200, steps=200_000, batch=4096, seeds=2, test_views=25,
-                      scenes=("default", "glossy", "multi"), width=256, depth=8, n_coarse=64, n_fine=128),
+    "cpu": Protocol(
+        res=256,
+        downscale=4,
+        views=40,
+        steps=800,
+        batch=1024,
+        seeds=3,
+        test_views=4,
+        scenes=("default", "glossy"),
+        width=128,
+        depth=4,
+        n_coarse=32,
+        n_fine=64,
+    ),
+    "quick": Protocol(
+        res=128,
+        downscale=4,
+        views=40,
+        steps=150,
+        batch=512,
+        seeds=2,
+        test_views=2,
+        scenes=("default", "glossy"),
+        width=64,
+        depth=3,
+        n_coarse=16,
+        n_fine=32,
+    ),
+    "paper": Protocol(
+        res=800,
+        downscale=1,
+        views=200,
+        steps=200_000,
+        batch=4096,
+        seeds=2,
+        test_views=25,
+        scenes=("default", "glossy", "multi"),
+        width=256,
+        depth=8,
+        n_coarse=64,
+        n_fine=128,
+    ),
 }
 
 
@@ -101,21 +145,42 @@ class AblationError(NerflabError, ValueError):
 def paper_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
     base = C.get_preset("paper")
     skips = (4,) if p.depth == 8 else (p.depth // 2,)
-    cfg = C.replace(base, field={"width": p.width, "depth": p.depth, "skips": skips,
-                                 "color_width": max(p.width // 2, 16)},
-                    sampling={"n_coarse": p.n_coarse, "n_fine": p.n_fine},
-                    data={"downscale": p.downscale},
-                    train={"iters": p.steps, "batch_rays": p.batch, "lr_decay_steps": max(p.steps, 1) * 2
-                           if p.steps < 200_000 else 500_000, "val_every": 0, "ckpt_every": 0, "precision": "auto"})
+    cfg = C.replace(
+        base,
+        field={
+            "width": p.width,
+            "depth": p.depth,
+            "skips": skips,
+            "color_width": max(p.width // 2, 16),
+        },
+        sampling={"n_coarse": p.n_coarse, "n_fine": p.n_fine},
+        data={"downscale": p.downscale},
+        train={
+            "iters": p.steps,
+            "batch_rays": p.batch,
+            "lr_decay_steps": max(p.steps, 1) * 2 if p.steps < 200_000 else 500_000,
+            "val_every": 0,
+            "ckpt_every": 0,
+            "precision": "auto",
+        },
+    )
     return _apply_row(cfg, row, n_train)
 
 
 def fast_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
     cfg = C.get_preset("fast")
     cfg = dataclasses.replace(cfg, adaptive=False)
-    cfg = C.replace(cfg, data={"downscale": p.downscale},
-                    train={"iters": p.steps, "batch_rays": max(p.batch, 1024), "lr_decay_steps": p.steps,
-                           "val_every": 0, "ckpt_every": 0})
+    cfg = C.replace(
+        cfg,
+        data={"downscale": p.downscale},
+        train={
+            "iters": p.steps,
+            "batch_rays": max(p.batch, 1024),
+            "lr_decay_steps": p.steps,
+            "val_every": 0,
+            "ckpt_every": 0,
+        },
+    )
     return _apply_row(cfg, row, n_train)
 
 
@@ -141,7 +206,9 @@ def _apply_row(cfg: C.RunConfig, row: str, n_train: int) -> C.RunConfig:
             f["finest_resolution"] = 2**L if L < 12 else 4096
         else:
             f["pos_freqs"] = L
-    return dataclasses.replace(C.replace(cfg, field=f, sampling=s, data=d), preset=f"ablation/{row}")
+    return dataclasses.replace(
+        C.replace(cfg, field=f, sampling=s, data=d), preset=f"ablation/{row}"
+    )
 
 
 def row_key(cfg: C.RunConfig, data_fp: str, n_test: int) -> str:
@@ -195,14 +262,21 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
     res = train(cfg, data, run_dir)
     ev = evaluate_run(run_dir, limit=n_test)
     s = ev["summary"]
-    result = {"psnr": s["psnr"], "ssim": s["ssim"], "train_s": res.seconds, "render_s": s["render_s_median"],
-              "steps": res.steps, "wall_s": time.perf_counter() - t0}
+    result = {
+        "psnr": s["psnr"],
+        "ssim": s["ssim"],
+        "train_s": res.seconds,
+        "render_s": s["render_s_median"],
+        "steps": res.steps,
+        "wall_s": time.perf_counter() - t0,
+    }
     write_json_atomic(run_dir / "ablation_row.json", {"key": key, "result": result})
     return result
 
 
-def run_study(out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"),
-              log=print) -> dict:
+def run_study(
+    out: Path, protocol: str, scenes: list[str] | None = None, models=("paper", "fast"), log=print
+) -> dict:
     """Run (or continue) the study into ``out``; one writer at a time holds ``out``'s lock."""
     out = refuse_non_directory(out)
     with directory_lock(out, "ablation study"):
@@ -225,8 +299,14 @@ def check_study(protocol: str, scenes: list[str] | None, models) -> list[str]:
 def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) -> dict:
     p = PROTOCOLS[protocol]
     scenes = check_study(protocol, scenes, models)
-    results = {"protocol": protocol, "settings": dataclasses.asdict(p), "scenes": scenes, "rows": ROWS, "models": {},
-               "noise": {}}
+    results = {
+        "protocol": protocol,
+        "settings": dataclasses.asdict(p),
+        "scenes": scenes,
+        "rows": ROWS,
+        "models": {},
+        "noise": {},
+    }
     out.mkdir(parents=True, exist_ok=True)
     datasets = {}
     for scene in scenes:
@@ -243,29 +323,53 @@ def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) 
                 seeds = range(p.seeds) if row == "Complete Model" else range(1)
                 rs = []
                 for seed in seeds:
-                    r = _train_eval(make(row, p, n_train), ds, row_dir(out, model, scene, row, seed), p.test_views, seed)
+                    r = _train_eval(
+                        make(row, p, n_train),
+                        ds,
+                        row_dir(out, model, scene, row, seed),
+                        p.test_views,
+                        seed,
+                    )
                     rs.append(r)
-                    log(f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
-                        f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s")
-                per[row][scene] = {"psnr": rs[0]["psnr"], "ssim": rs[0]["ssim"], "train_s": rs[0]["train_s"],
-                                   "render_s": rs[0]["render_s"], "seeds": rs}
+                    log(
+                        f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
+                        f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s"
+                    )
+                per[row][scene] = {
+                    "psnr": rs[0]["psnr"],
+                    "ssim": rs[0]["ssim"],
+                    "train_s": rs[0]["train_s"],
+                    "render_s": rs[0]["render_s"],
+                    "seeds": rs,
+                }
                 if row == "Complete Model":
                     seeds_psnr[scene] = [x["psnr"] for x in rs]
                 results["models"][model] = per
                 _save(out, results)
-        noise = statistics.mean(statistics.stdev(v) for v in seeds_psnr.values()) if all(len(v) > 1 for v in seeds_psnr.values()) else 0.0
+        noise = (
+            statistics.mean(statistics.stdev(v) for v in seeds_psnr.values())
+            if all(len(v) > 1 for v in seeds_psnr.values())
+            else 0.0
+        )
         results["noise"][model] = {"psnr_std_over_seeds": noise, "per_scene": seeds_psnr}
         for row in ROWS:
             vals = per[row]
-            per[row]["mean"] = {k: statistics.mean(v[k] for sc, v in vals.items() if sc in datasets)
-                                for k in ("psnr", "ssim", "train_s", "render_s")}
+            per[row]["mean"] = {
+                k: statistics.mean(v[k] for sc, v in vals.items() if sc in datasets)
+                for k in ("psnr", "ssim", "train_s", "render_s")
+            }
         results["orderings"] = results.get("orderings", {})
-        results["orderings"][model] = orderings({row: per[row]["mean"]["psnr"] for row in ROWS}, noise)
+        results["orderings"][model] = orderings(
+            {row: per[row]["mean"]["psnr"] for row in ROWS}, noise
+        )
         # Per scene too: view dependence can only pay on the glossy scene, and a mean hides that.
         results.setdefault("orderings_per_scene", {})[model] = {
-            sc: orderings({row: per[row][sc]["psnr"] for row in ROWS},
-                          statistics.stdev(seeds_psnr[sc]) if len(seeds_psnr[sc]) > 1 else 0.0)
-            for sc in datasets}
+            sc: orderings(
+                {row: per[row][sc]["psnr"] for row in ROWS},
+                statistics.stdev(seeds_psnr[sc]) if len(seeds_psnr[sc]) > 1 else 0.0,
+            )
+            for sc in datasets
+        }
         _save(out, results)
     write_text_atomic(out / "table.md", markdown(results))
     _plot(results, out / "ablation.png")
@@ -290,34 +394,61 @@ def orderings(psnr: dict, noise: float) -> list[dict]:
     single = {r: psnr[r] for r in ("No Pos. Encoding", "No View Dependence", "No Hierarchical")}
     worst_single = min(single, key=single.get)
     out = [
-        {"claim": "the complete model is best", "verdict": _cmp(full, others[best_other], noise),
-         "detail": f"complete {full:.2f} vs best other ({best_other}) {others[best_other]:.2f}"},
-        {"claim": "removing positional encoding costs most of the single removals",
-         "verdict": "holds" if worst_single == "No Pos. Encoding" and _cmp(min(v for r, v in single.items() if r != worst_single),
-                                                                          single[worst_single], noise) == "holds"
-         else ("tie" if _cmp(single["No Pos. Encoding"], min(single.values()), noise) == "tie" else "does not hold"),
-         "detail": ", ".join(f"{r} {v:.2f}" for r, v in single.items())},
-        {"claim": "removing PE, VD and H together is worst", "verdict": _cmp(min(v for r, v in psnr.items() if r != "No PE, VD, H"),
-                                                                              psnr["No PE, VD, H"], noise),
-         "detail": f"No PE, VD, H {psnr['No PE, VD, H']:.2f}"},
-        {"claim": "fewer images cost more than fewer frequencies (25 images < L = 5)",
-         "verdict": _cmp(psnr["Fewer Frequencies"], psnr["Far Fewer Images"], noise),
-         "detail": f"Far Fewer Images {psnr['Far Fewer Images']:.2f} vs Fewer Frequencies {psnr['Fewer Frequencies']:.2f}"},
-        {"claim": "50 images beat 25 images", "verdict": _cmp(psnr["Fewer Images"], psnr["Far Fewer Images"], noise),
-         "detail": f"{psnr['Fewer Images']:.2f} vs {psnr['Far Fewer Images']:.2f}"},
-        {"claim": "view dependence helps (glossy materials in the set)",
-         "verdict": _cmp(full, psnr["No View Dependence"], noise),
-         "detail": f"complete {full:.2f} vs no VD {psnr['No View Dependence']:.2f}"},
+        {
+            "claim": "the complete model is best",
+            "verdict": _cmp(full, others[best_other], noise),
+            "detail": f"complete {full:.2f} vs best other ({best_other}) {others[best_other]:.2f}",
+        },
+        {
+            "claim": "removing positional encoding costs most of the single removals",
+            "verdict": "holds"
+            if worst_single == "No Pos. Encoding"
+            and _cmp(
+                min(v for r, v in single.items() if r != worst_single), single[worst_single], noise
+            )
+            == "holds"
+            else (
+                "tie"
+                if _cmp(single["No Pos. Encoding"], min(single.values()), noise) == "tie"
+                else "does not hold"
+            ),
+            "detail": ", ".join(f"{r} {v:.2f}" for r, v in single.items()),
+        },
+        {
+            "claim": "removing PE, VD and H together is worst",
+            "verdict": _cmp(
+                min(v for r, v in psnr.items() if r != "No PE, VD, H"), psnr["No PE, VD, H"], noise
+            ),
+            "detail": f"No PE, VD, H {psnr['No PE, VD, H']:.2f}",
+        },
+        {
+            "claim": "fewer images cost more than fewer frequencies (25 images < L = 5)",
+            "verdict": _cmp(psnr["Fewer Frequencies"], psnr["Far Fewer Images"], noise),
+            "detail": f"Far Fewer Images {psnr['Far Fewer Images']:.2f} vs Fewer Frequencies {psnr['Fewer Frequencies']:.2f}",
+        },
+        {
+            "claim": "50 images beat 25 images",
+            "verdict": _cmp(psnr["Fewer Images"], psnr["Far Fewer Images"], noise),
+            "detail": f"{psnr['Fewer Images']:.2f} vs {psnr['Far Fewer Images']:.2f}",
+        },
+        {
+            "claim": "view dependence helps (glossy materials in the set)",
+            "verdict": _cmp(full, psnr["No View Dependence"], noise),
+            "detail": f"complete {full:.2f} vs no VD {psnr['No View Dependence']:.2f}",
+        },
     ]
     return out
 
 
 def markdown(results: dict) -> str:
     p = results["settings"]
-    lines = [f"Protocol `{results['protocol']}`: scenes {', '.join(results['scenes'])}; {p['res'] // p['downscale']}^2 images, "
-             f"{p['steps']} steps of {p['batch']} rays per row, paper MLP {p['depth']}x{p['width']}, "
-             f"N_c={p['n_coarse']}, N_f={p['n_fine']}; metrics sRGB over the white background, "
-             f"{p['test_views']} test views per scene; LPIPS: absent (no weights shipped).", ""]
+    lines = [
+        f"Protocol `{results['protocol']}`: scenes {', '.join(results['scenes'])}; {p['res'] // p['downscale']}^2 images, "
+        f"{p['steps']} steps of {p['batch']} rays per row, paper MLP {p['depth']}x{p['width']}, "
+        f"N_c={p['n_coarse']}, N_f={p['n_fine']}; metrics sRGB over the white background, "
+        f"{p['test_views']} test views per scene; LPIPS: absent (no weights shipped).",
+        "",
+    ]
     models = results["models"]
     head = "| row | published PSNR | published SSIM | published LPIPS |"
     sep = "|---|---|---|---|"
@@ -329,21 +460,36 @@ def markdown(results: dict) -> str:
         line = f"| {i}) {row} | {ps:.2f} | {ss:.3f} | {lp:.3f} |"
         for m, per in models.items():
             mean = per[row].get("mean")
-            line += (f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | {mean['render_s']:.2f} |"
-                     if mean else " | | | |")
+            line += (
+                f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | {mean['render_s']:.2f} |"
+                if mean
+                else " | | | |"
+            )
         lines.append(line)
     for m, per in models.items():
         scenes = [sc for sc in results["scenes"] if all(sc in per[r] for r in ROWS)]
         if len(scenes) < 2:
             continue
-        lines += ["", f"Per scene ({m}, PSNR / SSIM):", "",
-                  "| row | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        lines += [
+            "",
+            f"Per scene ({m}, PSNR / SSIM):",
+            "",
+            "| row | " + " | ".join(scenes) + " |",
+            "|---|" + "---|" * len(scenes),
+        ]
         for row in ROWS:
-            lines.append(f"| {row} | " + " | ".join(f"{per[row][sc]['psnr']:.2f} / {per[row][sc]['ssim']:.3f}"
-                                                     for sc in scenes) + " |")
+            lines.append(
+                f"| {row} | "
+                + " | ".join(
+                    f"{per[row][sc]['psnr']:.2f} / {per[row][sc]['ssim']:.3f}" for sc in scenes
+                )
+                + " |"
+            )
     for m, noise in results.get("noise", {}).items():
-        lines.append(f"\nNoise ({m}): PSNR standard deviation over seeds of the complete model "
-                     f"{noise['psnr_std_over_seeds']:.3f} dB; differences below max(2 std, 0.1 dB) are ties.")
+        lines.append(
+            f"\nNoise ({m}): PSNR standard deviation over seeds of the complete model "
+            f"{noise['psnr_std_over_seeds']:.3f} dB; differences below max(2 std, 0.1 dB) are ties."
+        )
     for m, ords in results.get("orderings", {}).items():
         lines.append(f"\nOrderings of the paper on our protocol ({m}):")
         for o in ords:
@@ -352,10 +498,19 @@ def markdown(results: dict) -> str:
         scenes = list(by_scene)
         if len(scenes) < 2:
             continue
-        lines += ["", f"The same orderings per scene ({m}; ties from that scene's seed noise):", "",
-                  "| claim | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        lines += [
+            "",
+            f"The same orderings per scene ({m}; ties from that scene's seed noise):",
+            "",
+            "| claim | " + " | ".join(scenes) + " |",
+            "|---|" + "---|" * len(scenes),
+        ]
         for i, o in enumerate(by_scene[scenes[0]]):
-            lines.append(f"| {o['claim']} | " + " | ".join(by_scene[sc][i]["verdict"] for sc in scenes) + " |")
+            lines.append(
+                f"| {o['claim']} | "
+                + " | ".join(by_scene[sc][i]["verdict"] for sc in scenes)
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -371,7 +526,12 @@ def _plot(results: dict, path: Path) -> None:
     ax.plot(x, [r[1] for r in PAPER_TABLE], "k*-", label="paper (Blender, GPU)")
     for m, per in results["models"].items():
         if all(per[r].get("mean") for r in ROWS):
-            ax.plot(x, [per[r]["mean"]["psnr"] for r in ROWS], "o-", label=f"nerflab {m} ({results['protocol']})")
+            ax.plot(
+                x,
+                [per[r]["mean"]["psnr"] for r in ROWS],
+                "o-",
+                label=f"nerflab {m} ({results['protocol']})",
+            )
     ax.set_xticks(x, ROWS, rotation=25, ha="right")
     ax.set_ylabel("test PSNR (dB)")
     ax.grid(alpha=0.3)
@@ -391,11 +551,27 @@ def _plot(results: dict, path: Path) -> None:
 ROW_RATES = {
     # (model, device, large MLP) -> (seconds per step, rays per step of that figure, source). The fast
     # model's CPU rate is read from the regression benchmark's baselines instead (see step_rate).
-    ("paper", "cpu", False): (0.37, 1024, "README presets table, paper-small (4x128, 32 + 64 samples, bf16)"),
-    ("paper", "cpu", True): (4.3, 1024, "README presets table, paper (8x256, 64 + 128 samples, bf16)"),
+    ("paper", "cpu", False): (
+        0.37,
+        1024,
+        "README presets table, paper-small (4x128, 32 + 64 samples, bf16)",
+    ),
+    ("paper", "cpu", True): (
+        4.3,
+        1024,
+        "README presets table, paper (8x256, 64 + 128 samples, bf16)",
+    ),
     ("paper", "gpu", True): (0.65, 4096, "the paper: 100k-300k steps in 1-2 days on one V100"),
-    ("paper", "gpu", False): (0.65, 4096, "the paper's V100 rate (an upper bound for a smaller MLP)"),
-    ("fast", "gpu", False): (0.65, 4096, "no GPU figure of ours: the paper model's V100 rate, an upper bound"),
+    ("paper", "gpu", False): (
+        0.65,
+        4096,
+        "the paper's V100 rate (an upper bound for a smaller MLP)",
+    ),
+    ("fast", "gpu", False): (
+        0.65,
+        4096,
+        "no GPU figure of ours: the paper model's V100 rate, an upper bound",
+    ),
 }
 
 
@@ -407,7 +583,10 @@ def step_rate(model: str, device: str, p: Protocol, baseline: Path = BASELINE) -
         steps = json.loads(Path(baseline).read_text())["suite"][0]["steps"]
         per = statistics.mean(c["train_s"] for c in cases.values()) / steps
         ref_rays = C.get_preset("fast").train.batch_rays
-        return per * rays / ref_rays, f"{baseline.name}: the suite's mean fast-preset training time per step"
+        return (
+            per * rays / ref_rays,
+            f"{baseline.name}: the suite's mean fast-preset training time per step",
+        )
     s, ref_rays, source = ROW_RATES[(model, device, model == "paper" and p.width > 128)]
     return s * rays / ref_rays, source
 
@@ -424,8 +603,14 @@ def protocol_args(protocol: str) -> list[str]:
     return ["--quick"] if protocol == "quick" else ["--protocol", protocol]
 
 
-def study_jobs(out: Path, protocol: str, scenes: list[str], models, cpus: float = 1.0,
-               gpus: float | None = None) -> list[Job]:
+def study_jobs(
+    out: Path,
+    protocol: str,
+    scenes: list[str],
+    models,
+    cpus: float = 1.0,
+    gpus: float | None = None,
+) -> list[Job]:
     """The study's jobs: a dataset per scene, then every (model, scene, row, seed).
 
     Args:
@@ -436,19 +621,41 @@ def study_jobs(out: Path, protocol: str, scenes: list[str], models, cpus: float 
     p = PROTOCOLS[protocol]
     gpus = (1.0 if protocol == "paper" else 0.0) if gpus is None else gpus
     device = "gpu" if gpus else "cpu"
-    cli = (*B.PYTHON_M, "pipeline.commands", "ablation", "--out", str(out), *protocol_args(protocol), "--job")
+    cli = (
+        *B.PYTHON_M,
+        "pipeline.commands",
+        "ablation",
+        "--out",
+        str(out),
+        *protocol_args(protocol),
+        "--job",
+    )
     synth_s = synth_estimate(p)
-    jobs = [Job(f"data/{scene}", (*cli, "synth", scene), cwd=str(out), num_cpus=cpus, estimate_s=synth_s)
-            for scene in scenes]
+    jobs = [
+        Job(
+            f"data/{scene}", (*cli, "synth", scene), cwd=str(out), num_cpus=cpus, estimate_s=synth_s
+        )
+        for scene in scenes
+    ]
     for model in models:
         rate, _ = step_rate(model, device, p)
         for scene in scenes:
             for row in ROWS:
                 for seed in range(p.seeds if row == "Complete Model" else 1):
-                    jobs.append(Job(f"{model}/{scene}/{row}/seed{seed}", (*cli, "row", model, scene, row, str(seed)),
-                                    cwd=str(out), deps=(f"data/{scene}",), num_cpus=cpus, num_gpus=gpus,
-                                    done=functools.partial(row_done, out, protocol, model, scene, row, seed),
-                                    estimate_s=p.steps * rate))
+                    jobs.append(
+                        Job(
+                            f"{model}/{scene}/{row}/seed{seed}",
+                            (*cli, "row", model, scene, row, str(seed)),
+                            cwd=str(out),
+                            deps=(f"data/{scene}",),
+                            num_cpus=cpus,
+                            num_gpus=gpus,
+                            done=functools.partial(
+                                row_done, out, protocol, model, scene, row, seed
+                            ),
+                            estimate_s=p.steps * rate,
+                        )
+                    )
     return jobs
 
 
@@ -464,8 +671,16 @@ def row_done(out: Path, protocol: str, model: str, scene: str, row: str, seed: i
     ds = dataset_dir(out, scene, p)
     if not (ds / "transforms.json").exists():
         return False
-    return cached_row(_row_config(protocol, model, ds, row), ds, row_dir(out, model, scene, row, seed), p.test_views,
-                      seed) is not None
+    return (
+        cached_row(
+            _row_config(protocol, model, ds, row),
+            ds,
+            row_dir(out, model, scene, row, seed),
+            p.test_views,
+            seed,
+        )
+        is not None
+    )
 
 
 def run_job(out: Path, protocol: str, kind: str, args: list[str]) -> dict:
@@ -473,16 +688,31 @@ def run_job(out: Path, protocol: str, kind: str, args: list[str]) -> dict:
     p = PROTOCOLS[protocol]
     if kind == "synth":
         (scene,) = args
-        synthesize(scene, dataset_dir(out, scene, p), RenderConfig(res=p.res, views=p.views, spp=32, seed=0))
+        synthesize(
+            scene,
+            dataset_dir(out, scene, p),
+            RenderConfig(res=p.res, views=p.views, spp=32, seed=0),
+        )
         return {"scene": scene}
     model, scene, row, seed = args
     ds = dataset_dir(out, scene, p)
-    rd = row_dir(out, model, scene, row, int(seed))  # the training takes the lock of its run directory itself
+    rd = row_dir(
+        out, model, scene, row, int(seed)
+    )  # the training takes the lock of its run directory itself
     return _train_eval(_row_config(protocol, model, ds, row), ds, rd, p.test_views, int(seed))
 
 
-def run_study_batch(out: Path, protocol: str, scenes: list[str] | None, models, cfg: BatchConfig,
-                    cpus: float = 1.0, gpus: float | None = None, log=print, progress=None) -> tuple[BatchResult, dict | None]:
+def run_study_batch(
+    out: Path,
+    protocol: str,
+    scenes: list[str] | None,
+    models,
+    cfg: BatchConfig,
+    cpus: float = 1.0,
+    gpus: float | None = None,
+    log=print,
+    progress=None,
+) -> tuple[BatchResult, dict | None]:
     """The study's rows as a batch of jobs, then the study in this process (every row kept by then).
 
     Returns the batch's result and the study's results (None when a job failed: the table waits

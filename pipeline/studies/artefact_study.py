@@ -45,7 +45,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import directory_lock, refuse_non_directory, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    directory_lock,
+    refuse_non_directory,
+    write_json_atomic,
+    write_text_atomic,
+)
 from synth.artefacts import CaptureSpec
 from synth.layouts import TRUTH_DIR
 from synth.scene import get_scene
@@ -71,7 +76,9 @@ def cases() -> list[Case]:
     clean = CaptureSpec()
     alone = {
         "distortion": dataclasses.replace(clean, distortion=full.distortion),
-        "drift": dataclasses.replace(clean, exposure_stops=full.exposure_stops, white_balance=full.white_balance),
+        "drift": dataclasses.replace(
+            clean, exposure_stops=full.exposure_stops, white_balance=full.white_balance
+        ),
         "noise": dataclasses.replace(clean, noise_shot=full.noise_shot, noise_read=full.noise_read),
         "jpeg": clean,
         "motion_blur": dataclasses.replace(clean, motion_blur_px=full.motion_blur_px),
@@ -82,9 +89,13 @@ def cases() -> list[Case]:
     for name, spec in alone.items():
         abl = {"distortion": (PINHOLE,), "drift": (APPEARANCE_OFF,)}.get(name, ())
         out.append(Case(name, spec, jpeg if name == "jpeg" else None, abl))
-    out.append(Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF, DISTORTION_LOSS_OFF)))
+    out.append(
+        Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF, DISTORTION_LOSS_OFF))
+    )
     # the capture as a phone with locked exposure and white balance gives it: raw PSNR needs no appearance fit
-    out.append(Case("no_drift", dataclasses.replace(full, exposure_stops=0.0, white_balance=0.0), jpeg))
+    out.append(
+        Case("no_drift", dataclasses.replace(full, exposure_stops=0.0, white_balance=0.0), jpeg)
+    )
     return out
 
 
@@ -95,12 +106,36 @@ def variant_names() -> list[str]:
 
 def synth_args(case: Case, out: Path, res: int, views: int, spp: int) -> list[str]:
     c = case.capture
-    args = ["synth", "--scene", "capture", "--out", str(out), "--res", str(res), "--views", str(views),
-            "--spp", str(spp), "--layout", "capture", "-q", "--clean",
-            "--exposure-drift", str(c.exposure_stops), "--wb-drift", str(c.white_balance),
-            "--noise-shot", str(c.noise_shot), "--noise-read", str(c.noise_read),
-            "--distortion=" + ",".join(str(v) for v in c.distortion), "--motion-blur", str(c.motion_blur_px),
-            "--aperture", str(c.aperture_radius)]
+    args = [
+        "synth",
+        "--scene",
+        "capture",
+        "--out",
+        str(out),
+        "--res",
+        str(res),
+        "--views",
+        str(views),
+        "--spp",
+        str(spp),
+        "--layout",
+        "capture",
+        "-q",
+        "--clean",
+        "--exposure-drift",
+        str(c.exposure_stops),
+        "--wb-drift",
+        str(c.white_balance),
+        "--noise-shot",
+        str(c.noise_shot),
+        "--noise-read",
+        str(c.noise_read),
+        "--distortion=" + ",".join(str(v) for v in c.distortion),
+        "--motion-blur",
+        str(c.motion_blur_px),
+        "--aperture",
+        str(c.aperture_radius),
+    ]
     if case.jpeg is not None:
         args += ["--jpeg", str(case.jpeg)]
     return args
@@ -150,7 +185,8 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
     s = metrics.get("summary") or {}
     train_meta = _read(run_dir / "nerf" / "meta.json")
     return {
-        "case": case, "variant": variant,
+        "case": case,
+        "variant": variant,
         "registered": pose.get("n_delivered", pose.get("n_registered")),
         "views": pose.get("n_views"),
         "correct": summ.get("n_correct"),
@@ -158,37 +194,87 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "focal_err_pct": intr.get("focal_error_pct"),
         "k1_err_pct": intr.get("k1_error_pct"),
         "camera_model": _get(pose, "camera_model", "chosen"),
-        "psnr": s.get("psnr"), "psnr_lr": s.get("psnr_lr"), "psnr_affine": s.get("psnr_affine"),
+        "psnr": s.get("psnr"),
+        "psnr_lr": s.get("psnr_lr"),
+        "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
-        "appearance": _decision(train_meta, "appearance"),  # what the run decided (auto) or was told
-        "view_dependence": _decision(train_meta, "view_dependence"),  # the probe's answer (the capture has no meta)
+        "appearance": _decision(
+            train_meta, "appearance"
+        ),  # what the run decided (auto) or was told
+        "view_dependence": _decision(
+            train_meta, "view_dependence"
+        ),  # the probe's answer (the capture has no meta)
         "steps": train_meta.get("steps"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
     }
 
 
 def _decision(meta: dict, name: str):
-    return next((d.get("value") for d in meta.get("decisions") or [] if isinstance(d, dict) and d.get("name") == name),
-                None)
+    return next(
+        (
+            d.get("value")
+            for d in meta.get("decisions") or []
+            if isinstance(d, dict) and d.get("name") == name
+        ),
+        None,
+    )
 
 
-def plan_case(case: Case, variant: str, extra: tuple[str, list[str]] | None, root: Path, data: Path,
-              minutes: float, preset: str) -> list[tuple[str, Path, list[str]]]:
+def plan_case(
+    case: Case,
+    variant: str,
+    extra: tuple[str, list[str]] | None,
+    root: Path,
+    data: Path,
+    minutes: float,
+    preset: str,
+) -> list[tuple[str, Path, list[str]]]:
     d = root / f"{case.name}-{variant}"
-    pose = ["pose", str(data / "images"), "--out", str(d / "pose"), "--intrinsics", "estimate",
-            "--truth", str(data / TRUTH_DIR)]
-    train = ["train", str(d / "pose"), "--out", str(d / "nerf"), "--preset", preset, "--minutes", str(minutes), "-q"]
+    pose = [
+        "pose",
+        str(data / "images"),
+        "--out",
+        str(d / "pose"),
+        "--intrinsics",
+        "estimate",
+        "--truth",
+        str(data / TRUTH_DIR),
+    ]
+    train = [
+        "train",
+        str(d / "pose"),
+        "--out",
+        str(d / "nerf"),
+        "--preset",
+        preset,
+        "--minutes",
+        str(minutes),
+        "-q",
+    ]
     if extra is not None:
         (pose if extra[0] == "pose" else train).extend(extra[1])
-    if (d / "nerf" / "checkpoints").is_dir() and not (d / "nerf" / "checkpoints" / "final.pt").exists():
+    if (d / "nerf" / "checkpoints").is_dir() and not (
+        d / "nerf" / "checkpoints" / "final.pt"
+    ).exists():
         train.append("--resume")
-    return [("pose", d / "pose" / "meta.json", pose), ("train", d / "nerf" / "checkpoints" / "final.pt", train),
-            ("eval", d / "eval" / "metrics.json", ["eval", str(d / "nerf"), "--out", str(d / "eval")])]
+    return [
+        ("pose", d / "pose" / "meta.json", pose),
+        ("train", d / "nerf" / "checkpoints" / "final.pt", train),
+        ("eval", d / "eval" / "metrics.json", ["eval", str(d / "nerf"), "--out", str(d / "eval")]),
+    ]
 
 
-def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, minutes: float = 5.0,
-              preset: str = "fast", only: list[str] | None = None, log=print,
-              variants_only: list[str] | None = None) -> list[dict]:
+def run_study(
+    out: str | Path,
+    res: int = 256,
+    views: int = 48,
+    spp: int = 64,
+    minutes: float = 5.0,
+    preset: str = "fast",
+    only: list[str] | None = None,
+    log=print,
+    variants_only: list[str] | None = None,
+) -> list[dict]:
     """Run the study's cases (``only`` of them, ``variants_only`` of their runs) into ``out``; the rows of
     ``results.json`` and ``table.md``: this call's, after the rows an earlier call with the same settings
     wrote for runs this one left out (a partial rerun adds to the table, it does not shrink it)."""
@@ -204,12 +290,24 @@ def run_study(out: str | Path, res: int = 256, views: int = 48, spp: int = 64, m
                 continue
             data = out / f"data-{case.name}"
             log(f"[{case.name}]")
-            synth_s = run_steps([("synth", data / TRUTH_DIR / "meta.json", synth_args(case, data, res, views, spp))], log)
+            synth_s = run_steps(
+                [
+                    (
+                        "synth",
+                        data / TRUTH_DIR / "meta.json",
+                        synth_args(case, data, res, views, spp),
+                    )
+                ],
+                log,
+            )
             variants = [("auto", None), *((n, (stage, args)) for n, stage, args in case.ablations)]
             variants = [v for v in variants if not variants_only or v[0] in variants_only]
             for variant, extra in variants:
                 try:  # a step that fails (pose refusing a capture it cannot trust) is a result, not the end
-                    secs, error = run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log), None
+                    secs, error = (
+                        run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log),
+                        None,
+                    )
                 except StudyStepError as e:
                     secs, error = {}, str(e)
                     log(f"  {case.name}-{variant}: {e}")
@@ -226,12 +324,34 @@ def _merged(earlier: list[dict], new: list[dict]) -> list[dict]:
     """``new`` over ``earlier`` by (case, variant), in the order of :func:`cases` and their variants."""
     by = {(r.get("case"), r.get("variant")): r for r in [*earlier, *new]}
     order = [(c.name, v) for c in cases() for v in ("auto", *(n for n, _, _ in c.ablations))]
-    return sorted(by.values(), key=lambda r: order.index((r.get("case"), r.get("variant")))
-                  if (r.get("case"), r.get("variant")) in order else len(order))
+    return sorted(
+        by.values(),
+        key=lambda r: (
+            order.index((r.get("case"), r.get("variant")))
+            if (r.get("case"), r.get("variant")) in order
+            else len(order)
+        ),
+    )
 
 
-COLUMNS = ("case", "variant", "registered", "correct", "rot_err_deg", "focal_err_pct", "k1_err_pct", "camera_model", "psnr",
-           "psnr_lr", "psnr_affine", "depth_abs_rel", "appearance", "view_dependence", "steps", "train_s")
+COLUMNS = (
+    "case",
+    "variant",
+    "registered",
+    "correct",
+    "rot_err_deg",
+    "focal_err_pct",
+    "k1_err_pct",
+    "camera_model",
+    "psnr",
+    "psnr_lr",
+    "psnr_affine",
+    "depth_abs_rel",
+    "appearance",
+    "view_dependence",
+    "steps",
+    "train_s",
+)
 
 
 def _fmt(v) -> str:

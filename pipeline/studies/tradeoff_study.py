@@ -34,7 +34,13 @@ from pathlib import Path
 from nerf import config as C
 from nerf.engine.trainer import train
 from nerf.kernels import extensions as kernels
-from pipeline.core.fsutil import directory_lock, fingerprint, refuse_non_directory, write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import (
+    directory_lock,
+    fingerprint,
+    refuse_non_directory,
+    write_json_atomic,
+    write_text_atomic,
+)
 from pipeline.core.machine import machine_info
 from pipeline.eval.score import evaluate_run
 from pipeline.orchestrate import scene_batch as B
@@ -59,9 +65,18 @@ SWEEP = {
 # open-ended data, not a record of fixed fields (``--configs`` builds one, results.json stores it).
 PLANS: dict[str, dict[str, list[float]]] = {
     # fast and balanced share budgets up to 240 s, so the table says which is ahead at each
-    "default": {"fast": [30, 60, 120, 180, 240], "fast-fixed": [30, 60, 120], "balanced": [60, 120, 180, 240],
-                "balanced-fixed": [60, 120, 240], "paper-small": [60, 240], "paper": [60],
-                "fast-res128": [60, 120], "fast-T15": [60, 120], "fast-march192": [60, 120], "fast-batch1024": [60, 120]},
+    "default": {
+        "fast": [30, 60, 120, 180, 240],
+        "fast-fixed": [30, 60, 120],
+        "balanced": [60, 120, 180, 240],
+        "balanced-fixed": [60, 120, 240],
+        "paper-small": [60, 240],
+        "paper": [60],
+        "fast-res128": [60, 120],
+        "fast-T15": [60, 120],
+        "fast-march192": [60, 120],
+        "fast-batch1024": [60, 120],
+    },
     "quick": {"fast": [20, 45], "fast-fixed": [45], "paper-small": [45]},
 }
 
@@ -75,11 +90,27 @@ def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> 
     cfg = C.get_preset(base)
     cfg = C.replace(cfg, preset=name, **{k: v for k, v in over.items()})
     cfg = dataclasses.replace(cfg, adaptive=adaptive)
-    return C.replace(cfg, train={"minutes": max(budgets) / 60.0, "iters": 10**9, "ckpt_at_seconds": tuple(budgets),
-                                 "val_every": 0, "ckpt_every": 0, "lr_schedule": lr_schedule})
+    return C.replace(
+        cfg,
+        train={
+            "minutes": max(budgets) / 60.0,
+            "iters": 10**9,
+            "ckpt_at_seconds": tuple(budgets),
+            "val_every": 0,
+            "ckpt_every": 0,
+            "lr_schedule": lr_schedule,
+        },
+    )
 
 
-def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: int, lr_schedule: str = "steps") -> dict:
+def one(
+    name: str,
+    data_dir: str,
+    run_dir: str,
+    budgets: list[float],
+    n_test: int,
+    lr_schedule: str = "steps",
+) -> dict:
     """Train one configuration and score its checkpoints (runs in its own process)."""
 
     cfg = make_config(name, budgets, lr_schedule)
@@ -92,13 +123,31 @@ def one(name: str, data_dir: str, run_dir: str, budgets: list[float], n_test: in
     for ck in ckpts:
         ev = evaluate_run(run_dir, checkpoint=ck, limit=n_test)
         s = ev["summary"]
-        rows.append({"config": name, "budget_s": float(ck.stem[5:-1]), "train_s": s["train_seconds"],
-                     "steps": s["checkpoint_step"], "psnr": s["psnr"], "ssim": s["ssim"],
-                     "delta_e": s.get("delta_e"), "render_s": s["render_s_median"], "image_size": s["image_size"]})
+        rows.append(
+            {
+                "config": name,
+                "budget_s": float(ck.stem[5:-1]),
+                "train_s": s["train_seconds"],
+                "steps": s["checkpoint_step"],
+                "psnr": s["psnr"],
+                "ssim": s["ssim"],
+                "delta_e": s.get("delta_e"),
+                "render_s": s["render_s_median"],
+                "image_size": s["image_size"],
+            }
+        )
     meta = json.loads(Path(run_dir, "meta.json").read_text())
-    return {"config": name, "rows": rows, "steps": res.steps, "train_s": res.seconds, "wall_s": wall,
-            "peak_rss_mb": peak, "s_per_step": res.seconds / max(res.steps, 1), "decisions": meta.get("decisions", []),
-            "n_params": meta.get("n_params")}
+    return {
+        "config": name,
+        "rows": rows,
+        "steps": res.steps,
+        "train_s": res.seconds,
+        "wall_s": wall,
+        "peak_rss_mb": peak,
+        "s_per_step": res.seconds / max(res.steps, 1),
+        "decisions": meta.get("decisions", []),
+        "n_params": meta.get("n_params"),
+    }
 
 
 def _plot(results: dict, path: Path) -> None:
@@ -114,16 +163,35 @@ def _plot(results: dict, path: Path) -> None:
             rows = cfg["rows"]
             if not rows:
                 continue
-            style = "-o" if not cfg["config"].startswith("fast-") or cfg["config"] == "fast-fixed" else "--."
-            axes[r, 0].plot([x["train_s"] for x in rows], [x["psnr"] for x in rows], style, label=cfg["config"])
+            style = (
+                "-o"
+                if not cfg["config"].startswith("fast-") or cfg["config"] == "fast-fixed"
+                else "--."
+            )
+            axes[r, 0].plot(
+                [x["train_s"] for x in rows], [x["psnr"] for x in rows], style, label=cfg["config"]
+            )
             axes[r, 1].plot([rows[-1]["render_s"]], [rows[-1]["psnr"]], "o", label=cfg["config"])
-        axes[r, 0].set(xscale="log", xlabel="training time (s)", ylabel="test PSNR (dB, sRGB)", title=f"{scene}: quality vs training time")
-        axes[r, 1].set(xscale="log", xlabel="render time per image (s)", ylabel="test PSNR (dB)", title=f"{scene}: quality vs render time")
+        axes[r, 0].set(
+            xscale="log",
+            xlabel="training time (s)",
+            ylabel="test PSNR (dB, sRGB)",
+            title=f"{scene}: quality vs training time",
+        )
+        axes[r, 1].set(
+            xscale="log",
+            xlabel="render time per image (s)",
+            ylabel="test PSNR (dB)",
+            title=f"{scene}: quality vs render time",
+        )
         for ax in axes[r]:
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=7)
     m = results["machine"]
-    fig.suptitle(f"{m.get('cpu', '?')}, {m.get('cpu_count')} cores, torch threads {results['torch_threads']}", fontsize=9)
+    fig.suptitle(
+        f"{m.get('cpu', '?')}, {m.get('cpu_count')} cores, torch threads {results['torch_threads']}",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -132,21 +200,31 @@ def _plot(results: dict, path: Path) -> None:
 def _table(results: dict) -> str:
     lines = []
     m = results["machine"]
-    lines.append(f"Machine: {m.get('cpu', '?')}, {m.get('cpu_count')} cores, torch {results['torch']} with "
-                 f"{results['torch_threads']} threads; CPU flags: {' '.join(m.get('cpu_flags', []))}; "
-                 f"kernels: {results['kernels']}")
+    lines.append(
+        f"Machine: {m.get('cpu', '?')}, {m.get('cpu_count')} cores, torch {results['torch']} with "
+        f"{results['torch_threads']} threads; CPU flags: {' '.join(m.get('cpu_flags', []))}; "
+        f"kernels: {results['kernels']}"
+    )
     for scene, cfgs in results["scenes"].items():
-        lines += ["", f"### {scene} ({results['res']}x{results['res']}, {results['n_test']} test views)", "",
-                  "| config | budget s | train s | steps | PSNR | SSIM | render s/img | s/step | peak MB |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"### {scene} ({results['res']}x{results['res']}, {results['n_test']} test views)",
+            "",
+            "| config | budget s | train s | steps | PSNR | SSIM | render s/img | s/step | peak MB |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for c in cfgs:
             for r in c["rows"]:
-                lines.append(f"| {c['config']} | {r['budget_s']:.0f} | {r['train_s']:.0f} | {r['steps']} | {r['psnr']:.2f} | "
-                             f"{r['ssim']:.3f} | {r['render_s']:.2f} | {c['s_per_step']:.3f} | {c['peak_rss_mb']:.0f} |")
+                lines.append(
+                    f"| {c['config']} | {r['budget_s']:.0f} | {r['train_s']:.0f} | {r['steps']} | {r['psnr']:.2f} | "
+                    f"{r['ssim']:.3f} | {r['render_s']:.2f} | {c['s_per_step']:.3f} | {c['peak_rss_mb']:.0f} |"
+                )
     return "\n".join(lines) + "\n"
 
 
-def run_study(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps") -> dict:
+def run_study(
+    out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps"
+) -> dict:
     """Run (or continue) the study into ``out``; one writer at a time holds ``out``'s lock."""
     out = refuse_non_directory(out)
     with directory_lock(out, "trade-off study"):
@@ -156,8 +234,16 @@ def run_study(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, l
 def _results_header(res: int, plan: dict, n_test: int) -> dict:
     import torch
 
-    return {"machine": machine_info(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "kernels": f"{kernels.status()}; {kernels.march_status()}", "res": res, "n_test": n_test, "plan": plan, "scenes": {}}
+    return {
+        "machine": machine_info(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "kernels": f"{kernels.status()}; {kernels.march_status()}",
+        "res": res,
+        "n_test": n_test,
+        "plan": plan,
+        "scenes": {},
+    }
 
 
 def data_dir(out: Path, scene: str, res: int) -> Path:
@@ -170,9 +256,12 @@ def synth_data(scene: str, data: Path, res: int) -> None:
 
 def _print_row(scene: str, name: str, r: dict) -> None:
     best = r["rows"][-1] if r["rows"] else {}
-    print(f"{scene:8s} {name:15s} {r['steps']:6d} steps {r['s_per_step']:.3f} s/step  "
-          f"PSNR {best.get('psnr', float('nan')):.2f} dB after {best.get('train_s', 0):.0f} s, "
-          f"render {best.get('render_s', float('nan')):.2f} s/img, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+    print(
+        f"{scene:8s} {name:15s} {r['steps']:6d} steps {r['s_per_step']:.3f} s/step  "
+        f"PSNR {best.get('psnr', float('nan')):.2f} dB after {best.get('train_s', 0):.0f} s, "
+        f"render {best.get('render_s', float('nan')):.2f} s/img, peak {r['peak_rss_mb']:.0f} MB",
+        flush=True,
+    )
 
 
 def _finish(out: Path, results: dict) -> dict:
@@ -193,8 +282,19 @@ def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sch
             run_dir = out / "runs" / scene / name
             if run_dir.exists():
                 shutil.rmtree(run_dir)
-            args = [sys.executable, "-m", "pipeline.commands", "tradeoff", "--one", name, str(data), str(run_dir),
-                    ",".join(map(str, budgets)), str(n_test), lr_schedule]
+            args = [
+                sys.executable,
+                "-m",
+                "pipeline.commands",
+                "tradeoff",
+                "--one",
+                name,
+                str(data),
+                str(run_dir),
+                ",".join(map(str, budgets)),
+                str(n_test),
+                lr_schedule,
+            ]
             p = subprocess.run(args, capture_output=True, text=True)
             if p.returncode != 0:
                 print(f"{scene}/{name}: failed\n{p.stderr[-2000:]}", file=sys.stderr)
@@ -221,12 +321,18 @@ def result_path(out: Path, scene: str, name: str) -> Path:
 
 def result_key(name: str, budgets: list[float], data: Path, n_test: int, lr_schedule: str) -> str:
     data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
-    return fingerprint({"config": dataclasses.asdict(make_config(name, budgets, lr_schedule)), "data": data_fp,
-                        "n_test": n_test})
+    return fingerprint(
+        {
+            "config": dataclasses.asdict(make_config(name, budgets, lr_schedule)),
+            "data": data_fp,
+            "n_test": n_test,
+        }
+    )
 
 
-def kept_result(out: Path, scene: str, name: str, budgets: list[float], res: int, n_test: int,
-                lr_schedule: str) -> dict | None:
+def kept_result(
+    out: Path, scene: str, name: str, budgets: list[float], res: int, n_test: int, lr_schedule: str
+) -> dict | None:
     """The kept result of a finished (scene, configuration) whose fingerprint matches, else None."""
     path, data = result_path(out, scene, name), data_dir(out, scene, res)
     if not path.exists() or not (data / "meta.json").exists():
@@ -235,15 +341,27 @@ def kept_result(out: Path, scene: str, name: str, budgets: list[float], res: int
         kept = json.loads(path.read_text())
     except json.JSONDecodeError:
         return None
-    return kept.get("result") if kept.get("key") == result_key(name, budgets, data, n_test, lr_schedule) else None
+    return (
+        kept.get("result")
+        if kept.get("key") == result_key(name, budgets, data, n_test, lr_schedule)
+        else None
+    )
 
 
 def has_kept_result(*args) -> bool:
     return kept_result(*args) is not None
 
 
-def study_jobs(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str,
-               cpus: float | None = None, gpus: float = 0.0) -> list[Job]:
+def study_jobs(
+    out: Path,
+    scenes: list[str],
+    res: int,
+    plan: dict,
+    n_test: int,
+    lr_schedule: str,
+    cpus: float | None = None,
+    gpus: float = 0.0,
+) -> list[Job]:
     """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default: every core)."""
     out = Path(out).absolute()
     cpus = cpus or float(os.cpu_count() or 1)
@@ -251,24 +369,63 @@ def study_jobs(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, 
     jobs = []
     for scene in scenes:
         data = data_dir(out, scene, res)
-        jobs.append(Job(f"data/{scene}", (*cli, "--synth", scene, str(data), str(res)), cwd=str(out), num_cpus=cpus))
+        jobs.append(
+            Job(
+                f"data/{scene}",
+                (*cli, "--synth", scene, str(data), str(res)),
+                cwd=str(out),
+                num_cpus=cpus,
+            )
+        )
         for name, budgets in plan.items():
             b = ",".join(map(str, budgets))
-            jobs.append(Job(f"{scene}/{name}", (*cli, "--one", name, str(data), str(out / "runs" / scene / name), b,
-                                                str(n_test), lr_schedule, "--result", str(result_path(out, scene, name))),
-                            cwd=str(out), deps=(f"data/{scene}",), num_cpus=cpus, num_gpus=gpus,
-                            done=functools.partial(has_kept_result, out, scene, name, budgets, res, n_test, lr_schedule),
-                            estimate_s=max(budgets) * 1.5))
+            jobs.append(
+                Job(
+                    f"{scene}/{name}",
+                    (
+                        *cli,
+                        "--one",
+                        name,
+                        str(data),
+                        str(out / "runs" / scene / name),
+                        b,
+                        str(n_test),
+                        lr_schedule,
+                        "--result",
+                        str(result_path(out, scene, name)),
+                    ),
+                    cwd=str(out),
+                    deps=(f"data/{scene}",),
+                    num_cpus=cpus,
+                    num_gpus=gpus,
+                    done=functools.partial(
+                        has_kept_result, out, scene, name, budgets, res, n_test, lr_schedule
+                    ),
+                    estimate_s=max(budgets) * 1.5,
+                )
+            )
     return jobs
 
 
-def run_batch(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str, cfg: BatchConfig,
-              cpus: float | None = None, gpus: float = 0.0, progress=None) -> tuple[BatchResult, dict]:
+def run_batch(
+    out: Path,
+    scenes: list[str],
+    res: int,
+    plan: dict,
+    n_test: int,
+    lr_schedule: str,
+    cfg: BatchConfig,
+    cpus: float | None = None,
+    gpus: float = 0.0,
+    progress=None,
+) -> tuple[BatchResult, dict]:
     """The study as a batch of jobs, then its table from the kept results (a failed configuration is left out)."""
     out = refuse_non_directory(out)
     with directory_lock(out, "trade-off study"):
         out.mkdir(parents=True, exist_ok=True)
-        batch = run_jobs(study_jobs(out, scenes, res, plan, n_test, lr_schedule, cpus, gpus), cfg, progress)
+        batch = run_jobs(
+            study_jobs(out, scenes, res, plan, n_test, lr_schedule, cpus, gpus), cfg, progress
+        )
         results = _results_header(res, plan, n_test)
         for scene in scenes:
             results["scenes"][scene] = []
@@ -280,10 +437,19 @@ def run_batch(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, l
         return batch, _finish(out, results)
 
 
-def one_job(name: str, data: str, run_dir: str, budgets: list[float], n_test: int, lr_schedule: str,
-            result: Path) -> dict:
+def one_job(
+    name: str,
+    data: str,
+    run_dir: str,
+    budgets: list[float],
+    n_test: int,
+    lr_schedule: str,
+    result: Path,
+) -> dict:
     """One configuration as a batch job: trained afresh, its result kept with its fingerprint."""
     shutil.rmtree(run_dir, ignore_errors=True)
     r = one(name, data, run_dir, budgets, n_test, lr_schedule)
-    write_json_atomic(result, {"key": result_key(name, budgets, Path(data), n_test, lr_schedule), "result": r})
+    write_json_atomic(
+        result, {"key": result_key(name, budgets, Path(data), n_test, lr_schedule), "result": r}
+    )
     return r

@@ -56,10 +56,16 @@ from pipeline.core.imageio import srgb_from_linear
 
 log = logging.getLogger(__name__)
 
-INITIAL_BACKOFF = 1.8  # the page opens this many times farther from the box centre than the training cameras
-INITIAL_ORBIT_STEPS = 16  # ... one 16th of a turn from the first camera's azimuth (so its frustum hides nothing)
+INITIAL_BACKOFF = (
+    1.8  # the page opens this many times farther from the box centre than the training cameras
+)
+INITIAL_ORBIT_STEPS = (
+    16  # ... one 16th of a turn from the first camera's azimuth (so its frustum hides nothing)
+)
 MIN_MOVING_SIDE = 16
-NO_SURFACE_DEPTH = 100.0  # the depth given to pixels without a surface (viser composites up to ~167)
+NO_SURFACE_DEPTH = (
+    100.0  # the depth given to pixels without a surface (viser composites up to ~167)
+)
 
 
 class ViewerError(NerflabError, RuntimeError):
@@ -70,10 +76,16 @@ class ViewerError(NerflabError, RuntimeError):
 class ViewerConfig:
     """How the viewer serves and renders."""
 
-    port: int = 8080  # the first port tried (the next free one is taken when busy; 0: any free port)
+    port: int = (
+        8080  # the first port tried (the next free one is taken when busy; 0: any free port)
+    )
     host: str = "127.0.0.1"  # localhost only
-    moving_side: int = 48  # pixels (longest side) of the frames rendered while the camera moves, at most
-    moving_budget_s: float = 0.1  # ... made smaller (down to MIN_MOVING_SIDE) while such a frame takes longer
+    moving_side: int = (
+        48  # pixels (longest side) of the frames rendered while the camera moves, at most
+    )
+    moving_budget_s: float = (
+        0.1  # ... made smaller (down to MIN_MOVING_SIDE) while such a frame takes longer
+    )
     refine_sides: tuple[int, ...] = (96, 192)  # then these, in turn, once the camera is still
     settle_s: float = 0.25  # the camera counts as still after this many seconds without a change
     jpeg_quality: int = 85  # the frames are sent as JPEG
@@ -107,9 +119,13 @@ def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:
 def matrix_from_quaternion(wxyz: np.ndarray) -> np.ndarray:
     """``[3, 3]`` rotation of a quaternion ``(w, x, y, z)`` (normalised first)."""
     w, x, y, z = np.asarray(wxyz, np.float64) / np.linalg.norm(wxyz)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def pose_from_viser(wxyz, position) -> np.ndarray:
@@ -130,8 +146,14 @@ def viewer_camera(fov_y: float, aspect: float, side: int) -> Pinhole:
     """The pinhole of a browser view: vertical field of view ``fov_y`` (radians), ``aspect`` = w / h,
     longest side ``side`` pixels, square pixels, principal point at the centre."""
     if not (0 < fov_y < math.pi) or not aspect > 0:
-        raise ValueError(f"a view needs 0 < fov_y < pi and aspect > 0; got fov_y={fov_y}, aspect={aspect}")
-    w, h = (side, max(1, round(side / aspect))) if aspect >= 1 else (max(1, round(side * aspect)), side)
+        raise ValueError(
+            f"a view needs 0 < fov_y < pi and aspect > 0; got fov_y={fov_y}, aspect={aspect}"
+        )
+    w, h = (
+        (side, max(1, round(side / aspect)))
+        if aspect >= 1
+        else (max(1, round(side * aspect)), side)
+    )
     fl = (h / 2) / math.tan(fov_y / 2)
     return Pinhole(fl, fl, w / 2, h / 2, int(w), int(h))
 
@@ -139,7 +161,9 @@ def viewer_camera(fov_y: float, aspect: float, side: int) -> Pinhole:
 def box_segments(lo, hi) -> np.ndarray:
     """``[12, 2, 3]`` the edges of the axis-aligned box ``[lo, hi]``."""
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    corners = np.array([[(hi if (k >> a) & 1 else lo)[a] for a in range(3)] for k in range(8)])  # bit a: hi on axis a
+    corners = np.array(
+        [[(hi if (k >> a) & 1 else lo)[a] for a in range(3)] for k in range(8)]
+    )  # bit a: hi on axis a
     edges = [(k, k | (1 << a)) for k in range(8) for a in range(3) if not (k >> a) & 1]
     return np.stack([corners[[i, j]] for i, j in edges])
 
@@ -152,7 +176,11 @@ class Points(NamedTuple):
 
 def _read_colmap_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(xyz [n, 3], rgb [n, 3] uint8)`` of a COLMAP ``points3D.txt``."""
-    rows = [ln.split()[1:7] for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    rows = [
+        ln.split()[1:7]
+        for ln in path.read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     a = np.array(rows, np.float64).reshape(-1, 6)
     return a[:, :3], a[:, 3:].astype(np.uint8)
 
@@ -163,8 +191,11 @@ def _read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     cloud = trimesh.load(path, process=False)
     xyz = np.asarray(cloud.vertices, np.float64)
     colours = getattr(getattr(cloud, "visual", None), "vertex_colors", None)
-    rgb = np.asarray(colours)[:, :3].astype(np.uint8) if colours is not None and len(colours) == len(xyz) else \
-        np.full((len(xyz), 3), 200, np.uint8)
+    rgb = (
+        np.asarray(colours)[:, :3].astype(np.uint8)
+        if colours is not None and len(colours) == len(xyz)
+        else np.full((len(xyz), 3), 200, np.uint8)
+    )
     return xyz, rgb
 
 
@@ -206,21 +237,34 @@ class ViewerScene:
     points: Points | None  # sparse points (None: the dataset has none)
 
 
-def scene_from_dataset(data_dir: str | Path, data_cfg: DataConfig, box: SceneBox | None = None) -> ViewerScene:
+def scene_from_dataset(
+    data_dir: str | Path, data_cfg: DataConfig, box: SceneBox | None = None
+) -> ViewerScene:
     """The training cameras and sparse points of ``data_dir`` (loaded as ``data_cfg`` says) and ``box``
     (None: the box the dataset gives, as a new run would start in)."""
     data = load_dataset(data_dir, data_cfg, splits=("train",))
     train = data.splits["train"]
-    return ViewerScene([Path(n).stem for n in train.names], train.poses, list(train.cams), box or data.box,
-                       sparse_points(data_dir))
+    return ViewerScene(
+        [Path(n).stem for n in train.names],
+        train.poses,
+        list(train.cams),
+        box or data.box,
+        sparse_points(data_dir),
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Rendering a browser's view, abandoned when the camera moves
 
 
-def render_view_blocks(model: torch.nn.Module, pose: np.ndarray, cam: Pinhole, chunk: int,
-                       autocast: Callable | None, abandon: Callable[[], bool] = lambda: False) -> PathFrame | None:
+def render_view_blocks(
+    model: torch.nn.Module,
+    pose: np.ndarray,
+    cam: Pinhole,
+    chunk: int,
+    autocast: Callable | None,
+    abandon: Callable[[], bool] = lambda: False,
+) -> PathFrame | None:
     """``pose``, ``cam`` rendered in blocks of rows of about ``chunk`` rays; None as soon as
     ``abandon()`` is true between two blocks. The frame's depth is the z-depth (0 without a surface)."""
     t0 = time.perf_counter()
@@ -231,7 +275,11 @@ def render_view_blocks(model: torch.nn.Module, pose: np.ndarray, cam: Pinhole, c
     for r0 in range(0, cam.h, rows):
         if abandon():
             return None
-        parts.append(render_image_rays(model, o[r0:r0 + rows].to(dev), d[r0:r0 + rows].to(dev), chunk, autocast))
+        parts.append(
+            render_image_rays(
+                model, o[r0 : r0 + rows].to(dev), d[r0 : r0 + rows].to(dev), chunk, autocast
+            )
+        )
     rgb = torch.cat([p["rgb"] for p in parts]).cpu().numpy()
     acc = torch.cat([p["opacity"] for p in parts]).cpu().numpy()
     z = z_from_ray_t(torch.cat([p["depth"] for p in parts]).cpu().numpy(), cam)
@@ -261,12 +309,21 @@ class FieldViewer:
     """The viser server, the scene and the render thread (module docstring). ``model`` may be None
     at first (training: :meth:`set_model` hands over copies)."""
 
-    def __init__(self, scene: ViewerScene, model: torch.nn.Module | None, chunk: int, autocast: Callable | None,
-                 cfg: ViewerConfig = ViewerConfig(), title: str = "nerflab"):
+    def __init__(
+        self,
+        scene: ViewerScene,
+        model: torch.nn.Module | None,
+        chunk: int,
+        autocast: Callable | None,
+        cfg: ViewerConfig = ViewerConfig(),
+        title: str = "nerflab",
+    ):
         try:
             import viser
         except ImportError as e:
-            raise ViewerError("the viewer needs viser: pip install 'nerflab[view]' (or pip install viser)") from e
+            raise ViewerError(
+                "the viewer needs viser: pip install 'nerflab[view]' (or pip install viser)"
+            ) from e
         self.scene, self.cfg, self.chunk, self.autocast = scene, cfg, chunk, autocast
         self._model, self._version, self.step = model, 0, None
         self._lock = threading.Lock()
@@ -287,14 +344,19 @@ class FieldViewer:
         self.points = None
         if scene.points is not None and len(scene.points.xyz):
             size = 0.005 * self.camera_distance
-            self.points = self.server.scene.add_point_cloud("/points", scene.points.xyz.astype(np.float32),
-                                                            scene.points.rgb, point_size=size)
+            self.points = self.server.scene.add_point_cloud(
+                "/points", scene.points.xyz.astype(np.float32), scene.points.rgb, point_size=size
+            )
         self._box_drawn = None
         self._draw_box(scene.box)
         self._add_gui()
-        if len(scene.poses):  # outside the ring of training cameras, at their mean height, so that they are in view
+        if len(
+            scene.poses
+        ):  # outside the ring of training cameras, at their mean height, so that they are in view
             centre = scene.box.centre.numpy()
-            start = orbit_poses(scene.poses, centre, INITIAL_ORBIT_STEPS)[1][:3, 3]  # beside the first camera
+            start = orbit_poses(scene.poses, centre, INITIAL_ORBIT_STEPS)[1][
+                :3, 3
+            ]  # beside the first camera
             self.server.initial_camera.position = tuple(centre + INITIAL_BACKOFF * (start - centre))
             self.server.initial_camera.look_at = tuple(centre)
             self.server.initial_camera.up = tuple(self._up)
@@ -314,21 +376,34 @@ class FieldViewer:
         wxyz, position = viser_from_pose(pose)
         scale = 0.1 * self.camera_distance
         handle = self.server.scene.add_camera_frustum(
-            f"/cameras/{k:04d}_{self.scene.names[k]}", fov=2 * math.atan(cam.h / (2 * cam.fl_y)), aspect=cam.w / cam.h,
-            scale=scale, thickness=scale * 0.05, color=(40, 110, 220), wxyz=wxyz, position=position)
+            f"/cameras/{k:04d}_{self.scene.names[k]}",
+            fov=2 * math.atan(cam.h / (2 * cam.fl_y)),
+            aspect=cam.w / cam.h,
+            scale=scale,
+            thickness=scale * 0.05,
+            color=(40, 110, 220),
+            wxyz=wxyz,
+            position=position,
+        )
         handle.on_click(lambda event, k=k: self.look_through(event.client, k))
         return handle
 
     def _draw_box(self, box: SceneBox) -> None:
         if self._box_drawn == box:
             return
-        self.server.scene.add_line_segments("/box", box_segments(box.lo, box.hi).astype(np.float32), (230, 160, 20),
-                                            thickness=0.004 * self.camera_distance)
+        self.server.scene.add_line_segments(
+            "/box",
+            box_segments(box.lo, box.hi).astype(np.float32),
+            (230, 160, 20),
+            thickness=0.004 * self.camera_distance,
+        )
         self._box_drawn = box
 
     def _add_gui(self) -> None:
         gui = self.server.gui
-        self.camera_list = gui.add_dropdown("camera", ["(free)"] + self.scene.names, initial_value="(free)")
+        self.camera_list = gui.add_dropdown(
+            "camera", ["(free)"] + self.scene.names, initial_value="(free)"
+        )
 
         @self.camera_list.on_update
         def _(event) -> None:
@@ -340,9 +415,15 @@ class FieldViewer:
     def _status_text(self) -> str:
         s = self.stats
         step = f"step {self.step}" if self.step is not None else "trained run"
-        pts = f"{len(self.scene.points.xyz)} sparse points" if self.scene.points is not None else "no sparse points"
-        return (f"**{step}** · {len(self.frusta)} cameras · {pts}  \n"
-                f"last frame {s.last_side} px in {s.last_seconds:.2f} s · {s.frames} frames")
+        pts = (
+            f"{len(self.scene.points.xyz)} sparse points"
+            if self.scene.points is not None
+            else "no sparse points"
+        )
+        return (
+            f"**{step}** · {len(self.frusta)} cameras · {pts}  \n"
+            f"last frame {s.last_side} px in {s.last_seconds:.2f} s · {s.frames} frames"
+        )
 
     def look_through(self, client, k: int) -> None:
         """Move ``client``'s camera onto training camera ``k`` (its pose and vertical field of view)."""
@@ -380,8 +461,13 @@ class FieldViewer:
         cam = client.camera
         if cam.fov <= 0 or cam.aspect <= 0:
             return None  # no camera message from the browser yet
-        return (tuple(np.round(cam.position, 6)), tuple(np.round(cam.wxyz, 6)), round(float(cam.fov), 6),
-                round(float(cam.aspect), 4), self._version)
+        return (
+            tuple(np.round(cam.position, 6)),
+            tuple(np.round(cam.wxyz, 6)),
+            round(float(cam.fov), 6),
+            round(float(cam.aspect), 4),
+            self._version,
+        )
 
     def _sides(self) -> tuple[int, ...]:
         return (int(round(self._moving_side)), *self.cfg.refine_sides)
@@ -424,10 +510,16 @@ class FieldViewer:
         cam = client.camera
         pose = pose_from_viser(cam.wxyz, cam.position)
         pinhole = viewer_camera(float(cam.fov), float(cam.aspect), sides[level])
-        abandon = (lambda: False) if level == 0 else (lambda: self._stop.is_set() or self._camera_key(client) != key)
+        abandon = (
+            (lambda: False)
+            if level == 0
+            else (lambda: self._stop.is_set() or self._camera_key(client) != key)
+        )
         try:
             frame = render_view_blocks(model, pose, pinhole, self.chunk, self.autocast, abandon)
-        except Exception:  # a bad frame must not end the viewer; it is logged and the next one tried
+        except (
+            Exception
+        ):  # a bad frame must not end the viewer; it is logged and the next one tried
             log.exception("viewer: rendering a frame failed")
             state.level = len(sides)
             return True
@@ -436,7 +528,9 @@ class FieldViewer:
             return True
         rgb = np.round(np.clip(srgb_from_linear(frame.rgb), 0, 1) * 255).astype(np.uint8)
         depth = np.where(frame.z_depth > 0, frame.z_depth, NO_SURFACE_DEPTH).astype(np.float32)
-        client.scene.set_background_image(rgb, format="jpeg", jpeg_quality=self.cfg.jpeg_quality, depth=depth)
+        client.scene.set_background_image(
+            rgb, format="jpeg", jpeg_quality=self.cfg.jpeg_quality, depth=depth
+        )
         state.level = level
         s = self.stats
         s.frames, s.last_side, s.last_seconds = s.frames + 1, sides[level], frame.seconds
@@ -457,14 +551,21 @@ class FieldViewer:
 # Runs and training
 
 
-def open_run_viewer(run_dir: str | Path, data_dir: str | Path | None = None,
-                    cfg: ViewerConfig = ViewerConfig()) -> FieldViewer:
+def open_run_viewer(
+    run_dir: str | Path, data_dir: str | Path | None = None, cfg: ViewerConfig = ViewerConfig()
+) -> FieldViewer:
     """A viewer of the trained run ``run_dir`` (its latest checkpoint) with its training cameras."""
     run_cfg, model, ckpt, meta = load_run(run_dir)
     precision, _ = resolve_precision(run_cfg.train.precision, model.background.device)
     scene = scene_from_dataset(data_dir or meta["data_dir"], run_cfg.data, model.box)
-    v = FieldViewer(scene, model, run_cfg.train.chunk_rays, autocast_factory(precision, model.background.device), cfg,
-                    title=f"nerflab: {Path(run_dir).name}")
+    v = FieldViewer(
+        scene,
+        model,
+        run_cfg.train.chunk_rays,
+        autocast_factory(precision, model.background.device),
+        cfg,
+        title=f"nerflab: {Path(run_dir).name}",
+    )
     v.step = ckpt["step"]
     return v
 

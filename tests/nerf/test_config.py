@@ -24,9 +24,15 @@ def test_each_field_kind_has_only_its_own_settings():
     assert isinstance(C.get_preset("paper-small").field, C.MlpFieldConfig)
     assert isinstance(C.get_preset("fast").field, C.HashGridFieldConfig)
     assert isinstance(C.get_preset("balanced").field, C.HashGridFieldConfig)
-    mlp, grid = ({f.name for f in dataclasses.fields(c)} for c in (C.MlpFieldConfig, C.HashGridFieldConfig))
+    mlp, grid = (
+        {f.name for f in dataclasses.fields(c)} for c in (C.MlpFieldConfig, C.HashGridFieldConfig)
+    )
     assert "levels" not in mlp and "pos_freqs" not in grid
-    assert mlp & grid == {"kind", "positional_encoding", "view_dependence"}  # the shared ablation switches
+    assert mlp & grid == {
+        "kind",
+        "positional_encoding",
+        "view_dependence",
+    }  # the shared ablation switches
 
 
 def test_round_trip_writes_only_the_kinds_keys():
@@ -36,12 +42,16 @@ def test_round_trip_writes_only_the_kinds_keys():
         assert set(d["field"]) == {f.name for f in dataclasses.fields(type(cfg.field))}
 
 
-@pytest.mark.parametrize("legacy,preset", [(LEGACY_FAST_FIELD, "fast"), (LEGACY_PAPER_SMALL_FIELD, "paper-small")])
+@pytest.mark.parametrize(
+    "legacy,preset", [(LEGACY_FAST_FIELD, "fast"), (LEGACY_PAPER_SMALL_FIELD, "paper-small")]
+)
 def test_old_flat_field_tables_still_load(legacy, preset):
     d = C.to_dict(C.get_preset(preset))
     d["field"] = dict(legacy)
     expected = C.get_preset(preset)
-    if preset == "fast":  # runs written before the direction warm-up and the opponent colour basis trained
+    if (
+        preset == "fast"
+    ):  # runs written before the direction warm-up and the opponent colour basis trained
         # without them, and load so
         expected = C.replace(expected, field={"dir_warmup_steps": 0, "color_basis": "rgb"})
     assert C.from_dict(json.loads(json.dumps(d))) == expected
@@ -51,15 +61,21 @@ def test_old_flat_field_table_drops_the_other_kinds_keys_whatever_their_values()
     # An old hash-grid run started with --pos-freqs 5 (which the hash grid never read).
     d = C.to_dict(C.get_preset("fast"))
     d["field"] = dict(LEGACY_FAST_FIELD, pos_freqs=5, width=64)
-    assert C.from_dict(d).field == C.replace(C.get_preset("fast"), field={"dir_warmup_steps": 0,
-                                                                          "color_basis": "rgb"}).field
+    assert (
+        C.from_dict(d).field
+        == C.replace(
+            C.get_preset("fast"), field={"dir_warmup_steps": 0, "color_basis": "rgb"}
+        ).field
+    )
 
 
 def test_a_removed_training_term_is_dropped_on_load_and_said_when_it_was_on(caplog):
     d = C.to_dict(C.get_preset("fast"))
     d["sampling"]["sparsity_weight"] = 0.0  # written by a version that had the term, off
     with caplog.at_level("WARNING"):
-        assert C.from_dict(json.loads(json.dumps(d)), where="run/config.json") == C.get_preset("fast")
+        assert C.from_dict(json.loads(json.dumps(d)), where="run/config.json") == C.get_preset(
+            "fast"
+        )
     assert not caplog.records
     d["sampling"]["sparsity_weight"] = 0.01
     with caplog.at_level("WARNING"):
@@ -70,13 +86,19 @@ def test_a_removed_training_term_is_dropped_on_load_and_said_when_it_was_on(capl
         C.from_dict(d)
 
 
-@pytest.mark.parametrize("field,match", [
-    ({"kind": "mlp", "widht": 64}, r"field\.widht"),  # a typo
-    ({"kind": "hashgrid", "pos_freqs": 5}, r"field\.pos_freqs"),  # the other kind's key, new layout
-    ({"kind": "hashgrid", "levels": "many"}, r"field\.levels must be an integer"),
-    ({"kind": "nerfacto"}, r"field\.kind must be one of"),
-    ({"depth": 4.5}, r"field\.depth must be an integer"),
-])
+@pytest.mark.parametrize(
+    "field,match",
+    [
+        ({"kind": "mlp", "widht": 64}, r"field\.widht"),  # a typo
+        (
+            {"kind": "hashgrid", "pos_freqs": 5},
+            r"field\.pos_freqs",
+        ),  # the other kind's key, new layout
+        ({"kind": "hashgrid", "levels": "many"}, r"field\.levels must be an integer"),
+        ({"kind": "nerfacto"}, r"field\.kind must be one of"),
+        ({"depth": 4.5}, r"field\.depth must be an integer"),
+    ],
+)
 def test_from_dict_is_strict_about_the_field(field, match):
     d = C.to_dict(C.get_preset("paper"))
     d["field"] = field
@@ -93,11 +115,15 @@ def test_from_dict_is_strict_elsewhere_and_names_the_file():
     d["sampling"]["n_corase"] = 3
     with pytest.raises(ConfigError, match=r"sampling\.n_corase"):
         C.from_dict(d)
-    assert C.from_dict({"field": {"width": 32}}).field == C.MlpFieldConfig(width=32)  # kind defaults to mlp
+    assert C.from_dict({"field": {"width": 32}}).field == C.MlpFieldConfig(
+        width=32
+    )  # kind defaults to mlp
 
 
 def test_replace():
-    cfg = C.replace(C.get_preset("paper"), field={"width": 64}, train={"iters": 10}, preset="x", adaptive=True)
+    cfg = C.replace(
+        C.get_preset("paper"), field={"width": 64}, train={"iters": 10}, preset="x", adaptive=True
+    )
     assert cfg.field.width == 64 and cfg.train.iters == 10 and cfg.preset == "x" and cfg.adaptive
     with pytest.raises(ConfigError, match=r"'pos_freqs'\] is not a setting of HashGridFieldConfig"):
         C.replace(C.get_preset("fast"), field={"pos_freqs": 5})
@@ -115,14 +141,38 @@ def _train_args(*argv: str) -> argparse.Namespace:
 
 
 def test_ablation_flags():
-    cfg = cli.config_from_args(_train_args("--preset", "paper", "--no-pe", "--no-view-dependence", "--no-hierarchical",
-                                           "--pos-freqs", "5", "--n-coarse", "16", "--n-fine", "32",
-                                           "--n-train-images", "7"))
-    assert cfg.field == C.MlpFieldConfig(pos_freqs=5, positional_encoding=False, view_dependence=False)
-    assert (cfg.sampling.n_coarse, cfg.sampling.n_fine, cfg.sampling.hierarchical) == (16, 32, False)
+    cfg = cli.config_from_args(
+        _train_args(
+            "--preset",
+            "paper",
+            "--no-pe",
+            "--no-view-dependence",
+            "--no-hierarchical",
+            "--pos-freqs",
+            "5",
+            "--n-coarse",
+            "16",
+            "--n-fine",
+            "32",
+            "--n-train-images",
+            "7",
+        )
+    )
+    assert cfg.field == C.MlpFieldConfig(
+        pos_freqs=5, positional_encoding=False, view_dependence=False
+    )
+    assert (cfg.sampling.n_coarse, cfg.sampling.n_fine, cfg.sampling.hierarchical) == (
+        16,
+        32,
+        False,
+    )
     assert cfg.data.n_train_images == 7
-    fast = cli.config_from_args(_train_args("--preset", "fast", "--no-pe", "--no-view-dependence", "--no-hierarchical"))
-    assert not (fast.field.positional_encoding or fast.field.view_dependence or fast.sampling.hierarchical)
+    fast = cli.config_from_args(
+        _train_args("--preset", "fast", "--no-pe", "--no-view-dependence", "--no-hierarchical")
+    )
+    assert not (
+        fast.field.positional_encoding or fast.field.view_dependence or fast.sampling.hierarchical
+    )
     with pytest.raises(ConfigError, match="pos_freqs"):  # the hash grid has no frequencies to set
         cli.config_from_args(_train_args("--preset", "fast", "--pos-freqs", "5"))
 

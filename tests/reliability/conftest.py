@@ -18,8 +18,14 @@ class Child:
 
     def __init__(self, script: str, *args: str):
         env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-        self.proc = subprocess.Popen([sys.executable, "-c", script, *map(str, args)], cwd=ROOT, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", script, *map(str, args)],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.pid = self.proc.pid
 
     def ready(self) -> str:
@@ -61,8 +67,12 @@ def child():
 @pytest.fixture
 def dead_pid() -> int:
     """The pid of a process that has exited (on this host)."""
-    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
-                       check=True)
+    p = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return int(p.stdout)
 
 
@@ -77,7 +87,9 @@ def read_only_dir(tmp_path):
         yield ro
     else:
         (ro / "probe").unlink()
-        pytest.skip("this user writes into a 0o555 directory anyway (root): permissions cannot be tested")
+        pytest.skip(
+            "this user writes into a 0o555 directory anyway (root): permissions cannot be tested"
+        )
     finally:
         ro.chmod(0o755)
 

@@ -48,9 +48,13 @@ def test_the_lock_of_a_killed_holder_is_taken_over(tmp_path, child, caplog):
     holder = child(HOLD, tmp_path / "out", 60)
     holder.ready()
     holder.kill9()
-    assert json.loads(lock_path(tmp_path / "out").read_text())["pid"] == holder.pid  # its file stays behind
-    with caplog.at_level(logging.INFO, logger="pipeline.core.fsutil"), \
-            directory_lock(tmp_path / "out", "test dataset") as path:
+    assert (
+        json.loads(lock_path(tmp_path / "out").read_text())["pid"] == holder.pid
+    )  # its file stays behind
+    with (
+        caplog.at_level(logging.INFO, logger="pipeline.core.fsutil"),
+        directory_lock(tmp_path / "out", "test dataset") as path,
+    ):
         assert json.loads(path.read_text())["pid"] == os.getpid()
     taken = [r.getMessage() for r in caplog.records if "taken over" in r.getMessage()]
     assert len(taken) == 1 and f"pid {holder.pid}" in taken[0] and "gone" in taken[0]
@@ -62,14 +66,20 @@ def test_a_holder_that_exits_leaves_nothing_and_frees_the_lock(tmp_path, child, 
     holder.ready()
     holder.finish()
     assert list(tmp_path.iterdir()) == []
-    with caplog.at_level(logging.INFO, logger="pipeline.core.fsutil"), directory_lock(tmp_path / "out"):
+    with (
+        caplog.at_level(logging.INFO, logger="pipeline.core.fsutil"),
+        directory_lock(tmp_path / "out"),
+    ):
         pass
     assert not any("taken over" in r.getMessage() for r in caplog.records)
 
 
 def test_one_process_cannot_take_its_own_lock_twice(tmp_path):
-    with directory_lock(tmp_path / "out"), pytest.raises(LockedError, match=f"pid {os.getpid()}"), \
-            directory_lock(tmp_path / "out"):
+    with (
+        directory_lock(tmp_path / "out"),
+        pytest.raises(LockedError, match=f"pid {os.getpid()}"),
+        directory_lock(tmp_path / "out"),
+    ):
         pass
     with directory_lock(tmp_path / "out"):  # released: free again
         pass
@@ -77,8 +87,10 @@ def test_one_process_cannot_take_its_own_lock_twice(tmp_path):
 
 def test_a_file_in_the_way_is_named(tmp_path):
     (tmp_path / "f").write_text("x")
-    with pytest.raises(NotWritableError, match=f"{tmp_path / 'f'} is a file, not a directory"), \
-            directory_lock(tmp_path / "f" / "sub" / "out"):
+    with (
+        pytest.raises(NotWritableError, match=f"{tmp_path / 'f'} is a file, not a directory"),
+        directory_lock(tmp_path / "f" / "sub" / "out"),
+    ):
         pass
     assert (tmp_path / "f").read_text() == "x"
 
@@ -91,6 +103,9 @@ def test_an_unwritable_parent_is_named(tmp_path, monkeypatch, lock_files_denied)
 
 
 def test_a_read_only_parent_is_refused_for_real(read_only_dir):
-    with pytest.raises(NotWritableError, match="Permission denied"), directory_lock(read_only_dir / "out"):
+    with (
+        pytest.raises(NotWritableError, match="Permission denied"),
+        directory_lock(read_only_dir / "out"),
+    ):
         pass
     assert list(read_only_dir.iterdir()) == []

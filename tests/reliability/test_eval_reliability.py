@@ -18,10 +18,20 @@ from pipeline.core.fsutil import directory_lock
 from synth.dataset import RenderConfig, synthesize
 from tests.helpers import to_blender_layout
 
-TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
-                 field={"depth": 2, "width": 32, "skips": (1,), "color_width": 16, "pos_freqs": 4, "dir_freqs": 2},
-                 sampling={"n_coarse": 8, "n_fine": 8},
-                 train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "precision": "fp32"})
+TINY = C.replace(
+    C.get_preset("paper-small"),
+    preset="tiny",
+    field={
+        "depth": 2,
+        "width": 32,
+        "skips": (1,),
+        "color_width": 16,
+        "pos_freqs": 4,
+        "dir_freqs": 2,
+    },
+    sampling={"n_coarse": 8, "n_fine": 8},
+    train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "precision": "fp32"},
+)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +60,10 @@ def test_a_limit_of_no_views_is_refused(run, tmp_path, capsys, limit):
     with pytest.raises(SystemExit) as e:
         main(eval_args(run, tmp_path / "eval", "--limit", limit))
     assert e.value.code == EXIT_USER_ERROR
-    assert f"argument --limit: must be a positive integer (1 or more), got {limit}" in capsys.readouterr().err
+    assert (
+        f"argument --limit: must be a positive integer (1 or more), got {limit}"
+        in capsys.readouterr().err
+    )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -58,7 +71,10 @@ def test_an_eval_into_a_locked_output_is_refused(run, tmp_path, capsys):
     out = tmp_path / "eval"
     with directory_lock(out, "eval report"):
         assert main(eval_args(run, out)) == EXIT_USER_ERROR
-    assert f"{out}: another process is writing this eval report: pid {os.getpid()}" in capsys.readouterr().err
+    assert (
+        f"{out}: another process is writing this eval report: pid {os.getpid()}"
+        in capsys.readouterr().err
+    )
     assert not out.exists()
 
 
@@ -71,17 +87,24 @@ def test_out_naming_a_file_is_refused(run, tmp_path, capsys):
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
 
 
-def test_out_where_nothing_can_be_written_is_refused(run, tmp_path, capsys, monkeypatch, lock_files_denied):
+def test_out_where_nothing_can_be_written_is_refused(
+    run, tmp_path, capsys, monkeypatch, lock_files_denied
+):
     assert main(eval_args(run, tmp_path / "eval")) == EXIT_USER_ERROR
     assert f"{tmp_path / 'eval'}: cannot create its lock file" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("other, says", [
-    ("scene", ["scene 'default' (the run's: 'sphere')"]),
-    ("res16", ["synth res 16 (the run's: 32)"]),
-])
-def test_truth_from_another_synth_dataset_is_refused_saying_what_differs(run, others, tmp_path, capsys, other, says):
+@pytest.mark.parametrize(
+    "other, says",
+    [
+        ("scene", ["scene 'default' (the run's: 'sphere')"]),
+        ("res16", ["synth res 16 (the run's: 32)"]),
+    ],
+)
+def test_truth_from_another_synth_dataset_is_refused_saying_what_differs(
+    run, others, tmp_path, capsys, other, says
+):
     out = tmp_path / "eval"
     assert main(eval_args(run, out, "--data", str(others / other))) == EXIT_USER_ERROR
     err = capsys.readouterr().err
@@ -90,7 +113,9 @@ def test_truth_from_another_synth_dataset_is_refused_saying_what_differs(run, ot
     assert "--force evaluates on it anyway" in err and not out.exists()
     # forced, it is evaluated and the differences are kept in the report
     assert main(eval_args(run, out, "--data", str(others / other), "--force", "--limit", "1")) == 0
-    assert all(s in " ".join(json.loads((out / "metrics.json").read_text())["data_mismatch"]) for s in says)
+    assert all(
+        s in " ".join(json.loads((out / "metrics.json").read_text())["data_mismatch"]) for s in says
+    )
 
 
 def test_a_copy_of_the_run_dataset_is_accepted(run, tiny_sphere, tmp_path):
@@ -100,16 +125,24 @@ def test_a_copy_of_the_run_dataset_is_accepted(run, tiny_sphere, tmp_path):
     assert "data_mismatch" not in json.loads((tmp_path / "eval" / "metrics.json").read_text())
 
 
-def test_datasets_without_synth_metadata_are_compared_by_their_training_images(tiny_sphere, others, tmp_path, capsys):
+def test_datasets_without_synth_metadata_are_compared_by_their_training_images(
+    tiny_sphere, others, tmp_path, capsys
+):
     bl = to_blender_layout(tiny_sphere, tmp_path / "bl")  # no meta.json: no synth fingerprint
     run = tmp_path / "run"
     train(TINY, bl, run)
     shutil.copytree(bl, tmp_path / "bl_copy")
-    assert main(eval_args(run, tmp_path / "e1", "--data", str(tmp_path / "bl_copy"), "--limit", "1")) == 0
+    assert (
+        main(eval_args(run, tmp_path / "e1", "--data", str(tmp_path / "bl_copy"), "--limit", "1"))
+        == 0
+    )
     small = to_blender_layout(others / "res16", tmp_path / "bl16")
     assert main(eval_args(run, tmp_path / "e2", "--data", str(small))) == EXIT_USER_ERROR
     err = capsys.readouterr().err
-    assert f"{small}: not the dataset {run} was trained on" in err and "image size 16x16 (the run's: 32x32)" in err
+    assert (
+        f"{small}: not the dataset {run} was trained on" in err
+        and "image size 16x16 (the run's: 32x32)" in err
+    )
     assert not (tmp_path / "e2").exists()
     fewer = tmp_path / "bl_fewer"  # the same images, one training camera less
     shutil.copytree(bl, fewer)

@@ -19,9 +19,14 @@ from pipeline.core.conventions import look_at_opengl
 from pipeline.core.imageio import ImageError, image_from_pil, linear_from_srgb, read_image
 
 # 4 x 3 test pattern (w x h): every pixel differs from every other
-RGB = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]],
-                [[0, 0, 0], [10, 20, 30], [200, 100, 50], [128, 128, 128]],
-                [[1, 2, 3], [250, 240, 230], [60, 0, 90], [17, 34, 51]]], np.uint8)  # [3, 4, 3]
+RGB = np.array(
+    [
+        [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]],
+        [[0, 0, 0], [10, 20, 30], [200, 100, 50], [128, 128, 128]],
+        [[1, 2, 3], [250, 240, 230], [60, 0, 90], [17, 34, 51]],
+    ],
+    np.uint8,
+)  # [3, 4, 3]
 ALPHA = np.array([[255, 0, 128, 64], [32, 255, 1, 200], [100, 150, 250, 255]], np.uint8)  # [3, 4]
 GREY = RGB[..., 1]  # [3, 4]
 
@@ -39,10 +44,20 @@ def _png16(path: Path, a: np.ndarray) -> Path:
     raw = b"".join(b"\x00" + a[y].astype(">u2").tobytes() for y in range(h))  # filter 0 on each row
 
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     ihdr = struct.pack(">IIBBBBB", w, h, 16, colour_type, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
     return path
 
 
@@ -53,9 +68,13 @@ def _grey3(g) -> np.ndarray:
 def test_rgb_and_rgba_png_are_code_values_over_255(tmp_path):
     rgb = read_image(_saved(tmp_path, Image.fromarray(RGB, "RGB"), "rgb.png"))
     np.testing.assert_array_equal(rgb, RGB / np.float32(255))
-    rgba = read_image(_saved(tmp_path, Image.fromarray(np.dstack([RGB, ALPHA]), "RGBA"), "rgba.png"))
+    rgba = read_image(
+        _saved(tmp_path, Image.fromarray(np.dstack([RGB, ALPHA]), "RGBA"), "rgba.png")
+    )
     assert rgba.shape == (3, 4, 4) and rgba.dtype == np.float32
-    np.testing.assert_array_equal(rgba[..., :3], RGB / np.float32(255))  # straight: colour not scaled by alpha
+    np.testing.assert_array_equal(
+        rgba[..., :3], RGB / np.float32(255)
+    )  # straight: colour not scaled by alpha
     np.testing.assert_array_equal(rgba[..., 3], ALPHA / np.float32(255))
 
 
@@ -120,8 +139,12 @@ def test_cmyk_jpeg_is_rgb_without_alpha(tmp_path):
         im.paste(colour, (8 * k, 0, 8 * k + 8, 8))
     out = read_image(_saved(tmp_path, im, "c.jpg", quality=100))
     assert out.shape == (8, 16, 3)
-    np.testing.assert_allclose(out[:, :8], np.broadcast_to([1.0, 0.0, 0.0], (8, 8, 3)), atol=3 / 255)
-    np.testing.assert_allclose(out[:, 8:], np.full((8, 8, 3), 127 / 255), atol=3 / 255)  # (1 - C)(1 - K)
+    np.testing.assert_allclose(
+        out[:, :8], np.broadcast_to([1.0, 0.0, 0.0], (8, 8, 3)), atol=3 / 255
+    )
+    np.testing.assert_allclose(
+        out[:, 8:], np.full((8, 8, 3), 127 / 255), atol=3 / 255
+    )  # (1 - C)(1 - K)
 
 
 def test_ycbcr_is_converted_to_rgb():
@@ -187,9 +210,13 @@ def test_negative_integer_grey_is_refused(tmp_path):
 
 def test_float_grey_is_taken_as_stored_and_must_be_finite(tmp_path):
     v = np.array([[0.0, 0.25, 1.5, -0.5]], np.float32)
-    np.testing.assert_array_equal(read_image(_saved(tmp_path, Image.fromarray(v, "F"), "f.tif")), _grey3(v))
+    np.testing.assert_array_equal(
+        read_image(_saved(tmp_path, Image.fromarray(v, "F"), "f.tif")), _grey3(v)
+    )
     bad = _saved(tmp_path, Image.fromarray(np.array([[0.0, np.nan]], np.float32), "F"), "nan.tif")
-    with pytest.raises(ImageError, match=r"nan\.tif: float grey image \(PIL mode 'F'\) has 1 non-finite"):
+    with pytest.raises(
+        ImageError, match=r"nan\.tif: float grey image \(PIL mode 'F'\) has 1 non-finite"
+    ):
         read_image(bad)
 
 
@@ -237,7 +264,9 @@ def _blender_dataset(root: Path, images: list[Image.Image]) -> Path:
     for k, im in enumerate(images):
         im.save(root / "train" / f"r_{k}.png")
         pose = look_at_opengl([4.0 * np.cos(k), 4.0 * np.sin(k), 1.0], [0.0, 0.0, 0.0])
-        frames.append({"file_path": f"./train/r_{k}", "rotation": 0.0, "transform_matrix": pose.tolist()})
+        frames.append(
+            {"file_path": f"./train/r_{k}", "rotation": 0.0, "transform_matrix": pose.tolist()}
+        )
     meta = {"camera_angle_x": 0.69, "aabb": [[-1, -1, -1], [1, 1, 1]], "frames": frames}
     (root / "transforms_train.json").write_text(json.dumps(meta))
     return root
@@ -247,9 +276,13 @@ def test_loader_reads_palette_and_grey_alpha_views(tmp_path):
     palette = _palette_image()
     palette.info["transparency"] = 2
     la = Image.fromarray(np.dstack([GREY, ALPHA]), "LA")
-    data = load_dataset(_blender_dataset(tmp_path / "ds", [palette, la]), DataConfig(), splits=("train",))
+    data = load_dataset(
+        _blender_dataset(tmp_path / "ds", [palette, la]), DataConfig(), splits=("train",)
+    )
     train = data.splits["train"]
-    assert data.has_alpha and data.background == (1.0, 1.0, 1.0) and train.images.shape == (2, 3, 4, 3)
+    assert (
+        data.has_alpha and data.background == (1.0, 1.0, 1.0) and train.images.shape == (2, 3, 4, 3)
+    )
     a0 = (INDICES != 2).astype(np.float32)
     a1 = ALPHA / np.float32(255)
     np.testing.assert_allclose(train.alphas, np.stack([a0, a1]))

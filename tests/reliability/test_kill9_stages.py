@@ -21,8 +21,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "pipeline.commands", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.commands", *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
 
 
 def _timed(*args: str) -> tuple[int, float, str]:
@@ -42,7 +48,9 @@ def _killed_then_rerun(tmp_path: Path, make_args, result) -> None:
     rc2, _, err2 = _timed(*make_args(tmp_path / "killed"))
     assert rc2 == rc, (err, err2)
     if rc == 0:
-        assert result(tmp_path / "killed") == pytest.approx(want, rel=1e-6)  # threaded sums: not bit for bit
+        assert result(tmp_path / "killed") == pytest.approx(
+            want, rel=1e-6
+        )  # threaded sums: not bit for bit
     left = [q.name for q in tmp_path.iterdir() if q.name.startswith(".killed")]
     assert left == [], left  # staging directories and the lock of the killed process are gone
 
@@ -53,7 +61,11 @@ def scene(tmp_path_factory):
     data = root / "data"
     synthesize("default", data, RenderConfig(res=96, views=24, spp=8, seed=3))
     run = root / "run"
-    train(C.replace(C.get_preset("fast"), train={"iters": 30, "val_every": 0, "ckpt_every": 0}), data, run)
+    train(
+        C.replace(C.get_preset("fast"), train={"iters": 30, "val_every": 0, "ckpt_every": 0}),
+        data,
+        run,
+    )
     return data, run
 
 
@@ -76,4 +88,6 @@ def test_eval_killed_half_way_reruns_to_the_same_scores(scene, tmp_path):
         s = json.loads((out / "metrics.json").read_text())["summary"]
         return s["psnr"], s["ssim"]
 
-    _killed_then_rerun(tmp_path, lambda out: ["eval", str(run), "--out", str(out), "--data", str(data)], scores)
+    _killed_then_rerun(
+        tmp_path, lambda out: ["eval", str(run), "--out", str(out), "--data", str(data)], scores
+    )

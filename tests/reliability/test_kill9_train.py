@@ -17,14 +17,42 @@ import torch
 from synth.dataset import RenderConfig, synthesize
 
 ROOT = Path(__file__).resolve().parents[2]
-ARGS = ["--preset", "fast", "--iters", "150", "--ckpt-every", "10", "--val-every", "0", "--batch-rays", "256",
-        "--threads", "1", "-q"]
+ARGS = [
+    "--preset",
+    "fast",
+    "--iters",
+    "150",
+    "--ckpt-every",
+    "10",
+    "--val-every",
+    "0",
+    "--batch-rays",
+    "256",
+    "--threads",
+    "1",
+    "-q",
+]
 
 
 def _train(data: Path, out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "pipeline.commands", "train", str(data), "--out", str(out), *ARGS,
-                             *extra], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.commands",
+            "train",
+            str(data),
+            "--out",
+            str(out),
+            *ARGS,
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
 
 
 def _weights(run: Path) -> dict:
@@ -44,7 +72,11 @@ def test_train_killed_at_random_moments_reruns_to_the_uninterrupted_weights(tmp_
         time.sleep(delay)
         p.send_signal(signal.SIGKILL)
         assert p.wait() == -signal.SIGKILL  # killed mid-run, not after it finished
-        resume = any((run / "checkpoints").glob("step_*.pt")) if (run / "checkpoints").is_dir() else False
+        resume = (
+            any((run / "checkpoints").glob("step_*.pt"))
+            if (run / "checkpoints").is_dir()
+            else False
+        )
         rerun = _train(data, run, *(["--resume"] if resume else []))
         err = rerun.communicate()[1]
         assert rerun.returncode == 0, err

@@ -7,7 +7,13 @@ import time
 
 import pytest
 
-from pipeline.core.fsutil import atomic_directory, atomic_path, host_tag, remove_dead_leftovers, write_text_atomic
+from pipeline.core.fsutil import (
+    atomic_directory,
+    atomic_path,
+    host_tag,
+    remove_dead_leftovers,
+    write_text_atomic,
+)
 
 IN_DIRECTORY = """
 import sys, time
@@ -58,7 +64,9 @@ def test_temporary_file_of_a_killed_writer_is_removed_by_the_next_write(tmp_path
     target = tmp_path / "final.pt"
     writer = child(IN_FILE, target)
     tmp_name = writer.ready()
-    assert tmp_name.startswith(f".final.pt.{writer.pid}-{host_tag()}.") and tmp_name.endswith(".tmp")
+    assert tmp_name.startswith(f".final.pt.{writer.pid}-{host_tag()}.") and tmp_name.endswith(
+        ".tmp"
+    )
     writer.kill9()
     assert names(tmp_path) == [tmp_name]
     write_text_atomic(target, "new")
@@ -75,11 +83,18 @@ def test_temporary_file_of_a_live_writer_is_left_alone(tmp_path, child):
 
 def test_leftovers_of_another_host_or_another_target_are_kept(tmp_path, dead_pid):
     other_host = host_tag("some-other-host")
-    keep = [f".out.tmp-{dead_pid}-{other_host}-0123abcd", f".out.old-{dead_pid}-{other_host}-0123abcd",
-            f".out2.tmp-{dead_pid}-{host_tag()}-0123abcd", f".out.txt.{dead_pid}-{host_tag()}.abcd_123.tmp"]
+    keep = [
+        f".out.tmp-{dead_pid}-{other_host}-0123abcd",
+        f".out.old-{dead_pid}-{other_host}-0123abcd",
+        f".out2.tmp-{dead_pid}-{host_tag()}-0123abcd",
+        f".out.txt.{dead_pid}-{host_tag()}.abcd_123.tmp",
+    ]
     for n in keep:
         (tmp_path / n).mkdir()
-    dead = [f".out.tmp-{dead_pid}-{host_tag()}-0123abcd", f".out.old-{dead_pid}-{host_tag()}-89abcdef"]
+    dead = [
+        f".out.tmp-{dead_pid}-{host_tag()}-0123abcd",
+        f".out.old-{dead_pid}-{host_tag()}-89abcdef",
+    ]
     for n in dead:
         (tmp_path / n).mkdir()
         (tmp_path / n / "x").write_text("x")
@@ -89,7 +104,9 @@ def test_leftovers_of_another_host_or_another_target_are_kept(tmp_path, dead_pid
     assert names(tmp_path) == sorted(keep + ["out"])
 
 
-@pytest.mark.parametrize("name, is_dir", [(".out.tmp-0123abcd", True), (".out.abcd_123.tmp", False)])
+@pytest.mark.parametrize(
+    "name, is_dir", [(".out.tmp-0123abcd", True), (".out.abcd_123.tmp", False)]
+)
 def test_old_names_without_a_pid_go_only_once_a_day_old(tmp_path, name, is_dir):
     """Written before pids were in the names: no owner can be checked, so only age tells."""
     p = tmp_path / name
@@ -98,7 +115,9 @@ def test_old_names_without_a_pid_go_only_once_a_day_old(tmp_path, name, is_dir):
         (p / "inner.txt").write_text("x")
     else:
         p.write_text("x")
-    assert remove_dead_leftovers(tmp_path / "out") == [] and p.exists()  # fresh: perhaps a live writer
+    assert (
+        remove_dead_leftovers(tmp_path / "out") == [] and p.exists()
+    )  # fresh: perhaps a live writer
     two_days_ago = time.time() - 2 * 86400
     for q in ([p / "inner.txt"] if is_dir else []) + [p]:
         os.utime(q, (two_days_ago, two_days_ago))
@@ -130,5 +149,7 @@ def test_a_writer_killed_between_its_renames_gets_the_previous_version_back(tmp_
     old.mkdir()
     (old / "meta.json").write_text("previous")
     (tmp_path / f".out.tmp-{dead_pid}-{host_tag()}-89abcdef").mkdir()
-    assert [p.name for p in remove_dead_leftovers(tmp_path / "out")] == [f".out.tmp-{dead_pid}-{host_tag()}-89abcdef"]
+    assert [p.name for p in remove_dead_leftovers(tmp_path / "out")] == [
+        f".out.tmp-{dead_pid}-{host_tag()}-89abcdef"
+    ]
     assert names(tmp_path) == ["out"] and (tmp_path / "out" / "meta.json").read_text() == "previous"

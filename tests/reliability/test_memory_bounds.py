@@ -13,8 +13,18 @@ from pipeline.core.machine import ResourceError, check_memory, format_bytes
 GiB = 2**30
 
 
-@pytest.mark.parametrize("n, text", [(0, "0 B"), (1023, "1023 B"), (1536, "1.5 KiB"), (3 * 2**20, "3.0 MiB"),
-                                     (int(30.5 * GiB), "30.5 GiB"), (5 * 2**40, "5.0 TiB"), (2**52, "4096.0 TiB")])
+@pytest.mark.parametrize(
+    "n, text",
+    [
+        (0, "0 B"),
+        (1023, "1023 B"),
+        (1536, "1.5 KiB"),
+        (3 * 2**20, "3.0 MiB"),
+        (int(30.5 * GiB), "30.5 GiB"),
+        (5 * 2**40, "5.0 TiB"),
+        (2**52, "4096.0 TiB"),
+    ],
+)
 def test_format_bytes(n, text):
     assert format_bytes(n) == text
 
@@ -61,7 +71,9 @@ def test_check_memory_refuses_above_the_safety_fraction():
     with pytest.raises(ResourceError) as e:
         check_memory(int(30.5 * GiB), "rendering 16000x16000", available=int(18.2 * GiB))
     assert isinstance(e.value, NerflabError)
-    assert str(e.value).startswith("rendering 16000x16000 needs about 30.5 GiB, 18.2 GiB available (work above 80%")
+    assert str(e.value).startswith(
+        "rendering 16000x16000 needs about 30.5 GiB, 18.2 GiB available (work above 80%"
+    )
 
 
 def test_check_memory_reads_the_machine_by_default(monkeypatch):
@@ -73,7 +85,10 @@ def test_check_memory_reads_the_machine_by_default(monkeypatch):
 def test_allow_logs_instead_of_refusing(caplog):
     with caplog.at_level(logging.WARNING, logger="pipeline.core.machine"):
         check_memory(100 * GiB, "big work", allow=True, available=GiB)
-    assert "big work needs about 100.0 GiB, 1.0 GiB available" in caplog.text and "going ahead" in caplog.text
+    assert (
+        "big work needs about 100.0 GiB, 1.0 GiB available" in caplog.text
+        and "going ahead" in caplog.text
+    )
 
 
 def test_unknown_memory_is_not_a_refusal(monkeypatch):

@@ -20,6 +20,7 @@ from pipeline.pose import stage
 @pytest.fixture
 def no_sfm(monkeypatch):
     """COLMAP running fails the test: every refusal here must come before it."""
+
     def sfm(*a, **k):
         raise AssertionError("COLMAP ran: the refusal came too late")
 
@@ -38,12 +39,16 @@ def folder(path, images) -> dict:
     return {p.name: p.read_bytes() for p in path.iterdir()}
 
 
-@pytest.mark.parametrize("jitter", [0.0, 0.5 / 255])  # byte-identical copies, and a re-encode off by < 1 step
+@pytest.mark.parametrize(
+    "jitter", [0.0, 0.5 / 255]
+)  # byte-identical copies, and a re-encode off by < 1 step
 def test_views_that_are_all_the_same_picture_are_refused_as_such(tmp_path, capsys, no_sfm, jitter):
     img = textured(0)
     rng = np.random.default_rng(1)
-    before = folder(tmp_path / "same", [np.clip(img + jitter * rng.choice([-1, 1], img.shape), 0, 1)
-                                        for _ in range(6)])
+    before = folder(
+        tmp_path / "same",
+        [np.clip(img + jitter * rng.choice([-1, 1], img.shape), 0, 1) for _ in range(6)],
+    )
     out = tmp_path / "pose"
     assert main(["pose", str(tmp_path / "same"), "--out", str(out)]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
@@ -60,7 +65,9 @@ def test_views_that_differ_are_not_taken_for_the_same_picture(tmp_path, capsys, 
         raise stage.PoseError("stopped where COLMAP would start")
 
     monkeypatch.setattr(stage, "run_sfm", sfm)
-    assert main(["pose", str(tmp_path / "moved"), "--out", str(tmp_path / "pose")]) == EXIT_USER_ERROR
+    assert (
+        main(["pose", str(tmp_path / "moved"), "--out", str(tmp_path / "pose")]) == EXIT_USER_ERROR
+    )
     assert "stopped where COLMAP would start" in capsys.readouterr().err
 
 
@@ -68,7 +75,10 @@ def test_a_pose_run_into_a_locked_output_is_refused(tiny_sphere, tmp_path, capsy
     out = tmp_path / "pose"
     with directory_lock(out, "pose dataset"):
         assert main(["pose", str(tiny_sphere), "--out", str(out)]) == EXIT_USER_ERROR
-    assert f"{out}: another process is writing this pose dataset: pid {os.getpid()}" in capsys.readouterr().err
+    assert (
+        f"{out}: another process is writing this pose dataset: pid {os.getpid()}"
+        in capsys.readouterr().err
+    )
     assert not out.exists()
 
 
@@ -81,7 +91,9 @@ def test_out_naming_a_file_is_refused(tiny_sphere, tmp_path, capsys, no_sfm):
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["pose"]
 
 
-def test_out_where_nothing_can_be_written_is_refused(tiny_sphere, tmp_path, capsys, no_sfm, lock_files_denied):
+def test_out_where_nothing_can_be_written_is_refused(
+    tiny_sphere, tmp_path, capsys, no_sfm, lock_files_denied
+):
     data = tmp_path / "data"
     shutil.copytree(tiny_sphere, data)
     assert main(["pose", str(data), "--out", str(tmp_path / "pose")]) == EXIT_USER_ERROR

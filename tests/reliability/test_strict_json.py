@@ -20,23 +20,46 @@ def strict_load(path):
     return json.loads(path.read_text(), parse_constant=refuse)
 
 
-@pytest.mark.parametrize("obj, clean, notes", [
-    ({"a": 1.5, "b": "x", "c": None, "d": True}, {"a": 1.5, "b": "x", "c": None, "d": True}, []),
-    ({"metrics": {"psnr": math.nan, "ssim": 0.9}}, {"metrics": {"psnr": None, "ssim": 0.9}}, ["metrics.psnr: nan"]),
-    ({"v": [1.0, math.inf, -math.inf]}, {"v": [1.0, None, None]}, ["v[1]: inf", "v[2]: -inf"]),
-    ({"views": [{"psnr": 20.0}, {"psnr": math.nan}]}, {"views": [{"psnr": 20.0}, {"psnr": None}]},
-     ["views[1].psnr: nan"]),
-    ({"s": np.float32("nan"), "t": np.float64(2.5), "i": np.int64(3), "b": np.bool_(True)},
-     {"s": None, "t": 2.5, "i": 3, "b": True}, ["s: nan"]),
-    ({"a": np.array([[1.0, np.nan], [np.inf, 2.0]])}, {"a": [[1.0, None], [None, 2.0]]}, ["a[0][1]: nan", "a[1][0]: inf"]),
-    ((1.0, math.nan), [1.0, None], ["[1]: nan"]),
-    (math.nan, None, ["$: nan"]),
-    ({3: -math.inf}, {3: None}, ["3: -inf"]),
-])
+@pytest.mark.parametrize(
+    "obj, clean, notes",
+    [
+        (
+            {"a": 1.5, "b": "x", "c": None, "d": True},
+            {"a": 1.5, "b": "x", "c": None, "d": True},
+            [],
+        ),
+        (
+            {"metrics": {"psnr": math.nan, "ssim": 0.9}},
+            {"metrics": {"psnr": None, "ssim": 0.9}},
+            ["metrics.psnr: nan"],
+        ),
+        ({"v": [1.0, math.inf, -math.inf]}, {"v": [1.0, None, None]}, ["v[1]: inf", "v[2]: -inf"]),
+        (
+            {"views": [{"psnr": 20.0}, {"psnr": math.nan}]},
+            {"views": [{"psnr": 20.0}, {"psnr": None}]},
+            ["views[1].psnr: nan"],
+        ),
+        (
+            {"s": np.float32("nan"), "t": np.float64(2.5), "i": np.int64(3), "b": np.bool_(True)},
+            {"s": None, "t": 2.5, "i": 3, "b": True},
+            ["s: nan"],
+        ),
+        (
+            {"a": np.array([[1.0, np.nan], [np.inf, 2.0]])},
+            {"a": [[1.0, None], [None, 2.0]]},
+            ["a[0][1]: nan", "a[1][0]: inf"],
+        ),
+        ((1.0, math.nan), [1.0, None], ["[1]: nan"]),
+        (math.nan, None, ["$: nan"]),
+        ({3: -math.inf}, {3: None}, ["3: -inf"]),
+    ],
+)
 def test_finite_json(obj, clean, notes):
     got, got_notes = finite_json(obj)
     assert got == clean and got_notes == notes
-    assert all(type(a) is type(b) for a, b in zip(_leaves(got), _leaves(clean)))  # numpy scalars became Python ones
+    assert all(
+        type(a) is type(b) for a, b in zip(_leaves(got), _leaves(clean))
+    )  # numpy scalars became Python ones
 
 
 def _leaves(o):
@@ -55,7 +78,10 @@ def test_finite_json_leaves_its_input_alone():
 
 def test_write_json_atomic_writes_null_and_records_why(tmp_path):
     path = tmp_path / "metrics.json"
-    write_json_atomic(path, {"summary": {"psnr": float("nan"), "ssim": np.float32(0.5)}, "depth": np.array([np.inf])})
+    write_json_atomic(
+        path,
+        {"summary": {"psnr": float("nan"), "ssim": np.float32(0.5)}, "depth": np.array([np.inf])},
+    )
     got = strict_load(path)
     assert got["summary"] == {"psnr": None, "ssim": 0.5} and got["depth"] == [None]
     assert got["non_finite"] == ["summary.psnr: nan", "depth[0]: inf"]
@@ -84,18 +110,37 @@ def test_an_unserialisable_value_still_fails_and_leaves_nothing(tmp_path):
 
 
 def test_the_report_shows_null_metrics_as_a_dash():
-    m = {"preset": "fast", "run_dir": "/r", "train_seconds": None, "steps": 1,
-         "summary": {"psnr": None, "ssim": None, "n_views": 1, "image_size": [8, 8], "render_s_median": None},
-         "views": [{"name": "v.png", "psnr": None, "ssim": None, "render_s": None, "image": "views/v.png"}],
-         "protocol": {}, "stages": {}, "machine": {}}
+    m = {
+        "preset": "fast",
+        "run_dir": "/r",
+        "train_seconds": None,
+        "steps": 1,
+        "summary": {
+            "psnr": None,
+            "ssim": None,
+            "n_views": 1,
+            "image_size": [8, 8],
+            "render_s_median": None,
+        },
+        "views": [
+            {"name": "v.png", "psnr": None, "ssim": None, "render_s": None, "image": "views/v.png"}
+        ],
+        "protocol": {},
+        "stages": {},
+        "machine": {},
+    }
     page = report.report_html(m, has_plot=False)
-    assert "Test PSNR <b>&mdash; dB</b>, SSIM <b>&mdash;</b>" in page and "v.png: &mdash; dB" in page
+    assert (
+        "Test PSNR <b>&mdash; dB</b>, SSIM <b>&mdash;</b>" in page and "v.png: &mdash; dB" in page
+    )
 
 
 def test_summarize_reads_null_metrics_as_missing(tmp_path):
     ev = tmp_path / "scene" / "eval-fast-true"
-    write_json_atomic(ev / "metrics.json", {"preset": "fast", "summary": {"psnr": math.nan, "ssim": 0.5,
-                                                                          "render_s_median": math.inf}})
+    write_json_atomic(
+        ev / "metrics.json",
+        {"preset": "fast", "summary": {"psnr": math.nan, "ssim": 0.5, "render_s_median": math.inf}},
+    )
     rows = run.summarize(tmp_path)
     assert rows[0]["psnr"] is None and rows[0]["ssim"] == 0.5 and rows[0]["render_s"] is None
     assert strict_load(tmp_path / "summary.json")[0]["psnr"] is None

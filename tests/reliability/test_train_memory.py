@@ -35,8 +35,18 @@ def test_a_step_too_large_for_the_machine_is_refused_unless_allowed(monkeypatch)
 def test_the_cli_refuses_before_writing(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(machine, "available_memory_bytes", lambda: 4 << 30)
     out = tmp_path / "run"
-    rc = cli_main(["train", str(tmp_path / "no-data-needed"), "--out", str(out), "--preset", "fast",
-                     "--batch-rays", str(1 << 20)])
+    rc = cli_main(
+        [
+            "train",
+            str(tmp_path / "no-data-needed"),
+            "--out",
+            str(out),
+            "--preset",
+            "fast",
+            "--batch-rays",
+            str(1 << 20),
+        ]
+    )
     assert rc == 2 and "GiB available" in capsys.readouterr().err
     assert not out.exists()
 
@@ -47,7 +57,9 @@ def test_a_render_chunk_too_large_is_refused_before_the_weights_are_read(tmp_pat
     assert chunk_memory_bytes(double) > chunk_memory_bytes(fast)
     monkeypatch.setattr(machine, "available_memory_bytes", lambda: 1 << 30)
     run = tmp_path / "run"
-    rundir.write_config(run, C.replace(fast, train={"chunk_rays": 1 << 18}))  # no checkpoint: never read
+    rundir.write_config(
+        run, C.replace(fast, train={"chunk_rays": 1 << 18})
+    )  # no checkpoint: never read
     with pytest.raises(ResourceError, match=r"rendering chunks of 262144 rays"):
         render_run(run, tmp_path / "out")
     assert not (tmp_path / "out").exists()

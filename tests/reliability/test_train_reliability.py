@@ -24,13 +24,42 @@ from pipeline.core.errors import EXIT_USER_ERROR, ConfigError
 from pipeline.core.fsutil import directory_lock, host_tag
 from tests.reliability.conftest import ROOT
 
-TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
-                 field={"depth": 2, "width": 32, "skips": (1,), "color_width": 16, "pos_freqs": 4, "dir_freqs": 2},
-                 sampling={"n_coarse": 8, "n_fine": 8},
-                 train={"iters": 6, "batch_rays": 64, "val_every": 0, "ckpt_every": 3, "log_every": 1,
-                        "precision": "fp32"})
-TRAIN_ARGS = ["--preset", "paper-small", "--iters", "2", "--batch-rays", "32", "--n-coarse", "4", "--n-fine", "4",
-              "--val-every", "0", "-q"]
+TINY = C.replace(
+    C.get_preset("paper-small"),
+    preset="tiny",
+    field={
+        "depth": 2,
+        "width": 32,
+        "skips": (1,),
+        "color_width": 16,
+        "pos_freqs": 4,
+        "dir_freqs": 2,
+    },
+    sampling={"n_coarse": 8, "n_fine": 8},
+    train={
+        "iters": 6,
+        "batch_rays": 64,
+        "val_every": 0,
+        "ckpt_every": 3,
+        "log_every": 1,
+        "precision": "fp32",
+    },
+)
+TRAIN_ARGS = [
+    "--preset",
+    "paper-small",
+    "--iters",
+    "2",
+    "--batch-rays",
+    "32",
+    "--n-coarse",
+    "4",
+    "--n-fine",
+    "4",
+    "--val-every",
+    "0",
+    "-q",
+]
 RUN_FILES = ("config.json", "meta.json", "metrics.jsonl", "checkpoints")
 
 
@@ -69,10 +98,29 @@ def test_a_second_train_of_the_same_run_dir_is_refused_naming_the_holder(tiny_sp
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     with directory_lock(run, "training run"):  # held by this process: the CLI below is a second one
-        p = subprocess.run([sys.executable, "-m", "pipeline.commands", "train", str(tiny_sphere), "--out", str(run),
-                            *TRAIN_ARGS], check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pipeline.commands",
+                "train",
+                str(tiny_sphere),
+                "--out",
+                str(run),
+                *TRAIN_ARGS,
+            ],
+            check=False,
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert p.returncode == EXIT_USER_ERROR, p.stderr
-    assert f"error: {run}: another process is writing this training run: pid {os.getpid()} on host" in p.stderr
+    assert (
+        f"error: {run}: another process is writing this training run: pid {os.getpid()} on host"
+        in p.stderr
+    )
     assert "Traceback" not in p.stderr
     assert not run.exists()  # nothing written by the refused writer
 
@@ -80,8 +128,14 @@ def test_a_second_train_of_the_same_run_dir_is_refused_naming_the_holder(tiny_sp
 def test_a_render_into_a_locked_output_is_refused(trained, tmp_path, capsys):
     out = tmp_path / "render"
     with directory_lock(out, "render output"):
-        assert main(["render", str(trained), "--out", str(out), "--limit", "1", "-q"]) == EXIT_USER_ERROR
-    assert f"{out}: another process is writing this render output: pid {os.getpid()}" in capsys.readouterr().err
+        assert (
+            main(["render", str(trained), "--out", str(out), "--limit", "1", "-q"])
+            == EXIT_USER_ERROR
+        )
+    assert (
+        f"{out}: another process is writing this render output: pid {os.getpid()}"
+        in capsys.readouterr().err
+    )
     assert not out.exists()
 
 
@@ -89,18 +143,24 @@ def test_a_render_into_a_locked_output_is_refused(trained, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("how", ["truncated", "empty", "garbage"])
-def test_a_damaged_final_checkpoint_falls_back_to_the_last_valid_one(run_copy, tmp_path, caplog, how):
+def test_a_damaged_final_checkpoint_falls_back_to_the_last_valid_one(
+    run_copy, tmp_path, caplog, how
+):
     final = run_copy / "checkpoints" / "final.pt"
     damage(final, how)
     with caplog.at_level(logging.WARNING, logger="nerf.engine.rundir"):
         _, _, ckpt, _ = rundir.load_run(run_copy, device=torch.device("cpu"))
     assert ckpt["step"] == 6  # step_0000006.pt
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert any(str(final) in w and "damaged checkpoint" in w and "skipped" in w for w in warned), warned
+    assert any(str(final) in w and "damaged checkpoint" in w and "skipped" in w for w in warned), (
+        warned
+    )
     # render and --resume go on from it; resuming writes a valid final.pt again
     assert main(["render", str(run_copy), "--out", str(tmp_path / "r"), "--limit", "1", "-q"]) == 0
     assert json.loads((tmp_path / "r" / "render.json").read_text())["checkpoint_step"] == 6
-    res = train(TINY, json.loads((run_copy / "meta.json").read_text())["data_dir"], run_copy, resume=True)
+    res = train(
+        TINY, json.loads((run_copy / "meta.json").read_text())["data_dir"], run_copy, resume=True
+    )
     assert res.steps == 6 and rundir.load_checkpoint(final)["step"] == 6
 
 
@@ -111,12 +171,21 @@ def test_damaged_newer_checkpoints_are_skipped_down_to_a_valid_one(run_copy, cap
     with caplog.at_level(logging.WARNING, logger="nerf.engine.rundir"):
         assert rundir.latest_checkpoint(run_copy) == ck / "step_0000003.pt"
     text = caplog.text
-    assert "final.pt: damaged checkpoint" in text and "step_0000006.pt: damaged checkpoint (0 bytes" in text
+    assert (
+        "final.pt: damaged checkpoint" in text
+        and "step_0000006.pt: damaged checkpoint (0 bytes" in text
+    )
 
 
-def test_no_valid_checkpoint_is_an_error_naming_the_run_and_every_damaged_file(run_copy, tmp_path, capsys):
+def test_no_valid_checkpoint_is_an_error_naming_the_run_and_every_damaged_file(
+    run_copy, tmp_path, capsys
+):
     ck = run_copy / "checkpoints"
-    for name, how in (("final.pt", "garbage"), ("step_0000006.pt", "truncated"), ("step_0000003.pt", "empty")):
+    for name, how in (
+        ("final.pt", "garbage"),
+        ("step_0000006.pt", "truncated"),
+        ("step_0000003.pt", "empty"),
+    ):
         damage(ck / name, how)
     with pytest.raises(rundir.RunDirError) as e:
         rundir.latest_checkpoint(run_copy)
@@ -133,7 +202,10 @@ def test_a_checkpoint_without_the_expected_keys_is_damaged(tmp_path):
     path = rundir.checkpoint_dir(tmp_path) / "final.pt"
     path.parent.mkdir()
     torch.save({"step": 3}, path)  # unpickles, but holds no model
-    with pytest.raises(rundir.CheckpointError, match=r"final.pt: damaged checkpoint \(missing \['model', 'scene'\]\)"):
+    with pytest.raises(
+        rundir.CheckpointError,
+        match=r"final.pt: damaged checkpoint \(missing \['model', 'scene'\]\)",
+    ):
         rundir.load_checkpoint(path)
 
 
@@ -141,7 +213,9 @@ def test_half_written_checkpoints_of_dead_writers_are_removed(tiny_sphere, tmp_p
     ck = tmp_path / "run" / "checkpoints"
     ck.mkdir(parents=True)
     dead = ck / f".step_0000009.pt.{dead_pid}-{host_tag()}.abcd1234.tmp"  # a writer killed mid-save
-    live = ck / f".step_0000012.pt.1-{host_tag()}.abcd1234.tmp"  # pid 1 lives: its writer may be saving now
+    live = (
+        ck / f".step_0000012.pt.1-{host_tag()}.abcd1234.tmp"
+    )  # pid 1 lives: its writer may be saving now
     for p in (dead, live):
         p.write_bytes(b"half a checkpoint")
     train(TINY, tiny_sphere, tmp_path / "run")
@@ -152,49 +226,72 @@ def test_half_written_checkpoints_of_dead_writers_are_removed(tiny_sphere, tmp_p
 # --- 3. runs of no steps ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("flag, value, says", [
-    ("--iters", "0", "must be a positive integer (1 or more), got 0"),
-    ("--iters", "-5", "must be a positive integer (1 or more), got -5"),
-    ("--minutes", "-1", "must be a positive number (more than 0), got -1"),
-    ("--minutes", "0", "must be a positive number (more than 0), got 0"),
-    ("--batch-rays", "0", "must be a positive integer (1 or more), got 0"),
-    ("--downscale", "16", "invalid choice: 16 (choose from 1, 2, 4, 8)"),
-])
-def test_train_flags_that_make_an_empty_run_are_refused(tiny_sphere, tmp_path, capsys, flag, value, says):
+@pytest.mark.parametrize(
+    "flag, value, says",
+    [
+        ("--iters", "0", "must be a positive integer (1 or more), got 0"),
+        ("--iters", "-5", "must be a positive integer (1 or more), got -5"),
+        ("--minutes", "-1", "must be a positive number (more than 0), got -1"),
+        ("--minutes", "0", "must be a positive number (more than 0), got 0"),
+        ("--batch-rays", "0", "must be a positive integer (1 or more), got 0"),
+        ("--downscale", "16", "invalid choice: 16 (choose from 1, 2, 4, 8)"),
+    ],
+)
+def test_train_flags_that_make_an_empty_run_are_refused(
+    tiny_sphere, tmp_path, capsys, flag, value, says
+):
     with pytest.raises(SystemExit) as e:
-        main(["train", str(tiny_sphere), "--out", str(tmp_path / "run"), *TRAIN_ARGS, flag, value])  # the last wins
+        main(
+            ["train", str(tiny_sphere), "--out", str(tmp_path / "run"), *TRAIN_ARGS, flag, value]
+        )  # the last wins
     assert e.value.code == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert f"argument {flag}: {says}" in err
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("train_changes, says", [
-    ({"iters": 0}, "train.iters must be 1 or more"),
-    ({"iters": -5}, "train.iters must be 1 or more"),
-    ({"minutes": 0.0}, "train.minutes must be more than 0"),
-    ({"minutes": -1.0}, "train.minutes must be more than 0"),
-    ({"batch_rays": 0}, "train.batch_rays must be 1 or more: the batch size is 0 rays per step"),
-])
-def test_the_library_refuses_configs_of_no_steps_before_writing(tiny_sphere, tmp_path, train_changes, says):
+@pytest.mark.parametrize(
+    "train_changes, says",
+    [
+        ({"iters": 0}, "train.iters must be 1 or more"),
+        ({"iters": -5}, "train.iters must be 1 or more"),
+        ({"minutes": 0.0}, "train.minutes must be more than 0"),
+        ({"minutes": -1.0}, "train.minutes must be more than 0"),
+        (
+            {"batch_rays": 0},
+            "train.batch_rays must be 1 or more: the batch size is 0 rays per step",
+        ),
+    ],
+)
+def test_the_library_refuses_configs_of_no_steps_before_writing(
+    tiny_sphere, tmp_path, train_changes, says
+):
     with pytest.raises(ConfigError, match=says) as e:
         train(C.replace(TINY, train=train_changes), tiny_sphere, tmp_path / "run")
-    assert "NaN" not in str(e.value) and "pixels" not in str(e.value)  # the batch size, not the data
+    assert "NaN" not in str(e.value) and "pixels" not in str(
+        e.value
+    )  # the batch size, not the data
     assert list(tmp_path.iterdir()) == []
 
 
 def test_a_run_that_ends_after_0_steps_is_not_complete(tiny_sphere, tmp_path):
     with pytest.raises(EmptyRunError, match="ended after 0 training steps"):
-        train(C.replace(TINY, train={"minutes": 1e-12}), tiny_sphere, tmp_path / "run")  # over before step 1
+        train(
+            C.replace(TINY, train={"minutes": 1e-12}), tiny_sphere, tmp_path / "run"
+        )  # over before step 1
     assert looks_like_no_run(tmp_path / "run")
 
 
 def test_an_empty_batch_names_the_batch_size_not_the_pixels(tiny_sphere):
-    model = trainer_mod.build_model(TINY, trainer_mod.load_dataset(tiny_sphere, TINY.data, splits=("train",)))
+    model = trainer_mod.build_model(
+        TINY, trainer_mod.load_dataset(tiny_sphere, TINY.data, splits=("train",))
+    )
     opt = torch.optim.Adam(model.parameters())
     empty = torch.zeros(0, 3)
     with pytest.raises(ConfigError, match="batch holds 0 rays"):
-        trainer_mod.train_step(model, opt, trainer_mod.RayBatch(empty, empty), empty, torch.Generator(), 1e-3, None)
+        trainer_mod.train_step(
+            model, opt, trainer_mod.RayBatch(empty, empty), empty, torch.Generator(), 1e-3, None
+        )
 
 
 # --- 4. --out a file, or in a place that cannot be written ------------------------------------------------------
@@ -213,10 +310,14 @@ def test_out_naming_a_file_is_refused(trained, tiny_sphere, tmp_path, capsys, co
 
 
 @pytest.mark.parametrize("command", ["train", "render"])
-def test_out_where_nothing_can_be_written_is_refused(trained, tiny_sphere, tmp_path, capsys, monkeypatch, command):
+def test_out_where_nothing_can_be_written_is_refused(
+    trained, tiny_sphere, tmp_path, capsys, monkeypatch, command
+):
     real_open = os.open
 
-    def denied(path, *a, **k):  # what a 0o555 parent does to a non-root user (tests may run as root)
+    def denied(
+        path, *a, **k
+    ):  # what a 0o555 parent does to a non-root user (tests may run as root)
         if str(path).endswith(".lock"):
             raise PermissionError(13, "Permission denied", str(path))
         return real_open(path, *a, **k)
@@ -226,12 +327,18 @@ def test_out_where_nothing_can_be_written_is_refused(trained, tiny_sphere, tmp_p
     extra = TRAIN_ARGS if command == "train" else ["-q"]
     assert main([command, str(src), "--out", str(tmp_path / "out"), *extra]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
-    assert f"error: {tmp_path / 'out'}: cannot create its lock file" in err and "Permission denied" in err
+    assert (
+        f"error: {tmp_path / 'out'}: cannot create its lock file" in err
+        and "Permission denied" in err
+    )
     assert list(tmp_path.iterdir()) == []
 
 
 def test_out_in_a_read_only_directory_is_refused_for_real(tiny_sphere, read_only_dir, capsys):
-    assert main(["train", str(tiny_sphere), "--out", str(read_only_dir / "run"), *TRAIN_ARGS]) == EXIT_USER_ERROR
+    assert (
+        main(["train", str(tiny_sphere), "--out", str(read_only_dir / "run"), *TRAIN_ARGS])
+        == EXIT_USER_ERROR
+    )
     assert "Permission denied" in capsys.readouterr().err
 
 
@@ -242,8 +349,12 @@ def _fails_at_first_step(*a, **k):
     raise NonFiniteError("loss is nan (non-finite); the step was not applied")
 
 
-def test_a_run_that_fails_in_its_first_steps_leaves_no_run_behind(tiny_sphere, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(trainer_mod, "train_step", _fails_at_first_step)  # after config.json and meta.json
+def test_a_run_that_fails_in_its_first_steps_leaves_no_run_behind(
+    tiny_sphere, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setattr(
+        trainer_mod, "train_step", _fails_at_first_step
+    )  # after config.json and meta.json
     run = tmp_path / "run"
     assert main(["train", str(tiny_sphere), "--out", str(run), *TRAIN_ARGS]) == EXIT_USER_ERROR
     assert "loss is nan" in capsys.readouterr().err
@@ -280,7 +391,19 @@ def test_a_failed_resume_removes_nothing(run_copy, tiny_sphere, monkeypatch):
 
 def test_a_single_training_view_is_a_warning_not_an_error(tiny_sphere, tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="nerf.engine.trainer"):
-        res = train(C.replace(TINY, train={"iters": 1}, data={"n_train_images": 1}), tiny_sphere, tmp_path / "run")
+        res = train(
+            C.replace(TINY, train={"iters": 1}, data={"n_train_images": 1}),
+            tiny_sphere,
+            tmp_path / "run",
+        )
     assert res.steps == 1
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and r.name == "nerf.engine.trainer"]
-    assert len(warned) == 1 and "a single training view" in warned[0] and "cannot constrain the geometry" in warned[0]
+    warned = [
+        r.getMessage()
+        for r in caplog.records
+        if r.levelno == logging.WARNING and r.name == "nerf.engine.trainer"
+    ]
+    assert (
+        len(warned) == 1
+        and "a single training view" in warned[0]
+        and "cannot constrain the geometry" in warned[0]
+    )

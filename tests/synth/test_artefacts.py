@@ -33,7 +33,9 @@ def test_drift_stays_in_its_bounds_is_reproducible_and_varies_between_views():
     assert np.all(np.abs(wb - 1) <= 0.04) and np.all(wb[:, 1] == 1.0)  # green is the reference
     img = np.full((4, 4, 3), 0.25, np.float32)
     out = apply_capture(img, views[0])
-    np.testing.assert_allclose(out[0, 0], 0.25 * views[0].colour_gain, rtol=1e-6)  # exactly the recorded gain
+    np.testing.assert_allclose(
+        out[0, 0], 0.25 * views[0].colour_gain, rtol=1e-6
+    )  # exactly the recorded gain
 
 
 def test_noise_has_the_poisson_gaussian_variance():
@@ -49,8 +51,15 @@ def test_noise_has_the_poisson_gaussian_variance():
     assert dark.min() >= 0.0  # no negative light
 
 
-@pytest.mark.parametrize("bad", [dict(exposure_stops=-1), dict(white_balance=1.0), dict(noise_read=float("nan")),
-                                 dict(exposure_stops=5)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(exposure_stops=-1),
+        dict(white_balance=1.0),
+        dict(noise_read=float("nan")),
+        dict(exposure_stops=5),
+    ],
+)
 def test_impossible_settings_are_refused_by_name(bad):
     with pytest.raises(CaptureError, match=f"capture.{next(iter(bad))}"):
         view_captures(CaptureSpec(**bad), 2, seed=0)
@@ -59,14 +68,23 @@ def test_impossible_settings_are_refused_by_name(bad):
 def test_the_truth_is_json_ready():
     views = view_captures(CaptureSpec(exposure_stops=0.3), 3, seed=0)
     d = captures_json(views)
-    assert len(d) == 3 and set(d[0]) == {"exposure_gain", "white_balance", "noise_shot", "noise_read", "seed",
-                                         "motion_px", "motion_dir"}
+    assert len(d) == 3 and set(d[0]) == {
+        "exposure_gain",
+        "white_balance",
+        "noise_shot",
+        "noise_read",
+        "seed",
+        "motion_px",
+        "motion_dir",
+    }
     assert all(isinstance(x["exposure_gain"], float) for x in d)
 
 
 def test_a_drifting_capture_records_its_truth_and_keeps_the_clean_radiance(tmp_path):
     clean_cfg = RenderConfig(res=24, views=3, spp=4, seed=2)
-    drift_cfg = RenderConfig(res=24, views=3, spp=4, seed=2, capture=CaptureSpec(exposure_stops=0.5, white_balance=0.05))
+    drift_cfg = RenderConfig(
+        res=24, views=3, spp=4, seed=2, capture=CaptureSpec(exposure_stops=0.5, white_balance=0.05)
+    )
     assert prepare("default", clean_cfg).fingerprint != prepare("default", drift_cfg).fingerprint
     synthesize("default", tmp_path / "clean", clean_cfg)
     synthesize("default", tmp_path / "drift", drift_cfg)
@@ -82,18 +100,39 @@ def test_a_drifting_capture_records_its_truth_and_keeps_the_clean_radiance(tmp_p
         a = imageio.read_image(tmp_path / "clean" / "images" / f"{name}.png")
         b = imageio.read_image(tmp_path / "drift" / "images" / f"{name}.png")
         lin_a, lin_b = imageio.linear_from_srgb(a[..., :3]), imageio.linear_from_srgb(b[..., :3])
-        covered = (a[..., 3] > 0.99) & (lin_a.max(-1) < 0.5) & (lin_a.min(-1) > 0.02)  # opaque, unclipped
+        covered = (
+            (a[..., 3] > 0.99) & (lin_a.max(-1) < 0.5) & (lin_a.min(-1) > 0.02)
+        )  # opaque, unclipped
         gain = np.asarray(v["exposure_gain"]) * np.asarray(v["white_balance"])
         ratio = np.median(lin_b[covered] / lin_a[covered], axis=0)
-        np.testing.assert_allclose(ratio, gain, rtol=0.03)  # the recorded colour gain, through 8-bit sRGB
+        np.testing.assert_allclose(
+            ratio, gain, rtol=0.03
+        )  # the recorded colour gain, through 8-bit sRGB
 
 
 def test_a_phone_like_folder_of_jpegs(tmp_path):
-    cfg = RenderConfig(res=32, views=3, spp=4, seed=1, layout="images", jpeg_quality=85,
-                       capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4))
+    cfg = RenderConfig(
+        res=32,
+        views=3,
+        spp=4,
+        seed=1,
+        layout="images",
+        jpeg_quality=85,
+        capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4),
+    )
     synthesize("default", tmp_path / "jpg", cfg)
-    synthesize("default", tmp_path / "png", RenderConfig(res=32, views=3, spp=4, seed=1, layout="images",
-                                                         capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4)))
+    synthesize(
+        "default",
+        tmp_path / "png",
+        RenderConfig(
+            res=32,
+            views=3,
+            spp=4,
+            seed=1,
+            layout="images",
+            capture=CaptureSpec(exposure_stops=0.3, noise_shot=1e-4),
+        ),
+    )
     jpgs = sorted((tmp_path / "jpg" / "images").iterdir())
     assert [p.suffix for p in jpgs] == [".jpg"] * 3
     for j in jpgs:

@@ -19,8 +19,14 @@ def read_ply_mesh(path):
     n_v = int(next(ln.split()[-1] for ln in lines if ln.startswith("element vertex")))
     n_f = int(next(ln.split()[-1] for ln in lines if ln.startswith("element face")))
     n_props = sum(1 for ln in lines if ln.startswith("property float"))
-    v = np.frombuffer(body[: n_v * n_props * 4], "<f4").reshape(n_v, n_props)[:, :3].astype(np.float64)
-    f = np.frombuffer(body[n_v * n_props * 4:], dtype=[("n", "u1"), ("i", "<i4", (3,))], count=n_f)["i"]
+    v = (
+        np.frombuffer(body[: n_v * n_props * 4], "<f4")
+        .reshape(n_v, n_props)[:, :3]
+        .astype(np.float64)
+    )
+    f = np.frombuffer(
+        body[n_v * n_props * 4 :], dtype=[("n", "u1"), ("i", "<i4", (3,))], count=n_f
+    )["i"]
     return v, f.astype(np.int64)
 
 
@@ -40,11 +46,13 @@ def point_triangle_distance(p, a, b, c):
         v = vb / denom
         w = vc / denom
     closest = a + v[:, None] * ab + w[:, None] * ac  # interior
+
     # Fall back to the nearest point on each edge when outside the triangle.
     def seg(p0, p1):
         d = p1 - p0
         t = np.clip(np.sum((p - p0) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-300), 0, 1)
         return p0 + t[:, None] * d
+
     outside = (va < 0) | (vb < 0) | (vc < 0) | ~np.isfinite(v) | ~np.isfinite(w)
     cands = np.stack([seg(a, b), seg(b, c), seg(c, a)])
     dist_edge = np.min(np.linalg.norm(cands - p[None], axis=-1), axis=0)
@@ -106,7 +114,9 @@ def test_mesh_vertices_project_inside_mask(tiny_sphere):
         pose, cam, fr = pose_and_cam(tiny_sphere, k)
         mask = imageio.read_png(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
         uv, z = cv.project_opengl(v, pose, cam)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.w) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.h) & (z > 0)
+        inside = (
+            (uv[:, 0] >= 0) & (uv[:, 0] < cam.w) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.h) & (z > 0)
+        )
         px = np.floor(uv[inside]).astype(int)
         # Every vertex falls in the silhouette's pixel or next to it (the mask samples pixel centres).
         dilated = mask.copy()
@@ -115,7 +125,9 @@ def test_mesh_vertices_project_inside_mask(tiny_sphere):
                 dilated |= np.roll(np.roll(mask, dy, 0), dx, 1)
         assert dilated[px[:, 1], px[:, 0]].all()
         # Vertices well inside the silhouette (facing the camera, not grazing) land on covered pixels.
-        n = v[inside] / np.linalg.norm(v[inside], axis=1, keepdims=True)  # unit sphere: normal = position
+        n = v[inside] / np.linalg.norm(
+            v[inside], axis=1, keepdims=True
+        )  # unit sphere: normal = position
         to_cam = pose[:3, 3] - v[inside]
         facing = np.sum(n * to_cam, 1) / np.linalg.norm(to_cam, axis=1) > 0.3
         assert facing.sum() > 100
@@ -143,8 +155,16 @@ def test_multiview_consistency(tiny_multi):
             zb = np.load(tiny_multi / fb["depth_npy_path"])
             uv, z = cv.project_opengl(pts, pose_b, cam)
             base = np.floor(uv - 0.5).astype(int)  # top-left of the 4 surrounding pixel centres
-            ok = (base[:, 0] >= 0) & (base[:, 0] < cam.w - 1) & (base[:, 1] >= 0) & (base[:, 1] < cam.h - 1) & (z > 0)
-            zs = np.stack([zb[base[ok, 1] + dy, base[ok, 0] + dx] for dy in (0, 1) for dx in (0, 1)], 1)
+            ok = (
+                (base[:, 0] >= 0)
+                & (base[:, 0] < cam.w - 1)
+                & (base[:, 1] >= 0)
+                & (base[:, 1] < cam.h - 1)
+                & (z > 0)
+            )
+            zs = np.stack(
+                [zb[base[ok, 1] + dy, base[ok, 0] + dx] for dy in (0, 1) for dx in (0, 1)], 1
+            )
             tol = 0.05 * z[ok, None]
             consistent = np.any((zs > 0) & (zs <= z[ok, None] + tol), axis=1)
             assert consistent.mean() > 0.99, (a, b, consistent.mean())
@@ -162,7 +182,9 @@ def test_png_equals_srgb_of_exr(tiny_sphere):
         png = imageio.read_png(tiny_sphere / fr["file_path"])
         straight = imageio.straight_from_premultiplied(rgba)
         expect = imageio.srgb_from_linear(straight[..., :3])
-        covered = rgba[..., 3] > 0.05  # straight colour of nearly transparent pixels is ill-conditioned
+        covered = (
+            rgba[..., 3] > 0.05
+        )  # straight colour of nearly transparent pixels is ill-conditioned
         assert np.abs(png[..., :3][covered] - expect[covered]).max() <= 0.5 / 255 + 1e-6
         assert np.abs(png[..., 3] - rgba[..., 3]).max() <= 0.5 / 255 + 1e-6
         white = imageio.read_png(tiny_sphere / fr["white_file_path"])
@@ -200,15 +222,33 @@ def test_normals_are_unit_and_face_the_camera(tiny_sphere):
 
 def test_transforms_json_contract(tiny_sphere):
     t = load_transforms(tiny_sphere)
-    for key in ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "frames",
-                "train_filenames", "val_filenames", "test_filenames"):
+    for key in (
+        "camera_model",
+        "fl_x",
+        "fl_y",
+        "cx",
+        "cy",
+        "w",
+        "h",
+        "frames",
+        "train_filenames",
+        "val_filenames",
+        "test_filenames",
+    ):
         assert key in t
     assert t["camera_model"] == "PINHOLE"
     tr, va, te = (set(t[k]) for k in ("train_filenames", "val_filenames", "test_filenames"))
     assert not (tr & te) and not (tr & va) and not (va & te)
     assert tr | va | te == {f["file_path"] for f in t["frames"]}
     for f in t["frames"]:
-        for key in ("file_path", "depth_file_path", "depth_npy_path", "mask_path", "exr_file_path", "white_file_path"):
+        for key in (
+            "file_path",
+            "depth_file_path",
+            "depth_npy_path",
+            "mask_path",
+            "exr_file_path",
+            "white_file_path",
+        ):
             assert (tiny_sphere / f[key]).is_file(), (key, f[key])
         m = np.array(f["transform_matrix"])
         assert m.shape == (4, 4) and np.array_equal(m[3], [0, 0, 0, 1])

@@ -22,13 +22,27 @@ def blender(tmp_path_factory):
 
 def test_blender_layout_is_the_original_one(blender):
     names = sorted(p.name for p in blender.iterdir())
-    assert names == [MARKER, "test", "train", "transforms_test.json", "transforms_train.json",
-                     "transforms_val.json", "val"]
+    assert names == [
+        MARKER,
+        "test",
+        "train",
+        "transforms_test.json",
+        "transforms_train.json",
+        "transforms_val.json",
+        "val",
+    ]
     for split in ("train", "val", "test"):
         t = json.loads((blender / f"transforms_{split}.json").read_text())
-        assert set(t) == {"camera_angle_x", "frames"}  # no aabb, no intrinsics beyond the field of view
+        assert set(t) == {
+            "camera_angle_x",
+            "frames",
+        }  # no aabb, no intrinsics beyond the field of view
         for k, f in enumerate(t["frames"]):
-            assert f["file_path"] == f"./{split}/r_{k}" and set(f) == {"file_path", "rotation", "transform_matrix"}
+            assert f["file_path"] == f"./{split}/r_{k}" and set(f) == {
+                "file_path",
+                "rotation",
+                "transform_matrix",
+            }
             img = imageio.read_png(blender / split / f"r_{k}.png")
             assert img.shape == (32, 32, 4)  # RGBA
 

@@ -28,8 +28,12 @@ GiB = 2**30
 
 
 def test_memory_estimate_grows_with_pixels_not_samples():
-    assert render_memory_bytes(RenderConfig(res=16000, spp=1)) == 256 * 16000**2 + 1024 * 2**20  # about 62.0 GiB
-    assert render_memory_bytes(RenderConfig(res=512, spp=1)) == render_memory_bytes(RenderConfig(res=512, spp=1024))
+    assert (
+        render_memory_bytes(RenderConfig(res=16000, spp=1)) == 256 * 16000**2 + 1024 * 2**20
+    )  # about 62.0 GiB
+    assert render_memory_bytes(RenderConfig(res=512, spp=1)) == render_memory_bytes(
+        RenderConfig(res=512, spp=1024)
+    )
 
 
 def test_the_largest_resolution_fits_32_bit_array_indices():
@@ -41,8 +45,12 @@ def test_the_largest_resolution_fits_32_bit_array_indices():
 
 def test_a_render_too_large_is_refused_before_anything_is_written(tmp_path, monkeypatch):
     monkeypatch.setattr(machine, "available_memory_bytes", lambda: 4 * GiB)
-    monkeypatch.setattr(D, "make_texture", lambda spec: np.full((4, 4, 3), 0.5, np.float32))  # not 1 s of work
-    with pytest.raises(ResourceError, match=r"^rendering 8192x8192 needs about 17\.0 GiB, 4\.0 GiB available"):
+    monkeypatch.setattr(
+        D, "make_texture", lambda spec: np.full((4, 4, 3), 0.5, np.float32)
+    )  # not 1 s of work
+    with pytest.raises(
+        ResourceError, match=r"^rendering 8192x8192 needs about 17\.0 GiB, 4\.0 GiB available"
+    ):
         check_render_memory(RenderConfig(res=8192))
     check_render_memory(RenderConfig(res=8192), allow=True)  # allowed: a warning only
     with pytest.raises(ResourceError):
@@ -73,10 +81,19 @@ print(json.dumps({"base": base, "peak": status_bytes("VmHWM:")}))
 def test_the_estimate_bounds_the_measured_peak_memory():
     """Calibration check: one view at 1024x1024 stays below the estimate (measured: ~350 MiB over the base)."""
     res = 1024
-    r = subprocess.run([sys.executable, "-c", PEAK, str(res)], check=False, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", PEAK, str(res)],
+        check=False,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout.strip().splitlines()[-1])
     used = m["peak"] - m["base"]
     estimate = render_memory_bytes(RenderConfig(res=res))
     assert used < estimate, (used, estimate)
-    assert used > 0.3 * (RENDER_BYTES_PER_PIXEL * res * res)  # the per-pixel term is not wildly off either
+    assert used > 0.3 * (
+        RENDER_BYTES_PER_PIXEL * res * res
+    )  # the per-pixel term is not wildly off either

@@ -63,7 +63,7 @@ def test_dead_leaves_has_contrast_at_pixel_scale_and_wraps():
 def test_sky_envmap_is_brighter_above():
     env = sky_envmap()
     assert np.isfinite(env).all() and env.min() >= 0
-    assert env[: env.shape[0] // 2].mean() > env[env.shape[0] // 2:].mean()
+    assert env[: env.shape[0] // 2].mean() > env[env.shape[0] // 2 :].mean()
 
 
 @pytest.mark.parametrize("shape", ["sphere", "blob", "torus", "box"])
@@ -74,7 +74,9 @@ def test_builtin_shapes_are_closed_and_outward(shape):
     assert volume > 0  # outward orientation
     assert m.uvs is not None and m.uvs.min() >= 0 and m.uvs.max() <= 1
     np.testing.assert_allclose(np.linalg.norm(m.normals, axis=1), 1.0, atol=1e-9)
-    assert geometry.point_inside(m, np.array([[0.0, 0.0, 0.0] if shape != "torus" else [0.75, 0, 0]]))[0]
+    assert geometry.point_inside(
+        m, np.array([[0.0, 0.0, 0.0] if shape != "torus" else [0.75, 0, 0]])
+    )[0]
     assert not geometry.point_inside(m, np.array([[3.0, 0.0, 0.0]]))[0]
 
 
@@ -86,7 +88,9 @@ def test_sphere_volume_closed_form():
 
 
 def test_transform_mesh_order_scale_rotate_translate():
-    spec = MeshSpec(material="m", shape="box", scale=(2.0, 1.0, 1.0), rotate_deg=(0, 0, 90), translate=(0, 0, 5))
+    spec = MeshSpec(
+        material="m", shape="box", scale=(2.0, 1.0, 1.0), rotate_deg=(0, 0, 90), translate=(0, 0, 5)
+    )
     m = geometry.mesh_for_spec(spec, resolve=None)
     lo, hi = m.vertices.min(0), m.vertices.max(0)
     np.testing.assert_allclose(lo, [-1, -2, 4], atol=1e-9)

@@ -29,7 +29,9 @@ radius = 3.0
 
 
 def write_obj(path, vertices, faces):
-    lines = [f"v {x} {y} {z}" for x, y, z in vertices] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    lines = [f"v {x} {y} {z}" for x, y, z in vertices] + [
+        f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces
+    ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -55,9 +57,11 @@ def test_scene_file_round_trip(tmp_path, suffix):
     if suffix == ".toml":
         text = SCENE_TOML.format(mesh=mesh.name)
     else:
-        text = (f"name: from_file\nmeshes:\n  - file: {mesh.name}\n    material: m\n    scale: 0.8\n"
-                "materials:\n  m:\n    type: plastic\n    roughness: 0.2\n    texture: {kind: checker, tiles: 8}\n"
-                "camera:\n  rig: sphere\n  radius: 3.0\n")
+        text = (
+            f"name: from_file\nmeshes:\n  - file: {mesh.name}\n    material: m\n    scale: 0.8\n"
+            "materials:\n  m:\n    type: plastic\n    roughness: 0.2\n    texture: {kind: checker, tiles: 8}\n"
+            "camera:\n  rig: sphere\n  radius: 3.0\n"
+        )
     path = tmp_path / f"scene{suffix}"
     path.write_text(text)
     scene = load_scene_file(path)
@@ -85,31 +89,95 @@ def bad_cases(tmp_path):
     nan = write_obj(tmp_path / "nan.obj", [(0, 0, 0), (1, 0, 0), (float("nan"), 1, 0)], [(0, 1, 2)])
     base = '[[meshes]]\nfile = "{f}"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n'
     return {
-        "missing mesh": (_scene_file(tmp_path, base.format(f="nope.obj"), "a.toml"), RenderConfig(), "not found"),
-        "unreadable mesh": (_scene_file(tmp_path, base.format(f=garbage.name), "b.toml"), RenderConfig(), "garbage.obj"),
-        "empty mesh": (_scene_file(tmp_path, base.format(f=empty.name), "c.toml"), RenderConfig(), "empty"),
-        "non-finite vertices": (_scene_file(tmp_path, base.format(f=nan.name), "d.toml"), RenderConfig(), "non-finite"),
-        "unknown material": (_scene_file(tmp_path, base.format(f=good_mesh.name).replace('material = "m"', 'material = "x"'),
-                                         "e.toml"), RenderConfig(), "unknown material 'x'"),
-        "unknown material type": (_scene_file(tmp_path, base.format(f=good_mesh.name).replace('"diffuse"', '"velvet"'),
-                                              "f.toml"), RenderConfig(), "materials.m.type must be one of"),
-        "camera inside object": (_scene_file(tmp_path, base.format(f=good_mesh.name) + "[camera]\nradius = 0.2\n", "g.toml"),
-                                 RenderConfig(views=4), "inside mesh"),
+        "missing mesh": (
+            _scene_file(tmp_path, base.format(f="nope.obj"), "a.toml"),
+            RenderConfig(),
+            "not found",
+        ),
+        "unreadable mesh": (
+            _scene_file(tmp_path, base.format(f=garbage.name), "b.toml"),
+            RenderConfig(),
+            "garbage.obj",
+        ),
+        "empty mesh": (
+            _scene_file(tmp_path, base.format(f=empty.name), "c.toml"),
+            RenderConfig(),
+            "empty",
+        ),
+        "non-finite vertices": (
+            _scene_file(tmp_path, base.format(f=nan.name), "d.toml"),
+            RenderConfig(),
+            "non-finite",
+        ),
+        "unknown material": (
+            _scene_file(
+                tmp_path,
+                base.format(f=good_mesh.name).replace('material = "m"', 'material = "x"'),
+                "e.toml",
+            ),
+            RenderConfig(),
+            "unknown material 'x'",
+        ),
+        "unknown material type": (
+            _scene_file(
+                tmp_path, base.format(f=good_mesh.name).replace('"diffuse"', '"velvet"'), "f.toml"
+            ),
+            RenderConfig(),
+            "materials.m.type must be one of",
+        ),
+        "camera inside object": (
+            _scene_file(
+                tmp_path, base.format(f=good_mesh.name) + "[camera]\nradius = 0.2\n", "g.toml"
+            ),
+            RenderConfig(views=4),
+            "inside mesh",
+        ),
         "zero views": ("default", RenderConfig(views=0), "views must be a positive number"),
-        "resolution 0": ("default", RenderConfig(res=0), "res .image width = height. must be a positive"),
-        "unknown key": (_scene_file(tmp_path, base.format(f=good_mesh.name) + "[camera]\nradious = 3\n", "h.toml"),
-                        RenderConfig(), "unknown key"),
-        "unknown top-level key": (_scene_file(tmp_path, "colour = 1\n" + base.format(f=good_mesh.name), "i.toml"),
-                                  RenderConfig(), "colour"),
-        "bad toml": (_scene_file(tmp_path, "[[meshes]\n", "j.toml"), RenderConfig(), "cannot parse"),
-        "no meshes": (_scene_file(tmp_path, "name = 'x'\nmeshes = []\n[materials.m]\n", "k.toml"), RenderConfig(),
-                      "no meshes"),
+        "resolution 0": (
+            "default",
+            RenderConfig(res=0),
+            "res .image width = height. must be a positive",
+        ),
+        "unknown key": (
+            _scene_file(
+                tmp_path, base.format(f=good_mesh.name) + "[camera]\nradious = 3\n", "h.toml"
+            ),
+            RenderConfig(),
+            "unknown key",
+        ),
+        "unknown top-level key": (
+            _scene_file(tmp_path, "colour = 1\n" + base.format(f=good_mesh.name), "i.toml"),
+            RenderConfig(),
+            "colour",
+        ),
+        "bad toml": (
+            _scene_file(tmp_path, "[[meshes]\n", "j.toml"),
+            RenderConfig(),
+            "cannot parse",
+        ),
+        "no meshes": (
+            _scene_file(tmp_path, "name = 'x'\nmeshes = []\n[materials.m]\n", "k.toml"),
+            RenderConfig(),
+            "no meshes",
+        ),
     }
 
 
-CASES = ["missing mesh", "unreadable mesh", "empty mesh", "non-finite vertices", "unknown material",
-         "unknown material type", "camera inside object", "zero views", "resolution 0", "unknown key",
-         "unknown top-level key", "bad toml", "no meshes"]
+CASES = [
+    "missing mesh",
+    "unreadable mesh",
+    "empty mesh",
+    "non-finite vertices",
+    "unknown material",
+    "unknown material type",
+    "camera inside object",
+    "zero views",
+    "resolution 0",
+    "unknown key",
+    "unknown top-level key",
+    "bad toml",
+    "no meshes",
+]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -119,7 +187,9 @@ def test_bad_input_errors_and_writes_nothing(tmp_path, case):
     with pytest.raises(SceneError, match=message) as info:
         synthesize(str(scene), out, cfg)
     if hasattr(scene, "name") and case not in ("zero views", "resolution 0"):
-        assert str(scene) in str(info.value) or "scene" in str(info.value) or ".obj" in str(info.value)
+        assert (
+            str(scene) in str(info.value) or "scene" in str(info.value) or ".obj" in str(info.value)
+        )
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
@@ -175,7 +245,9 @@ def test_interrupted_rerender_keeps_the_old_dataset(tmp_path):
         raise RuntimeError("killed")
 
     with pytest.raises(RuntimeError):
-        render_dataset(prepare("default", RenderConfig(res=16, views=3, spp=2)), out, force=True, progress=boom)
+        render_dataset(
+            prepare("default", RenderConfig(res=16, views=3, spp=2)), out, force=True, progress=boom
+        )
     assert (out / "meta.json").read_text() == before
 
 
@@ -183,12 +255,46 @@ def test_cli_names_the_flag_that_replaces_an_occupied_output(tmp_path, capsys):
     out = tmp_path / "ds"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert main(["synth", "--scene", "default", "--out", str(out), "--res", "16", "--views", "3", "--spp", "2", "-q"]) == 2
+    assert (
+        main(
+            [
+                "synth",
+                "--scene",
+                "default",
+                "--out",
+                str(out),
+                "--res",
+                "16",
+                "--views",
+                "3",
+                "--spp",
+                "2",
+                "-q",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "exists and holds something else" in err and "--force" in err
     assert (out / "notes.txt").read_text() == "mine"  # nothing of the user's is touched
     (tmp_path / "file").write_text("x")
-    assert main(["synth", "--scene", "default", "--out", str(tmp_path / "file"), "--res", "16", "--views", "3", "-q"]) == 2
+    assert (
+        main(
+            [
+                "synth",
+                "--scene",
+                "default",
+                "--out",
+                str(tmp_path / "file"),
+                "--res",
+                "16",
+                "--views",
+                "3",
+                "-q",
+            ]
+        )
+        == 2
+    )
     assert "is not a directory" in capsys.readouterr().err
 
 
@@ -205,7 +311,9 @@ def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
     spec.loader.exec_module(scene_310)
     assert scene_310.tomllib.__name__ == "tomli"
     path = tmp_path / "s.toml"
-    path.write_text('name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n')
+    path.write_text(
+        'name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n'
+    )
     assert scene_310.load_scene_file(path).name == "t"
 
 
@@ -215,10 +323,13 @@ def test_a_scenes_own_view_count_is_a_default_and_not_part_of_its_fingerprint():
 
     from pipeline.commands.synth import add_arguments
     from synth.dataset import _fingerprinted_scene
+
     capture = get_scene("capture")
     assert capture.camera.views == 48 and get_scene("default").camera.views is None
     other = dataclasses.replace(capture, camera=dataclasses.replace(capture.camera, views=12))
     assert _fingerprinted_scene(other) == _fingerprinted_scene(capture)
     p = argparse.ArgumentParser()
     add_arguments(p)
-    assert p.parse_args(["--scene", "capture", "--out", "x"]).views is None  # resolved from the scene
+    assert (
+        p.parse_args(["--scene", "capture", "--out", "x"]).views is None
+    )  # resolved from the scene

@@ -18,14 +18,24 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("DRJIT_LIBLLVM_PATH", "NERFLAB_MITSUBA_VARIANT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("DRJIT_LIBLLVM_PATH", "NERFLAB_MITSUBA_VARIANT")
+    }
     env.update(extra)
     env["PYTHONPATH"] = str(REPO)
     return env
 
 
 def test_candidates_newest_first_and_known_bad_skipped(tmp_path):
-    for name in ("libLLVM-15.so", "libLLVM-14.so.1", "libLLVM.so.19.1", "libLLVM-17.so", "libLLVM-foo.so"):
+    for name in (
+        "libLLVM-15.so",
+        "libLLVM-14.so.1",
+        "libLLVM.so.19.1",
+        "libLLVM-17.so",
+        "libLLVM-foo.so",
+    ):
         (tmp_path / name).write_bytes(b"")
     found = [Path(p).name for p in variant.find_llvm_candidates((str(tmp_path),))]
     assert found == ["libLLVM.so.19.1", "libLLVM-17.so"]
@@ -33,8 +43,13 @@ def test_candidates_newest_first_and_known_bad_skipped(tmp_path):
 
 def test_fallback_to_scalar_without_llvm(tmp_path):
     code = "from synth.variant import choose_variant; c = choose_variant(); print(c.variant); print(c.reason)"
-    r = subprocess.run([sys.executable, "-c", code], env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)),
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert lines[0] == "scalar_rgb"
@@ -44,10 +59,29 @@ def test_fallback_to_scalar_without_llvm(tmp_path):
 def test_synth_cli_runs_on_the_scalar_fallback(tmp_path):
     """End to end with no LLVM available: a dataset, and one clear log line saying why."""
     out = tmp_path / "ds"
-    r = subprocess.run([sys.executable, "-m", "synth", "--scene", "default", "--out", str(out), "--res", "16",
-                        "--views", "3", "--spp", "4", "-q"],
-                       env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)), cwd=REPO,
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "synth",
+            "--scene",
+            "default",
+            "--out",
+            str(out),
+            "--res",
+            "16",
+            "--views",
+            "3",
+            "--spp",
+            "4",
+            "-q",
+        ],
+        env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     fallback_lines = [ln for ln in r.stderr.splitlines() if "scalar_rgb fallback" in ln]
     assert len(fallback_lines) == 1
@@ -63,9 +97,13 @@ def _crashing_library(tmp_path: Path) -> Path:
     if cc is None:
         pytest.skip("no C compiler to build a crashing library")
     src = tmp_path / "crash.c"
-    src.write_text("#include <stdlib.h>\n__attribute__((constructor)) static void crash(void) { abort(); }\n")
+    src.write_text(
+        "#include <stdlib.h>\n__attribute__((constructor)) static void crash(void) { abort(); }\n"
+    )
     lib = tmp_path / "libLLVM.so.99"
-    subprocess.run([cc, "-shared", "-fPIC", str(src), "-o", str(lib)], check=True, capture_output=True)
+    subprocess.run(
+        [cc, "-shared", "-fPIC", str(src), "-o", str(lib)], check=True, capture_output=True
+    )
     return lib
 
 
@@ -79,10 +117,17 @@ def test_probe_rejects_a_crashing_llvm(tmp_path, monkeypatch):
 
 def test_choose_variant_skips_a_crashing_llvm_for_scalar(tmp_path):
     lib = _crashing_library(tmp_path)
-    assert [Path(c).name for c in variant.find_llvm_candidates((str(lib.parent),))] == [lib.name]  # it is tried
+    assert [Path(c).name for c in variant.find_llvm_candidates((str(lib.parent),))] == [
+        lib.name
+    ]  # it is tried
     code = "from synth.variant import choose_variant; c = choose_variant(); print(c.variant)"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
-                       env=_env(NERFLAB_LLVM_SEARCH=str(lib.parent), XDG_CACHE_HOME=str(tmp_path / "cache")))
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=_env(NERFLAB_LLVM_SEARCH=str(lib.parent), XDG_CACHE_HOME=str(tmp_path / "cache")),
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["scalar_rgb"]
 

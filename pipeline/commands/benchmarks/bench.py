@@ -28,10 +28,14 @@ from pipeline.orchestrate.jobs import BatchError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--update", action="store_true", help="rewrite the committed baselines")
-    p.add_argument("--repeats", type=int, default=3, help="suite runs for --update (noise measurement)")
+    p.add_argument(
+        "--repeats", type=int, default=3, help="suite runs for --update (noise measurement)"
+    )
     p.add_argument("--out", default="runs/bench")
     B.add_ray_arguments(p, cpus_default=None)
-    p.add_argument("--case", type=int, help=argparse.SUPPRESS)  # one case of the suite: a batch's job
+    p.add_argument(
+        "--case", type=int, help=argparse.SUPPRESS
+    )  # one case of the suite: a batch's job
 
 
 def run(a: argparse.Namespace) -> int:
@@ -40,7 +44,12 @@ def run(a: argparse.Namespace) -> int:
         run_case_job(a.case, out)
         return 0
     if a.dry_run:
-        print("\n".join(f"{j.name}: {' '.join(j.argv[1:])} ({j.num_cpus:g} cpus)" for j in case_jobs(out, a.cpus_per_job)))
+        print(
+            "\n".join(
+                f"{j.name}: {' '.join(j.argv[1:])} ({j.num_cpus:g} cpus)"
+                for j in case_jobs(out, a.cpus_per_job)
+            )
+        )
         return 0
 
     def suite() -> dict:
@@ -63,13 +72,24 @@ def run(a: argparse.Namespace) -> int:
             runs.append(suite())
             missing = [case_name(c) for c in SUITE if case_name(c) not in runs[-1]["cases"]]
             if missing:
-                print(f"make bench-update: case(s) {', '.join(missing)} failed; baselines not written", file=sys.stderr)
+                print(
+                    f"make bench-update: case(s) {', '.join(missing)} failed; baselines not written",
+                    file=sys.stderr,
+                )
                 return 1
-        cases = {s: {k: median_or_none([r["cases"][s][k] for r in runs]) for k in runs[0]["cases"][s]}
-                 for s in runs[0]["cases"]}
-        base = {"suite": SUITE, "cases": cases, "tolerance": tolerances(runs), "repeats": a.repeats,
-                "spread": {s: {k: [r["cases"][s][k] for r in runs] for k in METRICS} for s in cases},
-                "machine": machine_info(), "reference_s": [r["reference_s"] for r in runs]}
+        cases = {
+            s: {k: median_or_none([r["cases"][s][k] for r in runs]) for k in runs[0]["cases"][s]}
+            for s in runs[0]["cases"]
+        }
+        base = {
+            "suite": SUITE,
+            "cases": cases,
+            "tolerance": tolerances(runs),
+            "repeats": a.repeats,
+            "spread": {s: {k: [r["cases"][s][k] for r in runs] for k in METRICS} for s in cases},
+            "machine": machine_info(),
+            "reference_s": [r["reference_s"] for r in runs],
+        }
         write_json_atomic(BASELINE, base)
         print(f"baselines written to {BASELINE}")
         return 0
@@ -80,6 +100,8 @@ def run(a: argparse.Namespace) -> int:
     current = suite()
     lines, failed = compare(current, baseline)
     print("\n".join(lines))
-    write_json_atomic(out / "bench_result.json", {"current": current, "baseline": baseline, "failed": failed})
+    write_json_atomic(
+        out / "bench_result.json", {"current": current, "baseline": baseline, "failed": failed}
+    )
     print("REGRESSION or DRIFT: see the rows above" if failed else "no regression")
     return 1 if failed else 0

@@ -11,23 +11,36 @@ from pipeline.core.machine import machine_info
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="1024 rays only, fewer steps, small renders")
+    p.add_argument(
+        "--quick", action="store_true", help="1024 rays only, fewer steps, small renders"
+    )
     p.add_argument("--json", help="write the rows here")
-    p.add_argument("--one", nargs=6, metavar=("VARIANT", "IMPL", "PREC", "RAYS", "STEPS", "SIDES"), help=argparse.SUPPRESS)
+    p.add_argument(
+        "--one",
+        nargs=6,
+        metavar=("VARIANT", "IMPL", "PREC", "RAYS", "STEPS", "SIDES"),
+        help=argparse.SUPPRESS,
+    )
 
 
 def run(a: argparse.Namespace) -> int:
     if a.one:
         v, impl, prec, n, steps, sides = a.one
-        print(json.dumps(one(v, impl, prec, int(n), int(steps), [int(s) for s in sides.split(",") if s])))
+        print(
+            json.dumps(
+                one(v, impl, prec, int(n), int(steps), [int(s) for s in sides.split(",") if s])
+            )
+        )
         return 0
 
     m = machine_info()
     print(machine_line(m))
-    print(f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
-          f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
-          f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
-          f"{VARIANTS['small'].sampling.n_coarse}+{VARIANTS['small'].sampling.n_fine} samples")
+    print(
+        f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
+        f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
+        f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
+        f"{VARIANTS['small'].sampling.n_coarse}+{VARIANTS['small'].sampling.n_fine} samples"
+    )
     rows = run_all(a.quick)
     for line in summarise(rows):
         print(line)

@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.benchmarks.limits import BUSY_LOAD, PRESETS, format_report, load_average, measure, report_json
+from pipeline.benchmarks.limits import (
+    BUSY_LOAD,
+    PRESETS,
+    format_report,
+    load_average,
+    measure,
+    report_json,
+)
 from pipeline.benchmarks.step_speed import machine_line
 from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.machine import machine_info
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="small sizes and few repeats (a few seconds)")
+    p.add_argument(
+        "--quick", action="store_true", help="small sizes and few repeats (a few seconds)"
+    )
     p.add_argument("--json", help="write the report here")
 
 
@@ -21,8 +30,11 @@ def run(a: argparse.Namespace) -> int:
     load = load_average()
     print(machine_line(m), flush=True)
     if load is not None and load > BUSY_LOAD:
-        print(f"warning: load average {load:.2f} before the run: other work shares the CPU, so the limits and "
-              "timings below are low and noisy (small multi-threaded GEMMs suffer most)", flush=True)
+        print(
+            f"warning: load average {load:.2f} before the run: other work shares the CPU, so the limits and "
+            "timings below are low and noisy (small multi-threaded GEMMs suffer most)",
+            flush=True,
+        )
     rep = measure(cfg)
     for line in format_report(rep):
         print(line)

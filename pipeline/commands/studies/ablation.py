@@ -31,20 +31,30 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--scenes", help="comma-separated built-in scenes (default: default,glossy)")
     ap.add_argument("--models", default="paper,fast", help="paper, fast or both (default)")
     B.add_ray_arguments(ap)
-    ap.add_argument("--job", nargs="+", help=argparse.SUPPRESS)  # one job of the batch: synth SCENE | row M S R K
+    ap.add_argument(
+        "--job", nargs="+", help=argparse.SUPPRESS
+    )  # one job of the batch: synth SCENE | row M S R K
 
 
 def print_plan(a: argparse.Namespace, protocol: str) -> int:
     """The study's jobs, resources and estimates (``--dry-run``), and the rates the estimates use."""
-    scenes = check_study(protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(",")))
-    jobs = study_jobs(Path(a.out), protocol, scenes, tuple(a.models.split(",")), B.cpus_per_job(a), a.gpus_per_job)
+    scenes = check_study(
+        protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(","))
+    )
+    jobs = study_jobs(
+        Path(a.out), protocol, scenes, tuple(a.models.split(",")), B.cpus_per_job(a), a.gpus_per_job
+    )
     p = PROTOCOLS[protocol]
     device = "gpu" if any(j.num_gpus for j in jobs) else "cpu"
-    print(f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, {p.res // p.downscale}^2 "
-          f"images, scenes {', '.join(scenes)}; rows on {device}")
+    print(
+        f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, {p.res // p.downscale}^2 "
+        f"images, scenes {', '.join(scenes)}; rows on {device}"
+    )
     for m in a.models.split(","):
         rate, source = step_rate(m, device, p)
-        print(f"  estimate for {m}: {rate:.3f} s/step ({source}); training only, scoring adds little")
+        print(
+            f"  estimate for {m}: {rate:.3f} s/step ({source}); training only, scoring adds little"
+        )
     print("\n".join(plan_lines(jobs)))
     return 0
 
@@ -63,15 +73,25 @@ def run(a: argparse.Namespace) -> int:
         if B.uses_ray(a):
             on_event, close = B.jobs_progress(None, "ablation")
             try:
-                batch, res = run_study_batch(Path(a.out), protocol, scenes, models,
-                                             B.batch_config(a, Path(a.out) / "logs"), B.cpus_per_job(a),
-                                             a.gpus_per_job, log=_say, progress=on_event)
+                batch, res = run_study_batch(
+                    Path(a.out),
+                    protocol,
+                    scenes,
+                    models,
+                    B.batch_config(a, Path(a.out) / "logs"),
+                    B.cpus_per_job(a),
+                    a.gpus_per_job,
+                    log=_say,
+                    progress=on_event,
+                )
             finally:
                 close()
             report(batch, "nerflab ablation")
             if res is None:
-                print("nerflab ablation: the table waits for every row; run the same command again to resume",
-                      file=sys.stderr)
+                print(
+                    "nerflab ablation: the table waits for every row; run the same command again to resume",
+                    file=sys.stderr,
+                )
                 return 1
         else:
             res = run_study(Path(a.out), protocol, scenes, models, log=_say)

@@ -11,16 +11,28 @@ from pipeline.studies.artefact_study import cases, run_study, table, variant_nam
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="runs/capture-study", help="study directory (default runs/capture-study)")
+    p.add_argument(
+        "--out", default="runs/capture-study", help="study directory (default runs/capture-study)"
+    )
     p.add_argument("--res", type=positive_int, default=256, help="image size (default 256)")
     p.add_argument("--views", type=positive_int, default=48, help="views per dataset (default 48)")
     p.add_argument("--spp", type=positive_int, default=64, help="samples per pixel (default 64)")
-    p.add_argument("--minutes", type=positive_float, default=5.0, help="training minutes per run (default 5)")
+    p.add_argument(
+        "--minutes", type=positive_float, default=5.0, help="training minutes per run (default 5)"
+    )
     p.add_argument("--preset", default="fast", help="training preset (default fast)")
-    p.add_argument("--cases", help=f"comma-separated subset of {', '.join(c.name for c in cases())}")
-    p.add_argument("--variants", help=f"comma-separated subset of {', '.join(variant_names())} (default: all)")
-    p.add_argument("--quick", action="store_true", help="8 spp and 1 minute per run at 256 px (at 128 px COLMAP "
-                                                        "poses a third of the capture wrongly): under an hour")
+    p.add_argument(
+        "--cases", help=f"comma-separated subset of {', '.join(c.name for c in cases())}"
+    )
+    p.add_argument(
+        "--variants", help=f"comma-separated subset of {', '.join(variant_names())} (default: all)"
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="8 spp and 1 minute per run at 256 px (at 128 px COLMAP "
+        "poses a third of the capture wrongly): under an hour",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
@@ -28,12 +40,18 @@ def run(a: argparse.Namespace) -> int:
     only = a.cases.split(",") if a.cases else None
     known = {c.name for c in cases()}
     if only and set(only) - known:
-        print(f"nerflab capture-study: unknown cases {sorted(set(only) - known)} (known: {sorted(known)})", file=sys.stderr)
+        print(
+            f"nerflab capture-study: unknown cases {sorted(set(only) - known)} (known: {sorted(known)})",
+            file=sys.stderr,
+        )
         return EXIT_USER_ERROR
     variants = a.variants.split(",") if a.variants else None
     if variants and set(variants) - set(variant_names()):
-        print(f"nerflab capture-study: unknown variants {sorted(set(variants) - set(variant_names()))} "
-              f"(known: {sorted(variant_names())})", file=sys.stderr)
+        print(
+            f"nerflab capture-study: unknown variants {sorted(set(variants) - set(variant_names()))} "
+            f"(known: {sorted(variant_names())})",
+            file=sys.stderr,
+        )
         return EXIT_USER_ERROR
     try:
         rows = run_study(a.out, res, a.views, spp, minutes, a.preset, only, variants_only=variants)

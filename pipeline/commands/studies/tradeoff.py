@@ -11,22 +11,43 @@ from pipeline.commands import args as B
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.orchestrate.jobs import plan_lines
 from pipeline.orchestrate.scene_batch import report
-from pipeline.studies.tradeoff_study import PLANS, SWEEP, one, one_job, run_batch, run_study, study_jobs, synth_data
+from pipeline.studies.tradeoff_study import (
+    PLANS,
+    SWEEP,
+    one,
+    one_job,
+    run_batch,
+    run_study,
+    study_jobs,
+    synth_data,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/tradeoff")
-    p.add_argument("--quick", action="store_true", help="a few minutes: fast, fast-fixed and paper-small only")
-    p.add_argument("--scenes", default="default", help="comma-separated built-in scenes (default: default)")
+    p.add_argument(
+        "--quick", action="store_true", help="a few minutes: fast, fast-fixed and paper-small only"
+    )
+    p.add_argument(
+        "--scenes", default="default", help="comma-separated built-in scenes (default: default)"
+    )
     p.add_argument("--res", type=int, default=200, help="image size (default 200)")
     p.add_argument("--configs", help="comma-separated subset of configurations")
     p.add_argument("--test-views", type=int, default=4, help="test views scored per checkpoint")
-    p.add_argument("--lr-schedule", choices=["steps", "time"], default="steps",
-                   help="time: each configuration's learning rate decays over its largest budget")
+    p.add_argument(
+        "--lr-schedule",
+        choices=["steps", "time"],
+        default="steps",
+        help="time: each configuration's learning rate decays over its largest budget",
+    )
     B.add_ray_arguments(p, cpus_default=None)
     p.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
-    p.add_argument("--result", help=argparse.SUPPRESS)  # with --one: keep its result there (a batch job)
-    p.add_argument("--synth", nargs=3, help=argparse.SUPPRESS)  # SCENE DATA_DIR RES: a batch's dataset job
+    p.add_argument(
+        "--result", help=argparse.SUPPRESS
+    )  # with --one: keep its result there (a batch job)
+    p.add_argument(
+        "--synth", nargs=3, help=argparse.SUPPRESS
+    )  # SCENE DATA_DIR RES: a batch's dataset job
 
 
 def run(a: argparse.Namespace) -> int:
@@ -34,8 +55,11 @@ def run(a: argparse.Namespace) -> int:
         name, data, run_dir, budgets, n_test, *rest = a.one
         sched = rest[0] if rest else "steps"
         b = [float(x) for x in budgets.split(",")]
-        r = one_job(name, data, run_dir, b, int(n_test), sched, Path(a.result)) if a.result else \
-            one(name, data, run_dir, b, int(n_test), sched)
+        r = (
+            one_job(name, data, run_dir, b, int(n_test), sched, Path(a.result))
+            if a.result
+            else one(name, data, run_dir, b, int(n_test), sched)
+        )
         print(json.dumps(r))
         return 0
     if a.synth:
@@ -46,22 +70,47 @@ def run(a: argparse.Namespace) -> int:
         names = a.configs.split(",")
         unknown = [n for n in names if n not in SWEEP]
         if unknown:
-            print(f"nerflab tradeoff: error: unknown configurations {unknown}; choose from {sorted(SWEEP)}",
-                  file=sys.stderr)
+            print(
+                f"nerflab tradeoff: error: unknown configurations {unknown}; choose from {sorted(SWEEP)}",
+                file=sys.stderr,
+            )
             return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
     scenes = a.scenes.split(",")
     try:
         if a.dry_run:
-            print("\n".join(plan_lines(study_jobs(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule,
-                                                   a.cpus_per_job, a.gpus_per_job or 0.0))))
+            print(
+                "\n".join(
+                    plan_lines(
+                        study_jobs(
+                            Path(a.out),
+                            scenes,
+                            a.res,
+                            plan,
+                            a.test_views,
+                            a.lr_schedule,
+                            a.cpus_per_job,
+                            a.gpus_per_job or 0.0,
+                        )
+                    )
+                )
+            )
             return 0
         if B.uses_ray(a):
             on_event, close = B.jobs_progress(None, "tradeoff")
             try:
-                batch, results = run_batch(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule,
-                                           B.batch_config(a, Path(a.out) / "logs"), a.cpus_per_job,
-                                           a.gpus_per_job or 0.0, on_event)
+                batch, results = run_batch(
+                    Path(a.out),
+                    scenes,
+                    a.res,
+                    plan,
+                    a.test_views,
+                    a.lr_schedule,
+                    B.batch_config(a, Path(a.out) / "logs"),
+                    a.cpus_per_job,
+                    a.gpus_per_job or 0.0,
+                    on_event,
+                )
             finally:
                 close()
             report(batch, "nerflab tradeoff")

@@ -28,13 +28,17 @@ def test_diffuse_scene_turns_view_dependence_off_and_glossy_on(tiny_sphere, tmp_
     assert cfg.field.view_dependence is False
     assert "configuration" in next(x.reason for x in dec if x.name == "view_dependence")
     d.meta = {}
-    assert adaptive.view_dependence(d)[0] is None  # unknown (data from elsewhere): the trainer's probe decides
+    assert (
+        adaptive.view_dependence(d)[0] is None
+    )  # unknown (data from elsewhere): the trainer's probe decides
 
 
 def test_small_object_gives_a_tight_box_and_low_resolution(tiny_sphere):
     d = load_dataset(tiny_sphere)
     lo, hi = np.array(d.box.lo), np.array(d.box.hi)
-    assert np.all(lo > -1.2) and np.all(hi < 1.2) and np.all(lo < -1.0) and np.all(hi > 1.0)  # the unit sphere, padded
+    assert (
+        np.all(lo > -1.2) and np.all(hi < 1.2) and np.all(lo < -1.0) and np.all(hi > 1.0)
+    )  # the unit sphere, padded
     cfg, dec = adaptive.decide(C.get_preset("balanced"), d)
     # 32x32 images resolve little: the finest level stays far below the preset's 1024.
     assert cfg.field.finest_resolution < 100
@@ -59,8 +63,15 @@ def _background_cases(tiny_sphere) -> dict[str, SceneData]:
     a[:] = 1.0
     a.reshape(-1)[: int(a.size * adaptive.TRANSPARENT_FRACTION)] = 0.0
     no_alpha = load_dataset(tiny_sphere)
-    no_alpha.splits["train"] = dataclasses.replace(no_alpha.splits["train"], alphas=None)  # RGB images
-    return {"transparent": transparent, "opaque": opaque, "at_threshold": at_threshold, "no_alpha": no_alpha}
+    no_alpha.splits["train"] = dataclasses.replace(
+        no_alpha.splits["train"], alphas=None
+    )  # RGB images
+    return {
+        "transparent": transparent,
+        "opaque": opaque,
+        "at_threshold": at_threshold,
+        "no_alpha": no_alpha,
+    }
 
 
 def test_background_rule(tiny_sphere):
@@ -96,7 +107,10 @@ def test_every_line_of_the_background_rule_is_reachable(tiny_sphere):
     """The rule has no dead branch: its cases (above) run every line of it."""
     code = adaptive.background.__code__
     body = {ln for _, _, ln in code.co_lines() if ln is not None and ln != code.co_firstlineno}
-    assert body - _lines_executed(adaptive.background, _background_cases(tiny_sphere).values()) == set()
+    assert (
+        body - _lines_executed(adaptive.background, _background_cases(tiny_sphere).values())
+        == set()
+    )
 
 
 def test_the_bounds_decision_says_where_the_box_came_from(tiny_sphere, tmp_path):
@@ -104,7 +118,10 @@ def test_the_bounds_decision_says_where_the_box_came_from(tiny_sphere, tmp_path)
     _, with_meta = decide(cfg, load_dataset(tiny_sphere))
     _, foreign = decide(cfg, load_dataset(to_blender_layout(tiny_sphere, tmp_path / "bl")))
     by_name = {d.name: d for d in with_meta}, {d.name: d for d in foreign}
-    assert by_name[0]["bounds"].value["source"] == "aabb" and "synth meta" in by_name[0]["bounds"].reason
+    assert (
+        by_name[0]["bounds"].value["source"] == "aabb"
+        and "synth meta" in by_name[0]["bounds"].reason
+    )
     assert by_name[1]["bounds"].value["source"] == "visual_hull"
     assert "carved with 5 training silhouettes" in by_name[1]["bounds"].reason
 
@@ -129,4 +146,6 @@ def test_background_texture_resolves_a_training_pixel(tiny_sphere):
     opaque = _background_cases(tiny_sphere)["opaque"]
     cfg, dec = decide(C.get_preset("fast"), opaque)
     assert cfg.data.background_levels == adaptive.background_levels(opaque)[0]
-    assert "background_levels" not in {x.name for x in decide(C.get_preset("fast"), load_dataset(tiny_sphere))[1]}
+    assert "background_levels" not in {
+        x.name for x in decide(C.get_preset("fast"), load_dataset(tiny_sphere))[1]
+    }

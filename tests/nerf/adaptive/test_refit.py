@@ -9,7 +9,9 @@ from pipeline.core.conventions import Pinhole, pixel_rays_opengl
 from tests.nerf.data.test_bounds import fibonacci_cameras
 
 
-def sphere_depth(pose: np.ndarray, cam: Pinhole, centre: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+def sphere_depth(
+    pose: np.ndarray, cam: Pinhole, centre: np.ndarray, r: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact ``(depth along unit rays, opacity)`` ``[h, w]`` of an opaque sphere (inf / 0 where missed)."""
     rays = pixel_rays_opengl(pose, cam)
     oc = rays.origins - centre
@@ -46,7 +48,12 @@ def test_a_cell_in_front_of_the_surface_is_seen_empty_one_behind_it_is_not():
     surface = np.full((32, 32), 5.0)
     cells = np.array([[0.0, 0.0, -2.0], [0.0, 0.0, -7.0], [0.0, 0.0, 3.0], [100.0, 0.0, -2.0]])
     empty, seen = R.seen_empty(cells, 0.1, pose, cam, surface)
-    assert empty.tolist() == [True, False, False, False]  # in front / behind / behind the camera / outside
+    assert empty.tolist() == [
+        True,
+        False,
+        False,
+        False,
+    ]  # in front / behind / behind the camera / outside
     assert seen.tolist() == [True, True, False, False]
 
 
@@ -88,8 +95,14 @@ def test_refit_never_grows_and_skips_small_gains():
     np.testing.assert_allclose(new_lo, [-0.4] * 3)
     np.testing.assert_allclose(new_hi, [0.4] * 3)
     edge = np.all(np.abs(centres) < 0.25, axis=1) | (np.abs(centres - 0.97) < 0.1).all(1)
-    grown_lo, grown_hi = R.refitted_box(edge, centres, 0.01 + half, lo, hi, padding=0.5, min_gain=1.01)
-    assert all(n >= o for n, o in zip(grown_lo, lo)) and all(n <= o for n, o in zip(grown_hi, hi))  # clipped
+    grown_lo, grown_hi = R.refitted_box(
+        edge, centres, 0.01 + half, lo, hi, padding=0.5, min_gain=1.01
+    )
+    assert all(n >= o for n, o in zip(grown_lo, lo)) and all(
+        n <= o for n, o in zip(grown_hi, hi)
+    )  # clipped
     almost_all = np.all(np.abs(centres) < 0.9, axis=1)
-    assert R.refitted_box(almost_all, centres, half, lo, hi, padding=0.05) is None  # not worth a restart
+    assert (
+        R.refitted_box(almost_all, centres, half, lo, hi, padding=0.05) is None
+    )  # not worth a restart
     assert R.refitted_box(np.zeros(res**3, bool), centres, half, lo, hi, padding=0.05) is None

@@ -10,7 +10,9 @@ from nerf.components.background import BASE_ROWS, EnvironmentTexture
 
 
 def _direction(phi: float, theta: float) -> torch.Tensor:
-    return torch.tensor([[math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi), math.sin(theta)]])
+    return torch.tensor(
+        [[math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi), math.sin(theta)]]
+    )
 
 
 def _painted(level: int) -> tuple[EnvironmentTexture, int, int]:
@@ -45,10 +47,14 @@ def test_longitude_wraps_around_the_seam():
 
 def test_the_poles_and_any_direction_give_a_finite_colour_and_gradient():
     m = EnvironmentTexture()
-    d = torch.nn.functional.normalize(torch.randn(500, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    d = torch.nn.functional.normalize(
+        torch.randn(500, 3, generator=torch.Generator().manual_seed(0)), dim=-1
+    )
     d = torch.cat([d, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])])
     rgb = m(d)
     assert rgb.shape == (502, 3) and torch.isfinite(rgb).all()
-    assert torch.allclose(rgb, torch.full_like(rgb, 0.5))  # zeros everywhere: the sigmoid's midpoint
+    assert torch.allclose(
+        rgb, torch.full_like(rgb, 0.5)
+    )  # zeros everywhere: the sigmoid's midpoint
     rgb.sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in m.parameters())

@@ -27,7 +27,9 @@ def test_the_curve_is_continuous_at_its_knee_and_its_gradient_finite_everywhere(
     assert abs(lo - hi) < 1e-7  # the standard curve itself jumps by ~3e-8 at its knee
     x = torch.tensor([-0.5, 0.0, SRGB_KNEE, 0.5, 1.0, 2.0], requires_grad=True)
     srgb_from_linear(x).sum().backward()
-    assert torch.isfinite(x.grad).all() and (x.grad > 0).all()  # increasing: no flat clamp that stops learning
+    assert (
+        torch.isfinite(x.grad).all() and (x.grad > 0).all()
+    )  # increasing: no flat clamp that stops learning
     assert x.grad[0] == x.grad[1] == torch.tensor(12.92)  # the linear segment goes on below 0
 
 
@@ -48,7 +50,13 @@ def test_the_chroma_weight_scales_only_the_chroma_of_the_residual():
     chroma = target + torch.tensor([0.1, -0.1, 0.0])  # a chroma-only residual
     for space in ("linear", "srgb"):
         for w in (1.0, 4.0):
-            assert torch.isclose(colour_loss(lum, target, space, w), colour_loss(lum, target, space))
-        assert torch.isclose(colour_loss(chroma, target, "linear", 4.0), 4 * colour_loss(chroma, target, "linear"))
+            assert torch.isclose(
+                colour_loss(lum, target, space, w), colour_loss(lum, target, space)
+            )
+        assert torch.isclose(
+            colour_loss(chroma, target, "linear", 4.0), 4 * colour_loss(chroma, target, "linear")
+        )
     x = torch.rand(64, 3)
-    assert torch.isclose(colour_loss(x, target[:1], "linear", 1.0), torch.mean((x - target[:1]) ** 2))
+    assert torch.isclose(
+        colour_loss(x, target[:1], "linear", 1.0), torch.mean((x - target[:1]) ** 2)
+    )

@@ -24,8 +24,12 @@ def contract_reference(x: torch.Tensor) -> torch.Tensor:
 
 def test_contraction_is_the_identity_inside_and_matches_the_equation_outside():
     g = torch.Generator().manual_seed(0)
-    x = torch.cat([torch.rand(200, 3, generator=g) * 2 - 1,  # inside
-                   torch.randn(200, 3, generator=g) * 10.0 ** torch.randint(-1, 8, (200, 1), generator=g)])
+    x = torch.cat(
+        [
+            torch.rand(200, 3, generator=g) * 2 - 1,  # inside
+            torch.randn(200, 3, generator=g) * 10.0 ** torch.randint(-1, 8, (200, 1), generator=g),
+        ]
+    )
     torch.testing.assert_close(contract(x.double()), contract_reference(x), rtol=1e-12, atol=1e-12)
     inside = inf_norm(x) <= 1
     assert torch.equal(contract(x)[inside], x[inside])
@@ -35,7 +39,9 @@ def test_contraction_is_the_identity_inside_and_matches_the_equation_outside():
 def test_contraction_is_continuous_at_the_box_boundary(axis):
     e = torch.zeros(3, dtype=torch.float64)
     e[axis] = 1.0
-    e = e + torch.tensor([0.0, 0.3, -0.2], dtype=torch.float64) * (1 - e)  # a point of the face, off its centre
+    e = e + torch.tensor([0.0, 0.3, -0.2], dtype=torch.float64) * (
+        1 - e
+    )  # a point of the face, off its centre
     for eps in (1e-3, 1e-6, 1e-9):
         below, above = contract((e * (1 - eps))[None]), contract((e * (1 + eps))[None])
         assert float((above - below).abs().max()) < 4 * eps
@@ -43,18 +49,26 @@ def test_contraction_is_continuous_at_the_box_boundary(axis):
 
 def test_contracted_norm_is_monotonic_and_tends_to_two():
     r = torch.logspace(-3, 18, 2000, dtype=torch.float64)
-    direction = torch.nn.functional.normalize(torch.tensor([0.3, -1.0, 0.5], dtype=torch.float64), dim=0)
-    direction = direction / direction.abs().max()  # inf-norm 1: the point r * direction has inf-norm r
+    direction = torch.nn.functional.normalize(
+        torch.tensor([0.3, -1.0, 0.5], dtype=torch.float64), dim=0
+    )
+    direction = (
+        direction / direction.abs().max()
+    )  # inf-norm 1: the point r * direction has inf-norm r
     y = inf_norm(contract(r[:, None] * direction))
     assert torch.all(y[1:] >= y[:-1])
     torch.testing.assert_close(y[r > 1], 2 - 1 / r[r > 1])  # the closed form of the contracted norm
     assert abs(float(y[-1]) - 2.0) < 1e-15
-    assert float(inf_norm(grid_coords(torch.tensor([[3e38, -3e38, 1.0]])))) <= 1.0  # float32 max: still finite
+    assert (
+        float(inf_norm(grid_coords(torch.tensor([[3e38, -3e38, 1.0]])))) <= 1.0
+    )  # float32 max: still finite
 
 
 @pytest.mark.parametrize("scale", [1e-6, 1.0, 1e3, 1e6, 1e18])
 def test_contraction_is_finite_with_finite_gradients_at_every_scale(scale):
-    x = (torch.randn(64, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * scale).requires_grad_()
+    x = (
+        torch.randn(64, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * scale
+    ).requires_grad_()
     y = contract(x)
     y.sum().backward()
     assert torch.isfinite(y).all() and torch.isfinite(x.grad).all()
@@ -63,8 +77,12 @@ def test_contraction_is_finite_with_finite_gradients_at_every_scale(scale):
 
 def _rays():
     """Rays of every kind: through the box from outside, leaving it, from inside, missing it, along axes."""
-    o = torch.tensor([[3.0, 0, 0], [3, 0, 0], [0, 0, 0], [3, 5, 0], [0.5, 0.5, 0.5], [-4, 0.2, -0.1], [2, 2, 2]])
-    d = torch.tensor([[-1.0, 0, 0], [1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 1, 0], [1, 0, 0], [-1, -1, -1]])
+    o = torch.tensor(
+        [[3.0, 0, 0], [3, 0, 0], [0, 0, 0], [3, 5, 0], [0.5, 0.5, 0.5], [-4, 0.2, -0.1], [2, 2, 2]]
+    )
+    d = torch.tensor(
+        [[-1.0, 0, 0], [1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 1, 0], [1, 0, 0], [-1, -1, -1]]
+    )
     return o, torch.nn.functional.normalize(d, dim=-1)
 
 
@@ -79,7 +97,9 @@ def test_spacing_is_linear_inside_and_inverts_exactly(q):
     torch.testing.assert_close(u_of(sp, t)[ok], u[ok], rtol=0, atol=1e-9)
     inside = (u >= 0) & (u <= sp.p1 - sp.p0)
     torch.testing.assert_close(t[inside], (sp.p0 + u)[inside])  # linear inside the cube
-    assert torch.all(sp.u_hi - sp.u_lo <= sp.p1 - sp.p0 + 2 * q / sp.r + 1e-12)  # bounded, however far
+    assert torch.all(
+        sp.u_hi - sp.u_lo <= sp.p1 - sp.p0 + 2 * q / sp.r + 1e-12
+    )  # bounded, however far
     # the ray through the box: in at t = 2, out at t = 4, as the slabs say
     assert (float(sp.p0[0]), float(sp.p1[0]), float(sp.r[0])) == (2.0, 4.0, 1.0)
     # a ray that misses it pivots at its closest approach, at the inf-norm there
@@ -89,18 +109,35 @@ def test_spacing_is_linear_inside_and_inverts_exactly(q):
 def test_spacing_reaches_effectively_infinity():
     o, d = _rays()
     sp = ray_spacing(o, d, q=0.5)
-    assert torch.all(sp.t_of(sp.u_hi) >= 1e6)  # float32: u saturates near its end; the last interval ends at FAR
+    assert torch.all(
+        sp.t_of(sp.u_hi) >= 1e6
+    )  # float32: u saturates near its end; the last interval ends at FAR
     assert torch.all(sp.t_of(sp.u_hi + 1.0) == FAR)
 
 
 def _contracted_model():
     cfg = C.get_preset("fast")
-    field = C.replace(cfg, field={"levels": 4, "log2_table_size": 12, "hidden_width": 16, "finest_resolution": 64})
-    sampling = C.replace(cfg, sampling={"march_steps": 64, "occupancy_resolution": 16, "contraction": "on",
-                                        "contraction_steps": 16}).sampling
+    field = C.replace(
+        cfg, field={"levels": 4, "log2_table_size": 12, "hidden_width": 16, "finest_resolution": 64}
+    )
+    sampling = C.replace(
+        cfg,
+        sampling={
+            "march_steps": 64,
+            "occupancy_resolution": 16,
+            "contraction": "on",
+            "contraction_steps": 16,
+        },
+    ).sampling
     torch.manual_seed(0)
-    return FastModel(field.field, sampling, SceneBox((-1.0, -2.0, -1.0), (3.0, 1.0, 0.5)), (0.0, 0.0, 0.0),
-                     learned_background=True, contracted=True)
+    return FastModel(
+        field.field,
+        sampling,
+        SceneBox((-1.0, -2.0, -1.0), (3.0, 1.0, 0.5)),
+        (0.0, 0.0, 0.0),
+        learned_background=True,
+        contracted=True,
+    )
 
 
 @pytest.mark.parametrize("scale", [1.0, 1e3, 1e6, 1e9])
@@ -109,7 +146,9 @@ def test_a_contracted_render_at_extreme_distances_is_finite(scale):
     g = torch.Generator().manual_seed(0)
     o = torch.randn(96, 3, generator=g) * scale
     d = torch.nn.functional.normalize(torch.randn(96, 3, generator=g), dim=-1)
-    d[:6] = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])  # along the axes
+    d[:6] = torch.tensor(
+        [[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+    )  # along the axes
     d[6:12] = torch.nn.functional.normalize(-o[6:12], dim=-1)  # straight at the box from afar
     r = m(RayBatch(o, d), generator=g, train=True)
     (r.fine.rgb.sum() + r.fine.opacity.sum()).backward()
@@ -117,7 +156,11 @@ def test_a_contracted_render_at_extreme_distances_is_finite(scale):
     with torch.no_grad():
         q = m(RayBatch(o, d))
     for c in (r.fine, q.fine):
-        assert torch.isfinite(c.rgb).all() and torch.isfinite(c.opacity).all() and torch.isfinite(c.depth).all()
+        assert (
+            torch.isfinite(c.rgb).all()
+            and torch.isfinite(c.opacity).all()
+            and torch.isfinite(c.depth).all()
+        )
         assert float(c.opacity.detach().max()) <= 1.0 + 1e-6
 
 
@@ -138,7 +181,12 @@ def test_contraction_needs_the_hash_grid_field():
     from pipeline.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="hash-grid"):
-        make_model(C.replace(C.get_preset("paper-small"), sampling={"contraction": "on"}),
-                   SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0))
-    assert not make_model(C.get_preset("fast"), SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0)).contracted
+        make_model(
+            C.replace(C.get_preset("paper-small"), sampling={"contraction": "on"}),
+            SceneBox((-1.0,) * 3, (1.0,) * 3),
+            (1.0, 1.0, 1.0),
+        )
+    assert not make_model(
+        C.get_preset("fast"), SceneBox((-1.0,) * 3, (1.0,) * 3), (1.0, 1.0, 1.0)
+    ).contracted
     assert math.isfinite(FAR)

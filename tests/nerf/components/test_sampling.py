@@ -23,9 +23,12 @@ def test_stratified_one_sample_per_bin():
 def test_sample_pdf_sorted_inside_and_finite(weights):
     n_rays, b = 6, 32
     edges = torch.sort(torch.rand(n_rays, b + 1), -1).values * 3 + 1
-    w = {"zeros": torch.zeros(n_rays, b), "nan": torch.full((n_rays, b), float("nan")),
-         "spike": torch.nn.functional.one_hot(torch.full((n_rays,), 7), b).float(),
-         "random": torch.rand(n_rays, b)}[weights]
+    w = {
+        "zeros": torch.zeros(n_rays, b),
+        "nan": torch.full((n_rays, b), float("nan")),
+        "spike": torch.nn.functional.one_hot(torch.full((n_rays,), 7), b).float(),
+        "random": torch.rand(n_rays, b),
+    }[weights]
     for perturb in (True, False):
         t = sample_pdf(edges, w, 64, gen(), perturb=perturb)
         assert torch.isfinite(t).all()

@@ -52,8 +52,12 @@ def test_homogeneous_medium_transmittance_any_sample_count(n, sigma):
     torch.testing.assert_close(ends[:, -1:], tf)
     w = weights_from_density(torch.full_like(t, sigma), starts, ends)
     transmitted = 1.0 - w.weights.sum(-1)
-    torch.testing.assert_close(transmitted, torch.full((5,), math.exp(-sigma * (far - near)), dtype=torch.float64),
-                               rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        transmitted,
+        torch.full((5,), math.exp(-sigma * (far - near)), dtype=torch.float64),
+        rtol=1e-10,
+        atol=1e-12,
+    )
 
 
 def test_expected_depth_of_constant_density_closed_form():
@@ -62,7 +66,9 @@ def test_expected_depth_of_constant_density_closed_form():
     a, b, s, n = 1.0, 4.0, 0.8, 4096
     t = torch.linspace(a, b, n + 1, dtype=torch.float64)
     t = (0.5 * (t[1:] + t[:-1]))[None]
-    starts, ends = intervals_from_samples(t, torch.tensor([[a]], dtype=torch.float64), torch.tensor([[b]], dtype=torch.float64))
+    starts, ends = intervals_from_samples(
+        t, torch.tensor([[a]], dtype=torch.float64), torch.tensor([[b]], dtype=torch.float64)
+    )
     w = weights_from_density(torch.full_like(t, s), starts, ends).weights
     c = composite(w, torch.zeros(*t.shape, 3, dtype=torch.float64), t, None)
     expected = (a + 1 / s) - (b + 1 / s) * math.exp(-s * (b - a))
@@ -73,7 +79,9 @@ def test_expected_depth_of_constant_density_closed_form():
 def test_step_density_puts_depth_at_the_step():
     n, step = 256, 2.345
     t, tn, tf = sorted_samples(3, n, 1.0, 4.0)
-    sigma = torch.where(t >= step, torch.tensor(1e4, dtype=t.dtype), torch.tensor(0.0, dtype=t.dtype))
+    sigma = torch.where(
+        t >= step, torch.tensor(1e4, dtype=t.dtype), torch.tensor(0.0, dtype=t.dtype)
+    )
     starts, ends = intervals_from_samples(t, tn, tf)
     w = weights_from_density(sigma, starts, ends).weights
     c = composite(w, torch.zeros(*t.shape, 3, dtype=t.dtype), t, None)
@@ -115,8 +123,8 @@ def test_fast_path_matches_float64_reference_values_and_gradients():
     fast = weights_from_density(sigma, starts, ends).weights
     ref = reference_weights(sigma, starts, ends)
     torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-14)
-    g_fast, = torch.autograd.grad(((fast[..., None] * rgb).sum(-2) * cot).sum(), sigma)
-    g_ref, = torch.autograd.grad(((ref[..., None] * rgb).sum(-2) * cot).sum(), sigma)
+    (g_fast,) = torch.autograd.grad(((fast[..., None] * rgb).sum(-2) * cot).sum(), sigma)
+    (g_ref,) = torch.autograd.grad(((ref[..., None] * rgb).sum(-2) * cot).sum(), sigma)
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-10, atol=1e-12)
 
 
@@ -124,7 +132,9 @@ def test_gradcheck_float64():
     t, tn, tf = sorted_samples(2, 6, 0.0, 1.0)
     starts, ends = intervals_from_samples(t, tn, tf)
     sigma = (torch.rand_like(t) * 2).requires_grad_()
-    assert torch.autograd.gradcheck(lambda s: weights_from_density(s, starts, ends).weights, (sigma,))
+    assert torch.autograd.gradcheck(
+        lambda s: weights_from_density(s, starts, ends).weights, (sigma,)
+    )
 
 
 SIGMAS = [0.0, 1e-8, 1e3, 1e10, 1e30, float("inf")]
@@ -172,7 +182,9 @@ def test_guards():
     assert optical_depth(torch.tensor([float("inf")]), torch.tensor([0.0])).item() == 0.0
     assert optical_depth(torch.tensor([float("nan")]), torch.tensor([1.0])).item() == 0.0
     assert optical_depth(torch.tensor([-3.0]), torch.tensor([1.0])).item() == 0.0
-    assert optical_depth(torch.tensor([1e40]), torch.tensor([1.0])).item() == pytest.approx(SIGMA_MAX)
+    assert optical_depth(torch.tensor([1e40]), torch.tensor([1.0])).item() == pytest.approx(
+        SIGMA_MAX
+    )
     x = torch.tensor([1.0, 2.0], requires_grad=True)
     y = safe_div(x, torch.tensor([0.0, 4.0]))
     y.sum().backward()
@@ -194,8 +206,13 @@ def packed_rays(counts, near=0.5, far=3.0, dtype=torch.float64, generator=None):
     for r, c in enumerate(counts):
         if c == 0:
             continue
-        t = torch.sort(torch.rand(1, c, dtype=dtype, generator=generator), -1).values * (far - near) + near
-        s_, e_ = intervals_from_samples(t, torch.full((1, 1), near, dtype=dtype), torch.full((1, 1), far, dtype=dtype))
+        t = (
+            torch.sort(torch.rand(1, c, dtype=dtype, generator=generator), -1).values * (far - near)
+            + near
+        )
+        s_, e_ = intervals_from_samples(
+            t, torch.full((1, 1), near, dtype=dtype), torch.full((1, 1), far, dtype=dtype)
+        )
         ids.append(torch.full((c,), r))
         ts.append(t[0])
         ss.append(s_[0])
@@ -222,7 +239,9 @@ COUNTS = [3, 0, 7, 1, 5, 0]  # rays 1 and 5 have no samples
 
 
 def test_packed_hand_worked_values():
-    w = weights_from_density_packed(torch.tensor([0.0, 1.0, 1.0, 2.0]), torch.ones(4), torch.tensor([0, 0, 0, 2]))
+    w = weights_from_density_packed(
+        torch.tensor([0.0, 1.0, 1.0, 2.0]), torch.ones(4), torch.tensor([0, 0, 0, 2])
+    )
     e = math.exp(-1)
     # transmittance: ray 0 [1.0, 1.0, 0.368]; ray 2 starts again at 1.0
     torch.testing.assert_close(w.transmittance, torch.tensor([1.0, 1.0, e, 1.0]))
@@ -239,9 +258,9 @@ def test_packed_transmittance_matches_dense():
     t = packed_transmittance(tau, ray_ids)
     k = 0
     for c in counts:
-        seg = tau[k:k + c]
+        seg = tau[k : k + c]
         expect = torch.exp(-(torch.cumsum(seg, 0) - seg))
-        torch.testing.assert_close(t[k:k + c], expect)
+        torch.testing.assert_close(t[k : k + c], expect)
         k += c
 
 
@@ -254,8 +273,12 @@ def test_packed_matches_float64_loop_reference_values_and_gradients():
     fast = weights_from_density_packed(sigma, ends - starts, ray_ids).weights
     ref = reference_weights_packed(sigma, ends - starts, ray_ids)
     torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-14)
-    g_fast, = torch.autograd.grad((accumulate_along_rays(fast, ray_ids, len(COUNTS), rgb) * cot).sum(), sigma)
-    g_ref, = torch.autograd.grad((accumulate_along_rays(ref, ray_ids, len(COUNTS), rgb) * cot).sum(), sigma)
+    (g_fast,) = torch.autograd.grad(
+        (accumulate_along_rays(fast, ray_ids, len(COUNTS), rgb) * cot).sum(), sigma
+    )
+    (g_ref,) = torch.autograd.grad(
+        (accumulate_along_rays(ref, ray_ids, len(COUNTS), rgb) * cot).sum(), sigma
+    )
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-10, atol=1e-12)
 
 
@@ -297,8 +320,12 @@ def test_packed_equals_dense_for_padded_rays(pad):
     bg = torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64)
     dense_w = weights_from_density(d_sigma, d_s, d_e)
     packed_w = weights_from_density_packed(sigma, ends - starts, ray_ids)
-    torch.testing.assert_close(packed_w.weights, dense_w.weights[ray_ids, slot], rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(packed_w.transmittance, dense_w.transmittance[ray_ids, slot], rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(
+        packed_w.weights, dense_w.weights[ray_ids, slot], rtol=1e-12, atol=1e-14
+    )
+    torch.testing.assert_close(
+        packed_w.transmittance, dense_w.transmittance[ray_ids, slot], rtol=1e-12, atol=1e-14
+    )
     dense = composite(dense_w.weights, d_rgb, d_t, bg)
     packed = composite_packed(packed_w.weights, rgb, t, ray_ids, n, bg)
     for a, b in zip(packed, dense):
@@ -323,7 +350,14 @@ def test_empty_rays_render_the_background():
     e = torch.zeros(0, dtype=torch.float64)
     none = weights_from_density_packed(e, e, torch.zeros(0, dtype=torch.long))
     assert none.weights.shape == (0,)
-    c = composite_packed(none.weights, torch.zeros(0, 3, dtype=torch.float64), e, torch.zeros(0, dtype=torch.long), 2, bg)
+    c = composite_packed(
+        none.weights,
+        torch.zeros(0, 3, dtype=torch.float64),
+        e,
+        torch.zeros(0, dtype=torch.long),
+        2,
+        bg,
+    )
     torch.testing.assert_close(c.rgb, bg.expand(2, 3))
     assert (c.opacity == 0).all() and (c.depth == 0).all()
 
@@ -335,8 +369,12 @@ def test_packed_homogeneous_medium_transmits_exp_minus_sigma_length(n):
     ray_ids, t, starts, ends = packed_rays([n, 1, n], near, far, generator=g)
     w = weights_from_density_packed(torch.full_like(t, sigma0), ends - starts, ray_ids)
     transmitted = 1.0 - accumulate_along_rays(w.weights, ray_ids, 3)[:, 0]
-    torch.testing.assert_close(transmitted, torch.full((3,), math.exp(-sigma0 * (far - near)), dtype=torch.float64),
-                               rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        transmitted,
+        torch.full((3,), math.exp(-sigma0 * (far - near)), dtype=torch.float64),
+        rtol=1e-10,
+        atol=1e-12,
+    )
 
 
 def test_segments_carry_the_optical_depth_in_front():
@@ -351,13 +389,17 @@ def test_segments_carry_the_optical_depth_in_front():
     a = weights_from_density_packed(sigma[first], delta[first], ray_ids[first])
     before = accumulate_along_rays(a.optical_depth, ray_ids[first], 2)[:, 0]
     b = weights_from_density_packed(sigma[rest], delta[rest], ray_ids[rest], tau_before=before)
-    torch.testing.assert_close(torch.cat([a.weights[:3], b.weights[:3], a.weights[3:], b.weights[3:]]), whole.weights)
+    torch.testing.assert_close(
+        torch.cat([a.weights[:3], b.weights[:3], a.weights[3:], b.weights[3:]]), whole.weights
+    )
 
 
 def test_packed_exclusive_sum_restarts_at_each_ray():
     x = torch.tensor([1.0, 2.0, 3.0, 10.0, 20.0, 5.0])
-    torch.testing.assert_close(packed_exclusive_sum(x, torch.tensor([0, 0, 0, 2, 2, 3])),
-                               torch.tensor([0.0, 1.0, 3.0, 0.0, 10.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(
+        packed_exclusive_sum(x, torch.tensor([0, 0, 0, 2, 2, 3])),
+        torch.tensor([0.0, 1.0, 3.0, 0.0, 10.0, 0.0], dtype=torch.float64),
+    )
 
 
 SCALES = [1e-6, 1e-4, 1e-2, 1.0, 1e2, 1e4, 1e6]
@@ -386,12 +428,15 @@ def _distortion_brute_force(w, s, ds, ray_ids, n_rays):
     for r in range(n_rays):
         m = ray_ids == r
         wr, sr = w[m], s[m]
-        out[r] = (wr[:, None] * wr[None, :] * (sr[:, None] - sr[None, :]).abs()).sum() + (wr.square() * ds[m]).sum() / 3
+        out[r] = (wr[:, None] * wr[None, :] * (sr[:, None] - sr[None, :]).abs()).sum() + (
+            wr.square() * ds[m]
+        ).sum() / 3
     return out
 
 
 def test_distortion_loss_matches_the_double_sum_and_its_gradient():
     from nerf.components.volume import distortion_loss_packed
+
     g = torch.Generator().manual_seed(0)
     ray_ids = torch.tensor([0, 0, 0, 0, 2, 2, 3])  # ray 1 has no samples
     s = torch.tensor([0.1, 0.3, 0.35, 0.9, 0.0, 2.0, 1.0], dtype=torch.float64)
@@ -406,6 +451,7 @@ def test_distortion_loss_matches_the_double_sum_and_its_gradient():
 
 def test_distortion_loss_prefers_one_surface_to_fog():
     from nerf.components.volume import distortion_loss_packed
+
     s = torch.linspace(0.0, 1.0, 64)
     ds = torch.full((64,), 1.0 / 64)
     ids = torch.zeros(64, dtype=torch.long)
@@ -413,5 +459,10 @@ def test_distortion_loss_prefers_one_surface_to_fog():
     surface = torch.zeros(64)
     surface[32] = 0.9
     # a surface: only its own interval's term, 0.81 / 3 / 64; fog: ~ 0.81 / 3 (mean |s_i - s_j| of a uniform)
-    assert distortion_loss_packed(surface, s, ds, ids, 1).item() == pytest.approx(0.81 / 3 / 64, rel=1e-5)
-    assert distortion_loss_packed(fog, s, ds, ids, 1).item() > 50 * distortion_loss_packed(surface, s, ds, ids, 1).item()
+    assert distortion_loss_packed(surface, s, ds, ids, 1).item() == pytest.approx(
+        0.81 / 3 / 64, rel=1e-5
+    )
+    assert (
+        distortion_loss_packed(fog, s, ds, ids, 1).item()
+        > 50 * distortion_loss_packed(surface, s, ds, ids, 1).item()
+    )

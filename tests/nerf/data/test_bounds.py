@@ -61,7 +61,9 @@ def test_silhouettes_that_do_not_agree_carve_everything_and_say_so():
 def test_summed_area_counts_rectangles():
     m = np.random.default_rng(0).random((7, 9)) > 0.5
     sat = B.summed_area(m)
-    assert sat[7, 9] == m.sum() and sat[3, 4] - sat[1, 4] - sat[3, 2] + sat[1, 2] == m[1:3, 2:4].sum()
+    assert (
+        sat[7, 9] == m.sum() and sat[3, 4] - sat[1, 4] - sat[3, 2] + sat[1, 2] == m[1:3, 2:4].sum()
+    )
 
 
 def test_common_frustum_holds_what_every_camera_looks_at():
@@ -83,19 +85,28 @@ def test_visible_background_has_no_silhouettes():
 FAST_SCENES = ("default", "env_visible")  # one with silhouettes, one with a visible background
 
 
-@pytest.mark.parametrize("scene", [s if s in FAST_SCENES else pytest.param(s, marks=pytest.mark.slow)
-                                   for s in sorted(BUILTIN_SCENES)])
+@pytest.mark.parametrize(
+    "scene",
+    [
+        s if s in FAST_SCENES else pytest.param(s, marks=pytest.mark.slow)
+        for s in sorted(BUILTIN_SCENES)
+    ],
+)
 def test_carved_box_of_every_builtin_scene_contains_the_truth(scene, tmp_path):
     """Never cut away what the images show (the tightness target, 1.3x the true side, is a benchmark at 200x200)."""
     full = tmp_path / "full"
-    synthesize(scene, full, RenderConfig(res=48, views=40, spp=2, seed=0))  # the default rig of 40 views
+    synthesize(
+        scene, full, RenderConfig(res=48, views=40, spp=2, seed=0)
+    )  # the default rig of 40 views
     meta = json.loads((full / "meta.json").read_text())
     lo, hi = np.array(meta["aabb"][0]), np.array(meta["aabb"][1])
     data = load_dataset(to_blender_layout(full, tmp_path / "blender"))
     box_lo, box_hi = np.array(data.box.lo), np.array(data.box.hi)
     assert np.all(box_lo <= lo) and np.all(box_hi >= hi), (data.box_source, data.box, lo, hi)
     assert data.box_source == ("frustum" if meta["background"]["visible"] else "visual_hull")
-    assert np.max(box_hi - box_lo) < 0.75 * np.max(np.ptp(data.splits["train"].poses[:, :3, 3], axis=0))
+    assert np.max(box_hi - box_lo) < 0.75 * np.max(
+        np.ptp(data.splits["train"].poses[:, :3, 3], axis=0)
+    )
 
 
 def test_an_object_that_leaves_most_frames_is_not_carved(tmp_path):
@@ -105,7 +116,13 @@ def test_an_object_that_leaves_most_frames_is_not_carved(tmp_path):
     cam = Pinhole.from_fov_x(48, 48, 40.0)
     alphas = sphere_silhouettes(poses, cam, centre, r)
     assert B.leaves_frame(alphas).all()
-    views = Views([f"v{i}" for i in range(16)], np.zeros((16, 48, 48, 3), np.float32), alphas, poses, [cam] * 16)
+    views = Views(
+        [f"v{i}" for i in range(16)],
+        np.zeros((16, 48, 48, 3), np.float32),
+        alphas,
+        poses,
+        [cam] * 16,
+    )
     choice = scene_box({}, {}, "blender", views, 0.05)
     assert choice.source == "cameras" and "leaves the frame" in choice.reason
     assert np.all(np.array(choice.box.lo) <= -r) and np.all(np.array(choice.box.hi) >= r)
@@ -130,7 +147,17 @@ def test_recovered_poses_carve_with_slack_and_keep_the_object():
     alphas = sphere_silhouettes(true, cam, centre, r)
     rng = np.random.default_rng(0)
     off = np.stack([_rotated(p, 2.0, rng.normal(size=3)) for p in true])
-    views = Views([f"v{i}" for i in range(24)], np.zeros((24, 128, 128, 3), np.float32), alphas, off, [cam] * 24)
-    choice = scene_box({"aabb": [[-3.0] * 3, [3.0] * 3], "aabb_source": "sfm_points"}, {}, "nerfstudio", views, 0.0)
+    views = Views(
+        [f"v{i}" for i in range(24)],
+        np.zeros((24, 128, 128, 3), np.float32),
+        alphas,
+        off,
+        [cam] * 24,
+    )
+    choice = scene_box(
+        {"aabb": [[-3.0] * 3, [3.0] * 3], "aabb_source": "sfm_points"}, {}, "nerfstudio", views, 0.0
+    )
     assert choice.source == "visual_hull" and "recovered poses" in choice.reason
-    assert np.all(np.array(choice.box.lo) <= centre - r) and np.all(np.array(choice.box.hi) >= centre + r)
+    assert np.all(np.array(choice.box.lo) <= centre - r) and np.all(
+        np.array(choice.box.hi) >= centre + r
+    )

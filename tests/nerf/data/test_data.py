@@ -54,21 +54,40 @@ def test_nerfstudio_layout_with_masks_and_per_frame_intrinsics(tiny_sphere, tmp_
         rgba = imageio.read_png(tiny_sphere / f["file_path"])
         imageio.write_png(dst / "rgb" / f"{i}.png", rgba[..., :3])  # RGB only
         shutil.copy(tiny_sphere / f["mask_path"], dst / "masks" / f"{i}.png")
-        frames.append({"file_path": f"rgb/{i}.png", "mask_path": f"masks/{i}.png", "fl_x": t["fl_x"], "fl_y": t["fl_y"],
-                       "cx": t["cx"], "cy": t["cy"], "transform_matrix": f["transform_matrix"]})
-    (dst / "transforms.json").write_text(json.dumps({"camera_model": "PINHOLE", "w": 32, "h": 32, "frames": frames}))
+        frames.append(
+            {
+                "file_path": f"rgb/{i}.png",
+                "mask_path": f"masks/{i}.png",
+                "fl_x": t["fl_x"],
+                "fl_y": t["fl_y"],
+                "cx": t["cx"],
+                "cy": t["cy"],
+                "transform_matrix": f["transform_matrix"],
+            }
+        )
+    (dst / "transforms.json").write_text(
+        json.dumps({"camera_model": "PINHOLE", "w": 32, "h": 32, "frames": frames})
+    )
     d = load_dataset(dst)
     assert d.layout == "nerfstudio" and d.has_alpha
-    assert len(d.splits["test"]) == 1 and len(d.splits["val"]) == 1 and len(d.splits["train"]) == 6  # every 8th
+    assert (
+        len(d.splits["test"]) == 1 and len(d.splits["val"]) == 1 and len(d.splits["train"]) == 6
+    )  # every 8th
 
 
 def test_downscale_scales_intrinsics(tiny_sphere):
     d1 = load_dataset(tiny_sphere)
     d2 = load_dataset(tiny_sphere, DataConfig(downscale=2))
     c1, c2 = d1.splits["train"].cams[0], d2.splits["train"].cams[0]
-    assert (c2.w, c2.h) == (16, 16) and c2.fl_x == pytest.approx(c1.fl_x / 2) and c2.cx == pytest.approx(c1.cx / 2)
+    assert (
+        (c2.w, c2.h) == (16, 16)
+        and c2.fl_x == pytest.approx(c1.fl_x / 2)
+        and c2.cx == pytest.approx(c1.cx / 2)
+    )
     assert math.isclose(2 * math.atan(c2.w / 2 / c2.fl_x), 2 * math.atan(c1.w / 2 / c1.fl_x))
-    np.testing.assert_allclose(d2.splits["train"].images[0].mean(), d1.splits["train"].images[0].mean(), atol=1e-5)
+    np.testing.assert_allclose(
+        d2.splits["train"].images[0].mean(), d1.splits["train"].images[0].mean(), atol=1e-5
+    )
 
 
 def test_n_train_images(tiny_sphere):

@@ -21,7 +21,10 @@ def test_auto_precision_on_the_cpu_follows_its_bf16_units(monkeypatch, has_bf16,
 
 @pytest.mark.parametrize("requested", ["fp32", "bf16"])
 def test_requested_precision_is_kept(requested):
-    assert precision.resolve_precision(requested, torch.device("cpu")) == (requested, f"{requested} requested")
+    assert precision.resolve_precision(requested, torch.device("cpu")) == (
+        requested,
+        f"{requested} requested",
+    )
 
 
 def test_autocast_factory():

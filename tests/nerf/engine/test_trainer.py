@@ -21,11 +21,30 @@ from pipeline.commands.main import main
 from synth.dataset import RenderConfig, synthesize
 from tests.helpers import to_blender_layout
 
-TINY = C.replace(C.get_preset("paper-small"), preset="tiny",
-                 field={"depth": 3, "width": 48, "skips": (1,), "color_width": 32, "pos_freqs": 6, "dir_freqs": 2},
-                 sampling={"n_coarse": 16, "n_fine": 16},
-                 train={"iters": 6, "batch_rays": 128, "val_every": 0, "ckpt_every": 3, "log_every": 1,
-                        "lr": 2e-3, "lr_final": 2e-4, "lr_decay_steps": 2000, "precision": "fp32"})
+TINY = C.replace(
+    C.get_preset("paper-small"),
+    preset="tiny",
+    field={
+        "depth": 3,
+        "width": 48,
+        "skips": (1,),
+        "color_width": 32,
+        "pos_freqs": 6,
+        "dir_freqs": 2,
+    },
+    sampling={"n_coarse": 16, "n_fine": 16},
+    train={
+        "iters": 6,
+        "batch_rays": 128,
+        "val_every": 0,
+        "ckpt_every": 3,
+        "log_every": 1,
+        "lr": 2e-3,
+        "lr_final": 2e-4,
+        "lr_decay_steps": 2000,
+        "precision": "fp32",
+    },
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +56,16 @@ def default_tiny(tmp_path_factory):
 
 @pytest.mark.slow  # a real training run: make test-slow
 def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, tmp_path):
-    cfg = C.replace(TINY, train={"iters": 300, "ckpt_every": 0, "log_every": 10, "val_every": 150, "precision": "auto"})
+    cfg = C.replace(
+        TINY,
+        train={
+            "iters": 300,
+            "ckpt_every": 0,
+            "log_every": 10,
+            "val_every": 150,
+            "precision": "auto",
+        },
+    )
     res = train(cfg, default_tiny, tmp_path / "run")
     logs = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in logs if "loss" in r]
@@ -85,10 +113,14 @@ def kill_and_resume(cfg, data, tmp_path, kill_step, expect_checkpoint):
 
 
 def test_killed_and_resumed_run_equals_uninterrupted(default_tiny, tmp_path):
-    full, resumed, _ = kill_and_resume(TINY, default_tiny, tmp_path, kill_step=5,
-                                      expect_checkpoint="step_0000003.pt")
+    full, resumed, _ = kill_and_resume(
+        TINY, default_tiny, tmp_path, kill_step=5, expect_checkpoint="step_0000003.pt"
+    )
     assert resumed.steps == full.steps == 6
-    steps = [json.loads(ln)["step"] for ln in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    steps = [
+        json.loads(ln)["step"]
+        for ln in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()
+    ]
     assert steps == sorted(steps) and steps[-1] == 6 and len(steps) == len(set(steps))
 
 
@@ -120,7 +152,17 @@ def test_run_dir_errors(default_tiny, tmp_path):
 
 def test_train_cli_names_the_flags_for_an_occupied_run(default_tiny, tmp_path, capsys):
     run = tmp_path / "run"
-    args = ["train", str(default_tiny), "--out", str(run), "--preset", "paper-small", "--iters", "2", "-q"]
+    args = [
+        "train",
+        str(default_tiny),
+        "--out",
+        str(run),
+        "--preset",
+        "paper-small",
+        "--iters",
+        "2",
+        "-q",
+    ]
     assert main(args) == 0
     assert main(args) == 2
     err = capsys.readouterr().err
@@ -131,19 +173,58 @@ def test_train_and_render_clis_on_synth_and_blender_layouts(default_tiny, tmp_pa
     bl = to_blender_layout(default_tiny, tmp_path / "blender")
     for name, data in (("synth", default_tiny), ("blender", bl)):
         run = tmp_path / f"run_{name}"
-        rc = main(["train", str(data), "--out", str(run), "--preset", "paper-small", "--iters", "4",
-                   "--batch-rays", "64", "--val-every", "0", "--n-coarse", "8", "--n-fine", "8", "-q"])
+        rc = main(
+            [
+                "train",
+                str(data),
+                "--out",
+                str(run),
+                "--preset",
+                "paper-small",
+                "--iters",
+                "4",
+                "--batch-rays",
+                "64",
+                "--val-every",
+                "0",
+                "--n-coarse",
+                "8",
+                "--n-fine",
+                "8",
+                "-q",
+            ]
+        )
         assert rc == 0
-        assert json.loads((run / "meta.json").read_text())["layout"] == ("nerflab" if name == "synth" else "blender")
+        assert json.loads((run / "meta.json").read_text())["layout"] == (
+            "nerflab" if name == "synth" else "blender"
+        )
         out = tmp_path / f"render_{name}"
         assert main(["render", str(run), "--out", str(out), "--limit", "2", "-q"]) == 0
         assert len(list(out.glob("*.png"))) == 4 and len(list(out.glob("*.exr"))) == 2
         info = json.loads((out / "render.json").read_text())
         assert info["split"] == "test" and len(info["frames"]) == 2
     spiral = tmp_path / "spiral"
-    assert main(["render", str(tmp_path / "run_synth"), "--path", "spiral", "--frames", "3", "--out", str(spiral), "-q"]) == 0
-    assert sorted(p.name for p in spiral.glob("spiral_*.png") if "opacity" not in p.name) == \
-        ["spiral_000.png", "spiral_001.png", "spiral_002.png"]
+    assert (
+        main(
+            [
+                "render",
+                str(tmp_path / "run_synth"),
+                "--path",
+                "spiral",
+                "--frames",
+                "3",
+                "--out",
+                str(spiral),
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert sorted(p.name for p in spiral.glob("spiral_*.png") if "opacity" not in p.name) == [
+        "spiral_000.png",
+        "spiral_001.png",
+        "spiral_002.png",
+    ]
 
 
 def test_ablation_switches_change_the_model(default_tiny):
@@ -173,24 +254,47 @@ def test_the_metrics_log_counts_the_samples_each_step_evaluated(default_tiny, tm
     train(TINY, default_tiny, tmp_path / "mlp")
     mlp = [json.loads(ln) for ln in (tmp_path / "mlp" / "metrics.jsonl").read_text().splitlines()]
     s = TINY.sampling
-    assert [r["samples_per_ray"] for r in mlp if "loss" in r] == [2 * s.n_coarse + s.n_fine] * TINY.train.iters
-    fast = C.replace(C.get_preset("fast"), adaptive=False, field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-                     sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
-                               "occupancy_warmup": 2, "contraction": "off"},
-                     data={"appearance": "off"}, train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 0,
-                                                        "log_every": 1})
+    assert [r["samples_per_ray"] for r in mlp if "loss" in r] == [
+        2 * s.n_coarse + s.n_fine
+    ] * TINY.train.iters
+    fast = C.replace(
+        C.get_preset("fast"),
+        adaptive=False,
+        field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+        sampling={
+            "march_steps": 64,
+            "occupancy_resolution": 16,
+            "occupancy_update_every": 2,
+            "occupancy_warmup": 2,
+            "contraction": "off",
+        },
+        data={"appearance": "off"},
+        train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 0, "log_every": 1},
+    )
     train(fast, default_tiny, tmp_path / "fast")
-    spr = [json.loads(ln)["samples_per_ray"] for ln in (tmp_path / "fast" / "metrics.jsonl").read_text().splitlines()
-           if "loss" in ln]
+    spr = [
+        json.loads(ln)["samples_per_ray"]
+        for ln in (tmp_path / "fast" / "metrics.jsonl").read_text().splitlines()
+        if "loss" in ln
+    ]
     assert len(spr) == 8 and all(0 < v <= 64 + 1 for v in spr)
 
 
 def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
-    fast = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-                     sampling={"march_steps": 64, "occupancy_resolution": 16, "occupancy_update_every": 2,
-                               "occupancy_warmup": 2},
-                     train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1})
-    _, _, state = kill_and_resume(fast, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt")
+    fast = C.replace(
+        C.get_preset("fast"),
+        field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+        sampling={
+            "march_steps": 64,
+            "occupancy_resolution": 16,
+            "occupancy_update_every": 2,
+            "occupancy_warmup": 2,
+        },
+        train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1},
+    )
+    _, _, state = kill_and_resume(
+        fast, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt"
+    )
     assert "grid.occupied" in state  # the occupancy grid travels with the checkpoint
 
 
@@ -215,27 +319,39 @@ def test_resume_keeps_the_box_the_run_was_trained_in(default_tiny, tmp_path, mon
     assert resumed.final_loss == full.final_loss
     meta = json.loads((tmp_path / "resumed" / "meta.json").read_text())
     assert meta["box"] == json.loads((tmp_path / "full" / "meta.json").read_text())["box"]
-    bounds = next(d for d in meta["decisions"] if d["name"] == "bounds") if meta["decisions"] else None
+    bounds = (
+        next(d for d in meta["decisions"] if d["name"] == "bounds") if meta["decisions"] else None
+    )
     assert bounds is None or bounds["value"]["source"] == "checkpoint"
 
 
-PROBE_FAST = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-                       sampling={"march_steps": 64, "occupancy_resolution": 16},
-                       train={"iters": 2, "batch_rays": 256, "val_every": 0, "ckpt_every": 0})
+PROBE_FAST = C.replace(
+    C.get_preset("fast"),
+    field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+    sampling={"march_steps": 64, "occupancy_resolution": 16},
+    train={"iters": 2, "batch_rays": 256, "val_every": 0, "ckpt_every": 0},
+)
 
 
-def test_view_dependence_of_foreign_data_is_measured_by_the_probe(default_tiny, tmp_path, monkeypatch):
+def test_view_dependence_of_foreign_data_is_measured_by_the_probe(
+    default_tiny, tmp_path, monkeypatch
+):
     monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 20)
     bl = to_blender_layout(default_tiny, tmp_path / "bl")  # no meta: no material information
     train(PROBE_FAST, bl, tmp_path / "run")
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     vd = next(d for d in meta["decisions"] if d["name"] == "view_dependence")
     assert isinstance(vd["value"], bool) and "held-out training views" in vd["reason"]
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["field"]["view_dependence"] is vd["value"]
+    assert (
+        json.loads((tmp_path / "run" / "config.json").read_text())["field"]["view_dependence"]
+        is vd["value"]
+    )
     # with synth's materials known (diffuse), there is no probe
     train(PROBE_FAST, default_tiny, tmp_path / "meta_run")
     meta = json.loads((tmp_path / "meta_run" / "meta.json").read_text())
-    assert "diffuse" in next(d for d in meta["decisions"] if d["name"] == "view_dependence")["reason"]
+    assert (
+        "diffuse" in next(d for d in meta["decisions"] if d["name"] == "view_dependence")["reason"]
+    )
 
 
 def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeypatch):
@@ -243,11 +359,15 @@ def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeyp
     data = load_dataset(default_tiny, PROBE_FAST.data, splits=("train",))
     a = trainer_mod.probe_view_dependence(PROBE_FAST, data)
     b = trainer_mod.probe_view_dependence(PROBE_FAST, data)
-    assert a == b and all(np.isfinite(a[:2])) and "held-out training views" in a[2]  # deterministic, finite
+    assert (
+        a == b and all(np.isfinite(a[:2])) and "held-out training views" in a[2]
+    )  # deterministic, finite
 
 
-@pytest.mark.parametrize("march, factor, expected", [(384, 4, 96), (384, 13, 64), (384, 1, 384), (48, 4, 48),
-                                                     (385, 4, 97)])
+@pytest.mark.parametrize(
+    "march, factor, expected",
+    [(384, 4, 96), (384, 13, 64), (384, 1, 384), (48, 4, 48), (385, 4, 97)],
+)
 def test_probe_marches_as_coarsely_as_its_downscaled_pixels_allow(march, factor, expected):
     assert trainer_mod.probe_march_steps(march, factor) == expected
 
@@ -256,7 +376,11 @@ def test_the_probe_fits_use_the_coarser_march(default_tiny, monkeypatch):
     monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 2)
     monkeypatch.setattr(trainer_mod, "PROBE_SIDE", 16)  # the 32 px views are halved
     seen, make = [], trainer_mod.make_model
-    monkeypatch.setattr(trainer_mod, "make_model", lambda cfg, *a: seen.append(cfg.sampling.march_steps) or make(cfg, *a))
+    monkeypatch.setattr(
+        trainer_mod,
+        "make_model",
+        lambda cfg, *a: seen.append(cfg.sampling.march_steps) or make(cfg, *a),
+    )
     cfg = C.replace(PROBE_FAST, sampling={"march_steps": 200})
     data = load_dataset(default_tiny, cfg.data, splits=("train",))
     *_, what = trainer_mod.probe_view_dependence(cfg, data)
@@ -269,16 +393,37 @@ def test_probe_holds_out_whole_views_when_it_can():
     assert trainer_mod.probe_split(2) == ([], "held-out training pixels")  # none to spare
 
 
-REFIT_FAST = C.replace(C.get_preset("fast"), field={"levels": 6, "log2_table_size": 14, "hidden_width": 16,
-                                                    "dir_warmup_steps": 0, "color_basis": "rgb"},
-                       sampling={"march_steps": 128, "occupancy_resolution": 32, "occupancy_update_every": 4,
-                                 "occupancy_warmup": 4, "distortion": "off"},
-                       data={"background": "white"},
-                       # RGB colour head, linear loss, no chroma weight, no distortion loss: each changes how fast
-                       # a faint fog over the white background fades, and with the presets' settings this 160-step
-                       # refit came out 0.72-0.77x the loose box instead of < 0.7x (the refit mechanism is what is
-                       # tested here, not the presets)
-                       train={"loss_space": "linear", "chroma_weight": 1.0, "iters": 160, "batch_rays": 256, "val_every": 0, "ckpt_every": 40, "log_every": 10})
+REFIT_FAST = C.replace(
+    C.get_preset("fast"),
+    field={
+        "levels": 6,
+        "log2_table_size": 14,
+        "hidden_width": 16,
+        "dir_warmup_steps": 0,
+        "color_basis": "rgb",
+    },
+    sampling={
+        "march_steps": 128,
+        "occupancy_resolution": 32,
+        "occupancy_update_every": 4,
+        "occupancy_warmup": 4,
+        "distortion": "off",
+    },
+    data={"background": "white"},
+    # RGB colour head, linear loss, no chroma weight, no distortion loss: each changes how fast
+    # a faint fog over the white background fades, and with the presets' settings this 160-step
+    # refit came out 0.72-0.77x the loose box instead of < 0.7x (the refit mechanism is what is
+    # tested here, not the presets)
+    train={
+        "loss_space": "linear",
+        "chroma_weight": 1.0,
+        "iters": 160,
+        "batch_rays": 256,
+        "val_every": 0,
+        "ckpt_every": 40,
+        "log_every": 10,
+    },
+)
 
 
 def _loose_box(monkeypatch, pad: float):
@@ -287,25 +432,34 @@ def _loose_box(monkeypatch, pad: float):
 
     def loose(*a, **k):
         d = real(*a, **k)
-        return dataclasses.replace(d, box=d.box.padded(pad), box_source="frustum", box_reason="test: loose")
+        return dataclasses.replace(
+            d, box=d.box.padded(pad), box_source="frustum", box_reason="test: loose"
+        )
 
     monkeypatch.setattr(trainer_mod, "load_dataset", loose)
 
 
 @pytest.mark.slow  # two short fast-field trainings and a resume: make test-slow
-def test_loose_box_is_refitted_once_around_the_object_and_resumes_there(default_tiny, tmp_path, monkeypatch):
+def test_loose_box_is_refitted_once_around_the_object_and_resumes_there(
+    default_tiny, tmp_path, monkeypatch
+):
     _loose_box(monkeypatch, 1.0)  # 3x the true side
     truth = json.loads((default_tiny / "transforms.json").read_text())["aabb"]
-    full, resumed, _ = kill_and_resume(REFIT_FAST, default_tiny, tmp_path, kill_step=130,
-                                       expect_checkpoint="step_0000120.pt")
+    full, resumed, _ = kill_and_resume(
+        REFIT_FAST, default_tiny, tmp_path, kill_step=130, expect_checkpoint="step_0000120.pt"
+    )
     for name in ("full", "resumed"):
         meta = json.loads((tmp_path / name / "meta.json").read_text())
         refits = [d for d in meta["decisions"] if d["name"] == "box_refit"]
         assert len(refits) == 1 and refits[0]["value"], refits  # once, and kept across the resume
         before, after = refits[0]["before"], refits[0]["after"]
-        assert np.all(np.array(after["lo"]) <= truth[0]) and np.all(np.array(after["hi"]) >= truth[1])
-        assert np.ptp(np.array([after["lo"], after["hi"]]), 0).max() < 0.7 * np.ptp(
-            np.array([before["lo"], before["hi"]]), 0).max()
+        assert np.all(np.array(after["lo"]) <= truth[0]) and np.all(
+            np.array(after["hi"]) >= truth[1]
+        )
+        assert (
+            np.ptp(np.array([after["lo"], after["hi"]]), 0).max()
+            < 0.7 * np.ptp(np.array([before["lo"], before["hi"]]), 0).max()
+        )
         assert meta["box"] == after
         bounds = next(d for d in meta["decisions"] if d["name"] == "bounds")
         assert bounds["value"]["source"] in ("refit", "checkpoint")
@@ -320,7 +474,9 @@ def test_no_refit_of_an_aabb_or_a_visible_environment(default_tiny, tmp_path, mo
     refit = next(d for d in meta["decisions"] if d["name"] == "box_refit")
     assert not refit["value"] and "aabb is trusted" in refit["reason"]
     _loose_box(monkeypatch, 1.0)
-    monkeypatch.setattr(adaptive_mod, "background", lambda data: ("learned", "test: the environment is visible"))
+    monkeypatch.setattr(
+        adaptive_mod, "background", lambda data: ("learned", "test: the environment is visible")
+    )
     train(cfg, default_tiny, tmp_path / "env")
     meta = json.loads((tmp_path / "env" / "meta.json").read_text())
     refit = next(d for d in meta["decisions"] if d["name"] == "box_refit")
@@ -349,10 +505,15 @@ def test_the_srgb_loss_is_the_squared_error_of_the_encoded_colours_and_the_psnr_
         opt = torch.optim.SGD(m.parameters(), lr=0.0)
         res = train_step(m, opt, rays, target, torch.Generator(), 0.0, None, loss_space=space)
         c = m.c.detach()
-        want = ((srgb_from_linear(c) - srgb_from_linear(target[0])) ** 2).mean() if space == "srgb" \
+        want = (
+            ((srgb_from_linear(c) - srgb_from_linear(target[0])) ** 2).mean()
+            if space == "srgb"
             else ((c - target[0]) ** 2).mean()
+        )
         assert res.loss == pytest.approx(want.item(), rel=1e-6)
-        assert res.psnr == pytest.approx(-10 * np.log10(((c - target[0]) ** 2).mean().item()), rel=1e-6)
+        assert res.psnr == pytest.approx(
+            -10 * np.log10(((c - target[0]) ** 2).mean().item()), rel=1e-6
+        )
 
 
 def test_non_finite_gradients_names_the_bad_parameters_only():
@@ -364,20 +525,30 @@ def test_non_finite_gradients_names_the_bad_parameters_only():
     inf.grad = torch.tensor([float("-inf"), 0.0, 0.0, 0.0])
     big.grad = torch.full((4,), 3e38)  # every element finite, the sum overflows: not an error
     assert non_finite_gradients([("ok", ok), ("big", big)]) == []
-    assert non_finite_gradients([("ok", ok), ("nan", nan), ("big", big), ("inf", inf)]) == ["nan", "inf"]
+    assert non_finite_gradients([("ok", ok), ("nan", nan), ("big", big), ("inf", inf)]) == [
+        "nan",
+        "inf",
+    ]
     assert non_finite_gradients([("none", torch.nn.Parameter(torch.zeros(1)))]) == []
 
 
-def test_a_first_kernel_build_is_not_charged_to_the_time_budget(default_tiny, tmp_path, monkeypatch):
+def test_a_first_kernel_build_is_not_charged_to_the_time_budget(
+    default_tiny, tmp_path, monkeypatch
+):
     # A new CPU compiles the fused kernels on first use (tens of seconds): a 2-minute budget must not
     # lose them. The build runs before the clock starts, so training seconds exclude it.
     import time
 
     calls = []
-    monkeypatch.setattr(trainer_mod.kernels, "prepare", lambda device: (calls.append(device), time.sleep(1.5))[0])
-    fast = C.replace(C.get_preset("fast"), field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-                     sampling={"march_steps": 32, "occupancy_resolution": 16},
-                     train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "log_every": 1})
+    monkeypatch.setattr(
+        trainer_mod.kernels, "prepare", lambda device: (calls.append(device), time.sleep(1.5))[0]
+    )
+    fast = C.replace(
+        C.get_preset("fast"),
+        field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+        sampling={"march_steps": 32, "occupancy_resolution": 16},
+        train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "log_every": 1},
+    )
     res = train(fast, default_tiny, tmp_path / "run")
     assert len(calls) == 1
     assert res.seconds < 1.5

@@ -9,7 +9,9 @@ from nerf.export.camera_paths import camera_ring, mean_up, orbit_poses, path_pos
 from pipeline.core.conventions import look_at_opengl
 
 
-def ring_of_cameras(up=(0.0, 0.0, 1.0), centre=(0.5, -0.2, 0.1), n: int = 12, seed: int = 0) -> np.ndarray:
+def ring_of_cameras(
+    up=(0.0, 0.0, 1.0), centre=(0.5, -0.2, 0.1), n: int = 12, seed: int = 0
+) -> np.ndarray:
     """``[n, 4, 4]`` cameras on a hemisphere about ``centre`` (elevations 10-60 degrees about ``up``,
     distances 2.5-3.5) looking at it."""
     rng = np.random.default_rng(seed)
@@ -22,7 +24,9 @@ def ring_of_cameras(up=(0.0, 0.0, 1.0), centre=(0.5, -0.2, 0.1), n: int = 12, se
         az = 2 * np.pi * k / n + rng.uniform(-0.1, 0.1)
         el = np.radians(rng.uniform(10, 60))
         d = rng.uniform(2.5, 3.5)
-        eye = np.asarray(centre) + d * (np.cos(el) * (np.cos(az) * a0 + np.sin(az) * a1) + np.sin(el) * up)
+        eye = np.asarray(centre) + d * (
+            np.cos(el) * (np.cos(az) * a0 + np.sin(az) * a1) + np.sin(el) * up
+        )
         out.append(look_at_opengl(eye, centre, up))
     return np.stack(out)
 
@@ -59,10 +63,14 @@ def test_orbit_cameras_look_at_the_centre_at_constant_distance_and_height(up):
     d, h = np.linalg.norm(rel_train, axis=1).mean(), (rel_train @ u).mean()
     np.testing.assert_allclose(np.linalg.norm(rel, axis=1), d, rtol=1e-12)
     np.testing.assert_allclose(rel @ u, h, atol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(rel - np.outer(rel @ u, u), axis=1), np.sqrt(d * d - h * h), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(rel - np.outer(rel @ u, u), axis=1), np.sqrt(d * d - h * h), rtol=1e-12
+    )
     # rotations are proper (orthonormal, det +1)
     r = orbit[:, :3, :3]
-    np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
 
 
@@ -71,10 +79,14 @@ def test_orbit_up_is_that_of_the_training_cameras_without_roll(up):
     train = ring_of_cameras(up)
     u = mean_up(train)
     orbit = orbit_poses(train, np.array([0.5, -0.2, 0.1]), 36)
-    np.testing.assert_allclose(orbit[:, :3, 0] @ u, 0.0, atol=1e-12)  # camera +X horizontal: no roll
+    np.testing.assert_allclose(
+        orbit[:, :3, 0] @ u, 0.0, atol=1e-12
+    )  # camera +X horizontal: no roll
     assert (orbit[:, :3, 1] @ u > 0).all()  # camera +Y on the side of the training cameras' up
     mean = orbit[:, :3, 1].mean(0)
-    np.testing.assert_allclose(mean / np.linalg.norm(mean), u, atol=1e-12)  # a full circle: the mean up is u
+    np.testing.assert_allclose(
+        mean / np.linalg.norm(mean), u, atol=1e-12
+    )  # a full circle: the mean up is u
 
 
 def test_orbit_is_a_closed_loop_of_equal_steps_starting_at_the_first_camera():
@@ -83,9 +95,15 @@ def test_orbit_is_a_closed_loop_of_equal_steps_starting_at_the_first_camera():
     n = 40
     orbit = orbit_poses(train, centre, n)
     c = orbit[:, :3, 3]
-    steps = np.linalg.norm(np.diff(np.concatenate([c, c[:1]]), axis=0), axis=1)  # ... last -> first included
-    radius = np.linalg.norm((c - centre) - np.outer((c - centre) @ mean_up(train), mean_up(train)), axis=1)[0]
-    np.testing.assert_allclose(steps, 2 * radius * np.sin(np.pi / n), rtol=1e-9)  # chord of 2 pi / n
+    steps = np.linalg.norm(
+        np.diff(np.concatenate([c, c[:1]]), axis=0), axis=1
+    )  # ... last -> first included
+    radius = np.linalg.norm(
+        (c - centre) - np.outer((c - centre) @ mean_up(train), mean_up(train)), axis=1
+    )[0]
+    np.testing.assert_allclose(
+        steps, 2 * radius * np.sin(np.pi / n), rtol=1e-9
+    )  # chord of 2 pi / n
     # frame 0 at the first training camera's azimuth
     ring = camera_ring(train, centre)
     assert (c[0] - centre) @ ring.axis1 == pytest.approx(0.0, abs=1e-12)
@@ -114,15 +132,20 @@ def test_spiral_sweeps_the_training_elevations_and_closes():
 
 def test_path_poses_names_the_paths_and_refuses_others():
     train = ring_of_cameras()
-    np.testing.assert_array_equal(path_poses("orbit", train, np.zeros(3), 5), orbit_poses(train, np.zeros(3), 5))
+    np.testing.assert_array_equal(
+        path_poses("orbit", train, np.zeros(3), 5), orbit_poses(train, np.zeros(3), 5)
+    )
     with pytest.raises(ValueError, match="unknown camera path 'dolly'"):
         path_poses("dolly", train, np.zeros(3), 5)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (np.zeros((0, 4, 4)), "shape"),
-    (np.zeros((3, 3, 4)), "shape"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (np.zeros((0, 4, 4)), "shape"),
+        (np.zeros((3, 3, 4)), "shape"),
+    ],
+)
 def test_bad_poses_are_refused_naming_the_shape(bad, match):
     with pytest.raises(ValueError, match=match):
         orbit_poses(bad, np.zeros(3), 4)

@@ -20,6 +20,7 @@ def sphere_density(radius: float, level: float, width: float = 0.05, centre=(0.0
 
     def f(x: torch.Tensor) -> torch.Tensor:
         return level * torch.exp((radius - (x - c).norm(dim=-1)) / width)
+
     return f
 
 
@@ -39,8 +40,14 @@ def test_grid_shape_keeps_cubic_cells():
 def test_a_density_sphere_exports_to_a_mesh_within_half_a_cell_of_its_radius(resolution, radius):
     _, h = E.grid_shape(np.array(BOX.lo), np.array(BOX.hi), resolution)
     level = E.auto_level(h)
-    grid = E.sample_density(sphere_density(radius, level), BOX, np.array(BOX.lo), np.array(BOX.hi), resolution,
-                            chunk=5000)
+    grid = E.sample_density(
+        sphere_density(radius, level),
+        BOX,
+        np.array(BOX.lo),
+        np.array(BOX.hi),
+        resolution,
+        chunk=5000,
+    )
     mesh = E.extract_surface(grid, level)
     r = np.linalg.norm(mesh.vertices, axis=1)
     assert np.abs(r - radius).max() < 0.5 * h
@@ -50,7 +57,9 @@ def test_a_density_sphere_exports_to_a_mesh_within_half_a_cell_of_its_radius(res
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     assert ((face_n * tri.mean(1)).sum(1) > 0).all()  # faces counter-clockwise seen from outside
     # closed: every edge is shared by exactly two faces
-    e = np.sort(np.concatenate([mesh.faces[:, [0, 1]], mesh.faces[:, [1, 2]], mesh.faces[:, [2, 0]]]), 1)
+    e = np.sort(
+        np.concatenate([mesh.faces[:, [0, 1]], mesh.faces[:, [1, 2]], mesh.faces[:, [2, 0]]]), 1
+    )
     _, counts = np.unique(e, axis=0, return_counts=True)
     assert (counts == 2).all()
 
@@ -58,7 +67,9 @@ def test_a_density_sphere_exports_to_a_mesh_within_half_a_cell_of_its_radius(res
 def test_world_density_is_the_normalised_one_over_the_box_scale():
     """A box of side 4 (scale 2): a constant normalised density 3 is a world density 1.5."""
     box = SceneBox((0.0, 0.0, 0.0), (4.0, 4.0, 4.0))
-    grid = E.sample_density(lambda x: torch.full((len(x),), 3.0), box, np.array(box.lo), np.array(box.hi), 5)
+    grid = E.sample_density(
+        lambda x: torch.full((len(x),), 3.0), box, np.array(box.lo), np.array(box.hi), 5
+    )
     np.testing.assert_allclose(grid.sigma, 1.5)
     assert grid.spacing == pytest.approx(1.0)
 
@@ -72,8 +83,13 @@ def test_a_level_the_density_never_reaches_is_refused():
 def test_keep_largest_drops_the_small_floater():
     _, h = E.grid_shape(np.array(BOX.lo), np.array(BOX.hi), 48)
     level = E.auto_level(h)
-    big, small = sphere_density(0.4, level, centre=(-0.3, 0, 0)), sphere_density(0.15, level, centre=(0.7, 0.6, 0.6))
-    grid = E.sample_density(lambda x: big(x) + small(x), BOX, np.array(BOX.lo), np.array(BOX.hi), 48)
+    big, small = (
+        sphere_density(0.4, level, centre=(-0.3, 0, 0)),
+        sphere_density(0.15, level, centre=(0.7, 0.6, 0.6)),
+    )
+    grid = E.sample_density(
+        lambda x: big(x) + small(x), BOX, np.array(BOX.lo), np.array(BOX.hi), 48
+    )
     mesh = E.extract_surface(grid, level)
     assert len(np.unique(E.component_labels(len(mesh.vertices), mesh.faces))) == 2
     kept = E.keep_largest(mesh, 1)
@@ -97,7 +113,9 @@ def test_points_of_a_view_lie_at_the_expected_depth():
     np.testing.assert_allclose(pc.colours, image[4:12, 4:12].reshape(-1, 3))
 
 
-@pytest.mark.parametrize("preset, contraction", [("paper-small", "off"), ("fast", "off"), ("fast", "on")])
+@pytest.mark.parametrize(
+    "preset, contraction", [("paper-small", "off"), ("fast", "off"), ("fast", "on")]
+)
 def test_both_models_export_their_rendering_density_and_colours(preset, contraction):
     """A freshly initialised model of each kind: the grid holds the density its renderer uses (the hash grid's
     times its occupancy grid; a contracted model's at the contracted coordinates), and the colours along the
@@ -108,8 +126,11 @@ def test_both_models_export_their_rendering_density_and_colours(preset, contract
 
     cfg = C.get_preset(preset)
     if preset == "fast":
-        cfg = C.replace(cfg, field={"levels": 4, "log2_table_size": 10, "finest_resolution": 32},
-                        sampling={"occupancy_resolution": 8, "contraction": contraction})
+        cfg = C.replace(
+            cfg,
+            field={"levels": 4, "log2_table_size": 10, "finest_resolution": 32},
+            sampling={"occupancy_resolution": 8, "contraction": contraction},
+        )
     box = SceneBox((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
     torch.manual_seed(0)
     model = make_model(cfg, box, (1.0, 1.0, 1.0)).eval()
@@ -122,12 +143,19 @@ def test_both_models_export_their_rendering_density_and_colours(preset, contract
             occ = model.grid.query(g)
             assert 0 < occ.sum() < len(x)
             np.testing.assert_allclose(density(x)[~occ].numpy(), 0.0)
-            np.testing.assert_allclose(density(x)[occ].numpy(), model.field.density(g[occ]).numpy(), rtol=1e-6)
+            np.testing.assert_allclose(
+                density(x)[occ].numpy(), model.field.density(g[occ]).numpy(), rtol=1e-6
+            )
         else:
-            np.testing.assert_allclose(density(x).numpy(), model.fine(x, torch.randn(500, 3)).sigma[:, 0].numpy(),
-                                       rtol=1e-5)  # the direction does not change the density
+            np.testing.assert_allclose(
+                density(x).numpy(),
+                model.fine(x, torch.randn(500, 3)).sigma[:, 0].numpy(),
+                rtol=1e-5,
+            )  # the direction does not change the density
     grid = E.sample_density(density, box, np.array(box.lo), np.array(box.hi), 6)
-    assert grid.sigma.shape == (6, 6, 6) and np.isfinite(grid.sigma).all() and (grid.sigma >= 0).all()
+    assert (
+        grid.sigma.shape == (6, 6, 6) and np.isfinite(grid.sigma).all() and (grid.sigma >= 0).all()
+    )
     v = np.random.default_rng(0).normal(size=(7, 3)) * 0.5
     n = v / np.linalg.norm(v, axis=1, keepdims=True)
     cols = E.colours_along_normals(model, v, n, 0.1, chunk=64)  # several chunks of vertices
@@ -143,8 +171,11 @@ def test_colours_along_normals_are_the_colour_of_the_surface_seen():
 
     def field(x, d):
         inside = x.norm(dim=-1) < 0.5
-        rgb = torch.where(inside[:, None], torch.where(x[:, :1] > 0, torch.tensor([1.0, 0, 0]), torch.tensor([0, 0, 1.0])),
-                          torch.tensor([0, 1.0, 0]))
+        rgb = torch.where(
+            inside[:, None],
+            torch.where(x[:, :1] > 0, torch.tensor([1.0, 0, 0]), torch.tensor([0, 0, 1.0])),
+            torch.tensor([0, 1.0, 0]),
+        )
         return FieldOutput(rgb, torch.where(inside, 1e4, 1e-3)[:, None])
 
     model = SimpleNamespace(fine=field, coarse=field, background=torch.ones(3), box=BOX)

@@ -47,7 +47,10 @@ def test_no_view_dependence_ignores_direction():
     b = m(x, torch.tensor([[0.0, 0, 1]]).expand(5, 3))
     torch.testing.assert_close(a.rgb, b.rgb)
     v = NerfMLP(MlpFieldConfig(depth=2, width=32))
-    a, b = v(x, torch.tensor([[1.0, 0, 0]]).expand(5, 3)), v(x, torch.tensor([[0.0, 0, 1]]).expand(5, 3))
+    a, b = (
+        v(x, torch.tensor([[1.0, 0, 0]]).expand(5, 3)),
+        v(x, torch.tensor([[0.0, 0, 1]]).expand(5, 3)),
+    )
     assert not torch.allclose(a.rgb, b.rgb)
     torch.testing.assert_close(a.sigma, b.sigma)  # density never depends on direction
 
@@ -67,7 +70,9 @@ def test_density_activation_is_the_one_configured(activation):
     m.sigma_head.register_forward_hook(lambda mod, inp, out: raw.append(out.detach()))
     x = torch.rand(200, 3) * 2 - 1
     sigma = m(x, torch.rand(200, 3)).sigma
-    expect = torch.relu(raw[0]) if activation == "relu" else torch.nn.functional.softplus(raw[0] - 1.0)
+    expect = (
+        torch.relu(raw[0]) if activation == "relu" else torch.nn.functional.softplus(raw[0] - 1.0)
+    )
     torch.testing.assert_close(sigma, expect)
     with torch.no_grad():
         m.sigma_head.bias.fill_(-50.0)  # every raw density far below zero

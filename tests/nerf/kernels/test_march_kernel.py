@@ -18,8 +18,10 @@ from nerf.types import RayBatch
 from tests.nerf.components.test_contraction import _contracted_model
 from tests.nerf.models.test_fast import SphereField, _fast_model
 
-needs_marcher = pytest.mark.skipif(not kernels.march_available(torch.device("cpu")),
-                                   reason=f"no fused marcher: {kernels.march_status()}")
+needs_marcher = pytest.mark.skipif(
+    not kernels.march_available(torch.device("cpu")),
+    reason=f"no fused marcher: {kernels.march_status()}",
+)
 
 STEP = 2.0 * math.sqrt(3.0) / 512  # a fast model's step (march_steps = 512)
 
@@ -48,7 +50,9 @@ def _fused(o, d, near, far, grid, step, u, k0, k1):
 
 def _assert_same(o, d, near, far, grid, step, u, k0, k1):
     ray, k, t = _fused(o, d, near, far, grid, step, u, k0, k1)
-    ref_ray, ref_k, ref_t, ref_u = fast._march_range_reference(o, d, near, far, grid, step, u, k0, k1)
+    ref_ray, ref_k, ref_t, ref_u = fast._march_range_reference(
+        o, d, near, far, grid, step, u, k0, k1
+    )
     assert ref_u is None
     assert ray.dtype == k.dtype == torch.int64 and t.dtype == torch.float32
     assert torch.equal(ray, ref_ray) and torch.equal(k, ref_k) and torch.equal(t, ref_t)
@@ -80,7 +84,10 @@ def test_fused_march_equals_reference_outside_the_box_and_without_jitter(step):
     the rendering jitter u = 0.5, and near == far for every other ray."""
     g = torch.Generator().manual_seed(7)
     n = 200
-    o = torch.randn(n, 3, generator=g) * torch.tensor([1.0, 10.0, 1e3]).repeat_interleave(n // 3 + 1)[:n, None]
+    o = (
+        torch.randn(n, 3, generator=g)
+        * torch.tensor([1.0, 10.0, 1e3]).repeat_interleave(n // 3 + 1)[:n, None]
+    )
     d = torch.randn(n, 3, generator=g) * 2.0
     near = torch.rand(n, 1, generator=g) * 0.5
     far = near + torch.rand(n, 1, generator=g) * 4.0
@@ -118,7 +125,9 @@ def test_fused_marcher_reports_bad_inputs():
     with pytest.raises(RuntimeError, match="occupied must be bool"):
         kernels.march_range(o, d, near, far, u, grid.occupied, 4, STEP, 0, 10)
     with pytest.raises(RuntimeError, match=r"res must be in \[1, 1290\]"):
-        kernels.march_range(o, d, near, far, u, grid.occupied, kernels.MARCH_MAX_RES + 1, STEP, 0, 10)
+        kernels.march_range(
+            o, d, near, far, u, grid.occupied, kernels.MARCH_MAX_RES + 1, STEP, 0, 10
+        )
     with pytest.raises(RuntimeError, match=r"steps must lie in \[-2\^24, 2\^24\]"):
         _fused(o, d, near, far, grid, STEP, u, 0, kernels.MARCH_MAX_STEPS + 1)
 
@@ -138,7 +147,9 @@ def test_march_range_runs_the_kernel_only_where_it_is_exact(monkeypatch):
     assert calls == [1]
     _, _, t, _ = fast._march_range(o, d, near.clone().requires_grad_(), far, grid, STEP, u, 0, 64)
     assert t.requires_grad
-    fast._march_range(o.double(), d.double(), near.double(), far.double(), grid, STEP, u.double(), 0, 64)
+    fast._march_range(
+        o.double(), d.double(), near.double(), far.double(), grid, STEP, u.double(), 0, 64
+    )
     sp = ray_spacing(o, d, q=STEP * 4)
     fast._march_range(o, d, near, far, grid, STEP, u, 0, 64, sp)
     with monkeypatch.context() as mp:
@@ -157,7 +168,9 @@ def _sphere_model():
     m.grid.update(field.density, torch.Generator().manual_seed(0))
     g = torch.Generator().manual_seed(1)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(96, 3)
-    d = torch.nn.functional.normalize(torch.randn(96, 3, generator=g) * 0.25 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    d = torch.nn.functional.normalize(
+        torch.randn(96, 3, generator=g) * 0.25 + torch.tensor([0.0, 0.0, -1.0]), dim=-1
+    )
     return m, field, RayBatch(o, d)
 
 
@@ -165,7 +178,9 @@ def _marched(m, field, rays):
     """Everything the marcher feeds: march, march_terminated, render_terminated and the model's two paths."""
     o, d, near, far = normalise_rays(rays, m.box)
     p = march(o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True)
-    q = march_terminated(o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True, field.density, 1e-4)
+    q = march_terminated(
+        o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True, field.density, 1e-4
+    )
     r = render_terminated(o, d, near, far, m.grid, m.step, field, 1e-4)
     train = m(rays, torch.Generator().manual_seed(4), train=True).fine
     with torch.no_grad():
@@ -196,18 +211,25 @@ def _contracted_rays(n: int, g: torch.Generator):
     m = n // 5
     inside = torch.rand(m, 3, generator=g) * 1.8 - 0.9
     outside = torch.nn.functional.normalize(torch.randn(3 * m, 3, generator=g), dim=-1) * 3.0
-    outside[2 * m:] *= 3e2
+    outside[2 * m :] *= 3e2
     o = torch.cat([inside, outside, torch.randn(n - 4 * m, 3, generator=g) * 1.5])
-    d = torch.cat([torch.randn(m, 3, generator=g),
-                   torch.randn(m, 3, generator=g) * 0.8 - outside[:m],  # at the box
-                   outside[m:2 * m] + torch.randn(m, 3, generator=g),  # away from it
-                   torch.randn(m, 3, generator=g) * 100.0 - outside[2 * m:],  # from afar, at the box or near it
-                   AXES[torch.arange(n - 4 * m) % 6]])
+    d = torch.cat(
+        [
+            torch.randn(m, 3, generator=g),
+            torch.randn(m, 3, generator=g) * 0.8 - outside[:m],  # at the box
+            outside[m : 2 * m] + torch.randn(m, 3, generator=g),  # away from it
+            torch.randn(m, 3, generator=g) * 100.0
+            - outside[2 * m :],  # from afar, at the box or near it
+            AXES[torch.arange(n - 4 * m) % 6],
+        ]
+    )
     return o, torch.nn.functional.normalize(d, dim=-1)
 
 
 def _assert_same_contracted(o, d, grid, step, u, k0, k1, sp):
-    ray, k, t, s = kernels.march_range_contracted(o, d, u, sp, grid.occupied, grid.res, step, k0, k1)
+    ray, k, t, s = kernels.march_range_contracted(
+        o, d, u, sp, grid.occupied, grid.res, step, k0, k1
+    )
     ref = fast._march_range_reference(o, d, None, None, grid, step, u, k0, k1, sp)
     assert ray.dtype == k.dtype == torch.int64 and t.dtype == s.dtype == torch.float32
     for a, b in zip((ray, k, t, s), ref, strict=True):
@@ -224,13 +246,17 @@ def _scene_grid(res: int) -> OccupancyGrid:
     centre and the outer shell (the sky)."""
     grid = OccupancyGrid(res, STEP)
     c = grid.cell_centres()
-    grid.occupied.copy_(((c[:, 2] > -0.5) & (c[:, 2] < -0.4)) | (c.norm(dim=-1) < 0.2) | (c.abs().amax(-1) > 0.9))
+    grid.occupied.copy_(
+        ((c[:, 2] > -0.5) & (c[:, 2] < -0.4)) | (c.norm(dim=-1) < 0.2) | (c.abs().amax(-1) > 0.9)
+    )
     return grid
 
 
 @needs_marcher
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("q_steps", [1.0, 16.0, 256.0])  # the spacing's scale: steps from the cube to infinity
+@pytest.mark.parametrize(
+    "q_steps", [1.0, 16.0, 256.0]
+)  # the spacing's scale: steps from the cube to infinity
 @pytest.mark.parametrize("p", [0.0, 0.05, 1.0])  # empty, sparse, all occupied
 def test_fused_contracted_march_equals_reference(seed, q_steps, p):
     g = torch.Generator().manual_seed(seed)
@@ -254,7 +280,9 @@ def test_fused_contracted_march_equals_reference_in_a_scene_without_jitter(res):
     for step, q in ((STEP, STEP * 16), (0.05, 1.0)):
         sp = ray_spacing(o, d, q=q)
         u = torch.full((len(o), 1), 0.5)
-        assert _assert_same_contracted(o, d, grid, step, u, 0, _n_steps_contracted(sp, step), sp) > 0
+        assert (
+            _assert_same_contracted(o, d, grid, step, u, 0, _n_steps_contracted(sp, step), sp) > 0
+        )
 
 
 @needs_marcher
@@ -273,7 +301,9 @@ def test_fused_contracted_march_equals_reference_by_segments():
     _assert_same_contracted(o[some], d[some], grid, STEP, u[some], 64, 96, sp.select(some))
     assert _assert_same_contracted(o, d, grid, STEP, u, 5, 5, sp) == 0
     e = torch.zeros(0, 3)
-    assert _assert_same_contracted(e, e, grid, STEP, torch.zeros(0, 1), 0, 100, ray_spacing(e, e)) == 0
+    assert (
+        _assert_same_contracted(e, e, grid, STEP, torch.zeros(0, 1), 0, 100, ray_spacing(e, e)) == 0
+    )
 
 
 @needs_marcher
@@ -284,9 +314,13 @@ def test_fused_contracted_marcher_reports_bad_inputs():
     grid = _grid(8, 0.5, g)
     u = torch.rand(10, 1, generator=g)
     with pytest.raises(RuntimeError, match=r"p0 must be \[10, 1\]"):
-        kernels.march_range_contracted(o, d, u, sp._replace(p0=sp.p0[:, 0]), grid.occupied, 8, STEP, 0, 10)
+        kernels.march_range_contracted(
+            o, d, u, sp._replace(p0=sp.p0[:, 0]), grid.occupied, 8, STEP, 0, 10
+        )
     with pytest.raises(RuntimeError, match="u_hi must be float32"):
-        kernels.march_range_contracted(o, d, u, sp._replace(u_hi=sp.u_hi.double()), grid.occupied, 8, STEP, 0, 10)
+        kernels.march_range_contracted(
+            o, d, u, sp._replace(u_hi=sp.u_hi.double()), grid.occupied, 8, STEP, 0, 10
+        )
     with pytest.raises(RuntimeError, match="occupied must be bool"):
         kernels.march_range_contracted(o, d, u, sp, grid.occupied, 4, STEP, 0, 10)
 
@@ -305,12 +339,26 @@ def test_march_range_runs_the_contracted_kernel_only_where_it_is_exact(monkeypat
     u = torch.rand(20, 1, generator=g)
     fast._march_range(o, d, None, None, grid, STEP, u, 0, 64, sp)
     assert calls == [1]
-    _, _, t, uu = fast._march_range(o, d, None, None, grid, STEP, u.clone().requires_grad_(), 0, 64, sp)
+    _, _, t, uu = fast._march_range(
+        o, d, None, None, grid, STEP, u.clone().requires_grad_(), 0, 64, sp
+    )
     assert t.requires_grad and uu.requires_grad
-    _, _, t, _ = fast._march_range(o, d, None, None, grid, STEP, u, 0, 64, sp._replace(p0=sp.p0.requires_grad_()))
+    _, _, t, _ = fast._march_range(
+        o, d, None, None, grid, STEP, u, 0, 64, sp._replace(p0=sp.p0.requires_grad_())
+    )
     assert t.requires_grad
-    fast._march_range(o.double(), d.double(), None, None, grid, STEP, u.double(), 0, 64,
-                      ray_spacing(o.double(), d.double(), q=STEP * 16))
+    fast._march_range(
+        o.double(),
+        d.double(),
+        None,
+        None,
+        grid,
+        STEP,
+        u.double(),
+        0,
+        64,
+        ray_spacing(o.double(), d.double(), q=STEP * 16),
+    )
     with monkeypatch.context() as mp:
         mp.setattr(kernels, "MARCH_MAX_STEPS", 63)
         fast._march_range(o, d, None, None, grid, STEP, u, 0, 64, sp)
@@ -322,7 +370,9 @@ def _contracted_scene_model():
     m = _contracted_model()
     m.grid.occupied.copy_(_scene_grid(m.grid.res).occupied)
     g = torch.Generator().manual_seed(1)
-    distance = torch.tensor([[0.9], [0.8], [3.0], [20.0]])  # two cameras inside the box, two outside
+    distance = torch.tensor(
+        [[0.9], [0.8], [3.0], [20.0]]
+    )  # two cameras inside the box, two outside
     eye = torch.nn.functional.normalize(torch.randn(4, 3, generator=g), dim=-1) * distance
     o = eye.repeat_interleave(24, 0)
     d = torch.nn.functional.normalize(-o + torch.randn(96, 3, generator=g) * 0.4, dim=-1)
@@ -336,14 +386,35 @@ def _marched_contracted(m, rays):
     sp = ray_spacing(o, d, q=m.step * m.sampling.contraction_steps)
     density, field = m._contracted_density, m._contracted_field
     p = march(o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True, sp)
-    q = march_terminated(o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True, density, 1e-4,
-                         spacing=sp)
+    q = march_terminated(
+        o,
+        d,
+        near,
+        far,
+        m.grid,
+        m.step,
+        torch.Generator().manual_seed(2),
+        True,
+        density,
+        1e-4,
+        spacing=sp,
+    )
     with torch.no_grad():
         r = render_terminated(o, d, near, far, m.grid, m.step, field, 1e-4, spacing=sp)
     train = m(rays, torch.Generator().manual_seed(4), train=True).fine
     with torch.no_grad():
         render = m(rays).fine
-    return [*p, *q, *r, train.rgb, train.opacity, train.depth, render.rgb, render.opacity, render.depth]
+    return [
+        *p,
+        *q,
+        *r,
+        train.rgb,
+        train.opacity,
+        train.depth,
+        render.rgb,
+        render.opacity,
+        render.depth,
+    ]
 
 
 @needs_marcher

@@ -50,7 +50,9 @@ def test_scene_scale_invariance(scale):
     torch.testing.assert_close(out.fine.opacity, ref.fine.opacity, atol=1e-4, rtol=0)
     torch.testing.assert_close(out.fine.depth / scale, ref.fine.depth, atol=1e-4, rtol=1e-4)
     centre = len(o) // 2
-    assert ref.fine.depth[centre].item() == pytest.approx(2.5, abs=0.02)  # the sphere's front at 3 - 0.5
+    assert ref.fine.depth[centre].item() == pytest.approx(
+        2.5, abs=0.02
+    )  # the sphere's front at 3 - 0.5
     assert torch.isfinite(out.fine.rgb).all()
 
 
@@ -58,8 +60,16 @@ def test_rays_missing_the_box_render_background():
     f = sphere_field()
     o = torch.tensor([[5.0, 5.0, 5.0]] * 4)
     d = torch.tensor([[1.0, 0.0, 0.0]] * 4)
-    r = render_rays(f, f, RayBatch(o, d), SceneBox((-1.0,) * 3, (1.0,) * 3), SamplingConfig(), torch.tensor([0.2, 0.4, 0.6]),
-                    None, train=True)
+    r = render_rays(
+        f,
+        f,
+        RayBatch(o, d),
+        SceneBox((-1.0,) * 3, (1.0,) * 3),
+        SamplingConfig(),
+        torch.tensor([0.2, 0.4, 0.6]),
+        None,
+        train=True,
+    )
     torch.testing.assert_close(r.fine.rgb, torch.tensor([[0.2, 0.4, 0.6]] * 4))
     assert (r.fine.opacity == 0).all()
 
@@ -69,8 +79,16 @@ def test_samples_per_ray_is_a_float(hierarchical, expected):
     """``RenderResult.n_samples`` has one type for both models: a float (the fast model's is a mean)."""
     f = sphere_field()
     o, d = grid_rays((0.0, 0.0, 3.0), n=2)
-    r = render_rays(f, f, RayBatch(o, d), SceneBox((-1.0,) * 3, (1.0,) * 3),
-                    SamplingConfig(n_coarse=8, n_fine=4, hierarchical=hierarchical), torch.ones(3), None, train=False)
+    r = render_rays(
+        f,
+        f,
+        RayBatch(o, d),
+        SceneBox((-1.0,) * 3, (1.0,) * 3),
+        SamplingConfig(n_coarse=8, n_fine=4, hierarchical=hierarchical),
+        torch.ones(3),
+        None,
+        train=False,
+    )
     assert type(r.n_samples) is float and r.n_samples == expected
 
 
@@ -78,13 +96,29 @@ def test_render_view_renders_a_camera(tiny_sphere):
     """render_view: every pixel's ray of a camera, [h, w] maps back on the CPU."""
     pose, cam, _ = pose_and_cam(tiny_sphere, 0)
     field = sphere_field(radius=0.5, density=1e4)
-    model = NerfModel(field, None, SceneBox((-1.0,) * 3, (1.0,) * 3), SamplingConfig(n_coarse=64, hierarchical=False),
-                      (1.0, 1.0, 1.0))
+    model = NerfModel(
+        field,
+        None,
+        SceneBox((-1.0,) * 3, (1.0,) * 3),
+        SamplingConfig(n_coarse=64, hierarchical=False),
+        (1.0, 1.0, 1.0),
+    )
     out = render_view(model, pose, cam, chunk=100)
-    assert out["rgb"].shape == (cam.h, cam.w, 3) and out["opacity"].shape == out["depth"].shape == (cam.h, cam.w)
+    assert out["rgb"].shape == (cam.h, cam.w, 3) and out["opacity"].shape == out["depth"].shape == (
+        cam.h,
+        cam.w,
+    )
     o, d = view_rays(pose, cam)  # the loader's rays of the same camera
-    ref = render_rays(field, None, RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)), model.box, model.sampling,
-                      model.background, None, train=False)
+    ref = render_rays(
+        field,
+        None,
+        RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)),
+        model.box,
+        model.sampling,
+        model.background,
+        None,
+        train=False,
+    )
     torch.testing.assert_close(out["rgb"], ref.fine.rgb.reshape(cam.h, cam.w, 3))
     torch.testing.assert_close(out["depth"], ref.fine.depth.reshape(cam.h, cam.w))
 
@@ -94,8 +128,16 @@ def test_gradients_flow_through_hierarchical_rendering():
     o, d = grid_rays((0.0, 0.0, 3.0), n=4)
     g = torch.Generator()
     g.manual_seed(0)
-    r = render_rays(m, m, RayBatch(o, d), SceneBox((-1.0,) * 3, (1.0,) * 3), SamplingConfig(n_coarse=8, n_fine=8),
-                    torch.ones(3), g, train=True)
+    r = render_rays(
+        m,
+        m,
+        RayBatch(o, d),
+        SceneBox((-1.0,) * 3, (1.0,) * 3),
+        SamplingConfig(n_coarse=8, n_fine=8),
+        torch.ones(3),
+        g,
+        train=True,
+    )
     (r.fine.rgb.sum() + r.coarse.rgb.sum()).backward()
     assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
 
@@ -111,8 +153,16 @@ def test_analytic_sphere_matches_mitsuba_silhouette_and_depth(tiny_sphere):
     for k in range(3):
         pose, cam, fr = pose_and_cam(tiny_sphere, k)
         o, d = view_rays(pose, cam)
-        r = render_rays(field, field, RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)), box, cfg, torch.ones(3), None,
-                        train=False)
+        r = render_rays(
+            field,
+            field,
+            RayBatch(o.reshape(-1, 3), d.reshape(-1, 3)),
+            box,
+            cfg,
+            torch.ones(3),
+            None,
+            train=False,
+        )
         acc = r.fine.opacity.reshape(cam.h, cam.w).numpy()
         z = z_from_ray_t(r.fine.depth.reshape(cam.h, cam.w).numpy(), cam)
         mask = imageio.read_png(tiny_sphere / fr["mask_path"])[..., 0] > 0.5

@@ -12,17 +12,27 @@ from nerf.config import HashGridFieldConfig, SamplingConfig
 from nerf.models.fast import FastField, FastModel
 from pipeline.benchmarks import limits as R
 
-TINY = HashGridFieldConfig(levels=2, features_per_level=2, log2_table_size=8, base_resolution=4, finest_resolution=8,
-                           hidden_width=8, sh_degree=2)
+TINY = HashGridFieldConfig(
+    levels=2,
+    features_per_level=2,
+    log2_table_size=8,
+    base_resolution=4,
+    finest_resolution=8,
+    hidden_width=8,
+    sh_degree=2,
+)
 TINY_LIMITS = R.RooflineConfig(gemm_side=16, tiny_rows=64, copy_mb=1, gathers=256, repeats=1)
 
 
-@pytest.mark.parametrize("color_model,expected", [
-    # joint: density 4->8->16; colour (15 + 2^2)=19->8->8->3: 2 * (32 + 128 + 152 + 64 + 24)
-    ("joint", 2 * (4 * 8 + 8 * 16 + 19 * 8 + 8 * 8 + 8 * 3)),
-    # residual: colour 15->8->8->3 plus residual 19->8->3
-    ("residual", 2 * (4 * 8 + 8 * 16 + 15 * 8 + 8 * 8 + 8 * 3 + 19 * 8 + 8 * 3)),
-])
+@pytest.mark.parametrize(
+    "color_model,expected",
+    [
+        # joint: density 4->8->16; colour (15 + 2^2)=19->8->8->3: 2 * (32 + 128 + 152 + 64 + 24)
+        ("joint", 2 * (4 * 8 + 8 * 16 + 19 * 8 + 8 * 8 + 8 * 3)),
+        # residual: colour 15->8->8->3 plus residual 19->8->3
+        ("residual", 2 * (4 * 8 + 8 * 16 + 15 * 8 + 8 * 8 + 8 * 3 + 19 * 8 + 8 * 3)),
+    ],
+)
 def test_mlp_flops_of_a_tiny_field(color_model, expected):
     cfg = dataclasses.replace(TINY, color_model=color_model)
     cost = R.sample_cost(FastField(cfg, use_kernel=False))
@@ -42,7 +52,9 @@ def test_encoding_cost_formulas():
 
 def _tiny_model() -> FastModel:
     torch.manual_seed(0)
-    model = FastModel(TINY, SamplingConfig(march_steps=48, occupancy_resolution=8), R.BOX, (1.0, 1.0, 1.0))
+    model = FastModel(
+        TINY, SamplingConfig(march_steps=48, occupancy_resolution=8), R.BOX, (1.0, 1.0, 1.0)
+    )
     R.occupy_sphere(model, 0.5)
     return model
 
@@ -74,8 +86,13 @@ def _positive_finite(x) -> bool:
 
 def test_limits_are_positive_and_finite():
     lim = R.measure_limits(TINY_LIMITS, table_rows=1024, features=2)
-    values = [lim.gemm_square_fp32, lim.copy_bytes_per_s, lim.gathers_per_s, lim.gather_bytes_per_s,
-              *lim.gemm_tiny_fp32.values()]
+    values = [
+        lim.gemm_square_fp32,
+        lim.copy_bytes_per_s,
+        lim.gathers_per_s,
+        lim.gather_bytes_per_s,
+        *lim.gemm_tiny_fp32.values(),
+    ]
     if lim.gemm_tiny_bf16 is not None:
         values += [lim.gemm_square_bf16, *lim.gemm_tiny_bf16.values()]
     assert all(_positive_finite(v) for v in values), values

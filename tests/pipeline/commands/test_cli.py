@@ -28,8 +28,21 @@ def test_verbose_flag_works_before_every_subcommand(command, capsys):
     assert f"nerflab {command}" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("cls", [SceneError, DatasetError, RunDirError, NonFiniteError, PoseError, EvalError,
-                                 MetricError, AblationError, ConfigError, ImageError])
+@pytest.mark.parametrize(
+    "cls",
+    [
+        SceneError,
+        DatasetError,
+        RunDirError,
+        NonFiniteError,
+        PoseError,
+        EvalError,
+        MetricError,
+        AblationError,
+        ConfigError,
+        ImageError,
+    ],
+)
 def test_every_user_error_derives_from_the_one_base(cls):
     assert issubclass(cls, NerflabError)
 
@@ -69,7 +82,20 @@ def test_library_errors_name_the_problem_not_a_flag(tmp_path):
 
 
 def test_train_on_a_missing_dataset_exits_2_and_names_it(tmp_path, capsys):
-    assert cli.main(["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run"), "--iters", "1", "-q"]) == 2
+    assert (
+        cli.main(
+            [
+                "train",
+                str(tmp_path / "nowhere"),
+                "--out",
+                str(tmp_path / "run"),
+                "--iters",
+                "1",
+                "-q",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.startswith("nerflab train: error: ") and "nowhere" in err
 
@@ -88,9 +114,13 @@ def test_run_plans_a_users_capture(tmp_path):
     steps = r.capture_plan(images, "images", "fast", tmp_path / "out", 0, None)
     assert [s[0] for s in steps] == ["pose", "train", "eval"]
     assert steps[0][2][:2] == ["pose", str(images)] and "--truth" not in steps[0][2]
-    video = r.capture_plan(tmp_path / "walk.mp4", "video", "fast", tmp_path / "out", 30, tmp_path / "t")
+    video = r.capture_plan(
+        tmp_path / "walk.mp4", "video", "fast", tmp_path / "out", 30, tmp_path / "t"
+    )
     assert [s[0] for s in video] == ["frames", "pose", "train", "eval"]
-    assert video[0][2][-3:] == ["--frames", "30", "-q"] and video[1][2][1] == str(tmp_path / "out" / "frames")
+    assert video[0][2][-3:] == ["--frames", "30", "-q"] and video[1][2][1] == str(
+        tmp_path / "out" / "frames"
+    )
     assert video[1][2][-2:] == ["--truth", str(tmp_path / "t")]
     cap = r.plan("capture", "fast", "colmap", tmp_path / "c", 64, 8, 4)
     assert [s[0] for s in cap] == ["synth", "pose", "train", "eval"]

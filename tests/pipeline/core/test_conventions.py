@@ -15,11 +15,14 @@ def random_pose(rng):
     return m
 
 
-@pytest.mark.parametrize("fwd,back", [
-    (cv.opengl_from_mitsuba, cv.mitsuba_from_opengl),
-    (cv.opencv_from_opengl, cv.opengl_from_opencv),
-    (cv.opencv_from_mitsuba, cv.mitsuba_from_opencv),
-])
+@pytest.mark.parametrize(
+    "fwd,back",
+    [
+        (cv.opengl_from_mitsuba, cv.mitsuba_from_opengl),
+        (cv.opencv_from_opengl, cv.opengl_from_opencv),
+        (cv.opencv_from_mitsuba, cv.mitsuba_from_opencv),
+    ],
+)
 def test_round_trips(fwd, back):
     m = random_pose(np.random.default_rng(0))
     np.testing.assert_allclose(back(fwd(m)), m, atol=1e-12)
@@ -28,7 +31,9 @@ def test_round_trips(fwd, back):
 
 def test_chain_is_consistent():
     m = random_pose(np.random.default_rng(1))
-    np.testing.assert_allclose(cv.opencv_from_opengl(cv.opengl_from_mitsuba(m)), cv.opencv_from_mitsuba(m), atol=1e-12)
+    np.testing.assert_allclose(
+        cv.opencv_from_opengl(cv.opengl_from_mitsuba(m)), cv.opencv_from_mitsuba(m), atol=1e-12
+    )
 
 
 def test_axes_meaning():
@@ -36,7 +41,9 @@ def test_axes_meaning():
     gl = cv.look_at_opengl([0, 0, 0], [0, -1, 0], up=[0, 0, 1])
     np.testing.assert_allclose(gl[:3, 2], [0, 1, 0], atol=1e-12)  # OpenGL looks along -Z
     np.testing.assert_allclose(gl[:3, 1], [0, 0, 1], atol=1e-12)  # +Y up
-    np.testing.assert_allclose(gl[:3, 0], [-1, 0, 0], atol=1e-12)  # +X right: facing -Y, right is -X
+    np.testing.assert_allclose(
+        gl[:3, 0], [-1, 0, 0], atol=1e-12
+    )  # +X right: facing -Y, right is -X
     mi = cv.mitsuba_from_opengl(gl)
     np.testing.assert_allclose(mi[:3, 0], [1, 0, 0], atol=1e-12)  # Mitsuba +X is image left
     np.testing.assert_allclose(mi[:3, 2], [0, -1, 0], atol=1e-12)  # and it looks along +Z
@@ -93,7 +100,9 @@ def test_pinhole_fov():
 
 def test_intrinsics_from_fov_and_from_focal_agree():
     cam = cv.Pinhole.from_fov_x(200, 100, 40.0)
-    by_angle = cv.intrinsics_from_json({"camera_angle_x": cam.camera_angle_x}, None, 200, 100, "t.json")
+    by_angle = cv.intrinsics_from_json(
+        {"camera_angle_x": cam.camera_angle_x}, None, 200, 100, "t.json"
+    )
     by_focal = cv.intrinsics_from_json({"fl_x": cam.fl_x}, None, 200, 100, "t.json")
     np.testing.assert_allclose(by_angle[:6], cam[:6])
     np.testing.assert_allclose(by_focal[:6], cam[:6])
@@ -101,25 +110,34 @@ def test_intrinsics_from_fov_and_from_focal_agree():
 
 def test_per_frame_intrinsics_override_and_a_resized_image_rescales():
     meta = {"fl_x": 100.0, "fl_y": 90.0, "cx": 50.0, "cy": 40.0, "w": 100, "h": 80}
-    cam = cv.intrinsics_from_json(meta, {"fl_x": 120.0}, 50, 40, "t.json")  # the image is half the JSON's size
+    cam = cv.intrinsics_from_json(
+        meta, {"fl_x": 120.0}, 50, 40, "t.json"
+    )  # the image is half the JSON's size
     assert cam == cv.Pinhole(60.0, 45.0, 25.0, 20.0, 50, 40)
     # camera_angle_x is resolution-free: the focal length follows the image, not the JSON's w
-    cam = cv.intrinsics_from_json({"camera_angle_x": 2 * math.atan(0.5), "w": 400, "h": 400}, None, 200, 200, "t")
+    cam = cv.intrinsics_from_json(
+        {"camera_angle_x": 2 * math.atan(0.5), "w": 400, "h": 400}, None, 200, 200, "t"
+    )
     assert cam.fl_x == pytest.approx(200.0) and cam.cx == pytest.approx(100.0)
     # w alone (no h) does not stretch one axis
-    assert cv.intrinsics_from_json({"fl_x": 50.0, "w": 64}, None, 32, 32, "t") == cv.Pinhole(50.0, 50.0, 16.0, 16.0, 32, 32)
+    assert cv.intrinsics_from_json({"fl_x": 50.0, "w": 64}, None, 32, 32, "t") == cv.Pinhole(
+        50.0, 50.0, 16.0, 16.0, 32, 32
+    )
 
 
-@pytest.mark.parametrize("meta, match", [
-    ({}, "no intrinsics"),
-    ({"fl_x": 0.0}, "focal lengths must be positive"),
-    ({"fl_x": -50.0}, "focal lengths must be positive"),
-    ({"fl_x": float("nan")}, "not finite"),
-    ({"fl_x": "wide"}, "must be numbers"),
-    ({"camera_angle_x": 0.0}, "not a field of view"),
-    ({"camera_angle_x": 4.0}, "not a field of view"),
-    ({"fl_x": 10.0, "w": 0, "h": 10}, "image size must be positive"),
-])
+@pytest.mark.parametrize(
+    "meta, match",
+    [
+        ({}, "no intrinsics"),
+        ({"fl_x": 0.0}, "focal lengths must be positive"),
+        ({"fl_x": -50.0}, "focal lengths must be positive"),
+        ({"fl_x": float("nan")}, "not finite"),
+        ({"fl_x": "wide"}, "must be numbers"),
+        ({"camera_angle_x": 0.0}, "not a field of view"),
+        ({"camera_angle_x": 4.0}, "not a field of view"),
+        ({"fl_x": 10.0, "w": 0, "h": 10}, "image size must be positive"),
+    ],
+)
 def test_impossible_intrinsics_are_refused_with_the_source(meta, match):
     with pytest.raises(cv.CameraError, match=match) as e:
         cv.intrinsics_from_json(meta, None, 32, 32, "data/transforms.json")

@@ -55,7 +55,9 @@ def test_undistort_inverts_distort_over_the_image():
 
 def test_identity_is_the_pinhole():
     np.testing.assert_allclose(directions_opengl(CAM, Distortion()), pixel_directions_opengl(CAM))
-    np.testing.assert_allclose(directions_opengl(CAM, PHONE), pixel_directions_opengl(CAM._replace(distortion=PHONE)))
+    np.testing.assert_allclose(
+        directions_opengl(CAM, PHONE), pixel_directions_opengl(CAM._replace(distortion=PHONE))
+    )
 
 
 def test_directions_reproject_to_their_pixels():
@@ -73,18 +75,23 @@ def test_folding_barrel_is_refused():
 
 
 def test_json_reading_checks_values_and_models():
-    assert distortion_from_json({"k1": -0.1, "p2": 0.002}, None, "t") == Distortion(k1=-0.1, p2=0.002)
+    assert distortion_from_json({"k1": -0.1, "p2": 0.002}, None, "t") == Distortion(
+        k1=-0.1, p2=0.002
+    )
     assert distortion_from_json({"k1": -0.1}, {"k1": 0.05}, "t").k1 == 0.05
     with pytest.raises(CameraError, match="not finite"):
         distortion_from_json({"k1": float("nan")}, None, "t")
-    with pytest.raises(CameraError, match="OPENCV_FISHEYE"):  # the one fisheye model implemented (issue 18)
+    with pytest.raises(
+        CameraError, match="OPENCV_FISHEYE"
+    ):  # the one fisheye model implemented (issue 18)
         distortion_from_json({"camera_model": "FISHEYE624"}, None, "t")
 
 
 def test_colmap_parameters():
     assert Distortion.from_colmap("SIMPLE_RADIAL", [200, 128, 128, -0.1]) == Distortion(k1=-0.1)
-    assert Distortion.from_colmap("OPENCV", [200, 201, 128, 128, -0.1, 0.02, 0.001, 0.002]) == \
-        Distortion(k1=-0.1, k2=0.02, p1=0.001, p2=0.002)
+    assert Distortion.from_colmap(
+        "OPENCV", [200, 201, 128, 128, -0.1, 0.02, 0.001, 0.002]
+    ) == Distortion(k1=-0.1, k2=0.02, p1=0.001, p2=0.002)
 
 
 def test_resampling_round_trip_of_a_smooth_image():
@@ -94,7 +101,10 @@ def test_resampling_round_trip_of_a_smooth_image():
     wide = Pinhole(256 / (2 * half), 256 / (2 * half), 128.0, 128.0, 256, 256)
 
     def scene(xy):
-        return np.stack([np.sin(3 * xy[..., 0]) + 1, np.cos(2 * xy[..., 1]) + 1, xy[..., 0] * xy[..., 1] + 1], -1)
+        return np.stack(
+            [np.sin(3 * xy[..., 0]) + 1, np.cos(2 * xy[..., 1]) + 1, xy[..., 0] * xy[..., 1] + 1],
+            -1,
+        )
 
     ideal = scene(normalised_from_pixels(pixel_centres(wide), wide)).astype(np.float32)
     seen = distorted_from_pinhole(ideal, wide, CAM, PHONE, sub=1)
@@ -107,12 +117,27 @@ def test_resampling_round_trip_of_a_smooth_image():
 
 
 def test_cameras_read_from_json_carry_their_distortion_into_projection():
-    from pipeline.core.conventions import intrinsics_from_json, look_at_opengl, project_opengl, unproject_z_depth_opengl
+    from pipeline.core.conventions import (
+        intrinsics_from_json,
+        look_at_opengl,
+        project_opengl,
+        unproject_z_depth_opengl,
+    )
 
-    meta = {"fl_x": 220.0, "fl_y": 230.0, "cx": 129.0, "cy": 126.0, "w": 256, "h": 256, **PHONE.as_json()}
+    meta = {
+        "fl_x": 220.0,
+        "fl_y": 230.0,
+        "cx": 129.0,
+        "cy": 126.0,
+        "w": 256,
+        "h": 256,
+        **PHONE.as_json(),
+    }
     cam = intrinsics_from_json(meta, None, 256, 256, "t")
     assert cam.distortion == PHONE and cam.undistorted.distortion.is_identity
-    assert cam.downscaled(2).distortion == PHONE  # distortion acts on the normalised plane: scale-free
+    assert (
+        cam.downscaled(2).distortion == PHONE
+    )  # distortion acts on the normalised plane: scale-free
     pose = look_at_opengl((0, -3, 1), (0, 0, 0))
     pts = unproject_z_depth_opengl(np.full((256, 256), 2.0), pose, cam)
     uv, z = project_opengl(pts.reshape(-1, 3), pose, cam)

@@ -20,17 +20,55 @@ def grid_patch(n: int = 20, side: float = 1.0, z: float = 0.0) -> Mesh:
     v = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
     i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]
     a, b, c, d = i, i + (n + 1), i + (n + 2), i + 1
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
     return Mesh(v, faces)
 
 
 def icosphere(radius: float = 1.0, subdiv: int = 3) -> Mesh:
     t = (1 + 5**0.5) / 2
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
-                  [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-                  [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-                  [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+    v = np.array(
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        float,
+    )
+    f = np.array(
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
+    )
     for _ in range(subdiv):
         edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
         uniq, inv = np.unique(edges, axis=0, return_inverse=True)
@@ -38,7 +76,9 @@ def icosphere(radius: float = 1.0, subdiv: int = 3) -> Mesh:
         v = np.concatenate([v, (v[uniq[:, 0]] + v[uniq[:, 1]]) / 2])
         a, b, c = f.T
         ab, bc, ca = mid
-        f = np.concatenate([np.stack(x, 1) for x in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
+        f = np.concatenate(
+            [np.stack(x, 1) for x in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))]
+        )
     v = v / np.linalg.norm(v, axis=1, keepdims=True) * radius
     return Mesh(v, f)
 
@@ -71,7 +111,10 @@ def test_anchors_cover_a_large_face():
 def test_distance_to_mesh_matches_brute_force_on_a_mixed_mesh():
     """Small and large faces together (a sphere on a ground of two big triangles), against testing every face."""
     sphere = icosphere(0.5, 2)
-    ground = Mesh(np.array([[-6.0, -6, -0.6], [6, -6, -0.6], [6, 6, -0.6], [-6, 6, -0.6]]), np.array([[0, 1, 2], [0, 2, 3]]))
+    ground = Mesh(
+        np.array([[-6.0, -6, -0.6], [6, -6, -0.6], [6, 6, -0.6], [-6, 6, -0.6]]),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+    )
     mesh = gm.concatenate([sphere, ground])
     rng = np.random.default_rng(0)
     p = rng.normal(size=(300, 3)) * 0.8
@@ -80,14 +123,17 @@ def test_distance_to_mesh_matches_brute_force_on_a_mixed_mesh():
     brute = np.linalg.norm(q - p[:, None], axis=-1).min(1)
     got = gm.distance_to_mesh(p, mesh).distance
     r = np.linalg.norm(tri - tri.mean(1, keepdims=True), axis=-1).max(1)
-    assert (got >= brute - 1e-12).all() and (got - brute).max() <= 4 * np.median(r)  # the documented bound
+    assert (got >= brute - 1e-12).all() and (got - brute).max() <= 4 * np.median(
+        r
+    )  # the documented bound
     assert np.mean(np.abs(got - brute) < 1e-12) > 0.95  # and exact almost everywhere
 
 
 def test_a_mesh_against_itself_scores_zero_and_full_fscore():
     m = icosphere(1.0, 3)
-    s, acc, comp = gm.compare_surfaces(gm.sample_surface(m, 5000, 0), gm.sample_surface(m, 5000, 1), m, m,
-                                       {"1pct": 0.02})
+    s, acc, comp = gm.compare_surfaces(
+        gm.sample_surface(m, 5000, 0), gm.sample_surface(m, 5000, 1), m, m, {"1pct": 0.02}
+    )
     assert s["chamfer_l1"] == pytest.approx(0.0, abs=1e-12)
     assert acc.max() < 1e-12 and comp.max() < 1e-12
     assert s["fscore_1pct"] == 1.0 and s["normal_consistency"] == pytest.approx(1.0, abs=1e-12)
@@ -99,7 +145,9 @@ def test_chamfer_of_a_plane_patch_shifted_along_its_normal_is_the_shift(shift):
     outline), and nothing of the copy is nearer: both directed distances are exactly the shift."""
     a, b = grid_patch(10), grid_patch(10, z=shift)
     assert gm.chamfer_l1(a, b, n=5000) == pytest.approx(shift, rel=1e-9)
-    _, acc, comp = gm.compare_surfaces(gm.sample_surface(a, 2000), gm.sample_surface(b, 2000, 1), a, b, {})
+    _, acc, comp = gm.compare_surfaces(
+        gm.sample_surface(a, 2000), gm.sample_surface(b, 2000, 1), a, b, {}
+    )
     np.testing.assert_allclose(acc, shift, rtol=1e-9)
     np.testing.assert_allclose(comp, shift, rtol=1e-9)
 
@@ -124,7 +172,10 @@ def test_fscore_is_monotone_in_the_threshold():
 
 def test_samples_are_uniform_by_area():
     """Two triangles of areas 1 and 3: a quarter of the samples on the first."""
-    m = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 0, 0], [8, 0, 0], [5, 2, 0]]), np.array([[0, 1, 2], [3, 4, 5]]))
+    m = Mesh(
+        np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 0, 0], [8, 0, 0], [5, 2, 0]]),
+        np.array([[0, 1, 2], [3, 4, 5]]),
+    )
     s = gm.sample_surface(m, 40_000, 0)
     assert np.mean(s.points[:, 0] < 2.5) == pytest.approx(1 / 4, abs=0.01)
     np.testing.assert_allclose(np.abs(s.normals[:, 2]), 1.0)
@@ -138,7 +189,9 @@ def test_sim3_mapping_round_trips_and_scales_the_distances():
     np.testing.assert_allclose(back.vertices, m.vertices, atol=1e-12)
     a, b = grid_patch(), grid_patch(z=0.05)
     # distances measured in the mapped frame are the scale times those of the original frame
-    assert gm.chamfer_l1(gm.transform(a, sim), gm.transform(b, sim), n=5000) == pytest.approx(0.37 * 0.05, rel=1e-9)
+    assert gm.chamfer_l1(gm.transform(a, sim), gm.transform(b, sim), n=5000) == pytest.approx(
+        0.37 * 0.05, rel=1e-9
+    )
     n0, _ = gm.face_normals(m)
     n1, _ = gm.face_normals(gm.transform(m, sim))
     np.testing.assert_allclose(n1, n0 @ sim.rotation.T, atol=1e-9)  # orientation kept

@@ -47,7 +47,9 @@ def test_depth_errors_and_iou():
     assert e["n_pixels"] == 2
     assert e["abs_rel"] == pytest.approx((0.1 + 0.1) / 2)
     assert e["rmse"] == pytest.approx(math.sqrt((0.04 + 0.16) / 2))
-    assert metrics.mask_iou(np.array([[1.0, 1.0], [0.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 0.0]])) == pytest.approx(0.5)
+    assert metrics.mask_iou(
+        np.array([[1.0, 1.0], [0.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 0.0]])
+    ) == pytest.approx(0.5)
 
 
 def test_psnr_of_a_broken_mse_is_nan_not_a_perfect_score():
@@ -62,8 +64,17 @@ def test_psnr_of_a_broken_mse_is_nan_not_a_perfect_score():
 def test_lab_of_reference_colours():
     """Published CIELAB (D65) values of the sRGB primaries and white; grey has no chroma."""
     lab = metrics.lab_from_srgb(np.array([[1.0, 1, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]))
-    np.testing.assert_allclose(lab, [[100, 0, 0], [53.24, 80.09, 67.20], [87.73, -86.18, 83.18],
-                                     [32.30, 79.19, -107.86], [0, 0, 0]], atol=0.02)
+    np.testing.assert_allclose(
+        lab,
+        [
+            [100, 0, 0],
+            [53.24, 80.09, 67.20],
+            [87.73, -86.18, 83.18],
+            [32.30, 79.19, -107.86],
+            [0, 0, 0],
+        ],
+        atol=0.02,
+    )
     grey = metrics.lab_from_srgb(np.full((4, 3), 0.37))
     np.testing.assert_allclose(grey[:, 1:], 0, atol=1e-9)
 
@@ -78,5 +89,8 @@ def test_colour_errors_closed_forms():
     assert e["delta_e"] == pytest.approx(dl) and e["chroma_bias"] == pytest.approx(0.0, abs=1e-9)
     # pulling colours towards their grey (desaturation) gives a negative chroma bias, growing with the pull
     lum = img @ [0.2126, 0.7152, 0.0722]
-    biases = [metrics.colour_errors(img * (1 - k) + k * lum[..., None], img)["chroma_bias"] for k in (0.2, 0.5, 0.8)]
+    biases = [
+        metrics.colour_errors(img * (1 - k) + k * lum[..., None], img)["chroma_bias"]
+        for k in (0.2, 0.5, 0.8)
+    ]
     assert biases[0] < 0 and biases[2] < biases[1] < biases[0]

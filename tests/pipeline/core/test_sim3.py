@@ -8,7 +8,14 @@ from pipeline.core.conventions import (
     pixel_rays_opengl,
     world_from_cam_opencv,
 )
-from pipeline.core.sim3 import Sim3, pose_errors, ransac_sim3, rotation_angle_deg, rotation_to_align, umeyama
+from pipeline.core.sim3 import (
+    Sim3,
+    pose_errors,
+    ransac_sim3,
+    rotation_angle_deg,
+    rotation_to_align,
+    umeyama,
+)
 from tests.helpers import random_rotation
 
 
@@ -81,7 +88,12 @@ def test_rotation_angle_is_robust(deg):
 
 
 def test_rotation_to_align():
-    for a, b in [([1, 0, 0], [0, 0, 1]), ([0, 0, 1], [0, 0, 1]), ([0, 0, 1], [0, 0, -1]), ([1, 2, 3], [-3, 1, 0.5])]:
+    for a, b in [
+        ([1, 0, 0], [0, 0, 1]),
+        ([0, 0, 1], [0, 0, 1]),
+        ([0, 0, 1], [0, 0, -1]),
+        ([1, 2, 3], [-3, 1, 0.5]),
+    ]:
         a, b = np.array(a, float), np.array(b, float)
         r = rotation_to_align(a, b)
         np.testing.assert_allclose(r @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)

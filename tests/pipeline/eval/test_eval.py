@@ -21,10 +21,13 @@ from pipeline.core.imageio import linear_from_srgb, read_png, srgb_from_linear
 from pipeline.eval.evaluation import EvalError, run_eval
 from pipeline.orchestrate import runner as R
 
-TINY = C.replace(C.get_preset("fast"), preset="tiny-fast",
-                 field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
-                 sampling={"march_steps": 64, "occupancy_resolution": 16},
-                 train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10})
+TINY = C.replace(
+    C.get_preset("fast"),
+    preset="tiny-fast",
+    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
+    sampling={"march_steps": 64, "occupancy_resolution": 16},
+    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,7 @@ def panels(png: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A ``views/NAME.png`` cut into its prediction, truth and error-map panels."""
     img = read_png(png)[..., :3].astype(np.float64)
     w = img.shape[1] // 3
-    return img[:, :w], img[:, w:2 * w], img[:, 2 * w:]
+    return img[:, :w], img[:, w : 2 * w], img[:, 2 * w :]
 
 
 def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
@@ -67,13 +70,24 @@ def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
         # The reported PSNR and SSIM are those of the written prediction against that truth (up to
         # the PNG's 8-bit rounding, which moves them by far less than the tolerances).
         assert v["psnr"] == pytest.approx(-10 * np.log10(np.mean((pred - truth) ** 2)), abs=0.02)
-        assert v["ssim"] == pytest.approx(structural_similarity(pred, truth, channel_axis=-1, data_range=1.0,
-                                                                gaussian_weights=True, sigma=1.5,
-                                                                use_sample_covariance=False), abs=2e-3)
+        assert v["ssim"] == pytest.approx(
+            structural_similarity(
+                pred,
+                truth,
+                channel_axis=-1,
+                data_range=1.0,
+                gaussian_weights=True,
+                sigma=1.5,
+                use_sample_covariance=False,
+            ),
+            abs=2e-3,
+        )
         # The third panel maps e = 4 x the mean absolute difference to red = min(1.5 e, 1). From the
         # rounded panels e is off by at most 4 x 2 half steps, red by 1.5 x that plus its own rounding.
         e = np.clip(4 * np.abs(pred - truth).mean(-1), 0, 1)
-        np.testing.assert_allclose(error[..., 0], np.clip(1.5 * e, 0, 1), atol=1.5 * 4 * 2 * HALF_STEP + HALF_STEP)
+        np.testing.assert_allclose(
+            error[..., 0], np.clip(1.5 * e, 0, 1), atol=1.5 * 4 * 2 * HALF_STEP + HALF_STEP
+        )
     s = j["summary"]
     for key in ("psnr", "ssim", "depth_abs_rel", "depth_rmse", "mask_iou"):
         assert s[key] == pytest.approx(np.mean([v[key] for v in j["views"]]), rel=1e-12), key
@@ -86,7 +100,9 @@ def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
     assert m["model_size"]["n_params"] > 0
 
 
-def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_sphere, tmp_path, monkeypatch):
+def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(
+    tiny_run, tiny_sphere, tmp_path, monkeypatch
+):
     """A "model" that renders the exact truth, the true silhouette and 1.25 x the true depth."""
     t = json.loads((tiny_sphere / "transforms.json").read_text())
     frames = [f for f in t["frames"] if f["file_path"] in t["test_filenames"]]
@@ -95,10 +111,14 @@ def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_
         f = next(f for f in frames if np.allclose(f["transform_matrix"], pose))
         z_true = np.load(tiny_sphere / f["depth_npy_path"])
         i, j = np.meshgrid(np.arange(cam.w) + 0.5, np.arange(cam.h) + 0.5, indexing="xy")
-        ray_length_per_z = np.sqrt(((i - cam.cx) / cam.fl_x) ** 2 + ((j - cam.cy) / cam.fl_y) ** 2 + 1)
-        return {"rgb": torch.from_numpy(linear_from_srgb(truth_srgb(tiny_sphere, f["file_path"]))),
-                "opacity": torch.from_numpy((z_true > 0).astype(np.float32)),
-                "depth": torch.from_numpy(1.25 * z_true * ray_length_per_z)}
+        ray_length_per_z = np.sqrt(
+            ((i - cam.cx) / cam.fl_x) ** 2 + ((j - cam.cy) / cam.fl_y) ** 2 + 1
+        )
+        return {
+            "rgb": torch.from_numpy(linear_from_srgb(truth_srgb(tiny_sphere, f["file_path"]))),
+            "opacity": torch.from_numpy((z_true > 0).astype(np.float32)),
+            "depth": torch.from_numpy(1.25 * z_true * ray_length_per_z),
+        }
 
     monkeypatch.setattr(pipeline.eval.score, "render_view", known_render)
     m = run_eval(tiny_run, tmp_path / "eval")
@@ -112,7 +132,9 @@ def test_eval_metrics_of_a_known_prediction_are_the_closed_forms(tiny_run, tiny_
         assert v["depth_abs_rel"] == pytest.approx(0.25, rel=1e-5)  # |1.25 z - z| / z
         assert v["depth_rmse"] == pytest.approx(0.25 * np.sqrt(np.mean(surface**2)), rel=1e-5)
         assert v["depth_n_pixels"] == surface.size
-    assert m["summary"]["psnr"] == 100.0 and m["summary"]["depth_abs_rel"] == pytest.approx(0.25, rel=1e-5)
+    assert m["summary"]["psnr"] == 100.0 and m["summary"]["depth_abs_rel"] == pytest.approx(
+        0.25, rel=1e-5
+    )
 
 
 def test_eval_refuses_incomplete_or_missing_runs(tiny_run, tmp_path):
@@ -126,7 +148,9 @@ def test_eval_refuses_incomplete_or_missing_runs(tiny_run, tmp_path):
     with pytest.raises(EvalError, match="incomplete .*resume it"):
         run_eval(broken, tmp_path / "e2")
     shutil.rmtree(broken / "checkpoints")  # killed -9 before its first checkpoint
-    with pytest.raises(EvalError, match="before its first checkpoint, so there is nothing to resume"):
+    with pytest.raises(
+        EvalError, match="before its first checkpoint, so there is nothing to resume"
+    ):
         run_eval(broken, tmp_path / "e3")
     assert not any((tmp_path / e).exists() for e in ("e1", "e2", "e3"))
 
@@ -152,14 +176,41 @@ def test_report_renders_in_headless_chromium(tiny_run, tmp_path):
     out = tmp_path / "eval"
     run_eval(tiny_run, out)
     shot = tmp_path / "shot.png"
-    r = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                        "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'ud'}",
-                        f"--screenshot={shot}", "--window-size=1200,900", (out / "index.html").as_uri()],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            chromium,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'ud'}",
+            f"--screenshot={shot}",
+            "--window-size=1200,900",
+            (out / "index.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert shot.is_file() and shot.stat().st_size > 10_000, r.stderr[-2000:]
-    dom = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                          f"--user-data-dir={tmp_path / 'ud2'}", "--dump-dom", (out / "index.html").as_uri()],
-                         capture_output=True, text=True, timeout=120).stdout
+    dom = subprocess.run(
+        [
+            chromium,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            f"--user-data-dir={tmp_path / 'ud2'}",
+            "--dump-dom",
+            (out / "index.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    ).stdout
     assert 'id="summary"' in dom and "Test PSNR" in dom
 
 
@@ -170,8 +221,11 @@ def test_pipeline_runner_skips_up_to_date_steps(tmp_path, monkeypatch):
         calls.append(cmd[3])
         step = cmd[3]
         d = R.step_dirs(tmp_path, "fast", "true")
-        marker = {"synth": d["data"] / "meta.json", "train": d["run"] / "checkpoints" / "final.pt",
-                  "eval": d["eval"] / "metrics.json"}[step]
+        marker = {
+            "synth": d["data"] / "meta.json",
+            "train": d["run"] / "checkpoints" / "final.pt",
+            "eval": d["eval"] / "metrics.json",
+        }[step]
         marker.parent.mkdir(parents=True, exist_ok=True)
         marker.write_text("{}")
         return 0
@@ -196,8 +250,12 @@ def test_pipeline_runner_skips_up_to_date_steps(tmp_path, monkeypatch):
 
 def _metrics(root: Path, run: str, psnr: float) -> None:
     pose = {"truth": {"rotation_error_deg": {"mean": 0.2}}}
-    m = {"summary": {"psnr": psnr, "ssim": 0.9, "depth_abs_rel": None, "render_s_median": 0.5}, "preset": "fast",
-         "train_seconds": 12.34, "stages": {"synth": {"scene": run}, "pose": pose}}
+    m = {
+        "summary": {"psnr": psnr, "ssim": 0.9, "depth_abs_rel": None, "render_s_median": 0.5},
+        "preset": "fast",
+        "train_seconds": 12.34,
+        "stages": {"synth": {"scene": run}, "pose": pose},
+    }
     (root / run / "eval-fast-colmap").mkdir(parents=True)
     (root / run / "eval-fast-colmap" / "metrics.json").write_text(json.dumps(m))
 
@@ -208,10 +266,20 @@ def test_summarize_subcommand_writes_one_table(tmp_path, capsys):
     assert nerflab_main(["summarize", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert [(r["run"], r["scene"], r["poses"], r["psnr"], r["pose_rot_err_deg"]) for r in rows] == [
-        ("default", "default", "colmap", 28.123, 0.2), ("glossy", "glossy", "colmap", 24.5, 0.2)]
-    assert [r["chamfer_l1"] for r in rows] == [None, None]  # no geometry scored: the columns are there, empty
+        ("default", "default", "colmap", 28.123, 0.2),
+        ("glossy", "glossy", "colmap", 24.5, 0.2),
+    ]
+    assert [r["chamfer_l1"] for r in rows] == [
+        None,
+        None,
+    ]  # no geometry scored: the columns are there, empty
     assert capsys.readouterr().out.startswith("| run | scene | preset | poses | psnr |")
-    assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("run,scene,preset,poses,psnr")
+    assert (
+        (tmp_path / "summary.csv")
+        .read_text()
+        .splitlines()[0]
+        .startswith("run,scene,preset,poses,psnr")
+    )
     out = tmp_path / "elsewhere"
     assert nerflab_main(["summarize", str(tmp_path), str(out)]) == 0
     assert json.loads((out / "summary.json").read_text()) == rows
@@ -221,8 +289,13 @@ def test_summarize_subcommand_writes_one_table(tmp_path, capsys):
 
 def test_summarize_as_a_subprocess(tmp_path):
     _metrics(tmp_path, "default", 28.0)
-    r = subprocess.run([sys.executable, "-m", "pipeline.commands", "summarize", str(tmp_path)], check=False,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "pipeline.commands", "summarize", str(tmp_path)],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert "| default | default | fast | colmap | 28.0 |" in r.stdout
 
@@ -232,8 +305,15 @@ def test_run_runs_the_pipeline(tmp_path, monkeypatch):
     import pipeline.commands.run as run_cmd
 
     monkeypatch.setattr(run_cmd, "run_pipeline", lambda *a: calls.append(a) or 0)
-    assert nerflab_main(["run", "--scene", "glossy", "--poses", "true", "--out", str(tmp_path), "--res", "64"]) == 0
-    assert calls == [("glossy", "fast", "true", str(tmp_path), 64, None, 64)]  # run_pipeline picks the views
+    assert (
+        nerflab_main(
+            ["run", "--scene", "glossy", "--poses", "true", "--out", str(tmp_path), "--res", "64"]
+        )
+        == 0
+    )
+    assert calls == [
+        ("glossy", "fast", "true", str(tmp_path), 64, None, 64)
+    ]  # run_pipeline picks the views
 
 
 def test_affine_colour_protocols_of_an_exact_affine_transform_are_the_closed_forms():
@@ -254,16 +334,23 @@ def test_affine_colour_protocols_of_an_exact_affine_transform_are_the_closed_for
     assert pipeline.eval.score.psnr_left_right(pred, other) < 30
 
 
-def test_eval_reports_the_appearance_protocols_beside_the_raw_psnr(tiny_run, tiny_sphere, tmp_path, monkeypatch):
+def test_eval_reports_the_appearance_protocols_beside_the_raw_psnr(
+    tiny_run, tiny_sphere, tmp_path, monkeypatch
+):
     t = json.loads((tiny_sphere / "transforms.json").read_text())
     frames = [f for f in t["frames"] if f["file_path"] in t["test_filenames"]]
     m = np.array([[0.7, 0.1, 0.0], [0.0, 0.8, 0.1], [0.1, 0.0, 0.7]])
 
-    def affine_render(model, pose, cam, chunk, autocast=None):  # a render whose colour is an affine map of the truth
+    def affine_render(
+        model, pose, cam, chunk, autocast=None
+    ):  # a render whose colour is an affine map of the truth
         f = next(f for f in frames if np.allclose(f["transform_matrix"], pose))
         srgb = truth_srgb(tiny_sphere, f["file_path"]) @ m + np.array([0.05, 0.05, 0.1])
-        return {"rgb": torch.from_numpy(linear_from_srgb(srgb).astype(np.float32)),
-                "opacity": torch.ones(cam.h, cam.w), "depth": torch.ones(cam.h, cam.w)}
+        return {
+            "rgb": torch.from_numpy(linear_from_srgb(srgb).astype(np.float32)),
+            "opacity": torch.ones(cam.h, cam.w),
+            "depth": torch.ones(cam.h, cam.w),
+        }
 
     monkeypatch.setattr(pipeline.eval.score, "render_view", affine_render)
     out = tmp_path / "eval"
@@ -289,24 +376,40 @@ def test_recovered_cameras_are_never_mapped_twice(tmp_path):
     pose_dir, synth_dir = tmp_path / "pose", tmp_path / "truth"
 
     def stages(synth):
-        return {"_pose_dataset": {"sim3_recon_from_true": sim}, "_synth_dir": synth,
-                "pose": {"data_dir": str(pose_dir)}}
+        return {
+            "_pose_dataset": {"sim3_recon_from_true": sim},
+            "_synth_dir": synth,
+            "pose": {"data_dir": str(pose_dir)},
+        }
 
-    assert truth_source(stages(None), None) == TruthSource(None, None)  # a bare folder without truth: its own views
-    assert truth_source(stages(None), pose_dir).pose_map is None  # told to score on the pose dataset
+    assert truth_source(stages(None), None) == TruthSource(
+        None, None
+    )  # a bare folder without truth: its own views
+    assert (
+        truth_source(stages(None), pose_dir).pose_map is None
+    )  # told to score on the pose dataset
     mapped = truth_source(stages(str(synth_dir)), None)
-    assert mapped.data_dir == synth_dir and mapped.pose_map.scale == 2.0  # the truth's cameras, mapped
+    assert (
+        mapped.data_dir == synth_dir and mapped.pose_map.scale == 2.0
+    )  # the truth's cameras, mapped
 
 
 def test_what_could_not_be_scored_is_said():
     from pipeline.eval.evaluation import unscored
     from pipeline.eval.report import unscored_items
 
-    capture = unscored({"depth_abs_rel": None, "mask_iou": None, "lpips": None},
-                       {"pose": {"truth": None}}, "absent: no LPIPS weights supplied")
+    capture = unscored(
+        {"depth_abs_rel": None, "mask_iou": None, "lpips": None},
+        {"pose": {"truth": None}},
+        "absent: no LPIPS weights supplied",
+    )
     assert [u["what"] for u in capture] == ["depth error", "mask IoU", "pose error", "LPIPS"]
     assert "confidence" in capture[2]["why"]
-    synth = unscored({"depth_abs_rel": 0.01, "mask_iou": 0.9, "lpips": 0.1}, {"pose": {"truth": {"n_correct": 40}}}, "")
+    synth = unscored(
+        {"depth_abs_rel": 0.01, "mask_iou": 0.9, "lpips": 0.1},
+        {"pose": {"truth": {"n_correct": 40}}},
+        "",
+    )
     assert synth == []
     page = unscored_items({"not_scored": capture})
     assert "id='not-scored'" in page and "pose error" in page

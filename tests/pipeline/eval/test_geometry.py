@@ -29,24 +29,38 @@ def tiny_run(tiny_sphere, tmp_path_factory):
 
 def exporting(mesh: gm.Mesh):
     """A stand-in for :func:`nerf.export.mesh.export_mesh` that returns ``mesh`` (the model's frame)."""
+
     def fake(run, cfg, progress=None, grid=None):
-        return SurfaceMesh(mesh.vertices, mesh.faces, np.zeros_like(mesh.vertices), None), {"resolution": cfg.resolution}
+        return SurfaceMesh(mesh.vertices, mesh.faces, np.zeros_like(mesh.vertices), None), {
+            "resolution": cfg.resolution
+        }
+
     return fake
 
 
-def test_the_true_mesh_as_prediction_scores_perfectly_and_is_reported(tiny_run, tiny_sphere, tmp_path, monkeypatch):
+def test_the_true_mesh_as_prediction_scores_perfectly_and_is_reported(
+    tiny_run, tiny_sphere, tmp_path, monkeypatch
+):
     truth = read_mesh(tiny_sphere / "meshes" / "mesh_0.ply")
     monkeypatch.setattr(G, "export_mesh", exporting(truth))
     m = run_eval(tiny_run, tmp_path / "eval")
     s = m["summary"]
     # 0 up to the candidate search's bound (a sample on a long thin pole triangle of the UV sphere may be
     # measured to its neighbour: pipeline.core.geometry_metrics.distance_to_mesh)
-    assert s["chamfer_l1"] == pytest.approx(0.0, abs=1e-5) and s["fscore_1pct"] == 1.0 and s["fscore_05pct"] == 1.0
+    assert (
+        s["chamfer_l1"] == pytest.approx(0.0, abs=1e-5)
+        and s["fscore_1pct"] == 1.0
+        and s["fscore_05pct"] == 1.0
+    )
     assert s["normal_consistency"] == pytest.approx(1.0, abs=1e-3)
     g = json.loads((tmp_path / "eval" / "metrics.json").read_text())["geometry"]
-    assert g["mapped_by_sim3"] is False and g["diagonal"] == pytest.approx(2 * np.sqrt(3), rel=0.02)  # unit sphere
+    assert g["mapped_by_sim3"] is False and g["diagonal"] == pytest.approx(
+        2 * np.sqrt(3), rel=0.02
+    )  # unit sphere
     assert 0.4 < g["truth_seen_fraction"] < 1.0  # a hemisphere rig does not see the underside
-    assert (tmp_path / "eval" / "geometry.png").is_file() and len(read_mesh(tmp_path / "eval" / "mesh.ply").faces)
+    assert (tmp_path / "eval" / "geometry.png").is_file() and len(
+        read_mesh(tmp_path / "eval" / "mesh.ply").faces
+    )
     page = (tmp_path / "eval" / "index.html").read_text()
     assert "<h2>Geometry</h2>" in page and "geometry.png" in page and "Chamfer-L1" in page
     assert not any(u["what"] == "geometry" for u in m["not_scored"])
@@ -59,22 +73,42 @@ def test_a_run_on_recovered_poses_is_mapped_through_the_sim3(tiny_sphere, tmp_pa
     recon_from_true = Sim3(0.29, random_rotation(rng), rng.normal(size=3))
     pose_dir = tmp_path / "pose"
     pose_dir.mkdir()
-    (pose_dir / "meta.json").write_text(json.dumps({"stage": "pose", "input": str(tiny_sphere),
-                                                    "sim3_true_from_recon": recon_from_true.inverse().to_dict()}))
+    (pose_dir / "meta.json").write_text(
+        json.dumps(
+            {
+                "stage": "pose",
+                "input": str(tiny_sphere),
+                "sim3_true_from_recon": recon_from_true.inverse().to_dict(),
+            }
+        )
+    )
     truth = read_mesh(tiny_sphere / "meshes" / "mesh_0.ply")
     found = G.find_truth({"data_dir": str(pose_dir)}, {"synth": {"data_dir": str(tiny_sphere)}})
     assert found.pose_dir == pose_dir and found.synth_dir == tiny_sphere
     in_recon = gm.transform(truth, recon_from_true)
     back = gm.transform(in_recon, found.true_from_model)
     np.testing.assert_allclose(back.vertices, truth.vertices, atol=1e-9)
-    assert gm.chamfer_l1(back, truth, n=2000) == pytest.approx(0.0, abs=1e-5)  # the search bound, as above
+    assert gm.chamfer_l1(back, truth, n=2000) == pytest.approx(
+        0.0, abs=1e-5
+    )  # the search bound, as above
     assert gm.chamfer_l1(in_recon, truth, n=2000) > 0.1
 
 
-@pytest.mark.parametrize("meta, stages, why", [
-    ({"data_dir": "/nonexistent"}, {}, "no synth lineage"),  # a user's capture, Blender-layout data
-    ({"data_dir": "/nonexistent"}, {"synth": {"data_dir": "/nonexistent"}}, "not a synth dataset"),
-])
+@pytest.mark.parametrize(
+    "meta, stages, why",
+    [
+        (
+            {"data_dir": "/nonexistent"},
+            {},
+            "no synth lineage",
+        ),  # a user's capture, Blender-layout data
+        (
+            {"data_dir": "/nonexistent"},
+            {"synth": {"data_dir": "/nonexistent"}},
+            "not a synth dataset",
+        ),
+    ],
+)
 def test_data_without_true_meshes_is_not_scored_with_the_reason(meta, stages, why):
     with pytest.raises(G.NotScored, match=why):
         G.find_truth(meta, stages)
@@ -109,8 +143,26 @@ def test_export_cli_writes_a_mesh_and_a_point_cloud(tiny_run, tmp_path, capsys):
     grid = density_grid(open_run(tiny_run), ExportConfig(resolution=24))
     level = float(np.median(grid.sigma[grid.sigma > 0]))  # a level the tiny field surely crosses
     for name, colour in (("mesh.ply", "normal"), ("mesh.obj", "none"), ("mesh.glb", "views")):
-        assert main(["export", str(tiny_run), "--mesh", str(tmp_path / name), "--resolution", "24", "--level",
-                     str(level), "--colour", colour, "--largest", "2", "-q"]) == 0
+        assert (
+            main(
+                [
+                    "export",
+                    str(tiny_run),
+                    "--mesh",
+                    str(tmp_path / name),
+                    "--resolution",
+                    "24",
+                    "--level",
+                    str(level),
+                    "--colour",
+                    colour,
+                    "--largest",
+                    "2",
+                    "-q",
+                ]
+            )
+            == 0
+        )
         assert len(read_mesh(tmp_path / name).faces) > 0
     assert "level" in capsys.readouterr().out
     assert main(["export", str(tiny_run), "--points", str(tmp_path / "points.ply"), "-q"]) in (0, 2)
@@ -119,19 +171,36 @@ def test_export_cli_writes_a_mesh_and_a_point_cloud(tiny_run, tmp_path, capsys):
         assert len(read_points(tmp_path / "points.ply")) > 0
     else:
         assert "no training pixel" in out.err
-    assert main(["export", str(tiny_run), "--mesh", str(tmp_path / "x.ply"), "--resolution", "16", "--level", "1e30",
-                 "-q"]) == 2
+    assert (
+        main(
+            [
+                "export",
+                str(tiny_run),
+                "--mesh",
+                str(tmp_path / "x.ply"),
+                "--resolution",
+                "16",
+                "--level",
+                "1e30",
+                "-q",
+            ]
+        )
+        == 2
+    )
     assert "never crosses" in capsys.readouterr().err
     assert main(["export", str(tiny_run)]) == 2  # nothing asked for
 
 
-@pytest.mark.parametrize("changes, metric, verdict", [
-    ({"chamfer_l1": 0.02 * 1.14}, "chamfer_l1", "ok"),  # relative, 15 % floor
-    ({"chamfer_l1": 0.02 * 1.2}, "chamfer_l1", "REGRESSION"),
-    ({"fscore_1pct": 0.6 - 0.02}, "fscore_1pct", "ok"),
-    ({"fscore_1pct": 0.6 - 0.05}, "fscore_1pct", "REGRESSION"),
-    ({"fscore_1pct": 0.9}, "fscore_1pct", "ok"),
-])
+@pytest.mark.parametrize(
+    "changes, metric, verdict",
+    [
+        ({"chamfer_l1": 0.02 * 1.14}, "chamfer_l1", "ok"),  # relative, 15 % floor
+        ({"chamfer_l1": 0.02 * 1.2}, "chamfer_l1", "REGRESSION"),
+        ({"fscore_1pct": 0.6 - 0.02}, "fscore_1pct", "ok"),
+        ({"fscore_1pct": 0.6 - 0.05}, "fscore_1pct", "REGRESSION"),
+        ({"fscore_1pct": 0.9}, "fscore_1pct", "ok"),
+    ],
+)
 def test_geometry_regressions_fail_the_bench(changes, metric, verdict):
     case = {"psnr": 28.0, "chamfer_l1": 0.02, "fscore_1pct": 0.6}
     base = {"cases": {"default": case}, "tolerance": {"default": {}}, "reference_s": [0.2]}
@@ -142,12 +211,17 @@ def test_geometry_regressions_fail_the_bench(changes, metric, verdict):
 
 
 def test_the_geometry_table_puts_psnr_beside_chamfer(tmp_path):
-    for run, geo in (("a/eval-fast-colmap", {"scores": {"chamfer_l1": 0.01, "fscore_1pct": 0.8}}),
-                     ("b/eval-fast-colmap", {"not_scored": "no true meshes"})):
+    for run, geo in (
+        ("a/eval-fast-colmap", {"scores": {"chamfer_l1": 0.01, "fscore_1pct": 0.8}}),
+        ("b/eval-fast-colmap", {"not_scored": "no true meshes"}),
+    ):
         (tmp_path / run).mkdir(parents=True)
-        (tmp_path / run / "metrics.json").write_text(json.dumps({"summary": {"psnr": 30.0}, "preset": "fast",
-                                                                 "stages": {}, "geometry": geo}))
+        (tmp_path / run / "metrics.json").write_text(
+            json.dumps({"summary": {"psnr": 30.0}, "preset": "fast", "stages": {}, "geometry": geo})
+        )
     rows = G.write_geometry_table(tmp_path)
     assert [(r["run"], r["psnr"], r["chamfer_l1"], r["geometry_note"]) for r in rows] == [
-        ("a", 30.0, 0.01, ""), ("b", 30.0, None, "no true meshes")]
+        ("a", 30.0, 0.01, ""),
+        ("b", 30.0, None, "no true meshes"),
+    ]
     assert "chamfer_l1" in (tmp_path / "geometry.md").read_text()

@@ -22,10 +22,13 @@ from pipeline.eval.report import video_section
 from pipeline.eval.videos import depth_colours, fit_to_budget, frame_z_range, turbo
 from pipeline.pose.video_frames import VideoError, VideoWriter, probe
 
-TINY = C.replace(C.get_preset("fast"), preset="tiny-fast",
-                 field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
-                 sampling={"march_steps": 64, "occupancy_resolution": 16},
-                 train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10})
+TINY = C.replace(
+    C.get_preset("fast"),
+    preset="tiny-fast",
+    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
+    sampling={"march_steps": 64, "occupancy_resolution": 16},
+    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
+)
 
 
 def decode(path) -> np.ndarray:
@@ -53,7 +56,9 @@ def test_depth_colours_near_warm_far_cold_and_no_surface_black():
     c = depth_colours(z, (1.0, 3.0))
     assert c.dtype == np.uint8 and c.shape == (1, 3, 3)
     np.testing.assert_array_equal(c[0, 0], np.round(turbo(np.array(1.0)) * 255))  # nearest -> s = 1
-    np.testing.assert_array_equal(c[0, 1], np.round(turbo(np.array(0.0)) * 255))  # farthest -> s = 0
+    np.testing.assert_array_equal(
+        c[0, 1], np.round(turbo(np.array(0.0)) * 255)
+    )  # farthest -> s = 0
     assert c[0, 2].tolist() == [0, 0, 0]
     with pytest.raises(ValueError, match="far > near"):
         depth_colours(z, (2.0, 2.0))
@@ -65,28 +70,47 @@ def test_depth_range_is_the_first_frames_surfaces_widened_or_the_box_without_the
     frame = PathFrame(np.zeros((10, 10, 3)), (z > 0).astype(np.float32), z, 0.0)
     near, far = frame_z_range(frame, (1.0, 9.0))
     lo, hi = np.percentile(z[z > 0], [1, 99])
-    assert near == pytest.approx(lo - 0.15 * (hi - lo), rel=1e-5) and far == pytest.approx(hi + 0.15 * (hi - lo), rel=1e-5)
-    empty = PathFrame(np.zeros((10, 10, 3)), np.zeros((10, 10)), np.zeros((10, 10), np.float32), 0.0)
+    assert near == pytest.approx(lo - 0.15 * (hi - lo), rel=1e-5) and far == pytest.approx(
+        hi + 0.15 * (hi - lo), rel=1e-5
+    )
+    empty = PathFrame(
+        np.zeros((10, 10, 3)), np.zeros((10, 10)), np.zeros((10, 10), np.float32), 0.0
+    )
     assert frame_z_range(empty, (1.0, 9.0)) == (1.0, 9.0)
 
 
 def test_box_z_range_bounds_the_z_depth_of_every_box_corner():
     box = SceneBox((-1.0, -0.5, 0.0), (1.0, 0.5, 0.8))
-    poses = np.stack([look_at_opengl((4 * np.cos(a), 4 * np.sin(a), 1.5), box.centre.numpy()) for a in (0.0, 1.0, 2.5)])
+    poses = np.stack(
+        [
+            look_at_opengl((4 * np.cos(a), 4 * np.sin(a), 1.5), box.centre.numpy())
+            for a in (0.0, 1.0, 2.5)
+        ]
+    )
     near, far = box_z_range(poses, box)
-    corners = np.array([[x, y, z] for x in (box.lo[0], box.hi[0]) for y in (box.lo[1], box.hi[1])
-                        for z in (box.lo[2], box.hi[2])])
+    corners = np.array(
+        [
+            [x, y, z]
+            for x in (box.lo[0], box.hi[0])
+            for y in (box.lo[1], box.hi[1])
+            for z in (box.lo[2], box.hi[2])
+        ]
+    )
     z = np.einsum("pni,ni->pn", corners[:, None] - poses[:, :3, 3], -poses[:, :3, 2])
     assert near <= z.min() and z.max() <= far
-    assert far - near == pytest.approx(np.ptp(np.einsum("ni,ni->n", box.centre.numpy() - poses[:, :3, 3],
-                                                          -poses[:, :3, 2])) + np.linalg.norm(np.subtract(box.hi, box.lo)))
+    assert far - near == pytest.approx(
+        np.ptp(np.einsum("ni,ni->n", box.centre.numpy() - poses[:, :3, 3], -poses[:, :3, 2]))
+        + np.linalg.norm(np.subtract(box.hi, box.lo))
+    )
 
 
 def test_path_camera_keeps_the_field_of_view_at_sides_of_a_multiple():
     cam = Pinhole(100.0, 100.0, 50.0, 40.0, 100, 80)
     small = path_camera(cam, 64, 16)
     assert (small.w, small.h) == (64, 48) and small.w % 16 == 0 and small.h % 16 == 0
-    assert small.w / small.fl_x == pytest.approx(cam.w / cam.fl_x)  # the same horizontal field of view
+    assert small.w / small.fl_x == pytest.approx(
+        cam.w / cam.fl_x
+    )  # the same horizontal field of view
     assert path_camera(cam) == cam  # no size asked: the camera itself
 
 
@@ -103,10 +127,16 @@ def test_video_writer_frames_decode_back(tmp_path, size):
             video.add(np.broadcast_to(np.array(c, np.uint8), (h, w, 3)).copy())
     assert video.size == (w + w % 2, h + h % 2)  # odd sides padded by one edge row / column
     info = probe(out)
-    assert (info.n_frames, info.width, info.height) == (4, w + w % 2, h + h % 2) and info.fps == pytest.approx(8)
+    assert (info.n_frames, info.width, info.height) == (
+        4,
+        w + w % 2,
+        h + h % 2,
+    ) and info.fps == pytest.approx(8)
     frames = decode(out)
     means = frames.reshape(4, -1, 3).mean(1)
-    np.testing.assert_allclose(means, np.array(colours), atol=12)  # H.264 in yuv420p: a few levels off
+    np.testing.assert_allclose(
+        means, np.array(colours), atol=12
+    )  # H.264 in yuv420p: a few levels off
     assert [p.name for p in tmp_path.iterdir()] == ["v.mp4"]  # no temporary left beside it
 
 
@@ -135,29 +165,51 @@ class TimedRender(PathRender):
 
     def frame(self, k: int) -> PathFrame:
         h, w = self.cam.h, self.cam.w
-        return PathFrame(np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), np.float32),
-                         self.per_pixel_s * w * h)
+        return PathFrame(
+            np.zeros((h, w, 3), np.float32),
+            np.zeros((h, w), np.float32),
+            np.zeros((h, w), np.float32),
+            self.per_pixel_s * w * h,
+        )
 
 
 def timed_render(per_pixel_s: float, n: int = 20) -> TimedRender:
-    poses = np.stack([look_at_opengl((4 * np.cos(a), 4 * np.sin(a), 1.0), (0, 0, 0))
-                      for a in 2 * np.pi * np.arange(n) / n])
-    return TimedRender(None, None, 1024, poses, Pinhole(64.0, 64.0, 32.0, 32.0, 64, 64), (1.0, 5.0), 0, "fp32",
-                       per_pixel_s)
+    poses = np.stack(
+        [
+            look_at_opengl((4 * np.cos(a), 4 * np.sin(a), 1.0), (0, 0, 0))
+            for a in 2 * np.pi * np.arange(n) / n
+        ]
+    )
+    return TimedRender(
+        None,
+        None,
+        1024,
+        poses,
+        Pinhole(64.0, 64.0, 32.0, 32.0, 64, 64),
+        (1.0, 5.0),
+        0,
+        "fp32",
+        per_pixel_s,
+    )
 
 
-@pytest.mark.parametrize("per_pixel_s, side, frames", [
-    (1e-5, 64, 20),  # 0.04 s a frame, 0.8 s in all: as asked
-    (1e-3, 16, 20),  # 4.1 s a frame, 82 s: sqrt(12 / 82) * 64 = 24 -> 16 px, 20 x 0.26 s fits
-    (1e-2, 16, 6),  # 41 s a frame: at 16 px 2.6 s a frame, 4 would fit, 6 are the fewest
-])
+@pytest.mark.parametrize(
+    "per_pixel_s, side, frames",
+    [
+        (1e-5, 64, 20),  # 0.04 s a frame, 0.8 s in all: as asked
+        (1e-3, 16, 20),  # 4.1 s a frame, 82 s: sqrt(12 / 82) * 64 = 24 -> 16 px, 20 x 0.26 s fits
+        (1e-2, 16, 6),  # 41 s a frame: at 16 px 2.6 s a frame, 4 would fit, 6 are the fewest
+    ],
+)
 def test_report_videos_fit_their_time_budget(per_pixel_s, side, frames):
     render, note = fit_to_budget(timed_render(per_pixel_s), budget_s=12.0)
     assert (render.cam.w, render.cam.h, len(render.poses)) == (side, side, frames)
     assert (note is None) == (side == 64)
     if frames < 20:  # evenly taken from the 20
         full = timed_render(per_pixel_s).poses
-        np.testing.assert_array_equal(render.poses, full[np.round(np.arange(frames) * 20 / frames).astype(int)])
+        np.testing.assert_array_equal(
+            render.poses, full[np.round(np.arange(frames) * 20 / frames).astype(int)]
+        )
 
 
 # --- a trained run ----------------------------------------------------------------------------------------------------
@@ -173,8 +225,27 @@ def tiny_run(tiny_sphere, tmp_path_factory):
 @pytest.mark.parametrize("path", ["orbit", "spiral"])
 def test_render_video_cli_writes_colour_and_depth_side_by_side(tiny_run, tmp_path, capsys, path):
     out = tmp_path / f"{path}.mp4"
-    assert main(["render", str(tiny_run), "--path", path, "--video", str(out), "--fps", "6", "--seconds", "1",
-                 "--with-depth", "--max-side", "32", "-q"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(tiny_run),
+                "--path",
+                path,
+                "--video",
+                str(out),
+                "--fps",
+                "6",
+                "--seconds",
+                "1",
+                "--with-depth",
+                "--max-side",
+                "32",
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert f"6 frames of the {path} path at 32x32 (colour | depth)" in capsys.readouterr().out
     frames = decode(out)
     assert frames.shape == (6, 32, 64, 3)
@@ -186,8 +257,20 @@ def test_render_video_cli_writes_colour_and_depth_side_by_side(tiny_run, tmp_pat
 
 
 def test_render_video_refuses_out_and_video_together(tiny_run, tmp_path, capsys):
-    assert main(["render", str(tiny_run), "--video", str(tmp_path / "v.mp4"), "--out", str(tmp_path / "o"),
-                 "-q"]) == EXIT_USER_ERROR
+    assert (
+        main(
+            [
+                "render",
+                str(tiny_run),
+                "--video",
+                str(tmp_path / "v.mp4"),
+                "--out",
+                str(tmp_path / "o"),
+                "-q",
+            ]
+        )
+        == EXIT_USER_ERROR
+    )
     assert "give one of them" in capsys.readouterr().err
     assert main(["render", str(tiny_run), "-q"]) == EXIT_USER_ERROR
     assert "--out (a directory of images) is required" in capsys.readouterr().err
@@ -210,6 +293,16 @@ def test_report_embeds_the_orbit_and_depth_videos(tiny_run, tmp_path):
 
 def test_report_without_videos_has_no_video_section():
     assert video_section({"skipped": "not asked for"}) == "" and video_section(None) == ""
-    page = video_section({"videos": {"orbit": "orbit.mp4"}, "frames": 3, "size": [32, 16], "path": "orbit",
-                          "render_s_median": 0.5})
-    assert "<video id='video-orbit' src='orbit.mp4' width='128'" in page and "3 frames of the orbit path at 32x16" in page
+    page = video_section(
+        {
+            "videos": {"orbit": "orbit.mp4"},
+            "frames": 3,
+            "size": [32, 16],
+            "path": "orbit",
+            "render_s_median": 0.5,
+        }
+    )
+    assert (
+        "<video id='video-orbit' src='orbit.mp4' width='128'" in page
+        and "3 frames of the orbit path at 32x16" in page
+    )

@@ -38,7 +38,9 @@ def project(world_from_cam: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return cam[:, :2] / cam[:, 2:]
 
 
-def matches_of(poses: dict[str, np.ndarray], pts: np.ndarray, noise_px: float = 0.0, seed: int = 0) -> list[PairMatches]:
+def matches_of(
+    poses: dict[str, np.ndarray], pts: np.ndarray, noise_px: float = 0.0, seed: int = 0
+) -> list[PairMatches]:
     """Every pair of neighbouring views (ring distance <= 2) matched on the projections of ``pts``."""
     rng = np.random.default_rng(seed)
     names = sorted(poses)
@@ -68,7 +70,9 @@ def test_sampson_distance_of_a_vertical_offset_under_a_sideways_baseline():
     e = conf.skew(np.array([1.0, 0.0, 0.0]))
     xy1 = np.array([[0.1, 0.2], [-0.3, 0.05], [0.0, 0.0]])
     xy2 = xy1 + np.array([[0.5, 0.01], [-0.2, 0.0], [0.0, -0.03]])
-    np.testing.assert_allclose(conf.sampson_distance(xy1, xy2, e), np.array([0.01, 0.0, 0.03]) / np.sqrt(2), atol=1e-15)
+    np.testing.assert_allclose(
+        conf.sampson_distance(xy1, xy2, e), np.array([0.01, 0.0, 0.03]) / np.sqrt(2), atol=1e-15
+    )
 
 
 def test_essential_from_poses_annihilates_true_matches(scene):
@@ -79,7 +83,12 @@ def test_essential_from_poses_annihilates_true_matches(scene):
     # Scale-free: a similarity of the whole scene leaves E (up to scale) and the distances unchanged.
     sim = Sim3(2.5, random_rotation(np.random.default_rng(1)), np.array([1.0, -2.0, 0.5]))
     a2, b2 = sim.apply_pose(a[None])[0], sim.apply_pose(b[None])[0]
-    assert conf.sampson_distance(project(a, pts), project(b, pts), conf.essential_from_poses(a2, b2)).max() < 1e-12
+    assert (
+        conf.sampson_distance(
+            project(a, pts), project(b, pts), conf.essential_from_poses(a2, b2)
+        ).max()
+        < 1e-12
+    )
 
 
 def test_a_planted_wrong_view_is_the_one_flagged(scene):
@@ -87,10 +96,16 @@ def test_a_planted_wrong_view_is_the_one_flagged(scene):
     wrong = dict(poses)
     tilt = np.eye(4)
     tilt[:3, :3] = Sim3(1.0, random_rotation(np.random.default_rng(2)), np.zeros(3)).rotation
-    wrong["v05"] = poses["v05"] @ tilt  # rotated in place about its centre: a pose 'registered' wrongly
+    wrong["v05"] = (
+        poses["v05"] @ tilt
+    )  # rotated in place about its centre: a pose 'registered' wrongly
     cfg = conf.ConfidenceConfig()
     right = conf.assess("global", poses, pairs, FOCAL, len(poses), cfg)
-    assert right.passed and right.n_trusted == 12 and min(v["agreement"] for v in right.views.values()) > 0.95
+    assert (
+        right.passed
+        and right.n_trusted == 12
+        and min(v["agreement"] for v in right.views.values()) > 0.95
+    )
     bad = conf.assess("global", wrong, pairs, FOCAL, len(poses), cfg)
     assert [n for n, v in bad.views.items() if not v["trusted"]] == ["v05"]
     assert bad.views["v05"]["agreement"] < 0.05
@@ -122,7 +137,13 @@ def test_a_view_without_verified_pairs_is_not_trusted(scene):
     poses, _, pairs = scene
     lonely = {**poses, "stray": poses["v00"]}
     a = conf.assess("global", lonely, pairs, FOCAL, 13, conf.ConfidenceConfig())
-    assert a.views["stray"] == {"n_pairs": 0, "n_matches": 0, "n_consistent": 0, "agreement": 0.0, "trusted": False}
+    assert a.views["stray"] == {
+        "n_pairs": 0,
+        "n_matches": 0,
+        "n_consistent": 0,
+        "agreement": 0.0,
+        "trusted": False,
+    }
 
 
 def test_mapper_agreement_measures_a_view_moved_in_one_reconstruction(scene):
@@ -139,29 +160,70 @@ def test_mapper_agreement_measures_a_view_moved_in_one_reconstruction(scene):
     assert max(a["centre_diff"] for a in ag.values()) < 1e-9
     # Both reconstructions trust the view and place it 10 degrees apart: flagged, the other mapper named.
     cfg = conf.ConfidenceConfig()
-    a = conf.Assessment("global", {n: {"agreement": 1.0, "n_pairs": 4, "n_matches": 100, "trusted": True} for n in poses}, 12, True)
+    a = conf.Assessment(
+        "global",
+        {n: {"agreement": 1.0, "n_pairs": 4, "n_matches": 100, "trusted": True} for n in poses},
+        12,
+        True,
+    )
     b = conf.Assessment("incremental", dict(a.views), 12, True)
     v = conf.verdicts(a, b, ag, cfg)
-    assert v["v07"]["verdict"] == "flagged" and "incremental mapper places it 10.0 deg" in v["v07"]["reason"]
+    assert (
+        v["v07"]["verdict"] == "flagged"
+        and "incremental mapper places it 10.0 deg" in v["v07"]["reason"]
+    )
     assert sum(x["verdict"] == "flagged" for x in v.values()) == 1
     # If the other reconstruction failed its own check, its disagreement says nothing.
-    assert conf.verdicts(a, conf.Assessment("incremental", b.views, 12, False), ag, cfg)["v07"]["verdict"] == "trusted"
+    assert (
+        conf.verdicts(a, conf.Assessment("incremental", b.views, 12, False), ag, cfg)["v07"][
+            "verdict"
+        ]
+        == "trusted"
+    )
 
 
 def test_the_html_report_renders_the_confidence_table(tmp_path):
-    c = {"enabled": True, "verdict": "flagged", "kept_mapper": "incremental", "n_trusted": 1, "n_flagged": 1,
-         "distrusted": "drop", "decision": "the global mapper fails the check <b>", "views": [
-             {"name": "r_000.png", "verdict": "trusted", "epipolar_agreement": 0.98, "n_pairs": 5, "n_points3D": 120,
-              "mean_track_length": 4.2, "mean_reprojection_error_px": 0.25, "global_rotation_diff_deg": 0.3, "reason": "ok"},
-             {"name": "r_001.png", "verdict": "flagged", "epipolar_agreement": 0.1, "n_pairs": 4, "n_points3D": 3,
-              "mean_track_length": 2.0, "mean_reprojection_error_px": None, "global_rotation_diff_deg": None,
-              "reason": "only 10% of its verified matches fit"}]}
+    c = {
+        "enabled": True,
+        "verdict": "flagged",
+        "kept_mapper": "incremental",
+        "n_trusted": 1,
+        "n_flagged": 1,
+        "distrusted": "drop",
+        "decision": "the global mapper fails the check <b>",
+        "views": [
+            {
+                "name": "r_000.png",
+                "verdict": "trusted",
+                "epipolar_agreement": 0.98,
+                "n_pairs": 5,
+                "n_points3D": 120,
+                "mean_track_length": 4.2,
+                "mean_reprojection_error_px": 0.25,
+                "global_rotation_diff_deg": 0.3,
+                "reason": "ok",
+            },
+            {
+                "name": "r_001.png",
+                "verdict": "flagged",
+                "epipolar_agreement": 0.1,
+                "n_pairs": 4,
+                "n_points3D": 3,
+                "mean_track_length": 2.0,
+                "mean_reprojection_error_px": None,
+                "global_rotation_diff_deg": None,
+                "reason": "only 10% of its verified matches fit",
+            },
+        ],
+    }
     page = pose_confidence_table({"confidence": c})
     assert page.count("<tr>") == 3 and "global rotation diff deg" in page and "&lt;b&gt;" in page
     assert "<td>r_001.png</td><td>flagged</td><td>0.100</td>" in page and "&mdash;" in page
     assert pose_confidence_table({"confidence": {"enabled": False}}) == ""
     # the lineage's pose entry may carry only data_dir: the table comes from its pose_report.json
     (tmp_path / "pose_report.json").write_text(json.dumps({"confidence": c}))
-    rows = stage_rows({"pose": {"data_dir": str(tmp_path)}, "train": {}},
-                      {"n_views": 1, "image_size": [8, 8], "render_s_median": 0.1})
+    rows = stage_rows(
+        {"pose": {"data_dir": str(tmp_path)}, "train": {}},
+        {"n_views": 1, "image_size": [8, 8], "render_s_median": 0.1},
+    )
     assert "id='pose-confidence'" in rows

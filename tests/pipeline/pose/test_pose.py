@@ -33,13 +33,20 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
     assert s["correct_rate"] > 0.9
     t = json.loads((out / "transforms.json").read_text())
     assert len(t["frames"]) == 32 and t["applied_scale"] > 0 and len(t["applied_transform"]) == 3
-    for sub in ("colmap/sparse/0/cameras.bin", "colmap/sparse/0/text/images.txt", "colmap/sparse/0/points3D.ply",
-                "pose_report.json", "meta.json"):
+    for sub in (
+        "colmap/sparse/0/cameras.bin",
+        "colmap/sparse/0/text/images.txt",
+        "colmap/sparse/0/points3D.ply",
+        "pose_report.json",
+        "meta.json",
+    ):
         assert (out / sub).exists(), sub
     # The nerf stage reads it unchanged: same split lists (registered views), a box around the object.
     src = json.loads((sfm_default / "transforms.json").read_text())
     d = load_dataset(out)
-    assert [len(d.splits[s]) for s in ("train", "val", "test")] == [len(src[f"{s}_filenames"]) for s in ("train", "val", "test")]
+    assert [len(d.splits[s]) for s in ("train", "val", "test")] == [
+        len(src[f"{s}_filenames"]) for s in ("train", "val", "test")
+    ]
     # The stored Sim(3) maps the recovered cameras onto the true ones.
     sim = Sim3.from_dict(report["truth"]["sim3_true_from_recon"])
     true = {f["file_path"]: np.array(f["transform_matrix"]) for f in src["frames"]}
@@ -55,8 +62,11 @@ def test_untextured_scene_fails_clearly_and_writes_nothing(tmp_path):
     out = tmp_path / "pose"
     # No texture, no features: not one image pair verifies, so nothing registers (not a split or a
     # sparse model); the message says so, names the mapper and says what helps.
-    with pytest.raises(PoseError, match=r"COLMAP registered no views \(incremental mapper, 0 verified image pairs\); "
-                                        r"what usually helps: more texture"):
+    with pytest.raises(
+        PoseError,
+        match=r"COLMAP registered no views \(incremental mapper, 0 verified image pairs\); "
+        r"what usually helps: more texture",
+    ):
         run_pose(ds, out, PoseConfig(mapper="incremental"))
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pose")]
@@ -109,7 +119,9 @@ def test_normalisation_puts_up_on_z_and_cameras_in_unit_ball():
     transform, scale = normalisation(moved)
     out = apply_normalisation(moved, transform, scale)
     assert np.linalg.norm(out[:, :3, 3], axis=1).max() == pytest.approx(1.0)
-    np.testing.assert_allclose(out[:, :3, 1].mean(0) / np.linalg.norm(out[:, :3, 1].mean(0)), [0, 0, 1], atol=1e-9)
+    np.testing.assert_allclose(
+        out[:, :3, 1].mean(0) / np.linalg.norm(out[:, :3, 1].mean(0)), [0, 0, 1], atol=1e-9
+    )
     # The normalisation is a similarity: distances between cameras keep their ratios.
     d_in = np.linalg.norm(moved[:, None, :3, 3] - moved[None, :, :3, 3], axis=-1)
     d_out = np.linalg.norm(out[:, None, :3, 3] - out[None, :, :3, 3], axis=-1)
@@ -122,7 +134,9 @@ def test_same_seed_same_poses(sfm_default, tmp_path):
     b = run_pose(sfm_default, tmp_path / "b", PoseConfig(mapper="incremental", seed=3))
     ta = json.loads((tmp_path / "a" / "transforms.json").read_text())
     tb = json.loads((tmp_path / "b" / "transforms.json").read_text())
-    assert [f["transform_matrix"] for f in ta["frames"]] == [f["transform_matrix"] for f in tb["frames"]]
+    assert [f["transform_matrix"] for f in ta["frames"]] == [
+        f["transform_matrix"] for f in tb["frames"]
+    ]
     assert a["n_points3D"] == b["n_points3D"]
 
 
@@ -133,17 +147,29 @@ def _input(n: int) -> PoseInput:
 
 
 def _component(names) -> Component:
-    return Component({n: np.eye(4) for n in names}, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), 0.5,
-                     {"model": "PINHOLE", "params": [1.0, 1.0, 0.5, 0.5], "width": 1, "height": 1})
+    return Component(
+        {n: np.eye(4) for n in names},
+        np.zeros((0, 3)),
+        np.zeros(0),
+        np.zeros(0, np.int64),
+        0.5,
+        {"model": "PINHOLE", "params": [1.0, 1.0, 0.5, 0.5], "width": 1, "height": 1},
+    )
 
 
-@pytest.mark.parametrize("sizes, message", [
-    ([], r"/data: COLMAP registered no views \(global mapper, 7 verified image pairs\)"),
-    ([0, 0], r"COLMAP registered no views"),  # empty components count as none
-    ([6, 4], r"split into 2 components \(sizes \[6, 4\]\)"),
-    ([8, 3], r"split into 2 components \(sizes \[8, 3\]\)"),
-    ([8], r"only 8 of 10 views registered \(80% < 90%\); unregistered: \['v8.png', 'v9.png'\]; what usually helps"),
-])
+@pytest.mark.parametrize(
+    "sizes, message",
+    [
+        ([], r"/data: COLMAP registered no views \(global mapper, 7 verified image pairs\)"),
+        ([0, 0], r"COLMAP registered no views"),  # empty components count as none
+        ([6, 4], r"split into 2 components \(sizes \[6, 4\]\)"),
+        ([8, 3], r"split into 2 components \(sizes \[8, 3\]\)"),
+        (
+            [8],
+            r"only 8 of 10 views registered \(80% < 90%\); unregistered: \['v8.png', 'v9.png'\]; what usually helps",
+        ),
+    ],
+)
 def test_main_component_refuses_no_split_or_partial_reconstructions(sizes, message):
     inp = _input(10)
     result = SfmResult([_component(inp.names[:k]) for k in sizes], n_verified_pairs=7)
@@ -153,17 +179,28 @@ def test_main_component_refuses_no_split_or_partial_reconstructions(sizes, messa
 
 def test_main_component_is_the_largest_and_ignores_specks():
     inp = _input(10)
-    main, speck = _component(inp.names[:9]), _component(inp.names[9:])  # 2-view specks never count as a split
+    main, speck = (
+        _component(inp.names[:9]),
+        _component(inp.names[9:]),
+    )  # 2-view specks never count as a split
     assert main_component(SfmResult([main, speck]), inp, PoseConfig()) is main
-    assert main_component(SfmResult([_component(inp.names[:8])]), inp, PoseConfig(min_registered=0.8)).poses
+    assert main_component(
+        SfmResult([_component(inp.names[:8])]), inp, PoseConfig(min_registered=0.8)
+    ).poses
 
 
-@pytest.mark.parametrize("model, params, expected", [
-    ("PINHOLE", [300.0, 310.0, 64.5, 60.5], Pinhole(300.0, 310.0, 64.5, 60.5, 128, 120)),
-    ("SIMPLE_PINHOLE", [300.0, 64.5, 60.5], Pinhole(300.0, 300.0, 64.5, 60.5, 128, 120)),
-])
+@pytest.mark.parametrize(
+    "model, params, expected",
+    [
+        ("PINHOLE", [300.0, 310.0, 64.5, 60.5], Pinhole(300.0, 310.0, 64.5, 60.5, 128, 120)),
+        ("SIMPLE_PINHOLE", [300.0, 64.5, 60.5], Pinhole(300.0, 300.0, 64.5, 60.5, 128, 120)),
+    ],
+)
 def test_pinhole_from_colmap_camera(model, params, expected):
-    assert pinhole_from_colmap_camera({"model": model, "params": params, "width": 128, "height": 120}) == expected
+    assert (
+        pinhole_from_colmap_camera({"model": model, "params": params, "width": 128, "height": 120})
+        == expected
+    )
 
 
 def test_impossible_known_intrinsics_are_refused_before_colmap(tmp_path):
@@ -173,7 +210,9 @@ def test_impossible_known_intrinsics_are_refused_before_colmap(tmp_path):
     for i in range(3):
         Image.new("RGB", (16, 16)).save(data / "images" / f"{i}.png")
         frames.append({"file_path": f"images/{i}.png", "transform_matrix": np.eye(4).tolist()})
-    (data / "transforms.json").write_text(json.dumps({"fl_x": 0.0, "w": 16, "h": 16, "frames": frames}))
+    (data / "transforms.json").write_text(
+        json.dumps({"fl_x": 0.0, "w": 16, "h": 16, "frames": frames})
+    )
     with pytest.raises(NerflabError, match="transforms.json: focal lengths must be positive"):
         run_pose(data, tmp_path / "out", PoseConfig(intrinsics="known"))
     assert not (tmp_path / "out").exists()
@@ -196,10 +235,16 @@ def test_box_holds_the_points_the_cameras_surround_not_the_far_ground():
     from pipeline.pose.output import points_near_cameras, robust_aabb
 
     rng = np.random.default_rng(0)
-    poses = np.stack([look_at_opengl((np.cos(a), np.sin(a), 0.3), (0, 0, 0)) for a in np.linspace(0, 6.2, 24)])
+    poses = np.stack(
+        [look_at_opengl((np.cos(a), np.sin(a), 0.3), (0, 0, 0)) for a in np.linspace(0, 6.2, 24)]
+    )
     obj = rng.uniform(-0.3, 0.3, (500, 3))  # an object at the focus
-    ground = np.c_[rng.uniform(-300, 300, (2000, 2)), np.full(2000, -0.3)]  # a ground out to the horizon
+    ground = np.c_[
+        rng.uniform(-300, 300, (2000, 2)), np.full(2000, -0.3)
+    ]  # a ground out to the horizon
     lo, hi = robust_aabb(points_near_cameras(np.r_[obj, ground], poses), 1.0, 0.0)
     assert np.all(hi - lo < 2.1)  # no wider than the cameras' circle (it was ~600 wide)
     assert np.all(lo <= obj.min(0) + 0.05) and np.all(hi >= obj.max(0) - 0.05)
-    np.testing.assert_array_equal(points_near_cameras(obj, poses), obj)  # an object alone keeps every point
+    np.testing.assert_array_equal(
+        points_near_cameras(obj, poses), obj
+    )  # an object alone keeps every point

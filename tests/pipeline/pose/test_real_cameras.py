@@ -47,8 +47,18 @@ def test_wrong_global_poses_are_caught_and_the_incremental_ones_kept(default_20,
     assert on["mapper"] == "incremental" and on["truth"]["summary"]["n_correct"] >= 18
     assert on["truth"]["summary"]["rotation_error_deg"]["max"] < 2.0
     row = c["views"][0]
-    assert {"name", "verdict", "reason", "epipolar_agreement", "n_pairs", "n_points3D", "mean_track_length",
-            "mean_reprojection_error_px", "global_rotation_diff_deg", "global_centre_diff"} <= set(row)
+    assert {
+        "name",
+        "verdict",
+        "reason",
+        "epipolar_agreement",
+        "n_pairs",
+        "n_points3D",
+        "mean_track_length",
+        "mean_reprojection_error_px",
+        "global_rotation_diff_deg",
+        "global_centre_diff",
+    } <= set(row)
     # Against the truth, the check flags most of the global mapper's wrong views.
     g = on["truth"]["confidence_check"]["mappers"]["global"]
     assert g["n_wrong"] >= 6 and g["n_wrong_flagged"] >= 0.6 * g["n_wrong"]
@@ -89,7 +99,9 @@ def test_distrusted_views_are_dropped_or_flagged(multi_24, tmp_path):
 @pytest.fixture(scope="module")
 def lens_k4(sfm_default, tmp_path_factory):
     """The 32-view default scene through a pincushion lens k1 = 0.4 (corners move by ~20 px)."""
-    return distorted_copy(sfm_default, tmp_path_factory.mktemp("ds") / "k4", Distortion(k1=0.4), sub=1)
+    return distorted_copy(
+        sfm_default, tmp_path_factory.mktemp("ds") / "k4", Distortion(k1=0.4), sub=1
+    )
 
 
 @pytest.mark.slow  # three COLMAP runs (~40 s) and a distorted copy of 32 views
@@ -101,14 +113,24 @@ def test_a_distorted_lens_known_and_estimated(lens_k4, tmp_path):
     t = json.loads((tmp_path / "known" / "transforms.json").read_text())
     assert t["camera_model"] == "PINHOLE" and t["undistorted_from"]["k1"] == 0.4
     # Estimated: a pinhole absorbs the lens into a wrong focal length; OPENCV recovers both.
-    pin = run_pose(lens_k4, tmp_path / "pin", PoseConfig(intrinsics="estimate", camera_model="pinhole",
-                                                         confidence=False))
-    cv = run_pose(lens_k4, tmp_path / "cv", PoseConfig(intrinsics="estimate", camera_model="opencv",
-                                                       undistort="rays", confidence=False))
+    pin = run_pose(
+        lens_k4,
+        tmp_path / "pin",
+        PoseConfig(intrinsics="estimate", camera_model="pinhole", confidence=False),
+    )
+    cv = run_pose(
+        lens_k4,
+        tmp_path / "cv",
+        PoseConfig(
+            intrinsics="estimate", camera_model="opencv", undistort="rays", confidence=False
+        ),
+    )
     ip, ic = pin["truth"]["intrinsics"], cv["truth"]["intrinsics"]
     assert abs(ip["focal_error_pct"]) > 10 and ip["k1_error_pct"] == 100.0
     assert abs(ic["focal_error_pct"]) < 5 and ic["k1_error_pct"] < 30
-    assert ic["principal_point_error_px"] == pytest.approx(0.0, abs=1e-9)  # not refined (COLMAP's default)
+    assert ic["principal_point_error_px"] == pytest.approx(
+        0.0, abs=1e-9
+    )  # not refined (COLMAP's default)
     t = json.loads((tmp_path / "cv" / "transforms.json").read_text())
     assert t["camera_model"] == "OPENCV" and t["k1"] == pytest.approx(ic["k1"]["estimated"])
     assert set(t) >= {"k1", "k2", "k3", "k4", "p1", "p2"}
@@ -116,11 +138,15 @@ def test_a_distorted_lens_known_and_estimated(lens_k4, tmp_path):
 
 @pytest.mark.slow  # two COLMAP runs (~15 s)
 def test_auto_keeps_a_pinhole_for_a_pinhole_camera(sfm_default, tmp_path):
-    r = run_pose(sfm_default, tmp_path / "auto", PoseConfig(intrinsics="estimate", confidence=False))
+    r = run_pose(
+        sfm_default, tmp_path / "auto", PoseConfig(intrinsics="estimate", confidence=False)
+    )
     cm = r["camera_model"]
     assert cm["requested"] == "auto" and cm["model"] == "PINHOLE"
     e = cm["mean_reprojection_error_px"]
-    assert e["OPENCV"] > (1 - PoseConfig().distortion_gain) * e["PINHOLE"]  # the error did not drop materially
+    assert (
+        e["OPENCV"] > (1 - PoseConfig().distortion_gain) * e["PINHOLE"]
+    )  # the error did not drop materially
     assert "not kept" in cm["reason"]
     t = json.loads((tmp_path / "auto" / "transforms.json").read_text())
     assert t["camera_model"] == "PINHOLE" and "k1" not in t
@@ -135,16 +161,41 @@ def test_cli_flags_reach_the_config(tmp_path, monkeypatch):
 
     monkeypatch.setattr(pose_cli, "run_pose", fake)
     (tmp_path / "in").mkdir()
-    args = ["pose", str(tmp_path / "in"), "--out", str(tmp_path / "o"), "--camera-model", "opencv", "--undistort", "rays",
-            "--no-reject-blurry", "--confidence", "off", "--distrusted", "flag", "--truth", str(tmp_path / "t")]
+    args = [
+        "pose",
+        str(tmp_path / "in"),
+        "--out",
+        str(tmp_path / "o"),
+        "--camera-model",
+        "opencv",
+        "--undistort",
+        "rays",
+        "--no-reject-blurry",
+        "--confidence",
+        "off",
+        "--distrusted",
+        "flag",
+        "--truth",
+        str(tmp_path / "t"),
+    ]
     assert main(args) == 2 and seen["truth"] == str(tmp_path / "t")
     cfg = seen["cfg"]
-    assert (cfg.camera_model, cfg.undistort, cfg.reject_blurry, cfg.confidence, cfg.distrusted) == \
-        ("opencv", "rays", False, False, "flag")
+    assert (cfg.camera_model, cfg.undistort, cfg.reject_blurry, cfg.confidence, cfg.distrusted) == (
+        "opencv",
+        "rays",
+        False,
+        False,
+        "flag",
+    )
     main(["pose", str(tmp_path / "in"), "--out", str(tmp_path / "o")])
     d = seen["cfg"]
-    assert (d.camera_model, d.undistort, d.reject_blurry, d.confidence, d.distrusted) == \
-        ("auto", "images", None, True, "drop")
+    assert (d.camera_model, d.undistort, d.reject_blurry, d.confidence, d.distrusted) == (
+        "auto",
+        "images",
+        None,
+        True,
+        "drop",
+    )
 
 
 def test_known_distortion_a_pinhole_cannot_hold_is_refused(tiny_sphere, tmp_path):
@@ -153,11 +204,16 @@ def test_known_distortion_a_pinhole_cannot_hold_is_refused(tiny_sphere, tmp_path
     t = json.loads((data / "transforms.json").read_text())
     t.update({"k1": 0.05, "camera_model": "OPENCV"})
     (data / "transforms.json").write_text(json.dumps(t))
-    with pytest.raises(PoseError, match=r"transforms.json: camera_model='pinhole' would drop the known distortion"):
+    with pytest.raises(
+        PoseError, match=r"transforms.json: camera_model='pinhole' would drop the known distortion"
+    ):
         run_pose(data, tmp_path / "out", PoseConfig(camera_model="pinhole"))
     t.update({"k3": 0.01})
     (data / "transforms.json").write_text(json.dumps(t))
-    with pytest.raises(PoseError, match=r"transforms.json: k3 = 0.01, k4 = 0.0: COLMAP's OPENCV model has k1, k2, p1, p2 only"):
+    with pytest.raises(
+        PoseError,
+        match=r"transforms.json: k3 = 0.01, k4 = 0.0: COLMAP's OPENCV model has k1, k2, p1, p2 only",
+    ):
         run_pose(data, tmp_path / "out", PoseConfig())
     assert not (tmp_path / "out").exists()
 
@@ -167,28 +223,48 @@ def phone_capture(tmp_path_factory):
     """``synth --scene capture`` at 256x256: a bare folder of JPEGs through a barrel lens
     (k1 = -0.08), exposure and white-balance drift, noise, 0.6 px motion blur; the truth apart in truth/."""
     out = tmp_path_factory.mktemp("ds") / "capture"
-    synthesize("capture", out, RenderConfig(res=256, spp=32, seed=0, layout="capture", jpeg_quality=90))
+    synthesize(
+        "capture", out, RenderConfig(res=256, spp=32, seed=0, layout="capture", jpeg_quality=90)
+    )
     return out
 
 
 @pytest.mark.slow  # a 40-view capture render (~50 s) and one COLMAP run (~25 s)
 def test_a_phone_capture_gets_its_lens_from_the_data(phone_capture, tmp_path):
-    r = run_pose(phone_capture / "images", tmp_path / "pose", PoseConfig(intrinsics="estimate"),
-                 truth_dir=phone_capture / "truth")
+    r = run_pose(
+        phone_capture / "images",
+        tmp_path / "pose",
+        PoseConfig(intrinsics="estimate"),
+        truth_dir=phone_capture / "truth",
+    )
     cm = r["camera_model"]
-    assert cm["model"] == cm["chosen"] == "RADIAL" and "kept" in cm["reason"]  # the textured frame edges show the lens
-    assert cm["mean_reprojection_error_px"]["OPENCV"] > 0.97 * cm["mean_reprojection_error_px"]["RADIAL"]
+    assert (
+        cm["model"] == cm["chosen"] == "RADIAL" and "kept" in cm["reason"]
+    )  # the textured frame edges show the lens
+    assert (
+        cm["mean_reprojection_error_px"]["OPENCV"]
+        > 0.97 * cm["mean_reprojection_error_px"]["RADIAL"]
+    )
     ti = r["truth"]["intrinsics"]  # scored against truth/transforms.json
     assert ti["k1"]["true"] == -0.08 and ti["k1_error_pct"] < 20
     # the points triangulated again with the refined lens (colmap.retriangulate): the issue's <= 0.5 %
-    assert cm["retriangulated"].startswith("points triangulated again") and abs(ti["focal_error_pct"]) < 0.5
+    assert (
+        cm["retriangulated"].startswith("points triangulated again")
+        and abs(ti["focal_error_pct"]) < 0.5
+    )
     assert r["truth"]["summary"]["n_correct"] == 40 and r["confidence"]["verdict"] == "trusted"
-    assert r["rejected_blurry"] == [] and len(r["blur"]) == 40  # on for a bare folder; 0.6 px blur is not rejected
+    assert (
+        r["rejected_blurry"] == [] and len(r["blur"]) == 40
+    )  # on for a bare folder; 0.6 px blur is not rejected
     t = json.loads((tmp_path / "pose" / "transforms.json").read_text())
-    assert t["camera_model"] == "PINHOLE" and t["undistorted_from"]["k1"] == pytest.approx(ti["k1"]["estimated"])
+    assert t["camera_model"] == "PINHOLE" and t["undistorted_from"]["k1"] == pytest.approx(
+        ti["k1"]["estimated"]
+    )
     assert t["frames"][0]["file_path"].endswith(".png")  # undistorted images are written as PNG
     meta = json.loads((tmp_path / "pose" / "meta.json").read_text())
-    assert meta["truth"] == str((phone_capture / "truth").resolve())  # the eval stage scores against it
+    assert meta["truth"] == str(
+        (phone_capture / "truth").resolve()
+    )  # the eval stage scores against it
 
 
 def test_truth_kept_apart_is_matched_by_file_stem(tiny_sphere, tmp_path):
@@ -197,30 +273,61 @@ def test_truth_kept_apart_is_matched_by_file_stem(tiny_sphere, tmp_path):
     shots.mkdir()
     for p in sorted((tiny_sphere / "images").glob("*.png")):
         shutil.copy(p, shots / (p.stem + ".jpg"))
-    inp = prepare_input(shots, PoseConfig(intrinsics="estimate", reject_blurry=False), truth_dir=tiny_sphere)
+    inp = prepare_input(
+        shots, PoseConfig(intrinsics="estimate", reject_blurry=False), truth_dir=tiny_sphere
+    )
     t = json.loads((tiny_sphere / "transforms.json").read_text())
-    assert inp.truth["fl_x"] == t["fl_x"] and inp.transforms is None  # scored against, never used to pose
+    assert (
+        inp.truth["fl_x"] == t["fl_x"] and inp.transforms is None
+    )  # scored against, never used to pose
     true = {Path(f["file_path"]).stem: f["transform_matrix"] for f in t["frames"]}
     assert all(fr.true_pose.tolist() == true[Path(fr.name).stem] for fr in inp.frames)
     with pytest.raises(PoseError, match=r"empty: no transforms.json with the true cameras"):
-        run_pose(shots, tmp_path / "out", PoseConfig(intrinsics="estimate"), truth_dir=tmp_path / "empty")
+        run_pose(
+            shots, tmp_path / "out", PoseConfig(intrinsics="estimate"), truth_dir=tmp_path / "empty"
+        )
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("model, params, expected", [
-    ("SIMPLE_RADIAL", [300.0, 64.5, 60.5, -0.05], Pinhole(300.0, 300.0, 64.5, 60.5, 128, 120, Distortion(k1=-0.05))),
-    ("OPENCV", [300.0, 310.0, 64.5, 60.5, -0.05, 0.01, 0.001, -0.002],
-     Pinhole(300.0, 310.0, 64.5, 60.5, 128, 120, Distortion(k1=-0.05, k2=0.01, p1=0.001, p2=-0.002))),
-])
+@pytest.mark.parametrize(
+    "model, params, expected",
+    [
+        (
+            "SIMPLE_RADIAL",
+            [300.0, 64.5, 60.5, -0.05],
+            Pinhole(300.0, 300.0, 64.5, 60.5, 128, 120, Distortion(k1=-0.05)),
+        ),
+        (
+            "OPENCV",
+            [300.0, 310.0, 64.5, 60.5, -0.05, 0.01, 0.001, -0.002],
+            Pinhole(
+                300.0,
+                310.0,
+                64.5,
+                60.5,
+                128,
+                120,
+                Distortion(k1=-0.05, k2=0.01, p1=0.001, p2=-0.002),
+            ),
+        ),
+    ],
+)
 def test_colmap_cameras_with_a_lens_keep_it(model, params, expected):
-    assert pinhole_from_colmap_camera({"model": model, "params": params, "width": 128, "height": 120}) == expected
+    assert (
+        pinhole_from_colmap_camera({"model": model, "params": params, "width": 128, "height": 120})
+        == expected
+    )
 
 
 def test_known_intrinsics_become_a_fixed_colmap_camera():
     lens = Pinhole(300.0, 300.0, 64.0, 60.0, 128, 120, Distortion(k1=-0.05, p2=0.001))
     spec = camera_spec_from_pinhole(lens)
-    assert (spec.model, spec.params, spec.refine_focal, spec.refine_extra) == \
-        ("OPENCV", (300.0, 300.0, 64.0, 60.0, -0.05, 0.0, 0.0, 0.001), False, False)
+    assert (spec.model, spec.params, spec.refine_focal, spec.refine_extra) == (
+        "OPENCV",
+        (300.0, 300.0, 64.0, 60.0, -0.05, 0.0, 0.0, 0.001),
+        False,
+        False,
+    )
     assert camera_spec_from_pinhole(lens.undistorted).model == "PINHOLE"
     sr = camera_spec_from_pinhole(lens.undistorted, "SIMPLE_RADIAL", refine_extra=True)
     assert (sr.params, sr.refine_focal, sr.refine_extra) == ((300.0, 64.0, 60.0, 0.0), False, True)
@@ -232,11 +339,21 @@ def test_the_second_pass_over_the_lens_stands_down_when_colmap_fails_or_a_view_i
     """A lens whose second pass COLMAP refuses, or which loses a view, keeps its refinement in place."""
 
     def comp(names):
-        return Component({n: np.eye(4) for n in names}, np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0.3,
-                         {"model": "RADIAL", "params": [250.0, 128.0, 128.0, -0.08, 0.01]})
+        return Component(
+            {n: np.eye(4) for n in names},
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros(0),
+            0.3,
+            {"model": "RADIAL", "params": [250.0, 128.0, 128.0, -0.08, 0.01]},
+        )
 
     refined, result = comp(["a", "b", "c"]), SfmResult([])
-    outcomes = {"fails": ValueError("Check failed"), "loses": comp(["a", "b"]), "keeps": comp(["a", "b", "c"])}
+    outcomes = {
+        "fails": ValueError("Check failed"),
+        "loses": comp(["a", "b"]),
+        "keeps": comp(["a", "b", "c"]),
+    }
 
     def fake(res, c):
         out = outcomes[case]
@@ -245,7 +362,10 @@ def test_the_second_pass_over_the_lens_stands_down_when_colmap_fails_or_a_view_i
         return out, 1.0
 
     monkeypatch.setattr(stage, "retriangulate", fake)
-    for case, (same, why) in {"fails": (True, "COLMAP failed (Check failed)"), "loses": (True, "registered 2 of the 3"),
-                              "keeps": (False, "triangulated again")}.items():
+    for case, (same, why) in {
+        "fails": (True, "COLMAP failed (Check failed)"),
+        "loses": (True, "registered 2 of the 3"),
+        "keeps": (False, "triangulated again"),
+    }.items():
         kept, note = stage._retriangulated(result, refined)
         assert (kept is refined) == same and why in note, case

@@ -16,13 +16,13 @@ from pipeline.pose.sharpness import blurry_views, laplacian_variance, neighbour_
 def box_blur(img: np.ndarray, n: int) -> np.ndarray:
     """A horizontal ``n``-pixel box blur (camera shake along x), edges clamped."""
     pad = np.pad(img, ((0, 0), (n // 2, n - 1 - n // 2), (0, 0)), mode="edge")
-    return np.mean([pad[:, k:k + img.shape[1]] for k in range(n)], axis=0)
+    return np.mean([pad[:, k : k + img.shape[1]] for k in range(n)], axis=0)
 
 
 def frames(n: int = 7, size: int = 48, seed: int = 0) -> list[np.ndarray]:
     """``n`` views of one random texture, each shifted by 3 pixels: a camera panning over it."""
     tex = np.random.default_rng(seed).uniform(0, 1, (size, size + 3 * n, 3))
-    return [tex[:, 3 * i:3 * i + size] for i in range(n)]
+    return [tex[:, 3 * i : 3 * i + size] for i in range(n)]
 
 
 def test_laplacian_variance_closed_forms():
@@ -31,7 +31,9 @@ def test_laplacian_variance_closed_forms():
     i, j = np.meshgrid(np.arange(10), np.arange(12), indexing="ij")
     board = 0.5 + 0.25 * (-1.0) ** (i + j)
     assert laplacian_variance(board) == pytest.approx(4.0)
-    assert laplacian_variance(np.repeat(board[..., None], 3, -1)) == pytest.approx(4.0)  # grey weights sum to 1
+    assert laplacian_variance(np.repeat(board[..., None], 3, -1)) == pytest.approx(
+        4.0
+    )  # grey weights sum to 1
     assert laplacian_variance(np.zeros((2, 5))) == 0.0  # no interior pixel
 
 
@@ -60,7 +62,9 @@ def test_neighbours_are_taken_in_name_order_not_input_order():
     imgs[3] = box_blur(imgs[3], 5)
     names = [f"{i:02d}.png" for i in range(len(imgs))]
     order = [6, 3, 0, 5, 1, 4, 2]
-    views = blurry_views([names[i] for i in order], [laplacian_variance(imgs[i]) for i in order], min_ratio=0.55)
+    views = blurry_views(
+        [names[i] for i in order], [laplacian_variance(imgs[i]) for i in order], min_ratio=0.55
+    )
     assert [v["name"] for v in views if not v["kept"]] == ["03.png"]
 
 
@@ -75,20 +79,43 @@ def test_a_bare_folder_drops_a_blurry_frame_before_colmap(tmp_path):
     imgs[2] = box_blur(imgs[2], 5)
     _bare_folder(tmp_path / "shots", imgs)
     inp = prepare_input(tmp_path / "shots", PoseConfig(intrinsics="estimate"))
-    assert [r["name"] for r in inp.rejected] == ["02.png"] and "02.png" not in inp.names and len(inp.names) == 6
+    assert (
+        [r["name"] for r in inp.rejected] == ["02.png"]
+        and "02.png" not in inp.names
+        and len(inp.names) == 6
+    )
     assert [b["kept"] for b in inp.blur] == [True, True, False, True, True, True, True]
     # off when asked, and off by default for a dataset with transforms.json
-    assert len(prepare_input(tmp_path / "shots", PoseConfig(intrinsics="estimate", reject_blurry=False)).names) == 7
-    t = {"fl_x": 40.0, "w": 48, "h": 48,
-         "frames": [{"file_path": f"images/{i:02d}.png", "transform_matrix": np.eye(4).tolist()} for i in range(7)]}
+    assert (
+        len(
+            prepare_input(
+                tmp_path / "shots", PoseConfig(intrinsics="estimate", reject_blurry=False)
+            ).names
+        )
+        == 7
+    )
+    t = {
+        "fl_x": 40.0,
+        "w": 48,
+        "h": 48,
+        "frames": [
+            {"file_path": f"images/{i:02d}.png", "transform_matrix": np.eye(4).tolist()}
+            for i in range(7)
+        ],
+    }
     (tmp_path / "shots" / "transforms.json").write_text(json.dumps(t))
     inp = prepare_input(tmp_path / "shots", PoseConfig(intrinsics="estimate"))
     assert len(inp.names) == 7 and inp.blur == [] and inp.rejected == []
-    assert [r["name"] for r in prepare_input(tmp_path / "shots", PoseConfig(reject_blurry=True)).rejected] == ["02.png"]
+    assert [
+        r["name"]
+        for r in prepare_input(tmp_path / "shots", PoseConfig(reject_blurry=True)).rejected
+    ] == ["02.png"]
 
 
 def test_too_few_sharp_views_is_refused_naming_the_check(tmp_path):
     sharp, shaken = frames(2)
-    _bare_folder(tmp_path / "shots", [sharp, box_blur(shaken, 9)])  # one sharp view left: nothing to pose
+    _bare_folder(
+        tmp_path / "shots", [sharp, box_blur(shaken, 9)]
+    )  # one sharp view left: nothing to pose
     with pytest.raises(PoseError, match=r"views are blurry .*reject_blurry=False"):
         prepare_input(tmp_path / "shots", PoseConfig(intrinsics="estimate"))

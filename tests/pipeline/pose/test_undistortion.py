@@ -23,7 +23,9 @@ from pipeline.pose.output import Normalised, write_dataset
 LENS = Distortion(k1=-0.3, k2=0.04, p1=0.002, p2=-0.0015)
 CAM = Pinhole(70.0, 72.0, 40.5, 38.0, 80, 76, LENS)
 # Points in front of the OpenGL camera at the origin (looking down -Z, +Y up), spread over the image.
-POINTS = np.array([[0.0, 0.0, -3.0], [0.9, 0.6, -2.5], [-1.0, 0.8, -3.0], [0.8, -0.9, -2.8], [-0.7, -0.7, -2.2]])
+POINTS = np.array(
+    [[0.0, 0.0, -3.0], [0.9, 0.6, -2.5], [-1.0, 0.8, -3.0], [0.8, -0.9, -2.8], [-0.7, -0.7, -2.2]]
+)
 SIGMA_PX = 1.5
 
 
@@ -37,7 +39,9 @@ def distorted_blobs(points: np.ndarray, cam: Pinhole) -> np.ndarray:
     """``[h, w, 3]`` image of the distorted camera: a Gaussian blob (sigma SIGMA_PX on the ideal image)
     around every point, i.e. each pixel centre undistorted onto the ideal plane and the blobs evaluated there."""
     xy, _ = undistort(normalised_from_pixels(pixel_centres(cam), cam), cam.distortion)
-    uv_ideal = np.stack([xy[..., 0] * cam.fl_x + cam.cx, xy[..., 1] * cam.fl_y + cam.cy], -1)  # [h, w, 2]
+    uv_ideal = np.stack(
+        [xy[..., 0] * cam.fl_x + cam.cx, xy[..., 1] * cam.fl_y + cam.cy], -1
+    )  # [h, w, 2]
     img = np.zeros(uv_ideal.shape[:2])
     for c in ideal_pixels(points, cam):
         img += np.exp(-np.sum((uv_ideal - c) ** 2, -1) / (2 * SIGMA_PX**2))
@@ -62,8 +66,15 @@ def lens_dataset(tmp_path):
     img = distorted_blobs(POINTS, CAM)
     imageio.write_png(tmp_path / "in" / "a.png", img)
     imageio.write_png(tmp_path / "in" / "a_mask.png", img[..., 0])
-    fr = Frame("a.png", tmp_path / "in" / "a.png", "images/a.png", tmp_path / "in" / "a.png",
-               tmp_path / "in" / "a_mask.png", None, "train")
+    fr = Frame(
+        "a.png",
+        tmp_path / "in" / "a.png",
+        "images/a.png",
+        tmp_path / "in" / "a.png",
+        tmp_path / "in" / "a_mask.png",
+        None,
+        "train",
+    )
     inp = PoseInput(tmp_path / "in", [fr], None, {}, None)
     norm = Normalised(np.eye(4)[None], np.eye(4)[:3], 1.0, -np.ones(3) * 4, np.ones(3) * 4)
     return tmp_path, inp, fr, norm
@@ -73,7 +84,9 @@ def test_the_closed_form_itself_distinguishes_the_two_projections():
     # The check can fail: the lens moves the outer points by more than a pixel from K X/Z.
     uv_d, _ = project_opengl(POINTS, np.eye(4), CAM)
     assert np.linalg.norm(uv_d - ideal_pixels(POINTS, CAM), axis=1)[1:].min() > 1.0
-    np.testing.assert_allclose(project_opengl(POINTS, np.eye(4), CAM.undistorted)[0], ideal_pixels(POINTS, CAM), atol=1e-12)
+    np.testing.assert_allclose(
+        project_opengl(POINTS, np.eye(4), CAM.undistorted)[0], ideal_pixels(POINTS, CAM), atol=1e-12
+    )
     # and the blobs of the distorted image sit at the distorted projections, not the ideal ones
     img = distorted_blobs(POINTS, CAM)
     assert np.linalg.norm(centroids(img, uv_d) - uv_d, axis=1).max() < 0.25
@@ -110,10 +123,16 @@ def test_rays_mode_keeps_the_image_and_hands_the_lens_to_the_nerf_stage(lens_dat
     # The loader's ray through each point's distorted projection passes through the point.
     uv_d, _ = project_opengl(POINTS, views.poses[0], cam)
     for p, uv in zip(POINTS, uv_d):
-        shifted = cam._replace(w=1, h=1, cx=cam.cx - uv[0] + 0.5, cy=cam.cy - uv[1] + 0.5)  # pixel (0, 0) centre at uv
+        shifted = cam._replace(
+            w=1, h=1, cx=cam.cx - uv[0] + 0.5, cy=cam.cy - uv[1] + 0.5
+        )  # pixel (0, 0) centre at uv
         d = pixel_rays_opengl(views.poses[0], shifted).directions[0, 0]
-        miss = np.linalg.norm(np.cross(d, p)) / np.linalg.norm(p)  # sin of the angle between ray and point
+        miss = np.linalg.norm(np.cross(d, p)) / np.linalg.norm(
+            p
+        )  # sin of the angle between ray and point
         assert miss < 1e-9
         pinhole = pixel_rays_opengl(views.poses[0], shifted.undistorted).directions[0, 0]
-        if np.linalg.norm(uv - ideal_pixels(p[None], CAM)[0]) > 1.0:  # the pinhole ray misses (the check can fail)
+        if (
+            np.linalg.norm(uv - ideal_pixels(p[None], CAM)[0]) > 1.0
+        ):  # the pinhole ray misses (the check can fail)
             assert np.linalg.norm(np.cross(pinhole, p)) / np.linalg.norm(p) > 1e-3
