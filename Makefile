@@ -35,7 +35,7 @@ MINUTES ?=
 DOWNSCALE ?= 1
 PYTEST_ARGS ?=
 
-.PHONY: venv synth pose train render export geometry-table bench-nerf bench-roofline tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
+.PHONY: lint docs venv synth pose train render export geometry-table bench-nerf bench-roofline tradeoff pipeline batch bench bench-update ablation capture-study test test-slow test-all llvm clean help
 
 help:
 	@sed -n '1,8p' Makefile
@@ -187,6 +187,15 @@ bench: venv
 
 bench-update: venv
 	$(BIN)/nerflab bench --update --repeats 3 $(if $(WORKERS),--workers $(WORKERS))
+
+# ruff: imports, undefined names, style, lines of at most 100 columns, and the formatter's layout
+lint: venv
+	$(BIN)/ruff check synth nerf pipeline tests
+	$(BIN)/ruff format --check synth nerf pipeline tests
+
+# docs/cli.md from the argument parsers (a test fails when it drifts)
+docs: venv
+	$(BIN)/python -c "from pipeline.commands.main import reference_markdown as r; open('docs/cli.md', 'w').write(r())"
 
 test: venv
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)

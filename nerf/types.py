@@ -1,7 +1,8 @@
-"""The types every part of the nerf package shares: the scene box, ray batches, sample spacing.
+"""The types every part of the nerf package shares: the scene box and ray batches.
 
 Frames: a :class:`SceneBox` is in world units; :meth:`SceneBox.scale` maps it isotropically into
-``[-1, 1]^3`` (the *normalised* frame fields live in). Rays are world rays ``o + t d`` with unit ``d``.
+``[-1, 1]^3`` (the *normalised* frame fields live in). Rays are world rays ``o + t d`` with unit
+``d``.
 """
 
 from __future__ import annotations
@@ -11,6 +12,11 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+
+def box_side(lo, hi) -> float:
+    """The longest side of the axis-aligned box ``[lo, hi]`` (any sequences or arrays of 3)."""
+    return float(max(float(h) - float(a) for a, h in zip(lo, hi)))
 
 
 @dataclass(frozen=True)
@@ -29,12 +35,12 @@ class SceneBox:
     @property
     def scale(self) -> float:
         """Half of the largest side: dividing by it maps the box into [-1, 1]^3 (isotropically)."""
-        return float(max(h - l for l, h in zip(self.lo, self.hi)) / 2)
+        return box_side(self.lo, self.hi) / 2
 
     def padded(self, frac: float) -> "SceneBox":
-        pad = [frac * (h - l) for l, h in zip(self.lo, self.hi)]
+        pad = [frac * (h - a) for a, h in zip(self.lo, self.hi)]
         return SceneBox(
-            tuple(l - p for l, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad))
+            tuple(a - p for a, p in zip(self.lo, pad)), tuple(h + p for h, p in zip(self.hi, pad))
         )
 
 

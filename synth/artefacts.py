@@ -7,26 +7,22 @@ Optics and shutter (applied while rendering, see :mod:`synth.dataset`):
 * lens distortion: OpenCV ``k1, k2, p1, p2`` (:mod:`pipeline.core.distortion`); the image is an
   ideal wider pinhole render at twice the pixel density resampled through the model, 2 x 2 points
   per pixel; the truth keeps the distorted camera and its undistorted pinhole;
-* motion blur: the camera translates in its image plane during the shutter, by a length that moves
-  the point it looks at by ``motion_blur_px`` pixels, in a random direction per view; a fraction
-  ``blurry_views`` of the views is shaken ``SHAKE_FACTOR`` times harder (the frames a blur filter
-  should reject); the shutter is centred on the recorded pose;
+* motion blur (:func:`shutter_poses`): the camera translates in its image plane during the shutter,
+  by a length that moves the point it looks at by ``motion_blur_px`` pixels, in a random direction
+  per view; a fraction ``blurry_views`` of the views is shaken ``SHAKE_FACTOR`` times harder (the
+  frames a blur filter should reject); the shutter is centred on the recorded pose;
 * defocus: a thin lens of ``aperture_radius`` (scene units) focused at ``focus_distance`` (0: the
   distance to the rig's target).
 
-Model (linear RGB, the scene-referred radiance the renderer writes, before the sRGB curve and
-quantisation):
-
-* exposure: a per-view gain ``2^e`` with ``e ~ U(-exposure_stops, +exposure_stops)``;
-* white balance: per-channel multipliers ``(1 + w_r, 1, 1 + w_b)`` with ``w ~ U(-white_balance,
-  +white_balance)`` (green is the reference channel, as a camera's white balance leaves it);
-* sensor noise, Poisson-Gaussian (the heteroscedastic model of Foi et al. 2008): a pixel of exposed
-  value ``x`` reads ``x + n`` with ``n ~ N(0, shot * x + read^2)``; ``shot`` is the variance per unit
-  of signal (1 / full-well in these units), ``read`` the read-noise standard deviation.
-
-The recorded truth of each view is its gain, its white-balance multipliers and the noise parameters,
-so an evaluation can undo the drift exactly or fit it (``exposure_gain`` x ``white_balance`` is the
-per-view colour transform a per-image appearance model must find).
+Sensor model (:func:`apply_capture`; linear RGB, the scene-referred radiance the renderer writes,
+before the sRGB curve and quantisation): a per-view exposure gain ``2^e``,
+``e ~ U(-exposure_stops, +exposure_stops)``; white-balance multipliers ``(1 + w_r, 1, 1 + w_b)``,
+``w ~ U(-white_balance, +white_balance)`` (green is the reference channel, as a camera's white
+balance leaves it); Poisson-Gaussian noise (Foi et al. 2008): a pixel of exposed value ``x`` reads
+``x + n``, ``n ~ N(0, shot * x + read^2)`` (``shot`` the variance per unit of signal, 1 / full-well
+in these units; ``read`` the read-noise standard deviation). A view's truth (:class:`ViewCapture`)
+holds its gain, multipliers and noise parameters, so an evaluation can undo the drift exactly or
+fit it (``exposure_gain`` x ``white_balance`` is the transform a per-image appearance must find).
 """
 
 from __future__ import annotations
@@ -65,7 +61,8 @@ class CaptureSpec:
             if name == "distortion":
                 if len(value) != 4 or not all(math.isfinite(v) for v in value):
                     raise CaptureError(
-                        f"capture.distortion must be four finite numbers k1, k2, p1, p2, got {value}"
+                        "capture.distortion must be four finite numbers k1, k2, p1, p2, "
+                        f"got {value}"
                     )
                 continue
             if not np.isfinite(value) or value < 0:
@@ -76,11 +73,13 @@ class CaptureSpec:
             )
         if self.exposure_stops > 4:
             raise CaptureError(
-                f"capture.exposure_stops must be at most 4 stops (a 16x gain), got {self.exposure_stops}"
+                "capture.exposure_stops must be at most 4 stops (a 16x gain), "
+                f"got {self.exposure_stops}"
             )
         if self.white_balance >= 1:
             raise CaptureError(
-                f"capture.white_balance must be below 1 (a multiplier 1 - w > 0), got {self.white_balance}"
+                "capture.white_balance must be below 1 (a multiplier 1 - w > 0), "
+                f"got {self.white_balance}"
             )
 
     @property
@@ -123,7 +122,8 @@ class ViewCapture:
 
 
 def view_captures(spec: CaptureSpec, n_views: int, seed: int) -> list[ViewCapture]:
-    """The parameters of every view, drawn from ``seed`` (the same views always get the same drift)."""
+    """The parameters of every view, drawn from ``seed`` (the same views always get the same
+    drift)."""
     spec.validate()
     rng = np.random.default_rng([seed, 0xCA97])
     e = rng.uniform(-spec.exposure_stops, spec.exposure_stops, n_views)
@@ -156,9 +156,11 @@ def shutter_poses(
     focal_px: float,
     steps: int = SHUTTER_STEPS,
 ) -> np.ndarray:
-    """``[steps, 4, 4]`` OpenGL camera-to-world poses over the shutter of a moving camera: translated
-    in its image plane so that a point at ``target_distance`` moves ``view.motion_px`` pixels, centred
-    on ``world_from_cam`` (one pose, the recorded one, when the camera does not move)."""
+    """``[steps, 4, 4]`` OpenGL camera-to-world poses over the shutter of a moving camera.
+
+    The camera is translated in its image plane so that a point at ``target_distance`` moves
+    ``view.motion_px`` pixels, centred on ``world_from_cam`` (one pose, the recorded one, when the
+    camera does not move)."""
     if view.motion_px <= 0:
         return np.asarray(world_from_cam, np.float64)[None]
     length = view.motion_px * target_distance / focal_px  # scene units
@@ -171,8 +173,10 @@ def shutter_poses(
 
 
 def apply_capture(rgb: np.ndarray, view: ViewCapture) -> np.ndarray:
-    """``[h, w, 3]`` linear RGB as the view's camera records it (gain, white balance, noise), clipped
-    below at 0 (a sensor reads no negative light); values above 1 are left to the tone curve's clip."""
+    """``[h, w, 3]`` linear RGB as the view's camera records it (gain, white balance, noise).
+
+    Clipped below at 0 (a sensor reads no negative light); values above 1 are left to the tone
+    curve's clip."""
     x = rgb.astype(np.float64) * view.colour_gain
     if view.noise_shot > 0 or view.noise_read > 0:
         sigma = np.sqrt(view.noise_shot * np.maximum(x, 0.0) + view.noise_read**2)

@@ -7,29 +7,22 @@ Output layout (``DIR``)::
     images/r_000.png      sRGB RGBA, straight alpha (transparent background unless it is visible)
     images_white/...png   sRGB RGB composited over white in linear space (for SfM tools)
     exr/r_000.exr         linear HDR: R G B A (premultiplied), Z (z-depth), N.X N.Y N.Z (normals)
-    depth/r_000.npy       float32 [h, w] z-depth along the optical axis, 0 = no surface (exact;
-                          ``depth_npy_path``)
-    depth/r_000.png       the same as a 16-bit PNG in ``depth_unit_scale_factor`` units (millimetres
-                          where the deepest view fits, nerfstudio's default: its DepthDataset reads
-                          true depths without a flag; ``depth_file_path``, :mod:`pipeline.core.depthio`)
+    depth/r_000.npy       float32 [h, w] z-depth, exact (``depth_npy_path``)
+    depth/r_000.png       the same as a 16-bit PNG in ``depth_unit_scale_factor`` units (mm where
+                          the deepest view fits; ``depth_file_path``, :mod:`pipeline.core.depthio`)
     masks/r_000.png       8-bit 255 where the pixel-centre ray first hits an object mesh (not the
                           ground or walls of role "background")
     meshes/mesh_0.ply     the world-space meshes as rendered (ground-truth geometry)
 
-The ``aabb`` (transforms.json, meta.json) bounds the object meshes; background geometry (a ground
-plane, a room) lies outside it. With capture artefacts (:mod:`synth.artefacts`) the PNGs are what
-the camera records; the EXR keeps the radiance that reached the sensor (lens and shutter included,
-before exposure, white balance and noise); depth, normals and masks are exact at the pixel centres
-of the recorded (distorted) camera, whose pose is the one at mid-shutter. A distorted dataset's
-transforms.json says ``camera_model: OPENCV`` with its ``k1 k2 p1 p2``; meta.json ``camera`` keeps
-that camera and its undistorted pinhole.
-
 Depth is z-depth: the distance from the camera centre along the optical axis (not along the ray),
-in scene units, exactly at the pixel centre; background pixels hold 0.
-
-Before anything is written, :func:`render_dataset` checks the estimated memory of one view
-(:func:`render_memory_bytes`) against the machine's, and takes the directory lock of ``DIR``
-(``PARENT/.DIR.lock``): a second writer of the same directory is refused at once.
+in scene units, exactly at the pixel centre; 0 = no surface. The ``aabb`` (transforms.json,
+meta.json) bounds the object meshes; background geometry (a ground plane, a room) lies outside it.
+With capture artefacts (:mod:`synth.artefacts`) the PNGs are what the camera records, the EXR the
+radiance that reached the sensor (lens and shutter included, before exposure, white balance and
+noise); depth, normals and masks are exact at the pixel centres of the recorded (distorted) camera,
+posed at mid-shutter. A distorted dataset says ``camera_model: OPENCV`` with its ``k1 k2 p1 p2``.
+Before writing, :func:`render_dataset` checks the memory one view needs
+(:func:`render_memory_bytes`) and takes the lock ``PARENT/.DIR.lock``: a second writer is refused.
 """
 
 from __future__ import annotations
@@ -81,12 +74,10 @@ FORMAT_VERSION = 2  # bump when the dataset layout changes (2: depth PNGs beside
 # Dr.Jit indexes its arrays with 32-bit integers and the film holds an image as one array of
 # pixels x channels (RGBA + weight: 5); 8 channels of margin put the largest image at 23170^2.
 MAX_RES = int((2**32 // 8) ** 0.5)
-# Peak memory of one view beyond what the process holds before rendering, measured with
-# llvm_ad_rgb (Mitsuba 3.9, Dr.Jit 1.5) on the default scene, 1 view, res 64..4096 and 1..64 spp:
-# about 200 B per pixel (float64 ground-truth ray casts, the film, PNG/EXR encoding) plus about
-# 150 MiB (LLVM JIT, the scene), independent of spp (Mitsuba keeps per-sample state in registers
-# and splits more than 2^32 samples into passes); compiling the kernels afresh (a cold Dr.Jit
-# cache) added up to ~750 MiB more once. Rounded up to stay conservative:
+# Peak memory of one view beyond what the process holds before rendering: bytes per pixel (float64
+# ground-truth ray casts, the film, PNG/EXR encoding) plus a fixed part (LLVM JIT, the scene),
+# independent of spp; measured, then rounded up to stay conservative
+# (docs/results/synth-modules.md#synthdataset-render-memory).
 RENDER_BYTES_PER_PIXEL = 256
 RENDER_BYTES_FIXED = 1024 * 2**20
 
@@ -98,16 +89,13 @@ class RenderConfig:
     spp: int = 64  # path-tracer samples per pixel
     seed: int = 0  # base seed: view k is rendered with seed + k; also seeds the rig and splits
     max_depth: int = 6  # path-tracer maximum path length
-    layout: str = (
-        "nerflab"  # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as
-    )
-    # ns-process-data writes it: depth PNGs in mm), images (bare folder), capture (see synth.layouts)
-    capture: CaptureSpec | None = (
-        None  # camera artefacts (synth.artefacts); None: the scene's own (clean for most)
-    )
-    jpeg_quality: int | None = (
-        None  # images layout: JPEG files at this quality (1..100) instead of PNG
-    )
+    # nerflab (full truth), blender (NeRF-synthetic, no aabb/meta), nerfstudio (as ns-process-data
+    # writes it: depth PNGs in mm), images (bare folder), capture (see synth.layouts)
+    layout: str = "nerflab"
+    # camera artefacts (synth.artefacts); None: the scene's own (clean for most)
+    capture: CaptureSpec | None = None
+    # images layout: JPEG files at this quality (1..100) instead of PNG
+    jpeg_quality: int | None = None
 
     def validate(self) -> None:
         if self.res <= 0:
@@ -166,9 +154,8 @@ class PreparedScene:
     env_image: np.ndarray | None
     inputs: dict  # input file -> sha256
     fingerprint: str
-    film: Pinhole | None = (
-        None  # the wider ideal pinhole rendered and resampled when the lens distorts
-    )
+    # the wider ideal pinhole rendered and resampled when the lens distorts
+    film: Pinhole | None = None
 
     @property
     def capture(self) -> CaptureSpec:
@@ -210,9 +197,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         meshes.append(mesh)
     poses = camera_poses(scene.camera, config.views, config.seed)
     for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
-        if (
-            spec.role != "object"
-        ):  # a ground plane or a room: open surfaces the cameras stand on or in
+        if spec.role != "object":
+            # a ground plane or a room: open surfaces the cameras stand on or in
             continue
         lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
         eyes = poses[:, :3, 3]
@@ -222,7 +208,8 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
             if inside.any():
                 view = int(np.flatnonzero(near_box)[np.flatnonzero(inside)[0]])
                 raise SceneError(
-                    f"scene {scene.name!r}: camera {view} at {np.round(eyes[view], 4).tolist()} is inside "
+                    f"scene {scene.name!r}: camera {view} at "
+                    f"{np.round(eyes[view], 4).tolist()} is inside "
                     f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius"
                 )
     textures = {}
@@ -254,11 +241,11 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     splits = split_views(config.views, scene.splits, config.seed)
     scene_dict = _fingerprinted_scene(scene)
     config_dict = dataclasses.asdict(config)
-    if (
-        config.layout == "nerflab"
-    ):  # the default layout keeps the fingerprints datasets had before layouts
+    # settings at their defaults stay out of the fingerprint, so that datasets rendered before the
+    # settings existed keep theirs (docs/decisions.md#synth-dataset-fingerprints)
+    if config.layout == "nerflab":
         del config_dict["layout"]
-    if not config.capture.active:  # ... and so does a clean capture
+    if not config.capture.active:
         del config_dict["capture"]
     if config.jpeg_quality is None:
         del config_dict["jpeg_quality"]
@@ -276,8 +263,11 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
 
 
 def _fingerprinted_scene(scene: SceneSpec) -> dict:
-    """The scene's dict without the fields added since format 1 where they hold their defaults, so
-    that a dataset rendered before them keeps its fingerprint (and is not rendered again)."""
+    """The scene's dict without the fields added since format 1 where they hold their defaults.
+
+    A dataset rendered before those fields existed keeps its fingerprint, and is not rendered again
+    (docs/decisions.md#synth-dataset-fingerprints).
+    """
     d = scene_to_dict(scene)
     d.pop("base_dir", None)
     d["camera"].pop("views")  # a default only: the views rendered are the render config's
@@ -386,25 +376,28 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
 
 
 class OutputDirError(SceneError):
-    """The output directory holds something that is not this dataset (replacing it is allowed with force)."""
+    """The output directory holds something that is not this dataset (force allows replacing
+    it)."""
 
 
 class OutputPathError(SceneError):
-    """The output path cannot become a dataset directory (it is a file); force does not change that."""
+    """The output path cannot become a dataset directory (it is a file); force does not change
+    that."""
 
 
 def render_memory_bytes(config: RenderConfig) -> int:
-    """Estimated peak memory of rendering one view of ``config`` (see :data:`RENDER_BYTES_PER_PIXEL`)."""
+    """Estimated peak memory in bytes of rendering one view of ``config``
+    (:data:`RENDER_BYTES_PER_PIXEL`, :data:`RENDER_BYTES_FIXED`)."""
     pixels = config.res * config.res
-    if (
-        config.capture is not None and not config.capture.lens.is_identity
-    ):  # the wider, denser film the distorted image is resampled from
+    if config.capture is not None and not config.capture.lens.is_identity:
+        # the wider, denser film the distorted image is resampled from
         pixels += int((FILM_DENSITY * 1.5 * config.res) ** 2)
     return RENDER_BYTES_PER_PIXEL * pixels + RENDER_BYTES_FIXED
 
 
 def check_render_memory(config: RenderConfig, allow: bool = False) -> None:
-    """Refuse a resolution whose render would not fit in memory (:func:`~pipeline.core.machine.check_memory`)."""
+    """Refuse a resolution whose render would not fit in memory
+    (:func:`~pipeline.core.machine.check_memory`)."""
     check_memory(render_memory_bytes(config), f"rendering {config.res}x{config.res}", allow=allow)
 
 
@@ -437,9 +430,10 @@ def captured(rgba: np.ndarray, view: ViewCapture | None) -> np.ndarray:
 def render_view(
     p: PreparedScene, renderer, i: int, view: ViewCapture | None
 ) -> tuple[np.ndarray, object, float]:
-    """``(rgba [h, w, 4] premultiplied, truth, seconds of the truth)`` of view ``i`` as the recorded camera sees it: the
-    shutter's sub-frames averaged (their samples sum to the view's spp), the film resampled through
-    the lens's distortion, the truth ray-cast at the recorded camera's pixel centres."""
+    """``(rgba [h, w, 4] premultiplied, truth, seconds of the truth)`` of view ``i`` as the recorded
+    camera sees it: the shutter's sub-frames averaged (their samples sum to the view's spp), the
+    film resampled through the lens's distortion, the truth ray-cast at the recorded camera's pixel
+    centres."""
     pose = p.poses[i]
     seed = p.config.seed + i
     shutter = (
@@ -447,7 +441,8 @@ def render_view(
         if view is not None
         else pose[None]
     )
-    # the view's spp samples per recorded pixel, shared among the film's denser pixels and the sub-frames
+    # the view's spp samples per recorded pixel, shared among the film's denser pixels and the
+    # sub-frames
     spp = max(1, p.config.spp // (len(shutter) * (FILM_DENSITY**2 if p.film is not None else 1)))
     if len(shutter) == 1:
         rgba = renderer.render(pose, seed=seed, spp=spp)
@@ -459,9 +454,8 @@ def render_view(
     if p.film is not None:
         rgba = distorted_from_pinhole(rgba, p.film, p.cam, p.cam.distortion, sub=FILM_DENSITY)
     t0 = time.perf_counter()
-    if (
-        p.film is None and renderer.objects is None and p.capture.aperture_radius == 0
-    ):  # the sensor's own rays (clean datasets)
+    if p.film is None and renderer.objects is None and p.capture.aperture_radius == 0:
+        # the sensor's own rays (clean datasets)
         gt = renderer.ground_truth(pose)
     else:
         gt = renderer.cast(pose, pixel_rays_opengl(pose, p.cam).directions)
@@ -495,7 +489,8 @@ def write_view(tmp: Path, name: str, rgba: np.ndarray, gt, view: ViewCapture | N
 
 
 def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[list[dict], dict]:
-    """Render and ray-cast every view into ``tmp``; the transforms.json frames and per-view timings."""
+    """Render and ray-cast every view into ``tmp``; returns the transforms.json frames and the
+    per-view timings."""
     timings = {"render_s": [], "ground_truth_s": []}
     frames = []
     views = (
@@ -535,11 +530,12 @@ def transforms_json(
         **d.as_json(),
         "is_fisheye": False,  # k1 k2 k3 k4 p1 p2: nerfstudio's and instant-ngp's OpenCV keys
         "aabb": [lo.tolist(), hi.tolist()],
-        "aabb_scale": ngp_aabb_scale(
-            lo, hi
-        ),  # instant-ngp (at its default scale 0.33 and offset 0.5)
+        # instant-ngp (at its default scale 0.33 and offset 0.5)
+        "aabb_scale": ngp_aabb_scale(lo, hi),
         "background": "visible" if p.scene.background.visible else "transparent",
-        "depth_semantics": "z_depth from camera centre along the optical axis, scene units, 0 = no surface",
+        "depth_semantics": (
+            "z_depth from camera centre along the optical axis, scene units, 0 = no surface"
+        ),
         "depth_unit_scale_factor": depth_unit,  # the depth PNGs' unit (nerfstudio's key)
         "frames": frames,
         "train_filenames": names["train"],
@@ -570,16 +566,20 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
             "exr_alpha": "premultiplied",
             "images_white": "composited over linear white (1, 1, 1) then sRGB-encoded",
         },
-        "depth": "z_depth: camera centre to surface along the optical axis at the pixel centre, scene units; "
-        "0 where the pixel-centre ray hits nothing",
+        "depth": (
+            "z_depth: camera centre to surface along the optical axis at the pixel centre, "
+            "scene units; 0 where the pixel-centre ray hits nothing"
+        ),
         "normals": "world-space unit shading normals at the pixel-centre hit; 0 where none",
         "splits": p.splits,
         "camera": camera_json(p),
         "capture": {
             "spec": dataclasses.asdict(p.config.capture),
             "views": captures_json(view_captures(p.config.capture, len(p.poses), p.config.seed)),
-            "applies_to": "images/ and images_white/ (what the camera records); exr/ keeps the radiance "
-            "reaching the sensor (lens and shutter included, no drift or noise)",
+            "applies_to": (
+                "images/ and images_white/ (what the camera records); exr/ keeps the radiance "
+                "reaching the sensor (lens and shutter included, no drift or noise)"
+            ),
             "shutter_steps": SHUTTER_STEPS if p.capture.motion_blur_px > 0 else 1,
             "focus_distance": (p.capture.focus_distance or p.scene.camera.radius)
             if p.capture.aperture_radius > 0
@@ -643,27 +643,25 @@ def render_dataset(
     """
     out_dir, p = Path(out_dir), prepared
     skipped = SynthResult(out_dir, True, len(p.poses), "", 0.0, 0.0, p.splits)
-    if check_output_dir(
-        out_dir, p.fingerprint, force
-    ):  # nothing to render: no memory check, no lock
+    if check_output_dir(out_dir, p.fingerprint, force):
+        # nothing to render: no memory check, no lock
         log.info("%s is up to date (fingerprint %s)", out_dir, p.fingerprint)
         return skipped
     check_render_memory(p.config, allow=allow_large)
     with directory_lock(out_dir, "synth dataset"):
-        if check_output_dir(
-            out_dir, p.fingerprint, force
-        ):  # again: another writer may have finished meanwhile
+        if check_output_dir(out_dir, p.fingerprint, force):
+            # again: another writer may have finished meanwhile
             return skipped
         return _render_into(p, out_dir, progress)
 
 
 def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
-    """Render every view into a staging directory renamed onto ``out_dir`` (the caller holds its lock)."""
+    """Render every view into a staging directory renamed onto ``out_dir`` (the caller holds its
+    lock)."""
     t_start = time.perf_counter()
     with atomic_directory(out_dir) as tmp:
-        work = (
-            tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"
-        )  # foreign: convert, then drop
+        # a foreign layout: render into a subdirectory, convert, then drop it
+        work = tmp if p.config.layout == "nerflab" else tmp / ".nerflab-render"
         for sub in ("images", "images_white", "exr", "depth", "masks", "meshes"):
             (work / sub).mkdir(parents=True)
         renderer = make_renderer(p, work / "meshes")

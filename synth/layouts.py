@@ -4,36 +4,21 @@
 only what other tools write, so that the nerf and pose stages take the same code path as on a
 user's data:
 
-``blender``   the original NeRF-synthetic layout, exactly::
-
-                  transforms_train.json  transforms_val.json  transforms_test.json
-                      {"camera_angle_x": ..., "frames": [{"file_path": "./train/r_0",
-                       "rotation": 0.0, "transform_matrix": OpenGL camera-to-world}]}
-                  train/r_0.png ...      RGBA PNG (sRGB, straight alpha), extension-less file_path
-
-``nerfstudio`` what nerfstudio's ``ns-process-data`` writes, read by its parser without a flag::
-
-                  transforms.json   fl_x fl_y cx cy w h, camera_model (+ k1..k4 p1 p2), applied_transform
-                                    (identity: synth's world is the original frame), aabb_scale,
-                                    depth_unit_scale_factor (the PNGs' unit), the split lists; frames with
-                                    file_path, transform_matrix, mask_path, depth_file_path
-                  images/r_000.png  RGBA PNG (sRGB, straight alpha)
-                  masks/r_000.png   8-bit object mask
-                  depth/r_000.png   16-bit z-depth in millimetres (nerfstudio's default unit), 0 = no
-                                    surface (:mod:`pipeline.core.depthio`; a deeper scene gets a coarser
-                                    recorded unit)
-
-``images``    a bare folder of opaque RGB images (``images/r_000.png``; transparent renders are
-              composited over white), with nothing that says where the cameras were; with a JPEG
-              quality, ``images/r_000.jpg`` encoded at it (4:2:0 chroma, as a phone writes them).
-
-``capture``   what a phone gives, and the truth apart: ``images/r_000.jpg`` (or PNG) as in ``images``,
-              and ``truth/``, the full nerflab dataset of the same views (transforms.json with the
-              true cameras, meta.json with every artefact's true parameters, depth, masks, EXR)
-              for scoring; the stages read ``truth/`` only when told to (``nerflab pose --truth``).
+``blender``     the original NeRF-synthetic layout, exactly (:func:`write_blender_layout`);
+``nerfstudio``  what nerfstudio's ``ns-process-data`` writes, read by its parser without a flag
+                (:func:`write_nerfstudio_layout`);
+``images``      a bare folder of opaque RGB images (``images/r_000.png``; transparent renders are
+                composited over white), with nothing that says where the cameras were; with a
+                JPEG quality, ``images/r_000.jpg`` encoded at it (4:2:0 chroma, as a phone writes
+                them; :func:`write_image_folder`);
+``capture``     what a phone gives, and the truth apart: ``images/r_000.jpg`` (or PNG) as in
+                ``images``, and ``truth/``, the full nerflab dataset of the same views
+                (transforms.json with the true cameras, meta.json with every artefact's true
+                parameters, depth, masks, EXR) for scoring; the stages read ``truth/`` only when
+                told to (``nerflab pose --truth``).
 
 All keep one hidden file, ``.nerflab-synth.json`` (the fingerprint, so that an unchanged dataset
-is not rendered again); no stage reads it.
+is not rendered again); no stage reads it. Entry point: :func:`write_layout`.
 """
 
 from __future__ import annotations
@@ -77,7 +62,13 @@ def _frames_by_split(transforms: dict) -> dict[str, list[dict]]:
 
 
 def write_blender_layout(src: Path, dst: Path) -> None:
-    """Copy the nerflab dataset ``src`` into ``dst`` in the NeRF-synthetic layout (see module docstring)."""
+    """Copy the nerflab dataset ``src`` into ``dst`` in the NeRF-synthetic layout, exactly::
+
+    transforms_train.json  transforms_val.json  transforms_test.json
+        {"camera_angle_x": ..., "frames": [{"file_path": "./train/r_0",
+         "rotation": 0.0, "transform_matrix": OpenGL camera-to-world}]}
+    train/r_0.png ...      RGBA PNG (sRGB, straight alpha), extension-less file_path
+    """
     t = json.loads((src / "transforms.json").read_text())
     for split, frames in _frames_by_split(t).items():
         (dst / split).mkdir(parents=True, exist_ok=True)
@@ -98,7 +89,18 @@ def write_blender_layout(src: Path, dst: Path) -> None:
 
 def write_nerfstudio_layout(src: Path, dst: Path) -> None:
     """Copy the nerflab dataset ``src`` (synth's output, format 2: its depth PNGs are already in
-    nerfstudio's unit) into ``dst`` as ns-process-data writes it (module docstring)."""
+    nerfstudio's unit) into ``dst`` as ns-process-data writes it::
+
+        transforms.json   fl_x fl_y cx cy w h, camera_model (+ k1..k4 p1 p2), applied_transform
+                          (identity: synth's world is the original frame), aabb_scale,
+                          depth_unit_scale_factor (the PNGs' unit), the split lists; frames with
+                          file_path, transform_matrix, mask_path, depth_file_path
+        images/r_000.png  RGBA PNG (sRGB, straight alpha)
+        masks/r_000.png   8-bit object mask
+        depth/r_000.png   16-bit z-depth in millimetres (nerfstudio's default unit), 0 = no
+                          surface (:mod:`pipeline.core.depthio`; a deeper scene gets a coarser
+                          recorded unit)
+    """
     t = json.loads((src / "transforms.json").read_text())
     for sub in ("images", "masks", "depth"):
         (dst / sub).mkdir(parents=True, exist_ok=True)
@@ -130,8 +132,8 @@ def write_nerfstudio_layout(src: Path, dst: Path) -> None:
 
 
 def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) -> None:
-    """Copy the views of ``src`` as opaque RGB PNGs (or JPEGs at ``jpeg_quality``) into ``dst/images``
-    (in view order, all splits)."""
+    """Copy the views of ``src`` as opaque RGB PNGs (or JPEGs at ``jpeg_quality``) into
+    ``dst/images`` (in view order, all splits)."""
     t = json.loads((src / "transforms.json").read_text())
     (dst / "images").mkdir(parents=True, exist_ok=True)
     for f in t["frames"]:
@@ -152,8 +154,8 @@ def write_image_folder(src: Path, dst: Path, jpeg_quality: int | None = None) ->
 def write_layout(
     layout: str, src: Path, dst: Path, fingerprint: str, jpeg_quality: int | None = None
 ) -> None:
-    """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty directory);
-    the capture layout moves ``src`` itself to ``dst/truth``."""
+    """Write the foreign ``layout`` of the nerflab dataset ``src`` into ``dst`` (an empty
+    directory); the capture layout moves ``src`` itself to ``dst/truth``."""
     if layout == "capture":
         write_image_folder(src, dst, jpeg_quality)
         shutil.move(str(src), str(dst / TRUTH_DIR))

@@ -251,13 +251,17 @@ def mesh_for_spec(spec: MeshSpec, resolve) -> TriMesh:
     s = np.asarray(spec.scale, np.float64)
     if not np.isfinite(s).all() or np.any(s == 0):
         raise SceneError(
-            f"mesh {spec.name or spec.file or spec.shape!r}: scale must be finite and non-zero, got {spec.scale}"
+            f"mesh {spec.name or spec.file or spec.shape!r}: scale must be finite and non-zero, "
+            f"got {spec.scale}"
         )
     return transform_mesh(base, world_from_object(spec))
 
 
 def write_ply(path: Path, mesh: TriMesh) -> None:
-    """Binary little-endian PLY with x y z nx ny nz [u v] per vertex (Mitsuba's ``ply`` reads u, v)."""
+    """Binary little-endian PLY with x y z nx ny nz [u v] per vertex.
+
+    Mitsuba's ``ply`` plugin reads the u, v columns.
+    """
     n_v = len(mesh.vertices)
     cols = [mesh.vertices, mesh.normals] + ([mesh.uvs] if mesh.uvs is not None else [])
     vert = np.concatenate(cols, axis=1).astype("<f4")

@@ -8,10 +8,11 @@ Ground-truth semantics (documented in README and meta.json):
     * ``z_depth``: distance along the camera's optical axis from the camera centre to the first
       surface hit through the pixel centre, in scene units; **0 where the ray hits nothing**.
     * ``ray_t``: Euclidean distance from the camera centre to that hit (0 where none).
-    * ``normal``: world-space unit shading normal (interpolated vertex normal) at the hit; 0 where none.
+    * ``normal``: world-space unit shading normal (interpolated vertex normal) at the hit; 0 where
+      none.
     * ``mask``: 1 where the pixel-centre ray hits geometry.
-Mitsuba's ``aov`` integrator is deliberately not used: it measures depth from the near-clip point
-and filters it over the pixel footprint, which mixes object and background at silhouettes.
+The truth is ray-cast, not taken from Mitsuba's ``aov`` integrator
+(docs/decisions.md#synth-ground-truth-by-ray-casting).
 
 Film: ``hdrfilm`` with a box reconstruction filter, so each pixel is the average radiance over its
 footprint, RGBA with alpha premultiplied.
@@ -157,7 +158,8 @@ def _truth(
     h: int,
     w: int,
 ) -> GroundTruth:
-    """Hits ``p``, normals ``n`` ``[h*w, 3]`` (valid where ``valid``) -> z-depth, ray distance, normals, mask."""
+    """Hits ``p``, normals ``n`` ``[h*w, 3]`` (valid where ``valid``) -> z-depth, ray distance,
+    normals, mask."""
     rel = p - eye
     z = np.where(valid, rel @ forward, 0.0)
     t = np.where(valid, np.linalg.norm(rel, axis=1), 0.0)
@@ -196,7 +198,8 @@ class Renderer:
     def render(
         self, world_from_cam_opengl: np.ndarray, seed: int, spp: int | None = None
     ) -> np.ndarray:
-        """Path-traced ``[h, w, 4]`` float32 linear RGBA (alpha premultiplied) of the film ``cam``."""
+        """Path-traced ``[h, w, 4]`` float32 linear RGBA (alpha premultiplied) of the film
+        ``cam``."""
         mi = _mi
         self.set_pose(world_from_cam_opengl)
         img = mi.render(self.scene, seed=int(seed), spp=int(spp or self.spp))

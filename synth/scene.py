@@ -58,13 +58,11 @@ class TextureSpec:
     min_radius: float = 4.0  # dead leaves: smallest disc radius in texels
     max_radius: float = 80.0  # dead leaves: largest disc radius in texels
     tiles: int = 16  # checker: squares along u
-    colors: tuple[
-        Vec3, ...
-    ] = ()  # checker: two linear RGB colours; dead leaves: palette (empty: random)
+    # checker: two linear RGB colours; dead leaves: palette (empty: random)
+    colors: tuple[Vec3, ...] = ()
     file: str = ""  # image: path (relative to the scene file); 8-bit images are decoded as sRGB
-    repeat: float = (
-        1.0  # the texture tiles this many times across the UV square (a large ground plane)
-    )
+    # the texture tiles this many times across the UV square (a large ground plane)
+    repeat: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -93,9 +91,8 @@ class MeshSpec:
     translate: Vec3 = (0.0, 0.0, 0.0)
     rotate_deg: Vec3 = (0.0, 0.0, 0.0)  # XYZ Euler angles in degrees, applied before translate
     scale: float | Vec3 = 1.0
-    role: Literal["object", "background"] = (
-        "object"  # background: ground, walls (outside the aabb and masks)
-    )
+    # background: ground, walls (outside the aabb and masks)
+    role: Literal["object", "background"] = "object"
 
 
 @dataclass(frozen=True)
@@ -103,9 +100,8 @@ class EnvironmentSpec:
     type: Literal["constant", "sky", "envmap"] = "constant"
     radiance: float | Vec3 = 1.0  # constant: radiance; sky/envmap: scale factor
     file: str = ""  # envmap: lat-long HDR/EXR image, relative to the scene file
-    texture: TextureSpec | None = (
-        None  # envmap without a file: a procedural lat-long map (row 0 = zenith)
-    )
+    # envmap without a file: a procedural lat-long map (row 0 = zenith)
+    texture: TextureSpec | None = None
     sun_elevation_deg: float = 45.0  # sky: elevation of the bright region
     sun_azimuth_deg: float = 30.0  # sky: azimuth of the bright region
 
@@ -142,18 +138,18 @@ class CameraSpec:
     elevation_deg: float = 30.0  # orbit: elevation; spiral: mean elevation
     spiral_turns: float = 2.0  # spiral: turns over the sequence
     spiral_amplitude_deg: float = 20.0  # spiral: elevation swing
-    views: int | None = (
-        None  # how many views the scene is rendered with unless asked otherwise (None: the
-    )
-    # renderer's default, synth.dataset.RenderConfig.views); the resolved count is the render config's
+    # how many views the scene is rendered with unless asked otherwise (None: the renderer's
+    # default, synth.dataset.RenderConfig.views); the resolved count is the render config's
+    views: int | None = None
 
 
 @dataclass(frozen=True)
 class SplitSpec:
     val: float = 0.1  # fraction of views for validation
     test: float = 0.2  # fraction of views held out for testing; the rest train
-    # spread: the fractions above, spread over the rig; every_8th: the rule the stages apply to a bare
-    # folder (view i tests when i % 8 == 0, validates when i % 8 == 1), so truth and recovery agree
+    # spread: the fractions above, spread over the rig; every_8th: the rule the stages apply to a
+    # bare folder (view i tests when i % 8 == 0, validates when i % 8 == 1), so truth and recovery
+    # agree
     rule: Literal["spread", "every_8th"] = "spread"
 
 
@@ -166,12 +162,10 @@ class SceneSpec:
     background: BackgroundSpec = BackgroundSpec()
     camera: CameraSpec = CameraSpec()
     splits: SplitSpec = SplitSpec()
-    capture: CaptureSpec = (
-        CaptureSpec()
-    )  # the camera's artefacts this scene is captured with (CLI flags override)
-    layout: str = (
-        ""  # the dataset layout this scene is written in unless the CLI names one ("" = nerflab)
-    )
+    # the camera's artefacts this scene is captured with (CLI flags override)
+    capture: CaptureSpec = CaptureSpec()
+    # the dataset layout this scene is written in unless the CLI names one ("" = nerflab)
+    layout: str = ""
     jpeg_quality: int | None = None  # ... and its JPEG quality (images/capture layouts)
     base_dir: str = ""  # directory relative paths are resolved against (set by the loader)
 
@@ -222,7 +216,8 @@ class SceneSpec:
         env = self.lighting.environment
         if env.type == "envmap" and bool(env.file) == (env.texture is not None):
             raise SceneError(
-                f"{w}: lighting.environment of type 'envmap' needs exactly one of 'file' or 'texture'"
+                f"{w}: lighting.environment of type 'envmap' needs exactly one of "
+                "'file' or 'texture'"
             )
         if not self.object_meshes:
             raise SceneError(
@@ -233,7 +228,8 @@ class SceneSpec:
                 np.isfinite(mat.texture.repeat) and mat.texture.repeat > 0
             ):
                 raise SceneError(
-                    f"{w}: material {k!r}: texture.repeat must be positive, got {mat.texture.repeat}"
+                    f"{w}: material {k!r}: texture.repeat must be positive, "
+                    f"got {mat.texture.repeat}"
                 )
         try:
             self.capture.validate()
@@ -358,7 +354,7 @@ def _multi() -> SceneSpec:
 
 
 def _untextured() -> SceneSpec:
-    """Plain grey diffuse blob: no texture, so SfM finds almost no features (a known failure case)."""
+    """Plain grey diffuse blob, untextured: SfM finds almost no features (a known failure case)."""
     return SceneSpec(
         name="untextured",
         meshes=(
@@ -393,7 +389,8 @@ def _env_visible() -> SceneSpec:
 def _capture() -> SceneSpec:
     """A phone-like capture: the textured blob on a textured ground under a visible textured sky,
     48 views walked around it, lens distortion, exposure and white-balance drift, sensor noise, a
-    little motion blur and defocus, JPEG 90; written as a bare folder of JPGs with the truth apart."""
+    little motion blur and defocus, JPEG 90; written as a bare folder of JPGs with the truth
+    apart."""
     return SceneSpec(
         name="capture",
         meshes=(

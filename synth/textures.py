@@ -55,7 +55,8 @@ def dead_leaves(
         raise SceneError(f"dead_leaves texture size must be positive, got {width}x{height}")
     if not (0 < min_radius <= max_radius):
         raise SceneError(
-            f"dead_leaves radii must satisfy 0 < min_radius <= max_radius, got {min_radius}, {max_radius}"
+            "dead_leaves radii must satisfy 0 < min_radius <= max_radius, "
+            f"got {min_radius}, {max_radius}"
         )
     rng = np.random.default_rng(seed)
     # Expected disc area for the power law; discs needed so that exp(-n a / A) < 1 - coverage.

@@ -4,10 +4,10 @@ Order of preference:
 
 1. ``cuda_ad_rgb`` when an NVIDIA GPU is visible and the variant initialises;
 2. ``llvm_ad_rgb`` with a *working* libLLVM. Dr.Jit's own search can pick up a libLLVM that
-   aborts inside Mitsuba (Debian's LLVM 15: ``Cannot select ... fminimum``; LLVM 14 is not
-   accepted at all), so we look for candidates ourselves, newest first, try each once in a
-   subprocess (a crash there cannot take the caller down) and set ``DRJIT_LIBLLVM_PATH`` to the
-   first that renders. The verdict is cached per library file;
+   aborts inside Mitsuba (:data:`KNOWN_BAD_MAJORS`; docs/decisions.md#synth-choosing-libllvm), so
+   we look for candidates ourselves, newest first, try each once in a subprocess (a crash there
+   cannot take the caller down) and set ``DRJIT_LIBLLVM_PATH`` to the first that renders. The
+   verdict is cached per library file;
 3. ``scalar_rgb``, which needs no LLVM, with one log line saying why.
 
 Environment overrides:
@@ -42,7 +42,7 @@ DEFAULT_LLVM_DIRS = (
     "/opt/homebrew/opt/llvm/lib",
     "/usr/local/opt/llvm/lib",
 )
-# Majors measured to fail with Mitsuba 3.9 / Dr.Jit 1.5 (see module docstring).
+# libLLVM majors that fail inside Mitsuba (docs/results/synth-modules.md#synthvariant-libllvm)
 KNOWN_BAD_MAJORS = frozenset({14, 15})
 CACHE_PATH = (
     Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nerflab" / "llvm_probe.json"

@@ -67,3 +67,47 @@ def test_every_subcommand_is_a_module_with_add_arguments_and_run():
     for name, module, help_text in COMMANDS:
         assert callable(module.add_arguments) and callable(module.run), name
         assert module.__doc__ and help_text, name
+
+
+MODEL_TYPES = {"FastModel", "NerfModel", "HashGridFieldConfig", "MlpFieldConfig"}
+KIND_OWNERS = {"nerf/models/registry.py", "nerf/config.py", "nerf/fields/mlp.py"}
+
+
+def kind_tests(source: str) -> list[int]:
+    """Lines that tell model or field kinds apart: isinstance against a model or field-config type,
+    ``hasattr`` on a model, or a comparison with a ``.kind``."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+            if node.func.id == "isinstance" and len(node.args) == 2:
+                names = {
+                    n.attr if isinstance(n, ast.Attribute) else getattr(n, "id", "")
+                    for n in ast.walk(node.args[1])
+                }
+                if names & MODEL_TYPES:
+                    out.append(node.lineno)
+            if node.func.id == "hasattr" and "model" in ast.unparse(node.args[0]):
+                out.append(node.lineno)
+        if isinstance(node, ast.Compare) and any(
+            isinstance(x, ast.Attribute) and x.attr == "kind"
+            for x in [node.left, *node.comparators]
+        ):
+            out.append(node.lineno)
+    return out
+
+
+def test_only_the_registry_tells_model_kinds_apart():
+    found = [
+        f"{p.relative_to(ROOT)}:{ln}"
+        for p in modules()
+        if p.parts[len(ROOT.parts)] == "nerf" and str(p.relative_to(ROOT)) not in KIND_OWNERS
+        for ln in kind_tests(p.read_text())
+    ]
+    assert not found, "kind tests outside nerf/models/registry.py: " + ", ".join(found)
+
+
+def test_the_kind_scan_sees_each_form():
+    assert kind_tests("isinstance(cfg.field, C.HashGridFieldConfig)\n") == [1]
+    assert kind_tests("hasattr(run.model, 'grid')\n") == [1]
+    assert kind_tests("x = cfg.field.kind == 'hashgrid'\n") == [1]
+    assert kind_tests("isinstance(x, dict)\n") == []

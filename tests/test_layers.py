@@ -6,7 +6,8 @@ Layers, lowest first (a module may import its own group and any lower level, exc
     0  core           pipeline.core        conventions, cameras, Sim(3), image I/O, files, metrics, errors
     1  stages         synth | pose | nerf  stage libraries; never import each other. Inside nerf:
                         nerf (config, types) < kernels < components < fields < models < data
-                        < adaptive < engine < export < inference
+                        < engine (step, optim, budget, run dir) < adaptive (rules, probe, refit)
+                        < nerf.trainer (the loop) < nerf.inference (open_run) < export
     10 eval, viewer   pipeline.eval | pipeline.viewer     scoring, reports, videos; the live viewer
     11 orchestrate    pipeline.orchestrate                the pipeline's steps, batches, jobs (Ray)
     12 benchmarks     pipeline.benchmarks                 regression suite, step speed, roofline
@@ -42,10 +43,11 @@ GROUPS = (
     ("nerf.fields", 4, "nerf.fields", "nerf"),
     ("nerf.models", 5, "nerf.models", "nerf"),
     ("nerf.data", 6, "nerf.data", "nerf"),
-    ("nerf.adaptive", 7, "nerf.adaptive", "nerf"),
-    ("nerf.engine", 8, "nerf.engine", "nerf"),
+    ("nerf.engine", 7, "nerf.engine", "nerf"),
+    ("nerf.adaptive", 8, "nerf.adaptive", "nerf"),
+    ("nerf.trainer", 8.5, "nerf.trainer", "nerf"),
+    ("nerf.inference", 8.7, "nerf.inference", "nerf"),
     ("nerf.export", 9, "nerf.export", "nerf"),
-    ("nerf.inference", 9.5, "nerf.inference", "nerf"),
     ("pipeline", 10, "orchestration", None),
     ("pipeline.eval", 10, "eval", None),
     ("pipeline.viewer", 10, "viewer", None),
@@ -240,9 +242,9 @@ def test_cycle_finder_finds_a_cycle_and_passes_a_chain():
         ("nerf.data.loader", "from synth import scene\n", "sibling stage"),
         ("nerf.components.volume", "from pipeline.pose.stage import run_pose\n", "sibling stage"),
         ("pipeline.pose.stage", "from ..eval import run_eval\n", "higher layer"),
-        ("nerf.engine.trainer", "def f():\n    from . import rundir\n", "inside a function"),
+        ("nerf.trainer", "def f():\n    from . import rundir\n", "inside a function"),
         ("nerf.components.volume", "from nerf.models.fast import FastModel\n", "higher layer"),
-        ("nerf.engine.trainer", "from nerf.export.images import render_run\n", "higher layer"),
+        ("nerf.trainer", "from nerf.export.images import render_run\n", "higher layer"),
         (
             "pipeline.eval.score",
             "from pipeline.viewer.server import FieldViewer\n",
@@ -264,12 +266,12 @@ def test_checker_catches_a_deliberate_violation(module, source, why):
     "module, source",
     [
         (
-            "nerf.engine.trainer",
+            "nerf.trainer",
             "from . import rundir\nfrom nerf.models import fast\nfrom pipeline.core.fsutil import x\n",
         ),
         (
             "pipeline.eval.evaluation",
-            "from nerf.engine.trainer import train\nfrom synth import scene\n"
+            "from nerf.trainer import train\nfrom synth import scene\n"
             "from pipeline.pose.stage import run_pose\n",
         ),
         ("pipeline.commands.pose", "from pipeline.pose.stage import run_pose\n"),

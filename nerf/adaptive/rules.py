@@ -1,55 +1,28 @@
-"""Model only what the scene requires: derive bounds, sampling, capacity, view dependence and
-background from the data, and say why.
+"""Model only what the scene requires: bounds, sampling, capacity, view dependence and background
+derived from the data, each with its reason (docs/decisions.md#nerf-adaptive-rules).
 
-Each rule is a small pure function of measured quantities, returning a :class:`Decision`; the
-trainer applies them when ``RunConfig.adaptive`` is set, prints them and records them in the run's
-meta.json.
+Each rule is a small pure function of measured quantities returning a :class:`Decision`;
+:func:`decide` applies them all when ``RunConfig.adaptive`` is set, :func:`decide_capture` only the
+contraction, distortion and appearance rules otherwise; the run records them in its meta.json.
 
-* bounds: chosen by the loader (:func:`nerf.data.loader.scene_box`: an explicit aabb, else the visual hull of
-  the silhouettes, the SfM points, the cameras' common frustum), padded; near/far per ray from it.
-* pixel footprint: ``f = d / fl`` world units per pixel, with ``d`` the distance from a training
-  camera to the nearest point of the box (the finest detail any training image resolves).
-* capacity: the finest hash-grid level needs no cell smaller than the footprint (Nyquist: the images
-  carry no frequency above 1 / (2 f)), so ``N_max = box side / f``; the paper model's number of
-  frequencies follows the same limit, ``L = ceil(log2(N_max / 2))``. The hash table holds the
-  cells of a surface-like occupied volume: ``T ~ 6 N_max^2`` (the cells a closed surface crosses),
-  rounded up to a power of two and capped.
-* sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4 finest
-  cells, between 32 and 128 per side.
-* view dependence: on when the synth meta says a material is view-dependent, off when every material
-  is diffuse; without that knowledge the value is ``None`` and the trainer measures it
-  (:func:`nerf.engine.trainer.probe_view_dependence`: two short fits, with and without the direction,
-  scored on held-out training views). A configuration (or the ``--no-view-dependence`` flag) that
-  turned it off is never turned back on.
-* background: transparent renders composite over a fixed colour; a visible environment (no
-  transparent pixels in the training images) gets a learned background model.
-* background texture (a learned ``texture`` background, :mod:`nerf.components.background`): its finest level
-  resolves a training pixel's angle, ``2 pi fl`` columns around the horizon (``fl`` the median focal
-  length), at most :data:`MAX_BACKGROUND_LEVELS` levels: a sky seen at 256 px with a 55 degree field of
-  view needs 1024 x 2048 texels, where a fixed 5 levels (128 x 256) blurred it 6x.
-* contraction (hash-grid model, ``SamplingConfig.contraction = "auto"``): on when the background is
-  real -- opaque images without silhouettes (no alpha channel, no masks, or alpha that is opaque
-  everywhere): what lies outside the box is then scene, which the contraction of
-  :mod:`nerf.components.contraction` models out to infinity; off for an object against transparency (the space
-  around it is empty). With it on the grids span twice the box per axis, so the finest resolution is
-  doubled to keep the box's detail (and the occupancy resolution follows it, within the preset's cap).
-* distortion loss (hash-grid model, ``SamplingConfig.distortion = "auto"``): on with the contraction.
-  An unbounded scene fills every pixel, so nothing pushes the density down in front of or behind the
-  surfaces: the field stays a fog (density above the occupancy threshold in ~96 % of the grid on the
-  capture scene, ~210 samples per ray) that renders grey and costs every step. mip-NeRF 360's
-  distortion loss gathers each ray's weight into one interval (~47 samples per ray after 300 steps
-  there). An object against transparency: the empty background pixels carve the space around it,
-  but not the surface itself, which stays a thick soft shell early in training (blurring the texture
-  as seen from different views together, and costing samples); the loss thins it: on, unless a large
-  fraction of the silhouettes is partly transparent (:func:`soft_alpha_fraction` above
-  :data:`SOFT_ALPHA_FRACTION`: smoke, hair, glass), where it would flatten real volume.
-* appearance (``DataConfig.appearance = "auto"``): per-image colour transforms (:mod:`nerf.components.appearance`)
-  are on when the images' colour is inconsistent between views: from synth's meta where it records
-  the capture (an exposure or white-balance drift), off for an object against transparency rendered
-  without that record, else measured: the colour statistics of neighbouring views
-  (:func:`nerf.components.appearance.neighbour_colour_disagreement`) disagree by more than
-  :data:`APPEARANCE_LUMINANCE` in log luminance or :data:`APPEARANCE_CHROMA` in log chromaticity.
-  A configuration that says on or off is kept.
+* bounds: the loader's box (:func:`nerf.data.loader.scene_box`), padded; near/far per ray from it.
+* pixel footprint: ``f = d / fl`` world units per pixel, ``d`` the distance from a training camera
+  to the nearest point of the box (the median over the training cameras).
+* capacity: the finest hash-grid level ``N_max = box side / f``; the paper model's frequencies
+  ``L = ceil(log2(N_max / 2))``; a hash table of ``6 N_max^2`` entries, a power of two, capped.
+* sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4
+  finest cells, 32 to 128 per side.
+* view dependence: from synth's materials where known, else measured by the probe
+  (:func:`nerf.adaptive.probe.probe_view_dependence`); a config that turned it off stays off.
+* background: the fixed colour behind transparent renders, else a learned model; a texture model
+  resolves a training pixel's angle (``2 pi fl`` columns), at most :data:`MAX_BACKGROUND_LEVELS`.
+* contraction (hash-grid model, ``"auto"``): on for opaque images without silhouettes, off for an
+  object against transparency; when on, the finest resolution is doubled.
+* distortion loss (hash-grid model, ``"auto"``): on, unless the space is not contracted and more
+  than :data:`SOFT_ALPHA_FRACTION` of the silhouettes' pixels are partly transparent.
+* appearance (``"auto"``): from synth's capture record; off for an object against transparency
+  without one; else on when neighbouring views disagree by more than :data:`APPEARANCE_LUMINANCE`
+  in log luminance or :data:`APPEARANCE_CHROMA` in log chromaticity. A config's on or off is kept.
 """
 
 from __future__ import annotations
@@ -63,6 +36,7 @@ from nerf import config as C
 from nerf.components.appearance import neighbour_colour_disagreement
 from nerf.components.background import BASE_ROWS
 from nerf.data.loader import SceneData, has_silhouettes
+from nerf.models.registry import model_kind
 from pipeline.core.errors import ConfigError
 
 
@@ -79,9 +53,8 @@ def pixel_footprint(data: SceneData) -> float:
     lo, hi = np.array(data.box.lo), np.array(data.box.hi)
     eyes = v.poses[:, :3, 3]
     dist = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0.0), eyes - hi), axis=1)
-    dist = np.where(
-        dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1)
-    )  # camera inside the box
+    # a camera inside the box: its distance to the centre
+    dist = np.where(dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1))
     fl = np.array([c.fl_x for c in v.cams])
     return float(np.median(dist / fl))
 
@@ -99,7 +72,8 @@ def pe_frequencies(n_max: int, lo: int = 4, hi: int = 12) -> int:
 
 
 def view_dependence(data: SceneData) -> tuple[bool | None, str]:
-    """From synth's materials where known; ``None`` where nothing says (the trainer's probe decides)."""
+    """From synth's materials where known; ``None`` where nothing says (the probe decides,
+    :mod:`nerf.adaptive.probe`)."""
     m = data.meta
     if "view_dependent" in m and m["view_dependent"] is not None:
         mats = m.get("view_dependent_materials") or []
@@ -112,14 +86,14 @@ def view_dependence(data: SceneData) -> tuple[bool | None, str]:
     return None, "no material information (data from elsewhere): to be measured by the probe"
 
 
-TRANSPARENT_FRACTION = (
-    0.01  # training images with more transparent pixels (alpha < 0.5) than this show no environment
-)
+# training images with more transparent pixels (alpha < 0.5) than this show no environment
+TRANSPARENT_FRACTION = 0.01
 
 
 def background(data: SceneData) -> tuple[str, str]:
-    """``"auto"`` (the fixed colour) when more than ``TRANSPARENT_FRACTION`` of the training pixels are
-    transparent, else ``"learned"``: images without alpha, or opaque ones, show the environment."""
+    """``"auto"`` (the fixed colour) when more than ``TRANSPARENT_FRACTION`` of the training pixels
+    are transparent, else ``"learned"``: images without alpha, or opaque ones, show the
+    environment."""
     v = data.splits["train"]
     transparent = float((v.alphas < 0.5).mean()) if v.alphas is not None else 0.0
     if transparent > TRANSPARENT_FRACTION:
@@ -130,30 +104,30 @@ def background(data: SceneData) -> tuple[str, str]:
     return "learned", "no transparent pixels (the environment is visible): learn a background model"
 
 
-MAX_BACKGROUND_LEVELS = (
-    8  # the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
-)
+# the texture background's finest level at most 1024 x 2048 texels (6.3 M parameters)
+MAX_BACKGROUND_LEVELS = 8
 
 
 def background_levels(data: SceneData, cap: int = MAX_BACKGROUND_LEVELS) -> tuple[int, str]:
-    """Levels of the texture background (:class:`nerf.components.background.EnvironmentTexture`): the finest level's
-    texel no larger than a training pixel's angle ``1 / fl`` (the median focal length), i.e. at least
-    ``2 pi fl`` columns around the horizon; each level doubles the coarsest ``2 BASE_ROWS`` columns."""
+    """Levels of the texture background (:class:`nerf.components.background.EnvironmentTexture`):
+    the finest level's texel no larger than a training pixel's angle ``1 / fl`` (the median focal
+    length), i.e. at least ``2 pi fl`` columns around the horizon; each level doubles the coarsest
+    ``2 BASE_ROWS`` columns."""
     fl = float(np.median([c.fl_x for c in data.splits["train"].cams]))
     need = 2 * math.pi * fl
     levels = int(np.clip(math.ceil(math.log2(max(need / (2 * BASE_ROWS), 1.0))) + 1, 1, cap))
     cols = 2 * BASE_ROWS << (levels - 1)
     return levels, (
-        f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): {need:.0f} columns "
-        f"around the horizon resolve it; {levels} levels give {cols // 2} x {cols} texels"
-        + (f" (capped at {cap} levels)" if cols < need else "")
+        f"a training pixel spans {math.degrees(1 / fl):.3g} deg (focal {fl:.4g} px): "
+        f"{need:.0f} columns around the horizon resolve it; {levels} levels give "
+        f"{cols // 2} x {cols} texels" + (f" (capped at {cap} levels)" if cols < need else "")
     )
 
 
 def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
     """Whether the space outside the box is contracted (module docstring), and why."""
     asked = cfg.sampling.contraction
-    if cfg.field.kind != "hashgrid":
+    if not model_kind(cfg).unbounded:
         if asked == "on":
             raise ConfigError(
                 "sampling.contraction = 'on' is implemented for the hash-grid field only "
@@ -176,14 +150,14 @@ def contraction(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
     )
 
 
-SOFT_ALPHA_FRACTION = (
-    0.25  # fraction of the foreground with partial alpha above which content is volumetric
-)
+# fraction of the foreground with partial alpha above which it is volumetric
+SOFT_ALPHA_FRACTION = 0.25
 
 
 def soft_alpha_fraction(alphas: np.ndarray | None) -> float:
-    """Of the pixels a silhouette covers at all (alpha > 0.05), the fraction that is partly transparent
-    (alpha < 0.95): the anti-aliased rim of an opaque object (a few %), most of smoke, hair or glass."""
+    """Of the pixels a silhouette covers at all (alpha > 0.05), the fraction that is partly
+    transparent (alpha < 0.95): the anti-aliased rim of an opaque object (a few percent), most of
+    smoke, hair or glass."""
     if alphas is None:
         return 0.0
     a = np.asarray(alphas, np.float32)
@@ -200,8 +174,8 @@ def distortion(
         return asked == "on", f"{asked} in the configuration"
     if contracted:
         return True, (
-            "contracted, unbounded scene: no empty background carves fog and floaters out of the volume; "
-            "the distortion loss gathers each ray's weight into one surface"
+            "contracted, unbounded scene: no empty background carves fog and floaters out of the "
+            "volume; the distortion loss gathers each ray's weight into one surface"
         )
     soft = soft_alpha_fraction(alphas)
     if soft > SOFT_ALPHA_FRACTION:
@@ -210,27 +184,24 @@ def distortion(
             "which a loss gathering each ray's weight into one surface would flatten"
         )
     return True, (
-        f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): the "
-        "background carves the space around the object, the distortion loss thins each surface "
+        f"opaque surfaces ({soft:.0%} of the silhouettes' pixels partly transparent: their rims): "
+        "the background carves the space around the object, the distortion loss thins each surface "
         "(sharper texture and geometry, fewer samples per ray)"
     )
 
 
-APPEARANCE_LUMINANCE = (
-    0.14  # log-luminance disagreement of neighbouring views above which appearance is on
-)
-APPEARANCE_CHROMA = (
-    0.015  # log-chromaticity disagreement of neighbouring views above which appearance is on
-)
+APPEARANCE_LUMINANCE = 0.14  # log-luminance disagreement of neighbouring views: on above this
+APPEARANCE_CHROMA = 0.015  # log-chromaticity disagreement of neighbouring views: on above this
 
 
 def synth_capture_drift(meta: dict) -> tuple[float, float] | None:
-    """``(exposure stops, white-balance drift)`` synth recorded for its capture, or None (not a synth dataset)."""
+    """``(exposure stops, white-balance drift)`` synth recorded for its capture, or None (not a
+    synth dataset)."""
     if meta.get("stage") != "synth":
         return None
     cap = (meta.get("config") or {}).get("capture")
     if not isinstance(cap, dict):
-        return (0.0, 0.0)  # synth before capture artefacts: none were rendered
+        return (0.0, 0.0)  # a synth meta without a capture record: no artefacts were rendered
     return float(cap.get("exposure_stops") or 0.0), float(cap.get("white_balance") or 0.0)
 
 
@@ -259,14 +230,15 @@ def appearance(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
     dis = neighbour_colour_disagreement(v.images, v.poses, v.alphas)
     on = dis.luminance > APPEARANCE_LUMINANCE or dis.chroma > APPEARANCE_CHROMA
     return on, (
-        f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by {dis.luminance:.3f} "
-        f"in log luminance (on above {APPEARANCE_LUMINANCE}) and {dis.chroma:.4f} in log chromaticity "
-        f"(on above {APPEARANCE_CHROMA})"
+        f"neighbouring views (median {dis.nearest_deg:.0f} degrees apart) disagree by "
+        f"{dis.luminance:.3f} in log luminance (on above {APPEARANCE_LUMINANCE}) and "
+        f"{dis.chroma:.4f} in log chromaticity (on above {APPEARANCE_CHROMA})"
     )
 
 
 def bounds_reason(data: SceneData, padding: float) -> str:
-    """Where the box came from (the loader's choice, see :func:`nerf.data.loader.scene_box`) and what it measured."""
+    """Where the box came from (the loader's choice, see :func:`nerf.data.loader.scene_box`) and
+    what it measured."""
     where = {
         "aabb": "the dataset's aabb"
         + (" (synth meta)" if data.meta.get("stage") == "synth" else ""),
@@ -282,7 +254,8 @@ def bounds_reason(data: SceneData, padding: float) -> str:
 
 
 def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
-    """Apply the rules to ``cfg`` (see module docstring); returns the new config and the decisions."""
+    """Apply the rules to ``cfg`` (see module docstring); returns the new config and the
+    decisions."""
     out: list[Decision] = []
     box_side = 2.0 * data.box.scale
     out.append(
@@ -296,16 +269,15 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
     n_max = finest_resolution(box_side, fp)
     field, sampling = {}, {}
     contracted, why = contraction(cfg, data)
-    if cfg.field.kind == "hashgrid":
+    if model_kind(cfg).unbounded:
         sampling["contraction"] = "on" if contracted else "off"
         out.append(Decision("contraction", contracted, why))
         dist, dwhy = distortion(cfg, contracted, data.splits["train"].alphas)
         sampling["distortion"] = "on" if dist else "off"
         out.append(Decision("distortion_loss", dist, dwhy))
         n_box = n_max
-        if (
-            contracted
-        ):  # the grids span [-2, 2] in contracted units: the box holds half of each axis
+        # the grids span [-2, 2] in contracted units: the box holds half of each axis
+        if contracted:
             n_max = finest_resolution(2 * box_side, fp)
         field["finest_resolution"] = max(n_max, cfg.field.base_resolution + 1)
         out.append(
@@ -366,16 +338,14 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
         # The rule only removes what a scene does not need; it never overrides a config (or a
         # --no-view-dependence flag) that switched view dependence off.
         vd, why = False, "off in the configuration (the rule does not switch it back on)"
-    field["view_dependence"] = (
-        True if vd is None else vd
-    )  # undecided: on until the probe says otherwise
+    field["view_dependence"] = True if vd is None else vd  # undecided: on until the probe says
     out.append(Decision("view_dependence", vd, why))
     bg, why = background(data)
     data_changes = {}
-    if cfg.field.kind == "hashgrid":
+    if model_kind(cfg).unbounded:
         data_changes["background"] = bg
-    out.append(Decision("background", bg if cfg.field.kind == "hashgrid" else "auto", why))
-    if cfg.field.kind == "hashgrid" and bg == "learned" and cfg.data.background_model == "texture":
+    out.append(Decision("background", bg if model_kind(cfg).unbounded else "auto", why))
+    if model_kind(cfg).unbounded and bg == "learned" and cfg.data.background_model == "texture":
         levels, why = background_levels(data)
         data_changes["background_levels"] = levels
         out.append(Decision("background_levels", levels, why))
@@ -394,7 +364,7 @@ def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list
         on, why = contraction(cfg, data)
         sampling["contraction"] = "on" if on else "off"
         out.append(Decision("contraction", on, why))
-    if cfg.sampling.distortion == "auto" and cfg.field.kind == "hashgrid":
+    if cfg.sampling.distortion == "auto" and model_kind(cfg).unbounded:
         on, why = distortion(cfg, sampling.get("contraction", cfg.sampling.contraction) == "on")
         sampling["distortion"] = "on" if on else "off"
         out.append(Decision("distortion_loss", on, why))

@@ -1,24 +1,24 @@
-"""Per-image appearance: an affine colour transform per training image, and the test that decides it.
+"""Per-image appearance: an affine colour transform per training image, and the data test for it.
 
-Notation: ``c`` a rendered linear colour ``[3]`` (composited over the background), image ``i`` of the
-training split; its transform is ``c_i = (I + M_i) c + b_i`` with ``M_i`` ``[3, 3]`` and ``b_i`` ``[3]``,
-both zero at the start (identity). The transforms are centred: ``M_i = D_i - mean_j D_j`` and
-``b_i = e_i - mean_j e_j`` of the parameters ``D, e``, so their mean is exactly identity -- the gauge is
-fixed: a colour shift shared by every image is the field's, not the transforms', and the field holds
-the images' mean appearance. Novel views have no transform: they render with identity, which is that
-mean. The loss adds ``lambda * mean_i (||M_i||_F^2 + ||b_i||^2)``, which pulls each transform towards
-identity (it explains only what the field cannot).
+Notation: ``c`` a rendered linear colour ``[3]`` (composited over the background), image ``i`` of
+the training split; its transform is ``c_i = (I + M_i) c + b_i`` with ``M_i`` ``[3, 3]`` and ``b_i``
+``[3]``, both zero at the start (identity). The transforms are centred: ``M_i = D_i - mean_j D_j``
+and ``b_i = e_i - mean_j e_j`` of the parameters ``D, e``, so their mean is exactly identity -- the
+gauge is fixed: a colour shift shared by every image is the field's, not the transforms', and the
+field holds the images' mean appearance. Novel views have no transform: they render with identity,
+which is that mean. The loss adds ``lambda * mean_i (||M_i||_F^2 + ||b_i||^2)``, which pulls each
+transform towards identity (it explains only what the field cannot).
 
 This models what a camera does to the whole frame: exposure (a gain, diagonal ``M``), white balance
 (per-channel gains), a black level (``b``), in linear space where they act. The transforms are kept
-outside the model (the trainer owns them, the checkpoint holds them as ``appearance``), so rendering,
-evaluation and every run without them are unchanged.
+outside the model (the trainer owns them, the checkpoint holds them as ``appearance``), so
+rendering, evaluation and every run without them are unchanged.
 
 The data test (:func:`neighbour_colour_disagreement`): the log mean colour of each training view is
 compared with that of the view whose optical axis is nearest; nearby views show mostly the same
 content, so a per-image gain shows as a disagreement in luminance (the mean over channels) and a
-white-balance drift as one in chromaticity (log colour minus its channel mean). The statistics are the
-medians over views.
+white-balance drift as one in chromaticity (log colour minus its channel mean). The statistics are
+the medians over views.
 """
 
 from __future__ import annotations
@@ -31,7 +31,10 @@ from torch import Tensor, nn
 
 
 class AppearanceTransforms(nn.Module):
-    """``n_images`` affine colour transforms ``(I + M_i) c + b_i`` (module docstring), identity at the start."""
+    """``n_images`` affine colour transforms ``(I + M_i) c + b_i`` (module docstring).
+
+    Identity at the start.
+    """
 
     def __init__(self, n_images: int):
         super().__init__()
@@ -39,13 +42,13 @@ class AppearanceTransforms(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n_images, 3))  # b_i
 
     def forward(self, rgb: Tensor, image_ids: Tensor) -> Tensor:
-        """``rgb`` ``[n, 3]`` of rays from images ``image_ids`` ``[n]`` (long) -> ``[n, 3]`` transformed."""
+        """``rgb [n, 3]`` of rays from images ``image_ids [n]`` (long) -> ``[n, 3]`` transformed."""
         delta, bias = self.centred()
         m = delta[image_ids]  # [n, 3, 3]
         return rgb + torch.einsum("nij,nj->ni", m, rgb) + bias[image_ids]
 
     def centred(self) -> tuple[Tensor, Tensor]:
-        """``(M [n_images, 3, 3], b [n_images, 3])``: the parameters minus their mean over the images."""
+        """``(M [n_images, 3, 3], b [n_images, 3])``: the parameters minus their mean."""
         return self.delta - self.delta.mean(0, keepdim=True), self.bias - self.bias.mean(
             0, keepdim=True
         )

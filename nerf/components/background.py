@@ -1,20 +1,20 @@
-"""A learned environment at infinity as a texture of the direction: colour seen along ``d`` where the
-volume lets light through.
+"""A learned environment at infinity: the colour seen along direction ``d`` where the volume lets
+light through, as a texture of the direction.
 
-Notation: ``d = (d_x, d_y, d_z)`` a unit world direction, world up ``+Z`` (the frame of synth and of the
-pose stage's output, :mod:`pipeline.core.conventions`); longitude ``phi = atan2(d_y, d_x)`` in
+Notation: ``d = (d_x, d_y, d_z)`` a unit world direction, world up ``+Z`` (the frame of synth and of
+the pose stage's output, :mod:`pipeline.core.conventions`); longitude ``phi = atan2(d_y, d_x)`` in
 ``[-pi, pi]``, latitude ``theta = asin(d_z)`` in ``[-pi/2, pi/2]``. The texture is equirectangular
-(lat-long): column ``c = (phi + pi) / (2 pi) W``, row ``r = (pi/2 - theta) / pi H`` (texel centres at
-``+ 0.5``); longitude wraps around (the texture is padded circularly before it is sampled), latitude
-clamps at the poles. A data set's up that is not ``+Z`` only moves the poles: any direction is still
-one texel.
+(lat-long): column ``c = (phi + pi) / (2 pi) W``, row ``r = (pi/2 - theta) / pi H`` (texel centres
+at ``+ 0.5``); longitude wraps around (the texture is padded circularly before it is sampled),
+latitude clamps at the poles. A data set's up that is not ``+Z`` only moves the poles: any direction
+is still one texel.
 
-:class:`EnvironmentTexture` sums ``L`` such textures from ``8 x 16`` texels up, each level doubling both
-sides (a direction pyramid: the coarse levels learn from every ray at once, the fine ones add the detail
-where rays landed), and squashes the sum with a sigmoid. Against :class:`nerf.models.fast.BackgroundModel`
-(an MLP of the direction's spherical harmonics up to degree 4: a smooth sky), a texture resolves a
-detailed environment (clouds, a skyline) with no sample along the ray: the far scene costs nothing to
-march.
+:class:`EnvironmentTexture` sums ``L`` such textures from ``8 x 16`` texels up, each level doubling
+both sides (a direction pyramid: the coarse levels learn from every ray at once, the fine ones add
+the detail where rays landed), and squashes the sum with a sigmoid. Unlike
+:class:`nerf.models.fast.BackgroundModel` (an MLP of the direction's spherical harmonics up to
+degree 4: a smooth sky), a texture resolves a detailed environment (clouds, a skyline) with no
+sample along the ray: the far scene costs nothing to march.
 """
 
 from __future__ import annotations
@@ -46,14 +46,12 @@ class EnvironmentTexture(nn.Module):
         logit = torch.zeros(d.shape[0], 3, device=d.device)
         for tex in self.levels:
             h, w = tex.shape[-2:]
-            c = (phi + math.pi) / (
-                2 * math.pi
-            ) * w - 0.5  # column in texel units, texel centres at integers
+            # column in texel units, texel centres at integers
+            c = (phi + math.pi) / (2 * math.pi) * w - 0.5
             r = (0.5 * math.pi - theta) / math.pi * h - 0.5
             padded = F.pad(tex, (1, 1, 0, 0), mode="circular")  # [1, 3, h, w + 2]: longitude wraps
-            gx = (2.0 * (c + 1.0) + 1.0) / (
-                w + 2
-            ) - 1.0  # grid_sample's [-1, 1] (align_corners=False)
+            # grid_sample's [-1, 1] (align_corners=False)
+            gx = (2.0 * (c + 1.0) + 1.0) / (w + 2) - 1.0
             gy = (2.0 * r + 1.0) / h - 1.0
             grid = torch.stack([gx, gy], -1)[None, :, None, :]  # [1, n, 1, 2]
             s = F.grid_sample(

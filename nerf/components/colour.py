@@ -1,14 +1,16 @@
 """Colour encodings on tensors (differentiable), for losses measured the way images are looked at.
 
-Notation: ``x`` linear RGB (what the volume rendering composites), ``y`` its IEC 61966-2-1 sRGB encoding
-(what an 8-bit image stores and what the eval stage's PSNR compares, :mod:`pipeline.core.imageio`)::
+Notation: ``x`` linear RGB (what the volume rendering composites), ``y`` its IEC 61966-2-1 sRGB
+encoding (what an 8-bit image stores and what the eval stage's PSNR compares,
+:mod:`pipeline.core.imageio`)::
 
     y = 12.92 x                      x <= 0.0031308
         1.055 x^(1/2.4) - 0.055      otherwise
 
-The curve's slope at 0 is 12.92 against 1.055 / 2.4 ~ 0.44 near 1: an error in a dark region costs ~30x
-more in sRGB than in linear, so a loss in linear space spends the model's effort on the bright regions and
-leaves shadows and saturated colours washed out, where the sRGB metric counts them in full.
+The curve's slope is 12.92 at 0 against 1.055 / 2.4 ~ 0.44 near 1, so a squared error in sRGB weighs
+dark regions ~30x more than the same error in linear RGB (why the hash-grid presets take their loss
+in sRGB: docs/decisions.md#nerf-loss-in-srgb). Entry points: :func:`srgb_from_linear`,
+:func:`opponent_from_rgb`.
 """
 
 from __future__ import annotations
@@ -18,15 +20,16 @@ import math
 import torch
 from torch import Tensor
 
-SRGB_KNEE = (
-    0.0031308  # linear value where the sRGB curve changes from its linear segment to the power law
-)
+# linear value where the sRGB curve changes from its linear segment to the power law
+SRGB_KNEE = 0.0031308
 
 
 def srgb_from_linear(x: Tensor) -> Tensor:
-    """``[..., 3]`` linear -> sRGB, the curve of the module docstring, differentiable with finite gradients
-    everywhere: the linear segment continues below 0 (no clamp that would cut the gradient of a value the
-    appearance transform pushed negative) and the power law beyond 1.
+    """``[..., 3]`` linear -> sRGB, the curve of the module docstring.
+
+    Differentiable with finite gradients everywhere: the linear segment continues below 0 (no clamp
+    that would cut the gradient of a value the appearance transform pushed negative) and the power
+    law beyond 1.
 
     >>> srgb_from_linear(torch.tensor([0.0, 0.0031308, 0.18, 1.0]))
     tensor([0.0000, 0.0404, 0.4614, 1.0000])
@@ -35,9 +38,10 @@ def srgb_from_linear(x: Tensor) -> Tensor:
     return torch.where(x <= SRGB_KNEE, 12.92 * x, power)
 
 
-# Orthonormal opponent basis of RGB: rows luminance (1, 1, 1) / sqrt 3 and two chroma axes orthogonal to
-# it (red-green, yellow-blue). ``rgb @ OPPONENT.T`` is (Y, C1, C2); being orthonormal, squared errors
-# summed over the three channels are the same in both bases, so only a reweighting changes a loss.
+# Orthonormal opponent basis of RGB: rows luminance (1, 1, 1) / sqrt 3 and two chroma axes
+# orthogonal to it (red-green, yellow-blue). ``rgb @ OPPONENT.T`` is (Y, C1, C2); being orthonormal,
+# squared errors summed over the three channels are the same in both bases, so only a reweighting
+# changes a loss.
 OPPONENT = (
     (1 / math.sqrt(3), 1 / math.sqrt(3), 1 / math.sqrt(3)),
     (1 / math.sqrt(2), -1 / math.sqrt(2), 0.0),

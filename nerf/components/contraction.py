@@ -1,44 +1,27 @@
 """Scene contraction of unbounded space into a bounded shell, and the ray spacing that goes with it.
 
-Notation: ``x`` a point in the *normalised scene box* frame (:mod:`nerf.models.vanilla`: the box centre at
-the origin, divided by the box's half-size, so the box lies in ``[-1, 1]^3``); ``r = ||x||_inf`` its
-inf-norm (the inf-norm throughout: the region left as it is, ``r <= 1``, is then exactly the cube that
-holds the box, the cube the occupancy grid and the hash grid used to span). The contraction
-(mip-NeRF 360, Barron et al. 2022, Eq. 10, with the inf-norm as nerfacto's ``order=inf``)::
+Notation: ``x`` a point in the *normalised scene box* frame (:mod:`nerf.models.vanilla`: the box
+centre at the origin, divided by the box's half-size, so the box lies in ``[-1, 1]^3``);
+``r = ||x||_inf`` its inf-norm, so the region left as it is (``r <= 1``) is exactly the cube that
+holds the box. The contraction (mip-NeRF 360, Barron et al. 2022, Eq. 10, with the inf-norm as
+nerfacto's ``order=inf``)::
 
     contract(x) = x                          for r <= 1
                   (2 - 1 / r) x / r          for r > 1
 
-maps all of space into ``[-2, 2]^3``: continuous at ``r = 1`` (both branches give ``x``), the
-contracted norm ``2 - 1/r`` grows monotonically with ``r`` and tends to 2 as ``r -> inf``. The fields
-and the occupancy grid of a contracted model live in *grid coordinates* ``g = contract(x) / 2``, in
-``[-1, 1]^3``, so neither changes: the box holds the central half of each axis.
+maps all of space into ``[-2, 2]^3``: continuous at ``r = 1``, the contracted norm ``2 - 1/r``
+increasing in ``r`` towards 2. The fields and the occupancy grid of a contracted model live in
+*grid coordinates* ``g = contract(x) / 2`` in ``[-1, 1]^3`` (:func:`grid_coords`): the box holds
+the central half of each axis.
 
-Ray spacing (:class:`Spacing`): a ray ``o + t d`` (unit ``d``, ``t`` a normalised distance, ``ray_t``)
-is sampled at uniform steps of a stepping coordinate ``u(t)`` that is linear inside the cube and
-uniform in disparity outside it. Each ray has a *pivot* ``[p0, p1]``: its segment inside the cube
-(``r_p = 1``), or, for a ray that misses the cube, the point where it passes closest to the box
-centre (``p0 = p1``, ``r_p`` the inf-norm there, > 1). With ``L = p1 - p0``::
-
-    u(t) = -q (1/r_p - 1/(r_p + p0 - t))       t < p0    (in front of the cube: disparity towards it)
-           t - p0                              p0 <= t <= p1  (inside: linear)
-           L + q (1/r_p - 1/(r_p + t - p1))    t > p1    (beyond: uniform in 1 / distance)
-
-``u`` is continuous and increasing, ``du/dt = q/(r_p + |t - p|)^2`` outside (``q`` times the
-contraction's radial derivative ``1/r^2`` along a ray that leaves the box), 1 inside; from the cube out
-to ``t -> inf`` it covers less than ``q / r_p``. ``q`` scales the outside's share of the steps: with
-``q = n_out * step`` a ray takes at most ``n_out`` steps from the cube to infinity (and as many from a
-camera outside to the cube), however far it goes, so the far scene costs a bounded number of samples. Rays end at :data:`FAR`, effectively infinity (the last steps are huge in ``t`` and tiny in ``u``).
-Densities of a contracted model are per unit of ``u``, not of ``t``: a sample's optical depth is
-``sigma * du`` (the volume-rendering integral after the change of variable ``t -> u``, with the field's
-density standing for ``sigma_world dt/du``). Inside the cube ``du = dt`` and nothing changes; outside,
-one step has the same opacity for the same density whatever its length in ``t``, so the far scene
-(a sky at ``t = 1e10``) is as easy to make opaque or empty as a surface in the box, and the occupancy
-grid's threshold (the density that gives a step opacity ``alpha``) means the same everywhere.
-Depths stay expected ``t``.
-
-Every closed form divides by ``1/r_p +- (u - ...)``, which the range of ``u`` keeps positive; the
-guards are :func:`safe_inv` and the clamps of :meth:`Spacing.t_of`.
+Ray spacing (:class:`Spacing`, :func:`ray_spacing`): a ray ``o + t d`` (unit ``d``, ``t`` a
+normalised distance, ``ray_t``) is sampled at uniform steps of a stepping coordinate ``u(t)`` that
+is linear inside the cube and uniform in disparity outside it; with ``q = n_out * step`` a ray takes
+at most ``n_out`` steps from the cube to infinity (and as many from a camera outside to the cube).
+Rays end at :data:`FAR`. Densities of a contracted model are per unit of ``u``, not of ``t``: a
+sample's optical depth is ``sigma * du`` (``du = dt`` inside the cube;
+docs/decisions.md#nerf-contraction). Depths stay expected ``t``. Guards: :func:`safe_inv` and the
+clamps of :meth:`Spacing.t_of`.
 """
 
 from __future__ import annotations
@@ -80,12 +63,30 @@ def contract(x: Tensor) -> Tensor:
 
 
 def grid_coords(x: Tensor) -> Tensor:
-    """``[..., 3]`` normalised points -> the fields' and occupancy grid's coordinates ``contract(x) / 2``."""
+    """``[..., 3]`` normalised points -> grid coordinates ``contract(x) / 2``.
+
+    The coordinates the fields and the occupancy grid of a contracted model take.
+    """
     return 0.5 * contract(x)
 
 
 class Spacing(NamedTuple):
-    """Per-ray stepping coordinate of the module docstring; every field is ``[n, 1]``."""
+    """Per-ray stepping coordinate ``u(t)`` (module docstring); every field is ``[n, 1]``.
+
+    Each ray has a *pivot* ``[p0, p1]``: its segment inside the cube (``r_p = 1``), or, for a ray
+    that misses the cube, the point where it passes closest to the box centre (``p0 = p1``, ``r_p``
+    the inf-norm there, > 1). With ``L = p1 - p0``::
+
+        u(t) = -q (1/r_p - 1/(r_p + p0 - t))       t < p0          (disparity towards the cube)
+               t - p0                              p0 <= t <= p1   (inside: linear)
+               L + q (1/r_p - 1/(r_p + t - p1))    t > p1          (beyond: uniform in 1/distance)
+
+    ``u`` is continuous and increasing, ``du/dt = q/(r_p + |t - p|)^2`` outside (``q`` times the
+    contraction's radial derivative ``1/r^2`` along a ray that leaves the box), 1 inside; from the
+    cube out to ``t -> inf`` it covers less than ``q / r_p``, so however far a ray goes the far
+    scene costs a bounded number of samples. Every closed form divides by ``1/r_p +- (u - ...)``,
+    which the range of ``u`` keeps positive.
+    """
 
     p0: Tensor  # pivot start (cube entry, or the closest approach for a ray that misses the cube)
     p1: Tensor  # pivot end (cube exit; p0 for a miss)
@@ -101,7 +102,7 @@ class Spacing(NamedTuple):
         return Spacing(*(f[idx] for f in self))
 
     def t_of(self, u: Tensor) -> Tensor:
-        """``t(u)``, the inverse of ``u(t)``, ``[n, K]`` for ``u`` ``[n, K]``, clamped to ``[t_lo, t_hi]``."""
+        """``t(u)``, the inverse of ``u(t)``, clamped to ``[t_lo, t_hi]``: ``[n, K] -> [n, K]``."""
         inv_r = 1.0 / self.r
         length = self.p1 - self.p0
         front = self.p0 - (safe_inv(inv_r + u / self.q) - self.r)
@@ -122,11 +123,11 @@ def u_of(sp: Spacing, t: Tensor) -> Tensor:
 def ray_spacing(
     o: Tensor, d: Tensor, near: float = 0.0, far: float = FAR, q: float = 1.0
 ) -> Spacing:
-    """The :class:`Spacing` of normalised rays ``o + t d`` (``[n, 3]`` each, unit ``d``) over ``[near, far]``,
-    with the outside scaled by ``q`` (module docstring)."""
+    """The :class:`Spacing` of normalised rays ``o + t d`` (``[n, 3]`` each, unit ``d``) over
+    ``[near, far]``, with the outside scaled by ``q`` (module docstring)."""
     one = torch.ones(3, device=o.device, dtype=o.dtype)
     b = ray_aabb(o, d, -one, one, min_near=near)
-    # closest approach to the box centre (for rays that miss the cube), no nearer than the ray's start
+    # closest approach to the box centre (for rays that miss the cube), not before the ray's start
     tc = (-(o * d).sum(-1, keepdim=True)).clamp_min(near)
     rc = inf_norm(o + tc * d)[:, None].clamp_min(1.0)
     hit = b.hit[:, None]

@@ -3,15 +3,16 @@
 Hash grid (Mueller et al. 2022, "Instant NGP", Sec. 3): level ``l`` has resolution
 ``N_l = floor(N_min * b^l)`` with ``b = exp((ln N_max - ln N_min) / (L - 1))``; a point's feature at
 level ``l`` is the trilinear interpolation of the ``F``-dimensional entries stored at the 8 corners
-of its cell. Corners index a table of ``T`` entries directly when ``(N_l + 1)^3 <= T`` and through the
-spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) mod T`` otherwise. Inputs are
+of its cell. Corners index a table of ``T`` entries directly when ``(N_l + 1)^3 <= T`` and through
+the spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) mod T`` otherwise. Inputs are
 positions in ``[-1, 1]^3`` (the normalised scene box); points outside are clamped onto the box
 surface, so every index stays inside the table.
 
 This module is the plain-PyTorch reference of the encoding (forward and backward through
-autograd). The only fused version is the C++/OpenMP CPU kernel in ``nerf/kernels/csrc/hashgrid.cpp``,
-built and called by :mod:`nerf.kernels.extensions` and tested against this reference; on any other device
-(a GPU included), or where the kernel cannot be built, :class:`HashGrid` runs the reference.
+autograd). The only fused version is the C++/OpenMP CPU kernel in
+``nerf/kernels/csrc/hashgrid.cpp``, built and called by :mod:`nerf.kernels.extensions` and tested
+against this reference; on any other device (a GPU included), or where the kernel cannot be built,
+:class:`HashGrid` runs the reference.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def corner_offsets(device) -> Tensor:
 
 
 def hash_indices(corners: Tensor, resolution: int, table_size: int) -> Tensor:
-    """Table indices of integer grid corners ``[..., 3]`` (dense when the level fits, else hashed)."""
+    """Table indices of integer grid corners ``[..., 3]``: dense if the level fits, else hashed."""
     if (resolution + 1) ** 3 <= table_size:
         r1 = resolution + 1
         return corners[..., 0] + r1 * (corners[..., 1] + r1 * corners[..., 2])
@@ -69,15 +70,15 @@ def hash_encode_reference(x: Tensor, table: Tensor, resolutions: list[int]) -> T
         frac = p - p0  # [n, 3] in [0, 1]
         corners = p0.long()[:, None, :] + offs[None]  # [n, 8, 3]
         idx = hash_indices(corners, res, t_size)  # [n, 8]
-        w = torch.where(offs[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(
-            -1
-        )  # [n, 8]
+        # [n, 8] trilinear weights
+        w = torch.where(offs[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(-1)
         feats.append((table[lvl][idx] * w[..., None]).sum(1))  # [n, F]
     return torch.cat(feats, -1)
 
 
 class HashGrid(nn.Module):
-    """``[n, 3] -> [n, L * F]``; the fused CPU kernel for CPU inputs where it is built, else the reference."""
+    """``[n, 3] -> [n, L * F]``: the fused CPU kernel for CPU inputs where it is built, else the
+    reference."""
 
     def __init__(
         self,

@@ -20,7 +20,10 @@ from pipeline.core.conventions import Pinhole, pixel_rays_opengl
 def render_image_rays(
     model: nn.Module, origins: Tensor, dirs: Tensor, chunk: int, autocast: Callable | None = None
 ) -> dict[str, Tensor]:
-    """Render ``[h, w, 3]`` ray grids in chunks; returns rgb ``[h, w, 3]``, opacity and ray_t depth ``[h, w]``."""
+    """Render ``[h, w, 3]`` ray grids in chunks.
+
+    Returns rgb ``[h, w, 3]``, opacity and ``ray_t`` depth ``[h, w]``.
+    """
     h, w, _ = origins.shape
     o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
     rgb, acc, depth = [], [], []
@@ -42,7 +45,8 @@ def render_image_rays(
 
 
 def view_rays(pose: np.ndarray, cam: Pinhole) -> tuple[Tensor, Tensor]:
-    """World rays ``(origins, dirs)`` ``[h, w, 3]`` float32 (unit directions) through the pixel centres."""
+    """World rays ``(origins, dirs)``, ``[h, w, 3]`` float32 each (unit directions), through the
+    pixel centres."""
     r = pixel_rays_opengl(pose, cam)
     return torch.from_numpy(r.origins.astype(np.float32)), torch.from_numpy(
         r.directions.astype(np.float32)

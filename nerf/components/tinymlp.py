@@ -1,15 +1,14 @@
-"""The fast field's tiny MLPs (``Linear -> ReLU -> ... -> Linear``) in inference, a block of rows at a time.
+"""The fast field's tiny MLPs (``Linear -> ReLU -> ... -> Linear``), a block of rows at a time.
 
-A tiny MLP on ``n ~ 10^5`` samples is not bound by its FLOPs (a 32-wide layer is 2 KFLOP per row) but by
-memory: every ``[n, 32]`` fp32 activation is 11 MB, larger than a core's L2, so each layer streams its
-input and output through memory. Without gradients :func:`mlp` runs the layers over blocks of
-:data:`BLOCK_ROWS` rows, so a block's activations stay in cache from one layer to the next. With gradients it runs the module as
-it is: a blocked backward that recomputed each block's activations measured slower than autograd's.
-Values equal ``nn.Sequential``'s up to float summation order (tests/nerf/test_tinymlp.py). Anything
-else -- another device, autocast, a dtype other than float32, a module that is not a Linear/ReLU
-stack -- also runs the module as it is.
+Without gradients :func:`mlp` runs the layers over blocks of :data:`BLOCK_ROWS` rows, so a block's
+activations stay in cache from one layer to the next (docs/decisions.md#nerf-blocked-tiny-mlps).
+With gradients it runs the module as it is (autograd's backward), and so it does for anything else:
+another device, autocast, a dtype other than float32, a module that is not a Linear/ReLU stack.
+Values equal ``nn.Sequential``'s up to float summation order
+(tests/nerf/components/test_tinymlp.py).
 
-Shapes: ``x [n, d_in]`` -> ``[n, d_out]``; each ``Linear`` ``weight [d_out, d_in]``, ``bias [d_out]``.
+Shapes: ``x [n, d_in]`` -> ``[n, d_out]``; each ``Linear`` has ``weight [d_out, d_in]`` and
+``bias [d_out]``.
 """
 
 from __future__ import annotations
@@ -21,7 +20,8 @@ BLOCK_ROWS = 8192  # rows per block: a [8192, 32] fp32 activation is 1 MiB, with
 
 
 def linear_relu_stack(module: nn.Module) -> list[nn.Linear] | None:
-    """The Linear layers of ``Sequential(Linear, ReLU, Linear, ..., Linear)`` (biases on), else ``None``."""
+    """The Linear layers of ``Sequential(Linear, ReLU, Linear, ..., Linear)`` (biases on), else
+    ``None``."""
     if not isinstance(module, nn.Sequential) or len(module) % 2 == 0:
         return None
     layers = list(module)
@@ -56,9 +56,8 @@ def mlp(module: nn.Module, x: Tensor, block: int = BLOCK_ROWS) -> Tensor:
         return module(x)
     params = tuple(p for lin in layers for p in (lin.weight, lin.bias))
     if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params)):
-        return module(
-            x
-        )  # autograd's own backward: a blocked one (recomputing each block) measured slower
+        # autograd's own backward (docs/decisions.md#nerf-blocked-tiny-mlps)
+        return module(x)
     out = x.new_empty(x.shape[0], params[-2].shape[0])
     for i in range(0, x.shape[0], block):
         out[i : i + block] = _forward_block(x[i : i + block], params)

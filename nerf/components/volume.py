@@ -9,26 +9,20 @@ Notation (per ray, samples ``i = 1..N`` sorted along the ray):
     ``tau_i = sigma_i delta_i``  optical depth of interval ``i``;
     ``alpha_i = 1 - exp(-tau_i)``  opacity of interval ``i``;
     ``T_i = exp(-sum_{j<i} tau_j)``  transmittance up to interval ``i``;
-    ``w_i = T_i alpha_i``  weight; ``C = sum_i w_i c_i`` (Eq. 3), opacity ``A = sum_i w_i = 1 - T_{N+1}``.
+    ``w_i = T_i alpha_i``  weight; ``C = sum_i w_i c_i`` (Eq. 3), opacity ``A = sum_i w_i``.
+The last interval ends at ``t_f`` (docs/decisions.md#nerf-last-interval-ends-at-far): a ray that
+sees nothing keeps ``A = 1 - T_{N+1} < 1``, and a homogeneous medium transmits exactly
+``exp(-sigma (t_f - t_n))`` for any number of samples.
 
-The paper's reference code sets the last ``delta`` to 1e10, which lets the last sample absorb all
-remaining transmittance and makes compositing over a background impossible; ending the last
-interval at ``t_f`` keeps ``A < 1`` for rays that see nothing, and a homogeneous medium transmits
-exactly ``exp(-sigma (t_f - t_n))`` for any number of samples.
+Packed samples (nerfacc's layout, for rays with different numbers of samples): one flat list
+``i = 0..m-1`` sorted by ray, then along it; ``ray_ids [m]`` (int64, non-decreasing) names each
+sample's ray among ``n_rays``, and a ray may have none. Per-ray sums are ``index_add`` over
+``ray_ids``; the per-ray exclusive sum of ``tau`` is one flat float64 cumulative sum minus its value
+at the ray's first sample (no padding). A ray marched in segments carries the optical depth of its
+earlier segments in as ``tau_before``.
 
-Packed samples (nerfacc's layout, for samplers that give rays different numbers of samples): the
-samples of many rays are one flat list ``i = 0..m-1``, sorted by ray and, within a ray, along it;
-``ray_ids [m]`` (int64, non-decreasing) says which of the ``n_rays`` rays each sample belongs to,
-and a ray may have no samples at all. Per-ray sums are ``index_add`` over ``ray_ids``; the per-ray
-exclusive sum ``sum_{j<i, same ray} tau_j`` is one flat float64 cumulative sum minus its value at
-the ray's first sample, so no ray is padded. A ray marched in segments carries the optical depth
-of its earlier segments in as ``tau_before``.
-
-Guards (each in one named helper): :func:`optical_depth` clamps densities to ``[0, SIGMA_MAX]`` and
-interval lengths to ``>= 0`` before they multiply (``inf * 0`` would be NaN);
-:func:`bounded_optical_depth` also caps one interval's optical depth at ``TAU_MAX`` for the packed
-path's flat float64 sum; :func:`alpha_from_optical_depth` uses ``-expm1(-tau)`` (accurate for tiny
-``tau``); :func:`safe_div` gives the depth of a ray without opacity (0, with a finite gradient).
+Guards, each in one named helper: :func:`optical_depth`, :func:`bounded_optical_depth`,
+:func:`alpha_from_optical_depth`, :func:`safe_div`.
 """
 
 from __future__ import annotations
@@ -39,8 +33,9 @@ import torch
 from torch import Tensor
 
 SIGMA_MAX = 1e10  # densities above this are treated as this (opaque at any interval > 1e-9)
-TAU_MAX = 1e4  # packed path: one interval's optical depth is capped here (alpha is 1.0 in any float above it),
+# packed path: one interval's optical depth is capped here (alpha is 1.0 in any float above it),
 # which bounds the flat float64 sum over all rays whose differences give each ray's transmittance
+TAU_MAX = 1e4
 EPS = 1e-10  # safe_div: denominators of smaller magnitude give 0
 OPACITY_EPS = 1e-6  # a ray of less opacity shows no surface: its expected depth is reported as 0
 
@@ -52,19 +47,22 @@ def safe_div(num: Tensor, den: Tensor, eps: float = EPS) -> Tensor:
 
 
 def optical_depth(sigma: Tensor, delta: Tensor) -> Tensor:
-    """``tau = sigma * delta`` with sigma clamped to [0, SIGMA_MAX] and delta to >= 0 (NaN-free)."""
+    """``tau = sigma * delta`` with sigma clamped to [0, SIGMA_MAX] and delta to >= 0 (NaN-free).
+
+    The clamps come before the product: ``inf * 0`` would be NaN.
+    """
     sigma = torch.nan_to_num(sigma, nan=0.0, posinf=SIGMA_MAX).clamp(0.0, SIGMA_MAX)
     delta = delta.clamp_min(0.0)
     return sigma * delta
 
 
 def bounded_optical_depth(sigma: Tensor, delta: Tensor) -> Tensor:
-    """:func:`optical_depth` capped at ``TAU_MAX`` (the packed path sums it over all rays at once)."""
+    """:func:`optical_depth` capped at ``TAU_MAX`` (the packed path sums it over all rays)."""
     return optical_depth(sigma, delta).clamp(max=TAU_MAX)
 
 
 def alpha_from_optical_depth(tau: Tensor) -> Tensor:
-    """``alpha = 1 - exp(-tau)``, as ``-expm1(-tau)``: accurate for tiny ``tau``, exactly 1 for huge."""
+    """``alpha = 1 - exp(-tau)`` as ``-expm1(-tau)``: accurate for tiny ``tau``, 1 for huge."""
     return -torch.expm1(-tau)
 
 
@@ -109,7 +107,8 @@ def weights_from_density(sigma: Tensor, starts: Tensor, ends: Tensor) -> Weights
         sigma: ``[..., N]`` densities (any real; guarded).
         starts, ends: ``[..., N]`` interval boundaries along the ray.
     Example:
-        >>> s = torch.tensor([[0.0, 1.0, 1.0]]); a = torch.tensor([[0., 1, 2]]); b = torch.tensor([[1., 2, 3]])
+        >>> s = torch.tensor([[0.0, 1.0, 1.0]])
+        >>> a, b = torch.tensor([[0.0, 1, 2]]), torch.tensor([[1.0, 2, 3]])
         >>> weights_from_density(s, a, b).weights  # transmittance: [1.0, 1.0, 0.368]
         tensor([[0.0000, 0.6321, 0.2325]])
     """
@@ -130,7 +129,7 @@ class Composite(NamedTuple):
 def composite_from_sums(
     color: Tensor, opacity: Tensor, depth_unnormalised: Tensor, background: Tensor | None
 ) -> Composite:
-    """Finish per-ray sums into a :class:`Composite`: ``C + (1 - A) bg`` and ``depth = sum(w t) / A``.
+    """Per-ray sums -> :class:`Composite`: ``C + (1 - A) bg`` and ``depth = sum(w t) / A``.
 
     Args:
         color: ``[..., 3]`` ``sum_i w_i c_i``; opacity: ``[..., 1]`` ``A = sum_i w_i``;
@@ -181,9 +180,8 @@ def packed_exclusive_sum(x: Tensor, ray_ids: Tensor) -> Tensor:
     x64 = x.double()
     excl = torch.cumsum(x64, 0) - x64
     first = first_sample_of_ray(ray_ids)
-    segment = (
-        torch.cumsum(first.long(), 0) - 1
-    )  # [m] index of each sample's ray among the non-empty ones
+    # [m] index of each sample's ray among the non-empty ones
+    segment = torch.cumsum(first.long(), 0) - 1
     return excl - excl[first][segment]
 
 
@@ -207,9 +205,8 @@ class PackedWeights(NamedTuple):
     weights: Tensor  # [m] w_i = T_i alpha_i
     transmittance: Tensor  # [m] T_i (before sample i, tau_before included)
     alpha: Tensor  # [m]
-    optical_depth: (
-        Tensor  # [m] tau_i as guarded; a ray's sum is what it carries into its next segment
-    )
+    # [m] tau_i as guarded; a ray's sum is what it carries into its next segment
+    optical_depth: Tensor
 
 
 def weights_from_density_packed(
@@ -223,7 +220,8 @@ def weights_from_density_packed(
         ray_ids: ``[m]`` int64, non-decreasing.
         tau_before: ``[n_rays]`` optical depth in front of each ray's first sample (None: 0).
     Example:
-        >>> w = weights_from_density_packed(torch.tensor([0.0, 1.0, 1.0, 2.0]), torch.ones(4), torch.tensor([0, 0, 0, 1]))
+        >>> sigma, ray_ids = torch.tensor([0.0, 1.0, 1.0, 2.0]), torch.tensor([0, 0, 0, 1])
+        >>> w = weights_from_density_packed(sigma, torch.ones(4), ray_ids)
         >>> w.transmittance  # ray 0: [1.0, 1.0, 0.368]; ray 1 starts again at 1
         tensor([1.0000, 1.0000, 0.3679, 1.0000])
     """
@@ -246,7 +244,8 @@ def accumulate_along_rays(
 def composite_packed(
     weights: Tensor, rgb: Tensor, t: Tensor, ray_ids: Tensor, n_rays: int, background: Tensor | None
 ) -> Composite:
-    """:func:`composite` for packed samples: ``weights, t [m]``, ``rgb [m, 3]`` -> per-ray ``[n_rays, ...]``."""
+    """:func:`composite` for packed samples: ``weights, t [m]``, ``rgb [m, 3]`` -> per ray
+    ``[n_rays, ...]``."""
     return composite_from_sums(
         accumulate_along_rays(weights, ray_ids, n_rays, rgb),
         accumulate_along_rays(weights, ray_ids, n_rays),
@@ -258,13 +257,13 @@ def composite_packed(
 def distortion_loss_packed(
     weights: Tensor, s: Tensor, ds: Tensor, ray_ids: Tensor, n_rays: int
 ) -> Tensor:
-    """mip-NeRF 360's distortion loss (Barron et al. 2022, Eq. 15) of each ray's packed samples: ``[n_rays]``.
+    """mip-NeRF 360's distortion loss (Barron et al. 2022, Eq. 15) of packed samples: ``[n_rays]``.
 
-    ``L = sum_{i,j} w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 ds_i``: small when a ray's weight sits in one short
-    interval (a surface), large when it is spread along the ray (fog, floaters in front of the surface).
-    The double sum in O(m) for samples sorted along each ray:
-    ``sum_{i,j} w_i w_j |s_i - s_j| = 2 sum_i w_i (s_i W_i - S_i)``, with ``W_i = sum_{j<i} w_j`` and
-    ``S_i = sum_{j<i} w_j s_j`` (:func:`packed_exclusive_sum`).
+    ``L = sum_{i,j} w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 ds_i``: small when a ray's weight sits in
+    one short interval (a surface), large when it is spread along the ray (fog, floaters in front of
+    the surface). The double sum in O(m) for samples sorted along each ray:
+    ``sum_{i,j} w_i w_j |s_i - s_j| = 2 sum_i w_i (s_i W_i - S_i)``, with ``W_i = sum_{j<i} w_j``
+    and ``S_i = sum_{j<i} w_j s_j`` (:func:`packed_exclusive_sum`).
 
     Args:
         weights: ``[m]`` ``w_i``.
@@ -275,8 +274,8 @@ def distortion_loss_packed(
         n_rays: rays in the batch (rays without samples get 0).
     Example:
         >>> # half the weight at s = 0, half at s = 1: 2 x 0.5 x 0.5 x 1 = 0.5
-        >>> distortion_loss_packed(torch.tensor([0.5, 0.5]), torch.tensor([0.0, 1.0]), torch.zeros(2),
-        ...                        torch.tensor([0, 0]), 1)
+        >>> w, s = torch.tensor([0.5, 0.5]), torch.tensor([0.0, 1.0])
+        >>> distortion_loss_packed(w, s, torch.zeros(2), torch.tensor([0, 0]), 1)
         tensor([0.5000])
     """
     w_before = packed_exclusive_sum(weights, ray_ids).to(weights.dtype)

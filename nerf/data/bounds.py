@@ -1,23 +1,17 @@
-"""Scene bounds from the images themselves: the visual hull of the silhouettes, the cameras' frustum.
+"""Scene bounds from the images themselves: the silhouettes' visual hull, the cameras' frustum.
 
 Notation: a voxel grid of ``r^3`` cells over an axis-aligned box ``[lo, hi]``; cell centres
 ``x_c`` with half-size ``h`` (per axis). Cameras are OpenGL camera-to-world matrices with pinhole
 intrinsics (``pipeline.core.conventions``); ``u, v`` are pixel coordinates (column, row), ``z`` the
 depth along the optical axis.
 
-Visual hull (Laurentini 1994): a point of the object projects inside the object's silhouette in
-every view that sees it. A cell survives view ``k`` when
-
-* it reaches behind the camera, or its footprint leaves the image (the view cannot rule it
-  out here), or
-* its footprint -- a pixel rectangle that holds the whole projected cell (:func:`cell_footprints`)
-  -- contains at least one silhouette pixel (``alpha > alpha_min``).
-
-and it must be *seen* (its centre in front of the camera and inside the image) by at least
-``min_seen`` of the views, since a silhouette's cone reaches to infinity. The count of silhouette pixels in a
-footprint is read from a summed-area table in four lookups. Carving runs coarse to fine: a
-``coarse^3`` grid over the search box, then a ``fine^3`` grid over the bounding box of the coarse
-survivors grown by one coarse cell.
+Visual hull (Laurentini 1994, :func:`visual_hull`): a point of the object projects inside the
+object's silhouette in every view that sees it. A cell survives view ``k`` when it reaches behind
+the camera or its footprint leaves the image (the view cannot rule it out here), or when its
+footprint (:func:`cell_footprints`) contains at least one silhouette pixel (``alpha > alpha_min``,
+counted from a summed-area table in four lookups); and it must be *seen* (its centre in front of
+the camera and inside the image) by at least ``min_seen`` of the views, since a silhouette's cone
+reaches to infinity. Carving runs coarse to fine.
 
 Limits: a part of the object that leaves the frame in more than ``1 - min_seen`` of the views is
 seen too rarely and would be cut; the loader therefore does not carve when silhouettes touch the
@@ -25,9 +19,9 @@ image border in more than that fraction of the views (:func:`leaves_frame`). Geo
 shows (behind the object in every view that frames it) stays inside: the hull is the largest
 shape the silhouettes allow.
 
-Common frustum: without silhouettes, a cell is kept when at least ``min_fraction`` of the cameras
-see its centre inside the image and in front of the camera; the box of those cells is the region
-the images can say anything about.
+Common frustum (:func:`common_frustum`): without silhouettes, a cell is kept when at least
+``min_fraction`` of the cameras see its centre inside the image and in front of the camera; the
+box of those cells is the region the images can say anything about.
 """
 
 from __future__ import annotations
@@ -54,16 +48,18 @@ class Box(NamedTuple):
 
 
 class Carving(NamedTuple):
-    box: (
-        Box | None
-    )  # bounding box of the surviving cells (cell extents included); None: nothing survived
+    # bounding box of the surviving cells (cell extents included); None: nothing survived
+    box: Box | None
     occupied: np.ndarray  # [fine, fine, fine] bool, the fine grid's survivors (x, y, z index order)
     grid_box: Box  # the box the fine grid spans
     n_views: int
 
 
 def cell_centres(box: Box, res: int) -> tuple[np.ndarray, np.ndarray]:
-    """``([res^3, 3] centres, [3] half-size)`` of a ``res^3`` grid over ``box`` (x-major: index i*r*r + j*r + k)."""
+    """``([res^3, 3] centres, [3] half-size)`` of a ``res^3`` grid over ``box``.
+
+    x-major: cell ``(i, j, k)`` has index ``i*r*r + j*r + k``.
+    """
     half = (box.hi - box.lo) / (2 * res)
     axes = [box.lo[a] + (2 * np.arange(res) + 1) * half[a] for a in range(3)]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -73,7 +69,8 @@ def cell_centres(box: Box, res: int) -> tuple[np.ndarray, np.ndarray]:
 def project(
     points: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(u, v, z)`` each ``[n]``: pixel coordinates and z-depth of world points in an OpenGL camera."""
+    """``(u, v, z)``, each ``[n]``: pixel coordinates and z-depth of world points in an OpenGL
+    camera."""
     r = world_from_cam[:3, :3]
     p = (points - world_from_cam[:3, 3]) @ r  # camera coordinates, [n, 3]
     z = -p[:, 2]
@@ -82,7 +79,8 @@ def project(
 
 
 def summed_area(mask: np.ndarray) -> np.ndarray:
-    """``[h + 1, w + 1]`` inclusive prefix sums of ``mask`` ``[h, w]`` (a leading row and column of 0)."""
+    """``[h + 1, w + 1]`` inclusive prefix sums of ``mask [h, w]`` (a leading row and column of
+    0)."""
     s = np.zeros((mask.shape[0] + 1, mask.shape[1] + 1), np.int64)
     s[1:, 1:] = np.cumsum(np.cumsum(mask, 0, dtype=np.int64), 1)
     return s
@@ -95,7 +93,8 @@ def cell_footprints(
     cam: Pinhole,
     dilate_px: int = 0,
 ) -> tuple[np.ndarray, ...]:
-    """Per cell, a pixel rectangle that holds its whole projection, and whether it reaches behind the camera.
+    """Per cell, a pixel rectangle that holds its whole projection, and whether it reaches behind
+    the camera.
 
     A cell lies in the ball of radius ``rho = |half|`` around its centre, and the ball in the cube
     ``[x +- rho] x [y +- rho] x [z +- rho]`` aligned with the camera axes (``x, y, z`` the centre in
@@ -105,9 +104,8 @@ def cell_footprints(
     themselves are uncertain (recovered poses). Returns ``(u0, u1, v0, v1, behind)``, each
     ``[n]``: the rectangle ``[u0, u1) x [v0, v1)`` and ``behind`` (``z - rho <= 0``).
     """
-    p = (centres - world_from_cam[:3, 3]) @ world_from_cam[
-        :3, :3
-    ]  # [n, 3] camera coordinates (OpenGL)
+    # [n, 3] camera coordinates (OpenGL)
+    p = (centres - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
     rho = float(np.linalg.norm(half))
     z = -p[:, 2]
     behind = z - rho <= 1e-9
@@ -164,8 +162,8 @@ def carve(
     """``[res^3]`` bool survivors of a ``res^3`` grid over ``box`` carved by every silhouette.
 
     A survivor must also be seen (centre inside the image) by at least a fraction ``min_seen`` of
-    the views: a silhouette's cone reaches to infinity, and a cell that few views see is constrained by
-    too few of them to be told apart from the object.
+    the views: a silhouette's cone reaches to infinity, and a cell that few views see is constrained
+    by too few of them to be told apart from the object.
 
     Args:
         alphas: ``[n, h, w]`` coverage in [0, 1] (alpha channel or mask) of each view.
@@ -186,7 +184,8 @@ def carve(
 
 
 def leaves_frame(alphas: np.ndarray, alpha_min: float = 0.05) -> np.ndarray:
-    """``[n]`` bool: the views whose silhouette touches the image border (the object leaves the frame)."""
+    """``[n]`` bool: the views whose silhouette touches the image border (the object leaves the
+    frame)."""
     a = alphas > alpha_min
     return a[:, 0, :].any(1) | a[:, -1, :].any(1) | a[:, :, 0].any(1) | a[:, :, -1].any(1)
 
@@ -237,7 +236,8 @@ def visual_hull(
 def common_frustum(
     search: Box, poses: np.ndarray, cams: list[Pinhole], res: int = 64, min_fraction: float = 2 / 3
 ) -> Box | None:
-    """The box of the cells that at least ``min_fraction`` of the cameras see in front of them, in the image."""
+    """The box of the cells that at least ``min_fraction`` of the cameras see in front of them, in
+    the image."""
     centres, _ = cell_centres(search, res)
     seen = np.zeros(len(centres), np.int64)
     for pose, cam in zip(poses, cams):
@@ -248,6 +248,7 @@ def common_frustum(
 
 
 def search_box(poses: np.ndarray, far: float) -> Box:
-    """A cube that holds everything within ``far`` of every camera's view: the cameras' hull grown by ``far``."""
+    """A box that holds everything within ``far`` of any camera: the cameras' bounding box grown
+    by ``far``."""
     eyes = poses[:, :3, 3]
     return Box(eyes.min(0) - far, eyes.max(0) + far)

@@ -48,7 +48,6 @@ JSON, else Blender's documented 2 and 6).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import time
@@ -62,7 +61,7 @@ import torch
 from nerf.components.rays import view_rays
 from nerf.config import DataConfig
 from nerf.data import bounds
-from nerf.types import SceneBox
+from nerf.types import SceneBox, box_side
 from pipeline.core.colmap_io import ColmapFormatError, model_files, read_model
 from pipeline.core.conventions import (
     Pinhole,
@@ -75,6 +74,7 @@ from pipeline.core.conventions import (
 from pipeline.core.depthio import exact_depth_path
 from pipeline.core.distortion import CameraError, Distortion
 from pipeline.core.errors import NerflabError
+from pipeline.core.fsutil import read_json_object
 from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
 from pipeline.core.interop import box_from_ngp
 
@@ -124,12 +124,7 @@ class SceneData:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except OSError as e:
-        raise DatasetError(f"{path}: cannot read: {e}") from e
-    except ValueError as e:
-        raise DatasetError(f"{path}: not valid JSON: {e}") from e
+    return read_json_object(path, DatasetError)
 
 
 def _image_path(root: Path, file_path: str) -> Path:
@@ -462,10 +457,6 @@ def _as_scene_box(lo, hi) -> SceneBox:
     return SceneBox(tuple(float(x) for x in lo), tuple(float(x) for x in hi))
 
 
-def _side(lo, hi) -> float:
-    return float(np.max(np.asarray(hi, float) - np.asarray(lo, float)))
-
-
 def has_silhouettes(alphas: np.ndarray | None) -> bool:
     """True when most views show an object against transparency (else a visible background)."""
     if alphas is None or not len(alphas):
@@ -498,7 +489,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     from_sfm = meta.get("aabb_source") == "sfm_points"
     if aabb is not None and not from_sfm:
         box = _as_scene_box(*aabb).padded(padding)
-        return BoxChoice(box, "aabb", f"the dataset's aabb (side {_side(*aabb):.3g})")
+        return BoxChoice(box, "aabb", f"the dataset's aabb (side {box_side(*aabb):.3g})")
     far = _search_far(meta, layout, train.poses)
     search = bounds.search_box(train.poses, far)
     framed = (
@@ -534,7 +525,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         return BoxChoice(
             box,
             "sfm_points",
-            f"the pose stage's box around the SfM points (side {_side(*aabb):.3g})",
+            f"the pose stage's box around the SfM points (side {box_side(*aabb):.3g})",
         )
     try:
         ngp = box_from_ngp(meta)
@@ -547,7 +538,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
             _as_scene_box(*ngp),
             "ngp_aabb_scale",
             f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
-            f"(side {_side(*ngp):.3g})",
+            f"(side {box_side(*ngp):.3g})",
         )
     frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
@@ -570,7 +561,7 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         box,
         "cameras",
         f"{why}: the cube near/far allow around the cameras' focus point "
-        f"(side {_side(box.lo, box.hi):.3g})",
+        f"(side {box_side(box.lo, box.hi):.3g})",
     )
 
 

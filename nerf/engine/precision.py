@@ -1,9 +1,10 @@
-"""Device and arithmetic precision of a run: where it trains and whether matmuls run under bf16 autocast.
+"""Device and arithmetic precision of a run: where it trains, and whether its matmuls run under bf16
+autocast.
 
-``resolve_precision`` turns the config's ``"auto" | "fp32" | "bf16"`` into a decision plus the reason
-that the run's meta.json records; ``autocast_factory`` turns the decision into a context factory
-(``None`` for fp32, so callers pay nothing when autocast is off). Whether this CPU has bf16 units
-is read at run time (:func:`pipeline.core.machine.cpu_has_bf16`).
+:func:`resolve_precision` turns the config's ``"auto" | "fp32" | "bf16"`` into a decision plus the
+reason that the run's meta.json records; :func:`autocast_factory` turns the decision into a context
+factory (``None`` for fp32, so callers pay nothing when autocast is off). Whether this CPU has bf16
+units is read at run time (:func:`pipeline.core.machine.cpu_has_bf16`).
 """
 
 from __future__ import annotations

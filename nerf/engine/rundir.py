@@ -10,10 +10,11 @@ Layout (``RUN_DIR``)::
 
 A checkpoint is a dict: ``step``, ``model`` and ``optimizer`` state, the ``generator`` and
 ``torch_rng`` states, ``data_fingerprint``, ``config``, ``scene`` (box and background, enough to
-rebuild the model without the dataset) and ``elapsed_s`` (training seconds so far); a run that learns
-per-image appearance also holds ``appearance`` (the transforms' state, :mod:`nerf.components.appearance`), which
-``--resume`` restores and render and eval do not read (novel views use identity).
-``meta.json``'s ``run_format`` says which layout wrote the directory; only :data:`RUN_FORMAT` is read.
+rebuild the model without the dataset) and ``elapsed_s`` (training seconds so far); a run that
+learns per-image appearance also holds ``appearance`` (the transforms' state,
+:mod:`nerf.components.appearance`), which ``--resume`` restores and render and eval do not read
+(novel views use identity). ``meta.json``'s ``run_format`` says which layout wrote the directory;
+only :data:`RUN_FORMAT` is read.
 
 Every checkpoint is checked when it is loaded (:func:`load_checkpoint`: it unpickles, and holds
 :data:`CHECKPOINT_KEYS`). :func:`latest_checkpoint` takes the newest checkpoint that passes: a
@@ -37,6 +38,7 @@ from nerf.types import SceneBox
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import (
     atomic_path,
+    read_json_object,
     remove_dead_leftovers,
     write_json_atomic,
     write_text_atomic,
@@ -48,11 +50,7 @@ META = "meta.json"
 METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
 FINAL = "final.pt"
-CHECKPOINT_KEYS = (
-    "step",
-    "model",
-    "scene",
-)  # what render, eval and resume read from every checkpoint
+CHECKPOINT_KEYS = ("step", "model", "scene")  # what render, eval and resume read from each one
 
 log = logging.getLogger(__name__)
 
@@ -74,18 +72,9 @@ class CheckpointError(RunDirError):
 
 
 def _read_json(path: Path) -> dict:
-    """A run file's JSON object; unreadable or damaged files are a :class:`RunDirError` naming them."""
-    try:
-        obj = json.loads(path.read_text())
-    except OSError as e:
-        raise RunDirError(f"{path}: cannot read: {e}") from e
-    except ValueError as e:
-        raise RunDirError(
-            f"{path}: damaged (not valid JSON: {e}); retrain, or restore the file"
-        ) from e
-    if not isinstance(obj, dict):
-        raise RunDirError(f"{path}: damaged (a JSON object was expected, got {type(obj).__name__})")
-    return obj
+    """A run file's JSON object; unreadable or damaged files are a :class:`RunDirError` naming
+    them."""
+    return read_json_object(path, RunDirError, "retrain, or restore the file")
 
 
 def has_config(run_dir: Path) -> bool:
@@ -128,6 +117,11 @@ def checkpoint_dir(run_dir: Path) -> Path:
     return Path(run_dir) / CHECKPOINTS
 
 
+def final_checkpoint(run_dir: Path) -> Path:
+    """Where a finished run keeps its final checkpoint (it exists once the run is complete)."""
+    return checkpoint_dir(run_dir) / FINAL
+
+
 def periodic_checkpoint_name(step: int) -> str:
     return f"step_{step:07d}.pt"
 
@@ -152,7 +146,8 @@ _CHECKPOINT_TEMP = re.compile(r"^\.(?P<name>.+\.pt)\.(?:\d+-[0-9a-f]{8}\.)?[a-z0
 
 
 def remove_checkpoint_leftovers(ckpt_dir: Path) -> list[Path]:
-    """Remove the half-written checkpoint temporaries of dead writers in ``ckpt_dir``; the paths removed.
+    """Remove the half-written checkpoint temporaries of dead writers in ``ckpt_dir``; the paths
+    removed.
 
     A killed writer's temporary of ``step_0000400.pt`` would otherwise stay until that very name is
     written again, which never happens once the run is past it. Live writers' temporaries (and other
@@ -174,20 +169,18 @@ def prune_checkpoints(run_dir: Path, keep: int) -> None:
 
 
 def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
-    """The checkpoint at ``path``, checked: a :class:`CheckpointError` naming the file when it cannot
-    be unpickled (truncated, empty, garbage) or lacks any of :data:`CHECKPOINT_KEYS`."""
+    """The checkpoint at ``path``, checked: a :class:`CheckpointError` naming the file when it
+    cannot be unpickled (truncated, empty, garbage) or lacks any of :data:`CHECKPOINT_KEYS`."""
     path = Path(path)
     try:
         state = torch.load(path, map_location=device, weights_only=False)
     except FileNotFoundError as e:
         raise CheckpointError(f"{path}: checkpoint not found") from e
-    except (
-        Exception
-    ) as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ... for damaged files
+    # torch raises RuntimeError, EOFError, UnpicklingError, ... for damaged files
+    except Exception as e:
         size = path.stat().st_size if path.exists() else 0
-        detail = (str(e).splitlines() or ["no detail"])[0].split(". ")[
-            0
-        ]  # torch appends a paragraph of advice
+        # torch appends a paragraph of advice
+        detail = (str(e).splitlines() or ["no detail"])[0].split(". ")[0]
         raise CheckpointError(
             f"{path}: damaged checkpoint ({size} bytes; cannot be read: "
             f"{type(e).__name__}: {detail})"
@@ -209,8 +202,8 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
 def load_latest_checkpoint(
     run_dir: Path, device: torch.device | str = "cpu"
 ) -> tuple[Path, dict] | None:
-    """``(path, state)`` of the valid periodic or final checkpoint with the highest step (final.pt on a
-    tie); None when the run has no checkpoint at all.
+    """``(path, state)`` of the valid periodic or final checkpoint with the highest step (final.pt
+    on a tie); None when the run has no checkpoint at all.
 
     Candidates are opened newest first; a damaged one is logged (a warning naming it) and skipped.
     Raises :class:`RunDirError` naming the run directory and every damaged file when checkpoints
@@ -218,7 +211,8 @@ def load_latest_checkpoint(
     """
     d = checkpoint_dir(run_dir)
     final = d / FINAL
-    # Periodic checkpoints carry their step in the name; only final.pt has to be opened to read its step.
+    # Periodic checkpoints carry their step in the name; only final.pt has to be opened to read its
+    # step.
     periodic = sorted(d.glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]), reverse=True)
     damaged: list[CheckpointError] = []
     best: tuple[Path, dict] | None = None
@@ -257,9 +251,9 @@ def has_checkpoint_files(run_dir: Path) -> bool:
 
 
 def remove_unfinished(run_dir: Path, created: set[str], made_dir: bool) -> list[Path]:
-    """After a new run failed before its first checkpoint: remove the run files it ``created`` (names
-    of config.json, meta.json, metrics.jsonl, checkpoints that did not exist before it started), then
-    ``run_dir`` itself when ``made_dir`` and it is empty; the paths removed.
+    """After a new run failed before its first checkpoint: remove the run files it ``created``
+    (names of config.json, meta.json, metrics.jsonl, checkpoints that did not exist before it
+    started), then ``run_dir`` itself when ``made_dir`` and it is empty; the paths removed.
 
     Without a checkpoint there is nothing to render, evaluate or resume, so a config.json and a
     meta.json must not make the directory look like a run. Nothing is removed once any checkpoint
@@ -336,8 +330,8 @@ def clear_metrics(run_dir: Path) -> None:
 def load_run(
     run_dir: str | Path, checkpoint: Path | None = None, device: torch.device | None = None
 ):
-    """``(cfg, model, checkpoint dict, run meta)`` of a trained run (model in eval mode on ``device``),
-    with clear errors."""
+    """``(cfg, model, checkpoint dict, run meta)`` of a trained run (model in eval mode on
+    ``device``), with clear errors."""
     run_dir = Path(run_dir)
     if not has_config(run_dir):
         raise RunDirError(f"{run_dir}: not a nerflab run directory (no {CONFIG})")

@@ -3,27 +3,25 @@
 Notation: poses are ``[4, 4]`` OpenGL ``world_from_cam`` (camera +X right, +Y up, looking down -Z;
 :mod:`pipeline.core.conventions`). ``c_i`` are the training cameras' centres, ``p`` the centre the
 path circles (the run's box centre), ``u`` the *mean up*: the normalised mean of the cameras' +Y
-axes (world directions). Relative to ``p`` a camera has
+axes (world directions). Relative to ``p`` a camera has distance ``d_i = |c_i - p|``, height
+``h_i = (c_i - p) . u``, elevation ``e_i = arcsin(h_i / d_i)``, and an azimuth measured in the
+plane perpendicular to ``u`` from the first camera's direction.
 
-* distance ``d_i = |c_i - p|``,
-* height ``h_i = (c_i - p) . u`` and elevation ``e_i = arcsin(h_i / d_i)``,
-* azimuth measured in the plane perpendicular to ``u`` from the first camera's direction.
-
-Paths (every camera looks at ``p`` with up ``u``, through :func:`~pipeline.core.conventions.look_at_opengl`):
+Paths (every camera looks at ``p`` with up ``u``, :func:`pipeline.core.conventions.look_at_opengl`):
 
 * :func:`orbit_poses`: a circle about the axis through ``p`` along ``u`` at the mean distance
   ``d = mean(d_i)`` and the mean height ``h = mean(h_i)`` (horizontal radius ``sqrt(d^2 - h^2)``),
   starting at the first camera's azimuth; frame ``k`` of ``n`` at azimuth ``2 pi k / n`` (the end
   point is left out, so the video loops without a repeated frame).
 * :func:`spiral_poses`: mip-NeRF 360's render path for scenes shot all around (its
-  ``generate_ellipse_path``, with a circle for the ellipse): at distance ``d`` the elevation sweeps
-  once per revolution between the cameras' low and high elevation (10th and 90th percentile),
-  ``e(theta) = e_lo + (e_hi - e_lo) (1 - cos theta) / 2``, so the camera rises over one half of the
-  loop and sinks over the other, and the loop closes.
+  ``generate_ellipse_path``, with a circle for the ellipse): at distance ``d`` the elevation
+  ``e(theta) = e_lo + (e_hi - e_lo) (1 - cos theta) / 2`` sweeps once per revolution between the
+  cameras' low and high elevation (10th and 90th percentile), so the loop closes.
 
 Example::
 
-    >>> poses = np.stack([look_at_opengl((3 * np.cos(a), 3 * np.sin(a), 1.0), (0, 0, 0)) for a in range(8)])
+    >>> poses = np.stack([look_at_opengl((3 * np.cos(a), 3 * np.sin(a), 1.0), (0, 0, 0))
+    ...                   for a in range(8)])
     >>> orbit = orbit_poses(poses, np.zeros(3), 30)   # [30, 4, 4]
 """
 
@@ -67,7 +65,8 @@ def mean_up(poses: np.ndarray) -> np.ndarray:
 
 
 def camera_ring(poses: np.ndarray, centre) -> CameraRing:
-    """The training cameras' distances, elevations and azimuth frame about ``centre`` (module notation).
+    """The training cameras' distances, elevations and azimuth frame about ``centre`` (module
+    notation).
 
     Args:
         poses: ``[n, 4, 4]`` OpenGL ``world_from_cam``.
@@ -84,9 +83,8 @@ def camera_ring(poses: np.ndarray, centre) -> CameraRing:
     # azimuth 0: the first camera with a horizontal offset (one straight above the centre has none)
     k = int(np.argmax(np.linalg.norm(horizontal, axis=1) > MIN_HORIZONTAL * dist))
     h0 = horizontal[k]
-    if (
-        np.linalg.norm(h0) <= MIN_HORIZONTAL * dist[k]
-    ):  # every camera on the axis: any perpendicular
+    if np.linalg.norm(h0) <= MIN_HORIZONTAL * dist[k]:
+        # every camera on the axis: any perpendicular
         h0 = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
     axis0 = _unit(h0, "the azimuth-0 direction")
     axis1 = np.cross(up, axis0)
@@ -109,7 +107,7 @@ def _ring_poses(
 
 
 def orbit_poses(poses: np.ndarray, centre, n: int) -> np.ndarray:
-    """``[n, 4, 4]`` a circle at the training cameras' mean distance and mean height about ``centre``.
+    """``[n, 4, 4]`` a circle about ``centre`` at the training cameras' mean distance and height.
 
     Args:
         poses: ``[m, 4, 4]`` OpenGL ``world_from_cam`` of the training cameras.
@@ -157,7 +155,8 @@ PATH_KINDS: tuple[PathKind, ...] = ("orbit", "spiral")
 
 
 def path_poses(kind: PathKind, poses: np.ndarray, centre, n: int) -> np.ndarray:
-    """``[n, 4, 4]`` the path ``kind`` (:func:`orbit_poses` or :func:`spiral_poses`) of the training ``poses``."""
+    """``[n, 4, 4]`` the path ``kind`` (:func:`orbit_poses` or :func:`spiral_poses`) of the
+    training ``poses``."""
     if kind == "orbit":
         return orbit_poses(poses, centre, n)
     if kind == "spiral":

@@ -27,22 +27,18 @@ import torch
 from nerf.components.rays import render_view
 from nerf.data.loader import DatasetError, load_dataset
 from nerf.engine import rundir
-from nerf.engine.precision import autocast_factory, resolve_precision
-from nerf.engine.rundir import RunDirError, load_run
-from nerf.engine.trainer import chunk_memory_bytes
+from nerf.engine.rundir import RunDirError
 from nerf.export.camera_paths import PATH_KINDS, PathKind, path_poses
+from nerf.inference import OPACITY_FOR_DEPTH, masked_z_depth, open_run
 from nerf.types import SceneBox
 from pipeline.core import imageio
-from pipeline.core.conventions import Pinhole, z_from_ray_t
+from pipeline.core.conventions import Pinhole
 from pipeline.core.fsutil import (
     atomic_directory,
     directory_lock,
     refuse_non_directory,
     write_json_atomic,
 )
-from pipeline.core.machine import check_memory
-
-OPACITY_FOR_DEPTH = 0.5
 
 
 class PathFrame(NamedTuple):
@@ -90,8 +86,7 @@ def render_frame(
     t0 = time.perf_counter()
     out = render_view(model, pose, cam, chunk, autocast)
     acc = out["opacity"].numpy()
-    z = z_from_ray_t(out["depth"].numpy(), cam)
-    z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+    z = masked_z_depth(out["depth"].numpy(), acc, cam)
     return PathFrame(out["rgb"].numpy(), acc, z, time.perf_counter() - t0)
 
 
@@ -113,23 +108,6 @@ def box_z_range(poses: np.ndarray, box: SceneBox) -> tuple[float, float]:
     return max(float(z_centre.min()) - half_diagonal, 1e-3 * half_diagonal), float(
         z_centre.max()
     ) + half_diagonal
-
-
-def _load_for_rendering(run_dir: str | Path):
-    """``(cfg, model, checkpoint, meta, autocast, precision)`` of a run, its chunk memory checked first."""
-    if rundir.has_config(
-        Path(run_dir)
-    ):  # refused before the weights are read (load_run names a bad run dir)
-        saved = rundir.read_config(Path(run_dir))
-        check_memory(
-            chunk_memory_bytes(saved),
-            f"rendering chunks of {saved.train.chunk_rays} rays",
-            allow=saved.train.allow_large_memory,
-        )
-    cfg, model, ckpt, meta = load_run(run_dir)
-    device = model.background.device
-    precision, _ = resolve_precision(cfg.train.precision, device)
-    return cfg, model, ckpt, meta, autocast_factory(precision, device), precision
 
 
 def training_poses(
@@ -156,7 +134,7 @@ def open_path(
     """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.export.camera_paths`) of its training
     cameras about its box centre: ``n_frames`` frames with the first training camera's intrinsics
     (:func:`path_camera` of ``max_side`` and ``multiple``)."""
-    cfg, model, ckpt, meta, autocast, precision = _load_for_rendering(run_dir)
+    cfg, model, ckpt, meta, autocast, precision, _ = open_run(run_dir)
     train_poses, cam = training_poses(run_dir, data_dir)
     centre = model.box.centre.numpy()  # the box the run was trained in
     poses = path_poses(kind, train_poses, centre, n_frames)
@@ -202,7 +180,7 @@ def _render_locked(
     """:func:`render_run` once the lock of ``out_dir`` is held."""
     if path is not None and path not in PATH_KINDS:
         raise RunDirError(f"unknown camera path {path!r} (supported: {', '.join(PATH_KINDS)})")
-    cfg, model, ckpt, meta, autocast, precision = _load_for_rendering(run_dir)
+    cfg, model, ckpt, meta, autocast, precision, _ = open_run(run_dir)
     data = load_dataset(
         data_dir or meta["data_dir"],
         cfg.data,

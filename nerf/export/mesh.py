@@ -30,7 +30,7 @@ the level, normals pointing out of the dense side (down the density gradient). C
   that see it (the vertex lies within ``2 h`` of the depth the field renders at that pixel).
 
 Point cloud: every training view rendered; where the opacity is at least
-:data:`nerf.export.images.OPACITY_FOR_DEPTH`, the point at the expected termination depth ``o + t d``
+:data:`nerf.inference.OPACITY_FOR_DEPTH`, the point at the expected termination depth ``o + t d``
 (``t = sum w t / sum w``, :class:`nerf.components.volume.Composite`), coloured by the training image there.
 """
 
@@ -47,15 +47,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nerf.components.contraction import grid_coords
 from nerf.components.rays import render_view
 from nerf.components.volume import weights_from_density
 from nerf.data.loader import load_dataset
-from nerf.engine.precision import autocast_factory, resolve_precision
-from nerf.engine.rundir import load_run, read_meta
-from nerf.export.images import OPACITY_FOR_DEPTH
-from nerf.fields.mlp import FieldOutput
-from nerf.models.fast import FastModel
+from nerf.engine.rundir import read_meta
+from nerf.inference import OPACITY_FOR_DEPTH, OpenRun
 from nerf.types import SceneBox
 from pipeline.core.conventions import pixel_rays_opengl, project_opengl, z_from_ray_t
 from pipeline.core.errors import NerflabError
@@ -118,38 +114,6 @@ def grid_shape(
     return shape, h
 
 
-def model_density(model: torch.nn.Module, occupancy: bool = True) -> Callable[[Tensor], Tensor]:
-    """``[n, 3] normalised points -> [n]`` the density ``sigma_n`` the model renders with.
-
-    Paper model: the fine network's (the coarse one's without hierarchy); its density does not depend on
-    the view direction, which is fixed. Hash-grid model: the field's density (a contracted model's at the
-    contracted coordinates), times the occupancy grid when ``occupancy``.
-    """
-    if isinstance(model, FastModel):
-
-        def fast(x: Tensor) -> Tensor:
-            g = grid_coords(x) if model.contracted else x
-            if not occupancy:
-                return model.field.density(g)
-            keep = model.grid.query(
-                g
-            )  # the field is evaluated only where the renderer would sample it
-            s = torch.zeros(len(g), device=g.device)
-            if keep.any():
-                s[keep] = model.field.density(g[keep]).float()
-            return s
-
-        return fast
-    field = model.fine if model.fine is not None else model.coarse
-
-    def mlp(x: Tensor) -> Tensor:
-        d = torch.zeros_like(x)
-        d[:, 2] = 1.0
-        return field(x, d).sigma.reshape(-1).float()
-
-    return mlp
-
-
 @torch.no_grad()
 def sample_density(
     density: Callable[[Tensor], Tensor],
@@ -165,7 +129,7 @@ def sample_density(
     """The world density (see module docstring) on the grid of :func:`grid_shape` over ``[lo, hi]``.
 
     Args:
-        density: ``[n, 3] -> [n]`` normalised points to ``sigma_n`` (:func:`model_density`).
+        density: ``[n, 3] -> [n]`` normalised points to ``sigma_n`` (a model's :meth:`~nerf.models.base.RadianceModel.density_fn`).
         box: the model's box (its map to the normalised frame).
         lo, hi: ``[3]`` world corners of the exported region.
         progress: called with the number of points evaluated after each chunk.
@@ -257,13 +221,6 @@ def keep_largest(mesh: SurfaceMesh, n: int) -> SurfaceMesh:
 # Colours and points
 
 
-def model_field(model: torch.nn.Module) -> Callable[[Tensor, Tensor], FieldOutput]:
-    """``(x [n, 3] normalised, d [n, 3] unit) -> FieldOutput``: the field the model renders its colours with."""
-    if isinstance(model, FastModel):
-        return (lambda x, d: model.field(grid_coords(x), d)) if model.contracted else model.field
-    return model.fine if model.fine is not None else model.coarse
-
-
 @torch.no_grad()
 def colours_along_normals(
     model: torch.nn.Module,
@@ -279,7 +236,7 @@ def colours_along_normals(
     ``v - offset n`` (world units) in ``n_samples`` equal intervals, composited with Eq. 3 of the paper
     (:func:`nerf.components.volume.weights_from_density`) and divided by its opacity -- the rendering of that ray
     without what lies beyond the segment; the field's colour at ``v`` where the segment is transparent."""
-    field = model_field(model)
+    field = model.colour_field()
     dev = model.background.device
     box = model.box
     centre = box.centre.numpy()
@@ -417,22 +374,7 @@ class ExportConfig:
     seed: int = 0  # the point cloud's subset
 
 
-class LoadedRun(NamedTuple):
-    cfg: object  # nerf.config.RunConfig
-    model: torch.nn.Module
-    autocast: Callable | None
-    run_dir: Path
-
-
-def open_run(run_dir: str | Path) -> LoadedRun:
-    """The run's config, model (eval mode) and the autocast its evaluation uses."""
-    cfg, model, _, _ = load_run(run_dir)
-    device = model.background.device
-    precision, _ = resolve_precision(cfg.train.precision, device)
-    return LoadedRun(cfg, model, autocast_factory(precision, device), Path(run_dir))
-
-
-def export_box(run: LoadedRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
+def export_box(run: OpenRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
     """``(lo, hi)`` world: ``bounds`` or the run's box."""
     if bounds is not None:
         lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
@@ -446,11 +388,11 @@ def export_box(run: LoadedRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def density_grid(
-    run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
+    run: OpenRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
 ) -> DensityGrid:
     lo, hi = export_box(run, cfg.bounds)
     return sample_density(
-        model_density(run.model, cfg.occupancy),
+        run.model.density_fn(cfg.occupancy),
         run.model.box,
         lo,
         hi,
@@ -463,7 +405,7 @@ def density_grid(
 
 
 def export_mesh(
-    run: LoadedRun,
+    run: OpenRun,
     cfg: ExportConfig = ExportConfig(),
     progress: Progress | None = None,
     grid: DensityGrid | None = None,
@@ -514,7 +456,7 @@ def export_mesh(
 
 
 def export_points(
-    run: LoadedRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
+    run: OpenRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
 ) -> PointCloud:
     """The expected-depth point cloud of the training views (see module docstring)."""
     clouds = [

@@ -1,22 +1,20 @@
 """Radiance fields: callables ``(x, d) -> (rgb, sigma)``.
 
 Coordinates: ``x`` is a position in the *normalised scene box* (the padded AABB mapped to
-``[-1, 1]^3``, see :mod:`nerf.models.vanilla`), ``d`` a unit view direction in world axes. ``sigma`` is a
-density per normalised unit length.
+``[-1, 1]^3``, see :mod:`nerf.models.vanilla`), ``d`` a unit view direction in world axes.
+``sigma`` is a density per normalised unit length.
 
-The paper's field (Sec. 5.1, Fig. 7):
-    gamma(p) = (p, sin(2^0 pi p), cos(2^0 pi p), ..., sin(2^(L-1) pi p), cos(2^(L-1) pi p))   (Eq. 4)
+The paper's field (Sec. 5.1, Fig. 7; Eq. 4):
+    gamma(p) = (p, sin(2^0 pi p), cos(2^0 pi p), ..., sin(2^(L-1) pi p), cos(2^(L-1) pi p))
 applied per coordinate, with L = 10 for x and L = 4 for d. The raw ``p`` is included as in the
 reference implementation (the paper's Eq. 4 omits it), giving 3 + 3*2*10 = 63 inputs for x and
 27 for d. An 8-layer, 256-wide ReLU MLP with gamma(x) concatenated again to the output of the
 4th layer (the "skip" into the 5th) outputs sigma and a 256-d feature; the feature and gamma(d)
 go through one 128-unit ReLU layer to a sigmoid RGB.
 
-Density activation: the paper uses ReLU. We default to softplus (as mip-NeRF does): a ReLU has zero
-gradient wherever its input is negative, so a region that starts with negative pre-activations
-never receives a density gradient (the reference code hides this by adding noise to raw sigma);
-softplus is positive, smooth, has a gradient everywhere and equals ReLU for large inputs. ReLU is
-available as ``density_activation = "relu"``.
+Density activation: softplus by default (as mip-NeRF), the paper's ReLU as
+``density_activation = "relu"`` (docs/decisions.md#nerf-softplus-density).
+Entry points: :func:`make_field`, :class:`NerfMLP`, :func:`positional_encoding`.
 """
 
 from __future__ import annotations
@@ -42,8 +40,8 @@ def positional_encoding(p: Tensor, n_freqs: int, include_input: bool = True) -> 
     Args:
         p: ``[..., D]``.
     Returns:
-        ``[..., D * (include_input + 2 n_freqs)]`` ordered ``(p, sin(f_0 p), cos(f_0 p), sin(f_1 p), ...)``
-        with all D coordinates per sin/cos block.
+        ``[..., D * (include_input + 2 n_freqs)]`` ordered
+        ``(p, sin(f_0 p), cos(f_0 p), sin(f_1 p), ...)`` with all D coordinates per sin/cos block.
     """
     if n_freqs == 0:
         return p if include_input else p[..., :0]
@@ -129,7 +127,10 @@ class NerfMLP(nn.Module):
 
 
 def make_field(cfg: MlpFieldConfig) -> nn.Module:
-    """The paper's MLP field of ``cfg`` (the hash-grid field is built by :class:`nerf.models.fast.FastModel`)."""
+    """The paper's MLP field of ``cfg``.
+
+    The hash-grid field is built by :class:`nerf.models.fast.FastModel`.
+    """
     if not isinstance(cfg, MlpFieldConfig):
         raise TypeError(f"make_field builds the MLP field; got a {type(cfg).__name__}")
     return NerfMLP(cfg)

@@ -1,21 +1,21 @@
 """Fused kernels, built on first use with the machine's C++ compiler; plain PyTorch otherwise.
 
-The hash-grid encoding is overhead-bound in plain PyTorch (dozens of large temporary tensors per
-level). ``csrc/hashgrid.cpp`` does one pass over the points with OpenMP. Ray marching through the
-occupancy grid materialises ``[n_rays, K]`` tensors for every candidate step in plain PyTorch;
-``csrc/march.cpp`` counts each ray's samples, then fills them, in two OpenMP passes over the rays
-(uniform steps in ``t``, or a contracted model's steps in its stepping coordinate through the grid
-in contracted space, :mod:`nerf.components.contraction`). Each source is a separate extension, compiled by
-``torch.utils.cpp_extension`` with ``-O3 -march=native`` *on the machine that runs it* (so it uses
-that CPU's vector units, AVX-512 where present), cached per CPU-feature set. When no compiler or
-ninja is available, or a build fails, :func:`available` (hash grid) or :func:`march_available` is
-False and callers use the reference in :mod:`nerf.components.encodings` or :mod:`nerf.models.fast` (one log line says
-so). ``NERFLAB_NO_KERNELS=1`` disables the kernels.
+``csrc/hashgrid.cpp`` computes the hash-grid encoding in one OpenMP pass over the points;
+``csrc/march.cpp`` marches rays through the occupancy grid, counting each ray's samples and then
+filling them, in two OpenMP passes over the rays (uniform steps in ``t``, or a contracted model's
+steps in its stepping coordinate through the grid in contracted space,
+:mod:`nerf.components.contraction`); docs/decisions.md#nerf-fused-cpu-kernels says why. Each
+source is a separate extension, compiled by ``torch.utils.cpp_extension`` with
+``-O3 -march=native`` *on the machine that runs it* (so it uses that CPU's vector units, AVX-512
+where present), cached per CPU-feature set. When no compiler or ninja is available, or a build
+fails, :func:`available` (hash grid) or :func:`march_available` is False and callers use the
+reference in :mod:`nerf.components.encodings` or :mod:`nerf.models.fast` (one log line says so).
+``NERFLAB_NO_KERNELS=1`` disables the kernels; :func:`prepare` builds them ahead of a timed run.
 
 Positions receive no gradient through the fused encoding (NeRF training does not optimise them);
 the table gradient is exact. The marcher returns integers and sample positions (and a contracted
-ray's stepping coordinates) equal bit for bit to the reference's (it has no gradient; callers use the
-reference where one is needed).
+ray's stepping coordinates) equal bit for bit to the reference's (it has no gradient; callers use
+the reference where one is needed).
 """
 
 from __future__ import annotations
@@ -40,7 +40,10 @@ def _cpu_tag() -> str:
 
 
 class _Extension:
-    """One source in ``csrc/``, built on first use; ``module`` stays None where it cannot be (``error`` says why)."""
+    """One source in ``csrc/``, built on first use.
+
+    ``module`` stays None where it cannot be built (``error`` says why).
+    """
 
     def __init__(self, name: str, source: str, what: str, extra_cflags: tuple[str, ...] = ()):
         self.name = name  # the extension module's name
@@ -96,7 +99,8 @@ class _Extension:
 
 
 _hashgrid = _Extension("nerflab_hashgrid", "hashgrid.cpp", "hash grid")
-# No fused multiply-add contraction: the marcher's t and x must round exactly as PyTorch's separate ops.
+# No fused multiply-add contraction: the marcher's t and x must round exactly as PyTorch's separate
+# ops.
 _march = _Extension("nerflab_march", "march.cpp", "marcher", ("-ffp-contract=off",))
 MARCH_MAX_RES = 1290  # the marcher's cell indices are int32: res^3 < 2^31
 MARCH_MAX_STEPS = 2**24  # |k| up to which a step index is exact as a float32
@@ -125,8 +129,8 @@ def march_status() -> str:
 def prepare(device: torch.device) -> float:
     """Build (or load from the cache) every kernel for ``device`` now; the seconds it took.
 
-    A first use on a new CPU compiles them (tens of seconds): callers with a time budget call this
-    before their clock starts, so the build is not charged to training."""
+    A first use on a new CPU compiles them: callers with a time budget call this before their
+    clock starts, so the build is not charged to training."""
     if device.type != "cpu":
         return 0.0
     t0 = time.perf_counter()
@@ -179,12 +183,13 @@ def march_range(
 
     Steps ``k0 <= k < k1`` at ``t = near + (k + u) * step`` kept where ``t < far`` and the cell of
     ``o + t * d`` is occupied; ``res <= MARCH_MAX_RES``, ``-MARCH_MAX_STEPS <= k0``,
-    ``k1 <= MARCH_MAX_STEPS``. Returns ``(ray [m] int64, k [m] int64, t [m] float32)``, ray-major then
-    ``k``, equal bit for bit to the reference's."""
+    ``k1 <= MARCH_MAX_STEPS``. Returns ``(ray [m] int64, k [m] int64, t [m] float32)``, ray-major
+    then ``k``, equal bit for bit to the reference's."""
     ext = _march.load()
     if ext is None:
         raise RuntimeError(
-            f"the fused marcher is unavailable ({_march.error}); callers check march_available first"
+            f"the fused marcher is unavailable ({_march.error}); "
+            "callers check march_available first"
         )
     return ext.march_range(o, d, near, far, u, occupied, int(res), float(step), int(k0), int(k1))
 
@@ -193,7 +198,8 @@ def march_range_contracted(
     o: Tensor,  # [n, 3] float32 ray origins (normalised box units)
     d: Tensor,  # [n, 3] float32 unit ray directions
     u: Tensor,  # [n, 1] float32 jitter, in units of a step
-    spacing: NamedTuple,  # nerf.components.contraction.Spacing, float32, every field [n, 1] (nerf.components.contraction.ray_spacing)
+    # nerf.components.contraction.Spacing (from ray_spacing), float32, every field [n, 1]
+    spacing: NamedTuple,
     occupied: Tensor,  # [res^3] bool, OccupancyGrid.occupied (over grid coordinates)
     res: int,
     step: float,
@@ -203,13 +209,15 @@ def march_range_contracted(
     """Fused equivalent of :func:`nerf.models.fast._march_range_reference` with ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``s = u_lo + (k + u) * step`` in the stepping coordinate, kept where
-    ``s < u_hi`` and the cell of ``grid_coords(o + t * d)``, ``t = spacing.t_of(s)``, is occupied; the same
-    limits as :func:`march_range`. Returns ``(ray [m] int64, k [m] int64, t [m] float32, s [m] float32)``,
-    ray-major then ``k``, equal bit for bit to the reference's."""
+    ``s < u_hi`` and the cell of ``grid_coords(o + t * d)``, ``t = spacing.t_of(s)``, is occupied;
+    the same limits as :func:`march_range`. Returns
+    ``(ray [m] int64, k [m] int64, t [m] float32, s [m] float32)``, ray-major then ``k``, equal bit
+    for bit to the reference's."""
     ext = _march.load()
     if ext is None:
         raise RuntimeError(
-            f"the fused marcher is unavailable ({_march.error}); callers check march_available first"
+            f"the fused marcher is unavailable ({_march.error}); "
+            "callers check march_available first"
         )
     return ext.march_range_contracted(
         o,

@@ -15,10 +15,11 @@ rays advance a segment of steps at a time with a density-only pass without gradi
 behind transmittance ``early_stop_eps`` are dropped and finished rays stop, before the full pass.
 
 Contracted models (``SamplingConfig.contraction``, for captures whose background is real): the field
-and the occupancy grid live in the grid coordinates ``contract(x) / 2`` of :mod:`nerf.components.contraction`,
-every ray is marched from its origin to effectively infinity, at uniform steps of ``dt`` inside the
-box and uniform in disparity outside it (:class:`~nerf.components.contraction.Spacing`); the box is no longer a
-bound, only where space stops being linear.
+and the occupancy grid live in the grid coordinates ``contract(x) / 2`` of
+:mod:`nerf.components.contraction`, every ray is marched from its origin to effectively infinity, at
+uniform steps of ``dt`` inside the box and uniform in disparity outside it
+(:class:`~nerf.components.contraction.Spacing`); the box is then not a bound, only where space stops
+being linear.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from nerf.components.volume import (
 from nerf.config import HashGridFieldConfig, SamplingConfig
 from nerf.fields.mlp import FieldOutput
 from nerf.kernels import extensions as kernels
+from nerf.models.base import RadianceModel, TrainingCallback
 from nerf.models.vanilla import (
     RenderResult,
     composite_to_world,
@@ -100,17 +102,17 @@ class FastField(nn.Module):
             nn.init.zeros_(self.residual_net[-1].weight)
             nn.init.zeros_(self.residual_net[-1].bias)
 
-        # opponent: the last layer has one row per opponent channel (nerf.components.colour.OPPONENT), rotated to RGB
-        # logits, so Adam scales the chroma rows' updates by their own gradients' statistics instead of
-        # the luminance residual that dominates each RGB row
+        # opponent: the last layer has one row per opponent channel
+        # (nerf.components.colour.OPPONENT), rotated to RGB logits, so Adam scales the chroma rows'
+        # updates by their own gradients' statistics instead of the luminance residual that
+        # dominates each RGB row
         if cfg.color_basis == "opponent":
             self.register_buffer("opponent_to_rgb", torch.tensor(OPPONENT), persistent=False)
         else:
             self.opponent_to_rgb = None
 
-        if (
-            cfg.dir_warmup_steps > 0
-        ):  # the SH bands' weights, saved with the weights (rendering uses the last)
+        # the SH bands' weights, saved with the weights (rendering uses the last)
+        if cfg.dir_warmup_steps > 0:
             self.register_buffer("sh_window", sh_band_window(cfg.sh_degree, 0.0))
         else:
             self.sh_window = None
@@ -136,7 +138,8 @@ class FastField(nn.Module):
         return trunc_exp(self._trunk(x)[:, 0].float())
 
     def trunk(self, x: Tensor) -> Tensor:
-        """``[n, 3] -> [n, 1 + geo_dim]``: the density logit and the geometry features (see :meth:`colour`)."""
+        """``[n, 3] -> [n, 1 + geo_dim]``: the density logit and the geometry features (see
+        :meth:`colour`)."""
         return self._trunk(x)
 
     def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
@@ -144,7 +147,8 @@ class FastField(nn.Module):
         return FieldOutput(self.colour(h, d), trunc_exp(h[:, :1].float()))
 
     def colour(self, h: Tensor, d: Tensor) -> Tensor:
-        """``[n, 3]`` colour in [0, 1] from :meth:`trunk`'s ``h [n, 1 + geo_dim]`` and directions ``d [n, 3]``."""
+        """``[n, 3]`` colour in [0, 1] from :meth:`trunk`'s ``h [n, 1 + geo_dim]`` and directions
+        ``d [n, 3]``."""
         geo = h[:, 1:]
         if self.residual_net is not None:
             logits = mlp(self.color_net, geo) + mlp(
@@ -175,10 +179,11 @@ class BackgroundModel(nn.Module):
 class OccupancyGrid(nn.Module):
     """Which cells of the normalised box may hold density (``res^3`` cells over ``[-1, 1]^3``).
 
-    ``density`` is a running max with decay: at each update ``density = max(decay * density, sigma)``
-    with ``sigma`` the field's density at a random point of each cell; a cell is occupied when its
-    value exceeds ``min(mean, threshold)``, where ``threshold`` is the density that gives opacity
-    ``alpha_threshold`` over one marching step. Before the first update every cell is occupied.
+    ``density`` is a running max with decay: at each update
+    ``density = max(decay * density, sigma)`` with ``sigma`` the field's density at a random point
+    of each cell; a cell is occupied when its value exceeds ``min(mean, threshold)``, where
+    ``threshold`` is the density that gives opacity ``alpha_threshold`` over one marching step.
+    Before the first update every cell is occupied.
     """
 
     def __init__(self, res: int, step: float, alpha_threshold: float = 0.01, decay: float = 0.95):
@@ -232,11 +237,12 @@ class OccupancyGrid(nn.Module):
 class Packed(NamedTuple):
     ray_ids: Tensor  # [m] long, non-decreasing
     t: Tensor  # [m] sample positions (normalised units)
-    dt: Tensor  # [m] interval lengths (normalised units; a contracted model's: of its stepping coordinate u)
-    s: Tensor | None = (
-        None  # [m] positions in the stepping coordinate (t, or a contracted model's u): the
-    )
-    # coordinate the intervals dt are measured in (the distortion loss's, nerf.components.volume.distortion_loss_packed)
+    # [m] interval lengths (normalised units; a contracted model's: of its stepping coordinate u)
+    dt: Tensor
+    # [m] positions in the stepping coordinate (t, or a contracted model's u): the coordinate the
+    # intervals dt are measured in (the distortion loss's,
+    # nerf.components.volume.distortion_loss_packed)
+    s: Tensor | None = None
 
 
 def _march_range(
@@ -251,13 +257,15 @@ def _march_range(
     k1: int,
     spacing: Spacing | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t, u)`` of those in occupied cells.
+    """Candidate steps ``k0 <= k < k1`` of every ray: ``(ray index, k, t, u)`` of those in occupied
+    cells.
 
-    Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it, uniform steps
-    in the spacing's stepping coordinate (:mod:`nerf.components.contraction`), the grid queried in contracted space.
-    Both run the fused marcher (:func:`nerf.kernels.extensions.march_range`, :func:`~nerf.kernels.extensions.march_range_contracted`,
-    equal bit for bit) where it is built and no gradient is asked of ``t`` or ``u``; otherwise
-    :func:`_march_range_reference`."""
+    Without ``spacing``, uniform steps in ``t`` from ``near`` (``u`` is then ``None``); with it,
+    uniform steps in the spacing's stepping coordinate (:mod:`nerf.components.contraction`), the
+    grid queried in contracted space. Both run the fused marcher
+    (:func:`nerf.kernels.extensions.march_range`,
+    :func:`~nerf.kernels.extensions.march_range_contracted`, equal bit for bit) where it is built
+    and no gradient is asked of ``t`` or ``u``; otherwise :func:`_march_range_reference`."""
     if spacing is None:
         if _fused_marcher_applies((o, d, near, far, u), (near, u), grid.res, k0, k1):
             ray, k, t = kernels.march_range(
@@ -274,9 +282,10 @@ def _march_range(
 def _fused_marcher_applies(
     inputs: tuple[Tensor, ...], differentiable: tuple[Tensor, ...], res: int, k0: int, k1: int
 ) -> bool:
-    """float32 CPU ``inputs`` within the kernel's index range, the kernel built, and no autograd graph wanted
-    through the returned ``t`` (and ``u``), which are differentiable in ``differentiable`` (the uncontracted
-    ``t = near + (k + u) step`` in ``near`` and the jitter ``u``; a contracted ray's in ``u`` and its spacing)."""
+    """float32 CPU ``inputs`` within the kernel's index range, the kernel built, and no autograd
+    graph wanted through the returned ``t`` (and ``u``), which are differentiable in
+    ``differentiable`` (the uncontracted ``t = near + (k + u) step`` in ``near`` and the jitter
+    ``u``; a contracted ray's in ``u`` and its spacing)."""
     if any(a.dtype != torch.float32 for a in inputs):
         return False
     if res > kernels.MARCH_MAX_RES or (
@@ -300,7 +309,8 @@ def _march_range_reference(
     k1: int,
     spacing: Spacing | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """Plain-PyTorch :func:`_march_range` over ``[n, K]`` candidate tensors (the fused marcher's oracle)."""
+    """Plain-PyTorch :func:`_march_range` over ``[n, K]`` candidate tensors (the fused marcher's
+    oracle)."""
     k = torch.arange(k0, k1, device=o.device, dtype=o.dtype)
     if spacing is None:
         t = near + (k[None] + u) * step  # [n, K]
@@ -332,15 +342,16 @@ def _packed(
         lo = torch.maximum(t - 0.5 * step, near[ray_ids, 0])
         hi = torch.minimum(t + 0.5 * step, far[ray_ids, 0])
         return Packed(ray_ids, t, (hi - lo).clamp_min(0.0), t)
-    # Interval of each sample in the stepping coordinate: [u - step/2, u + step/2] clipped to the ray's range
-    # (a contracted model's densities are per unit of u: nerf.components.contraction).
+    # Interval of each sample in the stepping coordinate: [u - step/2, u + step/2] clipped to the
+    # ray's range (a contracted model's densities are per unit of u: nerf.components.contraction).
     lo = torch.maximum(uu - 0.5 * step, spacing.u_lo[ray_ids, 0])
     hi = torch.minimum(uu + 0.5 * step, spacing.u_hi[ray_ids, 0])
     return Packed(ray_ids, t, (hi - lo).clamp_min(0.0), uu)
 
 
 def _n_steps(near: Tensor, far: Tensor, step: float, spacing: Spacing | None) -> int:
-    """Steps of the longest ray (in ``t`` without ``spacing``, in its stepping coordinate with it)."""
+    """Steps of the longest ray (in ``t`` without ``spacing``, in its stepping coordinate with
+    it)."""
     if not len(near):
         return 0
     span = (far - near) if spacing is None else (spacing.u_hi - spacing.u_lo)
@@ -364,8 +375,9 @@ def march(
     jitter: bool,
     spacing: Spacing | None = None,
 ) -> Packed:
-    """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``; ``spacing``:
-    a contracted model's (:mod:`nerf.components.contraction`, which then replaces ``near, far``)."""
+    """Uniform samples in occupied cells (see module docstring). ``near, far``: ``[n, 1]``;
+    ``spacing``: a contracted model's (:mod:`nerf.components.contraction`, which then replaces
+    ``near, far``)."""
     n = o.shape[0]
     k_max = _n_steps(near, far, step, spacing)
     if k_max == 0:
@@ -390,9 +402,9 @@ def _segments(
     segment: int,
     spacing: Spacing | None = None,
 ):
-    """Yield ``(active rays, ray, k, t, u, packed)`` per segment of ``segment`` steps. The caller adds each
-    segment's optical depth into ``tau_sum``; rays whose transmittance fell below ``eps`` (or that left
-    the box) are dropped before the next segment."""
+    """Yield ``(active rays, ray, k, t, u, packed)`` per segment of ``segment`` steps. The caller
+    adds each segment's optical depth into ``tau_sum``; rays whose transmittance fell below ``eps``
+    (or that left the box) are dropped before the next segment."""
     k_max = _n_steps(near, far, step, spacing)
     active = torch.arange(len(o), device=o.device)
     for k0 in range(0, k_max, segment):
@@ -438,8 +450,8 @@ def march_terminated(
 ) -> Packed:
     """Like :func:`march`, with early ray termination: rays advance ``segment`` steps at a time; a
     density-only pass per segment carries each ray's optical depth forward, samples behind
-    transmittance ``eps`` are dropped and finished rays stop marching. ``density_fn`` takes normalised
-    points (a contracted model's contracts them itself)."""
+    transmittance ``eps`` are dropped and finished rays stop marching. ``density_fn`` takes
+    normalised points (a contracted model's contracts them itself)."""
     n = o.shape[0]
     u = _jitter(n, o.device, generator, jitter)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
@@ -468,15 +480,17 @@ def march_terminated(
     return _packed(ray_ids[order], ts[order], near, far, step, us, spacing)
 
 
-# Samples per round of the gradient-free renderer: each ray's occupied samples are evaluated this many at a
-# time, so the samples of its last round behind the surface are evaluated for nothing; fewer per round waste
-# fewer of them and cost more passes (README, "render time").
+# Samples per round of the gradient-free renderer: each ray's occupied samples are evaluated this
+# many at a time, so the samples of its last round behind the surface are evaluated for nothing;
+# fewer per round waste fewer of them and cost more passes
+# (docs/results/benchmarks.md#rendering-without-gradients).
 RENDER_SEGMENT = 8
 
 
 class SplitField(NamedTuple):
     """A field in two parts, so rendering can skip the colour of samples that cannot be seen:
-    ``trunk(x [m, 3]) -> h [m, 1 + F]`` (density logit first) and ``colour(h [k, 1 + F], d [k, 3]) -> [k, 3]``."""
+    ``trunk(x [m, 3]) -> h [m, 1 + F]`` (density logit first) and
+    ``colour(h [k, 1 + F], d [k, 3]) -> [k, 3]``."""
 
     trunk: Callable[[Tensor], Tensor]
     colour: Callable[[Tensor, Tensor], Tensor]
@@ -496,15 +510,17 @@ def render_terminated(
     spacing: Spacing | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, int]:
     """Gradient-free rendering with early termination: every ray's occupied samples are marched once
-    (:func:`march`, unjittered), then evaluated ``segment`` samples of each ray at a time; colour, opacity
-    and depth accumulate per ray, and a ray stops when its transmittance falls below ``eps`` (or its samples
-    run out). Returns the per-ray sums ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1])`` (finish
-    them with :func:`nerf.components.volume.composite_from_sums`) and the number of samples evaluated; they equal
-    :func:`nerf.components.volume.composite_packed` of the same samples.
+    (:func:`march`, unjittered), then evaluated ``segment`` samples of each ray at a time; colour,
+    opacity and depth accumulate per ray, and a ray stops when its transmittance falls below ``eps``
+    (or its samples run out). Returns the per-ray sums
+    ``(rgb [n, 3], opacity [n, 1], depth_unnormalised [n, 1])`` (finish them with
+    :func:`nerf.components.volume.composite_from_sums`) and the number of samples evaluated; they
+    equal :func:`nerf.components.volume.composite_packed` of the same samples.
 
-    ``field``: ``(x, d) -> FieldOutput``, or a :class:`SplitField`, whose colour is then evaluated only
-    for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a round behind a
-    ray's surface add at most ``eps`` of its colour; opacity and depth still count them)."""
+    ``field``: ``(x, d) -> FieldOutput``, or a :class:`SplitField`, whose colour is then evaluated
+    only for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a
+    round behind a ray's surface add at most ``eps`` of its colour; opacity and depth still count
+    them)."""
     n = o.shape[0]
     rgb = torch.zeros(n, 3, device=o.device)
     acc = torch.zeros(n, 1, device=o.device)
@@ -521,9 +537,8 @@ def render_terminated(
         rank = first + lane  # [S] the round's sample ranks along a ray
         take = rank[None, :] < counts[active, None]  # [a, S]
         idx = (starts[active, None] + rank[None, :])[take]  # [m] ray-major
-        ray = torch.repeat_interleave(
-            torch.arange(len(active), device=o.device), take.sum(1)
-        )  # [m] into active
+        # [m] into active
+        ray = torch.repeat_interleave(torch.arange(len(active), device=o.device), take.sum(1))
         gid = active[ray]
         t = p.t[idx]
         x = o[gid] + t[:, None] * d[gid]
@@ -552,7 +567,7 @@ def render_terminated(
     return rgb, acc, dep, count
 
 
-class FastModel(nn.Module):
+class FastModel(RadianceModel):
     """Hash-grid field + occupancy grid + (optional) background model."""
 
     def __init__(
@@ -568,7 +583,8 @@ class FastModel(nn.Module):
     ):
         super().__init__()
         self.field = FastField(field_cfg)
-        self.contracted = contracted  # the field and the grid live in contracted space (nerf.components.contraction)
+        # the field and the grid live in contracted space (nerf.components.contraction)
+        self.contracted = contracted
         self.box = box
         self.sampling = sampling
         self.step = 2.0 * math.sqrt(3.0) / sampling.march_steps
@@ -589,6 +605,34 @@ class FastModel(nn.Module):
             )
         )
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
+
+    def training_callbacks(self, generator: torch.Generator | None) -> list[TrainingCallback]:
+        """Before each step: the direction warm-up and the occupancy-grid update."""
+        return [TrainingCallback("before_step", lambda step: self.before_step(step, generator))]
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        return self.grid
+
+    def density_fn(self, occupancy: bool = True) -> Callable[[Tensor], Tensor]:
+        """The field's density (a contracted model's at the contracted coordinates), times the
+        occupancy grid when ``occupancy`` (evaluated only where the renderer would sample)."""
+
+        def density(x: Tensor) -> Tensor:  # [n, 3] normalised -> [n]
+            g = grid_coords(x) if self.contracted else x
+            if not occupancy:
+                return self.field.density(g)
+            keep = self.grid.query(g)
+            s = torch.zeros(len(g), device=g.device)
+            if keep.any():
+                s[keep] = self.field.density(g[keep]).float()
+            return s
+
+        return density
+
+    def colour_field(self) -> Callable[[Tensor, Tensor], FieldOutput]:
+        if self.contracted:
+            return lambda x, d: self.field(grid_coords(x), d)
+        return self.field
 
     def before_step(self, step: int, generator: torch.Generator | None) -> None:
         """Occupancy-grid maintenance, called by the trainer before each step."""
@@ -619,7 +663,8 @@ class FastModel(nn.Module):
         n = o.shape[0]
         s = self.sampling
         jitter = train and s.perturb
-        # contracted: every ray runs from its origin to FAR (nerf.components.contraction), not only through the box
+        # contracted: every ray runs from its origin to FAR (nerf.components.contraction), not only
+        # through the box
         sp = ray_spacing(o, d, q=self.step * s.contraction_steps) if self.contracted else None
         field = self._contracted_field if self.contracted else self.field
         density = self._contracted_density if self.contracted else self.field.density
@@ -675,7 +720,9 @@ class FastModel(nn.Module):
         out = field(x, d[p.ray_ids])
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
-        reg = None  # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided auto: off)
+        # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided
+        # auto: off)
+        reg = None
         if train and s.distortion == "on" and s.distortion_weight > 0:
             reg = (
                 s.distortion_weight

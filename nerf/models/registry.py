@@ -1,10 +1,15 @@
-"""The model a run config describes: the paper's MLP model or the fast hash-grid model.
+"""The model kinds: which model a run config describes, what it can do, and what a step costs.
 
-The one place that maps a field config's type to a model class (the trainer builds with it, and
-:func:`nerf.engine.rundir.load_run` rebuilds a trained run with it before loading its weights).
+The one place that tells the kinds apart (by ``cfg.field.kind``): the trainer builds with
+:func:`make_model`, :func:`nerf.engine.rundir.load_run` rebuilds a trained run with it before
+loading its weights, and the adaptive rules, the memory budget and the trainer ask
+:func:`model_kind` what a kind supports instead of testing types.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
 
 from torch import nn
 
@@ -19,11 +24,12 @@ from pipeline.core.errors import ConfigError
 def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
     """Paper MLP with coarse (+ fine, when hierarchical) networks, or the fast hash grid.
 
-    ``background``: the fixed RGB behind the volume (a sequence of 3 floats). ``sampling.contraction``
-    builds a contracted fast model only when it says ``"on"`` (the trainer resolves ``"auto"`` from the
-    data first; an undecided ``"auto"`` builds the uncontracted model, as before the setting existed).
+    ``background``: the fixed RGB behind the volume (a sequence of 3 floats).
+    ``sampling.contraction`` builds a contracted fast model only when it says ``"on"`` (the trainer
+    resolves ``"auto"`` from the data first; an undecided ``"auto"`` builds the uncontracted model,
+    docs/decisions.md#nerf-undecided-contraction).
     """
-    if isinstance(cfg.field, C.HashGridFieldConfig):
+    if cfg.field.kind == "hashgrid":
         return FastModel(
             cfg.field,
             cfg.sampling,
@@ -39,3 +45,52 @@ def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
     coarse = make_field(cfg.field)
     fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
     return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))
+
+
+# Bytes per sample of one training step (forward activations, their gradients, the packed-sample
+# bookkeeping), rounded up from the peak memory of real steps
+# (docs/decisions.md#nerf-step-memory-estimate).
+HASHGRID_SAMPLE_BYTES = 320
+MLP_SAMPLE_BYTES_PER_UNIT = 6  # per sample and hidden unit (trunk layers and colour head)
+
+
+def _hashgrid_ray_bytes(cfg: C.RunConfig) -> int:
+    s = cfg.sampling
+    steps = s.march_steps
+    if s.contraction == "on":  # the steps outside the box (nerf.components.contraction)
+        steps += 2 * s.contraction_steps
+    return steps * HASHGRID_SAMPLE_BYTES
+
+
+def _mlp_ray_bytes(cfg: C.RunConfig) -> int:
+    s, f = cfg.sampling, cfg.field
+    samples = s.n_coarse + (s.n_fine + s.n_coarse if s.hierarchical else 0)
+    return samples * (f.width * f.depth + f.color_width) * MLP_SAMPLE_BYTES_PER_UNIT
+
+
+@dataclass(frozen=True)
+class ModelKind:
+    """What a model kind supports (the adaptive rules only decide what the kind can use)."""
+
+    name: str
+    fused_kernels: bool  # uses the C++ kernels of nerf.kernels (built before the training clock)
+    unbounded: bool  # contraction, a learned background and the distortion loss apply
+    view_dependence_probe: bool  # the probe can measure whether the view direction pays
+    # training-step memory per ray (nerf.engine.budget)
+    step_bytes_per_ray: Callable[[C.RunConfig], int]
+
+
+MODELS: dict[str, ModelKind] = {
+    "hashgrid": ModelKind("hashgrid", True, True, True, _hashgrid_ray_bytes),
+    "mlp": ModelKind("mlp", False, False, False, _mlp_ray_bytes),
+}
+
+
+def model_kind(cfg: C.RunConfig) -> ModelKind:
+    """The :class:`ModelKind` of ``cfg``'s field."""
+    try:
+        return MODELS[cfg.field.kind]
+    except KeyError:
+        raise ConfigError(
+            f"field.kind {cfg.field.kind!r} is not a model kind; known: {sorted(MODELS)}"
+        ) from None

@@ -1,4 +1,5 @@
-"""Render rays through radiance fields: sampling (nerf.components.samplers) + quadrature (nerf.components.volume).
+"""The paper's model: rays rendered through radiance fields by sampling
+(:mod:`nerf.components.samplers`) and quadrature (:mod:`nerf.components.volume`).
 
 Frames: world rays ``o + t d`` (unit ``d``) are mapped into the *normalised scene box*
 ``x_n = (x - centre) / scale`` in which the padded AABB fits ``[-1, 1]^3``; ``t_n = t / scale``.
@@ -22,6 +23,7 @@ from nerf.components.volume import (
 )
 from nerf.config import SamplingConfig
 from nerf.fields.mlp import FieldOutput
+from nerf.models.base import RadianceModel
 from nerf.types import RayBatch, SceneBox
 
 Field = Callable[[Tensor, Tensor], FieldOutput]
@@ -30,13 +32,11 @@ Field = Callable[[Tensor, Tensor], FieldOutput]
 class RenderResult(NamedTuple):
     fine: Composite  # the final estimate (the coarse one when sampling is not hierarchical)
     coarse: Composite | None  # the coarse network's estimate (hierarchical only)
-    n_samples: (
-        float  # samples evaluated per ray, all networks (a mean over the rays when they differ)
-    )
-    regulariser: Tensor | None = (
-        None  # training only: a loss term the model adds to the photometric loss
-    )
-    # (already weighted; the fast model's distortion loss), None when it has none
+    # samples evaluated per ray, all networks (a mean over the rays when they differ)
+    n_samples: float
+    # training only: a loss term the model adds to the photometric loss (already weighted; the fast
+    # model's distortion loss), None when it has none
+    regulariser: Tensor | None = None
 
 
 def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -116,7 +116,7 @@ def fixed_background(module: nn.Module) -> Tensor | None:
     return module.background if module.has_background else None
 
 
-class NerfModel(nn.Module):
+class NerfModel(RadianceModel):
     """Coarse (+ fine) fields, the scene box and the background: everything needed to render."""
 
     def __init__(
@@ -133,6 +133,25 @@ class NerfModel(nn.Module):
         self.box = box
         self.sampling = sampling
         register_background(self, background)
+
+    def _final_field(self) -> nn.Module:
+        return self.fine if self.fine is not None else self.coarse
+
+    def density_fn(self, occupancy: bool = True) -> Callable[[Tensor], Tensor]:
+        """The fine network's density (the coarse one's without hierarchy); it does not depend on
+        the view direction, which is fixed. There is no occupancy grid: ``occupancy`` changes
+        nothing."""
+        field = self._final_field()
+
+        def density(x: Tensor) -> Tensor:  # [n, 3] normalised -> [n]
+            d = torch.zeros_like(x)
+            d[:, 2] = 1.0
+            return field(x, d).sigma.reshape(-1).float()
+
+        return density
+
+    def colour_field(self) -> Callable[[Tensor, Tensor], FieldOutput]:
+        return self._final_field()
 
     def forward(
         self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False

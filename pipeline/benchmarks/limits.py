@@ -1,31 +1,28 @@
-"""``make bench-roofline``: how far the fast field's training step is from this machine's limits.
+"""How far the fast field's training step is from this machine's limits (``nerflab roofline``).
 
-Three parts, one invocation, the same threads (``torch.get_num_threads()``):
+Three parts, one invocation, the same threads (``torch.get_num_threads()``); entry :func:`measure`:
   * **limits**, measured with torch (the median of several timed repeats after one warm-up):
     fp32 GEMM FLOP/s for a large square matrix and for the tiny-MLP shapes the field runs
-    (``[M, 32] @ [32, 32]``, ``[M, 32] @ [32, 16]``), the same in bf16 where the CPU has bf16 units
-    (else ``"unsupported"``), streaming bandwidth (a large copy: bytes read + written per second) and
-    random-gather throughput (rows of a ``[2^17, 2]`` fp32 table, one hash level, at random indices);
+    (``[M, 32] @ [32, 32]``, ``[M, 32] @ [32, 16]``), the same in bf16 where the CPU has bf16
+    units (else ``"unsupported"``), streaming bandwidth (a large copy: bytes read + written per
+    second) and random-gather throughput (rows of a ``[2^17, 2]`` fp32 table, one hash level);
   * **cost per sample** of the fast field, from its modules and config (:func:`sample_cost`);
-  * **per-phase timing** of real training steps of the ``fast`` preset's :class:`~nerf.models.fast.FastModel`
-    on synthetic rays into an object-like occupancy grid (a sphere of radius 0.5 occupied), each phase
-    compared with the time it would take at its limit (:func:`phase_limit_seconds`).
+  * **per-phase timing** of real training steps of the ``fast`` preset's
+    :class:`~nerf.models.fast.FastModel` on synthetic rays into an object-like occupancy grid (a
+    sphere of radius 0.5), each phase against its time at its limit (:func:`phase_limit_seconds`).
 
 Conventions (what "the limit" of each phase means; every estimate is a lower bound on time):
-  * FLOPs: ``2 * in * out`` per ``nn.Linear`` per sample (bias, activations not counted); backward
-    = 2x forward (one GEMM for the input gradient and one for the weight gradient per layer).
-  * MLP phases run at the tiny-shape fp32 GEMM rate (``[M, 32] @ [32, 32]``; the preset trains in fp32).
-  * Hash encoding: ``levels * 8`` corner gathers of ``F`` floats per sample, at the measured gather
-    rate; its interpolation FLOPs are an estimate (:data:`INTERP_FLOPS_PER_LEVEL`), reported, not
-    charged. Backward: one scatter-add per corner (a read-modify-write, charged at the gather rate)
-    plus zeroing the ``[L, T, F]`` table gradient (bandwidth).
-  * March and composite are charged bytes at the streaming bandwidth; their bytes are rough
-    estimates of the temporaries each materialises (:data:`MARCH_BYTES_PER_CANDIDATE`,
-    :data:`COMPOSITE_BYTES_PER_SAMPLE`). Composite backward is charged as much as its forward.
+  * FLOPs: ``2 * in * out`` per ``nn.Linear`` per sample (bias, activations not counted);
+    backward = 2x forward (one GEMM for the input gradient, one for the weight gradient).
+  * MLP phases run at the tiny-shape fp32 GEMM rate (``[M, 32] @ [32, 32]``; fp32 training).
+  * Hash encoding: ``levels * 8`` corner gathers of ``F`` floats per sample at the measured gather
+    rate; interpolation FLOPs (:data:`INTERP_FLOPS_PER_LEVEL`) are reported, not charged. Backward:
+    one scatter-add per corner (a read-modify-write at the gather rate) plus zeroing the
+    ``[L, T, F]`` table gradient (bandwidth).
+  * March and composite: bytes at the streaming bandwidth (:data:`MARCH_BYTES_PER_CANDIDATE`,
+    :data:`COMPOSITE_BYTES_PER_SAMPLE`, rough); composite backward is charged as its forward.
   * Adam: 7 float32 streams per parameter (read p, g, m, v; write p, m, v); the guards (train_step's
     finiteness checks) read every gradient once.
-
-    python -m pipeline.benchmarks.limits [--quick] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -48,8 +45,9 @@ from nerf.components.volume import (
     weights_from_density_packed,
 )
 from nerf.config import HashGridFieldConfig, get_preset
+from nerf.engine.optim import build_optimiser
 from nerf.engine.precision import resolve_precision
-from nerf.engine.trainer import build_optimiser, colour_loss, non_finite_gradients, train_step
+from nerf.engine.step import colour_loss, non_finite_gradients, train_step
 from nerf.fields.mlp import FieldOutput
 from nerf.kernels import extensions as kernels
 from nerf.models.fast import FastField, FastModel, march, march_terminated, trunc_exp
@@ -59,32 +57,31 @@ from nerf.types import RayBatch, SceneBox
 from pipeline.core.errors import NerflabError
 
 BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+# (in, out) of the tiny-MLP GEMMs timed at [tiny_rows, in] @ [in, out]
 TINY_SHAPES = (
     (32, 32),
     (32, 16),
-)  # (in, out) of the tiny-MLP GEMMs timed at [tiny_rows, in] @ [in, out]
+)
 PHASES = ("march", "encode", "mlp", "composite", "backward", "optimizer", "guards")
-# march: the packed sampler + sample positions; encode: the hash grid; mlp: density net, SH of the directions,
-# colour net, activations; composite: weights, per-ray sums, the loss; backward: loss.backward(); optimizer:
-# zero_grad + Adam's step; guards: train_step's finiteness checks of the loss and the gradients
+# march: the packed sampler + sample positions; encode: the hash grid; mlp: density net, SH of the
+# directions, colour net, activations; composite: weights, per-ray sums, the loss; backward:
+# loss.backward(); optimizer: zero_grad + Adam's step; guards: train_step's finiteness checks of the
+# loss and the gradients
 
-INTERP_FLOPS_PER_LEVEL = (
-    28  # + 16 F: per axis scale, floor, frac, 1 - frac (12); 8 corner weights of 2 products
-)
-# each (16); then the weighted sum, a multiply-add per corner and feature (16 F); integer hashing not counted
-MARCH_BYTES_PER_CANDIDATE = (
-    96  # rough: each candidate step writes t (4), x (12), long cell coords (24), cell
-)
-# index (8) and masks (2), ~48 B, each read back once
-COMPOSITE_BYTES_PER_SAMPLE = (
-    128  # rough: inputs sigma, dt, t (12) + ray_ids (8, read by 4 ops) + rgb (12), and
-)
-# ~10 [m] float32/float64 temporaries (tau, float64 cumsum, transmittance, alpha, weights, weighted rgb/t)
+# + 16 F: per axis scale, floor, frac, 1 - frac (12); 8 corner weights of 2 products each (16);
+# then the weighted sum, a multiply-add per corner and feature (16 F); integer hashing not counted
+INTERP_FLOPS_PER_LEVEL = 28
+# rough: each candidate step writes t (4), x (12), long cell coords (24), cell index (8) and masks
+# (2), ~48 B, each read back once
+MARCH_BYTES_PER_CANDIDATE = 96
+# rough: inputs sigma, dt, t (12) + ray_ids (8, read by 4 ops) + rgb (12), and ~10 [m]
+# float32/float64 temporaries (tau, float64 cumsum, transmittance, alpha, weights, weighted rgb/t)
+COMPOSITE_BYTES_PER_SAMPLE = 128
 ADAM_BYTES_PER_PARAM = 7 * 4  # read p, g, m, v; write p, m, v (float32)
-BF16_SLOW = (
-    0.1  # a bf16 square GEMM below this fraction of fp32's is reported as "supported but slow"
-)
-BUSY_LOAD = 0.5  # a 1-minute load average above this before the run: the report warns that others share the CPU
+# a bf16 square GEMM below this fraction of fp32's is reported as "supported but slow"
+BF16_SLOW = 0.1
+# a 1-minute load average above this before the run: the report warns that others share the CPU
+BUSY_LOAD = 0.5
 
 
 class RooflineError(NerflabError):
@@ -93,7 +90,7 @@ class RooflineError(NerflabError):
 
 @dataclass(frozen=True)
 class RooflineConfig:
-    """Sizes of one roofline run (``PRESETS``: ``default`` ~1-2 min, ``quick`` a few seconds)."""
+    """Sizes of one roofline run (``PRESETS``: ``default``, and the smaller ``quick``)."""
 
     gemm_side: int = 1024  # side of the large square GEMM
     tiny_rows: int = 65536  # rows M of the tiny-MLP GEMMs
@@ -137,7 +134,8 @@ def gemm_flops_per_s(m: int, k: int, n: int, dtype: torch.dtype, repeats: int) -
 
 
 def copy_bytes_per_s(megabytes: int, repeats: int) -> float:
-    """Streaming bandwidth: bytes read + written per second by ``dst.copy_(src)`` of ``megabytes`` MB."""
+    """Streaming bandwidth: bytes read + written per second by ``dst.copy_(src)`` of ``megabytes``
+    MB."""
     n = max(1, megabytes * 2**20 // 4)
     src, dst = torch.ones(n), torch.empty(n)
     return 2.0 * src.nbytes / median_seconds(lambda: dst.copy_(src), repeats)
@@ -158,8 +156,8 @@ def gather_rate(rows: int, features: int, n: int, repeats: int) -> tuple[float, 
 
 
 def bf16_support() -> tuple[bool, str]:
-    """Whether bf16 matmuls are worth timing here: :func:`nerf.engine.precision.resolve_precision`'s run-time
-    detection says the CPU has bf16 units, and a small bf16 matmul runs (never raises)."""
+    """Whether bf16 matmuls are worth timing here: :func:`nerf.engine.precision.resolve_precision`'s
+    run-time detection says the CPU has bf16 units, and a small bf16 matmul runs (never raises)."""
     precision, reason = resolve_precision("auto", torch.device("cpu"))
     if precision != "bf16":
         return False, reason
@@ -256,7 +254,8 @@ def encode_bytes_per_sample(levels: int, features: int) -> int:
 
 
 def encode_flops_per_sample(levels: int, features: int) -> int:
-    """Interpolation FLOPs per sample (an estimate, :data:`INTERP_FLOPS_PER_LEVEL` + 16 F per level)."""
+    """Interpolation FLOPs per sample (an estimate, :data:`INTERP_FLOPS_PER_LEVEL` + 16 F per
+    level)."""
     return levels * (INTERP_FLOPS_PER_LEVEL + 16 * features)
 
 
@@ -320,7 +319,8 @@ def phase_limit_seconds(
 
 
 class PhaseClock:
-    """Seconds per phase: ``lap(name)`` charges the time since the previous lap (or creation) to ``name``."""
+    """Seconds per phase: ``lap(name)`` charges the time since the previous lap (or creation) to
+    ``name``."""
 
     def __init__(self):
         self.seconds: dict[str, float] = {}
@@ -339,7 +339,8 @@ class PhasedForward(NamedTuple):
 
 
 def field_from_encoding(field: FastField, enc: Tensor, d: Tensor) -> FieldOutput:
-    """:meth:`FastField.forward` after the grid: ``enc [m, L * F]`` (or ``[m, 3]``), ``d [m, 3]`` unit."""
+    """:meth:`FastField.forward` after the grid: ``enc [m, L * F]`` (or ``[m, 3]``), ``d [m, 3]``
+    unit."""
     h = field.density_net(enc)
     sigma = trunc_exp(h[:, :1].float())
     geo = h[:, 1:]
@@ -356,7 +357,8 @@ def field_from_encoding(field: FastField, enc: Tensor, d: Tensor) -> FieldOutput
 def phased_forward(
     model: FastModel, rays: RayBatch, generator: torch.Generator | None, clock: PhaseClock
 ) -> PhasedForward:
-    """``model(rays, generator, train=True)`` piece by piece, each piece charged to a phase of ``clock``.
+    """``model(rays, generator, train=True)`` piece by piece, each piece charged to a phase of
+    ``clock``.
 
     Mirrors :meth:`FastModel.forward`'s training path (uncontracted models): march (+ sample
     positions) -> encode (the grid) -> mlp (density and colour nets) -> composite (weights, per-ray
@@ -409,7 +411,8 @@ def phased_forward(
 def photometric_loss(
     result: RenderResult, target: Tensor, loss_space: str, chroma_weight: float = 1.0
 ) -> Tensor:
-    """:func:`nerf.engine.trainer.train_step`'s loss without appearance transforms (``target [n, 3]`` linear)."""
+    """:func:`nerf.trainer.train_step`'s loss without appearance transforms (``target [n, 3]``
+    linear)."""
     loss = colour_loss(result.fine.rgb.float(), target, loss_space, chroma_weight)
     return loss if result.regulariser is None else loss + result.regulariser.float()
 
@@ -424,7 +427,8 @@ def phased_step(
     loss_space: str,
     chroma_weight: float = 1.0,
 ) -> tuple[dict[str, float], PhasedForward]:
-    """One :func:`nerf.engine.trainer.train_step` (fp32, no appearance) with seconds per phase of :data:`PHASES`."""
+    """One :func:`nerf.trainer.train_step` (fp32, no appearance) with seconds per phase of
+    :data:`PHASES`."""
     clock = PhaseClock()
     for g in opt.param_groups:
         g["lr"] = lr
@@ -447,7 +451,8 @@ def phased_step(
 
 
 def synthetic_rays(n: int, seed: int = 0) -> tuple[RayBatch, Tensor]:
-    """``n`` rays from ``(0, 0, 3)`` fanning towards the box centre, and random target colours ``[n, 3]``."""
+    """``n`` rays from ``(0, 0, 3)`` fanning towards the box centre, and random target colours
+    ``[n, 3]``."""
     g = torch.Generator().manual_seed(seed)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(n, 3).contiguous()
     d = nn.functional.normalize(
@@ -457,8 +462,8 @@ def synthetic_rays(n: int, seed: int = 0) -> tuple[RayBatch, Tensor]:
 
 
 def occupy_sphere(model: FastModel, radius: float) -> float:
-    """Mark occupied only the grid cells whose centre lies within ``radius`` of the box centre; returns
-    the occupied fraction (an object scene after the grid has settled)."""
+    """Mark occupied only the grid cells whose centre lies within ``radius`` of the box centre;
+    returns the occupied fraction (an object scene after the grid has settled)."""
     inside = torch.linalg.norm(model.grid.cell_centres(), dim=-1) <= radius
     model.grid.occupied.copy_(inside)
     return model.grid.occupied_fraction()
@@ -470,7 +475,7 @@ class StepTiming:
 
     phase_s: dict[str, float]  # by phase name (PHASES), median over steps
     phased_total_s: float  # median of the per-step sums of phases
-    train_step_s: float  # median of nerf.engine.trainer.train_step
+    train_step_s: float  # median of nerf.trainer.train_step
     n_rays: int
     samples: float  # mean packed samples per step
     candidates: float  # mean marcher candidates per step
@@ -480,7 +485,8 @@ class StepTiming:
 
 
 def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
-    """Time ``cfg.steps`` phased steps and as many plain train_steps (one warm-up each) of the fast preset."""
+    """Time ``cfg.steps`` phased steps and as many plain train_steps (one warm-up each) of the fast
+    preset."""
     run = get_preset("fast")
     torch.manual_seed(cfg.seed)
     model = make_model(run, BOX, (1.0, 1.0, 1.0))
@@ -524,7 +530,8 @@ def time_steps(cfg: RooflineConfig) -> tuple[StepTiming, FastModel]:
 
 
 def phase_rows(timing: StepTiming, cost: SampleCost, limits: MachineLimits) -> list[dict]:
-    """Per phase: seconds per step, samples/s, the limit's seconds and the achieved fraction of it."""
+    """Per phase: seconds per step, samples/s, the limit's seconds and the achieved fraction of
+    it."""
     lim = phase_limit_seconds(cost, timing.samples, timing.candidates, timing.n_params, limits)
     m = timing.samples
     achieved = {  # the rate of the phase's one resource, where it has one
@@ -554,7 +561,8 @@ def phase_rows(timing: StepTiming, cost: SampleCost, limits: MachineLimits) -> l
 
 
 def headline(timing: StepTiming, rows: list[dict]) -> dict:
-    """Samples/s of the whole step (forward + backward + Adam) against the all-phases-at-their-limit time."""
+    """Samples/s of the whole step (forward + backward + Adam) against the all-phases-at-their-limit
+    time."""
     limit_s = sum(r["limit_s"] for r in rows)
     return {
         "samples_per_step": timing.samples,
@@ -607,14 +615,14 @@ def format_report(rep: Report) -> list[str]:
         f"  MLP forward {cost.mlp_flops_fwd} FLOP, backward {cost.mlp_flops_bwd} FLOP (2x forward)"
     )
     lines.append(
-        f"  encoding: {cost.encode_gathers} gathers, {cost.encode_bytes} B gathered, ~{cost.encode_flops} "
-        f"interpolation FLOP (estimate); backward {cost.encode_scatter_bytes} B scatter-add "
-        f"+ {_si(cost.table_grad_bytes, 'B')} per step to zero the table gradient"
+        f"  encoding: {cost.encode_gathers} gathers, {cost.encode_bytes} B gathered, "
+        f"~{cost.encode_flops} interpolation FLOP (estimate); backward {cost.encode_scatter_bytes} "
+        f"B scatter-add + {_si(cost.table_grad_bytes, 'B')} per step to zero the table gradient"
     )
     lines.append(
         f"step: {timing.n_rays} rays, {timing.samples:.0f} samples "
-        f"({timing.samples / timing.n_rays:.1f}/ray), {timing.occupied_fraction:.3f} of the grid occupied, "
-        f"{timing.n_params} params, {timing.kernel}"
+        f"({timing.samples / timing.n_rays:.1f}/ray), {timing.occupied_fraction:.3f} of the grid "
+        f"occupied, {timing.n_params} params, {timing.kernel}"
     )
     cols = ("s/step", 9), ("samples/s", 10), ("achieved", 24), ("limit s", 9), ("of limit", 8)
     lines.append(f"  {'phase':10s} " + " ".join(f"{c:>{w}s}" for c, w in cols))
@@ -627,18 +635,20 @@ def format_report(rep: Report) -> list[str]:
         )
     lines.append(
         f"  sum of phases {head['phased_total_s']:.4f} s/step; plain train_step "
-        f"{head['train_step_s']:.4f} s/step (ratio {head['phased_total_s'] / head['train_step_s']:.2f})"
+        f"{head['train_step_s']:.4f} s/step (ratio "
+        f"{head['phased_total_s'] / head['train_step_s']:.2f})"
     )
     lines.append(
-        f"headline: {_si(head['samples_per_s'])} samples/s (forward + backward + Adam); with every phase at "
-        f"its limit {_si(head['limit_samples_per_s'])} samples/s ({head['limit_s']:.4f} s/step): the step "
-        f"runs at {head['fraction_of_limit']:.1%} of this machine's roofline"
+        f"headline: {_si(head['samples_per_s'])} samples/s (forward + backward + Adam); with every "
+        f"phase at its limit {_si(head['limit_samples_per_s'])} samples/s ({head['limit_s']:.4f} "
+        f"s/step): the step runs at {head['fraction_of_limit']:.1%} of this machine's roofline"
     )
     return lines
 
 
 def measure(cfg: RooflineConfig) -> Report:
-    """Step timings first (the model's table size sizes the gather), then the limits, at ``cfg``'s sizes."""
+    """Step timings first (the model's table size sizes the gather), then the limits, at ``cfg``'s
+    sizes."""
     timing, model = time_steps(cfg)
     fc = model.field.cfg
     limits = measure_limits(cfg, 2**fc.log2_table_size, fc.features_per_level)

@@ -1,19 +1,21 @@
-"""``make bench`` / ``make bench-update``: regression benchmarks on small synthetic scenes.
+"""Regression benchmarks on small synthetic scenes (``nerflab bench``, ``make bench``).
 
 A fixed suite (scenes, seeds, budgets sized for 2 CPU cores) runs synth -> pose -> train (``fast``,
-fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error, Chamfer-L1 and F-score@1%
-against the true meshes) and speed with the committed baselines in ``pipeline/benchmarks/baselines.json``. Times are compared as ratios to a fixed
-reference workload run in the same invocation (the machine's speed drifts; ratios much less). The
-reference is timed before and after the suite: when the two differ by more than the reference's own
-run-to-run spread in the baselines (or :data:`REFERENCE_DRIFT_FLOOR`), the machine's speed changed
-during the run, its time ratios cannot be trusted, and the comparison says so and fails.
-Tolerances come from the run-to-run spread measured by ``bench-update`` (``--repeats``) with floors:
-a difference inside them is noise, not a regression. Exit status 1 on any regression or drift.
+fixed steps) -> eval and compares quality (test PSNR/SSIM, pose rotation error, Chamfer-L1 and
+F-score@1% against the true meshes) and speed with the committed baselines in
+``pipeline/benchmarks/baselines.json``. Times are compared as ratios to a fixed reference workload
+run in the same invocation (the machine's speed drifts; ratios much less). The reference is timed
+before and after the suite: when the two differ by more than the reference's own run-to-run spread
+in the baselines (or :data:`REFERENCE_DRIFT_FLOOR`), the machine's speed changed during the run,
+its time ratios cannot be trusted, and the comparison says so and fails. Tolerances come from the
+run-to-run spread measured by ``--update`` (``--repeats``) with floors: a difference inside them is
+noise, not a regression. Exit status 1 on any regression or drift.
 
-The cases run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`), each with every core of this
-machine, so still one at a time here; ``--workers 1`` runs them in this process as before.
+The cases run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`, :func:`run_suite_batch`), each
+with every core of this machine, so still one at a time here; ``--workers 1`` runs them in this
+process (:func:`run_suite`). :func:`compare` sets the result against the baselines.
 
-    python -m pipeline.benchmarks.regression [--update [--repeats 3]] [--out runs/bench] [--workers 1]
+    nerflab bench [--update [--repeats 3]] [--out runs/bench] [--workers 1]
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import time
 from pathlib import Path
 
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from pipeline.core.fsutil import write_json_atomic
 from pipeline.eval.evaluation import run_eval
 from pipeline.orchestrate import scene_batch as B
@@ -88,10 +90,12 @@ METRICS = {
     "train_ratio": (-1, 0.35),
     "render_ratio": (-1, 0.35),
     "box_side": (-1, 0.05),
-    # geometry against the true meshes (pipeline.eval.geometry; None for the foreign layouts, which carry none)
+    # geometry against the true meshes (pipeline.eval.geometry; None for the foreign layouts, which
+    # carry none)
     "chamfer_l1": (-1, 0.15),
     "fscore_1pct": (+1, 0.03),
 }
+# compared relatively
 RATIO_KEYS = {
     "synth_ratio",
     "pose_ratio",
@@ -99,10 +103,9 @@ RATIO_KEYS = {
     "render_ratio",
     "box_side",
     "chamfer_l1",
-}  # compared relatively
-REFERENCE_DRIFT_FLOOR = (
-    0.1  # smallest tolerated relative change of the reference time during one suite
-)
+}
+# smallest tolerated relative change of the reference time during one suite
+REFERENCE_DRIFT_FLOOR = 0.1
 
 
 def reference_workload() -> float:
@@ -128,7 +131,8 @@ def reference_workload() -> float:
 
 
 def case_config(case: dict) -> C.RunConfig:
-    """The ``fast`` preset with the case's fixed step count, seed and downscale (no validation, no checkpoints)."""
+    """The ``fast`` preset with the case's fixed step count, seed and downscale (no validation, no
+    checkpoints)."""
     return C.replace(
         C.get_preset("fast"),
         train={
@@ -144,7 +148,8 @@ def case_config(case: dict) -> C.RunConfig:
 
 
 def case_name(case: dict) -> str:
-    """``default`` for a nerflab dataset, ``default-blender`` for the same scene in a foreign layout."""
+    """``default`` for a nerflab dataset, ``default-blender`` for the same scene in a foreign
+    layout."""
     layout = case.get("layout", "nerflab")
     return case["scene"] if layout == "nerflab" else f"{case['scene']}-{layout}"
 
@@ -205,20 +210,21 @@ def run_suite(out: Path) -> dict:
         if r.get("chamfer_l1") is not None:
             pose += f" | Chamfer {r['chamfer_l1']:.4f} F@1% {r['fscore_1pct']:.3f}"
         print(
-            f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box {r['box_side']:.2f} | {pose} | "
-            f"synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s render {r['render_s']:.2f} s",
+            f"  {case_name(case):15s} PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} box "
+            f"{r['box_side']:.2f} | {pose} | synth {r['synth_s']:.1f} s train {r['train_s']:.1f} s "
+            f"render {r['render_s']:.2f} s",
             flush=True,
         )
     ref_after = reference_workload()
     return {"reference_s": ref, "reference_s_after": ref_after, "cases": cases}
 
 
-# --- the suite as a batch of jobs (pipeline.orchestrate.jobs) ---------------------------------------------------------
+# --- the suite as a batch of jobs (pipeline.orchestrate.jobs) -------------------------------------
 #
 # One job per case (``--case I``), each asking for every core of this machine by default, so that
-# on one machine the cases still run one at a time and their times mean what they meant; a cluster
-# runs one per node. The reference workload is timed here, before and after, as in run_suite. A
-# benchmark measures afresh every time: its jobs are never skipped as up to date.
+# on one machine the cases still run one at a time and their times compare with the baselines'; a
+# cluster runs one per node. The reference workload is timed here, before and after, as in
+# run_suite. A benchmark measures afresh every time: its jobs are never skipped as up to date.
 
 
 def case_result_path(out: Path, case: dict) -> Path:
@@ -240,7 +246,8 @@ def case_jobs(out: Path, cpus: float | None = None) -> list[Job]:
 
 
 def run_case_job(i: int, out: Path) -> dict:
-    """Case ``i`` of the suite in this process; its figures kept in ``case.json`` for the batch's driver."""
+    """Case ``i`` of the suite in this process; its figures kept in ``case.json`` for the batch's
+    driver."""
     r = run_case(SUITE[i], out)
     write_json_atomic(
         case_result_path(out, SUITE[i]), {**r, "host_reference_s": reference_workload()}
@@ -249,7 +256,8 @@ def run_case_job(i: int, out: Path) -> dict:
 
 
 def run_suite_batch(out: Path, cfg: BatchConfig, cpus: float | None = None, progress=None) -> dict:
-    """:func:`run_suite` with its cases as a batch of jobs; a case whose job failed is missing from the result."""
+    """:func:`run_suite` with its cases as a batch of jobs; a case whose job failed is missing from
+    the result."""
     out.mkdir(parents=True, exist_ok=True)
     for case in SUITE:  # never read a figure of an earlier run
         case_result_path(out, case).unlink(missing_ok=True)
@@ -290,43 +298,49 @@ def tolerances(runs: list[dict]) -> dict:
 
 
 def reference_drift(run: dict) -> float | None:
-    """Relative change of the reference workload's time from before to after the suite (None: not timed after)."""
+    """Relative change of the reference workload's time from before to after the suite (None: not
+    timed after)."""
     after = run.get("reference_s_after")
     return None if after is None else after / run["reference_s"] - 1.0
 
 
 def drift_tolerance(reference_s: list[float] | float | None) -> float:
-    """max(3 x the relative spread of the baseline runs' reference times, :data:`REFERENCE_DRIFT_FLOOR`)."""
+    """max(3 x the relative spread of the baseline runs' reference times,
+    :data:`REFERENCE_DRIFT_FLOOR`)."""
     refs = reference_s if isinstance(reference_s, list) else [reference_s] if reference_s else []
     spread = statistics.stdev(refs) / statistics.mean(refs) if len(refs) > 1 else 0.0
     return max(3 * spread, REFERENCE_DRIFT_FLOOR)
 
 
 def drift_lines(current: dict, baseline: dict) -> tuple[list[str], bool]:
-    """The reference workload's row (before / after the suite) and, when it drifted, what that means."""
+    """The reference workload's row (before / after the suite) and, when it drifted, what that
+    means."""
     drift = reference_drift(current)
     if drift is None:
         return [], False
     tol = drift_tolerance(baseline.get("reference_s"))
     drifted = abs(drift) > tol
     row = (
-        f"{'machine':15s} {'reference_s':13s} {current['reference_s']:10.4f} {current['reference_s_after']:10.4f} "
-        f"{drift:>+10.1%} {tol:>10.0%}  {'DRIFT' if drifted else 'ok'}"
+        f"{'machine':15s} {'reference_s':13s} {current['reference_s']:10.4f} "
+        f"{current['reference_s_after']:10.4f} {drift:>+10.1%} {tol:>10.0%}  "
+        f"{'DRIFT' if drifted else 'ok'}"
     )
     lines = [row]
     if drifted:
         lines.append(
             f"the machine's speed changed by {drift:+.0%} during the suite (reference workload "
-            f"{current['reference_s']:.3f} s before, {current['reference_s_after']:.3f} s after): the time "
-            "ratios above are not comparable with the baselines; rerun on a quiet machine"
+            f"{current['reference_s']:.3f} s before, {current['reference_s_after']:.3f} s after): "
+            "the time ratios above are not comparable with the baselines; rerun on a quiet machine"
         )
     return lines, drifted
 
 
 def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
-    """Table rows of every metric against the baselines, and whether anything regressed or drifted."""
+    """Table rows of every metric against the baselines, and whether anything regressed or
+    drifted."""
     lines = [
-        f"{'case':15s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} {'tolerance':>10s}  verdict"
+        f"{'case':15s} {'metric':13s} {'baseline':>10s} {'now':>10s} {'delta':>10s} "
+        f"{'tolerance':>10s}  verdict"
     ]
     failed = False
     for scene, base in baseline["cases"].items():
@@ -347,7 +361,8 @@ def compare(current: dict, baseline: dict) -> tuple[list[str], bool]:
             shown = f"{rel:+.1%}" if k in RATIO_KEYS else f"{delta:+.4f}"
             tol_s = f"{tol:.0%}" if k in RATIO_KEYS else f"{tol:.4f}"
             lines.append(
-                f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  {'REGRESSION' if worse else 'ok'}"
+                f"{scene:15s} {k:13s} {b:10.4f} {n:10.4f} {shown:>10s} {tol_s:>10s}  "
+                f"{'REGRESSION' if worse else 'ok'}"
             )
     for scene in current["cases"]:
         if (

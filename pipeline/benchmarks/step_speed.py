@@ -1,4 +1,4 @@
-"""``make bench-nerf``: seconds per training step, rays/s, peak memory and render time, side by side.
+"""Seconds per training step, rays/s, peak memory and render time of the fields, side by side.
 
 Compares, in one invocation on the same machine:
   * ``straightforward``: a direct transcription of the paper's MLP in fp32 (the skip connection
@@ -8,7 +8,7 @@ Compares, in one invocation on the same machine:
     have it, read at run time).
 Each configuration runs in a fresh subprocess so its peak RSS is its own.
 
-    python -m pipeline.benchmarks.step_speed [--quick] [--json OUT.json]
+    nerflab bench-speed [--quick] [--json OUT.json]          (make bench-nerf)
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from torch import nn
 from nerf.components.rays import render_image_rays
 from nerf.config import get_preset
 from nerf.engine.precision import autocast_factory
-from nerf.engine.trainer import train_step
+from nerf.engine.step import train_step
 from nerf.fields.mlp import FieldOutput, NerfMLP
 from nerf.models.vanilla import NerfModel
 from nerf.types import RayBatch, SceneBox
@@ -184,14 +184,15 @@ def summarise(rows: list[dict]) -> list[str]:
             for r in rows:
                 if r["variant"] == variant and r["rays"] == n and r["impl"] == "nerflab":
                     lines.append(
-                        f"{variant} @ {n} rays: nerflab {r['precision']} is {base['s_per_step'] / r['s_per_step']:.2f}x "
-                        f"the straightforward fp32 step"
+                        f"{variant} @ {n} rays: nerflab {r['precision']} is "
+                        f"{base['s_per_step'] / r['s_per_step']:.2f}x the straightforward fp32 step"
                     )
     return lines
 
 
 def machine_line(m: dict) -> str:
-    """One line naming the machine a benchmark ran on (:func:`pipeline.core.machine.machine_info`'s ``m``)."""
+    """One line naming the machine a benchmark ran on (:func:`pipeline.core.machine.machine_info`'s
+    ``m``)."""
     return (
         f"machine: {m.get('cpu', '?')}, {m['cpu_count']} cores, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, flags {' '.join(m.get('cpu_flags', []))}"

@@ -1,7 +1,8 @@
 """argparse types shared by every stage's CLI: counts and amounts that refuse impossible values;
 and the progress bar of a long CLI call.
 
-argparse names the flag in its error (``argument --iters: must be a positive integer (1 or more), got 0``).
+argparse names the flag in its error (``argument --iters: must be a positive integer (1 or more),
+got 0``).
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from pipeline.orchestrate.jobs import BatchConfig, BatchError, BatchResult, Job,
 def progress_bar(
     quiet: bool, desc: str, unit: str, total: int | None = None
 ) -> Iterator[Callable[[int, int], None]]:
-    """A tqdm bar (none when ``quiet``) for the ``with`` block, closed on leaving it however it ends; yields
-    the ``progress(done, total)`` callback the stages' long calls take (one call per finished item)."""
+    """A tqdm bar (none when ``quiet``) for the ``with`` block, closed on leaving it however it
+    ends; yields the ``progress(done, total)`` callback the stages' long calls take (one call per
+    finished item)."""
     from tqdm import tqdm
 
     bar = None if quiet else tqdm(total=total, desc=desc, unit=unit)
@@ -75,8 +77,8 @@ def positive_float(text: str) -> float:
 def per_name(
     value_type: Callable[[str], float | int],
 ) -> Callable[[str], float | int | dict[str, float | int]]:
-    """An argparse type: one value for every item (``2``) or one per named item (``fast=2,balanced=3``), each
-    checked by ``value_type``; read it with :func:`value_for`."""
+    """An argparse type: one value for every item (``2``) or one per named item
+    (``fast=2,balanced=3``), each checked by ``value_type``; read it with :func:`value_for`."""
 
     def parse(text: str) -> float | int | dict[str, float | int]:
         if "=" not in text:
@@ -97,14 +99,14 @@ def per_name(
     return parse
 
 
-# --- the options of every command whose work runs as a batch of jobs (Ray) -------------------------
+# --- the options of every command whose work runs as a batch of jobs (Ray) ------------------------
 
 
 def add_ray_arguments(
     p: argparse.ArgumentParser, cpus_default: float | None | str = "auto"
 ) -> None:
-    """The options of every command whose work runs as a batch of jobs (``cpus_default`` None: every core;
-    ``"auto"``: :func:`cpus_per_job`'s rule, read the value with it)."""
+    """The options of every command whose work runs as a batch of jobs (``cpus_default`` None: every
+    core; ``"auto"``: :func:`cpus_per_job`'s rule, read the value with it)."""
     if cpus_default == "auto":
         every = "1 with Ray (jobs side by side), every core with --workers 1 (one job at a time)"
         cpus_default = None
@@ -114,14 +116,15 @@ def add_ray_arguments(
     g.add_argument(
         "--ray-address",
         default=None,
-        help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: RAY_ADDRESS, else an "
-        "embedded local Ray on this machine's cores)",
+        help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: RAY_ADDRESS, "
+        "else an embedded local Ray on this machine's cores)",
     )
     g.add_argument(
         "--workers",
         type=positive_int,
         default=None,
-        help="most jobs at once (default: as many as the CPUs allow); 1: no Ray, one after the other here",
+        help="most jobs at once (default: as many as the CPUs allow); 1: no Ray, one after the "
+        "other here",
     )
     g.add_argument("--no-ray", action="store_true", help="the same as --workers 1")
     g.add_argument(
@@ -134,7 +137,8 @@ def add_ray_arguments(
         "--gpus-per-job",
         type=float,
         default=None,
-        help="GPUs each training job reserves where the cluster has any (default: 1 for GPU work, else 0)",
+        help="GPUs each training job reserves where the cluster has any (default: 1 for GPU work, "
+        "else 0)",
     )
     g.add_argument(
         "--max-retries",
@@ -159,9 +163,9 @@ def batch_config(a: argparse.Namespace, log_dir: Path) -> BatchConfig:
 
 
 def cpus_per_job(a: argparse.Namespace) -> float:
-    """The CPUs each job reserves (its thread count follows): ``--cpus-per-job``, else 1 where Ray runs jobs
-    side by side and every core where they run one at a time (``--workers 1`` / ``--no-ray``), which a
-    single thread would leave half idle."""
+    """The CPUs each job reserves (its thread count follows): ``--cpus-per-job``, else 1 where Ray
+    runs jobs side by side and every core where they run one at a time (``--workers 1`` /
+    ``--no-ray``), which a single thread would leave half idle."""
     if a.cpus_per_job is not None:
         return float(a.cpus_per_job)
     return 1.0 if uses_ray(a) else float(os.cpu_count() or 1)
@@ -173,7 +177,8 @@ def uses_ray(a: argparse.Namespace) -> bool:
 
 
 def jobs_progress(total: int | None = None, desc: str = "jobs"):
-    """A progress callback for :func:`pipeline.orchestrate.jobs.run_jobs` (tqdm over jobs) and its closer."""
+    """A progress callback for :func:`pipeline.orchestrate.jobs.run_jobs` (tqdm over jobs) and its
+    closer."""
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc=desc, unit="job", dynamic_ncols=True, file=sys.stderr)

@@ -1,4 +1,17 @@
-"""The command-line front of ``pipeline.orchestrate.scene_batch``."""
+"""Run scenes x presets through synth -> pose -> train -> eval as parallel jobs.
+
+Every step of every run is a job: on a local Ray on this machine, on a Ray cluster
+(--ray-address), or one after the other (--workers 1); the synth and pose steps of
+a scene are shared by its presets. Writes OUT/SCENE/ per scene (data, pose,
+nerf-PRESET-POSES, eval-PRESET-POSES), then summary.{csv,json,md} over every run
+and geometry.{csv,json,md} (PSNR beside the geometry scores); per-job logs and
+batch.json go to OUT/logs. A finished step is never rerun, so an interrupted batch
+resumes where it stopped; --dry-run prints the plan instead.
+
+Examples:
+  nerflab batch --scenes default,glossy --presets fast --out runs/batch
+  nerflab batch --presets fast,balanced --minutes fast=2,balanced=4 --dry-run
+"""
 
 from __future__ import annotations
 
@@ -35,14 +48,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--poses",
         default="colmap",
         choices=["colmap", "true"],
-        help="train on COLMAP or on the true poses",
+        help="train on COLMAP or on the true poses (default colmap)",
     )
     p.add_argument("--out", default="runs/batch", help="output root (default runs/batch)")
-    p.add_argument("--res", type=int, default=256)
+    p.add_argument(
+        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
+    )
     p.add_argument(
         "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
     )
-    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
     p.add_argument(
         "--iters",
         type=per_name(positive_int),

@@ -1,4 +1,16 @@
-"""``nerflab eval``: score a trained run's novel views against the held-out ground truth."""
+"""Score a trained run's novel views against the held-out ground truth.
+
+Renders the test views of the run's dataset (by default the synth dataset it came
+from) and writes --out: metrics.json (PSNR, SSIM, colour and depth errors, LPIPS
+with --lpips, the surface against the true meshes where they exist), views/ with
+prediction | truth | error images, short orbit and depth videos, and index.html,
+a static report of it all. The dataset must be the one the run was trained on
+(--force evaluates on another anyway and records the differences).
+
+Examples:
+  nerflab eval runs/default --out runs/default-eval
+  nerflab eval runs/default --out runs/default-eval --lpips lpips.pt --limit 4
+"""
 
 from __future__ import annotations
 
@@ -73,8 +85,8 @@ def run(a: argparse.Namespace) -> int:
         f", depth abs-rel {s['depth_abs_rel']:.4f}" if s.get("depth_abs_rel") is not None else ""
     )
     app = (
-        f" (after an affine colour fit: {s['psnr_affine']:.2f} dB whole image, {s['psnr_lr']:.2f} dB fitted on "
-        "the left half, scored on the right)"
+        f" (after an affine colour fit: {s['psnr_affine']:.2f} dB whole image, {s['psnr_lr']:.2f} "
+        "dB fitted on the left half, scored on the right)"
         if s.get("psnr_lr") is not None
         else ""
     )
@@ -83,7 +95,7 @@ def run(a: argparse.Namespace) -> int:
     if s.get("delta_e") is not None:
         extra += f", colour delta E {s['delta_e']:.2f} (chroma bias {s['chroma_bias']:+.2f})"
     print(
-        f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} test views; "
-        f"report {a.out}/index.html"
+        f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} "
+        f"test views; report {a.out}/index.html"
     )
     return 0

@@ -1,19 +1,20 @@
-"""``nerflab export``: a trained run's surface as a mesh, or its training views' depths as a point cloud.
+"""Export a trained run's surface as a mesh, or its depths as a point cloud.
 
-    nerflab export RUN --mesh OUT.ply [--resolution 256] [--level auto|VALUE] [--bounds X0,Y0,Z0,X1,Y1,Z1]
-                       [--largest N] [--colour normal|views|none]
-    nerflab export RUN --points OUT.ply [--max-points N]
+Mesh (--mesh OUT; the format follows the extension: .ply, .obj, .glb, ...): the
+density sampled on a grid of --resolution samples along the longest side of the
+run's box (or of --bounds, in the run's world units), marching cubes at the
+iso-level, vertex colours from the field. --level auto is the density at which one
+grid cell stops half of the light (ln 2 / grid spacing, per unit length); a number
+is a density per world unit.
+Point cloud (--points OUT.ply): the expected depth of every training pixel whose
+rendered opacity is at least 0.5, coloured by the training image.
 
-The mesh: the density sampled on a grid of RESOLUTION samples along the longest side of the run's box
-(or of --bounds, world units of the run's frame), marching cubes at the iso-level, vertex colours from
-the field. ``--level auto`` is the density at which one grid cell stops half of the light,
-``ln 2 / h`` per unit length (``h`` the grid spacing): a surface is where a ray crossing one cell
-would be half absorbed. A VALUE is a density per world unit length. The format follows the
-extension (.ply, .obj, .glb). The point cloud: the expected termination depth of every training
-pixel whose rendered opacity is at least 0.5, coloured by the training image.
+Both are in the run's frame: a run trained on the pose stage's cameras is in the
+reconstruction's frame (the mesh nerflab eval writes is mapped into the truth's).
 
-Frame: the run's (a run trained on the pose stage's cameras is in the reconstruction's frame; the eval
-stage's ``mesh.ply`` is mapped into the truth's).
+Examples:
+  nerflab export runs/default --mesh default.ply --resolution 256
+  nerflab export runs/default --points points.ply --max-points 200000
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import json
 import sys
 import time
 
-from nerf.export.mesh import ExportConfig, export_mesh, export_points, open_run
+from nerf.export.mesh import ExportConfig, export_mesh, export_points
+from nerf.inference import open_run
 from pipeline.commands.args import non_negative_int, positive_float, positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.core.meshio import MESH_SUFFIXES, write_mesh, write_points
@@ -129,9 +131,10 @@ def run(a: argparse.Namespace) -> int:
             write_mesh(a.mesh, mesh.vertices, mesh.faces, mesh.colours, mesh.normals)
             print(
                 f"{a.mesh}: {info['n_vertices']} vertices, {info['n_faces']} faces; grid "
-                f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level {info['level']:.4g} "
-                f"({info['level_rule']}); {time.perf_counter() - t0:.1f} s (grid {info['grid_s']:.1f} s, "
-                f"surface {info['surface_s']:.1f} s, colours {info['colour_s']:.1f} s)"
+                f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level "
+                f"{info['level']:.4g} ({info['level_rule']}); {time.perf_counter() - t0:.1f} s "
+                f"(grid {info['grid_s']:.1f} s, surface {info['surface_s']:.1f} s, colours "
+                f"{info['colour_s']:.1f} s)"
             )
             if not a.quiet:
                 print(json.dumps({k: info[k] for k in ("box", "level", "spacing")}))

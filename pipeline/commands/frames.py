@@ -1,4 +1,13 @@
-"""The command-line front of ``pipeline.pose.video_frames``."""
+"""Extract frames from a video for the pose stage: the sharpest of each window.
+
+The video (any format ffmpeg decodes: mp4, mov, webm, ...) is cut into --frames
+windows of equal length, and the sharpest frame of each is written to --out as
+frame_NNNNN.png (numbered by its place in the video, so name order is time order),
+with frames.json recording the video, its frame count and rate and each frame kept.
+
+Example:
+  nerflab frames capture.mp4 --out data/capture/images --frames 48
+"""
 
 from __future__ import annotations
 
@@ -15,7 +24,8 @@ def add_arguments(p) -> None:
         "--frames",
         type=positive_int,
         default=DEFAULT_TARGET,
-        help=f"how many frames to keep: the sharpest of each of this many equal windows (default {DEFAULT_TARGET})",
+        help="how many frames to keep: the sharpest of each of this many equal windows (default "
+        f"{DEFAULT_TARGET})",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 

@@ -1,4 +1,12 @@
-"""The command-line front of ``pipeline.eval.geometry``."""
+"""Gather the geometry scores of the evals below a directory into one table.
+
+Searches ROOT for eval-*/metrics.json, writes geometry.csv, geometry.json and
+geometry.md (PSNR beside Chamfer-L1 and F-score against the true meshes) to OUT
+(default ROOT) and prints the Markdown table. Exit status 1 when no eval was found.
+
+Example:
+  nerflab geometry-table runs/batch
+"""
 
 from __future__ import annotations
 
@@ -14,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
-    """``python -m pipeline.eval.geometry ROOT [OUT]``: the table of every eval below ROOT (exit 1: none found)."""
+    """Write and print the table of every eval below ROOT; exit status 1 when none is found."""
     rows = write_geometry_table(a.root, a.out)
     print((Path(a.out or a.root) / "geometry.md").read_text())
     return 0 if rows else 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from types import ModuleType
@@ -93,6 +94,8 @@ COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
     ),
 )
 
+PYTHON_OF_REFERENCE = "3.11"  # argparse's help layout differs between Python versions
+
 
 def _version() -> str:
     try:
@@ -132,3 +135,32 @@ def main(argv: list[str] | None = None) -> int:
     except NerflabError as e:
         print(f"nerflab {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
+
+
+def reference_markdown() -> str:
+    """docs/cli.md: every subcommand's ``--help``, generated from the parsers (100 columns)."""
+    saved = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"  # argparse wraps help to the terminal's width
+    try:
+        parser = build_parser()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        out = [
+            "# nerflab command reference",
+            "",
+            "Generated from the argument parsers by `make docs` "
+            f"(`pipeline.commands.main.reference_markdown`, Python {PYTHON_OF_REFERENCE}); "
+            "a test fails when it drifts.",
+            "",
+            "```",
+            parser.format_help().rstrip(),
+            "```",
+        ]
+        for name, _, help_text in COMMANDS:
+            out += ["", f"## nerflab {name}", "", help_text, "", "```"]
+            out += [sub.choices[name].format_help().rstrip(), "```"]
+        return "\n".join(out) + "\n"
+    finally:
+        if saved is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = saved

@@ -1,4 +1,18 @@
-"""``nerflab pose``: COLMAP structure-from-motion, scored against the true cameras when known."""
+"""Recover camera poses with COLMAP structure-from-motion and score them.
+
+Reads a synth dataset or a folder of PNG/JPG images and writes --out, a dataset the
+train stage reads unchanged: the registered views' images, transforms.json with the
+recovered cameras (mean up on +Z, the farthest camera at distance 1), the COLMAP
+model under colmap/, pose_report.json and meta.json. Where the true cameras are
+known (a synth dataset, or --truth DIR) the poses and intrinsics are scored against
+them; the truth is never used to pose. Views much blurrier than their neighbours
+can be left out, and a truth-free check drops (or flags) views whose matches do not
+fit their pose. The output is written whole or not at all.
+
+Examples:
+  nerflab pose data/default --out data/default-pose
+  nerflab pose photos/ --out data/photos-pose --truth data/photos/truth
+"""
 
 from __future__ import annotations
 
@@ -22,7 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="COLMAP mapper (default global)",
     )
     p.add_argument(
-        "--matcher", choices=["exhaustive", "sequential"], default=d.matcher, help="feature matcher"
+        "--matcher",
+        choices=["exhaustive", "sequential"],
+        default=d.matcher,
+        help=f"feature matcher (default {d.matcher})",
     )
     p.add_argument(
         "--intrinsics",
@@ -31,7 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="fix the known PINHOLE intrinsics from transforms.json, or estimate them "
         "(default: known when transforms.json has them)",
     )
-    p.add_argument("--seed", type=int, default=d.seed, help="COLMAP random seed")
+    p.add_argument(
+        "--seed", type=int, default=d.seed, help=f"COLMAP random seed (default {d.seed})"
+    )
     p.add_argument(
         "--min-registered",
         type=float,
@@ -42,35 +61,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--max-rotation-deg",
         type=float,
         default=d.max_rotation_deg,
-        help="correct-view rotation threshold",
+        help="a view counts as correct against the truth when its rotation error is below this, "
+        f"in degrees (default {d.max_rotation_deg:g})",
     )
     p.add_argument(
         "--max-centre-error",
         type=float,
         default=d.max_centre_error,
-        help="correct-view centre threshold, fraction of the scene radius",
+        help="... and its centre error below this fraction of the scene radius "
+        f"(default {d.max_centre_error:g})",
     )
     p.add_argument(
         "--truth",
         metavar="DIR",
         default=None,
-        help="a dataset with the true cameras of the same views (matched by file stem; e.g. synth's "
-        "capture layout truth/), to score the poses and intrinsics against; never used to pose",
+        help="a dataset with the true cameras of the same views (matched by file stem; e.g. "
+        "synth's capture layout truth/), to score the poses and intrinsics against; never used to "
+        "pose",
     )
     p.add_argument(
         "--camera-model",
         choices=["auto", "pinhole", "simple_radial", "opencv"],
         default=d.camera_model,
-        help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a lens only when it "
-        "lowers the reprojection error materially (OPENCV only when it beats RADIAL), then triangulate "
-        "the points again with it (default auto; known intrinsics stay fixed)",
+        help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a "
+        "lens only when it lowers the reprojection error materially (OPENCV only when it beats "
+        "RADIAL), then triangulate the points again with it (default auto; known intrinsics stay "
+        "fixed)",
     )
     p.add_argument(
         "--undistort",
         choices=["images", "rays"],
         default=d.undistort,
-        help="a lens with distortion: images: write undistorted images and a pinhole (default); rays: keep "
-        "the images and write k1..p2 with camera_model OPENCV for the nerf stage to apply per ray",
+        help="a lens with distortion: images: write undistorted images and a pinhole (default); "
+        "rays: keep the images and write k1..p2 with camera_model OPENCV for the nerf stage to "
+        "apply per ray",
     )
     p.add_argument(
         "--reject-blurry",
@@ -83,8 +107,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--confidence",
         choices=["on", "off"],
         default="on" if d.confidence else "off",
-        help="truth-free pose check: the verified matches must fit the poses; the other mapper is run on "
-        "the same matches and kept when the chosen one fails the check (default on)",
+        help="truth-free pose check: the verified matches must fit the poses; the other mapper is "
+        "run on the same matches and kept when the chosen one fails the check (default on)",
     )
     p.add_argument(
         "--distrusted",
@@ -129,7 +153,7 @@ def run(a: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     print(report_table(report))
     print(
-        f"{a.out}: recovered dataset written ({report.get('mapper', cfg.mapper)} mapper, {cfg.matcher} matching, "
-        f"{intr} intrinsics)"
+        f"{a.out}: recovered dataset written ({report.get('mapper', cfg.mapper)} mapper, "
+        f"{cfg.matcher} matching, {intr} intrinsics)"
     )
     return 0

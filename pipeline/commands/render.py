@@ -1,4 +1,15 @@
-"""The command-line front of ``pipeline.eval.videos``."""
+"""Render images or a video from a trained run.
+
+Images: the test views (or --split) of the dataset the run was trained on, or
+--frames views along a camera path around the training cameras (--path orbit or
+spiral), written to --out. Video: --video FILE renders a path (orbit by default)
+into an .mp4 (H.264) or .webm file; --with-depth puts colour and depth side by
+side.
+
+Examples:
+  nerflab render runs/default --out renders/test
+  nerflab render runs/default --video orbit.mp4 --seconds 6 --with-depth
+"""
 
 from __future__ import annotations
 
@@ -19,20 +30,23 @@ def _image_arguments(p: argparse.ArgumentParser) -> None:
     )
     g = p.add_mutually_exclusive_group()
     g.add_argument(
-        "--split", default="test", choices=["train", "val", "test"], help="dataset views to render"
+        "--split",
+        default="test",
+        choices=["train", "val", "test"],
+        help="dataset views to render (default test)",
     )
     g.add_argument(
         "--path",
         choices=PATH_KINDS,
-        help="render a camera path instead of dataset views (orbit: a circle at the training cameras' "
-        "mean distance and height; spiral: rising and sinking between their elevations)",
+        help="render a camera path instead of dataset views (orbit: a circle at the training "
+        "cameras' mean distance and height; spiral: rising and sinking between their elevations)",
     )
     p.add_argument(
         "--frames", type=positive_int, default=40, help="frames on the path (default 40)"
     )
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
     p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def render_images(a: argparse.Namespace) -> int:
@@ -61,7 +75,7 @@ def render_images(a: argparse.Namespace) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``nerflab render``'s flags  and the video ones."""
+    """``nerflab render``'s flags and the video ones."""
     _image_arguments(p)
     v = p.add_argument_group("video (instead of images: --video FILE, no --out needed)")
     v.add_argument(
@@ -88,7 +102,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
-    """``nerflab render``: images , or with ``--video`` a video of a path."""
+    """``nerflab render``: images, or with ``--video`` a video of a path."""
     if a.video is None:
         return render_images(a)
     if a.out is not None:

@@ -1,4 +1,17 @@
-"""The command-line front of ``pipeline.orchestrate.runner``."""
+"""Run the whole pipeline on a built-in scene, or on a capture of your own.
+
+A scene: synth -> pose -> train -> eval into --out (default runs/SCENE): data/,
+pose/, nerf-PRESET-POSES/ (the run) and eval-PRESET-POSES/ (metrics and report).
+A capture: --images DIR (a folder of photos) runs pose -> train -> eval on it,
+--video FILE extracts the sharpest frames first; --truth DIR scores the poses
+against known cameras. Each step is skipped when its output exists, so running
+the same command again resumes where it stopped.
+
+Examples:
+  nerflab run --scene default --preset fast
+  nerflab run --images photos/ --out runs/photos
+  nerflab run --video capture.mp4 --frames 48 --out runs/capture
+"""
 
 from __future__ import annotations
 
@@ -8,20 +21,22 @@ from pipeline.orchestrate.runner import run_capture, run_pipeline
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", default="default")
-    p.add_argument("--preset", default="fast")
+    p.add_argument("--scene", default="default", help="built-in scene (default: default)")
+    p.add_argument("--preset", default="fast", help="training preset (default fast)")
     p.add_argument(
         "--poses",
         default="colmap",
         choices=["colmap", "true"],
-        help="train on COLMAP or on the true poses",
+        help="train on COLMAP or on the true poses (default colmap)",
     )
     p.add_argument("--out", help="output root (default runs/SCENE)")
-    p.add_argument("--res", type=int, default=256)
+    p.add_argument(
+        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
+    )
     p.add_argument(
         "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
     )
-    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
     cap = p.add_argument_group("a user's capture instead of a synth scene")
     cap.add_argument(
         "--images",
@@ -30,7 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     cap.add_argument("--video", metavar="FILE", help="a video: frames -> pose -> train -> eval")
     cap.add_argument(
-        "--frames", type=int, default=48, help="with --video: frames kept (the sharpest per window)"
+        "--frames",
+        type=int,
+        default=48,
+        help="with --video: frames kept (the sharpest per window; default 48)",
     )
     cap.add_argument(
         "--truth",

@@ -1,4 +1,12 @@
-"""``nerflab summarize ROOT [OUT]``: one table of every ``eval-*/metrics.json`` below ROOT."""
+"""Gather the evals below a directory into one table.
+
+Searches ROOT for eval-*/metrics.json, writes summary.csv, summary.json and
+summary.md to OUT (default ROOT) and prints the Markdown table. Exit status 1 when
+no eval was found.
+
+Example:
+  nerflab summarize runs/batch
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,17 @@
-"""``nerflab synth`` / ``python -m synth``: render a ground-truth dataset of a scene."""
+"""Render a ground-truth multi-view dataset of a scene with Mitsuba 3.
+
+Reads a built-in scene (--list-scenes lists them) or a .toml/.yaml scene file and
+writes the dataset directory --out: the rendered views, transforms.json with the
+cameras and train/val/test splits, and the truth (depth, masks, meshes, meta.json)
+in the chosen --layout (nerflab by default; blender, nerfstudio, images, capture).
+Capture artefacts (exposure and white-balance drift, noise, lens distortion, blur,
+defocus, JPEG) are off unless the scene or a flag asks for them. A dataset that is
+up to date is not rendered again (--force renders it anyway).
+
+Examples:
+  nerflab synth --scene default --out data/default
+  nerflab synth --scene capture --res 256 --out data/capture
+"""
 
 from __future__ import annotations
 
@@ -22,12 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scene",
         default="default",
-        help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: default)",
+        help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: "
+        "default)",
     )
     p.add_argument(
         "--out",
-        help="output dataset directory (required unless --list-scenes); while it is written, PARENT/.NAME.lock names the writer "
-        "and a second synth on it is refused",
+        help="output dataset directory (required unless --list-scenes); while it is written, "
+        "PARENT/.NAME.lock names the writer and a second synth on it is refused",
     )
     p.add_argument(
         "--res",
@@ -59,18 +73,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-large",
         action="store_true",
-        help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}%% "
-        "of the available memory (refused by default, before anything is rendered)",
+        help=f"render even when one view is estimated to need more than {SAFETY_FRACTION * 100:.0f}"
+        "%% of the available memory (refused by default, before anything is rendered)",
     )
     p.add_argument(
         "--layout",
         choices=LAYOUTS,
         default=None,
-        help="nerflab: the full dataset with truth (default, unless the scene names another); blender: "
-        "the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, no meta.json); "
-        "nerfstudio: as ns-process-data writes it (depth as 16-bit PNG in mm, masks, split lists); "
-        "images: a bare folder of RGB images -- data as it arrives from elsewhere; capture: the bare "
-        "folder plus, apart in truth/, the full dataset (the capture scene's default)",
+        help="nerflab: the full dataset with truth (default, unless the scene names another); "
+        "blender: the NeRF-synthetic layout (transforms_{train,val,test}.json, RGBA PNG, no aabb, "
+        "no meta.json); nerfstudio: as ns-process-data writes it (depth as 16-bit PNG in mm, "
+        "masks, split lists); images: a bare folder of RGB images -- data as it arrives from "
+        "elsewhere; capture: the bare folder plus, apart in truth/, the full dataset (the capture "
+        "scene's default)",
     )
     cap = p.add_argument_group(
         "capture artefacts (off by default, except in scenes that name theirs, e.g. capture; "
@@ -104,15 +119,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--distortion",
         type=_four_floats,
         metavar="K1,K2,P1,P2",
-        help="OpenCV lens distortion (e.g. --distortion=-0.08,0.012,0,0: mild barrel; the = keeps a "
-        "leading minus from reading as a flag); the truth keeps the "
-        "distorted camera and its undistorted pinhole",
+        help="OpenCV lens distortion (e.g. --distortion=-0.08,0.012,0,0: mild barrel; the = keeps "
+        "a leading minus from reading as a flag); the truth keeps the distorted camera and its "
+        "undistorted pinhole",
     )
     cap.add_argument(
         "--motion-blur",
         type=float,
         metavar="PX",
-        help="camera motion during the shutter: the target moves PX pixels, random direction per view",
+        help="camera motion during the shutter: the target moves PX pixels, random direction per "
+        "view",
     )
     cap.add_argument(
         "--blurry-views",
@@ -200,9 +216,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{result.out_dir}: up to date, nothing rendered (use --force to render again)")
     else:
         print(
-            f"{result.out_dir}: {result.n_views} views of {prepared.scene.name!r} at {cfg.res}x{cfg.res}, "
-            f"{cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s ({result.seconds_per_view:.2f} s/view); "
-            f"train/val/test = {len(s['train'])}/{len(s['val'])}/{len(s['test'])}"
+            f"{result.out_dir}: {result.n_views} views of {prepared.scene.name!r} at "
+            f"{cfg.res}x{cfg.res}, {cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s "
+            f"({result.seconds_per_view:.2f} s/view); train/val/test = {len(s['train'])}/"
+            f"{len(s['val'])}/{len(s['test'])}"
         )
     return 0
 
@@ -221,7 +238,8 @@ CAPTURE_FLAGS = {
 
 
 def capture_from_args(args: argparse.Namespace, base: CaptureSpec) -> CaptureSpec:
-    """``base`` (the scene's capture, or a clean one) with every capture flag given on the command line."""
+    """``base`` (the scene's capture, or a clean one) with every capture flag given on the command
+    line."""
     given = {
         field: getattr(args, flag)
         for flag, field in CAPTURE_FLAGS.items()
@@ -232,7 +250,8 @@ def capture_from_args(args: argparse.Namespace, base: CaptureSpec) -> CaptureSpe
 
 def layout_from_args(args: argparse.Namespace, scene) -> dict:
     """``layout`` and ``jpeg_quality``: the flags, else the scene's (the JPEG quality only where the
-    layout is a bare folder, and not with ``--clean``: JPEG is a capture artefact like the others)."""
+    layout is a bare folder, and not with ``--clean``: JPEG is a capture artefact like the
+    others)."""
     layout = args.layout or scene.layout or "nerflab"
     scene_jpeg = None if args.clean or layout not in ("images", "capture") else scene.jpeg_quality
     jpeg = args.jpeg if args.jpeg is not None else scene_jpeg

@@ -1,4 +1,17 @@
-"""``nerflab train``: train a radiance field on a dataset directory (``--view``: watch it live)."""
+"""Train a radiance field (NeRF) on a dataset directory.
+
+Reads a nerflab synth dataset, the pose stage's output, or a Blender
+(NeRF-synthetic) or nerfstudio dataset, and writes the run directory --out: its
+config, checkpoints and metrics. The preset sets the model and the budget; the
+flags below override single settings. --resume continues a run from its last
+checkpoint; --view shows training live in a web viewer on localhost and keeps it
+up with the final weights afterwards.
+
+Examples:
+  nerflab train data/default --out runs/default --preset fast
+  nerflab train data/default --out runs/default --preset fast --resume
+  nerflab train data/default --out runs/paper --preset paper --minutes 30 --view
+"""
 
 from __future__ import annotations
 
@@ -10,7 +23,7 @@ from pathlib import Path
 from nerf import config as C
 from nerf.engine import rundir
 from nerf.engine.rundir import RunExistsError, load_run, read_meta
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.commands.args import non_negative_int, positive_float, positive_int
 from pipeline.commands.view import serve_forever
@@ -67,8 +80,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--distortion-loss",
         choices=["auto", "on", "off"],
-        help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface (hash-grid "
-        "presets; auto: on, unless the silhouettes are mostly partly transparent: smoke, hair, glass)",
+        help="mip-NeRF 360's distortion loss, which gathers each ray's weight into one surface "
+        "(hash-grid presets; auto: on, unless the silhouettes are mostly partly transparent: "
+        "smoke, hair, glass)",
     )
     p.add_argument(
         "--appearance",
@@ -148,7 +162,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
 
 
 def train_once(a: argparse.Namespace, on_step=None) -> int:
-    """``nerflab train``; ``on_step(step, model)``: called after every step (:func:`nerf.engine.trainer.train`)."""
+    """``nerflab train``; ``on_step(step, model)``: called after every step
+    (:func:`nerf.trainer.train`)."""
     from tqdm import tqdm
 
     try:
@@ -189,14 +204,14 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``nerflab train``'s flags  and ``--view``."""
+    """``nerflab train``'s flags and ``--view``."""
     _train_arguments(p)
     g = p.add_argument_group("live viewer")
     g.add_argument(
         "--view",
         action="store_true",
-        help="show training live in a web viewer on localhost (the weights every 2 s); after training "
-        "the viewer stays up with the final weights until Ctrl-C",
+        help="show training live in a web viewer on localhost (the weights every 2 s); after "
+        "training the viewer stays up with the final weights until Ctrl-C",
     )
     g.add_argument(
         "--port", type=int, default=ViewerConfig.port, help="the viewer's port (default 8080)"
@@ -210,7 +225,8 @@ def run(a: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(a)
         box = None
-        if a.resume:  # the box the run trains in (a refit may have changed it); a new run's comes from the data
+        # the box the run trains in (a refit may have changed it); a new run's comes from the data
+        if a.resume:
             b = read_meta(Path(a.out)).get("box")
             box = SceneBox(tuple(b["lo"]), tuple(b["hi"])) if b else None
         scene = scene_from_dataset(a.data_dir, cfg.data, box)

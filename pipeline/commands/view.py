@@ -1,4 +1,13 @@
-"""The command-line front of ``pipeline.viewer.server``."""
+"""Serve a live web viewer of a trained run on localhost, until Ctrl-C.
+
+The page shows the training cameras (click one to look through it), the pose
+stage's sparse points where the dataset has them, the run's box, and the field
+rendered from the browser's camera: small while the camera moves, refined once it
+stays still. Needs the viser package.
+
+Example:
+  nerflab view runs/default --port 8080
+"""
 
 from __future__ import annotations
 

@@ -5,12 +5,14 @@ COLMAP_DIR`` through it; pycolmap stays in :mod:`pipeline.pose.colmap`). The for
 documented ones (``src/colmap/scene/reconstruction_io.cc``)::
 
     cameras.txt    CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]
-    images.txt     IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME   (then one line of POINTS2D[] as X Y POINT3D_ID)
+    images.txt     IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
+                   (then one line of POINTS2D[] as X Y POINT3D_ID)
     points3D.txt   POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID POINT2D_IDX)
 
-    cameras.bin    uint64 n; per camera: int32 id, int32 model_id, uint64 width, uint64 height, float64 params[]
-    images.bin     uint64 n; per image: int32 id, float64 q[4], float64 t[3], int32 camera_id, NAME\\0,
-                   uint64 n_points2D, (float64 x, float64 y, int64 point3D_id)[n_points2D]
+    cameras.bin    uint64 n; per camera: int32 id, int32 model_id, uint64 width, uint64 height,
+                   float64 params[]
+    images.bin     uint64 n; per image: int32 id, float64 q[4], float64 t[3], int32 camera_id,
+                   NAME\\0, uint64 n_points2D, (float64 x, float64 y, int64 point3D_id)[n_points2D]
     points3D.bin   uint64 n; per point: uint64 id, float64 xyz[3], uint8 rgb[3], float64 error,
                    uint64 track_length, (int32 image_id, int32 point2D_idx)[track_length]
 
@@ -95,7 +97,8 @@ def rotation_from_qvec(q: np.ndarray) -> np.ndarray:
 
 
 def qvec_from_rotation(r: np.ndarray) -> np.ndarray:
-    """``[4]`` unit quaternion ``(w, x, y, z)``, ``w >= 0``, of a rotation matrix (Shepperd's method)."""
+    """``[4]`` unit quaternion ``(w, x, y, z)``, ``w >= 0``, of a rotation matrix (Shepperd's
+    method)."""
     r = np.asarray(r, np.float64)
     tr = np.trace(r)
     if tr > 0:
@@ -117,7 +120,8 @@ def qvec_from_rotation(r: np.ndarray) -> np.ndarray:
 
 
 def model_files(model_dir: Path) -> str | None:
-    """``"bin"`` or ``"txt"``: the format of the model in ``model_dir`` (binary preferred), None without one."""
+    """``"bin"`` or ``"txt"``: the format of the model in ``model_dir`` (binary preferred), None
+    without one."""
     for ext in ("bin", "txt"):
         if (model_dir / f"cameras.{ext}").is_file() and (model_dir / f"images.{ext}").is_file():
             return ext
@@ -125,7 +129,8 @@ def model_files(model_dir: Path) -> str | None:
 
 
 def read_model(model_dir: str | Path, points: bool = True) -> ColmapModel:
-    """The COLMAP model in ``model_dir`` (``cameras`` / ``images`` / ``points3D``, ``.bin`` or ``.txt``).
+    """The COLMAP model in ``model_dir`` (``cameras`` / ``images`` / ``points3D``, ``.bin`` or
+    ``.txt``).
 
     ``points3D`` is optional (an empty cloud without it, or with ``points=False``).
 
@@ -276,19 +281,22 @@ def write_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> 
     if ext == "txt":
         (d / "cameras.txt").write_text(
             "".join(
-                f"{c.id} {c.model} {c.width} {c.height} {' '.join(repr(float(p)) for p in c.params)}\n"
+                f"{c.id} {c.model} {c.width} {c.height} "
+                f"{' '.join(repr(float(p)) for p in c.params)}\n"
                 for c in cams
             )
         )
         (d / "images.txt").write_text(
             "".join(
-                f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} {im.name}\n\n"
+                f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} "
+                f"{im.name}\n\n"
                 for im in imgs
             )
         )
         (d / "points3D.txt").write_text(
             "".join(
-                f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} 0.0\n"
+                f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} "
+                "0.0\n"
                 for k, (p, c) in enumerate(zip(model.points, model.colours))
             )
         )

@@ -1,8 +1,8 @@
 """Camera conventions: the one place that knows how the axes of each tool are laid out.
 
-Every pose in nerflab is a 4x4 *camera-to-world* matrix ``world_from_cam`` whose columns are the
-camera's x, y and z axes and its centre, expressed in world coordinates. Tools disagree on which
-way those camera axes point:
+Every pose is a 4x4 *camera-to-world* matrix ``world_from_cam`` whose columns are the camera's x, y
+and z axes and its centre, in world coordinates. World frame: right-handed, **+Z up** (as Blender
+and the NeRF-synthetic datasets). Tools disagree on which way the camera axes point:
 
 ================  ==========  ==========  ==============  =======================================
 convention        camera +X   camera +Y   looks along     used by
@@ -12,42 +12,17 @@ convention        camera +X   camera +Y   looks along     used by
 ``opencv``        right       down        +Z              OpenCV, COLMAP (world-to-camera stored)
 ================  ==========  ==========  ==============  =======================================
 
-All three are right-handed, so converting between them is a right-multiplication by a diagonal
-sign matrix that flips two camera axes; the camera centre (last column) and the world frame are
-unchanged::
+All are right-handed: a conversion right-multiplies by a sign matrix flipping two camera axes
+(centre and world frame unchanged): ``world_from_cam_opengl = world_from_cam_mitsuba @ diag(-1, 1,
+-1, 1)``, ``world_from_cam_opencv = world_from_cam_opengl @ diag(1, -1, -1, 1)``. Functions are
+named ``<to>_from_<from>`` and act on ``[..., 4, 4]`` numpy arrays.
 
-    world_from_cam_opengl = world_from_cam_mitsuba @ diag(-1, 1, -1, 1)
-    world_from_cam_opencv = world_from_cam_opengl  @ diag( 1,-1, -1, 1)
-
-Functions are named ``<to>_from_<from>`` and act on camera-to-world matrices of shape ``[..., 4, 4]``
-(numpy arrays; a batch of poses works too).
-
-World frame: nerflab's synthetic scenes use a right-handed world with **+Z up** (as Blender and the
-NeRF-synthetic datasets do).
-
-Pinhole model (OpenCV pixel convention, shared by transforms.json): pixel ``(i, j)`` (column, row)
-covers ``[i, i+1) x [j, j+1)``; its centre is at ``(i + 0.5, j + 0.5)``. With focal lengths
-``fl_x, fl_y`` and principal point ``cx, cy`` in pixels, the OpenGL-camera direction through image
-point ``(u, v)`` is ``((u - cx) / fl_x, -(v - cy) / fl_y, -1)``.
-
-Depth: ``z_depth`` is the distance along the optical axis; ``ray_t`` the distance along a *unit*
-ray from the camera centre. For the pixel with OpenGL-camera direction ``d`` (z component -1),
-``z_depth = ray_t / |d|``.
-
-Validation (:func:`intrinsics_from_json`, :func:`checked_world_from_cam`): every camera read from a
-file is checked once, here, and refused with a :class:`CameraError` that names the file, the frame
-and the problem. Intrinsics: focal lengths finite and > 0, the principal point inside the image
-``[0, w] x [0, h]``, ``w, h`` positive whole numbers, distortion coefficients (``k1..k4, p1, p2``)
-finite. Poses: a finite ``4 x 4`` matrix with bottom row ``[0, 0, 0, 1]`` (to ``POSE_ROW_TOL``) and a
-rotation block ``R`` with ``max |R^T R - I| <= ROTATION_TOL`` and ``det R > 0``. The tolerance
-accepts the ~1e-6 rounding of poses written with 6 decimals (Blender, nerfstudio) and refuses
-anything a camera cannot be: a scaled or sheared rotation (a uniform scale is refused too, with the
-scale named, rather than silently divided out: it usually means a scene scale was applied to the
-whole matrix instead of to the translation), or a reflection.
-
-Hold-out rule (LLFF, nerfstudio): where a dataset names no splits, view ``i`` is a test view when
-``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a training view otherwise; with fewer than
-8 views every view trains.
+Pinhole (OpenCV pixel convention, as transforms.json): pixel ``(i, j)`` (column, row) covers
+``[i, i+1) x [j, j+1)``, centre ``(i + 0.5, j + 0.5)``; with ``fl_x, fl_y, cx, cy`` in pixels, the
+OpenGL-camera direction through ``(u, v)`` is ``d = ((u - cx) / fl_x, -(v - cy) / fl_y, -1)``.
+Depth: ``z_depth`` is along the optical axis, ``ray_t`` along a *unit* ray from the camera centre:
+``z_depth = ray_t / |d|``. Every camera read from a file is checked once, here
+(:func:`intrinsics_from_json`, :func:`checked_world_from_cam`: :class:`CameraError`).
 """
 
 from __future__ import annotations
@@ -81,7 +56,7 @@ def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
 
 
 def opengl_from_mitsuba(world_from_cam: np.ndarray) -> np.ndarray:
-    """Mitsuba camera (+X left, +Y up, +Z forward) -> OpenGL camera (+X right, +Y up, -Z forward)."""
+    """Mitsuba camera (+X left, +Y up, +Z forward) -> OpenGL (+X right, +Y up, -Z forward)."""
     return _check_pose(world_from_cam) @ _FLIP_XZ
 
 
@@ -159,12 +134,12 @@ class Pinhole(NamedTuple):
 
     @property
     def undistorted(self) -> "Pinhole":
-        """The ideal pinhole whose image plane the distortion warps (same focal lengths and centre)."""
+        """The ideal pinhole whose image plane the distortion warps (same focals and centre)."""
         return self._replace(distortion=Distortion())
 
     @staticmethod
     def from_fov_x(w: int, h: int, fov_x_deg: float) -> "Pinhole":
-        """Square pixels, principal point at the image centre, horizontal field of view in degrees."""
+        """Square pixels, principal point at the centre, horizontal field of view in degrees."""
         fl = (w / 2.0) / math.tan(math.radians(fov_x_deg) / 2.0)
         return Pinhole(fl, fl, w / 2.0, h / 2.0, int(w), int(h))
 
@@ -191,7 +166,8 @@ class Pinhole(NamedTuple):
         )
 
     def downscaled(self, k: int) -> "Pinhole":
-        """The camera of a ``k x k`` box-filtered image cropped to a multiple of ``k`` (top-left kept)."""
+        """The camera of a ``k x k`` box-filtered image cropped to a multiple of ``k`` (top-left
+        kept)."""
         return Pinhole(
             self.fl_x / k,
             self.fl_y / k,
@@ -208,7 +184,8 @@ _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", *_DIS
 
 
 def _image_size(values: Mapping[str, float], w: int, h: int, where: str) -> tuple[int, int]:
-    """The size the intrinsics refer to: the JSON's ``w`` and ``h`` when it gives both, else the image's."""
+    """The size the intrinsics refer to: the JSON's ``w`` and ``h`` when it gives both, else the
+    image's."""
     if not ("w" in values and "h" in values):
         return w, h
     sw, sh = values["w"], values["h"]
@@ -300,20 +277,28 @@ def _rotation_problem(r: np.ndarray) -> str | None:
         lengths = np.linalg.norm(r, axis=0)  # [3] column lengths: all equal for a uniform scale
         scaled = rotation_error(r / lengths.mean()) <= ROTATION_TOL
         why = (
-            f"it carries a uniform scale of {lengths.mean():.6g}; the camera's scale belongs in the "
-            "translation, not in the rotation"
+            f"it carries a uniform scale of {lengths.mean():.6g}; "
+            "the camera's scale belongs in the translation, not in the rotation"
             if scaled
             else f"column lengths {np.round(lengths, 4).tolist()}: scaled or sheared"
         )
         return f"rotation is not orthonormal (|R^T R - I| = {err:.3g}, {why})"
     det = float(np.linalg.det(r))
     if det <= 0:
-        return f"rotation is a reflection (det R = {det:.3g}); a camera-to-world rotation has det R = +1"
+        return (
+            f"rotation is a reflection (det R = {det:.3g}); "
+            "a camera-to-world rotation has det R = +1"
+        )
     return None
 
 
 def checked_world_from_cam(matrix, where: str) -> np.ndarray:
     """A camera-to-world matrix read from a file, checked to describe a rigid camera pose.
+
+    Accepted: a finite ``4 x 4`` matrix with bottom row ``[0, 0, 0, 1]`` (to ``POSE_ROW_TOL``) and a
+    rotation block ``R`` with ``max |R^T R - I| <= ROTATION_TOL`` and ``det R > 0``. A scaled or
+    sheared block and a reflection are refused; a uniform scale is refused too, with the scale
+    named, not divided out (docs/decisions.md#pipeline-camera-validation).
 
     Args:
         matrix: anything ``np.asarray`` turns into ``[4, 4]`` numbers (a transforms.json
@@ -323,8 +308,7 @@ def checked_world_from_cam(matrix, where: str) -> np.ndarray:
         ``[4, 4]`` float64, unchanged (poses within the tolerances are not re-orthonormalised).
     Raises:
         CameraError: not a finite ``4 x 4`` matrix, a bottom row other than ``[0, 0, 0, 1]``, or a
-            rotation block that is not a rotation (see the module docstring); the message starts with
-            ``where``.
+            rotation block that is not a rotation (see above); the message starts with ``where``.
     """
     try:
         m = np.asarray(matrix, dtype=np.float64)
@@ -356,7 +340,11 @@ HOLDOUT_MIN_VIEWS = 8  # fewer views than this are all kept for training (nothin
 
 
 def holdout_split(i: int, n: int) -> Split:
-    """The split of view ``i`` of ``n`` where a dataset names none (the LLFF every-8th rule, see above)."""
+    """The split of view ``i`` of ``n`` where a dataset names none (LLFF, nerfstudio hold-out rule).
+
+    View ``i`` is a test view when ``i % 8 == 0``, a validation view when ``i % 8 == 1`` and a
+    training view otherwise; with fewer than ``HOLDOUT_MIN_VIEWS`` (8) views every view trains.
+    """
     if n < HOLDOUT_MIN_VIEWS:
         return "train"
     return "test" if i % 8 == 0 else ("val" if i % 8 == 1 else "train")
@@ -429,7 +417,8 @@ def unproject_z_depth_opengl(
 
 
 def world_from_cam_opencv(cam_from_world_3x4: np.ndarray) -> np.ndarray:
-    """Invert COLMAP's ``cam_from_world`` ``[3, 4]`` into a ``[4, 4]`` ``world_from_cam`` (OpenCV axes)."""
+    """Invert COLMAP's ``cam_from_world`` ``[3, 4]`` into a ``[4, 4]`` ``world_from_cam`` (OpenCV
+    axes)."""
     r = np.asarray(cam_from_world_3x4, np.float64)[:3, :3]
     t = np.asarray(cam_from_world_3x4, np.float64)[:3, 3]
     m = np.eye(4)

@@ -13,7 +13,8 @@ A ``.npy`` is read as scene units whatever the factor says (ours always are; ner
 
 A frame of transforms.json names its depth with ``depth_file_path`` (the PNG nerfstudio reads, or a
 ``.npy`` in datasets written before format 2) and, in ours, ``depth_npy_path`` (the exact float
-values): :func:`exact_depth_path` picks the exact one, :func:`read_frame_depth` reads the best there is.
+values): :func:`exact_depth_path` picks the exact one, :func:`read_frame_depth` reads the best there
+is.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ class DepthFileError(NerflabError, ValueError):
 
 
 def depth_png_unit(z_max: float) -> float:
-    """The unit of a 16-bit PNG holding depths up to ``z_max``: 1e-3 (millimetres) when they fit, else
-    the smallest power of ten that fits."""
+    """The unit of a 16-bit PNG holding depths up to ``z_max``: 1e-3 (millimetres) when they fit,
+    else the smallest power of ten that fits."""
     if not math.isfinite(z_max) or z_max <= 0:
         return NERFSTUDIO_DEPTH_UNIT
     unit = NERFSTUDIO_DEPTH_UNIT
@@ -60,14 +61,16 @@ def write_depth_png(path: str | Path, z_depth: np.ndarray, unit: float) -> None:
         or z.max(initial=0) / unit > DEPTH_PNG_MAX + 0.5
     ):
         raise DepthFileError(
-            f"{path}: depths in [{z.min():.4g}, {z.max():.4g}] do not fit a 16-bit PNG in units of {unit}"
+            f"{path}: depths in [{z.min():.4g}, {z.max():.4g}] do not fit a 16-bit PNG in units of "
+            f"{unit}"
         )
     q = np.round(z / unit).astype(np.uint16)
     Image.fromarray(q).save(Path(path), format="PNG")
 
 
 def read_depth(path: str | Path, unit: float = NERFSTUDIO_DEPTH_UNIT) -> np.ndarray:
-    """``[h, w]`` float32 z-depth in scene units from a ``.npy`` (as it is) or a 16-bit PNG (times ``unit``)."""
+    """``[h, w]`` float32 z-depth in scene units from a ``.npy`` (as it is) or a 16-bit PNG (times
+    ``unit``)."""
     path = Path(path)
     try:
         if path.suffix.lower() == ".npy":
@@ -92,8 +95,8 @@ def exact_depth_path(frame: dict) -> str | None:
 
 
 def read_frame_depth(root: str | Path, frame: dict, transforms: dict) -> np.ndarray | None:
-    """``[h, w]`` z-depth of one transforms.json ``frame`` of the dataset at ``root`` in scene units:
-    the exact ``.npy`` where the frame names one, else its depth PNG in the dataset's
+    """``[h, w]`` z-depth of one transforms.json ``frame`` of the dataset at ``root`` in scene
+    units: the exact ``.npy`` where the frame names one, else its depth PNG in the dataset's
     ``depth_unit_scale_factor``; None when the frame has no depth file on disk."""
     root = Path(root)
     name = exact_depth_path(frame) or frame.get("depth_file_path")
@@ -105,8 +108,9 @@ def read_frame_depth(root: str | Path, frame: dict, transforms: dict) -> np.ndar
 
 
 def write_depth_pngs(root: str | Path, frames: list[dict]) -> float:
-    """Write every frame's ``depth_file_path`` PNG from its exact ``depth_npy_path`` in one unit that
-    fits the deepest view (:func:`depth_png_unit`); returns that unit (``depth_unit_scale_factor``)."""
+    """Write every frame's ``depth_file_path`` PNG from its exact ``depth_npy_path`` in one unit
+    that fits the deepest view (:func:`depth_png_unit`); returns that unit
+    (``depth_unit_scale_factor``)."""
     root = Path(root)
     depths = [np.load(root / f["depth_npy_path"]) for f in frames]
     unit = depth_png_unit(max((float(z.max(initial=0.0)) for z in depths), default=0.0))

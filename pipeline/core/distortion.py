@@ -8,32 +8,20 @@ A camera with distortion maps a point ``(x, y)`` on the *ideal* normalised image
     x_d = x radial + 2 p1 x y + p2 (r2 + 2 x^2)
     y_d = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
 
-and the pixel is ``(fl_x x_d + cx, fl_y y_d + cy)``. These are COLMAP's ``OPENCV`` (k1, k2, p1, p2),
-``SIMPLE_RADIAL`` (k1) and ``RADIAL`` (k1, k2) models and nerfstudio's transforms.json keys
-``k1 k2 k3 k4 p1 p2`` (k4 is the r^8 radial term, as nerfstudio applies it).
-
-The OpenCV *fisheye* (equidistant) model, :class:`FisheyeDistortion` (COLMAP's and nerfstudio's
-``OPENCV_FISHEYE``, instant-ngp's ``is_fisheye``), maps the same ideal point through its angle off
-the axis instead::
-
-    r = sqrt(x^2 + y^2),  theta = atan(r)
-    theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
-    (x_d, y_d) = (theta_d / r) (x, y)
-
-(with all k = 0 it is the equidistant projection, not a pinhole). Its inverse solves for ``theta``
-by Newton's method in one dimension; fields of view of 180 degrees or more have no ideal-plane point
-(``theta >= pi / 2``) and are refused by :func:`check_invertible`.
+and the pixel is ``(fl_x x_d + cx, fl_y y_d + cy)``. These are COLMAP's ``OPENCV`` (k1, k2, p1,
+p2), ``SIMPLE_RADIAL`` (k1) and ``RADIAL`` (k1, k2) models and nerfstudio's transforms.json keys
+``k1 k2 k3 k4 p1 p2`` (k4 is the r^8 radial term, as nerfstudio applies it). The OpenCV fisheye
+(equidistant) model is :class:`FisheyeDistortion`.
 
 The *undistorted pinhole* of a distorted camera is the same ``fl_x, fl_y, cx, cy`` with no
-distortion: the ideal camera whose image plane the distortion warps. Undistortion inverts the map
-by Newton's method on the 2x2 Jacobian; a model that folds over (the map stops being one to one
-inside the image, as a strong barrel term does at large radii) is refused by
-:func:`check_invertible` rather than inverted into garbage.
+distortion: the ideal camera whose image plane the distortion warps. :func:`undistort` inverts the
+map; :func:`check_invertible` refuses a model that is not one to one over the image.
 
-Cameras are duck-typed (``fl_x, fl_y, cx, cy, w, h``: a :class:`~pipeline.core.conventions.Pinhole`);
-this module sits below :mod:`pipeline.core.conventions`, which carries a :class:`Distortion` in every
-camera. Shapes: points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) with pixel
-centres at ``+0.5`` (the convention of :mod:`pipeline.core.conventions`).
+Cameras are duck-typed (``fl_x, fl_y, cx, cy, w, h``: a
+:class:`~pipeline.core.conventions.Pinhole`); this module sits below
+:mod:`pipeline.core.conventions`, which carries a :class:`Distortion` in every camera. Shapes:
+points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) with pixel centres at
+``+0.5`` (the convention of :mod:`pipeline.core.conventions`).
 """
 
 from __future__ import annotations
@@ -66,7 +54,7 @@ FISHEYE_SMALL_R = 1e-4  # below this |xy| the fisheye map uses its series (theta
 
 
 class CameraError(NerflabError, ValueError):
-    """Camera parameters no camera can have; the message names the file, the frame and the problem."""
+    """Camera parameters no camera can have; the message names the file, frame and problem."""
 
 
 class Distortion(NamedTuple):
@@ -102,12 +90,25 @@ class Distortion(NamedTuple):
         if model == "OPENCV_FISHEYE":  # fx, fy, cx, cy, k1, k2, k3, k4
             return FisheyeDistortion(*p[4:8])
         raise CameraError(
-            f"COLMAP camera model {model!r} is not supported (supported: {', '.join(SUPPORTED_MODELS[:-1])})"
+            f"COLMAP camera model {model!r} is not supported (supported: "
+            f"{', '.join(SUPPORTED_MODELS[:-1])})"
         )
 
 
 class FisheyeDistortion(NamedTuple):
-    """The OpenCV fisheye (equidistant) model's coefficients (module docstring)."""
+    """The OpenCV fisheye (equidistant) model's coefficients.
+
+    COLMAP's and nerfstudio's ``OPENCV_FISHEYE``, instant-ngp's ``is_fisheye``: the ideal point
+    ``(x, y)`` maps through its angle off the axis::
+
+        r = sqrt(x^2 + y^2),  theta = atan(r)
+        theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
+        (x_d, y_d) = (theta_d / r) (x, y)
+
+    With all k = 0 it is the equidistant projection, not a pinhole. Its inverse solves for ``theta``
+    by Newton's method in one dimension; fields of view of 180 degrees or more have no ideal-plane
+    point (``theta >= pi / 2``) and are refused by :func:`check_invertible`.
+    """
 
     k1: float = 0.0
     k2: float = 0.0
@@ -146,13 +147,15 @@ def distortion_from_json(
     fisheye = model == "OPENCV_FISHEYE" or src.get("is_fisheye") is True
     if "FISHEYE" in model and not fisheye:
         raise CameraError(
-            f"{where}: camera_model {src.get('camera_model')!r} is not supported; of the fisheye models "
-            f"pipeline/core/distortion.py implements OPENCV_FISHEYE (equidistant, k1..k4) only"
+            f"{where}: camera_model {src.get('camera_model')!r} is not supported; of the fisheye "
+            "models pipeline/core/distortion.py implements OPENCV_FISHEYE (equidistant, k1..k4) "
+            "only"
         )
     if model not in SUPPORTED_MODELS:
         raise CameraError(
             f"{where}: camera_model {src.get('camera_model')!r} is not supported; nerflab reads "
-            f"pinhole cameras with OpenCV radial-tangential distortion ({', '.join(SUPPORTED_MODELS)})"
+            "pinhole cameras with OpenCV radial-tangential distortion "
+            f"({', '.join(SUPPORTED_MODELS)})"
         )
     values = {}
     for k in DISTORTION_KEYS:
@@ -259,7 +262,11 @@ def distortion_jacobian(xy: np.ndarray, d: Distortion) -> np.ndarray:
 
 
 def undistort(xy_d: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
-    """Invert :func:`distort` by Newton's method.
+    """Invert :func:`distort` by Newton's method on the 2x2 Jacobian.
+
+    A model that folds over (the map stops being one to one inside the image, as a strong barrel
+    term does at large radii) does not converge there; :func:`check_invertible` refuses it rather
+    than letting it be inverted into garbage.
 
     Returns:
         ``(xy, converged)``: ``[..., 2]`` ideal normalised points and ``[...]`` bool, False where
@@ -346,7 +353,8 @@ def check_invertible(cam, d: Distortion, where: str) -> None:
         raise CameraError(
             f"{where}: the lens distortion {d.as_json()} is not one to one over the "
             f"{cam.w} x {cam.h} image (it folds or cannot be inverted near pixel "
-            f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); no real lens maps two directions to one pixel"
+            f"({border[k, 0]:.0f}, {border[k, 1]:.0f})); "
+            "no real lens maps two directions to one pixel"
         )
 
 
@@ -371,14 +379,15 @@ def directions_opencv(cam, d: Distortion) -> np.ndarray:
 
 def directions_opengl(cam, d: Distortion) -> np.ndarray:
     """``[h, w, 3]`` OpenGL-camera directions (z = -1) through the distorted camera's pixel centres
-    (what :func:`pipeline.core.conventions.pixel_directions_opengl` gives for a camera carrying ``d``)."""
+    (what :func:`pipeline.core.conventions.pixel_directions_opengl` gives for a camera carrying
+    ``d``)."""
     v = directions_opencv(cam, d)
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
 
 
 def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of ``img`` ``[h, w, c]`` at pixel coordinates ``uv`` ``[..., 2]`` (pixel centres
-    at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``."""
+    """Bilinear lookup of ``img`` ``[h, w, c]`` at pixel coordinates ``uv`` ``[..., 2]`` (pixel
+    centres at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``."""
     h, w = img.shape[:2]
     x = np.clip(np.asarray(uv[..., 0], np.float64) - 0.5, 0.0, w - 1.0)
     y = np.clip(np.asarray(uv[..., 1], np.float64) - 0.5, 0.0, h - 1.0)
@@ -393,10 +402,10 @@ def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def undistort_image(img: np.ndarray, cam, d: Distortion, out=None) -> np.ndarray:
-    """The image ``[h, w, c]`` of the distorted camera ``(cam, d)`` resampled into the pinhole ``out``
-    (default: the undistorted pinhole, same size): each output pixel centre is distorted into the
-    input and looked up bilinearly. Pixels outside the input take the nearest edge value; the
-    default ``out`` keeps the centre field of view, and its corners may show that clamping."""
+    """The image ``[h, w, c]`` of the distorted camera ``(cam, d)`` resampled into the pinhole
+    ``out`` (default: the undistorted pinhole, same size): each output pixel centre is distorted
+    into the input and looked up bilinearly. Pixels outside the input take the nearest edge value;
+    the default ``out`` keeps the centre field of view, and its corners may show that clamping."""
     out = out or cam
     xy = normalised_from_pixels(pixel_centres(out), out)  # [h', w', 2] ideal plane
     uv = pixels_from_normalised(distort(xy, d), cam)
@@ -404,9 +413,10 @@ def undistort_image(img: np.ndarray, cam, d: Distortion, out=None) -> np.ndarray
 
 
 def distorted_from_pinhole(img: np.ndarray, src, cam, d: Distortion, sub: int = 1) -> np.ndarray:
-    """Render the distorted camera ``(cam, d)`` from an ideal pinhole image ``img`` of camera ``src``
-    that covers it (see :func:`ideal_coverage`): each output pixel averages ``sub x sub`` points of
-    its footprint, each undistorted onto the ideal plane and looked up bilinearly in ``img``."""
+    """Render the distorted camera ``(cam, d)`` from an ideal pinhole image ``img`` of camera
+    ``src`` that covers it (see :func:`ideal_coverage`): each output pixel averages ``sub x sub``
+    points of its footprint, each undistorted onto the ideal plane and looked up bilinearly in
+    ``img``."""
     offsets = (np.arange(sub) + 0.5) / sub - 0.5
     acc = np.zeros((cam.h, cam.w, img.shape[2]))
     centres = pixel_centres(cam)

@@ -14,8 +14,8 @@ removed at the next write of the same target:
 
 ``HOST`` is 8 hex digits of a hash of the host name: leftovers of another host (a shared file
 system) are never touched, since whether their pid lives cannot be told from here. Names without
-a pid (written before pids were added) are removed once nothing in them changed for
-:data:`STALE_UNOWNED_S` seconds (a day: far longer than any write we make takes).
+a pid are removed once nothing in them changed for :data:`STALE_UNOWNED_S` seconds (a day: far
+longer than any write we make takes).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class NotWritableError(NerflabError):
     """A directory (or the place it would be made in) cannot be written by this process."""
 
 
-# --- who writes: pids, hosts and leftovers of dead processes -----------------------------------------------------
+# --- who writes: pids, hosts and leftovers of dead processes --------------------------------------
 
 
 def host_tag(host: str | None = None) -> str:
@@ -95,7 +95,8 @@ def _newest_mtime(path: Path) -> float:
 def is_dead_leftover(
     pid: int | None, tag: str | None, path: Path, now: float | None = None
 ) -> bool:
-    """Whether a temporary ``path`` named with ``pid`` and host ``tag`` (None: an old name) is garbage.
+    """Whether a temporary ``path`` named with ``pid`` and host ``tag`` (None: an old name) is
+    garbage.
 
     Ours (this host) and its pid gone: yes. Another host's: no (its pid cannot be checked here).
     No pid in the name: when nothing in it changed for :data:`STALE_UNOWNED_S` seconds.
@@ -117,10 +118,12 @@ def _remove(path: Path) -> None:
 
 
 def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
-    """Remove the temporaries of ``target`` left by dead writers (see the module docstring); the paths removed.
+    """Remove the temporaries of ``target`` left by dead writers (see the module docstring); the
+    paths removed.
 
     One is put back instead: a writer killed between its two renames in :func:`atomic_directory`
-    leaves no ``target`` but its previous version as ``.NAME.old-*``, which becomes ``target`` again.
+    leaves no ``target`` but its previous version as ``.NAME.old-*``, which becomes ``target``
+    again.
     """
     target = Path(target)
     n = re.escape(target.name)
@@ -167,12 +170,13 @@ def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
     return removed
 
 
-# --- atomic writes -----------------------------------------------------------------------------------------------
+# --- atomic writes --------------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto ``path``.
+    """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto
+    ``path``.
 
     The temporary name is unique per call (``.NAME.PID-HOST.XXXXXXXX.tmp``), so two writers never
     share one, and the leftovers of dead writers are removed first (:func:`remove_dead_leftovers`);
@@ -210,6 +214,31 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def read_json_object(path: str | os.PathLike, error: type[Exception] = NerflabError,
+                     hint: str = "") -> dict:
+    """The JSON object in ``path``; a missing, unreadable or damaged file raises ``error`` naming it
+    (``hint``: what to do about a damaged one)."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except OSError as e:
+        raise error(f"{path}: cannot read: {e}") from e
+    except ValueError as e:
+        raise error(f"{path}: damaged (not valid JSON: {e}){'; ' + hint if hint else ''}") from e
+    if not isinstance(obj, dict):
+        raise error(f"{path}: damaged (a JSON object was expected, got {type(obj).__name__})")
+    return obj
+
+
+def read_json_or(path: str | os.PathLike, default: Any = None) -> Any:
+    """The JSON in ``path``, or ``default`` where the file is missing, unreadable or not JSON (for
+    optional files: a lineage record, a kept result)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return default
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
@@ -302,7 +331,7 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
         shutil.rmtree(old, ignore_errors=True)
 
 
-# --- directory locks ---------------------------------------------------------------------------------------------
+# --- directory locks ------------------------------------------------------------------------------
 
 
 def lock_path(dir_path: str | os.PathLike) -> Path:
@@ -329,7 +358,8 @@ def lock_owner_record(what: str) -> dict:
 
 
 def describe_owner(record: dict | None) -> str:
-    """``pid 123 on host h since 2025-01-02T03:04:05+00:00 (python -m synth ...)`` of a lock record."""
+    """``pid 123 on host h since 2025-01-02T03:04:05+00:00 (python -m synth ...)`` of a lock
+    record."""
     if not record:
         return "a process that has not written its name yet (it is starting)"
     cmd = " ".join(map(str, record.get("command") or [])) or "?"
@@ -402,7 +432,8 @@ def _note_takeover(previous: dict | None, dir_path: Path) -> None:
 
 
 def make_parent_dir(dir_path: str | os.PathLike) -> Path:
-    """Make the parent directory of ``dir_path`` (and its parents); it, or a :class:`NotWritableError`.
+    """Make the parent directory of ``dir_path`` (and its parents); it, or a
+    :class:`NotWritableError`.
 
     The message names what is in the way: a file where a directory should be, or a directory this
     user cannot write to.
@@ -471,7 +502,8 @@ def directory_lock(dir_path: str | os.PathLike, what: str = "directory") -> Iter
         yield path
     finally:
         with contextlib.suppress(FileNotFoundError):
-            path.unlink()  # while still holding the flock: a waiter that opened it retries (see _open_locked)
+            # while still holding the flock: a waiter that opened it retries (see _open_locked)
+            path.unlink()
         os.close(fd)
 
 

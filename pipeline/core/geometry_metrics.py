@@ -1,4 +1,4 @@
-"""A reconstructed surface against the true one: accuracy, completeness, Chamfer-L1, F-score, normals.
+"""A reconstructed surface against the true one: accuracy, completeness, Chamfer-L1, F, normals.
 
 Notation. ``P`` is the prediction, ``T`` the truth: triangle meshes in one frame (world units).
 Points are drawn uniformly by area, ``p_i ~ P`` and ``t_j ~ T`` (:func:`sample_surface`);
@@ -51,7 +51,8 @@ def face_normals(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> SurfaceSamples:
-    """``n`` points uniform over the surface's area (face ~ area, then ``sqrt`` barycentric sampling)."""
+    """``n`` points uniform over the surface's area (face ~ area, then ``sqrt`` barycentric
+    sampling)."""
     normals, area = face_normals(mesh)
     total = float(area.sum())
     if not total > 0:
@@ -70,7 +71,8 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> SurfaceSamples:
 
 
 def _safe_div(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a / b`` with 0 where ``b`` is 0 (degenerate triangles: the branch is then not the one taken)."""
+    """``a / b`` with 0 where ``b`` is 0 (degenerate triangles: the branch is then not the one
+    taken)."""
     return np.divide(a, b, out=np.zeros_like(a), where=b != 0)
 
 
@@ -79,9 +81,9 @@ def closest_point_on_triangles(
 ) -> np.ndarray:
     """``[..., 3]`` the point of triangle ``(a, b, c)`` nearest to ``p`` (all ``[..., 3]``).
 
-    Ericson, Real-Time Collision Detection (2005), Sec. 5.1.5: the Voronoi region of ``p`` (a vertex,
-    an edge or the face) decides the closest point; the branches below are his, evaluated for every
-    element and selected with masks (the first matching region of his order wins).
+    Ericson, Real-Time Collision Detection (2005), Sec. 5.1.5: the Voronoi region of ``p`` (a
+    vertex, an edge or the face) decides the closest point; the branches below are his, evaluated
+    for every element and selected with masks (the first matching region of his order wins).
     """
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
@@ -111,9 +113,10 @@ def closest_point_on_triangles(
 
 
 def face_anchors(tri: np.ndarray, r_target: float) -> tuple[np.ndarray, np.ndarray]:
-    """``([q, 3] anchors, [q] their face)``: points on the faces such that every point of a face lies within
-    about ``r_target`` of one of its anchors -- the centroid of a face no larger than that, else the
-    centroids of the ``s^2`` triangles of its ``s``-fold subdivision (``s = ceil(r / r_target)``)."""
+    """``([q, 3] anchors, [q] their face)``: points on the faces such that every point of a face
+    lies within about ``r_target`` of one of its anchors -- the centroid of a face no larger than
+    that, else the centroids of the ``s^2`` triangles of its ``s``-fold subdivision
+    (``s = ceil(r / r_target)``)."""
     centroid = tri.mean(1)
     radius = np.linalg.norm(tri - centroid[:, None], axis=-1).max(1)
     s = np.maximum(1, np.ceil(radius / r_target)).astype(np.int64)
@@ -148,14 +151,15 @@ def face_anchors(tri: np.ndarray, r_target: float) -> tuple[np.ndarray, np.ndarr
 def distance_to_mesh(points: np.ndarray, mesh: Mesh, k: int = 8) -> Nearest:
     """The distance from each of ``points`` ``[n, 3]`` to the nearest triangle of ``mesh``.
 
-    Candidates: the faces of the ``k`` nearest *anchors* (:func:`face_anchors`, in a k-d tree), tested
-    exactly; an anchor is a face's centroid, or, for a face larger than ``r_a`` = four times the median
-    face (a ground plane of two triangles, say), the centroids of its subdivision. Bound: the nearest
-    point ``q`` of the mesh lies within ``r_a`` of an anchor of its face, so the nearest anchor is at most
-    ``d + r_a`` away (``d = |p - q|``) and its face at most that: the result exceeds the exact distance by
-    at most ``r_a`` (about an edge), and is exact whenever the ``k``-th anchor lies farther than
-    ``result + r_a`` -- in practice for nearly every point within a few edges of the mesh. (An exact
-    search for far points would need ever more candidates: a floater 100 edges away, thousands.)
+    Candidates: the faces of the ``k`` nearest *anchors* (:func:`face_anchors`, in a k-d tree),
+    tested exactly; an anchor is a face's centroid, or, for a face larger than ``r_a`` = four times
+    the median face (a ground plane of two triangles, say), the centroids of its subdivision. Bound:
+    the nearest point ``q`` of the mesh lies within ``r_a`` of an anchor of its face, so the nearest
+    anchor is at most ``d + r_a`` away (``d = |p - q|``) and its face at most that: the result
+    exceeds the exact distance by at most ``r_a`` (about an edge), and is exact whenever the
+    ``k``-th anchor lies farther than ``result + r_a`` -- in practice for nearly every point within
+    a few edges of the mesh. (An exact search for far points would need ever more candidates: a
+    floater 100 edges away, thousands.)
     """
     from scipy.spatial import cKDTree
 
@@ -205,9 +209,12 @@ def compare_surfaces(
     truth_mesh: Mesh,
     thresholds: dict[str, float],
 ) -> tuple[dict, np.ndarray, np.ndarray]:
-    """The scores of the module docstring from samples of each surface and the meshes they are measured
-    against; ``thresholds`` names each ``tau`` (``{"1pct": 0.02}`` gives ``fscore_1pct``, ``precision_1pct``,
-    ``recall_1pct``). Returns ``(scores, accuracy [n_P], completeness [n_T])``."""
+    """The scores of the module docstring from samples of each surface and the meshes they are
+    measured against; ``thresholds`` names each ``tau`` (``{"1pct": 0.02}`` gives ``fscore_1pct``,
+    ``precision_1pct``, ``recall_1pct``).
+
+    Returns ``(scores, accuracy [n_P], completeness [n_T])``.
+    """
     acc = distance_to_mesh(pred.points, truth_mesh)
     comp = distance_to_mesh(truth.points, pred_mesh)
     a, c = distance_stats(acc.distance), distance_stats(comp.distance)

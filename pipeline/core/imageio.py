@@ -3,45 +3,16 @@
 Arrays are ``[h, w, c]`` float32, linear unless the name says ``_srgb``. EXR colour is linear and
 premultiplied by alpha (the OpenEXR convention); PNGs are sRGB-encoded with *straight* alpha.
 
-Reading: every PNG/JPEG (any file PIL decodes) goes through :func:`read_image`, which maps each PIL
-mode to float32 ``[h, w, 3]`` (no alpha) or ``[h, w, 4]`` (straight alpha) by one rule per mode.
-Values are the stored code values scaled to [0, 1]; no transfer function is applied (8/16-bit images
-are conventionally sRGB-encoded, the caller decodes them), and no colour management (an embedded
-ICC profile is ignored):
-
-==============================  =================================================================
-PIL mode                        rule
-==============================  =================================================================
-``RGB``                         ``v / 255``; a 16-bit PNG is decoded by PIL with 8 bits per channel
-                                (its high byte, error < 1/255) and a warning is logged (below)
-``RGBA``                        ``v / 255``, alpha straight (16-bit PNG: as ``RGB``)
-``RGBX``, ``YCbCr``             PIL's ``convert("RGB")`` (padding dropped; JPEG's BT.601 matrix)
-``CMYK``                        PIL's ``convert("RGB")``: ``R = (1 - C)(1 - K)``, ... (Adobe
-                                inverted JPEGs handled by PIL); no alpha, K is never alpha
-``L``                           grey ``v / 255`` copied to 3 equal channels
-``LA``                          grey as ``L`` plus straight alpha ``a / 255`` (16-bit PNG: PIL
-                                opens it as ``RGBA``, see above)
-``1`` (bilevel)                 black 0.0 / white 1.0, 3 equal channels
-``P`` (palette)                 the palette colours, never the indices: ``convert("RGBA")`` when
-                                the palette carries transparency (tRNS), else ``convert("RGB")``
-``PA`` (palette + alpha)        ``convert("RGBA")``
-``La``, ``RGBa`` (premultiplied)  divided by alpha (:func:`straight_from_premultiplied`), alpha kept
-``I;16``, ``I;16L/B/N``         16-bit grey ``v / 65535``, 3 equal channels
-``I`` (32-bit integer grey)     scaled by the file's true bit depth (PIL's raw mode): 16-bit
-                                ``v / 65535`` (signed: ``/ 32767``), 32-bit ``v / (2**32 - 1)``
-                                (signed: ``/ (2**31 - 1)``); negative values are refused
-``F`` (float grey)              values as stored (no scaling), 3 equal channels; must be finite
-anything else (``HSV``,         refused (:class:`ImageError` naming the file and the mode): it has
-``LAB``, ...)                   no defined sRGB value without colour management
-==============================  =================================================================
-
-Only the first frame of a multi-frame file (MPO, APNG, GIF, TIFF pages) is read. A file that is
-missing, not an image, truncated or corrupt raises :class:`ImageError` naming the file.
-
-EXIF orientation is **not** applied: pixels are used in stored order, as COLMAP (which the pose
-stage runs on the same files) and NeRF datasets do, so that one camera's intrinsics fit every view
-however the camera was held. An image whose orientation tag is not 1 (upright) logs one warning per
-folder; rotate the pixels themselves when a view should be turned.
+Reading: every PNG/JPEG (any file PIL decodes) goes through :func:`read_image`, the one place
+nerflab decodes such images. Each PIL mode maps to float32 ``[h, w, 3]`` (no alpha) or
+``[h, w, 4]`` (straight alpha) by one rule per mode (the table in :func:`image_from_pil`). Values
+are the stored code values scaled to [0, 1]: no transfer function (8/16-bit images are
+conventionally sRGB-encoded, the caller decodes them), no colour management (an embedded ICC
+profile is ignored) and no EXIF rotation (pixels in stored order, as COLMAP and NeRF datasets use
+them; an orientation other than upright logs one warning per folder). Only the first frame of a
+multi-frame file (MPO, APNG, GIF, TIFF pages) is read. A file that is missing, not an image,
+truncated or corrupt raises :class:`ImageError` naming the file. :func:`read_image_linear` reads a
+texture or environment image as linear RGB; :func:`write_exr` / :func:`read_exr` handle EXR.
 """
 
 from __future__ import annotations
@@ -93,7 +64,8 @@ def _quantize8(x: np.ndarray) -> np.ndarray:
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
-    """Write ``[h, w]``, ``[h, w, 3]`` or ``[h, w, 4]`` values in [0, 1] (already encoded) as 8-bit PNG."""
+    """Write ``[h, w]``, ``[h, w, 3]`` or ``[h, w, 4]`` values in [0, 1] (already encoded) as 8-bit
+    PNG."""
     from PIL import Image
 
     path = Path(path)
@@ -109,9 +81,8 @@ def write_srgb_png(path: str | Path, rgba_linear_premult: np.ndarray) -> None:
 
 
 _EXIF_ORIENTATION = 0x0112  # EXIF tag: 1 upright, 2-8 mirrored and/or rotated
-_warned: set[tuple[str, str]] = (
-    set()
-)  # (reason, folder) pairs already logged (one warning per folder)
+# (reason, folder) pairs already logged (one warning per folder)
+_warned: set[tuple[str, str]] = set()
 
 
 def _warn_once_per_folder(reason: str, path: Path, message: str) -> None:
@@ -122,7 +93,8 @@ def _warn_once_per_folder(reason: str, path: Path, message: str) -> None:
 
 
 def _raw_mode(im) -> str | None:
-    """The decoder's raw mode of an unloaded PIL image (``"RGB;16B"`` for a 16-bit PNG), else None."""
+    """The decoder's raw mode of an unloaded PIL image (``"RGB;16B"`` for a 16-bit PNG), else
+    None."""
     tile = getattr(im, "tile", None) or []
     if not tile:
         return None
@@ -133,7 +105,8 @@ def _raw_mode(im) -> str | None:
 
 
 def _grey(g: np.ndarray, alpha: np.ndarray | None = None) -> np.ndarray:
-    """``[h, w]`` grey (and alpha) -> ``[h, w, 3]`` (or ``[h, w, 4]``) with 3 equal colour channels."""
+    """``[h, w]`` grey (and alpha) -> ``[h, w, 3]`` (or ``[h, w, 4]``) with 3 equal colour
+    channels."""
     grey = np.repeat(np.asarray(g, np.float32)[..., None], 3, -1)
     return (
         grey
@@ -192,7 +165,8 @@ def _from_16bit(im, where: str, raw: str | None) -> np.ndarray:
 
 
 def _integer_grey_max(raw: str | None) -> float:
-    """The largest code value of an ``I`` image whose decoder raw mode is ``raw`` (its true bit depth)."""
+    """The largest code value of an ``I`` image whose decoder raw mode is ``raw`` (its true bit
+    depth)."""
     signed = raw is None or raw == "I" or raw.endswith("S")  # PIL's own "I" is signed 32-bit
     bits = (
         16 if raw is not None and ";16" in raw else (8 if raw is not None and ";8" in raw else 32)
@@ -220,7 +194,7 @@ def _from_float(im, where: str, raw: str | None) -> np.ndarray:
     return _grey(v)
 
 
-# PIL mode -> decoder (the table in the module docstring)
+# PIL mode -> decoder (the table in image_from_pil's docstring)
 _DECODERS = {
     "RGB": _from_8bit,
     "RGBA": _from_8bit,
@@ -246,7 +220,38 @@ _DECODERS = {
 def image_from_pil(im, where: str, raw_mode: str | None = None) -> np.ndarray:
     """A PIL image of any supported mode -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (straight alpha).
 
-    The rule per mode is the table in the module docstring.
+    One rule per mode; values are code values scaled to [0, 1] (no transfer function):
+
+    ================================  ============================================================
+    PIL mode                          rule
+    ================================  ============================================================
+    ``RGB``                           ``v / 255``; a 16-bit PNG is decoded by PIL with 8 bits per
+                                      channel (its high byte, error < 1/255), logging a warning
+    ``RGBA``                          ``v / 255``, alpha straight (16-bit PNG: as ``RGB``)
+    ``RGBX``, ``YCbCr``               PIL's ``convert("RGB")`` (padding dropped; JPEG's BT.601
+                                      matrix)
+    ``CMYK``                          PIL's ``convert("RGB")``: ``R = (1 - C)(1 - K)``, ... (Adobe
+                                      inverted JPEGs handled by PIL); no alpha, K is never alpha
+    ``L``                             grey ``v / 255`` copied to 3 equal channels
+    ``LA``                            grey as ``L`` plus straight alpha ``a / 255`` (16-bit PNG:
+                                      PIL opens it as ``RGBA``, see above)
+    ``1`` (bilevel)                   black 0.0 / white 1.0, 3 equal channels
+    ``P`` (palette)                   the palette colours, never the indices: ``convert("RGBA")``
+                                      when the palette carries transparency (tRNS), else
+                                      ``convert("RGB")``
+    ``PA`` (palette + alpha)          ``convert("RGBA")``
+    ``La``, ``RGBa`` (premultiplied)  divided by alpha (:func:`straight_from_premultiplied`),
+                                      alpha kept
+    ``I;16``, ``I;16L/B/N``           16-bit grey ``v / 65535``, 3 equal channels
+    ``I`` (32-bit integer grey)       scaled by the file's true bit depth (PIL's raw mode): 16-bit
+                                      ``v / 65535`` (signed: ``/ 32767``), 32-bit
+                                      ``v / (2**32 - 1)`` (signed: ``/ (2**31 - 1)``); negative
+                                      values are refused
+    ``F`` (float grey)                values as stored (no scaling), 3 equal channels; must be
+                                      finite
+    anything else (``HSV``,           refused (:class:`ImageError` naming the file and the mode):
+    ``LAB``, ...)                     it has no defined sRGB value without colour management
+    ================================  ============================================================
 
     Args:
         im: a ``PIL.Image.Image``.
@@ -277,14 +282,18 @@ def _orientation(im) -> int:
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """Any PNG/JPEG (any file PIL decodes) -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (straight alpha).
+    """Any PNG/JPEG (any file PIL decodes) -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (RGBA).
 
-    Values are the stored code values scaled to [0, 1] by one rule per PIL mode (the table in the
-    module docstring; ``F`` images as stored); no transfer function, no EXIF rotation. This is the one
-    place nerflab decodes such images.
+    Values are the stored code values scaled to [0, 1] by one rule per PIL mode (the table in
+    :func:`image_from_pil`; ``F`` images as stored); no transfer function, no colour management, no
+    EXIF rotation: the pixels are used in stored order, and an image whose orientation tag is not 1
+    (upright) logs one warning per folder; rotate the pixels themselves when a view should be turned
+    (docs/decisions.md#pipeline-image-reading). Only the first frame of a multi-frame file is read.
+    This is the one place nerflab decodes such images.
 
-    Example: a palette PNG whose indices are 0 and 1 and whose palette is ``[(255, 0, 0), (0, 0, 255)]``
-    reads as red and blue, never as the near-black ``0/255`` and ``1/255``.
+    Example: a palette PNG whose indices are 0 and 1 and whose palette is
+    ``[(255, 0, 0), (0, 0, 255)]`` reads as red and blue, never as the near-black ``0/255`` and
+    ``1/255``.
 
     Raises:
         ImageError: the file is missing, not an image, truncated or corrupt, or of an unsupported
@@ -328,7 +337,7 @@ def _corrupt(path: Path, e: Exception) -> ImageError:
 
 
 def read_png(path: str | Path) -> np.ndarray:
-    """The former name of :func:`read_image` (grey images now have 3 equal channels, not 1)."""
+    """Another name of :func:`read_image` (grey images read as 3 equal channels)."""
     return read_image(path)
 
 

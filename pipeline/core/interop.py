@@ -30,7 +30,8 @@ def ngp_aabb_scale(lo, hi, scale: float = NGP_SCALE) -> int:
 
 
 def ngp_keys(lo, hi) -> dict:
-    """``aabb_scale`` of the box ``[lo, hi]`` with the ``scale`` and ``offset`` it assumes, and ``is_fisheye``."""
+    """``aabb_scale`` of the box ``[lo, hi]`` with the ``scale`` and ``offset`` it assumes, and
+    ``is_fisheye``."""
     return {
         "aabb_scale": ngp_aabb_scale(lo, hi),
         "scale": NGP_SCALE,
@@ -40,8 +41,8 @@ def ngp_keys(lo, hi) -> dict:
 
 
 def box_from_ngp(meta: Mapping) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(lo [3], hi [3])`` in the transforms.json frame of instant-ngp's ``aabb_scale`` cube (with its
-    ``scale`` / ``offset``, defaults where absent); None without ``aabb_scale``.
+    """``(lo [3], hi [3])`` in the transforms.json frame of instant-ngp's ``aabb_scale`` cube (with
+    its ``scale`` / ``offset``, defaults where absent); None without ``aabb_scale``.
 
     Example: ``aabb_scale = 1`` at the defaults is the cube of half-side ``0.5 / 0.33 = 1.515``.
     """

@@ -63,7 +63,7 @@ def machine_info() -> dict:
     return info
 
 
-# --- memory -----------------------------------------------------------------------------------------------------
+# --- memory ---------------------------------------------------------------------------------------
 
 SAFETY_FRACTION = 0.8  # work estimated above this fraction of the available memory is refused
 _UNLIMITED = 1 << 60  # cgroup v1 writes "no limit" as a number near 2**63

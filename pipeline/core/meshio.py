@@ -84,7 +84,7 @@ def write_points(path: str | Path, points: np.ndarray, colours: np.ndarray | Non
 
 
 def read_mesh(path: str | Path) -> Mesh:
-    """The triangles of a mesh file (every geometry of a scene file, concatenated; no processing)."""
+    """The triangles of a mesh file (every geometry of a scene file, concatenated; unprocessed)."""
     import trimesh
 
     path = Path(path)

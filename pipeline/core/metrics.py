@@ -11,8 +11,8 @@
 * Colour: CIELAB (CIE 1976, D65 white, 2-degree observer) from the sRGB-encoded images through the
   IEC 61966-2-1 decoding and the sRGB primaries' XYZ matrix. ``delta_e``: the mean CIE76 colour
   difference ``|Lab_pred - Lab_truth|`` over pixels (about 2.3 is a just-noticeable difference);
-  ``chroma_bias``: the mean of ``C*_pred - C*_truth`` (``C* = sqrt(a*^2 + b*^2)``), negative when the
-  prediction is desaturated (greyer than the truth), the defect PSNR hardly sees.
+  ``chroma_bias``: the mean of ``C*_pred - C*_truth`` (``C* = sqrt(a*^2 + b*^2)``), negative when
+  the prediction is desaturated (greyer than the truth), the defect PSNR hardly sees.
 Inputs of mismatched shapes or with non-finite values are rejected with a clear error.
 """
 
@@ -133,7 +133,8 @@ def lab_from_srgb(img: np.ndarray) -> np.ndarray:
 
 
 def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
-    """``{"delta_e": mean CIE76 difference, "chroma_bias": mean C*_pred - C*_truth}`` of two sRGB images."""
+    """``{"delta_e": mean CIE76 difference, "chroma_bias": mean C*_pred - C*_truth}`` of two sRGB
+    images."""
     a, b = _check_pair(pred, truth, "colour")
     if a.shape[-1] != 3:
         raise MetricError(f"colour: expected [..., 3] images, got {a.shape}")

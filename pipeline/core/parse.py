@@ -110,6 +110,8 @@ def dataclass_from_dict(
             kwargs[f.name] = _convert(
                 hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, where, error
             )
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
+        elif f.default is dataclasses.MISSING and (
+            f.default_factory is dataclasses.MISSING  # type: ignore[misc]
+        ):
             raise error(f"{where}: missing required key {path + '.' if path else ''}{f.name!r}")
     return cls(**kwargs)

@@ -3,7 +3,8 @@
 A similarity maps ``x -> s R x + t``. :func:`umeyama` is the closed-form least-squares fit
 (Umeyama 1991); :func:`ransac_sim3` wraps it in RANSAC over point correspondences so that a few
 grossly wrong cameras cannot drag the alignment. Applied to a camera-to-world pose
-``[R_c | c]``, a similarity gives ``[R R_c | s R c + t]`` (the camera axes rotate, the centre moves).
+``[R_c | c]``, a similarity gives ``[R R_c | s R c + t]`` (the camera axes rotate, the centre
+moves).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ class Sim3:
         return self.scale * np.asarray(points) @ self.rotation.T + self.translation
 
     def apply_pose(self, world_from_cam: np.ndarray) -> np.ndarray:
-        """Map ``[..., 4, 4]`` camera-to-world poses (any camera-axis convention) through the similarity."""
+        """Map ``[..., 4, 4]`` camera-to-world poses (any camera axes) through the similarity."""
         m = np.array(world_from_cam, dtype=np.float64, copy=True)
         m[..., :3, :3] = self.rotation @ m[..., :3, :3]
         m[..., :3, 3] = self.apply(m[..., :3, 3].reshape(-1, 3)).reshape(m[..., :3, 3].shape)
@@ -141,7 +142,7 @@ def rotation_angle_deg(r: np.ndarray) -> float:
 def pose_errors(
     est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pose rotation error (degrees) and camera-centre distance; poses ``[n, 4, 4]`` in one frame."""
+    """Per-pose rotation error (degrees) and centre distance; poses ``[n, 4, 4]`` in one frame."""
     rot = np.array(
         [
             rotation_angle_deg(t[:3, :3].T @ e[:3, :3])

@@ -32,7 +32,6 @@ metrics.json as ``data_mismatch``). ``EVAL_DIR`` is written under its
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import resource
 import shutil
@@ -51,6 +50,7 @@ from pipeline.core.fsutil import (
     atomic_directory,
     directory_lock,
     package_versions,
+    read_json_or,
     refuse_non_directory,
     write_json_atomic,
 )
@@ -62,6 +62,7 @@ from pipeline.eval.score import PROTOCOL, evaluate_run
 from pipeline.eval.videos import REPORT_VIDEO, VideoSettings, write_report_videos
 
 EVAL_FORMAT = 1
+METRICS_FILE = "metrics.json"  # an eval directory is complete once it holds this
 SYNTH_SETTINGS = (
     "res",
     "views",
@@ -81,17 +82,10 @@ class LineageError(EvalError):
     """The truth dataset is not the one the run was trained on (another scene, resolution or camera set)."""
 
 
-def _read(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def lineage(run_dir: Path) -> dict:
     """Figures of the stages that produced a run: train meta, pose report, synth meta."""
     out: dict = {}
-    meta = _read(run_dir / "meta.json") or {}
+    meta = read_json_or(run_dir / "meta.json") or {}
     out["train"] = {
         k: meta.get(k)
         for k in (
@@ -108,9 +102,9 @@ def lineage(run_dir: Path) -> dict:
         )
     }
     data_dir = Path(meta.get("data_dir", ""))
-    dmeta = _read(data_dir / "meta.json") or {}
+    dmeta = read_json_or(data_dir / "meta.json") or {}
     if dmeta.get("stage") == "pose":
-        rep = _read(data_dir / "pose_report.json") or {}
+        rep = read_json_or(data_dir / "pose_report.json") or {}
         out["pose"] = {
             "data_dir": str(data_dir),
             "config": rep.get("config"),
@@ -123,7 +117,7 @@ def lineage(run_dir: Path) -> dict:
         }
         # the synth dataset the poses were recovered from, or the truth kept apart from a bare folder
         synth_dir = Path(dmeta.get("truth") or dmeta.get("input", ""))
-        smeta = _read(synth_dir / "meta.json") or {}
+        smeta = read_json_or(synth_dir / "meta.json") or {}
     else:
         synth_dir, smeta = data_dir, dmeta
     if smeta.get("stage") == "synth":
@@ -180,7 +174,7 @@ def side_by_side(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 def run_meta(run_dir: Path) -> dict:
     """The meta.json of a complete training run; refuses anything else."""
-    meta = _read(run_dir / "meta.json")
+    meta = read_json_or(run_dir / "meta.json")
     if meta is None or not (run_dir / "config.json").is_file():
         raise EvalError(f"{run_dir}: not a nerflab run directory (no meta.json/config.json)")
     if not meta.get("complete"):
@@ -250,9 +244,9 @@ def reference_synth_meta(meta: dict) -> tuple[str | None, dict]:
     Trained on a synth dataset: its meta.json. Trained on poses the pose stage recovered: the
     fingerprint the pose stage recorded of its input (``input_fingerprint``), and the input's meta.json.
     """
-    dmeta = _read(Path(meta.get("data_dir", "")) / "meta.json") or {}
+    dmeta = read_json_or(Path(meta.get("data_dir", "")) / "meta.json") or {}
     if dmeta.get("stage") == "pose":
-        smeta = _read(Path(dmeta.get("input", "")) / "meta.json") or {}
+        smeta = read_json_or(Path(dmeta.get("input", "")) / "meta.json") or {}
         return dmeta.get("input_fingerprint") or _synth_fingerprint(smeta), smeta
     return _synth_fingerprint(dmeta), dmeta
 
@@ -276,7 +270,7 @@ def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) 
     """
     other_dir = Path(data_dir)
     ref_fp, ref_meta = reference_synth_meta(meta)
-    other_meta = _read(other_dir / "meta.json") or {}
+    other_meta = read_json_or(other_dir / "meta.json") or {}
     other_fp = _synth_fingerprint(other_meta)
     if ref_fp and other_fp:
         if ref_fp == other_fp:
@@ -530,7 +524,7 @@ def _eval_locked(
         metrics["videos"] = (
             write_report_videos(run_dir, tmp, videos) if videos else {"skipped": "not asked for"}
         )
-        write_json_atomic(tmp / "metrics.json", metrics)
+        write_json_atomic(tmp / METRICS_FILE, metrics)
         has_plot = copy_plot(tradeoff_png, tmp)
         (tmp / "index.html").write_text(report_html(metrics, has_plot))
     return metrics

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -42,13 +41,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from nerf.export.mesh import ExportConfig, ExportError, export_mesh, open_run
+from nerf.export.mesh import ExportConfig, ExportError, export_mesh
+from nerf.inference import open_run
 from pipeline.core import geometry_metrics as gm
 from pipeline.core import imageio
 from pipeline.core.conventions import intrinsics_from_json, project_opengl
 from pipeline.core.depthio import read_frame_depth
 from pipeline.core.errors import NerflabError
-from pipeline.core.fsutil import write_json_atomic, write_text_atomic
+from pipeline.core.fsutil import read_json_or, write_json_atomic, write_text_atomic
 from pipeline.core.meshio import Mesh, MeshIOError, read_mesh, read_points, write_mesh
 from pipeline.core.sim3 import Sim3
 
@@ -110,16 +110,9 @@ class NotScored(NerflabError):
     """Why the geometry of a run cannot be scored (``str`` of it is the reason)."""
 
 
-def _read(path: Path) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def true_meshes(synth_dir: Path) -> tuple[Mesh, Mesh]:
     """``(objects, objects + background)`` of a synth dataset; :class:`NotScored` when they are not there."""
-    meta = _read(synth_dir / "meta.json")
+    meta = read_json_or(synth_dir / "meta.json", {})
     specs = (meta.get("scene") or {}).get("meshes")
     if meta.get("stage") != "synth" or not specs:
         raise NotScored(f"{synth_dir} is not a synth dataset (no meta.json naming its meshes)")
@@ -142,11 +135,11 @@ def find_truth(meta: dict, stages: dict, truth_dir: Path | None = None) -> Truth
     """The true meshes of a run (``meta``: its meta.json; ``stages``: :func:`pipeline.eval.evaluation.lineage`) and the
     map of its frame into theirs; :class:`NotScored` with the reason when there are none."""
     data_dir = Path(meta.get("data_dir", ""))
-    dmeta = _read(data_dir / "meta.json")
+    dmeta = read_json_or(data_dir / "meta.json", {})
     pose_dir = data_dir if dmeta.get("stage") == "pose" else None
     synth_dir = (
         truth_dir
-        if truth_dir is not None and _read(truth_dir / "meta.json").get("stage") == "synth"
+        if truth_dir is not None and read_json_or(truth_dir / "meta.json", {}).get("stage") == "synth"
         else None
     )
     if synth_dir is None:
@@ -170,7 +163,7 @@ def find_truth(meta: dict, stages: dict, truth_dir: Path | None = None) -> Truth
 
 def _training_depths(synth_dir: Path):
     """Yield ``(world_from_cam, cam, z_depth [h, w])`` of every training view of a synth dataset with a depth map."""
-    t = _read(synth_dir / "transforms.json")
+    t = read_json_or(synth_dir / "transforms.json", {})
     names = set(t.get("train_filenames") or [f["file_path"] for f in t.get("frames", [])])
     for f in t.get("frames", []):
         depth = read_frame_depth(synth_dir, f, t) if f["file_path"] in names else None
@@ -229,7 +222,7 @@ def crop(mesh: Mesh, lo: np.ndarray, hi: np.ndarray) -> Mesh:
 
 def sparse_points(pose_dir: Path) -> np.ndarray | None:
     """``[n, 3]`` the pose stage's sparse points in its output frame (None when it kept none)."""
-    t = _read(pose_dir / "transforms.json")
+    t = read_json_or(pose_dir / "transforms.json", {})
     ply = pose_dir / "colmap" / "sparse" / "0" / "points3D.ply"
     if "applied_transform" not in t or not ply.is_file():
         return None
@@ -448,7 +441,7 @@ def geometry_rows(root: str | Path) -> list[dict]:
     root = Path(root)
     rows = []
     for m in sorted(root.glob("**/eval-*/metrics.json")):
-        j = _read(m)
+        j = read_json_or(m, {})
         s, g = j.get("summary") or {}, j.get("geometry") or {}
         f = summary_fields(g)
         rows.append(

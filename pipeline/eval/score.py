@@ -26,11 +26,8 @@ import numpy as np
 
 from nerf.components.rays import render_view
 from nerf.data.loader import DatasetError, load_dataset
-from nerf.engine.precision import autocast_factory, resolve_precision
-from nerf.engine.rundir import load_run
-from nerf.export.images import OPACITY_FOR_DEPTH
+from nerf.inference import OPACITY_FOR_DEPTH, masked_z_depth, open_run
 from pipeline.core import metrics
-from pipeline.core.conventions import z_from_ray_t
 from pipeline.core.imageio import srgb_from_linear
 
 PROTOCOL = {
@@ -89,15 +86,12 @@ def evaluate_run(
     (a model trained on recovered poses); predicted depths are mapped back to the truth's units.
     """
 
-    cfg, model, ckpt, meta = load_run(run_dir, checkpoint)
+    cfg, model, ckpt, meta, ac, _, _ = open_run(run_dir, checkpoint)
     data_root = Path(data_dir or meta["data_dir"])
     data = load_dataset(data_root, cfg.data, splits=(split,))
     views = data.splits[split]
     if not len(views):
         raise DatasetError(f"{data_root}: the dataset has no {split!r} views to evaluate")
-    device = model.background.device
-    precision, _ = resolve_precision(cfg.train.precision, device)
-    ac = autocast_factory(precision, device)
     n = len(views) if limit is None else min(limit, len(views))
     rows, images = [], []
     for i in range(n):
@@ -119,7 +113,7 @@ def evaluate_run(
             "render_s": dt,
         }
         acc = out["opacity"].numpy()
-        z = np.where(acc >= OPACITY_FOR_DEPTH, z_from_ray_t(out["depth"].numpy(), cam), 0.0)
+        z = masked_z_depth(out["depth"].numpy(), acc, cam)
         if pose_map is not None:
             z = z / pose_map.scale
         depth_file = views.depth_files[i] if views.depth_files else None

@@ -2,14 +2,15 @@
 and the orbit and depth videos of the eval report.
 
 The path comes from the training cameras (:mod:`nerf.export.camera_paths`), the frames from
-:func:`nerf.export.images.open_path`, the encoding from :class:`pipeline.pose.video_frames.VideoWriter`. A frame is the
-sRGB colour, or its z-depth coloured (:func:`depth_colours`), or both side by side (colour | depth).
+:func:`nerf.export.images.open_path`, the encoding from
+:class:`pipeline.pose.video_frames.VideoWriter`. A frame is the sRGB colour, or its z-depth coloured
+(:func:`depth_colours`), or both side by side (colour | depth).
 
 Depth colours: z-depth ``z`` (along the optical axis) over a range ``[z_near, z_far]`` fixed for the
 whole video, so colours compare across frames, maps to ``s = (z_far - z) / (z_far - z_near)`` in
 ``[0, 1]`` (near: 1, warm; far: 0, cold) through Google's polynomial fit of the Turbo colour map;
-pixels without a surface (opacity below :data:`nerf.export.images.OPACITY_FOR_DEPTH`, ``z = 0``) are black.
-The range is that of the first frame's surfaces (1st to 99th percentile, widened by
+pixels without a surface (opacity below :data:`nerf.export.images.OPACITY_FOR_DEPTH`, ``z = 0``) are
+black. The range is that of the first frame's surfaces (1st to 99th percentile, widened by
 :data:`DEPTH_RANGE_MARGIN` of its width on each side; :func:`frame_z_range`), or, when the first
 frame shows too little surface, all the run's box can hold seen from the path
 (:func:`nerf.export.images.box_z_range`).
@@ -48,14 +49,15 @@ _TURBO = np.array(
 
 
 def turbo(s: np.ndarray) -> np.ndarray:
-    """``[..., 3]`` float in ``[0, 1]``: the Turbo colour of ``s`` ``[...]`` (clipped to ``[0, 1]``)."""
+    """``[..., 3]`` float in [0, 1]: the Turbo colour of ``s`` ``[...]`` (clipped to [0, 1])."""
     s = np.clip(np.asarray(s, np.float64), 0.0, 1.0)[..., None]
     powers = s ** np.arange(6)  # [..., 6]
     return np.clip(powers @ _TURBO.T, 0.0, 1.0)
 
 
 def depth_colours(z_depth: np.ndarray, z_range: tuple[float, float]) -> np.ndarray:
-    """``[h, w, 3]`` uint8: ``z_depth`` ``[h, w]`` coloured over ``z_range`` (module docstring); 0 is black."""
+    """``[h, w, 3]`` uint8: ``z_depth`` ``[h, w]`` coloured over ``z_range`` (module docstring); 0
+    is black."""
     near, far = z_range
     if not far > near:
         raise ValueError(f"the depth range must have far > near; got {z_range}")
@@ -69,7 +71,8 @@ MIN_DEPTH_PIXELS = 16  # a first frame with fewer surface pixels gives no depth 
 
 
 def frame_z_range(frame: PathFrame, fallback: tuple[float, float]) -> tuple[float, float]:
-    """``(near, far)`` of the depth colours from ``frame``'s surfaces (module docstring), else ``fallback``."""
+    """``(near, far)`` of the depth colours from ``frame``'s surfaces (module docstring), else
+    ``fallback``."""
     z = frame.z_depth[frame.z_depth > 0]
     if z.size < MIN_DEPTH_PIXELS:
         return fallback
@@ -99,18 +102,16 @@ class VideoSettings:
     path: Literal["orbit", "spiral"] = "orbit"  # the camera path (nerf.export.camera_paths)
     fps: float = 30.0  # frames per second
     seconds: float = 4.0  # length; frames = round(fps * seconds), at least 1
-    max_side: int | None = (
-        None  # frames at most this many pixels per side (None: the training camera's size)
-    )
+    # frames at most this many pixels per side (None: the training camera's size)
+    max_side: int | None = None
 
     @property
     def n_frames(self) -> int:
         return max(1, int(round(self.fps * self.seconds)))
 
 
-REPORT_VIDEO = VideoSettings(
-    path="orbit", fps=10.0, seconds=3.0, max_side=128
-)  # the eval report's (small, fast)
+# the eval report's (small, fast)
+REPORT_VIDEO = VideoSettings(path="orbit", fps=10.0, seconds=3.0, max_side=128)
 VIDEO_MULTIPLE = 16  # frame sides are multiples of this (H.264 macroblocks: no rescaling by ffmpeg)
 
 
@@ -120,7 +121,8 @@ def write_path_videos(
     fps: float,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Render every frame of ``render`` once and encode it into each video of ``outputs`` (path -> panel).
+    """Render every frame of ``render`` once and encode it into each video of ``outputs`` (path ->
+    panel).
 
     Returns what was written: frames, fps, the frame size, render seconds per frame (each and
     median), the depth range and the checkpoint step.
@@ -163,7 +165,8 @@ def render_video(
     data_dir: str | Path | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """One video of ``run_dir`` along ``settings.path``: colour, or colour | depth with ``with_depth``."""
+    """One video of ``run_dir`` along ``settings.path``: colour, or colour | depth with
+    ``with_depth``."""
     render = open_path(
         run_dir, settings.path, settings.n_frames, data_dir, settings.max_side, VIDEO_MULTIPLE
     )
@@ -172,22 +175,21 @@ def render_video(
     )
 
 
-REPORT_BUDGET_S = (
-    12.0  # the report's videos are made smaller (fewer pixels, then fewer frames) to render in this
-)
+# the report's videos are made smaller (fewer pixels, then fewer frames) to render in this (seconds)
+REPORT_BUDGET_S = 12.0
 MIN_REPORT_FRAMES = 6
 
 
 def fit_to_budget(render: PathRender, budget_s: float) -> tuple[PathRender, str | None]:
     """``render`` with smaller frames (sides down to one :data:`VIDEO_MULTIPLE`), then fewer (evenly
-    taken, at least :data:`MIN_REPORT_FRAMES`), so that its frames take about ``budget_s`` to render;
-    and what was reduced (None: nothing).
+    taken, at least :data:`MIN_REPORT_FRAMES`), so that its frames take about ``budget_s`` to
+    render; and what was reduced (None: nothing).
 
     A frame's time ``t`` grows with its pixels (rays): ``t(side) = t(side_0) (side / side_0)^2``;
     it is measured at half the side (a quarter of the cost; small frames pay relatively more fixed
-    costs, so this errs towards smaller videos) as the shorter of two frames (a shared CPU makes single
-    timings noisy), after a warm-up frame of one :data:`VIDEO_MULTIPLE` side (the first render of a
-    process pays for setting up its kernels and threads).
+    costs, so this errs towards smaller videos) as the shorter of two frames (a shared CPU makes
+    single timings noisy), after a warm-up frame of one :data:`VIDEO_MULTIPLE` side (the first
+    render of a process pays for setting up its kernels and threads).
     """
     n = len(render.poses)
     side0 = max(render.cam.w, render.cam.h)
@@ -209,8 +211,9 @@ def fit_to_budget(render: PathRender, budget_s: float) -> tuple[PathRender, str 
         idx = np.round(np.arange(keep) * n / keep).astype(int)
         render = dataclasses.replace(render, poses=render.poses[idx])
     note = (
-        f"a {full[0]}x{full[1]} frame takes about {full[2]:.2f} s ({full[2] * n:.0f} s for {n} frames, over the "
-        f"{budget_s:g} s budget): {render.cam.w}x{render.cam.h}, {len(render.poses)} frames"
+        f"a {full[0]}x{full[1]} frame takes about {full[2]:.2f} s ({full[2] * n:.0f} s for {n} "
+        f"frames, over the {budget_s:g} s budget): {render.cam.w}x{render.cam.h}, "
+        f"{len(render.poses)} frames"
     )
     return render, note
 
@@ -221,12 +224,12 @@ def write_report_videos(
     settings: VideoSettings = REPORT_VIDEO,
     budget_s: float = REPORT_BUDGET_S,
 ) -> dict:
-    """``orbit.mp4`` (colour) and ``depth.mp4`` (depth colours) in ``out_dir`` from one render of the
-    path, made smaller where they would take longer than ``budget_s`` (:func:`fit_to_budget`; the
-    videos keep their length in seconds); what :func:`write_path_videos` returns with the file names
-    relative to ``out_dir``, ``reduced`` (what was made smaller, or None) and ``wall_s`` (the seconds
-    it all took, loading included); or ``{"skipped": why}`` when the run's training cameras cannot be
-    read (the dataset moved)."""
+    """``orbit.mp4`` (colour) and ``depth.mp4`` (depth colours) in ``out_dir`` from one render of
+    the path, made smaller where they would take longer than ``budget_s`` (:func:`fit_to_budget`;
+    the videos keep their length in seconds); what :func:`write_path_videos` returns with the file
+    names relative to ``out_dir``, ``reduced`` (what was made smaller, or None) and ``wall_s`` (the
+    seconds it all took, loading included); or ``{"skipped": why}`` when the run's training cameras
+    cannot be read (the dataset moved)."""
     t0 = time.perf_counter()
     try:
         render = open_path(
@@ -250,7 +253,3 @@ def write_report_videos(
         "reduced": reduced,
         "wall_s": time.perf_counter() - t0,
     }
-
-
-# --------------------------------------------------------------------------------------------
-# nerflab render: the images of pipeline.commands.train, and --video

@@ -5,31 +5,8 @@ study row, one benchmark case) given as the command that runs it. Every step alr
 when its output is up to date, takes over the lock of a writer that died and writes atomically, so
 a job can be run again at any time: that is what makes a batch resumable and its retries safe.
 
-How a batch runs (:func:`run_jobs`):
-
-* **Where.** ``BatchConfig.address`` (or ``RAY_ADDRESS``) names an existing cluster (``auto``,
-  ``HOST:PORT``, ``ray://HOST:PORT``); without one an embedded local Ray is started for the batch
-  (CPUs = the machine's cores, no dashboard, quiet logs) and shut down after it.
-  ``BatchConfig.workers == 1`` runs no Ray at all: the jobs one after the other from this process
-  (the same commands, the same logs and summary), for debugging and where Ray cannot start.
-* **Dependencies.** ``Job.deps`` names upstream jobs (pose after synth, train after pose). They are
-  resolved by this driver, not inside Ray: a job is submitted once every upstream job succeeded or
-  was up to date; when one failed, its dependents are *skipped* (reported with the upstream's name)
-  instead of failing on a missing input.
-* **Resumable.** Just before a job would be submitted its ``done`` check runs (a marker file, or a
-  fingerprint comparison); a finished job is never rerun and is reported ``up to date``.
-* **Resources.** A task asks for ``Job.num_cpus`` / ``Job.num_gpus``; the step's threads follow its
-  CPUs (``OMP_NUM_THREADS`` and friends, which torch follows; COLMAP stays single-threaded).
-  GPUs are asked for only where the cluster has some (else the job runs on CPU, logged).
-* **Failures.** A failed job (non-zero exit, or its worker killed) is retried ``max_retries``
-  times; when it still fails, the batch completes the rest and the summary carries its error and
-  the tail of its log; the batch's exit status is then non-zero.
-* **No orphans.** The step runs as a child process of the Ray worker with ``PR_SET_PDEATHSIG``
-  (SIGKILL): a worker killed mid-job takes its step with it, and the retry starts from the step's
-  own resumable state.
-* **Logs.** One log file per job (``LOG_DIR/NAME.log``, every attempt appended under a header
-  naming the batch, host and pid) and ``batch.json``: per job its status, attempts, seconds, the
-  node and host it ran on (the state API is off without a dashboard) and any error.
+How a batch runs (where, dependencies, resuming, resources, failures, orphans, logs) is
+documented at :func:`run_jobs`; :func:`plan_lines` prints a plan without running it.
 """
 
 from __future__ import annotations
@@ -54,9 +31,10 @@ from pipeline.core.fsutil import write_json_atomic
 log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1  # prctl option: signal delivered to this process when its parent thread dies
-# A step is started through this launcher instead of a preexec_fn (not safe in a process with threads,
-# as a Ray worker is): it asks for SIGKILL at its parent's death, checks that the parent (argv[1]) did
-# not die before that took effect, and execs the step's command (the request survives the exec).
+# A step is started through this launcher instead of a preexec_fn (not safe in a process with
+# threads, as a Ray worker is): it asks for SIGKILL at its parent's death, checks that the parent
+# (argv[1]) did not die before that took effect, and execs the step's command (the request survives
+# the exec).
 DIE_WITH_PARENT = f"""
 import ctypes, os, signal, sys
 prctl = getattr(ctypes.CDLL(None), "prctl", None)  # Linux only; elsewhere the step just runs
@@ -71,7 +49,8 @@ LOG_TAIL_CHARS = 2000  # characters of a failed job's log kept in the summary
 
 
 class BatchError(NerflabError):
-    """A batch that cannot be run as given (duplicate or unknown job names, a cycle, Ray not starting)."""
+    """A batch that cannot be run as given (duplicate or unknown job names, a cycle, Ray not
+    starting)."""
 
 
 class JobFailed(RuntimeError):
@@ -150,7 +129,7 @@ class BatchResult:
         return 1 if self.failed else 0
 
 
-# --- pure helpers ----------------------------------------------------------------------------------------------
+# --- pure helpers ---------------------------------------------------------------------------------
 
 
 def marker_exists(path: str | os.PathLike) -> Callable[[], bool]:
@@ -164,7 +143,8 @@ def log_name(job_name: str) -> str:
 
 
 def thread_env(num_cpus: float, base: dict | None = None) -> dict:
-    """``base`` (default ``os.environ``) with every thread-count variable set to the job's CPUs (at least 1)."""
+    """``base`` (default ``os.environ``) with every thread-count variable set to the job's CPUs (at
+    least 1)."""
     env = dict(os.environ if base is None else base)
     n = str(max(1, int(num_cpus)))
     env.update({k: n for k in THREAD_VARS})
@@ -187,7 +167,8 @@ def ordered(jobs: Iterable[Job]) -> list[Job]:
         missing = [d for d in j.deps if d not in by_name]
         if missing:
             raise BatchError(
-                f"job {j.name!r} depends on {', '.join(map(repr, missing))}, which is not in the batch"
+                f"job {j.name!r} depends on {', '.join(map(repr, missing))}, which is not in the "
+                "batch"
             )
     out, state = [], {}
 
@@ -210,7 +191,8 @@ def ordered(jobs: Iterable[Job]) -> list[Job]:
 
 
 def attempt_argv(job: Job) -> list[str]:
-    """The command of the next attempt: ``argv``, plus ``resume_args`` when a partial output exists."""
+    """The command of the next attempt: ``argv``, plus ``resume_args`` when a partial output
+    exists."""
     resume = job.resume_dir is not None and os.path.isdir(job.resume_dir)
     return list(job.argv) + (list(job.resume_args) if resume else [])
 
@@ -231,7 +213,7 @@ def log_tail(log_path: Path, chars: int = LOG_TAIL_CHARS) -> str:
         return ""
 
 
-# --- running one attempt (in a Ray worker, or in this process) ----------------------------------------------------
+# --- running one attempt (in a Ray worker, or in this process) ------------------------------------
 
 
 def die_with_parent(argv: list[str]) -> list[str]:
@@ -288,7 +270,7 @@ def _ray_task(argv: list[str], cwd: str, log_path: str, num_cpus: float, batch_i
     )
 
 
-# --- the driver --------------------------------------------------------------------------------------------------
+# --- the driver -----------------------------------------------------------------------------------
 
 
 Progress = Callable[
@@ -372,7 +354,8 @@ class _Tracker:
 
 
 def _first_line(err: BaseException) -> str:
-    """The one line of an error that says what happened (Ray wraps a task's error in a traceback)."""
+    """The one line of an error that says what happened (Ray wraps a task's error in a
+    traceback)."""
     cause = getattr(err, "cause", None)
     if isinstance(cause, BaseException) and cause is not err:
         return _first_line(cause)
@@ -383,10 +366,36 @@ def _first_line(err: BaseException) -> str:
 def run_jobs(
     jobs: Iterable[Job], cfg: BatchConfig, progress: Progress | None = None
 ) -> BatchResult:
-    """Run ``jobs`` (see the module docstring); every job's result, and ``batch.json`` in ``cfg.log_dir``.
+    """Run ``jobs``; every job's result, and ``batch.json`` in ``cfg.log_dir``.
+
+    * **Where.** ``BatchConfig.address`` (or ``RAY_ADDRESS``) names an existing cluster (``auto``,
+      ``HOST:PORT``, ``ray://HOST:PORT``); without one an embedded local Ray is started for the
+      batch (CPUs = the machine's cores, no dashboard, quiet logs) and shut down after it.
+      ``BatchConfig.workers == 1`` runs no Ray at all: the jobs one after the other from this
+      process (the same commands, the same logs and summary), for debugging and where Ray cannot
+      start.
+    * **Dependencies.** ``Job.deps`` names upstream jobs (pose after synth, train after pose). They
+      are resolved by this driver, not inside Ray: a job is submitted once every upstream job
+      succeeded or was up to date; when one failed, its dependents are *skipped* (reported with the
+      upstream's name) instead of failing on a missing input.
+    * **Resumable.** Just before a job would be submitted its ``done`` check runs (a marker file, or
+      a fingerprint comparison); a finished job is never rerun and is reported ``up to date``.
+    * **Resources.** A task asks for ``Job.num_cpus`` / ``Job.num_gpus``; the step's threads follow
+      its CPUs (``OMP_NUM_THREADS`` and friends, which torch follows; COLMAP stays single-threaded).
+      GPUs are asked for only where the cluster has some (else the job runs on CPU, logged).
+    * **Failures.** A failed job (non-zero exit, or its worker killed) is retried ``max_retries``
+      times; when it still fails, the batch completes the rest and the summary carries its error and
+      the tail of its log; the batch's exit status is then non-zero.
+    * **No orphans.** The step runs as a child process of the Ray worker with ``PR_SET_PDEATHSIG``
+      (SIGKILL): a worker killed mid-job takes its step with it, and the retry starts from the
+      step's own resumable state.
+    * **Logs.** One log file per job (``LOG_DIR/NAME.log``, every attempt appended under a header
+      naming the batch, host and pid) and ``batch.json``: per job its status, attempts, seconds, the
+      node and host it ran on (the state API is off without a dashboard) and any error.
 
     Raises:
-        BatchError: the jobs are not a valid batch (:func:`ordered`), or Ray could not be started or joined.
+        BatchError: the jobs are not a valid batch (:func:`ordered`), or Ray could not be started or
+            joined.
     """
     jobs = ordered(jobs)
     cfg.log_dir.mkdir(parents=True, exist_ok=True)
@@ -440,14 +449,16 @@ def _run_here(t: _Tracker) -> None:
 
 
 def host_port(address: str) -> tuple[str, int] | None:
-    """``(host, port)`` of ``HOST:PORT`` or ``ray://HOST:PORT``; None for ``auto`` or anything else."""
+    """``(host, port)`` of ``HOST:PORT`` or ``ray://HOST:PORT``; None for ``auto`` or anything
+    else."""
     rest = address.removeprefix("ray://")
     host, _, port = rest.rpartition(":")
     return (host.strip("[]"), int(port)) if host and port.isdigit() else None
 
 
 def check_reachable(address: str, timeout_s: float = 10.0) -> None:
-    """Refuse at once a cluster address nothing answers at (Ray itself keeps retrying for minutes)."""
+    """Refuse at once a cluster address nothing answers at (Ray itself keeps retrying for
+    minutes)."""
     hp = host_port(address)
     if hp is None:
         return
@@ -469,7 +480,8 @@ def connect(cfg: BatchConfig):
     import ray
 
     address = cfg.address or os.environ.get("RAY_ADDRESS") or None
-    # Ray's C++ components log to stderr at INFO unless told otherwise; a batch's own output is its bar.
+    # Ray's C++ components log to stderr at INFO unless told otherwise; a batch's own output is its
+    # bar.
     os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
     t0 = time.perf_counter()
     try:
@@ -532,8 +544,9 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
                     break
                 if not t.ready(job):
                     continue
-                # Submit what the cluster can start now, so that "running" means running and each job's
-                # up-to-date check happens just before it starts (one job is always allowed, however large).
+                # Submit what the cluster can start now, so that "running" means running and each
+                # job's up-to-date check happens just before it starts (one job is always allowed,
+                # however large).
                 if pending and sum(j.num_cpus for j in pending.values()) + job.num_cpus > cpus:
                     break
                 waiting.remove(job)
@@ -559,7 +572,8 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
                 job = pending.pop(ref)
                 try:
                     t.finish(job, "done", ray.get(ref))
-                except Exception as e:  # noqa: BLE001 -- the task's JobFailed, a killed worker, ...: all reported
+                # the task's JobFailed, a killed worker, ...: all reported
+                except Exception as e:  # noqa: BLE001
                     t.failure(job, e)
     finally:
         if started:
@@ -567,7 +581,7 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
     return mode, startup, nodes
 
 
-# --- the summary -------------------------------------------------------------------------------------------------
+# --- the summary ----------------------------------------------------------------------------------
 
 
 def summary_dict(result: BatchResult) -> dict:
@@ -600,8 +614,8 @@ def summary_lines(result: BatchResult) -> list[str]:
         lines.append(f"  {j.status:10s} {j.name}{took}{where}{tries}{why}")
     c = summary_dict(result)["counts"]
     lines.append(
-        f"{len(result.jobs)} jobs ({result.mode}, start-up {result.startup_s:.1f} s, wall {result.wall_s:.1f} s): "
-        + ", ".join(f"{v} {k}" for k, v in c.items() if v)
+        f"{len(result.jobs)} jobs ({result.mode}, start-up {result.startup_s:.1f} s, wall "
+        f"{result.wall_s:.1f} s): " + ", ".join(f"{v} {k}" for k, v in c.items() if v)
     )
     return lines
 
@@ -642,7 +656,8 @@ def plan_lines(jobs: Iterable[Job], gpus_available: int | None = None) -> list[s
         lines.append(f"GPUs to finish within a day: {need}{note}")
         n_gpu_jobs = sum(1 for j in jobs if j.num_gpus)
         lines.append(
-            f"with {n_gpu_jobs} GPUs (one per GPU job) it takes about the longest job: {_duration(longest)}"
+            f"with {n_gpu_jobs} GPUs (one per GPU job) it takes about the longest job: "
+            f"{_duration(longest)}"
         )
     if gpus_available is not None:
         lines.append(f"GPUs in the cluster now: {gpus_available}")

@@ -22,12 +22,24 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
+from nerf.engine.rundir import final_checkpoint
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import write_json_atomic, write_text_atomic
+from pipeline.eval.evaluation import METRICS_FILE
 from synth.dataset import RenderConfig
 from synth.layouts import TRUTH_DIR
 from synth.scene import get_scene
+
+
+class Step(NamedTuple):
+    """One step of a pipeline run: a nerflab subcommand and how to tell it is done."""
+
+    name: str  # the subcommand (synth, frames, pose, train, eval)
+    marker: Path  # exists once the step is complete
+    args: list[str]  # the nerflab command line, the subcommand first
+    out: Path  # the directory the step writes (its --out)
 
 
 def scene_layout(scene: str) -> str:
@@ -61,8 +73,8 @@ def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
 
 def plan(
     scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int
-) -> list[tuple[str, Path, list[str]]]:
-    """(name, marker file, nerflab arguments) for each step, in order."""
+) -> list[Step]:
+    """The steps of a run of ``scene``, in order."""
     d = step_dirs(out, preset, poses)
     synth = [
         "synth",
@@ -86,20 +98,25 @@ def plan(
                 f"scene {scene!r} is a capture: its cameras are recovered (POSES colmap), not given"
             )
         return [
-            ("synth", d["data"] / TRUTH_DIR / "meta.json", synth),
+            Step("synth", d["data"] / TRUTH_DIR / "meta.json", synth, d["data"]),
             *capture_plan(d["data"] / "images", "images", preset, out, 0, d["data"] / TRUTH_DIR),
         ]
-    steps = [("synth", d["data"] / "meta.json", synth)]
+    steps = [Step("synth", d["data"] / "meta.json", synth, d["data"])]
     if poses == "colmap":
         steps.append(
-            ("pose", d["pose"] / "meta.json", ["pose", str(d["data"]), "--out", str(d["pose"])])
+            Step(
+                "pose",
+                d["pose"] / "meta.json",
+                ["pose", str(d["data"]), "--out", str(d["pose"])],
+                d["pose"],
+            )
         )
     return steps + train_and_eval(d, d["train_data"], preset)
 
 
 def capture_plan(
     source: Path, kind: str, preset: str, out: Path, frames: int, truth: Path | None
-) -> list[tuple[str, Path, list[str]]]:
+) -> list[Step]:
     """The steps for a user's capture: ``kind`` "images" (a folder) or "video" (a file)."""
     d = step_dirs(out, preset, "colmap")
     steps = []
@@ -107,29 +124,34 @@ def capture_plan(
     if kind == "video":
         images = out / "frames"
         steps.append(
-            (
+            Step(
                 "frames",
                 images / "frames.json",
                 ["frames", str(source), "--out", str(images), "--frames", str(frames), "-q"],
+                images,
             )
         )
     pose = ["pose", str(images), "--out", str(d["pose"]), "--intrinsics", "estimate"]
     if truth is not None:
         pose += ["--truth", str(truth)]
-    steps.append(("pose", d["pose"] / "meta.json", pose))
+    steps.append(Step("pose", d["pose"] / "meta.json", pose, d["pose"]))
     return steps + train_and_eval(d, d["pose"], preset)
 
 
-def train_and_eval(
-    d: dict[str, Path], train_data: Path, preset: str
-) -> list[tuple[str, Path, list[str]]]:
+def train_and_eval(d: dict[str, Path], train_data: Path, preset: str) -> list[Step]:
     """The train step (resuming a run that has checkpoints but no final one) and the eval step."""
     train = ["train", str(train_data), "--out", str(d["run"]), "--preset", preset, "-q"]
-    if (d["run"] / "checkpoints").is_dir() and not (d["run"] / "checkpoints" / "final.pt").exists():
+    final = final_checkpoint(d["run"])
+    if final.parent.is_dir() and not final.exists():
         train.append("--resume")
     return [
-        ("train", d["run"] / "checkpoints" / "final.pt", train),
-        ("eval", d["eval"] / "metrics.json", ["eval", str(d["run"]), "--out", str(d["eval"])]),
+        Step("train", final, train, d["run"]),
+        Step(
+            "eval",
+            d["eval"] / METRICS_FILE,
+            ["eval", str(d["run"]), "--out", str(d["eval"])],
+            d["eval"],
+        ),
     ]
 
 
@@ -145,7 +167,7 @@ def capture_truth(images: Path, truth: str | Path | None) -> Path | None:
 
 
 def _execute(steps, out: Path, preset: str) -> int:
-    for name, marker, args in steps:
+    for name, marker, args, _ in steps:
         if marker.exists():
             print(f"[{name}] up to date ({marker})")
             continue

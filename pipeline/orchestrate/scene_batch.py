@@ -24,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+from nerf.engine.rundir import checkpoint_dir
 from pipeline.core.errors import NerflabError
 from pipeline.orchestrate.jobs import BatchResult, Job, marker_exists, summary_lines
 from pipeline.orchestrate.runner import plan, scene_layout
@@ -98,7 +99,7 @@ def pipeline_jobs(
             except ValueError as e:
                 raise NerflabError(str(e)) from e
             prev = None
-            for step, marker, args in steps:
+            for step, marker, args, step_out in steps:
                 name = step_job_name(scene, step, preset, poses)
                 args = [
                     a for a in args if a != "--resume"
@@ -109,7 +110,7 @@ def pipeline_jobs(
                     args += (["--iters", str(it)] if it else []) + (
                         ["--minutes", str(mins)] if mins else []
                     )
-                    resume_dir = str(Path(args[args.index("--out") + 1]) / "checkpoints")
+                    resume_dir = str(checkpoint_dir(step_out))
                 want_gpu = gpus if gpus is not None else (1.0 if preset in GPU_PRESETS else 0.0)
                 jobs.setdefault(
                     name,

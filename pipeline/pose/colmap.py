@@ -248,9 +248,10 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
 def remap(
     result: SfmResult, mapper: Literal["global", "incremental"], camera: CameraSpec
 ) -> tuple[list[Component], float]:
-    """Map ``result``'s database again with ``mapper`` and the shared ``camera`` (its model and start
-    values are written into the database first). Returns the components, largest first, and the
-    seconds the mapping took. Nothing is written under ``sparse/`` (see :func:`write_models`)."""
+    """Map ``result``'s database again with ``mapper`` and the shared ``camera`` (its model and
+    start values are written into the database first). Returns the components, largest first, and
+    the seconds the mapping took. Nothing is written under ``sparse/`` (see
+    :func:`write_models`)."""
     import pycolmap
 
     opts = result.options or SfmOptions()
@@ -273,8 +274,8 @@ def refine_camera(
     """A copy of ``comp`` whose shared camera becomes ``model`` (starting from its focal length and
     principal point, no distortion) and is refined, focal and distortion, with the poses and points
     by one global bundle adjustment over the same observations. Refining distortion from the pinhole
-    solution is stable where mapping with it from scratch is not (at 256 x 256 the global mapper
-    registered nothing and the incremental one diverged to k2 = 48). Returns it and the seconds."""
+    solution is stable where mapping with it from scratch is not
+    (docs/decisions.md#pipeline-pose-camera-model). Returns it and the seconds."""
     import pycolmap
 
     t0 = time.perf_counter()
@@ -293,8 +294,8 @@ def refine_camera(
 
 
 def _lens_ba_options():
-    """A global bundle adjustment that refines the shared camera's focal length and distortion (not its
-    principal point) with the poses and points."""
+    """A global bundle adjustment that refines the shared camera's focal length and distortion (not
+    its principal point) with the poses and points."""
     import pycolmap
 
     o = pycolmap.BundleAdjustmentOptions()
@@ -307,13 +308,13 @@ def _lens_ba_options():
 
 def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]:
     """A copy of ``comp`` whose points are triangulated again from the database's matches with its
-    (refined) camera and poses, then refined once more by a global bundle adjustment (focal length and
-    distortion with the poses and points). The points of a map built with a pinhole camera were
-    triangulated, and the observations near the border that the lens bent away from it rejected, with
-    the wrong camera; a bundle adjustment over those alone still pulls the focal length along with the
-    radial terms (on the capture scene: focal +0.57 % refined in place, +0.13 % retriangulated; README,
-    the pose stage). The database's camera becomes ``comp``'s (COLMAP's triangulator requires the two to
-    agree). Returns it and the seconds."""
+    (refined) camera and poses, then refined once more by a global bundle adjustment (focal length
+    and distortion with the poses and points). The points of a map built with a pinhole camera were
+    triangulated, and the observations near the border that the lens bent away from it rejected,
+    with the wrong camera; a bundle adjustment over those alone still pulls the focal length along
+    with the radial terms (docs/results/pipeline-modules.md#pose-camera-model). The database's
+    camera becomes ``comp``'s (COLMAP's triangulator requires the two to agree). Returns it and the
+    seconds."""
     import pycolmap
 
     t0 = time.perf_counter()

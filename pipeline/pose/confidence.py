@@ -6,25 +6,23 @@ check here asks instead whether the *raw* evidence, the inlier matches of every 
 in the database (matches the mapper may have thrown away), agrees with the recovered poses.
 
 Notation. A view ``i`` has ``cam_i_from_world = [R_i | t_i]`` (OpenCV axes). For a pair ``(1, 2)``,
-``cam2_from_cam1 = [R | t]`` with ``R = R_2 R_1^T``, ``t = t_2 - R t_1``, and the essential matrix is
-``E = [t/|t|]_x R``. A match ``x_1 <-> x_2`` (homogeneous points on the normalised image plane, lens
-distortion undone by the reconstruction's own camera) has the Sampson distance (Hartley & Zisserman
-eq. 11.9, on the normalised plane)::
+``cam2_from_cam1 = [R | t]`` with ``R = R_2 R_1^T``, ``t = t_2 - R t_1``, and the essential matrix
+is ``E = [t/|t|]_x R``. A match ``x_1 <-> x_2`` (homogeneous points on the normalised image plane,
+lens distortion undone by the reconstruction's own camera) has the Sampson distance (Hartley &
+Zisserman eq. 11.9, on the normalised plane)::
 
     d = (x_2^T E x_1) / sqrt((E x_1)_1^2 + (E x_1)_2^2 + (E^T x_2)_1^2 + (E^T x_2)_2^2)
 
 and ``d * f`` (``f`` the mean focal length) is its size in pixels. A match is *consistent* when
-``d f < epipolar_px``. The per-view **epipolar agreement** is the fraction of consistent matches over
-all verified pairs of the view whose other view is registered too; a right pose keeps nearly all of
-them (0.96-1.0 measured), a wrong one loses most of them.
+``d f < epipolar_px``. The per-view **epipolar agreement** is the fraction of consistent matches
+over all verified pairs of the view whose other view is registered too: nearly all for a right
+pose, few for a wrong one (docs/results/pipeline-modules.md#pose-confidence-check).
 
 A view is *trusted* when its agreement is at least ``min_view_agreement``; a reconstruction
-*passes* when at least ``min_trusted_fraction`` of its views are trusted. Between two
-reconstructions of one database (the two mappers), the better is the one with more trusted views
-(ties: the higher median agreement); their per-view **mapper agreement** (the rotation difference in
-degrees and the centre distance as a fraction of the camera spread, after a RANSAC Sim(3) of one onto
-the other's camera centres) is reported beside it, and a view that both reconstructions trust but
-place differently is flagged: the evidence cannot say which of the two is right.
+*passes* when at least ``min_trusted_fraction`` of its views are trusted (:func:`assess`). Two
+reconstructions of one database (the two mappers) are ranked by :func:`better` and compared view by
+view by :func:`mapper_agreement`; a view both trust but place differently is flagged
+(:func:`verdicts`): the evidence cannot say which of the two is right.
 """
 
 from __future__ import annotations
@@ -57,7 +55,8 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def essential_from_poses(world_from_cam1: np.ndarray, world_from_cam2: np.ndarray) -> np.ndarray:
-    """``[3, 3]`` essential matrix ``E = [t/|t|]_x R`` of ``cam2_from_cam1 = [R | t]`` (OpenCV axes).
+    """``[3, 3]`` essential matrix ``E = [t/|t|]_x R`` of ``cam2_from_cam1 = [R | t]`` (OpenCV
+    axes).
 
     ``x_2^T E x_1 = 0`` for normalised points ``x_1, x_2`` of one scene point in views 1 and 2.
     """
@@ -67,8 +66,8 @@ def essential_from_poses(world_from_cam1: np.ndarray, world_from_cam2: np.ndarra
 
 
 def sampson_distance(xy1: np.ndarray, xy2: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """``[n]`` Sampson distances (normalised-plane units) of matches ``xy1, xy2`` ``[n, 2]`` under ``E``;
-    infinite where a point is not finite (a camera model that cannot undistort it)."""
+    """``[n]`` Sampson distances (normalised-plane units) of matches ``xy1, xy2`` ``[n, 2]`` under
+    ``E``; infinite where a point is not finite (a camera model that cannot undistort it)."""
     h1 = np.concatenate([xy1, np.ones_like(xy1[:, :1])], 1)  # [n, 3]
     h2 = np.concatenate([xy2, np.ones_like(xy2[:, :1])], 1)
     ex1 = h1 @ e.T  # [n, 3] E x1
@@ -82,9 +81,10 @@ def sampson_distance(xy1: np.ndarray, xy2: np.ndarray, e: np.ndarray) -> np.ndar
 def epipolar_agreement(
     poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float
 ) -> dict[str, dict]:
-    """Per registered view: ``{"n_pairs", "n_matches", "n_consistent", "agreement"}`` over the verified
-    pairs (:class:`~pipeline.pose.colmap.PairMatches`) whose two views both have a pose in ``poses``
-    (``[4, 4]`` OpenCV world_from_cam). A view with no such pair has agreement 0: nothing vouches for it."""
+    """Per registered view: ``{"n_pairs", "n_matches", "n_consistent", "agreement"}`` over the
+    verified pairs (:class:`~pipeline.pose.colmap.PairMatches`) whose two views both have a pose in
+    ``poses`` (``[4, 4]`` OpenCV world_from_cam). A view with no such pair has agreement 0: nothing
+    vouches for it."""
     acc = {n: [0, 0, 0] for n in poses}
     for p in pairs:
         if p.name1 not in poses or p.name2 not in poses:
@@ -113,8 +113,9 @@ def mapper_agreement(
     poses_a: dict[str, np.ndarray], poses_b: dict[str, np.ndarray], seed: int = 0
 ) -> dict[str, dict]:
     """Per view registered by both: ``{"rotation_diff_deg", "centre_diff"}`` of reconstruction ``b``
-    mapped onto ``a`` by a RANSAC Sim(3) of the camera centres; ``centre_diff`` is a fraction of ``a``'s
-    camera spread (the median distance of its centres from their mean). Empty with fewer than 3 shared views."""
+    mapped onto ``a`` by a RANSAC Sim(3) of the camera centres; ``centre_diff`` is a fraction of
+    ``a``'s camera spread (the median distance of its centres from their mean). Empty with fewer
+    than 3 shared views."""
     names = [n for n in poses_a if n in poses_b]
     if len(names) < 3:
         return {}
@@ -182,8 +183,8 @@ def assess(
 
 
 def better(a: Assessment, b: Assessment) -> Assessment:
-    """The more trustworthy of two reconstructions of one database: more trusted views, then the higher
-    median agreement; ``a`` on a tie."""
+    """The more trustworthy of two reconstructions of one database: more trusted views, then the
+    higher median agreement; ``a`` on a tie."""
     return b if (b.n_trusted, b.median_agreement) > (a.n_trusted, a.median_agreement) else a
 
 
@@ -200,8 +201,9 @@ def verdicts(
         if not v["trusted"]:
             out[n] = {
                 "verdict": "flagged",
-                "reason": f"only {v['agreement']:.0%} of its {v['n_matches']} verified "
-                f"matches ({v['n_pairs']} pairs) fit the recovered poses (need {cfg.min_view_agreement:.0%})",
+                "reason": f"only {v['agreement']:.0%} of its {v['n_matches']} verified matches "
+                f"({v['n_pairs']} pairs) fit the recovered poses (need "
+                f"{cfg.min_view_agreement:.0%})",
             }
             continue
         a = agreement.get(n)
@@ -219,7 +221,8 @@ def verdicts(
             out[n] = {
                 "verdict": "flagged",
                 "reason": f"the {other.mapper} mapper places it {a['rotation_diff_deg']:.1f} deg "
-                f"and {a['centre_diff']:.1%} of the camera spread away, and the matches support both",
+                f"and {a['centre_diff']:.1%} of the camera spread away, and the matches support "
+                "both",
             }
         else:
             out[n] = {

@@ -25,39 +25,74 @@ HELP = (
 
 @dataclass(frozen=True)
 class PoseConfig:
-    mapper: Literal["global", "incremental"] = (
-        "global"  # the mapper asked for (the check may fall back to the other)
-    )
+    """Settings of the pose stage (:func:`pipeline.pose.stage.run_pose`).
+
+    Camera model (``camera_model``; one camera shared by all images, COLMAP ``CameraMode.SINGLE``):
+    ``pinhole``; ``simple_radial`` (f, cx, cy, k1, mapped with it); ``opencv`` (fx, fy, cx, cy, k1,
+    k2, p1, p2: the PINHOLE reconstruction's camera turned OPENCV and refined, with the poses and
+    points, by one bundle adjustment over the same observations); ``auto`` refines both RADIAL (one
+    focal length, k1, k2: square pixels) and OPENCV the same way, takes RADIAL unless OPENCV lowers
+    its error by ``opencv_gain`` more, and keeps the distortion only when it lowers the mean
+    reprojection error by at least ``distortion_gain`` (a fraction), so a lens the images do not
+    constrain stays a pinhole. The errors and the choice are recorded (``camera_model`` in
+    pose_report.json and meta.json). Known intrinsics (``intrinsics="known"``) are kept fixed, their
+    distortion too: a transforms.json with k1..p2 gives a fixed OPENCV camera (``auto``), and
+    ``simple_radial`` / ``opencv`` with a distortion-free file refine only the distortion
+    (docs/decisions.md#pipeline-pose-camera-model).
+
+    Undistortion (``undistort``), when the recovered (or known) camera has distortion:
+
+    * ``images``: every image (and mask) is resampled into the *undistorted pinhole* (same fl_x,
+      fl_y, cx, cy, no distortion; :func:`~pipeline.core.distortion.undistort_image`, bilinear, the
+      corners clamp to the edge), written as PNG, and transforms.json says
+      ``"camera_model": "PINHOLE"`` (the lens is kept under ``undistorted_from``): downstream sees a
+      pinhole.
+    * ``rays``: the original images are copied unchanged and transforms.json carries
+      ``"camera_model": "OPENCV"`` and all six keys ``k1 k2 k3 k4 p1 p2``: the nerf stage bends each
+      ray through the lens (:class:`~pipeline.core.conventions.Pinhole` ``.distortion``). No
+      resampling, so no blur, but every consumer must apply the distortion.
+
+    Blurry frames (``reject_blurry``; None: on for a bare folder of images, off for a dataset with
+    transforms.json): a view whose sharpness (variance of the Laplacian,
+    :mod:`pipeline.pose.sharpness`) is below ``blur_min_ratio`` of its neighbours' median in name
+    order is not given to COLMAP; every view's score and verdict is in pose_report.json (``blur``).
+
+    Pose confidence (``confidence``; :mod:`pipeline.pose.confidence`): a registered pose is trusted
+    only when the raw verified matches of the database fit it (epipolar agreement); the other mapper
+    maps the same database and is compared view by view (Sim(3)-aligned rotation and centre
+    differences). When the chosen mapper's reconstruction fails the check, the other one is kept if
+    it is better (more trusted views). Distrusted views are dropped from the dataset
+    (``distrusted="drop"``) or kept and marked ``"pose_trusted": false`` in transforms.json
+    (``"flag"``). The per-view table is ``confidence`` in pose_report.json; with ``drop`` the run
+    fails, as for too few registered views, when fewer than ``min_registered`` of the views remain
+    trusted.
+    """
+
+    # the mapper asked for (the check may fall back to the other)
+    mapper: Literal["global", "incremental"] = "global"
     matcher: Literal["exhaustive", "sequential"] = "exhaustive"
-    intrinsics: Literal["known", "estimate"] = (
-        "known"  # known: the fixed camera of transforms.json (its distortion too)
-    )
-    camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = (
-        "auto"  # the shared camera (module docstring)
-    )
-    distortion_gain: float = (
-        0.15  # auto keeps distortion when it lowers the mean reprojection error by this fraction
-    )
-    opencv_gain: float = (
-        0.03  # auto takes OPENCV over RADIAL when its error is lower by this fraction
-    )
-    undistort: Literal["images", "rays"] = (
-        "images"  # how a lens with distortion reaches the nerf stage (docstring)
-    )
-    reject_blurry: bool | None = (
-        None  # drop blurry views before matching; None: on for a bare folder of images
-    )
+    # known: the fixed camera of transforms.json (its distortion too)
+    intrinsics: Literal["known", "estimate"] = "known"
+    # the shared camera (see above)
+    camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = "auto"
+    # auto keeps distortion when it lowers the mean reprojection error by this fraction
+    distortion_gain: float = 0.15
+    # auto takes OPENCV over RADIAL when its error is lower by this fraction
+    opencv_gain: float = 0.03
+    # how a lens with distortion reaches the nerf stage (see above)
+    undistort: Literal["images", "rays"] = "images"
+    # drop blurry views before matching; None: on for a bare folder of images
+    reject_blurry: bool | None = None
     blur_min_ratio: float = 0.55  # blurry: sharpness below this fraction of the neighbours' median
     confidence: bool = True  # the truth-free pose check (and the second mapper it needs)
     distrusted: Literal["drop", "flag"] = "drop"  # what happens to a view the check does not trust
-    check: conf.ConfidenceConfig = field(
-        default_factory=conf.ConfidenceConfig
-    )  # thresholds of the check
+    # thresholds of the check
+    check: conf.ConfidenceConfig = field(default_factory=conf.ConfidenceConfig)
     seed: int = 0
     min_registered: float = 0.9  # fail when fewer than this fraction of views register
     max_rotation_deg: float = 2.0  # a view is correct when its rotation error is below this ...
-    max_centre_error: float = (
-        0.05  # ... and its centre error below this fraction of the scene radius
-    )
+    max_centre_error: float = 0.05  # ... and its centre error below this fraction of scene radius
     aabb_percentile: float = 1.0  # sparse points outside these percentiles per axis are ignored
-    aabb_margin: float = 0.25  # the box grows by this fraction of its size per side (sides that few
+    # the box grows by this fraction of its size per side (sides that few cameras see carry few
+    # points: a tight box cuts them off; docs/results/pipeline-modules.md#pose-scene-box)
+    aabb_margin: float = 0.25

@@ -1,5 +1,6 @@
-"""What the pose stage reads: the views of a dataset or a bare folder of images, the truth kept apart, the
-known intrinsics; refusals of inputs structure-from-motion cannot pose (see :mod:`pipeline.pose.stage`)."""
+"""What the pose stage reads: the views of a dataset or a bare folder of images, the truth kept
+apart, the known intrinsics; refusals of inputs structure-from-motion cannot pose (see
+:func:`pipeline.pose.stage.run_pose`)."""
 
 from __future__ import annotations
 
@@ -43,8 +44,8 @@ class Frame:
 
 
 def checked_image(path: Path) -> np.ndarray:
-    """An input image ``[h, w, c]``, decoded in full by the one reader the nerf stage uses too (so an
-    image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
+    """An input image ``[h, w, c]``, decoded in full by the one reader the nerf stage uses too (so
+    an image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
     try:
         return read_image(path)
     except ImageError as e:
@@ -101,7 +102,8 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
         sfm_dirs = {fr.sfm_path.parent for fr in frames}
         if len(sfm_dirs) > 1:
             raise PoseError(
-                f"{tj}: images live in several folders {sorted(map(str, sfm_dirs))}; COLMAP needs one"
+                f"{tj}: images live in several folders {sorted(map(str, sfm_dirs))}; COLMAP needs "
+                "one"
             )
         return frames, t, meta
     folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
@@ -116,10 +118,10 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
 
 
 def truth_apart(truth_dir: Path, frames: list[Frame]) -> tuple[dict, dict]:
-    """The truth kept apart from the images (``truth_dir/transforms.json``, as synth's capture layout
-    writes it in ``truth/``): each frame whose file stem matches a truth frame gets its true pose,
-    for scoring only (views it lacks leave the run unscored). Returns the truth's transforms.json
-    and meta.json ({} when absent).
+    """The truth kept apart from the images (``truth_dir/transforms.json``, as synth's capture
+    layout writes it in ``truth/``): each frame whose file stem matches a truth frame gets its true
+    pose, for scoring only (views it lacks leave the run unscored). Returns the truth's
+    transforms.json and meta.json ({} when absent).
 
     Raises:
         PoseError: no transforms.json in ``truth_dir``, or one that is not valid JSON.
@@ -209,7 +211,8 @@ def known_intrinsics(
     distinct = set(sizes.values())
     if len(distinct) > 1:
         raise PoseError(
-            f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need one size"
+            f"{data_dir}: images have different sizes {sorted(distinct)}; known intrinsics need "
+            "one size"
         )
     w, h = next(iter(distinct))
     t = transforms
@@ -250,8 +253,8 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
     if n_same == len(frames) - 1:
         raise PoseError(
             f"{data_dir}: all {len(frames)} views are the same picture ({frames[0].name} and every "
-            f"other differ by at most one 8-bit step per pixel): the camera did not move, so there is "
-            "no baseline to triangulate from; capture the object from different positions"
+            "other differ by at most one 8-bit step per pixel): the camera did not move, so there "
+            "is no baseline to triangulate from; capture the object from different positions"
         )
     blur = blurry_views(names, sharpness, cfg.blur_min_ratio) if check_blur else []
     rejected = [{"name": b["name"], "reason": b["reason"]} for b in blur if not b["kept"]]
@@ -261,8 +264,9 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         frames = [fr for fr in frames if fr.name not in out]
         if len(frames) < 2:
             raise PoseError(
-                f"{data_dir}: {len(rejected)} of {len(names)} views are blurry ({rejected[0]['reason']}); "
-                "too few sharp views remain; retake them, or turn the check off (reject_blurry=False)"
+                f"{data_dir}: {len(rejected)} of {len(names)} views are blurry "
+                f"({rejected[0]['reason']}); too few sharp views remain; retake them, or turn the "
+                "check off (reject_blurry=False)"
             )
     return PoseInput(
         data_dir,

@@ -1,5 +1,6 @@
-"""What the pose stage writes: the normalised frame, the scene box from the sparse points, the dataset the
-nerf stage reads (images undistorted or the lens kept for the rays; see :mod:`pipeline.pose.stage`).
+"""What the pose stage writes: the normalised frame, the scene box from the sparse points, the
+dataset the nerf stage reads (images undistorted or the lens kept for the rays: ``undistort`` in
+:class:`~pipeline.pose.config.PoseConfig`).
 
 Beside our own keys, the dataset carries what other tools read as their own (each checked with that
 tool's parser where it is installed: ``tests/pipeline/test_interop_nerfstudio.py``):
@@ -69,10 +70,11 @@ def apply_normalisation(
 
 def points_near_cameras(points: np.ndarray, poses: np.ndarray, min_points: int = 10) -> np.ndarray:
     """``[m, 3]`` the sparse points no farther from the cameras' focus point (the point nearest all
-    optical axes) than the cameras' median distance to it: the region the cameras surround. An object in
-    empty space keeps all its points; a capture of an object on a ground under a sky drops the ground
-    and the sky far away (SIFT finds them too), which would otherwise stretch the box to hundreds of
-    times the cameras' spread. All points when fewer than ``min_points`` are that near."""
+    optical axes) than the cameras' median distance to it: the region the cameras surround. An
+    object in empty space keeps all its points; a capture of an object on a ground under a sky drops
+    the ground and the sky far away (SIFT finds them too), which would otherwise stretch the box to
+    hundreds of times the cameras' spread. All points when fewer than ``min_points`` are that
+    near."""
     focus = focus_point(poses)
     radius = float(np.median(np.linalg.norm(poses[:, :3, 3] - focus, axis=1)))
     near = np.linalg.norm(points - focus, axis=1) <= radius
@@ -147,8 +149,9 @@ def copy_views(
     cam: Pinhole | None = None,
     untrusted: set[str] = frozenset(),
 ) -> list[dict]:
-    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With ``cam``
-    (a camera with distortion, ``undistort="images"``), each image and mask is undistorted into PNG."""
+    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With
+    ``cam`` (a camera with distortion, ``undistort="images"``), each image and mask is undistorted
+    into PNG."""
     out_frames = []
     for fr, pose in zip(registered, poses):
         rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
@@ -213,8 +216,8 @@ def write_point_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 
 
 def write_nerfstudio_points(tmp: Path, transform: np.ndarray) -> str | None:
-    """``sparse_pc.ply`` from the main COLMAP model (``colmap/sparse/0``) in nerfstudio's frame for it
-    (module docstring); its name, or None when there is no model to take it from."""
+    """``sparse_pc.ply`` from the main COLMAP model (``colmap/sparse/0``) in nerfstudio's frame for
+    it (module docstring); its name, or None when there is no model to take it from."""
     model_dir = tmp / "colmap" / "sparse" / "0"
     if model_files(model_dir) is None:
         return None
@@ -251,7 +254,8 @@ def output_transforms(
         "camera_angle_x": cam.camera_angle_x,
         **lens,
         "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
-        "aabb_source": "sfm_points",  # a box around sparse points: the nerf stage prefers silhouettes
+        # a box around sparse points: the nerf stage prefers silhouettes
+        "aabb_source": "sfm_points",
         "applied_transform": norm.transform.tolist(),
         "applied_scale": norm.scale,
         **ngp_keys(norm.aabb_lo, norm.aabb_hi),

@@ -1,75 +1,28 @@
-"""The pose stage: recover cameras with COLMAP and, where the truth is known, say how wrong they are.
+"""The pose stage: recover cameras with COLMAP and, where the truth is known, score them.
 
 Input: a synth dataset (``transforms.json`` with true poses: used for scoring only, and for the
-intrinsics with ``intrinsics="known"``) or any folder of PNG/JPG images.
+intrinsics with ``intrinsics="known"``) or any folder of PNG/JPG images; optionally a truth kept
+apart (``truth_dir``: the true cameras of the same views, matched by file stem, to score only).
 
-Output (``OUT``), a dataset the nerf stage reads unchanged::
+Output (``OUT``), a dataset the nerf stage reads unchanged (what other tools read in it as their
+own: :mod:`pipeline.pose.output`)::
 
     transforms.json   recovered OpenGL camera-to-world poses of the registered views, intrinsics,
-                      split lists (registered views only), aabb from the sparse points the cameras surround,
-                      applied_transform / applied_scale (the normalisation, see below)
+                      split lists, aabb from the sparse points, applied_transform / applied_scale
     meta.json         config, timings, versions, unregistered views, the Sim(3) to the truth
-    pose_report.json  per-view errors against the truth and the summary (when the truth exists)
+    pose_report.json  what SfM found; per-view errors against the truth (when the truth exists)
     images/, masks/   copies of the input images (and masks) the poses belong to
-    colmap/database.db, colmap/sparse/0/{cameras,images,points3D}.bin, text/, points3D.ply
-    sparse_pc.ply, train_list.txt, val_list.txt, validation_list.txt, test_list.txt
-                      for nerfstudio's parsers (:mod:`pipeline.pose.output`)
+    colmap/           database.db, sparse/0/{cameras,images,points3D}.bin, text/, points3D.ply
+    sparse_pc.ply, train_list.txt, val_list.txt, validation_list.txt, test_list.txt (nerfstudio)
 
 Normalisation: with ``p_colmap`` a point in COLMAP's frame, the output frame is
 ``p = applied_scale * (applied_transform @ [p_colmap, 1])``: ``applied_transform = [R | -R c]``
-rotates the mean camera up vector onto +Z (our world up) about ``c``, the cameras' mean centre (the
-centre nerfstudio's parser takes, so that its round trip to COLMAP's frame is exact; see
-:func:`pipeline.pose.output.normalisation`), and ``applied_scale`` puts the farthest camera at distance 1.
-The files other tools read as their own are listed in :mod:`pipeline.pose.output`.
+rotates the mean camera up vector onto +Z (our world up) about ``c``, the cameras' mean centre, and
+``applied_scale`` puts the farthest camera at distance 1
+(:func:`pipeline.pose.output.normalisation`).
 
-``OUT`` is written under its :func:`~pipeline.core.fsutil.directory_lock` (a second pose run into it
-is refused at once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
-Inputs SfM cannot pose are refused before COLMAP runs, with what is wrong: no image, a single one,
-or views that are all the same picture (the camera did not move: there is no baseline).
-
-Camera model (``camera_model``; one camera shared by all images, COLMAP ``CameraMode.SINGLE``):
-``pinhole``, ``simple_radial`` (f, cx, cy, k1, mapped with it) or ``opencv`` (fx, fy, cx, cy, k1, k2,
-p1, p2: the PINHOLE reconstruction's camera turned OPENCV and refined, with the poses and points, by
-one bundle adjustment over the same observations; mapping with OPENCV from scratch is unstable);
-``auto`` refines both RADIAL (one focal length, k1, k2: square pixels) and OPENCV the same way, takes
-RADIAL unless OPENCV lowers its error by ``opencv_gain`` more, and keeps the distortion only when it
-lowers the mean reprojection error by at least ``distortion_gain`` (a fraction); the errors and the choice are recorded
-(``camera_model`` in pose_report.json and meta.json). A lens the images do not constrain (an object
-in the middle of the frame: focal length and distance trade off against the radial term) leaves the
-error unchanged, so ``auto`` keeps the pinhole there. Known intrinsics
-(``intrinsics="known"``) are kept fixed, their distortion too: a transforms.json with k1..p2 gives a
-fixed OPENCV camera (``auto``), and ``simple_radial`` / ``opencv`` with a distortion-free file refine
-only the distortion.
-
-Undistortion (``undistort``), when the recovered (or known) camera has distortion:
-
-* ``images`` (default): every image (and mask) is resampled into the *undistorted pinhole* (same
-  fl_x, fl_y, cx, cy, no distortion; :func:`~pipeline.core.distortion.undistort_image`, bilinear, the
-  corners clamp to the edge), written as PNG, and transforms.json says ``"camera_model": "PINHOLE"``
-  (the lens is kept under ``undistorted_from``): downstream sees a pinhole.
-* ``rays``: the original images are copied unchanged and transforms.json carries
-  ``"camera_model": "OPENCV"`` and all six keys ``k1 k2 k3 k4 p1 p2``: the nerf stage bends each ray
-  through the lens (:class:`~pipeline.core.conventions.Pinhole` ``.distortion``). No resampling, so
-  no blur, but every consumer must apply the distortion.
-
-Blurry frames (``reject_blurry``; on by default for a bare folder of images, where a phone's motion
-blur is likely, off for a dataset with transforms.json): a view whose sharpness (variance of the
-Laplacian, :mod:`pipeline.pose.sharpness`) is below ``blur_min_ratio`` of its neighbours' median in
-name order is not given to COLMAP; every view's score and verdict is in pose_report.json (``blur``).
-
-Truth kept apart (``truth_dir``, ``nerflab pose --truth DIR``; synth's capture layout writes it as
-``truth/``): the true cameras of the same views, matched by file stem, used only to score the poses
-and the intrinsics (focal error in %, principal point error in px, k1 error), never to pose.
-
-Pose confidence (``confidence``, on by default; :mod:`pipeline.pose.confidence`): a registered pose
-is trusted only when the raw verified matches of the database fit it (epipolar agreement); the
-other mapper maps the same database and is compared view by view (Sim(3)-aligned rotation and
-centre differences). When the chosen mapper's reconstruction fails the check, the other one is kept
-if it is better (more trusted views). Distrusted views are dropped from the dataset
-(``distrusted="drop"``, the default: a wrong pose does more harm to a NeRF than a missing view) or
-kept and marked ``"pose_trusted": false`` in transforms.json (``"flag"``). The per-view table is
-``confidence`` in pose_report.json; the run fails, as for too few registered views, when fewer than
-``min_registered`` of the views remain trusted with ``drop``.
+Entry points: :func:`run_pose` and :func:`report_table`. The camera model, undistortion,
+blurry-frame and pose-confidence options are documented in :class:`pipeline.pose.config.PoseConfig`.
 """
 
 from __future__ import annotations
@@ -119,9 +72,6 @@ from pipeline.pose.truth import (
 log = logging.getLogger(__name__)
 
 
-# cameras see carry few points: a tight box cut the bottom of the default blob, 19 dB on a low view)
-
-
 def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
     return SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher, intrinsics=intrinsics, seed=cfg.seed)
 
@@ -131,7 +81,8 @@ def main_component(result: SfmResult, inp: PoseInput, cfg: PoseConfig) -> Compon
     comps = [c for c in result.components if c.poses]
     if not comps:
         raise PoseError(
-            f"{inp.data_dir}: COLMAP registered no views ({cfg.mapper} mapper, {result.n_verified_pairs} "
+            f"{inp.data_dir}: COLMAP registered no views ({cfg.mapper} mapper, "
+            f"{result.n_verified_pairs} "
             f"verified image pairs); {HELP}"
         )
     main = comps[0]
@@ -162,8 +113,8 @@ def registration_rate(main: Component, names: list[str]) -> float:
 
 
 def pinhole_from_colmap_camera(camera: dict) -> Pinhole:
-    """A COLMAP camera (PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV) as a :class:`Pinhole`
-    carrying its distortion."""
+    """A COLMAP camera (PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV) as a
+    :class:`Pinhole` carrying its distortion."""
     p, model = camera["params"], camera["model"]
     single = model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
     fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if single else (p[0], p[1], p[2], p[3])
@@ -190,13 +141,15 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
     model = _MODEL_OF[cfg.camera_model]
     k = inp.intrinsics
     if k is None:
-        # one focal length (square pixels, as every phone and camera has): a free aspect ratio drifted to
-        # fx/fy 8 % apart on a 128 px capture; OPENCV and RADIAL are refined after (see choose_camera_model)
+        # one focal length (square pixels, as every phone and camera has): a free aspect ratio
+        # drifts on small captures (docs/results/pipeline-modules.md#pose-camera-model); OPENCV
+        # and RADIAL are refined after (see choose_camera_model)
         return CameraSpec("SIMPLE_RADIAL" if model == "SIMPLE_RADIAL" else "SIMPLE_PINHOLE")
     if getattr(k.distortion, "fisheye", False):
         raise PoseError(
-            f"{inp.data_dir / 'transforms.json'}: a fisheye camera (OPENCV_FISHEYE): the pose stage maps "
-            f"pinhole cameras with OpenCV radial-tangential distortion only; undistort the images first"
+            f"{inp.data_dir / 'transforms.json'}: a fisheye camera (OPENCV_FISHEYE): the pose "
+            "stage maps pinhole cameras with OpenCV radial-tangential distortion only; undistort "
+            "the images first"
         )
     try:
         if model is None or (model == "OPENCV" and not k.distortion.is_identity):
@@ -214,14 +167,14 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
 def choose_camera_model(
     result: SfmResult, inp: PoseInput, cfg: PoseConfig, spec: CameraSpec
 ) -> tuple[list[Component], CameraSpec, dict]:
-    """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine OPENCV
-    (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction over
-    the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only when
-    the mean reprojection error drops by at least ``distortion_gain``. The kept lens's points are then
-    triangulated again and bundle-adjusted once more (:func:`~pipeline.pose.colmap.retriangulate`; kept
-    when it registers every view the refinement had). Returns the components kept
-    (the refined one replaces the main component), the camera the second mapper uses (the refined
-    lens, fixed) and the record of the choice."""
+    """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine
+    OPENCV (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction
+    over the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only
+    when the mean reprojection error drops by at least ``distortion_gain``. The kept lens's points
+    are then triangulated again and bundle-adjusted once more
+    (:func:`~pipeline.pose.colmap.retriangulate`; kept when it registers every view the refinement
+    had). Returns the components kept (the refined one replaces the main component), the camera the
+    second mapper uses (the refined lens, fixed) and the record of the choice."""
     choice = {
         "requested": cfg.camera_model,
         "model": spec.model,
@@ -248,7 +201,8 @@ def choose_camera_model(
         result.timings[f"refine_{model.lower()}_s"] = seconds
         errors[model] = refined[model].mean_reprojection_error
     # RADIAL (one focal length, k1, k2) unless OPENCV's two focal lengths and tangential terms fit
-    # materially better: more parameters than the data pins down trade focal length against distortion
+    # materially better: more parameters than the data pins down trade focal length against
+    # distortion
     best = (
         "OPENCV"
         if "RADIAL" not in errors or errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"]
@@ -262,12 +216,13 @@ def choose_camera_model(
         distortion_refined=d.as_json(),
         mean_reprojection_error_px=errors,
         reason=(
-            f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} against "
-            f"{_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})"
+            f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} "
+            f"against {_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})"
             + (
                 "; asked for opencv"
                 if cfg.camera_model == "opencv"
-                else f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only {cfg.opencv_gain:.0%} lower); "
+                else f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only "
+                f"{cfg.opencv_gain:.0%} lower); "
                 f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
                 f"{'kept' if keep else 'not kept'}"
             )
@@ -298,8 +253,8 @@ def choose_camera_model(
 
 
 def _retriangulated(result: SfmResult, comp: Component) -> tuple[Component, str]:
-    """``comp`` retriangulated and bundle-adjusted with its own lens, and what was done; ``comp`` itself
-    when COLMAP fails or the result loses a view (the refinement in place then stands)."""
+    """``comp`` retriangulated and bundle-adjusted with its own lens, and what was done; ``comp``
+    itself when COLMAP fails or the result loses a view (the refinement in place then stands)."""
     try:
         polished, result.timings["retriangulate_s"] = retriangulate(result, comp)
     except (ValueError, RuntimeError) as e:
@@ -314,8 +269,9 @@ def _px(e: float | None) -> str:
 
 
 def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
-    """Extract, match and map (:func:`run_sfm`), choose the camera model, then check the poses against
-    the database's matches and fall back to the other mapper when the chosen one fails the check."""
+    """Extract, match and map (:func:`run_sfm`), choose the camera model, then check the poses
+    against the database's matches and fall back to the other mapper when the chosen one fails the
+    check."""
     spec = initial_camera(inp, cfg)
     result = run_sfm(
         inp.sfm_dir,
@@ -381,7 +337,8 @@ def _keep(
     if asked not in assessed:
         return (
             other,
-            f"the {asked} mapper's reconstruction was refused ({errors[asked]}); the {other} mapper's is kept",
+            f"the {asked} mapper's reconstruction was refused ({errors[asked]}); the {other} "
+            "mapper's is kept",
         )
     a = assessed[asked]
     if a.passed:
@@ -390,15 +347,17 @@ def _keep(
         )
     if other not in assessed:
         return asked, (
-            f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted) and the "
-            f"{other} mapper's reconstruction was refused ({errors[other]}); the {asked} mapper's is kept"
+            f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted) and "
+            f"the {other} mapper's reconstruction was refused ({errors[other]}); the {asked} "
+            "mapper's is kept"
         )
     b = assessed[other]
     best = conf.better(a, b)
     return best.mapper, (
         f"the {asked} mapper fails the check ({a.n_trusted} of {a.n_views} views trusted, median "
-        f"epipolar agreement {a.median_agreement:.0%}); the {other} mapper has {b.n_trusted} trusted "
-        f"(median {b.median_agreement:.0%}): the {best.mapper} mapper's reconstruction is kept"
+        f"epipolar agreement {a.median_agreement:.0%}); the {other} mapper has {b.n_trusted} "
+        f"trusted (median {b.median_agreement:.0%}): the {best.mapper} mapper's reconstruction is "
+        "kept"
     )
 
 
@@ -417,7 +376,8 @@ def confidence_record(
     agreement: dict[str, dict],
     verdicts: dict[str, dict],
 ) -> dict:
-    """pose_report.json ``confidence``: the decision, each mapper's summary and one row per registered view."""
+    """pose_report.json ``confidence``: the decision, each mapper's summary and one row per
+    registered view."""
     a = assessed[kept]
     rows = []
     for name, v in a.views.items():
@@ -464,7 +424,8 @@ def confidence_record(
 def sfm_report(
     inp: PoseInput, cfg: PoseConfig, result: SfmResult, main: Component, registered: list[Frame]
 ) -> dict:
-    """pose_report.json without the scores against the truth: what SfM found and how long it took."""
+    """pose_report.json without the scores against the truth: what SfM found and how long it
+    took."""
     names = inp.names
     keypoints = list(result.n_keypoints.values())
     return {
@@ -538,8 +499,26 @@ def run_pose(
     cfg: PoseConfig = PoseConfig(),
     truth_dir: str | Path | None = None,
 ) -> dict:
-    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir`` (atomically, holding its lock);
-    ``truth_dir``: a dataset with the true cameras of the same views (by file stem), to score against."""
+    """Run SfM on ``data_dir`` and write the recovered dataset to ``out_dir``; returns the report.
+
+    ``out_dir`` is written atomically under its :func:`~pipeline.core.fsutil.directory_lock` (a
+    second pose run into it is refused at once, naming the holder); an ``out_dir`` that is a file is
+    refused before anything is read. Inputs SfM cannot pose are refused before COLMAP runs, saying
+    what is wrong: no image, a single one, or views that are all the same picture (the camera did
+    not move: there is no baseline).
+
+    Args:
+        data_dir: a synth dataset or a folder of PNG/JPG images.
+        out_dir: the output dataset (the layout of the module docstring).
+        cfg: the stage's settings.
+        truth_dir: a dataset with the true cameras of the same views (matched by file stem), used
+            only to score the poses and intrinsics (focal error in %, principal point error in px,
+            k1 error), never to pose.
+
+    Raises:
+        PoseError: the inputs cannot be posed, or the result cannot be trusted (the message says why
+            and what helps).
+    """
     t_start = time.perf_counter()
     out_dir = refuse_non_directory(out_dir)
     with directory_lock(out_dir, "pose dataset"):
@@ -547,7 +526,8 @@ def run_pose(
 
 
 def output_camera(inp: PoseInput, main: Component) -> Pinhole:
-    """The camera of the dataset: the known one, else the reconstruction's (refused if its lens folds)."""
+    """The camera of the dataset: the known one, else the reconstruction's (refused if its lens
+    folds)."""
     cam = inp.intrinsics or pinhole_from_colmap_camera(main.camera)
     try:
         check_invertible(cam, cam.distortion, "the recovered camera")
@@ -577,11 +557,12 @@ def delivered_views(
         rows = [r for r in rec.confidence["views"] if r["verdict"] == "flagged"]
         elsewhere = sum("mapper places it" in r["reason"] for r in rows)
         raise PoseError(
-            f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose ({len(kept) / n:.0%} < "
-            f"{cfg.min_registered:.0%}): {len(rows) - elsewhere} have matches that do not fit their pose "
-            f"and {elsewhere} are placed elsewhere by the other mapper while the matches support both "
-            f"({rec.confidence['decision']}); distrusted: "
-            f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked (distrusted='flag')"
+            f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose "
+            f"({len(kept) / n:.0%} < {cfg.min_registered:.0%}): {len(rows) - elsewhere} have "
+            f"matches that do not fit their pose and {elsewhere} are placed elsewhere by the other "
+            f"mapper while the matches support both ({rec.confidence['decision']}); distrusted: "
+            f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked "
+            "(distrusted='flag')"
         )
     return kept, set()
 
@@ -636,8 +617,8 @@ def _pose_locked(
 def report_table(report: dict) -> str:
     """A short terminal table of the report."""
     lines = [
-        f"registered {report['n_registered']}/{report['n_views']} views, {report['n_points3D']} points, "
-        f"reprojection error {report['mean_reprojection_error_px']:.3f} px",
+        f"registered {report['n_registered']}/{report['n_views']} views, {report['n_points3D']} "
+        f"points, reprojection error {report['mean_reprojection_error_px']:.3f} px",
         "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in report["timings"].items()),
     ]
     cm = report.get("camera_model")
@@ -660,8 +641,10 @@ def report_table(report: dict) -> str:
         s = t["summary"]
         r, c = s["rotation_error_deg"], s["centre_error"]
         lines.append(
-            f"vs truth: {s['n_correct']}/{s['n_views']} correct (rotation < {t['thresholds']['rotation_deg']} deg, "
-            f"centre < {t['thresholds']['centre_error_fraction']:.0%} of radius {t['scene_radius']:.3g})"
+            f"vs truth: {s['n_correct']}/{s['n_views']} correct (rotation < "
+            f"{t['thresholds']['rotation_deg']} deg, "
+            f"centre < {t['thresholds']['centre_error_fraction']:.0%} of radius "
+            f"{t['scene_radius']:.3g})"
         )
         lines.append(f"{'':14s}{'mean':>10s}{'median':>10s}{'max':>10s}")
         lines.append(f"{'rotation deg':14s}{r['mean']:10.3f}{r['median']:10.3f}{r['max']:10.3f}")
@@ -672,8 +655,10 @@ def report_table(report: dict) -> str:
         ti = t.get("intrinsics")
         if ti:
             lines.append(
-                f"intrinsics vs truth: focal {ti['focal_error_pct_xy']['x']:+.2f} % / {ti['focal_error_pct_xy']['y']:+.2f} %, "
-                f"principal point {ti['principal_point_error_px']:.2f} px, k1 {ti['k1']['estimated']:.4f} "
+                f"intrinsics vs truth: focal {ti['focal_error_pct_xy']['x']:+.2f} % / "
+                f"{ti['focal_error_pct_xy']['y']:+.2f} %, "
+                f"principal point {ti['principal_point_error_px']:.2f} px, k1 "
+                f"{ti['k1']['estimated']:.4f} "
                 f"(true {ti['k1']['true']:.4f})"
             )
         cc = (

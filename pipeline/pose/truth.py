@@ -1,5 +1,5 @@
-"""The pose stage against the truth where it exists: pose, intrinsics and confidence-check scores (used to
-score only, never to pose; see :mod:`pipeline.pose.stage`)."""
+"""The pose stage against the truth where it exists: pose, intrinsics and confidence-check scores
+(used to score only, never to pose; see :mod:`pipeline.pose.stage`)."""
 
 from __future__ import annotations
 
@@ -126,8 +126,8 @@ def _truth_of(inp: PoseInput) -> dict[str, np.ndarray] | None:
 def score_against_truth(
     inp: PoseInput, registered: list[Frame], poses: np.ndarray, cfg: PoseConfig
 ) -> dict | None:
-    """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when every
-    view has a true pose; None otherwise."""
+    """:func:`score` of the recovered poses (output frame) against the truth (synth frame), when
+    every view has a true pose; None otherwise."""
     truth = _truth_of(inp)
     if truth is None:
         return None
@@ -139,9 +139,9 @@ def score_against_truth(
 
 
 def confidence_against_truth(inp: PoseInput, rec: Reconstruction, cfg: PoseConfig) -> dict | None:
-    """How the truth-free check did: every mapper's registered views scored against the truth, with the
-    check's verdict beside each view (the kept mapper: the final verdicts; the other: its epipolar
-    trust), and the fraction of wrong views it caught and of right views it flagged."""
+    """How the truth-free check did: every mapper's registered views scored against the truth, with
+    the check's verdict beside each view (the kept mapper: the final verdicts; the other: its
+    epipolar trust), and the fraction of wrong views it caught and of right views it flagged."""
     truth = _truth_of(inp)
     if truth is None or rec.confidence is None:
         return None

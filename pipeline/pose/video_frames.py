@@ -1,5 +1,6 @@
 """Frames for the pose stage from a video: the sharpest frame of each window, a target count; and
-:class:`VideoWriter`, which encodes frames into a video (``nerflab render --video``, the report's videos).
+:class:`VideoWriter`, which encodes frames into a video (``nerflab render --video``, the report's
+videos).
 
 The only module that imports ``imageio_ffmpeg`` (a bundled ffmpeg binary, decoding every format it
 knows). The video is cut into ``target`` windows of equal length in frame order; from each the frame
@@ -49,8 +50,9 @@ class VideoInfo:
 
 
 def probe(path: Path, exact: bool = True) -> VideoInfo:
-    """Frame count, rate and size of ``path``. ``exact``: the count from decoding the video once; else from
-    its header (duration x rate, :func:`estimated_frames`), without decoding, exact only when it says nothing."""
+    """Frame count, rate and size of ``path``. ``exact``: the count from decoding the video once;
+    else from its header (duration x rate, :func:`estimated_frames`), without decoding, exact only
+    when it says nothing."""
     import imageio_ffmpeg
 
     if not path.is_file():
@@ -71,8 +73,8 @@ def probe(path: Path, exact: bool = True) -> VideoInfo:
 
 
 def estimated_frames(meta: dict) -> int | None:
-    """Frames of a video from its header's ``duration`` and ``fps`` (imageio-ffmpeg's metadata); None when
-    either is missing or not positive."""
+    """Frames of a video from its header's ``duration`` and ``fps`` (imageio-ffmpeg's metadata);
+    None when either is missing or not positive."""
     duration, fps = meta.get("duration"), meta.get("fps")
     if not duration or not fps or duration <= 0 or fps <= 0:
         return None
@@ -80,7 +82,8 @@ def estimated_frames(meta: dict) -> int | None:
 
 
 def windows(n_frames: int, target: int) -> np.ndarray:
-    """``[n_frames]`` window index of every frame: ``min(target, n_frames)`` runs of (near) equal length."""
+    """``[n_frames]`` window index of every frame: ``min(target, n_frames)`` runs of (near) equal
+    length."""
     k = max(1, min(target, n_frames))
     return (np.arange(n_frames) * k) // max(n_frames, 1)
 
@@ -100,13 +103,15 @@ def extract_frames(
     video: str | Path, out_dir: str | Path, target: int = DEFAULT_TARGET, progress=None
 ) -> dict:
     """Write the sharpest frame of each of ``target`` windows of ``video`` into ``out_dir`` (see
-    module docstring); returns what frames.json holds. ``progress(done, total)`` is called per frame."""
+    module docstring); returns what frames.json holds. ``progress(done, total)`` is called per
+    frame."""
     import imageio_ffmpeg
 
     video, out_dir = Path(video), Path(out_dir)
     if target < 2:
         raise VideoError(
-            f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in practice)"
+            f"{video}: a target of {target} frames cannot be posed; ask for 2 or more (20+ in "
+            "practice)"
         )
     info = probe(video, exact=False)  # the header's count: the frames are decoded once, here
     if info.n_frames < 2:
@@ -184,8 +189,9 @@ VIDEO_FORMATS = {".mp4": "mp4", ".webm": "webm"}
 
 
 class VideoWriter:
-    """Encode ``[h, w, 3]`` uint8 sRGB frames into ``path`` (``.mp4``: H.264, ``.webm``: VP9; yuv420p),
-    written to a temporary beside it and renamed into place when the writer is closed without error.
+    """Encode ``[h, w, 3]`` uint8 sRGB frames into ``path`` (``.mp4``: H.264, ``.webm``: VP9;
+    yuv420p), written to a temporary beside it and renamed into place when the writer is closed
+    without error.
 
     Frames of odd width or height are padded by one edge row or column (yuv420p needs even sizes);
     every frame must have the size of the first. Use as a context manager::

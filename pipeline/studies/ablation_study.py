@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from pipeline.benchmarks.regression import BASELINE, case_name
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import (
@@ -55,6 +55,7 @@ from pipeline.core.fsutil import (
 from pipeline.eval.score import evaluate_run
 from pipeline.orchestrate import scene_batch as B
 from pipeline.orchestrate.jobs import BatchConfig, BatchResult, Job, run_jobs
+from pipeline.studies.result_cache import dataset_fingerprint, keep_result, kept_result
 from synth.dataset import RenderConfig, synthesize
 from synth.scene import get_scene
 
@@ -226,27 +227,24 @@ def row_dir(out: Path, model: str, scene: str, row: str, seed: int) -> Path:
     return out / "runs" / model / scene / row.replace(" ", "_").replace(",", "") / f"seed{seed}"
 
 
+ROW_RESULT = "ablation_row.json"  # a finished row's result, kept beside its run
+
+
 def dataset_dir(out: Path, scene: str, p: Protocol) -> Path:
     return out / "data" / f"{scene}_{p.res}"
 
 
 def _row_key_of(cfg: C.RunConfig, data: Path, n_test: int, seed: int) -> tuple[C.RunConfig, str]:
     cfg = C.replace(cfg, train={"seed": seed})
-    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
-    return cfg, row_key(cfg, data_fp, n_test)
+    return cfg, row_key(cfg, dataset_fingerprint(data), n_test)
 
 
 def cached_row(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict | None:
     """The kept result of a finished row whose fingerprint matches (None: it must be trained)."""
-    done = run_dir / "ablation_row.json"
-    if not done.exists() or not (data / "meta.json").exists():
+    if not (data / "meta.json").exists():
         return None
     _, key = _row_key_of(cfg, data, n_test, seed)
-    try:
-        prev = json.loads(done.read_text())
-        return prev["result"] if prev.get("key") == key else None
-    except (json.JSONDecodeError, KeyError):
-        return None
+    return kept_result(run_dir / ROW_RESULT, key)
 
 
 def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: int) -> dict:
@@ -270,7 +268,7 @@ def _train_eval(cfg: C.RunConfig, data: Path, run_dir: Path, n_test: int, seed: 
         "steps": res.steps,
         "wall_s": time.perf_counter() - t0,
     }
-    write_json_atomic(run_dir / "ablation_row.json", {"key": key, "result": result})
+    keep_result(run_dir / ROW_RESULT, key, result)
     return result
 
 

@@ -1,13 +1,10 @@
-"""``nerflab capture-study`` / ``make capture-study``: what each capture artefact costs, and what each
-handling feature buys.
+"""What each capture artefact costs and each handling feature buys (``nerflab capture-study``).
 
 The built-in ``capture`` scene (an object on a textured ground under a visible textured sky) is
-rendered clean, with each artefact alone and with all of them (the scene as a phone would give
-it). Every dataset goes through the pipeline a user's capture takes -- pose (COLMAP on the bare
-images, camera estimated, scored against the truth apart), train (the fast preset for a fixed
-number of minutes), eval on the held-out every-8th images -- with the handling features decided
-from the data (``auto``). Where a feature handles an artefact, the same data runs again with that
-feature off, so the table shows what it buys:
+rendered clean, with each artefact alone and with all of them; each dataset goes the way of a
+user's capture (pose scored against the truth apart, train with the fast preset for fixed minutes,
+eval on the held-out every-8th images; features decided from the data). Where a feature handles an
+artefact, the same data runs again with it off: the table shows what it buys.
 
 =============  =====================================  =======================================
 case           artefact                               feature switched off beside it
@@ -20,18 +17,12 @@ jpeg           JPEG quality 90                        --
 motion_blur    camera moving during the shutter       --
 defocus        thin lens                              --
 all            every artefact above                   each of the four
-no_drift       every artefact but the drift           -- (the issue's raw-PSNR target)
+no_drift       every artefact but the drift           --
 =============  =====================================  =======================================
 
-(contraction: ``--contraction off``; distortion loss: ``--distortion-loss off``.)
-
-Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out PSNR
-raw and with the appearance protocols, depth error on the object against the truth (abs rel), whether
-the run learned per-image appearance and view-dependent colour, its steps and training seconds (pose
-seconds are in results.json).
-Each step is skipped when its output exists, so an interrupted study resumes; ``OUT`` has one writer
-(its lock). Output: ``OUT/results.json``, ``OUT/table.md`` (a rerun of some cases or variants with the
-same settings adds its rows to those already there).
+(contraction: ``--contraction off``; distortion loss: ``--distortion-loss off``.) Entry point
+:func:`run_study` (the columns: :func:`row`); each step is skipped when its output exists, so an
+interrupted study resumes; ``OUT`` (one writer: its lock) gets ``results.json`` and ``table.md``.
 """
 
 from __future__ import annotations
@@ -92,7 +83,8 @@ def cases() -> list[Case]:
     out.append(
         Case("all", full, jpeg, (PINHOLE, APPEARANCE_OFF, CONTRACTION_OFF, DISTORTION_LOSS_OFF))
     )
-    # the capture as a phone with locked exposure and white balance gives it: raw PSNR needs no appearance fit
+    # the capture as a phone with locked exposure and white balance gives it: raw PSNR needs no
+    # appearance fit (docs/decisions.md#pipeline-capture-study-cases)
     out.append(
         Case("no_drift", dataclasses.replace(full, exposure_stops=0.0, white_balance=0.0), jpeg)
     )
@@ -176,7 +168,13 @@ def _get(d: dict, *keys):
 
 
 def row(case: str, variant: str, run_dir: Path) -> dict:
-    """One table row from the pose report, the eval metrics and the run's meta.json."""
+    """One table row from the pose report, the eval metrics and the run's meta.json.
+
+    Columns: registered views, mean rotation error (deg), focal error (%), k1 error (%), held-out
+    PSNR raw and with the appearance protocols, depth error on the object against the truth (abs
+    rel), whether the run learned per-image appearance and view-dependent colour, its steps and
+    training seconds (pose seconds are in results.json).
+    """
     pose = _read(run_dir / "pose" / "pose_report.json")
     truth = pose.get("truth") or {}
     summ = truth.get("summary") or {}
@@ -198,12 +196,10 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "psnr_lr": s.get("psnr_lr"),
         "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
-        "appearance": _decision(
-            train_meta, "appearance"
-        ),  # what the run decided (auto) or was told
-        "view_dependence": _decision(
-            train_meta, "view_dependence"
-        ),  # the probe's answer (the capture has no meta)
+        # what the run decided (auto) or was told
+        "appearance": _decision(train_meta, "appearance"),
+        # the probe's answer (the capture has no meta)
+        "view_dependence": _decision(train_meta, "view_dependence"),
         "steps": train_meta.get("steps"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
     }
@@ -275,9 +271,10 @@ def run_study(
     log=print,
     variants_only: list[str] | None = None,
 ) -> list[dict]:
-    """Run the study's cases (``only`` of them, ``variants_only`` of their runs) into ``out``; the rows of
-    ``results.json`` and ``table.md``: this call's, after the rows an earlier call with the same settings
-    wrote for runs this one left out (a partial rerun adds to the table, it does not shrink it)."""
+    """Run the study's cases (``only`` of them, ``variants_only`` of their runs) into ``out``; the
+    rows of ``results.json`` and ``table.md``: this call's, after the rows an earlier call with the
+    same settings wrote for runs this one left out (a partial rerun adds to the table, it does not
+    shrink it)."""
     out = refuse_non_directory(Path(out))
     out.mkdir(parents=True, exist_ok=True)
     settings = {"res": res, "views": views, "spp": spp, "minutes": minutes, "preset": preset}
@@ -303,7 +300,9 @@ def run_study(
             variants = [("auto", None), *((n, (stage, args)) for n, stage, args in case.ablations)]
             variants = [v for v in variants if not variants_only or v[0] in variants_only]
             for variant, extra in variants:
-                try:  # a step that fails (pose refusing a capture it cannot trust) is a result, not the end
+                # a step that fails (pose refusing a capture it cannot trust) is a result, not the
+                # end
+                try:
                     secs, error = (
                         run_steps(plan_case(case, variant, extra, out, data, minutes, preset), log),
                         None,
@@ -321,7 +320,8 @@ def run_study(
 
 
 def _merged(earlier: list[dict], new: list[dict]) -> list[dict]:
-    """``new`` over ``earlier`` by (case, variant), in the order of :func:`cases` and their variants."""
+    """``new`` over ``earlier`` by (case, variant), in the order of :func:`cases` and their
+    variants."""
     by = {(r.get("case"), r.get("variant")): r for r in [*earlier, *new]}
     order = [(c.name, v) for c in cases() for v in ("auto", *(n for n, _, _ in c.ablations))]
     return sorted(

@@ -32,8 +32,8 @@ import time
 from pathlib import Path
 
 from nerf import config as C
-from nerf.engine.trainer import train
 from nerf.kernels import extensions as kernels
+from nerf.trainer import train
 from pipeline.core.fsutil import (
     directory_lock,
     fingerprint,
@@ -45,6 +45,8 @@ from pipeline.core.machine import machine_info
 from pipeline.eval.score import evaluate_run
 from pipeline.orchestrate import scene_batch as B
 from pipeline.orchestrate.jobs import BatchConfig, BatchResult, Job, run_jobs
+from pipeline.studies.result_cache import dataset_fingerprint, keep_result
+from pipeline.studies.result_cache import kept_result as cached_result
 from synth.dataset import RenderConfig, synthesize
 
 SWEEP = {
@@ -320,11 +322,10 @@ def result_path(out: Path, scene: str, name: str) -> Path:
 
 
 def result_key(name: str, budgets: list[float], data: Path, n_test: int, lr_schedule: str) -> str:
-    data_fp = json.loads((data / "meta.json").read_text()).get("fingerprint", str(data))
     return fingerprint(
         {
             "config": dataclasses.asdict(make_config(name, budgets, lr_schedule)),
-            "data": data_fp,
+            "data": dataset_fingerprint(data),
             "n_test": n_test,
         }
     )
@@ -335,17 +336,9 @@ def kept_result(
 ) -> dict | None:
     """The kept result of a finished (scene, configuration) whose fingerprint matches, else None."""
     path, data = result_path(out, scene, name), data_dir(out, scene, res)
-    if not path.exists() or not (data / "meta.json").exists():
+    if not (data / "meta.json").exists():
         return None
-    try:
-        kept = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None
-    return (
-        kept.get("result")
-        if kept.get("key") == result_key(name, budgets, data, n_test, lr_schedule)
-        else None
-    )
+    return cached_result(path, result_key(name, budgets, data, n_test, lr_schedule))
 
 
 def has_kept_result(*args) -> bool:
@@ -449,7 +442,5 @@ def one_job(
     """One configuration as a batch job: trained afresh, its result kept with its fingerprint."""
     shutil.rmtree(run_dir, ignore_errors=True)
     r = one(name, data, run_dir, budgets, n_test, lr_schedule)
-    write_json_atomic(
-        result, {"key": result_key(name, budgets, Path(data), n_test, lr_schedule), "result": r}
-    )
+    keep_result(result, result_key(name, budgets, Path(data), n_test, lr_schedule), r)
     return r

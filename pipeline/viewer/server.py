@@ -45,12 +45,11 @@ import torch
 from nerf.components.rays import render_image_rays, view_rays
 from nerf.config import DataConfig
 from nerf.data.loader import load_dataset
-from nerf.engine.precision import autocast_factory, resolve_precision
-from nerf.engine.rundir import load_run
 from nerf.export.camera_paths import orbit_poses
-from nerf.export.images import OPACITY_FOR_DEPTH, PathFrame
+from nerf.export.images import PathFrame
+from nerf.inference import masked_z_depth, open_run
 from nerf.types import SceneBox
-from pipeline.core.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv, z_from_ray_t
+from pipeline.core.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import srgb_from_linear
 
@@ -282,8 +281,7 @@ def render_view_blocks(
         )
     rgb = torch.cat([p["rgb"] for p in parts]).cpu().numpy()
     acc = torch.cat([p["opacity"] for p in parts]).cpu().numpy()
-    z = z_from_ray_t(torch.cat([p["depth"] for p in parts]).cpu().numpy(), cam)
-    z = np.where(acc >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+    z = masked_z_depth(torch.cat([p["depth"] for p in parts]).cpu().numpy(), acc, cam)
     return PathFrame(rgb, acc, z, time.perf_counter() - t0)
 
 
@@ -555,14 +553,13 @@ def open_run_viewer(
     run_dir: str | Path, data_dir: str | Path | None = None, cfg: ViewerConfig = ViewerConfig()
 ) -> FieldViewer:
     """A viewer of the trained run ``run_dir`` (its latest checkpoint) with its training cameras."""
-    run_cfg, model, ckpt, meta = load_run(run_dir)
-    precision, _ = resolve_precision(run_cfg.train.precision, model.background.device)
+    run_cfg, model, ckpt, meta, autocast, _, _ = open_run(run_dir)
     scene = scene_from_dataset(data_dir or meta["data_dir"], run_cfg.data, model.box)
     v = FieldViewer(
         scene,
         model,
         run_cfg.train.chunk_rays,
-        autocast_factory(precision, model.background.device),
+        autocast,
         cfg,
         title=f"nerflab: {Path(run_dir).name}",
     )

@@ -11,7 +11,7 @@ import shutil
 import pytest
 
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import directory_lock

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from synth.dataset import RenderConfig, synthesize
 
 ROOT = Path(__file__).resolve().parents[2]

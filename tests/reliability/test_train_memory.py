@@ -6,7 +6,7 @@ import pytest
 
 from nerf import config as C
 from nerf.engine import rundir
-from nerf.engine.trainer import check_step_memory, chunk_memory_bytes, step_memory_bytes
+from nerf.engine.budget import check_step_memory, chunk_memory_bytes, step_memory_bytes
 from nerf.export.images import render_run
 from pipeline.commands.main import main as cli_main
 from pipeline.core import machine

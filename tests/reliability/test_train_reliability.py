@@ -16,9 +16,10 @@ import pytest
 import torch
 
 from nerf import config as C
+from nerf import trainer as trainer_mod
 from nerf.engine import rundir
-from nerf.engine import trainer as trainer_mod
-from nerf.engine.trainer import EmptyRunError, NonFiniteError, train
+from nerf.engine.step import NonFiniteError
+from nerf.trainer import EmptyRunError, train
 from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR, ConfigError
 from pipeline.core.fsutil import directory_lock, host_tag
@@ -390,7 +391,7 @@ def test_a_failed_resume_removes_nothing(run_copy, tiny_sphere, monkeypatch):
 
 
 def test_a_single_training_view_is_a_warning_not_an_error(tiny_sphere, tmp_path, caplog):
-    with caplog.at_level(logging.WARNING, logger="nerf.engine.trainer"):
+    with caplog.at_level(logging.WARNING, logger="nerf.trainer"):
         res = train(
             C.replace(TINY, train={"iters": 1}, data={"n_train_images": 1}),
             tiny_sphere,
@@ -400,7 +401,7 @@ def test_a_single_training_view_is_a_warning_not_an_error(tiny_sphere, tmp_path,
     warned = [
         r.getMessage()
         for r in caplog.records
-        if r.levelno == logging.WARNING and r.name == "nerf.engine.trainer"
+        if r.levelno == logging.WARNING and r.name == "nerf.trainer"
     ]
     assert (
         len(warned) == 1

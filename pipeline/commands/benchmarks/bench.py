@@ -1,4 +1,17 @@
-"""The command-line front of ``pipeline.benchmarks.regression``."""
+"""Run the regression benchmarks against the committed baselines.
+
+A fixed suite of small synthetic cases runs synth -> pose -> train -> eval and
+compares quality (test PSNR/SSIM, pose error, Chamfer-L1, F-score) and speed
+(times relative to a reference workload timed in the same run) with
+pipeline/benchmarks/baselines.json, within tolerances taken from the baselines'
+own run-to-run spread. Exit status 1 on a regression, or when the machine's speed
+changed during the run. --update measures the suite --repeats times and rewrites
+the baselines.
+
+Examples:
+  nerflab bench
+  nerflab bench --update --repeats 3
+"""
 
 from __future__ import annotations
 
@@ -29,9 +42,14 @@ from pipeline.orchestrate.jobs import BatchError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--update", action="store_true", help="rewrite the committed baselines")
     p.add_argument(
-        "--repeats", type=int, default=3, help="suite runs for --update (noise measurement)"
+        "--repeats",
+        type=int,
+        default=3,
+        help="suite runs for --update (noise measurement; default 3)",
     )
-    p.add_argument("--out", default="runs/bench")
+    p.add_argument(
+        "--out", default="runs/bench", help="where the suite's runs go (default runs/bench)"
+    )
     B.add_ray_arguments(p, cpus_default=None)
     p.add_argument(
         "--case", type=int, help=argparse.SUPPRESS
@@ -73,7 +91,8 @@ def run(a: argparse.Namespace) -> int:
             missing = [case_name(c) for c in SUITE if case_name(c) not in runs[-1]["cases"]]
             if missing:
                 print(
-                    f"make bench-update: case(s) {', '.join(missing)} failed; baselines not written",
+                    f"make bench-update: case(s) {', '.join(missing)} failed; baselines not "
+                    "written",
                     file=sys.stderr,
                 )
                 return 1

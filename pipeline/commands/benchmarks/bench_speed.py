@@ -1,4 +1,14 @@
-"""The command-line front of ``pipeline.benchmarks.step_speed``."""
+"""Measure the training-step and render speed of the fields, straightforward vs fused.
+
+Seconds per training step, rays per second, peak memory and render time of a
+direct transcription of the paper's MLP in fp32 beside nerflab's field in fp32 and
+in bf16 (where the CPU has bf16 units), for a paper-sized and a small field, each
+in a fresh process so that its peak memory is its own. --json writes the rows and
+the machine they ran on.
+
+Example:
+  nerflab bench-speed --quick --json runs/bench-speed.json
+"""
 
 from __future__ import annotations
 
@@ -37,8 +47,8 @@ def run(a: argparse.Namespace) -> int:
     print(machine_line(m))
     print(
         f"variants: paper = {VARIANTS['paper'].field.depth}x{VARIANTS['paper'].field.width}, "
-        f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small = "
-        f"{VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
+        f"{VARIANTS['paper'].sampling.n_coarse}+{VARIANTS['paper'].sampling.n_fine} samples; small "
+        f"= {VARIANTS['small'].field.depth}x{VARIANTS['small'].field.width}, "
         f"{VARIANTS['small'].sampling.n_coarse}+{VARIANTS['small'].sampling.n_fine} samples"
     )
     rows = run_all(a.quick)

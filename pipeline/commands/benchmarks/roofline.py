@@ -1,4 +1,14 @@
-"""The command-line front of ``pipeline.benchmarks.limits``."""
+"""Show this machine's compute and memory limits beside the fast field's step costs.
+
+Measures matrix-multiply throughput (fp32, and bf16 where the CPU has it), memory
+bandwidth and random-gather rate, then times real training steps of the fast
+preset phase by phase (march, encode, MLP, composite, backward, optimizer) and
+reports how close each phase comes to its limit. Other work on the machine makes
+the numbers low and noisy; the command warns when the load is high.
+
+Example:
+  nerflab roofline --quick --json runs/roofline.json
+"""
 
 from __future__ import annotations
 
@@ -31,8 +41,8 @@ def run(a: argparse.Namespace) -> int:
     print(machine_line(m), flush=True)
     if load is not None and load > BUSY_LOAD:
         print(
-            f"warning: load average {load:.2f} before the run: other work shares the CPU, so the limits and "
-            "timings below are low and noisy (small multi-threaded GEMMs suffer most)",
+            f"warning: load average {load:.2f} before the run: other work shares the CPU, so the "
+            "limits and timings below are low and noisy (small multi-threaded GEMMs suffer most)",
             flush=True,
         )
     rep = measure(cfg)

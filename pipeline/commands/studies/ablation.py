@@ -1,4 +1,18 @@
-"""The command-line front of ``pipeline.studies.ablation_study``."""
+"""Run the NeRF paper's ablation study (Table 2) on built-in synth scenes.
+
+Each row switches a component off (positional encoding, view dependence,
+hierarchical sampling), trains on fewer images, or uses fewer or more frequencies;
+the rows run on the paper's model and on the fast hash-grid field (--models).
+--protocol paper uses the paper's settings (a GPU's work); cpu scales images,
+steps, batch and network down the same way for every row; --quick is a small CPU
+protocol that takes minutes. Writes OUT/table.md (printed at the end). The rows
+run as jobs; running the same command again resumes an interrupted study, and
+--dry-run prints the jobs with their estimated times.
+
+Examples:
+  nerflab ablation --out runs/ablation --quick
+  nerflab ablation --out runs/ablation --protocol cpu --models paper
+"""
 
 from __future__ import annotations
 
@@ -25,8 +39,15 @@ from pipeline.studies.ablation_study import (
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--protocol", choices=["cpu", "paper"], default="cpu")
+    ap.add_argument(
+        "--out", required=True, help="study directory (table.md and the runs of its rows)"
+    )
+    ap.add_argument(
+        "--protocol",
+        choices=["cpu", "paper"],
+        default="cpu",
+        help="paper: the paper's settings (a GPU's work); cpu: scaled down for a CPU (default)",
+    )
     ap.add_argument("--quick", action="store_true", help="a small CPU protocol (minutes)")
     ap.add_argument("--scenes", help="comma-separated built-in scenes (default: default,glossy)")
     ap.add_argument("--models", default="paper,fast", help="paper, fast or both (default)")
@@ -37,7 +58,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def print_plan(a: argparse.Namespace, protocol: str) -> int:
-    """The study's jobs, resources and estimates (``--dry-run``), and the rates the estimates use."""
+    """The study's jobs, resources and estimates (``--dry-run``), and the rates the estimates
+    use."""
     scenes = check_study(
         protocol, a.scenes.split(",") if a.scenes else None, tuple(a.models.split(","))
     )
@@ -47,8 +69,8 @@ def print_plan(a: argparse.Namespace, protocol: str) -> int:
     p = PROTOCOLS[protocol]
     device = "gpu" if any(j.num_gpus for j in jobs) else "cpu"
     print(
-        f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, {p.res // p.downscale}^2 "
-        f"images, scenes {', '.join(scenes)}; rows on {device}"
+        f"ablation study, protocol {protocol}: {p.steps} steps of {p.batch} rays per row, "
+        f"{p.res // p.downscale}^2 images, scenes {', '.join(scenes)}; rows on {device}"
     )
     for m in a.models.split(","):
         rate, source = step_rate(m, device, p)
@@ -61,7 +83,7 @@ def print_plan(a: argparse.Namespace, protocol: str) -> int:
 
 def run(a: argparse.Namespace) -> int:
     protocol = "quick" if a.quick else a.protocol
-    logging.getLogger("nerf.engine.trainer").setLevel(logging.WARNING)
+    logging.getLogger("nerf.trainer").setLevel(logging.WARNING)
     try:
         if a.job:
             print(json.dumps(run_job(Path(a.out), protocol, a.job[0], a.job[1:])))
@@ -89,7 +111,8 @@ def run(a: argparse.Namespace) -> int:
             report(batch, "nerflab ablation")
             if res is None:
                 print(
-                    "nerflab ablation: the table waits for every row; run the same command again to resume",
+                    "nerflab ablation: the table waits for every row; run the same command again "
+                    "to resume",
                     file=sys.stderr,
                 )
                 return 1

@@ -1,4 +1,17 @@
-"""The command-line front of ``pipeline.studies.artefact_study``."""
+"""Measure what each capture artefact costs and what each handling feature buys.
+
+The built-in capture scene is rendered clean, with each artefact alone (lens
+distortion, exposure and white-balance drift, noise, JPEG, motion blur, defocus)
+and with all of them; each dataset goes through pose -> train -> eval as your own
+photos would, and where a feature handles an artefact the same data runs again
+with it switched off. Writes OUT/results.json and OUT/table.md (printed at the
+end); each step is skipped when its output exists, so an interrupted study
+resumes.
+
+Examples:
+  nerflab capture-study --quick
+  nerflab capture-study --cases clean,distortion --out runs/capture-study
+"""
 
 from __future__ import annotations
 
@@ -41,15 +54,16 @@ def run(a: argparse.Namespace) -> int:
     known = {c.name for c in cases()}
     if only and set(only) - known:
         print(
-            f"nerflab capture-study: unknown cases {sorted(set(only) - known)} (known: {sorted(known)})",
+            f"nerflab capture-study: unknown cases {sorted(set(only) - known)} (known: "
+            f"{sorted(known)})",
             file=sys.stderr,
         )
         return EXIT_USER_ERROR
     variants = a.variants.split(",") if a.variants else None
     if variants and set(variants) - set(variant_names()):
         print(
-            f"nerflab capture-study: unknown variants {sorted(set(variants) - set(variant_names()))} "
-            f"(known: {sorted(variant_names())})",
+            "nerflab capture-study: unknown variants "
+            f"{sorted(set(variants) - set(variant_names()))} (known: {sorted(variant_names())})",
             file=sys.stderr,
         )
         return EXIT_USER_ERROR

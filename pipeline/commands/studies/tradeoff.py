@@ -1,4 +1,18 @@
-"""The command-line front of ``pipeline.studies.tradeoff_study``."""
+"""Measure test PSNR/SSIM against training time and render time.
+
+Each configuration (the named presets, the same presets with fixed defaults, the
+paper models and a sweep of the fast preset's main settings) trains once under its
+largest time budget, keeping a checkpoint as training time passes each budget, and
+every checkpoint is scored on held-out test views. Writes OUT/results.json,
+OUT/table.md (printed at the end) and OUT/tradeoff.png (PSNR against training time
+and against render time per image). Each configuration runs as a job with every
+core of a machine (--workers 1: one after the other here); --dry-run prints the
+plan.
+
+Examples:
+  nerflab tradeoff --quick
+  nerflab tradeoff --scenes default,glossy --configs fast,balanced
+"""
 
 from __future__ import annotations
 
@@ -24,7 +38,7 @@ from pipeline.studies.tradeoff_study import (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="runs/tradeoff")
+    p.add_argument("--out", default="runs/tradeoff", help="study directory (default runs/tradeoff)")
     p.add_argument(
         "--quick", action="store_true", help="a few minutes: fast, fast-fixed and paper-small only"
     )
@@ -33,12 +47,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--res", type=int, default=200, help="image size (default 200)")
     p.add_argument("--configs", help="comma-separated subset of configurations")
-    p.add_argument("--test-views", type=int, default=4, help="test views scored per checkpoint")
+    p.add_argument(
+        "--test-views", type=int, default=4, help="test views scored per checkpoint (default 4)"
+    )
     p.add_argument(
         "--lr-schedule",
         choices=["steps", "time"],
         default="steps",
-        help="time: each configuration's learning rate decays over its largest budget",
+        help="time: each configuration's learning rate decays over its largest budget; steps: "
+        "over the preset's decay steps (default steps)",
     )
     B.add_ray_arguments(p, cpus_default=None)
     p.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
@@ -71,7 +88,8 @@ def run(a: argparse.Namespace) -> int:
         unknown = [n for n in names if n not in SWEEP]
         if unknown:
             print(
-                f"nerflab tradeoff: error: unknown configurations {unknown}; choose from {sorted(SWEEP)}",
+                f"nerflab tradeoff: error: unknown configurations {unknown}; choose from "
+                f"{sorted(SWEEP)}",
                 file=sys.stderr,
             )
             return EXIT_USER_ERROR

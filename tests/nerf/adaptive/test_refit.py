@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from nerf.adaptive import refit as R
+from nerf.types import box_side
 from pipeline.core.conventions import Pinhole, pixel_rays_opengl
 from tests.nerf.data.test_bounds import fibonacci_cameras
 
@@ -81,7 +82,7 @@ def test_refitted_box_of_a_sphere_holds_it_and_drops_free_space():
     assert boxes[1] == new  # the floaters change nothing
     assert np.all(np.array(new[0]) <= centre - r) and np.all(np.array(new[1]) >= centre + r)
     # the surface tolerance keeps about a cell and a half of free space around it, the margin one more
-    assert R.side(*new) < 0.5 * R.side(lo, hi)
+    assert box_side(*new) < 0.5 * box_side(lo, hi)
 
 
 def test_refit_never_grows_and_skips_small_gains():

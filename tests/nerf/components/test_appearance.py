@@ -12,7 +12,7 @@ from nerf import config as C
 from nerf.adaptive import rules as adaptive
 from nerf.components.appearance import AppearanceTransforms, neighbour_colour_disagreement
 from nerf.data.loader import SceneData, Views
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.core.conventions import Pinhole, look_at_opengl
 from synth.dataset import RenderConfig, synthesize

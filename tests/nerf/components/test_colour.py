@@ -43,7 +43,7 @@ def test_the_opponent_basis_is_orthonormal_with_grey_on_the_luminance_axis():
 
 
 def test_the_chroma_weight_scales_only_the_chroma_of_the_residual():
-    from nerf.engine.trainer import colour_loss
+    from nerf.engine.step import colour_loss
 
     target = torch.full((4, 3), 0.4)
     lum = target + 0.1  # a luminance-only residual: (0.1, 0.1, 0.1)

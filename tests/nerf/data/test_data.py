@@ -105,7 +105,7 @@ def test_bad_datasets(tmp_path, tiny_sphere):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_sphere, bad)
     (bad / "transforms.json").write_text("{ not json")
-    with pytest.raises(DatasetError, match="transforms.json: not valid JSON"):
+    with pytest.raises(DatasetError, match=r"transforms.json: damaged \(not valid JSON"):
         load_dataset(bad)
     broken = tmp_path / "broken"
     shutil.copytree(tiny_sphere, broken)

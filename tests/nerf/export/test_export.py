@@ -134,7 +134,7 @@ def test_both_models_export_their_rendering_density_and_colours(preset, contract
     box = SceneBox((-2.0, -2.0, -2.0), (2.0, 2.0, 2.0))
     torch.manual_seed(0)
     model = make_model(cfg, box, (1.0, 1.0, 1.0)).eval()
-    density = E.model_density(model)
+    density = model.density_fn()
     x = torch.rand(500, 3) * 2 - 1
     with torch.no_grad():
         if preset == "fast":
@@ -178,7 +178,9 @@ def test_colours_along_normals_are_the_colour_of_the_surface_seen():
         )
         return FieldOutput(rgb, torch.where(inside, 1e4, 1e-3)[:, None])
 
-    model = SimpleNamespace(fine=field, coarse=field, background=torch.ones(3), box=BOX)
+    model = SimpleNamespace(
+        colour_field=lambda: field, background=torch.ones(3), box=BOX
+    )  # the interface colours_along_normals uses (nerf.models.base.RadianceModel)
     v = np.array([[0.5, 0, 0], [-0.5, 0, 0], [0, 0.5, 0.01]])
     n = v / np.linalg.norm(v, axis=1, keepdims=True)
     cols = E.colours_along_normals(model, v, n, 0.05)

@@ -15,7 +15,7 @@ from skimage.metrics import structural_similarity
 
 import pipeline.eval.score
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from pipeline.commands.main import main as nerflab_main
 from pipeline.core.imageio import linear_from_srgb, read_png, srgb_from_linear
 from pipeline.eval.evaluation import EvalError, run_eval

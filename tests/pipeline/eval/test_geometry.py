@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import pipeline.eval.geometry as G
-from nerf.engine.trainer import train
-from nerf.export.mesh import ExportConfig, SurfaceMesh, density_grid, open_run
+from nerf.export.mesh import ExportConfig, SurfaceMesh, density_grid
+from nerf.inference import open_run
+from nerf.trainer import train
 from pipeline.benchmarks import regression as bench
 from pipeline.commands.main import main
 from pipeline.core import geometry_metrics as gm

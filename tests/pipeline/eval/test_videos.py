@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from nerf import config as C
-from nerf.engine.trainer import train
 from nerf.export.images import PathFrame, PathRender, box_z_range, path_camera
+from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.commands.main import main
 from pipeline.core.conventions import Pinhole, look_at_opengl

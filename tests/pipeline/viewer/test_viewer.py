@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from nerf import config as C
-from nerf.engine.trainer import train
+from nerf.trainer import train
 from pipeline.core.conventions import look_at_opengl
 from pipeline.viewer.server import (
     box_segments,

@@ -10,12 +10,14 @@ import pytest
 import torch
 
 from nerf import config as C
+from nerf import trainer as trainer_mod
+from nerf.adaptive import probe as probe_mod
 from nerf.adaptive import rules as adaptive_mod
 from nerf.components.rays import render_view
 from nerf.data.loader import load_dataset, ray_pool
-from nerf.engine import trainer as trainer_mod
 from nerf.engine.rundir import RunDirError, RunExistsError, load_run
-from nerf.engine.trainer import NonFiniteError, build_model, train, train_step
+from nerf.engine.step import NonFiniteError, train_step
+from nerf.trainer import build_model, train
 from nerf.types import RayBatch
 from pipeline.commands.main import main
 from synth.dataset import RenderConfig, synthesize
@@ -336,7 +338,7 @@ PROBE_FAST = C.replace(
 def test_view_dependence_of_foreign_data_is_measured_by_the_probe(
     default_tiny, tmp_path, monkeypatch
 ):
-    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 20)
+    monkeypatch.setattr(probe_mod, "PROBE_STEPS", 20)
     bl = to_blender_layout(default_tiny, tmp_path / "bl")  # no meta: no material information
     train(PROBE_FAST, bl, tmp_path / "run")
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
@@ -355,10 +357,10 @@ def test_view_dependence_of_foreign_data_is_measured_by_the_probe(
 
 
 def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeypatch):
-    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 10)
+    monkeypatch.setattr(probe_mod, "PROBE_STEPS", 10)
     data = load_dataset(default_tiny, PROBE_FAST.data, splits=("train",))
-    a = trainer_mod.probe_view_dependence(PROBE_FAST, data)
-    b = trainer_mod.probe_view_dependence(PROBE_FAST, data)
+    a = probe_mod.probe_view_dependence(PROBE_FAST, data)
+    b = probe_mod.probe_view_dependence(PROBE_FAST, data)
     assert (
         a == b and all(np.isfinite(a[:2])) and "held-out training views" in a[2]
     )  # deterministic, finite
@@ -369,28 +371,28 @@ def test_probe_scores_both_fits_on_the_same_held_out_views(default_tiny, monkeyp
     [(384, 4, 96), (384, 13, 64), (384, 1, 384), (48, 4, 48), (385, 4, 97)],
 )
 def test_probe_marches_as_coarsely_as_its_downscaled_pixels_allow(march, factor, expected):
-    assert trainer_mod.probe_march_steps(march, factor) == expected
+    assert probe_mod.probe_march_steps(march, factor) == expected
 
 
 def test_the_probe_fits_use_the_coarser_march(default_tiny, monkeypatch):
-    monkeypatch.setattr(trainer_mod, "PROBE_STEPS", 2)
-    monkeypatch.setattr(trainer_mod, "PROBE_SIDE", 16)  # the 32 px views are halved
-    seen, make = [], trainer_mod.make_model
+    monkeypatch.setattr(probe_mod, "PROBE_STEPS", 2)
+    monkeypatch.setattr(probe_mod, "PROBE_SIDE", 16)  # the 32 px views are halved
+    seen, make = [], probe_mod.make_model
     monkeypatch.setattr(
-        trainer_mod,
+        probe_mod,
         "make_model",
         lambda cfg, *a: seen.append(cfg.sampling.march_steps) or make(cfg, *a),
     )
     cfg = C.replace(PROBE_FAST, sampling={"march_steps": 200})
     data = load_dataset(default_tiny, cfg.data, splits=("train",))
-    *_, what = trainer_mod.probe_view_dependence(cfg, data)
+    *_, what = probe_mod.probe_view_dependence(cfg, data)
     assert seen == [100, 100] and "100 marching steps" in what
 
 
 def test_probe_holds_out_whole_views_when_it_can():
-    held, what = trainer_mod.probe_split(12)
+    held, what = probe_mod.probe_split(12)
     assert held == [2, 6, 10] and what == "3 held-out training views"
-    assert trainer_mod.probe_split(2) == ([], "held-out training pixels")  # none to spare
+    assert probe_mod.probe_split(2) == ([], "held-out training pixels")  # none to spare
 
 
 REFIT_FAST = C.replace(
@@ -517,7 +519,7 @@ def test_the_srgb_loss_is_the_squared_error_of_the_encoded_colours_and_the_psnr_
 
 
 def test_non_finite_gradients_names_the_bad_parameters_only():
-    from nerf.engine.trainer import non_finite_gradients
+    from nerf.engine.step import non_finite_gradients
 
     ok, nan, inf, big = (torch.nn.Parameter(torch.zeros(4)) for _ in range(4))
     ok.grad = torch.ones(4)

@@ -1,0 +1,106 @@
+"""What a training session holds: the run's state, its clock and its ray rate."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import torch
+
+from nerf import config as C
+from nerf.components.appearance import AppearanceTransforms
+from nerf.data.loader import SceneData, Views
+from nerf.models.base import TrainingCallback
+
+
+@dataclass(frozen=True)
+class RefitState:
+    """What the trainer keeps between occupancy updates (and in checkpoints)."""
+
+    history: tuple[float, ...] = ()  # occupied fraction after each update so far
+    done: bool = False  # the box was refitted, or the refit was decided against
+
+    def to_json(self) -> dict:
+        return {"history": list(self.history), "done": self.done}
+
+    @staticmethod
+    def from_json(d: dict | None) -> "RefitState":
+        return (
+            RefitState()
+            if not d
+            else RefitState(tuple(float(x) for x in d["history"]), bool(d["done"]))
+        )
+
+
+class TrainClock:
+    """Training seconds so far (this and earlier sessions), validation and checkpoint I/O
+    excluded."""
+
+    def __init__(self, before: float = 0.0):
+        self.before = before  # seconds trained by earlier sessions of this run
+        self._t0 = time.perf_counter()
+        self._paused = 0.0  # seconds of this session spent validating and checkpointing
+
+    def __call__(self) -> float:
+        return self.before + time.perf_counter() - self._t0 - self._paused
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        """Time spent inside does not count as training."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused += time.perf_counter() - t0
+
+
+class RayRate:
+    """Rays per second over the steps since the last :meth:`take`."""
+
+    def __init__(self):
+        self._t0, self._rays = time.perf_counter(), 0
+
+    def add(self, n_rays: int) -> None:
+        self._rays += n_rays
+
+    def take(self) -> float:
+        now = time.perf_counter()
+        rate = self._rays / max(now - self._t0, 1e-9)
+        self._t0, self._rays = now, 0
+        return rate
+
+
+@dataclass
+class Run:
+    """Everything a training session holds (mutable: ``step`` advances)."""
+
+    cfg: C.RunConfig  # resolved (adaptive decisions applied)
+    run_dir: Path
+    data: SceneData
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    gen: torch.Generator  # draws ray batches and jitter; saved with every checkpoint
+    device: torch.device
+    autocast: Callable | None
+    step: int  # steps done
+    clock: TrainClock
+    # training pool: origins, dirs, rgb [n_pool, 3] each
+    rays: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    val_views: Views  # the validation split (the training split when there is none)
+    meta: dict  # meta.json as written
+    pending_times: list[float] = field(default_factory=list)  # training times to checkpoint at
+    # the config before the adaptive rules (re-decided after a box refit)
+    base_cfg: C.RunConfig | None = None
+    refit: RefitState = RefitState()  # the occupancy history that decides the one box refit
+    # per-training-image colour transforms (data.appearance on)
+    appearance: AppearanceTransforms | None = None
+    extra_callbacks: list[TrainingCallback] = field(default_factory=list)  # the trainer's own hooks
+    # training images all have this many pixels: a pool index // it is the image
+    pixels_per_image: int = 1
+
+    def callbacks(self) -> list[TrainingCallback]:
+        """The model's training callbacks (they follow a rebuilt model), then the trainer's own."""
+        return self.model.training_callbacks(self.gen) + self.extra_callbacks
