@@ -227,12 +227,47 @@ _HASHGRID_TRAIN = dict(
     chroma_weight=10.0,
 )
 
-# Seconds per step and PSNR after a time budget belong to the README and to the output of
+# Seconds per step and PSNR after a time budget belong to docs/results/ and to the output of
 # ``make tradeoff`` / ``make bench-nerf``, not here: they depend on the machine.
 
 # steps over which the hash-grid presets fade the view direction in
 # (nerf.components.encodings.sh_band_window)
 DIR_WARMUP = 1000
+
+# The "fast" preset: hash grid + occupancy grid, sized for 2 CPU cores: 12 levels, a 2^17 table,
+# 384 marching steps.
+_FAST = RunConfig(
+    preset="fast",
+    adaptive=True,
+    field=HashGridFieldConfig(
+        levels=12,
+        features_per_level=2,
+        log2_table_size=17,
+        base_resolution=16,
+        finest_resolution=512,
+        hidden_width=32,
+        sh_degree=3,
+        dir_warmup_steps=DIR_WARMUP,
+        color_basis="opponent",
+    ),
+    sampling=SamplingConfig(
+        march_steps=384,
+        occupancy_resolution=64,
+        box_refit=True,
+        contraction="auto",
+        distortion="auto",
+        occupancy_decay=0.7,
+    ),
+    data=DataConfig(appearance="auto", background_model="texture"),
+    train=TrainConfig(
+        iters=1500,
+        batch_rays=2048,
+        lr_decay_steps=1500,
+        val_every=500,
+        ckpt_every=500,
+        **_HASHGRID_TRAIN,
+    ),
+)
 
 PRESETS: dict[str, RunConfig] = {
     # The paper's model and schedule (Mildenhall et al. 2020): 8x256 MLP, L = 10 / 4,
@@ -246,76 +281,22 @@ PRESETS: dict[str, RunConfig] = {
         sampling=SamplingConfig(n_coarse=32, n_fine=64),
         train=TrainConfig(iters=3000, lr_decay_steps=6000, val_every=250, ckpt_every=500),
     ),
-    # Hash grid + occupancy grid, sized for 2 CPU cores: 12 levels, a 2^17 table, 384 marching
-    # steps.
-    "fast": RunConfig(
-        preset="fast",
-        adaptive=True,
-        field=HashGridFieldConfig(
-            levels=12,
-            features_per_level=2,
-            log2_table_size=17,
-            base_resolution=16,
-            finest_resolution=512,
-            hidden_width=32,
-            sh_degree=3,
-            dir_warmup_steps=DIR_WARMUP,
-            color_basis="opponent",
-        ),
-        sampling=SamplingConfig(
-            march_steps=384,
-            occupancy_resolution=64,
-            box_refit=True,
-            contraction="auto",
-            distortion="auto",
-            occupancy_decay=0.7,
-        ),
-        data=DataConfig(appearance="auto", background_model="texture"),
-        train=TrainConfig(
-            iters=1500,
-            batch_rays=2048,
-            lr_decay_steps=1500,
-            val_every=500,
-            ckpt_every=500,
-            **_HASHGRID_TRAIN,
-        ),
-    ),
+    "fast": _FAST,
     # The fast preset's MLPs with 16 hash-grid levels instead of 12 and higher caps on the finest
     # resolution, table size, marching steps and occupancy cells (the adaptive rules size each from
     # the data, within these caps: small images give both presets the same resolution and steps,
     # and balanced a larger table): more detail at a somewhat higher cost per step
     # (docs/decisions.md#nerf-balanced-preset). Its schedule decays over the 2000 steps a default
     # run takes.
-    "balanced": RunConfig(
+    "balanced": dataclasses.replace(
+        _FAST,
         preset="balanced",
-        adaptive=True,
-        field=HashGridFieldConfig(
-            levels=16,
-            features_per_level=2,
-            log2_table_size=19,
-            base_resolution=16,
-            finest_resolution=1024,
-            hidden_width=32,
-            sh_degree=3,
-            dir_warmup_steps=DIR_WARMUP,
-            color_basis="opponent",
+        field=dataclasses.replace(
+            _FAST.field, levels=16, log2_table_size=19, finest_resolution=1024
         ),
-        sampling=SamplingConfig(
-            march_steps=512,
-            occupancy_resolution=128,
-            box_refit=True,
-            contraction="auto",
-            distortion="auto",
-            occupancy_decay=0.7,
-        ),
-        data=DataConfig(appearance="auto", background_model="texture"),
-        train=TrainConfig(
-            iters=2000,
-            batch_rays=2048,
-            lr_decay_steps=2000,
-            val_every=1000,
-            ckpt_every=1000,
-            **_HASHGRID_TRAIN,
+        sampling=dataclasses.replace(_FAST.sampling, march_steps=512, occupancy_resolution=128),
+        train=dataclasses.replace(
+            _FAST.train, iters=2000, lr_decay_steps=2000, val_every=1000, ckpt_every=1000
         ),
     ),
 }

@@ -67,8 +67,11 @@ def open_run(
     return OpenRun(cfg, model, ckpt, meta, autocast_factory(precision, dev), precision, run_dir)
 
 
-def masked_z_depth(ray_t: np.ndarray, opacity: np.ndarray, cam: Pinhole) -> np.ndarray:
-    """``[h, w]`` float32 ``z_depth`` (world units) of a render's ``ray_t`` ``[h, w]``; 0 where
-    ``opacity`` ``[h, w]`` is below :data:`OPACITY_FOR_DEPTH`."""
-    z = z_from_ray_t(ray_t, cam)
-    return np.where(opacity >= OPACITY_FOR_DEPTH, z, 0.0).astype(np.float32)
+def masked_z_depth(
+    ray_t: np.ndarray, opacity: np.ndarray, cam: Pinhole, dtype: type | None = np.float32
+) -> np.ndarray:
+    """``[h, w]`` ``z_depth`` (world units) of a render's ``ray_t`` ``[h, w]``; 0 where ``opacity``
+    ``[h, w]`` is below :data:`OPACITY_FOR_DEPTH`. ``dtype`` None keeps the precision of the
+    conversion (scores); float32 is what images, videos and the viewer store."""
+    z = np.where(opacity >= OPACITY_FOR_DEPTH, z_from_ray_t(ray_t, cam), 0.0)
+    return z if dtype is None else z.astype(dtype)

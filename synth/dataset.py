@@ -427,7 +427,7 @@ def captured(rgba: np.ndarray, view: ViewCapture | None) -> np.ndarray:
     return np.concatenate([apply_capture(straight, view) * a, a], -1).astype(np.float32)
 
 
-def render_view(
+def render_synth_view(
     p: PreparedScene, renderer, i: int, view: ViewCapture | None
 ) -> tuple[np.ndarray, object, float]:
     """``(rgba [h, w, 4] premultiplied, truth, seconds of the truth)`` of view ``i`` as the recorded
@@ -501,7 +501,7 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
     for i, pose in enumerate(p.poses):
         name = frame_name(i)
         t0 = time.perf_counter()
-        rgba, gt, gt_s = render_view(p, renderer, i, views[i] if views else None)
+        rgba, gt, gt_s = render_synth_view(p, renderer, i, views[i] if views else None)
         timings["render_s"].append(time.perf_counter() - t0 - gt_s)
         timings["ground_truth_s"].append(gt_s)
         write_view(tmp, name, rgba, gt, views[i] if views and p.capture.sensor_active else None)

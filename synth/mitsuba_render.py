@@ -4,7 +4,7 @@ It turns a :class:`~synth.scene.SceneSpec` (already resolved into world-space me
 arrays) into a Mitsuba scene dict, path-traces RGBA images, and ray-casts exact per-pixel ground
 truth at pixel centres with the scene's own ray intersection.
 
-Ground-truth semantics (documented in README and meta.json):
+Ground-truth semantics (documented in docs/synth.md and meta.json):
     * ``z_depth``: distance along the camera's optical axis from the camera centre to the first
       surface hit through the pixel centre, in scene units; **0 where the ray hits nothing**.
     * ``ray_t``: Euclidean distance from the camera centre to that hit (0 where none).

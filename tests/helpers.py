@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nerf import config as C
 from pipeline.core.conventions import Pinhole
 from synth.layouts import write_blender_layout
 
@@ -35,8 +36,81 @@ def random_rotation(rng):
     )
 
 
+def synth_argv(
+    scene: str, out: Path, *extra: str, res: int, views: int, spp: int | None = None
+) -> list[str]:
+    """The words of a quiet ``nerflab synth`` of a small dataset (``python -m`` takes them too),
+    ``extra`` after them."""
+    argv = ["synth", "--scene", scene, "--out", str(out), "--res", str(res), "--views", str(views)]
+    if spp is not None:
+        argv += ["--spp", str(spp)]
+    return [*argv, "-q", *extra]
+
+
+def tiny_mlp(
+    *, depth: int, width: int, color_width: int, pos_freqs: int, samples: int
+) -> C.RunConfig:
+    """``paper-small`` shrunk to seconds on a CPU: a ``depth`` x ``width`` MLP with a skip at layer
+    1 and 2 view-direction frequencies, ``samples`` coarse and as many fine samples a ray, fp32, no
+    validation (the rest of the train section is the preset's)."""
+    return C.replace(
+        C.get_preset("paper-small"),
+        preset="tiny",
+        field={
+            "depth": depth,
+            "width": width,
+            "skips": (1,),
+            "color_width": color_width,
+            "pos_freqs": pos_freqs,
+            "dir_freqs": 2,
+        },
+        sampling={"n_coarse": samples, "n_fine": samples},
+        train={"val_every": 0, "precision": "fp32"},
+    )
+
+
+# ``fast`` with a 4-level, 2^12 hash grid and a 64-step march on a 16^3 occupancy grid that starts
+# updating at step 2: 8 steps of 128 rays, a checkpoint every 4.
+SMALL_FAST = C.replace(
+    C.get_preset("fast"),
+    field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
+    sampling={
+        "march_steps": 64,
+        "occupancy_resolution": 16,
+        "occupancy_update_every": 2,
+        "occupancy_warmup": 2,
+    },
+    train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1},
+)
+# ``fast`` as ``tiny-fast``: a 4-level hash grid up to 64 cells, 20 steps of 256 rays (the run
+# ``tiny_run`` of tests/pipeline/conftest.py).
+TINY_FAST = C.replace(
+    C.get_preset("fast"),
+    preset="tiny-fast",
+    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
+    sampling={"march_steps": 64, "occupancy_resolution": 16},
+    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
+)
+
+
+class Killed(Exception):
+    """What :func:`kill_at`'s callback raises."""
+
+
+def kill_at(step: int):
+    """A ``progress`` callback for :func:`nerf.trainer.train` that stops the run dead at ``step``
+    (raises :class:`Killed`), as a kill would: what it wrote by then stays."""
+
+    def kill(at, total, res, elapsed):
+        if at == step:
+            raise Killed
+
+    return kill
+
+
 def to_blender_layout(src: Path, dst: Path) -> Path:
-    """The NeRF-synthetic layout of the nerflab dataset ``src`` (no aabb, no meta.json), in ``dst``."""
+    """The NeRF-synthetic layout of the nerflab dataset ``src`` (no aabb, no meta.json),
+    in ``dst``."""
     write_blender_layout(Path(src), Path(dst))
     return Path(dst)
 

@@ -1,9 +1,11 @@
 """The import rule: first-party imports go down the layers only, sit at the top of modules, and
 form no cycle.
 
-Layers, lowest first (a module may import its own group and any lower level, except a sibling stage)::
+Layers, lowest first (a module may import its own group and any lower level, except a sibling
+stage)::
 
-    0  core           pipeline.core        conventions, cameras, Sim(3), image I/O, files, metrics, errors
+    0  core           pipeline.core        conventions, cameras, Sim(3), image I/O, files, metrics,
+                                           errors
     1  stages         synth | pose | nerf  stage libraries; never import each other. Inside nerf:
                         nerf (config, types) < kernels < components < fields < models < data
                         < engine (step, optim, budget, run dir) < adaptive (rules, probe, refit)
@@ -12,8 +14,10 @@ Layers, lowest first (a module may import its own group and any lower level, exc
     11 orchestrate    pipeline.orchestrate                the pipeline's steps, batches, jobs (Ray)
     12 benchmarks     pipeline.benchmarks                 regression suite, step speed, roofline
     13 studies        pipeline.studies                    ablation, tradeoff, capture artefacts
-    14 commands       pipeline.commands                   all argument parsing: one module per subcommand
-    15 entry points   any ``__main__`` module             ``python -m synth``, ``python -m pipeline.commands``
+    14 commands       pipeline.commands                   all argument parsing: one module per
+                                                        subcommand
+    15 entry points   any ``__main__`` module             ``python -m synth``,
+                                                        ``python -m pipeline.commands``
 
 The checker parses the source (no imports are executed), so it also sees imports inside functions
 and imports under ``if TYPE_CHECKING:``.
@@ -31,8 +35,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("synth", "nerf", "pipeline")
-# (module prefix, level, group, stage): the longest matching prefix wins; modules of different stages
-# never import each other, whatever their levels.
+# (module prefix, level, group, stage): the longest matching prefix wins; modules of different
+# stages never import each other, whatever their levels.
 GROUPS = (
     ("pipeline.core", 0, "core", None),
     ("synth", 1, "synth", "synth"),
@@ -160,7 +164,8 @@ def test_project_imports_go_down_the_layers():
 
 
 def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
-    """Module -> the first-party modules it imports (``from pkg import mod`` resolved to the module)."""
+    """Module -> the first-party modules it imports
+    (``from pkg import mod`` resolved to the module)."""
     modules = {module_name(p, root): p for pkg in PACKAGES for p in (root / pkg).rglob("*.py")}
     graph: dict[str, set[str]] = defaultdict(set)
     for mod, path in modules.items():
@@ -267,7 +272,8 @@ def test_checker_catches_a_deliberate_violation(module, source, why):
     [
         (
             "nerf.trainer",
-            "from . import rundir\nfrom nerf.models import fast\nfrom pipeline.core.fsutil import x\n",
+            "from . import rundir\nfrom nerf.models import fast\n"
+            "from pipeline.core.fsutil import x\n",
         ),
         (
             "pipeline.eval.evaluation",

@@ -9,7 +9,7 @@ encoding (what an 8-bit image stores and what the eval stage's PSNR compares,
 
 The curve's slope is 12.92 at 0 against 1.055 / 2.4 ~ 0.44 near 1, so a squared error in sRGB weighs
 dark regions ~30x more than the same error in linear RGB (why the hash-grid presets take their loss
-in sRGB: docs/decisions.md#nerf-loss-in-srgb). Entry points: :func:`srgb_from_linear`,
+in sRGB: docs/decisions.md#nerf-loss-in-srgb). Entry points: :func:`srgb_from_linear_tensor`,
 :func:`opponent_from_rgb`.
 """
 
@@ -24,14 +24,14 @@ from torch import Tensor
 SRGB_KNEE = 0.0031308
 
 
-def srgb_from_linear(x: Tensor) -> Tensor:
+def srgb_from_linear_tensor(x: Tensor) -> Tensor:
     """``[..., 3]`` linear -> sRGB, the curve of the module docstring.
 
     Differentiable with finite gradients everywhere: the linear segment continues below 0 (no clamp
     that would cut the gradient of a value the appearance transform pushed negative) and the power
     law beyond 1.
 
-    >>> srgb_from_linear(torch.tensor([0.0, 0.0031308, 0.18, 1.0]))
+    >>> srgb_from_linear_tensor(torch.tensor([0.0, 0.0031308, 0.18, 1.0]))
     tensor([0.0000, 0.0404, 0.4614, 1.0000])
     """
     power = 1.055 * x.clamp_min(SRGB_KNEE).pow(1.0 / 2.4) - 0.055

@@ -1,48 +1,28 @@
-"""Load multi-view datasets into one structure, whatever layout they come in.
+"""Load multi-view datasets into one structure, whatever layout they come in (:func:`load_dataset`).
 
-Layouts (detected from the files, no per-scene constants):
-  1. nerflab synth output: ``transforms.json`` with ``train_filenames`` / ``val_filenames`` /
-     ``test_filenames`` and an ``aabb`` (also in ``meta.json``);
-  2. the Blender "NeRF-synthetic" layout: ``transforms_{train,val,test}.json`` with
-     ``camera_angle_x`` and extension-less ``file_path`` (``./train/r_0`` -> ``train/r_0.png``);
-  3. nerfstudio-style ``transforms.json`` from other tools: ``fl_x/fl_y/cx/cy`` (global or per
-     frame) or ``camera_angle_x``, optional ``mask_path``; without split lists every 8th frame is a
-     test view (the LLFF convention) and the frame after it a validation view. This covers
-     ns-process-data's output (``OPENCV`` intrinsics with ``k1 k2 p1 p2``; ``applied_transform``
-     only records how its poses were made, they are read as they are; ``depth_file_path`` PNGs in
-     ``depth_unit_scale_factor`` units, :mod:`pipeline.core.depthio`) and instant-ngp's (its
-     ``aabb_scale`` cube, at its ``scale`` / ``offset``, bounds the scene where nothing tighter is
-     known: :func:`pipeline.core.interop.box_from_ngp`; per-frame ``sharpness`` is accepted and not
-     used; ``OPENCV_FISHEYE`` and instant-ngp's ``is_fisheye`` are the OpenCV fisheye model of
-     :mod:`pipeline.core.distortion`);
-  4. a COLMAP sparse model (``nerflab train COLMAP_DIR``): ``cameras`` + ``images`` (``.bin`` or
-     ``.txt``, :mod:`pipeline.core.colmap_io`) in ``DIR``, ``DIR/sparse/0``, ``DIR/colmap/sparse/0``
-     or ``DIR/sparse``; the images in the first of ``DIR/images``, ``DIR/../images``,
-     ``DIR/../../images`` (``../../..`` too) that holds them; the COLMAP world frame as it is (OpenCV
-     cameras turned OpenGL); splits from nerfstudio's ``train_list.txt`` / ``val_list.txt`` (or
-     ``validation_list.txt``) / ``test_list.txt`` beside the model or the images, else the
-     every-8th rule in name order.
+Layouts, detected from the files (no per-scene constants; each is described in
+:func:`load_dataset`): nerflab synth output, the Blender "NeRF-synthetic" layout, nerfstudio-style
+``transforms.json`` (ns-process-data, instant-ngp, other tools) and a COLMAP sparse model.
 
 Depth: ``Views.depth_files`` names float ``.npy`` z-depths in scene units only (``depth_npy_path``,
 else a ``depth_file_path`` ending in ``.npy``); a PNG depth (nerfstudio's) is read with
 :func:`pipeline.core.depthio.read_depth` and the dataset's ``depth_unit_scale_factor``.
 
-Colour handling, exactly: images of every mode (palette, grey, grey + alpha, CMYK, 16-bit, ...) are
-read by :func:`pipeline.core.imageio.read_image`, one rule per mode; their values are sRGB-encoded and
-decoded to linear with the IEC 61966-2-1 curve. Poses and intrinsics are checked on reading
-(:func:`pipeline.core.conventions.checked_world_from_cam`, ``intrinsics_from_json``). Straight alpha (from the image, or from ``mask_path``) premultiplies the
-linear colour, and the image is composited over the background colour *in linear space*:
-``rgb = c * a + (1 - a) * bg``. The background is white for images with alpha (transparent
-renders, as NeRF-synthetic is used) and black otherwise, unless ``DataConfig.background`` says
-otherwise; the model composites its prediction with the same rule (``nerf.components.volume.composite``).
+Colour: images of every mode (palette, grey, grey + alpha, CMYK, 16-bit, ...) are read by
+:func:`pipeline.core.imageio.read_image`, one rule per mode; their values are sRGB-encoded and
+decoded to linear with the IEC 61966-2-1 curve. Straight alpha (from the image, or from
+``mask_path``) premultiplies the linear colour, and the image is composited over the background
+colour *in linear space*: ``rgb = c * a + (1 - a) * bg``. The background is white for images with
+alpha (transparent renders, as NeRF-synthetic is used) and black otherwise, unless
+``DataConfig.background`` says otherwise; the model composites its prediction with the same rule
+(:func:`nerf.components.volume.composite`).
 
-Poses are OpenGL camera-to-world matrices (``pipeline.core.conventions``).
+Cameras: poses are OpenGL camera-to-world matrices (:mod:`pipeline.core.conventions`), checked on
+reading with the intrinsics (``checked_world_from_cam``, ``intrinsics_from_json``).
 
-Scene box (:func:`scene_box`): an explicit AABB, else the visual hull of the training silhouettes
-(:mod:`nerf.data.bounds`), else the pose stage's box around the SfM points, else the cameras' common
-frustum, each grown by ``box_padding``; the last resort is the cube around the point the cameras
-look at whose half-size keeps every ray's ``[near, far]`` segment near it (``near``/``far`` from the
-JSON, else Blender's documented 2 and 6).
+Scene box: :func:`scene_box` (an explicit AABB, else the visual hull of the training silhouettes,
+the SfM points' box, the cameras' common frustum, each padded; the last resort is the cube around
+the cameras' focus point that near/far allow: the JSON's, else Blender's documented 2 and 6).
 """
 
 from __future__ import annotations
@@ -79,12 +59,9 @@ from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
 from pipeline.core.interop import box_from_ngp
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
-RECOVERED_POSE_SLACK = (
-    0.03  # footprints grow by this fraction of the image side for SfM-recovered poses
-)
-HULL_MIN_SEEN = (
-    0.75  # a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
-)
+RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM poses
+# a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
+HULL_MIN_SEEN = 0.75
 
 
 class DatasetError(NerflabError, ValueError):
@@ -117,9 +94,8 @@ class SceneData:
     fingerprint: str
     meta: dict  # the dataset's meta.json when present (synth truth: view dependence, AABB, ...)
     downscale: int = 1
-    box_source: str = (
-        "aabb"  # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
-    )
+    # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
+    box_source: str = "aabb"
     box_reason: str = ""  # what was measured, for the run's decisions
 
 
@@ -231,7 +207,8 @@ SPLIT_FILES = {
 
 
 def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
-    """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (module docstring, layout 4), or None."""
+    """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (:func:`load_dataset`, layout 4),
+    or None."""
     model_dir = next(
         (root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None
     )
@@ -262,7 +239,8 @@ def _colmap_split_lists(places: list[Path]) -> dict[str, set[str]] | None:
 def _colmap_frames(
     root: Path, model_dir: Path, image_dir: Path
 ) -> tuple[dict, dict[str, list[dict]]]:
-    """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL poses)."""
+    """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL
+    poses)."""
     ext = model_files(model_dir)
     try:
         model = read_model(model_dir, points=False)
@@ -353,7 +331,8 @@ class _Frame(NamedTuple):
 
 
 def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> list[str]:
-    """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for messages."""
+    """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for
+    messages."""
     if "colmap_model" in meta:
         ext = model_files(Path(meta["colmap_model"]))
         return [
@@ -408,7 +387,8 @@ def _load_split(
         ), False
     if len({fr.premult.shape for fr in loaded}) != 1:
         raise DatasetError(
-            f"{root}: split {split!r} mixes image sizes {sorted({fr.premult.shape[:2] for fr in loaded})}"
+            f"{root}: split {split!r} mixes image sizes "
+            f"{sorted({fr.premult.shape[:2] for fr in loaded})}"
         )
     premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
     views = Views(
@@ -430,7 +410,8 @@ def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float
 
 
 def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) -> Views:
-    """Premultiplied ``[n, h, w, 4]`` -> rgb over ``bg`` in linear space, alpha kept when the data has it."""
+    """Premultiplied ``[n, h, w, 4]`` -> rgb over ``bg`` in linear space, alpha kept when the data
+    has it."""
     premult = views.images
     alphas = premult[..., 3] if has_alpha and len(views) else None
     rgb = premult[..., :3]
@@ -466,7 +447,8 @@ def has_silhouettes(alphas: np.ndarray | None) -> bool:
 
 
 def _search_far(meta: dict, layout: str, poses: np.ndarray) -> float:
-    """How far the cameras see: the JSON's ``far``, Blender's 6, else twice the camera distance to the focus."""
+    """How far the cameras see: the JSON's ``far``, Blender's 6, else twice the camera distance to
+    the focus."""
     if "far" in meta:
         return float(meta["far"])
     if layout == "blender":
@@ -477,10 +459,13 @@ def _search_far(meta: dict, layout: str, poses: np.ndarray) -> float:
 def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: float) -> BoxChoice:
     """The scene box, in order of preference (each choice says why):
 
-    1. an explicit ``aabb`` in transforms.json or meta.json (not one the pose stage took from SfM points);
-    2. the visual hull of the training silhouettes (images with alpha or masks), see :mod:`nerf.data.bounds`;
+    1. an explicit ``aabb`` in transforms.json or meta.json (not one the pose stage took from SfM
+       points);
+    2. the visual hull of the training silhouettes (images with alpha or masks), see
+       :mod:`nerf.data.bounds`;
     3. the pose stage's box around the sparse SfM points;
-    4. instant-ngp's ``aabb_scale`` cube (``pipeline.core.interop.box_from_ngp``; not padded: it is loose already);
+    4. instant-ngp's ``aabb_scale`` cube (``pipeline.core.interop.box_from_ngp``; not padded: it is
+       loose already);
     5. the cameras' common frustum (the cells two thirds of the cameras see);
     6. the cube around the cameras' focus point that near/far allow (the last resort).
     Every other box is grown by ``padding`` per side.
@@ -492,9 +477,8 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         return BoxChoice(box, "aabb", f"the dataset's aabb (side {box_side(*aabb):.3g})")
     far = _search_far(meta, layout, train.poses)
     search = bounds.search_box(train.poses, far)
-    framed = (
-        True  # the object stays inside most frames (else the hull and the frustum would cut it)
-    )
+    # the object stays inside most frames (else the hull and the frustum would cut it)
+    framed = True
     if has_silhouettes(train.alphas):
         cut = bounds.leaves_frame(train.alphas)
         framed = float(cut.mean()) <= 1 - HULL_MIN_SEEN
@@ -531,14 +515,13 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
         ngp = box_from_ngp(meta)
     except (TypeError, ValueError) as e:
         raise DatasetError(f"transforms.json: {e}") from e
-    if (
-        ngp is not None
-    ):  # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
+    # instant-ngp's cube: an upper bound of where the scene lies, so after the hull
+    if ngp is not None:
         return BoxChoice(
             _as_scene_box(*ngp),
             "ngp_aabb_scale",
-            f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale {meta.get('scale', 0.33)} "
-            f"(side {box_side(*ngp):.3g})",
+            f"instant-ngp's aabb_scale {meta['aabb_scale']} cube at scale "
+            f"{meta.get('scale', 0.33)} (side {box_side(*ngp):.3g})",
         )
     frustum = bounds.common_frustum(search, train.poses, train.cams) if framed else None
     if frustum is not None:
@@ -552,8 +535,8 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
     near = float(meta.get("near", BLENDER_NEAR_FAR[0]))
     box = _box_from_cameras(train.poses, near, far)
     why = (
-        "the silhouettes touch the image border in most views (the object leaves the frame, so a hull "
-        "would cut it)"
+        "the silhouettes touch the image border in most views (the object leaves the frame, so a "
+        "hull would cut it)"
         if not framed
         else "no aabb, no silhouettes, no common view"
     )
@@ -568,7 +551,32 @@ def scene_box(meta: dict, ds_meta: dict, layout: str, train: Views, padding: flo
 def load_dataset(
     root: str | Path, cfg: DataConfig = DataConfig(), splits=("train", "val", "test")
 ) -> SceneData:
-    """Read a dataset directory (any supported layout) into :class:`SceneData`."""
+    """Read a dataset directory (any supported layout) into :class:`SceneData`.
+
+    Layouts (detected from the files, no per-scene constants):
+
+    1. nerflab synth output: ``transforms.json`` with ``train_filenames`` / ``val_filenames`` /
+       ``test_filenames`` and an ``aabb`` (also in ``meta.json``);
+    2. the Blender "NeRF-synthetic" layout: ``transforms_{train,val,test}.json`` with
+       ``camera_angle_x`` and extension-less ``file_path`` (``./train/r_0`` -> ``train/r_0.png``);
+    3. nerfstudio-style ``transforms.json`` from other tools: ``fl_x/fl_y/cx/cy`` (global or per
+       frame) or ``camera_angle_x``, optional ``mask_path``; without split lists every 8th frame is
+       a test view (the LLFF convention) and the frame after it a validation view. This covers
+       ns-process-data's output (``OPENCV`` intrinsics with ``k1 k2 p1 p2``; ``applied_transform``
+       only records how its poses were made, they are read as they are; ``depth_file_path`` PNGs in
+       ``depth_unit_scale_factor`` units, :mod:`pipeline.core.depthio`) and instant-ngp's (its
+       ``aabb_scale`` cube, at its ``scale`` / ``offset``, bounds the scene where nothing tighter is
+       known: :func:`pipeline.core.interop.box_from_ngp`; per-frame ``sharpness`` is accepted and
+       not used; ``OPENCV_FISHEYE`` and instant-ngp's ``is_fisheye`` are the OpenCV fisheye model of
+       :mod:`pipeline.core.distortion`);
+    4. a COLMAP sparse model (``nerflab train COLMAP_DIR``): ``cameras`` + ``images`` (``.bin`` or
+       ``.txt``, :mod:`pipeline.core.colmap_io`) in ``DIR``, ``DIR/sparse/0``,
+       ``DIR/colmap/sparse/0`` or ``DIR/sparse``; the images in the first of ``DIR/images``,
+       ``DIR/../images``, ``DIR/../../images`` (``../../..`` too) that holds them; the COLMAP world
+       frame as it is (OpenCV cameras turned OpenGL); splits from nerfstudio's ``train_list.txt`` /
+       ``val_list.txt`` (or ``validation_list.txt``) / ``test_list.txt`` beside the model or the
+       images, else the every-8th rule in name order.
+    """
     root = Path(root)
     if cfg.downscale not in (1, 2, 4, 8, 16):
         raise DatasetError(f"downscale must be 1, 2, 4, 8 or 16, got {cfg.downscale}")
@@ -585,9 +593,8 @@ def load_dataset(
     premult, alpha_of = {}, {}
     for s in splits:
         premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
-    has_alpha = next(
-        (alpha_of[s] for s in splits if len(premult[s])), False
-    )  # the first non-empty split decides
+    # the first non-empty split decides
+    has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)
     bg = background_colour(cfg.background, has_alpha)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
@@ -610,7 +617,8 @@ def load_dataset(
 
 
 def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> list[dict]:
-    """The training frames a run of ``cfg`` uses: the first ``n_train_images`` (all of them without it)."""
+    """The training frames a run of ``cfg`` uses: the first ``n_train_images`` (all of them without
+    it)."""
     train = frames.get("train", [])
     return train if cfg.n_train_images is None else train[: cfg.n_train_images]
 
@@ -618,9 +626,8 @@ def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> lis
 class DatasetIdentity(NamedTuple):
     """What tells datasets apart, read without decoding the images (eval's lineage check)."""
 
-    fingerprint: (
-        str  # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
-    )
+    # the SceneData.fingerprint of load_dataset(root, cfg, splits=("train", "val"))
+    fingerprint: str
     train_names: list[str]  # file_path of the training frames a run of cfg uses
     image_size: tuple[int, int]  # (w, h) of the first training image at cfg.downscale
     meta: dict  # the dataset's meta.json ({} when it has none)
@@ -630,9 +637,9 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
     """The :class:`DatasetIdentity` of a dataset directory as a run of ``cfg`` would read it.
 
     The fingerprint is the one a training run records (meta.json ``data_fingerprint``): the layout's
-    JSON files and the bytes of the training (after ``n_train_images``) and validation images, hashed
-    exactly as :func:`load_dataset` does, from the files alone. Only the first training image is
-    decoded (for its size).
+    JSON files and the bytes of the training (after ``n_train_images``) and validation images,
+    hashed exactly as :func:`load_dataset` does, from the files alone. Only the first training image
+    is decoded (for its size).
     """
     root = Path(root)
     _, meta, frames = _frames_by_split(root)

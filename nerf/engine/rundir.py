@@ -82,7 +82,8 @@ def has_config(run_dir: Path) -> bool:
 
 
 def read_config(run_dir: Path) -> C.RunConfig:
-    """The run's config.json (strictly parsed; old flat field tables are read too)."""
+    """The run's config.json (strictly parsed; flat field tables of older runs are read too,
+    docs/decisions.md#nerf-legacy-config-files)."""
     path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise RunDirError(f"{run_dir}: not a nerflab run directory (no {CONFIG})")

@@ -16,7 +16,7 @@ import torch
 
 from nerf import config as C
 from nerf.components.appearance import AppearanceTransforms
-from nerf.components.colour import opponent_from_rgb, srgb_from_linear
+from nerf.components.colour import opponent_from_rgb, srgb_from_linear_tensor
 from nerf.components.rays import render_view
 from nerf.data.loader import Views, downscale_image
 from nerf.models.vanilla import NerfModel
@@ -127,7 +127,7 @@ def colour_loss(
     opponent basis, :func:`nerf.components.colour.opponent_from_rgb`) against its luminance; 1 is
     the plain RGB error."""
     if loss_space == "srgb":
-        pred, target = srgb_from_linear(pred), srgb_from_linear(target)
+        pred, target = srgb_from_linear_tensor(pred), srgb_from_linear_tensor(target)
     if chroma_weight == 1.0:
         return torch.mean((pred - target) ** 2)
     r2 = opponent_from_rgb(pred - target) ** 2  # [n, 3] (Y, C1, C2)

@@ -1,17 +1,18 @@
-"""Render a trained run: held-out test views or a camera path (:mod:`nerf.export.camera_paths`: orbit, spiral),
-written as PNG, EXR and depth; or a path frame by frame (:func:`open_path`, for videos and the viewer).
+"""Render a trained run: held-out test views or a camera path (:mod:`nerf.export.camera_paths`:
+orbit, spiral), written as PNG, EXR and depth (:func:`render_run`); or a path frame by frame
+(:func:`open_path`, for videos and the viewer).
 
 Output (``OUT``)::
 
     r_000.png        sRGB of the linear RGB composited over the run's background
-    r_000.exr        linear R G B (composited), A (opacity), Z (z-depth, 0 where opacity < 0.5)
+    r_000.exr        linear R G B (composited), A (opacity), Z (z-depth, 0 below OPACITY_FOR_DEPTH)
     r_000_depth.npy  float32 [h, w] z-depth along the optical axis (world units)
     r_000_opacity.png accumulated opacity
     render.json      cameras, timings, what was rendered
 
 ``OUT`` is written through a staging directory renamed into place, under
-:func:`~pipeline.core.fsutil.directory_lock` (a second render into the same ``OUT`` is refused at once,
-naming the holder); an ``OUT`` that is a file is refused before anything is read.
+:func:`~pipeline.core.fsutil.directory_lock` (a second render into the same ``OUT`` is refused at
+once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
 """
 
 from __future__ import annotations
@@ -46,9 +47,8 @@ class PathFrame(NamedTuple):
 
     rgb: np.ndarray  # [h, w, 3] float32 linear, composited over the run's background
     opacity: np.ndarray  # [h, w] float32 accumulated opacity
-    z_depth: (
-        np.ndarray
-    )  # [h, w] float32 along the optical axis, world units; 0 where opacity < OPACITY_FOR_DEPTH
+    # [h, w] float32 along the optical axis, world units; 0 where opacity < OPACITY_FOR_DEPTH
+    z_depth: np.ndarray
     seconds: float  # render time
 
 
@@ -61,9 +61,8 @@ class PathRender:
     chunk: int  # rays per chunk (the run's chunk_rays)
     poses: np.ndarray  # [n, 4, 4] OpenGL world_from_cam of the path
     cam: Pinhole  # the intrinsics of every frame (undistorted)
-    z_range: tuple[
-        float, float
-    ]  # (near, far): the z-depths the run's box can hold seen from the path
+    # (near, far): the z-depths the run's box can hold seen from the path
+    z_range: tuple[float, float]
     checkpoint_step: int
     precision: str
 
@@ -91,8 +90,9 @@ def render_frame(
 
 
 def path_camera(cam: Pinhole, max_side: int | None = None, multiple: int = 1) -> Pinhole:
-    """``cam`` without distortion, resized to at most ``max_side`` pixels per side (None: its own size)
-    with both sides rounded to a ``multiple`` (video codecs want multiples of 16) and at least one."""
+    """``cam`` without distortion, resized to at most ``max_side`` pixels per side (None: its own
+    size) with both sides rounded to a ``multiple`` (video codecs want multiples of 16) and at least
+    one."""
     cam = cam.undistorted
     s = 1.0 if max_side is None else min(1.0, max_side / max(cam.w, cam.h))
     w, h = (max(multiple, int(round(x * s / multiple)) * multiple) for x in (cam.w, cam.h))
@@ -118,7 +118,8 @@ def training_poses(
     train = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train",)).splits["train"]
     if not len(train):
         raise DatasetError(
-            f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path from"
+            f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path "
+            "from"
         )
     return train.poses, train.cams[0]
 
@@ -131,9 +132,9 @@ def open_path(
     max_side: int | None = None,
     multiple: int = 1,
 ) -> PathRender:
-    """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.export.camera_paths`) of its training
-    cameras about its box centre: ``n_frames`` frames with the first training camera's intrinsics
-    (:func:`path_camera` of ``max_side`` and ``multiple``)."""
+    """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.export.camera_paths`)
+    of its training cameras about its box centre: ``n_frames`` frames with the first training
+    camera's intrinsics (:func:`path_camera` of ``max_side`` and ``multiple``)."""
     cfg, model, ckpt, meta, autocast, precision, _ = open_run(run_dir)
     train_poses, cam = training_poses(run_dir, data_dir)
     centre = model.box.centre.numpy()  # the box the run was trained in
@@ -160,8 +161,8 @@ def render_run(
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically, holding
-    its lock (see the module docstring)."""
+    """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically,
+    holding its lock (see the module docstring)."""
     out_dir = refuse_non_directory(out_dir)
     with directory_lock(out_dir, "render output"):
         return _render_locked(run_dir, out_dir, split, path, n_frames, data_dir, limit, progress)
@@ -188,9 +189,7 @@ def _render_locked(
     )
     if path is not None:
         train = data.splits["train"]
-        poses = path_poses(
-            path, train.poses, model.box.centre.numpy(), n_frames
-        )  # about the run's box
+        poses = path_poses(path, train.poses, model.box.centre.numpy(), n_frames)  # about its box
         cams = [train.cams[0]] * len(poses)
         names = [f"{path}_{k:03d}" for k in range(len(poses))]
     else:
@@ -236,7 +235,10 @@ def _render_locked(
             "render_s_median": float(np.median(times)) if times else None,
             "checkpoint_step": ckpt["step"],
             "precision": precision,
-            "depth": f"z_depth along the optical axis, world units; 0 where opacity < {OPACITY_FOR_DEPTH}",
+            "depth": (
+                "z_depth along the optical axis, world units; "
+                f"0 where opacity < {OPACITY_FOR_DEPTH}"
+            ),
             "background": list(data.background),
         }
         write_json_atomic(tmp / "render.json", info)

@@ -1,4 +1,4 @@
-"""Geometry out of a trained radiance field: a density grid, its iso-surface, vertex colours, a point cloud.
+"""Geometry out of a trained radiance field: density grid, iso-surface, vertex colours, points.
 
 Notation. ``x`` is a world position in the run's frame (the frame of the cameras it was trained on:
 the dataset's, or the pose stage's reconstruction). The fields live in the normalised box
@@ -6,32 +6,23 @@ the dataset's, or the pose stage's reconstruction). The fields live in the norma
 length; this module reports *world* densities ``sigma = sigma_n / s`` (per world unit), so that the
 optical depth ``sigma * length`` of a segment is the same in either frame.
 
-Grid. Samples at ``x_ijk = lo + h (i, j, k)`` with one spacing ``h = (longest side) / (res - 1)`` on
-every axis (cubic cells; the shorter sides of the box get fewer samples). The density is evaluated in
-chunks of points, one slab of the grid at a time, so that memory is the grid itself (``4 res^3``
-bytes: 0.5 GiB at 512) plus one chunk of activations. The hash-grid model's density is multiplied
-by its occupancy grid (0 in the cells the renderer skips: what never renders is not geometry).
+Grid (:func:`sample_density`). Samples at ``x_ijk = lo + h (i, j, k)`` with one spacing
+``h = (longest side) / (res - 1)`` on every axis (cubic cells), evaluated one slab at a time: memory
+is the grid (``4 res^3`` bytes) plus one chunk of activations. The hash-grid model's density is
+multiplied by its occupancy grid (0 in the cells the renderer skips: what never renders is not
+geometry).
 
 Iso-level ``"auto"``: a ray crossing one cell of the grid along an axis has opacity
-``alpha = 1 - exp(-sigma h)`` (:mod:`nerf.components.volume`); the level is the density that makes it one half::
+``alpha = 1 - exp(-sigma h)`` (:mod:`nerf.components.volume`); the level makes it one half
+(docs/decisions.md#nerf-mesh-iso-level)::
 
     sigma_iso = ln 2 / h                                                         (1)
 
-so the surface is where one finest cell of the export stops half of the light. A surface the field
-holds sharply (density rising over much less than a cell) is found within a fraction of a cell of
-where it renders, whatever the grid; a diffuse one moves outward as the grid is refined.
-
-Surface: marching cubes (Lewiner et al. 2003, :func:`skimage.measure.marching_cubes`) of ``sigma`` at
-the level, normals pointing out of the dense side (down the density gradient). Colours:
-
-* ``"normal"``: the colour the field renders looking down the vertex normal: the segment from
-  ``v + 2 h n`` to ``v - 2 h n`` composited (Eq. 3 of the paper) and divided by its opacity;
-* ``"views"``: the mean of the training images at the vertex's projection over the training views
-  that see it (the vertex lies within ``2 h`` of the depth the field renders at that pixel).
-
-Point cloud: every training view rendered; where the opacity is at least
+Surface (:func:`export_mesh`): marching cubes (Lewiner et al. 2003) of ``sigma`` at the level,
+normals out of the dense side, vertex colours by :attr:`ExportConfig.colour`. Point cloud
+(:func:`export_points`): where a rendered training view's opacity is at least
 :data:`nerf.inference.OPACITY_FOR_DEPTH`, the point at the expected termination depth ``o + t d``
-(``t = sum w t / sum w``, :class:`nerf.components.volume.Composite`), coloured by the training image there.
+(:class:`nerf.components.volume.Composite`), coloured by the training image there.
 """
 
 from __future__ import annotations
@@ -58,9 +49,8 @@ from pipeline.core.errors import NerflabError
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[
-    [int], None
-]  # called with the number of units just done (points, vertices or views)
+# called with the number of units just done (points, vertices, views)
+Progress = Callable[[int], None]
 ColourMode = Literal["normal", "views", "none"]
 
 
@@ -91,7 +81,8 @@ class PointCloud(NamedTuple):
 
 
 def auto_level(spacing: float) -> float:
-    """Eq. (1): the world density at which one cell of side ``spacing`` has opacity 1/2, ``ln 2 / h``."""
+    """Eq. (1): the world density at which one cell of side ``spacing`` has opacity 1/2,
+    ``ln 2 / h``."""
     if not spacing > 0:
         raise ExportError(f"the grid spacing must be positive, got {spacing}")
     return math.log(2.0) / spacing
@@ -100,14 +91,15 @@ def auto_level(spacing: float) -> float:
 def grid_shape(
     lo: np.ndarray, hi: np.ndarray, resolution: int
 ) -> tuple[tuple[int, int, int], float]:
-    """``((nx, ny, nz), h)``: ``resolution`` samples along the longest side of ``[lo, hi]``, the same
-    spacing ``h`` on the others (at least 2 samples per axis)."""
+    """``((nx, ny, nz), h)``: ``resolution`` samples along the longest side of ``[lo, hi]``, the
+    same spacing ``h`` on the others (at least 2 samples per axis)."""
     if resolution < 2:
         raise ExportError(f"the grid needs at least 2 samples per side, got {resolution}")
     ext = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
     if not np.all(ext > 0):
         raise ExportError(
-            f"the export box must have positive extent on every axis, got lo {list(lo)} hi {list(hi)}"
+            "the export box must have positive extent on every axis, "
+            f"got lo {list(lo)} hi {list(hi)}"
         )
     h = float(ext.max()) / (resolution - 1)
     shape = tuple(int(max(2, math.floor(e / h + 1e-6) + 1)) for e in ext)
@@ -129,7 +121,8 @@ def sample_density(
     """The world density (see module docstring) on the grid of :func:`grid_shape` over ``[lo, hi]``.
 
     Args:
-        density: ``[n, 3] -> [n]`` normalised points to ``sigma_n`` (a model's :meth:`~nerf.models.base.RadianceModel.density_fn`).
+        density: ``[n, 3] -> [n]`` normalised points to ``sigma_n`` (a model's
+            :meth:`~nerf.models.base.RadianceModel.density_fn`).
         box: the model's box (its map to the normalised frame).
         lo, hi: ``[3]`` world corners of the exported region.
         progress: called with the number of points evaluated after each chunk.
@@ -165,7 +158,8 @@ def sample_density(
 
 
 def extract_surface(grid: DensityGrid, level: float) -> SurfaceMesh:
-    """Marching cubes of ``grid.sigma`` at ``level`` (world density); normals point out of the dense side."""
+    """Marching cubes of ``grid.sigma`` at ``level`` (world density); normals point out of the
+    dense side."""
     from skimage.measure import marching_cubes
 
     s = grid.sigma
@@ -183,7 +177,8 @@ def extract_surface(grid: DensityGrid, level: float) -> SurfaceMesh:
         allow_degenerate=False,
     )
     v = v.astype(np.float64) + grid.lo
-    # skimage orders the faces clockwise seen down the normal it returns; make them counter-clockwise
+    # skimage orders the faces clockwise seen down the normal it returns; make them
+    # counter-clockwise
     f = f[:, ::-1].astype(np.int64)
     n = n.astype(np.float64)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -232,17 +227,16 @@ def colours_along_normals(
     autocast: Callable | None = None,
     progress: Progress | None = None,
 ) -> np.ndarray:
-    """``[n, 3]`` the colour seen looking down ``-normal`` at each vertex: the segment from ``v + offset n`` to
-    ``v - offset n`` (world units) in ``n_samples`` equal intervals, composited with Eq. 3 of the paper
-    (:func:`nerf.components.volume.weights_from_density`) and divided by its opacity -- the rendering of that ray
-    without what lies beyond the segment; the field's colour at ``v`` where the segment is transparent."""
+    """``[n, 3]`` the colour seen looking down ``-normal`` at each vertex: the segment from
+    ``v + offset n`` to ``v - offset n`` (world units) in ``n_samples`` equal intervals, composited
+    with Eq. 3 of the paper (:func:`nerf.components.volume.weights_from_density`) and divided by its
+    opacity -- the rendering of that ray without what lies beyond the segment; the field's colour at
+    ``v`` where the segment is transparent."""
     field = model.colour_field()
     dev = model.background.device
     box = model.box
     centre = box.centre.numpy()
-    edges = torch.linspace(
-        0.0, 2 * offset / box.scale, n_samples + 1, device=dev
-    )  # normalised units
+    edges = torch.linspace(0.0, 2 * offset / box.scale, n_samples + 1, device=dev)  # normalised
     starts, ends = edges[:-1], edges[1:]
     mid = 0.5 * (starts + ends)
     out = []
@@ -265,9 +259,8 @@ def colours_along_normals(
             f.rgb.float().reshape(len(o), n_samples, 3),
             f.sigma.float().reshape(len(o), n_samples),
         )
-        w = weights_from_density(
-            sigma, starts.expand_as(sigma), ends.expand_as(sigma)
-        ).weights  # [q, S]
+        # [q, S]
+        w = weights_from_density(sigma, starts.expand_as(sigma), ends.expand_as(sigma)).weights
         acc = w.sum(-1, keepdim=True)
         col = torch.where(
             acc > 1e-3, (w[..., None] * rgb).sum(1) / acc.clamp_min(1e-3), rgb[:, n_samples // 2]
@@ -316,7 +309,8 @@ def rendered_training_views(
 
 
 def points_of_view(v: RenderedView, min_opacity: float = OPACITY_FOR_DEPTH) -> PointCloud:
-    """The expected-depth points of one rendered view where its opacity is at least ``min_opacity``."""
+    """The expected-depth points of one rendered view where its opacity is at least
+    ``min_opacity``."""
     rays = pixel_rays_opengl(v.pose, v.cam)
     keep = v.opacity >= min_opacity
     pts = rays.origins[keep] + v.ray_t[keep][:, None] * rays.directions[keep]
@@ -326,8 +320,9 @@ def points_of_view(v: RenderedView, min_opacity: float = OPACITY_FOR_DEPTH) -> P
 def colours_from_views(
     vertices: np.ndarray, views: list[RenderedView], tolerance: float
 ) -> np.ndarray:
-    """``[n, 3]`` the mean training-image colour at each vertex's projection over the views that see it
-    (its z-depth within ``tolerance`` of the rendered one, opacity >= 1/2); grey where none does."""
+    """``[n, 3]`` the mean training-image colour at each vertex's projection over the views that
+    see it (its z-depth within ``tolerance`` of the rendered one, opacity >= 1/2); grey where none
+    does."""
     total = np.zeros((len(vertices), 3))
     count = np.zeros(len(vertices))
     for v in views:
@@ -357,20 +352,18 @@ class ExportConfig:
     """What :func:`export_mesh` and :func:`export_points` compute."""
 
     resolution: int = 256  # grid samples along the longest side of the box
-    level: float | None = (
-        None  # iso-level in world density (1 / world length); None: Eq. (1), ln 2 / h
-    )
-    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = (
-        None  # world (lo, hi);
-    )
-    # None: the run's box (for a contracted model: the box inside which space is not contracted)
+    level: float | None = None  # iso-level in world density (1 / world length); None: Eq. (1)
+    # world (lo, hi); None: the run's box (for a contracted model: the box inside which space is
+    # not contracted)
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     largest: int = 0  # keep the n connected components with most faces (0: all)
-    colour: ColourMode = "normal"  # see the module docstring
+    # vertex colours: "normal", the field seen down the vertex normal over +-2 h
+    # (colours_along_normals); "views", the training images that see the vertex within 2 h of the
+    # rendered depth (colours_from_views); "none"
+    colour: ColourMode = "normal"
     occupancy: bool = True  # hash-grid model: density times its occupancy grid
     chunk: int = 1 << 18  # points per forward pass
-    max_points: int = (
-        1_000_000  # point cloud: at most this many points (a uniform random subset beyond)
-    )
+    max_points: int = 1_000_000  # point cloud: at most this many (a uniform random subset beyond)
     seed: int = 0  # the point cloud's subset
 
 
@@ -382,7 +375,8 @@ def export_box(run: OpenRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = np.asarray(run.model.box.lo, np.float64), np.asarray(run.model.box.hi, np.float64)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
         raise ExportError(
-            f"bounds must be two corners lo < hi of 3 values each, got {lo.tolist()} and {hi.tolist()}"
+            "bounds must be two corners lo < hi of 3 values each, "
+            f"got {lo.tolist()} and {hi.tolist()}"
         )
     return lo, hi
 
@@ -410,7 +404,8 @@ def export_mesh(
     progress: Progress | None = None,
     grid: DensityGrid | None = None,
 ) -> tuple[SurfaceMesh, dict]:
-    """The run's surface (see module docstring) and what was done (``info``: level, spacing, counts, seconds)."""
+    """The run's surface (see module docstring) and what was done (``info``: level, spacing,
+    counts, seconds)."""
     import time
 
     t0 = time.perf_counter()
@@ -469,8 +464,8 @@ def export_points(
     cols = np.concatenate([c.colours for c in clouds]) if clouds else np.zeros((0, 3))
     if len(pts) == 0:
         raise ExportError(
-            f"{run.run_dir}: no training pixel is opaque (rendered opacity >= {OPACITY_FOR_DEPTH}): "
-            "no point to export"
+            f"{run.run_dir}: no training pixel is opaque "
+            f"(rendered opacity >= {OPACITY_FOR_DEPTH}): no point to export"
         )
     if len(pts) > cfg.max_points:
         keep = np.sort(

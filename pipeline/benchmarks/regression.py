@@ -37,48 +37,15 @@ from pipeline.pose import PoseConfig, run_pose
 from synth.dataset import RenderConfig, synthesize
 
 BASELINE = Path(__file__).with_name("baselines.json")
+# SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
+_CASE = {"res": 256, "views": 40, "spp": 32, "seed": 0, "steps": 400, "downscale": 2}
 SUITE = [
-    # SfM needs about 256x256 to register every view; the NeRF trains on 2x downscaled images.
-    {
-        "scene": "default",
-        "res": 256,
-        "views": 40,
-        "spp": 32,
-        "seed": 0,
-        "steps": 400,
-        "downscale": 2,
-    },
-    {
-        "scene": "glossy",
-        "res": 256,
-        "views": 40,
-        "spp": 32,
-        "seed": 0,
-        "steps": 400,
-        "downscale": 2,
-    },
+    {"scene": "default", **_CASE},
+    {"scene": "glossy", **_CASE},
     # The same scenes as data from elsewhere (Blender layout: no aabb, no meta.json, no pose stage):
     # every data-driven decision (bounds, view dependence, background) is made from the images.
-    {
-        "scene": "default",
-        "layout": "blender",
-        "res": 256,
-        "views": 40,
-        "spp": 32,
-        "seed": 0,
-        "steps": 400,
-        "downscale": 2,
-    },
-    {
-        "scene": "glossy",
-        "layout": "blender",
-        "res": 256,
-        "views": 40,
-        "spp": 32,
-        "seed": 0,
-        "steps": 400,
-        "downscale": 2,
-    },
+    {"scene": "default", "layout": "blender", **_CASE},
+    {"scene": "glossy", "layout": "blender", **_CASE},
 ]
 # metric: (direction, floor of the tolerance). direction +1: higher is better.
 METRICS = {
@@ -194,13 +161,19 @@ def run_case(case: dict, out: Path) -> dict:
     }
 
 
+def add_time_ratios(r: dict, ref: float) -> None:
+    """Each stage's time in ``r`` (``synth_s`` ...) also as a ratio to the reference workload's
+    ``ref`` seconds (``synth_ratio`` ...; None where the stage did not run)."""
+    for k in ("synth", "pose", "train", "render"):
+        r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
+
+
 def run_suite(out: Path) -> dict:
     ref = reference_workload()
     cases = {}
     for case in SUITE:
         r = run_case(case, out)
-        for k in ("synth", "pose", "train", "render"):
-            r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
+        add_time_ratios(r, ref)
         cases[case_name(case)] = r
         pose = (
             f"pose {r['pose_rot_deg']:.3f} deg ({r['pose_s']:.1f} s)"
@@ -270,8 +243,7 @@ def run_suite_batch(out: Path, cfg: BatchConfig, cpus: float | None = None, prog
         if not path.exists():
             continue
         r = json.loads(path.read_text())
-        for k in ("synth", "pose", "train", "render"):
-            r[f"{k}_ratio"] = r[f"{k}_s"] / ref if r[f"{k}_s"] is not None else None
+        add_time_ratios(r, ref)
         cases[case_name(case)] = r
     return {"reference_s": ref, "reference_s_after": reference_workload(), "cases": cases}
 

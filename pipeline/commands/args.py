@@ -1,5 +1,5 @@
 """argparse types shared by every stage's CLI: counts and amounts that refuse impossible values;
-and the progress bar of a long CLI call.
+the option groups several commands share; and the progress bars of a long CLI call.
 
 argparse names the flag in its error (``argument --iters: must be a positive integer (1 or more),
 got 0``).
@@ -99,6 +99,30 @@ def per_name(
     return parse
 
 
+# --- the options of a whole pipeline run (``nerflab run``, ``nerflab batch``) ---------------------
+
+
+def add_pipeline_arguments(
+    p: argparse.ArgumentParser, out_help: str, out_default: str | None = None
+) -> None:
+    """The options a synth -> pose -> train -> eval run shares with a batch of them: the poses to
+    train on, the output root and the synth's image size, views and samples."""
+    p.add_argument(
+        "--poses",
+        default="colmap",
+        choices=["colmap", "true"],
+        help="train on COLMAP or on the true poses (default colmap)",
+    )
+    p.add_argument("--out", default=out_default, help=out_help)
+    p.add_argument(
+        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
+    )
+    p.add_argument(
+        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
+    )
+    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
+
+
 # --- the options of every command whose work runs as a batch of jobs (Ray) ------------------------
 
 
@@ -196,12 +220,20 @@ def jobs_progress(total: int | None = None, desc: str = "jobs"):
     return on_event, bar.close
 
 
-def run_with_bar(jobs: list[Job], cfg: BatchConfig, desc: str) -> BatchResult:
-    on_event, close = jobs_progress(len(jobs), desc)
+@contextlib.contextmanager
+def jobs_bar(desc: str, total: int | None = None) -> Iterator[Callable[[str, str, dict], None]]:
+    """:func:`jobs_progress` for the ``with`` block: yields its callback and closes the bar on
+    leaving the block however it ends."""
+    on_event, close = jobs_progress(total, desc)
     try:
-        return run_jobs(jobs, cfg, on_event)
+        yield on_event
     finally:
         close()
+
+
+def run_with_bar(jobs: list[Job], cfg: BatchConfig, desc: str) -> BatchResult:
+    with jobs_bar(desc, len(jobs)) as on_event:
+        return run_jobs(jobs, cfg, on_event)
 
 
 def ray_hint(e: Exception) -> str:

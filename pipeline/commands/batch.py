@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pipeline.commands.args import (
     _split,
+    add_pipeline_arguments,
     add_ray_arguments,
     batch_config,
     cpus_per_job,
@@ -44,20 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="comma-separated scenes (default: default,glossy)",
     )
     p.add_argument("--presets", default="fast", help="comma-separated presets (default: fast)")
-    p.add_argument(
-        "--poses",
-        default="colmap",
-        choices=["colmap", "true"],
-        help="train on COLMAP or on the true poses (default colmap)",
-    )
-    p.add_argument("--out", default="runs/batch", help="output root (default runs/batch)")
-    p.add_argument(
-        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
-    )
-    p.add_argument(
-        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
-    )
-    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
+    add_pipeline_arguments(p, "output root (default runs/batch)", "runs/batch")
     p.add_argument(
         "--iters",
         type=per_name(positive_int),

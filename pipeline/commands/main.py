@@ -1,8 +1,9 @@
 """``nerflab``: one command, one subcommand per stage, in pipeline order.
 
-Every subcommand is a module of this package with ``add_arguments(parser)`` and ``run(args) -> int``.
-A :class:`~pipeline.core.errors.NerflabError` that a subcommand lets through is printed as
-``nerflab COMMAND: error: ...`` with exit status 2; any other exception is a bug and keeps its traceback.
+Every subcommand is a module of this package with ``add_arguments(parser)`` and
+``run(args) -> int``. A :class:`~pipeline.core.errors.NerflabError` that a subcommand lets through
+is printed as ``nerflab COMMAND: error: ...`` with exit status 2; any other exception is a bug and
+keeps its traceback.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import sys
 from nerf.export.camera_paths import PATH_KINDS
 from nerf.export.images import render_run
 from pipeline.commands.args import positive_float, positive_int, progress_bar
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.eval.videos import VideoSettings, render_video
 
 
@@ -53,21 +53,18 @@ def render_images(a: argparse.Namespace) -> int:
     if a.out is None:
         print("nerflab render: error: --out (a directory of images) is required", file=sys.stderr)
         return EXIT_USER_ERROR
-    try:
-        with progress_bar(a.quiet, "render", "view") as progress:
-            info = render_run(
-                a.run_dir,
-                a.out,
-                split=a.split,
-                path=a.path,
-                n_frames=a.frames,
-                data_dir=a.data,
-                limit=a.limit,
-                progress=progress,
-            )
-    except NerflabError as e:
-        print(f"nerflab render: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    # a NerflabError is printed by pipeline.commands.main (the bar closed first)
+    with progress_bar(a.quiet, "render", "view") as progress:
+        info = render_run(
+            a.run_dir,
+            a.out,
+            split=a.split,
+            path=a.path,
+            n_frames=a.frames,
+            data_dir=a.data,
+            limit=a.limit,
+            progress=progress,
+        )
     print(
         f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)"
     )
@@ -114,14 +111,8 @@ def run(a: argparse.Namespace) -> int:
     settings = VideoSettings(
         path=a.path or "orbit", fps=a.fps, seconds=a.seconds, max_side=a.max_side
     )
-    try:
-        with progress_bar(
-            a.quiet, f"video {settings.path}", "frame", settings.n_frames
-        ) as progress:
-            info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
-    except NerflabError as e:
-        print(f"nerflab render: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    with progress_bar(a.quiet, f"video {settings.path}", "frame", settings.n_frames) as progress:
+        info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
     w, h = info["size"]
     print(
         f"{a.video}: {info['frames']} frames of the {settings.path} path at {w}x{h}"

@@ -17,26 +17,14 @@ from __future__ import annotations
 
 import argparse
 
+from pipeline.commands.args import add_pipeline_arguments
 from pipeline.orchestrate.runner import run_capture, run_pipeline
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="default", help="built-in scene (default: default)")
     p.add_argument("--preset", default="fast", help="training preset (default fast)")
-    p.add_argument(
-        "--poses",
-        default="colmap",
-        choices=["colmap", "true"],
-        help="train on COLMAP or on the true poses (default colmap)",
-    )
-    p.add_argument("--out", help="output root (default runs/SCENE)")
-    p.add_argument(
-        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
-    )
-    p.add_argument(
-        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
-    )
-    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
+    add_pipeline_arguments(p, "output root (default runs/SCENE)")
     cap = p.add_argument_group("a user's capture instead of a synth scene")
     cap.add_argument(
         "--images",

@@ -175,21 +175,18 @@ def run(args: argparse.Namespace) -> int:
     if not args.out:
         print("nerflab synth: error: the following arguments are required: --out", file=sys.stderr)
         return EXIT_USER_ERROR
-    try:
-        scene = get_scene(args.scene)
-        cfg = RenderConfig(
-            res=args.res,
-            views=args.views or scene.camera.views or RenderConfig.views,
-            spp=args.spp,
-            seed=args.seed,
-            max_depth=args.max_depth,
-            capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
-            **layout_from_args(args, scene),
-        )
-        prepared = prepare(scene, cfg)
-    except NerflabError as e:
-        print(f"nerflab synth: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    # a NerflabError of the scene or its settings is printed by pipeline.commands.main
+    scene = get_scene(args.scene)
+    cfg = RenderConfig(
+        res=args.res,
+        views=args.views or scene.camera.views or RenderConfig.views,
+        spp=args.spp,
+        seed=args.seed,
+        max_depth=args.max_depth,
+        capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
+        **layout_from_args(args, scene),
+    )
+    prepared = prepare(scene, cfg)
     bars: list = []  # the bar starts with the first view: a refusal before rendering prints none
 
     def progress(i: int, n: int) -> None:

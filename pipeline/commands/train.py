@@ -103,6 +103,11 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
+def _given(**settings) -> dict:
+    """The settings whose flag was given (not None), in their order."""
+    return {k: v for k, v in settings.items() if v is not None}
+
+
 def config_from_args(a: argparse.Namespace) -> C.RunConfig:
     """The preset with the flags applied; with ``--resume``, the run's own config.json instead.
 
@@ -114,20 +119,16 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         if a.resume and rundir.has_config(a.out)
         else C.get_preset(a.preset)
     )
-    tr = {
-        k: v
-        for k, v in {
-            "iters": a.iters,
-            "minutes": a.minutes,
-            "seed": a.seed,
-            "batch_rays": a.batch_rays,
-            "precision": a.precision,
-            "threads": a.threads,
-            "val_every": a.val_every,
-            "ckpt_every": a.ckpt_every,
-        }.items()
-        if v is not None
-    }
+    tr = _given(
+        iters=a.iters,
+        minutes=a.minutes,
+        seed=a.seed,
+        batch_rays=a.batch_rays,
+        precision=a.precision,
+        threads=a.threads,
+        val_every=a.val_every,
+        ckpt_every=a.ckpt_every,
+    )
     if a.allow_large:
         tr["allow_large_memory"] = True
     fi = {}
@@ -137,27 +138,19 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["view_dependence"] = False
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
-    sa = {
-        k: v
-        for k, v in {
-            "n_coarse": a.n_coarse,
-            "n_fine": a.n_fine,
-            "contraction": getattr(a, "contraction", None),
-            "distortion": getattr(a, "distortion_loss", None),
-        }.items()
-        if v is not None
-    }
+    sa = _given(
+        n_coarse=a.n_coarse,
+        n_fine=a.n_fine,
+        contraction=getattr(a, "contraction", None),
+        distortion=getattr(a, "distortion_loss", None),
+    )
     if a.no_hierarchical:
         sa["hierarchical"] = False
-    da = {
-        k: v
-        for k, v in {
-            "downscale": a.downscale,
-            "n_train_images": a.n_train_images,
-            "appearance": getattr(a, "appearance", None),
-        }.items()
-        if v is not None
-    }
+    da = _given(
+        downscale=a.downscale,
+        n_train_images=a.n_train_images,
+        appearance=getattr(a, "appearance", None),
+    )
     return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
 
 
@@ -166,11 +159,7 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
     (:func:`nerf.trainer.train`)."""
     from tqdm import tqdm
 
-    try:
-        cfg = config_from_args(a)
-    except NerflabError as e:
-        print(f"nerflab train: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    cfg = config_from_args(a)  # a NerflabError is printed by pipeline.commands.main
     bar = None if a.quiet else tqdm(total=cfg.train.iters, desc=f"train {cfg.preset}", unit="step")
 
     def progress(step, total, res, elapsed):
@@ -222,25 +211,22 @@ def run(a: argparse.Namespace) -> int:
     """``nerflab train``: :func:`train_once`, with ``--view`` fed to a viewer."""
     if not a.view:
         return train_once(a)
-    try:
-        cfg = config_from_args(a)
-        box = None
-        # the box the run trains in (a refit may have changed it); a new run's comes from the data
-        if a.resume:
-            b = read_meta(Path(a.out)).get("box")
-            box = SceneBox(tuple(b["lo"]), tuple(b["hi"])) if b else None
-        scene = scene_from_dataset(a.data_dir, cfg.data, box)
-        v = FieldViewer(
-            scene,
-            None,
-            cfg.train.chunk_rays,
-            None,
-            ViewerConfig(port=a.port),
-            title=f"nerflab train: {Path(a.out).name}",
-        )
-    except NerflabError as e:
-        print(f"nerflab train: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    # a NerflabError before training is printed by pipeline.commands.main
+    cfg = config_from_args(a)
+    box = None
+    # the box the run trains in (a refit may have changed it); a new run's comes from the data
+    if a.resume:
+        b = read_meta(Path(a.out)).get("box")
+        box = SceneBox(tuple(b["lo"]), tuple(b["hi"])) if b else None
+    scene = scene_from_dataset(a.data_dir, cfg.data, box)
+    v = FieldViewer(
+        scene,
+        None,
+        cfg.train.chunk_rays,
+        None,
+        ViewerConfig(port=a.port),
+        title=f"nerflab train: {Path(a.out).name}",
+    )
     print(f"viewer at {v.url}", flush=True)
     feed = TrainingFeed(v)
     rc = train_once(a, on_step=feed)

@@ -109,7 +109,7 @@ def qvec_from_rotation(r: np.ndarray) -> np.ndarray:
     else:
         i = int(np.argmax(np.diag(r)))
         j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        s = 2.0 * np.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-300))  # 0 only off SO(3)
         q = np.empty(4)
         q[0] = (r[k, j] - r[j, k]) / s
         q[1 + i] = 0.25 * s

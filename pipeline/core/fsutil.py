@@ -216,8 +216,9 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
-def read_json_object(path: str | os.PathLike, error: type[Exception] = NerflabError,
-                     hint: str = "") -> dict:
+def read_json_object(
+    path: str | os.PathLike, error: type[Exception] = NerflabError, hint: str = ""
+) -> dict:
     """The JSON object in ``path``; a missing, unreadable or damaged file raises ``error`` naming it
     (``hint``: what to do about a damaged one)."""
     path = Path(path)

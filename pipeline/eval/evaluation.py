@@ -1,32 +1,28 @@
 """The eval stage: score a trained run's novel views against held-out ground truth; write a report.
 
-Output (``EVAL_DIR``)::
+Output (``EVAL_DIR``, written atomically by :func:`run_eval`, which holds its directory lock)::
 
     metrics.json      per view and summary (PSNR, SSIM, LPIPS or its absence, depth abs-rel/RMSE,
                       mask IoU, render time), train time, model size, preset, machine, protocol,
                       and the figures of every earlier stage found in the run's lineage
     views/NAME.png    prediction | truth | error map (|difference| x 4, per pixel mean over RGB)
-    index.html        one static page: protocol, stage figures, table, images, trade-off plot if any
-                      (written by :mod:`pipeline.eval.report`)
-    geometry.png      the run's surface coloured by its distance to the truth | the truth coloured by its
-                      distance to the surface (:mod:`pipeline.eval.geometry`; only where true meshes exist)
+    index.html        one static page (:mod:`pipeline.eval.report`): protocol, figures, images
+    geometry.png      the run's surface coloured by its distance to the truth | the truth coloured
+                      by its distance to the surface (:mod:`pipeline.eval.geometry`; true meshes)
     mesh.ply          that surface, in the truth's frame
-    orbit.mp4         the field along an orbit of the training cameras, and depth.mp4 its z-depth coloured
-                      (:func:`pipeline.eval.videos.write_report_videos`; small and short, skipped with ``videos=None``)
+    orbit.mp4         the field along an orbit of the training cameras, and depth.mp4 its z-depth
+                      (:func:`pipeline.eval.videos.write_report_videos`; none with ``videos=None``)
 
-When the run was trained on poses recovered by the pose stage, the true test cameras are mapped
-into the reconstruction's frame with the pose stage's Sim(3) before rendering, the truth comes from
-the synth dataset the poses were recovered from, and depths are converted back to true units.
+Recovered poses: the true test cameras are mapped into the reconstruction by the pose stage's
+Sim(3), scored on the synth dataset they came from, depths in true units (:func:`truth_source`).
 
-LPIPS needs pretrained backbone weights that no package ships and nothing may download: it is
-computed only when ``--lpips PATH`` names a TorchScript LPIPS model (``model(a, b)`` on ``[1, 3, h, w]``
-tensors in ``[-1, 1]``), and reported as absent otherwise -- never approximated.
+LPIPS needs backbone weights that no package ships and nothing may download: it is computed only
+when ``--lpips PATH`` names a TorchScript LPIPS model (``model(a, b)`` on ``[1, 3, h, w]`` tensors
+in ``[-1, 1]``), and reported as absent otherwise, never approximated.
 
-A truth dataset named explicitly (``data_dir``) must be the one the run was trained on (or a copy of
-it): :func:`lineage_differences` says what differs (scene, render settings, image size, training
-cameras) and :func:`run_eval` refuses it unless forced (then the differences are logged and kept in
-metrics.json as ``data_mismatch``). ``EVAL_DIR`` is written under its
-:func:`~pipeline.core.fsutil.directory_lock` (a second eval into it is refused at once).
+A truth dataset named explicitly (``data_dir``) must be the run's own or a copy
+(:func:`lineage_differences`): another is refused unless forced, then the differences are logged
+and kept in metrics.json as ``data_mismatch``.
 """
 
 from __future__ import annotations
@@ -63,13 +59,7 @@ from pipeline.eval.videos import REPORT_VIDEO, VideoSettings, write_report_video
 
 EVAL_FORMAT = 1
 METRICS_FILE = "metrics.json"  # an eval directory is complete once it holds this
-SYNTH_SETTINGS = (
-    "res",
-    "views",
-    "seed",
-    "spp",
-    "layout",
-)  # render settings named when two synth datasets differ
+SYNTH_SETTINGS = ("res", "views", "seed", "spp", "layout")  # named when two synth datasets differ
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +69,8 @@ class EvalError(NerflabError, ValueError):
 
 
 class LineageError(EvalError):
-    """The truth dataset is not the one the run was trained on (another scene, resolution or camera set)."""
+    """The truth dataset is not the one the run was trained on (another scene, resolution or camera
+    set)."""
 
 
 def lineage(run_dir: Path) -> dict:
@@ -115,7 +106,8 @@ def lineage(run_dir: Path) -> dict:
             "mean_reprojection_error_px": rep.get("mean_reprojection_error_px"),
             "truth": (rep.get("truth") or {}).get("summary"),
         }
-        # the synth dataset the poses were recovered from, or the truth kept apart from a bare folder
+        # the synth dataset the poses were recovered from, or the truth kept apart from a bare
+        # folder
         synth_dir = Path(dmeta.get("truth") or dmeta.get("input", ""))
         smeta = read_json_or(synth_dir / "meta.json") or {}
     else:
@@ -185,8 +177,8 @@ def run_meta(run_dir: Path) -> dict:
             + (
                 "resume it before evaluating"
                 if has_ckpt
-                else "it stopped before its first checkpoint, so there is nothing to resume: train it again "
-                "into this directory"
+                else "it stopped before its first checkpoint, so there is nothing to resume: "
+                "train it again into this directory"
             )
         )
     return meta
@@ -212,8 +204,9 @@ def truth_source(stages: dict, data_dir: str | Path | None) -> TruthSource:
     if pose_ds is not None and pose_ds.get("sim3_recon_from_true"):
         truth = truth_dir or (Path(synth_dir) if synth_dir else None)
         recon = Path((stages.get("pose") or {}).get("data_dir") or "")
-        # the true cameras are mapped into the reconstruction; the reconstruction's own cameras are not
-        # (without a truth dataset, or told to score on the pose dataset, its recovered test views are scored)
+        # the true cameras are mapped into the reconstruction; the reconstruction's own cameras
+        # are not (without a truth dataset, or told to score on the pose dataset, its recovered
+        # test views are scored)
         if truth is not None and truth.resolve() != recon.resolve():
             return TruthSource(truth, Sim3.from_dict(pose_ds["sim3_recon_from_true"]))
     return TruthSource(truth_dir, None)
@@ -224,7 +217,8 @@ def _synth_fingerprint(meta: dict | None) -> str | None:
 
 
 def _synth_differences(ref: dict, other: dict) -> list[str]:
-    """The scene and render settings in which two synth meta.json differ, as ``"what X (the run's: Y)"``."""
+    """The scene and render settings in which two synth meta.json differ, as
+    ``"what X (the run's: Y)"``."""
     out = []
     ref_name, other_name = ((m.get("scene") or {}).get("name") for m in (ref, other))
     if ref_name != other_name:
@@ -239,10 +233,12 @@ def _synth_differences(ref: dict, other: dict) -> list[str]:
 
 
 def reference_synth_meta(meta: dict) -> tuple[str | None, dict]:
-    """The synth fingerprint of the scene a run was trained on and that dataset's meta.json ({} if gone).
+    """The synth fingerprint of the scene a run was trained on and that dataset's meta.json ({} if
+    gone).
 
     Trained on a synth dataset: its meta.json. Trained on poses the pose stage recovered: the
-    fingerprint the pose stage recorded of its input (``input_fingerprint``), and the input's meta.json.
+    fingerprint the pose stage recorded of its input (``input_fingerprint``), and the input's
+    meta.json.
     """
     dmeta = read_json_or(Path(meta.get("data_dir", "")) / "meta.json") or {}
     if dmeta.get("stage") == "pose":
@@ -252,21 +248,22 @@ def reference_synth_meta(meta: dict) -> tuple[str | None, dict]:
 
 
 def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) -> list[str]:
-    """What tells ``data_dir`` apart from the dataset the run of ``meta`` (its meta.json) was trained on;
-    ``[]`` when it is that dataset or a copy of it.
+    """What tells ``data_dir`` apart from the dataset the run of ``meta`` (its meta.json) was
+    trained on; ``[]`` when it is that dataset or a copy of it.
 
     The rule, strongest evidence first (eval scores the *test* views, which the training fingerprint
     does not cover, so what is compared is the identity of the dataset the views belong to):
 
-    1. Both are synth datasets of known fingerprint (the run's through its data directory's meta.json,
-       or, trained on recovered poses, the fingerprint the pose stage recorded of its input): the synth
-       fingerprint covers the scene, the cameras, the resolution and the render settings. Equal: the
-       same dataset, whatever was edited around it (split lists). Different: another scene or render,
-       named by the scene and the settings (:data:`SYNTH_SETTINGS`) that differ.
+    1. Both are synth datasets of known fingerprint (the run's through its data directory's
+       meta.json, or, trained on recovered poses, the fingerprint the pose stage recorded of its
+       input): the synth fingerprint covers the scene, the cameras, the resolution and the render
+       settings. Equal: the same dataset, whatever was edited around it (split lists). Different:
+       another scene or render, named by the scene and the settings (:data:`SYNTH_SETTINGS`) that
+       differ.
     2. Otherwise the run's ``data_fingerprint`` (JSON and training/validation image bytes, see
-       :func:`nerf.data.loader.dataset_identity`) recomputed for ``data_dir`` with the run's data config:
-       equal, the same dataset; different, named by image size (at the run's downscale), number of
-       training cameras or their names, else "other training images or cameras".
+       :func:`nerf.data.loader.dataset_identity`) recomputed for ``data_dir`` with the run's data
+       config: equal, the same dataset; different, named by image size (at the run's downscale),
+       number of training cameras or their names, else "other training images or cameras".
     """
     other_dir = Path(data_dir)
     ref_fp, ref_meta = reference_synth_meta(meta)
@@ -293,8 +290,8 @@ def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) 
             other = [n for n in ident.train_names if n not in set(ref_names)]
             if other:
                 diffs.append(
-                    f"training cameras named {other[:3]}{' ...' if len(other) > 3 else ''} that the "
-                    "run's dataset does not have"
+                    f"training cameras named {other[:3]}{' ...' if len(other) > 3 else ''} "
+                    "that the run's dataset does not have"
                 )
     fallback = (
         f"other training images or cameras (fingerprint {ident.fingerprint}, the run's: "
@@ -304,7 +301,8 @@ def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) 
 
 
 def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) -> list[str]:
-    """:func:`lineage_differences`, refused (:class:`LineageError`) unless ``force`` (then logged)."""
+    """:func:`lineage_differences`, refused (:class:`LineageError`) unless ``force`` (then
+    logged)."""
     cfg = read_config(run_dir)
     diffs = lineage_differences(meta, cfg.data, data_dir)
     if diffs and not force:
@@ -324,7 +322,8 @@ def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) 
 
 
 def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[dict, float]:
-    """:func:`~pipeline.eval.score.evaluate_run` with the images kept, and its duration in seconds."""
+    """:func:`~pipeline.eval.score.evaluate_run` with the images kept, and its duration in
+    seconds."""
     t0 = time.perf_counter()
     try:
         ev = evaluate_run(
@@ -340,7 +339,8 @@ def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[
 
 
 def write_views(views_dir: Path, ev: dict, lpips_model) -> None:
-    """``views/NAME.png`` per view (``side_by_side``); adds ``lpips`` (with a model) and ``image`` to each row."""
+    """``views/NAME.png`` per view (``side_by_side``); adds ``lpips`` (with a model) and ``image``
+    to each row."""
     views_dir.mkdir()
     for row, im in zip(ev["views"], ev["images"]):
         if lpips_model is not None:
@@ -358,8 +358,8 @@ def checkpoint_mb(run_dir: Path) -> float | None:
 def unscored(
     summary: dict, stages: dict, lpips_note: str, geometry: dict | None = None
 ) -> list[dict]:
-    """What the eval could not score and why (``{"what", "why"}``): a user's capture has no truth for
-    its depth or its cameras, and that must be said, not left as empty cells."""
+    """What the eval could not score and why (``{"what", "why"}``): a user's capture has no truth
+    for its depth or its cameras, and that must be said, not left as empty cells."""
     out = []
     if summary.get("depth_abs_rel") is None:
         out.append(
@@ -401,7 +401,8 @@ def geometry_record(
     cfg: GeometryConfig,
     truth_dir: str | Path | None,
 ) -> dict:
-    """:func:`pipeline.eval.geometry.score_geometry`, or ``{"not_scored": why}`` (no true meshes, no surface)."""
+    """:func:`pipeline.eval.geometry.score_geometry`, or ``{"not_scored": why}`` (no true meshes, no
+    surface)."""
     try:
         return score_geometry(
             run_dir, meta, stages, out_dir, cfg, Path(truth_dir) if truth_dir else None
@@ -422,8 +423,9 @@ def metrics_record(
     eval_s: float,
     geometry: dict | None = None,
 ) -> dict:
-    """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) and the geometry's headline
-    figures (:func:`pipeline.eval.geometry.summary_fields`, None where not scored) to the summary."""
+    """metrics.json (see the module docstring); adds the mean ``lpips`` (or None) and the geometry's
+    headline figures (:func:`pipeline.eval.geometry.summary_fields`, None where not scored) to the
+    summary."""
     s = ev["summary"]
     s["lpips"] = float(np.mean([r["lpips"] for r in ev["views"]])) if has_lpips else None
     s.update(summary_fields(geometry))
@@ -479,11 +481,14 @@ def run_eval(
     geometry: GeometryConfig | None = None,
     videos: VideoSettings | None = REPORT_VIDEO,
 ) -> dict:
-    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module docstring).
+    """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module
+    docstring), holding its :func:`~pipeline.core.fsutil.directory_lock` (a second eval into it is
+    refused at once).
 
-    ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see :func:`lineage_differences`).
-    ``geometry``: how the surface is scored against the true meshes (None: :class:`~pipeline.eval.geometry.GeometryConfig`'s
-    defaults; ``resolution = 0``: not at all).
+    ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see
+    :func:`lineage_differences`).
+    ``geometry``: how the surface is scored against the true meshes (None:
+    :class:`~pipeline.eval.geometry.GeometryConfig`'s defaults; ``resolution = 0``: not at all).
     ``videos``: the report's orbit and depth videos (None: none).
     """
     run_dir, out_dir = Path(run_dir), refuse_non_directory(out_dir)

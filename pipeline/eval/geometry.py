@@ -1,32 +1,28 @@
-"""The eval stage's geometry: a trained run's surface, and the pose stage's sparse points, against synth's meshes.
+"""The eval stage's geometry: a trained run's surface, and the pose stage's sparse points, against
+synth's meshes (:func:`score_geometry`; the reasons: docs/decisions.md#pipeline-geometry-scores).
 
-Truth. A synth dataset records the world-space meshes it rendered, ``meshes/mesh_I.ply`` with ``I`` the
-index of the mesh in meta.json's ``scene.meshes`` (role ``"object"``, the default, or ``"background"``:
-a ground plane or a room). Data without them (a user's capture, data from elsewhere in the Blender
-layout, a synth dataset whose meshes were deleted) is not scored, and the reason is recorded.
+Truth. A synth dataset records the world-space meshes it rendered, ``meshes/mesh_I.ply`` with ``I``
+the index of the mesh in meta.json's ``scene.meshes`` (role ``"object"``, the default, or
+``"background"``: a ground plane or a room). Data without them (a user's capture, data from
+elsewhere, a synth dataset whose meshes were deleted) is not scored, and the reason is recorded.
 
 Frame. A run trained on the pose stage's recovered cameras lives in the reconstruction's frame; its
 surface and the sparse points are mapped into the truth's frame with the pose stage's
-``sim3_true_from_recon`` (meta.json), so every distance is in the truth's units. The sparse points are
-stored in COLMAP's frame: ``p = applied_scale * (applied_transform @ [p_colmap, 1])`` first
-(:mod:`pipeline.pose.stage`).
+``sim3_true_from_recon`` (meta.json), so every distance is in the truth's units. The sparse points
+are stored in COLMAP's frame: ``p = applied_scale * (applied_transform @ [p_colmap, 1])`` first.
 
 Protocol (:data:`PROTOCOL`; the scores are :mod:`pipeline.core.geometry_metrics`'):
 
-* the prediction is the run's iso-surface (:func:`nerf.export.mesh.export_mesh`) at ``resolution`` samples
-  along the box's longest side and the level ``ln 2 / h``, every component kept (floaters count),
-  cropped to the faces whose centroid lies in the true objects' box grown by :data:`CROP_MARGIN` of
-  its diagonal on every side;
-* accuracy is measured to every true surface (objects and background: a ground the field rebuilt
-  correctly is not an error), over the prediction that a training camera could see: a sample hidden
-  more than :data:`HIDDEN_MARGIN` of the diagonal behind synth's exact depth in every training view that
-  frames it lies inside an object, where a field's density is never constrained by any image (its
-  area fraction is reported as ``prediction_hidden_fraction``: a hollow or foam-filled inside);
-  floaters in front of the object or of the background count. Completeness is measured over the true
-  objects' surface that at least one training camera sees (a sample whose z-depth in a training view
-  is within :data:`SEEN_TOLERANCE` of the diagonal of synth's exact depth there): the underside of an
-  object on a hemisphere rig was never photographed, and no method can be asked to rebuild it;
-* ``n_samples`` points by area on each surface; F-score at 1 % and 0.5 % of the objects' box diagonal.
+* prediction: the run's iso-surface (:func:`nerf.export.mesh.export_mesh`) at ``resolution``
+  samples along the box's longest side and the level ``ln 2 / h``, every component kept (floaters
+  count), cropped to the faces whose centroid lies in the true objects' box grown by
+  :data:`CROP_MARGIN` of its diagonal on every side;
+* accuracy: to every true surface (objects and background), over the prediction samples not hidden
+  more than :data:`HIDDEN_MARGIN` of the diagonal behind synth's exact depth in every training view
+  that frames them (the area fraction left out: ``prediction_hidden_fraction``);
+* completeness: over the true objects' surface some training camera sees (z-depth within
+  :data:`SEEN_TOLERANCE` of the diagonal of synth's exact depth there);
+* ``n_samples`` points by area on each surface; F-score at 1 % and 0.5 % of the box diagonal.
 """
 
 from __future__ import annotations
@@ -54,31 +50,35 @@ from pipeline.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-CROP_MARGIN = (
-    0.05  # the prediction is cropped to the objects' box grown by this fraction of its diagonal
-)
-HIDDEN_MARGIN = (
-    0.02  # prediction hidden deeper than this fraction of the diagonal behind the truth in every
-)
-# training view (the unseen inside of an object) is left out of the accuracy
-SEEN_TOLERANCE = (
-    0.005  # a true sample is seen when its depth is within this fraction of the diagonal
-)
-THRESHOLDS = {
-    "1pct": 0.01,
-    "05pct": 0.005,
-}  # F-score distances, fractions of the objects' box diagonal
+# the prediction is cropped to the objects' box grown by this fraction of its diagonal
+CROP_MARGIN = 0.05
+# prediction hidden deeper than this fraction of the diagonal behind the truth in every training
+# view (the unseen inside of an object) is left out of the accuracy
+HIDDEN_MARGIN = 0.02
+# a true sample is seen when its depth is within this fraction of the diagonal
+SEEN_TOLERANCE = 0.005
+THRESHOLDS = {"1pct": 0.01, "05pct": 0.005}  # F-score distances, fractions of the box diagonal
 PICTURE = "geometry.png"
 MESH = "mesh.ply"
 
 PROTOCOL = {
-    "surface": "iso-surface of the run's density at ln 2 / h (opacity 1/2 across one grid cell), marching cubes, "
-    "every component kept",
-    "crop": f"prediction faces whose centroid lies in the true objects' box grown by {CROP_MARGIN:.0%} of its diagonal",
-    "accuracy": "distance from prediction samples to the nearest true triangle (objects and background), over "
-    "the samples not hidden more than 2% of the diagonal behind the true surface in every training view",
-    "completeness": "distance from samples of the true objects' surface seen by a training camera (synth depth "
-    f"within {SEEN_TOLERANCE:.1%} of the diagonal) to the nearest predicted triangle",
+    "surface": (
+        "iso-surface of the run's density at ln 2 / h (opacity 1/2 across one grid cell), "
+        "marching cubes, every component kept"
+    ),
+    "crop": (
+        "prediction faces whose centroid lies in the true objects' box grown by "
+        f"{CROP_MARGIN:.0%} of its diagonal"
+    ),
+    "accuracy": (
+        "distance from prediction samples to the nearest true triangle (objects and background), "
+        "over the samples not hidden more than 2% of the diagonal behind the true surface in "
+        "every training view"
+    ),
+    "completeness": (
+        "distance from samples of the true objects' surface seen by a training camera (synth "
+        f"depth within {SEEN_TOLERANCE:.1%} of the diagonal) to the nearest predicted triangle"
+    ),
     "chamfer_l1": "(mean accuracy + mean completeness) / 2, truth units",
     "fscore": "2PR/(P+R) at 1% and 0.5% of the true objects' box diagonal",
     "normal_consistency": "mean |n . n_nearest| over both sample sets (face normals)",
@@ -90,9 +90,9 @@ PROTOCOL = {
 class GeometryConfig:
     """How the eval stage scores geometry (``resolution = 0``: not at all)."""
 
-    resolution: int = (
-        160  # grid samples along the longest side of the run's box (256 doubles the time)
-    )
+    # grid samples along the longest side of the run's box (its cost:
+    # docs/results/refactored-modules.md#pipelineevalgeometry)
+    resolution: int = 160
     n_samples: int = 100_000  # points drawn by area on each surface
     seed: int = 0  # the samples' random draw
     picture_px: int = 320  # side of each panel of the error picture
@@ -111,7 +111,8 @@ class NotScored(NerflabError):
 
 
 def true_meshes(synth_dir: Path) -> tuple[Mesh, Mesh]:
-    """``(objects, objects + background)`` of a synth dataset; :class:`NotScored` when they are not there."""
+    """``(objects, objects + background)`` of a synth dataset; :class:`NotScored` when they are not
+    there."""
     meta = read_json_or(synth_dir / "meta.json", {})
     specs = (meta.get("scene") or {}).get("meshes")
     if meta.get("stage") != "synth" or not specs:
@@ -132,14 +133,16 @@ def true_meshes(synth_dir: Path) -> tuple[Mesh, Mesh]:
 
 
 def find_truth(meta: dict, stages: dict, truth_dir: Path | None = None) -> Truth:
-    """The true meshes of a run (``meta``: its meta.json; ``stages``: :func:`pipeline.eval.evaluation.lineage`) and the
-    map of its frame into theirs; :class:`NotScored` with the reason when there are none."""
+    """The true meshes of a run (``meta``: its meta.json; ``stages``:
+    :func:`pipeline.eval.evaluation.lineage`) and the map of its frame into theirs;
+    :class:`NotScored` with the reason when there are none."""
     data_dir = Path(meta.get("data_dir", ""))
     dmeta = read_json_or(data_dir / "meta.json", {})
     pose_dir = data_dir if dmeta.get("stage") == "pose" else None
     synth_dir = (
         truth_dir
-        if truth_dir is not None and read_json_or(truth_dir / "meta.json", {}).get("stage") == "synth"
+        if truth_dir is not None
+        and read_json_or(truth_dir / "meta.json", {}).get("stage") == "synth"
         else None
     )
     if synth_dir is None:
@@ -155,14 +158,16 @@ def find_truth(meta: dict, stages: dict, truth_dir: Path | None = None) -> Truth
     if pose_dir is not None and synth_dir.resolve() != pose_dir.resolve():
         if not dmeta.get("sim3_true_from_recon"):
             raise NotScored(
-                "the run was trained on recovered poses and the pose stage found no Sim(3) to the truth"
+                "the run was trained on recovered poses and the pose stage found no Sim(3) to "
+                "the truth"
             )
         sim = Sim3.from_dict(dmeta["sim3_true_from_recon"])
     return Truth(synth_dir, objects, every, sim, pose_dir)
 
 
 def _training_depths(synth_dir: Path):
-    """Yield ``(world_from_cam, cam, z_depth [h, w])`` of every training view of a synth dataset with a depth map."""
+    """Yield ``(world_from_cam, cam, z_depth [h, w])`` of every training view of a synth dataset
+    with a depth map."""
     t = read_json_or(synth_dir / "transforms.json", {})
     names = set(t.get("train_filenames") or [f["file_path"] for f in t.get("frames", [])])
     for f in t.get("frames", []):
@@ -178,7 +183,8 @@ def _training_depths(synth_dir: Path):
 
 
 def _project(points: np.ndarray, pose: np.ndarray, cam, depth: np.ndarray):
-    """``(idx, z, d)``: the points that land in the image, their z-depth and the true z-depth at their pixel."""
+    """``(idx, z, d)``: the points that land in the image, their z-depth and the true z-depth at
+    their pixel."""
     uv, z = project_opengl(points, pose, cam)
     col, row = np.floor(uv[:, 0]), np.floor(uv[:, 1])
     idx = np.flatnonzero(
@@ -188,8 +194,8 @@ def _project(points: np.ndarray, pose: np.ndarray, cam, depth: np.ndarray):
 
 
 def seen_mask(points: np.ndarray, synth_dir: Path, tolerance: float) -> np.ndarray:
-    """``[n]`` bool: the points of the true surface a training camera sees (z within ``tolerance`` of its
-    exact depth there); all of them when the dataset has no depth maps."""
+    """``[n]`` bool: the points of the true surface a training camera sees (z within ``tolerance``
+    of its exact depth there); all of them when the dataset has no depth maps."""
     seen = np.zeros(len(points), bool)
     n_views = 0
     for pose, cam, depth in _training_depths(synth_dir):
@@ -200,9 +206,10 @@ def seen_mask(points: np.ndarray, synth_dir: Path, tolerance: float) -> np.ndarr
 
 
 def observed_mask(points: np.ndarray, synth_dir: Path, margin: float) -> np.ndarray:
-    """``[n]`` bool: the points some training camera could see, i.e. not hidden more than ``margin`` behind the
-    true surface in every view that frames them (the inside of an object never is; a floater in front of
-    it, or in front of the background, is); all of them when the dataset has no depth maps."""
+    """``[n]`` bool: the points some training camera could see, i.e. not hidden more than ``margin``
+    behind the true surface in every view that frames them (the inside of an object never is; a
+    floater in front of it, or in front of the background, is); all of them when the dataset has no
+    depth maps."""
     framed = np.zeros(len(points), bool)
     observed = np.zeros(len(points), bool)
     for pose, cam, depth in _training_depths(synth_dir):
@@ -220,7 +227,7 @@ def crop(mesh: Mesh, lo: np.ndarray, hi: np.ndarray) -> Mesh:
     return Mesh(mesh.vertices[used], inverse.reshape(faces.shape))
 
 
-def sparse_points(pose_dir: Path) -> np.ndarray | None:
+def pose_sparse_points(pose_dir: Path) -> np.ndarray | None:
     """``[n, 3]`` the pose stage's sparse points in its output frame (None when it kept none)."""
     t = read_json_or(pose_dir / "transforms.json", {})
     ply = pose_dir / "colmap" / "sparse" / "0" / "points3D.ply"
@@ -237,10 +244,11 @@ def sparse_points(pose_dir: Path) -> np.ndarray | None:
 def sparse_accuracy(
     truth: Truth, lo: np.ndarray, hi: np.ndarray, tau: dict[str, float]
 ) -> dict | None:
-    """Accuracy (mean, p90, fraction within each ``tau``) of the sparse points inside ``[lo, hi]`` (truth frame)."""
+    """Accuracy (mean, p90, fraction within each ``tau``) of the sparse points inside ``[lo, hi]``
+    (truth frame)."""
     if truth.pose_dir is None:
         return None
-    p = sparse_points(truth.pose_dir)
+    p = pose_sparse_points(truth.pose_dir)
     if p is None or truth.true_from_model is None:
         return None
     p = truth.true_from_model.apply(p)
@@ -262,7 +270,8 @@ def sparse_accuracy(
 
 
 def _view_basis(direction=(1.0, -1.2, 0.9), up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """``[3, 3]`` rows: right, up, towards the viewer (an orthographic camera looking down ``-direction``)."""
+    """``[3, 3]`` rows: right, up, towards the viewer (an orthographic camera looking down
+    ``-direction``)."""
     back = np.asarray(direction, np.float64)
     back /= np.linalg.norm(back)
     right = np.cross(up, back)
@@ -279,8 +288,9 @@ def splat(
     px: int,
     vmax: float,
 ) -> np.ndarray:
-    """``[px, px, 3]`` an orthographic z-buffered splat (3x3 pixels per point) of ``points`` coloured by
-    ``values / vmax`` (viridis, clipped) and shaded by ``|n . view|``; white background."""
+    """``[px, px, 3]`` an orthographic z-buffered splat (3x3 pixels per point) of ``points``
+    coloured by ``values / vmax`` (viridis, clipped) and shaded by ``|n . view|``; white
+    background."""
     from matplotlib import colormaps
 
     basis = _view_basis()
@@ -316,7 +326,8 @@ def error_picture(
     tau: float,
     px: int,
 ) -> np.ndarray:
-    """``[px, 2 px, 3]`` the prediction coloured by accuracy | the truth coloured by completeness (0 .. 2 tau)."""
+    """``[px, 2 px, 3]`` the prediction coloured by accuracy | the truth coloured by completeness
+    (0 .. 2 tau)."""
     return np.concatenate(
         [
             splat(pred.points, pred.normals, accuracy, lo, hi, px, 2 * tau),
@@ -338,8 +349,9 @@ def score_geometry(
     cfg: GeometryConfig = GeometryConfig(),
     truth_dir: Path | None = None,
 ) -> dict:
-    """The geometry record of a run: ``{"scores", "sparse_points", "protocol", "export", "seconds", "picture"}``,
-    with the picture and the cropped mesh (truth frame) written into ``out_dir``. Raises :class:`NotScored`."""
+    """The geometry record of a run: ``{"scores", "sparse_points", "protocol", "export", "seconds",
+    "picture"}``, with the picture and the cropped mesh (truth frame) written into ``out_dir``.
+    Raises :class:`NotScored`."""
     if cfg.resolution <= 0:
         raise NotScored("geometry scoring was turned off")
     t0 = time.perf_counter()
@@ -437,7 +449,8 @@ def _round(v, nd: int):
 
 
 def geometry_rows(root: str | Path) -> list[dict]:
-    """One row per ``eval-*/metrics.json`` below ``root``: PSNR beside the geometry scores (or why not scored)."""
+    """One row per ``eval-*/metrics.json`` below ``root``: PSNR beside the geometry scores (or why
+    not scored)."""
     root = Path(root)
     rows = []
     for m in sorted(root.glob("**/eval-*/metrics.json")):
@@ -459,7 +472,8 @@ def geometry_rows(root: str | Path) -> list[dict]:
 
 
 def write_geometry_table(root: str | Path, out: str | Path | None = None) -> list[dict]:
-    """``geometry.{csv,json,md}`` in ``out`` (default ``root``) from :func:`geometry_rows`; the rows."""
+    """``geometry.{csv,json,md}`` in ``out`` (default ``root``) from :func:`geometry_rows`; the
+    rows."""
     rows = geometry_rows(root)
     out = Path(out or root)
     out.mkdir(parents=True, exist_ok=True)

@@ -3,18 +3,22 @@ trade-off and benchmark scripts.
 
 Protocol: each test camera is rendered at the dataset's (downscaled) resolution; prediction and
 truth are composited over the run's background with the training rule and sRGB-encoded; PSNR and
-SSIM follow :mod:`pipeline.core.metrics`. Depth (z along the optical axis, where the rendered opacity is
->= 0.5) is compared with synth's exact depth inside the true mask; opacity with the true mask (IoU).
+SSIM follow :mod:`pipeline.core.metrics`. Depth (z along the optical axis, where the rendered
+opacity is at least :data:`nerf.inference.OPACITY_FOR_DEPTH`) is compared with synth's exact depth
+inside the true mask; opacity with the true mask (IoU). Entry point: :func:`evaluate_run`.
 
 Appearance (captures whose exposure or white balance differ between views, which a model cannot know
 for a held-out view): beside the raw PSNR each view reports
 
-* ``psnr_affine``: the PSNR after the least-squares affine colour map (3x4: ``truth ~ A pred + b``) of
-  the prediction to the truth over the whole image (an upper bound: the map sees the pixels it scores);
-* ``psnr_lr``: the map fitted on the left half of the image (columns ``< w // 2``) and the PSNR scored on
-  the right half, the protocol of NeRF-W-style evaluations (the map cannot fit what it does not see).
+* ``psnr_affine``: the PSNR after the least-squares affine colour map (3x4: ``truth ~ A pred + b``)
+  of the prediction to the truth over the whole image (an upper bound: the map sees the pixels it
+  scores);
+* ``psnr_lr``: the map fitted on the left half of the image (columns ``< w // 2``) and the PSNR
+  scored on the right half, the protocol of NeRF-W-style evaluations (the map cannot fit what it
+  does not see).
 
-Both fit and score in the sRGB values the raw PSNR compares, the mapped prediction clipped to [0, 1].
+Both fit and score in the sRGB values the raw PSNR compares, the mapped prediction clipped to
+[0, 1].
 """
 
 from __future__ import annotations
@@ -32,21 +36,33 @@ from pipeline.core.imageio import srgb_from_linear
 
 PROTOCOL = {
     "colour_space": "sRGB (IEC 61966-2-1) of linear RGB clipped to [0, 1]",
-    "background": "prediction C + (1 - A) bg and truth c a + (1 - a) bg in linear space, bg = the run's background",
+    "background": (
+        "prediction C + (1 - A) bg and truth c a + (1 - a) bg in linear space, "
+        "bg = the run's background"
+    ),
     "psnr": f"-10 log10(MSE), peak 1, capped at {metrics.PSNR_CAP} dB",
-    "ssim": "skimage structural_similarity, gaussian window sigma 1.5, channel_axis=-1, data_range 1",
+    "ssim": (
+        "skimage structural_similarity, gaussian window sigma 1.5, channel_axis=-1, data_range 1"
+    ),
     "depth": "z-depth where predicted opacity >= 0.5, vs synth's exact z-depth inside its mask",
-    "psnr_affine": "PSNR after a least-squares affine colour map (3x4) of the prediction to the truth, fitted on "
-    "the whole image (sRGB, clipped to [0, 1])",
-    "psnr_lr": "PSNR of the right half (columns >= w // 2) after an affine colour map (3x4) fitted on the left "
-    "half (NeRF-W-style appearance protocol)",
-    "delta_e": "mean CIE76 colour difference in CIELAB (D65) of the sRGB images; ~2.3 is just noticeable",
+    "psnr_affine": (
+        "PSNR after a least-squares affine colour map (3x4) of the prediction to the truth, "
+        "fitted on the whole image (sRGB, clipped to [0, 1])"
+    ),
+    "psnr_lr": (
+        "PSNR of the right half (columns >= w // 2) after an affine colour map (3x4) fitted on "
+        "the left half (NeRF-W-style appearance protocol)"
+    ),
+    "delta_e": (
+        "mean CIE76 colour difference in CIELAB (D65) of the sRGB images; ~2.3 is just noticeable"
+    ),
     "chroma_bias": "mean CIELAB chroma of the prediction minus the truth's (negative: desaturated)",
 }
 
 
 def fit_affine_colour(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """``[4, 3]`` least-squares ``X`` with ``[pred, 1] @ X ~ truth`` over the pixels of ``[..., 3]`` images."""
+    """``[4, 3]`` least-squares ``X`` with ``[pred, 1] @ X ~ truth`` over the pixels of ``[..., 3]``
+    images."""
     p = np.asarray(pred, np.float64).reshape(-1, 3)
     a = np.concatenate([p, np.ones((len(p), 1))], 1)  # [n, 4]
     x, *_ = np.linalg.lstsq(a, np.asarray(truth, np.float64).reshape(-1, 3), rcond=None)
@@ -60,12 +76,14 @@ def apply_affine_colour(pred: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def psnr_affine(pred: np.ndarray, truth: np.ndarray) -> float:
-    """PSNR of ``truth`` ``[h, w, 3]`` against ``pred`` mapped by the affine colour fit to it (whole image)."""
+    """PSNR of ``truth`` ``[h, w, 3]`` against ``pred`` mapped by the affine colour fit to it (whole
+    image)."""
     return metrics.psnr(apply_affine_colour(pred, fit_affine_colour(pred, truth)), truth)
 
 
 def psnr_left_right(pred: np.ndarray, truth: np.ndarray) -> float:
-    """PSNR of the right half (columns ``>= w // 2``) after the affine colour fit on the left half."""
+    """PSNR of the right half (columns ``>= w // 2``) after the affine colour fit on the left
+    half."""
     half = pred.shape[1] // 2
     x = fit_affine_colour(pred[:, :half], truth[:, :half])
     return metrics.psnr(apply_affine_colour(pred[:, half:], x), truth[:, half:])
@@ -80,10 +98,12 @@ def evaluate_run(
     keep_images: bool = False,
     pose_map=None,
 ) -> dict:
-    """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol": ...}``.
+    """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol":
+    ...}``.
 
-    ``pose_map``: a :class:`pipeline.core.sim3.Sim3` taking the truth's cameras into the model's frame
-    (a model trained on recovered poses); predicted depths are mapped back to the truth's units.
+    ``pose_map``: a :class:`pipeline.core.sim3.Sim3` taking the truth's cameras into the model's
+    frame (a model trained on recovered poses); predicted depths are mapped back to the truth's
+    units.
     """
 
     cfg, model, ckpt, meta, ac, _, _ = open_run(run_dir, checkpoint)
@@ -113,7 +133,7 @@ def evaluate_run(
             "render_s": dt,
         }
         acc = out["opacity"].numpy()
-        z = masked_z_depth(out["depth"].numpy(), acc, cam)
+        z = masked_z_depth(out["depth"].numpy(), acc, cam, dtype=None)
         if pose_map is not None:
             z = z / pose_map.scale
         depth_file = views.depth_files[i] if views.depth_files else None

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 import os
 import socket
@@ -618,11 +617,6 @@ def summary_lines(result: BatchResult) -> list[str]:
         f"{result.wall_s:.1f} s): " + ", ".join(f"{v} {k}" for k, v in c.items() if v)
     )
     return lines
-
-
-def read_summary(path: str | os.PathLike) -> dict:
-    """``batch.json`` as written by :func:`write_summary`."""
-    return json.loads(Path(path).read_text())
 
 
 def plan_lines(jobs: Iterable[Job], gpus_available: int | None = None) -> list[str]:

@@ -43,7 +43,8 @@ class Step(NamedTuple):
 
 
 def scene_layout(scene: str) -> str:
-    """The layout a scene is written in by default ("" when it names none, or cannot be read here)."""
+    """The layout a scene is written in by default ("" when it names none, or cannot be read
+    here)."""
     try:
         return get_scene(scene).layout
     except NerflabError:
@@ -90,9 +91,8 @@ def plan(
         str(spp),
         "-q",
     ]
-    if (
-        scene_layout(scene) == "capture"
-    ):  # images/*.jpg as a phone gives them, the truth apart in truth/
+    # a capture: images/*.jpg as a phone gives them, the truth apart in truth/
+    if scene_layout(scene) == "capture":
         if poses != "colmap":
             raise ValueError(
                 f"scene {scene!r} is a capture: its cameras are recovered (POSES colmap), not given"
@@ -156,8 +156,8 @@ def train_and_eval(d: dict[str, Path], train_data: Path, preset: str) -> list[St
 
 
 def capture_truth(images: Path, truth: str | Path | None) -> Path | None:
-    """``truth`` when given, else the capture layout's ``truth/`` beside ``images`` (DIR/images next to
-    DIR/truth, or DIR itself holding images/ and truth/), else None."""
+    """``truth`` when given, else the capture layout's ``truth/`` beside ``images`` (DIR/images next
+    to DIR/truth, or DIR itself holding images/ and truth/), else None."""
     if truth:
         return Path(truth)
     for cand in (images.parent / "truth", images / "truth"):
@@ -166,7 +166,8 @@ def capture_truth(images: Path, truth: str | Path | None) -> Path | None:
     return None
 
 
-def _execute(steps, out: Path, preset: str) -> int:
+def _execute(steps: list[Step]) -> int:
+    """Run the steps not yet done, in order; print where the report is (the eval step's output)."""
     for name, marker, args, _ in steps:
         if marker.exists():
             print(f"[{name}] up to date ({marker})")
@@ -175,11 +176,12 @@ def _execute(steps, out: Path, preset: str) -> int:
         rc = subprocess.call([sys.executable, "-m", "pipeline.commands", *args])
         if rc != 0:
             print(
-                f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to resume",
+                f"nerflab run: step {name!r} failed (exit {rc}); fix the cause and run again to "
+                "resume",
                 file=sys.stderr,
             )
             return rc
-    print(f"report: {step_dirs(out, preset, 'colmap')['eval'] / 'index.html'}")
+    print(f"report: {steps[-1].out / 'index.html'}")
     return 0
 
 
@@ -191,7 +193,8 @@ def run_capture(
     frames: int = 48,
     truth: str | Path | None = None,
 ) -> int:
-    """pose -> train -> eval on a folder of images, or frames -> pose -> train -> eval on a video."""
+    """pose -> train -> eval on a folder of images, or frames -> pose -> train -> eval on a
+    video."""
     if (images is None) == (video is None):
         print("nerflab run: give one of --images DIR or --video FILE", file=sys.stderr)
         return 2
@@ -214,9 +217,7 @@ def run_capture(
     return _execute(
         capture_plan(
             source, "video" if video is not None else "images", preset, out, frames, truth_dir
-        ),
-        out,
-        preset,
+        )
     )
 
 
@@ -239,11 +240,12 @@ def run_pipeline(
     except ValueError as e:
         print(f"nerflab run: {e}", file=sys.stderr)
         return 2
-    return _execute(steps, out, preset)
+    return _execute(steps)
 
 
 def _round(v: float | None, nd: int) -> float | None:
-    """``round(v, nd)``; None stays None (metrics.json holds null where a metric was NaN or infinite)."""
+    """``round(v, nd)``; None stays None (metrics.json holds null where a metric was NaN or
+    infinite)."""
     return None if v is None else round(v, nd)
 
 

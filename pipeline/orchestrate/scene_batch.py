@@ -1,18 +1,21 @@
-"""``nerflab batch`` / ``make batch``: scene x preset runs of synth -> pose -> train -> eval as one batch of jobs.
+"""``nerflab batch`` / ``make batch``: scene x preset runs of synth -> pose -> train -> eval as one
+batch of jobs (:func:`pipeline_jobs`).
 
-Every step of every run is a job of :mod:`pipeline.orchestrate.jobs` (``SCENE/synth``, ``SCENE/pose``,
-``SCENE/train-PRESET-POSES``, ``SCENE/eval-PRESET-POSES``), each depending on the step before it;
-the synth and pose steps of a scene are shared by its presets. The output layout is that of
-``make pipeline`` per scene (``OUT/SCENE/data``, ``OUT/SCENE/pose``, ``OUT/SCENE/nerf-PRESET-POSES``,
-``OUT/SCENE/eval-PRESET-POSES``), then ``summary.{csv,json,md}`` over every run
-(:func:`pipeline.orchestrate.runner.summarize`) and ``geometry.{csv,json,md}``, PSNR beside the geometry scores
-(:func:`pipeline.eval.geometry.write_geometry_table`); per-job logs and ``batch.json`` go to ``OUT/logs``.
+Every step of every run is a job of :mod:`pipeline.orchestrate.jobs` (``SCENE/synth``,
+``SCENE/pose``, ``SCENE/train-PRESET-POSES``, ``SCENE/eval-PRESET-POSES``), each depending on the
+step before it; the synth and pose steps of a scene are shared by its presets. The output layout is
+that of ``make pipeline`` per scene (``OUT/SCENE/data``, ``OUT/SCENE/pose``,
+``OUT/SCENE/nerf-PRESET-POSES``, ``OUT/SCENE/eval-PRESET-POSES``), then ``summary.{csv,json,md}``
+over every run (:func:`pipeline.orchestrate.runner.summarize`) and ``geometry.{csv,json,md}``, PSNR
+beside the geometry scores (:func:`pipeline.eval.geometry.write_geometry_table`); per-job logs and
+``batch.json`` go to ``OUT/logs``.
 
 Without ``--ray-address`` (or ``RAY_ADDRESS``) an embedded local Ray runs the jobs on this
 machine's cores; ``--workers 1`` (or ``--no-ray``) runs them one after the other without Ray.
 A finished step is never rerun, so an interrupted batch resumes where it stopped.
 
-    python -m pipeline.orchestrate.scene_batch --scenes default,glossy --presets fast --out runs/batch [--ray-address auto]
+    python -m pipeline.orchestrate.scene_batch --scenes default,glossy --presets fast \\
+        --out runs/batch [--ray-address auto]
 
 This module also holds the command-line pieces every batch-driven command shares
 (:func:`add_ray_arguments`, :func:`batch_config`, :func:`progress_bar`, :func:`report`).
@@ -38,11 +41,12 @@ def value_for(value: float | int | dict[str, float | int] | None, name: str) -> 
     return value.get(name) if isinstance(value, dict) else value
 
 
-# --- the jobs of a batch of pipeline runs ------------------------------------------------------------------------
+# --- the jobs of a batch of pipeline runs --------------------------------------------------------
 
 
 def step_job_name(scene: str, step: str, preset: str, poses: str) -> str:
-    """``default/synth`` for a scene's shared steps, ``default/train-fast-colmap`` for a run's own."""
+    """``default/synth`` for a scene's shared steps, ``default/train-fast-colmap`` for a run's
+    own."""
     return (
         f"{scene}/{step}"
         if step in ("synth", "pose", "frames")
@@ -66,22 +70,22 @@ def pipeline_jobs(
     """The steps of every scene x preset run as jobs, each after the step it reads.
 
     Args:
-        iters, minutes: training steps / minutes of every run, or per preset (``{"fast": 2, "balanced": 4}``;
-            a preset not named trains with its own schedule).
+        iters, minutes: training steps / minutes of every run, or per preset
+            (``{"fast": 2, "balanced": 4}``; a preset not named trains with its own schedule).
         cpus: CPUs of every job (its thread count).
         gpus: GPUs of every training and eval job (None: 1 for :data:`GPU_PRESETS`, else 0).
 
     Raises:
-        NerflabError: a combination that cannot be planned (a capture scene with the true poses), or a
-            per-preset budget naming a preset the batch does not run.
+        NerflabError: a combination that cannot be planned (a capture scene with the true poses),
+            or a per-preset budget naming a preset the batch does not run.
     """
     out = Path(out).absolute()
     for what, value in (("steps", iters), ("minutes", minutes)):
         unknown = sorted(set(value) - set(presets)) if isinstance(value, dict) else []
         if unknown:
             raise NerflabError(
-                f"training {what} per preset name {', '.join(unknown)}, which the batch does not run "
-                f"(its presets: {', '.join(presets)})"
+                f"training {what} per preset name {', '.join(unknown)}, which the batch does not "
+                f"run (its presets: {', '.join(presets)})"
             )
     jobs: dict[str, Job] = {}
     for scene in scenes:

@@ -72,10 +72,6 @@ from pipeline.pose.truth import (
 log = logging.getLogger(__name__)
 
 
-def sfm_options(cfg: PoseConfig, intrinsics: Pinhole | None) -> SfmOptions:
-    return SfmOptions(mapper=cfg.mapper, matcher=cfg.matcher, intrinsics=intrinsics, seed=cfg.seed)
-
-
 def main_component(result: SfmResult, inp: PoseInput, cfg: PoseConfig) -> Component:
     """The largest reconstruction, refused when it split or registered too few of the views."""
     comps = [c for c in result.components if c.poses]

@@ -1,32 +1,19 @@
 """``nerflab ablation``: the NeRF paper's ablation study (Table 2) on built-in synth scenes.
 
-Rows (named as in the paper) switch the paper model's components through its config fields; the
-same nine rows run on the fast hash-grid field where a switch has an analogue:
+Rows (:data:`ROWS`, named as in the paper) switch the paper model's components through its config
+fields; the same nine rows run on the fast hash-grid field where a switch has an analogue (the
+table in :func:`_apply_row`).
 
-==========================  =============================  ======================================
-row                         paper model                    fast field analogue
-==========================  =============================  ======================================
-No PE, VD, H                no PE, no VD, no hierarchical   raw xyz input, no VD, no occupancy grid
-No Pos. Encoding            positional_encoding = False     raw xyz into the density MLP
-No View Dependence          view_dependence = False         colour MLP without directions
-No Hierarchical             one network, N_c + N_f samples  no occupancy grid (march every cell)
-Far Fewer Images            1/4 of the training images      same
-Fewer Images                1/2 of the training images      same
-Fewer Frequencies           L = 5                           finest resolution 2^5 = 32
-More Frequencies            L = 15                          finest resolution 4096
-Complete Model              L = 10, N_c = 64, N_f = 128     the fast preset (finest 512)
-==========================  =============================  ======================================
+Protocols (:data:`PROTOCOLS`): ``paper`` uses the paper's settings (8 x 256 MLP, 64 + 128 samples,
+4096 rays, full-size images, 200k steps: a GPU's work); ``cpu`` scales image size, steps, batch
+and MLP width the same way for every row (4 x 128 MLP, N_c/N_f halved, 64 x 64 images, a fixed
+number of steps per row) to fit a 2-core machine (docs/results/ablation.md); ``--quick``: 32 x 32
+images and fewer steps. The paper's 100 / 50 / 25 training images become all / half / a quarter
+of the scene's training views. Noise: the complete model is trained with several seeds; a
+difference smaller than twice their standard deviation is reported as a tie.
 
-Protocols: ``paper`` uses the paper's settings (8 x 256 MLP, 64 + 128 samples, 4096 rays, full-size
-images, 200k steps: a GPU's work). ``cpu`` scales image size, steps, batch and MLP width the same
-way for every row (4 x 128 MLP, N_c/N_f halved, 64 x 64 images, a fixed number of steps per row),
-so that the study fits a couple of hours on 2 cores (the README gives the measured duration;
-``--quick``: 32 x 32 images and fewer steps, minutes). The 100 / 50 / 25 training images of the paper become all / half / a quarter of the
-scene's training views. Noise: the complete model is trained with several seeds; a difference
-smaller than twice their standard deviation is reported as a tie.
-
-The rows run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`: an embedded local Ray, or a cluster,
-one row per CPU or GPU); ``--workers 1`` runs them one after the other in this process as before,
+The rows run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`: an embedded local Ray, or a
+cluster, one row per CPU or GPU); ``--workers 1`` runs them one after the other in this process,
 and ``--dry-run`` prints the jobs with their resources and estimated times.
 """
 
@@ -86,9 +73,8 @@ class Protocol:
     test_views: int  # test views scored per scene and row
     scenes: tuple[str, ...]  # built-in scenes studied when none are named
     width: int  # paper model: units per trunk layer (its colour head gets half, at least 16)
-    depth: (
-        int  # paper model: trunk layers (the input skip goes to the middle one, layer 4 at depth 8)
-    )
+    # paper model: trunk layers (the input skip goes to the middle one, layer 4 at depth 8)
+    depth: int
     n_coarse: int  # paper model: N_c stratified samples per ray
     n_fine: int  # paper model: N_f hierarchical samples per ray
 
@@ -186,7 +172,22 @@ def fast_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
 
 
 def _apply_row(cfg: C.RunConfig, row: str, n_train: int) -> C.RunConfig:
-    """``row``'s switches on ``cfg``, through the settings of its field's kind (table above)."""
+    """``row``'s switches on ``cfg``, through the settings of its field's kind:
+
+    ====================  =============================  ======================================
+    row                   paper model                    fast field analogue
+    ====================  =============================  ======================================
+    No PE, VD, H          no PE, no VD, no hierarchical   raw xyz input, no VD, no occupancy grid
+    No Pos. Encoding      positional_encoding = False     raw xyz into the density MLP
+    No View Dependence    view_dependence = False         colour MLP without directions
+    No Hierarchical       one network, N_c + N_f samples  no occupancy grid (march every cell)
+    Far Fewer Images      1/4 of the training images      same
+    Fewer Images          1/2 of the training images      same
+    Fewer Frequencies     L = 5                           finest resolution 2^5 = 32
+    More Frequencies      L = 15                          finest resolution 4096
+    Complete Model        L = 10, N_c = 64, N_f = 128     the fast preset (finest 512)
+    ====================  =============================  ======================================
+    """
     fast = isinstance(cfg.field, C.HashGridFieldConfig)
     f, s, d = {}, {}, {}
     if row in ("No PE, VD, H", "No Pos. Encoding"):
@@ -282,7 +283,8 @@ def run_study(
 
 
 def check_study(protocol: str, scenes: list[str] | None, models) -> list[str]:
-    """The scenes studied; every argument checked before the first hour of training, not when the study reaches it."""
+    """The scenes studied; every argument is checked before any training, not when the study
+    reaches it."""
     if protocol not in PROTOCOLS:
         raise AblationError(f"unknown protocol {protocol!r}: choose from {', '.join(PROTOCOLS)}")
     bad = [m for m in models if m not in ("paper", "fast")]
@@ -330,8 +332,9 @@ def _run_study(out: Path, protocol: str, scenes: list[str] | None, models, log) 
                     )
                     rs.append(r)
                     log(
-                        f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} SSIM {r['ssim']:.3f} "
-                        f"train {r['train_s']:.0f} s render {r['render_s']:.2f} s"
+                        f"{model:5s} {scene:8s} {row:20s} seed {seed}: PSNR {r['psnr']:.2f} "
+                        f"SSIM {r['ssim']:.3f} train {r['train_s']:.0f} s "
+                        f"render {r['render_s']:.2f} s"
                     )
                 per[row][scene] = {
                     "psnr": rs[0]["psnr"],
@@ -422,7 +425,10 @@ def orderings(psnr: dict, noise: float) -> list[dict]:
         {
             "claim": "fewer images cost more than fewer frequencies (25 images < L = 5)",
             "verdict": _cmp(psnr["Fewer Frequencies"], psnr["Far Fewer Images"], noise),
-            "detail": f"Far Fewer Images {psnr['Far Fewer Images']:.2f} vs Fewer Frequencies {psnr['Fewer Frequencies']:.2f}",
+            "detail": (
+                f"Far Fewer Images {psnr['Far Fewer Images']:.2f} vs Fewer Frequencies "
+                f"{psnr['Fewer Frequencies']:.2f}"
+            ),
         },
         {
             "claim": "50 images beat 25 images",
@@ -441,7 +447,8 @@ def orderings(psnr: dict, noise: float) -> list[dict]:
 def markdown(results: dict) -> str:
     p = results["settings"]
     lines = [
-        f"Protocol `{results['protocol']}`: scenes {', '.join(results['scenes'])}; {p['res'] // p['downscale']}^2 images, "
+        f"Protocol `{results['protocol']}`: scenes {', '.join(results['scenes'])}; "
+        f"{p['res'] // p['downscale']}^2 images, "
         f"{p['steps']} steps of {p['batch']} rays per row, paper MLP {p['depth']}x{p['width']}, "
         f"N_c={p['n_coarse']}, N_f={p['n_fine']}; metrics sRGB over the white background, "
         f"{p['test_views']} test views per scene; LPIPS: absent (no weights shipped).",
@@ -459,7 +466,8 @@ def markdown(results: dict) -> str:
         for m, per in models.items():
             mean = per[row].get("mean")
             line += (
-                f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | {mean['render_s']:.2f} |"
+                f" {mean['psnr']:.2f} | {mean['ssim']:.3f} | {mean['train_s']:.0f} | "
+                f"{mean['render_s']:.2f} |"
                 if mean
                 else " | | | |"
             )
@@ -539,25 +547,26 @@ def _plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-# --- the study as a batch of jobs (pipeline.orchestrate.jobs) ---------------------------------------------------------
+# --- the study as a batch of jobs (pipeline.orchestrate.jobs) ------------------------------------
 #
 # One job renders each scene's dataset; one job per (model, scene, row, seed) trains and scores that
-# row (``--job``, below) after its scene's dataset. Rows are independent, so they run side by side on
-# a machine's cores or a cluster's GPUs. Once every row is finished the study itself runs as before
-# in this process, finds each row kept and writes the table in seconds.
+# row (``--job``, below) after its scene's dataset. Rows are independent, so they run side by side
+# on a machine's cores or a cluster's GPUs. Once every row is finished the study itself runs in this
+# process, finds each row kept and only writes the table.
 
 ROW_RATES = {
-    # (model, device, large MLP) -> (seconds per step, rays per step of that figure, source). The fast
-    # model's CPU rate is read from the regression benchmark's baselines instead (see step_rate).
+    # (model, device, large MLP) -> (seconds per step, rays per step of that figure, source). The
+    # fast model's CPU rate is read from the regression benchmark's baselines instead (see
+    # step_rate).
     ("paper", "cpu", False): (
         0.37,
         1024,
-        "README presets table, paper-small (4x128, 32 + 64 samples, bf16)",
+        "docs/results/tradeoff.md presets table, paper-small (4x128, 32 + 64 samples, bf16)",
     ),
     ("paper", "cpu", True): (
         4.3,
         1024,
-        "README presets table, paper (8x256, 64 + 128 samples, bf16)",
+        "docs/results/tradeoff.md presets table, paper (8x256, 64 + 128 samples, bf16)",
     ),
     ("paper", "gpu", True): (0.65, 4096, "the paper: 100k-300k steps in 1-2 days on one V100"),
     ("paper", "gpu", False): (
@@ -574,7 +583,8 @@ ROW_RATES = {
 
 
 def step_rate(model: str, device: str, p: Protocol, baseline: Path = BASELINE) -> tuple[float, str]:
-    """Estimated seconds per training step of a row of ``model`` under ``p`` on ``device``, and its source."""
+    """Estimated seconds per training step of a row of ``model`` under ``p`` on ``device``, and its
+    source."""
     rays = p.batch if model == "paper" else max(p.batch, 1024)
     if model == "fast" and device == "cpu":
         cases = json.loads(Path(baseline).read_text())["cases"]
@@ -590,7 +600,8 @@ def step_rate(model: str, device: str, p: Protocol, baseline: Path = BASELINE) -
 
 
 def synth_estimate(p: Protocol, baseline: Path = BASELINE) -> float:
-    """Estimated seconds to render a protocol's dataset: the benchmark's synth time per view and pixel (32 spp)."""
+    """Estimated seconds to render a protocol's dataset: the benchmark's synth time per view and
+    pixel (32 spp)."""
     b = json.loads(Path(baseline).read_text())
     case = b["suite"][0]
     per_pixel_view = b["cases"][case_name(case)]["synth_s"] / (case["views"] * case["res"] ** 2)
@@ -664,7 +675,8 @@ def _row_config(protocol: str, model: str, ds: Path, row: str) -> C.RunConfig:
 
 
 def row_done(out: Path, protocol: str, model: str, scene: str, row: str, seed: int) -> bool:
-    """Whether a row is finished with the fingerprint it would have now (the study would keep it)."""
+    """Whether a row is finished with the fingerprint it would have now (the study would keep
+    it)."""
     p = PROTOCOLS[protocol]
     ds = dataset_dir(out, scene, p)
     if not (ds / "transforms.json").exists():

@@ -2,20 +2,21 @@
 
 Each configuration trains once under its largest wall-clock budget, checkpointing when training
 time (validation and checkpoint I/O excluded) passes each budget; every checkpoint is scored on
-held-out test views (:mod:`pipeline.eval.score`). Every training runs in its own process, so its peak
-memory is its own. Output: ``results.json``, ``table.md``, ``tradeoff.png`` (PSNR vs training time,
-PSNR vs render time per image) and the machine it ran on.
+held-out test views (:mod:`pipeline.eval.score`). Every training runs in its own process, so its
+peak memory is its own. Output: ``results.json``, ``table.md``, ``tradeoff.png`` (PSNR vs training
+time, PSNR vs render time per image) and the machine it ran on.
 
-Configurations: the named presets (``fast``, ``balanced`` with the adaptive rules; ``-fixed`` the
-same presets with the adaptive rules off, i.e. their fixed defaults), ``paper-small`` and ``paper``,
-and a sweep of the fast preset's main knobs (finest resolution, table size, samples per ray,
-batch size).
+Configurations (:data:`SWEEP`, budgets in :data:`PLANS`): the named presets (``fast``, ``balanced``
+with the adaptive rules; ``-fixed`` the same presets with the adaptive rules off, i.e. their fixed
+defaults), ``paper-small`` and ``paper``, and a sweep of the fast preset's main knobs (finest
+resolution, table size, samples per ray, batch size).
 
-The configurations run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`), each with every core of a
-machine to itself (one at a time here, one per node on a cluster); ``--workers 1`` runs them from
-this process as before.
+The configurations run as a batch of jobs (:mod:`pipeline.orchestrate.jobs`), each with every core
+of a machine to itself (one at a time here, one per node on a cluster); ``--workers 1`` runs them
+from this process.
 
-    python -m pipeline.studies.tradeoff_study --out runs/tradeoff [--quick] [--scenes default,glossy] [--res 200]
+    python -m pipeline.studies.tradeoff_study --out runs/tradeoff [--quick] \\
+        [--scenes default,glossy] [--res 200]
 """
 
 from __future__ import annotations
@@ -63,8 +64,9 @@ SWEEP = {
     "fast-batch1024": ("fast", False, {"train": {"batch_rays": 1024}}),
 }
 
-# A plan maps configuration names (keys of SWEEP) to their checkpoint budgets in seconds of training:
-# open-ended data, not a record of fixed fields (``--configs`` builds one, results.json stores it).
+# A plan maps configuration names (keys of SWEEP) to their checkpoint budgets in seconds of
+# training: open-ended data, not a record of fixed fields (``--configs`` builds one, results.json
+# stores it).
 PLANS: dict[str, dict[str, list[float]]] = {
     # fast and balanced share budgets up to 240 s, so the table says which is ahead at each
     "default": {
@@ -84,9 +86,9 @@ PLANS: dict[str, dict[str, list[float]]] = {
 
 
 def make_config(name: str, budgets: list[float], lr_schedule: str = "steps") -> C.RunConfig:
-    """The configuration ``name`` trained under its largest budget, checkpointed at each. Budgets are seconds
-    as floats whatever they were given as: a plan's ``60`` and a job's ``60.0`` are one configuration (and
-    one fingerprint, :func:`result_key`)."""
+    """The configuration ``name`` trained under its largest budget, checkpointed at each. Budgets
+    are seconds as floats whatever they were given as: a plan's ``60`` and a job's ``60.0`` are one
+    configuration (and one fingerprint, :func:`result_key`)."""
     budgets = [float(b) for b in budgets]
     base, adaptive, over = SWEEP[name]
     cfg = C.get_preset(base)
@@ -191,7 +193,8 @@ def _plot(results: dict, path: Path) -> None:
             ax.legend(fontsize=7)
     m = results["machine"]
     fig.suptitle(
-        f"{m.get('cpu', '?')}, {m.get('cpu_count')} cores, torch threads {results['torch_threads']}",
+        f"{m.get('cpu', '?')}, {m.get('cpu_count')} cores, "
+        f"torch threads {results['torch_threads']}",
         fontsize=9,
     )
     fig.tight_layout()
@@ -212,14 +215,16 @@ def _table(results: dict) -> str:
             "",
             f"### {scene} ({results['res']}x{results['res']}, {results['n_test']} test views)",
             "",
-            "| config | budget s | train s | steps | PSNR | SSIM | render s/img | s/step | peak MB |",
+            "| config | budget s | train s | steps | PSNR | SSIM | render s/img | s/step "
+            "| peak MB |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for c in cfgs:
             for r in c["rows"]:
                 lines.append(
-                    f"| {c['config']} | {r['budget_s']:.0f} | {r['train_s']:.0f} | {r['steps']} | {r['psnr']:.2f} | "
-                    f"{r['ssim']:.3f} | {r['render_s']:.2f} | {c['s_per_step']:.3f} | {c['peak_rss_mb']:.0f} |"
+                    f"| {c['config']} | {r['budget_s']:.0f} | {r['train_s']:.0f} | {r['steps']} "
+                    f"| {r['psnr']:.2f} | {r['ssim']:.3f} | {r['render_s']:.2f} "
+                    f"| {c['s_per_step']:.3f} | {c['peak_rss_mb']:.0f} |"
                 )
     return "\n".join(lines) + "\n"
 
@@ -308,7 +313,7 @@ def _run(out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_sch
     return _finish(out, results)
 
 
-# --- the study as a batch of jobs (pipeline.orchestrate.jobs) ---------------------------------------------------------
+# --- the study as a batch of jobs (pipeline.orchestrate.jobs) ------------------------------------
 #
 # A job renders each scene's dataset; a job per (scene, configuration) trains and scores it (the
 # same --one process as above) and keeps its result beside its run directory with the fingerprint
@@ -355,7 +360,8 @@ def study_jobs(
     cpus: float | None = None,
     gpus: float = 0.0,
 ) -> list[Job]:
-    """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default: every core)."""
+    """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default:
+    every core)."""
     out = Path(out).absolute()
     cpus = cpus or float(os.cpu_count() or 1)
     cli = (*B.PYTHON_M, "pipeline.commands", "tradeoff", "--out", str(out))
@@ -412,7 +418,8 @@ def run_batch(
     gpus: float = 0.0,
     progress=None,
 ) -> tuple[BatchResult, dict]:
-    """The study as a batch of jobs, then its table from the kept results (a failed configuration is left out)."""
+    """The study as a batch of jobs, then its table from the kept results (a failed configuration is
+    left out)."""
     out = refuse_non_directory(out)
     with directory_lock(out, "trade-off study"):
         out.mkdir(parents=True, exist_ok=True)

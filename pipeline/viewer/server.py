@@ -1,15 +1,12 @@
-"""A live web viewer of a run (``nerflab view RUN``) or of training (``nerflab train --view``), on viser.
+"""A live web viewer of a run (``nerflab view RUN``: :func:`open_run_viewer`) or of training
+(``nerflab train --view``: :class:`TrainingFeed`), on viser (:class:`FieldViewer`).
 
 The only module that imports ``viser`` (lazily: the rest of nerflab runs without it). The page, on
-``http://127.0.0.1:PORT`` (localhost only), shows
-
-* the training cameras as frusta (click one, or pick it in the "camera" list, to look through it),
-* the sparse points where the dataset has them (:func:`sparse_points`: the pose stage's COLMAP
-  points mapped into the dataset's frame with its ``applied_transform`` and ``applied_scale``, or a
-  ``ply_file_path`` already in that frame),
-* the run's box (AABB) as 12 edges,
-* and the field rendered from the browser's camera as the scene's background image, with its z-depth
-  so frusta, points and box are hidden behind surfaces.
+``http://127.0.0.1:PORT`` (localhost only), shows the training cameras as frusta (click one, or
+pick it in the "camera" list, to look through it), the sparse points where the dataset has them
+(:func:`dataset_sparse_points`), the run's box (AABB) as 12 edges, and the field rendered from the
+browser's camera as the scene's background image, with its z-depth so frusta, points and box are
+hidden behind surfaces.
 
 Rendering keeps the page interactive on 2 cores: while the camera moves each frame is rendered at
 :attr:`ViewerConfig.moving_side` pixels (longest side), or fewer (down to :data:`MIN_MOVING_SIDE`)
@@ -49,22 +46,21 @@ from nerf.export.camera_paths import orbit_poses
 from nerf.export.images import PathFrame
 from nerf.inference import masked_z_depth, open_run
 from nerf.types import SceneBox
+from pipeline.core.colmap_io import qvec_from_rotation as quaternion_from_matrix
+from pipeline.core.colmap_io import rotation_from_qvec as matrix_from_quaternion
 from pipeline.core.conventions import Pinhole, opencv_from_opengl, opengl_from_opencv
 from pipeline.core.errors import NerflabError
 from pipeline.core.imageio import srgb_from_linear
 
 log = logging.getLogger(__name__)
 
-INITIAL_BACKOFF = (
-    1.8  # the page opens this many times farther from the box centre than the training cameras
-)
-INITIAL_ORBIT_STEPS = (
-    16  # ... one 16th of a turn from the first camera's azimuth (so its frustum hides nothing)
-)
+# the page opens this many times farther from the box centre than the training cameras ...
+INITIAL_BACKOFF = 1.8
+# ... one 16th of a turn from the first camera's azimuth (so its frustum hides nothing)
+INITIAL_ORBIT_STEPS = 16
 MIN_MOVING_SIDE = 16
-NO_SURFACE_DEPTH = (
-    100.0  # the depth given to pixels without a surface (viser composites up to ~167)
-)
+# the depth given to pixels without a surface (viser composites up to ~167)
+NO_SURFACE_DEPTH = 100.0
 
 
 class ViewerError(NerflabError, RuntimeError):
@@ -75,16 +71,12 @@ class ViewerError(NerflabError, RuntimeError):
 class ViewerConfig:
     """How the viewer serves and renders."""
 
-    port: int = (
-        8080  # the first port tried (the next free one is taken when busy; 0: any free port)
-    )
+    port: int = 8080  # the first port tried (the next free one is taken when busy; 0: any free)
     host: str = "127.0.0.1"  # localhost only
-    moving_side: int = (
-        48  # pixels (longest side) of the frames rendered while the camera moves, at most
-    )
-    moving_budget_s: float = (
-        0.1  # ... made smaller (down to MIN_MOVING_SIDE) while such a frame takes longer
-    )
+    # pixels (longest side) of the frames rendered while the camera moves, at most
+    moving_side: int = 48
+    # ... made smaller (down to MIN_MOVING_SIDE) while such a frame takes longer
+    moving_budget_s: float = 0.1
     refine_sides: tuple[int, ...] = (96, 192)  # then these, in turn, once the camera is still
     settle_s: float = 0.25  # the camera counts as still after this many seconds without a change
     jpeg_quality: int = 85  # the frames are sent as JPEG
@@ -94,41 +86,9 @@ class ViewerConfig:
 # Pure parts: cameras, points, the box
 
 
-def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:
-    """``[4]`` unit quaternion ``(w, x, y, z)`` of a ``[3, 3]`` rotation (w >= 0)."""
-    r = np.asarray(r, np.float64)
-    t = np.trace(r)
-    if t > 0:
-        s = 2.0 * math.sqrt(1.0 + t)
-        q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(r)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-300))
-        q = [0.0] * 4
-        q[0] = (r[k, j] - r[j, k]) / s
-        q[1 + i] = s / 4
-        q[1 + j] = (r[j, i] + r[i, j]) / s
-        q[1 + k] = (r[k, i] + r[i, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def matrix_from_quaternion(wxyz: np.ndarray) -> np.ndarray:
-    """``[3, 3]`` rotation of a quaternion ``(w, x, y, z)`` (normalised first)."""
-    w, x, y, z = np.asarray(wxyz, np.float64) / np.linalg.norm(wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def pose_from_viser(wxyz, position) -> np.ndarray:
-    """``[4, 4]`` OpenGL ``world_from_cam`` of a viser camera (OpenCV ``world_from_cam`` as ``wxyz``, ``position``)."""
+    """``[4, 4]`` OpenGL ``world_from_cam`` of a viser camera (OpenCV ``world_from_cam`` as
+    ``wxyz``, ``position``)."""
     m = np.eye(4)
     m[:3, :3] = matrix_from_quaternion(wxyz)
     m[:3, 3] = np.asarray(position, np.float64)
@@ -136,14 +96,16 @@ def pose_from_viser(wxyz, position) -> np.ndarray:
 
 
 def viser_from_pose(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(wxyz [4], position [3])`` of the OpenCV ``world_from_cam`` viser wants, from an OpenGL pose."""
+    """``(wxyz [4], position [3])`` of the OpenCV ``world_from_cam`` viser wants, from an OpenGL
+    pose."""
     cv = opencv_from_opengl(np.asarray(world_from_cam_gl, np.float64))
     return quaternion_from_matrix(cv[:3, :3]), cv[:3, 3].copy()
 
 
 def viewer_camera(fov_y: float, aspect: float, side: int) -> Pinhole:
-    """The pinhole of a browser view: vertical field of view ``fov_y`` (radians), ``aspect`` = w / h,
-    longest side ``side`` pixels, square pixels, principal point at the centre."""
+    """The pinhole of a browser view: vertical field of view ``fov_y`` (radians),
+    ``aspect = w / h``, longest side ``side`` pixels, square pixels, principal point at the
+    centre."""
     if not (0 < fov_y < math.pi) or not aspect > 0:
         raise ValueError(
             f"a view needs 0 < fov_y < pi and aspect > 0; got fov_y={fov_y}, aspect={aspect}"
@@ -198,12 +160,13 @@ def _read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rgb
 
 
-def sparse_points(data_dir: str | Path) -> Points | None:
+def dataset_sparse_points(data_dir: str | Path) -> Points | None:
     """The dataset's sparse points in its own frame, or None where it has none.
 
-    ``ply_file_path`` in transforms.json (nerfstudio's key) wins, in nerfstudio's frame for it: the poses'
-    frame before ``applied_scale`` (as ns-process-data writes it and nerfstudio's parser reads it), so
-    ``x = applied_scale * p``; else the pose stage's ``colmap/sparse/0/text/points3D.txt``, in COLMAP's frame, mapped by
+    ``ply_file_path`` in transforms.json (nerfstudio's key) wins, in nerfstudio's frame for it: the
+    poses' frame before ``applied_scale`` (as ns-process-data writes it and nerfstudio's parser
+    reads it), so ``x = applied_scale * p``; else the pose stage's
+    ``colmap/sparse/0/text/points3D.txt``, in COLMAP's frame, mapped by
     ``x = applied_scale * (applied_transform @ [p, 1])`` (the normalisation the poses had).
     """
     import json
@@ -239,8 +202,8 @@ class ViewerScene:
 def scene_from_dataset(
     data_dir: str | Path, data_cfg: DataConfig, box: SceneBox | None = None
 ) -> ViewerScene:
-    """The training cameras and sparse points of ``data_dir`` (loaded as ``data_cfg`` says) and ``box``
-    (None: the box the dataset gives, as a new run would start in)."""
+    """The training cameras and sparse points of ``data_dir`` (loaded as ``data_cfg`` says) and
+    ``box`` (None: the box the dataset gives, as a new run would start in)."""
     data = load_dataset(data_dir, data_cfg, splits=("train",))
     train = data.splits["train"]
     return ViewerScene(
@@ -248,7 +211,7 @@ def scene_from_dataset(
         train.poses,
         list(train.cams),
         box or data.box,
-        sparse_points(data_dir),
+        dataset_sparse_points(data_dir),
     )
 
 
@@ -265,7 +228,8 @@ def render_view_blocks(
     abandon: Callable[[], bool] = lambda: False,
 ) -> PathFrame | None:
     """``pose``, ``cam`` rendered in blocks of rows of about ``chunk`` rays; None as soon as
-    ``abandon()`` is true between two blocks. The frame's depth is the z-depth (0 without a surface)."""
+    ``abandon()`` is true between two blocks. The frame's depth is the z-depth (0 without a
+    surface)."""
     t0 = time.perf_counter()
     o, d = view_rays(pose, cam)
     dev = model.background.device
@@ -334,8 +298,8 @@ class FieldViewer:
         self._up = np.asarray(scene.poses[:, :3, 1].mean(0))
         self._up /= max(np.linalg.norm(self._up), 1e-12)
         self.server.scene.set_up_direction(tuple(self._up))
-        # sizes (frusta, points, lines) follow the cameras' distance from the box centre, not the box: a box
-        # of contracted space can be far larger than the ring of cameras
+        # sizes (frusta, points, lines) follow the cameras' distance from the box centre, not the
+        # box: a box of contracted space can be far larger than the ring of cameras
         rel = scene.poses[:, :3, 3] - scene.box.centre.numpy()
         self.camera_distance = float(np.median(np.linalg.norm(rel, axis=1))) if len(rel) else 1.0
         self.frusta = [self._add_frustum(k) for k in range(len(scene.poses))]
@@ -424,7 +388,8 @@ class FieldViewer:
         )
 
     def look_through(self, client, k: int) -> None:
-        """Move ``client``'s camera onto training camera ``k`` (its pose and vertical field of view)."""
+        """Move ``client``'s camera onto training camera ``k`` (its pose and vertical field of
+        view)."""
         wxyz, position = viser_from_pose(self.scene.poses[k])
         cam = self.scene.cams[k]
         with client.atomic():
@@ -489,8 +454,8 @@ class FieldViewer:
                 self._wake.clear()
 
     def _serve(self, client, state: _ClientState) -> bool:
-        """Render the next frame ``client`` needs (moving size after a change, then the refinements);
-        whether one was rendered."""
+        """Render the next frame ``client`` needs (moving size after a change, then the
+        refinements); whether one was rendered."""
         key = self._camera_key(client)
         if key is None:
             return False

@@ -1,4 +1,5 @@
-"""Run configs: one config type per field kind, strict parsing, old flat config.json files, the flags."""
+"""Run configs: one config type per field kind, strict parsing, old flat config.json files,
+the flags."""
 
 from __future__ import annotations
 
@@ -186,7 +187,8 @@ FIGURES = [
 
 
 def test_no_measured_figures_in_the_code():
-    """Timings and PSNRs depend on the machine: they belong to the README and bench output, not to code."""
+    """Timings and PSNRs depend on the machine: they belong to docs/results/ and bench output,
+    not to code."""
     found = []
     for path in sorted(Path(nerf.__file__).parent.glob("*.py")):
         for i, line in enumerate(path.read_text().splitlines(), 1):

@@ -20,40 +20,20 @@ from nerf.engine.step import NonFiniteError, train_step
 from nerf.trainer import build_model, train
 from nerf.types import RayBatch
 from pipeline.commands.main import main
-from synth.dataset import RenderConfig, synthesize
-from tests.helpers import to_blender_layout
+from tests.helpers import SMALL_FAST, Killed, kill_at, tiny_mlp, to_blender_layout
 
 TINY = C.replace(
-    C.get_preset("paper-small"),
-    preset="tiny",
-    field={
-        "depth": 3,
-        "width": 48,
-        "skips": (1,),
-        "color_width": 32,
-        "pos_freqs": 6,
-        "dir_freqs": 2,
-    },
-    sampling={"n_coarse": 16, "n_fine": 16},
+    tiny_mlp(depth=3, width=48, color_width=32, pos_freqs=6, samples=16),
     train={
         "iters": 6,
         "batch_rays": 128,
-        "val_every": 0,
         "ckpt_every": 3,
         "log_every": 1,
         "lr": 2e-3,
         "lr_final": 2e-4,
         "lr_decay_steps": 2000,
-        "precision": "fp32",
     },
 )
-
-
-@pytest.fixture(scope="module")
-def default_tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds") / "default"
-    synthesize("default", out, RenderConfig(res=32, views=16, spp=16, seed=2))
-    return out
 
 
 @pytest.mark.slow  # a real training run: make test-slow
@@ -88,21 +68,13 @@ def test_training_decreases_loss_and_renders_a_recognisable_image(default_tiny, 
     assert res.val_psnr is not None and res.val_psnr > 12
 
 
-class Killed(Exception):
-    pass
-
-
 def kill_and_resume(cfg, data, tmp_path, kill_step, expect_checkpoint):
-    """(uninterrupted result, resumed result, their final model states) for a run killed at ``kill_step``;
-    ``expect_checkpoint`` must exist when the run is killed (the one the resume starts from)."""
+    """(uninterrupted result, resumed result, their final model states) for a run killed at
+    ``kill_step``; ``expect_checkpoint`` must exist when the run is killed (the one the resume
+    starts from)."""
     full = train(cfg, data, tmp_path / "full")
-
-    def kill(step, total, res, elapsed):
-        if step == kill_step:
-            raise Killed
-
     with pytest.raises(Killed):
-        train(cfg, data, tmp_path / "resumed", progress=kill)
+        train(cfg, data, tmp_path / "resumed", progress=kill_at(kill_step))
     assert (tmp_path / "resumed" / "checkpoints" / expect_checkpoint).exists()
     resumed = train(cfg, data, tmp_path / "resumed", resume=True)
     a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)["model"]
@@ -251,8 +223,9 @@ def test_config_round_trip():
 
 
 def test_the_metrics_log_counts_the_samples_each_step_evaluated(default_tiny, tmp_path):
-    """The MLP model evaluates a fixed count (coarse, then coarse + fine again); the fast field only what
-    its occupancy grid keeps: more than none, and no more than its march takes along the box's diagonal."""
+    """The MLP model evaluates a fixed count (coarse, then coarse + fine again); the fast field only
+    what its occupancy grid keeps: more than none, and no more than its march takes along the box's
+    diagonal."""
     train(TINY, default_tiny, tmp_path / "mlp")
     mlp = [json.loads(ln) for ln in (tmp_path / "mlp" / "metrics.jsonl").read_text().splitlines()]
     s = TINY.sampling
@@ -260,18 +233,11 @@ def test_the_metrics_log_counts_the_samples_each_step_evaluated(default_tiny, tm
         2 * s.n_coarse + s.n_fine
     ] * TINY.train.iters
     fast = C.replace(
-        C.get_preset("fast"),
+        SMALL_FAST,
         adaptive=False,
-        field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-        sampling={
-            "march_steps": 64,
-            "occupancy_resolution": 16,
-            "occupancy_update_every": 2,
-            "occupancy_warmup": 2,
-            "contraction": "off",
-        },
+        sampling={"contraction": "off"},
         data={"appearance": "off"},
-        train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 0, "log_every": 1},
+        train={"ckpt_every": 0},
     )
     train(fast, default_tiny, tmp_path / "fast")
     spr = [
@@ -283,33 +249,18 @@ def test_the_metrics_log_counts_the_samples_each_step_evaluated(default_tiny, tm
 
 
 def test_fast_model_resume_is_bit_for_bit(default_tiny, tmp_path):
-    fast = C.replace(
-        C.get_preset("fast"),
-        field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-        sampling={
-            "march_steps": 64,
-            "occupancy_resolution": 16,
-            "occupancy_update_every": 2,
-            "occupancy_warmup": 2,
-        },
-        train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1},
-    )
     _, _, state = kill_and_resume(
-        fast, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt"
+        SMALL_FAST, default_tiny, tmp_path, kill_step=6, expect_checkpoint="step_0000004.pt"
     )
     assert "grid.occupied" in state  # the occupancy grid travels with the checkpoint
 
 
 def test_resume_keeps_the_box_the_run_was_trained_in(default_tiny, tmp_path, monkeypatch):
-    """A newer bounds rule (or another loader) must not move a resumed run's frame under its weights."""
+    """A newer bounds rule (or another loader)
+    must not move a resumed run's frame under its weights."""
     full = train(TINY, default_tiny, tmp_path / "full")
-
-    def kill(step, total, res, elapsed):
-        if step == 4:
-            raise Killed
-
     with pytest.raises(Killed):
-        train(TINY, default_tiny, tmp_path / "resumed", progress=kill)
+        train(TINY, default_tiny, tmp_path / "resumed", progress=kill_at(4))
     real = trainer_mod.load_dataset
 
     def other_box(*a, **k):
@@ -429,7 +380,8 @@ REFIT_FAST = C.replace(
 
 
 def _loose_box(monkeypatch, pad: float):
-    """The loader gives the true box padded by ``pad`` on each side, as if from the cameras' frustum."""
+    """The loader gives the true box padded by ``pad`` on each side,
+    as if from the cameras' frustum."""
     real = trainer_mod.load_dataset
 
     def loose(*a, **k):
@@ -486,7 +438,7 @@ def test_no_refit_of_an_aabb_or_a_visible_environment(default_tiny, tmp_path, mo
 
 
 def test_the_srgb_loss_is_the_squared_error_of_the_encoded_colours_and_the_psnr_stays_linear():
-    from nerf.components.colour import srgb_from_linear
+    from nerf.components.colour import srgb_from_linear_tensor as srgb_from_linear
     from nerf.components.volume import Composite
     from nerf.models.vanilla import RenderResult
 
@@ -537,8 +489,8 @@ def test_non_finite_gradients_names_the_bad_parameters_only():
 def test_a_first_kernel_build_is_not_charged_to_the_time_budget(
     default_tiny, tmp_path, monkeypatch
 ):
-    # A new CPU compiles the fused kernels on first use (tens of seconds): a 2-minute budget must not
-    # lose them. The build runs before the clock starts, so training seconds exclude it.
+    # A new CPU compiles the fused kernels on first use (tens of seconds): a 2-minute budget must
+    # not lose them. The build runs before the clock starts, so training seconds exclude it.
     import time
 
     calls = []

@@ -47,7 +47,8 @@ class Child:
 
 @pytest.fixture
 def child():
-    """``child(script, *args)`` starts a :class:`Child`; every one still running is killed at the end."""
+    """``child(script, *args)`` starts a :class:`Child`;
+    every one still running is killed at the end."""
     started: list[Child] = []
 
     def start(script: str, *args) -> Child:
@@ -78,7 +79,8 @@ def dead_pid() -> int:
 
 @pytest.fixture
 def read_only_dir(tmp_path):
-    """A 0o555 directory; skips where this user writes into it anyway (root with CAP_DAC_OVERRIDE)."""
+    """A 0o555 directory; skips where this user writes into it anyway
+    (root with CAP_DAC_OVERRIDE)."""
     ro = tmp_path / "ro"
     ro.mkdir(mode=0o555)
     try:

@@ -1,5 +1,6 @@
-"""Intrinsics and poses that no camera has are refused where they are read, naming the file, the frame
-and the problem (pipeline.core.conventions); rigid poses, also with 6-decimal rounding, load."""
+"""Intrinsics and poses that no camera has are refused where they are read, naming the file, the
+frame and the problem (pipeline.core.conventions); rigid poses, also with 6-decimal rounding,
+load."""
 
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ def _poses() -> list[np.ndarray]:
 
 
 def _nerfstudio_dataset(root: Path, frame_edit=None, top_edit=None) -> Path:
-    """``N_FRAMES`` RGB views in a nerfstudio transforms.json; ``frame_edit`` changes frame ``BAD``."""
+    """``N_FRAMES`` RGB views in a nerfstudio transforms.json;
+    ``frame_edit`` changes frame ``BAD``."""
     (root / "images").mkdir(parents=True)
     frames = []
     for k, pose in enumerate(_poses()):
@@ -188,7 +190,7 @@ def test_rigid_poses_and_rounded_ones_load_unchanged(tmp_path, noise):
     np.testing.assert_array_equal(data.splits["train"].poses, np.stack(perturbed))  # accepted as is
 
 
-# --- the checks themselves -----------------------------------------------------------------------------------------
+# --- the checks themselves ------------------------------------------------------------------------
 
 
 def test_rotation_error_is_zero_for_rotations_and_grows_with_scale():
@@ -239,7 +241,7 @@ def test_intrinsics_checks(meta, match):
         cv.intrinsics_from_json(meta, None, 32, 32, "t.json")
 
 
-# --- the pose stage reads through the same checks -------------------------------------------------------------------
+# --- the pose stage reads through the same checks -------------------------------------------------
 
 
 def test_pose_stage_refuses_a_bad_true_pose_naming_the_frame(tmp_path):

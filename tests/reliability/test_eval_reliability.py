@@ -1,6 +1,6 @@
-"""``nerflab eval`` under faults: a second writer, ``--out`` a file, ``--limit`` of no views, and truth
-from another dataset than the run's (another scene, resolution or camera set). Each refusal: exit 2,
-a message naming the problem, no report written."""
+"""``nerflab eval`` under faults: a second writer, ``--out`` a file, ``--limit`` of no views, and
+truth from another dataset than the run's (another scene, resolution or camera set). Each refusal:
+exit 2, a message naming the problem, no report written."""
 
 from __future__ import annotations
 
@@ -16,21 +16,11 @@ from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import directory_lock
 from synth.dataset import RenderConfig, synthesize
-from tests.helpers import to_blender_layout
+from tests.helpers import tiny_mlp, to_blender_layout
 
 TINY = C.replace(
-    C.get_preset("paper-small"),
-    preset="tiny",
-    field={
-        "depth": 2,
-        "width": 32,
-        "skips": (1,),
-        "color_width": 16,
-        "pos_freqs": 4,
-        "dir_freqs": 2,
-    },
-    sampling={"n_coarse": 8, "n_fine": 8},
-    train={"iters": 2, "batch_rays": 64, "val_every": 0, "ckpt_every": 0, "precision": "fp32"},
+    tiny_mlp(depth=2, width=32, color_width=16, pos_freqs=4, samples=8),
+    train={"iters": 2, "batch_rays": 64, "ckpt_every": 0},
 )
 
 
@@ -44,7 +34,8 @@ def run(tiny_sphere, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def others(tmp_path_factory):
-    """Datasets the run was not trained on: another scene, and the same scene at another resolution."""
+    """Datasets the run was not trained on: another scene,
+    and the same scene at another resolution."""
     root = tmp_path_factory.mktemp("others")
     synthesize("default", root / "scene", RenderConfig(res=32, views=8, spp=4, seed=0))
     synthesize("sphere", root / "res16", RenderConfig(res=16, views=8, spp=4, seed=0))

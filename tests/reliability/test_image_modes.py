@@ -1,5 +1,6 @@
-"""Every PIL image mode decodes by its documented rule (pipeline.core.imageio.read_image), in the reader
-and in the dataset loader: palette colours (not indices), CMYK without a false alpha, grey + alpha."""
+"""Every PIL image mode decodes by its documented rule (pipeline.core.imageio.read_image), in the
+reader and in the dataset loader: palette colours (not indices), CMYK without a false alpha, grey +
+alpha."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def _saved(tmp_path: Path, im: Image.Image, name: str, **kw) -> Path:
 
 
 def _png16(path: Path, a: np.ndarray) -> Path:
-    """A 16-bit-per-sample PNG of ``[h, w, c]`` uint16 (c = 1..4), written by hand (PIL cannot write one)."""
+    """A 16-bit-per-sample PNG of ``[h, w, c]`` uint16 (c = 1..4),
+    written by hand (PIL cannot write one)."""
     h, w, c = a.shape
     colour_type = {1: 0, 2: 4, 3: 2, 4: 6}[c]
     raw = b"".join(b"\x00" + a[y].astype(">u2").tobytes() for y in range(h))  # filter 0 on each row

@@ -1,5 +1,6 @@
-"""``kill -9`` of a real pose or eval process half-way through (by the uninterrupted run's own time),
-then a rerun: the same result as the uninterrupted run, and no staging directory or lock left."""
+"""``kill -9`` of a real pose or eval process half-way through (by the uninterrupted run's own
+time), then a rerun: the same result as the uninterrupted run, and no staging directory or lock
+left."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """``kill -9`` of a real training process at random moments (between steps, inside a checkpoint
-write), then a rerun -- ``--resume`` when a checkpoint survived, a fresh start otherwise -- ends with
-exactly the weights of an uninterrupted run, and no temporary is left behind."""
+write), then a rerun -- ``--resume`` when a checkpoint survived, a fresh start otherwise -- ends
+with exactly the weights of an uninterrupted run, and no temporary is left behind."""
 
 from __future__ import annotations
 

@@ -144,7 +144,8 @@ def test_a_failed_atomic_write_still_leaves_nothing(tmp_path):
 
 
 def test_a_writer_killed_between_its_renames_gets_the_previous_version_back(tmp_path, dead_pid):
-    """kill -9 after ``final -> .old`` and before ``.tmp -> final``: no final, the old one is whole."""
+    """kill -9 after ``final -> .old`` and before ``.tmp -> final``: no final,
+    the old one is whole."""
     old = tmp_path / f".out.old-{dead_pid}-{host_tag()}-0123abcd"
     old.mkdir()
     (old / "meta.json").write_text("previous")

@@ -1,6 +1,6 @@
-"""``nerflab pose`` under faults: a second writer, ``--out`` a file or unwritable, and views that are all
-the same picture. Each refusal comes before COLMAP runs: exit 2, a message naming the problem, the
-inputs untouched, nothing written."""
+"""``nerflab pose`` under faults: a second writer, ``--out`` a file or unwritable, and views that
+are all the same picture. Each refusal comes before COLMAP runs: exit 2, a message naming the
+problem, the inputs untouched, nothing written."""
 
 from __future__ import annotations
 

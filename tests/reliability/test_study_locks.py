@@ -1,4 +1,5 @@
-"""Study directories (ablation, trade-off) have one writer: a second is refused at once, naming the holder."""
+"""Study directories (ablation, trade-off) have one writer: a second is refused at once,
+naming the holder."""
 
 from __future__ import annotations
 

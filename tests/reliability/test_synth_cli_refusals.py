@@ -42,7 +42,8 @@ with directory_lock(sys.argv[1], "synth dataset"):
 
 @pytest.fixture
 def no_render(monkeypatch):
-    """Rendering fails the test: every refusal here must come before it (textures: a flat 4x4, not 1 s of work)."""
+    """Rendering fails the test: every refusal here must come before it (textures: a flat 4x4,
+    not 1 s of work)."""
 
     def render(*a, **k):
         raise AssertionError("the renderer was built: the refusal came too late")
@@ -177,8 +178,8 @@ def test_a_second_synth_on_one_out_is_refused_at_once(tmp_path, capsys, no_rende
     assert _nerflab_synth(["--out", str(tmp_path / "out"), *TINY]) == EXIT_USER_ERROR
     err = capsys.readouterr().err
     assert (
-        f"error: {tmp_path / 'out'}: another process is writing this synth dataset: pid {holder.pid}"
-        in err
+        f"error: {tmp_path / 'out'}: "
+        f"another process is writing this synth dataset: pid {holder.pid}" in err
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == [".out.lock"]  # the holder's, untouched
 

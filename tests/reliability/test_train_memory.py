@@ -1,4 +1,5 @@
-"""A training step that cannot fit in memory is refused before anything is written (with an override)."""
+"""A training step that cannot fit in memory is refused before anything is written
+(with an override)."""
 
 from __future__ import annotations
 

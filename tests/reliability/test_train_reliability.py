@@ -23,28 +23,12 @@ from nerf.trainer import EmptyRunError, train
 from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR, ConfigError
 from pipeline.core.fsutil import directory_lock, host_tag
+from tests.helpers import tiny_mlp
 from tests.reliability.conftest import ROOT
 
 TINY = C.replace(
-    C.get_preset("paper-small"),
-    preset="tiny",
-    field={
-        "depth": 2,
-        "width": 32,
-        "skips": (1,),
-        "color_width": 16,
-        "pos_freqs": 4,
-        "dir_freqs": 2,
-    },
-    sampling={"n_coarse": 8, "n_fine": 8},
-    train={
-        "iters": 6,
-        "batch_rays": 64,
-        "val_every": 0,
-        "ckpt_every": 3,
-        "log_every": 1,
-        "precision": "fp32",
-    },
+    tiny_mlp(depth=2, width=32, color_width=16, pos_freqs=4, samples=8),
+    train={"iters": 6, "batch_rays": 64, "ckpt_every": 3, "log_every": 1},
 )
 TRAIN_ARGS = [
     "--preset",
@@ -92,7 +76,7 @@ def looks_like_no_run(d) -> bool:
     return not d.exists() or not any((d / n).exists() for n in RUN_FILES)
 
 
-# --- 1. one writer per run directory ----------------------------------------------------------------------------
+# --- 1. one writer per run directory --------------------------------------------------------------
 
 
 def test_a_second_train_of_the_same_run_dir_is_refused_naming_the_holder(tiny_sphere, tmp_path):
@@ -140,7 +124,7 @@ def test_a_render_into_a_locked_output_is_refused(trained, tmp_path, capsys):
     assert not out.exists()
 
 
-# --- 2. damaged checkpoints -------------------------------------------------------------------------------------
+# --- 2. damaged checkpoints -----------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("how", ["truncated", "empty", "garbage"])
@@ -224,7 +208,7 @@ def test_half_written_checkpoints_of_dead_writers_are_removed(tiny_sphere, tmp_p
     assert rundir.latest_checkpoint(tmp_path / "run").name == "final.pt"
 
 
-# --- 3. runs of no steps ----------------------------------------------------------------------------------------
+# --- 3. runs of no steps --------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -295,7 +279,7 @@ def test_an_empty_batch_names_the_batch_size_not_the_pixels(tiny_sphere):
         )
 
 
-# --- 4. --out a file, or in a place that cannot be written ------------------------------------------------------
+# --- 4. --out a file, or in a place that cannot be written ----------------------------------------
 
 
 @pytest.mark.parametrize("command", ["train", "render"])
@@ -343,7 +327,7 @@ def test_out_in_a_read_only_directory_is_refused_for_real(tiny_sphere, read_only
     assert "Permission denied" in capsys.readouterr().err
 
 
-# --- 5. a run that fails before its first checkpoint ------------------------------------------------------------
+# --- 5. a run that fails before its first checkpoint ----------------------------------------------
 
 
 def _fails_at_first_step(*a, **k):
@@ -387,7 +371,7 @@ def test_a_failed_resume_removes_nothing(run_copy, tiny_sphere, monkeypatch):
     assert sorted(p.relative_to(run_copy) for p in run_copy.rglob("*")) == before
 
 
-# --- 9. a single training view ----------------------------------------------------------------------------------
+# --- 9. a single training view --------------------------------------------------------------------
 
 
 def test_a_single_training_view_is_a_warning_not_an_error(tiny_sphere, tmp_path, caplog):

@@ -15,7 +15,7 @@ from pipeline.core.conventions import intrinsics_from_json, project_opengl, unpr
 from synth.artefacts import CaptureSpec, shutter_poses, view_captures
 from synth.dataset import RenderConfig, prepare, synthesize
 from synth.scene import MaterialSpec, MeshSpec, get_scene
-from tests.helpers import load_transforms
+from tests.helpers import load_transforms, synth_argv
 
 BARREL = (-0.15, 0.02, 0.002, -0.001)
 
@@ -46,7 +46,8 @@ def test_distorted_truth_lies_on_the_sphere(distorted_sphere):
 
 
 def test_distorted_image_agrees_with_its_mask(distorted_sphere):
-    # the image is resampled from a wider film, the mask ray-cast: both must put the sphere in the same place
+    # the image is resampled from a wider film, the mask ray-cast:
+    # both must put the sphere in the same place
     t = load_transforms(distorted_sphere)
     for f in t["frames"]:
         alpha = imageio.read_image(distorted_sphere / f["file_path"])[..., 3]
@@ -162,25 +163,7 @@ def test_capture_scene_is_a_bare_jpg_folder_with_the_truth_apart(tmp_path):
     from pipeline.commands.main import main
 
     out = tmp_path / "phone"
-    assert (
-        main(
-            [
-                "synth",
-                "--scene",
-                "capture",
-                "--res",
-                "48",
-                "--views",
-                "8",
-                "--spp",
-                "4",
-                "--out",
-                str(out),
-                "-q",
-            ]
-        )
-        == 0
-    )
+    assert main(synth_argv("capture", out, res=48, views=8, spp=4)) == 0
     jpgs = sorted(p.name for p in (out / "images").iterdir())
     assert jpgs == [f"r_{i:03d}.jpg" for i in range(8)]
     assert not (out / "transforms.json").exists() and not (out / "meta.json").exists()
@@ -189,30 +172,8 @@ def test_capture_scene_is_a_bare_jpg_folder_with_the_truth_apart(tmp_path):
     assert spec["exposure_stops"] > 0 and spec["distortion"][0] < 0 and spec["motion_blur_px"] > 0
     assert load_transforms(out / "truth")["camera_model"] == "OPENCV"
     clean = tmp_path / "clean"
-    assert (
-        main(
-            [
-                "synth",
-                "--scene",
-                "capture",
-                "--res",
-                "48",
-                "--views",
-                "8",
-                "--spp",
-                "4",
-                "--out",
-                str(clean),
-                "-q",
-                "--clean",
-                "--noise-read",
-                "0.01",
-                "--layout",
-                "nerflab",
-            ]
-        )
-        == 0
-    )
+    flags = ["--clean", "--noise-read", "0.01", "--layout", "nerflab"]
+    assert main(synth_argv("capture", clean, *flags, res=48, views=8, spp=4)) == 0
     spec = json.loads((clean / "meta.json").read_text())["capture"]["spec"]
     assert (
         spec["exposure_stops"] == 0

@@ -1,4 +1,5 @@
-"""Ground-truth cross-checks: what synth writes must agree with Mitsuba's own cameras and geometry."""
+"""Ground-truth cross-checks: what synth writes must agree with Mitsuba's own cameras
+and geometry."""
 
 from __future__ import annotations
 
@@ -118,13 +119,15 @@ def test_mesh_vertices_project_inside_mask(tiny_sphere):
             (uv[:, 0] >= 0) & (uv[:, 0] < cam.w) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.h) & (z > 0)
         )
         px = np.floor(uv[inside]).astype(int)
-        # Every vertex falls in the silhouette's pixel or next to it (the mask samples pixel centres).
+        # Every vertex falls in the silhouette's pixel or next to it
+        # (the mask samples pixel centres).
         dilated = mask.copy()
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 dilated |= np.roll(np.roll(mask, dy, 0), dx, 1)
         assert dilated[px[:, 1], px[:, 0]].all()
-        # Vertices well inside the silhouette (facing the camera, not grazing) land on covered pixels.
+        # Vertices well inside the silhouette (facing the camera, not grazing) land on covered
+        # pixels.
         n = v[inside] / np.linalg.norm(
             v[inside], axis=1, keepdims=True
         )  # unit sphere: normal = position
@@ -135,7 +138,8 @@ def test_mesh_vertices_project_inside_mask(tiny_sphere):
 
 
 def test_multiview_consistency(tiny_multi):
-    """A point back-projected from view A reprojects into view B where B's depth agrees (when visible).
+    """A point back-projected from view A reprojects into view B where B's depth agrees
+    (when visible).
 
     For every surface point seen by A, B's depth at the four pixel centres around its projection
     must include a surface at or in front of it (within the pixel footprint): either B sees the same
@@ -194,7 +198,8 @@ def test_png_equals_srgb_of_exr(tiny_sphere):
 
 
 def test_sphere_depth_matches_closed_form(tiny_sphere):
-    """The unit sphere seen from distance r: depth at the centre pixel ray is r - 1 (to tessellation)."""
+    """The unit sphere seen from distance r:
+    depth at the centre pixel ray is r - 1 (to tessellation)."""
     pose, cam, fr = pose_and_cam(tiny_sphere, 0)
     z = np.load(tiny_sphere / fr["depth_npy_path"])
     rays = cv.pixel_rays_opengl(pose, cam)
@@ -256,7 +261,8 @@ def test_transforms_json_contract(tiny_sphere):
 
 
 def test_depth_png_holds_the_exact_depth_to_half_a_unit(tiny_sphere):
-    """depth_file_path is a 16-bit PNG in depth_unit_scale_factor units (mm here), what nerfstudio reads."""
+    """depth_file_path is a 16-bit PNG in depth_unit_scale_factor units (mm here),
+    what nerfstudio reads."""
     from pipeline.core.depthio import read_depth
 
     t = load_transforms(tiny_sphere)

@@ -1,4 +1,5 @@
-"""Datasets written the way data from elsewhere arrives: the Blender layout and a bare image folder."""
+"""Datasets written the way data from elsewhere arrives:
+the Blender layout and a bare image folder."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The synth stage's bounds: the largest image the renderer can hold, and the memory a view needs."""
+"""The synth stage's bounds: the largest image the renderer can hold,
+and the memory a view needs."""
 
 from __future__ import annotations
 
@@ -73,13 +74,15 @@ with tempfile.TemporaryDirectory() as d:
     render_dataset(p, Path(d) / "out")
 print(json.dumps({"base": base, "peak": status_bytes("VmHWM:")}))
 """
-# VmHWM is this process's own high-water mark; getrusage's ru_maxrss also keeps the parent's resident size at
-# fork/exec (Linux carries it over), so under a large pytest process it measured pytest, not the render.
+# VmHWM is this process's own high-water mark; getrusage's ru_maxrss also keeps the parent's
+# resident size at fork/exec (Linux carries it over), so under a large pytest process it measured
+# pytest, not the render.
 
 
 @pytest.mark.slow
 def test_the_estimate_bounds_the_measured_peak_memory():
-    """Calibration check: one view at 1024x1024 stays below the estimate (measured: ~350 MiB over the base)."""
+    """Calibration check: one view at 1024x1024 stays below the estimate (measured:
+    ~350 MiB over the base)."""
     res = 1024
     r = subprocess.run(
         [sys.executable, "-c", PEAK, str(res)],

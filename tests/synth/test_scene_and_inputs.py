@@ -11,6 +11,7 @@ import synth.scene
 from pipeline.commands.main import main
 from synth.dataset import RenderConfig, prepare, render_dataset, synthesize
 from synth.scene import BUILTIN_SCENES, SceneError, get_scene, load_scene_file
+from tests.helpers import synth_argv
 
 SCENE_TOML = """
 name = "from_file"
@@ -59,7 +60,8 @@ def test_scene_file_round_trip(tmp_path, suffix):
     else:
         text = (
             f"name: from_file\nmeshes:\n  - file: {mesh.name}\n    material: m\n    scale: 0.8\n"
-            "materials:\n  m:\n    type: plastic\n    roughness: 0.2\n    texture: {kind: checker, tiles: 8}\n"
+            "materials:\n  m:\n    type: plastic\n    roughness: 0.2\n"
+            "    texture: {kind: checker, tiles: 8}\n"
             "camera:\n  rig: sphere\n  radius: 3.0\n"
         )
     path = tmp_path / f"scene{suffix}"
@@ -255,46 +257,12 @@ def test_cli_names_the_flag_that_replaces_an_occupied_output(tmp_path, capsys):
     out = tmp_path / "ds"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert (
-        main(
-            [
-                "synth",
-                "--scene",
-                "default",
-                "--out",
-                str(out),
-                "--res",
-                "16",
-                "--views",
-                "3",
-                "--spp",
-                "2",
-                "-q",
-            ]
-        )
-        == 2
-    )
+    assert main(synth_argv("default", out, res=16, views=3, spp=2)) == 2
     err = capsys.readouterr().err
     assert "exists and holds something else" in err and "--force" in err
     assert (out / "notes.txt").read_text() == "mine"  # nothing of the user's is touched
     (tmp_path / "file").write_text("x")
-    assert (
-        main(
-            [
-                "synth",
-                "--scene",
-                "default",
-                "--out",
-                str(tmp_path / "file"),
-                "--res",
-                "16",
-                "--views",
-                "3",
-                "-q",
-            ]
-        )
-        == 2
-    )
+    assert main(synth_argv("default", tmp_path / "file", res=16, views=3)) == 2
     assert "is not a directory" in capsys.readouterr().err
 
 
@@ -312,7 +280,8 @@ def test_scene_files_parse_where_tomllib_does_not_exist(monkeypatch, tmp_path):
     assert scene_310.tomllib.__name__ == "tomli"
     path = tmp_path / "s.toml"
     path.write_text(
-        'name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n[materials.m]\ntype = "diffuse"\n'
+        'name = "t"\n[[meshes]]\nshape = "sphere"\nmaterial = "m"\n'
+        '[materials.m]\ntype = "diffuse"\n'
     )
     assert scene_310.load_scene_file(path).name == "t"
 

@@ -1,4 +1,5 @@
-"""Mitsuba variant selection: a working libLLVM is found, a broken one is skipped, scalar is the fallback."""
+"""Mitsuba variant selection: a working libLLVM is found, a broken one is skipped,
+scalar is the fallback."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 
 from synth import variant
 from synth.dataset import RenderConfig, make_renderer, prepare
+from tests.helpers import synth_argv
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -42,7 +44,10 @@ def test_candidates_newest_first_and_known_bad_skipped(tmp_path):
 
 
 def test_fallback_to_scalar_without_llvm(tmp_path):
-    code = "from synth.variant import choose_variant; c = choose_variant(); print(c.variant); print(c.reason)"
+    code = (
+        "from synth.variant import choose_variant; c = choose_variant(); "
+        "print(c.variant); print(c.reason)"
+    )
     r = subprocess.run(
         [sys.executable, "-c", code],
         env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)),
@@ -60,22 +65,7 @@ def test_synth_cli_runs_on_the_scalar_fallback(tmp_path):
     """End to end with no LLVM available: a dataset, and one clear log line saying why."""
     out = tmp_path / "ds"
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "synth",
-            "--scene",
-            "default",
-            "--out",
-            str(out),
-            "--res",
-            "16",
-            "--views",
-            "3",
-            "--spp",
-            "4",
-            "-q",
-        ],
+        [sys.executable, "-m", *synth_argv("default", out, res=16, views=3, spp=4)],
         env=_env(NERFLAB_LLVM_SEARCH="", XDG_CACHE_HOME=str(tmp_path)),
         cwd=REPO,
         capture_output=True,

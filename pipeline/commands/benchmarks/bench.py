@@ -73,15 +73,13 @@ def run(a: argparse.Namespace) -> int:
     def suite() -> dict:
         if not B.uses_ray(a):
             return run_suite(out)
-        on_event, close = B.jobs_progress(None, "bench")
         try:
-            return run_suite_batch(out, B.batch_config(a, out / "logs"), a.cpus_per_job, on_event)
-        except BatchError as e:
-            close()
+            with B.jobs_bar("bench") as on_event:
+                cfg = B.batch_config(a, out / "logs")
+                return run_suite_batch(out, cfg, a.cpus_per_job, on_event)
+        except BatchError as e:  # the bar is closed before the message
             print(f"make bench: error: {e}{B.ray_hint(e)}", file=sys.stderr)
             raise SystemExit(2) from None
-        finally:
-            close()
 
     if a.update:
         runs = []

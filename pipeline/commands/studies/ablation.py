@@ -93,8 +93,7 @@ def run(a: argparse.Namespace) -> int:
         scenes = a.scenes.split(",") if a.scenes else None
         models = tuple(a.models.split(","))
         if B.uses_ray(a):
-            on_event, close = B.jobs_progress(None, "ablation")
-            try:
+            with B.jobs_bar("ablation") as on_event:
                 batch, res = run_study_batch(
                     Path(a.out),
                     protocol,
@@ -106,8 +105,6 @@ def run(a: argparse.Namespace) -> int:
                     log=_say,
                     progress=on_event,
                 )
-            finally:
-                close()
             report(batch, "nerflab ablation")
             if res is None:
                 print(

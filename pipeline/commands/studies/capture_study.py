@@ -19,7 +19,7 @@ import argparse
 import sys
 
 from pipeline.commands.args import positive_float, positive_int
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.studies.artefact_study import cases, run_study, table, variant_names
 
 
@@ -67,10 +67,7 @@ def run(a: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USER_ERROR
-    try:
-        rows = run_study(a.out, res, a.views, spp, minutes, a.preset, only, variants_only=variants)
-    except NerflabError as e:
-        print(f"nerflab capture-study: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    # a NerflabError is printed by pipeline.commands.main
+    rows = run_study(a.out, res, a.views, spp, minutes, a.preset, only, variants_only=variants)
     print(table(rows))
     return 0

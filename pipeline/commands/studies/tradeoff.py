@@ -94,46 +94,25 @@ def run(a: argparse.Namespace) -> int:
             )
             return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
-    scenes = a.scenes.split(",")
+    # the study's own arguments, the same for its jobs, its batch and its run here
+    study = (Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
     try:
         if a.dry_run:
-            print(
-                "\n".join(
-                    plan_lines(
-                        study_jobs(
-                            Path(a.out),
-                            scenes,
-                            a.res,
-                            plan,
-                            a.test_views,
-                            a.lr_schedule,
-                            a.cpus_per_job,
-                            a.gpus_per_job or 0.0,
-                        )
-                    )
-                )
-            )
+            jobs = study_jobs(*study, a.cpus_per_job, a.gpus_per_job or 0.0)
+            print("\n".join(plan_lines(jobs)))
             return 0
         if B.uses_ray(a):
-            on_event, close = B.jobs_progress(None, "tradeoff")
-            try:
+            with B.jobs_bar("tradeoff") as on_event:
                 batch, results = run_batch(
-                    Path(a.out),
-                    scenes,
-                    a.res,
-                    plan,
-                    a.test_views,
-                    a.lr_schedule,
+                    *study,
                     B.batch_config(a, Path(a.out) / "logs"),
                     a.cpus_per_job,
                     a.gpus_per_job or 0.0,
                     on_event,
                 )
-            finally:
-                close()
             report(batch, "nerflab tradeoff")
         else:
-            results = run_study(Path(a.out), scenes, a.res, plan, a.test_views, a.lr_schedule)
+            results = run_study(*study)
     except NerflabError as e:
         print(f"nerflab tradeoff: error: {e}{B.ray_hint(e)}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -54,7 +54,8 @@ def test_rules_follow_the_pixel_footprint():
 
 
 def _background_cases(tiny_sphere) -> dict[str, SceneData]:
-    """The rule's inputs: transparent renders, opaque ones, 1% transparent (the threshold), no alpha."""
+    """The rule's inputs: transparent renders, opaque ones, 1% transparent (the threshold),
+    no alpha."""
     transparent = load_dataset(tiny_sphere)
     opaque = load_dataset(tiny_sphere)
     opaque.splits["train"].alphas[:] = 1.0  # an opaque, environment-visible capture
@@ -127,7 +128,8 @@ def test_the_bounds_decision_says_where_the_box_came_from(tiny_sphere, tmp_path)
 
 
 def test_background_texture_resolves_a_training_pixel(tiny_sphere):
-    """The finest level has at least 2 pi fl columns (a texel per pixel angle), one level fewer would not."""
+    """The finest level has at least 2 pi fl columns (a texel per pixel angle),
+    one level fewer would not."""
     from nerf.components.background import BASE_ROWS, EnvironmentTexture
 
     d = load_dataset(tiny_sphere)

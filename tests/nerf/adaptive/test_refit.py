@@ -1,4 +1,5 @@
-"""The box refit (nerf.adaptive.refit): settling, cells seen empty, the refitted box of a known sphere."""
+"""The box refit (nerf.adaptive.refit): settling, cells seen empty,
+the refitted box of a known sphere."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from tests.nerf.data.test_bounds import fibonacci_cameras
 def sphere_depth(
     pose: np.ndarray, cam: Pinhole, centre: np.ndarray, r: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ``(depth along unit rays, opacity)`` ``[h, w]`` of an opaque sphere (inf / 0 where missed)."""
+    """Exact ``(depth along unit rays, opacity)`` ``[h, w]`` of an opaque sphere
+    (inf / 0 where missed)."""
     rays = pixel_rays_opengl(pose, cam)
     oc = rays.origins - centre
     b = np.sum(oc * rays.directions, -1)
@@ -81,7 +83,8 @@ def test_refitted_box_of_a_sphere_holds_it_and_drops_free_space():
     new = boxes[0]
     assert boxes[1] == new  # the floaters change nothing
     assert np.all(np.array(new[0]) <= centre - r) and np.all(np.array(new[1]) >= centre + r)
-    # the surface tolerance keeps about a cell and a half of free space around it, the margin one more
+    # the surface tolerance keeps about a cell and a half of free space around it,
+    # the margin one more
     assert box_side(*new) < 0.5 * box_side(lo, hi)
 
 

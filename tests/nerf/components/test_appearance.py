@@ -1,4 +1,5 @@
-"""Per-image appearance: the transforms, the data test, the decisions, training and resume with them."""
+"""Per-image appearance: the transforms, the data test, the decisions,
+training and resume with them."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from nerf.data.loader import SceneData, Views
 from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.core.conventions import Pinhole, look_at_opengl
-from synth.dataset import RenderConfig, synthesize
+from tests.helpers import SMALL_FAST, Killed, kill_at
 
 
 def test_transforms_start_at_identity_and_apply_the_affine_map():
@@ -48,7 +49,8 @@ def test_transforms_start_at_identity_and_apply_the_affine_map():
 
 
 def _ring(n=12, h=8):
-    """``n`` cameras on a ring looking at the origin and images of one smooth colour field seen by each."""
+    """``n`` cameras on a ring looking at the origin
+    and images of one smooth colour field seen by each."""
     poses = np.stack(
         [
             look_at_opengl(
@@ -169,26 +171,6 @@ def test_appearance_decisions():
     )
 
 
-@pytest.fixture(scope="module")
-def default_tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds") / "default"
-    synthesize("default", out, RenderConfig(res=32, views=16, spp=16, seed=2))
-    return out
-
-
-SMALL_FAST = C.replace(
-    FAST,
-    field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
-    sampling={
-        "march_steps": 64,
-        "occupancy_resolution": 16,
-        "occupancy_update_every": 2,
-        "occupancy_warmup": 2,
-    },
-    train={"iters": 8, "batch_rays": 128, "val_every": 0, "ckpt_every": 4, "log_every": 1},
-)
-
-
 def test_a_transparent_object_scene_decides_contraction_and_appearance_off(default_tiny, tmp_path):
     train(C.replace(SMALL_FAST, train={"iters": 2}), default_tiny, tmp_path / "run")
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
@@ -203,21 +185,12 @@ def test_a_transparent_object_scene_decides_contraction_and_appearance_off(defau
     )
 
 
-class Killed(Exception):
-    pass
-
-
 @pytest.mark.parametrize("contraction", ["off", "on"])
 def test_appearance_and_contraction_runs_resume_bit_for_bit(default_tiny, tmp_path, contraction):
     cfg = C.replace(SMALL_FAST, data={"appearance": "on"}, sampling={"contraction": contraction})
     full = train(cfg, default_tiny, tmp_path / "full")
-
-    def kill(step, total, res, elapsed):
-        if step == 6:
-            raise Killed
-
     with pytest.raises(Killed):
-        train(cfg, default_tiny, tmp_path / "resumed", progress=kill)
+        train(cfg, default_tiny, tmp_path / "resumed", progress=kill_at(6))
     resumed = train(cfg, default_tiny, tmp_path / "resumed", resume=True)
     a = torch.load(tmp_path / "full" / "checkpoints" / "final.pt", weights_only=False)
     b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=False)

@@ -1,4 +1,5 @@
-"""The lat-long environment texture (nerf.components.background): where a direction lands, the seam, the poles."""
+"""The lat-long environment texture (nerf.components.background): where a direction lands, the seam,
+the poles."""
 
 from __future__ import annotations
 
@@ -40,7 +41,8 @@ def test_a_texel_centre_reads_its_texel():
 
 def test_longitude_wraps_around_the_seam():
     m, _, w = _painted(1)
-    # at phi = +-pi the direction lies halfway between the last column and the first: the mean of both
+    # at phi = +-pi the direction lies halfway between the last column and the first:
+    # the mean of both
     for phi in (math.pi - 1e-6, -math.pi + 1e-6):
         assert abs(_red_logit(m, _direction(phi, 0.0)) - 0.1 * (w - 1) / 2) < 1e-3
 

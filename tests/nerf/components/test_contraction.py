@@ -1,4 +1,5 @@
-"""Scene contraction and its ray spacing: closed forms, a float64 reference, extreme scales, a render."""
+"""Scene contraction and its ray spacing: closed forms, a float64 reference, extreme scales,
+a render."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from nerf.types import RayBatch, SceneBox
 
 
 def contract_reference(x: torch.Tensor) -> torch.Tensor:
-    """mip-NeRF 360 Eq. 10 with the inf-norm, straight from the equation, in float64, point by point."""
+    """mip-NeRF 360 Eq. 10 with the inf-norm, straight from the equation, in float64,
+    point by point."""
     out = []
     for p in x.double():
         r = float(p.abs().max())
@@ -76,7 +78,8 @@ def test_contraction_is_finite_with_finite_gradients_at_every_scale(scale):
 
 
 def _rays():
-    """Rays of every kind: through the box from outside, leaving it, from inside, missing it, along axes."""
+    """Rays of every kind: through the box from outside, leaving it, from inside, missing it,
+    along axes."""
     o = torch.tensor(
         [[3.0, 0, 0], [3, 0, 0], [0, 0, 0], [3, 5, 0], [0.5, 0.5, 0.5], [-4, 0.2, -0.1], [2, 2, 2]]
     )
@@ -165,7 +168,8 @@ def test_a_contracted_render_at_extreme_distances_is_finite(scale):
 
 
 def test_a_contracted_model_sees_the_scene_outside_the_box():
-    """A ray that misses the box still marches (to infinity), where an uncontracted model sees only background."""
+    """A ray that misses the box still marches (to infinity),
+    where an uncontracted model sees only background."""
     m = _contracted_model()
     o, d = torch.tensor([[10.0, 10.0, 10.0]]), torch.tensor([[1.0, 0.0, 0.0]])
     with torch.no_grad():

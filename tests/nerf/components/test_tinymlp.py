@@ -1,4 +1,5 @@
-"""The blocked tiny MLP equals nn.Sequential: values at every block edge; gradients as autograd gives them."""
+"""The blocked tiny MLP equals nn.Sequential: values at every block edge;
+gradients as autograd gives them."""
 
 from __future__ import annotations
 

@@ -42,6 +42,17 @@ def test_hand_worked_values():
     torch.testing.assert_close(w.weights, torch.tensor([[0.0, 1 - e, e * (1 - e)]]))
 
 
+def assert_transmits_beer_lambert(transmitted, rays: int, sigma: float, length: float) -> None:
+    """``transmitted`` holds ``rays`` rays through a homogeneous medium ``sigma`` over ``length``:
+    each transmits exp(-sigma length), to float64 rounding."""
+    torch.testing.assert_close(
+        transmitted,
+        torch.full((rays,), math.exp(-sigma * length), dtype=torch.float64),
+        rtol=1e-10,
+        atol=1e-12,
+    )
+
+
 @pytest.mark.parametrize("n", [1, 2, 7, 64, 333])
 @pytest.mark.parametrize("sigma", [0.0, 0.3, 2.0, 40.0])
 def test_homogeneous_medium_transmittance_any_sample_count(n, sigma):
@@ -51,13 +62,7 @@ def test_homogeneous_medium_transmittance_any_sample_count(n, sigma):
     torch.testing.assert_close(starts[:, 0:1], tn)
     torch.testing.assert_close(ends[:, -1:], tf)
     w = weights_from_density(torch.full_like(t, sigma), starts, ends)
-    transmitted = 1.0 - w.weights.sum(-1)
-    torch.testing.assert_close(
-        transmitted,
-        torch.full((5,), math.exp(-sigma * (far - near)), dtype=torch.float64),
-        rtol=1e-10,
-        atol=1e-12,
-    )
+    assert_transmits_beer_lambert(1.0 - w.weights.sum(-1), 5, sigma, far - near)
 
 
 def test_expected_depth_of_constant_density_closed_form():
@@ -200,8 +205,8 @@ def test_docstring_examples():
 
 
 def packed_rays(counts, near=0.5, far=3.0, dtype=torch.float64, generator=None):
-    """Packed samples of rays with ``counts`` samples each: ``(ray_ids, t, starts, ends)``, intervals
-    tiling ``[near, far]`` per ray as :func:`intervals_from_samples` makes them."""
+    """Packed samples of rays with ``counts`` samples each: ``(ray_ids, t, starts, ends)``,
+    intervals tiling ``[near, far]`` per ray as :func:`intervals_from_samples` makes them."""
     ids, ts, ss, es = [], [], [], []
     for r, c in enumerate(counts):
         if c == 0:
@@ -224,7 +229,8 @@ def packed_rays(counts, near=0.5, far=3.0, dtype=torch.float64, generator=None):
 
 
 def reference_weights_packed(sigma, delta, ray_ids):
-    """float64, straight from Eq. 3 with an explicit loop over the flat list (restarting at each new ray)."""
+    """float64, straight from Eq. 3 with an explicit loop over the flat list
+    (restarting at each new ray)."""
     out = torch.zeros_like(sigma)
     acc = torch.zeros((), dtype=torch.float64)
     for i in range(len(sigma)):
@@ -369,12 +375,7 @@ def test_packed_homogeneous_medium_transmits_exp_minus_sigma_length(n):
     ray_ids, t, starts, ends = packed_rays([n, 1, n], near, far, generator=g)
     w = weights_from_density_packed(torch.full_like(t, sigma0), ends - starts, ray_ids)
     transmitted = 1.0 - accumulate_along_rays(w.weights, ray_ids, 3)[:, 0]
-    torch.testing.assert_close(
-        transmitted,
-        torch.full((3,), math.exp(-sigma0 * (far - near)), dtype=torch.float64),
-        rtol=1e-10,
-        atol=1e-12,
-    )
+    assert_transmits_beer_lambert(transmitted, 3, sigma0, far - near)
 
 
 def test_segments_carry_the_optical_depth_in_front():
@@ -458,7 +459,8 @@ def test_distortion_loss_prefers_one_surface_to_fog():
     fog = torch.full((64,), 0.9 / 64)  # the same opacity spread along the ray
     surface = torch.zeros(64)
     surface[32] = 0.9
-    # a surface: only its own interval's term, 0.81 / 3 / 64; fog: ~ 0.81 / 3 (mean |s_i - s_j| of a uniform)
+    # a surface: only its own interval's term, 0.81 / 3 / 64;
+    # fog: ~ 0.81 / 3 (mean |s_i - s_j| of a uniform)
     assert distortion_loss_packed(surface, s, ds, ids, 1).item() == pytest.approx(
         0.81 / 3 / 64, rel=1e-5
     )

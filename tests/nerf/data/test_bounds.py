@@ -1,4 +1,5 @@
-"""Bounds from the images: the visual hull never cuts what the silhouettes show; the frustum fallback."""
+"""Bounds from the images: the visual hull never cuts what the silhouettes show;
+the frustum fallback."""
 
 from __future__ import annotations
 
@@ -33,6 +34,19 @@ def sphere_silhouettes(poses, cam, centre, r) -> np.ndarray:
         disc = b**2 - (np.sum(oc**2, -1) - r**2)
         out.append(((disc >= 0) & (-b + np.sqrt(np.maximum(disc, 0)) > 0)).astype(np.float32))
     return np.stack(out)
+
+
+def silhouette_views(alphas, poses, cam) -> Views:
+    """Views ``v0 v1 ...`` of black images with the silhouettes ``alphas`` ``[n, h, w]``, seen from
+    ``poses`` through ``cam``."""
+    n = len(alphas)
+    return Views(
+        [f"v{i}" for i in range(n)],
+        np.zeros((*alphas.shape, 3), np.float32),
+        alphas,
+        poses,
+        [cam] * n,
+    )
 
 
 @pytest.mark.parametrize("radius, fov", [(4.0, 40.0), (2.2, 60.0)])
@@ -93,7 +107,8 @@ FAST_SCENES = ("default", "env_visible")  # one with silhouettes, one with a vis
     ],
 )
 def test_carved_box_of_every_builtin_scene_contains_the_truth(scene, tmp_path):
-    """Never cut away what the images show (the tightness target, 1.3x the true side, is a benchmark at 200x200)."""
+    """Never cut away what the images show (the tightness target, 1.3x the true side,
+    is a benchmark at 200x200)."""
     full = tmp_path / "full"
     synthesize(
         scene, full, RenderConfig(res=48, views=40, spp=2, seed=0)
@@ -116,13 +131,7 @@ def test_an_object_that_leaves_most_frames_is_not_carved(tmp_path):
     cam = Pinhole.from_fov_x(48, 48, 40.0)
     alphas = sphere_silhouettes(poses, cam, centre, r)
     assert B.leaves_frame(alphas).all()
-    views = Views(
-        [f"v{i}" for i in range(16)],
-        np.zeros((16, 48, 48, 3), np.float32),
-        alphas,
-        poses,
-        [cam] * 16,
-    )
+    views = silhouette_views(alphas, poses, cam)
     choice = scene_box({}, {}, "blender", views, 0.05)
     assert choice.source == "cameras" and "leaves the frame" in choice.reason
     assert np.all(np.array(choice.box.lo) <= -r) and np.all(np.array(choice.box.hi) >= r)
@@ -147,13 +156,7 @@ def test_recovered_poses_carve_with_slack_and_keep_the_object():
     alphas = sphere_silhouettes(true, cam, centre, r)
     rng = np.random.default_rng(0)
     off = np.stack([_rotated(p, 2.0, rng.normal(size=3)) for p in true])
-    views = Views(
-        [f"v{i}" for i in range(24)],
-        np.zeros((24, 128, 128, 3), np.float32),
-        alphas,
-        off,
-        [cam] * 24,
-    )
+    views = silhouette_views(alphas, off, cam)
     choice = scene_box(
         {"aabb": [[-3.0] * 3, [3.0] * 3], "aabb_source": "sfm_points"}, {}, "nerfstudio", views, 0.0
     )

@@ -38,10 +38,12 @@ def test_blender_layout_matches_nerflab(tiny_sphere, tmp_path):
         np.testing.assert_allclose(bl.splits[s].images, nl.splits[s].images, atol=1e-7)
         np.testing.assert_allclose(bl.splits[s].poses, nl.splits[s].poses)
         assert bl.splits[s].cams[0].fl_x == pytest.approx(nl.splits[s].cams[0].fl_x)
-    # No AABB in this layout: the box is the visual hull of the silhouettes; it holds the unit sphere.
+    # No AABB in this layout: the box is the visual hull of the silhouettes;
+    # it holds the unit sphere.
     assert bl.box_source == "visual_hull" and nl.box_source == "aabb"
     assert np.all(np.array(bl.box.lo) <= -1.0) and np.all(np.array(bl.box.hi) >= 1.0)
-    # (five training views at 32x32 constrain little: the tightness is tested with the default rig in test_bounds)
+    # (five training views at 32x32 constrain little:
+    # the tightness is tested with the default rig in test_bounds)
 
 
 def test_nerfstudio_layout_with_masks_and_per_frame_intrinsics(tiny_sphere, tmp_path):

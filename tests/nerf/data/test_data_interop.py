@@ -1,5 +1,6 @@
-"""Conventions across layouts (issue 18): one synth scene written the way each tool writes it loads to
-the same rays (max direction difference < 1e-6, same origins), and what each layout adds is read."""
+"""Conventions across layouts (issue 18): one synth scene written the way each tool writes it loads
+to the same rays (max direction difference < 1e-6, same origins), and what each layout adds is
+read."""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from synth.layouts import write_blender_layout, write_nerfstudio_layout
 
 
 def _ngp_layout(src: Path, dst: Path) -> Path:
-    """instant-ngp's transforms.json: no split lists, ``./``-relative paths, aabb_scale, scale/offset, sharpness."""
+    """instant-ngp's transforms.json: no split lists, ``./``-relative paths, aabb_scale,
+    scale/offset, sharpness."""
     t = json.loads((src / "transforms.json").read_text())
     shutil.copytree(src / "images", dst / "images")
     frames = [
@@ -47,7 +49,8 @@ def _ngp_layout(src: Path, dst: Path) -> Path:
 
 
 def _colmap_layout(src: Path, dst: Path, ext: str) -> Path:
-    """A COLMAP model of the true cameras (PINHOLE), in ``dst/sparse/0``, images in ``dst/images``."""
+    """A COLMAP model of the true cameras (PINHOLE), in ``dst/sparse/0``,
+    images in ``dst/images``."""
     t = json.loads((src / "transforms.json").read_text())
     shutil.copytree(src / "images", dst / "images")
     cam = ColmapCamera(1, "PINHOLE", t["w"], t["h"], (t["fl_x"], t["fl_y"], t["cx"], t["cy"]))
@@ -109,7 +112,8 @@ def test_every_layout_loads_to_the_same_rays(tiny_sphere, tmp_path, layout):
     d_dir = max(np.abs(theirs[k][1] - ours[k][1]).max() for k in ours)
     d_org = max(np.abs(theirs[k][0] - ours[k][0]).max() for k in ours)
     print(
-        f"{layout}: {len(ours)} views, max direction difference {d_dir:.1e}, max origin difference {d_org:.1e}"
+        f"{layout}: {len(ours)} views, max direction difference {d_dir:.1e}, "
+        f"max origin difference {d_org:.1e}"
     )
     assert d_dir < 1e-6 and d_org < 1e-9, (d_dir, d_org)
 
@@ -142,7 +146,8 @@ def test_ngp_box_bounds_the_scene_without_silhouettes(tiny_sphere, tmp_path):
         Image.open(p).convert("RGB").save(p)
     data = load_dataset(dst)
     assert data.box_source == "ngp_aabb_scale"
-    # aabb_scale 2 at scale 0.5, offset (0.5, 0.4, 0.5): x in [(0.5 - 1 - 0.5) / 0.5, (0.5 + 1 - 0.5) / 0.5] = [-2, 2]
+    # aabb_scale 2 at scale 0.5, offset (0.5, 0.4, 0.5): x in [(0.5 - 1 - 0.5) / 0.5,
+    # (0.5 + 1 - 0.5) / 0.5] = [-2, 2]
     np.testing.assert_allclose(data.box.lo, [-2.0, -1.8, -2.0])
     np.testing.assert_allclose(data.box.hi, [2.0, 2.2, 2.0])
 
@@ -167,7 +172,8 @@ def _fisheye_copy(src: Path, dst: Path, keys: dict) -> Path:
 )
 def test_fisheye_rays_land_on_their_pixels_through_opencv(tiny_sphere, tmp_path, keys):
     """nerfstudio's OPENCV_FISHEYE and instant-ngp's is_fisheye: each pixel's ray, projected back by
-    OpenCV's own fisheye model, lands on that pixel's centre; a COLMAP OPENCV_FISHEYE model gives the same rays."""
+    OpenCV's own fisheye model, lands on that pixel's centre;
+    a COLMAP OPENCV_FISHEYE model gives the same rays."""
     cv2 = pytest.importorskip(
         "cv2", reason="OpenCV (opencv-python-headless) is the oracle; not installed"
     )

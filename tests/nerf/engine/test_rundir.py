@@ -1,4 +1,5 @@
-"""The run directory: checkpoints, metrics, and run directories written before the field config split."""
+"""The run directory: checkpoints, metrics,
+and run directories written before the field config split."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
 def _old_run_dir(path, preset, legacy_field, field_changes):
-    """A run directory as the trainer wrote it before the split: flat field table, meta, final.pt."""
+    """A run directory as the trainer wrote it before the split: flat field table, meta,
+    final.pt."""
     cfg = C.replace(C.get_preset(preset), field=field_changes)
     d = C.to_dict(cfg)
     d["field"] = {**legacy_field, **{k: v for k, v in field_changes.items() if k in legacy_field}}
@@ -40,7 +42,8 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
 @pytest.mark.parametrize(
     "preset,legacy,changes",
     [
-        # old runs had no direction warm-up and an RGB colour head (keys they lack read as their defaults)
+        # old runs had no direction warm-up and an RGB colour head
+        # (keys they lack read as their defaults)
         (
             "fast",
             LEGACY_FAST_FIELD,

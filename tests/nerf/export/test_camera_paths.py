@@ -12,8 +12,8 @@ from pipeline.core.conventions import look_at_opengl
 def ring_of_cameras(
     up=(0.0, 0.0, 1.0), centre=(0.5, -0.2, 0.1), n: int = 12, seed: int = 0
 ) -> np.ndarray:
-    """``[n, 4, 4]`` cameras on a hemisphere about ``centre`` (elevations 10-60 degrees about ``up``,
-    distances 2.5-3.5) looking at it."""
+    """``[n, 4, 4]`` cameras on a hemisphere about ``centre`` (elevations 10-60 degrees about
+    ``up``, distances 2.5-3.5) looking at it."""
     rng = np.random.default_rng(seed)
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
     a0 = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
@@ -35,7 +35,8 @@ UPS = [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.3, -0.4, 0.8)]
 
 
 def looks_at(poses: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``[n]`` the cosine between each camera's viewing direction (-Z) and the direction to ``target``."""
+    """``[n]`` the cosine between each camera's viewing direction (-Z)
+    and the direction to ``target``."""
     to = target - poses[:, :3, 3]
     to /= np.linalg.norm(to, axis=1, keepdims=True)
     return np.einsum("ni,ni->n", -poses[:, :3, 2], to)
@@ -59,7 +60,8 @@ def test_orbit_cameras_look_at_the_centre_at_constant_distance_and_height(up):
     rel = orbit[:, :3, 3] - centre
     assert orbit.shape == (30, 4, 4)
     np.testing.assert_allclose(looks_at(orbit, centre), 1.0, atol=1e-12)
-    # distance d = mean(d_i), height h = mean(h_i): the radius about the axis is constant, sqrt(d^2 - h^2)
+    # distance d = mean(d_i), height h = mean(h_i): the radius about the axis is constant,
+    # sqrt(d^2 - h^2)
     d, h = np.linalg.norm(rel_train, axis=1).mean(), (rel_train @ u).mean()
     np.testing.assert_allclose(np.linalg.norm(rel, axis=1), d, rtol=1e-12)
     np.testing.assert_allclose(rel @ u, h, atol=1e-12)
@@ -152,8 +154,8 @@ def test_bad_poses_are_refused_naming_the_shape(bad, match):
 
 
 def test_cameras_all_above_the_centre_still_give_an_orbit():
-    """Every training camera on the up axis (looking sideways, so no horizontal offset): azimuth 0 falls
-    back to a perpendicular and the orbit looks straight down."""
+    """Every training camera on the up axis (looking sideways, so no horizontal offset): azimuth 0
+    falls back to a perpendicular and the orbit looks straight down."""
     train = np.stack([look_at_opengl((0, 0, z), (1, 0, z), up=(0, 0, 1)) for z in (2.0, 3.0)])
     orbit = orbit_poses(train, np.zeros(3), 8)
     assert np.isfinite(orbit).all()

@@ -1,4 +1,5 @@
-"""Geometry export (nerf.export.mesh): an analytic density sphere, the auto level, components, point clouds."""
+"""Geometry export (nerf.export.mesh): an analytic density sphere, the auto level, components,
+point clouds."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ BOX = SceneBox((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
 def sphere_density(radius: float, level: float, width: float = 0.05, centre=(0.0, 0.0, 0.0)):
-    """``sigma(x) = level * exp((radius - |x - centre|) / width)``: it crosses ``level`` exactly at the radius."""
+    """``sigma(x) = level * exp((radius - |x - centre|) / width)``:
+    it crosses ``level`` exactly at the radius."""
     c = torch.tensor(centre)
 
     def f(x: torch.Tensor) -> torch.Tensor:
@@ -117,9 +119,9 @@ def test_points_of_a_view_lie_at_the_expected_depth():
     "preset, contraction", [("paper-small", "off"), ("fast", "off"), ("fast", "on")]
 )
 def test_both_models_export_their_rendering_density_and_colours(preset, contraction):
-    """A freshly initialised model of each kind: the grid holds the density its renderer uses (the hash grid's
-    times its occupancy grid; a contracted model's at the contracted coordinates), and the colours along the
-    normals are colours."""
+    """A freshly initialised model of each kind: the grid holds the density its renderer uses (the
+    hash grid's times its occupancy grid; a contracted model's at the contracted coordinates), and
+    the colours along the normals are colours."""
     from nerf import config as C
     from nerf.components.contraction import grid_coords
     from nerf.models.registry import make_model
@@ -163,8 +165,8 @@ def test_both_models_export_their_rendering_density_and_colours(preset, contract
 
 
 def test_colours_along_normals_are_the_colour_of_the_surface_seen():
-    """A sphere whose colour is red for x > 0 and blue elsewhere, with a green fog outside it far too thin
-    to matter: each vertex gets the colour of its side."""
+    """A sphere whose colour is red for x > 0 and blue elsewhere, with a green fog outside it far
+    too thin to matter: each vertex gets the colour of its side."""
     from types import SimpleNamespace
 
     from nerf.fields.mlp import FieldOutput

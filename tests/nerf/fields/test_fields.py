@@ -63,7 +63,8 @@ def test_no_positional_encoding_takes_raw_coordinates():
 
 @pytest.mark.parametrize("activation", ["relu", "softplus"])
 def test_density_activation_is_the_one_configured(activation):
-    """sigma = relu(raw) exactly (zero, with zero gradient, where raw < 0), or softplus(raw - 1) > 0."""
+    """sigma = relu(raw) exactly (zero, with zero gradient, where raw < 0),
+    or softplus(raw - 1) > 0."""
     torch.manual_seed(0)
     m = NerfMLP(MlpFieldConfig(density_activation=activation, depth=2, width=16))
     raw = []

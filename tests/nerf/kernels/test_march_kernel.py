@@ -1,5 +1,5 @@
-"""The fused marcher (nerf/kernels/csrc/march.cpp) against its plain-PyTorch twin, bit for bit, uncontracted and
-contracted, and the renders of fast models with it against the forced fallback."""
+"""The fused marcher (nerf/kernels/csrc/march.cpp) against its plain-PyTorch twin, bit for bit,
+uncontracted and contracted, and the renders of fast models with it against the forced fallback."""
 
 from __future__ import annotations
 
@@ -80,8 +80,8 @@ def test_fused_march_equals_reference(seed, res, p):
 @needs_marcher
 @pytest.mark.parametrize("step", [STEP, 0.0137, 0.25])
 def test_fused_march_equals_reference_outside_the_box_and_without_jitter(step):
-    """Steps beyond the box (cells clamped to the border), far-away origins, un-normalised directions,
-    the rendering jitter u = 0.5, and near == far for every other ray."""
+    """Steps beyond the box (cells clamped to the border), far-away origins, un-normalised
+    directions, the rendering jitter u = 0.5, and near == far for every other ray."""
     g = torch.Generator().manual_seed(7)
     n = 200
     o = (
@@ -99,7 +99,8 @@ def test_fused_march_equals_reference_outside_the_box_and_without_jitter(step):
 
 @needs_marcher
 def test_fused_march_equals_reference_by_segments():
-    """``k0 > 0`` (early termination's segments), a segment past every ray's end, an empty range, no rays."""
+    """``k0 > 0`` (early termination's segments), a segment past every ray's end, an empty range,
+    no rays."""
     g = torch.Generator().manual_seed(3)
     o, d, near, far = _rays(128, g)
     grid = _grid(16, 0.4, g)
@@ -134,8 +135,9 @@ def test_fused_marcher_reports_bad_inputs():
 
 @needs_marcher
 def test_march_range_runs_the_kernel_only_where_it_is_exact(monkeypatch):
-    """Uncontracted float32: the kernel. A gradient asked of t, float64 rays, a grid or a step range past the
-    kernel's int32 indices: PyTorch. (Contracted rays: test_march_range_runs_the_contracted_kernel_...)"""
+    """Uncontracted float32: the kernel. A gradient asked of t, float64 rays, a grid or a step range
+    past the kernel's int32 indices: PyTorch. (Contracted rays:
+    test_march_range_runs_the_contracted_kernel_...)"""
     calls = []
     real = kernels.march_range
     monkeypatch.setattr(kernels, "march_range", lambda *a: calls.append(1) or real(*a))
@@ -175,7 +177,8 @@ def _sphere_model():
 
 
 def _marched(m, field, rays):
-    """Everything the marcher feeds: march, march_terminated, render_terminated and the model's two paths."""
+    """Everything the marcher feeds: march, march_terminated,
+    render_terminated and the model's two paths."""
     o, d, near, far = normalise_rays(rays, m.box)
     p = march(o, d, near, far, m.grid, m.step, torch.Generator().manual_seed(2), True)
     q = march_terminated(
@@ -199,15 +202,16 @@ def test_fast_model_results_are_unchanged_by_the_kernel(monkeypatch):
         assert a == b if isinstance(a, int) else torch.equal(a, b)
 
 
-# ---- contracted rays (nerf.components.contraction): steps in the stepping coordinate, the grid in contracted space ----
+# ---- contracted rays (nerf.components.contraction) ----
+# steps in the stepping coordinate, the grid in contracted space
 
 AXES = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 
 
 def _contracted_rays(n: int, g: torch.Generator):
-    """Unit rays of five kinds, a fifth each: from inside the box; from outside aimed near its centre; from
-    outside aimed away, most missing the cube (pivot at the closest approach, r_p > 1); from far away
-    (|o| ~ 1e3); along the axes from inside and outside (the last fifth)."""
+    """Unit rays of five kinds, a fifth each: from inside the box; from outside aimed near its
+    centre; from outside aimed away, most missing the cube (pivot at the closest approach, r_p > 1);
+    from far away (|o| ~ 1e3); along the axes from inside and outside (the last fifth)."""
     m = n // 5
     inside = torch.rand(m, 3, generator=g) * 1.8 - 0.9
     outside = torch.nn.functional.normalize(torch.randn(3 * m, 3, generator=g), dim=-1) * 3.0
@@ -242,8 +246,8 @@ def _n_steps_contracted(sp, step):
 
 
 def _scene_grid(res: int) -> OccupancyGrid:
-    """A capture's grid, in grid coordinates: a ground slab along the bottom (out to infinity), a sphere in the
-    centre and the outer shell (the sky)."""
+    """A capture's grid, in grid coordinates: a ground slab along the bottom (out to infinity), a
+    sphere in the centre and the outer shell (the sky)."""
     grid = OccupancyGrid(res, STEP)
     c = grid.cell_centres()
     grid.occupied.copy_(
@@ -273,7 +277,8 @@ def test_fused_contracted_march_equals_reference(seed, q_steps, p):
 @needs_marcher
 @pytest.mark.parametrize("res", [1, 64])
 def test_fused_contracted_march_equals_reference_in_a_scene_without_jitter(res):
-    """A realistic grid (ground, object, sky), the rendering jitter u = 0.5 and a coarse step, q = 1."""
+    """A realistic grid (ground, object, sky), the rendering jitter u = 0.5 and a coarse step,
+    q = 1."""
     g = torch.Generator().manual_seed(5)
     o, d = _contracted_rays(300, g)
     grid = _scene_grid(res) if res > 1 else _grid(1, 1.0, g)
@@ -287,8 +292,8 @@ def test_fused_contracted_march_equals_reference_in_a_scene_without_jitter(res):
 
 @needs_marcher
 def test_fused_contracted_march_equals_reference_by_segments():
-    """``k0 > 0`` (early termination's segments, on a subset of rays as _segments selects them), a segment past
-    every ray's end, an empty range, no rays."""
+    """``k0 > 0`` (early termination's segments, on a subset of rays as _segments selects them), a
+    segment past every ray's end, an empty range, no rays."""
     g = torch.Generator().manual_seed(3)
     o, d = _contracted_rays(100, g)
     sp = ray_spacing(o, d, q=STEP * 16)
@@ -327,8 +332,8 @@ def test_fused_contracted_marcher_reports_bad_inputs():
 
 @needs_marcher
 def test_march_range_runs_the_contracted_kernel_only_where_it_is_exact(monkeypatch):
-    """Contracted float32: the kernel. A gradient asked of t or u (through the jitter or the spacing), float64
-    rays, a step range past the kernel's int32 indices: PyTorch."""
+    """Contracted float32: the kernel. A gradient asked of t or u (through the jitter or the
+    spacing), float64 rays, a step range past the kernel's int32 indices: PyTorch."""
     calls = []
     real = kernels.march_range_contracted
     monkeypatch.setattr(kernels, "march_range_contracted", lambda *a: calls.append(1) or real(*a))
@@ -366,7 +371,8 @@ def test_march_range_runs_the_contracted_kernel_only_where_it_is_exact(monkeypat
 
 
 def _contracted_scene_model():
-    """A small contracted model over a scene grid, and rays from cameras inside the box and outside it."""
+    """A small contracted model over a scene grid,
+    and rays from cameras inside the box and outside it."""
     m = _contracted_model()
     m.grid.occupied.copy_(_scene_grid(m.grid.res).occupied)
     g = torch.Generator().manual_seed(1)
@@ -381,7 +387,8 @@ def _contracted_scene_model():
 
 
 def _marched_contracted(m, rays):
-    """What the contracted marcher feeds: march, march_terminated, render_terminated and the model's paths."""
+    """What the contracted marcher feeds: march, march_terminated,
+    render_terminated and the model's paths."""
     o, d, near, far = normalise_rays(rays, m.box)
     sp = ray_spacing(o, d, q=m.step * m.sampling.contraction_steps)
     density, field = m._contracted_density, m._contracted_field

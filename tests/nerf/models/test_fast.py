@@ -1,4 +1,5 @@
-"""Fast fields: fused kernel vs reference, hash indexing bounds, occupancy safety, packed rendering."""
+"""Fast fields: fused kernel vs reference, hash indexing bounds, occupancy safety,
+packed rendering."""
 
 from __future__ import annotations
 
@@ -37,7 +38,8 @@ def test_fused_hash_encoding_equals_reference(features, log2t):
     x = torch.rand(3000, 3) * 2.4 - 1.2  # some points outside the box
     x[:10] = torch.tensor([1.0, -1.0, 1.0])  # exactly on the boundary
     fused = kernels.hash_encode(x, table, res)
-    # Same float32 arithmetic as the reference: equal to rounding; float64 reference: to float32 precision.
+    # Same float32 arithmetic as the reference: equal to rounding; float64 reference:
+    # to float32 precision.
     torch.testing.assert_close(fused, hash_encode_reference(x, table, res), atol=2e-6, rtol=1e-5)
     ref = hash_encode_reference(x.double(), table.double(), res)
     torch.testing.assert_close(fused.double(), ref, atol=1e-4, rtol=1e-4)
@@ -99,7 +101,8 @@ def test_occupancy_grid_never_culls_dense_cells():
     grid = OccupancyGrid(32, step=0.01)
     g = torch.Generator().manual_seed(1)
     grid.update(field.density, g)
-    # Sample every cell densely (4^3 points); any cell holding density above the threshold is occupied.
+    # Sample every cell densely (4^3 points);
+    # any cell holding density above the threshold is occupied.
     r = grid.res
     sub = (
         torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5
@@ -183,7 +186,8 @@ def test_ablation_switches_on_the_fast_field():
 
 
 def test_one_pass_rendering_equals_packed_compositing():
-    """The gradient-free renderer (one field evaluation per sample) equals the training-path compositing."""
+    """The gradient-free renderer (one field evaluation per sample)
+    equals the training-path compositing."""
     field = SphereField()
     g = torch.Generator().manual_seed(3)
     o = torch.tensor([[0.0, 0.0, 3.0]]).expand(300, 3)
@@ -222,7 +226,8 @@ def test_samples_per_ray_is_a_float_mean_even_without_samples():
 
 
 def test_the_docs_name_only_the_kernels_that_exist():
-    """The fused kernels are the C++/OpenMP CPU sources in nerf/kernels/csrc; no docstring promises a CUDA one."""
+    """The fused kernels are the C++/OpenMP CPU sources in nerf/kernels/csrc;
+    no docstring promises a CUDA one."""
     csrc = Path(kernels.__file__).parent / "csrc"
     assert sorted(p.name for p in csrc.iterdir() if p.suffix in (".cpp", ".cu", ".cuh")) == [
         "hashgrid.cpp",
@@ -295,8 +300,8 @@ def test_the_regularisers_are_returned_only_when_asked_and_only_while_training(c
 
 
 def test_the_opponent_colour_basis_is_a_rotation_of_the_rgb_head():
-    # The same field in either basis: the RGB head whose last layer is the opponent head's rotated into
-    # RGB gives the same colours (only the optimiser sees a different parameterisation).
+    # The same field in either basis: the RGB head whose last layer is the opponent head's rotated
+    # into RGB gives the same colours (only the optimiser sees a different parameterisation).
     from nerf.components.colour import OPPONENT
 
     cfg = HashGridFieldConfig(

@@ -1,4 +1,5 @@
-"""Renderer: scale invariance from 1e-3 to 1e4, rays that miss, and a cross-renderer check with Mitsuba."""
+"""Renderer: scale invariance from 1e-3 to 1e4, rays that miss,
+and a cross-renderer check with Mitsuba."""
 
 from __future__ import annotations
 
@@ -76,7 +77,8 @@ def test_rays_missing_the_box_render_background():
 
 @pytest.mark.parametrize("hierarchical,expected", [(True, 8 * 2 + 4), (False, 8)])
 def test_samples_per_ray_is_a_float(hierarchical, expected):
-    """``RenderResult.n_samples`` has one type for both models: a float (the fast model's is a mean)."""
+    """``RenderResult.n_samples`` has one type for both models:
+    a float (the fast model's is a mean)."""
     f = sphere_field()
     o, d = grid_rays((0.0, 0.0, 3.0), n=2)
     r = render_rays(

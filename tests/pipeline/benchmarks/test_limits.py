@@ -1,4 +1,5 @@
-"""Roofline bench: cost formulas by hand, the phased forward against the model's, limits at tiny sizes."""
+"""Roofline bench: cost formulas by hand, the phased forward against the model's,
+limits at tiny sizes."""
 
 from __future__ import annotations
 

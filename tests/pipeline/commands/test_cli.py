@@ -101,7 +101,8 @@ def test_train_on_a_missing_dataset_exits_2_and_names_it(tmp_path, capsys):
 
 
 def test_run_plans_a_users_capture(tmp_path):
-    """``nerflab run --images`` / ``--video`` / the capture scene: the steps, their inputs and the truth."""
+    """``nerflab run --images`` / ``--video`` / the capture scene: the steps,
+    their inputs and the truth."""
     from pipeline.orchestrate import runner as r
 
     images = tmp_path / "phone" / "images"

@@ -12,11 +12,15 @@ DOC = Path(__file__).resolve().parents[3] / "docs" / "cli.md"
 
 @pytest.mark.skipif(
     f"{sys.version_info[0]}.{sys.version_info[1]}" != PYTHON_OF_REFERENCE,
-    reason=f"docs/cli.md is generated with Python {PYTHON_OF_REFERENCE} (argparse's layout differs)",
+    reason=(
+        f"docs/cli.md is generated with Python {PYTHON_OF_REFERENCE} (argparse's layout differs)"
+    ),
 )
 def test_the_cli_reference_is_up_to_date():
     assert DOC.is_file(), "docs/cli.md is missing: run `make docs`"
-    assert DOC.read_text() == reference_markdown(), "docs/cli.md drifted from the parsers: run `make docs`"
+    assert DOC.read_text() == reference_markdown(), (
+        "docs/cli.md drifted from the parsers: run `make docs`"
+    )
 
 
 def test_the_reference_has_every_subcommand_with_its_options():

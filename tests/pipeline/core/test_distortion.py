@@ -24,7 +24,8 @@ PHONE = Distortion(k1=-0.12, k2=0.03, p1=0.001, p2=-0.0015)
 
 
 def test_closed_form_radial_point():
-    # (0.5, 0): r2 = 0.25, radial = 1 + k1/4 + k2/16; p2 adds p2 (r2 + 2 x^2) = 0.75 p2 to x, p1 r2 to y
+    # (0.5, 0): r2 = 0.25, radial = 1 + k1/4 + k2/16; p2 adds p2 (r2 + 2 x^2) = 0.75 p2 to x,
+    # p1 r2 to y
     d = Distortion(k1=-0.2, k2=0.08, p1=0.01, p2=0.02)
     out = distort(np.array([0.5, 0.0]), d)
     assert out[0] == pytest.approx(0.5 * (1 - 0.05 + 0.005) + 0.75 * 0.02)

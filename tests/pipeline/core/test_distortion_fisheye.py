@@ -1,5 +1,6 @@
-"""The OpenCV fisheye (equidistant) model in pipeline.core.distortion: closed forms, its inverse, its
-Jacobian, OpenCV's own cv2.fisheye as the oracle (where cv2 is installed), and what it refuses."""
+"""The OpenCV fisheye (equidistant) model in pipeline.core.distortion: closed forms, its inverse,
+its Jacobian, OpenCV's own cv2.fisheye as the oracle (where cv2 is installed), and what it
+refuses."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Geometry scores (pipeline.core.geometry_metrics): closed forms on planes, spheres and known shifts."""
+"""Geometry scores (pipeline.core.geometry_metrics): closed forms on planes,
+spheres and known shifts."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from tests.helpers import random_rotation
 
 
 def grid_patch(n: int = 20, side: float = 1.0, z: float = 0.0) -> Mesh:
-    """A square ``side x side`` patch of the plane ``z``, ``n x n`` quads split in two, normals +Z."""
+    """A square ``side x side`` patch of the plane ``z``, ``n x n`` quads split in two,
+    normals +Z."""
     u = np.linspace(0.0, side, n + 1)
     x, y = np.meshgrid(u, u, indexing="ij")
     v = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
@@ -109,7 +111,8 @@ def test_anchors_cover_a_large_face():
 
 
 def test_distance_to_mesh_matches_brute_force_on_a_mixed_mesh():
-    """Small and large faces together (a sphere on a ground of two big triangles), against testing every face."""
+    """Small and large faces together (a sphere on a ground of two big triangles),
+    against testing every face."""
     sphere = icosphere(0.5, 2)
     ground = Mesh(
         np.array([[-6.0, -6, -0.6], [6, -6, -0.6], [6, 6, -0.6], [-6, 6, -0.6]]),
@@ -141,8 +144,9 @@ def test_a_mesh_against_itself_scores_zero_and_full_fscore():
 
 @pytest.mark.parametrize("shift", [1e-4, 0.01, 0.3])
 def test_chamfer_of_a_plane_patch_shifted_along_its_normal_is_the_shift(shift):
-    """Every point of the patch lies straight below a point of its copy at ``z = shift`` (the copy has the same
-    outline), and nothing of the copy is nearer: both directed distances are exactly the shift."""
+    """Every point of the patch lies straight below a point of its copy at ``z = shift`` (the copy
+    has the same outline), and nothing of the copy is nearer: both directed distances are exactly
+    the shift."""
     a, b = grid_patch(10), grid_patch(10, z=shift)
     assert gm.chamfer_l1(a, b, n=5000) == pytest.approx(shift, rel=1e-9)
     _, acc, comp = gm.compare_surfaces(
@@ -153,7 +157,8 @@ def test_chamfer_of_a_plane_patch_shifted_along_its_normal_is_the_shift(shift):
 
 
 def test_chamfer_of_concentric_spheres_is_the_radius_difference():
-    """Two concentric spheres of radii 1 and 1.1 (finely tessellated): 0.1 up to the flat facets' sag."""
+    """Two concentric spheres of radii 1 and 1.1 (finely tessellated):
+    0.1 up to the flat facets' sag."""
     a, b = icosphere(1.0, 3), icosphere(1.1, 3)
     assert gm.chamfer_l1(a, b, n=5000) == pytest.approx(0.1, abs=3e-3)
 

@@ -104,7 +104,8 @@ def test_depth_png_in_millimetres(tmp_path):
 
 
 def test_ngp_aabb_scale_and_box():
-    # half-side 1 at scale 0.33: 2 * 0.33 * 1 = 0.66 <= 1; half-side 2: 1.32 -> 2; 100: 66 -> 128 (the cap)
+    # half-side 1 at scale 0.33: 2 * 0.33 * 1 = 0.66 <= 1; half-side 2: 1.32 -> 2;
+    # 100: 66 -> 128 (the cap)
     assert ngp_aabb_scale([-1, -1, -1], [1, 0.5, 1]) == 1
     assert ngp_aabb_scale([-2, 0, 0], [0, 0, 0]) == 2
     assert ngp_aabb_scale([-1000, 0, 0], [0, 0, 0]) == 128

@@ -87,7 +87,8 @@ def test_colour_errors_closed_forms():
     e = metrics.colour_errors(np.full((2, 2, 3), 0.5), np.full((2, 2, 3), 0.2))
     dl = metrics.lab_from_srgb(np.full(3, 0.5))[0] - metrics.lab_from_srgb(np.full(3, 0.2))[0]
     assert e["delta_e"] == pytest.approx(dl) and e["chroma_bias"] == pytest.approx(0.0, abs=1e-9)
-    # pulling colours towards their grey (desaturation) gives a negative chroma bias, growing with the pull
+    # pulling colours towards their grey (desaturation) gives a negative chroma bias,
+    # growing with the pull
     lum = img @ [0.2126, 0.7152, 0.0722]
     biases = [
         metrics.colour_errors(img * (1 - k) + k * lum[..., None], img)["chroma_bias"]

@@ -101,7 +101,8 @@ def test_rotation_to_align():
 
 
 def test_colmap_pose_conversion_round_trip_and_rays_hit_the_same_points():
-    """COLMAP's cam_from_world (OpenCV) -> OpenGL camera-to-world; pixel rays pass through the projected points."""
+    """COLMAP's cam_from_world (OpenCV) -> OpenGL camera-to-world;
+    pixel rays pass through the projected points."""
     rng = np.random.default_rng(4)
     r = random_rotation(rng)
     t = rng.normal(size=3)

@@ -14,35 +14,18 @@ import torch
 from skimage.metrics import structural_similarity
 
 import pipeline.eval.score
-from nerf import config as C
-from nerf.trainer import train
 from pipeline.commands.main import main as nerflab_main
 from pipeline.core.imageio import linear_from_srgb, read_png, srgb_from_linear
 from pipeline.eval.evaluation import EvalError, run_eval
 from pipeline.orchestrate import runner as R
-
-TINY = C.replace(
-    C.get_preset("fast"),
-    preset="tiny-fast",
-    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
-    sampling={"march_steps": 64, "occupancy_resolution": 16},
-    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
-)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_sphere, tmp_path_factory):
-    run = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, run)
-    return run
-
+from tests.helpers import TINY_FAST
 
 HALF_STEP = 0.5 / 255  # the largest rounding error of an 8-bit PNG
 
 
 def truth_srgb(ds: Path, name: str) -> np.ndarray:
-    """``[h, w, 3]`` the protocol's truth straight from the dataset's PNG: c a + (1 - a) bg in linear
-    space, bg white (``background: auto`` behind RGBA images), then sRGB-encoded."""
+    """``[h, w, 3]`` the protocol's truth straight from the dataset's PNG: c a + (1 - a) bg in
+    linear space, bg white (``background: auto`` behind RGBA images), then sRGB-encoded."""
     rgba = read_png(ds / name)
     a = rgba[..., 3:4]
     return srgb_from_linear(linear_from_srgb(rgba[..., :3]) * a + (1.0 - a))
@@ -83,7 +66,8 @@ def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
             abs=2e-3,
         )
         # The third panel maps e = 4 x the mean absolute difference to red = min(1.5 e, 1). From the
-        # rounded panels e is off by at most 4 x 2 half steps, red by 1.5 x that plus its own rounding.
+        # rounded panels e is off by at most 4 x 2 half steps,
+        # red by 1.5 x that plus its own rounding.
         e = np.clip(4 * np.abs(pred - truth).mean(-1), 0, 1)
         np.testing.assert_allclose(
             error[..., 0], np.clip(1.5 * e, 0, 1), atol=1.5 * 4 * 2 * HALF_STEP + HALF_STEP
@@ -92,7 +76,7 @@ def test_eval_writes_metrics_views_and_report(tiny_run, tiny_sphere, tmp_path):
     for key in ("psnr", "ssim", "depth_abs_rel", "depth_rmse", "mask_iou"):
         assert s[key] == pytest.approx(np.mean([v[key] for v in j["views"]]), rel=1e-12), key
     assert s["lpips"] is None and "absent" in j["protocol"]["lpips"]
-    assert s["image_size"] == [32, 32] and s["checkpoint_step"] == TINY.train.iters
+    assert s["image_size"] == [32, 32] and s["checkpoint_step"] == TINY_FAST.train.iters
     assert j["protocol"]["colour_space"].startswith("sRGB")
     assert "synth" in j["stages"] and j["stages"]["train"]["preset"] == "tiny-fast"
     page = (out / "index.html").read_text()
@@ -169,6 +153,18 @@ def test_eval_keeps_an_earlier_report_when_it_fails(tiny_run, tmp_path, tiny_sph
     assert (out / "metrics.json").read_text() == before
 
 
+def headless_chromium(chromium: str, profile: Path, *args: str) -> subprocess.CompletedProcess:
+    """``chromium --headless`` with no sandbox, GPU or background networking, its profile in
+    ``profile``, ``args`` after those; output captured, 2 minutes at the most."""
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+    return subprocess.run(
+        [chromium, *flags, f"--user-data-dir={profile}", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
 def test_report_renders_in_headless_chromium(tiny_run, tmp_path):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -176,41 +172,12 @@ def test_report_renders_in_headless_chromium(tiny_run, tmp_path):
     out = tmp_path / "eval"
     run_eval(tiny_run, out)
     shot = tmp_path / "shot.png"
-    r = subprocess.run(
-        [
-            chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-            f"--user-data-dir={tmp_path / 'ud'}",
-            f"--screenshot={shot}",
-            "--window-size=1200,900",
-            (out / "index.html").as_uri(),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    page = (out / "index.html").as_uri()
+    quiet = ["--disable-component-update", "--disable-sync", "--no-first-run"]
+    screenshot = [f"--screenshot={shot}", "--window-size=1200,900"]
+    r = headless_chromium(chromium, tmp_path / "ud", *quiet, *screenshot, page)
     assert shot.is_file() and shot.stat().st_size > 10_000, r.stderr[-2000:]
-    dom = subprocess.run(
-        [
-            chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            f"--user-data-dir={tmp_path / 'ud2'}",
-            "--dump-dom",
-            (out / "index.html").as_uri(),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    ).stdout
+    dom = headless_chromium(chromium, tmp_path / "ud2", "--dump-dom", page).stdout
     assert 'id="summary"' in dom and "Test PSNR" in dom
 
 
@@ -317,7 +284,8 @@ def test_run_runs_the_pipeline(tmp_path, monkeypatch):
 
 
 def test_affine_colour_protocols_of_an_exact_affine_transform_are_the_closed_forms():
-    """An image that is an exact affine colour map of the render: both appearance PSNRs are the cap."""
+    """An image that is an exact affine colour map of the render:
+    both appearance PSNRs are the cap."""
     g = np.random.default_rng(0)
     pred = g.uniform(0.0, 1.0, (16, 20, 3))
     m = np.array([[0.7, 0.1, 0.0], [0.0, 0.8, 0.1], [0.1, 0.0, 0.7]])
@@ -328,7 +296,8 @@ def test_affine_colour_protocols_of_an_exact_affine_transform_are_the_closed_for
     assert pipeline.eval.score.psnr_left_right(pred, truth) == 100.0
     raw = -10 * np.log10(np.mean((pred - truth) ** 2))
     assert raw < 30
-    # The left/right protocol only sees the left half: a map that differs on the right is not fitted.
+    # The left/right protocol only sees the left half:
+    # a map that differs on the right is not fitted.
     other = truth.copy()
     other[:, 10:] = pred[:, 10:] * 0.5
     assert pipeline.eval.score.psnr_left_right(pred, other) < 30
@@ -367,8 +336,8 @@ def test_eval_reports_the_appearance_protocols_beside_the_raw_psnr(
 
 
 def test_recovered_cameras_are_never_mapped_twice(tmp_path):
-    """A pose dataset scored against itself (no truth beside it, or named with --data) renders its own
-    recovered cameras; only a truth dataset's cameras go through the pose stage's Sim(3)."""
+    """A pose dataset scored against itself (no truth beside it, or named with --data) renders its
+    own recovered cameras; only a truth dataset's cameras go through the pose stage's Sim(3)."""
     from pipeline.core.sim3 import Sim3
     from pipeline.eval.evaluation import TruthSource, truth_source
 

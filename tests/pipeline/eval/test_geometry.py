@@ -1,4 +1,5 @@
-"""Geometry in the eval stage (pipeline.eval.geometry), the export CLI, the bench and the batch table."""
+"""Geometry in the eval stage (pipeline.eval.geometry), the export CLI,
+the bench and the batch table."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import pytest
 import pipeline.eval.geometry as G
 from nerf.export.mesh import ExportConfig, SurfaceMesh, density_grid
 from nerf.inference import open_run
-from nerf.trainer import train
 from pipeline.benchmarks import regression as bench
 from pipeline.commands.main import main
 from pipeline.core import geometry_metrics as gm
@@ -18,18 +18,11 @@ from pipeline.core.meshio import read_mesh, read_points
 from pipeline.core.sim3 import Sim3
 from pipeline.eval.evaluation import run_eval
 from tests.helpers import random_rotation
-from tests.pipeline.eval.test_eval import TINY
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_sphere, tmp_path_factory):
-    run = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, run)
-    return run
 
 
 def exporting(mesh: gm.Mesh):
-    """A stand-in for :func:`nerf.export.mesh.export_mesh` that returns ``mesh`` (the model's frame)."""
+    """A stand-in for :func:`nerf.export.mesh.export_mesh` that returns ``mesh``
+    (the model's frame)."""
 
     def fake(run, cfg, progress=None, grid=None):
         return SurfaceMesh(mesh.vertices, mesh.faces, np.zeros_like(mesh.vertices), None), {
@@ -46,8 +39,8 @@ def test_the_true_mesh_as_prediction_scores_perfectly_and_is_reported(
     monkeypatch.setattr(G, "export_mesh", exporting(truth))
     m = run_eval(tiny_run, tmp_path / "eval")
     s = m["summary"]
-    # 0 up to the candidate search's bound (a sample on a long thin pole triangle of the UV sphere may be
-    # measured to its neighbour: pipeline.core.geometry_metrics.distance_to_mesh)
+    # 0 up to the candidate search's bound (a sample on a long thin pole triangle of the UV sphere
+    # may be measured to its neighbour: pipeline.core.geometry_metrics.distance_to_mesh)
     assert (
         s["chamfer_l1"] == pytest.approx(0.0, abs=1e-5)
         and s["fscore_1pct"] == 1.0
@@ -68,8 +61,9 @@ def test_the_true_mesh_as_prediction_scores_perfectly_and_is_reported(
 
 
 def test_a_run_on_recovered_poses_is_mapped_through_the_sim3(tiny_sphere, tmp_path):
-    """The prediction lies in the reconstruction's frame (the truth mapped by recon_from_true); mapped back by
-    the pose stage's sim3_true_from_recon it coincides with the truth: a wrong map would be far off."""
+    """The prediction lies in the reconstruction's frame (the truth mapped by recon_from_true);
+    mapped back by the pose stage's sim3_true_from_recon it coincides with the truth: a wrong map
+    would be far off."""
     rng = np.random.default_rng(2)
     recon_from_true = Sim3(0.29, random_rotation(rng), rng.normal(size=3))
     pose_dir = tmp_path / "pose"

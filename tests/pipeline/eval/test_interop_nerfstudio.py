@@ -2,7 +2,7 @@
 
 Skipped without nerfstudio. It is an optional tool, not a dependency; install it beside our torch
 with ``pip install --no-deps nerfstudio==1.1.5 jaxtyping wadler_lindig rich markdown-it-py mdurl
-appdirs requests opencv-python-headless`` (README, "Interop"). Its parsers import a few modules they
+appdirs requests opencv-python-headless`` (docs/interop.md). Its parsers import a few modules they
 never use here (``torch.utils.tensorboard`` wants the tensorboard package, ``newrawpy``, and
 ``open3d`` for reading the PLY); where those are absent they are stubbed, open3d by a reader of the
 binary PLY layout :func:`pipeline.pose.output.write_point_ply` writes.
@@ -25,8 +25,8 @@ from pipeline.core.colmap_io import read_model
 from synth.layouts import write_blender_layout, write_nerfstudio_layout
 
 INSTALL = (
-    "pip install --no-deps nerfstudio==1.1.5 jaxtyping wadler_lindig rich markdown-it-py mdurl appdirs "
-    "requests opencv-python-headless"
+    "pip install --no-deps nerfstudio==1.1.5 jaxtyping wadler_lindig rich "
+    "markdown-it-py mdurl appdirs requests opencv-python-headless"
 )
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("nerfstudio") is None or importlib.util.find_spec("cv2") is None,
@@ -35,7 +35,8 @@ pytestmark = pytest.mark.skipif(
 
 
 def _read_ply(path: str):
-    """open3d.io.read_point_cloud's stand-in: the binary PLY of write_point_ply (xyz float32, rgb uint8)."""
+    """open3d.io.read_point_cloud's stand-in: the binary PLY of write_point_ply (xyz float32,
+    rgb uint8)."""
     raw = Path(path).read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     n = int(
@@ -102,13 +103,15 @@ def test_nerfstudio_layout_gives_true_depths_without_flags(ns, tiny_sphere, tmp_
         assert np.array_equal(z_ns > 0, surface)
         errors.append(np.abs(z_ns - z_true)[surface].max())
     print(
-        f"nerfstudio depth vs truth: max |error| {max(errors) * 1e3:.3f} mm over {len(errors)} views"
+        f"nerfstudio depth vs truth: max |error| {max(errors) * 1e3:.3f} mm "
+        f"over {len(errors)} views"
     )
     assert max(errors) <= 0.5e-3 + 1e-5  # half a millimetre: the PNG's rounding
 
 
 def test_nerflab_layout_gives_true_depths_without_flags(ns, tiny_sphere):
-    """Our own layout: splits, masks, poses, and its depth PNGs read as true depths at nerfstudio's defaults."""
+    """Our own layout: splits, masks, poses,
+    and its depth PNGs read as true depths at nerfstudio's defaults."""
     outputs = (
         ns.nerfstudio.NerfstudioDataParserConfig(data=tiny_sphere)
         .setup()
@@ -177,7 +180,8 @@ def test_pose_dataset_round_trips_to_colmap_exactly(ns, pose_out):
     spread = np.linalg.norm(ref[:, :, 3] - ref[:, :, 3].mean(0), axis=1).max()
     rot_err = np.abs(back[:, :, :3] - ref[:, :, :3]).max()
     print(
-        f"round trip: max centre error {centre_err.max():.2e} COLMAP units (camera spread {spread:.3g}), "
+        f"round trip: max centre error {centre_err.max():.2e} COLMAP units "
+        f"(camera spread {spread:.3g}), "
         f"max rotation entry error {rot_err:.2e}"
     )
     assert centre_err.max() <= 1e-5 * spread and rot_err <= 1e-5
@@ -208,7 +212,8 @@ def test_pose_dataset_points_align_without_a_prompt(ns, pose_out, monkeypatch):
     front = q[:, 2] > 0
     diff = np.linalg.norm(uv_ns - uv, axis=1)[front]
     print(
-        f"points: {len(xyz_ns)}; projected into the first view with nerfstudio's camera vs COLMAP's: "
+        f"points: {len(xyz_ns)}; projected into the first view "
+        "with nerfstudio's camera vs COLMAP's: "
         f"median {np.median(diff):.2e} px, max {diff.max():.2e} px"
     )
     assert np.median(diff) < 1e-2 and diff.max() < 0.1

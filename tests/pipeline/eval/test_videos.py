@@ -10,9 +10,7 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 
-from nerf import config as C
 from nerf.export.images import PathFrame, PathRender, box_z_range, path_camera
-from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.commands.main import main
 from pipeline.core.conventions import Pinhole, look_at_opengl
@@ -21,14 +19,6 @@ from pipeline.eval.evaluation import run_eval
 from pipeline.eval.report import video_section
 from pipeline.eval.videos import depth_colours, fit_to_budget, frame_z_range, turbo
 from pipeline.pose.video_frames import VideoError, VideoWriter, probe
-
-TINY = C.replace(
-    C.get_preset("fast"),
-    preset="tiny-fast",
-    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
-    sampling={"march_steps": 64, "occupancy_resolution": 16},
-    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
-)
 
 
 def decode(path) -> np.ndarray:
@@ -39,7 +29,7 @@ def decode(path) -> np.ndarray:
     return np.stack([np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader])
 
 
-# --- colours ------------------------------------------------------------------------------------------------------
+# --- colours --------------------------------------------------------------------------------------
 
 
 def test_turbo_runs_from_dark_through_blue_and_green_to_dark_red():
@@ -114,7 +104,7 @@ def test_path_camera_keeps_the_field_of_view_at_sides_of_a_multiple():
     assert path_camera(cam) == cam  # no size asked: the camera itself
 
 
-# --- the encoder ----------------------------------------------------------------------------------------------------
+# --- the encoder ----------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("size", [(32, 48), (31, 33)])
@@ -212,14 +202,7 @@ def test_report_videos_fit_their_time_budget(per_pixel_s, side, frames):
         )
 
 
-# --- a trained run ----------------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_sphere, tmp_path_factory):
-    run = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, run)
-    return run
+# --- a trained run (tiny_run, from tests/pipeline/conftest.py) ------------------------------------
 
 
 @pytest.mark.parametrize("path", ["orbit", "spiral"])

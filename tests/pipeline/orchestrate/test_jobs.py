@@ -1,4 +1,5 @@
-"""Batches of jobs through Ray (:mod:`pipeline.orchestrate.jobs`): scheduling without Ray, and real Ray runs.
+"""Batches of jobs through Ray (:mod:`pipeline.orchestrate.jobs`): scheduling without Ray,
+and real Ray runs.
 
 The real-Ray tests run their Ray part in a network namespace of its own (``unshare -n``, loopback
 up), where 127.0.0.1 is the only address: Ray then cannot bind or advertise any other interface.
@@ -82,7 +83,7 @@ def step_pids(root: Path, name: str) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(d.glob("*.json"))] if d.is_dir() else []
 
 
-# --- without Ray: ordering, dependencies, retries, resumption ---------------------------------------------------
+# --- without Ray: ordering, dependencies, retries, resumption -------------------------------------
 
 
 def test_ordered_puts_dependencies_first_and_refuses_bad_batches(tmp_path):
@@ -135,7 +136,7 @@ def test_without_ray_a_failure_is_retried_reported_and_its_dependents_skipped(
     assert "upstream job 'j1'" in st["j2"].error
     assert res.exit_code == 1 and ("failed", "j1") in events
     assert (tmp_path / "out" / "j0.done").read_text() == "2"  # threads follow the job's CPUs
-    saved = D.read_summary(tmp_path / "logs" / "batch.json")
+    saved = json.loads((tmp_path / "logs" / "batch.json").read_text())
     assert saved["counts"] == {"done": 1, "up to date": 0, "failed": 1, "skipped": 1}
     # Fixed, the batch resumes: the finished job is not rerun, the rest run now.
     monkeypatch.delenv("FAIL_JOB")
@@ -165,7 +166,7 @@ def test_plan_lines_count_gpu_days(tmp_path):
     assert lines[-1].startswith("with 5 GPUs") and lines[-1].endswith("10.0 h")
 
 
-# --- the jobs the commands make ----------------------------------------------------------------------------------
+# --- the jobs the commands make -------------------------------------------------------------------
 
 
 def test_batch_jobs_chain_each_runs_steps_and_share_a_scenes_synth_and_pose(tmp_path):
@@ -240,7 +241,8 @@ def test_tradeoff_and_bench_jobs_take_every_core(tmp_path):
 
 FAKE_CASE = """
 import json, sys
-json.dump({"psnr": 28.0, "ssim": 0.9, "pose_rot_deg": None, "box_side": 1.7, "synth_s": 8.0, "pose_s": None,
+json.dump({"psnr": 28.0, "ssim": 0.9, "pose_rot_deg": None, "box_side": 1.7, "synth_s": 8.0, \
+"pose_s": None,
            "train_s": 40.0, "render_s": 0.2}, open(sys.argv[1], "w"))
 """
 
@@ -314,7 +316,7 @@ def test_a_tradeoff_configuration_is_kept_only_with_its_fingerprint(tmp_path):
     assert not tradeoff.has_kept_result(*args)
 
 
-# --- with a real Ray, in a network namespace of its own ---------------------------------------------------------
+# --- with a real Ray, in a network namespace of its own -------------------------------------------
 
 
 def _netns_available() -> str | None:
@@ -330,7 +332,10 @@ def _netns_available() -> str | None:
         check=False,
     )
     if p.returncode != 0:
-        return f"unshare -n is not permitted here ({p.stderr.strip()}): Ray must not bind non-loopback addresses"
+        return (
+            f"unshare -n is not permitted here ({p.stderr.strip()}): "
+            "Ray must not bind non-loopback addresses"
+        )
     return None
 
 
@@ -396,7 +401,7 @@ def test_a_two_node_cluster_on_loopback_runs_jobs_on_both_nodes(tmp_path):
     assert r["leftover_pids"] == [], r
 
 
-# --- the scenarios (run inside the namespace) ---------------------------------------------------------------------
+# --- the scenarios (run inside the namespace) -----------------------------------------------------
 
 
 def _zombie_or_gone(pid: int) -> bool:
@@ -439,7 +444,8 @@ def scenario_fault(root: Path) -> dict:
 
 
 def _short_temp() -> str:
-    """A short session directory (Ray's socket paths must stay under 107 characters), removed at exit."""
+    """A short session directory (Ray's socket paths must stay under 107 characters),
+    removed at exit."""
     import atexit
     import tempfile
 
@@ -505,7 +511,8 @@ def scenario_cluster(root: Path) -> dict:
 
 
 def _group_gone(pgid: int) -> bool:
-    """True when no live process is left in process group ``pgid`` (one of ours, started in its own session)."""
+    """True when no live process is left in process group ``pgid``
+    (one of ours, started in its own session)."""
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
@@ -547,9 +554,9 @@ open(marker, "w").write(str(x))
 
 
 def scenario_overhead(root: Path, sleep_s: float = 2.0, n: int = 8, busy: int = 30_000_000) -> dict:
-    """The figures of the README: 8 sleep-like jobs one at a time without Ray and through a 1-CPU Ray
-    (the per-job cost of going through Ray), and 2 single-threaded CPU-bound jobs one after the other
-    without Ray and side by side through a 2-CPU Ray."""
+    """The figures of docs/results/cluster.md: 8 sleep-like jobs one at a time without Ray and
+    through a 1-CPU Ray (the per-job cost of going through Ray), and 2 single-threaded CPU-bound
+    jobs one after the other without Ray and side by side through a 2-CPU Ray."""
     out = {}
     for mode, cfg in (
         ("no_ray", D.BatchConfig(root / "a" / "logs", workers=1)),

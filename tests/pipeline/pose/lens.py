@@ -1,4 +1,5 @@
-"""Test helper: a synth dataset seen through a lens with distortion (made by code, never downloaded)."""
+"""Test helper: a synth dataset seen through a lens with distortion (made by code,
+never downloaded)."""
 
 from __future__ import annotations
 
@@ -14,10 +15,10 @@ from pipeline.core.distortion import Distortion, distorted_from_pinhole
 
 
 def distorted_copy(src: Path, dst: Path, d: Distortion, sub: int = 2) -> Path:
-    """``src`` (a synth dataset) rendered again through the lens ``d`` at the same fl_x, fl_y, cx, cy:
-    every image, white-background image and mask is resampled (``sub x sub`` samples per pixel) from the
-    pinhole render, which covers a pincushion lens (k1 > 0) of the same focal length; transforms.json
-    gets the six coefficients and ``"camera_model": "OPENCV"``."""
+    """``src`` (a synth dataset) rendered again through the lens ``d`` at the same fl_x, fl_y, cx,
+    cy: every image, white-background image and mask is resampled (``sub x sub`` samples per pixel)
+    from the pinhole render, which covers a pincushion lens (k1 > 0) of the same focal length;
+    transforms.json gets the six coefficients and ``"camera_model": "OPENCV"``."""
     shutil.copytree(src, dst)
     t = json.loads((dst / "transforms.json").read_text())
     cam = Pinhole(t["fl_x"], t["fl_y"], t["cx"], t["cy"], t["w"], t["h"])

@@ -1,4 +1,5 @@
-"""The truth-free pose check (pipeline/pose/confidence.py) on closed forms and planted wrong poses."""
+"""The truth-free pose check (pipeline/pose/confidence.py)
+on closed forms and planted wrong poses."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ FOCAL = 300.0
 
 
 def ring_of_cameras(n: int) -> dict[str, np.ndarray]:
-    """``n`` OpenCV world_from_cam poses on a ring of radius 4 at height 1, looking at the origin."""
+    """``n`` OpenCV world_from_cam poses on a ring of radius 4 at height 1,
+    looking at the origin."""
     poses = {}
     for i in range(n):
         a = 2 * np.pi * i / n
@@ -41,7 +43,8 @@ def project(world_from_cam: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def matches_of(
     poses: dict[str, np.ndarray], pts: np.ndarray, noise_px: float = 0.0, seed: int = 0
 ) -> list[PairMatches]:
-    """Every pair of neighbouring views (ring distance <= 2) matched on the projections of ``pts``."""
+    """Every pair of neighbouring views (ring distance <= 2)
+    matched on the projections of ``pts``."""
     rng = np.random.default_rng(seed)
     names = sorted(poses)
     out = []
@@ -80,7 +83,8 @@ def test_essential_from_poses_annihilates_true_matches(scene):
     a, b = poses["v00"], poses["v03"]
     d = conf.sampson_distance(project(a, pts), project(b, pts), conf.essential_from_poses(a, b))
     assert d.max() < 1e-12
-    # Scale-free: a similarity of the whole scene leaves E (up to scale) and the distances unchanged.
+    # Scale-free: a similarity of the whole scene leaves E (up to scale)
+    # and the distances unchanged.
     sim = Sim3(2.5, random_rotation(np.random.default_rng(1)), np.array([1.0, -2.0, 0.5]))
     a2, b2 = sim.apply_pose(a[None])[0], sim.apply_pose(b[None])[0]
     assert (
@@ -158,7 +162,8 @@ def test_mapper_agreement_measures_a_view_moved_in_one_reconstruction(scene):
     assert ag["v07"]["rotation_diff_deg"] == pytest.approx(10.0, abs=1e-6)
     assert max(a["rotation_diff_deg"] for n, a in ag.items() if n != "v07") < 1e-6
     assert max(a["centre_diff"] for a in ag.values()) < 1e-9
-    # Both reconstructions trust the view and place it 10 degrees apart: flagged, the other mapper named.
+    # Both reconstructions trust the view and place it 10 degrees apart: flagged,
+    # the other mapper named.
     cfg = conf.ConfidenceConfig()
     a = conf.Assessment(
         "global",

@@ -41,7 +41,8 @@ def test_textured_scene_registers_every_view_accurately(sfm_default, tmp_path):
         "meta.json",
     ):
         assert (out / sub).exists(), sub
-    # The nerf stage reads it unchanged: same split lists (registered views), a box around the object.
+    # The nerf stage reads it unchanged: same split lists (registered views),
+    # a box around the object.
     src = json.loads((sfm_default / "transforms.json").read_text())
     d = load_dataset(out)
     assert [len(d.splits[s]) for s in ("train", "val", "test")] == [
@@ -166,7 +167,10 @@ def _component(names) -> Component:
         ([8, 3], r"split into 2 components \(sizes \[8, 3\]\)"),
         (
             [8],
-            r"only 8 of 10 views registered \(80% < 90%\); unregistered: \['v8.png', 'v9.png'\]; what usually helps",
+            (
+                r"only 8 of 10 views registered \(80% < 90%\); "
+                r"unregistered: \['v8.png', 'v9.png'\]; what usually helps"
+            ),
         ),
     ],
 )

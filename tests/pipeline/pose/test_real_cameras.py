@@ -1,6 +1,6 @@
-"""The pose stage on real-camera problems, end to end with COLMAP on code-made datasets whose truth says
-which poses are wrong: the truth-free confidence check (and its fallback to the other mapper), lens
-distortion (known and estimated; both undistortion conventions) and the CLI flags."""
+"""The pose stage on real-camera problems, end to end with COLMAP on code-made datasets whose truth
+says which poses are wrong: the truth-free confidence check (and its fallback to the other mapper),
+lens distortion (known and estimated; both undistortion conventions) and the CLI flags."""
 
 from __future__ import annotations
 
@@ -34,7 +34,8 @@ def default_20(tmp_path_factory):
 
 @pytest.mark.slow  # two COLMAP runs on a 20-view render (~35 s)
 def test_wrong_global_poses_are_caught_and_the_incremental_ones_kept(default_20, tmp_path):
-    # Without the check the global mapper's reconstruction is delivered: half of its poses are wrong.
+    # Without the check the global mapper's reconstruction is delivered:
+    # half of its poses are wrong.
     off = run_pose(default_20, tmp_path / "off", PoseConfig(mapper="global", confidence=False))
     assert off["mapper"] == "global" and off["confidence"] == {"enabled": False}
     assert off["truth"]["summary"]["n_correct"] <= 14
@@ -152,6 +153,11 @@ def test_auto_keeps_a_pinhole_for_a_pinhole_camera(sfm_default, tmp_path):
     assert t["camera_model"] == "PINHOLE" and "k1" not in t
 
 
+def _pose_flags(cfg) -> tuple:
+    """The settings ``nerflab pose``'s camera and view-rejection flags set."""
+    return cfg.camera_model, cfg.undistort, cfg.reject_blurry, cfg.confidence, cfg.distrusted
+
+
 def test_cli_flags_reach_the_config(tmp_path, monkeypatch):
     seen = {}
 
@@ -179,23 +185,9 @@ def test_cli_flags_reach_the_config(tmp_path, monkeypatch):
         str(tmp_path / "t"),
     ]
     assert main(args) == 2 and seen["truth"] == str(tmp_path / "t")
-    cfg = seen["cfg"]
-    assert (cfg.camera_model, cfg.undistort, cfg.reject_blurry, cfg.confidence, cfg.distrusted) == (
-        "opencv",
-        "rays",
-        False,
-        False,
-        "flag",
-    )
+    assert _pose_flags(seen["cfg"]) == ("opencv", "rays", False, False, "flag")
     main(["pose", str(tmp_path / "in"), "--out", str(tmp_path / "o")])
-    d = seen["cfg"]
-    assert (d.camera_model, d.undistort, d.reject_blurry, d.confidence, d.distrusted) == (
-        "auto",
-        "images",
-        None,
-        True,
-        "drop",
-    )
+    assert _pose_flags(seen["cfg"]) == ("auto", "images", None, True, "drop")  # the defaults
 
 
 def test_known_distortion_a_pinhole_cannot_hold_is_refused(tiny_sphere, tmp_path):
@@ -212,7 +204,10 @@ def test_known_distortion_a_pinhole_cannot_hold_is_refused(tiny_sphere, tmp_path
     (data / "transforms.json").write_text(json.dumps(t))
     with pytest.raises(
         PoseError,
-        match=r"transforms.json: k3 = 0.01, k4 = 0.0: COLMAP's OPENCV model has k1, k2, p1, p2 only",
+        match=(
+            r"transforms.json: k3 = 0.01, k4 = 0.0: "
+            r"COLMAP's OPENCV model has k1, k2, p1, p2 only"
+        ),
     ):
         run_pose(data, tmp_path / "out", PoseConfig())
     assert not (tmp_path / "out").exists()
@@ -221,7 +216,8 @@ def test_known_distortion_a_pinhole_cannot_hold_is_refused(tiny_sphere, tmp_path
 @pytest.fixture(scope="module")
 def phone_capture(tmp_path_factory):
     """``synth --scene capture`` at 256x256: a bare folder of JPEGs through a barrel lens
-    (k1 = -0.08), exposure and white-balance drift, noise, 0.6 px motion blur; the truth apart in truth/."""
+    (k1 = -0.08), exposure and white-balance drift, noise, 0.6 px motion blur;
+    the truth apart in truth/."""
     out = tmp_path_factory.mktemp("ds") / "capture"
     synthesize(
         "capture", out, RenderConfig(res=256, spp=32, seed=0, layout="capture", jpeg_quality=90)
@@ -247,7 +243,8 @@ def test_a_phone_capture_gets_its_lens_from_the_data(phone_capture, tmp_path):
     )
     ti = r["truth"]["intrinsics"]  # scored against truth/transforms.json
     assert ti["k1"]["true"] == -0.08 and ti["k1_error_pct"] < 20
-    # the points triangulated again with the refined lens (colmap.retriangulate): the issue's <= 0.5 %
+    # the points triangulated again with the refined lens (colmap.retriangulate):
+    # the issue's <= 0.5 %
     assert (
         cm["retriangulated"].startswith("points triangulated again")
         and abs(ti["focal_error_pct"]) < 0.5
@@ -336,7 +333,8 @@ def test_known_intrinsics_become_a_fixed_colmap_camera():
 
 
 def test_the_second_pass_over_the_lens_stands_down_when_colmap_fails_or_a_view_is_lost(monkeypatch):
-    """A lens whose second pass COLMAP refuses, or which loses a view, keeps its refinement in place."""
+    """A lens whose second pass COLMAP refuses, or which loses a view,
+    keeps its refinement in place."""
 
     def comp(names):
         return Component(

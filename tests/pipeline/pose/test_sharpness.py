@@ -1,4 +1,5 @@
-"""Blurry-frame rejection (pipeline/pose/sharpness.py) and its place in the pose stage's input checks."""
+"""Blurry-frame rejection (pipeline/pose/sharpness.py)
+and its place in the pose stage's input checks."""
 
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ def frames(n: int = 7, size: int = 48, seed: int = 0) -> list[np.ndarray]:
 
 def test_laplacian_variance_closed_forms():
     assert laplacian_variance(np.full((9, 9, 3), 0.3)) == 0.0
-    # A one-pixel checkerboard 0.5 +- 0.25: every interior Laplacian is -+8 * 0.25 = -+2, so var = 4.
+    # A one-pixel checkerboard 0.5 +- 0.25: every interior Laplacian is -+8 * 0.25 = -+2,
+    # so var = 4.
     i, j = np.meshgrid(np.arange(10), np.arange(12), indexing="ij")
     board = 0.5 + 0.25 * (-1.0) ** (i + j)
     assert laplacian_variance(board) == pytest.approx(4.0)
@@ -38,7 +40,8 @@ def test_laplacian_variance_closed_forms():
 
 
 def test_neighbour_ratios_compare_with_the_median_of_two_each_side():
-    # view 2 sees [1, 1, 1, 1]; the ends use the neighbours they have: view 0 sees [1, 0.25] -> median 0.625
+    # view 2 sees [1, 1, 1, 1]; the ends use the neighbours they have:
+    # view 0 sees [1, 0.25] -> median 0.625
     assert neighbour_ratios([1.0, 1.0, 0.25, 1.0, 1.0]) == [1.6, 1.0, 0.25, 1.0, 1.6]
     assert neighbour_ratios([1.0, 2.0, 0.25])[0] == pytest.approx(1 / 1.125)
     assert neighbour_ratios([0.0, 0.0]) == [float("inf"), float("inf")]

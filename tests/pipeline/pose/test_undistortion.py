@@ -1,5 +1,5 @@
-"""The two undistortion conventions of the pose stage's output against a closed form: known 3D points
-seen through a distorted camera.
+"""The two undistortion conventions of the pose stage's output against a closed form: known 3D
+points seen through a distorted camera.
 
 ``images``: the written image is the undistorted pinhole's, so a blob drawn at a point's distorted
 projection lands at its *pinhole* projection ``K X/Z``. ``rays``: the image is untouched and the
@@ -22,7 +22,8 @@ from pipeline.pose.output import Normalised, write_dataset
 
 LENS = Distortion(k1=-0.3, k2=0.04, p1=0.002, p2=-0.0015)
 CAM = Pinhole(70.0, 72.0, 40.5, 38.0, 80, 76, LENS)
-# Points in front of the OpenGL camera at the origin (looking down -Z, +Y up), spread over the image.
+# Points in front of the OpenGL camera at the origin (looking down -Z, +Y up),
+# spread over the image.
 POINTS = np.array(
     [[0.0, 0.0, -3.0], [0.9, 0.6, -2.5], [-1.0, 0.8, -3.0], [0.8, -0.9, -2.8], [-0.7, -0.7, -2.2]]
 )
@@ -36,8 +37,9 @@ def ideal_pixels(points: np.ndarray, cam: Pinhole) -> np.ndarray:
 
 
 def distorted_blobs(points: np.ndarray, cam: Pinhole) -> np.ndarray:
-    """``[h, w, 3]`` image of the distorted camera: a Gaussian blob (sigma SIGMA_PX on the ideal image)
-    around every point, i.e. each pixel centre undistorted onto the ideal plane and the blobs evaluated there."""
+    """``[h, w, 3]`` image of the distorted camera: a Gaussian blob (sigma SIGMA_PX on the ideal
+    image) around every point, i.e. each pixel centre undistorted onto the ideal plane and the blobs
+    evaluated there."""
     xy, _ = undistort(normalised_from_pixels(pixel_centres(cam), cam), cam.distortion)
     uv_ideal = np.stack(
         [xy[..., 0] * cam.fl_x + cam.cx, xy[..., 1] * cam.fl_y + cam.cy], -1
@@ -49,7 +51,8 @@ def distorted_blobs(points: np.ndarray, cam: Pinhole) -> np.ndarray:
 
 
 def centroids(img: np.ndarray, near: np.ndarray, radius: float = 5.0) -> np.ndarray:
-    """``[n, 2]`` intensity centroids of ``img`` (pixel centres at +0.5) within ``radius`` of each of ``near``."""
+    """``[n, 2]`` intensity centroids of ``img`` (pixel centres at +0.5)
+    within ``radius`` of each of ``near``."""
     g = img[..., 0] if img.ndim == 3 else img
     uv = pixel_centres(Pinhole(1, 1, 0, 0, g.shape[1], g.shape[0]))
     out = []

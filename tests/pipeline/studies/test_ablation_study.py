@@ -90,7 +90,8 @@ def test_a_finished_row_is_retrained_when_its_protocol_changes_it(setting, value
         key = ablation.row_key(make(row, TINY, 8), "synth-fp", TINY.test_views)
         assert ablation.row_key(make(row, TINY, 8), "synth-fp", TINY.test_views) == key  # stable
         moved = ablation.row_key(make(row, changed, 8), "synth-fp", changed.test_views)
-        # The fast model has no MLP size or N_c / N_f to change, and takes at least 1024 rays per step.
+        # The fast model has no MLP size or N_c / N_f to change,
+        # and takes at least 1024 rays per step.
         unused = model == "fast" and setting in ("batch", "width", "depth", "n_coarse", "n_fine")
         assert (moved == key) == unused, (row, setting)
 

@@ -1,5 +1,5 @@
-"""The capture study's plan: every artefact alone, all together, and each handling feature switched off
-where it handles an artefact; the synth arguments render exactly the capture each case names."""
+"""The capture study's plan: every artefact alone, all together, and each handling feature switched
+off where it handles an artefact; the synth arguments render exactly the capture each case names."""
 
 from __future__ import annotations
 

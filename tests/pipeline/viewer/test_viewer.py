@@ -20,25 +20,16 @@ from nerf.trainer import train
 from pipeline.core.conventions import look_at_opengl
 from pipeline.viewer.server import (
     box_segments,
+    dataset_sparse_points,
     matrix_from_quaternion,
     pose_from_viser,
     quaternion_from_matrix,
-    sparse_points,
     viewer_camera,
     viser_from_pose,
 )
-from tests.helpers import random_rotation
+from tests.helpers import TINY_FAST, random_rotation
 
-TINY = C.replace(
-    C.get_preset("fast"),
-    preset="tiny-fast",
-    field={"levels": 4, "log2_table_size": 12, "finest_resolution": 64, "hidden_width": 16},
-    sampling={"march_steps": 64, "occupancy_resolution": 16},
-    train={"iters": 20, "batch_rays": 256, "val_every": 0, "ckpt_every": 10},
-)
-
-
-# --- pure parts --------------------------------------------------------------------------------------------------
+# --- pure parts -----------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -102,15 +93,15 @@ def test_sparse_points_of_a_pose_dataset_are_mapped_into_its_frame(tmp_path):
         "# 3D point list\n"
         + "".join(f"{k} {x} {y} {z} 10 20 30 0.5 1 2\n" for k, (x, y, z) in enumerate(p))
     )
-    pts = sparse_points(tmp_path)
+    pts = dataset_sparse_points(tmp_path)
     np.testing.assert_allclose(
         pts.xyz, scale * (p @ transform[:, :3].T + transform[:, 3]), atol=1e-12
     )
     assert pts.rgb.tolist() == [[10, 20, 30]] * 2
-    assert sparse_points(tmp_path / "nowhere") is None
+    assert dataset_sparse_points(tmp_path / "nowhere") is None
 
 
-# --- the page -------------------------------------------------------------------------------------------------------
+# --- the page -------------------------------------------------------------------------------------
 
 
 def chromium_path() -> str | None:
@@ -124,8 +115,9 @@ def chromium_path() -> str | None:
 def screenshot(
     url: str, out_png: Path, user_dir: Path, ready, size=(960, 640), timeout_s: float = 60.0
 ) -> dict:
-    """Open ``url`` in headless Chromium, wait until ``ready()`` (server-side state), give the page a
-    moment to draw, and write a screenshot; returns what the page reported (canvas count and size).
+    """Open ``url`` in headless Chromium, wait until ``ready()`` (server-side state), give the page
+    a moment to draw, and write a screenshot; returns what the page reported (canvas count and
+    size).
 
     Chrome DevTools over its websocket (the ``websockets`` package viser brings)."""
     from websockets.sync.client import connect
@@ -155,7 +147,8 @@ def screenshot(
         while not port_file.is_file() or not port_file.read_text().strip():
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise RuntimeError(
-                    f"chromium did not start: {proc.stderr.read().decode()[-2000:] if proc.poll() else ''}"
+                    "chromium did not start: "
+                    f"{proc.stderr.read().decode()[-2000:] if proc.poll() else ''}"
                 )
             time.sleep(0.1)
         port = int(port_file.read_text().split()[0])
@@ -187,7 +180,8 @@ def screenshot(
                 "Runtime.evaluate",
                 returnByValue=True,
                 expression=(
-                    "JSON.stringify([...document.querySelectorAll('canvas')].map(c => [c.width, c.height]))"
+                    "JSON.stringify([...document.querySelectorAll('canvas')]"
+                    ".map(c => [c.width, c.height]))"
                 ),
             )
             shot = call("Page.captureScreenshot", format="png")
@@ -199,13 +193,6 @@ def screenshot(
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_sphere, tmp_path_factory):
-    run = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, run)
-    return run
 
 
 def test_viewer_page_shows_the_cameras_and_the_field_in_headless_chromium(tiny_run, tmp_path):
@@ -246,13 +233,13 @@ def test_training_feed_hands_the_viewer_copies_of_the_live_model(tiny_sphere, tm
     pytest.importorskip("viser", reason="viser is not installed (pip install 'nerflab[view]')")
     from pipeline.viewer.server import FieldViewer, TrainingFeed, ViewerConfig, scene_from_dataset
 
-    scene = scene_from_dataset(tiny_sphere, TINY.data)
-    v = FieldViewer(scene, None, TINY.train.chunk_rays, None, ViewerConfig(port=0))
+    scene = scene_from_dataset(tiny_sphere, TINY_FAST.data)
+    v = FieldViewer(scene, None, TINY_FAST.train.chunk_rays, None, ViewerConfig(port=0))
     try:
         feed = TrainingFeed(v, every_s=0.0)
         seen = []
         r = train(
-            C.replace(TINY, train={"iters": 6}),
+            C.replace(TINY_FAST, train={"iters": 6}),
             tiny_sphere,
             tmp_path / "run",
             on_step=lambda step, model: (feed(step, model), seen.append(model)),
@@ -303,7 +290,8 @@ def test_train_view_cli_feeds_the_viewer_and_then_shows_the_final_weights(
         )
         == 0
     )
-    # at least the first step's copy (the feed copies at most every 2 s), then the final checkpoint's model
+    # at least the first step's copy (the feed copies at most every 2 s),
+    # then the final checkpoint's model
     assert served["version"] >= 2 and served["step"] == 3 and served["what"] == str(run)
     assert served["frusta"] == len(
         json.loads((tiny_sphere / "transforms.json").read_text())["train_filenames"]
