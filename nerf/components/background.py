@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from nerf.components.encodings import sh_encode
+
 BASE_ROWS = 8  # rows of the coarsest level (columns: twice as many)
 
 
@@ -59,3 +61,15 @@ class EnvironmentTexture(nn.Module):
             )
             logit = logit + s[0, :, :, 0].t()  # [n, 3]
         return torch.sigmoid(logit)
+
+
+class BackgroundModel(nn.Module):
+    """Colour of the environment seen along a direction (for scenes whose background is visible)."""
+
+    def __init__(self, width: int = 32, sh_degree: int = 4):
+        super().__init__()
+        self.sh_degree = sh_degree
+        self.net = nn.Sequential(nn.Linear(sh_degree**2, width), nn.ReLU(), nn.Linear(width, 3))
+
+    def forward(self, d: Tensor) -> Tensor:
+        return torch.sigmoid(self.net(sh_encode(d, self.sh_degree)).float())

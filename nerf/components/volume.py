@@ -283,3 +283,8 @@ def distortion_loss_packed(
     per_sample = 2.0 * weights * (s * w_before - ws_before) + weights.square() * ds / 3.0
     out = torch.zeros(n_rays, dtype=weights.dtype, device=weights.device)
     return out.index_add(0, ray_ids, per_sample)
+
+
+def trunc_exp(x: Tensor) -> Tensor:
+    """``exp`` with the argument clamped to 15 (Instant NGP's density activation, overflow-safe)."""
+    return torch.exp(x.clamp(max=15.0))

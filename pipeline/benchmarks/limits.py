@@ -39,18 +39,21 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from nerf.components.occupancy import march, march_terminated
 from nerf.components.volume import (
     composite_packed,
     distortion_loss_packed,
+    trunc_exp,
     weights_from_density_packed,
 )
 from nerf.config import HashGridFieldConfig, get_preset
 from nerf.engine.optim import build_optimiser
 from nerf.engine.precision import resolve_precision
 from nerf.engine.step import colour_loss, non_finite_gradients, train_step
+from nerf.fields.hashgrid import FastField
 from nerf.fields.mlp import FieldOutput
 from nerf.kernels import extensions as kernels
-from nerf.models.fast import FastField, FastModel, march, march_terminated, trunc_exp
+from nerf.models.fast import FastModel
 from nerf.models.registry import make_model
 from nerf.models.vanilla import RenderResult, composite_to_world, fixed_background, normalise_rays
 from nerf.types import RayBatch, SceneBox

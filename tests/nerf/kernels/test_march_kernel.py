@@ -8,11 +8,11 @@ import math
 import pytest
 import torch
 
+from nerf.components import occupancy as fast
 from nerf.components.contraction import ray_spacing
+from nerf.components.occupancy import OccupancyGrid, march, march_terminated, render_terminated
 from nerf.components.samplers import ray_aabb
 from nerf.kernels import extensions as kernels
-from nerf.models import fast
-from nerf.models.fast import OccupancyGrid, march, march_terminated, render_terminated
 from nerf.models.vanilla import normalise_rays
 from nerf.types import RayBatch
 from tests.nerf.components.test_contraction import _contracted_model

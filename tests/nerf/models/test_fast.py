@@ -18,10 +18,12 @@ from nerf.components.encodings import (
     level_resolutions,
     sh_encode,
 )
+from nerf.components.occupancy import OccupancyGrid
 from nerf.config import HashGridFieldConfig
+from nerf.fields.hashgrid import FastField
 from nerf.fields.mlp import FieldOutput
 from nerf.kernels import extensions as kernels
-from nerf.models.fast import FastField, FastModel, OccupancyGrid
+from nerf.models.fast import FastModel
 from nerf.types import RayBatch, SceneBox
 
 needs_kernel = pytest.mark.skipif(
@@ -241,7 +243,7 @@ def test_the_docs_name_only_the_kernels_that_exist():
 
 def test_residual_colour_starts_lambertian_and_learns_the_direction():
     from nerf.config import HashGridFieldConfig
-    from nerf.models.fast import FastField
+    from nerf.fields.hashgrid import FastField
 
     torch.manual_seed(0)
     f = FastField(
@@ -324,7 +326,7 @@ def test_the_opponent_colour_basis_is_a_rotation_of_the_rgb_head():
 
 
 def test_rendering_skips_the_colour_of_unseen_samples_and_changes_the_image_by_at_most_eps():
-    from nerf.models.fast import SplitField, render_terminated
+    from nerf.components.occupancy import SplitField, render_terminated
     from nerf.models.vanilla import normalise_rays
 
     cfg = C.get_preset("fast")

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from nerf.config import HashGridFieldConfig, SamplingConfig
-from nerf.models.fast import FastField, FastModel
+from nerf.fields.hashgrid import FastField
+from nerf.models.fast import FastModel
 from pipeline.benchmarks import limits as R
 
 TINY = HashGridFieldConfig(
