@@ -78,7 +78,7 @@ class HashGridFieldConfig:
     # uses the direction only where it lowers the loss (nerf.models.fast)
     color_model: Literal["joint", "residual"] = "joint"
     # the colour MLP's last layer: rgb: one output per channel; opponent: luminance and two chroma
-    # outputs, rotated to RGB logits (nerf.models.fast.OPPONENT_TO_RGB)
+    # outputs, rotated to RGB logits (nerf.components.colour.OPPONENT, nerf.fields.hashgrid)
     color_basis: Literal["rgb", "opponent"] = "rgb"
 
 
@@ -193,7 +193,7 @@ class TrainConfig:
     seed: int = 0  # seeds initialisation, ray batches and jitter
     threads: int | None = None  # torch CPU threads (None: torch's default)
     # train even when a step is estimated to need more than the machine's available memory allows
-    # (nerf.engine.trainer.check_step_memory; refused by default, before anything is written)
+    # (nerf.engine.budget.check_step_memory; refused by default, before anything is written)
     allow_large_memory: bool = False
 
 

@@ -29,11 +29,10 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -41,19 +40,18 @@ import torch
 from nerf.components.rays import view_rays
 from nerf.config import DataConfig
 from nerf.data import bounds
+from nerf.data.layout_colmap import colmap_dirs, read_colmap
+from nerf.data.layout_json import read_blender, read_transforms_json
 from nerf.types import SceneBox, box_side
-from pipeline.core.colmap_io import ColmapFormatError, model_files, read_model
+from pipeline.core.colmap_io import model_files
 from pipeline.core.conventions import (
     Pinhole,
     checked_world_from_cam,
     focus_point,
-    holdout_split,
     intrinsics_from_json,
-    opengl_from_opencv,
 )
 from pipeline.core.depthio import exact_depth_path
-from pipeline.core.distortion import CameraError, Distortion
-from pipeline.core.errors import NerflabError
+from pipeline.core.errors import DatasetError
 from pipeline.core.fsutil import read_json_object
 from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
 from pipeline.core.interop import box_from_ngp
@@ -62,10 +60,6 @@ BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's refe
 RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM poses
 # a carved cell must be seen by this fraction of the training views (nerf.data.bounds)
 HULL_MIN_SEEN = 0.75
-
-
-class DatasetError(NerflabError, ValueError):
-    """A dataset cannot be read; the message names the file and the problem."""
 
 
 @dataclass
@@ -139,159 +133,31 @@ def downscale_image(x: np.ndarray, k: int) -> np.ndarray:
     return x.reshape(h // k, k, w // k, k, *x.shape[2:]).mean(axis=(1, 3))
 
 
+# The layouts a dataset may come in, tried in this order: each returns (layout, meta, splits) or
+# None when its files are not there. A new layout is a reader here (nerf/data/layout_*.py).
+LAYOUT_READERS: tuple[Callable[[Path], tuple[str, dict, dict[str, list[dict]]] | None], ...] = (
+    read_transforms_json,
+    read_blender,
+    read_colmap,
+)
+
+
 def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
-    """(layout, top-level meta, {split: frames})."""
-    tj = root / "transforms.json"
-    if tj.is_file():
-        meta = _read_json(tj)
-        frames = meta.get("frames")
-        if not isinstance(frames, list) or not frames:
-            raise DatasetError(f"{tj}: no frames")
-        by_path = {f.get("file_path"): f for f in frames}
-        lists = {s: meta.get(f"{s}_filenames") for s in ("train", "val", "test")}
-        if lists["train"] is not None:
-            layout = "nerflab" if "aabb" in meta else "nerfstudio"
-            out = {}
-            for s, names in lists.items():
-                missing = [n for n in (names or []) if n not in by_path]
-                if missing:
-                    raise DatasetError(
-                        f"{tj}: {s}_filenames lists frames that are not in frames: {missing[:3]}"
-                    )
-                out[s] = [by_path[n] for n in (names or [])]
-            return layout, meta, out
-        if all("split" in f for f in frames):
-            return (
-                "nerfstudio",
-                meta,
-                {s: [f for f in frames if f["split"] == s] for s in ("train", "val", "test")},
-            )
-        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
-        return (
-            "nerfstudio",
-            meta,
-            {
-                s: [f for f, si in zip(frames, split_of) if si == s]
-                for s in ("train", "val", "test")
-            },
-        )
-    if (root / "transforms_train.json").is_file():
-        out, meta = {}, {}
-        for s in ("train", "val", "test"):
-            p = root / f"transforms_{s}.json"
-            if p.is_file():
-                m = _read_json(p)
-                meta = meta or {k: v for k, v in m.items() if k != "frames"}
-                out[s] = m.get("frames", [])
-            else:
-                out[s] = []
-        return "blender", meta, out
+    """(layout, top-level meta, {split: frames}) of the first layout whose files ``root`` holds."""
+    for read in LAYOUT_READERS[:2]:
+        found = read(root)
+        if found is not None:
+            return found
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset directory not found")
-    colmap = colmap_dirs(root)
-    if colmap is not None:
-        return ("colmap", *_colmap_frames(root, *colmap))
+    for read in LAYOUT_READERS[2:]:
+        found = read(root)
+        if found is not None:
+            return found
     raise DatasetError(
         f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
         f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory"
     )
-
-
-COLMAP_MODEL_DIRS = (".", "sparse/0", "colmap/sparse/0", "sparse")
-COLMAP_IMAGE_DIRS = ("images", "../images", "../../images", "../../../images")
-SPLIT_FILES = {
-    "train": ("train_list.txt",),
-    "val": ("val_list.txt", "validation_list.txt"),
-    "test": ("test_list.txt",),
-}
-
-
-def colmap_dirs(root: Path) -> tuple[Path, Path] | None:
-    """``(model_dir, image_dir)`` of a COLMAP model under ``root`` (:func:`load_dataset`, layout 4),
-    or None."""
-    model_dir = next(
-        (root / d for d in COLMAP_MODEL_DIRS if model_files(root / d) is not None), None
-    )
-    if model_dir is None:
-        return None
-    for d in COLMAP_IMAGE_DIRS:
-        if (model_dir / d).is_dir():
-            return model_dir, (model_dir / d).resolve()
-    for d in COLMAP_IMAGE_DIRS:
-        if (root / d).is_dir():
-            return model_dir, (root / d).resolve()
-    raise DatasetError(
-        f"{model_dir}: a COLMAP model but no images folder ({', '.join(COLMAP_IMAGE_DIRS)} of it)"
-    )
-
-
-def _colmap_split_lists(places: list[Path]) -> dict[str, set[str]] | None:
-    for d in places:
-        found = {
-            s: next((d / n for n in names if (d / n).is_file()), None)
-            for s, names in SPLIT_FILES.items()
-        }
-        if any(found.values()):
-            return {s: set(p.read_text().split()) if p else set() for s, p in found.items()}
-    return None
-
-
-def _colmap_frames(
-    root: Path, model_dir: Path, image_dir: Path
-) -> tuple[dict, dict[str, list[dict]]]:
-    """A COLMAP model as transforms.json frames (per-frame intrinsics and distortion, OpenGL
-    poses)."""
-    ext = model_files(model_dir)
-    try:
-        model = read_model(model_dir, points=False)
-    except ColmapFormatError as e:
-        raise DatasetError(str(e)) from e
-    images = sorted(model.images.values(), key=lambda im: im.name)
-    if not images:
-        raise DatasetError(f"{model_dir / f'images.{ext}'}: the model has no registered image")
-    frames = []
-    for im in images:
-        c = model.cameras[im.camera_id]
-        try:
-            dist = Distortion.from_colmap(c.model, c.params)
-        except CameraError as e:
-            raise DatasetError(f"{model_dir / f'cameras.{ext}'}: camera {c.id}: {e}") from e
-        p = c.params
-        fx, fy, cx, cy = (
-            (p[0], p[0], p[1], p[2])
-            if c.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
-            else (p[0], p[1], p[2], p[3])
-        )
-        frames.append(
-            {
-                "file_path": _relative(image_dir / im.name, root),
-                "colmap_name": im.name,
-                "transform_matrix": opengl_from_opencv(im.world_from_cam).tolist(),
-                "camera_model": c.model,
-                "fl_x": fx,
-                "fl_y": fy,
-                "cx": cx,
-                "cy": cy,
-                "w": c.width,
-                "h": c.height,
-                **dist.as_json(),
-            }
-        )
-    meta = {"colmap_model": str(model_dir), "colmap_images": str(image_dir), "frames": frames}
-    lists = _colmap_split_lists([model_dir, image_dir.parent, root])
-    if lists is not None:
-        out = {s: [f for f in frames if f["colmap_name"] in names] for s, names in lists.items()}
-    else:
-        split_of = [holdout_split(i, len(frames)) for i in range(len(frames))]
-        out = {
-            s: [f for f, si in zip(frames, split_of) if si == s] for s in ("train", "val", "test")
-        }
-    return meta, out
-
-
-def _relative(path: Path, root: Path) -> str:
-    """``path`` relative to ``root`` (with ``..`` where it lies outside it)."""
-    return os.path.relpath(path.resolve(), root.resolve())
 
 
 def _box_from_cameras(poses: np.ndarray, near: float, far: float) -> SceneBox:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from nerf.components.rays import render_view
-from nerf.data.loader import DatasetError, load_dataset
+from nerf.data.loader import load_dataset
 from nerf.engine import rundir
 from nerf.engine.rundir import RunDirError
 from nerf.export.camera_paths import PATH_KINDS, PathKind, path_poses
@@ -34,6 +34,7 @@ from nerf.inference import OPACITY_FOR_DEPTH, masked_z_depth, open_run
 from nerf.types import SceneBox
 from pipeline.core import imageio
 from pipeline.core.conventions import Pinhole
+from pipeline.core.errors import DatasetError
 from pipeline.core.fsutil import (
     atomic_directory,
     directory_lock,

@@ -179,7 +179,7 @@ def march_range(
     k0: int,
     k1: int,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Fused equivalent of :func:`nerf.models.fast._march_range_reference` without ``spacing``.
+    """Fused twin of :func:`nerf.components.occupancy._march_range_reference` without ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``t = near + (k + u) * step`` kept where ``t < far`` and the cell of
     ``o + t * d`` is occupied; ``res <= MARCH_MAX_RES``, ``-MARCH_MAX_STEPS <= k0``,
@@ -206,7 +206,7 @@ def march_range_contracted(
     k0: int,
     k1: int,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Fused equivalent of :func:`nerf.models.fast._march_range_reference` with ``spacing``.
+    """Fused twin of :func:`nerf.components.occupancy._march_range_reference` with ``spacing``.
 
     Steps ``k0 <= k < k1`` at ``s = u_lo + (k + u) * step`` in the stepping coordinate, kept where
     ``s < u_hi`` and the cell of ``grid_coords(o + t * d)``, ``t = spacing.t_of(s)``, is occupied;

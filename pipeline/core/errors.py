@@ -19,3 +19,7 @@ class ConfigError(NerflabError, ValueError):
 
 
 EXIT_USER_ERROR = 2  # exit status of every CLI for a NerflabError
+
+
+class DatasetError(NerflabError, ValueError):
+    """A dataset cannot be read; the message names the file and the problem."""

@@ -29,9 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from nerf.components.rays import render_view
-from nerf.data.loader import DatasetError, load_dataset
+from nerf.data.loader import load_dataset
 from nerf.inference import OPACITY_FOR_DEPTH, masked_z_depth, open_run
 from pipeline.core import metrics
+from pipeline.core.errors import DatasetError
 from pipeline.core.imageio import srgb_from_linear
 
 PROTOCOL = {

@@ -9,7 +9,7 @@ The path comes from the training cameras (:mod:`nerf.export.camera_paths`), the 
 Depth colours: z-depth ``z`` (along the optical axis) over a range ``[z_near, z_far]`` fixed for the
 whole video, so colours compare across frames, maps to ``s = (z_far - z) / (z_far - z_near)`` in
 ``[0, 1]`` (near: 1, warm; far: 0, cold) through Google's polynomial fit of the Turbo colour map;
-pixels without a surface (opacity below :data:`nerf.export.images.OPACITY_FOR_DEPTH`, ``z = 0``) are
+pixels without a surface (opacity below :data:`nerf.inference.OPACITY_FOR_DEPTH`, ``z = 0``) are
 black. The range is that of the first frame's surfaces (1st to 99th percentile, widened by
 :data:`DEPTH_RANGE_MARGIN` of its width on each side; :func:`frame_z_range`), or, when the first
 frame shows too little surface, all the run's box can hold seen from the path
@@ -29,9 +29,9 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from nerf.data.loader import DatasetError
 from nerf.export.images import PathFrame, PathRender, open_path, path_camera
 from pipeline.core import imageio
+from pipeline.core.errors import DatasetError
 from pipeline.pose.video_frames import VideoWriter
 
 log = logging.getLogger(__name__)

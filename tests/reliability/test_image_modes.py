@@ -15,8 +15,9 @@ import pytest
 from PIL import Image
 
 from nerf.config import DataConfig
-from nerf.data.loader import DatasetError, load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core.conventions import look_at_opengl
+from pipeline.core.errors import DatasetError
 from pipeline.core.imageio import ImageError, image_from_pil, linear_from_srgb, read_image
 
 # 4 x 3 test pattern (w x h): every pixel differs from every other

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from nerf.config import DataConfig
-from nerf.data.loader import DatasetError, load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core import imageio
+from pipeline.core.errors import DatasetError
 from tests.helpers import load_transforms, to_blender_layout
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nerf.data.loader import DatasetError, load_dataset
+from nerf.data.loader import load_dataset
 from pipeline.core.colmap_io import (
     ColmapCamera,
     ColmapImage,
@@ -20,6 +20,7 @@ from pipeline.core.colmap_io import (
     write_model,
 )
 from pipeline.core.conventions import opencv_from_opengl, pixel_rays_opengl
+from pipeline.core.errors import DatasetError
 from synth.layouts import write_blender_layout, write_nerfstudio_layout
 
 

@@ -7,11 +7,10 @@ import argparse
 import pytest
 
 from nerf.config import get_preset
-from nerf.data.loader import DatasetError
 from nerf.engine.rundir import RunDirError
 from nerf.engine.step import NonFiniteError
 from pipeline.commands import main as cli
-from pipeline.core.errors import ConfigError, NerflabError
+from pipeline.core.errors import ConfigError, DatasetError, NerflabError
 from pipeline.core.imageio import ImageError, read_image_linear
 from pipeline.core.metrics import MetricError
 from pipeline.eval.evaluation import EvalError
