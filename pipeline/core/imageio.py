@@ -336,11 +336,6 @@ def _corrupt(path: Path, e: Exception) -> ImageError:
     )
 
 
-def read_png(path: str | Path) -> np.ndarray:
-    """Another name of :func:`read_image` (grey images read as 3 equal channels)."""
-    return read_image(path)
-
-
 def write_exr(path: str | Path, channels: dict[str, np.ndarray]) -> None:
     """Write float32 channels (each ``[h, w]``) to a ZIP-compressed scanline EXR, atomically."""
     import OpenEXR

@@ -72,25 +72,20 @@ def step_dirs(out: Path, preset: str, poses: str) -> dict[str, Path]:
     }
 
 
+def synth_command(scene: str, out: Path, res: int, views: int, spp: int) -> list[str]:
+    """``nerflab synth`` of ``scene`` into ``out`` at ``res`` pixels, ``views`` views, ``spp``
+    samples per pixel, quietly (the arguments of a synth step)."""
+    return ["synth", "--scene", scene, "--out", str(out)] + [
+        *("--res", str(res), "--views", str(views), "--spp", str(spp), "-q")
+    ]
+
+
 def plan(
     scene: str, preset: str, poses: str, out: Path, res: int, views: int, spp: int
 ) -> list[Step]:
     """The steps of a run of ``scene``, in order."""
     d = step_dirs(out, preset, poses)
-    synth = [
-        "synth",
-        "--scene",
-        scene,
-        "--out",
-        str(d["data"]),
-        "--res",
-        str(res),
-        "--views",
-        str(views),
-        "--spp",
-        str(spp),
-        "-q",
-    ]
+    synth = synth_command(scene, d["data"], res, views, spp)
     # a capture: images/*.jpg as a phone gives them, the truth apart in truth/
     if scene_layout(scene) == "capture":
         if poses != "colmap":

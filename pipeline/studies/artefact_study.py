@@ -42,6 +42,7 @@ from pipeline.core.fsutil import (
     write_json_atomic,
     write_text_atomic,
 )
+from pipeline.orchestrate.runner import synth_command
 from synth.artefacts import CaptureSpec
 from synth.layouts import TRUTH_DIR
 from synth.scene import get_scene
@@ -98,21 +99,9 @@ def variant_names() -> list[str]:
 
 def synth_args(case: Case, out: Path, res: int, views: int, spp: int) -> list[str]:
     c = case.capture
-    args = [
-        "synth",
-        "--scene",
-        "capture",
-        "--out",
-        str(out),
-        "--res",
-        str(res),
-        "--views",
-        str(views),
-        "--spp",
-        str(spp),
+    args = synth_command("capture", out, res, views, spp) + [
         "--layout",
         "capture",
-        "-q",
         "--clean",
         "--exposure-drift",
         str(c.exposure_stops),

@@ -100,7 +100,7 @@ def test_depth_backprojects_onto_mesh(tiny_multi):
     for k in range(len(load_transforms(tiny_multi)["frames"])):
         pose, cam, fr = pose_and_cam(tiny_multi, k)
         z = np.load(tiny_multi / fr["depth_npy_path"])
-        mask = imageio.read_png(tiny_multi / fr["mask_path"])[..., 0] > 0.5
+        mask = imageio.read_image(tiny_multi / fr["mask_path"])[..., 0] > 0.5
         assert mask.any()
         assert np.all(z[~mask] == 0) and np.all(z[mask] > 0)
         pts = cv.unproject_z_depth_opengl(z, pose, cam)[mask]
@@ -113,7 +113,7 @@ def test_mesh_vertices_project_inside_mask(tiny_sphere):
     v, _ = read_ply_mesh(tiny_sphere / "meshes" / "mesh_0.ply")
     for k in range(4):
         pose, cam, fr = pose_and_cam(tiny_sphere, k)
-        mask = imageio.read_png(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
+        mask = imageio.read_image(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
         uv, z = cv.project_opengl(v, pose, cam)
         inside = (
             (uv[:, 0] >= 0) & (uv[:, 0] < cam.w) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.h) & (z > 0)
@@ -183,7 +183,7 @@ def test_png_equals_srgb_of_exr(tiny_sphere):
     for fr in t["frames"][:3]:
         exr = imageio.read_exr(tiny_sphere / fr["exr_file_path"])
         rgba = np.stack([exr[c] for c in "RGBA"], -1)
-        png = imageio.read_png(tiny_sphere / fr["file_path"])
+        png = imageio.read_image(tiny_sphere / fr["file_path"])
         straight = imageio.straight_from_premultiplied(rgba)
         expect = imageio.srgb_from_linear(straight[..., :3])
         covered = (
@@ -191,7 +191,7 @@ def test_png_equals_srgb_of_exr(tiny_sphere):
         )  # straight colour of nearly transparent pixels is ill-conditioned
         assert np.abs(png[..., :3][covered] - expect[covered]).max() <= 0.5 / 255 + 1e-6
         assert np.abs(png[..., 3] - rgba[..., 3]).max() <= 0.5 / 255 + 1e-6
-        white = imageio.read_png(tiny_sphere / fr["white_file_path"])
+        white = imageio.read_image(tiny_sphere / fr["white_file_path"])
         expect_w = imageio.srgb_from_linear(imageio.composite_over(rgba, 1.0))
         assert np.abs(white[..., :3] - expect_w).max() <= 0.5 / 255 + 1e-6
         np.testing.assert_array_equal(exr["Z"], np.load(tiny_sphere / fr["depth_npy_path"]))

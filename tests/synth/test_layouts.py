@@ -44,7 +44,7 @@ def test_blender_layout_is_the_original_one(blender):
                 "rotation",
                 "transform_matrix",
             }
-            img = imageio.read_png(blender / split / f"r_{k}.png")
+            img = imageio.read_image(blender / split / f"r_{k}.png")
             assert img.shape == (32, 32, 4)  # RGBA
 
 
@@ -65,7 +65,7 @@ def test_image_folder_holds_only_opaque_images(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "images"]
     files = sorted((out / "images").iterdir())
     assert len(files) == 9
-    img = imageio.read_png(files[0])
+    img = imageio.read_image(files[0])
     assert img.shape == (24, 24, 3)
     assert np.allclose(img[0, 0], 1.0)  # the transparent corner, composited over white
     again = synthesize("sphere", out, RenderConfig(res=24, views=9, spp=4, seed=0, layout="images"))

@@ -26,7 +26,7 @@ def test_nerflab_layout(tiny_sphere):
     assert np.allclose(tr.images[0][tr.alphas[0] == 0], 1.0)
     assert d.box.lo[0] < -1.0 < d.box.lo[0] + 0.2
     # Linear decoding: a pixel equals linear(sRGB) * a + (1 - a).
-    png = imageio.read_png(tiny_sphere / tr.names[0])
+    png = imageio.read_image(tiny_sphere / tr.names[0])
     expect = imageio.linear_from_srgb(png[..., :3]) * png[..., 3:] + (1 - png[..., 3:])
     np.testing.assert_allclose(tr.images[0], expect, atol=1e-6)
 
@@ -54,7 +54,7 @@ def test_nerfstudio_layout_with_masks_and_per_frame_intrinsics(tiny_sphere, tmp_
     (dst / "masks").mkdir()
     frames = []
     for i, f in enumerate(t["frames"]):
-        rgba = imageio.read_png(tiny_sphere / f["file_path"])
+        rgba = imageio.read_image(tiny_sphere / f["file_path"])
         imageio.write_png(dst / "rgb" / f"{i}.png", rgba[..., :3])  # RGB only
         shutil.copy(tiny_sphere / f["mask_path"], dst / "masks" / f"{i}.png")
         frames.append(

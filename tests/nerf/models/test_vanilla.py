@@ -167,7 +167,7 @@ def test_analytic_sphere_matches_mitsuba_silhouette_and_depth(tiny_sphere):
         )
         acc = r.fine.opacity.reshape(cam.h, cam.w).numpy()
         z = z_from_ray_t(r.fine.depth.reshape(cam.h, cam.w).numpy(), cam)
-        mask = imageio.read_png(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
+        mask = imageio.read_image(tiny_sphere / fr["mask_path"])[..., 0] > 0.5
         z_true = np.load(tiny_sphere / fr["depth_npy_path"])
         assert ((acc > 0.5) == mask).mean() > 0.98
         both = mask & (acc > 0.99)

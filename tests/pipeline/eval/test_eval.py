@@ -15,7 +15,7 @@ from skimage.metrics import structural_similarity
 
 import pipeline.eval.score
 from pipeline.commands.main import main as nerflab_main
-from pipeline.core.imageio import linear_from_srgb, read_png, srgb_from_linear
+from pipeline.core.imageio import linear_from_srgb, read_image, srgb_from_linear
 from pipeline.eval.evaluation import EvalError, run_eval
 from pipeline.orchestrate import runner as R
 from tests.helpers import TINY_FAST
@@ -26,14 +26,14 @@ HALF_STEP = 0.5 / 255  # the largest rounding error of an 8-bit PNG
 def truth_srgb(ds: Path, name: str) -> np.ndarray:
     """``[h, w, 3]`` the protocol's truth straight from the dataset's PNG: c a + (1 - a) bg in
     linear space, bg white (``background: auto`` behind RGBA images), then sRGB-encoded."""
-    rgba = read_png(ds / name)
+    rgba = read_image(ds / name)
     a = rgba[..., 3:4]
     return srgb_from_linear(linear_from_srgb(rgba[..., :3]) * a + (1.0 - a))
 
 
 def panels(png: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A ``views/NAME.png`` cut into its prediction, truth and error-map panels."""
-    img = read_png(png)[..., :3].astype(np.float64)
+    img = read_image(png)[..., :3].astype(np.float64)
     w = img.shape[1] // 3
     return img[:, :w], img[:, w : 2 * w], img[:, 2 * w :]
 
