@@ -82,6 +82,32 @@ class OccupancyGrid(nn.Module):
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())
 
+    # nerfacc's estimator interface: the model asks the grid for samples and for its upkeep
+
+    def update_every_n_steps(
+        self, step: int, density_fn, generator: torch.Generator | None, n: int, warmup: int = 0
+    ) -> bool:
+        """:meth:`update` from ``density_fn`` on every ``n``-th step from ``warmup`` on (``n`` 0:
+        never); True when it updated."""
+        if not n or step < warmup or step % n:
+            return False
+        self.update(density_fn, generator)
+        return True
+
+    def sampling(
+        self,
+        o: Tensor,
+        d: Tensor,
+        near: Tensor,
+        far: Tensor,
+        step: float,
+        generator: torch.Generator | None,
+        jitter: bool,
+        spacing: Spacing | None = None,
+    ) -> Packed:
+        """The packed samples of the rays ``o + t d`` in occupied cells (:func:`march`)."""
+        return march(o, d, near, far, self, step, generator, jitter, spacing)
+
 
 class Packed(NamedTuple):
     ray_ids: Tensor  # [m] long, non-decreasing

@@ -36,7 +36,6 @@ from nerf.components.occupancy import (
     RENDER_SEGMENT,
     OccupancyGrid,
     SplitField,
-    march,
     march_terminated,
     render_terminated,
 )
@@ -133,13 +132,10 @@ class FastModel(RadianceModel):
         s = self.sampling
         self.field.set_warmup_step(step)
         # hierarchical = False (the ablation's "no proposal sampling"): the grid stays all-occupied.
-        if (
-            s.hierarchical
-            and s.occupancy_update_every
-            and step >= s.occupancy_warmup
-            and step % s.occupancy_update_every == 0
-        ):
-            self.grid.update(self.field.density, generator)
+        if s.hierarchical:
+            self.grid.update_every_n_steps(
+                step, self.field.density, generator, s.occupancy_update_every, s.occupancy_warmup
+            )
 
     def _contracted_field(self, x: Tensor, d: Tensor) -> FieldOutput:
         return self.field(grid_coords(x), d)
@@ -201,7 +197,7 @@ class FastModel(RadianceModel):
                 spacing=sp,
             )
         else:
-            p = march(o, d, near, far, self.grid, self.step, generator, jitter, sp)
+            p = self.grid.sampling(o, d, near, far, self.step, generator, jitter, sp)
         bg = self.bg_model(d) if self.bg_model is not None else fixed_background(self)
         if len(p.t) == 0:
             zeros = torch.zeros(n, 1, device=o.device)
