@@ -20,33 +20,6 @@ from nerf.models.vanilla import NerfModel
 from nerf.types import SceneBox
 from pipeline.core.errors import ConfigError
 
-
-def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
-    """Paper MLP with coarse (+ fine, when hierarchical) networks, or the fast hash grid.
-
-    ``background``: the fixed RGB behind the volume (a sequence of 3 floats).
-    ``sampling.contraction`` builds a contracted fast model only when it says ``"on"`` (the trainer
-    resolves ``"auto"`` from the data first; an undecided ``"auto"`` builds the uncontracted model,
-    docs/decisions.md#nerf-undecided-contraction).
-    """
-    if cfg.field.kind == "hashgrid":
-        return FastModel(
-            cfg.field,
-            cfg.sampling,
-            box,
-            tuple(background),
-            cfg.data.background == "learned",
-            contracted=cfg.sampling.contraction == "on",
-            background_model=cfg.data.background_model,
-            background_levels=cfg.data.background_levels,
-        )
-    if cfg.sampling.contraction == "on":
-        raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only")
-    coarse = make_field(cfg.field)
-    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
-    return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))
-
-
 # Bytes per sample of one training step (forward activations, their gradients, the packed-sample
 # bookkeeping), rounded up from the peak memory of real steps
 # (docs/decisions.md#nerf-step-memory-estimate).
@@ -68,6 +41,27 @@ def _mlp_ray_bytes(cfg: C.RunConfig) -> int:
     return samples * (f.width * f.depth + f.color_width) * MLP_SAMPLE_BYTES_PER_UNIT
 
 
+def _build_hashgrid(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
+    return FastModel(
+        cfg.field,
+        cfg.sampling,
+        box,
+        tuple(background),
+        cfg.data.background == "learned",
+        contracted=cfg.sampling.contraction == "on",
+        background_model=cfg.data.background_model,
+        background_levels=cfg.data.background_levels,
+    )
+
+
+def _build_mlp(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
+    if cfg.sampling.contraction == "on":
+        raise ConfigError("sampling.contraction = 'on' is implemented for the hash-grid field only")
+    coarse = make_field(cfg.field)
+    fine = make_field(cfg.field) if cfg.sampling.hierarchical else None
+    return NerfModel(coarse, fine, box, cfg.sampling, tuple(background))
+
+
 @dataclass(frozen=True)
 class ModelKind:
     """What a model kind supports (the adaptive rules only decide what the kind can use)."""
@@ -78,11 +72,12 @@ class ModelKind:
     view_dependence_probe: bool  # the probe can measure whether the view direction pays
     # training-step memory per ray (nerf.engine.budget)
     step_bytes_per_ray: Callable[[C.RunConfig], int]
+    build: Callable[[C.RunConfig, SceneBox, object], nn.Module]  # (cfg, box, background) -> model
 
 
 MODELS: dict[str, ModelKind] = {
-    "hashgrid": ModelKind("hashgrid", True, True, True, _hashgrid_ray_bytes),
-    "mlp": ModelKind("mlp", False, False, False, _mlp_ray_bytes),
+    "hashgrid": ModelKind("hashgrid", True, True, True, _hashgrid_ray_bytes, _build_hashgrid),
+    "mlp": ModelKind("mlp", False, False, False, _mlp_ray_bytes, _build_mlp),
 }
 
 
@@ -94,3 +89,15 @@ def model_kind(cfg: C.RunConfig) -> ModelKind:
         raise ConfigError(
             f"field.kind {cfg.field.kind!r} is not a model kind; known: {sorted(MODELS)}"
         ) from None
+
+
+def make_model(cfg: C.RunConfig, box: SceneBox, background) -> nn.Module:
+    """The model of ``cfg``: the paper MLP with coarse (+ fine, when hierarchical) networks, or the
+    fast hash grid.
+
+    ``background``: the fixed RGB behind the volume (a sequence of 3 floats).
+    ``sampling.contraction`` builds a contracted fast model only when it says ``"on"`` (the trainer
+    resolves ``"auto"`` from the data first; an undecided ``"auto"`` builds the uncontracted model,
+    docs/decisions.md#nerf-undecided-contraction).
+    """
+    return model_kind(cfg).build(cfg, box, background)
