@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
 
 from nerf import config as C
-from pipeline.core.conventions import Pinhole
+from pipeline.core.colmap_io import MODEL_IDS, ColmapModel
+from pipeline.core.conventions import Pinhole, _check_pose, pixel_directions_opengl
 from synth.layouts import write_blender_layout
 
 
@@ -156,3 +158,64 @@ LEGACY_PAPER_SMALL_FIELD = {
     "hidden_width": 64,
     "sh_degree": 4,
 }
+
+
+def write_colmap_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> None:
+    """Write ``model`` in COLMAP's ``bin`` or ``txt`` format (no 2-D observations, no tracks: the
+    cameras, the poses and the points, which is what the readers here use)."""
+    d = Path(model_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    cams, imgs = sorted(model.cameras.values()), sorted(model.images.values(), key=lambda im: im.id)
+    if ext == "txt":
+        (d / "cameras.txt").write_text(
+            "".join(
+                f"{c.id} {c.model} {c.width} {c.height} "
+                f"{' '.join(repr(float(p)) for p in c.params)}\n"
+                for c in cams
+            )
+        )
+        (d / "images.txt").write_text(
+            "".join(
+                f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} "
+                f"{im.name}\n\n"
+                for im in imgs
+            )
+        )
+        (d / "points3D.txt").write_text(
+            "".join(
+                f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} "
+                "0.0\n"
+                for k, (p, c) in enumerate(zip(model.points, model.colours))
+            )
+        )
+        return
+    if ext != "bin":
+        raise ValueError(f"ext must be 'bin' or 'txt', got {ext!r}")
+    b = [struct.pack("<Q", len(cams))]
+    for c in cams:
+        b.append(struct.pack("<iiQQ", c.id, MODEL_IDS[c.model][0], c.width, c.height))
+        b.append(struct.pack("<" + "d" * len(c.params), *c.params))
+    (d / "cameras.bin").write_bytes(b"".join(b))
+    b = [struct.pack("<Q", len(imgs))]
+    for im in imgs:
+        b.append(
+            struct.pack("<i7di", im.id, *im.qvec, *im.tvec, im.camera_id)
+            + im.name.encode()
+            + b"\x00"
+        )
+        b.append(struct.pack("<Q", 0))
+    (d / "images.bin").write_bytes(b"".join(b))
+    b = [struct.pack("<Q", len(model.points))]
+    for k, (p, c) in enumerate(zip(model.points, model.colours)):
+        b.append(struct.pack("<Q3d3BdQ", k + 1, *p, *(int(v) for v in c), 0.0, 0))
+    (d / "points3D.bin").write_bytes(b"".join(b))
+
+
+def unproject_z_depth_opengl(
+    z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole
+) -> np.ndarray:
+    """World points ``[h, w, 3]`` at pixel centres from a z-depth map ``[h, w]`` (OpenGL camera):
+    the inverse of :func:`pipeline.core.conventions.project_opengl`, the tests' oracle."""
+    m = _check_pose(world_from_cam)
+    p_cam = pixel_directions_opengl(cam) * np.asarray(z_depth)[..., None]
+    return p_cam @ m[:3, :3].T + m[:3, 3]

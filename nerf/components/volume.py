@@ -87,19 +87,6 @@ class Weights(NamedTuple):
     alpha: Tensor  # [..., N]
 
 
-def weights_from_alpha(alpha: Tensor) -> Weights:
-    """``w_i = alpha_i prod_{j<i} (1 - alpha_j)``, the product taken in log space for stability."""
-    alpha = alpha.clamp(0.0, 1.0)
-    log_1m = torch.log1p(-alpha.clamp(max=1.0 - 1e-7))
-    excl = torch.cumsum(log_1m, -1) - log_1m
-    trans = torch.exp(excl)
-    # Fully opaque samples (alpha == 1) stop everything behind them exactly.
-    opaque = (alpha >= 1.0).to(alpha.dtype)
-    blocked = (torch.cumsum(opaque, -1) - opaque) > 0
-    trans = torch.where(blocked, torch.zeros_like(trans), trans)
-    return Weights(trans * alpha, trans, alpha)
-
-
 def weights_from_density(sigma: Tensor, starts: Tensor, ends: Tensor) -> Weights:
     """Quadrature weights from densities over intervals (Eq. 3).
 

@@ -1,4 +1,4 @@
-"""COLMAP sparse models on disk: a pure reader (and writer) of the text and binary formats.
+"""COLMAP sparse models on disk: a pure reader of the text and binary formats.
 
 No pycolmap: this module is for the stages that must not import it (nerf reads ``nerflab train
 COLMAP_DIR`` through it; pycolmap stays in :mod:`pipeline.pose.colmap`). The formats are COLMAP's
@@ -270,54 +270,3 @@ def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 _TXT = {"cameras": _read_cameras_txt, "images": _read_images_txt, "points": _read_points_txt}
 _BIN = {"cameras": _read_cameras_bin, "images": _read_images_bin, "points": _read_points_bin}
-
-
-def write_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> None:
-    """Write ``model`` in COLMAP's ``bin`` or ``txt`` format (no 2-D observations, no tracks: the
-    cameras, the poses and the points, which is what the readers here use)."""
-    d = Path(model_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    cams, imgs = sorted(model.cameras.values()), sorted(model.images.values(), key=lambda im: im.id)
-    if ext == "txt":
-        (d / "cameras.txt").write_text(
-            "".join(
-                f"{c.id} {c.model} {c.width} {c.height} "
-                f"{' '.join(repr(float(p)) for p in c.params)}\n"
-                for c in cams
-            )
-        )
-        (d / "images.txt").write_text(
-            "".join(
-                f"{im.id} {' '.join(repr(float(v)) for v in (*im.qvec, *im.tvec))} {im.camera_id} "
-                f"{im.name}\n\n"
-                for im in imgs
-            )
-        )
-        (d / "points3D.txt").write_text(
-            "".join(
-                f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} "
-                "0.0\n"
-                for k, (p, c) in enumerate(zip(model.points, model.colours))
-            )
-        )
-        return
-    if ext != "bin":
-        raise ValueError(f"ext must be 'bin' or 'txt', got {ext!r}")
-    b = [struct.pack("<Q", len(cams))]
-    for c in cams:
-        b.append(struct.pack("<iiQQ", c.id, MODEL_IDS[c.model][0], c.width, c.height))
-        b.append(struct.pack("<" + "d" * len(c.params), *c.params))
-    (d / "cameras.bin").write_bytes(b"".join(b))
-    b = [struct.pack("<Q", len(imgs))]
-    for im in imgs:
-        b.append(
-            struct.pack("<i7di", im.id, *im.qvec, *im.tvec, im.camera_id)
-            + im.name.encode()
-            + b"\x00"
-        )
-        b.append(struct.pack("<Q", 0))
-    (d / "images.bin").write_bytes(b"".join(b))
-    b = [struct.pack("<Q", len(model.points))]
-    for k, (p, c) in enumerate(zip(model.points, model.colours)):
-        b.append(struct.pack("<Q3d3BdQ", k + 1, *p, *(int(v) for v in c), 0.0, 0))
-    (d / "points3D.bin").write_bytes(b"".join(b))

@@ -45,7 +45,6 @@ from pipeline.core.distortion import (
 # Sign matrices that flip camera axes (right-multiply a camera-to-world matrix).
 _FLIP_XZ = np.diag([-1.0, 1.0, -1.0, 1.0])  # mitsuba <-> opengl
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])  # opengl <-> opencv
-_FLIP_XY = np.diag([-1.0, -1.0, 1.0, 1.0])  # mitsuba <-> opencv
 
 
 def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
@@ -53,11 +52,6 @@ def _check_pose(world_from_cam: np.ndarray) -> np.ndarray:
     if m.shape[-2:] != (4, 4):
         raise ValueError(f"expected camera-to-world matrices of shape [..., 4, 4], got {m.shape}")
     return m
-
-
-def opengl_from_mitsuba(world_from_cam: np.ndarray) -> np.ndarray:
-    """Mitsuba camera (+X left, +Y up, +Z forward) -> OpenGL (+X right, +Y up, -Z forward)."""
-    return _check_pose(world_from_cam) @ _FLIP_XZ
 
 
 def mitsuba_from_opengl(world_from_cam: np.ndarray) -> np.ndarray:
@@ -73,16 +67,6 @@ def opencv_from_opengl(world_from_cam: np.ndarray) -> np.ndarray:
 def opengl_from_opencv(world_from_cam: np.ndarray) -> np.ndarray:
     """OpenCV/COLMAP camera -> OpenGL camera."""
     return _check_pose(world_from_cam) @ _FLIP_YZ
-
-
-def opencv_from_mitsuba(world_from_cam: np.ndarray) -> np.ndarray:
-    """Mitsuba camera (+X left, +Y up) -> OpenCV camera (+X right, +Y down); both look along +Z."""
-    return _check_pose(world_from_cam) @ _FLIP_XY
-
-
-def mitsuba_from_opencv(world_from_cam: np.ndarray) -> np.ndarray:
-    """OpenCV camera -> Mitsuba camera."""
-    return _check_pose(world_from_cam) @ _FLIP_XY
 
 
 def look_at_opengl(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -405,15 +389,6 @@ def project_opengl(points_world: np.ndarray, world_from_cam: np.ndarray, cam: Pi
         u = cam.fl_x * xy[:, 0] + cam.cx
         v = cam.fl_y * xy[:, 1] + cam.cy
     return np.stack([u, v], -1), z
-
-
-def unproject_z_depth_opengl(
-    z_depth: np.ndarray, world_from_cam: np.ndarray, cam: Pinhole
-) -> np.ndarray:
-    """World points ``[h, w, 3]`` at pixel centres from a z-depth map ``[h, w]`` (OpenGL camera)."""
-    m = _check_pose(world_from_cam)
-    p_cam = pixel_directions_opengl(cam) * np.asarray(z_depth)[..., None]
-    return p_cam @ m[:3, :3].T + m[:3, 3]
 
 
 def world_from_cam_opencv(cam_from_world_3x4: np.ndarray) -> np.ndarray:

@@ -377,14 +377,6 @@ def directions_opencv(cam, d: Distortion) -> np.ndarray:
     return np.concatenate([xy, np.ones_like(xy[..., :1])], -1)
 
 
-def directions_opengl(cam, d: Distortion) -> np.ndarray:
-    """``[h, w, 3]`` OpenGL-camera directions (z = -1) through the distorted camera's pixel centres
-    (what :func:`pipeline.core.conventions.pixel_directions_opengl` gives for a camera carrying
-    ``d``)."""
-    v = directions_opencv(cam, d)
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
-
-
 def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of ``img`` ``[h, w, c]`` at pixel coordinates ``uv`` ``[..., 2]`` (pixel
     centres at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``."""

@@ -229,13 +229,26 @@ def _table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_study(
-    out: Path, scenes: list[str], res: int, plan: dict, n_test: int, lr_schedule: str = "steps"
-) -> dict:
-    """Run (or continue) the study into ``out``; one writer at a time holds ``out``'s lock."""
-    out = refuse_non_directory(out)
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """What a trade-off study measures: the configurations of ``plan`` (name -> time budgets in
+    seconds) on each scene at ``res`` pixels, scored on ``n_test`` held-out views, into ``out``."""
+
+    out: Path
+    scenes: list[str]
+    res: int
+    plan: dict
+    n_test: int
+    lr_schedule: str = "steps"
+
+
+def run_study(study: Study) -> dict:
+    """Run (or continue) the study here, one configuration after another; one writer at a time
+    holds ``study.out``'s lock."""
+    s = study
+    out = refuse_non_directory(s.out)
     with directory_lock(out, "trade-off study"):
-        return _run(out, scenes, res, plan, n_test, lr_schedule)
+        return _run(out, s.scenes, s.res, s.plan, s.n_test, s.lr_schedule)
 
 
 def _results_header(res: int, plan: dict, n_test: int) -> dict:
@@ -350,19 +363,17 @@ def has_kept_result(*args) -> bool:
     return kept_result(*args) is not None
 
 
-def study_jobs(
-    out: Path,
-    scenes: list[str],
-    res: int,
-    plan: dict,
-    n_test: int,
-    lr_schedule: str,
-    cpus: float | None = None,
-    gpus: float = 0.0,
-) -> list[Job]:
+def study_jobs(study: Study, cpus: float | None = None, gpus: float = 0.0) -> list[Job]:
     """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default:
     every core)."""
-    out = Path(out).absolute()
+    out = Path(study.out).absolute()
+    scenes, res, plan, n_test, lr_schedule = (
+        study.scenes,
+        study.res,
+        study.plan,
+        study.n_test,
+        study.lr_schedule,
+    )
     cpus = cpus or float(os.cpu_count() or 1)
     cli = (*B.PYTHON_M, "pipeline.commands", "tradeoff", "--out", str(out))
     jobs = []
@@ -407,12 +418,7 @@ def study_jobs(
 
 
 def run_batch(
-    out: Path,
-    scenes: list[str],
-    res: int,
-    plan: dict,
-    n_test: int,
-    lr_schedule: str,
+    study: Study,
     cfg: BatchConfig,
     cpus: float | None = None,
     gpus: float = 0.0,
@@ -420,12 +426,17 @@ def run_batch(
 ) -> tuple[BatchResult, dict]:
     """The study as a batch of jobs, then its table from the kept results (a failed configuration is
     left out)."""
-    out = refuse_non_directory(out)
+    out = refuse_non_directory(study.out)
+    scenes, res, plan, n_test, lr_schedule = (
+        study.scenes,
+        study.res,
+        study.plan,
+        study.n_test,
+        study.lr_schedule,
+    )
     with directory_lock(out, "trade-off study"):
         out.mkdir(parents=True, exist_ok=True)
-        batch = run_jobs(
-            study_jobs(out, scenes, res, plan, n_test, lr_schedule, cpus, gpus), cfg, progress
-        )
+        batch = run_jobs(study_jobs(study, cpus, gpus), cfg, progress)
         results = _results_header(res, plan, n_test)
         for scene in scenes:
             results["scenes"][scene] = []

@@ -24,7 +24,7 @@ def test_a_second_tradeoff_on_one_directory_is_refused(tmp_path):
     out = tmp_path / "study"
     with directory_lock(out, "trade-off study"):
         with pytest.raises(LockedError, match=rf"pid {os.getpid()}"):
-            tradeoff.run_study(out, ["default"], 32, {}, 1)
+            tradeoff.run_study(tradeoff.Study(out, ["default"], 32, {}, 1))
     assert not (out / "data").exists()
 
 

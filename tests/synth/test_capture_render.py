@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from pipeline.core import imageio
-from pipeline.core.conventions import intrinsics_from_json, project_opengl, unproject_z_depth_opengl
+from pipeline.core.conventions import intrinsics_from_json, project_opengl
 from synth.artefacts import CaptureSpec, shutter_poses, view_captures
 from synth.dataset import RenderConfig, prepare, synthesize
 from synth.scene import MaterialSpec, MeshSpec, get_scene
-from tests.helpers import load_transforms, synth_argv
+from tests.helpers import load_transforms, synth_argv, unproject_z_depth_opengl
 
 BARREL = (-0.15, 0.02, 0.002, -0.001)
 

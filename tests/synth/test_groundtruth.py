@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from pipeline.core import conventions as cv
 from pipeline.core import imageio
 from synth.dataset import RenderConfig, make_renderer, prepare
-from tests.helpers import load_transforms, pose_and_cam
+from tests.helpers import load_transforms, pose_and_cam, unproject_z_depth_opengl
 
 
 def read_ply_mesh(path):
@@ -103,7 +103,7 @@ def test_depth_backprojects_onto_mesh(tiny_multi):
         mask = imageio.read_image(tiny_multi / fr["mask_path"])[..., 0] > 0.5
         assert mask.any()
         assert np.all(z[~mask] == 0) and np.all(z[mask] > 0)
-        pts = cv.unproject_z_depth_opengl(z, pose, cam)[mask]
+        pts = unproject_z_depth_opengl(z, pose, cam)[mask]
         d = distance_to_mesh(pts, verts, faces)
         # float32 depth: relative error ~1e-7 of the distance to the camera (measured ~3e-7 here).
         assert d.max() < 1e-5 * extent, d.max()
@@ -151,7 +151,7 @@ def test_multiview_consistency(tiny_multi):
     for a in range(len(t["frames"])):
         pose_a, cam, fa = pose_and_cam(tiny_multi, a)
         za = np.load(tiny_multi / fa["depth_npy_path"])
-        pts = cv.unproject_z_depth_opengl(za, pose_a, cam)[za > 0]
+        pts = unproject_z_depth_opengl(za, pose_a, cam)[za > 0]
         for b in range(len(t["frames"])):
             if a == b:
                 continue
@@ -227,20 +227,8 @@ def test_normals_are_unit_and_face_the_camera(tiny_sphere):
 
 def test_transforms_json_contract(tiny_sphere):
     t = load_transforms(tiny_sphere)
-    for key in (
-        "camera_model",
-        "fl_x",
-        "fl_y",
-        "cx",
-        "cy",
-        "w",
-        "h",
-        "frames",
-        "train_filenames",
-        "val_filenames",
-        "test_filenames",
-    ):
-        assert key in t
+    keys = "camera_model fl_x fl_y cx cy w h frames train_filenames val_filenames test_filenames"
+    assert set(keys.split()) <= set(t)
     assert t["camera_model"] == "PINHOLE"
     tr, va, te = (set(t[k]) for k in ("train_filenames", "val_filenames", "test_filenames"))
     assert not (tr & te) and not (tr & va) and not (va & te)

@@ -28,6 +28,7 @@ from pipeline.orchestrate.scene_batch import report
 from pipeline.studies.tradeoff_study import (
     PLANS,
     SWEEP,
+    Study,
     one,
     one_job,
     run_batch,
@@ -95,16 +96,16 @@ def run(a: argparse.Namespace) -> int:
             return EXIT_USER_ERROR
         plan = {n: PLANS["default"].get(n, [60, 120]) for n in names}
     # the study's own arguments, the same for its jobs, its batch and its run here
-    study = (Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
+    study = Study(Path(a.out), a.scenes.split(","), a.res, plan, a.test_views, a.lr_schedule)
     try:
         if a.dry_run:
-            jobs = study_jobs(*study, a.cpus_per_job, a.gpus_per_job or 0.0)
+            jobs = study_jobs(study, a.cpus_per_job, a.gpus_per_job or 0.0)
             print("\n".join(plan_lines(jobs)))
             return 0
         if B.uses_ray(a):
             with B.jobs_bar("tradeoff") as on_event:
                 batch, results = run_batch(
-                    *study,
+                    study,
                     B.batch_config(a, Path(a.out) / "logs"),
                     a.cpus_per_job,
                     a.gpus_per_job or 0.0,
@@ -112,7 +113,7 @@ def run(a: argparse.Namespace) -> int:
                 )
             report(batch, "nerflab tradeoff")
         else:
-            results = run_study(*study)
+            results = run_study(study)
     except NerflabError as e:
         print(f"nerflab tradeoff: error: {e}{B.ray_hint(e)}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -20,7 +20,6 @@ from nerf.components.volume import (
     packed_exclusive_sum,
     packed_transmittance,
     safe_div,
-    weights_from_alpha,
     weights_from_density,
     weights_from_density_packed,
 )
@@ -95,16 +94,6 @@ def test_step_density_puts_depth_at_the_step():
     torch.testing.assert_close(c.opacity, torch.ones_like(c.opacity))
 
 
-def test_weights_from_density_equal_weights_from_alpha():
-    t, tn, tf = sorted_samples(8, 50, 0.0, 2.0)
-    sigma = torch.rand_like(t) * 5
-    starts, ends = intervals_from_samples(t, tn, tf)
-    a = weights_from_density(sigma, starts, ends)
-    b = weights_from_alpha(1 - torch.exp(-sigma * (ends - starts)))
-    torch.testing.assert_close(a.weights, b.weights, rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(a.transmittance, b.transmittance, rtol=1e-9, atol=1e-12)
-
-
 def reference_weights(sigma, starts, ends):
     """float64, straight from Eq. 3 with explicit loops."""
     n_rays, n = sigma.shape
@@ -176,11 +165,6 @@ def test_near_equals_far_renders_background():
     assert (c.opacity == 0).all() and (c.depth == 0).all()
     c.rgb.sum().backward()
     assert torch.isfinite(sigma.grad).all()
-
-
-def test_opaque_alpha_blocks_everything_behind():
-    w = weights_from_alpha(torch.tensor([[0.2, 1.0, 0.5]]))
-    torch.testing.assert_close(w.weights, torch.tensor([[0.2, 0.8, 0.0]]))
 
 
 def test_guards():

@@ -17,11 +17,11 @@ from pipeline.core.colmap_io import (
     ColmapImage,
     ColmapModel,
     qvec_from_rotation,
-    write_model,
 )
 from pipeline.core.conventions import opencv_from_opengl, pixel_rays_opengl
 from pipeline.core.errors import DatasetError
 from synth.layouts import write_blender_layout, write_nerfstudio_layout
+from tests.helpers import write_colmap_model
 
 
 def _ngp_layout(src: Path, dst: Path) -> Path:
@@ -65,7 +65,7 @@ def _colmap_layout(src: Path, dst: Path, ext: str) -> Path:
             1,
             Path(f["file_path"]).name,
         )
-    write_model(
+    write_colmap_model(
         ColmapModel({1: cam}, images, np.zeros((0, 3)), np.zeros((0, 3), np.uint8)),
         dst / "sparse" / "0",
         ext,

@@ -7,7 +7,6 @@ from pipeline.core.conventions import CameraError, Pinhole, pixel_directions_ope
 from pipeline.core.distortion import (
     Distortion,
     check_invertible,
-    directions_opengl,
     distort,
     distorted_from_pinhole,
     distortion_from_json,
@@ -55,14 +54,12 @@ def test_undistort_inverts_distort_over_the_image():
 
 
 def test_identity_is_the_pinhole():
-    np.testing.assert_allclose(directions_opengl(CAM, Distortion()), pixel_directions_opengl(CAM))
-    np.testing.assert_allclose(
-        directions_opengl(CAM, PHONE), pixel_directions_opengl(CAM._replace(distortion=PHONE))
-    )
+    v = pixel_directions_opengl(CAM._replace(distortion=Distortion()))
+    np.testing.assert_allclose(v, pixel_directions_opengl(CAM.undistorted))
 
 
 def test_directions_reproject_to_their_pixels():
-    v = directions_opengl(CAM, PHONE)  # [h, w, 3] z = -1
+    v = pixel_directions_opengl(CAM._replace(distortion=PHONE))  # [h, w, 3] z = -1
     xy = np.stack([v[..., 0], -v[..., 1]], -1)  # OpenCV plane
     uv = distort(xy, PHONE) * [CAM.fl_x, CAM.fl_y] + [CAM.cx, CAM.cy]
     np.testing.assert_allclose(uv, pixel_centres(CAM), atol=1e-6)
@@ -122,8 +119,8 @@ def test_cameras_read_from_json_carry_their_distortion_into_projection():
         intrinsics_from_json,
         look_at_opengl,
         project_opengl,
-        unproject_z_depth_opengl,
     )
+    from tests.helpers import unproject_z_depth_opengl
 
     meta = {
         "fl_x": 220.0,

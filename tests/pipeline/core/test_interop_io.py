@@ -14,11 +14,10 @@ from pipeline.core.colmap_io import (
     qvec_from_rotation,
     read_model,
     rotation_from_qvec,
-    write_model,
 )
 from pipeline.core.depthio import DepthFileError, depth_png_unit, read_depth, write_depth_png
 from pipeline.core.interop import box_from_ngp, ngp_aabb_scale
-from tests.helpers import random_rotation
+from tests.helpers import random_rotation, write_colmap_model
 
 
 def test_quaternion_round_trip():
@@ -54,7 +53,7 @@ def test_model_round_trip(tmp_path, ext):
     model = ColmapModel(
         cams, imgs, rng.normal(size=(5, 3)), rng.integers(0, 256, (5, 3)).astype(np.uint8)
     )
-    write_model(model, tmp_path, ext)
+    write_colmap_model(model, tmp_path, ext)
     back = read_model(tmp_path)
     assert back.cameras == cams
     for k, im in imgs.items():

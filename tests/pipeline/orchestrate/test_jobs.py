@@ -225,7 +225,9 @@ def test_tradeoff_and_bench_jobs_take_every_core(tmp_path):
     from pipeline.benchmarks import regression as bench
     from pipeline.studies import tradeoff_study as tradeoff
 
-    jobs = tradeoff.study_jobs(tmp_path, ["default"], 64, tradeoff.PLANS["quick"], 2, "steps")
+    jobs = tradeoff.study_jobs(
+        tradeoff.Study(tmp_path, ["default"], 64, tradeoff.PLANS["quick"], 2, "steps")
+    )
     assert [j.name for j in jobs] == [
         "data/default",
         "default/fast",
