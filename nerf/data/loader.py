@@ -53,7 +53,7 @@ from pipeline.core.conventions import (
 from pipeline.core.depthio import exact_depth_path
 from pipeline.core.errors import DatasetError
 from pipeline.core.fsutil import read_json_object
-from pipeline.core.imageio import ImageError, linear_from_srgb, read_image
+from pipeline.core.imageio import ImageError, linear_from_srgb, read_image, read_image_header
 from pipeline.core.interop import box_from_ngp
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
@@ -107,18 +107,33 @@ def _image_path(root: Path, file_path: str) -> Path:
     return p
 
 
-def _read_image(path: Path) -> np.ndarray:
+def _read_image(path: Path, upright: bool = True) -> np.ndarray:
     """``[h, w, 3 or 4]`` of any image mode (palette, grey + alpha, CMYK, 16-bit, ...: the rules of
     :func:`pipeline.core.imageio.read_image`), its errors raised as DatasetError (same message)."""
     try:
-        return read_image(path)
+        return read_image(path, upright=upright)
     except ImageError as e:
         raise DatasetError(str(e)) from e
 
 
-def _load_rgba(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def stored_order(meta: dict, f: dict, path: Path) -> bool:
+    """Whether a frame's image is read in stored order rather than upright: its EXIF orientation
+    swaps the sides and the dataset's ``w``/``h`` (per frame, else shared) are the stored sides, as
+    in datasets whose cameras were computed by tools that ignore the EXIF orientation."""
+    w, h = f.get("w", meta.get("w")), f.get("h", meta.get("h"))
+    if w is None or h is None:
+        return False
+    try:
+        head = read_image_header(path)
+    except ImageError as e:
+        raise DatasetError(str(e)) from e
+    stored = (head.stored_width, head.stored_height)
+    return stored != (head.width, head.height) and (int(w), int(h)) == stored
+
+
+def _load_rgba(path: Path, upright: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Linear rgb ``[h, w, 3]`` and straight alpha ``[h, w]`` (None when the image has none)."""
-    img = _read_image(path)
+    img = _read_image(path, upright)
     rgb = linear_from_srgb(img[..., :3]).astype(np.float32)
     alpha = img[..., 3].astype(np.float32) if img.shape[-1] == 4 else None
     return rgb, alpha
@@ -223,7 +238,7 @@ def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) 
     if "file_path" not in f or "transform_matrix" not in f:
         raise DatasetError(f"{where}: the frame lacks file_path or transform_matrix")
     path = _image_path(root, f["file_path"])
-    rgb, alpha = _load_rgba(path)
+    rgb, alpha = _load_rgba(path, upright=not stored_order(meta, f, path))
     h.update(path.read_bytes())
     if alpha is None and f.get("mask_path"):
         mask_path = root / f["mask_path"]
@@ -504,8 +519,8 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
 
     The fingerprint is the one a training run records (meta.json ``data_fingerprint``): the layout's
     JSON files and the bytes of the training (after ``n_train_images``) and validation images,
-    hashed exactly as :func:`load_dataset` does, from the files alone. Only the first training image
-    is decoded (for its size).
+    hashed exactly as :func:`load_dataset` does, from the files alone. No image is decoded (the
+    size is the first training image's header's, oriented as :func:`load_dataset` reads it).
     """
     root = Path(root)
     _, meta, frames = _frames_by_split(root)
@@ -524,10 +539,16 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
             h.update(path.read_bytes())
         except OSError as e:
             raise DatasetError(f"{path}: cannot read: {e.strerror}") from e
-    first = _read_image(_image_path(root, train[0]["file_path"]))
+    first = _image_path(root, train[0]["file_path"])
+    try:
+        head = read_image_header(first)
+    except ImageError as e:
+        raise DatasetError(str(e)) from e
+    stored = stored_order(meta, train[0], first)
+    w, h = (head.stored_width, head.stored_height) if stored else (head.width, head.height)
     k = cfg.downscale
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    size = (first.shape[1] // k, first.shape[0] // k)
+    size = (w // k, h // k)
     return DatasetIdentity(h.hexdigest()[:16], [f["file_path"] for f in train], size, ds_meta)
 
 

@@ -8,11 +8,15 @@ nerflab decodes such images. Each PIL mode maps to float32 ``[h, w, 3]`` (no alp
 ``[h, w, 4]`` (straight alpha) by one rule per mode (the table in :func:`image_from_pil`). Values
 are the stored code values scaled to [0, 1]: no transfer function (8/16-bit images are
 conventionally sRGB-encoded, the caller decodes them), no colour management (an embedded ICC
-profile is ignored) and no EXIF rotation (pixels in stored order, as COLMAP and NeRF datasets use
-them; an orientation other than upright logs one warning per folder). Only the first frame of a
-multi-frame file (MPO, APNG, GIF, TIFF pages) is read. A file that is missing, not an image,
-truncated or corrupt raises :class:`ImageError` naming the file. :func:`read_image_linear` reads a
-texture or environment image as linear RGB; :func:`write_exr` / :func:`read_exr` handle EXR.
+profile is ignored). The EXIF orientation is applied (pixels upright, as the photo is viewed) unless
+the caller asks for the stored order (a foreign dataset whose cameras were computed in it).
+:func:`read_image_header` gives the upright size and the EXIF camera without decoding; with
+``max_side`` the image is decoded at most that many pixels on its longer side (JPEG's DCT
+scaling, then an area filter: a 50-megapixel photo never lives in memory at full size). Only the
+first frame of a multi-frame file (MPO, APNG, GIF, TIFF pages) is read. A file that is missing,
+not an image, truncated or corrupt raises :class:`ImageError` naming the file.
+:func:`read_image_linear` reads a texture or environment image as linear RGB; :func:`write_exr` /
+:func:`read_exr` handle EXR.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import logging
 import struct
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -273,22 +278,131 @@ def image_from_pil(im, where: str, raw_mode: str | None = None) -> np.ndarray:
     return out.astype(np.float32, copy=False)
 
 
+_EXIF_ERRORS = (
+    OSError,
+    SyntaxError,
+    ValueError,
+    TypeError,
+    KeyError,
+    ZeroDivisionError,
+    struct.error,
+)
+_EXIF_IFD = 0x8769  # the Exif sub-IFD (camera settings)
+_MAKE, _MODEL = 0x010F, 0x0110
+_FOCAL_MM, _FOCAL_35MM = 0x920A, 0xA405
+_TRANSPOSED = (5, 6, 7, 8)  # orientations that swap width and height
+FULL_FRAME_DIAGONAL_MM = 43.2666  # the diagonal of a 36 x 24 mm frame
+
+
 def _orientation(im) -> int:
-    """The EXIF orientation tag (1 = upright, also when absent or unreadable)."""
+    """The EXIF orientation tag (1 = upright, also when absent, unreadable or out of 1..8)."""
     try:
-        return int(im.getexif().get(_EXIF_ORIENTATION, 1))
-    except (OSError, SyntaxError, ValueError, TypeError, KeyError, struct.error):
+        o = int(im.getexif().get(_EXIF_ORIENTATION, 1))
+    except _EXIF_ERRORS:
         return 1  # a broken EXIF block does not make the pixels unreadable
+    return o if 1 <= o <= 8 else 1
 
 
-def read_image(path: str | Path) -> np.ndarray:
+class ImageHeader(NamedTuple):
+    """What a photo's header says, read without decoding its pixels."""
+
+    width: int  # upright (EXIF orientation applied), pixels
+    height: int
+    stored_width: int  # in stored order
+    stored_height: int
+    orientation: int  # EXIF orientation, 1..8 (1: upright)
+    make: str  # EXIF camera maker and model ("" when absent)
+    model: str
+    focal_mm: float | None  # EXIF focal length, millimetres
+    focal_35mm: float | None  # EXIF 35 mm-equivalent focal length, millimetres
+
+    @property
+    def camera_key(self) -> tuple:
+        """Images that share this key share a camera (COLMAP's rule: size and EXIF camera)."""
+        return (self.width, self.height, self.make, self.model, self.focal_mm)
+
+    def focal_px(self) -> float | None:
+        """The focal length in pixels from the 35 mm equivalent (defined on the diagonal: 43.27 mm
+        of a 36 x 24 mm frame), or None when the header has none."""
+        if not self.focal_35mm:
+            return None
+        return self.focal_35mm / FULL_FRAME_DIAGONAL_MM * float(np.hypot(self.width, self.height))
+
+
+def _positive(x) -> float | None:
+    try:
+        v = float(x)
+    except _EXIF_ERRORS:
+        return None
+    return v if v > 0 and v == v and v != float("inf") else None
+
+
+def _exif_camera(im) -> tuple[str, str, float | None, float | None]:
+    try:
+        exif = im.getexif()
+        sub = exif.get_ifd(_EXIF_IFD)
+        make, model = (str(exif.get(t, "")).strip("\x00 ") for t in (_MAKE, _MODEL))
+        return make, model, _positive(sub.get(_FOCAL_MM)), _positive(sub.get(_FOCAL_35MM))
+    except _EXIF_ERRORS:
+        return "", "", None, None
+
+
+def read_image_header(path: str | Path) -> ImageHeader:
+    """The size (upright and stored), EXIF orientation and EXIF camera of an image file.
+
+    Raises:
+        ImageError: the file is missing or not an image PIL knows; the message names the file.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: image not found")
+    try:
+        with Image.open(path) as im:
+            o = _orientation(im)
+            w, h = im.size
+            make, model, f_mm, f35 = _exif_camera(im)
+    except UnidentifiedImageError:
+        raise _not_an_image(path) from None
+    except (OSError, SyntaxError, ValueError) as e:
+        raise _corrupt(path, e) from None
+    uw, uh = (h, w) if o in _TRANSPOSED else (w, h)
+    return ImageHeader(uw, uh, w, h, o, make, model, f_mm, f35)
+
+
+def working_size(w: int, h: int, max_side: int | None) -> tuple[int, int]:
+    """``(w, h)`` scaled so that the longer side is at most ``max_side`` (unchanged when it is
+    already, or when ``max_side`` is None)."""
+    if not max_side or max(w, h) <= max_side:
+        return w, h
+    s = max_side / max(w, h)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
+def resize_area(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    """``[H, W, c]`` float32 -> ``[h, w, c]``, area-averaged (each channel through PIL's box
+    filter; no ringing, no new extremes)."""
+    from PIL import Image
+
+    if img.shape[1] == w and img.shape[0] == h:
+        return img
+    chans = [
+        np.asarray(Image.fromarray(np.ascontiguousarray(img[..., c])).resize((w, h), Image.BOX))
+        for c in range(img.shape[-1])
+    ]
+    return np.stack(chans, -1).astype(np.float32, copy=False)
+
+
+def read_image(path: str | Path, max_side: int | None = None, upright: bool = True) -> np.ndarray:
     """Any PNG/JPEG (any file PIL decodes) -> float32 ``[h, w, 3]`` or ``[h, w, 4]`` (RGBA).
 
     Values are the stored code values scaled to [0, 1] by one rule per PIL mode (the table in
-    :func:`image_from_pil`; ``F`` images as stored); no transfer function, no colour management, no
-    EXIF rotation: the pixels are used in stored order, and an image whose orientation tag is not 1
-    (upright) logs one warning per folder; rotate the pixels themselves when a view should be turned
-    (docs/decisions.md#pipeline-image-reading). Only the first frame of a multi-frame file is read.
+    :func:`image_from_pil`; ``F`` images as stored); no transfer function, no colour management.
+    The EXIF orientation is applied (``upright``; the size is then
+    :func:`read_image_header`'s ``width x height``); ``upright=False`` keeps the stored order
+    (docs/decisions.md#pipeline-image-reading). With ``max_side``, the image is decoded at
+    :func:`working_size` (area-filtered). Only the first frame of a multi-frame file is read.
     This is the one place nerflab decodes such images.
 
     Example: a palette PNG whose indices are 0 and 1 and whose palette is
@@ -308,26 +422,42 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         im = Image.open(path)
     except UnidentifiedImageError:
-        raise ImageError(
-            f"{path}: unreadable image: cannot read image data "
-            "(not a PNG, JPEG or any other format PIL knows)"
-        ) from None
+        raise _not_an_image(path) from None
     except unreadable as e:
         raise _corrupt(path, e) from None
     with im:
         raw = _raw_mode(im)  # before load(), which clears the tile
-        orientation = _orientation(im)
+        orientation = _orientation(im) if upright else 1
+        size = working_size(*im.size, max_side)
+        if size != im.size and im.format == "JPEG":
+            im.draft(im.mode, size)  # DCT scaling: decoded at >= size, 1/2 .. 1/8 of the pixels
         try:
             im.load()
         except unreadable as e:
             raise _corrupt(path, e) from None
-        if orientation != 1:
-            _warn_once_per_folder(
-                "exif",
-                path,
-                f"{path}: EXIF orientation {orientation} is ignored; the pixels are used as stored",
-            )
-        return image_from_pil(im, str(path), raw)
+        out = image_from_pil(im, str(path), raw)
+        if size != (out.shape[1], out.shape[0]):
+            out = resize_area(out, *size)
+        return _oriented(out, orientation)
+
+
+# EXIF orientation -> (rotations by 90 degrees counter-clockwise after a left-right mirror?)
+_ORIENT_OPS = {1: (0, False), 2: (0, True), 3: (2, False), 4: (2, True), 5: (1, True),
+               6: (3, False), 7: (3, True), 8: (1, False)}  # fmt: skip
+
+
+def _oriented(img: np.ndarray, orientation: int) -> np.ndarray:
+    """``[h, w, c]`` stored pixels -> as viewed (EXIF orientation 1..8 undone)."""
+    k, mirror = _ORIENT_OPS[orientation]
+    out = img[:, ::-1] if mirror else img
+    return np.ascontiguousarray(np.rot90(out, k)) if k or mirror else img
+
+
+def _not_an_image(path: Path) -> ImageError:
+    return ImageError(
+        f"{path}: unreadable image: cannot read image data "
+        "(not a PNG, JPEG or any other format PIL knows)"
+    )
 
 
 def _corrupt(path: Path, e: Exception) -> ImageError:

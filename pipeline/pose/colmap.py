@@ -25,6 +25,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from pipeline.core.conventions import Pinhole, world_from_cam_opencv
+from pipeline.pose.working import CameraGroup
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +96,8 @@ class SfmOptions:
     camera: CameraSpec | None = (
         None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
     )
+    # views that share a camera (pipeline.pose.working.camera_groups); empty: all share one
+    groups: tuple[CameraGroup, ...] = ()
 
     @property
     def camera_spec(self) -> CameraSpec:
@@ -135,7 +138,7 @@ class Component:
     point_errors: np.ndarray  # [n] reprojection error in pixels
     track_lengths: np.ndarray  # [n] images observing each point
     mean_reprojection_error: float
-    camera: dict  # model name and params of the (first) camera
+    camera: dict  # model name, params and size of the camera most registered views share
     views: dict[str, ViewStats] = field(default_factory=dict)  # image name -> per-view statistics
     pairs: list[PairMatches] = field(
         default_factory=list
@@ -144,6 +147,7 @@ class Component:
     rec: object = field(
         default=None, repr=False, compare=False
     )  # the pycolmap.Reconstruction (to write it)
+    cameras: dict[str, dict] = field(default_factory=dict)  # image name -> its camera (as camera)
 
     @property
     def mean_focal_px(self) -> float:
@@ -167,6 +171,36 @@ class SfmResult:
     image_dir: Path | None = None  # the folder COLMAP read the images from
     work_dir: Path | None = None  # where the database and the mapper outputs lie
     options: SfmOptions | None = None  # the options of the first map
+
+
+def _extraction_groups(
+    image_names: list[str], groups: tuple[CameraGroup, ...], spec: CameraSpec
+) -> list[tuple[tuple[str, ...], tuple[float, ...] | None]]:
+    """``(names, start params)`` per camera: the given groups (their EXIF focal length as the start
+    value of an estimated camera), or all names with ``spec``'s values."""
+    wanted = set(image_names)
+    if spec.params is not None or len(groups) < 1:
+        return [(tuple(image_names), spec.params)]
+    out = []
+    for g in groups:
+        names = tuple(n for n in g.names if n in wanted)
+        if names:
+            out.append((names, _start_params(g, spec.model)))
+    return out
+
+
+def _start_params(g: CameraGroup, model: CameraModel) -> tuple[float, ...] | None:
+    """COLMAP start values of a group's camera from its EXIF focal length (None: COLMAP's)."""
+    if g.focal_px is None:
+        return None
+    f, cx, cy = g.focal_px, g.width / 2, g.height / 2
+    return {
+        "SIMPLE_PINHOLE": (f, cx, cy),
+        "SIMPLE_RADIAL": (f, cx, cy, 0.0),
+        "RADIAL": (f, cx, cy, 0.0, 0.0),
+        "PINHOLE": (f, f, cx, cy),
+        "OPENCV": (f, f, cx, cy, 0.0, 0.0, 0.0, 0.0),
+    }[model]
 
 
 @contextlib.contextmanager
@@ -197,27 +231,26 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     pycolmap.set_random_seed(opts.seed)
     device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
     spec = opts.camera_spec
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = (
-        spec.model
-    )  # known intrinsics start from (and keep) their values; else estimated
-    if spec.params is not None:
-        reader.camera_params = ",".join(repr(float(p)) for p in spec.params)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
     extraction.num_threads = opts.num_threads
     timings = {}
     with _quiet():
         t0 = time.perf_counter()
-        pycolmap.extract_features(
-            db_path,
-            image_dir,
-            image_names=image_names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=device,
-        )
+        for names, params in _extraction_groups(image_names, opts.groups, spec):
+            reader = pycolmap.ImageReaderOptions()
+            reader.camera_model = spec.model  # known intrinsics start from (and keep) their values
+            if params is not None:
+                reader.camera_params = ",".join(repr(float(p)) for p in params)
+            pycolmap.extract_features(  # one call, one camera (CameraMode.SINGLE)
+                db_path,
+                image_dir,
+                image_names=list(names),
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=extraction,
+                device=device,
+            )
         timings["extract_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
@@ -327,9 +360,7 @@ def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]
     opts.num_threads = sfm.num_threads
     opts.ba_refine_principal_point = False
     pycolmap.set_random_seed(sfm.seed)
-    _set_database_camera(
-        result.db_path, CameraSpec(comp.camera["model"], tuple(comp.camera["params"]))
-    )
+    _database_cameras_from(result.db_path, comp.rec)
     with _quiet():
         rec = pycolmap.triangulate_points(
             pycolmap.Reconstruction(comp.rec),
@@ -342,6 +373,29 @@ def retriangulate(result: SfmResult, comp: Component) -> tuple[Component, float]
         )
         pycolmap.bundle_adjustment(rec, _lens_ba_options())
     return _component(rec, _verified_matches(result.db_path), comp.mapper), time.perf_counter() - t0
+
+
+def _database_cameras_from(db_path: Path, rec) -> None:
+    """Give each camera of the database the model and values of the reconstruction's camera of the
+    same id."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for old in db.read_all_cameras():
+            cam = rec.cameras.get(old.camera_id) if hasattr(rec.cameras, "get") else None
+            if cam is None and old.camera_id in rec.cameras:
+                cam = rec.cameras[old.camera_id]
+            if cam is None:
+                continue
+            new = pycolmap.Camera.create_from_model_name(
+                old.camera_id, cam.model.name, float(cam.mean_focal_length()), old.width, old.height
+            )
+            new.params = np.asarray(cam.params, np.float64)
+            new.has_prior_focal_length = old.has_prior_focal_length
+            db.update_camera(new)
+    finally:
+        db.close()
 
 
 def _set_database_camera(db_path: Path, camera: CameraSpec) -> None:
@@ -474,30 +528,42 @@ def _component(rec, matches=(), mapper: str = "") -> Component:
     xyz = np.array([p[0] for p in pts], np.float64).reshape(-1, 3)
     err = np.array([p[1] for p in pts], np.float64)
     tl = np.array([p[2] for p in pts], np.int64)
-    cam = next(iter(rec.cameras.values()))
+    cam_of = {
+        rec.image(i).name: rec.cameras[rec.image(i).camera_id]
+        for i in rec.reg_image_ids()
+        if rec.image(i).name in poses
+    }
     pairs = []
     for n1, n2, uv1, uv2 in matches:
         if n1 in poses and n2 in poses:
-            xy1 = np.asarray(cam.cam_from_img(uv1), np.float64).reshape(-1, 2)
-            xy2 = np.asarray(cam.cam_from_img(uv2), np.float64).reshape(-1, 2)
+            xy1 = np.asarray(cam_of[n1].cam_from_img(uv1), np.float64).reshape(-1, 2)
+            xy2 = np.asarray(cam_of[n2].cam_from_img(uv2), np.float64).reshape(-1, 2)
             pairs.append(PairMatches(n1, n2, xy1, xy2))
+    cameras = {n: _camera_dict(c) for n, c in cam_of.items()}
+    ids = [c.camera_id for c in cam_of.values()] or list(rec.cameras)
+    main_id = max(set(ids), key=ids.count)  # the camera of most registered views
     return Component(
         poses,
         xyz,
         err,
         tl,
         float(rec.compute_mean_reprojection_error()),
-        {
-            "model": str(cam.model.name) if hasattr(cam.model, "name") else str(cam.model),
-            "params": [float(x) for x in cam.params],
-            "width": int(cam.width),
-            "height": int(cam.height),
-        },
+        _camera_dict(rec.cameras[main_id]),
         views,
         pairs,
         mapper,
         rec,
+        cameras,
     )
+
+
+def _camera_dict(cam) -> dict:
+    return {
+        "model": str(cam.model.name) if hasattr(cam.model, "name") else str(cam.model),
+        "params": [float(x) for x in cam.params],
+        "width": int(cam.width),
+        "height": int(cam.height),
+    }
 
 
 def write_models(components: list[Component], sparse_dir: Path) -> None:

@@ -89,6 +89,8 @@ class PoseConfig:
     # thresholds of the check
     check: conf.ConfidenceConfig = field(default_factory=conf.ConfidenceConfig)
     seed: int = 0
+    # SIFT runs on each image scaled to at most this many pixels a side (COLMAP's max_image_size)
+    sfm_max_side: int = 1600
     min_registered: float = 0.9  # fail when fewer than this fraction of views register
     max_rotation_deg: float = 2.0  # a view is correct when its rotation error is below this ...
     max_centre_error: float = 0.05  # ... and its centre error below this fraction of scene radius

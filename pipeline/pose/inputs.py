@@ -17,7 +17,7 @@ from pipeline.core.conventions import (
     holdout_split,
     intrinsics_from_json,
 )
-from pipeline.core.imageio import ImageError, read_image
+from pipeline.core.imageio import ImageError, ImageHeader, read_image, read_image_header
 from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig, PoseError
 from pipeline.pose.sharpness import blurry_views, laplacian_variance
 
@@ -43,11 +43,23 @@ class Frame:
     split: str
 
 
-def checked_image(path: Path) -> np.ndarray:
-    """An input image ``[h, w, c]``, decoded in full by the one reader the nerf stage uses too (so
-    an image it cannot read, or of a mode it refuses, fails here and not after SfM)."""
+CHECK_MAX_SIDE = 1024  # the checks before SfM decode each view at most this many pixels a side
+
+
+def checked_image(path: Path, max_side: int | None = None) -> np.ndarray:
+    """An input image ``[h, w, c]``, upright, decoded by the one reader the nerf stage uses too (so
+    an image it cannot read, or of a mode it refuses, fails here and not after SfM); with
+    ``max_side``, at most that many pixels on its longer side."""
     try:
-        return read_image(path)
+        return read_image(path, max_side=max_side)
+    except ImageError as e:
+        raise PoseError(str(e)) from e
+
+
+def checked_header(path: Path) -> ImageHeader:
+    """:func:`pipeline.core.imageio.read_image_header` with its errors as :class:`PoseError`."""
+    try:
+        return read_image_header(path)
     except ImageError as e:
         raise PoseError(str(e)) from e
 
@@ -176,6 +188,7 @@ class PoseInput:
     truth_dir: Path | None = (
         None  # where that truth lives (meta.json "truth": the eval stage scores against it)
     )
+    headers: dict[str, ImageHeader] = field(default_factory=dict)  # name -> size, EXIF camera
 
     @property
     def names(self) -> list[str]:
@@ -237,9 +250,11 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
     sizes, first, n_same = {}, None, 0  # n_same: views that are the same picture as the first
     check_blur = cfg.reject_blurry if cfg.reject_blurry is not None else transforms is None
     sharpness = []
+    headers = {}
     for fr in frames:
-        img = checked_image(fr.sfm_path)
-        sizes[fr.name] = (img.shape[1], img.shape[0])
+        img = checked_image(fr.sfm_path, CHECK_MAX_SIDE)
+        headers[fr.name] = checked_header(fr.sfm_path)
+        sizes[fr.name] = (headers[fr.name].width, headers[fr.name].height)
         if check_blur:
             sharpness.append(laplacian_variance(img))
         if first is None:
@@ -279,4 +294,5 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         truth,
         truth_meta,
         Path(truth_dir) if truth_dir is not None else None,
+        {fr.name: headers[fr.name] for fr in frames},
     )

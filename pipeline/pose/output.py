@@ -146,21 +146,25 @@ def copy_views(
     tmp: Path,
     registered: list[Frame],
     poses: np.ndarray,
-    cam: Pinhole | None = None,
+    cams: dict[str, Pinhole | None] | None = None,
     untrusted: set[str] = frozenset(),
+    upright: dict[str, Path] | None = None,
 ) -> list[dict]:
-    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. With
-    ``cam`` (a camera with distortion, ``undistort="images"``), each image and mask is undistorted
-    into PNG."""
+    """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. A view
+    whose ``cams`` entry is a camera (one with distortion, ``undistort="images"``) has its image
+    and mask undistorted into PNG; a view in ``upright`` is copied from its upright copy."""
     out_frames = []
+    cams, upright = cams or {}, upright or {}
     for fr, pose in zip(registered, poses):
+        cam = cams.get(fr.name)
         rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
         dst = tmp / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
+        src = upright.get(fr.name, fr.src_image)
         if cam is None:
-            shutil.copy2(fr.src_image, dst)
+            shutil.copy2(src, dst)
         else:
-            _undistorted_copy(fr.src_image, dst, cam)
+            _undistorted_copy(src, dst, cam)
         entry = {
             "file_path": rel,
             "transform_matrix": pose.tolist(),
@@ -227,15 +231,10 @@ def write_nerfstudio_points(tmp: Path, transform: np.ndarray) -> str | None:
     return PLY_NAME
 
 
-def output_transforms(
-    inp: PoseInput,
-    cam: Pinhole,
-    norm: Normalised,
-    out_frames: list[dict],
-    undistort: str = "images",
-) -> dict:
-    """The output transforms.json (the layout is documented in the module docstring)."""
-    png = inp.frames[0].src_image.suffix == ".png"
+def camera_keys(cam: Pinhole, undistort: str = "images") -> dict:
+    """A camera as transforms.json keys (shared at the top, or per frame): the pinhole and, with
+    a lens, its distortion to apply (``undistort="rays"``) or the one undone
+    (``undistorted_from``)."""
     lens = {}
     if not cam.distortion.is_identity:
         lens = (
@@ -251,8 +250,25 @@ def output_transforms(
         "cy": cam.cy,
         "w": cam.w,
         "h": cam.h,
-        "camera_angle_x": cam.camera_angle_x,
         **lens,
+    }
+
+
+def output_transforms(
+    inp: PoseInput,
+    cam: Pinhole,
+    norm: Normalised,
+    out_frames: list[dict],
+    undistort: str = "images",
+) -> dict:
+    """The output transforms.json (the layout is documented in the module docstring)."""
+    png = inp.frames[0].src_image.suffix == ".png"
+    keys = camera_keys(cam, undistort)
+    return {
+        "camera_model": keys.pop("camera_model"),
+        **{k: keys.pop(k) for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")},
+        "camera_angle_x": cam.camera_angle_x,
+        **keys,
         "aabb": [norm.aabb_lo.tolist(), norm.aabb_hi.tolist()],
         # a box around sparse points: the nerf stage prefers silhouettes
         "aabb_source": "sfm_points",
@@ -273,10 +289,22 @@ def write_dataset(
     cam: Pinhole,
     undistort: str = "images",
     untrusted: set[str] = frozenset(),
+    frame_cams: dict[str, Pinhole] | None = None,
+    upright: dict[str, Path] | None = None,
 ) -> None:
-    """The dataset the nerf stage reads: the registered images (and masks) and transforms.json."""
-    resample = cam if (undistort == "images" and not cam.distortion.is_identity) else None
-    out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted)
+    """The dataset the nerf stage reads: the registered images (and masks) and transforms.json.
+    Views in ``frame_cams`` have a camera of their own (per-frame keys in transforms.json); views
+    in ``upright`` are copied from their upright copy."""
+    frame_cams = frame_cams or {}
+    cam_of = {fr.name: frame_cams.get(fr.name, cam) for fr in registered}
+    resample = {
+        n: c for n, c in cam_of.items() if undistort == "images" and not c.distortion.is_identity
+    }
+    out_frames = copy_views(tmp, registered, norm.poses, resample, untrusted, upright)
+    for fr, entry in zip(registered, out_frames):
+        if fr.name in frame_cams:
+            own = frame_cams[fr.name]
+            entry.update(camera_keys(own, undistort))
     if not split_lists(out_frames)["train"]:
         raise PoseError(f"{inp.data_dir}: no training view registered; {HELP}")
     transforms = output_transforms(inp, cam, norm, out_frames, undistort)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -68,6 +69,7 @@ from pipeline.pose.truth import (
     score_against_truth,
     truth_camera,
 )
+from pipeline.pose.working import camera_groups, working_folder
 
 log = logging.getLogger(__name__)
 
@@ -264,13 +266,16 @@ def _px(e: float | None) -> str:
     return "n/a" if e is None else f"{e:.3f} px"
 
 
-def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
-    """Extract, match and map (:func:`run_sfm`), choose the camera model, then check the poses
-    against the database's matches and fall back to the other mapper when the chosen one fails the
-    check."""
+def reconstruct(
+    inp: PoseInput, cfg: PoseConfig, work: Path, image_dir: Path | None = None
+) -> Reconstruction:
+    """Extract, match and map (:func:`run_sfm`) the images of ``image_dir`` (default: where they
+    lie), one camera per :func:`~pipeline.pose.working.camera_groups` group; choose the camera
+    model, then check the poses against the database's matches and fall back to the other mapper
+    when the chosen one fails the check."""
     spec = initial_camera(inp, cfg)
     result = run_sfm(
-        inp.sfm_dir,
+        image_dir or inp.sfm_dir,
         inp.names,
         work,
         SfmOptions(
@@ -279,6 +284,8 @@ def reconstruct(inp: PoseInput, cfg: PoseConfig, work: Path) -> Reconstruction:
             intrinsics=inp.intrinsics,
             seed=cfg.seed,
             camera=spec,
+            max_image_size=cfg.sfm_max_side,
+            groups=tuple(camera_groups({n: inp.headers[n] for n in inp.names if n in inp.headers})),
         ),
     )
     comps, spec, choice = choose_camera_model(result, inp, cfg, spec)
@@ -534,6 +541,31 @@ def output_camera(inp: PoseInput, main: Component) -> Pinhole:
     return cam
 
 
+def frame_cameras(
+    inp: PoseInput, main: Component, delivered: list[Frame], cam: Pinhole
+) -> dict[str, Pinhole]:
+    """Each delivered view's camera when the views do not all share ``cam`` (several cameras:
+    :func:`~pipeline.pose.working.camera_groups`), else ``{}``.
+
+    Raises:
+        PoseError: a recovered camera whose lens folds, naming the view.
+    """
+    if inp.intrinsics is not None or not main.cameras:
+        return {}
+    out = {}
+    for fr in delivered:
+        c = main.cameras.get(fr.name)
+        if c is None or c == main.camera:
+            continue
+        k = pinhole_from_colmap_camera(c)
+        try:
+            check_invertible(k, k.distortion, f"the recovered camera of {fr.name}")
+        except CameraError as e:
+            raise PoseError(f"{inp.data_dir}: {e}; a pinhole camera model avoids it") from e
+        out[fr.name] = k
+    return out
+
+
 def delivered_views(
     inp: PoseInput, rec: Reconstruction, cfg: PoseConfig
 ) -> tuple[list[Frame], set[str]]:
@@ -569,13 +601,18 @@ def _pose_locked(
     """:func:`run_pose` once the lock of ``out_dir`` is held."""
     inp = prepare_input(data_dir, cfg, truth_dir)
     with atomic_directory(out_dir) as tmp:
-        rec = reconstruct(inp, cfg, tmp / "colmap")
+        sources = {fr.name: fr.sfm_path for fr in inp.frames}
+        image_dir, upright = working_folder(sources, inp.headers, tmp / "colmap" / "images")
+        rec = reconstruct(inp, cfg, tmp / "colmap", image_dir)
         main = rec.main
         registered = [fr for fr in inp.frames if fr.name in main.poses]
         delivered, untrusted = delivered_views(inp, rec, cfg)
         norm = normalise(main, delivered, cfg, inp.data_dir)
         cam = output_camera(inp, main)
-        write_dataset(tmp, inp, delivered, norm, cam, cfg.undistort, untrusted)
+        cams = frame_cameras(inp, main, delivered, cam)
+        write_dataset(tmp, inp, delivered, norm, cam, cfg.undistort, untrusted, cams, upright)
+        if image_dir != inp.sfm_dir:
+            shutil.rmtree(image_dir)  # the upright copies live on in images/
         report = sfm_report(inp, cfg, rec.result, main, registered)
         report.update(
             {

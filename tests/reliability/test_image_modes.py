@@ -12,13 +12,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageOps
 
 from nerf.config import DataConfig
 from nerf.data.loader import load_dataset
 from pipeline.core.conventions import look_at_opengl
 from pipeline.core.errors import DatasetError
-from pipeline.core.imageio import ImageError, image_from_pil, linear_from_srgb, read_image
+from pipeline.core.imageio import (
+    ImageError,
+    image_from_pil,
+    linear_from_srgb,
+    read_image,
+    read_image_header,
+)
 
 # 4 x 3 test pattern (w x h): every pixel differs from every other
 RGB = np.array(
@@ -248,16 +254,42 @@ def test_truncated_files_name_the_file(tmp_path, ext, keep):
         read_image(cut)
 
 
-def test_exif_orientation_is_not_applied_and_warned_once(tmp_path, caplog):
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_orientation_is_applied_as_pil_displays_it(tmp_path, orientation):
     exif = Image.Exif()
-    exif[0x0112] = 6  # "rotate 90 degrees clockwise to display"
-    for k in range(2):
-        _saved(tmp_path, Image.fromarray(RGB), f"o{k}.png", exif=exif.tobytes())
-    with caplog.at_level(logging.WARNING, logger="pipeline.core.imageio"):
-        outs = [read_image(tmp_path / f"o{k}.png") for k in range(2)]
-    for out in outs:
-        np.testing.assert_array_equal(out, RGB / np.float32(255))  # stored order: 3 rows of 4
-    assert len([r for r in caplog.records if "EXIF orientation 6" in r.getMessage()]) == 1
+    exif[0x0112] = orientation  # 6: "rotate 90 degrees clockwise to display"
+    path = _saved(tmp_path, Image.fromarray(RGB), "o.png", exif=exif.tobytes())
+    shown = np.asarray(ImageOps.exif_transpose(Image.open(path))) / np.float32(255)
+    np.testing.assert_array_equal(read_image(path), shown)
+    np.testing.assert_array_equal(read_image(path, upright=False), RGB / np.float32(255))
+    head = read_image_header(path)
+    assert (head.width, head.height) == (shown.shape[1], shown.shape[0])
+    assert (head.stored_width, head.stored_height) == (RGB.shape[1], RGB.shape[0])
+
+
+def test_max_side_decodes_small_and_upright(tmp_path):
+    big = np.tile(RGB, (100, 100, 1))  # [300, 400, 3]
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    for ext in (".png", ".jpg"):
+        path = _saved(tmp_path, Image.fromarray(big), "b" + ext, exif=exif.tobytes())
+        small = read_image(path, max_side=100)
+        assert small.shape == (100, 75, 3)  # upright: 300 wide, 400 high -> 75 x 100
+        full = read_image(path)
+        # an area filter keeps the mean
+        np.testing.assert_allclose(small.mean((0, 1)), full.mean((0, 1)), atol=0.02)
+
+
+def test_exif_camera_and_focal_from_the_35mm_equivalent(tmp_path):
+    exif = Image.Exif()
+    exif[0x010F], exif[0x0110] = "Maker", "Cam 1"
+    exif.get_ifd(0x8769).update({0x920A: 4.0, 0xA405: 28})
+    path = _saved(tmp_path, Image.fromarray(np.tile(RGB, (10, 10, 1))), "e.jpg", exif=exif)
+    head = read_image_header(path)
+    assert (head.make, head.model, head.focal_mm, head.focal_35mm) == ("Maker", "Cam 1", 4.0, 28)
+    # 28 mm on a 43.27 mm diagonal, over the 40 x 30 image's 50-pixel diagonal
+    assert head.focal_px() == pytest.approx(28 / 43.2666 * 50, rel=1e-4)
+    assert read_image_header(_saved(tmp_path, Image.fromarray(RGB), "n.png")).focal_px() is None
 
 
 def _blender_dataset(root: Path, images: list[Image.Image]) -> Path:
