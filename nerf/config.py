@@ -136,7 +136,9 @@ class SamplingConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    downscale: int = 1  # image downscale factor (1, 2, 4, 8)
+    # image downscale factor (1, 2, 4, 8, 16); 0: auto, from the image size (a run's config.json
+    # holds the factor chosen: nerf.data.loader.downscale_of)
+    downscale: int = 0
     n_train_images: int | None = None  # use only the first K training images (ablation rows 5-6)
     # auto: white for RGBA images, else black; learned: a direction -> colour model behind the
     # volume (visible environments, fast model)

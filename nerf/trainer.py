@@ -216,7 +216,14 @@ def start_run(
         refit = RefitState.from_json(state.get("refit"))
         with contextlib.suppress(RunDirError):
             earlier = rundir.read_meta(run_dir).get("decisions", [])
+    auto_scale = cfg.data.downscale == 0
+    if auto_scale:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=data.downscale))
     cfg, decisions = resolve_config(cfg, data, earlier)
+    if auto_scale:
+        decisions.insert(
+            0, {"name": "downscale", "value": data.downscale, "reason": data.downscale_reason}
+        )
     decisions += [d for d in earlier if d.get("name") == "box_refit"]
     t = cfg.train
     precision, why = resolve_precision(t.precision, device)

@@ -28,6 +28,7 @@ the cameras' focus point that near/far allow: the JSON's, else Blender's documen
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ import torch
 from nerf.components.rays import view_rays
 from nerf.config import DataConfig
 from nerf.data import bounds
+from nerf.data.common_size import common_size, to_size
 from nerf.data.layout_colmap import colmap_dirs, read_colmap
 from nerf.data.layout_json import read_blender, read_transforms_json
 from nerf.types import SceneBox, box_side
@@ -55,6 +57,8 @@ from pipeline.core.errors import DatasetError
 from pipeline.core.fsutil import read_json_object
 from pipeline.core.imageio import ImageError, linear_from_srgb, read_image, read_image_header
 from pipeline.core.interop import box_from_ngp
+
+log = logging.getLogger(__name__)
 
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic convention (the paper's reference code)
 RECOVERED_POSE_SLACK = 0.03  # footprints grow by this fraction of the image side for SfM poses
@@ -91,6 +95,7 @@ class SceneData:
     # where the box came from: aabb, visual_hull, sfm_points, frustum, cameras
     box_source: str = "aabb"
     box_reason: str = ""  # what was measured, for the run's decisions
+    downscale_reason: str = ""  # why the images are read at ``downscale``
 
 
 def _read_json(path: Path) -> dict:
@@ -267,10 +272,7 @@ def _load_split(
             [], np.zeros((0, 1, 1, 4), np.float32), None, np.zeros((0, 4, 4)), [], []
         ), False
     if len({fr.premult.shape for fr in loaded}) != 1:
-        raise DatasetError(
-            f"{root}: split {split!r} mixes image sizes "
-            f"{sorted({fr.premult.shape[:2] for fr in loaded})}"
-        )
+        loaded = _at_common_size(root, split, frames, loaded)
     premult = np.stack([fr.premult for fr in loaded])  # [n, h, w, 4]
     views = Views(
         [f["file_path"] for f in frames],
@@ -281,6 +283,28 @@ def _load_split(
         [exact_depth_path(f) for f in frames],
     )
     return views, loaded[0].has_alpha
+
+
+def _at_common_size(root: Path, split: str, frames: list[dict], loaded: list[_Frame]):
+    """The split's views at its most common image size (:mod:`nerf.data.common_size`), each
+    change logged once."""
+    h, w = common_size([fr.premult.shape[:2] for fr in loaded])
+    out, changed = [], []
+    for f, fr in zip(frames, loaded):
+        img, pose, cam, done = to_size(fr.premult, fr.pose, fr.cam, h, w)
+        if done:
+            changed.append(f"{f['file_path']} ({done})")
+        out.append(_Frame(img, fr.has_alpha, pose, cam))
+    log.info(
+        "%s: split %r mixes image sizes; %d views brought to %dx%d: %s",
+        root,
+        split,
+        len(changed),
+        w,
+        h,
+        "; ".join(changed[:5]) + (" ..." if len(changed) > 5 else ""),
+    )
+    return out
 
 
 def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:
@@ -459,11 +483,12 @@ def load_dataset(
        images, else the every-8th rule in name order.
     """
     root = Path(root)
-    if cfg.downscale not in (1, 2, 4, 8, 16):
-        raise DatasetError(f"downscale must be 1, 2, 4, 8 or 16, got {cfg.downscale}")
+    if cfg.downscale not in DOWNSCALES + (0,):
+        raise DatasetError(f"downscale must be 0 (auto), 1, 2, 4, 8 or 16, got {cfg.downscale}")
     layout, meta, frames = _frames_by_split(root)
     if not frames.get("train"):
         raise DatasetError(f"{root}: the dataset has no training views")
+    k, k_reason = downscale_of(root, meta, frames["train"], cfg)
     if cfg.n_train_images is not None and not 0 < cfg.n_train_images <= len(frames["train"]):
         raise DatasetError(
             f"{root}: n_train_images={cfg.n_train_images} but the dataset has "
@@ -473,7 +498,7 @@ def load_dataset(
     h = _dataset_files_hash(root)
     premult, alpha_of = {}, {}
     for s in splits:
-        premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), cfg.downscale, h)
+        premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), k, h)
     # the first non-empty split decides
     has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)
     bg = background_colour(cfg.background, has_alpha)
@@ -491,9 +516,33 @@ def load_dataset(
         bool(has_alpha),
         h.hexdigest()[:16],
         ds_meta,
-        cfg.downscale,
+        k,
         choice.source,
         choice.reason,
+        k_reason,
+    )
+
+
+DOWNSCALES = (1, 2, 4, 8, 16)
+AUTO_MAX_SIDE = 1024  # downscale 0 (auto): training images at most this many pixels a side
+
+
+def downscale_of(root: Path, meta: dict, train: list[dict], cfg: DataConfig) -> tuple[int, str]:
+    """The downscale factor a run of ``cfg`` reads the images at, and why: ``cfg.downscale``, or
+    for 0 (auto) the smallest factor that brings the first training image's longer side to at
+    most :data:`AUTO_MAX_SIDE` pixels (read from its header; no image is decoded)."""
+    if cfg.downscale:
+        return cfg.downscale, "asked for"
+    path = _image_path(root, train[0]["file_path"])
+    try:
+        head = read_image_header(path)
+    except ImageError as e:
+        raise DatasetError(str(e)) from e
+    side = max(head.width, head.height)
+    k = next((k for k in DOWNSCALES if side / k <= AUTO_MAX_SIDE), DOWNSCALES[-1])
+    return k, (
+        f"the training images are {side} px on their longer side; 1/{k} gives "
+        f"{side // k} px (at most {AUTO_MAX_SIDE})"
     )
 
 
@@ -546,7 +595,7 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
         raise DatasetError(str(e)) from e
     stored = stored_order(meta, train[0], first)
     w, h = (head.stored_width, head.stored_height) if stored else (head.width, head.height)
-    k = cfg.downscale
+    k = downscale_of(root, meta, train, cfg)[0]
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
     size = (w // k, h // k)
     return DatasetIdentity(h.hexdigest()[:16], [f["file_path"] for f in train], size, ds_meta)

@@ -31,7 +31,15 @@ from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.viewer.server import FieldViewer, TrainingFeed, ViewerConfig, scene_from_dataset
 
 log = logging.getLogger("nerflab.train")
-DOWNSCALES = (1, 2, 4, 8)  # the factors nerf.config.DataConfig documents
+DOWNSCALES = (1, 2, 4, 8, 16)  # the factors nerf.config.DataConfig documents (0: auto)
+
+
+def _downscale(text: str) -> int:
+    if text == "auto":
+        return 0
+    if text.isdigit() and int(text) in DOWNSCALES:
+        return int(text)
+    raise argparse.ArgumentTypeError(f"choose auto or one of {DOWNSCALES}, not {text!r}")
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,7 +60,11 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="stop after this many minutes of training (more than 0)",
     )
     p.add_argument(
-        "--downscale", type=int, choices=DOWNSCALES, help="downscale images by 1 (none), 2, 4 or 8"
+        "--downscale",
+        type=_downscale,
+        metavar="{auto,1,2,4,8,16}",
+        help="read the images downscaled by this factor (default auto: the smallest that brings "
+        "their longer side to at most 1024 px; 1 for smaller images)",
     )
     p.add_argument("--seed", type=int, help="seed of initialisation, ray batches and jitter")
     p.add_argument("--batch-rays", type=positive_int, help="rays per step (1 or more)")

@@ -272,9 +272,7 @@ def test_resume_keeps_the_box_the_run_was_trained_in(default_tiny, tmp_path, mon
     assert resumed.final_loss == full.final_loss
     meta = json.loads((tmp_path / "resumed" / "meta.json").read_text())
     assert meta["box"] == json.loads((tmp_path / "full" / "meta.json").read_text())["box"]
-    bounds = (
-        next(d for d in meta["decisions"] if d["name"] == "bounds") if meta["decisions"] else None
-    )
+    bounds = next((d for d in meta["decisions"] if d["name"] == "bounds"), None)
     assert bounds is None or bounds["value"]["source"] == "checkpoint"
 
 
