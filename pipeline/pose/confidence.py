@@ -194,9 +194,14 @@ def verdicts(
     """Per view of ``kept``: ``{"verdict": "trusted" | "flagged", "reason": ...}``.
 
     Flagged: the view's epipolar agreement is below ``min_view_agreement``, or ``other`` passed too,
-    trusts the view as well, and places it elsewhere (beyond the mapper-agreement thresholds).
+    trusts the view as well, and places it elsewhere (beyond the mapper-agreement thresholds) while
+    the two agree on most of the views they share. When they disagree on most of them, one of the
+    two reconstructions differs as a whole (a fold), which singles out no view of ``kept``: its
+    own check decides, and the reason says so.
     """
     out = {}
+    apart = _placed_apart(kept, other, agreement, cfg)
+    local = len(apart) <= 0.5 * max(1, len(agreement))
     for n, v in kept.views.items():
         if not v["trusted"]:
             out[n] = {
@@ -207,17 +212,7 @@ def verdicts(
             }
             continue
         a = agreement.get(n)
-        disagree = (
-            a is not None
-            and other is not None
-            and other.passed
-            and other.views.get(n, {}).get("trusted")
-            and (
-                a["rotation_diff_deg"] > cfg.max_mapper_rotation_deg
-                or a["centre_diff"] > cfg.max_mapper_centre
-            )
-        )
-        if disagree:
+        if n in apart and local:
             out[n] = {
                 "verdict": "flagged",
                 "reason": f"the {other.mapper} mapper places it {a['rotation_diff_deg']:.1f} deg "
@@ -225,8 +220,33 @@ def verdicts(
                 "both",
             }
         else:
+            whole = (
+                f"; the {other.mapper} mapper places {len(apart)} of {len(agreement)} shared views "
+                "elsewhere: its reconstruction differs as a whole, which singles out no view"
+                if apart and not local
+                else ""
+            )
             out[n] = {
                 "verdict": "trusted",
-                "reason": f"{v['agreement']:.0%} of {v['n_matches']} verified matches fit",
+                "reason": f"{v['agreement']:.0%} of {v['n_matches']} verified matches fit{whole}",
             }
     return out
+
+
+def _placed_apart(
+    kept: Assessment, other: Assessment | None, agreement: dict[str, dict], cfg: ConfidenceConfig
+) -> set[str]:
+    """The views that ``other`` (when it passed) trusts too and places beyond the mapper-agreement
+    thresholds."""
+    if other is None or not other.passed:
+        return set()
+    return {
+        n
+        for n, a in agreement.items()
+        if kept.views.get(n, {}).get("trusted")
+        and other.views.get(n, {}).get("trusted")
+        and (
+            a["rotation_diff_deg"] > cfg.max_mapper_rotation_deg
+            or a["centre_diff"] > cfg.max_mapper_centre
+        )
+    }

@@ -187,6 +187,25 @@ def test_mapper_agreement_measures_a_view_moved_in_one_reconstruction(scene):
     )
 
 
+def test_a_mapper_that_differs_as_a_whole_flags_no_view():
+    # The other mapper folded most of the views: that singles out none of the kept ones.
+    names = [f"v{k:02d}" for k in range(12)]
+    views = {n: {"agreement": 1.0, "n_pairs": 4, "n_matches": 100, "trusted": True} for n in names}
+    a, b = (
+        conf.Assessment("global", views, 12, True),
+        conf.Assessment("incremental", views, 12, True),
+    )
+    far = {"rotation_diff_deg": 56.0, "centre_diff": 0.8}
+    near = {"rotation_diff_deg": 0.1, "centre_diff": 0.01}
+    folded = {n: far if k >= 3 else near for k, n in enumerate(names)}  # 9 of 12 apart
+    v = conf.verdicts(a, b, folded, conf.ConfidenceConfig())
+    assert all(x["verdict"] == "trusted" for x in v.values())
+    assert "places 9 of 12 shared views elsewhere" in v["v05"]["reason"]
+    local = {n: far if k < 2 else near for k, n in enumerate(names)}  # 2 of 12 apart
+    v = conf.verdicts(a, b, local, conf.ConfidenceConfig())
+    assert [n for n, x in v.items() if x["verdict"] == "flagged"] == ["v00", "v01"]
+
+
 def test_the_html_report_renders_the_confidence_table(tmp_path):
     c = {
         "enabled": True,
