@@ -241,6 +241,11 @@ class Study:
     n_test: int
     lr_schedule: str = "steps"
 
+    @property
+    def settings(self) -> tuple[list[str], int, dict, int, str]:
+        """``(scenes, res, plan, n_test, lr_schedule)``."""
+        return self.scenes, self.res, self.plan, self.n_test, self.lr_schedule
+
 
 def run_study(study: Study) -> dict:
     """Run (or continue) the study here, one configuration after another; one writer at a time
@@ -367,13 +372,7 @@ def study_jobs(study: Study, cpus: float | None = None, gpus: float = 0.0) -> li
     """A dataset job per scene, then a job per (scene, configuration) after it (``cpus`` default:
     every core)."""
     out = Path(study.out).absolute()
-    scenes, res, plan, n_test, lr_schedule = (
-        study.scenes,
-        study.res,
-        study.plan,
-        study.n_test,
-        study.lr_schedule,
-    )
+    scenes, res, plan, n_test, lr_schedule = study.settings
     cpus = cpus or float(os.cpu_count() or 1)
     cli = (*B.PYTHON_M, "pipeline.commands", "tradeoff", "--out", str(out))
     jobs = []
@@ -427,13 +426,7 @@ def run_batch(
     """The study as a batch of jobs, then its table from the kept results (a failed configuration is
     left out)."""
     out = refuse_non_directory(study.out)
-    scenes, res, plan, n_test, lr_schedule = (
-        study.scenes,
-        study.res,
-        study.plan,
-        study.n_test,
-        study.lr_schedule,
-    )
+    scenes, res, plan, n_test, lr_schedule = study.settings
     with directory_lock(out, "trade-off study"):
         out.mkdir(parents=True, exist_ok=True)
         batch = run_jobs(study_jobs(study, cpus, gpus), cfg, progress)
