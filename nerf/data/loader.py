@@ -594,10 +594,10 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
     except ImageError as e:
         raise DatasetError(str(e)) from e
     stored = stored_order(meta, train[0], first)
-    w, h = (head.stored_width, head.stored_height) if stored else (head.width, head.height)
+    iw, ih = (head.stored_width, head.stored_height) if stored else (head.width, head.height)
     k = downscale_of(root, meta, train, cfg)[0]
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    size = (w // k, h // k)
+    size = (iw // k, ih // k)
     return DatasetIdentity(h.hexdigest()[:16], [f["file_path"] for f in train], size, ds_meta)
 
 

@@ -279,16 +279,22 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
 
 
 def remap(
-    result: SfmResult, mapper: Literal["global", "incremental"], camera: CameraSpec
+    result: SfmResult,
+    mapper: Literal["global", "incremental"],
+    camera: CameraSpec,
+    cameras_from=None,
 ) -> tuple[list[Component], float]:
     """Map ``result``'s database again with ``mapper`` and the shared ``camera`` (its model and
-    start values are written into the database first). Returns the components, largest first, and
-    the seconds the mapping took. Nothing is written under ``sparse/`` (see
-    :func:`write_models`)."""
+    start values are written into the database first; with ``cameras_from``, a reconstruction of
+    several cameras, each camera's own values). Returns the components, largest first, and the
+    seconds the mapping took. Nothing is written under ``sparse/`` (see :func:`write_models`)."""
     import pycolmap
 
     opts = result.options or SfmOptions()
-    _set_database_camera(result.db_path, camera)
+    if cameras_from is not None:
+        _database_cameras_from(result.db_path, cameras_from)
+    else:
+        _set_database_camera(result.db_path, camera)
     out_dir = result.work_dir / "mapper" / f"{mapper}-{camera.label}"
     if out_dir.exists():
         shutil.rmtree(out_dir)

@@ -64,8 +64,8 @@ class PoseConfig:
     it is better (more trusted views). Distrusted views are dropped from the dataset
     (``distrusted="drop"``) or kept and marked ``"pose_trusted": false`` in transforms.json
     (``"flag"``). The per-view table is ``confidence`` in pose_report.json; with ``drop`` the run
-    fails, as for too few registered views, when fewer than ``min_registered`` of the views remain
-    trusted.
+    fails when the trusted views are not a majority of the views (fewer than ``min_registered`` of
+    them: a warning).
     """
 
     # the mapper asked for (the check may fall back to the other)

@@ -28,9 +28,11 @@ blurry-frame and pose-confidence options are documented in :class:`pipeline.pose
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import shutil
 import time
+from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
@@ -193,6 +195,13 @@ def choose_camera_model(
         choice["reason"] = "nothing registered with PINHOLE: no distortion to refine"
         return result.components, spec, choice
     ea = base.mean_reprojection_error
+    fewest = min(Counter(json.dumps(c) for c in base.cameras.values()).values(), default=0)
+    if base.cameras and fewest < MIN_VIEWS_PER_LENS:
+        choice["reason"] = (
+            f"a camera with {fewest} registered view(s) (fewer than {MIN_VIEWS_PER_LENS}) cannot "
+            "pin down a lens: PINHOLE kept"
+        )
+        return result.components, spec, choice
     refined, errors = {}, {"PINHOLE": ea}
     for model in ("RADIAL", "OPENCV") if cfg.camera_model == "auto" else ("OPENCV",):
         refined[model], seconds = refine_camera(result, base, model)
@@ -207,7 +216,8 @@ def choose_camera_model(
         else "RADIAL"
     )
     eb = errors[best]
-    keep = cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea
+    folds = _folding_camera(refined[best])
+    keep = folds is None and (cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea)
     d = Distortion.from_colmap(best, refined[best].camera["params"])
     choice.update(
         model=best if keep else "PINHOLE",
@@ -224,6 +234,7 @@ def choose_camera_model(
                 f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "
                 f"{'kept' if keep else 'not kept'}"
             )
+            + (f"; not kept: {folds}" if folds else "")
         ),
     )
     if not keep:
@@ -248,6 +259,20 @@ def choose_camera_model(
         ),
         choice,
     )
+
+
+MIN_VIEWS_PER_LENS = 5  # auto refines a lens only when every camera has this many views
+
+
+def _folding_camera(comp: Component) -> str | None:
+    """Why one of ``comp``'s cameras has a lens that folds over its image (None when none does)."""
+    for c in [comp.camera, *comp.cameras.values()]:
+        k = pinhole_from_colmap_camera(c)
+        try:
+            check_invertible(k, k.distortion, "the refined lens")
+        except CameraError as e:
+            return str(e)
+    return None
 
 
 def _retriangulated(result: SfmResult, comp: Component) -> tuple[Component, str]:
@@ -298,7 +323,11 @@ def reconstruct(
     other = "incremental" if cfg.mapper == "global" else "global"
     mains, errors = {}, {}
     try:
-        other_comps, seconds = remap(result, other, spec)
+        several = len({json.dumps(c) for c in comps[0].cameras.values()}) > 1 if comps else False
+        fixed_lens = spec.params is not None and inp.intrinsics is None
+        other_comps, seconds = remap(
+            result, other, spec, comps[0].rec if several and fixed_lens else None
+        )
         result.timings[f"map_{other}_s"] = seconds
     except RuntimeError as e:  # the check goes on with the one reconstruction it has
         other_comps, errors[other] = [], PoseError(f"the {other} mapper failed: {e}")
@@ -541,6 +570,9 @@ def output_camera(inp: PoseInput, main: Component) -> Pinhole:
     return cam
 
 
+MIN_TRUSTED_SHARE = 0.5  # with distrusted="drop", fewer trusted views than this share: refused
+
+
 def frame_cameras(
     inp: PoseInput, main: Component, delivered: list[Frame], cam: Pinhole
 ) -> dict[str, Pinhole]:
@@ -571,8 +603,12 @@ def delivered_views(
 ) -> tuple[list[Frame], set[str]]:
     """The registered views the dataset gets, and the names among them marked untrusted (``flag``).
 
+    With ``drop``, the trusted views are delivered while they are a majority of the views
+    (:data:`MIN_TRUSTED_SHARE`): a check that drops a few views must not throw away the many it
+    trusts; fewer than ``min_registered`` of them is said in a warning.
+
     Raises:
-        PoseError: with ``drop``, fewer than ``min_registered`` of the views remain trusted.
+        PoseError: with ``drop``, fewer than half of the views remain trusted.
     """
     registered = [fr for fr in inp.frames if fr.name in rec.main.poses]
     flagged = set(rec.confidence["flagged"]) if rec.confidence else set()
@@ -581,12 +617,22 @@ def delivered_views(
     kept = [fr for fr in registered if fr.name not in flagged]
     n = len(inp.frames)
     if len(kept) < cfg.min_registered * n:
+        log.warning(
+            "%s: %d of %d views keep a trusted pose (%.0f%% < %.0f%%); dropped as distrusted: %s",
+            inp.data_dir,
+            len(kept),
+            n,
+            100 * len(kept) / n,
+            100 * cfg.min_registered,
+            sorted(flagged)[:10],
+        )
+    if len(kept) < MIN_TRUSTED_SHARE * n:
         names = sorted(flagged)
         rows = [r for r in rec.confidence["views"] if r["verdict"] == "flagged"]
         elsewhere = sum("mapper places it" in r["reason"] for r in rows)
         raise PoseError(
             f"{inp.data_dir}: only {len(kept)} of {n} views keep a trusted pose "
-            f"({len(kept) / n:.0%} < {cfg.min_registered:.0%}): {len(rows) - elsewhere} have "
+            f"({len(kept) / n:.0%}, not a majority): {len(rows) - elsewhere} have "
             f"matches that do not fit their pose and {elsewhere} are placed elsewhere by the other "
             f"mapper while the matches support both ({rec.confidence['decision']}); distrusted: "
             f"{names[:10]}{' ...' if len(names) > 10 else ''}; {HELP}, or keep them marked "

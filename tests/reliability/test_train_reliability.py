@@ -219,7 +219,7 @@ def test_half_written_checkpoints_of_dead_writers_are_removed(tiny_sphere, tmp_p
         ("--minutes", "-1", "must be a positive number (more than 0), got -1"),
         ("--minutes", "0", "must be a positive number (more than 0), got 0"),
         ("--batch-rays", "0", "must be a positive integer (1 or more), got 0"),
-        ("--downscale", "16", "invalid choice: 16 (choose from 1, 2, 4, 8)"),
+        ("--downscale", "3", "choose auto or one of (1, 2, 4, 8, 16), not '3'"),
     ],
 )
 def test_train_flags_that_make_an_empty_run_are_refused(

@@ -81,3 +81,42 @@ def test_rotated_views_get_an_upright_copy_in_one_folder(tmp_path, ext):
     assert head.orientation == 1 and (head.width, head.height) == (30, 40)
     tol = 0 if ext == ".png" else 0.06  # JPEG at quality 95, no chroma subsampling
     np.testing.assert_allclose(read_image(copies[f"r{ext}"]), read_image(src[f"r{ext}"]), atol=tol)
+
+
+def _component(cameras: dict[str, dict]):
+    from pipeline.pose.colmap import Component
+
+    main = next(iter(cameras.values()))
+    poses = {n: np.eye(4) for n in cameras}
+    empty = np.zeros((0, 3))
+    return Component(poses, empty, np.zeros(0), np.zeros(0, int), 0.5, main, rec=object(),
+                     cameras=cameras)  # fmt: skip
+
+
+def test_cameras_of_a_single_view_keep_the_pinhole(tmp_path):
+    from pipeline.pose.colmap import CameraSpec, SfmResult
+    from pipeline.pose.config import PoseConfig
+    from pipeline.pose.inputs import PoseInput
+    from pipeline.pose.stage import choose_camera_model
+
+    cams = {
+        f"v{k}.jpg": {"model": "SIMPLE_PINHOLE", "params": [500.0 + k, 200, 150],
+                      "width": 400, "height": 300}
+        for k in range(3)
+    }  # fmt: skip
+    result = SfmResult([_component(cams)])
+    inp = PoseInput(tmp_path, [], None, {}, None)
+    comps, spec, choice = choose_camera_model(
+        result, inp, PoseConfig(), CameraSpec("SIMPLE_PINHOLE")
+    )
+    assert comps is result.components and spec.model == "SIMPLE_PINHOLE"
+    assert "a camera with 1 registered view(s)" in choice["reason"]
+
+
+def test_a_lens_that_folds_over_its_image_is_named():
+    from pipeline.pose.stage import _folding_camera
+
+    fine = {"model": "RADIAL", "params": [300.0, 200, 150, -0.05, 0.0], "width": 400, "height": 300}
+    folds = {**fine, "params": [300.0, 200, 150, 0.06, -1.7]}
+    assert _folding_camera(_component({"a": fine, "b": fine})) is None
+    assert "not one to one" in _folding_camera(_component({"a": fine, "b": folds}))
