@@ -27,6 +27,7 @@ the cameras' focus point that near/far allow: the JSON's, else Blender's documen
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import math
@@ -44,6 +45,7 @@ from nerf.data import bounds
 from nerf.data.common_size import common_size, to_size
 from nerf.data.layout_colmap import colmap_dirs, read_colmap
 from nerf.data.layout_json import read_blender, read_transforms_json
+from nerf.data.plain_background import background_alpha, plain_background
 from nerf.types import SceneBox, box_side
 from pipeline.core.colmap_io import model_files
 from pipeline.core.conventions import (
@@ -307,6 +309,19 @@ def _at_common_size(root: Path, split: str, frames: list[dict], loaded: list[_Fr
     return out
 
 
+def _keyed(views: Views, colour: np.ndarray) -> Views:
+    """Premultiplied opaque views with the plain background ``colour`` connected to the border
+    made transparent (:func:`nerf.data.plain_background.background_alpha`)."""
+    if not len(views):
+        return views
+    out = views.images.copy()  # [n, h, w, 4]
+    for i in range(len(out)):
+        a = background_alpha(out[i, ..., :3], colour)  # [h, w]
+        out[i, ..., :3] *= a[..., None]
+        out[i, ..., 3] = a
+    return dataclasses.replace(views, images=out)
+
+
 def background_colour(choice: str, has_alpha: bool) -> tuple[float, float, float]:
     """The fixed colour the images are composited over (white behind transparent renders)."""
     if choice in ("auto", "learned"):  # learned: targets as auto; the model adds its background
@@ -502,6 +517,14 @@ def load_dataset(
     # the first non-empty split decides
     has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)
     bg = background_colour(cfg.background, has_alpha)
+    plain, plain_reason = None, ""
+    if not has_alpha and cfg.background == "auto":
+        first = next((premult[s] for s in splits if len(premult[s])), None)
+        plain, plain_reason = plain_background(first.images[..., :3]) if first else (None, "")
+    if plain is not None:
+        premult = {s: _keyed(v, plain) for s, v in premult.items()}
+        has_alpha, bg = True, tuple(float(x) for x in plain)
+        log.info("%s: a plain background, made transparent: %s", root, plain_reason)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
     # the training views decide the box; a loader asked for other splits only (eval) uses those

@@ -140,11 +140,15 @@ def test_colmap_layout_without_images_is_refused(tiny_sphere, tmp_path):
 def test_ngp_box_bounds_the_scene_without_silhouettes(tiny_sphere, tmp_path):
     dst = _ngp_layout(tiny_sphere, tmp_path / "ngp")
     t = json.loads((dst / "transforms.json").read_text())
-    for f in t["frames"]:  # opaque images: no silhouettes to carve
+    rng = np.random.default_rng(0)
+    for f in t["frames"]:  # opaque images over a textured backdrop: no silhouettes to carve
         from PIL import Image
 
         p = dst / f["file_path"]
-        Image.open(p).convert("RGB").save(p)
+        rgba = np.asarray(Image.open(p).convert("RGBA"), np.float32) / 255
+        noise = rng.uniform(0, 1, rgba[..., :3].shape)
+        rgb = rgba[..., :3] * rgba[..., 3:] + noise * (1 - rgba[..., 3:])
+        Image.fromarray((rgb * 255 + 0.5).astype(np.uint8)).save(p)
     data = load_dataset(dst)
     assert data.box_source == "ngp_aabb_scale"
     # aabb_scale 2 at scale 0.5, offset (0.5, 0.4, 0.5): x in [(0.5 - 1 - 0.5) / 0.5,
