@@ -53,9 +53,11 @@ class PoseConfig:
       resampling, so no blur, but every consumer must apply the distortion.
 
     Blurry frames (``reject_blurry``; None: on for a bare folder of images, off for a dataset with
-    transforms.json): a view whose sharpness (variance of the Laplacian,
-    :mod:`pipeline.pose.sharpness`) is below ``blur_min_ratio`` of its neighbours' median in name
-    order is not given to COLMAP; every view's score and verdict is in pose_report.json (``blur``).
+    transforms.json; :mod:`pipeline.pose.sharpness`): a view is not given to COLMAP when both its
+    edges are blurred by at least ``blur_min_px`` (the Gaussian sigma, in pixels, that turns a step
+    into its edges, in their blurriest orientation; content-independent) and its sharpness is below
+    ``blur_min_ratio`` of its neighbours' median in name order; every view's blur, sharpness and
+    verdict is in pose_report.json (``blur``).
 
     Pose confidence (``confidence``; :mod:`pipeline.pose.confidence`): a registered pose is trusted
     only when the raw verified matches of the database fit it (epipolar agreement); the other mapper
@@ -83,7 +85,8 @@ class PoseConfig:
     undistort: Literal["images", "rays"] = "images"
     # drop blurry views before matching; None: on for a bare folder of images
     reject_blurry: bool | None = None
-    blur_min_ratio: float = 0.55  # blurry: sharpness below this fraction of the neighbours' median
+    blur_min_px: float = 0.7  # blurry: edges blurred by at least this (Gaussian sigma, pixels),
+    blur_min_ratio: float = 0.7  # and a sharpness below this fraction of the neighbours' median
     confidence: bool = True  # the truth-free pose check (and the second mapper it needs)
     distrusted: Literal["drop", "flag"] = "drop"  # what happens to a view the check does not trust
     # thresholds of the check

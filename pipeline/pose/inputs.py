@@ -19,7 +19,7 @@ from pipeline.core.conventions import (
 )
 from pipeline.core.imageio import ImageError, ImageHeader, read_image, read_image_header
 from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig, PoseError
-from pipeline.pose.sharpness import blurry_views, laplacian_variance
+from pipeline.pose.sharpness import blur_score, blurry_views
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +256,7 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         headers[fr.name] = checked_header(fr.sfm_path)
         sizes[fr.name] = (headers[fr.name].width, headers[fr.name].height)
         if check_blur:
-            sharpness.append(laplacian_variance(img))
+            sharpness.append(blur_score(img))
         if first is None:
             first = img  # only the first is kept: every other is compared with it and dropped
         else:
@@ -271,7 +271,7 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
             "other differ by at most one 8-bit step per pixel): the camera did not move, so there "
             "is no baseline to triangulate from; capture the object from different positions"
         )
-    blur = blurry_views(names, sharpness, cfg.blur_min_ratio) if check_blur else []
+    blur = blurry_views(names, sharpness, cfg.blur_min_ratio, cfg.blur_min_px) if check_blur else []
     rejected = [{"name": b["name"], "reason": b["reason"]} for b in blur if not b["kept"]]
     if rejected:
         out = {r["name"] for r in rejected}
