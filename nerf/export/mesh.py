@@ -1,36 +1,34 @@
 """Geometry out of a trained radiance field: density grid, iso-surface, vertex colours, points.
 
-Notation. ``x`` is a world position in the run's frame (the frame of the cameras it was trained on:
-the dataset's, or the pose stage's reconstruction). The fields live in the normalised box
-``x_n = (x - c) / s`` (:class:`nerf.types.SceneBox`) with a density ``sigma_n`` per normalised unit
-length; this module reports *world* densities ``sigma = sigma_n / s`` (per world unit), so that the
-optical depth ``sigma * length`` of a segment is the same in either frame.
+Notation. ``x`` is a world position in the run's frame (its cameras' frame: the dataset's, or the
+pose stage's reconstruction). The fields live in the normalised box ``x_n = (x - c) / s``
+(:class:`nerf.types.SceneBox`) with a density ``sigma_n`` per normalised length; this module
+reports *world* densities ``sigma = sigma_n / s``, so that the optical depth ``sigma * length`` of
+a segment is the same in either frame.
 
-Grid (:func:`sample_density`). Samples at ``x_ijk = lo + h (i, j, k)`` with one spacing
-``h = (longest side) / (res - 1)`` on every axis (cubic cells), evaluated one slab at a time: memory
-is the grid (``4 res^3`` bytes) plus one chunk of activations. The hash-grid model's density is
-multiplied by its occupancy grid (0 in the cells the renderer skips: what never renders is not
-geometry).
-
-Iso-level ``"auto"``: a ray crossing one cell of the grid along an axis has opacity
-``alpha = 1 - exp(-sigma h)`` (:mod:`nerf.components.volume`); the level makes it one half
-(docs/decisions.md#nerf-mesh-iso-level)::
+Grid (:func:`sample_density`): samples at ``x_ijk = lo + h (i, j, k)``, one spacing ``h`` on every
+axis, one slab at a time (memory: the grid, ``4 res^3`` bytes, plus one chunk); the hash-grid
+model's density times its occupancy grid (what never renders is not geometry). Level ``"auto"``: a
+ray crossing one cell has opacity ``1 - exp(-sigma h)`` (:mod:`nerf.components.volume`), one half
+at (docs/decisions.md#nerf-mesh-iso-level)::
 
     sigma_iso = ln 2 / h                                                         (1)
 
-Surface (:func:`export_mesh`): marching cubes (Lewiner et al. 2003) of ``sigma`` at the level,
-normals out of the dense side, vertex colours by :attr:`ExportConfig.colour`. Point cloud
-(:func:`export_points`): where a rendered training view's opacity is at least
-:data:`nerf.inference.OPACITY_FOR_DEPTH`, the point at the expected termination depth ``o + t d``
-(:class:`nerf.components.volume.Composite`), coloured by the training image there.
+Surface (:func:`surface_from_grid`): marching cubes (Lewiner et al. 2003) at the level, normals out
+of the dense side; then only the faces whose three vertices a training view sees (on the surface
+its median depth through the grid shows, :mod:`nerf.export.visibility`: the inside of a closed
+object and what renders transparent are dropped), and only the groups holding a share of that area
+(small floaters dropped); what was dropped and why goes to the export's record. Vertex colours by
+:attr:`ExportConfig.colour`. Points (:func:`export_points`): the expected depth ``o + t d`` of every
+training pixel with opacity >= :data:`nerf.inference.OPACITY_FOR_DEPTH`, its image's colour.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -40,11 +38,20 @@ from torch import Tensor
 
 from nerf.components.rays import render_view
 from nerf.components.volume import weights_from_density
-from nerf.data.loader import load_dataset
+from nerf.data.loader import Views, load_dataset
 from nerf.engine.rundir import read_meta
+from nerf.export.visibility import (
+    DepthView,
+    depth_view,
+    face_areas,
+    group_labels,
+    march_grid,
+    seen_counts,
+    seen_in_view,
+)
 from nerf.inference import OPACITY_FOR_DEPTH, OpenRun
 from nerf.types import SceneBox
-from pipeline.core.conventions import pixel_rays_opengl, project_opengl, z_from_ray_t
+from pipeline.core.conventions import pixel_rays_opengl, project_opengl
 from pipeline.core.errors import NerflabError
 
 log = logging.getLogger(__name__)
@@ -52,6 +59,10 @@ log = logging.getLogger(__name__)
 # called with the number of units just done (points, vertices, views)
 Progress = Callable[[int], None]
 ColourMode = Literal["normal", "views", "none"]
+KeepMode = Literal["seen", "all"]
+# the median-depth march starts each ray past the blocks whose density stays below this fraction
+# of the level
+EMPTY_FRACTION = 1e-4
 
 
 class ExportError(NerflabError, ValueError):
@@ -185,31 +196,44 @@ def extract_surface(grid: DensityGrid, level: float) -> SurfaceMesh:
     return SurfaceMesh(v, np.ascontiguousarray(f), n, None)
 
 
-def component_labels(n_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """``[n_faces]`` the connected component (shared vertices) of every face, numbered from 0."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
-    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
-    adj = coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n_vertices, n_vertices))
-    _, vertex_label = connected_components(adj, directed=False)
-    return vertex_label[faces[:, 0]]
-
-
-def keep_largest(mesh: SurfaceMesh, n: int) -> SurfaceMesh:
-    """The ``n`` connected components with most faces (``n <= 0``: all), unused vertices dropped."""
-    if n <= 0 or len(mesh.faces) == 0:
-        return mesh
-    label = component_labels(len(mesh.vertices), mesh.faces)
-    counts = np.bincount(label)
-    keep = np.argsort(-counts, kind="stable")[:n]
-    faces = mesh.faces[np.isin(label, keep)]
+def submesh(mesh: SurfaceMesh, keep: np.ndarray) -> SurfaceMesh:
+    """The faces where ``keep`` ``[m]`` (bool) is set, unused vertices dropped."""
+    faces = mesh.faces[keep]
     used = np.unique(faces)
     remap = np.full(len(mesh.vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
     cols = mesh.colours[used] if mesh.colours is not None else None
     return SurfaceMesh(mesh.vertices[used], remap[faces], mesh.normals[used], cols)
+
+
+def keep_largest(mesh: SurfaceMesh, n: int, gap: float = 0.0) -> SurfaceMesh:
+    """The ``n`` groups (:func:`nerf.export.visibility.group_labels`; ``gap = 0``: connected
+    components) with most faces (``n <= 0``: all), unused vertices dropped."""
+    if n <= 0 or len(mesh.faces) == 0:
+        return mesh
+    label = group_labels(mesh.vertices, mesh.faces, gap)
+    keep = np.argsort(-np.bincount(label), kind="stable")[:n]
+    return submesh(mesh, np.isin(label, keep))
+
+
+def keep_share(mesh: SurfaceMesh, share: float, gap: float) -> tuple[SurfaceMesh, dict]:
+    """The largest groups (``gap``: :func:`nerf.export.visibility.group_labels`) that together hold
+    at least ``share`` of the mesh's area -- as many as the data needs, the rest at most
+    ``1 - share`` of it -- and what was dropped."""
+    if len(mesh.faces) == 0:
+        return mesh, {"groups": 0, "kept": 0, "faces_dropped": 0, "area_dropped": 0.0}
+    label = group_labels(mesh.vertices, mesh.faces, gap)
+    area = np.bincount(label, face_areas(mesh.vertices, mesh.faces))  # [n_groups]
+    order = np.argsort(-area, kind="stable")
+    held = np.cumsum(area[order]) / max(float(area.sum()), 1e-300)
+    n = int(np.searchsorted(held, share - 1e-12)) + 1  # the first prefix holding ``share``
+    keep = np.isin(label, order[:n])
+    return submesh(mesh, keep), {
+        "groups": len(area),
+        "kept": min(n, len(area)),
+        "faces_dropped": int((~keep).sum()),
+        "area_dropped": float(1 - held[min(n, len(area)) - 1]),
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,6 +303,15 @@ class RenderedView(NamedTuple):
     ray_t: np.ndarray  # [h, w] expected termination distance along the unit ray (world units)
 
 
+def training_views(run_dir: Path, cfg, why: str) -> Views:
+    """The training split of the dataset the run was trained on (``why``: what it is needed for,
+    for the error when it is gone)."""
+    data_dir = read_meta(Path(run_dir)).get("data_dir")
+    if not data_dir or not Path(data_dir).is_dir():
+        raise ExportError(f"{run_dir}: the dataset it was trained on ({data_dir}) is gone; {why}")
+    return load_dataset(data_dir, cfg.data, splits=("train",)).splits["train"]
+
+
 def rendered_training_views(
     model: torch.nn.Module,
     run_dir: Path,
@@ -288,13 +321,7 @@ def rendered_training_views(
     progress: Progress | None = None,
 ):
     """Yield a :class:`RenderedView` per training view of the run's dataset."""
-    data_dir = read_meta(Path(run_dir)).get("data_dir")
-    if not data_dir or not Path(data_dir).is_dir():
-        raise ExportError(
-            f"{run_dir}: the dataset it was trained on ({data_dir}) is gone; the point cloud is "
-            "rendered from its training cameras"
-        )
-    views = load_dataset(data_dir, cfg.data, splits=("train",)).splits["train"]
+    views = training_views(run_dir, cfg, "the training views are rendered from its cameras")
     for i in range(len(views.names)):
         out = render_view(model, views.poses[i], views.cams[i], chunk, autocast)
         yield RenderedView(
@@ -320,22 +347,14 @@ def points_of_view(v: RenderedView, min_opacity: float = OPACITY_FOR_DEPTH) -> P
 def colours_from_views(
     vertices: np.ndarray, views: list[RenderedView], tolerance: float
 ) -> np.ndarray:
-    """``[n, 3]`` the mean training-image colour at each vertex's projection over the views that
-    see it (its z-depth within ``tolerance`` of the rendered one, opacity >= 1/2); grey where none
+    """``[n, 3]`` the mean training-image colour at each vertex's pixel over the views that see it
+    (:func:`nerf.export.visibility.seen_in_view` with the rendered expected depth); grey where none
     does."""
     total = np.zeros((len(vertices), 3))
     count = np.zeros(len(vertices))
     for v in views:
-        uv, z = project_opengl(vertices, v.pose, v.cam)
-        col, row = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        inside = (z > 0) & (col >= 0) & (row >= 0) & (col < v.cam.w) & (row < v.cam.h)
-        idx = np.flatnonzero(inside)
-        z_view = z_from_ray_t(v.ray_t, v.cam)[row[idx], col[idx]]
-        seen = (v.opacity[row[idx], col[idx]] >= OPACITY_FOR_DEPTH) & (
-            np.abs(z_view - z[idx]) <= tolerance
-        )
-        idx = idx[seen]
-        total[idx] += v.image[row[idx], col[idx]]
+        idx, pix = seen_in_view(vertices, v, tolerance)
+        total[idx] += v.image.reshape(-1, 3)[pix]
         count[idx] += 1
     out = np.full((len(vertices), 3), 0.5)
     some = count > 0
@@ -344,10 +363,58 @@ def colours_from_views(
 
 
 # --------------------------------------------------------------------------------------------
+# Only what the training cameras see
+
+
+class Camera(NamedTuple):
+    pose: np.ndarray  # [4, 4] OpenGL world_from_cam
+    cam: object  # Pinhole
+
+
+def depth_downscale(vertices: np.ndarray, camera: Camera, spacing: float) -> int:
+    """The largest integer ``k`` with pixels of ``k`` x the camera's no wider than one grid cell at
+    the nearest 1 % of ``vertices`` ``[n, 3]`` in front of it (1 at least): finer pixels tell no
+    more about cell-sized faces."""
+    _, z = project_opengl(vertices, camera.pose, camera.cam)
+    z = z[z > 0]
+    if len(z) == 0:
+        return 1
+    footprint = float(np.percentile(z, 1)) / camera.cam.fl_x
+    return max(1, min(int(spacing / max(footprint, 1e-300)), camera.cam.w, camera.cam.h))
+
+
+def grid_depth_views(
+    grid: DensityGrid, cameras: list[Camera], vertices: np.ndarray, empty: float
+) -> list[DepthView]:
+    """The median depth through ``grid`` (:func:`nerf.export.visibility.depth_view`) of each camera,
+    at :func:`depth_downscale`."""
+    g = march_grid(grid.sigma, grid.lo, grid.spacing, empty)
+    return [
+        depth_view(g, c.pose, c.cam.downscaled(depth_downscale(vertices, c, grid.spacing)))
+        for c in cameras
+    ]
+
+
+def visible_surface(
+    mesh: SurfaceMesh, views: list[DepthView], tolerance: float, min_views: int
+) -> tuple[SurfaceMesh, dict]:
+    """The faces whose three vertices at least ``min_views`` of ``views`` see (within
+    ``tolerance``, world units: :func:`nerf.export.visibility.seen_counts`), and what was
+    dropped."""
+    seen = seen_counts(mesh.vertices, views, tolerance) >= min_views  # [n]
+    keep = seen[mesh.faces].all(1)  # [m]
+    area = face_areas(mesh.vertices, mesh.faces)
+    return submesh(mesh, keep), {
+        "faces_dropped": int((~keep).sum()),
+        "area_dropped": float(area[~keep].sum() / max(float(area.sum()), 1e-300)),
+    }
+
+
+# --------------------------------------------------------------------------------------------
 # A trained run
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class ExportConfig:
     """What :func:`export_mesh` and :func:`export_points` compute."""
 
@@ -356,7 +423,21 @@ class ExportConfig:
     # world (lo, hi); None: the run's box (for a contracted model: the box inside which space is
     # not contracted)
     bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-    largest: int = 0  # keep the n connected components with most faces (0: all)
+    # faces kept: "seen", those whose three vertices at least min_views training views see, within
+    # seen_tolerance grid cells of their median depth through the grid (visible_surface); "all":
+    # every face, the inside of an object no camera sees too
+    keep: KeepMode = "seen"
+    seen_tolerance: float = 2.0  # grid cells
+    min_views: int = 1
+    # groups (connected components, those closer than group_gap grid cells merged) kept: None,
+    # the largest that together hold keep_area of the area (keep_share); 0: all; n: the n with
+    # most faces (keep_largest)
+    largest: int | None = None
+    keep_area: float = 0.99
+    group_gap: float = 8.0
+    # largest None: then the largest connected components that together hold speck_area of what
+    # is left (the specks beyond them dropped)
+    speck_area: float = 0.999
     # vertex colours: "normal", the field seen down the vertex normal over +-2 h
     # (colours_along_normals); "views", the training images that see the vertex within 2 h of the
     # rendered depth (colours_from_views); "none"
@@ -398,6 +479,78 @@ def density_grid(
     )
 
 
+def unseen_dropped(
+    mesh: SurfaceMesh, grid: DensityGrid, cameras: list[Camera], level: float, cfg: ExportConfig
+) -> tuple[SurfaceMesh, dict]:
+    """:func:`visible_surface` with the median depth through ``grid`` of ``cameras``, and its
+    record."""
+    views = grid_depth_views(grid, cameras, mesh.vertices, EMPTY_FRACTION * level)
+    seen, rec = visible_surface(mesh, views, cfg.seen_tolerance * grid.spacing, cfg.min_views)
+    if len(seen.faces) == 0:
+        raise ExportError(
+            f"no face of the surface is seen by {cfg.min_views} of the {len(views)} training "
+            f"views (within {cfg.seen_tolerance} cells of their median depth): nothing to export; "
+            "keep every face (keep='all') to see what the density holds"
+        )
+    return seen, {
+        **rec,
+        "why": (
+            f"a vertex of the face is not seen by {cfg.min_views} of the {len(views)} training "
+            f"views: off the surface their median depth through the grid shows (tolerance "
+            f"{cfg.seen_tolerance} cells), i.e. hidden inside or behind it, or transparent; "
+            "area as a fraction of the marching-cubes surface"
+        ),
+        "depth_downscale": sorted({c.cam.w // v.cam.w for c, v in zip(cameras, views)}),
+    }
+
+
+def small_groups_dropped(
+    mesh: SurfaceMesh, gap: float, cfg: ExportConfig
+) -> tuple[SurfaceMesh, dict]:
+    """:func:`keep_share` or :func:`keep_largest` by ``cfg.largest``, and its record (``gap``:
+    world units)."""
+    merged = f"connected components within {cfg.group_gap} grid cells of each other merged"
+    if cfg.largest is None:
+        kept, rec = keep_share(mesh, cfg.keep_area, gap)
+        why = (
+            f"groups ({merged}) beyond the largest that together hold {cfg.keep_area:.0%} of the "
+            "area kept so far"
+        )
+        return kept, {**rec, "why": why}
+    kept = keep_largest(mesh, cfg.largest, gap)
+    why = f"all but the {cfg.largest} groups ({merged}) with most faces" if cfg.largest else ""
+    return kept, {"faces_dropped": len(mesh.faces) - len(kept.faces), "why": why or "none"}
+
+
+def surface_from_grid(
+    grid: DensityGrid, cameras: list[Camera] | None, cfg: ExportConfig = ExportConfig()
+) -> tuple[SurfaceMesh, dict]:
+    """The surface of ``grid`` (module docstring; ``cameras``: the training cameras, unused with
+    ``cfg.keep == "all"``) without colours, and what was dropped and why."""
+    level = cfg.level if cfg.level is not None else auto_level(grid.spacing)
+    mesh = extract_surface(grid, level)
+    info = {"level": level, "marching_cubes_faces": len(mesh.faces)}
+    if cfg.keep == "seen":
+        mesh, info["unseen"] = unseen_dropped(mesh, grid, cameras, level, cfg)
+    mesh, info["small_groups"] = small_groups_dropped(mesh, cfg.group_gap * grid.spacing, cfg)
+    if cfg.largest is None:
+        mesh, specks = keep_share(mesh, cfg.speck_area, 0.0)
+        why = (
+            "connected components beyond the largest that together hold "
+            f"{cfg.speck_area:.1%} of the area kept so far"
+        )
+        info["specks"] = {**specks, "why": why}
+    return mesh, info
+
+
+def training_cameras(run: OpenRun) -> list[Camera]:
+    """The cameras of the run's training views."""
+    views = training_views(
+        run.run_dir, run.cfg, "the faces its cameras see are kept (keep='all' keeps every face)"
+    )
+    return [Camera(p, c) for p, c in zip(views.poses, views.cams)]
+
+
 def export_mesh(
     run: OpenRun,
     cfg: ExportConfig = ExportConfig(),
@@ -405,14 +558,14 @@ def export_mesh(
     grid: DensityGrid | None = None,
 ) -> tuple[SurfaceMesh, dict]:
     """The run's surface (see module docstring) and what was done (``info``: level, spacing,
-    counts, seconds)."""
+    what was dropped and why, counts, seconds)."""
     import time
 
     t0 = time.perf_counter()
     grid = grid if grid is not None else density_grid(run, cfg, progress)
     t_grid = time.perf_counter() - t0
-    level = cfg.level if cfg.level is not None else auto_level(grid.spacing)
-    mesh = keep_largest(extract_surface(grid, level), cfg.largest)
+    cameras = training_cameras(run) if cfg.keep == "seen" else None
+    mesh, dropped = surface_from_grid(grid, cameras, cfg)
     t_mc = time.perf_counter() - t0 - t_grid
     if cfg.colour == "normal":
         cols = colours_along_normals(
@@ -434,7 +587,7 @@ def export_mesh(
     info = {
         "grid_shape": list(grid.sigma.shape),
         "spacing": grid.spacing,
-        "level": level,
+        "level": dropped.pop("level"),
         "level_rule": "ln 2 / spacing" if cfg.level is None else "given",
         "box": [
             grid.lo.tolist(),
@@ -442,10 +595,12 @@ def export_mesh(
         ],
         "n_vertices": len(mesh.vertices),
         "n_faces": len(mesh.faces),
+        "dropped": dropped,
         "grid_s": t_grid,
         "surface_s": t_mc,
         "colour_s": time.perf_counter() - t0 - t_grid - t_mc,
         "colour": cfg.colour,
+        "config": dataclasses.asdict(cfg),
     }
     return mesh, info
 

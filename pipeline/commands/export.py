@@ -5,7 +5,12 @@ density sampled on a grid of --resolution samples along the longest side of the
 run's box (or of --bounds, in the run's world units), marching cubes at the
 iso-level, vertex colours from the field. --level auto is the density at which one
 grid cell stops half of the light (ln 2 / grid spacing, per unit length); a number
-is a density per world unit.
+is a density per world unit. Only the faces some training view sees are kept (on
+the surface its depth through the grid shows: the inside of a closed object and
+what renders transparent are dropped; --keep-hidden keeps them), then the largest
+pieces that hold 99% of that area and, of those, the connected components that
+hold 99.9% (--largest). OUT.json beside it (mesh.ply.json) records what was
+dropped and why.
 Point cloud (--points OUT.ply): the expected depth of every training pixel whose
 rendered opacity is at least 0.5, coloured by the training image.
 
@@ -28,6 +33,7 @@ from nerf.export.mesh import ExportConfig, export_mesh, export_points
 from nerf.inference import open_run
 from pipeline.commands.args import non_negative_int, positive_float, positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.meshio import MESH_SUFFIXES, write_mesh, write_points
 
 
@@ -38,6 +44,15 @@ def _level(text: str) -> float | None:
         return positive_float(text)
     except argparse.ArgumentTypeError as e:
         raise argparse.ArgumentTypeError(f"must be 'auto' or a density ({e})") from None
+
+
+def _largest(text: str) -> int | None:
+    if text == "auto":
+        return None
+    try:
+        return non_negative_int(text)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a count ({e})") from None
 
 
 def _bounds(text: str):
@@ -52,6 +67,39 @@ def _bounds(text: str):
             f"must be six numbers X0,Y0,Z0,X1,Y1,Z1 with X0 < X1 etc., got {text!r}"
         )
     return tuple(v[:3]), tuple(v[3:])
+
+
+def record_path(mesh_path: str) -> str:
+    """Where the record of a mesh export goes: beside it, ``OUT.json``."""
+    return f"{mesh_path}.json"
+
+
+def dropped_line(dropped: dict) -> str:
+    """One line of what the export dropped (``info["dropped"]`` of
+    :func:`nerf.export.mesh.export_mesh`)."""
+    parts = []
+    u = dropped.get("unseen")
+    if u:
+        parts.append(
+            f"{u['faces_dropped']} seen by no training view ({u['area_dropped']:.1%} of the area)"
+        )
+    g = dropped["small_groups"]
+    if g["faces_dropped"] and "groups" in g:
+        parts.append(
+            f"{g['faces_dropped']} in {g['groups'] - g['kept']} of {g['groups']} pieces beyond "
+            f"the largest ({g['area_dropped']:.2%} of the rest)"
+        )
+    elif g["faces_dropped"]:
+        parts.append(f"{g['faces_dropped']} in the smaller pieces")
+    k = dropped.get("specks")
+    if k and k["faces_dropped"]:
+        parts.append(
+            f"{k['faces_dropped']} in {k['groups'] - k['kept']} specks "
+            f"({k['area_dropped']:.2%} of the rest)"
+        )
+    return f"of {dropped['marching_cubes_faces']} marching-cubes faces, dropped: " + (
+        "; ".join(parts) or "none"
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,10 +126,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--bounds", type=_bounds, help="the region X0,Y0,Z0,X1,Y1,Z1 (default: the run's box)"
     )
     p.add_argument(
+        "--keep-hidden",
+        action="store_true",
+        help="keep the faces no training view sees too (the inside of a closed object)",
+    )
+    p.add_argument(
+        "--seen-tolerance",
+        type=positive_float,
+        default=2.0,
+        metavar="CELLS",
+        help="a vertex is seen when it lies within this many grid cells of a training view's "
+        "depth (default 2)",
+    )
+    p.add_argument(
+        "--min-views",
+        type=positive_int,
+        default=1,
+        help="keep the faces at least this many training views see (default 1)",
+    )
+    p.add_argument(
         "--largest",
-        type=non_negative_int,
-        default=0,
-        help="keep only the N connected components with most faces (default 0: all)",
+        type=_largest,
+        default=None,
+        help="pieces kept (connected components, those within 8 grid cells merged): auto "
+        "(default), the largest that together hold 99%% of the area, then their largest "
+        "components holding 99.9%% of it; N, the N with most faces; 0, all",
     )
     p.add_argument(
         "--colour",
@@ -101,6 +170,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
+def config_from_args(a: argparse.Namespace) -> ExportConfig:
+    """The :class:`~nerf.export.mesh.ExportConfig` the flags ask for."""
+    return ExportConfig(
+        resolution=a.resolution,
+        level=a.level,
+        bounds=a.bounds,
+        keep="all" if a.keep_hidden else "seen",
+        seen_tolerance=a.seen_tolerance,
+        min_views=a.min_views,
+        largest=a.largest,
+        colour=a.colour,
+        occupancy=not a.no_occupancy,
+        max_points=a.max_points,
+    )
+
+
 def run(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -110,15 +195,7 @@ def run(a: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USER_ERROR
-    cfg = ExportConfig(
-        resolution=a.resolution,
-        level=a.level,
-        bounds=a.bounds,
-        largest=a.largest,
-        colour=a.colour,
-        occupancy=not a.no_occupancy,
-        max_points=a.max_points,
-    )
+    cfg = config_from_args(a)
     try:
         run_ = open_run(a.run_dir)
         if a.mesh:
@@ -129,6 +206,7 @@ def run(a: argparse.Namespace) -> int:
             mesh, info = export_mesh(run_, cfg, progress=bar.update)
             bar.close()
             write_mesh(a.mesh, mesh.vertices, mesh.faces, mesh.colours, mesh.normals)
+            write_json_atomic(record_path(a.mesh), info)
             print(
                 f"{a.mesh}: {info['n_vertices']} vertices, {info['n_faces']} faces; grid "
                 f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level "
@@ -136,6 +214,7 @@ def run(a: argparse.Namespace) -> int:
                 f"(grid {info['grid_s']:.1f} s, surface {info['surface_s']:.1f} s, colours "
                 f"{info['colour_s']:.1f} s)"
             )
+            print(dropped_line(info["dropped"]) + f"; record: {record_path(a.mesh)}")
             if not a.quiet:
                 print(json.dumps({k: info[k] for k in ("box", "level", "spacing")}))
         if a.points:

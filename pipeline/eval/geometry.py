@@ -13,13 +13,13 @@ are stored in COLMAP's frame: ``p = applied_scale * (applied_transform @ [p_colm
 
 Protocol (:data:`PROTOCOL`; the scores are :mod:`pipeline.core.geometry_metrics`'):
 
-* prediction: the run's iso-surface (:func:`nerf.export.mesh.export_mesh`) at ``resolution``
-  samples along the box's longest side and the level ``ln 2 / h``, every component kept (floaters
-  count), cropped to the faces whose centroid lies in the true objects' box grown by
-  :data:`CROP_MARGIN` of its diagonal on every side;
-* accuracy: to every true surface (objects and background), over the prediction samples not hidden
+* prediction: the file ``nerflab export RUN --mesh OUT --resolution R --colour none`` writes
+  (:func:`nerf.export.mesh.export_mesh`, its defaults: the faces a training view sees, the largest
+  pieces holding most of that area), the eval's ``mesh.ply``; scored whole, nothing cropped or
+  left out (:func:`score_surface` scores any such file);
+* accuracy: to every true surface (objects and background); the area share of the file hidden
   more than :data:`HIDDEN_MARGIN` of the diagonal behind synth's exact depth in every training view
-  that frames them (the area fraction left out: ``prediction_hidden_fraction``);
+  that frames it (inside an object) is reported as ``prediction_hidden_fraction``;
 * completeness: over the true objects' surface some training camera sees (z-depth within
   :data:`SEEN_TOLERANCE` of the diagonal of synth's exact depth there);
 * ``n_samples`` points by area on each surface; F-score at 1 % and 0.5 % of the box diagonal.
@@ -50,10 +50,10 @@ from pipeline.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-# the prediction is cropped to the objects' box grown by this fraction of its diagonal
+# the sparse points are scored in the objects' box grown by this fraction of its diagonal
 CROP_MARGIN = 0.05
 # prediction hidden deeper than this fraction of the diagonal behind the truth in every training
-# view (the unseen inside of an object) is left out of the accuracy
+# view lies inside an object (its share is reported; it counts in the accuracy)
 HIDDEN_MARGIN = 0.02
 # a true sample is seen when its depth is within this fraction of the diagonal
 SEEN_TOLERANCE = 0.005
@@ -63,17 +63,14 @@ MESH = "mesh.ply"
 
 PROTOCOL = {
     "surface": (
-        "iso-surface of the run's density at ln 2 / h (opacity 1/2 across one grid cell), "
-        "marching cubes, every component kept"
+        "the file nerflab export --mesh writes at the eval's resolution (iso-surface of the run's "
+        "density at ln 2 / h, only the faces a training view sees, the largest pieces holding "
+        f"{ExportConfig().keep_area:.0%} of that area), mapped into the truth's frame"
     ),
-    "crop": (
-        "prediction faces whose centroid lies in the true objects' box grown by "
-        f"{CROP_MARGIN:.0%} of its diagonal"
-    ),
+    "crop": "none: the whole file is scored",
     "accuracy": (
-        "distance from prediction samples to the nearest true triangle (objects and background), "
-        "over the samples not hidden more than 2% of the diagonal behind the true surface in "
-        "every training view"
+        "distance from samples of the whole file to the nearest true triangle (objects and "
+        "background)"
     ),
     "completeness": (
         "distance from samples of the true objects' surface seen by a training camera (synth "
@@ -219,14 +216,6 @@ def observed_mask(points: np.ndarray, synth_dir: Path, margin: float) -> np.ndar
     return observed | ~framed
 
 
-def crop(mesh: Mesh, lo: np.ndarray, hi: np.ndarray) -> Mesh:
-    """The faces of ``mesh`` whose centroid lies in ``[lo, hi]``."""
-    c = mesh.vertices[mesh.faces].mean(1)
-    faces = mesh.faces[np.all((c >= lo) & (c <= hi), 1)]
-    used, inverse = np.unique(faces, return_inverse=True)
-    return Mesh(mesh.vertices[used], inverse.reshape(faces.shape))
-
-
 def pose_sparse_points(pose_dir: Path) -> np.ndarray | None:
     """``[n, 3]`` the pose stage's sparse points in its output frame (None when it kept none)."""
     t = read_json_or(pose_dir / "transforms.json", {})
@@ -341,6 +330,40 @@ def error_picture(
 # Scoring a run
 
 
+class Scored(NamedTuple):
+    record: dict  # scores, thresholds, diagonal, seen and hidden fractions
+    pred: gm.SurfaceSamples  # samples of the prediction
+    accuracy: np.ndarray  # [n_P] their distance to the truth
+    truth: gm.SurfaceSamples  # samples of the true objects' seen surface
+    completeness: np.ndarray  # [n_T] their distance to the prediction
+
+
+def score_surface(pred: Mesh, truth: Truth, cfg: GeometryConfig = GeometryConfig()) -> Scored:
+    """The scores of the module docstring of the whole of ``pred`` (a mesh in the truth's frame:
+    the file an export wrote, mapped by ``truth.true_from_model`` where there is one)."""
+    obj_lo, obj_hi = truth.objects.vertices.min(0), truth.objects.vertices.max(0)
+    diag = float(np.linalg.norm(obj_hi - obj_lo))
+    tau = {k: f * diag for k, f in THRESHOLDS.items()}
+    pred_s = gm.sample_surface(pred, cfg.n_samples, cfg.seed)
+    hidden = ~observed_mask(pred_s.points, truth.synth_dir, HIDDEN_MARGIN * diag)
+    truth_s = gm.sample_surface(truth.objects, cfg.n_samples, cfg.seed + 1)
+    seen = seen_mask(truth_s.points, truth.synth_dir, SEEN_TOLERANCE * diag)
+    truth_s = gm.SurfaceSamples(truth_s.points[seen], truth_s.normals[seen])
+    scores, acc, comp = gm.compare_surfaces(pred_s, truth_s, pred, truth.every, tau)
+    record = {
+        "scores": scores,
+        "thresholds": tau,
+        "diagonal": diag,
+        "truth_dir": str(truth.synth_dir),
+        "truth_seen_fraction": float(seen.mean()),
+        "prediction_hidden_fraction": float(hidden.mean()),
+        "n_faces_scored": len(pred.faces),
+        "n_samples": cfg.n_samples,
+        "protocol": PROTOCOL,
+    }
+    return Scored(record, pred_s, acc, truth_s, comp)
+
+
 def score_geometry(
     run_dir: Path,
     meta: dict,
@@ -350,8 +373,8 @@ def score_geometry(
     truth_dir: Path | None = None,
 ) -> dict:
     """The geometry record of a run: ``{"scores", "sparse_points", "protocol", "export", "seconds",
-    "picture"}``, with the picture and the cropped mesh (truth frame) written into ``out_dir``.
-    Raises :class:`NotScored`."""
+    "picture", "mesh"}``, with the picture and the exported mesh (truth frame; the file scored)
+    written into ``out_dir``. Raises :class:`NotScored`."""
     if cfg.resolution <= 0:
         raise NotScored("geometry scoring was turned off")
     t0 = time.perf_counter()
@@ -365,41 +388,30 @@ def score_geometry(
     pred = Mesh(surface.vertices, surface.faces)
     if truth.true_from_model is not None:
         pred = gm.transform(pred, truth.true_from_model)
-    obj_lo, obj_hi = truth.objects.vertices.min(0), truth.objects.vertices.max(0)
-    diag = float(np.linalg.norm(obj_hi - obj_lo))
-    lo, hi = obj_lo - CROP_MARGIN * diag, obj_hi + CROP_MARGIN * diag
-    pred = crop(pred, lo, hi)
     if len(pred.faces) == 0:
-        raise NotScored("the run's surface lies entirely outside the true objects' box")
-    tau = {k: f * diag for k, f in THRESHOLDS.items()}
-    pred_s = gm.sample_surface(pred, cfg.n_samples, cfg.seed)
-    observed = observed_mask(pred_s.points, truth.synth_dir, HIDDEN_MARGIN * diag)
-    pred_s = gm.SurfaceSamples(pred_s.points[observed], pred_s.normals[observed])
-    if len(pred_s.points) == 0:
-        raise NotScored(
-            "the run's surface lies entirely inside the true objects, where no camera sees"
-        )
-    truth_s = gm.sample_surface(truth.objects, cfg.n_samples, cfg.seed + 1)
-    seen = seen_mask(truth_s.points, truth.synth_dir, SEEN_TOLERANCE * diag)
-    truth_s = gm.SurfaceSamples(truth_s.points[seen], truth_s.normals[seen])
-    scores, acc, comp = gm.compare_surfaces(pred_s, truth_s, pred, truth.every, tau)
+        raise NotScored("the run's exported surface has no faces")
+    s = score_surface(pred, truth, cfg)
+    obj_lo, obj_hi = truth.objects.vertices.min(0), truth.objects.vertices.max(0)
+    margin = CROP_MARGIN * s.record["diagonal"]
     record = {
-        "scores": scores,
-        "sparse_points": sparse_accuracy(truth, lo, hi, tau),
-        "thresholds": tau,
-        "diagonal": diag,
-        "truth_dir": str(truth.synth_dir),
-        "truth_seen_fraction": float(seen.mean()),
-        "prediction_hidden_fraction": float(1 - observed.mean()),
+        **s.record,
+        "sparse_points": sparse_accuracy(
+            truth, obj_lo - margin, obj_hi + margin, s.record["thresholds"]
+        ),
         "mapped_by_sim3": truth.true_from_model is not None,
-        "export": {**info, "resolution": cfg.resolution},
-        "n_samples": cfg.n_samples,
-        "protocol": PROTOCOL,
+        "export": {
+            **info,
+            "resolution": cfg.resolution,
+            "command": f"nerflab export RUN --mesh OUT --resolution {cfg.resolution} --colour none",
+        },
     }
     if out_dir is not None:
+        tau = s.record["thresholds"]["1pct"]
         imageio.write_png(
             out_dir / PICTURE,
-            error_picture(pred_s, acc, truth_s, comp, obj_lo, obj_hi, tau["1pct"], cfg.picture_px),
+            error_picture(
+                s.pred, s.accuracy, s.truth, s.completeness, obj_lo, obj_hi, tau, cfg.picture_px
+            ),
         )
         write_mesh(out_dir / MESH, pred.vertices, pred.faces)
         record.update({"picture": PICTURE, "mesh": MESH})

@@ -266,8 +266,8 @@ def geometry_section(m: dict) -> str:
     return (
         "<h2>Geometry</h2><p id='geometry'>Against the true meshes (truth units; diagonal "
         f"{_fmt(g.get('diagonal'), 3)}; {_fmt(g.get('truth_seen_fraction'))} of the true surface "
-        f"seen by a training camera; {_fmt(g.get('prediction_hidden_fraction'))} of the run's "
-        "surface hidden inside the objects, left out of the accuracy); surface at "
+        f"seen by a training camera; {_fmt(g.get('prediction_hidden_fraction'))} of the exported "
+        "surface hidden inside the objects, counted in the accuracy); surface at "
         f"{_fmt(ex.get('resolution'))} samples per side, level {_fmt(ex.get('level'), 1)}, "
         f"{_fmt(ex.get('n_faces'))} faces; {_fmt(g.get('seconds'), 1)} s.</p><table "
         f"class='stages'>{table}</table>{pic}"

@@ -20,11 +20,13 @@ from pipeline.eval.evaluation import run_eval
 from tests.helpers import random_rotation
 
 
-def exporting(mesh: gm.Mesh):
+def exporting(mesh: gm.Mesh, configs: list | None = None):
     """A stand-in for :func:`nerf.export.mesh.export_mesh` that returns ``mesh``
-    (the model's frame)."""
+    (the model's frame), keeping the configurations it was asked for in ``configs``."""
 
     def fake(run, cfg, progress=None, grid=None):
+        if configs is not None:
+            configs.append(cfg)
         return SurfaceMesh(mesh.vertices, mesh.faces, np.zeros_like(mesh.vertices), None), {
             "resolution": cfg.resolution
         }
@@ -58,6 +60,33 @@ def test_the_true_mesh_as_prediction_scores_perfectly_and_is_reported(
     page = (tmp_path / "eval" / "index.html").read_text()
     assert "<h2>Geometry</h2>" in page and "geometry.png" in page and "Chamfer-L1" in page
     assert not any(u["what"] == "geometry" for u in m["not_scored"])
+
+
+def test_the_eval_scores_the_whole_file_the_export_command_writes(
+    tiny_run, tiny_sphere, tmp_path, monkeypatch
+):
+    """The eval exports with the configuration ``nerflab export --mesh OUT --resolution R --colour
+    none`` asks for, and scores all of it: a sphere hidden inside the true one (what no camera
+    sees, left out of the accuracy before) counts, at its distance from the truth."""
+    from pipeline.commands import export as export_command
+    from pipeline.commands.main import build_parser
+
+    truth = read_mesh(tiny_sphere / "meshes" / "mesh_0.ply")
+    inner = gm.Mesh(0.3 * truth.vertices, truth.faces)  # radius 0.3: 0.7 from the truth
+    configs = []
+    monkeypatch.setattr(G, "export_mesh", exporting(gm.concatenate([truth, inner]), configs))
+    m = run_eval(tiny_run, tmp_path / "eval", geometry=G.GeometryConfig(resolution=40))
+    a = build_parser().parse_args(
+        ["export", str(tiny_run), "--mesh", "x.ply", "--resolution", "40", "--colour", "none"]
+    )
+    assert configs == [export_command.config_from_args(a)]
+    g = json.loads((tmp_path / "eval" / "metrics.json").read_text())["geometry"]
+    share = 0.3**2 / (1 + 0.3**2)  # the inner sphere's share of the area
+    assert g["prediction_hidden_fraction"] > share  # with the underside the rig never sees
+    assert m["summary"]["accuracy_mean"] == pytest.approx(share * 0.7, rel=0.05)
+    assert g["scores"]["precision_1pct"] == pytest.approx(1 - share, abs=0.01)
+    scored = read_mesh(tmp_path / "eval" / "mesh.ply")
+    assert len(scored.faces) == g["n_faces_scored"] == 2 * len(truth.faces)
 
 
 def test_a_run_on_recovered_poses_is_mapped_through_the_sim3(tiny_sphere, tmp_path):
@@ -159,7 +188,17 @@ def test_export_cli_writes_a_mesh_and_a_point_cloud(tiny_run, tmp_path, capsys):
             == 0
         )
         assert len(read_mesh(tmp_path / name).faces) > 0
-    assert "level" in capsys.readouterr().out
+        record = json.loads((tmp_path / f"{name}.json").read_text())
+        assert record["n_faces"] == len(read_mesh(tmp_path / name).faces)
+        assert {"unseen", "small_groups"} <= set(record["dropped"])
+        assert "why" in record["dropped"]["unseen"]
+    out = capsys.readouterr().out
+    assert "level" in out and "seen by no training view" in out
+    args = ["export", str(tiny_run), "--mesh", str(tmp_path / "all.ply"), "--resolution", "24"]
+    assert main(args + ["--level", str(level), "--keep-hidden", "--largest", "0", "-q"]) == 0
+    record = json.loads((tmp_path / "all.ply.json").read_text())
+    assert record["n_faces"] == record["dropped"]["marching_cubes_faces"]
+    assert "unseen" not in record["dropped"]
     assert main(["export", str(tiny_run), "--points", str(tmp_path / "points.ply"), "-q"]) in (0, 2)
     out = capsys.readouterr()
     if (tmp_path / "points.ply").exists():
