@@ -200,6 +200,9 @@ def start_run(
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
+    auto_scale = cfg.data.downscale == 0  # the factor chosen is the run's (config.json, refits)
+    if auto_scale:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=data.downscale))
     if len(data.splits["train"]) == 1:
         log.warning(
             "%s: a single training view (%s): one view cannot constrain the geometry (any depth "
@@ -216,9 +219,6 @@ def start_run(
         refit = RefitState.from_json(state.get("refit"))
         with contextlib.suppress(RunDirError):
             earlier = rundir.read_meta(run_dir).get("decisions", [])
-    auto_scale = cfg.data.downscale == 0
-    if auto_scale:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=data.downscale))
     cfg, decisions = resolve_config(cfg, data, earlier)
     if auto_scale:
         decisions.insert(
