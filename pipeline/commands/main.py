@@ -32,6 +32,7 @@ from pipeline.commands import (
 from pipeline.commands.benchmarks import bench, bench_speed, roofline
 from pipeline.commands.studies import ablation, capture_study, tradeoff
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.fsutil import refuse_output_over_inputs
 
 # (name, module, one line of help), in the order a user meets them
 COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
@@ -105,6 +106,31 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+# the options that name what a command reads, and how its messages call them
+INPUT_OPTIONS = {
+    "data_dir": "DATA_DIR",
+    "run_dir": "RUN_DIR",
+    "data": "--data",
+    "video": "the video",
+    "images": "--images",
+    "truth": "--truth",
+}
+
+
+def refuse_output_over_inputs_of(args: argparse.Namespace) -> None:
+    """A command's ``--out`` checked against every input it names
+    (:func:`pipeline.core.fsutil.refuse_output_over_inputs`)."""
+    out = getattr(args, "out", None)
+    if not out:
+        return
+    inputs = {
+        label: getattr(args, dest)
+        for dest, label in INPUT_OPTIONS.items()
+        if isinstance(getattr(args, dest, None), (str, os.PathLike))
+    }
+    refuse_output_over_inputs(out, inputs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nerflab", description="Multi-view capture-to-NeRF pipeline."
@@ -132,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
+        refuse_output_over_inputs_of(args)
         return args.func(args)
     except NerflabError as e:
         print(f"nerflab {args.command}: error: {e}", file=sys.stderr)

@@ -456,6 +456,31 @@ def make_parent_dir(dir_path: str | os.PathLike) -> Path:
     return parent
 
 
+def refuse_output_over_inputs(out: str | os.PathLike, inputs: dict[str, str | os.PathLike]) -> None:
+    """Refuse, before any work, an output that is one of ``inputs`` (label -> path), contains one or
+    lies inside one: a stage replaces its output directory whole, which would destroy the input.
+    Paths are compared resolved (symlinks followed, ``..`` folded).
+
+    Raises:
+        NotWritableError: naming the output and the input.
+    """
+    o = Path(out).resolve()
+    for label, path in inputs.items():
+        i = Path(path).resolve()
+        if o == i:
+            how = "is"
+        elif o.is_relative_to(i):
+            how = "lies inside"
+        elif i.is_relative_to(o):
+            how = "contains"
+        else:
+            continue
+        raise NotWritableError(
+            f"the output {out} {how} the input {label} {path}; writing it would replace the "
+            "input: choose an output outside every input"
+        )
+
+
 def refuse_non_directory(dir_path: str | os.PathLike) -> Path:
     """``dir_path``, or a :class:`NotWritableError` when it exists and is not a directory.
 
