@@ -381,8 +381,14 @@ def _read_record(fd: int) -> dict | None:
 def _open_locked(path: Path, dir_path: Path, what: str) -> int:
     """An fd of ``path`` holding its exclusive flock; the file at ``path`` is the one locked."""
     for _ in range(100):
+        if path.is_symlink():
+            raise NotWritableError(
+                f"{dir_path}: its lock file {path} is a symbolic link; a lock is never written "
+                "through one (it would overwrite the file it points to): remove the link"
+            )
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            # O_NOFOLLOW: a link made between the check and the open is refused too (ELOOP)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
         except OSError as e:
             raise NotWritableError(
                 f"{dir_path}: cannot create its lock file {path} ({e.strerror}); "
