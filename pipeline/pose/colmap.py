@@ -15,9 +15,11 @@ undoes the lens), for truth-free checks of the poses (:mod:`pipeline.pose.confid
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -149,6 +151,10 @@ class Component:
     )  # the pycolmap.Reconstruction (to write it)
     cameras: dict[str, dict] = field(default_factory=dict)  # image name -> its camera (as camera)
 
+    def views_per_camera(self) -> list[int]:
+        """How many registered views each distinct camera of :attr:`cameras` has."""
+        return list(Counter(json.dumps(c, sort_keys=True) for c in self.cameras.values()).values())
+
     @property
     def mean_focal_px(self) -> float:
         """Mean focal length in pixels (to express normalised-plane distances in pixels)."""
@@ -179,7 +185,7 @@ def _extraction_groups(
     """``(names, start params)`` per camera: the given groups (their EXIF focal length as the start
     value of an estimated camera), or all names with ``spec``'s values."""
     wanted = set(image_names)
-    if spec.params is not None or len(groups) < 1:
+    if spec.params is not None or not groups:
         return [(tuple(image_names), spec.params)]
     out = []
     for g in groups:
@@ -389,11 +395,9 @@ def _database_cameras_from(db_path: Path, rec) -> None:
     db = pycolmap.Database.open(str(db_path))
     try:
         for old in db.read_all_cameras():
-            cam = rec.cameras.get(old.camera_id) if hasattr(rec.cameras, "get") else None
-            if cam is None and old.camera_id in rec.cameras:
-                cam = rec.cameras[old.camera_id]
-            if cam is None:
+            if old.camera_id not in rec.cameras:
                 continue
+            cam = rec.cameras[old.camera_id]
             new = pycolmap.Camera.create_from_model_name(
                 old.camera_id, cam.model.name, float(cam.mean_focal_length()), old.width, old.height
             )

@@ -37,7 +37,8 @@ from pipeline.core.interop import ngp_keys
 from pipeline.core.sim3 import rotation_to_align
 from pipeline.pose.colmap import Component
 from pipeline.pose.config import HELP, PoseConfig, PoseError
-from pipeline.pose.inputs import Frame, PoseInput, checked_image
+from pipeline.pose.inputs import Frame, PoseInput, checked_header, checked_image
+from pipeline.pose.working import needs_upright_copy, write_upright
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
@@ -152,7 +153,8 @@ def copy_views(
 ) -> list[dict]:
     """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. A view
     whose ``cams`` entry is a camera (one with distortion, ``undistort="images"``) has its image
-    and mask undistorted into PNG; a view in ``upright`` is copied from its upright copy."""
+    and mask undistorted into PNG; a rotated image is written upright (from its ``upright`` copy
+    when COLMAP read the same file)."""
     out_frames = []
     cams, upright = cams or {}, upright or {}
     for fr, pose in zip(registered, poses):
@@ -160,11 +162,14 @@ def copy_views(
         rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
         dst = tmp / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        src = upright.get(fr.name, fr.src_image)
-        if cam is None:
-            shutil.copy2(src, dst)
+        if cam is not None:
+            _undistorted_copy(fr.src_image, dst, cam)  # read upright
+        elif fr.name in upright and fr.sfm_path == fr.src_image:
+            shutil.copy2(upright[fr.name], dst)  # the copy COLMAP read
+        elif needs_upright_copy(checked_header(fr.src_image)):
+            write_upright(fr.src_image, dst)
         else:
-            _undistorted_copy(src, dst, cam)
+            shutil.copy2(fr.src_image, dst)
         entry = {
             "file_path": rel,
             "transform_matrix": pose.tolist(),

@@ -28,11 +28,9 @@ blurry-frame and pose-confidence options are documented in :class:`pipeline.pose
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import shutil
 import time
-from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
@@ -195,7 +193,7 @@ def choose_camera_model(
         choice["reason"] = "nothing registered with PINHOLE: no distortion to refine"
         return result.components, spec, choice
     ea = base.mean_reprojection_error
-    fewest = min(Counter(json.dumps(c) for c in base.cameras.values()).values(), default=0)
+    fewest = min(base.views_per_camera(), default=0)
     if base.cameras and fewest < MIN_VIEWS_PER_LENS:
         choice["reason"] = (
             f"a camera with {fewest} registered view(s) (fewer than {MIN_VIEWS_PER_LENS}) cannot "
@@ -323,7 +321,7 @@ def reconstruct(
     other = "incremental" if cfg.mapper == "global" else "global"
     mains, errors = {}, {}
     try:
-        several = len({json.dumps(c) for c in comps[0].cameras.values()}) > 1 if comps else False
+        several = bool(comps) and len(comps[0].views_per_camera()) > 1
         fixed_lens = spec.params is not None and inp.intrinsics is None
         other_comps, seconds = remap(
             result, other, spec, comps[0].rec if several and fixed_lens else None
