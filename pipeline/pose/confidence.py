@@ -28,6 +28,7 @@ view by :func:`mapper_agreement`; a view both trust but place differently is fla
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -47,6 +48,8 @@ class ConfidenceConfig:
     )
     max_mapper_rotation_deg: float = 2.0  # two mappers agree on a view within this rotation ...
     max_mapper_centre: float = 0.05  # ... and this centre distance (fraction of the camera spread)
+    strong_pair_matches: int = 30  # a pair with at least this many verified matches is strong ...
+    broken_pair_agreement: float = 0.5  # ... and broken when fewer than this fraction fit the poses
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -78,26 +81,51 @@ def sampson_distance(xy1: np.ndarray, xy2: np.ndarray, e: np.ndarray) -> np.ndar
     return np.where(np.isfinite(d), d, np.inf)
 
 
+class PairFit(NamedTuple):
+    """How well one verified pair's matches fit the recovered poses."""
+
+    name1: str
+    name2: str
+    n_matches: int
+    n_consistent: int
+
+    @property
+    def agreement(self) -> float:
+        return self.n_consistent / self.n_matches if self.n_matches else 0.0
+
+
+def pair_fits(
+    poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float
+) -> list[PairFit]:
+    """The fit of every verified pair (:class:`~pipeline.pose.colmap.PairMatches`) whose two views
+    both have a pose in ``poses`` (``[4, 4]`` OpenCV world_from_cam)."""
+    out = []
+    for p in pairs:
+        if p.name1 not in poses or p.name2 not in poses:
+            continue
+        e = essential_from_poses(poses[p.name1], poses[p.name2])
+        d = sampson_distance(p.xy1, p.xy2, e) * focal_px
+        out.append(PairFit(p.name1, p.name2, len(d), int(np.sum(d < epipolar_px))))
+    return out
+
+
 def epipolar_agreement(
     poses: dict[str, np.ndarray], pairs, focal_px: float, epipolar_px: float
 ) -> dict[str, dict]:
     """Per registered view: ``{"n_pairs", "n_matches", "n_consistent", "agreement"}`` over the
-    verified pairs (:class:`~pipeline.pose.colmap.PairMatches`) whose two views both have a pose in
-    ``poses`` (``[4, 4]`` OpenCV world_from_cam). A view with no such pair has agreement 0: nothing
-    vouches for it."""
+    verified pairs whose two views both have a pose in ``poses`` (:func:`pair_fits`). A view with
+    no such pair has agreement 0: nothing vouches for it."""
+    return agreement_of_views(poses, pair_fits(poses, pairs, focal_px, epipolar_px))
+
+
+def agreement_of_views(poses: dict[str, np.ndarray], fits: list[PairFit]) -> dict[str, dict]:
+    """:func:`epipolar_agreement` from the pairs' fits."""
     acc = {n: [0, 0, 0] for n in poses}
-    for p in pairs:
-        if p.name1 not in poses or p.name2 not in poses:
-            continue
-        d = (
-            sampson_distance(p.xy1, p.xy2, essential_from_poses(poses[p.name1], poses[p.name2]))
-            * focal_px
-        )
-        ok = int(np.sum(d < epipolar_px))
-        for n in (p.name1, p.name2):
+    for f in fits:
+        for n in (f.name1, f.name2):
             acc[n][0] += 1
-            acc[n][1] += len(d)
-            acc[n][2] += ok
+            acc[n][1] += f.n_matches
+            acc[n][2] += f.n_consistent
     return {
         n: {
             "n_pairs": a[0],
@@ -107,6 +135,52 @@ def epipolar_agreement(
         }
         for n, a in acc.items()
     }
+
+
+def folded_groups(names, fits: list[PairFit], cfg: ConfidenceConfig) -> dict[str, str]:
+    """Views placed as a group apart from the rest: name -> reason.
+
+    A rigid world makes every strong pair (``strong_pair_matches`` or more verified matches) fit the
+    poses. The views fall into groups joined by strong pairs that fit; a group other than the
+    largest that is tied to the largest only by strong pairs that are *broken* (fewer than
+    ``broken_pair_agreement`` of their matches fit) sits where its strongest evidence says it does
+    not: the group moved as a whole (a fold), so every view of it is named, including its interior
+    ones, whose own agreement is high. Groups tied to the rest by no strong pair are left to the
+    per-view check: no evidence contradicts them."""
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    strong = [f for f in fits if f.n_matches >= cfg.strong_pair_matches]
+    broken = [f for f in strong if f.agreement < cfg.broken_pair_agreement]
+    for f in strong:
+        if f.agreement >= cfg.broken_pair_agreement:
+            parent[root(f.name1)] = root(f.name2)
+    groups: dict[str, list[str]] = {}
+    for n in names:
+        groups.setdefault(root(n), []).append(n)
+    if len(groups) < 2:
+        return {}
+    main = max(groups, key=lambda g: (len(groups[g]), min(groups[g])))
+    out = {}
+    for g, members in groups.items():
+        if g == main:
+            continue
+        against = [f for f in broken if {root(f.name1), root(f.name2)} == {g, main}]
+        if not against:
+            continue
+        worst = max(f.agreement for f in against)
+        for n in members:
+            out[n] = (
+                f"one of {len(members)} views placed as a group apart from the other "
+                f"{len(groups[main])}: the {len(against)} strong pairs that join the two groups "
+                f"fit the poses at most {worst:.0%} (a fold)"
+            )
+    return out
 
 
 def mapper_agreement(
@@ -175,9 +249,13 @@ def assess(
 ) -> Assessment:
     """Epipolar agreement of every registered view, its trust, and whether the reconstruction passes
     (trusted views at least ``min_trusted_fraction`` of the ``n_views`` given to COLMAP)."""
-    views = epipolar_agreement(poses, pairs, focal_px, cfg.epipolar_px)
-    for v in views.values():
-        v["trusted"] = bool(v["agreement"] >= cfg.min_view_agreement)
+    fits = pair_fits(poses, pairs, focal_px, cfg.epipolar_px)
+    views = agreement_of_views(poses, fits)
+    folds = folded_groups(list(poses), fits, cfg)
+    for n, v in views.items():
+        v["trusted"] = bool(v["agreement"] >= cfg.min_view_agreement and n not in folds)
+        if n in folds:
+            v["fold"] = folds[n]
     n_trusted = sum(v["trusted"] for v in views.values())
     return Assessment(mapper, views, n_views, bool(n_trusted >= cfg.min_trusted_fraction * n_views))
 
@@ -203,6 +281,9 @@ def verdicts(
     apart = _placed_apart(kept, other, agreement, cfg)
     local = len(apart) <= 0.5 * max(1, len(agreement))
     for n, v in kept.views.items():
+        if "fold" in v and v["agreement"] >= cfg.min_view_agreement:
+            out[n] = {"verdict": "flagged", "reason": v["fold"]}
+            continue
         if not v["trusted"]:
             out[n] = {
                 "verdict": "flagged",

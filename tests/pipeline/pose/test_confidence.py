@@ -206,6 +206,50 @@ def test_a_mapper_that_differs_as_a_whole_flags_no_view():
     assert [n for n, x in v.items() if x["verdict"] == "flagged"] == ["v00", "v01"]
 
 
+def _turned_about_z(pose: np.ndarray, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    turn = np.eye(4)
+    turn[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    return turn @ pose
+
+
+def test_a_fold_is_caught_whole_though_its_interior_views_agree(scene):
+    poses, _, pairs = scene
+    # Five neighbouring views moved together 56 deg around the ring's axis: their pairs with each
+    # other still fit, the six strong pairs across both seams do not.
+    group = ["v03", "v04", "v05", "v06", "v07"]
+    folded = {n: _turned_about_z(p, 56.0) if n in group else p for n, p in poses.items()}
+    cfg = conf.ConfidenceConfig()
+    plain = conf.agreement_of_views(folded, conf.pair_fits(folded, pairs, FOCAL, cfg.epipolar_px))
+    # what the per-view rule alone sees: the interior views fit at 75 % or more
+    assert all(plain[n]["agreement"] >= cfg.min_view_agreement for n in ("v04", "v05", "v06"))
+    a = conf.assess("global", folded, pairs, FOCAL, 12, cfg)
+    assert sorted(n for n, v in a.views.items() if "fold" in v) == group
+    untrusted = {n for n, v in a.views.items() if not v["trusted"]}
+    assert set(group) <= untrusted and untrusted - set(group) <= {"v01", "v02", "v08", "v09"}
+    v = conf.verdicts(a, None, {}, cfg)
+    assert "placed as a group apart from the other 7" in v["v05"]["reason"]
+    assert "6 strong pairs" in v["v05"]["reason"]
+    assert not a.passed
+    # The right poses have one group: nothing is folded.
+    assert (
+        conf.folded_groups(list(poses), conf.pair_fits(poses, pairs, FOCAL, cfg.epipolar_px), cfg)
+        == {}
+    )
+
+
+def test_a_group_joined_only_by_weak_pairs_is_left_to_the_per_view_check(scene):
+    poses, pts, _ = scene
+    few = matches_of(poses, pts[:20])  # 20 matches per pair: below strong_pair_matches
+    group = ["v03", "v04", "v05"]
+    folded = {n: _turned_about_z(p, 56.0) if n in group else p for n, p in poses.items()}
+    cfg = conf.ConfidenceConfig()
+    assert (
+        conf.folded_groups(list(folded), conf.pair_fits(folded, few, FOCAL, cfg.epipolar_px), cfg)
+        == {}
+    )
+
+
 def test_the_html_report_renders_the_confidence_table(tmp_path):
     c = {
         "enabled": True,
