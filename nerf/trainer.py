@@ -18,7 +18,9 @@ What a run that cannot train leaves behind: a config whose settings make an empt
 step) is an :class:`EmptyRunError`, never ``complete: true``. A new run that fails before its first
 checkpoint removes the run files it created (:func:`nerf.engine.rundir.remove_unfinished`): without
 a checkpoint there is nothing to render, evaluate or resume, so its config.json and meta.json must
-not make the directory look like a run. A failed ``resume`` removes nothing.
+not make the directory look like a run. A failed ``resume`` removes nothing. SIGINT or SIGTERM
+during the loop ends the step under way, saves its checkpoint and raises
+:class:`~pipeline.core.errors.Interrupted` (the lock released): resuming loses no step.
 """
 
 from __future__ import annotations
@@ -42,13 +44,13 @@ from nerf.engine.budget import check_step_memory
 from nerf.engine.optim import build_appearance, build_optimiser
 from nerf.engine.precision import autocast_factory, pick_device, resolve_precision
 from nerf.engine.rundir import RunDirError, RunExistsError
-from nerf.engine.session import RayRate, RefitState, Run, TrainClock
+from nerf.engine.session import RayRate, RefitState, Run, TrainClock, stop_signals_held
 from nerf.engine.step import StepResult, evaluate, lr_at, train_step
 from nerf.kernels import extensions as kernels
 from nerf.models.base import TrainingCallback, run_callbacks
 from nerf.models.registry import make_model, model_kind
 from nerf.types import RayBatch, SceneBox
-from pipeline.core.errors import ConfigError, NerflabError
+from pipeline.core.errors import ConfigError, Interrupted, NerflabError
 from pipeline.core.fsutil import directory_lock, package_versions, refuse_non_directory
 from pipeline.core.machine import machine_info
 
@@ -270,6 +272,7 @@ def start_run(
         refit=refit,
         appearance=appearance,
         pixels_per_image=_pixels_per_image(data.splits["train"]),
+        last_saved=(step, found[0].name) if found is not None else None,
         clock=TrainClock(before),
     )  # last: setting up is not training time
     # the box refit watches the occupancy after every step (nerf.adaptive.refit)
@@ -347,6 +350,7 @@ def save_checkpoint(run: Run, name: str) -> None:
     if run.appearance is not None:
         state["appearance"] = run.appearance.state_dict()
     rundir.write_checkpoint(rundir.checkpoint_dir(run.run_dir) / name, state)
+    run.last_saved = (run.step, name)
 
 
 def save_due_checkpoints(run: Run) -> None:
@@ -359,6 +363,22 @@ def save_due_checkpoints(run: Run) -> None:
             rundir.prune_checkpoints(run.run_dir, t.keep_checkpoints)
         while run.pending_times and run.clock() >= run.pending_times[0]:
             save_checkpoint(run, rundir.timed_checkpoint_name(run.pending_times.pop(0)))
+
+
+def stop_on_signal(run: Run, signum: int) -> None:
+    """Save the checkpoint of the step just done (unless one holds it already), then raise
+    :class:`~pipeline.core.errors.Interrupted` naming it: resuming continues from that step."""
+    if run.step > 0 and (run.last_saved is None or run.last_saved[0] != run.step):
+        with run.clock.paused():
+            save_checkpoint(run, rundir.periodic_checkpoint_name(run.step))
+            rundir.prune_checkpoints(run.run_dir, run.cfg.train.keep_checkpoints)
+    if run.last_saved is None:
+        raise Interrupted(signum, f"{run.run_dir}: stopped before its first step; nothing trained")
+    raise Interrupted(
+        signum,
+        f"{run.run_dir}: stopped at step {run.step} of {run.cfg.train.iters}; checkpoint "
+        f"{run.last_saved[1]} holds it, and resuming continues from there",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,7 +410,8 @@ def train(
     time).
 
     Holds the run directory's lock throughout (a second writer gets a
-    :class:`~pipeline.core.fsutil.LockedError` at once); refuses a config of no steps
+    :class:`~pipeline.core.fsutil.LockedError` at once); SIGINT and SIGTERM stop it at the end of
+    a step with its checkpoint (:func:`stop_on_signal`); refuses a config of no steps
     (:func:`check_train_config`) and a ``run_dir`` that is a file before writing anything; a new run
     that fails before its first checkpoint removes the files it created (see the module docstring).
     """
@@ -429,31 +450,58 @@ def _train_locked(
     val_psnr = None
     rate = RayRate()
     run.model.train()
-    while run.step < t.iters and (deadline is None or run.clock() < deadline):
-        last = advance(run)
-        run_callbacks(run.callbacks(), "after_step", run.step)
-        rate.add(t.batch_rays)
-        if run.step % t.log_every == 0 or run.step == t.iters:
-            rundir.append_metrics(
-                run.run_dir,
-                {
-                    "step": run.step,
-                    "loss": last.loss,
-                    "psnr": last.psnr,
-                    "lr": last.lr,
-                    "samples_per_ray": last.samples_per_ray,
-                    "rays_per_s": rate.take(),
-                    "elapsed_s": run.clock(),
-                },
-            )
-        if progress:
-            progress(run.step, t.iters, last, run.clock() - run.clock.before)
-        if on_step:
-            with run.clock.paused():
-                on_step(run.step, run.model)
-        if t.val_every and run.step % t.val_every == 0:
-            val_psnr = validate(run)
-        save_due_checkpoints(run)
+    with stop_signals_held() as stop:
+        while stop.signum is None and run.step < t.iters and not _past(run, deadline):
+            last, val_psnr = _loop_step(run, rate, progress, on_step, val_psnr)
+        if stop.signum is not None:
+            stop_on_signal(run, stop.signum)
+    return _finish(run, last, val_psnr)
+
+
+def _past(run: Run, deadline: float | None) -> bool:
+    return deadline is not None and run.clock() >= deadline
+
+
+def _loop_step(
+    run: Run,
+    rate: RayRate,
+    progress: Callable[[int, int, StepResult, float], None] | None,
+    on_step: Callable[[int, torch.nn.Module], None] | None,
+    val_psnr: float | None,
+) -> tuple[StepResult, float | None]:
+    """One turn of the loop: a step, its metrics, hooks, validation and due checkpoints; the
+    step's result and the latest validation PSNR."""
+    t = run.cfg.train
+    last = advance(run)
+    run_callbacks(run.callbacks(), "after_step", run.step)
+    rate.add(t.batch_rays)
+    if run.step % t.log_every == 0 or run.step == t.iters:
+        rundir.append_metrics(
+            run.run_dir,
+            {
+                "step": run.step,
+                "loss": last.loss,
+                "psnr": last.psnr,
+                "lr": last.lr,
+                "samples_per_ray": last.samples_per_ray,
+                "rays_per_s": rate.take(),
+                "elapsed_s": run.clock(),
+            },
+        )
+    if progress:
+        progress(run.step, t.iters, last, run.clock() - run.clock.before)
+    if on_step:
+        with run.clock.paused():
+            on_step(run.step, run.model)
+    if t.val_every and run.step % t.val_every == 0:
+        val_psnr = validate(run)
+    save_due_checkpoints(run)
+    return last, val_psnr
+
+
+def _finish(run: Run, last: StepResult, val_psnr: float | None) -> TrainResult:
+    """After the loop: the final validation, final.pt and the complete meta.json."""
+    t = run.cfg.train
     if run.step == 0:
         raise EmptyRunError(
             f"{run.run_dir}: the run ended after 0 training steps (the time budget of {t.minutes} "

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from pathlib import Path
 
@@ -38,8 +39,10 @@ from nerf.types import SceneBox
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import (
     atomic_path,
+    open_no_follow,
     read_json_object,
     remove_dead_leftovers,
+    user_os_error,
     write_json_atomic,
     write_text_atomic,
 )
@@ -135,11 +138,26 @@ def write_checkpoint(path: Path, state: dict) -> None:
     """``torch.save`` to a temporary file, then rename: a checkpoint is never half-written.
 
     The temporaries that writers which died left beside any checkpoint are removed first
-    (:func:`remove_checkpoint_leftovers`).
+    (:func:`remove_checkpoint_leftovers`). A full disk (or quota) is a
+    :class:`~pipeline.core.fsutil.DiskFullError` naming the checkpoint and the space left; the
+    temporary is removed and the earlier checkpoints stay as they were.
     """
-    remove_checkpoint_leftovers(Path(path).parent)
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    path = Path(path)
+    remove_checkpoint_leftovers(path.parent)
+    try:
+        with atomic_path(path) as tmp:
+            # through a file object: a full disk is then the OSError (ENOSPC) it is, where torch
+            # writing to a path says only "unexpected pos"; O_NOFOLLOW: never through a link
+            with os.fdopen(open_no_follow(tmp, path, os.O_WRONLY | os.O_TRUNC), "wb") as f:
+                torch.save(state, f)
+    except OSError as e:
+        error = user_os_error(e, path)
+        if error is None:
+            raise
+        raise type(error)(
+            f"checkpoint not written: {error}; any earlier checkpoint of {path.parent.parent} is "
+            "intact, and resuming continues from the newest"
+        ) from e
 
 
 # ``.NAME.PID-HOST.RAND.tmp`` (pipeline.core.fsutil.atomic_path) of a checkpoint NAME
@@ -326,6 +344,36 @@ def clear_metrics(run_dir: Path) -> None:
 
 # --------------------------------------------------------------------------------------------
 # A trained run
+
+
+def incomplete_reason(run_dir: Path) -> str | None:
+    """Why ``run_dir`` is not a complete run (None when it is: meta.json says ``complete`` and
+    final.pt exists), and what to do about it.
+
+    The same rule as eval's: a run killed while training, or a resume that was interrupted (its
+    meta.json says incomplete while the final.pt of an earlier, shorter run remains), is not used
+    until it is resumed to the end.
+    """
+    run_dir = Path(run_dir)
+    meta = read_meta(run_dir) if (run_dir / META).is_file() else {}
+    if meta.get("complete") is True and final_checkpoint(run_dir).is_file():
+        return None
+    if not has_checkpoint_files(run_dir):
+        return (
+            "it stopped before its first checkpoint, so there is nothing to resume: train it "
+            "again into this directory"
+        )
+    return "resume it to the end before using it"
+
+
+def require_complete(run_dir: Path) -> None:
+    """Refuse (:class:`RunDirError`) a run that is not complete (:func:`incomplete_reason`)."""
+    why = incomplete_reason(run_dir)
+    if why is not None:
+        raise RunDirError(
+            f"{run_dir}: the training run is incomplete (killed, still running, or a resume that "
+            f"did not finish; meta.json does not say complete); {why}"
+        )
 
 
 def load_run(

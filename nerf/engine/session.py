@@ -1,8 +1,12 @@
-"""What a training session holds: the run's state, its clock and its ray rate."""
+"""What a training session holds: the run's state, its clock, its ray rate and the stop signals
+held back until a step ends."""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,6 +77,57 @@ class RayRate:
         return rate
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # what the training loop answers between steps
+
+
+@dataclass
+class PendingStop:
+    """The stop signal that arrived while the loop was held (None: none yet)."""
+
+    signum: int | None = None
+
+
+def _act_now(signum: int, handler) -> None:
+    """What ``signum`` would have done without the hold: the earlier Python handler, or the
+    default action (SIGTERM's ends the process)."""
+    if callable(handler):
+        handler(signum, None)
+    elif handler == signal.SIG_DFL:
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+
+
+@contextlib.contextmanager
+def stop_signals_held() -> Iterator[PendingStop]:
+    """Inside, a first SIGINT or SIGTERM is only recorded in the yielded :class:`PendingStop`, so
+    the caller stops at a point of its choosing (the training loop: at the end of a step, with a
+    checkpoint of it); a second one acts at once, as it would without the hold. The handlers in
+    place before are restored on exit.
+
+    Signals ignored before (``SIG_IGN``) stay ignored; outside the main thread, where signals
+    cannot be caught, nothing is held.
+    """
+    pending = PendingStop()
+    if threading.current_thread() is not threading.main_thread():
+        yield pending
+        return
+    before = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+
+    def hold(signum, frame):
+        if pending.signum is not None:
+            _act_now(signum, before[signum])
+        pending.signum = signum
+
+    held = [s for s, h in before.items() if h is not None and h != signal.SIG_IGN]
+    for s in held:
+        signal.signal(s, hold)
+    try:
+        yield pending
+    finally:
+        for s in held:
+            signal.signal(s, before[s])
+
+
 @dataclass
 class Run:
     """Everything a training session holds (mutable: ``step`` advances)."""
@@ -100,6 +155,8 @@ class Run:
     extra_callbacks: list[TrainingCallback] = field(default_factory=list)  # the trainer's own hooks
     # training images all have this many pixels: a pool index // it is the image
     pixels_per_image: int = 1
+    # (step, file name) of the newest checkpoint that holds the state at ``step`` (None: none yet)
+    last_saved: tuple[int, str] | None = None
 
     def callbacks(self) -> list[TrainingCallback]:
         """The model's training callbacks (they follow a rebuilt model), then the trainer's own."""

@@ -2,16 +2,21 @@
 
 Every subcommand is a module of this package with ``add_arguments(parser)`` and
 ``run(args) -> int``. A :class:`~pipeline.core.errors.NerflabError` that a subcommand lets through
-is printed as ``nerflab COMMAND: error: ...`` with exit status 2; any other exception is a bug and
+is printed as ``nerflab COMMAND: error: ...`` with exit status 2, and so is an OS error a user fixes
+(a full disk, a name too long: :func:`pipeline.core.fsutil.user_os_error_message`); Ctrl-C
+(SIGINT) and SIGTERM print one line and exit with 130 and 143. Any other exception is a bug and
 keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 from importlib.metadata import PackageNotFoundError, version
 from types import ModuleType
 
@@ -31,8 +36,8 @@ from pipeline.commands import (
 )
 from pipeline.commands.benchmarks import bench, bench_speed, roofline
 from pipeline.commands.studies import ablation, capture_study, tradeoff
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.core.fsutil import refuse_output_over_inputs
+from pipeline.core.errors import EXIT_USER_ERROR, Interrupted, NerflabError
+from pipeline.core.fsutil import refuse_output_over_inputs, user_os_error_message
 
 # (name, module, one line of help), in the order a user meets them
 COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
@@ -158,11 +163,52 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
-        refuse_output_over_inputs_of(args)
-        return args.func(args)
+        with sigterm_raises():
+            refuse_output_over_inputs_of(args)
+            return args.func(args)
     except NerflabError as e:
         print(f"nerflab {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except KeyboardInterrupt as e:
+        return interrupted(args.command, e)
+    except OSError as e:
+        message = user_os_error_message(e, getattr(args, "out", None))
+        if message is None:
+            raise
+        print(f"nerflab {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+def _raise_interrupted(signum: int, frame) -> None:
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """SIGTERM raises :class:`~pipeline.core.errors.Interrupted` inside (as Ctrl-C raises
+    ``KeyboardInterrupt``), so every cleanup runs; the handler before is restored on exit. Left
+    alone where SIGTERM is ignored or handled already, or outside the main thread."""
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL
+    ):
+        yield
+        return
+    signal.signal(signal.SIGTERM, _raise_interrupted)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def interrupted(command: str, e: KeyboardInterrupt) -> int:
+    """Print the one line of a command stopped by a signal; its exit status (128 + the signal)."""
+    signum = getattr(e, "signum", signal.SIGINT)
+    what = str(e) or "unfinished outputs were not kept"
+    print(
+        f"nerflab {command}: interrupted by {signal.Signals(signum).name}: {what}", file=sys.stderr
+    )
+    return 128 + signum
 
 
 def reference_markdown() -> str:

@@ -21,5 +21,17 @@ class ConfigError(NerflabError, ValueError):
 EXIT_USER_ERROR = 2  # exit status of every CLI for a NerflabError
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a command (``signum``: which); the message says what was kept.
+
+    A ``KeyboardInterrupt``, so every cleanup that handles Ctrl-C handles SIGTERM too; the CLIs
+    exit with status ``128 + signum`` (130, 143).
+    """
+
+    def __init__(self, signum: int, message: str = ""):
+        super().__init__(message)
+        self.signum = signum
+
+
 class DatasetError(NerflabError, ValueError):
     """A dataset cannot be read; the message names the file and the problem."""

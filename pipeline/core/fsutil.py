@@ -14,14 +14,16 @@ removed at the next write of the same target:
 
 ``HOST`` is 8 hex digits of a hash of the host name: leftovers of another host (a shared file
 system) are never touched, since whether their pid lives cannot be told from here. Names without
-a pid are removed once nothing in them changed for :data:`STALE_UNOWNED_S` seconds (a day: far
-longer than any write we make takes).
+a pid are removed once nothing in them changed for :data:`STALE_UNOWNED_S` seconds (a day). A
+``NAME`` too long to carry a suffix within :data:`NAME_MAX` is shortened (:func:`short_stem`).
+Temporaries are made fresh (``O_EXCL``, ``mkdir``) and never reached through a symbolic link.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import fcntl
 import hashlib
 import json
@@ -46,6 +48,9 @@ log = logging.getLogger(__name__)
 
 STALE_UNOWNED_S = 24 * 3600  # age after which a temporary name without a pid is taken for dead
 LOCK_SUFFIX = ".lock"
+NAME_MAX = 255  # bytes of one file name (ext4, xfs, btrfs, tmpfs, NFS all allow 255)
+# bytes a temporary name adds to NAME: ``.`` + ``.tmp-`` + a pid (10 digits) + ``-HOST-RAND``
+TEMP_NAME_EXTRA = 34
 
 
 class LockedError(NerflabError):
@@ -54,6 +59,62 @@ class LockedError(NerflabError):
 
 class NotWritableError(NerflabError):
     """A directory (or the place it would be made in) cannot be written by this process."""
+
+
+class DiskFullError(NotWritableError):
+    """The file system ran out of space (or of this user's quota) while something was written."""
+
+
+# OS errors a user fixes (free space, a shorter name), as the problem each one is
+USER_OS_ERRORS = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota of this user is used up",
+    errno.ENAMETOOLONG: "a file name is too long for the file system",
+}
+
+
+def _free_bytes(path: Path) -> str:
+    """``12.3 MB free`` on the file system of ``path`` (or of its nearest existing parent)."""
+    here = next((a for a in (path, *path.parents) if a.exists()), Path("/"))
+    try:
+        return f"{shutil.disk_usage(here).free / 1e6:.1f} MB free"
+    except OSError:
+        return "free space unknown"
+
+
+def user_os_error(e: OSError, where: str | os.PathLike | None = None) -> NotWritableError | None:
+    """:func:`user_os_error_message` as an error to raise: a :class:`DiskFullError` for a full
+    disk or quota, a :class:`NotWritableError` for a name too long; None for any other error."""
+    message = user_os_error_message(e, where)
+    if message is None:
+        return None
+    return (NotWritableError if e.errno == errno.ENAMETOOLONG else DiskFullError)(message)
+
+
+def user_os_error_message(e: OSError, where: str | os.PathLike | None = None) -> str | None:
+    """What went wrong and what helps, for an OS error a user fixes (:data:`USER_OS_ERRORS`:
+    a full disk, a used-up quota, a name too long); None for any other error (a bug).
+
+    The message names the file (``e.filename``, else ``where``) and, for a full disk, the space
+    left there: ``/data/run/ckpt.pt: the disk is full (No space left on device; 0.0 MB free):
+    free space there or write elsewhere, then run again``.
+    """
+    problem = USER_OS_ERRORS.get(e.errno)
+    if problem is None:
+        return None
+    name = e.filename if e.filename is not None else where
+    path = Path(os.fsdecode(name)) if name is not None else None
+    at = f"{path}: " if path is not None else ""
+    if e.errno == errno.ENAMETOOLONG:
+        size = len(os.fsencode(path.name)) if path is not None else "?"
+        return (
+            f"{at}{problem} ({e.strerror}; the last name has {size} bytes, most file systems allow "
+            f"{NAME_MAX}): choose a shorter name"
+        )
+    free = f"; {_free_bytes(path)}" if path is not None else ""
+    return (
+        f"{at}{problem} ({e.strerror}{free}): free space there or write elsewhere, then run again"
+    )
 
 
 # --- who writes: pids, hosts and leftovers of dead processes --------------------------------------
@@ -79,6 +140,23 @@ def pid_alive(pid: int) -> bool:
 
 def _owner_tag() -> str:
     return f"{os.getpid()}-{host_tag()}"
+
+
+def short_stem(name: str, extra: int = TEMP_NAME_EXTRA) -> str:
+    """``name`` as the temporaries and the lock of a file ``name`` carry it: ``name`` itself when
+    ``extra`` more bytes still fit in :data:`NAME_MAX`, otherwise its first bytes, ``~`` and 8 hex
+    digits of its hash (distinct names keep distinct stems).
+
+        >>> short_stem("out")
+        'out'
+        >>> len(short_stem("x" * 240).encode()) + TEMP_NAME_EXTRA <= NAME_MAX
+        True
+    """
+    raw = name.encode(errors="surrogateescape")
+    if len(raw) + extra <= NAME_MAX:
+        return name
+    head = raw[: NAME_MAX - extra - 9].decode(errors="ignore")
+    return f"{head}~{hashlib.sha256(raw).hexdigest()[:8]}"
 
 
 def _newest_mtime(path: Path) -> float:
@@ -126,7 +204,7 @@ def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
     again.
     """
     target = Path(target)
-    n = re.escape(target.name)
+    n = re.escape(short_stem(target.name))
     patterns = (
         re.compile(
             rf"^\.{n}\.(?P<kind>tmp|old)-(?:(?P<pid>\d+)-(?P<tag>[0-9a-f]{{8}})-)?[0-9a-f]{{8}}$"
@@ -149,7 +227,9 @@ def remove_dead_leftovers(target: str | os.PathLike) -> list[Path]:
         path = Path(e.path)
         if not is_dead_leftover(pid, m["tag"], path, now):
             continue
-        if m.groupdict().get("kind") == "old" and not os.path.lexists(target):
+        # only a real directory is put back: a planted link would become ``target``
+        old = m.groupdict().get("kind") == "old" and e.is_dir(follow_symlinks=False)
+        if old and not os.path.lexists(target):
             os.replace(path, target)
             log.warning(
                 "%s: its writer died while swapping it for a new version; the previous version "
@@ -178,12 +258,15 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; when the block succeeds it is renamed onto
     ``path``.
 
-    The temporary name is unique per call (``.NAME.PID-HOST.XXXXXXXX.tmp``), so two writers never
-    share one, and the leftovers of dead writers are removed first (:func:`remove_dead_leftovers`);
-    on an exception it is removed and ``path`` keeps its old content; the file gets the
-    permissions a plain ``open`` would give (the umask's). Write it with any library that writes
-    to exactly the path it is given (``torch.save(state, tmp)``; PIL with an explicit ``format=``,
-    since the suffix is ``.tmp``; not ``np.save``, which appends ``.npy``)::
+    The temporary name is unique per call (``.NAME.PID-HOST.XXXXXXXX.tmp``, ``NAME`` shortened by
+    :func:`short_stem`), so two writers never share one, and the leftovers of dead writers are
+    removed first (:func:`remove_dead_leftovers`); on an exception it is removed and ``path`` keeps
+    its old content; the file gets the permissions a plain ``open`` would give (the umask's). It is
+    made new (``O_EXCL | O_NOFOLLOW``: a link planted at its name is never followed), and a
+    temporary that is a symbolic link when the block ends is refused (:class:`NotWritableError`),
+    not renamed into place. Write it with any library that writes to exactly the path it is given
+    (``torch.save(state, tmp)``; PIL with an explicit ``format=``, since the suffix is ``.tmp``; not
+    ``np.save``, which appends ``.npy``)::
 
         with atomic_path(run_dir / "final.pt") as tmp:
             torch.save(state, tmp)
@@ -191,17 +274,42 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_leftovers(path)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.{_owner_tag()}.", suffix=".tmp", dir=path.parent
+    fd, tmp = tempfile.mkstemp(  # O_CREAT | O_EXCL | O_NOFOLLOW, a fresh name on a clash
+        prefix=f".{short_stem(path.name)}.{_owner_tag()}.", suffix=".tmp", dir=path.parent
     )
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600 files; fchmod follows no name
+    finally:
+        os.close(fd)
     try:
         yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files
+        refuse_symlink(Path(tmp), path)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+
+
+def refuse_symlink(tmp: Path, final: Path) -> None:
+    """A :class:`NotWritableError` when the temporary ``tmp`` of ``final`` is a symbolic link (it
+    was replaced while being written: renamed into place it would make ``final`` a link)."""
+    if tmp.is_symlink():
+        raise NotWritableError(
+            f"{final}: its temporary {tmp} was replaced by a symbolic link while it was being "
+            "written; nothing was written through it and it is not renamed into place: find out "
+            f"who writes in {final.parent}, then write again"
+        )
+
+
+def open_no_follow(path: Path, final: Path, flags: int = os.O_WRONLY | os.O_TRUNC) -> int:
+    """``os.open(path, flags | O_NOFOLLOW)``; a link at ``path`` (the temporary of ``final``) is
+    refused (:class:`NotWritableError`), never followed."""
+    try:
+        return os.open(path, flags | os.O_NOFOLLOW)
+    except OSError:
+        if path.is_symlink():
+            refuse_symlink(path, final)
+        raise
 
 
 def _umask() -> int:
@@ -211,9 +319,11 @@ def _umask() -> int:
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
+    """Write ``text`` to ``path`` through a temporary file and a rename (never half-written; the
+    temporary is opened with ``O_NOFOLLOW``)."""
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
+        with os.fdopen(open_no_follow(tmp, Path(path)), "w") as f:
+            f.write(text)
 
 
 def read_json_object(
@@ -312,24 +422,54 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
     died are removed first (:func:`remove_dead_leftovers`). Two live writers of one ``final`` do not
     see each other here (the last rename wins): hold :func:`directory_lock` around it to refuse the
     second one.
+
+    The staging directory is made by ``mkdir`` of a fresh name (:func:`fresh_directory`), which
+    never follows a link planted there; a staging directory that is a link when the block ends is
+    refused (:class:`NotWritableError`), not renamed into place.
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_leftovers(final)
-    tmp = final.parent / f".{final.name}.tmp-{_owner_tag()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
+    tmp = fresh_directory(final, "tmp")
     try:
         yield tmp
+        refuse_symlink(tmp, final)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp.is_symlink():
+            tmp.unlink()  # the link only, at our own staging name; never what it points to
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     old = None
     if final.exists():
-        old = final.parent / f".{final.name}.old-{_owner_tag()}-{uuid.uuid4().hex[:8]}"
+        old = _fresh_name(final, "old")
         os.replace(final, old)
     os.replace(tmp, final)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _fresh_name(final: Path, kind: str) -> Path:
+    """``.NAME.KIND-PID-HOST-RAND`` beside ``final`` that nothing (not even a link) holds now."""
+    stem = short_stem(final.name)
+    for _ in range(100):
+        p = final.parent / f".{stem}.{kind}-{_owner_tag()}-{uuid.uuid4().hex[:8]}"
+        if not os.path.lexists(p):
+            return p
+    raise NotWritableError(f"{final}: no free temporary name beside it in {final.parent}")
+
+
+def fresh_directory(final: Path, kind: str = "tmp") -> Path:
+    """A new, empty directory ``.NAME.KIND-PID-HOST-RAND`` beside ``final``, made by ``mkdir``
+    (which fails on any name that exists, a link included, and then another name is drawn)."""
+    for _ in range(100):
+        p = _fresh_name(final, kind)
+        try:
+            p.mkdir()
+        except FileExistsError:  # made between the check and the mkdir: draw again
+            continue
+        return p
+    raise NotWritableError(f"{final}: no free staging name beside it in {final.parent}")
 
 
 # --- directory locks ------------------------------------------------------------------------------
@@ -340,9 +480,10 @@ def lock_path(dir_path: str | os.PathLike) -> Path:
 
     A sibling rather than a file inside: the directory may not exist yet, and
     :func:`atomic_directory` replaces it by a rename, which would carry a lock file inside away.
+    A name too long to take the suffix is shortened (:func:`short_stem`).
     """
     d = Path(dir_path)
-    return d.parent / f".{d.name}{LOCK_SUFFIX}"
+    return d.parent / f".{short_stem(d.name, 1 + len(LOCK_SUFFIX))}{LOCK_SUFFIX}"
 
 
 def lock_owner_record(what: str) -> dict:
