@@ -97,39 +97,18 @@ bench-roofline: venv
 tradeoff: venv
 	$(BIN)/nerflab tradeoff --out runs/tradeoff $(if $(QUICK),--quick) $(if $(WORKERS),--workers $(WORKERS)) $(TRADEOFF_ARGS)
 
-# ---- the pipeline as file targets: a step whose output exists is skipped; re-running resumes ----
+# ---- the pipeline: nerflab run skips each step whose output is complete and was made from the same inputs and
+# arguments (its step.json), refuses one made from others, naming what changed (FORCE=1: redo it and every step after
+# it), and resumes an interrupted one ----
 TAG := $(PRESET)-$(POSES)
-TRAIN_DATA := $(if $(filter colmap,$(POSES)),$(OUT)/pose,$(OUT)/data)
-# The capture scene is written as a phone gives it: data/images/*.jpg, and the truth apart in data/truth.
-CAPTURE := $(filter capture,$(SCENE))
-SYNTH_MARKER := $(if $(CAPTURE),$(OUT)/data/truth/meta.json,$(OUT)/data/meta.json)
-POSE_INPUT := $(if $(CAPTURE),$(OUT)/data/images --intrinsics estimate --truth $(OUT)/data/truth,$(OUT)/data)
-
-$(SYNTH_MARKER): | $(VENV)/.stamp
-	$(BIN)/nerflab synth --scene $(SCENE) --out $(OUT)/data --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED) -q
-
-$(OUT)/pose/meta.json: $(SYNTH_MARKER)
-	$(BIN)/nerflab pose $(POSE_INPUT) --out $(OUT)/pose
-
-$(OUT)/nerf-$(TAG)/checkpoints/final.pt: $(TRAIN_DATA)/meta.json
-	@if [ -d $(OUT)/nerf-$(TAG)/checkpoints ]; then resume=--resume; fi; \
-	  $(BIN)/nerflab train $(TRAIN_DATA) --out $(OUT)/nerf-$(TAG) --preset $(PRESET) -q $$resume \
-	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES))
-
 # VIDEOS=0: no orbit and depth videos in the report (they add about 10 s)
 VIDEOS ?= 1
-$(OUT)/eval-$(TAG)/metrics.json: $(OUT)/nerf-$(TAG)/checkpoints/final.pt
-	$(BIN)/nerflab eval $(OUT)/nerf-$(TAG) --out $(OUT)/eval-$(TAG) $(if $(filter 0,$(VIDEOS)),--no-videos)
-
-ifneq ($(IMAGES)$(VIDEO),)
-# a user's capture: nerflab run skips the steps whose outputs exist, as the file targets do
+PIPELINE_INPUT := $(if $(IMAGES)$(VIDEO),$(if $(IMAGES),--images $(IMAGES),--video $(VIDEO) --frames $(FRAMES)) \
+  $(if $(TRUTH),--truth $(TRUTH)),--scene $(SCENE) --poses $(POSES) --res $(RES) --views $(VIEWS) --spp $(SPP) --seed $(SEED))
 pipeline: venv
-	$(BIN)/nerflab run $(if $(IMAGES),--images $(IMAGES),--video $(VIDEO) --frames $(FRAMES)) --out $(OUT) \
-	  --preset $(PRESET) $(if $(TRUTH),--truth $(TRUTH))
-else
-pipeline: venv $(OUT)/eval-$(TAG)/metrics.json
-	@echo "report: $(OUT)/eval-$(TAG)/index.html"
-endif
+	$(BIN)/nerflab run $(PIPELINE_INPUT) --out $(OUT) --preset $(PRESET) \
+	  $(if $(ITERS),--iters $(ITERS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(filter 0,$(VIDEOS)),--no-videos) \
+	  $(if $(FORCE),--force)
 
 # The trained run's surface as a mesh (RESOLUTION samples per side, marching cubes at ln 2 / cell) and its
 # training views' depths as a point cloud: runs/SCENE/export-PRESET-POSES/{mesh,points}.ply (nerflab export).

@@ -56,10 +56,18 @@ def open_run(
 ) -> OpenRun:
     """Open ``run_dir`` (its latest valid checkpoint, or ``checkpoint``) for rendering.
 
-    Raises :class:`~nerf.engine.rundir.RunDirError` for a directory that is not a trained run and
-    :class:`~pipeline.core.machine.ResourceError` for render chunks that do not fit in memory.
+    Without ``checkpoint`` the run must be complete, as eval requires
+    (:func:`nerf.engine.rundir.require_complete`): a killed run, or an interrupted resume that left
+    an older final.pt, is refused rather than rendered from weights it did not end with. A caller
+    naming ``checkpoint`` (a study scoring its timed checkpoints) chose the weights itself.
+
+    Raises :class:`~nerf.engine.rundir.RunDirError` for a directory that is not a complete trained
+    run and :class:`~pipeline.core.machine.ResourceError` for render chunks that do not fit in
+    memory.
     """
     run_dir = Path(run_dir)
+    if checkpoint is None and rundir.has_config(run_dir):
+        rundir.require_complete(run_dir)
     check_render_memory(run_dir)
     cfg, model, ckpt, meta = rundir.load_run(run_dir, checkpoint, device)
     dev = model.background.device

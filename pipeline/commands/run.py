@@ -4,8 +4,12 @@ A scene: synth -> pose -> train -> eval into --out (default runs/SCENE): data/,
 pose/, nerf-PRESET-POSES/ (the run) and eval-PRESET-POSES/ (metrics and report).
 A capture: --images DIR (a folder of photos) runs pose -> train -> eval on it,
 --video FILE extracts the sharpest frames first; --truth DIR scores the poses
-against known cameras. Each step is skipped when its output exists, so running
-the same command again resumes where it stopped.
+against known cameras. A step is skipped when its output is complete and was made
+from the same inputs and arguments (each output's step.json holds their
+fingerprint), so running the same command again resumes where it stopped; an
+output made from other inputs (another video, --res, --frames, preset or scene)
+is refused, naming what changed, unless --force, which redoes that step and every
+step after it.
 
 Examples:
   nerflab run --scene default --preset fast
@@ -16,9 +20,11 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import sys
 
-from pipeline.commands.args import add_pipeline_arguments
-from pipeline.orchestrate.runner import run_capture, run_pipeline
+from pipeline.commands.args import add_pipeline_arguments, positive_float, positive_int
+from pipeline.core.errors import EXIT_USER_ERROR
+from pipeline.orchestrate.runner import StaleStepError, run_capture, run_pipeline
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,9 +50,52 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a dataset with the true cameras, to score the poses "
         "(default: a capture layout's truth/ beside DIR)",
     )
+    steps = p.add_argument_group("the steps")
+    steps.add_argument("--seed", type=int, default=0, help="synth's base seed (default 0)")
+    steps.add_argument("--iters", type=positive_int, help="training steps (default: the preset's)")
+    steps.add_argument(
+        "--minutes", type=positive_float, help="stop the training after this many minutes"
+    )
+    steps.add_argument(
+        "--no-videos", action="store_true", help="no orbit and depth videos in the report"
+    )
+    steps.add_argument(
+        "--force",
+        action="store_true",
+        help="redo a step whose output was made from other inputs or arguments, and every step "
+        "after it (default: refuse it)",
+    )
+
+
+def step_words(a: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The words ``run`` adds to the train and the eval command lines."""
+    train = (("--iters", str(a.iters)) if a.iters else ()) + (
+        ("--minutes", str(a.minutes)) if a.minutes else ()
+    )
+    return train, (("--no-videos",) if a.no_videos else ())
 
 
 def run(a: argparse.Namespace) -> int:
-    if a.images or a.video:
-        return run_capture(a.images, a.video, a.preset, a.out, a.frames, a.truth)
-    return run_pipeline(a.scene, a.preset, a.poses, a.out, a.res, a.views, a.spp)
+    train, evaluate = step_words(a)
+    try:
+        if a.images or a.video:
+            return run_capture(
+                a.images, a.video, a.preset, a.out, a.frames, a.truth, train, evaluate, a.force
+            )
+        return run_pipeline(
+            a.scene,
+            a.preset,
+            a.poses,
+            a.out,
+            a.res,
+            a.views,
+            a.spp,
+            a.seed,
+            train,
+            evaluate,
+            a.force,
+        )
+    except StaleStepError as e:
+        print(f"nerflab run: error: {e}", file=sys.stderr)
+        print("nerflab run: --force redoes it, and every step after it", file=sys.stderr)
+        return EXIT_USER_ERROR

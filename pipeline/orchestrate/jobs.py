@@ -45,6 +45,11 @@ os.execvp(sys.argv[2], sys.argv[2:])
 """
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 LOG_TAIL_CHARS = 2000  # characters of a failed job's log kept in the summary
+EMBEDDED_NODE_IP = "127.0.0.1"  # the node address of the embedded local Ray
+# Ray (2.61) turns a node address of 127.0.0.1 into the machine's routable one, and then listens on
+# every interface, unless it is told it runs no cluster: this variable at "0", read when ray is
+# imported (and by every process it starts), makes every socket of the embedded Ray loopback only.
+RAY_CLUSTER_VAR = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 class BatchError(NerflabError):
@@ -75,6 +80,9 @@ class Job:
     resume_args: tuple[str, ...] = ()  # ... and the arguments added to argv when it exists
     estimate_s: float | None = (
         None  # estimated seconds of work (plans only; never used to schedule)
+    )
+    on_done: Callable[[], None] | None = (
+        None  # called by the driver after the job succeeded (records what made its output)
     )
 
 
@@ -342,6 +350,12 @@ class _Tracker:
             return True
         return False
 
+    def succeeded(self, job: Job, info: dict) -> None:
+        """A job's command succeeded: its ``on_done`` runs here, in the driver, then it is done."""
+        if job.on_done is not None:
+            job.on_done()
+        self.finish(job, "done", info)
+
     def failure(self, job: Job, err: BaseException) -> None:
         tail = log_tail(self.log_path(job))
         msg = f"{type(err).__name__}: {_first_line(err)}"
@@ -443,7 +457,7 @@ def _run_here(t: _Tracker) -> None:
                 if attempt == t.cfg.max_retries:
                     t.failure(job, e)
                 continue
-            t.finish(job, "done", info)
+            t.succeeded(job, info)
             break
 
 
@@ -470,15 +484,41 @@ def check_reachable(address: str, timeout_s: float = 10.0) -> None:
         ) from e
 
 
-def connect(cfg: BatchConfig):
-    """Join the cluster at ``cfg.address`` / ``RAY_ADDRESS``, else start an embedded local Ray.
+def loopback_only() -> dict:
+    """Make the Ray this process starts bind and advertise 127.0.0.1 only (:data:`RAY_CLUSTER_VAR`,
+    also where ray was imported already); what to give :func:`restore_network` afterwards."""
+    saved = {"env": os.environ.get(RAY_CLUSTER_VAR), "constant": None}
+    os.environ[RAY_CLUSTER_VAR] = "0"
+    constants = sys.modules.get("ray._private.ray_constants")
+    if constants is not None and hasattr(constants, "ENABLE_RAY_CLUSTER"):
+        saved["constant"] = constants.ENABLE_RAY_CLUSTER
+        constants.ENABLE_RAY_CLUSTER = False
+    return saved
 
-    Returns ``(mode, started, seconds)``: ``started`` is True when this process started Ray (and
-    so shuts it down).
+
+def restore_network(saved: dict) -> None:
+    """Undo :func:`loopback_only` (once the embedded Ray is shut down)."""
+    if saved["env"] is None:
+        os.environ.pop(RAY_CLUSTER_VAR, None)
+    else:
+        os.environ[RAY_CLUSTER_VAR] = saved["env"]
+    constants = sys.modules.get("ray._private.ray_constants")
+    if constants is not None and saved["constant"] is not None:
+        constants.ENABLE_RAY_CLUSTER = saved["constant"]
+
+
+def connect(cfg: BatchConfig):
+    """Join the cluster at ``cfg.address`` / ``RAY_ADDRESS``, else start an embedded local Ray
+    that binds and advertises 127.0.0.1 only (:func:`loopback_only`; undone by the caller with
+    :func:`restore_network` after ``ray.shutdown``, or here when Ray does not start).
+
+    Returns ``(mode, started, seconds, saved)``: ``started`` is True when this process started Ray
+    (and so shuts it down); ``saved`` is :func:`loopback_only`'s answer (None when joining).
     """
+    address = cfg.address or os.environ.get("RAY_ADDRESS") or None
+    saved = None if address else loopback_only()
     import ray
 
-    address = cfg.address or os.environ.get("RAY_ADDRESS") or None
     # Ray's C++ components log to stderr at INFO unless told otherwise; a batch's own output is its
     # bar.
     os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
@@ -489,6 +529,9 @@ def connect(cfg: BatchConfig):
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
             ray.init(
+                # the embedded cluster is this machine's alone: its node address is loopback
+                # (docs/cluster.md says what a cluster of your own exposes)
+                _node_ip_address=EMBEDDED_NODE_IP,
                 num_cpus=cfg.num_cpus or os.cpu_count(),
                 num_gpus=cfg.num_gpus,
                 include_dashboard=False,
@@ -501,12 +544,15 @@ def connect(cfg: BatchConfig):
     except (
         Exception
     ) as e:  # Ray raises ConnectionError, RuntimeError, ValueError... for the same "cannot start"
+        if saved is not None:
+            restore_network(saved)
         where = f"the Ray cluster at {address}" if address else "an embedded local Ray"
         raise BatchError(
             f"{where} could not be {'joined' if address else 'started'} ({type(e).__name__}: "
             f"{_first_line(e)}); run the jobs without Ray, one after the other, instead"
         ) from e
-    return (f"ray {address}" if address else "ray embedded"), not address, time.perf_counter() - t0
+    mode = f"ray {address}" if address else "ray embedded"
+    return mode, not address, time.perf_counter() - t0, saved
 
 
 def cluster_nodes() -> dict:
@@ -526,9 +572,9 @@ def cluster_nodes() -> dict:
 
 
 def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
+    mode, started, startup, saved = connect(t.cfg)
     import ray
 
-    mode, started, startup = connect(t.cfg)
     try:
         nodes = cluster_nodes()
         have_gpu = ray.cluster_resources().get("GPU", 0) > 0
@@ -570,13 +616,17 @@ def _run_ray(t: _Tracker) -> tuple[str, float, dict]:
             for ref in finished:
                 job = pending.pop(ref)
                 try:
-                    t.finish(job, "done", ray.get(ref))
+                    info = ray.get(ref)
                 # the task's JobFailed, a killed worker, ...: all reported
                 except Exception as e:  # noqa: BLE001
                     t.failure(job, e)
+                else:
+                    t.succeeded(job, info)
     finally:
         if started:
             ray.shutdown()
+        if saved is not None:
+            restore_network(saved)
     return mode, startup, nodes
 
 

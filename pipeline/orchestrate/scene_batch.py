@@ -12,7 +12,10 @@ beside the geometry scores (:func:`pipeline.eval.geometry.write_geometry_table`)
 
 Without ``--ray-address`` (or ``RAY_ADDRESS``) an embedded local Ray runs the jobs on this
 machine's cores; ``--workers 1`` (or ``--no-ray``) runs them one after the other without Ray.
-A finished step is never rerun, so an interrupted batch resumes where it stopped.
+A finished step is never rerun, so an interrupted batch resumes where it stopped; a step is
+finished when its output is complete and its ``step.json`` holds today's fingerprint
+(:func:`pipeline.orchestrate.runner.check_step`), and an output made from other inputs or
+arguments refuses the batch before any work, naming what changed.
 
     python -m pipeline.orchestrate.scene_batch --scenes default,glossy --presets fast \\
         --out runs/batch [--ray-address auto]
@@ -23,14 +26,21 @@ This module also holds the command-line pieces every batch-driven command shares
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from pathlib import Path
 
 from nerf.engine.rundir import checkpoint_dir
 from pipeline.core.errors import NerflabError
-from pipeline.orchestrate.jobs import BatchResult, Job, marker_exists, summary_lines
-from pipeline.orchestrate.runner import plan, scene_layout
+from pipeline.orchestrate.jobs import BatchResult, Job, summary_lines
+from pipeline.orchestrate.runner import (
+    plan,
+    record_step,
+    refuse_stale,
+    scene_layout,
+    step_up_to_date,
+)
 
 GPU_PRESETS = ("paper",)  # presets whose training asks for a GPU where the cluster has one
 PYTHON_M = (sys.executable, "-m")
@@ -102,35 +112,34 @@ def pipeline_jobs(
                 )
             except ValueError as e:
                 raise NerflabError(str(e)) from e
-            prev = None
-            for step, marker, args, step_out in steps:
-                name = step_job_name(scene, step, preset, poses)
-                args = [
-                    a for a in args if a != "--resume"
-                ]  # added per attempt, when a checkpoint exists
-                resume_dir = None
-                if step == "train":
-                    it, mins = value_for(iters, preset), value_for(minutes, preset)
-                    args += (["--iters", str(it)] if it else []) + (
-                        ["--minutes", str(mins)] if mins else []
-                    )
-                    resume_dir = str(checkpoint_dir(step_out))
+            it, mins = value_for(iters, preset), value_for(minutes, preset)
+            budget = (["--iters", str(it)] if it else []) + (
+                ["--minutes", str(mins)] if mins else []
+            )
+            steps = [s._replace(args=s.args + budget) if s.name == "train" else s for s in steps]
+            refuse_stale(steps)  # an output made from other inputs: refused before any work
+            prev, prev_step = None, None
+            for step in steps:
+                name = step_job_name(scene, step.name, preset, poses)
+                # --resume is added per attempt, when a checkpoint exists
+                resume_dir = str(checkpoint_dir(step.out)) if step.name == "train" else None
                 want_gpu = gpus if gpus is not None else (1.0 if preset in GPU_PRESETS else 0.0)
                 jobs.setdefault(
                     name,
                     Job(
                         name,
-                        (*PYTHON_M, "pipeline.commands", *args),
+                        (*PYTHON_M, "pipeline.commands", *step.args),
                         cwd=os.getcwd(),
                         deps=(prev,) if prev else (),
                         num_cpus=cpus,
-                        num_gpus=want_gpu if step in ("train", "eval") else 0.0,
-                        done=marker_exists(marker),
+                        num_gpus=want_gpu if step.name in ("train", "eval") else 0.0,
+                        done=functools.partial(step_up_to_date, step, prev_step),
                         resume_dir=resume_dir,
                         resume_args=("--resume",) if resume_dir else (),
+                        on_done=functools.partial(record_step, step, prev_step),
                     ),
                 )
-                prev = name
+                prev, prev_step = name, step
     return list(jobs.values())
 
 

@@ -193,11 +193,12 @@ def test_batch_jobs_chain_each_runs_steps_and_share_a_scenes_synth_and_pose(tmp_
         jobs["default/train-paper-colmap"].num_gpus,
         jobs["default/synth"].num_gpus,
     ) == (0, 1, 0)
-    assert not train.done()  # nothing written yet: the marker of make pipeline decides
-    marker = tmp_path / "default" / "nerf-fast-colmap" / "checkpoints" / "final.pt"
-    marker.parent.mkdir(parents=True)
-    marker.write_bytes(b"")
-    assert train.done() and D.attempt_argv(train)[-1] == "--resume"
+    assert not train.done()  # nothing written yet
+    final = tmp_path / "default" / "nerf-fast-colmap" / "checkpoints" / "final.pt"
+    final.parent.mkdir(parents=True)
+    final.write_bytes(b"")
+    # a final.pt alone is not a complete run (tests/reliability/test_stale_steps.py): it resumes
+    assert not train.done() and D.attempt_argv(train)[-1] == "--resume"
 
 
 def test_ablation_jobs_one_per_row_after_its_dataset_on_gpus_under_the_paper_protocol(

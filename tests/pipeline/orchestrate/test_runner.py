@@ -21,4 +21,6 @@ def test_each_step_knows_the_directory_it_writes(tmp_path):
     for s in steps:
         assert s.args[0] == s.name and s.args[s.args.index("--out") + 1] == str(s.out)
         assert s.marker.is_relative_to(s.out)
-    assert steps[2].marker == Path(steps[2].out) / "checkpoints" / "final.pt"
+    # a run is done when its meta.json says complete and its final.pt exists
+    assert steps[2].marker == Path(steps[2].out) / "meta.json"
+    assert steps[2].hands_on == (Path(steps[2].out) / "checkpoints" / "final.pt",)
