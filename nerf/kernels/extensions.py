@@ -7,9 +7,11 @@ steps in its stepping coordinate through the grid in contracted space,
 :mod:`nerf.components.contraction`); docs/decisions.md#nerf-fused-cpu-kernels says why. Each
 source is a separate extension, compiled by ``torch.utils.cpp_extension`` with
 ``-O3 -march=native`` *on the machine that runs it* (so it uses that CPU's vector units, AVX-512
-where present), cached per CPU-feature set. When no compiler or ninja is available, or a build
-fails, :func:`available` (hash grid) or :func:`march_available` is False and callers use the
-reference in :mod:`nerf.components.encodings` or :mod:`nerf.models.fast` (one log line says so).
+where present), in its own cache directory keyed by everything that enters its command lines
+(:func:`build_inputs`, :func:`build_directory`), so environments never rebuild each other's.
+When no compiler or ninja is available, or a build fails, :func:`available` (hash grid) or
+:func:`march_available` is False and callers use the reference in
+:mod:`nerf.components.encodings` or :mod:`nerf.models.fast` (one log line says so).
 ``NERFLAB_NO_KERNELS=1`` disables the kernels; :func:`prepare` builds them ahead of a timed run.
 
 Positions receive no gradient through the fused encoding (NeRF training does not optimise them);
@@ -20,23 +22,205 @@ the reference where one is needed).
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import fcntl
 import hashlib
+import json
 import logging
 import os
+import shutil
+import sys
+import sysconfig
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, Iterator, NamedTuple, TypeVar
 
 import torch
 from torch import Tensor
 
+from pipeline.core.fsutil import describe_owner, lock_owner_record, write_json_atomic
 from pipeline.core.machine import cpu_flags
 
 log = logging.getLogger(__name__)
 
+T = TypeVar("T")
+BUILD_LOCK = "build.lock"  # our flock, in the build directory; held while a process builds there
+TORCH_LOCK = "lock"  # torch.utils.cpp_extension's lock file (FileBaton), in the same directory
+QUIET_WAIT_S = 1.0  # a wait for another process's build is logged after this many seconds
+INPUTS_FILE = "inputs.json"  # the BuildInputs a directory was keyed by, for a human reader
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildInputs:
+    """Everything that enters one extension's compile and link commands, as strings.
+
+    ninja rebuilds an object when its command line changes, so two processes may share a build
+    directory exactly when these are equal: a second virtual environment, a clone elsewhere or a
+    venv reached through a symbolic link differ in their paths and get directories of their own.
+    """
+
+    name: str  # the extension module's name (-DTORCH_EXTENSION_NAME)
+    source: str  # absolute path of the source, as build.ninja names it
+    source_sha256: str  # its contents
+    torch_version: str  # torch.__version__ (its fixed flags, -std=, -fPIC, the libraries linked)
+    include_dirs: tuple[str, ...]  # -isystem: torch's headers, then Python.h's directory
+    library_dir: str  # -L: torch's libraries
+    compiler: str  # $CXX or c++, as the command line names it
+    compiler_path: str  # the file it resolves to on $PATH ("" where none)
+    cflags: tuple[str, ...]  # our extra compile flags
+    ldflags: tuple[str, ...]  # our extra link flags
+    cpu_features: str  # hash of the CPU's feature flags, which -march=native reads
+    python: str  # the interpreter's version (the ABI the module is linked for)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
 
 def _cpu_tag() -> str:
     return hashlib.sha256(" ".join(sorted(cpu_flags())).encode()).hexdigest()[:10]
+
+
+def build_inputs(
+    name: str, source: Path, cflags: tuple[str, ...], ldflags: tuple[str, ...]
+) -> BuildInputs:
+    """The :class:`BuildInputs` of extension ``name`` built from ``source`` in this process.
+
+    Read the way ``torch.utils.cpp_extension`` reads them (its include and library paths,
+    ``sysconfig``'s include path of Python, ``$CXX``), so a change of any of them changes the key.
+    Raises OSError where ``source`` cannot be read."""
+    from torch.utils import cpp_extension
+
+    compiler = cpp_extension.get_cxx_compiler()
+    found = shutil.which(compiler)
+    py_include = sysconfig.get_path("include", scheme="nt" if os.name == "nt" else "posix_prefix")
+    return BuildInputs(
+        name=name,
+        source=os.path.abspath(source),
+        source_sha256=_sha256(source),
+        torch_version=torch.__version__,
+        include_dirs=(*cpp_extension.include_paths("cpu"), *([py_include] if py_include else [])),
+        library_dir=cpp_extension.TORCH_LIB_PATH,
+        compiler=compiler,
+        compiler_path=os.path.realpath(found) if found else "",
+        cflags=tuple(cflags),
+        ldflags=tuple(ldflags),
+        cpu_features=_cpu_tag(),
+        python=sys.version,
+    )
+
+
+def build_key(inputs: BuildInputs) -> str:
+    """12 hex digits of a SHA-256 of every field of ``inputs``: equal inputs give equal keys (in
+    any process, on any day); a change of any field gives another key."""
+    blob = json.dumps(dataclasses.asdict(inputs), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def cache_root() -> Path:
+    """``$XDG_CACHE_HOME/nerflab/kernels`` (``~/.cache/...`` where the variable is unset)."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nerflab" / "kernels"
+
+
+def build_directory(root: Path, inputs: BuildInputs) -> Path:
+    """``root/NAME-torchVERSION-KEY``: one directory per extension and per :func:`build_key`.
+
+    Each extension has its own (so its own build.ninja); the version is there for a human."""
+    version = inputs.torch_version.replace("+", "_")
+    return root / f"{inputs.name}-torch{version}-{build_key(inputs)}"
+
+
+def _holder(fd: int) -> str:
+    try:
+        record = json.loads(os.pread(fd, 1 << 16, 0).decode() or "null")
+    except (OSError, ValueError):
+        record = None
+    return describe_owner(record if isinstance(record, dict) else None)
+
+
+@contextlib.contextmanager
+def _build_lock(directory: Path, what: str) -> Iterator[bool]:
+    """Hold the flock of ``directory/BUILD_LOCK`` for the block, waiting for a holder (with one
+    log line naming it and the directory); yields False where the file system has no flock."""
+    fd = os.open(directory / BUILD_LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
+    try:
+        exclusive = _flock(fd, directory, what)
+        if exclusive:
+            os.ftruncate(fd, 0)
+            record = lock_owner_record(f"fused {what} build")
+            os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+        yield exclusive
+        if exclusive:
+            os.ftruncate(fd, 0)  # a waiter that gets it next never names us
+    finally:
+        os.close(fd)  # the flock goes with it; the file stays (a waiter may hold it open)
+
+
+def _flock(fd: int, directory: Path, what: str) -> bool:
+    """Take the flock of ``fd``, logging one line where another process holds it for longer than
+    :data:`QUIET_WAIT_S` (loading a built module takes less); False where the file system has no
+    flock (some network file systems)."""
+    deadline = time.monotonic() + QUIET_WAIT_S
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+        log.warning(
+            "waiting for another process's build of the fused %s in %s: %s",
+            what,
+            directory,
+            _holder(fd),
+        )
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except OSError as e:
+        log.debug("%s: no flock (%s); relying on torch's lock file", directory, e.strerror)
+        return False
+    return True
+
+
+def locked_build(directory: Path, what: str, build: Callable[[], T]) -> T:
+    """``build()`` while this process alone builds in ``directory`` (made as needed).
+
+    A process that finds another building there logs one line (the directory, the holder) and
+    waits for it, then loads what it built. The kernel drops a flock when its holder dies, so a
+    killed build never blocks the next one: the lock file ``torch.utils.cpp_extension`` leaves
+    behind then (which would make it wait forever) is removed, with a log line."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with _build_lock(directory, what) as exclusive:
+        torch_lock = directory / TORCH_LOCK
+        if exclusive and torch_lock.exists():
+            log.warning("%s: removing the lock file of an interrupted build", torch_lock)
+            torch_lock.unlink()
+        elif torch_lock.exists():
+            log.warning(
+                "waiting for another process's build of the fused %s in %s (lock file %s)",
+                what,
+                directory,
+                torch_lock,
+            )
+        return build()
+
+
+def _compile(inputs: BuildInputs, directory: Path):
+    """Build (or load, where ninja finds it up to date) ``inputs`` in ``directory``."""
+    from torch.utils.cpp_extension import load
+
+    if not (directory / INPUTS_FILE).exists():
+        write_json_atomic(directory / INPUTS_FILE, dataclasses.asdict(inputs))
+    return load(
+        name=inputs.name,
+        sources=[inputs.source],
+        build_directory=str(directory),
+        extra_cflags=list(inputs.cflags),
+        extra_ldflags=list(inputs.ldflags),
+        verbose=False,
+    )
 
 
 class _Extension:
@@ -49,7 +233,8 @@ class _Extension:
         self.name = name  # the extension module's name
         self.source = source  # file in csrc/
         self.what = what  # what it computes, for status lines ("hash grid", "marcher")
-        self.extra_cflags = extra_cflags
+        self.cflags = ("-O3", "-march=native", "-fopenmp", *extra_cflags)
+        self.ldflags = ("-fopenmp",)
         self.module = None
         self.tried = False
         self.error: str | None = None
@@ -62,24 +247,10 @@ class _Extension:
             self.error = "disabled by NERFLAB_NO_KERNELS"
             return None
         try:
-            from torch.utils.cpp_extension import load
-
             src = Path(__file__).parent / "csrc" / self.source
-            build = (
-                Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-                / "nerflab"
-                / "kernels"
-                / f"torch{torch.__version__.replace('+', '_')}-{_cpu_tag()}"
-            )
-            build.mkdir(parents=True, exist_ok=True)
-            self.module = load(
-                name=self.name,
-                sources=[str(src)],
-                build_directory=str(build),
-                extra_cflags=["-O3", "-march=native", "-fopenmp", *self.extra_cflags],
-                extra_ldflags=["-fopenmp"],
-                verbose=False,
-            )
+            inputs = build_inputs(self.name, src, self.cflags, self.ldflags)
+            directory = build_directory(cache_root(), inputs)
+            self.module = locked_build(directory, self.what, lambda: _compile(inputs, directory))
         except Exception as e:  # no compiler, no ninja, build error: fall back to the reference
             self.error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
             log.warning(
@@ -139,7 +310,8 @@ def prepare(device: torch.device) -> float:
     seconds = time.perf_counter() - t0
     if seconds > 1.0:
         log.info(
-            "fused kernels ready in %.0f s (built for this CPU; cached for the next runs)", seconds
+            "fused kernels ready in %.0f s (built for this CPU and environment, and cached)",
+            seconds,
         )
     return seconds
 
