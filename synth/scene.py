@@ -1,7 +1,8 @@
 """Declarative scene descriptions: frozen dataclasses, parsed from TOML/YAML files or built in code.
 
 A scene file mirrors :class:`SceneSpec` field for field; unknown keys are errors (a misspelt key
-silently ignored would render the wrong scene). Example (TOML)::
+silently ignored would render the wrong scene), and so is a number that is not finite, out of its
+range or of the wrong length (:func:`check_scene_numbers`). Example (TOML)::
 
     name = "bunny"
     [[meshes]]
@@ -26,6 +27,7 @@ World frame: right-handed, +Z up (see :mod:`pipeline.core.conventions`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +37,6 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # Python 3.10: the same parser from PyPI
     import tomli as tomllib
-
-import numpy as np
 
 from pipeline.core.errors import NerflabError
 from pipeline.core.parse import dataclass_from_dict
@@ -184,8 +184,12 @@ class SceneSpec:
         return p if p.is_absolute() else Path(self.base_dir or ".") / p
 
     def validate(self, where: str = "") -> None:
-        """Check cross-references and values; raise :class:`SceneError` naming ``where``."""
+        """Check cross-references and values; raise :class:`SceneError` naming ``where``.
+
+        Every number is checked first (:func:`check_scene_numbers`: finite, in its range, the right
+        length), naming ``where``, the key path and the allowed range."""
         w = where or f"scene {self.name!r}"
+        check_scene_numbers(self, w)
         if not self.meshes:
             raise SceneError(f"{w}: the scene has no meshes")
         for i, m in enumerate(self.meshes):
@@ -197,17 +201,8 @@ class SceneSpec:
             if bool(m.file) == bool(m.shape):
                 raise SceneError(f"{w}: meshes[{i}] needs exactly one of 'file' or 'shape'")
         for k, mat in self.materials.items():
-            if mat.type in ("plastic", "conductor") and not (0.0 < mat.roughness <= 1.0):
-                raise SceneError(
-                    f"{w}: material {k!r}: roughness must be in (0, 1], got {mat.roughness}"
-                )
             if mat.texture is not None and mat.texture.kind == "image" and not mat.texture.file:
                 raise SceneError(f"{w}: material {k!r}: image texture needs 'file'")
-        c = self.camera
-        if not (0.0 < c.fov_deg < 180.0):
-            raise SceneError(f"{w}: camera.fov_deg must be in (0, 180), got {c.fov_deg}")
-        if not (c.radius > 0.0):
-            raise SceneError(f"{w}: camera.radius must be positive, got {c.radius}")
         s = self.splits
         if s.val < 0 or s.test < 0 or s.val + s.test >= 1.0:
             raise SceneError(
@@ -223,18 +218,174 @@ class SceneSpec:
             raise SceneError(
                 f"{w}: every mesh has role 'background'; at least one must be the 'object'"
             )
-        for k, mat in self.materials.items():
-            if mat.texture is not None and not (
-                np.isfinite(mat.texture.repeat) and mat.texture.repeat > 0
-            ):
-                raise SceneError(
-                    f"{w}: material {k!r}: texture.repeat must be positive, "
-                    f"got {mat.texture.repeat}"
-                )
         try:
             self.capture.validate()
         except NerflabError as e:
             raise SceneError(f"{w}: {e}") from e
+
+
+# --------------------------------------------------------------------------------------------
+# The numbers a scene may hold: finite, in range, of the right length
+
+MAX_COORD = 1e6  # scene units: positions, offsets, the camera's distance (Mitsuba is float32)
+MAX_RADIANCE = 1e6  # radiance, irradiance and intensity, linear units
+MAX_TEXELS = 16384  # a texture's side
+MAX_VIEWS = 100_000
+MAX_SEED = 2**63 - 1
+SCALE_RANGE = (1e-6, 1e6)  # |scale|; a negative scale mirrors
+
+
+def _text(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+@dataclass(frozen=True)
+class Interval:
+    """The numbers one key allows: finite, ``lo <= x <= hi`` (strictly at an open end)."""
+
+    lo: float
+    hi: float
+    open_lo: bool = False
+    open_hi: bool = False
+
+    def holds(self, x: float) -> bool:
+        """Whether ``x`` is finite and inside (an int of any size counts as finite)."""
+        if not isinstance(x, int) and not math.isfinite(x):
+            return False
+        above = self.lo < x if self.open_lo else self.lo <= x
+        return above and (x < self.hi if self.open_hi else x <= self.hi)
+
+    def __str__(self) -> str:
+        return (
+            f"{'(' if self.open_lo else '['}{_text(self.lo)}, "
+            f"{_text(self.hi)}{')' if self.open_hi else ']'}"
+        )
+
+
+COORD = Interval(-MAX_COORD, MAX_COORD)
+RADIANCE = Interval(0.0, MAX_RADIANCE)
+UNIT = Interval(0.0, 1.0)
+DEGREES = Interval(-360.0, 360.0)
+ELEVATION = Interval(-90.0, 90.0)
+SEED = Interval(0, MAX_SEED)
+
+
+def check_number(w: str, key: str, value, allowed: Interval) -> None:
+    """Raise :class:`SceneError` unless ``value`` (a number, or every entry of a tuple) lies in
+    ``allowed``; the message names ``w`` (the file), the key path (``meshes[0].translate[1]``),
+    the value and the range."""
+    entries = value if isinstance(value, tuple) else (value,)
+    for i, v in enumerate(entries):
+        if not allowed.holds(v):
+            k = f"{key}[{i}]" if isinstance(value, tuple) else key
+            kind = "a whole number" if isinstance(allowed.lo, int) else "a finite number"
+            raise SceneError(
+                f"{w}: {k} must be {kind} in {allowed}, got {_text(v)}; set it within that range"
+            )
+
+
+def check_direction(w: str, key: str, value: Vec3) -> None:
+    """:func:`check_number` with :data:`COORD` on each entry, and not the zero vector."""
+    check_number(w, key, value, COORD)
+    if not any(value):
+        raise SceneError(f"{w}: {key} is the zero vector, which has no direction; give a direction")
+
+
+def check_scale(w: str, key: str, value: float | Vec3) -> None:
+    """Each entry finite with ``|s|`` in :data:`SCALE_RANGE` (0 flattens the mesh; a sign mirrors
+    it)."""
+    lo, hi = SCALE_RANGE
+    for i, v in enumerate(value if isinstance(value, tuple) else (value,)):
+        if not (math.isfinite(v) and lo <= abs(v) <= hi):
+            k = f"{key}[{i}]" if isinstance(value, tuple) else key
+            raise SceneError(
+                f"{w}: {k} must be a finite number with {lo:g} <= |{k}| <= {hi:g} (a negative one "
+                f"mirrors the mesh), got {_text(v)}; set it within that range"
+            )
+
+
+def check_texture_numbers(w: str, key: str, t: TextureSpec) -> None:
+    """The numbers of a texture at ``key`` (``materials.wood.texture``)."""
+    check_number(w, f"{key}.seed", t.seed, SEED)
+    for name in ("width", "height", "tiles"):
+        check_number(w, f"{key}.{name}", getattr(t, name), Interval(1, MAX_TEXELS))
+    check_number(w, f"{key}.min_radius", t.min_radius, Interval(1.0, float(MAX_TEXELS)))
+    check_number(w, f"{key}.max_radius", t.max_radius, Interval(t.min_radius, float(MAX_TEXELS)))
+    check_number(w, f"{key}.repeat", t.repeat, Interval(0.0, 1e4, open_lo=True))
+    for i, c in enumerate(t.colors):
+        check_number(w, f"{key}.colors[{i}]", c, UNIT)
+    if t.kind == "checker" and len(t.colors) not in (0, 2):
+        raise SceneError(
+            f"{w}: {key}.colors of a checker texture must hold 2 colours (or none, for the "
+            f"default pair), got {len(t.colors)}; give two colours"
+        )
+
+
+def check_material_numbers(w: str, key: str, m: MaterialSpec) -> None:
+    """The numbers of the material at ``key`` (``materials.wood``)."""
+    check_number(w, f"{key}.color", m.color, UNIT)
+    check_number(w, f"{key}.roughness", m.roughness, Interval(0.0, 1.0, open_lo=True))
+    check_number(w, f"{key}.ior", m.ior, Interval(1.0, 10.0))
+    check_number(w, f"{key}.radiance", m.radiance, RADIANCE)
+    if m.texture is not None:
+        check_texture_numbers(w, f"{key}.texture", m.texture)
+
+
+def check_mesh_numbers(w: str, key: str, m: MeshSpec) -> None:
+    """The numbers of the mesh at ``key`` (``meshes[0]``)."""
+    check_number(w, f"{key}.translate", m.translate, COORD)
+    check_number(w, f"{key}.rotate_deg", m.rotate_deg, DEGREES)
+    check_scale(w, f"{key}.scale", m.scale)
+    check_number(w, f"{key}.shape_seed", m.shape_seed, SEED)
+
+
+def check_lighting_numbers(w: str, lighting: LightingSpec) -> None:
+    """The numbers of ``lighting``: the environment and every light."""
+    env = lighting.environment
+    check_number(w, "lighting.environment.radiance", env.radiance, RADIANCE)
+    check_number(w, "lighting.environment.sun_elevation_deg", env.sun_elevation_deg, ELEVATION)
+    check_number(w, "lighting.environment.sun_azimuth_deg", env.sun_azimuth_deg, DEGREES)
+    if env.texture is not None:
+        check_texture_numbers(w, "lighting.environment.texture", env.texture)
+    for i, light in enumerate(lighting.lights):
+        key = f"lighting.lights[{i}]"
+        check_direction(w, f"{key}.direction", light.direction)
+        check_number(w, f"{key}.irradiance", light.irradiance, RADIANCE)
+        check_number(w, f"{key}.position", light.position, COORD)
+        check_number(w, f"{key}.intensity", light.intensity, RADIANCE)
+
+
+def check_camera_numbers(w: str, c: CameraSpec) -> None:
+    """The numbers of the camera rig."""
+    check_number(w, "camera.radius", c.radius, Interval(0.0, MAX_COORD, open_lo=True))
+    check_number(w, "camera.fov_deg", c.fov_deg, Interval(0.0, 180.0, open_lo=True, open_hi=True))
+    check_number(w, "camera.target", c.target, COORD)
+    check_direction(w, "camera.up", c.up)
+    check_number(
+        w, "camera.min_elevation_deg", c.min_elevation_deg, Interval(-90.0, 90.0, open_hi=True)
+    )
+    check_number(w, "camera.elevation_deg", c.elevation_deg, ELEVATION)
+    check_number(w, "camera.spiral_turns", c.spiral_turns, Interval(-1000.0, 1000.0))
+    check_number(w, "camera.spiral_amplitude_deg", c.spiral_amplitude_deg, Interval(0.0, 90.0))
+    if c.views is not None:
+        check_number(w, "camera.views", c.views, Interval(1, MAX_VIEWS))
+
+
+def check_scene_numbers(scene: SceneSpec, w: str) -> None:
+    """Every number of ``scene`` finite, in its range and of the right length (the camera, the
+    lights, the meshes' transforms, the materials' colours and textures, the splits, the counts);
+    raise :class:`SceneError` naming ``w``, the key path and the allowed range at the first that
+    is not. The capture's numbers are :meth:`synth.artefacts.CaptureSpec.validate`'s."""
+    check_camera_numbers(w, scene.camera)
+    check_lighting_numbers(w, scene.lighting)
+    for i, m in enumerate(scene.meshes):
+        check_mesh_numbers(w, f"meshes[{i}]", m)
+    for k, mat in scene.materials.items():
+        check_material_numbers(w, f"materials.{k}", mat)
+    check_number(w, "splits.val", scene.splits.val, Interval(0.0, 1.0, open_hi=True))
+    check_number(w, "splits.test", scene.splits.test, Interval(0.0, 1.0, open_hi=True))
+    if scene.jpeg_quality is not None:
+        check_number(w, "jpeg_quality", scene.jpeg_quality, Interval(1, 100))
 
 
 def scene_to_dict(scene: SceneSpec) -> dict:

@@ -53,6 +53,7 @@ from nerf.inference import OPACITY_FOR_DEPTH, OpenRun
 from nerf.types import SceneBox
 from pipeline.core.conventions import pixel_rays_opengl, project_opengl
 from pipeline.core.errors import NerflabError
+from pipeline.core.machine import check_memory
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,18 @@ KeepMode = Literal["seen", "all"]
 # the median-depth march starts each ray past the blocks whose density stays below this fraction
 # of the level
 EMPTY_FRACTION = 1e-4
+MAX_RESOLUTION = 1 << 20  # samples per side: far beyond any memory (the check refuses far less)
+# bounds reaching further than this many box sides from the run's box centre are refused: a grid
+# over them holds the scene in a few cells at any affordable resolution, or misses it
+MAX_BOUNDS_RATIO = 100.0
+# memory of the export (grid_memory_bytes): the float32 grid and the zero-padded copy the
+# median-depth march takes of it; a surface of four faces per cell of the box's six sides, at this
+# many bytes a face (vertices, normals, faces, labels of the pieces: 230-270 measured on exports at
+# 96 and 256); a clean surface has far fewer faces, the noisy field of a 20-step run 7 a side cell
+GRID_BYTES_PER_SAMPLE = 8
+SURFACE_FACES_PER_SIDE_CELL = 4
+SURFACE_BYTES_PER_FACE = 300
+CHUNK_BYTES_PER_POINT = 256  # one chunk of points through the density field
 
 
 class ExportError(NerflabError, ValueError):
@@ -103,18 +116,39 @@ def grid_shape(
     lo: np.ndarray, hi: np.ndarray, resolution: int
 ) -> tuple[tuple[int, int, int], float]:
     """``((nx, ny, nz), h)``: ``resolution`` samples along the longest side of ``[lo, hi]``, the
-    same spacing ``h`` on the others (at least 2 samples per axis)."""
-    if resolution < 2:
-        raise ExportError(f"the grid needs at least 2 samples per side, got {resolution}")
-    ext = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
-    if not np.all(ext > 0):
+    same spacing ``h`` on the others (at least 2 samples per axis).
+
+    Raises:
+        ExportError: a resolution outside ``[2, MAX_RESOLUTION]``, or a box whose extent is not
+            finite and positive on every axis.
+    """
+    if not 2 <= resolution <= MAX_RESOLUTION:
         raise ExportError(
-            "the export box must have positive extent on every axis, "
+            f"the grid needs 2 to {MAX_RESOLUTION} samples per side, got {resolution}; "
+            "choose a resolution in that range"
+        )
+    ext = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    if not (np.all(np.isfinite(ext)) and np.all(ext > 0)):
+        raise ExportError(
+            "the export box must have a finite, positive extent on every axis, "
             f"got lo {list(lo)} hi {list(hi)}"
         )
     h = float(ext.max()) / (resolution - 1)
     shape = tuple(int(max(2, math.floor(e / h + 1e-6) + 1)) for e in ext)
     return shape, h
+
+
+def grid_memory_bytes(shape: tuple[int, int, int], chunk: int) -> int:
+    """Estimated peak memory of exporting a grid of ``shape`` (see :data:`GRID_BYTES_PER_SAMPLE`
+    and the constants after it): the grid and its padded copy, a surface as large as the box's
+    six sides, one chunk of points."""
+    nx, ny, nz = shape
+    side_cells = 2 * (nx * ny + ny * nz + nz * nx)
+    return (
+        GRID_BYTES_PER_SAMPLE * nx * ny * nz
+        + SURFACE_FACES_PER_SIDE_CELL * SURFACE_BYTES_PER_FACE * side_cells
+        + CHUNK_BYTES_PER_POINT * chunk
+    )
 
 
 @torch.no_grad()
@@ -446,26 +480,69 @@ class ExportConfig:
     chunk: int = 1 << 18  # points per forward pass
     max_points: int = 1_000_000  # point cloud: at most this many (a uniform random subset beyond)
     seed: int = 0  # the point cloud's subset
+    # a grid estimated to need more than the safe share of the available memory
+    # (pipeline.core.machine.check_memory): False refuses it, True warns and goes ahead
+    allow_large: bool = False
 
 
 def export_box(run: OpenRun, bounds=None) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)`` world: ``bounds`` or the run's box."""
-    if bounds is not None:
-        lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
-    else:
-        lo, hi = np.asarray(run.model.box.lo, np.float64), np.asarray(run.model.box.hi, np.float64)
-    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+    """``(lo, hi)`` world: ``bounds`` or the run's box.
+
+    Raises:
+        ExportError: bounds that are not two finite corners ``lo < hi`` of 3 values each, or that
+            reach further than :data:`MAX_BOUNDS_RATIO` times the run's box side from its centre.
+    """
+    box = run.model.box
+    if bounds is None:
+        return np.asarray(box.lo, np.float64), np.asarray(box.hi, np.float64)
+    lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(np.r_[lo, hi])):
         raise ExportError(
-            "bounds must be two corners lo < hi of 3 values each, "
+            "bounds must be two corners of 3 finite numbers each, "
             f"got {lo.tolist()} and {hi.tolist()}"
         )
+    if not np.all(hi > lo):
+        raise ExportError(
+            f"bounds must be two corners lo < hi on every axis, got {lo.tolist()} and {hi.tolist()}"
+        )
+    side = 2 * box.scale
+    reach = float(np.abs(np.r_[lo, hi] - np.tile(box.centre.numpy(), 2)).max())
+    if reach > MAX_BOUNDS_RATIO * side:
+        raise ExportError(
+            f"{run.run_dir}: bounds {lo.tolist()} to {hi.tolist()} reach {reach:.4g} from the "
+            f"centre of the run's box (side {side:.4g}, centre {box.centre.tolist()}); at most "
+            f"{MAX_BOUNDS_RATIO:g} box sides are allowed: give bounds around the scene"
+        )
+    return lo, hi
+
+
+def check_grid_memory(lo: np.ndarray, hi: np.ndarray, cfg: ExportConfig) -> None:
+    """Refuse (:class:`~pipeline.core.machine.ResourceError`) a grid over ``[lo, hi]`` at
+    ``cfg.resolution`` estimated (:func:`grid_memory_bytes`) not to fit, before any is
+    allocated; ``cfg.allow_large`` warns instead."""
+    shape, _ = grid_shape(lo, hi, cfg.resolution)
+    check_memory(
+        grid_memory_bytes(shape, cfg.chunk),
+        f"a density grid of {'x'.join(map(str, shape))} samples (resolution {cfg.resolution})",
+        allow=cfg.allow_large,
+    )
+
+
+def check_export(run: OpenRun, cfg: ExportConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The world ``(lo, hi)`` of the grid ``cfg`` asks for, once its bounds
+    (:func:`export_box`), resolution (:func:`grid_shape`) and memory (:func:`check_grid_memory`)
+    are accepted: what :func:`density_grid` refuses, checked without sampling anything."""
+    lo, hi = export_box(run, cfg.bounds)
+    check_grid_memory(lo, hi, cfg)
     return lo, hi
 
 
 def density_grid(
     run: OpenRun, cfg: ExportConfig = ExportConfig(), progress: Progress | None = None
 ) -> DensityGrid:
-    lo, hi = export_box(run, cfg.bounds)
+    """The run's density on the grid of ``cfg`` (:func:`sample_density` over :func:`export_box`),
+    after :func:`check_grid_memory`: bounds and memory are refused before any sample is taken."""
+    lo, hi = check_export(run, cfg)
     return sample_density(
         run.model.density_fn(cfg.occupancy),
         run.model.box,

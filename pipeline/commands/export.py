@@ -10,7 +10,8 @@ the surface its depth through the grid shows: the inside of a closed object and
 what renders transparent are dropped; --keep-hidden keeps them), then the largest
 pieces that hold 99% of that area and, of those, the connected components that
 hold 99.9% (--largest). OUT.json beside it (mesh.ply.json) records what was
-dropped and why.
+dropped and why. A grid estimated not to fit in memory is refused before any is
+sampled (--allow-large goes ahead); files are written whole or not at all.
 Point cloud (--points OUT.ply): the expected depth of every training pixel whose
 rendered opacity is at least 0.5, coloured by the training image.
 
@@ -25,15 +26,20 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import math
+import os
 import sys
 import time
+from pathlib import Path
 
-from nerf.export.mesh import ExportConfig, export_mesh, export_points
+from nerf.export.mesh import ExportConfig, check_export, export_mesh, export_points
 from nerf.inference import open_run
 from pipeline.commands.args import non_negative_int, positive_float, positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.core.fsutil import write_json_atomic
+from pipeline.core.fsutil import NotWritableError, atomic_path, write_json_atomic
+from pipeline.core.machine import ResourceError
 from pipeline.core.meshio import MESH_SUFFIXES, write_mesh, write_points
 
 
@@ -62,11 +68,82 @@ def _bounds(text: str):
         raise argparse.ArgumentTypeError(
             f"must be six numbers X0,Y0,Z0,X1,Y1,Z1, got {text!r}"
         ) from None
+    if len(v) == 6 and not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"must be six finite numbers, got {text!r}")
     if len(v) != 6 or not all(h > lo for lo, h in zip(v[:3], v[3:])):
         raise argparse.ArgumentTypeError(
             f"must be six numbers X0,Y0,Z0,X1,Y1,Z1 with X0 < X1 etc., got {text!r}"
         )
     return tuple(v[:3]), tuple(v[3:])
+
+
+def refuse_unwritable(path: str, suffixes: tuple[str, ...], flag: str) -> None:
+    """Refuse, before any work, an output file ``path`` that cannot be written: an unknown suffix,
+    a directory at ``path``, a file in the way of its directory, a directory this user cannot
+    write (:class:`~pipeline.core.fsutil.NotWritableError`)."""
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise NotWritableError(
+            f"{path}: unknown format {p.suffix!r} for {flag}; name a file ending in "
+            f"{', '.join(suffixes)}"
+        )
+    if p.is_dir():
+        raise NotWritableError(f"{path}: is a directory; {flag} names the file to write")
+    parent = next(a for a in (p.absolute().parent, *p.absolute().parents) if a.exists())
+    if not parent.is_dir():
+        raise NotWritableError(
+            f"{path}: cannot be made, {parent} is a file, not a directory; choose another place"
+        )
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise NotWritableError(
+            f"{path}: cannot be written, {parent} is not writable by this user (or read-only); "
+            "choose another place"
+        )
+
+
+def refuse_outputs(a: argparse.Namespace) -> None:
+    """:func:`refuse_unwritable` for ``--mesh``, its record and ``--points``; and the two the
+    same file."""
+    if a.mesh:
+        refuse_unwritable(a.mesh, MESH_SUFFIXES, "--mesh")
+        if Path(record_path(a.mesh)).is_dir():
+            raise NotWritableError(
+                f"{record_path(a.mesh)}: is a directory, where the record of the mesh goes; "
+                "move it or choose another --mesh"
+            )
+    if a.points:
+        refuse_unwritable(a.points, (".ply",), "--points")
+    if a.mesh and a.points and Path(a.mesh).absolute() == Path(a.points).absolute():
+        raise NotWritableError(f"{a.mesh}: named by both --mesh and --points; give two files")
+
+
+def write_failure(path: str, e: OSError) -> str:
+    """The message of an ``OSError`` while writing ``path`` (nothing was replaced: the writes
+    are atomic)."""
+    why = "the disk is full" if e.errno == errno.ENOSPC else (e.strerror or str(e))
+    return (
+        f"{path}: cannot be written ({why}); the file is left as it was (or absent): free space "
+        "or choose another place"
+    )
+
+
+def write_mesh_and_record(path: str, mesh, info: dict) -> None:
+    """The mesh at ``path`` and its record beside it, each whole or not at all; the record is
+    renamed into place only after the mesh is (an old record never describes a new mesh)."""
+    try:
+        with atomic_path(record_path(path)) as record:
+            write_json_atomic(record, info)
+            write_mesh(path, mesh.vertices, mesh.faces, mesh.colours, mesh.normals)
+    except OSError as e:
+        raise NotWritableError(write_failure(path, e)) from e
+
+
+def write_point_file(path: str, pc) -> None:
+    """The point cloud at ``path``, whole or not at all."""
+    try:
+        write_points(path, pc.points, pc.colours)
+    except OSError as e:
+        raise NotWritableError(write_failure(path, e)) from e
 
 
 def record_path(mesh_path: str) -> str:
@@ -114,7 +191,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--resolution",
         type=positive_int,
         default=256,
-        help="grid samples along the longest side of the box (default 256; 512 needs ~2 GB)",
+        help="grid samples along the longest side of the box (default 256; 512 needs up to ~3 GB)",
     )
     p.add_argument(
         "--level",
@@ -167,6 +244,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--max-points", type=positive_int, default=1_000_000, help="point cloud size (default 1e6)"
     )
+    p.add_argument(
+        "--allow-large",
+        action="store_true",
+        help="export a grid estimated to need more than 80%% of the available memory anyway",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -183,6 +265,7 @@ def config_from_args(a: argparse.Namespace) -> ExportConfig:
         colour=a.colour,
         occupancy=not a.no_occupancy,
         max_points=a.max_points,
+        allow_large=a.allow_large,
     )
 
 
@@ -197,16 +280,17 @@ def run(a: argparse.Namespace) -> int:
         return EXIT_USER_ERROR
     cfg = config_from_args(a)
     try:
+        refuse_outputs(a)
         run_ = open_run(a.run_dir)
         if a.mesh:
+            check_export(run_, cfg)  # bounds and memory, before the progress bar shows
             bar = tqdm(
                 desc="density grid", unit="pt", unit_scale=True, disable=a.quiet, file=sys.stderr
             )
             t0 = time.perf_counter()
             mesh, info = export_mesh(run_, cfg, progress=bar.update)
             bar.close()
-            write_mesh(a.mesh, mesh.vertices, mesh.faces, mesh.colours, mesh.normals)
-            write_json_atomic(record_path(a.mesh), info)
+            write_mesh_and_record(a.mesh, mesh, info)
             print(
                 f"{a.mesh}: {info['n_vertices']} vertices, {info['n_faces']} faces; grid "
                 f"{'x'.join(map(str, info['grid_shape']))} spacing {info['spacing']:.4g}, level "
@@ -221,9 +305,15 @@ def run(a: argparse.Namespace) -> int:
             bar = tqdm(desc="training views", unit="view", disable=a.quiet, file=sys.stderr)
             pc = export_points(run_, cfg, progress=bar.update)
             bar.close()
-            write_points(a.points, pc.points, pc.colours)
+            write_point_file(a.points, pc)
             print(f"{a.points}: {len(pc.points)} points")
     except NerflabError as e:
         print(f"nerflab export: error: {e}", file=sys.stderr)
+        if isinstance(e, ResourceError):
+            print(
+                "nerflab export: lower --resolution or narrow --bounds; --allow-large exports "
+                "anyway",
+                file=sys.stderr,
+            )
         return EXIT_USER_ERROR
     return 0

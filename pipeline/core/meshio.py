@@ -3,7 +3,9 @@
 A triangle mesh is ``(vertices [n, 3] float, faces [m, 3] int)``, counter-clockwise faces seen from
 outside (their normals point out); colours are ``[n, 3]`` linear RGB in [0, 1], written as 8-bit
 sRGB (what viewers show). The file format follows the extension: ``.ply``, ``.obj``, ``.glb`` (and
-whatever else trimesh exports, e.g. ``.stl`` without colours). Point clouds are written as PLY.
+whatever else trimesh exports, e.g. ``.stl`` without colours; ``.gltf`` with its buffers embedded,
+one file). Point clouds are written as PLY. Files are written through a temporary and a rename
+(:func:`pipeline.core.fsutil.atomic_path`): a failed write leaves the old file, or none.
 
 (synth reads its input meshes through trimesh in :mod:`synth.meshes`, its own copy: synth's
 loader centres, scales and UV-maps what it reads, which this module must not do.)
@@ -17,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pipeline.core.errors import NerflabError
+from pipeline.core.fsutil import atomic_path
 from pipeline.core.imageio import srgb_from_linear
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
@@ -48,7 +51,8 @@ def write_mesh(
     colours: np.ndarray | None = None,
     normals: np.ndarray | None = None,
 ) -> Path:
-    """Write a triangle mesh; the format follows the suffix (:data:`MESH_SUFFIXES`)."""
+    """Write a triangle mesh; the format follows the suffix (:data:`MESH_SUFFIXES`). Atomic (module
+    docstring): an ``OSError`` (a full disk) leaves ``path`` as it was."""
     import trimesh
 
     path = Path(path)
@@ -64,13 +68,16 @@ def write_mesh(
         vertex_colors=_rgba8(colours, len(v)),
         process=False,
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(str(path))
+    suffix = path.suffix.lower()[1:]
+    embed = {"embed_buffers": True} if suffix == "gltf" else {}  # no side files beside it
+    with atomic_path(path) as tmp:
+        mesh.export(str(tmp), file_type=suffix, **embed)
     return path
 
 
 def write_points(path: str | Path, points: np.ndarray, colours: np.ndarray | None = None) -> Path:
-    """Write a point cloud ``[n, 3]`` (with ``[n, 3]`` linear colours) as PLY."""
+    """Write a point cloud ``[n, 3]`` (with ``[n, 3]`` linear colours) as PLY (atomic, as
+    :func:`write_mesh`)."""
     import trimesh
 
     path = Path(path)
@@ -78,8 +85,8 @@ def write_points(path: str | Path, points: np.ndarray, colours: np.ndarray | Non
         raise MeshIOError(f"{path}: point clouds are written as .ply, got {path.suffix!r}")
     p = np.asarray(points, np.float64)
     cloud = trimesh.PointCloud(p, colors=_rgba8(colours, len(p)))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cloud.export(str(path))
+    with atomic_path(path) as tmp:
+        cloud.export(str(tmp), file_type="ply")
     return path
 
 
