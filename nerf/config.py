@@ -160,6 +160,9 @@ class DataConfig:
     appearance: Literal["auto", "on", "off"] = "off"
     # weight of the transforms' squared distance from identity in the loss
     appearance_reg: float = 1e-3
+    # read frames whose files lie outside the dataset's root (absolute or ../ paths; refused
+    # otherwise: nerf.data.frame_paths)
+    allow_outside_root: bool = False
 
 
 @dataclass(frozen=True)

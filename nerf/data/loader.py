@@ -43,6 +43,7 @@ from nerf.components.rays import view_rays
 from nerf.config import DataConfig
 from nerf.data import bounds
 from nerf.data.common_size import common_size, to_size
+from nerf.data.frame_paths import check_frame_paths
 from nerf.data.layout_colmap import colmap_dirs, read_colmap
 from nerf.data.layout_json import read_blender, read_transforms_json
 from nerf.data.plain_background import background_alpha, plain_background
@@ -238,6 +239,14 @@ def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> lis
         f"{root / f'transforms_{split}.json'}: frame {i} ({f.get('file_path')})"
         for i, f in enumerate(frames)
     ]
+
+
+def _check_paths(root: Path, meta: dict, frames: dict[str, list[dict]], cfg: DataConfig) -> None:
+    """Refuse frames of any split that name files outside the dataset
+    (:func:`nerf.data.frame_paths.check_frame_paths`, off with ``cfg.allow_outside_root``)."""
+    for s, fs in frames.items():
+        labels = _frame_labels(root, meta, s, fs)
+        check_frame_paths(root, meta, fs, labels, cfg.allow_outside_root)
 
 
 def _load_frame(root: Path, meta: dict, f: dict, downscale: int, h, where: str) -> _Frame:
@@ -501,6 +510,7 @@ def load_dataset(
     if cfg.downscale not in DOWNSCALES + (0,):
         raise DatasetError(f"downscale must be 0 (auto), 1, 2, 4, 8 or 16, got {cfg.downscale}")
     layout, meta, frames = _frames_by_split(root)
+    _check_paths(root, meta, frames, cfg)
     if not frames.get("train"):
         raise DatasetError(f"{root}: the dataset has no training views")
     k, k_reason = downscale_of(root, meta, frames["train"], cfg)
@@ -596,6 +606,7 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
     """
     root = Path(root)
     _, meta, frames = _frames_by_split(root)
+    _check_paths(root, meta, frames, cfg)
     train = _used_training_frames(frames, cfg)
     if not train:
         raise DatasetError(f"{root}: the dataset has no training views")

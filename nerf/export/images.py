@@ -10,6 +10,9 @@ Output (``OUT``)::
     r_000_opacity.png accumulated opacity
     render.json      cameras, timings, what was rendered
 
+Each view is named by its image's file stem, unique within ``OUT`` (views in different folders with
+the same stem keep their folders, joined by ``_``: :func:`view_stems`), never a path out of ``OUT``.
+
 ``OUT`` is written through a staging directory renamed into place, under
 :func:`~pipeline.core.fsutil.directory_lock` (a second render into the same ``OUT`` is refused at
 once, naming the holder); an ``OUT`` that is a file is refused before anything is read.
@@ -17,6 +20,8 @@ once, naming the holder); an ``OUT`` that is a file is refused before anything i
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +31,7 @@ import numpy as np
 import torch
 
 from nerf.components.rays import render_view
+from nerf.config import DataConfig
 from nerf.data.loader import load_dataset
 from nerf.engine import rundir
 from nerf.engine.rundir import RunDirError
@@ -111,12 +117,66 @@ def box_z_range(poses: np.ndarray, box: SceneBox) -> tuple[float, float]:
     ) + half_diagonal
 
 
+# the files of one rendered view: NAME.png, NAME_opacity.png, NAME_depth.npy, NAME.exr
+RENDER_SUFFIXES = (".png", "_opacity.png", "_depth.npy", ".exr")
+
+
+def _data_config(data: DataConfig, allow_outside_root: bool) -> DataConfig:
+    """The run's data settings, reading files outside the dataset where either allows it."""
+    allow = data.allow_outside_root or allow_outside_root
+    return dataclasses.replace(data, allow_outside_root=allow)
+
+
+def view_stems(names: list[str], suffixes: tuple[str, ...] = ("",)) -> list[str]:
+    """Unique file stems for views named by their dataset paths, each a single name (no separator,
+    not ``.`` or ``..``), so ``OUT / (stem + suffix)`` stays inside ``OUT`` for every suffix.
+
+    A view gets its file stem where no other view has that stem, else its path without the suffix,
+    folders joined by ``_`` (``..`` and ``.`` dropped); a name whose files (``stem + suffix`` for
+    each of ``suffixes``) another view took already gets ``-2``, ``-3``, ... appended.
+
+    >>> view_stems(["train/r_0.png", "test/r_1.png"])
+    ['r_0', 'r_1']
+    >>> view_stems(["a/r.png", "b/r.png", "../s.png"])
+    ['a_r', 'b_r', 's']
+    >>> view_stems(["r", "r_depth"], (".png", "_depth.png"))
+    ['r', 'r_depth-2']
+    """
+    parts = [_name_parts(n) for n in names]
+    n_with = {}
+    for p in parts:
+        n_with[p[-1]] = n_with.get(p[-1], 0) + 1
+    taken: set[str] = set()
+    stems = []
+    for p in parts:
+        flat = "_".join(p)
+        first = [p[-1], flat] if n_with[p[-1]] == 1 else [flat]
+        candidates = itertools.chain(first, (f"{flat}-{k}" for k in itertools.count(2)))
+        pick = next(c for c in candidates if not {c + x for x in suffixes} & taken)
+        taken |= {pick + x for x in suffixes}
+        stems.append(pick)
+    return stems
+
+
+def _name_parts(name: str) -> list[str]:
+    """The folders and the suffix-less file name of a dataset path, without ``/``, ``.`` and
+    ``..`` (``["view"]`` when nothing is left)."""
+    parts = [p for p in Path(name).parts if p not in ("/", ".", "..")]
+    if parts and Path(parts[-1]).suffix:
+        parts[-1] = parts[-1][: -len(Path(parts[-1]).suffix)]
+    parts = [p for p in parts if p not in ("", ".", "..")]
+    return parts or ["view"]
+
+
 def training_poses(
-    run_dir: str | Path, data_dir: str | Path | None = None
+    run_dir: str | Path, data_dir: str | Path | None = None, allow_outside_root: bool = False
 ) -> tuple[np.ndarray, Pinhole]:
-    """``([n, 4, 4] OpenGL world_from_cam, first camera)`` of the views a run was trained on."""
+    """``([n, 4, 4] OpenGL world_from_cam, first camera)`` of the views a run was trained on
+    (``allow_outside_root``: read a dataset whose frames name files outside it, whatever the run's
+    setting)."""
     cfg, meta = rundir.read_config(Path(run_dir)), rundir.read_meta(Path(run_dir))
-    train = load_dataset(data_dir or meta["data_dir"], cfg.data, splits=("train",)).splits["train"]
+    data_cfg = _data_config(cfg.data, allow_outside_root)
+    train = load_dataset(data_dir or meta["data_dir"], data_cfg, splits=("train",)).splits["train"]
     if not len(train):
         raise DatasetError(
             f"{data_dir or meta['data_dir']}: the dataset has no training views to derive a path "
@@ -132,12 +192,13 @@ def open_path(
     data_dir: str | Path | None = None,
     max_side: int | None = None,
     multiple: int = 1,
+    allow_outside_root: bool = False,
 ) -> PathRender:
     """The run of ``run_dir`` set up to render the ``kind`` path (:mod:`nerf.export.camera_paths`)
     of its training cameras about its box centre: ``n_frames`` frames with the first training
     camera's intrinsics (:func:`path_camera` of ``max_side`` and ``multiple``)."""
     cfg, model, ckpt, meta, autocast, precision, _ = open_run(run_dir)
-    train_poses, cam = training_poses(run_dir, data_dir)
+    train_poses, cam = training_poses(run_dir, data_dir, allow_outside_root)
     centre = model.box.centre.numpy()  # the box the run was trained in
     poses = path_poses(kind, train_poses, centre, n_frames)
     return PathRender(
@@ -161,12 +222,17 @@ def render_run(
     data_dir: str | Path | None = None,
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    allow_outside_root: bool = False,
 ) -> dict:
     """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically,
-    holding its lock (see the module docstring)."""
+    holding its lock (see the module docstring). Each view's files are named by
+    :func:`view_stems` (unique, inside ``out_dir``); ``allow_outside_root``: read a dataset whose
+    frames name files outside it, whatever the run's setting."""
     out_dir = refuse_non_directory(out_dir)
     with directory_lock(out_dir, "render output"):
-        return _render_locked(run_dir, out_dir, split, path, n_frames, data_dir, limit, progress)
+        return _render_locked(
+            run_dir, out_dir, split, path, n_frames, data_dir, limit, progress, allow_outside_root
+        )
 
 
 def _render_locked(
@@ -178,6 +244,7 @@ def _render_locked(
     data_dir: str | Path | None,
     limit: int | None,
     progress: Callable[[int, int], None] | None,
+    allow_outside_root: bool = False,
 ) -> dict:
     """:func:`render_run` once the lock of ``out_dir`` is held."""
     if path is not None and path not in PATH_KINDS:
@@ -185,7 +252,7 @@ def _render_locked(
     cfg, model, ckpt, meta, autocast, precision, _ = open_run(run_dir)
     data = load_dataset(
         data_dir or meta["data_dir"],
-        cfg.data,
+        _data_config(cfg.data, allow_outside_root),
         splits=("train", split) if path is None else ("train",),
     )
     if path is not None:
@@ -193,14 +260,15 @@ def _render_locked(
         poses = path_poses(path, train.poses, model.box.centre.numpy(), n_frames)  # about its box
         cams = [train.cams[0]] * len(poses)
         names = [f"{path}_{k:03d}" for k in range(len(poses))]
+        sources = [None] * len(poses)
     else:
         views = data.splits[split]
         if not len(views):
             raise DatasetError(f"{data.root}: the dataset has no {split!r} views to render")
-        poses, cams = views.poses, views.cams
-        names = [Path(n).stem for n in views.names]
+        poses, cams, sources = views.poses, views.cams, views.names
+        names = view_stems(views.names, RENDER_SUFFIXES)
     if limit is not None:
-        poses, cams, names = poses[:limit], cams[:limit], names[:limit]
+        poses, cams, names, sources = poses[:limit], cams[:limit], names[:limit], sources[:limit]
     times = []
     with atomic_directory(out_dir) as tmp:
         for k, (pose, cam, name) in enumerate(zip(poses, cams, names)):
@@ -222,6 +290,7 @@ def _render_locked(
             "frames": [
                 {
                     "name": n,
+                    **({"file_path": v} if v is not None else {}),
                     "transform_matrix": p.tolist(),
                     "fl_x": c.fl_x,
                     "fl_y": c.fl_y,
@@ -230,7 +299,7 @@ def _render_locked(
                     "w": c.w,
                     "h": c.h,
                 }
-                for n, p, c in zip(names, poses, cams)
+                for n, v, p, c in zip(names, sources, poses, cams)
             ],
             "render_s_per_view": times,
             "render_s_median": float(np.median(times)) if times else None,

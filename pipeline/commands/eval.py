@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from nerf.data.frame_paths import OutsideRootError
 from pipeline.commands.args import non_negative_int, positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.eval.evaluation import LineageError, run_eval
@@ -59,6 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="evaluate on --data even when it is not the dataset the run was trained on "
         "(another scene, resolution or camera set); the differences are kept in metrics.json",
     )
+    p.add_argument(
+        "--allow-outside-root",
+        action="store_true",
+        help="read images the dataset names outside its own directory (absolute or ../ paths; "
+        "refused by default unless the run was trained with --allow-outside-root)",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
@@ -73,11 +80,14 @@ def run(a: argparse.Namespace) -> int:
             force=a.force,
             geometry=GeometryConfig(resolution=a.geometry_resolution),
             videos=None if a.no_videos else REPORT_VIDEO,
+            allow_outside_root=a.allow_outside_root,
         )
     except NerflabError as e:
         print(f"nerflab eval: error: {e}", file=sys.stderr)
         if isinstance(e, LineageError):
             print("nerflab eval: --force evaluates on it anyway", file=sys.stderr)
+        if isinstance(e, OutsideRootError):
+            print("nerflab eval: --allow-outside-root reads them anyway", file=sys.stderr)
         print(f"nerflab eval: no report was written to {a.out}", file=sys.stderr)
         return EXIT_USER_ERROR
     s = m["summary"]

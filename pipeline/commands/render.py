@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from nerf.data.frame_paths import OutsideRootError
 from nerf.export.camera_paths import PATH_KINDS
 from nerf.export.images import render_run
 from pipeline.commands.args import positive_float, positive_int, progress_bar
@@ -46,6 +47,12 @@ def _image_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
     p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
+    p.add_argument(
+        "--allow-outside-root",
+        action="store_true",
+        help="read images the dataset names outside its own directory (absolute or ../ paths; "
+        "refused by default unless the run was trained with --allow-outside-root)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -64,6 +71,7 @@ def render_images(a: argparse.Namespace) -> int:
             data_dir=a.data,
             limit=a.limit,
             progress=progress,
+            allow_outside_root=a.allow_outside_root,
         )
     print(
         f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)"
@@ -100,6 +108,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(a: argparse.Namespace) -> int:
     """``nerflab render``: images, or with ``--video`` a video of a path."""
+    try:
+        return _render(a)
+    except OutsideRootError as e:
+        print(f"nerflab render: error: {e}", file=sys.stderr)
+        print("nerflab render: --allow-outside-root reads them anyway", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+def _render(a: argparse.Namespace) -> int:
+    """:func:`run` (a NerflabError is printed by pipeline.commands.main)."""
     if a.video is None:
         return render_images(a)
     if a.out is not None:
@@ -112,7 +130,9 @@ def run(a: argparse.Namespace) -> int:
         path=a.path or "orbit", fps=a.fps, seconds=a.seconds, max_side=a.max_side
     )
     with progress_bar(a.quiet, f"video {settings.path}", "frame", settings.n_frames) as progress:
-        info = render_video(a.run_dir, a.video, settings, a.with_depth, a.data, progress)
+        info = render_video(
+            a.run_dir, a.video, settings, a.with_depth, a.data, progress, a.allow_outside_root
+        )
     w, h = info["size"]
     print(
         f"{a.video}: {info['frames']} frames of the {settings.path} path at {w}x{h}"

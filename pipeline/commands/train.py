@@ -21,16 +21,18 @@ import sys
 from pathlib import Path
 
 from nerf import config as C
+from nerf.data.frame_paths import OutsideRootError
 from nerf.engine import rundir
 from nerf.engine.rundir import RunExistsError, load_run, read_meta
 from nerf.trainer import train
 from nerf.types import SceneBox
 from pipeline.commands.args import non_negative_int, positive_float, positive_int
 from pipeline.commands.view import serve_forever
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.errors import EXIT_USER_ERROR, ConfigError, NerflabError
 from pipeline.viewer.server import FieldViewer, TrainingFeed, ViewerConfig, scene_from_dataset
 
 log = logging.getLogger("nerflab.train")
+DEFAULT_PRESET = "paper"
 DOWNSCALES = (1, 2, 4, 8, 16)  # the factors nerf.config.DataConfig documents (0: auto)
 
 
@@ -49,8 +51,8 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", required=True, help="run directory (config, checkpoints, metrics)")
     p.add_argument(
-        "--preset", default="paper", choices=sorted(C.PRESETS), help="model preset (default: paper)"
-    )
+        "--preset", choices=sorted(C.PRESETS), help="model preset (default: paper)"
+    )  # None when not given: --resume refuses only a preset that was asked for
     p.add_argument(
         "--iters", type=positive_int, help="optimisation steps, 1 or more (default: the preset's)"
     )
@@ -78,6 +80,12 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="train even when one step is estimated to need more memory than is available "
         "(refused by default, before anything is written)",
+    )
+    p.add_argument(
+        "--allow-outside-root",
+        action="store_true",
+        help="read images, masks and depths that the dataset names outside its own directory "
+        "(absolute or ../ paths; refused by default, naming the frame)",
     )
     p.add_argument(
         "--val-every", type=non_negative_int, help="steps between validation renders (0: never)"
@@ -120,17 +128,32 @@ def _given(**settings) -> dict:
     return {k: v for k, v in settings.items() if v is not None}
 
 
+def refuse_another_preset(out: str, trained: str, asked: str | None) -> None:
+    """A :class:`~pipeline.core.errors.ConfigError` when ``--resume`` is asked for preset
+    ``asked`` on a run trained with preset ``trained``: the run's config.json wins, so ``asked``
+    would be silently ignored."""
+    if asked is None or asked == trained:
+        return
+    same = f" (or with --preset {trained})" if trained in C.PRESETS else ""
+    raise ConfigError(
+        f"{out}: the run was trained with preset {trained!r}, not {asked!r}; --resume continues "
+        f"the run's own config.json, so --preset {asked} would be ignored: resume without "
+        f"--preset{same}, or train preset {asked} into another --out"
+    )
+
+
 def config_from_args(a: argparse.Namespace) -> C.RunConfig:
-    """The preset with the flags applied; with ``--resume``, the run's own config.json instead.
+    """The preset with the flags applied; with ``--resume``, the run's own config.json instead
+    (a ``--preset`` other than the run's is refused: :func:`refuse_another_preset`).
 
     A flag for a setting the field's kind does not have (``--pos-freqs`` on a hash-grid preset) is a
     :class:`~pipeline.core.errors.ConfigError`.
     """
-    cfg = (
-        rundir.read_config(a.out)
-        if a.resume and rundir.has_config(a.out)
-        else C.get_preset(a.preset)
-    )
+    if a.resume and rundir.has_config(a.out):
+        cfg = rundir.read_config(a.out)
+        refuse_another_preset(a.out, cfg.preset, a.preset)
+    else:
+        cfg = C.get_preset(a.preset or DEFAULT_PRESET)
     tr = _given(
         iters=a.iters,
         minutes=a.minutes,
@@ -163,6 +186,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         n_train_images=a.n_train_images,
         appearance=getattr(a, "appearance", None),
     )
+    if getattr(a, "allow_outside_root", False):
+        da["allow_outside_root"] = True
     return C.replace(cfg, train=tr, field=fi, sampling=sa, data=da)
 
 
@@ -189,12 +214,18 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
         if bar is not None:
             bar.close()
         print(f"nerflab train: error: {e}", file=sys.stderr)
+        if isinstance(e, OutsideRootError):
+            print("nerflab train: --allow-outside-root reads them anyway", file=sys.stderr)
         if isinstance(e, RunExistsError):
             print(
                 "nerflab train: --resume continues it; --out chooses another directory",
                 file=sys.stderr,
             )
         return EXIT_USER_ERROR
+    except BaseException:  # Ctrl-C, SIGTERM, a bug: the bar's line ends before their message
+        if bar is not None:
+            bar.close()
+        raise
     if bar is not None:
         bar.close()
     val = f", val PSNR {r.val_psnr:.2f} dB (linear)" if r.val_psnr is not None else ""

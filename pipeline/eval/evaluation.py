@@ -28,6 +28,7 @@ and kept in metrics.json as ``data_mismatch``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import resource
 import shutil
@@ -40,6 +41,7 @@ import numpy as np
 from nerf.config import DataConfig
 from nerf.data.loader import dataset_identity
 from nerf.engine.rundir import RunDirError, read_config
+from nerf.export.images import view_stems
 from pipeline.core import imageio
 from pipeline.core.errors import NerflabError
 from pipeline.core.fsutil import (
@@ -300,11 +302,15 @@ def lineage_differences(meta: dict, data_cfg: DataConfig, data_dir: str | Path) 
     return diffs or [fallback]
 
 
-def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) -> list[str]:
+def check_lineage(
+    run_dir: Path, meta: dict, data_dir: str | Path, force: bool, allow_outside_root: bool = False
+) -> list[str]:
     """:func:`lineage_differences`, refused (:class:`LineageError`) unless ``force`` (then
-    logged)."""
-    cfg = read_config(run_dir)
-    diffs = lineage_differences(meta, cfg.data, data_dir)
+    logged); ``allow_outside_root``: read datasets whose frames name files outside them."""
+    data_cfg = read_config(run_dir).data
+    if allow_outside_root:
+        data_cfg = dataclasses.replace(data_cfg, allow_outside_root=True)
+    diffs = lineage_differences(meta, data_cfg, data_dir)
     if diffs and not force:
         raise LineageError(
             f"{data_dir}: not the dataset {run_dir} was trained on ({meta.get('data_dir')}): "
@@ -321,7 +327,9 @@ def check_lineage(run_dir: Path, meta: dict, data_dir: str | Path, force: bool) 
     return diffs
 
 
-def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[dict, float]:
+def score_views(
+    run_dir: Path, source: TruthSource, limit: int | None, allow_outside_root: bool = False
+) -> tuple[dict, float]:
     """:func:`~pipeline.eval.score.evaluate_run` with the images kept, and its duration in
     seconds."""
     t0 = time.perf_counter()
@@ -332,6 +340,7 @@ def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[
             limit=limit,
             keep_images=True,
             pose_map=source.pose_map,
+            allow_outside_root=allow_outside_root,
         )
     except RunDirError as e:
         raise EvalError(str(e)) from e
@@ -339,13 +348,14 @@ def score_views(run_dir: Path, source: TruthSource, limit: int | None) -> tuple[
 
 
 def write_views(views_dir: Path, ev: dict, lpips_model) -> None:
-    """``views/NAME.png`` per view (``side_by_side``); adds ``lpips`` (with a model) and ``image``
-    to each row."""
+    """``views/NAME.png`` per view (``side_by_side``; NAME unique and inside ``views_dir``:
+    :func:`~nerf.export.images.view_stems`); adds ``lpips`` (with a model) and ``image`` to each
+    row."""
     views_dir.mkdir()
-    for row, im in zip(ev["views"], ev["images"]):
+    stems = view_stems([row["name"] for row in ev["views"]], (".png",))
+    for row, im, stem in zip(ev["views"], ev["images"], stems):
         if lpips_model is not None:
             row["lpips"] = _lpips(lpips_model, im["pred"], im["truth"])
-        stem = Path(row["name"]).stem
         imageio.write_png(views_dir / f"{stem}.png", side_by_side(im["pred"], im["truth"]))
         row["image"] = f"{views_dir.name}/{stem}.png"
 
@@ -480,10 +490,14 @@ def run_eval(
     force: bool = False,
     geometry: GeometryConfig | None = None,
     videos: VideoSettings | None = REPORT_VIDEO,
+    allow_outside_root: bool = False,
 ) -> dict:
     """Evaluate ``run_dir`` on its test views and write ``out_dir`` atomically (see module
     docstring), holding its :func:`~pipeline.core.fsutil.directory_lock` (a second eval into it is
     refused at once).
+
+    ``allow_outside_root``: read a dataset whose frames name files outside it (refused otherwise,
+    unless the run was trained so: :mod:`nerf.data.frame_paths`).
 
     ``force``: evaluate on a ``data_dir`` that is not the run's dataset (see
     :func:`lineage_differences`).
@@ -496,7 +510,16 @@ def run_eval(
         raise EvalError(f"limit must be 1 or more test views, got {limit}")
     with directory_lock(out_dir, "eval report"):
         return _eval_locked(
-            run_dir, out_dir, data_dir, lpips, limit, tradeoff_png, force, geometry, videos
+            run_dir,
+            out_dir,
+            data_dir,
+            lpips,
+            limit,
+            tradeoff_png,
+            force,
+            geometry,
+            videos,
+            allow_outside_root,
         )
 
 
@@ -510,14 +533,19 @@ def _eval_locked(
     force: bool,
     geometry: GeometryConfig | None = None,
     videos: VideoSettings | None = REPORT_VIDEO,
+    allow_outside_root: bool = False,
 ) -> dict:
     """:func:`run_eval` once the lock of ``out_dir`` is held."""
     meta = run_meta(run_dir)
-    mismatch = check_lineage(run_dir, meta, data_dir, force) if data_dir is not None else []
+    mismatch = (
+        check_lineage(run_dir, meta, data_dir, force, allow_outside_root)
+        if data_dir is not None
+        else []
+    )
     lpips_model, lpips_note = _lpips_model(lpips)
     stages = lineage(run_dir)
     source = truth_source(stages, data_dir)
-    ev, eval_s = score_views(run_dir, source, limit)
+    ev, eval_s = score_views(run_dir, source, limit, allow_outside_root)
     with atomic_directory(out_dir) as tmp:
         write_views(tmp / "views", ev, lpips_model)
         geo = geometry_record(run_dir, meta, stages, tmp, geometry or GeometryConfig(), data_dir)

@@ -23,6 +23,7 @@ Both fit and score in the sRGB values the raw PSNR compares, the mapped predicti
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -98,6 +99,7 @@ def evaluate_run(
     limit: int | None = None,
     keep_images: bool = False,
     pose_map=None,
+    allow_outside_root: bool = False,
 ) -> dict:
     """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol":
     ...}``.
@@ -109,7 +111,10 @@ def evaluate_run(
 
     cfg, model, ckpt, meta, ac, _, _ = open_run(run_dir, checkpoint)
     data_root = Path(data_dir or meta["data_dir"])
-    data = load_dataset(data_root, cfg.data, splits=(split,))
+    data_cfg = cfg.data
+    if allow_outside_root:  # the run's setting, or the caller's (nerf.data.frame_paths)
+        data_cfg = dataclasses.replace(data_cfg, allow_outside_root=True)
+    data = load_dataset(data_root, data_cfg, splits=(split,))
     views = data.splits[split]
     if not len(views):
         raise DatasetError(f"{data_root}: the dataset has no {split!r} views to evaluate")

@@ -164,11 +164,18 @@ def render_video(
     with_depth: bool = False,
     data_dir: str | Path | None = None,
     progress: Callable[[int, int], None] | None = None,
+    allow_outside_root: bool = False,
 ) -> dict:
     """One video of ``run_dir`` along ``settings.path``: colour, or colour | depth with
-    ``with_depth``."""
+    ``with_depth`` (``allow_outside_root``: :func:`~nerf.export.images.open_path`'s)."""
     render = open_path(
-        run_dir, settings.path, settings.n_frames, data_dir, settings.max_side, VIDEO_MULTIPLE
+        run_dir,
+        settings.path,
+        settings.n_frames,
+        data_dir,
+        settings.max_side,
+        VIDEO_MULTIPLE,
+        allow_outside_root,
     )
     return write_path_videos(
         render, {Path(out): "both" if with_depth else "colour"}, settings.fps, progress

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,28 @@ def same_picture(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and float(np.max(np.abs(a - b), initial=0.0)) <= SAME_PICTURE_MAX_DIFF
 
 
+def inside_input(data_dir: Path, name: str, where: str, key: str) -> str:
+    """``name`` (a path in the input transforms.json) normalised relative to ``data_dir``
+    (``./images/../images/r.png`` -> ``images/r.png``), refused when it leaves ``data_dir``: the
+    output dataset keeps each image under that relative path, which must stay inside it.
+
+    Raises:
+        PoseError: an absolute path, or one whose ``..`` climbs out of ``data_dir``, naming
+            ``where`` (the frame), the key and the path.
+    """
+    if not isinstance(name, str) or not name:
+        raise PoseError(f"{where}: {key} must name a file, got {name!r}")
+    base = os.path.normpath(os.path.abspath(data_dir))
+    joined = os.path.normpath(os.path.join(base, name))
+    if os.path.commonpath([base, joined]) != base or joined == base:
+        raise PoseError(
+            f"{where}: {key} {name!r} lies outside the input directory {data_dir}; the posed "
+            "dataset keeps each image under its path relative to the input, so copy or link the "
+            "file into it and name it relative to it"
+        )
+    return Path(os.path.relpath(joined, base)).as_posix()
+
+
 def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
     """Frames, the input transforms.json (or None), and the input meta.json ({} if absent)."""
     if not data_dir.is_dir():
@@ -91,21 +114,29 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
                 split_of[n] = s
         frames = []
         for k, f in enumerate(t.get("frames", [])):
-            img = data_dir / f["file_path"]
-            sfm = data_dir / f.get("white_file_path", f["file_path"])
+            if not isinstance(f, dict) or not isinstance(f.get("file_path"), str):
+                raise PoseError(f"{tj}: frame {k} has no file_path naming its image")
             where = f"{tj}: frame {k} ({f['file_path']})"
+            rel = inside_input(data_dir, f["file_path"], where, "file_path")
+            sfm_rel = inside_input(
+                data_dir, f.get("white_file_path", rel), where, "white_file_path"
+            )
             pose = (
                 checked_world_from_cam(f["transform_matrix"], where)
                 if "transform_matrix" in f
                 else None
             )
-            mask = data_dir / f["mask_path"] if f.get("mask_path") else None
+            mask = (
+                data_dir / inside_input(data_dir, f["mask_path"], where, "mask_path")
+                if f.get("mask_path")
+                else None
+            )
             frames.append(
                 Frame(
-                    sfm.name,
-                    sfm,
-                    f["file_path"],
-                    img,
+                    Path(sfm_rel).name,
+                    data_dir / sfm_rel,
+                    rel,
+                    data_dir / rel,
                     mask,
                     pose,
                     split_of.get(f["file_path"], f.get("split", "train")),
@@ -119,7 +150,10 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
             )
         return frames, t, meta
     folder = data_dir / "images" if (data_dir / "images").is_dir() else data_dir
-    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    # files only: a folder named like an image (sub.png/) is not a view
+    paths = sorted(
+        p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+    )
     frames = [
         Frame(
             p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths))

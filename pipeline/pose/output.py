@@ -22,6 +22,8 @@ tool's parser where it is installed: ``tests/pipeline/test_interop_nerfstudio.py
 
 from __future__ import annotations
 
+import itertools
+import os
 import shutil
 from pathlib import Path
 from typing import NamedTuple
@@ -143,6 +145,58 @@ def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
     write_png(dst, np.clip(out, 0.0, 1.0))
 
 
+# what the pose stage itself writes at the top of its output: no copied view may take these names
+RESERVED_NAMES = frozenset(
+    {"colmap", "transforms.json", "meta.json", "pose_report.json", "sparse_pc.ply"}
+    | {"train_list.txt", "val_list.txt", "validation_list.txt", "test_list.txt"}
+)
+
+
+def free_name(wanted: str, taken: set[str]) -> str:
+    """``wanted`` (a relative path in the output), or where another view or a file of the pose
+    stage has it already, the first free of ``STEM-2.SUFFIX``, ``STEM-3.SUFFIX``, ...; under
+    ``images/`` where its first folder is one of the stage's own (:data:`RESERVED_NAMES`); a path
+    that would leave the output (absolute, ``..``) becomes ``images/NAME``.
+
+    >>> free_name("images/r.png", {"images/r.png"}), free_name("colmap/r.png", set())
+    ('images/r-2.png', 'images/colmap/r.png')
+    >>> free_name("../r.png", set()), free_name("/abs/r.png", set())
+    ('images/r.png', 'images/r.png')
+    """
+    wanted = os.path.normpath(wanted)
+    if os.path.isabs(wanted) or wanted.split("/")[0] in ("..", "."):
+        wanted = f"images/{Path(wanted).name}"
+    if wanted.split("/")[0] in RESERVED_NAMES:
+        wanted = f"images/{wanted}"
+    p = Path(wanted)
+    numbered = (str(p.with_name(f"{p.stem}-{k}{p.suffix}")) for k in itertools.count(2))
+    candidates = itertools.chain([wanted], numbered)
+    return next(c for c in candidates if c not in taken)
+
+
+def output_names(registered: list[Frame], cams: dict[str, Pinhole | None]) -> list[str]:
+    """The relative path of each registered view's image in the output, unique (see
+    :func:`free_name`): its input path (inside the input, :func:`~pipeline.pose.inputs.discover`),
+    as a PNG where its image is resampled. Views keeping their input name are placed first, so an
+    undistorted ``r.jpg`` yields ``r.png`` to an ``r.png`` beside it (``r.jpg`` -> ``r.jpg.png``).
+    """
+    wanted = [
+        fr.image_rel if cams.get(fr.name) is None else _as_png(fr.image_rel) for fr in registered
+    ]
+    order = sorted(range(len(wanted)), key=lambda i: wanted[i] != registered[i].image_rel)
+    taken: set[str] = set()
+    out = [""] * len(wanted)
+    for i in order:
+        name = wanted[i] if wanted[i] not in taken else registered[i].image_rel + ".png"
+        out[i] = free_name(name, taken)
+        taken.add(out[i])
+    return out
+
+
+def _as_png(rel: str) -> str:
+    return str(Path(rel).with_suffix(".png"))
+
+
 def copy_views(
     tmp: Path,
     registered: list[Frame],
@@ -154,12 +208,14 @@ def copy_views(
     """Copy the registered images (and masks) into ``tmp``; their transforms.json frames. A view
     whose ``cams`` entry is a camera (one with distortion, ``undistort="images"``) has its image
     and mask undistorted into PNG; a rotated image is written upright (from its ``upright`` copy
-    when COLMAP read the same file)."""
+    when COLMAP read the same file). Every file lands inside ``tmp`` under a name of its own
+    (:func:`output_names`; masks in ``masks/``, :func:`free_name`)."""
     out_frames = []
     cams, upright = cams or {}, upright or {}
-    for fr, pose in zip(registered, poses):
+    rels = output_names(registered, cams)
+    taken = set(rels)
+    for fr, pose, rel in zip(registered, poses, rels):
         cam = cams.get(fr.name)
-        rel = fr.image_rel if cam is None else str(Path(fr.image_rel).with_suffix(".png"))
         dst = tmp / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if cam is not None:
@@ -179,11 +235,9 @@ def copy_views(
         if fr.name in untrusted:
             entry["pose_trusted"] = False
         if fr.mask_src is not None and fr.mask_src.is_file():
-            mrel = (
-                f"masks/{fr.mask_src.name}"
-                if cam is None
-                else f"masks/{Path(fr.mask_src.name).with_suffix('.png')}"
-            )
+            name = fr.mask_src.name if cam is None else _as_png(fr.mask_src.name)
+            mrel = free_name(f"masks/{name}", taken)
+            taken.add(mrel)
             (tmp / "masks").mkdir(exist_ok=True)
             if cam is None:
                 shutil.copy2(fr.mask_src, tmp / mrel)
