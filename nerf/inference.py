@@ -66,9 +66,9 @@ def open_run(
     memory.
     """
     run_dir = Path(run_dir)
+    check_render_memory(run_dir)
     if checkpoint is None and rundir.has_config(run_dir):
         rundir.require_complete(run_dir)
-    check_render_memory(run_dir)
     cfg, model, ckpt, meta = rundir.load_run(run_dir, checkpoint, device)
     dev = model.background.device
     precision, _ = resolve_precision(cfg.train.precision, dev)

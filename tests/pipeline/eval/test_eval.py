@@ -188,13 +188,17 @@ def test_pipeline_runner_skips_up_to_date_steps(tmp_path, monkeypatch):
         calls.append(cmd[3])
         step = cmd[3]
         d = R.step_dirs(tmp_path, "fast", "true")
-        marker = {
-            "synth": d["data"] / "meta.json",
-            "train": d["run"] / "checkpoints" / "final.pt",
-            "eval": d["eval"] / "metrics.json",
+        made = {  # a complete run: its final.pt and a meta.json that says so
+            "synth": {d["data"] / "meta.json": "{}"},
+            "train": {
+                d["run"] / "checkpoints" / "final.pt": "",
+                d["run"] / "meta.json": '{"complete": true}',
+            },
+            "eval": {d["eval"] / "metrics.json": "{}"},
         }[step]
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text("{}")
+        for path, text in made.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
         return 0
 
     monkeypatch.setattr(R.subprocess, "call", fake_call)
@@ -279,7 +283,7 @@ def test_run_runs_the_pipeline(tmp_path, monkeypatch):
         == 0
     )
     assert calls == [
-        ("glossy", "fast", "true", str(tmp_path), 64, None, 64)
+        ("glossy", "fast", "true", str(tmp_path), 64, None, 64, 0, (), (), False)
     ]  # run_pipeline picks the views
 
 
