@@ -14,6 +14,7 @@ import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from nerf.config import PRESETS
 from pipeline.orchestrate.jobs import BatchConfig, BatchError, BatchResult, Job, run_jobs
 
 
@@ -21,22 +22,26 @@ from pipeline.orchestrate.jobs import BatchConfig, BatchError, BatchResult, Job,
 def progress_bar(
     quiet: bool, desc: str, unit: str, total: int | None = None
 ) -> Iterator[Callable[[int, int], None]]:
-    """A tqdm bar (none when ``quiet``) for the ``with`` block, closed on leaving it however it
+    """A tqdm bar (none when ``quiet``) for the ``with`` block, drawn from the first finished item
+    on (so an input refused before any work draws none) and closed on leaving the block however it
     ends; yields the ``progress(done, total)`` callback the stages' long calls take (one call per
     finished item)."""
     from tqdm import tqdm
 
-    bar = None if quiet else tqdm(total=total, desc=desc, unit=unit)
+    bars: list = []  # made on the first finished item: a refusal before the work draws none
 
     def progress(done: int, n: int) -> None:
-        if bar is not None:
-            bar.total = n
-            bar.update(1)
+        if quiet:
+            return
+        if not bars:
+            bars.append(tqdm(total=total, desc=desc, unit=unit))
+        bars[0].total = n
+        bars[0].update(1)
 
     try:
         yield progress
     finally:
-        if bar is not None:
+        for bar in bars:
             bar.close()
 
 
@@ -99,6 +104,77 @@ def per_name(
     return parse
 
 
+# --- what every subcommand shares: -q/-v, the help layout, the preset names, renamed flags --------
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions kept as written (their examples keep their lines); every option that has a
+    default shows it, unless its help already says what the default is."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if shows_default(action) and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+def shows_default(action: argparse.Action) -> bool:
+    """Whether ``action`` is an option taking a value whose default is worth showing (not a switch,
+    not None, not hidden)."""
+    return (
+        bool(action.option_strings)
+        and action.nargs != 0
+        and action.help is not argparse.SUPPRESS
+        and action.default not in (None, False, argparse.SUPPRESS)
+    )
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """``-q/--quiet`` and ``-v/--verbose``, accepted after the subcommand as before it: their
+    default is SUPPRESS here, so a ``-v`` given before the subcommand is not reset by it."""
+    g = p.add_argument_group("output")
+    g.add_argument(
+        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars"
+    )
+    g.add_argument(
+        "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging"
+    )
+
+
+def preset_names() -> list[str]:
+    """The training presets, sorted (``--preset`` choices everywhere)."""
+    return sorted(PRESETS)
+
+
+def preset_list(text: str) -> list[str]:
+    """An argparse type: comma-separated preset names, each one of :func:`preset_names`."""
+    names = _split(text)
+    unknown = [n for n in names if n not in preset_names()]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown preset(s) {unknown or [text]}; choose from {', '.join(preset_names())}"
+        )
+    return names
+
+
+def add_preset_argument(p: argparse.ArgumentParser, default: str | None = "fast", **kw) -> None:
+    """``--preset`` with its choices, checked when the command line is read (before any step)."""
+    p.add_argument(
+        "--preset",
+        choices=preset_names(),
+        default=default,
+        help=kw.pop("help", "training preset: the model and the budget"),
+        **kw,
+    )
+
+
+def add_renamed(p: argparse.ArgumentParser, old: str, new: str, **kw) -> None:
+    """``old``, the former name of ``new``, still accepted (flags are contracts) but not shown:
+    it fills the same destination."""
+    dest = kw.pop("dest", new.lstrip("-").replace("-", "_"))
+    p.add_argument(old, dest=dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kw)
+
+
 # --- the options of a whole pipeline run (``nerflab run``, ``nerflab batch``) ---------------------
 
 
@@ -115,12 +191,20 @@ def add_pipeline_arguments(
     )
     p.add_argument("--out", default=out_default, help=out_help)
     p.add_argument(
-        "--res", type=int, default=256, help="image width = height in pixels (default 256)"
+        "--res",
+        type=positive_int,
+        default=256,
+        help="synth's image width = height in pixels (default 256)",
     )
     p.add_argument(
-        "--views", type=int, default=None, help="views rendered (default 40; the capture scene 48)"
+        "--views",
+        type=positive_int,
+        default=None,
+        help="views rendered (default 40; the capture scene 48)",
     )
-    p.add_argument("--spp", type=int, default=64, help="path-tracer samples per pixel (default 64)")
+    p.add_argument(
+        "--spp", type=positive_int, default=64, help="path-tracer samples per pixel (default 64)"
+    )
 
 
 # --- the options of every command whose work runs as a batch of jobs (Ray) ------------------------
@@ -200,12 +284,14 @@ def uses_ray(a: argparse.Namespace) -> bool:
     return not (a.no_ray or a.workers == 1)
 
 
-def jobs_progress(total: int | None = None, desc: str = "jobs"):
-    """A progress callback for :func:`pipeline.orchestrate.jobs.run_jobs` (tqdm over jobs) and its
-    closer."""
+def jobs_progress(total: int | None = None, desc: str = "jobs", quiet: bool = False):
+    """A progress callback for :func:`pipeline.orchestrate.jobs.run_jobs` (tqdm over jobs; none
+    drawn when ``quiet``) and its closer."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit="job", dynamic_ncols=True, file=sys.stderr)
+    bar = tqdm(
+        total=total, desc=desc, unit="job", dynamic_ncols=True, file=sys.stderr, disable=quiet
+    )
 
     def on_event(event: str, name: str, c: dict) -> None:
         bar.total = c["total"]  # known to the caller only once the jobs are made
@@ -221,18 +307,20 @@ def jobs_progress(total: int | None = None, desc: str = "jobs"):
 
 
 @contextlib.contextmanager
-def jobs_bar(desc: str, total: int | None = None) -> Iterator[Callable[[str, str, dict], None]]:
+def jobs_bar(
+    desc: str, total: int | None = None, quiet: bool = False
+) -> Iterator[Callable[[str, str, dict], None]]:
     """:func:`jobs_progress` for the ``with`` block: yields its callback and closes the bar on
     leaving the block however it ends."""
-    on_event, close = jobs_progress(total, desc)
+    on_event, close = jobs_progress(total, desc, quiet)
     try:
         yield on_event
     finally:
         close()
 
 
-def run_with_bar(jobs: list[Job], cfg: BatchConfig, desc: str) -> BatchResult:
-    with jobs_bar(desc, len(jobs)) as on_event:
+def run_with_bar(jobs: list[Job], cfg: BatchConfig, desc: str, quiet: bool = False) -> BatchResult:
+    with jobs_bar(desc, len(jobs), quiet) as on_event:
         return run_jobs(jobs, cfg, on_event)
 
 

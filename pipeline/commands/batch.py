@@ -1,17 +1,4 @@
-"""Run scenes x presets through synth -> pose -> train -> eval as parallel jobs.
-
-Every step of every run is a job: on a local Ray on this machine, on a Ray cluster
-(--ray-address), or one after the other (--workers 1); the synth and pose steps of
-a scene are shared by its presets. Writes OUT/SCENE/ per scene (data, pose,
-nerf-PRESET-POSES, eval-PRESET-POSES), then summary.{csv,json,md} over every run
-and geometry.{csv,json,md} (PSNR beside the geometry scores); per-job logs and
-batch.json go to OUT/logs. A finished step is never rerun, so an interrupted batch
-resumes where it stopped; --dry-run prints the plan instead.
-
-Examples:
-  nerflab batch --scenes default,glossy --presets fast --out runs/batch
-  nerflab batch --presets fast,balanced --minutes fast=2,balanced=4 --dry-run
-"""
+"""``nerflab batch``: scenes x presets as jobs (:mod:`pipeline.orchestrate.scene_batch`)."""
 
 from __future__ import annotations
 
@@ -28,6 +15,8 @@ from pipeline.commands.args import (
     per_name,
     positive_float,
     positive_int,
+    preset_list,
+    preset_names,
     ray_hint,
     run_with_bar,
 )
@@ -37,6 +26,23 @@ from pipeline.orchestrate.jobs import plan_lines
 from pipeline.orchestrate.runner import summarize
 from pipeline.orchestrate.scene_batch import pipeline_jobs, report
 
+# the text of ``nerflab batch --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Run scenes x presets through synth -> pose -> train -> eval as parallel jobs.
+
+Every step of every run is a job: on a local Ray on this machine, on a Ray cluster
+(--ray-address), or one after the other (--workers 1); the synth and pose steps of
+a scene are shared by its presets. Writes OUT/SCENE/ per scene (data, pose,
+nerf-PRESET-POSES, eval-PRESET-POSES), then summary.{csv,json,md} over every run
+and geometry.{csv,json,md} (PSNR beside the geometry scores); per-job logs and
+batch.json go to OUT/logs. A finished step is never rerun, so an interrupted batch
+resumes where it stopped; --dry-run prints the plan instead.
+
+Examples:
+  nerflab batch --scenes default,glossy --presets fast --out runs/batch
+  nerflab batch --presets fast,balanced --minutes fast=2,balanced=4 --dry-run
+"""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -44,7 +50,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="default,glossy",
         help="comma-separated scenes (default: default,glossy)",
     )
-    p.add_argument("--presets", default="fast", help="comma-separated presets (default: fast)")
+    p.add_argument(
+        "--presets",
+        type=preset_list,
+        default="fast",
+        help=f"comma-separated training presets, of {', '.join(preset_names())} (default: fast)",
+    )
     add_pipeline_arguments(p, "output root (default runs/batch)", "runs/batch")
     p.add_argument(
         "--iters",
@@ -64,7 +75,7 @@ def run(a: argparse.Namespace) -> int:
     try:
         jobs = pipeline_jobs(
             _split(a.scenes),
-            _split(a.presets),
+            a.presets,
             a.poses,
             out,
             a.res,
@@ -78,7 +89,7 @@ def run(a: argparse.Namespace) -> int:
         if a.dry_run:
             print("\n".join(plan_lines(jobs)))
             return 0
-        result = run_with_bar(jobs, batch_config(a, out / "logs"), "batch")
+        result = run_with_bar(jobs, batch_config(a, out / "logs"), "batch", a.quiet)
     except NerflabError as e:
         print(f"nerflab batch: error: {e}{ray_hint(e)}", file=sys.stderr)
         return EXIT_USER_ERROR

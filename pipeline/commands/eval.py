@@ -1,16 +1,4 @@
-"""Score a trained run's novel views against the held-out ground truth.
-
-Renders the test views of the run's dataset (by default the synth dataset it came
-from) and writes --out: metrics.json (PSNR, SSIM, colour and depth errors, LPIPS
-with --lpips, the surface against the true meshes where they exist), views/ with
-prediction | truth | error images, short orbit and depth videos, and index.html,
-a static report of it all. The dataset must be the one the run was trained on
-(--force evaluates on another anyway and records the differences).
-
-Examples:
-  nerflab eval runs/default --out runs/default-eval
-  nerflab eval runs/default --out runs/default-eval --lpips lpips.pt --limit 4
-"""
+"""``nerflab eval``: the command line of :func:`pipeline.eval.evaluation.run_eval`."""
 
 from __future__ import annotations
 
@@ -18,11 +6,29 @@ import argparse
 import sys
 
 from nerf.data.frame_paths import OutsideRootError
-from pipeline.commands.args import non_negative_int, positive_int
+from pipeline.commands.args import add_renamed, non_negative_int, positive_int
 from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
 from pipeline.eval.evaluation import LineageError, run_eval
 from pipeline.eval.geometry import GeometryConfig
 from pipeline.eval.videos import REPORT_VIDEO
+
+# the text of ``nerflab eval --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Score a trained run's novel views against the held-out ground truth.
+
+Renders the test views of the run's dataset (by default the synth dataset it came
+from) and writes --out: metrics.json (PSNR, SSIM, colour and depth errors, LPIPS
+with --lpips, the surface against the true meshes where they exist), views/ with
+prediction | truth | error images, short orbit and depth videos, and index.html,
+a static report of it all. The dataset must be the one the run was trained on
+(--allow-other-data evaluates on another anyway and records the differences).
+Render chunks estimated not to fit in memory are refused before any weights are
+read, unless the run was trained with --allow-large.
+
+Examples:
+  nerflab eval runs/default --out runs/default-eval
+  nerflab eval runs/default --out runs/default-eval --lpips lpips.pt --limit 4
+"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,18 +54,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="leave out the report's short orbit and depth videos (orbit.mp4, depth.mp4)",
     )
     p.add_argument(
-        "--geometry-resolution",
+        "--grid-res",
         type=non_negative_int,
         default=GeometryConfig.resolution,
-        help="grid samples per side of the surface scored against the true meshes (default "
-        f"{GeometryConfig.resolution}; 0: geometry not scored)",
+        help="grid samples along the longest side of the box whose surface is scored against the "
+        f"true meshes (default {GeometryConfig.resolution}; 0: geometry not scored)",
     )
+    add_renamed(p, "--geometry-resolution", "--grid-res", type=non_negative_int)
     p.add_argument(
-        "--force",
+        "--allow-other-data",
         action="store_true",
         help="evaluate on --data even when it is not the dataset the run was trained on "
         "(another scene, resolution or camera set); the differences are kept in metrics.json",
     )
+    add_renamed(p, "--force", "--allow-other-data", action="store_true")
     p.add_argument(
         "--allow-outside-root",
         action="store_true",
@@ -77,15 +85,15 @@ def run(a: argparse.Namespace) -> int:
             lpips=a.lpips,
             limit=a.limit,
             tradeoff_png=a.tradeoff_png,
-            force=a.force,
-            geometry=GeometryConfig(resolution=a.geometry_resolution),
+            force=a.allow_other_data,
+            geometry=GeometryConfig(resolution=a.grid_res),
             videos=None if a.no_videos else REPORT_VIDEO,
             allow_outside_root=a.allow_outside_root,
         )
     except NerflabError as e:
         print(f"nerflab eval: error: {e}", file=sys.stderr)
         if isinstance(e, LineageError):
-            print("nerflab eval: --force evaluates on it anyway", file=sys.stderr)
+            print("nerflab eval: --allow-other-data evaluates on it anyway", file=sys.stderr)
         if isinstance(e, OutsideRootError):
             print("nerflab eval: --allow-outside-root reads them anyway", file=sys.stderr)
         print(f"nerflab eval: no report was written to {a.out}", file=sys.stderr)

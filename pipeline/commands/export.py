@@ -1,7 +1,31 @@
-"""Export a trained run's surface as a mesh, or its depths as a point cloud.
+"""``nerflab export``: a run's mesh or point cloud (:mod:`nerf.export.mesh`), its outputs
+checked before any work and written atomically."""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from nerf.export.mesh import ExportConfig, check_export, export_mesh, export_points
+from nerf.inference import open_run
+from pipeline.commands.args import add_renamed, non_negative_int, positive_float, positive_int
+from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
+from pipeline.core.fsutil import NotWritableError, atomic_path, write_json_atomic
+from pipeline.core.machine import ResourceError
+from pipeline.core.meshio import MESH_SUFFIXES, write_mesh, write_points
+
+# the text of ``nerflab export --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Export a trained run's surface as a mesh, or its depths as a point cloud.
 
 Mesh (--mesh OUT; the format follows the extension: .ply, .obj, .glb, ...): the
-density sampled on a grid of --resolution samples along the longest side of the
+density sampled on a grid of --grid-res samples along the longest side of the
 run's box (or of --bounds, in the run's world units), marching cubes at the
 iso-level, vertex colours from the field. --level auto is the density at which one
 grid cell stops half of the light (ln 2 / grid spacing, per unit length); a number
@@ -19,28 +43,9 @@ Both are in the run's frame: a run trained on the pose stage's cameras is in the
 reconstruction's frame (the mesh nerflab eval writes is mapped into the truth's).
 
 Examples:
-  nerflab export runs/default --mesh default.ply --resolution 256
+  nerflab export runs/default --mesh default.ply --grid-res 256
   nerflab export runs/default --points points.ply --max-points 200000
 """
-
-from __future__ import annotations
-
-import argparse
-import errno
-import json
-import math
-import os
-import sys
-import time
-from pathlib import Path
-
-from nerf.export.mesh import ExportConfig, check_export, export_mesh, export_points
-from nerf.inference import open_run
-from pipeline.commands.args import non_negative_int, positive_float, positive_int
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.core.fsutil import NotWritableError, atomic_path, write_json_atomic
-from pipeline.core.machine import ResourceError
-from pipeline.core.meshio import MESH_SUFFIXES, write_mesh, write_points
 
 
 def _level(text: str) -> float | None:
@@ -188,11 +193,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--points", metavar="OUT.ply", help="write the training views' depth points here"
     )
     p.add_argument(
-        "--resolution",
+        "--grid-res",
         type=positive_int,
         default=256,
         help="grid samples along the longest side of the box (default 256; 512 needs up to ~3 GB)",
     )
+    add_renamed(p, "--resolution", "--grid-res", type=positive_int)
     p.add_argument(
         "--level",
         type=_level,
@@ -242,20 +248,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="hash-grid model: also keep density in cells its occupancy grid marks empty",
     )
     p.add_argument(
-        "--max-points", type=positive_int, default=1_000_000, help="point cloud size (default 1e6)"
+        "--max-points",
+        type=positive_int,
+        default=1_000_000,
+        help="point cloud size (default 1000000)",
     )
     p.add_argument(
         "--allow-large",
         action="store_true",
         help="export a grid estimated to need more than 80%% of the available memory anyway",
     )
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def config_from_args(a: argparse.Namespace) -> ExportConfig:
     """The :class:`~nerf.export.mesh.ExportConfig` the flags ask for."""
     return ExportConfig(
-        resolution=a.resolution,
+        resolution=a.grid_res,
         level=a.level,
         bounds=a.bounds,
         keep="all" if a.keep_hidden else "seen",
@@ -311,8 +319,7 @@ def run(a: argparse.Namespace) -> int:
         print(f"nerflab export: error: {e}", file=sys.stderr)
         if isinstance(e, ResourceError):
             print(
-                "nerflab export: lower --resolution or narrow --bounds; --allow-large exports "
-                "anyway",
+                "nerflab export: lower --grid-res or narrow --bounds; --allow-large exports anyway",
                 file=sys.stderr,
             )
         return EXIT_USER_ERROR

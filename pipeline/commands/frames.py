@@ -1,4 +1,15 @@
-"""Extract frames from a video for the pose stage: the sharpest of each window.
+"""``nerflab frames``: the command line of :mod:`pipeline.pose.video_frames`."""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+from pipeline.commands.args import positive_int
+from pipeline.pose.video_frames import DEFAULT_TARGET, extract_frames
+
+# the text of ``nerflab frames --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Extract frames from a video for the pose stage: the sharpest of each window.
 
 The video (any format ffmpeg decodes: mp4, mov, webm, ...) is cut into --frames
 windows of equal length, and the sharpest frame of each is written to --out as
@@ -8,13 +19,6 @@ with frames.json recording the video, its frame count and rate and each frame ke
 Example:
   nerflab frames capture.mp4 --out data/capture/images --frames 48
 """
-
-from __future__ import annotations
-
-from tqdm import tqdm
-
-from pipeline.commands.args import positive_int
-from pipeline.pose.video_frames import DEFAULT_TARGET, extract_frames
 
 
 def add_arguments(p) -> None:
@@ -27,7 +31,6 @@ def add_arguments(p) -> None:
         help="how many frames to keep: the sharpest of each of this many equal windows (default "
         f"{DEFAULT_TARGET})",
     )
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def run(a) -> int:

@@ -34,23 +34,25 @@ from pipeline.commands import (
     train,
     view,
 )
+from pipeline.commands.args import HelpFormatter, add_common_arguments
 from pipeline.commands.benchmarks import bench, bench_speed, roofline
 from pipeline.commands.studies import ablation, capture_study, tradeoff
 from pipeline.core.errors import EXIT_USER_ERROR, Interrupted, NerflabError
 from pipeline.core.fsutil import refuse_output_over_inputs, user_os_error_message
 
-# (name, module, one line of help), in the order a user meets them
+# (name, module, one line of help), in pipeline order: the stages, what reads a trained run, the
+# whole pipeline, the tables of its results, the studies and the benchmarks
 COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
     ("synth", synth, "render a ground-truth multi-view dataset with Mitsuba 3"),
     ("frames", frames, "extract the sharpest frame of each window of a video for the pose stage"),
     ("pose", pose, "recover camera poses with COLMAP and score them against the truth"),
     ("train", train, "train a NeRF on a dataset directory (--view: watch it live)"),
+    ("eval", eval, "score novel views against held-out ground truth; write a report"),
     (
         "render",
         render,
         "render test views or a camera path (images, or a video) from a trained run",
     ),
-    ("eval", eval, "score novel views against held-out ground truth; write a report"),
     (
         "export",
         export,
@@ -59,7 +61,7 @@ COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
     (
         "view",
         view,
-        "a live web viewer of a trained run: cameras, sparse points, box and the field (viser)",
+        "a live web viewer of a trained run: cameras, sparse points, box and the field",
     ),
     (
         "run",
@@ -101,6 +103,74 @@ COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
     ),
 )
 
+# the words every subcommand uses the same way (docs/cli.md, "Vocabulary"; tests/pipeline/commands/
+# test_vocabulary.py checks every parser against it): flag -> what it means
+VOCABULARY: tuple[tuple[str, str], ...] = (
+    (
+        "INPUT (positional)",
+        "what a command reads: a dataset (pose, train), a video (frames), a run (eval, render, "
+        "export, view), a scene (synth) or a directory of results (summarize, geometry-table); "
+        "run, batch and the studies make their own inputs and choose them with --scene, --scenes, "
+        "--images or --video",
+    ),
+    (
+        "--out",
+        "what a command writes: a directory, or a file where it writes one file (render: a "
+        "directory of images, or a .mp4/.webm video); defaulted under runs/ where a command can "
+        "name it itself, else required; export, which writes two kinds of file, names them "
+        "--mesh and --points",
+    ),
+    ("--preset", "the training preset (the model and its budget), checked before any work"),
+    ("--iters", "training steps (default: the preset's)"),
+    ("--minutes", "stop each training after this many minutes"),
+    ("--seed", "the seed of the command's randomness (run: synth's and the training's)"),
+    (
+        "--res",
+        "image size in pixels: width = height of synth's square views; the longer side where a "
+        "command resizes what it renders (render, view)",
+    ),
+    ("--grid-res", "grid size: samples along the longest side of a box (export, eval)"),
+    ("--frames", "how many frames a command writes: kept from a video, or along a camera path"),
+    ("--views", "how many views a dataset has"),
+    ("--scene, --scenes", "a built-in scene or a .toml/.yaml scene file; a comma-separated list"),
+    ("--spp", "path-tracer samples per pixel of synth's renders"),
+    ("--truth", "a dataset with the true cameras, to score recovered poses (never used to pose)"),
+    ("--no-videos", "no orbit and depth videos in the eval report"),
+    ("--port", "the live viewer's port on localhost"),
+    ("--quick", "a small version of a study or benchmark: minutes, not hours"),
+    (
+        "--workers, --no-ray, --ray-address, --cpus-per-job, --gpus-per-job, --max-retries",
+        "how the jobs of batch, the studies and bench run: on Ray, or one after the other here",
+    ),
+    ("--limit", "only the first N views"),
+    ("--data", "the dataset a run is read against (default: the one it was trained on)"),
+    ("--force", "redo work whose output exists (synth: render again; run: redo stale steps)"),
+    (
+        "--allow-large",
+        "go ahead with work estimated to need more memory than is available (synth, train, "
+        "export); render, eval and view follow the setting the run was trained with",
+    ),
+    ("--allow-outside-root", "read files a dataset names outside its own directory"),
+    ("--allow-other-data", "eval: score a run on a dataset other than the one it trained on"),
+    ("--camera-model", "a camera model as COLMAP spells it (PINHOLE, RADIAL, ...; any case)"),
+    ("--dry-run", "print the jobs, their resources and estimates; run nothing"),
+    ("-q, --quiet", "no progress bars (every subcommand, before or after its name)"),
+    ("-v, --verbose", "debug logging (every subcommand, before or after its name)"),
+)
+
+# the flags renamed to the vocabulary: (command, old, new); the old name is still read, not shown
+RENAMED: tuple[tuple[str, str, str], ...] = (
+    ("synth", "--scene", "SCENE"),
+    ("render", "--video", "--out"),
+    ("render", "--max-side", "--res"),
+    ("view", "--moving-side", "--res"),
+    ("export", "--resolution", "--grid-res"),
+    ("eval", "--geometry-resolution", "--grid-res"),
+    ("eval", "--force", "--allow-other-data"),
+    ("summarize", "OUT", "--out"),
+    ("geometry-table", "OUT", "--out"),
+)
+
 PYTHON_OF_REFERENCE = "3.11"  # argparse's help layout differs between Python versions
 
 
@@ -137,21 +207,26 @@ def refuse_output_over_inputs_of(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``nerflab`` parser: every subcommand with its user-facing description, its options'
+    defaults shown, and ``-q``/``-v`` accepted before or after its name."""
     parser = argparse.ArgumentParser(
-        prog="nerflab", description="Multi-view capture-to-NeRF pipeline."
+        prog="nerflab",
+        description="Multi-view capture-to-NeRF pipeline: synth -> pose -> train -> eval.",
+        epilog="Each command lists its options with --help. A first run, a few minutes long:\n"
+        "  nerflab run --scene default --minutes 2",
+        formatter_class=HelpFormatter,
     )
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--version", action="version", version=f"nerflab {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, module, help_text in COMMANDS:
         p = sub.add_parser(
-            name,
-            help=help_text,
-            description=module.__doc__,
-            formatter_class=argparse.RawDescriptionHelpFormatter,
+            name, help=help_text, description=module.DESCRIPTION, formatter_class=HelpFormatter
         )
         module.add_arguments(p)
+        add_common_arguments(p)
         p.set_defaults(func=module.run)
     return parser
 
@@ -211,6 +286,30 @@ def interrupted(command: str, e: KeyboardInterrupt) -> int:
     return 128 + signum
 
 
+def vocabulary_markdown() -> list[str]:
+    """The "Vocabulary" section of docs/cli.md: :data:`VOCABULARY` and :data:`RENAMED`."""
+    out = [
+        "## Vocabulary",
+        "",
+        "Every subcommand uses these words the same way; a test checks every parser against "
+        "this list.",
+        "",
+        "| word | meaning |",
+        "|---|---|",
+    ]
+    out += [f"| `{flag}` | {meaning} |" for flag, meaning in VOCABULARY]
+    out += [
+        "",
+        "Renamed flags are still read under their old names (scripts keep working), but no "
+        "longer shown:",
+        "",
+        "| command | old | now |",
+        "|---|---|---|",
+    ]
+    out += [f"| {cmd} | `{old}` | `{new}` |" for cmd, old, new in RENAMED]
+    return out
+
+
 def reference_markdown() -> str:
     """docs/cli.md: every subcommand's ``--help``, generated from the parsers (100 columns)."""
     saved = os.environ.get("COLUMNS")
@@ -228,6 +327,8 @@ def reference_markdown() -> str:
             "```",
             parser.format_help().rstrip(),
             "```",
+            "",
+            *vocabulary_markdown(),
         ]
         for name, _, help_text in COMMANDS:
             out += ["", f"## nerflab {name}", "", help_text, "", "```"]

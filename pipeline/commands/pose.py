@@ -1,4 +1,23 @@
-"""Recover camera poses with COLMAP structure-from-motion and score them.
+"""``nerflab pose``: the command line of :func:`pipeline.pose.stage.run_pose`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pipeline.core.errors import EXIT_USER_ERROR, ConfigError, NerflabError
+from pipeline.pose.config import (
+    CAMERA_MODELS,
+    NoKnownIntrinsicsError,
+    PoseConfig,
+    camera_model_setting,
+)
+from pipeline.pose.stage import report_table, run_pose
+
+# the text of ``nerflab pose --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Recover camera poses with COLMAP structure-from-motion and score them.
 
 Reads a synth dataset or a folder of PNG/JPG images and writes --out, a dataset the
 train stage reads unchanged: the registered views' images, transforms.json with the
@@ -13,16 +32,6 @@ Examples:
   nerflab pose data/default --out data/default-pose
   nerflab pose photos/ --out data/photos-pose --truth data/photos/truth
 """
-
-from __future__ import annotations
-
-import argparse
-import sys
-from pathlib import Path
-
-from pipeline.core.errors import EXIT_USER_ERROR, NerflabError
-from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig
-from pipeline.pose.stage import report_table, run_pose
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -81,12 +90,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--camera-model",
-        choices=["auto", "pinhole", "simple_radial", "opencv"],
+        type=_camera_model,
         default=d.camera_model,
-        help="the one camera all images share; auto: refine RADIAL (k1, k2) and OPENCV, keep a "
-        "lens only when it lowers the reprojection error materially (OPENCV only when it beats "
-        "RADIAL), then triangulate the points again with it (default auto; known intrinsics stay "
-        "fixed)",
+        metavar="{" + ",".join(CAMERA_MODELS) + "}",
+        help="the one camera all images share, as COLMAP spells it (either case): PINHOLE; "
+        "SIMPLE_RADIAL (k1); RADIAL (k1, k2); OPENCV (k1, k2, p1, p2); auto: refine RADIAL and "
+        "OPENCV, keep a lens only when it lowers the reprojection error materially (OPENCV only "
+        "when it beats RADIAL), then triangulate the points again with it (default auto; known "
+        "intrinsics stay fixed)",
     )
     p.add_argument(
         "--undistort",
@@ -117,6 +128,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a view the check distrusts: drop it from the dataset (default) or keep it marked "
         "pose_trusted: false",
     )
+
+
+def _camera_model(text: str) -> str:
+    try:
+        return camera_model_setting(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def run(a: argparse.Namespace) -> int:

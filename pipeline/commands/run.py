@@ -1,4 +1,22 @@
-"""Run the whole pipeline on a built-in scene, or on a capture of your own.
+"""``nerflab run``: the command line of :mod:`pipeline.orchestrate.runner`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline.commands.args import (
+    add_pipeline_arguments,
+    add_preset_argument,
+    positive_float,
+    positive_int,
+)
+from pipeline.core.errors import EXIT_USER_ERROR
+from pipeline.orchestrate.runner import StaleStepError, run_capture, run_pipeline
+
+# the text of ``nerflab run --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Run the whole pipeline on a built-in scene, or on a capture of your own.
 
 A scene: synth -> pose -> train -> eval into --out (default runs/SCENE): data/,
 pose/, nerf-PRESET-POSES/ (the run) and eval-PRESET-POSES/ (metrics and report).
@@ -17,19 +35,10 @@ Examples:
   nerflab run --video capture.mp4 --frames 48 --out runs/capture
 """
 
-from __future__ import annotations
-
-import argparse
-import sys
-
-from pipeline.commands.args import add_pipeline_arguments, positive_float, positive_int
-from pipeline.core.errors import EXIT_USER_ERROR
-from pipeline.orchestrate.runner import StaleStepError, run_capture, run_pipeline
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", default="default", help="built-in scene (default: default)")
-    p.add_argument("--preset", default="fast", help="training preset (default fast)")
+    p.add_argument("--scene", default="default", help="built-in scene or a .toml/.yaml scene file")
+    add_preset_argument(p)
     add_pipeline_arguments(p, "output root (default runs/SCENE)")
     cap = p.add_argument_group("a user's capture instead of a synth scene")
     cap.add_argument(
@@ -40,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     cap.add_argument("--video", metavar="FILE", help="a video: frames -> pose -> train -> eval")
     cap.add_argument(
         "--frames",
-        type=int,
+        type=positive_int,
         default=48,
         help="with --video: frames kept (the sharpest per window; default 48)",
     )
@@ -51,7 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default: a capture layout's truth/ beside DIR)",
     )
     steps = p.add_argument_group("the steps")
-    steps.add_argument("--seed", type=int, default=0, help="synth's base seed (default 0)")
+    steps.add_argument(
+        "--seed",
+        type=int,
+        help="the seed of every step: synth's renders and the training (default: 0 for synth, "
+        "the preset's for training)",
+    )
     steps.add_argument("--iters", type=positive_int, help="training steps (default: the preset's)")
     steps.add_argument(
         "--minutes", type=positive_float, help="stop the training after this many minutes"
@@ -68,9 +82,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def step_words(a: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """The words ``run`` adds to the train and the eval command lines."""
-    train = (("--iters", str(a.iters)) if a.iters else ()) + (
-        ("--minutes", str(a.minutes)) if a.minutes else ()
+    """The words ``run`` adds to the train and the eval command lines: ``--iters``, ``--minutes``
+    and ``--seed`` where given (a seed not given leaves the training's own, so earlier runs'
+    fingerprints still match), ``--no-videos``."""
+    train = (
+        (("--iters", str(a.iters)) if a.iters else ())
+        + (("--minutes", str(a.minutes)) if a.minutes else ())
+        + (("--seed", str(a.seed)) if a.seed is not None else ())
     )
     return train, (("--no-videos",) if a.no_videos else ())
 
@@ -90,7 +108,7 @@ def run(a: argparse.Namespace) -> int:
             a.res,
             a.views,
             a.spp,
-            a.seed,
+            a.seed or 0,
             train,
             evaluate,
             a.force,

@@ -1,17 +1,4 @@
-"""Render a ground-truth multi-view dataset of a scene with Mitsuba 3.
-
-Reads a built-in scene (--list-scenes lists them) or a .toml/.yaml scene file and
-writes the dataset directory --out: the rendered views, transforms.json with the
-cameras and train/val/test splits, and the truth (depth, masks, meshes, meta.json)
-in the chosen --layout (nerflab by default; blender, nerfstudio, images, capture).
-Capture artefacts (exposure and white-balance drift, noise, lens distortion, blur,
-defocus, JPEG) are off unless the scene or a flag asks for them. A dataset that is
-up to date is not rendered again (--force renders it anyway).
-
-Examples:
-  nerflab synth --scene default --out data/default
-  nerflab synth --scene capture --res 256 --out data/capture
-"""
+"""``nerflab synth``: the command line of :mod:`synth.dataset` (flags -> RenderConfig)."""
 
 from __future__ import annotations
 
@@ -29,15 +16,35 @@ from synth.dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render
 from synth.layouts import LAYOUTS
 from synth.scene import BUILTIN_SCENES, get_scene
 
+# the text of ``nerflab synth --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Render a ground-truth multi-view dataset of a scene with Mitsuba 3.
+
+Reads a built-in scene (--list-scenes lists them) or a .toml/.yaml scene file and
+writes the dataset directory --out: the rendered views, transforms.json with the
+cameras and train/val/test splits, and the truth (depth, masks, meshes, meta.json)
+in the chosen --layout (nerflab by default; blender, nerfstudio, images, capture).
+Capture artefacts (exposure and white-balance drift, noise, lens distortion, blur,
+defocus, JPEG) are off unless the scene or a flag asks for them. A dataset that is
+up to date is not rendered again (--force renders it anyway).
+
+Examples:
+  nerflab synth default --out data/default
+  nerflab synth capture --res 256 --out data/capture
+"""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = RenderConfig()
     p.add_argument(
-        "--scene",
-        default="default",
+        "scene",
+        nargs="?",
+        default=argparse.SUPPRESS,  # absent: default (or the old --scene's)
+        metavar="SCENE",
         help=f"built-in scene ({', '.join(BUILTIN_SCENES)}) or a .toml/.yaml scene file (default: "
         "default)",
     )
+    p.add_argument("--scene", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # its old name
     p.add_argument(
         "--out",
         help="output dataset directory (required unless --list-scenes); while it is written, "
@@ -164,7 +171,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--force", action="store_true", help="render again even if an up-to-date dataset exists"
     )
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         print("nerflab synth: error: the following arguments are required: --out", file=sys.stderr)
         return EXIT_USER_ERROR
     # a NerflabError of the scene or its settings is printed by pipeline.commands.main
-    scene = get_scene(args.scene)
+    scene = get_scene(getattr(args, "scene", "default"))
     cfg = RenderConfig(
         res=args.res,
         views=args.views or scene.camera.views or RenderConfig.views,

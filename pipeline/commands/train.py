@@ -1,17 +1,5 @@
-"""Train a radiance field (NeRF) on a dataset directory.
-
-Reads a nerflab synth dataset, the pose stage's output, or a Blender
-(NeRF-synthetic) or nerfstudio dataset, and writes the run directory --out: its
-config, checkpoints and metrics. The preset sets the model and the budget; the
-flags below override single settings. --resume continues a run from its last
-checkpoint; --view shows training live in a web viewer on localhost and keeps it
-up with the final weights afterwards.
-
-Examples:
-  nerflab train data/default --out runs/default --preset fast
-  nerflab train data/default --out runs/default --preset fast --resume
-  nerflab train data/default --out runs/paper --preset paper --minutes 30 --view
-"""
+"""``nerflab train``: flags -> :class:`nerf.config.RunConfig`, then :func:`nerf.trainer.train`
+(and the live viewer with ``--view``)."""
 
 from __future__ import annotations
 
@@ -31,8 +19,26 @@ from pipeline.commands.view import serve_forever
 from pipeline.core.errors import EXIT_USER_ERROR, ConfigError, NerflabError
 from pipeline.viewer.server import FieldViewer, TrainingFeed, ViewerConfig, scene_from_dataset
 
+# the text of ``nerflab train --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Train a radiance field (NeRF) on a dataset directory.
+
+Reads a nerflab synth dataset, the pose stage's output, or a Blender
+(NeRF-synthetic) or nerfstudio dataset, and writes the run directory --out: its
+config, checkpoints and metrics. The preset sets the model and the budget (fast
+by default: minutes on a CPU; paper, the paper's model, takes days there); the
+flags below override single settings. --resume continues a run from its last
+checkpoint; --view shows training live in a web viewer on localhost and keeps it
+up with the final weights afterwards.
+
+Examples:
+  nerflab train data/default --out runs/default --preset fast
+  nerflab train data/default --out runs/default --preset fast --resume
+  nerflab train data/default --out runs/paper --preset paper --minutes 30 --view
+"""
+
 log = logging.getLogger("nerflab.train")
-DEFAULT_PRESET = "paper"
+DEFAULT_PRESET = "fast"  # minutes on a CPU; paper is the GPU-days original
 DOWNSCALES = (1, 2, 4, 8, 16)  # the factors nerf.config.DataConfig documents (0: auto)
 
 
@@ -51,7 +57,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", required=True, help="run directory (config, checkpoints, metrics)")
     p.add_argument(
-        "--preset", choices=sorted(C.PRESETS), help="model preset (default: paper)"
+        "--preset",
+        choices=sorted(C.PRESETS),
+        help=f"model preset: the model and the budget (default: {DEFAULT_PRESET}; paper: the "
+        "paper's model, days on a CPU)",
     )  # None when not given: --resume refuses only a preset that was asked for
     p.add_argument(
         "--iters", type=positive_int, help="optimisation steps, 1 or more (default: the preset's)"
@@ -68,13 +77,23 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="read the images downscaled by this factor (default auto: the smallest that brings "
         "their longer side to at most 1024 px; 1 for smaller images)",
     )
-    p.add_argument("--seed", type=int, help="seed of initialisation, ray batches and jitter")
-    p.add_argument("--batch-rays", type=positive_int, help="rays per step (1 or more)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="seed of initialisation, ray batches and jitter (default: the preset's)",
+    )
+    p.add_argument(
+        "--batch-rays", type=positive_int, help="rays per step, 1 or more (default: the preset's)"
+    )
     p.add_argument(
         "--precision", choices=["auto", "fp32", "bf16"], help="autocast precision (default auto)"
     )
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
-    p.add_argument("--threads", type=positive_int, help="torch CPU threads (1 or more)")
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        help="torch CPU threads, 1 or more (default: torch's own choice)",
+    )
     p.add_argument(
         "--allow-large",
         action="store_true",
@@ -88,9 +107,15 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         "(absolute or ../ paths; refused by default, naming the frame)",
     )
     p.add_argument(
-        "--val-every", type=non_negative_int, help="steps between validation renders (0: never)"
+        "--val-every",
+        type=non_negative_int,
+        help="steps between validation renders (0: never; default: the preset's)",
     )
-    p.add_argument("--ckpt-every", type=non_negative_int, help="steps between checkpoints")
+    p.add_argument(
+        "--ckpt-every",
+        type=non_negative_int,
+        help="steps between checkpoints (default: the preset's)",
+    )
     p.add_argument(
         "--contraction",
         choices=["auto", "on", "off"],
@@ -119,8 +144,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     abl.add_argument("--pos-freqs", type=int, help="L for positions (paper: 10)")
     abl.add_argument("--n-coarse", type=int, help="N_c (paper: 64)")
     abl.add_argument("--n-fine", type=int, help="N_f (paper: 128)")
-    abl.add_argument("--n-train-images", type=int, help="use only the first K training images")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    abl.add_argument(
+        "--n-train-images", type=int, help="use only the first K training images (default: all)"
+    )
 
 
 def _given(**settings) -> dict:
@@ -197,9 +223,12 @@ def train_once(a: argparse.Namespace, on_step=None) -> int:
     from tqdm import tqdm
 
     cfg = config_from_args(a)  # a NerflabError is printed by pipeline.commands.main
-    bar = None if a.quiet else tqdm(total=cfg.train.iters, desc=f"train {cfg.preset}", unit="step")
+    bar = None  # drawn at the first step: a dataset refused before training draws none
 
     def progress(step, total, res, elapsed):
+        nonlocal bar
+        if bar is None and not a.quiet:
+            bar = tqdm(total=cfg.train.iters, desc=f"train {cfg.preset}", unit="step")
         if bar is not None:
             bar.n = step
             rps = step * cfg.train.batch_rays / max(elapsed, 1e-9)

@@ -56,11 +56,12 @@ class CameraSpec:
 def camera_spec_from_pinhole(
     cam: Pinhole, model: CameraModel | None = None, refine_extra: bool = False
 ) -> CameraSpec:
-    """Known intrinsics as a fixed camera: PINHOLE (fx, fy, cx, cy) or OPENCV (+ k1, k2, p1, p2).
+    """Known intrinsics as a fixed camera: PINHOLE (fx, fy, cx, cy), SIMPLE_RADIAL (f, cx, cy, k1),
+    RADIAL (f, cx, cy, k1, k2) or OPENCV (fx, fy, cx, cy, k1, k2, p1, p2).
 
     Raises:
         ValueError: a distortion with k3 or k4 (COLMAP's OPENCV model has k1, k2, p1, p2 only), or
-            one that SIMPLE_RADIAL (k1 alone, one focal length) cannot hold.
+            one that SIMPLE_RADIAL (k1 alone, one focal length) or RADIAL (k1, k2) cannot hold.
     """
     d = cam.distortion
     model = model or ("PINHOLE" if d.is_identity else "OPENCV")
@@ -77,6 +78,13 @@ def camera_spec_from_pinhole(
                 f"fl_y = {cam.fl_y} and {d.as_json()}"
             )
         params = (cam.fl_x, cam.cx, cam.cy, d.k1)
+    elif model == "RADIAL":
+        if d.p1 or d.p2 or cam.fl_x != cam.fl_y:
+            raise ValueError(
+                f"RADIAL (one focal length, k1 and k2) cannot hold fl_x = {cam.fl_x}, "
+                f"fl_y = {cam.fl_y} and {d.as_json()}"
+            )
+        params = (cam.fl_x, cam.cx, cam.cy, d.k1, d.k2)
     else:
         params = (cam.fl_x, cam.fl_y, cam.cx, cam.cy, d.k1, d.k2, d.p1, d.p2)
     return CameraSpec(

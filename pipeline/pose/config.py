@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from pipeline.core.errors import NerflabError
+from pipeline.core.errors import ConfigError, NerflabError
 from pipeline.pose import confidence as conf
 
 
@@ -15,6 +15,32 @@ class PoseError(NerflabError, RuntimeError):
 
 class NoKnownIntrinsicsError(PoseError):
     """Known intrinsics were asked for, and the input has none."""
+
+
+# the camera models a user names, as COLMAP spells them, and the ``camera_model`` setting of each
+CAMERA_MODELS = {
+    "auto": "auto",
+    "PINHOLE": "pinhole",
+    "SIMPLE_RADIAL": "simple_radial",
+    "RADIAL": "radial",
+    "OPENCV": "opencv",
+}
+
+
+def camera_model_setting(name: str) -> str:
+    """The ``camera_model`` setting of a camera model named as COLMAP spells it, in either case
+    (``RADIAL`` and ``radial`` give ``"radial"``; ``auto`` gives ``"auto"``).
+
+    Raises:
+        ConfigError: a name that is none of :data:`CAMERA_MODELS`, naming the choices.
+    """
+    setting = {k.lower(): v for k, v in CAMERA_MODELS.items()}.get(name.strip().lower())
+    if setting is None:
+        raise ConfigError(
+            f"unknown camera model {name!r}; choose one of {', '.join(CAMERA_MODELS)} (as COLMAP "
+            "spells them, in either case)"
+        )
+    return setting
 
 
 HELP = (
@@ -28,16 +54,18 @@ class PoseConfig:
     """Settings of the pose stage (:func:`pipeline.pose.stage.run_pose`).
 
     Camera model (``camera_model``; one camera shared by all images, COLMAP ``CameraMode.SINGLE``):
-    ``pinhole``; ``simple_radial`` (f, cx, cy, k1, mapped with it); ``opencv`` (fx, fy, cx, cy, k1,
-    k2, p1, p2: the PINHOLE reconstruction's camera turned OPENCV and refined, with the poses and
-    points, by one bundle adjustment over the same observations); ``auto`` refines both RADIAL (one
-    focal length, k1, k2: square pixels) and OPENCV the same way, takes RADIAL unless OPENCV lowers
-    its error by ``opencv_gain`` more, and keeps the distortion only when it lowers the mean
+    ``pinhole``; ``simple_radial`` (f, cx, cy, k1, mapped with it); ``radial`` (f, cx, cy, k1, k2)
+    and ``opencv`` (fx, fy, cx, cy, k1, k2, p1, p2): the PINHOLE reconstruction's camera turned
+    RADIAL or OPENCV and refined, with the poses and points, by one bundle adjustment over the same
+    observations, and kept as asked; ``auto`` refines both RADIAL (one focal length, k1, k2: square
+    pixels) and OPENCV the same way, takes RADIAL unless OPENCV lowers its error by ``opencv_gain``
+    more, and keeps the distortion only when it lowers the mean
     reprojection error by at least ``distortion_gain`` (a fraction), so a lens the images do not
     constrain stays a pinhole. The errors and the choice are recorded (``camera_model`` in
     pose_report.json and meta.json). Known intrinsics (``intrinsics="known"``) are kept fixed, their
     distortion too: a transforms.json with k1..p2 gives a fixed OPENCV camera (``auto``), and
-    ``simple_radial`` / ``opencv`` with a distortion-free file refine only the distortion
+    ``simple_radial`` / ``radial`` / ``opencv`` with a distortion-free file refine only the
+    distortion. Users name the models as COLMAP spells them (:func:`camera_model_setting`)
     (docs/decisions.md#pipeline-pose-camera-model).
 
     Undistortion (``undistort``), when the recovered (or known) camera has distortion:
@@ -76,7 +104,7 @@ class PoseConfig:
     # known: the fixed camera of transforms.json (its distortion too)
     intrinsics: Literal["known", "estimate"] = "known"
     # the shared camera (see above)
-    camera_model: Literal["auto", "pinhole", "simple_radial", "opencv"] = "auto"
+    camera_model: Literal["auto", "pinhole", "simple_radial", "radial", "opencv"] = "auto"
     # auto keeps distortion when it lowers the mean reprojection error by this fraction
     distortion_gain: float = 0.15
     # auto takes OPENCV over RADIAL when its error is lower by this fraction

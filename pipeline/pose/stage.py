@@ -125,8 +125,11 @@ _MODEL_OF = {
     "auto": None,
     "pinhole": "PINHOLE",
     "simple_radial": "SIMPLE_RADIAL",
+    "radial": "RADIAL",
     "opencv": "OPENCV",
 }
+# the lenses refined from the PINHOLE reconstruction when asked for by name (kept as asked)
+_REFINED_WHEN_ASKED = {"radial": "RADIAL", "opencv": "OPENCV"}
 
 
 def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
@@ -165,11 +168,12 @@ def initial_camera(inp: PoseInput, cfg: PoseConfig) -> CameraSpec:
 def choose_camera_model(
     result: SfmResult, inp: PoseInput, cfg: PoseConfig, spec: CameraSpec
 ) -> tuple[list[Component], CameraSpec, dict]:
-    """The camera model from the data (without known intrinsics): ``opencv`` and ``auto`` refine
-    OPENCV (k1, k2, p1, p2 and the focal lengths) by bundle adjustment of the PINHOLE reconstruction
-    over the same observations (:func:`~pipeline.pose.colmap.refine_camera`); ``auto`` keeps it only
-    when the mean reprojection error drops by at least ``distortion_gain``. The kept lens's points
-    are then triangulated again and bundle-adjusted once more
+    """The camera model from the data (without known intrinsics): ``radial`` and ``opencv`` refine
+    that lens (RADIAL: k1, k2 and one focal length; OPENCV: k1, k2, p1, p2 and the focal lengths) by
+    bundle adjustment of the PINHOLE reconstruction over the same observations
+    (:func:`~pipeline.pose.colmap.refine_camera`) and keep it; ``auto`` refines both, and keeps the
+    better only when the mean reprojection error drops by at least ``distortion_gain``. The kept
+    lens's points are then triangulated again and bundle-adjusted once more
     (:func:`~pipeline.pose.colmap.retriangulate`; kept when it registers every view the refinement
     had). Returns the components kept (the refined one replaces the main component), the camera the
     second mapper uses (the refined lens, fixed) and the record of the choice."""
@@ -185,7 +189,8 @@ def choose_camera_model(
             else f"asked for {cfg.camera_model}, starting from the known intrinsics (focal fixed)"
         )
         return result.components, spec, choice
-    if cfg.camera_model not in ("auto", "opencv"):
+    asked = _REFINED_WHEN_ASKED.get(cfg.camera_model)
+    if cfg.camera_model != "auto" and asked is None:
         choice["reason"] = f"asked for {cfg.camera_model}"
         return result.components, spec, choice
     base = next((c for c in result.components if c.poses), None)
@@ -201,21 +206,19 @@ def choose_camera_model(
         )
         return result.components, spec, choice
     refined, errors = {}, {"PINHOLE": ea}
-    for model in ("RADIAL", "OPENCV") if cfg.camera_model == "auto" else ("OPENCV",):
+    for model in (asked,) if asked else ("RADIAL", "OPENCV"):
         refined[model], seconds = refine_camera(result, base, model)
         result.timings[f"refine_{model.lower()}_s"] = seconds
         errors[model] = refined[model].mean_reprojection_error
     # RADIAL (one focal length, k1, k2) unless OPENCV's two focal lengths and tangential terms fit
     # materially better: more parameters than the data pins down trade focal length against
     # distortion
-    best = (
-        "OPENCV"
-        if "RADIAL" not in errors or errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"]
-        else "RADIAL"
+    best = asked or (
+        "OPENCV" if errors["OPENCV"] <= (1 - cfg.opencv_gain) * errors["RADIAL"] else "RADIAL"
     )
     eb = errors[best]
     folds = _folding_camera(refined[best])
-    keep = folds is None and (cfg.camera_model == "opencv" or eb <= (1 - cfg.distortion_gain) * ea)
+    keep = folds is None and (asked is not None or eb <= (1 - cfg.distortion_gain) * ea)
     d = Distortion.from_colmap(best, refined[best].camera["params"])
     choice.update(
         model=best if keep else "PINHOLE",
@@ -225,8 +228,8 @@ def choose_camera_model(
             f"{best} refined by bundle adjustment gives a mean reprojection error of {_px(eb)} "
             f"against {_px(ea)} for PINHOLE ({eb / ea - 1:+.0%})"
             + (
-                "; asked for opencv"
-                if cfg.camera_model == "opencv"
+                f"; asked for {cfg.camera_model}"
+                if asked
                 else f" (OPENCV {_px(errors['OPENCV'])}: kept over RADIAL only "
                 f"{cfg.opencv_gain:.0%} lower); "
                 f"distortion is kept when the error drops by at least {cfg.distortion_gain:.0%}: "

@@ -101,7 +101,7 @@ def test_truth_from_another_synth_dataset_is_refused_saying_what_differs(
     err = capsys.readouterr().err
     assert f"error: {others / other}: not the dataset {run} was trained on" in err
     assert all(s in err for s in says), err
-    assert "--force evaluates on it anyway" in err and not out.exists()
+    assert "--allow-other-data evaluates on it anyway" in err and not out.exists()
     # forced, it is evaluated and the differences are kept in the report
     assert main(eval_args(run, out, "--data", str(others / other), "--force", "--limit", "1")) == 0
     assert all(

@@ -1,17 +1,4 @@
-"""Run the regression benchmarks against the committed baselines.
-
-A fixed suite of small synthetic cases runs synth -> pose -> train -> eval and
-compares quality (test PSNR/SSIM, pose error, Chamfer-L1, F-score) and speed
-(times relative to a reference workload timed in the same run) with
-pipeline/benchmarks/baselines.json, within tolerances taken from the baselines'
-own run-to-run spread. Exit status 1 on a regression, or when the machine's speed
-changed during the run. --update measures the suite --repeats times and rewrites
-the baselines.
-
-Examples:
-  nerflab bench
-  nerflab bench --update --repeats 3
-"""
+"""``nerflab bench``: the command line of :mod:`pipeline.benchmarks.regression`."""
 
 from __future__ import annotations
 
@@ -37,6 +24,23 @@ from pipeline.commands import args as B
 from pipeline.core.fsutil import write_json_atomic
 from pipeline.core.machine import machine_info
 from pipeline.orchestrate.jobs import BatchError
+
+# the text of ``nerflab bench --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Run the regression benchmarks against the committed baselines.
+
+A fixed suite of small synthetic cases runs synth -> pose -> train -> eval and
+compares quality (test PSNR/SSIM, pose error, Chamfer-L1, F-score) and speed
+(times relative to a reference workload timed in the same run) with
+pipeline/benchmarks/baselines.json, within tolerances taken from the baselines'
+own run-to-run spread. Exit status 1 on a regression, or when the machine's speed
+changed during the run. --update measures the suite --repeats times and rewrites
+the baselines.
+
+Examples:
+  nerflab bench
+  nerflab bench --update --repeats 3
+"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,7 +78,7 @@ def run(a: argparse.Namespace) -> int:
         if not B.uses_ray(a):
             return run_suite(out)
         try:
-            with B.jobs_bar("bench") as on_event:
+            with B.jobs_bar("bench", quiet=a.quiet) as on_event:
                 cfg = B.batch_config(a, out / "logs")
                 return run_suite_batch(out, cfg, a.cpus_per_job, on_event)
         except BatchError as e:  # the bar is closed before the message

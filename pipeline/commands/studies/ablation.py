@@ -1,18 +1,4 @@
-"""Run the NeRF paper's ablation study (Table 2) on built-in synth scenes.
-
-Each row switches a component off (positional encoding, view dependence,
-hierarchical sampling), trains on fewer images, or uses fewer or more frequencies;
-the rows run on the paper's model and on the fast hash-grid field (--models).
---protocol paper uses the paper's settings (a GPU's work); cpu scales images,
-steps, batch and network down the same way for every row; --quick is a small CPU
-protocol that takes minutes. Writes OUT/table.md (printed at the end). The rows
-run as jobs; running the same command again resumes an interrupted study, and
---dry-run prints the jobs with their estimated times.
-
-Examples:
-  nerflab ablation --out runs/ablation --quick
-  nerflab ablation --out runs/ablation --protocol cpu --models paper
-"""
+"""``nerflab ablation``: the command line of :mod:`pipeline.studies.ablation_study`."""
 
 from __future__ import annotations
 
@@ -37,10 +23,30 @@ from pipeline.studies.ablation_study import (
     study_jobs,
 )
 
+# the text of ``nerflab ablation --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Run the NeRF paper's ablation study (Table 2) on built-in synth scenes.
+
+Each row switches a component off (positional encoding, view dependence,
+hierarchical sampling), trains on fewer images, or uses fewer or more frequencies;
+the rows run on the paper's model and on the fast hash-grid field (--models).
+--protocol paper uses the paper's settings (a GPU's work); cpu scales images,
+steps, batch and network down the same way for every row; --quick is a small CPU
+protocol that takes minutes. Writes OUT/table.md (printed at the end). The rows
+run as jobs; running the same command again resumes an interrupted study, and
+--dry-run prints the jobs with their estimated times.
+
+Examples:
+  nerflab ablation --quick
+  nerflab ablation --out runs/ablation-cpu --protocol cpu --models paper
+"""
+
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument(
-        "--out", required=True, help="study directory (table.md and the runs of its rows)"
+        "--out",
+        default="runs/ablation",
+        help="study directory (table.md and the runs of its rows)",
     )
     ap.add_argument(
         "--protocol",
@@ -93,7 +99,7 @@ def run(a: argparse.Namespace) -> int:
         scenes = a.scenes.split(",") if a.scenes else None
         models = tuple(a.models.split(","))
         if B.uses_ray(a):
-            with B.jobs_bar("ablation") as on_event:
+            with B.jobs_bar("ablation", quiet=a.quiet) as on_event:
                 batch, res = run_study_batch(
                     Path(a.out),
                     protocol,

@@ -1,4 +1,18 @@
-"""Measure what each capture artefact costs and what each handling feature buys.
+"""``nerflab capture-study``: the command line of
+:mod:`pipeline.studies.artefact_study`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline.commands.args import add_preset_argument, positive_float, positive_int
+from pipeline.core.errors import EXIT_USER_ERROR
+from pipeline.studies.artefact_study import cases, run_study, table, variant_names
+
+# the text of ``nerflab capture-study --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Measure what each capture artefact costs and what each handling feature buys.
 
 The built-in capture scene is rendered clean, with each artefact alone (lens
 distortion, exposure and white-balance drift, noise, JPEG, motion blur, defocus)
@@ -13,27 +27,18 @@ Examples:
   nerflab capture-study --cases clean,distortion --out runs/capture-study
 """
 
-from __future__ import annotations
-
-import argparse
-import sys
-
-from pipeline.commands.args import positive_float, positive_int
-from pipeline.core.errors import EXIT_USER_ERROR
-from pipeline.studies.artefact_study import cases, run_study, table, variant_names
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", default="runs/capture-study", help="study directory (default runs/capture-study)"
     )
-    p.add_argument("--res", type=positive_int, default=256, help="image size (default 256)")
+    p.add_argument("--res", type=positive_int, default=256, help="image width = height in pixels")
     p.add_argument("--views", type=positive_int, default=48, help="views per dataset (default 48)")
     p.add_argument("--spp", type=positive_int, default=64, help="samples per pixel (default 64)")
     p.add_argument(
         "--minutes", type=positive_float, default=5.0, help="training minutes per run (default 5)"
     )
-    p.add_argument("--preset", default="fast", help="training preset (default fast)")
+    add_preset_argument(p)
     p.add_argument(
         "--cases", help=f"comma-separated subset of {', '.join(c.name for c in cases())}"
     )

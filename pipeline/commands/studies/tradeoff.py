@@ -1,18 +1,4 @@
-"""Measure test PSNR/SSIM against training time and render time.
-
-Each configuration (the named presets, the same presets with fixed defaults, the
-paper models and a sweep of the fast preset's main settings) trains once under its
-largest time budget, keeping a checkpoint as training time passes each budget, and
-every checkpoint is scored on held-out test views. Writes OUT/results.json,
-OUT/table.md (printed at the end) and OUT/tradeoff.png (PSNR against training time
-and against render time per image). Each configuration runs as a job with every
-core of a machine (--workers 1: one after the other here); --dry-run prints the
-plan.
-
-Examples:
-  nerflab tradeoff --quick
-  nerflab tradeoff --scenes default,glossy --configs fast,balanced
-"""
+"""``nerflab tradeoff``: the command line of :mod:`pipeline.studies.tradeoff_study`."""
 
 from __future__ import annotations
 
@@ -37,6 +23,24 @@ from pipeline.studies.tradeoff_study import (
     synth_data,
 )
 
+# the text of ``nerflab tradeoff --help`` (for users: no markup, no internal names)
+DESCRIPTION = """\
+Measure test PSNR/SSIM against training time and render time.
+
+Each configuration (the named presets, the same presets with fixed defaults, the
+paper models and a sweep of the fast preset's main settings) trains once under its
+largest time budget, keeping a checkpoint as training time passes each budget, and
+every checkpoint is scored on held-out test views. Writes OUT/results.json,
+OUT/table.md (printed at the end) and OUT/tradeoff.png (PSNR against training time
+and against render time per image). Each configuration runs as a job with every
+core of a machine (--workers 1: one after the other here); --dry-run prints the
+plan.
+
+Examples:
+  nerflab tradeoff --quick
+  nerflab tradeoff --scenes default,glossy --configs fast,balanced
+"""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/tradeoff", help="study directory (default runs/tradeoff)")
@@ -46,10 +50,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scenes", default="default", help="comma-separated built-in scenes (default: default)"
     )
-    p.add_argument("--res", type=int, default=200, help="image size (default 200)")
+    p.add_argument("--res", type=B.positive_int, default=200, help="image width = height in pixels")
     p.add_argument("--configs", help="comma-separated subset of configurations")
     p.add_argument(
-        "--test-views", type=int, default=4, help="test views scored per checkpoint (default 4)"
+        "--test-views",
+        type=B.positive_int,
+        default=4,
+        help="test views scored per checkpoint (default 4)",
     )
     p.add_argument(
         "--lr-schedule",
@@ -103,7 +110,7 @@ def run(a: argparse.Namespace) -> int:
             print("\n".join(plan_lines(jobs)))
             return 0
         if B.uses_ray(a):
-            with B.jobs_bar("tradeoff") as on_event:
+            with B.jobs_bar("tradeoff", quiet=a.quiet) as on_event:
                 batch, results = run_batch(
                     study,
                     B.batch_config(a, Path(a.out) / "logs"),

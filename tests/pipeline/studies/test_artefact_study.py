@@ -8,6 +8,7 @@ import dataclasses
 from pathlib import Path
 
 from pipeline.commands import synth as synth_cli
+from pipeline.commands.main import build_parser
 from pipeline.commands.studies import capture_study as capture_study_cli
 from pipeline.studies import artefact_study as S
 from synth.artefacts import CaptureSpec
@@ -16,9 +17,7 @@ from synth.scene import get_scene
 
 def _parsed(args: list[str]) -> tuple[CaptureSpec, int | None]:
     """The capture and the JPEG quality synth renders for ``nerflab synth`` arguments."""
-    p = argparse.ArgumentParser()
-    synth_cli.add_arguments(p)
-    a = p.parse_args(args[1:])
+    a = build_parser().parse_args(args)  # the words of a nerflab synth, -q included
     scene = get_scene(a.scene)
     capture = synth_cli.capture_from_args(a, CaptureSpec() if a.clean else scene.capture)
     return capture, synth_cli.layout_from_args(a, scene)["jpeg_quality"]
