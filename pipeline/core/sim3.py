@@ -132,6 +132,26 @@ def ransac_sim3(
     return sim, best_mask
 
 
+def refine_with_orientations(
+    sim: Sim3, est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray, arm: float
+) -> Sim3:
+    """``sim`` refitted on the cameras' centres *and* orientations: each pose ``[n, 4, 4]`` stands
+    for its centre and the three points ``arm`` (``true`` units) along its axes, and one Umeyama
+    fit aligns all ``4 n`` points.
+
+    Centres alone leave the rotation about a line of nearly collinear cameras (an arc, a walk)
+    loosely fixed, which shows up as the same rotation error on every view; the axis points fix
+    it. The scale of ``sim`` sizes the arm in ``est`` units."""
+    arm_est = arm / sim.scale
+
+    def points(poses: np.ndarray, a: float) -> np.ndarray:  # [4 n, 3]
+        c = poses[:, :3, 3]
+        axes = [c + a * poses[:, :3, k] for k in range(3)]
+        return np.concatenate([c, *axes])
+
+    return umeyama(points(est_world_from_cam, arm_est), points(true_world_from_cam, arm))
+
+
 def rotation_angle_deg(r: np.ndarray) -> float:
     """Angle of a rotation matrix in degrees (robust near 0 and 180)."""
     c = (np.trace(r) - 1.0) / 2.0

@@ -7,7 +7,7 @@ import numpy as np
 
 from pipeline.core.conventions import Pinhole, focus_point, intrinsics_from_json, opengl_from_opencv
 from pipeline.core.distortion import CameraError
-from pipeline.core.sim3 import pose_errors, ransac_sim3
+from pipeline.core.sim3 import pose_errors, ransac_sim3, refine_with_orientations
 from pipeline.pose.colmap import Reconstruction
 from pipeline.pose.config import PoseConfig
 from pipeline.pose.inputs import Frame, PoseInput
@@ -21,7 +21,9 @@ def score(
     cfg: PoseConfig,
     seed: int = 0,
 ) -> dict:
-    """Align estimated to true camera centres with a robust Sim(3) and score every view."""
+    """Align estimated to true cameras with a robust Sim(3) of the centres, refitted on the
+    inliers' centres and orientations (:func:`~pipeline.core.sim3.refine_with_orientations`), and
+    score every view."""
     names = [n for n in all_names if n in est]
     src = np.stack([est[n][:3, 3] for n in names])
     dst = np.stack([truth[n][:3, 3] for n in names])
@@ -30,8 +32,15 @@ def score(
     sim, inliers = ransac_sim3(
         src, dst, threshold=2 * cfg.max_centre_error * scene_radius, seed=seed
     )
-    aligned = sim.apply_pose(np.stack([est[n] for n in names]))
-    rot, dist = pose_errors(aligned, np.stack([truth[n] for n in names]))
+    est_poses, true_poses = np.stack([est[n] for n in names]), np.stack([truth[n] for n in names])
+    if (
+        inliers.sum() >= 3
+    ):  # the gauge from the inliers' orientations too (a constant offset is none)
+        sim = refine_with_orientations(
+            sim, est_poses[inliers], true_poses[inliers], arm=scene_radius
+        )
+    aligned = sim.apply_pose(est_poses)
+    rot, dist = pose_errors(aligned, true_poses)
     rel = dist / scene_radius
     views = []
     for i, n in enumerate(names):

@@ -12,6 +12,7 @@ from pipeline.core.sim3 import (
     Sim3,
     pose_errors,
     ransac_sim3,
+    refine_with_orientations,
     rotation_angle_deg,
     rotation_to_align,
     umeyama,
@@ -122,3 +123,28 @@ def test_colmap_pose_conversion_round_trip_and_rays_hit_the_same_points():
     off = p_world - o
     np.testing.assert_allclose(off - (off @ d) * d, 0.0, atol=1e-10)
     assert off @ d > 0
+
+
+def test_orientations_fix_the_roll_that_collinear_centres_leave_free():
+    rng = np.random.default_rng(5)
+    n = 8
+    true = np.stack([np.eye(4)] * n)
+    true[:, :3, 3] = np.stack([np.linspace(-2, 2, n), np.zeros(n), np.zeros(n)], 1)  # a line
+    for i in range(n):
+        true[i, :3, :3] = random_rotation(rng)
+    gauge = Sim3(0.5, random_rotation(rng), np.array([1.0, 2.0, 3.0]))
+    est = gauge.apply_pose(true)  # the same cameras in another frame
+    # A fit of the centres alone cannot see a roll about the line: planted, it stays.
+    roll = np.eye(3)
+    c, s = np.cos(np.radians(3)), np.sin(np.radians(3))
+    roll[1:, 1:] = [[c, -s], [s, c]]
+    exact = gauge.inverse()
+    loose = Sim3(exact.scale, roll @ exact.rotation, roll @ exact.translation)
+    # the roll about the cameras' line moves no centre
+    assert np.abs(loose.apply_pose(est)[:, :3, 3] - true[:, :3, 3]).max() < 1e-9
+    rot, _ = pose_errors(loose.apply_pose(est), true)
+    assert rot.min() == pytest.approx(3.0, abs=1e-3)
+    fixed = refine_with_orientations(loose, est, true, arm=1.0)
+    rot, dist = pose_errors(fixed.apply_pose(est), true)
+    assert rot.max() < 1e-6 and dist.max() < 1e-6
+    assert fixed.scale == pytest.approx(2.0)
