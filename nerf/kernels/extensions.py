@@ -1,4 +1,4 @@
-"""Fused kernels, built on first use with the machine's C++ compiler; plain PyTorch otherwise.
+"""Fused kernels, built at install time or on first use with the machine's C++ compiler.
 
 ``csrc/hashgrid.cpp`` computes the hash-grid encoding in one OpenMP pass over the points;
 ``csrc/march.cpp`` marches rays through the occupancy grid, counting each ray's samples and then
@@ -6,13 +6,15 @@ filling them, in two OpenMP passes over the rays (uniform steps in ``t``, or a c
 steps in its stepping coordinate through the grid in contracted space,
 :mod:`nerf.components.contraction`); docs/decisions.md#nerf-fused-cpu-kernels says why. Each
 source is a separate extension, compiled by ``torch.utils.cpp_extension`` with
-``-O3 -march=native`` *on the machine that runs it* (so it uses that CPU's vector units, AVX-512
-where present), in its own cache directory keyed by everything that enters its command lines
-(:func:`build_inputs`, :func:`build_directory`), so environments never rebuild each other's.
-When no compiler or ninja is available, or a build fails, :func:`available` (hash grid) or
-:func:`march_available` is False and callers use the reference in
-:mod:`nerf.components.encodings` or :mod:`nerf.models.fast` (one log line says so).
-``NERFLAB_NO_KERNELS=1`` disables the kernels; :func:`prepare` builds them ahead of a timed run.
+``-O3 -march=native`` *on the machine that runs it* (so it uses that CPU's vector units). A module
+built at install time (setup.py) is loaded where :data:`PREBUILT_FILE` shows it built for this
+torch, Python, CPU and source (:func:`prebuilt_key`); otherwise it is built on first use, in a
+cache directory keyed by everything that enters its command lines (:func:`build_inputs`,
+:func:`build_directory`), so environments never rebuild each other's. When no compiler or ninja
+is available, or a build fails, :func:`available` (hash grid) or :func:`march_available` is
+False and callers use the reference in :mod:`nerf.components.encodings` or
+:mod:`nerf.models.fast` (one log line says so). ``NERFLAB_NO_KERNELS=1`` disables the kernels;
+:func:`prepare` loads or builds them ahead of a timed run and logs where they came from.
 
 Positions receive no gradient through the fused encoding (NeRF training does not optimise them);
 the table gradient is exact. The marcher returns integers and sample positions (and a contracted
@@ -26,6 +28,7 @@ import contextlib
 import dataclasses
 import fcntl
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -49,6 +52,9 @@ BUILD_LOCK = "build.lock"  # our flock, in the build directory; held while a pro
 TORCH_LOCK = "lock"  # torch.utils.cpp_extension's lock file (FileBaton), in the same directory
 QUIET_WAIT_S = 1.0  # a wait for another process's build is logged after this many seconds
 INPUTS_FILE = "inputs.json"  # the BuildInputs a directory was keyed by, for a human reader
+# beside this module: {name: prebuilt_key(...)} of the modules setup.py built at install time
+PREBUILT_FILE = "prebuilt.json"
+PREBUILT_DIR = Path(__file__).parent  # where they are installed (the package nerf.kernels)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +135,51 @@ def build_directory(root: Path, inputs: BuildInputs) -> Path:
     Each extension has its own (so its own build.ninja); the version is there for a human."""
     version = inputs.torch_version.replace("+", "_")
     return root / f"{inputs.name}-torch{version}-{build_key(inputs)}"
+
+
+def prebuilt_key(
+    name: str, source: Path, cflags: tuple[str, ...], ldflags: tuple[str, ...]
+) -> dict:
+    """What a module built ahead of time must have been built for to load in this process.
+
+    The torch release (its C++ ABI), the interpreter (the Python ABI), the CPU's feature flags
+    (``-march=native`` code may not run elsewhere), the source's contents and our flags; paths do
+    not enter (a wheel is built in a temporary directory). Raises OSError where ``source`` cannot
+    be read."""
+    return {
+        "name": name,
+        "source_sha256": _sha256(source),
+        "torch_version": torch.__version__,
+        "python": sys.version,
+        "cpu_features": _cpu_tag(),
+        "cflags": list(cflags),
+        "ldflags": list(ldflags),
+    }
+
+
+def prebuilt_mismatch(recorded: dict | None, wanted: dict) -> str | None:
+    """Why a module recorded as ``recorded`` (a :func:`prebuilt_key`, None where none was built)
+    cannot stand for ``wanted``, in words; None where it can."""
+    if recorded is None:
+        return "none was built at install time"
+    for field in ("torch_version", "python", "cpu_features", "source_sha256", "cflags", "ldflags"):
+        if recorded.get(field) != wanted[field]:
+            return f"built for {field} {recorded.get(field)!r}, this process has {wanted[field]!r}"
+    return None
+
+
+def read_prebuilt(path: Path) -> dict:
+    """The ``{name: prebuilt_key}`` record of ``path``; empty where it is absent or unreadable."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def _import_prebuilt(name: str):
+    """The module ``nerf.kernels.NAME`` (raises ImportError where it is absent or cannot load)."""
+    return importlib.import_module(f"{__package__}.{name}")
 
 
 def _holder(fd: int) -> str:
@@ -224,9 +275,10 @@ def _compile(inputs: BuildInputs, directory: Path):
 
 
 class _Extension:
-    """One source in ``csrc/``, built on first use.
+    """One source in ``csrc/``: the module built at install time, else built on first use.
 
-    ``module`` stays None where it cannot be built (``error`` says why).
+    ``module`` stays None where it cannot be built (``error`` says why); ``origin`` says where a
+    loaded one came from.
     """
 
     def __init__(self, name: str, source: str, what: str, extra_cflags: tuple[str, ...] = ()):
@@ -238,6 +290,7 @@ class _Extension:
         self.module = None
         self.tried = False
         self.error: str | None = None
+        self.origin = ""  # "built at install time", or the cache directory it was built in
 
     def load(self):
         if self.tried:
@@ -246,11 +299,16 @@ class _Extension:
         if os.environ.get("NERFLAB_NO_KERNELS"):
             self.error = "disabled by NERFLAB_NO_KERNELS"
             return None
+        src = Path(__file__).parent / "csrc" / self.source
+        self.module = self.load_prebuilt(src)
+        if self.module is not None:
+            self.origin = "built at install time"
+            return self.module
         try:
-            src = Path(__file__).parent / "csrc" / self.source
             inputs = build_inputs(self.name, src, self.cflags, self.ldflags)
             directory = build_directory(cache_root(), inputs)
             self.module = locked_build(directory, self.what, lambda: _compile(inputs, directory))
+            self.origin = f"built on first use in {directory}"
         except Exception as e:  # no compiler, no ninja, build error: fall back to the reference
             self.error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
             log.warning(
@@ -260,6 +318,24 @@ class _Extension:
             )
             self.module = None
         return self.module
+
+    def load_prebuilt(self, src: Path):
+        """The module ``nerf.kernels.NAME`` built at install time, where :data:`PREBUILT_FILE`
+        records it built for this process (:func:`prebuilt_mismatch`) and it imports; else None,
+        with a log line where one was built but cannot be used."""
+        record = read_prebuilt(PREBUILT_DIR / PREBUILT_FILE).get(self.name)
+        try:
+            why = prebuilt_mismatch(record, prebuilt_key(self.name, src, self.cflags, self.ldflags))
+        except OSError as e:
+            why = f"{src}: {e.strerror}"
+        if why is None:
+            try:
+                return _import_prebuilt(self.name)
+            except ImportError as e:
+                why = f"it does not import ({e})"
+        log_at = log.debug if record is None else log.info
+        log_at("%s from the install not used (%s): building it for this process", self.name, why)
+        return None
 
     def status(self) -> str:
         return (
@@ -273,6 +349,7 @@ _hashgrid = _Extension("nerflab_hashgrid", "hashgrid.cpp", "hash grid")
 # No fused multiply-add contraction: the marcher's t and x must round exactly as PyTorch's separate
 # ops.
 _march = _Extension("nerflab_march", "march.cpp", "marcher", ("-ffp-contract=off",))
+EXTENSIONS = (_hashgrid, _march)  # what setup.py builds at install time, with the same flags
 MARCH_MAX_RES = 1290  # the marcher's cell indices are int32: res^3 < 2^31
 MARCH_MAX_STEPS = 2**24  # |k| up to which a step index is exact as a float32
 
@@ -305,15 +382,22 @@ def prepare(device: torch.device) -> float:
     if device.type != "cpu":
         return 0.0
     t0 = time.perf_counter()
-    for ext in (_hashgrid, _march):
+    for ext in EXTENSIONS:
         ext.load()
     seconds = time.perf_counter() - t0
-    if seconds > 1.0:
-        log.info(
-            "fused kernels ready in %.0f s (built for this CPU and environment, and cached)",
-            seconds,
-        )
+    log.info("kernels: %s (%.0f s)", origins(), seconds)
     return seconds
+
+
+def origins() -> str:
+    """Which hash grid and marcher run and where each came from, in one line (for logs).
+
+    ``fused C++/OpenMP hash grid, built at install time; ...``; the plain-PyTorch status where
+    one is unavailable."""
+    return "; ".join(
+        f"{ext.status()}, {ext.origin}" if ext.load() is not None else ext.status()
+        for ext in EXTENSIONS
+    )
 
 
 class _HashEncode(torch.autograd.Function):

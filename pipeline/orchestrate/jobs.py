@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 import logging
 import os
 import socket
@@ -376,6 +377,22 @@ def _first_line(err: BaseException) -> str:
     return lines[-1] if lines else repr(err)
 
 
+def ray_installed(cfg: BatchConfig) -> bool:
+    """Whether Ray can be imported; where it cannot, a batch runs its jobs in this process (one
+    log line says so), and one for a cluster (``cfg.address`` or ``RAY_ADDRESS``) is refused.
+
+    Raises:
+        BatchError: a cluster was named and Ray is not installed."""
+    if importlib.util.find_spec("ray") is not None:
+        return True
+    how = "install it with: pip install 'nerflab[ray]'"
+    address = cfg.address or os.environ.get("RAY_ADDRESS")
+    if address:
+        raise BatchError(f"Ray cluster {address}: Ray is not installed here; {how}")
+    log.warning("Ray is not installed (%s): running the jobs one after the other here", how)
+    return False
+
+
 def run_jobs(
     jobs: Iterable[Job], cfg: BatchConfig, progress: Progress | None = None
 ) -> BatchResult:
@@ -415,9 +432,11 @@ def run_jobs(
     batch_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     tracker = _Tracker(jobs, cfg, batch_id, progress)
     t0 = time.perf_counter()
-    if cfg.workers == 1 or all(
-        j.done is not None and j.done() for j in jobs
-    ):  # nothing to run: no Ray either
+    if (
+        cfg.workers == 1
+        or all(j.done is not None and j.done() for j in jobs)  # nothing to run: no Ray either
+        or not ray_installed(cfg)
+    ):
         _run_here(tracker)
         result = BatchResult(
             [tracker.results[j.name] for j in jobs],
