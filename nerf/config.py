@@ -64,6 +64,9 @@ class HashGridFieldConfig:
     levels: int = 16  # L resolution levels
     features_per_level: int = 2  # F features per level
     log2_table_size: int = 19  # T = 2^log2_table_size entries per level
+    # the adaptive rule may grow the table past log2_table_size to what the images hold, while the
+    # table's training memory (weights, gradients, Adam moments) stays within this (MB)
+    table_budget_mb: float = 256.0
     base_resolution: int = 16  # N_min, coarsest level
     # N_max, finest level (the adaptive rule derives it from the pixel footprint)
     finest_resolution: int = 1024
@@ -297,7 +300,11 @@ PRESETS: dict[str, RunConfig] = {
         _FAST,
         preset="balanced",
         field=dataclasses.replace(
-            _FAST.field, levels=16, log2_table_size=19, finest_resolution=1024
+            _FAST.field,
+            levels=16,
+            log2_table_size=19,
+            finest_resolution=1024,
+            table_budget_mb=512.0,
         ),
         sampling=dataclasses.replace(_FAST.sampling, march_steps=512, occupancy_resolution=128),
         train=dataclasses.replace(

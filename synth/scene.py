@@ -624,6 +624,31 @@ def _capture() -> SceneSpec:
     )
 
 
+def _textured() -> SceneSpec:
+    """The capture scene textured everywhere: the torus on a ground of fine texture (24 repeats)
+    under a sky of small blotches, every capture artefact; JPGs with the truth apart."""
+    base = _capture()
+    ground = base.materials["ground"]
+    sky = base.lighting.environment
+    return dataclasses.replace(
+        base,
+        name="textured",
+        meshes=(dataclasses.replace(base.meshes[0], shape="torus"), *base.meshes[1:]),
+        materials={
+            **base.materials,
+            "ground": dataclasses.replace(
+                ground, texture=dataclasses.replace(ground.texture, repeat=24.0)
+            ),
+        },
+        lighting=dataclasses.replace(
+            base.lighting,
+            environment=dataclasses.replace(
+                sky, texture=dataclasses.replace(sky.texture, min_radius=1.0, max_radius=12.0)
+            ),
+        ),
+    )
+
+
 BUILTIN_SCENES = {
     "default": _default,
     "glossy": _glossy,
@@ -632,6 +657,7 @@ BUILTIN_SCENES = {
     "sphere": _sphere,
     "env_visible": _env_visible,
     "capture": _capture,
+    "textured": _textured,
 }
 
 

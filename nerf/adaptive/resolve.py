@@ -28,7 +28,7 @@ def resolve_config(
         for d in dec:
             log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
         return cfg, decisions_to_json(dec)
-    cfg, dec = decide(cfg, data)
+    preset, (cfg, dec) = cfg, decide(cfg, data)
     measured = next(
         (
             d
@@ -38,7 +38,7 @@ def resolve_config(
         None,
     )
     dec = [
-        _undecided_view_dependence(cfg, data, d, measured)
+        _undecided_view_dependence(probe_config(cfg, preset), data, d, measured)
         if d.name == "view_dependence" and d.value is None
         else d
         for d in dec
@@ -48,6 +48,17 @@ def resolve_config(
     for d in dec:
         log.info("decision: %s = %s (%s)", d.name, d.value, d.reason)
     return cfg, decisions_to_json(dec)
+
+
+def probe_config(decided: C.RunConfig, preset: C.RunConfig) -> C.RunConfig:
+    """The config the view-dependence probe fits: the decided one, with the preset's hash table
+    where the capacity rule grew it (:mod:`nerf.adaptive.capacity`). The probe's images are a few
+    dozen pixels a side: the entries grown for the full-size images only make its two short fits
+    noisier than the gain they compare."""
+    if not isinstance(decided.field, C.HashGridFieldConfig):
+        return decided
+    t = min(decided.field.log2_table_size, preset.field.log2_table_size)
+    return C.replace(decided, field={"log2_table_size": t})
 
 
 def _undecided_view_dependence(

@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from nerf import config as C
+from nerf.adaptive import capacity
 from nerf.components.appearance import neighbour_colour_disagreement
 from nerf.components.background import BASE_ROWS
 from nerf.data.loader import SceneData, has_silhouettes
@@ -63,8 +64,31 @@ def finest_resolution(box_side: float, footprint: float, lo: int = 32, hi: int =
     return int(np.clip(math.ceil(box_side / footprint), lo, hi))
 
 
-def table_size_log2(n_max: int, cap: int = 19, floor: int = 14) -> int:
-    return int(np.clip(math.ceil(math.log2(6 * n_max**2)), floor, cap))
+def table_decision(f: C.HashGridFieldConfig, n_max: int, data: SceneData) -> tuple[int, str]:
+    """The table size (log2 entries per level) from the images and the budget
+    (:mod:`nerf.adaptive.capacity`), and the decision's reason: both needs, the bound that binds
+    and what the table costs."""
+    v = data.splits["train"]
+    geometry = 6 * n_max**2
+    pixels = int(v.images.shape[0] * v.images.shape[1] * v.images.shape[2])
+    d = capacity.detail_fraction(v)
+    k = capacity.views_per_point(v, data.box)
+    seen = pixels * d / k
+    t, bound = capacity.table_size_log2(
+        geometry, seen, f.log2_table_size, f.table_budget_mb, f.levels, f.features_per_level
+    )
+    binds = {
+        "geometry": "the geometry binds",
+        "preset": f"the preset's 2^{f.log2_table_size} holds what the images show",
+        "images": "what the images show binds",
+        "budget": f"the {f.table_budget_mb:.0f} MB table budget binds",
+    }[bound]
+    return t, (
+        f"geometry ~6 N_max^2 = {geometry:.3g} surface cells; images {pixels:.3g} px x {d:.0%} "
+        f"detailed / {k:.1f} views per point = {seen:.3g} distinct cells: {binds}; 2^{t} x "
+        f"{f.levels} levels costs {capacity.table_mb(t, f.levels, f.features_per_level):.0f} MB "
+        "while training"
+    )
 
 
 def pe_frequencies(n_max: int, lo: int = 4, hi: int = 12) -> int:
@@ -289,16 +313,9 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
                 + ("; doubled: the contracted grid spans twice the box" if contracted else ""),
             )
         )
-        t = min(table_size_log2(n_max), cfg.field.log2_table_size)
+        t, why_t = table_decision(cfg.field, n_max, data)
         field["log2_table_size"] = t
-        out.append(
-            Decision(
-                "log2_table_size",
-                t,
-                f"~6 N_max^2 = {6 * n_max**2} surface cells, capped at "
-                f"2^{cfg.field.log2_table_size} by the preset",
-            )
-        )
+        out.append(Decision("log2_table_size", t, why_t))
         steps = int(
             np.clip(math.ceil(2 * math.sqrt(3) * box_side / fp / 2), 64, cfg.sampling.march_steps)
         )

@@ -117,6 +117,13 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="steps between checkpoints (default: the preset's)",
     )
     p.add_argument(
+        "--table-budget-mb",
+        type=positive_float,
+        help="training memory the hash table may grow to when the images hold more detail than "
+        "the preset's table (weights, gradients and Adam state; hash-grid presets; default: the "
+        "preset's, 256 for fast, 512 for balanced)",
+    )
+    p.add_argument(
         "--contraction",
         choices=["auto", "on", "off"],
         help="contract the space outside the box and march rays to infinity (hash-grid presets; "
@@ -199,6 +206,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["view_dependence"] = False
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
+    if getattr(a, "table_budget_mb", None) is not None:
+        fi["table_budget_mb"] = a.table_budget_mb
     sa = _given(
         n_coarse=a.n_coarse,
         n_fine=a.n_fine,

@@ -49,7 +49,6 @@ def test_small_object_gives_a_tight_box_and_low_resolution(tiny_sphere):
 def test_rules_follow_the_pixel_footprint():
     assert adaptive.finest_resolution(2.0, 0.01) == 200
     assert adaptive.finest_resolution(2.0, 0.001) == 2000
-    assert adaptive.table_size_log2(2000) == 19 and adaptive.table_size_log2(40) == 14
     assert adaptive.pe_frequencies(1024) == 9 and adaptive.pe_frequencies(16) == 4
 
 
