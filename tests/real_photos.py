@@ -7,10 +7,13 @@ it, as ``REPO:FOLDER`` (e.g. a mirror of ``alicevision/dataset_monstree`` and ``
 ``cvg/Hierarchical-Localization`` and ``datasets/sacre_coeur/mapping``). Each JPEG is written to
 ``OUT`` at most ``--max-side`` pixels on its longer side, in its stored orientation with its EXIF
 block kept (orientation, camera, 35 mm-equivalent focal length stay true of the copy). Blobs a
-mirror stores as pointers or does not hold are skipped, and said.
+mirror stores as pointers or does not hold are skipped, and said. Calibrated cameras in Strecha's
+``.camera`` text format (``K``, distortion, ``R``, centre, size; e.g. the ``gt_dense_cameras`` of
+``openMVG/SfM_quality_evaluation``'s ``fountain-P11``) are copied as they are.
 
 The slow tests in ``tests/pipeline/pose/test_real_photos.py`` read ``$NERFLAB_REAL_PHOTOS/<set>``
-(``monstree``, ``sacre_coeur``) and skip when it is not there.
+(``monstree``, ``sacre_coeur``, and ``fountain/images`` with ``fountain/cameras``) and skip when it
+is not there.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 from PIL import Image
 
 JPEG_SUFFIXES = (".jpg", ".jpeg")
+CAMERA_SUFFIX = ".camera"  # a calibrated camera in Strecha's text format, copied verbatim
 
 
 def downscaled_copy(data: bytes, out: Path, max_side: int) -> None:
@@ -45,7 +49,7 @@ def _git_blobs(repo: str, folder: str) -> list[tuple[str, bytes | None]]:
     ).stdout.split()
     out = []
     for name in names:
-        if not name.lower().endswith(JPEG_SUFFIXES):
+        if not name.lower().endswith((*JPEG_SUFFIXES, CAMERA_SUFFIX)):
             continue
         r = subprocess.run(
             ["git", f"--git-dir={repo}", "cat-file", "blob", f"HEAD:{name}"], capture_output=True
@@ -62,7 +66,7 @@ def _sources(source: str) -> list[tuple[str, bytes | None]]:
     return [
         (p.name, p.read_bytes())
         for p in sorted(Path(source).iterdir())
-        if p.suffix.lower() in JPEG_SUFFIXES
+        if p.suffix.lower() in (*JPEG_SUFFIXES, CAMERA_SUFFIX)
     ]
 
 
@@ -84,13 +88,17 @@ def main(argv: list[str] | None = None) -> int:
     written, skipped = 0, []
     for name, data in _sources(source):
         try:
+            if name.endswith(CAMERA_SUFFIX) and data:
+                (out / name).write_bytes(data)
+                written += 1
+                continue
             if data is None or len(data) < 1000:
                 raise OSError("not stored (a pointer or a missing blob)")
             downscaled_copy(data, out / name, max_side)
             written += 1
         except OSError as e:
             skipped.append(f"{name} ({e})")
-    print(f"{out}: {written} photos at most {max_side} px a side; skipped {len(skipped)}")
+    print(f"{out}: {written} files (photos at most {max_side} px a side); skipped {len(skipped)}")
     for s in skipped:
         print(f"  skipped {s}", file=sys.stderr)
     return 0 if written else 1

@@ -12,6 +12,7 @@ import pytest
 
 from pipeline.pose.config import PoseConfig
 from pipeline.pose.stage import run_pose
+from pipeline.pose.truth import score
 
 ROOT = Path(os.environ.get("NERFLAB_REAL_PHOTOS", "/nonexistent"))
 
@@ -60,3 +61,41 @@ def test_internet_photos_of_several_cameras_each_get_their_own(tmp_path):
     assert report["n_delivered"] >= 8
     cams = _frame_focals(tmp_path / "out")
     assert len({(w, h) for _, w, h in cams.values()}) == len(cams)  # every size its own camera
+
+
+def _strecha_camera(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """``K`` ``[3, 3]``, world_from_cam ``[4, 4]`` (OpenCV axes) and the image size of a camera in
+    Strecha's format: K (3 rows), distortion, R (3 rows, world from camera), centre, size."""
+    rows = [
+        list(map(float, line.split())) for line in path.read_text().splitlines() if line.strip()
+    ]
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = np.array(rows[4:7]), np.array(rows[7])
+    return np.array(rows[:3]), m, (int(rows[8][0]), int(rows[8][1]))
+
+
+@pytest.mark.slow
+def test_calibrated_photos_give_the_calibrated_focal_length(tmp_path):
+    """openMVG/SfM_quality_evaluation's fountain-P11 (Strecha et al. 2008): 11 photos of a facade,
+    calibrated cameras, undistorted; no EXIF, so the focal length is the pose stage's own."""
+    photos = _photo_set("fountain/images")
+    cameras = {
+        p.name.removesuffix(".camera"): _strecha_camera(p)
+        for p in (ROOT / "fountain" / "cameras").glob("*.camera")
+    }
+    report = run_pose(photos, tmp_path / "out", PoseConfig(intrinsics="estimate"))
+    assert report["n_delivered"] == len(cameras)
+    k, _, (w_full, _) = next(iter(cameras.values()))
+    for f, w, _ in _frame_focals(tmp_path / "out").values():
+        assert abs(f * w_full / w / ((k[0, 0] + k[1, 1]) / 2) - 1) < 0.01  # within 1 %
+    t = json.loads((tmp_path / "out" / "transforms.json").read_text())
+    est = {
+        Path(f["file_path"]).stem + ".jpg": np.array(f["transform_matrix"])
+        @ np.diag([1, -1, -1, 1])
+        for f in t["frames"]
+    }
+    truth = {n: c[1] for n, c in cameras.items()}
+    c = np.stack([m[:3, 3] for m in truth.values()])
+    radius = float(np.median(np.linalg.norm(c - c.mean(0), axis=1)))
+    s = score(est, truth, sorted(truth), radius, PoseConfig())["summary"]
+    assert s["n_correct"] == len(truth) and s["rotation_error_deg"]["mean"] < 0.5
