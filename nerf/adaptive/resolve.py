@@ -11,6 +11,7 @@ from nerf import config as C
 from nerf.adaptive.probe import settle_view_dependence
 from nerf.adaptive.rules import Decision, decide, decide_capture, decisions_to_json
 from nerf.data.loader import SceneData
+from nerf.models.registry import model_kind
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ def probe_config(decided: C.RunConfig, preset: C.RunConfig) -> C.RunConfig:
     where the capacity rule grew it (:mod:`nerf.adaptive.capacity`). The probe's images are a few
     dozen pixels a side: the entries grown for the full-size images only make its two short fits
     noisier than the gain they compare."""
-    if not isinstance(decided.field, C.HashGridFieldConfig):
+    if not model_kind(decided).unbounded:  # the kinds whose table the rules size (rules.decide)
         return decided
     t = min(decided.field.log2_table_size, preset.field.log2_table_size)
     return C.replace(decided, field={"log2_table_size": t})
