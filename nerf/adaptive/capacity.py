@@ -28,6 +28,7 @@ import numpy as np
 
 from nerf.data.loader import Views
 from nerf.types import SceneBox
+from pipeline.core.imageio import srgb_from_linear
 
 # bytes per table parameter while training: weight, gradient, Adam's first and second moments
 TRAIN_BYTES_PER_PARAM = 16
@@ -36,6 +37,7 @@ TRAIN_BYTES_PER_PARAM = 16
 DETAIL_CONTRAST = 0.04
 # the share of the views whose frustum holds a point that actually see it (the rest face away)
 FACING_SHARE = 0.5
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 weights of linear RGB
 DETAIL_MAX_IMAGES = 16  # images measured for the detail fraction (evenly spaced)
 LOG2_CEILING = 24  # no table beyond 2^24 entries per level, whatever the budget
 LOG2_FLOOR = 14  # no table below 2^14 entries per level
@@ -47,7 +49,7 @@ def detail_fraction(views: Views, contrast: float = DETAIL_CONTRAST) -> float:
     idx = np.unique(np.linspace(0, len(views) - 1, min(len(views), DETAIL_MAX_IMAGES)).astype(int))
     shown, detailed = 0, 0
     for i in idx:
-        lum = np.clip(views.images[i] @ np.array([0.2126, 0.7152, 0.0722]), 0, 1) ** (1 / 2.2)
+        lum = srgb_from_linear(views.images[i] @ LUMINANCE)  # [h, w], clipped to [0, 1]
         hi, lo = _range3(lum)
         keep = (
             np.ones(lum.shape, bool) if views.alphas is None else views.alphas[i] >= 0.5

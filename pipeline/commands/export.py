@@ -48,22 +48,22 @@ Examples:
 """
 
 
-def _level(text: str) -> float | None:
-    if text == "auto":
-        return None
-    try:
-        return positive_float(text)
-    except argparse.ArgumentTypeError as e:
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a density ({e})") from None
+def _auto_or(parse, what: str):
+    """An argparse type: ``"auto"`` (None) or what ``parse`` reads, named ``what`` in the error."""
+
+    def read(text: str):
+        if text == "auto":
+            return None
+        try:
+            return parse(text)
+        except argparse.ArgumentTypeError as e:
+            raise argparse.ArgumentTypeError(f"must be 'auto' or {what} ({e})") from None
+
+    return read
 
 
-def _largest(text: str) -> int | None:
-    if text == "auto":
-        return None
-    try:
-        return non_negative_int(text)
-    except argparse.ArgumentTypeError as e:
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a count ({e})") from None
+_level = _auto_or(positive_float, "a density")
+_largest = _auto_or(non_negative_int, "a count")
 
 
 def _bounds(text: str):

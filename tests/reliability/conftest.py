@@ -1,4 +1,5 @@
-"""Fixtures of the reliability tests: real second processes that hold a lock or die mid-write."""
+"""Fixtures of the reliability tests: real second processes that hold a lock or die mid-write, and
+a tiny trained run."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from nerf import config as C
+from tests.helpers import tiny_mlp
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -107,3 +111,20 @@ def lock_files_denied(monkeypatch):
         return real_open(path, *a, **k)
 
     monkeypatch.setattr(os, "open", denied)
+
+
+# a 2-step MLP run: seconds on a CPU
+TWO_STEPS = C.replace(
+    tiny_mlp(depth=2, width=32, color_width=16, pos_freqs=4, samples=8),
+    train={"iters": 2, "batch_rays": 64, "ckpt_every": 0},
+)
+
+
+@pytest.fixture(scope="module")
+def run(tiny_sphere, tmp_path_factory):
+    """A 2-step run on the session's sphere dataset (32x32, 8 views)."""
+    from nerf.trainer import train
+
+    out = tmp_path_factory.mktemp("runs") / "run"
+    train(TWO_STEPS, tiny_sphere, out)
+    return out

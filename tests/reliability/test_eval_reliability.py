@@ -10,26 +10,13 @@ import shutil
 
 import pytest
 
-from nerf import config as C
 from nerf.trainer import train
 from pipeline.commands.main import main
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.fsutil import directory_lock
 from synth.dataset import RenderConfig, synthesize
-from tests.helpers import tiny_mlp, to_blender_layout
-
-TINY = C.replace(
-    tiny_mlp(depth=2, width=32, color_width=16, pos_freqs=4, samples=8),
-    train={"iters": 2, "batch_rays": 64, "ckpt_every": 0},
-)
-
-
-@pytest.fixture(scope="module")
-def run(tiny_sphere, tmp_path_factory):
-    """A 2-step run on the session's sphere dataset (32x32, 8 views)."""
-    out = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, out)
-    return out
+from tests.helpers import to_blender_layout
+from tests.reliability.conftest import TWO_STEPS
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +108,7 @@ def test_datasets_without_synth_metadata_are_compared_by_their_training_images(
 ):
     bl = to_blender_layout(tiny_sphere, tmp_path / "bl")  # no meta.json: no synth fingerprint
     run = tmp_path / "run"
-    train(TINY, bl, run)
+    train(TWO_STEPS, bl, run)
     shutil.copytree(bl, tmp_path / "bl_copy")
     assert (
         main(eval_args(run, tmp_path / "e1", "--data", str(tmp_path / "bl_copy"), "--limit", "1"))

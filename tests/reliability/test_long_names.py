@@ -8,8 +8,6 @@ import os
 
 import pytest
 
-from nerf import config as C
-from nerf.trainer import train
 from pipeline.commands.main import main
 from pipeline.core.fsutil import (
     NAME_MAX,
@@ -20,20 +18,6 @@ from pipeline.core.fsutil import (
     short_stem,
     write_json_atomic,
 )
-from tests.helpers import tiny_mlp
-
-TINY = C.replace(
-    tiny_mlp(depth=2, width=32, color_width=16, pos_freqs=4, samples=8),
-    train={"iters": 2, "batch_rays": 64, "ckpt_every": 0},
-)
-
-
-@pytest.fixture(scope="module")
-def run(tiny_sphere, tmp_path_factory):
-    """A 2-step run on the session's sphere dataset (32x32, 8 views)."""
-    out = tmp_path_factory.mktemp("runs") / "run"
-    train(TINY, tiny_sphere, out)
-    return out
 
 
 @pytest.mark.parametrize("length", [240, NAME_MAX - len(".json")])
