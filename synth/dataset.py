@@ -54,6 +54,7 @@ from pipeline.core.interop import ngp_aabb_scale
 from pipeline.core.machine import check_memory
 from synth import meshes as geometry
 from synth import mitsuba_render as mr
+from synth import multiscale as ms
 from synth.artefacts import (
     SHUTTER_STEPS,
     CaptureSpec,
@@ -64,7 +65,7 @@ from synth.artefacts import (
     view_captures,
 )
 from synth.layouts import LAYOUTS, MARKER, write_layout
-from synth.rig import camera_poses, split_views
+from synth.rig import camera_poses, dolly_poses, split_views, two_orbit_poses
 from synth.scene import SceneError, SceneSpec, get_scene, scene_to_dict
 from synth.textures import make_texture, sky_envmap
 
@@ -96,6 +97,9 @@ class RenderConfig:
     capture: CaptureSpec | None = None
     # images layout: JPEG files at this quality (1..100) instead of PNG
     jpeg_quality: int | None = None
+    # the multi-scale benchmark (synth.multiscale: 4 scales a view, near and far spheres, a dolly);
+    # None: the scene's camera.multiscale
+    multiscale: bool | None = None
 
     def validate(self) -> None:
         if self.res <= 0:
@@ -127,6 +131,29 @@ class RenderConfig:
             raise SceneError(
                 f"unknown dataset layout {self.layout!r}; choose one of {list(LAYOUTS)}"
             )
+        if self.multiscale:
+            self._validate_multiscale()
+
+    def _validate_multiscale(self) -> None:
+        k = ms.DIVISOR
+        if self.res % k:
+            raise SceneError(
+                f"multiscale renders every view at 1/2, 1/4 and 1/{k} of res with the same camera: "
+                f"res must be divisible by {k} (so that a coarse pixel covers exactly 2^k x 2^k "
+                f"pixels and every film stays centred on the principal point), got {self.res}; "
+                f"use {max(k, self.res // k * k)}"
+            )
+        if self.layout not in ("nerflab", "blender"):
+            raise SceneError(
+                f"multiscale is written in the nerflab or the blender layout (per-frame sizes and "
+                f"intrinsics); {self.layout!r} holds one image size"
+            )
+        if self.capture is not None and self.capture.active:
+            raise SceneError(
+                "multiscale is a clean benchmark: capture artefacts (noise, blur and distortion in "
+                "full-scale pixels) are not rendered at its coarser scales; turn them off (a clean "
+                "capture), or render the capture without multiscale"
+            )
 
 
 @dataclass(frozen=True)
@@ -156,6 +183,10 @@ class PreparedScene:
     fingerprint: str
     # the wider ideal pinhole rendered and resampled when the lens distorts
     film: Pinhole | None = None
+    # multiscale: [n] bool, True where the view stands on the far sphere (None without)
+    far: np.ndarray | None = None
+    # multiscale: [DOLLY_FRAMES, 4, 4] OpenGL camera-to-world poses of the dolly (None without)
+    dolly: np.ndarray | None = None
 
     @property
     def capture(self) -> CaptureSpec:
@@ -164,6 +195,21 @@ class PreparedScene:
     @property
     def object_meshes(self) -> list:
         return [self.meshes[i] for i in self.scene.object_meshes]
+
+    @property
+    def levels(self) -> int:
+        """Scales rendered per view: 4 with multiscale (``synth.multiscale.SCALES``), else 1."""
+        return len(ms.SCALES) if self.config.multiscale else 1
+
+    @property
+    def all_poses(self) -> np.ndarray:
+        """``[n (+ dolly frames), 4, 4]``: every camera rendered, the dolly's after the views'."""
+        return self.poses if self.dolly is None else np.concatenate([self.poses, self.dolly])
+
+    @property
+    def renders(self) -> int:
+        """Images path-traced in all (each view at every scale, the dolly's frames)."""
+        return len(self.poses) * self.levels + (0 if self.dolly is None else len(self.dolly))
 
 
 def _resolve_image(scene: SceneSpec, file: str, what: str) -> np.ndarray:
@@ -185,6 +231,9 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
     scene.validate()
     if config.capture is None:  # the scene's camera unless the caller names one
         config = dataclasses.replace(config, capture=scene.capture)
+    if config.multiscale is None:  # ... and so is the multi-scale setting
+        config = dataclasses.replace(config, multiscale=scene.camera.multiscale)
+    config.validate()  # again, with the scene's settings resolved
     meshes = []
     inputs: dict[str, str] = {}
     for spec in scene.meshes:
@@ -195,23 +244,17 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         else:
             mesh = geometry.mesh_for_spec(spec, scene.resolve)
         meshes.append(mesh)
-    poses = camera_poses(scene.camera, config.views, config.seed)
-    for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
-        if spec.role != "object":
-            # a ground plane or a room: open surfaces the cameras stand on or in
-            continue
-        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
-        eyes = poses[:, :3, 3]
-        near_box = np.all((eyes >= lo) & (eyes <= hi), axis=1)
-        if near_box.any():
-            inside = geometry.point_inside(mesh, eyes[near_box])
-            if inside.any():
-                view = int(np.flatnonzero(near_box)[np.flatnonzero(inside)[0]])
-                raise SceneError(
-                    f"scene {scene.name!r}: camera {view} at "
-                    f"{np.round(eyes[view], 4).tolist()} is inside "
-                    f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius"
-                )
+    far = dolly = None
+    if config.multiscale:
+        rig = two_orbit_poses(scene.camera, config.views, scene.camera.far_factor, config.seed)
+        poses, far = rig
+        direction = poses[0, :3, 3] - np.asarray(scene.camera.target, np.float64)
+        dolly = dolly_poses(scene.camera, direction, ms.DOLLY_FRAMES, ms.DOLLY_FROM, ms.DOLLY_TO)
+    else:
+        poses = camera_poses(scene.camera, config.views, config.seed)
+    _check_cameras_outside(
+        scene, meshes, poses if dolly is None else np.concatenate([poses, dolly]), len(poses)
+    )
     textures = {}
     for name, mat in scene.materials.items():
         if mat.texture is None:
@@ -239,7 +282,7 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         config.res, scene.camera.fov_deg, config.capture, f"scene {scene.name!r} capture"
     )
     splits = split_views(config.views, scene.splits, config.seed)
-    scene_dict = _fingerprinted_scene(scene)
+    scene_dict = _fingerprinted_scene(scene, config.multiscale)
     config_dict = dataclasses.asdict(config)
     # settings at their defaults stay out of the fingerprint, so that datasets rendered before the
     # settings existed keep theirs (docs/decisions.md#synth-dataset-fingerprints)
@@ -249,6 +292,10 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         del config_dict["capture"]
     if config.jpeg_quality is None:
         del config_dict["jpeg_quality"]
+    if config.multiscale:
+        config_dict["multiscale"] = ms.fingerprint_part(scene.camera.far_factor)
+    else:
+        del config_dict["multiscale"]
     fp = fingerprint(
         {
             "format": FORMAT_VERSION,
@@ -258,19 +305,45 @@ def prepare(scene_name_or_file: str | SceneSpec, config: RenderConfig) -> Prepar
         }
     )
     return PreparedScene(
-        scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp, film
+        scene, config, meshes, poses, cam, splits, textures, env_image, inputs, fp, film, far, dolly
     )
 
 
-def _fingerprinted_scene(scene: SceneSpec) -> dict:
+def _check_cameras_outside(scene: SceneSpec, meshes: list, poses: np.ndarray, n_views: int) -> None:
+    """Refuse a camera inside an object mesh: one of the ``n_views`` views, or a dolly frame (the
+    poses after them)."""
+    for i, (spec, mesh) in enumerate(zip(scene.meshes, meshes)):
+        if spec.role != "object":
+            # a ground plane or a room: open surfaces the cameras stand on or in
+            continue
+        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+        eyes = poses[:, :3, 3]
+        near_box = np.all((eyes >= lo) & (eyes <= hi), axis=1)
+        if near_box.any():
+            inside = geometry.point_inside(mesh, eyes[near_box])
+            if inside.any():
+                view = int(np.flatnonzero(near_box)[np.flatnonzero(inside)[0]])
+                what = f"camera {view}" if view < n_views else f"dolly frame {view - n_views}"
+                raise SceneError(
+                    f"scene {scene.name!r}: {what} at "
+                    f"{np.round(eyes[view], 4).tolist()} is inside "
+                    f"mesh {spec.name or spec.file or spec.shape!r}; increase camera.radius"
+                )
+
+
+def _fingerprinted_scene(scene: SceneSpec, multiscale: bool = False) -> dict:
     """The scene's dict without the fields added since format 1 where they hold their defaults.
 
     A dataset rendered before those fields existed keeps its fingerprint, and is not rendered again
-    (docs/decisions.md#synth-dataset-fingerprints).
+    (docs/decisions.md#synth-dataset-fingerprints). The camera's ``multiscale`` is resolved into
+    the render config (like ``views``); its ``far_factor`` counts only with ``multiscale``.
     """
     d = scene_to_dict(scene)
     d.pop("base_dir", None)
     d["camera"].pop("views")  # a default only: the views rendered are the render config's
+    d["camera"].pop("multiscale")  # likewise
+    if not multiscale:
+        d["camera"].pop("far_factor")
     if not scene.capture.active:
         d.pop("capture")
     for key in ("layout", "jpeg_quality"):
@@ -357,7 +430,7 @@ def make_renderer(prepared: PreparedScene, mesh_dir: Path, choice=None):
         ply = Path(mesh_dir) / f"mesh_{i}.ply"
         geometry.write_ply(ply, mesh)
         plys.append(ply)
-    near, far = _clip_range(p.meshes, p.poses)
+    near, far = _clip_range(p.meshes, p.all_poses)
     c = p.capture
     return mr.build_renderer(
         p.scene,
@@ -387,8 +460,11 @@ class OutputPathError(SceneError):
 
 def render_memory_bytes(config: RenderConfig) -> int:
     """Estimated peak memory in bytes of rendering one view of ``config``
-    (:data:`RENDER_BYTES_PER_PIXEL`, :data:`RENDER_BYTES_FIXED`)."""
+    (:data:`RENDER_BYTES_PER_PIXEL`, :data:`RENDER_BYTES_FIXED`); with multiscale, the films of
+    the coarser scales too (each keeps its storage: ``res^2 (1/4 + 1/16 + 1/64)`` more pixels)."""
     pixels = config.res * config.res
+    if config.multiscale:
+        pixels = sum((config.res // s) ** 2 for s in ms.SCALES)
     if config.capture is not None and not config.capture.lens.is_identity:
         # the wider, denser film the distorted image is resampled from
         pixels += int((FILM_DENSITY * 1.5 * config.res) ** 2)
@@ -489,15 +565,17 @@ def write_view(tmp: Path, name: str, rgba: np.ndarray, gt, view: ViewCapture | N
 
 
 def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[list[dict], dict]:
-    """Render and ray-cast every view into ``tmp``; returns the transforms.json frames and the
-    per-view timings."""
-    timings = {"render_s": [], "ground_truth_s": []}
-    frames = []
+    """Render and ray-cast every view into ``tmp`` (with multiscale, at every scale); returns the
+    transforms.json frames (every view at full scale first, then at each coarser scale) and the
+    per-view timings. ``progress()`` is called after each image rendered."""
+    timings = {"render_s": [], "ground_truth_s": [], "coarser_scales_s": []}
+    frames, coarser = [], [[] for _ in range(p.levels - 1)]
     views = (
         view_captures(p.config.capture, len(p.poses), p.config.seed)
         if p.config.capture.active
         else None
     )
+    scaled = [renderer.with_film(ms.scale_camera(p.cam, k)) for k in range(1, p.levels)]
     for i, pose in enumerate(p.poses):
         name = frame_name(i)
         t0 = time.perf_counter()
@@ -505,10 +583,25 @@ def render_views(p: PreparedScene, renderer, tmp: Path, progress=None) -> tuple[
         timings["render_s"].append(time.perf_counter() - t0 - gt_s)
         timings["ground_truth_s"].append(gt_s)
         write_view(tmp, name, rgba, gt, views[i] if views and p.capture.sensor_active else None)
-        frames.append(_frame_entry(name, pose, i, p.splits))
+        frame = _frame_entry(name, pose, i, p.splits)
+        frames.append({**frame, **ms.scale_keys(p.cam, 0)} if scaled else frame)
         if progress:
-            progress(i + 1, len(p.poses))
-    return frames, timings
+            progress()
+        t0 = time.perf_counter()
+        for k, r in enumerate(scaled, start=1):
+            # the view's spp per pixel and its seed at every scale (clean views only)
+            rgba = r.render(pose, seed=p.config.seed + i)
+            if r.objects is None:
+                gt = r.ground_truth(pose)
+            else:  # background geometry: the object mask needs the objects' own scene
+                gt = r.cast(pose, pixel_rays_opengl(pose, r.cam).directions)
+            ms.write_scale_view(tmp, name, k, rgba, gt)
+            coarser[k - 1].append(ms.scale_frame(name, k, pose, p.cam, frame["split"]))
+            if progress:
+                progress()
+        if scaled:
+            timings["coarser_scales_s"].append(time.perf_counter() - t0)
+    return frames + [f for level in coarser for f in level], timings
 
 
 def transforms_json(
@@ -516,7 +609,7 @@ def transforms_json(
 ) -> dict:
     """transforms.json: nerfstudio / instant-ngp keys, the AABB and the split lists."""
     lo, hi = geometry.aabb(p.object_meshes)
-    names = {k: [f"images/{frame_name(i)}.png" for i in v] for k, v in p.splits.items()}
+    names = ms.split_filenames(p.splits, [frame_name(i) for i in range(len(p.poses))], p.levels)
     d = p.cam.distortion
     return {
         "camera_model": "PINHOLE" if d.is_identity else "OPENCV",
@@ -557,7 +650,7 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
         "config": dataclasses.asdict(p.config),
         "aabb": [lo.tolist(), hi.tolist()],
         "scene_radius": float(np.max(np.linalg.norm(vertices - 0.5 * (lo + hi), axis=1))),
-        "near_far_clip": list(_clip_range(p.meshes, p.poses)),
+        "near_far_clip": list(_clip_range(p.meshes, p.all_poses)),
         "view_dependent_materials": p.scene.view_dependent_materials,
         "view_dependent": bool(p.scene.view_dependent_materials),
         "background": {
@@ -605,8 +698,28 @@ def meta_json(p: PreparedScene, variant: str, timings: dict) -> dict:
             "ground_truth_s_per_view_median": float(np.median(timings["ground_truth_s"])),
             "render_s": timings["render_s"],
             "ground_truth_s": timings["ground_truth_s"],
+            **(
+                {
+                    "coarser_scales_s": timings["coarser_scales_s"],
+                    "dolly_s": timings["dolly_s"],
+                }
+                if p.dolly is not None
+                else {}
+            ),
         },
+        **({"multiscale": _multiscale_meta(p)} if p.dolly is not None else {}),
     }
+
+
+def _multiscale_meta(p: PreparedScene) -> dict:
+    return ms.meta_block(
+        p.far, p.scene.camera.far_factor, p.scene.camera.radius, _dolly_seed(p.config)
+    )
+
+
+def _dolly_seed(config: RenderConfig) -> int:
+    """One seed for every dolly frame, after the views' (``seed + views``)."""
+    return config.seed + config.views
 
 
 def camera_json(p: PreparedScene) -> dict:
@@ -666,7 +779,19 @@ def _render_into(p: PreparedScene, out_dir: Path, progress) -> SynthResult:
             (work / sub).mkdir(parents=True)
         renderer = make_renderer(p, work / "meshes")
         load_s = time.perf_counter() - t_start
-        frames, timings = render_views(p, renderer, work, progress)
+        done = [0]
+
+        def tick() -> None:  # one image rendered
+            done[0] += 1
+            if progress:
+                progress(done[0], p.renders)
+
+        frames, timings = render_views(p, renderer, work, tick)
+        if p.dolly is not None:
+            timings["dolly_s"] = ms.render_dolly(
+                renderer, p.dolly, work, _dolly_seed(p.config), tick
+            )
+            write_json_atomic(work / ms.DOLLY_FILE, ms.dolly_json(p.dolly, p.cam))
         depth_unit = write_depth_pngs(work, frames)
         write_json_atomic(work / "transforms.json", transforms_json(p, frames, depth_unit))
         total = time.perf_counter() - t_start

@@ -20,6 +20,7 @@ footprint, RGBA with alpha premultiplied.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -178,7 +179,9 @@ class Renderer:
 
     ``cam`` is the film's pinhole (a wider one than the dataset's camera when the lens distorts);
     ``objects`` a second scene of the object meshes alone (None when every mesh is an object), which
-    tells the object's pixels from the background geometry's in :meth:`cast`.
+    tells the object's pixels from the background geometry's in :meth:`cast`. ``sensor`` is the
+    scene's own sensor, or one made apart by :meth:`with_film` (its pose parameter then is
+    ``to_world`` instead of ``sensor.to_world``).
     """
 
     scene: object
@@ -188,12 +191,33 @@ class Renderer:
     spp: int
     variant: str
     objects: object = None
+    sensor_dict: dict | None = None  # the sensor's Mitsuba dict (:meth:`with_film` copies it)
+    pose_key: str = "sensor.to_world"  # the sensor's pose in ``params``
 
     def set_pose(self, world_from_cam_opengl: np.ndarray) -> None:
         mi = _mi
         m = mitsuba_from_opengl(world_from_cam_opengl)
-        self.params["sensor.to_world"] = mi.Transform4f(m.astype(np.float64).tolist())
+        self.params[self.pose_key] = mi.Transform4f(m.astype(np.float64).tolist())
         self.params.update()
+
+    def with_film(self, cam: Pinhole) -> "Renderer":
+        """The same loaded scene seen through a second sensor whose film is ``cam`` (same field of
+        view and optical axis, another pixel count: a coarser scale of the multi-scale benchmark).
+
+        A sensor alone is loaded, not the scene again; the film keeps the box reconstruction filter,
+        so each pixel is still the mean radiance over its (now larger) footprint."""
+        mi = _mi
+        if not np.isclose(cam.camera_angle_x, self.cam.camera_angle_x, rtol=0, atol=1e-9):
+            raise ValueError(
+                f"with_film keeps the field of view {self.cam.camera_angle_x:.9f} rad; "
+                f"got a camera of {cam.camera_angle_x:.9f} rad"
+            )
+        d = dict(self.sensor_dict)
+        d["film"] = {**d["film"], "width": int(cam.w), "height": int(cam.h)}
+        sensor = mi.load_dict(d)
+        return dataclasses.replace(
+            self, params=mi.traverse(sensor), sensor=sensor, cam=cam, pose_key="to_world"
+        )
 
     def render(
         self, world_from_cam_opengl: np.ndarray, seed: int, spp: int | None = None
@@ -202,7 +226,7 @@ class Renderer:
         ``cam``."""
         mi = _mi
         self.set_pose(world_from_cam_opengl)
-        img = mi.render(self.scene, seed=int(seed), spp=int(spp or self.spp))
+        img = mi.render(self.scene, sensor=self.sensor, seed=int(seed), spp=int(spp or self.spp))
         return np.array(img, dtype=np.float32).reshape(self.cam.h, self.cam.w, -1)[..., :4]
 
     def sensor_rays(self, world_from_cam_opengl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -392,7 +416,9 @@ def build_renderer(
             }
         )
     log.debug("Mitsuba scene loaded in %.2f s", time.perf_counter() - t0)
-    return Renderer(loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant, objects)
+    return Renderer(
+        loaded, params, loaded.sensors()[0], cam, int(spp), choice.variant, objects, sensor
+    )
 
 
 def current_choice() -> VariantChoice | None:

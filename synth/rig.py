@@ -1,16 +1,20 @@
 """Camera rigs (where the cameras are) and train/val/test splits.
 
 All poses are camera-to-world matrices in the OpenGL convention (:mod:`pipeline.core.conventions`);
-the world is +Z up unless the rig's ``up`` says otherwise.
+the world is +Z up unless the rig's ``up`` says otherwise. The multi-scale benchmark's rig
+(:func:`two_orbit_poses`) puts the rig's views on two spheres about the target, the near one at
+``radius`` and the far one at ``far_factor * radius``; its dolly (:func:`dolly_poses`) moves one
+camera along a straight line towards the target.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.core.conventions import holdout_split, look_at_opengl
+from pipeline.core.conventions import dolly_line, holdout_split, look_at_opengl
 from synth.scene import CameraSpec, SceneError, SplitSpec
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -61,6 +65,48 @@ def camera_poses(spec: CameraSpec, n: int, seed: int = 0) -> np.ndarray:
     target = np.asarray(spec.target, np.float64)
     eyes = target + spec.radius * unit_directions(spec, n, rng)
     return np.stack([look_at_opengl(e, target, spec.up) for e in eyes])
+
+
+class TwoOrbitRig(NamedTuple):
+    """The multi-scale rig: poses and which of them are on the far sphere."""
+
+    poses: np.ndarray  # [n, 4, 4] OpenGL camera-to-world
+    far: np.ndarray  # [n] bool: True where the view is on the far sphere
+
+
+def two_orbit_poses(spec: CameraSpec, n: int, far_factor: float, seed: int = 0) -> TwoOrbitRig:
+    """The rig's ``n`` viewing directions at two distances: view ``i`` stands ``spec.radius`` from
+    the target when ``i`` is even (near sphere) and ``far_factor * spec.radius`` when odd (far
+    sphere), so the views split evenly (the near sphere gets the odd one out) and each sphere
+    keeps every other direction of the rig, spread as widely as the rig itself.
+
+    Example: ``two_orbit_poses(CameraSpec(radius=3.0), 4, 2.0).poses[:, :3, 3]`` lies at distances
+    3, 6, 3, 6 from the target.
+    """
+    if not far_factor > 1.0:
+        raise SceneError(
+            f"far_factor must be > 1 (the far sphere outside the near one), got {far_factor}"
+        )
+    poses = camera_poses(spec, n, seed)
+    far = np.arange(n) % 2 == 1
+    target = np.asarray(spec.target, np.float64)
+    eyes = target + np.where(far, far_factor, 1.0)[:, None] * (poses[:, :3, 3] - target)
+    return TwoOrbitRig(np.stack([look_at_opengl(e, target, spec.up) for e in eyes]), far)
+
+
+def dolly_poses(
+    spec: CameraSpec, direction, n: int, from_factor: float, to_factor: float
+) -> np.ndarray:
+    """``[n, 4, 4]`` the rig's dolly: :func:`pipeline.core.conventions.dolly_line` towards the
+    target along ``direction`` (target to camera), from ``from_factor`` to ``to_factor`` times the
+    camera radius.
+
+    Example: ``dolly_poses(CameraSpec(radius=2.0), (1, 0, 0), 3, 2.0, 1.0)[:, 0, 3]`` is
+    ``[4, 3, 2]`` (target at the origin).
+    """
+    if n < 2:
+        raise SceneError(f"a dolly needs at least 2 frames, got {n}")
+    return dolly_line(spec.target, direction, spec.radius, n, from_factor, to_factor, spec.up)
 
 
 def split_views(n: int, spec: SplitSpec, seed: int = 0) -> dict[str, list[int]]:

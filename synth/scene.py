@@ -141,6 +141,12 @@ class CameraSpec:
     # how many views the scene is rendered with unless asked otherwise (None: the renderer's
     # default, synth.dataset.RenderConfig.views); the resolved count is the render config's
     views: int | None = None
+    # the multi-scale benchmark (docs/synth.md#multi-scale-benchmark) unless the CLI says
+    # otherwise: every view at 1, 1/2, 1/4, 1/8 resolution, views on a near and a far sphere, a
+    # dolly; the resolved setting is the render config's
+    multiscale: bool = False
+    # multi-scale: the far sphere's radius in multiples of ``radius`` (odd views stand there)
+    far_factor: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -233,6 +239,7 @@ MAX_TEXELS = 16384  # a texture's side
 MAX_VIEWS = 100_000
 MAX_SEED = 2**63 - 1
 SCALE_RANGE = (1e-6, 1e6)  # |scale|; a negative scale mirrors
+MAX_FAR_FACTOR = 100.0  # multi-scale far sphere: farther, the object covers a few pixels
 
 
 def _text(x: float) -> str:
@@ -369,6 +376,7 @@ def check_camera_numbers(w: str, c: CameraSpec) -> None:
     check_number(w, "camera.spiral_amplitude_deg", c.spiral_amplitude_deg, Interval(0.0, 90.0))
     if c.views is not None:
         check_number(w, "camera.views", c.views, Interval(1, MAX_VIEWS))
+    check_number(w, "camera.far_factor", c.far_factor, Interval(1.0, MAX_FAR_FACTOR, open_lo=True))
 
 
 def check_scene_numbers(scene: SceneSpec, w: str) -> None:

@@ -14,6 +14,7 @@ from pipeline.core.machine import SAFETY_FRACTION, ResourceError
 from synth.artefacts import SHAKE_FACTOR, CaptureSpec
 from synth.dataset import MAX_RES, OutputDirError, RenderConfig, prepare, render_dataset
 from synth.layouts import LAYOUTS
+from synth.multiscale import SCALES as MULTISCALE_SCALES
 from synth.scene import BUILTIN_SCENES, get_scene
 
 # the text of ``nerflab synth --help`` (for users: no markup, no internal names)
@@ -31,6 +32,7 @@ up to date is not rendered again (--force renders it anyway).
 Examples:
   nerflab synth default --out data/default
   nerflab synth capture --res 256 --out data/capture
+  nerflab synth default --multiscale --layout blender --out data/multiscale
 """
 
 
@@ -168,6 +170,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --layout images or capture: JPEG files at this quality (1..100) instead of PNG",
     )
     p.add_argument(
+        "--multiscale",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the multi-scale benchmark (mip-NeRF's multi-scale Blender, rendered): every view "
+        "also at 1/2, 1/4 and 1/8 of --res with the same camera (files r_000_d1 .. r_000_d3, "
+        "each with its own intrinsics and a loss weight lossmult = scale^2), the views split "
+        "between a near and a far sphere (camera.far_factor, default 2x the radius), and a "
+        "24-frame dolly towards the target (dolly/, transforms_dolly.json) for a flicker metric; "
+        "--res must be divisible by 8; nerflab or blender layout; no capture artefacts "
+        "(default: the scene's camera.multiscale, else off)",
+    )
+    p.add_argument(
         "--force", action="store_true", help="render again even if an up-to-date dataset exists"
     )
     p.add_argument("--list-scenes", action="store_true", help="list the built-in scenes and exit")
@@ -190,14 +204,18 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_depth=args.max_depth,
         capture=capture_from_args(args, CaptureSpec() if args.clean else scene.capture),
+        multiscale=args.multiscale,  # None: the scene's
         **layout_from_args(args, scene),
     )
     prepared = prepare(scene, cfg)
     bars: list = []  # the bar starts with the first view: a refusal before rendering prints none
 
+    # one tick per image: a view (or with multiscale each of its scales, and each dolly frame)
+    unit = "image" if prepared.config.multiscale else "view"
+
     def progress(i: int, n: int) -> None:
         if not args.quiet and not bars:
-            bars.append(tqdm(total=n, desc=f"synth {prepared.scene.name}", unit="view"))
+            bars.append(tqdm(total=n, desc=f"synth {prepared.scene.name}", unit=unit))
         if bars:
             bars[0].update(1)
 
@@ -218,8 +236,13 @@ def run(args: argparse.Namespace) -> int:
     if result.skipped:
         print(f"{result.out_dir}: up to date, nothing rendered (use --force to render again)")
     else:
+        scales = (
+            f" x {len(MULTISCALE_SCALES)} scales (+ a {len(prepared.dolly)}-frame dolly)"
+            if prepared.config.multiscale
+            else ""
+        )
         print(
-            f"{result.out_dir}: {result.n_views} views of {prepared.scene.name!r} at "
+            f"{result.out_dir}: {result.n_views} views{scales} of {prepared.scene.name!r} at "
             f"{cfg.res}x{cfg.res}, {cfg.spp} spp, {result.variant}: {result.seconds_total:.1f} s "
             f"({result.seconds_per_view:.2f} s/view); train/val/test = {len(s['train'])}/"
             f"{len(s['val'])}/{len(s['test'])}"

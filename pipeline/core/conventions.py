@@ -167,6 +167,31 @@ _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio / COLMAP O
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", *_DISTORTION_KEYS)
 
 
+DOLLY_FROM, DOLLY_TO = 2.5, 0.8  # a dolly's first and last distance to its target, in radii
+
+
+def dolly_line(
+    target,
+    direction,
+    radius: float,
+    n: int,
+    start: float = DOLLY_FROM,
+    end: float = DOLLY_TO,
+    up=(0.0, 0.0, 1.0),
+) -> np.ndarray:
+    """``[n, 4, 4]`` OpenGL poses of one camera moving in a straight line towards ``target``
+    along ``direction`` (target to camera, any length): frame ``t`` stands ``r_t * radius`` from
+    the target, ``r_t`` evenly spaced from ``start`` to ``end``, looking at the target.
+
+    Example: ``dolly_line((0, 0, 0), (1, 0, 0), 2.0, 3, 2.0, 1.0)[:, 0, 3]`` is ``[4, 3, 2]``.
+    """
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    target = np.asarray(target, np.float64)
+    factors = np.linspace(start, end, n) if n > 1 else np.array([start])
+    return np.stack([look_at_opengl(target + f * radius * d, target, up) for f in factors])
+
+
 def _image_size(values: Mapping[str, float], w: int, h: int, where: str) -> tuple[int, int]:
     """The size the intrinsics refer to: the JSON's ``w`` and ``h`` when it gives both, else the
     image's."""
