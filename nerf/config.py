@@ -50,6 +50,10 @@ class MlpFieldConfig:
     view_dependence: bool = True  # False: colour from position features only (ablation row 3)
     color_width: int = 128  # hidden units of the colour head
     density_activation: Literal["softplus", "relu"] = "softplus"  # see nerf.fields.mlp
+    # pe: the paper's positional encoding of sample points; ipe: mip-NeRF's integrated positional
+    # encoding of each sample's conical frustum (from the rays' pixel radii; rays without them are
+    # cones of radius 0: the frustum's variance along the ray only)
+    encoding: Literal["pe", "ipe"] = "pe"
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,10 @@ class HashGridFieldConfig:
     # the colour MLP's last layer: rgb: one output per channel; opponent: luminance and two chroma
     # outputs, rotated to RGB logits (nerf.components.colour.OPPONENT, nerf.fields.hashgrid)
     color_basis: Literal["rgb", "opponent"] = "rgb"
+    # anti-aliasing by the pixel footprint (nerf.fields.hashgrid): hash levels finer than the
+    # sample's footprint are down-weighted (Zip-NeRF's erf weights). auto: the adaptive rule turns
+    # it on when the training views' footprints span more than FOOTPRINT_SPAN (nerf.adaptive.rules)
+    footprint: Literal["auto", "on", "off"] = "off"
 
 
 FieldConfig = MlpFieldConfig | HashGridFieldConfig
@@ -257,6 +265,7 @@ _FAST = RunConfig(
         sh_degree=3,
         dir_warmup_steps=DIR_WARMUP,
         color_basis="opponent",
+        footprint="auto",
     ),
     sampling=SamplingConfig(
         march_steps=384,

@@ -38,11 +38,12 @@ from nerf import config as C
 from nerf.adaptive.refit import maybe_refit
 from nerf.adaptive.resolve import resolve_config
 from nerf.components.appearance import AppearanceTransforms
-from nerf.data.loader import SceneData, Views, load_dataset, ray_pool
+from nerf.data.loader import SceneData, Views, load_dataset
 from nerf.engine import rundir
 from nerf.engine.budget import check_step_memory
 from nerf.engine.optim import build_appearance, build_optimiser
 from nerf.engine.precision import autocast_factory, pick_device, resolve_precision
+from nerf.engine.raypool import build_pool
 from nerf.engine.rundir import RunDirError, RunExistsError
 from nerf.engine.session import RayRate, RefitState, Run, TrainClock, stop_signals_held
 from nerf.engine.step import StepResult, evaluate, lr_at, train_step
@@ -248,7 +249,12 @@ def start_run(
     log.info(
         "precision: %s (%s); device %s, %d threads", precision, why, device, torch.get_num_threads()
     )
-    rays = tuple(x.to(device) for x in ray_pool(data.splits["train"]))
+    if appearance is not None and data.coarser.get("train"):
+        raise ConfigError(
+            f"{data.root}: per-image appearance (data.appearance on) with multi-scale training "
+            "views is not supported: the same photo at several scales would get several transforms"
+        )
+    rays = build_pool(data.at_all_scales("train")).to(device)
     val = data.splits.get("val")
     if model_kind(cfg).fused_kernels:
         # a first build compiles the kernels: before the clock, not the budget's
@@ -293,15 +299,15 @@ def advance(run: Run) -> StepResult:
     """One step on a random batch of the training pool (after the model's per-step maintenance)."""
     t = run.cfg.train
     run_callbacks(run.callbacks(), "before_step", run.step)
-    origins, dirs, rgb = run.rays
-    idx = torch.randint(0, origins.shape[0], (t.batch_rays,), generator=run.gen, device=run.device)
+    pool = run.rays
+    idx = pool.draw(t.batch_rays, run.gen)
     # the pool is image-major
     ids = idx // run.pixels_per_image if run.appearance is not None else None
     res = train_step(
         run.model,
         run.opt,
-        RayBatch(origins[idx], dirs[idx]),
-        rgb[idx],
+        RayBatch(pool.origins[idx], pool.dirs[idx], pool.radii[idx]),
+        pool.rgb[idx],
         run.gen,
         lr_at(run.step, t, run.clock()),
         run.autocast,

@@ -45,5 +45,11 @@ class SceneBox:
 
 
 class RayBatch(NamedTuple):
+    """World rays; ``radii`` (when known) is each ray's pixel footprint: the radius of the cone
+    through its pixel per unit ``ray_t`` (mip-NeRF's ``2 / sqrt(12)`` times the pixel spacing on
+    the unit-ray sphere, :func:`nerf.components.rays.pixel_radii`), so the footprint at ``ray_t``
+    is ``ray_t * radii`` in the same units as ``ray_t`` (world or normalised alike)."""
+
     origins: Tensor  # [n, 3] world
     dirs: Tensor  # [n, 3] world, unit
+    radii: Tensor | None = None  # [n] cone radius per unit ray_t; None: points, not footprints

@@ -219,3 +219,41 @@ def unproject_z_depth_opengl(
     m = _check_pose(world_from_cam)
     p_cam = pixel_directions_opengl(cam) * np.asarray(z_depth)[..., None]
     return p_cam @ m[:3, :3].T + m[:3, 3]
+
+
+def to_mipnerf_multiscale(src: Path, dst: Path, levels: int = 4) -> Path:
+    """mip-NeRF's multi-scale Blender layout of the nerflab dataset ``src``, made as mip-NeRF's
+    conversion script makes it: every image box-downsampled by 2, 4, 8 (``r_0_d1.png`` ...), each
+    frame with its own ``w``/``h`` and ``lossmult = 4^k`` (no ``scale`` key, no aabb), in
+    ``dst``."""
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    blender = to_blender_layout(src, Path(dst).parent / (Path(dst).name + "-blender"))
+    dst = Path(dst)
+    for split in ("train", "val", "test"):
+        meta = json.loads((blender / f"transforms_{split}.json").read_text())
+        frames = []
+        (dst / split).mkdir(parents=True, exist_ok=True)
+        for f in meta["frames"]:
+            img = np.asarray(Image.open(blender / (f["file_path"] + ".png")), np.float64)
+            name = Path(f["file_path"]).name
+            for k in range(levels):
+                h, w = img.shape[0] >> k, img.shape[1] >> k
+                small = img[: h << k, : w << k].reshape(h, 1 << k, w, 1 << k, -1).mean((1, 3))
+                stem = name if k == 0 else f"{name}_d{k}"
+                Image.fromarray(np.round(small).astype(np.uint8)).save(dst / split / f"{stem}.png")
+                frames.append(
+                    {
+                        "file_path": f"./{split}/{stem}",
+                        "transform_matrix": f["transform_matrix"],
+                        "w": w,
+                        "h": h,
+                        "lossmult": float(4**k),
+                    }
+                )
+        meta["frames"] = frames
+        (dst / f"transforms_{split}.json").write_text(json.dumps(meta))
+    return dst

@@ -10,12 +10,12 @@ contraction, distortion and appearance rules otherwise; the run records them in 
   to the nearest point of the box (the median over the training cameras).
 * capacity: the finest hash-grid level ``N_max = box side / f``; the paper model's frequencies
   ``L = ceil(log2(N_max / 2))``; a hash table of ``6 N_max^2`` entries, a power of two, capped.
-* sampling: one marching step per footprint along the box diagonal; occupancy cells of about 4
-  finest cells, 32 to 128 per side.
+* sampling: a march step per footprint along the diagonal; occupancy cells of ~4 finest cells.
 * view dependence: from synth's materials where known, else measured by the probe
   (:func:`nerf.adaptive.probe.probe_view_dependence`); a config that turned it off stays off.
 * background: the fixed colour behind transparent renders, else a learned model; a texture model
   resolves a training pixel's angle (``2 pi fl`` columns), at most :data:`MAX_BACKGROUND_LEVELS`.
+* footprint (hash-grid, ``"auto"``): on when the views' footprints spread over FOOTPRINT_SPAN.
 * contraction (hash-grid model, ``"auto"``): on for opaque images without silhouettes, off for an
   object against transparency; when on, the finest resolution is doubled.
 * distortion loss (hash-grid model, ``"auto"``): on, unless the space is not contracted and more
@@ -36,9 +36,12 @@ from nerf import config as C
 from nerf.adaptive import capacity
 from nerf.components.appearance import neighbour_colour_disagreement
 from nerf.components.background import BASE_ROWS
-from nerf.data.loader import SceneData, has_silhouettes
+from nerf.data.loader import SceneData, Views, has_silhouettes
 from nerf.models.registry import model_kind
 from pipeline.core.errors import ConfigError
+
+# footprint (hash-grid model, auto): on when the training views' footprints spread more than this
+FOOTPRINT_SPAN = 2.0
 
 
 @dataclass(frozen=True)
@@ -48,16 +51,44 @@ class Decision:
     reason: str
 
 
-def pixel_footprint(data: SceneData) -> float:
-    """Median over training cameras of (distance to the box) / focal length, in world units."""
-    v = data.splits["train"]
+def view_footprints(data: SceneData, v: Views) -> np.ndarray:
+    """``[n]`` each view's pixel footprint: (distance to the box) / focal length, world units."""
     lo, hi = np.array(data.box.lo), np.array(data.box.hi)
     eyes = v.poses[:, :3, 3]
     dist = np.linalg.norm(np.maximum(np.maximum(lo - eyes, 0.0), eyes - hi), axis=1)
     # a camera inside the box: its distance to the centre
     dist = np.where(dist > 0, dist, np.linalg.norm(eyes - (lo + hi) / 2, axis=1))
     fl = np.array([c.fl_x for c in v.cams])
-    return float(np.median(dist / fl))
+    return dist / fl
+
+
+def pixel_footprint(data: SceneData) -> float:
+    """Median over the (finest) training cameras of :func:`view_footprints`, in world units."""
+    return float(np.median(view_footprints(data, data.splits["train"])))
+
+
+def footprint_span(data: SceneData) -> float:
+    """How far the training views' pixel footprints spread: the ratio of their 90th to their 10th
+    percentile over every training view at every scale (1 for one distance and resolution)."""
+    f = np.concatenate([view_footprints(data, v) for v in data.at_all_scales("train") if len(v)])
+    return float(np.percentile(f, 90) / max(np.percentile(f, 10), 1e-300))
+
+
+def footprint(cfg: C.RunConfig, data: SceneData) -> tuple[bool, str]:
+    """Anti-aliasing by footprints (``field.footprint`` auto): on when :func:`footprint_span`
+    exceeds :data:`FOOTPRINT_SPAN` (views at several distances or resolutions), else off; a
+    config's on or off is kept."""
+    if cfg.field.footprint != "auto":
+        return cfg.field.footprint == "on", f"{cfg.field.footprint} in the configuration"
+    span = footprint_span(data)
+    scales = len(data.at_all_scales("train"))
+    what = (
+        f"the training views' pixel footprints span {span:.2f}x (90th / 10th percentile over "
+        f"{scales} scale{'s' if scales > 1 else ''})"
+    )
+    if span > FOOTPRINT_SPAN:
+        return True, f"{what}, more than {FOOTPRINT_SPAN:g}x: one point per sample would alias"
+    return False, f"{what}, at most {FOOTPRINT_SPAN:g}x: points suffice"
 
 
 def finest_resolution(box_side: float, footprint: float, lo: int = 32, hi: int = 4096) -> int:
@@ -316,6 +347,9 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
         t, why_t = table_decision(cfg.field, n_max, data)
         field["log2_table_size"] = t
         out.append(Decision("log2_table_size", t, why_t))
+        on, why_f = footprint(cfg, data)
+        field["footprint"] = "on" if on else "off"
+        out.append(Decision("footprint", on, why_f))
         steps = int(
             np.clip(math.ceil(2 * math.sqrt(3) * box_side / fp / 2), 64, cfg.sampling.march_steps)
         )
@@ -376,7 +410,11 @@ def decide(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decisio
 def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list[Decision]]:
     """Only the contraction and appearance rules, for a config without the adaptive rules whose
     settings say ``auto`` (the others are kept as they are)."""
-    out, sampling, data_changes = [], {}, {}
+    out, sampling, data_changes, field = [], {}, {}, {}
+    if model_kind(cfg).unbounded and cfg.field.footprint == "auto":
+        on, why = footprint(cfg, data)
+        field["footprint"] = "on" if on else "off"
+        out.append(Decision("footprint", on, why))
     if cfg.sampling.contraction == "auto":
         on, why = contraction(cfg, data)
         sampling["contraction"] = "on" if on else "off"
@@ -389,7 +427,7 @@ def decide_capture(cfg: C.RunConfig, data: SceneData) -> tuple[C.RunConfig, list
         on, why = appearance(cfg, data)
         data_changes["appearance"] = "on" if on else "off"
         out.append(Decision("appearance", on, why))
-    return C.replace(cfg, sampling=sampling, data=data_changes), out
+    return C.replace(cfg, field=field, sampling=sampling, data=data_changes), out
 
 
 def decisions_to_json(decisions: list[Decision]) -> list[dict]:

@@ -70,6 +70,19 @@ def grid_coords(x: Tensor) -> Tensor:
     return 0.5 * contract(x)
 
 
+def grid_scale(x: Tensor) -> Tensor:
+    """``[...]`` the isotropic local scale of :func:`grid_coords` at normalised points ``x``
+    ``[..., 3]``: how much a small footprint around ``x`` shrinks in grid coordinates (``1/2``
+    inside the cube; outside, with ``r = ||x||_inf``, the geometric mean of the radial ``1 / r^2``
+    and the two tangential ``(2 - 1/r) / r`` stretches, halved).
+
+    >>> grid_scale(torch.tensor([[0.5, 0.0, 0.0], [2.0, 0.0, 0.0]]))
+    tensor([0.5000, 0.1705])
+    """
+    r = torch.clamp(inf_norm(x), min=1.0)
+    return 0.5 * ((1.0 / r**2) * ((2.0 - 1.0 / r) / r) ** 2) ** (1.0 / 3.0)
+
+
 class Spacing(NamedTuple):
     """Per-ray stepping coordinate ``u(t)`` (module docstring); every field is ``[n, 1]``.
 

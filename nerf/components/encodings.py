@@ -34,6 +34,24 @@ def level_resolutions(levels: int, base: int, finest: int) -> list[int]:
     return [int(math.floor(base * b**i)) for i in range(levels)]
 
 
+def level_weights(std: Tensor, resolutions: list[int]) -> Tensor:
+    """``[m, L]`` Zip-NeRF's down-weighting of hash levels finer than a sample's footprint.
+
+    ``std`` ``[m]`` is the footprint's per-axis standard deviation in the grid's input units
+    (``[-1, 1]`` spans a level's ``N_l`` cells, so a cell is ``2 / N_l``); level ``l`` is weighted
+    by ``erf(1 / sqrt(8 s^2))`` with ``s = std * N_l / 2`` the footprint in that level's cells: 1
+    for a point (``std = 0``), 0.38 for a footprint of one cell, 0.04 for ten. The trilinear
+    interpolation of a level much finer than the footprint averages to about zero over it, which
+    is what this weight stands for (a cheap stand-in for integrating the level over the footprint).
+
+    >>> level_weights(torch.tensor([0.0, 2 / 16]), [16]).squeeze(1)
+    tensor([1.0000, 0.3829])
+    """
+    res = torch.tensor(resolutions, dtype=std.dtype, device=std.device)  # [L]
+    cells = std[:, None] * res[None, :] * 0.5  # [m, L] footprint in each level's cells
+    return torch.erf(1.0 / torch.clamp(math.sqrt(8.0) * cells, min=1e-12))
+
+
 def corner_offsets(device) -> Tensor:
     """``[8, 3]`` int64 offsets of a cell's corners (bit k of the corner index is axis k)."""
     c = torch.arange(8, device=device)

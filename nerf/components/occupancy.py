@@ -308,6 +308,13 @@ def _segments(
         active = active[still]
 
 
+def footprint_std(t: Tensor, radii: Tensor) -> Tensor:
+    """``[m]`` per-axis standard deviation of the footprint of samples at ``t`` ``[m]`` on rays of
+    cone radius ``radii`` ``[m]`` per unit ``t``: a disc of radius ``r`` has per-axis variance
+    ``r^2 / 4`` (:mod:`nerf.components.rays`)."""
+    return 0.5 * t * radii
+
+
 @torch.no_grad()
 def march_terminated(
     o: Tensor,
@@ -322,11 +329,13 @@ def march_terminated(
     eps: float,
     segment: int = 32,
     spacing: Spacing | None = None,
+    radii: Tensor | None = None,
 ) -> Packed:
     """Like :func:`march`, with early ray termination: rays advance ``segment`` steps at a time; a
     density-only pass per segment carries each ray's optical depth forward, samples behind
     transmittance ``eps`` are dropped and finished rays stop marching. ``density_fn`` takes
-    normalised points (a contracted model's contracts them itself)."""
+    normalised points (a contracted model's contracts them itself), and with ``radii`` ``[n]``
+    (cone radius per unit ``t``) each sample's footprint std ``t * radii / 2`` as well."""
     n = o.shape[0]
     u = _jitter(n, o.device, generator, jitter)
     tau_sum = torch.zeros(n, dtype=torch.float64, device=o.device)
@@ -335,7 +344,8 @@ def march_terminated(
         o, d, near, far, grid, step, u, tau_sum, eps, segment, spacing
     ):
         gid = active[ray]
-        sigma = density_fn(o[gid] + t[:, None] * d[gid])
+        x = o[gid] + t[:, None] * d[gid]
+        sigma = density_fn(x) if radii is None else density_fn(x, footprint_std(t, radii[gid]))
         w = weights_from_density_packed(
             sigma.double(), p.dt.double(), ray, tau_before=tau_sum[active]
         )
@@ -383,6 +393,7 @@ def render_terminated(
     eps: float,
     segment: int = RENDER_SEGMENT,
     spacing: Spacing | None = None,
+    radii: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, int]:
     """Gradient-free rendering with early termination: every ray's occupied samples are marched once
     (:func:`march`, unjittered), then evaluated ``segment`` samples of each ray at a time; colour,
@@ -395,7 +406,8 @@ def render_terminated(
     ``field``: ``(x, d) -> FieldOutput``, or a :class:`SplitField`, whose colour is then evaluated
     only for samples in front of transmittance ``eps`` with a non-zero weight (the samples of a
     round behind a ray's surface add at most ``eps`` of its colour; opacity and depth still count
-    them)."""
+    them). With ``radii`` ``[n]`` the field (or trunk) also gets each sample's footprint std
+    (:func:`footprint_std`)."""
     n = o.shape[0]
     rgb = torch.zeros(n, 3, device=o.device)
     acc = torch.zeros(n, 1, device=o.device)
@@ -417,11 +429,12 @@ def render_terminated(
         gid = active[ray]
         t = p.t[idx]
         x = o[gid] + t[:, None] * d[gid]
+        extra = () if radii is None else (footprint_std(t, radii[gid]),)
         if split:
-            h = field.trunk(x)
+            h = field.trunk(x, *extra)
             sigma = trunc_exp(h[:, 0].float())
         else:
-            out = field(x, d[gid])
+            out = field(x, d[gid], *extra)
             sigma = out.sigma[:, 0]
         pw = weights_from_density_packed(
             sigma.double(), p.dt[idx].double(), ray, tau_before=tau_sum[active]

@@ -79,6 +79,9 @@ class Views:
     poses: np.ndarray  # [n, 4, 4] OpenGL camera-to-world
     cams: list[Pinhole]
     depth_files: list[str | None] = field(default_factory=list)
+    # pixel footprint relative to the split's finest views (2: half the resolution, same camera)
+    scale: float = 1.0
+    lossmult: float = 1.0  # each pixel's weight in the loss (mip-NeRF's; scale^2 unless given)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -99,6 +102,13 @@ class SceneData:
     box_source: str = "aabb"
     box_reason: str = ""  # what was measured, for the run's decisions
     downscale_reason: str = ""  # why the images are read at ``downscale``
+    # multi-scale data (frames with ``scale`` / ``lossmult``): each split's views at coarser
+    # scales, coarsest last; ``splits`` holds the finest (:func:`scale_groups`)
+    coarser: dict[str, list[Views]] = field(default_factory=dict)
+
+    def at_all_scales(self, split: str) -> list[Views]:
+        """The split's views, one :class:`Views` per scale, finest first."""
+        return [self.splits[split], *self.coarser.get(split, [])]
 
 
 def _read_json(path: Path) -> dict:
@@ -346,13 +356,10 @@ def _composite(views: Views, has_alpha: bool, bg: tuple[float, float, float]) ->
     rgb = premult[..., :3]
     if alphas is not None:
         rgb = (rgb + (1.0 - alphas[..., None]) * np.asarray(bg, np.float32)).astype(np.float32)
-    return Views(
-        views.names,
-        np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
-        alphas,
-        views.poses,
-        views.cams,
-        views.depth_files,
+    return dataclasses.replace(
+        views,
+        images=np.ascontiguousarray(rgb) if len(views) else np.zeros((0, 1, 1, 3), np.float32),
+        alphas=alphas,
     )
 
 
@@ -521,9 +528,16 @@ def load_dataset(
         )
     frames = {**frames, "train": _used_training_frames(frames, cfg)}
     h = _dataset_files_hash(root)
-    premult, alpha_of = {}, {}
+    premult, alpha_of, coarse = {}, {}, {}
     for s in splits:
-        premult[s], alpha_of[s] = _load_split(root, meta, s, frames.get(s, []), k, h)
+        groups = scale_groups(frames.get(s, []), f"{root}: split {s!r}")
+        for g, (scale, lossmult, fs) in enumerate(groups):
+            views, alpha = _load_split(root, meta, s, fs, k, h)
+            views = dataclasses.replace(views, scale=scale, lossmult=lossmult)
+            if g == 0:
+                premult[s], alpha_of[s] = views, alpha
+            else:
+                coarse.setdefault(s, []).append(views)
     # the first non-empty split decides
     has_alpha = next((alpha_of[s] for s in splits if len(premult[s])), False)
     bg = background_colour(cfg.background, has_alpha)
@@ -533,9 +547,11 @@ def load_dataset(
         plain, plain_reason = plain_background(first.images[..., :3]) if first else (None, "")
     if plain is not None:
         premult = {s: _keyed(v, plain) for s, v in premult.items()}
+        coarse = {s: [_keyed(v, plain) for v in vs] for s, vs in coarse.items()}
         has_alpha, bg = True, tuple(float(x) for x in plain)
         log.info("%s: a plain background, made transparent: %s", root, plain_reason)
     loaded = {s: _composite(v, has_alpha, bg) for s, v in premult.items()}
+    coarse = {s: [_composite(v, has_alpha, bg) for v in vs] for s, vs in coarse.items()}
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}
     # the training views decide the box; a loader asked for other splits only (eval) uses those
     box_views = loaded["train"] if "train" in loaded else next(v for v in loaded.values())
@@ -553,7 +569,47 @@ def load_dataset(
         choice.source,
         choice.reason,
         k_reason,
+        coarse,
     )
+
+
+def _frame_scale(f: dict, where: str) -> tuple[float, float]:
+    """``(scale, lossmult)`` of a frame: its ``scale`` (else ``sqrt(lossmult)``, else 1) and its
+    ``lossmult`` (else ``scale^2``)."""
+    vals = {}
+    for key in ("scale", "lossmult"):
+        if key in f:
+            try:
+                vals[key] = float(f[key])
+            except (TypeError, ValueError):
+                vals[key] = float("nan")
+            if not (math.isfinite(vals[key]) and vals[key] > 0):
+                raise DatasetError(
+                    f"{where}: frame {f.get('file_path')}: {key} must be a positive number, "
+                    f"got {f[key]!r}"
+                )
+    scale = vals.get("scale", math.sqrt(vals.get("lossmult", 1.0)))
+    return scale, vals.get("lossmult", scale * scale)
+
+
+def scale_groups(frames: list[dict], where: str) -> list[tuple[float, float, list[dict]]]:
+    """A split's frames grouped by pixel footprint, finest first: ``(scale, lossmult, frames)``.
+
+    Frames that carry ``scale`` or ``lossmult`` (mip-NeRF's multi-scale layout, ``nerflab synth
+    --multiscale``) are grouped by scale, rescaled so that the finest group's is 1; a split without
+    them is one group of scale 1. Each group is loaded as one :class:`Views` (its frames share a
+    size), so a multi-scale split is not brought to one common size."""
+    if not any("scale" in f or "lossmult" in f for f in frames):
+        return [(1.0, 1.0, frames)] if frames else [(1.0, 1.0, [])]
+    by: dict[float, list[dict]] = {}
+    mult: dict[float, float] = {}
+    for f in frames:
+        scale, lossmult = _frame_scale(f, where)
+        key = round(scale, 6)
+        by.setdefault(key, []).append(f)
+        mult.setdefault(key, lossmult)
+    finest = min(by)
+    return [(key / finest, mult[key] / mult[finest], by[key]) for key in sorted(by)]
 
 
 DOWNSCALES = (1, 2, 4, 8, 16)
@@ -566,7 +622,7 @@ def downscale_of(root: Path, meta: dict, train: list[dict], cfg: DataConfig) -> 
     most :data:`AUTO_MAX_SIDE` pixels (read from its header; no image is decoded)."""
     if cfg.downscale:
         return cfg.downscale, "asked for"
-    path = _image_path(root, train[0]["file_path"])
+    path = _image_path(root, _finest_frame(train)["file_path"])
     try:
         head = read_image_header(path)
     except ImageError as e:
@@ -577,6 +633,11 @@ def downscale_of(root: Path, meta: dict, train: list[dict], cfg: DataConfig) -> 
         f"the training images are {side} px on their longer side; 1/{k} gives "
         f"{side // k} px (at most {AUTO_MAX_SIDE})"
     )
+
+
+def _finest_frame(frames: list[dict]) -> dict:
+    """The first frame of the finest scale (:func:`scale_groups`)."""
+    return scale_groups(frames, "training frames")[0][2][0]
 
 
 def _used_training_frames(frames: dict[str, list[dict]], cfg: DataConfig) -> list[dict]:
@@ -622,12 +683,13 @@ def dataset_identity(root: str | Path, cfg: DataConfig) -> DatasetIdentity:
             h.update(path.read_bytes())
         except OSError as e:
             raise DatasetError(f"{path}: cannot read: {e.strerror}") from e
-    first = _image_path(root, train[0]["file_path"])
+    finest = _finest_frame(train)
+    first = _image_path(root, finest["file_path"])
     try:
         head = read_image_header(first)
     except ImageError as e:
         raise DatasetError(str(e)) from e
-    stored = stored_order(meta, train[0], first)
+    stored = stored_order(meta, finest, first)
     iw, ih = (head.stored_width, head.stored_height) if stored else (head.width, head.height)
     k = downscale_of(root, meta, train, cfg)[0]
     ds_meta = _read_json(root / "meta.json") if (root / "meta.json").is_file() else {}

@@ -17,6 +17,7 @@ import torch
 from nerf import config as C
 from nerf.components.appearance import AppearanceTransforms
 from nerf.data.loader import SceneData, Views
+from nerf.engine.raypool import RayPool
 from nerf.models.base import TrainingCallback
 
 
@@ -142,8 +143,7 @@ class Run:
     autocast: Callable | None
     step: int  # steps done
     clock: TrainClock
-    # training pool: origins, dirs, rgb [n_pool, 3] each
-    rays: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    rays: RayPool  # the training pool (nerf.engine.raypool)
     val_views: Views  # the validation split (the training split when there is none)
     meta: dict  # meta.json as written
     pending_times: list[float] = field(default_factory=list)  # training times to checkpoint at

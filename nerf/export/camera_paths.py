@@ -17,12 +17,10 @@ Paths (every camera looks at ``p`` with up ``u``, :func:`pipeline.core.conventio
   ``generate_ellipse_path``, with a circle for the ellipse): at distance ``d`` the elevation
   ``e(theta) = e_lo + (e_hi - e_lo) (1 - cos theta) / 2`` sweeps once per revolution between the
   cameras' low and high elevation (10th and 90th percentile), so the loop closes.
+* :func:`dolly_poses`: straight towards ``p`` along the first camera's direction, from
+  :data:`DOLLY_FROM` to :data:`DOLLY_TO` times ``d`` at equal steps (footprints shrink on the way).
 
-Example::
-
-    >>> poses = np.stack([look_at_opengl((3 * np.cos(a), 3 * np.sin(a), 1.0), (0, 0, 0))
-    ...                   for a in range(8)])
-    >>> orbit = orbit_poses(poses, np.zeros(3), 30)   # [30, 4, 4]
+Example: ``orbit_poses(poses, np.zeros(3), 30)`` is ``[30, 4, 4]``.
 """
 
 from __future__ import annotations
@@ -31,7 +29,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from pipeline.core.conventions import look_at_opengl
+from pipeline.core.conventions import DOLLY_FROM, DOLLY_TO, dolly_line, look_at_opengl
 
 MIN_HORIZONTAL = 1e-6  # a horizontal direction shorter than this (relative) is degenerate
 
@@ -150,15 +148,29 @@ def spiral_poses(
     )
 
 
-PathKind = Literal["orbit", "spiral"]
-PATH_KINDS: tuple[PathKind, ...] = ("orbit", "spiral")
+def dolly_poses(
+    poses: np.ndarray, centre, n: int, start: float = DOLLY_FROM, end: float = DOLLY_TO
+) -> np.ndarray:
+    """``[n, 4, 4]`` the dolly of the module docstring
+    (:func:`pipeline.core.conventions.dolly_line` at the mean distance ``d``, with up ``u``)."""
+    ring = camera_ring(poses, centre)
+    towards = _unit(
+        np.asarray(poses, np.float64)[0, :3, 3] - ring.centre, "the first camera's direction"
+    )
+    return dolly_line(ring.centre, towards, float(ring.distances.mean()), n, start, end, ring.up)
+
+
+PathKind = Literal["orbit", "spiral", "dolly"]
+PATH_KINDS: tuple[PathKind, ...] = ("orbit", "spiral", "dolly")
 
 
 def path_poses(kind: PathKind, poses: np.ndarray, centre, n: int) -> np.ndarray:
-    """``[n, 4, 4]`` the path ``kind`` (:func:`orbit_poses` or :func:`spiral_poses`) of the
-    training ``poses``."""
+    """``[n, 4, 4]`` the path ``kind`` (:func:`orbit_poses`, :func:`spiral_poses` or
+    :func:`dolly_poses`) of the training ``poses``."""
     if kind == "orbit":
         return orbit_poses(poses, centre, n)
     if kind == "spiral":
         return spiral_poses(poses, centre, n)
+    if kind == "dolly":
+        return dolly_poses(poses, centre, n)
     raise ValueError(f"unknown camera path {kind!r} (known: {', '.join(PATH_KINDS)})")

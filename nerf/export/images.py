@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,16 +224,38 @@ def render_run(
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     allow_outside_root: bool = False,
+    scale: float = 1.0,
 ) -> dict:
     """Render ``split`` views (or ``path="spiral"``) of a trained run into ``out_dir`` atomically,
     holding its lock (see the module docstring). Each view's files are named by
     :func:`view_stems` (unique, inside ``out_dir``); ``allow_outside_root``: read a dataset whose
-    frames name files outside it, whatever the run's setting."""
+    frames name files outside it, whatever the run's setting; ``scale``: every camera at 1/scale
+    of its resolution (:func:`scaled_camera`)."""
     out_dir = refuse_non_directory(out_dir)
+    if not (math.isfinite(scale) and scale > 0):
+        raise RunDirError(f"scale must be a positive number, got {scale}")
     with directory_lock(out_dir, "render output"):
         return _render_locked(
-            run_dir, out_dir, split, path, n_frames, data_dir, limit, progress, allow_outside_root
+            run_dir,
+            out_dir,
+            split,
+            path,
+            n_frames,
+            data_dir,
+            limit,
+            progress,
+            allow_outside_root,
+            scale,
         )
+
+
+def scaled_camera(cam: Pinhole, scale: float) -> Pinhole:
+    """``cam`` at 1/``scale`` of its resolution (sides rounded, at least 1 pixel): the same view
+    with pixels ``scale`` times wider (the footprint the rays carry grows with them)."""
+    if scale == 1.0:
+        return cam
+    w, h = (max(1, int(round(x / scale))) for x in (cam.w, cam.h))
+    return cam.resized(w, h)
 
 
 def _render_locked(
@@ -245,6 +268,7 @@ def _render_locked(
     limit: int | None,
     progress: Callable[[int, int], None] | None,
     allow_outside_root: bool = False,
+    scale: float = 1.0,
 ) -> dict:
     """:func:`render_run` once the lock of ``out_dir`` is held."""
     if path is not None and path not in PATH_KINDS:
@@ -269,6 +293,7 @@ def _render_locked(
         names = view_stems(views.names, RENDER_SUFFIXES)
     if limit is not None:
         poses, cams, names, sources = poses[:limit], cams[:limit], names[:limit], sources[:limit]
+    cams = [scaled_camera(c, scale) for c in cams]
     times = []
     with atomic_directory(out_dir) as tmp:
         for k, (pose, cam, name) in enumerate(zip(poses, cams, names)):
@@ -287,6 +312,7 @@ def _render_locked(
             "run_dir": str(run_dir),
             "split": split if path is None else None,
             "path": path,
+            "scale": scale,
             "frames": [
                 {
                     "name": n,

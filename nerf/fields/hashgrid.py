@@ -2,6 +2,10 @@
 
 Inputs are points in the normalised box (``[-1, 1]^3``; a contracted model passes grid
 coordinates) and unit directions; ``sigma`` is a density per normalised unit (1/length).
+
+Footprints (``std`` ``[n]``, optional everywhere): each sample's per-axis footprint standard
+deviation in the same units as ``x``; with it the hash levels finer than the footprint are
+down-weighted (:func:`nerf.components.encodings.level_weights`), without it every sample is a point.
 """
 
 from __future__ import annotations
@@ -10,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from nerf.components.colour import OPPONENT
-from nerf.components.encodings import HashGrid, sh_band_window, sh_encode
+from nerf.components.encodings import HashGrid, level_weights, sh_band_window, sh_encode
 from nerf.components.tinymlp import mlp
 from nerf.components.volume import trunc_exp
 from nerf.config import HashGridFieldConfig
@@ -83,20 +87,27 @@ class FastField(nn.Module):
             sh = sh * self.sh_window
         return sh.to(dtype)
 
-    def _trunk(self, x: Tensor) -> Tensor:
-        return mlp(self.density_net, self.grid(x) if self.grid is not None else x)
+    def _trunk(self, x: Tensor, std: Tensor | None = None) -> Tensor:
+        if self.grid is None:
+            return mlp(self.density_net, x)
+        feats = self.grid(x)  # [n, L * F], level-major
+        if std is not None:
+            n, lf = feats.shape
+            w = level_weights(std.to(torch.float32), self.grid.resolutions)  # [n, L]
+            feats = (feats.view(n, -1, lf // w.shape[1]) * w[..., None].to(feats.dtype)).view(n, lf)
+        return mlp(self.density_net, feats)
 
-    def density(self, x: Tensor) -> Tensor:
+    def density(self, x: Tensor, std: Tensor | None = None) -> Tensor:
         """``[n, 3] -> [n]`` density (per normalised unit length)."""
-        return trunc_exp(self._trunk(x)[:, 0].float())
+        return trunc_exp(self._trunk(x, std)[:, 0].float())
 
-    def trunk(self, x: Tensor) -> Tensor:
+    def trunk(self, x: Tensor, std: Tensor | None = None) -> Tensor:
         """``[n, 3] -> [n, 1 + geo_dim]``: the density logit and the geometry features (see
         :meth:`colour`)."""
-        return self._trunk(x)
+        return self._trunk(x, std)
 
-    def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
-        h = self._trunk(x)
+    def forward(self, x: Tensor, d: Tensor, std: Tensor | None = None) -> FieldOutput:
+        h = self._trunk(x, std)
         return FieldOutput(self.colour(h, d), trunc_exp(h[:, :1].float()))
 
     def colour(self, h: Tensor, d: Tensor) -> Tensor:

@@ -14,6 +14,9 @@ cells the occupancy grid marks empty are skipped. Early ray termination (:func:`
 rays advance a segment of steps at a time with a density-only pass without gradients; samples
 behind transmittance ``early_stop_eps`` are dropped and finished rays stop, before the full pass.
 
+Footprints (``HashGridFieldConfig.footprint`` on, rays with ``radii``): each sample's is
+``t * radii / 2`` per axis (contracted: times :func:`~nerf.components.contraction.grid_scale`).
+
 Contracted models (``SamplingConfig.contraction``, for captures whose background is real): the field
 and the occupancy grid live in the grid coordinates ``contract(x) / 2`` of
 :mod:`nerf.components.contraction`, every ray is marched from its origin to effectively infinity, at
@@ -31,11 +34,12 @@ import torch
 from torch import Tensor
 
 from nerf.components.background import BackgroundModel, EnvironmentTexture
-from nerf.components.contraction import grid_coords, ray_spacing
+from nerf.components.contraction import grid_coords, grid_scale, ray_spacing
 from nerf.components.occupancy import (
     RENDER_SEGMENT,
     OccupancyGrid,
     SplitField,
+    footprint_std,
     march_terminated,
     render_terminated,
 )
@@ -98,6 +102,7 @@ class FastModel(RadianceModel):
             )
         )
         self.coarse, self.fine = self.field, None  # the trainer's and loaders' view of the fields
+        self.footprint = field_cfg.footprint == "on"  # an unresolved auto is off
 
     def training_callbacks(self, generator: torch.Generator | None) -> list[TrainingCallback]:
         """Before each step: the direction warm-up and the occupancy-grid update."""
@@ -137,14 +142,14 @@ class FastModel(RadianceModel):
                 step, self.field.density, generator, s.occupancy_update_every, s.occupancy_warmup
             )
 
-    def _contracted_field(self, x: Tensor, d: Tensor) -> FieldOutput:
-        return self.field(grid_coords(x), d)
+    def _contracted_field(self, x: Tensor, d: Tensor, std: Tensor | None = None) -> FieldOutput:
+        return self.field(grid_coords(x), d, None if std is None else std * grid_scale(x))
 
-    def _contracted_density(self, x: Tensor) -> Tensor:
-        return self.field.density(grid_coords(x))
+    def _contracted_density(self, x: Tensor, std: Tensor | None = None) -> Tensor:
+        return self.field.density(grid_coords(x), None if std is None else std * grid_scale(x))
 
-    def _contracted_trunk(self, x: Tensor) -> Tensor:
-        return self.field.trunk(grid_coords(x))
+    def _contracted_trunk(self, x: Tensor, std: Tensor | None = None) -> Tensor:
+        return self.field.trunk(grid_coords(x), None if std is None else std * grid_scale(x))
 
     def forward(
         self, rays: RayBatch, generator: torch.Generator | None = None, train: bool = False
@@ -152,6 +157,7 @@ class FastModel(RadianceModel):
         o, d, near, far = normalise_rays(rays, self.box)
         n = o.shape[0]
         s = self.sampling
+        radii = rays.radii if self.footprint else None  # [n] or None: points
         jitter = train and s.perturb
         # contracted: every ray runs from its origin to FAR (nerf.components.contraction), not only
         # through the box
@@ -176,6 +182,7 @@ class FastModel(RadianceModel):
                 s.early_stop_eps,
                 segment=RENDER_SEGMENT,
                 spacing=sp,
+                radii=radii,
             )
             return RenderResult(
                 composite_to_world(composite_from_sums(rgb, acc, dep, bg), self.box),
@@ -195,6 +202,7 @@ class FastModel(RadianceModel):
                 density,
                 s.early_stop_eps,
                 spacing=sp,
+                radii=radii,
             )
         else:
             p = self.grid.sampling(o, d, near, far, self.step, generator, jitter, sp)
@@ -207,7 +215,10 @@ class FastModel(RadianceModel):
             comp = Composite(rgb, zeros, zeros, zeros)
             return RenderResult(composite_to_world(comp, self.box), None, 0.0)
         x = o[p.ray_ids] + p.t[:, None] * d[p.ray_ids]
-        out = field(x, d[p.ray_ids])
+        if radii is None:
+            out = field(x, d[p.ray_ids])
+        else:
+            out = field(x, d[p.ray_ids], footprint_std(p.t, radii[p.ray_ids]))
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided

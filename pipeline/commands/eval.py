@@ -116,4 +116,15 @@ def run(a: argparse.Namespace) -> int:
         f"{a.out}: PSNR {s['psnr']:.2f} dB{app}, SSIM {s['ssim']:.3f}{extra} over {s['n_views']} "
         f"test views; report {a.out}/index.html"
     )
+    if s.get("by_scale"):
+        scales = ", ".join(f"1/{g['scale']:g} {g['psnr']:.2f}" for g in s["by_scale"])
+        print(
+            f"{a.out}: PSNR by scale {scales} dB; mean over the {len(s['by_scale'])} scales "
+            f"{s['psnr_scales_mean']:.2f} dB, SSIM {s['ssim_scales_mean']:.3f}"
+        )
+    if s.get("flicker_ratio") is not None:
+        print(
+            f"{a.out}: dolly flicker {s['flicker']:.4f} (the truth's {s['flicker_truth']:.4f}: "
+            f"{s['flicker_ratio']:.2f}x)"
+        )
     return 0

@@ -50,7 +50,8 @@ def _image_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--path",
         choices=PATH_KINDS,
-        help="render a camera path instead of dataset views (orbit: a circle at the training "
+        help="render a camera path instead of dataset views (dolly: far to near towards the "
+        "centre; orbit: a circle at the training "
         "cameras' mean distance and height; spiral: rising and sinking between their elevations)",
     )
     p.add_argument(
@@ -61,6 +62,13 @@ def _image_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--data", help="dataset directory (default: the one the run was trained on)")
     p.add_argument("--limit", type=positive_int, help="render only the first N views (1 or more)")
+    p.add_argument(
+        "--scale",
+        type=positive_float,
+        default=1.0,
+        help="render each camera at 1/S of its resolution, its pixel footprint S times larger "
+        "(2, 4, 8: a multi-scale benchmark's coarser scales; below 1: larger images; default 1)",
+    )
     p.add_argument(
         "--allow-outside-root",
         action="store_true",
@@ -89,6 +97,7 @@ def render_images(a: argparse.Namespace) -> int:
             limit=a.limit,
             progress=progress,
             allow_outside_root=a.allow_outside_root,
+            scale=a.scale,
         )
     print(
         f"{a.out}: {len(info['frames'])} views, {info['render_s_median']:.2f} s per view (median)"

@@ -69,8 +69,12 @@ def ssim(pred: np.ndarray, truth: np.ndarray) -> float:
     a, b = _check_pair(pred, truth, "ssim")
     if a.ndim != 3:
         raise MetricError(f"ssim: expected [h, w, c] images, got {a.shape}")
-    if min(a.shape[:2]) < 7:
-        raise MetricError(f"ssim: images of {a.shape[:2]} are smaller than the 7x7 window")
+    side = min(a.shape[:2])
+    if side < 3:
+        raise MetricError(f"ssim: images of {a.shape[:2]} are smaller than the 3x3 window")
+    # the gaussian window (sigma 1.5) spans 11 pixels; a smaller image gets the largest odd window
+    # that fits, its sigma shrunk with it (a multi-scale benchmark's 1/8 images)
+    win = min(SSIM_WINDOW, side if side % 2 else side - 1)
     return float(
         structural_similarity(
             a,
@@ -78,10 +82,14 @@ def ssim(pred: np.ndarray, truth: np.ndarray) -> float:
             channel_axis=-1,
             data_range=1.0,
             gaussian_weights=True,
-            sigma=1.5,
+            sigma=1.5 * win / SSIM_WINDOW,
+            win_size=win,
             use_sample_covariance=False,
         )
     )
+
+
+SSIM_WINDOW = 11  # skimage's gaussian window for sigma 1.5: 2 * int(3.5 sigma + 0.5) + 1
 
 
 def depth_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict:
@@ -144,3 +152,22 @@ def colour_errors(pred: np.ndarray, truth: np.ndarray) -> dict:
         "delta_e": float(np.mean(np.linalg.norm(la - lb, axis=-1))),
         "chroma_bias": float(np.mean(chroma_a - chroma_b)),
     }
+
+
+def flicker(frames) -> float:
+    """Temporal flicker of ``T >= 2`` frames (``[T, h, w, c]`` or ``[T, h, w]``, or a sequence of
+    equal-shaped images; sRGB values in [0, 1], what a viewer sees):
+    ``1 / (T - 1) sum_t mean |I_{t+1} - I_t|``. A static scene under a slow camera move changes
+    little from frame to frame; aliasing adds shimmer on top, so a render's flicker is read against
+    the ground truth's own along the same path.
+
+    >>> flicker([np.zeros((2, 2, 3)), np.ones((2, 2, 3)), np.zeros((2, 2, 3))])
+    1.0
+    """
+    shapes = {np.shape(f) for f in frames}
+    if len(shapes) != 1:
+        raise MetricError(f"flicker: the frames must share one shape, got {sorted(shapes)}")
+    f = np.asarray(frames, np.float64)
+    if f.ndim not in (3, 4) or len(f) < 2:
+        raise MetricError(f"flicker: expected [T >= 2, h, w(, c)] frames, got {f.shape}")
+    return float(np.mean(np.abs(np.diff(f, axis=0))))

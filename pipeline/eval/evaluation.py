@@ -341,6 +341,7 @@ def score_views(
             keep_images=True,
             pose_map=source.pose_map,
             allow_outside_root=allow_outside_root,
+            dolly=True,
         )
     except RunDirError as e:
         raise EvalError(str(e)) from e

@@ -156,6 +156,31 @@ def decision_items(decisions: list[dict] | None) -> str:
     )
 
 
+def scales_table(s: dict) -> str:
+    """The per-scale figures of a multi-scale test split (nothing for a single scale), and the
+    dolly's flicker where it was measured."""
+    out = ""
+    if s.get("by_scale"):
+        rows = "".join(
+            f"<tr><td>1/{g['scale']:g}</td><td>{g['image_size'][0]}x{g['image_size'][1]}</td>"
+            f"<td>{g['n_views']}</td><td>{_fmt(g['psnr'], 2)}</td><td>{_fmt(g['ssim'])}</td></tr>"
+            for g in s["by_scale"]
+        )
+        out += (
+            "<h2>By scale</h2><table id='scales'><tr><th>scale</th><th>size</th><th>views</th>"
+            f"<th>PSNR</th><th>SSIM</th></tr>{rows}<tr><td>mean</td><td></td><td></td>"
+            f"<td><b>{_fmt(s['psnr_scales_mean'], 2)}</b></td>"
+            f"<td><b>{_fmt(s['ssim_scales_mean'])}</b></td></tr></table>"
+        )
+    if s.get("flicker_ratio") is not None:
+        out += (
+            f"<p id='flicker'>Dolly flicker (mean absolute frame-to-frame difference): "
+            f"{_fmt(s['flicker'], 4)}, the truth's {_fmt(s['flicker_truth'], 4)} "
+            f"(<b>{_fmt(s['flicker_ratio'], 2)}x</b>).</p>"
+        )
+    return out
+
+
 def appearance_line(s: dict) -> str:
     """The appearance protocols beside the raw PSNR (``psnr_affine``, ``psnr_lr``; nothing for a
     record without them)."""
@@ -297,6 +322,7 @@ depth abs-rel {_fmt(s.get("depth_abs_rel"), 4)}, mask IoU {_fmt(s.get("mask_iou"
 trained {_fmt(m.get("train_seconds"), 1)} s ({m.get("steps")} steps), rendering \
 {_fmt(s["render_s_median"], 2)} s per view.{geometry_line(s)}</p>
 {appearance_line(s)}
+{scales_table(s)}
 {unscored_items(m)}
 {geometry_section(m)}
 <h2>Stages</h2><table class='stages'><tr><th>stage</th><th>what</th><th>time</th></tr>\

@@ -1,7 +1,9 @@
 """Score a trained run on held-out views (in memory): the shared core of ``nerflab eval`` and the
 trade-off and benchmark scripts.
 
-Protocol: each test camera is rendered at the dataset's (downscaled) resolution; prediction and
+Protocol: each test camera is rendered at the dataset's (downscaled) resolution (every scale of a
+multi-scale split: rows carry their ``scale``, the summary's headline figures are the finest
+scale's, ``by_scale`` and ``psnr_scales_mean`` / ``ssim_scales_mean`` the rest); prediction and
 truth are composited over the run's background with the training rule and sRGB-encoded; PSNR and
 SSIM follow :mod:`pipeline.core.metrics`. Depth (z along the optical axis, where the rendered
 opacity is at least :data:`nerf.inference.OPACITY_FOR_DEPTH`) is compared with synth's exact depth
@@ -35,6 +37,7 @@ from nerf.inference import OPACITY_FOR_DEPTH, masked_z_depth, open_run
 from pipeline.core import metrics
 from pipeline.core.errors import DatasetError
 from pipeline.core.imageio import srgb_from_linear
+from pipeline.eval.dolly import dolly_flicker
 
 PROTOCOL = {
     "colour_space": "sRGB (IEC 61966-2-1) of linear RGB clipped to [0, 1]",
@@ -100,13 +103,16 @@ def evaluate_run(
     keep_images: bool = False,
     pose_map=None,
     allow_outside_root: bool = False,
+    dolly: bool = False,
 ) -> dict:
     """Render and score ``split`` views. Returns ``{"views": [...], "summary": {...}, "protocol":
     ...}``.
 
     ``pose_map``: a :class:`pipeline.core.sim3.Sim3` taking the truth's cameras into the model's
     frame (a model trained on recovered poses); predicted depths are mapped back to the truth's
-    units.
+    units. ``dolly``: also score the dataset's dolly, if it has one
+    (:func:`pipeline.eval.dolly.dolly_flicker`: ``flicker``, ``flicker_truth``, ``flicker_ratio``
+    in the summary).
     """
 
     cfg, model, ckpt, meta, ac, _, _ = open_run(run_dir, checkpoint)
@@ -115,10 +121,74 @@ def evaluate_run(
     if allow_outside_root:  # the run's setting, or the caller's (nerf.data.frame_paths)
         data_cfg = dataclasses.replace(data_cfg, allow_outside_root=True)
     data = load_dataset(data_root, data_cfg, splits=(split,))
-    views = data.splits[split]
-    if not len(views):
+    groups = [v for v in data.at_all_scales(split) if len(v)]
+    if not groups:
         raise DatasetError(f"{data_root}: the dataset has no {split!r} views to evaluate")
-    n = len(views) if limit is None else min(limit, len(views))
+    rows, images, names = [], [], []
+    for views in groups:
+        n = len(views) if limit is None else min(limit, len(views))
+        r, im = _score_group(model, cfg, ac, data, data_root, views, n, pose_map, keep_images)
+        rows += r
+        images += im
+        names += views.names[:n]
+    views = groups[0]
+    finest = [r for r in rows if r["scale"] == views.scale]
+    summary = {
+        **_means(finest),
+        "n_views": len(finest),
+        "render_s_median": float(np.median([r["render_s"] for r in rows])),
+        "image_size": [views.cams[0].w, views.cams[0].h],
+        "checkpoint_step": ckpt["step"],
+        "train_seconds": ckpt.get("elapsed_s"),
+    }
+    if len(groups) > 1:
+        summary["by_scale"] = [
+            {
+                "scale": v.scale,
+                "image_size": [v.cams[0].w, v.cams[0].h],
+                **_means([r for r in rows if r["scale"] == v.scale]),
+                "n_views": sum(r["scale"] == v.scale for r in rows),
+            }
+            for v in groups
+        ]
+        for key in ("psnr", "ssim"):
+            summary[f"{key}_scales_mean"] = float(np.mean([g[key] for g in summary["by_scale"]]))
+    fl = (
+        dolly_flicker(model, data_root, data.downscale, cfg.train.chunk_rays, ac, pose_map)
+        if dolly
+        else None
+    )
+    if fl is not None:
+        summary.update(fl)
+    result = {
+        "views": rows,
+        "summary": summary,
+        "protocol": PROTOCOL,
+        "split": split,
+        "frames": names,
+        "config": cfg,
+        "meta": meta,
+    }
+    if keep_images:
+        result["images"] = images
+    return result
+
+
+MEAN_KEYS = ("psnr", "psnr_affine", "psnr_lr", "ssim", "delta_e", "chroma_bias")
+
+
+def _means(rows: list[dict]) -> dict:
+    """The mean of each image metric over ``rows`` (depth and mask ones over the rows that have
+    them, None where none has)."""
+    out = {k: float(np.mean([r[k] for r in rows])) for k in MEAN_KEYS}
+    for key in ("depth_abs_rel", "depth_rmse", "mask_iou"):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        out[key] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def _score_group(model, cfg, ac, data, data_root, views, n, pose_map, keep_images):
+    """Rows (and kept images) of the first ``n`` views of one scale group."""
     rows, images = [], []
     for i in range(n):
         pose, cam = views.poses[i], views.cams[i]
@@ -131,6 +201,7 @@ def evaluate_run(
         truth = srgb_from_linear(views.images[i])
         row = {
             "name": views.names[i],
+            "scale": views.scale,
             "psnr": metrics.psnr(pred, truth),
             "psnr_affine": psnr_affine(pred, truth),
             "psnr_lr": psnr_left_right(pred, truth),
@@ -160,31 +231,4 @@ def evaluate_run(
         rows.append(row)
         if keep_images:
             images.append({"pred": pred, "truth": truth, "opacity": acc, "z": z})
-    summary = {
-        "n_views": n,
-        "psnr": float(np.mean([r["psnr"] for r in rows])),
-        "psnr_affine": float(np.mean([r["psnr_affine"] for r in rows])),
-        "psnr_lr": float(np.mean([r["psnr_lr"] for r in rows])),
-        "ssim": float(np.mean([r["ssim"] for r in rows])),
-        "delta_e": float(np.mean([r["delta_e"] for r in rows])),
-        "chroma_bias": float(np.mean([r["chroma_bias"] for r in rows])),
-        "render_s_median": float(np.median([r["render_s"] for r in rows])),
-        "image_size": [views.cams[0].w, views.cams[0].h],
-        "checkpoint_step": ckpt["step"],
-        "train_seconds": ckpt.get("elapsed_s"),
-    }
-    for key in ("depth_abs_rel", "depth_rmse", "mask_iou"):
-        vals = [r[key] for r in rows if r.get(key) is not None]
-        summary[key] = float(np.mean(vals)) if vals else None
-    result = {
-        "views": rows,
-        "summary": summary,
-        "protocol": PROTOCOL,
-        "split": split,
-        "frames": [views.names[i] for i in range(n)],
-        "config": cfg,
-        "meta": meta,
-    }
-    if keep_images:
-        result["images"] = images
-    return result
+    return rows, images

@@ -39,7 +39,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 import torch
 
-from nerf.components.rays import render_image_rays, view_rays
+from nerf.components.rays import pixel_radii, render_image_rays, view_rays
 from nerf.config import DataConfig
 from nerf.data.loader import load_dataset
 from nerf.export.camera_paths import orbit_poses
@@ -232,6 +232,7 @@ def render_view_blocks(
     surface)."""
     t0 = time.perf_counter()
     o, d = view_rays(pose, cam)
+    radii = torch.from_numpy(pixel_radii(cam))  # [h, w]: footprints follow the zoom
     dev = model.background.device
     rows = max(1, chunk // cam.w)
     parts = []
@@ -240,7 +241,12 @@ def render_view_blocks(
             return None
         parts.append(
             render_image_rays(
-                model, o[r0 : r0 + rows].to(dev), d[r0 : r0 + rows].to(dev), chunk, autocast
+                model,
+                o[r0 : r0 + rows].to(dev),
+                d[r0 : r0 + rows].to(dev),
+                chunk,
+                autocast,
+                radii[r0 : r0 + rows].to(dev),
             )
         )
     rgb = torch.cat([p["rgb"] for p in parts]).cpu().numpy()

@@ -52,9 +52,11 @@ def test_old_flat_field_tables_still_load(legacy, preset):
     expected = C.get_preset(preset)
     if (
         preset == "fast"
-    ):  # runs written before the direction warm-up and the opponent colour basis trained
-        # without them, and load so
-        expected = C.replace(expected, field={"dir_warmup_steps": 0, "color_basis": "rgb"})
+    ):  # runs written before the direction warm-up, the opponent colour basis and footprints
+        # trained without them, and load so
+        expected = C.replace(
+            expected, field={"dir_warmup_steps": 0, "color_basis": "rgb", "footprint": "off"}
+        )
     assert C.from_dict(json.loads(json.dumps(d))) == expected
 
 
@@ -65,7 +67,8 @@ def test_old_flat_field_table_drops_the_other_kinds_keys_whatever_their_values()
     assert (
         C.from_dict(d).field
         == C.replace(
-            C.get_preset("fast"), field={"dir_warmup_steps": 0, "color_basis": "rgb"}
+            C.get_preset("fast"),
+            field={"dir_warmup_steps": 0, "color_basis": "rgb", "footprint": "off"},
         ).field
     )
 

@@ -42,7 +42,7 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
 @pytest.mark.parametrize(
     "preset,legacy,changes",
     [
-        # old runs had no direction warm-up and an RGB colour head
+        # old runs had no direction warm-up, an RGB colour head and no footprints
         # (keys they lack read as their defaults)
         (
             "fast",
@@ -53,6 +53,7 @@ def _old_run_dir(path, preset, legacy_field, field_changes):
                 "hidden_width": 8,
                 "dir_warmup_steps": 0,
                 "color_basis": "rgb",
+                "footprint": "off",
             },
         ),
         (

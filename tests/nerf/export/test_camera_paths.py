@@ -137,8 +137,8 @@ def test_path_poses_names_the_paths_and_refuses_others():
     np.testing.assert_array_equal(
         path_poses("orbit", train, np.zeros(3), 5), orbit_poses(train, np.zeros(3), 5)
     )
-    with pytest.raises(ValueError, match="unknown camera path 'dolly'"):
-        path_poses("dolly", train, np.zeros(3), 5)
+    with pytest.raises(ValueError, match="unknown camera path 'zoom'"):
+        path_poses("zoom", train, np.zeros(3), 5)
 
 
 @pytest.mark.parametrize(
