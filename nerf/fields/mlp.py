@@ -14,7 +14,14 @@ go through one 128-unit ReLU layer to a sigmoid RGB.
 
 Density activation: softplus by default (as mip-NeRF), the paper's ReLU as
 ``density_activation = "relu"`` (docs/decisions.md#nerf-softplus-density).
-Entry points: :func:`make_field`, :class:`NerfMLP`, :func:`positional_encoding`.
+``encoding = "ipe"``: mip-NeRF's integrated positional encoding (Barron et al. 2021, Eq. 14) of a
+Gaussian of mean ``mu`` and diagonal variance ``v`` (:mod:`nerf.components.frustum`):
+    gamma(mu, v) = (mu, sin(f_l mu) exp(-f_l^2 v / 2), cos(f_l mu) exp(-f_l^2 v / 2), ...)
+with the same ``f_l = 2^l pi`` and layout as gamma(p), so it is gamma(mu) at ``v = 0`` and the
+layer shapes do not depend on the encoding. ``forward(x, d, var)`` takes it; ``var = None`` (a
+point, as mesh export and the viewer ask) is the plain gamma(x).
+Entry points: :func:`make_field`, :class:`NerfMLP`, :func:`positional_encoding`,
+:func:`integrated_positional_encoding`.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from nerf.config import MlpFieldConfig
+from pipeline.core.errors import ConfigError
 
 
 class FieldOutput(NamedTuple):
@@ -45,10 +53,39 @@ def positional_encoding(p: Tensor, n_freqs: int, include_input: bool = True) -> 
     """
     if n_freqs == 0:
         return p if include_input else p[..., :0]
-    freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi  # [L]
-    ang = p[..., None, :] * freqs[:, None]  # [..., L, D]
+    ang = p[..., None, :] * _frequencies(n_freqs, p)[:, None]  # [..., L, D]
     enc = torch.stack([torch.sin(ang), torch.cos(ang)], -2).flatten(-3)  # [..., L * 2 * D]
     return torch.cat([p, enc], -1) if include_input else enc
+
+
+def _frequencies(n_freqs: int, like: Tensor) -> Tensor:
+    """``[L]`` the frequencies ``f_l = 2^l pi`` of gamma, in ``like``'s dtype and device."""
+    return (2.0 ** torch.arange(n_freqs, device=like.device, dtype=like.dtype)) * math.pi
+
+
+def integrated_positional_encoding(
+    mean: Tensor, var_diag: Tensor, n_freqs: int, include_input: bool = True
+) -> Tensor:
+    """mip-NeRF's IPE (Eq. 14): the expected gamma of a Gaussian with a diagonal covariance.
+
+    ``E[sin(f x)] = sin(f mu) exp(-f^2 v / 2)`` for ``x ~ N(mu, v)`` (and cos alike), with the
+    frequencies and layout of :func:`positional_encoding`; the identity part is ``mean``.
+    Frequencies much finer than the Gaussian's width fade to 0 instead of aliasing.
+
+    Args:
+        mean: ``[..., D]`` the Gaussians' means.
+        var_diag: ``[..., D]`` their variances per coordinate (clamped at 0).
+    Returns:
+        ``[..., D * (include_input + 2 n_freqs)]``, equal to ``positional_encoding(mean)`` where
+        ``var_diag = 0``; the features are bounded by 1 in magnitude for any variance.
+    """
+    if n_freqs == 0:
+        return mean if include_input else mean[..., :0]
+    f = _frequencies(n_freqs, mean)[:, None]  # [L, 1]
+    ang = mean[..., None, :] * f  # [..., L, D]
+    fade = torch.exp(-0.5 * var_diag.clamp_min(0.0)[..., None, :] * f**2)  # [..., L, D] in [0, 1]
+    enc = torch.stack([torch.sin(ang) * fade, torch.cos(ang) * fade], -2).flatten(-3)
+    return torch.cat([mean, enc], -1) if include_input else enc  # [..., D * (1 + 2 L)]
 
 
 def _to_compute_dtype(x: Tensor) -> Tensor:
@@ -63,11 +100,21 @@ def encoded_size(dim: int, n_freqs: int, include_input: bool) -> int:
 
 
 class NerfMLP(nn.Module):
-    """The paper's MLP field. ``forward(x, d) -> FieldOutput``."""
+    """The paper's MLP field. ``forward(x, d, var=None) -> FieldOutput``.
+
+    ``integrates_frustums`` (``encoding = "ipe"``) asks the model for each sample's frustum
+    Gaussian: ``x`` its mean, ``var`` its diagonal variance (:mod:`nerf.models.vanilla`).
+    """
 
     def __init__(self, cfg: MlpFieldConfig):
         super().__init__()
+        if cfg.encoding == "ipe" and not cfg.positional_encoding:
+            raise ConfigError(
+                "field.encoding = 'ipe' integrates the positional encoding, which "
+                "field.positional_encoding = False switches off: choose one of them"
+            )
         self.cfg = cfg
+        self.integrates_frustums = cfg.encoding == "ipe"
         if cfg.positional_encoding:
             self.x_dim = encoded_size(3, cfg.pos_freqs, cfg.include_input)
             self.d_dim = (
@@ -87,17 +134,24 @@ class NerfMLP(nn.Module):
         self.color_hidden = nn.Linear(cfg.width + self.d_dim, cfg.color_width)
         self.color_out = nn.Linear(cfg.color_width, 3)
 
-    def encode_x(self, x: Tensor) -> Tensor:
+    def encode_x(self, x: Tensor, var: Tensor | None = None) -> Tensor:
+        """gamma(x), or with ``var`` and ``encoding = "ipe"`` the IPE of ``N(x, diag(var))``."""
         c = self.cfg
-        return positional_encoding(x, c.pos_freqs, c.include_input) if c.positional_encoding else x
+        if not c.positional_encoding:
+            return x
+        if var is not None and self.integrates_frustums:
+            return integrated_positional_encoding(x, var, c.pos_freqs, c.include_input)
+        return positional_encoding(x, c.pos_freqs, c.include_input)
 
     def encode_d(self, d: Tensor) -> Tensor:
         c = self.cfg
         return positional_encoding(d, c.dir_freqs, c.include_input) if c.positional_encoding else d
 
-    def forward(self, x: Tensor, d: Tensor) -> FieldOutput:
-        """x: ``[..., 3]`` normalised positions; d: ``[..., 3]`` unit directions."""
-        ex = _to_compute_dtype(self.encode_x(x))
+    def forward(self, x: Tensor, d: Tensor, var: Tensor | None = None) -> FieldOutput:
+        """x: ``[..., 3]`` normalised positions (the frustums' means with ``var``); d: ``[..., 3]``
+        unit directions; var: ``[..., 3]`` the frustums' diagonal variances (normalised units
+        squared), read by ``encoding = "ipe"`` only; None: points (plain gamma(x))."""
+        ex = _to_compute_dtype(self.encode_x(x, var))
         h = ex
         skip = False
         for i, layer in enumerate(self.trunk):

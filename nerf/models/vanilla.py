@@ -5,6 +5,14 @@ Frames: world rays ``o + t d`` (unit ``d``) are mapped into the *normalised scen
 ``x_n = (x - centre) / scale`` in which the padded AABB fits ``[-1, 1]^3``; ``t_n = t / scale``.
 Fields and densities live in that normalised frame, so the same network and the same optical
 depths describe a scene of size 1e-3 or 1e4. Depths are returned in world units.
+
+Fields are called ``field(x, d)`` at the sample points. A field with ``integrates_frustums``
+(mip-NeRF's IPE, :class:`nerf.fields.mlp.NerfMLP`) is called ``field(x, d, var)``: ``x`` the mean
+and ``var`` the diagonal variance of the Gaussian of each sample's interval ``[s_i, e_i]``
+(:func:`nerf.components.volume.intervals_from_samples`) in the ray's cone of radius
+``radii * t_n`` (:func:`nerf.components.frustum.conical_frustum_gaussian`). The radii need no
+rescaling: the footprint is ``r t = (r t_n) scale``. Rays without radii (``RayBatch.radii`` None)
+take radius 0: the variance along the ray only.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ from typing import Callable, NamedTuple
 import torch
 from torch import Tensor, nn
 
+from nerf.components.frustum import conical_frustum_gaussian
 from nerf.components.samplers import ray_aabb, sample_pdf, stratified_samples
 from nerf.components.volume import (
     Composite,
@@ -49,18 +58,35 @@ def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tenso
     return o, rays.dirs, b.near, b.far
 
 
-def _evaluate(field: Field, o: Tensor, d: Tensor, t: Tensor) -> FieldOutput:
-    x = o[:, None, :] + t[..., None] * d[:, None, :]  # [n, N, 3]
-    dd = d[:, None, :].expand_as(x)
-    out = field(x.reshape(-1, 3), dd.reshape(-1, 3))
+def _evaluate(
+    field: Field,
+    o: Tensor,  # [n, 3] normalised
+    d: Tensor,  # [n, 3] unit
+    t: Tensor,  # [n, N] sorted t_n
+    starts: Tensor,  # [n, N] the samples' intervals
+    ends: Tensor,  # [n, N]
+    radii: Tensor | None,  # [n] cone radius per unit t; None: radius 0
+) -> FieldOutput:
+    """The field at the samples, or (``integrates_frustums``) over their intervals' frustums."""
     n, m = t.shape
+    if getattr(field, "integrates_frustums", False):
+        r = radii[:, None] if radii is not None else torch.zeros_like(t[:, :1])  # [n, 1]
+        g = conical_frustum_gaussian(d[:, None, :], starts, ends, r.to(t))
+        x = o[:, None, :] + g.mean  # [n, N, 3]
+        dd = d[:, None, :].expand_as(x)
+        out = field(x.reshape(-1, 3), dd.reshape(-1, 3), g.var.reshape(-1, 3))
+    else:
+        x = o[:, None, :] + t[..., None] * d[:, None, :]  # [n, N, 3]
+        dd = d[:, None, :].expand_as(x)
+        out = field(x.reshape(-1, 3), dd.reshape(-1, 3))
     return FieldOutput(out.rgb.reshape(n, m, 3), out.sigma.reshape(n, m))
 
 
-def _composite(field_out: FieldOutput, t: Tensor, near: Tensor, far: Tensor, bg: Tensor | None):
-    starts, ends = intervals_from_samples(t, near, far)
+def _composite(
+    field_out: FieldOutput, t: Tensor, starts: Tensor, ends: Tensor, bg: Tensor | None
+) -> tuple[Composite, Tensor]:
     w = weights_from_density(field_out.sigma, starts, ends)
-    return composite(w.weights, field_out.rgb, t, bg), w.weights, starts, ends
+    return composite(w.weights, field_out.rgb, t, bg), w.weights
 
 
 def render_rays(
@@ -77,19 +103,23 @@ def render_rays(
 
     The fine network is evaluated at all ``n_coarse + n_fine`` samples, sorted (paper Sec. 5.2).
     ``train`` enables stratified jitter and random inverse-CDF samples; rendering is deterministic.
+    Fields with ``integrates_frustums`` see each sample's frustum in the cone of ``rays.radii``
+    (module docstring).
     """
     o, d, near, far = normalise_rays(rays, box)
     perturb = train and cfg.perturb
     t_c = stratified_samples(near, far, cfg.n_coarse, generator, perturb)
-    out_c = _evaluate(coarse, o, d, t_c)
-    comp_c, w_c, starts, ends = _composite(out_c, t_c, near, far, background)
+    starts, ends = intervals_from_samples(t_c, near, far)
+    out_c = _evaluate(coarse, o, d, t_c, starts, ends, rays.radii)
+    comp_c, w_c = _composite(out_c, t_c, starts, ends, background)
     if not cfg.hierarchical or fine is None:
         return RenderResult(composite_to_world(comp_c, box), None, float(cfg.n_coarse))
     edges = torch.cat([starts, ends[:, -1:]], -1)
     t_f = sample_pdf(edges, w_c, cfg.n_fine, generator, perturb)
     t_all = torch.sort(torch.cat([t_c, t_f], -1), -1).values
-    out_f = _evaluate(fine, o, d, t_all)
-    comp_f, _, _, _ = _composite(out_f, t_all, near, far, background)
+    starts_f, ends_f = intervals_from_samples(t_all, near, far)
+    out_f = _evaluate(fine, o, d, t_all, starts_f, ends_f, rays.radii)
+    comp_f, _ = _composite(out_f, t_all, starts_f, ends_f, background)
     return RenderResult(
         composite_to_world(comp_f, box),
         composite_to_world(comp_c, box),

@@ -142,6 +142,15 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="learn a per-training-image colour transform (exposure, white balance); novel views "
         "render with identity (auto: decided from the data)",
     )
+    p.add_argument(
+        "--encoding",
+        choices=["pe", "ipe"],
+        help="how the paper's field encodes positions: pe, the paper's positional encoding of "
+        "each sample point; ipe, mip-NeRF's integrated positional encoding of each sample's cone "
+        "frustum through its pixel, which fades the frequencies finer than the pixel's footprint "
+        "(anti-aliasing across distances and resolutions; paper presets only, refused on "
+        "hash-grid presets; default: the preset's, pe)",
+    )
     abl = p.add_argument_group("ablation switches (paper Table 2)")
     abl.add_argument("--no-pe", action="store_true", help="no positional encoding")
     abl.add_argument(
@@ -172,6 +181,19 @@ def refuse_another_preset(out: str, trained: str, asked: str | None) -> None:
         f"{out}: the run was trained with preset {trained!r}, not {asked!r}; --resume continues "
         f"the run's own config.json, so --preset {asked} would be ignored: resume without "
         f"--preset{same}, or train preset {asked} into another --out"
+    )
+
+
+def refuse_encoding_of_another_field(cfg: C.RunConfig) -> None:
+    """A :class:`~pipeline.core.errors.ConfigError` when ``--encoding`` is given for a field that
+    has no such setting (the hash grid is its own encoding)."""
+    if hasattr(cfg.field, "encoding"):
+        return
+    paper = sorted(n for n, p in C.PRESETS.items() if hasattr(p.field, "encoding"))
+    raise ConfigError(
+        f"--encoding chooses the encoding of the paper's MLP field; preset {cfg.preset!r} trains "
+        f"the {cfg.field.kind!r} field, whose hash grid is its encoding: drop --encoding, or "
+        f"train one of the presets {paper}"
     )
 
 
@@ -206,6 +228,9 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["view_dependence"] = False
     if a.pos_freqs is not None:
         fi["pos_freqs"] = a.pos_freqs
+    if getattr(a, "encoding", None) is not None:
+        refuse_encoding_of_another_field(cfg)
+        fi["encoding"] = a.encoding
     if getattr(a, "table_budget_mb", None) is not None:
         fi["table_budget_mb"] = a.table_budget_mb
     sa = _given(
