@@ -57,11 +57,11 @@ def render_image_rays(
     """
     h, w, _ = origins.shape
     o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-    r = radii.reshape(-1) if radii is not None else None
+    rad = radii.reshape(-1) if radii is not None else None
     rgb, acc, depth = [], [], []
     for i in range(0, o.shape[0], chunk):
         batch = RayBatch(
-            o[i : i + chunk], d[i : i + chunk], r[i : i + chunk] if r is not None else None
+            o[i : i + chunk], d[i : i + chunk], rad[i : i + chunk] if rad is not None else None
         )
         if autocast is not None:
             with autocast():

@@ -143,6 +143,13 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         "render with identity (auto: decided from the data)",
     )
     p.add_argument(
+        "--footprint",
+        choices=["auto", "on", "off"],
+        help="anti-alias the hash grid by each ray's pixel footprint, fading the levels finer "
+        "than it (hash-grid presets; auto: on when the training views' footprints span more "
+        "than 2x: several distances or resolutions, a multi-scale dataset)",
+    )
+    p.add_argument(
         "--encoding",
         choices=["pe", "ipe"],
         help="how the paper's field encodes positions: pe, the paper's positional encoding of "
@@ -233,6 +240,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         fi["encoding"] = a.encoding
     if getattr(a, "table_budget_mb", None) is not None:
         fi["table_budget_mb"] = a.table_budget_mb
+    if getattr(a, "footprint", None) is not None:
+        fi["footprint"] = a.footprint
     sa = _given(
         n_coarse=a.n_coarse,
         n_fine=a.n_fine,

@@ -153,3 +153,25 @@ def test_training_and_eval_on_a_multiscale_split(multiscale, tmp_path):
     assert s["psnr_scales_mean"] == pytest.approx(np.mean([g["psnr"] for g in s["by_scale"]]))
     assert s["psnr"] == s["by_scale"][0]["psnr"]
     assert all(math.isfinite(g["ssim"]) for g in s["by_scale"])
+
+
+def test_rendering_in_chunks_passes_each_chunk_its_own_radii():
+    from nerf.components.rays import render_image_rays
+    from nerf.models.fast import FastModel
+    from nerf.types import SceneBox
+
+    torch.manual_seed(0)
+    cfg = C.HashGridFieldConfig(levels=4, log2_table_size=10, hidden_width=16, footprint="on")
+    model = FastModel(cfg, C.SamplingConfig(march_steps=32), SceneBox((-1,) * 3, (1,) * 3), None)
+    with torch.no_grad():
+        model.field.grid.table.normal_()
+    model.eval()
+    o = torch.tensor([0.0, 0.0, 3.0]).expand(4, 5, 3).contiguous()
+    d = torch.nn.functional.normalize(
+        torch.rand(4, 5, 3) * 0.2 - torch.tensor([0.1, 0.1, 1.0]), dim=-1
+    )
+    radii = torch.linspace(0.0, 0.05, 20).reshape(4, 5)
+    whole = render_image_rays(model, o, d, 64, radii=radii)["rgb"]
+    chunked = render_image_rays(model, o, d, 3, radii=radii)["rgb"]
+    torch.testing.assert_close(chunked, whole)
+    assert not torch.allclose(render_image_rays(model, o, d, 64)["rgb"], whole)
