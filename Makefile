@@ -84,7 +84,7 @@ comma := ,
 space := $(subst ,, )
 
 .PHONY: help venv llvm synth pose train render video view export pipeline geometry-table batch \
-  ablation capture-study tradeoff bench bench-update bench-nerf bench-roofline lint docs test \
+  ablation capture-study multiscale tradeoff bench bench-update bench-nerf bench-roofline lint docs test \
   test-slow test-all clean
 
 ## this list of every target and variable
@@ -224,6 +224,10 @@ ablation: venv
 ## what each capture artefact costs, into runs/capture-study (QUICK=1: under an hour; else about two)
 capture-study: venv
 	$(BIN)/nerflab capture-study --out runs/capture-study $(if $(QUICK),--quick) $(if $(MINUTES),--minutes $(MINUTES))
+
+## the multi-scale benchmark (4 scales, near and far cameras, a dolly) into runs/multiscale (~25 min)
+multiscale: venv
+	$(BIN)/nerflab multiscale --out runs/multiscale $(if $(MINUTES),--minutes $(MINUTES)) $(if $(PRESET),--preset $(PRESET))
 
 ## tradeoff: more nerflab tradeoff flags
 TRADEOFF_ARGS ?=

@@ -36,7 +36,7 @@ from pipeline.commands import (
 )
 from pipeline.commands.args import HelpFormatter, add_common_arguments
 from pipeline.commands.benchmarks import bench, bench_speed, roofline
-from pipeline.commands.studies import ablation, capture_study, tradeoff
+from pipeline.commands.studies import ablation, capture_study, multiscale_bench, tradeoff
 from pipeline.core.errors import EXIT_USER_ERROR, Interrupted, NerflabError
 from pipeline.core.fsutil import refuse_output_over_inputs, user_os_error_message
 
@@ -85,6 +85,11 @@ COMMANDS: tuple[tuple[str, ModuleType, str], ...] = (
         "capture-study",
         capture_study,
         "what each capture artefact costs and each handling feature buys",
+    ),
+    (
+        "multiscale",
+        multiscale_bench,
+        "the multi-scale benchmark: anti-aliasing by pixel footprints against points",
     ),
     (
         "bench",
