@@ -46,6 +46,13 @@ SUITE = [
     # every data-driven decision (bounds, view dependence, background) is made from the images.
     {"scene": "default", "layout": "blender", **_CASE},
     {"scene": "glossy", "layout": "blender", **_CASE},
+    # The multi-scale benchmark (synth --multiscale: 4 scales, near and far cameras, the dolly),
+    # trained on the true cameras; psnr and ssim are the means over the scales.
+    {
+        "scene": "default",
+        "multiscale": True,
+        **{**_CASE, "res": 128, "spp": 32, "steps": 1500, "downscale": 1},
+    },
 ]
 # metric: (direction, floor of the tolerance). direction +1: higher is better.
 METRICS = {
@@ -61,6 +68,9 @@ METRICS = {
     # carry none)
     "chamfer_l1": (-1, 0.15),
     "fscore_1pct": (+1, 0.03),
+    # multi-scale: the worst scale's PSNR and the dolly's flicker over the truth's
+    "psnr_worst_scale": (+1, 0.3),
+    "flicker_ratio": (-1, 0.1),
 }
 # compared relatively
 RATIO_KEYS = {
@@ -116,8 +126,10 @@ def case_config(case: dict) -> C.RunConfig:
 
 def case_name(case: dict) -> str:
     """``default`` for a nerflab dataset, ``default-blender`` for the same scene in a foreign
-    layout."""
+    layout, ``default-multiscale`` for its multi-scale benchmark."""
     layout = case.get("layout", "nerflab")
+    if case.get("multiscale"):
+        return f"{case['scene']}-multiscale"
     return case["scene"] if layout == "nerflab" else f"{case['scene']}-{layout}"
 
 
@@ -130,15 +142,20 @@ def run_case(case: dict, out: Path) -> dict:
         case["scene"],
         root / "data",
         RenderConfig(
-            res=case["res"], views=case["views"], spp=case["spp"], seed=case["seed"], layout=layout
+            res=case["res"],
+            views=case["views"],
+            spp=case["spp"],
+            seed=case["seed"],
+            layout=layout,
+            multiscale=case.get("multiscale", False),
         ),
         force=True,
     )
     synth_s = time.perf_counter() - t0
     rep, pose_s = {}, None
-    if (
-        layout == "nerflab"
-    ):  # the foreign layouts are trained as a user would, on the cameras they come with
+    # the foreign layouts are trained as a user would, on the cameras they come with; the
+    # multi-scale benchmark measures the fields, on the true cameras
+    if layout == "nerflab" and not case.get("multiscale"):
         t0 = time.perf_counter()
         rep = run_pose(root / "data", root / "pose", PoseConfig(seed=case["seed"]))
         pose_s = time.perf_counter() - t0
@@ -147,9 +164,12 @@ def run_case(case: dict, out: Path) -> dict:
     m = run_eval(root / "run", root / "eval")
     truth = (rep.get("truth") or {}).get("summary") or {}
     box = json.loads((root / "run" / "meta.json").read_text())["box"]
+    s = m["summary"]
     return {
-        "psnr": m["summary"]["psnr"],
-        "ssim": m["summary"]["ssim"],
+        "psnr": s.get("psnr_scales_mean", s["psnr"]),
+        "ssim": s.get("ssim_scales_mean", s["ssim"]),
+        "psnr_worst_scale": min(g["psnr"] for g in s["by_scale"]) if s.get("by_scale") else None,
+        "flicker_ratio": s.get("flicker_ratio"),
         "pose_rot_deg": (truth.get("rotation_error_deg") or {}).get("mean"),
         "box_side": max(h - lo for lo, h in zip(box["lo"], box["hi"])),
         "chamfer_l1": m["summary"].get("chamfer_l1"),
