@@ -34,6 +34,10 @@ PROBE_HOLDOUT = 4
 # diffuse scene's own gain from the direction in the probe's short fits
 # (docs/decisions.md#nerf-view-dependence-probe)
 PROBE_MARGIN_DB = 0.5
+# the pair of fits runs with each of these seeds, and view dependence is on only when every pair
+# shows the margin: one pair's gain varies by +-2 dB with the seed on a scene textured everywhere
+# (docs/decisions.md#nerf-view-dependence-probe); a pair that says off ends the probe
+PROBE_SEEDS = (0, 1)
 PROBE_MIN_MARCH = 64  # the probe's marching steps along the box diagonal, at least
 
 
@@ -53,14 +57,21 @@ def settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decisio
             "view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on"
         )
     t0 = time.perf_counter()
-    with_vd, without, what = probe_view_dependence(cfg, data)
-    on = with_vd > without + PROBE_MARGIN_DB
+    pairs, on = [], True
+    for seed in PROBE_SEEDS:
+        with_vd, without, what = probe_view_dependence(cfg, data, seed)
+        pairs.append(
+            f"seed {seed}: {with_vd:.2f} dB with the view direction, {without:.2f} without"
+        )
+        if not with_vd > without + PROBE_MARGIN_DB:
+            on = False
+            break
     return Decision(
         "view_dependence",
         on,
         f"probe on {what} ({PROBE_STEPS} steps each, {time.perf_counter() - t0:.1f} s): "
-        f"{with_vd:.2f} dB with the view direction, {without:.2f} dB without -> "
-        f"{'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more)",
+        f"{'; '.join(pairs)} -> {'on' if on else 'off'} (on needs {PROBE_MARGIN_DB} dB more with "
+        f"each of {len(PROBE_SEEDS)} seeds)",
     )
 
 

@@ -505,3 +505,23 @@ def test_a_first_kernel_build_is_not_charged_to_the_time_budget(
     assert len(calls) == 1
     assert res.seconds < 1.5
     assert json.loads((tmp_path / "run" / "meta.json").read_text())["train_seconds"] < 1.5
+
+
+@pytest.mark.parametrize(
+    "gains, on, pairs",
+    [((1.0, 0.9), True, 2), ((1.0, 0.2), False, 2), ((-2.0, 3.0), False, 1), ((0.4,), False, 1)],
+)
+def test_view_dependence_needs_the_margin_with_every_seed(monkeypatch, gains, on, pairs):
+    from nerf.adaptive.rules import Decision
+
+    calls = []
+
+    def probe(cfg, data, seed=0):
+        calls.append(seed)
+        return 20.0 + gains[len(calls) - 1], 20.0, "3 held-out training views"
+
+    monkeypatch.setattr(probe_mod, "probe_view_dependence", probe)
+    monkeypatch.setattr(probe_mod, "PROBE_SEEDS", (0, 1)[: max(len(gains), 1)])
+    d = probe_mod.settle_view_dependence(PROBE_FAST, None, Decision("view_dependence", None, "x"))
+    assert d.value is on and calls == list(range(pairs))
+    assert d.reason.count("seed ") == pairs and ("-> on" if on else "-> off") in d.reason
