@@ -68,9 +68,19 @@ def pixel_footprint(data: SceneData) -> float:
 
 
 def footprint_span(data: SceneData) -> float:
-    """How far the training views' pixel footprints spread: the ratio of their 90th to their 10th
-    percentile over every training view at every scale (1 for one distance and resolution)."""
-    f = np.concatenate([view_footprints(data, v) for v in data.at_all_scales("train") if len(v)])
+    """How far the training views' pixel footprints spread: the ratio of the 90th to the 10th
+    percentile, over every training view at every scale, of (distance to the box centre) / focal
+    length (1 for one distance and resolution). The centre, not the nearest point of the box: a
+    hand-held capture's cameras stand at about one distance from what they look at, but some of
+    them close to the box's edge, whose distance to it says nothing about their footprint."""
+    centre = (np.array(data.box.lo) + np.array(data.box.hi)) / 2
+    f = np.concatenate(
+        [
+            np.linalg.norm(v.poses[:, :3, 3] - centre, axis=1) / np.array([c.fl_x for c in v.cams])
+            for v in data.at_all_scales("train")
+            if len(v)
+        ]
+    )
     return float(np.percentile(f, 90) / max(np.percentile(f, 10), 1e-300))
 
 

@@ -175,3 +175,17 @@ def test_rendering_in_chunks_passes_each_chunk_its_own_radii():
     chunked = render_image_rays(model, o, d, 3, radii=radii)["rgb"]
     torch.testing.assert_close(chunked, whole)
     assert not torch.allclose(render_image_rays(model, o, d, 64)["rgb"], whole)
+
+
+def test_footprint_span_reads_the_distance_to_the_centre_not_to_the_box_edge(tiny_sphere):
+    import dataclasses
+
+    from nerf.types import SceneBox
+
+    data = load_dataset(tiny_sphere)
+    r = float(np.median(np.linalg.norm(data.splits["train"].poses[:, :3, 3], axis=1)))
+    # a box whose faces nearly reach the cameras (a capture's SfM box): the distances to its
+    # nearest points spread widely, the distances to what the cameras look at do not
+    wide = dataclasses.replace(data, box=SceneBox((-0.9 * r,) * 3, (0.9 * r,) * 3))
+    assert footprint_span(wide) < 1.2
+    assert footprint(C.replace(SMALL_FAST, field={"footprint": "auto"}), wide)[0] is False
