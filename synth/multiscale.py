@@ -27,14 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import imageio
-from pipeline.core.conventions import DOLLY_FROM, DOLLY_TO, Pinhole
+from pipeline.core.conventions import DOLLY_FILE, DOLLY_FROM, DOLLY_TO, Pinhole
 
 SCALES = (1, 2, 4, 8)  # pixel footprints; scale 2^k is written with the suffix _d{k}
 NAMING = "_d{k}: 1/2^k"
 DIVISOR = SCALES[-1]  # w and h must be multiples of the coarsest scale
 DOLLY_FRAMES = 24
 DOLLY_DIR = "dolly"
-DOLLY_FILE = "transforms_dolly.json"
 
 
 def level_name(name: str, level: int) -> str:

@@ -50,6 +50,7 @@ from nerf.data.plain_background import background_alpha, plain_background
 from nerf.types import SceneBox, box_side
 from pipeline.core.colmap_io import model_files
 from pipeline.core.conventions import (
+    DOLLY_FILE,
     Pinhole,
     checked_world_from_cam,
     focus_point,
@@ -175,18 +176,32 @@ LAYOUT_READERS: tuple[Callable[[Path], tuple[str, dict, dict[str, list[dict]]] |
 )
 
 
+def _with_dolly(root: Path, found: tuple[str, dict, dict[str, list[dict]]]):
+    """``found`` with the split ``"dolly"``: the frames of ``root/transforms_dolly.json`` (a
+    multi-scale benchmark's dolly with its truth), when the file is there."""
+    path = root / DOLLY_FILE
+    if not path.is_file():
+        return found
+    frames = read_json_object(path, DatasetError).get("frames")
+    if not isinstance(frames, list):
+        raise DatasetError(f"{path}: no frames list")
+    layout, meta, splits = found
+    return layout, meta, {**splits, "dolly": frames}
+
+
 def _frames_by_split(root: Path) -> tuple[str, dict, dict[str, list[dict]]]:
-    """(layout, top-level meta, {split: frames}) of the first layout whose files ``root`` holds."""
+    """(layout, top-level meta, {split: frames}) of the first layout whose files ``root`` holds
+    (and the split ``"dolly"`` of :func:`_with_dolly`)."""
     for read in LAYOUT_READERS[:2]:
         found = read(root)
         if found is not None:
-            return found
+            return _with_dolly(root, found)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset directory not found")
     for read in LAYOUT_READERS[2:]:
         found = read(root)
         if found is not None:
-            return found
+            return _with_dolly(root, found)
     raise DatasetError(
         f"{root}: no transforms.json, transforms_train.json or COLMAP model (cameras + images "
         f".bin/.txt in it, sparse/0 or colmap/sparse/0); not a dataset directory"
@@ -232,6 +247,10 @@ class _Frame(NamedTuple):
 def _frame_labels(root: Path, meta: dict, split: str, frames: list[dict]) -> list[str]:
     """``"<json file>: frame <index in that file's frames> (<file_path>)"`` of each frame, for
     messages."""
+    if split == "dolly":
+        return [
+            f"{root / DOLLY_FILE}: frame {i} ({f.get('file_path')})" for i, f in enumerate(frames)
+        ]
     if "colmap_model" in meta:
         ext = model_files(Path(meta["colmap_model"]))
         return [

@@ -168,6 +168,8 @@ _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", *_DIS
 
 
 DOLLY_FROM, DOLLY_TO = 2.5, 0.8  # a dolly's first and last distance to its target, in radii
+# a dataset's dolly with its truth (Blender-format frames; the split "dolly" of nerf's loader)
+DOLLY_FILE = "transforms_dolly.json"
 
 
 def dolly_line(

@@ -120,7 +120,7 @@ def evaluate_run(
     data_cfg = cfg.data
     if allow_outside_root:  # the run's setting, or the caller's (nerf.data.frame_paths)
         data_cfg = dataclasses.replace(data_cfg, allow_outside_root=True)
-    data = load_dataset(data_root, data_cfg, splits=(split,))
+    data = load_dataset(data_root, data_cfg, splits=(split, "dolly") if dolly else (split,))
     groups = [v for v in data.at_all_scales(split) if len(v)]
     if not groups:
         raise DatasetError(f"{data_root}: the dataset has no {split!r} views to evaluate")
@@ -154,7 +154,7 @@ def evaluate_run(
         for key in ("psnr", "ssim"):
             summary[f"{key}_scales_mean"] = float(np.mean([g[key] for g in summary["by_scale"]]))
     fl = (
-        dolly_flicker(model, data_root, data.downscale, cfg.train.chunk_rays, ac, pose_map)
+        dolly_flicker(model, data.splits["dolly"], cfg.train.chunk_rays, ac, pose_map)
         if dolly
         else None
     )

@@ -189,3 +189,19 @@ def test_footprint_span_reads_the_distance_to_the_centre_not_to_the_box_edge(tin
     wide = dataclasses.replace(data, box=SceneBox((-0.9 * r,) * 3, (0.9 * r,) * 3))
     assert footprint_span(wide) < 1.2
     assert footprint(C.replace(SMALL_FAST, field={"footprint": "auto"}), wide)[0] is False
+
+
+def test_the_dolly_is_a_split_of_the_loader_inside_the_dataset_root(multiscale, tmp_path):
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(multiscale, root)
+    test = json.loads((root / "transforms_test.json").read_text())
+    frames = [f for f in test["frames"] if f["lossmult"] == 1.0]
+    (root / "transforms_dolly.json").write_text(json.dumps({**test, "frames": frames}))
+    views = load_dataset(root, splits=("dolly",)).splits["dolly"]
+    assert len(views) == len(frames) and views.images.shape[1] == 32
+    bad = [{**frames[0], "file_path": "../outside"}]
+    (root / "transforms_dolly.json").write_text(json.dumps({**test, "frames": bad}))
+    with pytest.raises(DatasetError, match=r"transforms_dolly.json: frame 0 .*outside"):
+        load_dataset(root, splits=("dolly",))
