@@ -186,15 +186,15 @@ def row(case: str, variant: str, run_dir: Path) -> dict:
         "psnr_affine": s.get("psnr_affine"),
         "depth_abs_rel": s.get("depth_abs_rel"),
         # what the run decided (auto) or was told
-        "appearance": _decision(train_meta, "appearance"),
+        "appearance": decision_value(train_meta, "appearance"),
         # the probe's answer (the capture has no meta)
-        "view_dependence": _decision(train_meta, "view_dependence"),
+        "view_dependence": decision_value(train_meta, "view_dependence"),
         "steps": train_meta.get("steps"),
         "train_s": train_meta.get("train_seconds") or metrics.get("train_seconds"),
     }
 
 
-def _decision(meta: dict, name: str):
+def decision_value(meta: dict, name: str):
     return next(
         (
             d.get("value")
@@ -343,7 +343,7 @@ COLUMNS = (
 )
 
 
-def _fmt(v) -> str:
+def table_cell(v) -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
@@ -353,6 +353,6 @@ def _fmt(v) -> str:
 
 def table(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(_fmt(r.get(k)) for k in COLUMNS) + " |" for r in rows]
+    lines += ["| " + " | ".join(table_cell(r.get(k)) for k in COLUMNS) + " |" for r in rows]
     failed = [f"- {r['case']}-{r['variant']}: {r['error']}" for r in rows if r.get("error")]
     return "\n".join(lines + (["", "Failed steps:", *failed] if failed else [])) + "\n"

@@ -28,12 +28,13 @@ from pathlib import Path
 
 from pipeline.core.fsutil import (
     directory_lock,
+    read_json_or,
     refuse_non_directory,
     write_json_atomic,
     write_text_atomic,
 )
 from pipeline.orchestrate.runner import synth_command
-from pipeline.studies.artefact_study import StudyStepError, _decision, _fmt, _read, run_steps
+from pipeline.studies.artefact_study import StudyStepError, decision_value, run_steps, table_cell
 
 SCENES = ("default", "glossy")
 # (name, multi-scale data, preset (None: the study's), extra train arguments)
@@ -83,14 +84,14 @@ def plan(
 
 def row(scene: str, name: str, run_dir: Path) -> dict:
     """One table row from the run's meta.json and its eval's metrics.json."""
-    meta = _read(run_dir / "nerf" / "meta.json")
-    s = (_read(run_dir / "eval" / "metrics.json")).get("summary") or {}
+    meta = read_json_or(run_dir / "nerf" / "meta.json", {})
+    s = read_json_or(run_dir / "eval" / "metrics.json", {}).get("summary") or {}
     steps, secs = meta.get("steps"), meta.get("train_seconds")
     out = {
         "scene": scene,
         "variant": name,
         "preset": meta.get("preset"),
-        "footprint": _decision(meta, "footprint"),
+        "footprint": decision_value(meta, "footprint"),
         "steps": steps,
         "train_s": secs,
         "s_per_step": secs / steps if steps and secs else None,
@@ -173,16 +174,16 @@ def _side_by_side(rows: list[dict]) -> list[str]:
             continue
         worst = min((on.get(f"psnr_{k}") or 0) - (off.get(f"psnr_{k}") or 0) for k in (1, 2, 4, 8))
         lines.append(
-            f"- {scene}: mean PSNR over the 4 scales {_fmt(off['psnr_mean'])} -> "
-            f"{_fmt(on['psnr_mean'])} dB ({on['psnr_mean'] - off['psnr_mean']:+.2f}), worst scale "
-            f"{worst:+.2f} dB; flicker {_fmt(off.get('flicker_ratio'))}x -> "
-            f"{_fmt(on.get('flicker_ratio'))}x the truth's"
+            f"- {scene}: mean PSNR over the 4 scales {table_cell(off['psnr_mean'])} -> "
+            f"{table_cell(on['psnr_mean'])} dB ({on['psnr_mean'] - off['psnr_mean']:+.2f}), "
+            f"worst scale {worst:+.2f} dB; flicker {table_cell(off.get('flicker_ratio'))}x -> "
+            f"{table_cell(on.get('flicker_ratio'))}x the truth's"
         )
         if s_off.get("psnr") is not None and s_auto.get("psnr") is not None:
             lines.append(
-                f"  single-scale: full-scale PSNR {_fmt(s_off['psnr'])} (off), "
-                f"{_fmt(s_auto['psnr'])} (auto: footprint {s_auto.get('footprint')}), "
-                f"{_fmt(s_on.get('psnr'))} (on)"
+                f"  single-scale: full-scale PSNR {table_cell(s_off['psnr'])} (off), "
+                f"{table_cell(s_auto['psnr'])} (auto: footprint {s_auto.get('footprint')}), "
+                f"{table_cell(s_on.get('psnr'))} (on)"
             )
         if s_off.get("s_per_step") and s_on.get("s_per_step"):
             lines.append(
@@ -198,7 +199,7 @@ def table(rows: list[dict], settings: dict) -> str:
         f"{settings['minutes']} min per run ({settings['preset']} unless said)"
     )
     lines = [head, "", "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(_fmt(r.get(k)) for k in COLUMNS) + " |" for r in rows]
+    lines += ["| " + " | ".join(table_cell(r.get(k)) for k in COLUMNS) + " |" for r in rows]
     lines += ["", *_side_by_side(rows)]
     failed = [f"- {r['scene']}-{r['variant']}: {r['error']}" for r in rows if r.get("error")]
     return "\n".join(lines + (["", "Failed steps:", *failed] if failed else [])) + "\n"
