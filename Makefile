@@ -225,7 +225,7 @@ ablation: venv
 capture-study: venv
 	$(BIN)/nerflab capture-study --out runs/capture-study $(if $(QUICK),--quick) $(if $(MINUTES),--minutes $(MINUTES))
 
-## the multi-scale benchmark (4 scales, near and far cameras, a dolly) into runs/multiscale (~25 min)
+## the multi-scale benchmark (4 scales, near and far cameras, a dolly) into runs/multiscale (~20 min)
 multiscale: venv
 	$(BIN)/nerflab multiscale --out runs/multiscale $(if $(MINUTES),--minutes $(MINUTES)) $(if $(PRESET),--preset $(PRESET))
 
