@@ -180,6 +180,10 @@ class DataConfig:
 class TrainConfig:
     iters: int = 200_000  # optimisation steps (the run also stops after ``minutes`` if set)
     minutes: float | None = None  # wall-clock budget
+    # a cap on a run without ``minutes``: when its first steps show that ``iters`` would take
+    # longer, it trains this many minutes instead, the decay spread over them (the ``schedule``
+    # decision; nerf.engine.budget.capped_schedule). None: no cap
+    max_minutes: float | None = None
     batch_rays: int = 1024  # rays per step, drawn across all training images
     lr: float = 5e-4  # Adam learning rate at step 0
     lr_final: float = 5e-5  # ... decaying exponentially to this at ``lr_decay_steps``
@@ -278,6 +282,9 @@ _FAST = RunConfig(
     data=DataConfig(appearance="auto", background_model="texture"),
     train=TrainConfig(
         iters=1500,
+        # a capture of real photos (contracted, 150 samples a ray) takes 0.7 s a step here, where
+        # an object at 256 px takes 0.15 (docs/decisions.md#nerf-time-cap)
+        max_minutes=8.0,
         batch_rays=2048,
         lr_decay_steps=1500,
         val_every=500,
@@ -317,7 +324,12 @@ PRESETS: dict[str, RunConfig] = {
         ),
         sampling=dataclasses.replace(_FAST.sampling, march_steps=512, occupancy_resolution=128),
         train=dataclasses.replace(
-            _FAST.train, iters=2000, lr_decay_steps=2000, val_every=1000, ckpt_every=1000
+            _FAST.train,
+            iters=2000,
+            lr_decay_steps=2000,
+            val_every=1000,
+            ckpt_every=1000,
+            max_minutes=12.0,
         ),
     ),
 }

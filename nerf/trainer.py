@@ -40,11 +40,11 @@ from nerf.adaptive.resolve import resolve_config
 from nerf.components.appearance import AppearanceTransforms
 from nerf.data.loader import SceneData, Views, load_dataset
 from nerf.engine import rundir
-from nerf.engine.budget import check_step_memory
+from nerf.engine.budget import PACE_AT_STEP, PACE_FROM_STEP, capped_schedule, check_step_memory
 from nerf.engine.optim import build_appearance, build_optimiser
 from nerf.engine.precision import autocast_factory, pick_device, resolve_precision
 from nerf.engine.raypool import build_pool
-from nerf.engine.rundir import RunDirError, RunExistsError
+from nerf.engine.rundir import CARRIED_DECISIONS, RunDirError, RunExistsError
 from nerf.engine.session import RayRate, RefitState, Run, TrainClock, stop_signals_held
 from nerf.engine.step import StepResult, evaluate, lr_at, train_step
 from nerf.kernels import extensions as kernels
@@ -227,7 +227,7 @@ def start_run(
         decisions.insert(
             0, {"name": "downscale", "value": data.downscale, "reason": data.downscale_reason}
         )
-    decisions += [d for d in earlier if d.get("name") == "box_refit"]
+    decisions += [d for d in earlier if d.get("name") in CARRIED_DECISIONS]
     t = cfg.train
     precision, why = resolve_precision(t.precision, device)
     torch.manual_seed(t.seed)
@@ -456,12 +456,35 @@ def _train_locked(
     val_psnr = None
     rate = RayRate()
     run.model.train()
+    timed = run.step <= PACE_FROM_STEP  # this session sees the steps that set the pace
+    pace_from = 0.0
     with stop_signals_held() as stop:
         while stop.signum is None and run.step < t.iters and not _past(run, deadline):
             last, val_psnr = _loop_step(run, rate, progress, on_step, val_psnr)
+            if timed and run.step == PACE_FROM_STEP:
+                pace_from = run.clock()
+            elif timed and run.step == PACE_AT_STEP:
+                decide_schedule(run, pace_from)
+                t = run.cfg.train
+                deadline = t.minutes * 60 if t.minutes else None
         if stop.signum is not None:
             stop_on_signal(run, stop.signum)
     return _finish(run, last, val_psnr)
+
+
+def decide_schedule(run: Run, pace_from: float) -> None:
+    """The ``schedule`` decision at :data:`~nerf.engine.budget.PACE_AT_STEP`
+    (:func:`~nerf.engine.budget.capped_schedule`): a capped schedule replaces the run's (and the
+    refit's base) config, and config.json; the decision goes into meta.json and the log."""
+    t, decision = capped_schedule(run.cfg.train, pace_from, run.clock())
+    log.info("decision: schedule = %s (%s)", decision["value"], decision["reason"])
+    if t is not run.cfg.train:
+        run.cfg = dataclasses.replace(run.cfg, train=t)
+        if run.base_cfg is not None:
+            run.base_cfg = dataclasses.replace(run.base_cfg, train=t)
+        rundir.write_config(run.run_dir, run.cfg)
+    run.meta = {**run.meta, "decisions": [*run.meta.get("decisions", []), decision]}
+    rundir.write_meta(run.run_dir, run.meta)
 
 
 def _past(run: Run, deadline: float | None) -> bool:

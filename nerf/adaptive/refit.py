@@ -240,10 +240,12 @@ def maybe_refit(run: Run) -> None:
     # the images' transforms carry over
     run.opt = build_optimiser(run.cfg, run.model, run.appearance)
     rundir.write_config(run.run_dir, run.cfg)
-    earlier_refits = [d for d in run.meta.get("decisions", []) if d.get("name") == "box_refit"]
+    carried = [
+        d for d in run.meta.get("decisions", []) if d.get("name") in rundir.CARRIED_DECISIONS
+    ]
     run.meta = {
         **run.meta,
-        "decisions": decisions + earlier_refits,
+        "decisions": decisions + carried,
         "box": {"lo": new.lo, "hi": new.hi},
         "n_params": sum(p.numel() for p in run.model.parameters()),
     }

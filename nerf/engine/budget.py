@@ -1,14 +1,21 @@
-"""The memory a training step or a render chunk needs, estimated before any work.
+"""What a run may spend: the memory of a training step or a render chunk, estimated before any
+work, and the time of the whole run, measured on its first steps.
 
-The estimate is rays x samples per ray x bytes per sample, plus a base. Each model kind gives its
-bytes per ray (``step_bytes_per_ray`` of :class:`nerf.models.registry.ModelKind`: forward
-activations, their gradients, the packed-sample bookkeeping), rounded up from the peak memory of
-real steps so that the check refuses only what cannot fit
-(docs/decisions.md#nerf-step-memory-estimate). Entry points: :func:`check_step_memory`,
-:func:`chunk_memory_bytes`.
+Memory: rays x samples per ray x bytes per sample, plus a base. Each model kind gives its bytes per
+ray (``step_bytes_per_ray`` of :class:`nerf.models.registry.ModelKind`: forward activations, their
+gradients, the packed-sample bookkeeping), rounded up from the peak memory of real steps so that
+the check refuses only what cannot fit (docs/decisions.md#nerf-step-memory-estimate). Entry points:
+:func:`check_step_memory`, :func:`chunk_memory_bytes`.
+
+Time: a run without a ``minutes`` budget and with a ``max_minutes`` cap times its steps
+:data:`PACE_FROM_STEP` to :data:`PACE_AT_STEP`; when ``iters`` steps at that pace would pass the
+cap, it trains for the cap instead, its learning rate decaying over that time
+(:func:`capped_schedule`; docs/decisions.md#nerf-time-cap).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from nerf import config as C
 from nerf.models.registry import model_kind
@@ -38,3 +45,48 @@ def check_step_memory(cfg: C.RunConfig) -> None:
         f"a training step of {cfg.train.batch_rays} rays ({cfg.preset} preset)",
         allow=cfg.train.allow_large_memory,
     )
+
+
+PACE_FROM_STEP = 10  # the first steps fill caches and the occupancy grid: timed from here ...
+PACE_AT_STEP = 40  # ... to here, where the run's schedule is decided
+
+
+def capped_schedule(
+    t: C.TrainConfig, seconds_from: float, seconds_at: float
+) -> tuple[C.TrainConfig, dict]:
+    """The training schedule of ``t`` after its pace is measured: ``seconds_from`` and
+    ``seconds_at`` are its training seconds at :data:`PACE_FROM_STEP` and :data:`PACE_AT_STEP`.
+    Returns ``t`` itself when ``iters`` fits the cap (or there is no cap, or a ``minutes`` budget
+    rules), else ``t`` with ``minutes = max_minutes`` and the time schedule; and the ``schedule``
+    decision that says which and why."""
+    pace = (seconds_at - seconds_from) / (PACE_AT_STEP - PACE_FROM_STEP)  # seconds per step
+    projected = seconds_at + (t.iters - PACE_AT_STEP) * pace
+    measured = (
+        f"{t.iters} steps at {pace:.3g} s a step (steps {PACE_FROM_STEP}-{PACE_AT_STEP}) take "
+        f"about {projected / 60:.1f} min"
+    )
+    if t.minutes is not None:
+        return t, {
+            "name": "schedule",
+            "value": f"{t.minutes:g} min",
+            "reason": f"{measured}; the run's own budget of {t.minutes:g} min (no cap)",
+        }
+    if t.max_minutes is None:
+        return t, {"name": "schedule", "value": "steps", "reason": f"{measured}; no time cap"}
+    if projected <= t.max_minutes * 60:
+        return t, {
+            "name": "schedule",
+            "value": "steps",
+            "reason": f"{measured}, within the {t.max_minutes:g}-minute cap",
+        }
+    steps = int(t.max_minutes * 60 / pace)
+    capped = dataclasses.replace(t, minutes=t.max_minutes, lr_schedule="time")
+    return capped, {
+        "name": "schedule",
+        "value": f"{t.max_minutes:g} min",
+        "reason": (
+            f"{measured}, past the {t.max_minutes:g}-minute cap: trains {t.max_minutes:g} min "
+            f"(about {steps} steps), the learning rate decaying over the time "
+            "(max_minutes; a number of steps or minutes of its own lifts the cap)"
+        ),
+    }

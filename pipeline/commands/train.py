@@ -71,6 +71,14 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="stop after this many minutes of training (more than 0)",
     )
     p.add_argument(
+        "--max-minutes",
+        type=positive_float,
+        help="cap a run given neither --iters nor --minutes: when its first 40 steps show that "
+        "the preset's steps would take longer, it trains this many minutes instead, its "
+        "learning rate decaying over them (default: the preset's cap, 8 min for fast, 12 for "
+        "balanced)",
+    )
+    p.add_argument(
         "--downscale",
         type=_downscale,
         metavar="{auto,1,2,4,8,16}",
@@ -226,6 +234,10 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         val_every=a.val_every,
         ckpt_every=a.ckpt_every,
     )
+    if a.max_minutes is not None:
+        tr["max_minutes"] = a.max_minutes
+    elif a.iters is not None or a.minutes is not None:
+        tr["max_minutes"] = None  # steps or minutes asked for are the run's, not capped
     if a.allow_large:
         tr["allow_large_memory"] = True
     fi = {}
