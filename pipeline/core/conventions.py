@@ -361,6 +361,13 @@ def holdout_split(i: int, n: int) -> Split:
     return "test" if i % 8 == 0 else ("val" if i % 8 == 1 else "train")
 
 
+def capture_split(i: int, n: int) -> Split:
+    """The split of photo ``i`` of ``n`` in a capture (a folder of photos): :func:`holdout_split`'s
+    test views (every 8th) are held out and every other photo trains. A capture has no views to
+    spare for validation; the training's monitor then renders a training view."""
+    return "test" if holdout_split(i, n) == "test" else "train"
+
+
 class Rays(NamedTuple):
     origins: np.ndarray  # [h, w, 3] world
     directions: np.ndarray  # [h, w, 3] world, unit length

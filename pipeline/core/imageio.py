@@ -438,7 +438,7 @@ def read_image(path: str | Path, max_side: int | None = None, upright: bool = Tr
         out = image_from_pil(im, str(path), raw)
         if size != (out.shape[1], out.shape[0]):
             out = resize_area(out, *size)
-        return _oriented(out, orientation)
+        return oriented(out, orientation)
 
 
 # EXIF orientation -> (rotations by 90 degrees counter-clockwise after a left-right mirror?)
@@ -446,7 +446,7 @@ _ORIENT_OPS = {1: (0, False), 2: (0, True), 3: (2, False), 4: (2, True), 5: (1, 
                6: (3, False), 7: (3, True), 8: (1, False)}  # fmt: skip
 
 
-def _oriented(img: np.ndarray, orientation: int) -> np.ndarray:
+def oriented(img: np.ndarray, orientation: int) -> np.ndarray:
     """``[h, w, c]`` stored pixels -> as viewed (EXIF orientation 1..8 undone)."""
     k, mirror = _ORIENT_OPS[orientation]
     out = img[:, ::-1] if mirror else img

@@ -14,11 +14,11 @@ import numpy as np
 
 from pipeline.core.conventions import (
     Pinhole,
+    capture_split,
     checked_world_from_cam,
-    holdout_split,
     intrinsics_from_json,
 )
-from pipeline.core.imageio import ImageError, ImageHeader, read_image, read_image_header
+from pipeline.core.imageio import ImageError, ImageHeader, oriented, read_image, read_image_header
 from pipeline.pose.config import NoKnownIntrinsicsError, PoseConfig, PoseError
 from pipeline.pose.sharpness import blur_score, blurry_views
 
@@ -63,6 +63,39 @@ def checked_header(path: Path) -> ImageHeader:
         return read_image_header(path)
     except ImageError as e:
         raise PoseError(str(e)) from e
+
+
+def mask_in_stored_order(mask: Path, photo: ImageHeader) -> bool:
+    """Whether ``mask`` holds its photo's *stored* pixels (to be turned upright with the photo's
+    EXIF orientation) rather than the upright picture. A mask of the upright photo's size is
+    upright (for a square photo both sizes agree, and it is taken as upright); a mask of a rotated
+    photo's stored size, with no orientation of its own, was written by a tool that reads stored
+    pixels and ignores EXIF.
+
+    Raises:
+        PoseError: the mask is unreadable, or of neither size (the message names both files).
+    """
+    m = checked_header(mask)
+    if (m.width, m.height) == (photo.width, photo.height):
+        return False
+    stored = (photo.stored_width, photo.stored_height)
+    if photo.orientation != 1 and m.orientation == 1 and (m.width, m.height) == stored:
+        return True
+    rotated = (
+        f" (stored {stored[0]}x{stored[1]}, EXIF orientation {photo.orientation})"
+        if photo.orientation != 1
+        else ""
+    )
+    raise PoseError(
+        f"{mask}: a {m.width}x{m.height} mask for a {photo.width}x{photo.height} photo{rotated}: a "
+        "mask must have its photo's size"
+    )
+
+
+def upright_mask(mask: Path, photo: ImageHeader) -> np.ndarray:
+    """``mask`` ``[h, w, c]`` as its photo is viewed (:func:`mask_in_stored_order`)."""
+    img = checked_image(mask)
+    return oriented(img, photo.orientation) if mask_in_stored_order(mask, photo) else img
 
 
 def same_picture(a: np.ndarray, b: np.ndarray) -> bool:
@@ -154,13 +187,35 @@ def discover(data_dir: Path) -> tuple[list[Frame], dict | None, dict]:
     paths = sorted(
         p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
     )
+    masks = data_dir / MASKS_DIR if folder != data_dir else None
     frames = [
         Frame(
-            p.name, p, f"images/{p.name}", p, None, None, holdout_split(i, len(paths))
+            p.name,
+            p,
+            f"images/{p.name}",
+            p,
+            mask_beside(p, masks),
+            None,
+            capture_split(i, len(paths)),
         )  # nothing names splits
         for i, p in enumerate(paths)
     ]
     return frames, None, meta
+
+
+MASKS_DIR = "masks"  # a capture's masks, beside its images/ folder
+
+
+def mask_beside(image: Path, masks: Path | None) -> Path | None:
+    """The mask of ``image`` in the folder ``masks`` (a capture's ``masks/`` beside ``images/``),
+    named as the image, as its stem with ``.png``, or as the image's name with ``.png`` added (the
+    names the capture tools write); None when there is none."""
+    if masks is None or not masks.is_dir():
+        return None
+    for name in (image.name, f"{image.stem}.png", f"{image.name}.png"):
+        if (masks / name).is_file():
+            return masks / name
+    return None
 
 
 def truth_apart(truth_dir: Path, frames: list[Frame]) -> tuple[dict, dict]:
@@ -289,6 +344,8 @@ def prepare_input(data_dir: Path, cfg: PoseConfig, truth_dir: Path | None = None
         img = checked_image(fr.sfm_path, CHECK_MAX_SIDE)
         headers[fr.name] = checked_header(fr.sfm_path)
         sizes[fr.name] = (headers[fr.name].width, headers[fr.name].height)
+        if fr.mask_src is not None:  # refused now, not after SfM
+            mask_in_stored_order(fr.mask_src, checked_header(fr.src_image))
         if check_blur:
             sharpness.append(blur_score(img))
         if first is None:

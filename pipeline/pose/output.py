@@ -39,7 +39,14 @@ from pipeline.core.interop import ngp_keys
 from pipeline.core.sim3 import rotation_to_align
 from pipeline.pose.colmap import Component
 from pipeline.pose.config import HELP, PoseConfig, PoseError
-from pipeline.pose.inputs import Frame, PoseInput, checked_header, checked_image
+from pipeline.pose.inputs import (
+    Frame,
+    PoseInput,
+    checked_header,
+    checked_image,
+    mask_in_stored_order,
+    upright_mask,
+)
 from pipeline.pose.working import needs_upright_copy, write_upright
 
 
@@ -133,8 +140,13 @@ def split_lists(out_frames: list[dict]) -> dict[str, list[str]]:
 
 def _undistorted_copy(src: Path, dst: Path, cam: Pinhole) -> None:
     """``src`` resampled into ``cam``'s undistorted pinhole, written to ``dst`` (PNG)."""
-    img = checked_image(src)
-    out = undistort_image(img, cam, cam.distortion)
+    _write_png(checked_image(src), dst, cam)
+
+
+def _write_png(img: np.ndarray, dst: Path, cam: Pinhole | None) -> None:
+    """``img`` ``[h, w, c]`` (resampled into ``cam``'s undistorted pinhole when given) as the PNG
+    ``dst``; a grey picture stays grey."""
+    out = undistort_image(img, cam, cam.distortion) if cam is not None else img
     if (
         img.ndim == 3
         and img.shape[2] == 3
@@ -235,14 +247,17 @@ def copy_views(
         if fr.name in untrusted:
             entry["pose_trusted"] = False
         if fr.mask_src is not None and fr.mask_src.is_file():
-            name = fr.mask_src.name if cam is None else _as_png(fr.mask_src.name)
+            # upright as its image, resampled with it
+            head = checked_header(fr.src_image)
+            as_is = cam is None and not mask_in_stored_order(fr.mask_src, head)
+            name = fr.mask_src.name if as_is else _as_png(fr.mask_src.name)
             mrel = free_name(f"masks/{name}", taken)
             taken.add(mrel)
             (tmp / "masks").mkdir(exist_ok=True)
-            if cam is None:
+            if as_is:
                 shutil.copy2(fr.mask_src, tmp / mrel)
             else:
-                _undistorted_copy(fr.mask_src, tmp / mrel, cam)
+                _write_png(upright_mask(fr.mask_src, head), tmp / mrel, cam)
             entry["mask_path"] = mrel
         out_frames.append(entry)
     return out_frames

@@ -234,7 +234,8 @@ def test_bare_image_folder_takes_every_eighth_view_as_test(tmp_path):
         (tmp_path / "images" / f"{i:02d}.png").write_bytes(b"")
     frames, transforms, _ = discover(tmp_path)
     assert transforms is None
-    assert [f.split for f in frames] == ["test", "val"] + ["train"] * 6 + ["test", "val"]
+    # the rest all train: a capture spares no view for validation
+    assert [f.split for f in frames] == ["test"] + ["train"] * 7 + ["test", "train"]
     for p in sorted((tmp_path / "images").iterdir())[3:]:
         p.unlink()
     assert [f.split for f in discover(tmp_path)[0]] == ["train"] * 3  # a few images all train
