@@ -26,6 +26,7 @@ Both fit and score in the sRGB values the raw PSNR compares, the mapped predicti
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from pathlib import Path
 
@@ -38,6 +39,8 @@ from pipeline.core import metrics
 from pipeline.core.errors import DatasetError
 from pipeline.core.imageio import srgb_from_linear
 from pipeline.eval.dolly import dolly_flicker
+
+log = logging.getLogger(__name__)
 
 PROTOCOL = {
     "colour_space": "sRGB (IEC 61966-2-1) of linear RGB clipped to [0, 1]",
@@ -229,6 +232,16 @@ def _score_group(model, cfg, ac, data, data_root, views, n, pose_map, keep_image
         elif views.alphas is not None:
             row["mask_iou"] = metrics.mask_iou(acc, views.alphas[i])
         rows.append(row)
+        log.info(
+            "eval: view %d of %d (%s, %dx%d): PSNR %.2f dB, rendered in %.1f s",
+            i + 1,
+            n,
+            views.names[i],
+            cam.w,
+            cam.h,
+            row["psnr"],
+            dt,
+        )
         if keep_images:
             images.append({"pred": pred, "truth": truth, "opacity": acc, "z": z})
     return rows, images

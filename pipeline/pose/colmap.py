@@ -249,6 +249,11 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     extraction.max_image_size = opts.max_image_size
     extraction.num_threads = opts.num_threads
     timings = {}
+    log.info(
+        "pose: SIFT features of %d images (at most %d px a side)",
+        len(image_names),
+        opts.max_image_size,
+    )
     with _quiet():
         t0 = time.perf_counter()
         for names, params in _extraction_groups(image_names, opts.groups, spec):
@@ -266,6 +271,13 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
                 device=device,
             )
         timings["extract_s"] = time.perf_counter() - t0
+        n = len(image_names)
+        log.info(
+            "pose: features in %.0f s; %s matching (%s)",
+            timings["extract_s"],
+            opts.matcher,
+            f"{n * (n - 1) // 2} pairs" if opts.matcher == "exhaustive" else "neighbours in order",
+        )
         t0 = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = opts.num_threads
@@ -279,6 +291,12 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
             )
         timings["match_s"] = time.perf_counter() - t0
         n_kp, n_pairs = _database_stats(db_path)
+        log.info(
+            "pose: %d verified pairs in %.0f s; %s mapping",
+            n_pairs,
+            timings["match_s"],
+            opts.mapper,
+        )
         out_dir = work_dir / "mapper"
         out_dir.mkdir(exist_ok=True)
         t0 = time.perf_counter()

@@ -206,7 +206,9 @@ def choose_camera_model(
         )
         return result.components, spec, choice
     refined, errors = {}, {"PINHOLE": ea}
-    for model in (asked,) if asked else ("RADIAL", "OPENCV"):
+    models = (asked,) if asked else ("RADIAL", "OPENCV")
+    log.info("pose: the lens: %s refined from the pinhole map", " and ".join(models))
+    for model in models:
         refined[model], seconds = refine_camera(result, base, model)
         result.timings[f"refine_{model.lower()}_s"] = seconds
         errors[model] = refined[model].mean_reprojection_error
@@ -323,6 +325,7 @@ def reconstruct(
         return Reconstruction(result, main, cfg.mapper, choice, None, {cfg.mapper: main})
     other = "incremental" if cfg.mapper == "global" else "global"
     mains, errors = {}, {}
+    log.info("pose: the %s mapper on the same matches, for the truth-free check", other)
     try:
         several = bool(comps) and len(comps[0].views_per_camera()) > 1
         fixed_lens = spec.params is not None and inp.intrinsics is None
