@@ -12,8 +12,9 @@ mirror stores as pointers or does not hold are skipped, and said. Calibrated cam
 ``openMVG/SfM_quality_evaluation``'s ``fountain-P11``) are copied as they are.
 
 The slow tests in ``tests/pipeline/pose/test_real_photos.py`` read ``$NERFLAB_REAL_PHOTOS/<set>``
-(``monstree``, ``sacre_coeur``, and ``fountain/images`` with ``fountain/cameras``) and skip when it
-is not there.
+(``monstree``, ``sacre_coeur``, ``fountain/images`` with ``fountain/cameras``, and ``fox``: a
+mirror of ``NVlabs/instant-ngp`` and ``data/nerf/fox/images`` with ``--max-side 1920``, its 50
+phone photos at full size) and skip when it is not there.
 """
 
 from __future__ import annotations

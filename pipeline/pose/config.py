@@ -105,8 +105,9 @@ class PoseConfig:
     intrinsics: Literal["known", "estimate"] = "known"
     # the shared camera (see above)
     camera_model: Literal["auto", "pinhole", "simple_radial", "radial", "opencv"] = "auto"
-    # auto keeps distortion when it lowers the mean reprojection error by this fraction
-    distortion_gain: float = 0.15
+    # auto keeps distortion when it lowers the mean reprojection error by this fraction (a lens the
+    # images do not show moves it by -2 % to +2 %; phone photos' -8 %: docs/results/pose.md)
+    distortion_gain: float = 0.05
     # auto takes OPENCV over RADIAL when its error is lower by this fraction
     opencv_gain: float = 0.03
     # how a lens with distortion reaches the nerf stage (see above)

@@ -99,3 +99,25 @@ def test_calibrated_photos_give_the_calibrated_focal_length(tmp_path):
     radius = float(np.median(np.linalg.norm(c - c.mean(0), axis=1)))
     s = score(est, truth, sorted(truth), radius, PoseConfig())["summary"]
     assert s["n_correct"] == len(truth) and s["rotation_error_deg"]["mean"] < 0.5
+
+
+@pytest.mark.slow
+def test_phone_photos_agree_with_colmap_run_directly(tmp_path):
+    """NVlabs/instant-ngp's ``data/nerf/fox/images``: 50 phone photos, 1080 x 1920, no EXIF. The
+    reference is COLMAP's own pipeline with an OPENCV camera at full size (tests.colmap_reference);
+    the pose stage's cameras must agree with it: rotations within 0.3 deg, focal within 0.5 %."""
+    from tests.colmap_reference import calibrate, transforms_of
+
+    photos = _photo_set("fox")
+    ref = tmp_path / "reference"
+    (ref / "work").mkdir(parents=True)
+    rec, _ = calibrate(photos, ref / "work")
+    reference = transforms_of(rec)
+    (ref / "transforms.json").write_text(json.dumps(reference))
+    report = run_pose(photos, tmp_path / "out", PoseConfig(intrinsics="estimate"), truth_dir=ref)
+    n = len(list(photos.iterdir()))
+    assert report["n_delivered"] >= n - 1
+    assert report["camera_model"]["model"] != "PINHOLE"  # the phone's lens is kept
+    s = report["truth"]["summary"]
+    assert s["rotation_error_deg"]["mean"] < 0.3
+    assert abs(report["truth"]["intrinsics"]["focal_error_pct"]) < 0.5
