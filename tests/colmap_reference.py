@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core.conventions import opengl_from_opencv, world_from_cam_opencv
+from tests.real_photos import source_out_max_side
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 USAGE = "usage: python -m tests.colmap_reference PHOTOS OUT [--max-side N]"
@@ -101,16 +102,10 @@ def transforms_of(rec) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import pycolmap
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    max_side = 4096
-    if "--max-side" in args:
-        i = args.index("--max-side")
-        max_side = int(args[i + 1])
-        del args[i : i + 2]
-    if len(args) != 2:
-        print(USAGE, file=sys.stderr)
+    parsed = source_out_max_side(argv, 4096, USAGE)
+    if parsed is None:
         return 2
-    photos, out = Path(args[0]), Path(args[1])
+    photos, out, max_side = Path(parsed[0]), parsed[1], parsed[2]
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out) as work:
         rec, timings = calibrate(photos, Path(work), max_side)

@@ -74,17 +74,28 @@ def _sources(source: str) -> list[tuple[str, bytes | None]]:
 USAGE = "usage: python -m tests.real_photos SOURCE OUT [--max-side N]"
 
 
-def main(argv: list[str] | None = None) -> int:
+def source_out_max_side(
+    argv: list[str] | None, default_max_side: int, usage: str
+) -> tuple[str, Path, int] | None:
+    """``SOURCE OUT [--max-side N]`` of a script's command line (``sys.argv`` when None); None,
+    with ``usage`` printed, when it is not that."""
     args = list(sys.argv[1:] if argv is None else argv)
-    max_side = 1024
+    max_side = default_max_side
     if "--max-side" in args:
         i = args.index("--max-side")
         max_side = int(args[i + 1])
         del args[i : i + 2]
     if len(args) != 2:
-        print(USAGE, file=sys.stderr)
+        print(usage, file=sys.stderr)
+        return None
+    return args[0], Path(args[1]), max_side
+
+
+def main(argv: list[str] | None = None) -> int:
+    parsed = source_out_max_side(argv, 1024, USAGE)
+    if parsed is None:
         return 2
-    source, out = args[0], Path(args[1])
+    source, out, max_side = parsed
     out.mkdir(parents=True, exist_ok=True)
     written, skipped = 0, []
     for name, data in _sources(source):
