@@ -115,6 +115,7 @@ def case_config(case: dict) -> C.RunConfig:
         train={
             "iters": case["steps"],
             "minutes": None,
+            "max_minutes": None,  # the case's steps are its contract: never capped
             "seed": case["seed"],
             "val_every": 0,
             "ckpt_every": 0,

@@ -162,6 +162,7 @@ def fast_row_config(row: str, p: Protocol, n_train: int) -> C.RunConfig:
         data={"downscale": p.downscale},
         train={
             "iters": p.steps,
+            "max_minutes": None,  # the protocol's steps, as every row has them: never capped
             "batch_rays": max(p.batch, 1024),
             "lr_decay_steps": p.steps,
             "val_every": 0,
