@@ -143,6 +143,12 @@ class SamplingConfig:
     # (nerf.adaptive.rules.distortion); a run's config.json holds on/off
     distortion: Literal["auto", "on", "off"] = "off"
     distortion_weight: float = 0.01  # its weight in the loss, when on
+    # hash-grid model, contracted: rays start this far from their camera (world units; 0: at it)
+    near: float = 0.0
+    # hash-grid model: samples nearer their camera than this (world units) pass on the gradient
+    # scaled by (t / distance)^2, so no view can explain its pixels with density just in front of
+    # it ("floaters"); 0: off
+    near_gradient_distance: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -200,6 +206,13 @@ class TrainConfig:
     # basis, nerf.components.colour.opponent_from_rgb; 1: the plain RGB squared error)
     chroma_weight: float = 1.0
     adam_beta2: float = 0.999  # Adam's second-moment decay (beta1 is 0.9)
+    # hash-grid model: rays through the SfM points the training views saw end at those points
+    # (nerf.data.sparse_depth: a loss term weighted by sparse_depth_weight, sparse_depth_rays such
+    # rays a step); auto: on where the dataset's SfM model matches its cameras; a run's config.json
+    # holds on/off
+    sparse_depth: Literal["auto", "on", "off"] = "off"
+    sparse_depth_weight: float = 0.05
+    sparse_depth_rays: int = 256
     # auto: bf16 autocast where the CPU/GPU has bf16 units
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     chunk_rays: int = 2048  # rays per forward pass when rendering images (bounds memory)
@@ -285,6 +298,7 @@ _FAST = RunConfig(
         # a capture of real photos (contracted, 150 samples a ray) takes 0.7 s a step here, where
         # an object at 256 px takes 0.15 (docs/decisions.md#nerf-time-cap)
         max_minutes=8.0,
+        sparse_depth="auto",
         batch_rays=2048,
         lr_decay_steps=1500,
         val_every=500,

@@ -39,11 +39,12 @@ from nerf.adaptive.refit import maybe_refit
 from nerf.adaptive.resolve import resolve_config
 from nerf.components.appearance import AppearanceTransforms
 from nerf.data.loader import SceneData, Views, load_dataset
+from nerf.data.sparse_depth import SparseDepth, sparse_depth
 from nerf.engine import rundir
 from nerf.engine.budget import PACE_AT_STEP, PACE_FROM_STEP, capped_schedule, check_step_memory
 from nerf.engine.optim import build_appearance, build_optimiser
 from nerf.engine.precision import autocast_factory, pick_device, resolve_precision
-from nerf.engine.raypool import build_pool
+from nerf.engine.raypool import build_depth_pool, build_pool
 from nerf.engine.rundir import CARRIED_DECISIONS, RunDirError, RunExistsError
 from nerf.engine.session import RayRate, RefitState, Run, TrainClock, stop_signals_held
 from nerf.engine.step import StepResult, evaluate, lr_at, train_step
@@ -228,6 +229,12 @@ def start_run(
             0, {"name": "downscale", "value": data.downscale, "reason": data.downscale_reason}
         )
     decisions += [d for d in earlier if d.get("name") in CARRIED_DECISIONS]
+    cfg, depth, d = decide_sparse_depth(cfg, data)
+    # a box refit re-decides from base_cfg: the depth stays as decided here
+    base_cfg = C.replace(base_cfg, train={"sparse_depth": cfg.train.sparse_depth})
+    if d is not None:
+        decisions = [e for e in decisions if e.get("name") != "sparse_depth"] + [d]
+        log.info("decision: %s = %s (%s)", d["name"], d["value"], d["reason"])
     t = cfg.train
     precision, why = resolve_precision(t.precision, device)
     torch.manual_seed(t.seed)
@@ -280,10 +287,33 @@ def start_run(
         pixels_per_image=_pixels_per_image(data.splits["train"]),
         last_saved=(step, found[0].name) if found is not None else None,
         clock=TrainClock(before),
+        depth_rays=None
+        if depth is None
+        else build_depth_pool(depth, data.splits["train"]).to(device),
     )  # last: setting up is not training time
     # the box refit watches the occupancy after every step (nerf.adaptive.refit)
     run.extra_callbacks.append(TrainingCallback("after_step", lambda step: maybe_refit(run)))
     return run
+
+
+def decide_sparse_depth(
+    cfg: C.RunConfig, data: SceneData
+) -> tuple[C.RunConfig, SparseDepth | None, dict | None]:
+    """``train.sparse_depth`` resolved to on/off (module :mod:`nerf.data.sparse_depth`): auto is on
+    where the dataset's SfM model matches its cameras; the depth, and the decision as JSON (None
+    for a model without the term)."""
+    asked = cfg.train.sparse_depth
+    if not model_kind(cfg).unbounded or asked == "off":
+        off = dataclasses.replace(cfg.train, sparse_depth="off")
+        return dataclasses.replace(cfg, train=off), None, None
+    depth, why = sparse_depth(data)
+    if depth is None and asked == "on":
+        raise ConfigError(f"{data.root}: train.sparse_depth is on, but {why}")
+    on = "on" if depth is not None else "off"
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sparse_depth=on))
+    if depth is not None:
+        why += f"; {cfg.train.sparse_depth_rays} a step, weight {cfg.train.sparse_depth_weight:g}"
+    return cfg, depth, {"name": "sparse_depth", "value": on == "on", "reason": why}
 
 
 def _pixels_per_image(views: Views) -> int:
@@ -316,6 +346,8 @@ def advance(run: Run) -> StepResult:
         run.cfg.data.appearance_reg,
         t.loss_space,
         t.chroma_weight,
+        None if run.depth_rays is None else run.depth_rays.batch(t.sparse_depth_rays, run.gen),
+        t.sparse_depth_weight,
     )
     run.step += 1
     return res

@@ -160,9 +160,18 @@ LEGACY_PAPER_SMALL_FIELD = {
 }
 
 
-def write_colmap_model(model: ColmapModel, model_dir: str | Path, ext: str = "bin") -> None:
-    """Write ``model`` in COLMAP's ``bin`` or ``txt`` format (no 2-D observations, no tracks: the
-    cameras, the poses and the points, which is what the readers here use)."""
+def write_colmap_model(
+    model: ColmapModel,
+    model_dir: str | Path,
+    ext: str = "bin",
+    tracks: list[list[int]] | None = None,
+    errors: list[float] | None = None,
+) -> None:
+    """Write ``model`` in COLMAP's ``bin`` or ``txt`` format: the cameras, the poses and the points,
+    with each point's ``tracks`` (the image ids that saw it; none without) and mean reprojection
+    ``errors`` (0 without). No 2-D observations: no reader here uses them."""
+    tracks = tracks if tracks is not None else [[] for _ in model.points]
+    errors = errors if errors is not None else [0.0] * len(model.points)
     d = Path(model_dir)
     d.mkdir(parents=True, exist_ok=True)
     cams, imgs = sorted(model.cameras.values()), sorted(model.images.values(), key=lambda im: im.id)
@@ -184,7 +193,7 @@ def write_colmap_model(model: ColmapModel, model_dir: str | Path, ext: str = "bi
         (d / "points3D.txt").write_text(
             "".join(
                 f"{k + 1} {' '.join(repr(float(v)) for v in p)} {' '.join(str(int(v)) for v in c)} "
-                "0.0\n"
+                f"{errors[k]!r}{''.join(f' {i} 0' for i in tracks[k])}\n"
                 for k, (p, c) in enumerate(zip(model.points, model.colours))
             )
         )
@@ -207,7 +216,9 @@ def write_colmap_model(model: ColmapModel, model_dir: str | Path, ext: str = "bi
     (d / "images.bin").write_bytes(b"".join(b))
     b = [struct.pack("<Q", len(model.points))]
     for k, (p, c) in enumerate(zip(model.points, model.colours)):
-        b.append(struct.pack("<Q3d3BdQ", k + 1, *p, *(int(v) for v in c), 0.0, 0))
+        tr = tracks[k]
+        b.append(struct.pack("<Q3d3BdQ", k + 1, *p, *(int(v) for v in c), errors[k], len(tr)))
+        b.append(struct.pack("<" + "ii" * len(tr), *(x for i in tr for x in (i, 0))))
     (d / "points3D.bin").write_bytes(b"".join(b))
 
 

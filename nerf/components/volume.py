@@ -272,6 +272,32 @@ def distortion_loss_packed(
     return out.index_add(0, ray_ids, per_sample)
 
 
+def sparse_depth_loss_packed(
+    weights: Tensor, t: Tensor, ray_ids: Tensor, depth: Tensor, std: Tensor, eps: float = 0.01
+) -> Tensor:
+    """``[n]`` how far each ray is from ending at a known depth: ``-log(eps + sum_i w_i g_i)`` with
+    ``g_i = exp(-(t_i - D)^2 / (2 std^2))``, the ray's weight within about ``std`` of ``D`` (0
+    when all of it is there). Weight in front of ``D`` (fog, floaters) is weight that cannot reach
+    it, so the loss also clears the space before the point (the ray-termination prior of
+    depth-supervised NeRF, Deng et al. 2022, in a form that needs no interval lengths).
+
+    Args:
+        weights, t: ``[m]`` packed samples (``t`` in the units of ``depth`` and ``std``).
+        ray_ids: ``[m]`` int64 the ray of each sample, in ``[0, n)``.
+        depth, std: ``[n]`` each ray's depth and its uncertainty (> 0).
+    Example:
+        >>> # 0.8 of the weight at the depth, 0.2 far in front of it: -log(0.01 + 0.8)
+        >>> w, t, ids = torch.tensor([0.2, 0.8]), torch.tensor([0.5, 1.0]), torch.tensor([0, 0])
+        >>> loss = sparse_depth_loss_packed(w, t, ids, torch.ones(1), torch.full((1,), 0.01))
+        >>> round(float(loss[0]), 4)
+        0.2107
+    """
+    g = torch.exp(-0.5 * ((t - depth[ray_ids]) / std[ray_ids]).square())  # [m]
+    mass = torch.zeros(len(depth), dtype=weights.dtype, device=weights.device)
+    mass = mass.index_add(0, ray_ids, weights * g.to(weights.dtype))
+    return -torch.log(eps + mass)
+
+
 def trunc_exp(x: Tensor) -> Tensor:
     """``exp`` with the argument clamped to 15 (Instant NGP's density activation, overflow-safe)."""
     return torch.exp(x.clamp(max=15.0))

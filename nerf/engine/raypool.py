@@ -5,6 +5,9 @@ A batch draws each ray's group with probability proportional to ``pixels * lossm
 pixel uniformly within it, so the expected loss is mip-NeRF's ``lossmult``-weighted mean without a
 weight in the loss (the scales of a mip-NeRF multi-scale split count equally). A pool of one group
 draws exactly as ``torch.randint`` over the whole pool did, so single-scale runs are unchanged.
+
+The depth pool: the rays of :mod:`nerf.data.sparse_depth` (a training view's ray through an SfM
+point it saw, with the point's distance), drawn uniformly beside each batch.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from torch import Tensor
 
 from nerf.components.rays import pixel_radii
 from nerf.data.loader import Views, ray_pool
+from nerf.data.sparse_depth import SparseDepth
+from nerf.types import RayBatch
 
 
 @dataclass(frozen=True)
@@ -69,4 +74,36 @@ def build_pool(groups: list[Views]) -> RayPool:
         torch.cat([view_radii(v) for v in groups]).float(),
         tuple(int(p[0].shape[0]) for p in parts),
         tuple(float(v.lossmult) for v in groups),
+    )
+
+
+@dataclass(frozen=True)
+class DepthPool:
+    """Training rays with a known end (:mod:`nerf.data.sparse_depth`), drawn uniformly."""
+
+    origins: Tensor  # [m, 3] world
+    dirs: Tensor  # [m, 3] world, unit
+    depth: Tensor  # [m] world units along dirs
+    std: Tensor  # [m] world units
+    radii: Tensor  # [m] cone radius per unit ray_t (its view's median pixel radius)
+
+    def to(self, device: torch.device) -> "DepthPool":
+        fields = (self.origins, self.dirs, self.depth, self.std, self.radii)
+        return DepthPool(*(x.to(device) for x in fields))
+
+    def batch(self, n: int, generator: torch.Generator) -> RayBatch:
+        """``n`` rays drawn with replacement, as a :class:`~nerf.types.RayBatch` with depths."""
+        i = torch.randint(0, len(self.depth), (n,), generator=generator, device=self.depth.device)
+        return RayBatch(self.origins[i], self.dirs[i], self.radii[i], self.depth[i], self.std[i])
+
+
+def build_depth_pool(sd: SparseDepth, views: Views) -> DepthPool:
+    """The :class:`DepthPool` of a split's sparse depth."""
+    median_radius = np.array([float(np.median(pixel_radii(c))) for c in views.cams], np.float32)
+    return DepthPool(
+        torch.from_numpy(sd.origins),
+        torch.from_numpy(sd.dirs),
+        torch.from_numpy(sd.depth),
+        torch.from_numpy(sd.std),
+        torch.from_numpy(median_radius[sd.view]),
     )

@@ -56,7 +56,7 @@ FINAL = "final.pt"
 CHECKPOINT_KEYS = ("step", "model", "scene")  # what render, eval and resume read from each one
 # decisions taken while training (not by the rules before it): meta.json keeps them through a
 # resume and a box refit, which decide the rest again
-CARRIED_DECISIONS = ("box_refit", "schedule")
+CARRIED_DECISIONS = ("box_refit", "schedule", "sparse_depth")
 
 log = logging.getLogger(__name__)
 

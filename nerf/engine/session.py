@@ -17,7 +17,7 @@ import torch
 from nerf import config as C
 from nerf.components.appearance import AppearanceTransforms
 from nerf.data.loader import SceneData, Views
-from nerf.engine.raypool import RayPool
+from nerf.engine.raypool import DepthPool, RayPool
 from nerf.models.base import TrainingCallback
 
 
@@ -157,6 +157,8 @@ class Run:
     pixels_per_image: int = 1
     # (step, file name) of the newest checkpoint that holds the state at ``step`` (None: none yet)
     last_saved: tuple[int, str] | None = None
+    # rays that end at the SfM points (train.sparse_depth on), None otherwise
+    depth_rays: DepthPool | None = None
 
     def callbacks(self) -> list[TrainingCallback]:
         """The model's training callbacks (they follow a rebuilt model), then the trainer's own."""

@@ -63,6 +63,8 @@ def train_step(
     appearance_reg: float = 0.0,
     loss_space: str = "linear",
     chroma_weight: float = 1.0,
+    depth_rays: RayBatch | None = None,
+    depth_weight: float = 0.0,
 ) -> StepResult:
     """One optimisation step; raises :class:`NonFiniteError` (weights untouched) on NaN/inf.
 
@@ -71,7 +73,9 @@ def train_step(
     distance from identity weighted by ``appearance_reg`` in the loss
     (:mod:`nerf.components.appearance`). ``loss_space``: the squared error is taken in ``"linear"``
     RGB or in ``"srgb"`` (:mod:`nerf.components.colour`), its chroma weighted by ``chroma_weight``
-    (:func:`colour_loss`); the PSNR returned is linear either way.
+    (:func:`colour_loss`); the PSNR returned is linear either way. ``depth_rays``: rays with a
+    known depth (:mod:`nerf.data.sparse_depth`), their model's depth loss weighted by
+    ``depth_weight``.
     """
     if target.shape[0] == 0:
         raise ConfigError(
@@ -98,6 +102,11 @@ def train_step(
         loss = loss + r.regulariser.float()
     if appearance is not None:
         loss = loss + appearance_reg * appearance.regulariser()
+    if depth_rays is not None and depth_weight > 0:
+        with autocast() if autocast is not None else contextlib.nullcontext():
+            rd = model(depth_rays, generator=generator, train=True)
+        if rd.depth_loss is not None:
+            loss = loss + depth_weight * rd.depth_loss.float()
     if not torch.isfinite(loss):
         raise NonFiniteError(
             f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "

@@ -48,6 +48,7 @@ from nerf.components.volume import (
     composite_from_sums,
     composite_packed,
     distortion_loss_packed,
+    sparse_depth_loss_packed,
     weights_from_density_packed,
 )
 from nerf.config import HashGridFieldConfig, SamplingConfig
@@ -161,7 +162,11 @@ class FastModel(RadianceModel):
         jitter = train and s.perturb
         # contracted: every ray runs from its origin to FAR (nerf.components.contraction), not only
         # through the box
-        sp = ray_spacing(o, d, q=self.step * s.contraction_steps) if self.contracted else None
+        sp = (
+            ray_spacing(o, d, near=s.near / self.box.scale, q=self.step * s.contraction_steps)
+            if self.contracted
+            else None
+        )
         field = self._contracted_field if self.contracted else self.field
         density = self._contracted_density if self.contracted else self.field.density
         if not train and not torch.is_grad_enabled():
@@ -219,6 +224,8 @@ class FastModel(RadianceModel):
             out = field(x, d[p.ray_ids])
         else:
             out = field(x, d[p.ray_ids], footprint_std(p.t, radii[p.ray_ids]))
+        if train and s.near_gradient_distance > 0:
+            out = near_gradient_scaled(out, p.t * self.box.scale / s.near_gradient_distance)
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided
@@ -229,4 +236,22 @@ class FastModel(RadianceModel):
                 s.distortion_weight
                 * distortion_loss_packed(w.weights, p.s, p.dt, p.ray_ids, n).mean()
             )
-        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg)
+        dl = None
+        if train and rays.depth is not None:
+            # the uncertainty no finer than the march step: the window must hold a sample
+            std = (rays.depth_std / self.box.scale).clamp_min(self.step)
+            dl = sparse_depth_loss_packed(
+                w.weights, p.t, p.ray_ids, rays.depth / self.box.scale, std
+            ).mean()
+        return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg, dl)
+
+
+def near_gradient_scaled(out: FieldOutput, r: Tensor) -> FieldOutput:
+    """``out`` unchanged in value, its gradient scaled by ``min(1, r^2)`` per sample (``r`` ``[m]``:
+    the distance from the camera over the reference distance): a sample near its camera covers many
+    pixels of its view and few of any other, so its gradient is damped by the square of its
+    distance (gradient scaling against near-camera floaters, Philip and Deschaintre 2023)."""
+    k = (r * r).clamp(max=1.0)[:, None]  # [m, 1]
+    sigma = out.sigma * k + (out.sigma * (1 - k)).detach()
+    rgb = out.rgb * k + (out.rgb * (1 - k)).detach()
+    return out._replace(sigma=sigma, rgb=rgb)

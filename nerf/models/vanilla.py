@@ -46,6 +46,9 @@ class RenderResult(NamedTuple):
     # training only: a loss term the model adds to the photometric loss (already weighted; the fast
     # model's distortion loss), None when it has none
     regulariser: Tensor | None = None
+    # training rays with a known depth (RayBatch.depth): the mean sparse-depth loss
+    # (nerf.components.volume.sparse_depth_loss_packed, not weighted), None otherwise
+    depth_loss: Tensor | None = None
 
 
 def normalise_rays(rays: RayBatch, box: SceneBox) -> tuple[Tensor, Tensor, Tensor, Tensor]:

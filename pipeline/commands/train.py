@@ -145,6 +145,13 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         "smoke, hair, glass)",
     )
     p.add_argument(
+        "--sparse-depth",
+        choices=["auto", "on", "off"],
+        help="make the training rays through the SfM points each view saw end at those points "
+        "(hash-grid presets; auto: on where the dataset keeps its COLMAP model and it matches "
+        "the dataset's cameras, as nerflab pose writes it)",
+    )
+    p.add_argument(
         "--appearance",
         choices=["auto", "on", "off"],
         help="learn a per-training-image colour transform (exposure, white balance); novel views "
@@ -240,6 +247,8 @@ def config_from_args(a: argparse.Namespace) -> C.RunConfig:
         tr["max_minutes"] = None  # steps or minutes asked for are the run's, not capped
     if a.allow_large:
         tr["allow_large_memory"] = True
+    if getattr(a, "sparse_depth", None) is not None:
+        tr["sparse_depth"] = a.sparse_depth
     fi = {}
     if a.no_pe:
         fi["positional_encoding"] = False

@@ -84,6 +84,16 @@ class ColmapModel(NamedTuple):
     colours: np.ndarray  # [n, 3] uint8 rgb (sRGB as COLMAP samples the images)
 
 
+class Tracks(NamedTuple):
+    """The sparse points with their observations, flat: observation ``k`` is point
+    ``obs_point[k]`` seen by image ``obs_image[k]`` (an image id of ``images``)."""
+
+    points: np.ndarray  # [n, 3] float64 world xyz
+    errors: np.ndarray  # [n] float64 mean reprojection error, pixels
+    obs_point: np.ndarray  # [m] int64 index into points
+    obs_image: np.ndarray  # [m] int64 image id
+
+
 def rotation_from_qvec(q: np.ndarray) -> np.ndarray:
     """``[3, 3]`` rotation of the quaternion ``(w, x, y, z)`` (normalised first)."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
@@ -158,6 +168,20 @@ def read_model(model_dir: str | Path, points: bool = True) -> ColmapModel:
             f"{d / f'images.{ext}'}: images refer to cameras {missing[:3]} not in cameras.{ext}"
         )
     return ColmapModel(cams, imgs, pts, rgb)
+
+
+def read_tracks(model_dir: str | Path) -> Tracks | None:
+    """The points of the model in ``model_dir`` with their tracks (None without a points3D file).
+
+    Raises:
+        ColmapFormatError: a points file that does not parse (the file is named).
+    """
+    d = Path(model_dir)
+    ext = model_files(d) or "bin"
+    p = d / f"points3D.{ext}"
+    if not p.is_file():
+        return None
+    return _guarded(p, _read_tracks_bin if ext == "bin" else _read_tracks_txt)
 
 
 def _guarded(path: Path, fn):
@@ -266,6 +290,40 @@ def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
         xyz[k], rgb[k] = (x, y, z), (cr, cg, cb)
         r.i += track * struct.calcsize("<ii")
     return xyz, rgb
+
+
+def _read_tracks_bin(path: Path) -> Tracks:
+    r = _Bytes(path)
+    (n,) = r.take("Q")
+    xyz, err = np.zeros((n, 3)), np.zeros(n)
+    obs_point, obs_image = [], []
+    for k in range(n):
+        _, x, y, z, _, _, _, e, track = r.take("Q3d3BdQ")
+        xyz[k], err[k] = (x, y, z), e
+        ids = np.frombuffer(r.b, "<i4", 2 * track, r.i)[0::2]
+        r.i += track * struct.calcsize("<ii")
+        obs_image.append(ids.astype(np.int64))
+        obs_point.append(np.full(track, k, np.int64))
+    return _tracks(xyz, err, obs_point, obs_image)
+
+
+def _read_tracks_txt(path: Path) -> Tracks:
+    rows = [ln.split() for ln in _data_lines(path)]
+    xyz = np.array([r[1:4] for r in rows], np.float64).reshape(-1, 3)
+    err = np.array([r[7] for r in rows], np.float64)
+    obs_image = [np.array(r[8::2], np.int64) for r in rows]
+    obs_point = [np.full(len(o), k, np.int64) for k, o in enumerate(obs_image)]
+    return _tracks(xyz, err, obs_point, obs_image)
+
+
+def _tracks(xyz, err, obs_point: list, obs_image: list) -> Tracks:
+    empty = np.zeros(0, np.int64)
+    return Tracks(
+        xyz,
+        err,
+        np.concatenate(obs_point) if obs_point else empty,
+        np.concatenate(obs_image) if obs_image else empty,
+    )
 
 
 _TXT = {"cameras": _read_cameras_txt, "images": _read_images_txt, "points": _read_points_txt}

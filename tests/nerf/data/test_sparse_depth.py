@@ -1,0 +1,160 @@
+"""Sparse depth from a dataset's SfM model: exact distances in the dataset's frame, models of other
+cameras refused, uncertain points left out, and the training term decided from the data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nerf import config as C
+from nerf.components.volume import sparse_depth_loss_packed
+from nerf.data.loader import load_dataset
+from nerf.data.sparse_depth import MAX_ERROR_PX, STD_PER_PIXEL, sparse_depth
+from nerf.trainer import train
+from pipeline.core.colmap_io import ColmapCamera, ColmapImage, ColmapModel, qvec_from_rotation
+from pipeline.core.errors import ConfigError
+from pipeline.core.imageio import write_png
+from pipeline.core.sim3 import Sim3
+from tests.helpers import random_rotation, write_colmap_model
+
+W = H = 16
+FOCAL = 20.0
+N_VIEWS = 8
+# the dataset's world from COLMAP's: a rotation, a scale and a shift that no one undoes
+TO_DATASET = Sim3(0.37, random_rotation(np.random.default_rng(5)), np.array([0.4, -1.2, 2.0]))
+
+
+def _look_at(eye: np.ndarray) -> np.ndarray:
+    """OpenGL camera-to-world looking at the origin, +Z up."""
+    back = eye / np.linalg.norm(eye)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([right, np.cross(back, right), back], 1)
+    m[:3, 3] = eye
+    return m
+
+
+def _colmap_image(iid: int, world_from_cam_gl: np.ndarray, name: str) -> ColmapImage:
+    cv = world_from_cam_gl @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV axes
+    r = cv[:3, :3].T
+    return ColmapImage(iid, qvec_from_rotation(r), -r @ cv[:3, 3], 1, name)
+
+
+def make_capture(
+    root: Path, errors: list[float] | None = None, model_shift: float = 0.0, model: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """A transforms.json dataset of ``N_VIEWS`` cameras around random points, with the COLMAP model
+    of the same cameras in another frame (``model_shift``: one camera moved, in units of the
+    spread) under ``colmap/sparse/0``; the points and the poses, in the dataset's frame."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.5, 0.5, (12, 3))
+    angles = np.linspace(0, 2 * np.pi, N_VIEWS, endpoint=False)
+    poses = np.stack([_look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 1.0])) for a in angles])
+    (root / "images").mkdir(parents=True)
+    frames = []
+    for i, pose in enumerate(poses):
+        write_png(root / "images" / f"v{i}.png", rng.uniform(0, 1, (H, W, 3)))
+        frames.append({"file_path": f"images/v{i}.png", "transform_matrix": pose.tolist()})
+    meta = {"fl_x": FOCAL, "fl_y": FOCAL, "cx": W / 2, "cy": H / 2, "w": W, "h": H}
+    meta.update(
+        frames=frames,
+        train_filenames=[f["file_path"] for f in frames],
+        val_filenames=[],
+        test_filenames=[],
+    )
+    (root / "transforms.json").write_text(json.dumps(meta))
+    if model:
+        back = TO_DATASET.inverse()
+        in_colmap = back.apply_pose(poses)
+        in_colmap[0, :3, 3] += model_shift * 3.0
+        images = {i + 1: _colmap_image(i + 1, p, f"v{i}.jpg") for i, p in enumerate(in_colmap)}
+        cam = ColmapCamera(1, "PINHOLE", W, H, (FOCAL, FOCAL, W / 2, H / 2))
+        colmap = ColmapModel({1: cam}, images, back.apply(pts), np.zeros((len(pts), 3), np.uint8))
+        tracks = [list(images) for _ in pts]
+        write_colmap_model(colmap, root / "colmap" / "sparse" / "0", "bin", tracks, errors)
+    return pts, poses
+
+
+def test_each_observation_ends_at_its_point_in_the_datasets_frame(tmp_path):
+    pts, poses = make_capture(tmp_path / "d")
+    data = load_dataset(tmp_path / "d", splits=("train",))
+    sd, why = sparse_depth(data)
+    assert sd is not None, why
+    assert len(sd) == len(pts) * N_VIEWS and sd.n_points == len(pts)
+    assert "96 observations of 12 SfM points" in why and "colmap/sparse/0" in why
+    order = np.argsort(data.splits["train"].names)
+    eyes = data.splits["train"].poses[:, :3, 3]
+    np.testing.assert_allclose(eyes[order], poses[:, :3, 3], atol=1e-9)
+    ends = sd.origins + sd.depth[:, None] * sd.dirs  # [m, 3] where each ray is told to end
+    gap = np.linalg.norm(ends[:, None, :] - pts[None], axis=2).min(axis=1)
+    assert gap.max() < 1e-5
+    np.testing.assert_allclose(np.linalg.norm(sd.dirs, axis=1), 1.0, atol=1e-6)
+    # errors of 0 px count as half a pixel
+    np.testing.assert_allclose(sd.std, sd.depth * 0.5 / FOCAL * STD_PER_PIXEL, rtol=1e-5)
+
+
+def test_a_model_of_other_cameras_gives_no_depth(tmp_path):
+    make_capture(tmp_path / "d", model_shift=0.05)
+    sd, why = sparse_depth(load_dataset(tmp_path / "d", splits=("train",)))
+    assert sd is None
+    assert "is not the dataset's cameras" in why and "camera centres" in why
+
+
+def test_uncertain_points_are_left_out(tmp_path):
+    errors = [0.3] * 10 + [MAX_ERROR_PX * 2] * 2
+    make_capture(tmp_path / "d", errors=errors)
+    sd, _ = sparse_depth(load_dataset(tmp_path / "d", splits=("train",)))
+    assert sd is not None and sd.n_points == 10
+
+
+def test_a_dataset_without_a_model_has_no_depth(tmp_path):
+    make_capture(tmp_path / "d", model=False)
+    sd, why = sparse_depth(load_dataset(tmp_path / "d", splits=("train",)))
+    assert sd is None and why == "no SfM model beside the dataset"
+
+
+def test_the_loss_is_least_when_the_weight_sits_at_the_depth():
+    t = torch.linspace(0.0, 2.0, 21)  # [21] samples of one ray
+    ids = torch.zeros(21, dtype=torch.long)
+    depth, std = torch.ones(1), torch.full((1,), 0.1)
+
+    def loss_with_weight_at(k: int, mass: float = 1.0) -> float:
+        w = torch.zeros(21)
+        w[k] = mass
+        return float(sparse_depth_loss_packed(w, t, ids, depth, std)[0])
+
+    at = loss_with_weight_at(10)
+    assert at == pytest.approx(-np.log(1.01))
+    assert at < loss_with_weight_at(9) < loss_with_weight_at(6)
+    assert loss_with_weight_at(10, 0.5) > at  # half the ray passing through is no surface
+    assert loss_with_weight_at(0, 0.0) == pytest.approx(-np.log(0.01))  # finite without weight
+
+
+def _tiny_fast(minutes_free: dict | None = None) -> C.RunConfig:
+    cfg = C.get_preset("fast")
+    return C.replace(cfg, train={"iters": 3, "val_every": 0, "ckpt_every": 0, **(minutes_free or {})})
+
+
+def test_training_uses_the_depth_where_the_model_matches(tmp_path):
+    make_capture(tmp_path / "d")
+    train(_tiny_fast(), tmp_path / "d", tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    d = next(d for d in meta["decisions"] if d["name"] == "sparse_depth")
+    assert d["value"] is True and "96 observations" in d["reason"]
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["train"]["sparse_depth"] == "on"
+
+
+def test_training_without_a_model_says_why_and_on_is_refused(tmp_path):
+    make_capture(tmp_path / "d", model=False)
+    train(_tiny_fast(), tmp_path / "d", tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    d = next(d for d in meta["decisions"] if d["name"] == "sparse_depth")
+    assert d["value"] is False and d["reason"] == "no SfM model beside the dataset"
+    with pytest.raises(ConfigError, match="sparse_depth is on, but no SfM model"):
+        train(_tiny_fast({"sparse_depth": "on"}), tmp_path / "d", tmp_path / "run2")
