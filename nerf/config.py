@@ -143,12 +143,6 @@ class SamplingConfig:
     # (nerf.adaptive.rules.distortion); a run's config.json holds on/off
     distortion: Literal["auto", "on", "off"] = "off"
     distortion_weight: float = 0.01  # its weight in the loss, when on
-    # hash-grid model, contracted: rays start this far from their camera (world units; 0: at it)
-    near: float = 0.0
-    # hash-grid model: samples nearer their camera than this (world units) pass on the gradient
-    # scaled by (t / distance)^2, so no view can explain its pixels with density just in front of
-    # it ("floaters"); 0: off
-    near_gradient_distance: float = 0.0
 
 
 @dataclass(frozen=True)

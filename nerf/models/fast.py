@@ -162,11 +162,7 @@ class FastModel(RadianceModel):
         jitter = train and s.perturb
         # contracted: every ray runs from its origin to FAR (nerf.components.contraction), not only
         # through the box
-        sp = (
-            ray_spacing(o, d, near=s.near / self.box.scale, q=self.step * s.contraction_steps)
-            if self.contracted
-            else None
-        )
+        sp = ray_spacing(o, d, q=self.step * s.contraction_steps) if self.contracted else None
         field = self._contracted_field if self.contracted else self.field
         density = self._contracted_density if self.contracted else self.field.density
         if not train and not torch.is_grad_enabled():
@@ -224,8 +220,6 @@ class FastModel(RadianceModel):
             out = field(x, d[p.ray_ids])
         else:
             out = field(x, d[p.ray_ids], footprint_std(p.t, radii[p.ray_ids]))
-        if train and s.near_gradient_distance > 0:
-            out = near_gradient_scaled(out, p.t * self.box.scale / s.near_gradient_distance)
         w = weights_from_density_packed(out.sigma[:, 0], p.dt, p.ray_ids)
         comp = composite_packed(w.weights, out.rgb, p.t, p.ray_ids, n, bg)
         # mip-NeRF 360's distortion loss pulls each ray's weights into one surface (an undecided
@@ -244,14 +238,3 @@ class FastModel(RadianceModel):
                 w.weights, p.t, p.ray_ids, rays.depth / self.box.scale, std
             ).mean()
         return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg, dl)
-
-
-def near_gradient_scaled(out: FieldOutput, r: Tensor) -> FieldOutput:
-    """``out`` unchanged in value, its gradient scaled by ``min(1, r^2)`` per sample (``r`` ``[m]``:
-    the distance from the camera over the reference distance): a sample near its camera covers many
-    pixels of its view and few of any other, so its gradient is damped by the square of its
-    distance (gradient scaling against near-camera floaters, Philip and Deschaintre 2023)."""
-    k = (r * r).clamp(max=1.0)[:, None]  # [m, 1]
-    sigma = out.sigma * k + (out.sigma * (1 - k)).detach()
-    rgb = out.rgb * k + (out.rgb * (1 - k)).detach()
-    return out._replace(sigma=sigma, rgb=rgb)
