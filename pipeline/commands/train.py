@@ -147,7 +147,7 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sparse-depth",
         choices=["auto", "on", "off"],
-        help="make the training rays through the SfM points each view saw end at those points "
+        help="train the rays through the SfM points each view saw to end at those points "
         "(hash-grid presets; auto: on where the dataset keeps its COLMAP model and it matches "
         "the dataset's cameras, as nerflab pose writes it)",
     )
