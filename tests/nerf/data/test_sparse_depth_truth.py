@@ -48,4 +48,4 @@ def test_sfm_points_lie_on_the_rendered_surface(sfm_default, posed):
     rel = np.array(rel)
     assert len(rel) > 0.9 * len(sd)
     # SIFT points sit on texture, some at silhouettes where the next pixel is background
-    assert np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.9
+    assert np.median(rel) < 0.005 and np.mean(rel < 0.05) > 0.9
