@@ -223,16 +223,17 @@ def start_run(
         refit = RefitState.from_json(state.get("refit"))
         with contextlib.suppress(RunDirError):
             earlier = rundir.read_meta(run_dir).get("decisions", [])
-    cfg, decisions = resolve_config(cfg, data, earlier)
+    cfg, depth, depth_decision = decide_sparse_depth(cfg, data)
+    cfg, decisions = resolve_config(cfg, data, earlier, depth)
     if auto_scale:
         decisions.insert(
             0, {"name": "downscale", "value": data.downscale, "reason": data.downscale_reason}
         )
     decisions += [d for d in earlier if d.get("name") in CARRIED_DECISIONS]
-    cfg, depth, d = decide_sparse_depth(cfg, data)
     # a box refit re-decides from base_cfg: the depth stays as decided here
     base_cfg = C.replace(base_cfg, train={"sparse_depth": cfg.train.sparse_depth})
-    if d is not None:
+    if depth_decision is not None:
+        d = depth_decision
         decisions = [e for e in decisions if e.get("name") != "sparse_depth"] + [d]
         log.info("decision: %s = %s (%s)", d["name"], d["value"], d["reason"])
     t = cfg.train

@@ -18,6 +18,7 @@ from nerf import config as C
 from nerf.adaptive.rules import Decision
 from nerf.components.rays import view_rays
 from nerf.data.loader import SceneData
+from nerf.data.sparse_depth import SparseDepth
 from nerf.engine.optim import adam
 from nerf.engine.step import small_factor, small_view, train_step
 from nerf.models.base import run_callbacks
@@ -49,9 +50,12 @@ def probe_march_steps(march_steps: int, factor: int) -> int:
     return min(march_steps, max(PROBE_MIN_MARCH, math.ceil(march_steps / factor)))
 
 
-def settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decision) -> Decision:
+def settle_view_dependence(
+    cfg: C.RunConfig, data: SceneData, undecided: Decision, depth: SparseDepth | None = None
+) -> Decision:
     """The view-dependence decision nothing in the data's metadata could make
-    (:func:`nerf.adaptive.rules.view_dependence` left it ``None``)."""
+    (:func:`nerf.adaptive.rules.view_dependence` left it ``None``); ``depth``: the run's sparse
+    depth, which the probe's fits use as the run does."""
     if not model_kind(cfg).view_dependence_probe:
         return Decision(
             "view_dependence", True, f"{undecided.reason}; no probe for the paper model: kept on"
@@ -59,7 +63,7 @@ def settle_view_dependence(cfg: C.RunConfig, data: SceneData, undecided: Decisio
     t0 = time.perf_counter()
     pairs, on = [], True
     for seed in PROBE_SEEDS:
-        with_vd, without, what = probe_view_dependence(cfg, data, seed)
+        with_vd, without, what = probe_view_dependence(cfg, data, seed, depth)
         pairs.append(
             f"seed {seed}: {with_vd:.2f} dB with the view direction, {without:.2f} without"
         )
@@ -87,7 +91,7 @@ def probe_split(n_views: int) -> tuple[list[int], str]:
 
 
 def probe_view_dependence(
-    cfg: C.RunConfig, data: SceneData, seed: int = 0
+    cfg: C.RunConfig, data: SceneData, seed: int = 0, depth: SparseDepth | None = None
 ) -> tuple[float, float, str]:
     """PSNR (linear) on held-out training views of two short fits of ``cfg``'s field at
     :data:`PROBE_SIDE`, with and without the view direction: ``(with, without, what was held out)``.
@@ -95,7 +99,8 @@ def probe_view_dependence(
     Whole views are held out (:func:`probe_split`), not pixels of the views the fits see
     (docs/decisions.md#nerf-view-dependence-probe). Both fits see the same batches from the same
     initial weights, except for the colour head's input; the fit with the direction gets all of it
-    from the first step (no warm-up).
+    from the first step (no warm-up). With ``depth``, the fits train the sparse depth of the views
+    they see as the run does (``train.sparse_depth_rays`` a step).
     """
     views = data.splits["train"]
     small = [small_view(views, i, PROBE_SIDE) for i in range(len(views))]
@@ -126,6 +131,7 @@ def probe_view_dependence(
         ] = False
     fit, held = torch.nonzero(mask)[:, 0], torch.nonzero(~mask)[:, 0]
     t = cfg.train
+    known = _seen_depth(depth, held_views)
     scores = []
     for vd in (True, False):
         probe_cfg = C.replace(
@@ -152,6 +158,8 @@ def probe_view_dependence(
                 None,
                 loss_space=t.loss_space,
                 chroma_weight=t.chroma_weight,
+                depth_rays=None if known is None else _draw(known, t.sparse_depth_rays, gen),
+                depth_weight=t.sparse_depth_weight,
             )
         model.eval()
         with torch.no_grad():
@@ -165,3 +173,21 @@ def probe_view_dependence(
             )
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
     return scores[0], scores[1], f"{what}, {march} marching steps"
+
+
+def _seen_depth(depth: SparseDepth | None, held_views: list[int]) -> RayBatch | None:
+    """The sparse-depth rays of the views the probe's fits see (None without any)."""
+    if depth is None:
+        return None
+    keep = ~np.isin(depth.view, held_views)
+    if not keep.any():
+        return None
+    o, d, t, s = (
+        torch.from_numpy(x[keep]) for x in (depth.origins, depth.dirs, depth.depth, depth.std)
+    )
+    return RayBatch(o, d, None, t, s)
+
+
+def _draw(rays: RayBatch, n: int, gen: torch.Generator) -> RayBatch:
+    i = torch.randint(0, len(rays.depth), (n,), generator=gen)
+    return RayBatch(rays.origins[i], rays.dirs[i], None, rays.depth[i], rays.depth_std[i])

@@ -11,18 +11,24 @@ from nerf import config as C
 from nerf.adaptive.probe import settle_view_dependence
 from nerf.adaptive.rules import Decision, decide, decide_capture, decisions_to_json
 from nerf.data.loader import SceneData
+from nerf.data.sparse_depth import SparseDepth
 from nerf.models.registry import model_kind
 
 log = logging.getLogger(__name__)
 
 
 def resolve_config(
-    cfg: C.RunConfig, data: SceneData, earlier: list[dict] = ()
+    cfg: C.RunConfig,
+    data: SceneData,
+    earlier: list[dict] = (),
+    depth: SparseDepth | None = None,
 ) -> tuple[C.RunConfig, list[dict]]:
     """The adaptive rules applied to ``cfg`` (when it asks for them) and the decisions as JSON.
 
     ``earlier``: the decisions this run took before (meta.json of a resumed run, the decisions
     before a box refit); a view dependence the probe measured then is kept, not measured again.
+    ``depth``: the run's sparse depth (:mod:`nerf.data.sparse_depth`), which the probe's fits use
+    as the run will.
     """
     if not cfg.adaptive:
         cfg, dec = decide_capture(cfg, data)
@@ -39,7 +45,7 @@ def resolve_config(
         None,
     )
     dec = [
-        _undecided_view_dependence(probe_config(cfg, preset), data, d, measured)
+        _undecided_view_dependence(probe_config(cfg, preset), data, d, measured, depth)
         if d.name == "view_dependence" and d.value is None
         else d
         for d in dec
@@ -63,7 +69,11 @@ def probe_config(decided: C.RunConfig, preset: C.RunConfig) -> C.RunConfig:
 
 
 def _undecided_view_dependence(
-    cfg: C.RunConfig, data: SceneData, undecided: Decision, measured: dict | None
+    cfg: C.RunConfig,
+    data: SceneData,
+    undecided: Decision,
+    measured: dict | None,
+    depth: SparseDepth | None,
 ) -> Decision:
     if measured is not None:
         reason = measured["reason"]
@@ -74,4 +84,4 @@ def _undecided_view_dependence(
             if reason.startswith("measured earlier")
             else f"measured earlier in this run: {reason}",
         )
-    return settle_view_dependence(cfg, data, undecided)
+    return settle_view_dependence(cfg, data, undecided, depth)
