@@ -16,6 +16,7 @@ from nerf.data.frame_paths import OutsideRootError, lies_inside
 from nerf.data.loader import dataset_identity, load_dataset
 from pipeline.commands.main import main
 from pipeline.core.colmap_io import ColmapCamera, ColmapImage, ColmapModel
+from pipeline.core.conventions import look_at_opengl
 from pipeline.core.errors import EXIT_USER_ERROR
 from pipeline.core.imageio import write_png
 from pipeline.pose.config import PoseError
@@ -28,13 +29,7 @@ SIDE = 16
 def look_at(angle: float, radius: float = 3.0) -> np.ndarray:
     """``[4, 4]`` OpenGL world_from_cam on a circle about the origin, looking at it."""
     eye = radius * np.array([np.cos(angle), np.sin(angle), 0.3])
-    back = eye / np.linalg.norm(eye)  # +z of an OpenGL camera points away from what it sees
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    m = np.eye(4)
-    m[:3, :3] = np.stack([right, np.cross(back, right), back], 1)
-    m[:3, 3] = eye
-    return m
+    return look_at_opengl(eye, [0.0, 0.0, 0.0])
 
 
 def write_image(path: Path, seed: int) -> None:

@@ -16,6 +16,7 @@ from nerf.data.loader import load_dataset
 from nerf.data.sparse_depth import MAX_ERROR_PX, STD_PER_PIXEL, sparse_depth
 from nerf.trainer import train
 from pipeline.core.colmap_io import ColmapCamera, ColmapImage, ColmapModel, qvec_from_rotation
+from pipeline.core.conventions import look_at_opengl
 from pipeline.core.errors import ConfigError
 from pipeline.core.imageio import write_png
 from pipeline.core.sim3 import Sim3
@@ -26,17 +27,6 @@ FOCAL = 20.0
 N_VIEWS = 8
 # the dataset's world from COLMAP's: a rotation, a scale and a shift that no one undoes
 TO_DATASET = Sim3(0.37, random_rotation(np.random.default_rng(5)), np.array([0.4, -1.2, 2.0]))
-
-
-def _look_at(eye: np.ndarray) -> np.ndarray:
-    """OpenGL camera-to-world looking at the origin, +Z up."""
-    back = eye / np.linalg.norm(eye)
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    m = np.eye(4)
-    m[:3, :3] = np.stack([right, np.cross(back, right), back], 1)
-    m[:3, 3] = eye
-    return m
 
 
 def _colmap_image(iid: int, world_from_cam_gl: np.ndarray, name: str) -> ColmapImage:
@@ -54,7 +44,8 @@ def make_capture(
     rng = np.random.default_rng(0)
     pts = rng.uniform(-0.5, 0.5, (12, 3))
     angles = np.linspace(0, 2 * np.pi, N_VIEWS, endpoint=False)
-    poses = np.stack([_look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 1.0])) for a in angles])
+    eyes = [[3 * np.cos(a), 3 * np.sin(a), 1.0] for a in angles]
+    poses = np.stack([look_at_opengl(eye, [0, 0, 0]) for eye in eyes])
     (root / "images").mkdir(parents=True)
     frames = []
     for i, pose in enumerate(poses):
@@ -135,9 +126,9 @@ def test_the_loss_is_least_when_the_weight_sits_at_the_depth():
     assert loss_with_weight_at(0, 0.0) == pytest.approx(-np.log(0.01))  # finite without weight
 
 
-def _tiny_fast(minutes_free: dict | None = None) -> C.RunConfig:
-    cfg = C.get_preset("fast")
-    return C.replace(cfg, train={"iters": 3, "val_every": 0, "ckpt_every": 0, **(minutes_free or {})})
+def _tiny_fast(more: dict | None = None) -> C.RunConfig:
+    train_cfg = {"iters": 3, "val_every": 0, "ckpt_every": 0, **(more or {})}
+    return C.replace(C.get_preset("fast"), train=train_cfg)
 
 
 def test_training_uses_the_depth_where_the_model_matches(tmp_path):

@@ -1,4 +1,4 @@
-"""Sparse depth of a real COLMAP run against the depth synth rendered: the rays end on the surface."""
+"""Sparse depth of a real COLMAP run against synth's depth maps: the rays end on the surface."""
 
 from __future__ import annotations
 
