@@ -54,6 +54,6 @@ class RayBatch(NamedTuple):
     dirs: Tensor  # [n, 3] world, unit
     radii: Tensor | None = None  # [n] cone radius per unit ray_t; None: points, not footprints
     # training rays with a known end (nerf.data.sparse_depth): the distance along dirs where each
-    # ray meets a surface and its uncertainty, world units; None: no depth known
+    # ray meets a surface and its uncertainty, world units; NaN or None: no depth known
     depth: Tensor | None = None  # [n]
     depth_std: Tensor | None = None  # [n]

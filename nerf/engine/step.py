@@ -74,8 +74,8 @@ def train_step(
     (:mod:`nerf.components.appearance`). ``loss_space``: the squared error is taken in ``"linear"``
     RGB or in ``"srgb"`` (:mod:`nerf.components.colour`), its chroma weighted by ``chroma_weight``
     (:func:`colour_loss`); the PSNR returned is linear either way. ``depth_rays``: rays with a
-    known depth (:mod:`nerf.data.sparse_depth`), their model's depth loss weighted by
-    ``depth_weight``.
+    known depth (:mod:`nerf.data.sparse_depth`), rendered in the same pass as ``rays`` (one
+    forward and backward), their model's depth loss weighted by ``depth_weight``.
     """
     if target.shape[0] == 0:
         raise ConfigError(
@@ -86,11 +86,13 @@ def train_step(
         g["lr"] = lr
     opt.zero_grad(set_to_none=True)
     ctx = autocast() if autocast is not None else contextlib.nullcontext()
+    n = target.shape[0]
+    with_depth = depth_rays is not None and depth_weight > 0
     with ctx:
-        r = model(rays, generator=generator, train=True)
+        r = model(joined(rays, depth_rays) if with_depth else rays, generator=generator, train=True)
 
     def seen(rgb: torch.Tensor) -> torch.Tensor:  # the colour the training image's camera recorded
-        return rgb.float() if appearance is None else appearance(rgb.float(), image_ids)
+        return rgb.float()[:n] if appearance is None else appearance(rgb.float()[:n], image_ids)
 
     pred_f = seen(r.fine.rgb)
     mse_f = torch.mean((pred_f - target) ** 2)  # linear: what the step reports as its PSNR
@@ -102,11 +104,8 @@ def train_step(
         loss = loss + r.regulariser.float()
     if appearance is not None:
         loss = loss + appearance_reg * appearance.regulariser()
-    if depth_rays is not None and depth_weight > 0:
-        with autocast() if autocast is not None else contextlib.nullcontext():
-            rd = model(depth_rays, generator=generator, train=True)
-        if rd.depth_loss is not None:
-            loss = loss + depth_weight * rd.depth_loss.float()
+    if with_depth and r.depth_loss is not None:
+        loss = loss + depth_weight * r.depth_loss.float()
     if not torch.isfinite(loss):
         raise NonFiniteError(
             f"loss is {loss.item()} (non-finite); the step was not applied. Check the data for "
@@ -124,6 +123,24 @@ def train_step(
         raise NonFiniteError(f"non-finite gradients in {bad[:3]}; the step was not applied")
     opt.step()
     return StepResult(loss.item(), psnr_from_mse(mse_f.item()), lr, float(r.n_samples))
+
+
+def joined(rays: RayBatch, depth_rays: RayBatch) -> RayBatch:
+    """``rays`` (no depth known) followed by ``depth_rays`` as one batch: depths NaN for the first,
+    radii only when both have them."""
+    none = torch.full((len(rays.origins),), float("nan"), device=rays.origins.device)
+    radii = (
+        None
+        if rays.radii is None or depth_rays.radii is None
+        else torch.cat([rays.radii, depth_rays.radii])
+    )
+    return RayBatch(
+        torch.cat([rays.origins, depth_rays.origins]),
+        torch.cat([rays.dirs, depth_rays.dirs]),
+        radii,
+        torch.cat([none, depth_rays.depth]),
+        torch.cat([none, depth_rays.depth_std]),
+    )
 
 
 def colour_loss(

@@ -232,9 +232,11 @@ class FastModel(RadianceModel):
             )
         dl = None
         if train and rays.depth is not None:
-            # the uncertainty no finer than the march step: the window must hold a sample
-            std = (rays.depth_std / self.box.scale).clamp_min(self.step)
-            dl = sparse_depth_loss_packed(
-                w.weights, p.t, p.ray_ids, rays.depth / self.box.scale, std
-            ).mean()
+            # rays of unknown depth (NaN) stay out; the uncertainty no finer than the march step:
+            # the window must hold a sample
+            known = torch.isfinite(rays.depth)
+            depth = torch.where(known, rays.depth, 0.0) / self.box.scale
+            std = torch.where(known, rays.depth_std / self.box.scale, 1.0).clamp_min(self.step)
+            per_ray = sparse_depth_loss_packed(w.weights, p.t, p.ray_ids, depth, std)
+            dl = per_ray[known].mean() if known.any() else None
         return RenderResult(composite_to_world(comp, self.box), None, len(p.t) / max(n, 1), reg, dl)

@@ -516,7 +516,7 @@ def test_view_dependence_needs_the_margin_with_every_seed(monkeypatch, gains, on
 
     calls = []
 
-    def probe(cfg, data, seed=0):
+    def probe(cfg, data, seed=0, depth=None):
         calls.append(seed)
         return 20.0 + gains[len(calls) - 1], 20.0, "3 held-out training views"
 
