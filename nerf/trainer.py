@@ -37,6 +37,7 @@ import torch
 from nerf import config as C
 from nerf.adaptive.refit import maybe_refit
 from nerf.adaptive.resolve import resolve_config
+from nerf.adaptive.rules import contraction
 from nerf.components.appearance import AppearanceTransforms
 from nerf.data.loader import SceneData, Views, load_dataset
 from nerf.data.sparse_depth import SparseDepth, sparse_depth
@@ -301,12 +302,17 @@ def decide_sparse_depth(
     cfg: C.RunConfig, data: SceneData
 ) -> tuple[C.RunConfig, SparseDepth | None, dict | None]:
     """``train.sparse_depth`` resolved to on/off (module :mod:`nerf.data.sparse_depth`): auto is on
-    where the dataset's SfM model matches its cameras; the depth, and the decision as JSON (None
+    for a contracted scene (no silhouettes: :func:`nerf.adaptive.rules.contraction`) whose SfM
+    model matches its cameras; the depth, and the decision as JSON (None
     for a model without the term)."""
     asked = cfg.train.sparse_depth
     if not model_kind(cfg).unbounded or asked == "off":
         off = dataclasses.replace(cfg.train, sparse_depth="off")
         return dataclasses.replace(cfg, train=off), None, None
+    if asked == "auto" and not contraction(cfg, data)[0]:
+        off = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sparse_depth="off"))
+        why = "an object against transparency: its silhouettes carve the space in front of it"
+        return off, None, {"name": "sparse_depth", "value": False, "reason": why}
     depth, why = sparse_depth(data)
     if depth is None and asked == "on":
         raise ConfigError(f"{data.root}: train.sparse_depth is on, but {why}")

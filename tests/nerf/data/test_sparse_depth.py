@@ -36,7 +36,11 @@ def _colmap_image(iid: int, world_from_cam_gl: np.ndarray, name: str) -> ColmapI
 
 
 def make_capture(
-    root: Path, errors: list[float] | None = None, model_shift: float = 0.0, model: bool = True
+    root: Path,
+    errors: list[float] | None = None,
+    model_shift: float = 0.0,
+    model: bool = True,
+    alpha: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A transforms.json dataset of ``N_VIEWS`` cameras around random points, with the COLMAP model
     of the same cameras in another frame (``model_shift``: one camera moved, in units of the
@@ -49,7 +53,11 @@ def make_capture(
     (root / "images").mkdir(parents=True)
     frames = []
     for i, pose in enumerate(poses):
-        write_png(root / "images" / f"v{i}.png", rng.uniform(0, 1, (H, W, 3)))
+        img = rng.uniform(0, 1, (H, W, 4 if alpha else 3))
+        if alpha:  # an object in the middle against transparency
+            img[..., 3] = 0.0
+            img[4:12, 4:12, 3] = 1.0
+        write_png(root / "images" / f"v{i}.png", img)
         frames.append({"file_path": f"images/v{i}.png", "transform_matrix": pose.tolist()})
     meta = {"fl_x": FOCAL, "fl_y": FOCAL, "cx": W / 2, "cy": H / 2, "w": W, "h": H}
     meta.update(
@@ -149,3 +157,11 @@ def test_training_without_a_model_says_why_and_on_is_refused(tmp_path):
     assert d["value"] is False and d["reason"] == "no SfM model beside the dataset"
     with pytest.raises(ConfigError, match="sparse_depth is on, but no SfM model"):
         train(_tiny_fast({"sparse_depth": "on"}), tmp_path / "d", tmp_path / "run2")
+
+
+def test_an_object_against_transparency_trains_without_it(tmp_path):
+    make_capture(tmp_path / "d", alpha=True)
+    train(_tiny_fast(), tmp_path / "d", tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    d = next(d for d in meta["decisions"] if d["name"] == "sparse_depth")
+    assert d["value"] is False and "silhouettes" in d["reason"]
