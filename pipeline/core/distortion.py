@@ -26,6 +26,7 @@ points ``[..., 2]``; images ``[h, w, c]``; pixel coordinates are (column, row) w
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from typing import NamedTuple
@@ -379,18 +380,32 @@ def directions_opencv(cam, d: Distortion) -> np.ndarray:
 
 def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of ``img`` ``[h, w, c]`` at pixel coordinates ``uv`` ``[..., 2]`` (pixel
-    centres at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``."""
+    centres at +0.5); points outside the image take the nearest edge value. Returns ``[..., c]``,
+    computed in float32 for a float32 image (8-bit output loses nothing), else in float64."""
     h, w = img.shape[:2]
-    x = np.clip(np.asarray(uv[..., 0], np.float64) - 0.5, 0.0, w - 1.0)
-    y = np.clip(np.asarray(uv[..., 1], np.float64) - 0.5, 0.0, h - 1.0)
-    x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
-    y0 = np.minimum(np.floor(y).astype(np.int64), max(h - 2, 0))
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    im = np.asarray(img, np.float64)
-    top = im[y0, x0] * (1 - fx) + im[y0, x1] * fx
-    bottom = im[y1, x0] * (1 - fx) + im[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy
+    dt = np.float32 if img.dtype == np.float32 else np.float64
+    x = np.clip(np.asarray(uv[..., 0], dt) - dt(0.5), 0.0, w - 1.0)
+    y = np.clip(np.asarray(uv[..., 1], dt) - dt(0.5), 0.0, h - 1.0)
+    x0 = np.minimum(x.astype(np.int64), max(w - 2, 0))  # x >= 0: truncation is the floor
+    y0 = np.minimum(y.astype(np.int64), max(h - 2, 0))
+    fx, fy = (x - x0).astype(dt)[..., None], (y - y0).astype(dt)[..., None]
+    flat = np.asarray(img, dt).reshape(h * w, -1)  # [h*w, c]: one gather per corner
+    i00 = y0 * w + x0
+    dx, dy = np.minimum(x0 + 1, w - 1) - x0, (np.minimum(y0 + 1, h - 1) - y0) * w
+    top = flat[i00] + (flat[i00 + dx] - flat[i00]) * fx
+    bottom = flat[i00 + dy] + (flat[i00 + dy + dx] - flat[i00 + dy]) * fx
+    return (top + (bottom - top) * fy).reshape(*uv.shape[:-1], *img.shape[2:])
+
+
+@functools.lru_cache(maxsize=4)
+def undistortion_lookup(cam, d: Distortion, out) -> np.ndarray:
+    """Where each pixel centre of the pinhole ``out`` lies in the image of the distorted camera
+    ``(cam, d)``: ``[h', w', 2]`` pixel coordinates, read-only (kept for the next image of the
+    same camera)."""
+    xy = normalised_from_pixels(pixel_centres(out), out)  # [h', w', 2] ideal plane
+    uv = pixels_from_normalised(distort(xy, d), cam)
+    uv.flags.writeable = False
+    return uv
 
 
 def undistort_image(img: np.ndarray, cam, d: Distortion, out=None) -> np.ndarray:
@@ -398,10 +413,7 @@ def undistort_image(img: np.ndarray, cam, d: Distortion, out=None) -> np.ndarray
     ``out`` (default: the undistorted pinhole, same size): each output pixel centre is distorted
     into the input and looked up bilinearly. Pixels outside the input take the nearest edge value;
     the default ``out`` keeps the centre field of view, and its corners may show that clamping."""
-    out = out or cam
-    xy = normalised_from_pixels(pixel_centres(out), out)  # [h', w', 2] ideal plane
-    uv = pixels_from_normalised(distort(xy, d), cam)
-    return sample_bilinear(img, uv).astype(img.dtype)
+    return sample_bilinear(img, undistortion_lookup(cam, d, out or cam)).astype(img.dtype)
 
 
 def distorted_from_pinhole(img: np.ndarray, src, cam, d: Distortion, sub: int = 1) -> np.ndarray:

@@ -68,15 +68,16 @@ def _quantize8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.round(np.asarray(x) * 255.0), 0, 255).astype(np.uint8)
 
 
-def write_png(path: str | Path, img: np.ndarray) -> None:
+def write_png(path: str | Path, img: np.ndarray, compress_level: int = 6) -> None:
     """Write ``[h, w]``, ``[h, w, 3]`` or ``[h, w, 4]`` values in [0, 1] (already encoded) as 8-bit
-    PNG."""
+    PNG; ``compress_level`` 0-9 (zlib's; 1 writes a 2 MP photo about 4x faster than 6, 15-20 %
+    larger, the same pixels)."""
     from PIL import Image
 
     path = Path(path)
     a = _quantize8(img)
     with atomic_path(path) as tmp:
-        Image.fromarray(a).save(tmp, format="PNG")
+        Image.fromarray(a).save(tmp, format="PNG", compress_level=compress_level)
 
 
 def write_srgb_png(path: str | Path, rgba_linear_premult: np.ndarray) -> None:

@@ -47,7 +47,7 @@ from pipeline.pose.inputs import (
     mask_in_stored_order,
     upright_mask,
 )
-from pipeline.pose.working import needs_upright_copy, write_upright
+from pipeline.pose.working import COPY_PNG_LEVEL, needs_upright_copy, write_upright
 
 
 def normalisation(world_from_cam_gl: np.ndarray) -> tuple[np.ndarray, float]:
@@ -154,7 +154,7 @@ def _write_png(img: np.ndarray, dst: Path, cam: Pinhole | None) -> None:
         and np.array_equal(img[..., 0], img[..., 2])
     ):
         out = out[..., 0]  # a grey mask stays grey
-    write_png(dst, np.clip(out, 0.0, 1.0))
+    write_png(dst, np.clip(out, 0.0, 1.0), compress_level=COPY_PNG_LEVEL)
 
 
 # what the pose stage itself writes at the top of its output: no copied view may take these names

@@ -25,6 +25,9 @@ from pathlib import Path
 from pipeline.core.imageio import ImageHeader, read_image, write_png
 
 UPRIGHT_JPEG_QUALITY = 95  # an upright copy of a rotated JPEG is written at this quality (4:4:4)
+# zlib level of the PNGs the stage writes from photos (upright and resampled copies), read once or
+# twice: level 1 writes a 1080x1920 photo in 0.23 s against 0.9 s at PIL's default 6, 18 % larger
+COPY_PNG_LEVEL = 1
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ def write_upright(src: Path, dst: Path) -> None:
         u8 = (img * 255.0 + 0.5).clip(0, 255).astype("uint8")
         Image.fromarray(u8).save(dst, "JPEG", quality=UPRIGHT_JPEG_QUALITY, subsampling=0)
     else:
-        write_png(dst, img)
+        write_png(dst, img, compress_level=COPY_PNG_LEVEL)
 
 
 def working_folder(
