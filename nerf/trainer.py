@@ -289,9 +289,7 @@ def start_run(
         pixels_per_image=_pixels_per_image(data.splits["train"]),
         last_saved=(step, found[0].name) if found is not None else None,
         clock=TrainClock(before),
-        depth_rays=None
-        if depth is None
-        else build_depth_pool(depth, data.splits["train"]).to(device),
+        depth_rays=_depth_pool(depth, data, device),
     )  # last: setting up is not training time
     # the box refit watches the occupancy after every step (nerf.adaptive.refit)
     run.extra_callbacks.append(TrainingCallback("after_step", lambda step: maybe_refit(run)))
@@ -321,6 +319,12 @@ def decide_sparse_depth(
     if depth is not None:
         why += f"; {cfg.train.sparse_depth_rays} a step, weight {cfg.train.sparse_depth_weight:g}"
     return cfg, depth, {"name": "sparse_depth", "value": on == "on", "reason": why}
+
+
+def _depth_pool(depth: SparseDepth | None, data: SceneData, device: torch.device):
+    """The training split's sparse-depth rays on ``device`` (None without any)."""
+    pool = None if depth is None else build_depth_pool(depth, data.splits["train"])
+    return None if pool is None else pool.to(device)
 
 
 def _pixels_per_image(views: Views) -> int:

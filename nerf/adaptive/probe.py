@@ -20,6 +20,7 @@ from nerf.components.rays import view_rays
 from nerf.data.loader import SceneData
 from nerf.data.sparse_depth import SparseDepth
 from nerf.engine.optim import adam
+from nerf.engine.raypool import build_depth_pool
 from nerf.engine.step import small_factor, small_view, train_step
 from nerf.models.base import run_callbacks
 from nerf.models.registry import make_model, model_kind
@@ -131,7 +132,9 @@ def probe_view_dependence(
         ] = False
     fit, held = torch.nonzero(mask)[:, 0], torch.nonzero(~mask)[:, 0]
     t = cfg.train
-    known = _seen_depth(depth, held_views)
+    known = (  # the sparse depth of the views the fits see
+        None if depth is None else build_depth_pool(depth, keep=~np.isin(depth.view, held_views))
+    )
     scores = []
     for vd in (True, False):
         probe_cfg = C.replace(
@@ -158,7 +161,7 @@ def probe_view_dependence(
                 None,
                 loss_space=t.loss_space,
                 chroma_weight=t.chroma_weight,
-                depth_rays=None if known is None else _draw(known, t.sparse_depth_rays, gen),
+                depth_rays=None if known is None else known.batch(t.sparse_depth_rays, gen),
                 depth_weight=t.sparse_depth_weight,
             )
         model.eval()
@@ -173,21 +176,3 @@ def probe_view_dependence(
             )
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
     return scores[0], scores[1], f"{what}, {march} marching steps"
-
-
-def _seen_depth(depth: SparseDepth | None, held_views: list[int]) -> RayBatch | None:
-    """The sparse-depth rays of the views the probe's fits see (None without any)."""
-    if depth is None:
-        return None
-    keep = ~np.isin(depth.view, held_views)
-    if not keep.any():
-        return None
-    o, d, t, s = (
-        torch.from_numpy(x[keep]) for x in (depth.origins, depth.dirs, depth.depth, depth.std)
-    )
-    return RayBatch(o, d, None, t, s)
-
-
-def _draw(rays: RayBatch, n: int, gen: torch.Generator) -> RayBatch:
-    i = torch.randint(0, len(rays.depth), (n,), generator=gen)
-    return RayBatch(rays.origins[i], rays.dirs[i], None, rays.depth[i], rays.depth_std[i])

@@ -85,25 +85,32 @@ class DepthPool:
     dirs: Tensor  # [m, 3] world, unit
     depth: Tensor  # [m] world units along dirs
     std: Tensor  # [m] world units
-    radii: Tensor  # [m] cone radius per unit ray_t (its view's median pixel radius)
+    radii: Tensor | None  # [m] cone radius per unit ray_t (its view's median pixel radius);
+    # None: rays as points, like colour rays without footprints
 
     def to(self, device: torch.device) -> "DepthPool":
         fields = (self.origins, self.dirs, self.depth, self.std, self.radii)
-        return DepthPool(*(x.to(device) for x in fields))
+        return DepthPool(*(None if x is None else x.to(device) for x in fields))
 
     def batch(self, n: int, generator: torch.Generator) -> RayBatch:
         """``n`` rays drawn with replacement, as a :class:`~nerf.types.RayBatch` with depths."""
         i = torch.randint(0, len(self.depth), (n,), generator=generator, device=self.depth.device)
-        return RayBatch(self.origins[i], self.dirs[i], self.radii[i], self.depth[i], self.std[i])
+        radii = None if self.radii is None else self.radii[i]
+        return RayBatch(self.origins[i], self.dirs[i], radii, self.depth[i], self.std[i])
 
 
-def build_depth_pool(sd: SparseDepth, views: Views) -> DepthPool:
-    """The :class:`DepthPool` of a split's sparse depth."""
-    median_radius = np.array([float(np.median(pixel_radii(c))) for c in views.cams], np.float32)
-    return DepthPool(
-        torch.from_numpy(sd.origins),
-        torch.from_numpy(sd.dirs),
-        torch.from_numpy(sd.depth),
-        torch.from_numpy(sd.std),
-        torch.from_numpy(median_radius[sd.view]),
-    )
+def build_depth_pool(
+    sd: SparseDepth, views: Views | None = None, keep: np.ndarray | None = None
+) -> DepthPool | None:
+    """The :class:`DepthPool` of a split's sparse depth: with ``views`` (the split's) each ray gets
+    its view's median pixel radius, without them none; ``keep`` ``[m]`` bool selects rays (None when
+    it keeps none)."""
+    keep = np.ones(len(sd.depth), bool) if keep is None else keep
+    if not keep.any():
+        return None
+    radii = None
+    if views is not None:
+        median = np.array([float(np.median(pixel_radii(c))) for c in views.cams], np.float32)
+        radii = torch.from_numpy(median[sd.view[keep]])
+    o, d, t, s = (torch.from_numpy(x[keep]) for x in (sd.origins, sd.dirs, sd.depth, sd.std))
+    return DepthPool(o, d, t, s, radii)

@@ -11,9 +11,11 @@ import pytest
 import torch
 
 from nerf import config as C
+from nerf.components.rays import pixel_radii
 from nerf.components.volume import sparse_depth_loss_packed
 from nerf.data.loader import load_dataset
 from nerf.data.sparse_depth import MAX_ERROR_PX, STD_PER_PIXEL, sparse_depth
+from nerf.engine.raypool import build_depth_pool
 from nerf.trainer import train
 from pipeline.core.colmap_io import ColmapCamera, ColmapImage, ColmapModel, qvec_from_rotation
 from pipeline.core.conventions import look_at_opengl
@@ -95,6 +97,26 @@ def test_each_observation_ends_at_its_point_in_the_datasets_frame(tmp_path):
     np.testing.assert_allclose(np.linalg.norm(sd.dirs, axis=1), 1.0, atol=1e-6)
     # errors of 0 px count as half a pixel
     np.testing.assert_allclose(sd.std, sd.depth * 0.5 / FOCAL * STD_PER_PIXEL, rtol=1e-5)
+
+
+def test_the_pool_draws_only_the_rays_it_keeps(tmp_path):
+    make_capture(tmp_path / "d")
+    data = load_dataset(tmp_path / "d", splits=("train",))
+    sd, _ = sparse_depth(data)
+    views = data.splits["train"]
+    whole = build_depth_pool(sd, views)
+    assert len(whole.depth) == len(sd) and whole.radii is not None
+    radius = float(np.median(pixel_radii(views.cams[0])))
+    np.testing.assert_allclose(whole.radii.numpy(), radius, rtol=1e-6)  # one camera
+    keep = sd.view != 3  # the rays of every view but one, as points
+    part = build_depth_pool(sd, keep=keep)
+    assert part.radii is None and len(part.depth) == int(keep.sum())
+    b = part.batch(500, torch.Generator().manual_seed(0))
+    assert b.radii is None and b.depth.shape == (500,)
+    kept = {(tuple(o), t) for o, t in zip(sd.origins[keep].tolist(), sd.depth[keep].tolist())}
+    drawn = zip(b.origins.tolist(), b.depth.tolist())
+    assert all((tuple(o), t) in kept for o, t in drawn)  # whole rays, none of view 3
+    assert build_depth_pool(sd, keep=np.zeros(len(sd), bool)) is None
 
 
 def test_a_model_of_other_cameras_gives_no_depth(tmp_path):
