@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -492,7 +493,9 @@ def _train_locked(
     on_step: Callable[[int, torch.nn.Module], None] | None = None,
 ) -> TrainResult:
     """:func:`train` once its lock is held."""
+    t0 = time.perf_counter()
     run = start_run(cfg, data_dir, run_dir, resume, device)
+    run.setup_seconds = time.perf_counter() - t0
     t = run.cfg.train
     deadline = t.minutes * 60 if t.minutes else None
     last = StepResult(float("nan"), float("nan"), lr_at(run.step, t))
@@ -519,7 +522,7 @@ def decide_schedule(run: Run, pace_from: float) -> None:
     """The ``schedule`` decision at :data:`~nerf.engine.budget.PACE_AT_STEP`
     (:func:`~nerf.engine.budget.capped_schedule`): a capped schedule replaces the run's (and the
     refit's base) config, and config.json; the decision goes into meta.json and the log."""
-    t, decision = capped_schedule(run.cfg.train, pace_from, run.clock())
+    t, decision = capped_schedule(run.cfg.train, pace_from, run.clock(), run.setup_seconds)
     log.info("decision: schedule = %s (%s)", decision["value"], decision["reason"])
     if t is not run.cfg.train:
         run.cfg = dataclasses.replace(run.cfg, train=t)

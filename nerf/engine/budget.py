@@ -8,9 +8,9 @@ the check refuses only what cannot fit (docs/decisions.md#nerf-step-memory-estim
 :func:`check_step_memory`, :func:`chunk_memory_bytes`.
 
 Time: a run without a ``minutes`` budget and with a ``max_minutes`` cap times its steps
-:data:`PACE_FROM_STEP` to :data:`PACE_AT_STEP`; when ``iters`` steps at that pace would pass the
-cap, it trains for the cap instead, its learning rate decaying over that time
-(:func:`capped_schedule`; docs/decisions.md#nerf-time-cap).
+:data:`PACE_FROM_STEP` to :data:`PACE_AT_STEP`; when its setup and ``iters`` steps at that pace
+would pass the cap, it trains for the cap less the setup instead, its learning rate decaying over
+that time (:func:`capped_schedule`; docs/decisions.md#nerf-time-cap).
 """
 
 from __future__ import annotations
@@ -51,14 +51,21 @@ PACE_FROM_STEP = 10  # the first steps fill caches and the occupancy grid: timed
 PACE_AT_STEP = 40  # ... to here, where the run's schedule is decided
 
 
+# a capped run trains at least this share of the cap, however long its setup took
+MIN_TRAINING_SHARE = 0.5
+
+
 def capped_schedule(
-    t: C.TrainConfig, seconds_from: float, seconds_at: float
+    t: C.TrainConfig, seconds_from: float, seconds_at: float, setup_seconds: float = 0.0
 ) -> tuple[C.TrainConfig, dict]:
     """The training schedule of ``t`` after its pace is measured: ``seconds_from`` and
-    ``seconds_at`` are its training seconds at :data:`PACE_FROM_STEP` and :data:`PACE_AT_STEP`.
+    ``seconds_at`` are its training seconds at :data:`PACE_FROM_STEP` and :data:`PACE_AT_STEP`,
+    ``setup_seconds`` what the session spent before its first step (loading, the decisions and the
+    view-dependence probe), which the cap covers too: the cap bounds the stage, not only its steps.
     Returns ``t`` itself when ``iters`` fits the cap (or there is no cap, or a ``minutes`` budget
-    rules), else ``t`` with ``minutes = max_minutes`` and the time schedule; and the ``schedule``
-    decision that says which and why."""
+    rules), else ``t`` with ``minutes`` = the cap less the setup (at least
+    :data:`MIN_TRAINING_SHARE` of it) and the time schedule; and the ``schedule`` decision that
+    says which and why."""
     pace = (seconds_at - seconds_from) / (PACE_AT_STEP - PACE_FROM_STEP)  # seconds per step
     projected = seconds_at + (t.iters - PACE_AT_STEP) * pace
     measured = (
@@ -73,20 +80,23 @@ def capped_schedule(
         }
     if t.max_minutes is None:
         return t, {"name": "schedule", "value": "steps", "reason": f"{measured}; no time cap"}
-    if projected <= t.max_minutes * 60:
+    setup = f" after {setup_seconds:.0f} s of setup" if setup_seconds >= 1 else ""
+    if projected + setup_seconds <= t.max_minutes * 60:
         return t, {
             "name": "schedule",
             "value": "steps",
-            "reason": f"{measured}, within the {t.max_minutes:g}-minute cap",
+            "reason": f"{measured}{setup}, within the {t.max_minutes:g}-minute cap",
         }
-    steps = int(t.max_minutes * 60 / pace)
-    capped = dataclasses.replace(t, minutes=t.max_minutes, lr_schedule="time")
+    minutes = max(t.max_minutes - setup_seconds / 60, MIN_TRAINING_SHARE * t.max_minutes)
+    steps = int(minutes * 60 / pace)
+    capped = dataclasses.replace(t, minutes=minutes, lr_schedule="time")
     return capped, {
         "name": "schedule",
-        "value": f"{t.max_minutes:g} min",
+        "value": f"{minutes:.3g} min",
         "reason": (
-            f"{measured}, past the {t.max_minutes:g}-minute cap: trains {t.max_minutes:g} min "
-            f"(about {steps} steps), the learning rate decaying over the time "
-            "(max_minutes; a number of steps or minutes of its own lifts the cap)"
+            f"{measured}{setup}, past the {t.max_minutes:g}-minute cap: trains "
+            f"{minutes:.3g} min (about {steps} steps), the learning rate decaying over the "
+            "time (max_minutes covers the setup; a number of steps or minutes of its own lifts "
+            "the cap)"
         ),
     }

@@ -159,6 +159,9 @@ class Run:
     last_saved: tuple[int, str] | None = None
     # rays that end at the SfM points (train.sparse_depth on), None otherwise
     depth_rays: DepthPool | None = None
+    # seconds this session spent before its first step (loading, decisions, probe): the time cap
+    # covers them (nerf.engine.budget.capped_schedule)
+    setup_seconds: float = 0.0
 
     def callbacks(self) -> list[TrainingCallback]:
         """The model's training callbacks (they follow a rebuilt model), then the trainer's own."""

@@ -73,10 +73,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--max-minutes",
         type=positive_float,
-        help="cap a run given neither --iters nor --minutes: when its first 40 steps show that "
-        "the preset's steps would take longer, it trains this many minutes instead, its "
-        "learning rate decaying over them (default: the preset's cap, 8 min for fast, 12 for "
-        "balanced)",
+        help="cap a run given neither --iters nor --minutes: when its setup (loading, the "
+        "view-dependence probe) and its first 40 steps show that the preset's steps would take "
+        "longer, it trains this many minutes less the setup instead, its learning rate decaying "
+        "over them (default: the preset's cap, 8 min for fast, 12 for balanced)",
     )
     p.add_argument(
         "--downscale",

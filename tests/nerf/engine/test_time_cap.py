@@ -48,6 +48,19 @@ def test_steps_or_minutes_of_the_runs_own_are_not_capped():
     assert kept.minutes is None and d["value"] == "steps" and "no time cap" in d["reason"]
 
 
+def test_the_cap_covers_the_setup_before_the_first_step():
+    t = C.TrainConfig(iters=1500, max_minutes=8.0)
+    capped, d = capped_schedule(t, *_paced(0.3), setup_seconds=120.0)  # 2 + 7.5 min
+    assert capped.minutes == pytest.approx(6.0) and capped.lr_schedule == "time"
+    assert d["value"] == "6 min" and "after 120 s of setup" in d["reason"]
+    assert "about 1200 steps" in d["reason"]  # 360 s / 0.3 s
+    kept, d = capped_schedule(t, *_paced(0.2), setup_seconds=120.0)  # 2 + 5 min
+    assert kept is t and "after 120 s of setup, within the 8-minute cap" in d["reason"]
+    # a setup longer than the cap still leaves the run half of it
+    capped, _ = capped_schedule(t, *_paced(0.3), setup_seconds=600.0)
+    assert capped.minutes == pytest.approx(4.0)
+
+
 def test_the_pace_is_read_between_the_timed_steps_not_from_the_start():
     # slow first steps (kernel caches, the first occupancy grid) do not set the pace
     t = C.TrainConfig(iters=1000, max_minutes=8.0)
@@ -74,6 +87,7 @@ def test_a_capped_run_records_the_decision_and_stops_at_the_cap(default_tiny, tm
     assert res.steps == PACE_AT_STEP  # 6 ms of cap: spent when the schedule is decided
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     (d,) = [d for d in meta["decisions"] if d["name"] == "schedule"]
-    assert d["value"] == "0.0001 min" and "past the 0.0001-minute cap" in d["reason"]
+    # the loading took more than the cap: the run keeps half of it
+    assert d["value"] == "5e-05 min" and "past the 0.0001-minute cap" in d["reason"]
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["train"]
-    assert saved["minutes"] == 1e-4 and saved["lr_schedule"] == "time"  # a resume keeps it
+    assert saved["minutes"] == 5e-5 and saved["lr_schedule"] == "time"  # a resume keeps it
