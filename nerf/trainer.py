@@ -202,9 +202,13 @@ def start_run(
 ) -> Run:
     """Load the data, decide, build (or restore) the model and optimiser; write config.json and
     meta.json."""
+    t0 = time.perf_counter()
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     device = device or pick_device()
+    # a first build compiles the kernels: before the probe and the clock, and outside the setup
+    # that the time cap covers (docs/results/nerf-modules.md#nerfkernelsextensions)
+    built = kernels.prepare(device) if model_kind(cfg).fused_kernels else 0.0
     data = load_dataset(data_dir, cfg.data, splits=("train", "val"))
     auto_scale = cfg.data.downscale == 0  # the factor chosen is the run's (config.json, refits)
     if auto_scale:
@@ -266,10 +270,6 @@ def start_run(
         )
     rays = build_pool(data.at_all_scales("train")).to(device)
     val = data.splits.get("val")
-    if model_kind(cfg).fused_kernels:
-        # a first build compiles the kernels: before the clock, not the budget's
-        # (docs/results/nerf-modules.md#nerfkernelsextensions)
-        kernels.prepare(device)
     run = Run(
         cfg=cfg,
         run_dir=run_dir,
@@ -291,6 +291,7 @@ def start_run(
         last_saved=(step, found[0].name) if found is not None else None,
         clock=TrainClock(before),
         depth_rays=_depth_pool(depth, data, device),
+        setup_seconds=time.perf_counter() - t0 - built,
     )  # last: setting up is not training time
     # the box refit watches the occupancy after every step (nerf.adaptive.refit)
     run.extra_callbacks.append(TrainingCallback("after_step", lambda step: maybe_refit(run)))
@@ -493,9 +494,7 @@ def _train_locked(
     on_step: Callable[[int, torch.nn.Module], None] | None = None,
 ) -> TrainResult:
     """:func:`train` once its lock is held."""
-    t0 = time.perf_counter()
     run = start_run(cfg, data_dir, run_dir, resume, device)
-    run.setup_seconds = time.perf_counter() - t0
     t = run.cfg.train
     deadline = t.minutes * 60 if t.minutes else None
     last = StepResult(float("nan"), float("nan"), lr_at(run.step, t))

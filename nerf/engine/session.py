@@ -159,8 +159,8 @@ class Run:
     last_saved: tuple[int, str] | None = None
     # rays that end at the SfM points (train.sparse_depth on), None otherwise
     depth_rays: DepthPool | None = None
-    # seconds this session spent before its first step (loading, decisions, probe): the time cap
-    # covers them (nerf.engine.budget.capped_schedule)
+    # seconds this session spent before its first step (loading, decisions, probe; a first build of
+    # the kernels excluded): the time cap covers them (nerf.engine.budget.capped_schedule)
     setup_seconds: float = 0.0
 
     def callbacks(self) -> list[TrainingCallback]:

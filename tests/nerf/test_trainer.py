@@ -488,13 +488,26 @@ def test_a_first_kernel_build_is_not_charged_to_the_time_budget(
     default_tiny, tmp_path, monkeypatch
 ):
     # A new CPU compiles the fused kernels on first use (tens of seconds): a 2-minute budget must
-    # not lose them. The build runs before the clock starts, so training seconds exclude it.
+    # not lose them. The build runs before the clock starts, so training seconds exclude it, and
+    # the setup that a capped run's time cap covers excludes it too.
     import time
 
     calls = []
-    monkeypatch.setattr(
-        trainer_mod.kernels, "prepare", lambda device: (calls.append(device), time.sleep(1.5))[0]
-    )
+
+    def prepare(device):  # a build of 1.5 s, which it reports as kernels.prepare does
+        calls.append(device)
+        time.sleep(1.5)
+        return 1.5
+
+    monkeypatch.setattr(trainer_mod.kernels, "prepare", prepare)
+    started, runs = trainer_mod.start_run, []
+
+    def start_run(*a):
+        t0 = time.perf_counter()
+        runs.append((started(*a), time.perf_counter() - t0))
+        return runs[-1][0]
+
+    monkeypatch.setattr(trainer_mod, "start_run", start_run)
     fast = C.replace(
         C.get_preset("fast"),
         field={"levels": 4, "log2_table_size": 12, "hidden_width": 16},
@@ -505,6 +518,8 @@ def test_a_first_kernel_build_is_not_charged_to_the_time_budget(
     assert len(calls) == 1
     assert res.seconds < 1.5
     assert json.loads((tmp_path / "run" / "meta.json").read_text())["train_seconds"] < 1.5
+    run, wall = runs[0]
+    assert 0 < run.setup_seconds <= wall - 1.5  # nor to the setup that a time cap covers
 
 
 @pytest.mark.parametrize(
