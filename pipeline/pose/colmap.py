@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import shutil
 import time
 from collections import Counter
@@ -27,6 +28,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from pipeline.core.conventions import Pinhole, world_from_cam_opencv
+from pipeline.pose.colmap_db import renumber_images
 from pipeline.pose.working import CameraGroup
 
 log = logging.getLogger(__name__)
@@ -102,6 +104,10 @@ class SfmOptions:
     seed: int = 0
     max_image_size: int = 3200
     num_threads: int = 1  # 1: deterministic (COLMAP with several threads varies run to run)
+    # threads of the steps whose result is the same on any number of them: SIFT extraction (its
+    # image ids put back into the names' order) and descriptor matching (the geometric
+    # verification after it keeps num_threads); 0: every core this process may use
+    parallel_threads: int = 0
     sequential_overlap: int = 10  # sequential matcher: neighbours matched per image
     camera: CameraSpec | None = (
         None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
@@ -217,6 +223,20 @@ def _start_params(g: CameraGroup, model: CameraModel) -> tuple[float, ...] | Non
     }[model]
 
 
+def parallel_threads(opts: SfmOptions) -> int:
+    """Threads of the steps that give the same result on any number of them
+    (:attr:`SfmOptions.parallel_threads`; 0: the cores this process may use, at most
+    ``OMP_NUM_THREADS`` where the environment sets it, as a batch job's reservation does)."""
+    if opts.parallel_threads > 0:
+        return opts.parallel_threads
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity call on this platform
+        cores = os.cpu_count() or 1
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    return max(1, min(cores, int(omp)) if omp.isdigit() and int(omp) > 0 else cores)
+
+
 @contextlib.contextmanager
 def _quiet():
     import pycolmap
@@ -234,6 +254,77 @@ def _quiet():
                 logging_mod.minloglevel = old
 
 
+def features_and_matches(
+    db_path: Path, image_dir: Path, image_names: list[str], opts: SfmOptions
+) -> dict[str, float]:
+    """SIFT features of ``image_names`` and their verified matches into a new database at
+    ``db_path``; returns the seconds of each (``extract_s``, ``match_s``).
+
+    The same database on any number of threads: extraction and descriptor matching run on
+    :func:`parallel_threads`, the image ids are then put into the names' order
+    (:func:`pipeline.pose.colmap_db.renumber_images`), and the geometric verification, whose RANSAC
+    draws depend on the thread that runs a pair, runs apart on ``opts.num_threads``."""
+    import pycolmap
+
+    device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
+    spec = opts.camera_spec
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = opts.max_image_size
+    threads = parallel_threads(opts)
+    extraction.num_threads = threads
+    log.info(
+        "pose: SIFT features of %d images (at most %d px a side)",
+        len(image_names),
+        opts.max_image_size,
+    )
+    t0 = time.perf_counter()
+    groups = _extraction_groups(image_names, opts.groups, spec)
+    for names, params in groups:
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = spec.model  # known intrinsics start from (and keep) their values
+        if params is not None:
+            reader.camera_params = ",".join(repr(float(p)) for p in params)
+        pycolmap.extract_features(  # one call, one camera (CameraMode.SINGLE)
+            db_path,
+            image_dir,
+            image_names=list(names),
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=device,
+        )
+    renumber_images(db_path, [n for names, _ in groups for n in names])
+    timings = {"extract_s": time.perf_counter() - t0}
+    n = len(image_names)
+    log.info(
+        "pose: features in %.0f s; %s matching (%s)",
+        timings["extract_s"],
+        opts.matcher,
+        f"{n * (n - 1) // 2} pairs" if opts.matcher == "exhaustive" else "neighbours in order",
+    )
+    t0 = time.perf_counter()
+    matching = pycolmap.FeatureMatchingOptions()
+    # apart: a pair without matches then gets no geometry, on any number of threads
+    verify_apart = hasattr(pycolmap, "geometric_verification")
+    matching.num_threads = threads if verify_apart else opts.num_threads
+    if verify_apart:
+        matching.skip_geometric_verification = True
+    if opts.matcher == "exhaustive":
+        pycolmap.match_exhaustive(db_path, matching_options=matching, device=device)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = opts.sequential_overlap
+        pycolmap.match_sequential(
+            db_path, matching_options=matching, pairing_options=pairing, device=device
+        )
+    if verify_apart:
+        verifier = pycolmap.GeometricVerifierOptions()
+        verifier.num_threads = opts.num_threads
+        pycolmap.geometric_verification(db_path, verifier_options=verifier)
+    timings["match_s"] = time.perf_counter() - t0
+    return timings
+
+
 def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOptions) -> SfmResult:
     """Extract SIFT, match, map. Writes ``database.db`` and the models under ``work_dir``."""
     import pycolmap
@@ -243,53 +334,9 @@ def run_sfm(image_dir: Path, image_names: list[str], work_dir: Path, opts: SfmOp
     if db_path.exists():
         db_path.unlink()
     pycolmap.set_random_seed(opts.seed)
-    device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
     spec = opts.camera_spec
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = opts.max_image_size
-    extraction.num_threads = opts.num_threads
-    timings = {}
-    log.info(
-        "pose: SIFT features of %d images (at most %d px a side)",
-        len(image_names),
-        opts.max_image_size,
-    )
     with _quiet():
-        t0 = time.perf_counter()
-        for names, params in _extraction_groups(image_names, opts.groups, spec):
-            reader = pycolmap.ImageReaderOptions()
-            reader.camera_model = spec.model  # known intrinsics start from (and keep) their values
-            if params is not None:
-                reader.camera_params = ",".join(repr(float(p)) for p in params)
-            pycolmap.extract_features(  # one call, one camera (CameraMode.SINGLE)
-                db_path,
-                image_dir,
-                image_names=list(names),
-                camera_mode=pycolmap.CameraMode.SINGLE,
-                reader_options=reader,
-                extraction_options=extraction,
-                device=device,
-            )
-        timings["extract_s"] = time.perf_counter() - t0
-        n = len(image_names)
-        log.info(
-            "pose: features in %.0f s; %s matching (%s)",
-            timings["extract_s"],
-            opts.matcher,
-            f"{n * (n - 1) // 2} pairs" if opts.matcher == "exhaustive" else "neighbours in order",
-        )
-        t0 = time.perf_counter()
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = opts.num_threads
-        if opts.matcher == "exhaustive":
-            pycolmap.match_exhaustive(db_path, matching_options=matching, device=device)
-        else:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = opts.sequential_overlap
-            pycolmap.match_sequential(
-                db_path, matching_options=matching, pairing_options=pairing, device=device
-            )
-        timings["match_s"] = time.perf_counter() - t0
+        timings = features_and_matches(db_path, image_dir, image_names, opts)
         n_kp, n_pairs = _database_stats(db_path)
         log.info(
             "pose: %d verified pairs in %.0f s; %s mapping",
