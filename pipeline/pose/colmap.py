@@ -104,10 +104,9 @@ class SfmOptions:
     seed: int = 0
     max_image_size: int = 3200
     num_threads: int = 1  # 1: deterministic (COLMAP with several threads varies run to run)
-    # threads of the steps whose result is the same on any number of them: SIFT extraction (its
-    # image ids put back into the names' order) and descriptor matching (the geometric
-    # verification after it keeps num_threads); 0: every core this process may use
-    parallel_threads: int = 0
+    # threads of SIFT extraction, whose features are the same on any number of them (the image
+    # ids are put back into the names' order); 0: every core this process may use
+    extraction_threads: int = 0
     sequential_overlap: int = 10  # sequential matcher: neighbours matched per image
     camera: CameraSpec | None = (
         None  # the shared camera; None: PINHOLE, fixed to ``intrinsics`` when given
@@ -223,12 +222,12 @@ def _start_params(g: CameraGroup, model: CameraModel) -> tuple[float, ...] | Non
     }[model]
 
 
-def parallel_threads(opts: SfmOptions) -> int:
-    """Threads of the steps that give the same result on any number of them
-    (:attr:`SfmOptions.parallel_threads`; 0: the cores this process may use, at most
+def extraction_threads(opts: SfmOptions) -> int:
+    """Threads of SIFT extraction
+    (:attr:`SfmOptions.extraction_threads`; 0: the cores this process may use, at most
     ``OMP_NUM_THREADS`` where the environment sets it, as a batch job's reservation does)."""
-    if opts.parallel_threads > 0:
-        return opts.parallel_threads
+    if opts.extraction_threads > 0:
+        return opts.extraction_threads
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity call on this platform
@@ -260,17 +259,17 @@ def features_and_matches(
     """SIFT features of ``image_names`` and their verified matches into a new database at
     ``db_path``; returns the seconds of each (``extract_s``, ``match_s``).
 
-    The same database on any number of threads: extraction and descriptor matching run on
-    :func:`parallel_threads`, the image ids are then put into the names' order
-    (:func:`pipeline.pose.colmap_db.renumber_images`), and the geometric verification, whose RANSAC
-    draws depend on the thread that runs a pair, runs apart on ``opts.num_threads``."""
+    The same database on any number of threads: extraction runs on :func:`extraction_threads`, and
+    the image ids are then put into the names' order
+    (:func:`pipeline.pose.colmap_db.renumber_images`); matching and its geometric verification,
+    whose RANSAC draws depend on the thread that runs a pair, run on ``opts.num_threads``."""
     import pycolmap
 
     device = pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
     spec = opts.camera_spec
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
-    threads = parallel_threads(opts)
+    threads = extraction_threads(opts)
     extraction.num_threads = threads
     log.info(
         "pose: SIFT features of %d images (at most %d px a side)",
@@ -304,11 +303,9 @@ def features_and_matches(
     )
     t0 = time.perf_counter()
     matching = pycolmap.FeatureMatchingOptions()
-    # apart: a pair without matches then gets no geometry, on any number of threads
-    verify_apart = hasattr(pycolmap, "geometric_verification")
-    matching.num_threads = threads if verify_apart else opts.num_threads
-    if verify_apart:
-        matching.skip_geometric_verification = True
+    # one thread: COLMAP's matcher and verifier still run side by side (on the fox's 50 photos
+    # 110-124 s, against 144 s for matching on two threads and verifying apart on one)
+    matching.num_threads = opts.num_threads
     if opts.matcher == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=matching, device=device)
     else:
@@ -317,10 +314,6 @@ def features_and_matches(
         pycolmap.match_sequential(
             db_path, matching_options=matching, pairing_options=pairing, device=device
         )
-    if verify_apart:
-        verifier = pycolmap.GeometricVerifierOptions()
-        verifier.num_threads = opts.num_threads
-        pycolmap.geometric_verification(db_path, verifier_options=verifier)
     timings["match_s"] = time.perf_counter() - t0
     return timings
 

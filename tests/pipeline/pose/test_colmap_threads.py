@@ -46,7 +46,7 @@ def test_features_and_matches_are_the_same_on_one_thread_and_on_two(tmp_path):
     dumps = []
     for threads in (1, 2):
         db = tmp_path / f"t{threads}.db"
-        features_and_matches(db, tmp_path / "img", names, SfmOptions(parallel_threads=threads))
+        features_and_matches(db, tmp_path / "img", names, SfmOptions(extraction_threads=threads))
         assert image_order(db) == names
         dumps.append(_dump(db))
     one, two = dumps
