@@ -29,7 +29,13 @@ from pipeline.core.metrics import psnr_from_mse
 
 PROBE_STEPS = 100  # steps of each probe fit
 PROBE_BATCH = 1024  # rays per probe step (at most; the run's own batch when smaller)
-PROBE_SIDE = 64  # probe images are box-downscaled to at most this many pixels per side
+# probe images are box-downscaled to at most this many pixels per side (halved while the training
+# views' pixels exceed PROBE_MAX_RAYS): at 64 px a diffuse object gained more from the direction
+# than a glossy one (docs/decisions.md#nerf-view-dependence-probe)
+PROBE_SIDE = 256
+PROBE_MAX_RAYS = 1 << 21  # the probe's rays in memory, at most (about 75 MB)
+PROBE_MARCH_SIDE = 64  # the fits march as coarsely as pixels of this many per side allow
+PROBE_SCORE_RAYS = 1 << 14  # held-out pixels scored (a seeded draw where there are more)
 # every 4th training view (from the 3rd) is held out of the probe fits and scores them
 PROBE_HOLDOUT = 4
 # view dependence must beat its absence on the held-out views by this much (dB): more than a
@@ -80,6 +86,19 @@ def settle_view_dependence(
     )
 
 
+def probe_side(cams: list) -> int:
+    """The probe images' largest side: :data:`PROBE_SIDE`, halved while the views downscaled to it
+    hold more than :data:`PROBE_MAX_RAYS` pixels (never below :data:`PROBE_MARCH_SIDE`)."""
+    side = PROBE_SIDE
+    while (
+        side > PROBE_MARCH_SIDE
+        and sum((c.w // small_factor(c, side)) * (c.h // small_factor(c, side)) for c in cams)
+        > PROBE_MAX_RAYS
+    ):
+        side //= 2
+    return side
+
+
 def probe_split(n_views: int) -> tuple[list[int], str]:
     """Which training views the probe holds out (every :data:`PROBE_HOLDOUT`-th), and how to say so.
     With fewer than 3 views none can be spared: ``[]`` (the probe then holds out pixels)."""
@@ -95,7 +114,8 @@ def probe_view_dependence(
     cfg: C.RunConfig, data: SceneData, seed: int = 0, depth: SparseDepth | None = None
 ) -> tuple[float, float, str]:
     """PSNR (linear) on held-out training views of two short fits of ``cfg``'s field at
-    :data:`PROBE_SIDE`, with and without the view direction: ``(with, without, what was held out)``.
+    :func:`probe_side`, with and without the view direction: ``(with, without, what was held
+    out)``; at most :data:`PROBE_SCORE_RAYS` held-out pixels are scored.
 
     Whole views are held out (:func:`probe_split`), not pixels of the views the fits see
     (docs/decisions.md#nerf-view-dependence-probe). Both fits see the same batches from the same
@@ -104,7 +124,8 @@ def probe_view_dependence(
     they see as the run does (``train.sparse_depth_rays`` a step).
     """
     views = data.splits["train"]
-    small = [small_view(views, i, PROBE_SIDE) for i in range(len(views))]
+    side = probe_side(views.cams)
+    small = [small_view(views, i, side) for i in range(len(views))]
     rays = [view_rays(pose, cam) for _, cam, pose in small]
     o = torch.cat([r[0].reshape(-1, 3) for r in rays])
     d = torch.cat([r[1].reshape(-1, 3) for r in rays])
@@ -118,7 +139,7 @@ def probe_view_dependence(
     # the finest probe pixels set the march (views of different sizes are downscaled by different
     # factors)
     march = probe_march_steps(
-        cfg.sampling.march_steps, min(small_factor(c, PROBE_SIDE) for c in views.cams)
+        cfg.sampling.march_steps, min(small_factor(c, PROBE_MARCH_SIDE) for c in views.cams)
     )
     if held_views:
         view_of = torch.cat(
@@ -131,6 +152,9 @@ def probe_view_dependence(
             torch.randperm(len(o), generator=torch.Generator().manual_seed(seed))[: len(o) // 8]
         ] = False
     fit, held = torch.nonzero(mask)[:, 0], torch.nonzero(~mask)[:, 0]
+    if len(held) > PROBE_SCORE_RAYS:
+        draw = torch.randperm(len(held), generator=torch.Generator().manual_seed(seed))
+        held = held[draw[:PROBE_SCORE_RAYS]]
     t = cfg.train
     known = (  # the sparse depth of the views the fits see
         None if depth is None else build_depth_pool(depth, keep=~np.isin(depth.view, held_views))
@@ -175,4 +199,4 @@ def probe_view_dependence(
                 ]
             )
         scores.append(psnr_from_mse(float(torch.mean((pred - rgb[held]) ** 2))))
-    return scores[0], scores[1], f"{what}, {march} marching steps"
+    return scores[0], scores[1], f"{what} at {side} px, {march} marching steps"

@@ -20,6 +20,7 @@ from nerf.engine.step import NonFiniteError, train_step
 from nerf.trainer import build_model, train
 from nerf.types import RayBatch
 from pipeline.commands.main import main
+from pipeline.core.conventions import Pinhole
 from tests.helpers import SMALL_FAST, Killed, kill_at, tiny_mlp, to_blender_layout
 
 TINY = C.replace(
@@ -323,9 +324,18 @@ def test_probe_marches_as_coarsely_as_its_downscaled_pixels_allow(march, factor,
     assert probe_mod.probe_march_steps(march, factor) == expected
 
 
+def test_the_probe_images_shrink_until_their_pixels_fit_the_ray_budget(monkeypatch):
+    monkeypatch.setattr(probe_mod, "PROBE_MAX_RAYS", 100_000)
+    phone = Pinhole(1500.0, 1500.0, 540.0, 960.0, 1080, 1920)  # 256 px: 135 x 240 pixels
+    assert probe_mod.probe_side([phone] * 3) == 256  # 3 x 32400 <= 100000
+    assert probe_mod.probe_side([phone] * 4) == 128  # 4 x 32400 > 100000
+    assert probe_mod.probe_side([phone] * 100) == probe_mod.PROBE_MARCH_SIDE  # never below
+
+
 def test_the_probe_fits_use_the_coarser_march(default_tiny, monkeypatch):
     monkeypatch.setattr(probe_mod, "PROBE_STEPS", 2)
-    monkeypatch.setattr(probe_mod, "PROBE_SIDE", 16)  # the 32 px views are halved
+    monkeypatch.setattr(probe_mod, "PROBE_SIDE", 16)
+    monkeypatch.setattr(probe_mod, "PROBE_MARCH_SIDE", 16)  # the 32 px views march as if halved
     seen, make = [], probe_mod.make_model
     monkeypatch.setattr(
         probe_mod,
