@@ -9,9 +9,11 @@ lens, the downscale or the EXIF turn of the copy the nerf stage reads: no pixel 
 Frames: the model is in COLMAP's world, the dataset's cameras in the dataset's (world units of
 ``SceneData``); the similarity between them is fitted to the camera centres of the views both
 hold (:func:`pipeline.core.sim3.umeyama`) and trusted only when every centre lands within
-:data:`FRAME_TOLERANCE` of the cameras' spread and every camera axis within
+:data:`FRAME_TOLERANCE` of the cameras' spread and every optical axis within
 :data:`AXIS_TOLERANCE_DEG`: a model of other cameras (an older reconstruction, another mapper)
-gives no depth rather than wrong depth.
+gives no depth rather than wrong depth. The roll about the optical axis is not compared: the depth
+rays use only the centres and the points, and a view the loader turned by a quarter to the split's
+common size (:mod:`nerf.data.common_size`) rolls its camera with its pixels.
 
 Uncertainty: a point triangulated with reprojection error ``e`` pixels by a camera of focal ``f``
 at distance ``t`` is uncertain along the ray by about ``t e / f`` per unit of the baseline angle;
@@ -33,7 +35,7 @@ from pipeline.core.conventions import opengl_from_opencv
 from pipeline.core.sim3 import umeyama
 
 FRAME_TOLERANCE = 1e-3  # centre residual / camera spread for the model's frame to be trusted
-AXIS_TOLERANCE_DEG = 0.5  # largest camera-axis disagreement after the fit
+AXIS_TOLERANCE_DEG = 0.5  # largest optical-axis disagreement after the fit
 MAX_ERROR_PX = 2.0  # observations of points with a larger mean reprojection error are left out
 MIN_TRACK = 3  # points seen by fewer images are left out (two-view points are the least certain)
 STD_PER_PIXEL = 20.0  # depth std per (t e / f): a wide baseline angle is ~1/20 rad and more
@@ -94,7 +96,7 @@ def sparse_depth(data: SceneData) -> tuple[SparseDepth | None, str]:
     ids = sorted(match)
     colmap_pose = np.stack([opengl_from_opencv(model.images[i].world_from_cam) for i in ids])
     ours = train.poses[[match[i] for i in ids]]
-    fit, why = _frame(colmap_pose, ours)
+    fit, why = model_frame(colmap_pose, ours)
     if fit is None:
         return None, f"the SfM model {where} is not the dataset's cameras: {why}"
     keep = (tracks.errors <= MAX_ERROR_PX) & (
@@ -131,9 +133,11 @@ def sparse_depth(data: SceneData) -> tuple[SparseDepth | None, str]:
     )
 
 
-def _frame(colmap_pose: np.ndarray, ours: np.ndarray):
-    """The similarity from COLMAP's world to the dataset's, fitted to the camera centres, or None
-    with the disagreement that refuses it."""
+def model_frame(colmap_pose: np.ndarray, ours: np.ndarray):
+    """The similarity from COLMAP's world to the dataset's, fitted to the camera centres of
+    ``colmap_pose`` and ``ours`` (``[n, 4, 4]`` OpenGL camera-to-world, the same views), and
+    ``""``; or None with the disagreement that refuses it (module docstring: the optical axes are
+    compared, not the roll about them)."""
     try:
         fit = umeyama(colmap_pose[:, :3, 3], ours[:, :3, 3])
     except ValueError as e:
@@ -142,9 +146,13 @@ def _frame(colmap_pose: np.ndarray, ours: np.ndarray):
     res = np.linalg.norm(fit.apply(colmap_pose[:, :3, 3]) - ours[:, :3, 3], axis=1).max()
     if not spread > 0 or res > FRAME_TOLERANCE * spread:
         return None, f"camera centres {res:.3g} apart after the best fit (spread {spread:.3g})"
-    axes = np.einsum("ij,njk->nik", fit.rotation, colmap_pose[:, :3, :3])
-    cos = np.clip((np.einsum("nij,nij->n", axes, ours[:, :3, :3]) - 1) / 2, -1, 1)
+    forward = colmap_pose[:, :3, 2] @ fit.rotation.T  # [n, 3] +Z (OpenGL: the camera looks down -Z)
+    theirs = ours[:, :3, 2]
+    cos = np.einsum("ni,ni->n", forward, theirs) / (
+        np.linalg.norm(forward, axis=1) * np.linalg.norm(theirs, axis=1)
+    )
+    cos = np.clip(cos, -1, 1)
     worst = float(np.degrees(np.arccos(cos)).max())
     if worst > AXIS_TOLERANCE_DEG:
-        return None, f"camera axes {worst:.2g} deg apart after the best fit"
+        return None, f"optical axes {worst:.2g} deg apart after the best fit"
     return fit, ""

@@ -13,8 +13,9 @@ import torch
 from nerf import config as C
 from nerf.components.rays import pixel_radii
 from nerf.components.volume import sparse_depth_loss_packed
+from nerf.data.common_size import ROLL
 from nerf.data.loader import load_dataset
-from nerf.data.sparse_depth import MAX_ERROR_PX, STD_PER_PIXEL, sparse_depth
+from nerf.data.sparse_depth import MAX_ERROR_PX, STD_PER_PIXEL, model_frame, sparse_depth
 from nerf.engine.raypool import build_depth_pool
 from nerf.trainer import train
 from pipeline.core.colmap_io import ColmapCamera, ColmapImage, ColmapModel, qvec_from_rotation
@@ -187,3 +188,30 @@ def test_an_object_against_transparency_trains_without_it(tmp_path):
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
     d = next(d for d in meta["decisions"] if d["name"] == "sparse_depth")
     assert d["value"] is False and "silhouettes" in d["reason"]
+
+
+def _ring_poses(n: int = 8) -> np.ndarray:
+    """``[n, 4, 4]`` OpenGL cameras on a ring, looking at the origin."""
+    return np.stack(
+        [
+            look_at_opengl(np.array([3 * np.cos(a), 3 * np.sin(a), 0.5 + 0.1 * k]), np.zeros(3))
+            for k, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False))
+        ]
+    )
+
+
+def test_the_models_frame_ignores_the_roll_of_a_turned_view_not_a_tilted_one():
+    rng = np.random.default_rng(3)
+    ours = _ring_poses()
+    sim = Sim3(2.5, random_rotation(rng), np.array([0.3, -1.0, 0.2]))
+    colmap = sim.inverse().apply_pose(ours)  # the same cameras in another world frame
+    turned = ours.copy()
+    turned[2] = ours[2] @ ROLL  # the loader turned view 2 by a quarter to the common size
+    fit, why = model_frame(colmap, turned)
+    assert fit is not None and why == ""
+    np.testing.assert_allclose(fit.apply(colmap[:, :3, 3]), ours[:, :3, 3], atol=1e-9)
+    tilted = ours.copy()
+    c, s = np.cos(np.radians(2)), np.sin(np.radians(2))
+    tilted[5, :3, :3] = ours[5, :3, :3] @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    fit, why = model_frame(colmap, tilted)  # view 5 looks 2 degrees elsewhere: another camera
+    assert fit is None and why.startswith("optical axes 2 deg apart")
