@@ -26,9 +26,12 @@ _OFFSET = 1 << 30  # ids are first moved above every id in use, then down to the
 _CAMERA_SENSOR = 0  # COLMAP's SensorType.CAMERA
 
 
-def _image_id_columns(c: sqlite3.Connection) -> list[tuple[str, str, str]]:
-    """``(table, column, condition)`` of every column of the schema that holds an image id."""
-    tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+def _tables(c: sqlite3.Connection) -> set[str]:
+    return {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+
+
+def _image_id_columns(c: sqlite3.Connection, tables: set[str]) -> list[tuple[str, str, str]]:
+    """``(table, column, condition)`` of every column of ``tables`` that holds an image id."""
     cols = {t: {r[1] for r in c.execute(f"PRAGMA table_info({t})")} for t in tables}
     camera = f"sensor_type = {_CAMERA_SENSOR}"
     out = [
@@ -60,14 +63,14 @@ def renumber_images(db_path: Path, names: list[str]) -> bool:
         new = {ids[n]: k + 1 for k, n in enumerate(names)}
         if all(old == k for old, k in new.items()):
             return False
-        tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        tables = _tables(c)
         if any(
             c.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
             for t in ("matches", "two_view_geometries")
             if t in tables
         ):
             raise NerflabError(f"{db_path}: holds matches; its images cannot be renumbered")
-        columns = _image_id_columns(c)
+        columns = _image_id_columns(c, tables)
         frame_of = (
             dict(
                 c.execute(
